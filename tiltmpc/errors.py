@@ -1,0 +1,45 @@
+"""Exception hierarchy of tiltmpc.
+
+Invalid input raises one of these; algorithmic outcomes (a fit that did not
+converge, a signal partly out of reach) are returned as a status instead.
+Messages name the quantity, the value, the bound and the unit.
+"""
+from __future__ import annotations
+
+
+class TiltMpcError(Exception):
+    """Base class of every error tiltmpc raises on purpose."""
+
+
+class ProblemError(TiltMpcError, ValueError):
+    """A problem file, signal or setting is invalid (names quantity, value, expectation)."""
+
+
+class SignalError(ProblemError):
+    """A signal (CSV column, samples, time axis) is unusable."""
+
+
+class WorkspaceError(TiltMpcError, ValueError):
+    """A pose or trajectory leaves the platform's workspace.
+
+    Carries the leg index (1-based), the offending value and the bounds so that
+    callers can report or react without parsing the message.
+    """
+
+    def __init__(self, message: str, leg: int | None = None, value: float | None = None,
+                 lower: float | None = None, upper: float | None = None, time: float | None = None):
+        super().__init__(message)
+        self.leg = leg
+        self.value = value
+        self.lower = lower
+        self.upper = upper
+        self.time = time
+
+
+class SolverError(TiltMpcError, RuntimeError):
+    """A solver failed in a way that leaves no usable iterate (not a mere non-convergence)."""
+
+    def __init__(self, message: str, status: str = "", stats: dict | None = None):
+        super().__init__(message)
+        self.status = status
+        self.stats = stats or {}

@@ -1,0 +1,272 @@
+"""Problems: a signal, the limits, the platform and the settings of one fit.
+
+Loaded from TOML (``tomllib``).  Unknown keys are rejected; keys ending in
+``_deg``, ``_deg_s``, ``_deg_s2``, ``_deg_s3`` or ``_g`` are converted to SI here
+and nowhere else.
+
+Example::
+
+    name = "exp1_benchmark"
+    provenance = "thesis Table II.1"
+    [signal]
+    kind = "trapezoid_cue"            # or "csv", "roundabout", "drift", ...
+    segments = [{T = 6.0, t_acc = 1.5, t_dec = 4.5, omega_max = 0.09}]
+    [limits]
+    max_rate_deg_s = 6.0
+    max_accel_deg_s2 = 100.0
+    max_tilt_deg = 20.0
+"""
+from __future__ import annotations
+
+import inspect
+import math
+import tomllib
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+
+import numpy as np
+
+from .errors import ProblemError
+from .geometry import AXES, PlatformGeometry, load_platform
+from .signals import DEFAULT_RATE_HZ, GENERATORS, Signal, load_csv
+from .trapezoid import Segment
+
+METHODS = ("baseline", "nlp", "freeform", "mpc")
+
+
+@dataclass(frozen=True)
+class Limits:
+    """Caps of the tilt motion, SI."""
+
+    max_rate: float = math.radians(3.0)       # [rad/s]
+    max_accel: float = math.radians(100.0)    # [rad/s^2]
+    max_tilt: float = math.radians(20.0)      # [rad]
+    max_jerk: float | None = None             # [rad/s^3]; None = uncapped
+
+    def __post_init__(self):
+        for key in ("max_rate", "max_accel", "max_tilt", "max_jerk"):
+            v = getattr(self, key)
+            if v is None and key == "max_jerk":
+                continue
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or v <= 0:
+                raise ProblemError(f"limit {key} = {v!r} must be a positive finite number (SI units)")
+        if self.max_tilt >= math.pi / 2:
+            raise ProblemError(f"limit max_tilt = {math.degrees(self.max_tilt):.4g} deg must be < 90 deg")
+
+    def as_dict(self) -> dict:
+        return {"max_rate_rad_s": self.max_rate, "max_accel_rad_s2": self.max_accel,
+                "max_tilt_rad": self.max_tilt, "max_jerk_rad_s3": self.max_jerk}
+
+
+@dataclass(frozen=True)
+class Settings:
+    """How to fit (not what): cue lever, segmentation, weights, solver options."""
+
+    head_height: float | None = None      # [m] r of the cue model; None = the platform's
+    segments: int | None = None           # number of trapezoid segments; None = automatic
+    final_tilt_weight: float = 0.0        # weight on (theta_end - asin(a_end / g))^2 [1/rad^2]
+    jerk_weight: float = 1e-6             # free-form regularisation of the jerk [s^6 m^2/s^4]
+    quad_nodes: int = 24                  # Gauss-Legendre nodes per NLP phase
+    max_iter: int = 500                   # Ipopt iterations
+    mpc_horizon_s: float = 2.0            # MPC horizon [s]
+    mpc_rate_hz: float = 20.0             # MPC sample rate [Hz]
+    mpc_preview: str = "full"             # "full", "none" or a preview time in seconds
+    controller_rate_hz: float = 20.0      # setpoint rate [Hz]
+
+    def __post_init__(self):
+        if self.segments is not None and (not isinstance(self.segments, int) or self.segments < 1):
+            raise ProblemError(f"settings.segments = {self.segments!r} must be a positive integer or 'auto'")
+        if self.final_tilt_weight < 0 or self.jerk_weight < 0:
+            raise ProblemError("settings weights must be >= 0")
+        if self.head_height is not None and not math.isfinite(self.head_height):
+            raise ProblemError(f"settings.head_height_m = {self.head_height!r} must be finite")
+        if not 4 <= self.quad_nodes <= 200:
+            raise ProblemError(f"settings.quad_nodes = {self.quad_nodes} must lie in [4, 200]")
+        if not 1 <= self.controller_rate_hz <= 200:
+            raise ProblemError(f"settings.controller_rate_hz = {self.controller_rate_hz} Hz must lie "
+                               "in [1, 200] Hz")
+
+
+@dataclass(frozen=True)
+class Reference:
+    """A published result to hold the fit against (e.g. the thesis' own parameters)."""
+
+    source: str = ""
+    segments: tuple[Segment, ...] = ()
+    t_start: float = 0.0                   # [s] when the first segment starts
+    measured: dict = field(default_factory=dict)   # e.g. {"rms_error_g": 0.011}
+
+
+@dataclass(frozen=True)
+class Problem:
+    name: str
+    signal: Signal
+    limits: Limits = field(default_factory=Limits)
+    settings: Settings = field(default_factory=Settings)
+    platform: PlatformGeometry = field(default_factory=PlatformGeometry)
+    axis: str = "roll"
+    method: str = "nlp"
+    reference: Reference | None = None
+    provenance: str = ""
+    description: str = ""
+    path: str | None = None
+
+    def __post_init__(self):
+        if self.axis not in AXES:
+            raise ProblemError(f"axis {self.axis!r} is not one of {AXES}")
+        if self.method not in METHODS:
+            raise ProblemError(f"method {self.method!r} is not one of {METHODS}")
+        if self.signal.t.size < 3:
+            raise ProblemError(f"signal {self.signal.name!r} has {self.signal.t.size} samples; need >= 3")
+
+    @property
+    def r(self) -> float:
+        """Head lever of the cue model [m]."""
+        return self.settings.head_height if self.settings.head_height is not None else self.platform.head_height
+
+    def with_method(self, method: str) -> "Problem":
+        return replace(self, method=method)
+
+
+# ---------------------------------------------------------------------------------------
+# TOML loading
+# ---------------------------------------------------------------------------------------
+_ANGLE_SUFFIXES = ("_deg", "_deg_s", "_deg_s2", "_deg_s3")
+_LIMIT_KEYS = {"max_rate": "max_rate", "max_accel": "max_accel", "max_tilt": "max_tilt",
+               "max_jerk": "max_jerk"}
+_LIMIT_UNITS = {"max_rate": ("_deg_s", "_rad_s"), "max_accel": ("_deg_s2", "_rad_s2"),
+                "max_tilt": ("_deg", "_rad"), "max_jerk": ("_deg_s3", "_rad_s3")}
+
+
+def _limits_from_dict(d: dict, source: str) -> Limits:
+    kwargs = {}
+    allowed = {base + suf: base for base, sufs in _LIMIT_UNITS.items() for suf in sufs}
+    for k, v in d.items():
+        if k not in allowed:
+            raise ProblemError(f"{source}: unknown [limits] key {k!r}; expected one of {sorted(allowed)}")
+        if isinstance(v, bool) or not isinstance(v, (int, float)):
+            raise ProblemError(f"{source}: [limits] {k} = {v!r} must be a number")
+        if v <= 0:
+            raise ProblemError(f"{source}: [limits] {k} = {v} must be > 0 (a cap is a magnitude)")
+        kwargs[allowed[k]] = math.radians(v) if "_deg" in k else float(v)
+    return Limits(**kwargs)
+
+
+_SETTINGS_KEYS = {"head_height_m": "head_height", "segments": "segments",
+                  "final_tilt_weight": "final_tilt_weight", "jerk_weight": "jerk_weight",
+                  "quad_nodes": "quad_nodes", "max_iter": "max_iter", "mpc_horizon_s": "mpc_horizon_s",
+                  "mpc_rate_hz": "mpc_rate_hz", "mpc_preview": "mpc_preview",
+                  "controller_rate_hz": "controller_rate_hz"}
+
+
+def _settings_from_dict(d: dict, source: str) -> Settings:
+    kwargs = {}
+    for k, v in d.items():
+        if k not in _SETTINGS_KEYS:
+            raise ProblemError(f"{source}: unknown [settings] key {k!r}; expected one of {sorted(_SETTINGS_KEYS)}")
+        if k == "segments" and v == "auto":
+            v = None
+        if k == "mpc_preview":
+            v = str(v)
+        kwargs[_SETTINGS_KEYS[k]] = v
+    return Settings(**kwargs)
+
+
+def _segments(items, source: str) -> tuple[Segment, ...]:
+    out = []
+    for i, d in enumerate(items):
+        extra = set(d) - {"T", "t_acc", "t_dec", "omega_max", "t_start"}
+        if extra:
+            raise ProblemError(f"{source}: reference segment {i + 1} has unknown keys {sorted(extra)}")
+        out.append(Segment(**{k: float(v) for k, v in d.items()}))
+    return tuple(out)
+
+
+def signal_from_dict(d: dict, base_dir: Path, source: str) -> Signal:
+    """Build the signal of a ``[signal]`` table (generator or CSV), then window/scale/low-pass."""
+    d = dict(d)
+    kind = d.pop("kind", "csv")
+    scale = d.pop("scale", 1.0)
+    lowpass_hz = d.pop("lowpass_hz", None)
+    t0, t1 = d.pop("t_start_s", None), d.pop("t_end_s", None)
+    if kind == "csv" or kind in CSV_FORMATS:
+        fmt = d.pop("format", "generic") if kind == "csv" else kind
+        if "path" not in d:
+            raise ProblemError(f"{source}: [signal] of kind 'csv' needs a 'path'")
+        p = Path(d.pop("path"))
+        if not p.is_absolute():
+            p = (base_dir / p).resolve()
+        loader = CSV_FORMATS.get(fmt)
+        if loader is None:
+            raise ProblemError(f"{source}: [signal] format {fmt!r} is not one of {sorted(CSV_FORMATS)}")
+        sig = _call_checked(loader, {"path": p, **d}, f"{source} [signal] ({fmt} csv)")
+    elif kind in GENERATORS:
+        sig = _call_checked(GENERATORS[kind], d, f"{source} [signal] ({kind})")
+    else:
+        raise ProblemError(f"{source}: [signal] kind {kind!r} is not one of "
+                           f"{sorted(['csv', *CSV_FORMATS, *GENERATORS])}")
+    if t0 is not None or t1 is not None:
+        sig = sig.window(t0, t1)
+    if lowpass_hz:
+        sig = sig.lowpassed(float(lowpass_hz))
+    if scale != 1.0:
+        sig = sig.scaled(float(scale))
+    return sig
+
+
+def _call_checked(fn, kwargs: dict, source: str):
+    params = inspect.signature(fn).parameters
+    unknown = set(kwargs) - set(params)
+    if unknown:
+        allowed = sorted(k for k in params if k != "path")
+        raise ProblemError(f"{source}: unknown keys {sorted(unknown)}; expected some of {allowed}")
+    return fn(**kwargs)
+
+
+#: CSV formats ``[signal] format = ...`` may name; importers add theirs here.
+CSV_FORMATS = {"generic": load_csv}
+
+_TOP_KEYS = {"name", "description", "provenance", "axis", "method", "platform", "signal", "limits",
+             "settings", "reference"}
+
+
+def load_problem(path) -> Problem:
+    p = Path(path)
+    if not p.is_file():
+        raise ProblemError(f"problem file {str(p)!r} does not exist")
+    try:
+        data = tomllib.loads(p.read_text())
+    except tomllib.TOMLDecodeError as exc:
+        raise ProblemError(f"{p}: invalid TOML: {exc}") from None
+    return problem_from_dict(data, p.parent, str(p))
+
+
+def problem_from_dict(data: dict, base_dir: Path = Path("."), source: str = "<problem>") -> Problem:
+    unknown = set(data) - _TOP_KEYS
+    if unknown:
+        raise ProblemError(f"{source}: unknown top-level keys {sorted(unknown)}; expected some of "
+                           f"{sorted(_TOP_KEYS)}")
+    if "signal" not in data:
+        raise ProblemError(f"{source}: missing [signal] table")
+    platform = data.get("platform")
+    if isinstance(platform, dict):
+        from .geometry import platform_from_dict
+        geom = platform_from_dict(platform, source)
+    else:
+        geom = load_platform(platform)
+    ref = None
+    if "reference" in data:
+        r = dict(data["reference"])
+        extra = set(r) - {"source", "segments", "t_start_s", "measured"}
+        if extra:
+            raise ProblemError(f"{source}: unknown [reference] keys {sorted(extra)}")
+        ref = Reference(source=str(r.get("source", "")), segments=_segments(r.get("segments", []), source),
+                        t_start=float(r.get("t_start_s", 0.0)), measured=dict(r.get("measured", {})))
+    return Problem(
+        name=str(data.get("name", Path(source).stem)),
+        signal=signal_from_dict(data["signal"], base_dir, source),
+        limits=_limits_from_dict(data.get("limits", {}), source),
+        settings=_settings_from_dict(data.get("settings", {}), source),
+        platform=geom, axis=str(data.get("axis", "roll")), method=str(data.get("method", "nlp")),
+        reference=ref, provenance=str(data.get("provenance", "")),
+        description=str(data.get("description", "")), path=source)
