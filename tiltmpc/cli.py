@@ -1,0 +1,99 @@
+"""The ``tiltmpc`` command (composition root: the only tiltmpc module that may import drivers).
+
+Subcommands register themselves in :func:`build_parser`; each handler returns an exit code.
+Errors of tiltmpc (bad input) print one clear line and exit 2, never a traceback.
+"""
+from __future__ import annotations
+
+import argparse
+import math
+import sys
+from pathlib import Path
+
+from .errors import TiltMpcError
+from .problem import METHODS
+
+
+def _add_solve_parser(sub) -> None:
+    p = sub.add_parser("solve", help="fit a tilt trajectory to one problem or an ad hoc CSV signal")
+    p.add_argument("problem", nargs="?", help="problem TOML file")
+    p.add_argument("--method", choices=METHODS, default=None, help="fit method (default: the problem's)")
+    p.add_argument("--out", required=True, help="output directory")
+    p.add_argument("--signal", help="ad hoc: CSV file with the acceleration")
+    p.add_argument("--column", help="ad hoc: acceleration column name")
+    p.add_argument("--unit", default="g", help="ad hoc: unit of the column, g or m/s2 (default g)")
+    p.add_argument("--time-column", help="ad hoc: time column name [s] (default: t/time, else 100 Hz)")
+    p.add_argument("--scale", type=float, default=1.0, help="ad hoc: scale factor of the signal")
+    p.add_argument("--lowpass-hz", type=float, default=None, help="ad hoc: Butterworth low-pass cutoff")
+    p.add_argument("--max-rate-deg", type=float, default=3.0, help="ad hoc: tilt-rate cap [deg/s]")
+    p.add_argument("--max-accel-deg", type=float, default=100.0, help="ad hoc: angular-acceleration cap [deg/s^2]")
+    p.add_argument("--max-tilt-deg", type=float, default=20.0, help="ad hoc: tilt cap [deg]")
+    p.add_argument("--platform", default=None, help="ad hoc: platform name or TOML (default thesis_6upu)")
+    p.add_argument("--axis", default="roll", choices=("roll", "pitch"), help="ad hoc: tilt axis")
+    p.add_argument("--no-plot", action="store_true", help="skip plot.png")
+    p.set_defaults(handler=_cmd_solve)
+
+
+def _adhoc_problem(args):
+    from .errors import ProblemError
+    from .geometry import load_platform
+    from .problem import Limits, Problem
+    from .signals import load_csv
+
+    if not args.signal or not args.column:
+        raise ProblemError("give a PROBLEM.toml, or --signal FILE.csv together with --column NAME")
+    for name, v in (("--max-rate-deg", args.max_rate_deg), ("--max-accel-deg", args.max_accel_deg),
+                    ("--max-tilt-deg", args.max_tilt_deg)):
+        if not v > 0:
+            raise ProblemError(f"{name} = {v} must be > 0 (a cap is a magnitude)")
+    sig = load_csv(args.signal, args.column, args.unit, args.time_column)
+    if args.lowpass_hz:
+        sig = sig.lowpassed(args.lowpass_hz)
+    if args.scale != 1.0:
+        sig = sig.scaled(args.scale)
+    limits = Limits(max_rate=math.radians(args.max_rate_deg), max_accel=math.radians(args.max_accel_deg),
+                    max_tilt=math.radians(args.max_tilt_deg))
+    return Problem(name=Path(args.signal).stem, signal=sig, limits=limits,
+                   platform=load_platform(args.platform), axis=args.axis, method=args.method or "nlp",
+                   provenance=sig.provenance)
+
+
+def _cmd_solve(args) -> int:
+    from .fit import solve
+    from .problem import load_problem
+    from .report import write_solution
+
+    problem = load_problem(args.problem) if args.problem else _adhoc_problem(args)
+    result = solve(problem, args.method)
+    summary = write_solution(result, problem, args.out, plot=not args.no_plot)
+    print(f"{problem.name}: {result.method} {result.status}  RMS {summary['rms_error_g']:.3e} g  "
+          f"max {summary['max_abs_error_g']:.3e} g  ({result.solve_time_s:.3f} s) -> {args.out}")
+    for w in result.warnings:
+        print(f"warning: {w}", file=sys.stderr)
+    return 0 if result.ok else 1
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="tiltmpc", description=__doc__.splitlines()[0])
+    from . import __version__
+    parser.add_argument("--version", action="version", version=f"tiltmpc {__version__}")
+    sub = parser.add_subparsers(dest="command", required=True)
+    _add_solve_parser(sub)
+    return parser
+
+
+def main(argv=None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        return int(args.handler(args) or 0)
+    except TiltMpcError as exc:
+        print(f"tiltmpc {args.command}: error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

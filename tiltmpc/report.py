@@ -1,0 +1,128 @@
+"""Output files and figures (the only matplotlib importer).
+
+``write_solution`` writes the CLI's contract files for one fit:
+
+- ``trajectory.csv`` — header exactly ``t,a_ref,theta,omega,alpha,a_cue`` (s, m/s^2, rad, rad/s,
+  rad/s^2, m/s^2);
+- ``summary.json`` — ``method``, ``status``, ``rms_error_g``, ``max_abs_error_g``, ``solve_time_s``,
+  ``limits`` {``max_rate_rad_s``, ``max_accel_rad_s2``, ``max_tilt_rad``}, ``segments`` (trapezoid
+  methods) and more;
+- ``plot.png`` — reference vs cue, tilt and rate (thesis Figures II.12-II.16).
+"""
+from __future__ import annotations
+
+import csv
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+
+from .cue import G
+
+TRAJECTORY_HEADER = ["t", "a_ref", "theta", "omega", "alpha", "a_cue"]
+
+
+def _jsonable(x):
+    if isinstance(x, dict):
+        return {str(k): _jsonable(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [_jsonable(v) for v in x]
+    if isinstance(x, (np.floating, float)):
+        v = float(x)
+        return v if math.isfinite(v) else None
+    if isinstance(x, (np.integer,)):
+        return int(x)
+    if isinstance(x, np.ndarray):
+        return _jsonable(x.tolist())
+    return x
+
+
+def summary_dict(result, problem) -> dict:
+    m = result.metrics
+    d = {
+        "problem": problem.name,
+        "method": result.method,
+        "status": result.status,
+        "rms_error_g": m.rms_error_g,
+        "max_abs_error_g": m.max_abs_error_g,
+        "rms_error_g_lowpass": m.rms_error_g_lowpass,
+        "max_abs_error_g_lowpass": m.max_abs_error_g_lowpass,
+        "solve_time_s": result.solve_time_s,
+        "build_time_s": result.build_time_s,
+        "iterations": result.iterations,
+        "limits": problem.limits.as_dict(),
+        "violations": m.violations.as_dict(),
+        "axis": problem.axis,
+        "head_lever_m": problem.r,
+        "signal_duration_s": problem.signal.duration,
+        "signal_rate_hz": 1.0 / problem.signal.dt,
+        "warnings": list(result.warnings),
+    }
+    if result.segments is not None:
+        d["segments"] = [s.as_dict() for s in result.segments]
+    if problem.reference is not None and problem.reference.segments:
+        from .fit import evaluate_segments
+        ref = evaluate_segments(problem, problem.reference.segments, problem.reference.t_start)
+        d["reference"] = {"source": problem.reference.source,
+                          "segments": [s.as_dict() for s in problem.reference.segments],
+                          "rms_error_g": ref.metrics.rms_error_g,
+                          "max_abs_error_g": ref.metrics.max_abs_error_g,
+                          "measured": problem.reference.measured}
+    d.update(result.extra)
+    return _jsonable(d)
+
+
+def write_trajectory_csv(path, result) -> None:
+    tr = result.trajectory
+    cols = [tr.t, result.a_ref, tr.theta, tr.omega, tr.alpha, tr.a_cue]
+    with Path(path).open("w", newline="") as fh:
+        w = csv.writer(fh)
+        w.writerow(TRAJECTORY_HEADER)
+        for row in zip(*cols):
+            w.writerow([f"{v:.10g}" for v in row])
+
+
+def write_solution(result, problem, out_dir, plot: bool = True) -> dict:
+    """Write trajectory.csv, summary.json and plot.png into ``out_dir``; return the summary."""
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    write_trajectory_csv(out / "trajectory.csv", result)
+    summary = summary_dict(result, problem)
+    if plot:
+        plot_solution(result, problem, out / "plot.png")
+    (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
+    return summary
+
+
+def _pyplot():
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    return plt
+
+
+def plot_solution(result, problem, path) -> None:
+    plt = _pyplot()
+    tr = result.trajectory
+    fig, ax = plt.subplots(3, 1, figsize=(8, 8), sharex=True)
+    ax[0].plot(tr.t, result.a_ref / G, "k-", lw=1.2, label="reference")
+    ax[0].plot(tr.t, tr.a_cue / G, "C1-", lw=1.0, label=f"cue ({result.method})")
+    ax[0].set_ylabel("acceleration [g]")
+    ax[0].legend(loc="best")
+    ax[0].set_title(f"{problem.name}: {result.method}, RMS {result.metrics.rms_error_g:.2e} g, "
+                    f"max {result.metrics.max_abs_error_g:.2e} g ({result.status})")
+    ax[1].plot(tr.t, np.degrees(tr.theta), "C0-")
+    ax[1].axhline(math.degrees(problem.limits.max_tilt), color="r", ls=":", lw=0.8)
+    ax[1].axhline(-math.degrees(problem.limits.max_tilt), color="r", ls=":", lw=0.8)
+    ax[1].set_ylabel("tilt [deg]")
+    ax[2].plot(tr.t, np.degrees(tr.omega), "C2-")
+    for s in (1, -1):
+        ax[2].axhline(s * math.degrees(problem.limits.max_rate), color="r", ls=":", lw=0.8)
+    ax[2].set_ylabel("tilt rate [deg/s]")
+    ax[2].set_xlabel("time [s]")
+    for a in ax:
+        a.grid(alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
