@@ -1,0 +1,169 @@
+"""drivers.protocol: byte literals annotated field by field, fuzzing, rejection counters."""
+import binascii
+import struct
+
+import pytest
+from hypothesis import given, settings, strategies as st
+
+from drivers import protocol as p
+
+
+def test_crc_check_value():
+    # CRC-16/CCITT-FALSE catalogue check value (reveng.sourceforge.io/crc-catalogue)
+    assert p.crc16(b"123456789") == 0x29B1 == binascii.crc_hqx(b"123456789", 0xFFFF)
+
+
+def test_cobs_wikipedia_examples():
+    # examples of the COBS article (Cheshire & Baker 1999 / Wikipedia)
+    assert p.cobs_encode(b"\x00") == b"\x01\x01"
+    assert p.cobs_encode(b"\x00\x00") == b"\x01\x01\x01"
+    assert p.cobs_encode(b"\x11\x22\x00\x33") == b"\x03\x11\x22\x02\x33"
+    assert p.cobs_encode(b"\x11\x00\x00\x00") == b"\x02\x11\x01\x01\x01"
+    data = bytes(range(1, 256))              # 255 non-zero bytes: one 0xFF block then a short one
+    enc = p.cobs_encode(data)
+    assert enc[0] == 0xFF and enc[255] == 0x02 and 0 not in enc
+    assert p.cobs_decode(enc) == data
+
+
+HEARTBEAT_FRAME = bytes([
+    0x03, 0x01, 0x03,        # COBS code 3: version=1, type=0x03 HEARTBEAT, then a zero (flags=0)
+    0x01,                    # code 1: zero (reserved byte)
+    0x02, 0x01,              # code 2: seq byte0 = 0x01, then zero (seq byte1)
+    0x01,                    # zero (seq byte2)
+    0x01,                    # zero (seq byte3) -> seq = 1
+    0x07, 0x04, 0x03, 0x02, 0x01,   # code 7: timestamp_us = 0x01020304 (LE),
+    0x5D, 0x47,              # CRC-16 0x5D47 of the 12-byte header, big-endian
+    0x00,                    # delimiter
+])
+
+
+def test_heartbeat_literal():
+    assert p.encode(p.Heartbeat(), seq=1, timestamp_us=0x01020304) == HEARTBEAT_FRAME
+    assert p.crc16(bytes([1, 3, 0, 0, 1, 0, 0, 0, 4, 3, 2, 1])) == 0x5D47
+    fr = p.decode(HEARTBEAT_FRAME[:-1])
+    assert (fr.version, fr.type, fr.flags, fr.seq, fr.timestamp_us) == (1, p.HEARTBEAT, 0, 1, 0x01020304)
+    assert fr.message == p.Heartbeat()
+
+
+def test_command_literal():
+    frame = bytes([
+        0x04, 0x01, 0x02, 0x01,  # code 4: version=1, type=0x02 COMMAND, flags=0x01 SEQ_RESET; zero (reserved)
+        0x07, 0x0D, 0x0C, 0x0B, 0x0A,  # code 7: seq = 0x0A0B0C0D (LE),
+        0xE8, 0x03,              # timestamp_us = 1000 = 0x03E8 (LE), then zero
+        0x01,                    # zero (timestamp byte 3)
+        0x02, 0x03,              # code 2: command = 3 (HOME), then zero (pad)
+        0x01, 0x01,              # zeros (pad, pad)
+        0x03, 0x2B, 0xF7,        # code 3: CRC 0x2BF7 big-endian
+        0x00,                    # delimiter
+    ])
+    assert p.encode(p.Command(p.CMD_HOME), seq=0x0A0B0C0D, timestamp_us=1000, flags=p.FLAG_SEQ_RESET) == frame
+    fr = p.decode(frame[:-1])
+    assert fr.flags == p.FLAG_SEQ_RESET and fr.seq == 0x0A0B0C0D and fr.message == p.Command(p.CMD_HOME)
+
+
+def test_setpoint_wire_integers():
+    sp = p.Setpoint(velocities=(0.001, -0.001, 0, 0, 0, 0.1), targets=(0.8132,) * 6, period=0.05, valid=0.15)
+    frame = p.encode(sp, seq=5, timestamp_us=0)
+    body = p.cobs_decode(frame[:-1])
+    assert len(body) == 12 + 56 + 2                      # header + payload + CRC
+    f = struct.unpack("<BBBxII" "II6i6i", body[:-2])  # header, then payload
+    assert f[:5] == (1, 0x01, 0, 5, 0)                     # version, SETPOINT, flags, seq, timestamp
+    assert f[5:7] == (50_000, 150_000)                     # period, valid [us]
+    assert f[7:13] == (1000, -1000, 0, 0, 0, 100_000)      # velocities [um/s]
+    assert f[13:19] == (813_200,) * 6                      # targets [um]
+    back = p.decode(frame[:-1]).message
+    assert back.targets == pytest.approx(sp.targets, abs=1e-6) and back.valid == pytest.approx(0.15)
+
+
+def test_telemetry_roundtrip_and_accel_clip():
+    t = p.Telemetry(state=p.RUNNING, faults=p.F_WATCHDOG | p.F_ENDSTOP, last_seq=77, rx_rejected=3,
+                    rx_replayed=1, positions=(0.8,) * 6, velocities=(0.01, 0, 0, 0, 0, -0.01),
+                    accel=(0.0, 1.0, 40.0))           # 40 m/s^2 saturates the int16 mg field
+    back = p.decode(p.encode(t, seq=9)[:-1]).message
+    assert back.state == p.RUNNING and back.faults == 0b11 and back.last_seq == 77
+    assert back.accel[1] == pytest.approx(1.0, abs=p.MG / 2)
+    assert back.accel[2] == pytest.approx(32.767, abs=p.MG)
+
+
+def test_encode_rejects_unrepresentable():
+    with pytest.raises(p.ProtocolError, match="targets"):
+        p.encode(p.Setpoint(velocities=(0,) * 6, targets=(float("nan"),) * 6), seq=1)
+    with pytest.raises(p.ProtocolError, match="targets"):
+        p.encode(p.Setpoint(velocities=(0,) * 6, targets=(-0.1,) * 6), seq=1)
+
+
+def _frames():
+    return [p.encode(p.Setpoint(velocities=(0.01, -0.02, 0, 0, 0.003, 0), targets=(0.81,) * 6), seq=3),
+            HEARTBEAT_FRAME,
+            p.encode(p.Telemetry(4, 0, 1, 0, 0, (0.8,) * 6, (0,) * 6, (0, 0, 9.8)), seq=2)]
+
+
+def test_every_single_bit_flip_and_truncation_is_rejected():
+    # exhaustive, deterministic: every bit of every byte (except the delimiter) of three frames
+    for frame in _frames():
+        good = frame[:-1]
+        for i in range(len(good)):
+            for bit in range(8):
+                bad = bytearray(good)
+                bad[i] ^= 1 << bit
+                with pytest.raises(p.ProtocolError):
+                    p.decode(bytes(bad).split(b"\x00")[0] if 0 in bad else bytes(bad))
+        for n in range(len(good)):
+            with pytest.raises(p.ProtocolError):
+                p.decode(good[:n])
+
+
+def test_decoder_counts_corrupt_truncated_replayed_and_lost():
+    dec = p.Decoder()
+    f1 = p.encode(p.Heartbeat(), seq=1)
+    f2 = p.encode(p.Heartbeat(), seq=2)
+    f5 = p.encode(p.Heartbeat(), seq=5)
+    corrupt = bytearray(p.encode(p.Heartbeat(), seq=3))
+    corrupt[8] ^= 0x10
+    stream = f1 + f2[:7] + b"\x00" + bytes(corrupt) + f2 + f2 + f1 + f5 + b"\x00\x00"
+    frames = dec.feed(stream[:10]) + dec.feed(stream[10:])      # split mid-frame on purpose
+    assert [f.seq for f in frames] == [1, 2, 5]
+    assert dec.rejected["replay"] == 2           # second f2 and the late f1
+    assert dec.rejected["crc"] + dec.rejected["cobs"] + dec.rejected["length"] == 2   # truncated + corrupt
+    assert dec.lost == 2                          # seq 3 and 4 never accepted
+    assert p.counters(dec)["accepted"] == 3
+
+
+def test_seq_reset_only_when_allowed():
+    dec = p.Decoder()
+    dec.feed(p.encode(p.Heartbeat(), seq=100))
+    reset = p.encode(p.Heartbeat(), seq=1, flags=p.FLAG_SEQ_RESET)
+    assert dec.feed(reset, allow_reset=lambda: False) == []
+    assert dec.rejected["replay"] == 1
+    assert [f.seq for f in dec.feed(reset, allow_reset=lambda: True)] == [1]
+    assert dec.resets == 1
+
+
+def test_garbage_without_delimiter_is_bounded():
+    dec = p.Decoder()
+    dec.feed(b"\x55" * (p.MAX_FRAME + 1))
+    assert dec.rejected["overlong"] == 1 and len(dec.buffer) == 0
+
+
+@settings(max_examples=400, deadline=None)
+@given(st.binary(max_size=200))
+def test_fuzz_decode_random_bytes(data):
+    try:
+        fr = p.decode(data)
+    except p.ProtocolError as exc:
+        assert exc.reason in p.REJECT_REASONS
+        return
+    # accepted only if it is a genuine frame: re-encoding gives the same bytes
+    assert p.encode(fr.message, fr.seq, fr.timestamp_us, fr.flags)[:-1] == data
+
+
+@settings(max_examples=200, deadline=None)
+@given(st.lists(st.binary(max_size=60), max_size=8), st.integers(0, 2))
+def test_fuzz_stream_garbage_around_valid_frames(garbage, which):
+    frame = _frames()[which]
+    dec = p.Decoder()
+    stream = b"\x00".join(garbage) + b"\x00" + frame + b"".join(garbage)
+    out = dec.feed(stream)
+    assert len(out) >= 1 and any(f.message == p.decode(frame[:-1]).message for f in out)
+    for f in out:   # nothing but genuine frames comes out
+        assert p.encode(f.message, f.seq, f.timestamp_us, f.flags) in stream
