@@ -1,0 +1,130 @@
+"""The plain trapezoid baseline: the thesis' method as a program.
+
+1. The tilt the signal implies, ``theta_imp = asin(a / g)`` (clipped to the reachable tilt
+   and low-passed at 1 Hz), gives a rate whose sign changes cut the signal into segments
+   (or the number of segments is given: the largest tilt changes are kept).
+2. Segment by segment, in time order, ``(t_acc, t_dec, omega_max)`` are least-squares fitted
+   (scipy, bounded) on the segment's span and the rest that follows it, under the rate cap only,
+   starting from the tilt and rate the previous segment ended with; ``T`` is the span.
+   Velocity jumps between segments are allowed, as in the thesis.
+3. The reported trajectory executes the profile as the platform would: every jump or ramp
+   steeper than the angular-acceleration cap is run at that cap (:func:`trapezoid.limit_jumps`).
+"""
+from __future__ import annotations
+
+import math
+import time
+
+import numpy as np
+
+from .cue import G, cue
+from .fit import finish, reach_tilt
+from .problem import Problem
+from .signals import lowpass
+from .trapezoid import RateProfile, Segment, limit_jumps, segments_to_profile
+
+
+def implied_tilt(problem: Problem) -> np.ndarray:
+    """asin(a / g), clipped to the reachable tilt, low-passed at 1 Hz [rad]."""
+    s = math.sin(reach_tilt(problem))
+    th = np.arcsin(np.clip(problem.signal.a / G, -s, s))
+    return lowpass(th, problem.signal.dt, 1.0) if th.size > 12 else th
+
+
+def segment_spans(problem: Problem, n_segments: int | None = None,
+                  min_tilt_change: float = math.radians(0.25)) -> list[tuple[int, int, int]]:
+    """Index spans (start, end, sign) of monotone runs of the implied tilt.
+
+    Runs changing the tilt by less than ``min_tilt_change`` are rests.  With
+    ``n_segments`` given, only the runs with the largest tilt changes are kept.
+    """
+    th = implied_tilt(problem)
+    w = np.gradient(th, problem.signal.dt)
+    deadband = 0.02 * problem.limits.max_rate
+    sign = np.where(w > deadband, 1, np.where(w < -deadband, -1, 0))
+    runs = []
+    k = 0
+    n = sign.size
+    while k < n:
+        j = k
+        while j + 1 < n and sign[j + 1] == sign[k]:
+            j += 1
+        if sign[k] != 0:
+            runs.append([k, j + 1 if j + 1 < n else j, int(sign[k])])
+        k = j + 1
+    # merge same-sign runs separated by short rests, drop tiny ones
+    merged = []
+    for r in runs:
+        if merged and merged[-1][2] == r[2] and (r[0] - merged[-1][1]) * problem.signal.dt < 0.5:
+            merged[-1][1] = r[1]
+        else:
+            merged.append(r)
+    big = [r for r in merged if abs(th[r[1]] - th[r[0]]) >= min_tilt_change]
+    if n_segments is not None:
+        big = sorted(sorted(big, key=lambda r: -abs(th[r[1]] - th[r[0]]))[:n_segments])
+    return [tuple(r) for r in big]
+
+
+def _local_profile(t0, T, t_acc, t_dec, omega, w_start, theta_start, t_stop):
+    """Knots of one segment starting at rate ``w_start``; afterwards rest (or hold if t_dec == 0)."""
+    end_rate = 0.0 if t_dec > 1e-9 else omega
+    ts = [t0, t0 + t_acc, t0 + T - t_dec, t0 + T]
+    ws = [w_start, omega, omega, end_rate]
+    if t_stop > t0 + T:
+        ts.append(t_stop); ws.append(end_rate)
+    return RateProfile(np.array(ts), np.array(ws), theta_start)
+
+
+def fit_baseline(problem: Problem):
+    from scipy.optimize import least_squares
+
+    t_start = time.perf_counter()
+    sig = problem.signal
+    spans = segment_spans(problem, problem.settings.segments)
+    wmax = problem.limits.max_rate
+    r = problem.r
+    segments: list[Segment] = []
+    theta_s, w_s = 0.0, 0.0
+    for n, (i0, i1, sgn) in enumerate(spans):
+        t0, t1 = sig.t[i0], sig.t[i1]
+        T = max(t1 - t0, sig.dt)
+        i_stop = spans[n + 1][0] if n + 1 < len(spans) else sig.t.size - 1
+        t_stop = sig.t[i_stop]
+        tq = sig.t[i0:i_stop + 1]
+        aq = sig.a[i0:i_stop + 1]
+        if n + 1 < len(spans) and spans[n + 1][0] == i1:
+            pass  # contiguous with the next segment
+
+        def unpack(x):
+            t_acc = x[0] * T
+            t_dec = x[1] * (T - t_acc)
+            return t_acc, t_dec, sgn * x[2]
+
+        def resid(x):
+            t_acc, t_dec, om = unpack(x)
+            prof = _local_profile(t0, T, t_acc, t_dec, om, w_s, theta_s, t_stop)
+            return cue(prof.tilt(tq), prof.mean_accel(tq, sig.dt), r) - aq
+
+        dth = abs(implied_tilt(problem)[i1] - theta_s)
+        best = None
+        for x0 in ([0.3, 0.5, min(1.5 * dth / T, wmax)], [0.1, 0.9, min(dth / T, wmax)],
+                   [0.5, 1.0, min(2 * dth / T, wmax)], [0.0, 0.0, min(dth / T, wmax)]):
+            x0 = np.clip(np.array(x0, float), 0.0, [1.0, 1.0, wmax])
+            sol = least_squares(resid, x0, bounds=([0, 0, 0], [1, 1, wmax]), method="trf",
+                                diff_step=1e-4, max_nfev=200)
+            if best is None or sol.cost < best.cost:
+                best = sol
+        t_acc, t_dec, om = unpack(best.x)
+        seg = Segment(float(T), float(t_acc), float(t_dec), float(om), float(t0))
+        segments.append(seg)
+        prof = _local_profile(t0, T, t_acc, t_dec, om, w_s, theta_s, t1)
+        theta_s = float(prof.tilt(np.array([t1]))[0])
+        w_s = 0.0 if t_dec > 1e-9 else om
+        if n + 1 < len(spans) and spans[n + 1][0] > i1:
+            w_s = 0.0   # a rest follows: the rate drops to zero (a jump if t_dec == 0)
+    profile = segments_to_profile(segments) if segments else RateProfile(np.array([0.0]), np.array([0.0]))
+    realized = limit_jumps(profile, problem.limits.max_accel)
+    traj = realized.sample(sig.t, r=r, axis=problem.axis)
+    return finish(problem, "baseline", "optimal", traj, segments=segments, profile=realized,
+                  solve_time_s=time.perf_counter() - t_start, iterations=len(segments),
+                  extra={"n_segments": len(segments)})
