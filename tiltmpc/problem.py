@@ -29,7 +29,11 @@ import numpy as np
 from .errors import ProblemError
 from .geometry import AXES, PlatformGeometry, load_platform
 from .signals import DEFAULT_RATE_HZ, GENERATORS, Signal, load_csv
+from .importers import IMPORTERS
+from .maneuvers import MANEUVERS
 from .trapezoid import Segment
+
+GENERATORS = {**GENERATORS, **MANEUVERS}   # signals' thesis generators + the maneuver library
 
 METHODS = ("baseline", "nlp", "freeform", "mpc")
 
@@ -224,7 +228,7 @@ def _call_checked(fn, kwargs: dict, source: str):
 
 
 #: CSV formats ``[signal] format = ...`` may name; importers add theirs here.
-CSV_FORMATS = {"generic": load_csv}
+CSV_FORMATS = {"generic": load_csv, **IMPORTERS}
 
 _TOP_KEYS = {"name", "description", "provenance", "axis", "method", "platform", "signal", "limits",
              "settings", "reference"}
