@@ -1,0 +1,172 @@
+"""Pinocchio kinematics: closed form vs free-flyer vs closed chain vs casadi, FK, Jacobians, statics."""
+import math
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+from tiltmpc import kinematics as kin
+from tiltmpc.cue import G
+from tiltmpc.errors import ProblemError, SolverError, WorkspaceError
+from tiltmpc.geometry import PlatformGeometry, load_platform, tilt_rotation
+
+
+@pytest.fixture(scope="module")
+def geom():
+    return load_platform("thesis_6upu")
+
+
+@pytest.fixture(scope="module")
+def pm(geom):
+    return kin.build_model(geom)
+
+
+def rpy_matrix(r, p, y):
+    """R = Rz Ry Rx (the convention of pin.rpy.rpyToMatrix and tiltmpc.nlp)."""
+    cr, sr, cp, sp, cy, sy = map(float, (np.cos(r), np.sin(r), np.cos(p), np.sin(p), np.cos(y), np.sin(y)))
+    Rx = np.array([[1, 0, 0], [0, cr, -sr], [0, sr, cr]])
+    Ry = np.array([[cp, 0, sp], [0, 1, 0], [-sp, 0, cp]])
+    Rz = np.array([[cy, -sy, 0], [sy, cy, 0], [0, 0, 1]])
+    return Rz @ Ry @ Rx
+
+
+def random_poses(geom, n, seed, dt=0.04, dang=0.2):
+    rng = np.random.default_rng(seed)
+    ts = geom.home_translation + rng.uniform(-dt, dt, (n, 3))
+    rpys = rng.uniform(-dang, dang, (n, 3))
+    return ts, rpys, np.array([rpy_matrix(*a) for a in rpys])
+
+
+def test_home_numbers_match_reference(geom, pm):
+    # REFERENCE.md: home leg ~0.8132 m, stroke [0.713, 0.913] m; cone angle at home = acos(h0 / L0)
+    L = kin.inverse_kinematics(pm, geom.home_translation, np.eye(3))
+    assert np.allclose(L, 0.8132, atol=5e-5)
+    rep = kin.check_workspace(pm, geom.home_translation, np.eye(3))
+    assert np.allclose(rep.base_cone_angles, math.acos(0.76 / L[0]), atol=1e-12)
+    assert 1.0 <= rep.condition < 10
+
+
+def test_three_models_and_casadi_agree(geom, pm):
+    ts, rpys, Rs = random_poses(geom, 25, seed=1)
+    closed = geom.leg_lengths(ts, Rs)
+    cc = kin.build_closed_chain(geom)
+    from tiltmpc.nlp import casadi_leg_lengths_pose
+    for t, a, R, Lc in zip(ts, rpys, Rs, closed):
+        L_pin = kin.inverse_kinematics(pm, t, R)
+        L_cc = kin.closed_chain_leg_lengths(cc, t, R)
+        L_ca = np.array(casadi_leg_lengths_pose(geom, t, a), float).ravel()
+        assert np.max(np.abs(L_pin - Lc)) < 1e-12
+        assert np.max(np.abs(L_cc - Lc)) < 1e-12
+        assert np.max(np.abs(L_ca - L_pin)) < 1e-12
+    assert np.max(np.abs(kin.inverse_kinematics_batch(pm, ts, Rs) - closed)) == 0.0
+
+
+def test_leg_velocities_match_finite_differences(geom, pm):
+    # central differences along t(s) = t + s v, R(s) = exp(s [w]x) R: error O(h^2) ~ 1e-10
+    import pinocchio as pin  # test-only: the exponential map for the perturbation
+    rng = np.random.default_rng(2)
+    ts, _, Rs = random_poses(geom, 10, seed=3)
+    vs, ws = rng.normal(0, 0.1, (10, 3)), rng.normal(0, 0.3, (10, 3))
+    h = 1e-5
+    batch = kin.leg_velocities_batch(pm, ts, Rs, vs, ws)
+    for t, R, v, w, Lb in zip(ts, Rs, vs, ws, batch):
+        Lp = kin.inverse_kinematics(pm, t + h * v, pin.exp3(h * w) @ R)
+        Lm = kin.inverse_kinematics(pm, t - h * v, pin.exp3(-h * w) @ R)
+        fd = (Lp - Lm) / (2 * h)
+        Ld = kin.leg_velocities(pm, t, R, v, w)
+        assert np.max(np.abs(Ld - fd)) < 1e-6
+        assert np.max(np.abs(Lb - Ld)) < 1e-12
+
+
+def test_forward_kinematics_round_trip(geom, pm):
+    ts, _, Rs = random_poses(geom, 20, seed=4)
+    for t, R in zip(ts, Rs):
+        L = geom.leg_lengths(t, R)
+        fk = kin.forward_kinematics(pm, L)          # Newton from home
+        assert np.max(np.abs(fk.translation - t)) < 1e-9
+        assert np.max(np.abs(fk.rotation - R)) < 1e-9
+        assert fk.iterations <= 5
+        # from the previous pose 10 ms earlier (the virtual platform's case): REFERENCE, 2-4 iterations
+        near = kin.forward_kinematics(pm, L, guess=(t + 1e-3, tilt_rotation(0.01, "roll") @ R))
+        assert near.iterations <= 3 and np.max(np.abs(near.translation - t)) < 1e-9
+
+
+def test_forward_kinematics_failures(geom, pm):
+    with pytest.raises(SolverError, match="did not converge"):
+        kin.forward_kinematics(pm, np.full(6, geom.home_length) + 0.05 * np.arange(6), max_iter=3)
+    with pytest.raises(ProblemError, match="six positive"):
+        kin.forward_kinematics(pm, [0.8] * 5)
+
+
+def test_workspace_checks_name_leg_and_bounds(geom, pm):
+    with pytest.raises(WorkspaceError, match=r"leg \d length .* outside its stroke") as ei:
+        kin.check_workspace(pm, geom.home_translation + [0, 0, 0.12], np.eye(3))
+    assert ei.value.leg in range(1, 7) and ei.value.upper == pytest.approx(geom.leg_max)
+    tight = replace(geom, max_cone_angle=math.radians(25.0), name="tight_cone")
+    pmt = kin.build_model(tight)
+    with pytest.raises(WorkspaceError, match="cone angle .* exceeds max_cone_angle 25.00 deg"):
+        kin.check_workspace(pmt, tight.home_translation, tilt_rotation(math.radians(12), "roll"))
+    with pytest.raises(WorkspaceError, match="condition number"):
+        kin.check_workspace(pm, geom.home_translation, np.eye(3), max_condition=2.0)
+
+
+def test_geometry_that_cannot_assemble_raises():
+    with pytest.raises(ProblemError, match="stroke"):
+        PlatformGeometry(stroke=0.0)
+    with pytest.raises(ProblemError, match="top_radius"):
+        PlatformGeometry(top_radius=-0.1)
+    with pytest.raises(ProblemError, match="home leg length"):
+        PlatformGeometry(leg_min_override=0.85, leg_max_override=0.95)
+    # joints that cannot even sit at home: cone angle at home acos(0.76/0.8132) = 20.8 deg > 15 deg
+    with pytest.raises(ProblemError, match="cannot assemble at home.*cone angle"):
+        kin.build_model(PlatformGeometry(name="stiff", max_cone_angle=math.radians(15)))
+
+
+def test_reachable_tilt_matches_reference(geom, pm):
+    # REFERENCE.md: pure roll about +-18.5 deg (stroke-bound); geometry.tilt_range is the stroke-only twin
+    lo, hi = geom.tilt_range("roll")
+    roll = kin.reachable_tilt(pm, [0.0, math.pi])
+    assert roll == pytest.approx([hi, -lo], abs=1e-5)
+    assert math.degrees(hi) == pytest.approx(18.5, abs=0.2)
+    dirs = np.linspace(0, 2 * math.pi, 24, endpoint=False)
+    any_dir = kin.reachable_tilt(pm, dirs)
+    assert 16.5 < math.degrees(any_dir.min()) < 18.0 and any_dir.min() <= roll.min()
+
+
+def test_static_leg_forces(geom, pm):
+    # REFERENCE.md: ~525 N at home for 300 kg; closed form m g / (6 cos(cone)) = m g L0 / (6 h0)
+    f = kin.static_leg_forces(geom)
+    assert np.allclose(f, 300 * G * geom.home_length / (6 * 0.76), rtol=1e-10)
+    assert f[0] == pytest.approx(525, abs=1)
+    # off home: the free-flyer statics J^T f = g(q) (power balance) agree with the closed chain
+    import pinocchio as pin
+    t, R = geom.home_translation + [0.02, -0.01, 0.03], rpy_matrix(0.1, -0.05, 0.2)
+    f_cc = kin.static_leg_forces(geom, t, R)
+    q = pin.SE3ToXYZQUAT(pin.SE3(R, t))
+    grav = pin.computeGeneralizedGravity(pm.model, pm.data, q)
+    f_ff = np.linalg.solve(kin._leg_jacobian_local(pm, q).T, grav)
+    assert np.max(np.abs(f_cc - f_ff)) < 1e-8
+    assert np.sum(f_cc * kin.leg_velocities(pm, t, R, [0, 0, 1.0], [0, 0, 0])) == pytest.approx(300 * G, rel=1e-10)
+
+
+def test_head_specific_force_pure_roll(geom, pm):
+    # rigid body, head h above the rotation centre: f_y = g sin(th) - h th'', f_z = g cos(th) - h th'^2
+    th, w, a = 0.12, 0.3, 2.0
+    R = tilt_rotation(th, "roll")
+    f = kin.head_specific_force(pm, geom.home_translation, R, np.zeros(3), [w, 0, 0], np.zeros(3), [a, 0, 0])
+    h = geom.head_height
+    assert f == pytest.approx([0.0, G * math.sin(th) - h * a, G * math.cos(th) - h * w ** 2], abs=1e-12)
+    # translation only: f = R^T (a - g_vec)
+    ta = np.array([0.3, -0.2, 0.1])
+    f2 = kin.head_specific_force(pm, geom.home_translation, R, [0.1, 0, 0], np.zeros(3), ta, np.zeros(3))
+    assert f2 == pytest.approx(R.T @ (ta + [0, 0, G]), abs=1e-12)
+
+
+def test_workspace_summary(geom):
+    s = kin.workspace_summary(geom, n_directions=12)
+    assert s["platform"] == "thesis_6upu"
+    assert s["home_leg_length_m"] == pytest.approx(0.8132, abs=5e-5)
+    assert s["leg_max_m"] - s["leg_min_m"] == pytest.approx(0.2)
+    assert s["max_tilt_any_direction_rad"] <= s["max_roll_rad"]
+    assert s["static_leg_force_n"] == pytest.approx(525, abs=1)
+    assert len(s["reachable_tilt_rad"]) == 12
