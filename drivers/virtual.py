@@ -1,0 +1,417 @@
+"""Virtual platform: an emulated controller (PROTOCOL.md state machine and watchdog), six
+actuators and a head accelerometer, served on a pseudo-terminal or a TCP socket.
+
+:class:`Controller` is pure over (bytes, time): ``receive(data, now)`` and ``advance(now)``
+return the bytes it would send, so tests drive it on a simulated clock.  :func:`serve`
+runs one in real time on a file descriptor or socket.
+
+Actuator i (1 kHz, exact discretisation)::
+
+    u_i   = v_sp,i + kp (L_ref,i(tau) - L_i)          L_ref(tau) = L_target - v_sp (period - tau)
+    v_i' = (clip(u_i, +-v_max) - v_i) / lag           L_i' = v_i, end stops clamp L_i and latch ENDSTOP
+
+The pose comes from :func:`tiltmpc.kinematics.forward_kinematics`; the accelerometer reports
+the mean specific force at the head point over its 10 ms sample period, in the seat frame:
+f = R^T (p_head'' + (0, 0, g)) (so a pure roll gives f_y = g sin(theta) - h theta''), then
+LIS302DL-like white noise, 18 mg/digit quantisation and the +-2 g range.
+"""
+from __future__ import annotations
+
+import argparse
+import math
+import os
+import select
+import socket
+import sys
+import time
+import tty
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from tiltmpc.cue import G
+from tiltmpc.geometry import PlatformGeometry, load_platform
+from tiltmpc.kinematics import build_model, forward_kinematics
+
+from . import protocol as p
+
+
+@dataclass(frozen=True)
+class ActuatorModel:
+    lag: float = 0.03               # [s] first-order velocity lag of the drive
+    kp: float = 8.0                 # [1/s] position-correction gain toward the setpoint target
+    brake_decel: float = 4.0        # [m/s^2] deceleration when stopping on a fault
+    homing_speed: float = 0.05      # [m/s] HOMING / PARKING speed
+    endstop_margin: float = 0.002   # [m] mechanical end stops beyond the soft stroke
+    tracking_tolerance: float = 0.02  # [m] |L_ref - L| beyond this latches TRACKING
+
+
+@dataclass(frozen=True)
+class AccelerometerModel:
+    """LIS302DL at +-2 g: 18 mg/digit (datasheet typ.), white noise (assumed 4 mg rms, ~0.2 digit)."""
+
+    lsb_g: float = 0.018
+    range_g: float = 2.0
+    noise_g: float = 0.004
+    seed: int = 0
+
+
+@dataclass(frozen=True)
+class VirtualConfig:
+    geometry: PlatformGeometry = field(default_factory=PlatformGeometry)
+    actuator: ActuatorModel = field(default_factory=ActuatorModel)
+    accel: AccelerometerModel = field(default_factory=AccelerometerModel)
+    physics_hz: float = 1000.0
+    telemetry_every: int = 10       # physics steps per telemetry frame (= accelerometer sample)
+    boot_time: float = 0.05         # [s] BOOT -> IDLE
+    heartbeat_timeout: float = 0.5  # [s] no valid frame in READY/HOMING -> see PROTOCOL.md
+    watchdog_max: float = 0.15      # [s] cap on a setpoint's validity in RUNNING
+    park_margin: float = 0.005      # [m] park length above leg_min
+    start_at_home: bool = False     # power up at home instead of parked (saves homing time)
+
+
+class Controller:
+    """The controller of PROTOCOL.md on a simulated clock (seconds since power-up)."""
+
+    def __init__(self, config: VirtualConfig = VirtualConfig()):
+        self.cfg = config
+        g = config.geometry
+        self.model = build_model(g)
+        self.dt = 1.0 / config.physics_hz
+        self.state = p.BOOT
+        self.faults = 0
+        self.L = np.full(6, g.home_length if config.start_at_home else g.leg_min + config.park_margin)
+        self.v = np.zeros(6)
+        self.hold = self.L.copy()
+        self.goal = self.L.copy()
+        self.sp: tuple | None = None          # (t_rx, velocities, targets, period, valid)
+        self.t = 0.0
+        self.steps = 0
+        self.last_rx = 0.0                    # time of the last valid frame
+        self.enabled_at = 0.0
+        self.dec = p.Decoder()
+        self.seq = 0
+        self.rng = np.random.default_rng(config.accel.seed)
+        self.pose = forward_kinematics(self.model, self.L)
+        self._heads: list = []                # head positions at the last sample boundaries
+        self.accel = np.array([0.0, 0.0, G])
+        self.events: list[tuple[float, str]] = []
+        self.lo, self.hi = g.leg_min, g.leg_max
+        self.vmax = g.max_leg_speed
+
+    # -- frames ---------------------------------------------------------------------------
+    def _send(self, msg) -> bytes:
+        self.seq += 1
+        return p.encode(msg, self.seq, int(self.t * 1e6), p.FLAG_SEQ_RESET if self.seq == 1 else 0)
+
+    def _event(self, text: str) -> None:
+        self.events.append((round(self.t, 4), text))
+
+    def _fault(self, bits: int, why: str) -> None:
+        if self.state in (p.ESTOP,):
+            return
+        self.faults |= bits
+        if self.state != p.FAULT:
+            self._event(f"fault {why} in {p.STATES[self.state]}")
+        self.state = p.FAULT
+        self.sp = None
+
+    def receive(self, data: bytes, now: float) -> bytes:
+        self.advance_to(now)
+        out = bytearray()
+        moving = (p.RUNNING, p.HOMING, p.PARKING)
+        for fr in self.dec.feed(data, allow_reset=lambda: self.state not in moving):
+            if fr.type >= 0x80:
+                self.dec.rejected["type"] += 1
+                continue
+            self.last_rx = self.t
+            if fr.type == p.HEARTBEAT:
+                continue
+            if fr.type == p.COMMAND:
+                reason = self._command(fr.message.command)
+            else:
+                reason = self._setpoint(fr.message)
+                if reason is None:
+                    continue                      # setpoints are acknowledged by telemetry.last_seq
+            out += self._send(p.Ack(fr.seq, fr.type) if reason is None else p.Nak(fr.seq, fr.type, reason))
+        return bytes(out)
+
+    def _setpoint(self, sp: p.Setpoint):
+        if self.state != p.RUNNING:
+            return p.NAK_BAD_STATE
+        tg, vel = np.array(sp.targets), np.array(sp.velocities)
+        if np.any(tg < self.lo - 1e-6) or np.any(tg > self.hi + 1e-6):
+            return p.NAK_OUT_OF_STROKE
+        if np.any(np.abs(vel) > self.vmax * 1.05):
+            return p.NAK_OVERSPEED
+        if not (0 < sp.period <= 1.0 and 0 < sp.valid <= 1.0):
+            return p.NAK_BAD_VALUE
+        self.sp = (self.t, vel, tg, sp.period, min(sp.valid, self.cfg.watchdog_max))
+        return None
+
+    def _command(self, c: int):
+        s = self.state
+        if c == p.CMD_ESTOP:
+            self.state, self.faults, self.sp = p.ESTOP, self.faults | p.F_ESTOP, None
+            self.v[:] = 0.0
+            self._event("estop")
+            return None
+        if c == p.CMD_HOME and s in (p.IDLE, p.READY):
+            self.state, self.goal = p.HOMING, np.full(6, self.cfg.geometry.home_length)
+        elif c == p.CMD_PARK and s in (p.IDLE, p.READY):
+            self.state, self.goal = p.PARKING, np.full(6, self.lo + self.cfg.park_margin)
+        elif c == p.CMD_ENABLE and s == p.READY:
+            self.state, self.enabled_at, self.sp = p.RUNNING, self.t, None
+        elif c == p.CMD_DISABLE and s in (p.RUNNING, p.READY):
+            self.state, self.hold, self.sp = p.READY, self.L.copy(), None
+        elif c == p.CMD_CLEAR_FAULT and s == p.FAULT:
+            self.state, self.faults, self.hold = p.READY, 0, self.L.copy()
+        elif c == p.CMD_CLEAR_FAULT and s == p.ESTOP:
+            self.state, self.faults = p.IDLE, 0
+        elif c in p.COMMANDS:
+            return p.NAK_BAD_STATE
+        else:
+            return p.NAK_BAD_VALUE
+        self._event(f"{p.COMMANDS[c]} -> {p.STATES[self.state]}")
+        return None
+
+    # -- physics --------------------------------------------------------------------------
+    def _command_velocity(self) -> np.ndarray | None:
+        a, s = self.cfg.actuator, self.state
+        if s == p.RUNNING:
+            if self.sp is None:
+                if self.t - self.enabled_at > self.cfg.watchdog_max:
+                    self._fault(p.F_WATCHDOG, "watchdog: no setpoint after enable")
+                    return None
+                return a.kp * (self.hold - self.L)
+            t_rx, vel, tg, period, valid = self.sp
+            tau = self.t - t_rx
+            if tau > valid:
+                self._fault(p.F_WATCHDOG, f"watchdog: setpoint {tau * 1000:.0f} ms old > {valid * 1000:.0f} ms")
+                return None
+            ref = tg - vel * max(period - tau, 0.0)
+            if np.max(np.abs(ref - self.L)) > a.tracking_tolerance:
+                self._fault(p.F_TRACKING, f"tracking error {np.max(np.abs(ref - self.L)) * 1000:.1f} mm")
+                return None
+            self.hold = tg
+            return (vel if tau < period else 0.0) + a.kp * (ref - self.L)
+        if s in (p.HOMING, p.PARKING):
+            if s == p.HOMING and self.t - self.last_rx > self.cfg.heartbeat_timeout:
+                self._fault(p.F_WATCHDOG, "watchdog: host silent while homing")
+                return None
+            err = self.goal - self.L
+            if np.max(np.abs(err)) < 0.5e-3 and np.max(np.abs(self.v)) < 1e-3:
+                if s == p.HOMING:
+                    self.state, self.hold = p.READY, self.goal.copy()
+                else:
+                    self.state = p.IDLE
+                self._event(f"{p.STATES[s]} done -> {p.STATES[self.state]}")
+                return np.zeros(6) if self.state == p.READY else None
+            return np.clip(a.kp * err, -a.homing_speed, a.homing_speed)
+        if s == p.READY:
+            if self.t - self.last_rx > self.cfg.heartbeat_timeout:
+                self._event("host silent in ready -> parking")
+                self.state, self.goal = p.PARKING, np.full(6, self.lo + self.cfg.park_margin)
+            return a.kp * (self.hold - self.L)
+        return None
+
+    def _step(self) -> None:
+        a = self.cfg.actuator
+        if self.state == p.BOOT and self.t >= self.cfg.boot_time:
+            self.state = p.IDLE
+            self._event("boot -> idle")
+        u = self._command_velocity()
+        if u is None:                                   # drives stopping / off
+            if self.state == p.FAULT:
+                dv = a.brake_decel * self.dt
+                self.v = np.sign(self.v) * np.maximum(np.abs(self.v) - dv, 0.0)
+            else:
+                self.v[:] = 0.0
+        else:
+            u = np.clip(u, -self.vmax, self.vmax)
+            self.v += (u - self.v) * (1.0 - math.exp(-self.dt / a.lag))
+        self.L = self.L + self.v * self.dt
+        lo, hi = self.lo - a.endstop_margin, self.hi + a.endstop_margin
+        hit = (self.L < lo) | (self.L > hi)
+        if np.any(hit):
+            self.L = np.clip(self.L, lo, hi)
+            self.v[hit] = 0.0
+            if self.state in (p.RUNNING, p.HOMING, p.PARKING, p.READY):
+                self._fault(p.F_ENDSTOP, f"end stop on leg(s) {(np.flatnonzero(hit) + 1).tolist()}")
+        self.t += self.dt
+        self.steps += 1
+
+    def _head(self) -> tuple[np.ndarray, np.ndarray]:
+        self.pose = forward_kinematics(self.model, self.L, guess=(self.pose.translation, self.pose.rotation),
+                                       tol=1e-11)
+        R = self.pose.rotation
+        return self.pose.translation + R @ np.array([0.0, 0.0, self.cfg.geometry.head_height]), R
+
+    def _sample_accel(self) -> np.ndarray:
+        """Mean specific force over the last sample period, seat frame, with sensor effects."""
+        n = self.cfg.telemetry_every
+        h_short, period = self.dt, n * self.dt
+        p_now, R = self._head()
+        self._heads.append(p_now)
+        if len(self._heads) < 4:
+            return self.accel
+        p11, p10, p1, p0 = self._heads[-4:]     # t-(n+1)dt, t-n dt, t-dt, t
+        self._heads = self._heads[-2:]
+        acc = ((p0 - p1) / h_short - (p10 - p11) / h_short) / period
+        f = R.T @ (acc + np.array([0.0, 0.0, G]))
+        m = self.cfg.accel
+        f = f + self.rng.normal(0.0, m.noise_g * G, 3)
+        lsb = m.lsb_g * G
+        self.accel = np.clip(np.round(f / lsb) * lsb, -m.range_g * G, m.range_g * G)
+        return self.accel
+
+    def advance_to(self, now: float) -> bytes:
+        """Step the physics up to ``now`` [s]; return the telemetry frames produced."""
+        out = bytearray()
+        n = self.cfg.telemetry_every
+        while self.t + self.dt <= now + 1e-12:
+            self._step()
+            k = self.steps % n
+            if k == n - 1:
+                self._heads.append(self._head()[0])
+            elif k == 0:
+                acc = self._sample_accel()
+                out += self._send(p.Telemetry(
+                    state=self.state, faults=self.faults, last_seq=self.dec.last_seq or 0,
+                    rx_rejected=self.dec.rejected_total - self.dec.rejected["replay"],
+                    rx_replayed=self.dec.rejected["replay"], positions=tuple(self.L),
+                    velocities=tuple(self.v), accel=tuple(acc)))
+        return bytes(out)
+
+
+# --------------------------------------------------------------------------------------
+# real-time serving
+# --------------------------------------------------------------------------------------
+class PtyEndpoint:
+    """A pseudo-terminal pair: the controller holds the master; the host opens ``path``."""
+
+    def __init__(self):
+        self.master, self.slave = os.openpty()
+        tty.setraw(self.slave)                  # no echo, no newline translation
+        self.path = os.ttyname(self.slave)
+        os.set_blocking(self.master, False)
+
+    def fileno(self) -> int:
+        return self.master
+
+    def read(self) -> bytes:
+        try:
+            return os.read(self.master, 4096)
+        except (BlockingIOError, InterruptedError):
+            return b""
+        except OSError:                          # EIO: no host has the slave open
+            return b""
+
+    def write(self, data: bytes) -> None:
+        try:
+            os.write(self.master, data)
+        except (BlockingIOError, OSError):       # nobody reading: drop (telemetry is periodic)
+            pass
+
+    def close(self) -> None:
+        for fd in (self.master, self.slave):
+            try:
+                os.close(fd)
+            except OSError:
+                pass
+
+
+class TcpEndpoint:
+    """A TCP server for one host at a time (``socket://127.0.0.1:PORT`` on the host side)."""
+
+    def __init__(self, host: str = "127.0.0.1", port: int = 0):
+        self.server = socket.create_server((host, port))
+        self.server.setblocking(False)
+        self.path = f"socket://{host}:{self.server.getsockname()[1]}"
+        self.conn: socket.socket | None = None
+
+    def fileno(self) -> int:
+        return (self.conn or self.server).fileno()
+
+    def read(self) -> bytes:
+        if self.conn is None:
+            try:
+                self.conn, _ = self.server.accept()
+                self.conn.setblocking(False)
+            except BlockingIOError:
+                return b""
+        try:
+            data = self.conn.recv(4096)
+        except (BlockingIOError, InterruptedError):
+            return b""
+        except OSError:
+            data = b""
+        if not data:
+            self.conn.close()
+            self.conn = None
+        return data
+
+    def write(self, data: bytes) -> None:
+        if self.conn is not None:
+            try:
+                self.conn.sendall(data)
+            except OSError:
+                pass
+
+    def close(self) -> None:
+        if self.conn is not None:
+            self.conn.close()
+        self.server.close()
+
+
+def serve(endpoint, controller: Controller, stop=lambda: False, duration: float | None = None) -> Controller:
+    """Run ``controller`` in real time on ``endpoint`` until ``stop()`` or ``duration`` [s]."""
+    t0 = time.monotonic()
+    tick = 0.002                                  # [s] service period of the I/O loop
+    k = 0
+    while not stop():
+        now = time.monotonic() - t0
+        if duration is not None and now >= duration:
+            break
+        data = endpoint.read()
+        out = controller.receive(data, now) if data else controller.advance_to(now)
+        if out:
+            endpoint.write(out)
+        k += 1
+        deadline = t0 + k * tick
+        wait = deadline - time.monotonic()
+        if wait > 0:
+            select.select([endpoint.fileno()], [], [], wait)
+        elif wait < -0.1:                         # overran badly (suspended): resynchronise
+            k = int((time.monotonic() - t0) / tick)
+    return controller
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(prog="tiltmpc virtual-platform", description="emulated tiltmpc controller")
+    add_arguments(ap)
+    return run_from_args(ap.parse_args(argv))
+
+
+def add_arguments(ap) -> None:
+    ap.add_argument("--platform", default=None, help="platform name or TOML (default thesis_6upu)")
+    ap.add_argument("--tcp", type=int, default=None, metavar="PORT", help="serve TCP instead of a pty (0 = any)")
+    ap.add_argument("--seed", type=int, default=0, help="accelerometer noise seed")
+    ap.add_argument("--duration", type=float, default=None, help="stop after this many seconds")
+
+
+def run_from_args(args) -> int:
+    cfg = VirtualConfig(geometry=load_platform(args.platform), accel=AccelerometerModel(seed=args.seed))
+    ep = TcpEndpoint(port=args.tcp) if args.tcp is not None else PtyEndpoint()
+    print(ep.path, flush=True)
+    try:
+        serve(ep, Controller(cfg), duration=args.duration)
+    except KeyboardInterrupt:
+        pass
+    finally:
+        ep.close()
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,203 @@
+"""drivers.virtual: the controller state machine, watchdog, actuators and accelerometer on a
+simulated clock (fast, deterministic)."""
+import math
+
+import numpy as np
+import pytest
+
+from drivers import protocol as p
+from drivers.virtual import AccelerometerModel, Controller, VirtualConfig
+from tiltmpc.cue import G
+from tiltmpc.geometry import PlatformGeometry
+from tiltmpc.signals import lowpass
+
+GEOM = PlatformGeometry()
+QUIET = AccelerometerModel(noise_g=0.0, lsb_g=1e-6)        # ideal sensor for model checks
+
+
+class Host:
+    """Minimal host: numbered frames, decoded replies, simulated clock."""
+
+    def __init__(self, ctrl):
+        self.c, self.seq, self.now = ctrl, 0, 0.0
+        self.dec = p.Decoder()
+        self.telemetry: list = []       # (controller time, Telemetry)
+        self.replies: list = []
+
+    def send(self, msg, raw=None):
+        self.seq += 1
+        frame = raw if raw is not None else p.encode(msg, self.seq)
+        self._take(self.c.receive(frame, self.now))
+        return frame
+
+    def _take(self, data):
+        for fr in self.dec.feed(data):
+            if fr.type == p.TELEMETRY:
+                self.telemetry.append((fr.timestamp_us * 1e-6, fr.message))
+            else:
+                self.replies.append(fr.message)
+
+    def run(self, until, period=0.05, heartbeat=True):
+        while self.now + period <= until + 1e-9:
+            self.now += period
+            self._take(self.c.advance_to(self.now))
+            if heartbeat:
+                self.send(p.Heartbeat())
+
+
+def ready_host(**kw):
+    c = Controller(VirtualConfig(**kw))
+    h = Host(c)
+    h.run(0.1)
+    h.send(p.Command(p.CMD_HOME))
+    h.run(3.0)
+    assert c.state == p.READY, c.events
+    h.send(p.Command(p.CMD_ENABLE))
+    assert c.state == p.RUNNING and h.replies[-1] == p.Ack(h.seq, p.COMMAND)
+    return c, h
+
+
+def stream(h, lengths, rate=20.0):
+    """Send end-of-period targets at ``rate`` from lengths (N, 6)."""
+    T = 1.0 / rate
+    for k in range(len(lengths) - 1):
+        v = (lengths[k + 1] - lengths[k]) / T
+        h.send(p.Setpoint(velocities=tuple(v), targets=tuple(lengths[k + 1]), period=T, valid=2.5 * T))
+        h.now += T
+        h._take(h.c.advance_to(h.now))
+
+
+def test_boot_home_ready_and_bad_state_nak():
+    c = Controller(VirtualConfig())
+    h = Host(c)
+    h.run(0.1)
+    assert c.state == p.IDLE
+    h.send(p.Command(p.CMD_ENABLE))                       # enable needs READY
+    assert h.replies[-1] == p.Nak(h.seq, p.COMMAND, p.NAK_BAD_STATE)
+    h.send(p.Command(p.CMD_HOME))
+    h.run(3.0)
+    # 0.095 m at 0.05 m/s homing speed: READY after ~2 s, every leg at home within 0.5 mm
+    assert c.state == p.READY
+    assert np.allclose(h.telemetry[-1][1].positions, GEOM.home_length, atol=0.6e-3)
+    assert h.telemetry[-1][1].state == p.READY
+
+
+def test_homing_without_heartbeat_faults():
+    c = Controller(VirtualConfig())
+    h = Host(c)
+    h.run(0.1)
+    h.send(p.Command(p.CMD_HOME))
+    h.run(1.0, heartbeat=False)
+    assert c.state == p.FAULT and c.faults & p.F_WATCHDOG
+
+
+def test_watchdog_latches_and_stops_within_200ms():
+    c, h = ready_host()
+    th = 0.08 * np.sin(np.linspace(0, math.pi, 21))      # a 1 s roll hump, 20 Hz
+    stream(h, GEOM.leg_lengths_tilt(th))
+    t_last = h.now - 0.05                                   # time of the last setpoint sent
+    assert c.state == p.RUNNING
+    stopped_at = fault_at = None
+    while h.now < t_last + 0.5:
+        h.now += 0.001
+        h.c.advance_to(h.now)
+        if fault_at is None and c.state == p.FAULT:
+            fault_at = h.now
+        if fault_at is not None and stopped_at is None and np.all(c.v == 0.0):
+            stopped_at = h.now
+    assert c.faults & p.F_WATCHDOG
+    assert fault_at - t_last <= 0.126 + 0.002      # valid = 2.5 periods = 125 ms
+    assert stopped_at - t_last <= 0.200            # the issue's bound
+    L = c.L.copy()
+    h.run(h.now + 0.5, heartbeat=True)
+    assert np.array_equal(c.L, L) and c.state == p.FAULT   # latched: heartbeats do not clear it
+    h.send(p.Command(p.CMD_CLEAR_FAULT))
+    assert c.state == p.READY
+
+
+def test_out_of_stroke_setpoint_nak_and_not_applied():
+    c, h = ready_host()
+    bad = np.full(6, GEOM.home_length)
+    bad[2] = GEOM.leg_max + 0.001
+    h.send(p.Setpoint(velocities=(0.0,) * 6, targets=tuple(bad)))
+    assert h.replies[-1] == p.Nak(h.seq, p.SETPOINT, p.NAK_OUT_OF_STROKE)
+    assert c.sp is None
+    h.send(p.Setpoint(velocities=(0.2,) * 6, targets=(GEOM.home_length,) * 6))
+    assert h.replies[-1].reason == p.NAK_OVERSPEED
+
+
+def test_replayed_and_corrupted_frames_counted_not_acted_on():
+    c, h = ready_host()
+    home = np.full(6, GEOM.home_length)
+    f = h.send(p.Setpoint(velocities=(0.0,) * 6, targets=tuple(home + 0.01)))
+    t_rx = c.sp[0]
+    h.now += 0.05
+    h.send(None, raw=f)                                     # replay: same seq
+    bad = bytearray(p.encode(p.Setpoint(velocities=(0.0,) * 6, targets=tuple(home - 0.01)), h.seq + 1))
+    bad[20] ^= 0x04
+    h.send(None, raw=bytes(bad))                            # corrupted
+    h.send(None, raw=p.encode(p.Heartbeat(), h.seq + 2)[:9] + b"\x00")   # truncated
+    assert c.sp[0] == t_rx                                  # neither replaced the setpoint
+    h.run(h.now + 0.1)
+    tel = h.telemetry[-1][1]
+    assert tel.rx_replayed == 1 and tel.rx_rejected == 2
+
+
+def test_estop_cuts_drives_immediately_and_needs_rehome():
+    c, h = ready_host()
+    stream(h, GEOM.leg_lengths_tilt(np.linspace(0, 0.05, 8)))
+    assert np.any(c.v != 0)
+    h.send(p.Command(p.CMD_ESTOP))
+    assert c.state == p.ESTOP and np.all(c.v == 0)
+    h.send(p.Command(p.CMD_CLEAR_FAULT))
+    assert c.state == p.IDLE
+
+
+def test_static_tilt_specific_force():
+    # static tilt: f = R^T (0, 0, g) -> f_y = g sin(theta), f_z = g cos(theta) (closed form)
+    c, h = ready_host(accel=QUIET)
+    th = np.linspace(0.0, 0.1, 21)
+    stream(h, GEOM.leg_lengths_tilt(np.concatenate([th, np.full(20, 0.1)])))
+    a = np.array(h.telemetry[-1][1].accel)
+    assert a[1] == pytest.approx(G * math.sin(0.1), abs=2e-3)
+    assert a[2] == pytest.approx(G * math.cos(0.1), abs=2e-3)
+
+
+def test_dynamic_roll_has_physical_sign():
+    # roll theta = A sin(w t): head specific force is g sin(theta) - h theta'' (rigid body), not +h
+    c, h = ready_host(accel=QUIET)
+    A, w, rate = 0.06, 2 * math.pi * 0.5, 20.0
+    t = np.arange(0, 4.0 + 1e-9, 1 / rate)
+    theta = A * np.sin(w * t) * np.minimum(t / 1.0, 1.0)
+    t_start = h.now
+    stream(h, GEOM.leg_lengths_tilt(theta))
+    ts = np.array([x[0] for x in h.telemetry]) - 0.005 - t_start
+    fy = np.array([x[1].accel[1] for x in h.telemetry])
+    # 20 Hz velocity steps make a 20 Hz ripple: compare after the same 2 Hz low-pass on both
+    fy = lowpass(fy, 0.01, 2.0)
+    m = (ts > 1.5) & (ts < 3.8)
+    best = {}
+    for sign in (-1.0, +1.0):
+        errs = []
+        for lag in np.arange(0.0, 0.15, 0.005):      # the drives lag the setpoints
+            tt = ts[m] - lag
+            th = A * np.sin(w * tt)
+            model = G * np.sin(th) + sign * GEOM.head_height * (-A * w ** 2 * np.sin(w * tt))
+            errs.append(np.sqrt(np.mean((fy[m] - lowpass(model, 0.01, 2.0)) ** 2)))
+        best[sign] = min(errs)
+    assert best[-1.0] < 0.05 * G * A                        # physical model fits within 5 %
+    assert best[+1.0] > 5 * best[-1.0]
+
+
+def test_accelerometer_noise_quantisation_seeded():
+    c1, h1 = ready_host()
+    c2, h2 = ready_host()
+    h1.run(h1.now + 1.0)
+    h2.run(h2.now + 1.0)
+    a1 = np.array([x[1].accel for x in h1.telemetry[-90:]])
+    a2 = np.array([x[1].accel for x in h2.telemetry[-90:]])
+    assert np.array_equal(a1, a2)                           # same seed, same samples
+    lsb = 0.018 * G
+    assert np.allclose(a1 / lsb, np.round(a1 / lsb), atol=0.06)   # 18 mg digits (wire: 1 mg)
+    assert np.all(np.abs(a1) <= 2 * G + 1e-9)
+    assert 0 < np.std(a1[:, 2]) < 0.02 * G                 # 1 g sits near a digit edge: flicker
