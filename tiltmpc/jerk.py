@@ -1,0 +1,207 @@
+"""Jerk limiting with Ruckig (the only module that imports ruckig).
+
+Two uses:
+
+* :func:`jerk_limit` turns a tilt trajectory (with the rate corners of trapezoid profiles, i.e.
+  unbounded jerk) into a jerk-limited one.  Ruckig's online ``update()`` loop runs at the
+  controller rate as a tracking filter: at each tick t_k the target is the reference state
+  (theta, omega, alpha) at t_k + lookahead, with ``minimum_duration`` = lookahead, so a feasible
+  reference is followed without lag and an infeasible one is smoothed.  The trajectory Ruckig
+  holds between ticks is evaluated exactly on the reference's own grid, so the result is a
+  :class:`~tiltmpc.cue.TiltTrajectory` on the same grid (alpha is the cell mean, as there).
+* :func:`move_legs` is a time-synchronised jerk-limited move of the six legs from any state to a
+  target (soft start, return to home, park).
+
+Community-edition Ruckig ignores position limits: targets are clipped and samples clamped here.
+Intermediate waypoints call a cloud service in the PyPI build: they are never used.
+"""
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass
+
+import numpy as np
+from ruckig import InputParameter, OutputParameter, Result, Ruckig, RuckigError, Trajectory
+
+from .cue import Metrics, TiltTrajectory, metrics
+from .errors import ProblemError, SolverError, WorkspaceError
+
+_OK = (Result.Working, Result.Finished)
+
+
+@dataclass(frozen=True)
+class JerkResult:
+    trajectory: TiltTrajectory   # jerk-limited, on the input's grid
+    cue_change: Metrics          # the new cue against the old one: how far jerk limiting moved it
+    before: Metrics | None       # input trajectory against a_ref (if given)
+    after: Metrics | None        # output trajectory against a_ref (if given)
+    max_abs_rate: float          # [rad/s] over the output samples
+    max_abs_accel: float         # [rad/s^2] (cell means)
+    max_abs_jerk: float          # [rad/s^3] (differences of cell means)
+    rate_hz: float               # Ruckig update rate
+    lookahead_s: float
+    steps: int                   # Ruckig update() calls
+    solve_time_s: float          # wall time of the whole filter
+
+
+def _positive(name: str, value, unit: str) -> float:
+    v = float(value)
+    if not (math.isfinite(v) and v > 0):
+        raise ProblemError(f"{name} = {value!r} {unit} must be a positive finite number")
+    return v
+
+
+def _hermite(t, theta, omega):
+    from scipy.interpolate import CubicHermiteSpline
+    return CubicHermiteSpline(t, theta, omega)
+
+
+def jerk_limit(traj: TiltTrajectory, max_rate: float, max_accel: float, max_jerk: float,
+               rate_hz: float | None = None, lookahead_s: float = 0.25, max_tilt: float | None = None,
+               a_ref=None) -> JerkResult:
+    """Jerk-limited copy of ``traj`` respecting |omega| <= max_rate [rad/s], |alpha| <= max_accel
+    [rad/s^2] and |jerk| <= max_jerk [rad/s^3] at every sample.
+
+    ``rate_hz`` is the Ruckig update rate (default: the trajectory's own sample rate);
+    ``max_tilt`` [rad] clips the targets; ``a_ref`` [m/s^2] (the reference on the same grid)
+    adds before/after metrics.  Raises ProblemError for bad caps or a start state outside them.
+
+    ``lookahead_s`` trades two things: a short one follows a feasible smooth reference closely
+    (0.05 s: ~2e-5 rad on a 0.05 rad sine) but only reacts to a rate jump once it happened; a
+    long one anticipates jumps (0.5 s: 0.012 rad worst deviation on thesis experiment 3 vs 0.033
+    rad at 0.1 s) but cuts corners of smooth references.  Target accelerations are clipped to
+    |a| <= sqrt(2 jmax (vmax - |v|)), the largest Ruckig accepts for a target rate v.
+    """
+    vmax = _positive("max_rate", max_rate, "rad/s")
+    amax = _positive("max_accel", max_accel, "rad/s^2")
+    jmax = _positive("max_jerk", max_jerk, "rad/s^3")
+    look = _positive("lookahead_s", lookahead_s, "s")
+    t = np.asarray(traj.t, float)
+    if len(t) < 2:
+        raise ProblemError(f"jerk_limit needs at least 2 samples; got {len(t)}")
+    dt = float(t[1] - t[0])
+    rate = 1.0 / dt if rate_hz is None else _positive("rate_hz", rate_hz, "Hz")
+    if rate > 10_000:
+        raise ProblemError(f"rate_hz = {rate:g} Hz is above the 10000 Hz this filter supports")
+    if abs(traj.omega[0]) > vmax or abs(traj.alpha[0]) > amax:
+        raise ProblemError(f"the trajectory starts at rate {traj.omega[0]:.4g} rad/s and acceleration "
+                           f"{traj.alpha[0]:.4g} rad/s^2, outside max_rate {vmax:.4g} rad/s / max_accel "
+                           f"{amax:.4g} rad/s^2")
+    dtc = 1.0 / rate
+    t0, t_end = float(t[0]), float(t[-1])
+    spline = _hermite(t, traj.theta, traj.omega)
+    d1, d2 = spline.derivative(1), spline.derivative(2)
+    lim = math.inf if max_tilt is None else _positive("max_tilt", max_tilt, "rad")
+
+    # evaluation times: the grid and the cell midpoints (alpha = cell mean of the rate)
+    ev_t = np.concatenate([t, t + 0.5 * dt])
+    order = np.argsort(ev_t, kind="stable")
+    ev_pos = np.empty_like(ev_t)
+    ev_vel = np.empty_like(ev_t)
+    ev_acc = np.empty_like(ev_t)
+
+    otg = Ruckig(1, dtc)
+    inp, out = InputParameter(1), OutputParameter(1)
+    inp.current_position = [float(traj.theta[0])]
+    inp.current_velocity = [float(traj.omega[0])]
+    inp.current_acceleration = [float(traj.alpha[0])]
+    inp.max_velocity, inp.max_acceleration, inp.max_jerk = [vmax], [amax], [jmax]
+
+    t_start = time.perf_counter()
+    n_steps = int(math.ceil((t_end + dt - t0) / dtc)) + 1
+    j = 0   # next index into `order`
+    for k in range(n_steps):
+        tk = t0 + k * dtc
+        tt = min(tk + look, t_end)
+        inp.target_position = [float(np.clip(spline(tt), -lim, lim))]
+        vt = float(np.clip(d1(tt), -vmax, vmax))
+        # a target acceleration whose jerk-limited ramp to or from zero carries the rate past
+        # its cap is infeasible (Ruckig checks both ways): |a| <= sqrt(2 jmax (vmax - |v|))
+        a_t = min(amax, 0.999 * math.sqrt(2 * jmax * (vmax - abs(vt))))
+        inp.target_velocity = [vt]
+        inp.target_acceleration = [float(np.clip(d2(tt), -a_t, a_t))]
+        inp.minimum_duration = max(tt - tk, dtc)
+        try:
+            res = otg.update(inp, out)
+        except RuckigError as exc:
+            raise SolverError(f"Ruckig rejected the tracking target at t = {tk:.3f} s: {exc}".replace("\n", " "),
+                              status="ruckig_error") from None
+        if res not in _OK:
+            raise SolverError(f"Ruckig update failed ({res}) at t = {tk:.3f} s", status=str(res))
+        tr, tau0 = out.trajectory, out.time - dtc    # trajectory time of t_k
+        while j < len(order) and (ev_t[order[j]] < tk + dtc or k == n_steps - 1):
+            idx = order[j]
+            p, v, a = tr.at_time(tau0 + ev_t[idx] - tk)
+            ev_pos[idx], ev_vel[idx], ev_acc[idx] = p[0], v[0], a[0]
+            j += 1
+        out.pass_to_input(inp)
+    solve_time = time.perf_counter() - t_start
+
+    n = len(t)
+    theta, omega = ev_pos[:n], ev_vel[:n]
+    w_half = ev_vel[n:]                                        # omega at t + dt/2
+    alpha = np.empty(n)
+    alpha[1:] = (w_half[1:] - w_half[:-1]) / dt                # mean over [t - dt/2, t + dt/2]
+    alpha[0] = (w_half[0] - omega[0]) / (0.5 * dt)             # first cell starts at t0
+    new = TiltTrajectory(t=t.copy(), theta=theta, omega=omega, alpha=alpha, r=traj.r, axis=traj.axis)
+    jerk = np.diff(alpha) / dt if n > 1 else np.zeros(1)
+    before = after = None
+    if a_ref is not None:
+        before, after = metrics(traj, a_ref), metrics(new, a_ref)
+    return JerkResult(new, metrics(new, traj.a_cue), before, after, float(np.max(np.abs(omega))),
+                      float(np.max(np.abs(alpha))), float(np.max(np.abs(jerk))), rate, look, n_steps,
+                      solve_time)
+
+
+def move_legs(start_lengths, start_velocities, target_lengths, max_velocity, max_accel, max_jerk,
+              rate_hz: float, geometry=None, start_accelerations=None):
+    """Jerk-limited, time-synchronised move of the six legs to ``target_lengths`` [m], ending at rest.
+
+    Returns ``(t (N,), lengths (N, 6), velocities (N, 6))`` sampled at ``rate_hz`` from t = 0, the
+    last sample at the target.  With ``geometry`` the target must lie in the stroke
+    (WorkspaceError otherwise) and every sample is clamped to it (velocity zeroed where clamped):
+    Ruckig itself ignores position limits.
+    """
+    x0 = np.asarray(start_lengths, float).reshape(-1)
+    v0 = np.asarray(start_velocities, float).reshape(-1)
+    x1 = np.asarray(target_lengths, float).reshape(-1)
+    a0 = np.zeros(6) if start_accelerations is None else np.asarray(start_accelerations, float).reshape(-1)
+    for name, arr in (("start_lengths", x0), ("start_velocities", v0), ("target_lengths", x1),
+                      ("start_accelerations", a0)):
+        if arr.shape != (6,) or not np.all(np.isfinite(arr)):
+            raise ProblemError(f"{name} must be six finite numbers; got {arr!r}")
+    caps = []
+    for name, cap, unit in (("max_velocity", max_velocity, "m/s"), ("max_accel", max_accel, "m/s^2"),
+                            ("max_jerk", max_jerk, "m/s^3")):
+        c = np.broadcast_to(np.asarray(cap, float), (6,))
+        if not np.all(np.isfinite(c) & (c > 0)):
+            raise ProblemError(f"{name} = {cap!r} {unit} must be positive and finite")
+        caps.append([float(x) for x in c])
+    rate = _positive("rate_hz", rate_hz, "Hz")
+    lo, hi = (-math.inf, math.inf) if geometry is None else (geometry.leg_min, geometry.leg_max)
+    for i, x in enumerate(x1):
+        if not lo - 1e-12 <= x <= hi + 1e-12:
+            raise WorkspaceError(f"leg {i + 1} target length {x:.4f} m is outside its stroke [{lo:.4f}, "
+                                 f"{hi:.4f}] m", leg=i + 1, value=float(x), lower=lo, upper=hi)
+    inp = InputParameter(6)
+    inp.current_position, inp.current_velocity = x0.tolist(), v0.tolist()
+    inp.current_acceleration = a0.tolist()
+    inp.target_position, inp.target_velocity, inp.target_acceleration = x1.tolist(), [0.0] * 6, [0.0] * 6
+    inp.max_velocity, inp.max_acceleration, inp.max_jerk = caps
+    traj = Trajectory(6)
+    res = Ruckig(6).calculate(inp, traj)
+    if res not in _OK:
+        raise SolverError(f"Ruckig could not plan the leg move ({res}) from {np.round(x0, 4).tolist()} m "
+                          f"to {np.round(x1, 4).tolist()} m", status=str(res))
+    n = int(math.ceil(traj.duration * rate - 1e-9)) + 1
+    ts = np.arange(n) / rate
+    L = np.empty((n, 6))
+    V = np.empty((n, 6))
+    for k, tk in enumerate(ts):
+        p, v, _ = traj.at_time(min(float(tk), traj.duration))
+        L[k], V[k] = p, v
+    clamped = (L < lo) | (L > hi)
+    L = np.clip(L, lo, hi)
+    V[clamped] = 0.0
+    return ts, L, V
