@@ -1,0 +1,522 @@
+"""Receding-horizon tilt MPC on OSQP (the only module that imports osqp).
+
+Model (exact discretisation of a triple integrator, jerk ``u`` held over each
+controller period ``h = 1 / rate_hz``)::
+
+    x = (theta, omega, alpha)        [rad, rad/s, rad/s^2]
+    theta+ = theta + h omega + h^2/2 alpha + h^3/6 u
+    omega+ = omega + h alpha + h^2/2 u
+    alpha+ = alpha + h u
+
+Cue (thesis Eq. 4) linearised about the previous plan ``theta_bar`` (the last
+solution shifted one step; re-linearised every step)::
+
+    y_k = g cos(theta_bar_k) theta_k + r alpha_k + g (sin(theta_bar_k) - theta_bar_k cos(theta_bar_k))
+
+QP over ``z = (x_0..x_N, u_0..u_{N-1}, y_1..y_N)``::
+
+    min  h sum_k [ w_cue (y_k - a_ref_k)^2 + w_rate omega_k^2 + w_jerk u_k^2 ]
+         + w_wash_tilt theta_N^2 + w_wash_rate omega_N^2 + w_wash_accel alpha_N^2   (terminal washout)
+    s.t. x_0 = measured state, dynamics, the cue rows above,
+         |theta| <= max_tilt, |omega| <= max_rate, |alpha| <= max_accel, |u| <= max_jerk,
+         leg_min + margin <= L_i(theta_bar_k) + L_i'(theta_bar_k) (theta_k - theta_bar_k) <= leg_max - margin
+
+The cue output ``y`` is a variable so that ``P`` never changes: a step updates
+``q`` (reference), ``l``/``u`` (state, offsets, stroke bounds) and the
+linearisation values in ``A`` through ``update(Ax=..., Ax_idx=...)`` (the sparsity
+is fixed at build), then warm-starts from the shifted previous solution.
+
+When ``limits.max_jerk`` is None the jerk cap defaults to ``max_accel / 0.1 s``
+(the acceleration cap reached in 0.1 s).  Preview: ``"full"`` (the whole signal
+is known, a replayed library), a preview time in seconds (known up to
+``t + preview``, then that last known value held) or ``"none"`` (the current
+value held over the horizon — a live driver).
+"""
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass
+
+import numpy as np
+import osqp
+import scipy.sparse as sp
+
+from .cue import G, TiltTrajectory
+from .errors import ProblemError, SolverError
+from .geometry import PlatformGeometry, tilt_rotation
+
+DEFAULT_JERK_TIME = 0.1      # [s] default jerk cap = max_accel / DEFAULT_JERK_TIME
+_AXIS_VECTORS = {"roll": np.array([1.0, 0.0, 0.0]), "pitch": np.array([0.0, -1.0, 0.0])}
+_OK = ("solved",)
+_USABLE = ("solved", "solved inaccurate", "maximum iterations reached", "run time limit reached")
+
+
+def leg_lengths_and_slopes(geometry: PlatformGeometry, theta, axis: str = "roll"):
+    """Leg lengths L_i(theta) [m] and slopes dL_i/dtheta [m/rad] of a pure tilt, each (N, 6).
+
+    With ``l_i = t + R(theta) p_i - b_i`` and ``dR/dtheta = R K`` (``K`` the cross
+    product with the tilt axis: +x for roll, -y for pitch, see geometry), the
+    slope is ``dL_i/dtheta = l_i . R (k x p_i) / L_i``.
+    """
+    th = np.atleast_1d(np.asarray(theta, float))
+    R = tilt_rotation(th, axis)                                   # (N, 3, 3)
+    lv = geometry.leg_vectors(np.broadcast_to(geometry.home_translation, th.shape + (3,)), R)
+    L = np.linalg.norm(lv, axis=-1)
+    kp = np.cross(_AXIS_VECTORS[axis], geometry.top_anchors)      # (6, 3)
+    dl = np.einsum("njk,ik->nij", R, kp)
+    return L, np.einsum("nij,nij->ni", lv, dl) / L
+
+
+@dataclass(frozen=True)
+class MpcConfig:
+    """Settings of the MPC (weights are per second of horizon; SI units)."""
+
+    horizon_s: float = 2.0           # [s]
+    rate_hz: float = 20.0            # [Hz] controller rate
+    preview_s: float = math.inf      # [s] inf = full preview, 0 = none (current value held)
+    w_cue: float = 1.0               # [1/(m/s^2)^2 /s] cue tracking
+    w_jerk: float = 1e-6             # [1/(rad/s^3)^2 /s]
+    w_rate: float = 0.0              # [1/(rad/s)^2 /s] running rate penalty
+    w_wash_tilt: float = 1e-2        # [1/rad^2] terminal washout toward neutral tilt
+    w_wash_rate: float = 1e-2        # [1/(rad/s)^2]
+    w_wash_accel: float = 1e-5       # [1/(rad/s^2)^2]
+    constrained: bool = True         # False: no caps, no stroke rows (the LQR case)
+    stroke: bool = True              # linearised leg-stroke rows
+    stroke_margin: float = 5e-4      # [m] kept from each end of the stroke
+    linearize: bool = True           # False: fix the cue linearisation at theta_bar = 0
+    eps_abs: float = 1e-6
+    eps_rel: float = 1e-6
+    max_iter: int = 4000
+
+    def __post_init__(self):
+        if not (math.isfinite(self.rate_hz) and 10.0 <= self.rate_hz <= 500.0):
+            raise ProblemError(f"settings.mpc_rate_hz = {self.rate_hz!r} Hz must lie in [10, 500] Hz")
+        if not (math.isfinite(self.horizon_s) and self.horizon_s > 0):
+            raise ProblemError(f"settings.mpc_horizon_s = {self.horizon_s!r} s must be > 0 s")
+        n = self.steps
+        if not 2 <= n <= 5000:
+            raise ProblemError(f"MPC horizon {self.horizon_s} s at {self.rate_hz} Hz gives {n} steps; "
+                               "need 2..5000 (change mpc_horizon_s or mpc_rate_hz)")
+        if not (self.preview_s >= 0):
+            raise ProblemError(f"MPC preview = {self.preview_s!r} s must be >= 0 s, 'full' or 'none'")
+        for key in ("w_cue", "w_jerk", "w_rate", "w_wash_tilt", "w_wash_rate", "w_wash_accel",
+                    "stroke_margin"):
+            v = getattr(self, key)
+            if not (math.isfinite(v) and v >= 0):
+                raise ProblemError(f"MPC {key} = {v!r} must be a finite number >= 0")
+        if self.w_jerk <= 0:
+            raise ProblemError(f"MPC w_jerk = {self.w_jerk!r} must be > 0 (it keeps the QP strictly convex)")
+
+    @property
+    def dt(self) -> float:
+        return 1.0 / self.rate_hz
+
+    @property
+    def steps(self) -> int:
+        return int(round(self.horizon_s * self.rate_hz))
+
+
+def parse_preview(value) -> float:
+    """``"full"`` -> inf, ``"none"`` -> 0, ``"<seconds>"`` or a number -> seconds [s]."""
+    if isinstance(value, (int, float)) and not isinstance(value, bool):
+        s = float(value)
+    else:
+        text = str(value).strip().lower()
+        if text == "full":
+            return math.inf
+        if text == "none":
+            return 0.0
+        try:
+            s = float(text.removesuffix("s"))
+        except ValueError:
+            raise ProblemError(f"settings.mpc_preview = {value!r} must be 'full', 'none' or a preview "
+                               "time in seconds (e.g. '0.5')") from None
+    if not (s >= 0):
+        raise ProblemError(f"settings.mpc_preview = {value!r} must be >= 0 s")
+    return s
+
+
+def config_from_problem(problem, **overrides) -> MpcConfig:
+    """MpcConfig from a Problem's settings (mpc_horizon_s, mpc_rate_hz, mpc_preview)."""
+    s = problem.settings
+    kw = dict(horizon_s=float(s.mpc_horizon_s), rate_hz=float(s.mpc_rate_hz),
+              preview_s=parse_preview(s.mpc_preview))
+    kw.update(overrides)
+    return MpcConfig(**kw)
+
+
+def discrete_model(h: float) -> tuple[np.ndarray, np.ndarray]:
+    """Exact (A, B) of the triple integrator with jerk held over ``h`` seconds."""
+    A = np.array([[1.0, h, h * h / 2], [0.0, 1.0, h], [0.0, 0.0, 1.0]])
+    B = np.array([h ** 3 / 6, h * h / 2, h])
+    return A, B
+
+
+@dataclass(frozen=True)
+class MpcCommand:
+    """One controller step: the jerk to hold for one period and the plan it came from."""
+
+    jerk: float                  # [rad/s^3] u_0, held over [t, t + dt)
+    next_state: np.ndarray       # predicted (theta, omega, alpha) at t + dt
+    plan_theta: np.ndarray       # [rad] predicted tilt x_0..x_N
+    plan_cue: np.ndarray         # [m/s^2] predicted (linearised) cue y_1..y_N
+    plan_jerk: np.ndarray        # [rad/s^3] planned u_0..u_{N-1}
+    status: str                  # OSQP status text, or "fallback" when the previous plan was reused
+    iterations: int
+    solve_time_s: float          # OSQP's own solve time
+    step_time_s: float           # wall time of the whole step (updates + solve)
+
+
+class MpcController:
+    """One OSQP workspace built once; ``step`` only updates vectors and ``A`` values.
+
+    This is the one stateful object of tiltmpc (it owns a solver handle and the
+    last plan for warm starts and re-linearisation); build one per run.
+    """
+
+    def __init__(self, config: MpcConfig, limits, geometry: PlatformGeometry, axis: str, r: float):
+        t0 = time.perf_counter()
+        self.config, self.limits, self.geometry, self.axis, self.r = config, limits, geometry, axis, float(r)
+        self.N = N = config.steps
+        self.dt = h = config.dt
+        self.max_jerk = limits.max_jerk if limits.max_jerk is not None else limits.max_accel / DEFAULT_JERK_TIME
+        self.Ad, self.Bd = discrete_model(h)
+        self._nx = 3 * (N + 1)
+        self._iu = self._nx
+        self._iy = self._nx + N
+        nz = self._nx + 2 * N
+        rows, cols, vals = [], [], []
+
+        def add(r_, c_, v_):
+            rows.append(r_)
+            cols.append(c_)
+            vals.append(v_)
+
+        # initial state rows 0..2
+        for j in range(3):
+            add(j, j, 1.0)
+        row = 3
+        for k in range(N):                       # dynamics x_{k+1} - A x_k - B u_k = 0
+            for j in range(3):
+                add(row + j, 3 * (k + 1) + j, 1.0)
+                for i in range(3):
+                    if self.Ad[j, i] != 0.0:
+                        add(row + j, 3 * k + i, -self.Ad[j, i])
+                add(row + j, self._iu + k, -self.Bd[j])
+            row += 3
+        self._row_out = row
+        cue_ids = []
+        for k in range(1, N + 1):                # y_k - c_k theta_k - r alpha_k = d_k
+            add(row, self._iy + k - 1, 1.0)
+            cue_ids.append(len(vals))
+            add(row, 3 * k, -G)
+            add(row, 3 * k + 2, -self.r)
+            row += 1
+        stroke_ids = []
+        lo_box, hi_box = [], []
+        if config.constrained:
+            self._row_box = row
+            caps = (limits.max_tilt, limits.max_rate, limits.max_accel)
+            for k in range(1, N + 1):
+                for j in range(3):
+                    add(row, 3 * k + j, 1.0)
+                    lo_box.append(-caps[j])
+                    hi_box.append(caps[j])
+                    row += 1
+            for k in range(N):
+                add(row, self._iu + k, 1.0)
+                lo_box.append(-self.max_jerk)
+                hi_box.append(self.max_jerk)
+                row += 1
+            if config.stroke:
+                self._row_stroke = row
+                _, s0 = leg_lengths_and_slopes(geometry, np.zeros(1), axis)
+                for k in range(1, N + 1):
+                    for i in range(6):
+                        stroke_ids.append(len(vals))
+                        add(row, 3 * k, s0[0, i] if s0[0, i] != 0.0 else 1e-12)
+                        row += 1
+        self._m = row
+        ids = np.arange(1, len(vals) + 1, dtype=float)
+        A_ids = sp.csc_matrix((ids, (rows, cols)), shape=(row, nz))
+        A_ids.sort_indices()
+        if A_ids.nnz != len(vals):
+            raise SolverError("MPC constraint matrix has duplicate entries (internal error)", "build")
+        pos = np.empty(len(vals), dtype=np.int64)
+        pos[A_ids.data.astype(np.int64) - 1] = np.arange(len(vals))
+        # variables are solved in normalised units z = D z_scaled (caps -> 1): ADMM needs it
+        dsc = np.ones(nz)
+        caps = (limits.max_tilt, limits.max_rate, limits.max_accel)
+        for j in range(3):
+            dsc[j:self._nx:3] = caps[j]
+        dsc[self._iu:self._iu + N] = self.max_jerk
+        self._dsc = dsc
+        vals_sc = np.asarray(vals) * dsc[np.asarray(cols)]
+        self._A = sp.csc_matrix((vals_sc[A_ids.data.astype(np.int64) - 1], A_ids.indices,
+                                 A_ids.indptr), shape=(row, nz))
+        self._cue_pos = pos[np.asarray(cue_ids, dtype=np.int64)]
+        self._stroke_pos = pos[np.asarray(stroke_ids, dtype=np.int64)] if stroke_ids else None
+        order = np.argsort(np.concatenate([self._cue_pos] + ([self._stroke_pos] if stroke_ids else [])))
+        self._ax_order = order
+        self._ax_idx = np.concatenate([self._cue_pos] + ([self._stroke_pos] if stroke_ids else []))[order]
+
+        # cost 1/2 z' P z + q' z
+        pdiag = np.zeros(nz)
+        pdiag[self._iu:self._iu + N] = 2 * h * config.w_jerk
+        pdiag[self._iy:self._iy + N] = 2 * h * config.w_cue
+        pdiag[3 + 1:self._nx:3] += 2 * h * config.w_rate
+        pdiag[3 * N:3 * N + 3] += 2 * np.array([config.w_wash_tilt, config.w_wash_rate, config.w_wash_accel])
+        pdiag *= dsc ** 2
+        nzp = np.flatnonzero(pdiag)
+        self._P = sp.csc_matrix((pdiag[nzp], (nzp, nzp)), shape=(nz, nz))
+        self._q = np.zeros(nz)
+        self._l = np.zeros(row)
+        self._u = np.zeros(row)
+        if config.constrained:
+            nb = len(lo_box)
+            self._l[self._row_box:self._row_box + nb] = lo_box
+            self._u[self._row_box:self._row_box + nb] = hi_box
+        self._solver = osqp.OSQP()
+        try:
+            self._solver.setup(self._P, self._q, self._A, self._l, self._u, verbose=False,
+                               eps_abs=config.eps_abs, eps_rel=config.eps_rel, max_iter=config.max_iter,
+                               polishing=False, warm_starting=True)
+        except Exception as exc:  # osqp raises ValueError/RuntimeError on bad data
+            raise SolverError(f"OSQP setup of the MPC failed: {exc}", "setup") from None
+        self.nz, self.m = nz, row
+        self.build_time_s = time.perf_counter() - t0
+        self.reset()
+
+    # ------------------------------------------------------------------------------------
+    def reset(self) -> None:
+        """Forget the previous plan (the next step linearises about the measured tilt)."""
+        self._z = None
+        self._theta_bar = None
+        self._prev_status = None
+
+    def _linearisation(self, theta_bar: np.ndarray):
+        c = G * np.cos(theta_bar)
+        d = G * np.sin(theta_bar) - c * theta_bar
+        return c, d
+
+    def step(self, state, preview) -> MpcCommand:
+        """Solve one horizon from ``state`` = (theta, omega, alpha) [rad, rad/s, rad/s^2].
+
+        ``preview`` holds the reference cue [m/s^2] at t + dt, ..., t + N dt; a
+        shorter array (at least one value) is extended by holding its last value,
+        so a live driver passes just the latest measured acceleration.
+        """
+        t0 = time.perf_counter()
+        N = self.N
+        x0 = np.asarray(state, float).reshape(-1)
+        if x0.size != 3 or not np.all(np.isfinite(x0)):
+            raise ProblemError(f"MPC state {state!r} must be 3 finite numbers (theta [rad], omega [rad/s], "
+                               "alpha [rad/s^2])")
+        ref = np.asarray(preview, float).reshape(-1)
+        if ref.size == 0 or not np.all(np.isfinite(ref)):
+            raise ProblemError(f"MPC preview must hold at least one finite acceleration [m/s^2]; got {ref.size} "
+                               "values" + ("" if ref.size == 0 else " with NaN/inf"))
+        if ref.size < N:
+            ref = np.concatenate([ref, np.full(N - ref.size, ref[-1])])
+        ref = ref[:N]
+        cfg = self.config
+        # linearisation point: previous plan shifted by one step (or the measured tilt)
+        if not cfg.linearize:
+            theta_bar = np.zeros(N)
+        elif self._theta_bar is None:
+            theta_bar = np.full(N, x0[0])
+        else:
+            theta_bar = self._theta_bar
+        c, d = self._linearisation(theta_bar)
+        d_th = self._dsc[0]
+        ax = [-c * d_th]
+        self._q[self._iy:self._iy + N] = -2 * self.dt * cfg.w_cue * ref * self._dsc[self._iy:]
+        self._l[:3] = x0
+        self._u[:3] = x0
+        ro = self._row_out
+        self._l[ro:ro + N] = d
+        self._u[ro:ro + N] = d
+        if self._stroke_pos is not None:
+            L, s = leg_lengths_and_slopes(self.geometry, theta_bar, self.axis)
+            base = s * theta_bar[:, None] - L
+            rs = self._row_stroke
+            self._l[rs:rs + 6 * N] = (self.geometry.leg_min + cfg.stroke_margin + base).ravel()
+            self._u[rs:rs + 6 * N] = (self.geometry.leg_max - cfg.stroke_margin + base).ravel()
+            ax.append(np.where(s == 0.0, 1e-12, s).ravel() * d_th)
+        axv = np.concatenate(ax)[self._ax_order]
+        self._solver.update(q=self._q, l=self._l, u=self._u, Ax=axv, Ax_idx=self._ax_idx)
+        if self._z is not None:
+            self._solver.warm_start(x=self._shifted(self._z, x0) / self._dsc)
+        res = self._solver.solve(raise_error=False)
+        status = str(res.info.status)
+        iters = int(res.info.iter)
+        solve_t = float(res.info.solve_time)
+        if status in _USABLE and res.x is not None and np.all(np.isfinite(res.x)):
+            z = np.asarray(res.x, float) * self._dsc
+        elif self._z is not None:
+            z = self._shifted(self._z, x0)
+            status = "fallback"
+        else:
+            z = self._rollout(x0, np.zeros(N))
+            status = "fallback"
+        self._z = z
+        th = z[0:self._nx:3]
+        self._theta_bar = np.concatenate([th[2:], th[-1:]]) if N > 1 else th[1:]
+        u0 = float(z[self._iu])
+        if cfg.constrained:
+            u0 = float(np.clip(u0, -self.max_jerk, self.max_jerk))
+        nxt = self.Ad @ x0 + self.Bd * u0
+        return MpcCommand(jerk=u0, next_state=nxt, plan_theta=th.copy(), plan_cue=z[self._iy:].copy(),
+                          plan_jerk=z[self._iu:self._iu + N].copy(),
+                          status=status, iterations=iters, solve_time_s=solve_t,
+                          step_time_s=time.perf_counter() - t0)
+
+    def _rollout(self, x0, u) -> np.ndarray:
+        """Primal vector of the plan that applies jerks ``u`` from ``x0``."""
+        N = self.N
+        z = np.zeros(self.nz)
+        x = np.asarray(x0, float)
+        z[0:3] = x
+        for k in range(N):
+            x = self.Ad @ x + self.Bd * u[k]
+            z[3 * (k + 1):3 * (k + 2)] = x
+        z[self._iu:self._iu + N] = u
+        th, al = z[3:self._nx:3], z[5:self._nx:3]
+        z[self._iy:] = G * np.sin(th) + self.r * al
+        return z
+
+    def _shifted(self, z, x0) -> np.ndarray:
+        """The previous plan moved one period on (last jerk 0), re-rolled from ``x0``."""
+        u = np.concatenate([z[self._iu + 1:self._iu + self.N], [0.0]])
+        return self._rollout(x0, u)
+
+
+def build_mpc(problem, config: MpcConfig | None = None) -> MpcController:
+    """Build the QP of ``problem`` once (its limits, platform, axis and cue lever)."""
+    cfg = config if config is not None else config_from_problem(problem)
+    return MpcController(cfg, problem.limits, problem.platform, problem.axis, problem.r)
+
+
+# ----------------------------------------------------------------------------------------
+# Closed loop on a known signal, exact resampling onto the signal grid
+# ----------------------------------------------------------------------------------------
+def preview_window(t, a, t_now: float, config: MpcConfig) -> np.ndarray:
+    """Reference the controller sees at ``t_now``: a(t_now + k dt), k = 1..N [m/s^2].
+
+    Values later than ``t_now + preview_s`` are replaced by a(t_now + preview_s)
+    (the last known value held); preview 0 holds the current value, as a live
+    driver would.  Beyond the signal's end its last value is held.
+    """
+    tk = t_now + config.dt * np.arange(1, config.steps + 1)
+    tk = np.minimum(tk, t_now + config.preview_s)
+    return np.interp(tk, t, a)
+
+
+def jerk_to_trajectory(t_grid, dt_c: float, jerks, x0=(0.0, 0.0, 0.0), r: float = 0.7,
+                       axis: str = "roll") -> TiltTrajectory:
+    """Integrate piecewise-constant jerk (``jerks[k]`` on [k dt_c, (k+1) dt_c)) exactly onto ``t_grid``.
+
+    theta and omega are evaluated at the grid points; alpha is the mean over each
+    cell [t - dt/2, t + dt/2] = (omega(t + dt/2) - omega(t - dt/2)) / dt, as
+    :class:`TiltTrajectory` defines it (the platform is at rest at ``x0`` before 0).
+    """
+    t_grid = np.asarray(t_grid, float)
+    u = np.asarray(jerks, float)
+    A, B = discrete_model(dt_c)
+    knots = np.empty((u.size + 1, 3))
+    knots[0] = x0
+    for k in range(u.size):
+        knots[k + 1] = A @ knots[k] + B * u[k]
+    span = u.size * dt_c
+
+    def at(tq):
+        tq = np.asarray(tq, float)
+        before = tq < 0
+        k = np.clip(np.floor(tq / dt_c + 1e-12).astype(int), 0, u.size - 1)
+        s = np.clip(tq - k * dt_c, 0.0, None)
+        th0, om0, al0 = knots[k].T
+        uk = u[k]
+        if np.any(tq > span + 1e-9):
+            raise ProblemError(f"jerk sequence covers {span:.3f} s but the grid needs {tq.max():.3f} s")
+        om = om0 + al0 * s + uk * s * s / 2
+        th = th0 + om0 * s + al0 * s * s / 2 + uk * s ** 3 / 6
+        om = np.where(before, 0.0 if x0[1] == 0 else x0[1], om)
+        th = np.where(before, x0[0] + x0[1] * tq, th)
+        return th, om
+
+    dt = float(t_grid[1] - t_grid[0])
+    theta, omega = at(t_grid)
+    _, om_hi = at(t_grid + dt / 2)
+    _, om_lo = at(t_grid - dt / 2)
+    return TiltTrajectory(t=t_grid, theta=theta, omega=omega, alpha=(om_hi - om_lo) / dt, r=r, axis=axis)
+
+
+@dataclass(frozen=True)
+class MpcRun:
+    """A closed-loop MPC run on a known signal (controller rate), with per-step timings."""
+
+    jerks: np.ndarray            # [rad/s^3] one per controller step
+    states: np.ndarray           # (K + 1, 3) states at the controller instants
+    step_times_s: np.ndarray     # wall time of every step [s]
+    iterations: np.ndarray       # OSQP iterations of every step
+    statuses: tuple[str, ...]
+    build_time_s: float
+    dt: float                    # controller period [s]
+
+
+def run_mpc(problem, config: MpcConfig | None = None, controller: MpcController | None = None) -> MpcRun:
+    """Drive the controller over the whole signal (the plant is the exact model)."""
+    ctrl = controller if controller is not None else build_mpc(problem, config)
+    cfg = ctrl.config
+    t, a = problem.signal.t, problem.signal.a
+    dt_s = float(t[1] - t[0])
+    K = int(math.ceil((t[-1] + dt_s / 2) / cfg.dt - 1e-9)) + 1
+    ctrl.reset()
+    x = np.zeros(3)
+    states = [x]
+    jerks, times, iters, stats = [], [], [], []
+    for k in range(K):
+        tk = k * cfg.dt
+        cmd = ctrl.step(x, preview_window(t, a, tk, cfg))
+        x = cmd.next_state
+        states.append(x)
+        jerks.append(cmd.jerk)
+        times.append(cmd.step_time_s)
+        iters.append(cmd.iterations)
+        stats.append(cmd.status)
+    return MpcRun(np.array(jerks), np.array(states), np.array(times), np.array(iters, dtype=int),
+                  tuple(stats), ctrl.build_time_s, cfg.dt)
+
+
+def fit_mpc(problem, config: MpcConfig | None = None):
+    """``solve(problem, "mpc")``: closed-loop MPC, resampled onto the signal grid -> FitResult."""
+    from .fit import finish
+
+    cfg = config if config is not None else config_from_problem(problem)
+    t0 = time.perf_counter()
+    ctrl = build_mpc(problem, cfg)
+    build_t = time.perf_counter() - t0
+    t1 = time.perf_counter()
+    run = run_mpc(problem, cfg, ctrl)
+    traj = jerk_to_trajectory(problem.signal.t, run.dt, run.jerks, r=problem.r, axis=problem.axis)
+    solve_t = time.perf_counter() - t1
+    n_fb = sum(s == "fallback" for s in run.statuses)
+    n_inacc = sum(s not in _OK and s != "fallback" for s in run.statuses)
+    warns = []
+    if n_fb:
+        warns.append(f"MPC: {n_fb} of {len(run.statuses)} steps found no feasible QP and reused the "
+                     "previous plan")
+    if n_inacc:
+        warns.append(f"MPC: {n_inacc} of {len(run.statuses)} steps stopped before OSQP's tolerance "
+                     f"({sorted(set(s for s in run.statuses if s not in _OK and s != 'fallback'))})")
+    status = "optimal" if not (n_fb or n_inacc) else "suboptimal"
+    ms = run.step_times_s * 1e3
+    extra = {"mpc_step_ms_median": float(np.median(ms)), "mpc_step_ms_p99": float(np.percentile(ms, 99)),
+             "mpc_step_ms_max": float(ms.max()), "mpc_steps": int(ms.size),
+             "mpc_iterations_median": float(np.median(run.iterations)),
+             "mpc_rate_hz": cfg.rate_hz, "mpc_horizon_s": cfg.horizon_s,
+             "mpc_preview_s": cfg.preview_s if math.isfinite(cfg.preview_s) else "full",
+             "mpc_max_jerk_rad_s3": ctrl.max_jerk, "mpc_fallback_steps": int(n_fb)}
+    return finish(problem, "mpc", status, traj, solve_time_s=solve_t, build_time_s=build_t,
+                  iterations=int(run.iterations.sum()), warnings=warns, extra=extra)
