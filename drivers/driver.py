@@ -1,0 +1,353 @@
+"""Host driver: streams setpoints on absolute monotonic deadlines, reads telemetry
+concurrently, keeps a host-side watchdog, and always tries to bring the platform home.
+
+A run (``drive``) is: wait for telemetry -> HOME -> READY -> ENABLE -> jerk-limited soft
+start to the first pose -> the trajectory's setpoints -> jerk-limited return home ->
+DISABLE.  Every setpoint of the plan is checked against the stroke and speed limit before
+the platform moves, and again right before it is encoded; an out-of-stroke setpoint is
+never sent.  On Ctrl-C / SIGTERM (``stop`` event), a controller fault, telemetry older
+than ``telemetry_timeout``, or any error, the driver stops streaming the trajectory and
+returns home (from the last commanded pose if the controller is still RUNNING, by
+CLEAR_FAULT + HOME after a fault).  If the port vanishes it says so and the result has
+``exit_code`` 3.  The log format is in PROTOCOL.md ("Run log").
+"""
+from __future__ import annotations
+
+import json
+import math
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from tiltmpc.errors import TiltMpcError, WorkspaceError
+from tiltmpc.geometry import PlatformGeometry
+from tiltmpc.jerk import move_legs
+from tiltmpc.setpoints import Setpoints, check_setpoints
+
+from . import protocol as p
+from .transport import TransportError
+
+EXIT_OK, EXIT_ABORTED, EXIT_FAULT, EXIT_LINK_LOST = 0, 1, 2, 3
+
+
+@dataclass(frozen=True)
+class DriverConfig:
+    telemetry_timeout: float = 0.25   # [s] host watchdog on telemetry age
+    valid_periods: float = 2.5        # setpoint validity in periods (controller watchdog)
+    move_speed: float = 0.04          # [m/s] soft start / return home leg speed cap
+    move_accel: float = 0.2           # [m/s^2]
+    move_jerk: float = 1.0            # [m/s^3]
+    home_timeout: float = 15.0        # [s] to reach READY
+    connect_timeout: float = 2.0      # [s] to hear the first telemetry
+
+
+@dataclass(frozen=True)
+class DriveResult:
+    exit_code: int
+    reason: str                       # "completed", "interrupted", "fault: ...", "link lost: ..."
+    log_path: str
+    traj_start_host: float | None     # [s, host monotonic] when setpoint 0 of the trajectory was sent
+    sent: int                         # setpoints sent
+    lateness_s: np.ndarray            # send time - deadline of each setpoint [s]
+    telemetry: int                    # telemetry frames accepted
+    counters: dict = field(default_factory=dict)
+    wall_time_s: float = 0.0
+    cpu_time_s: float = 0.0
+
+
+class RunLog:
+    """JSON-lines log: one object per line, flushed as written (a crash keeps all lines)."""
+
+    def __init__(self, path, meta: dict):
+        self.path = Path(path)
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        self.f = self.path.open("w")
+        self.lock = threading.Lock()
+        self.t0 = time.monotonic()
+        self.write("header", format="tiltmpc-run-log", version=1, host_t0_monotonic=self.t0, **meta)
+
+    def write(self, kind: str, **fields) -> None:
+        rec = {"t": round(time.monotonic() - self.t0, 6), "kind": kind, **fields}
+        with self.lock:
+            if not self.f.closed:
+                self.f.write(json.dumps(rec) + "\n")
+                self.f.flush()
+
+    def close(self) -> None:
+        with self.lock:
+            self.f.close()
+
+
+class _Link:
+    """Frames out (numbered, logged), telemetry in on a reader thread."""
+
+    def __init__(self, transport, log: RunLog):
+        self.tr, self.log = transport, log
+        self.seq = 0
+        self.dec = p.Decoder()
+        self.latest: p.Telemetry | None = None
+        self.latest_rx = -math.inf
+        self.replies: list = []
+        self.lost: str | None = None
+        self.n_telemetry = 0
+        self.naks = 0
+        self._stop = threading.Event()
+        self._cv = threading.Condition()
+        self.thread = threading.Thread(target=self._reader, name="tiltmpc-telemetry", daemon=True)
+        self.thread.start()
+
+    def send(self, msg) -> int:
+        if self.lost:
+            raise TransportError(self.lost)
+        self.seq += 1
+        frame = p.encode(msg, self.seq, int((time.monotonic() - self.log.t0) * 1e6) & 0xFFFFFFFF,
+                         p.FLAG_SEQ_RESET if self.seq == 1 else 0)
+        self.tr.write(frame)
+        return self.seq
+
+    def _reader(self) -> None:
+        while not self._stop.is_set():
+            try:
+                data = self.tr.read()
+            except TransportError as exc:
+                self.lost = str(exc)
+                self.log.write("event", text=f"link lost: {exc}")
+                with self._cv:
+                    self._cv.notify_all()
+                return
+            if not data:
+                continue
+            rx = time.monotonic()
+            for fr in self.dec.feed(data):
+                m = fr.message
+                if fr.type == p.TELEMETRY:
+                    self.n_telemetry += 1
+                    self.log.write("telemetry", rx=round(rx - self.log.t0, 6), seq=fr.seq, ts_us=fr.timestamp_us,
+                                   state=p.STATES[m.state] if m.state < len(p.STATES) else m.state,
+                                   faults=m.faults, last_seq=m.last_seq, rx_rejected=m.rx_rejected,
+                                   rx_replayed=m.rx_replayed, L=[round(x, 6) for x in m.positions],
+                                   v=[round(x, 6) for x in m.velocities], accel=[round(x, 5) for x in m.accel])
+                    with self._cv:
+                        self.latest, self.latest_rx = m, rx
+                        self._cv.notify_all()
+                else:
+                    if fr.type == p.NAK:
+                        self.naks += 1
+                    self.log.write("reply", type="ack" if fr.type == p.ACK else "nak", seq=m.seq,
+                                   of_type=m.type, reason=p.NAK_REASONS.get(getattr(m, "reason", 0), ""))
+                    with self._cv:
+                        self.replies.append(m)
+                        self._cv.notify_all()
+
+    def wait(self, pred, timeout: float, heartbeat: float | None = 0.1) -> bool:
+        """Wait until pred(latest telemetry) holds; send heartbeats meanwhile."""
+        end = time.monotonic() + timeout
+        next_hb = time.monotonic()
+        while True:
+            if self.latest is not None and pred(self.latest):
+                return True
+            now = time.monotonic()
+            if now >= end or self.lost:
+                return False
+            if heartbeat and now >= next_hb:
+                self.send(p.Heartbeat())
+                next_hb = now + heartbeat
+            with self._cv:
+                self._cv.wait(min(0.02, max(end - now, 0.0)))
+
+    def close(self) -> None:
+        self._stop.set()
+        self.thread.join(timeout=1.0)
+
+
+def plan_move(start, target, rate_hz: float, geometry: PlatformGeometry, cfg: DriverConfig, start_v=None):
+    """(targets (n, 6), velocities (n, 6)) of a jerk-limited leg move at the controller rate."""
+    _, L, _ = move_legs(np.asarray(start, float), np.zeros(6) if start_v is None else start_v,
+                        np.asarray(target, float), cfg.move_speed, cfg.move_accel, cfg.move_jerk,
+                        rate_hz, geometry=geometry)
+    if len(L) < 2:
+        return np.zeros((0, 6)), np.zeros((0, 6))
+    return L[1:], np.diff(L, axis=0) * rate_hz
+
+
+def _checked(targets, velocities, rate_hz, geometry, what: str) -> None:
+    t = np.arange(len(targets)) / rate_hz
+    try:
+        check_setpoints(Setpoints(t, np.asarray(targets), np.asarray(velocities), rate_hz, geometry.name), geometry)
+    except WorkspaceError as exc:
+        raise WorkspaceError(f"{what}: {exc}; nothing was sent", leg=exc.leg, value=exc.value,
+                             lower=exc.lower, upper=exc.upper, time=exc.time) from None
+
+
+class _Streamer:
+    """Sends setpoints on absolute deadlines t0 + k T, checking each one before encoding."""
+
+    def __init__(self, link: _Link, geometry: PlatformGeometry, rate_hz: float, cfg: DriverConfig, log: RunLog,
+                 stop: threading.Event):
+        self.link, self.g, self.T, self.cfg, self.log, self.stop = link, geometry, 1.0 / rate_hz, cfg, log, stop
+        self.lateness: list[float] = []
+        self.sent = 0
+        self.last_target = None
+        self.t0 = None
+
+    def _safe(self, target, vel) -> None:
+        lo, hi, vmax = self.g.leg_min, self.g.leg_max, self.g.max_leg_speed
+        if not (np.all(np.isfinite(target)) and np.all(target >= lo - 1e-9) and np.all(target <= hi + 1e-9)):
+            i = int(np.argmax(np.maximum(target - hi, lo - target)))
+            raise WorkspaceError(f"setpoint leg {i + 1} target {target[i]:.4f} m is outside its stroke "
+                                 f"[{lo:.4f}, {hi:.4f}] m; not sent", leg=i + 1, value=float(target[i]),
+                                 lower=lo, upper=hi)
+        if np.any(np.abs(vel) > vmax + 1e-9):
+            i = int(np.argmax(np.abs(vel)))
+            raise WorkspaceError(f"setpoint leg {i + 1} speed {abs(vel[i]):.4f} m/s exceeds {vmax:.4f} m/s; "
+                                 "not sent", leg=i + 1, value=float(vel[i]), lower=-vmax, upper=vmax)
+
+    def stream(self, targets, velocities, phase: str, abortable: bool = True) -> str | None:
+        """Send a block; returns None when done, else the reason it stopped early."""
+        if self.t0 is None:
+            self.t0 = time.monotonic()
+        first = True
+        for tg, v in zip(targets, velocities):
+            k = self.sent
+            deadline = self.t0 + k * self.T
+            while True:                                   # sleep to the absolute deadline
+                rest = deadline - time.monotonic()
+                if rest <= 0:
+                    break
+                time.sleep(rest - 0.0015 if rest > 0.002 else 0.0)
+            now = time.monotonic()
+            if abortable:
+                why = self._why_stop(now)
+                if why:
+                    return why
+            self._safe(tg, v)
+            seq = self.link.send(p.Setpoint(velocities=tuple(v), targets=tuple(tg), period=self.T,
+                                            valid=self.cfg.valid_periods * self.T))
+            self.lateness.append(now - deadline)
+            self.sent += 1
+            self.last_target = np.asarray(tg, float)
+            self.log.write("setpoint", seq=seq, k=k, phase=phase, deadline=round(deadline - self.log.t0, 6),
+                           late_us=round((now - deadline) * 1e6, 1), L=[round(x, 6) for x in tg],
+                           v=[round(x, 6) for x in v])
+            if first:
+                self.log.write("event", text=f"{phase} starts", seq=seq, host=round(now - self.log.t0, 6))
+                first = False
+        return None
+
+    def _why_stop(self, now: float) -> str | None:
+        link = self.link
+        if link.lost:
+            return f"link lost: {link.lost}"
+        if self.stop.is_set():
+            return "interrupted"
+        if now - link.latest_rx > self.cfg.telemetry_timeout:
+            return f"telemetry lost: last frame {1000 * (now - link.latest_rx):.0f} ms ago"
+        st = link.latest.state
+        if st != p.RUNNING:
+            return f"fault: controller in {p.STATES[st]} (fault bits 0x{link.latest.faults:02X} " \
+                   f"{[n for i, n in enumerate(p.FAULT_NAMES) if link.latest.faults >> i & 1]})"
+        return None
+
+
+def drive(transport, setpoints: Setpoints, geometry: PlatformGeometry, log_path, cfg: DriverConfig = DriverConfig(),
+          stop: threading.Event | None = None, meta: dict | None = None) -> DriveResult:
+    """Run ``setpoints`` on the controller behind ``transport``; always returns a result and a log."""
+    stop = stop or threading.Event()
+    rate = setpoints.rate_hz
+    log = RunLog(log_path, {"platform": geometry.name, "rate_hz": rate, "n_setpoints": len(setpoints),
+                            "leg_min": geometry.leg_min, "leg_max": geometry.leg_max, **(meta or {})})
+    wall0, cpu0 = time.monotonic(), time.process_time()
+    link = _Link(transport, log)
+    streamer = _Streamer(link, geometry, rate, cfg, log, stop)
+    home = np.full(6, geometry.home_length)
+    code, reason, traj_start = EXIT_OK, "completed", None
+    try:
+        _checked(setpoints.lengths, setpoints.velocities, rate, geometry, "trajectory setpoints")
+        first = setpoints.lengths[0] - setpoints.velocities[0] / rate
+        _checked(first[None, :], np.zeros((1, 6)), rate, geometry, "first pose")
+        if not link.wait(lambda m: True, cfg.connect_timeout):
+            raise TransportError(link.lost or f"no telemetry from the controller within {cfg.connect_timeout} s")
+        st = link.latest.state
+        log.write("event", text=f"controller in {p.STATES[st]}")
+        if st in (p.FAULT, p.ESTOP):
+            raise TiltMpcError(f"controller is in {p.STATES[st]} (fault bits 0x{link.latest.faults:02X}); "
+                               "clear it at the platform first")
+        if st != p.READY or np.max(np.abs(np.array(link.latest.positions) - home)) > 1e-3:
+            link.wait(lambda m: m.state in (p.IDLE, p.READY), cfg.connect_timeout)
+            link.send(p.Command(p.CMD_HOME))
+            if not link.wait(lambda m: m.state == p.READY, cfg.home_timeout):
+                raise TiltMpcError(f"controller did not reach READY within {cfg.home_timeout} s "
+                                   f"(state {p.STATES[link.latest.state]})")
+        link.send(p.Command(p.CMD_ENABLE))
+        if not link.wait(lambda m: m.state == p.RUNNING, 1.0, heartbeat=None):
+            raise TiltMpcError("controller did not enter RUNNING after ENABLE")
+        start_L = np.array(link.latest.positions)
+        tg, v = plan_move(start_L, first, rate, geometry, cfg)
+        why = streamer.stream(tg, v, "soft_start")
+        if why is None:
+            traj_start = streamer.t0 + streamer.sent * streamer.T
+            why = streamer.stream(setpoints.lengths, setpoints.velocities, "trajectory")
+        if why is not None:
+            code, reason = _code(why), why
+            log.write("event", text=f"abort: {why}")
+    except TransportError as exc:
+        code, reason = EXIT_LINK_LOST, f"link lost: {exc}"
+        log.write("event", text=reason)
+    except (TiltMpcError, KeyboardInterrupt) as exc:
+        code, reason = EXIT_ABORTED, f"error: {exc}" if not isinstance(exc, KeyboardInterrupt) else "interrupted"
+        log.write("event", text=reason)
+    except Exception as exc:                            # any bug: still go home, then re-raise
+        code, reason = EXIT_ABORTED, f"error: {type(exc).__name__}: {exc}"
+        log.write("event", text=reason)
+    try:
+        _go_home(link, streamer, geometry, cfg, log, rate)
+    except (TiltMpcError, KeyboardInterrupt) as exc:
+        log.write("event", text=f"return home failed: {exc}")
+        if code == EXIT_OK:
+            code, reason = EXIT_ABORTED, f"return home failed: {exc}"
+    if link.lost and code != EXIT_LINK_LOST:
+        code, reason = EXIT_LINK_LOST, f"link lost: {link.lost}"
+    link.close()
+    counters = {**{f"telemetry_{k}": v for k, v in p.counters(link.dec).items()}, "naks": link.naks,
+                "controller_rx_rejected": link.latest.rx_rejected if link.latest else None,
+                "controller_rx_replayed": link.latest.rx_replayed if link.latest else None}
+    lat = np.array(streamer.lateness)
+    res = DriveResult(code, reason, str(log.path), traj_start, streamer.sent, lat, link.n_telemetry, counters,
+                      time.monotonic() - wall0, time.process_time() - cpu0)
+    log.write("summary", exit_code=code, reason=reason, sent=res.sent, telemetry=res.telemetry,
+              traj_start=None if traj_start is None else round(traj_start - log.t0, 6), counters=counters,
+              lateness_p99_ms=float(np.percentile(lat, 99) * 1e3) if lat.size else None,
+              wall_time_s=res.wall_time_s, cpu_time_s=res.cpu_time_s)
+    log.close()
+    return res
+
+
+def _code(why: str) -> int:
+    return EXIT_LINK_LOST if why.startswith("link lost") else EXIT_FAULT if why.startswith("fault") else EXIT_ABORTED
+
+
+def _go_home(link: _Link, streamer: _Streamer, geometry, cfg: DriverConfig, log: RunLog, rate: float) -> None:
+    """Bring the platform home and DISABLE, whatever state the run ended in (link permitting)."""
+    if link.lost or link.latest is None:
+        return
+    home = np.full(6, geometry.home_length)
+    st = link.latest.state
+    if st == p.RUNNING:
+        start = streamer.last_target if streamer.last_target is not None else np.array(link.latest.positions)
+        tg, v = plan_move(start, home, rate, geometry, cfg)
+        streamer.stream(tg, v, "return_home", abortable=False)
+        # hold the last target for a few periods, then release
+        streamer.stream([home] * 3, [np.zeros(6)] * 3, "return_home", abortable=False)
+        link.send(p.Command(p.CMD_DISABLE))
+        link.wait(lambda m: m.state == p.READY, 1.0)
+        log.write("event", text="returned home")
+    elif st == p.FAULT:
+        link.send(p.Command(p.CMD_CLEAR_FAULT))
+        link.wait(lambda m: m.state == p.READY, 1.0)
+        link.send(p.Command(p.CMD_HOME))
+        ok = link.wait(lambda m: m.state == p.READY and np.max(np.abs(np.array(m.positions) - home)) < 1e-3,
+                       cfg.home_timeout)
+        log.write("event", text="homed after fault" if ok else "homing after fault did not complete")

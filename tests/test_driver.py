@@ -1,0 +1,125 @@
+"""drivers.driver against the fake transport (real clock, in-memory link) and faults."""
+import json
+import threading
+
+import numpy as np
+import pytest
+
+from drivers import protocol as p
+from drivers.driver import EXIT_ABORTED, EXIT_FAULT, EXIT_LINK_LOST, EXIT_OK, DriverConfig, drive
+from drivers.transport import FakeTransport, TransportError, open_transport
+from drivers.virtual import AccelerometerModel, Controller, VirtualConfig
+from tiltmpc.cue import TiltTrajectory
+from tiltmpc.geometry import PlatformGeometry
+from tiltmpc.setpoints import Setpoints, make_setpoints
+from tiltmpc.signals import smoothstep
+
+GEOM = PlatformGeometry()
+FAST = DriverConfig(move_speed=0.08, move_accel=0.8, move_jerk=8.0, home_timeout=3.0)
+
+
+def hump(duration=1.5, peak=0.06):
+    t = np.arange(0, duration + 1e-9, 0.01)
+    th = peak * np.sin(np.pi * t / duration) ** 2
+    om = np.gradient(th, t)
+    return TiltTrajectory(t, th, om, np.gradient(om, t))
+
+
+def controller():
+    return Controller(VirtualConfig(start_at_home=True, accel=AccelerometerModel(seed=1)))
+
+
+def frames_written(raw):
+    return [p.decode(f) for f in bytes(raw).split(b"\x00") if f]
+
+
+def read_log(path):
+    return [json.loads(line) for line in open(path)]
+
+
+def test_complete_run_and_log(tmp_path):
+    c = controller()
+    tr = FakeTransport(c)
+    sp = make_setpoints(hump(), GEOM, 20.0)
+    res = drive(tr, sp, GEOM, tmp_path / "log.jsonl", FAST)
+    assert res.exit_code == EXIT_OK, res.reason
+    recs = read_log(res.log_path)
+    kinds = [r["kind"] for r in recs]
+    assert kinds[0] == "header" and kinds[-1] == "summary"
+    phases = [r["phase"] for r in recs if r["kind"] == "setpoint"]
+    assert phases.count("trajectory") == len(sp)
+    assert phases[0] == "return_home" or "soft_start" in phases or phases[0] == "trajectory"
+    assert kinds.count("telemetry") > 100 and res.telemetry == kinds.count("telemetry")
+    # every setpoint written to the wire is inside the stroke
+    sent = [f.message for f in frames_written(tr.written) if f.type == p.SETPOINT]
+    assert len(sent) == res.sent
+    L = np.array([s.targets for s in sent])
+    assert L.min() >= GEOM.leg_min and L.max() <= GEOM.leg_max
+    # ends at home, READY
+    assert c.state == p.READY and np.allclose(c.L, GEOM.home_length, atol=1e-3)
+    assert res.counters["telemetry_lost"] == 0 and res.counters["naks"] == 0
+    assert np.percentile(res.lateness_s, 99) < 0.02
+
+
+def test_out_of_stroke_setpoint_never_sent(tmp_path):
+    c = controller()
+    tr = FakeTransport(c)
+    sp = make_setpoints(hump(), GEOM, 20.0)
+    bad_L = sp.lengths.copy()
+    bad_L[10, 4] = GEOM.leg_max + 0.005          # one target 5 mm beyond the stroke
+    bad = Setpoints(sp.t, bad_L, sp.velocities, sp.rate_hz, sp.platform)
+    res = drive(tr, bad, GEOM, tmp_path / "log.jsonl", FAST)
+    assert res.exit_code == EXIT_ABORTED and "leg 5" in res.reason and "stroke" in res.reason
+    assert not [f for f in frames_written(tr.written) if f.type == p.SETPOINT]
+    assert read_log(res.log_path)[-1]["kind"] == "summary"
+
+
+def test_port_disappears_mid_run(tmp_path):
+    c = controller()
+    tr = FakeTransport(c, fail_at=1.0)
+    res = drive(tr, make_setpoints(hump(), GEOM, 20.0), GEOM, tmp_path / "log.jsonl", FAST)
+    assert res.exit_code == EXIT_LINK_LOST and "link lost" in res.reason
+    recs = read_log(res.log_path)
+    assert recs[-1]["kind"] == "summary" and recs[-1]["exit_code"] == EXIT_LINK_LOST
+    assert any(r["kind"] == "event" and "link lost" in r["text"] for r in recs)
+
+
+def test_interrupt_returns_home(tmp_path):
+    c = controller()
+    stop = threading.Event()
+    threading.Timer(1.0, stop.set).start()       # Ctrl-C / SIGTERM handler sets this event
+    res = drive(FakeTransport(c), make_setpoints(hump(3.0), GEOM, 20.0), GEOM, tmp_path / "l.jsonl", FAST, stop)
+    assert res.exit_code == EXIT_ABORTED and res.reason == "interrupted"
+    assert c.state == p.READY and np.allclose(c.L, GEOM.home_length, atol=1e-3)
+
+
+def test_telemetry_loss_returns_home_blind(tmp_path):
+    c = controller()
+    tr = FakeTransport(c, mute_controller_after=1.2)
+    res = drive(tr, make_setpoints(hump(3.0), GEOM, 20.0), GEOM, tmp_path / "l.jsonl", FAST)
+    assert res.exit_code == EXIT_ABORTED and res.reason.startswith("telemetry lost")
+    phases = [r.get("phase") for r in read_log(res.log_path) if r["kind"] == "setpoint"]
+    assert phases[-1] == "return_home"
+    assert np.allclose(c.L, GEOM.home_length, atol=1e-3)      # the controller did get home
+
+
+def test_host_silence_trips_controller_watchdog(tmp_path):
+    c = controller()
+    tr = FakeTransport(c, drop_host_after=1.2)
+    res = drive(tr, make_setpoints(hump(3.0), GEOM, 20.0), GEOM, tmp_path / "l.jsonl",
+                DriverConfig(move_speed=0.08, move_accel=0.8, move_jerk=8.0, home_timeout=0.5))
+    assert res.exit_code == EXIT_FAULT and "watchdog" in res.reason
+    assert c.faults & p.F_WATCHDOG and np.all(c.v == 0)
+
+
+def test_open_missing_port_raises_transport_error():
+    with pytest.raises(TransportError, match="cannot open port"):
+        open_transport("/dev/does-not-exist-tiltmpc")
+
+
+def test_loop_url_roundtrip():
+    tr = open_transport("loop://")
+    frame = p.encode(p.Heartbeat(), seq=1)
+    tr.write(frame)
+    assert tr.read() == frame
+    tr.close()
