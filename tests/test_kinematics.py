@@ -170,3 +170,21 @@ def test_workspace_summary(geom):
     assert s["max_tilt_any_direction_rad"] <= s["max_roll_rad"]
     assert s["static_leg_force_n"] == pytest.approx(525, abs=1)
     assert len(s["reachable_tilt_rad"]) == 12
+
+
+def test_cli_platform_report(tmp_path, capsys):
+    import json
+
+    from tiltmpc.cli import main
+
+    toml = tmp_path / "narrow.toml"
+    toml.write_text('name = "narrow"\nbase_radius_m = 0.45\ntop_radius_m = 0.35\nhome_height_m = 0.76\n'
+                    'stroke_m = 0.10\npayload_kg = 300.0\n')
+    assert main(["platform", str(toml), "--out", str(tmp_path), "--directions", "12"]) == 0
+    text = capsys.readouterr().out
+    assert "home leg length      0.8132 m" in text and "static leg force     524.7 N" in text
+    data = json.loads((tmp_path / "platform.json").read_text())
+    # half the stroke: roughly half the reachable roll of the thesis platform (18.5 deg)
+    assert 8.0 < math.degrees(data["max_roll_rad"]) < 10.0
+    assert (tmp_path / "reachable_tilt.png").stat().st_size > 1000
+    assert main(["platform", str(tmp_path / "missing.toml"), "--out", str(tmp_path)]) == 2

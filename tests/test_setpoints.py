@@ -105,3 +105,40 @@ def test_summary(geom):
     s = setpoints_summary(geom)
     assert s == {"platform": "thesis_6upu", "leg_min_m": geom.leg_min, "leg_max_m": geom.leg_max}
     assert s["leg_max_m"] - s["leg_min_m"] == pytest.approx(0.2)
+
+
+def test_cli_solve_writes_setpoints_and_platform_keys(tmp_path):
+    import json
+
+    from tiltmpc.cli import main
+    from tiltmpc.signals import trapezoid_cue, write_csv
+
+    sig = trapezoid_cue([Segment(6.0, 1.5, 4.5, 0.09)], t_start=1.0, duration=8.0)   # experiment 1
+    write_csv(tmp_path / "exp1.csv", sig, unit="g")
+    out = tmp_path / "out"
+    rc = main(["solve", "--signal", str(tmp_path / "exp1.csv"), "--column", "a", "--method", "baseline",
+               "--out", str(out), "--no-plot"])
+    assert rc == 0
+    summary = json.loads((out / "summary.json").read_text())
+    g = load_platform()
+    assert summary["platform"] == "thesis_6upu"
+    assert summary["leg_min_m"] == pytest.approx(g.leg_min) and summary["leg_max_m"] == pytest.approx(g.leg_max)
+    sp = read_setpoints_csv(out / "setpoints.csv")
+    assert sp.rate_hz == pytest.approx(20.0) and len(sp) == 160
+    assert np.all((sp.lengths >= g.leg_min) & (sp.lengths <= g.leg_max))
+    assert np.max(np.abs(sp.lengths - g.home_length)) > 1e-3   # the platform does move
+
+
+def test_solution_leaving_the_stroke_records_error_and_no_csv(tmp_path):
+    from types import SimpleNamespace
+
+    from tiltmpc.problem import Settings
+    from tiltmpc.report import write_setpoints_for
+
+    short = replace(load_platform(), name="short_stroke", stroke=0.02)
+    (tmp_path / "setpoints.csv").write_text("stale\n")
+    d = write_setpoints_for(SimpleNamespace(trajectory=exp1()), SimpleNamespace(platform=short, settings=Settings()),
+                            tmp_path)
+    assert d["platform"] == "short_stroke" and d["leg_max_m"] - d["leg_min_m"] == pytest.approx(0.02)
+    assert "outside its stroke" in d["setpoints_error"] and "leg" in d["setpoints_error"]
+    assert not (tmp_path / "setpoints.csv").exists()

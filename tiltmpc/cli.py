@@ -73,12 +73,52 @@ def _cmd_solve(args) -> int:
     return 0 if result.ok else 1
 
 
+def _add_platform_parser(sub) -> None:
+    p = sub.add_parser("platform", help="workspace report of a platform: leg limits, reachable tilt, leg force")
+    p.add_argument("platform", nargs="?", default=None, help="platform name or TOML (default thesis_6upu)")
+    p.add_argument("--out", default=".", help="directory for reachable_tilt.png and platform.json (default .)")
+    p.add_argument("--directions", type=int, default=72, help="tilt-axis directions to scan (default 72)")
+    p.add_argument("--no-plot", action="store_true", help="skip reachable_tilt.png")
+    p.set_defaults(handler=_cmd_platform)
+
+
+def _cmd_platform(args) -> int:
+    import json
+
+    from .errors import ProblemError
+    from .geometry import load_platform
+    from .kinematics import workspace_summary
+
+    if not 4 <= args.directions <= 3600:
+        raise ProblemError(f"--directions = {args.directions} must lie in [4, 3600]")
+    geom = load_platform(args.platform)
+    s = workspace_summary(geom, args.directions)
+    print(f"platform {s['platform']}")
+    print(f"  home leg length      {s['home_leg_length_m']:.4f} m")
+    print(f"  leg length limits    [{s['leg_min_m']:.4f}, {s['leg_max_m']:.4f}] m (stroke {geom.stroke:.3f} m)")
+    print(f"  max roll             +-{math.degrees(s['max_roll_rad']):.2f} deg")
+    print(f"  max pitch            +-{math.degrees(s['max_pitch_rad']):.2f} deg")
+    print(f"  max tilt, any axis   {math.degrees(s['max_tilt_any_direction_rad']):.2f} deg")
+    print(f"  static leg force     {s['static_leg_force_n']:.1f} N (payload {geom.payload_mass:g} kg at home)")
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    data = {k: (v.tolist() if hasattr(v, "tolist") else v) for k, v in s.items()}
+    (out / "platform.json").write_text(json.dumps(data, indent=2) + "\n")
+    if not args.no_plot:
+        from .report import plot_reachable_tilt
+        plot_reachable_tilt(s["directions_rad"], s["reachable_tilt_rad"], out / "reachable_tilt.png",
+                            title=f"{s['platform']} reachable tilt")
+        print(f"  -> {out / 'reachable_tilt.png'}")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="tiltmpc", description=__doc__.splitlines()[0])
     from . import __version__
     parser.add_argument("--version", action="version", version=f"tiltmpc {__version__}")
     sub = parser.add_subparsers(dest="command", required=True)
     _add_solve_parser(sub)
+    _add_platform_parser(sub)
     return parser
 
 

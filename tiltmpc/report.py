@@ -89,6 +89,7 @@ def write_solution(result, problem, out_dir, plot: bool = True) -> dict:
     out.mkdir(parents=True, exist_ok=True)
     write_trajectory_csv(out / "trajectory.csv", result)
     summary = summary_dict(result, problem)
+    summary.update(write_setpoints_for(result, problem, out))   # setpoints.csv + platform keys
     if plot:
         plot_solution(result, problem, out / "plot.png")
     (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
@@ -123,6 +124,42 @@ def plot_solution(result, problem, path) -> None:
     ax[2].set_xlabel("time [s]")
     for a in ax:
         a.grid(alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def write_setpoints_for(result, problem, out_dir) -> dict:
+    """Write ``setpoints.csv`` (problem's controller rate) and return the summary keys ``platform``,
+    ``leg_min_m``, ``leg_max_m`` (+ ``setpoints_rate_hz``); if the trajectory leaves the stroke or
+    the leg speed limit, no CSV is written and the error goes under ``setpoints_error``."""
+    from .errors import WorkspaceError
+    from .setpoints import make_setpoints, setpoints_summary, write_setpoints_csv
+
+    path = Path(out_dir) / "setpoints.csv"
+    d = setpoints_summary(problem.platform)
+    try:
+        sp = make_setpoints(result.trajectory, problem.platform, problem.settings.controller_rate_hz)
+    except WorkspaceError as exc:
+        path.unlink(missing_ok=True)   # never leave a stale file from an earlier run
+        d["setpoints_error"] = str(exc)
+        return d
+    write_setpoints_csv(path, sp)
+    d["setpoints_rate_hz"] = sp.rate_hz
+    return d
+
+
+def plot_reachable_tilt(directions, tilts, path, title: str = "reachable tilt") -> None:
+    """Polar plot of the largest tilt [rad] about each horizontal axis direction [rad from +x]."""
+    plt = _pyplot()
+    d = np.append(np.asarray(directions, float), directions[0])
+    r = np.degrees(np.append(np.asarray(tilts, float), tilts[0]))
+    fig = plt.figure(figsize=(5.5, 5.5))
+    ax = fig.add_subplot(projection="polar")
+    ax.plot(d, r, "C0-", lw=1.5)
+    ax.fill(d, r, "C0", alpha=0.15)
+    ax.set_title(f"{title} [deg] (tilt axis azimuth from +x)")
+    ax.set_rlim(0, max(r) * 1.1)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
