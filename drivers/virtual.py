@@ -117,8 +117,7 @@ class Controller:
         self.sp = None
 
     def receive(self, data: bytes, now: float) -> bytes:
-        self.advance_to(now)
-        out = bytearray()
+        out = bytearray(self.advance_to(now))       # telemetry due before this frame's arrival
         moving = (p.RUNNING, p.HOMING, p.PARKING)
         for fr in self.dec.feed(data, allow_reset=lambda: self.state not in moving):
             if fr.type >= 0x80:
