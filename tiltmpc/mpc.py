@@ -44,7 +44,7 @@ import scipy.sparse as sp
 
 from .cue import G, TiltTrajectory
 from .errors import ProblemError, SolverError
-from .geometry import PlatformGeometry, tilt_rotation
+from .geometry import PlatformGeometry
 
 DEFAULT_JERK_TIME = 0.1      # [s] default jerk cap = max_accel / DEFAULT_JERK_TIME
 _AXIS_VECTORS = {"roll": np.array([1.0, 0.0, 0.0]), "pitch": np.array([0.0, -1.0, 0.0])}
@@ -52,19 +52,33 @@ _OK = ("solved",)
 _USABLE = ("solved", "solved inaccurate", "maximum iterations reached", "run time limit reached")
 
 
-def leg_lengths_and_slopes(geometry: PlatformGeometry, theta, axis: str = "roll"):
+def tilt_leg_terms(geometry: PlatformGeometry, axis: str = "roll"):
+    """Constant, cos and sin coefficients (each (6, 3)) of the leg vectors of a pure tilt.
+
+    Rodrigues with the tilt axis ``k`` (+x for roll, -y for pitch, see geometry)::
+
+        l_i(theta) = h + c_i - b_i + (p_i - c_i) cos(theta) + (k x p_i) sin(theta),  c_i = k (k . p_i)
+    """
+    if axis not in _AXIS_VECTORS:
+        raise ProblemError(f"tilt axis {axis!r} is not one of {tuple(_AXIS_VECTORS)}")
+    k = _AXIS_VECTORS[axis]
+    p = geometry.top_anchors
+    c = np.outer(p @ k, k)
+    return geometry.home_translation + c - geometry.base_anchors, p - c, np.cross(k, p)
+
+
+def leg_lengths_and_slopes(geometry: PlatformGeometry, theta, axis: str = "roll", terms=None):
     """Leg lengths L_i(theta) [m] and slopes dL_i/dtheta [m/rad] of a pure tilt, each (N, 6).
 
-    With ``l_i = t + R(theta) p_i - b_i`` and ``dR/dtheta = R K`` (``K`` the cross
-    product with the tilt axis: +x for roll, -y for pitch, see geometry), the
-    slope is ``dL_i/dtheta = l_i . R (k x p_i) / L_i``.
+    ``dL_i/dtheta = l_i . dl_i/dtheta / L_i`` with the closed form of :func:`tilt_leg_terms`;
+    pass ``terms`` (its result) to skip recomputing the anchors.
     """
-    th = np.atleast_1d(np.asarray(theta, float))
-    R = tilt_rotation(th, axis)                                   # (N, 3, 3)
-    lv = geometry.leg_vectors(np.broadcast_to(geometry.home_translation, th.shape + (3,)), R)
-    L = np.linalg.norm(lv, axis=-1)
-    kp = np.cross(_AXIS_VECTORS[axis], geometry.top_anchors)      # (6, 3)
-    dl = np.einsum("njk,ik->nij", R, kp)
+    const, cc, ss = terms if terms is not None else tilt_leg_terms(geometry, axis)
+    th = np.atleast_1d(np.asarray(theta, float))[:, None, None]
+    co, si = np.cos(th), np.sin(th)
+    lv = const + cc * co + ss * si
+    dl = ss * co - cc * si
+    L = np.sqrt(np.einsum("nij,nij->ni", lv, lv))
     return L, np.einsum("nij,nij->ni", lv, dl) / L
 
 
@@ -84,10 +98,12 @@ class MpcConfig:
     constrained: bool = True         # False: no caps, no stroke rows (the LQR case)
     stroke: bool = True              # linearised leg-stroke rows
     stroke_margin: float = 5e-4      # [m] kept from each end of the stroke
+    cap_margin: float = 5e-3         # caps of tilt/rate/accel shrunk by this fraction (QP tolerance)
     linearize: bool = True           # False: fix the cue linearisation at theta_bar = 0
-    eps_abs: float = 1e-6
-    eps_rel: float = 1e-6
+    eps_abs: float = 1e-4            # OSQP tolerances, in the normalised variables (caps = 1)
+    eps_rel: float = 1e-4
     max_iter: int = 4000
+    time_limit_s: float = 0.0        # OSQP wall-time limit per step [s]; 0 = none (set it when live)
 
     def __post_init__(self):
         if not (math.isfinite(self.rate_hz) and 10.0 <= self.rate_hz <= 500.0):
@@ -101,7 +117,7 @@ class MpcConfig:
         if not (self.preview_s >= 0):
             raise ProblemError(f"MPC preview = {self.preview_s!r} s must be >= 0 s, 'full' or 'none'")
         for key in ("w_cue", "w_jerk", "w_rate", "w_wash_tilt", "w_wash_rate", "w_wash_accel",
-                    "stroke_margin"):
+                    "stroke_margin", "cap_margin"):
             v = getattr(self, key)
             if not (math.isfinite(v) and v >= 0):
                 raise ProblemError(f"MPC {key} = {v!r} must be a finite number >= 0")
@@ -182,6 +198,14 @@ class MpcController:
         self.dt = h = config.dt
         self.max_jerk = limits.max_jerk if limits.max_jerk is not None else limits.max_accel / DEFAULT_JERK_TIME
         self.Ad, self.Bd = discrete_model(h)
+        # prediction matrices: (x_0..x_N) = Sx x_0 + Su (u_0..u_{N-1})
+        self._Sx = np.zeros((3 * (N + 1), 3))
+        self._Su = np.zeros((3 * (N + 1), N))
+        self._Sx[:3] = np.eye(3)
+        for k in range(N):
+            self._Sx[3 * k + 3:3 * k + 6] = self.Ad @ self._Sx[3 * k:3 * k + 3]
+            self._Su[3 * k + 3:3 * k + 6] = self.Ad @ self._Su[3 * k:3 * k + 3]
+            self._Su[3 * k + 3:3 * k + 6, k] = self.Bd
         self._nx = 3 * (N + 1)
         self._iu = self._nx
         self._iy = self._nx + N
@@ -206,6 +230,7 @@ class MpcController:
                 add(row + j, self._iu + k, -self.Bd[j])
             row += 3
         self._row_out = row
+        blocks = [(3, 3, N), (row, 1, N)]       # (first row, rows per step, steps) for dual shifts
         cue_ids = []
         for k in range(1, N + 1):                # y_k - c_k theta_k - r alpha_k = d_k
             add(row, self._iy + k - 1, 1.0)
@@ -217,7 +242,9 @@ class MpcController:
         lo_box, hi_box = [], []
         if config.constrained:
             self._row_box = row
-            caps = (limits.max_tilt, limits.max_rate, limits.max_accel)
+            blocks += [(row, 3, N), (row + 3 * N, 1, N), (row + 4 * N, 1, N - 1)]
+            shrink = 1.0 - config.cap_margin
+            caps = (limits.max_tilt * shrink, limits.max_rate * shrink, limits.max_accel * shrink)
             for k in range(1, N + 1):
                 for j in range(3):
                     add(row, 3 * k + j, 1.0)
@@ -229,15 +256,29 @@ class MpcController:
                 lo_box.append(-self.max_jerk)
                 hi_box.append(self.max_jerk)
                 row += 1
+            # rate between instants: omega is quadratic on each period, inside the hull of its
+            # Bernstein coefficients (omega_k, omega_k + h alpha_k / 2, omega_k+1), so capping the
+            # middle one caps the rate everywhere (k = 0 is fixed by the measured state: skipped)
+            for k in range(1, N):
+                add(row, 3 * k + 1, 1.0)
+                add(row, 3 * k + 2, h / 2)
+                lo_box.append(-caps[1])
+                hi_box.append(caps[1])
+                row += 1
             if config.stroke:
                 self._row_stroke = row
-                _, s0 = leg_lengths_and_slopes(geometry, np.zeros(1), axis)
+                blocks.append((row, 6, N))
+                self._leg_terms = tilt_leg_terms(geometry, axis)
+                self._leg_lo = geometry.leg_min + config.stroke_margin     # [m]
+                self._leg_hi = geometry.leg_max - config.stroke_margin     # [m]
+                _, s0 = leg_lengths_and_slopes(geometry, np.zeros(1), axis, self._leg_terms)
                 for k in range(1, N + 1):
                     for i in range(6):
                         stroke_ids.append(len(vals))
                         add(row, 3 * k, s0[0, i] if s0[0, i] != 0.0 else 1e-12)
                         row += 1
         self._m = row
+        self._blocks = blocks
         ids = np.arange(1, len(vals) + 1, dtype=float)
         A_ids = sp.csc_matrix((ids, (rows, cols)), shape=(row, nz))
         A_ids.sort_indices()
@@ -281,7 +322,8 @@ class MpcController:
         try:
             self._solver.setup(self._P, self._q, self._A, self._l, self._u, verbose=False,
                                eps_abs=config.eps_abs, eps_rel=config.eps_rel, max_iter=config.max_iter,
-                               polishing=False, warm_starting=True)
+                               polishing=False, warm_starting=True,
+                               **({"time_limit": config.time_limit_s} if config.time_limit_s > 0 else {}))
         except Exception as exc:  # osqp raises ValueError/RuntimeError on bad data
             raise SolverError(f"OSQP setup of the MPC failed: {exc}", "setup") from None
         self.nz, self.m = nz, row
@@ -292,6 +334,7 @@ class MpcController:
     def reset(self) -> None:
         """Forget the previous plan (the next step linearises about the measured tilt)."""
         self._z = None
+        self._y = None
         self._theta_bar = None
         self._prev_status = None
 
@@ -338,22 +381,23 @@ class MpcController:
         self._l[ro:ro + N] = d
         self._u[ro:ro + N] = d
         if self._stroke_pos is not None:
-            L, s = leg_lengths_and_slopes(self.geometry, theta_bar, self.axis)
+            L, s = leg_lengths_and_slopes(self.geometry, theta_bar, self.axis, self._leg_terms)
             base = s * theta_bar[:, None] - L
             rs = self._row_stroke
-            self._l[rs:rs + 6 * N] = (self.geometry.leg_min + cfg.stroke_margin + base).ravel()
-            self._u[rs:rs + 6 * N] = (self.geometry.leg_max - cfg.stroke_margin + base).ravel()
+            self._l[rs:rs + 6 * N] = (self._leg_lo + base).ravel()
+            self._u[rs:rs + 6 * N] = (self._leg_hi + base).ravel()
             ax.append(np.where(s == 0.0, 1e-12, s).ravel() * d_th)
         axv = np.concatenate(ax)[self._ax_order]
         self._solver.update(q=self._q, l=self._l, u=self._u, Ax=axv, Ax_idx=self._ax_idx)
         if self._z is not None:
-            self._solver.warm_start(x=self._shifted(self._z, x0) / self._dsc)
+            self._solver.warm_start(x=self._shifted(self._z, x0) / self._dsc, y=self._shift_dual(self._y))
         res = self._solver.solve(raise_error=False)
         status = str(res.info.status)
         iters = int(res.info.iter)
         solve_t = float(res.info.solve_time)
         if status in _USABLE and res.x is not None and np.all(np.isfinite(res.x)):
             z = np.asarray(res.x, float) * self._dsc
+            self._y = np.asarray(res.y, float).copy()
         elif self._z is not None:
             z = self._shifted(self._z, x0)
             status = "fallback"
@@ -375,16 +419,19 @@ class MpcController:
     def _rollout(self, x0, u) -> np.ndarray:
         """Primal vector of the plan that applies jerks ``u`` from ``x0``."""
         N = self.N
-        z = np.zeros(self.nz)
-        x = np.asarray(x0, float)
-        z[0:3] = x
-        for k in range(N):
-            x = self.Ad @ x + self.Bd * u[k]
-            z[3 * (k + 1):3 * (k + 2)] = x
+        z = np.empty(self.nz)
+        z[:self._nx] = self._Sx @ np.asarray(x0, float) + self._Su @ u
         z[self._iu:self._iu + N] = u
         th, al = z[3:self._nx:3], z[5:self._nx:3]
         z[self._iy:] = G * np.sin(th) + self.r * al
         return z
+
+    def _shift_dual(self, y) -> np.ndarray:
+        """Constraint multipliers moved one period on (the last step's kept)."""
+        out = y.copy()
+        for start, w, n in self._blocks:
+            out[start:start + w * (n - 1)] = y[start + w:start + w * n]
+        return out
 
     def _shifted(self, z, x0) -> np.ndarray:
         """The previous plan moved one period on (last jerk 0), re-rolled from ``x0``."""
