@@ -88,26 +88,35 @@ def _status(stats: dict) -> str:
 # ------------------------------------------------------------------------------------------
 @dataclass(frozen=True)
 class TrapezoidGuess:
-    """Initial guess / sign structure: lead rest and per segment (d_a, d_h, d_d, omega_peak)."""
+    """Sign structure and initial guess: lead rest ``t0``; per segment (gap, durations, accelerations).
+
+    Each segment has ``P`` phases of constant acceleration: a ramp, P - 2 holds, a ramp (P = 3 is
+    the thesis' trapezoid).
+    """
 
     t0: float
-    segments: tuple[tuple[float, float, float, float], ...]
+    segments: tuple[tuple[float, tuple[float, ...], tuple[float, ...], float], ...]  # gap, d, alpha, sign
+
+    @property
+    def phases(self) -> int:
+        return len(self.segments[0][1]) if self.segments else 3
 
 
-def guess_from_profile(profile: RateProfile, max_accel: float, duration: float,
+def guess_from_profile(profile: RateProfile, max_accel: float, duration: float, phases: int = 3,
                        min_tilt: float = 1e-4) -> TrapezoidGuess:
     """Cut a profile at its zero-rate instants into single-sign runs, one trapezoid guess each."""
     p = limit_jumps(profile, max_accel)
     t, w = np.asarray(p.t, float), np.asarray(p.omega, float)
-    # refine knots with zero crossings inside pieces
     tt, ww = [t[0]], [w[0]]
-    for k in range(len(t) - 1):
+    for k in range(len(t) - 1):         # add the zero crossings inside pieces as knots
         if w[k] * w[k + 1] < 0:
-            tz = t[k] + (t[k + 1] - t[k]) * w[k] / (w[k] - w[k + 1])
-            tt.append(tz); ww.append(0.0)
+            tt.append(t[k] + (t[k + 1] - t[k]) * w[k] / (w[k] - w[k + 1])); ww.append(0.0)
         tt.append(t[k + 1]); ww.append(w[k + 1])
     t, w = np.array(tt), np.array(ww)
-    segs = []
+    # runs moving the tilt by less than 2 % of the profile's tilt span are noise: rests
+    span = float(np.ptp(RateProfile(t, w).knot_theta))
+    min_tilt = max(min_tilt, 0.02 * span)
+    runs = []
     k = 0
     while k < len(t) - 1:
         if abs(w[k]) < 1e-12 and abs(w[k + 1]) < 1e-12:
@@ -122,30 +131,28 @@ def guess_from_profile(profile: RateProfile, max_accel: float, duration: float,
             ipk = int(np.argmax(np.abs(ws)))
             jpk = len(ws) - 1 - int(np.argmax(np.abs(ws[::-1])))
             wp = float(ws[ipk])
-            d_a, d_d = ts[ipk] - ts[0], ts[-1] - ts[jpk]
-            d_a = max(d_a, abs(wp) / max_accel)
-            d_d = max(d_d, abs(wp) / max_accel)
-            d_h = max(abs(dth / wp) - (d_a + d_d) / 2, 0.0) if wp else 0.0
-            segs.append((float(ts[0]), d_a, d_h, d_d, wp))
+            d_a = max(ts[ipk] - ts[0], abs(wp) / max_accel)
+            d_d = max(ts[-1] - ts[jpk], abs(wp) / max_accel)
+            d_h = max(abs(dth / wp) - (d_a + d_d) / 2, 0.0)
+            runs.append((float(ts[0]), d_a, d_h, d_d, wp))
         k = j
-    if not segs:
+    if not runs:
         return TrapezoidGuess(0.0, ())
-    t0 = segs[0][0]
-    out, tc = [], t0
-    for ts0, d_a, d_h, d_d, wp in segs:
+    t0 = runs[0][0]
+    segs, tc = [], t0
+    for ts0, d_a, d_h, d_d, wp in runs:
         gap = max(ts0 - tc, 0.0)
-        out.append((gap, d_a, d_h, d_d, wp))
+        mid = phases - 2
+        d = (d_a,) + (d_h / mid,) * mid + (d_d,)
+        a = (wp / d_a,) + (0.0,) * mid + (-wp / d_d,)
+        segs.append((gap, d, a, 1.0 if wp >= 0 else -1.0))
         tc = max(tc, ts0) + d_a + d_h + d_d
-    total = t0 + sum(g + a + h + d for g, a, h, d, _ in out)
-    if total > duration:  # squeeze the holds and gaps to fit into the signal
+    total = t0 + sum(g + sum(d) for g, d, _, _ in segs)
+    if total > duration:                # squeeze rests and holds to fit into the signal
         f = duration / total * 0.999
-        out = [(g * f, a, h * f, d, wp) for g, a, h, d, wp in out]
+        segs = [(g * f, (d[0],) + tuple(x * f for x in d[1:-1]) + (d[-1],), a, sg) for g, d, a, sg in segs]
         t0 *= f
-    # fold the rests between segments into the holds of the previous segment's structure:
-    # the NLP has no gaps, so a gap becomes part of the next segment's lead (hold at zero is
-    # expressed as a zero-acceleration start ramp). Keep it simple: add the gap to t0 for the
-    # first segment and as an extra zero-rate phase for the others via a separate lead list.
-    return TrapezoidGuess(t0, tuple((g, a, h, d, wp) for g, a, h, d, wp in out))
+    return TrapezoidGuess(t0, tuple(segs))
 
 
 def _gauss(n: int):
@@ -154,103 +161,102 @@ def _gauss(n: int):
 
 
 def build_trapezoid_nlp(problem: Problem, guess: TrapezoidGuess):
-    """Build the segmented-trapezoid NLP for a sign structure; return (solver, x0, lbx, ubx, lbg, ubg, unpack)."""
-    sig = problem.signal
-    lim = problem.limits
+    """The segmented-trapezoid NLP of one sign structure: (solver, x0, lbx, ubx, lbg, ubg).
+
+    Variables: t0, then per segment [gap, d_1..d_P, alpha_1..alpha_P].
+    """
+    sig, lim, geom = problem.signal, problem.limits, problem.platform
     r, Tsig = problem.r, float(sig.t[-1])
-    K = len(guess.segments)
+    P = guess.phases
+    m = 1 - 1e-6                        # caps shrunk so Ipopt's tolerance cannot leak past them
+    amax, wmax, tmax = lim.max_accel * m, lim.max_rate * m, lim.max_tilt * m
     ref = ca.interpolant("a_ref", _INTERP, [sig.t], sig.a)
     nq = problem.settings.quad_nodes
-    legs = _leg_function(problem.platform, problem.axis)
+    legs = _leg_function(geom, problem.axis)
+    x = ca.SX.sym("x", 1 + (1 + 2 * P) * len(guess.segments))
 
-    # variables: t0, then per segment: gap, d_a, d_h, d_d, alpha_a, alpha_d
-    x = ca.SX.sym("x", 1 + 6 * K)
-    t0 = x[0]
-    J = 0
-    g_list, lbg, ubg = [], [], []
-    tc, th, = t0, 0.0
-    pieces = []   # (t_start, duration, theta_start, omega_start, alpha, nodes)
+    terms = []   # (node times, weights * duration, cue at the nodes); reference evaluated in one call
 
-    def add_phase(ts, d, th0, w0, al, n):
+    def phase_cost(ts, d, th0, w0, al, d_guess):
+        n = int(min(max(nq, math.ceil(6 * d_guess)), 400))
         s, wq = _gauss(n)
-        tq = ts + d * ca.DM(s)
         tau = d * ca.DM(s)
-        thq = th0 + w0 * tau + al * tau ** 2 / 2
-        e = G * ca.sin(thq) + r * al - ref(tq)
-        return d * ca.dot(ca.DM(wq), e ** 2)
+        terms.append((ts + tau, d * ca.DM(wq), G * ca.sin(th0 + w0 * tau + al * tau ** 2 / 2) + r * al))
+        return 0
 
-    def nodes_for(d_guess):
-        return int(min(max(nq, math.ceil(6 * d_guess)), 400))
-
-    J += add_phase(0.0, t0, 0.0, 0.0, 0.0, nodes_for(guess.t0))
-    theta_ends = []
-    for k, (gap, d_a, d_h, d_d, wp) in enumerate(guess.segments):
-        v = x[1 + 6 * k: 1 + 6 * (k + 1)]
-        gp, da, dh, dd, aa, ad = v[0], v[1], v[2], v[3], v[4], v[5]
-        # gap: rest at the current tilt
-        J += add_phase(tc, gp, th, 0.0, 0.0, nodes_for(gap)); tc = tc + gp
-        J += add_phase(tc, da, th, 0.0, aa, nodes_for(d_a))
-        w = aa * da; th = th + aa * da ** 2 / 2; tc = tc + da
-        J += add_phase(tc, dh, th, w, 0.0, nodes_for(d_h))
-        th = th + w * dh; tc = tc + dh
-        J += add_phase(tc, dd, th, w, ad, nodes_for(d_d))
-        th = th + w * dd + ad * dd ** 2 / 2; tc = tc + dd
-        s = 1.0 if wp >= 0 else -1.0
-        g_list += [aa * da + ad * dd, s * aa * da]; lbg += [0.0, 0.0]; ubg += [0.0, lim.max_rate * (1 - 1e-6)]
-        theta_ends.append(th)
-        g_list.append(legs(th)); lbg += [problem.platform.leg_min + 1e-7] * 6; ubg += [problem.platform.leg_max - 1e-7] * 6
-        g_list.append(th); lbg.append(-lim.max_tilt * (1 - 1e-6)); ubg.append(lim.max_tilt * (1 - 1e-6))
-    g_list.append(tc); lbg.append(0.0); ubg.append(Tsig)
-    # tail: rest at the final tilt until the end of the signal
-    tail_guess = Tsig - guess.t0 - sum(sum(sg[:4]) for sg in guess.segments)
-    J += add_phase(tc, Tsig - tc, th, 0.0, 0.0, nodes_for(max(tail_guess, 0.0)))
+    J = phase_cost(0.0, x[0], 0.0, 0.0, 0.0, guess.t0)
+    g, lbg, ubg = [], [], []
+    tc, th = x[0], 0.0
+    lbx, ubx, x0 = [0.0], [Tsig], [guess.t0]
+    for k, (gap, d_g, a_g, sg) in enumerate(guess.segments):
+        v = x[1 + (1 + 2 * P) * k: 1 + (1 + 2 * P) * (k + 1)]
+        J += phase_cost(tc, v[0], th, 0.0, 0.0, gap)
+        tc, w = tc + v[0], 0.0
+        for j in range(P):
+            d, al = v[1 + j], v[1 + P + j]
+            J += phase_cost(tc, d, th, w, al, d_g[j])
+            th, w, tc = th + w * d + al * d ** 2 / 2, w + al * d, tc + d
+            if j < P - 1:               # interior knot: keep the segment's sign, cap the rate
+                g.append(sg * w); lbg.append(0.0); ubg.append(wmax)
+        g += [w, th, legs(th)]
+        lbg += [0.0, -tmax] + [geom.leg_min + 1e-7] * 6
+        ubg += [0.0, tmax] + [geom.leg_max - 1e-7] * 6
+        first = [0.0, amax] if sg > 0 else [-amax, 0.0]
+        last = [-amax, 0.0] if sg > 0 else [0.0, amax]
+        # middle phases are holds (alpha = 0): the thesis' plain trapezoid
+        lbx += [0.0] * (1 + P) + [first[0]] + [0.0] * (P - 2) + [last[0]]
+        ubx += [Tsig] * (1 + P) + [first[1]] + [0.0] * (P - 2) + [last[1]]
+        x0 += [gap, *d_g, *a_g]
+    g.append(tc); lbg.append(0.0); ubg.append(Tsig)
+    tail = Tsig - guess.t0 - sum(gp + sum(d) for gp, d, _, _ in guess.segments)
+    J += phase_cost(tc, Tsig - tc, th, 0.0, 0.0, max(tail, 0.0))
+    tq = ca.vertcat(*[tt for tt, _, _ in terms])
+    e = ca.vertcat(*[c for _, _, c in terms]) - ref.map(tq.numel())(tq.T).T
+    J = ca.dot(ca.vertcat(*[wt for _, wt, _ in terms]), e ** 2)
     if problem.settings.final_tilt_weight > 0:
         th_target = math.asin(max(-1.0, min(1.0, float(sig.a[-1]) / G)))
         J += problem.settings.final_tilt_weight * Tsig * G ** 2 * (th - th_target) ** 2
-    J = J / Tsig
-    nlp = {"x": x, "f": J, "g": ca.vertcat(*g_list)}
     opts = dict(_IPOPT_QUIET)
-    opts.update({"ipopt.max_iter": problem.settings.max_iter, "ipopt.tol": 1e-12,
-                 "ipopt.acceptable_tol": 1e-8, "ipopt.mu_strategy": "adaptive"})
-    solver = ca.nlpsol("trapezoid", "ipopt", nlp, opts)
-    # bounds and initial guess
-    lbx, ubx, x0 = [0.0], [Tsig], [guess.t0]
-    amax = lim.max_accel * (1 - 1e-6)
-    for gap, d_a, d_h, d_d, wp in guess.segments:
-        s = 1.0 if wp >= 0 else -1.0
-        lbx += [0.0, 0.0, 0.0, 0.0] + ([0.0, -amax] if s > 0 else [-amax, 0.0])
-        ubx += [Tsig] * 4 + ([amax, 0.0] if s > 0 else [0.0, amax])
-        x0 += [gap, d_a, d_h, d_d, wp / d_a if d_a > 0 else 0.0, -wp / d_d if d_d > 0 else 0.0]
+    opts.update({"ipopt.max_iter": problem.settings.max_iter, "ipopt.tol": 1e-11,
+                 "ipopt.acceptable_tol": 1e-7, "ipopt.acceptable_iter": 8, "ipopt.mu_strategy": "adaptive"})
+    solver = ca.nlpsol("trapezoid", "ipopt", {"x": x, "f": J / Tsig, "g": ca.vertcat(*g)}, opts)
     return solver, np.array(x0), np.array(lbx), np.array(ubx), np.array(lbg), np.array(ubg)
 
 
-def profile_from_x(xv, K: int) -> RateProfile:
-    """Solution vector -> rate knots."""
-    xv = np.asarray(xv, float).ravel()
-    tc = max(xv[0], 0.0)
+def _knots(t0, segs):
+    """[(gap, durations, knot rates after each phase)] -> RateProfile."""
+    tc = max(t0, 0.0)
     ts, ws = [0.0, tc], [0.0, 0.0]
-    for k in range(K):
-        gp, da, dh, dd, aa, ad = np.maximum(xv[1 + 6 * k: 4 + 6 * k + 1], 0.0).tolist()[:4] + \
-            xv[5 + 6 * k: 7 + 6 * k].tolist()
-        tc += gp; ts.append(tc); ws.append(0.0)
-        w = aa * da
-        tc += da; ts.append(tc); ws.append(w)
-        tc += dh; ts.append(tc); ws.append(w)
-        tc += dd; ts.append(tc); ws.append(0.0)   # end at rest (equality constraint)
+    for gap, d, rates in segs:
+        tc += gap; ts.append(tc); ws.append(0.0)
+        for dj, wj in zip(d, rates):
+            tc += dj; ts.append(tc); ws.append(wj)
+        ws[-1] = 0.0                      # each segment ends at rest (an equality of the NLP)
     return RateProfile(np.array(ts), np.array(ws))
+
+
+def profile_from_x(xv, guess: TrapezoidGuess) -> RateProfile:
+    xv = np.asarray(xv, float).ravel()
+    P = guess.phases
+    segs = []
+    for k in range(len(guess.segments)):
+        v = xv[1 + (1 + 2 * P) * k: 1 + (1 + 2 * P) * (k + 1)]
+        d = np.maximum(v[1:1 + P], 0.0)
+        segs.append((max(v[0], 0.0), d, np.cumsum(v[1 + P:] * d)))
+    return _knots(xv[0], segs)
 
 
 def _solve_from(problem: Problem, guess: TrapezoidGuess):
     t_build = time.perf_counter()
     solver, x0, lbx, ubx, lbg, ubg = build_trapezoid_nlp(problem, guess)
     t_solve = time.perf_counter()
-    x0 = np.clip(x0, lbx, ubx)
-    sol = solver(x0=x0, lbx=lbx, ubx=ubx, lbg=lbg, ubg=ubg)
+    sol = solver(x0=np.clip(x0, lbx, ubx), lbx=lbx, ubx=ubx, lbg=lbg, ubg=ubg)
     stats = solver.stats()
-    prof = profile_from_x(np.array(sol["x"]), len(guess.segments))
+    xv = np.array(sol["x"]).ravel()
+    prof = profile_from_x(xv, guess)
     status = _status(stats)
     if status != "failed":
-        prof = _polish(problem, prof)
+        prof = _polish(problem, xv, guess, prof)
     return prof, status, int(stats.get("iter_count", 0)), t_solve - t_build, time.perf_counter() - t_solve
 
 
@@ -259,61 +265,61 @@ def _sampled_cost(problem: Problem, prof: RateProfile) -> float:
     return float(np.mean((tr.a_cue - problem.signal.a) ** 2))
 
 
-def _polish(problem: Problem, prof: RateProfile, max_params: int = 120) -> RateProfile:
+def _polish(problem: Problem, xv, guess: TrapezoidGuess, prof: RateProfile, max_params: int = 150) -> RateProfile:
     """Refine an NLP solution on the exact sampled objective (the reported metric).
 
-    The quadrature objective sees a sampled reference through an interpolant, which biases
-    the breakpoints by a fraction of a sample where the reference has corners.  Here each
-    segment is re-parameterised with box bounds only (rest before it, extra ramp times beyond
-    |omega| / max_accel, hold, peak rate), so the acceleration and rate caps hold by
-    construction; the result is kept only if it lowers the sampled cost and stays within
-    every limit (tilt, stroke and the signal's end are checked after the fact).
+    The quadrature objective sees the sampled reference through an interpolant, which biases
+    breakpoints by a fraction of a sample where the reference has corners.  Here each segment
+    is re-parameterised with box bounds only — rest before it, knot rates s*omega_j in
+    [0, max_rate], and phase durations |omega_j - omega_(j-1)| / max_accel + tau_j, tau_j >= 0 —
+    so the rate and acceleration caps hold by construction.  The result is kept only if it
+    lowers the sampled cost and stays within every limit (tilt, stroke, end of the signal).
     """
     from scipy.optimize import least_squares
 
     from .cue import violations as limit_violations
 
-    lim = problem.limits
-    amax = lim.max_accel * (1 - 1e-6)
-    wmax = lim.max_rate * (1 - 1e-6)
-    t, w = np.asarray(prof.t, float), np.asarray(prof.omega, float)
-    # knots come in groups of 4 per segment after the lead pair: (gap end, peak, hold end, rest)
-    segs = []
-    prev_end = t[1]
-    for k in range(2, len(t) - 3, 4):
-        gap = t[k] - prev_end
-        d_a, d_h, d_d = t[k + 1] - t[k], t[k + 2] - t[k + 1], t[k + 3] - t[k + 2]
-        wp = w[k + 1]
-        segs.append([gap, max(d_a - abs(wp) / amax, 0.0), d_h, max(d_d - abs(wp) / amax, 0.0), wp])
-        prev_end = t[k + 3]
-    if not segs or 5 * len(segs) + 1 > max_params:
+    lim, sig = problem.limits, problem.signal
+    m = 1 - 1e-6
+    amax, wmax = lim.max_accel * m, lim.max_rate * m
+    P, K = guess.phases, len(guess.segments)
+    if K == 0 or 1 + K * 2 * P > max_params:
         return prof
-    signs = [1.0 if s[4] >= 0 else -1.0 for s in segs]
-    x0 = np.concatenate([[t[1]], np.concatenate([[s[0], s[1], s[2], s[3], abs(s[4])] for s in segs])])
-    lb = np.zeros_like(x0)
-    ub = np.full_like(x0, float(problem.signal.t[-1]))
-    ub[5::5] = wmax
-    x0 = np.clip(x0, lb, ub)
-    sig = problem.signal
+    signs = [sg for _, _, _, sg in guess.segments]
+    z0 = [max(xv[0], 0.0)]
+    for k in range(K):
+        v = xv[1 + (1 + 2 * P) * k: 1 + (1 + 2 * P) * (k + 1)]
+        d = np.maximum(v[1:1 + P], 0.0)
+        rates = np.concatenate([[0.0], np.cumsum(v[1 + P:] * d)])
+        rates[-1] = 0.0
+        mags = np.clip(signs[k] * rates[1:-1], 0.0, wmax)
+        full = np.concatenate([[0.0], mags, [0.0]])
+        tau = np.maximum(d - np.abs(np.diff(full)) / amax, 0.0)
+        z0 += [max(v[0], 0.0), *mags, *tau]
+    z0 = np.array(z0)
+    lb = np.zeros_like(z0)
+    ub = np.full_like(z0, float(sig.t[-1]))
+    for k in range(K):
+        base = 1 + k * 2 * P
+        ub[base + 1: base + P] = wmax
 
-    def build(x):
-        tc = x[0]
-        ts, ws = [0.0, tc], [0.0, 0.0]
-        for k, sg in enumerate(signs):
-            gap, ta, dh, td, wa = x[1 + 5 * k: 6 + 5 * k]
-            wp = sg * wa
-            for d, rate in ((gap, 0.0), (wa / amax + ta, wp), (dh, wp), (wa / amax + td, 0.0)):
-                tc += d; ts.append(tc); ws.append(rate)
-        return RateProfile(np.array(ts), np.array(ws))
+    def build(z):
+        segs = []
+        for k in range(K):
+            base = 1 + k * 2 * P
+            mags = np.concatenate([[0.0], z[base + 1: base + P], [0.0]])
+            d = np.abs(np.diff(mags)) / amax + z[base + P: base + 2 * P]
+            segs.append((z[base], d, signs[k] * mags[1:]))
+        return _knots(z[0], segs)
 
-    def resid(x):
-        tr = build(x).sample(sig.t, r=problem.r, axis=problem.axis)
+    def resid(z):
+        tr = build(z).sample(sig.t, r=problem.r, axis=problem.axis)
         return (tr.a_cue - sig.a) / math.sqrt(sig.t.size)
 
+    z0 = np.clip(z0, lb, ub)
     try:
-        sol = least_squares(resid, x0, bounds=(lb, ub), method="trf", diff_step=1e-7, max_nfev=100,
-                            ftol=1e-15, xtol=1e-15, gtol=1e-15,
-                            x_scale="jac")
+        sol = least_squares(resid, z0, bounds=(lb, ub), method="trf", diff_step=1e-7, max_nfev=60,
+                            ftol=1e-15, xtol=1e-15, gtol=1e-15, x_scale="jac", tr_solver="lsmr")
     except (ValueError, np.linalg.LinAlgError):
         return prof
     cand = build(sol.x)
@@ -336,31 +342,26 @@ def fit_trapezoid_nlp(problem: Problem) -> FitResult:
     starts = [("baseline", base.profile)]
     if problem.reference is not None and problem.reference.segments:
         starts.append(("reference", segments_to_profile(problem.reference.segments, problem.reference.t_start)))
-    candidates = []
-    build_time = 0.0
-    iters = 0
+    candidates, build_time, iters = [], 0.0, 0
     for name, prof in starts:
         guess = guess_from_profile(prof, problem.limits.max_accel, float(sig.t[-1]))
         if not guess.segments:
             continue
-        p, status, it, tb, ts = _solve_from(problem, guess)
+        p, status, it, tb, _ = _solve_from(problem, guess)
         build_time += tb
         iters += it
-        traj = p.sample(sig.t, r=problem.r, axis=problem.axis)
-        res = finish(problem, "nlp", status, traj, profile=p)
-        candidates.append((not res.metrics.violations.any(1e-7), -res.metrics.rms_error_g, name, res, p))
+        res = finish(problem, "nlp", status, p.sample(sig.t, r=problem.r, axis=problem.axis), profile=p)
+        candidates.append((not res.metrics.violations.any(1e-9), -res.metrics.rms_error_g, name, res, p))
     warnings = []
     if not candidates:
-        p = RateProfile(np.array([0.0]), np.array([0.0]))
-        status = "optimal"
+        p, status, chosen = RateProfile(np.array([0.0]), np.array([0.0])), "optimal", "none"
         warnings.append("the signal implies no tilt motion: the fit is the neutral pose")
-        chosen = "none"
     else:
         feasible, _, chosen, res, p = max(candidates, key=lambda c: (c[0], c[1]))
         status = res.status if feasible else "failed"
         if not feasible:
             warnings.append("no start gave a trajectory within the limits")
-        if base.metrics.rms_error_g < res.metrics.rms_error_g and not base.metrics.violations.any(1e-7):
+        if base.metrics.rms_error_g < res.metrics.rms_error_g and not base.metrics.violations.any(1e-9):
             warnings.append(f"NLP ({res.metrics.rms_error_g:.3e} g) did not improve on the baseline "
                             f"({base.metrics.rms_error_g:.3e} g)")
     traj = p.sample(sig.t, r=problem.r, axis=problem.axis)
@@ -369,3 +370,69 @@ def fit_trapezoid_nlp(problem: Problem) -> FitResult:
                   solve_time_s=time.perf_counter() - t_all, iterations=iters, warnings=warnings,
                   extra={"n_segments": len(segs), "start": chosen,
                          "baseline_rms_error_g": base.metrics.rms_error_g})
+
+
+# ------------------------------------------------------------------------------------------
+# free form
+# ------------------------------------------------------------------------------------------
+def build_freeform_nlp(problem: Problem):
+    """Jerk-controlled tilt on the signal grid; returns (solver, bounds dict, N)."""
+    sig = problem.signal
+    lim = problem.limits
+    N, h, r = sig.t.size, sig.dt, problem.r
+    X = ca.SX.sym("X", 3, N)      # theta, omega, alpha
+    U = ca.SX.sym("U", 1, N - 1)  # jerk
+    th, om, al = X[0, :], X[1, :], X[2, :]
+    dyn = ca.vertcat(
+        X[0, 1:] - (th[:-1] + om[:-1] * h + al[:-1] * h ** 2 / 2 + U * h ** 3 / 6),
+        X[1, 1:] - (om[:-1] + al[:-1] * h + U * h ** 2 / 2),
+        X[2, 1:] - (al[:-1] + U * h))
+    e = G * ca.sin(th) + r * al - ca.DM(sig.a).T
+    T = max(sig.duration, h)
+    J = (ca.sumsqr(e) * h + problem.settings.jerk_weight * ca.sumsqr(U) * h) / T
+    if problem.settings.final_tilt_weight > 0:
+        th_target = math.asin(max(-1.0, min(1.0, float(sig.a[-1]) / G)))
+        J += problem.settings.final_tilt_weight * G ** 2 * (th[-1] - th_target) ** 2
+    legs = _leg_function(problem.platform, problem.axis).map(N)
+    L = ca.reshape(legs(th), 6 * N, 1)
+    g = ca.vertcat(ca.reshape(dyn, -1, 1), L)
+    nd = 3 * (N - 1)
+    lbg = np.concatenate([np.zeros(nd), np.full(6 * N, problem.platform.leg_min + 1e-7)])
+    ubg = np.concatenate([np.zeros(nd), np.full(6 * N, problem.platform.leg_max - 1e-7)])
+    x = ca.vertcat(ca.reshape(X, -1, 1), ca.reshape(U, -1, 1))
+    m = 1 - 1e-6
+    caps = np.array([lim.max_tilt, lim.max_rate, lim.max_accel]) * m
+    ubx_states = np.tile(caps, N)
+    ubx_states[:3] = 0.0          # start at rest, level
+    jcap = lim.max_jerk * m if lim.max_jerk else np.inf
+    ubx = np.concatenate([ubx_states, np.full(N - 1, jcap)])
+    lbx = -ubx
+    opts = dict(_IPOPT_QUIET)
+    opts.update({"ipopt.max_iter": problem.settings.max_iter, "ipopt.tol": 1e-10,
+                 "ipopt.acceptable_tol": 1e-7, "ipopt.mu_strategy": "adaptive"})
+    solver = ca.nlpsol("freeform", "ipopt", {"x": x, "f": J, "g": g}, opts)
+    return solver, {"lbx": lbx, "ubx": ubx, "lbg": lbg, "ubg": ubg}, N
+
+
+def fit_freeform(problem: Problem) -> FitResult:
+    from .baseline import implied_tilt
+
+    from .cue import TiltTrajectory
+
+    t0 = time.perf_counter()
+    sig = problem.signal
+    solver, bounds, N = build_freeform_nlp(problem)
+    t1 = time.perf_counter()
+    lim = problem.limits
+    th0 = np.clip(implied_tilt(problem), -lim.max_tilt * 0.99, lim.max_tilt * 0.99)
+    om0 = np.clip(np.gradient(th0, sig.dt), -lim.max_rate * 0.99, lim.max_rate * 0.99)
+    x0 = np.concatenate([np.stack([th0, om0, np.zeros(N)], axis=0).T.ravel(), np.zeros(N - 1)])
+    x0 = np.clip(x0, bounds["lbx"], bounds["ubx"])
+    sol = solver(x0=x0, **bounds)
+    stats = solver.stats()
+    xv = np.array(sol["x"]).ravel()
+    X = xv[:3 * N].reshape(N, 3)
+    traj = TiltTrajectory(t=sig.t, theta=X[:, 0], omega=X[:, 1], alpha=X[:, 2], r=problem.r, axis=problem.axis)
+    return finish(problem, "freeform", _status(stats), traj, build_time_s=t1 - t0,
+                  solve_time_s=time.perf_counter() - t0, iterations=int(stats.get("iter_count", 0)),
+                  extra={"ipopt_status": stats.get("return_status", "")})

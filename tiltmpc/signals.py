@@ -290,12 +290,12 @@ def drift(speed_kmh: float = 50.0, radius_m: float = 50.0, curve_deg: float = 90
                              "phases A-D (thesis II.2.4.3)")
 
 
-def _trapezoid_cue_from_toml(segments, t_start_s: float = 1.0, duration_s: float = 9.0,
+def _trapezoid_cue_from_toml(segments, lead_s: float = 1.0, duration_s: float = 9.0,
                              rate_hz: float = DEFAULT_RATE_HZ, r_m: float = 0.7) -> Signal:
     from .trapezoid import Segment
 
     segs = [Segment(**{k: float(v) for k, v in d.items()}) for d in segments]
-    return trapezoid_cue(segs, t_start_s, duration_s, rate_hz, r_m)
+    return trapezoid_cue(segs, lead_s, duration_s, rate_hz, r_m)
 
 
 #: signal kinds a problem file may name in ``[signal] kind = ...``: generator functions whose
