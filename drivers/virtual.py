@@ -368,12 +368,17 @@ def serve(endpoint, controller: Controller, stop=lambda: False, duration: float 
     t0 = time.monotonic()
     tick = 0.002                                  # [s] service period of the I/O loop
     k = 0
+    last = 0.0
     while not stop():
         now = time.monotonic() - t0
         if duration is not None and now >= duration:
             break
         data = endpoint.read()
-        out = controller.receive(data, now) if data else controller.advance_to(now)
+        # bytes found after a stall of this process arrived at some time since the last service;
+        # a firmware would have taken them at once, so they are applied at the earliest such time
+        out = controller.receive(data, min(now, last + tick)) + controller.advance_to(now) if data \
+            else controller.advance_to(now)
+        last = now
         if out:
             endpoint.write(out)
         k += 1

@@ -163,3 +163,27 @@ def plot_reachable_tilt(directions, tilts, path, title: str = "reachable tilt") 
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
+
+
+def plot_run(t, a_ref, a_measured, dt, path, title: str = "live run") -> None:
+    """Reference vs measured head acceleration of a live run (raw and 1 Hz low-passed), in g."""
+    from .signals import lowpass
+
+    plt = _pyplot()
+    a_ref, a_m = np.asarray(a_ref, float) / G, np.asarray(a_measured, float) / G
+    a_lp = lowpass(a_m, dt, 1.0)
+    fig, (ax, ae) = plt.subplots(2, 1, figsize=(8, 5.5), sharex=True)
+    ax.plot(t, a_m, "C7", lw=0.6, label="measured (raw)")
+    ax.plot(t, a_lp, "C1", lw=1.5, label="measured, 1 Hz low-pass")
+    ax.plot(t, a_ref, "C0--", lw=1.5, label="reference")
+    ax.set_ylabel("acceleration [g]")
+    ax.set_title(title)
+    ax.legend(loc="best", fontsize=8)
+    ae.plot(t, a_lp - a_ref, "C3", lw=1.2)
+    ae.set_ylabel("LP error [g]")
+    ae.set_xlabel("t [s]")
+    for a in (ax, ae):
+        a.grid(alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)

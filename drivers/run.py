@@ -1,0 +1,188 @@
+"""A live run: fit -> setpoints -> drive (real port or a virtual platform on a pty) ->
+measured head acceleration -> the thesis' error table, ``run_summary.json``, log and plot.
+
+Cue model of the fit (``cue_model``): a real accelerometer at the head measures
+``g sin(theta) - h theta''`` (rigid body, head h above the tilt centre), while the thesis'
+Eq. 4 (tiltmpc.cue) writes ``+ r theta''``.  ``"physical"`` (default) fits with r = -|h| so
+that what the platform renders *as measured* matches the reference; ``"eq4"`` fits the
+problem as written (the thesis' own trajectory), and the measured error then carries the
+2 h theta'' difference.
+"""
+from __future__ import annotations
+
+import json
+import signal
+import subprocess
+import sys
+import threading
+import time
+from dataclasses import dataclass, replace
+from pathlib import Path
+
+import numpy as np
+
+from tiltmpc.cue import G, error_metrics
+from tiltmpc.errors import ProblemError
+from tiltmpc.fit import FitResult, solve
+from tiltmpc.problem import Problem, load_problem
+from tiltmpc.setpoints import Setpoints, make_setpoints
+
+from .driver import DriverConfig, DriveResult, drive
+from .transport import TransportError, open_transport
+
+CUE_MODELS = ("physical", "eq4")
+SENSOR_DELAY = 0.005    # [s] the accel value is the mean over the 10 ms before its timestamp
+
+
+@dataclass(frozen=True)
+class RunResult:
+    problem: str
+    cue_model: str
+    fit: FitResult
+    setpoints: Setpoints
+    drive: DriveResult
+    t: np.ndarray             # [s] the signal's grid
+    a_ref: np.ndarray         # [m/s^2]
+    a_measured: np.ndarray    # [m/s^2] head lateral (roll) / longitudinal (pitch) specific force
+    summary: dict
+
+
+def prepare(problem: Problem, cue_model: str = "physical", method: str | None = None):
+    """(fit, setpoints) for a live run; the setpoints are stroke- and speed-checked."""
+    if cue_model not in CUE_MODELS:
+        raise ProblemError(f"cue_model {cue_model!r} is not one of {CUE_MODELS}")
+    if cue_model == "physical":
+        problem = replace(problem, settings=replace(problem.settings, head_height=-abs(problem.r)))
+    fit = solve(problem, method)
+    return fit, make_setpoints(fit.trajectory, problem.platform, problem.settings.controller_rate_hz)
+
+
+def measured_cue(log_path, traj_start: float, t0_traj: float, t_grid, axis: str = "roll") -> np.ndarray:
+    """Head specific force along the cue axis from the run log, on the trajectory's grid.
+
+    Controller timestamps (unwrapped 32-bit microseconds) are mapped to host time by the
+    smallest observed (receive - timestamp) offset, i.e. the least-delayed frame.
+    """
+    recs = [json.loads(line) for line in open(log_path)]
+    host_t0 = recs[0]["host_t0_monotonic"]
+    tel = [r for r in recs if r["kind"] == "telemetry"]
+    if len(tel) < 2:
+        raise ProblemError(f"run log {log_path} holds {len(tel)} telemetry frames; nothing measured")
+    ts = np.unwrap(np.array([r["ts_us"] for r in tel], float) * 1e-6, period=2 ** 32 * 1e-6)
+    rx = np.array([r["rx"] for r in tel]) + host_t0
+    host = ts + np.min(rx - ts) - SENSOR_DELAY
+    col = 1 if axis == "roll" else 0
+    a = np.array([r["accel"][col] for r in tel])
+    return np.interp(t_grid, host - traj_start + t0_traj, a)
+
+
+def start_virtual(seed: int = 0, platform: str | None = None, timeout: float = 10.0):
+    """Start ``python -m drivers.virtual`` on a pty; returns (process, device path)."""
+    cmd = [sys.executable, "-m", "drivers.virtual", "--seed", str(seed)]
+    if platform:
+        cmd += ["--platform", platform]
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, text=True)
+    end = time.monotonic() + timeout
+    line = ""
+    while not line and time.monotonic() < end and proc.poll() is None:
+        line = proc.stdout.readline().strip()
+    if not line:
+        proc.kill()
+        raise TransportError("the virtual platform did not report its device path")
+    return proc, line
+
+
+def execute(problem: Problem, out_dir, port: str | None = None, virtual: bool = False,
+            cue_model: str = "physical", method: str | None = None, seed: int = 0,
+            cfg: DriverConfig = DriverConfig(), on_started=None) -> RunResult:
+    """Fit, stream and measure one problem; writes run_log.jsonl, run_summary.json, run_plot.png."""
+    if (port is None) == (not virtual):
+        raise ProblemError("give exactly one of port=DEVICE or virtual=True")
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    fit, sp = prepare(problem, cue_model, method)
+    proc = None
+    if virtual:
+        proc, port = start_virtual(seed, problem.platform.name)
+    stop = threading.Event()
+    old = {}
+    if threading.current_thread() is threading.main_thread():
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            old[sig] = signal.signal(sig, lambda *_: stop.set())
+    try:
+        tr = open_transport(port)
+        if on_started:
+            on_started(proc, port)
+        try:
+            res = drive(tr, sp, problem.platform, out / "run_log.jsonl", cfg, stop,
+                        meta={"problem": problem.name, "port": port, "cue_model": cue_model, "method": fit.method})
+        finally:
+            tr.close()
+    finally:
+        for sig, h in old.items():
+            signal.signal(sig, h)
+        if proc is not None:
+            proc.terminate()
+            proc.wait(5)
+    t = problem.signal.t
+    summary = {"problem": problem.name, "cue_model": cue_model, "method": fit.method, "exit_code": res.exit_code,
+               "reason": res.reason, "setpoints_sent": res.sent, "telemetry_frames": res.telemetry,
+               "counters": res.counters, "wall_time_s": res.wall_time_s, "driver_cpu_time_s": res.cpu_time_s,
+               "lateness_p99_ms": float(np.percentile(res.lateness_s, 99) * 1e3) if res.lateness_s.size else None,
+               "fit_rms_error_g": fit.metrics.rms_error_g}
+    a_meas = np.full_like(t, np.nan)
+    if res.traj_start_host is not None and res.exit_code == 0:
+        a_meas = measured_cue(res.log_path, res.traj_start_host, float(sp.t[0]), t, problem.axis)
+        rms, mx, rms_lp, mx_lp = error_metrics(problem.signal.a, a_meas, problem.signal.dt)
+        summary.update(rms_error_g_raw=rms, rms_error_g_lowpass=rms_lp, max_abs_error_g_raw=mx,
+                       max_abs_error_g_lowpass=mx_lp)
+        if problem.reference is not None:
+            summary["thesis_measured"] = problem.reference.measured
+        from tiltmpc.report import plot_run
+        plot_run(t, problem.signal.a, a_meas, problem.signal.dt, out / "run_plot.png",
+                 f"{problem.name}: measured on {'virtual platform' if virtual else port}")
+    else:
+        summary.update(rms_error_g_raw=None, rms_error_g_lowpass=None, max_abs_error_g_raw=None,
+                       max_abs_error_g_lowpass=None)
+    (out / "run_summary.json").write_text(json.dumps(summary, indent=2, default=float))
+    return RunResult(problem.name, cue_model, fit, sp, res, t, problem.signal.a, a_meas, summary)
+
+
+def table(summary: dict) -> str:
+    """The thesis-style table (Tables II.2 / II.4 / II.6) of one run."""
+    rows = [("RMS error", "rms_error_g_raw", "rms_error_g_lowpass"),
+            ("max abs error", "max_abs_error_g_raw", "max_abs_error_g_lowpass")]
+    ref = summary.get("thesis_measured", {})
+    f = lambda v: "   -    " if v is None else f"{v:.2E}"
+    lines = [f"{summary['problem']} ({summary['cue_model']} cue model, {summary['method']}): "
+             f"{summary['reason']}", f"{'':16s}{'raw [g]':>10s}{'1 Hz LP [g]':>13s}{'thesis LP [g]':>15s}"]
+    for name, raw, lp in rows:
+        lines.append(f"{name:16s}{f(summary.get(raw)):>10s}{f(summary.get(lp)):>13s}{f(ref.get(lp)):>15s}")
+    return "\n".join(lines)
+
+
+def run_command(problem_path, out_dir, port=None, virtual=False, yes=False, cue_model="physical",
+                method=None, seed=0, confirm=input) -> int:
+    """CLI body of ``tiltmpc run``: returns the exit code."""
+    problem = load_problem(problem_path)
+    if port is not None and not yes:
+        ans = confirm(f"About to move the platform on {port} ({problem.name}). Clear the platform and "
+                      "type 'yes' to continue: ")
+        if ans.strip().lower() != "yes":
+            print("not confirmed; nothing sent")
+            return 1
+    r = execute(problem, out_dir, port=port, virtual=virtual, cue_model=cue_model, method=method, seed=seed)
+    print(table(r.summary))
+    print(f"log: {r.drive.log_path}   summary: {Path(out_dir) / 'run_summary.json'}")
+    if r.drive.exit_code:
+        print(f"run ended early: {r.drive.reason}", file=sys.stderr)
+    return r.drive.exit_code
+
+
+def _main_virtual(argv=None) -> int:   # pragma: no cover - thin alias
+    from .virtual import main
+    return main(argv)
+
+
+if __name__ == "__main__":   # pragma: no cover
+    sys.exit(_main_virtual())
