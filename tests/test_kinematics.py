@@ -188,3 +188,23 @@ def test_cli_platform_report(tmp_path, capsys):
     assert 8.0 < math.degrees(data["max_roll_rad"]) < 10.0
     assert (tmp_path / "reachable_tilt.png").stat().st_size > 1000
     assert main(["platform", str(tmp_path / "missing.toml"), "--out", str(tmp_path)]) == 2
+
+
+def test_closed_form_local_jacobian_equals_pinocchio(geom, pm):
+    # the FK Newton step uses the closed form; Pinocchio's frame Jacobians are the reference
+    import pinocchio as pin
+    ts, _, Rs = random_poses(geom, 8, seed=9)
+    for t, R in zip(ts, Rs):
+        q = pin.SE3ToXYZQUAT(pin.SE3(R, t))
+        l = geom.leg_vectors(t, R)
+        Jc = kin._leg_jacobian_local_closed(geom.top_anchors, R, l / np.linalg.norm(l, axis=1)[:, None])
+        assert np.max(np.abs(Jc - kin._leg_jacobian_local(pm, q))) < 1e-13
+
+
+def test_bad_pose_inputs(pm, geom):
+    with pytest.raises(ProblemError, match="not orthonormal"):
+        kin.inverse_kinematics(pm, geom.home_translation, np.ones((3, 3)))
+    with pytest.raises(ProblemError, match="shape"):
+        kin.inverse_kinematics(pm, geom.home_translation, np.eye(2))
+    with pytest.raises(ProblemError, match=r"translations \(N, 3\)"):
+        kin.inverse_kinematics_batch(pm, np.zeros((4, 2)), np.tile(np.eye(3), (4, 1, 1)))

@@ -39,6 +39,7 @@ from .errors import ProblemError, SolverError, WorkspaceError
 from .geometry import PlatformGeometry, tilt_rotation
 
 LWA = pin.ReferenceFrame.LOCAL_WORLD_ALIGNED
+_I3 = np.eye(3)
 MAX_CONDITION = 50.0   # default bound on the scaled leg-Jacobian condition number (see check_workspace)
 
 
@@ -52,6 +53,7 @@ class PlatformModel:
     anchor_frames: tuple     # six frame ids, top_anchor_1..6
     head_frame: int
     base_anchors: np.ndarray  # (6, 3) [m] in the base frame
+    top_anchors: np.ndarray   # (6, 3) [m] in the plate frame
 
 
 @dataclass(frozen=True)
@@ -79,8 +81,11 @@ def _payload_inertia(geometry: PlatformGeometry):
 
 def _configuration(translation, rotation) -> np.ndarray:
     R = np.asarray(rotation, float)
-    if R.shape != (3, 3) or not np.allclose(R.T @ R, np.eye(3), atol=1e-9):
+    if R.shape != (3, 3):
         raise ProblemError(f"rotation must be a 3x3 rotation matrix; got shape {R.shape}")
+    err = float(np.max(np.abs(R.T @ R - _I3)))
+    if not err <= 1e-9:
+        raise ProblemError(f"rotation is not orthonormal: max |R^T R - I| = {err:.3g} > 1e-9")
     t = np.asarray(translation, float).reshape(3)
     return pin.SE3ToXYZQUAT(pin.SE3(R, t))
 
@@ -101,7 +106,7 @@ def build_model(geometry: PlatformGeometry) -> PlatformModel:
     head = model.addFrame(pin.Frame("head", jid, fid_plate, pin.SE3(np.eye(3), np.array([0, 0, geometry.head_height])),
                                     pin.FrameType.OP_FRAME))
     pm = PlatformModel(geometry, model, model.createData(), tuple(anchors), head,
-                       np.array(geometry.base_anchors))
+                       np.array(geometry.base_anchors), np.array(geometry.top_anchors))
     # a platform that cannot work even at home is a bad geometry, not a bad pose
     try:
         check_workspace(pm, geometry.home_translation, np.eye(3))
@@ -149,6 +154,18 @@ def _leg_jacobian_local(pm: PlatformModel, q) -> np.ndarray:
     return np.array(rows)
 
 
+def _leg_jacobian_local_closed(top_anchors, R, u) -> np.ndarray:
+    """Closed-form twin of :func:`_leg_jacobian_local` (held equal in tests): the anchor moves by
+    R (v_l + w_l x p_i), so dL_i/dv_l = (R^T u_i)^T and dL_i/dw_l = (p_i x R^T u_i)^T."""
+    ul = u @ R                                          # rows R^T u_i
+    p = top_anchors
+    pxu = np.empty_like(ul)                             # p_i x (R^T u_i), written out (np.cross is slow)
+    pxu[:, 0] = p[:, 1] * ul[:, 2] - p[:, 2] * ul[:, 1]
+    pxu[:, 1] = p[:, 2] * ul[:, 0] - p[:, 0] * ul[:, 2]
+    pxu[:, 2] = p[:, 0] * ul[:, 1] - p[:, 1] * ul[:, 0]
+    return np.hstack([ul, pxu])
+
+
 def _world_to_local(q) -> np.ndarray:
     """(6, 6) map (v_world, omega_world) -> free-flyer LOCAL velocity (R^T v, R^T omega)."""
     R = pin.XYZQUATToSE3(q).rotation
@@ -182,7 +199,8 @@ def forward_kinematics(pm: PlatformModel, lengths, guess=None, tol: float = 1e-1
                        max_iter: int = 20) -> FKResult:
     """Pose from six leg lengths by Newton on L(q) = L_target (``guess`` = (translation, rotation)).
 
-    Each step solves J dq = -(L(q) - L) with J = d L / d v_local and moves q by pin.integrate.
+    Each step solves J dq = -(L(q) - L) with J = d L / d v_local (closed form, equal to the
+    Pinocchio frame Jacobians) and moves q on SE(3) by pin.integrate.
     Raises SolverError with the residual if it has not converged after ``max_iter`` steps.
     """
     L = np.asarray(lengths, float).reshape(-1)
@@ -192,19 +210,29 @@ def forward_kinematics(pm: PlatformModel, lengths, guess=None, tol: float = 1e-1
     q = _configuration(t0, R0)
     res = np.inf
     for it in range(max_iter + 1):
-        r = np.linalg.norm(_anchor_positions(pm, q) - pm.base_anchors, axis=1) - L
+        M = pin.XYZQUATToSE3(q)
+        R, t = M.rotation, M.translation
+        rp = pm.top_anchors @ R.T                      # R p_i
+        l = t + rp - pm.base_anchors
+        Ln = np.linalg.norm(l, axis=1)
+        r = Ln - L
         res = float(np.max(np.abs(r)))
         if res <= tol:
-            M = pin.XYZQUATToSE3(q)
-            return FKResult(np.array(M.translation), np.array(M.rotation), it, res)
+            return FKResult(np.array(t), np.array(R), it, res)
         if it == max_iter:
             break
-        J = _leg_jacobian_local(pm, q)
-        if np.linalg.cond(J) > 1e12:
-            raise SolverError(f"forward kinematics hit a singular leg Jacobian (cond {np.linalg.cond(J):.3g}) "
-                              f"at iteration {it} for lengths {np.round(L, 6).tolist()} m",
-                              status="singular", stats={"iterations": it, "residual_m": res})
-        q = pin.integrate(pm.model, q, -np.linalg.solve(J, r))
+        J = _leg_jacobian_local_closed(pm.top_anchors, R, l / Ln[:, None])
+        try:
+            dq = np.linalg.solve(J, r)
+        except np.linalg.LinAlgError:
+            dq = np.full(6, np.inf)
+        if not np.all(np.isfinite(dq)) or np.max(np.abs(dq)) > 1.0:   # a 1 m / 1 rad Newton step
+            cond = np.linalg.cond(J)
+            if cond > 1e12:
+                raise SolverError(f"forward kinematics hit a singular leg Jacobian (cond {cond:.3g}) "
+                                  f"at iteration {it} for lengths {np.round(L, 6).tolist()} m",
+                                  status="singular", stats={"iterations": it, "residual_m": res})
+        q = pin.integrate(pm.model, q, -dq)
     raise SolverError(f"forward kinematics did not converge: residual {res:.3g} m > tol {tol:.3g} m after "
                       f"{max_iter} iterations for lengths {np.round(L, 6).tolist()} m",
                       status="max_iter", stats={"iterations": max_iter, "residual_m": res})
