@@ -69,6 +69,8 @@ def finish(problem: Problem, method: str, status: str, traj: TiltTrajectory, *, 
         if status == "optimal":
             status = "out_of_reach"
     m = metrics(traj, problem.signal.a, problem.limits, problem.platform)
+    from .vestibular import perception_metrics
+    extra = {**perception_metrics(traj, problem.signal.a), **dict(extra or {})}
     return FitResult(method=method, status=status, trajectory=traj, a_ref=problem.signal.a, metrics=m,
                      segments=tuple(segments) if segments is not None else None, profile=profile,
                      solve_time_s=solve_time_s, build_time_s=build_time_s, iterations=iterations,
