@@ -123,3 +123,39 @@ def test_loop_url_roundtrip():
     tr.write(frame)
     assert tr.read() == frame
     tr.close()
+
+
+# -- through a real pty, the virtual platform in its own process ---------------------------
+def test_e2e_exp1_on_virtual_platform_pty(tmp_path):
+    # thesis Table II.2: measured 0.3E-2 g RMS after the 1 Hz low-pass on the real platform
+    from pathlib import Path
+    from drivers.run import execute
+    from tiltmpc.problem import load_problem
+
+    path = Path(__file__).resolve().parent.parent / "problems" / "thesis" / "exp1_benchmark.toml"
+    res = execute(load_problem(path), tmp_path, virtual=True)
+    s = json.loads((tmp_path / "run_summary.json").read_text())
+    assert res.drive.exit_code == EXIT_OK, res.drive.reason
+    assert s["rms_error_g_lowpass"] <= 0.3e-2
+    assert s["rms_error_g_raw"] >= s["rms_error_g_lowpass"]          # noise + 18 mg digits removed by LP
+    assert s["max_abs_error_g_lowpass"] <= s["max_abs_error_g_raw"]
+    assert s["counters"]["telemetry_lost"] == 0 and s["counters"]["naks"] == 0
+    assert (tmp_path / "run_log.jsonl").exists() and (tmp_path / "run_plot.png").exists()
+
+
+def test_pty_vanishes_mid_run(tmp_path):
+    # the virtual platform process is killed 1 s into streaming: the pty goes away under the driver
+    from drivers.run import start_virtual
+
+    proc, dev = start_virtual(seed=3)
+    try:
+        tr = open_transport(dev)
+        threading.Timer(3.5, proc.kill).start()          # homing takes ~2 s, then 1.5 s of streaming
+        res = drive(tr, make_setpoints(hump(4.0), GEOM, 20.0), GEOM, tmp_path / "log.jsonl", FAST)
+        tr.close()
+    finally:
+        proc.kill()
+        proc.wait(5)
+    assert res.exit_code == EXIT_LINK_LOST and "link lost" in res.reason
+    recs = read_log(res.log_path)
+    assert recs[-1]["kind"] == "summary" and any(r["kind"] == "setpoint" for r in recs)
