@@ -63,15 +63,15 @@ def test_three_models_and_casadi_agree(geom, pm):
 
 def test_leg_velocities_match_finite_differences(geom, pm):
     # central differences along t(s) = t + s v, R(s) = exp(s [w]x) R: error O(h^2) ~ 1e-10
-    import pinocchio as pin  # test-only: the exponential map for the perturbation
+    from scipy.spatial.transform import Rotation  # exp map of the perturbation, independent of pinocchio
     rng = np.random.default_rng(2)
     ts, _, Rs = random_poses(geom, 10, seed=3)
     vs, ws = rng.normal(0, 0.1, (10, 3)), rng.normal(0, 0.3, (10, 3))
     h = 1e-5
     batch = kin.leg_velocities_batch(pm, ts, Rs, vs, ws)
     for t, R, v, w, Lb in zip(ts, Rs, vs, ws, batch):
-        Lp = kin.inverse_kinematics(pm, t + h * v, pin.exp3(h * w) @ R)
-        Lm = kin.inverse_kinematics(pm, t - h * v, pin.exp3(-h * w) @ R)
+        Lp = kin.inverse_kinematics(pm, t + h * v, Rotation.from_rotvec(h * w).as_matrix() @ R)
+        Lm = kin.inverse_kinematics(pm, t - h * v, Rotation.from_rotvec(-h * w).as_matrix() @ R)
         fd = (Lp - Lm) / (2 * h)
         Ld = kin.leg_velocities(pm, t, R, v, w)
         assert np.max(np.abs(Ld - fd)) < 1e-6
@@ -138,12 +138,12 @@ def test_static_leg_forces(geom, pm):
     f = kin.static_leg_forces(geom)
     assert np.allclose(f, 300 * G * geom.home_length / (6 * 0.76), rtol=1e-10)
     assert f[0] == pytest.approx(525, abs=1)
-    # off home: the free-flyer statics J^T f = g(q) (power balance) agree with the closed chain
-    import pinocchio as pin
+    # off home: free-flyer statics J^T f = g(q) with the closed-form gravity wrench of a payload at the
+    # plate centre, g(q) = (m g R^T e_z, 0) in the LOCAL frame, agree with the closed chain
     t, R = geom.home_translation + [0.02, -0.01, 0.03], rpy_matrix(0.1, -0.05, 0.2)
     f_cc = kin.static_leg_forces(geom, t, R)
-    q = pin.SE3ToXYZQUAT(pin.SE3(R, t))
-    grav = pin.computeGeneralizedGravity(pm.model, pm.data, q)
+    q = kin._configuration(t, R)
+    grav = np.concatenate([300 * G * R.T @ [0, 0, 1.0], np.zeros(3)])
     f_ff = np.linalg.solve(kin._leg_jacobian_local(pm, q).T, grav)
     assert np.max(np.abs(f_cc - f_ff)) < 1e-8
     assert np.sum(f_cc * kin.leg_velocities(pm, t, R, [0, 0, 1.0], [0, 0, 0])) == pytest.approx(300 * G, rel=1e-10)
@@ -192,10 +192,9 @@ def test_cli_platform_report(tmp_path, capsys):
 
 def test_closed_form_local_jacobian_equals_pinocchio(geom, pm):
     # the FK Newton step uses the closed form; Pinocchio's frame Jacobians are the reference
-    import pinocchio as pin
     ts, _, Rs = random_poses(geom, 8, seed=9)
     for t, R in zip(ts, Rs):
-        q = pin.SE3ToXYZQUAT(pin.SE3(R, t))
+        q = kin._configuration(t, R)
         l = geom.leg_vectors(t, R)
         Jc = kin._leg_jacobian_local_closed(geom.top_anchors, R, l / np.linalg.norm(l, axis=1)[:, None])
         assert np.max(np.abs(Jc - kin._leg_jacobian_local(pm, q))) < 1e-13
