@@ -31,7 +31,6 @@ import numpy as np
 
 from tiltmpc.cue import G
 from tiltmpc.geometry import PlatformGeometry, load_platform
-from tiltmpc.kinematics import build_model, forward_kinematics
 
 from . import protocol as p
 
@@ -74,9 +73,12 @@ class Controller:
     """The controller of PROTOCOL.md on a simulated clock (seconds since power-up)."""
 
     def __init__(self, config: VirtualConfig = VirtualConfig()):
+        from tiltmpc.kinematics import build_model, forward_kinematics   # pinocchio: only when emulating
+
         self.cfg = config
         g = config.geometry
         self.model = build_model(g)
+        self._fk = forward_kinematics
         self.dt = 1.0 / config.physics_hz
         self.state = p.BOOT
         self.faults = 0
@@ -92,7 +94,7 @@ class Controller:
         self.dec = p.Decoder()
         self.seq = 0
         self.rng = np.random.default_rng(config.accel.seed)
-        self.pose = forward_kinematics(self.model, self.L)
+        self.pose = self._fk(self.model, self.L)
         self._heads: list = []                # head positions at the last sample boundaries
         self.accel = np.array([0.0, 0.0, G])
         self.events: list[tuple[float, str]] = []
@@ -241,7 +243,7 @@ class Controller:
         self.steps += 1
 
     def _head(self) -> tuple[np.ndarray, np.ndarray]:
-        self.pose = forward_kinematics(self.model, self.L, guess=(self.pose.translation, self.pose.rotation),
+        self.pose = self._fk(self.model, self.L, guess=(self.pose.translation, self.pose.rotation),
                                        tol=1e-11)
         R = self.pose.rotation
         return self.pose.translation + R @ np.array([0.0, 0.0, self.cfg.geometry.head_height]), R

@@ -112,6 +112,27 @@ def _cmd_platform(args) -> int:
     return 0
 
 
+def _add_run_parsers(sub) -> None:
+    p = sub.add_parser("run", help="run a problem live on a platform (--port DEVICE) or the virtual one")
+    p.add_argument("problem", help="problem TOML file")
+    where = p.add_mutually_exclusive_group(required=True)
+    where.add_argument("--port", help="serial device or pyserial URL (socket://host:port, loop://)")
+    where.add_argument("--virtual", action="store_true", help="start the virtual platform on a pty")
+    p.add_argument("--out", required=True, help="output directory (run_log.jsonl, run_summary.json, plot)")
+    p.add_argument("--yes", action="store_true", help="do not ask for confirmation before moving hardware")
+    p.add_argument("--method", choices=METHODS, default=None, help="fit method (default: the problem's)")
+    p.add_argument("--cue-model", choices=("physical", "eq4"), default="physical",
+                   help="fit for what a head accelerometer measures (physical) or thesis Eq. 4 as written")
+    p.add_argument("--seed", type=int, default=0, help="virtual accelerometer noise seed")
+    p.set_defaults(handler=lambda a: __import__("drivers.run", fromlist=["run_command"]).run_command(
+        a.problem, a.out, port=a.port, virtual=a.virtual, yes=a.yes, cue_model=a.cue_model,
+        method=a.method, seed=a.seed))
+    v = sub.add_parser("virtual-platform", help="start the virtual platform alone (prints its device path)")
+    from drivers.virtual import add_arguments, run_from_args
+    add_arguments(v)
+    v.set_defaults(handler=run_from_args)
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="tiltmpc", description=__doc__.splitlines()[0])
     from . import __version__
@@ -119,6 +140,7 @@ def build_parser() -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest="command", required=True)
     _add_solve_parser(sub)
     _add_platform_parser(sub)
+    _add_run_parsers(sub)
     return parser
 
 
