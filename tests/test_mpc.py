@@ -81,3 +81,168 @@ def test_long_horizon_first_move_is_the_dare_gain():
     x0 = np.array([0.03, -0.02, 0.1])
     cmd = ctrl.step(x0, [0.0])
     assert cmd.jerk == pytest.approx(float(-(K @ x0)[0]), rel=1e-4)
+
+
+# ------------------------------------------------------------------------------------------
+THESIS = "problems/thesis/{}.toml"
+
+
+def _problem(sig, max_rate_deg=6.0, **settings):
+    return Problem("t", sig, limits=Limits(max_rate=math.radians(max_rate_deg)),
+                   settings=Settings(**settings), method="mpc")
+
+
+@pytest.mark.parametrize("axis", ["roll", "pitch"])
+def test_leg_slopes_match_geometry_and_finite_differences(axis):
+    geom = PlatformGeometry()
+    th = np.linspace(-0.3, 0.3, 13)
+    L, s = leg_lengths_and_slopes(geom, th, axis)
+    np.testing.assert_allclose(L, geom.leg_lengths_tilt(th, axis), atol=1e-12)
+    eps = 1e-6  # central differences of geometry.leg_lengths_tilt, error O(eps^2)
+    fd = (geom.leg_lengths_tilt(th + eps, axis) - geom.leg_lengths_tilt(th - eps, axis)) / (2 * eps)
+    np.testing.assert_allclose(s, fd, atol=1e-8)
+
+
+def test_jerk_to_trajectory_is_exact_for_constant_jerk():
+    # closed form from rest: theta = j t^3/6, omega = j t^2/2, cell-mean alpha = j t (t >= dt/2)
+    j, dt = 2.0, 0.01
+    t = np.arange(0, 1.0 + 1e-9, dt)
+    tr = jerk_to_trajectory(t, 1 / 30, np.full(31, j))          # 30 Hz: not a multiple of the grid
+    np.testing.assert_allclose(tr.theta, j * t ** 3 / 6, atol=1e-12)
+    np.testing.assert_allclose(tr.omega, j * t ** 2 / 2, atol=1e-12)
+    np.testing.assert_allclose(tr.alpha[1:], j * t[1:], atol=1e-12)
+    assert tr.alpha[0] == pytest.approx(j * dt / 8)                # (omega(dt/2) - 0) / dt
+    with pytest.raises(ProblemError, match="covers"):
+        jerk_to_trajectory(t, 1 / 30, np.full(5, j))
+
+
+def test_resampled_trajectory_passes_through_the_controller_states():
+    sig = roundabout(hold_s=0.5)
+    p = _problem(sig)
+    from tiltmpc.mpc import run_mpc
+    run = run_mpc(p)
+    tr = jerk_to_trajectory(sig.t, run.dt, run.jerks, r=p.r)
+    # 20 Hz knots fall on every 5th sample of the 100 Hz grid
+    k = np.arange(0, sig.t.size, 5)
+    np.testing.assert_allclose(tr.theta[k], run.states[k // 5, 0], atol=1e-12)
+    np.testing.assert_allclose(tr.omega[k], run.states[k // 5, 1], atol=1e-12)
+
+
+def test_preview_window_modes():
+    t = np.arange(0, 10, 0.01)
+    a = t.copy()                                           # a(t) = t: the window shows the times it used
+    full = MpcConfig(horizon_s=1.0, rate_hz=20.0)
+    np.testing.assert_allclose(preview_window(t, a, 2.0, full), 2.0 + 0.05 * np.arange(1, 21))
+    none = MpcConfig(horizon_s=1.0, rate_hz=20.0, preview_s=0.0)
+    np.testing.assert_allclose(preview_window(t, a, 2.0, none), 2.0)
+    half = MpcConfig(horizon_s=1.0, rate_hz=20.0, preview_s=0.5)
+    w = preview_window(t, a, 2.0, half)
+    np.testing.assert_allclose(w[:10], 2.0 + 0.05 * np.arange(1, 11))
+    np.testing.assert_allclose(w[10:], 2.5)
+    assert parse_preview("full") == math.inf and parse_preview("none") == 0.0
+    assert parse_preview("0.75") == 0.75 and parse_preview(1) == 1.0
+
+
+def test_live_step_with_only_the_current_value_equals_no_preview():
+    # a live driver knows only a(t_now); step() holds it, as preview "none" does offline
+    cfg = MpcConfig(horizon_s=1.0, preview_s=0.0)
+    geom = PlatformGeometry()
+    c1 = MpcController(cfg, Limits(), geom, "roll", R_HEAD)
+    c2 = MpcController(cfg, Limits(), geom, "roll", R_HEAD)
+    x = np.array([0.01, 0.02, 0.0])
+    a1 = c1.step(x, [0.8])
+    a2 = c2.step(x, np.full(cfg.steps, 0.8))
+    assert a1.jerk == pytest.approx(a2.jerk, rel=1e-9, abs=1e-12)
+
+
+def test_closed_loop_respects_caps_and_stroke_out_of_reach():
+    # 0.37 g sustained exceeds the 0.317 g the stroke allows (roll reach 18.5 deg): caps and the
+    # linearised stroke rows must still hold on the resampled 100 Hz trajectory
+    sig = roundabout(hold_s=2.0).scaled(1.5)
+    res = solve(_problem(sig), "mpc")
+    assert res.status == "out_of_reach"
+    assert not res.metrics.violations.any(tol=1e-9), res.metrics.violations
+    lo, hi = PlatformGeometry().tilt_range("roll")
+    assert np.max(res.trajectory.theta) > 0.97 * hi          # it uses the stroke it has
+    assert np.max(np.abs(res.trajectory.omega)) <= math.radians(6.0)
+
+
+def test_solve_mpc_returns_a_full_result():
+    sig = roundabout(hold_s=0.5)
+    res = solve(_problem(sig, mpc_horizon_s=1.0), "mpc")
+    assert res.method == "mpc" and res.ok
+    np.testing.assert_array_equal(res.trajectory.t, sig.t)
+    for key in ("mpc_step_ms_median", "mpc_step_ms_p99", "mpc_steps", "perceived_rms_error_g",
+                "time_above_rotation_threshold_s"):
+        assert key in res.extra
+    assert res.extra["mpc_steps"] == math.ceil((sig.t[-1] + 0.005) * 20) + 1
+    assert res.extra["mpc_step_ms_p99"] >= res.extra["mpc_step_ms_median"] > 0
+    assert res.build_time_s > 0 and res.solve_time_s > 0 and res.iterations > 0
+    assert res.metrics.rms_error_g < 0.005
+
+
+def test_terminal_washout_pulls_the_plan_toward_neutral():
+    geom = PlatformGeometry()
+    ends = []
+    for w in (0.0, 1e4):
+        # a 1 s horizon at the 3 deg/s default cap could only undo 0.05 rad: allow a faster rate
+        c = MpcController(MpcConfig(horizon_s=1.0, w_wash_tilt=w), Limits(max_rate=0.5), geom, "roll", R_HEAD)
+        ends.append(abs(c.step([0.1, 0.0, 0.0], [G * math.sin(0.1)]).plan_theta[-1]))
+    assert ends[1] < 0.5 * ends[0]
+
+
+def test_qp_is_built_once_and_steps_keep_the_sparsity():
+    sig = roundabout(hold_s=0.2)
+    ctrl = build_mpc(_problem(sig, mpc_horizon_s=1.0))
+    A0 = ctrl._A.copy()
+    solver = ctrl._solver
+    x = np.zeros(3)
+    for k in range(40):                                 # 2 s: the platform has tilted by then
+        x = ctrl.step(x, preview_window(sig.t, sig.a, k * ctrl.dt, ctrl.config)).next_state
+    A1 = solver._derivative_cache["A"]
+    assert ctrl._solver is solver
+    np.testing.assert_array_equal(A1.indices, A0.indices)
+    np.testing.assert_array_equal(A1.indptr, A0.indptr)
+    assert not np.allclose(A1.data, A0.data)           # the cue and stroke linearisation moved
+
+
+def test_bad_settings_and_inputs_raise_problem_errors():
+    with pytest.raises(ProblemError, match="mpc_rate_hz"):
+        MpcConfig(rate_hz=5.0)
+    with pytest.raises(ProblemError, match="mpc_horizon_s"):
+        MpcConfig(horizon_s=-1.0)
+    with pytest.raises(ProblemError, match="mpc_preview"):
+        parse_preview("soon")
+    with pytest.raises(ProblemError, match="mpc_preview"):
+        config_from_problem(_problem(roundabout(hold_s=0.2), mpc_preview="-2"))
+    c = MpcController(MpcConfig(horizon_s=0.5), Limits(), PlatformGeometry(), "roll", R_HEAD)
+    with pytest.raises(ProblemError, match="MPC state"):
+        c.step([0.0, 0.0], [0.0])
+    with pytest.raises(ProblemError, match="preview"):
+        c.step([0.0, 0.0, 0.0], [np.nan])
+    with pytest.raises(ProblemError, match="preview"):
+        c.step([0.0, 0.0, 0.0], [])
+
+
+def test_full_preview_mpc_is_within_1p3_of_the_freeform_optimum():
+    # issue 6 acceptance: 2 s horizon at 20 Hz, full preview, thesis problems exp2 and exp3
+    # (exp1's optimum renders its own trapezoid cue exactly, rms 0: there the absolute gap is held)
+    from tiltmpc.problem import load_problem
+    for name in ("exp2_roundabout", "exp3_drift"):
+        p = load_problem(THESIS.format(name))
+        ff = solve(p, "freeform")
+        mpc = solve(p, "mpc")
+        assert mpc.extra["mpc_horizon_s"] == 2.0 and mpc.extra["mpc_rate_hz"] == 20.0
+        assert mpc.metrics.rms_error_g <= 1.3 * ff.metrics.rms_error_g, name
+        assert not mpc.metrics.violations.any(tol=1e-9)
+    p = load_problem(THESIS.format("exp1_benchmark"))
+    assert solve(p, "mpc").metrics.rms_error_g < 1e-3     # thesis measured 6e-3 g (Table II.2)
+
+
+def test_no_preview_costs_accuracy():
+    from dataclasses import replace
+    from tiltmpc.problem import load_problem
+    p = load_problem(THESIS.format("exp3_drift"))
+    full = solve(p, "mpc").metrics.rms_error_g
+    none = solve(replace(p, settings=replace(p.settings, mpc_preview="none")), "mpc").metrics.rms_error_g
+    assert none > 1.2 * full
