@@ -71,7 +71,7 @@ class Settings:
     final_tilt_weight: float = 0.0        # weight on (theta_end - asin(a_end / g))^2 [1/rad^2]
     jerk_weight: float = 1e-6             # free-form regularisation of the jerk [s^6 m^2/s^4]
     quad_nodes: int = 16                  # Gauss-Legendre nodes per NLP phase
-    max_iter: int = 300                   # Ipopt iterations
+    max_iter: int = 150                   # Ipopt iterations per start
     mpc_horizon_s: float = 2.0            # MPC horizon [s]
     mpc_rate_hz: float = 20.0             # MPC sample rate [Hz]
     mpc_preview: str = "full"             # "full", "none" or a preview time in seconds
