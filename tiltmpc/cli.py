@@ -133,6 +133,53 @@ def _add_run_parsers(sub) -> None:
     v.set_defaults(handler=run_from_args)
 
 
+def _add_batch_parsers(sub) -> None:
+    p = sub.add_parser("batch", help="solve a library of problems with several methods (resumable)")
+    p.add_argument("paths", nargs="*", default=["problems"], help="problem files or folders (default: problems)")
+    p.add_argument("--methods", default="baseline,nlp,freeform", help="comma-separated methods")
+    p.add_argument("--jobs", type=int, default=1, help="local worker processes (default 1)")
+    p.add_argument("--out", required=True, help="output directory (results.csv, summary.md, plots)")
+    p.add_argument("--dask", default=None, metavar="ADDRESS", help="run on a Dask cluster: 'local' or a scheduler address")
+    p.add_argument("--force", action="store_true", help="recompute every result (ignore the stored hashes)")
+    p.add_argument("--no-plot", action="store_true", help="skip the per-problem plots")
+    p.add_argument("--compare", action="store_true", help="also write comparison.md / comparison.png")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.set_defaults(handler=_cmd_batch)
+    c = sub.add_parser("compare", help="baseline vs NLP vs free-form table and figure of a batch directory")
+    c.add_argument("dir", help="a batch output directory (holding results.csv)")
+    c.add_argument("--no-plot", action="store_true", help="skip comparison.png")
+    c.set_defaults(handler=_cmd_compare)
+
+
+def _cmd_batch(args) -> int:
+    from .batch import run_batch, write_comparison
+
+    methods = [m.strip() for m in args.methods.split(",") if m.strip()]
+    res = run_batch(args.paths, methods, args.out, jobs=args.jobs, dask=args.dask, force=args.force,
+                    plot=not args.no_plot, progress=not args.quiet)
+    print(f"{len(res.rows)} results ({res.computed} computed, {res.reused} reused) in {res.wall_time_s:.1f} s "
+          f"-> {Path(args.out) / 'results.csv'}")
+    for r in res.failed:
+        print(f"failed: {r['problem']} {r['method']}: {r['status']} {r.get('message') or ''}"[:300], file=sys.stderr)
+    if args.compare:
+        _print_totals(write_comparison(args.out, plot=not args.no_plot), args.out)
+    return 1 if res.failed else 0
+
+
+def _print_totals(comp, out) -> None:
+    for m, t in comp.totals.items():
+        print(f"{m} vs baseline: better on {t['wins']}/{t['compared']} problems, worse on {len(t['losses'])}, "
+              f"median RMS factor {t['median_factor']:.2f}")
+    print(f"-> {Path(out) / 'comparison.md'}")
+
+
+def _cmd_compare(args) -> int:
+    from .batch import write_comparison
+
+    _print_totals(write_comparison(args.dir, plot=not args.no_plot), args.dir)
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="tiltmpc", description=__doc__.splitlines()[0])
     from . import __version__
@@ -141,6 +188,7 @@ def build_parser() -> argparse.ArgumentParser:
     _add_solve_parser(sub)
     _add_platform_parser(sub)
     _add_run_parsers(sub)
+    _add_batch_parsers(sub)
     return parser
 
 

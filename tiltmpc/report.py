@@ -187,3 +187,82 @@ def plot_run(t, a_ref, a_measured, dt, path, title: str = "live run") -> None:
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
+
+
+# ------------------------------------------------------------------------------------------
+# batch comparison (tiltmpc.batch.compare): Markdown table and overview figure
+# ------------------------------------------------------------------------------------------
+def _cnum(v) -> float:
+    try:
+        return float(v)
+    except (TypeError, ValueError):
+        return float("nan")
+
+
+def comparison_markdown(comp) -> str:
+    """Per problem: RMS / max error of each method, ratios to the baseline, violations, times."""
+    from .batch import VIOLATION_TOL
+
+    ms = list(comp.methods)
+    others = [m for m in ms if m != "baseline"]
+
+    def f(v, fmt):
+        x = _cnum(v)
+        return fmt.format(x) if math.isfinite(x) else "—"
+
+    head = (["problem"] + [f"RMS {m} [g]" for m in ms] + [f"RMS {m}/base" for m in others]
+            + [f"max {m}/base" for m in others] + ["violations"] + [f"t {m} [s]" for m in ms])
+    lines = ["# Comparison against the plain trapezoid baseline", "",
+             "Ratios are method / baseline (< 1: better than the baseline). Violations list the "
+             f"methods whose worst limit excess is above {VIOLATION_TOL:g} of its cap.", "",
+             "| " + " | ".join(head) + " |", "|" + "---|" + "---:|" * (len(head) - 1)]
+    for e in comp.problems:
+        rs = e["methods"]
+        cells = [e["problem"]]
+        cells += [f(rs[m].get("rms_error_g"), "{:.2e}") if m in rs and rs[m]["status"] != "error"
+                  else (rs[m]["status"] if m in rs else "—") for m in ms]
+        cells += [f(e.get(f"{m}_rms_ratio"), "{:.3f}") for m in others]
+        cells += [f(e.get(f"{m}_max_ratio"), "{:.3f}") for m in others]
+        viol = [f"{m} {100 * _cnum(rs[m].get('worst_violation')):.2g} % {rs[m].get('worst_violation_limit')}"
+                for m in ms if m in rs and _cnum(rs[m].get("worst_violation")) > VIOLATION_TOL]
+        cells.append(", ".join(viol) or "none")
+        cells += [f(rs[m].get("solve_time_s"), "{:.2f}") if m in rs else "—" for m in ms]
+        lines.append("| " + " | ".join(cells) + " |")
+    lines += ["", "## Totals", ""]
+    for m, t in comp.totals.items():
+        losses = ", ".join(f"{p} (RMS x{r:.3f})" for p, r in t["losses"].items()) or "none"
+        lines.append(f"- **{m}** vs baseline on {t['compared']} problems: better on {t['wins']}, equal on "
+                     f"{t['ties']}, worse on {len(t['losses'])} ({losses}); RMS improvement factor "
+                     f"baseline/{m}: median {t['median_factor']:.2f} (range {t['min_factor']:.2f}-"
+                     f"{t['max_factor']:.2f}); problems with a limit violated: "
+                     f"{', '.join(t['violations']) or 'none'}.")
+    return "\n".join(lines) + "\n"
+
+
+def plot_comparison(comp, path) -> None:
+    """One overview figure: RMS and max error per problem and method (log scale)."""
+    plt = _pyplot()
+    names = [e["problem"] for e in comp.problems]
+    ms = list(comp.methods)
+    x = np.arange(len(names))
+    w = 0.8 / max(len(ms), 1)
+    fig, ax = plt.subplots(2, 1, figsize=(max(8, 0.55 * len(names) + 2), 8), sharex=True)
+    for k, key, label in ((0, "rms_error_g", "RMS error [g]"), (1, "max_abs_error_g", "max |error| [g]")):
+        for j, m in enumerate(ms):
+            vals = [_cnum(e["methods"].get(m, {}).get(key)) for e in comp.problems]
+            vals = [v if math.isfinite(v) and v > 0 else np.nan for v in vals]
+            ax[k].bar(x + (j - (len(ms) - 1) / 2) * w, vals, w, label=m)
+        ax[k].set_yscale("log")
+        ax[k].set_ylabel(label)
+        ax[k].grid(alpha=0.3, axis="y")
+    t = comp.totals.get("nlp")
+    title = "cue error per problem and method"
+    if t:
+        title += f" — NLP better than baseline on {t['wins']}/{t['compared']}, median x{t['median_factor']:.2f}"
+    ax[0].set_title(title)
+    ax[0].legend(loc="best", fontsize=8)
+    ax[1].set_xticks(x)
+    ax[1].set_xticklabels(names, rotation=60, ha="right", fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
