@@ -1,0 +1,80 @@
+"""Problem files: loading, unit conversion at the edge, rejection of bad input."""
+import math
+from pathlib import Path
+
+import pytest
+
+from tiltmpc.errors import ProblemError
+from tiltmpc.geometry import load_platform
+from tiltmpc.problem import load_problem
+
+THESIS = Path(__file__).resolve().parent.parent / "problems" / "thesis"
+
+
+def test_thesis_problems_load():
+    p1 = load_problem(THESIS / "exp1_benchmark.toml")
+    assert p1.limits.max_rate == pytest.approx(math.radians(6))
+    assert p1.limits.max_accel == pytest.approx(math.radians(100))
+    assert p1.reference.segments[0].omega_max == 0.09
+    assert p1.signal.duration == pytest.approx(9.0)
+    p2 = load_problem(THESIS / "exp2_roundabout.toml")
+    assert p2.limits.max_rate == pytest.approx(math.radians(3.5))
+    p3 = load_problem(THESIS / "exp3_drift.toml")
+    assert len(p3.reference.segments) == 6
+    # 50 % downscaling: steady curving in phase A gives 0.5 v^2 / R
+    assert max(p3.signal.a) < 0.5 * 2.2 * (50 / 3.6) ** 2 / 50
+
+
+def test_platform_default_is_thesis():
+    g = load_platform()
+    assert g.home_length == pytest.approx(0.8132, abs=1e-4)      # REFERENCE.md
+    lo, hi = g.tilt_range("roll")
+    assert hi == pytest.approx(math.radians(18.5), abs=math.radians(0.1))
+
+
+BASE = """
+name = "t"
+[signal]
+kind = "roundabout"
+[limits]
+max_rate_deg_s = 3.0
+"""
+
+
+@pytest.mark.parametrize("extra, match", [
+    ("colour = 'red'\n", "unknown top-level keys \\['colour'\\]"),
+    ("[settings]\nspeed = 3\n", "unknown \\[settings\\] key 'speed'"),
+])
+def test_unknown_keys(tmp_path, extra, match):
+    p = tmp_path / "p.toml"
+    p.write_text(extra + BASE if not extra.startswith("[") else BASE + extra)
+    with pytest.raises(ProblemError, match=match):
+        load_problem(p)
+
+
+@pytest.mark.parametrize("body, match", [
+    (BASE.replace("3.0", "-3.0"), "max_rate_deg_s = -3.0 must be > 0"),
+    (BASE.replace("max_rate_deg_s", "max_rate_rpm"), "unknown \\[limits\\] key 'max_rate_rpm'"),
+    (BASE.replace('kind = "roundabout"', 'kind = "spiral"'), "kind 'spiral' is not one of"),
+    (BASE.replace('kind = "roundabout"', 'kind = "roundabout"\nradius_m = -4'), "radius_m = -4"),
+    (BASE.replace('kind = "roundabout"', 'kind = "roundabout"\nwheel = 1'), "unknown keys \\['wheel'\\]"),
+    (BASE.replace('kind = "roundabout"', 'kind = "csv"\npath = "missing.csv"\ncolumn = "a"'),
+     "does not exist"),
+    ('platform = "nope"\n' + BASE, "platform 'nope' not found"),
+    ("name = 1\n[signal", "invalid TOML"),
+])
+def test_bad_problems(tmp_path, body, match):
+    p = tmp_path / "p.toml"
+    p.write_text(body)
+    with pytest.raises(ProblemError, match=match):
+        load_problem(p)
+
+
+def test_bad_platform_geometry(tmp_path):
+    p = tmp_path / "short.toml"
+    p.write_text("stroke_m = 0.2\nleg_min_m = 0.9\nleg_max_m = 1.0\n")
+    with pytest.raises(ProblemError, match="home leg length 0.8132 m lies outside"):
+        load_platform(p)
+    p.write_text("top_radius_m = -0.35\n")
+    with pytest.raises(ProblemError, match="top_radius = -0.35 must be a positive"):
+        load_platform(p)
