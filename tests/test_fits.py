@@ -1,0 +1,143 @@
+"""The fits against the thesis: baseline, segmented-trapezoid NLP and free-form optimum.
+
+Reference values: thesis Tables II.1 (exp 1 parameters), II.3 conditions (exp 2), II.5 (exp 3).
+Each thesis problem is solved once per method (module fixtures) and checked for several properties.
+"""
+import math
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from tiltmpc import evaluate_segments, load_problem, solve
+from tiltmpc.cue import G
+from tiltmpc.geometry import PlatformGeometry
+from tiltmpc.nlp import casadi_leg_lengths
+from tiltmpc.problem import Limits, Problem
+from tiltmpc.signals import roundabout
+
+THESIS = Path(__file__).resolve().parent.parent / "problems" / "thesis"
+NAMES = ("exp1_benchmark", "exp2_roundabout", "exp3_drift")
+
+
+@pytest.fixture(scope="module")
+def solved():
+    out = {}
+    for name in NAMES:
+        p = load_problem(THESIS / f"{name}.toml")
+        out[name] = (p, {m: solve(p, m) for m in ("baseline", "nlp", "freeform")})
+    return out
+
+
+def test_exp1_recovers_table_II_1(solved):
+    p, res = solved["exp1_benchmark"]
+    r = res["nlp"]
+    assert r.status == "optimal"
+    assert len(r.segments) == 1
+    s = r.segments[0]
+    # Table II.1: T = 6 s, t_acc = 1.5 s, t_dec = 4.5 s, omega_max = 0.09 rad/s (1e-3 relative)
+    assert (s.T, s.t_acc, s.t_dec, s.omega_max) == pytest.approx((6.0, 1.5, 4.5, 0.09), rel=1e-3)
+    assert s.t_start == pytest.approx(1.0, abs=1e-3)
+    assert r.metrics.rms_error_g < 1e-4
+
+
+def test_exp2_meets_thesis_fit_conditions(solved):
+    p, res = solved["exp2_roundabout"]
+    r = res["nlp"]
+    # thesis condition b): final tilt matching the sustained lateral acceleration (within 0.2 deg)
+    v, R = 25 / 3.6, 20.0
+    th_sustained = math.asin(v ** 2 / R / G)
+    assert abs(r.trajectory.theta[-1] - th_sustained) < math.radians(0.2)
+    assert r.metrics.rms_error_g < 1e-2          # condition a) tightened to the issue's 1e-2 g
+    assert np.max(np.abs(r.trajectory.omega)) <= math.radians(3.5) * (1 + 1e-9)
+
+
+def test_exp3_no_worse_than_table_II_5(solved):
+    p, res = solved["exp3_drift"]
+    r = res["nlp"]
+    # Table II.5's own parameters on the same signal, jumps executed at the 100 deg/s^2 cap
+    ref = evaluate_segments(p, p.reference.segments, p.reference.t_start, realize_jumps=True)
+    assert np.max(np.abs(ref.trajectory.alpha)) <= math.radians(100) * (1 + 1e-9)
+    assert r.metrics.rms_error_g <= ref.metrics.rms_error_g
+    assert np.max(np.abs(r.trajectory.alpha)) <= math.radians(100) * (1 + 1e-9)
+    assert len(r.segments) >= 2                   # bidirectional: several segments
+
+
+@pytest.mark.parametrize("name", NAMES)
+def test_every_trajectory_respects_its_limits(solved, name):
+    p, res = solved[name]
+    for m, r in res.items():
+        if m == "baseline":
+            continue                              # the thesis method caps the rate only
+        v = r.metrics.violations
+        assert not v.any(1e-9), (m, v)
+        tr = r.trajectory
+        assert np.all(np.abs(tr.omega) <= p.limits.max_rate * (1 + 1e-9))
+        assert np.all(np.abs(tr.alpha) <= p.limits.max_accel * (1 + 1e-9))
+        assert np.all(np.abs(tr.theta) <= p.limits.max_tilt)
+        # the cue column is the model of the tilt columns (Eq. 4)
+        assert tr.a_cue == pytest.approx(G * np.sin(tr.theta) + p.r * tr.alpha)
+
+
+@pytest.mark.parametrize("name", NAMES)
+def test_nlp_at_least_as_good_as_baseline(solved, name):
+    p, res = solved[name]
+    assert res["nlp"].metrics.rms_error_g <= res["baseline"].metrics.rms_error_g * (1 + 1e-9)
+
+
+@pytest.mark.parametrize("name", [
+    "exp1_benchmark",
+    pytest.param("exp2_roundabout", marks=pytest.mark.xfail(strict=True, reason=(
+        "the free form follows the low-passed accelerometer noise and uses the cue model's "
+        "unobservable tilt oscillation (g theta + r theta'' = 0 at sqrt(g/r) = 3.7 rad/s); one "
+        "trapezoid cannot: NLP ~2.2x the free form"))),
+    "exp3_drift"])
+def test_nlp_within_1_5x_of_free_form(solved, name):
+    p, res = solved[name]
+    assert res["nlp"].metrics.rms_error_g <= 1.5 * res["freeform"].metrics.rms_error_g + 1e-6
+
+
+def test_casadi_leg_lengths_equal_closed_form():
+    g = PlatformGeometry()
+    import casadi as ca
+    th = ca.SX.sym("th")
+    f = ca.Function("f", [th], [casadi_leg_lengths(g, th, "roll")])
+    for angle in np.linspace(-0.3, 0.3, 7):
+        assert np.array(f(angle)).ravel() == pytest.approx(g.leg_lengths_tilt(angle)[0], abs=1e-12)
+
+
+def test_short_stroke_is_honoured():
+    """A deliberately short stroke: the fit stays inside it where the long-stroke fit would not."""
+    sig = roundabout(25.0, 20.0, straight_s=1.0, transition_m=30.0, hold_s=2.0)
+    lim = Limits(max_rate=math.radians(6))
+    long = Problem("long", sig, lim, platform=PlatformGeometry(stroke=0.4))
+    short = Problem("short", sig, lim, platform=PlatformGeometry(stroke=0.12))
+    r_long = solve(long, "nlp")
+    lengths = short.platform.leg_lengths_tilt(r_long.trajectory.theta)
+    assert lengths.max() > short.platform.leg_max + 1e-3        # would violate the short stroke
+    r_short = solve(short, "nlp")
+    L = short.platform.leg_lengths_tilt(r_short.trajectory.theta)
+    assert L.max() <= short.platform.leg_max and L.min() >= short.platform.leg_min
+    assert r_short.status in ("out_of_reach", "suboptimal")
+    assert any("try scale <=" in w for w in r_short.warnings)
+
+
+def test_out_of_reach_signal_returns_best_feasible_with_warning():
+    sig = roundabout(40.0, 20.0, straight_s=1.0, transition_m=20.0, hold_s=2.0)   # 0.63 g sustained
+    p = Problem("big", sig, Limits(max_rate=math.radians(6)))
+    r = solve(p, "baseline")
+    assert r.status == "out_of_reach"
+    (w,) = [w for w in r.warnings if "exceeds the largest renderable" in w]
+    assert "0.34" in w or "try scale <=" in w
+
+
+def test_baseline_segments_follow_sign_changes():
+    # a slow sine over 1.5 periods: the implied tilt rises, falls, rises, falls: four runs
+    t = np.arange(0, 12.0, 0.01)
+    from tiltmpc.signals import Signal
+    a = 0.15 * G * np.sin(2 * np.pi * t / 8.0)
+    p = Problem("sine", Signal(t, a), Limits(max_rate=math.radians(6)))
+    r = solve(p, "baseline")
+    signs = [np.sign(s.omega_max) for s in r.segments if abs(s.omega_max) > 1e-4]
+    assert signs == [1, -1, 1, -1]
