@@ -1,0 +1,152 @@
+"""Batch: rows, error rows, resumability, local processes vs Dask, comparison totals."""
+import csv
+import shutil
+from pathlib import Path
+
+import pytest
+
+from tiltmpc.batch import compare, discover, input_hash, run_batch, summary_markdown, write_comparison
+from tiltmpc.cli import main
+from tiltmpc.errors import ProblemError
+
+ROOT = Path(__file__).resolve().parents[1]
+
+SHORT = """name = "{name}"
+provenance = "test: synthesized speed event"
+axis = "pitch"
+[signal]
+kind = "speed_event"
+speed_kmh = [[0.0, 0.0], [{t}, 30.0]]
+onset_s = 0.3
+lead_s = 0.5
+tail_s = 1.0
+rate_hz = 50.0
+[limits]
+max_rate_deg_s = 6.0
+"""
+
+
+@pytest.fixture
+def lib(tmp_path):
+    d = tmp_path / "lib"
+    d.mkdir()
+    (d / "a.toml").write_text(SHORT.format(name="a", t=3.0))
+    (d / "b.toml").write_text(SHORT.format(name="b", t=4.0))
+    (d / "broken.toml").write_text("[signal]\nkind = 'nonsense'\n")
+    (d / "missing_log.toml").write_text('provenance = "test"\n[signal]\nkind = "csv"\nformat = "can"\n'
+                                        'path = "no/such/log.csv"\ncolumn = "Lateral Gs"\n')
+    (d / "platform.toml").write_text('name = "p"\nbase_radius_m = 0.45\n')   # not a problem: skipped
+    return d
+
+
+def _rows(out):
+    with (out / "results.csv").open() as fh:
+        return list(csv.DictReader(fh))
+
+
+def test_batch_rows_errors_and_resume(lib, tmp_path):
+    out = tmp_path / "out"
+    res = run_batch([lib], ["baseline"], out, jobs=1, progress=False)
+    rows = {r["problem"]: r for r in _rows(out)}
+    assert set(rows) == {"a", "b", "broken", "missing_log"}
+    assert rows["a"]["status"] == "optimal" and float(rows["a"]["rms_error_g"]) > 0
+    assert float(rows["a"]["worst_violation"]) == 0.0
+    assert rows["broken"]["status"] == "error" and "nonsense" in rows["broken"]["message"]
+    assert rows["missing_log"]["status"] == "error" and "log.csv" in rows["missing_log"]["message"]
+    assert {r["problem"] for r in res.failed} == {"broken", "missing_log"}
+    assert (out / "a" / "baseline" / "plot.png").is_file() and (out / "summary.md").is_file()
+    assert "error 2" in (out / "summary.md").read_text()
+    # rerun: everything reused
+    again = run_batch([lib], ["baseline"], out, jobs=1, progress=False)
+    assert again.computed == 0 and again.reused == 4
+    # change one problem: only it is recomputed
+    (lib / "b.toml").write_text(SHORT.format(name="b", t=5.0))
+    third = run_batch([lib], ["baseline"], out, jobs=1, progress=False)
+    assert third.computed == 1
+    # deleting a result's files forces it to be recomputed too
+    shutil.rmtree(out / "a")
+    assert run_batch([lib], ["baseline"], out, jobs=1, progress=False).computed == 1
+
+
+def test_hash_covers_the_signal_data_file(tmp_path):
+    log = tmp_path / "log.csv"
+    log.write_text("Seconds,Lateral Gs\n0,0\n0.1,0.1\n0.2,0.1\n")
+    prob = tmp_path / "p.toml"
+    prob.write_text('[signal]\nkind = "csv"\nformat = "can"\npath = "log.csv"\n')
+    h1 = input_hash(prob, "nlp")
+    assert input_hash(prob, "baseline") != h1
+    log.write_text("Seconds,Lateral Gs\n0,0\n0.1,0.2\n0.2,0.1\n")
+    assert input_hash(prob, "nlp") != h1
+
+
+def test_jobs_two_matches_jobs_one(lib, tmp_path):
+    files = [lib / "a.toml", lib / "b.toml"]
+    r1 = run_batch(files, ["baseline"], tmp_path / "o1", jobs=1, progress=False, plot=False)
+    r2 = run_batch(files, ["baseline"], tmp_path / "o2", jobs=2, progress=False, plot=False)
+    k = lambda rs: {(r["problem"], r["method"]): round(float(r["rms_error_g"]), 12) for r in rs}
+    assert k(r1.rows) == k(r2.rows) and len(r1.rows) == 2
+
+
+def test_dask_local_cluster(lib, tmp_path):
+    pytest.importorskip("distributed")
+    r = run_batch([lib / "a.toml"], ["baseline"], tmp_path / "od", jobs=1, dask="local", progress=False, plot=False)
+    local = run_batch([lib / "a.toml"], ["baseline"], tmp_path / "ol", jobs=1, progress=False, plot=False)
+    assert r.rows[0]["status"] == "optimal"
+    assert float(r.rows[0]["rms_error_g"]) == pytest.approx(float(local.rows[0]["rms_error_g"]), rel=1e-12)
+
+
+def test_discover_and_bad_inputs(lib, tmp_path):
+    names = {f.name for f in discover([lib, lib / "a.toml"])}
+    assert names == {"a.toml", "b.toml", "broken.toml", "missing_log.toml"}
+    with pytest.raises(ProblemError, match="neither a problem file nor a folder"):
+        discover([tmp_path / "nope"])
+    with pytest.raises(ProblemError, match="method 'magic'"):
+        run_batch([lib], ["magic"], tmp_path / "o", progress=False)
+    with pytest.raises(ProblemError, match="jobs"):
+        run_batch([lib], ["baseline"], tmp_path / "o", jobs=0, progress=False)
+
+
+def _row(problem, method, rms, mx, viol=0.0, status="optimal"):
+    return {"problem": problem, "method": method, "status": status, "rms_error_g": str(rms),
+            "max_abs_error_g": str(mx), "worst_violation": str(viol), "worst_violation_limit": "",
+            "solve_time_s": "0.1"}
+
+
+def test_compare_totals_by_hand():
+    rows = [_row("p1", "baseline", 0.04, 0.1), _row("p1", "nlp", 0.01, 0.05), _row("p1", "freeform", 0.008, 0.04),
+            _row("p2", "baseline", 0.02, 0.1), _row("p2", "nlp", 0.01, 0.1), _row("p2", "freeform", 0.01, 0.1),
+            _row("p3", "baseline", 0.01, 0.1), _row("p3", "nlp", 0.02, 0.1, viol=0.01),
+            _row("p4", "baseline", 0.01, 0.1), _row("p4", "nlp", 0.0, 0.0, status="error")]
+    c = compare(rows)
+    p1 = next(e for e in c.problems if e["problem"] == "p1")
+    assert p1["nlp_rms_ratio"] == pytest.approx(0.25) and p1["nlp_max_ratio"] == pytest.approx(0.5)
+    t = c.totals["nlp"]
+    # factors baseline/nlp: 4, 2, 0.5 -> median 2; p4 errored and is not compared
+    assert t["compared"] == 3 and t["wins"] == 2 and list(t["losses"]) == ["p3"]
+    assert t["median_factor"] == pytest.approx(2.0)
+    assert t["violations"] == ["p3"]
+    assert c.totals["freeform"]["median_factor"] == pytest.approx(3.5)   # factors 0.04/0.008 = 5 and 2
+    from tiltmpc.report import comparison_markdown
+    md = comparison_markdown(c)
+    assert "| p1 | 4.00e-02 | 1.00e-02 | 8.00e-03 | 0.250 | 0.200 |" in md
+    assert "better on 2" in md and "p3 (RMS x2.000)" in md
+
+
+def test_cli_batch_and_compare(lib, tmp_path, capsys):
+    out = tmp_path / "cli"
+    code = main(["batch", str(lib / "a.toml"), str(lib / "broken.toml"), "--methods", "baseline,nlp",
+                 "--out", str(out), "--quiet", "--compare", "--no-plot"])
+    assert code == 1                                   # broken.toml failed: the exit code says so
+    assert "failed: broken" in capsys.readouterr().err
+    rows = _rows(out)
+    ok = [r for r in rows if r["problem"] == "a"]
+    assert {r["method"] for r in ok} == {"baseline", "nlp"}
+    nlp = next(r for r in ok if r["method"] == "nlp")
+    assert float(nlp["worst_violation"]) <= 1e-6
+    assert float(nlp["rms_error_g"]) <= float(next(r for r in ok if r["method"] == "baseline")["rms_error_g"]) + 1e-12
+    assert main(["compare", str(out)]) == 0
+    assert (out / "comparison.md").is_file() and (out / "comparison.png").is_file()
+    assert main(["compare", str(tmp_path / "empty")]) == 2
+    assert "no results to compare" in capsys.readouterr().err
+    assert "| a |" in summary_markdown(rows)
+    write_comparison(out, plot=False)
