@@ -1,0 +1,70 @@
+"""The CLI's contract: output files, exact column names, summary keys, clear errors."""
+import csv
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from tiltmpc.cli import main
+from tiltmpc.cue import G
+
+EXP1 = Path(__file__).resolve().parent.parent / "problems" / "thesis" / "exp1_benchmark.toml"
+
+
+def read_csv(path):
+    with open(path) as fh:
+        rows = list(csv.reader(fh))
+    return rows[0], np.array(rows[1:], float)
+
+
+def test_solve_problem_writes_contract_files(tmp_path, capsys):
+    out = tmp_path / "o"
+    assert main(["solve", str(EXP1), "--method", "baseline", "--out", str(out)]) == 0
+    header, data = read_csv(out / "trajectory.csv")
+    assert header == ["t", "a_ref", "theta", "omega", "alpha", "a_cue"]
+    s = json.loads((out / "summary.json").read_text())
+    for key in ("method", "status", "rms_error_g", "max_abs_error_g", "solve_time_s", "limits", "segments"):
+        assert key in s
+    assert set(s["limits"]) >= {"max_rate_rad_s", "max_accel_rad_s2", "max_tilt_rad"}
+    assert s["method"] == "baseline"
+    assert set(s["segments"][0]) >= {"T", "t_acc", "t_dec", "omega_max"}
+    assert (out / "plot.png").stat().st_size > 1000
+    # the summary's error is the trajectory's: recompute from the CSV (SI columns)
+    err = (data[:, 5] - data[:, 1]) / G
+    assert s["rms_error_g"] == pytest.approx(math.sqrt(np.mean(err ** 2)), rel=1e-6)
+    assert "exp1_benchmark: baseline" in capsys.readouterr().out
+
+
+def test_solve_ad_hoc_csv(tmp_path):
+    t = np.arange(0, 6, 0.01)
+    a = np.clip(t - 1, 0, 2) * 0.05                     # ramp to 0.1 g
+    p = tmp_path / "sig.csv"
+    p.write_text("time,lat\n" + "\n".join(f"{x:.2f},{y:.6f}" for x, y in zip(t, a)) + "\n")
+    out = tmp_path / "o"
+    rc = main(["solve", "--signal", str(p), "--column", "lat", "--unit", "g", "--time-column", "time",
+               "--max-rate-deg", "3", "--method", "nlp", "--out", str(out), "--no-plot"])
+    assert rc == 0
+    s = json.loads((out / "summary.json").read_text())
+    assert s["limits"]["max_rate_rad_s"] == pytest.approx(math.radians(3))
+    header, data = read_csv(out / "trajectory.csv")
+    assert np.all(np.abs(data[:, 3]) <= math.radians(3) * (1 + 1e-9))
+    assert s["rms_error_g"] < 0.01
+
+
+@pytest.mark.parametrize("args, match", [
+    (["--signal", "{csv}", "--column", "nope"], "no column 'nope'"),
+    (["--signal", "{csv}", "--column", "lat", "--unit", "furlongs"], "unit 'furlongs'"),
+    (["--signal", "{csv}", "--column", "lat", "--max-rate-deg", "-3"], "--max-rate-deg = -3.0 must be > 0"),
+    (["{missing}"], "does not exist"),
+    ([], "give a PROBLEM.toml"),
+])
+def test_bad_input_is_one_clear_line(tmp_path, capsys, args, match):
+    p = tmp_path / "sig.csv"
+    p.write_text("t,lat\n0,0\n0.01,0.01\n0.02,0.02\n")
+    args = [a.format(csv=p, missing=tmp_path / "missing.toml") for a in args]
+    assert main(["solve", *args, "--out", str(tmp_path / "o")]) == 2
+    err = capsys.readouterr().err
+    assert match in err
+    assert "Traceback" not in err
