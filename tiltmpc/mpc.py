@@ -286,12 +286,15 @@ class MpcController:
             raise SolverError("MPC constraint matrix has duplicate entries (internal error)", "build")
         pos = np.empty(len(vals), dtype=np.int64)
         pos[A_ids.data.astype(np.int64) - 1] = np.arange(len(vals))
-        # variables are solved in normalised units z = D z_scaled (caps -> 1): ADMM needs it
+        # variables are solved in normalised units z = D z_scaled, ADMM converges only so: tilt and
+        # acceleration by their caps, rate and jerk by what one period at the acceleration cap does
+        # (max_accel h, max_accel / h), which balances the dynamics rows at any rate (tested: fewer
+        # OSQP iterations at 20 and 100 Hz than scaling every variable by its own cap)
         dsc = np.ones(nz)
-        caps = (limits.max_tilt, limits.max_rate, limits.max_accel)
-        for j in range(3):
-            dsc[j:self._nx:3] = caps[j]
-        dsc[self._iu:self._iu + N] = self.max_jerk
+        dsc[0:self._nx:3] = limits.max_tilt
+        dsc[1:self._nx:3] = limits.max_accel * h
+        dsc[2:self._nx:3] = limits.max_accel
+        dsc[self._iu:self._iu + N] = limits.max_accel / h
         self._dsc = dsc
         vals_sc = np.asarray(vals) * dsc[np.asarray(cols)]
         self._A = sp.csc_matrix((vals_sc[A_ids.data.astype(np.int64) - 1], A_ids.indices,
