@@ -211,16 +211,54 @@ def build_trapezoid_nlp(problem: Problem, guess: TrapezoidGuess):
     tail = Tsig - guess.t0 - sum(gp + sum(d) for gp, d, _, _ in guess.segments)
     J += phase_cost(tc, Tsig - tc, th, 0.0, 0.0, max(tail, 0.0))
     tq = ca.vertcat(*[tt for tt, _, _ in terms])
-    e = ca.vertcat(*[c for _, _, c in terms]) - ref.map(tq.numel())(tq.T).T
-    J = ca.dot(ca.vertcat(*[wt for _, wt, _ in terms]), e ** 2)
+    cq = ca.vertcat(*[c for _, _, c in terms])
+    wq = ca.vertcat(*[wt for _, wt, _ in terms])
+    e = cq - ref.map(tq.numel())(tq.T).T
+    J_extra = 0
     if problem.settings.final_tilt_weight > 0:
         th_target = math.asin(max(-1.0, min(1.0, float(sig.a[-1]) / G)))
-        J += problem.settings.final_tilt_weight * Tsig * G ** 2 * (th - th_target) ** 2
+        J_extra = problem.settings.final_tilt_weight * Tsig * G ** 2 * (th - th_target) ** 2
+    g = ca.vertcat(*g)
+    J = (ca.dot(wq, e ** 2) + J_extra) / Tsig
     opts = dict(_IPOPT_QUIET)
     opts.update({"ipopt.max_iter": problem.settings.max_iter, "ipopt.tol": 1e-11,
-                 "ipopt.acceptable_tol": 1e-7, "ipopt.acceptable_iter": 8, "ipopt.mu_strategy": "adaptive"})
-    solver = ca.nlpsol("trapezoid", "ipopt", {"x": x, "f": J / Tsig, "g": ca.vertcat(*g)}, opts)
+                 "ipopt.acceptable_tol": 1e-7, "ipopt.acceptable_iter": 8, "ipopt.mu_strategy": "adaptive",
+                 "hess_lag": _hessian_of_lagrangian(x, e, wq, cq, (J_extra) / Tsig, g, Tsig)})
+    solver = ca.nlpsol("trapezoid", "ipopt", {"x": x, "f": J, "g": g}, opts)
     return solver, np.array(x0), np.array(lbx), np.array(ubx), np.array(lbg), np.array(ubg)
+
+
+def _hessian_of_lagrangian(x, e, w, c, J_extra, g, T):
+    """Exact Hessian of the Lagrangian, assembled from first derivatives of the reference.
+
+    J = sum_i w_i e_i^2 / T with e = c(x) - a_ref(t(x)); the node times t and the weights w are
+    linear in x and the interpolant is piecewise linear (a_ref'' = 0), so
+
+        T/2 * d2J = Je' W Je + Jw' E Je + Je' E Jw + d2(sum_i w_i e_i c_i)|_(w, e frozen)
+
+    which needs the interpolant only through its slope (casadi's own Hessian of the mapped
+    interpolant costs ~40x a gradient here).
+    """
+    n = e.numel()
+    w_fix, e_fix = ca.SX.sym("w_fix", n), ca.SX.sym("e_fix", n)
+    lam_g = ca.SX.sym("lam_g", g.numel())
+    ev = ca.Function("ev", [x], [e, w])
+    parts = ca.Function("parts", [x, w_fix, e_fix], [
+        ca.jacobian(e, x), ca.jacobian(w, x),
+        ca.hessian(ca.dot(w_fix * e_fix, c), x)[0]])
+    rest = ca.Function("rest", [x, lam_g], [ca.hessian(J_extra, x)[0], ca.hessian(ca.dot(lam_g, g), x)[0]])
+    X = ca.MX.sym("x", x.numel())
+    P = ca.MX.sym("p", 0)
+    LF = ca.MX.sym("lam_f")
+    LG = ca.MX.sym("lam_g", g.numel())
+    ee, ww = ev(X)
+    Je, Jw, H2 = parts(X, ww, ee)
+    WJe = ca.diag(ww) @ Je
+    EJe = ca.diag(ee) @ Je
+    H_obj = 2 / T * (Je.T @ WJe + Jw.T @ EJe + EJe.T @ Jw + H2)
+    H_extra, H_con = rest(X, LG)
+    H = LF * (H_obj + H_extra) + H_con
+    return ca.Function("nlp_hess_l", [X, P, LF, LG], [ca.triu(H)], ["x", "p", "lam_f", "lam_g"], ["hess_gamma_x_x"])
 
 
 def _knots(t0, segs):
