@@ -30,7 +30,7 @@ from dataclasses import dataclass
 import casadi as ca
 import numpy as np
 
-from .cue import G
+from .cue import G, metrics
 from .fit import FitResult, finish
 from .geometry import PlatformGeometry
 from .problem import Problem
@@ -291,11 +291,7 @@ def _solve_from(problem: Problem, guess: TrapezoidGuess):
     sol = solver(x0=np.clip(x0, lbx, ubx), lbx=lbx, ubx=ubx, lbg=lbg, ubg=ubg)
     stats = solver.stats()
     xv = np.array(sol["x"]).ravel()
-    prof = profile_from_x(xv, guess)
-    status = _status(stats)
-    if status != "failed":
-        prof = _polish(problem, xv, guess, prof)
-    return prof, status, int(stats.get("iter_count", 0)), t_solve - t_build, time.perf_counter() - t_solve
+    return xv, _status(stats), int(stats.get("iter_count", 0)), t_solve - t_build, time.perf_counter() - t_solve
 
 
 def _sampled_cost(problem: Problem, prof: RateProfile) -> float:
@@ -385,23 +381,26 @@ def fit_trapezoid_nlp(problem: Problem) -> FitResult:
         guess = guess_from_profile(prof, problem.limits.max_accel, float(sig.t[-1]))
         if not guess.segments:
             continue
-        p, status, it, tb, _ = _solve_from(problem, guess)
+        xv, status, it, tb, _ = _solve_from(problem, guess)
         build_time += tb
         iters += it
-        res = finish(problem, "nlp", status, p.sample(sig.t, r=problem.r, axis=problem.axis), profile=p)
-        candidates.append((not res.metrics.violations.any(1e-9), -res.metrics.rms_error_g, name, res, p))
+        p = profile_from_x(xv, guess)
+        m = metrics(p.sample(sig.t, r=problem.r, axis=problem.axis), sig.a, problem.limits, problem.platform)
+        candidates.append((not m.violations.any(1e-9), -m.rms_error_g, name, status, p, xv, guess))
     warnings = []
     if not candidates:
         p, status, chosen = RateProfile(np.array([0.0]), np.array([0.0])), "optimal", "none"
         warnings.append("the signal implies no tilt motion: the fit is the neutral pose")
     else:
-        feasible, _, chosen, res, p = max(candidates, key=lambda c: (c[0], c[1]))
-        status = res.status if feasible else "failed"
+        feasible, _, chosen, status, p, xv, guess = max(candidates, key=lambda c: (c[0], c[1]))
+        if status != "failed":
+            p = _polish(problem, xv, guess, p)
         if not feasible:
+            status = "failed"
             warnings.append("no start gave a trajectory within the limits")
-        if base.metrics.rms_error_g < res.metrics.rms_error_g and not base.metrics.violations.any(1e-9):
-            warnings.append(f"NLP ({res.metrics.rms_error_g:.3e} g) did not improve on the baseline "
-                            f"({base.metrics.rms_error_g:.3e} g)")
+        rms = metrics(p.sample(sig.t, r=problem.r, axis=problem.axis), sig.a).rms_error_g
+        if base.metrics.rms_error_g < rms and not base.metrics.violations.any(1e-9):
+            warnings.append(f"NLP ({rms:.3e} g) did not improve on the baseline ({base.metrics.rms_error_g:.3e} g)")
     traj = p.sample(sig.t, r=problem.r, axis=problem.axis)
     segs = profile_to_segments(p)
     return finish(problem, "nlp", status, traj, segments=segs, profile=p, build_time_s=build_time,
