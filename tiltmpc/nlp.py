@@ -160,7 +160,7 @@ def _gauss(n: int):
     return (x + 1) / 2, w / 2
 
 
-def build_trapezoid_nlp(problem: Problem, guess: TrapezoidGuess):
+def build_trapezoid_nlp(problem: Problem, guess: TrapezoidGuess, max_iter: int | None = None):
     """The segmented-trapezoid NLP of one sign structure: (solver, x0, lbx, ubx, lbg, ubg).
 
     Variables: t0, then per segment [gap, d_1..d_P, alpha_1..alpha_P].
@@ -221,7 +221,7 @@ def build_trapezoid_nlp(problem: Problem, guess: TrapezoidGuess):
     g = ca.vertcat(*g)
     J = (ca.dot(wq, e ** 2) + J_extra) / Tsig
     opts = dict(_IPOPT_QUIET)
-    opts.update({"ipopt.max_iter": problem.settings.max_iter, "ipopt.tol": 1e-11,
+    opts.update({"ipopt.max_iter": max_iter or problem.settings.max_iter, "ipopt.tol": 1e-11,
                  "ipopt.acceptable_tol": 1e-7, "ipopt.acceptable_iter": 8, "ipopt.mu_strategy": "adaptive",
                  "hess_lag": _hessian_of_lagrangian(x, e, wq, cq, (J_extra) / Tsig, g, Tsig)})
     solver = ca.nlpsol("trapezoid", "ipopt", {"x": x, "f": J, "g": g}, opts)
@@ -284,9 +284,9 @@ def profile_from_x(xv, guess: TrapezoidGuess) -> RateProfile:
     return _knots(xv[0], segs)
 
 
-def _solve_from(problem: Problem, guess: TrapezoidGuess):
+def _solve_from(problem: Problem, guess: TrapezoidGuess, max_iter: int | None = None):
     t_build = time.perf_counter()
-    solver, x0, lbx, ubx, lbg, ubg = build_trapezoid_nlp(problem, guess)
+    solver, x0, lbx, ubx, lbg, ubg = build_trapezoid_nlp(problem, guess, max_iter)
     t_solve = time.perf_counter()
     sol = solver(x0=np.clip(x0, lbx, ubx), lbx=lbx, ubx=ubx, lbg=lbg, ubg=ubg)
     stats = solver.stats()
@@ -381,7 +381,9 @@ def fit_trapezoid_nlp(problem: Problem) -> FitResult:
         guess = guess_from_profile(prof, problem.limits.max_accel, float(sig.t[-1]))
         if not guess.segments:
             continue
-        xv, status, it, tb, _ = _solve_from(problem, guess)
+        # the baseline start gets the full iteration budget, further starts a third of it
+        budget = None if name == "baseline" else max(problem.settings.max_iter // 3, 10)
+        xv, status, it, tb, _ = _solve_from(problem, guess, budget)
         build_time += tb
         iters += it
         p = profile_from_x(xv, guess)
