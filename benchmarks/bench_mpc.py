@@ -57,7 +57,7 @@ def stats(x):
 def main() -> None:
     probs = {n: load_problem(ROOT / "problems" / "thesis" / f"{n}.toml") for n in NAMES}
     load0 = os.getloadavg()[0]
-    lines = ["### Step time, 2 s horizon at 20 Hz (40 steps), full preview",
+    lines = ["### Step time, 2 s horizon at 20 Hz (40 steps), full preview, default settings (eps 1e-3)",
              f"{REPEATS} closed-loop runs per problem; times per `step()` call [ms].", "",
              "| problem | steps | wall median | wall p99 | CPU median | CPU p99 | OSQP iter median / p99 / max |",
              "|---|---|---|---|---|---|---|"]
@@ -74,14 +74,14 @@ def main() -> None:
                  f"**{stats(c)[1]:.2f}** | |")
     lines += ["", "Target: median < 2 ms, p99 < 5 ms.", "",
               "### 100 Hz: step time against the horizon (all three problems pooled, CPU time [ms])", "",
-              "OSQP tolerances eps_abs = eps_rel in the normalised variables (default 1e-4); exp3's "
+              "OSQP tolerances eps_abs = eps_rel in the normalised variables (default 1e-3); exp3's "
               "rate-saturated stretches dominate the p99.", "",
-              "| horizon [s] | steps | eps | wall median | wall p99 | CPU median | CPU p99 | exp3 CPU p99 | iter p99 |",
-              "|---|---|---|---|---|---|---|---|---|"]
-    fits = {}
-    for eps in (1e-4, 1e-3):
+              "| horizon [s] | steps | eps | OSQP time limit | wall median | wall p99 | CPU median | CPU p99 | "
+              "exp3 CPU p99 | iter p99 |", "|---|---|---|---|---|---|---|---|---|---|"]
+    fits, fits_cpu = {}, {}
+    for eps, tl in ((1e-3, 0.0), (1e-4, 0.0), (1e-3, 0.002)):
         for hs in (0.1, 0.25, 0.5, 1.0, 2.0):
-            cfg = MpcConfig(horizon_s=hs, rate_hz=100.0, eps_abs=eps, eps_rel=eps)
+            cfg = MpcConfig(horizon_s=hs, rate_hz=100.0, eps_abs=eps, eps_rel=eps, time_limit_s=tl)
             ws, cs, its = [], [], []
             for p in probs.values():
                 w, c, it = step_times(p, cfg, repeats=1)
@@ -89,13 +89,18 @@ def main() -> None:
                 cs.append(c)
                 its.append(it)
             w, c = np.concatenate(ws), np.concatenate(cs)
-            lines.append(f"| {hs} | {cfg.steps} | {eps:g} | {stats(w)[0]:.2f} | {stats(w)[1]:.2f} | {stats(c)[0]:.2f} | "
+            lines.append(f"| {hs} | {cfg.steps} | {eps:g} | {f'{tl * 1e3:g} ms' if tl else 'none'} | {stats(w)[0]:.2f} | {stats(w)[1]:.2f} | {stats(c)[0]:.2f} | "
                          f"{stats(c)[1]:.2f} | {stats(cs[-1])[1]:.2f} | {np.percentile(np.concatenate(its), 99):.0f} |")
+            key = f"eps {eps:g}" + (f", {tl * 1e3:g} ms limit" if tl else "")
             if stats(w)[1] < 5.0:
-                fits[eps] = max(fits.get(eps, 0.0), hs)
-    fits_wall = ", ".join(f"eps {e:g}: {h} s" for e, h in fits.items()) or "none of the tested horizons"
-    lines += ["", f"Longest tested horizon at 100 Hz with wall p99 < 5 ms: **{fits_wall}**.",
-              "", "### Accuracy against the free-form optimum (2 s horizon, 20 Hz)", "",
+                fits[key] = max(fits.get(key, 0.0), hs)
+            if max(stats(x)[1] for x in cs) < 5.0:
+                fits_cpu[key] = max(fits_cpu.get(key, 0.0), hs)
+    fits_wall = "; ".join(f"{k}: {h} s" for k, h in fits.items()) or "none of the tested horizons"
+    fits_cpu = "; ".join(f"{k}: {h} s" for k, h in fits_cpu.items()) or "none of the tested horizons"
+    lines += ["", f"Longest tested horizon at 100 Hz with pooled wall p99 < 5 ms: **{fits_wall}**; "
+              f"with CPU p99 < 5 ms on every problem: **{fits_cpu}**.",
+              "", "### Accuracy against the free-form optimum (preview: full, a time in s, or none)", "",
               "RMS cue error [g] (raw, 1 Hz low-passed) and perceived RMS error [g] (otolith, unit static gain);",
               "ratio = MPC raw RMS / free-form raw RMS.", "",
               "| problem | method / preview | rms | rms low-passed | perceived rms | ratio | time above 3 deg/s [s] |",
@@ -105,11 +110,20 @@ def main() -> None:
         e0 = ff.metrics.rms_error_g
         lines.append(f"| {n} | freeform | {e0:.5f} | {ff.metrics.rms_error_g_lowpass:.5f} | "
                      f"{ff.extra['perceived_rms_error_g']:.5f} | 1 | {ff.extra['time_above_rotation_threshold_s']:.2f} |")
-        for prev in ("full", "1.0", "0.5", "none"):
-            r = solve(replace(p, settings=replace(p.settings, mpc_preview=prev, mpc_horizon_s=2.0,
-                                                  mpc_rate_hz=20.0)), "mpc")
+        for prev, hz, hs in (("full", 20, 2.0), ("1.0", 20, 2.0), ("0.5", 20, 2.0), ("none", 20, 2.0),
+                             ("full", 100, 0.5), ("full", 100, 2.0)):
+            r = solve(replace(p, settings=replace(p.settings, mpc_preview=prev, mpc_horizon_s=hs,
+                                                  mpc_rate_hz=float(hz))), "mpc")
+            if hz == 100 and hs == 2.0:   # and the same with a 2 ms OSQP deadline per step
+                from tiltmpc.mpc import config_from_problem, fit_mpc
+                pp = replace(p, settings=replace(p.settings, mpc_horizon_s=hs, mpc_rate_hz=100.0))
+                rl = fit_mpc(pp, config_from_problem(pp, time_limit_s=0.002))
+                lines.append(f"| {n} | mpc 100 Hz 2.0 s / full, 2 ms OSQP limit | {rl.metrics.rms_error_g:.5f} | "
+                             f"{rl.metrics.rms_error_g_lowpass:.5f} | {rl.extra['perceived_rms_error_g']:.5f} | "
+                             + (f"{rl.metrics.rms_error_g / e0:.2f}" if e0 > 1e-5 else "n/a (optimum 0)")
+                             + f" | {rl.extra['time_above_rotation_threshold_s']:.2f} |")
             ratio = f"{r.metrics.rms_error_g / e0:.2f}" if e0 > 1e-5 else "n/a (optimum 0)"
-            lines.append(f"| {n} | mpc / {prev} | {r.metrics.rms_error_g:.5f} | {r.metrics.rms_error_g_lowpass:.5f} | "
+            lines.append(f"| {n} | mpc {hz} Hz {hs} s / {prev} | {r.metrics.rms_error_g:.5f} | {r.metrics.rms_error_g_lowpass:.5f} | "
                          f"{r.extra['perceived_rms_error_g']:.5f} | {ratio} | "
                          f"{r.extra['time_above_rotation_threshold_s']:.2f} |")
     lines += ["", f"Load average (1 min) at start / end: {load0:.2f} / {os.getloadavg()[0]:.2f} "

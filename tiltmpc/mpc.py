@@ -100,8 +100,8 @@ class MpcConfig:
     stroke_margin: float = 5e-4      # [m] kept from each end of the stroke
     cap_margin: float = 5e-3         # caps of tilt/rate/accel shrunk by this fraction (QP tolerance)
     linearize: bool = True           # False: fix the cue linearisation at theta_bar = 0
-    eps_abs: float = 1e-4            # OSQP tolerances, in the normalised variables (caps = 1)
-    eps_rel: float = 1e-4
+    eps_abs: float = 1e-3            # OSQP tolerances in the normalised variables; 1e-4 changed the
+    eps_rel: float = 1e-3            # thesis RMS errors by < 2e-5 g at 5x the p99 iterations (bench)
     max_iter: int = 4000
     time_limit_s: float = 0.0        # OSQP wall-time limit per step [s]; 0 = none (set it when live)
 
