@@ -246,3 +246,15 @@ def test_no_preview_costs_accuracy():
     full = solve(p, "mpc").metrics.rms_error_g
     none = solve(replace(p, settings=replace(p.settings, mpc_preview="none")), "mpc").metrics.rms_error_g
     assert none > 1.2 * full
+
+
+def test_infeasible_step_falls_back_instead_of_raising():
+    # a measured rate of 10x the cap cannot be brought back within one period at this jerk cap:
+    # the QP is primal infeasible; step() returns a finite command marked "fallback" (an outcome)
+    c = MpcController(MpcConfig(horizon_s=0.5), Limits(max_rate=0.05, max_jerk=0.1), PlatformGeometry(),
+                      "roll", R_HEAD)
+    cmd = c.step([0.0, 0.5, 0.0], [0.0])
+    assert cmd.status == "fallback"
+    assert np.isfinite(cmd.jerk) and abs(cmd.jerk) <= 0.1
+    cmd2 = c.step(cmd.next_state, [0.0])                # and the controller keeps working
+    assert np.all(np.isfinite(cmd2.next_state))

@@ -18,13 +18,16 @@ QP over ``z = (x_0..x_N, u_0..u_{N-1}, y_1..y_N)``::
     min  h sum_k [ w_cue (y_k - a_ref_k)^2 + w_rate omega_k^2 + w_jerk u_k^2 ]
          + w_wash_tilt theta_N^2 + w_wash_rate omega_N^2 + w_wash_accel alpha_N^2   (terminal washout)
     s.t. x_0 = measured state, dynamics, the cue rows above,
-         |theta| <= max_tilt, |omega| <= max_rate, |alpha| <= max_accel, |u| <= max_jerk,
+         |theta| <= max_tilt, |omega| <= max_rate, |alpha| <= max_accel, |u| <= max_jerk
+         (caps shrunk by cap_margin), |omega_k + h alpha_k / 2| <= max_rate (the rate between
+         instants, see below),
          leg_min + margin <= L_i(theta_bar_k) + L_i'(theta_bar_k) (theta_k - theta_bar_k) <= leg_max - margin
 
 The cue output ``y`` is a variable so that ``P`` never changes: a step updates
 ``q`` (reference), ``l``/``u`` (state, offsets, stroke bounds) and the
 linearisation values in ``A`` through ``update(Ax=..., Ax_idx=...)`` (the sparsity
-is fixed at build), then warm-starts from the shifted previous solution.
+is fixed at build), then warm-starts from the shifted previous primal and dual
+solution.  Variables are normalised (see ``_dsc``) because ADMM needs it.
 
 When ``limits.max_jerk`` is None the jerk cap defaults to ``max_accel / 0.1 s``
 (the acceleration cap reached in 0.1 s).  Preview: ``"full"`` (the whole signal
@@ -339,7 +342,6 @@ class MpcController:
         self._z = None
         self._y = None
         self._theta_bar = None
-        self._prev_status = None
 
     def _linearisation(self, theta_bar: np.ndarray):
         c = G * np.cos(theta_bar)
@@ -351,7 +353,9 @@ class MpcController:
 
         ``preview`` holds the reference cue [m/s^2] at t + dt, ..., t + N dt; a
         shorter array (at least one value) is extended by holding its last value,
-        so a live driver passes just the latest measured acceleration.
+        so a live driver passes just the latest measured acceleration.  ``state``
+        may be measured or the previous command's ``next_state`` (the model is exact).
+        A QP OSQP cannot solve returns the previous plan shifted (status "fallback").
         """
         t0 = time.perf_counter()
         N = self.N
@@ -393,7 +397,8 @@ class MpcController:
         axv = np.concatenate(ax)[self._ax_order]
         self._solver.update(q=self._q, l=self._l, u=self._u, Ax=axv, Ax_idx=self._ax_idx)
         if self._z is not None:
-            self._solver.warm_start(x=self._shifted(self._z, x0) / self._dsc, y=self._shift_dual(self._y))
+            self._solver.warm_start(x=self._shifted(self._z, x0) / self._dsc,
+                                    y=self._shift_dual(self._y) if self._y is not None else None)
         res = self._solver.solve(raise_error=False)
         status = str(res.info.status)
         iters = int(res.info.iter)
