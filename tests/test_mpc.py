@@ -8,9 +8,9 @@ from scipy.linalg import solve_discrete_are
 from tiltmpc.cue import G
 from tiltmpc.errors import ProblemError
 from tiltmpc.fit import solve
-from tiltmpc.geometry import PlatformGeometry
+from tiltmpc.geometry import PlatformGeometry, leg_lengths_and_slopes
 from tiltmpc.mpc import (MpcConfig, MpcController, build_mpc, config_from_problem, discrete_model,
-                         jerk_to_trajectory, leg_lengths_and_slopes, parse_preview, preview_window)
+                         jerk_to_trajectory, parse_preview, preview_window)
 from tiltmpc.problem import Limits, Problem, Settings
 from tiltmpc.signals import roundabout, trapezoid_cue
 from tiltmpc.trapezoid import Segment

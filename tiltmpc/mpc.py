@@ -47,42 +47,11 @@ import scipy.sparse as sp
 
 from .cue import G, TiltTrajectory
 from .errors import ProblemError, SolverError
-from .geometry import PlatformGeometry
+from .geometry import PlatformGeometry, leg_lengths_and_slopes, tilt_leg_terms
 
 DEFAULT_JERK_TIME = 0.1      # [s] default jerk cap = max_accel / DEFAULT_JERK_TIME
-_AXIS_VECTORS = {"roll": np.array([1.0, 0.0, 0.0]), "pitch": np.array([0.0, -1.0, 0.0])}
 _OK = ("solved",)
 _USABLE = ("solved", "solved inaccurate", "maximum iterations reached", "run time limit reached")
-
-
-def tilt_leg_terms(geometry: PlatformGeometry, axis: str = "roll"):
-    """Constant, cos and sin coefficients (each (6, 3)) of the leg vectors of a pure tilt.
-
-    Rodrigues with the tilt axis ``k`` (+x for roll, -y for pitch, see geometry)::
-
-        l_i(theta) = h + c_i - b_i + (p_i - c_i) cos(theta) + (k x p_i) sin(theta),  c_i = k (k . p_i)
-    """
-    if axis not in _AXIS_VECTORS:
-        raise ProblemError(f"tilt axis {axis!r} is not one of {tuple(_AXIS_VECTORS)}")
-    k = _AXIS_VECTORS[axis]
-    p = geometry.top_anchors
-    c = np.outer(p @ k, k)
-    return geometry.home_translation + c - geometry.base_anchors, p - c, np.cross(k, p)
-
-
-def leg_lengths_and_slopes(geometry: PlatformGeometry, theta, axis: str = "roll", terms=None):
-    """Leg lengths L_i(theta) [m] and slopes dL_i/dtheta [m/rad] of a pure tilt, each (N, 6).
-
-    ``dL_i/dtheta = l_i . dl_i/dtheta / L_i`` with the closed form of :func:`tilt_leg_terms`;
-    pass ``terms`` (its result) to skip recomputing the anchors.
-    """
-    const, cc, ss = terms if terms is not None else tilt_leg_terms(geometry, axis)
-    th = np.atleast_1d(np.asarray(theta, float))[:, None, None]
-    co, si = np.cos(th), np.sin(th)
-    lv = const + cc * co + ss * si
-    dl = ss * co - cc * si
-    L = np.sqrt(np.einsum("nij,nij->ni", lv, lv))
-    return L, np.einsum("nij,nij->ni", lv, dl) / L
 
 
 @dataclass(frozen=True)
