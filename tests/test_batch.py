@@ -150,3 +150,12 @@ def test_cli_batch_and_compare(lib, tmp_path, capsys):
     assert "no results to compare" in capsys.readouterr().err
     assert "| a |" in summary_markdown(rows)
     write_comparison(out, plot=False)
+
+
+def test_same_file_name_in_two_folders_gets_two_output_dirs(tmp_path):
+    from tiltmpc.batch import plan
+    for sub in ("x", "y"):
+        (tmp_path / sub).mkdir()
+        (tmp_path / sub / "p.toml").write_text(SHORT.format(name=sub, t=3.0))
+    tasks = plan([tmp_path / "x", tmp_path / "y"], ["baseline"], tmp_path / "out")
+    assert len({t.out_dir for t in tasks}) == 2

@@ -192,10 +192,14 @@ def plan(paths, methods, out_dir, plot: bool = True) -> list[Task]:
         if m not in METHODS:
             raise ProblemError(f"method {m!r} is not one of {METHODS}")
     out = Path(out_dir)
+    files = discover(paths)
+    stems = [f.stem for f in files]
     tasks = []
-    for f in discover(paths):
+    for f in files:
+        # two problems with one file name (in different folders) get their folder in the name
+        slug = _slug(f.stem if stems.count(f.stem) == 1 else f"{f.parent.name}_{f.stem}")
         for m in methods:
-            tasks.append(Task(str(f), m, str(out / _slug(f.stem) / m), input_hash(f, m), plot))
+            tasks.append(Task(str(f), m, str(out / slug / m), input_hash(f, m), plot))
     return tasks
 
 
