@@ -31,12 +31,13 @@ import casadi as ca
 import numpy as np
 
 from .cue import G, metrics
-from .fit import FitResult, finish
+from .fit import FitResult, finish, reach_tilt
 from .geometry import PlatformGeometry
 from .problem import Problem
 from .trapezoid import RateProfile, limit_jumps, profile_to_segments
 
 _INTERP = "linear"
+_POLISH_BELOW = 0.02 * G   # [m/s^2] polish fits whose RMS error is below 0.02 g
 _IPOPT_QUIET = {"ipopt.print_level": 0, "print_time": False, "ipopt.sb": "yes"}
 
 
@@ -71,6 +72,17 @@ def casadi_leg_lengths(geometry: PlatformGeometry, theta, axis: str = "roll"):
 def _leg_function(geometry: PlatformGeometry, axis: str) -> ca.Function:
     th = ca.SX.sym("theta")
     return ca.Function("legs", [th], [casadi_leg_lengths(geometry, th, axis)])
+
+
+def final_tilt_target(problem: Problem, window_s: float = 1.0) -> float:
+    """Tilt of the sustained final acceleration: asin of the reference's mean over its last second [rad].
+
+    (A mean, not the last sample: a recorded signal's last sample carries its noise.)
+    """
+    sig = problem.signal
+    tail = sig.a[sig.t >= sig.t[-1] - window_s]
+    s = math.sin(reach_tilt(problem))
+    return math.asin(max(-s, min(s, float(np.mean(tail)) / G)))
 
 
 def _status(stats: dict) -> str:
@@ -163,17 +175,22 @@ def _gauss(n: int):
 def build_trapezoid_nlp(problem: Problem, guess: TrapezoidGuess, max_iter: int | None = None):
     """The segmented-trapezoid NLP of one sign structure: (solver, x0, lbx, ubx, lbg, ubg).
 
-    Variables: t0, then per segment [gap, d_1..d_P, alpha_1..alpha_P].
+    Variables: t0, then per segment [gap, d_1..d_P, alpha_1..alpha_P], then the lifted start
+    time and tilt of every segment after the first and of the final rest (multiple shooting:
+    equality constraints tie them to the previous segment's end, so each quadrature node
+    depends on its own segment's variables only and the Jacobian and Hessian stay sparse).
     """
     sig, lim, geom = problem.signal, problem.limits, problem.platform
     r, Tsig = problem.r, float(sig.t[-1])
-    P = guess.phases
+    P, K = guess.phases, len(guess.segments)
     m = 1 - 1e-6                        # caps shrunk so Ipopt's tolerance cannot leak past them
     amax, wmax, tmax = lim.max_accel * m, lim.max_rate * m, lim.max_tilt * m
     ref = ca.interpolant("a_ref", _INTERP, [sig.t], sig.a)
     nq = problem.settings.quad_nodes
     legs = _leg_function(geom, problem.axis)
-    x = ca.SX.sym("x", 1 + (1 + 2 * P) * len(guess.segments))
+    nseg = 1 + (1 + 2 * P) * K
+    x = ca.SX.sym("x", nseg + 2 * K)
+    lifted = x[nseg:]
 
     terms = []   # (node times, weights * duration, cue at the nodes); reference evaluated in one call
 
@@ -182,20 +199,29 @@ def build_trapezoid_nlp(problem: Problem, guess: TrapezoidGuess, max_iter: int |
         s, wq = _gauss(n)
         tau = d * ca.DM(s)
         terms.append((ts + tau, d * ca.DM(wq), G * ca.sin(th0 + w0 * tau + al * tau ** 2 / 2) + r * al))
-        return 0
 
-    J = phase_cost(0.0, x[0], 0.0, 0.0, 0.0, guess.t0)
+    phase_cost(0.0, x[0], 0.0, 0.0, 0.0, guess.t0)
     g, lbg, ubg = [], [], []
     tc, th = x[0], 0.0
     lbx, ubx, x0 = [0.0], [Tsig], [guess.t0]
+    lift_lb, lift_ub, lift_x0 = [], [], []
+    tc_g, th_g = guess.t0, 0.0            # the guess's own start time and tilt of each segment
     for k, (gap, d_g, a_g, sg) in enumerate(guess.segments):
+        if k > 0:                         # lifted start of segment k
+            S, TH = lifted[2 * (k - 1)], lifted[2 * (k - 1) + 1]
+            g += [S - tc, TH - th]; lbg += [0.0, 0.0]; ubg += [0.0, 0.0]
+            tc, th = S, TH
+            lift_lb += [0.0, -tmax]; lift_ub += [Tsig, tmax]; lift_x0 += [tc_g, th_g]
         v = x[1 + (1 + 2 * P) * k: 1 + (1 + 2 * P) * (k + 1)]
-        J += phase_cost(tc, v[0], th, 0.0, 0.0, gap)
+        phase_cost(tc, v[0], th, 0.0, 0.0, gap)
         tc, w = tc + v[0], 0.0
+        tc_g += gap
+        wg = 0.0
         for j in range(P):
             d, al = v[1 + j], v[1 + P + j]
-            J += phase_cost(tc, d, th, w, al, d_g[j])
+            phase_cost(tc, d, th, w, al, d_g[j])
             th, w, tc = th + w * d + al * d ** 2 / 2, w + al * d, tc + d
+            th_g, wg, tc_g = th_g + wg * d_g[j] + a_g[j] * d_g[j] ** 2 / 2, wg + a_g[j] * d_g[j], tc_g + d_g[j]
             if j < P - 1:               # interior knot: keep the segment's sign, cap the rate
                 g.append(sg * w); lbg.append(0.0); ubg.append(wmax)
         g += [w, th, legs(th)]
@@ -204,19 +230,24 @@ def build_trapezoid_nlp(problem: Problem, guess: TrapezoidGuess, max_iter: int |
         first = [0.0, amax] if sg > 0 else [-amax, 0.0]
         last = [-amax, 0.0] if sg > 0 else [0.0, amax]
         # middle phases are holds (alpha = 0): the thesis' plain trapezoid
+        # the first segment's rest is the lead rest t0 (a second variable for it would be degenerate)
         lbx += [0.0] * (1 + P) + [first[0]] + [0.0] * (P - 2) + [last[0]]
-        ubx += [Tsig] * (1 + P) + [first[1]] + [0.0] * (P - 2) + [last[1]]
-        x0 += [gap, *d_g, *a_g]
+        ubx += [0.0 if k == 0 else Tsig] + [Tsig] * P + [first[1]] + [0.0] * (P - 2) + [last[1]]
+        x0 += [0.0 if k == 0 else gap, *d_g, *a_g]
+    S, TH = lifted[2 * K - 2], lifted[2 * K - 1]     # lifted start of the final rest
+    g += [S - tc, TH - th]; lbg += [0.0, 0.0]; ubg += [0.0, 0.0]
+    tc, th = S, TH
+    lift_lb += [0.0, -tmax]; lift_ub += [Tsig, tmax]; lift_x0 += [tc_g, th_g]
+    lbx, ubx, x0 = lbx + lift_lb, ubx + lift_ub, x0 + lift_x0
     g.append(tc); lbg.append(0.0); ubg.append(Tsig)
-    tail = Tsig - guess.t0 - sum(gp + sum(d) for gp, d, _, _ in guess.segments)
-    J += phase_cost(tc, Tsig - tc, th, 0.0, 0.0, max(tail, 0.0))
+    phase_cost(tc, Tsig - tc, th, 0.0, 0.0, max(Tsig - tc_g, 0.0))
     tq = ca.vertcat(*[tt for tt, _, _ in terms])
     cq = ca.vertcat(*[c for _, _, c in terms])
     wq = ca.vertcat(*[wt for _, wt, _ in terms])
     e = cq - ref.map(tq.numel())(tq.T).T
     J_extra = 0
     if problem.settings.final_tilt_weight > 0:
-        th_target = math.asin(max(-1.0, min(1.0, float(sig.a[-1]) / G)))
+        th_target = final_tilt_target(problem)
         J_extra = problem.settings.final_tilt_weight * Tsig * G ** 2 * (th - th_target) ** 2
     g = ca.vertcat(*g)
     J = (ca.dot(wq, e ** 2) + J_extra) / Tsig
@@ -319,6 +350,8 @@ def _polish(problem: Problem, xv, guess: TrapezoidGuess, prof: RateProfile, max_
     P, K = guess.phases, len(guess.segments)
     if K == 0 or 1 + K * 2 * P > max_params:
         return prof
+    if math.sqrt(_sampled_cost(problem, prof)) > _POLISH_BELOW:
+        return prof       # the interpolation bias is far below such an error: not worth the time
     signs = [sg for _, _, _, sg in guess.segments]
     z0 = [max(xv[0], 0.0)]
     for k in range(K):
@@ -336,6 +369,9 @@ def _polish(problem: Problem, xv, guess: TrapezoidGuess, prof: RateProfile, max_
     for k in range(K):
         base = 1 + k * 2 * P
         ub[base + 1: base + P] = wmax
+    # the first segment's rest is the lead rest z[0]; pin it (least_squares needs lb < ub)
+    ub[1] = 1e-12
+    z0[0], z0[1] = z0[0] + z0[1], 0.0
 
     def build(z):
         segs = []
@@ -347,13 +383,19 @@ def _polish(problem: Problem, xv, guess: TrapezoidGuess, prof: RateProfile, max_
         return _knots(z[0], segs)
 
     def resid(z):
-        tr = build(z).sample(sig.t, r=problem.r, axis=problem.axis)
-        return (tr.a_cue - sig.a) / math.sqrt(sig.t.size)
+        prof_z = build(z)
+        tr = prof_z.sample(sig.t, r=problem.r, axis=problem.axis)
+        overrun = max(prof_z.end_time - float(sig.t[-1]), 0.0)   # keep the profile inside the signal
+        return np.append((tr.a_cue - sig.a) / math.sqrt(sig.t.size), 1e3 * overrun)
 
     z0 = np.clip(z0, lb, ub)
+    opts = dict(bounds=(lb, ub), method="trf", diff_step=1e-7, ftol=1e-15, xtol=1e-15, gtol=1e-15,
+                x_scale="jac", tr_solver="lsmr")
     try:
-        sol = least_squares(resid, z0, bounds=(lb, ub), method="trf", diff_step=1e-7, max_nfev=60,
-                            ftol=1e-15, xtol=1e-15, gtol=1e-15, x_scale="jac", tr_solver="lsmr")
+        # a short first pass; continue only where it pays (exact or near-exact references)
+        sol = least_squares(resid, z0, max_nfev=3, **opts)
+        if sol.cost < 0.99 * 0.5 * float(np.sum(resid(z0) ** 2)):
+            sol = least_squares(resid, sol.x, max_nfev=100, **opts)
     except (ValueError, np.linalg.LinAlgError):
         return prof
     cand = build(sol.x)
@@ -430,7 +472,7 @@ def build_freeform_nlp(problem: Problem):
     T = max(sig.duration, h)
     J = (ca.sumsqr(e) * h + problem.settings.jerk_weight * ca.sumsqr(U) * h) / T
     if problem.settings.final_tilt_weight > 0:
-        th_target = math.asin(max(-1.0, min(1.0, float(sig.a[-1]) / G)))
+        th_target = final_tilt_target(problem)
         J += problem.settings.final_tilt_weight * G ** 2 * (th[-1] - th_target) ** 2
     legs = _leg_function(problem.platform, problem.axis).map(N)
     L = ca.reshape(legs(th), 6 * N, 1)
