@@ -182,61 +182,50 @@ class MpcController:
         self._iu = self._nx
         self._iy = self._nx + N
         nz = self._nx + 2 * N
-        rows, cols, vals = [], [], []
+        R, C, V = [], [], []                      # COO triplets of A, block by block
 
         def add(r_, c_, v_):
-            rows.append(r_)
-            cols.append(c_)
-            vals.append(v_)
+            """Append entries (broadcast); return their entry ids in order."""
+            r_, c_, v_ = np.broadcast_arrays(np.asarray(r_), np.asarray(c_), np.asarray(v_, float))
+            n0 = sum(x.size for x in R)
+            R.append(r_.ravel())
+            C.append(c_.ravel())
+            V.append(v_.ravel())
+            return np.arange(n0, n0 + r_.size)
 
-        # initial state rows 0..2
-        for j in range(3):
-            add(j, j, 1.0)
-        row = 3
-        for k in range(N):                       # dynamics x_{k+1} - A x_k - B u_k = 0
-            for j in range(3):
-                add(row + j, 3 * (k + 1) + j, 1.0)
-                for i in range(3):
-                    if self.Ad[j, i] != 0.0:
-                        add(row + j, 3 * k + i, -self.Ad[j, i])
-                add(row + j, self._iu + k, -self.Bd[j])
-            row += 3
-        self._row_out = row
+        K, K1 = np.arange(N), np.arange(1, N + 1)
+        add(np.arange(3), np.arange(3), 1.0)                      # x_0 = measured state
+        for j in range(3):                                        # x_{k+1} - A x_k - B u_k = 0
+            rj = 3 + 3 * K + j
+            add(rj, 3 * (K + 1) + j, 1.0)
+            for i in range(3):
+                if self.Ad[j, i] != 0.0:
+                    add(rj, 3 * K + i, -self.Ad[j, i])
+            add(rj, self._iu + K, -self.Bd[j])
+        row = self._row_out = 3 + 3 * N
         blocks = [(3, 3, N), (row, 1, N)]       # (first row, rows per step, steps) for dual shifts
-        cue_ids = []
-        for k in range(1, N + 1):                # y_k - c_k theta_k - r alpha_k = d_k
-            add(row, self._iy + k - 1, 1.0)
-            cue_ids.append(len(vals))
-            add(row, 3 * k, -G)
-            add(row, 3 * k + 2, -self.r)
-            row += 1
-        stroke_ids = []
-        lo_box, hi_box = [], []
+        ro = row + K1 - 1                                         # y_k - c_k theta_k - r alpha_k = d_k
+        add(ro, self._iy + K1 - 1, 1.0)
+        cue_ids = add(ro, 3 * K1, -G)
+        add(ro, 3 * K1 + 2, -self.r)
+        row += N
+        stroke_ids = None
+        lo_box = np.zeros(0)
         if config.constrained:
             self._row_box = row
             blocks += [(row, 3, N), (row + 3 * N, 1, N), (row + 4 * N, 1, N - 1)]
-            shrink = 1.0 - config.cap_margin
-            caps = (limits.max_tilt * shrink, limits.max_rate * shrink, limits.max_accel * shrink)
-            for k in range(1, N + 1):
-                for j in range(3):
-                    add(row, 3 * k + j, 1.0)
-                    lo_box.append(-caps[j])
-                    hi_box.append(caps[j])
-                    row += 1
-            for k in range(N):
-                add(row, self._iu + k, 1.0)
-                lo_box.append(-self.max_jerk)
-                hi_box.append(self.max_jerk)
-                row += 1
+            caps = np.array([limits.max_tilt, limits.max_rate, limits.max_accel]) * (1.0 - config.cap_margin)
+            for j in range(3):                                    # state boxes, k = 1..N
+                add(row + 3 * (K1 - 1) + j, 3 * K1 + j, 1.0)
+            add(row + 3 * N + K, self._iu + K, 1.0)               # jerk box
             # rate between instants: omega is quadratic on each period, inside the hull of its
             # Bernstein coefficients (omega_k, omega_k + h alpha_k / 2, omega_k+1), so capping the
             # middle one caps the rate everywhere (k = 0 is fixed by the measured state: skipped)
-            for k in range(1, N):
-                add(row, 3 * k + 1, 1.0)
-                add(row, 3 * k + 2, h / 2)
-                lo_box.append(-caps[1])
-                hi_box.append(caps[1])
-                row += 1
+            Km = np.arange(1, N)
+            add(row + 4 * N + Km - 1, 3 * Km + 1, 1.0)
+            add(row + 4 * N + Km - 1, 3 * Km + 2, h / 2)
+            lo_box = -np.concatenate([np.tile(caps, N), np.full(N, self.max_jerk), np.full(N - 1, caps[1])])
+            row += 5 * N - 1
             if config.stroke:
                 self._row_stroke = row
                 blocks.append((row, 6, N))
@@ -244,11 +233,10 @@ class MpcController:
                 self._leg_lo = geometry.leg_min + config.stroke_margin     # [m]
                 self._leg_hi = geometry.leg_max - config.stroke_margin     # [m]
                 _, s0 = leg_lengths_and_slopes(geometry, np.zeros(1), axis, self._leg_terms)
-                for k in range(1, N + 1):
-                    for i in range(6):
-                        stroke_ids.append(len(vals))
-                        add(row, 3 * k, s0[0, i] if s0[0, i] != 0.0 else 1e-12)
-                        row += 1
+                s0 = np.where(s0 == 0.0, 1e-12, s0)                        # keep the entry structural
+                stroke_ids = add(row + 6 * (K1[:, None] - 1) + np.arange(6), 3 * K1[:, None], s0)
+                row += 6 * N
+        rows, cols, vals = np.concatenate(R), np.concatenate(C), np.concatenate(V)
         self._m = row
         self._blocks = blocks
         ids = np.arange(1, len(vals) + 1, dtype=float)
@@ -268,14 +256,14 @@ class MpcController:
         dsc[2:self._nx:3] = limits.max_accel
         dsc[self._iu:self._iu + N] = limits.max_accel / h
         self._dsc = dsc
-        vals_sc = np.asarray(vals) * dsc[np.asarray(cols)]
+        vals_sc = vals * dsc[cols]
         self._A = sp.csc_matrix((vals_sc[A_ids.data.astype(np.int64) - 1], A_ids.indices,
                                  A_ids.indptr), shape=(row, nz))
-        self._cue_pos = pos[np.asarray(cue_ids, dtype=np.int64)]
-        self._stroke_pos = pos[np.asarray(stroke_ids, dtype=np.int64)] if stroke_ids else None
-        order = np.argsort(np.concatenate([self._cue_pos] + ([self._stroke_pos] if stroke_ids else [])))
-        self._ax_order = order
-        self._ax_idx = np.concatenate([self._cue_pos] + ([self._stroke_pos] if stroke_ids else []))[order]
+        self._cue_pos = pos[cue_ids]
+        self._stroke_pos = pos[stroke_ids] if stroke_ids is not None else None
+        var_pos = np.concatenate([self._cue_pos] + ([self._stroke_pos] if stroke_ids is not None else []))
+        self._ax_order = np.argsort(var_pos)
+        self._ax_idx = var_pos[self._ax_order]
 
         # cost 1/2 z' P z + q' z
         pdiag = np.zeros(nz)
@@ -290,9 +278,8 @@ class MpcController:
         self._l = np.zeros(row)
         self._u = np.zeros(row)
         if config.constrained:
-            nb = len(lo_box)
-            self._l[self._row_box:self._row_box + nb] = lo_box
-            self._u[self._row_box:self._row_box + nb] = hi_box
+            self._l[self._row_box:self._row_box + lo_box.size] = lo_box
+            self._u[self._row_box:self._row_box + lo_box.size] = -lo_box
         self._solver = osqp.OSQP()
         try:
             self._solver.setup(self._P, self._q, self._A, self._l, self._u, verbose=False,
