@@ -213,6 +213,8 @@ def test_bad_settings_and_inputs_raise_problem_errors():
         MpcConfig(horizon_s=-1.0)
     with pytest.raises(ProblemError, match="mpc_preview"):
         parse_preview("soon")
+    with pytest.raises(ProblemError, match="cap_margin"):
+        MpcConfig(cap_margin=1.0)
     with pytest.raises(ProblemError, match="mpc_preview"):
         config_from_problem(_problem(roundabout(hold_s=0.2), mpc_preview="-2"))
     c = MpcController(MpcConfig(horizon_s=0.5), Limits(), PlatformGeometry(), "roll", R_HEAD)

@@ -95,6 +95,11 @@ class MpcConfig:
                 raise ProblemError(f"MPC {key} = {v!r} must be a finite number >= 0")
         if self.w_jerk <= 0:
             raise ProblemError(f"MPC w_jerk = {self.w_jerk!r} must be > 0 (it keeps the QP strictly convex)")
+        if self.cap_margin >= 1:
+            raise ProblemError(f"MPC cap_margin = {self.cap_margin!r} must be < 1 (a fraction of each cap)")
+        if not (self.time_limit_s >= 0 and self.max_iter >= 1):
+            raise ProblemError(f"MPC time_limit_s = {self.time_limit_s!r} s must be >= 0 s and max_iter = "
+                               f"{self.max_iter!r} >= 1")
 
     @property
     def dt(self) -> float:
@@ -126,10 +131,13 @@ def parse_preview(value) -> float:
 
 
 def config_from_problem(problem, **overrides) -> MpcConfig:
-    """MpcConfig from a Problem's settings (mpc_horizon_s, mpc_rate_hz, mpc_preview)."""
+    """MpcConfig from a Problem's settings (mpc_horizon_s, mpc_rate_hz, mpc_preview, and
+    jerk_weight when > 0: the free-form fit's regularisation, so both weigh jerk alike)."""
     s = problem.settings
     kw = dict(horizon_s=float(s.mpc_horizon_s), rate_hz=float(s.mpc_rate_hz),
               preview_s=parse_preview(s.mpc_preview))
+    if s.jerk_weight > 0:
+        kw["w_jerk"] = float(s.jerk_weight)
     kw.update(overrides)
     return MpcConfig(**kw)
 
