@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import argparse
 import math
+import os
 import statistics
 import sys
 import tempfile
@@ -93,8 +94,9 @@ def main(argv=None) -> int:
     parts = []
     with tempfile.TemporaryDirectory() as tmp:
         if not args.skip_throughput:
-            walls = {}
+            walls, loads = {}, {}
             for jobs in (2, 1):
+                loads[jobs] = os.getloadavg()[0]
                 t0 = time.perf_counter()
                 res = run_batch([ROOT / "problems"], METHODS, Path(tmp) / f"j{jobs}", jobs=jobs, force=True,
                                 progress=False)
@@ -108,7 +110,9 @@ def main(argv=None) -> int:
                       "### Batch throughput", "",
                       f"Whole library ({n_prob} problems x {len(METHODS)} methods, with plots, fresh run): "
                       f"`--jobs 1` {walls[1]:.1f} s, `--jobs 2` {walls[2]:.1f} s; "
-                      f"throughput ratio jobs2/jobs1 = {walls[1] / walls[2]:.2f}x. "
+                      f"throughput ratio jobs2/jobs1 = {walls[1] / walls[2]:.2f}x (1-min load average "
+                      f"before each run: {loads[1]:.1f} / {loads[2]:.1f}; other work on this 2-core machine "
+                      "lowers the ratio). "
                       f"Rerun of the unchanged batch (all results reused): {rerun(tmp):.2f} s.", ""]
         md, _ = scaling(lengths)
         parts += ["### Solve time vs signal length", "", md]
