@@ -159,3 +159,17 @@ def test_same_file_name_in_two_folders_gets_two_output_dirs(tmp_path):
         (tmp_path / sub / "p.toml").write_text(SHORT.format(name=sub, t=3.0))
     tasks = plan([tmp_path / "x", tmp_path / "y"], ["baseline"], tmp_path / "out")
     assert len({t.out_dir for t in tasks}) == 2
+
+
+def test_gappy_signal_and_wrong_columns_are_row_errors(tmp_path):
+    (tmp_path / "gap.csv").write_text("Seconds,Lateral Gs\n0,0\n0.1,0.1\n3.0,0.1\n3.1,0\n")
+    (tmp_path / "gap.toml").write_text('provenance = "t"\n[signal]\nkind = "csv"\nformat = "can"\n'
+                                       'path = "gap.csv"\n')
+    (tmp_path / "cols.toml").write_text('provenance = "t"\n[signal]\nkind = "csv"\nformat = "can"\n'
+                                        'path = "gap.csv"\ncolumn = "Yaw"\n')
+    res = run_batch([tmp_path / "gap.toml", tmp_path / "cols.toml"], ["baseline"], tmp_path / "o",
+                    progress=False, plot=False)
+    msg = {r["problem"]: r["message"] for r in res.rows}
+    assert "gap of 2.900 s" in msg["gap"]
+    assert "no column 'Yaw'" in msg["cols"]
+    assert len(res.failed) == 2
