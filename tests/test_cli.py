@@ -68,3 +68,23 @@ def test_bad_input_is_one_clear_line(tmp_path, capsys, args, match):
     err = capsys.readouterr().err
     assert match in err
     assert "Traceback" not in err
+
+
+def test_ad_hoc_flags_with_a_problem_file_are_refused(tmp_path, capsys):
+    rc = main(["solve", str(EXP1), "--max-rate-deg", "1", "--out", str(tmp_path / "o")])
+    assert rc == 2
+    assert "--max-rate-deg only apply to an ad hoc --signal" in capsys.readouterr().err
+
+
+def test_a_trajectory_beyond_its_limits_exits_non_zero(tmp_path, capsys):
+    # the thesis baseline caps the rate only: with a 2 deg tilt cap it tilts past it
+    t = np.arange(0, 8, 0.01)
+    p = tmp_path / "sig.csv"
+    p.write_text("t,lat\n" + "\n".join(f"{x:.2f},{0.1 if x > 1 else 0.0}" for x in t) + "\n")
+    out = tmp_path / "o"
+    rc = main(["solve", "--signal", str(p), "--column", "lat", "--max-tilt-deg", "2", "--method", "baseline",
+               "--out", str(out), "--no-plot"])
+    assert rc == 1
+    s = json.loads((out / "summary.json").read_text())
+    assert s["status"] == "violates_limits"
+    assert s["violations"]["tilt_rad"] > 0

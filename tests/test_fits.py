@@ -126,10 +126,16 @@ def test_short_stroke_is_honoured():
 def test_out_of_reach_signal_returns_best_feasible_with_warning():
     sig = roundabout(40.0, 20.0, straight_s=1.0, transition_m=20.0, hold_s=2.0)   # 0.63 g sustained
     p = Problem("big", sig, Limits(max_rate=math.radians(6)))
-    r = solve(p, "baseline")
-    assert r.status == "out_of_reach"
+    r = solve(p, "nlp")
+    assert r.status == "out_of_reach" and r.ok
+    assert not r.metrics.violations.any(1e-9)
     (w,) = [w for w in r.warnings if "exceeds the largest renderable" in w]
-    assert "0.34" in w or "try scale <=" in w
+    # reachable: g sin(18.46 deg) = 0.317 g of a 0.63 g sustained signal -> scale <= 0.50
+    assert "try scale <= 0.50" in w
+    # the thesis baseline caps the rate only: it tilts past the stroke, and says so
+    b = solve(p, "baseline")
+    assert b.status == "violates_limits" and not b.ok
+    assert any("must not be sent to a platform" in w for w in b.warnings)
 
 
 def test_baseline_segments_follow_sign_changes():

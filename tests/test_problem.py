@@ -78,3 +78,27 @@ def test_bad_platform_geometry(tmp_path):
     p.write_text("top_radius_m = -0.35\n")
     with pytest.raises(ProblemError, match="top_radius = -0.35 must be a positive"):
         load_platform(p)
+
+
+@pytest.mark.parametrize("body, match", [
+    ('[signal]\nkind = "drift"\nspeed_kmh = "fast"\n', "speed_kmh = 'fast' must be a finite number"),
+    ('[signal]\nkind = "drift"\nspeed_kmh = 0\n', "values given are unusable|must be"),
+    ('[signal]\nkind = "roundabout"\n[settings]\nquad_nodes = "many"\n', "quad_nodes = 'many' must be a whole"),
+    ('[signal]\nkind = "roundabout"\n[settings]\nhead_height_m = "x"\n', "head_height_m = 'x' must be a finite"),
+    ('[signal]\nkind = "roundabout"\nlowpass_hz = "x"\n', "lowpass_hz = 'x' must be a finite number"),
+    ('[signal]\nkind = "roundabout"\n[reference]\nsegments = 5\n', "must be a list of tables"),
+    ('[signal]\nkind = "roundabout"\n[reference]\nmeasured = 5\n', r"\[reference\] measured = 5 must be a TOML table"),
+    ('limits = 5\n[signal]\nkind = "roundabout"\n', r"\[limits\] = 5 must be a TOML table"),
+    ('signal = "x"\n', r"\[signal\] = 'x' must be a TOML table"),
+    ('platform = 5\n[signal]\nkind = "roundabout"\n', "must be a platform name or a"),
+    ('[signal]\nkind = "roundabout"\n[limits]\nmax_tilt_deg = 20\nmax_tilt_rad = 0.1\n', "gives max_tilt twice"),
+    ('[signal]\nkind = "roundabout"\n[settings]\nmpc_horizon_s = -1\n', "mpc_horizon_s = -1.0 s must be > 0"),
+    ('[signal]\nkind = "trapezoid_cue"\nsegments = [{T = 1, t_acc = 0.5, t_dec = 0.5, omega = 1}]\n',
+     "unknown keys|unusable"),
+    ('[signal]\nkind = "roundabout"\n[platform]\nhome_height_m = 0.05\n', "cannot assemble at home: joint cone angle"),
+])
+def test_bad_values_are_problem_errors(tmp_path, body, match):
+    p = tmp_path / "p.toml"
+    p.write_text(body)
+    with pytest.raises(ProblemError, match=match):
+        load_problem(p)

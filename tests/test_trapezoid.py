@@ -85,3 +85,22 @@ def test_simplify_drops_collinear_knots():
 def test_segment_validation(kw, match):
     with pytest.raises(ProblemError, match=match):
         Segment(**kw)
+
+
+def test_limit_jumps_never_exceeds_the_cap_on_random_profiles():
+    # seeded random 1-3 segment thesis profiles (jumps, t_dec = 0 chains, short holds):
+    # the executed profile's steepest piece is at most the cap (review finding: 888/20000 broke it)
+    rng = np.random.default_rng(7)
+    amax = math.radians(100)
+    for _ in range(2000):
+        segs = []
+        for _ in range(rng.integers(1, 4)):
+            T = rng.uniform(0.05, 2.0)
+            t_acc = rng.uniform(0, T) * rng.integers(0, 2)
+            t_dec = rng.uniform(0, T - t_acc) * rng.integers(0, 2)
+            segs.append(Segment(T, t_acc, t_dec, rng.uniform(-0.1, 0.1)))
+        q = limit_jumps(segments_to_profile(segs), amax)
+        assert q.max_slope() <= amax * (1 + 1e-9)
+    # the review's example: a ramp ending in a jump at the very end gets its room on the right
+    q = limit_jumps(segments_to_profile([Segment(1.22, 1.21, 0, -0.1)]), amax)
+    assert q.max_slope() <= amax * (1 + 1e-9)

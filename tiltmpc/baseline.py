@@ -38,7 +38,8 @@ def segment_spans(problem: Problem, n_segments: int | None = None,
     Runs changing the tilt by less than ``min_tilt_change`` are rests.  With
     ``n_segments`` given, only the runs with the largest tilt changes are kept.
     """
-    th = implied_tilt(problem)
+    th = implied_tilt(problem).copy()
+    th[0] = 0.0          # the platform starts level: a signal that starts in a curve opens a segment
     w = np.gradient(th, problem.signal.dt)
     deadband = 0.02 * problem.limits.max_rate
     sign = np.where(w > deadband, 1, np.where(w < -deadband, -1, 0))
@@ -66,12 +67,16 @@ def segment_spans(problem: Problem, n_segments: int | None = None,
 
 
 def _local_profile(t0, T, t_acc, t_dec, omega, w_start, theta_start, t_stop):
-    """Knots of one segment starting at rate ``w_start``; afterwards rest (or hold if t_dec == 0)."""
+    """Knots of one segment starting at rate ``w_start``, then at rest until ``t_stop``.
+
+    A segment with ``t_dec = 0`` ends at full rate: the next segment starts from there if it
+    starts at once, otherwise the rate drops to zero (a jump, executed later at the cap).
+    """
     end_rate = 0.0 if t_dec > 1e-9 else omega
     ts = [t0, t0 + t_acc, t0 + T - t_dec, t0 + T]
     ws = [w_start, omega, omega, end_rate]
-    if t_stop > t0 + T:
-        ts.append(t_stop); ws.append(end_rate)
+    if t_stop > t0 + T + 1e-9:
+        ts += [t0 + T, t_stop]; ws += [0.0, 0.0]
     return RateProfile(np.array(ts), np.array(ws), theta_start)
 
 
@@ -81,47 +86,48 @@ def fit_baseline(problem: Problem):
     t_start = time.perf_counter()
     sig = problem.signal
     spans = segment_spans(problem, problem.settings.segments)
+    th_imp = implied_tilt(problem)
     wmax = problem.limits.max_rate
     r = problem.r
     segments: list[Segment] = []
     theta_s, w_s = 0.0, 0.0
     for n, (i0, i1, sgn) in enumerate(spans):
-        t0, t1 = sig.t[i0], sig.t[i1]
-        T = max(t1 - t0, sig.dt)
+        t0 = sig.t[i0]
         i_stop = spans[n + 1][0] if n + 1 < len(spans) else sig.t.size - 1
         t_stop = sig.t[i_stop]
+        span = max(sig.t[i1] - t0, sig.dt)
+        T_max = max(t_stop - t0, span)         # a segment may run on into the rest that follows it
         tq = sig.t[i0:i_stop + 1]
         aq = sig.a[i0:i_stop + 1]
-        if n + 1 < len(spans) and spans[n + 1][0] == i1:
-            pass  # contiguous with the next segment
 
         def unpack(x):
+            T = sig.dt + x[3] * (T_max - sig.dt)
             t_acc = x[0] * T
             t_dec = x[1] * (T - t_acc)
-            return t_acc, t_dec, sgn * x[2]
+            return T, t_acc, t_dec, sgn * x[2]
 
         def resid(x):
-            t_acc, t_dec, om = unpack(x)
+            T, t_acc, t_dec, om = unpack(x)
             prof = _local_profile(t0, T, t_acc, t_dec, om, w_s, theta_s, t_stop)
             return cue(prof.tilt(tq), prof.mean_accel(tq, sig.dt), r) - aq
 
-        dth = abs(implied_tilt(problem)[i1] - theta_s)
+        dth = abs(th_imp[i1] - theta_s)
+        u_span = (span - sig.dt) / max(T_max - sig.dt, 1e-12)
         best = None
-        for x0 in ([0.3, 0.5, min(1.5 * dth / T, wmax)], [0.1, 0.9, min(dth / T, wmax)],
-                   [0.5, 1.0, min(2 * dth / T, wmax)], [0.0, 0.0, min(dth / T, wmax)]):
-            x0 = np.clip(np.array(x0, float), 0.0, [1.0, 1.0, wmax])
-            sol = least_squares(resid, x0, bounds=([0, 0, 0], [1, 1, wmax]), method="trf",
+        for x0 in ([0.3, 0.5, min(1.5 * dth / span, wmax), u_span], [0.1, 0.9, min(dth / span, wmax), u_span],
+                   [0.5, 1.0, wmax, 1.0], [0.0, 0.0, min(dth / span, wmax), u_span]):
+            x0 = np.clip(np.array(x0, float), 0.0, [1.0, 1.0, wmax, 1.0])
+            sol = least_squares(resid, x0, bounds=([0, 0, 0, 0], [1, 1, wmax, 1]), method="trf",
                                 diff_step=1e-4, max_nfev=200)
             if best is None or sol.cost < best.cost:
                 best = sol
-        t_acc, t_dec, om = unpack(best.x)
-        seg = Segment(float(T), float(t_acc), float(t_dec), float(om), float(t0))
-        segments.append(seg)
-        prof = _local_profile(t0, T, t_acc, t_dec, om, w_s, theta_s, t1)
-        theta_s = float(prof.tilt(np.array([t1]))[0])
-        w_s = 0.0 if t_dec > 1e-9 else om
-        if n + 1 < len(spans) and spans[n + 1][0] > i1:
-            w_s = 0.0   # a rest follows: the rate drops to zero (a jump if t_dec == 0)
+        T, t_acc, t_dec, om = unpack(best.x)
+        contiguous = abs(t0 + T - t_stop) < 1e-9 and n + 1 < len(spans)
+        prof = _local_profile(t0, T, t_acc, t_dec, om, w_s, theta_s, t_stop)
+        theta_s = float(prof.tilt(np.array([t_stop]))[0])
+        w_s = (0.0 if t_dec > 1e-9 else om) if contiguous else 0.0
+        if abs(om) > 1e-9:                     # a segment fitted to zero rate is a rest
+            segments.append(Segment(float(T), float(t_acc), float(t_dec), float(om), float(t0)))
     profile = segments_to_profile(segments) if segments else RateProfile(np.array([0.0]), np.array([0.0]))
     realized = limit_jumps(profile, problem.limits.max_accel)
     traj = realized.sample(sig.t, r=r, axis=problem.axis)

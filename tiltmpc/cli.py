@@ -63,6 +63,18 @@ def _cmd_solve(args) -> int:
     from .problem import load_problem
     from .report import write_solution
 
+    if args.problem:
+        given = [f for f, v in (("--signal", args.signal), ("--column", args.column),
+                                ("--time-column", args.time_column), ("--lowpass-hz", args.lowpass_hz),
+                                ("--platform", args.platform)) if v is not None]
+        given += [f for f, v, d in (("--scale", args.scale, 1.0), ("--max-rate-deg", args.max_rate_deg, 3.0),
+                                    ("--max-accel-deg", args.max_accel_deg, 100.0),
+                                    ("--max-tilt-deg", args.max_tilt_deg, 20.0), ("--unit", args.unit, "g"),
+                                    ("--axis", args.axis, "roll")) if v != d]
+        if given:
+            from .errors import ProblemError
+            raise ProblemError(f"{', '.join(given)} only apply to an ad hoc --signal; a problem file sets "
+                               "these in its TOML")
     problem = load_problem(args.problem) if args.problem else _adhoc_problem(args)
     result = solve(problem, args.method)
     summary = write_solution(result, problem, args.out, plot=not args.no_plot)

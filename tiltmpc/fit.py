@@ -21,7 +21,7 @@ from .trapezoid import RateProfile, Segment
 @dataclass(frozen=True)
 class FitResult:
     method: str
-    status: str                       # "optimal", "suboptimal", "out_of_reach", "failed"
+    status: str                       # "optimal", "suboptimal", "out_of_reach", "violates_limits", "failed"
     trajectory: TiltTrajectory        # on the signal's grid
     a_ref: np.ndarray                 # [m/s^2] the reference it was fitted to
     metrics: Metrics
@@ -35,7 +35,7 @@ class FitResult:
 
     @property
     def ok(self) -> bool:
-        return self.status in ("optimal", "suboptimal", "out_of_reach")
+        return self.status in ("optimal", "suboptimal", "out_of_reach")   # not "violates_limits"
 
 
 def reach_tilt(problem: Problem) -> float:
@@ -53,10 +53,13 @@ def reach_warning(problem: Problem) -> str | None:
     if not np.any(out):
         return None
     peak = float(a.max())
-    scale = math.floor(100 * a_max / peak) / 100
+    ratio = a_max / peak
+    digits = max(2 - int(math.floor(math.log10(ratio))) - 1, 2)
+    scale = math.floor(ratio * 10 ** digits) / 10 ** digits
+    hint = " (or check the unit: is it m/s2 read as g?)" if peak > 3 * G else ""
     return (f"{100 * out.mean():.1f} % of the signal ({out.sum()} samples, peak {peak / G:.3f} g) exceeds "
             f"the largest renderable {a_max / G:.3f} g (tilt {math.degrees(th):.2f} deg); "
-            f"try scale <= {scale:.2f}")
+            f"try scale <= {scale:.{digits}f}{hint}")
 
 
 def finish(problem: Problem, method: str, status: str, traj: TiltTrajectory, *, segments=None,
@@ -69,6 +72,11 @@ def finish(problem: Problem, method: str, status: str, traj: TiltTrajectory, *, 
         if status == "optimal":
             status = "out_of_reach"
     m = metrics(traj, problem.signal.a, problem.limits, problem.platform)
+    v = m.violations
+    if v.any(1e-9) and status != "failed":
+        status = "violates_limits"
+        warns.append("the trajectory exceeds its limits (worst excess: " + ", ".join(
+            f"{k} {x:.3g}" for k, x in v.as_dict().items() if x > 1e-9) + "); it must not be sent to a platform")
     from .vestibular import perception_metrics
     extra = {**perception_metrics(traj, problem.signal.a), **dict(extra or {})}
     return FitResult(method=method, status=status, trajectory=traj, a_ref=problem.signal.a, metrics=m,

@@ -72,6 +72,13 @@ class PlatformGeometry:
         if not lo <= home <= hi:
             raise ProblemError(f"platform {self.name!r}: home leg length {home:.4f} m lies outside the "
                                f"leg limits [{lo:.4f}, {hi:.4f}] m; the platform cannot assemble at home")
+        # joint cone angle at home: leg direction against the (horizontal) base and top plates
+        legs = self.leg_vectors(self.home_translation, np.eye(3))
+        cone = float(np.degrees(np.max(np.arccos(np.clip(legs[:, 2] / np.linalg.norm(legs, axis=1), -1, 1)))))
+        if cone > math.degrees(self.max_cone_angle):
+            raise ProblemError(f"platform {self.name!r} cannot assemble at home: joint cone angle {cone:.1f} deg exceeds the "
+                               f"{math.degrees(self.max_cone_angle):.1f} deg limit (legs too flat: raise "
+                               "home_height_m or move the anchors)")
 
     # -- anchors ---------------------------------------------------------------------------
     def _angles(self):

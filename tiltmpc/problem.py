@@ -86,6 +86,11 @@ class Settings:
             raise ProblemError(f"settings.head_height_m = {self.head_height!r} must be finite")
         if not 4 <= self.quad_nodes <= 200:
             raise ProblemError(f"settings.quad_nodes = {self.quad_nodes} must lie in [4, 200]")
+        if not self.mpc_horizon_s > 0 or not 1 <= self.mpc_rate_hz <= 1000:
+            raise ProblemError(f"settings.mpc_horizon_s = {self.mpc_horizon_s} s must be > 0 and "
+                               f"mpc_rate_hz = {self.mpc_rate_hz} Hz within [1, 1000] Hz")
+        if self.max_iter < 1:
+            raise ProblemError(f"settings.max_iter = {self.max_iter} must be >= 1")
         if not 1 <= self.controller_rate_hz <= 200:
             raise ProblemError(f"settings.controller_rate_hz = {self.controller_rate_hz} Hz must lie "
                                "in [1, 200] Hz")
@@ -122,6 +127,12 @@ class Problem:
             raise ProblemError(f"method {self.method!r} is not one of {METHODS}")
         if self.signal.t.size < 3:
             raise ProblemError(f"signal {self.signal.name!r} has {self.signal.t.size} samples; need >= 3")
+        if not np.all(np.isfinite(self.signal.a)):
+            raise ProblemError(f"signal {self.signal.name!r} has non-finite samples")
+        peak = float(np.max(np.abs(self.signal.a)))
+        if peak > 20 * 9.80665:
+            raise ProblemError(f"signal {self.signal.name!r} peaks at {peak:.4g} m/s^2 ({peak / 9.80665:.3g} g), "
+                               "above any car's 20 g: check the unit (g vs m/s2) and the scale")
 
     @property
     def r(self) -> float:
@@ -142,6 +153,18 @@ _LIMIT_UNITS = {"max_rate": ("_deg_s", "_rad_s"), "max_accel": ("_deg_s2", "_rad
                 "max_tilt": ("_deg", "_rad"), "max_jerk": ("_deg_s3", "_rad_s3")}
 
 
+def _table(v, name: str, source: str) -> dict:
+    if not isinstance(v, dict):
+        raise ProblemError(f"{source}: {name} = {v!r} must be a TOML table")
+    return v
+
+
+def _number(v, name: str, source: str) -> float:
+    if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
+        raise ProblemError(f"{source}: {name} = {v!r} must be a finite number")
+    return float(v)
+
+
 def _limits_from_dict(d: dict, source: str) -> Limits:
     kwargs = {}
     allowed = {base + suf: base for base, sufs in _LIMIT_UNITS.items() for suf in sufs}
@@ -152,6 +175,8 @@ def _limits_from_dict(d: dict, source: str) -> Limits:
             raise ProblemError(f"{source}: [limits] {k} = {v!r} must be a number")
         if v <= 0:
             raise ProblemError(f"{source}: [limits] {k} = {v} must be > 0 (a cap is a magnitude)")
+        if allowed[k] in kwargs:
+            raise ProblemError(f"{source}: [limits] gives {allowed[k]} twice (in two units); keep one")
         kwargs[allowed[k]] = math.radians(v) if "_deg" in k else float(v)
     return Limits(**kwargs)
 
@@ -163,6 +188,9 @@ _SETTINGS_KEYS = {"head_height_m": "head_height", "segments": "segments",
                   "controller_rate_hz": "controller_rate_hz"}
 
 
+_INT_SETTINGS = {"segments", "quad_nodes", "max_iter"}
+
+
 def _settings_from_dict(d: dict, source: str) -> Settings:
     kwargs = {}
     for k, v in d.items():
@@ -170,29 +198,46 @@ def _settings_from_dict(d: dict, source: str) -> Settings:
             raise ProblemError(f"{source}: unknown [settings] key {k!r}; expected one of {sorted(_SETTINGS_KEYS)}")
         if k == "segments" and v == "auto":
             v = None
-        if k == "mpc_preview":
+        elif k == "mpc_preview":
+            if isinstance(v, bool) or not isinstance(v, (str, int, float)):
+                raise ProblemError(f"{source}: [settings] mpc_preview = {v!r} must be 'full', 'none' or seconds")
             v = str(v)
+        elif k in _INT_SETTINGS:
+            if isinstance(v, bool) or not isinstance(v, int):
+                raise ProblemError(f"{source}: [settings] {k} = {v!r} must be a whole number")
+        else:
+            v = _number(v, f"[settings] {k}", source)
         kwargs[_SETTINGS_KEYS[k]] = v
     return Settings(**kwargs)
 
 
-def _segments(items, source: str) -> tuple[Segment, ...]:
+def _segments(items, source: str, what: str = "reference segment") -> tuple[Segment, ...]:
+    if not isinstance(items, list):
+        raise ProblemError(f"{source}: {what}s = {items!r} must be a list of tables "
+                           "{T, t_acc, t_dec, omega_max}")
     out = []
     for i, d in enumerate(items):
+        d = _table(d, f"{what} {i + 1}", source)
         extra = set(d) - {"T", "t_acc", "t_dec", "omega_max", "t_start"}
-        if extra:
-            raise ProblemError(f"{source}: reference segment {i + 1} has unknown keys {sorted(extra)}")
-        out.append(Segment(**{k: float(v) for k, v in d.items()}))
+        missing = {"T", "t_acc", "t_dec", "omega_max"} - set(d)
+        if extra or missing:
+            raise ProblemError(f"{source}: {what} {i + 1} has unknown keys {sorted(extra)} / lacks "
+                               f"{sorted(missing)}; expected T, t_acc, t_dec, omega_max [, t_start]")
+        out.append(Segment(**{k: _number(v, f"{what} {i + 1} {k}", source) for k, v in d.items()}))
     return tuple(out)
 
 
 def signal_from_dict(d: dict, base_dir: Path, source: str) -> Signal:
     """Build the signal of a ``[signal]`` table (generator or CSV), then window/scale/low-pass."""
-    d = dict(d)
+    d = dict(_table(d, "[signal]", source))
     kind = d.pop("kind", "csv")
-    scale = d.pop("scale", 1.0)
+    scale = _number(d.pop("scale", 1.0), "[signal] scale", source)
     lowpass_hz = d.pop("lowpass_hz", None)
+    if lowpass_hz is not None:
+        lowpass_hz = _number(lowpass_hz, "[signal] lowpass_hz", source)
     t0, t1 = d.pop("t_start_s", None), d.pop("t_end_s", None)
+    t0 = None if t0 is None else _number(t0, "[signal] t_start_s", source)
+    t1 = None if t1 is None else _number(t1, "[signal] t_end_s", source)
     if kind == "csv" or kind in CSV_FORMATS:
         fmt = d.pop("format", "generic") if kind == "csv" else kind
         if "path" not in d:
@@ -219,12 +264,25 @@ def signal_from_dict(d: dict, base_dir: Path, source: str) -> Signal:
 
 
 def _call_checked(fn, kwargs: dict, source: str):
+    """Call a generator/importer with TOML keys: unknown keys and wrongly typed values are errors."""
     params = inspect.signature(fn).parameters
     unknown = set(kwargs) - set(params)
     if unknown:
         allowed = sorted(k for k in params if k != "path")
         raise ProblemError(f"{source}: unknown keys {sorted(unknown)}; expected some of {allowed}")
-    return fn(**kwargs)
+    for k, v in kwargs.items():
+        default = params[k].default
+        if isinstance(default, (int, float)) and not isinstance(default, bool) and not isinstance(v, list):
+            _number(v, k, source)     # (a list is a profile some generators accept, e.g. speed vs distance)
+        elif isinstance(default, str) and not isinstance(v, str):
+            raise ProblemError(f"{source}: {k} = {v!r} must be a string")
+    try:
+        return fn(**kwargs)
+    except ProblemError:
+        raise
+    except (TypeError, ValueError, ZeroDivisionError, AttributeError, KeyError, IndexError) as exc:
+        raise ProblemError(f"{source}: the values given are unusable ({type(exc).__name__}: {exc}); "
+                           f"check the keys {sorted(kwargs)}") from None
 
 
 #: CSV formats ``[signal] format = ...`` may name; importers add theirs here.
@@ -255,17 +313,22 @@ def problem_from_dict(data: dict, base_dir: Path = Path("."), source: str = "<pr
     platform = data.get("platform")
     if isinstance(platform, dict):
         from .geometry import platform_from_dict
-        geom = platform_from_dict(platform, source)
-    else:
+        geom = platform_from_dict({"name": "custom", **platform}, source)
+    elif platform is None or isinstance(platform, str):
         geom = load_platform(platform)
+    else:
+        raise ProblemError(f"{source}: platform = {platform!r} must be a platform name or a [platform] table")
+    for key in ("limits", "settings"):
+        _table(data.get(key, {}), f"[{key}]", source)
     ref = None
     if "reference" in data:
-        r = dict(data["reference"])
+        r = dict(_table(data["reference"], "[reference]", source))
         extra = set(r) - {"source", "segments", "t_start_s", "measured"}
         if extra:
             raise ProblemError(f"{source}: unknown [reference] keys {sorted(extra)}")
         ref = Reference(source=str(r.get("source", "")), segments=_segments(r.get("segments", []), source),
-                        t_start=float(r.get("t_start_s", 0.0)), measured=dict(r.get("measured", {})))
+                        t_start=_number(r.get("t_start_s", 0.0), "[reference] t_start_s", source),
+                        measured=dict(_table(r.get("measured", {}), "[reference] measured", source)))
     return Problem(
         name=str(data.get("name", Path(source).stem)),
         signal=signal_from_dict(data["signal"], base_dir, source),

@@ -133,14 +133,14 @@ def write_setpoints_for(result, problem, out_dir) -> dict:
     """Write ``setpoints.csv`` (problem's controller rate) and return the summary keys ``platform``,
     ``leg_min_m``, ``leg_max_m`` (+ ``setpoints_rate_hz``); if the trajectory leaves the stroke or
     the leg speed limit, no CSV is written and the error goes under ``setpoints_error``."""
-    from .errors import WorkspaceError
+    from .errors import ProblemError, WorkspaceError
     from .setpoints import make_setpoints, setpoints_summary, write_setpoints_csv
 
     path = Path(out_dir) / "setpoints.csv"
     d = setpoints_summary(problem.platform)
     try:
         sp = make_setpoints(result.trajectory, problem.platform, problem.settings.controller_rate_hz)
-    except WorkspaceError as exc:
+    except (WorkspaceError, ProblemError) as exc:
         path.unlink(missing_ok=True)   # never leave a stale file from an earlier run
         d["setpoints_error"] = str(exc)
         return d

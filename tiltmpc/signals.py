@@ -156,6 +156,9 @@ def load_csv(path, column: str, unit: str = "g", time_column: str | None = None,
     if column not in cols:
         raise SignalError(f"{path}: no column {column!r}; columns are {list(cols)}")
     a = _floats(cols[column], column, path) * factor
+    if np.any(np.isinf(a)):
+        k = int(np.argmax(np.isinf(a)))
+        raise SignalError(f"{path}: column {column!r} row {k + 1} is infinite; expected a finite acceleration")
     if not np.any(np.isfinite(a)):
         raise SignalError(f"{path}: column {column!r} has no numeric values (all empty or NaN)")
     if time_column is None:

@@ -15,6 +15,7 @@ tilt piecewise quadratic and the angular acceleration piecewise constant.
 """
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -148,7 +149,10 @@ def segments_to_profile(segments, t_start: float = 0.0, theta0: float = 0.0) -> 
     """
     ts, ws = [t_start], [0.0]
     tc, wc = t_start, 0.0
-    for seg in segments:
+    for i, seg in enumerate(segments):
+        if seg.t_start is not None and seg.t_start < tc - 1e-6:
+            raise ProblemError(f"trapezoid segment {i + 1} starts at t_start = {seg.t_start:.6g} s, before "
+                               f"the previous segment ends at {tc:.6g} s")
         if seg.t_start is not None and seg.t_start > tc + _EPS_T:
             if abs(wc) > 0:
                 ts.append(tc); ws.append(0.0)
@@ -235,11 +239,14 @@ def profile_to_segments(profile: RateProfile, tol: float = 1e-7) -> list[Segment
 def limit_jumps(profile: RateProfile, max_accel: float) -> RateProfile:
     """Execute every rate change steeper than ``max_accel`` (jumps included) at that cap.
 
-    Each too-steep piece is widened to |d omega| / max_accel, centred on its
-    midpoint and clipped to its neighbouring knots — what a platform with an
-    angular-acceleration cap does with the thesis' velocity jumps.
+    Each too-steep piece is widened to |d omega| / max_accel around its midpoint, into the
+    pieces on either side (a side that runs out of room hands the rest to the other side) —
+    what a platform with an angular-acceleration cap does with the thesis' velocity jumps.
+    A neighbour that got shorter may itself become too steep: passes repeat until none is.
+    Where the pieces around a jump leave no room at all, the rate is slew-limited on a fine
+    grid instead, so the result never exceeds the cap.
     """
-    if max_accel <= 0:
+    if not (math.isfinite(max_accel) and max_accel > 0):
         raise ProblemError(f"max_accel = {max_accel} rad/s^2 must be > 0 rad/s^2")
     profile = simplify(profile)
     t = list(np.asarray(profile.t, float))
@@ -248,16 +255,49 @@ def limit_jumps(profile: RateProfile, max_accel: float) -> RateProfile:
         t.insert(0, t[0]); w.insert(0, 0.0)
     if abs(w[-1]) > 0:
         t.append(t[-1]); w.append(0.0)
-    t = np.array(t); w = np.array(w)
-    new_t = t.copy()
-    for k in range(len(t) - 1):
-        d, dw = t[k + 1] - t[k], abs(w[k + 1] - w[k])
-        need = dw / max_accel
-        if dw > 0 and d < need - 1e-12:
+    t, w = np.array(t), np.array(w)
+    n = len(t)
+    for _ in range(50):
+        changed = False
+        for k in range(n - 1):
+            dw = abs(w[k + 1] - w[k])
+            need = dw / max_accel
+            if dw == 0 or t[k + 1] - t[k] >= need * (1 - 1e-9):
+                continue
+            left = t[k - 1] if k > 0 else -np.inf
+            right = t[k + 2] if k + 2 < n else np.inf
+            width = min(need, right - left)
             mid = 0.5 * (t[k] + t[k + 1])
-            lo = max(mid - need / 2, new_t[k - 1] if k > 0 else -np.inf)
-            hi = min(mid + need / 2, t[k + 2] if k + 2 < len(t) else np.inf)
-            new_t[k] = max(min(new_t[k], lo), new_t[k - 1] if k > 0 else -np.inf)
-            new_t[k + 1] = hi
-    new_t = np.maximum.accumulate(new_t)
-    return RateProfile(new_t, w, profile.theta0)
+            lo, hi = mid - width / 2, mid + width / 2
+            if lo < left:
+                lo, hi = left, hi + (left - lo)
+            if hi > right:
+                lo, hi = max(lo - (hi - right), left), right
+            if (lo, hi) != (t[k], t[k + 1]):
+                t[k], t[k + 1] = lo, hi
+                changed = True
+        if not changed:
+            break
+    out = RateProfile(t, w, profile.theta0)
+    if out.max_slope() <= max_accel * (1 + 1e-9):
+        return out
+    return _slew_limited(out, max_accel)
+
+
+def _slew_limited(profile: RateProfile, max_accel: float) -> RateProfile:
+    """Causal slew-rate limiting of a profile's rate on a fine grid (ends at rest)."""
+    t = np.asarray(profile.t, float)
+    w = np.asarray(profile.omega, float)
+    h = max(float(np.min(np.abs(np.diff(w))[np.abs(np.diff(w)) > 0])) / max_accel / 20, 1e-4) \
+        if np.any(np.diff(w)) else 1e-3
+    tail = float(np.max(np.abs(w))) / max_accel
+    grid = np.arange(t[0], t[-1] + tail + h, h)
+    target = profile.rate(grid)
+    out = np.empty_like(target)
+    prev = 0.0
+    step = max_accel * h
+    for i, v in enumerate(target):
+        prev = min(max(v, prev - step), prev + step)
+        out[i] = prev
+    out[-1] = 0.0 if abs(out[-1]) <= step else out[-1]
+    return simplify(RateProfile(grid, out, profile.theta0), tol=1e-12)
