@@ -43,7 +43,7 @@ def per_method_table(rows) -> str:
         rs = [r for r in rows if r["method"] == m]
         ts = [_num(r.get("solve_time_s")) for r in rs if r["status"] != "error"]
         ts = [t for t in ts if math.isfinite(t)]
-        ok = sum(r["status"] in ("optimal", "suboptimal", "out_of_reach") for r in rs)
+        ok = sum(r["status"] in ("optimal", "suboptimal", "out_of_reach") for r in rs)   # FitResult.ok
         slow = max(rs, key=lambda r: _num(r.get("solve_time_s")) if r["status"] != "error" else -1)
         out.append(f"| {m} | {len(rs)} | {ok} | {statistics.median(ts):.2f} | {max(ts):.2f} | {sum(ts):.1f} | "
                    f"{slow['problem']} ({_num(slow.get('solve_time_s')):.1f} s) |")

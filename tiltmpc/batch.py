@@ -58,7 +58,7 @@ class BatchResult:
     @property
     def failed(self) -> list[dict]:
         """Rows that errored, did not solve, or (NLP/free-form/MPC) violate a limit."""
-        return [r for r in self.rows if r["status"] in ("error", "failed") or
+        return [r for r in self.rows if r["status"] in ("error", "failed", "violates_limits") or
                 (r["method"] != "baseline" and _num(r.get("worst_violation")) > VIOLATION_TOL)]
 
 
