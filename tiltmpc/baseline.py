@@ -91,6 +91,10 @@ def fit_baseline(problem: Problem):
     r = problem.r
     segments: list[Segment] = []
     theta_s, w_s = 0.0, 0.0
+    w_final = problem.settings.final_tilt_weight
+    if w_final > 0:
+        from .nlp import final_tilt_target
+        th_final = final_tilt_target(problem)
     for n, (i0, i1, sgn) in enumerate(spans):
         t0 = sig.t[i0]
         i_stop = spans[n + 1][0] if n + 1 < len(spans) else sig.t.size - 1
@@ -106,10 +110,15 @@ def fit_baseline(problem: Problem):
             t_dec = x[1] * (T - t_acc)
             return T, t_acc, t_dec, sgn * x[2]
 
+        last = n + 1 == len(spans)
+
         def resid(x):
             T, t_acc, t_dec, om = unpack(x)
             prof = _local_profile(t0, T, t_acc, t_dec, om, w_s, theta_s, t_stop)
-            return cue(prof.tilt(tq), prof.mean_accel(tq, sig.dt), r) - aq
+            e = cue(prof.tilt(tq), prof.mean_accel(tq, sig.dt), r) - aq
+            if last and w_final > 0:   # the fit condition on the final tilt, as in the NLP's objective
+                e = np.append(e, math.sqrt(w_final * sig.t.size) * G * (prof.tilt(tq[-1:])[0] - th_final))
+            return e
 
         dth = abs(th_imp[i1] - theta_s)
         u_span = (span - sig.dt) / max(T_max - sig.dt, 1e-12)

@@ -172,7 +172,8 @@ def _gauss(n: int):
     return (x + 1) / 2, w / 2
 
 
-def build_trapezoid_nlp(problem: Problem, guess: TrapezoidGuess, max_iter: int | None = None):
+def build_trapezoid_nlp(problem: Problem, guess: TrapezoidGuess, max_iter: int | None = None,
+                        warm: bool = False):
     """The segmented-trapezoid NLP of one sign structure: (solver, x0, lbx, ubx, lbg, ubg).
 
     Variables: t0, then per segment [gap, d_1..d_P, alpha_1..alpha_P], then the lifted start
@@ -255,6 +256,10 @@ def build_trapezoid_nlp(problem: Problem, guess: TrapezoidGuess, max_iter: int |
     opts.update({"ipopt.max_iter": max_iter or problem.settings.max_iter, "ipopt.tol": 1e-11,
                  "ipopt.acceptable_tol": 1e-7, "ipopt.acceptable_iter": 8, "ipopt.mu_strategy": "adaptive",
                  "hess_lag": _hessian_of_lagrangian(x, e, wq, cq, (J_extra) / Tsig, g, Tsig)})
+    if warm:   # stay in the start's basin: a small barrier and no push away from active constraints
+        opts.update({"ipopt.mu_init": 1e-5, "ipopt.warm_start_init_point": "yes",
+                     "ipopt.warm_start_bound_push": 1e-9, "ipopt.warm_start_mult_bound_push": 1e-9,
+                     "ipopt.warm_start_slack_bound_push": 1e-9})
     solver = ca.nlpsol("trapezoid", "ipopt", {"x": x, "f": J, "g": g}, opts)
     return solver, np.array(x0), np.array(lbx), np.array(ubx), np.array(lbg), np.array(ubg)
 
@@ -315,9 +320,9 @@ def profile_from_x(xv, guess: TrapezoidGuess) -> RateProfile:
     return _knots(xv[0], segs)
 
 
-def _solve_from(problem: Problem, guess: TrapezoidGuess, max_iter: int | None = None):
+def _solve_from(problem: Problem, guess: TrapezoidGuess, max_iter: int | None = None, warm: bool = False):
     t_build = time.perf_counter()
-    solver, x0, lbx, ubx, lbg, ubg = build_trapezoid_nlp(problem, guess, max_iter)
+    solver, x0, lbx, ubx, lbg, ubg = build_trapezoid_nlp(problem, guess, max_iter, warm)
     t_solve = time.perf_counter()
     sol = solver(x0=np.clip(x0, lbx, ubx), lbx=lbx, ubx=ubx, lbg=lbg, ubg=ubg)
     stats = solver.stats()
@@ -423,22 +428,37 @@ def fit_trapezoid_nlp(problem: Problem) -> FitResult:
         guess = guess_from_profile(prof, problem.limits.max_accel, float(sig.t[-1]))
         if not guess.segments:
             continue
-        # the baseline start gets the full iteration budget, further starts a third of it
+        # the baseline start gets the full iteration budget, further starts a third of it; each
+        # start is solved from a cold barrier (explores) and a warm one (stays in the start's basin)
         budget = None if name == "baseline" else max(problem.settings.max_iter // 3, 10)
-        xv, status, it, tb, _ = _solve_from(problem, guess, budget)
-        build_time += tb
-        iters += it
-        p = profile_from_x(xv, guess)
-        m = metrics(p.sample(sig.t, r=problem.r, axis=problem.axis), sig.a, problem.limits, problem.platform)
-        candidates.append((not m.violations.any(1e-9), -m.rms_error_g, name, status, p, xv, guess))
+        for warm in (False, True):
+            xv, status, it, tb, _ = _solve_from(problem, guess, budget, warm)
+            build_time += tb
+            iters += it
+            p = profile_from_x(xv, guess)
+            m = metrics(p.sample(sig.t, r=problem.r, axis=problem.axis), sig.a, problem.limits, problem.platform)
+            label = name + (" (warm)" if warm else "")
+            candidates.append((not m.violations.any(1e-9), -m.rms_error_g, label, status, p, xv, guess))
+    if not base.metrics.violations.any(1e-9) and base.segments:
+        # the start itself is a valid jump-free trapezoid profile: the NLP never reports worse
+        candidates.append((True, -base.metrics.rms_error_g, "baseline (not improved)", "suboptimal",
+                           base.profile, None, None))
     warnings = []
     if not candidates:
         p, status, chosen = RateProfile(np.array([0.0]), np.array([0.0])), "optimal", "none"
         warnings.append("the signal implies no tilt motion: the fit is the neutral pose")
     else:
-        feasible, _, chosen, status, p, xv, guess = max(candidates, key=lambda c: (c[0], c[1]))
-        if status != "failed":
-            p = _polish(problem, xv, guess, p)
+        # polish the two best NLP candidates (the quadrature objective may rank them wrongly)
+        ranked = sorted(candidates, key=lambda c: (c[0], c[1]), reverse=True)
+        for i, c in enumerate(ranked[:3]):
+            if c[5] is not None and c[3] != "failed":
+                q = _polish(problem, c[5], c[6], c[4])
+                rms_q = metrics(q.sample(sig.t, r=problem.r, axis=problem.axis), sig.a).rms_error_g
+                ranked[i] = (c[0], -rms_q, *c[2:4], q, *c[5:])
+        feasible, _, chosen, status, p, xv, guess = max(ranked, key=lambda c: (c[0], c[1]))
+        if xv is None:
+            warnings.append("the NLP found nothing better than its baseline start; the baseline profile "
+                            "(velocity jumps executed at the acceleration cap) is returned")
         if not feasible:
             status = "failed"
             warnings.append("no start gave a trajectory within the limits")
