@@ -113,7 +113,7 @@ def main(argv=None) -> int:
                       f"throughput ratio jobs2/jobs1 = {walls[1] / walls[2]:.2f}x (1-min load average "
                       f"before each run: {loads[1]:.1f} / {loads[2]:.1f}; other work on this 2-core machine "
                       "lowers the ratio). "
-                      f"Rerun of the unchanged batch (all results reused): {rerun(tmp):.2f} s.", ""]
+                      "Rerun of the unchanged batch: {:.2f} s ({} results recomputed).".format(*rerun(tmp)), ""]
         md, _ = scaling(lengths)
         parts += ["### Solve time vs signal length", "", md]
     write_section("library", "\n".join(parts))
@@ -121,10 +121,10 @@ def main(argv=None) -> int:
     return 0
 
 
-def rerun(tmp) -> float:
+def rerun(tmp) -> tuple[float, int]:
     t0 = time.perf_counter()
-    run_batch([ROOT / "problems"], METHODS, Path(tmp) / "j1", jobs=1, progress=False)
-    return time.perf_counter() - t0
+    res = run_batch([ROOT / "problems"], METHODS, Path(tmp) / "j1", jobs=1, progress=False)
+    return time.perf_counter() - t0, res.computed
 
 
 if __name__ == "__main__":

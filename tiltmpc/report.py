@@ -233,8 +233,8 @@ def comparison_markdown(comp) -> str:
         losses = ", ".join(f"{p} (RMS x{r:.3f})" for p, r in t["losses"].items()) or "none"
         lines.append(f"- **{m}** vs baseline on {t['compared']} problems: better on {t['wins']}, equal on "
                      f"{t['ties']}, worse on {len(t['losses'])} ({losses}); RMS improvement factor "
-                     f"baseline/{m}: median {t['median_factor']:.2f} (range {t['min_factor']:.2f}-"
-                     f"{t['max_factor']:.2f}); problems with a limit violated: "
+                     f"baseline/{m}: median {t['median_factor']:.3g} (range {t['min_factor']:.3g} to "
+                     f"{t['max_factor']:.3g}); problems with a limit violated: "
                      f"{', '.join(t['violations']) or 'none'}.")
     return "\n".join(lines) + "\n"
 
