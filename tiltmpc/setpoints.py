@@ -77,12 +77,22 @@ def make_setpoints(traj: TiltTrajectory, geometry: PlatformGeometry, rate_hz: fl
     tk = t[0] + np.arange(n + 1) * period
     tk[-1] = min(tk[-1], t[-1])
     theta = _spline(traj)(tk)
-    L = geometry.leg_lengths_tilt(theta, traj.axis)   # (n + 1, 6) at period boundaries
-    sp = Setpoints(t=tk[:-1], lengths=L[1:], velocities=np.diff(L, axis=0) / period, rate_hz=rate,
+    targets, velocities = tilt_period_setpoints(theta, geometry, traj.axis, rate)
+    sp = Setpoints(t=tk[:-1], lengths=targets, velocities=velocities, rate_hz=rate,
                    platform=geometry.name, leg_min=geometry.leg_min, leg_max=geometry.leg_max)
     check_setpoints(sp, geometry)
     return Setpoints(sp.t, sp.lengths, sp.velocities, rate, geometry.name, geometry.leg_min,
                      geometry.leg_max, time.perf_counter() - start)
+
+
+def tilt_period_setpoints(theta, geometry: PlatformGeometry, axis: str = "roll", rate_hz: float = 20.0):
+    """(targets (n, 6) [m], velocities (n, 6) [m/s]) of the n periods between the n + 1 tilts
+    ``theta`` [rad] at period boundaries: ``L(theta[k+1])`` and ``(L(theta[k+1]) - L(theta[k])) rate_hz``.
+
+    The conversion of :func:`make_setpoints`; a live driver calls it per tick with two tilts.
+    """
+    L = geometry.leg_lengths_tilt(np.asarray(theta, float), axis)   # (n + 1, 6) at period boundaries
+    return L[1:], np.diff(L, axis=0) * float(rate_hz)
 
 
 def check_setpoints(sp: Setpoints, geometry: PlatformGeometry, tol: float = 1e-9) -> None:
