@@ -147,3 +147,19 @@ def test_baseline_segments_follow_sign_changes():
     r = solve(p, "baseline")
     signs = [np.sign(s.omega_max) for s in r.segments if abs(s.omega_max) > 1e-4]
     assert signs == [1, -1, 1, -1]
+
+
+def test_tilt_interval_is_the_casadi_stroke_constraint():
+    # the free form bounds theta by geometry.tilt_range instead of six leg constraints per sample:
+    # inside the interval every casadi leg length is within the stroke, just outside one is not
+    import casadi as ca
+    g = PlatformGeometry()
+    th = ca.SX.sym("th")
+    for axis in ("roll", "pitch"):
+        f = ca.Function("f", [th], [casadi_leg_lengths(g, th, axis)])
+        lo, hi = g.tilt_range(axis)
+        for edge, out in ((hi, 1e-6), (lo, -1e-6)):
+            inside = np.array(f(edge - np.sign(out) * 1e-6)).ravel()
+            outside = np.array(f(edge + out)).ravel()
+            assert np.all((inside >= g.leg_min) & (inside <= g.leg_max))
+            assert np.any((outside < g.leg_min) | (outside > g.leg_max))

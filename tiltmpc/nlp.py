@@ -494,20 +494,22 @@ def build_freeform_nlp(problem: Problem):
     if problem.settings.final_tilt_weight > 0:
         th_target = final_tilt_target(problem)
         J += problem.settings.final_tilt_weight * G ** 2 * (th[-1] - th_target) ** 2
-    legs = _leg_function(problem.platform, problem.axis).map(N)
-    L = ca.reshape(legs(th), 6 * N, 1)
-    g = ca.vertcat(ca.reshape(dyn, -1, 1), L)
+    g = ca.reshape(dyn, -1, 1)
     nd = 3 * (N - 1)
-    lbg = np.concatenate([np.zeros(nd), np.full(6 * N, problem.platform.leg_min + 1e-7)])
-    ubg = np.concatenate([np.zeros(nd), np.full(6 * N, problem.platform.leg_max - 1e-7)])
+    lbg, ubg = np.zeros(nd), np.zeros(nd)
     x = ca.vertcat(ca.reshape(X, -1, 1), ca.reshape(U, -1, 1))
     m = 1 - 1e-6
-    caps = np.array([lim.max_tilt, lim.max_rate, lim.max_accel]) * m
-    ubx_states = np.tile(caps, N)
-    ubx_states[:3] = 0.0          # start at rest, level
+    # the stroke: for a pure tilt about the plate centre the six leg-length constraints hold exactly
+    # on the tilt interval geometry.tilt_range (bisected on the closed-form legs, tested against the
+    # casadi legs), so they become bounds on theta instead of 6 N nonlinear constraints
+    lo, hi = problem.platform.tilt_range(problem.axis)
+    th_lo, th_hi = max(-lim.max_tilt, lo) * m, min(lim.max_tilt, hi) * m
+    ubx_states = np.tile([th_hi, lim.max_rate * m, lim.max_accel * m], N)
+    lbx_states = np.tile([th_lo, -lim.max_rate * m, -lim.max_accel * m], N)
+    ubx_states[:3] = lbx_states[:3] = 0.0          # start at rest, level
     jcap = lim.max_jerk * m if lim.max_jerk else np.inf
     ubx = np.concatenate([ubx_states, np.full(N - 1, jcap)])
-    lbx = -ubx
+    lbx = np.concatenate([lbx_states, np.full(N - 1, -jcap)])
     opts = dict(_IPOPT_QUIET)
     opts.update({"ipopt.max_iter": problem.settings.max_iter, "ipopt.tol": 1e-10,
                  "ipopt.acceptable_tol": 1e-7, "ipopt.mu_strategy": "adaptive"})
