@@ -209,33 +209,55 @@ class _Streamer:
         """Send a block; returns None when done, else the reason it stopped early."""
         if self.t0 is None:
             self.t0 = time.monotonic()
-        first = True
-        for tg, v in zip(targets, velocities):
-            k = self.sent
-            deadline = self.t0 + k * self.T
-            while True:                                   # sleep to the absolute deadline
-                rest = deadline - time.monotonic()
-                if rest <= 0:
-                    break
-                time.sleep(rest - 0.0015 if rest > 0.002 else 0.0)
+        for i, (tg, v) in enumerate(zip(targets, velocities)):
+            deadline = self._sleep_to_deadline()
             now = time.monotonic()
             if abortable:
                 why = self._why_stop(now)
                 if why:
                     return why
-            self._safe(tg, v)
-            seq = self.link.send(p.Setpoint(velocities=tuple(v), targets=tuple(tg), period=self.T,
-                                            valid=self.cfg.valid_periods * self.T))
-            self.lateness.append(now - deadline)
-            self.sent += 1
-            self.last_target = np.asarray(tg, float)
-            self.log.write("setpoint", seq=seq, k=k, phase=phase, deadline=round(deadline - self.log.t0, 6),
-                           late_us=round((now - deadline) * 1e6, 1), L=[round(x, 6) for x in tg],
-                           v=[round(x, 6) for x in v])
-            if first:
-                self.log.write("event", text=f"{phase} starts", seq=seq, host=round(now - self.log.t0, 6))
-                first = False
+            self._send(tg, v, deadline, now, phase, i == 0)
         return None
+
+    def stream_live(self, source, phase: str = "trajectory") -> str | None:
+        """Like :meth:`stream`, but setpoint i is computed at its deadline by ``source.tick(i, late_s)``
+        -> (target, velocity, log fields); a :class:`TiltMpcError` from it stops the block (its text
+        is the reason).  The lateness logged is the send time's, computation included."""
+        if self.t0 is None:
+            self.t0 = time.monotonic()
+        for i in range(source.n):
+            deadline = self._sleep_to_deadline()
+            why = self._why_stop(time.monotonic())
+            if why:
+                return why
+            try:
+                tg, v, fields = source.tick(i, time.monotonic() - deadline)
+            except TiltMpcError as exc:
+                return f"live source: {exc}"
+            self._send(tg, v, deadline, time.monotonic(), phase, i == 0, fields)
+        return None
+
+    def _sleep_to_deadline(self) -> float:
+        deadline = self.t0 + self.sent * self.T
+        while True:                                   # sleep to the absolute deadline
+            rest = deadline - time.monotonic()
+            if rest <= 0:
+                return deadline
+            time.sleep(rest - 0.0015 if rest > 0.002 else 0.0)
+
+    def _send(self, tg, v, deadline: float, now: float, phase: str, first: bool, fields=None) -> None:
+        k = self.sent
+        self._safe(tg, v)
+        seq = self.link.send(p.Setpoint(velocities=tuple(v), targets=tuple(tg), period=self.T,
+                                        valid=self.cfg.valid_periods * self.T))
+        self.lateness.append(now - deadline)
+        self.sent += 1
+        self.last_target = np.asarray(tg, float)
+        self.log.write("setpoint", seq=seq, k=k, phase=phase, deadline=round(deadline - self.log.t0, 6),
+                       late_us=round((now - deadline) * 1e6, 1), L=[round(x, 6) for x in tg],
+                       v=[round(x, 6) for x in v], **(fields or {}))
+        if first:
+            self.log.write("event", text=f"{phase} starts", seq=seq, host=round(now - self.log.t0, 6))
 
     def _why_stop(self, now: float) -> str | None:
         link = self.link
@@ -252,12 +274,19 @@ class _Streamer:
         return None
 
 
-def drive(transport, setpoints: Setpoints, geometry: PlatformGeometry, log_path, cfg: DriverConfig = DriverConfig(),
-          stop: threading.Event | None = None, meta: dict | None = None) -> DriveResult:
-    """Run ``setpoints`` on the controller behind ``transport``; always returns a result and a log."""
+def drive(transport, setpoints: Setpoints | None, geometry: PlatformGeometry, log_path,
+          cfg: DriverConfig = DriverConfig(), stop: threading.Event | None = None, meta: dict | None = None,
+          live=None) -> DriveResult:
+    """Run ``setpoints`` on the controller behind ``transport``; always returns a result and a log.
+
+    ``live`` (instead of ``setpoints``, e.g. drivers.live_mpc.LiveMpc) computes the trajectory
+    online: it has ``rate_hz``, ``n`` (setpoints), ``first_target`` (6,) [m] and
+    ``tick(i, late_s) -> (target, velocity, log fields)``, called at each deadline.
+    """
     stop = stop or threading.Event()
-    rate = setpoints.rate_hz
-    log = RunLog(log_path, {"platform": geometry.name, "rate_hz": rate, "n_setpoints": len(setpoints),
+    rate = setpoints.rate_hz if live is None else float(live.rate_hz)
+    log = RunLog(log_path, {"platform": geometry.name, "rate_hz": rate,
+                            "n_setpoints": len(setpoints) if live is None else int(live.n),
                             "leg_min": geometry.leg_min, "leg_max": geometry.leg_max, **(meta or {})})
     wall0, cpu0 = time.monotonic(), time.process_time()
     link = _Link(transport, log)
@@ -265,8 +294,11 @@ def drive(transport, setpoints: Setpoints, geometry: PlatformGeometry, log_path,
     home = np.full(6, geometry.home_length)
     code, reason, traj_start = EXIT_OK, "completed", None
     try:
-        _checked(setpoints.lengths, setpoints.velocities, rate, geometry, "trajectory setpoints")
-        first = setpoints.lengths[0] - setpoints.velocities[0] / rate
+        if live is None:
+            _checked(setpoints.lengths, setpoints.velocities, rate, geometry, "trajectory setpoints")
+            first = setpoints.lengths[0] - setpoints.velocities[0] / rate
+        else:
+            first = np.asarray(live.first_target, float)
         _checked(first[None, :], np.zeros((1, 6)), rate, geometry, "first pose")
         if not link.wait(lambda m: True, cfg.connect_timeout):
             raise TransportError(link.lost or f"no telemetry from the controller within {cfg.connect_timeout} s")
@@ -289,7 +321,8 @@ def drive(transport, setpoints: Setpoints, geometry: PlatformGeometry, log_path,
         why = streamer.stream(tg, v, "soft_start")
         if why is None:
             traj_start = streamer.t0 + streamer.sent * streamer.T
-            why = streamer.stream(setpoints.lengths, setpoints.velocities, "trajectory")
+            why = streamer.stream(setpoints.lengths, setpoints.velocities, "trajectory") if live is None \
+                else streamer.stream_live(live, "trajectory")
         if why is not None:
             code, reason = _code(why), why
             log.write("event", text=f"abort: {why}")
