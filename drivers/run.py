@@ -49,12 +49,18 @@ class RunResult:
 
 def prepare(problem: Problem, cue_model: str = "physical", method: str | None = None):
     """(fit, setpoints) for a live run; the setpoints are stroke- and speed-checked."""
+    problem = fit_problem(problem, cue_model)
+    fit = solve(problem, method)
+    return fit, make_setpoints(fit.trajectory, problem.platform, problem.settings.controller_rate_hz)
+
+
+def fit_problem(problem: Problem, cue_model: str = "physical") -> Problem:
+    """The problem the fit (or the live MPC) solves under ``cue_model`` (see the module docstring)."""
     if cue_model not in CUE_MODELS:
         raise ProblemError(f"cue_model {cue_model!r} is not one of {CUE_MODELS}")
     if cue_model == "physical":
         problem = replace(problem, settings=replace(problem.settings, head_height=-abs(problem.r)))
-    fit = solve(problem, method)
-    return fit, make_setpoints(fit.trajectory, problem.platform, problem.settings.controller_rate_hz)
+    return problem
 
 
 def measured_cue(log_path, traj_start: float, t0_traj: float, t_grid, axis: str = "roll") -> np.ndarray:
@@ -94,13 +100,26 @@ def start_virtual(seed: int = 0, platform: str | None = None, timeout: float = 1
 
 def execute(problem: Problem, out_dir, port: str | None = None, virtual: bool = False,
             cue_model: str = "physical", method: str | None = None, seed: int = 0,
-            cfg: DriverConfig = DriverConfig(), on_started=None) -> RunResult:
-    """Fit, stream and measure one problem; writes run_log.jsonl, run_summary.json, run_plot.png."""
+            cfg: DriverConfig = DriverConfig(), on_started=None, preview=None, live_config=None) -> RunResult:
+    """Fit, stream and measure one problem; writes run_log.jsonl, run_summary.json, run_plot.png.
+
+    ``method`` "mpc" runs the MPC live (drivers.live_mpc: one step per setpoint, computed at its
+    deadline from the signal known so far plus ``preview`` or settings.mpc_preview)."""
     if (port is None) == (not virtual):
         raise ProblemError("give exactly one of port=DEVICE or virtual=True")
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    fit, sp = prepare(problem, cue_model, method)
+    live = None
+    if (method or problem.method) == "mpc":
+        from .live_mpc import LiveMpcConfig, build_live
+        fit_pr = fit_problem(problem, cue_model)
+        live = build_live(fit_pr, preview, live_config or LiveMpcConfig())
+        fit, sp = None, None
+    else:
+        if preview is not None:
+            raise ProblemError(f"preview = {preview!r} applies to the live MPC only (method 'mpc'), not to "
+                               f"method {method or problem.method!r}")
+        fit, sp = prepare(problem, cue_model, method)
     proc = None
     if virtual:
         proc, port = start_virtual(seed, problem.platform.name)
@@ -115,7 +134,8 @@ def execute(problem: Problem, out_dir, port: str | None = None, virtual: bool = 
             on_started(proc, port)
         try:
             res = drive(tr, sp, problem.platform, out / "run_log.jsonl", cfg, stop,
-                        meta={"problem": problem.name, "port": port, "cue_model": cue_model, "method": fit.method})
+                        meta={"problem": problem.name, "port": port, "cue_model": cue_model,
+                              "method": "mpc" if live else fit.method, "live": live is not None}, live=live)
         finally:
             tr.close()
     finally:
@@ -125,14 +145,17 @@ def execute(problem: Problem, out_dir, port: str | None = None, virtual: bool = 
             proc.terminate()
             proc.wait(5)
     t = problem.signal.t
+    if live is not None:
+        fit, sp = _live_fit(fit_pr, live), live.setpoints()
     summary = {"problem": problem.name, "cue_model": cue_model, "method": fit.method, "exit_code": res.exit_code,
                "reason": res.reason, "setpoints_sent": res.sent, "telemetry_frames": res.telemetry,
                "counters": res.counters, "wall_time_s": res.wall_time_s, "driver_cpu_time_s": res.cpu_time_s,
                "lateness_p99_ms": float(np.percentile(res.lateness_s, 99) * 1e3) if res.lateness_s.size else None,
-               "fit_rms_error_g": fit.metrics.rms_error_g}
+               "fit_rms_error_g": fit.metrics.rms_error_g, **(live.stats() if live is not None else {})}
     a_meas = np.full_like(t, np.nan)
     if res.traj_start_host is not None and res.exit_code == 0:
-        a_meas = measured_cue(res.log_path, res.traj_start_host, float(sp.t[0]), t, problem.axis)
+        a_meas = measured_cue(res.log_path, res.traj_start_host, float(t[0] if live else sp.t[0]), t,
+                              problem.axis)
         rms, mx, rms_lp, mx_lp = error_metrics(problem.signal.a, a_meas, problem.signal.dt)
         summary.update(rms_error_g_raw=rms, rms_error_g_lowpass=rms_lp, max_abs_error_g_raw=mx,
                        max_abs_error_g_lowpass=mx_lp)
@@ -146,6 +169,20 @@ def execute(problem: Problem, out_dir, port: str | None = None, virtual: bool = 
                        max_abs_error_g_lowpass=None)
     (out / "run_summary.json").write_text(json.dumps(summary, indent=2, default=float))
     return RunResult(problem.name, cue_model, fit, sp, res, t, problem.signal.a, a_meas, summary)
+
+
+def _live_fit(problem: Problem, live) -> FitResult:
+    """The live run's commanded trajectory scored like a fit (method "mpc", live step stats)."""
+    from tiltmpc.fit import finish
+    st = live.stats()
+    bad = st["mpc_missed_steps"] or st["mpc_inaccurate_steps"] or st["mpc_steps"] < live.n
+    warns = [f"live MPC ran {st['mpc_steps']} of {live.n} steps"] if st["mpc_steps"] < live.n else []
+    if st["mpc_missed_steps"]:
+        warns.append(f"live MPC missed {st['mpc_missed_steps']} steps ({st['mpc_plan_steps']} followed the "
+                     f"previous plan, {st['mpc_hold_steps']} held)")
+    return finish(problem, "mpc", "suboptimal" if bad else "optimal", live.trajectory(problem.signal.t, problem.r),
+                  solve_time_s=float(sum(live.step_ms)) / 1e3, build_time_s=live.ctrl.build_time_s,
+                  iterations=int(sum(live.iterations)), warnings=warns, extra=st)
 
 
 def table(summary: dict) -> str:
@@ -162,7 +199,7 @@ def table(summary: dict) -> str:
 
 
 def run_command(problem_path, out_dir, port=None, virtual=False, yes=False, cue_model="physical",
-                method=None, seed=0, confirm=input) -> int:
+                method=None, seed=0, confirm=input, preview=None) -> int:
     """CLI body of ``tiltmpc run``: returns the exit code."""
     problem = load_problem(problem_path)
     if port is not None and not yes:
@@ -171,8 +208,16 @@ def run_command(problem_path, out_dir, port=None, virtual=False, yes=False, cue_
         if ans.strip().lower() != "yes":
             print("not confirmed; nothing sent")
             return 1
-    r = execute(problem, out_dir, port=port, virtual=virtual, cue_model=cue_model, method=method, seed=seed)
+    r = execute(problem, out_dir, port=port, virtual=virtual, cue_model=cue_model, method=method, seed=seed,
+                preview=preview)
     print(table(r.summary))
+    if r.summary.get("mpc_live"):
+        s = r.summary
+        f = lambda v: "-" if v is None else f"{v:.2f}"
+        print(f"live MPC: {s['mpc_steps']} steps, step time median {f(s['mpc_step_ms_median'])} ms, p99 "
+              f"{f(s['mpc_step_ms_p99'])} ms, max {f(s['mpc_step_ms_max'])} ms (budget {s['mpc_budget_ms']:.1f} ms); "
+              f"missed {s['mpc_missed_steps']} (plan {s['mpc_plan_steps']}, hold {s['mpc_hold_steps']}); "
+              f"preview {s['mpc_preview_s']}")
     print(f"log: {r.drive.log_path}   summary: {Path(out_dir) / 'run_summary.json'}")
     if r.drive.exit_code:
         print(f"run ended early: {r.drive.reason}", file=sys.stderr)

@@ -1,0 +1,259 @@
+"""Live MPC inside the driver loop: each setpoint is computed at its own deadline.
+
+At tick ``i`` (trajectory time ``t_i = t0 + i T``, T the controller period) :class:`LiveMpc`
+
+1. takes the acceleration *known at t_i*: the samples with ``t <= t_i + preview`` only
+   (:class:`SignalFeed`; "full" preview = a replayed library, "none" = the current value held,
+   as a live driver with a person driving would have);
+2. calls :meth:`tiltmpc.mpc.MpcController.step` from the tilt state it commanded last
+   (the controller's own predicted state, see "State" below), with OSQP's time limit set to a
+   fraction of the period;
+3. turns the next tilt into the six leg targets and mean leg rates of the period with
+   :func:`tiltmpc.setpoints.tilt_period_setpoints` (the conversion of ``make_setpoints``) and
+   checks them against stroke and speed (:func:`tiltmpc.setpoints.check_setpoints`);
+4. returns them to the streamer, which checks them once more and sends them.
+
+Misses.  A step that raises, that OSQP could not solve (status "fallback"), whose setpoint
+fails the check, or whose result comes later than ``budget_fraction`` of the period after the
+deadline is a *miss*: the tick then follows the previous accepted plan (its next planned jerk,
+source "plan"); if that plan is exhausted or its setpoint fails the check, the platform *holds*
+its last target with zero velocity (source "hold"; always inside the stroke since that target
+was checked).  After ``max_misses`` consecutive misses the tick raises ``TiltMpcError`` and the
+driver returns the platform home.  A tick that starts later than the budget (the host stalled)
+does not call the MPC at all.
+
+State.  The MPC starts from the commanded state (theta, omega, alpha), not from telemetry:
+the platform is position-controlled on end-of-period targets, so the commanded tilt is the
+best estimate of where it is asked to be, while a tilt from the measured leg lengths lags by
+the actuators' time constant (30 ms on the virtual platform) and feeding it back would make
+the MPC chase its own actuator lag.  The telemetry still guards the run (host watchdog,
+controller faults); with no misses the live commands equal ``tiltmpc.mpc.run_mpc`` exactly.
+"""
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, replace
+
+import numpy as np
+
+from tiltmpc.cue import TiltTrajectory
+from tiltmpc.errors import ProblemError, TiltMpcError, WorkspaceError
+from tiltmpc.mpc import MpcConfig, build_mpc, config_from_problem, parse_preview, preview_window
+from tiltmpc.setpoints import Setpoints, check_setpoints, tilt_period_setpoints
+
+SOURCES = ("mpc", "plan", "hold")
+
+
+@dataclass(frozen=True)
+class LiveMpcConfig:
+    budget_fraction: float = 0.5   # a result later than this fraction of the period after its deadline is a miss
+    solver_fraction: float = 0.3   # OSQP time limit per step, as a fraction of the period
+    max_misses: int = 3            # consecutive misses before the run aborts (and returns home)
+
+    def __post_init__(self):
+        if not (0 < self.budget_fraction <= 2.0 and 0 < self.solver_fraction <= self.budget_fraction):
+            raise ProblemError(f"live MPC budget_fraction = {self.budget_fraction!r} must lie in (0, 2] periods "
+                               f"and solver_fraction = {self.solver_fraction!r} in (0, budget_fraction]")
+        if not (isinstance(self.max_misses, int) and self.max_misses >= 1):
+            raise ProblemError(f"live MPC max_misses = {self.max_misses!r} must be an integer >= 1")
+
+
+class SignalFeed:
+    """The reference acceleration as known at a given time: samples with ``t <= t_now + preview_s``.
+
+    ``known_until`` is the latest time ever handed out (tests check it against the clock).
+    """
+
+    def __init__(self, t, a, preview_s: float):
+        self.t, self.a = np.asarray(t, float), np.asarray(a, float)
+        if self.t.ndim != 1 or self.t.shape != self.a.shape or self.t.size < 2:
+            raise ProblemError(f"live signal needs matching 1-D t and a of >= 2 samples; got {self.t.shape}, "
+                               f"{self.a.shape}")
+        if not preview_s >= 0:
+            raise ProblemError(f"live MPC preview = {preview_s!r} s must be >= 0 s")
+        self.preview_s = float(preview_s)
+        self.known_until = -math.inf
+
+    def known(self, t_now: float) -> tuple[np.ndarray, np.ndarray]:
+        """(t, a) of the samples known at ``t_now`` [s] (at least the first one)."""
+        m = max(1, int(np.searchsorted(self.t, t_now + self.preview_s + 1e-9, side="right")))
+        self.known_until = max(self.known_until, float(self.t[m - 1]))
+        return self.t[:m], self.a[:m]
+
+    def window(self, t_now: float, config: MpcConfig) -> np.ndarray:
+        """The controller's reference a(t_now + k dt), k = 1..N, from known samples only [m/s^2]."""
+        t, a = self.known(t_now)
+        return preview_window(t, a, t_now, config)
+
+
+class LiveMpc:
+    """The per-tick trajectory source for ``drivers.driver.drive(..., live=...)``."""
+
+    def __init__(self, controller, feed: SignalFeed, geometry, axis: str, n: int, t0: float = 0.0,
+                 config: LiveMpcConfig = LiveMpcConfig()):
+        if not (isinstance(n, int) and n >= 1):
+            raise ProblemError(f"live MPC needs n >= 1 ticks; got {n!r}")
+        self.ctrl, self.feed, self.g, self.axis, self.n, self.t0 = controller, feed, geometry, axis, n, float(t0)
+        self.cfg = config
+        self.rate_hz = float(controller.config.rate_hz)
+        self.T = 1.0 / self.rate_hz
+        self.budget_s = config.budget_fraction * self.T
+        self.first_target = tilt_period_setpoints([0.0, 0.0], geometry, axis, self.rate_hz)[0][0]
+        self.x = np.zeros(3)                 # commanded (theta, omega, alpha) at the current tick
+        self._plan: np.ndarray | None = None  # jerks of the last accepted plan, from its first tick
+        self._plan_at = 0                     # tick the plan was made at
+        self._misses = 0
+        self.starts, self.jerks = [], []      # per tick: start state (3,), jerk held [rad/s^3]
+        self.targets, self.velocities = [], []
+        self.step_ms, self.iterations, self.statuses, self.sources, self.missed = [], [], [], [], []
+
+    # -- one tick ---------------------------------------------------------------------------
+    def tick(self, i: int, late_s: float = 0.0):
+        """(target (6,) [m], velocity (6,) [m/s], log fields) of tick ``i``; raises TiltMpcError
+        after ``max_misses`` consecutive misses."""
+        t_now = self.t0 + i * self.T
+        wall0 = time.perf_counter()
+        cmd, status, why = None, "skipped", ""
+        if late_s <= self.budget_s:
+            try:
+                cmd = self.ctrl.step(self.x, self.feed.window(t_now, self.ctrl.config))
+                status = cmd.status
+            except Exception as exc:         # a failing step must not stop the loop unsafely
+                status, why = "error", f"{type(exc).__name__}: {exc}"
+        else:
+            why = f"tick started {late_s * 1e3:.1f} ms late"
+        step_s = time.perf_counter() - wall0
+        theta0 = self.x[0]
+        chosen = None
+        if cmd is not None and status != "fallback":
+            if late_s + step_s > self.budget_s:
+                why = f"step took {step_s * 1e3:.2f} ms, {(late_s + step_s) * 1e3:.2f} ms after the deadline " \
+                      f"(budget {self.budget_s * 1e3:.1f} ms)"
+            else:
+                chosen = self._candidate("mpc", cmd.jerk, theta0)
+                if chosen is None:
+                    why = "MPC setpoint failed the stroke/speed check"
+        elif cmd is not None:
+            why = "OSQP found no usable solution"
+        missed = chosen is None
+        if missed:
+            chosen = self._fallback(i, theta0)
+        else:
+            self._plan, self._plan_at = np.asarray(cmd.plan_jerk, float).copy(), i
+        source, u, x_start, target, vel = chosen
+        self._misses = self._misses + 1 if missed else 0
+        self.starts.append(x_start)
+        self.jerks.append(u)
+        self.targets.append(target)
+        self.velocities.append(vel)
+        self.step_ms.append(step_s * 1e3)
+        self.iterations.append(cmd.iterations if cmd is not None else 0)
+        self.statuses.append(status)
+        self.sources.append(source)
+        self.missed.append(missed)
+        A, B = self.ctrl.Ad, self.ctrl.Bd
+        self.x = A @ x_start + B * u
+        fields = {"mpc_ms": round(step_s * 1e3, 3), "mpc_status": status, "mpc_source": source,
+                  "theta": round(float(self.x[0]), 7)}
+        if missed:
+            fields["mpc_miss"] = why
+        if self._misses >= self.cfg.max_misses:
+            raise TiltMpcError(f"MPC missed {self._misses} consecutive steps (last: {why}); stopping the "
+                               "trajectory and returning home")
+        return target, vel, fields
+
+    def _candidate(self, source: str, u: float, theta0: float, x_start=None):
+        """(source, jerk, start state, target, velocity) if its setpoint passes the check, else None."""
+        x_start = self.x if x_start is None else x_start
+        theta1 = float((self.ctrl.Ad @ x_start + self.ctrl.Bd * u)[0])
+        tg, v = tilt_period_setpoints([theta0, theta1], self.g, self.axis, self.rate_hz)
+        try:
+            check_setpoints(Setpoints(np.zeros(1), tg, v, self.rate_hz, self.g.name), self.g)
+        except (WorkspaceError, ProblemError):
+            return None
+        return source, float(u), np.asarray(x_start, float).copy(), tg[0], v[0]
+
+    def _fallback(self, i: int, theta0: float):
+        """Follow the previous accepted plan one more tick, else hold the last target."""
+        k = i - self._plan_at
+        if self._plan is not None and 0 < k < self._plan.size:
+            c = self._candidate("plan", float(self._plan[k]), theta0)
+            if c is not None:
+                return c
+        tg, v = tilt_period_setpoints([theta0, theta0], self.g, self.axis, self.rate_hz)
+        self._plan = None
+        return "hold", 0.0, np.array([theta0, 0.0, 0.0]), tg[0], v[0]
+
+    # -- after the run ----------------------------------------------------------------------
+    def setpoints(self) -> Setpoints:
+        """The setpoints of the ticks that ran (send times on the trajectory's clock)."""
+        k = len(self.targets)
+        return Setpoints(self.t0 + np.arange(k) * self.T, np.array(self.targets).reshape(k, 6),
+                         np.array(self.velocities).reshape(k, 6), self.rate_hz, self.g.name,
+                         self.g.leg_min, self.g.leg_max)
+
+    def trajectory(self, t_grid, r: float) -> TiltTrajectory:
+        """The commanded tilt on ``t_grid``: tick i applies jerk u_i from its start state (a hold
+        restarts from rest); after the last tick the state coasts with zero jerk.  alpha is the
+        cell mean, as :class:`TiltTrajectory` defines it."""
+        t_grid = np.asarray(t_grid, float)
+        X = np.array(self.starts + [self.x]).reshape(-1, 3)
+        U = np.array(self.jerks + [0.0])
+
+        def at(tq):
+            s_all = np.asarray(tq, float) - self.t0
+            k = np.clip(np.floor(s_all / self.T + 1e-12).astype(int), 0, len(U) - 1)
+            s = np.clip(s_all - k * self.T, 0.0, None)
+            th0, om0, al0 = X[k].T
+            om = om0 + al0 * s + U[k] * s * s / 2
+            th = th0 + om0 * s + al0 * s * s / 2 + U[k] * s ** 3 / 6
+            before = s_all < 0
+            return np.where(before, 0.0, th), np.where(before, 0.0, om)
+
+        dt = float(t_grid[1] - t_grid[0])
+        theta, omega = at(t_grid)
+        _, hi = at(t_grid + dt / 2)
+        _, lo = at(t_grid - dt / 2)
+        return TiltTrajectory(t=t_grid, theta=theta, omega=omega, alpha=(hi - lo) / dt, r=r, axis=self.axis)
+
+    def stats(self) -> dict:
+        """run_summary.json keys of the live MPC (step times [ms], misses by kind)."""
+        ms = np.array(self.step_ms, float)
+        src = list(self.sources)
+        called = np.array([s not in ("skipped",) for s in self.statuses])
+        return {"mpc_live": True, "mpc_steps": len(ms),
+                "mpc_step_ms_median": float(np.median(ms[called])) if called.any() else None,
+                "mpc_step_ms_p99": float(np.percentile(ms[called], 99)) if called.any() else None,
+                "mpc_step_ms_max": float(ms[called].max()) if called.any() else None,
+                "mpc_iterations_median": float(np.median(np.array(self.iterations)[called])) if called.any()
+                else None,
+                "mpc_missed_steps": int(sum(self.missed)), "mpc_plan_steps": src.count("plan"),
+                "mpc_hold_steps": src.count("hold"),
+                "mpc_inaccurate_steps": int(sum(s not in ("solved", "fallback", "error", "skipped")
+                                                for s in self.statuses)),
+                "mpc_budget_ms": self.budget_s * 1e3, "mpc_rate_hz": self.rate_hz,
+                "mpc_horizon_s": self.ctrl.config.horizon_s,
+                "mpc_preview_s": self.feed.preview_s if math.isfinite(self.feed.preview_s) else "full"}
+
+
+def build_live(problem, preview=None, config: LiveMpcConfig = LiveMpcConfig(), mpc_config: MpcConfig | None = None):
+    """A :class:`LiveMpc` for ``problem`` at its controller rate (settings.controller_rate_hz).
+
+    ``preview`` ("full", "none", seconds) overrides settings.mpc_preview.  The MPC runs at the
+    controller rate (one step per setpoint); its OSQP time limit is ``solver_fraction`` of a period.
+    """
+    rate = float(problem.settings.controller_rate_hz)
+    if mpc_config is None:
+        over = {"rate_hz": rate, "time_limit_s": config.solver_fraction / rate}
+        if preview is not None:
+            over["preview_s"] = parse_preview(preview)
+        mpc_config = config_from_problem(problem, **over)
+    elif abs(mpc_config.rate_hz - rate) > 1e-9:
+        raise ProblemError(f"live MPC rate {mpc_config.rate_hz} Hz must equal settings.controller_rate_hz "
+                           f"= {rate} Hz (one MPC step per setpoint)")
+    sig = problem.signal
+    n = int(math.floor((sig.t[-1] - sig.t[0]) * rate + 1e-9))
+    ctrl = build_mpc(problem, replace(mpc_config))
+    return LiveMpc(ctrl, SignalFeed(sig.t, sig.a, mpc_config.preview_s), problem.platform, problem.axis, n,
+                   float(sig.t[0]), config)
