@@ -36,8 +36,9 @@ from .geometry import PlatformGeometry
 from .problem import Problem
 from .trapezoid import RateProfile, limit_jumps, profile_to_segments
 
-_INTERP = "linear"
+_INTERP = "bspline"   # C2 reference: Newton converges (a linear one has kinks at every sample)
 _POLISH_BELOW = 0.02 * G   # [m/s^2] polish fits whose RMS error is below 0.02 g
+_TOL, _ACC_TOL, _ACC_OBJ = 1e-11, 1e-7, 1e20   # Ipopt: tol, acceptable tol, acceptable objective change
 _IPOPT_QUIET = {"ipopt.print_level": 0, "print_time": False, "ipopt.sb": "yes"}
 
 
@@ -253,9 +254,10 @@ def build_trapezoid_nlp(problem: Problem, guess: TrapezoidGuess, max_iter: int |
     g = ca.vertcat(*g)
     J = (ca.dot(wq, e ** 2) + J_extra) / Tsig
     opts = dict(_IPOPT_QUIET)
-    opts.update({"ipopt.max_iter": max_iter or problem.settings.max_iter, "ipopt.tol": 1e-11,
-                 "ipopt.acceptable_tol": 1e-7, "ipopt.acceptable_iter": 8, "ipopt.mu_strategy": "adaptive",
-                 "hess_lag": _hessian_of_lagrangian(x, e, wq, cq, (J_extra) / Tsig, g, Tsig)})
+    opts.update({"ipopt.max_iter": max_iter or problem.settings.max_iter, "ipopt.tol": _TOL,
+                 "ipopt.acceptable_tol": _ACC_TOL, "ipopt.acceptable_iter": 5,
+                 "ipopt.acceptable_obj_change_tol": _ACC_OBJ, "ipopt.mu_strategy": "adaptive",
+                 "hess_lag": _hessian_of_lagrangian(x, e, wq, cq, tq, ref, (J_extra) / Tsig, g, Tsig)})
     if warm:   # stay in the start's basin: a small barrier and no push away from active constraints
         opts.update({"ipopt.mu_init": 1e-5, "ipopt.warm_start_init_point": "yes",
                      "ipopt.warm_start_bound_push": 1e-9, "ipopt.warm_start_mult_bound_push": 1e-9,
@@ -264,18 +266,22 @@ def build_trapezoid_nlp(problem: Problem, guess: TrapezoidGuess, max_iter: int |
     return solver, np.array(x0), np.array(lbx), np.array(ubx), np.array(lbg), np.array(ubg)
 
 
-def _hessian_of_lagrangian(x, e, w, c, J_extra, g, T):
-    """Exact Hessian of the Lagrangian, assembled from first derivatives of the reference.
+def _hessian_of_lagrangian(x, e, w, c, tq, ref, J_extra, g, T):
+    """Exact Hessian of the Lagrangian, assembled from cheap parts.
 
     J = sum_i w_i e_i^2 / T with e = c(x) - a_ref(t(x)); the node times t and the weights w are
-    linear in x and the interpolant is piecewise linear (a_ref'' = 0), so
+    linear in x, so with E = diag(e), W = diag(w), Jt = dt/dx (constant)
 
         T/2 * d2J = Je' W Je + Jw' E Je + Je' E Jw + d2(sum_i w_i e_i c_i)|_(w, e frozen)
+                    - Jt' diag(w e a_ref''(t)) Jt
 
-    which needs the interpolant only through its slope (casadi's own Hessian of the mapped
-    interpolant costs ~40x a gradient here).
+    which evaluates the interpolant's second derivative as plain values (casadi's own Hessian
+    through the mapped interpolant costs ~40x a gradient here).
     """
     n = e.numel()
+    ts = ca.SX.sym("ts")
+    d2 = ca.Function("a_ref_dd", [ts], [ca.hessian(ref(ts), ts)[0]]).map(n)
+    times = ca.Function("times", [x], [tq, ca.jacobian(tq, x)])
     w_fix, e_fix = ca.SX.sym("w_fix", n), ca.SX.sym("e_fix", n)
     lam_g = ca.SX.sym("lam_g", g.numel())
     ev = ca.Function("ev", [x], [e, w])
@@ -289,9 +295,11 @@ def _hessian_of_lagrangian(x, e, w, c, J_extra, g, T):
     LG = ca.MX.sym("lam_g", g.numel())
     ee, ww = ev(X)
     Je, Jw, H2 = parts(X, ww, ee)
+    tt, Jt = times(X)
+    curv = ww * ee * d2(tt.T).T
     WJe = ca.diag(ww) @ Je
     EJe = ca.diag(ee) @ Je
-    H_obj = 2 / T * (Je.T @ WJe + Jw.T @ EJe + EJe.T @ Jw + H2)
+    H_obj = 2 / T * (Je.T @ WJe + Jw.T @ EJe + EJe.T @ Jw + H2 - Jt.T @ (ca.diag(curv) @ Jt))
     H_extra, H_con = rest(X, LG)
     H = LF * (H_obj + H_extra) + H_con
     return ca.Function("nlp_hess_l", [X, P, LF, LG], [ca.triu(H)], ["x", "p", "lam_f", "lam_g"], ["hess_gamma_x_x"])
@@ -448,13 +456,14 @@ def fit_trapezoid_nlp(problem: Problem) -> FitResult:
         p, status, chosen = RateProfile(np.array([0.0]), np.array([0.0])), "optimal", "none"
         warnings.append("the signal implies no tilt motion: the fit is the neutral pose")
     else:
-        # polish the two best NLP candidates (the quadrature objective may rank them wrongly)
+        # polish the best NLP candidate (even when the unimproved baseline ranks above it)
         ranked = sorted(candidates, key=lambda c: (c[0], c[1]), reverse=True)
-        for i, c in enumerate(ranked[:3]):
-            if c[5] is not None and c[3] != "failed":
-                q = _polish(problem, c[5], c[6], c[4])
-                rms_q = metrics(q.sample(sig.t, r=problem.r, axis=problem.axis), sig.a).rms_error_g
-                ranked[i] = (c[0], -rms_q, *c[2:4], q, *c[5:])
+        i = next((i for i, c in enumerate(ranked) if c[5] is not None and c[3] != "failed"), None)
+        if i is not None:
+            c = ranked[i]
+            q = _polish(problem, c[5], c[6], c[4])
+            rms_q = metrics(q.sample(sig.t, r=problem.r, axis=problem.axis), sig.a).rms_error_g
+            ranked[i] = (c[0], -rms_q, *c[2:4], q, *c[5:])
         feasible, _, chosen, status, p, xv, guess = max(ranked, key=lambda c: (c[0], c[1]))
         if xv is None:
             warnings.append("the NLP found nothing better than its baseline start; the baseline profile "

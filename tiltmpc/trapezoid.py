@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from functools import cached_property
 
 import numpy as np
 
@@ -74,45 +75,45 @@ class RateProfile:
         if np.any(np.diff(t) < -_EPS_T):
             raise ProblemError("rate profile knot times must be non-decreasing")
 
-    @property
+    @cached_property
     def knot_theta(self) -> np.ndarray:
         """Tilt at each knot [rad] (trapezoidal rule is exact for linear rates)."""
         t, w = np.asarray(self.t, float), np.asarray(self.omega, float)
         inc = np.diff(t) * (w[:-1] + w[1:]) / 2
         return self.theta0 + np.concatenate([[0.0], np.cumsum(inc)])
 
+    @cached_property
+    def _pieces(self):
+        """(knot times, rates, slopes per piece with a trailing 0) for fast evaluation."""
+        t, w = np.asarray(self.t, float), np.asarray(self.omega, float)
+        dt = np.diff(t)
+        slope = np.zeros(t.size)
+        ok = dt > _EPS_T
+        slope[:-1][ok] = np.diff(w)[ok] / dt[ok]
+        return t, w, slope
+
     def _locate(self, tq):
-        t = np.asarray(self.t, float)
         # index k of the last knot with t[k] <= tq (right-continuous at jumps)
-        return np.searchsorted(t, tq, side="right") - 1
+        return np.searchsorted(self._pieces[0], tq, side="right") - 1
 
     def rate(self, tq) -> np.ndarray:
-        t, w = np.asarray(self.t, float), np.asarray(self.omega, float)
+        t, w, slope = self._pieces
         tq = np.asarray(tq, float)
         k = self._locate(tq)
         inside = (k >= 0) & (k < t.size - 1)
-        kk = np.clip(k, 0, max(t.size - 2, 0))
-        if t.size == 1:
-            return np.zeros_like(tq)
-        dt = t[kk + 1] - t[kk]
-        slope = np.where(dt > _EPS_T, (w[kk + 1] - w[kk]) / np.where(dt > _EPS_T, dt, 1.0), 0.0)
-        return np.where(inside, w[kk] + slope * (tq - t[kk]), 0.0)
+        kk = np.clip(k, 0, t.size - 1)
+        return np.where(inside, w[kk] + slope[kk] * (tq - t[kk]), 0.0)
 
     def tilt(self, tq) -> np.ndarray:
-        t, w = np.asarray(self.t, float), np.asarray(self.omega, float)
+        t, w, slope = self._pieces
         tq = np.asarray(tq, float)
         th = self.knot_theta
         k = self._locate(tq)
-        before = k < 0
-        after = k >= t.size - 1
-        kk = np.clip(k, 0, max(t.size - 2, 0))
-        if t.size == 1:
-            return np.full_like(tq, self.theta0)
-        dt = t[kk + 1] - t[kk]
-        slope = np.where(dt > _EPS_T, (w[kk + 1] - w[kk]) / np.where(dt > _EPS_T, dt, 1.0), 0.0)
+        kk = np.clip(k, 0, t.size - 1)
+        last = kk >= t.size - 1
         tau = tq - t[kk]
-        val = th[kk] + w[kk] * tau + slope * tau ** 2 / 2
-        return np.where(before, self.theta0, np.where(after, th[-1], val))
+        val = th[kk] + np.where(last, 0.0, w[kk] * tau + slope[kk] * tau ** 2 / 2)
+        return np.where(k < 0, self.theta0, val)
 
     def mean_accel(self, tq, dt: float) -> np.ndarray:
         """Mean angular acceleration over [tq - dt/2, tq + dt/2] [rad/s^2]."""
