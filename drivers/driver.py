@@ -286,7 +286,7 @@ def drive(transport, setpoints: Setpoints | None, geometry: PlatformGeometry, lo
     stop = stop or threading.Event()
     rate = setpoints.rate_hz if live is None else float(live.rate_hz)
     log = RunLog(log_path, {"platform": geometry.name, "rate_hz": rate,
-                            "n_setpoints": len(setpoints) if live is None else int(live.n),
+                            "n_setpoints": len(setpoints) if live is None else int(live.n), "live": live is not None,
                             "leg_min": geometry.leg_min, "leg_max": geometry.leg_max, **(meta or {})})
     wall0, cpu0 = time.monotonic(), time.process_time()
     link = _Link(transport, log)

@@ -135,7 +135,7 @@ def execute(problem: Problem, out_dir, port: str | None = None, virtual: bool = 
         try:
             res = drive(tr, sp, problem.platform, out / "run_log.jsonl", cfg, stop,
                         meta={"problem": problem.name, "port": port, "cue_model": cue_model,
-                              "method": "mpc" if live else fit.method, "live": live is not None}, live=live)
+                              "method": "mpc" if live else fit.method}, live=live)
         finally:
             tr.close()
     finally:
