@@ -439,6 +439,7 @@ def fit_trapezoid_nlp(problem: Problem) -> FitResult:
         # the baseline start gets the full iteration budget, further starts a third of it; each
         # start is solved from a cold barrier (explores) and a warm one (stays in the start's basin)
         budget = None if name == "baseline" else max(problem.settings.max_iter // 3, 10)
+        start_cost = _sampled_cost(problem, prof)
         for warm in (False, True):
             xv, status, it, tb, _ = _solve_from(problem, guess, budget, warm)
             build_time += tb
@@ -447,6 +448,8 @@ def fit_trapezoid_nlp(problem: Problem) -> FitResult:
             m = metrics(p.sample(sig.t, r=problem.r, axis=problem.axis), sig.a, problem.limits, problem.platform)
             label = name + (" (warm)" if warm else "")
             candidates.append((not m.violations.any(1e-9), -m.rms_error_g, label, status, p, xv, guess))
+            if status == "optimal" and (m.rms_error_g * G) ** 2 <= start_cost and not m.violations.any(1e-9):
+                break   # the cold run converged and improved on its start: no need for the warm one
     if not base.metrics.violations.any(1e-9) and base.segments:
         # the start itself is a valid jump-free trapezoid profile: the NLP never reports worse
         candidates.append((True, -base.metrics.rms_error_g, "baseline (not improved)", "suboptimal",
