@@ -173,3 +173,20 @@ def test_gappy_signal_and_wrong_columns_are_row_errors(tmp_path):
     assert "gap of 2.900 s" in msg["gap"]
     assert "no column 'Yaw'" in msg["cols"]
     assert len(res.failed) == 2
+
+
+def test_perception_and_mpc_columns(lib, tmp_path):
+    # issue 6: perceived-motion metrics in every row; MPC rows carry step times and the no-preview loss
+    out = tmp_path / "o"
+    run_batch([lib / "a.toml"], ["baseline", "mpc"], out, jobs=1, plot=False, progress=False)
+    rows = {r["method"]: r for r in _rows(out)}
+    for r in rows.values():
+        assert float(r["perceived_rms_error_g"]) >= 0
+        assert float(r["time_above_rotation_threshold_s"]) >= 0
+    mpc = rows["mpc"]
+    assert float(mpc["mpc_step_ms_p99"]) >= float(mpc["mpc_step_ms_median"]) > 0
+    # holding the current value can only lose against knowing the signal (same controller otherwise)
+    assert float(mpc["mpc_nopreview_rms_error_g"]) >= float(mpc["rms_error_g"]) * 0.999
+    comp = write_comparison(out, plot=False)
+    text = (out / "comparison.md").read_text()
+    assert "mpc without preview" in text and "perceived RMS baseline [g]" in text

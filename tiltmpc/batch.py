@@ -34,7 +34,11 @@ RESULT_COLUMNS = ["problem", "method", "status", "rms_error_g", "max_abs_error_g
                   "max_abs_error_g_lowpass", "solve_time_s", "build_time_s", "wall_time_s",
                   "worst_violation", "worst_violation_limit", "violation_rate_deg_s",
                   "violation_accel_deg_s2", "violation_tilt_deg", "violation_stroke_mm", "axis",
-                  "duration_s", "samples", "n_warnings", "message", "problem_path", "input_hash"]
+                  "duration_s", "samples", "n_warnings", "message", "problem_path", "input_hash",
+                  # perceived motion (tiltmpc.vestibular) and MPC step statistics, added later: columns
+                  # are only ever appended
+                  "perceived_rms_error_g", "time_above_rotation_threshold_s", "time_above_canal_threshold_s",
+                  "mpc_step_ms_median", "mpc_step_ms_p99", "mpc_nopreview_rms_error_g"]
 VIOLATION_TOL = 1e-6   # relative excess over a cap that counts as a violation
 
 
@@ -171,6 +175,14 @@ def run_task(task: Task) -> dict:
                    violation_accel_deg_s2=math.degrees(v.accel_rad_s2),
                    violation_tilt_deg=math.degrees(v.tilt_rad), violation_stroke_mm=1e3 * v.stroke_m,
                    n_warnings=len(result.warnings), message=" | ".join(result.warnings)[:500])
+        for key in ("perceived_rms_error_g", "time_above_rotation_threshold_s", "time_above_canal_threshold_s",
+                    "mpc_step_ms_median", "mpc_step_ms_p99"):
+            if key in result.extra:
+                row[key] = result.extra[key]
+        if task.method == "mpc":     # what a live driver without preview would lose (issue 6)
+            from dataclasses import replace
+            live = replace(problem, settings=replace(problem.settings, mpc_preview="none"))
+            row["mpc_nopreview_rms_error_g"] = solve(live, "mpc").metrics.rms_error_g
     except TiltMpcError as exc:
         row["message"] = f"{type(exc).__name__}: {exc}"[:500]
     except Exception as exc:   # a bug or a library failure: record it, keep the batch going

@@ -210,8 +210,10 @@ def comparison_markdown(comp) -> str:
         x = _cnum(v)
         return fmt.format(x) if math.isfinite(x) else "—"
 
+    has_mpc = "mpc" in ms
     head = (["problem"] + [f"RMS {m} [g]" for m in ms] + [f"RMS {m}/base" for m in others]
-            + [f"max {m}/base" for m in others] + ["violations"] + [f"t {m} [s]" for m in ms])
+            + [f"max {m}/base" for m in others] + ["violations"] + [f"t {m} [s]" for m in ms]
+            + [f"perceived RMS {m} [g]" for m in ms] + (["MPC no-preview/full RMS"] if has_mpc else []))
     lines = ["# Comparison against the plain trapezoid baseline", "",
              "Ratios are method / baseline (< 1: better than the baseline). Violations list the "
              f"methods whose worst limit excess is above {VIOLATION_TOL:g} of its cap.", "",
@@ -227,6 +229,11 @@ def comparison_markdown(comp) -> str:
                 for m in ms if m in rs and _cnum(rs[m].get("worst_violation")) > VIOLATION_TOL]
         cells.append(", ".join(viol) or "none")
         cells += [f(rs[m].get("solve_time_s"), "{:.2f}") if m in rs else "—" for m in ms]
+        cells += [f(rs[m].get("perceived_rms_error_g"), "{:.2e}") if m in rs else "—" for m in ms]
+        if has_mpc:
+            mp = rs.get("mpc", {})
+            full, none = _cnum(mp.get("rms_error_g")), _cnum(mp.get("mpc_nopreview_rms_error_g"))
+            cells.append(f"{none / full:.2f}" if math.isfinite(none) and full > 0 else "—")
         lines.append("| " + " | ".join(cells) + " |")
     lines += ["", "## Totals", ""]
     for m, t in comp.totals.items():
@@ -236,6 +243,15 @@ def comparison_markdown(comp) -> str:
                      f"baseline/{m}: median {t['median_factor']:.3g} (range {t['min_factor']:.3g} to "
                      f"{t['max_factor']:.3g}); problems with a limit violated: "
                      f"{', '.join(t['violations']) or 'none'}.")
+    if has_mpc:
+        loss = sorted(_cnum(e["methods"]["mpc"].get("mpc_nopreview_rms_error_g")) / _cnum(e["methods"]["mpc"].get("rms_error_g"))
+                      for e in comp.problems if "mpc" in e["methods"]
+                      and _cnum(e["methods"]["mpc"].get("rms_error_g")) > 0
+                      and math.isfinite(_cnum(e["methods"]["mpc"].get("mpc_nopreview_rms_error_g"))))
+        if loss:
+            lines.append(f"- **mpc without preview** (a live driver holding the current value) vs full preview: "
+                         f"RMS x{loss[len(loss) // 2]:.3g} median (range x{loss[0]:.3g} to x{loss[-1]:.3g}) "
+                         f"on {len(loss)} problems.")
     return "\n".join(lines) + "\n"
 
 
