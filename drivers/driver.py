@@ -13,6 +13,7 @@ CLEAR_FAULT + HOME after a fault).  If the port vanishes it says so and the resu
 """
 from __future__ import annotations
 
+import gc
 import json
 import math
 import threading
@@ -289,6 +290,10 @@ def drive(transport, setpoints: Setpoints | None, geometry: PlatformGeometry, lo
                             "n_setpoints": len(setpoints) if live is None else int(live.n), "live": live is not None,
                             "leg_min": geometry.leg_min, "leg_max": geometry.leg_max, **(meta or {})})
     wall0, cpu0 = time.monotonic(), time.process_time()
+    # a full garbage collection of a large process (casadi, pinocchio loaded) takes ~0.1 s, as long
+    # as the setpoint validity: collect now and freeze the survivors so none runs while streaming
+    gc.collect()
+    gc.freeze()
     link = _Link(transport, log)
     streamer = _Streamer(link, geometry, rate, cfg, log, stop)
     home = np.full(6, geometry.home_length)
@@ -344,6 +349,7 @@ def drive(transport, setpoints: Setpoints | None, geometry: PlatformGeometry, lo
     if link.lost and code != EXIT_LINK_LOST:
         code, reason = EXIT_LINK_LOST, f"link lost: {link.lost}"
     link.close()
+    gc.unfreeze()
     counters = {**{f"telemetry_{k}": v for k, v in p.counters(link.dec).items()}, "naks": link.naks,
                 "controller_rx_rejected": link.latest.rx_rejected if link.latest else None,
                 "controller_rx_replayed": link.latest.rx_replayed if link.latest else None}
