@@ -187,6 +187,6 @@ def test_perception_and_mpc_columns(lib, tmp_path):
     assert float(mpc["mpc_step_ms_p99"]) >= float(mpc["mpc_step_ms_median"]) > 0
     # holding the current value can only lose against knowing the signal (same controller otherwise)
     assert float(mpc["mpc_nopreview_rms_error_g"]) >= float(mpc["rms_error_g"]) * 0.999
-    comp = write_comparison(out, plot=False)
+    write_comparison(out, plot=False)
     text = (out / "comparison.md").read_text()
     assert "mpc without preview" in text and "perceived RMS baseline [g]" in text

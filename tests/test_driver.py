@@ -12,7 +12,6 @@ from drivers.virtual import AccelerometerModel, Controller, VirtualConfig
 from tiltmpc.cue import TiltTrajectory
 from tiltmpc.geometry import PlatformGeometry
 from tiltmpc.setpoints import Setpoints, make_setpoints
-from tiltmpc.signals import smoothstep
 
 GEOM = PlatformGeometry()
 FAST = DriverConfig(move_speed=0.08, move_accel=0.8, move_jerk=8.0, home_timeout=3.0)

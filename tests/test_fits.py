@@ -4,7 +4,6 @@ Reference values: thesis Tables II.1 (exp 1 parameters), II.3 conditions (exp 2)
 Each thesis problem is solved once per method (module fixtures) and checked for several properties.
 """
 import math
-from dataclasses import replace
 from pathlib import Path
 
 import numpy as np

@@ -1,5 +1,4 @@
 """Ruckig jerk limiting: caps at every sample, tracking of feasible references, leg moves."""
-import math
 
 import numpy as np
 import pytest

@@ -12,8 +12,7 @@ from tiltmpc.geometry import PlatformGeometry, leg_lengths_and_slopes
 from tiltmpc.mpc import (MpcConfig, MpcController, build_mpc, config_from_problem, discrete_model,
                          jerk_to_trajectory, parse_preview, preview_window)
 from tiltmpc.problem import Limits, Problem, Settings
-from tiltmpc.signals import roundabout, trapezoid_cue
-from tiltmpc.trapezoid import Segment
+from tiltmpc.signals import roundabout
 
 R_HEAD = 0.7  # [m] thesis lever
 

@@ -1,16 +1,14 @@
 """Setpoints: end-of-period targets, mean velocities, stroke/speed checks, CSV contract."""
 import csv
-import math
 from dataclasses import replace
 
 import numpy as np
 import pytest
 
-from tiltmpc.cue import TiltTrajectory
 from tiltmpc.errors import ProblemError, WorkspaceError
 from tiltmpc.geometry import load_platform
 from tiltmpc.kinematics import build_model, inverse_kinematics, leg_velocities_batch, tilt_poses
-from tiltmpc.setpoints import (SETPOINT_HEADER, Setpoints, check_setpoints, make_setpoints,
+from tiltmpc.setpoints import (SETPOINT_HEADER, check_setpoints, make_setpoints,
                                read_setpoints_csv, setpoints_summary, write_setpoints_csv)
 from tiltmpc.trapezoid import Segment, segments_to_profile
 

@@ -28,7 +28,7 @@ import numpy as np
 
 from .errors import ProblemError
 from .geometry import AXES, PlatformGeometry, load_platform
-from .signals import DEFAULT_RATE_HZ, GENERATORS, Signal, load_csv
+from .signals import GENERATORS, Signal, load_csv
 from .importers import IMPORTERS
 from .maneuvers import MANEUVERS
 from .trapezoid import Segment
