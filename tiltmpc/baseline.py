@@ -127,7 +127,7 @@ def fit_baseline(problem: Problem):
                    [0.5, 1.0, wmax, 1.0], [0.0, 0.0, min(dth / span, wmax), u_span]):
             x0 = np.clip(np.array(x0, float), 0.0, [1.0, 1.0, wmax, 1.0])
             sol = least_squares(resid, x0, bounds=([0, 0, 0, 0], [1, 1, wmax, 1]), method="trf",
-                                diff_step=1e-4, max_nfev=200)
+                                diff_step=1e-4, max_nfev=40)
             if best is None or sol.cost < best.cost:
                 best = sol
         T, t_acc, t_dec, om = unpack(best.x)

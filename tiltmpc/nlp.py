@@ -26,6 +26,8 @@ from __future__ import annotations
 import math
 import time
 
+from dataclasses import dataclass, field
+
 import casadi as ca
 import numpy as np
 
@@ -103,9 +105,43 @@ def _gauss(n: int):
     return (x + 1) / 2, w / 2
 
 
-def build_trapezoid_nlp(problem: Problem, guess: TrapezoidGuess, max_iter: int | None = None,
-                        warm: bool = False):
-    """The segmented-trapezoid NLP of one sign structure: (solver, x0, lbx, ubx, lbg, ubg).
+@dataclass
+class TrapezoidNlp:
+    """A built segmented-trapezoid NLP: the casadi problem, its bounds and start, and its solvers.
+
+    ``solver(warm)`` creates (once) the Ipopt solver: cold (a fresh barrier, explores) or warm
+    (a small barrier and no push away from active constraints: stays in the start's basin).
+    """
+
+    nlp: dict
+    opts: dict
+    x0: np.ndarray
+    lbx: np.ndarray
+    ubx: np.ndarray
+    lbg: np.ndarray
+    ubg: np.ndarray
+    _solvers: dict = field(default_factory=dict)
+
+    def solver(self, warm: bool = False):
+        if warm not in self._solvers:
+            opts = dict(self.opts)
+            if warm:
+                opts.update({"ipopt.mu_init": 1e-5, "ipopt.warm_start_init_point": "yes",
+                             "ipopt.warm_start_bound_push": 1e-9, "ipopt.warm_start_mult_bound_push": 1e-9,
+                             "ipopt.warm_start_slack_bound_push": 1e-9})
+            self._solvers[warm] = ca.nlpsol("trapezoid", "ipopt", self.nlp, opts)
+        return self._solvers[warm]
+
+    def solve(self, warm: bool = False):
+        """(x, status, iterations) from the built start."""
+        s = self.solver(warm)
+        sol = s(x0=np.clip(self.x0, self.lbx, self.ubx), lbx=self.lbx, ubx=self.ubx, lbg=self.lbg, ubg=self.ubg)
+        stats = s.stats()
+        return np.array(sol["x"]).ravel(), _status(stats), int(stats.get("iter_count", 0))
+
+
+def build_trapezoid_nlp(problem: Problem, guess: TrapezoidGuess, max_iter: int | None = None) -> TrapezoidNlp:
+    """The segmented-trapezoid NLP of one sign structure.
 
     Variables: t0, then per segment [gap, d_1..d_P, alpha_1..alpha_P], then the lifted start
     time and tilt of every segment after the first and of the final rest (multiple shooting:
@@ -188,12 +224,8 @@ def build_trapezoid_nlp(problem: Problem, guess: TrapezoidGuess, max_iter: int |
                  "ipopt.acceptable_tol": _ACC_TOL, "ipopt.acceptable_iter": 5,
                  "ipopt.acceptable_obj_change_tol": _ACC_OBJ, "ipopt.mu_strategy": "adaptive",
                  "hess_lag": _hessian_of_lagrangian(x, e, wq, cq, tq, ref, (J_extra) / Tsig, g, Tsig)})
-    if warm:   # stay in the start's basin: a small barrier and no push away from active constraints
-        opts.update({"ipopt.mu_init": 1e-5, "ipopt.warm_start_init_point": "yes",
-                     "ipopt.warm_start_bound_push": 1e-9, "ipopt.warm_start_mult_bound_push": 1e-9,
-                     "ipopt.warm_start_slack_bound_push": 1e-9})
-    solver = ca.nlpsol("trapezoid", "ipopt", {"x": x, "f": J, "g": g}, opts)
-    return solver, np.array(x0), np.array(lbx), np.array(ubx), np.array(lbg), np.array(ubg)
+    return TrapezoidNlp({"x": x, "f": J, "g": g}, opts, np.array(x0), np.array(lbx), np.array(ubx),
+                        np.array(lbg), np.array(ubg))
 
 
 def _hessian_of_lagrangian(x, e, w, c, tq, ref, J_extra, g, T):
@@ -235,16 +267,6 @@ def _hessian_of_lagrangian(x, e, w, c, tq, ref, J_extra, g, T):
     return ca.Function("nlp_hess_l", [X, P, LF, LG], [ca.triu(H)], ["x", "p", "lam_f", "lam_g"], ["hess_gamma_x_x"])
 
 
-def _solve_from(problem: Problem, guess: TrapezoidGuess, max_iter: int | None = None, warm: bool = False):
-    t_build = time.perf_counter()
-    solver, x0, lbx, ubx, lbg, ubg = build_trapezoid_nlp(problem, guess, max_iter, warm)
-    t_solve = time.perf_counter()
-    sol = solver(x0=np.clip(x0, lbx, ubx), lbx=lbx, ubx=ubx, lbg=lbg, ubg=ubg)
-    stats = solver.stats()
-    xv = np.array(sol["x"]).ravel()
-    return xv, _status(stats), int(stats.get("iter_count", 0)), t_solve - t_build, time.perf_counter() - t_solve
-
-
 def fit_trapezoid_nlp(problem: Problem) -> FitResult:
     """Segmented-trapezoid NLP, started from the baseline (and the problem's reference, if any)."""
     from .baseline import fit_baseline
@@ -265,9 +287,11 @@ def fit_trapezoid_nlp(problem: Problem) -> FitResult:
         # start is solved from a cold barrier (explores) and a warm one (stays in the start's basin)
         budget = None if name == "baseline" else max(problem.settings.max_iter // 3, 10)
         start_cost = sampled_cost(problem, prof)
+        t_build = time.perf_counter()
+        built = build_trapezoid_nlp(problem, guess, budget)
+        build_time += time.perf_counter() - t_build
         for warm in (False, True):
-            xv, status, it, tb, _ = _solve_from(problem, guess, budget, warm)
-            build_time += tb
+            xv, status, it = built.solve(warm)
             iters += it
             p = profile_from_x(xv, guess)
             m = metrics(p.sample(sig.t, r=problem.r, axis=problem.axis), sig.a, problem.limits, problem.platform)
