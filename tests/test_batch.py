@@ -52,10 +52,11 @@ def test_batch_rows_errors_and_resume(lib, tmp_path):
     assert rows["a"]["status"] == "optimal" and float(rows["a"]["rms_error_g"]) > 0
     assert float(rows["a"]["worst_violation"]) == 0.0
     assert rows["broken"]["status"] == "error" and "nonsense" in rows["broken"]["message"]
-    assert rows["missing_log"]["status"] == "error" and "log.csv" in rows["missing_log"]["message"]
-    assert {r["problem"] for r in res.failed} == {"broken", "missing_log"}
+    # a recorded log absent from this machine is skipped (the bundled library stays usable), not failed
+    assert rows["missing_log"]["status"] == "skipped" and "log.csv" in rows["missing_log"]["message"]
+    assert {r["problem"] for r in res.failed} == {"broken"}
     assert (out / "a" / "baseline" / "plot.png").is_file() and (out / "summary.md").is_file()
-    assert "error 2" in (out / "summary.md").read_text()
+    assert "error 1" in (out / "summary.md").read_text() and "skipped 1" in (out / "summary.md").read_text()
     # rerun: everything reused
     again = run_batch([lib], ["baseline"], out, jobs=1, progress=False)
     assert again.computed == 0 and again.reused == 4

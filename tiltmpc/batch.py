@@ -27,7 +27,7 @@ from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import dataclass
 from pathlib import Path
 
-from .errors import ProblemError, TiltMpcError
+from .errors import DataMissingError, ProblemError, TiltMpcError
 from .problem import METHODS
 
 RESULT_COLUMNS = ["problem", "method", "status", "rms_error_g", "max_abs_error_g", "rms_error_g_lowpass",
@@ -62,8 +62,10 @@ class BatchResult:
     @property
     def failed(self) -> list[dict]:
         """Rows that errored, did not solve, or (NLP/free-form/MPC) violate a limit."""
-        return [r for r in self.rows if r["status"] in ("error", "failed", "violates_limits") or
-                (r["method"] != "baseline" and _num(r.get("worst_violation")) > VIOLATION_TOL)]
+        # (the thesis baseline caps the rate only: its violations are findings, reported, not failures)
+        return [r for r in self.rows if r["status"] in ("error", "failed") or
+                (r["method"] != "baseline" and (r["status"] == "violates_limits"
+                                                or _num(r.get("worst_violation")) > VIOLATION_TOL))]
 
 
 def _num(v) -> float:
@@ -183,6 +185,9 @@ def run_task(task: Task) -> dict:
             from dataclasses import replace
             live = replace(problem, settings=replace(problem.settings, mpc_preview="none"))
             row["mpc_nopreview_rms_error_g"] = solve(live, "mpc").metrics.rms_error_g
+    except DataMissingError as exc:      # a recorded log absent from this machine: not a failure
+        row["status"] = "skipped"
+        row["message"] = f"{type(exc).__name__}: {exc}"[:500]
     except TiltMpcError as exc:
         row["message"] = f"{type(exc).__name__}: {exc}"[:500]
     except Exception as exc:   # a bug or a library failure: record it, keep the batch going
@@ -227,7 +232,7 @@ def _reusable(task: Task, previous: dict) -> dict | None:
     row = previous.get((task.problem_path, task.method))
     if row is None or row.get("input_hash") != task.input_hash:
         return None
-    if row.get("status") != "error" and not (Path(task.out_dir) / "summary.json").is_file():
+    if row.get("status") not in ("error", "skipped") and not (Path(task.out_dir) / "summary.json").is_file():
         return None
     return row
 
@@ -386,7 +391,7 @@ class Comparison:
 
 def _ratio(rows, method: str, key: str) -> float:
     b, m = rows.get("baseline"), rows.get(method)
-    if b is None or m is None or b.get("status") == "error" or m.get("status") == "error":
+    if b is None or m is None or b.get("status") in ("error", "skipped") or m.get("status") in ("error", "skipped"):
         return math.nan
     vb, vm = _num(b.get(key)), _num(m.get(key))
     return vm / vb if vb > 0 else (1.0 if vm == vb else math.inf)

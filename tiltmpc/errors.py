@@ -19,6 +19,14 @@ class SignalError(ProblemError):
     """A signal (CSV column, samples, time axis) is unusable."""
 
 
+class DataMissingError(SignalError):
+    """An external data file a problem names (a recorded log) is not on this machine.
+
+    The batch records such a problem as ``skipped`` rather than failed: a bundled library of
+    log problems is still usable where the logs are absent.
+    """
+
+
 class WorkspaceError(TiltMpcError, ValueError):
     """A pose or trajectory leaves the platform's workspace.
 

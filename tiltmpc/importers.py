@@ -23,7 +23,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .errors import SignalError
+from .errors import DataMissingError, SignalError
 from .signals import DEFAULT_RATE_HZ, Signal, resample, unit_factor
 
 DATA_ENV = "TILTMPC_DATA"
@@ -44,7 +44,7 @@ def resolve_data_path(path) -> Path:
     if p.is_file():
         return p
     where = f" or {Path(env) / p.name}" if env else f" (set {DATA_ENV} to the folder holding the logs)"
-    raise SignalError(f"log file {p.name!r} not found at {p}{where}")
+    raise DataMissingError(f"log file {p.name!r} not found at {p}{where}")
 
 
 def _rows(path: Path) -> list[list[str]]:

@@ -221,7 +221,7 @@ def comparison_markdown(comp) -> str:
     for e in comp.problems:
         rs = e["methods"]
         cells = [e["problem"]]
-        cells += [f(rs[m].get("rms_error_g"), "{:.2e}") if m in rs and rs[m]["status"] != "error"
+        cells += [f(rs[m].get("rms_error_g"), "{:.2e}") if m in rs and rs[m]["status"] not in ("error", "skipped")
                   else (rs[m]["status"] if m in rs else "—") for m in ms]
         cells += [f(e.get(f"{m}_rms_ratio"), "{:.3f}") for m in others]
         cells += [f(e.get(f"{m}_max_ratio"), "{:.3f}") for m in others]
