@@ -68,7 +68,11 @@ def test_every_trajectory_respects_its_limits(solved, name):
     p, res = solved[name]
     for m, r in res.items():
         if m == "baseline":
-            continue                              # the thesis method caps the rate only
+            # the thesis method caps the rate only (tilt and stroke unchecked), and its velocity
+            # jumps are executed at the acceleration cap: those two caps must hold
+            assert np.all(np.abs(r.trajectory.omega) <= p.limits.max_rate * (1 + 1e-9))
+            assert np.all(np.abs(r.trajectory.alpha) <= p.limits.max_accel * (1 + 1e-9))
+            continue
         v = r.metrics.violations
         assert not v.any(1e-9), (m, v)
         tr = r.trajectory
