@@ -88,3 +88,29 @@ def test_a_trajectory_beyond_its_limits_exits_non_zero(tmp_path, capsys):
     s = json.loads((out / "summary.json").read_text())
     assert s["status"] == "violates_limits"
     assert s["violations"]["tilt_rad"] > 0
+
+
+@pytest.mark.parametrize("method", ["nlp", "freeform"])
+def test_trajectory_csv_respects_the_limits_when_recomputed(tmp_path, method):
+    # issue 2: every reported trajectory respects its limits, checked from trajectory.csv alone
+    exp3 = EXP1.parent / "exp3_drift.toml"
+    out = tmp_path / method
+    assert main(["solve", str(exp3), "--method", method, "--out", str(out), "--no-plot"]) == 0
+    s = json.loads((out / "summary.json").read_text())
+    lim = s["limits"]
+    _, d = read_csv(out / "trajectory.csv")
+    t, theta, omega, alpha, a_cue = d[:, 0], d[:, 2], d[:, 3], d[:, 4], d[:, 5]
+    tol = 1 + 1e-6
+    assert np.max(np.abs(omega)) <= lim["max_rate_rad_s"] * tol
+    assert np.max(np.abs(alpha)) <= lim["max_accel_rad_s2"] * tol
+    assert np.max(np.abs(theta)) <= lim["max_tilt_rad"] * tol
+    # the columns are consistent: theta integrates omega (trapezoidal rule), a_cue is Eq. 4 with r
+    integrated = np.concatenate([[0.0], np.cumsum(np.diff(t) * (omega[1:] + omega[:-1]) / 2)])
+    assert np.max(np.abs(integrated - theta)) < 2e-4
+    assert a_cue == pytest.approx(G * np.sin(theta) + s["head_lever_m"] * alpha, abs=1e-8)
+    # mean rate over each sample interval from theta alone stays within the cap too
+    assert np.max(np.abs(np.diff(theta) / np.diff(t))) <= lim["max_rate_rad_s"] * tol
+    # and the legs of the platform stay inside the stroke (setpoints were written)
+    assert (out / "setpoints.csv").is_file()
+    _, sp = read_csv(out / "setpoints.csv")
+    assert sp[:, 1:7].min() >= s["leg_min_m"] - 1e-12 and sp[:, 1:7].max() <= s["leg_max_m"] + 1e-12

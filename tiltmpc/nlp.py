@@ -355,11 +355,15 @@ def build_freeform_nlp(problem: Problem):
     if problem.settings.final_tilt_weight > 0:
         th_target = final_tilt_target(problem)
         J += problem.settings.final_tilt_weight * G ** 2 * (th[-1] - th_target) ** 2
-    g = ca.reshape(dyn, -1, 1)
-    nd = 3 * (N - 1)
-    lbg, ubg = np.zeros(nd), np.zeros(nd)
-    x = ca.vertcat(ca.reshape(X, -1, 1), ca.reshape(U, -1, 1))
     m = 1 - 1e-6
+    # between samples the rate is quadratic in time; its Bernstein control points are omega_k,
+    # omega_k + alpha_k h / 2 and omega_(k+1): capping the middle one too caps the whole interval
+    mid_rate = om[:-1] + al[:-1] * h / 2
+    g = ca.vertcat(ca.reshape(dyn, -1, 1), ca.reshape(mid_rate, -1, 1))
+    nd = 3 * (N - 1)
+    lbg = np.concatenate([np.zeros(nd), np.full(N - 1, -lim.max_rate * m)])
+    ubg = np.concatenate([np.zeros(nd), np.full(N - 1, lim.max_rate * m)])
+    x = ca.vertcat(ca.reshape(X, -1, 1), ca.reshape(U, -1, 1))
     # the stroke: for a pure tilt about the plate centre the six leg-length constraints hold exactly
     # on the tilt interval geometry.tilt_range (bisected on the closed-form legs, tested against the
     # casadi legs), so they become bounds on theta instead of 6 N nonlinear constraints
