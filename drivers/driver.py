@@ -95,6 +95,7 @@ class _Link:
         self.lost: str | None = None
         self.n_telemetry = 0
         self.naks = 0
+        self.unexpected = 0     # valid frames of a type the host never expects (e.g. an echo)
         self._stop = threading.Event()
         self._cv = threading.Condition()
         self.thread = threading.Thread(target=self._reader, name="tiltmpc-telemetry", daemon=True)
@@ -134,7 +135,7 @@ class _Link:
                     with self._cv:
                         self.latest, self.latest_rx = m, rx
                         self._cv.notify_all()
-                else:
+                elif fr.type in (p.ACK, p.NAK):
                     if fr.type == p.NAK:
                         self.naks += 1
                     self.log.write("reply", type="ack" if fr.type == p.ACK else "nak", seq=m.seq,
@@ -142,6 +143,9 @@ class _Link:
                     with self._cv:
                         self.replies.append(m)
                         self._cv.notify_all()
+                else:   # a valid frame of a host->controller type (an echoing link): count, never act
+                    self.unexpected += 1
+                    self.log.write("event", text=f"unexpected frame type {fr.type} seq {fr.seq} ignored (an echo?)")
 
     def wait(self, pred, timeout: float, heartbeat: float | None = 0.1) -> bool:
         """Wait until pred(latest telemetry) holds; send heartbeats meanwhile."""

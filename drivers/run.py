@@ -87,7 +87,9 @@ def start_virtual(seed: int = 0, platform: str | None = None, timeout: float = 1
     cmd = [sys.executable, "-m", "drivers.virtual", "--seed", str(seed)]
     if platform:
         cmd += ["--platform", platform]
-    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, text=True)
+    # its own session: a terminal Ctrl-C reaches the driver only, which then brings the platform
+    # home before execute() terminates this process (sharing the group, it died mid-trajectory)
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, text=True, start_new_session=True)
     end = time.monotonic() + timeout
     line = ""
     while not line and time.monotonic() < end and proc.poll() is None:
@@ -108,7 +110,10 @@ def execute(problem: Problem, out_dir, port: str | None = None, virtual: bool = 
     if (port is None) == (not virtual):
         raise ProblemError("give exactly one of port=DEVICE or virtual=True")
     out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise ProblemError(f"cannot create the output directory {str(out)!r}: {exc.strerror}") from None
     live = None
     if (method or problem.method) == "mpc":
         from .live_mpc import LiveMpcConfig, build_live
@@ -203,8 +208,11 @@ def run_command(problem_path, out_dir, port=None, virtual=False, yes=False, cue_
     """CLI body of ``tiltmpc run``: returns the exit code."""
     problem = load_problem(problem_path)
     if port is not None and not yes:
-        ans = confirm(f"About to move the platform on {port} ({problem.name}). Clear the platform and "
-                      "type 'yes' to continue: ")
+        try:
+            ans = confirm(f"About to move the platform on {port} ({problem.name}). Clear the platform and "
+                          "type 'yes' to continue: ")
+        except EOFError:          # no terminal to answer: not confirmed
+            ans = ""
         if ans.strip().lower() != "yes":
             print("not confirmed; nothing sent")
             return 1

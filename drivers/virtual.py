@@ -399,9 +399,20 @@ def main(argv=None) -> int:
     return run_from_args(ap.parse_args(argv))
 
 
+def _tcp_port(text: str) -> int:
+    import argparse
+    try:
+        v = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"--tcp {text!r} is not a port number") from None
+    if not 0 <= v <= 65535:
+        raise argparse.ArgumentTypeError(f"--tcp {v} must be a port in [0, 65535]")
+    return v
+
+
 def add_arguments(ap) -> None:
     ap.add_argument("--platform", default=None, help="platform name or TOML (default thesis_6upu)")
-    ap.add_argument("--tcp", type=int, default=None, metavar="PORT", help="serve TCP instead of a pty (0 = any)")
+    ap.add_argument("--tcp", type=_tcp_port, default=None, metavar="PORT", help="serve TCP instead of a pty (0 = any)")
     ap.add_argument("--seed", type=int, default=0, help="accelerometer noise seed")
     ap.add_argument("--duration", type=float, default=None, help="stop after this many seconds")
 

@@ -191,3 +191,14 @@ def test_perception_and_mpc_columns(lib, tmp_path):
     write_comparison(out, plot=False)
     text = (out / "comparison.md").read_text()
     assert "mpc without preview" in text and "perceived RMS baseline [g]" in text
+
+
+def test_hash_covers_the_platform_file(tmp_path):
+    # a changed stroke must not reuse results computed for the old one (review finding)
+    plat = tmp_path / "plat.toml"
+    plat.write_text("stroke_m = 0.2\n")
+    prob = tmp_path / "p.toml"
+    prob.write_text(f'platform = "{plat}"\n' + SHORT.format(name="p", t=3.0))
+    h1 = input_hash(prob, "baseline")
+    plat.write_text("stroke_m = 0.05\n")
+    assert input_hash(prob, "baseline") != h1

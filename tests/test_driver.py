@@ -57,7 +57,9 @@ def test_complete_run_and_log(tmp_path):
     # ends at home, READY
     assert c.state == p.READY and np.allclose(c.L, GEOM.home_length, atol=1e-3)
     assert res.counters["telemetry_lost"] == 0 and res.counters["naks"] == 0
-    assert np.percentile(res.lateness_s, 99) < 0.02
+    # functional bound only (a loaded CI machine can delay a thread); the 2 ms p99 target is
+    # measured in benchmarks/bench_driver.py
+    assert np.median(res.lateness_s) < 0.005 and np.percentile(res.lateness_s, 99) < 0.05
 
 
 def test_out_of_stroke_setpoint_never_sent(tmp_path):

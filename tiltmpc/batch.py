@@ -135,14 +135,23 @@ def input_hash(problem_path, method: str) -> str:
     except OSError:
         return h.hexdigest()[:16] + "-missing"
     h.update(raw)
+    plat = None
     try:
-        sig = tomllib.loads(raw.decode()).get("signal", {})
+        data = tomllib.loads(raw.decode())
+        sig = data.get("signal", {})
         f = data_file(sig, p.parent) if isinstance(sig, dict) else None
+        plat = data.get("platform")
     except (tomllib.TOMLDecodeError, UnicodeDecodeError):
         f = None
     if f is not None:
         h.update(str(f.name).encode())
         h.update(f.read_bytes() if f.is_file() else b"<missing>")
+    # the platform file a problem names (its stroke and speed limits change the results too)
+    if plat is None or isinstance(plat, str):
+        from .geometry import DEFAULT_PLATFORM, PLATFORM_DIR
+        q = Path(plat or DEFAULT_PLATFORM)
+        q = q if q.suffix else PLATFORM_DIR / f"{q}.toml"
+        h.update(q.read_bytes() if q.is_file() else b"<no platform file>")
     return h.hexdigest()[:16]
 
 
@@ -172,7 +181,7 @@ def run_task(task: Task) -> dict:
         row.update(status=result.status, rms_error_g=m.rms_error_g, max_abs_error_g=m.max_abs_error_g,
                    rms_error_g_lowpass=m.rms_error_g_lowpass, max_abs_error_g_lowpass=m.max_abs_error_g_lowpass,
                    solve_time_s=result.solve_time_s, build_time_s=result.build_time_s,
-                   worst_violation=rel[worst], worst_violation_limit=worst if rel[worst] > 0 else "",
+                   worst_violation=rel[worst], worst_violation_limit=worst if rel[worst] > VIOLATION_TOL else "",
                    violation_rate_deg_s=math.degrees(v.rate_rad_s),
                    violation_accel_deg_s2=math.degrees(v.accel_rad_s2),
                    violation_tilt_deg=math.degrees(v.tilt_rad), violation_stroke_mm=1e3 * v.stroke_m,
