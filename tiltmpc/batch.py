@@ -428,7 +428,10 @@ def compare(rows_or_dir) -> Comparison:
     for m in order:
         if m == "baseline":
             continue
-        ratios = [(e["problem"], e[f"{m}_rms_ratio"]) for e in problems if math.isfinite(e[f"{m}_rms_ratio"])]
+        # a result that violates a limit must not be sent to a platform: it wins nothing
+        ratios = [(e["problem"], e[f"{m}_rms_ratio"]) for e in problems if math.isfinite(e[f"{m}_rms_ratio"])
+                  and _num(e["methods"][m].get("worst_violation")) <= VIOLATION_TOL
+                  and e["methods"][m].get("status") != "violates_limits"]
         wins = [p for p, r in ratios if r < 1 - 1e-6]
         ties = [p for p, r in ratios if abs(r - 1) <= 1e-6]
         losses = {p: r for p, r in ratios if r > 1 + 1e-6}
