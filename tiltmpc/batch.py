@@ -428,13 +428,14 @@ def compare(rows_or_dir) -> Comparison:
     for m in order:
         if m == "baseline":
             continue
-        # a result that violates a limit must not be sent to a platform: it wins nothing
-        ratios = [(e["problem"], e[f"{m}_rms_ratio"]) for e in problems if math.isfinite(e[f"{m}_rms_ratio"])
-                  and _num(e["methods"][m].get("worst_violation")) <= VIOLATION_TOL
-                  and e["methods"][m].get("status") != "violates_limits"]
-        wins = [p for p, r in ratios if r < 1 - 1e-6]
-        ties = [p for p, r in ratios if abs(r - 1) <= 1e-6]
-        losses = {p: r for p, r in ratios if r > 1 + 1e-6}
+        ratios = [(e["problem"], e[f"{m}_rms_ratio"]) for e in problems if math.isfinite(e[f"{m}_rms_ratio"])]
+        # a result that violates a limit must not be sent to a platform: it wins nothing (a loss)
+        bad = {e["problem"] for e in problems if m in e["methods"]
+               and (_num(e["methods"][m].get("worst_violation")) > VIOLATION_TOL
+                    or e["methods"][m].get("status") == "violates_limits")}
+        wins = [p for p, r in ratios if r < 1 - 1e-6 and p not in bad]
+        ties = [p for p, r in ratios if abs(r - 1) <= 1e-6 and p not in bad]
+        losses = {p: r for p, r in ratios if r > 1 + 1e-6 or p in bad}
         factors = sorted(1 / r for _, r in ratios if r > 0)
         viol = [e["problem"] for e in problems if m in e["methods"]
                 and _num(e["methods"][m].get("worst_violation")) > VIOLATION_TOL]
