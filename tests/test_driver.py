@@ -24,8 +24,14 @@ def hump(duration=1.5, peak=0.06):
     return TiltTrajectory(t, th, om, np.gradient(om, t))
 
 
-def controller():
-    return Controller(VirtualConfig(start_at_home=True, accel=AccelerometerModel(seed=1)))
+def controller(watchdog_max: float = 0.15):
+    return Controller(VirtualConfig(start_at_home=True, accel=AccelerometerModel(seed=1),
+                                    watchdog_max=watchdog_max))
+
+
+# tests of the host's own behaviour (not of the controller watchdog) give the emulated controller a
+# 0.5 s setpoint validity, so a scheduling stall of the test process cannot fault it mid-test
+LENIENT = 0.5
 
 
 def frames_written(raw):
@@ -37,7 +43,7 @@ def read_log(path):
 
 
 def test_complete_run_and_log(tmp_path):
-    c = controller()
+    c = controller(LENIENT)
     tr = FakeTransport(c)
     sp = make_setpoints(hump(), GEOM, 20.0)
     res = drive(tr, sp, GEOM, tmp_path / "log.jsonl", FAST)
@@ -63,7 +69,7 @@ def test_complete_run_and_log(tmp_path):
 
 
 def test_out_of_stroke_setpoint_never_sent(tmp_path):
-    c = controller()
+    c = controller(LENIENT)
     tr = FakeTransport(c)
     sp = make_setpoints(hump(), GEOM, 20.0)
     bad_L = sp.lengths.copy()
@@ -86,7 +92,7 @@ def test_port_disappears_mid_run(tmp_path):
 
 
 def test_interrupt_returns_home(tmp_path):
-    c = controller()
+    c = controller(LENIENT)
     stop = threading.Event()
     threading.Timer(1.0, stop.set).start()       # Ctrl-C / SIGTERM handler sets this event
     res = drive(FakeTransport(c), make_setpoints(hump(3.0), GEOM, 20.0), GEOM, tmp_path / "l.jsonl", FAST, stop)

@@ -259,3 +259,18 @@ def test_infeasible_step_falls_back_instead_of_raising():
     assert np.isfinite(cmd.jerk) and abs(cmd.jerk) <= 0.1
     cmd2 = c.step(cmd.next_state, [0.0])                # and the controller keeps working
     assert np.all(np.isfinite(cmd2.next_state))
+
+
+def test_applied_jerk_keeps_the_rate_cap_between_instants():
+    # review finding: a log starting mid-corner drove the rate 0.2 % over its cap between two
+    # 20 Hz instants (QP tolerance); the applied jerk is now clipped so the executed trajectory,
+    # resampled at 50 Hz, keeps every cap
+    from pathlib import Path
+    from tiltmpc import load_problem, solve
+    root = Path(__file__).resolve().parents[1] / "problems"
+    p = load_problem(root / "logs" / "racechrono_tianma_corners.toml") if \
+        (root.parent.parent / "shared" / "data" / "racechrono_tianma_lap9.csv").is_file() else None
+    if p is None:
+        pytest.skip("real logs not on this machine")
+    r = solve(p, "mpc")
+    assert not r.metrics.violations.any(1e-9), r.metrics.violations

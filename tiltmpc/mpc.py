@@ -223,6 +223,10 @@ class MpcController:
             self._row_box = row
             blocks += [(row, 3, N), (row + 3 * N, 1, N), (row + 4 * N, 1, N - 1)]
             caps = np.array([limits.max_tilt, limits.max_rate, limits.max_accel]) * (1.0 - config.cap_margin)
+            lo_t, hi_t = geometry.tilt_range(self.axis) if geometry is not None else (-np.inf, np.inf)
+            # the true caps of the next state, enforced on the applied jerk (see step())
+            self._next_lo = np.array([max(-limits.max_tilt, lo_t), -limits.max_rate, -limits.max_accel])
+            self._next_hi = np.array([min(limits.max_tilt, hi_t), limits.max_rate, limits.max_accel])
             for j in range(3):                                    # state boxes, k = 1..N
                 add(row + 3 * (K1 - 1) + j, 3 * K1 + j, 1.0)
             add(row + 3 * N + K, self._iu + K, 1.0)               # jerk box
@@ -382,11 +386,61 @@ class MpcController:
         u0 = float(z[self._iu])
         if cfg.constrained:
             u0 = float(np.clip(u0, -self.max_jerk, self.max_jerk))
+            u0 = self._keep_next_state_inside(x0, u0)
         nxt = self.Ad @ x0 + self.Bd * u0
         return MpcCommand(jerk=u0, next_state=nxt, plan_theta=th.copy(), plan_cue=z[self._iy:].copy(),
                           plan_jerk=z[self._iu:self._iu + N].copy(),
                           status=status, iterations=iters, solve_time_s=solve_t,
                           step_time_s=time.perf_counter() - t0)
+
+    def _keep_next_state_inside(self, x0, u0: float) -> float:
+        """Clip the applied jerk so the next state keeps the true caps (the QP holds them only to
+        its tolerance, which showed as a 0.2 % rate overshoot); a no-op when the plan is inside."""
+        c = self.Ad @ np.asarray(x0, float)
+        b = np.ravel(self.Bd)
+        h2 = self.config.dt / 2
+        # rows: theta, omega, alpha of the next state, and the next period's middle Bernstein rate
+        # omega + alpha h / 2 (which caps the rate between the next two instants)
+        c = np.append(c, c[1] + c[2] * h2)
+        b = np.append(b, b[1] + b[2] * h2)
+        los = np.append(self._next_lo, self._next_lo[1])
+        his = np.append(self._next_hi, self._next_hi[1])
+        lo, hi = -self.max_jerk, self.max_jerk
+        for ci, bi, l, h in zip(c, b, los, his):
+            if abs(bi) < 1e-15:
+                continue
+            a1, a2 = (l - ci) / bi, (h - ci) / bi
+            lo, hi = max(lo, min(a1, a2)), min(hi, max(a1, a2))
+        if lo > hi:                 # no jerk keeps every cap: take the one that violates least
+            return float(np.clip(u0, min(lo, hi), max(lo, hi)))
+        u = float(np.clip(u0, lo, hi))
+        # the rate cap between instants and ahead: within this period the rate is
+        # omega0 + alpha0 tau + u tau^2 / 2, and braking at the jerk cap from the next
+        # (omega, alpha) peaks at omega + alpha |alpha| / (2 j_max); both extremes grow with u,
+        # so bisect the largest (smallest) admissible u
+        wcap, jm = self._next_hi[1], self.max_jerk
+        tau = np.linspace(0.0, self.config.dt, 33)
+        w0, a0 = float(x0[1]), float(x0[2])
+
+        def extreme(v, sign):
+            inside = w0 + a0 * tau + v * tau ** 2 / 2
+            w, a = c[1] + b[1] * v, c[2] + b[2] * v
+            ahead = w + sign * max(sign * a, 0.0) ** 2 / (2 * jm)
+            return max(inside.max(), ahead) if sign > 0 else min(inside.min(), ahead)
+
+        if extreme(u, 1.0) > wcap and extreme(lo, 1.0) <= wcap:
+            a_, b_ = lo, u
+            for _ in range(40):
+                m = 0.5 * (a_ + b_)
+                a_, b_ = (m, b_) if extreme(m, 1.0) <= wcap else (a_, m)
+            u = a_
+        elif extreme(u, -1.0) < -wcap and extreme(hi, -1.0) >= -wcap:
+            a_, b_ = u, hi
+            for _ in range(40):
+                m = 0.5 * (a_ + b_)
+                a_, b_ = (a_, m) if extreme(m, -1.0) >= -wcap else (m, b_)
+            u = b_
+        return u
 
     def _rollout(self, x0, u) -> np.ndarray:
         """Primal vector of the plan that applies jerks ``u`` from ``x0``."""
