@@ -196,6 +196,7 @@ class _Streamer:
         self.lateness: list[float] = []
         self.sent = 0
         self.last_target = None
+        self.last_velocity = None     # [m/s] of the last setpoint sent (a return home starts from it)
         self.t0 = None
 
     def _safe(self, target, vel) -> None:
@@ -258,6 +259,7 @@ class _Streamer:
         self.lateness.append(now - deadline)
         self.sent += 1
         self.last_target = np.asarray(tg, float)
+        self.last_velocity = np.asarray(v, float)
         self.log.write("setpoint", seq=seq, k=k, phase=phase, deadline=round(deadline - self.log.t0, 6),
                        late_us=round((now - deadline) * 1e6, 1), L=[round(x, 6) for x in tg],
                        v=[round(x, 6) for x in v], **(fields or {}))
@@ -380,7 +382,8 @@ def _go_home(link: _Link, streamer: _Streamer, geometry, cfg: DriverConfig, log:
     st = link.latest.state
     if st == p.RUNNING:
         start = streamer.last_target if streamer.last_target is not None else np.array(link.latest.positions)
-        tg, v = plan_move(start, home, rate, geometry, cfg)
+        # jerk-limited from the velocity the legs were last commanded (not from rest: no step)
+        tg, v = plan_move(start, home, rate, geometry, cfg, start_v=streamer.last_velocity)
         streamer.stream(tg, v, "return_home", abortable=False)
         # hold the last target for a few periods, then release
         streamer.stream([home] * 3, [np.zeros(6)] * 3, "return_home", abortable=False)
