@@ -147,11 +147,15 @@ class _Link:
                     self.unexpected += 1
                     self.log.write("event", text=f"unexpected frame type {fr.type} seq {fr.seq} ignored (an echo?)")
 
-    def wait(self, pred, timeout: float, heartbeat: float | None = 0.1) -> bool:
-        """Wait until pred(latest telemetry) holds; send heartbeats meanwhile."""
+    def wait(self, pred, timeout: float, heartbeat: float | None = 0.1, stop=None) -> bool:
+        """Wait until pred(latest telemetry) holds; send heartbeats meanwhile.
+
+        A set ``stop`` event (Ctrl-C / SIGTERM) raises KeyboardInterrupt at once."""
         end = time.monotonic() + timeout
         next_hb = time.monotonic()
         while True:
+            if stop is not None and stop.is_set():
+                raise KeyboardInterrupt
             if self.latest is not None and pred(self.latest):
                 return True
             now = time.monotonic()
@@ -311,7 +315,7 @@ def drive(transport, setpoints: Setpoints | None, geometry: PlatformGeometry, lo
         else:
             first = np.asarray(live.first_target, float)
         _checked(first[None, :], np.zeros((1, 6)), rate, geometry, "first pose")
-        if not link.wait(lambda m: True, cfg.connect_timeout):
+        if not link.wait(lambda m: True, cfg.connect_timeout, stop=stop):
             raise TransportError(link.lost or f"no telemetry from the controller within {cfg.connect_timeout} s")
         st = link.latest.state
         log.write("event", text=f"controller in {p.STATES[st]}")
@@ -319,9 +323,9 @@ def drive(transport, setpoints: Setpoints | None, geometry: PlatformGeometry, lo
             raise TiltMpcError(f"controller is in {p.STATES[st]} (fault bits 0x{link.latest.faults:02X}); "
                                "clear it at the platform first")
         if st != p.READY or np.max(np.abs(np.array(link.latest.positions) - home)) > 1e-3:
-            link.wait(lambda m: m.state in (p.IDLE, p.READY), cfg.connect_timeout)
+            link.wait(lambda m: m.state in (p.IDLE, p.READY), cfg.connect_timeout, stop=stop)
             link.send(p.Command(p.CMD_HOME))
-            if not link.wait(lambda m: m.state == p.READY, cfg.home_timeout):
+            if not link.wait(lambda m: m.state == p.READY, cfg.home_timeout, stop=stop):
                 raise TiltMpcError(f"controller did not reach READY within {cfg.home_timeout} s "
                                    f"(state {p.STATES[link.latest.state]})")
         link.send(p.Command(p.CMD_ENABLE))
@@ -397,3 +401,6 @@ def _go_home(link: _Link, streamer: _Streamer, geometry, cfg: DriverConfig, log:
         ok = link.wait(lambda m: m.state == p.READY and np.max(np.abs(np.array(m.positions) - home)) < 1e-3,
                        cfg.home_timeout)
         log.write("event", text="homed after fault" if ok else "homing after fault did not complete")
+    elif st == p.HOMING:     # interrupted while homing: homing is the way home, keep it alive to READY
+        ok = link.wait(lambda m: m.state == p.READY, cfg.home_timeout)
+        log.write("event", text="homing completed" if ok else "homing did not complete")

@@ -166,3 +166,16 @@ def test_pty_vanishes_mid_run(tmp_path):
     assert res.exit_code == EXIT_LINK_LOST and "link lost" in res.reason
     recs = read_log(res.log_path)
     assert recs[-1]["kind"] == "summary" and any(r["kind"] == "setpoint" for r in recs)
+
+
+def test_interrupt_while_homing_skips_the_trajectory(tmp_path):
+    # review finding: a Ctrl-C during the initial homing was only seen once READY, then the run
+    # went on to stream; now the interrupt is acted on at once, and homing is let finish (home)
+    c = Controller(VirtualConfig(start_at_home=False, accel=AccelerometerModel(seed=1)))
+    stop = threading.Event()
+    threading.Timer(0.3, stop.set).start()
+    res = drive(FakeTransport(c), make_setpoints(hump(3.0), GEOM, 20.0), GEOM, tmp_path / "l.jsonl", FAST, stop)
+    assert res.exit_code == EXIT_ABORTED and res.reason == "interrupted"
+    phases = [r.get("phase") for r in read_log(res.log_path) if r["kind"] == "setpoint"]
+    assert "trajectory" not in phases and "soft_start" not in phases
+    assert c.state == p.READY and np.allclose(c.L, GEOM.home_length, atol=1e-3)
