@@ -39,7 +39,7 @@ from .trapezoid import RateProfile, profile_to_segments
 from .trapezoid_fit import TrapezoidGuess, guess_from_profile, polish, profile_from_x, sampled_cost
 
 _INTERP = "bspline"   # C2 reference: Newton converges (a linear one has kinks at every sample)
-_TOL, _ACC_TOL, _ACC_OBJ = 1e-11, 1e-7, 1e20   # Ipopt: tol, acceptable tol, acceptable objective change
+_TOL, _ACC_TOL = 1e-11, 1e-7   # Ipopt: tol, acceptable tol
 _IPOPT_QUIET = {"ipopt.print_level": 0, "print_time": False, "ipopt.sb": "yes"}
 
 
@@ -222,7 +222,7 @@ def build_trapezoid_nlp(problem: Problem, guess: TrapezoidGuess, max_iter: int |
     opts = dict(_IPOPT_QUIET)
     opts.update({"ipopt.max_iter": max_iter or problem.settings.max_iter, "ipopt.tol": _TOL,
                  "ipopt.acceptable_tol": _ACC_TOL, "ipopt.acceptable_iter": 5,
-                 "ipopt.acceptable_obj_change_tol": _ACC_OBJ, "ipopt.mu_strategy": "adaptive",
+                 "ipopt.mu_strategy": "adaptive",
                  "hess_lag": _hessian_of_lagrangian(x, e, wq, cq, tq, ref, (J_extra) / Tsig, g, Tsig)})
     return TrapezoidNlp({"x": x, "f": J, "g": g}, opts, np.array(x0), np.array(lbx), np.array(ubx),
                         np.array(lbg), np.array(ubg))

@@ -21,7 +21,7 @@ from __future__ import annotations
 import inspect
 import math
 import tomllib
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -139,8 +139,6 @@ class Problem:
         """Head lever of the cue model [m]."""
         return self.settings.head_height if self.settings.head_height is not None else self.platform.head_height
 
-    def with_method(self, method: str) -> "Problem":
-        return replace(self, method=method)
 
 
 # ---------------------------------------------------------------------------------------
