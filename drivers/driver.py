@@ -240,11 +240,15 @@ class _Streamer:
             why = self._why_stop(time.monotonic())
             if why:
                 return why
+            if getattr(source, "finished", False):      # a live input ended: a clean end, then home
+                return None
             try:
                 tg, v, fields = source.tick(i, time.monotonic() - deadline)
             except TiltMpcError as exc:
                 return f"live source: {exc}"
             self._send(tg, v, deadline, time.monotonic(), phase, i == 0, fields)
+            if hasattr(source, "sent"):
+                source.sent(i, time.monotonic())
         return None
 
     def _sleep_to_deadline(self) -> float:

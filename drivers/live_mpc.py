@@ -115,6 +115,9 @@ class LiveMpc:
         t_now = self.t0 + i * self.T
         wall0 = time.perf_counter()
         cmd, status, why = None, "skipped", ""
+        poll = getattr(self.feed, "poll", None)
+        if poll is not None and not np.any(self.x) and poll() == "waiting":
+            return self._idle(i)          # a live input that has not started: stay home, no MPC
         if late_s <= self.budget_s:
             try:
                 cmd = self.ctrl.step(self.x, self.feed.window(t_now, self.ctrl.config))
@@ -156,12 +159,25 @@ class LiveMpc:
         self.x = A @ x_start + B * u
         fields = {"mpc_ms": round(step_s * 1e3, 3), "mpc_status": status, "mpc_source": source,
                   "theta": round(float(self.x[0]), 7)}
+        if hasattr(self.feed, "state"):      # live input: waiting / live / stale
+            fields["input"] = self.feed.state
         if missed:
             fields["mpc_miss"] = why
         if self._misses >= self.cfg.max_misses:
             raise TiltMpcError(f"MPC missed {self._misses} consecutive steps (last: {why}); stopping the "
                                "trajectory and returning home")
         return target, vel, fields
+
+    def _idle(self, i: int):
+        """Hold the neutral pose (the feed is waiting for its first packet); not a miss."""
+        tg, v = tilt_period_setpoints([0.0, 0.0], self.g, self.axis, self.rate_hz)
+        for lst, val in ((self.starts, np.zeros(3)), (self.jerks, 0.0), (self.targets, tg[0]),
+                         (self.velocities, v[0]), (self.step_ms, 0.0), (self.iterations, 0),
+                         (self.statuses, "waiting"), (self.sources, "hold"), (self.missed, False)):
+            lst.append(val)
+        self._misses = 0
+        return tg[0], v[0], {"mpc_ms": 0.0, "mpc_status": "waiting", "mpc_source": "hold", "theta": 0.0,
+                             "input": "waiting"}
 
     def _candidate(self, source: str, u: float, theta0: float, x_start=None):
         """(source, jerk, start state, target, velocity) if its setpoint passes the check, else None."""
@@ -184,6 +200,17 @@ class LiveMpc:
         tg, v = tilt_period_setpoints([theta0, theta0], self.g, self.axis, self.rate_hz)
         self._plan = None
         return "hold", 0.0, np.array([theta0, 0.0, 0.0]), tg[0], v[0]
+
+    @property
+    def finished(self) -> bool:
+        """True once a live input has ended (the driver then returns home); a signal never ends early."""
+        return bool(getattr(self.feed, "finished", False))
+
+    def sent(self, i: int, t_written: float) -> None:
+        """The driver wrote tick ``i``'s setpoint frame at host time ``t_written`` (latency of live input)."""
+        hook = getattr(self.feed, "sent", None)
+        if hook is not None:
+            hook(i, t_written)
 
     # -- after the run ----------------------------------------------------------------------
     def setpoints(self) -> Setpoints:
@@ -221,7 +248,7 @@ class LiveMpc:
         """run_summary.json keys of the live MPC (step times [ms], misses by kind)."""
         ms = np.array(self.step_ms, float)
         src = list(self.sources)
-        called = np.array([s not in ("skipped",) for s in self.statuses])
+        called = np.array([s not in ("skipped", "waiting") for s in self.statuses])
         return {"mpc_live": True, "mpc_steps": len(ms),
                 "mpc_step_ms_median": float(np.median(ms[called])) if called.any() else None,
                 "mpc_step_ms_p99": float(np.percentile(ms[called], 99)) if called.any() else None,
@@ -229,19 +256,24 @@ class LiveMpc:
                 "mpc_iterations_median": float(np.median(np.array(self.iterations)[called])) if called.any()
                 else None,
                 "mpc_missed_steps": int(sum(self.missed)), "mpc_plan_steps": src.count("plan"),
-                "mpc_hold_steps": src.count("hold"),
-                "mpc_inaccurate_steps": int(sum(s not in ("solved", "fallback", "error", "skipped")
+                "mpc_hold_steps": sum(s == "hold" and st != "waiting" for s, st in zip(src, self.statuses)),
+                "mpc_waiting_steps": self.statuses.count("waiting"),
+                "mpc_inaccurate_steps": int(sum(s not in ("solved", "fallback", "error", "skipped", "waiting")
                                                 for s in self.statuses)),
                 "mpc_budget_ms": self.budget_s * 1e3, "mpc_rate_hz": self.rate_hz,
                 "mpc_horizon_s": self.ctrl.config.horizon_s,
-                "mpc_preview_s": self.feed.preview_s if math.isfinite(self.feed.preview_s) else "full"}
+                "mpc_preview_s": self.feed.preview_s if math.isfinite(self.feed.preview_s) else "full",
+                **(self.feed.stats() if hasattr(self.feed, "stats") else {})}
 
 
-def build_live(problem, preview=None, config: LiveMpcConfig = LiveMpcConfig(), mpc_config: MpcConfig | None = None):
+def build_live(problem, preview=None, config: LiveMpcConfig = LiveMpcConfig(), mpc_config: MpcConfig | None = None,
+               feed=None, max_s: float | None = None):
     """A :class:`LiveMpc` for ``problem`` at its controller rate (settings.controller_rate_hz).
 
     ``preview`` ("full", "none", seconds) overrides settings.mpc_preview.  The MPC runs at the
     controller rate (one step per setpoint); its OSQP time limit is ``solver_fraction`` of a period.
+    ``feed`` replaces the problem's signal by a live source (drivers.live_input.LiveInputFeed, no
+    preview); the run then lasts until the feed is finished, at most ``max_s`` seconds.
     """
     rate = float(problem.settings.controller_rate_hz)
     if mpc_config is None:
@@ -253,7 +285,12 @@ def build_live(problem, preview=None, config: LiveMpcConfig = LiveMpcConfig(), m
         raise ProblemError(f"live MPC rate {mpc_config.rate_hz} Hz must equal settings.controller_rate_hz "
                            f"= {rate} Hz (one MPC step per setpoint)")
     sig = problem.signal
-    n = int(math.floor((sig.t[-1] - sig.t[0]) * rate + 1e-9))
     ctrl = build_mpc(problem, replace(mpc_config))
+    if feed is not None:
+        if mpc_config.preview_s != 0:
+            raise ProblemError(f"live input has no preview; got preview = {mpc_config.preview_s} s (use 'none')")
+        n = int(math.ceil((max_s if max_s is not None else 24 * 3600.0) * rate))
+        return LiveMpc(ctrl, feed, problem.platform, problem.axis, n, 0.0, config)
+    n = int(math.floor((sig.t[-1] - sig.t[0]) * rate + 1e-9))
     return LiveMpc(ctrl, SignalFeed(sig.t, sig.a, mpc_config.preview_s), problem.platform, problem.axis, n,
                    float(sig.t[0]), config)

@@ -102,11 +102,16 @@ def start_virtual(seed: int = 0, platform: str | None = None, timeout: float = 1
 
 def execute(problem: Problem, out_dir, port: str | None = None, virtual: bool = False,
             cue_model: str = "physical", method: str | None = None, seed: int = 0,
-            cfg: DriverConfig = DriverConfig(), on_started=None, preview=None, live_config=None) -> RunResult:
+            cfg: DriverConfig = DriverConfig(), on_started=None, preview=None, live_config=None,
+            input_url: str | None = None, input_config=None) -> RunResult:
     """Fit, stream and measure one problem; writes run_log.jsonl, run_summary.json, run_plot.png.
 
     ``method`` "mpc" runs the MPC live (drivers.live_mpc: one step per setpoint, computed at its
-    deadline from the signal known so far plus ``preview`` or settings.mpc_preview)."""
+    deadline from the signal known so far plus ``preview`` or settings.mpc_preview).
+    ``input_url`` (outsim://HOST:PORT or udp://HOST:PORT, drivers.live_input) replaces the
+    problem's signal by live input (live MPC, no preview); the problem still gives the limits,
+    platform, axis and settings, and by default the duration (``input_config.duration_s``); the
+    errors are then measured against the signal received."""
     if (port is None) == (not virtual):
         raise ProblemError("give exactly one of port=DEVICE or virtual=True")
     out = Path(out_dir)
@@ -114,8 +119,13 @@ def execute(problem: Problem, out_dir, port: str | None = None, virtual: bool = 
         out.mkdir(parents=True, exist_ok=True)
     except OSError as exc:
         raise ProblemError(f"cannot create the output directory {str(out)!r}: {exc.strerror}") from None
-    live = None
-    if (method or problem.method) == "mpc":
+    live = feed = receiver = None
+    if input_url is not None:
+        live, feed, receiver = _live_input(problem, cue_model, method, preview, input_url, input_config,
+                                           live_config)
+        fit_pr = fit_problem(problem, cue_model)
+        fit, sp = None, None
+    elif (method or problem.method) == "mpc":
         from .live_mpc import LiveMpcConfig, build_live
         fit_pr = fit_problem(problem, cue_model)
         live = build_live(fit_pr, preview, live_config or LiveMpcConfig())
@@ -127,7 +137,12 @@ def execute(problem: Problem, out_dir, port: str | None = None, virtual: bool = 
         fit, sp = prepare(problem, cue_model, method)
     proc = None
     if virtual:
-        proc, port = start_virtual(seed, problem.platform.name)
+        try:
+            proc, port = start_virtual(seed, problem.platform.name)
+        except BaseException:
+            if receiver is not None:
+                receiver.close()
+            raise
     stop = threading.Event()
     old = {}
     if threading.current_thread() is threading.main_thread():
@@ -149,6 +164,10 @@ def execute(problem: Problem, out_dir, port: str | None = None, virtual: bool = 
         if proc is not None:
             proc.terminate()
             proc.wait(5)
+        if receiver is not None:
+            receiver.close()
+    if feed is not None:              # score against what was received, from its first sample on
+        problem = fit_pr = _received_problem(fit_pr, feed, live, res.traj_start_host)
     t = problem.signal.t
     if live is not None:
         fit, sp = _live_fit(fit_pr, live), live.setpoints()
@@ -157,10 +176,12 @@ def execute(problem: Problem, out_dir, port: str | None = None, virtual: bool = 
                "counters": res.counters, "wall_time_s": res.wall_time_s, "driver_cpu_time_s": res.cpu_time_s,
                "lateness_p99_ms": float(np.percentile(res.lateness_s, 99) * 1e3) if res.lateness_s.size else None,
                "fit_rms_error_g": fit.metrics.rms_error_g, **(live.stats() if live is not None else {})}
+    if input_url is not None:
+        summary["input"] = input_url
     a_meas = np.full_like(t, np.nan)
     if res.traj_start_host is not None and res.exit_code == 0:
-        a_meas = measured_cue(res.log_path, res.traj_start_host, float(t[0] if live else sp.t[0]), t,
-                              problem.axis)
+        t0_traj = 0.0 if feed is not None else float(t[0] if live else sp.t[0])
+        a_meas = measured_cue(res.log_path, res.traj_start_host, t0_traj, t, problem.axis)
         rms, mx, rms_lp, mx_lp = error_metrics(problem.signal.a, a_meas, problem.signal.dt)
         summary.update(rms_error_g_raw=rms, rms_error_g_lowpass=rms_lp, max_abs_error_g_raw=mx,
                        max_abs_error_g_lowpass=mx_lp)
@@ -176,12 +197,54 @@ def execute(problem: Problem, out_dir, port: str | None = None, virtual: bool = 
     return RunResult(problem.name, cue_model, fit, sp, res, t, problem.signal.a, a_meas, summary)
 
 
+def _live_input(problem, cue_model, method, preview, url, input_config, live_config):
+    """(live MPC, feed, receiver) of a run fed by live input on ``url``."""
+    from .live_input import LiveInputConfig, open_input
+    from .live_mpc import LiveMpcConfig, build_live
+
+    if (method or "mpc") != "mpc":
+        raise ProblemError(f"--input drives the live MPC (method 'mpc'); method {method!r} needs the whole "
+                           "signal in advance")
+    if preview not in (None, "none"):
+        raise ProblemError(f"--input has no preview (nothing of the future is known); got preview = {preview!r}")
+    icfg = input_config or LiveInputConfig(duration_s=problem.signal.duration)
+    fit_pr = fit_problem(problem, cue_model)
+    fit_pr = replace(fit_pr, settings=replace(fit_pr.settings, mpc_preview="none"))
+    feed, receiver = open_input(url, problem.axis, icfg)
+    try:
+        limit = icfg.wait_s + (icfg.duration_s or 24 * 3600.0) + icfg.end_after_s + 1.0
+        live = build_live(fit_pr, "none", live_config or LiveMpcConfig(), feed=feed, max_s=limit)
+    except BaseException:
+        receiver.close()
+        raise
+    return live, feed, receiver
+
+
+def _received_problem(problem: Problem, feed, live, traj_start) -> Problem:
+    """``problem`` with the received signal on a 100 Hz grid of trajectory time, from its first
+    sample (or the trajectory start) to the last tick."""
+    from tiltmpc.signals import Signal
+
+    end = max(len(live.targets), 3) * live.T
+    start = 0.0
+    rec = feed.buf.record
+    if traj_start is not None and rec:
+        first = min(t + feed.buf.offsets[k] for k, t, _ in rec) - traj_start
+        start = min(max(0.0, first), max(end - 0.03, 0.0))
+    t = start + np.arange(0.0, end - start + 1e-9, 0.01)
+    if t.size < 3:
+        t = start + np.arange(3) * 0.01
+    a = feed.reference(t + traj_start) if traj_start is not None else np.zeros_like(t)
+    return replace(problem, signal=Signal(t, a, f"live input ({feed.kind})", "received during the run"))
+
+
 def _live_fit(problem: Problem, live) -> FitResult:
     """The live run's commanded trajectory scored like a fit (method "mpc", live step stats)."""
     from tiltmpc.fit import finish
     st = live.stats()
-    bad = st["mpc_missed_steps"] or st["mpc_inaccurate_steps"] or st["mpc_steps"] < live.n
-    warns = [f"live MPC ran {st['mpc_steps']} of {live.n} steps"] if st["mpc_steps"] < live.n else []
+    short = st["mpc_steps"] < live.n and not live.finished      # a live input ends when it ends
+    bad = st["mpc_missed_steps"] or st["mpc_inaccurate_steps"] or short
+    warns = [f"live MPC ran {st['mpc_steps']} of {live.n} steps"] if short else []
     if st["mpc_missed_steps"]:
         warns.append(f"live MPC missed {st['mpc_missed_steps']} steps ({st['mpc_plan_steps']} followed the "
                      f"previous plan, {st['mpc_hold_steps']} held)")
@@ -204,9 +267,17 @@ def table(summary: dict) -> str:
 
 
 def run_command(problem_path, out_dir, port=None, virtual=False, yes=False, cue_model="physical",
-                method=None, seed=0, confirm=input, preview=None) -> int:
+                method=None, seed=0, confirm=input, preview=None, input_url=None, stale_s=0.2,
+                end_after_s=3.0, duration=None) -> int:
     """CLI body of ``tiltmpc run``: returns the exit code."""
     problem = load_problem(problem_path)
+    input_config = None
+    if input_url is not None:
+        from .live_input import LiveInputConfig
+        if duration is not None and not (duration >= 0):
+            raise ProblemError(f"--duration = {duration} s must be >= 0 s (0 = until the input ends)")
+        input_config = LiveInputConfig(stale_s=stale_s, end_after_s=end_after_s,
+                                       duration_s=problem.signal.duration if duration is None else (duration or None))
     if port is not None and not yes:
         try:
             ans = confirm(f"About to move the platform on {port} ({problem.name}). Clear the platform and "
@@ -217,7 +288,7 @@ def run_command(problem_path, out_dir, port=None, virtual=False, yes=False, cue_
             print("not confirmed; nothing sent")
             return 1
     r = execute(problem, out_dir, port=port, virtual=virtual, cue_model=cue_model, method=method, seed=seed,
-                preview=preview)
+                preview=preview, input_url=input_url, input_config=input_config)
     print(table(r.summary))
     if r.summary.get("mpc_live"):
         s = r.summary
@@ -226,6 +297,13 @@ def run_command(problem_path, out_dir, port=None, virtual=False, yes=False, cue_
               f"{f(s['mpc_step_ms_p99'])} ms, max {f(s['mpc_step_ms_max'])} ms (budget {s['mpc_budget_ms']:.1f} ms); "
               f"missed {s['mpc_missed_steps']} (plan {s['mpc_plan_steps']}, hold {s['mpc_hold_steps']}); "
               f"preview {s['mpc_preview_s']}")
+    if r.summary.get("input"):
+        s = r.summary
+        f = lambda v: "-" if v is None else f"{v:.2f}"
+        print(f"input {s['input']}: {s['input_datagrams']} datagrams, {s['input_accepted']} accepted, "
+              f"{s['input_reordered']} reordered, {s['input_duplicate']} duplicates, {s['input_malformed']} "
+              f"malformed; {s['input_stale_episodes']} stale episodes; latency p50 {f(s['input_latency_ms_p50'])} "
+              f"ms, p99 {f(s['input_latency_ms_p99'])} ms; {s['input_end_reason'] or 'ran to the end'}")
     print(f"log: {r.drive.log_path}   summary: {Path(out_dir) / 'run_summary.json'}")
     if r.drive.exit_code:
         print(f"run ended early: {r.drive.reason}", file=sys.stderr)

@@ -138,9 +138,33 @@ def _add_run_parsers(sub) -> None:
     p.add_argument("--seed", type=int, default=0, help="virtual accelerometer noise seed")
     p.add_argument("--preview", default=None, help="live MPC (--method mpc) preview: full, none or seconds "
                    "(default: the problem's settings.mpc_preview)")
+    p.add_argument("--input", default=None, metavar="URL",
+                   help="live input instead of the problem's signal: outsim://HOST:PORT (Live for Speed OutSim, "
+                   "with or without LFST header/ID) or udp://HOST:PORT (lines t,a_lat[,a_long] in s, m/s^2); "
+                   "runs the live MPC without preview")
+    p.add_argument("--stale-s", type=float, default=0.2, help="live input: no packet for this long washes the "
+                   "platform out to home until input returns (default 0.2 s)")
+    p.add_argument("--end-after-s", type=float, default=3.0, help="live input: stale this long ends the run "
+                   "(default 3 s)")
+    p.add_argument("--duration", type=float, default=None, help="live input: seconds of live input to run "
+                   "(default: the problem's signal duration; 0 = until the input ends)")
     p.set_defaults(handler=lambda a: __import__("drivers.run", fromlist=["run_command"]).run_command(
         a.problem, a.out, port=a.port, virtual=a.virtual, yes=a.yes, cue_model=a.cue_model,
-        method=a.method, seed=a.seed, preview=a.preview))
+        method=a.method, seed=a.seed, preview=a.preview, input_url=a.input, stale_s=a.stale_s,
+        end_after_s=a.end_after_s, duration=a.duration))
+    r = sub.add_parser("replay", help="send a problem's signal (or a CSV) as OutSim / line UDP packets")
+    r.add_argument("log", help="problem TOML (its signal) or CSV file")
+    r.add_argument("--to", required=True, metavar="URL", help="outsim://HOST:PORT or udp://HOST:PORT")
+    r.add_argument("--rate-hz", type=float, default=100.0, help="packet rate (default 100 Hz)")
+    r.add_argument("--realtime", action="store_true", help="pace packets at the signal's time (default: a burst)")
+    r.add_argument("--column", default=None, help="CSV: acceleration column (default a_lat)")
+    r.add_argument("--unit", default="m/s2", help="CSV: unit of the column, g or m/s2 (default m/s2)")
+    r.add_argument("--time-column", default=None, help="CSV: time column [s] (default t/time)")
+    r.add_argument("--speed-kmh", type=float, default=72.0, help="OutSim: speed of the synthesised car (72 km/h)")
+    r.add_argument("--header", action="store_true", help="OutSim: send OutSimPack2 with the LFST header")
+    r.add_argument("--id", type=int, default=None, help="OutSim: add this OutSim ID to each packet")
+    r.set_defaults(handler=lambda a: __import__("drivers.replay", fromlist=["replay_command"]).replay_command(
+        a.log, a.to, a.rate_hz, a.realtime, a.column, a.unit, a.time_column, a.speed_kmh, a.header, a.id))
     v = sub.add_parser("virtual-platform", help="start the virtual platform alone (prints its device path)")
     from drivers.virtual import add_arguments, run_from_args
     add_arguments(v)

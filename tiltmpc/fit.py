@@ -2,7 +2,8 @@
 
 ``solve(problem, method)`` is the single entry point every consumer (CLI,
 batch, benchmarks, drivers) uses; the methods live in :mod:`baseline`,
-:mod:`nlp` (segmented trapezoid and free-form, casadi) and :mod:`mpc` (osqp).
+:mod:`nlp` (segmented trapezoid and free-form, casadi), :mod:`mpc` (osqp) and
+:mod:`classic` (the classical tilt-coordination channel, the causal peer baseline).
 """
 from __future__ import annotations
 
@@ -98,6 +99,9 @@ def solve(problem: Problem, method: str | None = None) -> FitResult:
     if method == "freeform":
         from .nlp import fit_freeform
         return fit_freeform(problem)
+    if method == "classic":
+        from .classic import fit_classic
+        return fit_classic(problem)
     from .mpc import fit_mpc
     return fit_mpc(problem)
 

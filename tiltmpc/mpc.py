@@ -15,7 +15,7 @@ solution shifted one step; re-linearised every step)::
 
 QP over ``z = (x_0..x_N, u_0..u_{N-1}, y_1..y_N)``::
 
-    min  h sum_k [ w_cue (y_k - a_ref_k)^2 + w_rate omega_k^2 + w_jerk u_k^2 ]
+    min  h sum_k [ w_cue (y_k - a_ref_k)^2 + w_rate omega_k^2 + w_accel alpha_k^2 + w_jerk u_k^2 ]
          + w_wash_tilt theta_N^2 + w_wash_rate omega_N^2 + w_wash_accel alpha_N^2   (terminal washout)
     s.t. x_0 = measured state, dynamics, the cue rows above,
          |theta| <= max_tilt, |omega| <= max_rate, |alpha| <= max_accel, |u| <= max_jerk
@@ -32,8 +32,9 @@ solution.  Variables are normalised (see ``_dsc``) because ADMM needs it.
 When ``limits.max_jerk`` is None the jerk cap defaults to ``max_accel / 0.1 s``
 (the acceleration cap reached in 0.1 s).  Preview: ``"full"`` (the whole signal
 is known, a replayed library), a preview time in seconds (known up to
-``t + preview``, then that last known value held) or ``"none"`` (the current
-value held over the horizon — a live driver).
+``t + preview``) or ``"none"`` (known up to now — a live driver); past what is
+known the reference is continued by ``config.predictor`` (:mod:`tiltmpc.predict`:
+the last value held, decayed, a damped trend or an AR model).
 """
 from __future__ import annotations
 
@@ -47,6 +48,7 @@ import scipy.sparse as sp
 
 from .cue import G
 from .errors import ProblemError, SolverError
+from .predict import Predictor
 from .geometry import PlatformGeometry, leg_lengths_and_slopes, tilt_leg_terms
 
 DEFAULT_JERK_TIME = 0.1      # [s] default jerk cap = max_accel / DEFAULT_JERK_TIME
@@ -64,6 +66,7 @@ class MpcConfig:
     w_cue: float = 1.0               # [1/(m/s^2)^2 /s] cue tracking
     w_jerk: float = 1e-6             # [1/(rad/s^3)^2 /s]
     w_rate: float = 0.0              # [1/(rad/s)^2 /s] running rate penalty
+    w_accel: float = 0.0             # [1/(rad/s^2)^2 /s] running angular-acceleration penalty
     w_wash_tilt: float = 1e-2        # [1/rad^2] terminal washout toward neutral tilt
     w_wash_rate: float = 1e-2        # [1/(rad/s)^2]
     w_wash_accel: float = 1e-5       # [1/(rad/s^2)^2]
@@ -76,6 +79,7 @@ class MpcConfig:
     eps_rel: float = 1e-3            # thesis RMS errors by < 2e-5 g at 5x the p99 iterations (bench)
     max_iter: int = 4000
     time_limit_s: float = 0.0        # OSQP wall-time limit per step [s]; 0 = none (set it when live)
+    predictor: Predictor = Predictor()   # how the reference continues past the preview (tiltmpc.predict)
 
     def __post_init__(self):
         if not (math.isfinite(self.rate_hz) and 10.0 <= self.rate_hz <= 500.0):
@@ -88,7 +92,7 @@ class MpcConfig:
                                "need 2..5000 (change mpc_horizon_s or mpc_rate_hz)")
         if not (self.preview_s >= 0):
             raise ProblemError(f"MPC preview = {self.preview_s!r} s must be >= 0 s, 'full' or 'none'")
-        for key in ("w_cue", "w_jerk", "w_rate", "w_wash_tilt", "w_wash_rate", "w_wash_accel",
+        for key in ("w_cue", "w_jerk", "w_rate", "w_accel", "w_wash_tilt", "w_wash_rate", "w_wash_accel",
                     "stroke_margin", "cap_margin"):
             v = getattr(self, key)
             if not (math.isfinite(v) and v >= 0):
@@ -138,6 +142,7 @@ def config_from_problem(problem, **overrides) -> MpcConfig:
               preview_s=parse_preview(s.mpc_preview))
     if s.jerk_weight > 0:
         kw["w_jerk"] = float(s.jerk_weight)
+    kw["predictor"] = Predictor(kind=s.mpc_predictor, tau_s=float(s.mpc_predictor_tau_s))
     kw.update(overrides)
     return MpcConfig(**kw)
 
@@ -282,6 +287,7 @@ class MpcController:
         pdiag[self._iu:self._iu + N] = 2 * h * config.w_jerk
         pdiag[self._iy:self._iy + N] = 2 * h * config.w_cue
         pdiag[3 + 1:self._nx:3] += 2 * h * config.w_rate
+        pdiag[3 + 2:self._nx:3] += 2 * h * config.w_accel
         pdiag[3 * N:3 * N + 3] += 2 * np.array([config.w_wash_tilt, config.w_wash_rate, config.w_wash_accel])
         pdiag *= dsc ** 2
         nzp = np.flatnonzero(pdiag)

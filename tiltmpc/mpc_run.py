@@ -19,13 +19,18 @@ from .mpc import _OK, MpcConfig, MpcController, build_mpc, config_from_problem, 
 def preview_window(t, a, t_now: float, config: MpcConfig) -> np.ndarray:
     """Reference the controller sees at ``t_now``: a(t_now + k dt), k = 1..N [m/s^2].
 
-    Values later than ``t_now + preview_s`` are replaced by a(t_now + preview_s)
-    (the last known value held); preview 0 holds the current value, as a live
-    driver would.  Beyond the signal's end its last value is held.
+    Values up to ``t_now + preview_s`` are the signal's; later ones are predicted by
+    ``config.predictor`` from the samples up to ``t_now + preview_s`` only (preview 0 and the
+    "hold" predictor hold the current value, as a live driver would).  Beyond the signal's end
+    its last value is held.
     """
     tk = t_now + config.dt * np.arange(1, config.steps + 1)
-    tk = np.minimum(tk, t_now + config.preview_s)
-    return np.interp(tk, t, a)
+    known = t_now + config.preview_s
+    out = np.interp(np.minimum(tk, known), t, a)
+    later = tk > known
+    if np.any(later):
+        out[later] = config.predictor.predict(t, a, known, tk[later] - known, config.dt)
+    return out
 
 
 def jerk_to_trajectory(t_grid, dt_c: float, jerks, x0=(0.0, 0.0, 0.0), r: float = 0.7,

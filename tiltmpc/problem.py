@@ -35,7 +35,7 @@ from .trapezoid import Segment
 
 GENERATORS = {**GENERATORS, **MANEUVERS}   # signals' thesis generators + the maneuver library
 
-METHODS = ("baseline", "nlp", "freeform", "mpc")
+METHODS = ("baseline", "nlp", "freeform", "mpc", "classic")
 
 
 @dataclass(frozen=True)
@@ -75,6 +75,8 @@ class Settings:
     mpc_horizon_s: float = 2.0            # MPC horizon [s]
     mpc_rate_hz: float = 20.0             # MPC sample rate [Hz]
     mpc_preview: str = "full"             # "full", "none" or a preview time in seconds
+    mpc_predictor: str = "trend"          # past the preview: "hold", "decay", "trend", "ar" (tiltmpc.predict)
+    mpc_predictor_tau_s: float = 2.0      # [s] time constant of the decay / trend predictors
     controller_rate_hz: float = 20.0      # setpoint rate [Hz]
 
     def __post_init__(self):
@@ -183,6 +185,7 @@ _SETTINGS_KEYS = {"head_height_m": "head_height", "segments": "segments",
                   "final_tilt_weight": "final_tilt_weight", "jerk_weight": "jerk_weight",
                   "quad_nodes": "quad_nodes", "max_iter": "max_iter", "mpc_horizon_s": "mpc_horizon_s",
                   "mpc_rate_hz": "mpc_rate_hz", "mpc_preview": "mpc_preview",
+                  "mpc_predictor": "mpc_predictor", "mpc_predictor_tau_s": "mpc_predictor_tau_s",
                   "controller_rate_hz": "controller_rate_hz"}
 
 
@@ -196,6 +199,9 @@ def _settings_from_dict(d: dict, source: str) -> Settings:
             raise ProblemError(f"{source}: unknown [settings] key {k!r}; expected one of {sorted(_SETTINGS_KEYS)}")
         if k == "segments" and v == "auto":
             v = None
+        elif k == "mpc_predictor":
+            if not isinstance(v, str):
+                raise ProblemError(f"{source}: [settings] mpc_predictor = {v!r} must be a string")
         elif k == "mpc_preview":
             if isinstance(v, bool) or not isinstance(v, (str, int, float)):
                 raise ProblemError(f"{source}: [settings] mpc_preview = {v!r} must be 'full', 'none' or seconds")

@@ -1,0 +1,290 @@
+"""Live acceleration input for ``tiltmpc run --input URL``: a UDP receiver, a buffer ordered by
+packet time, and the feed the live MPC reads its reference from at every tick.
+
+Sources: ``outsim://HOST:PORT`` (OutSim / OutSimPack2, see :mod:`drivers.outsim` for the frames
+and the conversion to the car-frame specific force) and ``udp://HOST:PORT`` (lines
+``t,a_lat[,a_long]`` in SI).  The roll axis renders ``a_lat``, the pitch axis ``a_long``.
+
+Packet time orders everything (the sender's clock, not the arrival):
+
+* a packet newer than all before is *fresh*: appended, and its arrival restarts the stale timer;
+* an older one within the kept history (``history_s``) is inserted in place (``reordered``);
+  one older than that is ``old`` and dropped; one with a time already held is a ``duplicate``;
+* a datagram that does not decode (wrong size, non-finite or absurd values, bad text) is
+  ``malformed``: counted and ignored;
+* after the input went stale, a packet far older than the last one (> 1 s) starts a new session
+  (the sender restarted its clock): the history is cleared and the clocks re-aligned.
+
+The sender's clock maps to the host's by the least-delayed packet of a session,
+``offset = min(rx - t)``; at host time T the sender time is ``T - offset``, and the MPC's
+reference over its horizon is the predictor of ``tiltmpc.predict`` run on the samples so far
+(the live MPC has no preview).  Input states at a tick: ``waiting`` (nothing yet; the platform
+holds home), ``live``, ``stale`` (no fresh packet for more than ``stale_s``: the reference is 0,
+so the MPC washes the tilt out to neutral within every cap, and follows again as soon as a fresh
+packet arrives).  The feed is ``finished`` when the input has been stale for ``end_after_s``,
+when nothing arrived within ``wait_s``, or after ``duration_s`` of live time.
+
+Latency (run_summary.json): for every setpoint computed from live input, from the arrival of the
+newest packet (its receive timestamp on the receiver thread) to the setpoint frame written to the
+platform link (``input_latency_ms_*``; it includes the wait for the tick, at most one input
+period), and from the tick's start to the frame written (``input_processing_ms_*``).
+"""
+from __future__ import annotations
+
+import math
+import socket
+import threading
+import time
+from dataclasses import dataclass
+
+import numpy as np
+
+from tiltmpc.errors import ProblemError
+
+from .outsim import PacketError, decode_lines, decode_outsim, parse_url
+
+STATES = ("waiting", "live", "stale")
+
+
+@dataclass(frozen=True)
+class LiveInputConfig:
+    stale_s: float = 0.2          # [s] no fresh packet for longer: wash out to home
+    end_after_s: float = 3.0      # [s] stale this long after having been live: the run ends
+    wait_s: float = 30.0          # [s] nothing at all for this long from the start: the run ends
+    duration_s: float | None = None   # [s] live time after which the run ends (None: until the input ends)
+    history_s: float = 12.0       # [s] samples kept for the predictor and reordering
+    restart_jump_s: float = 1.0   # [s] a stale input coming back this far in the past is a new session
+
+    def __post_init__(self):
+        for k in ("stale_s", "end_after_s", "wait_s", "history_s", "restart_jump_s"):
+            v = getattr(self, k)
+            if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
+                raise ProblemError(f"live input {k} = {v!r} s must be a positive number of seconds")
+        if self.end_after_s < self.stale_s:
+            raise ProblemError(f"live input end_after_s = {self.end_after_s} s must be >= stale_s = {self.stale_s} s")
+        if self.duration_s is not None and not (math.isfinite(self.duration_s) and self.duration_s > 0):
+            raise ProblemError(f"live input duration = {self.duration_s!r} s must be > 0 s")
+
+
+class InputBuffer:
+    """Samples of one channel ordered by packet time (see the module docstring); not locked."""
+
+    def __init__(self, config: LiveInputConfig):
+        self.cfg = config
+        self.t = np.zeros(0)
+        self.a = np.zeros(0)
+        self.offset = math.inf          # host - sender clock [s], least-delayed packet of the session
+        self.last_fresh_rx = -math.inf  # [s, host] arrival of the newest packet
+        self.first_rx = None
+        self.sessions = 0
+        self.counts = {k: 0 for k in ("datagrams", "accepted", "reordered", "duplicate", "old", "malformed",
+                                      "restarts", "no_channel")}
+        self.record: list[tuple[int, float, float]] = []   # (session, t, a) of every accepted sample
+        self.offsets: dict[int, float] = {}                 # session -> its final clock offset [s]
+
+    @property
+    def newest(self) -> float:
+        return float(self.t[-1]) if self.t.size else -math.inf
+
+    def add(self, t: float, a: float, rx: float) -> str:
+        """File one sample (sender time ``t`` [s], value ``a`` [m/s^2], arrival ``rx`` [s, host])."""
+        if not math.isfinite(a):
+            self.counts["no_channel"] += 1
+            return "no_channel"
+        if self.t.size and t < self.newest - self.cfg.restart_jump_s and rx - self.last_fresh_rx > self.cfg.stale_s:
+            self.t, self.a, self.offset = np.zeros(0), np.zeros(0), math.inf
+            self.counts["restarts"] += 1
+        if self.t.size and t <= self.newest:
+            i = int(np.searchsorted(self.t, t))
+            if i < self.t.size and abs(self.t[i] - t) < 1e-9:
+                kind = "duplicate"
+            elif t < self.newest - self.cfg.history_s:
+                kind = "old"
+            else:
+                self.t, self.a = np.insert(self.t, i, t), np.insert(self.a, i, a)
+                self.record.append((self.sessions, t, a))
+                kind = "reordered"
+            self.counts[kind] += 1
+            return kind
+        if not self.t.size:
+            self.sessions += 1
+        self.offset = min(self.offset, rx - t)
+        self.offsets[self.sessions] = self.offset
+        self.t, self.a = np.append(self.t, t), np.append(self.a, a)
+        keep = int(np.searchsorted(self.t, t - self.cfg.history_s))
+        if keep > 0:
+            self.t, self.a = self.t[keep:], self.a[keep:]
+        self.last_fresh_rx = rx
+        self.first_rx = rx if self.first_rx is None else self.first_rx
+        self.record.append((self.sessions, t, a))
+        self.counts["accepted"] += 1
+        return "accepted"
+
+
+class LiveInputFeed:
+    """The live MPC's reference source for live input (same ``window`` call as ``SignalFeed``).
+
+    ``ingest(datagram, rx)`` files a datagram (the receiver thread calls it; tests may call it on
+    a simulated clock); ``window`` reads the state at ``clock()``.
+    """
+
+    def __init__(self, kind: str, axis: str, config: LiveInputConfig = LiveInputConfig(), options=None,
+                 clock=time.monotonic):
+        if kind not in ("outsim", "udp"):
+            raise ProblemError(f"live input kind {kind!r} must be 'outsim' or 'udp'")
+        self.kind, self.axis, self.cfg, self.clock = kind, axis, config, clock
+        self.options = dict(options or {})
+        self.buf = InputBuffer(config)
+        self.lock = threading.Lock()
+        self.preview_s = 0.0
+        self.known_until = -math.inf
+        self.start = clock()
+        self.state = "waiting"
+        self.finished = False
+        self.end_reason = ""
+        self._live_since = None
+        self._pending = None
+        self._rx0 = None
+        self.latency_ms, self.processing_ms = [], []
+        self.ticks = {s: 0 for s in STATES}
+        self.stale_episodes = 0
+
+    # -- input side ---------------------------------------------------------------------------
+    def ingest(self, data: bytes, rx: float) -> None:
+        """Decode and file one datagram received at host time ``rx`` [s]."""
+        try:
+            if self.kind == "outsim":
+                readings, bad = [decode_outsim(data, self.options.get("opts"),
+                                               self.options.get("gravity_included", False))], 0
+            else:
+                readings, bad = decode_lines(data)
+        except PacketError:
+            readings, bad = [], 1
+        with self.lock:
+            self.buf.counts["datagrams"] += 1
+            self.buf.counts["malformed"] += bad
+            for r in readings:
+                if r.t is None:              # no sender time in the packet: its arrival is its time
+                    self._rx0 = rx if self._rx0 is None else self._rx0
+                    t = rx - self._rx0
+                else:
+                    t = r.t
+                self.buf.add(t, r.a_lat if self.axis == "roll" else r.a_long, rx)
+
+    # -- controller side ----------------------------------------------------------------------
+    def window(self, t_now: float, config) -> np.ndarray:
+        """The MPC reference a(T + k dt), k = 1..N [m/s^2] at host time T = clock() (``t_now``, the
+        trajectory time, is not used: the input has its own clock)."""
+        from tiltmpc.mpc import preview_window
+
+        now = self.clock()
+        state = self.poll(now)
+        with self.lock:
+            b = self.buf
+            t, a, offset, rx = b.t.copy(), b.a.copy(), b.offset, b.last_fresh_rx
+        if state != "live" or t.size == 0:
+            self._pending = None
+            return np.zeros(config.steps)
+        self._pending = (rx, now)
+        t_now_sender = now - offset
+        self.known_until = max(self.known_until, float(t[-1]))
+        return preview_window(t, a, t_now_sender, config)
+
+    def poll(self, now: float | None = None) -> str:
+        """Update and return the input state at host time ``now`` (default: the clock)."""
+        now = self.clock() if now is None else now
+        with self.lock:
+            b = self.buf
+            age = now - b.last_fresh_rx
+            state = "waiting" if b.first_rx is None else ("stale" if age > self.cfg.stale_s else "live")
+        self._update_state(state, now, age)
+        return state
+
+    def _update_state(self, state: str, now: float, age: float) -> None:
+        if state == "stale" and self.state == "live":
+            self.stale_episodes += 1
+        self.state = state
+        self.ticks[state] += 1
+        if state == "live" and self._live_since is None:
+            self._live_since = now
+        if state == "waiting" and now - self.start > self.cfg.wait_s:
+            self.finished, self.end_reason = True, f"no input within {self.cfg.wait_s:g} s"
+        elif state == "stale" and age > self.cfg.end_after_s:
+            self.finished, self.end_reason = True, f"input ended: no packet for {self.cfg.end_after_s:g} s"
+        elif self.cfg.duration_s is not None and self._live_since is not None \
+                and now - self._live_since >= self.cfg.duration_s:
+            self.finished, self.end_reason = True, f"duration {self.cfg.duration_s:g} s reached"
+
+    def sent(self, i: int, t_written: float) -> None:
+        """The setpoint of the last window was written at host time ``t_written`` [s]."""
+        if self._pending is not None:
+            rx, t_tick = self._pending
+            self.latency_ms.append((t_written - rx) * 1e3)
+            self.processing_ms.append((t_written - t_tick) * 1e3)
+            self._pending = None
+
+    def reference(self, host_times) -> np.ndarray:
+        """The received signal at host times [s] (0 outside the samples: the platform was at home)."""
+        with self.lock:
+            rec = sorted((t + self.buf.offsets[k], a) for k, t, a in self.buf.record)
+        if not rec:
+            return np.zeros(np.shape(host_times))
+        ht, a = np.array(rec).T
+        return np.interp(host_times, ht, a, left=0.0, right=0.0)
+
+    def stats(self) -> dict:
+        def pct(x, q):
+            return float(np.percentile(x, q)) if len(x) else None
+
+        with self.lock:
+            c = dict(self.buf.counts)
+            sessions = self.buf.sessions
+        out = {f"input_{k}": v for k, v in c.items()}
+        out.update(input_kind=self.kind, input_sessions=sessions, input_stale_episodes=self.stale_episodes,
+                   input_end_reason=self.end_reason, input_stale_s=self.cfg.stale_s,
+                   **{f"input_{s}_ticks": n for s, n in self.ticks.items()})
+        for name, xs in (("latency", self.latency_ms), ("processing", self.processing_ms)):
+            out.update({f"input_{name}_ms_p50": pct(xs, 50), f"input_{name}_ms_p99": pct(xs, 99),
+                        f"input_{name}_ms_max": float(max(xs)) if xs else None})
+        return out
+
+
+class UdpReceiver:
+    """A bound UDP socket and the thread that feeds its datagrams to a :class:`LiveInputFeed`."""
+
+    def __init__(self, host: str, port: int, feed: LiveInputFeed):
+        self.feed = feed
+        self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        try:
+            self.sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 21)   # bursts: best effort
+            self.sock.bind((host, port))
+        except OSError as exc:
+            self.sock.close()
+            raise ProblemError(f"cannot listen for live input on {host}:{port}: {exc.strerror or exc}") from None
+        self.sock.settimeout(0.05)
+        self.address = self.sock.getsockname()
+        self._stop = threading.Event()
+        self.thread = threading.Thread(target=self._run, name="tiltmpc-live-input", daemon=True)
+        self.thread.start()
+
+    def _run(self) -> None:
+        while not self._stop.is_set():
+            try:
+                data = self.sock.recv(2048)
+            except socket.timeout:
+                continue
+            except OSError:
+                return
+            self.feed.ingest(data, time.monotonic())
+
+    def close(self) -> None:
+        self._stop.set()
+        self.thread.join(timeout=1.0)
+        self.sock.close()
+
+
+def open_input(url: str, axis: str, config: LiveInputConfig = LiveInputConfig()):
+    """(feed, receiver) listening on ``url`` (outsim://HOST:PORT or udp://HOST:PORT)."""
+    kind, host, port, options = parse_url(url)
+    feed = LiveInputFeed(kind, axis, config, options)
+    return feed, UdpReceiver(host, port, feed)

@@ -1,0 +1,118 @@
+"""``tiltmpc replay``: send a problem's signal (or a CSV) as OutSim or line-format UDP packets, so a
+live run (``tiltmpc run ... --input outsim://...``) can be tried without a simulator.
+
+OutSim needs a world-frame acceleration and the car's heading (see :mod:`drivers.outsim`); the
+sender synthesises a car that produces the signal exactly: driving at a constant ``speed`` v
+[m/s] with yaw rate ``a_lat / v`` (a lateral specific force is a turn), so at heading h it faces
+``fwd = (-sin h, cos h, 0)``, its left is ``(-cos h, -sin h, 0)`` and its world acceleration is
+``a_lat left + a_long fwd`` (gravity not included, as LFS sends it); velocity and position are
+integrated along.  Roll and pitch stay 0.  Line format (``udp://``): ``t,a_lat,a_long``.
+
+Without ``realtime`` every packet goes out at once (a burst, for tests); with it packet k leaves
+at ``start + t_k`` on the monotonic clock.
+"""
+from __future__ import annotations
+
+import math
+import socket
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from tiltmpc.errors import ProblemError
+
+from .outsim import encode_line, encode_outsim, parse_url
+
+
+@dataclass(frozen=True)
+class Track:
+    """A signal resampled for sending: time [s] and car-frame specific force [m/s^2] (ISO 8855)."""
+
+    t: np.ndarray
+    a_lat: np.ndarray
+    a_long: np.ndarray
+
+
+def load_track(path, rate_hz: float = 100.0, column: str | None = None, unit: str = "m/s2",
+               time_column: str | None = None) -> Track:
+    """A problem TOML (its signal: roll -> a_lat, pitch -> a_long) or a CSV column, at ``rate_hz``."""
+    from tiltmpc.problem import load_problem
+    from tiltmpc.signals import load_csv
+
+    if not (math.isfinite(rate_hz) and 1.0 <= rate_hz <= 2000.0):
+        raise ProblemError(f"--rate-hz = {rate_hz!r} Hz must lie in [1, 2000] Hz")
+    p = Path(path)
+    if p.suffix == ".toml":
+        pr = load_problem(p)
+        sig, axis = pr.signal, pr.axis
+    else:
+        sig, axis = load_csv(p, column or "a_lat", unit, time_column), "roll"
+    t = np.arange(0.0, sig.duration + 1e-9, 1.0 / rate_hz)
+    a = np.interp(t + sig.t[0], sig.t, sig.a)
+    zero = np.zeros_like(t)
+    return Track(t, a if axis == "roll" else zero, a if axis == "pitch" else zero)
+
+
+def outsim_packets(track: Track, speed: float = 20.0, header: bool = False, ident: int | None = None,
+                   t0_ms: int = 0) -> list[bytes]:
+    """The track as OutSim datagrams from the synthesised car (see the module docstring)."""
+    if not (math.isfinite(speed) and speed > 0):
+        raise ProblemError(f"replay speed = {speed!r} m/s must be > 0 m/s")
+    t = track.t
+    dt = np.diff(t, prepend=t[0])
+    heading = np.cumsum(track.a_lat / speed * dt)
+    pos = np.zeros(2)
+    out = []
+    for k in range(t.size):
+        h = heading[k]
+        fwd, left = np.array([-math.sin(h), math.cos(h)]), np.array([-math.cos(h), -math.sin(h)])
+        acc = track.a_lat[k] * left + track.a_long[k] * fwd
+        vel = speed * fwd
+        pos = pos + vel * dt[k]
+        out.append(encode_outsim(t0_ms + int(round(t[k] * 1000)), (acc[0], acc[1], 0.0), heading=h,
+                                 vel=(vel[0], vel[1], 0.0), pos=(pos[0], pos[1], 0.0),
+                                 angvel=(0.0, 0.0, track.a_lat[k] / speed), header=header, ident=ident))
+    return out
+
+
+def line_packets(track: Track) -> list[bytes]:
+    return [encode_line(float(t), float(a), float(b)) for t, a, b in zip(track.t, track.a_lat, track.a_long)]
+
+
+def send(url: str, track: Track, realtime: bool = False, speed: float = 20.0, header: bool = False,
+         ident: int | None = None, stop=None) -> dict:
+    """Send ``track`` to ``url`` (outsim:// or udp://); returns counts and the wall time."""
+    kind, host, port, _ = parse_url(url)
+    pk = outsim_packets(track, speed, header, ident) if kind == "outsim" else line_packets(track)
+    sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    sent = 0
+    t_start = time.monotonic()
+    try:
+        for tk, data in zip(track.t, pk):
+            if stop is not None and stop.is_set():
+                break
+            if realtime:
+                rest = t_start + float(tk - track.t[0]) - time.monotonic()
+                if rest > 0:
+                    time.sleep(rest)
+            try:
+                sock.sendto(data, (host, port))
+            except OSError as exc:
+                raise ProblemError(f"cannot send to {host}:{port}: {exc.strerror or exc}") from None
+            sent += 1
+    finally:
+        sock.close()
+    return {"packets": sent, "wall_time_s": time.monotonic() - t_start, "kind": kind}
+
+
+def replay_command(source, to: str, rate_hz: float = 100.0, realtime: bool = False, column=None,
+                   unit: str = "m/s2", time_column=None, speed_kmh: float = 72.0, header: bool = False,
+                   ident: int | None = None) -> int:
+    """CLI body of ``tiltmpc replay``."""
+    track = load_track(source, rate_hz, column, unit, time_column)
+    r = send(to, track, realtime, speed_kmh / 3.6, header, ident)
+    print(f"sent {r['packets']} {r['kind']} packets ({track.t[-1]:.2f} s of signal at {rate_hz:g} Hz) to {to} "
+          f"in {r['wall_time_s']:.2f} s")
+    return 0

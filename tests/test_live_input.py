@@ -1,0 +1,304 @@
+"""Live input (drivers.outsim, drivers.live_input, drivers.replay): decoding, packet-time handling,
+stale washout, and live runs fed over loopback UDP."""
+import json
+import math
+import socket
+import struct
+import threading
+import time
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from drivers import protocol as p
+from drivers.driver import EXIT_OK, DriverConfig, drive
+from drivers.live_input import LiveInputConfig, LiveInputFeed, open_input
+from drivers.live_mpc import build_live
+from drivers.outsim import (OSO_HEADER, OSO_MAIN, OSO_TIME, PacketError, car_specific_force, decode_lines,
+                            decode_outsim, encode_line, encode_outsim, parse_url)
+from drivers.replay import Track, load_track, outsim_packets, send
+from drivers.transport import FakeTransport
+from drivers.virtual import AccelerometerModel, Controller, VirtualConfig
+from tiltmpc.cue import G
+from tiltmpc.errors import ProblemError
+from tiltmpc.mpc import config_from_problem, preview_window
+from tiltmpc.problem import load_problem
+
+ROOT = Path(__file__).resolve().parent.parent
+EXP2 = ROOT / "problems" / "thesis" / "exp2_roundabout.toml"
+FAST = DriverConfig(move_speed=0.08, move_accel=0.8, move_jerk=8.0, home_timeout=3.0)
+
+
+def circle_packet(t, v, R, left=True, **kw):
+    """OutSim of a car on a circle of radius R [m] at speed v [m/s], built from the kinematics alone:
+    position R (cos phi, sin phi), phi = +-v t / R; the velocity is tangent, the acceleration v^2/R
+    toward the centre (world frame, gravity not included, as LFS sends it)."""
+    s = 1.0 if left else -1.0
+    phi = s * v * t / R
+    pos = R * np.array([math.cos(phi), math.sin(phi), 0.0])
+    vel = s * v * np.array([-math.sin(phi), math.cos(phi), 0.0])
+    acc = -v * v / R * np.array([math.cos(phi), math.sin(phi), 0.0])
+    heading = math.atan2(-vel[0], vel[1])          # LFS: heading h faces (-sin h, cos h)
+    return encode_outsim(int(round(t * 1000)), acc, heading=heading, vel=vel, pos=pos, **kw)
+
+
+# -- decoding -----------------------------------------------------------------------------
+@pytest.mark.parametrize("fmt", ["pack", "pack+id", "lfst+id", "lfst"])
+def test_steady_left_turn_reads_plus_v2_over_r(fmt):
+    # reference: a_lat = v^2 / R toward the centre, i.e. +y (left, ISO 8855) in a left turn
+    v, R = 50 / 3.6, 40.0
+    kw = {"pack": {}, "pack+id": {"ident": 7}, "lfst+id": {"header": True, "ident": 7},
+          "lfst": {"header": True}}[fmt]
+    opts = OSO_HEADER | OSO_TIME | OSO_MAIN if fmt == "lfst" else None
+    for t in np.linspace(0.0, 2 * math.pi * R / v, 13):          # every heading of the circle
+        r = decode_outsim(circle_packet(t, v, R, **kw), opts)
+        assert r.a_lat == pytest.approx(v * v / R, rel=1e-5)
+        assert abs(r.a_long) < 1e-5 * v * v / R
+        assert r.t == pytest.approx(round(t * 1000) / 1000)
+        right = decode_outsim(circle_packet(t, v, R, left=False, **kw), opts)
+        assert right.a_lat == pytest.approx(-v * v / R, rel=1e-5)
+    assert len(circle_packet(0, v, R)) == 64 and len(circle_packet(0, v, R, ident=1)) == 68
+
+
+def test_braking_and_gravity_in_the_car_frame():
+    # braking at 6 m/s^2 with heading 1 rad: a_long = -6; a car at rest rolled by 0.1 rad reads
+    # g sin(0.1) toward its raised (left) side, the tilt-coordination principle
+    h = 1.0
+    fwd = np.array([-math.sin(h), math.cos(h), 0.0])
+    lat, lon = car_specific_force(-6.0 * fwd, h, 0.0, 0.0)
+    assert lon == pytest.approx(-6.0) and abs(lat) < 1e-12
+    lat, lon = car_specific_force(np.zeros(3), 0.3, 0.0, 0.1)
+    assert lat == pytest.approx(G * math.sin(0.1)) and abs(lon) < 1e-12
+    lat, _ = car_specific_force(np.array([0.0, 0.0, G]), 0.3, 0.0, 0.1, gravity_included=True)
+    assert lat == pytest.approx(G * math.sin(0.1))
+
+
+def test_malformed_packets_are_errors_and_lines_parse():
+    good = circle_packet(0.5, 10.0, 20.0)
+    for bad in (b"", b"abc", good[:40], good + b"\x00" * 9, b"LFST" + good[:20]):
+        with pytest.raises(PacketError):
+            decode_outsim(bad)
+    nan = bytearray(good)
+    nan[28:32] = struct.pack("<f", float("nan"))          # Accel.x
+    with pytest.raises(PacketError):
+        decode_outsim(bytes(nan))
+    rs, bad = decode_lines(b"0.10,1.5\n0.11,1.6,-0.2\nfoo\n0.12,nan\n1,2,3,4\n\n")
+    assert [(r.t, r.a_lat) for r in rs] == [(0.10, 1.5), (0.11, 1.6)] and math.isnan(rs[0].a_long)
+    assert rs[1].a_long == -0.2 and bad == 3
+    assert decode_lines(encode_line(1.25, -0.5, 0.25))[0][0].a_long == 0.25
+    assert decode_lines(b"\xff\xfe")[1] == 1
+    with pytest.raises(ProblemError, match="outsim://HOST:PORT"):
+        parse_url("tcp://127.0.0.1:4")
+    with pytest.raises(ProblemError, match="port"):
+        parse_url("outsim://127.0.0.1")
+    assert parse_url("outsim://127.0.0.1:4123?opts=d&gravity=included")[3] == {"opts": 0xD, "gravity_included": True}
+
+
+def test_replay_packets_reproduce_the_signal():
+    # the synthesised car's OutSim packets decode back to the signal sent (float32 precision)
+    tr = load_track(EXP2, rate_hz=50.0)
+    pk = outsim_packets(tr, speed=15.0, header=True, ident=3)
+    back = np.array([decode_outsim(x).a_lat for x in pk])
+    np.testing.assert_allclose(back, tr.a_lat, atol=1e-5)
+    assert [decode_outsim(x).t for x in pk[:3]] == [0.0, 0.02, 0.04]
+
+
+# -- packet time, staleness (simulated clock) ----------------------------------------------
+class Clock:
+    def __init__(self):
+        self.now = 100.0
+
+    def __call__(self):
+        return self.now
+
+
+def line(t, a):
+    return encode_line(t, a)
+
+
+def test_buffer_orders_by_packet_time():
+    clk = Clock()
+    f = LiveInputFeed("udp", "roll", LiveInputConfig(), clock=clk)
+    for t in (20.00, 20.01, 20.03, 20.02, 20.03, 20.04):     # 20.02 late, 20.03 twice
+        f.ingest(line(t, t - 20), clk.now)
+        clk.now += 0.01
+    f.ingest(b"garbage,,", clk.now)
+    f.ingest(line(5.0, 1.0), clk.now)       # 15 s in the past while live: older than the 12 s history
+    b = f.buf
+    np.testing.assert_allclose(b.t, [20.0, 20.01, 20.02, 20.03, 20.04])
+    np.testing.assert_allclose(b.a, b.t - 20, atol=1e-12)
+    c = b.counts
+    assert (c["accepted"], c["reordered"], c["duplicate"], c["malformed"]) == (4, 1, 1, 1)
+    assert c["old"] == 1 and c["restarts"] == 0
+    # a restart of the sender's clock after the input went stale starts a new session
+    clk.now += 1.0
+    f.ingest(line(0.0, 2.0), clk.now)
+    assert b.counts["restarts"] == 1 and b.t.tolist() == [0.0] and b.sessions == 2
+
+
+def test_stale_input_washes_out_and_resumes_then_ends():
+    clk = Clock()
+    cfg = LiveInputConfig(stale_s=0.2, end_after_s=1.0, wait_s=2.0)
+    f = LiveInputFeed("udp", "roll", cfg, clock=clk)
+    pr = load_problem(EXP2)
+    mc = config_from_problem(replace(pr, settings=replace(pr.settings, mpc_preview="none")), rate_hz=20.0)
+    assert f.poll() == "waiting" and not f.finished
+    for k in range(30):
+        f.ingest(line(k * 0.01, 1.0 + 0.1 * k * 0.01), clk.now)
+        clk.now += 0.01
+    w = f.window(0.0, mc)
+    assert f.state == "live"
+    # the window is the predictor run on what was received, at the sender time now
+    np.testing.assert_allclose(w, preview_window(f.buf.t, f.buf.a, clk.now - f.buf.offset, mc))
+    clk.now += 0.25
+    np.testing.assert_array_equal(f.window(0.0, mc), np.zeros(mc.steps))
+    assert f.state == "stale" and f.stale_episodes == 1 and not f.finished
+    f.ingest(line(0.6, 1.2), clk.now)                    # input returns
+    assert f.poll() == "live"
+    clk.now += 1.1
+    assert f.poll() == "stale" and f.finished and "input ended" in f.end_reason
+    never = LiveInputFeed("outsim", "roll", cfg, clock=clk)
+    clk.now += 2.5
+    assert never.poll() == "waiting" and never.finished and "no input" in never.end_reason
+
+
+def _ticks_on_simulated_clock(packets_at, n_ticks, cfg=LiveInputConfig(stale_s=0.2, end_after_s=5.0)):
+    """Run the live MPC tick by tick on a simulated clock; ``packets_at(k)`` -> datagrams arriving in
+    tick k's period."""
+    from drivers.run import fit_problem
+    clk = Clock()
+    pr = fit_problem(load_problem(EXP2), "physical")       # what `tiltmpc run` fits: a = g sin - h theta''
+    pr = replace(pr, settings=replace(pr.settings, mpc_preview="none"))
+    feed = LiveInputFeed("outsim", "roll", cfg, clock=clk)
+    # simulated clock: no OSQP wall-time limit and no miss budget, so a loaded machine changes nothing
+    live = build_live(pr, feed=feed, max_s=n_ticks / 20, mpc_config=config_from_problem(pr, rate_hz=20.0))
+    live.budget_s = math.inf
+    for k in range(n_ticks):
+        for data in packets_at(k):
+            feed.ingest(data, clk.now)
+        tg, v, _ = live.tick(k)
+        assert np.all(tg >= pr.platform.leg_min) and np.all(tg <= pr.platform.leg_max)
+        clk.now += 0.05
+    return live, feed, pr
+
+
+def test_sender_stopping_washes_the_tilt_out_within_the_caps():
+    tr = Track(np.arange(0, 6, 0.01), np.full(600, 0.15 * G), np.zeros(600))   # a sustained 0.15 g turn
+    pk = outsim_packets(tr)
+    live, feed, pr = _ticks_on_simulated_clock(lambda k: pk[5 * k:5 * k + 5] if k < 80 else [], 160)
+    th = np.array(live.starts)[:, 0]
+    assert th[79] > 0.6 * math.asin(0.15)                 # it followed the turn
+    assert abs(th[-1]) < 2e-3                             # and came home once the sender stopped
+    traj = live.trajectory(np.arange(0, 8.0, 0.01), pr.r)
+    assert np.max(np.abs(traj.omega)) <= pr.limits.max_rate * (1 + 1e-6)
+    assert np.max(np.abs(traj.alpha)) <= pr.limits.max_accel * (1 + 1e-6)
+    assert feed.stale_episodes == 1 and live.sources.count("mpc") == 160
+
+
+def test_faulty_stream_gives_the_clean_run():
+    # reordered within a tick, duplicated and garbage packets: the same commands as the clean stream
+    tr = load_track(EXP2, rate_hz=100.0)
+    pk = outsim_packets(tr)
+    clean, _, _ = _ticks_on_simulated_clock(lambda k: pk[5 * k:5 * k + 5], 200)
+
+    def faulty(k):
+        chunk = pk[5 * k:5 * k + 5]
+        return chunk[::-1] + chunk[:2] + [b"\xff" * 64, b"LFST", chunk[0][:30]]   # NaN floats, short
+
+    bad, feed, _ = _ticks_on_simulated_clock(faulty, 200)
+    np.testing.assert_allclose(bad.jerks, clean.jerks, rtol=1e-9, atol=1e-9)
+    c = feed.buf.counts
+    assert c["malformed"] == 3 * 200 and c["duplicate"] == 2 * 200 and c["reordered"] == 4 * 200
+
+
+def test_burst_of_1000_packets_is_absorbed():
+    tr = load_track(EXP2, rate_hz=100.0)
+    pk = outsim_packets(tr)
+    live, feed, pr = _ticks_on_simulated_clock(lambda k: pk[:1000] if k == 3 else [], 60)
+    assert feed.buf.counts["accepted"] == 1000
+    traj = live.trajectory(np.arange(0, 3.0, 0.01), pr.r)
+    assert np.max(np.abs(traj.omega)) <= pr.limits.max_rate * (1 + 1e-6)
+
+
+# -- over loopback UDP, real clock ----------------------------------------------------------
+def free_port():
+    s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    s.bind(("127.0.0.1", 0))
+    port = s.getsockname()[1]
+    s.close()
+    return port
+
+
+def test_loopback_fault_run_fake_platform(tmp_path):
+    # a live run on the fake platform fed over loopback: a burst of 1000 packets, garbage, then the
+    # sender stops; the platform washes out, the run ends cleanly by itself and returns home
+    port = free_port()
+    pr = load_problem(EXP2)
+    pr = replace(pr, settings=replace(pr.settings, mpc_preview="none"))
+    feed, rx = open_input(f"outsim://127.0.0.1:{port}", "roll", LiveInputConfig(end_after_s=1.0, wait_s=10.0))
+    live = build_live(pr, "none", feed=feed, max_s=30.0)
+    c = Controller(VirtualConfig(start_at_home=True, accel=AccelerometerModel(seed=1)))
+    tr = FakeTransport(c)
+    track = Track(np.arange(0, 1.5, 0.01), np.full(150, 0.1 * G), np.zeros(150))
+
+    def sender():
+        while feed.poll() == "waiting" and not live.targets:
+            time.sleep(0.01)
+        s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        for data in outsim_packets(Track(track.t[:100], track.a_lat[:100], track.a_long[:100])):
+            s.sendto(data, ("127.0.0.1", port))          # a burst of 100 at once
+        s.sendto(b"\x01\x02\x03", ("127.0.0.1", port))
+        s.close()
+        send(f"outsim://127.0.0.1:{port}", Track(track.t[100:], track.a_lat[100:], track.a_long[100:]),
+             realtime=True)
+
+    th = threading.Thread(target=sender, daemon=True)
+    th.start()
+    try:
+        res = drive(tr, None, pr.platform, tmp_path / "log.jsonl", FAST, live=live)
+    finally:
+        rx.close()
+    th.join(5)
+    assert res.exit_code == EXIT_OK, res.reason
+    st = feed.stats()
+    assert "input ended" in st["input_end_reason"] and st["input_malformed"] >= 1
+    assert st["input_accepted"] >= 100 and st["input_latency_ms_p50"] is not None
+    states = [r.get("input") for r in map(json.loads, open(res.log_path)) if r["kind"] == "setpoint"
+              and r["phase"] == "trajectory"]
+    assert "live" in states and states[-1] == "stale"
+    assert abs(live.x[0]) < 5e-3                           # washed out before the end
+    assert c.state == p.READY and np.allclose(c.L, pr.platform.home_length, atol=1e-3)
+
+
+def test_e2e_replay_over_outsim_into_a_live_run_on_the_virtual_platform(tmp_path):
+    # the replay sender into a live run on the virtual platform (pty), against the same run fed
+    # from the file without preview: measured errors within 1.2x (thesis Table II.4 for scale)
+    from drivers.run import execute
+    pr = load_problem(EXP2)
+    file_run = execute(pr, tmp_path / "file", virtual=True, method="mpc", preview="none")
+    port = free_port()
+    log = tmp_path / "live" / "run_log.jsonl"
+
+    def sender():
+        end = time.monotonic() + 30
+        while time.monotonic() < end:                      # start when the live trajectory has started
+            if log.exists() and "trajectory starts" in log.read_text():
+                break
+            time.sleep(0.02)
+        send(f"outsim://127.0.0.1:{port}", load_track(EXP2, 100.0), realtime=True)
+
+    th = threading.Thread(target=sender, daemon=True)
+    th.start()
+    live_run = execute(pr, tmp_path / "live", virtual=True, input_url=f"outsim://127.0.0.1:{port}",
+                       input_config=LiveInputConfig(duration_s=pr.signal.duration))
+    th.join(5)
+    s, f = live_run.summary, file_run.summary
+    assert live_run.drive.exit_code == EXIT_OK and file_run.drive.exit_code == EXIT_OK
+    assert s["input_accepted"] >= 0.95 * pr.signal.duration * 100
+    for k in ("rms_error_g_raw", "rms_error_g_lowpass"):
+        assert s[k] <= 1.2 * f[k], (k, s[k], f[k])
+    assert s["input_latency_ms_p99"] is not None and s["input_processing_ms_p99"] is not None
+    saved = json.loads((tmp_path / "live" / "run_summary.json").read_text())
+    assert saved["input"].startswith("outsim://") and "input_latency_ms_max" in saved
