@@ -15,7 +15,7 @@ import pytest
 from drivers import protocol as p
 from drivers.driver import EXIT_OK, DriverConfig, drive
 from drivers.live_input import LiveInputConfig, LiveInputFeed, open_input
-from drivers.live_mpc import build_live
+from drivers.live_mpc import LiveMpcConfig, build_live
 from drivers.outsim import (OSO_HEADER, OSO_MAIN, OSO_TIME, PacketError, car_specific_force, decode_lines,
                             decode_outsim, encode_line, encode_outsim, parse_url)
 from drivers.replay import Track, load_track, outsim_packets, send
@@ -29,6 +29,9 @@ from tiltmpc.problem import load_problem
 ROOT = Path(__file__).resolve().parent.parent
 EXP2 = ROOT / "problems" / "thesis" / "exp2_roundabout.toml"
 FAST = DriverConfig(move_speed=0.08, move_accel=0.8, move_jerk=8.0, home_timeout=3.0)
+# real-clock runs test the input path, not the timing: a loaded 2-core machine may delay ticks, so
+# misses (which follow the previous plan) are allowed longer before the run is aborted
+TOLERANT = LiveMpcConfig(budget_fraction=2.0, solver_fraction=0.5, max_misses=40)
 
 
 def circle_packet(t, v, R, left=True, **kw):
@@ -238,7 +241,7 @@ def test_loopback_fault_run_fake_platform(tmp_path):
     pr = load_problem(EXP2)
     pr = replace(pr, settings=replace(pr.settings, mpc_preview="none"))
     feed, rx = open_input(f"outsim://127.0.0.1:{port}", "roll", LiveInputConfig(end_after_s=1.0, wait_s=10.0))
-    live = build_live(pr, "none", feed=feed, max_s=30.0)
+    live = build_live(pr, "none", TOLERANT, feed=feed, max_s=30.0)
     c = Controller(VirtualConfig(start_at_home=True, accel=AccelerometerModel(seed=1)))
     tr = FakeTransport(c)
     track = Track(np.arange(0, 1.5, 0.01), np.full(150, 0.1 * G), np.zeros(150))
@@ -277,7 +280,7 @@ def test_e2e_replay_over_outsim_into_a_live_run_on_the_virtual_platform(tmp_path
     # from the file without preview: measured errors within 1.2x (thesis Table II.4 for scale)
     from drivers.run import execute
     pr = load_problem(EXP2)
-    file_run = execute(pr, tmp_path / "file", virtual=True, method="mpc", preview="none")
+    file_run = execute(pr, tmp_path / "file", virtual=True, method="mpc", preview="none", live_config=TOLERANT)
     port = free_port()
     log = tmp_path / "live" / "run_log.jsonl"
 
@@ -292,7 +295,7 @@ def test_e2e_replay_over_outsim_into_a_live_run_on_the_virtual_platform(tmp_path
     th = threading.Thread(target=sender, daemon=True)
     th.start()
     live_run = execute(pr, tmp_path / "live", virtual=True, input_url=f"outsim://127.0.0.1:{port}",
-                       input_config=LiveInputConfig(duration_s=pr.signal.duration))
+                       input_config=LiveInputConfig(duration_s=pr.signal.duration), live_config=TOLERANT)
     th.join(5)
     s, f = live_run.summary, file_run.summary
     assert live_run.drive.exit_code == EXIT_OK and file_run.drive.exit_code == EXIT_OK

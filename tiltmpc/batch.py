@@ -334,7 +334,7 @@ def run_batch(paths, methods=("baseline", "nlp", "freeform"), out_dir="batch_out
         else:
             todo.append(t)
     # longest first (previous wall times where known, else a per-method guess): shorter tail
-    guess = {"baseline": 1.0, "freeform": 5.0, "nlp": 10.0, "mpc": 5.0}
+    guess = {"baseline": 1.0, "freeform": 5.0, "nlp": 10.0, "mpc": 5.0, "classic": 1.0}
     old_rows = {(r.get("problem_path"), r.get("method")): r for r in read_results(out)}
     def cost(t):
         w = _num(old_rows.get((t.problem_path, t.method), {}).get("wall_time_s"))

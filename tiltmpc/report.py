@@ -213,7 +213,8 @@ def comparison_markdown(comp) -> str:
     has_mpc = "mpc" in ms
     head = (["problem"] + [f"RMS {m} [g]" for m in ms] + [f"RMS {m}/base" for m in others]
             + [f"max {m}/base" for m in others] + ["violations"] + [f"t {m} [s]" for m in ms]
-            + [f"perceived RMS {m} [g]" for m in ms] + (["MPC no-preview/full RMS"] if has_mpc else []))
+            + [f"perceived RMS {m} [g]" for m in ms] + (["MPC no-preview/full RMS"] if has_mpc else [])
+            + (["MPC no-preview/classic RMS"] if has_mpc and "classic" in ms else []))
     lines = ["# Comparison against the plain trapezoid baseline", "",
              "Ratios are method / baseline (< 1: better than the baseline). Violations list the "
              f"methods whose worst limit excess is above {VIOLATION_TOL:g} of its cap.", "",
@@ -234,6 +235,8 @@ def comparison_markdown(comp) -> str:
             mp = rs.get("mpc", {})
             full, none = _cnum(mp.get("rms_error_g")), _cnum(mp.get("mpc_nopreview_rms_error_g"))
             cells.append(f"{none / full:.2f}" if math.isfinite(none) and full > 0 else "—")
+            if "classic" in ms:
+                cells.append(f(_causal_vs_classic(rs), "{:.2f}"))
         lines.append("| " + " | ".join(cells) + " |")
     lines += ["", "## Totals", ""]
     for m, t in comp.totals.items():
@@ -249,10 +252,25 @@ def comparison_markdown(comp) -> str:
                       and _cnum(e["methods"]["mpc"].get("rms_error_g")) > 0
                       and math.isfinite(_cnum(e["methods"]["mpc"].get("mpc_nopreview_rms_error_g"))))
         if loss:
-            lines.append(f"- **mpc without preview** (a live driver holding the current value) vs full preview: "
-                         f"RMS x{loss[len(loss) // 2]:.3g} median (range x{loss[0]:.3g} to x{loss[-1]:.3g}) "
+            lines.append(f"- **mpc without preview** (a live driver, the coming acceleration predicted) vs full "
+                         f"preview: RMS x{loss[len(loss) // 2]:.3g} median (range x{loss[0]:.3g} to x{loss[-1]:.3g}) "
                          f"on {len(loss)} problems.")
+        if "classic" in ms:
+            cc = sorted(x for x in (_causal_vs_classic(e["methods"]) for e in comp.problems) if math.isfinite(x))
+            if cc:
+                lines.append(f"- **mpc without preview vs classic** (the classical tilt channel, causal, its natural "
+                             f"frequency tuned per problem): RMS x{cc[len(cc) // 2]:.3g} median (range x{cc[0]:.3g} "
+                             f"to x{cc[-1]:.3g}); <= x0.8 on {sum(x <= 0.8 for x in cc)} of {len(cc)} problems.")
     return "\n".join(lines) + "\n"
+
+
+def _causal_vs_classic(rs) -> float:
+    """MPC-without-preview RMS / classic RMS of one problem's rows (nan when either is missing)."""
+    c, m = rs.get("classic", {}), rs.get("mpc", {})
+    if c.get("status") in (None, "error", "skipped") or m.get("status") in (None, "error", "skipped"):
+        return math.nan
+    vc, vm = _cnum(c.get("rms_error_g")), _cnum(m.get("mpc_nopreview_rms_error_g"))
+    return vm / vc if vc > 0 and math.isfinite(vm) else math.nan
 
 
 def plot_comparison(comp, path) -> None:

@@ -1,0 +1,96 @@
+"""tiltmpc.classic: the classical tilt-coordination channel (the causal peer baseline)."""
+import math
+import numpy as np
+import pytest
+
+from tiltmpc.classic import OMEGA_N_SWEEP, channel_for, channel_trajectories, limit_tilt, lowpass2
+from tiltmpc.cue import G
+from tiltmpc.errors import ProblemError
+from tiltmpc.fit import solve
+from tiltmpc.problem import METHODS, Limits, Problem, load_problem
+from tiltmpc.signals import Signal, roundabout
+
+EXP2 = "problems/thesis/exp2_roundabout.toml"
+
+
+def test_lowpass_is_the_critically_damped_second_order():
+    # step response of wn^2 / (s + wn)^2: 1 - (1 + wn t) exp(-wn t) (exact at the samples for a
+    # zero-order-held step); the filter starts at steady state on the first sample
+    dt, wn = 0.01, 3.0
+    t = np.arange(0, 5, dt)
+    x = np.ones_like(t)
+    x[0] = 0.0
+    y = lowpass2(x, dt, wn)
+    tk = t[1:] - dt                                   # the step starts after the first sample
+    np.testing.assert_allclose(y[1:], 1 - (1 + wn * tk) * np.exp(-wn * tk), atol=1e-9)
+    np.testing.assert_allclose(lowpass2(np.full(50, 2.5), dt, [1.0, 10.0]), 2.5, rtol=1e-9)
+
+
+def test_limiter_keeps_the_caps_and_never_overshoots():
+    rng = np.random.default_rng(2)
+    dt, rate, acc, lo, hi = 0.01, 0.1, 1.5, -0.2, 0.25
+    target = np.cumsum(rng.normal(0, 0.05, 1500))     # a wild command, far outside the interval
+    th, om, al = limit_tilt(target, dt, rate, acc, lo, hi)
+    assert np.max(np.abs(om)) <= rate + 1e-12 and np.max(np.abs(al)) <= acc + 1e-12
+    assert th.max() <= hi + 1e-12 and th.min() >= lo - 1e-12
+    # exact integration of the held acceleration
+    np.testing.assert_allclose(th[1:], th[:-1] + om[:-1] * dt + al[:-1] * dt * dt / 2, atol=1e-12)
+    # a constant target inside the interval is reached and held without overshoot
+    th, om, _ = limit_tilt(np.full(600, 0.2), dt, rate, acc, lo, hi)
+    assert th.max() <= 0.2 + 1e-12 and th[-1] == pytest.approx(0.2, abs=acc * dt * dt)
+    assert th[int(0.2 / rate / dt) + 20] == pytest.approx(0.2, abs=1e-3)    # at the rate cap, then braking
+
+
+def test_channel_is_causal():
+    t = np.arange(0, 8, 0.01)
+    a = 1.5 * np.sin(0.8 * t)
+    b = a.copy()
+    b[t > 4.0] += 2.0
+    ch = channel_for(load_problem(EXP2), 5.0)
+    A = channel_trajectories(t, a, ch)              # (theta, omega, alpha), one row per frequency
+    B = channel_trajectories(t, b, ch)
+    before = t <= 4.0
+    for x, y in zip(A, B):
+        np.testing.assert_array_equal(x[0, before], y[0, before])
+    assert np.max(np.abs(A[0] - B[0])) > 1e-3
+
+
+def test_solve_classic_picks_the_best_swept_frequency_and_keeps_every_limit():
+    assert "classic" in METHODS
+    p = load_problem(EXP2)
+    r = solve(p, "classic")
+    assert r.method == "classic" and r.ok and not r.metrics.violations.any(1e-9)
+    sweep = np.array(r.extra["classic_sweep_rms_g"])
+    assert r.metrics.rms_error_g == pytest.approx(sweep.min(), rel=1e-9)
+    assert r.extra["classic_omega_n_rad_s"] in OMEGA_N_SWEEP and r.extra["classic_zeta"] == 1.0
+    # out of reach (0.55 g peak on an 18.5 deg stroke): the tilt stays inside stroke and cap
+    big = Problem("big", roundabout(hold_s=2.0).scaled(2.2), limits=Limits(max_rate=math.radians(6.0)))
+    rb = solve(big, "classic")
+    assert rb.status == "out_of_reach" and not rb.metrics.violations.any(1e-9)
+    lo, hi = big.platform.tilt_range("roll")
+    assert rb.trajectory.theta.max() > 0.95 * min(hi, big.limits.max_tilt)
+
+
+def test_bad_channel_values_are_problem_errors():
+    from tiltmpc.classic import ClassicChannel
+    with pytest.raises(ProblemError, match="omega_n"):
+        ClassicChannel(omega_n=0.0, max_rate=0.1, max_accel=1.0, tilt_lo=-0.3, tilt_hi=0.3)
+    with pytest.raises(ProblemError, match="tilt interval"):
+        ClassicChannel(omega_n=1.0, max_rate=0.1, max_accel=1.0, tilt_lo=0.1, tilt_hi=0.3)
+
+
+def test_cli_solve_classic(tmp_path):
+    from tiltmpc.cli import main
+    assert main(["solve", EXP2, "--method", "classic", "--out", str(tmp_path), "--no-plot"]) == 0
+    import json
+    s = json.loads((tmp_path / "summary.json").read_text())
+    assert s["method"] == "classic" and s["classic_omega_n_rad_s"] > 0
+    head = (tmp_path / "trajectory.csv").read_text().splitlines()[0]
+    assert head == "t,a_ref,theta,omega,alpha,a_cue"
+
+
+def test_signal_of_a_problem_unchanged_by_classic():
+    sig = Signal(np.arange(0, 3, 0.01), np.full(300, 0.5), "flat")
+    r = solve(Problem("flat", sig), "classic")
+    np.testing.assert_array_equal(r.a_ref, sig.a)
+    assert r.trajectory.theta[-1] == pytest.approx(math.asin(0.5 / G), abs=1e-3)
