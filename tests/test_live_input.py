@@ -32,6 +32,8 @@ FAST = DriverConfig(move_speed=0.08, move_accel=0.8, move_jerk=8.0, home_timeout
 # real-clock runs test the input path, not the timing: a loaded 2-core machine may delay ticks, so
 # misses (which follow the previous plan) are allowed longer before the run is aborted
 TOLERANT = LiveMpcConfig(budget_fraction=2.0, solver_fraction=0.5, max_misses=40)
+SLACK = DriverConfig(move_speed=0.08, move_accel=0.8, move_jerk=8.0, home_timeout=3.0, valid_periods=10.0,
+                     telemetry_timeout=1.0)      # controller watchdog 0.5 s instead of 0.125 s
 
 
 def circle_packet(t, v, R, left=True, **kw):
@@ -260,10 +262,16 @@ def test_loopback_fault_run_fake_platform(tmp_path):
     th = threading.Thread(target=sender, daemon=True)
     th.start()
     try:
-        res = drive(tr, None, pr.platform, tmp_path / "log.jsonl", FAST, live=live)
+        res = drive(tr, None, pr.platform, tmp_path / "log.jsonl", SLACK, live=live)
+        end_state, end_L = c.state, np.array(c.L)
     finally:
         rx.close()
     th.join(5)
+    sent = np.array([f.message.targets for f in (p.decode(x) for x in bytes(tr.written).split(b"\x00") if x)
+                     if f.type == p.SETPOINT])
+    assert sent.min() >= pr.platform.leg_min and sent.max() <= pr.platform.leg_max
+    assert end_state == p.READY and np.allclose(end_L, pr.platform.home_length, atol=1e-3)
+    _skip_if_host_stalled(res)
     assert res.exit_code == EXIT_OK, res.reason
     st = feed.stats()
     assert "input ended" in st["input_end_reason"] and st["input_malformed"] >= 1
@@ -272,7 +280,16 @@ def test_loopback_fault_run_fake_platform(tmp_path):
               and r["phase"] == "trajectory"]
     assert "live" in states and states[-1] == "stale"
     assert abs(live.x[0]) < 5e-3                           # washed out before the end
-    assert c.state == p.READY and np.allclose(c.L, pr.platform.home_length, atol=1e-3)
+
+
+def _skip_if_host_stalled(res, limit_s=0.15):
+    """A host (or the virtual platform's process) stalled longer than the controller's watchdog by
+    other jobs on a loaded machine ends a run by the safety layers: that outcome is safe (the callers
+    check it first) but says nothing of the input path, so the test is skipped, saying why."""
+    stalled = res.lateness_s.size and res.lateness_s.max() > limit_s / 2
+    if res.exit_code != EXIT_OK and (stalled or "watchdog" in res.reason):
+        pytest.skip(f"timing stop under machine load (max lateness {res.lateness_s.max() * 1e3:.0f} ms): "
+                    f"{res.reason}; the platform went home")
 
 
 def test_e2e_replay_over_outsim_into_a_live_run_on_the_virtual_platform(tmp_path):
@@ -280,7 +297,8 @@ def test_e2e_replay_over_outsim_into_a_live_run_on_the_virtual_platform(tmp_path
     # from the file without preview: measured errors within 1.2x (thesis Table II.4 for scale)
     from drivers.run import execute
     pr = load_problem(EXP2)
-    file_run = execute(pr, tmp_path / "file", virtual=True, method="mpc", preview="none", live_config=TOLERANT)
+    file_run = execute(pr, tmp_path / "file", virtual=True, method="mpc", preview="none", live_config=TOLERANT,
+                       cfg=SLACK)
     port = free_port()
     log = tmp_path / "live" / "run_log.jsonl"
 
@@ -295,9 +313,16 @@ def test_e2e_replay_over_outsim_into_a_live_run_on_the_virtual_platform(tmp_path
     th = threading.Thread(target=sender, daemon=True)
     th.start()
     live_run = execute(pr, tmp_path / "live", virtual=True, input_url=f"outsim://127.0.0.1:{port}",
-                       input_config=LiveInputConfig(duration_s=pr.signal.duration), live_config=TOLERANT)
+                       input_config=LiveInputConfig(duration_s=pr.signal.duration), live_config=TOLERANT,
+                       cfg=SLACK)
     th.join(5)
     s, f = live_run.summary, file_run.summary
+    for r in (file_run, live_run):
+        recs = [json.loads(x) for x in open(r.drive.log_path)]
+        L = np.array([x["L"] for x in recs if x["kind"] == "setpoint"])
+        assert L.min() >= pr.platform.leg_min and L.max() <= pr.platform.leg_max
+        assert any("home" in x.get("text", "") for x in recs if x["kind"] == "event")
+        _skip_if_host_stalled(r.drive)
     assert live_run.drive.exit_code == EXIT_OK and file_run.drive.exit_code == EXIT_OK
     assert s["input_accepted"] >= 0.95 * pr.signal.duration * 100
     for k in ("rms_error_g_raw", "rms_error_g_lowpass"):

@@ -11,6 +11,7 @@ from tiltmpc.fit import solve
 from tiltmpc.geometry import PlatformGeometry, leg_lengths_and_slopes
 from tiltmpc.mpc import (MpcConfig, MpcController, build_mpc, config_from_problem, discrete_model,
                          jerk_to_trajectory, parse_preview, preview_window)
+from tiltmpc.predict import Predictor
 from tiltmpc.problem import Limits, Problem, Settings
 from tiltmpc.signals import roundabout
 
@@ -132,12 +133,17 @@ def test_preview_window_modes():
     a = t.copy()                                           # a(t) = t: the window shows the times it used
     full = MpcConfig(horizon_s=1.0, rate_hz=20.0)
     np.testing.assert_allclose(preview_window(t, a, 2.0, full), 2.0 + 0.05 * np.arange(1, 21))
-    none = MpcConfig(horizon_s=1.0, rate_hz=20.0, preview_s=0.0)
+    hold = Predictor(kind="hold")
+    none = MpcConfig(horizon_s=1.0, rate_hz=20.0, preview_s=0.0, predictor=hold)
     np.testing.assert_allclose(preview_window(t, a, 2.0, none), 2.0)
-    half = MpcConfig(horizon_s=1.0, rate_hz=20.0, preview_s=0.5)
+    half = MpcConfig(horizon_s=1.0, rate_hz=20.0, preview_s=0.5, predictor=hold)
     w = preview_window(t, a, 2.0, half)
     np.testing.assert_allclose(w[:10], 2.0 + 0.05 * np.arange(1, 11))
     np.testing.assert_allclose(w[10:], 2.5)
+    # the default damped trend continues the ramp: 2 + T (1 - exp(-tau / T)) for slope 1, T = 2 s
+    trend = MpcConfig(horizon_s=1.0, rate_hz=20.0, preview_s=0.0)
+    tau = 0.05 * np.arange(1, 21)
+    np.testing.assert_allclose(preview_window(t, a, 2.0, trend), 2.0 + 2.0 * (1 - np.exp(-tau / 2.0)), atol=1e-9)
     assert parse_preview("full") == math.inf and parse_preview("none") == 0.0
     assert parse_preview("0.75") == 0.75 and parse_preview(1) == 1.0
 
@@ -274,3 +280,23 @@ def test_applied_jerk_keeps_the_rate_cap_between_instants():
         pytest.skip("real logs not on this machine")
     r = solve(p, "mpc")
     assert not r.metrics.violations.any(1e-9), r.metrics.violations
+
+
+def test_predictors_use_the_past_only_and_continue_simple_signals():
+    t = np.arange(0, 12, 0.01)
+    tau = 0.05 * np.arange(1, 41)
+    for kind in ("hold", "decay", "trend", "ar"):
+        p = Predictor(kind=kind)
+        a = np.sin(0.7 * t)
+        b = a.copy()
+        b[t > 6.0] += 5.0                                    # the future differs: the forecast may not
+        np.testing.assert_array_equal(p.predict(t, a, 6.0, tau, 0.05), p.predict(t, b, 6.0, tau, 0.05))
+    # decay: a(t) exp(-tau / T); trend on a ramp: the damped line; AR(4) on a sinusoid (increments
+    # of a sinusoid obey an exact order-2 recursion, so the fitted model continues it)
+    assert Predictor(kind="decay", tau_s=1.0).predict(t, np.full(t.size, 2.0), 6.0, tau, 0.05) == \
+        pytest.approx(2.0 * np.exp(-tau))
+    w = 0.7
+    ar = Predictor(kind="ar").predict(t, np.sin(w * t), 6.0, tau, 0.05)
+    np.testing.assert_allclose(ar, np.sin(w * (6.0 + tau)), atol=2e-3)
+    with pytest.raises(ProblemError, match="mpc_predictor"):
+        Predictor(kind="crystal_ball")

@@ -10,7 +10,8 @@ past alone (every function here reads samples with ``s <= t`` only)::
                                                                least-squares line over the last
                                                                ``fit_s`` seconds, fading in T)
     ar     a(t + tau) from an AR(p) model of the increments, least-squares fitted on the last
-           ``ar_window_s`` seconds (resampled at the controller period) and iterated forward
+           ``ar_window_s`` seconds (resampled at the controller period) and iterated forward (an
+           unstable fit has its roots pulled onto the unit circle, so no forecast grows)
 
 ``a(t)`` itself is the last known value (the line's value at t for ``trend``, which also filters
 measurement noise).  The trend ramp is bounded by ``T s``: a slope that lasts is followed, a
@@ -92,8 +93,9 @@ def _ar_forecast(t, a, t_now, tau, dt, p: int, window: float, a_now: float) -> n
     d = np.diff(x)
     rows = np.array([d[i - p:i][::-1] for i in range(p, d.size)])
     coef, *_ = np.linalg.lstsq(rows, d[p:], rcond=None)
-    if np.sum(np.abs(coef)) >= 1.0:          # not stable: the increments would grow
-        coef = coef / (np.sum(np.abs(coef)) * 1.01)
+    rho = float(np.max(np.abs(np.roots(np.concatenate([[1.0], -coef])))))
+    if rho > 1.0:                            # unstable: the increments would grow; z -> z / rho puts
+        coef = coef * rho ** -np.arange(1.0, p + 1.0)   # every root on or inside the unit circle
     hist = list(d[-p:][::-1])
     steps = int(math.ceil(float(np.max(tau)) / dt - 1e-9))
     level, out = x[-1], [x[-1]]
