@@ -88,14 +88,13 @@ class _Link:
     def __init__(self, transport, log: RunLog):
         self.tr, self.log = transport, log
         self.seq = 0
-        self.dec = p.Decoder()
+        self.dec = p.Decoder(p.FROM_CONTROLLER)
         self.latest: p.Telemetry | None = None
         self.latest_rx = -math.inf
         self.replies: list = []
         self.lost: str | None = None
         self.n_telemetry = 0
         self.naks = 0
-        self.unexpected = 0     # valid frames of a type the host never expects (e.g. an echo)
         self._stop = threading.Event()
         self._cv = threading.Condition()
         self.thread = threading.Thread(target=self._reader, name="tiltmpc-telemetry", daemon=True)
@@ -135,7 +134,7 @@ class _Link:
                     with self._cv:
                         self.latest, self.latest_rx = m, rx
                         self._cv.notify_all()
-                elif fr.type in (p.ACK, p.NAK):
+                else:                            # ACK / NAK (the decoder admits controller types only)
                     if fr.type == p.NAK:
                         self.naks += 1
                     self.log.write("reply", type="ack" if fr.type == p.ACK else "nak", seq=m.seq,
@@ -143,9 +142,6 @@ class _Link:
                     with self._cv:
                         self.replies.append(m)
                         self._cv.notify_all()
-                else:   # a valid frame of a host->controller type (an echoing link): count, never act
-                    self.unexpected += 1
-                    self.log.write("event", text=f"unexpected frame type {fr.type} seq {fr.seq} ignored (an echo?)")
 
     def wait(self, pred, timeout: float, heartbeat: float | None = 0.1, stop=None) -> bool:
         """Wait until pred(latest telemetry) holds; send heartbeats meanwhile.

@@ -22,7 +22,7 @@ import numpy as np
 from tiltmpc.errors import TiltMpcError
 
 VERSION = 1
-HEADER = struct.Struct("<BBBxII")
+HEADER = struct.Struct("<BBBBII")    # version, type, flags, reserved, seq, timestamp_us
 CRC_LEN = 2
 MAX_BODY = 128           # longest body any message has (telemetry: 12 + 68) with margin [bytes]
 MAX_FRAME = MAX_BODY + CRC_LEN + MAX_BODY // 254 + 2   # longest COBS frame incl. delimiter [bytes]
@@ -33,6 +33,11 @@ TELEMETRY, ACK, NAK = 0x81, 0x82, 0x83
 
 # header flags
 FLAG_SEQ_RESET = 0x01    # sender (re)started its sequence numbering with this frame
+KNOWN_FLAGS = FLAG_SEQ_RESET
+
+# direction of each type: a receiver accepts only the other side's types
+FROM_HOST = frozenset({SETPOINT, COMMAND, HEARTBEAT})
+FROM_CONTROLLER = frozenset({TELEMETRY, ACK, NAK})
 
 # commands
 CMD_ENABLE, CMD_DISABLE, CMD_HOME, CMD_PARK, CMD_CLEAR_FAULT, CMD_ESTOP = 1, 2, 3, 4, 5, 6
@@ -58,6 +63,8 @@ _TELEMETRY = struct.Struct("<BBHIHH6i6i3hxx")   # state, pad, faults, last_seq, 
 #                                              rx_replayed, position[6] um, velocity[6] um/s, accel[3] mg
 _ACK = struct.Struct("<IB3x")              # acked seq, acked type
 _NAK = struct.Struct("<IBB2x")             # refused seq, refused type, reason
+# (offset, length) of the pad bytes of each payload: they must be zero on the wire
+_PADS = {COMMAND: ((1, 3),), TELEMETRY: ((1, 1), (66, 2)), ACK: ((5, 3),), NAK: ((6, 2),)}
 PAYLOADS = {SETPOINT: _SETPOINT, COMMAND: _COMMAND, HEARTBEAT: struct.Struct(""),
             TELEMETRY: _TELEMETRY, ACK: _ACK, NAK: _NAK}
 UM = 1e-6                                  # [m] per wire unit of length
@@ -73,7 +80,8 @@ class ProtocolError(TiltMpcError, ValueError):
         self.reason = reason
 
 
-REJECT_REASONS = ("cobs", "length", "crc", "version", "type", "overlong")
+REJECT_REASONS = ("cobs", "length", "crc", "version", "reserved", "type", "overlong")
+ADMIT_REASONS = ("direction", "replay")    # rejections of a well-formed frame by the receiver
 
 
 # --------------------------------------------------------------------------------------
@@ -245,12 +253,16 @@ def encode(msg, seq: int, timestamp_us: int = 0, flags: int = 0) -> bytes:
     mtype = _TYPE_OF.get(type(msg))
     if mtype is None:
         raise ProtocolError(f"cannot encode {type(msg).__name__}", "type")
-    body = HEADER.pack(VERSION, mtype, flags & 0xFF, seq & 0xFFFFFFFF, timestamp_us & 0xFFFFFFFF) + _payload(msg)
+    body = HEADER.pack(VERSION, mtype, flags & 0xFF, 0, seq & 0xFFFFFFFF, timestamp_us & 0xFFFFFFFF) + _payload(msg)
     return cobs_encode(body + crc16(body).to_bytes(2, "big")) + b"\x00"
 
 
 def decode(frame: bytes) -> Frame:
-    """One frame (without its 0x00 delimiter) -> Frame; raises ProtocolError with a reason."""
+    """One frame (without its 0x00 delimiter) -> Frame; raises ProtocolError with a reason.
+
+    Pure: the checks of PROTOCOL.md §1 steps 1-4, in that order.  A frame that passes is
+    canonical (re-encoding it gives the same bytes): reserved header byte, unknown flag bits
+    and payload pad bytes are all zero."""
     if len(frame) > MAX_FRAME:
         raise ProtocolError(f"frame of {len(frame)} bytes exceeds {MAX_FRAME}", "overlong")
     raw = cobs_decode(frame)
@@ -260,40 +272,83 @@ def decode(frame: bytes) -> Frame:
     body, crc = raw[:-CRC_LEN], int.from_bytes(raw[-CRC_LEN:], "big")
     if crc16(body) != crc:
         raise ProtocolError(f"CRC 0x{crc:04X} != computed 0x{crc16(body):04X}", "crc")
-    version, mtype, flags, seq, ts = HEADER.unpack_from(body)
+    version, mtype, flags, reserved, seq, ts = HEADER.unpack_from(body)
     if version != VERSION:
         raise ProtocolError(f"protocol version {version} is not {VERSION}", "version")
+    if reserved or flags & ~KNOWN_FLAGS:
+        raise ProtocolError(f"reserved header byte 0x{reserved:02X} / flags 0x{flags:02X} carry bits that "
+                            f"must be zero (known flags 0x{KNOWN_FLAGS:02X})", "reserved")
     if mtype not in PAYLOADS:
         raise ProtocolError(f"unknown message type 0x{mtype:02X}", "type")
     payload = body[HEADER.size:]
     if len(payload) != PAYLOADS[mtype].size:
         raise ProtocolError(f"type 0x{mtype:02X} payload is {len(payload)} bytes, expected "
                             f"{PAYLOADS[mtype].size}", "length")
+    if any(payload[i:i + n] != bytes(n) for i, n in _PADS.get(mtype, ())):
+        raise ProtocolError(f"type 0x{mtype:02X} pad bytes must be zero", "reserved")
     return Frame(mtype, flags, seq, ts, _message(mtype, payload), version)
+
+
+def is_estop(fr: Frame) -> bool:
+    return fr.type == COMMAND and fr.message.command == CMD_ESTOP
+
+
+@dataclass(frozen=True)
+class Admission:
+    """What a receiver does with one well-formed frame (:func:`admit`)."""
+
+    act: bool                # act on the frame
+    reason: str | None       # rejection reason ("direction" | "replay") when not acted on
+    last_seq: int | None     # the sequence baseline after this frame
+    lost: int = 0            # frames skipped by this one's sequence number
+    reset: bool = False      # an earlier numbering was restarted by this frame
+    unsequenced: bool = False  # acted on outside the sequence rule (an ESTOP), baseline unchanged
+
+
+def admit(fr: Frame, accepts: frozenset, last_seq: int | None, reset_allowed: bool) -> Admission:
+    """The receiver's decision on a decoded frame (PROTOCOL.md §1 steps 5-6); pure.
+
+    A rejected frame returns ``last_seq`` unchanged: no rejected frame moves the baseline.
+    An ESTOP that fails only the sequence rule is still acted on (stopping is always safe),
+    without moving the baseline."""
+    if fr.type not in accepts:
+        return Admission(False, "direction", last_seq)
+    restart = bool(fr.flags & FLAG_SEQ_RESET) and reset_allowed
+    base = None if restart else last_seq
+    if base is not None and fr.seq <= base:
+        if is_estop(fr):
+            return Admission(True, None, last_seq, unsequenced=True)
+        return Admission(False, "replay", last_seq)
+    return Admission(True, None, fr.seq, 0 if base is None else fr.seq - base - 1,
+                     reset=restart and last_seq is not None)
 
 
 @dataclass
 class Decoder:
-    """Streaming receiver: bytes in, accepted frames out; counts every rejection.
+    """Streaming receiver: bytes in, admitted frames out; counts every rejection.
 
-    Replay rule: a frame is accepted only if its sequence number is greater than
-    the last accepted one (no wrap: 32 bits last 6.8 years at 20 Hz); a frame with
-    FLAG_SEQ_RESET restarts the numbering when ``allow_reset()`` says so.  Gaps are
-    counted as ``lost``.
+    ``accepts`` is the set of types of the other side (FROM_HOST on a controller,
+    FROM_CONTROLLER on a host).  :meth:`chunks` does the framing only; :meth:`admit` decodes
+    and judges one frame and is the only method that changes the baseline ``last_seq`` -
+    and only for a frame it accepts.  Gaps are counted as ``lost``; ESTOPs acted on outside
+    the sequence rule as ``unsequenced``.
     """
 
+    accepts: frozenset
     buffer: bytearray = field(default_factory=bytearray)
     last_seq: int | None = None
     accepted: int = 0
     lost: int = 0
-    rejected: dict = field(default_factory=lambda: {r: 0 for r in (*REJECT_REASONS, "replay")})
+    rejected: dict = field(default_factory=lambda: {r: 0 for r in (*REJECT_REASONS, *ADMIT_REASONS)})
     resets: int = 0
+    unsequenced: int = 0
 
     @property
     def rejected_total(self) -> int:
         return sum(self.rejected.values())
 
-    def feed(self, data: bytes, allow_reset=lambda: True) -> list[Frame]:
+    def chunks(self, data: bytes) -> list[bytes]:
+        """Complete frames (delimiter stripped) found after adding ``data`` to the buffer."""
         out = []
         self.buffer += data
         while True:
@@ -302,31 +357,35 @@ class Decoder:
                 if len(self.buffer) > MAX_FRAME:      # garbage without delimiter: drop, count once
                     self.rejected["overlong"] += 1
                     self.buffer.clear()
-                break
+                return out
             chunk = bytes(self.buffer[:i])
             del self.buffer[:i + 1]
-            if not chunk:
-                continue                               # idle delimiters are allowed
-            try:
-                fr = decode(chunk)
-            except ProtocolError as exc:
-                self.rejected[exc.reason] += 1
-                continue
-            if fr.flags & FLAG_SEQ_RESET and allow_reset():
-                if self.last_seq is not None:
-                    self.resets += 1
-                self.last_seq = None
-            if self.last_seq is not None and fr.seq <= self.last_seq:
-                self.rejected["replay"] += 1
-                continue
-            if self.last_seq is not None:
-                self.lost += fr.seq - self.last_seq - 1
-            self.last_seq = fr.seq
-            self.accepted += 1
-            out.append(fr)
-        return out
+            if chunk:                                  # idle delimiters are allowed
+                out.append(chunk)
+
+    def admit(self, chunk: bytes, reset_allowed: bool = True) -> Frame | None:
+        """Decode and judge one frame; the Frame if it is to be acted on, else None (counted)."""
+        try:
+            fr = decode(chunk)
+        except ProtocolError as exc:
+            self.rejected[exc.reason] += 1
+            return None
+        a = admit(fr, self.accepts, self.last_seq, reset_allowed)
+        if not a.act:
+            self.rejected[a.reason] += 1
+            return None
+        self.last_seq = a.last_seq
+        self.accepted += 1
+        self.lost += a.lost
+        self.resets += a.reset
+        self.unsequenced += a.unsequenced
+        return fr
+
+    def feed(self, data: bytes, reset_allowed: bool = True) -> list[Frame]:
+        """All frames of ``data`` admitted with the same ``reset_allowed`` (a host's receiver)."""
+        return [fr for fr in (self.admit(c, reset_allowed) for c in self.chunks(data)) if fr is not None]
 
 
 def counters(dec: Decoder) -> dict:
-    return {"accepted": dec.accepted, "lost": dec.lost, "resets": dec.resets, **{f"rejected_{k}": v
-            for k, v in dec.rejected.items()}}
+    return {"accepted": dec.accepted, "lost": dec.lost, "resets": dec.resets, "unsequenced": dec.unsequenced,
+            **{f"rejected_{k}": v for k, v in dec.rejected.items()}}

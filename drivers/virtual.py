@@ -91,7 +91,7 @@ class Controller:
         self.steps = 0
         self.last_rx = 0.0                    # time of the last valid frame
         self.enabled_at = 0.0
-        self.dec = p.Decoder()
+        self.dec = p.Decoder(p.FROM_HOST)
         self.seq = 0
         self.rng = np.random.default_rng(config.accel.seed)
         self.pose = self._fk(self.model, self.L)
@@ -119,11 +119,13 @@ class Controller:
         self.sp = None
 
     def receive(self, data: bytes, now: float) -> bytes:
-        out = bytearray(self.advance_to(now))       # telemetry due before this frame's arrival
-        moving = (p.RUNNING, p.HOMING, p.PARKING)
-        for fr in self.dec.feed(data, allow_reset=lambda: self.state not in moving):
-            if fr.type >= 0x80:
-                self.dec.rejected["type"] += 1
+        """Bytes from the host arriving at ``now`` [s] -> the bytes sent in reply (telemetry due
+        first).  Frames are judged one by one, each against the state its predecessor left: a
+        rejected frame changes nothing but the rejection counters (PROTOCOL.md §1)."""
+        out = bytearray(self.advance_to(now))
+        for chunk in self.dec.chunks(data):
+            fr = self.dec.admit(chunk, reset_allowed=self.state not in (p.RUNNING, p.HOMING, p.PARKING))
+            if fr is None:
                 continue
             self.last_rx = self.t
             if fr.type == p.HEARTBEAT:

@@ -179,3 +179,52 @@ def test_interrupt_while_homing_skips_the_trajectory(tmp_path):
     phases = [r.get("phase") for r in read_log(res.log_path) if r["kind"] == "setpoint"]
     assert "trajectory" not in phases and "soft_start" not in phases
     assert c.state == p.READY and np.allclose(c.L, GEOM.home_length, atol=1e-3)
+
+
+class EchoingLine:
+    """A line that echoes every frame the controller sends back into the controller (a wiring
+    fault), wrapping a real transport.  Whole frames: a byte-level mix would only corrupt frames
+    (CRC rejections), which the other tests cover."""
+
+    def __init__(self, tr):
+        self.tr, self.echoed, self.pending = tr, 0, bytearray()
+
+    def read(self, n=4096):
+        data = self.tr.read(n)
+        self.pending += data
+        i = self.pending.rfind(0)
+        if i >= 0:
+            self.tr.write(bytes(self.pending[:i + 1]))
+            self.echoed += self.pending[:i + 1].count(0)
+            del self.pending[:i + 1]
+        return data
+
+    def write(self, data):
+        self.tr.write(data)
+
+    def close(self):
+        self.tr.close()
+
+
+def test_e2e_echoing_line_and_crafted_high_seq_frame_on_pty(tmp_path):
+    # issue: an echoed TELEMETRY (or a crafted seq 0xFFFFFFF0 frame in IDLE) moved the controller's
+    # replay baseline, after which HOME, setpoints and ESTOP were all dropped as replays
+    from drivers.run import start_virtual
+
+    proc, dev = start_virtual(seed=4)
+    try:
+        tr = open_transport(dev)
+        tel = p.Telemetry(p.IDLE, 0, 0, 0, 0, (0.8,) * 6, (0.0,) * 6, (0.0, 0.0, 9.8))
+        tr.write(p.encode(tel, 0xFFFFFFF0))             # a controller-type frame, huge seq, while IDLE
+        line = EchoingLine(tr)
+        res = drive(line, make_setpoints(hump(1.0), GEOM, 20.0), GEOM, tmp_path / "log.jsonl", FAST)
+        tr.close()
+    finally:
+        proc.kill()
+        proc.wait(5)
+    assert res.exit_code == EXIT_OK, res.reason
+    tel = [r for r in read_log(res.log_path) if r["kind"] == "telemetry"]
+    assert line.echoed > 100                            # ~100 frames/s echoed for the whole run
+    assert tel[-1]["rx_rejected"] >= line.echoed * 0.9  # ... and each one rejected (a few in flight)
+    assert tel[-1]["rx_replayed"] == 0                  # no host frame was taken for a replay
+    assert tel[-1]["state"] == "ready" and np.allclose(tel[-1]["L"], GEOM.home_length, atol=1e-3)

@@ -114,7 +114,7 @@ def test_every_single_bit_flip_and_truncation_is_rejected():
 
 
 def test_decoder_counts_corrupt_truncated_replayed_and_lost():
-    dec = p.Decoder()
+    dec = p.Decoder(p.FROM_HOST)
     f1 = p.encode(p.Heartbeat(), seq=1)
     f2 = p.encode(p.Heartbeat(), seq=2)
     f5 = p.encode(p.Heartbeat(), seq=5)
@@ -130,17 +130,17 @@ def test_decoder_counts_corrupt_truncated_replayed_and_lost():
 
 
 def test_seq_reset_only_when_allowed():
-    dec = p.Decoder()
+    dec = p.Decoder(p.FROM_HOST)
     dec.feed(p.encode(p.Heartbeat(), seq=100))
     reset = p.encode(p.Heartbeat(), seq=1, flags=p.FLAG_SEQ_RESET)
-    assert dec.feed(reset, allow_reset=lambda: False) == []
+    assert dec.feed(reset, reset_allowed=False) == []
     assert dec.rejected["replay"] == 1
-    assert [f.seq for f in dec.feed(reset, allow_reset=lambda: True)] == [1]
+    assert [f.seq for f in dec.feed(reset, reset_allowed=True)] == [1]
     assert dec.resets == 1
 
 
 def test_garbage_without_delimiter_is_bounded():
-    dec = p.Decoder()
+    dec = p.Decoder(p.FROM_HOST)
     dec.feed(b"\x55" * (p.MAX_FRAME + 1))
     assert dec.rejected["overlong"] == 1 and len(dec.buffer) == 0
 
@@ -161,9 +161,72 @@ def test_fuzz_decode_random_bytes(data):
 @given(st.lists(st.binary(max_size=60), max_size=8), st.integers(0, 2))
 def test_fuzz_stream_garbage_around_valid_frames(garbage, which):
     frame = _frames()[which]
-    dec = p.Decoder()
+    dec = p.Decoder(p.FROM_HOST | p.FROM_CONTROLLER)
     stream = b"\x00".join(garbage) + b"\x00" + frame + b"".join(garbage)
     out = dec.feed(stream)
     assert len(out) >= 1 and any(f.message == p.decode(frame[:-1]).message for f in out)
     for f in out:   # nothing but genuine frames comes out
         assert p.encode(f.message, f.seq, f.timestamp_us, f.flags) in stream
+
+
+# -- the receiver's decision: no rejected frame changes any state but the counters ----------
+def _raw(mtype, payload=b"", seq=1, flags=0, reserved=0, version=1):
+    body = struct.pack("<BBBBII", version, mtype, flags, reserved, seq, 0) + payload
+    return p.cobs_encode(body + p.crc16(body).to_bytes(2, "big"))
+
+
+def test_decode_rejects_nonzero_reserved_header_flags_and_pads():
+    assert p.decode(_raw(p.HEARTBEAT)).message == p.Heartbeat()
+    for kw, payload in (({"reserved": 1}, b""), ({"flags": 0x02}, b""), ({"flags": 0x81}, b"")):
+        with pytest.raises(p.ProtocolError) as e:
+            p.decode(_raw(p.HEARTBEAT, payload, **kw))
+        assert e.value.reason == "reserved"
+    with pytest.raises(p.ProtocolError, match="pad") as e:
+        p.decode(_raw(p.COMMAND, bytes([p.CMD_ESTOP, 0, 1, 0])))
+    assert e.value.reason == "reserved"
+    with pytest.raises(p.ProtocolError) as e:            # the version is checked first
+        p.decode(_raw(p.HEARTBEAT, version=2, reserved=1))
+    assert e.value.reason == "version"
+
+
+def _state(dec):
+    return (dec.last_seq, dec.accepted, dec.lost, dec.resets, dec.unsequenced, bytes(dec.buffer))
+
+
+def test_admit_is_pure_and_rejections_keep_the_baseline():
+    tel = p.Telemetry(4, 0, 1, 0, 0, (0.8,) * 6, (0,) * 6, (0, 0, 9.8))
+    hb = lambda seq, **kw: p.decode(p.encode(p.Heartbeat(), seq, **kw)[:-1])
+    a = p.admit(p.decode(p.encode(tel, 0xFFFFFFF0)[:-1]), p.FROM_HOST, 7, True)
+    assert (a.act, a.reason, a.last_seq) == (False, "direction", 7)
+    assert p.admit(hb(7), p.FROM_HOST, 7, True) == p.Admission(False, "replay", 7)
+    assert p.admit(hb(10), p.FROM_HOST, 7, True) == p.Admission(True, None, 10, lost=2)
+    assert p.admit(hb(1, flags=p.FLAG_SEQ_RESET), p.FROM_HOST, 7, False) == p.Admission(False, "replay", 7)
+    assert p.admit(hb(1, flags=p.FLAG_SEQ_RESET), p.FROM_HOST, 7, True) == p.Admission(True, None, 1, reset=True)
+    assert p.admit(hb(3), p.FROM_HOST, None, False) == p.Admission(True, None, 3)   # first frame: baseline
+    estop = p.decode(p.encode(p.Command(p.CMD_ESTOP), 2)[:-1])
+    assert p.admit(estop, p.FROM_HOST, 7, False) == p.Admission(True, None, 7, unsequenced=True)
+    home = p.decode(p.encode(p.Command(p.CMD_HOME), 2)[:-1])
+    assert p.admit(home, p.FROM_HOST, 7, False) == p.Admission(False, "replay", 7)
+
+
+@settings(max_examples=200, deadline=None)
+@given(st.lists(st.tuples(st.sampled_from([p.HEARTBEAT, p.COMMAND, p.TELEMETRY, 0x7F]),
+                          st.integers(0, 2 ** 32 - 1), st.integers(0, 255), st.integers(0, 255)),
+                max_size=12))
+def test_fuzz_rejected_frames_never_move_the_decoder(frames):
+    # a stream of arbitrary header fields: each frame either is accepted (and then its seq is the new
+    # baseline, or it is an ESTOP), or only a rejection counter moves
+    dec = p.Decoder(p.FROM_HOST)
+    dec.feed(p.encode(p.Heartbeat(), 1000))
+    payloads = {p.HEARTBEAT: b"", p.COMMAND: bytes([p.CMD_ESTOP, 0, 0, 0]), 0x7F: b"",
+                p.TELEMETRY: p.encode(p.Telemetry(4, 0, 1, 0, 0, (0.8,) * 6, (0,) * 6, (0, 0, 9.8)), 1)}
+    for mtype, seq, flags, reserved in frames:
+        pl = payloads[mtype]
+        if mtype == p.TELEMETRY:
+            pl = p.cobs_decode(pl[:-1])[12:-2]
+        before, rej = _state(dec), dec.rejected_total
+        out = dec.feed(_raw(mtype, pl, seq, flags, reserved) + b"\x00")
+        if out:
+            assert dec.rejected_total == rej and (dec.last_seq == seq or out[0].message == p.Command(p.CMD_ESTOP))
+        else:
+            assert _state(dec) == before and dec.rejected_total == rej + 1

@@ -1,6 +1,7 @@
 """drivers.virtual: the controller state machine, watchdog, actuators and accelerometer on a
 simulated clock (fast, deterministic)."""
 import math
+import struct
 
 import numpy as np
 import pytest
@@ -20,7 +21,8 @@ class Host:
 
     def __init__(self, ctrl):
         self.c, self.seq, self.now = ctrl, 0, 0.0
-        self.dec = p.Decoder()
+        self.dec = p.Decoder(p.FROM_CONTROLLER)
+        self.raw = bytearray()          # every byte the controller sent
         self.telemetry: list = []       # (controller time, Telemetry)
         self.replies: list = []
 
@@ -31,6 +33,7 @@ class Host:
         return frame
 
     def _take(self, data):
+        self.raw += data
         for fr in self.dec.feed(data):
             if fr.type == p.TELEMETRY:
                 self.telemetry.append((fr.timestamp_us * 1e-6, fr.message))
@@ -201,3 +204,95 @@ def test_accelerometer_noise_quantisation_seeded():
     assert np.allclose(a1 / lsb, np.round(a1 / lsb), atol=0.06)   # 18 mg digits (wire: 1 mg)
     assert np.all(np.abs(a1) <= 2 * G + 1e-9)
     assert 0 < np.std(a1[:, 2]) < 0.02 * G                 # 1 g sits near a digit edge: flicker
+
+
+# -- rejected frames change nothing but the rejection counters (PROTOCOL.md §1) ------------
+def raw_frame(mtype, payload=b"", seq=1, flags=0, reserved=0, version=1, ts=0):
+    """A frame built field by field (the encoder cannot make the malformed ones)."""
+    body = struct.pack("<BBBBII", version, mtype, flags, reserved, seq, ts) + payload
+    return p.cobs_encode(body + p.crc16(body).to_bytes(2, "big")) + b"\x00"
+
+
+def snapshot(c):
+    return (c.state, c.faults, c.dec.last_seq, c.sp, c.last_rx, c.L.tobytes())
+
+
+def rx_rejected(c):
+    return c.dec.rejected_total - c.dec.rejected["replay"]       # what telemetry reports as rx_rejected
+
+
+def test_echoed_telemetry_changes_nothing_and_host_frames_still_count():
+    c, h = ready_host()
+    stream(h, GEOM.leg_lengths_tilt(np.linspace(0, 0.02, 5)))
+    own = [f + b"\x00" for f in bytes(h.raw).split(b"\x00") if f and p.decode(f).type == p.TELEMETRY][-1]
+    assert p.decode(own[:-1]).seq > h.seq + 10           # the controller's numbering runs far ahead
+    before = rx_rejected(c)
+    state0 = snapshot(c)
+    c.receive(own, h.now)                                # an echoing line sends it back
+    assert snapshot(c) == state0                         # state, faults, baseline, setpoint, link timer
+    assert rx_rejected(c) == before + 1
+    stream(h, GEOM.leg_lengths_tilt(np.linspace(0.02, 0.03, 4)))   # later host setpoints are taken
+    assert c.state == p.RUNNING and c.dec.last_seq == h.seq and c.dec.rejected["replay"] == 0
+    h.send(p.Command(p.CMD_ESTOP))
+    assert c.state == p.ESTOP and h.replies[-1] == p.Ack(h.seq, p.COMMAND)
+
+
+def test_crafted_high_seq_frames_in_idle_do_not_lock_the_host_out():
+    c = Controller(VirtualConfig())
+    h = Host(c)
+    h.run(0.1)
+    assert c.state == p.IDLE
+    tel = p.decode(bytes(h.raw).split(b"\x00")[0]).message
+    crafted = [p.encode(tel, 0xFFFFFFF0),                                    # controller type
+               raw_frame(0x7F, seq=0xFFFFFFF1),                              # unknown type
+               raw_frame(p.HEARTBEAT, seq=0xFFFFFFF2, reserved=0x01),        # reserved byte set
+               raw_frame(p.HEARTBEAT, seq=0xFFFFFFF3, flags=0x80),           # unknown flag bit
+               raw_frame(p.COMMAND, bytes([p.CMD_HOME, 0, 0, 1]), seq=0xFFFFFFF4),   # pad byte set
+               raw_frame(p.HEARTBEAT, seq=0xFFFFFFF5, version=2),            # other version
+               raw_frame(p.COMMAND, bytes([p.CMD_HOME]), seq=0xFFFFFFF6)]    # short payload
+    base = snapshot(c)
+    for f in crafted:
+        c.receive(f, h.now)
+        assert snapshot(c) == base, f
+    h.run(h.now + 0.05)
+    assert h.telemetry[-1][1].rx_rejected == len(crafted) and h.telemetry[-1][1].rx_replayed == 0
+    h.send(p.Command(p.CMD_HOME))                        # the genuine host is still heard
+    assert c.state == p.HOMING and h.replies[-1] == p.Ack(h.seq, p.COMMAND)
+
+
+def test_reserved_bits_are_a_rejection_not_ignored():
+    c = Controller(VirtualConfig())
+    h = Host(c)
+    h.run(0.1)
+    for kw in ({"reserved": 0x40}, {"flags": 0x02}, {"flags": p.FLAG_SEQ_RESET | 0x10}):
+        h.seq += 1
+        c.receive(raw_frame(p.COMMAND, bytes([p.CMD_HOME, 0, 0, 0]), seq=h.seq, **kw), h.now)
+        assert c.state == p.IDLE, kw                     # the HOME in it was not obeyed
+    assert not h.replies
+    h.send(p.Command(p.CMD_HOME))
+    assert c.state == p.HOMING
+
+
+def test_estop_is_honoured_whatever_its_sequence_number():
+    c, h = ready_host()
+    stream(h, GEOM.leg_lengths_tilt(np.linspace(0, 0.05, 8)))
+    last = c.dec.last_seq
+    bad_crc = bytearray(p.encode(p.Command(p.CMD_ESTOP), 1))
+    bad_crc[-3] ^= 0x01
+    c.receive(bytes(bad_crc), h.now)                     # not authentic: not acted on
+    c.receive(p.encode(p.Command(p.CMD_ESTOP), 1, flags=0x04), h.now)    # reserved flag: not authentic
+    assert c.state == p.RUNNING
+    c.receive(p.encode(p.Command(p.CMD_ESTOP), 1), h.now)   # seq 1 <= baseline: a "replay", yet an ESTOP
+    assert c.state == p.ESTOP and np.all(c.v == 0) and c.dec.last_seq == last
+    h.send(p.Command(p.CMD_CLEAR_FAULT))                 # the baseline did not move: host frames count
+    assert c.state == p.IDLE
+
+
+def test_estop_after_a_sequence_lockout_attempt():
+    # the issue's case: an echoed frame must not make a later ESTOP a "replay"
+    c, h = ready_host()
+    stream(h, GEOM.leg_lengths_tilt(np.linspace(0, 0.04, 6)))
+    tel = p.decode([f for f in bytes(h.raw).split(b"\x00") if f][-1]).message
+    c.receive(p.encode(tel, 0xFFFFFFF0), h.now)
+    h.send(p.Command(p.CMD_ESTOP))
+    assert c.state == p.ESTOP
