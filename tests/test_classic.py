@@ -94,3 +94,14 @@ def test_signal_of_a_problem_unchanged_by_classic():
     r = solve(Problem("flat", sig), "classic")
     np.testing.assert_array_equal(r.a_ref, sig.a)
     assert r.trajectory.theta[-1] == pytest.approx(math.asin(0.5 / G), abs=1e-3)
+
+
+def test_compare_shows_the_causal_mpc_against_classic():
+    from tiltmpc.batch import compare
+    from tiltmpc.report import comparison_markdown
+    rows = [{"problem": "p", "method": m, "status": "optimal", "rms_error_g": str(v), "max_abs_error_g": "0.1",
+             "worst_violation": "0", "mpc_nopreview_rms_error_g": "0.03" if m == "mpc" else ""}
+            for m, v in (("baseline", 0.05), ("mpc", 0.01), ("classic", 0.04))]
+    md = comparison_markdown(compare(rows))
+    assert "MPC no-preview/classic RMS" in md and "| 0.75 |" in md           # 0.03 / 0.04
+    assert "mpc without preview vs classic" in md and "<= x0.8 on 1 of 1" in md

@@ -319,8 +319,8 @@ def test_e2e_replay_over_outsim_into_a_live_run_on_the_virtual_platform(tmp_path
     s, f = live_run.summary, file_run.summary
     for r in (file_run, live_run):
         recs = [json.loads(x) for x in open(r.drive.log_path)]
-        L = np.array([x["L"] for x in recs if x["kind"] == "setpoint"])
-        assert L.min() >= pr.platform.leg_min and L.max() <= pr.platform.leg_max
+        L = np.array([x["L"] for x in recs if x["kind"] == "setpoint"]).reshape(-1, 6)
+        assert np.all(L >= pr.platform.leg_min) and np.all(L <= pr.platform.leg_max)
         assert any("home" in x.get("text", "") for x in recs if x["kind"] == "event")
         _skip_if_host_stalled(r.drive)
     assert live_run.drive.exit_code == EXIT_OK and file_run.drive.exit_code == EXIT_OK
