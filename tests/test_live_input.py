@@ -246,17 +246,18 @@ def test_loopback_fault_run_fake_platform(tmp_path):
     live = build_live(pr, "none", TOLERANT, feed=feed, max_s=30.0)
     c = Controller(VirtualConfig(start_at_home=True, accel=AccelerometerModel(seed=1)))
     tr = FakeTransport(c)
-    track = Track(np.arange(0, 1.5, 0.01), np.full(150, 0.1 * G), np.zeros(150))
+    n = 1050
+    track = Track(np.arange(n) * 0.01, np.full(n, 0.1 * G), np.zeros(n))
 
     def sender():
         while feed.poll() == "waiting" and not live.targets:
             time.sleep(0.01)
         s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-        for data in outsim_packets(Track(track.t[:100], track.a_lat[:100], track.a_long[:100])):
-            s.sendto(data, ("127.0.0.1", port))          # a burst of 100 at once
+        for data in outsim_packets(Track(track.t[:1000], track.a_lat[:1000], track.a_long[:1000])):
+            s.sendto(data, ("127.0.0.1", port))          # a burst of 1000 at once (the kernel may drop some)
         s.sendto(b"\x01\x02\x03", ("127.0.0.1", port))
         s.close()
-        send(f"outsim://127.0.0.1:{port}", Track(track.t[100:], track.a_lat[100:], track.a_long[100:]),
+        send(f"outsim://127.0.0.1:{port}", Track(track.t[1000:], track.a_lat[1000:], track.a_long[1000:]),
              realtime=True)
 
     th = threading.Thread(target=sender, daemon=True)
@@ -275,7 +276,7 @@ def test_loopback_fault_run_fake_platform(tmp_path):
     assert res.exit_code == EXIT_OK, res.reason
     st = feed.stats()
     assert "input ended" in st["input_end_reason"] and st["input_malformed"] >= 1
-    assert st["input_accepted"] >= 100 and st["input_latency_ms_p50"] is not None
+    assert st["input_accepted"] >= 50 and st["input_latency_ms_p50"] is not None
     states = [r.get("input") for r in map(json.loads, open(res.log_path)) if r["kind"] == "setpoint"
               and r["phase"] == "trajectory"]
     assert "live" in states and states[-1] == "stale"
@@ -330,3 +331,27 @@ def test_e2e_replay_over_outsim_into_a_live_run_on_the_virtual_platform(tmp_path
     assert s["input_latency_ms_p99"] is not None and s["input_processing_ms_p99"] is not None
     saved = json.loads((tmp_path / "live" / "run_summary.json").read_text())
     assert saved["input"].startswith("outsim://") and "input_latency_ms_max" in saved
+
+
+def test_cli_replay_sends_lines_and_bad_inputs_exit_2(tmp_path, capsys):
+    from tiltmpc.cli import main
+    s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    s.bind(("127.0.0.1", 0))
+    s.settimeout(2.0)
+    port = s.getsockname()[1]
+    csv = tmp_path / "sig.csv"
+    csv.write_text("t,a_lat\n" + "".join(f"{k * 0.1:.1f},{0.1 * k:.2f}\n" for k in range(11)))
+    assert main(["replay", str(csv), "--to", f"udp://127.0.0.1:{port}", "--rate-hz", "10"]) == 0
+    got = [decode_lines(s.recv(256))[0][0] for _ in range(11)]
+    s.close()
+    assert [round(r.t, 3) for r in got] == [round(0.1 * k, 3) for k in range(11)]
+    np.testing.assert_allclose([r.a_lat for r in got], 0.1 * np.arange(11), atol=1e-6)
+    capsys.readouterr()
+    assert main(["replay", str(EXP2), "--to", "http://x:1"]) == 2
+    assert "outsim://HOST:PORT" in capsys.readouterr().err
+    assert main(["run", str(EXP2), "--virtual", "--out", str(tmp_path / "o"), "--input",
+                 f"udp://127.0.0.1:{port}", "--method", "baseline"]) == 2
+    assert "live MPC" in capsys.readouterr().err
+    assert main(["run", str(EXP2), "--virtual", "--out", str(tmp_path / "o"), "--input",
+                 f"udp://127.0.0.1:{port}", "--preview", "full"]) == 2
+    assert "no preview" in capsys.readouterr().err
