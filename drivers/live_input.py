@@ -232,6 +232,12 @@ class LiveInputFeed:
         ht, a = np.array(rec).T
         return np.interp(host_times, ht, a, left=0.0, right=0.0)
 
+    def first_sample_host(self) -> float | None:
+        """Host time [s] of the earliest sample received (None before any)."""
+        with self.lock:
+            rec = [t + self.buf.offsets[k] for k, t, _ in self.buf.record]
+        return min(rec) if rec else None
+
     def stats(self) -> dict:
         def pct(x, q):
             return float(np.percentile(x, q)) if len(x) else None

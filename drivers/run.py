@@ -227,10 +227,9 @@ def _received_problem(problem: Problem, feed, live, traj_start) -> Problem:
 
     end = max(len(live.targets), 3) * live.T
     start = 0.0
-    rec = feed.buf.record
-    if traj_start is not None and rec:
-        first = min(t + feed.buf.offsets[k] for k, t, _ in rec) - traj_start
-        start = min(max(0.0, first), max(end - 0.03, 0.0))
+    first = feed.first_sample_host()
+    if traj_start is not None and first is not None:
+        start = min(max(0.0, first - traj_start), max(end - 0.03, 0.0))
     t = start + np.arange(0.0, end - start + 1e-9, 0.01)
     if t.size < 3:
         t = start + np.arange(3) * 0.01
