@@ -190,16 +190,18 @@ def _ticks_on_simulated_clock(packets_at, n_ticks, cfg=LiveInputConfig(stale_s=0
 
 
 def test_sender_stopping_washes_the_tilt_out_within_the_caps():
-    tr = Track(np.arange(0, 6, 0.01), np.full(600, 0.15 * G), np.zeros(600))   # a sustained 0.15 g turn
+    tr = Track(np.arange(0, 12, 0.01), np.full(1200, 0.15 * G), np.zeros(1200))   # a sustained 0.15 g turn
     pk = outsim_packets(tr)
-    live, feed, pr = _ticks_on_simulated_clock(lambda k: pk[5 * k:5 * k + 5] if k < 80 else [], 160)
+    # the sender stops at 4 s and comes back at 8 s (its clock ran on: the same session)
+    live, feed, pr = _ticks_on_simulated_clock(lambda k: pk[5 * k:5 * k + 5] if k < 80 or k >= 160 else [], 230)
     th = np.array(live.starts)[:, 0]
     assert th[79] > 0.6 * math.asin(0.15)                 # it followed the turn
-    assert abs(th[-1]) < 2e-3                             # and came home once the sender stopped
-    traj = live.trajectory(np.arange(0, 8.0, 0.01), pr.r)
+    assert abs(th[159]) < 2e-3                            # came home once the sender stopped
+    assert th[-1] > 0.6 * math.asin(0.15)                 # and follows again when it is back
+    traj = live.trajectory(np.arange(0, 11.5, 0.01), pr.r)
     assert np.max(np.abs(traj.omega)) <= pr.limits.max_rate * (1 + 1e-6)
     assert np.max(np.abs(traj.alpha)) <= pr.limits.max_accel * (1 + 1e-6)
-    assert feed.stale_episodes == 1 and live.sources.count("mpc") == 160
+    assert feed.stale_episodes == 1 and live.sources.count("mpc") == 230 and feed.buf.sessions == 1
 
 
 def test_faulty_stream_gives_the_clean_run():
