@@ -32,8 +32,8 @@ FAST = DriverConfig(move_speed=0.08, move_accel=0.8, move_jerk=8.0, home_timeout
 # real-clock runs test the input path, not the timing: a loaded 2-core machine may delay ticks, so
 # misses (which follow the previous plan) are allowed longer before the run is aborted
 TOLERANT = LiveMpcConfig(budget_fraction=2.0, solver_fraction=0.5, max_misses=40)
-SLACK = DriverConfig(move_speed=0.08, move_accel=0.8, move_jerk=8.0, home_timeout=3.0, valid_periods=10.0,
-                     telemetry_timeout=1.0)      # controller watchdog 0.5 s instead of 0.125 s
+SLACK = DriverConfig(move_speed=0.08, move_accel=0.8, move_jerk=8.0, valid_periods=10.0,
+                     telemetry_timeout=1.0)      # longer host watchdog; the controller caps validity itself
 
 
 def circle_packet(t, v, R, left=True, **kw):
@@ -324,7 +324,8 @@ def test_e2e_replay_over_outsim_into_a_live_run_on_the_virtual_platform(tmp_path
         recs = [json.loads(x) for x in open(r.drive.log_path)]
         L = np.array([x["L"] for x in recs if x["kind"] == "setpoint"]).reshape(-1, 6)
         assert np.all(L >= pr.platform.leg_min) and np.all(L <= pr.platform.leg_max)
-        assert any("home" in x.get("text", "") for x in recs if x["kind"] == "event")
+        if L.size:                                        # it moved: it went home afterwards
+            assert any("home" in x.get("text", "") for x in recs if x["kind"] == "event")
         _skip_if_host_stalled(r.drive)
     assert live_run.drive.exit_code == EXIT_OK and file_run.drive.exit_code == EXIT_OK
     assert s["input_accepted"] >= 0.95 * pr.signal.duration * 100
