@@ -179,6 +179,7 @@ class LiveInputFeed:
 
         now = self.clock()
         state = self.poll(now)
+        self.ticks[state] += 1
         with self.lock:
             b = self.buf
             t, a, offset, rx = b.t.copy(), b.a.copy(), b.offset, b.last_fresh_rx
@@ -204,7 +205,6 @@ class LiveInputFeed:
         if state == "stale" and self.state == "live":
             self.stale_episodes += 1
         self.state = state
-        self.ticks[state] += 1
         if state == "live" and self._live_since is None:
             self._live_since = now
         if state == "waiting" and now - self.start > self.cfg.wait_s:

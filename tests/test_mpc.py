@@ -140,8 +140,8 @@ def test_preview_window_modes():
     w = preview_window(t, a, 2.0, half)
     np.testing.assert_allclose(w[:10], 2.0 + 0.05 * np.arange(1, 11))
     np.testing.assert_allclose(w[10:], 2.5)
-    # the default damped trend continues the ramp: 2 + T (1 - exp(-tau / T)) for slope 1, T = 2 s
-    trend = MpcConfig(horizon_s=1.0, rate_hz=20.0, preview_s=0.0)
+    # the damped trend continues the ramp: 2 + T (1 - exp(-tau / T)) for slope 1, T = 2 s
+    trend = MpcConfig(horizon_s=1.0, rate_hz=20.0, preview_s=0.0, predictor=Predictor(kind="trend", tau_s=2.0))
     tau = 0.05 * np.arange(1, 21)
     np.testing.assert_allclose(preview_window(t, a, 2.0, trend), 2.0 + 2.0 * (1 - np.exp(-tau / 2.0)), atol=1e-9)
     assert parse_preview("full") == math.inf and parse_preview("none") == 0.0
