@@ -96,11 +96,11 @@ def test_can_iso_time_column_and_errors(tmp_path):
     assert np.allclose(sig.a, 0.1 * G * sig.t, atol=1e-6)
     with pytest.raises(SignalError, match="no column 'Yaw'.*Lateral Gs"):
         load_can(p, column="Yaw")
-    gap = _can(tmp_path, ["x,0.0,0.1,0", "x,0.1,0.1,0", "x,5.0,0.1,0"])
-    with pytest.raises(SignalError, match="gap of 4.900 s"):
+    gap = _can(tmp_path, ["x,0.0,0.1,0", "x,0.1,0.1,0", "x,0.2,0.1,0", "x,0.3,0.1,0", "x,5.0,0.1,0"])
+    with pytest.raises(SignalError, match="gap of 4.700 s"):
         load_can(gap)
     text = _can(tmp_path, ["x,0.0,abc,0", "x,0.1,0.1,0"])
-    with pytest.raises(SignalError, match="'abc' is not a number"):
+    with pytest.raises(SignalError, match="line 2, column 'Lateral Gs': not a number"):
         load_can(text)
 
 

@@ -38,10 +38,10 @@ def test_duplicate_timestamps_are_averaged():
     ("t,ay\n", {}, "no data rows"),
     ("t,ay\n0,\n0.01,nan\n", {}, "no numeric values"),
     ("t,ay\n0,1\n0.01,2\n", {"column": "lat"}, r"no column 'lat'; columns are \['t', 'ay'\]"),
-    ("t,ay\n0,1\n0.02,2\n0.01,3\n", {}, "time is not monotonic: sample 2 at 0.01 s"),
-    ("t,ay\n0,1\n0.01,x\n", {}, "row 2 value 'x' is not a number"),
-    ("t,ay\n0,1\n0.01,2\n", {"unit": "G"}, "unit 'G' is not one of"),
-    ("t,ay\n0,1\n5,2\n", {}, "gap of 5.000 s"),
+    ("t,ay\n0,1\n0.02,2\n0.01,3\n", {}, "time is not monotonic: line 4 at 0.01 s"),
+    ("t,ay\n0,1\n0.01,x\n", {}, "line 3, column 'ay': not a number"),
+    ("t,ay\n0,1\n0.01,2\n", {"unit": "furlongs"}, "unit 'furlongs' is not an acceleration unit"),
+    ("t,ay\n0,1\n0.1,1\n0.2,1\n0.3,1\n5,2\n", {}, r"gap of 4.700 s between 0.300 s and 5.000 s \(lines 5-6\)"),
 ])
 def test_bad_csv(tmp_path, content, kwargs, match):
     p = write(tmp_path / "bad.csv", content)

@@ -18,8 +18,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from .errors import ProblemError
-
-G = 9.80665  # standard gravity [m/s^2]
+from .units import G  # standard gravity [m/s^2]; re-exported (tiltmpc.cue.G)
 
 
 def cue(theta, alpha, r: float = 0.7):

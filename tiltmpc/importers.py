@@ -15,7 +15,6 @@ a :class:`SignalError` naming both (a batch records it in that problem's row).
 """
 from __future__ import annotations
 
-import csv
 import math
 import os
 from datetime import datetime
@@ -24,13 +23,13 @@ from pathlib import Path
 import numpy as np
 
 from .errors import DataMissingError, SignalError
-from .signals import DEFAULT_RATE_HZ, Signal, resample, unit_factor
+from .signals import DEFAULT_RATE_HZ, Signal, max_samples, prepare
+from .tables import describe_header, head, number, read_columns, sniff_racechrono
+from .units import accel_factor, accel_unit, time_factor, time_unit as _time_unit
 
 DATA_ENV = "TILTMPC_DATA"
-
-#: unit spellings of log exports -> keys of ``signals.UNITS``
-_UNIT_ALIASES = {"g": "g", "G": "g", "gs": "g", "Gs": "g", "m/s2": "m/s2", "m/s^2": "m/s2",
-                 "m/s²": "m/s2", "ms-2": "m/s2"}
+#: ``[signal] format`` / ``--format`` names; ``auto`` reads the file's first lines to choose
+FORMATS = ("auto", "generic", "racechrono", "can")
 
 
 def resolve_data_path(path) -> Path:
@@ -43,39 +42,24 @@ def resolve_data_path(path) -> Path:
             return cand
     if p.is_file():
         return p
+    if p.exists():
+        raise SignalError(f"log file {str(p)!r} is not a regular file")
     where = f" or {Path(env) / p.name}" if env else f" (set {DATA_ENV} to the folder holding the logs)"
     raise DataMissingError(f"log file {p.name!r} not found at {p}{where}")
 
 
-def _rows(path: Path) -> list[list[str]]:
-    try:
-        with path.open(newline="", encoding="utf-8-sig") as fh:
-            return list(csv.reader(fh))
-    except UnicodeDecodeError as exc:
-        raise SignalError(f"{path}: not a UTF-8 text CSV ({exc.reason} at byte {exc.start})") from None
-
-
-def _number(v: str) -> float:
-    v = v.strip()
-    return float(v) if v else math.nan
-
-
-def _column(rows, j: int, name: str, path) -> np.ndarray:
-    out = np.empty(len(rows))
-    for i, r in enumerate(rows):
-        try:
-            out[i] = _number(r[j]) if j < len(r) else math.nan
-        except ValueError:
-            raise SignalError(f"{path}: column {name!r} data row {i + 1} value {r[j]!r} is not a number") from None
-    return out
+def detect_format(path) -> str:
+    """``racechrono`` when the file says it is a RaceChrono export (first line or header), else
+    ``generic`` (a CAN-log style CSV with a numeric time column is read fine as generic)."""
+    return "racechrono" if sniff_racechrono(head(resolve_data_path(path), 100)) else "generic"
 
 
 def _unit_key(unit: str, column: str, path) -> str:
-    key = _UNIT_ALIASES.get(unit.strip())
-    if key is None:
-        raise SignalError(f"{path}: column {column!r} has unit {unit!r}, not an acceleration unit "
-                          f"({sorted(set(_UNIT_ALIASES))}); pass unit = 'g' or 'm/s2' to override")
-    return key
+    try:
+        return accel_unit(unit)
+    except SignalError:
+        raise SignalError(f"{path}: column {column!r} has unit {unit[:20]!r}, not an acceleration unit "
+                          "(g, mg, m/s2); pass unit = 'g' or 'm/s2' to override") from None
 
 
 # --------------------------------------------------------------------------------------
@@ -88,32 +72,38 @@ def racechrono_columns(path) -> list[tuple[str, str, str]]:
 
 
 def _racechrono_parts(p: Path):
-    rows = _rows(p)
-    h = next((i for i, r in enumerate(rows[:100]) if r and r[0].strip() == "timestamp"
+    """Header, units row, sources row and the line of the first data row."""
+    rows = head(p, 110)
+    h = next((i for i, (_, r) in enumerate(rows[:100]) if r and r[0].strip() == "timestamp"
               and "elapsed_time" in [c.strip() for c in r]), None)
     if h is None:
         raise SignalError(f"{p}: not a RaceChrono CSV export: no header row starting with 'timestamp' "
                           "and holding 'elapsed_time' in the first 100 lines")
-    header = [c.strip() for c in rows[h]]
+    header = [c.strip() for c in rows[h][1]]
     k = h + 1
     meta = []
-    while k < len(rows) and len(meta) < 2 and not all(_is_number(c) for c in rows[k]):
-        meta.append([c.strip() for c in rows[k]] + [""] * (len(header) - len(rows[k])))
+    while k < len(rows) and len(meta) < 2 and not all(number(c) is not None for c in rows[k][1]):
+        meta.append([c.strip() for c in rows[k][1]] + [""] * (len(header) - len(rows[k][1])))
         k += 1
     units = meta[0] if meta else [""] * len(header)
     sources = meta[1] if len(meta) > 1 else [""] * len(header)
-    body = [r for r in rows[k:] if any(c.strip() for c in r)]
-    if not body:
-        raise SignalError(f"{p}: RaceChrono export has a header but no data rows")
-    return header, units, sources, body
+    first = rows[k][0] if k < len(rows) else rows[-1][0] + 1
+    return header, units, sources, (rows[h][0], first)
 
 
-def _is_number(v: str) -> bool:
-    try:
-        float(v)
-        return True
-    except ValueError:
-        return v.strip() == ""
+def _pick_racechrono(p, header, sources, column, source) -> int:
+    idx = [j for j, h in enumerate(header) if h == column]
+    if not idx:
+        raise SignalError(f"{p}: no column {column!r}; columns are {sorted(set(header) - {''})}")
+    if source is not None:
+        idx = [j for j in idx if sources[j] == source]
+        if not idx:
+            have = [sources[j] for j, h in enumerate(header) if h == column]
+            raise SignalError(f"{p}: column {column!r} has no source {source!r}; sources are {have}")
+    if len(idx) > 1:
+        raise SignalError(f"{p}: column {column!r} appears {len(idx)} times (sources "
+                          f"{[sources[j] for j in idx]}); choose one with source = ... (--source)")
+    return idx[0]
 
 
 def load_racechrono(path, column: str = "lateral_acc", source: str | None = None,
@@ -129,54 +119,48 @@ def load_racechrono(path, column: str = "lateral_acc", source: str | None = None
     averaged, irregular ones interpolated.
     """
     p = resolve_data_path(path)
-    header, units, sources, body = _racechrono_parts(p)
-    idx = [j for j, h in enumerate(header) if h == column]
-    if not idx:
-        raise SignalError(f"{p}: no column {column!r}; columns are {sorted(set(header) - {''})}")
-    if source is not None:
-        idx = [j for j in idx if sources[j] == source]
-        if not idx:
-            have = [sources[j] for j, h in enumerate(header) if h == column]
-            raise SignalError(f"{p}: column {column!r} has no source {source!r}; sources are {have}")
-    if len(idx) > 1:
-        raise SignalError(f"{p}: column {column!r} appears {len(idx)} times (sources "
-                          f"{[sources[j] for j in idx]}); choose one with source = ...")
-    j = idx[0]
+    header, units, sources, (header_line, first) = _racechrono_parts(p)
+    j = _pick_racechrono(p, header, sources, column, source)
     ukey = _unit_key(unit if unit is not None else units[j], column, p)
+    picks = {"elapsed_time": header.index("elapsed_time"), column: j}
     if lap is not None:
         if "lap_number" not in header:
             raise SignalError(f"{p}: lap = {lap} given but the export has no 'lap_number' column")
-        jl = header.index("lap_number")
-        laps = _column(body, jl, "lap_number", p)
-        body = [r for r, n in zip(body, laps) if n == lap]
-        if len(body) < 2:
+        picks["lap_number"] = header.index("lap_number")
+    cols = read_columns(p, header_line, len(header), picks, max_samples(), first_line=first)
+    if cols.lines.size == 0:
+        raise SignalError(f"{p}: RaceChrono export has a header but no data rows")
+    keep = np.ones(cols.lines.size, bool)
+    if lap is not None:
+        laps = cols.values["lap_number"]
+        keep = laps == lap
+        if keep.sum() < 2:
             have = sorted({int(n) for n in laps if math.isfinite(n)})
-            raise SignalError(f"{p}: lap {lap} has {len(body)} rows; laps present are {have}")
-    t = _column(body, header.index("elapsed_time"), "elapsed_time", p)
-    a = _column(body, j, column, p) * unit_factor(ukey)
-    tu, au = resample(t, a, rate_hz, max_gap_s, name=f"{p.name}:{column}")
+            raise SignalError(f"{p}: lap {lap} has {int(keep.sum())} rows; laps present are {have}")
+    t = cols.values["elapsed_time"][keep]
+    a = cols.values[column][keep] * accel_factor(ukey)
+    tu, au, warns = prepare(t, a, cols.lines[keep], where=p.name, column=column, time_column="elapsed_time",
+                            time_unit="s", unit=ukey, rate_hz=rate_hz, max_gap_s=max_gap_s,
+                            ragged=cols.ragged, width=cols.width)
     src = f", source {sources[j]!r}" if sources[j] else ""
-    return Signal(tu, au, name=p.stem, provenance=f"RaceChrono export {p.name}, column {column!r} "
-                  f"[{ukey}]{src}" + (f", lap {lap}" if lap is not None else ""))
+    return Signal(tu, au, name=p.stem, warnings=warns,
+                  provenance=f"RaceChrono export {p.name}, column {column!r} [{ukey}]{src}"
+                             + (f", lap {lap}" if lap is not None else "")
+                             + f", time 'elapsed_time' [s], {tu[-1]:.2f} s at {rate_hz:g} Hz")
 
 
 # --------------------------------------------------------------------------------------
 # CAN-log style CSV
 # --------------------------------------------------------------------------------------
-def _times(values, name: str, p: Path) -> np.ndarray:
-    """Seconds from numbers, or from ISO date-times (``2018-04-08 10:31:37.005628``)."""
+def _seconds_or_iso(text: str) -> float | None:
+    """Seconds from a number, or from an ISO date-time (``2018-04-08 10:31:37.005628``)."""
+    v = number(text)
+    if v is not None:
+        return v
     try:
-        return np.array([_number(v) for v in values])
+        return datetime.fromisoformat(text.strip()).timestamp()
     except ValueError:
-        pass
-    out = np.empty(len(values))
-    for i, v in enumerate(values):
-        try:
-            out[i] = datetime.fromisoformat(v.strip()).timestamp() if v.strip() else math.nan
-        except ValueError:
-            raise SignalError(f"{p}: time column {name!r} row {i + 1} value {v!r} is neither seconds "
-                              "nor an ISO date-time") from None
-    return out
+        return None
 
 
 def load_can(path, column: str = "Lateral Gs", time_column: str = "Seconds", unit: str = "g",
@@ -189,25 +173,32 @@ def load_can(path, column: str = "Lateral Gs", time_column: str = "Seconds", uni
     (``time_unit`` ``s``/``ms``/``us``) or ISO date-times.  Gaps over ``max_gap_s`` are errors.
     """
     p = resolve_data_path(path)
-    rows = _rows(p)
-    if not rows:
+    first = head(p, 2)
+    if not first:
         raise SignalError(f"{p}: empty CSV")
-    header = [c.strip() for c in rows[0]]
-    body = [r for r in rows[1:] if any(c.strip() for c in r)]
-    if not body:
-        raise SignalError(f"{p}: CSV has a header but no data rows")
+    header_line, header = first[0][0], [c.strip() for c in first[0][1]]
+    if sniff_racechrono(head(p, 100)):
+        raise SignalError(f"{p}: looks like a RaceChrono export: use --format racechrono "
+                          "(format = \"racechrono\" in the problem's [signal])")
     for name in (column, time_column):
         if name not in header:
-            raise SignalError(f"{p}: no column {name!r}; columns are {header}")
-    if time_unit not in ("s", "ms", "us"):
-        raise SignalError(f"time_unit {time_unit!r} is not one of ['ms', 's', 'us']")
-    jt = header.index(time_column)
-    t = _times([r[jt] if jt < len(r) else "" for r in body], time_column, p)
-    t = t * {"s": 1.0, "ms": 1e-3, "us": 1e-6}[time_unit]
-    a = _column(body, header.index(column), column, p) * unit_factor(_unit_key(unit, column, p))
-    tu, au = resample(t, a, rate_hz, max_gap_s, name=f"{p.name}:{column}")
-    return Signal(tu, au, name=p.stem, provenance=f"CAN log {p.name}, column {column!r} [{unit}], "
-                  f"{len(body)} frames over {np.nanmax(t) - np.nanmin(t):.1f} s resampled to {rate_hz:g} Hz")
+            raise SignalError(f"{p}: no column {name!r}; {describe_header(header)}")
+    tu_key = _time_unit(time_unit)
+    ukey = _unit_key(unit, column, p)
+    picks = {time_column: header.index(time_column), column: header.index(column)}
+    cols = read_columns(p, header_line, len(header), picks, max_samples(),
+                        parsers={time_column: _seconds_or_iso})
+    if cols.lines.size == 0:
+        raise SignalError(f"{p}: CSV has a header but no data rows")
+    t = cols.values[time_column] * time_factor(tu_key)
+    a = cols.values[column] * accel_factor(ukey)
+    tu, au, warns = prepare(t, a, cols.lines, where=p.name, column=column, time_column=time_column,
+                            time_unit=tu_key, unit=ukey, rate_hz=rate_hz, max_gap_s=max_gap_s,
+                            ragged=cols.ragged, width=cols.width)
+    span = float(np.nanmax(t) - np.nanmin(t))
+    return Signal(tu, au, name=p.stem, warnings=warns,
+                  provenance=f"CAN log {p.name}, column {column!r} [{ukey}], time {time_column!r} [{tu_key}], "
+                             f"{cols.lines.size} frames over {span:.1f} s resampled to {rate_hz:g} Hz")
 
 
 def data_file(signal_table: dict, base_dir) -> Path | None:

@@ -6,17 +6,31 @@ Everything returned is SI on a uniform grid: ``Signal.t`` [s] starting at 0 and
 from __future__ import annotations
 
 import csv
+import difflib
 import math
+import os
 from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
 
-from .cue import G, cue
+from .cue import cue
 from .errors import SignalError
+from .tables import describe_header, head, lines_text, number, read_columns, recognisable_header, sniff_racechrono
+from .units import ACCEL_UNITS, TIME_UNITS, G, accel_factor, accel_unit, time_factor, time_unit as _time_unit, \
+    unit_plausibility
 
-UNITS = {"g": G, "m/s2": 1.0, "m/s^2": 1.0}
+UNITS = ACCEL_UNITS
 DEFAULT_RATE_HZ = 100.0
+#: environment variable overriding :data:`DEFAULT_MAX_SAMPLES`
+MAX_SAMPLES_ENV = "TILTMPC_MAX_SAMPLES"
+#: most samples a signal (or data rows a log) may have: 5.5 h at 100 Hz, ~32 MB per array
+DEFAULT_MAX_SAMPLES = 4_000_000
+#: a time step at least this long [s] is not a driving signal's (likely ms read as s)
+SLOWEST_STEP_S = 1.0
+#: time names recognised as the time column (case-insensitive, a unit in brackets allowed), in order
+TIME_NAMES = ("t", "time", "time_s", "t_s", "elapsed_time", "elapsed", "seconds", "secs", "sec",
+              "timestamp", "time_stamp")
 
 
 @dataclass(frozen=True)
@@ -25,6 +39,7 @@ class Signal:
     a: np.ndarray        # [m/s^2]
     name: str = ""
     provenance: str = ""
+    warnings: tuple[str, ...] = ()   # what loading found (skipped rows, bridged gaps, unit doubts)
 
     @property
     def dt(self) -> float:
@@ -54,9 +69,33 @@ class Signal:
 
 
 def unit_factor(unit: str) -> float:
-    if unit not in UNITS:
-        raise SignalError(f"unit {unit!r} is not one of {sorted(UNITS)}")
-    return UNITS[unit]
+    """Factor of an acceleration unit to m/s^2 (any spelling :func:`tiltmpc.units.accel_unit` takes)."""
+    return accel_factor(unit)
+
+
+def max_samples() -> int:
+    """The sample limit: ``$TILTMPC_MAX_SAMPLES`` if set, else :data:`DEFAULT_MAX_SAMPLES`."""
+    raw = os.environ.get(MAX_SAMPLES_ENV, "").strip()
+    if not raw:
+        return DEFAULT_MAX_SAMPLES
+    v = number(raw)
+    if v is None or not (math.isfinite(v) and v >= 3):
+        raise SignalError(f"{MAX_SAMPLES_ENV} = {raw[:20]!r} must be a whole number >= 3")
+    return int(v)
+
+
+def check_size(duration_s: float, rate_hz: float, what: str = "signal") -> int:
+    """The sample count of ``duration_s`` at ``rate_hz``, checked against :func:`max_samples`
+    before anything is allocated."""
+    if not (isinstance(rate_hz, (int, float)) and math.isfinite(rate_hz) and rate_hz > 0):
+        raise SignalError(f"{what}: rate_hz = {rate_hz!r} Hz must be a positive number of Hz")
+    if not (math.isfinite(duration_s) and duration_s >= 0):
+        raise SignalError(f"{what}: duration {duration_s!r} s must be finite and >= 0 s")
+    n = duration_s * rate_hz + 1
+    if n > max_samples():
+        raise SignalError(f"{what}: {duration_s:.4g} s at {rate_hz:g} Hz is {n:.4g} samples, more than the "
+                          f"limit of {max_samples()} (set {MAX_SAMPLES_ENV} to raise it)")
+    return int(math.floor(duration_s * rate_hz + 1e-9)) + 1
 
 
 def lowpass(x, dt: float, cutoff_hz: float = 1.0, zero_phase: bool = True) -> np.ndarray:
@@ -75,102 +114,230 @@ def lowpass(x, dt: float, cutoff_hz: float = 1.0, zero_phase: bool = True) -> np
     return sosfiltfilt(sos, x, padlen=max(padlen, 0))
 
 
-def resample(t, a, rate_hz: float = DEFAULT_RATE_HZ, max_gap_s: float = 1.0, name: str = "signal"):
+def resample(t, a, rate_hz: float = DEFAULT_RATE_HZ, max_gap_s: float = 1.0, name: str = "signal",
+             lines=None, warnings: list | None = None):
     """Irregular / duplicate timestamps -> uniform grid by linear interpolation.
 
     Duplicate timestamps are averaged; decreasing time, NaN-only data and gaps
-    longer than ``max_gap_s`` are errors.
+    longer than ``max_gap_s`` are errors.  Gaps over 4 median steps (and 0.05 s) that
+    are bridged are reported in ``warnings`` (by file line when ``lines`` is given).
     """
     t = np.asarray(t, float)
     a = np.asarray(a, float)
+    lines = np.arange(1, t.size + 1) if lines is None else np.asarray(lines)
     ok = np.isfinite(t) & np.isfinite(a)
     if ok.sum() < 2:
         raise SignalError(f"{name}: fewer than 2 finite samples ({int(ok.sum())} of {t.size})")
-    t, a = t[ok], a[ok]
+    t, a, lines = t[ok], a[ok], lines[ok]
     d = np.diff(t)
     if np.any(d < 0):
         k = int(np.argmax(d < 0))
-        raise SignalError(f"{name}: time is not monotonic: sample {k + 1} at {t[k + 1]:.6g} s comes "
+        raise SignalError(f"{name}: time is not monotonic: line {lines[k + 1]} at {t[k + 1]:.6g} s comes "
                           f"after {t[k]:.6g} s; expected non-decreasing timestamps")
     if np.any(d == 0):
-        ut, inv = np.unique(t, return_inverse=True)
+        ut, first, inv = np.unique(t, return_index=True, return_inverse=True)
         a = np.bincount(inv, weights=a) / np.bincount(inv)
-        t = ut
+        t, lines = ut, lines[first]
         d = np.diff(t)
     if t.size < 2:
         raise SignalError(f"{name}: all samples share one timestamp")
     if np.max(d) > max_gap_s:
         k = int(np.argmax(d))
         raise SignalError(f"{name}: gap of {d[k]:.3f} s between {t[k]:.3f} s and {t[k + 1]:.3f} s "
-                          f"exceeds the allowed {max_gap_s:g} s")
-    if not (math.isfinite(rate_hz) and rate_hz > 0):
-        raise SignalError(f"{name}: resample rate {rate_hz!r} Hz must be > 0 Hz")
-    n = int(math.floor((t[-1] - t[0]) * rate_hz + 1e-9)) + 1
+                          f"(lines {lines[k]}-{lines[k + 1]}) exceeds the allowed {max_gap_s:g} s")
+    n = check_size(float(t[-1] - t[0]), rate_hz, name)
+    big = np.flatnonzero(d > max(4 * float(np.median(d)), 0.05))
+    if warnings is not None and big.size:
+        warnings.append(f"{name}: {big.size} gap(s) in time, up to {d[big].max():.3f} s, bridged by linear "
+                        f"interpolation (after {lines_text(lines[big])})")
     tu = np.arange(n) / rate_hz
     return tu, np.interp(tu + t[0], t, a)
 
 
-def read_csv_columns(path, skip_rows: int = 0, header_row: int = 0) -> dict[str, list[str]]:
-    """Columns of a CSV by header name (first occurrence of a duplicated name wins)."""
-    p = Path(path)
-    if not p.is_file():
-        raise SignalError(f"signal file {str(p)!r} does not exist")
-    with p.open(newline="", encoding="utf-8-sig") as fh:
-        rows = list(csv.reader(fh))[skip_rows:]
-    if len(rows) <= header_row:
-        raise SignalError(f"{p}: empty CSV (no header row)")
-    header = [h.strip() for h in rows[header_row]]
-    body = rows[header_row + 1:]
-    if not body:
-        raise SignalError(f"{p}: CSV has a header but no data rows")
-    cols: dict[str, list[str]] = {}
-    for j, h in enumerate(header):
-        if h and h not in cols:
-            cols[h] = [r[j] if j < len(r) else "" for r in body]
-    return cols
+def check_time_base(t_s, column: str, unit: str, where: str) -> None:
+    """Refuse a time axis whose median step is >= 1 s: a driving log is sampled faster, and such a
+    step is nearly always milliseconds (or a sample counter) read as seconds."""
+    t_s = np.asarray(t_s, float)
+    d = np.diff(t_s[np.isfinite(t_s)])
+    d = d[d > 0]
+    if d.size == 0:
+        return
+    step = float(np.median(d))
+    if step < SLOWEST_STEP_S:
+        return
+    cur = time_factor(unit)
+    raw = step / cur
+    integer = bool(np.all(t_s[np.isfinite(t_s)] == np.round(t_s[np.isfinite(t_s)])))
+    likely = next((u for u, f in sorted(TIME_UNITS.items(), key=lambda x: -x[1])
+                   if f < cur and 1e-4 <= raw * f < SLOWEST_STEP_S), None)
+    kind = "whole numbers stepping by " if integer else "a median step of "
+    msg = (f"{where}: time column {column!r} read in {unit} has {kind}{raw:g} {unit}: {1 / step:.3g} Hz is "
+           "too slow for a driving signal")
+    if likely:
+        msg += (f"; it looks like {likely} ({1 / (raw * TIME_UNITS[likely]):.4g} Hz): pass --time-unit "
+                f"{likely} (time_unit = \"{likely}\" in the problem's [signal])")
+    if integer and raw == 1:
+        msg += "; if it counts samples, give their rate instead (--rate-hz N) and name no time column"
+    raise SignalError(msg)
 
 
-def _floats(values, name: str, path) -> np.ndarray:
-    out = np.empty(len(values))
-    for i, v in enumerate(values):
-        try:
-            out[i] = float(v) if v.strip() else np.nan
-        except ValueError:
-            raise SignalError(f"{path}: column {name!r} row {i + 1} value {v!r} is not a number") from None
-    return out
+def prepare(t, a, lines, *, where: str, column: str, time_column: str, time_unit: str, unit: str,
+            rate_hz: float, max_gap_s: float, ragged=(), width: int = 0) -> tuple:
+    """Clean loaded samples, check the time base, resample: ``(t, a, warnings)`` (SI).
 
-
-def load_csv(path, column: str, unit: str = "g", time_column: str | None = None,
-             rate_hz: float | None = None, skip_rows: int = 0, rows_after_header: int = 0,
-             max_gap_s: float = 1.0) -> Signal:
-    """Load one acceleration column of a CSV onto a uniform grid (SI).
-
-    ``time_column`` None means the column ``t`` or ``time`` if present, else the
-    samples are taken at ``rate_hz`` (default 100 Hz).  ``rows_after_header``
-    skips unit/source rows under the header (RaceChrono exports have two).
+    Rows with an empty / NaN cell (or a non-finite time) are skipped and bridged by
+    interpolation, ragged rows were skipped by the reader: each is a warning naming the
+    lines.  An infinite acceleration is an error (a sensor fault, not a missing value).
     """
-    factor = unit_factor(unit)
-    cols = read_csv_columns(path, skip_rows)
-    if rows_after_header:
-        cols = {k: v[rows_after_header:] for k, v in cols.items()}
-    if column not in cols:
-        raise SignalError(f"{path}: no column {column!r}; columns are {list(cols)}")
-    a = _floats(cols[column], column, path) * factor
+    warns: list[str] = []
+    if ragged:
+        warns.append(f"{where}: {len(ragged)} row(s) with a field count other than the header's {width} "
+                     f"were skipped ({lines_text(ragged)})")
     if np.any(np.isinf(a)):
         k = int(np.argmax(np.isinf(a)))
-        raise SignalError(f"{path}: column {column!r} row {k + 1} is infinite; expected a finite acceleration")
+        raise SignalError(f"{where}: line {lines[k]}, column {column!r} is infinite; expected a finite acceleration")
     if not np.any(np.isfinite(a)):
-        raise SignalError(f"{path}: column {column!r} has no numeric values (all empty or NaN)")
+        raise SignalError(f"{where}: column {column!r} has no numeric values (all empty or NaN)")
+    for what, bad in ((f"column {column!r}", ~np.isfinite(a)), (f"time column {time_column!r}", ~np.isfinite(t))):
+        if bad.any():
+            warns.append(f"{where}: {what} is empty, NaN or infinite in {bad.sum()} row(s) ({lines_text(lines[bad])}); "
+                         "they were skipped and bridged by linear interpolation")
+    check_time_base(t, time_column, time_unit, where)
+    tu, au = resample(t, a, rate_hz, max_gap_s, name=where, lines=lines, warnings=warns)
+    w = unit_plausibility(float(np.max(np.abs(au))), unit, column)
+    if w:
+        warns.append(f"{where}: {w}")
+    return tu, au, tuple(warns)
+
+
+def _base_name(name: str) -> tuple[str, str | None]:
+    """``'Time (ms)'`` -> (``'time'``, ``'ms'``): a column name and the unit it carries, if any."""
+    s = name.strip()
+    unit = None
+    for o, c in (("(", ")"), ("[", "]")):
+        if s.endswith(c) and o in s:
+            unit = s[s.rindex(o) + 1:-1].strip()
+            s = s[:s.rindex(o)].strip()
+    return s.lower(), unit
+
+
+def _unit_in_name(name: str, convert) -> str | None:
+    base, unit = _base_name(name)
+    for cand in ([unit] if unit else []) + [base.replace("_", " ").split()[-1] if base.split() else ""]:
+        try:
+            return convert(cand)
+        except SignalError:
+            continue
+    return None
+
+
+def _numeric(values) -> bool:
+    return any(v.strip() for v in values) and all(number(v) is not None for v in values)
+
+
+def _numeric_increasing(values) -> bool:
+    x = [number(v) for v in values]
+    if len(x) < 3 or any(v is None for v in x):
+        return False
+    x = np.array(x, float)
+    x = x[np.isfinite(x)]
+    return x.size >= 3 and bool(np.all(np.diff(x) >= 0)) and x[-1] > x[0]
+
+
+def detect_time_column(header, data_rows, exclude: str) -> tuple[str | None, str]:
+    """The time column of a generic CSV and how it was found (``'named'``/``'monotonic'``).
+
+    A column named like time (:data:`TIME_NAMES`, case-insensitive) holding increasing numbers
+    in the first rows, else the only other column whose values increase.  None if neither.
+    """
+    cols = {h: [r[j] if j < len(r) else "" for r in data_rows] for j, h in enumerate(header) if h}
+    by_base = {}
+    for h in cols:
+        by_base.setdefault(_base_name(h)[0], h)
+    for n in TIME_NAMES:
+        h = by_base.get(n)
+        if h is not None and h != exclude and _numeric(cols[h]):
+            return h, "named"
+    mono = [h for h in cols if h != exclude and _numeric_increasing(cols[h])]
+    if len(mono) > 1:
+        raise SignalError(f"several columns increase monotonically ({mono}); say which one is time "
+                          "with --time-column NAME (time_column in TOML)")
+    return (mono[0], "monotonic") if mono else (None, "")
+
+
+def _missing_column(path, column: str, header, first) -> SignalError:
+    if sniff_racechrono(first):
+        return SignalError(f"{path}: looks like a RaceChrono export: use --format racechrono "
+                           "(format = \"racechrono\" in the problem's [signal])")
+    hint = ""
+    if recognisable_header(header):
+        close = difflib.get_close_matches(column, [h.strip() for h in header], 1, 0.6)
+        hint = f" (did you mean {close[0]!r}?)" if close else ""
+    return SignalError(f"{path}: no column {column!r}{hint}; {describe_header(header)}")
+
+
+def load_csv(path, column: str, unit: str | None = None, time_column: str | None = None,
+             rate_hz: float | None = None, skip_rows: int = 0, rows_after_header: int = 0,
+             max_gap_s: float = 1.0, time_unit: str | None = None) -> Signal:
+    """Load one acceleration column of a CSV onto a uniform grid (SI).
+
+    ``time_column`` None means: detect it (:func:`detect_time_column`); if the file has none,
+    the samples are taken at ``rate_hz``, which must then be given (never assumed).  With a
+    time column ``rate_hz`` is the resampling rate (default 100 Hz).  ``unit`` None is the
+    unit the column's name carries (``ay [m/s2]``, ``Lateral Gs``), else g; ``time_unit`` None
+    likewise (``Time (ms)``), else s.  ``rows_after_header`` skips unit/source rows under the
+    header.  What loading found is in ``Signal.warnings``; which time column and units were
+    used is in ``Signal.provenance``.
+    """
+    first = head(path, skip_rows + rows_after_header + 201)
+    if len(first) <= skip_rows:
+        raise SignalError(f"{path}: empty CSV (no header row)")
+    header_line, header = first[skip_rows]
+    header = [h.strip() for h in header]
+    data_head = [r for _, r in first[skip_rows + 1 + rows_after_header:]]
+    if column not in header:
+        raise _missing_column(path, column, header, first)
+    if not any(any(c.strip() for c in r) for r in data_head):
+        raise SignalError(f"{path}: CSV has a header but no data rows")
+    how = "given"
     if time_column is None:
-        time_column = next((c for c in ("t", "time", "Time", "time_s") if c in cols), None)
+        time_column, how = detect_time_column(header, data_head, column)
+    elif time_column not in header:
+        raise SignalError(f"{path}: no time column {time_column!r}; {describe_header(header)}")
+    if time_column is None and not rate_hz:
+        raise SignalError(f"{path}: no time column found (looked for {', '.join(TIME_NAMES)}, case-insensitive, "
+                          "and for a column of increasing numbers): name it with --time-column NAME "
+                          "(time_column in TOML) or give the sample rate with --rate-hz N (rate_hz)")
+    unit_how = "given" if unit is not None else "from its name"
+    unit = accel_unit(unit) if unit is not None else _unit_in_name(column, accel_unit)
+    if unit is None:
+        unit, unit_how = "g", "default: pass --unit m/s2 if it is not g"
+    picks = {column: header.index(column)}
     if time_column is not None:
-        if time_column not in cols:
-            raise SignalError(f"{path}: no time column {time_column!r}; columns are {list(cols)}")
-        t = _floats(cols[time_column], time_column, path)
+        picks[time_column] = header.index(time_column)
+        if time_unit is None:
+            time_unit = _unit_in_name(time_column, _time_unit) if "(" in time_column or "[" in time_column else None
+        time_unit = _time_unit(time_unit or "s")
+    first_line = first[skip_rows + 1 + rows_after_header][0] if len(first) > skip_rows + 1 + rows_after_header \
+        else header_line + 1 + rows_after_header
+    cols = read_columns(path, header_line, len(header), picks, max_samples(), first_line=first_line)
+    if cols.lines.size == 0:
+        raise SignalError(f"{path}: CSV has a header but no data rows")
+    a = cols.values[column] * accel_factor(unit)
+    if time_column is not None:
+        t = cols.values[time_column] * time_factor(time_unit)
+        what = f"time {time_column!r} [{time_unit}] ({'auto-detected' if how != 'given' else 'given'})"
+        rate = rate_hz or DEFAULT_RATE_HZ
     else:
-        t = np.arange(a.size) / (rate_hz or DEFAULT_RATE_HZ)
-    tu, au = resample(t, a, rate_hz or DEFAULT_RATE_HZ, max_gap_s, name=f"{path}:{column}")
-    return Signal(tu, au, name=Path(path).stem, provenance=f"{path} column {column!r} [{unit}]")
+        check_size(a.size / rate_hz, rate_hz, f"{path}")
+        t = np.arange(a.size) / rate_hz
+        time_column, time_unit, what, rate = "(row index)", "s", f"no time column: rows at the given {rate_hz:g} Hz", rate_hz
+    tu, au, warns = prepare(t, a, cols.lines, where=f"{Path(path).name}", column=column, time_column=time_column,
+                            time_unit=time_unit, unit=unit, rate_hz=rate, max_gap_s=max_gap_s,
+                            ragged=cols.ragged, width=cols.width)
+    return Signal(tu, au, name=Path(path).stem, warnings=warns,
+                  provenance=f"{path} column {column!r} [{unit}, {unit_how}], {what}, "
+                             f"{tu[-1]:.2f} s at {rate:g} Hz")
 
 
 def write_csv(path, sig: Signal, unit: str = "m/s2") -> None:
@@ -185,7 +352,8 @@ def write_csv(path, sig: Signal, unit: str = "m/s2") -> None:
 # --------------------------------------------------------------------------------------
 # Generators of the thesis signals
 # --------------------------------------------------------------------------------------
-def _grid(duration: float, rate_hz: float) -> np.ndarray:
+def _grid(duration: float, rate_hz: float, what: str = "signal") -> np.ndarray:
+    check_size(duration, rate_hz, what)
     return np.arange(int(round(duration * rate_hz)) + 1) / rate_hz
 
 

@@ -1,0 +1,178 @@
+"""Reading CSV files safely: line numbers, strict numbers, bounded size, no content in errors.
+
+Every reader of a log goes through :func:`rows` (decoding and CSV errors become a
+:class:`SignalError` naming the file and the line) and :func:`read_columns` (only the
+columns asked for are kept, as floats, so a large file costs two floats per row; more than
+``max_rows`` data rows is an error before anything is built).  Numbers are parsed strictly
+(:func:`number`): ``1_0`` or ``0x1A``, which Python's ``float``/``int`` accept, are not numbers
+in a log.  Errors never quote a line of the file, except a header that looks like one
+(:func:`recognisable_header`): a file that is not a CSV log (a password file, a binary)
+must not have its content copied into messages, results and reports.
+"""
+from __future__ import annotations
+
+import csv
+import re
+from array import array
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Callable, Iterator
+
+import numpy as np
+
+from .errors import SignalError
+
+_NUMBER = re.compile(r"[+-]?(?:\d+(?:\.\d*)?|\.\d+)(?:[eE][+-]?\d+)?|[+-]?(?:nan|inf|infinity)", re.I)
+_NAME = re.compile(r"[^\W\d][\w .()\[\]/%°²^*#+\-]{0,47}")
+
+
+def number(text: str) -> float | None:
+    """``text`` as a float (empty -> NaN), or None if it is not a plain decimal number."""
+    s = text.strip()
+    if not s:
+        return float("nan")
+    return float(s) if _NUMBER.fullmatch(s) else None
+
+
+def not_a_number(text: str) -> str:
+    """Why ``text`` is not a number, without quoting it."""
+    s = text.strip()
+    if "_" in s and number(s.replace("_", "")) is not None:
+        return "not a number (digit separators '_' are not accepted)"
+    if s.count(",") == 1 and number(s.replace(",", ".")) is not None:
+        return "not a number (a decimal comma; write a point)"
+    return f"not a number ({len(s)} characters, not shown)"
+
+
+def recognisable_header(fields) -> bool:
+    """True when ``fields`` look like column names (so quoting them in a message is safe)."""
+    names = [f.strip() for f in fields if f.strip()]
+    if not names or not all(_NAME.fullmatch(n) for n in names):
+        return False
+    return len(names) > 1 or " " not in names[0]
+
+
+def describe_header(fields) -> str:
+    """``columns are [...]`` for a header, else a sentence that does not show the line."""
+    if recognisable_header(fields):
+        return f"columns are {[f.strip() for f in fields if f.strip()]}"
+    return "its header line is not a list of column names (not shown)"
+
+
+def lines_text(lines, limit: int = 8) -> str:
+    """``lines 5, 9-12, 40`` (ranges merged; at most ``limit`` items, then the count)."""
+    lines = sorted(int(x) for x in lines)
+    parts: list[str] = []
+    i = 0
+    while i < len(lines) and len(parts) < limit:
+        j = i
+        while j + 1 < len(lines) and lines[j + 1] == lines[j] + 1:
+            j += 1
+        parts.append(str(lines[i]) if i == j else f"{lines[i]}-{lines[j]}")
+        i = j + 1
+    more = " ..." if i < len(lines) else ""
+    return f"line{'s' if len(lines) > 1 else ''} {', '.join(parts)}{more}"
+
+
+def _bad_utf8_line(p: Path) -> int:
+    with p.open("rb") as fh:
+        for k, raw in enumerate(fh, 1):
+            try:
+                raw.decode("utf-8")
+            except UnicodeDecodeError:
+                return k
+    return 0
+
+
+def rows(path) -> Iterator[tuple[int, list[str]]]:
+    """``(line number, fields)`` of each CSV row of ``path`` (UTF-8, BOM allowed)."""
+    p = Path(path)
+    if not p.is_file():
+        raise SignalError(f"signal file {str(p)!r} does not exist" if not p.exists()
+                          else f"signal file {str(p)!r} is not a regular file")
+    try:
+        fh = p.open(newline="", encoding="utf-8-sig")
+    except OSError as exc:
+        raise SignalError(f"{p}: cannot be read ({exc.strerror})") from None
+    with fh:
+        reader = csv.reader(fh)
+        while True:
+            try:
+                row = next(reader)
+            except StopIteration:
+                return
+            except UnicodeDecodeError:
+                raise SignalError(f"{p}: line {_bad_utf8_line(p)} is not UTF-8 text; a log must be "
+                                  "a UTF-8 (or ASCII) CSV") from None
+            except csv.Error as exc:
+                why = str(exc)
+                if "field larger" in why:
+                    why = f"a field longer than {csv.field_size_limit()} characters (not a CSV log)"
+                raise SignalError(f"{p}: line {reader.line_num + 1}: {why}") from None
+            yield reader.line_num, row
+
+
+def head(path, n: int = 200) -> list[tuple[int, list[str]]]:
+    """The first ``n`` rows of :func:`rows`."""
+    out = []
+    for item in rows(path):
+        out.append(item)
+        if len(out) >= n:
+            break
+    return out
+
+
+@dataclass(frozen=True)
+class Columns:
+    """Picked columns of a CSV's data rows as floats (NaN where empty), with their line numbers."""
+
+    values: dict[str, np.ndarray]
+    lines: np.ndarray                 # file line number of each kept row
+    ragged: tuple[int, ...]           # lines skipped because their field count differs from the header's
+    width: int                        # the header's field count
+
+
+def read_columns(path, header_line: int, width: int, picks: dict[str, int], max_rows: int,
+                 first_line: int | None = None,
+                 parsers: dict[str, Callable[[str], float | None]] | None = None) -> Columns:
+    """Stream the rows after ``header_line`` (from ``first_line``) and keep columns ``picks``.
+
+    ``picks`` maps a column name to its field index; ``parsers`` may replace :func:`number`
+    for some names (e.g. date-times).  Blank lines are skipped; a row whose field count is
+    not ``width`` (trailing empty fields aside) is ragged: skipped and reported by line.
+    """
+    start = header_line + 1 if first_line is None else first_line
+    parsers = parsers or {}
+    vals = {k: array("d") for k in picks}
+    lines = array("l")
+    ragged = []
+    for ln, row in rows(path):
+        if ln < start or not any(c.strip() for c in row):
+            continue
+        n = len(row)
+        while n > width and not row[n - 1].strip():
+            n -= 1
+        if n != width:
+            ragged.append(ln)
+            continue
+        if len(lines) >= max_rows:
+            raise SignalError(f"{path}: more than {max_rows} data rows, the limit (set TILTMPC_MAX_SAMPLES "
+                              "to raise it, or cut the log)")
+        for k, j in picks.items():
+            v = parsers.get(k, number)(row[j])
+            if v is None:
+                raise SignalError(f"{path}: line {ln}, column {k!r}: {not_a_number(row[j])}")
+            vals[k].append(v)
+        lines.append(ln)
+    return Columns({k: np.frombuffer(v, float).copy() if len(v) else np.empty(0) for k, v in vals.items()},
+                   np.array(lines, int), tuple(ragged), width)
+
+
+def sniff_racechrono(first_rows) -> bool:
+    """Whether the first rows are a RaceChrono export (its title line, or its header)."""
+    for k, (_, r) in enumerate(first_rows):
+        if k == 0 and r and "racechrono" in r[0].lower():
+            return True
+        if r and r[0].strip() == "timestamp" and "elapsed_time" in [c.strip() for c in r]:
+            return True
+    return False
