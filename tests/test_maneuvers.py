@@ -108,7 +108,7 @@ def test_registered_in_problem_loader():
                                       "pieces": [{"turn_deg": 90.0, "radius_m": 20.0}]}})
     assert p.signal.a.max() == pytest.approx(100 / 20.0)         # (10 m/s)^2 / 20 m
     assert set(MANEUVERS) >= {"path", "steady_circle", "speed_event"}
-    with pytest.raises(ProblemError, match="unknown keys"):
+    with pytest.raises(ProblemError, match=r"unknown \[signal\] key 'cone_gap'"):
         problem_from_dict({"signal": {"kind": "slalom", "cone_gap": 3}})
 
 

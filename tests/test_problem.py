@@ -42,8 +42,9 @@ max_rate_deg_s = 3.0
 
 
 @pytest.mark.parametrize("extra, match", [
-    ("colour = 'red'\n", "unknown top-level keys \\['colour'\\]"),
+    ("colour = 'red'\n", "unknown top-level key 'colour'; the valid keys of top-level are: axis, "),
     ("[settings]\nspeed = 3\n", "unknown \\[settings\\] key 'speed'"),
+    ("[settings]\nmax_iters = 3\n", r"key 'max_iters' \(did you mean 'max_iter'\?\)"),
 ])
 def test_unknown_keys(tmp_path, extra, match):
     p = tmp_path / "p.toml"
@@ -55,9 +56,11 @@ def test_unknown_keys(tmp_path, extra, match):
 @pytest.mark.parametrize("body, match", [
     (BASE.replace("3.0", "-3.0"), "max_rate_deg_s = -3.0 must be > 0"),
     (BASE.replace("max_rate_deg_s", "max_rate_rpm"), "unknown \\[limits\\] key 'max_rate_rpm'"),
+    (BASE.replace("max_rate_deg_s", "max_rate_deg"), r"key 'max_rate_deg' \(did you mean 'max_rate_deg_s'\?\)"),
     (BASE.replace('kind = "roundabout"', 'kind = "spiral"'), "kind 'spiral' is not one of"),
     (BASE.replace('kind = "roundabout"', 'kind = "roundabout"\nradius_m = -4'), "radius_m = -4"),
-    (BASE.replace('kind = "roundabout"', 'kind = "roundabout"\nwheel = 1'), "unknown keys \\['wheel'\\]"),
+    (BASE.replace('kind = "roundabout"', 'kind = "roundabout"\nwheel = 1'), r"unknown \[signal\] key 'wheel'"),
+    (BASE.replace('kind = "roundabout"', 'kind = "roundabut"'), r"\(did you mean 'roundabout'\?\)"),
     (BASE.replace('kind = "roundabout"', 'kind = "csv"\npath = "missing.csv"\ncolumn = "a"'),
      "does not exist"),
     ('platform = "nope"\n' + BASE, "platform 'nope' not found"),
@@ -95,6 +98,7 @@ def test_bad_platform_geometry(tmp_path):
     ('[signal]\nkind = "roundabout"\n[settings]\nmpc_horizon_s = -1\n', "mpc_horizon_s = -1.0 s must be > 0"),
     ('[signal]\nkind = "trapezoid_cue"\nsegments = [{T = 1, t_acc = 0.5, t_dec = 0.5, omega = 1}]\n',
      "unknown keys|unusable"),
+    ('[signal]\nkind = "roundabout"\n[reference]\nsorce = "x"\n', r"\[reference\] key 'sorce' \(did you mean 'source'\?\)"),
     ('[signal]\nkind = "roundabout"\n[platform]\nhome_height_m = 0.05\n', "cannot assemble at home: joint cone angle"),
 ])
 def test_bad_values_are_problem_errors(tmp_path, body, match):

@@ -51,3 +51,19 @@ class SolverError(TiltMpcError, RuntimeError):
         super().__init__(message)
         self.status = status
         self.stats = stats or {}
+
+
+def unknown_keys_message(table: str, unknown, valid) -> str:
+    """``unknown [signal] key 'lowpas_hz' (did you mean 'lowpass_hz'?); valid keys: ...``.
+
+    Lists every valid key of the table and suggests the closest spelling of each unknown one.
+    """
+    import difflib
+
+    valid = sorted(set(valid))
+    parts = []
+    for k in sorted(map(str, unknown)):
+        close = difflib.get_close_matches(k, valid, 1, 0.6)
+        parts.append(f"{k!r}" + (f" (did you mean {close[0]!r}?)" if close else ""))
+    s = "s" if len(parts) > 1 else ""
+    return f"unknown {table} key{s} {', '.join(parts)}; the valid keys of {table} are: {', '.join(valid)}"

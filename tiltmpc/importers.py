@@ -51,7 +51,11 @@ def resolve_data_path(path) -> Path:
 def detect_format(path) -> str:
     """``racechrono`` when the file says it is a RaceChrono export (first line or header), else
     ``generic`` (a CAN-log style CSV with a numeric time column is read fine as generic)."""
-    return "racechrono" if sniff_racechrono(head(resolve_data_path(path), 100)) else "generic"
+    try:
+        p = resolve_data_path(path)
+    except DataMissingError:
+        return "generic"          # its loader says the file does not exist
+    return "racechrono" if sniff_racechrono(head(p, 100)) else "generic"
 
 
 def _unit_key(unit: str, column: str, path) -> str:

@@ -18,6 +18,7 @@ Example::
 """
 from __future__ import annotations
 
+import difflib
 import inspect
 import math
 import tomllib
@@ -26,10 +27,10 @@ from pathlib import Path
 
 import numpy as np
 
-from .errors import ProblemError
+from .errors import ProblemError, unknown_keys_message
 from .geometry import AXES, PlatformGeometry, load_platform
 from .signals import GENERATORS, Signal, load_csv
-from .importers import IMPORTERS
+from .importers import FORMATS, IMPORTERS, detect_format
 from .maneuvers import MANEUVERS
 from .trapezoid import Segment
 
@@ -168,7 +169,7 @@ def _limits_from_dict(d: dict, source: str) -> Limits:
     allowed = {base + suf: base for base, sufs in _LIMIT_UNITS.items() for suf in sufs}
     for k, v in d.items():
         if k not in allowed:
-            raise ProblemError(f"{source}: unknown [limits] key {k!r}; expected one of {sorted(allowed)}")
+            raise ProblemError(f"{source}: {unknown_keys_message('[limits]', [k], allowed)}")
         if isinstance(v, bool) or not isinstance(v, (int, float)):
             raise ProblemError(f"{source}: [limits] {k} = {v!r} must be a number")
         if v <= 0:
@@ -193,7 +194,7 @@ def _settings_from_dict(d: dict, source: str) -> Settings:
     kwargs = {}
     for k, v in d.items():
         if k not in _SETTINGS_KEYS:
-            raise ProblemError(f"{source}: unknown [settings] key {k!r}; expected one of {sorted(_SETTINGS_KEYS)}")
+            raise ProblemError(f"{source}: {unknown_keys_message('[settings]', [k], _SETTINGS_KEYS)}")
         if k == "segments" and v == "auto":
             v = None
         elif k == "mpc_preview":
@@ -225,8 +226,15 @@ def _segments(items, source: str, what: str = "reference segment") -> tuple[Segm
     return tuple(out)
 
 
+#: ``[signal]`` keys of every kind (window, scale, low-pass), handled here rather than by the loader
+_COMMON_SIGNAL_KEYS = ("kind", "scale", "lowpass_hz", "t_start_s", "t_end_s")
+
+
 def signal_from_dict(d: dict, base_dir: Path, source: str) -> Signal:
-    """Build the signal of a ``[signal]`` table (generator or CSV), then window/scale/low-pass."""
+    """Build the signal of a ``[signal]`` table (generator or CSV), then window/scale/low-pass.
+
+    A CSV's ``format`` defaults to ``auto`` (RaceChrono when the file says so, else generic).
+    """
     d = dict(_table(d, "[signal]", source))
     kind = d.pop("kind", "csv")
     scale = _number(d.pop("scale", 1.0), "[signal] scale", source)
@@ -237,21 +245,27 @@ def signal_from_dict(d: dict, base_dir: Path, source: str) -> Signal:
     t0 = None if t0 is None else _number(t0, "[signal] t_start_s", source)
     t1 = None if t1 is None else _number(t1, "[signal] t_end_s", source)
     if kind == "csv" or kind in CSV_FORMATS:
-        fmt = d.pop("format", "generic") if kind == "csv" else kind
+        fmt = d.pop("format", "auto") if kind == "csv" else kind
         if "path" not in d:
             raise ProblemError(f"{source}: [signal] of kind 'csv' needs a 'path'")
+        if not isinstance(d["path"], str):
+            raise ProblemError(f"{source}: [signal] path = {d['path']!r} must be a string")
         p = Path(d.pop("path"))
         if not p.is_absolute():
             p = (base_dir / p).resolve()
-        loader = CSV_FORMATS.get(fmt)
-        if loader is None:
-            raise ProblemError(f"{source}: [signal] format {fmt!r} is not one of {sorted(CSV_FORMATS)}")
-        sig = _call_checked(loader, {"path": p, **d}, f"{source} [signal] ({fmt} csv)")
+        if fmt not in FORMATS:
+            raise ProblemError(f"{source}: [signal] format {fmt!r} is not one of {list(FORMATS)}")
+        if fmt == "auto":
+            fmt = detect_format(p)
+        common = _COMMON_SIGNAL_KEYS + (("format",) if kind == "csv" else ())
+        sig = _call_checked(CSV_FORMATS[fmt], {"path": p, **d}, f"{source} [signal] ({fmt} csv)", common)
     elif kind in GENERATORS:
-        sig = _call_checked(GENERATORS[kind], d, f"{source} [signal] ({kind})")
+        sig = _call_checked(GENERATORS[kind], d, f"{source} [signal] ({kind})", _COMMON_SIGNAL_KEYS)
     else:
-        raise ProblemError(f"{source}: [signal] kind {kind!r} is not one of "
-                           f"{sorted(['csv', *CSV_FORMATS, *GENERATORS])}")
+        kinds = sorted(['csv', *CSV_FORMATS, *GENERATORS])
+        close = difflib.get_close_matches(str(kind), kinds, 1, 0.6)
+        hint = f" (did you mean {close[0]!r}?)" if close else ""
+        raise ProblemError(f"{source}: [signal] kind {kind!r} is not one of {kinds}{hint}")
     if t0 is not None or t1 is not None:
         sig = sig.window(t0, t1)
     if lowpass_hz:
@@ -261,13 +275,15 @@ def signal_from_dict(d: dict, base_dir: Path, source: str) -> Signal:
     return sig
 
 
-def _call_checked(fn, kwargs: dict, source: str):
-    """Call a generator/importer with TOML keys: unknown keys and wrongly typed values are errors."""
+def _call_checked(fn, kwargs: dict, source: str, common=()):
+    """Call a generator/importer with TOML keys: unknown keys and wrongly typed values are errors.
+
+    ``common`` are the table's keys handled by the caller (listed among the valid ones)."""
     params = inspect.signature(fn).parameters
     unknown = set(kwargs) - set(params)
     if unknown:
-        allowed = sorted(k for k in params if k != "path")
-        raise ProblemError(f"{source}: unknown keys {sorted(unknown)}; expected some of {allowed}")
+        allowed = [k for k in params if k != "name" and k != "provenance"] + list(common)
+        raise ProblemError(f"{source}: {unknown_keys_message('[signal]', unknown, allowed)}")
     for k, v in kwargs.items():
         default = params[k].default
         if isinstance(default, (int, float)) and not isinstance(default, bool) and not isinstance(v, list):
@@ -286,6 +302,9 @@ def _call_checked(fn, kwargs: dict, source: str):
 #: CSV formats ``[signal] format = ...`` may name; importers add theirs here.
 CSV_FORMATS = {"generic": load_csv, **IMPORTERS}
 
+#: largest problem file read [bytes] (a problem is a page of TOML; this guards against a wrong path)
+MAX_PROBLEM_BYTES = 1_000_000
+
 _TOP_KEYS = {"name", "description", "provenance", "axis", "method", "platform", "signal", "limits",
              "settings", "reference"}
 
@@ -293,9 +312,21 @@ _TOP_KEYS = {"name", "description", "provenance", "axis", "method", "platform", 
 def load_problem(path) -> Problem:
     p = Path(path)
     if not p.is_file():
-        raise ProblemError(f"problem file {str(p)!r} does not exist")
+        raise ProblemError(f"problem file {str(p)!r} does not exist" if not p.exists()
+                           else f"problem file {str(p)!r} is not a regular file")
     try:
-        data = tomllib.loads(p.read_text())
+        raw = p.read_bytes()
+    except OSError as exc:
+        raise ProblemError(f"{p}: cannot be read ({exc.strerror})") from None
+    if len(raw) > MAX_PROBLEM_BYTES:
+        raise ProblemError(f"{p}: {len(raw)} bytes is too large for a problem file (at most {MAX_PROBLEM_BYTES})")
+    try:
+        text = raw.decode("utf-8")
+    except UnicodeDecodeError as exc:
+        line = raw[:exc.start].count(b"\n") + 1
+        raise ProblemError(f"{p}: line {line} is not UTF-8 text; a problem file is UTF-8 TOML") from None
+    try:
+        data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
         raise ProblemError(f"{p}: invalid TOML: {exc}") from None
     return problem_from_dict(data, p.parent, str(p))
@@ -304,8 +335,7 @@ def load_problem(path) -> Problem:
 def problem_from_dict(data: dict, base_dir: Path = Path("."), source: str = "<problem>") -> Problem:
     unknown = set(data) - _TOP_KEYS
     if unknown:
-        raise ProblemError(f"{source}: unknown top-level keys {sorted(unknown)}; expected some of "
-                           f"{sorted(_TOP_KEYS)}")
+        raise ProblemError(f"{source}: {unknown_keys_message('top-level', unknown, _TOP_KEYS)}")
     if "signal" not in data:
         raise ProblemError(f"{source}: missing [signal] table")
     platform = data.get("platform")
@@ -323,7 +353,7 @@ def problem_from_dict(data: dict, base_dir: Path = Path("."), source: str = "<pr
         r = dict(_table(data["reference"], "[reference]", source))
         extra = set(r) - {"source", "segments", "t_start_s", "measured"}
         if extra:
-            raise ProblemError(f"{source}: unknown [reference] keys {sorted(extra)}")
+            raise ProblemError(f"{source}: {unknown_keys_message('[reference]', extra, ['source', 'segments', 't_start_s', 'measured'])}")
         ref = Reference(source=str(r.get("source", "")), segments=_segments(r.get("segments", []), source),
                         t_start=_number(r.get("t_start_s", 0.0), "[reference] t_start_s", source),
                         measured=dict(_table(r.get("measured", {}), "[reference] measured", source)))
