@@ -88,7 +88,8 @@ def test_speed_profile_along_path():
     assert sig.a.max() == pytest.approx((40 / 3.6) ** 2 / 40, rel=1e-3)
 
 
-@pytest.mark.parametrize("d, match", [({"length_m": 5, "bogus": 1}, "unknown keys"),
+@pytest.mark.parametrize("d, match", [({"length_m": 5, "bogus": 1}, "unknown path piece key .bogus.; the valid keys of path piece are: kappa_end, "),
+                                      ({"length_m": 5, "radius": 1}, r"\(did you mean .radius_m.\?\)"),
                                       ({"length_m": 5, "radius_m": 10, "kappa_start": 0.1}, "not both"),
                                       ({"radius_m": 10}, "exactly one"),
                                       ({"turn_deg": 90}, "curved piece"),

@@ -64,8 +64,8 @@ def reach_warning(problem: Problem) -> str | None:
 
 def finish(problem: Problem, method: str, status: str, traj: TiltTrajectory, *, segments=None,
            profile=None, solve_time_s=0.0, build_time_s=0.0, iterations=0, warnings=(), extra=None) -> FitResult:
-    """Common tail of every method: metrics, reach warning, status."""
-    warns = list(warnings)
+    """Common tail of every method: metrics, reach warning, status (the signal's load warnings first)."""
+    warns = list(problem.signal.warnings) + list(warnings)
     w = reach_warning(problem)
     if w:
         warns.append(w)

@@ -22,9 +22,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .cue import G
-from .errors import SignalError
-from .signals import DEFAULT_RATE_HZ, Signal, smoothstep
+from .errors import SignalError, unknown_keys_message
+from .signals import DEFAULT_RATE_HZ, Signal, check_size, max_samples, smoothstep
+from .units import G
 
 _DS = 0.05  # [m] arc-length step of the path integration
 
@@ -66,7 +66,7 @@ def piece_from_dict(d: dict, i: int = 0) -> PathPiece:
     allowed = {"length_m", "turn_deg", "radius_m", "kappa_start", "kappa_end", "shape"}
     extra = set(d) - allowed
     if extra:
-        raise SignalError(f"path piece {i + 1}: unknown keys {sorted(extra)}; expected some of {sorted(allowed)}")
+        raise SignalError(f"path piece {i + 1}: {unknown_keys_message('path piece', extra, allowed)}")
     if "radius_m" in d:
         if "kappa_start" in d or "kappa_end" in d:
             raise SignalError(f"path piece {i + 1}: give radius_m or kappa_start/kappa_end, not both")
@@ -131,6 +131,9 @@ def path_signal(pieces, speed_kmh=50.0, lead_s: float = 1.0, tail_s: float = 2.0
     if lead_s < 0 or tail_s < 0:
         raise SignalError(f"lead_s = {lead_s} s and tail_s = {tail_s} s must be >= 0 s")
     total = sum(p.length for p in pieces)
+    if total / _DS > max_samples():
+        raise SignalError(f"path of {total:.4g} m needs {total / _DS:.4g} integration steps of {_DS} m, more "
+                          f"than the limit of {max_samples()} (set TILTMPC_MAX_SAMPLES to raise it)")
     n = max(int(math.ceil(total / _DS)), 2)
     s = np.linspace(0.0, total, n + 1)
     v = _speed_of_s(speed_kmh, s, total)
@@ -140,7 +143,7 @@ def path_signal(pieces, speed_kmh=50.0, lead_s: float = 1.0, tail_s: float = 2.0
     duration = lead_s + drive_s + tail_s
     if duration > 3600:
         raise SignalError(f"maneuver lasts {duration:.0f} s; at most 3600 s")
-    t = np.arange(int(math.floor(duration * rate_hz + 1e-9)) + 1) / rate_hz
+    t = np.arange(check_size(duration, rate_hz, name)) / rate_hz
     tau = np.clip(t - lead_s, 0.0, drive_s)
     s_t = np.interp(tau, t_s, s)
     v_t = np.interp(s_t, s, v)
@@ -216,6 +219,10 @@ def slalom(speed_kmh: float = 50.0, cone_spacing_m: float = 36.0, offset_m: floa
     """
     if not isinstance(cones, int) or cones < 2:
         raise SignalError(f"slalom cones = {cones!r} must be an integer >= 2")
+    if not (cone_spacing_m > 0 and speed_kmh > 0):
+        raise SignalError(f"slalom cone_spacing_m = {cone_spacing_m} m and speed_kmh = {speed_kmh} km/h must be > 0")
+    # the duration the cones imply, checked before the pieces are built
+    check_size(lead_s + cones * cone_spacing_m / (speed_kmh / 3.6) + tail_s, rate_hz, "slalom")
     d = cone_spacing_m
     k = offset_m * (math.pi / d) ** 2
     pieces = [PathPiece(d / 2, 0.0, k, "cosine")]
@@ -244,7 +251,7 @@ def sine_with_dwell(speed_kmh: float = 80.0, peak_g: float = 0.5, freq_hz: float
                           f">= 0, peak_g = {peak_g} g > 0")
     period = 1.0 / freq_hz
     drive = period + dwell_s
-    t = np.arange(int(math.floor((lead_s + drive + tail_s) * rate_hz + 1e-9)) + 1) / rate_hz
+    t = np.arange(check_size(lead_s + drive + tail_s, rate_hz, "sine_with_dwell")) / rate_hz
     tau = t - lead_s
     w = np.zeros_like(t)
     m1 = (tau >= 0) & (tau < 0.75 * period)
@@ -313,13 +320,13 @@ def speed_event(speed_kmh=((0.0, 0.0), (10.0, 100.0)), onset_s: float = 0.5, lea
     if onset_s < 0:
         raise SignalError(f"onset_s = {onset_s} s must be >= 0 s")
     duration = lead_s + pts[-1, 0] - pts[0, 0] + tail_s
-    t = np.arange(int(math.floor(duration * rate_hz + 1e-9)) + 1) / rate_hz
+    t = np.arange(check_size(duration, rate_hz, "speed_event")) / rate_hz
     tau = t - lead_s + pts[0, 0]
     seg_a = np.diff(pts[:, 1] / 3.6) / np.diff(pts[:, 0])        # [m/s^2] per knot interval
     k = np.searchsorted(pts[:, 0], tau, side="right") - 1
     inside = (k >= 0) & (k < len(seg_a))
     a = np.where(inside, seg_a[np.clip(k, 0, len(seg_a) - 1)], 0.0)
-    n = int(round(onset_s * rate_hz))
+    n = min(int(round(onset_s * rate_hz)), t.size)
     if n >= 2:
         win = 0.5 - 0.5 * np.cos(2 * np.pi * (np.arange(n) + 0.5) / n)
         a = np.convolve(a, win / win.sum(), mode="same")

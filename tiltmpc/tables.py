@@ -132,6 +132,17 @@ class Columns:
     width: int                        # the header's field count
 
 
+def estimated_lines(path, probe: int = 1 << 16) -> float:
+    """Line count of a file estimated from its size and its first ``probe`` bytes (no full read)."""
+    p = Path(path)
+    size = p.stat().st_size
+    with p.open("rb") as fh:
+        chunk = fh.read(probe)
+    if len(chunk) >= size:
+        return float(chunk.count(b"\n") + 1)
+    return size / max(len(chunk) / max(chunk.count(b"\n"), 1), 1.0)
+
+
 def read_columns(path, header_line: int, width: int, picks: dict[str, int], max_rows: int,
                  first_line: int | None = None,
                  parsers: dict[str, Callable[[str], float | None]] | None = None) -> Columns:
@@ -143,6 +154,10 @@ def read_columns(path, header_line: int, width: int, picks: dict[str, int], max_
     """
     start = header_line + 1 if first_line is None else first_line
     parsers = parsers or {}
+    est = estimated_lines(path)
+    if est > 1.25 * max_rows:
+        raise SignalError(f"{path}: about {est:.3g} lines ({Path(path).stat().st_size / 1e6:.0f} MB), more than the "
+                          f"limit of {max_rows} data rows (set TILTMPC_MAX_SAMPLES to raise it, or cut the log)")
     vals = {k: array("d") for k in picks}
     lines = array("l")
     ragged = []
