@@ -19,34 +19,108 @@ def _add_solve_parser(sub) -> None:
     p.add_argument("problem", nargs="?", help="problem TOML file")
     p.add_argument("--method", choices=METHODS, default=None, help="fit method (default: the problem's)")
     p.add_argument("--out", required=True, help="output directory")
-    p.add_argument("--signal", help="ad hoc: CSV file with the acceleration")
-    p.add_argument("--column", help="ad hoc: acceleration column name")
-    p.add_argument("--unit", default="g", help="ad hoc: unit of the column, g or m/s2 (default g)")
-    p.add_argument("--time-column", help="ad hoc: time column name [s] (default: t/time, else 100 Hz)")
-    p.add_argument("--scale", type=float, default=1.0, help="ad hoc: scale factor of the signal")
-    p.add_argument("--lowpass-hz", type=float, default=None, help="ad hoc: Butterworth low-pass cutoff")
-    p.add_argument("--max-rate-deg", type=float, default=3.0, help="ad hoc: tilt-rate cap [deg/s]")
-    p.add_argument("--max-accel-deg", type=float, default=100.0, help="ad hoc: angular-acceleration cap [deg/s^2]")
-    p.add_argument("--max-tilt-deg", type=float, default=20.0, help="ad hoc: tilt cap [deg]")
-    p.add_argument("--platform", default=None, help="ad hoc: platform name or TOML (default thesis_6upu)")
-    p.add_argument("--axis", default="roll", choices=("roll", "pitch"), help="ad hoc: tilt axis")
+    p.add_argument("--quiet", action="store_true", help="no progress lines and notes (warnings still print)")
     p.add_argument("--no-plot", action="store_true", help="skip plot.png")
+    a = p.add_argument_group("ad hoc signal (instead of a problem file)")
+    a.add_argument("--signal", help="CSV file with the acceleration")
+    a.add_argument("--format", choices=("auto", "generic", "racechrono", "can"), default="auto",
+                   help="CSV format (default auto: RaceChrono when the file says so, else generic)")
+    a.add_argument("--column", help="acceleration column (default: lateral_acc for RaceChrono, "
+                   "'Lateral Gs' for can; required for generic)")
+    a.add_argument("--unit", default=None, help="unit of the column: g, mg or m/s2, any case (default: the "
+                   "RaceChrono units row, the column name's unit, else g)")
+    a.add_argument("--time-column", help="time column (default: detected: t, time, elapsed_time, timestamp, "
+                   "Seconds ... any case, or the only increasing column)")
+    a.add_argument("--time-unit", default=None, help="unit of the time column: s, ms, us (default s)")
+    a.add_argument("--rate-hz", type=float, default=None, help="resampling rate [Hz] (default 100); the "
+                   "sample rate of a file without a time column (never assumed)")
+    a.add_argument("--lap", type=int, default=None, help="RaceChrono: keep only this lap_number")
+    a.add_argument("--source", default=None, help="RaceChrono: the source of a repeated column (e.g. calc)")
+    a.add_argument("--t-start", type=float, default=None, help="keep the signal from this time [s] "
+                   "(seconds from its start, after --lap)")
+    a.add_argument("--t-end", type=float, default=None, help="keep the signal up to this time [s]")
+    a.add_argument("--scale", type=float, default=1.0, help="scale factor of the signal")
+    a.add_argument("--lowpass-hz", type=float, default=None, help="Butterworth low-pass cutoff [Hz]")
+    a.add_argument("--max-rate-deg", type=float, default=3.0, help="tilt-rate cap [deg/s]")
+    a.add_argument("--max-accel-deg", type=float, default=100.0, help="angular-acceleration cap [deg/s^2]")
+    a.add_argument("--max-tilt-deg", type=float, default=20.0, help="tilt cap [deg]")
+    a.add_argument("--platform", default=None, help="platform name or TOML (default thesis_6upu)")
+    a.add_argument("--axis", default="roll", choices=("roll", "pitch"), help="tilt axis")
     p.set_defaults(handler=_cmd_solve)
 
 
-def _adhoc_problem(args):
+#: ad hoc flags that take a value; a problem file sets these in its TOML
+_ADHOC_VALUE_FLAGS = ("signal", "column", "unit", "time_column", "time_unit", "rate_hz", "lap", "source",
+                      "t_start", "t_end", "lowpass_hz", "platform")
+_ADHOC_DEFAULT_FLAGS = (("format", "auto"), ("scale", 1.0), ("max_rate_deg", 3.0), ("max_accel_deg", 100.0),
+                        ("max_tilt_deg", 20.0), ("axis", "roll"))
+
+
+def _flag(dest: str) -> str:
+    return "--" + dest.replace("_", "-")
+
+
+class _Say:
+    """Progress lines on stderr while on a terminal; notes unless --quiet."""
+
+    def __init__(self, quiet: bool):
+        self.quiet = quiet
+        self.progress = not quiet and sys.stderr.isatty()
+
+    def step(self, msg: str) -> None:
+        if self.progress:
+            print(f"tiltmpc solve: {msg}", file=sys.stderr, flush=True)
+
+    def note(self, msg: str) -> None:
+        if not self.quiet:
+            print(f"note: {msg}", file=sys.stderr, flush=True)
+
+
+def _adhoc_signal(args, say: _Say):
+    from .errors import ProblemError
+    from .importers import detect_format, load_can, load_racechrono
+    from .signals import DEFAULT_RATE_HZ, load_csv
+    from .tables import describe_header, head
+
+    fmt = args.format
+    if fmt == "auto":
+        fmt = detect_format(args.signal)
+        if fmt != "generic":
+            say.note(f"{args.signal} says it is a RaceChrono export: read as --format {fmt}")
+    wrong = [_flag(k) for k in ("lap", "source") if getattr(args, k) is not None and fmt != "racechrono"]
+    wrong += [_flag(k) for k in ("time_column", "time_unit") if getattr(args, k) is not None and fmt == "racechrono"]
+    if wrong:
+        raise ProblemError(f"{', '.join(wrong)} do(es) not apply to a {fmt} CSV (RaceChrono exports have laps "
+                           "and sources, their time is elapsed_time [s])")
+    if fmt == "racechrono":
+        return load_racechrono(args.signal, args.column or "lateral_acc", args.source, args.unit, args.lap,
+                               args.rate_hz or DEFAULT_RATE_HZ)
+    if fmt == "can":
+        given = {k: getattr(args, k) for k in ("column", "time_column", "unit", "time_unit", "rate_hz")}
+        return load_can(args.signal, **{k: v for k, v in given.items() if v is not None})
+    if not args.column:
+        first = head(args.signal, 1)
+        cols = describe_header(first[0][1]) if first else "the file is empty"
+        raise ProblemError(f"give the acceleration column with --column NAME; {cols}")
+    return load_csv(args.signal, args.column, args.unit, args.time_column, args.rate_hz, time_unit=args.time_unit)
+
+
+def _adhoc_problem(args, say: _Say):
     from .errors import ProblemError
     from .geometry import load_platform
     from .problem import Limits, Problem
-    from .signals import load_csv
 
-    if not args.signal or not args.column:
-        raise ProblemError("give a PROBLEM.toml, or --signal FILE.csv together with --column NAME")
+    if not args.signal:
+        raise ProblemError("give a PROBLEM.toml, or --signal FILE.csv (with --column NAME for a generic CSV)")
     for name, v in (("--max-rate-deg", args.max_rate_deg), ("--max-accel-deg", args.max_accel_deg),
                     ("--max-tilt-deg", args.max_tilt_deg)):
         if not v > 0:
             raise ProblemError(f"{name} = {v} must be > 0 (a cap is a magnitude)")
-    sig = load_csv(args.signal, args.column, args.unit, args.time_column)
+    say.step(f"loading {args.signal} ...")
+    sig = _adhoc_signal(args, say)
+    say.note(f"signal: {sig.provenance}")
+    if args.t_start is not None or args.t_end is not None:
+        sig = sig.window(args.t_start, args.t_end)
     if args.lowpass_hz:
         sig = sig.lowpassed(args.lowpass_hz)
     if args.scale != 1.0:
@@ -63,20 +137,23 @@ def _cmd_solve(args) -> int:
     from .problem import load_problem
     from .report import write_solution
 
+    say = _Say(args.quiet)
     if args.problem:
-        given = [f for f, v in (("--signal", args.signal), ("--column", args.column),
-                                ("--time-column", args.time_column), ("--lowpass-hz", args.lowpass_hz),
-                                ("--platform", args.platform)) if v is not None]
-        given += [f for f, v, d in (("--scale", args.scale, 1.0), ("--max-rate-deg", args.max_rate_deg, 3.0),
-                                    ("--max-accel-deg", args.max_accel_deg, 100.0),
-                                    ("--max-tilt-deg", args.max_tilt_deg, 20.0), ("--unit", args.unit, "g"),
-                                    ("--axis", args.axis, "roll")) if v != d]
+        given = [_flag(k) for k in _ADHOC_VALUE_FLAGS if getattr(args, k) is not None]
+        given += [_flag(k) for k, d in _ADHOC_DEFAULT_FLAGS if getattr(args, k) != d]
         if given:
             from .errors import ProblemError
             raise ProblemError(f"{', '.join(given)} only apply to an ad hoc --signal; a problem file sets "
                                "these in its TOML")
-    problem = load_problem(args.problem) if args.problem else _adhoc_problem(args)
-    result = solve(problem, args.method)
+        say.step(f"loading {args.problem} ...")
+        problem = load_problem(args.problem)
+    else:
+        problem = _adhoc_problem(args, say)
+    method = args.method or problem.method
+    sig = problem.signal
+    say.step(f"solving {problem.name} with method {method} ({sig.t.size} samples, {sig.duration:.1f} s) ...")
+    result = solve(problem, method)
+    say.step(f"writing {args.out} ...")
     summary = write_solution(result, problem, args.out, plot=not args.no_plot)
     print(f"{problem.name}: {result.method} {result.status}  RMS {summary['rms_error_g']:.3e} g  "
           f"max {summary['max_abs_error_g']:.3e} g  ({result.solve_time_s:.3f} s) -> {args.out}")

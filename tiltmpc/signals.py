@@ -16,7 +16,8 @@ import numpy as np
 
 from .cue import cue
 from .errors import SignalError
-from .tables import describe_header, head, lines_text, number, read_columns, recognisable_header, sniff_racechrono
+from .tables import (TIME_NAMES, describe_header, detect_time_column, head, lines_text, number, read_columns,
+                     recognisable_header, sniff_racechrono, unit_in_name)
 from .units import ACCEL_UNITS, TIME_UNITS, G, accel_factor, accel_unit, time_factor, time_unit as _time_unit, \
     unit_plausibility
 
@@ -28,11 +29,6 @@ MAX_SAMPLES_ENV = "TILTMPC_MAX_SAMPLES"
 DEFAULT_MAX_SAMPLES = 4_000_000
 #: a time step at least this long [s] is not a driving signal's (likely ms read as s)
 SLOWEST_STEP_S = 1.0
-#: time names recognised as the time column (case-insensitive, a unit in brackets allowed), in order
-TIME_NAMES = ("t", "time", "time_s", "t_s", "elapsed_time", "elapsed", "seconds", "secs", "sec",
-              "timestamp", "time_stamp")
-
-
 @dataclass(frozen=True)
 class Signal:
     t: np.ndarray        # [s], uniform, t[0] = 0
@@ -52,10 +48,11 @@ class Signal:
     def scaled(self, factor: float) -> "Signal":
         if not (math.isfinite(factor) and factor > 0):
             raise SignalError(f"scale = {factor!r} must be a positive finite number")
-        return replace(self, a=self.a * factor)
+        return replace(self, a=self.a * factor, provenance=f"{self.provenance}, scaled by {factor:g}")
 
     def lowpassed(self, cutoff_hz: float = 1.0) -> "Signal":
-        return replace(self, a=lowpass(self.a, self.dt, cutoff_hz))
+        return replace(self, a=lowpass(self.a, self.dt, cutoff_hz),
+                       provenance=f"{self.provenance}, low-passed at {cutoff_hz:g} Hz")
 
     def window(self, t0: float | None = None, t1: float | None = None) -> "Signal":
         """The part in [t0, t1] (seconds of this signal), re-based to start at 0."""
@@ -65,7 +62,8 @@ class Signal:
         if m.sum() < 2:
             raise SignalError(f"window [{lo}, {hi}] s keeps fewer than 2 samples of a "
                               f"{self.duration:.3f} s signal")
-        return replace(self, t=self.t[m] - self.t[m][0], a=self.a[m])
+        return replace(self, t=self.t[m] - self.t[m][0], a=self.a[m],
+                       provenance=f"{self.provenance}, window [{lo:g}, {hi:g}] s")
 
 
 def unit_factor(unit: str) -> float:
@@ -210,61 +208,6 @@ def prepare(t, a, lines, *, where: str, column: str, time_column: str, time_unit
     return tu, au, tuple(warns)
 
 
-def _base_name(name: str) -> tuple[str, str | None]:
-    """``'Time (ms)'`` -> (``'time'``, ``'ms'``): a column name and the unit it carries, if any."""
-    s = name.strip()
-    unit = None
-    for o, c in (("(", ")"), ("[", "]")):
-        if s.endswith(c) and o in s:
-            unit = s[s.rindex(o) + 1:-1].strip()
-            s = s[:s.rindex(o)].strip()
-    return s.lower(), unit
-
-
-def _unit_in_name(name: str, convert) -> str | None:
-    base, unit = _base_name(name)
-    for cand in ([unit] if unit else []) + [base.replace("_", " ").split()[-1] if base.split() else ""]:
-        try:
-            return convert(cand)
-        except SignalError:
-            continue
-    return None
-
-
-def _numeric(values) -> bool:
-    return any(v.strip() for v in values) and all(number(v) is not None for v in values)
-
-
-def _numeric_increasing(values) -> bool:
-    x = [number(v) for v in values]
-    if len(x) < 3 or any(v is None for v in x):
-        return False
-    x = np.array(x, float)
-    x = x[np.isfinite(x)]
-    return x.size >= 3 and bool(np.all(np.diff(x) >= 0)) and x[-1] > x[0]
-
-
-def detect_time_column(header, data_rows, exclude: str) -> tuple[str | None, str]:
-    """The time column of a generic CSV and how it was found (``'named'``/``'monotonic'``).
-
-    A column named like time (:data:`TIME_NAMES`, case-insensitive) holding increasing numbers
-    in the first rows, else the only other column whose values increase.  None if neither.
-    """
-    cols = {h: [r[j] if j < len(r) else "" for r in data_rows] for j, h in enumerate(header) if h}
-    by_base = {}
-    for h in cols:
-        by_base.setdefault(_base_name(h)[0], h)
-    for n in TIME_NAMES:
-        h = by_base.get(n)
-        if h is not None and h != exclude and _numeric(cols[h]):
-            return h, "named"
-    mono = [h for h in cols if h != exclude and _numeric_increasing(cols[h])]
-    if len(mono) > 1:
-        raise SignalError(f"several columns increase monotonically ({mono}); say which one is time "
-                          "with --time-column NAME (time_column in TOML)")
-    return (mono[0], "monotonic") if mono else (None, "")
-
-
 def _missing_column(path, column: str, header, first) -> SignalError:
     if sniff_racechrono(first):
         return SignalError(f"{path}: looks like a RaceChrono export: use --format racechrono "
@@ -309,14 +252,14 @@ def load_csv(path, column: str, unit: str | None = None, time_column: str | None
                           "and for a column of increasing numbers): name it with --time-column NAME "
                           "(time_column in TOML) or give the sample rate with --rate-hz N (rate_hz)")
     unit_how = "given" if unit is not None else "from its name"
-    unit = accel_unit(unit) if unit is not None else _unit_in_name(column, accel_unit)
+    unit = accel_unit(unit) if unit is not None else unit_in_name(column, accel_unit)
     if unit is None:
         unit, unit_how = "g", "default: pass --unit m/s2 if it is not g"
     picks = {column: header.index(column)}
     if time_column is not None:
         picks[time_column] = header.index(time_column)
         if time_unit is None:
-            time_unit = _unit_in_name(time_column, _time_unit) if "(" in time_column or "[" in time_column else None
+            time_unit = unit_in_name(time_column, _time_unit)
         time_unit = _time_unit(time_unit or "s")
     first_line = first[skip_rows + 1 + rows_after_header][0] if len(first) > skip_rows + 1 + rows_after_header \
         else header_line + 1 + rows_after_header

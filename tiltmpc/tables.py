@@ -22,6 +22,9 @@ import numpy as np
 
 from .errors import SignalError
 
+#: time names recognised as the time column (case-insensitive, a unit in brackets allowed), in order
+TIME_NAMES = ("t", "time", "time_s", "t_s", "elapsed_time", "elapsed", "seconds", "secs", "sec",
+              "timestamp", "time_stamp")
 _NUMBER = re.compile(r"[+-]?(?:\d+(?:\.\d*)?|\.\d+)(?:[eE][+-]?\d+)?|[+-]?(?:nan|inf|infinity)", re.I)
 _NAME = re.compile(r"[^\W\d][\w .()\[\]/%°²^*#+\-]{0,47}")
 
@@ -191,3 +194,59 @@ def sniff_racechrono(first_rows) -> bool:
         if r and r[0].strip() == "timestamp" and "elapsed_time" in [c.strip() for c in r]:
             return True
     return False
+
+
+def _base_name(name: str) -> tuple[str, str | None]:
+    """``'Time (ms)'`` -> (``'time'``, ``'ms'``): a column name and the unit it carries, if any."""
+    s = name.strip()
+    unit = None
+    for o, c in (("(", ")"), ("[", "]")):
+        if s.endswith(c) and o in s:
+            unit = s[s.rindex(o) + 1:-1].strip()
+            s = s[:s.rindex(o)].strip()
+    return s.lower(), unit
+
+
+def unit_in_name(name: str, convert) -> str | None:
+    """The unit a column name carries (``ay [m/s2]``, ``Lateral Gs``) as ``convert`` spells it, or None."""
+    base, unit = _base_name(name)
+    for cand in ([unit] if unit else []) + [base.replace("_", " ").split()[-1] if base.split() else ""]:
+        try:
+            return convert(cand)
+        except SignalError:
+            continue
+    return None
+
+
+def _numeric(values) -> bool:
+    return any(v.strip() for v in values) and all(number(v) is not None for v in values)
+
+
+def _numeric_increasing(values) -> bool:
+    x = [number(v) for v in values]
+    if len(x) < 3 or any(v is None for v in x):
+        return False
+    x = np.array(x, float)
+    x = x[np.isfinite(x)]
+    return x.size >= 3 and bool(np.all(np.diff(x) >= 0)) and x[-1] > x[0]
+
+
+def detect_time_column(header, data_rows, exclude: str) -> tuple[str | None, str]:
+    """The time column of a generic CSV and how it was found (``'named'``/``'monotonic'``).
+
+    A column named like time (:data:`TIME_NAMES`, case-insensitive) holding increasing numbers
+    in the first rows, else the only other column whose values increase.  None if neither.
+    """
+    cols = {h: [r[j] if j < len(r) else "" for r in data_rows] for j, h in enumerate(header) if h}
+    by_base = {}
+    for h in cols:
+        by_base.setdefault(_base_name(h)[0], h)
+    for n in TIME_NAMES:
+        h = by_base.get(n)
+        if h is not None and h != exclude and _numeric(cols[h]):
+            return h, "named"
+    mono = [h for h in cols if h != exclude and _numeric_increasing(cols[h])]
+    if len(mono) > 1:
+        raise SignalError(f"several columns increase monotonically ({mono}); say which one is time "
+                          "with --time-column NAME (time_column in TOML)")
+    return (mono[0], "monotonic") if mono else (None, "")
