@@ -150,3 +150,55 @@ def test_log_problems_load_with_sensible_size():
         p = load_problem(f)
         assert 5.0 <= p.signal.duration <= 60.0
         assert np.abs(p.signal.a).max() <= G * np.sin(p.limits.max_tilt) * 1.02, f.name
+
+
+def test_racechrono_damaged_rows_are_reported_by_line(tmp_path):
+    p, t = _racechrono(tmp_path)
+    lines = p.read_text().splitlines()
+    # data start at file line 13; damage lines 20 (empty cell), 30 (ragged), 40 (1_0)
+    f = lines[19].split(",")
+    f[4] = ""
+    lines[19] = ",".join(f)
+    lines[29] = ",".join(lines[29].split(",")[:5])
+    p.write_text("\n".join(lines) + "\n")
+    sig = load_racechrono(p, "lateral_acc", rate_hz=50)
+    text = " | ".join(sig.warnings)
+    assert "column 'lateral_acc' is empty, NaN or infinite in 1 row(s) (line 20)" in text
+    assert "1 row(s) with a field count other than the header's 7 were skipped (line 30)" in text
+    f = lines[39].split(",")
+    f[4] = "1_0"
+    lines[39] = ",".join(f)
+    p.write_text("\n".join(lines) + "\n")
+    with pytest.raises(SignalError, match=r"line 40, column 'lateral_acc': not a number \(digit separators"):
+        load_racechrono(p, "lateral_acc")
+
+
+def test_format_detection_and_hint(tmp_path):
+    from tiltmpc.importers import detect_format
+    from tiltmpc.signals import load_csv
+
+    p, _ = _racechrono(tmp_path)
+    assert detect_format(p) == "racechrono"
+    plain = tmp_path / "plain.csv"
+    plain.write_text("t,a\n0,1\n0.01,2\n")
+    assert detect_format(plain) == "generic"
+    for load in (lambda: load_csv(p, "lateral_acc"), lambda: load_can(p)):
+        with pytest.raises(SignalError, match=r"looks like a RaceChrono export: use --format racechrono"):
+            load()
+
+
+def test_can_time_base_in_ms(tmp_path):
+    rows = [f"x,{10 * i},{0.01 * i:.2f},0" for i in range(300)]      # 100 Hz stamped in ms
+    p = _can(tmp_path, rows)
+    with pytest.raises(SignalError, match=r"time column 'Seconds' read in s .* pass --time-unit ms"):
+        load_can(p)
+    assert load_can(p, time_unit="ms").duration == pytest.approx(2.99)
+
+
+def test_log_errors_do_not_echo_content(tmp_path):
+    secret = tmp_path / "shadow"
+    secret.write_text("root:$6$s3cr3tSalt$hash:19700:0:99999:7:::\nbin:*:19700:0:99999:7:::\n")
+    for load in (load_can, load_racechrono):
+        with pytest.raises(SignalError) as e:
+            load(secret)
+        assert "s3cr3t" not in str(e.value) and str(secret) in str(e.value)

@@ -106,3 +106,70 @@ def test_bad_values_are_problem_errors(tmp_path, body, match):
     p.write_text(body)
     with pytest.raises(ProblemError, match=match):
         load_problem(p)
+
+
+def test_non_utf8_and_oversized_problem_files(tmp_path):
+    p = tmp_path / "latin1.toml"
+    p.write_bytes(b'name = "ok"\n# caf\xe9\n[signal]\nkind = "roundabout"\n')
+    with pytest.raises(ProblemError, match="latin1.toml: line 2 is not UTF-8 text"):
+        load_problem(p)
+    big = tmp_path / "big.toml"
+    big.write_text("# " + "x" * 1_200_000 + "\n")
+    with pytest.raises(ProblemError, match="too large for a problem file"):
+        load_problem(big)
+    with pytest.raises(ProblemError, match="is not a regular file"):
+        load_problem(tmp_path)
+
+
+def _csv(tmp_path, name, header, rows):
+    f = tmp_path / name
+    f.write_text(header + "\n" + "\n".join(rows) + "\n")
+    return f
+
+
+def test_csv_signal_keys_time_unit_unit_spelling_and_warnings(tmp_path):
+    # 6 s at 100 Hz stamped in ms, lateral in "G" (RaceChrono's spelling), one empty cell
+    rows = [f"{10 * i},{0.05 if i > 100 else 0.0}" for i in range(600)]
+    rows[300] = "3000,"
+    _csv(tmp_path, "s.csv", "t_ms,lat", rows)
+    body = '[signal]\nkind = "csv"\npath = "s.csv"\ncolumn = "lat"\nunit = "G"\n'
+    p = tmp_path / "p.toml"
+    p.write_text(body)
+    pr = load_problem(p)          # 't_ms' is found (the only increasing column) and its name says ms
+    assert pr.signal.duration == pytest.approx(5.99)
+    assert pr.signal.a.max() == pytest.approx(0.05 * 9.80665)
+    assert any("in 1 row(s) (line 302)" in w for w in pr.signal.warnings)
+    p.write_text(body.replace('path = "s.csv"', 'path = "s.csv"\ntime_column = "t_ms"\ntime_unit = "s"'))
+    with pytest.raises(ProblemError, match=r"time_unit = \"ms\""):
+        load_problem(p)
+    p.write_text(body + "lowpas_hz = 1.0\n")
+    with pytest.raises(ProblemError, match=r"unknown \[signal\] key 'lowpas_hz' \(did you mean 'lowpass_hz'\?\); "
+                                           r"the valid keys of \[signal\] are: column, format, kind, lowpass_hz, "
+                                           r"max_gap_s, path, rate_hz, rows_after_header, scale, skip_rows, t_end_s, "
+                                           r"t_start_s, time_column, time_unit, unit$"):
+        load_problem(p)
+
+
+def test_problem_on_a_non_csv_file_does_not_echo_it(tmp_path):
+    secret = tmp_path / "shadow"
+    secret.write_text("root:$6$s3cr3tSalt$hash:19700:0:99999:7:::\n" * 3)
+    for fmt in ("generic", "can", "racechrono", "auto"):
+        p = tmp_path / "p.toml"
+        p.write_text(f'[signal]\nkind = "csv"\nformat = "{fmt}"\npath = "{secret}"\ncolumn = "lat"\n')
+        with pytest.raises(ProblemError) as e:
+            load_problem(p)
+        assert "s3cr3t" not in str(e.value) and str(secret) in str(e.value)
+
+
+@pytest.mark.parametrize("signal, match", [
+    ('kind = "slalom"\ncones = 100000000', r"slalom: .* samples, more than the limit of 4000000"),
+    ('kind = "roundabout"\nrate_hz = 1e6\nhold_s = 100.0', "more than the limit"),
+    ('kind = "sine_with_dwell"\nrate_hz = 1e6\ntail_s = 10.0', "more than the limit"),
+    ('kind = "speed_event"\nspeed_kmh = [[0, 0], [1e7, 100]]', "more than the limit"),
+    ('kind = "path"\npieces = [{length_m = 1e9}]', r"path of 1e\+09 m needs 2e\+10 integration steps"),
+])
+def test_generator_sizes_are_bounded_before_building(tmp_path, signal, match):
+    p = tmp_path / "p.toml"
+    p.write_text(f"[signal]\n{signal}\n")
+    with pytest.raises(ProblemError, match=match):
+        load_problem(p)

@@ -101,3 +101,160 @@ def test_drift_model_turns_ninety_degrees():
     assert abs(s.a[-1]) < 1e-6 and abs(s.a[0]) < 0.05 * G     # straight before and after
     with pytest.raises(SignalError, match="already turn"):
         drift(curve_deg=10.0)
+
+
+# --------------------------------------------------------------------------------------
+# Time bases, damaged rows, bounded size, no file content in errors
+# --------------------------------------------------------------------------------------
+def _ramp_csv(path, t, header="t,ay", fmt="{t},{a}"):
+    a = 0.01 * np.arange(len(t))
+    path.write_text(header + "\n" + "\n".join(fmt.format(t=x, a=y) for x, y in zip(t, a)) + "\n")
+    return path
+
+
+def test_ms_time_column_at_1khz_is_refused_with_the_fix(tmp_path):
+    # 10 s at 1 kHz stamped in ms: read as s it would be a 10 000 s signal of 1 M samples
+    p = _ramp_csv(tmp_path / "ms.csv", np.arange(10001))
+    with pytest.raises(SignalError, match=r"whole numbers stepping by 1 s.*looks like ms \(1000 Hz\): "
+                                          r"pass --time-unit ms \(time_unit = \"ms\""):
+        load_csv(p, "ay")
+    s = load_csv(p, "ay", time_unit="ms")
+    assert s.duration == pytest.approx(10.0)
+    # a 100 Hz ms column (steps of 10) is named the same way, not reported as a 10 s gap
+    p2 = _ramp_csv(tmp_path / "ms100.csv", np.arange(0, 5000, 10))
+    with pytest.raises(SignalError, match=r"step of 10 s|stepping by 10 s"):
+        load_csv(p2, "ay")
+    assert load_csv(p2, "ay", time_unit="MS").duration == pytest.approx(4.99)
+    # the unit a column name carries is used: 'time (ms)'
+    p3 = _ramp_csv(tmp_path / "named.csv", np.arange(0, 5000, 10), header="time (ms),ay")
+    assert load_csv(p3, "ay").duration == pytest.approx(4.99)
+
+
+def test_sample_counter_hint(tmp_path):
+    p = _ramp_csv(tmp_path / "n.csv", np.arange(500), header="t,ay")
+    with pytest.raises(SignalError, match=r"if it counts samples, give their rate instead \(--rate-hz N\)"):
+        load_csv(p, "ay")
+
+
+def test_damaged_rows_are_warnings_with_line_numbers(tmp_path):
+    t = np.round(np.arange(0, 3, 0.01), 2)
+    lines = [f"{x:.2f},{0.1 * x:.4f}" for x in t]
+    lines[10] = "0.10,"                  # empty cell         -> file line 12
+    lines[20] = "0.20,nan"               # NaN                -> line 22
+    lines[30] = "0.30,0.03,7"            # ragged (3 fields)  -> line 32
+    lines[40] = "inf,0.04"               # infinite timestamp -> line 42
+    del lines[100:160]                   # a 0.61 s hole, bridged: lines 101 and 102 border it
+    p = tmp_path / "d.csv"
+    p.write_text("t,ay\n" + "\n".join(lines) + "\n")
+    s = load_csv(p, "ay")
+    text = " | ".join(s.warnings)
+    assert "column 'ay' is empty, NaN or infinite in 2 row(s) (lines 12, 22)" in text
+    assert "1 row(s) with a field count other than the header's 2 were skipped (line 32)" in text
+    assert "time column 't' is empty, NaN or infinite in 1 row(s) (line 42)" in text
+    assert "1 gap(s) in time, up to 0.610 s, bridged by linear interpolation (after line 101)" in text
+    # the bridged data are still the linear ramp (interpolation is exact on it)
+    assert s.a == pytest.approx(0.1 * G * s.t, abs=1e-9)
+
+
+def test_a_clean_file_has_no_warnings(tmp_path):
+    p = _ramp_csv(tmp_path / "c.csv", np.round(np.arange(0, 2, 0.02), 2))
+    assert load_csv(p, "ay").warnings == ()
+
+
+@pytest.mark.parametrize("cell, match", [("1_0", "digit separators '_' are not accepted"),
+                                         ("0x1A", r"4 characters, not shown\)"),
+                                         ("1,5", None)])
+def test_numbers_are_parsed_strictly(tmp_path, cell, match):
+    # Python's float() reads '1_0' as 10: a log cell like that is an error naming the line
+    body = "t,ay\n0,1\n0.01,2\n" + f'0.02,"{cell}"\n' + "0.03,1\n"
+    p = write(tmp_path / "n.csv", body)
+    if match is None:
+        match = "a decimal comma"
+    with pytest.raises(SignalError, match=f"line 4, column 'ay': not a number \\({match}"):
+        load_csv(p, "ay")
+
+
+def test_encoding_and_huge_fields_are_clear_errors(tmp_path):
+    p = tmp_path / "latin1.csv"
+    p.write_bytes(b"t,ay\n0,1\n0.01,2\n0.02,\xe9\n")
+    with pytest.raises(SignalError, match="line 4 is not UTF-8 text"):
+        load_csv(p, "ay")
+    big = tmp_path / "big.csv"
+    big.write_text("t,ay\n0,1\n0.01," + "9" * 200_000 + "\n")
+    with pytest.raises(SignalError, match="line 3: a field longer than"):
+        load_csv(big, "ay")
+
+
+SECRET = "root:$6$s3cr3tSalt$Xy9hashHASHhash:19700:0:99999:7:::"
+
+
+def test_errors_never_echo_a_line_that_is_not_a_header(tmp_path):
+    # a problem pointed at a password-like file: the message names file and line, not content
+    p = write(tmp_path / "shadow", SECRET + "\ndaemon:*:19700:0:99999:7:::\n")
+    for kwargs in ({"column": "ay"}, {"column": "ay", "time_column": "t"}, {"column": "ay", "rate_hz": 50.0}):
+        with pytest.raises(SignalError) as e:
+            load_csv(p, **kwargs)
+        assert "s3cr3t" not in str(e.value) and "daemon" not in str(e.value)
+        assert str(p) in str(e.value)
+    # a data cell that is not a number is not quoted either
+    q = write(tmp_path / "cell.csv", "t,ay\n0,1\n0.01,s3cr3tvalue\n")
+    with pytest.raises(SignalError, match="line 3") as e:
+        load_csv(q, "ay")
+    assert "s3cr3t" not in str(e.value)
+
+
+def test_sample_limit_is_checked_before_building(tmp_path, monkeypatch):
+    # generators: the implied duration x rate is checked first (no allocation of 1e9 samples)
+    with pytest.raises(SignalError, match=r"more than the limit of 4000000 \(set TILTMPC_MAX_SAMPLES"):
+        roundabout(rate_hz=1e6, hold_s=3600.0)
+    with pytest.raises(SignalError, match="rate_hz = -5.0 Hz must be a positive"):
+        drift(rate_hz=-5.0)
+    # CSV rows: beyond the limit is an error; the limit is overridable by the environment
+    p = _ramp_csv(tmp_path / "rows.csv", np.round(np.arange(0, 30, 0.01), 2))
+    monkeypatch.setenv("TILTMPC_MAX_SAMPLES", "1000")
+    with pytest.raises(SignalError, match=r"rows.csv: (about|more than) .*limit of 1000 data rows"):
+        load_csv(p, "ay")
+    with pytest.raises(SignalError, match="more than the limit of 1000"):
+        trapezoid_cue([Segment(6, 1.5, 4.5, 0.09)], 1.0, 20.0)
+    monkeypatch.setenv("TILTMPC_MAX_SAMPLES", "10000")
+    assert load_csv(p, "ay").t.size == 3000
+    monkeypatch.setenv("TILTMPC_MAX_SAMPLES", "lots")
+    with pytest.raises(SignalError, match="TILTMPC_MAX_SAMPLES = 'lots' must be a whole number"):
+        load_csv(p, "ay")
+
+
+@pytest.mark.parametrize("header, column, used", [
+    ("Elapsed_Time,ay", "ay", "Elapsed_Time"),           # a time name, any case
+    ("ay,TIMESTAMP", "ay", "TIMESTAMP"),
+    ("Seconds,ay", "ay", "Seconds"),
+    ("counter_s2,ay", "ay", "counter_s2"),                # no time name: the only increasing column
+])
+def test_time_column_detection(tmp_path, header, column, used):
+    t = np.round(np.arange(0, 2, 0.02), 2) + 5.0
+    names = header.split(",")
+    rows = [",".join(f"{x:.2f}" if n == used else f"{0.01 * i:.3f}" for n in names) for i, x in enumerate(t)]
+    p = write(tmp_path / "d.csv", header + "\n" + "\n".join(rows) + "\n")
+    s = load_csv(p, column)
+    assert s.duration == pytest.approx(1.98)
+    assert f"time {used!r} [s] (auto-detected)" in s.provenance
+
+
+def test_no_rate_is_assumed(tmp_path):
+    p = write(tmp_path / "d.csv", "ay,k,n\n" + "\n".join(f"1,{i},{2 * i}" for i in range(50)) + "\n")
+    with pytest.raises(SignalError, match=r"several columns increase monotonically \(\['k', 'n'\]\); say which"):
+        load_csv(p, "ay")
+    q = write(tmp_path / "e.csv", "ay,az\n" + "\n".join(f"{0.01 * (i % 7)},1" for i in range(50)) + "\n")
+    with pytest.raises(SignalError, match=r"no time column found .*--rate-hz N"):
+        load_csv(q, "ay")
+    s = load_csv(q, "ay", rate_hz=50.0)
+    assert s.duration == pytest.approx(49 / 50) and "rows at the given 50 Hz" in s.provenance
+
+
+def test_unit_plausibility_warnings(tmp_path):
+    t = np.round(np.arange(0, 2, 0.01), 2)
+    p = write(tmp_path / "u.csv", "t,ay\n" + "\n".join(f"{x},{0.4 * math.sin(x)}" for x in t) + "\n")
+    s = load_csv(p, "ay", unit="m/s2")
+    assert any("read as m/s2 peaks at only 0.4 m/s2" in w and "pass unit g" in w for w in s.warnings)
+    assert load_csv(p, "ay", unit="g").warnings == ()
+    q = write(tmp_path / "v.csv", "t,ay\n" + "\n".join(f"{x},{6 * math.sin(x)}" for x in t) + "\n")
+    assert any("read as g peaks at 6 g" in w and "unit m/s2" in w for w in load_csv(q, "ay", unit="G").warnings)

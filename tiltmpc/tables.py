@@ -111,7 +111,7 @@ def rows(path) -> Iterator[tuple[int, list[str]]]:
                 why = str(exc)
                 if "field larger" in why:
                     why = f"a field longer than {csv.field_size_limit()} characters (not a CSV log)"
-                raise SignalError(f"{p}: line {reader.line_num + 1}: {why}") from None
+                raise SignalError(f"{p}: line {reader.line_num}: {why}") from None
             yield reader.line_num, row
 
 
