@@ -118,13 +118,13 @@ def _adhoc_problem(args, say: _Say):
             raise ProblemError(f"{name} = {v} must be > 0 (a cap is a magnitude)")
     say.step(f"loading {args.signal} ...")
     sig = _adhoc_signal(args, say)
-    say.note(f"signal: {sig.provenance}")
     if args.t_start is not None or args.t_end is not None:
         sig = sig.window(args.t_start, args.t_end)
     if args.lowpass_hz:
         sig = sig.lowpassed(args.lowpass_hz)
     if args.scale != 1.0:
         sig = sig.scaled(args.scale)
+    say.note(f"signal: {sig.provenance}")
     limits = Limits(max_rate=math.radians(args.max_rate_deg), max_accel=math.radians(args.max_accel_deg),
                     max_tilt=math.radians(args.max_tilt_deg))
     return Problem(name=Path(args.signal).stem, signal=sig, limits=limits,
