@@ -258,3 +258,9 @@ def test_unit_plausibility_warnings(tmp_path):
     assert load_csv(p, "ay", unit="g").warnings == ()
     q = write(tmp_path / "v.csv", "t,ay\n" + "\n".join(f"{x},{6 * math.sin(x)}" for x in t) + "\n")
     assert any("read as g peaks at 6 g" in w and "unit m/s2" in w for w in load_csv(q, "ay", unit="G").warnings)
+
+
+def test_date_time_column_gets_a_format_hint(tmp_path):
+    p = write(tmp_path / "iso.csv", "Time,ay\n" + "\n".join(f"2026-01-01 10:00:0{i}.00,0.1" for i in range(5)) + "\n")
+    with pytest.raises(SignalError, match=r"'Time' holds no plain numbers: for date-times use --format can"):
+        load_csv(p, "ay")

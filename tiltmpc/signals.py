@@ -248,9 +248,12 @@ def load_csv(path, column: str, unit: str | None = None, time_column: str | None
     elif time_column not in header:
         raise SignalError(f"{path}: no time column {time_column!r}; {describe_header(header)}")
     if time_column is None and not rate_hz:
+        named = [h for h in header if h and h.lower() in TIME_NAMES]
+        hint = (f"; {named[0]!r} holds no plain numbers: for date-times use --format can --time-column "
+                f"{named[0]!r} (format = \"can\")" if named else "")
         raise SignalError(f"{path}: no time column found (looked for {', '.join(TIME_NAMES)}, case-insensitive, "
                           "and for a column of increasing numbers): name it with --time-column NAME "
-                          "(time_column in TOML) or give the sample rate with --rate-hz N (rate_hz)")
+                          f"(time_column in TOML) or give the sample rate with --rate-hz N (rate_hz){hint}")
     unit_how = "given" if unit is not None else "from its name"
     unit = accel_unit(unit) if unit is not None else unit_in_name(column, accel_unit)
     if unit is None:
