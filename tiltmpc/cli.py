@@ -147,6 +147,7 @@ def _cmd_solve(args) -> int:
                                "these in its TOML")
         say.step(f"loading {args.problem} ...")
         problem = load_problem(args.problem)
+        say.note(f"signal: {problem.signal.provenance}")
     else:
         problem = _adhoc_problem(args, say)
     method = args.method or problem.method
