@@ -125,6 +125,11 @@ def test_ms_time_column_at_1khz_is_refused_with_the_fix(tmp_path):
     with pytest.raises(SignalError, match=r"step of 10 s|stepping by 10 s"):
         load_csv(p2, "ay")
     assert load_csv(p2, "ay", time_unit="MS").duration == pytest.approx(4.99)
+    # the reverse: a seconds column at 50 Hz declared as ms would be a 15 kHz, 0.1 s signal
+    p4 = _ramp_csv(tmp_path / "s.csv", np.round(np.arange(0, 5, 0.02), 2))
+    with pytest.raises(SignalError, match=r"50000 Hz is faster than any driving log; it looks like s: "
+                                          r"pass --time-unit s"):
+        load_csv(p4, "ay", time_unit="ms")
     # the unit a column name carries is used: 'time (ms)'
     p3 = _ramp_csv(tmp_path / "named.csv", np.arange(0, 5000, 10), header="time (ms),ay")
     assert load_csv(p3, "ay").duration == pytest.approx(4.99)

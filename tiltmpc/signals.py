@@ -29,6 +29,8 @@ MAX_SAMPLES_ENV = "TILTMPC_MAX_SAMPLES"
 DEFAULT_MAX_SAMPLES = 4_000_000
 #: a time step at least this long [s] is not a driving signal's (likely ms read as s)
 SLOWEST_STEP_S = 1.0
+#: a time step shorter than this [s] (above 10 kHz) is not a driving log's either (s read as ms)
+FASTEST_STEP_S = 1e-4
 @dataclass(frozen=True)
 class Signal:
     t: np.ndarray        # [s], uniform, t[0] = 0
@@ -154,16 +156,23 @@ def resample(t, a, rate_hz: float = DEFAULT_RATE_HZ, max_gap_s: float = 1.0, nam
 
 def check_time_base(t_s, column: str, unit: str, where: str) -> None:
     """Refuse a time axis whose median step is >= 1 s: a driving log is sampled faster, and such a
-    step is nearly always milliseconds (or a sample counter) read as seconds."""
+    step is nearly always milliseconds (or a sample counter) read as seconds; likewise a step
+    under 0.1 ms (seconds read as ms or us).  The error names the likely unit."""
     t_s = np.asarray(t_s, float)
     d = np.diff(t_s[np.isfinite(t_s)])
     d = d[d > 0]
     if d.size == 0:
         return
     step = float(np.median(d))
+    cur = time_factor(unit)
+    if step < FASTEST_STEP_S:
+        bigger = next((u for u, f in sorted(TIME_UNITS.items(), key=lambda x: x[1])
+                       if f > cur and FASTEST_STEP_S <= step / cur * f < SLOWEST_STEP_S), "s")
+        raise SignalError(f"{where}: time column {column!r} read in {unit} has a median step of {step / cur:g} "
+                          f"{unit}: {1 / step:.0f} Hz is faster than any driving log; it looks like {bigger}: "
+                          f"pass --time-unit {bigger} (time_unit = \"{bigger}\" in the problem's [signal])")
     if step < SLOWEST_STEP_S:
         return
-    cur = time_factor(unit)
     raw = step / cur
     integer = bool(np.all(t_s[np.isfinite(t_s)] == np.round(t_s[np.isfinite(t_s)])))
     likely = next((u for u, f in sorted(TIME_UNITS.items(), key=lambda x: -x[1])
