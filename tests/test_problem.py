@@ -100,6 +100,7 @@ def test_bad_platform_geometry(tmp_path):
      "unknown keys|unusable"),
     ('[signal]\nkind = "roundabout"\n[reference]\nsorce = "x"\n', r"\[reference\] key 'sorce' \(did you mean 'source'\?\)"),
     ('[signal]\nkind = "roundabout"\n[platform]\nhome_height_m = 0.05\n', "cannot assemble at home: joint cone angle"),
+    ('[signal]\nkind = "roundabout"\n[platform]\nstroke = 0.3\n', r"unknown \[platform\] key 'stroke' \(did you mean 'stroke_m'\?\)"),
 ])
 def test_bad_values_are_problem_errors(tmp_path, body, match):
     p = tmp_path / "p.toml"

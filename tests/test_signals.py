@@ -200,7 +200,7 @@ def test_errors_never_echo_a_line_that_is_not_a_header(tmp_path):
         with pytest.raises(SignalError) as e:
             load_csv(p, **kwargs)
         assert "s3cr3t" not in str(e.value) and "daemon" not in str(e.value)
-        assert str(p) in str(e.value)
+        assert str(p) in str(e.value) and "line 1" in str(e.value)
     # a data cell that is not a number is not quoted either
     q = write(tmp_path / "cell.csv", "t,ay\n0,1\n0.01,s3cr3tvalue\n")
     with pytest.raises(SignalError, match="line 3") as e:

@@ -26,7 +26,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .errors import ProblemError, WorkspaceError
+from .errors import ProblemError, WorkspaceError, unknown_keys_message
 
 PLATFORM_DIR = Path(__file__).resolve().parent.parent / "problems" / "platforms"
 DEFAULT_PLATFORM = "thesis_6upu"
@@ -205,7 +205,7 @@ def platform_from_dict(data: dict, source: str = "<dict>") -> PlatformGeometry:
     kwargs = {}
     for k, v in data.items():
         if k not in keys:
-            raise ProblemError(f"{source}: unknown platform key {k!r}; expected one of {sorted(keys)}")
+            raise ProblemError(f"{source}: {unknown_keys_message('[platform]', [k], keys)}")
         if k in ("name", "provenance"):
             kwargs[keys[k]] = str(v)
             continue

@@ -186,7 +186,7 @@ def load_can(path, column: str = "Lateral Gs", time_column: str = "Seconds", uni
                           "(format = \"racechrono\" in the problem's [signal])")
     for name in (column, time_column):
         if name not in header:
-            raise SignalError(f"{p}: no column {name!r}; {describe_header(header)}")
+            raise SignalError(f"{p}: no column {name!r}; {describe_header(header, header_line)}")
     tu_key = _time_unit(time_unit)
     ukey = _unit_key(unit, column, p)
     picks = {time_column: header.index(time_column), column: header.index(column)}

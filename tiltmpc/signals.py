@@ -217,7 +217,7 @@ def prepare(t, a, lines, *, where: str, column: str, time_column: str, time_unit
     return tu, au, tuple(warns)
 
 
-def _missing_column(path, column: str, header, first) -> SignalError:
+def _missing_column(path, column: str, header, first, line: int) -> SignalError:
     if sniff_racechrono(first):
         return SignalError(f"{path}: looks like a RaceChrono export: use --format racechrono "
                            "(format = \"racechrono\" in the problem's [signal])")
@@ -225,7 +225,7 @@ def _missing_column(path, column: str, header, first) -> SignalError:
     if recognisable_header(header):
         close = difflib.get_close_matches(column, [h.strip() for h in header], 1, 0.6)
         hint = f" (did you mean {close[0]!r}?)" if close else ""
-    return SignalError(f"{path}: no column {column!r}{hint}; {describe_header(header)}")
+    return SignalError(f"{path}: no column {column!r}{hint}; {describe_header(header, line)}")
 
 
 def load_csv(path, column: str, unit: str | None = None, time_column: str | None = None,
@@ -248,14 +248,14 @@ def load_csv(path, column: str, unit: str | None = None, time_column: str | None
     header = [h.strip() for h in header]
     data_head = [r for _, r in first[skip_rows + 1 + rows_after_header:]]
     if column not in header:
-        raise _missing_column(path, column, header, first)
+        raise _missing_column(path, column, header, first, header_line)
     if not any(any(c.strip() for c in r) for r in data_head):
         raise SignalError(f"{path}: CSV has a header but no data rows")
     how = "given"
     if time_column is None:
         time_column, how = detect_time_column(header, data_head, column)
     elif time_column not in header:
-        raise SignalError(f"{path}: no time column {time_column!r}; {describe_header(header)}")
+        raise SignalError(f"{path}: no time column {time_column!r}; {describe_header(header, header_line)}")
     if time_column is None and not rate_hz:
         named = [h for h in header if h and h.lower() in TIME_NAMES]
         hint = (f"; {named[0]!r} holds no plain numbers: for date-times use --format can --time-column "

@@ -55,11 +55,11 @@ def recognisable_header(fields) -> bool:
     return len(names) > 1 or " " not in names[0]
 
 
-def describe_header(fields) -> str:
-    """``columns are [...]`` for a header, else a sentence that does not show the line."""
+def describe_header(fields, line: int = 1) -> str:
+    """``columns are [...]`` for a header, else a sentence naming the line without showing it."""
     if recognisable_header(fields):
         return f"columns are {[f.strip() for f in fields if f.strip()]}"
-    return "its header line is not a list of column names (not shown)"
+    return f"its header, line {line}, is not a list of column names (not shown)"
 
 
 def lines_text(lines, limit: int = 8) -> str:
