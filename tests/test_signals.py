@@ -217,7 +217,7 @@ def test_sample_limit_is_checked_before_building(tmp_path, monkeypatch):
     # CSV rows: beyond the limit is an error; the limit is overridable by the environment
     p = _ramp_csv(tmp_path / "rows.csv", np.round(np.arange(0, 30, 0.01), 2))
     monkeypatch.setenv("TILTMPC_MAX_SAMPLES", "1000")
-    with pytest.raises(SignalError, match=r"rows.csv: (about|more than) .*limit of 1000 data rows"):
+    with pytest.raises(SignalError, match=r"rows.csv: 3000 lines after the header .*more than the limit of 1000 data rows"):
         load_csv(p, "ay")
     with pytest.raises(SignalError, match="more than the limit of 1000"):
         trapezoid_cue([Segment(6, 1.5, 4.5, 0.09)], 1.0, 20.0)

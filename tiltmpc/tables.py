@@ -25,7 +25,6 @@ from .errors import SignalError
 #: time names recognised as the time column (case-insensitive, a unit in brackets allowed), in order
 TIME_NAMES = ("t", "time", "time_s", "t_s", "elapsed_time", "elapsed", "seconds", "secs", "sec",
               "timestamp", "time_stamp")
-_NUMBER = re.compile(r"[+-]?(?:\d+(?:\.\d*)?|\.\d+)(?:[eE][+-]?\d+)?|[+-]?(?:nan|inf|infinity)", re.I)
 _NAME = re.compile(r"[^\W\d][\w .()\[\]/%°²^*#+\-]{0,47}")
 
 
@@ -34,7 +33,12 @@ def number(text: str) -> float | None:
     s = text.strip()
     if not s:
         return float("nan")
-    return float(s) if _NUMBER.fullmatch(s) else None
+    if "_" in s or not s.isascii():        # float() takes '1_0' and non-ASCII digits: a log does not
+        return None
+    try:
+        return float(s)
+    except ValueError:
+        return None
 
 
 def not_a_number(text: str) -> str:
@@ -135,15 +139,14 @@ class Columns:
     width: int                        # the header's field count
 
 
-def estimated_lines(path, probe: int = 1 << 16) -> float:
-    """Line count of a file estimated from its size and its first ``probe`` bytes (no full read)."""
-    p = Path(path)
-    size = p.stat().st_size
-    with p.open("rb") as fh:
-        chunk = fh.read(probe)
-    if len(chunk) >= size:
-        return float(chunk.count(b"\n") + 1)
-    return size / max(len(chunk) / max(chunk.count(b"\n"), 1), 1.0)
+def count_lines(path, chunk: int = 1 << 20) -> int:
+    """Number of lines of a file, counted in binary chunks (about 0.1 s per 100 MB, no decoding)."""
+    n, last = 0, b"\n"
+    with Path(path).open("rb") as fh:
+        while block := fh.read(chunk):
+            n += block.count(b"\n")
+            last = block[-1:]
+    return n + (last != b"\n")
 
 
 def read_columns(path, header_line: int, width: int, picks: dict[str, int], max_rows: int,
@@ -157,10 +160,11 @@ def read_columns(path, header_line: int, width: int, picks: dict[str, int], max_
     """
     start = header_line + 1 if first_line is None else first_line
     parsers = parsers or {}
-    est = estimated_lines(path)
-    if est > 1.25 * max_rows:
-        raise SignalError(f"{path}: about {est:.3g} lines ({Path(path).stat().st_size / 1e6:.0f} MB), more than the "
-                          f"limit of {max_rows} data rows (set TILTMPC_MAX_SAMPLES to raise it, or cut the log)")
+    n_lines = count_lines(path) - start + 1
+    if n_lines > max_rows:
+        raise SignalError(f"{path}: {n_lines} lines after the header ({Path(path).stat().st_size / 1e6:.0f} MB), "
+                          f"more than the limit of {max_rows} data rows (set TILTMPC_MAX_SAMPLES to raise it, "
+                          "or cut the log)")
     vals = {k: array("d") for k in picks}
     lines = array("l")
     ragged = []
