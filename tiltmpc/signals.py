@@ -318,7 +318,7 @@ def trapezoid_cue(segments, t_start: float = 1.0, duration: float = 9.0, rate_hz
     from .trapezoid import segments_to_profile
 
     prof = segments_to_profile(segments, t_start)
-    tr = prof.sample(_grid(duration, rate_hz), r=r)
+    tr = prof.sample(_grid(duration, rate_hz, "trapezoid_cue"), r=r)
     return Signal(tr.t, cue(tr.theta, tr.alpha, r), name="trapezoid_cue",
                   provenance="cue of a thesis trapezoid profile (Eq. 4)")
 
@@ -351,7 +351,7 @@ def roundabout(speed_kmh: float = 25.0, radius_m: float = 20.0, straight_s: floa
             raise SignalError(f"roundabout {name} = {v} must be > 0")
     v = speed_kmh / 3.6
     t_tr = transition_m / v
-    t = _grid(straight_s + t_tr + hold_s, rate_hz)
+    t = _grid(straight_s + t_tr + hold_s, rate_hz, "roundabout")
     s = v * np.clip(t - straight_s, 0.0, None)
     kappa = np.clip(s / transition_m, 0.0, 1.0) / radius_m
     sig = Signal(t, direction * v ** 2 * kappa, name="roundabout",
@@ -392,7 +392,7 @@ def drift(speed_kmh: float = 50.0, radius_m: float = 50.0, curve_deg: float = 90
     factors = [p[2] for p in phases] + [1.0]
     betas = [math.radians(p[3]) for p in phases] + [0.0]
     total = lead_s + sum(durs) + tail_s
-    t = _grid(total, rate_hz)
+    t = _grid(total, rate_hz, "drift")
     edges = lead_s + np.concatenate([[0.0], np.cumsum(durs)])
     # course-rate factor: piecewise constant, blended at each edge; 0 before/after the curve
     f = np.zeros_like(t)
