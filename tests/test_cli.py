@@ -289,3 +289,16 @@ def test_solve_says_what_it_is_doing_on_a_terminal_only(tmp_path, capsys, monkey
     monkeypatch.setattr(sys.stderr, "isatty", lambda: False)
     rc, stdout, err = _solve([str(EXP1), "--method", "baseline", "--out", out, "--no-plot"], capsys)
     assert rc == 0 and "tiltmpc solve:" not in err and "exp1_benchmark: baseline" in stdout
+
+
+def test_ms_time_column_at_the_cli(tmp_path, capsys):
+    # 6 s at 1 kHz stamped in whole milliseconds: refused as seconds, accepted with --time-unit ms
+    p = tmp_path / "ms.csv"
+    p.write_text("time,lat\n" + "\n".join(f"{i},{0.05 if i > 1000 else 0}" for i in range(6001)) + "\n")
+    base = ["--signal", str(p), "--column", "lat", "--method", "baseline", "--no-plot"]
+    rc, _, err = _solve(base + ["--out", str(tmp_path / "a")], capsys)
+    assert rc == 2 and "looks like ms (1000 Hz): pass --time-unit ms (time_unit = \"ms\"" in err
+    assert not (tmp_path / "a").exists()
+    rc, _, err = _solve(base + ["--time-unit", "ms", "--out", str(tmp_path / "b")], capsys)
+    assert rc == 0 and "time 'time' [ms]" in err
+    assert json.loads((tmp_path / "b" / "summary.json").read_text())["signal_duration_s"] == pytest.approx(6.0)
