@@ -127,10 +127,18 @@ def test_compare_totals_by_hand():
     assert t["median_factor"] == pytest.approx(2.0)
     assert t["violations"] == ["p3"]
     assert c.totals["freeform"]["median_factor"] == pytest.approx(3.5)   # factors 0.04/0.008 = 5 and 2
-    from tiltmpc.report import comparison_markdown
+    # max error: p1 0.05/0.1 better, p2 and p3 equal but p3 violates a limit (a loss)
+    assert t["max"]["wins"] == 1 and t["max"]["ties"] == 1 and list(t["max"]["losses"]) == ["p3"]
+    assert t["rms"]["worst_factor"] == pytest.approx(0.5) and t["rms"]["worst_problem"] == "p3"
+    from tiltmpc.compare_report import comparison_markdown
     md = comparison_markdown(c)
-    assert "| p1 | 4.00e-02 | 1.00e-02 | 8.00e-03 | 0.250 | 0.200 |" in md
-    assert "better on 2" in md and "p3 (RMS x2.000)" in md
+    # short table: mg, x bound = RMS / free-form RMS (p1: 10 / 8 mg)
+    assert "| p1 | nlp | 10 | 50 | 1.25 | optimal |" in md
+    assert "| p3 | nlp | 20 | 100 | — | optimal; exceeds a limit by 1 % |" in md
+    assert "RMS better on 2/3, equal on 0, worse on 1 (p3 (×2))" in md
+    assert "MAX better on 1/3, equal on 1, worse on 1 (p3 (×1))" in md
+    assert "median 2, worst 0.5 (p3)" in md and "range" not in md
+    assert md.index("## Totals") < md.index("## Details")
 
 
 def test_cli_batch_and_compare(lib, tmp_path, capsys):
@@ -190,7 +198,7 @@ def test_perception_and_mpc_columns(lib, tmp_path):
     assert float(mpc["mpc_nopreview_rms_error_g"]) >= float(mpc["rms_error_g"]) * 0.999
     write_comparison(out, plot=False)
     text = (out / "comparison.md").read_text()
-    assert "mpc without preview" in text and "perceived RMS baseline [g]" in text
+    assert "mpc without preview" in text and "perceived RMS [g]" in text and "MPC no-preview / full RMS" in text
 
 
 def test_hash_covers_the_platform_file(tmp_path):

@@ -5,42 +5,42 @@
 cluster (``dask="local"`` or a scheduler address; this module is the only dask importer),
 and writes
 
-- ``out_dir/results.csv`` — one row per problem and method (``RESULT_COLUMNS``);
+- ``out_dir/results.csv`` — one row per problem and method (``RESULT_COLUMNS``), rewritten
+  (atomically) as each result finishes; rows of earlier batches into the same folder that this
+  batch does not recompute (other methods, other problems) are kept;
 - ``out_dir/summary.md``  — the same as a Markdown table, with status counts;
-- ``out_dir/<problem>/<method>/`` — ``report.write_solution`` files (trajectory, summary, plot).
+- ``out_dir/<problem>/<method>/`` — ``report.write_solution`` files (trajectory, summary,
+  setpoints, plot) and ``manifest.json``, written last: the files' sizes and SHA-256, the
+  input hash and the row.
 
 A task that fails (problem file that does not load, missing log, solver exception) becomes a
 row with status ``error`` and its message; the batch goes on.  Each row stores the hash of its
 inputs (problem file bytes, signal data file bytes, method, code version = hash of the
-tiltmpc sources); a rerun reuses every row whose hash is unchanged and whose files exist.
+tiltmpc sources); a rerun reuses a result only when its manifest holds the same hash and
+every file still matches its checksum (a truncated or deleted file means recomputing).
+
+Ctrl-C stops at once: queued tasks are cancelled, running workers stopped, finished results
+stay recorded, and the rerun continues from them.  One batch at a time may write into a
+folder (``outdir.FolderLock``); an unusable ``--out`` is refused before anything is solved.
 """
 from __future__ import annotations
 
-import csv
+import contextlib
 import hashlib
 import math
-import sys
 import time
 import tomllib
 import traceback
-from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import dataclass
 from pathlib import Path
 
+from .compare import Comparison, compare, write_comparison  # noqa: F401  (public names of the batch API)
 from .errors import DataMissingError, ProblemError, TiltMpcError
+from .outdir import FolderLock, check_out_dir, drop_manifest, verify_manifest, write_manifest
+from .pool import Progress, execute
 from .problem import METHODS
-
-RESULT_COLUMNS = ["problem", "method", "status", "rms_error_g", "max_abs_error_g", "rms_error_g_lowpass",
-                  "max_abs_error_g_lowpass", "solve_time_s", "build_time_s", "wall_time_s",
-                  "worst_violation", "worst_violation_limit", "violation_rate_deg_s",
-                  "violation_accel_deg_s2", "violation_tilt_deg", "violation_stroke_mm", "axis",
-                  "duration_s", "samples", "n_warnings", "message", "problem_path", "input_hash",
-                  # perceived motion (tiltmpc.vestibular) and MPC step statistics, added later: columns
-                  # are only ever appended
-                  "perceived_rms_error_g", "time_above_rotation_threshold_s", "time_above_canal_threshold_s",
-                  "mpc_step_ms_median", "mpc_step_ms_p99", "mpc_nopreview_rms_error_g"]
-VIOLATION_TOL = 1e-6   # relative excess over a cap that counts as a violation
-
+from .results import (RESULT_COLUMNS, TIMING_COLUMNS, VIOLATION_TOL, cut_text, to_float, kept_rows,  # noqa: F401
+                      merge_rows, read_results, summary_markdown, write_results, write_tables)
 
 @dataclass(frozen=True)
 class Task:
@@ -49,6 +49,11 @@ class Task:
     out_dir: str           # where this task's files go
     input_hash: str
     plot: bool = True
+    result_dir: str = ""   # out_dir relative to the batch folder (the row's key)
+
+
+class BatchInterrupted(KeyboardInterrupt):
+    """Ctrl-C during a batch, after the finished results were recorded (the message says how many)."""
 
 
 @dataclass(frozen=True)
@@ -65,14 +70,7 @@ class BatchResult:
         # (the thesis baseline caps the rate only: its violations are findings, reported, not failures)
         return [r for r in self.rows if r["status"] in ("error", "failed") or
                 (r["method"] != "baseline" and (r["status"] == "violates_limits"
-                                                or _num(r.get("worst_violation")) > VIOLATION_TOL))]
-
-
-def _num(v) -> float:
-    try:
-        return float(v)
-    except (TypeError, ValueError):
-        return math.nan
+                                                or to_float(r.get("worst_violation")) > VIOLATION_TOL))]
 
 
 # ------------------------------------------------------------------------------------------
@@ -159,51 +157,68 @@ def input_hash(problem_path, method: str) -> str:
 # one task (runs in a worker: a pure function of its Task)
 # ------------------------------------------------------------------------------------------
 def run_task(task: Task) -> dict:
-    """Load, solve and write one (problem, method); never raises, an error is a row."""
-    from .fit import solve
-    from .problem import load_problem
-    from .report import write_solution
+    """Load, solve and write one (problem, method); never raises, an error is a row.
 
+    The folder's manifest is dropped first and written last (with the row), so only a task
+    that ran to its end leaves a result a rerun may reuse."""
     t0 = time.perf_counter()
     row = {"problem": Path(task.problem_path).stem, "method": task.method, "status": "error",
-           "problem_path": task.problem_path, "input_hash": task.input_hash, "message": ""}
+           "problem_path": task.problem_path, "input_hash": task.input_hash, "message": "",
+           "result_dir": task.result_dir}
+    files: list[str] = []
     try:
-        problem = load_problem(task.problem_path)
-        row["problem"] = problem.name
-        row.update(axis=problem.axis, duration_s=problem.signal.duration, samples=problem.signal.t.size)
-        result = solve(problem, task.method)
-        write_solution(result, problem, task.out_dir, plot=task.plot)
-        m, v, lim = result.metrics, result.metrics.violations, problem.limits
-        stroke = problem.platform.leg_max - problem.platform.leg_min
-        rel = {"rate": v.rate_rad_s / lim.max_rate, "accel": v.accel_rad_s2 / lim.max_accel,
-               "tilt": v.tilt_rad / lim.max_tilt, "stroke": v.stroke_m / stroke}
-        worst = max(rel, key=rel.get)
-        row.update(status=result.status, rms_error_g=m.rms_error_g, max_abs_error_g=m.max_abs_error_g,
-                   rms_error_g_lowpass=m.rms_error_g_lowpass, max_abs_error_g_lowpass=m.max_abs_error_g_lowpass,
-                   solve_time_s=result.solve_time_s, build_time_s=result.build_time_s,
-                   worst_violation=rel[worst], worst_violation_limit=worst if rel[worst] > VIOLATION_TOL else "",
-                   violation_rate_deg_s=math.degrees(v.rate_rad_s),
-                   violation_accel_deg_s2=math.degrees(v.accel_rad_s2),
-                   violation_tilt_deg=math.degrees(v.tilt_rad), violation_stroke_mm=1e3 * v.stroke_m,
-                   n_warnings=len(result.warnings), message=" | ".join(result.warnings)[:500])
-        for key in ("perceived_rms_error_g", "time_above_rotation_threshold_s", "time_above_canal_threshold_s",
-                    "mpc_step_ms_median", "mpc_step_ms_p99"):
-            if key in result.extra:
-                row[key] = result.extra[key]
-        if task.method == "mpc":     # what a live driver without preview would lose (issue 6)
-            from dataclasses import replace
-            live = replace(problem, settings=replace(problem.settings, mpc_preview="none"))
-            row["mpc_nopreview_rms_error_g"] = solve(live, "mpc").metrics.rms_error_g
+        drop_manifest(task.out_dir)
+        files = _solve_into(task, row)
     except DataMissingError as exc:      # a recorded log absent from this machine: not a failure
         row["status"] = "skipped"
-        row["message"] = f"{type(exc).__name__}: {exc}"[:500]
+        row["message"] = cut_text(f"{type(exc).__name__}: {exc}")
     except TiltMpcError as exc:
-        row["message"] = f"{type(exc).__name__}: {exc}"[:500]
+        row["message"] = cut_text(f"{type(exc).__name__}: {exc}")
     except Exception as exc:   # a bug or a library failure: record it, keep the batch going
         tb = traceback.extract_tb(exc.__traceback__)[-1]
-        row["message"] = f"{type(exc).__name__}: {exc} (at {Path(tb.filename).name}:{tb.lineno})"[:500]
+        row["message"] = cut_text(f"{type(exc).__name__}: {exc} (at {Path(tb.filename).name}:{tb.lineno})")
     row["wall_time_s"] = time.perf_counter() - t0
+    try:
+        Path(task.out_dir).mkdir(parents=True, exist_ok=True)
+        write_manifest(task.out_dir, files, input_hash=task.input_hash, row=row)
+    except OSError as exc:      # the row is still reported; without a manifest it is not reused
+        row["message"] = cut_text(f"{row['message']} | result not recorded: {exc}".lstrip(" |"))
     return row
+
+
+def _solve_into(task: Task, row: dict) -> list[str]:
+    """Solve the task, write its files, fill ``row``; return the names of the files written."""
+    from .fit import solve
+    from .problem import load_problem
+    from .report import solution_files, write_solution
+
+    problem = load_problem(task.problem_path)
+    row["problem"] = problem.name
+    row.update(axis=problem.axis, duration_s=problem.signal.duration, samples=problem.signal.t.size)
+    result = solve(problem, task.method)
+    m, v, lim = result.metrics, result.metrics.violations, problem.limits
+    stroke = problem.platform.leg_max - problem.platform.leg_min
+    rel = {"rate": v.rate_rad_s / lim.max_rate, "accel": v.accel_rad_s2 / lim.max_accel,
+           "tilt": v.tilt_rad / lim.max_tilt, "stroke": v.stroke_m / stroke}
+    worst = max(rel, key=rel.get)
+    row.update(status=result.status, rms_error_g=m.rms_error_g, max_abs_error_g=m.max_abs_error_g,
+               rms_error_g_lowpass=m.rms_error_g_lowpass, max_abs_error_g_lowpass=m.max_abs_error_g_lowpass,
+               solve_time_s=result.solve_time_s, build_time_s=result.build_time_s,
+               worst_violation=rel[worst], worst_violation_limit=worst if rel[worst] > VIOLATION_TOL else "",
+               violation_rate_deg_s=math.degrees(v.rate_rad_s),
+               violation_accel_deg_s2=math.degrees(v.accel_rad_s2),
+               violation_tilt_deg=math.degrees(v.tilt_rad), violation_stroke_mm=1e3 * v.stroke_m,
+               n_warnings=len(result.warnings), message=cut_text(" | ".join(result.warnings)))
+    for key in ("perceived_rms_error_g", "time_above_rotation_threshold_s", "time_above_canal_threshold_s",
+                "mpc_step_ms_median", "mpc_step_ms_p99"):
+        if key in result.extra:
+            row[key] = result.extra[key]
+    if task.method == "mpc":     # what a live driver without preview would lose
+        from dataclasses import replace
+        live = replace(problem, settings=replace(problem.settings, mpc_preview="none"))
+        row["mpc_nopreview_rms_error_g"] = solve(live, "mpc").metrics.rms_error_g
+    write_solution(result, problem, task.out_dir, plot=task.plot, manifest=False)
+    return solution_files(task.out_dir)
 
 
 # ------------------------------------------------------------------------------------------
@@ -225,239 +240,76 @@ def plan(paths, methods, out_dir, plot: bool = True) -> list[Task]:
         # two problems with one file name (in different folders) get their folder in the name
         slug = _slug(f.stem if stems.count(f.stem) == 1 else f"{f.parent.name}_{f.stem}")
         for m in methods:
-            tasks.append(Task(str(f), m, str(out / slug / m), input_hash(f, m), plot))
+            tasks.append(Task(str(f), m, str(out / slug / m), input_hash(f, m), plot, f"{slug}/{m}"))
     return tasks
 
 
-def read_results(out_dir) -> list[dict]:
-    p = Path(out_dir) / "results.csv"
-    if not p.is_file():
-        return []
-    with p.open(newline="") as fh:
-        return list(csv.DictReader(fh))
+def _reusable(task: Task) -> dict | None:
+    """The recorded row of a complete result of the same inputs, else None.
 
-
-def _reusable(task: Task, previous: dict) -> dict | None:
-    row = previous.get((task.problem_path, task.method))
-    if row is None or row.get("input_hash") != task.input_hash:
+    Complete: the manifest parses, names this input hash, and every file it lists has its
+    recorded size and SHA-256; a solved result must list its trajectory and summary."""
+    m = verify_manifest(task.out_dir)
+    if m is None or m.get("input_hash") != task.input_hash or not isinstance(m.get("row"), dict):
         return None
-    if row.get("status") not in ("error", "skipped") and not (Path(task.out_dir) / "summary.json").is_file():
+    row = dict(m["row"])
+    if row.get("status") not in ("error", "skipped") and not {"summary.json", "trajectory.csv"} <= set(m["files"]):
         return None
+    row.update(problem_path=task.problem_path, result_dir=task.result_dir)
     return row
-
-
-class Progress:
-    """A one-line progress bar on stderr (no dependency); silent when disabled."""
-
-    def __init__(self, total: int, enabled: bool = True, stream=None):
-        self.total, self.done, self.enabled = total, 0, enabled
-        self.stream = stream or sys.stderr
-        self.t0 = time.perf_counter()
-
-    def update(self, label: str = "") -> None:
-        self.done += 1
-        if not self.enabled:
-            return
-        frac = self.done / max(self.total, 1)
-        bar = "#" * int(30 * frac)
-        el = time.perf_counter() - self.t0
-        self.stream.write(f"\r[{bar:<30}] {self.done}/{self.total} {el:6.1f} s  {label[:40]:<40}")
-        if self.done == self.total:
-            self.stream.write("\n")
-        self.stream.flush()
-
-
-def _execute(tasks, jobs: int, dask, progress: Progress):
-    if not tasks:
-        return
-    if dask:
-        yield from _execute_dask(tasks, jobs, dask, progress)
-        return
-    if jobs <= 1:
-        for t in tasks:
-            row = run_task(t)
-            progress.update(f"{row['problem']} {row['method']}")
-            yield row
-        return
-    with ProcessPoolExecutor(max_workers=jobs) as pool:
-        futs = [pool.submit(run_task, t) for t in tasks]
-        for f in as_completed(futs):
-            row = f.result()
-            progress.update(f"{row['problem']} {row['method']}")
-            yield row
-
-
-def _execute_dask(tasks, jobs: int, address: str, progress: Progress):
-    try:
-        from distributed import Client, LocalCluster, as_completed as dask_completed
-    except ImportError:
-        raise ProblemError("--dask needs the dask extra: pip install 'tiltmpc[dask]'") from None
-    cluster = None
-    try:
-        if address == "local":
-            cluster = LocalCluster(n_workers=max(jobs, 1), threads_per_worker=1, processes=True,
-                                   dashboard_address=None)
-            client = Client(cluster)
-        else:
-            client = Client(address, timeout=10)
-    except OSError as exc:
-        raise ProblemError(f"cannot reach the Dask scheduler at {address!r}: {exc}") from None
-    try:
-        futs = client.map(run_task, tasks, pure=False)
-        for f in dask_completed(futs):
-            row = f.result()
-            progress.update(f"{row['problem']} {row['method']}")
-            yield row
-    finally:
-        client.close()
-        if cluster is not None:
-            cluster.close()
 
 
 def run_batch(paths, methods=("baseline", "nlp", "freeform"), out_dir="batch_out", jobs: int = 1,
               dask: str | None = None, force: bool = False, plot: bool = True,
               progress: bool = True) -> BatchResult:
-    """Solve every problem under ``paths`` with every method; write results.csv and summary.md."""
+    """Solve every problem under ``paths`` with every method; record results.csv as each result
+    finishes and summary.md at the end (also after a Ctrl-C, which raises BatchInterrupted)."""
     if not isinstance(jobs, int) or jobs < 1:
         raise ProblemError(f"jobs = {jobs!r} must be an integer >= 1")
+    for m in methods:
+        if m not in METHODS:
+            raise ProblemError(f"method {m!r} is not one of {METHODS}")
     t0 = time.perf_counter()
-    out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
-    tasks = plan(paths, list(methods), out, plot)
-    previous = {} if force else {(r.get("problem_path"), r.get("method")): r for r in read_results(out)}
-    rows: dict[tuple[str, str], dict] = {}
-    todo = []
-    for t in tasks:
-        old = _reusable(t, previous)
-        if old is not None:
-            rows[(t.problem_path, t.method)] = old
-        else:
-            todo.append(t)
-    # longest first (previous wall times where known, else a per-method guess): shorter tail
-    guess = {"baseline": 1.0, "freeform": 5.0, "nlp": 10.0, "mpc": 5.0}
-    old_rows = {(r.get("problem_path"), r.get("method")): r for r in read_results(out)}
-    def cost(t):
-        w = _num(old_rows.get((t.problem_path, t.method), {}).get("wall_time_s"))
-        return w if math.isfinite(w) else guess.get(t.method, 5.0)
-    todo.sort(key=cost, reverse=True)
-    bar = Progress(len(todo), progress and bool(todo))
-    for row in _execute(todo, jobs, dask, bar):
-        rows[(row["problem_path"], row["method"])] = row
-    ordered = [rows[(t.problem_path, t.method)] for t in tasks]
-    write_results(out, ordered)
-    (out / "summary.md").write_text(summary_markdown(ordered))
+    out = check_out_dir(out_dir)
+    with FolderLock(out) as lock:
+        tasks = plan(paths, list(methods), out, plot)
+        previous = read_results(out)
+        kept = kept_rows(previous, tasks)
+        rows: dict[str, dict] = {}
+        todo = []
+        for t in tasks:
+            old = None if force else _reusable(t)
+            if old is not None:
+                rows[t.result_dir] = old
+            else:
+                todo.append(t)
+        todo.sort(key=_cost_guess(previous), reverse=True)   # longest first: a shorter tail
+        bar = Progress(len(todo), progress and bool(todo))
+        try:
+            stream = execute(run_task, todo, jobs, dask, bar, keep_fd=lock.fd,
+                             discard=lambda t: drop_manifest(t.out_dir))
+            with contextlib.closing(stream):
+                for row in stream:
+                    rows[row["result_dir"]] = row
+                    write_results(out, merge_rows(tasks, rows, kept))
+        except KeyboardInterrupt:
+            bar.stop()
+            write_tables(out, merge_rows(tasks, rows, kept))
+            raise BatchInterrupted(f"{len(rows)} of {len(tasks)} results recorded in "
+                                   f"{out / 'results.csv'}; rerun the same command to continue") from None
+        write_tables(out, merge_rows(tasks, rows, kept))
+    ordered = [rows[t.result_dir] for t in tasks]
     return BatchResult(tuple(ordered), str(out), time.perf_counter() - t0, len(tasks) - len(todo), len(todo))
 
 
-def _fmt(v) -> str:
-    if isinstance(v, float):
-        return f"{v:.6g}" if math.isfinite(v) else ""
-    return "" if v is None else str(v)
+def _cost_guess(previous: list[dict]):
+    """Sort key: a task's previous wall time where known, else a per-method guess [s]."""
+    guess = {"baseline": 1.0, "freeform": 5.0, "nlp": 10.0, "mpc": 5.0}
+    old = {(r.get("problem_path"), r.get("method")): r for r in previous}
+
+    def cost(t: Task) -> float:
+        w = to_float(old.get((t.problem_path, t.method), {}).get("wall_time_s"))
+        return w if math.isfinite(w) else guess.get(t.method, 5.0)
+    return cost
 
 
-def write_results(out_dir, rows) -> None:
-    with (Path(out_dir) / "results.csv").open("w", newline="") as fh:
-        w = csv.DictWriter(fh, RESULT_COLUMNS, extrasaction="ignore")
-        w.writeheader()
-        for r in rows:
-            w.writerow({k: _fmt(r.get(k)) for k in RESULT_COLUMNS})
-
-
-def summary_markdown(rows) -> str:
-    """Markdown: status counts and one line per (problem, method)."""
-    counts: dict[str, int] = {}
-    for r in rows:
-        counts[r["status"]] = counts.get(r["status"], 0) + 1
-    lines = ["# Batch summary", "", "Status counts: " + ", ".join(f"{k} {v}" for k, v in sorted(counts.items())), "",
-             "| problem | method | status | RMS [g] | max [g] | worst violation | solve [s] | note |",
-             "|---|---|---|---:|---:|---:|---:|---|"]
-    for r in rows:
-        wv = _num(r.get("worst_violation"))
-        wv_s = "—" if not math.isfinite(wv) else ("none" if wv <= VIOLATION_TOL else
-                                                   f"{100 * wv:.2g} % ({r.get('worst_violation_limit')})")
-        note = str(r.get("message") or "").replace("|", "/")[:120]
-        lines.append(f"| {r['problem']} | {r['method']} | {r['status']} | {_g(r.get('rms_error_g'))} | "
-                     f"{_g(r.get('max_abs_error_g'))} | {wv_s} | {_g(r.get('solve_time_s'), 2)} | {note} |")
-    return "\n".join(lines) + "\n"
-
-
-def _g(v, digits: int = 3) -> str:
-    x = _num(v)
-    return "—" if not math.isfinite(x) else (f"{x:.{digits}f}" if digits <= 2 else f"{x:.{digits}e}")
-
-
-# ------------------------------------------------------------------------------------------
-# comparison against the baseline
-# ------------------------------------------------------------------------------------------
-@dataclass(frozen=True)
-class Comparison:
-    """Per problem: each method's row; totals of the NLP (and free-form) against the baseline."""
-
-    problems: tuple[dict, ...]      # {"problem", "methods": {method: row}, "nlp_rms_ratio", ...}
-    methods: tuple[str, ...]
-    totals: dict
-
-
-def _ratio(rows, method: str, key: str) -> float:
-    b, m = rows.get("baseline"), rows.get(method)
-    if b is None or m is None or b.get("status") in ("error", "skipped") or m.get("status") in ("error", "skipped"):
-        return math.nan
-    vb, vm = _num(b.get(key)), _num(m.get(key))
-    return vm / vb if vb > 0 else (1.0 if vm == vb else math.inf)
-
-
-def compare(rows_or_dir) -> Comparison:
-    """Baseline vs NLP vs free-form (vs MPC) per problem: error ratios (method / baseline, < 1 is
-    better), and totals: on how many problems the NLP beats the baseline and the median factor
-    baseline RMS / NLP RMS."""
-    rows = read_results(rows_or_dir) if isinstance(rows_or_dir, (str, Path)) else list(rows_or_dir)
-    if not rows:
-        raise ProblemError(f"no results to compare in {rows_or_dir!s} (run `tiltmpc batch` first)")
-    order = [m for m in METHODS if any(r["method"] == m for r in rows)]
-    by: dict[str, dict] = {}
-    for r in rows:
-        by.setdefault(r["problem"], {})[r["method"]] = r
-    problems, totals = [], {}
-    for name, rs in by.items():
-        e = {"problem": name, "methods": rs}
-        for m in order:
-            if m != "baseline":
-                e[f"{m}_rms_ratio"] = _ratio(rs, m, "rms_error_g")
-                e[f"{m}_max_ratio"] = _ratio(rs, m, "max_abs_error_g")
-        problems.append(e)
-    for m in order:
-        if m == "baseline":
-            continue
-        ratios = [(e["problem"], e[f"{m}_rms_ratio"]) for e in problems if math.isfinite(e[f"{m}_rms_ratio"])]
-        # a result that violates a limit must not be sent to a platform: it wins nothing (a loss)
-        bad = {e["problem"] for e in problems if m in e["methods"]
-               and (_num(e["methods"][m].get("worst_violation")) > VIOLATION_TOL
-                    or e["methods"][m].get("status") == "violates_limits")}
-        wins = [p for p, r in ratios if r < 1 - 1e-6 and p not in bad]
-        ties = [p for p, r in ratios if abs(r - 1) <= 1e-6 and p not in bad]
-        losses = {p: r for p, r in ratios if r > 1 + 1e-6 or p in bad}
-        factors = sorted(1 / r for _, r in ratios if r > 0)
-        viol = [e["problem"] for e in problems if m in e["methods"]
-                and _num(e["methods"][m].get("worst_violation")) > VIOLATION_TOL]
-        totals[m] = {"compared": len(ratios), "wins": len(wins), "ties": len(ties), "losses": losses,
-                     "median_factor": _median(factors), "min_factor": factors[0] if factors else math.nan,
-                     "max_factor": factors[-1] if factors else math.nan, "violations": viol}
-    return Comparison(tuple(problems), tuple(order), totals)
-
-
-def _median(xs) -> float:
-    if not xs:
-        return math.nan
-    n = len(xs)
-    return xs[n // 2] if n % 2 else 0.5 * (xs[n // 2 - 1] + xs[n // 2])
-
-
-def write_comparison(out_dir, plot: bool = True) -> Comparison:
-    """``out_dir/comparison.md`` (and ``comparison.png``) from ``out_dir/results.csv``."""
-    from .report import comparison_markdown, plot_comparison
-
-    comp = compare(out_dir)
-    (Path(out_dir) / "comparison.md").write_text(comparison_markdown(comp))
-    if plot:
-        plot_comparison(comp, Path(out_dir) / "comparison.png")
-    return comp

@@ -60,6 +60,7 @@ def _adhoc_problem(args):
 
 def _cmd_solve(args) -> int:
     from .fit import solve
+    from .outdir import check_out_dir
     from .problem import load_problem
     from .report import write_solution
 
@@ -75,6 +76,7 @@ def _cmd_solve(args) -> int:
             from .errors import ProblemError
             raise ProblemError(f"{', '.join(given)} only apply to an ad hoc --signal; a problem file sets "
                                "these in its TOML")
+    check_out_dir(args.out)           # refused before anything is solved
     problem = load_problem(args.problem) if args.problem else _adhoc_problem(args)
     result = solve(problem, args.method)
     summary = write_solution(result, problem, args.out, plot=not args.no_plot)
@@ -88,7 +90,8 @@ def _cmd_solve(args) -> int:
 def _add_platform_parser(sub) -> None:
     p = sub.add_parser("platform", help="workspace report of a platform: leg limits, reachable tilt, leg force")
     p.add_argument("platform", nargs="?", default=None, help="platform name or TOML (default thesis_6upu)")
-    p.add_argument("--out", default=".", help="directory for reachable_tilt.png and platform.json (default .)")
+    p.add_argument("--out", default=None, help="also write platform.json and reachable_tilt.png into this "
+                   "directory (default: print only, write nothing)")
     p.add_argument("--directions", type=int, default=72, help="tilt-axis directions to scan (default 72)")
     p.add_argument("--no-plot", action="store_true", help="skip reachable_tilt.png")
     p.set_defaults(handler=_cmd_platform)
@@ -103,6 +106,9 @@ def _cmd_platform(args) -> int:
 
     if not 4 <= args.directions <= 3600:
         raise ProblemError(f"--directions = {args.directions} must lie in [4, 3600]")
+    if args.out is not None:
+        from .outdir import check_out_dir
+        check_out_dir(args.out)
     geom = load_platform(args.platform)
     s = workspace_summary(geom, args.directions)
     print(f"platform {s['platform']}")
@@ -112,10 +118,14 @@ def _cmd_platform(args) -> int:
     print(f"  max pitch            +-{math.degrees(s['max_pitch_rad']):.2f} deg")
     print(f"  max tilt, any axis   {math.degrees(s['max_tilt_any_direction_rad']):.2f} deg")
     print(f"  static leg force     {s['static_leg_force_n']:.1f} N (payload {geom.payload_mass:g} kg at home)")
+    if args.out is None:
+        print("(printed only; give --out DIR to also write platform.json and reachable_tilt.png)")
+        return 0
+    from .outdir import write_text
     out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
     data = {k: (v.tolist() if hasattr(v, "tolist") else v) for k, v in s.items()}
-    (out / "platform.json").write_text(json.dumps(data, indent=2) + "\n")
+    write_text(out / "platform.json", json.dumps(data, indent=2) + "\n")
+    print(f"  -> {out / 'platform.json'}")
     if not args.no_plot:
         from .report import plot_reachable_tilt
         plot_reachable_tilt(s["directions_rad"], s["reachable_tilt_rad"], out / "reachable_tilt.png",
@@ -175,15 +185,31 @@ def _cmd_batch(args) -> int:
           f"-> {Path(args.out) / 'results.csv'}")
     for r in res.failed:
         print(f"failed: {r['problem']} {r['method']}: {r['status']} {r.get('message') or ''}"[:300], file=sys.stderr)
+    _print_skipped(res.rows)
     if args.compare:
         _print_totals(write_comparison(args.out, plot=not args.no_plot), args.out)
     return 1 if res.failed else 0
 
 
+def _print_skipped(rows) -> None:
+    """One line per skipped problem: its methods and the reason (a log not on this machine)."""
+    by: dict[str, tuple[list, str]] = {}
+    for r in rows:
+        if r["status"] == "skipped":
+            by.setdefault(r["problem"], ([], r.get("message") or ""))[0].append(r["method"])
+    if by:
+        n = sum(len(ms) for ms, _ in by.values())
+        print(f"skipped {n} results of {len(by)} problems (not counted in any total; see README, Real logs):")
+    for p, (ms, why) in by.items():
+        print(f"  skipped: {p} ({', '.join(ms)}): {why}")
+
+
 def _print_totals(comp, out) -> None:
     for m, t in comp.totals.items():
-        print(f"{m} vs baseline: better on {t['wins']}/{t['compared']} problems, worse on {len(t['losses'])}, "
-              f"median RMS factor {t['median_factor']:.2f}")
+        r, x = t["rms"], t["max"]
+        print(f"{m} vs baseline: RMS better on {r['wins']}/{r['compared']} problems (worse on {len(r['losses'])}), "
+              f"max better on {x['wins']}/{x['compared']} (worse on {len(x['losses'])}); RMS factor median "
+              f"{r['median_factor']:.3g}, worst {r['worst_factor']:.3g}")
     print(f"-> {Path(out) / 'comparison.md'}")
 
 
@@ -214,8 +240,8 @@ def main(argv=None) -> int:
     except TiltMpcError as exc:
         print(f"tiltmpc {args.command}: error: {exc}", file=sys.stderr)
         return 2
-    except KeyboardInterrupt:
-        print("interrupted", file=sys.stderr)
+    except KeyboardInterrupt as exc:
+        print(f"tiltmpc {args.command}: interrupted" + (f": {exc}" if str(exc) else ""), file=sys.stderr)
         return 130
 
 

@@ -27,6 +27,11 @@ class DataMissingError(SignalError):
     """
 
 
+class OutputError(TiltMpcError):
+    """An output folder or file cannot be used (a file where a folder is needed, no write
+    permission, a folder another batch is writing to)."""
+
+
 class WorkspaceError(TiltMpcError, ValueError):
     """A pose or trajectory leaves the platform's workspace.
 

@@ -44,8 +44,23 @@ def reach_tilt(problem: Problem) -> float:
     return min(problem.limits.max_tilt, -lo, hi)
 
 
+def suggested_scale(problem: Problem) -> float | None:
+    """The largest absolute signal scale whose peak fits g sin(theta_max), or None if it fits.
+
+    The signal may already be scaled (``Signal.scale``): with peak ``p`` after that scale ``s``,
+    the answer is ``s * g sin(theta_max) / p``, rounded down to 3 significant digits (so that
+    passing it as the scale brings every sample within reach)."""
+    a_max = G * math.sin(reach_tilt(problem))
+    peak = float(np.max(np.abs(problem.signal.a)))
+    if peak <= a_max * (1 + 1e-9):
+        return None
+    s = getattr(problem.signal, "scale", 1.0) * a_max / peak
+    q = 10.0 ** (math.floor(math.log10(s)) - 2)
+    return math.floor(s / q * (1 + 1e-12)) * q
+
+
 def reach_warning(problem: Problem) -> str | None:
-    """Say how much of the signal no tilt can render (|a| > g sin theta_max), and suggest a scale."""
+    """Say how much of the signal no tilt can render (|a| > g sin theta_max), and the scale to pass."""
     th = reach_tilt(problem)
     a_max = G * math.sin(th)
     a = np.abs(problem.signal.a)
@@ -53,13 +68,23 @@ def reach_warning(problem: Problem) -> str | None:
     if not np.any(out):
         return None
     peak = float(a.max())
-    ratio = a_max / peak
-    digits = max(2 - int(math.floor(math.log10(ratio))) - 1, 2)
-    scale = math.floor(ratio * 10 ** digits) / 10 ** digits
+    applied = getattr(problem.signal, "scale", 1.0)
+    now = f" (the scale applied now is {applied:.6g})" if applied != 1.0 else ""
     hint = " (or check the unit: is it m/s2 read as g?)" if peak > 3 * G else ""
     return (f"{100 * out.mean():.1f} % of the signal ({out.sum()} samples, peak {peak / G:.3f} g) exceeds "
             f"the largest renderable {a_max / G:.3f} g (tilt {math.degrees(th):.2f} deg); "
-            f"try scale <= {scale:.{digits}f}{hint}")
+            f"try scale <= {suggested_scale(problem):.3g}{now}{hint}")
+
+
+def final_state(traj: TiltTrajectory) -> dict:
+    """Tilt [rad], rate [rad/s] and angular acceleration [rad/s^2] at the last sample, and
+    whether that is rest: |tilt| <= 0.1 deg, |rate| <= 0.1 deg/s, |accel| <= 1 deg/s^2 (well
+    under the 3 deg/s rate threshold: a platform there can stop without a perceptible jolt)."""
+    th, om, al = (float(x[-1]) for x in (traj.theta, traj.omega, traj.alpha))
+    tol = {"tilt_rad": math.radians(0.1), "rate_rad_s": math.radians(0.1), "accel_rad_s2": math.radians(1.0)}
+    at_rest = abs(th) <= tol["tilt_rad"] and abs(om) <= tol["rate_rad_s"] and abs(al) <= tol["accel_rad_s2"]
+    return {"t_s": float(traj.t[-1]), "tilt_rad": th, "rate_rad_s": om, "accel_rad_s2": al,
+            "at_rest": at_rest, "rest_tolerance": tol}
 
 
 def finish(problem: Problem, method: str, status: str, traj: TiltTrajectory, *, segments=None,
@@ -77,8 +102,13 @@ def finish(problem: Problem, method: str, status: str, traj: TiltTrajectory, *, 
         status = "violates_limits"
         warns.append("the trajectory exceeds its limits (worst excess: " + ", ".join(
             f"{k} {x:.3g}" for k, x in v.as_dict().items() if x > 1e-9) + "); it must not be sent to a platform")
+    fs = final_state(traj)
+    if not fs["at_rest"]:
+        warns.append(f"the trajectory ends away from rest at t = {fs['t_s']:.3g} s: tilt "
+                     f"{math.degrees(fs['tilt_rad']):.2f} deg, rate {math.degrees(fs['rate_rad_s']):.2f} deg/s, "
+                     f"accel {math.degrees(fs['accel_rad_s2']):.3g} deg/s^2")
     from .vestibular import perception_metrics
-    extra = {**perception_metrics(traj, problem.signal.a), **dict(extra or {})}
+    extra = {**perception_metrics(traj, problem.signal.a), "final_state": fs, **dict(extra or {})}
     return FitResult(method=method, status=status, trajectory=traj, a_ref=problem.signal.a, metrics=m,
                      segments=tuple(segments) if segments is not None else None, profile=profile,
                      solve_time_s=solve_time_s, build_time_s=build_time_s, iterations=iterations,

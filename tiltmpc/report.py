@@ -7,7 +7,11 @@
 - ``summary.json`` — ``method``, ``status``, ``rms_error_g``, ``max_abs_error_g``, ``solve_time_s``,
   ``limits`` {``max_rate_rad_s``, ``max_accel_rad_s2``, ``max_tilt_rad``}, ``segments`` (trapezoid
   methods) and more;
-- ``plot.png`` — reference vs cue, tilt and rate (thesis Figures II.12-II.16).
+- ``setpoints.csv`` — leg lengths and rates at the controller rate (when inside the stroke);
+- ``plot.png`` — reference vs cue, the cue error in mg, tilt and rate with the limit lines;
+- ``manifest.json`` — written last: size and SHA-256 of each file above (a completion marker).
+
+Every file is written to a temporary name and renamed into place (:mod:`tiltmpc.outdir`).
 """
 from __future__ import annotations
 
@@ -19,8 +23,10 @@ from pathlib import Path
 import numpy as np
 
 from .cue import G
+from .outdir import atomic_path, drop_manifest, remove_stale_temporaries, write_manifest, write_text
 
 TRAJECTORY_HEADER = ["t", "a_ref", "theta", "omega", "alpha", "a_cue"]
+SOLUTION_FILES = ("trajectory.csv", "setpoints.csv", "plot.png", "summary.json")
 
 
 def _jsonable(x):
@@ -76,56 +82,101 @@ def summary_dict(result, problem) -> dict:
 def write_trajectory_csv(path, result) -> None:
     tr = result.trajectory
     cols = [tr.t, result.a_ref, tr.theta, tr.omega, tr.alpha, tr.a_cue]
-    with Path(path).open("w", newline="") as fh:
+    with atomic_path(path) as tmp, tmp.open("w", newline="") as fh:
         w = csv.writer(fh)
         w.writerow(TRAJECTORY_HEADER)
         for row in zip(*cols):
             w.writerow([f"{v:.10g}" for v in row])
 
 
-def write_solution(result, problem, out_dir, plot: bool = True) -> dict:
-    """Write trajectory.csv, summary.json and plot.png into ``out_dir``; return the summary."""
+def write_solution(result, problem, out_dir, plot: bool = True, manifest: bool = True) -> dict:
+    """Write trajectory.csv, setpoints.csv, plot.png and summary.json into ``out_dir``, each
+    atomically, then (``manifest``) ``manifest.json`` last; return the summary.
+
+    The manifest is dropped first, so a folder interrupted while being rewritten is never taken
+    for a complete result; files of an earlier run that this one does not write are removed."""
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
+    drop_manifest(out)
+    remove_stale_temporaries(out)
     write_trajectory_csv(out / "trajectory.csv", result)
     summary = summary_dict(result, problem)
     summary.update(write_setpoints_for(result, problem, out))   # setpoints.csv + platform keys
     if plot:
         plot_solution(result, problem, out / "plot.png")
-    (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
+    else:
+        (out / "plot.png").unlink(missing_ok=True)
+    write_text(out / "summary.json", json.dumps(summary, indent=2) + "\n")
+    if manifest:
+        write_manifest(out, solution_files(out), problem=problem.name, method=result.method)
     return summary
 
 
-def _pyplot():
+def solution_files(out_dir) -> list[str]:
+    """The contract files present in a solution folder (after :func:`write_solution`)."""
+    return [n for n in SOLUTION_FILES if (Path(out_dir) / n).is_file()]
+
+
+def pyplot():
+    """matplotlib.pyplot on the Agg backend (this module is the only matplotlib importer)."""
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
     return plt
 
 
-def plot_solution(result, problem, path) -> None:
-    plt = _pyplot()
-    tr = result.trajectory
-    fig, ax = plt.subplots(3, 1, figsize=(8, 8), sharex=True)
+def save_figure(fig, path, dpi: int = 110) -> None:
+    """PNG written atomically (temporary file + rename)."""
+    with atomic_path(path) as tmp:
+        fig.savefig(tmp, dpi=dpi, format="png", bbox_inches="tight")
+
+
+def solution_figure(result, problem):
+    """Reference vs cue [g], cue error [mg], tilt [deg] and tilt rate [deg/s] with every limit
+    line labelled: tilt cap and stroke-limited tilt, rate cap, and the 3 deg/s perception
+    threshold of tilt rate (Groen & Bles 2004, thesis sec. I.3)."""
+    from .vestibular import ROTATION_THRESHOLD
+
+    plt = pyplot()
+    tr, m, lim = result.trajectory, result.metrics, problem.limits
+    fig, ax = plt.subplots(4, 1, figsize=(9.5, 9.5), sharex=True, height_ratios=[3, 2, 2, 2])
     ax[0].plot(tr.t, result.a_ref / G, "k-", lw=1.2, label="reference")
     ax[0].plot(tr.t, tr.a_cue / G, "C1-", lw=1.0, label=f"cue ({result.method})")
     ax[0].set_ylabel("acceleration [g]")
-    ax[0].legend(loc="best")
-    ax[0].set_title(f"{problem.name}: {result.method}, RMS {result.metrics.rms_error_g:.2e} g, "
-                    f"max {result.metrics.max_abs_error_g:.2e} g ({result.status})")
-    ax[1].plot(tr.t, np.degrees(tr.theta), "C0-")
-    ax[1].axhline(math.degrees(problem.limits.max_tilt), color="r", ls=":", lw=0.8)
-    ax[1].axhline(-math.degrees(problem.limits.max_tilt), color="r", ls=":", lw=0.8)
-    ax[1].set_ylabel("tilt [deg]")
-    ax[2].plot(tr.t, np.degrees(tr.omega), "C2-")
-    for s in (1, -1):
-        ax[2].axhline(s * math.degrees(problem.limits.max_rate), color="r", ls=":", lw=0.8)
-    ax[2].set_ylabel("tilt rate [deg/s]")
-    ax[2].set_xlabel("time [s]")
+    ax[0].set_title(f"{problem.name}: {result.method} ({result.status}), RMS error "
+                    f"{1e3 * m.rms_error_g:.3g} mg, max {1e3 * m.max_abs_error_g:.3g} mg")
+    ax[1].plot(tr.t, 1e3 * (tr.a_cue - result.a_ref) / G, "C3-", lw=1.0, label="cue − reference")
+    ax[1].axhline(0.0, color="k", lw=0.5)
+    ax[1].set_ylabel("error [mg]")
+    ax[2].plot(tr.t, np.degrees(tr.theta), "C0-", label="tilt")
+    _limit_lines(ax[2], math.degrees(lim.max_tilt), "r", ":", f"tilt cap ±{math.degrees(lim.max_tilt):.3g}°")
+    lo, hi = problem.platform.tilt_range(problem.axis)
+    if min(-lo, hi) < lim.max_tilt:
+        ax[2].axhline(math.degrees(hi), color="m", ls="--", lw=0.8, label="stroke limit")
+        ax[2].axhline(math.degrees(lo), color="m", ls="--", lw=0.8)
+    ax[2].set_ylabel("tilt [deg]")
+    ax[3].plot(tr.t, np.degrees(tr.omega), "C2-", label="tilt rate")
+    _limit_lines(ax[3], math.degrees(lim.max_rate), "r", ":", f"rate cap ±{math.degrees(lim.max_rate):.3g}°/s")
+    th = math.degrees(ROTATION_THRESHOLD)
+    _limit_lines(ax[3], th, "0.4", "--", f"perception threshold ±{th:.3g}°/s")
+    ax[3].set_ylabel("tilt rate [deg/s]")
+    ax[3].set_xlabel("time [s]")
     for a in ax:
         a.grid(alpha=0.3)
+        a.legend(loc="upper left", bbox_to_anchor=(1.01, 1.0), fontsize=8, borderaxespad=0.0)
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
+    return fig
+
+
+def _limit_lines(ax, value: float, color, ls, label: str) -> None:
+    ax.axhline(value, color=color, ls=ls, lw=0.9, label=label)
+    ax.axhline(-value, color=color, ls=ls, lw=0.9)
+
+
+def plot_solution(result, problem, path) -> None:
+    plt = pyplot()
+    fig = solution_figure(result, problem)
+    save_figure(fig, path)
     plt.close(fig)
 
 
@@ -144,14 +195,15 @@ def write_setpoints_for(result, problem, out_dir) -> dict:
         path.unlink(missing_ok=True)   # never leave a stale file from an earlier run
         d["setpoints_error"] = str(exc)
         return d
-    write_setpoints_csv(path, sp)
+    with atomic_path(path) as tmp:
+        write_setpoints_csv(tmp, sp)
     d["setpoints_rate_hz"] = sp.rate_hz
     return d
 
 
 def plot_reachable_tilt(directions, tilts, path, title: str = "reachable tilt") -> None:
     """Polar plot of the largest tilt [rad] about each horizontal axis direction [rad from +x]."""
-    plt = _pyplot()
+    plt = pyplot()
     d = np.append(np.asarray(directions, float), directions[0])
     r = np.degrees(np.append(np.asarray(tilts, float), tilts[0]))
     fig = plt.figure(figsize=(5.5, 5.5))
@@ -161,7 +213,7 @@ def plot_reachable_tilt(directions, tilts, path, title: str = "reachable tilt") 
     ax.set_title(f"{title} [deg] (tilt axis azimuth from +x)")
     ax.set_rlim(0, max(r) * 1.1)
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
+    save_figure(fig, path)
     plt.close(fig)
 
 
@@ -169,7 +221,7 @@ def plot_run(t, a_ref, a_measured, dt, path, title: str = "live run") -> None:
     """Reference vs measured head acceleration of a live run (raw and 1 Hz low-passed), in g."""
     from .signals import lowpass
 
-    plt = _pyplot()
+    plt = pyplot()
     a_ref, a_m = np.asarray(a_ref, float) / G, np.asarray(a_measured, float) / G
     a_lp = lowpass(a_m, dt, 1.0)
     fig, (ax, ae) = plt.subplots(2, 1, figsize=(8, 5.5), sharex=True)
@@ -185,100 +237,5 @@ def plot_run(t, a_ref, a_measured, dt, path, title: str = "live run") -> None:
     for a in (ax, ae):
         a.grid(alpha=0.3)
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-
-
-# ------------------------------------------------------------------------------------------
-# batch comparison (tiltmpc.batch.compare): Markdown table and overview figure
-# ------------------------------------------------------------------------------------------
-def _cnum(v) -> float:
-    try:
-        return float(v)
-    except (TypeError, ValueError):
-        return float("nan")
-
-
-def comparison_markdown(comp) -> str:
-    """Per problem: RMS / max error of each method, ratios to the baseline, violations, times."""
-    from .batch import VIOLATION_TOL
-
-    ms = list(comp.methods)
-    others = [m for m in ms if m != "baseline"]
-
-    def f(v, fmt):
-        x = _cnum(v)
-        return fmt.format(x) if math.isfinite(x) else "—"
-
-    has_mpc = "mpc" in ms
-    head = (["problem"] + [f"RMS {m} [g]" for m in ms] + [f"RMS {m}/base" for m in others]
-            + [f"max {m}/base" for m in others] + ["violations"] + [f"t {m} [s]" for m in ms]
-            + [f"perceived RMS {m} [g]" for m in ms] + (["MPC no-preview/full RMS"] if has_mpc else []))
-    lines = ["# Comparison against the plain trapezoid baseline", "",
-             "Ratios are method / baseline (< 1: better than the baseline). Violations list the "
-             f"methods whose worst limit excess is above {VIOLATION_TOL:g} of its cap.", "",
-             "| " + " | ".join(head) + " |", "|" + "---|" + "---:|" * (len(head) - 1)]
-    for e in comp.problems:
-        rs = e["methods"]
-        cells = [e["problem"]]
-        cells += [f(rs[m].get("rms_error_g"), "{:.2e}") if m in rs and rs[m]["status"] not in ("error", "skipped")
-                  else (rs[m]["status"] if m in rs else "—") for m in ms]
-        cells += [f(e.get(f"{m}_rms_ratio"), "{:.3f}") for m in others]
-        cells += [f(e.get(f"{m}_max_ratio"), "{:.3f}") for m in others]
-        viol = [f"{m} {100 * _cnum(rs[m].get('worst_violation')):.2g} % {rs[m].get('worst_violation_limit')}"
-                for m in ms if m in rs and _cnum(rs[m].get("worst_violation")) > VIOLATION_TOL]
-        cells.append(", ".join(viol) or "none")
-        cells += [f(rs[m].get("solve_time_s"), "{:.2f}") if m in rs else "—" for m in ms]
-        cells += [f(rs[m].get("perceived_rms_error_g"), "{:.2e}") if m in rs else "—" for m in ms]
-        if has_mpc:
-            mp = rs.get("mpc", {})
-            full, none = _cnum(mp.get("rms_error_g")), _cnum(mp.get("mpc_nopreview_rms_error_g"))
-            cells.append(f"{none / full:.2f}" if math.isfinite(none) and full > 0 else "—")
-        lines.append("| " + " | ".join(cells) + " |")
-    lines += ["", "## Totals", ""]
-    for m, t in comp.totals.items():
-        losses = ", ".join(f"{p} (RMS x{r:.3f})" for p, r in t["losses"].items()) or "none"
-        lines.append(f"- **{m}** vs baseline on {t['compared']} problems: better on {t['wins']}, equal on "
-                     f"{t['ties']}, worse on {len(t['losses'])} ({losses}); RMS improvement factor "
-                     f"baseline/{m}: median {t['median_factor']:.3g} (range {t['min_factor']:.3g} to "
-                     f"{t['max_factor']:.3g}); problems with a limit violated: "
-                     f"{', '.join(t['violations']) or 'none'}.")
-    if has_mpc:
-        loss = sorted(_cnum(e["methods"]["mpc"].get("mpc_nopreview_rms_error_g")) / _cnum(e["methods"]["mpc"].get("rms_error_g"))
-                      for e in comp.problems if "mpc" in e["methods"]
-                      and _cnum(e["methods"]["mpc"].get("rms_error_g")) > 0
-                      and math.isfinite(_cnum(e["methods"]["mpc"].get("mpc_nopreview_rms_error_g"))))
-        if loss:
-            lines.append(f"- **mpc without preview** (a live driver holding the current value) vs full preview: "
-                         f"RMS x{loss[len(loss) // 2]:.3g} median (range x{loss[0]:.3g} to x{loss[-1]:.3g}) "
-                         f"on {len(loss)} problems.")
-    return "\n".join(lines) + "\n"
-
-
-def plot_comparison(comp, path) -> None:
-    """One overview figure: RMS and max error per problem and method (log scale)."""
-    plt = _pyplot()
-    names = [e["problem"] for e in comp.problems]
-    ms = list(comp.methods)
-    x = np.arange(len(names))
-    w = 0.8 / max(len(ms), 1)
-    fig, ax = plt.subplots(2, 1, figsize=(max(8, 0.55 * len(names) + 2), 8), sharex=True)
-    for k, key, label in ((0, "rms_error_g", "RMS error [g]"), (1, "max_abs_error_g", "max |error| [g]")):
-        for j, m in enumerate(ms):
-            vals = [_cnum(e["methods"].get(m, {}).get(key)) for e in comp.problems]
-            vals = [v if math.isfinite(v) and v > 0 else np.nan for v in vals]
-            ax[k].bar(x + (j - (len(ms) - 1) / 2) * w, vals, w, label=m)
-        ax[k].set_yscale("log")
-        ax[k].set_ylabel(label)
-        ax[k].grid(alpha=0.3, axis="y")
-    t = comp.totals.get("nlp")
-    title = "cue error per problem and method"
-    if t:
-        title += f" — NLP better than baseline on {t['wins']}/{t['compared']}, median x{t['median_factor']:.2f}"
-    ax[0].set_title(title)
-    ax[0].legend(loc="best", fontsize=8)
-    ax[1].set_xticks(x)
-    ax[1].set_xticklabels(names, rotation=60, ha="right", fontsize=8)
-    fig.tight_layout()
-    fig.savefig(path, dpi=100)
+    save_figure(fig, path)
     plt.close(fig)

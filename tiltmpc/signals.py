@@ -25,6 +25,7 @@ class Signal:
     a: np.ndarray        # [m/s^2]
     name: str = ""
     provenance: str = ""
+    scale: float = 1.0   # product of the factors applied by scaled() (hints give absolute scales)
 
     @property
     def dt(self) -> float:
@@ -37,7 +38,7 @@ class Signal:
     def scaled(self, factor: float) -> "Signal":
         if not (math.isfinite(factor) and factor > 0):
             raise SignalError(f"scale = {factor!r} must be a positive finite number")
-        return replace(self, a=self.a * factor)
+        return replace(self, a=self.a * factor, scale=self.scale * factor)
 
     def lowpassed(self, cutoff_hz: float = 1.0) -> "Signal":
         return replace(self, a=lowpass(self.a, self.dt, cutoff_hz))
