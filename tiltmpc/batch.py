@@ -248,12 +248,14 @@ def _reusable(task: Task) -> dict | None:
     """The recorded row of a complete result of the same inputs, else None.
 
     Complete: the manifest parses, names this input hash, and every file it lists has its
-    recorded size and SHA-256; a solved result must list its trajectory and summary."""
+    recorded size and SHA-256; a solved result must list its trajectory and summary (and its
+    plot when plots are asked for)."""
     m = verify_manifest(task.out_dir)
     if m is None or m.get("input_hash") != task.input_hash or not isinstance(m.get("row"), dict):
         return None
     row = dict(m["row"])
-    if row.get("status") not in ("error", "skipped") and not {"summary.json", "trajectory.csv"} <= set(m["files"]):
+    need = {"summary.json", "trajectory.csv"} | ({"plot.png"} if task.plot else set())
+    if row.get("status") not in ("error", "skipped") and not need <= set(m["files"]):
         return None
     row.update(problem_path=task.problem_path, result_dir=task.result_dir)
     return row

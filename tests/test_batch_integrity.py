@@ -1,0 +1,240 @@
+"""Batch results are work: recorded as each finishes, reused only when complete, merged, locked,
+written atomically, and an unusable --out is refused before anything is solved."""
+import csv
+import json
+import os
+import random
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+import tiltmpc.fit
+from tiltmpc.batch import TIMING_COLUMNS, run_batch
+from tiltmpc.cli import main
+from tiltmpc.errors import OutputError
+from tiltmpc.outdir import LOCK_NAME, FolderLock, atomic_path, write_text
+
+ROOT = Path(__file__).resolve().parents[1]
+
+SHORT = """name = "{name}"
+provenance = "test: synthesized speed event"
+axis = "pitch"
+[signal]
+kind = "speed_event"
+speed_kmh = [[0.0, 0.0], [{t}, 10.0]]
+onset_s = 0.3
+lead_s = 0.5
+tail_s = {tail}
+rate_hz = 20.0
+[limits]
+max_rate_deg_s = 6.0
+"""
+
+
+def _lib(d: Path, n: int, tail: float = 1.0) -> Path:
+    d.mkdir(parents=True, exist_ok=True)
+    for k in range(n):
+        (d / f"p{k:02d}.toml").write_text(SHORT.format(name=f"p{k:02d}", t=3.0 + 0.25 * k, tail=tail))
+    return d
+
+
+def _rows(out: Path) -> list[dict]:
+    with (out / "results.csv").open(newline="") as fh:
+        return list(csv.DictReader(fh))
+
+
+def _stable(rows) -> list[dict]:
+    """The columns that two runs of the same inputs must agree on."""
+    return [{k: v for k, v in r.items() if k not in TIMING_COLUMNS} for r in rows]
+
+
+# ------------------------------------------------------------------------------------------
+# item 6: reuse only complete results
+# ------------------------------------------------------------------------------------------
+def test_damaged_results_are_recomputed(tmp_path):
+    lib, out = _lib(tmp_path / "lib", 1), tmp_path / "out"
+    batch = lambda plot=False, **kw: run_batch([lib], ["baseline"], out, progress=False, plot=plot, **kw)
+    assert batch().computed == 1
+    a = out / "p00" / "baseline"
+    for f in ("trajectory.csv", "summary.json", "setpoints.csv", "manifest.json"):
+        assert (a / f).is_file(), f
+    assert batch().computed == 0
+    # a truncated summary.json (still a file, wrong content) is not a result
+    raw = (a / "summary.json").read_bytes()
+    (a / "summary.json").write_bytes(raw[: len(raw) // 2])
+    assert batch().computed == 1
+    assert json.loads((a / "summary.json").read_text())["method"] == "baseline"   # whole again
+    # a truncated trajectory.csv
+    traj = (a / "trajectory.csv").read_text().splitlines()
+    (a / "trajectory.csv").write_text("\n".join(traj[:5]) + "\n")
+    assert batch().computed == 1
+    assert len((a / "trajectory.csv").read_text().splitlines()) == len(traj)
+    # a deleted setpoints.csv
+    (a / "setpoints.csv").unlink()
+    assert batch().computed == 1 and (a / "setpoints.csv").is_file()
+    # no manifest (a task interrupted before its end)
+    (a / "manifest.json").unlink()
+    assert batch().computed == 1
+    # a plot asked for but not made by the earlier run
+    assert not (a / "plot.png").exists()
+    assert batch(plot=True).computed == 1 and (a / "plot.png").is_file()
+    assert batch(plot=True).computed == 0
+    assert not list(out.rglob("*.tmp"))
+
+
+# ------------------------------------------------------------------------------------------
+# item 7: merged rows, atomic files, one batch per folder
+# ------------------------------------------------------------------------------------------
+def test_later_batches_merge_their_rows(tmp_path):
+    lib, out = _lib(tmp_path / "lib", 2), tmp_path / "out"
+    run_batch([lib / "p00.toml"], ["baseline", "freeform"], out, progress=False, plot=False)
+    ff = next(r for r in _rows(out) if r["method"] == "freeform")
+    # a later batch with a subset of the methods keeps the free-form row as it was
+    run_batch([lib / "p00.toml"], ["baseline"], out, progress=False, plot=False, force=True)
+    rows = _rows(out)
+    assert [(r["problem"], r["method"]) for r in rows] == [("p00", "baseline"), ("p00", "freeform")]
+    assert next(r for r in rows if r["method"] == "freeform") == ff
+    # and a batch of another problem adds its row
+    run_batch([lib / "p01.toml"], ["baseline"], out, progress=False, plot=False)
+    assert {(r["problem"], r["method"]) for r in _rows(out)} == {("p00", "baseline"), ("p00", "freeform"),
+                                                                 ("p01", "baseline")}
+    assert "p00" in (out / "summary.md").read_text() and "p01" in (out / "summary.md").read_text()
+
+
+def test_atomic_write_keeps_the_old_file_on_failure(tmp_path):
+    p = tmp_path / "results.csv"
+    write_text(p, "old\n")
+    with pytest.raises(RuntimeError):
+        with atomic_path(p) as tmp:
+            tmp.write_text("half a fi")
+            raise RuntimeError("disk full")
+    assert p.read_text() == "old\n" and sorted(os.listdir(tmp_path)) == ["results.csv"]
+
+
+_HOLDER = ("import sys\nfrom tiltmpc.outdir import FolderLock\nFolderLock(sys.argv[1]).__enter__()\n"
+           "print('locked', flush=True)\nsys.stdin.read()\n")
+
+
+def test_second_batch_on_one_folder_is_refused_and_a_dead_holder_is_no_lock(tmp_path, capsys):
+    lib, out = _lib(tmp_path / "lib", 1), tmp_path / "out"
+    out.mkdir()
+    holder = subprocess.Popen([sys.executable, "-c", _HOLDER, str(out)], stdin=subprocess.PIPE,
+                              stdout=subprocess.PIPE, text=True, cwd=ROOT)
+    try:
+        assert holder.stdout.readline().strip() == "locked"
+        code = main(["batch", str(lib), "--methods", "baseline", "--out", str(out), "--quiet", "--no-plot"])
+        err = capsys.readouterr().err
+        assert code == 2
+        assert f"is in use by another tiltmpc batch (pid {holder.pid} on" in err
+        assert "wait for it to finish or choose another --out" in err
+        assert not (out / "results.csv").exists()
+    finally:
+        holder.kill()          # dies holding the lock: its file stays, naming a dead pid
+        holder.wait()
+    assert f"pid {holder.pid}" in (out / LOCK_NAME).read_text()
+    assert main(["batch", str(lib), "--methods", "baseline", "--out", str(out), "--quiet", "--no-plot"]) == 0
+    assert len(_rows(out)) == 1
+    with FolderLock(out):      # released after the batch
+        pass
+
+
+# ------------------------------------------------------------------------------------------
+# item 8: an unusable --out is refused before solving (batch, solve, platform)
+# ------------------------------------------------------------------------------------------
+def _no_solving(monkeypatch):
+    def boom(*a, **k):
+        raise AssertionError("solved although --out is unusable")
+    monkeypatch.setattr(tiltmpc.fit, "solve", boom)
+
+
+@pytest.mark.parametrize("kind", ["file", "under_a_file"])
+def test_unusable_out_is_refused_before_solving(tmp_path, monkeypatch, capsys, kind):
+    lib = _lib(tmp_path / "lib", 1)
+    f = tmp_path / "a_file"
+    f.write_text("not a folder\n")
+    out = f if kind == "file" else f / "sub"
+    want = "is a file, not a folder" if kind == "file" else "cannot be written (Not a directory)"
+    _no_solving(monkeypatch)
+    for argv in (["batch", str(lib), "--methods", "baseline", "--quiet"],
+                 ["solve", str(lib / "p00.toml"), "--method", "baseline"],
+                 ["platform", "--directions", "8"]):
+        assert main(argv + ["--out", str(out)]) == 2, argv
+        err = capsys.readouterr().err
+        assert f"tiltmpc {argv[0]}: error: --out {str(out)!r} {want}" in err, err
+    assert f.read_text() == "not a folder\n"
+
+
+@pytest.mark.skipif(os.geteuid() == 0, reason="root writes into a read-only folder")
+def test_read_only_out_is_refused(tmp_path, capsys):
+    ro = tmp_path / "ro"
+    ro.mkdir()
+    ro.chmod(0o500)
+    try:
+        with pytest.raises(OutputError, match="cannot be written"):
+            run_batch([_lib(tmp_path / "lib", 1)], ["baseline"], ro / "out", progress=False)
+    finally:
+        ro.chmod(0o700)
+
+
+# ------------------------------------------------------------------------------------------
+# item 5: Ctrl-C keeps what finished, cancels the rest at once; the rerun reuses it
+# ------------------------------------------------------------------------------------------
+K = 5
+
+
+@pytest.fixture(scope="module")
+def sigint_lib(tmp_path_factory):
+    """K problems and the rows of their uninterrupted batch."""
+    d = tmp_path_factory.mktemp("sigint")
+    lib = _lib(d / "lib", K, tail=3.0)
+    full = run_batch([lib], ["baseline"], d / "ref", jobs=1, progress=False, plot=False)
+    assert full.computed == K
+    return lib, _rows(d / "ref")
+
+
+@pytest.mark.parametrize("jobs,dask,seed", [(1, None, 11), (2, None, 12), (2, "local", 13)])
+def test_sigint_after_n_results_then_rerun_equals_uninterrupted(sigint_lib, tmp_path, jobs, dask, seed):
+    if dask:
+        pytest.importorskip("distributed")
+    lib, reference = sigint_lib
+    n = random.Random(seed).randint(1, K - 3)         # interrupt after n results
+    out = tmp_path / "out"
+    cmd = [sys.executable, "-m", "tiltmpc.cli", "batch", str(lib), "--methods", "baseline", "--jobs", str(jobs),
+           "--out", str(out), "--quiet", "--no-plot"] + (["--dask", dask] if dask else [])
+    proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            start_new_session=True)   # its own process group, as a terminal's Ctrl-C
+    try:
+        deadline = time.monotonic() + 180
+        while time.monotonic() < deadline and proc.poll() is None:
+            if (out / "results.csv").is_file() and len(_rows(out)) >= n:
+                break
+            time.sleep(0.01)
+        assert proc.poll() is None, "the batch ended before it could be interrupted"
+        t_int = time.monotonic()
+        os.killpg(proc.pid, signal.SIGINT)
+        _, err = proc.communicate(timeout=60)
+        latency = time.monotonic() - t_int
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+    kept = _rows(out)
+    m = len(kept)
+    assert proc.returncode == 130, err
+    assert f"tiltmpc batch: interrupted: {m} of {K} results recorded in" in err
+    assert "rerun the same command to continue" in err
+    assert n <= m < K                         # the queued work was cancelled, what finished kept
+    assert latency < (20 if dask else 5), latency
+    rerun = run_batch([lib], ["baseline"], out, jobs=1, progress=False, plot=False)
+    if dask:   # a Dask worker may complete its running task while the cluster closes: also a result
+        assert rerun.reused >= m and rerun.reused + rerun.computed == K
+    else:
+        assert (rerun.reused, rerun.computed) == (m, K - m)
+    final = _rows(out)
+    assert _stable(final) == _stable(reference)          # exactly the rows of an uninterrupted batch
+    by_dir = {r["result_dir"]: r for r in final}
+    assert all(by_dir[r["result_dir"]] == r for r in kept)  # the finished ones reused as they were
+    assert not list(out.rglob("*.tmp"))
