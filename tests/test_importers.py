@@ -124,7 +124,7 @@ needs_logs = pytest.mark.skipif(not (RC_LOG.is_file() and CAN_LOG.is_file()),
 
 @needs_logs
 def test_real_racechrono_log():
-    # REFERENCE.md: 84 s at ~50 Hz, lateral up to +-1.3 g, laps 8-10 at the edges
+    # the public export (killme2008/racechrono-lap-analyzer): 84 s at ~50 Hz, lateral up to +-1.3 g, laps 8-10 at the edges
     sig = load_racechrono(RC_LOG, "lateral_acc")
     assert sig.duration == pytest.approx(84.28, abs=0.01)
     assert np.abs(sig.a).max() / G == pytest.approx(1.32, abs=0.01)
@@ -134,7 +134,7 @@ def test_real_racechrono_log():
 
 @needs_logs
 def test_real_can_log():
-    # REFERENCE.md: 342 s, ~12 Hz irregular, lateral quantized to 0.01 g
+    # the public CAN log (cloudpose/smartphone_driving_dataset): 342 s, ~12 Hz irregular, lateral quantized to 0.01 g
     sig = load_can(CAN_LOG, "Lateral Gs")
     assert sig.duration == pytest.approx(342.0, abs=0.1)
     assert np.abs(sig.a).max() / G == pytest.approx(0.33, abs=1e-9)

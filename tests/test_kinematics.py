@@ -38,7 +38,7 @@ def random_poses(geom, n, seed, dt=0.04, dang=0.2):
 
 
 def test_home_numbers_match_reference(geom, pm):
-    # REFERENCE.md: home leg ~0.8132 m, stroke [0.713, 0.913] m; cone angle at home = acos(h0 / L0)
+    # thesis_6upu geometry (20 deg separations, h0 = 0.76 m): home leg ~0.8132 m, stroke [0.713, 0.913] m; cone angle at home = acos(h0 / L0)
     L = kin.inverse_kinematics(pm, geom.home_translation, np.eye(3))
     assert np.allclose(L, 0.8132, atol=5e-5)
     rep = kin.check_workspace(pm, geom.home_translation, np.eye(3))
@@ -123,7 +123,7 @@ def test_geometry_that_cannot_assemble_raises():
 
 
 def test_reachable_tilt_matches_reference(geom, pm):
-    # REFERENCE.md: pure roll about +-18.5 deg (stroke-bound); geometry.tilt_range is the stroke-only twin
+    # thesis_6upu: pure roll about +-18.5 deg (the 0.2 m stroke binds before the +-20 deg spec); geometry.tilt_range is the stroke-only twin
     lo, hi = geom.tilt_range("roll")
     roll = kin.reachable_tilt(pm, [0.0, math.pi])
     assert roll == pytest.approx([hi, -lo], abs=1e-5)
@@ -134,7 +134,7 @@ def test_reachable_tilt_matches_reference(geom, pm):
 
 
 def test_static_leg_forces(geom, pm):
-    # REFERENCE.md: ~525 N at home for 300 kg; closed form m g / (6 cos(cone)) = m g L0 / (6 h0)
+    # thesis payload 300 kg: ~525 N per leg at home; closed form m g / (6 cos(cone)) = m g L0 / (6 h0)
     f = kin.static_leg_forces(geom)
     assert np.allclose(f, 300 * G * geom.home_length / (6 * 0.76), rtol=1e-10)
     assert f[0] == pytest.approx(525, abs=1)

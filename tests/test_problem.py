@@ -27,7 +27,7 @@ def test_thesis_problems_load():
 
 def test_platform_default_is_thesis():
     g = load_platform()
-    assert g.home_length == pytest.approx(0.8132, abs=1e-4)      # REFERENCE.md
+    assert g.home_length == pytest.approx(0.8132, abs=1e-4)      # thesis_6upu: 20 deg separations, h0 = 0.76 m
     lo, hi = g.tilt_range("roll")
     assert hi == pytest.approx(math.radians(18.5), abs=math.radians(0.1))
 

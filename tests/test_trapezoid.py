@@ -33,7 +33,7 @@ def test_tilt_derivative_is_rate_and_mean_accel_is_rate_difference():
 
 
 def test_continuous_semantics_chain_and_jumps():
-    # a segment with t_dec = 0 ends at full rate; the next ramps from there (REFERENCE.md)
+    # a segment with t_dec = 0 ends at full rate; the next ramps from there (thesis Table II.5 reading)
     p = segments_to_profile(TABLE_II_5)
     assert p.rate(np.array([2.0]))[0] == pytest.approx(0.085 - 0.1 / 0.12 * 0.17, abs=1e-12)
     assert p.max_slope() == math.inf                        # t_acc = 0 after a rest is a jump

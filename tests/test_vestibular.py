@@ -34,7 +34,7 @@ def _ramp_closed_form(tf, t):
 
 
 def test_gains_of_the_published_models():
-    # static gains from the formulas (REFERENCE.md): 0.4, 0.4, 0; canal -> 458.4 / (5.73 * 80) = 1 at HF
+    # static gains from the transfer functions in tiltmpc/vestibular.py: 0.4, 0.4, 0; canal -> 458.4 / (5.73 * 80) = 1 at HF
     assert OTOLITH_TELBAN.static_gain == pytest.approx(0.4)
     assert OTOLITH_YOUNG_MEIRY.static_gain == pytest.approx(0.4)
     assert OTOLITH_TELBAN.normalized().static_gain == pytest.approx(1.0)

@@ -1,6 +1,6 @@
 """Stewart-platform geometry: the one description of the platform every stage uses.
 
-Layout (REFERENCE.md): base anchors in pairs centred at 0/120/240 deg, top
+Layout (the usual 6-6 Stewart layout): base anchors in pairs centred at 0/120/240 deg, top
 anchors in pairs centred at 60/180/300 deg, each pair split by its separation
 angle; each base anchor joins the nearest top anchor of the neighbouring pair.
 Frames: base frame at the centre of the base anchor plane, z up, x forward;

@@ -1,6 +1,6 @@
 """Vestibular perception models and perceived-motion metrics of a tilt cue.
 
-Published linear models (REFERENCE.md, as found in public motion-cueing code)::
+Published linear models (Telban & Cardullo; Young & Meiry; as found in public motion-cueing code)::
 
     otolith, Telban & Cardullo:  H_oto(s)   = 0.4 (10 s + 1) / ((5 s + 1)(0.016 s + 1))
     otolith, Young & Meiry:      H_oto(s)   = 0.4 (13.2 s + 1) / ((5.33 s + 1)(0.66 s + 1))
