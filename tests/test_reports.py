@@ -75,21 +75,35 @@ def test_final_state_says_whether_a_result_ends_at_rest(tmp_path, capsys):
     t = np.linspace(0, 2, 201)
     still = TiltTrajectory(t, np.zeros_like(t), np.zeros_like(t), np.zeros_like(t))
     fs = final_state(still)
-    assert fs["at_rest"] is True and fs["t_s"] == pytest.approx(2.0)
+    assert fs["at_rest"] is True and fs["at_home"] is True and fs["t_s"] == pytest.approx(2.0)
     moving = TiltTrajectory(t, np.full_like(t, math.radians(6)), np.full_like(t, math.radians(-6)),
                             np.zeros_like(t))
     fs = final_state(moving)
-    assert fs["at_rest"] is False and fs["tilt_rad"] == pytest.approx(math.radians(6))
+    assert fs["at_rest"] is False and fs["at_home"] is False and fs["tilt_rad"] == pytest.approx(math.radians(6))
     assert fs["rate_rad_s"] == pytest.approx(math.radians(-6))
-    # a signal that ends at a sustained 0.1 g: the fit ends tilted by about asin(0.1)
+    # a signal that ends at a sustained 0.1 g: the fit ends still, tilted by about asin(0.1) -
+    # right for that signal, so said in final_state but not warned about
     f = tmp_path / "hold.csv"
     _bump_csv(f, 0.1, hold_to_end=True, duration=15.0)
     _, cap = _solve_cli(tmp_path, f, 1.0, capsys=capsys)
     s = json.loads((tmp_path / "o" / "summary.json").read_text())
-    assert s["final_state"]["at_rest"] is False
+    assert s["final_state"]["at_rest"] is True and s["final_state"]["at_home"] is False
     assert math.degrees(s["final_state"]["tilt_rad"]) == pytest.approx(math.degrees(math.asin(0.1)), abs=0.5)
-    assert set(s["final_state"]) >= {"tilt_rad", "rate_rad_s", "accel_rad_s2", "at_rest", "t_s"}
-    assert "warning: the trajectory ends away from rest at t = 15 s: tilt 5." in cap.err
+    assert set(s["final_state"]) >= {"tilt_rad", "rate_rad_s", "accel_rad_s2", "at_rest", "at_home", "t_s"}
+    assert "ends moving" not in cap.err
+
+
+def test_a_result_that_ends_moving_is_warned_about():
+    from tiltmpc.fit import finish
+    from tiltmpc.problem import load_problem
+
+    prob = load_problem(ROOT / "problems" / "thesis" / "exp1_benchmark.toml")
+    t = prob.signal.t
+    ramp = TiltTrajectory(t, math.radians(1.0) * t / t[-1], np.full_like(t, math.radians(1.0) / t[-1]),
+                          np.zeros_like(t))
+    res = finish(prob, "mpc", "optimal", ramp)
+    assert res.extra["final_state"]["at_rest"] is False
+    assert any(w.startswith("the trajectory ends moving at t = 9 s") for w in res.warnings)
 
 
 # ------------------------------------------------------------------------------------------

@@ -139,7 +139,6 @@ def _cmd_solve(args) -> int:
     from .report import write_solution
 
     say = _Say(args.quiet)
-    check_out_dir(args.out)           # refused before anything is solved
     if args.problem:
         given = [_flag(k) for k in _ADHOC_VALUE_FLAGS if getattr(args, k) is not None]
         given += [_flag(k) for k, d in _ADHOC_DEFAULT_FLAGS if getattr(args, k) != d]
@@ -154,6 +153,7 @@ def _cmd_solve(args) -> int:
         problem = _adhoc_problem(args, say)
     method = args.method or problem.method
     sig = problem.signal
+    check_out_dir(args.out)           # after reading the input (bad input leaves no folder), before solving
     say.step(f"solving {problem.name} with method {method} ({sig.t.size} samples, {sig.duration:.1f} s) ...")
     result = solve(problem, method)
     say.step(f"writing {args.out} ...")

@@ -77,14 +77,17 @@ def reach_warning(problem: Problem) -> str | None:
 
 
 def final_state(traj: TiltTrajectory) -> dict:
-    """Tilt [rad], rate [rad/s] and angular acceleration [rad/s^2] at the last sample, and
-    whether that is rest: |tilt| <= 0.1 deg, |rate| <= 0.1 deg/s, |accel| <= 1 deg/s^2 (well
-    under the 3 deg/s rate threshold: a platform there can stop without a perceptible jolt)."""
+    """Tilt [rad], rate [rad/s] and angular acceleration [rad/s^2] at the last sample.
+
+    ``at_rest``: still, |rate| <= 0.1 deg/s and |accel| <= 1 deg/s^2 (well under the 3 deg/s
+    rate threshold: a platform there can stop without a perceptible jolt).  ``at_home``: at
+    rest and level too (|tilt| <= 0.1 deg).  A fit of a signal that ends in a sustained
+    acceleration ends at rest but tilted, which is right; one that ends moving is cut short."""
     th, om, al = (float(x[-1]) for x in (traj.theta, traj.omega, traj.alpha))
     tol = {"tilt_rad": math.radians(0.1), "rate_rad_s": math.radians(0.1), "accel_rad_s2": math.radians(1.0)}
-    at_rest = abs(th) <= tol["tilt_rad"] and abs(om) <= tol["rate_rad_s"] and abs(al) <= tol["accel_rad_s2"]
+    at_rest = abs(om) <= tol["rate_rad_s"] and abs(al) <= tol["accel_rad_s2"]
     return {"t_s": float(traj.t[-1]), "tilt_rad": th, "rate_rad_s": om, "accel_rad_s2": al,
-            "at_rest": at_rest, "rest_tolerance": tol}
+            "at_rest": at_rest, "at_home": at_rest and abs(th) <= tol["tilt_rad"], "rest_tolerance": tol}
 
 
 def finish(problem: Problem, method: str, status: str, traj: TiltTrajectory, *, segments=None,
@@ -104,7 +107,7 @@ def finish(problem: Problem, method: str, status: str, traj: TiltTrajectory, *, 
             f"{k} {x:.3g}" for k, x in v.as_dict().items() if x > 1e-9) + "); it must not be sent to a platform")
     fs = final_state(traj)
     if not fs["at_rest"]:
-        warns.append(f"the trajectory ends away from rest at t = {fs['t_s']:.3g} s: tilt "
+        warns.append(f"the trajectory ends moving at t = {fs['t_s']:.3g} s: tilt "
                      f"{math.degrees(fs['tilt_rad']):.2f} deg, rate {math.degrees(fs['rate_rad_s']):.2f} deg/s, "
                      f"accel {math.degrees(fs['accel_rad_s2']):.3g} deg/s^2")
     from .vestibular import perception_metrics
