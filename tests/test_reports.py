@@ -81,7 +81,7 @@ def test_final_state_says_whether_a_result_ends_at_rest(tmp_path, capsys):
     fs = final_state(moving)
     assert fs["at_rest"] is False and fs["tilt_rad"] == pytest.approx(math.radians(6))
     assert fs["rate_rad_s"] == pytest.approx(math.radians(-6))
-    # a signal that ends at a sustained 0.1 g: the fit ends tilted by about asin(0.1)
+    # a signal that ends at a sustained 0.1 g: the fit ends tilted by about asin(0.1), held still
     f = tmp_path / "hold.csv"
     _bump_csv(f, 0.1, hold_to_end=True, duration=15.0)
     _, cap = _solve_cli(tmp_path, f, 1.0, capsys=capsys)
@@ -89,7 +89,19 @@ def test_final_state_says_whether_a_result_ends_at_rest(tmp_path, capsys):
     assert s["final_state"]["at_rest"] is False
     assert math.degrees(s["final_state"]["tilt_rad"]) == pytest.approx(math.degrees(math.asin(0.1)), abs=0.5)
     assert set(s["final_state"]) >= {"tilt_rad", "rate_rad_s", "accel_rad_s2", "at_rest", "t_s"}
-    assert "warning: the trajectory ends away from rest at t = 15 s: tilt 5." in cap.err
+    assert "ends away from rest" not in cap.err       # holding the reference's last value is expected
+    # a trajectory still moving at its end says so in its warnings
+    from tiltmpc.fit import finish
+    prob = problem_from_dict({"provenance": "t", "signal": {"kind": "speed_event", "speed_kmh": [[0.0, 0.0], [3.0, 10.0]],
+                                                            "onset_s": 0.3, "lead_s": 0.5, "tail_s": 1.0, "rate_hz": 20.0},
+                              "limits": {"max_rate_deg_s": 6.0}})
+    tt = prob.signal.t
+    w = math.radians(-3.0)
+    traj = TiltTrajectory(tt, math.radians(6) + w * tt, np.full_like(tt, w), np.zeros_like(tt))
+    res = finish(prob, "test", "optimal", traj)
+    assert res.extra["final_state"]["at_rest"] is False
+    assert any(x.startswith(f"the trajectory ends away from rest at t = {tt[-1]:.3g} s: tilt ") and
+               "rate -3.00 deg/s" in x for x in res.warnings), res.warnings
 
 
 # ------------------------------------------------------------------------------------------

@@ -139,7 +139,7 @@ def _cmd_solve(args) -> int:
     from .report import write_solution
 
     say = _Say(args.quiet)
-    check_out_dir(args.out)           # refused before anything is solved
+    check_out_dir(args.out, create=False)      # refused before anything is solved
     if args.problem:
         given = [_flag(k) for k in _ADHOC_VALUE_FLAGS if getattr(args, k) is not None]
         given += [_flag(k) for k, d in _ADHOC_DEFAULT_FLAGS if getattr(args, k) != d]
@@ -186,7 +186,7 @@ def _cmd_platform(args) -> int:
         raise ProblemError(f"--directions = {args.directions} must lie in [4, 3600]")
     if args.out is not None:
         from .outdir import check_out_dir
-        check_out_dir(args.out)
+        check_out_dir(args.out, create=False)
     geom = load_platform(args.platform)
     s = workspace_summary(geom, args.directions)
     print(f"platform {s['platform']}")
@@ -201,6 +201,7 @@ def _cmd_platform(args) -> int:
         return 0
     from .outdir import write_text
     out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
     data = {k: (v.tolist() if hasattr(v, "tolist") else v) for k, v in s.items()}
     write_text(out / "platform.json", json.dumps(data, indent=2) + "\n")
     print(f"  -> {out / 'platform.json'}")

@@ -103,7 +103,12 @@ def finish(problem: Problem, method: str, status: str, traj: TiltTrajectory, *, 
         warns.append("the trajectory exceeds its limits (worst excess: " + ", ".join(
             f"{k} {x:.3g}" for k, x in v.as_dict().items() if x > 1e-9) + "); it must not be sent to a platform")
     fs = final_state(traj)
-    if not fs["at_rest"]:
+    # a tilt held to render a reference that ends at a sustained acceleration is expected; a
+    # platform still moving, or tilted when the reference has ended, is worth a word
+    held = math.asin(min(max(float(problem.signal.a[-1]) / G, -1.0), 1.0))
+    tol = fs["rest_tolerance"]
+    moving = abs(fs["rate_rad_s"]) > tol["rate_rad_s"] or abs(fs["accel_rad_s2"]) > tol["accel_rad_s2"]
+    if not fs["at_rest"] and (moving or abs(fs["tilt_rad"] - held) > math.radians(0.5)):
         warns.append(f"the trajectory ends away from rest at t = {fs['t_s']:.3g} s: tilt "
                      f"{math.degrees(fs['tilt_rad']):.2f} deg, rate {math.degrees(fs['rate_rad_s']):.2f} deg/s, "
                      f"accel {math.degrees(fs['accel_rad_s2']):.3g} deg/s^2")

@@ -1,7 +1,8 @@
 """Output folders that never hold a half-written or untrusted file.
 
 - :func:`check_out_dir` — an ``--out`` that is a file, or a folder that cannot be created or
-  written, is refused (:class:`OutputError`) before any work is done.
+  written, is refused (:class:`OutputError`) before any work is done (``create=False``: the
+  folder is only checked, made when the first file is written).
 - :func:`atomic_path` / :func:`write_text` — every output file is written to a temporary name
   in its folder and renamed over the target (``os.replace`` is atomic on one filesystem), so
   a reader sees the old file or the new one, never an empty or truncated one.
@@ -29,20 +30,40 @@ MANIFEST = "manifest.json"
 LOCK_NAME = ".tiltmpc.lock"
 
 
-def check_out_dir(path, what: str = "--out") -> Path:
-    """Create ``path`` if needed and prove it writable (a probe file); else :class:`OutputError`."""
+def check_out_dir(path, what: str = "--out", create: bool = True) -> Path:
+    """Refuse (:class:`OutputError`) an output folder that is a file or cannot be written.
+
+    An existing folder is proved writable by a probe file; a missing one by its nearest
+    existing ancestor (a folder we may write into), and created when ``create``."""
     p = Path(path)
     if p.exists() and not p.is_dir():
         raise OutputError(f"{what} {str(p)!r} is a file, not a folder: give a folder to write into")
     try:
-        p.mkdir(parents=True, exist_ok=True)
-        fd, probe = _mkstemp(p / ".write-probe")
-        os.close(fd)
-        os.unlink(probe)
+        if p.is_dir():
+            fd, probe = _mkstemp(p / ".write-probe")
+            os.close(fd)
+            os.unlink(probe)
+        else:
+            _check_ancestor(p)
+            if create:
+                p.mkdir(parents=True, exist_ok=True)
     except OSError as exc:
         reason = exc.strerror or type(exc).__name__
         raise OutputError(f"{what} {str(p)!r} cannot be written ({reason}): choose a writable folder") from None
     return p
+
+
+def _check_ancestor(p: Path) -> None:
+    """The nearest existing ancestor of a missing folder must be a folder we may write into."""
+    import errno
+
+    a = p.absolute().parent
+    while not a.exists():
+        a = a.parent
+    if not a.is_dir():
+        raise NotADirectoryError(errno.ENOTDIR, os.strerror(errno.ENOTDIR), str(a))
+    if not os.access(a, os.W_OK | os.X_OK):
+        raise PermissionError(errno.EACCES, os.strerror(errno.EACCES), str(a))
 
 
 def _mkstemp(target: Path) -> tuple[int, Path]:
