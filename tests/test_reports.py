@@ -90,20 +90,19 @@ def test_final_state_says_whether_a_result_ends_at_rest(tmp_path, capsys):
     assert s["final_state"]["at_rest"] is True and s["final_state"]["at_home"] is False
     assert math.degrees(s["final_state"]["tilt_rad"]) == pytest.approx(math.degrees(math.asin(0.1)), abs=0.5)
     assert set(s["final_state"]) >= {"tilt_rad", "rate_rad_s", "accel_rad_s2", "at_rest", "at_home", "t_s"}
-    assert "ends moving" not in cap.err
-
-
-def test_a_result_that_ends_moving_is_warned_about():
+    assert "ends away from rest" not in cap.err       # holding the reference's last value is expected
+    # a trajectory still moving at its end says so in its warnings
     from tiltmpc.fit import finish
-    from tiltmpc.problem import load_problem
-
-    prob = load_problem(ROOT / "problems" / "thesis" / "exp1_benchmark.toml")
-    t = prob.signal.t
-    ramp = TiltTrajectory(t, math.radians(1.0) * t / t[-1], np.full_like(t, math.radians(1.0) / t[-1]),
-                          np.zeros_like(t))
-    res = finish(prob, "mpc", "optimal", ramp)
+    prob = problem_from_dict({"provenance": "t", "signal": {"kind": "speed_event", "speed_kmh": [[0.0, 0.0], [3.0, 10.0]],
+                                                            "onset_s": 0.3, "lead_s": 0.5, "tail_s": 1.0, "rate_hz": 20.0},
+                              "limits": {"max_rate_deg_s": 6.0}})
+    tt = prob.signal.t
+    w = math.radians(-3.0)
+    traj = TiltTrajectory(tt, math.radians(6) + w * tt, np.full_like(tt, w), np.zeros_like(tt))
+    res = finish(prob, "test", "optimal", traj)
     assert res.extra["final_state"]["at_rest"] is False
-    assert any(w.startswith("the trajectory ends moving at t = 9 s") for w in res.warnings)
+    assert any(x.startswith(f"the trajectory ends away from rest at t = {tt[-1]:.3g} s: tilt ") and
+               "rate -3.00 deg/s" in x for x in res.warnings), res.warnings
 
 
 # ------------------------------------------------------------------------------------------
