@@ -228,6 +228,34 @@ def _missing_column(path, column: str, header, first, line: int) -> SignalError:
     return SignalError(f"{path}: no column {column!r}{hint}; {describe_header(header, line)}")
 
 
+def _generic_layout(path, column: str, time_column: str | None, rate_hz, skip_rows: int,
+                    rows_after_header: int) -> tuple:
+    """Header line and names, first data line, and the time column (given, detected or None)."""
+    first = head(path, skip_rows + rows_after_header + 201)
+    if len(first) <= skip_rows:
+        raise SignalError(f"{path}: empty CSV (no header row)")
+    header_line, header = first[skip_rows]
+    header = [h.strip() for h in header]
+    body = first[skip_rows + 1 + rows_after_header:]
+    if column not in header:
+        raise _missing_column(path, column, header, first, header_line)
+    if not any(any(c.strip() for c in r) for _, r in body):
+        raise SignalError(f"{path}: CSV has a header but no data rows")
+    how = "given"
+    if time_column is None:
+        time_column, how = detect_time_column(header, [r for _, r in body], column)
+    elif time_column not in header:
+        raise SignalError(f"{path}: no time column {time_column!r}; {describe_header(header, header_line)}")
+    if time_column is None and not rate_hz:
+        named = [h for h in header if h and h.lower() in TIME_NAMES]
+        hint = (f"; {named[0]!r} holds no plain numbers: for date-times use --format can --time-column "
+                f"{named[0]!r} (format = \"can\")" if named else "")
+        raise SignalError(f"{path}: no time column found (looked for {', '.join(TIME_NAMES)}, case-insensitive, "
+                          "and for a column of increasing numbers): name it with --time-column NAME "
+                          f"(time_column in TOML) or give the sample rate with --rate-hz N (rate_hz){hint}")
+    return header_line, header, body[0][0], time_column, how
+
+
 def load_csv(path, column: str, unit: str | None = None, time_column: str | None = None,
              rate_hz: float | None = None, skip_rows: int = 0, rows_after_header: int = 0,
              max_gap_s: float = 1.0, time_unit: str | None = None) -> Signal:
@@ -241,28 +269,8 @@ def load_csv(path, column: str, unit: str | None = None, time_column: str | None
     header.  What loading found is in ``Signal.warnings``; which time column and units were
     used is in ``Signal.provenance``.
     """
-    first = head(path, skip_rows + rows_after_header + 201)
-    if len(first) <= skip_rows:
-        raise SignalError(f"{path}: empty CSV (no header row)")
-    header_line, header = first[skip_rows]
-    header = [h.strip() for h in header]
-    data_head = [r for _, r in first[skip_rows + 1 + rows_after_header:]]
-    if column not in header:
-        raise _missing_column(path, column, header, first, header_line)
-    if not any(any(c.strip() for c in r) for r in data_head):
-        raise SignalError(f"{path}: CSV has a header but no data rows")
-    how = "given"
-    if time_column is None:
-        time_column, how = detect_time_column(header, data_head, column)
-    elif time_column not in header:
-        raise SignalError(f"{path}: no time column {time_column!r}; {describe_header(header, header_line)}")
-    if time_column is None and not rate_hz:
-        named = [h for h in header if h and h.lower() in TIME_NAMES]
-        hint = (f"; {named[0]!r} holds no plain numbers: for date-times use --format can --time-column "
-                f"{named[0]!r} (format = \"can\")" if named else "")
-        raise SignalError(f"{path}: no time column found (looked for {', '.join(TIME_NAMES)}, case-insensitive, "
-                          "and for a column of increasing numbers): name it with --time-column NAME "
-                          f"(time_column in TOML) or give the sample rate with --rate-hz N (rate_hz){hint}")
+    header_line, header, first_line, time_column, how = _generic_layout(path, column, time_column, rate_hz,
+                                                                        skip_rows, rows_after_header)
     unit_how = "given" if unit is not None else "from its name"
     unit = accel_unit(unit) if unit is not None else unit_in_name(column, accel_unit)
     if unit is None:
@@ -273,8 +281,6 @@ def load_csv(path, column: str, unit: str | None = None, time_column: str | None
         if time_unit is None:
             time_unit = unit_in_name(time_column, _time_unit)
         time_unit = _time_unit(time_unit or "s")
-    first_line = first[skip_rows + 1 + rows_after_header][0] if len(first) > skip_rows + 1 + rows_after_header \
-        else header_line + 1 + rows_after_header
     cols = read_columns(path, header_line, len(header), picks, max_samples(), first_line=first_line)
     if cols.lines.size == 0:
         raise SignalError(f"{path}: CSV has a header but no data rows")
@@ -284,8 +290,8 @@ def load_csv(path, column: str, unit: str | None = None, time_column: str | None
         what = f"time {time_column!r} [{time_unit}] ({'auto-detected' if how != 'given' else 'given'})"
         rate = rate_hz or DEFAULT_RATE_HZ
     else:
-        check_size(a.size / rate_hz, rate_hz, f"{path}")
-        t = np.arange(a.size) / rate_hz
+        # rows at the given rate, counted by line so that a skipped (ragged) row keeps its time slot
+        t = (cols.lines - cols.lines[0]) / rate_hz
         time_column, time_unit, what, rate = "(row index)", "s", f"no time column: rows at the given {rate_hz:g} Hz", rate_hz
     tu, au, warns = prepare(t, a, cols.lines, where=f"{Path(path).name}", column=column, time_column=time_column,
                             time_unit=time_unit, unit=unit, rate_hz=rate, max_gap_s=max_gap_s,
