@@ -269,3 +269,16 @@ def test_date_time_column_gets_a_format_hint(tmp_path):
     p = write(tmp_path / "iso.csv", "Time,ay\n" + "\n".join(f"2026-01-01 10:00:0{i}.00,0.1" for i in range(5)) + "\n")
     with pytest.raises(SignalError, match=r"'Time' holds no plain numbers: for date-times use --format can"):
         load_csv(p, "ay")
+
+
+def test_rows_at_a_given_rate_keep_the_slot_of_a_skipped_row(tmp_path):
+    # no time column: row k is at k / rate; a skipped (ragged) row must not shift the rows after it
+    rows = [f"{i % 2},7" for i in range(20)]
+    rows[5] = "1,7,extra"                                   # file line 7
+    p = write(tmp_path / "r.csv", "ay,flag\n" + "\n".join(rows) + "\n")
+    s = load_csv(p, "ay", rate_hz=10.0)
+    assert "rows at the given 10 Hz" in s.provenance
+    assert s.duration == pytest.approx(1.9)                 # 20 rows at 10 Hz, not 19
+    assert s.a[6] == pytest.approx(0.0) and s.a[7] == pytest.approx(G)   # row 6 is 0 g, row 7 is 1 g
+    assert s.a[5] == pytest.approx(0.0)                     # the skipped row, bridged from its 0 g neighbours
+    assert any("(line 7)" in w for w in s.warnings)
