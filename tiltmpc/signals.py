@@ -38,6 +38,7 @@ class Signal:
     name: str = ""
     provenance: str = ""
     warnings: tuple[str, ...] = ()   # what loading found (skipped rows, bridged gaps, unit doubts)
+    scale: float = 1.0   # product of the factors applied by scaled() (hints give absolute scales)
 
     @property
     def dt(self) -> float:
@@ -50,7 +51,8 @@ class Signal:
     def scaled(self, factor: float) -> "Signal":
         if not (math.isfinite(factor) and factor > 0):
             raise SignalError(f"scale = {factor!r} must be a positive finite number")
-        return replace(self, a=self.a * factor, provenance=f"{self.provenance}, scaled by {factor:g}")
+        return replace(self, a=self.a * factor, scale=self.scale * factor,
+                       provenance=f"{self.provenance}, scaled by {factor:g}")
 
     def lowpassed(self, cutoff_hz: float = 1.0) -> "Signal":
         return replace(self, a=lowpass(self.a, self.dt, cutoff_hz),
