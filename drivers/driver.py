@@ -25,10 +25,11 @@ import numpy as np
 
 from tiltmpc.errors import TiltMpcError, WorkspaceError
 from tiltmpc.geometry import PlatformGeometry
-from tiltmpc.jerk import move_legs
 from tiltmpc.setpoints import Setpoints, check_setpoints
 
 from . import protocol as p
+from .clock import RealClock
+from .homing import Outcome, go_home, plan_move
 from .transport import TransportError
 
 EXIT_OK, EXIT_ABORTED, EXIT_FAULT, EXIT_LINK_LOST = 0, 1, 2, 3
@@ -57,21 +58,25 @@ class DriveResult:
     counters: dict = field(default_factory=dict)
     wall_time_s: float = 0.0
     cpu_time_s: float = 0.0
+    final_state: str | None = None    # controller state at the end, from telemetry (None: unknown)
+    home_distance_m: float | None = None   # its largest leg distance from home then [m]
+    outcome: str = ""                 # what happened at the end, e.g. "returned home: ..." / "not home: ..."
 
 
 class RunLog:
     """JSON-lines log: one object per line, flushed as written (a crash keeps all lines)."""
 
-    def __init__(self, path, meta: dict):
+    def __init__(self, path, meta: dict, clock=None):
         self.path = Path(path)
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self.f = self.path.open("w")
         self.lock = threading.Lock()
-        self.t0 = time.monotonic()
+        self.clock = clock or RealClock()
+        self.t0 = self.clock.now()
         self.write("header", format="tiltmpc-run-log", version=1, host_t0_monotonic=self.t0, **meta)
 
     def write(self, kind: str, **fields) -> None:
-        rec = {"t": round(time.monotonic() - self.t0, 6), "kind": kind, **fields}
+        rec = {"t": round(self.clock.now() - self.t0, 6), "kind": kind, **fields}
         with self.lock:
             if not self.f.closed:
                 self.f.write(json.dumps(rec) + "\n")
@@ -83,10 +88,11 @@ class RunLog:
 
 
 class _Link:
-    """Frames out (numbered, logged), telemetry in on a reader thread."""
+    """Frames out (numbered, logged), telemetry in on a reader thread (real clock) or polled at
+    every step of a simulated clock."""
 
-    def __init__(self, transport, log: RunLog):
-        self.tr, self.log = transport, log
+    def __init__(self, transport, log: RunLog, clock):
+        self.tr, self.log, self.clock = transport, log, clock
         self.seq = 0
         self.dec = p.Decoder(p.FROM_CONTROLLER)
         self.latest: p.Telemetry | None = None
@@ -94,88 +100,103 @@ class _Link:
         self.replies: list = []
         self.lost: str | None = None
         self.n_telemetry = 0
+        self.moved = False      # the host commanded motion (HOME or ENABLE sent)
         self.naks = 0
         self._stop = threading.Event()
         self._cv = threading.Condition()
-        self.thread = threading.Thread(target=self._reader, name="tiltmpc-telemetry", daemon=True)
-        self.thread.start()
+        self.thread = None
+        if clock.threaded:
+            self.thread = threading.Thread(target=self._reader, name="tiltmpc-telemetry", daemon=True)
+            self.thread.start()
+        else:
+            clock.add_hook(self.poll)
 
     def send(self, msg) -> int:
         if self.lost:
             raise TransportError(self.lost)
         self.seq += 1
-        frame = p.encode(msg, self.seq, int((time.monotonic() - self.log.t0) * 1e6) & 0xFFFFFFFF,
+        if isinstance(msg, p.Command) and msg.command in (p.CMD_HOME, p.CMD_ENABLE):
+            self.moved = True
+        frame = p.encode(msg, self.seq, int((self.clock.now() - self.log.t0) * 1e6) & 0xFFFFFFFF,
                          p.FLAG_SEQ_RESET if self.seq == 1 else 0)
         self.tr.write(frame)
         return self.seq
 
     def _reader(self) -> None:
-        while not self._stop.is_set():
-            try:
-                data = self.tr.read()
-            except TransportError as exc:
-                self.lost = str(exc)
-                self.log.write("event", text=f"link lost: {exc}")
-                with self._cv:
-                    self._cv.notify_all()
-                return
-            if not data:
-                continue
-            rx = time.monotonic()
-            for fr in self.dec.feed(data):
-                m = fr.message
-                if fr.type == p.TELEMETRY:
-                    self.n_telemetry += 1
-                    self.log.write("telemetry", rx=round(rx - self.log.t0, 6), seq=fr.seq, ts_us=fr.timestamp_us,
-                                   state=p.STATES[m.state] if m.state < len(p.STATES) else m.state,
-                                   faults=m.faults, last_seq=m.last_seq, rx_rejected=m.rx_rejected,
-                                   rx_replayed=m.rx_replayed, L=[round(x, 6) for x in m.positions],
-                                   v=[round(x, 6) for x in m.velocities], accel=[round(x, 5) for x in m.accel])
-                    with self._cv:
-                        self.latest, self.latest_rx = m, rx
-                        self._cv.notify_all()
-                else:                            # ACK / NAK (the decoder admits controller types only)
-                    if fr.type == p.NAK:
-                        self.naks += 1
-                    self.log.write("reply", type="ack" if fr.type == p.ACK else "nak", seq=m.seq,
-                                   of_type=m.type, reason=p.NAK_REASONS.get(getattr(m, "reason", 0), ""))
-                    with self._cv:
-                        self.replies.append(m)
-                        self._cv.notify_all()
+        while not self._stop.is_set() and self.poll():
+            pass
 
-    def wait(self, pred, timeout: float, heartbeat: float | None = 0.1, stop=None) -> bool:
-        """Wait until pred(latest telemetry) holds; send heartbeats meanwhile.
+    def poll(self) -> bool:
+        """Read once and handle what came; False once the link is lost."""
+        if self.lost or self._stop.is_set():
+            return False
+        try:
+            data = self.tr.read()
+        except TransportError as exc:
+            self.lost = str(exc)
+            self.log.write("event", text=f"link lost: {exc}")
+            with self._cv:
+                self._cv.notify_all()
+            return False
+        if data:
+            self._handle(data, self.clock.now())
+        return True
+
+    def _handle(self, data: bytes, rx: float) -> None:
+        for fr in self.dec.feed(data):
+            m = fr.message
+            if fr.type == p.TELEMETRY:
+                self.n_telemetry += 1
+                self.log.write("telemetry", rx=round(rx - self.log.t0, 6), seq=fr.seq, ts_us=fr.timestamp_us,
+                               state=p.STATES[m.state] if m.state < len(p.STATES) else m.state,
+                               faults=m.faults, last_seq=m.last_seq, rx_rejected=m.rx_rejected,
+                               rx_replayed=m.rx_replayed, L=[round(x, 6) for x in m.positions],
+                               v=[round(x, 6) for x in m.velocities], accel=[round(x, 5) for x in m.accel])
+                with self._cv:
+                    self.latest, self.latest_rx = m, rx
+                    self._cv.notify_all()
+            else:                            # ACK / NAK (the decoder admits controller types only)
+                if fr.type == p.NAK:
+                    self.naks += 1
+                self.log.write("reply", type="ack" if fr.type == p.ACK else "nak", seq=m.seq,
+                               of_type=m.type, reason=p.NAK_REASONS.get(getattr(m, "reason", 0), ""))
+                with self._cv:
+                    self.replies.append(m)
+                    self._cv.notify_all()
+
+    def wait(self, pred, timeout: float, heartbeat: float | None = 0.1, stop=None, since: float | None = None) -> bool:
+        """Wait until pred(latest telemetry) holds; send heartbeats meanwhile.  With ``since`` [s,
+        clock time] only telemetry received after it counts.
 
         A set ``stop`` event (Ctrl-C / SIGTERM) raises KeyboardInterrupt at once."""
-        end = time.monotonic() + timeout
-        next_hb = time.monotonic()
+        clock = self.clock
+        end = clock.now() + timeout
+        next_hb = clock.now()
         while True:
             if stop is not None and stop.is_set():
                 raise KeyboardInterrupt
-            if self.latest is not None and pred(self.latest):
+            if self.latest is not None and (since is None or self.latest_rx > since) and pred(self.latest):
                 return True
-            now = time.monotonic()
+            now = clock.now()
             if now >= end or self.lost:
                 return False
             if heartbeat and now >= next_hb:
                 self.send(p.Heartbeat())
                 next_hb = now + heartbeat
+            self.idle(min(0.02, max(end - now, 0.0)))
+
+    def idle(self, dt: float) -> None:
+        """Let up to ``dt`` [s] pass (returns early on news from the reader thread)."""
+        if self.clock.threaded:
             with self._cv:
-                self._cv.wait(min(0.02, max(end - now, 0.0)))
+                self._cv.wait(dt)
+        else:
+            self.clock.sleep(dt)
 
     def close(self) -> None:
         self._stop.set()
-        self.thread.join(timeout=1.0)
-
-
-def plan_move(start, target, rate_hz: float, geometry: PlatformGeometry, cfg: DriverConfig, start_v=None):
-    """(targets (n, 6), velocities (n, 6)) of a jerk-limited leg move at the controller rate."""
-    _, L, _ = move_legs(np.asarray(start, float), np.zeros(6) if start_v is None else start_v,
-                        np.asarray(target, float), cfg.move_speed, cfg.move_accel, cfg.move_jerk,
-                        rate_hz, geometry=geometry)
-    if len(L) < 2:
-        return np.zeros((0, 6)), np.zeros((0, 6))
-    return L[1:], np.diff(L, axis=0) * rate_hz
+        if self.thread is not None:
+            self.thread.join(timeout=1.0)
 
 
 def _checked(targets, velocities, rate_hz, geometry, what: str) -> None:
@@ -193,6 +214,7 @@ class _Streamer:
     def __init__(self, link: _Link, geometry: PlatformGeometry, rate_hz: float, cfg: DriverConfig, log: RunLog,
                  stop: threading.Event):
         self.link, self.g, self.T, self.cfg, self.log, self.stop = link, geometry, 1.0 / rate_hz, cfg, log, stop
+        self.clock = link.clock
         self.lateness: list[float] = []
         self.sent = 0
         self.last_target = None
@@ -211,17 +233,17 @@ class _Streamer:
             raise WorkspaceError(f"setpoint leg {i + 1} speed {abs(vel[i]):.4f} m/s exceeds {vmax:.4f} m/s; "
                                  "not sent", leg=i + 1, value=float(vel[i]), lower=-vmax, upper=vmax)
 
-    def stream(self, targets, velocities, phase: str, abortable: bool = True) -> str | None:
-        """Send a block; returns None when done, else the reason it stopped early."""
+    def stream(self, targets, velocities, phase: str, abortable: bool = True, guard=None) -> str | None:
+        """Send a block; returns None when done, else the reason it stopped early.  A block that is
+        not ``abortable`` (the return home) stops only when ``guard(now)`` gives a reason."""
         if self.t0 is None:
-            self.t0 = time.monotonic()
+            self.t0 = self.clock.now()
         for i, (tg, v) in enumerate(zip(targets, velocities)):
             deadline = self._sleep_to_deadline()
-            now = time.monotonic()
-            if abortable:
-                why = self._why_stop(now)
-                if why:
-                    return why
+            now = self.clock.now()
+            why = self._why_stop(now) if abortable else guard(now) if guard else None
+            if why:
+                return why
             self._send(tg, v, deadline, now, phase, i == 0)
         return None
 
@@ -230,26 +252,29 @@ class _Streamer:
         -> (target, velocity, log fields); a :class:`TiltMpcError` from it stops the block (its text
         is the reason).  The lateness logged is the send time's, computation included."""
         if self.t0 is None:
-            self.t0 = time.monotonic()
+            self.t0 = self.clock.now()
         for i in range(source.n):
             deadline = self._sleep_to_deadline()
-            why = self._why_stop(time.monotonic())
+            why = self._why_stop(self.clock.now())
             if why:
                 return why
             try:
-                tg, v, fields = source.tick(i, time.monotonic() - deadline)
+                tg, v, fields = source.tick(i, self.clock.now() - deadline)
             except TiltMpcError as exc:
                 return f"live source: {exc}"
-            self._send(tg, v, deadline, time.monotonic(), phase, i == 0, fields)
+            self._send(tg, v, deadline, self.clock.now(), phase, i == 0, fields)
         return None
 
     def _sleep_to_deadline(self) -> float:
         deadline = self.t0 + self.sent * self.T
         while True:                                   # sleep to the absolute deadline
-            rest = deadline - time.monotonic()
+            rest = deadline - self.clock.now()
             if rest <= 0:
                 return deadline
-            time.sleep(rest - 0.0015 if rest > 0.002 else 0.0)
+            if self.clock.threaded:                   # coarse sleep, then a short spin (real time)
+                time.sleep(rest - 0.0015 if rest > 0.002 else 0.0)
+            else:
+                self.clock.sleep(rest)
 
     def _send(self, tg, v, deadline: float, now: float, phase: str, first: bool, fields=None) -> None:
         k = self.sent
@@ -283,24 +308,26 @@ class _Streamer:
 
 def drive(transport, setpoints: Setpoints | None, geometry: PlatformGeometry, log_path,
           cfg: DriverConfig = DriverConfig(), stop: threading.Event | None = None, meta: dict | None = None,
-          live=None) -> DriveResult:
+          live=None, clock=None) -> DriveResult:
     """Run ``setpoints`` on the controller behind ``transport``; always returns a result and a log.
 
     ``live`` (instead of ``setpoints``, e.g. drivers.live_mpc.LiveMpc) computes the trajectory
     online: it has ``rate_hz``, ``n`` (setpoints), ``first_target`` (6,) [m] and
     ``tick(i, late_s) -> (target, velocity, log fields)``, called at each deadline.
+    ``clock`` (drivers.clock; default the real one) is the time base of the whole run.
     """
+    clock = clock or RealClock()
     stop = stop or threading.Event()
     rate = setpoints.rate_hz if live is None else float(live.rate_hz)
     log = RunLog(log_path, {"platform": geometry.name, "rate_hz": rate,
                             "n_setpoints": len(setpoints) if live is None else int(live.n), "live": live is not None,
-                            "leg_min": geometry.leg_min, "leg_max": geometry.leg_max, **(meta or {})})
-    wall0, cpu0 = time.monotonic(), time.process_time()
+                            "leg_min": geometry.leg_min, "leg_max": geometry.leg_max, **(meta or {})}, clock)
+    wall0, cpu0 = clock.now(), clock.cpu()
     # a full garbage collection of a large process (casadi, pinocchio loaded) takes ~0.1 s, as long
     # as the setpoint validity: collect now and freeze the survivors so none runs while streaming
     gc.collect()
     gc.freeze()
-    link = _Link(transport, log)
+    link = _Link(transport, log, clock)
     streamer = _Streamer(link, geometry, rate, cfg, log, stop)
     home = np.full(6, geometry.home_length)
     code, reason, traj_start = EXIT_OK, "completed", None
@@ -347,13 +374,16 @@ def drive(transport, setpoints: Setpoints | None, geometry: PlatformGeometry, lo
         code, reason = EXIT_ABORTED, f"error: {type(exc).__name__}: {exc}"
         log.write("event", text=reason)
     try:
-        _go_home(link, streamer, geometry, cfg, log, rate)
+        end = go_home(link, streamer, geometry, cfg, log, rate, link.moved)
     except (TiltMpcError, KeyboardInterrupt) as exc:
-        log.write("event", text=f"return home failed: {exc}")
-        if code == EXIT_OK:
-            code, reason = EXIT_ABORTED, f"return home failed: {exc}"
+        end = Outcome(None, None, False, f"not home: return home failed: {exc}")
+    log.write("event", text=end.text)
+    if end.home and link.moved:
+        log.write("event", text="returned home")
     if link.lost and code != EXIT_LINK_LOST:
         code, reason = EXIT_LINK_LOST, f"link lost: {link.lost}"
+    if link.moved and (code or not end.home):           # say where the platform really is
+        code, reason = code or EXIT_ABORTED, f"{reason}; {end.text}"
     link.close()
     gc.unfreeze()
     counters = {**{f"telemetry_{k}": v for k, v in p.counters(link.dec).items()}, "naks": link.naks,
@@ -361,42 +391,16 @@ def drive(transport, setpoints: Setpoints | None, geometry: PlatformGeometry, lo
                 "controller_rx_replayed": link.latest.rx_replayed if link.latest else None}
     lat = np.array(streamer.lateness)
     res = DriveResult(code, reason, str(log.path), traj_start, streamer.sent, lat, link.n_telemetry, counters,
-                      time.monotonic() - wall0, time.process_time() - cpu0)
+                      clock.now() - wall0, clock.cpu() - cpu0, end.state, end.home_distance_m, end.text)
     log.write("summary", exit_code=code, reason=reason, sent=res.sent, telemetry=res.telemetry,
               traj_start=None if traj_start is None else round(traj_start - log.t0, 6), counters=counters,
               lateness_p99_ms=float(np.percentile(lat, 99) * 1e3) if lat.size else None,
-              wall_time_s=res.wall_time_s, cpu_time_s=res.cpu_time_s)
+              wall_time_s=res.wall_time_s, cpu_time_s=res.cpu_time_s, final_state=end.state,
+              final_home_distance_mm=None if end.home_distance_m is None else round(end.home_distance_m * 1e3, 3),
+              outcome=end.text)
     log.close()
     return res
 
 
 def _code(why: str) -> int:
     return EXIT_LINK_LOST if why.startswith("link lost") else EXIT_FAULT if why.startswith("fault") else EXIT_ABORTED
-
-
-def _go_home(link: _Link, streamer: _Streamer, geometry, cfg: DriverConfig, log: RunLog, rate: float) -> None:
-    """Bring the platform home and DISABLE, whatever state the run ended in (link permitting)."""
-    if link.lost or link.latest is None:
-        return
-    home = np.full(6, geometry.home_length)
-    st = link.latest.state
-    if st == p.RUNNING:
-        start = streamer.last_target if streamer.last_target is not None else np.array(link.latest.positions)
-        # jerk-limited from the velocity the legs were last commanded (not from rest: no step)
-        tg, v = plan_move(start, home, rate, geometry, cfg, start_v=streamer.last_velocity)
-        streamer.stream(tg, v, "return_home", abortable=False)
-        # hold the last target for a few periods, then release
-        streamer.stream([home] * 3, [np.zeros(6)] * 3, "return_home", abortable=False)
-        link.send(p.Command(p.CMD_DISABLE))
-        link.wait(lambda m: m.state == p.READY, 1.0)
-        log.write("event", text="returned home")
-    elif st == p.FAULT:
-        link.send(p.Command(p.CMD_CLEAR_FAULT))
-        link.wait(lambda m: m.state == p.READY, 1.0)
-        link.send(p.Command(p.CMD_HOME))
-        ok = link.wait(lambda m: m.state == p.READY and np.max(np.abs(np.array(m.positions) - home)) < 1e-3,
-                       cfg.home_timeout)
-        log.write("event", text="homed after fault" if ok else "homing after fault did not complete")
-    elif st == p.HOMING:     # interrupted while homing: homing is the way home, keep it alive to READY
-        ok = link.wait(lambda m: m.state == p.READY, cfg.home_timeout)
-        log.write("event", text="homing completed" if ok else "homing did not complete")

@@ -96,6 +96,7 @@ class LiveMpc:
             raise ProblemError(f"live MPC needs n >= 1 ticks; got {n!r}")
         self.ctrl, self.feed, self.g, self.axis, self.n, self.t0 = controller, feed, geometry, axis, n, float(t0)
         self.cfg = config
+        self.timer = time.perf_counter       # [s] times the MPC step (a simulated clock's now() in tests)
         self.rate_hz = float(controller.config.rate_hz)
         self.T = 1.0 / self.rate_hz
         self.budget_s = config.budget_fraction * self.T
@@ -113,7 +114,7 @@ class LiveMpc:
         """(target (6,) [m], velocity (6,) [m/s], log fields) of tick ``i``; raises TiltMpcError
         after ``max_misses`` consecutive misses."""
         t_now = self.t0 + i * self.T
-        wall0 = time.perf_counter()
+        wall0 = self.timer()
         cmd, status, why = None, "skipped", ""
         if late_s <= self.budget_s:
             try:
@@ -123,7 +124,7 @@ class LiveMpc:
                 status, why = "error", f"{type(exc).__name__}: {exc}"
         else:
             why = f"tick started {late_s * 1e3:.1f} ms late"
-        step_s = time.perf_counter() - wall0
+        step_s = self.timer() - wall0
         theta0 = self.x[0]
         chosen = None
         if cmd is not None and status != "fallback":

@@ -11,6 +11,7 @@ problem as written (the thesis' own trajectory), and the measured error then car
 from __future__ import annotations
 
 import json
+import os
 import signal
 import subprocess
 import sys
@@ -84,7 +85,7 @@ def measured_cue(log_path, traj_start: float, t0_traj: float, t_grid, axis: str 
 
 def start_virtual(seed: int = 0, platform: str | None = None, timeout: float = 10.0):
     """Start ``python -m drivers.virtual`` on a pty; returns (process, device path)."""
-    cmd = [sys.executable, "-m", "drivers.virtual", "--seed", str(seed)]
+    cmd = [sys.executable, "-m", "drivers.virtual", "--seed", str(seed), "--parent-pid", str(os.getpid())]
     if platform:
         cmd += ["--platform", platform]
     # its own session: a terminal Ctrl-C reaches the driver only, which then brings the platform

@@ -108,3 +108,72 @@ class FakeTransport:
 
     def close(self) -> None:
         self.closed = True
+
+
+class SimTransport:
+    """In-memory link to a :class:`drivers.virtual.Controller` on a :class:`drivers.clock.SimClock`:
+    deterministic, whatever the machine's load.  Faults (intervals in simulated seconds):
+
+    * ``blackouts`` [(t0, t1), ...]: both directions drop every byte (a cable pulled and re-plugged);
+    * ``pauses`` [(t0, t1), ...]: the controller stops running (a stalled MCU / a stopped process);
+      the host's bytes wait in the line and are taken at the resume, at the earliest time they
+      could have arrived (as ``drivers.virtual.serve`` does);
+    * ``fail_at``, ``drop_host_after``, ``mute_controller_after`` as :class:`FakeTransport`.
+    """
+
+    def __init__(self, controller, clock, blackouts=(), pauses=(), fail_at=None, drop_host_after=None,
+                 mute_controller_after=None):
+        self.c, self.clock = controller, clock
+        self.blackouts, self.pauses = list(blackouts), list(pauses)
+        self.fail_at, self.drop_host_after, self.mute_controller_after = fail_at, drop_host_after, \
+            mute_controller_after
+        self.written = bytearray()
+        self._inbox = bytearray()
+        self._queued = bytearray()     # host bytes waiting for a paused controller
+        self._paused_at = None
+        self.closed = False
+
+    def _within(self, spans) -> tuple | None:
+        now = self.clock.now()
+        return next(((a, b) for a, b in spans if a <= now < b), None)
+
+    def _run_controller(self) -> None:
+        now = self.clock.now()
+        span = self._within(self.pauses)
+        if span is not None:
+            self._paused_at = span[0] if self._paused_at is None else self._paused_at
+            return
+        if self._paused_at is not None:          # resumed: take what waited, at the earliest instant
+            self._inbox += self.c.receive(bytes(self._queued), self._paused_at + 0.002)
+            self._queued.clear()
+            self._paused_at = None
+        self._inbox += self.c.advance_to(now)
+
+    def _check(self) -> None:
+        if self.closed or (self.fail_at is not None and self.clock.now() >= self.fail_at):
+            raise TransportError("simulated port vanished (unplug)")
+
+    def read(self, n: int = 4096) -> bytes:
+        self._check()
+        self._run_controller()
+        now = self.clock.now()
+        if self._within(self.blackouts) or (self.mute_controller_after is not None
+                                            and now >= self.mute_controller_after):
+            self._inbox.clear()
+        out, self._inbox = bytes(self._inbox[:n]), self._inbox[n:]
+        return out
+
+    def write(self, data: bytes) -> None:
+        self._check()
+        self.written += data
+        now = self.clock.now()
+        if self._within(self.blackouts) or (self.drop_host_after is not None and now >= self.drop_host_after):
+            return
+        self._run_controller()
+        if self._paused_at is not None:
+            self._queued += data
+        else:
+            self._inbox += self.c.receive(data, now)
+
+    def close(self) -> None:
+        self.closed = True

@@ -367,6 +367,11 @@ class TcpEndpoint:
         self.server.close()
 
 
+def parent_gone(pid: int | None) -> bool:
+    """True when ``pid`` is no longer this process' parent (it died: we were re-parented)."""
+    return pid is not None and os.getppid() != pid
+
+
 def serve(endpoint, controller: Controller, stop=lambda: False, duration: float | None = None) -> Controller:
     """Run ``controller`` in real time on ``endpoint`` until ``stop()`` or ``duration`` [s]."""
     t0 = time.monotonic()
@@ -417,6 +422,8 @@ def add_arguments(ap) -> None:
     ap.add_argument("--tcp", type=_tcp_port, default=None, metavar="PORT", help="serve TCP instead of a pty (0 = any)")
     ap.add_argument("--seed", type=int, default=0, help="accelerometer noise seed")
     ap.add_argument("--duration", type=float, default=None, help="stop after this many seconds")
+    ap.add_argument("--parent-pid", type=int, default=None, metavar="PID",
+                    help="exit as soon as process PID is no longer the parent (it died, even by kill -9)")
 
 
 def run_from_args(args) -> int:
@@ -424,7 +431,8 @@ def run_from_args(args) -> int:
     ep = TcpEndpoint(port=args.tcp) if args.tcp is not None else PtyEndpoint()
     print(ep.path, flush=True)
     try:
-        serve(ep, Controller(cfg), duration=args.duration)
+        # a host killed by SIGKILL cannot stop its child: the child watches its parent instead
+        serve(ep, Controller(cfg), stop=lambda: parent_gone(args.parent_pid), duration=args.duration)
     except KeyboardInterrupt:
         pass
     finally:

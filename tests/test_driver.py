@@ -1,14 +1,19 @@
 """drivers.driver against the fake transport (real clock, in-memory link) and faults."""
 import json
+import os
+import signal
 import threading
+import time
+from dataclasses import replace
 
 import numpy as np
 import pytest
 
 from drivers import protocol as p
 from drivers.driver import EXIT_ABORTED, EXIT_FAULT, EXIT_LINK_LOST, EXIT_OK, DriverConfig, drive
-from drivers.transport import FakeTransport, TransportError, open_transport
-from drivers.virtual import AccelerometerModel, Controller, VirtualConfig
+from drivers.clock import SimClock
+from drivers.transport import SimTransport, TransportError, open_transport
+from drivers.virtual import AccelerometerModel, ActuatorModel, Controller, VirtualConfig
 from tiltmpc.cue import TiltTrajectory
 from tiltmpc.geometry import PlatformGeometry
 from tiltmpc.setpoints import Setpoints, make_setpoints
@@ -29,9 +34,20 @@ def controller(watchdog_max: float = 0.15):
                                     watchdog_max=watchdog_max))
 
 
-# tests of the host's own behaviour (not of the controller watchdog) give the emulated controller a
-# 0.5 s setpoint validity, so a scheduling stall of the test process cannot fault it mid-test
-LENIENT = 0.5
+def sim(c=None, **faults):
+    """(controller, clock, transport) on a simulated clock: the host logic runs deterministically,
+    whatever the machine's load (real-time behaviour is measured in benchmarks/)."""
+    c = c or controller()
+    clk = SimClock()
+    return c, clk, SimTransport(c, clk, **faults)
+
+
+def run_sim(sp, path, cfg=FAST, stop_at=None, c=None, **faults):
+    c, clk, tr = sim(c, **faults)
+    stop = threading.Event()
+    if stop_at is not None:                          # Ctrl-C / SIGTERM at a simulated instant
+        clk.add_hook(lambda: clk.now() >= stop_at and stop.set())
+    return c, tr, drive(tr, sp, GEOM, path, cfg, stop, clock=clk)
 
 
 def frames_written(raw):
@@ -43,10 +59,8 @@ def read_log(path):
 
 
 def test_complete_run_and_log(tmp_path):
-    c = controller(LENIENT)
-    tr = FakeTransport(c)
     sp = make_setpoints(hump(), GEOM, 20.0)
-    res = drive(tr, sp, GEOM, tmp_path / "log.jsonl", FAST)
+    c, tr, res = run_sim(sp, tmp_path / "log.jsonl")
     assert res.exit_code == EXIT_OK, res.reason
     recs = read_log(res.log_path)
     kinds = [r["kind"] for r in recs]
@@ -63,28 +77,24 @@ def test_complete_run_and_log(tmp_path):
     # ends at home, READY
     assert c.state == p.READY and np.allclose(c.L, GEOM.home_length, atol=1e-3)
     assert res.counters["telemetry_lost"] == 0 and res.counters["naks"] == 0
-    # functional bound only (a loaded CI machine can delay a thread); the 2 ms p99 target is
-    # measured in benchmarks/bench_driver.py
-    assert np.median(res.lateness_s) < 0.005 and np.percentile(res.lateness_s, 99) < 0.05
+    # simulated clock: every setpoint on its deadline (real-time lateness: benchmarks/bench_driver.py)
+    assert np.all(res.lateness_s == 0.0)
+    assert res.final_state == "ready" and res.home_distance_m < 1e-3 and res.outcome.startswith("at home")
 
 
 def test_out_of_stroke_setpoint_never_sent(tmp_path):
-    c = controller(LENIENT)
-    tr = FakeTransport(c)
     sp = make_setpoints(hump(), GEOM, 20.0)
     bad_L = sp.lengths.copy()
     bad_L[10, 4] = GEOM.leg_max + 0.005          # one target 5 mm beyond the stroke
     bad = Setpoints(sp.t, bad_L, sp.velocities, sp.rate_hz, sp.platform)
-    res = drive(tr, bad, GEOM, tmp_path / "log.jsonl", FAST)
+    c, tr, res = run_sim(bad, tmp_path / "log.jsonl")
     assert res.exit_code == EXIT_ABORTED and "leg 5" in res.reason and "stroke" in res.reason
     assert not [f for f in frames_written(tr.written) if f.type == p.SETPOINT]
     assert read_log(res.log_path)[-1]["kind"] == "summary"
 
 
 def test_port_disappears_mid_run(tmp_path):
-    c = controller()
-    tr = FakeTransport(c, fail_at=1.0)
-    res = drive(tr, make_setpoints(hump(), GEOM, 20.0), GEOM, tmp_path / "log.jsonl", FAST)
+    c, tr, res = run_sim(make_setpoints(hump(), GEOM, 20.0), tmp_path / "log.jsonl", fail_at=1.0)
     assert res.exit_code == EXIT_LINK_LOST and "link lost" in res.reason
     recs = read_log(res.log_path)
     assert recs[-1]["kind"] == "summary" and recs[-1]["exit_code"] == EXIT_LINK_LOST
@@ -92,31 +102,29 @@ def test_port_disappears_mid_run(tmp_path):
 
 
 def test_interrupt_returns_home(tmp_path):
-    c = controller(LENIENT)
-    stop = threading.Event()
-    threading.Timer(1.0, stop.set).start()       # Ctrl-C / SIGTERM handler sets this event
-    res = drive(FakeTransport(c), make_setpoints(hump(3.0), GEOM, 20.0), GEOM, tmp_path / "l.jsonl", FAST, stop)
-    assert res.exit_code == EXIT_ABORTED and res.reason == "interrupted"
+    c, tr, res = run_sim(make_setpoints(hump(3.0), GEOM, 20.0), tmp_path / "l.jsonl", stop_at=1.0)
+    assert res.exit_code == EXIT_ABORTED and res.reason.startswith("interrupted; at home")
     assert c.state == p.READY and np.allclose(c.L, GEOM.home_length, atol=1e-3)
 
 
 def test_telemetry_loss_returns_home_blind(tmp_path):
-    c = controller()
-    tr = FakeTransport(c, mute_controller_after=1.2)
-    res = drive(tr, make_setpoints(hump(3.0), GEOM, 20.0), GEOM, tmp_path / "l.jsonl", FAST)
+    c, tr, res = run_sim(make_setpoints(hump(3.0), GEOM, 20.0), tmp_path / "l.jsonl", mute_controller_after=1.2)
     assert res.exit_code == EXIT_ABORTED and res.reason.startswith("telemetry lost")
     phases = [r.get("phase") for r in read_log(res.log_path) if r["kind"] == "setpoint"]
     assert phases[-1] == "return_home"
     assert np.allclose(c.L, GEOM.home_length, atol=1e-3)      # the controller did get home
+    # ... but the host cannot know it: it says so instead of claiming "returned home"
+    assert "home not confirmed" in res.reason and "before the link failed" in res.outcome
+    assert not any(r["kind"] == "event" and r["text"] == "returned home" for r in read_log(res.log_path))
 
 
 def test_host_silence_trips_controller_watchdog(tmp_path):
-    c = controller()
-    tr = FakeTransport(c, drop_host_after=1.2)
-    res = drive(tr, make_setpoints(hump(3.0), GEOM, 20.0), GEOM, tmp_path / "l.jsonl",
-                DriverConfig(move_speed=0.08, move_accel=0.8, move_jerk=8.0, home_timeout=0.5))
+    c, tr, res = run_sim(make_setpoints(hump(3.0), GEOM, 20.0), tmp_path / "l.jsonl",
+                         DriverConfig(move_speed=0.08, move_accel=0.8, move_jerk=8.0, home_timeout=0.5),
+                         drop_host_after=1.2)
     assert res.exit_code == EXIT_FAULT and "watchdog" in res.reason
     assert c.faults & p.F_WATCHDOG and np.all(c.v == 0)
+    assert res.final_state == "fault" and "not home: controller in fault" in res.reason
 
 
 def test_open_missing_port_raises_transport_error():
@@ -130,6 +138,39 @@ def test_loop_url_roundtrip():
     tr.write(frame)
     assert tr.read() == frame
     tr.close()
+
+
+@pytest.mark.parametrize("fault", [{"blackouts": [(1.0, 1.4)]}, {"pauses": [(1.0, 2.0)]}],
+                         ids=["blackout_0.4s", "controller_paused_1s"])
+def test_fault_after_blackout_or_pause_is_cleared_and_homed(tmp_path, fault):
+    # issue: after a 0.4 s blackout (or a 1 s controller stall) the driver streamed its return home
+    # into a faulted controller, ignored the bad_state NAKs and logged "returned home" 29 mm off home
+    c, tr, res = run_sim(make_setpoints(hump(3.0), GEOM, 20.0), tmp_path / "l.jsonl", **fault)
+    recs = read_log(res.log_path)
+    texts = [r["text"] for r in recs if r["kind"] == "event"]
+    assert c.faults == 0 and any("watchdog" in x for x in texts if x.startswith("recovery: controller in fault"))
+    assert any(x.endswith(": clear_fault") for x in texts) and any(x.endswith(": home") for x in texts)
+    assert res.exit_code == EXIT_ABORTED and res.reason.startswith("telemetry lost")
+    # what the log and the result say is what the telemetry shows
+    assert c.state == p.READY and np.allclose(c.L, GEOM.home_length, atol=1e-3)
+    assert res.final_state == "ready" and res.home_distance_m <= 1e-3 and "at home" in res.reason
+    assert recs[-1]["final_state"] == "ready" and recs[-1]["final_home_distance_mm"] <= 1.0
+    # no setpoint streamed into the faulted controller once the host had fresh telemetry saying so
+    naks = [r for r in recs if r["kind"] == "reply" and r["type"] == "nak"]
+    assert len(naks) <= 2
+
+
+def test_not_home_is_never_reported_as_home(tmp_path):
+    # the controller cannot home (homing slower than the host waits): the host says where it is
+    slow = Controller(VirtualConfig(start_at_home=True, accel=AccelerometerModel(seed=1),
+                                    actuator=replace(ActuatorModel(), homing_speed=0.002)))
+    c, tr, res = run_sim(make_setpoints(hump(3.0), GEOM, 20.0), tmp_path / "l.jsonl",
+                         replace(FAST, home_timeout=1.0), c=slow, blackouts=[(1.0, 1.4)])
+    texts = [r["text"] for r in read_log(res.log_path) if r["kind"] == "event"]
+    assert "returned home" not in texts and res.final_state in ("homing", "ready")
+    d = float(np.max(np.abs(c.L - GEOM.home_length)))
+    assert d > 1e-3 and res.home_distance_m == pytest.approx(d, abs=1e-3)
+    assert res.exit_code == EXIT_ABORTED and f"{res.home_distance_m * 1e3:.1f} mm from home" in res.reason
 
 
 # -- through a real pty, the virtual platform in its own process ---------------------------
@@ -172,10 +213,8 @@ def test_interrupt_while_homing_skips_the_trajectory(tmp_path):
     # review finding: a Ctrl-C during the initial homing was only seen once READY, then the run
     # went on to stream; now the interrupt is acted on at once, and homing is let finish (home)
     c = Controller(VirtualConfig(start_at_home=False, accel=AccelerometerModel(seed=1)))
-    stop = threading.Event()
-    threading.Timer(0.3, stop.set).start()
-    res = drive(FakeTransport(c), make_setpoints(hump(3.0), GEOM, 20.0), GEOM, tmp_path / "l.jsonl", FAST, stop)
-    assert res.exit_code == EXIT_ABORTED and res.reason == "interrupted"
+    c, tr, res = run_sim(make_setpoints(hump(3.0), GEOM, 20.0), tmp_path / "l.jsonl", stop_at=0.3, c=c)
+    assert res.exit_code == EXIT_ABORTED and res.reason.startswith("interrupted")
     phases = [r.get("phase") for r in read_log(res.log_path) if r["kind"] == "setpoint"]
     assert "trajectory" not in phases and "soft_start" not in phases
     assert c.state == p.READY and np.allclose(c.L, GEOM.home_length, atol=1e-3)
@@ -228,3 +267,117 @@ def test_e2e_echoing_line_and_crafted_high_seq_frame_on_pty(tmp_path):
     assert tel[-1]["rx_rejected"] >= line.echoed * 0.9  # ... and each one rejected (a few in flight)
     assert tel[-1]["rx_replayed"] == 0                  # no host frame was taken for a replay
     assert tel[-1]["state"] == "ready" and np.allclose(tel[-1]["L"], GEOM.home_length, atol=1e-3)
+
+
+class FaultyLine:
+    """A real transport with a fault ``at`` seconds after the first setpoint: a blackout of
+    ``blackout`` s (every byte both ways dropped) or ``pause(start)`` called once."""
+
+    def __init__(self, tr, at=1.0, blackout=0.0, pause=None):
+        self.tr, self.at, self.blackout, self.pause = tr, at, blackout, pause
+        self.t_first = None
+        self.paused = False
+
+    def _dark(self):
+        if self.t_first is None:
+            return False
+        dt = time.monotonic() - self.t_first - self.at
+        if self.pause is not None and dt >= 0 and not self.paused:
+            self.paused = True
+            self.pause()
+        return 0 <= dt < self.blackout
+
+    def read(self, n=4096):
+        data = self.tr.read(n)
+        return b"" if self._dark() else data
+
+    def write(self, data):
+        if self.t_first is None and any(p.decode(f).type == p.SETPOINT for f in data.split(b"\x00") if f):
+            self.t_first = time.monotonic()
+        if not self._dark():
+            self.tr.write(data)
+
+    def close(self):
+        self.tr.close()
+
+
+def _pause_for(proc, seconds):
+    def pause():
+        os.kill(proc.pid, signal.SIGSTOP)
+        threading.Timer(seconds, os.kill, (proc.pid, signal.SIGCONT)).start()
+    return pause
+
+
+@pytest.mark.parametrize("kind", ["blackout_0.4s", "controller_paused_1s"])
+def test_e2e_blackout_or_paused_controller_ends_home_and_says_so(tmp_path, kind):
+    # issue: "returned home" was logged with the platform in FAULT 29 mm from home
+    from drivers.run import start_virtual
+
+    proc, dev = start_virtual(seed=5)
+    try:
+        tr = open_transport(dev)
+        line = FaultyLine(tr, blackout=0.4) if kind.startswith("blackout") else FaultyLine(tr, pause=_pause_for(proc, 1.0))
+        res = drive(line, make_setpoints(hump(3.0), GEOM, 20.0), GEOM, tmp_path / "log.jsonl", FAST)
+        tr.close()
+    finally:
+        os.kill(proc.pid, signal.SIGCONT)
+        proc.kill()
+        proc.wait(5)
+    recs = read_log(res.log_path)
+    tel = [r for r in recs if r["kind"] == "telemetry"]
+    texts = [r["text"] for r in recs if r["kind"] == "event"]
+    assert res.exit_code != EXIT_OK                    # the run was cut short, and it says why
+    # the last telemetry is the truth: the platform did get home, and the log says what happened
+    assert tel[-1]["state"] == "ready" and np.allclose(tel[-1]["L"], GEOM.home_length, atol=1e-3)
+    assert any(x.endswith(": clear_fault") for x in texts), texts
+    assert res.final_state == "ready" and res.home_distance_m <= 1e-3 and "at home" in res.reason
+    assert recs[-1]["final_state"] == "ready"
+
+
+def _children(pid):
+    try:
+        return [int(x) for x in open(f"/proc/{pid}/task/{pid}/children").read().split()]
+    except OSError:
+        return []
+
+
+def _alive(pid):
+    try:
+        return open(f"/proc/{pid}/stat").read().split(")")[1].split()[0] != "Z"
+    except OSError:
+        return False
+
+
+def test_e2e_virtual_platform_exits_when_its_host_is_killed(tmp_path):
+    # issue: kill -9 of a `tiltmpc run --virtual` host left the virtual platform running forever
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    problem = Path(__file__).resolve().parent.parent / "problems" / "thesis" / "exp1_benchmark.toml"
+    host = subprocess.Popen([sys.executable, "-m", "tiltmpc.cli", "run", str(problem), "--virtual",
+                             "--out", str(tmp_path)], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        end = time.monotonic() + 60
+        kids = []
+        while not kids and time.monotonic() < end and host.poll() is None:
+            kids = [k for k in _children(host.pid) if "drivers.virtual" in open(f"/proc/{k}/cmdline").read()]
+            time.sleep(0.05)
+        assert kids, "the host never started its virtual platform"
+        log = tmp_path / "run_log.jsonl"                # kill it while it drives (not during start-up)
+        while time.monotonic() < end and not (log.exists() and '"telemetry"' in log.read_text()):
+            time.sleep(0.05)
+        assert log.exists(), "the host never started driving"
+        host.kill()                                    # SIGKILL: the host runs no cleanup at all
+        host.wait(5)
+        t_kill = time.monotonic()
+        while _alive(kids[0]) and time.monotonic() - t_kill < 5.0:
+            time.sleep(0.01)
+        gone_after = time.monotonic() - t_kill
+    finally:
+        host.kill()
+        for k in kids:
+            if _alive(k):
+                os.kill(k, signal.SIGKILL)
+    # the child polls its parent every 2 ms service tick; the bound leaves room for a loaded machine
+    assert not _alive(kids[0]) and gone_after < 2.0, gone_after

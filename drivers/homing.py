@@ -1,0 +1,137 @@
+"""The end of every run: bring the platform home, reading the controller's state, and say
+what actually happened.
+
+``go_home`` first finishes a run that is still RUNNING with a jerk-limited return home (from
+the last commanded target and velocity); it stops streaming as soon as fresh telemetry shows
+the controller left RUNNING or it refuses a setpoint as ``bad_state`` (it faulted, e.g. after a
+link blackout or a stall).  Then, on telemetry received after each command only (a value from
+before a blackout says nothing about now), it works through PROTOCOL.md §4 until the platform
+is READY at home: FAULT -> CLEAR_FAULT, READY/IDLE away from home -> HOME, RUNNING -> DISABLE,
+HOMING/PARKING/BOOT -> wait.  ESTOP is never cleared by the host.  The result is the final
+state and the largest leg distance from home, from the last telemetry.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from tiltmpc.jerk import move_legs
+
+from . import protocol as p
+
+AT_HOME = 1e-3          # [m] largest leg distance from home that counts as "home"
+MAX_ATTEMPTS = 3        # per recovery command
+
+
+@dataclass(frozen=True)
+class Outcome:
+    state: str | None             # controller state name from the last telemetry (None: never heard)
+    home_distance_m: float | None  # max |L_i - L_home| from the last telemetry [m]
+    fresh: bool                    # that telemetry came after the last command sent
+    text: str                      # one line for the log and the user
+
+    @property
+    def home(self) -> bool:
+        return self.fresh and self.state == "ready" and self.home_distance_m is not None \
+            and self.home_distance_m <= AT_HOME
+
+
+def plan_move(start, target, rate_hz: float, geometry, cfg, start_v=None):
+    """(targets (n, 6), velocities (n, 6)) of a jerk-limited leg move at the controller rate."""
+    _, L, _ = move_legs(np.asarray(start, float), np.zeros(6) if start_v is None else start_v,
+                        np.asarray(target, float), cfg.move_speed, cfg.move_accel, cfg.move_jerk,
+                        rate_hz, geometry=geometry)
+    if len(L) < 2:
+        return np.zeros((0, 6)), np.zeros((0, 6))
+    return L[1:], np.diff(L, axis=0) * rate_hz
+
+
+def _names(faults: int) -> list[str]:
+    return [n for i, n in enumerate(p.FAULT_NAMES) if faults >> i & 1]
+
+
+def _distance(m, home) -> float:
+    return float(np.max(np.abs(np.asarray(m.positions) - home)))
+
+
+def _stream_home(link, streamer, geometry, cfg, rate, home) -> str | None:
+    """Return home from RUNNING; the reason it stopped early, else None."""
+    t_start, n_replies = link.clock.now(), len(link.replies)
+
+    def guard(now):
+        if link.latest_rx > t_start and link.latest.state != p.RUNNING:
+            return f"controller left running ({p.STATES[link.latest.state]})"
+        if any(isinstance(r, p.Nak) and r.type == p.SETPOINT and r.reason == p.NAK_BAD_STATE
+               for r in link.replies[n_replies:]):
+            return "controller refused a setpoint (bad_state)"
+        return None
+
+    start = streamer.last_target if streamer.last_target is not None else np.array(link.latest.positions)
+    # jerk-limited from the velocity the legs were last commanded (not from rest: no step)
+    tg, v = plan_move(start, home, rate, geometry, cfg, start_v=streamer.last_velocity)
+    why = streamer.stream(tg, v, "return_home", abortable=False, guard=guard)
+    if why is None:       # hold the last target for a few periods, then release
+        why = streamer.stream([home] * 3, [np.zeros(6)] * 3, "return_home", abortable=False, guard=guard)
+    return why
+
+
+def _step(link, cfg, home, log) -> tuple[str, bool]:
+    """One recovery action from the current (fresh) state: (what was done, go on)."""
+    m = link.latest
+    st, d = m.state, _distance(m, home)
+    if st == p.READY and d <= AT_HOME:
+        return "home", False
+    if st == p.ESTOP:
+        return "in estop: the host never clears an emergency stop", False
+    cmd, until, timeout = {
+        p.FAULT: (p.CMD_CLEAR_FAULT, lambda t: t.state != p.FAULT, 1.0),
+        p.READY: (p.CMD_HOME, lambda t: t.state == p.READY and _distance(t, home) <= AT_HOME, cfg.home_timeout),
+        p.IDLE: (p.CMD_HOME, lambda t: t.state == p.READY and _distance(t, home) <= AT_HOME, cfg.home_timeout),
+        p.RUNNING: (p.CMD_DISABLE, lambda t: t.state != p.RUNNING, 1.0),
+    }.get(st, (None, lambda t: t.state != st, cfg.home_timeout))     # HOMING, PARKING, BOOT: wait
+    since = link.clock.now()
+    if cmd is not None:
+        log.write("event", text=f"recovery: controller in {p.STATES[st]} ({d * 1e3:.1f} mm from home, "
+                                f"faults 0x{m.faults:02X} {_names(m.faults)}): {p.COMMANDS[cmd]}")
+        link.send(p.Command(cmd))
+    link.wait(until, timeout, since=since)
+    return p.COMMANDS[cmd] if cmd is not None else f"waited in {p.STATES[st]}", True
+
+
+def go_home(link, streamer, geometry, cfg, log, rate: float, moved: bool) -> Outcome:
+    """Bring the platform home after a run (see the module docstring); ``moved``: the host had
+    sent HOME or ENABLE (a controller found in FAULT at connection is left for the operator)."""
+    home = np.full(6, geometry.home_length)
+    if link.lost or link.latest is None:
+        return _outcome(link, home, fresh=False, note="link lost" if link.lost else "no telemetry")
+    if moved and link.latest.state == p.RUNNING:
+        why = _stream_home(link, streamer, geometry, cfg, rate, home)
+        if why:
+            log.write("event", text=f"return home stopped: {why}")
+    if not moved:
+        return _outcome(link, home, fresh=True, note="the host did not move the platform")
+    attempts: dict[str, int] = {}
+    while not link.lost:
+        since = link.clock.now()
+        if not link.wait(lambda m: True, 1.0, since=since):     # telemetry from now, not from before
+            return _outcome(link, home, fresh=False, note="no fresh telemetry")
+        did, go_on = _step(link, cfg, home, log)
+        attempts[did] = attempts.get(did, 0) + 1
+        if not go_on or attempts[did] > MAX_ATTEMPTS:
+            return _outcome(link, home, fresh=True, note=None if did == "home" else did)
+    return _outcome(link, home, fresh=False, note="link lost")
+
+
+def _outcome(link, home, fresh: bool, note: str | None) -> Outcome:
+    m = link.latest
+    if m is None:
+        return Outcome(None, None, False, f"final state unknown ({note})")
+    st, d = p.STATES[m.state] if m.state < len(p.STATES) else str(m.state), _distance(m, home)
+    if not fresh:
+        return Outcome(st, d, fresh, f"home not confirmed: the last telemetry, from before the link failed, "
+                                     f"showed {st} {d * 1e3:.1f} mm from home" + (f"; {note}" if note else ""))
+    if st == "ready" and d <= AT_HOME:
+        return Outcome(st, d, fresh, f"at home: controller ready, {d * 1e3:.1f} mm from home")
+    return Outcome(st, d, fresh, f"not home: controller in {st}, {d * 1e3:.1f} mm from home"
+                                 + (f"; {note}" if note else ""))
