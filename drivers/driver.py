@@ -60,7 +60,8 @@ class DriveResult:
     cpu_time_s: float = 0.0
     final_state: str | None = None    # controller state at the end, from telemetry (None: unknown)
     home_distance_m: float | None = None   # its largest leg distance from home then [m]
-    outcome: str = ""                 # what happened at the end, e.g. "returned home: ..." / "not home: ..."
+    outcome: str = ""                 # what happened at the end, e.g. "at home: ..." / "not home: ..."
+    recovery: tuple = ()              # recovery steps the end of the run needed (a fault cleared, ...)
 
 
 class RunLog:
@@ -351,11 +352,12 @@ def drive(transport, setpoints: Setpoints | None, geometry: PlatformGeometry, lo
             if not link.wait(lambda m: m.state == p.READY, cfg.home_timeout, stop=stop):
                 raise TiltMpcError(f"controller did not reach READY within {cfg.home_timeout} s "
                                    f"(state {p.STATES[link.latest.state]})")
+        # plan the soft start while READY holds the legs still: after ENABLE the first setpoint must
+        # reach the controller within its 150 ms watchdog, and planning can take a loaded host longer
+        tg, v = plan_move(np.array(link.latest.positions), first, rate, geometry, cfg)
         link.send(p.Command(p.CMD_ENABLE))
         if not link.wait(lambda m: m.state == p.RUNNING, 1.0, heartbeat=None):
             raise TiltMpcError("controller did not enter RUNNING after ENABLE")
-        start_L = np.array(link.latest.positions)
-        tg, v = plan_move(start_L, first, rate, geometry, cfg)
         why = streamer.stream(tg, v, "soft_start")
         if why is None:
             traj_start = streamer.t0 + streamer.sent * streamer.T
@@ -382,8 +384,8 @@ def drive(transport, setpoints: Setpoints | None, geometry: PlatformGeometry, lo
         log.write("event", text="returned home")
     if link.lost and code != EXIT_LINK_LOST:
         code, reason = EXIT_LINK_LOST, f"link lost: {link.lost}"
-    if link.moved and (code or not end.home):           # say where the platform really is
-        code, reason = code or EXIT_ABORTED, f"{reason}; {end.text}"
+    if link.moved and (code or not end.home or end.actions):   # say where the platform really is
+        code, reason = EXIT_ABORTED if code == EXIT_OK and not end.home else code, f"{reason}; {end.text}"
     link.close()
     gc.unfreeze()
     counters = {**{f"telemetry_{k}": v for k, v in p.counters(link.dec).items()}, "naks": link.naks,
@@ -391,13 +393,14 @@ def drive(transport, setpoints: Setpoints | None, geometry: PlatformGeometry, lo
                 "controller_rx_replayed": link.latest.rx_replayed if link.latest else None}
     lat = np.array(streamer.lateness)
     res = DriveResult(code, reason, str(log.path), traj_start, streamer.sent, lat, link.n_telemetry, counters,
-                      clock.now() - wall0, clock.cpu() - cpu0, end.state, end.home_distance_m, end.text)
+                      clock.now() - wall0, clock.cpu() - cpu0, end.state, end.home_distance_m, end.text,
+                      end.actions)
     log.write("summary", exit_code=code, reason=reason, sent=res.sent, telemetry=res.telemetry,
               traj_start=None if traj_start is None else round(traj_start - log.t0, 6), counters=counters,
               lateness_p99_ms=float(np.percentile(lat, 99) * 1e3) if lat.size else None,
               wall_time_s=res.wall_time_s, cpu_time_s=res.cpu_time_s, final_state=end.state,
               final_home_distance_mm=None if end.home_distance_m is None else round(end.home_distance_m * 1e3, 3),
-              outcome=end.text)
+              outcome=end.text, recovery=list(end.actions))
     log.close()
     return res
 

@@ -30,6 +30,7 @@ class Outcome:
     home_distance_m: float | None  # max |L_i - L_home| from the last telemetry [m]
     fresh: bool                    # that telemetry came after the last command sent
     text: str                      # one line for the log and the user
+    actions: tuple = ()            # recovery steps taken, e.g. ("fault ['watchdog']: clear_fault", ...)
 
     @property
     def home(self) -> bool:
@@ -76,14 +77,14 @@ def _stream_home(link, streamer, geometry, cfg, rate, home) -> str | None:
     return why
 
 
-def _step(link, cfg, home, log) -> tuple[str, bool]:
-    """One recovery action from the current (fresh) state: (what was done, go on)."""
+def _step(link, cfg, home, log) -> tuple[str, bool, str | None]:
+    """One recovery action from the current (fresh) state: (what was done, go on, action text)."""
     m = link.latest
     st, d = m.state, _distance(m, home)
     if st == p.READY and d <= AT_HOME:
-        return "home", False
+        return "home", False, None
     if st == p.ESTOP:
-        return "in estop: the host never clears an emergency stop", False
+        return "in estop: the host never clears an emergency stop", False, None
     cmd, until, timeout = {
         p.FAULT: (p.CMD_CLEAR_FAULT, lambda t: t.state != p.FAULT, 1.0),
         p.READY: (p.CMD_HOME, lambda t: t.state == p.READY and _distance(t, home) <= AT_HOME, cfg.home_timeout),
@@ -91,12 +92,14 @@ def _step(link, cfg, home, log) -> tuple[str, bool]:
         p.RUNNING: (p.CMD_DISABLE, lambda t: t.state != p.RUNNING, 1.0),
     }.get(st, (None, lambda t: t.state != st, cfg.home_timeout))     # HOMING, PARKING, BOOT: wait
     since = link.clock.now()
+    action = None
     if cmd is not None:
+        action = f"{p.STATES[st]} {_names(m.faults)} {d * 1e3:.1f} mm from home: {p.COMMANDS[cmd]}"
         log.write("event", text=f"recovery: controller in {p.STATES[st]} ({d * 1e3:.1f} mm from home, "
                                 f"faults 0x{m.faults:02X} {_names(m.faults)}): {p.COMMANDS[cmd]}")
         link.send(p.Command(cmd))
     link.wait(until, timeout, since=since)
-    return p.COMMANDS[cmd] if cmd is not None else f"waited in {p.STATES[st]}", True
+    return (p.COMMANDS[cmd] if cmd is not None else f"waited in {p.STATES[st]}"), True, action
 
 
 def go_home(link, streamer, geometry, cfg, log, rate: float, moved: bool) -> Outcome:
@@ -112,26 +115,32 @@ def go_home(link, streamer, geometry, cfg, log, rate: float, moved: bool) -> Out
     if not moved:
         return _outcome(link, home, fresh=True, note="the host did not move the platform")
     attempts: dict[str, int] = {}
+    actions: list[str] = []
     while not link.lost:
         since = link.clock.now()
         if not link.wait(lambda m: True, 1.0, since=since):     # telemetry from now, not from before
-            return _outcome(link, home, fresh=False, note="no fresh telemetry")
-        did, go_on = _step(link, cfg, home, log)
+            return _outcome(link, home, fresh=False, note="no fresh telemetry", actions=actions)
+        did, go_on, action = _step(link, cfg, home, log)
         attempts[did] = attempts.get(did, 0) + 1
+        if action:
+            actions.append(action)
         if not go_on or attempts[did] > MAX_ATTEMPTS:
-            return _outcome(link, home, fresh=True, note=None if did == "home" else did)
-    return _outcome(link, home, fresh=False, note="link lost")
+            return _outcome(link, home, fresh=True, note=None if did == "home" else did, actions=actions)
+    return _outcome(link, home, fresh=False, note="link lost", actions=actions)
 
 
-def _outcome(link, home, fresh: bool, note: str | None) -> Outcome:
+def _outcome(link, home, fresh: bool, note: str | None, actions=()) -> Outcome:
     m = link.latest
     if m is None:
         return Outcome(None, None, False, f"final state unknown ({note})")
     st, d = p.STATES[m.state] if m.state < len(p.STATES) else str(m.state), _distance(m, home)
     if not fresh:
-        return Outcome(st, d, fresh, f"home not confirmed: the last telemetry, from before the link failed, "
-                                     f"showed {st} {d * 1e3:.1f} mm from home" + (f"; {note}" if note else ""))
-    if st == "ready" and d <= AT_HOME:
-        return Outcome(st, d, fresh, f"at home: controller ready, {d * 1e3:.1f} mm from home")
-    return Outcome(st, d, fresh, f"not home: controller in {st}, {d * 1e3:.1f} mm from home"
-                                 + (f"; {note}" if note else ""))
+        text = f"home not confirmed: the last telemetry, from before the link failed, showed {st} " \
+               f"{d * 1e3:.1f} mm from home" + (f"; {note}" if note else "")
+    elif st == "ready" and d <= AT_HOME:
+        text = f"at home: controller ready, {d * 1e3:.1f} mm from home"
+    else:
+        text = f"not home: controller in {st}, {d * 1e3:.1f} mm from home" + (f"; {note}" if note else "")
+    if actions:
+        text += f" (recovered: {'; '.join(actions)})"
+    return Outcome(st, d, fresh, text, tuple(actions))

@@ -157,7 +157,10 @@ def execute(problem: Problem, out_dir, port: str | None = None, virtual: bool = 
                "reason": res.reason, "setpoints_sent": res.sent, "telemetry_frames": res.telemetry,
                "counters": res.counters, "wall_time_s": res.wall_time_s, "driver_cpu_time_s": res.cpu_time_s,
                "lateness_p99_ms": float(np.percentile(res.lateness_s, 99) * 1e3) if res.lateness_s.size else None,
-               "fit_rms_error_g": fit.metrics.rms_error_g, **(live.stats() if live is not None else {})}
+               "fit_rms_error_g": fit.metrics.rms_error_g, "final_state": res.final_state,
+               "final_home_distance_mm": None if res.home_distance_m is None else res.home_distance_m * 1e3,
+               "outcome": res.outcome, "recovery": list(res.recovery),
+               **(live.stats() if live is not None else {})}
     a_meas = np.full_like(t, np.nan)
     if res.traj_start_host is not None and res.exit_code == 0:
         a_meas = measured_cue(res.log_path, res.traj_start_host, float(t[0] if live else sp.t[0]), t,

@@ -92,6 +92,7 @@ class Controller:
         self.last_rx = 0.0                    # time of the last valid frame
         self.enabled_at = 0.0
         self.dec = p.Decoder(p.FROM_HOST)
+        self._ref: tuple | None = None        # (host timestamp_us, our time) of the least-delayed frame
         self.seq = 0
         self.rng = np.random.default_rng(config.accel.seed)
         self.pose = self._fk(self.model, self.L)
@@ -118,26 +119,61 @@ class Controller:
         self.state = p.FAULT
         self.sp = None
 
-    def receive(self, data: bytes, now: float) -> bytes:
+    def receive(self, data: bytes, now: float, learn: bool = True) -> bytes:
         """Bytes from the host arriving at ``now`` [s] -> the bytes sent in reply (telemetry due
         first).  Frames are judged one by one, each against the state its predecessor left: a
         rejected frame changes nothing but the rejection counters (PROTOCOL.md §1)."""
         out = bytearray(self.advance_to(now))
         for chunk in self.dec.chunks(data):
-            fr = self.dec.admit(chunk, reset_allowed=self.state not in (p.RUNNING, p.HOMING, p.PARKING))
-            if fr is None:
-                continue
-            self.last_rx = self.t
-            if fr.type == p.HEARTBEAT:
-                continue
-            if fr.type == p.COMMAND:
-                reason = self._command(fr.message.command)
-            else:
-                reason = self._setpoint(fr.message)
-                if reason is None:
-                    continue                      # setpoints are acknowledged by telemetry.last_seq
-            out += self._send(p.Ack(fr.seq, fr.type) if reason is None else p.Nak(fr.seq, fr.type, reason))
+            if learn:                             # ``now`` is the true arrival time
+                self._learn_offset(chunk)
+            out += self._frame(chunk)
         return bytes(out)
+
+    def receive_late(self, data: bytes, t_from: float, now: float) -> bytes:
+        """Bytes that waited in the line while this *emulator* stalled from ``t_from`` to ``now``
+        [s]: each frame is taken at the instant its sender stamped it (mapped to this clock by the
+        least-delayed frame seen so far), clamped to [t_from, now], as a firmware taking bytes on
+        interrupt would have; physics runs in between."""
+        out = bytearray()
+        for chunk in self.dec.chunks(data):
+            out += self.advance_to(self._arrival(chunk, t_from, now))
+            out += self._frame(chunk)
+        return bytes(out + self.advance_to(now))
+
+    def _stamp(self, chunk: bytes) -> int | None:
+        try:
+            return p.decode(chunk).timestamp_us
+        except p.ProtocolError:
+            return None
+
+    def _learn_offset(self, chunk: bytes) -> None:
+        ts = self._stamp(chunk)
+        if ts is not None and (self._ref is None or self.t < self._arrival(chunk, -math.inf, math.inf)):
+            self._ref = (ts, self.t)             # the least-delayed frame so far: host stamp <-> our time
+
+    def _arrival(self, chunk: bytes, t_from: float, now: float) -> float:
+        ts = self._stamp(chunk)
+        if ts is None or self._ref is None:
+            return max(t_from, min(self.t, now))
+        t = self._ref[1] + ((ts - self._ref[0]) % 2 ** 32) * 1e-6     # stamps are us modulo 2^32
+        return min(max(t, t_from, self.t), now)
+
+    def _frame(self, chunk: bytes) -> bytes:
+        """Judge and act on one frame at the current time; the reply bytes."""
+        fr = self.dec.admit(chunk, reset_allowed=self.state not in (p.RUNNING, p.HOMING, p.PARKING))
+        if fr is None:
+            return b""
+        self.last_rx = self.t
+        if fr.type == p.HEARTBEAT:
+            return b""
+        if fr.type == p.COMMAND:
+            reason = self._command(fr.message.command)
+        else:
+            reason = self._setpoint(fr.message)
+            if reason is None:
+                return b""                        # setpoints are acknowledged by telemetry.last_seq
+        return self._send(p.Ack(fr.seq, fr.type) if reason is None else p.Nak(fr.seq, fr.type, reason))
 
     def _setpoint(self, sp: p.Setpoint):
         if self.state != p.RUNNING:
@@ -367,6 +403,9 @@ class TcpEndpoint:
         self.server.close()
 
 
+STALL_HIDDEN = 0.5     # [s] emulator stalls up to this are hidden (frames taken at their send time)
+
+
 def parent_gone(pid: int | None) -> bool:
     """True when ``pid`` is no longer this process' parent (it died: we were re-parented)."""
     return pid is not None and os.getppid() != pid
@@ -383,10 +422,17 @@ def serve(endpoint, controller: Controller, stop=lambda: False, duration: float 
         if duration is not None and now >= duration:
             break
         data = endpoint.read()
-        # bytes found after a stall of this process arrived at some time since the last service;
-        # a firmware would have taken them at once, so they are applied at the earliest such time
-        out = controller.receive(data, min(now, last + tick)) + controller.advance_to(now) if data \
-            else controller.advance_to(now)
+        stall = now - last
+        if not data:
+            out = controller.advance_to(now)
+        elif 2 * tick < stall <= STALL_HIDDEN:
+            # a scheduling stall of this emulator: a firmware would have taken the bytes on interrupt
+            out = controller.receive_late(data, last, now)
+        else:
+            # normal service, or a stall longer than the link timer, taken as a stall of the
+            # controller itself (a hung firmware): the bytes are taken at the resume
+            out = controller.receive(data, min(now, last + tick), learn=stall <= 2 * tick) \
+                + controller.advance_to(now)
         last = now
         if out:
             endpoint.write(out)

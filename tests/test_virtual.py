@@ -296,3 +296,37 @@ def test_estop_after_a_sequence_lockout_attempt():
     c.receive(p.encode(tel, 0xFFFFFFF0), h.now)
     h.send(p.Command(p.CMD_ESTOP))
     assert c.state == p.ESTOP
+
+
+def test_frames_found_after_an_emulator_stall_are_taken_at_their_send_time():
+    # the emulator process stalls 150 ms (> the 125 ms validity) while the host streams on time; a
+    # firmware would have taken each setpoint on interrupt, so no watchdog fault may result
+    c, h = ready_host()
+    T = 0.05
+    lengths = GEOM.leg_lengths_tilt(np.linspace(0, 0.03, 12))
+
+    def frame(k):
+        v = (lengths[k + 1] - lengths[k]) / T
+        h.seq += 1
+        return p.encode(p.Setpoint(velocities=tuple(v), targets=tuple(lengths[k + 1]), period=T, valid=2.5 * T),
+                        h.seq, int(h.now * 1e6))
+
+    for k in range(4):                        # on time: the controller learns the host's clock offset
+        c.receive(frame(k), h.now)
+        h.now += T
+    t_stall = h.now - T + 0.002
+    late = b""
+    for k in range(4, 8):                     # four setpoints written while the emulator is stalled
+        late += frame(k)
+        h.now += T
+    c.receive_late(late, t_stall, h.now)
+    assert c.state == p.RUNNING, c.events
+    assert abs(c.sp[0] - (h.now - T)) < 0.002      # the last one is dated when it was sent
+    # the same bytes all taken at the resume instant would have faulted (what a hung firmware sees)
+    c2, h2 = ready_host()
+    for k in range(4):
+        c2.receive(frame(k), h2.now)
+        h2.now += T
+    c2.receive(late, h2.now - T + 0.002)
+    c2.advance_to(h2.now + 4 * T)
+    assert c2.state == p.FAULT and c2.faults & p.F_WATCHDOG
