@@ -98,6 +98,7 @@ class _Link:
         self.dec = p.Decoder(p.FROM_CONTROLLER)
         self.latest: p.Telemetry | None = None
         self.latest_rx = -math.inf
+        self.on_telemetry = None  # f(rx [s], controller timestamp [us], Telemetry) for every frame
         self.replies: list = []
         self.lost: str | None = None
         self.n_telemetry = 0
@@ -148,6 +149,8 @@ class _Link:
             m = fr.message
             if fr.type == p.TELEMETRY:
                 self.n_telemetry += 1
+                if self.on_telemetry is not None:
+                    self.on_telemetry(rx, fr.timestamp_us, m)
                 self.log.write("telemetry", rx=round(rx - self.log.t0, 6), seq=fr.seq, ts_us=fr.timestamp_us,
                                state=p.STATES[m.state] if m.state < len(p.STATES) else m.state,
                                faults=m.faults, last_seq=m.last_seq, rx_rejected=m.rx_rejected,
@@ -216,6 +219,8 @@ class _Streamer:
                  stop: threading.Event):
         self.link, self.g, self.T, self.cfg, self.log, self.stop = link, geometry, 1.0 / rate_hz, cfg, log, stop
         self.clock = link.clock
+        self.on_send = None           # f(phase, k in phase, now, lateness [s], link) after each send
+        self._k_phase = 0
         self.lateness: list[float] = []
         self.sent = 0
         self.last_target = None
@@ -291,6 +296,9 @@ class _Streamer:
                        v=[round(x, 6) for x in v], **(fields or {}))
         if first:
             self.log.write("event", text=f"{phase} starts", seq=seq, host=round(now - self.log.t0, 6))
+        self._k_phase = 0 if first else self._k_phase + 1
+        if self.on_send is not None:
+            self.on_send(phase, self._k_phase, now, now - deadline, self.link)
 
     def _why_stop(self, now: float) -> str | None:
         link = self.link
@@ -309,13 +317,14 @@ class _Streamer:
 
 def drive(transport, setpoints: Setpoints | None, geometry: PlatformGeometry, log_path,
           cfg: DriverConfig = DriverConfig(), stop: threading.Event | None = None, meta: dict | None = None,
-          live=None, clock=None) -> DriveResult:
+          live=None, clock=None, on_send=None) -> DriveResult:
     """Run ``setpoints`` on the controller behind ``transport``; always returns a result and a log.
 
     ``live`` (instead of ``setpoints``, e.g. drivers.live_mpc.LiveMpc) computes the trajectory
     online: it has ``rate_hz``, ``n`` (setpoints), ``first_target`` (6,) [m] and
     ``tick(i, late_s) -> (target, velocity, log fields)``, called at each deadline.
-    ``clock`` (drivers.clock; default the real one) is the time base of the whole run.
+    ``clock`` (drivers.clock; default the real one) is the time base of the whole run;
+    ``on_send(phase, k, now, lateness, link)`` is called after each setpoint (drivers.status).
     """
     clock = clock or RealClock()
     stop = stop or threading.Event()
@@ -330,6 +339,7 @@ def drive(transport, setpoints: Setpoints | None, geometry: PlatformGeometry, lo
     gc.freeze()
     link = _Link(transport, log, clock)
     streamer = _Streamer(link, geometry, rate, cfg, log, stop)
+    streamer.on_send = on_send
     home = np.full(6, geometry.home_length)
     code, reason, traj_start = EXIT_OK, "completed", None
     try:
@@ -349,7 +359,9 @@ def drive(transport, setpoints: Setpoints | None, geometry: PlatformGeometry, lo
         if st != p.READY or np.max(np.abs(np.array(link.latest.positions) - home)) > 1e-3:
             link.wait(lambda m: m.state in (p.IDLE, p.READY), cfg.connect_timeout, stop=stop)
             link.send(p.Command(p.CMD_HOME))
-            if not link.wait(lambda m: m.state == p.READY, cfg.home_timeout, stop=stop):
+            # READY *at home*: a frame already in flight when HOME left may still say READY
+            at_home = lambda m: m.state == p.READY and np.max(np.abs(np.array(m.positions) - home)) <= 1e-3
+            if not link.wait(at_home, cfg.home_timeout, stop=stop):
                 raise TiltMpcError(f"controller did not reach READY within {cfg.home_timeout} s "
                                    f"(state {p.STATES[link.latest.state]})")
         # plan the soft start while READY holds the legs still: after ENABLE the first setpoint must

@@ -103,11 +103,13 @@ def start_virtual(seed: int = 0, platform: str | None = None, timeout: float = 1
 
 def execute(problem: Problem, out_dir, port: str | None = None, virtual: bool = False,
             cue_model: str = "physical", method: str | None = None, seed: int = 0,
-            cfg: DriverConfig = DriverConfig(), on_started=None, preview=None, live_config=None) -> RunResult:
+            cfg: DriverConfig = DriverConfig(), on_started=None, preview=None, live_config=None,
+            status: bool = False) -> RunResult:
     """Fit, stream and measure one problem; writes run_log.jsonl, run_summary.json, run_plot.png.
 
     ``method`` "mpc" runs the MPC live (drivers.live_mpc: one step per setpoint, computed at its
-    deadline from the signal known so far plus ``preview`` or settings.mpc_preview)."""
+    deadline from the signal known so far plus ``preview`` or settings.mpc_preview).  ``status``:
+    show the live status line (drivers.status) when stdout is a terminal."""
     if (port is None) == (not virtual):
         raise ProblemError("give exactly one of port=DEVICE or virtual=True")
     out = Path(out_dir)
@@ -139,11 +141,15 @@ def execute(problem: Problem, out_dir, port: str | None = None, virtual: bool = 
         if on_started:
             on_started(proc, port)
         try:
+            line = _status_line(problem, fit, live) if status else None
             res = drive(tr, sp, problem.platform, out / "run_log.jsonl", cfg, stop,
                         meta={"problem": problem.name, "port": port, "cue_model": cue_model,
-                              "method": "mpc" if live else fit.method}, live=live)
+                              "method": "mpc" if live else fit.method}, live=live,
+                        on_send=line.update if line else None)
         finally:
             tr.close()
+            if status and line:
+                line.close()
     finally:
         for sig, h in old.items():
             signal.signal(sig, h)
@@ -180,6 +186,14 @@ def execute(problem: Problem, out_dir, port: str | None = None, virtual: bool = 
     return RunResult(problem.name, cue_model, fit, sp, res, t, problem.signal.a, a_meas, summary)
 
 
+def _status_line(problem: Problem, fit, live):
+    from .status import StatusLine
+    sig = problem.signal
+    tilt_at = (lambda t: float(live.x[0])) if live is not None else \
+        (lambda t: float(np.interp(t, fit.trajectory.t, fit.trajectory.theta)))
+    return StatusLine(sig.t, sig.a, problem.axis, problem.platform, float(sig.t[-1] - sig.t[0]), tilt_at)
+
+
 def _live_fit(problem: Problem, live) -> FitResult:
     """The live run's commanded trajectory scored like a fit (method "mpc", live step stats)."""
     from tiltmpc.fit import finish
@@ -208,7 +222,7 @@ def table(summary: dict) -> str:
 
 
 def run_command(problem_path, out_dir, port=None, virtual=False, yes=False, cue_model="physical",
-                method=None, seed=0, confirm=input, preview=None) -> int:
+                method=None, seed=0, confirm=input, preview=None, quiet=False) -> int:
     """CLI body of ``tiltmpc run``: returns the exit code."""
     problem = load_problem(problem_path)
     if port is not None and not yes:
@@ -221,7 +235,7 @@ def run_command(problem_path, out_dir, port=None, virtual=False, yes=False, cue_
             print("not confirmed; nothing sent")
             return 1
     r = execute(problem, out_dir, port=port, virtual=virtual, cue_model=cue_model, method=method, seed=seed,
-                preview=preview)
+                preview=preview, status=not quiet)
     print(table(r.summary))
     if r.summary.get("mpc_live"):
         s = r.summary

@@ -385,3 +385,32 @@ def test_e2e_virtual_platform_exits_when_its_host_is_killed(tmp_path):
                 os.kill(k, signal.SIGKILL)
     # the child polls its parent every 2 ms service tick; the bound leaves room for a loaded machine
     assert not _alive(kids[0]) and gone_after < 2.0, gone_after
+
+
+def test_status_line_shows_state_time_tilt_margin_error_and_late(tmp_path):
+    import io
+    from drivers.status import StatusLine
+
+    sp = make_setpoints(hump(), GEOM, 20.0)
+    traj = hump()
+    t = traj.t
+    a_ref = 9.80665 * np.sin(traj.theta)           # what a static-tilt cue would be
+    out = io.StringIO()
+    line = StatusLine(t, a_ref, "roll", GEOM, float(t[-1]), lambda tt: float(np.interp(tt, t, traj.theta)),
+                      stream=out, enabled=True)
+    c, clk, tr = sim()
+    res = drive(tr, sp, GEOM, tmp_path / "l.jsonl", FAST, clock=clk, on_send=line.update)
+    line.close()
+    assert res.exit_code == EXIT_OK
+    shown = out.getvalue().split("\r")[1:]
+    assert 5 <= len(shown) <= 5 * 6                   # throttled to 5 Hz over a few seconds
+    mid = [s for s in shown if "trajectory" in s]
+    assert mid and all(s.split()[0] in p.STATES for s in shown)
+    last = mid[-1]
+    assert "stroke margin" in last and " mm" in last and "error rms" in last and "late 0" in last
+    tilt = float(last.split("tilt")[1].split("deg")[0])
+    assert 0.0 <= tilt <= np.degrees(0.06) + 0.1       # the hump's commanded tilt, in degrees
+    assert out.getvalue().endswith("\n")
+    # not a terminal: silent
+    quiet = io.StringIO()
+    assert not StatusLine(t, a_ref, "roll", GEOM, 1.0, lambda tt: 0.0, stream=quiet).enabled
