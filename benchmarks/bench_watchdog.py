@@ -39,7 +39,8 @@ def main(n: int = 200) -> None:
         proc, dev = start_virtual(seed=2)
         try:
             tr = open_transport(dev)
-            res, spoiled = watchdog_trials(tr, geom, n, valid=valid, speed=geom.max_leg_speed, last_period=last)
+            res, spoiled = watchdog_trials(tr, geom, n, valid=valid, speed=geom.max_leg_speed, last_period=last,
+                                           log_path=f"/tmp/bench_watchdog_{valid * 1e3:.0f}ms.jsonl")
             tr.close()
         finally:
             proc.kill()

@@ -56,6 +56,43 @@ class _Recorder:
         self.rows.append((ts, m))
 
 
+def _trial(link: _Link, rec: _Recorder, clock, home, k: int, valid: float, speed: float, T: float, ramp: int,
+           last_period) -> WatchdogTrial | None:
+    """One trial (module docstring); None if the host was late (spoiled)."""
+    if link.latest.state == p.FAULT:
+        link.send(p.Command(p.CMD_CLEAR_FAULT))
+        _await(link, lambda m: m.state == p.READY, 1.0, "not READY after CLEAR_FAULT", clock.now())
+    at_home = lambda m: m.state == p.READY and np.max(np.abs(np.array(m.positions) - home)) < 1e-3
+    _await(link, lambda m: m.state in (p.IDLE, p.READY), 2.0, "not IDLE or READY")
+    if not at_home(link.latest):
+        link.send(p.Command(p.CMD_HOME))
+        _await(link, at_home, 10.0, "not home", clock.now())
+    link.send(p.Command(p.CMD_ENABLE))
+    _await(link, lambda m: m.state in (p.RUNNING, p.FAULT), 1.0, "not RUNNING after ENABLE", clock.now(), None)
+    if link.latest.state == p.FAULT:        # the host was late for the first setpoint
+        return None
+    sign = 1.0 if k % 2 == 0 else -1.0
+    L, t_next = home.copy(), clock.now()
+    for i in range(1, ramp + 1):
+        v = np.full(6, sign * speed * i / ramp)
+        P = T if i < ramp or last_period is None else last_period
+        L = L + v * P
+        clock.sleep(t_next - clock.now())
+        link.send(p.Setpoint(velocities=tuple(v), targets=tuple(L), period=P, valid=valid))
+        t_last, t_next = clock.now(), t_next + T
+    _await(link, lambda m: m.state == p.FAULT and np.all(np.array(m.velocities) == 0.0), 1.0,
+           "no watchdog stop", t_last, None)
+    clock.sleep(0.03)               # let the recorder take the frame the wait saw
+    t_last_c = t_last - rec.offset          # on the controller's clock
+    fault = _first_after(rec.rows, t_last_c, lambda m: m.state == p.FAULT and m.faults & p.F_WATCHDOG)
+    stop = _first_after(rec.rows, t_last_c, lambda m: np.all(np.array(m.velocities) == 0.0))
+    if fault is None or stop is None:
+        raise TiltMpcError("watchdog probe: the fault / stop telemetry was not recorded")
+    if fault[0] - t_last_c < min(valid, 0.15) - 0.002:   # an earlier setpoint expired first
+        return None
+    return WatchdogTrial(valid, P, speed, fault[0] - t_last_c, stop[0] - t_last_c)
+
+
 def watchdog_trials(transport, geometry, n: int, valid: float = 0.125, speed: float = 0.1, rate: float = 20.0,
                     ramp: int = 4, last_period: float | None = None, log_path="/dev/null"):
     """``n`` trials on the controller behind ``transport``; see the module docstring.  The last
@@ -68,48 +105,29 @@ def watchdog_trials(transport, geometry, n: int, valid: float = 0.125, speed: fl
     if not (0 < speed <= geometry.max_leg_speed and n >= 1):
         raise TiltMpcError(f"watchdog probe: speed {speed} m/s must be in (0, {geometry.max_leg_speed}] m/s, n >= 1")
     clock = RealClock()
-    link = _Link(transport, RunLog(log_path, {"probe": "watchdog"}, clock), clock)
+    log = RunLog(log_path, {"probe": "watchdog"}, clock)
+    link = _Link(transport, log, clock)
     rec = _Recorder(link)
     home = np.full(6, geometry.home_length)
     T = 1.0 / rate
-    out, spoiled = [], 0
+    out, spoiled, why = [], 0, ""
     try:
         _await(link, lambda m: True, 2.0, "no telemetry")
-        for k in range(n):
-            if link.latest.state == p.FAULT:
-                link.send(p.Command(p.CMD_CLEAR_FAULT))
-                _await(link, lambda m: m.state == p.READY, 1.0, "not READY after CLEAR_FAULT", clock.now())
-            at_home = lambda m: m.state == p.READY and np.max(np.abs(np.array(m.positions) - home)) < 1e-3
-            _await(link, lambda m: m.state in (p.IDLE, p.READY), 2.0, "not IDLE or READY")
-            if not at_home(link.latest):
-                link.send(p.Command(p.CMD_HOME))
-                _await(link, at_home, 10.0, "not home", clock.now())
-            link.send(p.Command(p.CMD_ENABLE))
-            _await(link, lambda m: m.state in (p.RUNNING, p.FAULT), 1.0, "not RUNNING after ENABLE", clock.now(), None)
-            if link.latest.state == p.FAULT:                # the host was late for the first setpoint
+        k = 0
+        while len(out) < n:
+            if spoiled > n:
+                raise TiltMpcError(f"watchdog probe: {spoiled} trials spoiled by a late host or a controller "
+                                   f"fault (last: {why})")
+            k += 1
+            try:
+                trial = _trial(link, rec, clock, home, k, valid, speed, T, ramp, last_period)
+            except TiltMpcError as exc:           # e.g. homing faulted because the host stalled
+                trial, why = None, str(exc)
+                log.write("event", text=f"trial {k} spoiled: {exc}")
+            if trial is None:
                 spoiled += 1
-                continue
-            sign = 1.0 if k % 2 == 0 else -1.0
-            L, t_next = home.copy(), clock.now()
-            for i in range(1, ramp + 1):
-                v = np.full(6, sign * speed * i / ramp)
-                P = T if i < ramp or last_period is None else last_period
-                L = L + v * P
-                clock.sleep(t_next - clock.now())
-                link.send(p.Setpoint(velocities=tuple(v), targets=tuple(L), period=P, valid=valid))
-                t_last, t_next = clock.now(), t_next + T
-            _await(link, lambda m: m.state == p.FAULT and np.all(np.array(m.velocities) == 0.0), 1.0,
-                   "no watchdog stop", t_last, None)
-            clock.sleep(0.03)                               # let the recorder take the frame the wait saw
-            t_last_c = t_last - rec.offset                  # on the controller's clock
-            fault = _first_after(rec.rows, t_last_c, lambda m: m.state == p.FAULT and m.faults & p.F_WATCHDOG)
-            stop = _first_after(rec.rows, t_last_c, lambda m: np.all(np.array(m.velocities) == 0.0))
-            if fault is None or stop is None:
-                raise TiltMpcError("watchdog probe: the fault / stop telemetry was not recorded")
-            if fault[0] - t_last_c < min(valid, 0.15) - 0.002:   # an earlier setpoint expired first
-                spoiled += 1
-                continue
-            out.append(WatchdogTrial(valid, P, speed, fault[0] - t_last_c, stop[0] - t_last_c))
+            else:
+                out.append(trial)
         link.send(p.Command(p.CMD_CLEAR_FAULT))
         link.wait(lambda m: m.state == p.READY, 1.0)
         link.send(p.Command(p.CMD_HOME))
