@@ -86,9 +86,12 @@ def _trial(link: _Link, rec: _Recorder, clock, home, k: int, valid: float, speed
     t_last_c = t_last - rec.offset          # on the controller's clock
     fault = _first_after(rec.rows, t_last_c, lambda m: m.state == p.FAULT and m.faults & p.F_WATCHDOG)
     stop = _first_after(rec.rows, t_last_c, lambda m: np.all(np.array(m.velocities) == 0.0))
-    if fault is None or stop is None:
-        raise TiltMpcError("watchdog probe: the fault / stop telemetry was not recorded")
-    if fault[0] - t_last_c < min(valid, 0.15) - 0.002:   # an earlier setpoint expired first
+    if fault is None or stop is None:       # the controller faulted before the last setpoint: host late
+        raise TiltMpcError("watchdog probe: no FAULT/stop after the last setpoint (the host was late: an "
+                           "earlier setpoint, or ENABLE's 150 ms, expired first)")
+    # an earlier setpoint expired first (>= half a period earlier); the 20 ms margin covers the
+    # few ms of the host<->controller time mapping
+    if fault[0] - t_last_c < min(valid, 0.15) - 0.02:
         return None
     return WatchdogTrial(valid, P, speed, fault[0] - t_last_c, stop[0] - t_last_c)
 

@@ -140,15 +140,15 @@ def execute(problem: Problem, out_dir, port: str | None = None, virtual: bool = 
         tr = open_transport(port)
         if on_started:
             on_started(proc, port)
+        line = _status_line(problem, fit, live) if status else None
         try:
-            line = _status_line(problem, fit, live) if status else None
             res = drive(tr, sp, problem.platform, out / "run_log.jsonl", cfg, stop,
                         meta={"problem": problem.name, "port": port, "cue_model": cue_model,
                               "method": "mpc" if live else fit.method}, live=live,
                         on_send=line.update if line else None)
         finally:
             tr.close()
-            if status and line:
+            if line is not None:
                 line.close()
     finally:
         for sig, h in old.items():

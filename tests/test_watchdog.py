@@ -35,7 +35,9 @@ def test_watchdog_stops_the_actuators_within_validity_detection_and_braking():
     brake = GEOM.max_leg_speed / BRAKE                        # 25 ms from 0.1 m/s
     bound_fault = 0.15 + DETECT + SAMPLE + LINK
     bound_stop = bound_fault + brake + 0.001                  # + 1 ms: braking in 1 ms steps
-    assert np.all(fault >= 0.15 - 0.002)                      # never before the validity ran out
+    # never before the validity ran out (5 ms: the host<->controller time mapping by the
+    # least-delayed telemetry frame is good to a pty latency plus a 2 ms service tick)
+    assert np.all(fault >= 0.15 - 0.005)
     assert np.all(stop >= fault)
     # the promise, on the median trial; every trial within one more telemetry period plus a 50 ms
     # scheduling allowance (the distribution over >= 200 trials: benchmarks/bench_watchdog.py)
