@@ -1,6 +1,6 @@
 """Stewart-platform geometry: the one description of the platform every stage uses.
 
-Layout (REFERENCE.md): base anchors in pairs centred at 0/120/240 deg, top
+Layout (the usual 6-6 Stewart layout): base anchors in pairs centred at 0/120/240 deg, top
 anchors in pairs centred at 60/180/300 deg, each pair split by its separation
 angle; each base anchor joins the nearest top anchor of the neighbouring pair.
 Frames: base frame at the centre of the base anchor plane, z up, x forward;
@@ -26,7 +26,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .errors import ProblemError, WorkspaceError
+from .errors import ProblemError, WorkspaceError, unknown_keys_message
 
 PLATFORM_DIR = Path(__file__).resolve().parent.parent / "problems" / "platforms"
 DEFAULT_PLATFORM = "thesis_6upu"
@@ -205,7 +205,7 @@ def platform_from_dict(data: dict, source: str = "<dict>") -> PlatformGeometry:
     kwargs = {}
     for k, v in data.items():
         if k not in keys:
-            raise ProblemError(f"{source}: unknown platform key {k!r}; expected one of {sorted(keys)}")
+            raise ProblemError(f"{source}: {unknown_keys_message('[platform]', [k], keys)}")
         if k in ("name", "provenance"):
             kwargs[keys[k]] = str(v)
             continue
