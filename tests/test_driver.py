@@ -137,7 +137,10 @@ def test_loop_url_roundtrip():
     tr = open_transport("loop://")
     frame = p.encode(p.Heartbeat(), seq=1)
     tr.write(frame)
-    assert tr.read() == frame
+    got, end = b"", time.monotonic() + 5.0           # a loaded machine may hand it over in pieces
+    while len(got) < len(frame) and time.monotonic() < end:
+        got += tr.read()
+    assert got == frame
     tr.close()
 
 
@@ -362,7 +365,7 @@ def test_e2e_virtual_platform_exits_when_its_host_is_killed(tmp_path):
     host = subprocess.Popen([sys.executable, "-m", "tiltmpc.cli", "run", str(problem), "--virtual",
                              "--out", str(tmp_path)], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     try:
-        end = time.monotonic() + 60
+        end = time.monotonic() + 300                   # fit + start-up: slow on a loaded machine
         kids = []
         while not kids and time.monotonic() < end and host.poll() is None:
             kids = [k for k in _children(host.pid) if "drivers.virtual" in open(f"/proc/{k}/cmdline").read()]
@@ -375,7 +378,7 @@ def test_e2e_virtual_platform_exits_when_its_host_is_killed(tmp_path):
         host.kill()                                    # SIGKILL: the host runs no cleanup at all
         host.wait(5)
         t_kill = time.monotonic()
-        while _alive(kids[0]) and time.monotonic() - t_kill < 5.0:
+        while _alive(kids[0]) and time.monotonic() - t_kill < 10.0:
             time.sleep(0.01)
         gone_after = time.monotonic() - t_kill
     finally:
@@ -383,8 +386,9 @@ def test_e2e_virtual_platform_exits_when_its_host_is_killed(tmp_path):
         for k in kids:
             if _alive(k):
                 os.kill(k, signal.SIGKILL)
-    # the child polls its parent every 2 ms service tick; the bound leaves room for a loaded machine
-    assert not _alive(kids[0]) and gone_after < 2.0, gone_after
+    # the child polls its parent every 2 ms service tick (0.25 s measured on a quiet machine); the
+    # 5 s bound leaves room for a machine loaded ~15 on 2 cores, where a process exit takes seconds
+    assert not _alive(kids[0]) and gone_after < 5.0, gone_after
 
 
 def test_status_line_shows_state_time_tilt_margin_error_and_late(tmp_path):

@@ -76,8 +76,22 @@ class SpyController:
         return cmd
 
 
+def frozen(live):
+    """Logic tests: the MPC step takes no time (a frozen step timer), whatever the machine's load;
+    lateness is injected explicitly (SpyController.slow, tick's late_s)."""
+    live.timer = lambda: 0.0
+    return live
+
+
+def logic_live(problem, live_cfg=LiveMpcConfig()):
+    """A live source for logic tests: no OSQP wall-time limit (a loaded machine would cut solves
+    short and change the numbers) and a frozen step timer."""
+    cfg = config_from_problem(problem, rate_hz=float(problem.settings.controller_rate_hz))
+    return frozen(build_live(problem, config=live_cfg, mpc_config=cfg))
+
+
 def spy_live(problem, live_cfg=LiveMpcConfig(), **spy):
-    live = build_live(problem, config=live_cfg)
+    live = logic_live(problem, live_cfg)
     live.ctrl = SpyController(live.ctrl, **spy)
     return live
 
@@ -89,7 +103,7 @@ def test_live_ticks_equal_offline_closed_loop(preview):
     # warm starts); preview 0.5 s ends on a sample, so truncating the signal changes nothing
     pr = short_problem(preview=preview)
     cfg = config_from_problem(pr, rate_hz=20.0)
-    live = build_live(pr, mpc_config=cfg)
+    live = frozen(build_live(pr, mpc_config=cfg))
     for i in range(live.n):
         live.tick(i)
     off = run_mpc(pr, cfg)
@@ -113,7 +127,7 @@ def test_no_peeking_future_changes_nothing_before_the_preview():
     pb = replace(pa, signal=Signal(t, a_b, "changed"))
     runs = []
     for pr in (pa, pb):
-        live = build_live(pr)
+        live = logic_live(pr)
         for i in range(live.n):
             live.tick(i)
             assert live.feed.known_until <= i * 0.05 + prev + 1e-9
