@@ -410,7 +410,7 @@ def drive(transport, setpoints: Setpoints | None, geometry: PlatformGeometry, lo
     log.write("summary", exit_code=code, reason=reason, sent=res.sent, telemetry=res.telemetry,
               traj_start=None if traj_start is None else round(traj_start - log.t0, 6), counters=counters,
               lateness_p99_ms=float(np.percentile(lat, 99) * 1e3) if lat.size else None,
-              wall_time_s=res.wall_time_s, cpu_time_s=res.cpu_time_s, final_state=end.state,
+              wall_time_s=res.wall_time_s, cpu_time_s=res.cpu_time_s, controller_final_state=end.state,
               final_home_distance_mm=None if end.home_distance_m is None else round(end.home_distance_m * 1e3, 3),
               outcome=end.text, recovery=list(end.actions))
     log.close()

@@ -163,7 +163,7 @@ def execute(problem: Problem, out_dir, port: str | None = None, virtual: bool = 
                "reason": res.reason, "setpoints_sent": res.sent, "telemetry_frames": res.telemetry,
                "counters": res.counters, "wall_time_s": res.wall_time_s, "driver_cpu_time_s": res.cpu_time_s,
                "lateness_p99_ms": float(np.percentile(res.lateness_s, 99) * 1e3) if res.lateness_s.size else None,
-               "fit_rms_error_g": fit.metrics.rms_error_g, "final_state": res.final_state,
+               "fit_rms_error_g": fit.metrics.rms_error_g, "controller_final_state": res.final_state,
                "final_home_distance_mm": None if res.home_distance_m is None else res.home_distance_m * 1e3,
                "outcome": res.outcome, "recovery": list(res.recovery),
                **(live.stats() if live is not None else {})}

@@ -15,7 +15,7 @@ TIMING_REASONS = ("watchdog", "telemetry lost", "did not enter RUNNING", "MPC mi
 
 def assert_ends_home_safely(s):
     """The run ended READY at home by telemetry; NAKs only when a recovery was needed."""
-    assert s["final_state"] == "ready" and s["final_home_distance_mm"] <= 1.0, s["outcome"]
+    assert s["controller_final_state"] == "ready" and s["final_home_distance_mm"] <= 1.0, s["outcome"]
     if s["recovery"]:
         assert "recovered" in s["reason"], s["reason"]
     else:

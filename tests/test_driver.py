@@ -158,7 +158,7 @@ def test_fault_after_blackout_or_pause_is_cleared_and_homed(tmp_path, fault):
     # what the log and the result say is what the telemetry shows
     assert c.state == p.READY and np.allclose(c.L, GEOM.home_length, atol=1e-3)
     assert res.final_state == "ready" and res.home_distance_m <= 1e-3 and "at home" in res.reason
-    assert recs[-1]["final_state"] == "ready" and recs[-1]["final_home_distance_mm"] <= 1.0
+    assert recs[-1]["controller_final_state"] == "ready" and recs[-1]["final_home_distance_mm"] <= 1.0
     # no setpoint streamed into the faulted controller once the host had fresh telemetry saying so
     naks = [r for r in recs if r["kind"] == "reply" and r["type"] == "nak"]
     assert len(naks) <= 2
@@ -338,7 +338,7 @@ def test_e2e_blackout_or_paused_controller_ends_home_and_says_so(tmp_path, kind)
     assert tel[-1]["state"] == "ready" and np.allclose(tel[-1]["L"], GEOM.home_length, atol=1e-3)
     assert any(x.endswith(": clear_fault") for x in texts), texts
     assert res.final_state == "ready" and res.home_distance_m <= 1e-3 and "at home" in res.reason
-    assert recs[-1]["final_state"] == "ready"
+    assert recs[-1]["controller_final_state"] == "ready"
 
 
 def _children(pid):
