@@ -11,6 +11,7 @@ problem as written (the thesis' own trajectory), and the measured error then car
 from __future__ import annotations
 
 import json
+import os
 import signal
 import subprocess
 import sys
@@ -84,7 +85,7 @@ def measured_cue(log_path, traj_start: float, t0_traj: float, t_grid, axis: str 
 
 def start_virtual(seed: int = 0, platform: str | None = None, timeout: float = 10.0):
     """Start ``python -m drivers.virtual`` on a pty; returns (process, device path)."""
-    cmd = [sys.executable, "-m", "drivers.virtual", "--seed", str(seed)]
+    cmd = [sys.executable, "-m", "drivers.virtual", "--seed", str(seed), "--parent-pid", str(os.getpid())]
     if platform:
         cmd += ["--platform", platform]
     # its own session: a terminal Ctrl-C reaches the driver only, which then brings the platform
@@ -103,7 +104,7 @@ def start_virtual(seed: int = 0, platform: str | None = None, timeout: float = 1
 def execute(problem: Problem, out_dir, port: str | None = None, virtual: bool = False,
             cue_model: str = "physical", method: str | None = None, seed: int = 0,
             cfg: DriverConfig = DriverConfig(), on_started=None, preview=None, live_config=None,
-            input_url: str | None = None, input_config=None) -> RunResult:
+            input_url: str | None = None, input_config=None, status: bool = False) -> RunResult:
     """Fit, stream and measure one problem; writes run_log.jsonl, run_summary.json, run_plot.png.
 
     ``method`` "mpc" runs the MPC live (drivers.live_mpc: one step per setpoint, computed at its
@@ -111,7 +112,9 @@ def execute(problem: Problem, out_dir, port: str | None = None, virtual: bool = 
     ``input_url`` (outsim://HOST:PORT or udp://HOST:PORT, drivers.live_input) replaces the
     problem's signal by live input (live MPC, no preview); the problem still gives the limits,
     platform, axis and settings, and by default the duration (``input_config.duration_s``); the
-    errors are then measured against the signal received."""
+    errors are then measured against the signal received.  ``status``: show the live status
+    line (drivers.status) when stdout is a terminal (not with live input: its error so far
+    would be measured against a signal not yet received)."""
     if (port is None) == (not virtual):
         raise ProblemError("give exactly one of port=DEVICE or virtual=True")
     out = Path(out_dir)
@@ -152,12 +155,16 @@ def execute(problem: Problem, out_dir, port: str | None = None, virtual: bool = 
         tr = open_transport(port)
         if on_started:
             on_started(proc, port)
+        line = _status_line(problem, fit, live) if status and feed is None else None
         try:
             res = drive(tr, sp, problem.platform, out / "run_log.jsonl", cfg, stop,
                         meta={"problem": problem.name, "port": port, "cue_model": cue_model,
-                              "method": "mpc" if live else fit.method}, live=live)
+                              "method": "mpc" if live else fit.method}, live=live,
+                        on_send=line.update if line else None)
         finally:
             tr.close()
+            if line is not None:
+                line.close()
     finally:
         for sig, h in old.items():
             signal.signal(sig, h)
@@ -175,7 +182,10 @@ def execute(problem: Problem, out_dir, port: str | None = None, virtual: bool = 
                "reason": res.reason, "setpoints_sent": res.sent, "telemetry_frames": res.telemetry,
                "counters": res.counters, "wall_time_s": res.wall_time_s, "driver_cpu_time_s": res.cpu_time_s,
                "lateness_p99_ms": float(np.percentile(res.lateness_s, 99) * 1e3) if res.lateness_s.size else None,
-               "fit_rms_error_g": fit.metrics.rms_error_g, **(live.stats() if live is not None else {})}
+               "fit_rms_error_g": fit.metrics.rms_error_g, "controller_final_state": res.final_state,
+               "final_home_distance_mm": None if res.home_distance_m is None else res.home_distance_m * 1e3,
+               "outcome": res.outcome, "recovery": list(res.recovery),
+               **(live.stats() if live is not None else {})}
     if input_url is not None:
         summary["input"] = input_url
     a_meas = np.full_like(t, np.nan)
@@ -237,6 +247,14 @@ def _received_problem(problem: Problem, feed, live, traj_start) -> Problem:
     return replace(problem, signal=Signal(t, a, f"live input ({feed.kind})", "received during the run"))
 
 
+def _status_line(problem: Problem, fit, live):
+    from .status import StatusLine
+    sig = problem.signal
+    tilt_at = (lambda t: float(live.x[0])) if live is not None else \
+        (lambda t: float(np.interp(t, fit.trajectory.t, fit.trajectory.theta)))
+    return StatusLine(sig.t, sig.a, problem.axis, problem.platform, float(sig.t[-1] - sig.t[0]), tilt_at)
+
+
 def _live_fit(problem: Problem, live) -> FitResult:
     """The live run's commanded trajectory scored like a fit (method "mpc", live step stats)."""
     from tiltmpc.fit import finish
@@ -267,7 +285,7 @@ def table(summary: dict) -> str:
 
 def run_command(problem_path, out_dir, port=None, virtual=False, yes=False, cue_model="physical",
                 method=None, seed=0, confirm=input, preview=None, input_url=None, stale_s=0.2,
-                end_after_s=3.0, duration=None) -> int:
+                end_after_s=3.0, duration=None, quiet=False) -> int:
     """CLI body of ``tiltmpc run``: returns the exit code."""
     problem = load_problem(problem_path)
     input_config = None
@@ -287,7 +305,7 @@ def run_command(problem_path, out_dir, port=None, virtual=False, yes=False, cue_
             print("not confirmed; nothing sent")
             return 1
     r = execute(problem, out_dir, port=port, virtual=virtual, cue_model=cue_model, method=method, seed=seed,
-                preview=preview, input_url=input_url, input_config=input_config)
+                preview=preview, input_url=input_url, input_config=input_config, status=not quiet)
     print(table(r.summary))
     if r.summary.get("mpc_live"):
         s = r.summary
