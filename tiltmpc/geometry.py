@@ -47,15 +47,19 @@ class PlatformGeometry:
     max_cone_angle: float = math.radians(45.0)   # [rad] joint cone angle limit (leg vs plate normal)
     max_leg_speed: float = 0.10          # [m/s]
     max_leg_accel: float = 0.40          # [m/s^2]
+    max_leg_jerk: float = 4.0            # [m/s^3] jerk cap of the setpoint stream (execution stage)
     max_angular_accel: float = math.radians(100.0)  # [rad/s^2] platform spec
     head_height: float = 0.70            # [m] head point above the platform centre A
     payload_mass: float = 300.0          # [kg]
+    payload_inertia: tuple = (30.0, 30.0, 20.0)  # [kg m^2] principal moments (plate axes x, y, z) at A
+    max_leg_force: float = 1500.0        # [N] rated actuator force (tension or compression)
     provenance: str = ""
     _cache: dict = field(default_factory=dict, compare=False, repr=False, hash=False)
 
     def __post_init__(self):
         for key in ("base_radius", "top_radius", "home_height", "stroke", "max_leg_speed",
-                    "max_leg_accel", "max_angular_accel", "payload_mass", "max_cone_angle"):
+                    "max_leg_accel", "max_leg_jerk", "max_angular_accel", "payload_mass", "max_cone_angle",
+                    "max_leg_force"):
             v = getattr(self, key)
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
                 raise ProblemError(f"platform {self.name!r}: {key} = {v!r} must be a positive finite number")
@@ -64,6 +68,11 @@ class PlatformGeometry:
             if not 0 < v < math.radians(120):
                 raise ProblemError(f"platform {self.name!r}: {key} = {math.degrees(v):.3g} deg "
                                    "must lie in (0, 120) deg")
+        inertia = self.payload_inertia
+        if (not isinstance(inertia, tuple) or len(inertia) != 3
+                or not all(isinstance(x, (int, float)) and math.isfinite(x) and x >= 0 for x in inertia)):
+            raise ProblemError(f"platform {self.name!r}: payload_inertia_kg_m2 = {inertia!r} must be three "
+                               "non-negative principal moments [kg m^2]")
         home = self.home_length
         lo, hi = self.leg_min, self.leg_max
         if not 0 < lo < hi:
@@ -194,7 +203,9 @@ def _platform_keys() -> dict:
             "top_radius_m": "top_radius", "home_height_m": "home_height", "stroke_m": "stroke",
             "leg_min_m": "leg_min_override", "leg_max_m": "leg_max_override",
             "max_leg_speed_m_s": "max_leg_speed", "max_leg_accel_m_s2": "max_leg_accel",
-            "head_height_m": "head_height", "payload_kg": "payload_mass"}
+            "head_height_m": "head_height", "payload_kg": "payload_mass",
+            "max_leg_jerk_m_s3": "max_leg_jerk", "max_leg_force_n": "max_leg_force",
+            "payload_inertia_kg_m2": "payload_inertia"}
     keys.update(_DEG_KEYS)
     return keys
 
@@ -208,6 +219,13 @@ def platform_from_dict(data: dict, source: str = "<dict>") -> PlatformGeometry:
             raise ProblemError(f"{source}: unknown platform key {k!r}; expected one of {sorted(keys)}")
         if k in ("name", "provenance"):
             kwargs[keys[k]] = str(v)
+            continue
+        if k == "payload_inertia_kg_m2":
+            if not (isinstance(v, list) and len(v) == 3
+                    and all(isinstance(x, (int, float)) and not isinstance(x, bool) for x in v)):
+                raise ProblemError(f"{source}: platform key {k!r} = {v!r} must be a list of three numbers "
+                                   "[Ixx, Iyy, Izz] in kg m^2")
+            kwargs[keys[k]] = tuple(float(x) for x in v)
             continue
         if isinstance(v, bool) or not isinstance(v, (int, float)):
             raise ProblemError(f"{source}: platform key {k!r} = {v!r} must be a number")

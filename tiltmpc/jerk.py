@@ -65,13 +65,13 @@ def jerk_limit(traj: TiltTrajectory, max_rate: float, max_accel: float, max_jerk
 
     ``rate_hz`` is the Ruckig update rate (default: the trajectory's own sample rate);
     ``max_tilt`` [rad] clips the targets; ``a_ref`` [m/s^2] (the reference on the same grid)
-    adds before/after metrics.  Raises ProblemError for bad caps or a start state outside them.
+    adds before/after metrics.  Raises ProblemError for bad caps or a start state outside them;
+    any reference, however far beyond the caps, gives a motion that keeps them.
 
     ``lookahead_s`` trades two things: a short one follows a feasible smooth reference closely
     (0.05 s: ~2e-5 rad on a 0.05 rad sine) but only reacts to a rate jump once it happened; a
     long one anticipates jumps (0.5 s: 0.012 rad worst deviation on thesis experiment 3 vs 0.033
-    rad at 0.1 s) but cuts corners of smooth references.  Target accelerations are clipped to
-    |a| <= sqrt(2 jmax (vmax - |v|)), the largest Ruckig accepts for a target rate v.
+    rad at 0.1 s) but cuts corners of smooth references.
     """
     vmax = _positive("max_rate", max_rate, "rad/s")
     amax = _positive("max_accel", max_accel, "rad/s^2")
@@ -88,59 +88,21 @@ def jerk_limit(traj: TiltTrajectory, max_rate: float, max_accel: float, max_jerk
         raise ProblemError(f"the trajectory starts at rate {traj.omega[0]:.4g} rad/s and acceleration "
                            f"{traj.alpha[0]:.4g} rad/s^2, outside max_rate {vmax:.4g} rad/s / max_accel "
                            f"{amax:.4g} rad/s^2")
-    dtc = 1.0 / rate
-    t0, t_end = float(t[0]), float(t[-1])
     spline = _hermite(t, traj.theta, traj.omega)
     d1, d2 = spline.derivative(1), spline.derivative(2)
     lim = math.inf if max_tilt is None else _positive("max_tilt", max_tilt, "rad")
 
+    def reference(tt):
+        return (np.clip(spline(tt), -lim, lim)[:, None], d1(tt)[:, None], d2(tt)[:, None])
+
     # evaluation times: the grid and the cell midpoints (alpha = cell mean of the rate)
     ev_t = np.concatenate([t, t + 0.5 * dt])
-    order = np.argsort(ev_t, kind="stable")
-    ev_pos = np.empty_like(ev_t)
-    ev_vel = np.empty_like(ev_t)
-    ev_acc = np.empty_like(ev_t)
-
-    otg = Ruckig(1, dtc)
-    inp, out = InputParameter(1), OutputParameter(1)
-    inp.current_position = [float(traj.theta[0])]
-    inp.current_velocity = [float(traj.omega[0])]
-    inp.current_acceleration = [float(traj.alpha[0])]
-    inp.max_velocity, inp.max_acceleration, inp.max_jerk = [vmax], [amax], [jmax]
-
-    t_start = time.perf_counter()
-    n_steps = int(math.ceil((t_end + dt - t0) / dtc)) + 1
-    j = 0   # next index into `order`
-    for k in range(n_steps):
-        tk = t0 + k * dtc
-        tt = min(tk + look, t_end)
-        inp.target_position = [float(np.clip(spline(tt), -lim, lim))]
-        vt = float(np.clip(d1(tt), -vmax, vmax))
-        # a target acceleration whose jerk-limited ramp to or from zero carries the rate past
-        # its cap is infeasible (Ruckig checks both ways): |a| <= sqrt(2 jmax (vmax - |v|))
-        a_t = min(amax, 0.999 * math.sqrt(2 * jmax * (vmax - abs(vt))))
-        inp.target_velocity = [vt]
-        inp.target_acceleration = [float(np.clip(d2(tt), -a_t, a_t))]
-        inp.minimum_duration = max(tt - tk, dtc)
-        try:
-            res = otg.update(inp, out)
-        except RuckigError as exc:
-            raise SolverError(f"Ruckig rejected the tracking target at t = {tk:.3f} s: {exc}".replace("\n", " "),
-                              status="ruckig_error") from None
-        if res not in _OK:
-            raise SolverError(f"Ruckig update failed ({res}) at t = {tk:.3f} s", status=str(res))
-        tr, tau0 = out.trajectory, out.time - dtc    # trajectory time of t_k
-        while j < len(order) and (ev_t[order[j]] < tk + dtc or k == n_steps - 1):
-            idx = order[j]
-            p, v, a = tr.at_time(tau0 + ev_t[idx] - tk)
-            ev_pos[idx], ev_vel[idx], ev_acc[idx] = p[0], v[0], a[0]
-            j += 1
-        out.pass_to_input(inp)
-    solve_time = time.perf_counter() - t_start
-
+    start = (np.array([traj.theta[0]]), np.array([traj.omega[0]]), np.array([traj.alpha[0]]))
+    tk = float(t[0]) + np.arange(int(math.ceil((t[-1] + dt - t[0]) * rate)) + 1) / rate
+    run = track(reference, start, [vmax], [amax], [jmax], tk, float(t[-1]), look, ev_t)
     n = len(t)
-    theta, omega = ev_pos[:n], ev_vel[:n]
-    w_half = ev_vel[n:]                                        # omega at t + dt/2
+    theta, omega = run.position[:n, 0], run.velocity[:n, 0]
+    w_half = run.velocity[n:, 0]                               # omega at t + dt/2
     alpha = np.empty(n)
     alpha[1:] = (w_half[1:] - w_half[:-1]) / dt                # mean over [t - dt/2, t + dt/2]
     alpha[0] = (w_half[0] - omega[0]) / (0.5 * dt)             # first cell starts at t0
@@ -150,8 +112,89 @@ def jerk_limit(traj: TiltTrajectory, max_rate: float, max_accel: float, max_jerk
     if a_ref is not None:
         before, after = metrics(traj, a_ref), metrics(new, a_ref)
     return JerkResult(new, metrics(new, traj.a_cue), before, after, float(np.max(np.abs(omega))),
-                      float(np.max(np.abs(alpha))), float(np.max(np.abs(jerk))), rate, look, n_steps,
-                      solve_time)
+                      float(np.max(np.abs(alpha))), float(np.max(np.abs(jerk))), rate, look, len(tk),
+                      run.solve_time_s)
+
+
+@dataclass(frozen=True)
+class Tracked:
+    """States of a tracking run at the requested evaluation times, (n_eval, dofs) each."""
+
+    position: np.ndarray
+    velocity: np.ndarray
+    acceleration: np.ndarray
+    fallbacks: int          # ticks whose target Ruckig refused, replaced by a safer one
+    solve_time_s: float
+
+
+def _targets(ref, tt: float, vmax, amax, jmax):
+    """Target (p, v, a) of each DoF at time tt, clipped to what Ruckig accepts: |v| <= vmax and
+    |a| <= sqrt(2 jmax (vmax - |v|)) (a jerk-limited ramp of a to 0 must not carry v past its cap)."""
+    p, v, a = (x[0] for x in ref(np.array([tt])))
+    v = np.clip(v, -vmax, vmax)
+    a_t = np.minimum(amax, 0.999 * np.sqrt(2 * jmax * (vmax - np.abs(v))))
+    return p, v, np.clip(a, -a_t, a_t)
+
+
+def _plan(otg, inp, traj, target) -> bool:
+    inp.target_position, inp.target_velocity, inp.target_acceleration = (list(map(float, x)) for x in target)
+    try:
+        return otg.calculate(inp, traj) in _OK
+    except RuckigError:
+        return False
+
+
+def track(ref, start, max_velocity, max_accel, max_jerk, ticks, t_end: float, lookahead_s: float,
+          eval_times) -> Tracked:
+    """Ruckig as a jerk-limited tracking filter of a reference in any number of DoFs (the online
+    loop of ``update()``, written with ``calculate()`` so that a refused target leaves the plan intact).
+
+    ``ref(times) -> (p, v, a)`` each (len(times), dofs); ``start`` = (p0, v0, a0) inside the caps;
+    ``ticks`` the update instants (uniform).  At tick t_k the target is the reference state at
+    min(t_k + lookahead, t_end) with ``minimum_duration`` the time to it, so a feasible reference is
+    followed without lag and an infeasible one is smoothed.  A target Ruckig refuses (it can, far
+    beyond the caps) is replaced by the same position at the target rate with no acceleration, then
+    by rest at that position, and as a last resort the trajectory already planned is followed one
+    more tick: every piece is a Ruckig trajectory from the state reached, so the caps always hold.
+    The trajectory held between ticks is evaluated exactly at ``eval_times``.
+    """
+    vmax, amax, jmax = (np.asarray(x, float) for x in (max_velocity, max_accel, max_jerk))
+    dofs = len(vmax)
+    ticks = np.asarray(ticks, float)
+    dtc = float(ticks[1] - ticks[0]) if len(ticks) > 1 else lookahead_s
+    ev_t = np.asarray(eval_times, float)
+    order = np.argsort(ev_t, kind="stable")
+    pos, vel, acc = (np.empty((len(ev_t), dofs)) for _ in range(3))
+    otg = Ruckig(dofs)
+    inp = InputParameter(dofs)
+    inp.current_position, inp.current_velocity, inp.current_acceleration = (list(map(float, x)) for x in start)
+    inp.max_velocity, inp.max_acceleration, inp.max_jerk = vmax.tolist(), amax.tolist(), jmax.tolist()
+    plans = [Trajectory(dofs), Trajectory(dofs)]   # the plan followed and a scratch one
+    t_start = time.perf_counter()
+    j, fallbacks, tau0 = 0, 0, None                # tau0: plan time of the current tick
+    for k, tk in enumerate(ticks):
+        tt = min(tk + lookahead_s, t_end)
+        inp.minimum_duration = max(tt - tk, dtc)
+        p, v, a = _targets(ref, tt, vmax, amax, jmax)
+        scratch = plans[1]
+        if _plan(otg, inp, scratch, (p, v, a)) or _plan(otg, inp, scratch, (p, v, 0 * a)) \
+                or _plan(otg, inp, scratch, (p, 0 * v, 0 * a)):
+            plans.reverse()
+            tau0 = 0.0
+        elif tau0 is None:
+            raise SolverError(f"Ruckig refused every target at t = {tk:.3f} s from the start state",
+                              status="ruckig_error")
+        else:
+            fallbacks += 1
+        tr = plans[0]
+        while j < len(order) and (ev_t[order[j]] < tk + dtc or k == len(ticks) - 1):
+            idx = order[j]
+            pos[idx], vel[idx], acc[idx] = tr.at_time(tau0 + ev_t[idx] - tk)
+            j += 1
+        tau0 += dtc
+        p1, v1, a1 = tr.at_time(tau0)
+        inp.current_position, inp.current_velocity, inp.current_acceleration = list(p1), list(v1), list(a1)
+    return Tracked(pos, vel, acc, fallbacks, time.perf_counter() - t_start)
 
 
 def move_legs(start_lengths, start_velocities, target_lengths, max_velocity, max_accel, max_jerk,
