@@ -282,3 +282,80 @@ def leg_lengths_and_slopes(geometry: PlatformGeometry, theta, axis: str = "roll"
     dl = ss * co - cc * si
     L = np.sqrt(np.einsum("nij,nij->ni", lv, lv))
     return L, np.einsum("nij,nij->ni", lv, dl) / L
+
+
+def _exp3(w) -> np.ndarray:
+    """(N, 3, 3) rotation matrices exp([w]x) of N rotation vectors (Rodrigues, [w]x^2 = w w^T - |w|^2 I)."""
+    th2 = np.einsum("ni,ni->n", w, w)
+    th = np.sqrt(th2)
+    small = th < 1e-6
+    a = np.where(small, 1.0 - th2 / 6, np.sin(th) / np.where(small, 1.0, th))
+    b = np.where(small, 0.5 - th2 / 24, (1.0 - np.cos(th)) / np.where(small, 1.0, th2))
+    E = b[:, None, None] * (w[:, :, None] * w[:, None, :])
+    d = 1.0 - b * th2
+    E[:, 0, 0] += d
+    E[:, 1, 1] += d
+    E[:, 2, 2] += d
+    E[:, 0, 1] -= a * w[:, 2]
+    E[:, 0, 2] += a * w[:, 1]
+    E[:, 1, 2] -= a * w[:, 0]
+    E[:, 1, 0] += a * w[:, 2]
+    E[:, 2, 0] -= a * w[:, 1]
+    E[:, 2, 1] += a * w[:, 0]
+    return E
+
+
+def _legs(geometry: PlatformGeometry, t, R):
+    """(leg vectors (N, 6, 3), lengths (N, 6)) of N poses: l_i = t + R p_i - b_i."""
+    l = np.matmul(geometry.top_anchors[None], R.transpose(0, 2, 1)) + (t[:, None, :] - geometry.base_anchors)
+    return l, np.sqrt(np.einsum("nij,nij->ni", l, l))
+
+
+def leg_jacobian_local_batch(geometry: PlatformGeometry, rotations, unit_legs) -> np.ndarray:
+    """(N, 6, 6) d L / d (v_local, omega_local) of N poses (the plate's own-frame twist): the anchor
+    moves by R (v + omega x p_i), so row i is ((R^T u_i)^T, (p_i x R^T u_i)^T)."""
+    ul = np.matmul(unit_legs, rotations)                          # rows R^T u_i
+    out = np.empty(ul.shape[:2] + (6,))
+    out[..., :3] = ul
+    p = geometry.top_anchors
+    out[..., 3] = p[:, 1] * ul[..., 2] - p[:, 2] * ul[..., 1]
+    out[..., 4] = p[:, 2] * ul[..., 0] - p[:, 0] * ul[..., 2]
+    out[..., 5] = p[:, 0] * ul[..., 1] - p[:, 1] * ul[..., 0]
+    return out
+
+
+def forward_kinematics_batch(geometry: PlatformGeometry, lengths, translations, rotations,
+                             tol: float = 1e-12, max_iter: int = 25, block: int = 1):
+    """Poses of N leg-length sets, all at once (the vectorised twin of
+    :func:`tiltmpc.kinematics.forward_kinematics`, held equal in tests).
+
+    ``translations`` (N, 3) / ``rotations`` (N, 3, 3) are starting guesses near the solution (the
+    commanded poses).  Chord Newton: each step solves J0 dq = L(q) - L with J0 the leg Jacobian at
+    the guess of every ``block``-th pose (N / block inverses instead of N solves per step; the
+    contraction |1 - J0^-1 J| is the small pose change across a block), then t -= R dv,
+    R <- R exp(-[dw]x).  Returns (translations, rotations, J_local (N, 6, 6) at the solution);
+    raises SolverError if the worst residual is above ``tol`` [m] after ``max_iter`` steps.
+    """
+    from .errors import SolverError
+
+    L = np.asarray(lengths, float)
+    t = np.array(translations, float)
+    R = np.array(rotations, float)
+    if len(L) == 0:
+        return t, R, np.zeros((0, 6, 6)), np.zeros((0, 6, 6))
+    l, Ln = _legs(geometry, t, R)
+    pick = np.arange(0, len(L), block)
+    Jinv = np.linalg.inv(leg_jacobian_local_batch(geometry, R[pick], l[pick] / Ln[pick, :, None]))
+    Jinv = np.repeat(Jinv, block, axis=0)[:len(L)]
+    res = np.inf
+    for _ in range(max_iter):
+        r = Ln - L
+        res = float(np.max(np.abs(r)))
+        if res <= tol:
+            return t, R, leg_jacobian_local_batch(geometry, R, l / Ln[..., None]), Jinv
+        dq = np.einsum("nij,nj->ni", Jinv, r)
+        t -= np.matmul(R, dq[:, :3, None])[..., 0]
+        R = np.matmul(R, _exp3(-dq[:, 3:]))
+        l, Ln = _legs(geometry, t, R)
+    raise SolverError(f"batched forward kinematics did not converge: residual {res:.3g} m > {tol:.3g} m after "
+                      f"{max_iter} iterations", status="max_iter", stats={"residual_m": res})

@@ -92,14 +92,13 @@ def jerk_limit(traj: TiltTrajectory, max_rate: float, max_accel: float, max_jerk
     d1, d2 = spline.derivative(1), spline.derivative(2)
     lim = math.inf if max_tilt is None else _positive("max_tilt", max_tilt, "rad")
 
-    def reference(tt):
-        return (np.clip(spline(tt), -lim, lim)[:, None], d1(tt)[:, None], d2(tt)[:, None])
-
     # evaluation times: the grid and the cell midpoints (alpha = cell mean of the rate)
     ev_t = np.concatenate([t, t + 0.5 * dt])
     start = (np.array([traj.theta[0]]), np.array([traj.omega[0]]), np.array([traj.alpha[0]]))
     tk = float(t[0]) + np.arange(int(math.ceil((t[-1] + dt - t[0]) * rate)) + 1) / rate
-    run = track(reference, start, [vmax], [amax], [jmax], tk, float(t[-1]), look, ev_t)
+    tt = np.minimum(tk + look, float(t[-1]))
+    targets = (np.clip(spline(tt), -lim, lim)[:, None], d1(tt)[:, None], d2(tt)[:, None])
+    run = track(targets, start, [vmax], [amax], [jmax], tk, tt, ev_t)
     n = len(t)
     theta, omega = run.position[:n, 0], run.velocity[:n, 0]
     w_half = run.velocity[n:, 0]                               # omega at t + dt/2
@@ -127,10 +126,9 @@ class Tracked:
     solve_time_s: float
 
 
-def _targets(ref, tt: float, vmax, amax, jmax):
-    """Target (p, v, a) of each DoF at time tt, clipped to what Ruckig accepts: |v| <= vmax and
-    |a| <= sqrt(2 jmax (vmax - |v|)) (a jerk-limited ramp of a to 0 must not carry v past its cap)."""
-    p, v, a = (x[0] for x in ref(np.array([tt])))
+def _targets(p, v, a, vmax, amax, jmax):
+    """Targets clipped to what Ruckig accepts: |v| <= vmax and |a| <= sqrt(2 jmax (vmax - |v|))
+    (a jerk-limited ramp of a to 0 must not carry v past its cap)."""
     v = np.clip(v, -vmax, vmax)
     a_t = np.minimum(amax, 0.999 * np.sqrt(2 * jmax * (vmax - np.abs(v))))
     return p, v, np.clip(a, -a_t, a_t)
@@ -144,14 +142,14 @@ def _plan(otg, inp, traj, target) -> bool:
         return False
 
 
-def track(ref, start, max_velocity, max_accel, max_jerk, ticks, t_end: float, lookahead_s: float,
-          eval_times) -> Tracked:
+def track(targets, start, max_velocity, max_accel, max_jerk, ticks, target_times, eval_times) -> Tracked:
     """Ruckig as a jerk-limited tracking filter of a reference in any number of DoFs (the online
     loop of ``update()``, written with ``calculate()`` so that a refused target leaves the plan intact).
 
-    ``ref(times) -> (p, v, a)`` each (len(times), dofs); ``start`` = (p0, v0, a0) inside the caps;
-    ``ticks`` the update instants (uniform).  At tick t_k the target is the reference state at
-    min(t_k + lookahead, t_end) with ``minimum_duration`` the time to it, so a feasible reference is
+    ``targets`` = (p, v, a) each (len(ticks), dofs): the reference state at ``target_times`` (one per
+    tick, >= the tick); ``start`` = (p0, v0, a0) inside the caps; ``ticks`` the update instants
+    (uniform).  At tick t_k the target is the reference state at its target time (t_k + a look-ahead)
+    with ``minimum_duration`` the time to it, so a feasible reference is
     followed without lag and an infeasible one is smoothed.  A target Ruckig refuses (it can, far
     beyond the caps) is replaced by the same position at the target rate with no acceleration, then
     by rest at that position, and as a last resort the trajectory already planned is followed one
@@ -161,7 +159,9 @@ def track(ref, start, max_velocity, max_accel, max_jerk, ticks, t_end: float, lo
     vmax, amax, jmax = (np.asarray(x, float) for x in (max_velocity, max_accel, max_jerk))
     dofs = len(vmax)
     ticks = np.asarray(ticks, float)
-    dtc = float(ticks[1] - ticks[0]) if len(ticks) > 1 else lookahead_s
+    dtc = float(ticks[1] - ticks[0])
+    tgt_t = np.asarray(target_times, float)
+    tp, tv, ta = _targets(*(np.asarray(x, float) for x in targets), vmax, amax, jmax)
     ev_t = np.asarray(eval_times, float)
     order = np.argsort(ev_t, kind="stable")
     pos, vel, acc = (np.empty((len(ev_t), dofs)) for _ in range(3))
@@ -173,9 +173,8 @@ def track(ref, start, max_velocity, max_accel, max_jerk, ticks, t_end: float, lo
     t_start = time.perf_counter()
     j, fallbacks, tau0 = 0, 0, None                # tau0: plan time of the current tick
     for k, tk in enumerate(ticks):
-        tt = min(tk + lookahead_s, t_end)
-        inp.minimum_duration = max(tt - tk, dtc)
-        p, v, a = _targets(ref, tt, vmax, amax, jmax)
+        inp.minimum_duration = max(tgt_t[k] - tk, dtc)
+        p, v, a = tp[k], tv[k], ta[k]
         scratch = plans[1]
         if _plan(otg, inp, scratch, (p, v, a)) or _plan(otg, inp, scratch, (p, v, 0 * a)) \
                 or _plan(otg, inp, scratch, (p, 0 * v, 0 * a)):

@@ -76,7 +76,8 @@ class WorkspaceReport:
 
 # -- model building ---------------------------------------------------------------------------
 def _payload_inertia(geometry: PlatformGeometry):
-    return pin.Inertia.FromSphere(geometry.payload_mass, 0.3)
+    """The payload as one rigid body: mass at the plate centre A, principal moments along the plate axes."""
+    return pin.Inertia(geometry.payload_mass, np.zeros(3), np.diag(np.asarray(geometry.payload_inertia, float)))
 
 
 def _configuration(translation, rotation) -> np.ndarray:
@@ -192,6 +193,41 @@ def leg_velocities_batch(pm: PlatformModel, translations, rotations, v_world, om
     v = np.asarray(v_world, float)[:, None, :]
     w = np.asarray(omega_world, float)[:, None, :]
     return np.sum(u * v, axis=-1) + np.sum(np.cross(rp, u) * w, axis=-1)
+
+
+def legs_along(pm: PlatformModel, translations, rotations, v_world, omega_world) -> tuple[np.ndarray, np.ndarray]:
+    """(lengths (N, 6) [m], rates (N, 6) [m/s]) along N poses, one Pinocchio pass per pose: the anchor
+    frames give the lengths, their frame Jacobians (LOCAL_WORLD_ALIGNED) the rates.  The execution
+    stage's path; :meth:`PlatformGeometry.leg_lengths` and :func:`leg_velocities_batch` are its
+    vectorised twins."""
+    t = np.asarray(translations, float)
+    R = np.asarray(rotations, float)
+    twist = np.concatenate([np.asarray(v_world, float), np.asarray(omega_world, float)], axis=1)
+    L, Ld = np.empty((len(t), 6)), np.empty((len(t), 6))
+    for k in range(len(t)):
+        q = pin.SE3ToXYZQUAT(pin.SE3(R[k], t[k]))
+        Jl = _leg_jacobian_local(pm, q)                 # places the frames too
+        L[k] = [np.linalg.norm(pm.data.oMf[f].translation - b) for f, b in zip(pm.anchor_frames, pm.base_anchors)]
+        Ld[k] = Jl @ np.concatenate([R[k].T @ twist[k, :3], R[k].T @ twist[k, 3:]])
+    return L, Ld
+
+
+def leg_forces_along(pm: PlatformModel, translations, rotations, v_local, a_local) -> np.ndarray:
+    """(N, 6) actuator forces [N] (positive pushes the plate out) carrying the payload along a motion.
+
+    Per pose, Pinocchio's inverse dynamics of the free-flyer plate (payload mass and inertia, COM at
+    the plate centre) gives the wrench tau the legs must apply (LOCAL frame); the legs apply
+    J_local^T f, so f = J_local^-T tau.  ``v_local`` / ``a_local`` (N, 6) are the free-flyer's
+    LOCAL velocity and spatial acceleration.  At rest at home: m g / 6 / cos(cone) per leg.
+    """
+    t = np.asarray(translations, float)
+    R = np.asarray(rotations, float)
+    f = np.empty((len(t), 6))
+    for k in range(len(t)):
+        q = pin.SE3ToXYZQUAT(pin.SE3(R[k], t[k]))
+        tau = pin.rnea(pm.model, pm.data, q, v_local[k], a_local[k])
+        f[k] = np.linalg.solve(_leg_jacobian_local(pm, q).T, tau)
+    return f
 
 
 # -- forward kinematics -----------------------------------------------------------------------

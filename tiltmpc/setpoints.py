@@ -122,6 +122,30 @@ def check_setpoints(sp: Setpoints, geometry: PlatformGeometry, tol: float = 1e-9
                              lower=-vmax, upper=vmax, time=float(sp.t[k]))
 
 
+def setpoint_rates(sp: Setpoints) -> tuple[float, float, float]:
+    """(max |v| [m/s], max |a| [m/s^2], max |j| [m/s^3]) of a setpoint stream, from its velocities
+    alone: v_k, a_k = (v_k - v_{k-1}) / T, j_k = (a_k - a_{k-1}) / T, the stream starting from rest.
+
+    v_k is the mean leg rate over period k, so these are window means of the leg's rate,
+    acceleration and jerk: a motion inside the caps gives a stream inside them."""
+    V = np.vstack([np.zeros((1, 6)), np.asarray(sp.velocities, float)])
+    A = np.diff(V, axis=0) * sp.rate_hz
+    J = np.diff(A, axis=0) * sp.rate_hz
+    return (float(np.max(np.abs(V))), float(np.max(np.abs(A))) if A.size else 0.0,
+            float(np.max(np.abs(J))) if J.size else 0.0)
+
+
+def check_setpoint_caps(sp: Setpoints, geometry: PlatformGeometry, rtol: float = 1e-6) -> None:
+    """Raise WorkspaceError if the stream's leg acceleration or jerk (:func:`setpoint_rates`)
+    exceeds max_leg_accel / max_leg_jerk (relative tolerance ``rtol``)."""
+    _, a, j = setpoint_rates(sp)
+    for name, value, cap, unit in (("acceleration", a, geometry.max_leg_accel, "m/s^2"),
+                                   ("jerk", j, geometry.max_leg_jerk, "m/s^3")):
+        if value > cap * (1 + rtol):
+            raise WorkspaceError(f"setpoint stream leg {name} {value:.4g} {unit} exceeds max_leg_{name[:5]} "
+                                 f"{cap:.4g} {unit}", value=value, lower=-cap, upper=cap)
+
+
 def write_setpoints_csv(path, sp: Setpoints) -> None:
     """CSV with header exactly ``t,L1..L6,v1..v6`` (s, m, m/s)."""
     with Path(path).open("w", newline="") as fh:
