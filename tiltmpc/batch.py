@@ -38,7 +38,12 @@ RESULT_COLUMNS = ["problem", "method", "status", "rms_error_g", "max_abs_error_g
                   # perceived motion (tiltmpc.vestibular) and MPC step statistics, added later: columns
                   # are only ever appended
                   "perceived_rms_error_g", "time_above_rotation_threshold_s", "time_above_canal_threshold_s",
-                  "mpc_step_ms_median", "mpc_step_ms_p99", "mpc_nopreview_rms_error_g"]
+                  "mpc_step_ms_median", "mpc_step_ms_p99", "mpc_nopreview_rms_error_g",
+                  # the execution stage (tiltmpc.execution): what the platform does with the setpoints
+                  "executed_rms_error_g", "executed_max_abs_error_g", "executed_rms_error_g_lowpass",
+                  "executed_max_abs_error_g_lowpass", "executed_rms_error_g_long", "executed_gap_rms_g",
+                  "leg_force_max_n"]
+EXECUTED_COLUMNS = RESULT_COLUMNS[RESULT_COLUMNS.index("executed_rms_error_g"):]
 VIOLATION_TOL = 1e-6   # relative excess over a cap that counts as a violation
 
 
@@ -172,7 +177,8 @@ def run_task(task: Task) -> dict:
         row["problem"] = problem.name
         row.update(axis=problem.axis, duration_s=problem.signal.duration, samples=problem.signal.t.size)
         result = solve(problem, task.method)
-        write_solution(result, problem, task.out_dir, plot=task.plot)
+        summary = write_solution(result, problem, task.out_dir, plot=task.plot)
+        row.update({k: summary[k] for k in EXECUTED_COLUMNS if k in summary})
         m, v, lim = result.metrics, result.metrics.violations, problem.limits
         stroke = problem.platform.leg_max - problem.platform.leg_min
         rel = {"rate": v.rate_rad_s / lim.max_rate, "accel": v.accel_rad_s2 / lim.max_accel,
@@ -193,7 +199,7 @@ def run_task(task: Task) -> dict:
         if task.method == "mpc":     # what a live driver without preview would lose (issue 6)
             from dataclasses import replace
             live = replace(problem, settings=replace(problem.settings, mpc_preview="none"))
-            row["mpc_nopreview_rms_error_g"] = solve(live, "mpc").metrics.rms_error_g
+            row["mpc_nopreview_rms_error_g"] = solve(live, "mpc", execute=False).metrics.rms_error_g
     except DataMissingError as exc:      # a recorded log absent from this machine: not a failure
         row["status"] = "skipped"
         row["message"] = f"{type(exc).__name__}: {exc}"[:500]
@@ -399,16 +405,20 @@ class Comparison:
 
 
 def _ratio(rows, method: str, key: str) -> float:
+    """method / baseline of ``key``, on the executed figure (``executed_`` + key) where both rows have it."""
     b, m = rows.get("baseline"), rows.get(method)
     if b is None or m is None or b.get("status") in ("error", "skipped") or m.get("status") in ("error", "skipped"):
         return math.nan
+    ex = "executed_" + key
+    if math.isfinite(_num(b.get(ex))) and math.isfinite(_num(m.get(ex))):
+        key = ex
     vb, vm = _num(b.get(key)), _num(m.get(key))
     return vm / vb if vb > 0 else (1.0 if vm == vb else math.inf)
 
 
 def compare(rows_or_dir) -> Comparison:
     """Baseline vs NLP vs free-form (vs MPC) per problem: error ratios (method / baseline, < 1 is
-    better), and totals: on how many problems the NLP beats the baseline and the median factor
+    better) of the executed errors (the fitted ones for rows without them), and totals: on how many problems the NLP beats the baseline and the median factor
     baseline RMS / NLP RMS."""
     rows = read_results(rows_or_dir) if isinstance(rows_or_dir, (str, Path)) else list(rows_or_dir)
     if not rows:

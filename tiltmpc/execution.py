@@ -276,3 +276,25 @@ def angular_caps(geometry: PlatformGeometry, axis: str, max_tilt: float, max_rat
     a = min(max_accel, max(geometry.max_leg_accel - s1 * w ** 2, 0.0) / s)
     j = max(geometry.max_leg_jerk - 3 * s1 * w * a - s2 * w ** 3, 0.0) / s
     return w, a, j
+
+
+def attach(result, problem):
+    """``result`` (a FitResult) with its execution stage; the status becomes ``violates_limits``
+    when the executed motion would overload a leg or fault the controller.  A trajectory with no
+    valid setpoints (it leaves the stroke) keeps ``execution`` None and says why in
+    ``extra["setpoints_error"]``."""
+    from dataclasses import replace
+
+    from .errors import WorkspaceError
+
+    try:
+        ex = execute(result.trajectory, result.a_ref, problem.platform, problem.settings.controller_rate_hz)
+    except (WorkspaceError, ProblemError) as exc:
+        return replace(result, extra={**result.extra, "setpoints_error": str(exc)})
+    warns = list(result.warnings) + list(ex.warnings)
+    status = result.status
+    bad = limit_problems(ex, problem.platform)
+    if bad and status != "failed":
+        status = "violates_limits"
+        warns += [f"execution: {b}; it must not be sent to a platform" for b in bad]
+    return replace(result, status=status, warnings=tuple(warns), execution=ex)

@@ -32,6 +32,7 @@ class FitResult:
     iterations: int = 0
     warnings: tuple[str, ...] = ()
     extra: dict = field(default_factory=dict)
+    execution: object | None = None   # tiltmpc.execution.Execution: setpoints and executed motion
 
     @property
     def ok(self) -> bool:
@@ -85,21 +86,23 @@ def finish(problem: Problem, method: str, status: str, traj: TiltTrajectory, *, 
                      warnings=tuple(warns), extra=dict(extra or {}))
 
 
-def solve(problem: Problem, method: str | None = None) -> FitResult:
+def solve(problem: Problem, method: str | None = None, execute: bool = True) -> FitResult:
+    """Fit ``problem`` with ``method``; with ``execute`` the result carries its execution stage
+    (jerk-limited setpoints and the executed motion, :func:`tiltmpc.execution.attach`)."""
+    from .execution import attach
     method = method or problem.method
     if method not in METHODS:
         raise ProblemError(f"method {method!r} is not one of {METHODS}")
     if method == "baseline":
-        from .baseline import fit_baseline
-        return fit_baseline(problem)
-    if method == "nlp":
-        from .nlp import fit_trapezoid_nlp
-        return fit_trapezoid_nlp(problem)
-    if method == "freeform":
-        from .nlp import fit_freeform
-        return fit_freeform(problem)
-    from .mpc import fit_mpc
-    return fit_mpc(problem)
+        from .baseline import fit_baseline as fit
+    elif method == "nlp":
+        from .nlp import fit_trapezoid_nlp as fit
+    elif method == "freeform":
+        from .nlp import fit_freeform as fit
+    else:
+        from .mpc import fit_mpc as fit
+    result = fit(problem)
+    return attach(result, problem) if execute else result
 
 
 def evaluate_segments(problem: Problem, segments, t_start: float = 0.0, realize_jumps: bool = True,

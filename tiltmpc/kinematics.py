@@ -145,14 +145,18 @@ def leg_jacobian(pm: PlatformModel, translation, rotation) -> np.ndarray:
 
 def _leg_jacobian_local(pm: PlatformModel, q) -> np.ndarray:
     """(6, 6) d L / d v_local (free-flyer LOCAL velocity), frames already placed by q."""
+    return _anchors_and_jacobian(pm, q)[1]
+
+
+def _anchors_and_jacobian(pm: PlatformModel, q) -> tuple[np.ndarray, np.ndarray]:
+    """(leg lengths (6,), d L / d v_local (6, 6)) at q: anchor frame placements and frame Jacobians."""
     pin.computeJointJacobians(pm.model, pm.data, q)
     pin.updateFramePlacements(pm.model, pm.data)
-    rows = []
-    for f, b in zip(pm.anchor_frames, pm.base_anchors):
-        l = pm.data.oMf[f].translation - b
-        J = pin.getFrameJacobian(pm.model, pm.data, f, LWA)[:3]
-        rows.append((l / np.linalg.norm(l)) @ J)
-    return np.array(rows)
+    oMf = pm.data.oMf
+    l = np.array([oMf[f].translation for f in pm.anchor_frames]) - pm.base_anchors
+    L = np.sqrt(np.einsum("ij,ij->i", l, l))
+    Jf = np.array([pin.getFrameJacobian(pm.model, pm.data, f, LWA)[:3] for f in pm.anchor_frames])
+    return L, np.einsum("ij,ijk->ik", l / L[:, None], Jf)
 
 
 def _leg_jacobian_local_closed(top_anchors, R, u) -> np.ndarray:
@@ -205,10 +209,8 @@ def legs_along(pm: PlatformModel, translations, rotations, v_world, omega_world)
     twist = np.concatenate([np.asarray(v_world, float), np.asarray(omega_world, float)], axis=1)
     L, Ld = np.empty((len(t), 6)), np.empty((len(t), 6))
     for k in range(len(t)):
-        q = pin.SE3ToXYZQUAT(pin.SE3(R[k], t[k]))
-        Jl = _leg_jacobian_local(pm, q)                 # places the frames too
-        L[k] = [np.linalg.norm(pm.data.oMf[f].translation - b) for f, b in zip(pm.anchor_frames, pm.base_anchors)]
-        Ld[k] = Jl @ np.concatenate([R[k].T @ twist[k, :3], R[k].T @ twist[k, 3:]])
+        L[k], Jl = _anchors_and_jacobian(pm, pin.SE3ToXYZQUAT(pin.SE3(R[k], t[k])))
+        Ld[k] = Jl @ np.concatenate([twist[k, :3] @ R[k], twist[k, 3:] @ R[k]])
     return L, Ld
 
 

@@ -89,7 +89,7 @@ def write_solution(result, problem, out_dir, plot: bool = True) -> dict:
     out.mkdir(parents=True, exist_ok=True)
     write_trajectory_csv(out / "trajectory.csv", result)
     summary = summary_dict(result, problem)
-    summary.update(write_setpoints_for(result, problem, out))   # setpoints.csv + platform keys
+    summary.update(write_setpoints_for(result, problem, out))   # setpoints.csv, executed.csv, their keys
     if plot:
         plot_solution(result, problem, out / "plot.png")
     (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
@@ -130,22 +130,37 @@ def plot_solution(result, problem, path) -> None:
 
 
 def write_setpoints_for(result, problem, out_dir) -> dict:
-    """Write ``setpoints.csv`` (problem's controller rate) and return the summary keys ``platform``,
-    ``leg_min_m``, ``leg_max_m`` (+ ``setpoints_rate_hz``); if the trajectory leaves the stroke or
-    the leg speed limit, no CSV is written and the error goes under ``setpoints_error``."""
+    """Write ``setpoints.csv`` and ``executed.csv`` of the result's execution stage (computed here if
+    the result has none) and return the summary keys ``platform``, ``leg_min_m``, ``leg_max_m``,
+    ``setpoints_rate_hz`` and the executed figures (:func:`tiltmpc.execution.summary_keys`); if the
+    trajectory has no valid setpoints, neither CSV is written and the error goes under
+    ``setpoints_error``."""
     from .errors import ProblemError, WorkspaceError
-    from .setpoints import make_setpoints, setpoints_summary, write_setpoints_csv
+    from .execution import execute, summary_keys, write_executed_csv
+    from .setpoints import setpoints_summary, write_setpoints_csv
 
-    path = Path(out_dir) / "setpoints.csv"
+    out = Path(out_dir)
     d = setpoints_summary(problem.platform)
-    try:
-        sp = make_setpoints(result.trajectory, problem.platform, problem.settings.controller_rate_hz)
-    except (WorkspaceError, ProblemError) as exc:
-        path.unlink(missing_ok=True)   # never leave a stale file from an earlier run
-        d["setpoints_error"] = str(exc)
+    ex = getattr(result, "execution", None)
+    err = (getattr(result, "extra", None) or {}).get("setpoints_error")
+    if ex is None and err is None:
+        try:
+            a_ref = getattr(result, "a_ref", None)
+            ex = execute(result.trajectory, np.zeros(len(result.trajectory.t)) if a_ref is None else a_ref,
+                         problem.platform, problem.settings.controller_rate_hz)
+        except (WorkspaceError, ProblemError) as exc:
+            err = str(exc)
+    if ex is None:
+        for name in ("setpoints.csv", "executed.csv"):
+            (out / name).unlink(missing_ok=True)   # never leave a stale file from an earlier run
+        d["setpoints_error"] = err
         return d
-    write_setpoints_csv(path, sp)
-    d["setpoints_rate_hz"] = sp.rate_hz
+    write_setpoints_csv(out / "setpoints.csv", ex.setpoints)
+    write_executed_csv(out / "executed.csv", ex)
+    d["setpoints_rate_hz"] = ex.setpoints.rate_hz
+    metrics = getattr(result, "metrics", None)
+    if metrics is not None:
+        d.update(summary_keys(ex, metrics))
     return d
 
 
@@ -213,9 +228,11 @@ def comparison_markdown(comp) -> str:
     has_mpc = "mpc" in ms
     head = (["problem"] + [f"RMS {m} [g]" for m in ms] + [f"RMS {m}/base" for m in others]
             + [f"max {m}/base" for m in others] + ["violations"] + [f"t {m} [s]" for m in ms]
-            + [f"perceived RMS {m} [g]" for m in ms] + (["MPC no-preview/full RMS"] if has_mpc else []))
+            + [f"perceived RMS {m} [g]" for m in ms] + (["MPC no-preview/full RMS"] if has_mpc else [])
+            + [f"executed RMS {m} [g]" for m in ms])
     lines = ["# Comparison against the plain trapezoid baseline", "",
-             "Ratios are method / baseline (< 1: better than the baseline). Violations list the "
+             "Ratios are method / baseline (< 1: better than the baseline) of the executed errors (what the "
+             "platform does with the jerk-limited setpoints; the fitted errors where a row has none). Violations list the "
              f"methods whose worst limit excess is above {VIOLATION_TOL:g} of its cap.", "",
              "| " + " | ".join(head) + " |", "|" + "---|" + "---:|" * (len(head) - 1)]
     for e in comp.problems:
@@ -234,6 +251,7 @@ def comparison_markdown(comp) -> str:
             mp = rs.get("mpc", {})
             full, none = _cnum(mp.get("rms_error_g")), _cnum(mp.get("mpc_nopreview_rms_error_g"))
             cells.append(f"{none / full:.2f}" if math.isfinite(none) and full > 0 else "—")
+        cells += [f(rs[m].get("executed_rms_error_g"), "{:.2e}") if m in rs else "—" for m in ms]
         lines.append("| " + " | ".join(cells) + " |")
     lines += ["", "## Totals", ""]
     for m, t in comp.totals.items():
