@@ -22,10 +22,10 @@ from pathlib import Path
 import numpy as np
 
 from tiltmpc.cue import G, error_metrics
-from tiltmpc.errors import ProblemError
+from tiltmpc.errors import ProblemError, WorkspaceError
 from tiltmpc.fit import FitResult, solve
 from tiltmpc.problem import Problem, load_problem
-from tiltmpc.setpoints import Setpoints, make_setpoints
+from tiltmpc.setpoints import Setpoints
 
 from .driver import DriverConfig, DriveResult, drive
 from .transport import TransportError, open_transport
@@ -48,10 +48,13 @@ class RunResult:
 
 
 def prepare(problem: Problem, cue_model: str = "physical", method: str | None = None):
-    """(fit, setpoints) for a live run; the setpoints are stroke- and speed-checked."""
+    """(fit, setpoints) for a live run: the execution stage's jerk-limited setpoints (stroke, speed,
+    acceleration and jerk checked); a fit without them raises its setpoints error."""
     problem = fit_problem(problem, cue_model)
     fit = solve(problem, method)
-    return fit, make_setpoints(fit.trajectory, problem.platform, problem.settings.controller_rate_hz)
+    if fit.execution is None:
+        raise WorkspaceError(f"no setpoints for {problem.name}: {fit.extra.get('setpoints_error')}")
+    return fit, fit.execution.setpoints
 
 
 def fit_problem(problem: Problem, cue_model: str = "physical") -> Problem:
@@ -82,9 +85,9 @@ def measured_cue(log_path, traj_start: float, t0_traj: float, t_grid, axis: str 
     return np.interp(t_grid, host - traj_start + t0_traj, a)
 
 
-def start_virtual(seed: int = 0, platform: str | None = None, timeout: float = 10.0):
+def start_virtual(seed: int = 0, platform: str | None = None, timeout: float = 10.0, noise_free: bool = False):
     """Start ``python -m drivers.virtual`` on a pty; returns (process, device path)."""
-    cmd = [sys.executable, "-m", "drivers.virtual", "--seed", str(seed)]
+    cmd = [sys.executable, "-m", "drivers.virtual", "--seed", str(seed)] + (["--noise-free"] if noise_free else [])
     if platform:
         cmd += ["--platform", platform]
     # its own session: a terminal Ctrl-C reaches the driver only, which then brings the platform
@@ -102,7 +105,8 @@ def start_virtual(seed: int = 0, platform: str | None = None, timeout: float = 1
 
 def execute(problem: Problem, out_dir, port: str | None = None, virtual: bool = False,
             cue_model: str = "physical", method: str | None = None, seed: int = 0,
-            cfg: DriverConfig = DriverConfig(), on_started=None, preview=None, live_config=None) -> RunResult:
+            cfg: DriverConfig = DriverConfig(), on_started=None, preview=None, live_config=None,
+            noise_free: bool = False) -> RunResult:
     """Fit, stream and measure one problem; writes run_log.jsonl, run_summary.json, run_plot.png.
 
     ``method`` "mpc" runs the MPC live (drivers.live_mpc: one step per setpoint, computed at its
@@ -127,7 +131,7 @@ def execute(problem: Problem, out_dir, port: str | None = None, virtual: bool = 
         fit, sp = prepare(problem, cue_model, method)
     proc = None
     if virtual:
-        proc, port = start_virtual(seed, problem.platform.name)
+        proc, port = start_virtual(seed, problem.platform.name, noise_free=noise_free)
     stop = threading.Event()
     old = {}
     if threading.current_thread() is threading.main_thread():
@@ -156,7 +160,8 @@ def execute(problem: Problem, out_dir, port: str | None = None, virtual: bool = 
                "reason": res.reason, "setpoints_sent": res.sent, "telemetry_frames": res.telemetry,
                "counters": res.counters, "wall_time_s": res.wall_time_s, "driver_cpu_time_s": res.cpu_time_s,
                "lateness_p99_ms": float(np.percentile(res.lateness_s, 99) * 1e3) if res.lateness_s.size else None,
-               "fit_rms_error_g": fit.metrics.rms_error_g, **(live.stats() if live is not None else {})}
+               "fit_rms_error_g": fit.metrics.rms_error_g, **(live.stats() if live is not None else {}),
+               **_predicted(fit)}
     a_meas = np.full_like(t, np.nan)
     if res.traj_start_host is not None and res.exit_code == 0:
         a_meas = measured_cue(res.log_path, res.traj_start_host, float(t[0] if live else sp.t[0]), t,
@@ -174,6 +179,17 @@ def execute(problem: Problem, out_dir, port: str | None = None, virtual: bool = 
                        max_abs_error_g_lowpass=None)
     (out / "run_summary.json").write_text(json.dumps(summary, indent=2, default=float))
     return RunResult(problem.name, cue_model, fit, sp, res, t, problem.signal.a, a_meas, summary)
+
+
+def _predicted(fit: FitResult) -> dict:
+    """What the execution stage predicted for this run (noise-free sensor), beside the measurement."""
+    ex = fit.execution
+    if ex is None:
+        return {}
+    m = ex.metrics
+    return {"executed_rms_error_g": m.rms_error_g, "executed_rms_error_g_lowpass": m.rms_error_g_lowpass,
+            "executed_max_abs_error_g": m.max_abs_error_g, "executed_max_abs_error_g_lowpass": m.max_abs_error_g_lowpass,
+            "leg_force_max_n": ex.leg_force_max_n}
 
 
 def _live_fit(problem: Problem, live) -> FitResult:
@@ -204,7 +220,7 @@ def table(summary: dict) -> str:
 
 
 def run_command(problem_path, out_dir, port=None, virtual=False, yes=False, cue_model="physical",
-                method=None, seed=0, confirm=input, preview=None) -> int:
+                method=None, seed=0, confirm=input, preview=None, noise_free=False) -> int:
     """CLI body of ``tiltmpc run``: returns the exit code."""
     problem = load_problem(problem_path)
     if port is not None and not yes:
@@ -216,8 +232,10 @@ def run_command(problem_path, out_dir, port=None, virtual=False, yes=False, cue_
         if ans.strip().lower() != "yes":
             print("not confirmed; nothing sent")
             return 1
+    if noise_free and not virtual:
+        raise ProblemError("--noise-free applies to the virtual platform only (--virtual)")
     r = execute(problem, out_dir, port=port, virtual=virtual, cue_model=cue_model, method=method, seed=seed,
-                preview=preview)
+                preview=preview, noise_free=noise_free)
     print(table(r.summary))
     if r.summary.get("mpc_live"):
         s = r.summary

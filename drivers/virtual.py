@@ -18,7 +18,6 @@ LIS302DL-like white noise, 18 mg/digit quantisation and the +-2 g range.
 from __future__ import annotations
 
 import argparse
-import math
 import os
 import select
 import socket
@@ -29,6 +28,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from tiltmpc.actuators import ActuatorModel, step as actuator_step, tracking_command
 from tiltmpc.cue import G
 from tiltmpc.geometry import PlatformGeometry, load_platform
 
@@ -36,18 +36,9 @@ from . import protocol as p
 
 
 @dataclass(frozen=True)
-class ActuatorModel:
-    lag: float = 0.03               # [s] first-order velocity lag of the drive
-    kp: float = 8.0                 # [1/s] position-correction gain toward the setpoint target
-    brake_decel: float = 4.0        # [m/s^2] deceleration when stopping on a fault
-    homing_speed: float = 0.05      # [m/s] HOMING / PARKING speed
-    endstop_margin: float = 0.002   # [m] mechanical end stops beyond the soft stroke
-    tracking_tolerance: float = 0.02  # [m] |L_ref - L| beyond this latches TRACKING
-
-
-@dataclass(frozen=True)
 class AccelerometerModel:
-    """LIS302DL at +-2 g: 18 mg/digit (datasheet typ.), white noise (assumed 4 mg rms, ~0.2 digit)."""
+    """LIS302DL at +-2 g: 18 mg/digit (datasheet typ.), white noise (assumed 4 mg rms, ~0.2 digit).
+    ``lsb_g = 0`` and ``noise_g = 0`` make an ideal sensor (``--noise-free``)."""
 
     lsb_g: float = 0.018
     range_g: float = 2.0
@@ -190,12 +181,12 @@ class Controller:
             if tau > valid:
                 self._fault(p.F_WATCHDOG, f"watchdog: setpoint {tau * 1000:.0f} ms old > {valid * 1000:.0f} ms")
                 return None
-            ref = tg - vel * max(period - tau, 0.0)
+            u, ref = tracking_command(vel, tg, period, tau, self.L, a.kp)
             if np.max(np.abs(ref - self.L)) > a.tracking_tolerance:
                 self._fault(p.F_TRACKING, f"tracking error {np.max(np.abs(ref - self.L)) * 1000:.1f} mm")
                 return None
             self.hold = tg
-            return (vel if tau < period else 0.0) + a.kp * (ref - self.L)
+            return u
         if s in (p.HOMING, p.PARKING):
             if s == p.HOMING and self.t - self.last_rx > self.cfg.heartbeat_timeout:
                 self._fault(p.F_WATCHDOG, "watchdog: host silent while homing")
@@ -229,9 +220,9 @@ class Controller:
             else:
                 self.v[:] = 0.0
         else:
-            u = np.clip(u, -self.vmax, self.vmax)
-            self.v += (u - self.v) * (1.0 - math.exp(-self.dt / a.lag))
-        self.L = self.L + self.v * self.dt
+            self.L, self.v = actuator_step(self.L, self.v, u, self.dt, a.lag, self.vmax)
+        if u is None:
+            self.L = self.L + self.v * self.dt
         lo, hi = self.lo - a.endstop_margin, self.hi + a.endstop_margin
         hit = (self.L < lo) | (self.L > hi)
         if np.any(hit):
@@ -261,9 +252,10 @@ class Controller:
         acc = ((p0 - p1) / h_short - (p10 - p11) / h_short) / period
         f = R.T @ (acc + np.array([0.0, 0.0, G]))
         m = self.cfg.accel
-        f = f + self.rng.normal(0.0, m.noise_g * G, 3)
+        if m.noise_g > 0:
+            f = f + self.rng.normal(0.0, m.noise_g * G, 3)
         lsb = m.lsb_g * G
-        self.accel = np.clip(np.round(f / lsb) * lsb, -m.range_g * G, m.range_g * G)
+        self.accel = np.clip(np.round(f / lsb) * lsb if lsb > 0 else f, -m.range_g * G, m.range_g * G)
         return self.accel
 
     def advance_to(self, now: float) -> bytes:
@@ -414,11 +406,14 @@ def add_arguments(ap) -> None:
     ap.add_argument("--platform", default=None, help="platform name or TOML (default thesis_6upu)")
     ap.add_argument("--tcp", type=_tcp_port, default=None, metavar="PORT", help="serve TCP instead of a pty (0 = any)")
     ap.add_argument("--seed", type=int, default=0, help="accelerometer noise seed")
+    ap.add_argument("--noise-free", action="store_true", help="ideal accelerometer: no noise, no quantisation")
     ap.add_argument("--duration", type=float, default=None, help="stop after this many seconds")
 
 
 def run_from_args(args) -> int:
-    cfg = VirtualConfig(geometry=load_platform(args.platform), accel=AccelerometerModel(seed=args.seed))
+    accel = AccelerometerModel(noise_g=0.0, lsb_g=0.0) if getattr(args, "noise_free", False) \
+        else AccelerometerModel(seed=args.seed)
+    cfg = VirtualConfig(geometry=load_platform(args.platform), accel=accel)
     ep = TcpEndpoint(port=args.tcp) if args.tcp is not None else PtyEndpoint()
     print(ep.path, flush=True)
     try:

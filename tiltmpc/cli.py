@@ -136,11 +136,13 @@ def _add_run_parsers(sub) -> None:
     p.add_argument("--cue-model", choices=("physical", "eq4"), default="physical",
                    help="fit for what a head accelerometer measures (physical) or thesis Eq. 4 as written")
     p.add_argument("--seed", type=int, default=0, help="virtual accelerometer noise seed")
+    p.add_argument("--noise-free", action="store_true", help="virtual platform with an ideal accelerometer "
+                   "(no noise, no quantisation): measures what the execution stage predicts")
     p.add_argument("--preview", default=None, help="live MPC (--method mpc) preview: full, none or seconds "
                    "(default: the problem's settings.mpc_preview)")
     p.set_defaults(handler=lambda a: __import__("drivers.run", fromlist=["run_command"]).run_command(
         a.problem, a.out, port=a.port, virtual=a.virtual, yes=a.yes, cue_model=a.cue_model,
-        method=a.method, seed=a.seed, preview=a.preview))
+        method=a.method, seed=a.seed, preview=a.preview, noise_free=a.noise_free))
     v = sub.add_parser("virtual-platform", help="start the virtual platform alone (prints its device path)")
     from drivers.virtual import add_arguments, run_from_args
     add_arguments(v)
