@@ -2,6 +2,8 @@
 
 Run: /tmp/venv/bin/python benchmarks/bench_platform.py
 Targets (issue 3): vectorised IK >= 50 000 poses/s; a 60 s trajectory -> 20 Hz setpoints < 1 s.
+Target (issue 13): the execution stage (Ruckig in leg space, Pinocchio IK, plant, FK, forces) for a
+60 s result < 0.2 s.
 """
 from __future__ import annotations
 
@@ -12,6 +14,7 @@ import numpy as np
 from common import median_time, write_section  # benchmarks/ is on sys.path when run as a script
 
 from tiltmpc import kinematics as kin
+from tiltmpc.execution import execute
 from tiltmpc.geometry import load_platform
 from tiltmpc.jerk import jerk_limit, move_legs
 from tiltmpc.setpoints import make_setpoints
@@ -63,6 +66,12 @@ def main() -> None:
     jr = jerk_limit(traj, 0.1, 1.0, 5.0, rate_hz=20.0, a_ref=traj.a_cue)
     t_move = median_time(lambda: move_legs(np.full(6, g.leg_min + 0.01), np.zeros(6), np.full(6, g.home_length),
                                            g.max_leg_speed, g.max_leg_accel, 2.0, 20.0, geometry=g), repeat=5)
+    a_ref = traj.a_cue
+    t_exec = median_time(lambda: execute(traj, a_ref, g, 20.0), repeat=3)
+    ex = execute(traj, a_ref, g, 20.0)
+    cpu0 = time.process_time()
+    execute(traj, a_ref, g, 20.0)
+    cpu_exec = time.process_time() - cpu0
     t_summary = median_time(lambda: kin.workspace_summary(g), repeat=1)
     s = kin.workspace_summary(g)
 
@@ -79,6 +88,9 @@ def main() -> None:
         ("jerk_limit 60 s at 20 Hz (Ruckig update loop)", f"{t_jerk * 1e3:.1f} ms", "-",
          f"{jr.steps} updates; cue moved by {jr.cue_change.rms_error_g:.4f} g RMS"),
         ("move_legs to home (plan + sample)", f"{t_move * 1e3:.2f} ms", "-", ""),
+        ("execution stage, 60 s result (20 Hz setpoints, 100 Hz executed motion)", f"{t_exec * 1e3:.0f} ms",
+         "< 200 ms", f"CPU {cpu_exec * 1e3:.0f} ms; {t_exec / t_sp:.1f}x the closed-form setpoints; executed RMS "
+         f"{ex.metrics.rms_error_g:.4f} g vs own cue; peak leg force {ex.leg_force_max_n:.0f} N"),
         ("workspace_summary (72 directions)", f"{t_summary:.2f} s", "-", ""),
     ]
     md = ["| measurement | result | target | note |", "|---|---|---|---|"]

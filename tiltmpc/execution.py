@@ -160,10 +160,11 @@ def _executed(traj, geometry, sp: Setpoints, L0, actuator: ActuatorModel, a_ref)
     t = np.asarray(traj.t, float)
     dt, rate = traj.dt, sp.rate_hz
     physics_hz = rate * max(round(1000.0 / rate), 1)
-    # hold the last target past the stream's end, to the end of the fit's grid
-    extra = int(math.ceil((t[-1] + dt - sp.t[-1] - sp.period) * rate)) + 1
-    tg = np.vstack([sp.lengths, np.repeat(sp.lengths[-1:], max(extra, 0), axis=0)])
-    ve = np.vstack([sp.velocities, np.zeros((max(extra, 0), 6))])
+    # past the stream's end (at most a period plus half a cell of the fit's grid) the legs go on at
+    # their last rate: the driver's return home starts jerk-limited from it, without a step
+    extra = max(int(math.ceil((t[-1] + dt - sp.t[-1] - sp.period) * rate)) + 1, 0)
+    ve = np.vstack([sp.velocities, np.repeat(sp.velocities[-1:], extra, axis=0)])
+    tg = np.vstack([sp.lengths, sp.lengths[-1] + np.arange(1, extra + 1)[:, None] * sp.velocities[-1] / rate])
     mot = simulate_stream(L0, tg, ve, rate, geometry.max_leg_speed, actuator, physics_hz)
     warns = []
     if mot.tracking_error > actuator.tracking_tolerance:

@@ -1,0 +1,232 @@
+"""The execution stage: jerk-limited leg setpoints, Pinocchio on the path, the executed motion, leg
+forces, the shared actuator plant, and the prediction of what the virtual platform measures."""
+import json
+import math
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from tiltmpc import kinematics as kin
+from tiltmpc.actuators import ActuatorModel, _loop, simulate_stream
+from tiltmpc.cue import G, TiltTrajectory
+from tiltmpc.execution import EXECUTED_HEADER, angular_caps, execute
+from tiltmpc.geometry import forward_kinematics_batch, load_platform, tilt_rotation
+from tiltmpc.problem import load_problem
+from tiltmpc.setpoints import read_setpoints_csv, setpoint_rates
+from tiltmpc.trapezoid import Segment, segments_to_profile
+
+ROOT = Path(__file__).resolve().parent.parent
+THESIS = ROOT / "problems" / "thesis"
+DT = 0.01
+
+
+@pytest.fixture(scope="module")
+def geom():
+    return load_platform()
+
+
+def thesis_exp3(axis="roll"):
+    # thesis Table II.5: trapezoids with velocity jumps (rate steps: unbounded acceleration and jerk)
+    segs = [(1.9, 1.33, 0, 0.085), (0.4, 0.12, 0.12, -0.085), (1, 0, 0.4, 0.085), (1.7, 0.34, 0.34, -0.085),
+            (0.2, 0, 0, 0.085), (0.8, 0, 0.44, -0.085)]
+    prof = segments_to_profile([Segment(*s) for s in segs], 1.0)
+    return prof.sample(np.arange(0, 9.0 + DT / 2, DT), axis=axis)
+
+
+def assert_caps(sp, g, rtol=1e-6):
+    v, a, j = setpoint_rates(sp)
+    assert v <= g.max_leg_speed * (1 + rtol)
+    assert a <= g.max_leg_accel * (1 + rtol)
+    assert j <= g.max_leg_jerk * (1 + rtol)
+    assert np.all(sp.lengths >= g.leg_min) and np.all(sp.lengths <= g.leg_max)
+
+
+@pytest.mark.parametrize("axis", ["roll", "pitch"])
+def test_infinite_jerk_input_gives_capped_stream(geom, axis):
+    traj = thesis_exp3(axis)
+    ex = execute(traj, traj.a_cue, geom)
+    assert_caps(ex.setpoints, geom)
+    # the caps are what limits the stream here (the raw profile needs far more)
+    assert ex.rates[2] == pytest.approx(geom.max_leg_jerk, rel=1e-6)
+    assert len(ex.setpoints) == 180 and ex.setpoints.rate_hz == 20.0
+    # Pinocchio IK on the production path equals the closed form (geometry) to 1e-12
+    tk = ex.setpoints.t[0] + np.arange(len(ex.setpoints) + 1) / 20.0
+    th = np.interp(tk, traj.t, traj.theta)
+    from scipy.interpolate import CubicHermiteSpline
+    th = CubicHermiteSpline(traj.t, traj.theta, traj.omega)(tk)
+    assert np.max(np.abs(ex.reference_lengths - geom.leg_lengths_tilt(th, axis))) < 1e-12
+
+
+def test_every_solve_output_respects_leg_caps_from_csv(tmp_path, geom):
+    from tiltmpc.cli import main
+    for method in ("baseline", "freeform", "mpc"):
+        out = tmp_path / method
+        assert main(["solve", str(THESIS / "exp3_drift.toml"), "--method", method, "--out", str(out), "--no-plot"]) == 0
+        sp = read_setpoints_csv(out / "setpoints.csv")           # recomputed from the file alone
+        assert_caps(sp, geom, rtol=1e-5)                         # 9-decimal CSV rounding
+        s = json.loads((out / "summary.json").read_text())
+        for k in ("executed_rms_error_g", "executed_max_abs_error_g", "executed_rms_error_g_lowpass",
+                  "executed_max_abs_error_g_lowpass", "executed_rms_error_g_long", "executed_gap_rms_g",
+                  "leg_force_max_n"):
+            assert math.isfinite(s[k]), k
+        assert s["executed_gap_rms_g"] == pytest.approx(s["executed_rms_error_g"] - s["rms_error_g"])
+        head = (out / "executed.csv").read_text().splitlines()
+        assert head[0] == ",".join(EXECUTED_HEADER) and len(head) == 1 + s["signal_duration_s"] * 100 + 1
+
+
+def test_smooth_freeform_executes_as_fitted():
+    from tiltmpc.fit import solve
+    pr = load_problem(THESIS / "exp1_benchmark.toml")
+    r = solve(pr, "freeform")
+    mo = r.execution.motion
+    assert np.array_equal(mo.t, r.trajectory.t)
+    assert np.sqrt(np.mean((mo.a_cue - r.trajectory.a_cue) ** 2)) / G < 1e-3
+    # a roll problem: nothing longitudinal, no pitch, (almost) no translation
+    assert np.max(np.abs(mo.pitch)) < 1e-5 and np.max(np.abs(mo.a_cue_long)) / G < 1e-4
+    assert np.max(np.abs(mo.surge)) < 1e-5 and np.max(np.abs(mo.sway)) < 1e-5
+
+
+def test_perfect_plant_reproduces_eq4(geom):
+    # a smooth tilt at 100 Hz setpoints with a fast drive: the executed cue is Eq. 4 of the tilt
+    t = np.arange(0, 6 + DT / 2, DT)
+    A, w = 0.05, 1.2
+    th = A * (1 - np.cos(w * t))
+    om = A * w * np.sin(w * t)
+    al = A * w * (np.sin(w * (t + DT / 2)) - np.sin(w * (t - DT / 2))) / DT
+    for axis in ("roll", "pitch"):
+        traj = TiltTrajectory(t, th, om, al, r=-0.7, axis=axis)
+        ex = execute(traj, traj.a_cue, geom, rate_hz=100.0, actuator=ActuatorModel(lag=0.002, kp=50.0))
+        late = t > 0.3        # from rest: the tilt's first 0.3 s start with an acceleration step
+        assert np.sqrt(np.mean((ex.motion.a_cue - traj.a_cue)[late] ** 2)) / G < 2e-4
+        assert np.max(np.abs(ex.motion.theta - th)) < 2e-4
+        if axis == "pitch":
+            assert np.allclose(ex.motion.pitch, ex.motion.theta) and np.allclose(ex.motion.a_cue_long, ex.motion.a_cue)
+
+
+def test_actuator_filter_equals_step_loop(geom):
+    rng = np.random.default_rng(3)
+    n, rate = 40, 20.0
+    L = geom.home_length + np.cumsum(rng.uniform(-2e-3, 2e-3, (n + 1, 6)), axis=0)
+    tg, vel = L[1:], np.diff(L, axis=0) * rate
+    mot = simulate_stream(L[0], tg, vel, rate, geom.max_leg_speed)
+    assert not mot.speed_clipped
+    m = ActuatorModel()
+    dt, P = 1e-3, 1 / rate
+    tau = np.arange(50) * dt
+    ref = (tg[:, None, :] - vel[:, None, :] * (P - tau)[None, :, None]).reshape(-1, 6)
+    L_loop, v_loop = _loop(L[0], np.repeat(vel, 50, axis=0), ref, dt, m, geom.max_leg_speed)
+    assert np.max(np.abs(mot.lengths - L_loop)) < 1e-12 and np.max(np.abs(mot.velocities - v_loop)) < 1e-10
+
+
+def test_virtual_platform_uses_the_same_plant():
+    import drivers.virtual as dv
+    from tiltmpc import actuators
+    assert dv.ActuatorModel is actuators.ActuatorModel
+    assert dv.actuator_step is actuators.step and dv.tracking_command is actuators.tracking_command
+
+
+def test_batched_fk_equals_pinocchio_fk(geom):
+    pm = kin.build_model(geom)
+    rng = np.random.default_rng(5)
+    th = rng.uniform(-0.25, 0.25, 50)
+    R = tilt_rotation(th, "roll")
+    T = np.broadcast_to(geom.home_translation, (50, 3)).copy()
+    L = geom.leg_lengths(T + rng.normal(0, 2e-3, (50, 3)), R @ tilt_rotation(rng.normal(0, 5e-3, 50), "pitch"))
+    Tb, Rb, J, _ = forward_kinematics_batch(geom, L, T, R)
+    for k in range(50):
+        fk = kin.forward_kinematics(pm, L[k], guess=(T[k], R[k]))
+        assert np.max(np.abs(fk.translation - Tb[k])) < 1e-10 and np.max(np.abs(fk.rotation - Rb[k])) < 1e-10
+        assert np.max(np.abs(J[k] - kin._leg_jacobian_local(pm, kin._configuration(Tb[k], Rb[k])))) < 1e-12
+
+
+def test_leg_forces_match_pinocchio_dynamics(geom):
+    # the Jacobian-transpose Newton-Euler forces of the stage vs Pinocchio's rnea on the free flyer
+    from tiltmpc.execution import _leg_forces
+    pm = kin.build_model(geom)
+    rng = np.random.default_rng(6)
+    th = rng.uniform(-0.2, 0.2, 8)
+    R = tilt_rotation(th, "roll")
+    T = np.broadcast_to(geom.home_translation, (8, 3)).copy()
+    xi, xid = rng.normal(0, 0.2, (8, 6)), rng.normal(0, 2.0, (8, 6))
+    _, _, J, _ = forward_kinematics_batch(geom, geom.leg_lengths(T, R), T, R)
+    f = _leg_forces(geom, R, xi, xid, J)
+    f_pin = kin.leg_forces_along(pm, T, R, xi, xid)
+    assert np.max(np.abs(f - f_pin)) < 1e-8
+    # at rest at home: the closed-chain statics, ~525 N for 300 kg (REFERENCE.md)
+    f0 = _leg_forces(geom, np.eye(3)[None], np.zeros((1, 6)), np.zeros((1, 6)), J[:1] * 0 +
+                     forward_kinematics_batch(geom, [np.full(6, geom.home_length)], geom.home_translation[None],
+                                              np.eye(3)[None])[2])
+    assert np.allclose(f0[0], kin.static_leg_forces(geom), rtol=1e-10) and f0[0, 0] == pytest.approx(525, abs=1)
+
+
+def test_leg_force_limit_makes_status_violates_limits(tmp_path):
+    from tiltmpc.execution import attach
+    from tiltmpc.fit import solve
+    pr = load_problem(THESIS / "exp1_benchmark.toml")
+    r = solve(pr, "baseline", execute=False)
+    weak = replace(pr, platform=replace(pr.platform, name="weak_legs", max_leg_force=500.0))
+    out = attach(r, weak)
+    assert out.status == "violates_limits" and any("leg force" in w for w in out.warnings)
+    assert out.execution.leg_force_max_n > 500.0
+    assert attach(r, pr).status == r.status
+
+
+def test_angular_caps_keep_leg_caps(geom):
+    w, a, j = angular_caps(geom, "roll", math.radians(15), math.radians(6), math.radians(100))
+    assert w == pytest.approx(math.radians(6)) and 0 < a <= math.radians(100) and j > 0
+    # a smooth tilt at those caps passes the execution stage's leg caps unchanged (no jerk clipping)
+    t = np.arange(0, 6 + DT / 2, DT)
+    om = w * 0.9 * np.sin(0.5 * t) ** 2
+    from scipy.integrate import cumulative_trapezoid
+    th = cumulative_trapezoid(om, t, initial=0.0)
+    al = np.gradient(om, t)
+    ex = execute(TiltTrajectory(t, th, om, al), np.zeros_like(t), geom)
+    assert ex.rates[2] < geom.max_leg_jerk
+
+
+def test_executed_predicts_noise_free_virtual_platform():
+    """For exp1-3 the executed error predicts what the noise-free virtual platform measures within 10 %:
+    the controller of drivers.virtual on a simulated clock, setpoints received on time, the head
+    accelerometer read as drivers.run reads it."""
+    from drivers import protocol as p
+    from drivers.run import SENSOR_DELAY, fit_problem
+    from drivers.virtual import AccelerometerModel, Controller, VirtualConfig
+    from tiltmpc.cue import error_metrics
+    from tiltmpc.fit import solve
+
+    for name in ("exp1_benchmark", "exp2_roundabout", "exp3_drift"):
+        pr = fit_problem(load_problem(THESIS / f"{name}.toml"), "physical")
+        r = solve(pr, "baseline")
+        sp = r.execution.setpoints
+        c = Controller(VirtualConfig(geometry=pr.platform, start_at_home=True,
+                                     accel=AccelerometerModel(noise_g=0.0, lsb_g=0.0)))
+        dec, seq, tel = p.Decoder(), 0, []
+
+        def send(msg, now):
+            nonlocal seq
+            seq += 1
+            for fr in dec.feed(c.receive(p.encode(msg, seq), now)):
+                if fr.type == p.TELEMETRY:
+                    tel.append((fr.timestamp_us * 1e-6, fr.message.accel))
+
+        send(p.Command(p.CMD_HOME), 0.1)
+        send(p.Command(p.CMD_ENABLE), 0.2)
+        assert c.state == p.RUNNING
+        t0 = 0.3
+        for k in range(len(sp)):
+            send(p.Setpoint(velocities=tuple(sp.velocities[k]), targets=tuple(sp.lengths[k]), period=sp.period,
+                            valid=2.5 * sp.period), t0 + k * sp.period)
+        for j in range(1, 3):           # on at the last rate past the end of the grid (as the stage assumes)
+            send(p.Setpoint(velocities=tuple(sp.velocities[-1]), targets=tuple(sp.lengths[-1] + j * sp.velocities[-1]
+                                                                                 * sp.period),
+                            period=sp.period, valid=2.5 * sp.period), t0 + (len(sp) + j - 1) * sp.period)
+        c.advance_to(t0 + (len(sp) + 1.5) * sp.period)
+        assert c.state == p.RUNNING, c.events
+        ts = np.array([x[0] for x in tel]) - SENSOR_DELAY - t0 + sp.t[0]
+        a = np.array([x[1][1] for x in tel])
+        meas = error_metrics(pr.signal.a, np.interp(pr.signal.t, ts, a), pr.signal.dt)
+        m = r.execution.metrics
+        assert m.rms_error_g == pytest.approx(meas[0], rel=0.10), name
+        assert m.rms_error_g_lowpass == pytest.approx(meas[2], rel=0.10), name
