@@ -202,7 +202,7 @@ def test_executed_predicts_noise_free_virtual_platform():
         sp = r.execution.setpoints
         c = Controller(VirtualConfig(geometry=pr.platform, start_at_home=True,
                                      accel=AccelerometerModel(noise_g=0.0, lsb_g=0.0)))
-        dec, seq, tel = p.Decoder(), 0, []
+        dec, seq, tel = p.Decoder(p.FROM_CONTROLLER), 0, []
 
         def send(msg, now):
             nonlocal seq
