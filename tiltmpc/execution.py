@@ -180,7 +180,9 @@ def _executed(traj, geometry, sp: Setpoints, L0, actuator: ActuatorModel, a_ref)
     Ld[idx == 0] = 0.0                                   # at rest before the stream starts
     th_guess = np.interp(mot.t[idx] + sp.t[0], t, traj.theta)
     T0 = np.broadcast_to(geometry.home_translation, (len(idx), 3))
-    Tp, Rp, J, Jinv = forward_kinematics_batch(geometry, L, T0, tilt_rotation(th_guess, traj.axis))
+    # 1e-10 m: far below what the cue resolves (g x 1e-10 rad), one chord step less than 1e-12
+    Tp, Rp, J, Jinv = forward_kinematics_batch(geometry, L, T0, tilt_rotation(th_guess, traj.axis), tol=1e-10,
+                                               block=4)
     xi = _solve_refined(J, Jinv, Ld)                     # plate twist, LOCAL (v_l, w_l)
     N = len(t)
     c = np.array([0.0, 0.0, -traj.r])

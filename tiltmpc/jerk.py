@@ -135,7 +135,7 @@ def _targets(p, v, a, vmax, amax, jmax):
 
 
 def _plan(otg, inp, traj, target) -> bool:
-    inp.target_position, inp.target_velocity, inp.target_acceleration = (list(map(float, x)) for x in target)
+    inp.target_position, inp.target_velocity, inp.target_acceleration = (x.tolist() for x in target)
     try:
         return otg.calculate(inp, traj) in _OK
     except RuckigError:
@@ -191,8 +191,7 @@ def track(targets, start, max_velocity, max_accel, max_jerk, ticks, target_times
             pos[idx], vel[idx], acc[idx] = tr.at_time(tau0 + ev_t[idx] - tk)
             j += 1
         tau0 += dtc
-        p1, v1, a1 = tr.at_time(tau0)
-        inp.current_position, inp.current_velocity, inp.current_acceleration = list(p1), list(v1), list(a1)
+        inp.current_position, inp.current_velocity, inp.current_acceleration = tr.at_time(tau0)
     return Tracked(pos, vel, acc, fallbacks, time.perf_counter() - t_start)
 
 

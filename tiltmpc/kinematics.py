@@ -154,9 +154,9 @@ def _anchors_and_jacobian(pm: PlatformModel, q) -> tuple[np.ndarray, np.ndarray]
     pin.updateFramePlacements(pm.model, pm.data)
     oMf = pm.data.oMf
     l = np.array([oMf[f].translation for f in pm.anchor_frames]) - pm.base_anchors
-    L = np.sqrt(np.einsum("ij,ij->i", l, l))
+    L = np.sqrt((l * l).sum(axis=1))
     Jf = np.array([pin.getFrameJacobian(pm.model, pm.data, f, LWA)[:3] for f in pm.anchor_frames])
-    return L, np.einsum("ij,ijk->ik", l / L[:, None], Jf)
+    return L, ((l / L[:, None])[:, :, None] * Jf).sum(axis=1)
 
 
 def _leg_jacobian_local_closed(top_anchors, R, u) -> np.ndarray:
