@@ -154,7 +154,7 @@ def test_leg_forces_match_pinocchio_dynamics(geom):
     f = _leg_forces(geom, R, xi, xid, J)
     f_pin = kin.leg_forces_along(pm, T, R, xi, xid)
     assert np.max(np.abs(f - f_pin)) < 1e-8
-    # at rest at home: the closed-chain statics, ~525 N for 300 kg (REFERENCE.md)
+    # at rest at home: the closed-chain statics, m g L0 / (6 h0) ~ 525 N for 300 kg
     f0 = _leg_forces(geom, np.eye(3)[None], np.zeros((1, 6)), np.zeros((1, 6)), J[:1] * 0 +
                      forward_kinematics_batch(geom, [np.full(6, geom.home_length)], geom.home_translation[None],
                                               np.eye(3)[None])[2])
