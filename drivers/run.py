@@ -23,10 +23,10 @@ from pathlib import Path
 import numpy as np
 
 from tiltmpc.cue import G, error_metrics
-from tiltmpc.errors import ProblemError
+from tiltmpc.errors import ProblemError, WorkspaceError
 from tiltmpc.fit import FitResult, solve
 from tiltmpc.problem import Problem, load_problem
-from tiltmpc.setpoints import Setpoints, make_setpoints
+from tiltmpc.setpoints import Setpoints
 
 from .driver import DriverConfig, DriveResult, drive
 from .transport import TransportError, open_transport
@@ -49,10 +49,13 @@ class RunResult:
 
 
 def prepare(problem: Problem, cue_model: str = "physical", method: str | None = None):
-    """(fit, setpoints) for a live run; the setpoints are stroke- and speed-checked."""
+    """(fit, setpoints) for a live run: the execution stage's jerk-limited setpoints (stroke, speed,
+    acceleration and jerk checked); a fit without them raises its setpoints error."""
     problem = fit_problem(problem, cue_model)
     fit = solve(problem, method)
-    return fit, make_setpoints(fit.trajectory, problem.platform, problem.settings.controller_rate_hz)
+    if fit.execution is None:
+        raise WorkspaceError(f"no setpoints for {problem.name}: {fit.extra.get('setpoints_error')}")
+    return fit, fit.execution.setpoints
 
 
 def fit_problem(problem: Problem, cue_model: str = "physical") -> Problem:
@@ -83,9 +86,10 @@ def measured_cue(log_path, traj_start: float, t0_traj: float, t_grid, axis: str 
     return np.interp(t_grid, host - traj_start + t0_traj, a)
 
 
-def start_virtual(seed: int = 0, platform: str | None = None, timeout: float = 10.0):
+def start_virtual(seed: int = 0, platform: str | None = None, timeout: float = 10.0, noise_free: bool = False):
     """Start ``python -m drivers.virtual`` on a pty; returns (process, device path)."""
     cmd = [sys.executable, "-m", "drivers.virtual", "--seed", str(seed), "--parent-pid", str(os.getpid())]
+    cmd += ["--noise-free"] if noise_free else []
     if platform:
         cmd += ["--platform", platform]
     # its own session: a terminal Ctrl-C reaches the driver only, which then brings the platform
@@ -104,7 +108,8 @@ def start_virtual(seed: int = 0, platform: str | None = None, timeout: float = 1
 def execute(problem: Problem, out_dir, port: str | None = None, virtual: bool = False,
             cue_model: str = "physical", method: str | None = None, seed: int = 0,
             cfg: DriverConfig = DriverConfig(), on_started=None, preview=None, live_config=None,
-            input_url: str | None = None, input_config=None, status: bool = False) -> RunResult:
+            input_url: str | None = None, input_config=None, status: bool = False,
+            noise_free: bool = False) -> RunResult:
     """Fit, stream and measure one problem; writes run_log.jsonl, run_summary.json, run_plot.png.
 
     ``method`` "mpc" runs the MPC live (drivers.live_mpc: one step per setpoint, computed at its
@@ -141,7 +146,7 @@ def execute(problem: Problem, out_dir, port: str | None = None, virtual: bool = 
     proc = None
     if virtual:
         try:
-            proc, port = start_virtual(seed, problem.platform.name)
+            proc, port = start_virtual(seed, problem.platform.name, noise_free=noise_free)
         except BaseException:
             if receiver is not None:
                 receiver.close()
@@ -185,7 +190,7 @@ def execute(problem: Problem, out_dir, port: str | None = None, virtual: bool = 
                "fit_rms_error_g": fit.metrics.rms_error_g, "controller_final_state": res.final_state,
                "final_home_distance_mm": None if res.home_distance_m is None else res.home_distance_m * 1e3,
                "outcome": res.outcome, "recovery": list(res.recovery),
-               **(live.stats() if live is not None else {})}
+               **(live.stats() if live is not None else {}), **_predicted(fit)}
     if input_url is not None:
         summary["input"] = input_url
     a_meas = np.full_like(t, np.nan)
@@ -255,6 +260,17 @@ def _status_line(problem: Problem, fit, live):
     return StatusLine(sig.t, sig.a, problem.axis, problem.platform, float(sig.t[-1] - sig.t[0]), tilt_at)
 
 
+def _predicted(fit: FitResult) -> dict:
+    """What the execution stage predicted for this run (noise-free sensor), beside the measurement."""
+    ex = fit.execution
+    if ex is None:
+        return {}
+    m = ex.metrics
+    return {"executed_rms_error_g": m.rms_error_g, "executed_rms_error_g_lowpass": m.rms_error_g_lowpass,
+            "executed_max_abs_error_g": m.max_abs_error_g, "executed_max_abs_error_g_lowpass": m.max_abs_error_g_lowpass,
+            "leg_force_max_n": ex.leg_force_max_n}
+
+
 def _live_fit(problem: Problem, live) -> FitResult:
     """The live run's commanded trajectory scored like a fit (method "mpc", live step stats)."""
     from tiltmpc.fit import finish
@@ -285,7 +301,7 @@ def table(summary: dict) -> str:
 
 def run_command(problem_path, out_dir, port=None, virtual=False, yes=False, cue_model="physical",
                 method=None, seed=0, confirm=input, preview=None, input_url=None, stale_s=0.2,
-                end_after_s=3.0, duration=None, quiet=False) -> int:
+                end_after_s=3.0, duration=None, quiet=False, noise_free=False) -> int:
     """CLI body of ``tiltmpc run``: returns the exit code."""
     problem = load_problem(problem_path)
     input_config = None
@@ -304,8 +320,11 @@ def run_command(problem_path, out_dir, port=None, virtual=False, yes=False, cue_
         if ans.strip().lower() != "yes":
             print("not confirmed; nothing sent")
             return 1
+    if noise_free and not virtual:
+        raise ProblemError("--noise-free applies to the virtual platform only (--virtual)")
     r = execute(problem, out_dir, port=port, virtual=virtual, cue_model=cue_model, method=method, seed=seed,
-                preview=preview, input_url=input_url, input_config=input_config, status=not quiet)
+                preview=preview, input_url=input_url, input_config=input_config, status=not quiet,
+                noise_free=noise_free)
     print(table(r.summary))
     if r.summary.get("mpc_live"):
         s = r.summary

@@ -39,7 +39,7 @@ from .errors import DataMissingError, ProblemError, TiltMpcError
 from .outdir import FolderLock, check_out_dir, drop_manifest, verify_manifest, write_manifest
 from .pool import Progress, execute
 from .problem import METHODS
-from .results import (RESULT_COLUMNS, TIMING_COLUMNS, VIOLATION_TOL, cut_text, to_float, kept_rows,  # noqa: F401
+from .results import (EXECUTED_COLUMNS, RESULT_COLUMNS, TIMING_COLUMNS, VIOLATION_TOL, cut_text, to_float, kept_rows,  # noqa: F401
                       merge_rows, read_results, summary_markdown, write_results, write_tables)
 
 @dataclass(frozen=True)
@@ -216,8 +216,9 @@ def _solve_into(task: Task, row: dict) -> list[str]:
     if task.method == "mpc":     # what a live driver without preview would lose
         from dataclasses import replace
         live = replace(problem, settings=replace(problem.settings, mpc_preview="none"))
-        row["mpc_nopreview_rms_error_g"] = solve(live, "mpc").metrics.rms_error_g
-    write_solution(result, problem, task.out_dir, plot=task.plot, manifest=False)
+        row["mpc_nopreview_rms_error_g"] = solve(live, "mpc", execute=False).metrics.rms_error_g
+    summary = write_solution(result, problem, task.out_dir, plot=task.plot, manifest=False)
+    row.update({k: summary[k] for k in EXECUTED_COLUMNS if k in summary})
     return solution_files(task.out_dir)
 
 

@@ -225,6 +225,8 @@ def _add_run_parsers(sub) -> None:
     p.add_argument("--cue-model", choices=("physical", "eq4"), default="physical",
                    help="fit for what a head accelerometer measures (physical) or thesis Eq. 4 as written")
     p.add_argument("--seed", type=int, default=0, help="virtual accelerometer noise seed")
+    p.add_argument("--noise-free", action="store_true", help="virtual platform with an ideal accelerometer "
+                   "(no noise, no quantisation): measures what the execution stage predicts")
     p.add_argument("--preview", default=None, help="live MPC (--method mpc) preview: full, none or seconds "
                    "(default: the problem's settings.mpc_preview)")
     p.add_argument("--input", default=None, metavar="URL",
@@ -241,7 +243,8 @@ def _add_run_parsers(sub) -> None:
     p.set_defaults(handler=lambda a: __import__("drivers.run", fromlist=["run_command"]).run_command(
         a.problem, a.out, port=a.port, virtual=a.virtual, yes=a.yes, cue_model=a.cue_model,
         method=a.method, seed=a.seed, preview=a.preview, input_url=a.input, stale_s=a.stale_s,
-        end_after_s=a.end_after_s, duration=a.duration, quiet=a.quiet))
+        end_after_s=a.end_after_s, duration=a.duration, quiet=a.quiet,
+        noise_free=a.noise_free))
     r = sub.add_parser("replay", help="send a problem's signal (or a CSV) as OutSim / line UDP packets")
     r.add_argument("log", help="problem TOML (its signal) or CSV file")
     r.add_argument("--to", required=True, metavar="URL", help="outsim://HOST:PORT or udp://HOST:PORT")

@@ -49,9 +49,13 @@ class Comparison:
 
 
 def _ratio(rows, method: str, key: str) -> float:
+    """method / baseline of ``key``, on the executed figure (``executed_`` + key) where both rows have it."""
     b, m = rows.get(BASELINE), rows.get(method)
     if b is None or m is None or b.get("status") in NOT_SOLVED or m.get("status") in NOT_SOLVED:
         return math.nan
+    ex = "executed_" + key
+    if math.isfinite(to_float(b.get(ex))) and math.isfinite(to_float(m.get(ex))):
+        key = ex
     vb, vm = to_float(b.get(key)), to_float(m.get(key))
     return vm / vb if vb > 0 else (1.0 if vm == vb else math.inf)
 

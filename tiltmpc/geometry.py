@@ -47,15 +47,19 @@ class PlatformGeometry:
     max_cone_angle: float = math.radians(45.0)   # [rad] joint cone angle limit (leg vs plate normal)
     max_leg_speed: float = 0.10          # [m/s]
     max_leg_accel: float = 0.40          # [m/s^2]
+    max_leg_jerk: float = 4.0            # [m/s^3] jerk cap of the setpoint stream (execution stage)
     max_angular_accel: float = math.radians(100.0)  # [rad/s^2] platform spec
     head_height: float = 0.70            # [m] head point above the platform centre A
     payload_mass: float = 300.0          # [kg]
+    payload_inertia: tuple = (30.0, 30.0, 20.0)  # [kg m^2] principal moments (plate axes x, y, z) at A
+    max_leg_force: float = 1500.0        # [N] rated actuator force (tension or compression)
     provenance: str = ""
     _cache: dict = field(default_factory=dict, compare=False, repr=False, hash=False)
 
     def __post_init__(self):
         for key in ("base_radius", "top_radius", "home_height", "stroke", "max_leg_speed",
-                    "max_leg_accel", "max_angular_accel", "payload_mass", "max_cone_angle"):
+                    "max_leg_accel", "max_leg_jerk", "max_angular_accel", "payload_mass", "max_cone_angle",
+                    "max_leg_force"):
             v = getattr(self, key)
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
                 raise ProblemError(f"platform {self.name!r}: {key} = {v!r} must be a positive finite number")
@@ -64,6 +68,11 @@ class PlatformGeometry:
             if not 0 < v < math.radians(120):
                 raise ProblemError(f"platform {self.name!r}: {key} = {math.degrees(v):.3g} deg "
                                    "must lie in (0, 120) deg")
+        inertia = self.payload_inertia
+        if (not isinstance(inertia, tuple) or len(inertia) != 3
+                or not all(isinstance(x, (int, float)) and math.isfinite(x) and x >= 0 for x in inertia)):
+            raise ProblemError(f"platform {self.name!r}: payload_inertia_kg_m2 = {inertia!r} must be three "
+                               "non-negative principal moments [kg m^2]")
         home = self.home_length
         lo, hi = self.leg_min, self.leg_max
         if not 0 < lo < hi:
@@ -194,7 +203,9 @@ def _platform_keys() -> dict:
             "top_radius_m": "top_radius", "home_height_m": "home_height", "stroke_m": "stroke",
             "leg_min_m": "leg_min_override", "leg_max_m": "leg_max_override",
             "max_leg_speed_m_s": "max_leg_speed", "max_leg_accel_m_s2": "max_leg_accel",
-            "head_height_m": "head_height", "payload_kg": "payload_mass"}
+            "head_height_m": "head_height", "payload_kg": "payload_mass",
+            "max_leg_jerk_m_s3": "max_leg_jerk", "max_leg_force_n": "max_leg_force",
+            "payload_inertia_kg_m2": "payload_inertia"}
     keys.update(_DEG_KEYS)
     return keys
 
@@ -208,6 +219,13 @@ def platform_from_dict(data: dict, source: str = "<dict>") -> PlatformGeometry:
             raise ProblemError(f"{source}: {unknown_keys_message('[platform]', [k], keys)}")
         if k in ("name", "provenance"):
             kwargs[keys[k]] = str(v)
+            continue
+        if k == "payload_inertia_kg_m2":
+            if not (isinstance(v, list) and len(v) == 3
+                    and all(isinstance(x, (int, float)) and not isinstance(x, bool) for x in v)):
+                raise ProblemError(f"{source}: platform key {k!r} = {v!r} must be a list of three numbers "
+                                   "[Ixx, Iyy, Izz] in kg m^2")
+            kwargs[keys[k]] = tuple(float(x) for x in v)
             continue
         if isinstance(v, bool) or not isinstance(v, (int, float)):
             raise ProblemError(f"{source}: platform key {k!r} = {v!r} must be a number")
@@ -264,3 +282,80 @@ def leg_lengths_and_slopes(geometry: PlatformGeometry, theta, axis: str = "roll"
     dl = ss * co - cc * si
     L = np.sqrt(np.einsum("nij,nij->ni", lv, lv))
     return L, np.einsum("nij,nij->ni", lv, dl) / L
+
+
+def _exp3(w) -> np.ndarray:
+    """(N, 3, 3) rotation matrices exp([w]x) of N rotation vectors (Rodrigues, [w]x^2 = w w^T - |w|^2 I)."""
+    th2 = np.einsum("ni,ni->n", w, w)
+    th = np.sqrt(th2)
+    small = th < 1e-6
+    a = np.where(small, 1.0 - th2 / 6, np.sin(th) / np.where(small, 1.0, th))
+    b = np.where(small, 0.5 - th2 / 24, (1.0 - np.cos(th)) / np.where(small, 1.0, th2))
+    E = b[:, None, None] * (w[:, :, None] * w[:, None, :])
+    d = 1.0 - b * th2
+    E[:, 0, 0] += d
+    E[:, 1, 1] += d
+    E[:, 2, 2] += d
+    E[:, 0, 1] -= a * w[:, 2]
+    E[:, 0, 2] += a * w[:, 1]
+    E[:, 1, 2] -= a * w[:, 0]
+    E[:, 1, 0] += a * w[:, 2]
+    E[:, 2, 0] -= a * w[:, 1]
+    E[:, 2, 1] += a * w[:, 0]
+    return E
+
+
+def _legs(geometry: PlatformGeometry, t, R):
+    """(leg vectors (N, 6, 3), lengths (N, 6)) of N poses: l_i = t + R p_i - b_i."""
+    l = np.matmul(geometry.top_anchors[None], R.transpose(0, 2, 1)) + (t[:, None, :] - geometry.base_anchors)
+    return l, np.sqrt(np.einsum("nij,nij->ni", l, l))
+
+
+def leg_jacobian_local_batch(geometry: PlatformGeometry, rotations, unit_legs) -> np.ndarray:
+    """(N, 6, 6) d L / d (v_local, omega_local) of N poses (the plate's own-frame twist): the anchor
+    moves by R (v + omega x p_i), so row i is ((R^T u_i)^T, (p_i x R^T u_i)^T)."""
+    ul = np.matmul(unit_legs, rotations)                          # rows R^T u_i
+    out = np.empty(ul.shape[:2] + (6,))
+    out[..., :3] = ul
+    p = geometry.top_anchors
+    out[..., 3] = p[:, 1] * ul[..., 2] - p[:, 2] * ul[..., 1]
+    out[..., 4] = p[:, 2] * ul[..., 0] - p[:, 0] * ul[..., 2]
+    out[..., 5] = p[:, 0] * ul[..., 1] - p[:, 1] * ul[..., 0]
+    return out
+
+
+def forward_kinematics_batch(geometry: PlatformGeometry, lengths, translations, rotations,
+                             tol: float = 1e-12, max_iter: int = 25, block: int = 1):
+    """Poses of N leg-length sets, all at once (the vectorised twin of
+    :func:`tiltmpc.kinematics.forward_kinematics`, held equal in tests).
+
+    ``translations`` (N, 3) / ``rotations`` (N, 3, 3) are starting guesses near the solution (the
+    commanded poses).  Chord Newton: each step solves J0 dq = L(q) - L with J0 the leg Jacobian at
+    the guess of every ``block``-th pose (N / block inverses instead of N solves per step; the
+    contraction |1 - J0^-1 J| is the small pose change across a block), then t -= R dv,
+    R <- R exp(-[dw]x).  Returns (translations, rotations, J_local (N, 6, 6) at the solution);
+    raises SolverError if the worst residual is above ``tol`` [m] after ``max_iter`` steps.
+    """
+    from .errors import SolverError
+
+    L = np.asarray(lengths, float)
+    t = np.array(translations, float)
+    R = np.array(rotations, float)
+    if len(L) == 0:
+        return t, R, np.zeros((0, 6, 6)), np.zeros((0, 6, 6))
+    l, Ln = _legs(geometry, t, R)
+    pick = np.arange(0, len(L), block)
+    Jinv = np.linalg.inv(leg_jacobian_local_batch(geometry, R[pick], l[pick] / Ln[pick, :, None]))
+    Jinv = np.repeat(Jinv, block, axis=0)[:len(L)]
+    res = np.inf
+    for _ in range(max_iter):
+        r = Ln - L
+        res = float(np.max(np.abs(r)))
+        if res <= tol:
+            return t, R, leg_jacobian_local_batch(geometry, R, l / Ln[..., None]), Jinv
+        dq = np.einsum("nij,nj->ni", Jinv, r)
+        t -= np.matmul(R, dq[:, :3, None])[..., 0]
+        R = np.matmul(R, _exp3(-dq[:, 3:]))
+        l, Ln = _legs(geometry, t, R)
+    raise SolverError(f"batched forward kinematics did not converge: residual {res:.3g} m > {tol:.3g} m after "
+                      f"{max_iter} iterations", status="max_iter", stats={"residual_m": res})

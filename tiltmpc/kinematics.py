@@ -76,7 +76,8 @@ class WorkspaceReport:
 
 # -- model building ---------------------------------------------------------------------------
 def _payload_inertia(geometry: PlatformGeometry):
-    return pin.Inertia.FromSphere(geometry.payload_mass, 0.3)
+    """The payload as one rigid body: mass at the plate centre A, principal moments along the plate axes."""
+    return pin.Inertia(geometry.payload_mass, np.zeros(3), np.diag(np.asarray(geometry.payload_inertia, float)))
 
 
 def _configuration(translation, rotation) -> np.ndarray:
@@ -144,14 +145,18 @@ def leg_jacobian(pm: PlatformModel, translation, rotation) -> np.ndarray:
 
 def _leg_jacobian_local(pm: PlatformModel, q) -> np.ndarray:
     """(6, 6) d L / d v_local (free-flyer LOCAL velocity), frames already placed by q."""
+    return _anchors_and_jacobian(pm, q)[1]
+
+
+def _anchors_and_jacobian(pm: PlatformModel, q) -> tuple[np.ndarray, np.ndarray]:
+    """(leg lengths (6,), d L / d v_local (6, 6)) at q: anchor frame placements and frame Jacobians."""
     pin.computeJointJacobians(pm.model, pm.data, q)
     pin.updateFramePlacements(pm.model, pm.data)
-    rows = []
-    for f, b in zip(pm.anchor_frames, pm.base_anchors):
-        l = pm.data.oMf[f].translation - b
-        J = pin.getFrameJacobian(pm.model, pm.data, f, LWA)[:3]
-        rows.append((l / np.linalg.norm(l)) @ J)
-    return np.array(rows)
+    oMf = pm.data.oMf
+    l = np.array([oMf[f].translation for f in pm.anchor_frames]) - pm.base_anchors
+    L = np.sqrt((l * l).sum(axis=1))
+    Jf = np.array([pin.getFrameJacobian(pm.model, pm.data, f, LWA)[:3] for f in pm.anchor_frames])
+    return L, ((l / L[:, None])[:, :, None] * Jf).sum(axis=1)
 
 
 def _leg_jacobian_local_closed(top_anchors, R, u) -> np.ndarray:
@@ -192,6 +197,39 @@ def leg_velocities_batch(pm: PlatformModel, translations, rotations, v_world, om
     v = np.asarray(v_world, float)[:, None, :]
     w = np.asarray(omega_world, float)[:, None, :]
     return np.sum(u * v, axis=-1) + np.sum(np.cross(rp, u) * w, axis=-1)
+
+
+def legs_along(pm: PlatformModel, translations, rotations, v_world, omega_world) -> tuple[np.ndarray, np.ndarray]:
+    """(lengths (N, 6) [m], rates (N, 6) [m/s]) along N poses, one Pinocchio pass per pose: the anchor
+    frames give the lengths, their frame Jacobians (LOCAL_WORLD_ALIGNED) the rates.  The execution
+    stage's path; :meth:`PlatformGeometry.leg_lengths` and :func:`leg_velocities_batch` are its
+    vectorised twins."""
+    t = np.asarray(translations, float)
+    R = np.asarray(rotations, float)
+    twist = np.concatenate([np.asarray(v_world, float), np.asarray(omega_world, float)], axis=1)
+    L, Ld = np.empty((len(t), 6)), np.empty((len(t), 6))
+    for k in range(len(t)):
+        L[k], Jl = _anchors_and_jacobian(pm, pin.SE3ToXYZQUAT(pin.SE3(R[k], t[k])))
+        Ld[k] = Jl @ np.concatenate([twist[k, :3] @ R[k], twist[k, 3:] @ R[k]])
+    return L, Ld
+
+
+def leg_forces_along(pm: PlatformModel, translations, rotations, v_local, a_local) -> np.ndarray:
+    """(N, 6) actuator forces [N] (positive pushes the plate out) carrying the payload along a motion.
+
+    Per pose, Pinocchio's inverse dynamics of the free-flyer plate (payload mass and inertia, COM at
+    the plate centre) gives the wrench tau the legs must apply (LOCAL frame); the legs apply
+    J_local^T f, so f = J_local^-T tau.  ``v_local`` / ``a_local`` (N, 6) are the free-flyer's
+    LOCAL velocity and spatial acceleration.  At rest at home: m g / 6 / cos(cone) per leg.
+    """
+    t = np.asarray(translations, float)
+    R = np.asarray(rotations, float)
+    f = np.empty((len(t), 6))
+    for k in range(len(t)):
+        q = pin.SE3ToXYZQUAT(pin.SE3(R[k], t[k]))
+        tau = pin.rnea(pm.model, pm.data, q, v_local[k], a_local[k])
+        f[k] = np.linalg.solve(_leg_jacobian_local(pm, q).T, tau)
+    return f
 
 
 # -- forward kinematics -----------------------------------------------------------------------

@@ -26,7 +26,7 @@ from .cue import G
 from .outdir import atomic_path, drop_manifest, remove_stale_temporaries, write_manifest, write_text
 
 TRAJECTORY_HEADER = ["t", "a_ref", "theta", "omega", "alpha", "a_cue"]
-SOLUTION_FILES = ("trajectory.csv", "setpoints.csv", "plot.png", "summary.json")
+SOLUTION_FILES = ("trajectory.csv", "setpoints.csv", "executed.csv", "plot.png", "summary.json")
 
 
 def _jsonable(x):
@@ -101,7 +101,7 @@ def write_solution(result, problem, out_dir, plot: bool = True, manifest: bool =
     remove_stale_temporaries(out)
     write_trajectory_csv(out / "trajectory.csv", result)
     summary = summary_dict(result, problem)
-    summary.update(write_setpoints_for(result, problem, out))   # setpoints.csv + platform keys
+    summary.update(write_setpoints_for(result, problem, out))   # setpoints.csv, executed.csv, their keys
     if plot:
         plot_solution(result, problem, out / "plot.png")
     else:
@@ -181,23 +181,39 @@ def plot_solution(result, problem, path) -> None:
 
 
 def write_setpoints_for(result, problem, out_dir) -> dict:
-    """Write ``setpoints.csv`` (problem's controller rate) and return the summary keys ``platform``,
-    ``leg_min_m``, ``leg_max_m`` (+ ``setpoints_rate_hz``); if the trajectory leaves the stroke or
-    the leg speed limit, no CSV is written and the error goes under ``setpoints_error``."""
+    """Write ``setpoints.csv`` and ``executed.csv`` of the result's execution stage (computed here if
+    the result has none) and return the summary keys ``platform``, ``leg_min_m``, ``leg_max_m``,
+    ``setpoints_rate_hz`` and the executed figures (:func:`tiltmpc.execution.summary_keys`); if the
+    trajectory has no valid setpoints, neither CSV is written and the error goes under
+    ``setpoints_error``."""
     from .errors import ProblemError, WorkspaceError
-    from .setpoints import make_setpoints, setpoints_summary, write_setpoints_csv
+    from .execution import execute, summary_keys, write_executed_csv
+    from .setpoints import setpoints_summary, write_setpoints_csv
 
-    path = Path(out_dir) / "setpoints.csv"
+    out = Path(out_dir)
     d = setpoints_summary(problem.platform)
-    try:
-        sp = make_setpoints(result.trajectory, problem.platform, problem.settings.controller_rate_hz)
-    except (WorkspaceError, ProblemError) as exc:
-        path.unlink(missing_ok=True)   # never leave a stale file from an earlier run
-        d["setpoints_error"] = str(exc)
+    ex = getattr(result, "execution", None)
+    err = (getattr(result, "extra", None) or {}).get("setpoints_error")
+    if ex is None and err is None:
+        try:
+            a_ref = getattr(result, "a_ref", None)
+            ex = execute(result.trajectory, np.zeros(len(result.trajectory.t)) if a_ref is None else a_ref,
+                         problem.platform, problem.settings.controller_rate_hz)
+        except (WorkspaceError, ProblemError) as exc:
+            err = str(exc)
+    if ex is None:
+        for name in ("setpoints.csv", "executed.csv"):
+            (out / name).unlink(missing_ok=True)   # never leave a stale file from an earlier run
+        d["setpoints_error"] = err
         return d
-    with atomic_path(path) as tmp:
-        write_setpoints_csv(tmp, sp)
-    d["setpoints_rate_hz"] = sp.rate_hz
+    with atomic_path(out / "setpoints.csv") as tmp:
+        write_setpoints_csv(tmp, ex.setpoints)
+    with atomic_path(out / "executed.csv") as tmp:
+        write_executed_csv(tmp, ex)
+    d["setpoints_rate_hz"] = ex.setpoints.rate_hz
+    metrics = getattr(result, "metrics", None)
+    if metrics is not None:
+        d.update(summary_keys(ex, metrics))
     return d
 
 

@@ -22,7 +22,12 @@ RESULT_COLUMNS = ["problem", "method", "status", "rms_error_g", "max_abs_error_g
                   # are only ever appended
                   "perceived_rms_error_g", "time_above_rotation_threshold_s", "time_above_canal_threshold_s",
                   "mpc_step_ms_median", "mpc_step_ms_p99", "mpc_nopreview_rms_error_g",
-                  "result_dir"]   # the result's folder relative to the batch folder (one row per folder)
+                  "result_dir",   # the result's folder relative to the batch folder (one row per folder)
+                  # the execution stage (tiltmpc.execution): what the platform does with the setpoints
+                  "executed_rms_error_g", "executed_max_abs_error_g", "executed_rms_error_g_lowpass",
+                  "executed_max_abs_error_g_lowpass", "executed_rms_error_g_long", "executed_gap_rms_g",
+                  "leg_force_max_n"]
+EXECUTED_COLUMNS = RESULT_COLUMNS[RESULT_COLUMNS.index("executed_rms_error_g"):]
 #: columns that differ between two runs of the same inputs (everything else is reproducible)
 TIMING_COLUMNS = ("solve_time_s", "build_time_s", "wall_time_s", "mpc_step_ms_median", "mpc_step_ms_p99")
 VIOLATION_TOL = 1e-6   # relative excess over a cap that counts as a violation
