@@ -31,39 +31,50 @@ def implied_tilt(problem: Problem) -> np.ndarray:
     return lowpass(th, problem.signal.dt, 1.0) if th.size > 12 else th
 
 
+def _turning_points(th: np.ndarray, reversal: float) -> list[int]:
+    """Indices where the tilt turns back by more than ``reversal`` (a zig-zag filter): the ends
+    of its monotone runs, smaller wiggles ignored.  Starts at 0; the last entry is the last extreme."""
+    turns, ext, direction = [0], 0, 0
+    for k in range(1, th.size):
+        if direction == 0:                       # not yet moved by more than ``reversal``
+            if abs(th[k] - th[0]) > reversal:
+                direction = 1 if th[k] > th[0] else -1
+                ext = int(np.argmax(direction * th[:k + 1]))
+            continue
+        if direction * (th[k] - th[ext]) >= 0:
+            ext = k
+        elif abs(th[k] - th[ext]) > reversal:
+            turns.append(ext)
+            direction, ext = -direction, k
+    if direction != 0 and ext != turns[-1]:
+        turns.append(ext)
+    return turns
+
+
 def segment_spans(problem: Problem, n_segments: int | None = None,
                   min_tilt_change: float = math.radians(0.25)) -> list[tuple[int, int, int]]:
     """Index spans (start, end, sign) of monotone runs of the implied tilt.
 
-    Runs changing the tilt by less than ``min_tilt_change`` are rests.  With
-    ``n_segments`` given, only the runs with the largest tilt changes are kept.
+    Runs end where the tilt turns back by more than ``min_tilt_change``; within a run, the
+    stretches moving slower than 2 % of the run's own peak rate at its ends are rests (so the
+    segmentation depends on the signal, never on the rate cap: a slow ramp is a run).  Runs
+    changing the tilt by less than ``min_tilt_change`` are rests.  With ``n_segments`` given, only
+    the runs with the largest tilt changes are kept.
     """
     th = implied_tilt(problem).copy()
     th[0] = 0.0          # the platform starts level: a signal that starts in a curve opens a segment
     w = np.gradient(th, problem.signal.dt)
-    deadband = 0.02 * problem.limits.max_rate
-    sign = np.where(w > deadband, 1, np.where(w < -deadband, -1, 0))
+    turns = _turning_points(th, min_tilt_change)
     runs = []
-    k = 0
-    n = sign.size
-    while k < n:
-        j = k
-        while j + 1 < n and sign[j + 1] == sign[k]:
-            j += 1
-        if sign[k] != 0:
-            runs.append([k, j + 1 if j + 1 < n else j, int(sign[k])])
-        k = j + 1
-    # merge same-sign runs separated by short rests, drop tiny ones
-    merged = []
-    for r in runs:
-        if merged and merged[-1][2] == r[2] and (r[0] - merged[-1][1]) * problem.signal.dt < 0.5:
-            merged[-1][1] = r[1]
-        else:
-            merged.append(r)
-    big = [r for r in merged if abs(th[r[1]] - th[r[0]]) >= min_tilt_change]
+    for i0, i1 in zip(turns[:-1], turns[1:]):
+        sgn = 1 if th[i1] > th[i0] else -1
+        fast = np.flatnonzero(sgn * w[i0:i1 + 1] > 0.02 * np.max(sgn * w[i0:i1 + 1]))
+        if fast.size == 0 or abs(th[i1] - th[i0]) < min_tilt_change:
+            continue
+        runs.append((i0 + int(fast[0]), min(i0 + int(fast[-1]) + 1, i1), sgn))
     if n_segments is not None:
-        big = sorted(sorted(big, key=lambda r: -abs(th[r[1]] - th[r[0]]))[:n_segments])
-    return [tuple(r) for r in big]
+        runs = sorted(sorted(runs, key=lambda r: -abs(th[r[1]] - th[r[0]]))[:n_segments])
+    return runs
 
 
 def _local_profile(t0, T, t_acc, t_dec, omega, w_start, theta_start, t_stop):

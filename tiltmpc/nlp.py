@@ -26,7 +26,7 @@ from __future__ import annotations
 import math
 import time
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import casadi as ca
 import numpy as np
@@ -35,11 +35,8 @@ from .cue import G, metrics
 from .fit import FitResult, finish, reach_tilt
 from .geometry import PlatformGeometry
 from .problem import Problem
-from .trapezoid import RateProfile, profile_to_segments
-from .trapezoid_fit import TrapezoidGuess, guess_from_profile, polish, profile_from_x, sampled_cost
+from .trapezoid import profile_to_segments
 
-_INTERP = "bspline"   # C2 reference: Newton converges (a linear one has kinks at every sample)
-_TOL, _ACC_TOL = 1e-11, 1e-7   # Ipopt: tol, acceptable tol
 _IPOPT_QUIET = {"ipopt.print_level": 0, "print_time": False, "ipopt.sb": "yes"}
 
 
@@ -71,11 +68,6 @@ def casadi_leg_lengths(geometry: PlatformGeometry, theta, axis: str = "roll"):
     return casadi_leg_lengths_pose(geometry, geometry.home_translation, rpy)
 
 
-def _leg_function(geometry: PlatformGeometry, axis: str) -> ca.Function:
-    th = ca.SX.sym("theta")
-    return ca.Function("legs", [th], [casadi_leg_lengths(geometry, th, axis)])
-
-
 def final_tilt_target(problem: Problem, window_s: float = 1.0) -> float:
     """Tilt of the sustained final acceleration: asin of the reference's mean over its last second [rad].
 
@@ -98,272 +90,185 @@ def _status(stats: dict) -> str:
 
 
 # ------------------------------------------------------------------------------------------
-# segmented trapezoid
+# chained trapezoid (the "nlp" method)
 # ------------------------------------------------------------------------------------------
-def _gauss(n: int):
-    x, w = np.polynomial.legendre.leggauss(n)
-    return (x + 1) / 2, w / 2
+COARSE_HZ = 20.0          # [Hz] grid of the free form that sets the NLP's target and start
+RMS_FLOOR_G = 1e-4        # [g] an RMS below this meets any target (0.1 mg, far below perception)
 
 
-@dataclass
-class TrapezoidNlp:
-    """A built segmented-trapezoid NLP: the casadi problem, its bounds and start, and its solvers.
+def coarse_problem(problem: Problem, rate_hz: float = COARSE_HZ) -> Problem:
+    """The problem on a uniform grid of about ``rate_hz`` over the same span (the reference is
+    averaged over each coarse cell before it is sampled)."""
+    from dataclasses import replace
 
-    ``solver(warm)`` creates (once) the Ipopt solver: cold (a fresh barrier, explores) or warm
-    (a small barrier and no push away from active constraints: stays in the start's basin).
+    from .signals import Signal
+
+    sig = problem.signal
+    k = max(1, int(round(1.0 / (sig.dt * rate_hz))))
+    if k == 1:
+        return problem
+    n_c = int(math.ceil((sig.t.size - 1) / k)) + 1
+    t_c = np.linspace(0.0, float(sig.t[-1]), n_c)
+    a_avg = np.convolve(np.pad(sig.a, k, mode="edge"), np.ones(k) / k, mode="same")[k:-k]
+    return replace(problem, signal=Signal(t_c, np.interp(t_c, sig.t, a_avg), sig.name, sig.provenance))
+
+
+def free_form_bound(problem: Problem, rate_hz: float = COARSE_HZ):
+    """The free form solved on a coarse grid, evaluated on the signal's own samples.
+
+    Returns (rms [m/s^2] on the samples, rate history on the samples [rad/s], the grid rate [Hz],
+    the solve's status).  The coarse optimum executed exactly (cubic tilt between its samples) is a
+    profile within every cap, so its RMS is an achievable level, close to the full free form's on
+    signals without content above a few Hz; it costs a fraction of the full free form.
     """
-
-    nlp: dict
-    opts: dict
-    x0: np.ndarray
-    lbx: np.ndarray
-    ubx: np.ndarray
-    lbg: np.ndarray
-    ubg: np.ndarray
-    _solvers: dict = field(default_factory=dict)
-
-    def solver(self, warm: bool = False):
-        if warm not in self._solvers:
-            opts = dict(self.opts)
-            if warm:
-                opts.update({"ipopt.mu_init": 1e-5, "ipopt.warm_start_init_point": "yes",
-                             "ipopt.warm_start_bound_push": 1e-9, "ipopt.warm_start_mult_bound_push": 1e-9,
-                             "ipopt.warm_start_slack_bound_push": 1e-9})
-            self._solvers[warm] = ca.nlpsol("trapezoid", "ipopt", self.nlp, opts)
-        return self._solvers[warm]
-
-    def solve(self, warm: bool = False):
-        """(x, status, iterations) from the built start."""
-        s = self.solver(warm)
-        sol = s(x0=np.clip(self.x0, self.lbx, self.ubx), lbx=self.lbx, ubx=self.ubx, lbg=self.lbg, ubg=self.ubg)
-        stats = s.stats()
-        return np.array(sol["x"]).ravel(), _status(stats), int(stats.get("iter_count", 0))
+    pc = coarse_problem(problem, rate_hz)
+    ff = solve_freeform(pc)
+    sig = problem.signal
+    th, om, al = ff.on_grid(sig.t)
+    rms = float(np.sqrt(np.mean((G * np.sin(th) + problem.r * al - sig.a) ** 2)))
+    return rms, om, 1.0 / pc.signal.dt, ff.status
 
 
-def build_trapezoid_nlp(problem: Problem, guess: TrapezoidGuess, max_iter: int | None = None) -> TrapezoidNlp:
-    """The segmented-trapezoid NLP of one sign structure.
-
-    Variables: t0, then per segment [gap, d_1..d_P, alpha_1..alpha_P], then the lifted start
-    time and tilt of every segment after the first and of the final rest (multiple shooting:
-    equality constraints tie them to the previous segment's end, so each quadrature node
-    depends on its own segment's variables only and the Jacobian and Hessian stay sparse).
-    """
-    sig, lim, geom = problem.signal, problem.limits, problem.platform
-    r, Tsig = problem.r, float(sig.t[-1])
-    P, K = guess.phases, len(guess.segments)
-    m = 1 - 1e-6                        # caps shrunk so Ipopt's tolerance cannot leak past them
-    amax, wmax, tmax = lim.max_accel * m, lim.max_rate * m, lim.max_tilt * m
-    ref = ca.interpolant("a_ref", _INTERP, [sig.t], sig.a)
-    nq = problem.settings.quad_nodes
-    legs = _leg_function(geom, problem.axis)
-    nseg = 1 + (1 + 2 * P) * K
-    x = ca.SX.sym("x", nseg + 2 * K)
-    lifted = x[nseg:]
-
-    terms = []   # (node times, weights * duration, cue at the nodes); reference evaluated in one call
-
-    def phase_cost(ts, d, th0, w0, al, d_guess):
-        n = int(min(max(nq, math.ceil(6 * d_guess)), 400))
-        s, wq = _gauss(n)
-        tau = d * ca.DM(s)
-        terms.append((ts + tau, d * ca.DM(wq), G * ca.sin(th0 + w0 * tau + al * tau ** 2 / 2) + r * al))
-
-    phase_cost(0.0, x[0], 0.0, 0.0, 0.0, guess.t0)
-    g, lbg, ubg = [], [], []
-    tc, th = x[0], 0.0
-    lbx, ubx, x0 = [0.0], [Tsig], [guess.t0]
-    lift_lb, lift_ub, lift_x0 = [], [], []
-    tc_g, th_g = guess.t0, 0.0            # the guess's own start time and tilt of each segment
-    for k, (gap, d_g, a_g, sg) in enumerate(guess.segments):
-        if k > 0:                         # lifted start of segment k
-            S, TH = lifted[2 * (k - 1)], lifted[2 * (k - 1) + 1]
-            g += [S - tc, TH - th]; lbg += [0.0, 0.0]; ubg += [0.0, 0.0]
-            tc, th = S, TH
-            lift_lb += [0.0, -tmax]; lift_ub += [Tsig, tmax]; lift_x0 += [tc_g, th_g]
-        v = x[1 + (1 + 2 * P) * k: 1 + (1 + 2 * P) * (k + 1)]
-        phase_cost(tc, v[0], th, 0.0, 0.0, gap)
-        tc, w = tc + v[0], 0.0
-        tc_g += gap
-        wg = 0.0
-        for j in range(P):
-            d, al = v[1 + j], v[1 + P + j]
-            phase_cost(tc, d, th, w, al, d_g[j])
-            th, w, tc = th + w * d + al * d ** 2 / 2, w + al * d, tc + d
-            th_g, wg, tc_g = th_g + wg * d_g[j] + a_g[j] * d_g[j] ** 2 / 2, wg + a_g[j] * d_g[j], tc_g + d_g[j]
-            if j < P - 1:               # interior knot: keep the segment's sign, cap the rate
-                g.append(sg * w); lbg.append(0.0); ubg.append(wmax)
-        g += [w, th, legs(th)]
-        lbg += [0.0, -tmax] + [geom.leg_min + 1e-7] * 6
-        ubg += [0.0, tmax] + [geom.leg_max - 1e-7] * 6
-        first = [0.0, amax] if sg > 0 else [-amax, 0.0]
-        last = [-amax, 0.0] if sg > 0 else [0.0, amax]
-        # middle phases are holds (alpha = 0): the thesis' plain trapezoid
-        # the first segment's rest is the lead rest t0 (a second variable for it would be degenerate)
-        lbx += [0.0] * (1 + P) + [first[0]] + [0.0] * (P - 2) + [last[0]]
-        ubx += [0.0 if k == 0 else Tsig] + [Tsig] * P + [first[1]] + [0.0] * (P - 2) + [last[1]]
-        x0 += [0.0 if k == 0 else gap, *d_g, *a_g]
-    S, TH = lifted[2 * K - 2], lifted[2 * K - 1]     # lifted start of the final rest
-    g += [S - tc, TH - th]; lbg += [0.0, 0.0]; ubg += [0.0, 0.0]
-    tc, th = S, TH
-    lift_lb += [0.0, -tmax]; lift_ub += [Tsig, tmax]; lift_x0 += [tc_g, th_g]
-    lbx, ubx, x0 = lbx + lift_lb, ubx + lift_ub, x0 + lift_x0
-    g.append(tc); lbg.append(0.0); ubg.append(Tsig)
-    phase_cost(tc, Tsig - tc, th, 0.0, 0.0, max(Tsig - tc_g, 0.0))
-    tq = ca.vertcat(*[tt for tt, _, _ in terms])
-    cq = ca.vertcat(*[c for _, _, c in terms])
-    wq = ca.vertcat(*[wt for _, wt, _ in terms])
-    e = cq - ref.map(tq.numel())(tq.T).T
-    J_extra = 0
-    if problem.settings.final_tilt_weight > 0:
-        th_target = final_tilt_target(problem)
-        J_extra = problem.settings.final_tilt_weight * Tsig * G ** 2 * (th - th_target) ** 2
-    g = ca.vertcat(*g)
-    J = (ca.dot(wq, e ** 2) + J_extra) / Tsig
-    opts = dict(_IPOPT_QUIET)
-    opts.update({"ipopt.max_iter": max_iter or problem.settings.max_iter, "ipopt.tol": _TOL,
-                 "ipopt.acceptable_tol": _ACC_TOL, "ipopt.acceptable_iter": 5,
-                 "ipopt.mu_strategy": "adaptive",
-                 "hess_lag": _hessian_of_lagrangian(x, e, wq, cq, tq, ref, (J_extra) / Tsig, g, Tsig)})
-    return TrapezoidNlp({"x": x, "f": J, "g": g}, opts, np.array(x0), np.array(lbx), np.array(ubx),
-                        np.array(lbg), np.array(ubg))
+_QP_CACHE: dict = {}    # QP solvers by problem size (a solver depends only on the sparsity)
 
 
-def _hessian_of_lagrangian(x, e, w, c, tq, ref, J_extra, g, T):
-    """Exact Hessian of the Lagrangian, assembled from cheap parts.
-
-    J = sum_i w_i e_i^2 / T with e = c(x) - a_ref(t(x)); the node times t and the weights w are
-    linear in x, so with E = diag(e), W = diag(w), Jt = dt/dx (constant)
-
-        T/2 * d2J = Je' W Je + Jw' E Je + Je' E Jw + d2(sum_i w_i e_i c_i)|_(w, e frozen)
-                    - Jt' diag(w e a_ref''(t)) Jt
-
-    which evaluates the interpolant's second derivative as plain values (casadi's own Hessian
-    through the mapped interpolant costs ~40x a gradient here).
-    """
-    n = e.numel()
-    ts = ca.SX.sym("ts")
-    d2 = ca.Function("a_ref_dd", [ts], [ca.hessian(ref(ts), ts)[0]]).map(n)
-    times = ca.Function("times", [x], [tq, ca.jacobian(tq, x)])
-    w_fix, e_fix = ca.SX.sym("w_fix", n), ca.SX.sym("e_fix", n)
-    lam_g = ca.SX.sym("lam_g", g.numel())
-    ev = ca.Function("ev", [x], [e, w])
-    parts = ca.Function("parts", [x, w_fix, e_fix], [
-        ca.jacobian(e, x), ca.jacobian(w, x),
-        ca.hessian(ca.dot(w_fix * e_fix, c), x)[0]])
-    rest = ca.Function("rest", [x, lam_g], [ca.hessian(J_extra, x)[0], ca.hessian(ca.dot(lam_g, g), x)[0]])
-    X = ca.MX.sym("x", x.numel())
-    P = ca.MX.sym("p", 0)
-    LF = ca.MX.sym("lam_f")
-    LG = ca.MX.sym("lam_g", g.numel())
-    ee, ww = ev(X)
-    Je, Jw, H2 = parts(X, ww, ee)
-    tt, Jt = times(X)
-    curv = ww * ee * d2(tt.T).T
-    WJe = ca.diag(ww) @ Je
-    EJe = ca.diag(ee) @ Je
-    H_obj = 2 / T * (Je.T @ WJe + Jw.T @ EJe + EJe.T @ Jw + H2 - Jt.T @ (ca.diag(curv) @ Jt))
-    H_extra, H_con = rest(X, LG)
-    H = LF * (H_obj + H_extra) + H_con
-    return ca.Function("nlp_hess_l", [X, P, LF, LG], [ca.triu(H)], ["x", "p", "lam_f", "lam_g"], ["hess_gamma_x_x"])
+def _dense_qp(H, g, A, lba, uba, lbx, ubx) -> np.ndarray:
+    """min 1/2 x'Hx + g'x s.t. lba <= Ax <= uba, lbx <= x <= ubx (small, dense: DAQP's dual active set through casadi);
+    None if the solver fails."""
+    n = H.shape[0]
+    if n == 0:
+        return np.zeros(0)
+    key = (n, A.shape)
+    if key not in _QP_CACHE:
+        _QP_CACHE[key] = ca.conic("qp", "daqp", {"h": ca.Sparsity.dense(n, n), "a": ca.Sparsity.dense(*A.shape)},
+                                  {"error_on_fail": False})
+    solver = _QP_CACHE[key]
+    sol = solver(h=(H + H.T) / 2, g=g, a=A, lba=lba, uba=uba, lbx=lbx, ubx=ubx)
+    return np.array(sol["x"]).ravel() if solver.stats().get("success", False) else None
 
 
 def fit_trapezoid_nlp(problem: Problem) -> FitResult:
-    """Segmented-trapezoid NLP, started from the baseline (and the problem's reference, if any)."""
-    from .baseline import fit_baseline
-    from .trapezoid import segments_to_profile
+    """Chained-trapezoid NLP: the fewest levels within ``nlp_target_ratio`` of the free form.
+
+    The free form on a coarse grid gives the target RMS and the rate history whose
+    piecewise-linear approximations start each level count (see :mod:`tiltmpc.trapezoid_fit`).
+    A problem's ``segments = N`` fixes the count instead.
+    """
+    from .trapezoid_fit import fit_auto
 
     t_all = time.perf_counter()
-    sig = problem.signal
-    base = fit_baseline(problem)
-    starts = [("baseline", base.profile)]
-    if problem.reference is not None and problem.reference.segments:
-        starts.append(("reference", segments_to_profile(problem.reference.segments, problem.reference.t_start)))
-    candidates, build_time, iters = [], 0.0, 0
-    for name, prof in starts:
-        guess = guess_from_profile(prof, problem.limits.max_accel, float(sig.t[-1]))
-        if not guess.segments:
-            continue
-        # the baseline start gets the full iteration budget, further starts a third of it; each
-        # start is solved from a cold barrier (explores) and a warm one (stays in the start's basin)
-        budget = None if name == "baseline" else max(problem.settings.max_iter // 3, 10)
-        start_cost = sampled_cost(problem, prof)
-        t_build = time.perf_counter()
-        built = build_trapezoid_nlp(problem, guess, budget)
-        build_time += time.perf_counter() - t_build
-        for warm in (False, True):
-            xv, status, it = built.solve(warm)
-            iters += it
-            p = profile_from_x(xv, guess)
-            m = metrics(p.sample(sig.t, r=problem.r, axis=problem.axis), sig.a, problem.limits, problem.platform)
-            label = name + (" (warm)" if warm else "")
-            candidates.append((not m.violations.any(1e-9), -m.rms_error_g, label, status, p, xv, guess))
-            if status == "optimal" and (m.rms_error_g * G) ** 2 <= start_cost and not m.violations.any(1e-9):
-                break   # the cold run converged and improved on its start: no need for the warm one
-    if not base.metrics.violations.any(1e-9) and base.segments:
-        # the start itself is a valid jump-free trapezoid profile: the NLP never reports worse
-        candidates.append((True, -base.metrics.rms_error_g, "baseline (not improved)", "suboptimal",
-                           base.profile, None, None))
+    sig, st = problem.signal, problem.settings
+    ff_rms, w_ref, ff_hz, ff_status = free_form_bound(problem)
+    t_ff = time.perf_counter() - t_all
+    th_final = final_tilt_target(problem) if st.final_tilt_weight > 0 else None
+    target = max(st.nlp_target_ratio * ff_rms, RMS_FLOOR_G * G)
     warnings = []
-    if not candidates:
-        p, status, chosen = RateProfile(np.array([0.0]), np.array([0.0])), "optimal", "none"
-        warnings.append("the signal implies no tilt motion: the fit is the neutral pose")
-    else:
-        # polish the best NLP candidate (even when the unimproved baseline ranks above it)
-        ranked = sorted(candidates, key=lambda c: (c[0], c[1]), reverse=True)
-        i = next((i for i, c in enumerate(ranked) if c[5] is not None and c[3] != "failed"), None)
-        if i is not None:
-            c = ranked[i]
-            q = polish(problem, c[5], c[6], c[4])
-            rms_q = metrics(q.sample(sig.t, r=problem.r, axis=problem.axis), sig.a).rms_error_g
-            ranked[i] = (c[0], -rms_q, *c[2:4], q, *c[5:])
-        feasible, _, chosen, status, p, xv, guess = max(ranked, key=lambda c: (c[0], c[1]))
-        if xv is None:
-            warnings.append("the NLP found nothing better than its baseline start; the baseline profile "
-                            "(velocity jumps executed at the acceleration cap) is returned")
-        if not feasible:
-            status = "failed"
-            warnings.append("no start gave a trajectory within the limits")
-        rms = metrics(p.sample(sig.t, r=problem.r, axis=problem.axis), sig.a).rms_error_g
-        if base.metrics.rms_error_g < rms and not base.metrics.violations.any(1e-9):
-            warnings.append(f"NLP ({rms:.3e} g) did not improve on the baseline ({base.metrics.rms_error_g:.3e} g)")
+    fit = fit_auto(problem, w_ref, target, _dense_qp, th_final, levels=st.segments)
+    met, tried, reason = fit.target_met, fit.levels_tried, fit.reason
+    p = fit.profile
     traj = p.sample(sig.t, r=problem.r, axis=problem.axis)
+    rms_g = float(metrics(traj, sig.a).rms_error_g)
+    ratio = rms_g * G / ff_rms if ff_rms > 0 else (1.0 if rms_g == 0 else math.inf)
+    # "optimal" only within the target ratio of the free form; below the floor the search stops,
+    # but a result the free form beats by more than the ratio is still reported as such
+    status = "optimal" if ratio <= st.nlp_target_ratio and ff_status != "failed" else "suboptimal"
+    if not met:
+        warnings.append(f"the trapezoid's RMS {rms_g:.3e} g is {ratio:.3g}x the free form's "
+                        f"{ff_rms / G:.3e} g (target {st.nlp_target_ratio:g}x): {reason}")
+    elif ratio > st.nlp_target_ratio:
+        warnings.append(f"the trapezoid's RMS {rms_g:.3e} g is {ratio:.3g}x the free form's "
+                        f"{ff_rms / G:.3e} g: the search stopped below the {RMS_FLOOR_G:g} g floor")
+    if ff_status == "failed":
+        warnings.append("the free form that sets the target did not converge; the target is unreliable")
     segs = profile_to_segments(p)
-    return finish(problem, "nlp", status, traj, segments=segs, profile=p, build_time_s=build_time,
-                  solve_time_s=time.perf_counter() - t_all, iterations=iters, warnings=warnings,
-                  extra={"n_segments": len(segs), "start": chosen,
-                         "baseline_rms_error_g": base.metrics.rms_error_g})
+    if not segs and np.max(np.abs(sig.a)) > 0:
+        warnings.append("the fit is the neutral pose (no tilt)")
+    return finish(problem, "nlp", status, traj, segments=segs, profile=p, build_time_s=t_ff,
+                  solve_time_s=time.perf_counter() - t_all, iterations=fit.refine_nfev, warnings=warnings,
+                  extra={"n_segments": len(segs), "levels": fit.levels, "levels_tried": list(tried),
+                         "start": f"free form at {ff_hz:.3g} Hz",
+                         "free_form_rms_error_g": ff_rms / G, "free_form_rate_hz": ff_hz,
+                         "ratio_to_free_form": ratio, "target_ratio": st.nlp_target_ratio,
+                         "target_met": bool(met), "free_form_time_s": t_ff})
 
 
 # ------------------------------------------------------------------------------------------
 # free form
 # ------------------------------------------------------------------------------------------
+def _freeform_jacobian(N: int, h: float):
+    """Constant Jacobian of the free form's constraints (dynamics, then interval-midpoint rates)."""
+    n, i = N - 1, np.arange(N - 1)
+    u = 3 * N + i
+    entries = [(3 * i + d, 3 * (i + 1) + d, 1.0) for d in range(3)] + [
+        (3 * i, 3 * i, -1.0), (3 * i, 3 * i + 1, -h), (3 * i, 3 * i + 2, -h ** 2 / 2), (3 * i, u, -h ** 3 / 6),
+        (3 * i + 1, 3 * i + 1, -1.0), (3 * i + 1, 3 * i + 2, -h), (3 * i + 1, u, -h ** 2 / 2),
+        (3 * i + 2, 3 * i + 2, -1.0), (3 * i + 2, u, -h),
+        (3 * n + i, 3 * i + 1, 1.0), (3 * n + i, 3 * i + 2, h / 2)]
+    R = np.concatenate([e[0] for e in entries])
+    C = np.concatenate([e[1] for e in entries])
+    V = np.concatenate([np.broadcast_to(e[2], e[0].shape) for e in entries])
+    o = np.lexsort((R, C))                      # casadi stores nonzeros column by column
+    return ca.DM(ca.Sparsity.triplet(4 * n, 4 * N - 1, R[o].tolist(), C[o].tolist()), V[o])
+
+
 def build_freeform_nlp(problem: Problem):
-    """Jerk-controlled tilt on the signal grid; returns (solver, bounds dict, N)."""
-    sig = problem.signal
-    lim = problem.limits
+    """Jerk-controlled tilt on the signal grid; returns (solver, bounds dict, N).
+
+    Variables [theta_k, omega_k, alpha_k]_k then the jerks u_k.  The constraints are linear (a
+    constant Jacobian) and the objective's Hessian is block diagonal (theta_k, alpha_k, u_k), so
+    the gradient, Jacobian and Hessian are given in closed form rather than differentiated
+    symbolically (which costs more than the solve at a few thousand samples):
+
+        e_k = g sin th_k + r al_k - a_k,   f = (h/T) (sum e_k^2 + w_j sum u_k^2) [+ w_f g^2 (th_N - th*)^2]
+        df/dth_k = (2h/T) e_k g cos th_k,   df/dal_k = (2h/T) e_k r
+        d2f/dth_k^2 = (2h/T)(g^2 cos^2 th_k - e_k g sin th_k),  d2f/dth_k dal_k = (2h/T) g r cos th_k,
+        d2f/dal_k^2 = (2h/T) r^2,  d2f/du_k^2 = (2h/T) w_j
+    """
+    sig, lim = problem.signal, problem.limits
     N, h, r = sig.t.size, sig.dt, problem.r
-    X = ca.SX.sym("X", 3, N)      # theta, omega, alpha
-    U = ca.SX.sym("U", 1, N - 1)  # jerk
-    th, om, al = X[0, :], X[1, :], X[2, :]
-    dyn = ca.vertcat(
-        X[0, 1:] - (th[:-1] + om[:-1] * h + al[:-1] * h ** 2 / 2 + U * h ** 3 / 6),
-        X[1, 1:] - (om[:-1] + al[:-1] * h + U * h ** 2 / 2),
-        X[2, 1:] - (al[:-1] + U * h))
-    e = G * ca.sin(th) + r * al - ca.DM(sig.a).T
     T = max(sig.duration, h)
-    J = (ca.sumsqr(e) * h + problem.settings.jerk_weight * ca.sumsqr(U) * h) / T
-    if problem.settings.final_tilt_weight > 0:
-        th_target = final_tilt_target(problem)
-        J += problem.settings.final_tilt_weight * G ** 2 * (th[-1] - th_target) ** 2
-    m = 1 - 1e-6
+    wj, wf = problem.settings.jerk_weight, problem.settings.final_tilt_weight
+    n, k2 = N - 1, 2 * h / T
+    x = ca.SX.sym("x", 4 * N - 1)
+    X, U = ca.reshape(x[:3 * N], 3, N), x[3 * N:].T
+    th, om, al = X[0, :], X[1, :], X[2, :]
+    dyn = ca.vertcat(X[0, 1:] - (th[:-1] + om[:-1] * h + al[:-1] * h ** 2 / 2 + U * h ** 3 / 6),
+                     X[1, 1:] - (om[:-1] + al[:-1] * h + U * h ** 2 / 2), X[2, 1:] - (al[:-1] + U * h))
     # between samples the rate is quadratic in time; its Bernstein control points are omega_k,
     # omega_k + alpha_k h / 2 and omega_(k+1): capping the middle one too caps the whole interval
-    mid_rate = om[:-1] + al[:-1] * h / 2
-    g = ca.vertcat(ca.reshape(dyn, -1, 1), ca.reshape(mid_rate, -1, 1))
-    nd = 3 * (N - 1)
-    lbg = np.concatenate([np.zeros(nd), np.full(N - 1, -lim.max_rate * m)])
-    ubg = np.concatenate([np.zeros(nd), np.full(N - 1, lim.max_rate * m)])
-    x = ca.vertcat(ca.reshape(X, -1, 1), ca.reshape(U, -1, 1))
+    g = ca.vertcat(ca.reshape(dyn, -1, 1), ca.reshape(om[:-1] + al[:-1] * h / 2, -1, 1))
+    s, c = ca.sin(th), ca.cos(th)
+    e = G * s + r * al - ca.DM(sig.a).T
+    f = (ca.sumsqr(e) + wj * ca.sumsqr(U)) * h / T
+    g_th, h_th = k2 * e * G * c, k2 * (G ** 2 * c ** 2 - e * G * s)
+    if wf > 0:
+        th_target = final_tilt_target(problem)
+        f += wf * G ** 2 * (th[-1] - th_target) ** 2
+        g_th[-1] += 2 * wf * G ** 2 * (th[-1] - th_target)
+        h_th[-1] += 2 * wf * G ** 2
+    grad = ca.vertcat(ca.reshape(ca.vertcat(g_th, ca.DM.zeros(1, N), k2 * e * r), -1, 1), (k2 * wj * U).T)
+    lam_f, lam_g, par = ca.SX.sym("lam_f"), ca.SX.sym("lam_g", 4 * n), ca.SX.sym("p", 0)
+    ii, iu = np.arange(N), 3 * N + np.arange(n)
+    hr = np.concatenate([3 * ii, 3 * ii, 3 * ii + 2, iu])
+    hc = np.concatenate([3 * ii, 3 * ii + 2, 3 * ii + 2, iu])
+    hv = lam_f * ca.vertcat(h_th.T, (k2 * G * r * c).T, k2 * r * r * ca.DM.ones(N, 1), k2 * wj * ca.DM.ones(n, 1))
+    o = np.lexsort((hr, hc))
+    H = ca.SX(ca.Sparsity.triplet(4 * N - 1, 4 * N - 1, hr[o].tolist(), hc[o].tolist()), hv[o.tolist()])
+    opts = dict(_IPOPT_QUIET)
+    # a monotone barrier from a small start: fewer linear solves per iteration than the adaptive one
+    opts.update({"ipopt.max_iter": problem.settings.max_iter, "ipopt.tol": 1e-10,
+                 "ipopt.acceptable_tol": 1e-7, "ipopt.mu_strategy": "monotone", "ipopt.mu_init": 1e-3,
+                 "ipopt.jac_c_constant": "yes", "ipopt.jac_d_constant": "yes",
+                 "grad_f": ca.Function("grad_f", [x, par], [f, grad], ["x", "p"], ["f", "grad_f_x"]),
+                 "jac_g": ca.Function("jac_g", [x, par], [g, _freeform_jacobian(N, h)], ["x", "p"],
+                                      ["g", "jac_g_x"]),
+                 "hess_lag": ca.Function("hess_lag", [x, par, lam_f, lam_g], [H],
+                                         ["x", "p", "lam_f", "lam_g"], ["hess_gamma_x_x"])})
+    # the oracle is an MX call of one SX function: nlpsol then has no large graph to analyse
+    xm = ca.MX.sym("x", x.numel())
+    fm, gm = ca.Function("fg", [x], [f, g])(xm)
+    solver = ca.nlpsol("freeform", "ipopt", {"x": xm, "f": fm, "g": gm}, opts)
+    m = 1 - 1e-6
     # the stroke: for a pure tilt about the plate centre the six leg-length constraints hold exactly
     # on the tilt interval geometry.tilt_range (bisected on the closed-form legs, tested against the
     # casadi legs), so they become bounds on theta instead of 6 N nonlinear constraints
@@ -373,34 +278,62 @@ def build_freeform_nlp(problem: Problem):
     lbx_states = np.tile([th_lo, -lim.max_rate * m, -lim.max_accel * m], N)
     ubx_states[:3] = lbx_states[:3] = 0.0          # start at rest, level
     jcap = lim.max_jerk * m if lim.max_jerk else np.inf
-    ubx = np.concatenate([ubx_states, np.full(N - 1, jcap)])
-    lbx = np.concatenate([lbx_states, np.full(N - 1, -jcap)])
-    opts = dict(_IPOPT_QUIET)
-    opts.update({"ipopt.max_iter": problem.settings.max_iter, "ipopt.tol": 1e-10,
-                 "ipopt.acceptable_tol": 1e-7, "ipopt.mu_strategy": "adaptive"})
-    solver = ca.nlpsol("freeform", "ipopt", {"x": x, "f": J, "g": g}, opts)
-    return solver, {"lbx": lbx, "ubx": ubx, "lbg": lbg, "ubg": ubg}, N
+    bounds = {"lbx": np.concatenate([lbx_states, np.full(n, -jcap)]),
+              "ubx": np.concatenate([ubx_states, np.full(n, jcap)]),
+              "lbg": np.concatenate([np.zeros(3 * n), np.full(n, -lim.max_rate * m)]),
+              "ubg": np.concatenate([np.zeros(3 * n), np.full(n, lim.max_rate * m)])}
+    return solver, bounds, N
 
 
-def fit_freeform(problem: Problem) -> FitResult:
+@dataclass(frozen=True)
+class FreeForm:
+    """A solved free form: states on the grid ``t`` and the jerk of each interval (SI)."""
+
+    t: np.ndarray
+    theta: np.ndarray
+    omega: np.ndarray
+    alpha: np.ndarray
+    jerk: np.ndarray
+    status: str
+    iterations: int
+    build_time_s: float
+    ipopt_status: str = ""
+
+    def on_grid(self, tq) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(theta, omega, alpha) at times ``tq`` inside the grid: the exact triple integrator."""
+        tq = np.asarray(tq, float)
+        k = np.clip(np.searchsorted(self.t, tq, side="right") - 1, 0, self.t.size - 2)
+        tau = tq - self.t[k]
+        u = self.jerk[k]
+        th = self.theta[k] + self.omega[k] * tau + self.alpha[k] * tau ** 2 / 2 + u * tau ** 3 / 6
+        return th, self.omega[k] + self.alpha[k] * tau + u * tau ** 2 / 2, self.alpha[k] + u * tau
+
+
+def solve_freeform(problem: Problem) -> FreeForm:
+    """Build and solve the free form of ``problem`` (started from the implied tilt)."""
     from .baseline import implied_tilt
 
-    from .cue import TiltTrajectory
-
     t0 = time.perf_counter()
-    sig = problem.signal
+    sig, lim = problem.signal, problem.limits
     solver, bounds, N = build_freeform_nlp(problem)
     t1 = time.perf_counter()
-    lim = problem.limits
     th0 = np.clip(implied_tilt(problem), -lim.max_tilt * 0.99, lim.max_tilt * 0.99)
     om0 = np.clip(np.gradient(th0, sig.dt), -lim.max_rate * 0.99, lim.max_rate * 0.99)
     x0 = np.concatenate([np.stack([th0, om0, np.zeros(N)], axis=0).T.ravel(), np.zeros(N - 1)])
-    x0 = np.clip(x0, bounds["lbx"], bounds["ubx"])
-    sol = solver(x0=x0, **bounds)
+    sol = solver(x0=np.clip(x0, bounds["lbx"], bounds["ubx"]), **bounds)
     stats = solver.stats()
     xv = np.array(sol["x"]).ravel()
     X = xv[:3 * N].reshape(N, 3)
-    traj = TiltTrajectory(t=sig.t, theta=X[:, 0], omega=X[:, 1], alpha=X[:, 2], r=problem.r, axis=problem.axis)
-    return finish(problem, "freeform", _status(stats), traj, build_time_s=t1 - t0,
-                  solve_time_s=time.perf_counter() - t0, iterations=int(stats.get("iter_count", 0)),
-                  extra={"ipopt_status": stats.get("return_status", "")})
+    return FreeForm(sig.t, X[:, 0], X[:, 1], X[:, 2], xv[3 * N:], _status(stats),
+                    int(stats.get("iter_count", 0)), t1 - t0, str(stats.get("return_status", "")))
+
+
+def fit_freeform(problem: Problem) -> FitResult:
+    from .cue import TiltTrajectory
+
+    t0 = time.perf_counter()
+    ff = solve_freeform(problem)
+    traj = TiltTrajectory(t=ff.t, theta=ff.theta, omega=ff.omega, alpha=ff.alpha, r=problem.r, axis=problem.axis)
+    return finish(problem, "freeform", ff.status, traj, build_time_s=ff.build_time_s,
+                  solve_time_s=time.perf_counter() - t0, iterations=ff.iterations,
+                  extra={"ipopt_status": ff.ipopt_status})

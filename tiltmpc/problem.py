@@ -72,6 +72,7 @@ class Settings:
     jerk_weight: float = 1e-6             # free-form regularisation of the jerk [s^6 m^2/s^4]
     quad_nodes: int = 16                  # Gauss-Legendre nodes per NLP phase
     max_iter: int = 150                   # Ipopt iterations per start
+    nlp_target_ratio: float = 1.2         # NLP: fewest segments with RMS <= this x the free form's
     mpc_horizon_s: float = 2.0            # MPC horizon [s]
     mpc_rate_hz: float = 20.0             # MPC sample rate [Hz]
     mpc_preview: str = "full"             # "full", "none" or a preview time in seconds
@@ -89,6 +90,9 @@ class Settings:
         if not self.mpc_horizon_s > 0 or not 1 <= self.mpc_rate_hz <= 1000:
             raise ProblemError(f"settings.mpc_horizon_s = {self.mpc_horizon_s} s must be > 0 and "
                                f"mpc_rate_hz = {self.mpc_rate_hz} Hz within [1, 1000] Hz")
+        if not (math.isfinite(self.nlp_target_ratio) and self.nlp_target_ratio >= 1):
+            raise ProblemError(f"settings.nlp_target_ratio = {self.nlp_target_ratio!r} must be a number >= 1 "
+                               "(the NLP's RMS as a multiple of the free form's)")
         if self.max_iter < 1:
             raise ProblemError(f"settings.max_iter = {self.max_iter} must be >= 1")
         if not 1 <= self.controller_rate_hz <= 200:
@@ -183,7 +187,7 @@ _SETTINGS_KEYS = {"head_height_m": "head_height", "segments": "segments",
                   "final_tilt_weight": "final_tilt_weight", "jerk_weight": "jerk_weight",
                   "quad_nodes": "quad_nodes", "max_iter": "max_iter", "mpc_horizon_s": "mpc_horizon_s",
                   "mpc_rate_hz": "mpc_rate_hz", "mpc_preview": "mpc_preview",
-                  "controller_rate_hz": "controller_rate_hz"}
+                  "controller_rate_hz": "controller_rate_hz", "nlp_target_ratio": "nlp_target_ratio"}
 
 
 _INT_SETTINGS = {"segments", "quad_nodes", "max_iter"}
