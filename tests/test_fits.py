@@ -89,13 +89,7 @@ def test_nlp_at_least_as_good_as_baseline(solved, name):
     assert res["nlp"].metrics.rms_error_g <= res["baseline"].metrics.rms_error_g * (1 + 1e-9)
 
 
-@pytest.mark.parametrize("name", [
-    "exp1_benchmark",
-    pytest.param("exp2_roundabout", marks=pytest.mark.xfail(strict=True, reason=(
-        "the free form follows the low-passed accelerometer noise and uses the cue model's "
-        "unobservable tilt oscillation (g theta + r theta'' = 0 at sqrt(g/r) = 3.7 rad/s); one "
-        "trapezoid cannot: NLP ~2.2x the free form"))),
-    "exp3_drift"])
+@pytest.mark.parametrize("name", NAMES)
 def test_nlp_within_1_5x_of_free_form(solved, name):
     p, res = solved[name]
     assert res["nlp"].metrics.rms_error_g <= 1.5 * res["freeform"].metrics.rms_error_g + 1e-6
@@ -166,3 +160,127 @@ def test_tilt_interval_is_the_casadi_stroke_constraint():
             outside = np.array(f(edge + out)).ravel()
             assert np.all((inside >= g.leg_min) & (inside <= g.leg_max))
             assert np.any((outside < g.leg_min) | (outside > g.leg_max))
+
+
+# ------------------------------------------------------------------------------------------
+# held-out signals (made here, never bundled) and the automatic segment count
+# ------------------------------------------------------------------------------------------
+def _clothoid_tightening():
+    """Clothoid into a 120 m curve that tightens through a second clothoid to 45 m, braking
+    from 70 to 45 km/h along it (the rate changes level without stopping)."""
+    from tiltmpc.maneuvers import PathPiece, path_signal
+    pieces = [PathPiece(40.0), PathPiece(60.0, 0.0, 1 / 120), PathPiece(50.0, 1 / 120, 1 / 120),
+              PathPiece(40.0, 1 / 120, 1 / 45), PathPiece(35.0, 1 / 45, 1 / 45), PathPiece(30.0, 1 / 45, 0.0)]
+    return path_signal(pieces, [[0.0, 70.0], [120.0, 60.0], [255.0, 45.0]], lead_s=1.0, tail_s=1.0,
+                       rate_hz=50.0)
+
+
+def _mixed_drive():
+    """A 40 s drive at 20 Hz: left and right curves of several radii at varying speed."""
+    from tiltmpc.maneuvers import PathPiece, path_signal
+    pieces = []
+    for k in (1 / 90, -1 / 150, 1 / 60, -1 / 200, 1 / 110):
+        pieces += [PathPiece(80.0), PathPiece(35.0, 0.0, k), PathPiece(45.0, k, k), PathPiece(35.0, k, 0.0)]
+    sig = path_signal(pieces, [[0.0, 55.0], [400.0, 40.0], [800.0, 60.0]], lead_s=1.0, tail_s=1.0, rate_hz=20.0)
+    return sig.window(0.0, 40.0)
+
+
+HELD_OUT = {
+    "clothoid_tightening_6dps_x0.5": (lambda: _clothoid_tightening().scaled(0.5), math.radians(6)),
+    "clothoid_tightening_3dps_x0.6": (lambda: _clothoid_tightening().scaled(0.6), math.radians(3)),
+    "mixed_drive_6dps": (_mixed_drive, math.radians(6)),
+}
+
+
+@pytest.fixture(scope="module")
+def held_out():
+    out = {}
+    for name, (make, rate) in HELD_OUT.items():
+        p = Problem(name, make(), Limits(max_rate=rate))
+        out[name] = (p, solve(p, "nlp"), solve(p, "freeform"))
+    return out
+
+
+@pytest.mark.parametrize("name", sorted(HELD_OUT))
+def test_nlp_within_target_of_free_form_or_says_why(held_out, name):
+    p, r, f = held_out[name]
+    ratio = r.metrics.rms_error_g / f.metrics.rms_error_g
+    assert not r.metrics.violations.any(1e-9)
+    assert r.extra["ratio_to_free_form"] == pytest.approx(r.metrics.rms_error_g / r.extra["free_form_rms_error_g"])
+    if r.status == "optimal":
+        # issue 14: within nlp_target_ratio (1.2) of the free form; the NLP's own free form is solved
+        # on a coarse grid, so against the full one allow what the coarse estimate itself is off by
+        coarse_over_full = r.extra["free_form_rms_error_g"] / f.metrics.rms_error_g
+        assert ratio <= p.settings.nlp_target_ratio * max(coarse_over_full, 1.0) * (1 + 1e-9)
+        assert coarse_over_full < 1.1             # the coarse bound is a close estimate
+    else:
+        assert r.status == "suboptimal"
+        assert any("free form" in w for w in r.warnings), r.warnings
+
+
+@pytest.mark.parametrize("name", sorted(HELD_OUT))
+def test_automatic_count_is_the_fewest_tried(held_out, name):
+    p, r, _ = held_out[name]
+    n, tried = r.extra["levels"], r.extra["levels_tried"]
+    assert n in tried
+    if r.extra["target_met"] and n > 1:
+        assert n - 1 in tried                      # the next smaller count was tried and missed
+    assert r.extra["n_segments"] == len(r.segments) <= n
+
+
+def test_chained_segments_hand_over_at_speed(held_out):
+    """A curve that tightens is fitted by segments that hand over without stopping (t_dec = 0)."""
+    p, r, _ = held_out["clothoid_tightening_6dps_x0.5"]
+    assert any(s.t_dec == 0 for s in r.segments[:-1])
+    # the profile is executable as given: continuous rate, every ramp within the acceleration cap
+    assert r.profile.max_slope() <= p.limits.max_accel * (1 + 1e-9)
+
+
+def test_fixed_segment_count_is_honoured():
+    from dataclasses import replace
+    p0, _, _ = (lambda pr: (pr, None, None))(Problem("c", _clothoid_tightening().scaled(0.5),
+                                                     Limits(max_rate=math.radians(6))))
+    p = replace(p0, settings=replace(p0.settings, segments=2))
+    r = solve(p, "nlp")
+    assert r.extra["levels"] == 2 and r.extra["levels_tried"] == [2]
+    assert len(r.segments) <= 2
+
+
+def _slow_ramp(max_rate):
+    # own case of issue 9's kind: 0 -> 0.08 g over 150 s (tilt rate ~0.5 % of a 3 deg/s cap)
+    from tiltmpc.signals import Signal
+    t = np.arange(0.0, 150.0 + 1e-9, 0.1)
+    return Problem("slow_ramp", Signal(t, 0.08 * G * t / t[-1]), Limits(max_rate=max_rate))
+
+
+@pytest.mark.parametrize("max_rate", [math.radians(3), math.radians(400)])
+def test_slow_ramp_is_tilted_not_rest(max_rate):
+    p = _slow_ramp(max_rate)
+    th_end = math.asin(0.08)
+    for method in ("baseline", "nlp"):
+        r = solve(p, method)
+        assert r.trajectory.theta[-1] == pytest.approx(th_end, rel=0.02), method
+        assert r.metrics.rms_error_g < 1e-3, method          # no-tilt would be 0.046 g
+        if r.status == "optimal" and method == "nlp":
+            assert r.extra["ratio_to_free_form"] <= p.settings.nlp_target_ratio
+
+
+def test_segmentation_does_not_depend_on_the_rate_cap():
+    from tiltmpc.baseline import segment_spans
+    for make in (lambda lim: _slow_ramp(lim), lambda lim: Problem("c", _mixed_drive(), Limits(max_rate=lim))):
+        spans = [segment_spans(make(math.radians(c))) for c in (1.0, 3.0, 6.0, 500.0)]
+        assert spans[0] and all(s == spans[0] for s in spans)
+
+
+def test_nlp_never_optimal_when_the_free_form_is_better_than_the_target():
+    # a signal with a fast oscillation the trapezoid cannot follow within a few levels of the cap
+    from dataclasses import replace
+    from tiltmpc.signals import Signal
+    t = np.arange(0.0, 12.0, 0.02)
+    p0 = Problem("wobble", Signal(t, 0.05 * G * np.sin(2 * np.pi * 0.8 * t) * (t > 1)),
+                 Limits(max_rate=math.radians(6)))
+    p = replace(p0, settings=replace(p0.settings, segments=1))
+    r = solve(p, "nlp")
+    assert r.extra["ratio_to_free_form"] > p.settings.nlp_target_ratio
+    assert r.status == "suboptimal"
+    assert any("free form" in w for w in r.warnings)

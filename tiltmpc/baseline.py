@@ -55,7 +55,8 @@ def segment_spans(problem: Problem, n_segments: int | None = None,
                   min_tilt_change: float = math.radians(0.25)) -> list[tuple[int, int, int]]:
     """Index spans (start, end, sign) of monotone runs of the implied tilt.
 
-    Runs end where the tilt turns back by more than ``min_tilt_change``; within a run, the
+    Runs end where the tilt turns back by more than ``min_tilt_change`` (and 2 % of the tilt's
+    span); within a run, the
     stretches moving slower than 2 % of the run's own peak rate at its ends are rests (so the
     segmentation depends on the signal, never on the rate cap: a slow ramp is a run).  Runs
     changing the tilt by less than ``min_tilt_change`` are rests.  With ``n_segments`` given, only
@@ -64,7 +65,10 @@ def segment_spans(problem: Problem, n_segments: int | None = None,
     th = implied_tilt(problem).copy()
     th[0] = 0.0          # the platform starts level: a signal that starts in a curve opens a segment
     w = np.gradient(th, problem.signal.dt)
-    turns = _turning_points(th, min_tilt_change)
+    # a reversal smaller than 2 % of the tilt span is noise or filter ringing (e.g. where the
+    # implied tilt is clipped at the reachable tilt), not a new run
+    reversal = max(min_tilt_change, 0.02 * float(np.ptp(th)))
+    turns = _turning_points(th, reversal)
     runs = []
     for i0, i1 in zip(turns[:-1], turns[1:]):
         sgn = 1 if th[i1] > th[i0] else -1

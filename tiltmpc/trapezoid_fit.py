@@ -307,11 +307,11 @@ class AutoFit:
 
 
 def _counts(max_levels: int):
-    """Knot counts to try, growing by about a quarter each time."""
+    """Knot counts to try: one by one up to 6, then growing by half each time (bisected later)."""
     m = 1
     while m <= max_levels:
         yield m
-        m = max(m + 1, int(round(m * 1.25)))
+        m = m + 1 if m < 6 else int(round(m * 1.5))
 
 
 def _rms(problem: Problem, prof: RateProfile) -> float:
@@ -327,7 +327,7 @@ def fit_auto(problem: Problem, w_ref: np.ndarray, target_rms: float, qp, theta_f
 
     For each count the knots sit where a piecewise-linear approximation of the reference rate
     ``w_ref`` (on the signal's samples) needs them and the rates are fitted by
-    :func:`rates_at_knots`.  Counts grow (1, 2, 3, 4, 5, 6, 8, 10, 12, ...) until the target is
+    :func:`rates_at_knots`.  Counts grow (1, 2, ..., 6, 9, 14, 21, ...) until the target is
     met, then the gap to the last count that missed is bisected; the search also stops on
     diminishing returns (three counts in a row improving the RMS by less than 1 % in total) or at
     ``max_levels``.  ``levels`` fixes the count instead.  Small counts (and the chosen one, up to
@@ -336,7 +336,7 @@ def fit_auto(problem: Problem, w_ref: np.ndarray, target_rms: float, qp, theta_f
     """
     t = problem.signal.t
     dur = float(problem.signal.duration)
-    max_levels = max_levels or int(min(400, max(8, math.ceil(4 * dur) + 4)))
+    max_levels = max_levels or int(min(400, max(8, math.ceil(3 * dur) + 4)))
     fits: dict[int, tuple[RateProfile, float]] = {}
 
     amax = problem.limits.max_accel * _SHRINK
@@ -383,7 +383,7 @@ def _search(at, target_rms: float, max_levels: int):
                 lo, hi = (lo, mid) if at(mid) <= target_rms else (mid, hi)
             return hi, True, "target met"
         last_miss = m
-        if m >= 8 and history[-1] > 0.99 * history[-4]:
+        if m > 6 and history[-1] > 0.99 * history[-4]:
             reason = "diminishing returns: three more level counts improved the RMS by < 1 %"
             break
     return last_miss, False, reason
