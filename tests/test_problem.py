@@ -27,7 +27,7 @@ def test_thesis_problems_load():
 
 def test_platform_default_is_thesis():
     g = load_platform()
-    assert g.home_length == pytest.approx(0.8132, abs=1e-4)      # REFERENCE.md
+    assert g.home_length == pytest.approx(0.8132, abs=1e-4)      # thesis_6upu: 20 deg separations, h0 = 0.76 m
     lo, hi = g.tilt_range("roll")
     assert hi == pytest.approx(math.radians(18.5), abs=math.radians(0.1))
 
@@ -42,8 +42,9 @@ max_rate_deg_s = 3.0
 
 
 @pytest.mark.parametrize("extra, match", [
-    ("colour = 'red'\n", "unknown top-level keys \\['colour'\\]"),
+    ("colour = 'red'\n", "unknown top-level key 'colour'; the valid keys of top-level are: axis, "),
     ("[settings]\nspeed = 3\n", "unknown \\[settings\\] key 'speed'"),
+    ("[settings]\nmax_iters = 3\n", r"key 'max_iters' \(did you mean 'max_iter'\?\)"),
 ])
 def test_unknown_keys(tmp_path, extra, match):
     p = tmp_path / "p.toml"
@@ -55,9 +56,11 @@ def test_unknown_keys(tmp_path, extra, match):
 @pytest.mark.parametrize("body, match", [
     (BASE.replace("3.0", "-3.0"), "max_rate_deg_s = -3.0 must be > 0"),
     (BASE.replace("max_rate_deg_s", "max_rate_rpm"), "unknown \\[limits\\] key 'max_rate_rpm'"),
+    (BASE.replace("max_rate_deg_s", "max_rate_deg"), r"key 'max_rate_deg' \(did you mean 'max_rate_deg_s'\?\)"),
     (BASE.replace('kind = "roundabout"', 'kind = "spiral"'), "kind 'spiral' is not one of"),
     (BASE.replace('kind = "roundabout"', 'kind = "roundabout"\nradius_m = -4'), "radius_m = -4"),
-    (BASE.replace('kind = "roundabout"', 'kind = "roundabout"\nwheel = 1'), "unknown keys \\['wheel'\\]"),
+    (BASE.replace('kind = "roundabout"', 'kind = "roundabout"\nwheel = 1'), r"unknown \[signal\] key 'wheel'"),
+    (BASE.replace('kind = "roundabout"', 'kind = "roundabut"'), r"\(did you mean 'roundabout'\?\)"),
     (BASE.replace('kind = "roundabout"', 'kind = "csv"\npath = "missing.csv"\ncolumn = "a"'),
      "does not exist"),
     ('platform = "nope"\n' + BASE, "platform 'nope' not found"),
@@ -95,10 +98,79 @@ def test_bad_platform_geometry(tmp_path):
     ('[signal]\nkind = "roundabout"\n[settings]\nmpc_horizon_s = -1\n', "mpc_horizon_s = -1.0 s must be > 0"),
     ('[signal]\nkind = "trapezoid_cue"\nsegments = [{T = 1, t_acc = 0.5, t_dec = 0.5, omega = 1}]\n',
      "unknown keys|unusable"),
+    ('[signal]\nkind = "roundabout"\n[reference]\nsorce = "x"\n', r"\[reference\] key 'sorce' \(did you mean 'source'\?\)"),
     ('[signal]\nkind = "roundabout"\n[platform]\nhome_height_m = 0.05\n', "cannot assemble at home: joint cone angle"),
+    ('[signal]\nkind = "roundabout"\n[platform]\nstroke = 0.3\n', r"unknown \[platform\] key 'stroke' \(did you mean 'stroke_m'\?\)"),
 ])
 def test_bad_values_are_problem_errors(tmp_path, body, match):
     p = tmp_path / "p.toml"
     p.write_text(body)
+    with pytest.raises(ProblemError, match=match):
+        load_problem(p)
+
+
+def test_non_utf8_and_oversized_problem_files(tmp_path):
+    p = tmp_path / "latin1.toml"
+    p.write_bytes(b'name = "ok"\n# caf\xe9\n[signal]\nkind = "roundabout"\n')
+    with pytest.raises(ProblemError, match="latin1.toml: line 2 is not UTF-8 text"):
+        load_problem(p)
+    big = tmp_path / "big.toml"
+    big.write_text("# " + "x" * 1_200_000 + "\n")
+    with pytest.raises(ProblemError, match="too large for a problem file"):
+        load_problem(big)
+    with pytest.raises(ProblemError, match="is not a regular file"):
+        load_problem(tmp_path)
+
+
+def _csv(tmp_path, name, header, rows):
+    f = tmp_path / name
+    f.write_text(header + "\n" + "\n".join(rows) + "\n")
+    return f
+
+
+def test_csv_signal_keys_time_unit_unit_spelling_and_warnings(tmp_path):
+    # 6 s at 100 Hz stamped in ms, lateral in "G" (RaceChrono's spelling), one empty cell
+    rows = [f"{10 * i},{0.05 if i > 100 else 0.0}" for i in range(600)]
+    rows[300] = "3000,"
+    _csv(tmp_path, "s.csv", "t_ms,lat", rows)
+    body = '[signal]\nkind = "csv"\npath = "s.csv"\ncolumn = "lat"\nunit = "G"\n'
+    p = tmp_path / "p.toml"
+    p.write_text(body)
+    pr = load_problem(p)          # 't_ms' is found (the only increasing column) and its name says ms
+    assert pr.signal.duration == pytest.approx(5.99)
+    assert pr.signal.a.max() == pytest.approx(0.05 * 9.80665)
+    assert any("in 1 row(s) (line 302)" in w for w in pr.signal.warnings)
+    p.write_text(body.replace('path = "s.csv"', 'path = "s.csv"\ntime_column = "t_ms"\ntime_unit = "s"'))
+    with pytest.raises(ProblemError, match=r"time_unit = \"ms\""):
+        load_problem(p)
+    p.write_text(body + "lowpas_hz = 1.0\n")
+    with pytest.raises(ProblemError, match=r"unknown \[signal\] key 'lowpas_hz' \(did you mean 'lowpass_hz'\?\); "
+                                           r"the valid keys of \[signal\] are: column, format, kind, lowpass_hz, "
+                                           r"max_gap_s, path, rate_hz, rows_after_header, scale, skip_rows, t_end_s, "
+                                           r"t_start_s, time_column, time_unit, unit$"):
+        load_problem(p)
+
+
+def test_problem_on_a_non_csv_file_does_not_echo_it(tmp_path):
+    secret = tmp_path / "shadow"
+    secret.write_text("root:$6$s3cr3tSalt$hash:19700:0:99999:7:::\n" * 3)
+    for fmt in ("generic", "can", "racechrono", "auto"):
+        p = tmp_path / "p.toml"
+        p.write_text(f'[signal]\nkind = "csv"\nformat = "{fmt}"\npath = "{secret}"\ncolumn = "lat"\n')
+        with pytest.raises(ProblemError) as e:
+            load_problem(p)
+        assert "s3cr3t" not in str(e.value) and str(secret) in str(e.value)
+
+
+@pytest.mark.parametrize("signal, match", [
+    ('kind = "slalom"\ncones = 100000000', r"slalom: .* samples, more than the limit of 4000000"),
+    ('kind = "roundabout"\nrate_hz = 1e6\nhold_s = 100.0', "more than the limit"),
+    ('kind = "sine_with_dwell"\nrate_hz = 1e6\ntail_s = 10.0', "more than the limit"),
+    ('kind = "speed_event"\nspeed_kmh = [[0, 0], [1e7, 100]]', "more than the limit"),
+    ('kind = "path"\npieces = [{length_m = 1e9}]', r"path of 1e\+09 m needs 2e\+10 integration steps"),
+])
+def test_generator_sizes_are_bounded_before_building(tmp_path, signal, match):
+    p = tmp_path / "p.toml"
+    p.write_text(f"[signal]\n{signal}\n")
     with pytest.raises(ProblemError, match=match):
         load_problem(p)
