@@ -1,24 +1,17 @@
-"""CasADi/Ipopt fits (the only casadi importer): the segmented-trapezoid NLP and the free-form optimum.
+"""CasADi fits (the only casadi importer): the chained-trapezoid NLP and the free-form optimum.
 
-Segmented trapezoid
--------------------
-A lead rest of ``t0``, then K segments, then a rest to the end of the signal.  Segment k
-(sign s_k from its initial guess) is three phases of constant angular acceleration::
-
-    ramp (d_a, alpha_a)  ->  hold (d_h, 0)  ->  ramp (d_d, alpha_d),   alpha_a d_a + alpha_d d_d = 0
-
-so each segment starts and ends at rest and the rate is continuous everywhere (no velocity
-jumps).  Caps: |alpha| <= max_accel (bounds), s_k alpha_a d_a <= max_rate, |theta| <= max_tilt
-and the six leg lengths within the stroke at every segment end (the tilt is monotone inside a
-segment, so its extremes are there: the constraints are exact).  Objective: the integral of
-(g sin theta + r alpha - a_ref(t))^2 over the signal, each phase integrated by Gauss-Legendre
-quadrature at nodes that move with the phase durations; a_ref(t) is a casadi B-spline
-interpolant of the samples.  Optional weight on the final tilt matching asin(a_end / g).
+Chained trapezoid ("nlp")
+-------------------------
+The free form solved on a coarse grid (:func:`free_form_bound`) gives the target RMS
+(``nlp_target_ratio`` times its RMS on the signal's samples) and a rate history; the fewest
+levels of a chained trapezoid profile that meet the target are searched by
+:func:`tiltmpc.trapezoid_fit.fit_auto` (the structure, the Gauss-Newton knot-rate QPs — solved
+here with DAQP through casadi — and the knot-time refinement live there, free of casadi).
 
 Free form
 ---------
 Tilt, rate and acceleration on the signal's grid driven by piecewise-constant jerk (exact
-triple-integrator discretisation), the same caps (and the stroke at every sample), objective
+triple-integrator discretisation), the same caps (and the stroke as its tilt interval), objective
 sum dt (g sin theta_k + r alpha_k - a_k)^2 + w_j sum dt u_k^2: the best any profile can do.
 """
 from __future__ import annotations

@@ -27,7 +27,6 @@ inserting the vertex of largest deviation.
 from __future__ import annotations
 
 import math
-import time
 from dataclasses import dataclass
 
 import numpy as np
