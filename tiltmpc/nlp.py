@@ -188,41 +188,19 @@ def fit_trapezoid_nlp(problem: Problem) -> FitResult:
 # ------------------------------------------------------------------------------------------
 # free form
 # ------------------------------------------------------------------------------------------
-def _freeform_jacobian(N: int, h: float):
-    """Constant Jacobian of the free form's constraints (dynamics, then interval-midpoint rates)."""
-    n, i = N - 1, np.arange(N - 1)
-    u = 3 * N + i
-    entries = [(3 * i + d, 3 * (i + 1) + d, 1.0) for d in range(3)] + [
-        (3 * i, 3 * i, -1.0), (3 * i, 3 * i + 1, -h), (3 * i, 3 * i + 2, -h ** 2 / 2), (3 * i, u, -h ** 3 / 6),
-        (3 * i + 1, 3 * i + 1, -1.0), (3 * i + 1, 3 * i + 2, -h), (3 * i + 1, u, -h ** 2 / 2),
-        (3 * i + 2, 3 * i + 2, -1.0), (3 * i + 2, u, -h),
-        (3 * n + i, 3 * i + 1, 1.0), (3 * n + i, 3 * i + 2, h / 2)]
-    R = np.concatenate([e[0] for e in entries])
-    C = np.concatenate([e[1] for e in entries])
-    V = np.concatenate([np.broadcast_to(e[2], e[0].shape) for e in entries])
-    o = np.lexsort((R, C))                      # casadi stores nonzeros column by column
-    return ca.DM(ca.Sparsity.triplet(4 * n, 4 * N - 1, R[o].tolist(), C[o].tolist()), V[o])
-
-
 def build_freeform_nlp(problem: Problem):
     """Jerk-controlled tilt on the signal grid; returns (solver, bounds dict, N).
 
-    Variables [theta_k, omega_k, alpha_k]_k then the jerks u_k.  The constraints are linear (a
-    constant Jacobian) and the objective's Hessian is block diagonal (theta_k, alpha_k, u_k), so
-    the gradient, Jacobian and Hessian are given in closed form rather than differentiated
-    symbolically (which costs more than the solve at a few thousand samples):
-
-        e_k = g sin th_k + r al_k - a_k,   f = (h/T) (sum e_k^2 + w_j sum u_k^2) [+ w_f g^2 (th_N - th*)^2]
-        df/dth_k = (2h/T) e_k g cos th_k,   df/dal_k = (2h/T) e_k r
-        d2f/dth_k^2 = (2h/T)(g^2 cos^2 th_k - e_k g sin th_k),  d2f/dth_k dal_k = (2h/T) g r cos th_k,
-        d2f/dal_k^2 = (2h/T) r^2,  d2f/du_k^2 = (2h/T) w_j
+    Variables [theta_k, omega_k, alpha_k]_k then the jerks u_k, every cap a bound on a variable
+    except the rate between samples.  The expressions are vectorised casadi MX (a handful of
+    nodes whatever N, so building and differentiating them costs little; scalar SX graphs of a
+    few thousand variables cost more to differentiate than the solve).
     """
     sig, lim = problem.signal, problem.limits
     N, h, r = sig.t.size, sig.dt, problem.r
     T = max(sig.duration, h)
-    wj, wf = problem.settings.jerk_weight, problem.settings.final_tilt_weight
-    n, k2 = N - 1, 2 * h / T
-    x = ca.SX.sym("x", 4 * N - 1)
+    n = N - 1
+    x = ca.MX.sym("x", 4 * N - 1)
     X, U = ca.reshape(x[:3 * N], 3, N), x[3 * N:].T
     th, om, al = X[0, :], X[1, :], X[2, :]
     dyn = ca.vertcat(X[0, 1:] - (th[:-1] + om[:-1] * h + al[:-1] * h ** 2 / 2 + U * h ** 3 / 6),
@@ -230,37 +208,15 @@ def build_freeform_nlp(problem: Problem):
     # between samples the rate is quadratic in time; its Bernstein control points are omega_k,
     # omega_k + alpha_k h / 2 and omega_(k+1): capping the middle one too caps the whole interval
     g = ca.vertcat(ca.reshape(dyn, -1, 1), ca.reshape(om[:-1] + al[:-1] * h / 2, -1, 1))
-    s, c = ca.sin(th), ca.cos(th)
-    e = G * s + r * al - ca.DM(sig.a).T
-    f = (ca.sumsqr(e) + wj * ca.sumsqr(U)) * h / T
-    g_th, h_th = k2 * e * G * c, k2 * (G ** 2 * c ** 2 - e * G * s)
-    if wf > 0:
-        th_target = final_tilt_target(problem)
-        f += wf * G ** 2 * (th[-1] - th_target) ** 2
-        g_th[-1] += 2 * wf * G ** 2 * (th[-1] - th_target)
-        h_th[-1] += 2 * wf * G ** 2
-    grad = ca.vertcat(ca.reshape(ca.vertcat(g_th, ca.DM.zeros(1, N), k2 * e * r), -1, 1), (k2 * wj * U).T)
-    lam_f, lam_g, par = ca.SX.sym("lam_f"), ca.SX.sym("lam_g", 4 * n), ca.SX.sym("p", 0)
-    ii, iu = np.arange(N), 3 * N + np.arange(n)
-    hr = np.concatenate([3 * ii, 3 * ii, 3 * ii + 2, iu])
-    hc = np.concatenate([3 * ii, 3 * ii + 2, 3 * ii + 2, iu])
-    hv = lam_f * ca.vertcat(h_th.T, (k2 * G * r * c).T, k2 * r * r * ca.DM.ones(N, 1), k2 * wj * ca.DM.ones(n, 1))
-    o = np.lexsort((hr, hc))
-    H = ca.SX(ca.Sparsity.triplet(4 * N - 1, 4 * N - 1, hr[o].tolist(), hc[o].tolist()), hv[o.tolist()])
+    e = G * ca.sin(th) + r * al - ca.DM(sig.a).T
+    f = (ca.sumsqr(e) + problem.settings.jerk_weight * ca.sumsqr(U)) * h / T
+    if problem.settings.final_tilt_weight > 0:
+        f += problem.settings.final_tilt_weight * G ** 2 * (th[-1] - final_tilt_target(problem)) ** 2
     opts = dict(_IPOPT_QUIET)
     # a monotone barrier from a small start: fewer linear solves per iteration than the adaptive one
     opts.update({"ipopt.max_iter": problem.settings.max_iter, "ipopt.tol": 1e-10,
-                 "ipopt.acceptable_tol": 1e-7, "ipopt.mu_strategy": "monotone", "ipopt.mu_init": 1e-3,
-                 "ipopt.jac_c_constant": "yes", "ipopt.jac_d_constant": "yes",
-                 "grad_f": ca.Function("grad_f", [x, par], [f, grad], ["x", "p"], ["f", "grad_f_x"]),
-                 "jac_g": ca.Function("jac_g", [x, par], [g, _freeform_jacobian(N, h)], ["x", "p"],
-                                      ["g", "jac_g_x"]),
-                 "hess_lag": ca.Function("hess_lag", [x, par, lam_f, lam_g], [H],
-                                         ["x", "p", "lam_f", "lam_g"], ["hess_gamma_x_x"])})
-    # the oracle is an MX call of one SX function: nlpsol then has no large graph to analyse
-    xm = ca.MX.sym("x", x.numel())
-    fm, gm = ca.Function("fg", [x], [f, g])(xm)
-    solver = ca.nlpsol("freeform", "ipopt", {"x": xm, "f": fm, "g": gm}, opts)
+                 "ipopt.acceptable_tol": 1e-7, "ipopt.mu_strategy": "monotone", "ipopt.mu_init": 1e-3})
+    solver = ca.nlpsol("freeform", "ipopt", {"x": x, "f": f, "g": g}, opts)
     m = 1 - 1e-6
     # the stroke: for a pure tilt about the plate centre the six leg-length constraints hold exactly
     # on the tilt interval geometry.tilt_range (bisected on the closed-form legs, tested against the
