@@ -37,6 +37,7 @@ from .trapezoid import RateProfile
 
 _REFINE_SEARCH_PARAMS = 11   # counts this small get their knot times refined during the search
 _REFINE_MAX_PARAMS = 60      # the chosen count is refined (finite-difference Jacobian) up to this size
+_GUIDE_LOWPASS_HZ = 0.4     # [Hz] the smoothed guide for knot placement (below sqrt(g / r) / 2 pi)
 _PENALTY = 1e3       # weight of a limit's excess [residual units per rad or s]
 _SHRINK = 1 - 1e-6   # caps shrunk so the solver's tolerance cannot leak past them
 
@@ -347,11 +348,22 @@ def fit_auto(problem: Problem, w_ref: np.ndarray, target_rms: float, qp, theta_f
         nfev += ref.nfev
         return (ref.profile, ref.rms) if ref.rms < rms and _within_limits(problem, ref.profile) else (prof, rms)
 
+    guides = [w_ref]
+    if t.size > 12:
+        # the free form may swing the tilt at the cue model's unobservable frequency sqrt(g / r)
+        # (~0.6 Hz); knots placed on those swings miss the signal's own course, so a smoothed
+        # rate is a second guide (corners are placed better by the raw one)
+        from .signals import lowpass
+        guides.append(lowpass(np.asarray(w_ref, float), float(t[1] - t[0]), _GUIDE_LOWPASS_HZ))
+
+    def qp_fit(m, w):
+        tk = knot_times(t, w, m)
+        prof = rates_at_knots(problem, tk, np.interp(tk[1:-1], t, w_ref), qp, theta_final)
+        return prof, _rms(problem, prof) if _within_limits(problem, prof) else math.inf
+
     def at(m):
         if m not in fits:
-            tk = knot_times(t, w_ref, m)
-            prof = rates_at_knots(problem, tk, np.interp(tk[1:-1], t, w_ref), qp, theta_final)
-            fits[m] = (prof, _rms(problem, prof) if _within_limits(problem, prof) else math.inf)
+            fits[m] = min((qp_fit(m, w) for w in guides), key=lambda f: f[1])
             if refine_nfev > 0 and 3 * m + 2 <= _REFINE_SEARCH_PARAMS:   # small counts: knot times free
                 fits[m] = refine(*fits[m], refine_nfev)
         return fits[m][1]
