@@ -306,7 +306,7 @@ def run_batch(paths, methods=("baseline", "nlp", "freeform"), out_dir="batch_out
 
 def _cost_guess(previous: list[dict]):
     """Sort key: a task's previous wall time where known, else a per-method guess [s]."""
-    guess = {"baseline": 1.0, "freeform": 5.0, "nlp": 10.0, "mpc": 5.0}
+    guess = {"baseline": 1.0, "freeform": 5.0, "nlp": 10.0, "mpc": 5.0, "classic": 1.0}
     old = {(r.get("problem_path"), r.get("method")): r for r in previous}
 
     def cost(t: Task) -> float:

@@ -59,6 +59,8 @@ DETAIL_COLUMNS = [
     ("rate > 3°/s [s]", lambda c, e, m, r: _x(r.get("time_above_rotation_threshold_s")),
      "time_above_rotation_threshold_s"),
     ("MPC no-preview / full RMS", lambda c, e, m, r: _nopreview(r), "mpc_nopreview_rms_error_g"),
+    ("MPC no-preview / classic RMS", lambda c, e, m, r: _x(_causal_vs_classic(e["methods"])) if m == "mpc" else "—",
+     "mpc_nopreview_rms_error_g"),
     ("solve [s]", lambda c, e, m, r: _x(r.get("solve_time_s")), "solve_time_s"),
 ]
 
@@ -71,6 +73,15 @@ def _g(v) -> str:
 def _nopreview(row) -> str:
     full, none = to_float(row.get("rms_error_g")), to_float(row.get("mpc_nopreview_rms_error_g"))
     return f"{none / full:.3g}" if math.isfinite(none) and full > 0 else "—"
+
+
+def _causal_vs_classic(rows) -> float:
+    """MPC-without-preview RMS / classic RMS of one problem's rows (nan when either is missing)."""
+    c, m = rows.get("classic"), rows.get("mpc")
+    if c is None or m is None or c.get("status") in NOT_SOLVED or m.get("status") in NOT_SOLVED:
+        return math.nan
+    vc, vm = to_float(c.get("rms_error_g")), to_float(m.get("mpc_nopreview_rms_error_g"))
+    return vm / vc if vc > 0 and math.isfinite(vm) else math.nan
 
 
 def _table(header, cells) -> list[str]:
@@ -132,8 +143,14 @@ def _mpc_line(comp) -> list[str]:
                   and math.isfinite(to_float(r.get("mpc_nopreview_rms_error_g"))))
     if not loss:
         return []
-    return [f"- **mpc without preview** (a live driver holding the current value) vs full preview: RMS "
-            f"×{loss[len(loss) // 2]:.3g} median, worst ×{loss[-1]:.3g}, on {len(loss)} problems."]
+    out = [f"- **mpc without preview** (a live driver, the coming acceleration predicted) vs full preview: RMS "
+           f"×{loss[len(loss) // 2]:.3g} median, worst ×{loss[-1]:.3g}, on {len(loss)} problems."]
+    cc = sorted(x for x in (_causal_vs_classic(e["methods"]) for e in comp.problems) if math.isfinite(x))
+    if cc:
+        out.append(f"- **mpc without preview vs classic** (the classical tilt channel, causal, its natural frequency "
+                   f"tuned per problem): RMS ×{cc[len(cc) // 2]:.3g} median, worst ×{cc[-1]:.3g}; <= ×0.8 on "
+                   f"{sum(x <= 0.8 for x in cc)} of {len(cc)} problems.")
+    return out
 
 
 # ------------------------------------------------------------------------------------------
