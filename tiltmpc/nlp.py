@@ -176,13 +176,18 @@ def fit_trapezoid_nlp(problem: Problem) -> FitResult:
     segs = profile_to_segments(p)
     if not segs and np.max(np.abs(sig.a)) > 0:
         warnings.append("the fit is the neutral pose (no tilt)")
+    # the thesis method on the same signal, for the summary's baseline_rms_error_g (a contract key)
+    from .baseline import fit_baseline
+    base_rms = fit_baseline(problem).metrics.rms_error_g
+    if base_rms < rms_g:
+        warnings.append(f"NLP ({rms_g:.3e} g) did not improve on the baseline ({base_rms:.3e} g)")
     return finish(problem, "nlp", status, traj, segments=segs, profile=p, build_time_s=t_ff,
                   solve_time_s=time.perf_counter() - t_all, iterations=fit.refine_nfev, warnings=warnings,
                   extra={"n_segments": len(segs), "levels": fit.levels, "levels_tried": list(tried),
                          "start": f"free form at {ff_hz:.3g} Hz",
                          "free_form_rms_error_g": ff_rms / G, "free_form_rate_hz": ff_hz,
                          "ratio_to_free_form": ratio, "target_ratio": st.nlp_target_ratio,
-                         "target_met": bool(met), "free_form_time_s": t_ff})
+                         "target_met": bool(met), "free_form_time_s": t_ff, "baseline_rms_error_g": base_rms})
 
 
 # ------------------------------------------------------------------------------------------
