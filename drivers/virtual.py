@@ -18,6 +18,7 @@ LIS302DL-like white noise, 18 mg/digit quantisation and the +-2 g range.
 from __future__ import annotations
 
 import argparse
+import math
 import os
 import select
 import sys
