@@ -102,13 +102,15 @@ def start_virtual(seed: int = 0, platform: str | None = None, timeout: float = 1
 
 def execute(problem: Problem, out_dir, port: str | None = None, virtual: bool = False,
             cue_model: str = "physical", method: str | None = None, seed: int = 0,
-            cfg: DriverConfig = DriverConfig(), on_started=None, preview=None, live_config=None) -> RunResult:
+            cfg: DriverConfig = DriverConfig(), on_started=None, preview=None, live_config=None,
+            firmware: str | None = None) -> RunResult:
     """Fit, stream and measure one problem; writes run_log.jsonl, run_summary.json, run_plot.png.
 
     ``method`` "mpc" runs the MPC live (drivers.live_mpc: one step per setpoint, computed at its
-    deadline from the signal known so far plus ``preview`` or settings.mpc_preview)."""
-    if (port is None) == (not virtual):
-        raise ProblemError("give exactly one of port=DEVICE or virtual=True")
+    deadline from the signal known so far plus ``preview`` or settings.mpc_preview).
+    ``firmware`` "host" | "avr" runs the C firmware (drivers/firmware) instead of the virtual platform."""
+    if [port is not None, virtual, firmware is not None].count(True) != 1:
+        raise ProblemError("give exactly one of port=DEVICE, virtual=True or firmware='host'|'avr'")
     out = Path(out_dir)
     try:
         out.mkdir(parents=True, exist_ok=True)
@@ -128,6 +130,9 @@ def execute(problem: Problem, out_dir, port: str | None = None, virtual: bool = 
     proc = None
     if virtual:
         proc, port = start_virtual(seed, problem.platform.name)
+    elif firmware is not None:
+        from .firmware import start as start_firmware
+        proc, port = start_firmware(firmware, seed, problem.platform)
     stop = threading.Event()
     old = {}
     if threading.current_thread() is threading.main_thread():
@@ -168,7 +173,7 @@ def execute(problem: Problem, out_dir, port: str | None = None, virtual: bool = 
             summary["thesis_measured"] = problem.reference.measured
         from tiltmpc.report import plot_run
         plot_run(t, problem.signal.a, a_meas, problem.signal.dt, out / "run_plot.png",
-                 f"{problem.name}: measured on {'virtual platform' if virtual else port}")
+                 f"{problem.name}: measured on {'virtual platform' if virtual else f'{firmware} firmware' if firmware else port}")
     else:
         summary.update(rms_error_g_raw=None, rms_error_g_lowpass=None, max_abs_error_g_raw=None,
                        max_abs_error_g_lowpass=None)
@@ -204,7 +209,7 @@ def table(summary: dict) -> str:
 
 
 def run_command(problem_path, out_dir, port=None, virtual=False, yes=False, cue_model="physical",
-                method=None, seed=0, confirm=input, preview=None) -> int:
+                method=None, seed=0, confirm=input, preview=None, firmware=None) -> int:
     """CLI body of ``tiltmpc run``: returns the exit code."""
     problem = load_problem(problem_path)
     if port is not None and not yes:
@@ -217,7 +222,7 @@ def run_command(problem_path, out_dir, port=None, virtual=False, yes=False, cue_
             print("not confirmed; nothing sent")
             return 1
     r = execute(problem, out_dir, port=port, virtual=virtual, cue_model=cue_model, method=method, seed=seed,
-                preview=preview)
+                preview=preview, firmware=firmware)
     print(table(r.summary))
     if r.summary.get("mpc_live"):
         s = r.summary

@@ -130,6 +130,9 @@ def _add_run_parsers(sub) -> None:
     where = p.add_mutually_exclusive_group(required=True)
     where.add_argument("--port", help="serial device or pyserial URL (socket://host:port, loop://)")
     where.add_argument("--virtual", action="store_true", help="start the virtual platform on a pty")
+    where.add_argument("--firmware", choices=("host", "avr"), default=None,
+                       help="start the C controller firmware on a pty: host build, or the AVR ELF under simavr "
+                       "(built on demand)")
     p.add_argument("--out", required=True, help="output directory (run_log.jsonl, run_summary.json, plot)")
     p.add_argument("--yes", action="store_true", help="do not ask for confirmation before moving hardware")
     p.add_argument("--method", choices=METHODS, default=None, help="fit method (default: the problem's)")
@@ -140,7 +143,7 @@ def _add_run_parsers(sub) -> None:
                    "(default: the problem's settings.mpc_preview)")
     p.set_defaults(handler=lambda a: __import__("drivers.run", fromlist=["run_command"]).run_command(
         a.problem, a.out, port=a.port, virtual=a.virtual, yes=a.yes, cue_model=a.cue_model,
-        method=a.method, seed=a.seed, preview=a.preview))
+        method=a.method, seed=a.seed, preview=a.preview, firmware=a.firmware))
     v = sub.add_parser("virtual-platform", help="start the virtual platform alone (prints its device path)")
     from drivers.virtual import add_arguments, run_from_args
     add_arguments(v)

@@ -1,0 +1,82 @@
+"""The C controller firmware (drivers/firmware/, see its README.md): build on demand and start.
+
+``start(kind, seed, geometry)`` runs either the host build (the firmware core on this PC, its
+hardware the plant of drivers/virtual.py) or the ATmega2560 ELF under the simavr harness; both
+print the pty path on their first line, like ``tiltmpc virtual-platform``.
+"""
+from __future__ import annotations
+
+import math
+import shutil
+import subprocess
+import time
+from pathlib import Path
+
+from tiltmpc.errors import TiltMpcError
+
+HERE = Path(__file__).resolve().parent
+BUILD = HERE / "build"
+KINDS = ("host", "avr")
+APT = "apt-get install -y gcc-avr avr-libc simavr libsimavr-dev"
+# what each build needs: (file or program, Debian package)
+_NEEDS = {
+    "host": [("make", "make"), ("cc", "gcc")],
+    "avr": [("make", "make"), ("cc", "gcc"), ("avr-gcc", "gcc-avr"), ("/usr/lib/avr/include/avr/io.h", "avr-libc"),
+            ("/usr/include/simavr/sim_avr.h", "libsimavr-dev"), ("avr-size", "binutils-avr")],
+}
+BINARY = {"host": BUILD / "host" / "tiltmpc-fw-host", "avr": BUILD / "sim" / "tiltmpc-fw-sim"}
+
+
+class FirmwareError(TiltMpcError, RuntimeError):
+    """The firmware cannot be built or started (names the missing tool and its package)."""
+
+
+def missing(kind: str) -> list[tuple[str, str]]:
+    """(tool, Debian package) pairs the ``kind`` build needs and this machine lacks."""
+    if kind not in KINDS:
+        raise FirmwareError(f"firmware {kind!r} is not one of {KINDS}")
+    return [(t, pkg) for t, pkg in _NEEDS[kind] if not (Path(t).exists() if t.startswith("/") else shutil.which(t))]
+
+
+def build(kind: str) -> Path:
+    """``make -C drivers/firmware <kind>`` (incremental); returns the program to start."""
+    lack = missing(kind)
+    if lack:
+        pkgs = " ".join(sorted({p for _, p in lack}))
+        raise FirmwareError(f"--firmware {kind} needs {', '.join(t for t, _ in lack)} (Debian package(s) {pkgs}; "
+                            f"as root: apt-get install -y {pkgs})")
+    target = "host" if kind == "host" else "sim"
+    r = subprocess.run(["make", "-s", "-C", str(HERE), target], capture_output=True, text=True)
+    if r.returncode != 0:
+        tail = (r.stderr or r.stdout).strip().splitlines()[-5:]
+        raise FirmwareError(f"building the {kind} firmware failed (make -C {HERE} {target}): " + " | ".join(tail))
+    return BINARY[kind]
+
+
+def geometry_args(geometry) -> list[str]:
+    """The plant's geometry on the command line of both builds (SI, angles in degrees)."""
+    g = geometry
+    vals = {"--base-radius": g.base_radius, "--top-radius": g.top_radius,
+            "--base-sep-deg": math.degrees(g.base_separation), "--top-sep-deg": math.degrees(g.top_separation),
+            "--home-height": g.home_height, "--head-height": g.head_height, "--leg-min": g.leg_min,
+            "--leg-max": g.leg_max, "--vmax": g.max_leg_speed}
+    return [x for k, v in vals.items() for x in (k, repr(float(v)))]
+
+
+def start(kind: str, seed: int = 0, geometry=None, extra: list[str] | None = None, timeout: float = 10.0):
+    """Build if needed and start the firmware on a pty; returns (process, device path)."""
+    from tiltmpc.geometry import PlatformGeometry
+    prog = build(kind)
+    cmd = [str(prog), "--seed", str(int(seed)), *geometry_args(geometry or PlatformGeometry()), *(extra or [])]
+    if kind == "avr":
+        cmd += ["--elf", str(BUILD / "avr" / "tiltmpc-fw.elf")]
+    # its own session: a terminal Ctrl-C reaches the driver only (it brings the platform home first)
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, text=True, start_new_session=True)
+    end = time.monotonic() + timeout
+    line = ""
+    while not line and time.monotonic() < end and proc.poll() is None:
+        line = proc.stdout.readline().strip()
+    if not line.startswith("/dev/"):
+        proc.kill()
+        raise FirmwareError(f"the {kind} firmware did not report its device path (got {line!r})")
+    return proc, line

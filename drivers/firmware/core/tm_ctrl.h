@@ -1,0 +1,102 @@
+/* Controller side of drivers/PROTOCOL.md: receiver, state machine, watchdog, setpoint
+ * checks, tracking law and telemetry, in fixed point.
+ *
+ * Units (all integers): lengths um (int32), velocities um/s (int32), times us (uint32,
+ * modulo 2^32, compared by wrap-safe differences), accelerations mg (int16), gain kp in 1/s.
+ * Products that can exceed 32 bits (velocity x time) use int64.  No floating point, no
+ * dynamic allocation; the time per received byte and per control tick is bounded (no loop
+ * depends on the data but the fixed-length frame walk of <= TM_MAX_FRAME bytes).
+ *
+ * The core never touches hardware: tm_ctrl_tick() takes the sensor readings and returns the
+ * drive command; frames to send go to a byte ring the HAL drains.
+ */
+#ifndef TM_CTRL_H
+#define TM_CTRL_H
+
+#include <stdbool.h>
+#include <stdint.h>
+
+#include "tm_proto.h"
+
+#define TM_LEGS 6
+#define TM_TX_RING 256u             /* power of two: uint8_t indices wrap by themselves */
+
+typedef struct {
+    int32_t leg_min_um, leg_max_um;  /* soft stroke, as setpoints are checked (1 um tolerance included) */
+    int32_t home_um;                 /* home leg length */
+    int32_t park_um;                 /* PARKING goal (leg_min + 5 mm) */
+    int32_t vmax_um_s;               /* leg speed limit */
+    int32_t homing_um_s;             /* HOMING / PARKING speed (50 mm/s) */
+    int32_t tracking_tol_um;         /* |L_ref - L| beyond this latches TRACKING (20 mm) */
+    int32_t kp_per_s;                /* position gain (8 1/s) */
+    uint32_t tick_us;                /* control period (1000 us) */
+    uint32_t boot_us;                /* BOOT -> IDLE (50 ms) */
+    uint32_t link_timeout_us;        /* no valid frame in READY/HOMING (500 ms) */
+    uint32_t watchdog_max_us;        /* cap on a setpoint's validity (150 ms) */
+    uint8_t telemetry_every;         /* ticks per TELEMETRY frame (10) */
+} tm_config;
+
+/* what the drives do this tick */
+typedef enum { TM_DRIVE_OFF = 0, TM_DRIVE_VELOCITY, TM_DRIVE_BRAKE } tm_drive_mode;
+
+typedef struct {
+    int32_t pos_um[TM_LEGS];
+    int32_t vel_um_s[TM_LEGS];
+    uint8_t endstops;                /* bit i: leg i at its mechanical stop */
+    bool estop_input;                /* the hardware e-stop input is active */
+    int16_t accel_mg[3];             /* mean specific force over the last telemetry period */
+} tm_sensors;
+
+typedef struct {
+    tm_drive_mode mode;
+    int32_t u_um_s[TM_LEGS];         /* velocity commands, |u| <= vmax (mode VELOCITY) */
+} tm_drive;
+
+typedef struct {
+    volatile uint8_t head, tail;     /* producer: core (main loop); consumer: HAL (may be an ISR) */
+    uint8_t data[TM_TX_RING];
+} tm_ring;
+
+typedef struct {
+    uint32_t t_rx_us, period_us, valid_us;
+    int32_t v[TM_LEGS], target[TM_LEGS];
+} tm_active_setpoint;
+
+typedef struct {
+    tm_config cfg;
+    uint8_t state;
+    uint16_t faults;
+    uint32_t now_us;
+    uint32_t ticks;
+    uint32_t boot_at_us, last_rx_us, enabled_at_us;
+    int32_t hold[TM_LEGS], goal[TM_LEGS];
+    bool have_sp;
+    tm_active_setpoint sp;
+    /* receiver */
+    uint8_t rx[TM_MAX_FRAME];
+    uint8_t rx_len;
+    uint8_t scratch[TM_MAX_FRAME];
+    bool have_seq;
+    uint32_t last_seq;
+    uint32_t rejected[TM_REJ_COUNT];
+    uint32_t accepted, lost, resets;
+    /* sender */
+    uint32_t tx_seq;
+    uint32_t tx_dropped;
+    tm_ring tx;
+    tm_sensors last;                 /* sensor readings of the last tick */
+    void (*drives_off)(void);        /* optional: cut the drives at once (ESTOP from a frame) */
+} tm_ctrl;
+
+void tm_config_defaults(tm_config *cfg);
+void tm_ctrl_init(tm_ctrl *c, const tm_config *cfg, uint32_t now_us);
+/* one received byte at controller time now_us (frames are acted on at their delimiter) */
+void tm_ctrl_rx_byte(tm_ctrl *c, uint8_t byte, uint32_t now_us);
+/* one control tick at now_us with this tick's sensor readings -> the drive command */
+void tm_ctrl_tick(tm_ctrl *c, const tm_sensors *s, uint32_t now_us, tm_drive *out);
+/* bytes waiting to be sent; pop one (returns -1 when empty) */
+int tm_ring_pop(tm_ring *r);
+uint8_t tm_ring_used(const tm_ring *r);
+uint32_t tm_rejected_total(const tm_ctrl *c);   /* all reasons but replay */
+
+#endif
