@@ -19,8 +19,12 @@ $(B)/host/tiltmpc-fw-host: $(CORE) $(CORE_H) hal/host/main.c sim/plant.c sim/pla
 	@mkdir -p $(dir $@)
 	$(CC) $(CFLAGS) $(WARN) -Wno-conversion -o $@ $(CORE) hal/host/main.c sim/plant.c -lm
 
+PYTHON   ?= $(firstword $(abspath $(wildcard ../../.venv/bin/python)) python3)
+# vectors are generated from drivers/protocol.py at every run (one source of truth); the C
+# side's own frames go to $(B)/emit.txt for the Python decoder (tests/test_firmware.py)
 test: $(B)/test/test_core
-	$(B)/test/test_core tests/vectors
+	cd ../.. && $(PYTHON) drivers/firmware/tests/gen_vectors.py drivers/firmware/$(B)/vectors
+	$(B)/test/test_core $(B)/vectors --emit $(B)/emit.txt
 $(B)/test/test_core: $(CORE) $(CORE_H) tests/test_core.c
 	@mkdir -p $(dir $@)
 	$(CC) $(CFLAGS) $(WARN) -fsanitize=address,undefined -fno-sanitize-recover=all -o $@ $(CORE) tests/test_core.c

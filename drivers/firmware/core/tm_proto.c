@@ -7,9 +7,13 @@ uint16_t tm_crc16(const uint8_t *data, size_t n)
      * 8 shifts per byte keep the flash use small on an AVR; 70 bytes take ~6k cycles) */
     uint16_t crc = 0xFFFFu;
     for (size_t i = 0; i < n; i++) {
-        crc ^= (uint16_t)((uint16_t)data[i] << 8);
-        for (uint8_t b = 0; b < 8; b++)
-            crc = (crc & 0x8000u) ? (uint16_t)((crc << 1) ^ 0x1021u) : (uint16_t)(crc << 1);
+        crc = (uint16_t)(crc ^ (uint16_t)(data[i] << 8));
+        for (uint8_t b = 0; b < 8; b++) {
+            uint16_t top = crc & 0x8000u;
+            crc = (uint16_t)(crc << 1);
+            if (top)
+                crc = (uint16_t)(crc ^ 0x1021u);
+        }
     }
     return crc;
 }
