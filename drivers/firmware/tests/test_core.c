@@ -455,8 +455,11 @@ static void emit(const char *path)
         int n = tm_payload_len(type);
         for (int i = 0; i < n; i++)
             pl[i] = (uint8_t)rnd();
+        if (type == TM_SETPOINT)                       /* lengths on the wire are >= 0 */
+            for (int i = 0; i < TM_LEGS; i++) pl[35 + 4 * i] &= 0x7F;
         if (type == TM_COMMAND) { pl[1] = pl[2] = pl[3] = 0; }
-        if (type == TM_TELEMETRY) { pl[1] = pl[66] = pl[67] = 0; pl[60] |= 1; }
+        if (type == TM_TELEMETRY) { pl[1] = pl[66] = pl[67] = 0;            /* protocol.py clips accel to +-32.767 m/s^2 */
+            for (int a = 0; a < 3; a++) tm_put_u16(pl + 60 + 2 * a, (uint16_t)(int16_t)(rnd() % 6001 - 3000)); }
         if (type == TM_ACK) { pl[5] = pl[6] = pl[7] = 0; }
         if (type == TM_NAK) { pl[6] = pl[7] = 0; }
         uint32_t seq = rnd(), ts = rnd();

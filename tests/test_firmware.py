@@ -1,0 +1,388 @@
+"""The C firmware (drivers/firmware): its unit tests and the shared vectors, its frames in the
+Python decoder, and the virtual platform's fault tests run in real time over a pty against
+both controllers (``virtual``: drivers.virtual in its own process; ``host``: the C core built
+for this PC with the same plant), so the host driver cannot tell them apart."""
+import json
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from drivers import firmware as fw
+from drivers import protocol as p
+from drivers.transport import open_transport
+from tiltmpc.geometry import PlatformGeometry
+
+GEOM = PlatformGeometry()
+HOME = GEOM.home_length
+LACKS_HOST = fw.missing("host")
+needs_cc = pytest.mark.skipif(bool(LACKS_HOST), reason=f"no C toolchain: {LACKS_HOST} missing (Debian: "
+                              "apt-get install -y gcc make)")
+# drivers.virtual before the rejection-rule fix: an echoed frame moves its sequence baseline and a
+# replayed ESTOP is not honoured (the C core implements the rule; the drivers branch fixes Python)
+VIRTUAL_PENDING = "drivers.virtual: rejection rule fix pending (drivers branch)"
+
+
+@pytest.fixture(scope="module")
+def c_tests():
+    """``make -C drivers/firmware test``: vectors from drivers/protocol.py, C unit tests, emitted frames."""
+    if LACKS_HOST:
+        pytest.skip(f"no C toolchain: {LACKS_HOST} missing")
+    r = subprocess.run(["make", "-s", "-C", str(fw.HERE), "test", f"PYTHON={sys.executable}"],
+                       capture_output=True, text=True)
+    return r, fw.BUILD / "emit.txt"
+
+
+def test_c_unit_tests_pass_on_the_shared_vectors(c_tests):
+    r, _ = c_tests
+    assert r.returncode == 0, r.stdout[-2000:] + r.stderr[-3000:]
+    n_dec = int(r.stdout.split("decode vectors: ")[1].split()[0])
+    n_str = int(r.stdout.split("stream vectors: ")[1].split()[0])
+    assert n_dec > 3000 and n_str > 200 and ", 0 failed" in r.stdout
+
+
+def test_c_encoded_frames_decode_in_python(c_tests):
+    _, emit = c_tests
+    enc = ctl = 0
+    dec = p.Decoder()
+    for line in emit.read_text().splitlines():
+        kind, hexframe, *f = line.split()
+        raw = bytes.fromhex(hexframe)
+        if kind == "enc":
+            fr = p.decode(raw[:-1])
+            assert raw[-1] == 0 and [fr.type, fr.flags, fr.seq, fr.timestamp_us] == [int(x) for x in f[:4]]
+            assert p.cobs_decode(raw[:-1])[12:-2].hex() == (f[4] if f[4] != "-" else "")
+            assert p.encode(fr.message, fr.seq, fr.timestamp_us, fr.flags) == raw    # same bytes both ways
+            enc += 1
+            continue
+        v = [int(x) for x in f]
+        frames = dec.feed(raw)
+        tel = [x for x in frames if x.type == p.TELEMETRY]
+        assert frames and dec.rejected_total == 0
+        for t in tel:   # the controller's telemetry carries exactly the sensor values it was given
+            m = t.message
+            assert (m.state, m.faults, m.last_seq, m.rx_rejected, m.rx_replayed) == tuple(v[:5])
+            assert np.allclose(np.array(m.positions) / p.UM, v[5:11], atol=1e-3)
+            assert np.allclose(np.array(m.velocities) / p.UM, v[11:17], atol=1e-3)
+            assert np.allclose(np.array(m.accel) / p.MG, v[17:20], atol=1e-3)
+            assert t.timestamp_us == v[20]
+        ctl += 1
+    assert enc == 200 and ctl >= 3 and dec.resets == 0 and dec.lost == 0
+
+
+# -- real-time fault tests over a pty, against both controllers ------------------------------
+def _start(kind):
+    if kind == "virtual":
+        from drivers.run import start_virtual
+        return start_virtual(seed=5)
+    if fw.missing(kind):
+        pytest.skip(f"{kind} firmware: {fw.missing(kind)} missing")
+    return fw.start(kind, seed=5)
+
+
+@pytest.fixture(scope="module", params=["virtual", "host"])
+def controller(request):
+    proc, dev = _start(request.param)
+    yield request.param, dev
+    proc.terminate()
+    proc.wait(5)
+
+
+class Session:
+    """A minimal real-time host: numbered frames, a reader thread, optional 10 Hz heartbeats."""
+
+    def __init__(self, dev):
+        self.tr = open_transport(dev)
+        time.sleep(0.05)
+        self.tr.port.reset_input_buffer()     # telemetry queued while no host was attached
+        self.dec = p.Decoder()
+        self.seq, self.first = 0, True
+        self.frames, self.raw_in = [], bytearray()
+        self.lock = threading.Lock()
+        self.keepalive = True
+        self.echo = False
+        self._stop = threading.Event()
+        self.send(p.Heartbeat())              # the session start (SEQ_RESET): never replayed below
+        self.threads = [threading.Thread(target=f, daemon=True) for f in (self._read, self._beat)]
+        for t in self.threads:
+            t.start()
+
+    def _read(self):
+        while not self._stop.is_set():
+            data = self.tr.read()
+            if not data:
+                continue
+            if self.echo:                    # an echoing link: the controller hears itself
+                self.tr.write(data)
+            with self.lock:
+                self.raw_in += data
+                self.frames += [(time.monotonic(), f) for f in self.dec.feed(data)]
+
+    def _beat(self):
+        while not self._stop.wait(0.1):
+            if self.keepalive:
+                self.send(p.Heartbeat())
+
+    def frame(self, msg, seq=None, flags=0) -> bytes:
+        with self.lock:
+            if seq is None:
+                self.seq += 1
+                seq = self.seq
+            flags |= p.FLAG_SEQ_RESET if self.first else 0
+            self.first = False
+            return p.encode(msg, seq, 0, flags)
+
+    def send(self, msg) -> bytes:
+        f = self.frame(msg)
+        self.tr.write(f)
+        return f
+
+    def write(self, raw: bytes):
+        self.tr.write(raw)
+
+    def telemetry(self):
+        with self.lock:
+            return [(f.timestamp_us * 1e-6, f.message) for _, f in self.frames if f.type == p.TELEMETRY]
+
+    def replies(self):
+        with self.lock:
+            return [f.message for _, f in self.frames if f.type in (p.ACK, p.NAK)]
+
+    @property
+    def tel(self):
+        t = self.telemetry()
+        return t[-1][1] if t else None
+
+    def wait(self, pred, timeout=3.0) -> bool:
+        """Until the latest telemetry satisfies pred (only telemetry sent after the last reply
+        counts: the reply to a command precedes the telemetry of its effect on the wire)."""
+        end = time.monotonic() + timeout
+        while time.monotonic() < end:
+            with self.lock:
+                after_reply = next((i for i in range(len(self.frames) - 1, -1, -1)
+                                    if self.frames[i][1].type in (p.ACK, p.NAK)), -1)
+                last = self.frames[-1][1] if self.frames else None
+                t = last.message if last is not None and last.type == p.TELEMETRY and \
+                    len(self.frames) - 1 > after_reply else None
+            if t is not None and pred(t):
+                return True
+            time.sleep(0.005)
+        return False
+
+    def command(self, cmd):
+        """Send a COMMAND and wait for its reply (ACK or NAK), which is returned."""
+        seq = p.decode(self.send(p.Command(cmd))[:-1]).seq
+        end = time.monotonic() + 1.0
+        while time.monotonic() < end:
+            r = [m for m in self.replies() if m.seq == seq]
+            if r:
+                return r[0]
+            time.sleep(0.002)
+        raise AssertionError(f"no reply to command {cmd} (seq {seq})")
+
+    def next_tel(self):
+        n = len(self.telemetry())
+        assert self.wait(lambda t: len(self.telemetry()) > n + 1, 1.0)
+        return self.tel
+
+    def ready_at_home(self):
+        assert self.wait(lambda t: t.state != p.BOOT and t.last_seq >= 1), "no telemetry"
+        if self.tel.state in (p.FAULT, p.ESTOP):
+            self.command(p.CMD_CLEAR_FAULT)
+            assert self.wait(lambda t: t.state in (p.READY, p.IDLE))
+        if self.tel.state == p.PARKING:
+            assert self.wait(lambda t: t.state == p.IDLE, 5.0)
+        if not (self.tel.state == p.READY and np.allclose(self.tel.positions, HOME, atol=1e-3)):
+            r = self.command(p.CMD_HOME)
+            assert isinstance(r, p.Ack), r
+            assert self.wait(lambda t: t.state == p.READY and np.allclose(t.positions, HOME, atol=1e-3), 6.0), \
+                self.tel
+
+    def stream(self, lengths, rate=20.0, valid_periods=2.5) -> list[int]:
+        """Setpoints on absolute deadlines; returns their seqs."""
+        T, t0, seqs = 1.0 / rate, time.monotonic(), []
+        for k in range(len(lengths) - 1):
+            while time.monotonic() < t0 + k * T:
+                time.sleep(0.0005)
+            v = (lengths[k + 1] - lengths[k]) / T
+            f = self.send(p.Setpoint(velocities=tuple(v), targets=tuple(lengths[k + 1]), period=T,
+                                     valid=valid_periods * T))
+            seqs.append(p.decode(f[:-1]).seq)
+        return seqs
+
+    def close(self):
+        self.keepalive = False
+        self._stop.set()
+        for t in self.threads:
+            t.join(2.0)
+        self.tr.close()
+
+
+@pytest.fixture
+def session(controller):
+    s = Session(controller[1])
+    yield s
+    s.close()
+
+
+def _enable(s):
+    s.command(p.CMD_ENABLE)
+    assert s.wait(lambda t: t.state == p.RUNNING, 1.0), (s.tel, s.replies()[-3:])
+
+
+def test_watchdog_latches_and_stops_within_200ms(session):
+    s = session
+    s.ready_at_home()
+    _enable(s)
+    s.keepalive = False                 # only setpoints move last_seq now
+    th = 0.06 * np.sin(np.linspace(0, np.pi, 21))           # a 1 s roll hump at 20 Hz
+    s.stream(GEOM.leg_lengths_tilt(th))
+    assert s.wait(lambda t: t.state == p.FAULT and not any(t.velocities), 1.0), s.tel
+    s.keepalive = True
+    tel = s.telemetry()
+    j = next(i for i, (_, m) in enumerate(tel) if m.state == p.FAULT)
+    # the last setpoint taken before the fault (the stream's last, or an earlier one if this loaded
+    # machine stalled the stream past its validity) and the telemetry before it was received
+    last = tel[j - 1][1].last_seq
+    k = next(i for i, (_, m) in enumerate(tel) if m.last_seq >= last)
+    t_before = tel[k - 1][0]
+    stop_t = next(ts for ts, m in tel[j:] if not any(m.velocities))
+    assert tel[j][1].faults & p.F_WATCHDOG
+    # validity 2.5 periods = 125 ms (+ 1 ms tick), then braking at 4 m/s^2 (PROTOCOL.md 3); t_rx lies
+    # within the 10 ms before telemetry k and each event is seen at the next 10 ms telemetry
+    assert tel[j][0] - t_before <= 0.126 + 0.020 and stop_t - t_before <= 0.200 + 0.020
+    L = np.array(s.tel.positions)
+    time.sleep(0.4)                                          # heartbeats go on: the fault stays latched
+    assert s.tel.state == p.FAULT and np.allclose(s.tel.positions, L, atol=2e-6)
+    s.command(p.CMD_CLEAR_FAULT)
+    assert s.wait(lambda t: t.state == p.READY and t.faults == 0, 1.0)
+
+
+def test_estop_cuts_the_drives_at_once_and_needs_rehome(session):
+    s = session
+    s.ready_at_home()
+    s.command(p.CMD_PARK)                                    # legs moving at 50 mm/s toward park
+    assert s.wait(lambda m: m.state == p.PARKING and np.all(np.abs(m.velocities) > 0.03), 1.0), s.tel
+    r = s.command(p.CMD_ESTOP)
+    assert isinstance(r, p.Ack)
+    assert s.wait(lambda m: True, 0.5)
+    m = s.tel
+    assert m.state == p.ESTOP and m.faults & p.F_ESTOP and not any(m.velocities)   # zero in the first ESTOP telemetry
+    assert s.command(p.CMD_HOME) == p.Nak(s.seq, p.COMMAND, p.NAK_BAD_STATE)
+    s.command(p.CMD_CLEAR_FAULT)
+    assert s.wait(lambda m: m.state == p.IDLE and m.faults == 0, 1.0)
+
+
+def test_replayed_estop_is_still_honoured(session, controller):
+    if controller[0] == "virtual":
+        pytest.xfail(VIRTUAL_PENDING)
+    s = session
+    s.ready_at_home()
+    old = s.frame(p.Command(p.CMD_ESTOP), seq=1)               # an authentic ESTOP with a stale seq
+    before = s.next_tel()
+    s.write(old)
+    assert s.wait(lambda m: m.state == p.ESTOP, 0.5)
+    assert s.tel.rx_replayed == before.rx_replayed + 1 and s.tel.last_seq == before.last_seq or \
+        s.tel.last_seq > before.last_seq                      # heartbeats go on; the stale seq is not taken
+    s.command(p.CMD_CLEAR_FAULT)
+    assert s.wait(lambda m: m.state == p.IDLE, 1.0)
+
+
+def test_replayed_and_corrupted_frames_counted_not_acted_on(session):
+    s = session
+    s.ready_at_home()
+    enable = s.send(p.Command(p.CMD_ENABLE))
+    assert s.command(p.CMD_DISABLE) == p.Ack(s.seq, p.COMMAND)   # within the 150 ms ENABLE allows
+    assert p.Ack(s.seq - 1, p.COMMAND) in s.replies()
+    assert s.wait(lambda t: t.state == p.READY, 1.0)
+    s.keepalive = False
+    before = s.next_tel()
+    s.write(enable)                                           # replay: an old seq
+    bad = bytearray(s.frame(p.Command(p.CMD_ENABLE)))
+    bad[6] ^= 0x04                                            # corrupted
+    s.write(bytes(bad))
+    s.write(s.frame(p.Command(p.CMD_ENABLE))[:9] + b"\x00")   # truncated
+    after = s.next_tel()
+    s.keepalive = True
+    assert after.state == p.READY                             # none of them enabled the controller
+    assert after.rx_replayed == before.rx_replayed + 1 and after.rx_rejected == before.rx_rejected + 2
+    assert after.last_seq == before.last_seq
+    s.send(p.Heartbeat())                                     # the link goes on after the junk
+    assert s.wait(lambda t: t.last_seq == s.seq, 0.5)
+
+
+def test_out_of_stroke_and_overspeed_setpoints_nak_and_not_applied(session):
+    s = session
+    s.ready_at_home()
+    _enable(s)
+    bad = np.full(6, HOME)
+    bad[2] = GEOM.leg_max + 0.001
+    f1 = s.send(p.Setpoint(velocities=(0.0,) * 6, targets=tuple(bad)))
+    f2 = s.send(p.Setpoint(velocities=(0.0,) * 5 + (0.12,), targets=(HOME,) * 6))
+    assert s.wait(lambda t: len(s.replies()) >= 3, 0.5)
+    naks = [m for m in s.replies() if isinstance(m, p.Nak)]
+    assert p.Nak(p.decode(f1[:-1]).seq, p.SETPOINT, p.NAK_OUT_OF_STROKE) in naks
+    assert p.Nak(p.decode(f2[:-1]).seq, p.SETPOINT, p.NAK_OVERSPEED) in naks
+    # no setpoint was taken: the watchdog (150 ms after ENABLE) stops it, legs never moved
+    assert s.wait(lambda t: t.state == p.FAULT, 1.0) and s.tel.faults & p.F_WATCHDOG
+    assert np.allclose(s.tel.positions, HOME, atol=0.6e-3)
+
+
+def test_echo_of_own_telemetry_is_ignored(session, controller):
+    if controller[0] == "virtual":
+        pytest.xfail(VIRTUAL_PENDING)
+    s = session
+    s.ready_at_home()
+    before = s.next_tel()
+    s.echo = True                                             # the link echoes: controller hears itself
+    time.sleep(0.8)                                           # > 500 ms: heartbeats must still count
+    s.echo = False
+    after = s.next_tel()
+    assert after.state == p.READY                             # not PARKING: the host's frames still count
+    assert after.rx_rejected - before.rx_rejected >= 60       # ~10 ms telemetry echoed, each rejected
+    assert after.last_seq == s.seq or after.last_seq == s.seq - 1
+
+
+def test_blackout_in_ready_parks_then_idles(session):
+    s = session
+    s.ready_at_home()
+    time.sleep(0.3)                                           # a few heartbeats first
+    s.keepalive = False
+    assert s.wait(lambda t: t.state == p.PARKING, 1.5)
+    tel = s.telemetry()
+    last_hb = next(i for i, (_, m) in enumerate(tel) if m.last_seq == tel[-1][1].last_seq)
+    assert last_hb > 0, "the last heartbeat was not seen arriving"
+    t_park = next(ts for ts, m in tel if m.state == p.PARKING)
+    # 500 ms link timeout after the last frame, received within the 10 ms before telemetry last_hb
+    assert 0.49 <= t_park - tel[last_hb - 1][0] <= 0.52
+    assert s.wait(lambda t: t.state == p.IDLE, 4.0)
+    assert np.allclose(s.tel.positions, GEOM.leg_min + 0.005, atol=0.6e-3) and not any(s.tel.velocities)
+    s.keepalive = True
+
+
+# -- the host driver against the host firmware -----------------------------------------------
+@needs_cc
+def test_e2e_exp1_on_host_firmware(tmp_path):
+    # done-when of issue 16 / thesis Table II.2: measured 0.3E-2 g RMS after the 1 Hz low-pass
+    from drivers.run import execute
+    from tiltmpc.problem import load_problem
+
+    path = Path(__file__).resolve().parent.parent / "problems" / "thesis" / "exp1_benchmark.toml"
+    res = execute(load_problem(path), tmp_path, firmware="host")
+    s = json.loads((tmp_path / "run_summary.json").read_text())
+    assert res.drive.exit_code == 0, res.drive.reason
+    assert s["rms_error_g_lowpass"] <= 0.3e-2
+    assert s["counters"]["telemetry_lost"] == 0 and s["counters"]["naks"] == 0
+    assert s["counters"]["controller_rx_rejected"] == 0 and s["counters"]["controller_rx_replayed"] == 0
+
+
+def test_missing_toolchain_is_named(monkeypatch):
+    monkeypatch.setattr(fw.shutil, "which", lambda name: None)
+    with pytest.raises(fw.FirmwareError, match=r"avr-gcc.*gcc-avr"):
+        fw.build("avr")
+    with pytest.raises(fw.FirmwareError, match=r"not one of"):
+        fw.build("arm")
