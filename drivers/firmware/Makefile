@@ -31,3 +31,21 @@ $(B)/test/test_core: $(CORE) $(CORE_H) tests/test_core.c
 
 clean:
 	rm -rf $(B)
+
+# ---------------------------------------------------------------- AVR (ATmega2560)
+AVR_CC    = avr-gcc
+AVR_FLAGS = -mmcu=atmega2560 -DF_CPU=16000000UL -O2 -std=c99 -Wall -Wextra -ffunction-sections \
+            -fdata-sections -Wl,--gc-sections -g
+avr: $(B)/avr/tiltmpc-fw.elf
+	avr-size --mcu=atmega2560 -C $< 2>/dev/null || avr-size $<
+$(B)/avr/tiltmpc-fw.elf: $(CORE) $(CORE_H) hal/avr/main.c hal/avr/board.h Makefile
+	@mkdir -p $(dir $@)
+	$(AVR_CC) $(AVR_FLAGS) -o $@ $(CORE) hal/avr/main.c
+	avr-objcopy -O ihex -R .eeprom $@ $(B)/avr/tiltmpc-fw.hex
+
+# ---------------------------------------------------------------- simavr harness
+SIM_LIBS  = $(shell pkg-config --libs simavr 2>/dev/null || echo -lsimavr) -lm
+sim: $(B)/sim/tiltmpc-fw-sim $(B)/avr/tiltmpc-fw.elf
+$(B)/sim/tiltmpc-fw-sim: sim/harness.c sim/plant.c sim/plant.h core/tm_proto.c hal/avr/board.h
+	@mkdir -p $(dir $@)
+	$(CC) $(CFLAGS) -std=c99 -Wall -Wextra -o $@ sim/harness.c sim/plant.c core/tm_proto.c $(SIM_LIBS)

@@ -172,6 +172,13 @@ static uint8_t command(tm_ctrl *c, uint8_t cmd)
     }
 }
 
+/* v [um/s] x t [us] -> nm in 32 bits (|v| <= 1.05 vmax <= 2.1e6 um/s, t <= 1 s; error < 1 nm) */
+static int32_t v_times_t_nm(int32_t v, uint32_t t_us)
+{
+    int32_t ms = (int32_t)(t_us / 1000u), us = (int32_t)(t_us % 1000u);
+    return v * ms + (v * us) / 1000;
+}
+
 /* PROTOCOL.md 3: refused (NAK) unless RUNNING, targets in the stroke, |v| <= 1.05 vmax and
  * period, validity in (0, 1] s.  Nothing is stored unless every check passed. */
 static uint8_t setpoint(tm_ctrl *c, const uint8_t *pl)
@@ -197,6 +204,15 @@ static uint8_t setpoint(tm_ctrl *c, const uint8_t *pl)
         reason = TM_NAK_BAD_VALUE;
     if (reason)
         return reason;
+    for (int i = 0; i < TM_LEGS; i++) {
+        int32_t back = v_times_t_nm(sp.v[i], sp.period_us);                 /* v P [nm] */
+        int32_t step = v_times_t_nm(sp.v[i], c->cfg.tick_us);               /* v dt [nm] */
+        sp.ref_um[i] = sp.target[i] - back / 1000;
+        sp.ref_nm[i] = (int16_t)-(back % 1000);
+        if (sp.ref_nm[i] < 0) { sp.ref_nm[i] = (int16_t)(sp.ref_nm[i] + 1000); sp.ref_um[i]--; }
+        sp.inc_um[i] = step / 1000;
+        sp.inc_nm[i] = (int16_t)(step % 1000);
+    }
     sp.t_rx_us = c->now_us;
     if (sp.valid_us > c->cfg.watchdog_max_us)
         sp.valid_us = c->cfg.watchdog_max_us;
@@ -268,12 +284,6 @@ void tm_ctrl_rx_byte(tm_ctrl *c, uint8_t byte, uint32_t now_us)
 static int32_t clip(int32_t x, int32_t lim) { return x > lim ? lim : x < -lim ? -lim : x; }
 static int32_t iabs(int32_t x) { return x < 0 ? -x : x; }
 
-/* v [um/s] x t [us] -> um without 64-bit arithmetic (|v| <= 1.05 vmax, t <= 1 s; error < 2 um) */
-static int32_t v_times_t(int32_t v, uint32_t t_us)
-{
-    int32_t ms = (int32_t)(t_us / 1000u), us = (int32_t)(t_us % 1000u);
-    return (v * ms) / 1000 + (v * us) / 1000000;
-}
 
 static bool running(tm_ctrl *c, const tm_sensors *s, int32_t *u)
 {
@@ -287,17 +297,25 @@ static bool running(tm_ctrl *c, const tm_sensors *s, int32_t *u)
             u[i] = k->kp_per_s * (c->hold[i] - s->pos_um[i]);
         return true;
     }
-    const tm_active_setpoint *sp = &c->sp;
+    tm_active_setpoint *sp = &c->sp;
     uint32_t tau = c->now_us - sp->t_rx_us;
     if (tau > sp->valid_us) {
         fault(c, TM_F_WATCHDOG);
         return false;
     }
-    uint32_t rest = tau < sp->period_us ? sp->period_us - tau : 0;
-    int32_t ref[TM_LEGS], worst = 0;
+    bool within = tau < sp->period_us;
+    int32_t worst = 0;
     for (int i = 0; i < TM_LEGS; i++) {
-        ref[i] = sp->target[i] - v_times_t(sp->v[i], rest);
-        int32_t e = iabs(ref[i] - s->pos_um[i]);
+        if (within) {                                /* L_ref(tau) = target - v (P - tau) */
+            sp->ref_um[i] += sp->inc_um[i];
+            sp->ref_nm[i] = (int16_t)(sp->ref_nm[i] + sp->inc_nm[i]);
+            if (sp->ref_nm[i] >= 1000) { sp->ref_nm[i] = (int16_t)(sp->ref_nm[i] - 1000); sp->ref_um[i]++; }
+            else if (sp->ref_nm[i] < 0) { sp->ref_nm[i] = (int16_t)(sp->ref_nm[i] + 1000); sp->ref_um[i]--; }
+        } else {
+            sp->ref_um[i] = sp->target[i];
+            sp->ref_nm[i] = 0;
+        }
+        int32_t e = iabs(sp->ref_um[i] - s->pos_um[i]);
         worst = e > worst ? e : worst;
     }
     if (worst > k->tracking_tol_um) {
@@ -306,7 +324,7 @@ static bool running(tm_ctrl *c, const tm_sensors *s, int32_t *u)
     }
     for (int i = 0; i < TM_LEGS; i++) {
         c->hold[i] = sp->target[i];
-        u[i] = (tau < sp->period_us ? sp->v[i] : 0) + k->kp_per_s * (ref[i] - s->pos_um[i]);
+        u[i] = (within ? sp->v[i] : 0) + k->kp_per_s * (sp->ref_um[i] - s->pos_um[i]);
     }
     return true;
 }
@@ -359,8 +377,10 @@ void tm_ctrl_tick(tm_ctrl *c, const tm_sensors *s, uint32_t now_us, tm_drive *ou
         estop(c);
     if (s->endstops && (moving(c->state) || c->state == TM_READY))
         fault(c, TM_F_ENDSTOP);
-    if (n && n % c->cfg.telemetry_every == 0)
+    if (n && c->tel_phase == 0)
         telemetry(c);
+    if (++c->tel_phase >= c->cfg.telemetry_every)
+        c->tel_phase = 0;
     if (c->state == TM_BOOT && now_us - c->boot_at_us >= c->cfg.boot_us)
         c->state = TM_IDLE;
     int32_t u[TM_LEGS] = {0};

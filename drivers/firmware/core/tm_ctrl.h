@@ -3,7 +3,10 @@
  *
  * Units (all integers): lengths um (int32), velocities um/s (int32), times us (uint32,
  * modulo 2^32, compared by wrap-safe differences), accelerations mg (int16), gain kp in 1/s.
- * Products that can exceed 32 bits (velocity x time) use int64.  No floating point, no
+ * Velocity x time products are split into ms and us parts so that 32 bits suffice; the
+ * control tick has no division (the reference advances by a per-setpoint increment, see
+ * tm_active_setpoint), so it is cheap on an 8-bit MCU.  Received frames take the time of the
+ * last tick (like an ISR timestamp read from the tick counter).  No floating point, no
  * dynamic allocation; the time per received byte and per control tick is bounded (no loop
  * depends on the data but the fixed-length frame walk of <= TM_MAX_FRAME bytes).
  *
@@ -60,6 +63,10 @@ typedef struct {
 typedef struct {
     uint32_t t_rx_us, period_us, valid_us;
     int32_t v[TM_LEGS], target[TM_LEGS];
+    /* L_ref = target - v (period - tau), advanced by one increment per tick (no division in
+     * the tick): ref_um + ref_nm / 1000, increment inc_um + inc_nm / 1000 per tick */
+    int32_t ref_um[TM_LEGS], inc_um[TM_LEGS];
+    int16_t ref_nm[TM_LEGS], inc_nm[TM_LEGS];
 } tm_active_setpoint;
 
 typedef struct {
@@ -68,6 +75,7 @@ typedef struct {
     uint16_t faults;
     uint32_t now_us;
     uint32_t ticks;
+    uint8_t tel_phase;               /* ticks since the last TELEMETRY, modulo telemetry_every */
     uint32_t boot_at_us, last_rx_us, enabled_at_us;
     int32_t hold[TM_LEGS], goal[TM_LEGS];
     bool have_sp;
@@ -98,5 +106,7 @@ void tm_ctrl_tick(tm_ctrl *c, const tm_sensors *s, uint32_t now_us, tm_drive *ou
 int tm_ring_pop(tm_ring *r);
 uint8_t tm_ring_used(const tm_ring *r);
 uint32_t tm_rejected_total(const tm_ctrl *c);   /* all reasons but replay */
+/* true when the next tm_ctrl_tick() sends TELEMETRY (the HAL closes its accelerometer mean) */
+static inline bool tm_ctrl_telemetry_next(const tm_ctrl *c) { return c->ticks && c->tel_phase == 0; }
 
 #endif

@@ -3,17 +3,14 @@
 
 uint16_t tm_crc16(const uint8_t *data, size_t n)
 {
-    /* CRC-16/CCITT-FALSE: poly 0x1021, init 0xFFFF, MSB first, no final xor (bitwise:
-     * 8 shifts per byte keep the flash use small on an AVR; 70 bytes take ~6k cycles) */
+    /* CRC-16/CCITT-FALSE: poly 0x1021, init 0xFFFF, MSB first, no final xor.  Byte-wise
+     * without a table: with x = top byte ^ data folded by its high nibble, the eight shift
+     * steps of the polynomial x^16 + x^12 + x^5 + 1 reduce to three shifted copies of x. */
     uint16_t crc = 0xFFFFu;
     for (size_t i = 0; i < n; i++) {
-        crc = (uint16_t)(crc ^ (uint16_t)(data[i] << 8));
-        for (uint8_t b = 0; b < 8; b++) {
-            uint16_t top = crc & 0x8000u;
-            crc = (uint16_t)(crc << 1);
-            if (top)
-                crc = (uint16_t)(crc ^ 0x1021u);
-        }
+        uint8_t x = (uint8_t)((crc >> 8) ^ data[i]);
+        x = (uint8_t)(x ^ (x >> 4));
+        crc = (uint16_t)((crc << 8) ^ ((uint16_t)x << 12) ^ ((uint16_t)x << 5) ^ x);
     }
     return crc;
 }

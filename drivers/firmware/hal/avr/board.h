@@ -1,0 +1,38 @@
+/* Pin and scaling map of the ATmega2560 board (Arduino Mega 2560 class, 16 MHz) that the
+ * simavr harness (sim/harness.c) emulates; both sides include this file.
+ *
+ *   UART0 (PE0/PE1)      host link, 250000 baud 8N1 (16 MHz / 8 / (7 + 1), U2X: exact)
+ *   OC1A/B/C, OC4A/B/C   PWM of legs 1-6 (PB5-7, PH3-5) (fast PWM, TOP = ICRn = 799: 20 kHz), duty = |u| / vmax
+ *   PA0..PA5             direction of legs 1-6 (1 = shorten)
+ *   PC0                  drive enable (1 = power stage on)      PC1  brake (1 = short the motors)
+ *   ADC0..ADC5           leg position potentiometers, 0..5 V over [leg_min - 5 mm, leg_max + 5 mm]
+ *   ADC8..ADC10          analog 3-axis accelerometer (seat frame x, y, z), 0..5 V over -2..+2 g
+ *   PK0..PK5             end-stop switches of legs 1-6 (active low, pull-ups)
+ *   PK7                  e-stop loop (active low: an open loop stops the drives)
+ *   PG0                  tick probe: high while the control tick runs (timing by the harness)
+ *   PG1                  frame probe: high while a received byte is processed
+ */
+#ifndef TM_BOARD_H
+#define TM_BOARD_H
+
+#define BOARD_F_CPU        16000000UL
+#define BOARD_BAUD         250000UL
+#define BOARD_PWM_TOP      799u
+#define BOARD_PWM_FULL     800L          /* duty counts at vmax */
+#define BOARD_POS_MARGIN_UM 5000L        /* potentiometer range beyond the soft stroke */
+#define BOARD_ADC_FULL     1023L
+#define BOARD_ACCEL_RANGE_MG 2000L
+#define BOARD_EE_CONFIG    0x0000        /* EEPROM: tm_board_config */
+#define BOARD_EE_BOOTS     0x0040        /* EEPROM: u32 boot counter */
+#define BOARD_EE_MAGIC     0x544Du       /* "TM" */
+
+#include <stdint.h>
+
+/* platform calibration in EEPROM (written by a set-up tool; by the harness in simulation) */
+typedef struct {
+    uint16_t magic;
+    int32_t leg_min_um, leg_max_um, home_um, park_um, vmax_um_s;
+    uint16_t crc;                        /* CRC-16/CCITT-FALSE of the bytes before it */
+} tm_board_config;
+
+#endif

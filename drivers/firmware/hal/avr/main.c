@@ -1,0 +1,228 @@
+/* AVR HAL (ATmega2560, 16 MHz): UART0 ISR rings, 1 kHz tick on Timer0, one ADC scan per tick on its
+ * interrupt, six PWM channels on Timers 1 and 4, direction/enable/brake/switch pins (board.h).
+ * The main loop feeds received bytes to the core and runs one control tick per millisecond. */
+#include <avr/eeprom.h>
+#include <avr/interrupt.h>
+#include <avr/io.h>
+#include <avr/sleep.h>
+
+#include "../../core/tm_ctrl.h"
+#include "board.h"
+
+#define N_ADC 9
+#define VEL_WINDOW 25                    /* velocity = position change over 25 ms */
+
+static tm_ctrl C;
+static volatile uint8_t rx_buf[256];
+static volatile uint8_t rx_head, rx_tail;
+static volatile uint16_t ms;             /* ticks counted by the Timer0 ISR */
+static volatile uint16_t adc[N_ADC];
+static volatile uint8_t adc_i;
+static int32_t pos_hist[VEL_WINDOW][TM_LEGS];
+static uint8_t hist_i;
+static int32_t accel_sum[3];
+static uint8_t accel_n;
+static int32_t pos_lo_um, pos_k8;       /* position = lo + (2 count + 1) k8 / 256 */
+static uint16_t duty_k16;                /* duty = |u| k16 / 2^16 */
+volatile uint16_t tm_overruns;           /* ticks that started late (main loop too slow) */
+
+static const uint8_t ADC_MUX[N_ADC] = {0, 1, 2, 3, 4, 5, 8, 9, 10};
+
+ISR(USART0_RX_vect)
+{
+    uint8_t b = UDR0;
+    if ((uint8_t)(rx_head + 1) != rx_tail) {  /* full: the byte is lost (a frame CRC catches it) */
+        rx_buf[rx_head] = b;
+        rx_head++;
+    }
+}
+
+ISR(USART0_UDRE_vect)
+{
+    int b = tm_ring_pop(&C.tx);
+    if (b < 0)
+        UCSR0B &= (uint8_t)~_BV(UDRIE0);
+    else
+        UDR0 = (uint8_t)b;
+}
+
+ISR(TIMER0_COMPA_vect) { ms++; }
+
+static void adc_start(uint8_t i)
+{
+    uint8_t mux = ADC_MUX[i];
+    ADMUX = (uint8_t)(_BV(REFS0) | (mux & 7));
+    ADCSRB = (uint8_t)((mux & 8) ? _BV(MUX5) : 0);
+    ADCSRA |= _BV(ADSC);
+}
+
+ISR(ADC_vect)
+{
+    uint8_t i = adc_i;
+    adc[i] = ADC;
+    if (++i == N_ADC)
+        return;                              /* one scan per tick (started by adc_scan) */
+    adc_i = i;
+    adc_start(i);
+}
+
+static void adc_scan(void)
+{
+    adc_i = 0;
+    adc_start(0);
+}
+
+static void drives_off(void)
+{
+    PORTC &= (uint8_t)~_BV(PC0);             /* power stage off at once (ESTOP from a frame) */
+}
+
+static void load_config(tm_config *cfg)
+{
+    tm_board_config b;
+    tm_config_defaults(cfg);
+    eeprom_read_block(&b, (const void *)BOARD_EE_CONFIG, sizeof b);
+    if (b.magic == BOARD_EE_MAGIC && b.crc == tm_crc16((const uint8_t *)&b, sizeof b - 2)) {
+        cfg->leg_min_um = b.leg_min_um;
+        cfg->leg_max_um = b.leg_max_um;
+        cfg->home_um = b.home_um;
+        cfg->park_um = b.park_um;
+        cfg->vmax_um_s = b.vmax_um_s;
+    }
+    /* scale factors computed once: the tick has no division */
+    pos_lo_um = cfg->leg_min_um - BOARD_POS_MARGIN_UM;
+    int32_t span = cfg->leg_max_um - cfg->leg_min_um + 2 * BOARD_POS_MARGIN_UM;
+    pos_k8 = (span * 128 + BOARD_ADC_FULL / 2) / BOARD_ADC_FULL;
+    duty_k16 = (uint16_t)(((BOARD_PWM_FULL << 16) + cfg->vmax_um_s / 2) / cfg->vmax_um_s);
+}
+
+static void hw_init(void)
+{
+    /* UART0: 250000 baud with U2X, RX interrupt */
+    UCSR0A = _BV(U2X0);
+    UBRR0 = (uint16_t)(BOARD_F_CPU / (8 * BOARD_BAUD) - 1);
+    UCSR0C = _BV(UCSZ01) | _BV(UCSZ00);
+    UCSR0B = _BV(RXEN0) | _BV(TXEN0) | _BV(RXCIE0);
+    /* Timer0: CTC, 16 MHz / 64 / 250 = 1 kHz */
+    TCCR0A = _BV(WGM01);
+    OCR0A = 249;
+    TCCR0B = _BV(CS01) | _BV(CS00);
+    TIMSK0 = _BV(OCIE0A);
+    /* Timers 1 and 4: fast PWM, TOP = ICR (mode 14), non-inverting on A, B, C, no prescaler */
+    ICR1 = BOARD_PWM_TOP;
+    ICR4 = BOARD_PWM_TOP;
+    TCCR1A = _BV(COM1A1) | _BV(COM1B1) | _BV(COM1C1) | _BV(WGM11);
+    TCCR1B = _BV(WGM13) | _BV(WGM12) | _BV(CS10);
+    TCCR4A = _BV(COM4A1) | _BV(COM4B1) | _BV(COM4C1) | _BV(WGM41);
+    TCCR4B = _BV(WGM43) | _BV(WGM42) | _BV(CS40);
+    DDRB |= _BV(PB5) | _BV(PB6) | _BV(PB7);
+    DDRH |= _BV(PH3) | _BV(PH4) | _BV(PH5);
+    DDRA |= 0x3F;
+    DDRC |= _BV(PC0) | _BV(PC1);
+    DDRG |= _BV(PG0) | _BV(PG1);
+    PORTK = 0xFF;                            /* pull-ups on the switches */
+    /* ADC: AVCC reference, clk / 64 = 250 kHz (52 us per conversion), interrupt */
+    ADMUX = _BV(REFS0);
+    ADCSRA = _BV(ADEN) | _BV(ADIE) | _BV(ADPS2) | _BV(ADPS1);
+}
+
+static void read_sensors(tm_sensors *s)
+{
+    uint16_t a[N_ADC];
+    cli();
+    for (uint8_t i = 0; i < N_ADC; i++)
+        a[i] = adc[i];
+    sei();
+    int32_t *old = pos_hist[hist_i];
+    for (uint8_t i = 0; i < TM_LEGS; i++) {
+        /* count -> um at the middle of its quantisation step */
+        int32_t L = pos_lo_um + (int32_t)(((uint32_t)(uint16_t)(a[i] * 2 + 1) * (uint16_t)pos_k8) >> 8);
+        s->vel_um_s[i] = (L - old[i]) * (1000 / VEL_WINDOW);
+        old[i] = L;
+        s->pos_um[i] = L;
+    }
+    hist_i = (uint8_t)(hist_i + 1 == VEL_WINDOW ? 0 : hist_i + 1);
+    uint8_t k = PINK;
+    s->endstops = (uint8_t)(~k & 0x3F);
+    s->estop_input = !(k & _BV(PK7));
+    /* the accelerometer: mean of one sample per tick over the telemetry period ending now
+     * (the core sends TELEMETRY on ticks that are multiples of telemetry_every) */
+    for (uint8_t j = 0; j < 3; j++)
+        accel_sum[j] += (((int32_t)a[6 + j] - 512) * (2 * BOARD_ACCEL_RANGE_MG / 8)) >> 7;   /* 4000 mg / 1024 */
+    accel_n++;
+    if (tm_ctrl_telemetry_next(&C)) {
+        for (uint8_t j = 0; j < 3; j++) {
+            s->accel_mg[j] = (int16_t)(accel_sum[j] / accel_n);
+            accel_sum[j] = 0;
+        }
+        accel_n = 0;
+    }
+}
+
+static void set_drives(const tm_drive *d)
+{
+    uint16_t duty[TM_LEGS];
+    uint8_t dir = 0;
+    for (uint8_t i = 0; i < TM_LEGS; i++) {
+        int32_t u = d->mode == TM_DRIVE_VELOCITY ? d->u_um_s[i] : 0;
+        if (u < 0) {
+            dir |= (uint8_t)(1u << i);
+            u = -u;
+        }
+        duty[i] = (uint16_t)(((uint32_t)u * duty_k16 + 0x8000u) >> 16);   /* byte moves, no shift loop */
+    }
+    OCR1A = duty[0]; OCR1B = duty[1]; OCR1C = duty[2];
+    OCR4A = duty[3]; OCR4B = duty[4]; OCR4C = duty[5];
+    PORTA = (uint8_t)((PORTA & 0xC0) | dir);
+    uint8_t c = (uint8_t)(PORTC & ~(_BV(PC0) | _BV(PC1)));
+    if (d->mode == TM_DRIVE_VELOCITY) c |= _BV(PC0);
+    if (d->mode == TM_DRIVE_BRAKE) c |= _BV(PC0) | _BV(PC1);
+    PORTC = c;
+}
+
+int main(void)
+{
+    tm_config cfg;
+    tm_sensors s = {{0}, {0}, 0, false, {0, 0, 1000}};
+    tm_drive d;
+    load_config(&cfg);
+    hw_init();
+    tm_ctrl_init(&C, &cfg, 0);
+    C.drives_off = drives_off;
+    sei();
+    uint16_t done = 0;                       /* ticks run */
+    uint32_t now_us = 0;
+    for (;;) {
+        while (rx_tail != rx_head) {
+            PORTG |= _BV(PG1);
+            uint8_t b = rx_buf[rx_tail];
+            rx_tail++;
+            tm_ctrl_rx_byte(&C, b, now_us);
+            PORTG &= (uint8_t)~_BV(PG1);
+        }
+        cli();
+        uint16_t due = ms;
+        if (due == done && rx_tail == rx_head) {
+            sleep_enable();                  /* idle until the next interrupt (sei; sleep: atomic) */
+            sei();
+            sleep_cpu();
+            sleep_disable();
+            continue;
+        }
+        sei();
+        if (due == done)
+            continue;
+        if ((uint16_t)(due - done) > 1)
+            tm_overruns++;
+        done++;
+        now_us += 1000;
+        PORTG |= _BV(PG0);
+        read_sensors(&s);
+        tm_ctrl_tick(&C, &s, now_us, &d);
+        set_drives(&d);
+        adc_scan();                          /* 9 conversions, 0.47 ms: fresh for the next tick */
+        PORTG &= (uint8_t)~_BV(PG0);
+        if (tm_ring_used(&C.tx))
+            UCSR0B |= _BV(UDRIE0);
+    }
+}

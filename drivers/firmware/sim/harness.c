@@ -1,0 +1,277 @@
+/* simavr harness: runs the ATmega2560 ELF of hal/avr in real time with its UART0 bridged to a
+ * pseudo-terminal (path printed on the first line) and the plant of drivers/virtual.py
+ * (sim/plant.c) wired to its pins (hal/avr/board.h): PWM duty + direction -> velocity command,
+ * plant leg lengths -> ADC0..5, head specific force -> ADC8..10, end stops -> PK0..5.
+ *
+ * The tick probe (PG0) gives the cycles of every control tick; at exit the harness prints (and
+ * with --stats FILE writes as JSON) the worst and mean cycles per tick, per received byte, the
+ * real-time factor and how far the simulation ever fell behind the wall clock.
+ *
+ * usage: tiltmpc-fw-sim --elf FILE [--seed N] [--duration S] [--stats FILE] [geometry options
+ *        of the host build: --base-radius ... --vmax] */
+#define _XOPEN_SOURCE 700
+#define _DEFAULT_SOURCE
+#include <fcntl.h>
+#include <math.h>
+#include <poll.h>
+#include <signal.h>
+#include <stdio.h>
+#include <stdlib.h>
+#include <string.h>
+#include <termios.h>
+#include <time.h>
+#include <unistd.h>
+
+#include <simavr/avr_adc.h>
+#include <simavr/avr_eeprom.h>
+#include <simavr/avr_ioport.h>
+#include <simavr/avr_uart.h>
+#include <simavr/sim_avr.h>
+#include <simavr/sim_elf.h>
+#include <simavr/sim_time.h>
+
+#include "../core/tm_proto.h"
+#include "../hal/avr/board.h"
+#include "plant.h"
+
+#define F_CPU 16000000.0
+enum { D_PORTA = 0x22, D_PORTC = 0x28 };
+static const uint16_t OCR[6] = {0x88, 0x8A, 0x8C, 0xA8, 0xAA, 0xAC};   /* OCR1A/B/C, OCR4A/B/C */
+
+static volatile sig_atomic_t stop_flag;
+static avr_t *avr;
+static plant PL;
+static double pos_lo, pos_span, accel_noise;
+static avr_irq_t *adc_irq[9], *uart_in;
+static int xon = 1;
+static uint8_t out_buf[4096];
+static size_t out_n;
+static struct { avr_cycle_count_t rise, worst, sum; long n; } tick, rxb;
+
+static void on_signal(int sig) { (void)sig; stop_flag = 1; }
+
+/* the harness keeps real time itself: a sleeping AVR is fast-forwarded to its next event */
+static void no_sleep(avr_t *a, avr_cycle_count_t how_long) { (void)a; (void)how_long; }
+
+static double mono(void)
+{
+    struct timespec ts;
+    clock_gettime(CLOCK_MONOTONIC, &ts);
+    return ts.tv_sec + ts.tv_nsec * 1e-9;
+}
+
+static void uart_out(avr_irq_t *irq, uint32_t value, void *param)
+{
+    (void)irq; (void)param;
+    if (out_n < sizeof out_buf)
+        out_buf[out_n++] = (uint8_t)value;
+}
+static void uart_xon(avr_irq_t *irq, uint32_t v, void *p) { (void)irq; (void)v; (void)p; xon = 1; }
+static void uart_xoff(avr_irq_t *irq, uint32_t v, void *p) { (void)irq; (void)v; (void)p; xon = 0; }
+
+static void probe(avr_irq_t *irq, uint32_t value, void *param)
+{
+    (void)irq;
+    __typeof__(tick) *t = param;
+    if (value) {
+        t->rise = avr->cycle;
+    } else if (t->rise) {
+        avr_cycle_count_t c = avr->cycle - t->rise;
+        t->worst = c > t->worst ? c : t->worst;
+        t->sum += c;
+        t->n++;
+    }
+}
+
+static void set_adc(int ch, double fraction)
+{
+    fraction = fraction < 0 ? 0 : fraction > 1 ? 1 : fraction;
+    avr_raise_irq(adc_irq[ch], (uint32_t)lround(fraction * 5000.0));      /* mV, AVCC = 5 V */
+}
+
+/* one plant step per simulated millisecond: pins in, physics, sensors out */
+static avr_cycle_count_t plant_tick(avr_t *a, avr_cycle_count_t when, void *param)
+{
+    (void)param;
+    uint8_t pc = a->data[D_PORTC], dir = a->data[D_PORTA];
+    double u[6];
+    for (int i = 0; i < 6; i++) {
+        double duty = (a->data[OCR[i]] | a->data[OCR[i] + 1] << 8) / (double)BOARD_PWM_FULL;
+        u[i] = (dir >> i & 1 ? -1 : 1) * (duty > 1 ? 1 : duty) * PL.p.vmax;
+    }
+    int mode = !(pc & 1) ? PLANT_OFF : (pc & 2) ? PLANT_BRAKE : PLANT_VELOCITY;
+    plant_step(&PL, mode, u);
+    double f[3];
+    plant_force_now(&PL, f);
+    for (int i = 0; i < 6; i++) {
+        set_adc(i, (PL.L[i] - pos_lo) / pos_span);
+        avr_raise_irq(avr_io_getirq(a, AVR_IOCTL_IOPORT_GETIRQ('K'), i), !(PL.endstops >> i & 1));
+    }
+    for (int j = 0; j < 3; j++) {
+        double mg = (f[j] + plant_gauss(&PL) * accel_noise) / 9.80665e-3;
+        set_adc(6 + j, 0.5 + mg / (2.0 * 2 * BOARD_ACCEL_RANGE_MG) * 1.0 * 1024.0 / 1023.0);
+    }
+    return when + avr_usec_to_cycles(a, 1000);
+}
+
+static int open_pty(int *slave, char *path, size_t n)
+{
+    int m = posix_openpt(O_RDWR | O_NOCTTY);
+    if (m < 0 || grantpt(m) || unlockpt(m))
+        return -1;
+    snprintf(path, n, "%s", ptsname(m));
+    *slave = open(path, O_RDWR | O_NOCTTY);
+    struct termios t;
+    if (*slave < 0 || tcgetattr(*slave, &t))
+        return -1;
+    cfmakeraw(&t);
+    tcsetattr(*slave, TCSANOW, &t);
+    fcntl(m, F_SETFL, fcntl(m, F_GETFL) | O_NONBLOCK);
+    return m;
+}
+
+static double num(int argc, char **argv, int i)
+{
+    char *end = NULL;
+    double v = i + 1 < argc ? strtod(argv[i + 1], &end) : NAN;
+    if (!end || *end || !isfinite(v)) {
+        fprintf(stderr, "tiltmpc-fw-sim: %s needs a number\n", argv[i]);
+        exit(2);
+    }
+    return v;
+}
+
+static void write_eeprom(void)
+{
+    /* the platform calibration the firmware reads at boot (board.h tm_board_config) */
+    tm_board_config b = {BOARD_EE_MAGIC, (int32_t)lround(PL.p.leg_min * 1e6) - 1,
+                         (int32_t)lround(PL.p.leg_max * 1e6) + 1, (int32_t)lround(plant_home_length(&PL) * 1e6),
+                         (int32_t)lround((PL.p.leg_min + 0.005) * 1e6), (int32_t)lround(PL.p.vmax * 1e6), 0};
+    b.crc = tm_crc16((const uint8_t *)&b, sizeof b - 2);
+    avr_eeprom_desc_t d = {(uint8_t *)&b, BOARD_EE_CONFIG, sizeof b};
+    avr_ioctl(avr, AVR_IOCTL_EEPROM_SET, &d);
+}
+
+int main(int argc, char **argv)
+{
+    plant_params pp;
+    plant_defaults(&pp);
+    pp.lsb_g = 1e-9;                     /* an analog accelerometer: the ADC quantises */
+    const char *elf = NULL, *stats = NULL;
+    double duration = -1;
+    for (int i = 1; i < argc; i++) {
+        const char *a = argv[i];
+        if (!strcmp(a, "--elf") && i + 1 < argc) { elf = argv[++i]; continue; }
+        if (!strcmp(a, "--stats") && i + 1 < argc) { stats = argv[++i]; continue; }
+        double v = num(argc, argv, i);
+        i++;
+        if (!strcmp(a, "--seed")) pp.seed = (uint64_t)v;
+        else if (!strcmp(a, "--duration")) duration = v;
+        else if (!strcmp(a, "--base-radius")) pp.base_radius = v;
+        else if (!strcmp(a, "--top-radius")) pp.top_radius = v;
+        else if (!strcmp(a, "--base-sep-deg")) pp.base_separation = v * 3.14159265358979323846 / 180;
+        else if (!strcmp(a, "--top-sep-deg")) pp.top_separation = v * 3.14159265358979323846 / 180;
+        else if (!strcmp(a, "--home-height")) pp.home_height = v;
+        else if (!strcmp(a, "--head-height")) pp.head_height = v;
+        else if (!strcmp(a, "--leg-min")) pp.leg_min = v;
+        else if (!strcmp(a, "--leg-max")) pp.leg_max = v;
+        else if (!strcmp(a, "--vmax")) pp.vmax = v;
+        else { fprintf(stderr, "tiltmpc-fw-sim: unknown option %s\n", a); return 2; }
+    }
+    if (!elf) { fprintf(stderr, "tiltmpc-fw-sim: --elf FILE is required\n"); return 2; }
+    plant_init(&PL, &pp);
+    /* per-tick white noise such that the 10-sample telemetry mean has drivers/virtual.py's 4 mg rms */
+    accel_noise = pp.noise_g * 9.80665 * sqrt(10.0);
+    pos_lo = PL.p.leg_min - BOARD_POS_MARGIN_UM * 1e-6;
+    pos_span = PL.p.leg_max - PL.p.leg_min + 2 * BOARD_POS_MARGIN_UM * 1e-6;
+
+    elf_firmware_t fw;
+    memset(&fw, 0, sizeof fw);
+    fflush(stdout);
+    int saved = dup(1);                  /* simavr's loader talks on stdout: line 1 is the pty */
+    dup2(2, 1);
+    if (elf_read_firmware(elf, &fw)) { fprintf(stderr, "tiltmpc-fw-sim: cannot read %s\n", elf); return 1; }
+    avr = avr_make_mcu_by_name("atmega2560");
+    if (!avr) { fprintf(stderr, "tiltmpc-fw-sim: simavr has no atmega2560\n"); return 1; }
+    avr_init(avr);
+    avr->frequency = (uint32_t)F_CPU;
+    avr->vcc = avr->avcc = avr->aref = 5000;
+    avr->log = 0;
+    avr_load_firmware(avr, &fw);
+    fflush(stdout);
+    dup2(saved, 1);
+    close(saved);
+    avr->sleep = no_sleep;
+    write_eeprom();
+    for (int i = 0; i < 9; i++)
+        adc_irq[i] = avr_io_getirq(avr, AVR_IOCTL_ADC_GETIRQ, i < 6 ? ADC_IRQ_ADC0 + i : ADC_IRQ_ADC8 + (i - 6));
+    for (int i = 0; i < 8; i++)
+        avr_raise_irq(avr_io_getirq(avr, AVR_IOCTL_IOPORT_GETIRQ('K'), i), 1);   /* switches open, loop closed */
+    uart_in = avr_io_getirq(avr, AVR_IOCTL_UART_GETIRQ('0'), UART_IRQ_INPUT);
+    avr_irq_register_notify(avr_io_getirq(avr, AVR_IOCTL_UART_GETIRQ('0'), UART_IRQ_OUTPUT), uart_out, NULL);
+    avr_irq_register_notify(avr_io_getirq(avr, AVR_IOCTL_UART_GETIRQ('0'), UART_IRQ_OUT_XON), uart_xon, NULL);
+    avr_irq_register_notify(avr_io_getirq(avr, AVR_IOCTL_UART_GETIRQ('0'), UART_IRQ_OUT_XOFF), uart_xoff, NULL);
+    avr_irq_register_notify(avr_io_getirq(avr, AVR_IOCTL_IOPORT_GETIRQ('G'), 0), probe, &tick);
+    avr_irq_register_notify(avr_io_getirq(avr, AVR_IOCTL_IOPORT_GETIRQ('G'), 1), probe, &rxb);
+    avr_cycle_timer_register_usec(avr, 1000, plant_tick, NULL);
+    /* simavr's uart: do not stall the core waiting for host-side flow control */
+    uint32_t f = 0;
+    avr_ioctl(avr, AVR_IOCTL_UART_GET_FLAGS('0'), &f);
+    f &= ~AVR_UART_FLAG_STDIO;
+    avr_ioctl(avr, AVR_IOCTL_UART_SET_FLAGS('0'), &f);
+
+    int slave, pty;
+    char path[128];
+    if ((pty = open_pty(&slave, path, sizeof path)) < 0) { perror("tiltmpc-fw-sim: pty"); return 1; }
+    signal(SIGINT, on_signal);
+    signal(SIGTERM, on_signal);
+    printf("%s\n", path);
+    fflush(stdout);
+
+    uint8_t in_q[4096];
+    size_t in_n = 0, in_i = 0;
+    double t0 = mono(), behind = 0, busy = 0;
+    int state = cpu_Running;
+    while (!stop_flag && state != cpu_Done && state != cpu_Crashed) {
+        avr_cycle_count_t until = avr->cycle + 1600;           /* 100 us of simulated time */
+        double b0 = mono();
+        while (avr->cycle < until && state != cpu_Done && state != cpu_Crashed) {
+            while (xon && in_i < in_n)
+                avr_raise_irq(uart_in, in_q[in_i++]);
+            state = avr_run(avr);
+        }
+        busy += mono() - b0;
+        if (in_i == in_n) {
+            in_i = in_n = 0;
+            ssize_t k = read(pty, in_q, sizeof in_q);
+            if (k > 0) in_n = (size_t)k;
+        }
+        if (out_n) {
+            if (write(pty, out_buf, out_n) < 0) { /* no host: dropped */ }
+            out_n = 0;
+        }
+        double sim = avr->cycle / F_CPU, wall = mono() - t0;
+        if (duration >= 0 && sim >= duration)
+            break;
+        if (wall - sim > behind)
+            behind = wall - sim;
+        if (sim > wall + 2e-4)
+            usleep((useconds_t)((sim - wall) * 1e6));
+    }
+    double sim = avr->cycle / F_CPU, wall = mono() - t0;
+    char js[1024];
+    snprintf(js, sizeof js, "{\"sim_s\": %.3f, \"wall_s\": %.3f, \"busy_s\": %.3f, \"speed_factor\": %.3f, "
+             "\"max_behind_s\": %.4f, \"ticks\": %ld, \"tick_cycles_max\": %llu, \"tick_cycles_mean\": %.1f, "
+             "\"rx_bytes\": %ld, \"rx_byte_cycles_max\": %llu, \"rx_byte_cycles_mean\": %.1f, \"f_cpu\": %.0f, "
+             "\"state\": %d}\n", sim, wall, busy, busy > 0 ? sim / busy : 0.0, behind, tick.n,
+             (unsigned long long)tick.worst, tick.n ? (double)tick.sum / tick.n : 0.0, rxb.n,
+             (unsigned long long)rxb.worst, rxb.n ? (double)rxb.sum / rxb.n : 0.0, F_CPU, state);
+    fputs(js, stderr);
+    if (stats) {
+        FILE *sf = fopen(stats, "w");
+        if (sf) { fputs(js, sf); fclose(sf); }
+    }
+    close(pty);
+    close(slave);
+    return state == cpu_Crashed ? 1 : 0;
+}
