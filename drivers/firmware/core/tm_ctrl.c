@@ -172,13 +172,6 @@ static uint8_t command(tm_ctrl *c, uint8_t cmd)
     }
 }
 
-/* v [um/s] x t [us] -> nm in 32 bits (|v| <= 1.05 vmax <= 2.1e6 um/s, t <= 1 s; error < 1 nm) */
-static int32_t v_times_t_nm(int32_t v, uint32_t t_us)
-{
-    int32_t ms = (int32_t)(t_us / 1000u), us = (int32_t)(t_us % 1000u);
-    return v * ms + (v * us) / 1000;
-}
-
 /* PROTOCOL.md 3: refused (NAK) unless RUNNING, targets in the stroke, |v| <= 1.05 vmax and
  * period, validity in (0, 1] s.  Nothing is stored unless every check passed. */
 static uint8_t setpoint(tm_ctrl *c, const uint8_t *pl)
@@ -204,14 +197,21 @@ static uint8_t setpoint(tm_ctrl *c, const uint8_t *pl)
         reason = TM_NAK_BAD_VALUE;
     if (reason)
         return reason;
+    /* v [um/s] x t [us] = v x t_ms [nm] + v x t_us_rest / 1000 [nm]: 32 bits suffice; the
+     * divisions are few (this runs once per setpoint, not per tick) */
+    int32_t p_ms = (int32_t)(sp.period_us / 1000u), p_rest = (int32_t)(sp.period_us % 1000u);
+    int32_t t_ms = (int32_t)(c->cfg.tick_us / 1000u), t_rest = (int32_t)(c->cfg.tick_us % 1000u);
     for (int i = 0; i < TM_LEGS; i++) {
-        int32_t back = v_times_t_nm(sp.v[i], sp.period_us);                 /* v P [nm] */
-        int32_t step = v_times_t_nm(sp.v[i], c->cfg.tick_us);               /* v dt [nm] */
-        sp.ref_um[i] = sp.target[i] - back / 1000;
-        sp.ref_nm[i] = (int16_t)-(back % 1000);
+        int32_t v = sp.v[i];
+        int32_t back = v * p_ms + (p_rest ? v * p_rest / 1000 : 0);        /* v P [nm] */
+        int32_t step = v * t_ms + (t_rest ? v * t_rest / 1000 : 0);        /* v dt [nm] */
+        int32_t q = back / 1000;
+        sp.ref_um[i] = sp.target[i] - q;
+        sp.ref_nm[i] = (int16_t)-(back - q * 1000);
         if (sp.ref_nm[i] < 0) { sp.ref_nm[i] = (int16_t)(sp.ref_nm[i] + 1000); sp.ref_um[i]--; }
-        sp.inc_um[i] = step / 1000;
-        sp.inc_nm[i] = (int16_t)(step % 1000);
+        q = step / 1000;
+        sp.inc_um[i] = q;
+        sp.inc_nm[i] = (int16_t)(step - q * 1000);
     }
     sp.t_rx_us = c->now_us;
     if (sp.valid_us > c->cfg.watchdog_max_us)

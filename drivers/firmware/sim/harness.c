@@ -7,7 +7,8 @@
  * with --stats FILE writes as JSON) the worst and mean cycles per tick, per received byte, the
  * real-time factor and how far the simulation ever fell behind the wall clock.
  *
- * usage: tiltmpc-fw-sim --elf FILE [--seed N] [--duration S] [--stats FILE] [geometry options
+ * usage: tiltmpc-fw-sim --elf FILE [--seed N] [--duration S] [--stats FILE] [--profile FILE]
+ *        (executed instructions per flash address, for avr-addr2line) [geometry options
  *        of the host build: --base-radius ... --vmax] */
 #define _XOPEN_SOURCE 700
 #define _DEFAULT_SOURCE
@@ -17,6 +18,7 @@
 #include <signal.h>
 #include <stdio.h>
 #include <stdlib.h>
+#include <stdint.h>
 #include <string.h>
 #include <termios.h>
 #include <time.h>
@@ -25,6 +27,7 @@
 #include <simavr/avr_adc.h>
 #include <simavr/avr_eeprom.h>
 #include <simavr/avr_ioport.h>
+#include <simavr/avr_spi.h>
 #include <simavr/avr_uart.h>
 #include <simavr/sim_avr.h>
 #include <simavr/sim_elf.h>
@@ -41,12 +44,14 @@ static const uint16_t OCR[6] = {0x88, 0x8A, 0x8C, 0xA8, 0xAA, 0xAC};   /* OCR1A/
 static volatile sig_atomic_t stop_flag;
 static avr_t *avr;
 static plant PL;
-static double pos_lo, pos_span, accel_noise;
-static avr_irq_t *adc_irq[9], *uart_in;
+static double pos_lo, pos_span;
+static avr_irq_t *adc_irq[6], *uart_in, *spi_in;
+static int spi_reg = -1;                 /* LIS302DL register of the next SPI byte, -1: address */
 static int xon = 1;
 static uint8_t out_buf[4096];
 static size_t out_n;
-static struct { avr_cycle_count_t rise, worst, sum; long n; } tick, rxb;
+static struct { avr_cycle_count_t rise, worst, sum; long n, over; } tick, rxb;
+static uint32_t *pc_hist;                /* --profile: executed instructions per flash word */
 
 static void on_signal(int sig) { (void)sig; stop_flag = 1; }
 
@@ -80,7 +85,37 @@ static void probe(avr_irq_t *irq, uint32_t value, void *param)
         t->worst = c > t->worst ? c : t->worst;
         t->sum += c;
         t->n++;
+        t->over += c > avr_usec_to_cycles(avr, 1000);     /* longer than the 1 ms tick period */
     }
+}
+
+static void lis_select(avr_irq_t *irq, uint32_t value, void *param)
+{
+    (void)irq; (void)param;
+    if (value)
+        spi_reg = -1;                    /* CS high: the next byte is an address */
+}
+
+static int8_t lis_digit(int axis)
+{
+    double d = round(PL.accel[axis] / (PL.p.lsb_g * 9.80665));
+    return (int8_t)(d > 127 ? 127 : d < -128 ? -128 : d);
+}
+
+static void lis_byte(avr_irq_t *irq, uint32_t value, void *param)
+{
+    (void)irq; (void)param;
+    uint8_t reply = 0;
+    if (spi_reg < 0) {
+        spi_reg = value & 0x3F;          /* read with auto-increment assumed (board.h) */
+    } else {
+        if (spi_reg == 0x29 || spi_reg == 0x2B || spi_reg == 0x2D)
+            reply = (uint8_t)lis_digit((spi_reg - 0x29) / 2);
+        else if (spi_reg == 0x0F)
+            reply = 0x3B;                /* WHO_AM_I */
+        spi_reg++;
+    }
+    avr_raise_irq(spi_in, reply);
 }
 
 static void set_adc(int ch, double fraction)
@@ -101,15 +136,9 @@ static avr_cycle_count_t plant_tick(avr_t *a, avr_cycle_count_t when, void *para
     }
     int mode = !(pc & 1) ? PLANT_OFF : (pc & 2) ? PLANT_BRAKE : PLANT_VELOCITY;
     plant_step(&PL, mode, u);
-    double f[3];
-    plant_force_now(&PL, f);
     for (int i = 0; i < 6; i++) {
         set_adc(i, (PL.L[i] - pos_lo) / pos_span);
         avr_raise_irq(avr_io_getirq(a, AVR_IOCTL_IOPORT_GETIRQ('K'), i), !(PL.endstops >> i & 1));
-    }
-    for (int j = 0; j < 3; j++) {
-        double mg = (f[j] + plant_gauss(&PL) * accel_noise) / 9.80665e-3;
-        set_adc(6 + j, 0.5 + mg / (2.0 * 2 * BOARD_ACCEL_RANGE_MG) * 1.0 * 1024.0 / 1023.0);
     }
     return when + avr_usec_to_cycles(a, 1000);
 }
@@ -156,13 +185,13 @@ int main(int argc, char **argv)
 {
     plant_params pp;
     plant_defaults(&pp);
-    pp.lsb_g = 1e-9;                     /* an analog accelerometer: the ADC quantises */
-    const char *elf = NULL, *stats = NULL;
+    const char *elf = NULL, *stats = NULL, *profile = NULL;
     double duration = -1;
     for (int i = 1; i < argc; i++) {
         const char *a = argv[i];
         if (!strcmp(a, "--elf") && i + 1 < argc) { elf = argv[++i]; continue; }
         if (!strcmp(a, "--stats") && i + 1 < argc) { stats = argv[++i]; continue; }
+        if (!strcmp(a, "--profile") && i + 1 < argc) { profile = argv[++i]; continue; }
         double v = num(argc, argv, i);
         i++;
         if (!strcmp(a, "--seed")) pp.seed = (uint64_t)v;
@@ -180,8 +209,6 @@ int main(int argc, char **argv)
     }
     if (!elf) { fprintf(stderr, "tiltmpc-fw-sim: --elf FILE is required\n"); return 2; }
     plant_init(&PL, &pp);
-    /* per-tick white noise such that the 10-sample telemetry mean has drivers/virtual.py's 4 mg rms */
-    accel_noise = pp.noise_g * 9.80665 * sqrt(10.0);
     pos_lo = PL.p.leg_min - BOARD_POS_MARGIN_UM * 1e-6;
     pos_span = PL.p.leg_max - PL.p.leg_min + 2 * BOARD_POS_MARGIN_UM * 1e-6;
 
@@ -203,8 +230,11 @@ int main(int argc, char **argv)
     close(saved);
     avr->sleep = no_sleep;
     write_eeprom();
-    for (int i = 0; i < 9; i++)
-        adc_irq[i] = avr_io_getirq(avr, AVR_IOCTL_ADC_GETIRQ, i < 6 ? ADC_IRQ_ADC0 + i : ADC_IRQ_ADC8 + (i - 6));
+    for (int i = 0; i < 6; i++)
+        adc_irq[i] = avr_io_getirq(avr, AVR_IOCTL_ADC_GETIRQ, ADC_IRQ_ADC0 + i);
+    spi_in = avr_io_getirq(avr, AVR_IOCTL_SPI_GETIRQ(0), SPI_IRQ_INPUT);
+    avr_irq_register_notify(avr_io_getirq(avr, AVR_IOCTL_SPI_GETIRQ(0), SPI_IRQ_OUTPUT), lis_byte, NULL);
+    avr_irq_register_notify(avr_io_getirq(avr, AVR_IOCTL_IOPORT_GETIRQ('B'), 0), lis_select, NULL);
     for (int i = 0; i < 8; i++)
         avr_raise_irq(avr_io_getirq(avr, AVR_IOCTL_IOPORT_GETIRQ('K'), i), 1);   /* switches open, loop closed */
     uart_in = avr_io_getirq(avr, AVR_IOCTL_UART_GETIRQ('0'), UART_IRQ_INPUT);
@@ -228,6 +258,8 @@ int main(int argc, char **argv)
     printf("%s\n", path);
     fflush(stdout);
 
+    if (profile)
+        pc_hist = calloc(1 << 17, sizeof *pc_hist);
     uint8_t in_q[4096];
     size_t in_n = 0, in_i = 0;
     double t0 = mono(), behind = 0, busy = 0;
@@ -238,6 +270,8 @@ int main(int argc, char **argv)
         while (avr->cycle < until && state != cpu_Done && state != cpu_Crashed) {
             while (xon && in_i < in_n)
                 avr_raise_irq(uart_in, in_q[in_i++]);
+            if (pc_hist && avr->state == cpu_Running)
+                pc_hist[(avr->pc >> 1) & 0x1FFFF]++;
             state = avr_run(avr);
         }
         busy += mono() - b0;
@@ -262,14 +296,21 @@ int main(int argc, char **argv)
     char js[1024];
     snprintf(js, sizeof js, "{\"sim_s\": %.3f, \"wall_s\": %.3f, \"busy_s\": %.3f, \"speed_factor\": %.3f, "
              "\"max_behind_s\": %.4f, \"ticks\": %ld, \"tick_cycles_max\": %llu, \"tick_cycles_mean\": %.1f, "
-             "\"rx_bytes\": %ld, \"rx_byte_cycles_max\": %llu, \"rx_byte_cycles_mean\": %.1f, \"f_cpu\": %.0f, "
+             "\"ticks_over_1ms\": %ld, \"rx_bytes\": %ld, \"rx_byte_cycles_max\": %llu, \"rx_byte_cycles_mean\": %.1f, \"f_cpu\": %.0f, "
              "\"state\": %d}\n", sim, wall, busy, busy > 0 ? sim / busy : 0.0, behind, tick.n,
-             (unsigned long long)tick.worst, tick.n ? (double)tick.sum / tick.n : 0.0, rxb.n,
+             (unsigned long long)tick.worst, tick.n ? (double)tick.sum / tick.n : 0.0, tick.over, rxb.n,
              (unsigned long long)rxb.worst, rxb.n ? (double)rxb.sum / rxb.n : 0.0, F_CPU, state);
     fputs(js, stderr);
     if (stats) {
         FILE *sf = fopen(stats, "w");
         if (sf) { fputs(js, sf); fclose(sf); }
+    }
+    if (profile) {
+        FILE *pf = fopen(profile, "w");
+        for (int i = 0; pf && i < (1 << 17); i++)
+            if (pc_hist[i])
+                fprintf(pf, "%x %u\n", i * 2, pc_hist[i]);
+        if (pf) fclose(pf);
     }
     close(pty);
     close(slave);

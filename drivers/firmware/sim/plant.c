@@ -250,19 +250,3 @@ int plant_step(plant *pl, int mode, const double u[6])
     return 0;
 }
 
-void plant_force_now(plant *pl, double f[3])
-{
-    double h[3], acc[3];
-    head(pl, h);
-    memmove(pl->hist[0], pl->hist[1], sizeof pl->hist[0] * 2);
-    memcpy(pl->hist[2], h, sizeof h);
-    if (pl->n_hist < 3)
-        pl->n_hist++;
-    for (int a = 0; a < 3; a++)
-        acc[a] = pl->n_hist < 3 ? 0.0 : (pl->hist[2][a] - 2 * pl->hist[1][a] + pl->hist[0][a]) / (pl->p.dt * pl->p.dt);
-    acc[2] += G;
-    for (int a = 0; a < 3; a++)
-        f[a] = pl->R[0][a] * acc[0] + pl->R[1][a] * acc[1] + pl->R[2][a] * acc[2];
-}
-
-double plant_gauss(plant *pl) { return gauss(pl); }

@@ -39,8 +39,6 @@ typedef struct {
     long steps;
     double accel[3];                /* last sample [m/s^2], seat frame */
     uint8_t endstops;               /* legs that hit a stop in the last step */
-    double hist[3][3];              /* head positions of the last three steps (plant_force_now) */
-    int n_hist;
     uint64_t rng;
     double spare;
     int has_spare;
@@ -55,9 +53,6 @@ double plant_home_length(const plant *pl);
  * sample was taken at the end of this step (every sample_every steps) */
 int plant_step(plant *pl, int mode, const double u[6]);
 int plant_forward_kinematics(plant *pl, const double L[6]);   /* updates pl->t, pl->R; 0 ok */
-/* the specific force at the head over the last step [m/s^2], seat frame, no sensor effects:
- * call once after every plant_step (an analog accelerometer sampled each tick) */
-void plant_force_now(plant *pl, double f[3]);
-double plant_gauss(plant *pl);       /* standard normal sample of the plant's seeded stream */
+
 
 #endif

@@ -6,7 +6,8 @@
  *   PA0..PA5             direction of legs 1-6 (1 = shorten)
  *   PC0                  drive enable (1 = power stage on)      PC1  brake (1 = short the motors)
  *   ADC0..ADC5           leg position potentiometers, 0..5 V over [leg_min - 5 mm, leg_max + 5 mm]
- *   ADC8..ADC10          analog 3-axis accelerometer (seat frame x, y, z), 0..5 V over -2..+2 g
+ *   SPI (PB1-3), PB0 CS  LIS302DL accelerometer at the head (seat frame x, y, z; +-2 g, 18 mg/digit):
+ *                        one burst read of OUT_X/OUT_Y/OUT_Z (0x29/0x2B/0x2D) per telemetry period
  *   PK0..PK5             end-stop switches of legs 1-6 (active low, pull-ups)
  *   PK7                  e-stop loop (active low: an open loop stops the drives)
  *   PG0                  tick probe: high while the control tick runs (timing by the harness)
@@ -21,7 +22,9 @@
 #define BOARD_PWM_FULL     800L          /* duty counts at vmax */
 #define BOARD_POS_MARGIN_UM 5000L        /* potentiometer range beyond the soft stroke */
 #define BOARD_ADC_FULL     1023L
-#define BOARD_ACCEL_RANGE_MG 2000L
+#define BOARD_ACCEL_MG_PER_DIGIT 18     /* LIS302DL, +-2 g range (datasheet typ.) */
+#define LIS_OUT_X          0x29u
+#define LIS_READ_INC       0xC0u         /* SPI address byte: read, auto-increment */
 #define BOARD_EE_CONFIG    0x0000        /* EEPROM: tm_board_config */
 #define BOARD_EE_BOOTS     0x0040        /* EEPROM: u32 boot counter */
 #define BOARD_EE_MAGIC     0x544Du       /* "TM" */

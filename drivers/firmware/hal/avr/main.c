@@ -1,5 +1,5 @@
 /* AVR HAL (ATmega2560, 16 MHz): UART0 ISR rings, 1 kHz tick on Timer0, one ADC scan per tick on its
- * interrupt, six PWM channels on Timers 1 and 4, direction/enable/brake/switch pins (board.h).
+ * interrupt, the LIS302DL on SPI, six PWM channels on Timers 1 and 4, direction/enable/brake/switch pins (board.h).
  * The main loop feeds received bytes to the core and runs one control tick per millisecond. */
 #include <avr/eeprom.h>
 #include <avr/interrupt.h>
@@ -9,7 +9,7 @@
 #include "../../core/tm_ctrl.h"
 #include "board.h"
 
-#define N_ADC 9
+#define N_ADC 6
 #define VEL_WINDOW 25                    /* velocity = position change over 25 ms */
 
 static tm_ctrl C;
@@ -20,13 +20,11 @@ static volatile uint16_t adc[N_ADC];
 static volatile uint8_t adc_i;
 static int32_t pos_hist[VEL_WINDOW][TM_LEGS];
 static uint8_t hist_i;
-static int32_t accel_sum[3];
-static uint8_t accel_n;
 static int32_t pos_lo_um, pos_k8;       /* position = lo + (2 count + 1) k8 / 256 */
 static uint16_t duty_k16;                /* duty = |u| k16 / 2^16 */
 volatile uint16_t tm_overruns;           /* ticks that started late (main loop too slow) */
 
-static const uint8_t ADC_MUX[N_ADC] = {0, 1, 2, 3, 4, 5, 8, 9, 10};
+
 
 ISR(USART0_RX_vect)
 {
@@ -50,10 +48,40 @@ ISR(TIMER0_COMPA_vect) { ms++; }
 
 static void adc_start(uint8_t i)
 {
-    uint8_t mux = ADC_MUX[i];
-    ADMUX = (uint8_t)(_BV(REFS0) | (mux & 7));
-    ADCSRB = (uint8_t)((mux & 8) ? _BV(MUX5) : 0);
+    ADMUX = (uint8_t)(_BV(REFS0) | i);
     ADCSRA |= _BV(ADSC);
+}
+
+/* LIS302DL burst read, interrupt driven (no busy wait in the tick): address byte, then OUT_X,
+ * (skip), OUT_Y, (skip), OUT_Z; the completed sample waits in lis_mg for the next TELEMETRY */
+static volatile uint8_t lis_i;           /* bytes clocked in this burst */
+static volatile uint8_t lis_busy;
+static volatile int8_t lis_raw[6];
+static volatile int16_t lis_mg[3];
+
+ISR(SPI_STC_vect)
+{
+    uint8_t i = lis_i;
+    lis_raw[i] = (int8_t)SPDR;
+    if (++i < 6) {
+        lis_i = i;
+        SPDR = 0;
+        return;
+    }
+    PORTB |= _BV(PB0);
+    for (uint8_t j = 0; j < 3; j++)
+        lis_mg[j] = (int16_t)(lis_raw[1 + 2 * j] * BOARD_ACCEL_MG_PER_DIGIT);
+    lis_busy = 0;
+}
+
+static void lis_start(void)
+{
+    if (lis_busy)
+        return;                          /* the previous burst is still running */
+    lis_busy = 1;
+    lis_i = 0;
+    PORTB &= (uint8_t)~_BV(PB0);
+    SPDR = LIS_OUT_X | LIS_READ_INC;
 }
 
 ISR(ADC_vect)
@@ -120,6 +148,10 @@ static void hw_init(void)
     DDRA |= 0x3F;
     DDRC |= _BV(PC0) | _BV(PC1);
     DDRG |= _BV(PG0) | _BV(PG1);
+    /* SPI master, fosc / 4 = 4 MHz (LIS302DL: <= 10 MHz), mode 3 (CPOL = CPHA = 1) */
+    PORTB |= _BV(PB0);
+    DDRB |= _BV(PB0) | _BV(PB1) | _BV(PB2);
+    SPCR = _BV(SPIE) | _BV(SPE) | _BV(MSTR) | _BV(CPOL) | _BV(CPHA);
     PORTK = 0xFF;                            /* pull-ups on the switches */
     /* ADC: AVCC reference, clk / 64 = 250 kHz (52 us per conversion), interrupt */
     ADMUX = _BV(REFS0);
@@ -137,7 +169,8 @@ static void read_sensors(tm_sensors *s)
     for (uint8_t i = 0; i < TM_LEGS; i++) {
         /* count -> um at the middle of its quantisation step */
         int32_t L = pos_lo_um + (int32_t)(((uint32_t)(uint16_t)(a[i] * 2 + 1) * (uint16_t)pos_k8) >> 8);
-        s->vel_um_s[i] = (L - old[i]) * (1000 / VEL_WINDOW);
+        /* |dL| <= vmax x 25 ms fits 16 bits: a 16 x 16 multiply */
+        s->vel_um_s[i] = (int32_t)(int16_t)(L - old[i]) * (int16_t)(1000 / VEL_WINDOW);
         old[i] = L;
         s->pos_um[i] = L;
     }
@@ -145,17 +178,13 @@ static void read_sensors(tm_sensors *s)
     uint8_t k = PINK;
     s->endstops = (uint8_t)(~k & 0x3F);
     s->estop_input = !(k & _BV(PK7));
-    /* the accelerometer: mean of one sample per tick over the telemetry period ending now
-     * (the core sends TELEMETRY on ticks that are multiples of telemetry_every) */
-    for (uint8_t j = 0; j < 3; j++)
-        accel_sum[j] += (((int32_t)a[6 + j] - 512) * (2 * BOARD_ACCEL_RANGE_MG / 8)) >> 7;   /* 4000 mg / 1024 */
-    accel_n++;
+    /* the accelerometer's 100 Hz output (mean over its 10 ms period), read in the background */
     if (tm_ctrl_telemetry_next(&C)) {
-        for (uint8_t j = 0; j < 3; j++) {
-            s->accel_mg[j] = (int16_t)(accel_sum[j] / accel_n);
-            accel_sum[j] = 0;
-        }
-        accel_n = 0;
+        cli();
+        for (uint8_t j = 0; j < 3; j++)
+            s->accel_mg[j] = lis_mg[j];
+        sei();
+        lis_start();                     /* ready well before the next TELEMETRY (6 bytes at 4 MHz) */
     }
 }
 
