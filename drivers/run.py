@@ -132,7 +132,8 @@ def execute(problem: Problem, out_dir, port: str | None = None, virtual: bool = 
         proc, port = start_virtual(seed, problem.platform.name)
     elif firmware is not None:
         from .firmware import start as start_firmware
-        proc, port = start_firmware(firmware, seed, problem.platform)
+        proc, port = start_firmware(firmware, seed, problem.platform,
+                                    extra=["--stats", str(out / "simavr_stats.json")] if firmware == "avr" else None)
     stop = threading.Event()
     old = {}
     if threading.current_thread() is threading.main_thread():
@@ -177,6 +178,8 @@ def execute(problem: Problem, out_dir, port: str | None = None, virtual: bool = 
     else:
         summary.update(rms_error_g_raw=None, rms_error_g_lowpass=None, max_abs_error_g_raw=None,
                        max_abs_error_g_lowpass=None)
+    if firmware == "avr" and (out / "simavr_stats.json").exists():   # real-time factor, cycles per tick
+        summary["simavr"] = json.loads((out / "simavr_stats.json").read_text())
     (out / "run_summary.json").write_text(json.dumps(summary, indent=2, default=float))
     return RunResult(problem.name, cue_model, fit, sp, res, t, problem.signal.a, a_meas, summary)
 

@@ -386,3 +386,40 @@ def test_missing_toolchain_is_named(monkeypatch):
         fw.build("avr")
     with pytest.raises(fw.FirmwareError, match=r"not one of"):
         fw.build("arm")
+
+
+# -- the AVR binary under simavr (slower: a short run) ---------------------------------------
+@pytest.mark.skipif(bool(fw.missing("avr")), reason=f"AVR toolchain / simavr missing: {fw.missing('avr')} "
+                    f"({fw.APT})")
+def test_avr_binary_under_simavr_completes_a_run(tmp_path):
+    # the real ATmega2560 ELF, its UART on a pty, the plant on its pins (drivers/firmware/sim)
+    from drivers.driver import drive
+    from tiltmpc.cue import TiltTrajectory
+    from tiltmpc.setpoints import make_setpoints
+    from drivers.driver import DriverConfig
+
+    t = np.arange(0, 1.5 + 1e-9, 0.01)
+    th = 0.05 * np.sin(np.pi * t / 1.5) ** 2
+    om = np.gradient(th, t)
+    sp = make_setpoints(TiltTrajectory(t, th, om, np.gradient(om, t)), GEOM, 20.0)
+    stats = tmp_path / "stats.json"
+    proc, dev = fw.start("avr", seed=2, extra=["--stats", str(stats)])
+    try:
+        tr = open_transport(dev)
+        res = drive(tr, sp, GEOM, tmp_path / "log.jsonl",
+                    DriverConfig(move_speed=0.08, move_accel=0.8, move_jerk=8.0, home_timeout=10.0))
+        tr.close()
+    finally:
+        proc.terminate()
+        proc.wait(10)
+    st = json.loads(stats.read_text())
+    speed = st["sim_s"] / st["wall_s"]
+    print(f"simavr: {speed:.2f} x real time, tick cycles max {st['tick_cycles_max']} mean "
+          f"{st['tick_cycles_mean']:.0f}, per received byte max {st['rx_byte_cycles_max']}")
+    # the 8-bit core keeps its 2 ms tick (32000 cycles at 16 MHz) in every case
+    assert st["ticks"] > 1000 and st["ticks_over_period"] == 0 and st["tick_cycles_max"] < 32000
+    if res.exit_code != 0 and speed < 1.0:
+        pytest.xfail(f"simavr ran at {speed:.2f} x real time on this machine: the host's real-time stream "
+                     f"outpaced the simulated controller ({res.reason})")
+    assert res.exit_code == 0, res.reason
+    assert res.telemetry > 100 and res.counters["naks"] == 0

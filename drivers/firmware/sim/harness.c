@@ -85,7 +85,7 @@ static void probe(avr_irq_t *irq, uint32_t value, void *param)
         t->worst = c > t->worst ? c : t->worst;
         t->sum += c;
         t->n++;
-        t->over += c > avr_usec_to_cycles(avr, 1000);     /* longer than the 1 ms tick period */
+        t->over += c > avr_usec_to_cycles(avr, BOARD_TICK_US);   /* longer than the tick period */
     }
 }
 
@@ -296,7 +296,7 @@ int main(int argc, char **argv)
     char js[1024];
     snprintf(js, sizeof js, "{\"sim_s\": %.3f, \"wall_s\": %.3f, \"busy_s\": %.3f, \"speed_factor\": %.3f, "
              "\"max_behind_s\": %.4f, \"ticks\": %ld, \"tick_cycles_max\": %llu, \"tick_cycles_mean\": %.1f, "
-             "\"ticks_over_1ms\": %ld, \"rx_bytes\": %ld, \"rx_byte_cycles_max\": %llu, \"rx_byte_cycles_mean\": %.1f, \"f_cpu\": %.0f, "
+             "\"ticks_over_period\": %ld, \"rx_bytes\": %ld, \"rx_byte_cycles_max\": %llu, \"rx_byte_cycles_mean\": %.1f, \"f_cpu\": %.0f, "
              "\"state\": %d}\n", sim, wall, busy, busy > 0 ? sim / busy : 0.0, behind, tick.n,
              (unsigned long long)tick.worst, tick.n ? (double)tick.sum / tick.n : 0.0, tick.over, rxb.n,
              (unsigned long long)rxb.worst, rxb.n ? (double)rxb.sum / rxb.n : 0.0, F_CPU, state);

@@ -10,6 +10,8 @@
  *                        one burst read of OUT_X/OUT_Y/OUT_Z (0x29/0x2B/0x2D) per telemetry period
  *   PK0..PK5             end-stop switches of legs 1-6 (active low, pull-ups)
  *   PK7                  e-stop loop (active low: an open loop stops the drives)
+ *   Timer0               the control tick, 500 Hz (an 8-bit core at 16 MHz: half the 1 kHz of the
+ *                        virtual platform's physics, 10x the 50 Hz bandwidth of the drives' lag)
  *   PG0                  tick probe: high while the control tick runs (timing by the harness)
  *   PG1                  frame probe: high while a received byte is processed
  */
@@ -17,6 +19,7 @@
 #define TM_BOARD_H
 
 #define BOARD_F_CPU        16000000UL
+#define BOARD_TICK_US      2000u         /* control tick: 500 Hz (Timer0 CTC, 16 MHz / 256 / 125) */
 #define BOARD_BAUD         250000UL
 #define BOARD_PWM_TOP      799u
 #define BOARD_PWM_FULL     800L          /* duty counts at vmax */

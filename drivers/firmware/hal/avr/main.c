@@ -1,6 +1,6 @@
-/* AVR HAL (ATmega2560, 16 MHz): UART0 ISR rings, 1 kHz tick on Timer0, one ADC scan per tick on its
+/* AVR HAL (ATmega2560, 16 MHz): UART0 ISR rings, 500 Hz tick on Timer0, one ADC scan per tick on its
  * interrupt, the LIS302DL on SPI, six PWM channels on Timers 1 and 4, direction/enable/brake/switch pins (board.h).
- * The main loop feeds received bytes to the core and runs one control tick per millisecond. */
+ * The main loop feeds received bytes to the core and runs one control tick per BOARD_TICK_US. */
 #include <avr/eeprom.h>
 #include <avr/interrupt.h>
 #include <avr/io.h>
@@ -10,7 +10,7 @@
 #include "board.h"
 
 #define N_ADC 6
-#define VEL_WINDOW 25                    /* velocity = position change over 25 ms */
+#define VEL_WINDOW 10                    /* velocity = position change over 10 ticks (20 ms) */
 
 static tm_ctrl C;
 static volatile uint8_t rx_buf[256];
@@ -109,6 +109,8 @@ static void load_config(tm_config *cfg)
 {
     tm_board_config b;
     tm_config_defaults(cfg);
+    cfg->tick_us = BOARD_TICK_US;
+    cfg->telemetry_every = (uint8_t)(10000u / BOARD_TICK_US);      /* TELEMETRY every 10 ms */
     eeprom_read_block(&b, (const void *)BOARD_EE_CONFIG, sizeof b);
     if (b.magic == BOARD_EE_MAGIC && b.crc == tm_crc16((const uint8_t *)&b, sizeof b - 2)) {
         cfg->leg_min_um = b.leg_min_um;
@@ -131,10 +133,10 @@ static void hw_init(void)
     UBRR0 = (uint16_t)(BOARD_F_CPU / (8 * BOARD_BAUD) - 1);
     UCSR0C = _BV(UCSZ01) | _BV(UCSZ00);
     UCSR0B = _BV(RXEN0) | _BV(TXEN0) | _BV(RXCIE0);
-    /* Timer0: CTC, 16 MHz / 64 / 250 = 1 kHz */
+    /* Timer0: CTC, 16 MHz / 256 / 125 = 500 Hz (BOARD_TICK_US) */
     TCCR0A = _BV(WGM01);
-    OCR0A = 249;
-    TCCR0B = _BV(CS01) | _BV(CS00);
+    OCR0A = (uint8_t)(BOARD_F_CPU / 256 / (1000000UL / BOARD_TICK_US) - 1);
+    TCCR0B = _BV(CS02);
     TIMSK0 = _BV(OCIE0A);
     /* Timers 1 and 4: fast PWM, TOP = ICR (mode 14), non-inverting on A, B, C, no prescaler */
     ICR1 = BOARD_PWM_TOP;
@@ -169,8 +171,8 @@ static void read_sensors(tm_sensors *s)
     for (uint8_t i = 0; i < TM_LEGS; i++) {
         /* count -> um at the middle of its quantisation step */
         int32_t L = pos_lo_um + (int32_t)(((uint32_t)(uint16_t)(a[i] * 2 + 1) * (uint16_t)pos_k8) >> 8);
-        /* |dL| <= vmax x 25 ms fits 16 bits: a 16 x 16 multiply */
-        s->vel_um_s[i] = (int32_t)(int16_t)(L - old[i]) * (int16_t)(1000 / VEL_WINDOW);
+        /* |dL| <= vmax x 20 ms fits 16 bits: a 16 x 16 multiply */
+        s->vel_um_s[i] = (int32_t)(int16_t)(L - old[i]) * (int16_t)(1000000L / (VEL_WINDOW * BOARD_TICK_US));
         old[i] = L;
         s->pos_um[i] = L;
     }
@@ -244,7 +246,7 @@ int main(void)
         if ((uint16_t)(due - done) > 1)
             tm_overruns++;
         done++;
-        now_us += 1000;
+        now_us += BOARD_TICK_US;
         PORTG |= _BV(PG0);
         read_sensors(&s);
         tm_ctrl_tick(&C, &s, now_us, &d);
