@@ -49,3 +49,12 @@ sim: $(B)/sim/tiltmpc-fw-sim $(B)/avr/tiltmpc-fw.elf
 $(B)/sim/tiltmpc-fw-sim: sim/harness.c sim/plant.c sim/plant.h core/tm_proto.c hal/avr/board.h
 	@mkdir -p $(dir $@)
 	$(CC) $(CFLAGS) -std=c99 -Wall -Wextra -o $@ sim/harness.c sim/plant.c core/tm_proto.c $(SIM_LIBS)
+
+# ---------------------------------------------------------------- libFuzzer (clang)
+FUZZ_CC   = clang
+fuzz: $(B)/fuzz/fuzz_rx
+FUZZ_SAN  = -fsanitize=address,undefined -fno-sanitize-recover=all
+$(B)/fuzz/fuzz_rx: $(CORE) $(CORE_H) fuzz/fuzz_rx.c fuzz/oracle.c Makefile
+	@mkdir -p $(dir $@)
+	$(FUZZ_CC) -g -O2 -std=c99 $(FUZZ_SAN) -c -o $(B)/fuzz/oracle.o fuzz/oracle.c
+	$(FUZZ_CC) -g -O2 -std=c99 -fsanitize=fuzzer $(FUZZ_SAN) -o $@ $(CORE) fuzz/fuzz_rx.c $(B)/fuzz/oracle.o

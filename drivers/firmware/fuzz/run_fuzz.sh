@@ -1,0 +1,29 @@
+#!/usr/bin/env bash
+# Fuzzing benchmark of the firmware's receiver and state machine (libFuzzer + ASan + UBSan).
+#   drivers/firmware/fuzz/run_fuzz.sh [RUNS_PER_JOB] [JOBS]     (default 5000000 x 2 = 10 million)
+# Writes build/fuzz/report.txt: inputs executed, crashes (oracle aborts or sanitizer reports), time.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+RUNS=${1:-5000000}
+JOBS=${2:-2}
+PY=${PYTHON:-$(command -v ../../.venv/bin/python || command -v python3)}
+make -s fuzz
+rm -rf build/fuzz/corpus build/fuzz/logs && mkdir -p build/fuzz/logs
+(cd ../.. && "$PY" drivers/firmware/fuzz/seeds.py drivers/firmware/build/fuzz/corpus)
+start=$(date +%s)
+set +e
+(cd build/fuzz/logs && ../fuzz_rx -runs="$RUNS" -jobs="$JOBS" -workers="$JOBS" -max_len=256 \
+    -print_final_stats=1 ../corpus > /dev/null 2>&1)
+rc=$?
+set -e
+end=$(date +%s)
+runs=$(grep -h "stat::number_of_executed_units" build/fuzz/logs/fuzz-*.log | awk '{s += $2} END {print s + 0}')
+crashes=$(ls build/fuzz/logs | grep -c -E "^(crash|leak|timeout)-" || true)
+{
+    echo "fuzz_rx (libFuzzer, ASan + UBSan): $JOBS jobs x $RUNS runs"
+    echo "inputs executed: $runs"
+    echo "crashes / oracle violations: $crashes (exit $rc)"
+    echo "wall time: $((end - start)) s"
+    grep -h "stat::average_exec_per_sec\|stat::new_units_added\|stat::peak_rss_mb" build/fuzz/logs/fuzz-*.log
+} | tee build/fuzz/report.txt
+[ "$crashes" -eq 0 ] && [ "$rc" -eq 0 ]
