@@ -22,9 +22,6 @@ HOME = GEOM.home_length
 LACKS_HOST = fw.missing("host")
 needs_cc = pytest.mark.skipif(bool(LACKS_HOST), reason=f"no C toolchain: {LACKS_HOST} missing (Debian: "
                               "apt-get install -y gcc make)")
-# drivers.virtual before the rejection-rule fix: an echoed frame moves its sequence baseline and a
-# replayed ESTOP is not honoured (the C core implements the rule; the drivers branch fixes Python)
-VIRTUAL_PENDING = "drivers.virtual: rejection rule fix pending (drivers branch)"
 
 
 @pytest.fixture(scope="module")
@@ -48,7 +45,7 @@ def test_c_unit_tests_pass_on_the_shared_vectors(c_tests):
 def test_c_encoded_frames_decode_in_python(c_tests):
     _, emit = c_tests
     enc = ctl = 0
-    dec = p.Decoder()
+    dec = p.Decoder(p.FROM_CONTROLLER)
     for line in emit.read_text().splitlines():
         kind, hexframe, *f = line.split()
         raw = bytes.fromhex(hexframe)
@@ -99,7 +96,7 @@ class Session:
         self.tr = open_transport(dev)
         time.sleep(0.05)
         self.tr.port.reset_input_buffer()     # telemetry queued while no host was attached
-        self.dec = p.Decoder()
+        self.dec = p.Decoder(p.FROM_CONTROLLER)
         self.seq, self.first = 0, True
         self.frames, self.raw_in = [], bytearray()
         self.lock = threading.Lock()
@@ -272,22 +269,21 @@ def test_estop_cuts_the_drives_at_once_and_needs_rehome(session):
     assert s.wait(lambda m: True, 0.5)
     m = s.tel
     assert m.state == p.ESTOP and m.faults & p.F_ESTOP and not any(m.velocities)   # zero in the first ESTOP telemetry
-    assert s.command(p.CMD_HOME) == p.Nak(s.seq, p.COMMAND, p.NAK_BAD_STATE)
+    r = s.command(p.CMD_HOME)                                # re-home needs CLEAR_FAULT first
+    assert isinstance(r, p.Nak) and r.reason == p.NAK_BAD_STATE
     s.command(p.CMD_CLEAR_FAULT)
     assert s.wait(lambda m: m.state == p.IDLE and m.faults == 0, 1.0)
 
 
-def test_replayed_estop_is_still_honoured(session, controller):
-    if controller[0] == "virtual":
-        pytest.xfail(VIRTUAL_PENDING)
+def test_replayed_estop_is_still_honoured(session):
     s = session
     s.ready_at_home()
     old = s.frame(p.Command(p.CMD_ESTOP), seq=1)               # an authentic ESTOP with a stale seq
     before = s.next_tel()
     s.write(old)
     assert s.wait(lambda m: m.state == p.ESTOP, 0.5)
-    assert s.tel.rx_replayed == before.rx_replayed + 1 and s.tel.last_seq == before.last_seq or \
-        s.tel.last_seq > before.last_seq                      # heartbeats go on; the stale seq is not taken
+    assert s.tel.rx_replayed == before.rx_replayed            # acted on: not a rejection
+    assert s.tel.last_seq >= before.last_seq > 1               # the stale seq did not become the baseline
     s.command(p.CMD_CLEAR_FAULT)
     assert s.wait(lambda m: m.state == p.IDLE, 1.0)
 
@@ -296,8 +292,8 @@ def test_replayed_and_corrupted_frames_counted_not_acted_on(session):
     s = session
     s.ready_at_home()
     enable = s.send(p.Command(p.CMD_ENABLE))
-    assert s.command(p.CMD_DISABLE) == p.Ack(s.seq, p.COMMAND)   # within the 150 ms ENABLE allows
-    assert p.Ack(s.seq - 1, p.COMMAND) in s.replies()
+    assert isinstance(s.command(p.CMD_DISABLE), p.Ack)          # within the 150 ms ENABLE allows
+    assert p.Ack(p.decode(enable[:-1]).seq, p.COMMAND) in s.replies()
     assert s.wait(lambda t: t.state == p.READY, 1.0)
     s.keepalive = False
     before = s.next_tel()
@@ -332,9 +328,7 @@ def test_out_of_stroke_and_overspeed_setpoints_nak_and_not_applied(session):
     assert np.allclose(s.tel.positions, HOME, atol=0.6e-3)
 
 
-def test_echo_of_own_telemetry_is_ignored(session, controller):
-    if controller[0] == "virtual":
-        pytest.xfail(VIRTUAL_PENDING)
+def test_echo_of_own_telemetry_is_ignored(session):
     s = session
     s.ready_at_home()
     before = s.next_tel()

@@ -241,10 +241,12 @@ static void on_frame(tm_ctrl *c, const uint8_t *cobs, uint8_t n)
     }
     bool reset = (fr.flags & TM_FLAG_SEQ_RESET) && !moving(c->state);
     if (c->have_seq && !reset && fr.seq <= c->last_seq) {
-        c->rejected[TM_REJ_REPLAY]++;
-        if (is_estop(&fr)) {
+        if (is_estop(&fr)) {                 /* acted on, the baseline unchanged */
+            c->unsequenced++;
             estop(c);
             reply(c, fr.seq, fr.type, 0);
+        } else {
+            c->rejected[TM_REJ_REPLAY]++;
         }
         return;
     }

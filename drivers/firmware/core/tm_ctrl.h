@@ -88,6 +88,7 @@ typedef struct {
     uint32_t last_seq;
     uint32_t rejected[TM_REJ_COUNT];
     uint32_t accepted, lost, resets;
+    uint32_t unsequenced;            /* ESTOPs acted on outside the sequence rule */
     /* sender */
     uint32_t tx_seq;
     uint32_t tx_dropped;

@@ -100,15 +100,18 @@ tm_reason tm_decode(const uint8_t *cobs, size_t n, uint8_t *scratch, tm_dir dir,
         return TM_REJ_CRC;
     if (scratch[0] != TM_VERSION)
         return TM_REJ_VERSION;
+    if (scratch[3] != 0 || (scratch[2] & (uint8_t)~TM_FLAG_SEQ_RESET) != 0)
+        return TM_REJ_RESERVED;
     uint8_t type = scratch[1];
     int want = tm_payload_len(type);
-    if (want < 0 || (dir == TM_DIR_TO_CONTROLLER && type >= 0x80) || (dir == TM_DIR_TO_HOST && type < 0x80))
+    if (want < 0)
         return TM_REJ_TYPE;
     if (body - TM_HEADER_LEN != (size_t)want)
         return TM_REJ_LENGTH;
-    if (scratch[3] != 0 || (scratch[2] & (uint8_t)~TM_FLAG_SEQ_RESET) != 0 ||
-        !pads_zero(type, scratch + TM_HEADER_LEN))
+    if (!pads_zero(type, scratch + TM_HEADER_LEN))
         return TM_REJ_RESERVED;
+    if ((dir == TM_DIR_TO_CONTROLLER && type >= 0x80) || (dir == TM_DIR_TO_HOST && type < 0x80))
+        return TM_REJ_DIRECTION;
     fr->version = scratch[0];
     fr->type = type;
     fr->flags = scratch[2];

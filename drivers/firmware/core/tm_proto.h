@@ -45,11 +45,12 @@ enum { TM_NAK_BAD_STATE = 1, TM_NAK_OUT_OF_STROKE, TM_NAK_OVERSPEED, TM_NAK_BAD_
 #define TM_F_DRIVE     0x20u
 #define TM_F_ESTOP     0x40u
 
-/* rejection reasons (drivers/protocol.py REJECT_REASONS + replay; reserved: a reserved or
- * pad byte is not zero) */
+/* rejection reasons (drivers/protocol.py REJECT_REASONS + ADMIT_REASONS; reserved: a reserved
+ * header byte, an undefined flag bit or a pad byte is not zero; direction: a type of the
+ * receiver's own direction, e.g. its own frames echoed by the line) */
 typedef enum {
     TM_OK = 0, TM_REJ_COBS, TM_REJ_LENGTH, TM_REJ_CRC, TM_REJ_VERSION, TM_REJ_TYPE,
-    TM_REJ_OVERLONG, TM_REJ_RESERVED, TM_REJ_REPLAY, TM_REJ_COUNT
+    TM_REJ_OVERLONG, TM_REJ_RESERVED, TM_REJ_DIRECTION, TM_REJ_REPLAY, TM_REJ_COUNT
 } tm_reason;
 
 /* which message types a receiver accepts */
@@ -71,8 +72,9 @@ int tm_cobs_decode(const uint8_t *in, size_t n, uint8_t *out, size_t cap);
 /* payload length of a known type, or -1 */
 int tm_payload_len(uint8_t type);
 /* Decode one frame (COBS bytes without the delimiter) into fr; scratch holds TM_MAX_FRAME
- * bytes.  Checks in order: overlong, cobs, length, crc, version, type (unknown or wrong
- * direction), payload length, reserved/pad bytes zero.  Sequence numbers are not judged here. */
+ * bytes.  Checks in PROTOCOL.md's order: overlong, cobs, length, crc, version, reserved header
+ * byte / flags, unknown type, payload length, pad bytes; then the direction (dir).  Sequence
+ * numbers are not judged here. */
 tm_reason tm_decode(const uint8_t *cobs, size_t n, uint8_t *scratch, tm_dir dir, tm_frame *fr);
 /* Encode header + payload into out (>= TM_MAX_FRAME bytes): COBS frame with its 0x00
  * delimiter; returns its length, 0 if the payload is too long. */

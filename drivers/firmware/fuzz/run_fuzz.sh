@@ -1,18 +1,21 @@
 #!/usr/bin/env bash
 # Fuzzing benchmark of the firmware's receiver and state machine (libFuzzer + ASan + UBSan).
-#   drivers/firmware/fuzz/run_fuzz.sh [RUNS_PER_JOB] [JOBS]     (default 5000000 x 2 = 10 million)
+#   drivers/firmware/fuzz/run_fuzz.sh [RUNS_PER_JOB] [JOBS] [MAX_SECONDS]
+#   (default 5000000 x 2 = 10 million inputs; MAX_SECONDS caps each job's time, 0 = no cap)
 # Writes build/fuzz/report.txt: inputs executed, crashes (oracle aborts or sanitizer reports), time.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 RUNS=${1:-5000000}
 JOBS=${2:-2}
-PY=${PYTHON:-$(command -v ../../.venv/bin/python || command -v python3)}
+MAX_S=${3:-0}
+ROOT=$(cd ../.. && pwd)
+PY=${PYTHON:-$( [ -x "$ROOT/.venv/bin/python" ] && echo "$ROOT/.venv/bin/python" || command -v python3)}
 make -s fuzz
 rm -rf build/fuzz/corpus build/fuzz/logs && mkdir -p build/fuzz/logs
 (cd ../.. && "$PY" drivers/firmware/fuzz/seeds.py drivers/firmware/build/fuzz/corpus)
 start=$(date +%s)
 set +e
-(cd build/fuzz/logs && ../fuzz_rx -runs="$RUNS" -jobs="$JOBS" -workers="$JOBS" -max_len=256 \
+(cd build/fuzz/logs && ../fuzz_rx -runs="$RUNS" -jobs="$JOBS" -workers="$JOBS" -max_len=256 -max_total_time="$MAX_S" \
     -print_final_stats=1 ../corpus > /dev/null 2>&1)
 rc=$?
 set -e

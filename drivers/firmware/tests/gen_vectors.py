@@ -9,11 +9,11 @@ decode.txt, one frame per line (COBS bytes without the delimiter)::
 stream.txt, one byte stream per line, fed byte by byte to a receiver that allows a sequence
 reset (drivers.protocol.Decoder, controller not moving)::
 
-    <hex> <accepted> <lost> <resets> <last_seq> <cobs> <length> <crc> <version> <type> <overlong> <replay>
+    <hex> <accepted> <lost> <resets> <last_seq> <cobs> <length> <crc> <version> <reserved> <type>
+          <overlong> <direction> <replay>
 
-The C decoder is stricter than protocol.decode on one point the rejection rule adds: a
-reserved header byte, an undefined flag bit or a pad byte that is not zero is rejected as
-``reserved`` (protocol.decode ignores them); such frames are marked so here.
+(a controller's receiver: ``Decoder(FROM_HOST)``, so frames of the controller's own direction
+are rejected as ``direction``).
 """
 from __future__ import annotations
 
@@ -23,7 +23,7 @@ from pathlib import Path
 
 from drivers import protocol as p
 
-REASONS = ("cobs", "length", "crc", "version", "type", "overlong", "replay")
+REASONS = ("cobs", "length", "crc", "version", "reserved", "type", "overlong", "direction", "replay")
 
 
 def _frame(body: bytes) -> bytes:
@@ -50,20 +50,11 @@ def messages(rng: random.Random):
         yield p.Nak(i32(0), rng.randint(0, 255), rng.randint(0, 255))
 
 
-def _reserved_nonzero(raw: bytes) -> bool:
-    body = p.cobs_decode(raw)[:-2]
-    pads = {p.COMMAND: (1, 2, 3), p.TELEMETRY: (1, 66, 67), p.ACK: (5, 6, 7), p.NAK: (6, 7)}
-    pl = body[12:]
-    return body[3] != 0 or body[2] & ~p.FLAG_SEQ_RESET & 0xFF != 0 or any(pl[i] for i in pads.get(body[1], ()))
-
-
 def outcome(raw: bytes) -> str:
     try:
         fr = p.decode(raw)
     except p.ProtocolError as exc:
         return f"reject {exc.reason}"
-    if _reserved_nonzero(raw):
-        return "reject reserved"
     payload = p.cobs_decode(raw)[12:-2]
     return f"ok {fr.type} {fr.flags} {fr.seq} {fr.timestamp_us} {payload.hex() or '-'}"
 
@@ -115,7 +106,8 @@ def stream_cases(rng: random.Random):
                 seq = max(seq + rng.randint(-3, 3), 0)
                 # no COMMAND: it would move the C controller's state (HOME), and with it the
                 # reset rule, which protocol.Decoder here does not model
-                m = rng.choice((p.Heartbeat(), p.Setpoint(velocities=(0.01,) * 6, targets=(0.8,) * 6)))
+                m = rng.choice((p.Heartbeat(), p.Setpoint(velocities=(0.01,) * 6, targets=(0.8,) * 6),
+                                p.Ack(seq, 2)))              # an ACK: the controller's own direction
                 parts.append(p.encode(m, seq, rng.randint(0, 9), rng.choice((0, 0, 0, p.FLAG_SEQ_RESET))))
             elif k < 0.7:
                 f = bytearray(p.encode(p.Heartbeat(), seq + 1))
@@ -129,26 +121,11 @@ def stream_cases(rng: random.Random):
 
 
 def stream_outcome(data: bytes) -> str:
-    dec = p.Decoder()
+    dec = p.Decoder(p.FROM_HOST)
     for b in data:                                         # byte by byte, like a UART
-        dec.feed(bytes([b]))
+        dec.feed(bytes([b]), reset_allowed=True)
     r = dec.rejected
     return " ".join(str(x) for x in (dec.accepted, dec.lost, dec.resets, dec.last_seq or 0, *(r[k] for k in REASONS)))
-
-
-def _host_bound(data: bytes) -> bool:
-    """Streams whose every decodable frame is a clean host->controller frame (the controller
-    receiver rejects the other direction and nonzero reserved bytes, protocol.Decoder does not)."""
-    for chunk in data.split(b"\x00"):
-        if not chunk:
-            continue
-        try:
-            fr = p.decode(chunk)
-        except p.ProtocolError:
-            continue
-        if fr.type >= 0x80 or _reserved_nonzero(chunk):
-            return False
-    return True
 
 
 def main(out: str) -> None:
@@ -157,7 +134,7 @@ def main(out: str) -> None:
     rng = random.Random(20261215)
     lines = [f"{raw.hex() or '-'} {outcome(raw)}" for raw in decode_cases(rng)]
     (d / "decode.txt").write_text("\n".join(lines) + "\n")
-    streams = [s for s in stream_cases(rng) if _host_bound(s)]
+    streams = list(stream_cases(rng))
     (d / "stream.txt").write_text("\n".join(f"{s.hex()} {stream_outcome(s)}" for s in streams) + "\n")
     print(f"{len(lines)} decode vectors, {len(streams)} stream vectors -> {d}")
 

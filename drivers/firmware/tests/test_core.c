@@ -14,7 +14,7 @@ static int failures, checks;
     fprintf(stderr, "FAIL %s:%d: ", __FILE__, __LINE__); fprintf(stderr, __VA_ARGS__); fputc('\n', stderr); } } while (0)
 
 static const char *REASON[TM_REJ_COUNT] = {"ok", "cobs", "length", "crc", "version", "type", "overlong",
-                                            "reserved", "replay"};
+                                            "reserved", "direction", "replay"};
 
 static size_t unhex(const char *s, uint8_t *out, size_t cap)
 {
@@ -87,24 +87,26 @@ static void test_stream_vectors(const char *dir)
     tm_config_defaults(&cfg);
     static tm_ctrl c;
     while (fgets(line, sizeof line, f)) {
-        unsigned long w[11];
+        unsigned long w[13];
         static uint8_t raw[1 << 15];
-        if (sscanf(line, "%65535s %lu %lu %lu %lu %lu %lu %lu %lu %lu %lu %lu", h, &w[0], &w[1], &w[2], &w[3],
-                   &w[4], &w[5], &w[6], &w[7], &w[8], &w[9], &w[10]) != 12) continue;
+        if (sscanf(line, "%65535s %lu %lu %lu %lu %lu %lu %lu %lu %lu %lu %lu %lu %lu", h, &w[0], &w[1], &w[2],
+                   &w[3], &w[4], &w[5], &w[6], &w[7], &w[8], &w[9], &w[10], &w[11], &w[12]) != 14) continue;
         size_t len = unhex(h, raw, sizeof raw);
         tm_ctrl_init(&c, &cfg, 0);
         c.state = TM_IDLE;                            /* not moving: a sequence reset is allowed */
         for (size_t i = 0; i < len; i++)
             tm_ctrl_rx_byte(&c, raw[i], 0);
-        unsigned long got[11] = {c.accepted, c.lost, c.resets, c.have_seq ? c.last_seq : 0,
+        unsigned long got[13] = {c.accepted, c.lost, c.resets, c.have_seq ? c.last_seq : 0,
                                  c.rejected[TM_REJ_COBS], c.rejected[TM_REJ_LENGTH], c.rejected[TM_REJ_CRC],
-                                 c.rejected[TM_REJ_VERSION], c.rejected[TM_REJ_TYPE], c.rejected[TM_REJ_OVERLONG],
+                                 c.rejected[TM_REJ_VERSION], c.rejected[TM_REJ_RESERVED], c.rejected[TM_REJ_TYPE],
+                                 c.rejected[TM_REJ_OVERLONG], c.rejected[TM_REJ_DIRECTION],
                                  c.rejected[TM_REJ_REPLAY]};
-        CHECK(memcmp(got, w, sizeof got) == 0 && c.rejected[TM_REJ_RESERVED] == 0,
-              "stream %d: accepted/lost/resets/last %lu %lu %lu %lu (want %lu %lu %lu %lu), rejected "
-              "%lu %lu %lu %lu %lu %lu %lu (want %lu %lu %lu %lu %lu %lu %lu)", n, got[0], got[1], got[2], got[3],
-              w[0], w[1], w[2], w[3], got[4], got[5], got[6], got[7], got[8], got[9], got[10],
-              w[4], w[5], w[6], w[7], w[8], w[9], w[10]);
+        int same = memcmp(got, w, sizeof got) == 0;
+        CHECK(same, "stream %d: accepted/lost/resets/last %lu %lu %lu %lu (want %lu %lu %lu %lu)", n,
+              got[0], got[1], got[2], got[3], w[0], w[1], w[2], w[3]);
+        for (int k = 4; k < 13 && !same; k++)
+            if (got[k] != w[k])
+                fprintf(stderr, "  counter %d: %lu, want %lu\n", k, got[k], w[k]);
         n++;
     }
     fclose(f);
@@ -417,8 +419,8 @@ static void test_rejection_rule(void)
     uint8_t f[TM_MAX_FRAME], es[4] = {TM_CMD_ESTOP, 0, 0, 0};
     uint32_t replays = r.c.rejected[TM_REJ_REPLAY], last = r.c.last_seq;
     rig_feed(&r, f, frame(TM_COMMAND, 1, 0, es, 4, f));
-    CHECK(r.c.state == TM_ESTOP_STATE && r.c.rejected[TM_REJ_REPLAY] == replays + 1 && r.c.last_seq == last,
-          "replayed ESTOP honoured, counted, sequence untouched");
+    CHECK(r.c.state == TM_ESTOP_STATE && r.c.rejected[TM_REJ_REPLAY] == replays && r.c.unsequenced == 1 &&
+          r.c.last_seq == last, "replayed ESTOP honoured (unsequenced), sequence untouched");
     reject_catalogue(&r);                               /* ESTOP */
     /* a corrupted, echoed or wrong-version ESTOP is not authentic: not acted on */
     rig_cmd(&r, TM_CMD_CLEAR_FAULT);
