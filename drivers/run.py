@@ -116,6 +116,9 @@ def execute(problem: Problem, out_dir, port: str | None = None, virtual: bool = 
         out.mkdir(parents=True, exist_ok=True)
     except OSError as exc:
         raise ProblemError(f"cannot create the output directory {str(out)!r}: {exc.strerror}") from None
+    if firmware is not None:                  # a missing toolchain is named before the fit runs
+        from .firmware import build
+        build(firmware)
     live = None
     if (method or problem.method) == "mpc":
         from .live_mpc import LiveMpcConfig, build_live
