@@ -35,15 +35,6 @@ static bool ring_put(tm_ring *r, const uint8_t *d, uint8_t n)
     return true;
 }
 
-int tm_ring_pop(tm_ring *r)
-{
-    if (r->head == r->tail)
-        return -1;
-    uint8_t b = r->data[r->tail];
-    r->tail = (uint8_t)(r->tail + 1);
-    return b;
-}
-
 /* ---------------------------------------------------------------- sending */
 static void send(tm_ctrl *c, uint8_t type, const uint8_t *pl, uint8_t n)
 {
@@ -86,11 +77,11 @@ static void telemetry(tm_ctrl *c)
     tm_put_u16(pl + 8, sat16(tm_rejected_total(c)));
     tm_put_u16(pl + 10, sat16(c->rejected[TM_REJ_REPLAY]));
     for (int i = 0; i < TM_LEGS; i++) {
-        tm_put_u32(pl + 12 + 4 * i, (uint32_t)c->last.pos_um[i]);
-        tm_put_u32(pl + 36 + 4 * i, (uint32_t)c->last.vel_um_s[i]);
+        tm_put_u32(pl + 12 + 4 * i, (uint32_t)c->last->pos_um[i]);
+        tm_put_u32(pl + 36 + 4 * i, (uint32_t)c->last->vel_um_s[i]);
     }
     for (int i = 0; i < 3; i++)
-        tm_put_u16(pl + 60 + 2 * i, (uint16_t)c->last.accel_mg[i]);
+        tm_put_u16(pl + 60 + 2 * i, (uint16_t)c->last->accel_mg[i]);
     send(c, TM_TELEMETRY, pl, TM_PL_TELEMETRY);
 }
 
@@ -104,7 +95,7 @@ static void set_all(int32_t *dst, int32_t v)
 static void hold_here(tm_ctrl *c)
 {
     for (int i = 0; i < TM_LEGS; i++)
-        c->hold[i] = c->last.pos_um[i];
+        c->hold[i] = c->last->pos_um[i];
 }
 
 static void fault(tm_ctrl *c, uint16_t bits)
@@ -374,7 +365,7 @@ void tm_ctrl_tick(tm_ctrl *c, const tm_sensors *s, uint32_t now_us, tm_drive *ou
 {
     uint32_t n = c->ticks++;
     c->now_us = now_us;
-    c->last = *s;
+    c->last = s;
     if (s->estop_input && c->state != TM_ESTOP_STATE)
         estop(c);
     if (s->endstops && (moving(c->state) || c->state == TM_READY))
@@ -404,7 +395,9 @@ void tm_ctrl_init(tm_ctrl *c, const tm_config *cfg, uint32_t now_us)
     uint8_t *p = (uint8_t *)c;
     for (unsigned i = 0; i < sizeof *c; i++)
         p[i] = 0;
+    static const tm_sensors none = {{0}, {0}, 0, false, {0, 0, 1000}};
     c->cfg = *cfg;
+    c->last = &none;                     /* until the first tick */
     c->state = TM_BOOT;
     c->now_us = c->boot_at_us = c->last_rx_us = now_us;
 }

@@ -93,7 +93,7 @@ typedef struct {
     uint32_t tx_seq;
     uint32_t tx_dropped;
     tm_ring tx;
-    tm_sensors last;                 /* sensor readings of the last tick */
+    const tm_sensors *last;          /* the last tick's readings (caller-owned, see tm_ctrl_tick) */
     void (*drives_off)(void);        /* optional: cut the drives at once (ESTOP from a frame) */
 } tm_ctrl;
 
@@ -101,10 +101,19 @@ void tm_config_defaults(tm_config *cfg);
 void tm_ctrl_init(tm_ctrl *c, const tm_config *cfg, uint32_t now_us);
 /* one received byte at controller time now_us (frames are acted on at their delimiter) */
 void tm_ctrl_rx_byte(tm_ctrl *c, uint8_t byte, uint32_t now_us);
-/* one control tick at now_us with this tick's sensor readings -> the drive command */
+/* one control tick at now_us with this tick's sensor readings -> the drive command; s must stay
+ * valid and unchanged until the next tick (telemetry and commands refer to it, no copy) */
 void tm_ctrl_tick(tm_ctrl *c, const tm_sensors *s, uint32_t now_us, tm_drive *out);
-/* bytes waiting to be sent; pop one (returns -1 when empty) */
-int tm_ring_pop(tm_ring *r);
+/* bytes waiting to be sent: pop one (-1 when empty); inline, so a UART ISR makes no call */
+static inline int tm_ring_pop(tm_ring *r)
+{
+    uint8_t t = r->tail;
+    if (r->head == t)
+        return -1;
+    uint8_t b = r->data[t];
+    r->tail = (uint8_t)(t + 1);
+    return b;
+}
 uint8_t tm_ring_used(const tm_ring *r);
 uint32_t tm_rejected_total(const tm_ctrl *c);   /* all reasons but replay */
 /* true when the next tm_ctrl_tick() sends TELEMETRY (the HAL closes its accelerometer mean) */

@@ -150,6 +150,7 @@ int LLVMFuzzerTestOneInput(const uint8_t *data, size_t size)
     int st = data[0] & 7;
     c = start[st];
     tm_sensors s = start_s[st];
+    c.last = &s;                                      /* the start state's readings, here */
     tm_drive d;
     uint8_t frame[1024];
     size_t fn = 0;
