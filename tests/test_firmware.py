@@ -417,3 +417,17 @@ def test_avr_binary_under_simavr_completes_a_run(tmp_path):
                      f"outpaced the simulated controller ({res.reason})")
     assert res.exit_code == 0, res.reason
     assert res.telemetry > 100 and res.counters["naks"] == 0
+
+
+@pytest.mark.skipif(not fw.shutil.which("clang"), reason="clang (Debian package clang) missing: no libFuzzer")
+def test_fuzz_harness_smoke(tmp_path):
+    # a short run of the libFuzzer harness (the >= 10 million input run is drivers/firmware/fuzz/run_fuzz.sh):
+    # it builds, its oracle holds on the seed corpus and a few thousand mutations, ASan/UBSan stay quiet
+    r = subprocess.run(["make", "-s", "-C", str(fw.HERE), "fuzz"], capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr[-2000:]
+    corpus = tmp_path / "corpus"
+    subprocess.run([sys.executable, str(fw.HERE / "fuzz" / "seeds.py"), str(corpus)], check=True,
+                   env={**__import__("os").environ, "PYTHONPATH": str(fw.HERE.parent.parent)})
+    r = subprocess.run([str(fw.BUILD / "fuzz" / "fuzz_rx"), "-runs=5000", "-max_len=256", str(corpus)],
+                       capture_output=True, text=True, cwd=tmp_path, timeout=300)
+    assert r.returncode == 0 and "Done 5000 runs" in r.stderr, r.stderr[-3000:]
