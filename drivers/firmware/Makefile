@@ -34,7 +34,7 @@ clean:
 
 # ---------------------------------------------------------------- AVR (ATmega2560)
 AVR_CC    = avr-gcc
-AVR_FLAGS = -mmcu=atmega2560 -DF_CPU=16000000UL -O2 -std=c99 -Wall -Wextra -ffunction-sections \
+AVR_FLAGS = -mmcu=atmega2560 -DF_CPU=16000000UL -O3 -std=c99 -Wall -Wextra -ffunction-sections \
             -fdata-sections -Wl,--gc-sections -g
 avr: $(B)/avr/tiltmpc-fw.elf
 	avr-size --mcu=atmega2560 -C $< 2>/dev/null || avr-size $<
