@@ -380,7 +380,6 @@ static void reject_catalogue(rig *r)
     uint8_t junk[TM_MAX_FRAME + 1];
     memset(junk, 0x55, sizeof junk);
     rig_feed(r, (const uint8_t *)"\0", 1);
-    masked(&r->c, &(tm_ctrl){0});
     expect_rejected(r, junk, sizeof junk, "overlong garbage");
     rig_feed(r, (const uint8_t *)"\0", 1);              /* the tail of the garbage: a 0-length frame */
     if (r->c.state == TM_RUNNING || r->c.state == TM_HOMING || r->c.state == TM_PARKING)

@@ -74,6 +74,22 @@ ISR(SPI_STC_vect)
     lis_busy = 0;
 }
 
+static void spi_wait(uint8_t b)
+{
+    SPDR = b;
+    while (!(SPSR & _BV(SPIF)))
+        ;
+    (void)SPDR;
+}
+
+static void lis_write(uint8_t reg, uint8_t v)   /* at boot, before the SPI interrupt is on */
+{
+    PORTB &= (uint8_t)~_BV(PB0);
+    spi_wait(reg);
+    spi_wait(v);
+    PORTB |= _BV(PB0);
+}
+
 static void lis_start(void)
 {
     if (lis_busy)
@@ -153,7 +169,9 @@ static void hw_init(void)
     /* SPI master, fosc / 4 = 4 MHz (LIS302DL: <= 10 MHz), mode 3 (CPOL = CPHA = 1) */
     PORTB |= _BV(PB0);
     DDRB |= _BV(PB0) | _BV(PB1) | _BV(PB2);
-    SPCR = _BV(SPIE) | _BV(SPE) | _BV(MSTR) | _BV(CPOL) | _BV(CPHA);
+    SPCR = _BV(SPE) | _BV(MSTR) | _BV(CPOL) | _BV(CPHA);
+    lis_write(0x20, 0x47);                   /* CTRL_REG1: power on, 100 Hz, +-2 g, X Y Z on */
+    SPCR |= _BV(SPIE);                       /* from now on: bursts by interrupt */
     PORTK = 0xFF;                            /* pull-ups on the switches */
     /* ADC: AVCC reference, clk / 64 = 250 kHz (52 us per conversion), interrupt */
     ADMUX = _BV(REFS0);
@@ -231,6 +249,8 @@ int main(void)
             tm_ctrl_rx_byte(&C, b, now_us);
             PORTG &= (uint8_t)~_BV(PG1);
         }
+        if (tm_ring_used(&C.tx))
+            UCSR0B |= _BV(UDRIE0);               /* an ACK / NAK goes out at once */
         cli();
         uint16_t due = ms;
         if (due == done && rx_tail == rx_head) {
