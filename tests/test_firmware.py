@@ -352,7 +352,7 @@ def test_blackout_in_ready_parks_then_idles(session):
     assert last_hb > 0, "the last heartbeat was not seen arriving"
     t_park = next(ts for ts, m in tel if m.state == p.PARKING)
     # 500 ms link timeout after the last frame, received within the 10 ms before telemetry last_hb
-    assert 0.49 <= t_park - tel[last_hb - 1][0] <= 0.52
+    assert 0.49 <= t_park - tel[last_hb - 1][0] <= 0.525          # + telemetry and tick granularity
     assert s.wait(lambda t: t.state == p.IDLE, 4.0)
     assert np.allclose(s.tel.positions, GEOM.leg_min + 0.005, atol=0.6e-3) and not any(s.tel.velocities)
     s.keepalive = True
