@@ -95,7 +95,7 @@ void plant_init(plant *pl, const plant_params *p)
     double home = plant_home_length(pl);
     if (pl->p.leg_min < 0) pl->p.leg_min = home - 0.1;
     if (pl->p.leg_max < 0) pl->p.leg_max = home + 0.1;
-    double L0 = p->start_length < 0 ? pl->p.leg_min + 0.005 : p->start_length;
+    double L0 = p->start_at_home ? home : p->start_length < 0 ? pl->p.leg_min + 0.005 : p->start_length;
     for (int i = 0; i < 6; i++)
         pl->L[i] = L0;
     pl->t[2] = p->home_height;

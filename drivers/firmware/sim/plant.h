@@ -24,6 +24,7 @@ typedef struct {
     double lag, brake_decel, endstop_margin;                           /* s, m/s^2, m */
     double lsb_g, range_g, noise_g;                                    /* accelerometer */
     double start_length;                                               /* m, all legs at power-up */
+    int start_at_home;                                                 /* 1: start_length = home */
     uint64_t seed;
     double dt;                                                         /* s, physics step */
     int sample_every;                                                  /* steps per accel sample */

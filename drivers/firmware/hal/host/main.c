@@ -85,7 +85,7 @@ static void parse(int argc, char **argv, plant_params *pp, double *duration)
         if (arg(argc, argv, &i, "--leg-min", &pp->leg_min)) continue;
         if (arg(argc, argv, &i, "--leg-max", &pp->leg_max)) continue;
         if (arg(argc, argv, &i, "--vmax", &pp->vmax)) continue;
-        if (strcmp(argv[i], "--start-at-home") == 0) { pp->start_length = 0.0; continue; }
+        if (strcmp(argv[i], "--start-at-home") == 0) { pp->start_at_home = 1; continue; }
         fprintf(stderr, "tiltmpc-fw-host: unknown option %s\n", argv[i]);
         exit(2);
     }
@@ -126,11 +126,6 @@ int main(int argc, char **argv)
     plant_defaults(&pp);
     parse(argc, argv, &pp, &duration);
     plant_init(&PL, &pp);
-    if (pp.start_length == 0.0) {
-        for (int i = 0; i < 6; i++)
-            PL.L[i] = plant_home_length(&PL);
-        plant_forward_kinematics(&PL, PL.L);
-    }
     tm_config cfg;
     tm_config_defaults(&cfg);
     cfg.leg_min_um = um(PL.p.leg_min) - 1;        /* 1 um tolerance for the host's rounding */
