@@ -109,24 +109,29 @@ def execute(problem: Problem, out_dir, port: str | None = None, virtual: bool = 
             cue_model: str = "physical", method: str | None = None, seed: int = 0,
             cfg: DriverConfig = DriverConfig(), on_started=None, preview=None, live_config=None,
             input_url: str | None = None, input_config=None, status: bool = False,
-            noise_free: bool = False) -> RunResult:
+            noise_free: bool = False, firmware: str | None = None) -> RunResult:
     """Fit, stream and measure one problem; writes run_log.jsonl, run_summary.json, run_plot.png.
 
     ``method`` "mpc" runs the MPC live (drivers.live_mpc: one step per setpoint, computed at its
     deadline from the signal known so far plus ``preview`` or settings.mpc_preview).
+    ``firmware`` "host" | "avr" runs the C firmware (drivers/firmware) instead of the virtual platform.
     ``input_url`` (outsim://HOST:PORT or udp://HOST:PORT, drivers.live_input) replaces the
     problem's signal by live input (live MPC, no preview); the problem still gives the limits,
     platform, axis and settings, and by default the duration (``input_config.duration_s``); the
     errors are then measured against the signal received.  ``status``: show the live status
     line (drivers.status) when stdout is a terminal (not with live input: its error so far
-    would be measured against a signal not yet received)."""
-    if (port is None) == (not virtual):
-        raise ProblemError("give exactly one of port=DEVICE or virtual=True")
+    would be measured against a signal not yet received).  ``firmware`` "host" | "avr": run
+    against the C firmware (drivers/firmware) instead of the virtual platform."""
+    if [port is not None, virtual, firmware is not None].count(True) != 1:
+        raise ProblemError("give exactly one of port=DEVICE, virtual=True or firmware='host'|'avr'")
     out = Path(out_dir)
     try:
         out.mkdir(parents=True, exist_ok=True)
     except OSError as exc:
         raise ProblemError(f"cannot create the output directory {str(out)!r}: {exc.strerror}") from None
+    if firmware is not None:                  # a missing toolchain is named before the fit runs
+        from .firmware import build
+        build(firmware)
     live = feed = receiver = None
     if input_url is not None:
         live, feed, receiver = _live_input(problem, cue_model, method, preview, input_url, input_config,
@@ -147,6 +152,15 @@ def execute(problem: Problem, out_dir, port: str | None = None, virtual: bool = 
     if virtual:
         try:
             proc, port = start_virtual(seed, problem.platform.name, noise_free=noise_free)
+        except BaseException:
+            if receiver is not None:
+                receiver.close()
+            raise
+    elif firmware is not None:
+        from .firmware import start as start_firmware
+        try:
+            proc, port = start_firmware(firmware, seed, problem.platform,
+                                        extra=["--stats", str(out / "simavr_stats.json")] if firmware == "avr" else None)
         except BaseException:
             if receiver is not None:
                 receiver.close()
@@ -204,10 +218,12 @@ def execute(problem: Problem, out_dir, port: str | None = None, virtual: bool = 
             summary["thesis_measured"] = problem.reference.measured
         from tiltmpc.report import plot_run
         plot_run(t, problem.signal.a, a_meas, problem.signal.dt, out / "run_plot.png",
-                 f"{problem.name}: measured on {'virtual platform' if virtual else port}")
+                 f"{problem.name}: measured on {'virtual platform' if virtual else f'{firmware} firmware' if firmware else port}")
     else:
         summary.update(rms_error_g_raw=None, rms_error_g_lowpass=None, max_abs_error_g_raw=None,
                        max_abs_error_g_lowpass=None)
+    if firmware == "avr" and (out / "simavr_stats.json").exists():   # real-time factor, cycles per tick
+        summary["simavr"] = json.loads((out / "simavr_stats.json").read_text())
     (out / "run_summary.json").write_text(json.dumps(summary, indent=2, default=float))
     return RunResult(problem.name, cue_model, fit, sp, res, t, problem.signal.a, a_meas, summary)
 
@@ -301,7 +317,7 @@ def table(summary: dict) -> str:
 
 def run_command(problem_path, out_dir, port=None, virtual=False, yes=False, cue_model="physical",
                 method=None, seed=0, confirm=input, preview=None, input_url=None, stale_s=0.2,
-                end_after_s=3.0, duration=None, quiet=False, noise_free=False) -> int:
+                end_after_s=3.0, duration=None, quiet=False, noise_free=False, firmware=None) -> int:
     """CLI body of ``tiltmpc run``: returns the exit code."""
     problem = load_problem(problem_path)
     input_config = None
@@ -324,7 +340,7 @@ def run_command(problem_path, out_dir, port=None, virtual=False, yes=False, cue_
         raise ProblemError("--noise-free applies to the virtual platform only (--virtual)")
     r = execute(problem, out_dir, port=port, virtual=virtual, cue_model=cue_model, method=method, seed=seed,
                 preview=preview, input_url=input_url, input_config=input_config, status=not quiet,
-                noise_free=noise_free)
+                noise_free=noise_free, firmware=firmware)
     print(table(r.summary))
     if r.summary.get("mpc_live"):
         s = r.summary

@@ -219,6 +219,9 @@ def _add_run_parsers(sub) -> None:
     where = p.add_mutually_exclusive_group(required=True)
     where.add_argument("--port", help="serial device or pyserial URL (socket://host:port, loop://)")
     where.add_argument("--virtual", action="store_true", help="start the virtual platform on a pty")
+    where.add_argument("--firmware", choices=("host", "avr"), default=None,
+                       help="start the C controller firmware on a pty: host build, or the AVR ELF under simavr "
+                       "(built on demand)")
     p.add_argument("--out", required=True, help="output directory (run_log.jsonl, run_summary.json, plot)")
     p.add_argument("--yes", action="store_true", help="do not ask for confirmation before moving hardware")
     p.add_argument("--method", choices=METHODS, default=None, help="fit method (default: the problem's)")
@@ -244,7 +247,7 @@ def _add_run_parsers(sub) -> None:
         a.problem, a.out, port=a.port, virtual=a.virtual, yes=a.yes, cue_model=a.cue_model,
         method=a.method, seed=a.seed, preview=a.preview, input_url=a.input, stale_s=a.stale_s,
         end_after_s=a.end_after_s, duration=a.duration, quiet=a.quiet,
-        noise_free=a.noise_free))
+        noise_free=a.noise_free, firmware=a.firmware))
     r = sub.add_parser("replay", help="send a problem's signal (or a CSV) as OutSim / line UDP packets")
     r.add_argument("log", help="problem TOML (its signal) or CSV file")
     r.add_argument("--to", required=True, metavar="URL", help="outsim://HOST:PORT or udp://HOST:PORT")
