@@ -210,3 +210,19 @@ def test_hash_covers_the_platform_file(tmp_path):
     h1 = input_hash(prob, "baseline")
     plat.write_text("stroke_m = 0.05\n")
     assert input_hash(prob, "baseline") != h1
+
+
+def test_no_optimal_row_that_the_free_form_beats_by_orders_of_magnitude():
+    # the slow-ramp failure: a trapezoid method said "optimal" at 0.0745 g where the free form
+    # reached 7.7e-7 g on the same problem; the batch must not report that as optimal
+    from tiltmpc.results import cross_check
+    rows = [{"problem_path": "a.toml", "method": "freeform", "status": "optimal", "rms_error_g": "7.7e-07"},
+            {"problem_path": "a.toml", "method": "baseline", "status": "optimal", "rms_error_g": "0.0745",
+             "message": ""},
+            {"problem_path": "a.toml", "method": "nlp", "status": "optimal", "rms_error_g": "9e-4"},  # < 1 mg over
+            {"problem_path": "b.toml", "method": "baseline", "status": "optimal", "rms_error_g": "0.5"}]  # no bound
+    out = cross_check(rows)
+    assert [r["status"] for r in out] == ["optimal", "suboptimal", "optimal", "optimal"]
+    assert out[1]["message"].startswith("the free form on this problem reaches 7.7e-07 g RMS")
+    assert rows[1]["status"] == "optimal"          # the inputs are not modified
+    assert cross_check(out) == out                 # idempotent (rows are re-checked at every write)

@@ -39,7 +39,7 @@ from .errors import DataMissingError, ProblemError, TiltMpcError
 from .outdir import FolderLock, check_out_dir, drop_manifest, verify_manifest, write_manifest
 from .pool import Progress, execute
 from .problem import METHODS
-from .results import (EXECUTED_COLUMNS, RESULT_COLUMNS, TIMING_COLUMNS, VIOLATION_TOL, cut_text, to_float, kept_rows,  # noqa: F401
+from .results import (cross_check, EXECUTED_COLUMNS, RESULT_COLUMNS, TIMING_COLUMNS, VIOLATION_TOL, cut_text, to_float, kept_rows,  # noqa: F401
                       merge_rows, read_results, summary_markdown, write_results, write_tables)
 
 @dataclass(frozen=True)
@@ -301,7 +301,7 @@ def run_batch(paths, methods=("baseline", "nlp", "freeform"), out_dir="batch_out
             raise BatchInterrupted(f"{len(rows)} of {len(tasks)} results recorded in "
                                    f"{out / 'results.csv'}; rerun the same command to continue") from None
         write_tables(out, merge_rows(tasks, rows, kept))
-    ordered = [rows[t.result_dir] for t in tasks]
+    ordered = cross_check([rows[t.result_dir] for t in tasks])
     return BatchResult(tuple(ordered), str(out), time.perf_counter() - t0, len(tasks) - len(todo), len(todo))
 
 

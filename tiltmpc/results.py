@@ -59,8 +59,34 @@ def read_results(out_dir) -> list[dict]:
 
 
 def merge_rows(tasks, rows: dict, kept: list[dict]) -> list[dict]:
-    """This batch's rows in plan order, then the earlier rows it did not recompute."""
-    return [rows[t.result_dir] for t in tasks if t.result_dir in rows] + kept
+    """This batch's rows in plan order, then the earlier rows it did not recompute (cross-checked)."""
+    return cross_check([rows[t.result_dir] for t in tasks if t.result_dir in rows] + kept)
+
+
+BOUND_FACTOR = 10.0      # "orders of magnitude": a result this many times the free form's RMS ...
+BOUND_EXCESS_G = 1e-3    # ... and this far above it [g] (half the lowest otolith threshold, 2 mg)
+
+
+def cross_check(rows: list[dict]) -> list[dict]:
+    """No ``optimal`` row that the free form of the same problem beats by orders of magnitude.
+
+    Where a problem's free-form row (the bound on any profile under the same limits) ran, a
+    row of another method whose RMS is more than BOUND_FACTOR x and BOUND_EXCESS_G above it is
+    reported ``suboptimal`` with the reason in its message (copies; summary.json of that result
+    keeps the method's own status)."""
+    bound = {r.get("problem_path"): to_float(r.get("rms_error_g")) for r in rows
+             if r.get("method") == "freeform" and r.get("status") in ("optimal", "suboptimal", "out_of_reach")}
+    out = []
+    for r in rows:
+        ff = bound.get(r.get("problem_path"), math.nan)
+        rms = to_float(r.get("rms_error_g"))
+        if (r.get("status") == "optimal" and r.get("method") != "freeform" and math.isfinite(ff)
+                and rms > BOUND_FACTOR * ff and rms - ff > BOUND_EXCESS_G):
+            note = (f"the free form on this problem reaches {ff:.3g} g RMS, {rms / max(ff, 1e-300):.3g}x "
+                    f"better: not optimal")
+            r = {**r, "status": "suboptimal", "message": f"{note}; {r.get('message') or ''}".rstrip("; ")}
+        out.append(r)
+    return out
 
 
 def kept_rows(previous: list[dict], tasks) -> list[dict]:
