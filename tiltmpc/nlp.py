@@ -161,6 +161,16 @@ def fit_trapezoid_nlp(problem: Problem) -> FitResult:
     p = fit.profile
     traj = p.sample(sig.t, r=problem.r, axis=problem.axis)
     rms_g = float(metrics(traj, sig.a).rms_error_g)
+    # the thesis method is a candidate too, so the NLP never reports worse than the baseline
+    # (fast manoeuvres where the caps bind can favour its executed velocity jumps)
+    from .baseline import fit_baseline
+    base = fit_baseline(problem)
+    base_rms = float(base.metrics.rms_error_g)
+    start = f"free form at {ff_hz:.3g} Hz"
+    if base_rms < rms_g and base.profile is not None and not base.metrics.violations.any(1e-9):
+        warnings.append(f"the chained levels ({rms_g:.3e} g) did not improve on the baseline "
+                        f"({base_rms:.3e} g): the baseline profile is returned")
+        p, traj, rms_g, start = base.profile, base.trajectory, base_rms, "baseline"
     ratio = rms_g * G / ff_rms if ff_rms > 0 else (1.0 if rms_g == 0 else math.inf)
     # "optimal" only within the target ratio of the free form; below the floor the search stops,
     # but a result the free form beats by more than the ratio is still reported as such
@@ -176,15 +186,10 @@ def fit_trapezoid_nlp(problem: Problem) -> FitResult:
     segs = profile_to_segments(p)
     if not segs and np.max(np.abs(sig.a)) > 0:
         warnings.append("the fit is the neutral pose (no tilt)")
-    # the thesis method on the same signal, for the summary's baseline_rms_error_g (a contract key)
-    from .baseline import fit_baseline
-    base_rms = fit_baseline(problem).metrics.rms_error_g
-    if base_rms < rms_g:
-        warnings.append(f"NLP ({rms_g:.3e} g) did not improve on the baseline ({base_rms:.3e} g)")
     return finish(problem, "nlp", status, traj, segments=segs, profile=p, build_time_s=t_ff,
                   solve_time_s=time.perf_counter() - t_all, iterations=fit.refine_nfev, warnings=warnings,
                   extra={"n_segments": len(segs), "levels": fit.levels, "levels_tried": list(tried),
-                         "start": f"free form at {ff_hz:.3g} Hz",
+                         "start": start,
                          "free_form_rms_error_g": ff_rms / G, "free_form_rate_hz": ff_hz,
                          "ratio_to_free_form": ratio, "target_ratio": st.nlp_target_ratio,
                          "target_met": bool(met), "free_form_time_s": t_ff, "baseline_rms_error_g": base_rms})
