@@ -342,16 +342,14 @@ def run_command(problem_path, out_dir, port=None, virtual=False, yes=False, cue_
                 preview=preview, input_url=input_url, input_config=input_config, status=not quiet,
                 noise_free=noise_free, firmware=firmware)
     print(table(r.summary))
-    if r.summary.get("mpc_live"):
-        s = r.summary
-        f = lambda v: "-" if v is None else f"{v:.2f}"
+    s = r.summary
+    f = lambda v: "-" if v is None else f"{v:.2f}"
+    if s.get("mpc_live"):
         print(f"live MPC: {s['mpc_steps']} steps, step time median {f(s['mpc_step_ms_median'])} ms, p99 "
               f"{f(s['mpc_step_ms_p99'])} ms, max {f(s['mpc_step_ms_max'])} ms (budget {s['mpc_budget_ms']:.1f} ms); "
               f"missed {s['mpc_missed_steps']} (plan {s['mpc_plan_steps']}, hold {s['mpc_hold_steps']}); "
               f"preview {s['mpc_preview_s']}")
-    if r.summary.get("input"):
-        s = r.summary
-        f = lambda v: "-" if v is None else f"{v:.2f}"
+    if s.get("input"):
         print(f"input {s['input']}: {s['input_datagrams']} datagrams, {s['input_accepted']} accepted, "
               f"{s['input_reordered']} reordered, {s['input_duplicate']} duplicates, {s['input_malformed']} "
               f"malformed; {s['input_stale_episodes']} stale episodes; latency p50 {f(s['input_latency_ms_p50'])} "

@@ -15,9 +15,9 @@ CORE_H    = core/tm_proto.h core/tm_ctrl.h
 all: host test
 
 host: $(B)/host/tiltmpc-fw-host
-$(B)/host/tiltmpc-fw-host: $(CORE) $(CORE_H) hal/host/main.c sim/plant.c sim/plant.h
+$(B)/host/tiltmpc-fw-host: $(CORE) $(CORE_H) hal/host/main.c sim/plant.c sim/plant.h sim/pty.c sim/pty.h
 	@mkdir -p $(dir $@)
-	$(CC) $(CFLAGS) $(WARN) -Wno-conversion -o $@ $(CORE) hal/host/main.c sim/plant.c -lm
+	$(CC) $(CFLAGS) $(WARN) -Wno-conversion -o $@ $(CORE) hal/host/main.c sim/plant.c sim/pty.c -lm
 
 PYTHON   ?= $(firstword $(abspath $(wildcard ../../.venv/bin/python)) python3)
 # vectors are generated from drivers/protocol.py at every run (one source of truth); the C
@@ -46,9 +46,9 @@ $(B)/avr/tiltmpc-fw.elf: $(CORE) $(CORE_H) hal/avr/main.c hal/avr/board.h Makefi
 # ---------------------------------------------------------------- simavr harness
 SIM_LIBS  = $(shell pkg-config --libs simavr 2>/dev/null || echo -lsimavr) -lm
 sim: $(B)/sim/tiltmpc-fw-sim $(B)/avr/tiltmpc-fw.elf
-$(B)/sim/tiltmpc-fw-sim: sim/harness.c sim/plant.c sim/plant.h core/tm_proto.c hal/avr/board.h
+$(B)/sim/tiltmpc-fw-sim: sim/harness.c sim/plant.c sim/plant.h sim/pty.c sim/pty.h core/tm_proto.c hal/avr/board.h
 	@mkdir -p $(dir $@)
-	$(CC) $(CFLAGS) -std=c99 -Wall -Wextra -o $@ sim/harness.c sim/plant.c core/tm_proto.c $(SIM_LIBS)
+	$(CC) $(CFLAGS) -std=c99 -Wall -Wextra -o $@ sim/harness.c sim/plant.c sim/pty.c core/tm_proto.c $(SIM_LIBS)
 
 # ---------------------------------------------------------------- libFuzzer (clang)
 FUZZ_CC   = clang

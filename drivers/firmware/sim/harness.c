@@ -36,6 +36,7 @@
 #include "../core/tm_proto.h"
 #include "../hal/avr/board.h"
 #include "plant.h"
+#include "pty.h"
 
 #define F_CPU 16000000.0
 enum { D_PORTA = 0x22, D_PORTC = 0x28 };
@@ -141,22 +142,6 @@ static avr_cycle_count_t plant_tick(avr_t *a, avr_cycle_count_t when, void *para
         avr_raise_irq(avr_io_getirq(a, AVR_IOCTL_IOPORT_GETIRQ('K'), i), !(PL.endstops >> i & 1));
     }
     return when + avr_usec_to_cycles(a, 1000);
-}
-
-static int open_pty(int *slave, char *path, size_t n)
-{
-    int m = posix_openpt(O_RDWR | O_NOCTTY);
-    if (m < 0 || grantpt(m) || unlockpt(m))
-        return -1;
-    snprintf(path, n, "%s", ptsname(m));
-    *slave = open(path, O_RDWR | O_NOCTTY);
-    struct termios t;
-    if (*slave < 0 || tcgetattr(*slave, &t))
-        return -1;
-    cfmakeraw(&t);
-    tcsetattr(*slave, TCSANOW, &t);
-    fcntl(m, F_SETFL, fcntl(m, F_GETFL) | O_NONBLOCK);
-    return m;
 }
 
 static double num(int argc, char **argv, int i)

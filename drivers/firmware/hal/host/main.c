@@ -23,6 +23,7 @@
 
 #include "../../core/tm_ctrl.h"
 #include "../../sim/plant.h"
+#include "../../sim/pty.h"
 
 static volatile sig_atomic_t stop_flag;
 static plant PL;
@@ -90,22 +91,6 @@ static void parse(int argc, char **argv, plant_params *pp, double *duration)
         exit(2);
     }
     pp->seed = (uint64_t)seed;
-}
-
-static int open_pty(int *slave, char *path, size_t n)
-{
-    int m = posix_openpt(O_RDWR | O_NOCTTY);
-    if (m < 0 || grantpt(m) || unlockpt(m))
-        return -1;
-    snprintf(path, n, "%s", ptsname(m));
-    *slave = open(path, O_RDWR | O_NOCTTY);      /* held open: no EIO while no host is attached */
-    struct termios t;
-    if (*slave < 0 || tcgetattr(*slave, &t))
-        return -1;
-    cfmakeraw(&t);
-    tcsetattr(*slave, TCSANOW, &t);
-    fcntl(m, F_SETFL, fcntl(m, F_GETFL) | O_NONBLOCK);
-    return m;
 }
 
 static void flush_tx(int fd)
