@@ -6,7 +6,7 @@ and its time constant, never the bundled problems), both run with ``mpc_preview 
 
 * ``classic`` -- ``solve(problem, "classic")``: 2nd-order low-pass (zeta = 1) -> asin -> rate
   limiter -> acceleration limiter, its natural frequency swept for the lowest RMS on that problem;
-* ``mpc`` with each predictor of :mod:`tiltmpc.predict` (``hold``, ``decay``, ``trend``, ``ar``).
+* ``mpc`` with each predictor of :mod:`tiltmpc.methods.predict` (``hold``, ``decay``, ``trend``, ``ar``).
 
 Ratio = MPC RMS / classic RMS (target <= 0.8).  Both keep every cap (tilt, stroke, rate, accel).
 
@@ -27,13 +27,12 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from common import write_section  # noqa: E402
 
-from tiltmpc.batch import discover  # noqa: E402
+from tiltmpc.batch.runner import discover  # noqa: E402
 from tiltmpc.errors import DataMissingError  # noqa: E402
-from tiltmpc.fit import solve  # noqa: E402
-from tiltmpc.maneuvers import (double_lane_change, roundabout_pass, sine_with_dwell, slalom,  # noqa: E402
-                               speed_event, steady_circle, path_signal)
+from tiltmpc.solution import solve  # noqa: E402
+from tiltmpc.signals.maneuvers import double_lane_change, roundabout_pass, sine_with_dwell, slalom, speed_event, steady_circle, path_signal
 from tiltmpc.problem import Limits, Problem, Settings, load_problem  # noqa: E402
-from tiltmpc.signals import add_noise, drift, roundabout  # noqa: E402
+from tiltmpc.signals.signal import add_noise, drift, roundabout  # noqa: E402
 
 ROOT = Path(__file__).resolve().parent.parent
 PREDICTORS = ("hold", "decay", "trend", "ar")
@@ -86,7 +85,7 @@ def evaluate(problems, predictors=PREDICTORS, tau=None) -> list[dict]:
     for p in problems:
         t0 = time.perf_counter()
         c = solve(p, "classic")
-        row = {"problem": p.name, "classic": c.metrics.rms_error_g, "wn": c.extra["classic_omega_n_rad_s"],
+        row = {"problem": p.name, "classic": c.metrics.rms_error_g, "wn": c.details.omega_n_rad_s,
                "ok": {"classic": not c.metrics.violations.any(1e-9)}}
         for k in predictors:
             m = solve(with_predictor(p, k, tau), "mpc")

@@ -14,7 +14,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from common import write_section  # noqa: E402
 
-from drivers.run import execute  # noqa: E402
+from tiltmpc_drivers.run import execute  # noqa: E402
 from tiltmpc.problem import load_problem  # noqa: E402
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -44,7 +44,7 @@ def main() -> None:
                         f"{100 * d.cpu_time_s / d.wall_time_s:.1f} % | {s['counters']['telemetry_lost']} |")
             print(rows[-1], flush=True)
     lat = np.concatenate(lat_all)
-    md = ["Each run: fit (method of the problem), `python -m drivers.virtual` on a pty in its own process, "
+    md = ["Each run: fit (method of the problem), `python -m tiltmpc_drivers.virtual` on a pty in its own process, "
           "the driver streaming at 20 Hz on absolute deadlines (HOME, soft start, trajectory, return home). "
           "Errors in g, measured head specific force vs reference; LP = 1 Hz 2nd-order Butterworth on the "
           "measured signal (thesis method). Lateness = send time - deadline. CPU = driver process CPU time "

@@ -61,7 +61,7 @@ def main() -> None:
         tp, rp = timed(lambda: solve_plain(p), args.repeat)
         per10 = tn * 10 / p.signal.duration
         ratio = rn.metrics.rms_error_g / rf.metrics.rms_error_g if rf.metrics.rms_error_g > 0 else float("nan")
-        coarse = rn.extra["free_form_rms_error_g"] / rf.metrics.rms_error_g if rf.metrics.rms_error_g > 0 else float("nan")
+        coarse = rn.details.free_form_rms_error_g / rf.metrics.rms_error_g if rf.metrics.rms_error_g > 0 else float("nan")
         agg["n"] += 1
         agg["nlp_faster"] += tn < tf
         agg["per10"].append(per10)
@@ -69,8 +69,8 @@ def main() -> None:
         agg["ratio"].append(ratio)
         rows.append(f"| {p.name} | {p.signal.duration:.1f} | {p.signal.t.size} | {tb:.2f} | {tn:.2f} | {tf:.2f} | "
                     f"{tp:.2f} | {per10:.2f} | {tn / tf:.2f} | {tp / tf:.2f} | {rn.metrics.rms_error_g:.2e} | "
-                    f"{rf.metrics.rms_error_g:.2e} | {ratio:.2f} | {coarse:.2f} | {rn.extra['levels']} | "
-                    f"{rn.extra['n_segments']} | {rn.status} |")
+                    f"{rf.metrics.rms_error_g:.2e} | {ratio:.2f} | {coarse:.2f} | {rn.details.levels} | "
+                    f"{rn.details.n_segments} | {rn.status} |")
         print(rows[-1], flush=True)
     n = agg["n"]
     within = sum(r <= 1.2 for r in agg["ratio"])

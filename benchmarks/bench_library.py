@@ -20,9 +20,9 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from common import write_section  # noqa: E402
 
-from tiltmpc.batch import run_batch  # noqa: E402
-from tiltmpc.fit import solve  # noqa: E402
-from tiltmpc.maneuvers import PathPiece, path_signal  # noqa: E402
+from tiltmpc.batch.runner import run_batch  # noqa: E402
+from tiltmpc.solution import solve  # noqa: E402
+from tiltmpc.signals.maneuvers import PathPiece, path_signal  # noqa: E402
 from tiltmpc.problem import Limits, Problem  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]

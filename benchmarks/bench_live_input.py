@@ -19,9 +19,9 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from common import write_section  # noqa: E402
 
-from drivers.live_input import LiveInputConfig  # noqa: E402
-from drivers.replay import load_track, send  # noqa: E402
-from drivers.run import execute  # noqa: E402
+from tiltmpc_drivers.live_input import LiveInputConfig  # noqa: E402
+from tiltmpc_drivers.replay import load_track, send  # noqa: E402
+from tiltmpc_drivers.run import execute  # noqa: E402
 from tiltmpc.errors import DataMissingError  # noqa: E402
 from tiltmpc.problem import load_problem  # noqa: E402
 

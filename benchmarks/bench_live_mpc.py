@@ -17,7 +17,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from common import write_section  # noqa: E402
 
-from drivers.run import execute  # noqa: E402
+from tiltmpc_drivers.run import execute  # noqa: E402
 from tiltmpc.problem import load_problem  # noqa: E402
 
 ROOT = Path(__file__).resolve().parent.parent

@@ -21,8 +21,9 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from common import write_section  # noqa: E402
 
-from tiltmpc.fit import solve  # noqa: E402
-from tiltmpc.mpc import MpcConfig, build_mpc, preview_window  # noqa: E402
+from tiltmpc.solution import solve  # noqa: E402
+from tiltmpc.methods.osqp_mpc import MpcConfig, build_mpc
+from tiltmpc.methods.mpc import preview_window  # noqa: E402
 from tiltmpc.problem import load_problem  # noqa: E402
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -109,23 +110,24 @@ def main() -> None:
         ff = solve(p, "freeform")
         e0 = ff.metrics.rms_error_g
         lines.append(f"| {n} | freeform | {e0:.5f} | {ff.metrics.rms_error_g_lowpass:.5f} | "
-                     f"{ff.extra['perceived_rms_error_g']:.5f} | 1 | {ff.extra['time_above_rotation_threshold_s']:.2f} |")
+                     f"{ff.perception.perceived_rms_error_g:.5f} | 1 | {ff.perception.time_above_rotation_threshold_s:.2f} |")
         for prev, hz, hs in (("full", 20, 2.0), ("1.0", 20, 2.0), ("0.5", 20, 2.0), ("none", 20, 2.0),
                              ("full", 100, 0.5), ("full", 100, 2.0)):
             r = solve(replace(p, settings=replace(p.settings, mpc_preview=prev, mpc_horizon_s=hs,
                                                   mpc_rate_hz=float(hz))), "mpc")
             if hz == 100 and hs == 2.0:   # and the same with a 2 ms OSQP deadline per step
-                from tiltmpc.mpc import config_from_problem, fit_mpc
+                from tiltmpc.methods.osqp_mpc import config_from_problem
+                from tiltmpc.methods.mpc import fit_mpc
                 pp = replace(p, settings=replace(p.settings, mpc_horizon_s=hs, mpc_rate_hz=100.0))
                 rl = fit_mpc(pp, config_from_problem(pp, time_limit_s=0.002))
                 lines.append(f"| {n} | mpc 100 Hz 2.0 s / full, 2 ms OSQP limit | {rl.metrics.rms_error_g:.5f} | "
-                             f"{rl.metrics.rms_error_g_lowpass:.5f} | {rl.extra['perceived_rms_error_g']:.5f} | "
+                             f"{rl.metrics.rms_error_g_lowpass:.5f} | {rl.perception.perceived_rms_error_g:.5f} | "
                              + (f"{rl.metrics.rms_error_g / e0:.2f}" if e0 > 1e-5 else "n/a (optimum 0)")
-                             + f" | {rl.extra['time_above_rotation_threshold_s']:.2f} |")
+                             + f" | {rl.perception.time_above_rotation_threshold_s:.2f} |")
             ratio = f"{r.metrics.rms_error_g / e0:.2f}" if e0 > 1e-5 else "n/a (optimum 0)"
             lines.append(f"| {n} | mpc {hz} Hz {hs} s / {prev} | {r.metrics.rms_error_g:.5f} | {r.metrics.rms_error_g_lowpass:.5f} | "
-                         f"{r.extra['perceived_rms_error_g']:.5f} | {ratio} | "
-                         f"{r.extra['time_above_rotation_threshold_s']:.2f} |")
+                         f"{r.perception.perceived_rms_error_g:.5f} | {ratio} | "
+                         f"{r.perception.time_above_rotation_threshold_s:.2f} |")
     lines += ["", f"Load average (1 min) at start / end: {load0:.2f} / {os.getloadavg()[0]:.2f} "
               f"on {os.cpu_count()} cores (other jobs share this machine)."]
     md = "\n".join(lines)

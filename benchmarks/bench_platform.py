@@ -13,12 +13,12 @@ import time
 import numpy as np
 from common import median_time, write_section  # benchmarks/ is on sys.path when run as a script
 
-from tiltmpc import kinematics as kin
-from tiltmpc.execution import execute
-from tiltmpc.geometry import load_platform
-from tiltmpc.jerk import jerk_limit, move_legs
-from tiltmpc.setpoints import make_setpoints
-from tiltmpc.trapezoid import Segment, segments_to_profile
+from tiltmpc.platform import kinematics as kin
+from tiltmpc.platform.execution import execute
+from tiltmpc.model.geometry import load_platform
+from tiltmpc.platform.jerk import jerk_limit, move_legs
+from tiltmpc.platform.setpoints import make_setpoints
+from tiltmpc.model.trapezoid import Segment, segments_to_profile
 
 DT = 0.01  # [s] 100 Hz signal grid
 

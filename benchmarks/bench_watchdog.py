@@ -19,10 +19,10 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from common import write_section  # noqa: E402
 
-from drivers.probe import watchdog_trials  # noqa: E402
-from drivers.run import start_virtual  # noqa: E402
-from drivers.transport import open_transport  # noqa: E402
-from tiltmpc.geometry import PlatformGeometry  # noqa: E402
+from tiltmpc_drivers.probe import watchdog_trials  # noqa: E402
+from tiltmpc_drivers.run import start_virtual  # noqa: E402
+from tiltmpc_drivers.transport import open_transport  # noqa: E402
+from tiltmpc.model.geometry import PlatformGeometry  # noqa: E402
 
 CASES = [("host default", 0.125, None), ("worst case", 0.15, 0.15)]
 
@@ -51,7 +51,7 @@ def main(n: int = 200) -> None:
         rows.append(f"| {name} | {valid * 1e3:.0f} | {res[0].period_s * 1e3:.0f} | {len(res)} | {spoiled} | at rest | "
                     f"{stats(s)} |")
         print(rows[-2], rows[-1], sep="\n", flush=True)
-    md = ("`drivers/probe.py` against `python -m drivers.virtual` on a pty: per trial HOME, ENABLE, four "
+    md = ("`drivers/probe.py` against `python -m tiltmpc_drivers.virtual` on a pty: per trial HOME, ENABLE, four "
           "20 Hz setpoints ramping every leg to 0.1 m/s, then silence. Latency from the host's send of the "
           "last setpoint to the first telemetry frame in FAULT(watchdog) / with every leg velocity 0, on the "
           "controller's timestamps mapped to host time by the least-delayed frame. Telemetry is 100 Hz, so "

@@ -9,7 +9,7 @@ the start level and at rest, objective
     (sum dt (g sin theta_k + r alpha_k - a_k)^2 + w_j sum dt u_k^2) / T  (+ the final-tilt term)
 
 and Ipopt's default options.  It lives in benchmarks/ (not in tiltmpc) because it exists only
-to be measured against :func:`tiltmpc.nlp.fit_freeform` side by side (bench_fits.py).
+to be measured against :func:`tiltmpc.methods.casadi_nlp.fit_freeform` side by side (bench_fits.py).
 """
 from __future__ import annotations
 
@@ -18,8 +18,8 @@ import time
 import casadi as ca
 import numpy as np
 
-from tiltmpc.cue import G
-from tiltmpc.nlp import final_tilt_target
+from tiltmpc.model.cue import G
+from tiltmpc.methods.casadi_nlp import final_tilt_target
 from tiltmpc.problem import Problem
 
 

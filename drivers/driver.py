@@ -24,8 +24,8 @@ from pathlib import Path
 import numpy as np
 
 from tiltmpc.errors import TiltMpcError, WorkspaceError
-from tiltmpc.geometry import PlatformGeometry
-from tiltmpc.setpoints import Setpoints, check_setpoints
+from tiltmpc.model.geometry import PlatformGeometry
+from tiltmpc.platform.setpoints import Setpoints, check_setpoints
 
 from . import protocol as p
 from .clock import RealClock

@@ -16,7 +16,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from tiltmpc.jerk import move_legs
+from tiltmpc.platform.jerk import move_legs
 
 from . import protocol as p
 

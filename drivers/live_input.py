@@ -17,7 +17,7 @@ Packet time orders everything (the sender's clock, not the arrival):
 
 The sender's clock maps to the host's by the least-delayed packet of a session,
 ``offset = min(rx - t)``; at host time T the sender time is ``T - offset``, and the MPC's
-reference over its horizon is the predictor of ``tiltmpc.predict`` run on the samples so far
+reference over its horizon is the predictor of ``tiltmpc.methods.predict`` run on the samples so far
 (the live MPC has no preview).  Input states at a tick: ``waiting`` (nothing yet; the platform
 holds home), ``live``, ``stale`` (no fresh packet for more than ``stale_s``: the reference is 0,
 so the MPC washes the tilt out to neutral within every cap, and follows again as soon as a fresh
@@ -175,7 +175,7 @@ class LiveInputFeed:
     def window(self, t_now: float, config) -> np.ndarray:
         """The MPC reference a(T + k dt), k = 1..N [m/s^2] at host time T = clock() (``t_now``, the
         trajectory time, is not used: the input has its own clock)."""
-        from tiltmpc.mpc import preview_window
+        from tiltmpc.methods.mpc import preview_window
 
         now = self.clock()
         state = self.poll(now)

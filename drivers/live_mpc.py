@@ -5,12 +5,12 @@ At tick ``i`` (trajectory time ``t_i = t0 + i T``, T the controller period) :cla
 1. takes the acceleration *known at t_i*: the samples with ``t <= t_i + preview`` only
    (:class:`SignalFeed`; "full" preview = a replayed library, "none" = the current value held,
    as a live driver with a person driving would have);
-2. calls :meth:`tiltmpc.mpc.MpcController.step` from the tilt state it commanded last
+2. calls :meth:`tiltmpc.methods.osqp_mpc.MpcController.step` from the tilt state it commanded last
    (the controller's own predicted state, see "State" below), with OSQP's time limit set to a
    fraction of the period;
 3. turns the next tilt into the six leg targets and mean leg rates of the period with
-   :func:`tiltmpc.setpoints.tilt_period_setpoints` (the conversion of ``make_setpoints``) and
-   checks them against stroke and speed (:func:`tiltmpc.setpoints.check_setpoints`);
+   :func:`tiltmpc.platform.setpoints.tilt_period_setpoints` (the conversion of ``make_setpoints``) and
+   checks them against stroke and speed (:func:`tiltmpc.platform.setpoints.check_setpoints`);
 4. returns them to the streamer, which checks them once more and sends them.
 
 Misses.  A step that raises, that OSQP could not solve (status "fallback"), whose setpoint
@@ -27,7 +27,7 @@ the platform is position-controlled on end-of-period targets, so the commanded t
 best estimate of where it is asked to be, while a tilt from the measured leg lengths lags by
 the actuators' time constant (30 ms on the virtual platform) and feeding it back would make
 the MPC chase its own actuator lag.  The telemetry still guards the run (host watchdog,
-controller faults); with no misses the live commands equal ``tiltmpc.mpc.run_mpc`` exactly.
+controller faults); with no misses the live commands equal ``tiltmpc.methods.osqp_mpc.run_mpc`` exactly.
 """
 from __future__ import annotations
 
@@ -37,10 +37,11 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
-from tiltmpc.cue import TiltTrajectory
+from tiltmpc.model.cue import TiltTrajectory
 from tiltmpc.errors import ProblemError, TiltMpcError, WorkspaceError
-from tiltmpc.mpc import MpcConfig, build_mpc, config_from_problem, parse_preview, preview_window
-from tiltmpc.setpoints import Setpoints, check_setpoints, tilt_period_setpoints
+from tiltmpc.methods.osqp_mpc import MpcConfig, build_mpc, config_from_problem, parse_preview
+from tiltmpc.methods.mpc import preview_window
+from tiltmpc.platform.setpoints import Setpoints, check_setpoints, tilt_period_setpoints
 
 SOURCES = ("mpc", "plan", "hold")
 

@@ -36,7 +36,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from tiltmpc.cue import G
+from tiltmpc.model.cue import G
 from tiltmpc.errors import ProblemError
 
 OSO_HEADER, OSO_ID, OSO_TIME, OSO_MAIN = 0x01, 0x02, 0x04, 0x08

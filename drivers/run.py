@@ -1,9 +1,10 @@
+
 """A live run: fit -> setpoints -> drive (real port or a virtual platform on a pty) ->
 measured head acceleration -> the thesis' error table, ``run_summary.json``, log and plot.
 
 Cue model of the fit (``cue_model``): a real accelerometer at the head measures
 ``g sin(theta) - h theta''`` (rigid body, head h above the tilt centre), while the thesis'
-Eq. 4 (tiltmpc.cue) writes ``+ r theta''``.  ``"physical"`` (default) fits with r = -|h| so
+Eq. 4 (tiltmpc.model.cue) writes ``+ r theta''``.  ``"physical"`` (default) fits with r = -|h| so
 that what the platform renders *as measured* matches the reference; ``"eq4"`` fits the
 problem as written (the thesis' own trajectory), and the measured error then carries the
 2 h theta'' difference.
@@ -22,11 +23,12 @@ from pathlib import Path
 
 import numpy as np
 
-from tiltmpc.cue import G, error_metrics
+from tiltmpc.metrics.cue_error import error_metrics
 from tiltmpc.errors import ProblemError, WorkspaceError
-from tiltmpc.fit import FitResult, solve
+from tiltmpc.methods.result import FitResult, finish
+from tiltmpc.solution import solve
 from tiltmpc.problem import Problem, load_problem
-from tiltmpc.setpoints import Setpoints
+from tiltmpc.platform.setpoints import Setpoints
 
 from .driver import DriverConfig, DriveResult, drive
 from .transport import TransportError, open_transport
@@ -54,7 +56,7 @@ def prepare(problem: Problem, cue_model: str = "physical", method: str | None = 
     problem = fit_problem(problem, cue_model)
     fit = solve(problem, method)
     if fit.execution is None:
-        raise WorkspaceError(f"no setpoints for {problem.name}: {fit.extra.get('setpoints_error')}")
+        raise WorkspaceError(f"no setpoints for {problem.name}: {fit.setpoints_error}")
     return fit, fit.execution.setpoints
 
 
@@ -87,8 +89,8 @@ def measured_cue(log_path, traj_start: float, t0_traj: float, t_grid, axis: str 
 
 
 def start_virtual(seed: int = 0, platform: str | None = None, timeout: float = 10.0, noise_free: bool = False):
-    """Start ``python -m drivers.virtual`` on a pty; returns (process, device path)."""
-    cmd = [sys.executable, "-m", "drivers.virtual", "--seed", str(seed), "--parent-pid", str(os.getpid())]
+    """Start ``python -m tiltmpc_drivers.virtual`` on a pty; returns (process, device path)."""
+    cmd = [sys.executable, "-m", "tiltmpc_drivers.virtual", "--seed", str(seed), "--parent-pid", str(os.getpid())]
     cmd += ["--noise-free"] if noise_free else []
     if platform:
         cmd += ["--platform", platform]
@@ -216,7 +218,7 @@ def execute(problem: Problem, out_dir, port: str | None = None, virtual: bool = 
                        max_abs_error_g_lowpass=mx_lp)
         if problem.reference is not None:
             summary["thesis_measured"] = problem.reference.measured
-        from tiltmpc.report import plot_run
+        from tiltmpc.io.plots import plot_run
         plot_run(t, problem.signal.a, a_meas, problem.signal.dt, out / "run_plot.png",
                  f"{problem.name}: measured on {'virtual platform' if virtual else f'{firmware} firmware' if firmware else port}")
     else:
@@ -254,7 +256,7 @@ def _live_input(problem, cue_model, method, preview, url, input_config, live_con
 def _received_problem(problem: Problem, feed, live, traj_start) -> Problem:
     """``problem`` with the received signal on a 100 Hz grid of trajectory time, from its first
     sample (or the trajectory start) to the last tick."""
-    from tiltmpc.signals import Signal
+    from tiltmpc.signals.signal import Signal
 
     end = max(len(live.targets), 3) * live.T
     start = 0.0
@@ -289,7 +291,6 @@ def _predicted(fit: FitResult) -> dict:
 
 def _live_fit(problem: Problem, live) -> FitResult:
     """The live run's commanded trajectory scored like a fit (method "mpc", live step stats)."""
-    from tiltmpc.fit import finish
     st = live.stats()
     short = st["mpc_steps"] < live.n and not live.finished      # a live input ends when it ends
     bad = st["mpc_missed_steps"] or st["mpc_inaccurate_steps"] or short
@@ -299,7 +300,7 @@ def _live_fit(problem: Problem, live) -> FitResult:
                      f"previous plan, {st['mpc_hold_steps']} held)")
     return finish(problem, "mpc", "suboptimal" if bad else "optimal", live.trajectory(problem.signal.t, problem.r),
                   solve_time_s=float(sum(live.step_ms)) / 1e3, build_time_s=live.ctrl.build_time_s,
-                  iterations=int(sum(live.iterations)), warnings=warns, extra=st)
+                  iterations=int(sum(live.iterations)), warnings=warns)
 
 
 def table(summary: dict) -> str:

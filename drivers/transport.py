@@ -61,7 +61,7 @@ def open_transport(url: str, baudrate: int = DEFAULT_BAUD, timeout: float = 0.02
 
 
 class FakeTransport:
-    """In-memory link to a :class:`drivers.virtual.Controller` on the real monotonic clock.
+    """In-memory link to a :class:`tiltmpc_drivers.virtual.Controller` on the real monotonic clock.
 
     Records every byte the host wrote (``written``); ``fail_at`` [s after creation] makes the
     link vanish like an unplugged adapter; ``drop_host_after`` [s] silently swallows the host's
@@ -111,13 +111,13 @@ class FakeTransport:
 
 
 class SimTransport:
-    """In-memory link to a :class:`drivers.virtual.Controller` on a :class:`drivers.clock.SimClock`:
+    """In-memory link to a :class:`tiltmpc_drivers.virtual.Controller` on a :class:`tiltmpc_drivers.clock.SimClock`:
     deterministic, whatever the machine's load.  Faults (intervals in simulated seconds):
 
     * ``blackouts`` [(t0, t1), ...]: both directions drop every byte (a cable pulled and re-plugged);
     * ``pauses`` [(t0, t1), ...]: the controller stops running (a stalled MCU / a stopped process);
       the host's bytes wait in the line and are taken at the resume, at the earliest time they
-      could have arrived (as ``drivers.virtual.serve`` does);
+      could have arrived (as ``tiltmpc_drivers.virtual.serve`` does);
     * ``fail_at``, ``drop_host_after``, ``mute_controller_after`` as :class:`FakeTransport`.
     """
 

@@ -10,7 +10,7 @@ Actuator i (1 kHz, exact discretisation)::
     u_i   = v_sp,i + kp (L_ref,i(tau) - L_i)          L_ref(tau) = L_target - v_sp (period - tau)
     v_i' = (clip(u_i, +-v_max) - v_i) / lag           L_i' = v_i, end stops clamp L_i and latch ENDSTOP
 
-The pose comes from :func:`tiltmpc.kinematics.forward_kinematics`; the accelerometer reports
+The pose comes from :func:`tiltmpc.platform.kinematics.forward_kinematics`; the accelerometer reports
 the mean specific force at the head point over its 10 ms sample period, in the seat frame:
 f = R^T (p_head'' + (0, 0, g)) (so a pure roll gives f_y = g sin(theta) - h theta''), then
 LIS302DL-like white noise, 18 mg/digit quantisation and the +-2 g range.
@@ -27,9 +27,9 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from tiltmpc.actuators import ActuatorModel, step as actuator_step, tracking_command
-from tiltmpc.cue import G
-from tiltmpc.geometry import PlatformGeometry, load_platform
+from tiltmpc.model.actuators import ActuatorModel, step as actuator_step, tracking_command
+from tiltmpc.model.cue import G
+from tiltmpc.model.geometry import PlatformGeometry, load_platform
 
 from . import protocol as p
 from .endpoints import PtyEndpoint, TcpEndpoint   # the I/O side of serve() (re-exported)
@@ -64,7 +64,7 @@ class Controller:
     """The controller of PROTOCOL.md on a simulated clock (seconds since power-up)."""
 
     def __init__(self, config: VirtualConfig = VirtualConfig()):
-        from tiltmpc.kinematics import build_model, forward_kinematics   # pinocchio: only when emulating
+        from tiltmpc.platform.kinematics import build_model, forward_kinematics   # pinocchio: only when emulating
 
         self.cfg = config
         g = config.geometry

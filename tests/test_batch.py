@@ -5,7 +5,9 @@ from pathlib import Path
 
 import pytest
 
-from tiltmpc.batch import compare, discover, input_hash, run_batch, summary_markdown, write_comparison
+from tiltmpc.batch.compare import compare, write_comparison
+from tiltmpc.batch.results import summary_markdown
+from tiltmpc.batch.runner import discover, input_hash, run_batch
 from tiltmpc.cli import main
 from tiltmpc.errors import ProblemError
 
@@ -130,7 +132,7 @@ def test_compare_totals_by_hand():
     # max error: p1 0.05/0.1 better, p2 and p3 equal but p3 violates a limit (a loss)
     assert t["max"]["wins"] == 1 and t["max"]["ties"] == 1 and list(t["max"]["losses"]) == ["p3"]
     assert t["rms"]["worst_factor"] == pytest.approx(0.5) and t["rms"]["worst_problem"] == "p3"
-    from tiltmpc.compare_report import comparison_markdown
+    from tiltmpc.batch.compare_report import comparison_markdown
     md = comparison_markdown(c)
     # short table: mg, x bound = RMS / free-form RMS (p1: 10 / 8 mg)
     assert "| p1 | nlp | 10 | 50 | 1.25 | optimal |" in md
@@ -162,7 +164,7 @@ def test_cli_batch_and_compare(lib, tmp_path, capsys):
 
 
 def test_same_file_name_in_two_folders_gets_two_output_dirs(tmp_path):
-    from tiltmpc.batch import plan
+    from tiltmpc.batch.runner import plan
     for sub in ("x", "y"):
         (tmp_path / sub).mkdir()
         (tmp_path / sub / "p.toml").write_text(SHORT.format(name=sub, t=3.0))
@@ -215,7 +217,7 @@ def test_hash_covers_the_platform_file(tmp_path):
 def test_no_optimal_row_that_the_free_form_beats_by_orders_of_magnitude():
     # the slow-ramp failure: a trapezoid method said "optimal" at 0.0745 g where the free form
     # reached 7.7e-7 g on the same problem; the batch must not report that as optimal
-    from tiltmpc.results import cross_check
+    from tiltmpc.batch.results import cross_check
     rows = [{"problem_path": "a.toml", "method": "freeform", "status": "optimal", "rms_error_g": "7.7e-07"},
             {"problem_path": "a.toml", "method": "baseline", "status": "optimal", "rms_error_g": "0.0745",
              "message": ""},

@@ -12,11 +12,12 @@ from pathlib import Path
 
 import pytest
 
-import tiltmpc.fit
-from tiltmpc.batch import TIMING_COLUMNS, run_batch
+import tiltmpc.solution
+from tiltmpc.batch.results import TIMING_COLUMNS
+from tiltmpc.batch.runner import run_batch
 from tiltmpc.cli import main
 from tiltmpc.errors import OutputError
-from tiltmpc.outdir import LOCK_NAME, FolderLock, atomic_path, write_text
+from tiltmpc.io.outdir import LOCK_NAME, FolderLock, atomic_path, write_text
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -115,7 +116,7 @@ def test_atomic_write_keeps_the_old_file_on_failure(tmp_path):
     assert p.read_text() == "old\n" and sorted(os.listdir(tmp_path)) == ["results.csv"]
 
 
-_HOLDER = ("import sys\nfrom tiltmpc.outdir import FolderLock\nFolderLock(sys.argv[1]).__enter__()\n"
+_HOLDER = ("import sys\nfrom tiltmpc.io.outdir import FolderLock\nFolderLock(sys.argv[1]).__enter__()\n"
            "print('locked', flush=True)\nsys.stdin.read()\n")
 
 
@@ -148,7 +149,7 @@ def test_second_batch_on_one_folder_is_refused_and_a_dead_holder_is_no_lock(tmp_
 def _no_solving(monkeypatch):
     def boom(*a, **k):
         raise AssertionError("solved although --out is unusable")
-    monkeypatch.setattr(tiltmpc.fit, "solve", boom)
+    monkeypatch.setattr(tiltmpc.solution, "solve", boom)
 
 
 @pytest.mark.parametrize("kind", ["file", "under_a_file"])

@@ -1,14 +1,14 @@
-"""tiltmpc.classic: the classical tilt-coordination channel (the causal peer baseline)."""
+"""tiltmpc.methods.classic: the classical tilt-coordination channel (the causal peer baseline)."""
 import math
 import numpy as np
 import pytest
 
-from tiltmpc.classic import OMEGA_N_SWEEP, channel_for, channel_trajectories, limit_tilt, lowpass2
-from tiltmpc.cue import G
+from tiltmpc.methods.classic import OMEGA_N_SWEEP, channel_for, channel_trajectories, limit_tilt, lowpass2
+from tiltmpc.model.cue import G
 from tiltmpc.errors import ProblemError
-from tiltmpc.fit import solve
+from tiltmpc.solution import solve
 from tiltmpc.problem import METHODS, Limits, Problem, load_problem
-from tiltmpc.signals import Signal, roundabout
+from tiltmpc.signals.signal import Signal, roundabout
 
 EXP2 = "problems/thesis/exp2_roundabout.toml"
 
@@ -60,9 +60,9 @@ def test_solve_classic_picks_the_best_swept_frequency_and_keeps_every_limit():
     p = load_problem(EXP2)
     r = solve(p, "classic")
     assert r.method == "classic" and r.ok and not r.metrics.violations.any(1e-9)
-    sweep = np.array(r.extra["classic_sweep_rms_g"])
+    sweep = np.array(r.details.sweep_rms_g)
     assert r.metrics.rms_error_g == pytest.approx(sweep.min(), rel=1e-9)
-    assert r.extra["classic_omega_n_rad_s"] in OMEGA_N_SWEEP and r.extra["classic_zeta"] == 1.0
+    assert r.details.omega_n_rad_s in OMEGA_N_SWEEP and r.details.zeta == 1.0
     # out of reach (0.55 g peak on an 18.5 deg stroke): the tilt stays inside stroke and cap
     big = Problem("big", roundabout(hold_s=2.0).scaled(2.2), limits=Limits(max_rate=math.radians(6.0)))
     rb = solve(big, "classic")
@@ -72,7 +72,7 @@ def test_solve_classic_picks_the_best_swept_frequency_and_keeps_every_limit():
 
 
 def test_bad_channel_values_are_problem_errors():
-    from tiltmpc.classic import ClassicChannel
+    from tiltmpc.methods.classic import ClassicChannel
     with pytest.raises(ProblemError, match="omega_n"):
         ClassicChannel(omega_n=0.0, max_rate=0.1, max_accel=1.0, tilt_lo=-0.3, tilt_hi=0.3)
     with pytest.raises(ProblemError, match="tilt interval"):
@@ -97,8 +97,8 @@ def test_signal_of_a_problem_unchanged_by_classic():
 
 
 def test_compare_shows_the_causal_mpc_against_classic():
-    from tiltmpc.compare import compare
-    from tiltmpc.compare_report import comparison_markdown
+    from tiltmpc.batch.compare import compare
+    from tiltmpc.batch.compare_report import comparison_markdown
     rows = [{"problem": "p", "method": m, "status": "optimal", "rms_error_g": str(v), "max_abs_error_g": "0.1",
              "worst_violation": "0", "mpc_nopreview_rms_error_g": "0.03" if m == "mpc" else ""}
             for m, v in (("baseline", 0.05), ("mpc", 0.01), ("classic", 0.04))]

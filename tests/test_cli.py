@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from tiltmpc.cli import main
-from tiltmpc.cue import G
+from tiltmpc.model.cue import G
 
 EXP1 = Path(__file__).resolve().parent.parent / "problems" / "thesis" / "exp1_benchmark.toml"
 

@@ -4,8 +4,9 @@ import math
 import numpy as np
 import pytest
 
-from tiltmpc.cue import G, TiltTrajectory, cue, error_metrics, metrics, violations
-from tiltmpc.geometry import PlatformGeometry
+from tiltmpc.model.cue import G, TiltTrajectory, cue
+from tiltmpc.metrics.cue_error import error_metrics, metrics, violations
+from tiltmpc.model.geometry import PlatformGeometry
 from tiltmpc.problem import Limits
 
 

@@ -9,15 +9,15 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from drivers import protocol as p
-from drivers.driver import EXIT_ABORTED, EXIT_FAULT, EXIT_LINK_LOST, EXIT_OK, DriverConfig, drive
-from drivers.clock import SimClock
-from drivers.transport import SimTransport, TransportError, open_transport
-from drivers.virtual import AccelerometerModel, ActuatorModel, Controller, VirtualConfig
+from tiltmpc_drivers import protocol as p
+from tiltmpc_drivers.driver import EXIT_ABORTED, EXIT_FAULT, EXIT_LINK_LOST, EXIT_OK, DriverConfig, drive
+from tiltmpc_drivers.clock import SimClock
+from tiltmpc_drivers.transport import SimTransport, TransportError, open_transport
+from tiltmpc_drivers.virtual import AccelerometerModel, ActuatorModel, Controller, VirtualConfig
 from e2e_checks import completed_or_timing_abort
-from tiltmpc.cue import TiltTrajectory
-from tiltmpc.geometry import PlatformGeometry
-from tiltmpc.setpoints import Setpoints, make_setpoints
+from tiltmpc.model.cue import TiltTrajectory
+from tiltmpc.model.geometry import PlatformGeometry
+from tiltmpc.platform.setpoints import Setpoints, make_setpoints
 
 GEOM = PlatformGeometry()
 FAST = DriverConfig(move_speed=0.08, move_accel=0.8, move_jerk=8.0, home_timeout=3.0)
@@ -181,7 +181,7 @@ def test_not_home_is_never_reported_as_home(tmp_path):
 def test_e2e_exp1_on_virtual_platform_pty(tmp_path):
     # thesis Table II.2: measured 0.3E-2 g RMS after the 1 Hz low-pass on the real platform
     from pathlib import Path
-    from drivers.run import execute
+    from tiltmpc_drivers.run import execute
     from tiltmpc.problem import load_problem
 
     path = Path(__file__).resolve().parent.parent / "problems" / "thesis" / "exp1_benchmark.toml"
@@ -199,7 +199,7 @@ def test_e2e_exp1_on_virtual_platform_pty(tmp_path):
 
 def test_pty_vanishes_mid_run(tmp_path):
     # the virtual platform process is killed 1 s into streaming: the pty goes away under the driver
-    from drivers.run import start_virtual
+    from tiltmpc_drivers.run import start_virtual
 
     proc, dev = start_virtual(seed=3)
     try:
@@ -254,7 +254,7 @@ class EchoingLine:
 def test_e2e_echoing_line_and_crafted_high_seq_frame_on_pty(tmp_path):
     # issue: an echoed TELEMETRY (or a crafted seq 0xFFFFFFF0 frame in IDLE) moved the controller's
     # replay baseline, after which HOME, setpoints and ESTOP were all dropped as replays
-    from drivers.run import start_virtual
+    from tiltmpc_drivers.run import start_virtual
 
     proc, dev = start_virtual(seed=4)
     try:
@@ -318,7 +318,7 @@ def _pause_for(proc, seconds):
 @pytest.mark.parametrize("kind", ["blackout_0.4s", "controller_paused_1s"])
 def test_e2e_blackout_or_paused_controller_ends_home_and_says_so(tmp_path, kind):
     # issue: "returned home" was logged with the platform in FAULT 29 mm from home
-    from drivers.run import start_virtual
+    from tiltmpc_drivers.run import start_virtual
 
     proc, dev = start_virtual(seed=5)
     try:
@@ -368,7 +368,7 @@ def test_e2e_virtual_platform_exits_when_its_host_is_killed(tmp_path):
         end = time.monotonic() + 300                   # fit + start-up: slow on a loaded machine
         kids = []
         while not kids and time.monotonic() < end and host.poll() is None:
-            kids = [k for k in _children(host.pid) if "drivers.virtual" in open(f"/proc/{k}/cmdline").read()]
+            kids = [k for k in _children(host.pid) if "tiltmpc_drivers.virtual" in open(f"/proc/{k}/cmdline").read()]
             time.sleep(0.05)
         assert kids, "the host never started its virtual platform"
         log = tmp_path / "run_log.jsonl"                # kill it while it drives (not during start-up)
@@ -393,7 +393,7 @@ def test_e2e_virtual_platform_exits_when_its_host_is_killed(tmp_path):
 
 def test_status_line_shows_state_time_tilt_margin_error_and_late(tmp_path):
     import io
-    from drivers.status import StatusLine
+    from tiltmpc_drivers.status import StatusLine
 
     sp = make_setpoints(hump(), GEOM, 20.0)
     traj = hump()

@@ -8,14 +8,14 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from tiltmpc import kinematics as kin
-from tiltmpc.actuators import ActuatorModel, _loop, simulate_stream
-from tiltmpc.cue import G, TiltTrajectory
-from tiltmpc.execution import EXECUTED_HEADER, angular_caps, execute
-from tiltmpc.geometry import forward_kinematics_batch, load_platform, tilt_rotation
+from tiltmpc.platform import kinematics as kin
+from tiltmpc.model.actuators import ActuatorModel, _loop, simulate_stream
+from tiltmpc.model.cue import G, TiltTrajectory
+from tiltmpc.platform.execution import EXECUTED_HEADER, angular_caps, execute
+from tiltmpc.model.geometry import forward_kinematics_batch, load_platform, tilt_rotation
 from tiltmpc.problem import load_problem
-from tiltmpc.setpoints import read_setpoints_csv, setpoint_rates
-from tiltmpc.trapezoid import Segment, segments_to_profile
+from tiltmpc.platform.setpoints import read_setpoints_csv, setpoint_rates
+from tiltmpc.model.trapezoid import Segment, segments_to_profile
 
 ROOT = Path(__file__).resolve().parent.parent
 THESIS = ROOT / "problems" / "thesis"
@@ -77,7 +77,7 @@ def test_every_solve_output_respects_leg_caps_from_csv(tmp_path, geom):
 
 
 def test_smooth_freeform_executes_as_fitted():
-    from tiltmpc.fit import solve
+    from tiltmpc.solution import solve
     pr = load_problem(THESIS / "exp1_benchmark.toml")
     r = solve(pr, "freeform")
     mo = r.execution.motion
@@ -121,8 +121,8 @@ def test_actuator_filter_equals_step_loop(geom):
 
 
 def test_virtual_platform_uses_the_same_plant():
-    import drivers.virtual as dv
-    from tiltmpc import actuators
+    import tiltmpc_drivers.virtual as dv
+    from tiltmpc.model import actuators
     assert dv.ActuatorModel is actuators.ActuatorModel
     assert dv.actuator_step is actuators.step and dv.tracking_command is actuators.tracking_command
 
@@ -143,7 +143,7 @@ def test_batched_fk_equals_pinocchio_fk(geom):
 
 def test_leg_forces_match_pinocchio_dynamics(geom):
     # the Jacobian-transpose Newton-Euler forces of the stage vs Pinocchio's rnea on the free flyer
-    from tiltmpc.execution import _leg_forces
+    from tiltmpc.platform.execution import _leg_forces
     pm = kin.build_model(geom)
     rng = np.random.default_rng(6)
     th = rng.uniform(-0.2, 0.2, 8)
@@ -162,8 +162,8 @@ def test_leg_forces_match_pinocchio_dynamics(geom):
 
 
 def test_leg_force_limit_makes_status_violates_limits(tmp_path):
-    from tiltmpc.execution import attach
-    from tiltmpc.fit import solve
+    from tiltmpc.platform.execution import attach
+    from tiltmpc.solution import solve
     pr = load_problem(THESIS / "exp1_benchmark.toml")
     r = solve(pr, "baseline", execute=False)
     weak = replace(pr, platform=replace(pr.platform, name="weak_legs", max_leg_force=500.0))
@@ -190,11 +190,11 @@ def test_executed_predicts_noise_free_virtual_platform():
     """For exp1-3 the executed error predicts what the noise-free virtual platform measures within 10 %:
     the controller of drivers.virtual on a simulated clock, setpoints received on time, the head
     accelerometer read as drivers.run reads it."""
-    from drivers import protocol as p
-    from drivers.run import SENSOR_DELAY, fit_problem
-    from drivers.virtual import AccelerometerModel, Controller, VirtualConfig
-    from tiltmpc.cue import error_metrics
-    from tiltmpc.fit import solve
+    from tiltmpc_drivers import protocol as p
+    from tiltmpc_drivers.run import SENSOR_DELAY, fit_problem
+    from tiltmpc_drivers.virtual import AccelerometerModel, Controller, VirtualConfig
+    from tiltmpc.metrics.cue_error import error_metrics
+    from tiltmpc.solution import solve
 
     for name in ("exp1_benchmark", "exp2_roundabout", "exp3_drift"):
         pr = fit_problem(load_problem(THESIS / f"{name}.toml"), "physical")

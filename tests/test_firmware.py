@@ -12,10 +12,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from drivers import firmware as fw
-from drivers import protocol as p
-from drivers.transport import open_transport
-from tiltmpc.geometry import PlatformGeometry
+from tiltmpc_drivers import firmware as fw
+from tiltmpc_drivers import protocol as p
+from tiltmpc_drivers.transport import open_transport
+from tiltmpc.model.geometry import PlatformGeometry
 
 GEOM = PlatformGeometry()
 HOME = GEOM.home_length
@@ -74,7 +74,7 @@ def test_c_encoded_frames_decode_in_python(c_tests):
 # -- real-time fault tests over a pty, against both controllers ------------------------------
 def _start(kind):
     if kind == "virtual":
-        from drivers.run import start_virtual
+        from tiltmpc_drivers.run import start_virtual
         return start_virtual(seed=5)
     if fw.missing(kind):
         pytest.skip(f"{kind} firmware: {fw.missing(kind)} missing")
@@ -362,7 +362,7 @@ def test_blackout_in_ready_parks_then_idles(session):
 @needs_cc
 def test_e2e_exp1_on_host_firmware(tmp_path):
     # done-when of issue 16 / thesis Table II.2: measured 0.3E-2 g RMS after the 1 Hz low-pass
-    from drivers.run import execute
+    from tiltmpc_drivers.run import execute
     from tiltmpc.problem import load_problem
 
     path = Path(__file__).resolve().parent.parent / "problems" / "thesis" / "exp1_benchmark.toml"
@@ -387,10 +387,10 @@ def test_missing_toolchain_is_named(monkeypatch):
                     f"({fw.APT})")
 def test_avr_binary_under_simavr_completes_a_run(tmp_path):
     # the real ATmega2560 ELF, its UART on a pty, the plant on its pins (drivers/firmware/sim)
-    from drivers.driver import drive
-    from tiltmpc.cue import TiltTrajectory
-    from tiltmpc.setpoints import make_setpoints
-    from drivers.driver import DriverConfig
+    from tiltmpc_drivers.driver import drive
+    from tiltmpc.model.cue import TiltTrajectory
+    from tiltmpc.platform.setpoints import make_setpoints
+    from tiltmpc_drivers.driver import DriverConfig
 
     t = np.arange(0, 1.5 + 1e-9, 0.01)
     th = 0.05 * np.sin(np.pi * t / 1.5) ** 2

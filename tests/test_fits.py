@@ -10,11 +10,11 @@ import numpy as np
 import pytest
 
 from tiltmpc import evaluate_segments, load_problem, solve
-from tiltmpc.cue import G
-from tiltmpc.geometry import PlatformGeometry
-from tiltmpc.nlp import casadi_leg_lengths
+from tiltmpc.model.cue import G
+from tiltmpc.model.geometry import PlatformGeometry
+from tiltmpc.methods.casadi_nlp import casadi_leg_lengths
 from tiltmpc.problem import Limits, Problem
-from tiltmpc.signals import roundabout
+from tiltmpc.signals.signal import roundabout
 
 THESIS = Path(__file__).resolve().parent.parent / "problems" / "thesis"
 NAMES = ("exp1_benchmark", "exp2_roundabout", "exp3_drift")
@@ -138,7 +138,7 @@ def test_out_of_reach_signal_returns_best_feasible_with_warning():
 def test_baseline_segments_follow_sign_changes():
     # a slow sine over 1.5 periods: the implied tilt rises, falls, rises, falls: four runs
     t = np.arange(0, 12.0, 0.01)
-    from tiltmpc.signals import Signal
+    from tiltmpc.signals.signal import Signal
     a = 0.15 * G * np.sin(2 * np.pi * t / 8.0)
     p = Problem("sine", Signal(t, a), Limits(max_rate=math.radians(6)))
     r = solve(p, "baseline")
@@ -168,7 +168,7 @@ def test_tilt_interval_is_the_casadi_stroke_constraint():
 def _clothoid_tightening():
     """Clothoid into a 120 m curve that tightens through a second clothoid to 45 m, braking
     from 70 to 45 km/h along it (the rate changes level without stopping)."""
-    from tiltmpc.maneuvers import PathPiece, path_signal
+    from tiltmpc.signals.maneuvers import PathPiece, path_signal
     pieces = [PathPiece(40.0), PathPiece(60.0, 0.0, 1 / 120), PathPiece(50.0, 1 / 120, 1 / 120),
               PathPiece(40.0, 1 / 120, 1 / 45), PathPiece(35.0, 1 / 45, 1 / 45), PathPiece(30.0, 1 / 45, 0.0)]
     return path_signal(pieces, [[0.0, 70.0], [120.0, 60.0], [255.0, 45.0]], lead_s=1.0, tail_s=1.0,
@@ -177,7 +177,7 @@ def _clothoid_tightening():
 
 def _mixed_drive():
     """A 40 s drive at 20 Hz: left and right curves of several radii at varying speed."""
-    from tiltmpc.maneuvers import PathPiece, path_signal
+    from tiltmpc.signals.maneuvers import PathPiece, path_signal
     pieces = []
     for k in (1 / 90, -1 / 150, 1 / 60, -1 / 200, 1 / 110):
         pieces += [PathPiece(80.0), PathPiece(35.0, 0.0, k), PathPiece(45.0, k, k), PathPiece(35.0, k, 0.0)]
@@ -206,11 +206,11 @@ def test_nlp_within_target_of_free_form_or_says_why(held_out, name):
     p, r, f = held_out[name]
     ratio = r.metrics.rms_error_g / f.metrics.rms_error_g
     assert not r.metrics.violations.any(1e-9)
-    assert r.extra["ratio_to_free_form"] == pytest.approx(r.metrics.rms_error_g / r.extra["free_form_rms_error_g"])
+    assert r.details.ratio_to_free_form == pytest.approx(r.metrics.rms_error_g / r.details.free_form_rms_error_g)
     if r.status == "optimal":
         # issue 14: within nlp_target_ratio (1.2) of the free form; the NLP's own free form is solved
         # on a coarse grid, so against the full one allow what the coarse estimate itself is off by
-        coarse_over_full = r.extra["free_form_rms_error_g"] / f.metrics.rms_error_g
+        coarse_over_full = r.details.free_form_rms_error_g / f.metrics.rms_error_g
         assert ratio <= p.settings.nlp_target_ratio * max(coarse_over_full, 1.0) * (1 + 1e-9)
         assert coarse_over_full < 1.1             # the coarse bound is a close estimate
     else:
@@ -221,11 +221,11 @@ def test_nlp_within_target_of_free_form_or_says_why(held_out, name):
 @pytest.mark.parametrize("name", sorted(HELD_OUT))
 def test_automatic_count_is_the_fewest_tried(held_out, name):
     p, r, _ = held_out[name]
-    n, tried = r.extra["levels"], r.extra["levels_tried"]
+    n, tried = r.details.levels, r.details.levels_tried
     assert n in tried
-    if r.extra["target_met"] and n > 1:
+    if r.details.target_met and n > 1:
         assert n - 1 in tried                      # the next smaller count was tried and missed
-    assert r.extra["n_segments"] == len(r.segments) <= n
+    assert r.details.n_segments == len(r.segments) <= n
 
 
 def test_chained_segments_hand_over_at_speed(held_out):
@@ -242,13 +242,13 @@ def test_fixed_segment_count_is_honoured():
                                                      Limits(max_rate=math.radians(6))))
     p = replace(p0, settings=replace(p0.settings, segments=2))
     r = solve(p, "nlp")
-    assert r.extra["levels"] == 2 and r.extra["levels_tried"] == [2]
+    assert r.details.levels == 2 and r.details.levels_tried == (2,)
     assert len(r.segments) <= 2
 
 
 def _slow_ramp(max_rate):
     # own case of issue 9's kind: 0 -> 0.08 g over 150 s (tilt rate ~0.5 % of a 3 deg/s cap)
-    from tiltmpc.signals import Signal
+    from tiltmpc.signals.signal import Signal
     t = np.arange(0.0, 150.0 + 1e-9, 0.1)
     return Problem("slow_ramp", Signal(t, 0.08 * G * t / t[-1]), Limits(max_rate=max_rate))
 
@@ -262,11 +262,11 @@ def test_slow_ramp_is_tilted_not_rest(max_rate):
         assert r.trajectory.theta[-1] == pytest.approx(th_end, rel=0.02), method
         assert r.metrics.rms_error_g < 1e-3, method          # no-tilt would be 0.046 g
         if r.status == "optimal" and method == "nlp":
-            assert r.extra["ratio_to_free_form"] <= p.settings.nlp_target_ratio
+            assert r.details.ratio_to_free_form <= p.settings.nlp_target_ratio
 
 
 def test_segmentation_does_not_depend_on_the_rate_cap():
-    from tiltmpc.baseline import segment_spans
+    from tiltmpc.methods.baseline import segment_spans
     for make in (lambda lim: _slow_ramp(lim), lambda lim: Problem("c", _mixed_drive(), Limits(max_rate=lim))):
         spans = [segment_spans(make(math.radians(c))) for c in (1.0, 3.0, 6.0, 500.0)]
         assert spans[0] and all(s == spans[0] for s in spans)
@@ -275,12 +275,12 @@ def test_segmentation_does_not_depend_on_the_rate_cap():
 def test_nlp_never_optimal_when_the_free_form_is_better_than_the_target():
     # a signal with a fast oscillation the trapezoid cannot follow within a few levels of the cap
     from dataclasses import replace
-    from tiltmpc.signals import Signal
+    from tiltmpc.signals.signal import Signal
     t = np.arange(0.0, 12.0, 0.02)
     p0 = Problem("wobble", Signal(t, 0.05 * G * np.sin(2 * np.pi * 0.8 * t) * (t > 1)),
                  Limits(max_rate=math.radians(6)))
     p = replace(p0, settings=replace(p0.settings, segments=1))
     r = solve(p, "nlp")
-    assert r.extra["ratio_to_free_form"] > p.settings.nlp_target_ratio
+    assert r.details.ratio_to_free_form > p.settings.nlp_target_ratio
     assert r.status == "suboptimal"
     assert any("free form" in w for w in r.warnings)

@@ -5,9 +5,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from tiltmpc.cue import G
+from tiltmpc.model.cue import G
 from tiltmpc.errors import SignalError
-from tiltmpc.importers import DATA_ENV, data_file, load_can, load_racechrono, racechrono_columns, resolve_data_path
+from tiltmpc.signals.importers import DATA_ENV, data_file, load_can, load_racechrono, racechrono_columns, resolve_data_path
 from tiltmpc.problem import load_problem
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -174,8 +174,8 @@ def test_racechrono_damaged_rows_are_reported_by_line(tmp_path):
 
 
 def test_format_detection_and_hint(tmp_path):
-    from tiltmpc.importers import detect_format
-    from tiltmpc.signals import load_csv
+    from tiltmpc.signals.importers import detect_format
+    from tiltmpc.signals.signal import load_csv
 
     p, _ = _racechrono(tmp_path)
     assert detect_format(p) == "racechrono"

@@ -3,11 +3,11 @@
 import numpy as np
 import pytest
 
-from tiltmpc.cue import TiltTrajectory
+from tiltmpc.model.cue import TiltTrajectory
 from tiltmpc.errors import ProblemError, WorkspaceError
-from tiltmpc.geometry import load_platform
-from tiltmpc.jerk import jerk_limit, move_legs
-from tiltmpc.trapezoid import Segment, segments_to_profile
+from tiltmpc.model.geometry import load_platform
+from tiltmpc.platform.jerk import jerk_limit, move_legs
+from tiltmpc.model.trapezoid import Segment, segments_to_profile
 
 DT = 0.01  # [s] the signals' 100 Hz grid
 EXP3 = [(1.9, 1.33, 0, 0.085), (0.4, 0.12, 0.12, -0.085), (1, 0, 0.4, 0.085), (1.7, 0.34, 0.34, -0.085),

@@ -5,10 +5,10 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from tiltmpc import kinematics as kin
-from tiltmpc.cue import G
+from tiltmpc.platform import kinematics as kin
+from tiltmpc.model.cue import G
 from tiltmpc.errors import ProblemError, SolverError, WorkspaceError
-from tiltmpc.geometry import PlatformGeometry, load_platform, tilt_rotation
+from tiltmpc.model.geometry import PlatformGeometry, load_platform, tilt_rotation
 
 
 @pytest.fixture(scope="module")
@@ -22,7 +22,7 @@ def pm(geom):
 
 
 def rpy_matrix(r, p, y):
-    """R = Rz Ry Rx (the convention of pin.rpy.rpyToMatrix and tiltmpc.nlp)."""
+    """R = Rz Ry Rx (the convention of pin.rpy.rpyToMatrix and tiltmpc.methods.casadi_nlp)."""
     cr, sr, cp, sp, cy, sy = map(float, (np.cos(r), np.sin(r), np.cos(p), np.sin(p), np.cos(y), np.sin(y)))
     Rx = np.array([[1, 0, 0], [0, cr, -sr], [0, sr, cr]])
     Ry = np.array([[cp, 0, sp], [0, 1, 0], [-sp, 0, cp]])
@@ -50,7 +50,7 @@ def test_three_models_and_casadi_agree(geom, pm):
     ts, rpys, Rs = random_poses(geom, 25, seed=1)
     closed = geom.leg_lengths(ts, Rs)
     cc = kin.build_closed_chain(geom)
-    from tiltmpc.nlp import casadi_leg_lengths_pose
+    from tiltmpc.methods.casadi_nlp import casadi_leg_lengths_pose
     for t, a, R, Lc in zip(ts, rpys, Rs, closed):
         L_pin = kin.inverse_kinematics(pm, t, R)
         L_cc = kin.closed_chain_leg_lengths(cc, t, R)

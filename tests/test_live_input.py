@@ -12,18 +12,18 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from drivers import protocol as p
-from drivers.driver import EXIT_OK, DriverConfig, drive
-from drivers.live_input import LiveInputConfig, LiveInputFeed, open_input
-from drivers.live_mpc import LiveMpcConfig, build_live
-from drivers.outsim import (OSO_HEADER, OSO_MAIN, OSO_TIME, PacketError, car_specific_force, decode_lines,
-                            decode_outsim, encode_line, encode_outsim, parse_url)
-from drivers.replay import Track, load_track, outsim_packets, send
-from drivers.transport import FakeTransport
-from drivers.virtual import AccelerometerModel, Controller, VirtualConfig
-from tiltmpc.cue import G
+from tiltmpc_drivers import protocol as p
+from tiltmpc_drivers.driver import EXIT_OK, DriverConfig, drive
+from tiltmpc_drivers.live_input import LiveInputConfig, LiveInputFeed, open_input
+from tiltmpc_drivers.live_mpc import LiveMpcConfig, build_live
+from tiltmpc_drivers.outsim import OSO_HEADER, OSO_MAIN, OSO_TIME, PacketError, car_specific_force, decode_lines, decode_outsim, encode_line, encode_outsim, parse_url
+from tiltmpc_drivers.replay import Track, load_track, outsim_packets, send
+from tiltmpc_drivers.transport import FakeTransport
+from tiltmpc_drivers.virtual import AccelerometerModel, Controller, VirtualConfig
+from tiltmpc.model.cue import G
 from tiltmpc.errors import ProblemError
-from tiltmpc.mpc import config_from_problem, preview_window
+from tiltmpc.methods.osqp_mpc import config_from_problem
+from tiltmpc.methods.mpc import preview_window
 from tiltmpc.problem import load_problem
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -172,7 +172,7 @@ def test_stale_input_washes_out_and_resumes_then_ends():
 def _ticks_on_simulated_clock(packets_at, n_ticks, cfg=LiveInputConfig(stale_s=0.2, end_after_s=5.0)):
     """Run the live MPC tick by tick on a simulated clock; ``packets_at(k)`` -> datagrams arriving in
     tick k's period."""
-    from drivers.run import fit_problem
+    from tiltmpc_drivers.run import fit_problem
     clk = Clock()
     pr = fit_problem(load_problem(EXP2), "physical")       # what `tiltmpc run` fits: a = g sin - h theta''
     pr = replace(pr, settings=replace(pr.settings, mpc_preview="none"))
@@ -298,7 +298,7 @@ def _skip_if_host_stalled(res, limit_s=0.15):
 def test_e2e_replay_over_outsim_into_a_live_run_on_the_virtual_platform(tmp_path):
     # the replay sender into a live run on the virtual platform (pty), against the same run fed
     # from the file without preview: measured errors within 1.2x (thesis Table II.4 for scale)
-    from drivers.run import execute
+    from tiltmpc_drivers.run import execute
     pr = load_problem(EXP2)
     file_run = execute(pr, tmp_path / "file", virtual=True, method="mpc", preview="none", live_config=TOLERANT,
                        cfg=SLACK)

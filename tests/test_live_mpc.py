@@ -7,18 +7,19 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from drivers import protocol as p
+from tiltmpc_drivers import protocol as p
 from e2e_checks import completed_or_timing_abort
-from drivers.driver import EXIT_ABORTED, EXIT_OK, DriverConfig, drive
-from drivers.live_mpc import LiveMpc, LiveMpcConfig, SignalFeed, build_live
-from drivers.clock import SimClock
-from drivers.transport import SimTransport
-from drivers.virtual import AccelerometerModel, Controller, VirtualConfig
-from tiltmpc.cue import G
+from tiltmpc_drivers.driver import EXIT_ABORTED, EXIT_OK, DriverConfig, drive
+from tiltmpc_drivers.live_mpc import LiveMpc, LiveMpcConfig, SignalFeed, build_live
+from tiltmpc_drivers.clock import SimClock
+from tiltmpc_drivers.transport import SimTransport
+from tiltmpc_drivers.virtual import AccelerometerModel, Controller, VirtualConfig
+from tiltmpc.model.cue import G
 from tiltmpc.errors import ProblemError, TiltMpcError
-from tiltmpc.mpc import MpcCommand, config_from_problem, preview_window, run_mpc
+from tiltmpc.methods.osqp_mpc import MpcCommand, config_from_problem
+from tiltmpc.methods.mpc import preview_window, run_mpc
 from tiltmpc.problem import Problem, load_problem
-from tiltmpc.signals import Signal, smoothstep
+from tiltmpc.signals.signal import Signal, smoothstep
 
 ROOT = Path(__file__).resolve().parent.parent
 EXP2 = ROOT / "problems" / "thesis" / "exp2_roundabout.toml"
@@ -249,7 +250,7 @@ def test_repeated_failure_returns_home(tmp_path):
 
 
 def test_preview_refused_for_offline_methods(tmp_path):
-    from drivers.run import execute
+    from tiltmpc_drivers.run import execute
     with pytest.raises(ProblemError, match="live MPC only"):
         execute(load_problem(EXP2), tmp_path, virtual=True, method="baseline", preview="none")
 
@@ -257,7 +258,7 @@ def test_preview_refused_for_offline_methods(tmp_path):
 # -- end to end through a real pty --------------------------------------------------------
 def test_e2e_live_mpc_exp2_on_virtual_platform_pty(tmp_path):
     # thesis Table II.4 measured 1.1E-2 g RMS / 2.5E-2 g max (low-passed) on the real platform
-    from drivers.run import execute
+    from tiltmpc_drivers.run import execute
     res = execute(load_problem(EXP2), tmp_path, virtual=True, method="mpc")
     s = json.loads((tmp_path / "run_summary.json").read_text())
     if not completed_or_timing_abort(s):

@@ -5,10 +5,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from tiltmpc.cue import G
+from tiltmpc.model.cue import G
 from tiltmpc.errors import ProblemError, SignalError
-from tiltmpc.maneuvers import (MANEUVERS, PathPiece, double_lane_change, path_signal, piece_from_dict,
-                               roundabout_pass, sine_with_dwell, slalom, speed_event, steady_circle)
+from tiltmpc.signals.maneuvers import MANEUVERS, PathPiece, double_lane_change, path_signal, piece_from_dict, roundabout_pass, sine_with_dwell, slalom, speed_event, steady_circle
 from tiltmpc.problem import load_problem, problem_from_dict
 
 ROOT = Path(__file__).resolve().parents[1]

@@ -1,19 +1,19 @@
-"""Tests of tiltmpc.mpc: the QP against LQR, the exact resampling, caps, preview modes."""
+"""Tests of tiltmpc.methods.osqp_mpc: the QP against LQR, the exact resampling, caps, preview modes."""
 import math
 
 import numpy as np
 import pytest
 from scipy.linalg import solve_discrete_are
 
-from tiltmpc.cue import G
+from tiltmpc.model.cue import G
 from tiltmpc.errors import ProblemError
-from tiltmpc.fit import solve
-from tiltmpc.geometry import PlatformGeometry, leg_lengths_and_slopes
-from tiltmpc.mpc import (MpcConfig, MpcController, build_mpc, config_from_problem, discrete_model,
-                         jerk_to_trajectory, parse_preview, preview_window)
-from tiltmpc.predict import Predictor
+from tiltmpc.solution import solve
+from tiltmpc.model.geometry import PlatformGeometry, leg_lengths_and_slopes
+from tiltmpc.methods.osqp_mpc import MpcConfig, MpcController, build_mpc, config_from_problem, discrete_model, parse_preview
+from tiltmpc.methods.mpc import jerk_to_trajectory, preview_window
+from tiltmpc.methods.predict import Predictor
 from tiltmpc.problem import Limits, Problem, Settings
-from tiltmpc.signals import roundabout
+from tiltmpc.signals.signal import roundabout
 
 R_HEAD = 0.7  # [m] thesis lever
 
@@ -119,7 +119,7 @@ def test_jerk_to_trajectory_is_exact_for_constant_jerk():
 def test_resampled_trajectory_passes_through_the_controller_states():
     sig = roundabout(hold_s=0.5)
     p = _problem(sig)
-    from tiltmpc.mpc import run_mpc
+    from tiltmpc.methods.mpc import run_mpc
     run = run_mpc(p)
     tr = jerk_to_trajectory(sig.t, run.dt, run.jerks, r=p.r)
     # 20 Hz knots fall on every 5th sample of the 100 Hz grid
@@ -177,11 +177,12 @@ def test_solve_mpc_returns_a_full_result():
     res = solve(_problem(sig, mpc_horizon_s=1.0), "mpc")
     assert res.method == "mpc" and res.ok
     np.testing.assert_array_equal(res.trajectory.t, sig.t)
+    keys = res.summary_keys()    # the summary.json keys of the MPC's details and the perception
     for key in ("mpc_step_ms_median", "mpc_step_ms_p99", "mpc_steps", "perceived_rms_error_g",
                 "time_above_rotation_threshold_s"):
-        assert key in res.extra
-    assert res.extra["mpc_steps"] == math.ceil((sig.t[-1] + 0.005) * 20) + 1
-    assert res.extra["mpc_step_ms_p99"] >= res.extra["mpc_step_ms_median"] > 0
+        assert key in keys
+    assert res.details.steps == math.ceil((sig.t[-1] + 0.005) * 20) + 1
+    assert res.details.step_ms_p99 >= res.details.step_ms_median > 0
     assert res.build_time_s > 0 and res.solve_time_s > 0 and res.iterations > 0
     assert res.metrics.rms_error_g < 0.005
 
@@ -239,7 +240,7 @@ def test_full_preview_mpc_is_within_1p3_of_the_freeform_optimum():
         p = load_problem(THESIS.format(name))
         ff = solve(p, "freeform")
         mpc = solve(p, "mpc")
-        assert mpc.extra["mpc_horizon_s"] == 2.0 and mpc.extra["mpc_rate_hz"] == 20.0
+        assert mpc.details.horizon_s == 2.0 and mpc.details.rate_hz == 20.0
         assert mpc.metrics.rms_error_g <= 1.3 * ff.metrics.rms_error_g, name
         assert not mpc.metrics.violations.any(tol=1e-9)
     p = load_problem(THESIS.format("exp1_benchmark"))

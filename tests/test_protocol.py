@@ -5,7 +5,7 @@ import struct
 import pytest
 from hypothesis import given, settings, strategies as st
 
-from drivers import protocol as p
+from tiltmpc_drivers import protocol as p
 
 
 def test_crc_check_value():

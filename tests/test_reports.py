@@ -11,12 +11,14 @@ import numpy as np
 import pytest
 
 from tiltmpc.cli import main
-from tiltmpc.compare import compare
-from tiltmpc.compare_report import comparison_bars, comparison_figure, comparison_markdown
-from tiltmpc.cue import G, TiltTrajectory
-from tiltmpc.fit import final_state, reach_tilt, solve
+from tiltmpc.batch.compare import compare
+from tiltmpc.batch.compare_report import comparison_bars, comparison_figure, comparison_markdown
+from tiltmpc.model.cue import G, TiltTrajectory
+from tiltmpc.methods.result import final_state
+from tiltmpc.methods.targets import reach_tilt
+from tiltmpc.solution import solve
 from tiltmpc.problem import problem_from_dict
-from tiltmpc.results import summary_markdown
+from tiltmpc.batch.results import summary_markdown
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -75,12 +77,12 @@ def test_final_state_says_whether_a_result_ends_at_rest(tmp_path, capsys):
     t = np.linspace(0, 2, 201)
     still = TiltTrajectory(t, np.zeros_like(t), np.zeros_like(t), np.zeros_like(t))
     fs = final_state(still)
-    assert fs["at_rest"] is True and fs["at_home"] is True and fs["t_s"] == pytest.approx(2.0)
+    assert fs.at_rest is True and fs.at_home is True and fs.t_s == pytest.approx(2.0)
     moving = TiltTrajectory(t, np.full_like(t, math.radians(6)), np.full_like(t, math.radians(-6)),
                             np.zeros_like(t))
     fs = final_state(moving)
-    assert fs["at_rest"] is False and fs["at_home"] is False and fs["tilt_rad"] == pytest.approx(math.radians(6))
-    assert fs["rate_rad_s"] == pytest.approx(math.radians(-6))
+    assert fs.at_rest is False and fs.at_home is False and fs.tilt_rad == pytest.approx(math.radians(6))
+    assert fs.rate_rad_s == pytest.approx(math.radians(-6))
     # a signal that ends at a sustained 0.1 g: the fit ends still, tilted by about asin(0.1) -
     # right for that signal, so said in final_state but not warned about
     f = tmp_path / "hold.csv"
@@ -92,7 +94,7 @@ def test_final_state_says_whether_a_result_ends_at_rest(tmp_path, capsys):
     assert set(s["final_state"]) >= {"tilt_rad", "rate_rad_s", "accel_rad_s2", "at_rest", "at_home", "t_s"}
     assert "ends away from rest" not in cap.err       # holding the reference's last value is expected
     # a trajectory still moving at its end says so in its warnings
-    from tiltmpc.fit import finish
+    from tiltmpc.methods.result import finish
     prob = problem_from_dict({"provenance": "t", "signal": {"kind": "speed_event", "speed_kmh": [[0.0, 0.0], [3.0, 10.0]],
                                                             "onset_s": 0.3, "lead_s": 0.5, "tail_s": 1.0, "rate_hz": 20.0},
                               "limits": {"max_rate_deg_s": 6.0}})
@@ -100,7 +102,7 @@ def test_final_state_says_whether_a_result_ends_at_rest(tmp_path, capsys):
     w = math.radians(-3.0)
     traj = TiltTrajectory(tt, math.radians(6) + w * tt, np.full_like(tt, w), np.zeros_like(tt))
     res = finish(prob, "test", "optimal", traj)
-    assert res.extra["final_state"]["at_rest"] is False
+    assert res.final_state.at_rest is False
     assert any(x.startswith(f"the trajectory ends away from rest at t = {tt[-1]:.3g} s: tilt ") and
                "rate -3.00 deg/s" in x for x in res.warnings), res.warnings
 
@@ -115,7 +117,7 @@ def _overlap(fig, legend, axes) -> bool:
 
 
 def test_solution_plot_has_error_trace_in_mg_and_labelled_limit_lines():
-    from tiltmpc.report import solution_figure
+    from tiltmpc.io.plots import solution_figure
     prob = problem_from_dict({"provenance": "t", "axis": "pitch", "signal": {
         "kind": "speed_event", "speed_kmh": [[0.0, 0.0], [3.0, 10.0]], "onset_s": 0.3, "lead_s": 0.5,
         "tail_s": 1.0, "rate_hz": 20.0}, "limits": {"max_rate_deg_s": 6.0}})

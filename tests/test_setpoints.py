@@ -6,11 +6,10 @@ import numpy as np
 import pytest
 
 from tiltmpc.errors import ProblemError, WorkspaceError
-from tiltmpc.geometry import load_platform
-from tiltmpc.kinematics import build_model, inverse_kinematics, leg_velocities_batch, tilt_poses
-from tiltmpc.setpoints import (SETPOINT_HEADER, check_setpoints, make_setpoints,
-                               read_setpoints_csv, setpoints_summary, write_setpoints_csv)
-from tiltmpc.trapezoid import Segment, segments_to_profile
+from tiltmpc.model.geometry import load_platform
+from tiltmpc.platform.kinematics import build_model, inverse_kinematics, leg_velocities_batch, tilt_poses
+from tiltmpc.platform.setpoints import SETPOINT_HEADER, check_setpoints, make_setpoints, read_setpoints_csv, setpoints_summary, write_setpoints_csv
+from tiltmpc.model.trapezoid import Segment, segments_to_profile
 
 DT = 0.01
 
@@ -109,7 +108,7 @@ def test_cli_solve_writes_setpoints_and_platform_keys(tmp_path):
     import json
 
     from tiltmpc.cli import main
-    from tiltmpc.signals import trapezoid_cue, write_csv
+    from tiltmpc.signals.signal import trapezoid_cue, write_csv
 
     sig = trapezoid_cue([Segment(6.0, 1.5, 4.5, 0.09)], t_start=1.0, duration=8.0)   # experiment 1
     write_csv(tmp_path / "exp1.csv", sig, unit="g")
@@ -131,7 +130,7 @@ def test_solution_leaving_the_stroke_records_error_and_no_csv(tmp_path):
     from types import SimpleNamespace
 
     from tiltmpc.problem import Settings
-    from tiltmpc.report import write_setpoints_for
+    from tiltmpc.io.files import write_setpoints_for
 
     short = replace(load_platform(), name="short_stroke", stroke=0.02)
     (tmp_path / "setpoints.csv").write_text("stale\n")

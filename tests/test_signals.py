@@ -4,10 +4,10 @@ import math
 import numpy as np
 import pytest
 
-from tiltmpc.cue import G, cue
+from tiltmpc.model.cue import G, cue
 from tiltmpc.errors import SignalError
-from tiltmpc.signals import drift, load_csv, lowpass, resample, roundabout, trapezoid_cue
-from tiltmpc.trapezoid import Segment, segments_to_profile
+from tiltmpc.signals.signal import drift, load_csv, lowpass, resample, roundabout, trapezoid_cue
+from tiltmpc.model.trapezoid import Segment, segments_to_profile
 
 
 def write(path, text):

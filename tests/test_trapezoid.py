@@ -5,8 +5,7 @@ import numpy as np
 import pytest
 
 from tiltmpc.errors import ProblemError
-from tiltmpc.trapezoid import (RateProfile, Segment, limit_jumps, profile_to_segments, segments_to_profile,
-                               simplify)
+from tiltmpc.model.trapezoid import RateProfile, Segment, limit_jumps, profile_to_segments, segments_to_profile, simplify
 
 TABLE_II_5 = [Segment(1.9, 1.33, 0, 0.085), Segment(0.4, 0.12, 0.12, -0.085), Segment(1, 0, 0.4, 0.085),
               Segment(1.7, 0.34, 0.34, -0.085), Segment(0.2, 0, 0, 0.085), Segment(0.8, 0, 0.44, -0.085)]

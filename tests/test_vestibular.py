@@ -1,14 +1,12 @@
-"""Tests of tiltmpc.vestibular against closed-form responses of the published models."""
+"""Tests of tiltmpc.metrics.vestibular against closed-form responses of the published models."""
 import math
 
 import numpy as np
 import pytest
 
-from tiltmpc.cue import G, TiltTrajectory
+from tiltmpc.model.cue import G, TiltTrajectory
 from tiltmpc.errors import ProblemError
-from tiltmpc.vestibular import (CANAL_TELBAN, OTOLITH_TELBAN, OTOLITH_YOUNG_MEIRY, ROTATION_THRESHOLD,
-                                perceived_rotation_rate, perceived_specific_force, perception_metrics,
-                                response, time_above)
+from tiltmpc.metrics.vestibular import CANAL_TELBAN, OTOLITH_TELBAN, OTOLITH_YOUNG_MEIRY, ROTATION_THRESHOLD, perceived_rotation_rate, perceived_specific_force, perception_metrics, response, time_above
 
 MODELS = [OTOLITH_TELBAN, OTOLITH_YOUNG_MEIRY, CANAL_TELBAN]
 
@@ -85,12 +83,12 @@ def test_canal_time_above_threshold_matches_closed_form():
     y = 4.0 * (s(tt - 0.5) - s(tt - 8.5))
     onset = tt[np.argmax((tt > 0.5) & (y < 3.0))] - 0.5
     assert 1.0 < onset < 3.0 and np.min(y) < -3.0
-    assert m["time_above_rotation_threshold_s"] == pytest.approx(8.0, abs=dt)
-    assert m["time_above_canal_threshold_s"] == pytest.approx(np.mean(np.abs(y) > 3.0) * 12, abs=3 * dt)
-    assert m["max_perceived_rotation_deg_s"] == pytest.approx(4.0, rel=0.01)
-    assert m["rotation_threshold_deg_s"] == pytest.approx(3.0)
+    assert m.time_above_rotation_threshold_s == pytest.approx(8.0, abs=dt)
+    assert m.time_above_canal_threshold_s == pytest.approx(np.mean(np.abs(y) > 3.0) * 12, abs=3 * dt)
+    assert m.max_perceived_rotation_deg_s == pytest.approx(4.0, rel=0.01)
+    assert m.rotation_threshold_deg_s == pytest.approx(3.0)
     # the cue equals the reference: nothing perceived wrong
-    assert m["perceived_rms_error_g"] == 0.0
+    assert m.perceived_rms_error_g == 0.0
 
 
 def test_perceived_error_of_a_constant_offset():
@@ -100,8 +98,8 @@ def test_perceived_error_of_a_constant_offset():
     th = 0.05 * np.sin(0.5 * t) + 0.002 * rng.standard_normal(t.size)
     tr = TiltTrajectory(t=t, theta=th, omega=np.gradient(th, 0.01), alpha=np.zeros_like(t))
     m = perception_metrics(tr, tr.a_cue - 0.01 * G)
-    assert m["perceived_rms_error_g"] == pytest.approx(0.01, rel=1e-9)
-    assert m["perceived_max_abs_error_g"] == pytest.approx(0.01, rel=1e-9)
+    assert m.perceived_rms_error_g == pytest.approx(0.01, rel=1e-9)
+    assert m.perceived_max_abs_error_g == pytest.approx(0.01, rel=1e-9)
 
 
 def test_time_above_and_bad_input():

@@ -6,11 +6,11 @@ import struct
 import numpy as np
 import pytest
 
-from drivers import protocol as p
-from drivers.virtual import AccelerometerModel, Controller, VirtualConfig
-from tiltmpc.cue import G
-from tiltmpc.geometry import PlatformGeometry
-from tiltmpc.signals import lowpass
+from tiltmpc_drivers import protocol as p
+from tiltmpc_drivers.virtual import AccelerometerModel, Controller, VirtualConfig
+from tiltmpc.model.cue import G
+from tiltmpc.model.geometry import PlatformGeometry
+from tiltmpc.signals.signal import lowpass
 
 GEOM = PlatformGeometry()
 QUIET = AccelerometerModel(noise_g=0.0, lsb_g=1e-6)        # ideal sensor for model checks

@@ -7,10 +7,10 @@ are dated at their send time), so the bound below holds on a busy machine; the d
 """
 import numpy as np
 
-from drivers.probe import watchdog_trials
-from drivers.run import start_virtual
-from drivers.transport import open_transport
-from tiltmpc.geometry import PlatformGeometry
+from tiltmpc_drivers.probe import watchdog_trials
+from tiltmpc_drivers.run import start_virtual
+from tiltmpc_drivers.transport import open_transport
+from tiltmpc.model.geometry import PlatformGeometry
 
 GEOM = PlatformGeometry()
 BRAKE = 4.0             # [m/s^2] ActuatorModel.brake_decel (PROTOCOL.md §3 FAULT)

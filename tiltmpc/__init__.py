@@ -1,15 +1,27 @@
-"""tiltmpc: optimal-control motion cueing by tilt coordination for Stewart platforms."""
-from .cue import G, Metrics, TiltTrajectory, cue, metrics
-from .errors import ProblemError, SignalError, SolverError, TiltMpcError, WorkspaceError
-from .fit import FitResult, evaluate_segments, solve
-from .geometry import PlatformGeometry, load_platform
-from .problem import Limits, Problem, Settings, load_problem
-from .signals import Signal, load_csv
-from .trapezoid import RateProfile, Segment, segments_to_profile
+"""tiltmpc: optimal-control motion cueing by tilt coordination for Stewart platforms.
 
-__version__ = "0.1.0"
+The public API::
+
+    problem = tiltmpc.load_problem("problems/thesis/exp1_benchmark.toml")
+    solution = tiltmpc.solve(problem, method="freeform")
+    solution.write("out/exp1")
+
+Importing the package loads neither casadi, osqp nor pinocchio: each loads when its stage runs.
+"""
+from tiltmpc.errors import ProblemError, SignalError, SolverError, TiltMpcError, WorkspaceError
+from tiltmpc.methods.dispatch import evaluate_segments
+from tiltmpc.methods.result import FitResult
+from tiltmpc.metrics.cue_error import Metrics, metrics
+from tiltmpc.model.cue import TiltTrajectory, cue
+from tiltmpc.model.geometry import PlatformGeometry, load_platform
+from tiltmpc.model.trapezoid import RateProfile, Segment, segments_to_profile
+from tiltmpc.problem import Limits, Problem, Settings, load_problem
+from tiltmpc.signals.signal import Signal, load_csv
+from tiltmpc.solution import Solution, solve
+from tiltmpc.units import G
+from tiltmpc.version import __version__
 
 __all__ = ["G", "Metrics", "TiltTrajectory", "cue", "metrics", "ProblemError", "SignalError",
-           "SolverError", "TiltMpcError", "WorkspaceError", "FitResult", "evaluate_segments", "solve",
-           "PlatformGeometry", "load_platform", "Limits", "Problem", "Settings", "load_problem",
+           "SolverError", "TiltMpcError", "WorkspaceError", "FitResult", "Solution", "evaluate_segments",
+           "solve", "PlatformGeometry", "load_platform", "Limits", "Problem", "Settings", "load_problem",
            "Signal", "load_csv", "RateProfile", "Segment", "segments_to_profile", "__version__"]

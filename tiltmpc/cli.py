@@ -10,8 +10,8 @@ import math
 import sys
 from pathlib import Path
 
-from .errors import TiltMpcError
-from .problem import METHODS
+from tiltmpc.errors import TiltMpcError
+from tiltmpc.problem import METHODS
 
 
 def _add_solve_parser(sub) -> None:
@@ -77,10 +77,10 @@ class _Say:
 
 
 def _adhoc_signal(args, say: _Say):
-    from .errors import ProblemError
-    from .importers import detect_format, load_can, load_racechrono
-    from .signals import DEFAULT_RATE_HZ, load_csv
-    from .tables import describe_header, head
+    from tiltmpc.errors import ProblemError
+    from tiltmpc.signals.importers import detect_format, load_can, load_racechrono
+    from tiltmpc.signals.signal import DEFAULT_RATE_HZ, load_csv
+    from tiltmpc.signals.tables import describe_header, head
 
     fmt = args.format
     if fmt == "auto":
@@ -106,9 +106,9 @@ def _adhoc_signal(args, say: _Say):
 
 
 def _adhoc_problem(args, say: _Say):
-    from .errors import ProblemError
-    from .geometry import load_platform
-    from .problem import Limits, Problem
+    from tiltmpc.errors import ProblemError
+    from tiltmpc.model.geometry import load_platform
+    from tiltmpc.problem import Limits, Problem
 
     if not args.signal:
         raise ProblemError("give a PROBLEM.toml, or --signal FILE.csv (with --column NAME for a generic CSV)")
@@ -133,10 +133,10 @@ def _adhoc_problem(args, say: _Say):
 
 
 def _cmd_solve(args) -> int:
-    from .fit import solve
-    from .outdir import check_out_dir
-    from .problem import load_problem
-    from .report import write_solution
+    from tiltmpc.solution import solve
+    from tiltmpc.io.outdir import check_out_dir
+    from tiltmpc.problem import load_problem
+    from tiltmpc.io.files import write_solution
 
     say = _Say(args.quiet)
     check_out_dir(args.out, create=False)      # refused before anything is solved
@@ -144,7 +144,7 @@ def _cmd_solve(args) -> int:
         given = [_flag(k) for k in _ADHOC_VALUE_FLAGS if getattr(args, k) is not None]
         given += [_flag(k) for k, d in _ADHOC_DEFAULT_FLAGS if getattr(args, k) != d]
         if given:
-            from .errors import ProblemError
+            from tiltmpc.errors import ProblemError
             raise ProblemError(f"{', '.join(given)} only apply to an ad hoc --signal; a problem file sets "
                                "these in its TOML")
         say.step(f"loading {args.problem} ...")
@@ -178,14 +178,14 @@ def _add_platform_parser(sub) -> None:
 def _cmd_platform(args) -> int:
     import json
 
-    from .errors import ProblemError
-    from .geometry import load_platform
-    from .kinematics import workspace_summary
+    from tiltmpc.errors import ProblemError
+    from tiltmpc.model.geometry import load_platform
+    from tiltmpc.platform.kinematics import workspace_summary
 
     if not 4 <= args.directions <= 3600:
         raise ProblemError(f"--directions = {args.directions} must lie in [4, 3600]")
     if args.out is not None:
-        from .outdir import check_out_dir
+        from tiltmpc.io.outdir import check_out_dir
         check_out_dir(args.out, create=False)
     geom = load_platform(args.platform)
     s = workspace_summary(geom, args.directions)
@@ -199,14 +199,14 @@ def _cmd_platform(args) -> int:
     if args.out is None:
         print("(printed only; give --out DIR to also write platform.json and reachable_tilt.png)")
         return 0
-    from .outdir import write_text
+    from tiltmpc.io.outdir import write_text
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     data = {k: (v.tolist() if hasattr(v, "tolist") else v) for k, v in s.items()}
     write_text(out / "platform.json", json.dumps(data, indent=2) + "\n")
     print(f"  -> {out / 'platform.json'}")
     if not args.no_plot:
-        from .report import plot_reachable_tilt
+        from tiltmpc.io.plots import plot_reachable_tilt
         plot_reachable_tilt(s["directions_rad"], s["reachable_tilt_rad"], out / "reachable_tilt.png",
                             title=f"{s['platform']} reachable tilt")
         print(f"  -> {out / 'reachable_tilt.png'}")
@@ -243,7 +243,7 @@ def _add_run_parsers(sub) -> None:
     p.add_argument("--duration", type=float, default=None, help="live input: seconds of live input to run "
                    "(default: the problem's signal duration; 0 = until the input ends)")
     p.add_argument("--quiet", action="store_true", help="no live status line (none either when stdout is not a terminal)")
-    p.set_defaults(handler=lambda a: __import__("drivers.run", fromlist=["run_command"]).run_command(
+    p.set_defaults(handler=lambda a: __import__("tiltmpc_drivers.run", fromlist=["run_command"]).run_command(
         a.problem, a.out, port=a.port, virtual=a.virtual, yes=a.yes, cue_model=a.cue_model,
         method=a.method, seed=a.seed, preview=a.preview, input_url=a.input, stale_s=a.stale_s,
         end_after_s=a.end_after_s, duration=a.duration, quiet=a.quiet,
@@ -259,10 +259,10 @@ def _add_run_parsers(sub) -> None:
     r.add_argument("--speed-kmh", type=float, default=72.0, help="OutSim: speed of the synthesised car (72 km/h)")
     r.add_argument("--header", action="store_true", help="OutSim: send OutSimPack2 with the LFST header")
     r.add_argument("--id", type=int, default=None, help="OutSim: add this OutSim ID to each packet")
-    r.set_defaults(handler=lambda a: __import__("drivers.replay", fromlist=["replay_command"]).replay_command(
+    r.set_defaults(handler=lambda a: __import__("tiltmpc_drivers.replay", fromlist=["replay_command"]).replay_command(
         a.log, a.to, a.rate_hz, a.realtime, a.column, a.unit, a.time_column, a.speed_kmh, a.header, a.id))
     v = sub.add_parser("virtual-platform", help="start the virtual platform alone (prints its device path)")
-    from drivers.virtual import add_arguments, run_from_args
+    from tiltmpc_drivers.virtual import add_arguments, run_from_args
     add_arguments(v)
     v.set_defaults(handler=run_from_args)
 
@@ -286,7 +286,8 @@ def _add_batch_parsers(sub) -> None:
 
 
 def _cmd_batch(args) -> int:
-    from .batch import run_batch, write_comparison
+    from tiltmpc.batch.compare import write_comparison
+    from tiltmpc.batch.runner import run_batch
 
     methods = [m.strip() for m in args.methods.split(",") if m.strip()]
     res = run_batch(args.paths, methods, args.out, jobs=args.jobs, dask=args.dask, force=args.force,
@@ -324,7 +325,7 @@ def _print_totals(comp, out) -> None:
 
 
 def _cmd_compare(args) -> int:
-    from .batch import write_comparison
+    from tiltmpc.batch.compare import write_comparison
 
     _print_totals(write_comparison(args.dir, plot=not args.no_plot), args.dir)
     return 0
@@ -332,7 +333,7 @@ def _cmd_compare(args) -> int:
 
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="tiltmpc", description=__doc__.splitlines()[0])
-    from . import __version__
+    from tiltmpc.version import __version__
     parser.add_argument("--version", action="version", version=f"tiltmpc {__version__}")
     sub = parser.add_subparsers(dest="command", required=True)
     _add_solve_parser(sub)

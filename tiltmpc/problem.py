@@ -27,12 +27,12 @@ from pathlib import Path
 
 import numpy as np
 
-from .errors import ProblemError, unknown_keys_message
-from .geometry import AXES, PlatformGeometry, load_platform
-from .signals import GENERATORS, Signal, load_csv
-from .importers import FORMATS, IMPORTERS, detect_format
-from .maneuvers import MANEUVERS
-from .trapezoid import Segment
+from tiltmpc.errors import ProblemError, unknown_keys_message
+from tiltmpc.model.geometry import AXES, PlatformGeometry, load_platform
+from tiltmpc.signals.signal import GENERATORS, Signal, load_csv
+from tiltmpc.signals.importers import FORMATS, IMPORTERS, detect_format
+from tiltmpc.signals.maneuvers import MANEUVERS
+from tiltmpc.model.trapezoid import Segment
 
 GENERATORS = {**GENERATORS, **MANEUVERS}   # signals' thesis generators + the maneuver library
 
@@ -77,7 +77,7 @@ class Settings:
     mpc_horizon_s: float = 2.0            # MPC horizon [s]
     mpc_rate_hz: float = 20.0             # MPC sample rate [Hz]
     mpc_preview: str = "full"             # "full", "none" or a preview time in seconds
-    mpc_predictor: str = "trend"          # past the preview: "hold", "decay", "trend", "ar" (tiltmpc.predict)
+    mpc_predictor: str = "trend"          # past the preview: "hold", "decay", "trend", "ar" (tiltmpc.methods.predict)
     mpc_predictor_tau_s: float = 2.0      # [s] time constant of the decay / trend predictors
     controller_rate_hz: float = 20.0      # setpoint rate [Hz]
 
@@ -350,7 +350,7 @@ def problem_from_dict(data: dict, base_dir: Path = Path("."), source: str = "<pr
         raise ProblemError(f"{source}: missing [signal] table")
     platform = data.get("platform")
     if isinstance(platform, dict):
-        from .geometry import platform_from_dict
+        from tiltmpc.model.geometry import platform_from_dict
         geom = platform_from_dict({"name": "custom", **platform}, source)
     elif platform is None or isinstance(platform, str):
         geom = load_platform(platform)

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import math
 
-from .errors import SignalError
+from tiltmpc.errors import SignalError
 
 G = 9.80665  # standard gravity [m/s^2] (CGPM 1901)
 

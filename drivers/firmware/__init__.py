@@ -65,7 +65,7 @@ def geometry_args(geometry) -> list[str]:
 
 def start(kind: str, seed: int = 0, geometry=None, extra: list[str] | None = None, timeout: float = 10.0):
     """Build if needed and start the firmware on a pty; returns (process, device path)."""
-    from tiltmpc.geometry import PlatformGeometry
+    from tiltmpc.model.geometry import PlatformGeometry
     prog = build(kind)
     cmd = [str(prog), "--seed", str(int(seed)), *geometry_args(geometry or PlatformGeometry()), *(extra or [])]
     if kind == "avr":

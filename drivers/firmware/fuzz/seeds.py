@@ -3,7 +3,7 @@ made by drivers/protocol.py (fresh, stale, reset, ESTOP), so that mutations star
 import sys
 from pathlib import Path
 
-from drivers import protocol as p
+from tiltmpc_drivers import protocol as p
 
 
 def streams():

@@ -21,7 +21,7 @@ import random
 import sys
 from pathlib import Path
 
-from drivers import protocol as p
+from tiltmpc_drivers import protocol as p
 
 REASONS = ("cobs", "length", "crc", "version", "reserved", "type", "overlong", "direction", "replay")
 

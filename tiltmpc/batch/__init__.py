@@ -1,0 +1,1 @@
+"""Batch solves of a problem library, the result table, comparison between methods, the worker pool."""

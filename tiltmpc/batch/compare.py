@@ -1,0 +1,147 @@
+"""Compare the methods of a batch per problem: error ratios to the baseline, win counts on RMS
+and on max error, median and worst factors (``compare``), and the report files
+``comparison.md`` / ``comparison.png`` (``write_comparison``; rendering in :mod:`tiltmpc.io.files`).
+
+Table-driven: the methods come from the rows (in ``METHODS`` order, then any other), and the
+figures ranked are ``COMPARE_METRICS``.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from pathlib import Path
+
+from tiltmpc.errors import ProblemError
+from tiltmpc.io.outdir import write_text
+from tiltmpc.problem import METHODS
+from tiltmpc.batch.results import read_results, to_float
+from tiltmpc.metrics.cue_error import VIOLATION_TOL
+
+#: the figures methods are ranked on: (name, results.csv column)
+COMPARE_METRICS = (("rms", "rms_error_g"), ("max", "max_abs_error_g"))
+BASELINE = "baseline"
+BOUND = "freeform"          # the free-form optimum: no profile under the same limits does better
+NOT_SOLVED = ("error", "skipped")
+#: errors below this are shown at this value [g] in "x bound" and the figure: 1 mg is half the
+#: lowest linear-acceleration perception threshold (2-27 mg, Benson 1990 as quoted by the thesis),
+#: and the free form fits some problems to ~1e-17 g, which as a divisor says nothing
+FLOOR_G = 1e-3
+
+
+@dataclass(frozen=True)
+class Comparison:
+    """Per problem: each method's row and ratios to the baseline; per method: totals.
+
+    ``problems[i]``: {"problem", "methods": {method: row}, "<m>_rms_ratio", "<m>_max_ratio"}
+    (method / baseline, < 1 is better) and "<m>_<metric>_xbound": the error over the free-form
+    bound's on that problem, both clipped below at ``floor_g`` (1 = as good as any profile).
+    ``totals[m]``: "compared", and per metric name of
+    ``COMPARE_METRICS`` a dict {"wins", "ties", "losses": {problem: ratio}, "median_factor",
+    "worst_factor", "worst_problem"} (factor = baseline / method, > 1 is better; worst = the
+    smallest); the RMS figures are also at the top level ("wins", "median_factor", ...)."""
+
+    problems: tuple[dict, ...]
+    methods: tuple[str, ...]
+    totals: dict
+    baseline: str = BASELINE
+    bound: str | None = BOUND       # None when no free-form rows were run
+    floor_g: float = FLOOR_G
+    metrics: tuple = COMPARE_METRICS
+
+
+def _ratio(rows, method: str, key: str) -> float:
+    """method / baseline of ``key``, on the executed figure (``executed_`` + key) where both rows have it."""
+    b, m = rows.get(BASELINE), rows.get(method)
+    if b is None or m is None or b.get("status") in NOT_SOLVED or m.get("status") in NOT_SOLVED:
+        return math.nan
+    ex = "executed_" + key
+    if math.isfinite(to_float(b.get(ex))) and math.isfinite(to_float(m.get(ex))):
+        key = ex
+    vb, vm = to_float(b.get(key)), to_float(m.get(key))
+    return vm / vb if vb > 0 else (1.0 if vm == vb else math.inf)
+
+
+def method_order(rows) -> list[str]:
+    """Methods present in the rows: those of ``METHODS`` in its order, then any other."""
+    seen = list(dict.fromkeys(r["method"] for r in rows))
+    return [m for m in METHODS if m in seen] + [m for m in seen if m not in METHODS]
+
+
+def violates(row) -> bool:
+    return to_float(row.get("worst_violation")) > VIOLATION_TOL or row.get("status") == "violates_limits"
+
+
+def compare(rows_or_dir) -> Comparison:
+    """Every method against the baseline per problem, and totals per method (see Comparison)."""
+    rows = read_results(rows_or_dir) if isinstance(rows_or_dir, (str, Path)) else list(rows_or_dir)
+    if not rows:
+        raise ProblemError(f"no results to compare in {rows_or_dir!s} (run `tiltmpc batch` first)")
+    order = method_order(rows)
+    by: dict[str, dict] = {}
+    for r in rows:
+        by.setdefault(r["problem"], {})[r["method"]] = r
+    problems = []
+    for name, rs in by.items():
+        e = {"problem": name, "methods": rs}
+        for m in order:
+            for metric, key in COMPARE_METRICS:
+                if m != BASELINE:
+                    e[f"{m}_{metric}_ratio"] = _ratio(rs, m, key)
+                e[f"{m}_{metric}_xbound"] = _xbound(rs, m, key)
+        problems.append(e)
+    totals = {m: _totals(problems, m) for m in order if m != BASELINE}
+    return Comparison(tuple(problems), tuple(order), totals, bound=BOUND if BOUND in order else None)
+
+
+def solved(row) -> bool:
+    return row is not None and row.get("status") not in NOT_SOLVED
+
+
+def _xbound(rows, method: str, key: str) -> float:
+    m, b = rows.get(method), rows.get(BOUND)
+    if not (solved(m) and solved(b)):
+        return math.nan
+    vm, vb = to_float(m.get(key)), to_float(b.get(key))
+    return max(vm, FLOOR_G) / max(vb, FLOOR_G) if math.isfinite(vm) and math.isfinite(vb) else math.nan
+
+
+def _totals(problems, m: str) -> dict:
+    # a result that violates a limit must not be sent to a platform: it wins nothing (a loss)
+    bad = {e["problem"] for e in problems if m in e["methods"] and violates(e["methods"][m])}
+    t: dict = {"violations": [e["problem"] for e in problems if m in e["methods"]
+                              and to_float(e["methods"][m].get("worst_violation")) > VIOLATION_TOL]}
+    for metric, _ in COMPARE_METRICS:
+        ratios = [(e["problem"], e[f"{m}_{metric}_ratio"]) for e in problems
+                  if math.isfinite(e[f"{m}_{metric}_ratio"])]
+        factors = sorted((1 / r if r > 0 else math.inf, p) for p, r in ratios)
+        t[metric] = {"compared": len(ratios),
+                     "wins": len([p for p, r in ratios if r < 1 - 1e-6 and p not in bad]),
+                     "ties": len([p for p, r in ratios if abs(r - 1) <= 1e-6 and p not in bad]),
+                     "losses": {p: r for p, r in ratios if r > 1 + 1e-6 or p in bad},
+                     "median_factor": _median([f for f, _ in factors]),
+                     "worst_factor": factors[0][0] if factors else math.nan,
+                     "worst_problem": factors[0][1] if factors else "",
+                     "best_factor": factors[-1][0] if factors else math.nan}
+    rms = t[COMPARE_METRICS[0][0]]
+    t.update(compared=rms["compared"], wins=rms["wins"], ties=rms["ties"], losses=rms["losses"],
+             median_factor=rms["median_factor"], min_factor=rms["worst_factor"], max_factor=rms["best_factor"])
+    return t
+
+
+def _median(xs) -> float:
+    xs = sorted(xs)
+    if not xs:
+        return math.nan
+    n = len(xs)
+    return xs[n // 2] if n % 2 else 0.5 * (xs[n // 2 - 1] + xs[n // 2])
+
+
+def write_comparison(out_dir, plot: bool = True) -> Comparison:
+    """``out_dir/comparison.md`` (and ``comparison.png``) from ``out_dir/results.csv``."""
+    from tiltmpc.batch.compare_report import comparison_markdown, plot_comparison
+
+    comp = compare(out_dir)
+    write_text(Path(out_dir) / "comparison.md", comparison_markdown(comp))
+    if plot:
+        plot_comparison(comp, Path(out_dir) / "comparison.png")
+    return comp

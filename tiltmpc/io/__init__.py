@@ -1,0 +1,1 @@
+"""Output files: the CSV/JSON contract of a solution folder, atomic writes, manifests, plots."""

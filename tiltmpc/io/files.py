@@ -1,0 +1,153 @@
+"""The output files of one solution (figures: :mod:`tiltmpc.io.plots`).
+
+``write_solution`` writes the CLI's contract files for one fit:
+
+- ``trajectory.csv`` — header exactly ``t,a_ref,theta,omega,alpha,a_cue`` (s, m/s^2, rad, rad/s,
+  rad/s^2, m/s^2);
+- ``summary.json`` — ``method``, ``status``, ``rms_error_g``, ``max_abs_error_g``, ``solve_time_s``,
+  ``limits`` {``max_rate_rad_s``, ``max_accel_rad_s2``, ``max_tilt_rad``}, ``segments`` (trapezoid
+  methods) and more;
+- ``setpoints.csv`` — leg lengths and rates at the controller rate (when inside the stroke);
+- ``plot.png`` — reference vs cue, the cue error in mg, tilt and rate with the limit lines;
+- ``manifest.json`` — written last: size and SHA-256 of each file above (a completion marker).
+
+Every file is written to a temporary name and renamed into place (:mod:`tiltmpc.io.outdir`).
+"""
+from __future__ import annotations
+
+import csv
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+
+from tiltmpc.errors import ProblemError, WorkspaceError
+from tiltmpc.io.outdir import atomic_path, drop_manifest, remove_stale_temporaries, write_manifest, write_text
+from tiltmpc.io.plots import plot_solution
+from tiltmpc.methods.dispatch import evaluate_segments
+from tiltmpc.platform.execution import execute, summary_keys, write_executed_csv
+from tiltmpc.platform.setpoints import setpoints_summary, write_setpoints_csv
+
+TRAJECTORY_HEADER = ["t", "a_ref", "theta", "omega", "alpha", "a_cue"]
+SOLUTION_FILES = ("trajectory.csv", "setpoints.csv", "executed.csv", "plot.png", "summary.json")
+
+
+def _jsonable(x):
+    if isinstance(x, dict):
+        return {str(k): _jsonable(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [_jsonable(v) for v in x]
+    if isinstance(x, (np.floating, float)):
+        v = float(x)
+        return v if math.isfinite(v) else None
+    if isinstance(x, (np.integer,)):
+        return int(x)
+    if isinstance(x, np.ndarray):
+        return _jsonable(x.tolist())
+    return x
+
+
+def summary_dict(result, problem) -> dict:
+    m = result.metrics
+    d = {
+        "problem": problem.name,
+        "method": result.method,
+        "status": result.status,
+        "rms_error_g": m.rms_error_g,
+        "max_abs_error_g": m.max_abs_error_g,
+        "rms_error_g_lowpass": m.rms_error_g_lowpass,
+        "max_abs_error_g_lowpass": m.max_abs_error_g_lowpass,
+        "solve_time_s": result.solve_time_s,
+        "build_time_s": result.build_time_s,
+        "iterations": result.iterations,
+        "limits": problem.limits.as_dict(),
+        "violations": m.violations.as_dict(),
+        "axis": problem.axis,
+        "head_lever_m": problem.r,
+        "signal_duration_s": problem.signal.duration,
+        "signal_rate_hz": 1.0 / problem.signal.dt,
+        "warnings": list(result.warnings),
+    }
+    if result.segments is not None:
+        d["segments"] = [s.as_dict() for s in result.segments]
+    if problem.reference is not None and problem.reference.segments:
+        ref = evaluate_segments(problem, problem.reference.segments, problem.reference.t_start)
+        d["reference"] = {"source": problem.reference.source,
+                          "segments": [s.as_dict() for s in problem.reference.segments],
+                          "rms_error_g": ref.metrics.rms_error_g,
+                          "max_abs_error_g": ref.metrics.max_abs_error_g,
+                          "measured": problem.reference.measured}
+    d.update(result.summary_keys())
+    return _jsonable(d)
+
+
+def write_trajectory_csv(path, result) -> None:
+    tr = result.trajectory
+    cols = [tr.t, result.a_ref, tr.theta, tr.omega, tr.alpha, tr.a_cue]
+    with atomic_path(path) as tmp, tmp.open("w", newline="") as fh:
+        w = csv.writer(fh)
+        w.writerow(TRAJECTORY_HEADER)
+        for row in zip(*cols):
+            w.writerow([f"{v:.10g}" for v in row])
+
+
+def write_solution(result, problem, out_dir, plot: bool = True, manifest: bool = True) -> dict:
+    """Write trajectory.csv, setpoints.csv, plot.png and summary.json into ``out_dir``, each
+    atomically, then (``manifest``) ``manifest.json`` last; return the summary.
+
+    The manifest is dropped first, so a folder interrupted while being rewritten is never taken
+    for a complete result; files of an earlier run that this one does not write are removed."""
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    drop_manifest(out)
+    remove_stale_temporaries(out)
+    write_trajectory_csv(out / "trajectory.csv", result)
+    summary = summary_dict(result, problem)
+    summary.update(write_setpoints_for(result, problem, out))   # setpoints.csv, executed.csv, their keys
+    if plot:
+        plot_solution(result, problem, out / "plot.png")
+    else:
+        (out / "plot.png").unlink(missing_ok=True)
+    write_text(out / "summary.json", json.dumps(summary, indent=2) + "\n")
+    if manifest:
+        write_manifest(out, solution_files(out), problem=problem.name, method=result.method)
+    return summary
+
+
+def solution_files(out_dir) -> list[str]:
+    """The contract files present in a solution folder (after :func:`write_solution`)."""
+    return [n for n in SOLUTION_FILES if (Path(out_dir) / n).is_file()]
+
+
+def write_setpoints_for(result, problem, out_dir) -> dict:
+    """Write ``setpoints.csv`` and ``executed.csv`` of the result's execution stage (computed here if
+    the result has none) and return the summary keys ``platform``, ``leg_min_m``, ``leg_max_m``,
+    ``setpoints_rate_hz`` and the executed figures (:func:`tiltmpc.platform.execution.summary_keys`); if the
+    trajectory has no valid setpoints, neither CSV is written and the error goes under
+    ``setpoints_error``."""
+    out = Path(out_dir)
+    d = setpoints_summary(problem.platform)
+    ex = getattr(result, "execution", None)
+    err = getattr(result, "setpoints_error", None)
+    if ex is None and err is None:
+        try:
+            a_ref = getattr(result, "a_ref", None)
+            ex = execute(result.trajectory, np.zeros(len(result.trajectory.t)) if a_ref is None else a_ref,
+                         problem.platform, problem.settings.controller_rate_hz)
+        except (WorkspaceError, ProblemError) as exc:
+            err = str(exc)
+    if ex is None:
+        for name in ("setpoints.csv", "executed.csv"):
+            (out / name).unlink(missing_ok=True)   # never leave a stale file from an earlier run
+        d["setpoints_error"] = err
+        return d
+    with atomic_path(out / "setpoints.csv") as tmp:
+        write_setpoints_csv(tmp, ex.setpoints)
+    with atomic_path(out / "executed.csv") as tmp:
+        write_executed_csv(tmp, ex)
+    d["setpoints_rate_hz"] = ex.setpoints.rate_hz
+    metrics = getattr(result, "metrics", None)
+    if metrics is not None:
+        d.update(summary_keys(ex, metrics))
+    return d

@@ -1,0 +1,160 @@
+"""The plain trapezoid baseline: the thesis' method as a program.
+
+1. The tilt the signal implies, ``theta_imp = asin(a / g)`` (clipped to the reachable tilt
+   and low-passed at 1 Hz), gives a rate whose sign changes cut the signal into segments
+   (or the number of segments is given: the largest tilt changes are kept).
+2. Segment by segment, in time order, ``(t_acc, t_dec, omega_max)`` are least-squares fitted
+   (scipy, bounded) on the segment's span and the rest that follows it, under the rate cap only,
+   starting from the tilt and rate the previous segment ended with; ``T`` is the span.
+   Velocity jumps between segments are allowed, as in the thesis.
+3. The reported trajectory executes the profile as the platform would: every jump or ramp
+   steeper than the angular-acceleration cap is run at that cap (:func:`trapezoid.limit_jumps`).
+"""
+from __future__ import annotations
+
+import math
+import time
+
+import numpy as np
+
+from tiltmpc.model.cue import G, cue
+from tiltmpc.methods.result import BaselineDetails, finish
+from tiltmpc.methods.targets import final_tilt_target, reach_tilt
+from tiltmpc.problem import Problem
+from tiltmpc.signals.signal import lowpass
+from tiltmpc.model.trapezoid import RateProfile, Segment, limit_jumps, segments_to_profile
+
+
+def implied_tilt(problem: Problem) -> np.ndarray:
+    """asin(a / g), clipped to the reachable tilt, low-passed at 1 Hz [rad]."""
+    s = math.sin(reach_tilt(problem))
+    th = np.arcsin(np.clip(problem.signal.a / G, -s, s))
+    return lowpass(th, problem.signal.dt, 1.0) if th.size > 12 else th
+
+
+def _turning_points(th: np.ndarray, reversal: float) -> list[int]:
+    """Indices where the tilt turns back by more than ``reversal`` (a zig-zag filter): the ends
+    of its monotone runs, smaller wiggles ignored.  Starts at 0; the last entry is the last extreme."""
+    turns, ext, direction = [0], 0, 0
+    for k in range(1, th.size):
+        if direction == 0:                       # not yet moved by more than ``reversal``
+            if abs(th[k] - th[0]) > reversal:
+                direction = 1 if th[k] > th[0] else -1
+                ext = int(np.argmax(direction * th[:k + 1]))
+            continue
+        if direction * (th[k] - th[ext]) >= 0:
+            ext = k
+        elif abs(th[k] - th[ext]) > reversal:
+            turns.append(ext)
+            direction, ext = -direction, k
+    if direction != 0 and ext != turns[-1]:
+        turns.append(ext)
+    return turns
+
+
+def segment_spans(problem: Problem, n_segments: int | None = None,
+                  min_tilt_change: float = math.radians(0.25)) -> list[tuple[int, int, int]]:
+    """Index spans (start, end, sign) of monotone runs of the implied tilt.
+
+    Runs end where the tilt turns back by more than ``min_tilt_change`` (and 2 % of the tilt's
+    span); within a run, the
+    stretches moving slower than 2 % of the run's own peak rate at its ends are rests (so the
+    segmentation depends on the signal, never on the rate cap: a slow ramp is a run).  Runs
+    changing the tilt by less than ``min_tilt_change`` are rests.  With ``n_segments`` given, only
+    the runs with the largest tilt changes are kept.
+    """
+    th = implied_tilt(problem).copy()
+    th[0] = 0.0          # the platform starts level: a signal that starts in a curve opens a segment
+    w = np.gradient(th, problem.signal.dt)
+    # a reversal smaller than 2 % of the tilt span is noise or filter ringing (e.g. where the
+    # implied tilt is clipped at the reachable tilt), not a new run
+    reversal = max(min_tilt_change, 0.02 * float(np.ptp(th)))
+    turns = _turning_points(th, reversal)
+    runs = []
+    for i0, i1 in zip(turns[:-1], turns[1:]):
+        sgn = 1 if th[i1] > th[i0] else -1
+        fast = np.flatnonzero(sgn * w[i0:i1 + 1] > 0.02 * np.max(sgn * w[i0:i1 + 1]))
+        if fast.size == 0 or abs(th[i1] - th[i0]) < min_tilt_change:
+            continue
+        runs.append((i0 + int(fast[0]), min(i0 + int(fast[-1]) + 1, i1), sgn))
+    if n_segments is not None:
+        runs = sorted(sorted(runs, key=lambda r: -abs(th[r[1]] - th[r[0]]))[:n_segments])
+    return runs
+
+
+def _local_profile(t0, T, t_acc, t_dec, omega, w_start, theta_start, t_stop):
+    """Knots of one segment starting at rate ``w_start``, then at rest until ``t_stop``.
+
+    A segment with ``t_dec = 0`` ends at full rate: the next segment starts from there if it
+    starts at once, otherwise the rate drops to zero (a jump, executed later at the cap).
+    """
+    end_rate = 0.0 if t_dec > 1e-9 else omega
+    ts = [t0, t0 + t_acc, t0 + T - t_dec, t0 + T]
+    ws = [w_start, omega, omega, end_rate]
+    if t_stop > t0 + T + 1e-9:
+        ts += [t0 + T, t_stop]; ws += [0.0, 0.0]
+    return RateProfile(np.array(ts), np.array(ws), theta_start)
+
+
+def fit_baseline(problem: Problem):
+    from scipy.optimize import least_squares
+
+    t_start = time.perf_counter()
+    sig = problem.signal
+    spans = segment_spans(problem, problem.settings.segments)
+    th_imp = implied_tilt(problem)
+    wmax = problem.limits.max_rate
+    r = problem.r
+    segments: list[Segment] = []
+    theta_s, w_s = 0.0, 0.0
+    w_final = problem.settings.final_tilt_weight
+    if w_final > 0:
+        th_final = final_tilt_target(problem)
+    for n, (i0, i1, sgn) in enumerate(spans):
+        t0 = sig.t[i0]
+        i_stop = spans[n + 1][0] if n + 1 < len(spans) else sig.t.size - 1
+        t_stop = sig.t[i_stop]
+        span = max(sig.t[i1] - t0, sig.dt)
+        T_max = max(t_stop - t0, span)         # a segment may run on into the rest that follows it
+        tq = sig.t[i0:i_stop + 1]
+        aq = sig.a[i0:i_stop + 1]
+
+        def unpack(x):
+            T = sig.dt + x[3] * (T_max - sig.dt)
+            t_acc = x[0] * T
+            t_dec = x[1] * (T - t_acc)
+            return T, t_acc, t_dec, sgn * x[2]
+
+        last = n + 1 == len(spans)
+
+        def resid(x):
+            T, t_acc, t_dec, om = unpack(x)
+            prof = _local_profile(t0, T, t_acc, t_dec, om, w_s, theta_s, t_stop)
+            e = cue(prof.tilt(tq), prof.mean_accel(tq, sig.dt), r) - aq
+            if last and w_final > 0:   # the fit condition on the final tilt, as in the NLP's objective
+                e = np.append(e, math.sqrt(w_final * sig.t.size) * G * (prof.tilt(tq[-1:])[0] - th_final))
+            return e
+
+        dth = abs(th_imp[i1] - theta_s)
+        u_span = (span - sig.dt) / max(T_max - sig.dt, 1e-12)
+        best = None
+        for x0 in ([0.3, 0.5, min(1.5 * dth / span, wmax), u_span], [0.1, 0.9, min(dth / span, wmax), u_span],
+                   [0.5, 1.0, wmax, 1.0], [0.0, 0.0, min(dth / span, wmax), u_span]):
+            x0 = np.clip(np.array(x0, float), 0.0, [1.0, 1.0, wmax, 1.0])
+            sol = least_squares(resid, x0, bounds=([0, 0, 0, 0], [1, 1, wmax, 1]), method="trf",
+                                diff_step=1e-4, max_nfev=40)
+            if best is None or sol.cost < best.cost:
+                best = sol
+        T, t_acc, t_dec, om = unpack(best.x)
+        contiguous = abs(t0 + T - t_stop) < 1e-9 and n + 1 < len(spans)
+        prof = _local_profile(t0, T, t_acc, t_dec, om, w_s, theta_s, t_stop)
+        theta_s = float(prof.tilt(np.array([t_stop]))[0])
+        w_s = (0.0 if t_dec > 1e-9 else om) if contiguous else 0.0
+        if abs(om) > 1e-9:                     # a segment fitted to zero rate is a rest
+            segments.append(Segment(float(T), float(t_acc), float(t_dec), float(om), float(t0)))
+    profile = segments_to_profile(segments) if segments else RateProfile(np.array([0.0]), np.array([0.0]))
+    realized = limit_jumps(profile, problem.limits.max_accel)
+    traj = realized.sample(sig.t, r=r, axis=problem.axis)
+    return finish(problem, "baseline", "optimal", traj, segments=segments, profile=realized,
+                  solve_time_s=time.perf_counter() - t_start, iterations=len(segments),
+                  details=BaselineDetails(n_segments=len(segments)))

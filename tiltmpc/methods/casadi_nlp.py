@@ -1,0 +1,288 @@
+"""CasADi fits (the only casadi importer): the chained-trapezoid NLP and the free-form optimum.
+
+Chained trapezoid ("nlp")
+-------------------------
+The free form solved on a coarse grid (:func:`free_form_bound`) gives the target RMS
+(``nlp_target_ratio`` times its RMS on the signal's samples) and a rate history; the fewest
+levels of a chained trapezoid profile that meet the target are searched by
+:func:`tiltmpc.methods.trapezoid_fit.fit_auto` (the structure, the Gauss-Newton knot-rate QPs — solved
+here with DAQP through casadi — and the knot-time refinement live there, free of casadi).
+
+Free form
+---------
+Tilt, rate and acceleration on the signal's grid driven by piecewise-constant jerk (exact
+triple-integrator discretisation), the same caps (and the stroke as its tilt interval), objective
+sum dt (g sin theta_k + r alpha_k - a_k)^2 + w_j sum dt u_k^2: the best any profile can do.
+"""
+from __future__ import annotations
+
+import math
+import time
+
+from dataclasses import dataclass
+
+import casadi as ca
+import numpy as np
+
+from tiltmpc.model.cue import G
+from tiltmpc.metrics.cue_error import metrics
+from tiltmpc.methods.result import FitResult, FreeformDetails, NlpDetails, finish
+from tiltmpc.methods.targets import final_tilt_target
+from tiltmpc.model.geometry import PlatformGeometry
+from tiltmpc.problem import Problem
+from tiltmpc.model.trapezoid import profile_to_segments
+
+_IPOPT_QUIET = {"ipopt.print_level": 0, "print_time": False, "ipopt.sb": "yes"}
+
+
+# ------------------------------------------------------------------------------------------
+# leg lengths in casadi (tested equal to geometry.py and Pinocchio)
+# ------------------------------------------------------------------------------------------
+def _rot_rpy(roll, pitch, yaw):
+    cr, sr, cp, sp, cy, sy = ca.cos(roll), ca.sin(roll), ca.cos(pitch), ca.sin(pitch), ca.cos(yaw), ca.sin(yaw)
+    Rx = ca.vertcat(ca.horzcat(1, 0, 0), ca.horzcat(0, cr, -sr), ca.horzcat(0, sr, cr))
+    Ry = ca.vertcat(ca.horzcat(cp, 0, sp), ca.horzcat(0, 1, 0), ca.horzcat(-sp, 0, cp))
+    Rz = ca.vertcat(ca.horzcat(cy, -sy, 0), ca.horzcat(sy, cy, 0), ca.horzcat(0, 0, 1))
+    return Rz @ Ry @ Rx
+
+
+def casadi_leg_lengths_pose(geometry: PlatformGeometry, translation, rpy):
+    """Six leg lengths of a pose (translation, roll-pitch-yaw with R = Rz Ry Rx) as casadi expressions."""
+    R = _rot_rpy(rpy[0], rpy[1], rpy[2])
+    t = ca.vertcat(translation[0], translation[1], translation[2])
+    out = []
+    for p, b in zip(geometry.top_anchors, geometry.base_anchors):
+        l = t + R @ ca.DM(p) - ca.DM(b)
+        out.append(ca.sqrt(ca.sumsqr(l)))
+    return ca.vertcat(*out)
+
+
+def casadi_leg_lengths(geometry: PlatformGeometry, theta, axis: str = "roll"):
+    """Leg lengths of a pure tilt about the platform centre at home height (see geometry.tilt_rotation)."""
+    rpy = (theta, 0, 0) if axis == "roll" else (0, -theta, 0)
+    return casadi_leg_lengths_pose(geometry, geometry.home_translation, rpy)
+
+
+def _status(stats: dict) -> str:
+    s = stats.get("return_status", "")
+    if s in ("Solve_Succeeded",):
+        return "optimal"
+    if s in ("Solved_To_Acceptable_Level", "Maximum_Iterations_Exceeded", "Maximum_CpuTime_Exceeded",
+             "Search_Direction_Becomes_Too_Small"):
+        return "suboptimal"
+    return "failed"
+
+
+# ------------------------------------------------------------------------------------------
+# chained trapezoid (the "nlp" method)
+# ------------------------------------------------------------------------------------------
+COARSE_HZ = 20.0          # [Hz] grid of the free form that sets the NLP's target and start
+RMS_FLOOR_G = 1e-4        # [g] an RMS below this meets any target (0.1 mg, far below perception)
+
+
+def coarse_problem(problem: Problem, rate_hz: float = COARSE_HZ) -> Problem:
+    """The problem on a uniform grid of about ``rate_hz`` over the same span (the reference is
+    averaged over each coarse cell before it is sampled)."""
+    from dataclasses import replace
+
+    from tiltmpc.signals.signal import Signal
+
+    sig = problem.signal
+    k = max(1, int(round(1.0 / (sig.dt * rate_hz))))
+    if k == 1:
+        return problem
+    n_c = int(math.ceil((sig.t.size - 1) / k)) + 1
+    t_c = np.linspace(0.0, float(sig.t[-1]), n_c)
+    a_avg = np.convolve(np.pad(sig.a, k, mode="edge"), np.ones(k) / k, mode="same")[k:-k]
+    return replace(problem, signal=Signal(t_c, np.interp(t_c, sig.t, a_avg), sig.name, sig.provenance))
+
+
+def free_form_bound(problem: Problem, rate_hz: float = COARSE_HZ):
+    """The free form solved on a coarse grid, evaluated on the signal's own samples.
+
+    Returns (rms [m/s^2] on the samples, rate history on the samples [rad/s], the grid rate [Hz],
+    the solve's status).  The coarse optimum executed exactly (cubic tilt between its samples) is a
+    profile within every cap, so its RMS is an achievable level, close to the full free form's on
+    signals without content above a few Hz; it costs a fraction of the full free form.
+    """
+    pc = coarse_problem(problem, rate_hz)
+    ff = solve_freeform(pc)
+    sig = problem.signal
+    th, om, al = ff.on_grid(sig.t)
+    rms = float(np.sqrt(np.mean((G * np.sin(th) + problem.r * al - sig.a) ** 2)))
+    return rms, om, 1.0 / pc.signal.dt, ff.status
+
+
+_QP_CACHE: dict = {}    # QP solvers by problem size (a solver depends only on the sparsity)
+
+
+def _dense_qp(H, g, A, lba, uba, lbx, ubx) -> np.ndarray:
+    """min 1/2 x'Hx + g'x s.t. lba <= Ax <= uba, lbx <= x <= ubx (small, dense: DAQP's dual active set through casadi);
+    None if the solver fails."""
+    n = H.shape[0]
+    if n == 0:
+        return np.zeros(0)
+    key = (n, A.shape)
+    if key not in _QP_CACHE:
+        _QP_CACHE[key] = ca.conic("qp", "daqp", {"h": ca.Sparsity.dense(n, n), "a": ca.Sparsity.dense(*A.shape)},
+                                  {"error_on_fail": False})
+    solver = _QP_CACHE[key]
+    sol = solver(h=(H + H.T) / 2, g=g, a=A, lba=lba, uba=uba, lbx=lbx, ubx=ubx)
+    return np.array(sol["x"]).ravel() if solver.stats().get("success", False) else None
+
+
+def fit_trapezoid_nlp(problem: Problem) -> FitResult:
+    """Chained-trapezoid NLP: the fewest levels within ``nlp_target_ratio`` of the free form.
+
+    The free form on a coarse grid gives the target RMS and the rate history whose
+    piecewise-linear approximations start each level count (see :mod:`tiltmpc.methods.trapezoid_fit`).
+    A problem's ``segments = N`` fixes the count instead.
+    """
+    from tiltmpc.methods.trapezoid_fit import fit_auto
+
+    t_all = time.perf_counter()
+    sig, st = problem.signal, problem.settings
+    ff_rms, w_ref, ff_hz, ff_status = free_form_bound(problem)
+    t_ff = time.perf_counter() - t_all
+    th_final = final_tilt_target(problem) if st.final_tilt_weight > 0 else None
+    target = max(st.nlp_target_ratio * ff_rms, RMS_FLOOR_G * G)
+    warnings = []
+    fit = fit_auto(problem, w_ref, target, _dense_qp, th_final, levels=st.segments)
+    met, tried, reason = fit.target_met, fit.levels_tried, fit.reason
+    p = fit.profile
+    traj = p.sample(sig.t, r=problem.r, axis=problem.axis)
+    rms_g = float(metrics(traj, sig.a).rms_error_g)
+    # the thesis method is a candidate too, so the NLP never reports worse than the baseline
+    # (fast manoeuvres where the caps bind can favour its executed velocity jumps)
+    from tiltmpc.methods.baseline import fit_baseline
+    base = fit_baseline(problem)
+    base_rms = float(base.metrics.rms_error_g)
+    start = f"free form at {ff_hz:.3g} Hz"
+    if base_rms < rms_g and base.profile is not None and not base.metrics.violations.any(1e-9):
+        warnings.append(f"the chained levels ({rms_g:.3e} g) did not improve on the baseline "
+                        f"({base_rms:.3e} g): the baseline profile is returned")
+        p, traj, rms_g, start = base.profile, base.trajectory, base_rms, "baseline"
+    ratio = rms_g * G / ff_rms if ff_rms > 0 else (1.0 if rms_g == 0 else math.inf)
+    # "optimal" only within the target ratio of the free form; below the floor the search stops,
+    # but a result the free form beats by more than the ratio is still reported as such
+    status = "optimal" if ratio <= st.nlp_target_ratio and ff_status != "failed" else "suboptimal"
+    if not met:
+        warnings.append(f"the trapezoid's RMS {rms_g:.3e} g is {ratio:.3g}x the free form's "
+                        f"{ff_rms / G:.3e} g (target {st.nlp_target_ratio:g}x): {reason}")
+    elif ratio > st.nlp_target_ratio:
+        warnings.append(f"the trapezoid's RMS {rms_g:.3e} g is {ratio:.3g}x the free form's "
+                        f"{ff_rms / G:.3e} g: the search stopped below the {RMS_FLOOR_G:g} g floor")
+    if ff_status == "failed":
+        warnings.append("the free form that sets the target did not converge; the target is unreliable")
+    segs = profile_to_segments(p)
+    if not segs and np.max(np.abs(sig.a)) > 0:
+        warnings.append("the fit is the neutral pose (no tilt)")
+    return finish(problem, "nlp", status, traj, segments=segs, profile=p, build_time_s=t_ff,
+                  solve_time_s=time.perf_counter() - t_all, iterations=fit.refine_nfev, warnings=warnings,
+                  details=NlpDetails(n_segments=len(segs), levels=fit.levels, levels_tried=tuple(tried), start=start,
+                                     free_form_rms_error_g=ff_rms / G, free_form_rate_hz=ff_hz,
+                                     ratio_to_free_form=ratio, target_ratio=st.nlp_target_ratio,
+                                     target_met=bool(met), free_form_time_s=t_ff, baseline_rms_error_g=base_rms))
+
+
+# ------------------------------------------------------------------------------------------
+# free form
+# ------------------------------------------------------------------------------------------
+def build_freeform_nlp(problem: Problem):
+    """Jerk-controlled tilt on the signal grid; returns (solver, bounds dict, N).
+
+    Variables [theta_k, omega_k, alpha_k]_k then the jerks u_k, every cap a bound on a variable
+    except the rate between samples.  The expressions are vectorised casadi MX (a handful of
+    nodes whatever N, so building and differentiating them costs little; scalar SX graphs of a
+    few thousand variables cost more to differentiate than the solve).
+    """
+    sig, lim = problem.signal, problem.limits
+    N, h, r = sig.t.size, sig.dt, problem.r
+    T = max(sig.duration, h)
+    n = N - 1
+    x = ca.MX.sym("x", 4 * N - 1)
+    X, U = ca.reshape(x[:3 * N], 3, N), x[3 * N:].T
+    th, om, al = X[0, :], X[1, :], X[2, :]
+    dyn = ca.vertcat(X[0, 1:] - (th[:-1] + om[:-1] * h + al[:-1] * h ** 2 / 2 + U * h ** 3 / 6),
+                     X[1, 1:] - (om[:-1] + al[:-1] * h + U * h ** 2 / 2), X[2, 1:] - (al[:-1] + U * h))
+    # between samples the rate is quadratic in time; its Bernstein control points are omega_k,
+    # omega_k + alpha_k h / 2 and omega_(k+1): capping the middle one too caps the whole interval
+    g = ca.vertcat(ca.reshape(dyn, -1, 1), ca.reshape(om[:-1] + al[:-1] * h / 2, -1, 1))
+    e = G * ca.sin(th) + r * al - ca.DM(sig.a).T
+    f = (ca.sumsqr(e) + problem.settings.jerk_weight * ca.sumsqr(U)) * h / T
+    if problem.settings.final_tilt_weight > 0:
+        f += problem.settings.final_tilt_weight * G ** 2 * (th[-1] - final_tilt_target(problem)) ** 2
+    opts = dict(_IPOPT_QUIET)
+    # a monotone barrier from a small start: fewer linear solves per iteration than the adaptive one
+    opts.update({"ipopt.max_iter": problem.settings.max_iter, "ipopt.tol": 1e-10,
+                 "ipopt.acceptable_tol": 1e-7, "ipopt.mu_strategy": "monotone", "ipopt.mu_init": 1e-3})
+    solver = ca.nlpsol("freeform", "ipopt", {"x": x, "f": f, "g": g}, opts)
+    m = 1 - 1e-6
+    # the stroke: for a pure tilt about the plate centre the six leg-length constraints hold exactly
+    # on the tilt interval geometry.tilt_range (bisected on the closed-form legs, tested against the
+    # casadi legs), so they become bounds on theta instead of 6 N nonlinear constraints
+    lo, hi = problem.platform.tilt_range(problem.axis)
+    th_lo, th_hi = max(-lim.max_tilt, lo) * m, min(lim.max_tilt, hi) * m
+    ubx_states = np.tile([th_hi, lim.max_rate * m, lim.max_accel * m], N)
+    lbx_states = np.tile([th_lo, -lim.max_rate * m, -lim.max_accel * m], N)
+    ubx_states[:3] = lbx_states[:3] = 0.0          # start at rest, level
+    jcap = lim.max_jerk * m if lim.max_jerk else np.inf
+    bounds = {"lbx": np.concatenate([lbx_states, np.full(n, -jcap)]),
+              "ubx": np.concatenate([ubx_states, np.full(n, jcap)]),
+              "lbg": np.concatenate([np.zeros(3 * n), np.full(n, -lim.max_rate * m)]),
+              "ubg": np.concatenate([np.zeros(3 * n), np.full(n, lim.max_rate * m)])}
+    return solver, bounds, N
+
+
+@dataclass(frozen=True)
+class FreeForm:
+    """A solved free form: states on the grid ``t`` and the jerk of each interval (SI)."""
+
+    t: np.ndarray
+    theta: np.ndarray
+    omega: np.ndarray
+    alpha: np.ndarray
+    jerk: np.ndarray
+    status: str
+    iterations: int
+    build_time_s: float
+    ipopt_status: str = ""
+
+    def on_grid(self, tq) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(theta, omega, alpha) at times ``tq`` inside the grid: the exact triple integrator."""
+        tq = np.asarray(tq, float)
+        k = np.clip(np.searchsorted(self.t, tq, side="right") - 1, 0, self.t.size - 2)
+        tau = tq - self.t[k]
+        u = self.jerk[k]
+        th = self.theta[k] + self.omega[k] * tau + self.alpha[k] * tau ** 2 / 2 + u * tau ** 3 / 6
+        return th, self.omega[k] + self.alpha[k] * tau + u * tau ** 2 / 2, self.alpha[k] + u * tau
+
+
+def solve_freeform(problem: Problem) -> FreeForm:
+    """Build and solve the free form of ``problem`` (started from the implied tilt)."""
+    from tiltmpc.methods.baseline import implied_tilt
+
+    t0 = time.perf_counter()
+    sig, lim = problem.signal, problem.limits
+    solver, bounds, N = build_freeform_nlp(problem)
+    t1 = time.perf_counter()
+    th0 = np.clip(implied_tilt(problem), -lim.max_tilt * 0.99, lim.max_tilt * 0.99)
+    om0 = np.clip(np.gradient(th0, sig.dt), -lim.max_rate * 0.99, lim.max_rate * 0.99)
+    x0 = np.concatenate([np.stack([th0, om0, np.zeros(N)], axis=0).T.ravel(), np.zeros(N - 1)])
+    sol = solver(x0=np.clip(x0, bounds["lbx"], bounds["ubx"]), **bounds)
+    stats = solver.stats()
+    xv = np.array(sol["x"]).ravel()
+    X = xv[:3 * N].reshape(N, 3)
+    return FreeForm(sig.t, X[:, 0], X[:, 1], X[:, 2], xv[3 * N:], _status(stats),
+                    int(stats.get("iter_count", 0)), t1 - t0, str(stats.get("return_status", "")))
+
+
+def fit_freeform(problem: Problem) -> FitResult:
+    from tiltmpc.model.cue import TiltTrajectory
+
+    t0 = time.perf_counter()
+    ff = solve_freeform(problem)
+    traj = TiltTrajectory(t=ff.t, theta=ff.theta, omega=ff.omega, alpha=ff.alpha, r=problem.r, axis=problem.axis)
+    return finish(problem, "freeform", ff.status, traj, build_time_s=ff.build_time_s,
+                  solve_time_s=time.perf_counter() - t0, iterations=ff.iterations,
+                  details=FreeformDetails(ipopt_status=ff.ipopt_status))

@@ -1,0 +1,141 @@
+"""Closed-loop MPC runs (no osqp here): preview windows, exact resampling of the jerk sequence onto
+the signal grid, the receding-horizon simulation and ``fit_mpc`` (``solve(problem, "mpc")``).
+
+The controller itself (the QP built once, ``MpcController.step``) is :mod:`tiltmpc.methods.osqp_mpc`.
+"""
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass
+
+import numpy as np
+
+from tiltmpc.model.cue import TiltTrajectory
+from tiltmpc.errors import ProblemError
+from tiltmpc.methods.result import MpcDetails, finish
+from tiltmpc.methods.osqp_mpc import _OK, MpcConfig, MpcController, build_mpc, config_from_problem, discrete_model
+
+
+def preview_window(t, a, t_now: float, config: MpcConfig) -> np.ndarray:
+    """Reference the controller sees at ``t_now``: a(t_now + k dt), k = 1..N [m/s^2].
+
+    Values up to ``t_now + preview_s`` are the signal's; later ones are predicted by
+    ``config.predictor`` from the samples up to ``t_now + preview_s`` only (preview 0 and the
+    "hold" predictor hold the current value, as a live driver would).  Beyond the signal's end
+    its last value is held.
+    """
+    tk = t_now + config.dt * np.arange(1, config.steps + 1)
+    known = t_now + config.preview_s
+    out = np.interp(np.minimum(tk, known), t, a)
+    later = tk > known
+    if np.any(later):
+        out[later] = config.predictor.predict(t, a, known, tk[later] - known, config.dt)
+    return out
+
+
+def jerk_to_trajectory(t_grid, dt_c: float, jerks, x0=(0.0, 0.0, 0.0), r: float = 0.7,
+                       axis: str = "roll") -> TiltTrajectory:
+    """Integrate piecewise-constant jerk (``jerks[k]`` on [k dt_c, (k+1) dt_c)) exactly onto ``t_grid``.
+
+    theta and omega are evaluated at the grid points; alpha is the mean over each
+    cell [t - dt/2, t + dt/2] = (omega(t + dt/2) - omega(t - dt/2)) / dt, as
+    :class:`TiltTrajectory` defines it (the platform is at rest at ``x0`` before 0).
+    """
+    t_grid = np.asarray(t_grid, float)
+    u = np.asarray(jerks, float)
+    A, B = discrete_model(dt_c)
+    knots = np.empty((u.size + 1, 3))
+    knots[0] = x0
+    for k in range(u.size):
+        knots[k + 1] = A @ knots[k] + B * u[k]
+    span = u.size * dt_c
+
+    def at(tq):
+        tq = np.asarray(tq, float)
+        before = tq < 0
+        k = np.clip(np.floor(tq / dt_c + 1e-12).astype(int), 0, u.size - 1)
+        s = np.clip(tq - k * dt_c, 0.0, None)
+        th0, om0, al0 = knots[k].T
+        uk = u[k]
+        if np.any(tq > span + 1e-9):
+            raise ProblemError(f"jerk sequence covers {span:.3f} s but the grid needs {tq.max():.3f} s")
+        om = om0 + al0 * s + uk * s * s / 2
+        th = th0 + om0 * s + al0 * s * s / 2 + uk * s ** 3 / 6
+        om = np.where(before, 0.0 if x0[1] == 0 else x0[1], om)
+        th = np.where(before, x0[0] + x0[1] * tq, th)
+        return th, om
+
+    dt = float(t_grid[1] - t_grid[0])
+    theta, omega = at(t_grid)
+    _, om_hi = at(t_grid + dt / 2)
+    _, om_lo = at(t_grid - dt / 2)
+    return TiltTrajectory(t=t_grid, theta=theta, omega=omega, alpha=(om_hi - om_lo) / dt, r=r, axis=axis)
+
+
+@dataclass(frozen=True)
+class MpcRun:
+    """A closed-loop MPC run on a known signal (controller rate), with per-step timings."""
+
+    jerks: np.ndarray            # [rad/s^3] one per controller step
+    states: np.ndarray           # (K + 1, 3) states at the controller instants
+    step_times_s: np.ndarray     # wall time of every step [s]
+    iterations: np.ndarray       # OSQP iterations of every step
+    statuses: tuple[str, ...]
+    build_time_s: float
+    dt: float                    # controller period [s]
+
+
+def run_mpc(problem, config: MpcConfig | None = None, controller: MpcController | None = None) -> MpcRun:
+    """Drive the controller over the whole signal (the plant is the exact model)."""
+    ctrl = controller if controller is not None else build_mpc(problem, config)
+    cfg = ctrl.config
+    t, a = problem.signal.t, problem.signal.a
+    dt_s = float(t[1] - t[0])
+    K = int(math.ceil((t[-1] + dt_s / 2) / cfg.dt - 1e-9)) + 1
+    ctrl.reset()
+    x = np.zeros(3)
+    states = [x]
+    jerks, times, iters, stats = [], [], [], []
+    for k in range(K):
+        tk = k * cfg.dt
+        cmd = ctrl.step(x, preview_window(t, a, tk, cfg))
+        x = cmd.next_state
+        states.append(x)
+        jerks.append(cmd.jerk)
+        times.append(cmd.step_time_s)
+        iters.append(cmd.iterations)
+        stats.append(cmd.status)
+    return MpcRun(np.array(jerks), np.array(states), np.array(times), np.array(iters, dtype=int),
+                  tuple(stats), ctrl.build_time_s, cfg.dt)
+
+
+def fit_mpc(problem, config: MpcConfig | None = None):
+    """``solve(problem, "mpc")``: closed-loop MPC, resampled onto the signal grid -> FitResult."""
+
+    cfg = config if config is not None else config_from_problem(problem)
+    t0 = time.perf_counter()
+    ctrl = build_mpc(problem, cfg)
+    build_t = time.perf_counter() - t0
+    t1 = time.perf_counter()
+    run = run_mpc(problem, cfg, ctrl)
+    traj = jerk_to_trajectory(problem.signal.t, run.dt, run.jerks, r=problem.r, axis=problem.axis)
+    solve_t = time.perf_counter() - t1
+    n_fb = sum(s == "fallback" for s in run.statuses)
+    n_inacc = sum(s not in _OK and s != "fallback" for s in run.statuses)
+    warns = []
+    if n_fb:
+        warns.append(f"MPC: {n_fb} of {len(run.statuses)} steps found no feasible QP and reused the "
+                     "previous plan")
+    if n_inacc:
+        warns.append(f"MPC: {n_inacc} of {len(run.statuses)} steps stopped before OSQP's tolerance "
+                     f"({sorted(set(s for s in run.statuses if s not in _OK and s != 'fallback'))})")
+    status = "optimal" if not (n_fb or n_inacc) else "suboptimal"
+    ms = run.step_times_s * 1e3
+    details = MpcDetails(step_ms_median=float(np.median(ms)), step_ms_p99=float(np.percentile(ms, 99)),
+                         step_ms_max=float(ms.max()), steps=int(ms.size),
+                         iterations_median=float(np.median(run.iterations)), rate_hz=cfg.rate_hz,
+                         horizon_s=cfg.horizon_s, preview_s=cfg.preview_s, max_jerk_rad_s3=ctrl.max_jerk,
+                         fallback_steps=int(n_fb))
+    return finish(problem, "mpc", status, traj, solve_time_s=solve_t, build_time_s=build_t,
+                  iterations=int(run.iterations.sum()), warnings=warns, details=details)

@@ -1,0 +1,408 @@
+"""Chained-trapezoid fit (no casadi): a rate profile of M levels fitted on the sampled cue.
+
+A *chain* is a lead rest ``t0``, then for each level j = 1..M a ramp from the previous level's
+rate (omega_0 = 0) to ``omega_j`` followed by a hold at ``omega_j``, then a final ramp to rest::
+
+    ramp_j = |omega_j - omega_(j-1)| / a_max + tau_j,   hold_j = h_j,   ramp_(M+1) = |omega_M| / a_max + tau_(M+1)
+
+so consecutive levels hand over at a non-zero rate (the rate stays continuous) and every ramp is
+at most as steep as the acceleration cap by construction.  Each level is one thesis segment
+(T = ramp + hold, t_acc = ramp, t_dec = 0, omega_max = omega_j); a level followed by the ramp to
+rest becomes a rest-to-rest trapezoid (t_dec > 0).  The parameters (t0, omega_j in
+[-omega_max, omega_max], tau_j >= 0, h_j >= 0) have box bounds only, so the fit is a bounded
+nonlinear least-squares problem on the exact sampled objective — the reported metric —
+
+    sum_i (g sin theta(t_i) + r alpha(t_i) - a_i)^2 / N   [+ w_f g^2 (theta(T) - theta*)^2]
+
+with ``alpha`` the mean acceleration over each sample's cell (as :class:`tiltmpc.model.cue.TiltTrajectory`),
+solved by scipy's trust-region reflective method.  The tilt cap and the stroke's tilt interval
+(a pure tilt about the plate centre) and the end of the signal are penalties; the result is
+then checked on the samples and, if a limit is still exceeded, the rates are scaled into it.
+
+:func:`fit_levels` fits a given level count; :func:`fit_auto` finds the fewest levels whose RMS
+is within a target (the free-form bound times ``nlp_target_ratio``).  The initial guesses are
+piecewise-linear approximations of a reference rate history (the free form's), refined by
+inserting the vertex of largest deviation.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from tiltmpc.model.cue import G
+from tiltmpc.problem import Problem
+from tiltmpc.model.trapezoid import RateProfile
+
+_REFINE_SEARCH_PARAMS = 11   # counts this small get their knot times refined during the search
+_REFINE_MAX_PARAMS = 60      # the chosen count is refined (finite-difference Jacobian) up to this size
+_GUIDE_LOWPASS_HZ = 0.4     # [Hz] the smoothed guide for knot placement (below sqrt(g / r) / 2 pi)
+_PENALTY = 1e3       # weight of a limit's excess [residual units per rad or s]
+_SHRINK = 1 - 1e-6   # caps shrunk so the solver's tolerance cannot leak past them
+
+
+@dataclass(frozen=True)
+class Chain:
+    """Levels of a chained trapezoid profile (SI: s, rad/s); see the module docstring."""
+
+    t0: float
+    rates: np.ndarray      # (M,)
+    tau: np.ndarray        # (M + 1,) extra ramp time beyond the cap-limited ramp
+    hold: np.ndarray       # (M,)
+
+    @property
+    def levels(self) -> int:
+        return int(self.rates.size)
+
+    def vector(self) -> np.ndarray:
+        return np.concatenate([[self.t0], self.rates, self.tau, self.hold])
+
+    @classmethod
+    def from_vector(cls, z, M: int) -> "Chain":
+        z = np.asarray(z, float)
+        return cls(float(z[0]), z[1:1 + M], z[1 + M:2 + 2 * M], z[2 + 2 * M:2 + 3 * M])
+
+    def profile(self, max_accel: float) -> RateProfile:
+        w = np.concatenate([[0.0], self.rates, [0.0]])
+        ramps = np.abs(np.diff(w)) / max_accel + np.maximum(self.tau, 0.0)
+        d = np.empty(2 * self.levels + 1)
+        d[0:-1:2], d[1:-1:2], d[-1] = ramps[:-1], np.maximum(self.hold, 0.0), ramps[-1]
+        t = max(self.t0, 0.0) + np.concatenate([[0.0], np.cumsum(d)])
+        rates = np.concatenate([[0.0], np.repeat(self.rates, 2), [0.0]])
+        return RateProfile(np.concatenate([[0.0], t]), np.concatenate([[0.0], rates]))
+
+
+@dataclass(frozen=True)
+class ChainFit:
+    chain: Chain
+    profile: RateProfile
+    rms: float             # [m/s^2] on the samples
+    nfev: int
+
+
+def tilt_and_accel(tk: np.ndarray, wk: np.ndarray, t: np.ndarray, dt: float) -> tuple[np.ndarray, np.ndarray]:
+    """Tilt at ``t`` and mean acceleration over each cell [t - dt/2, t + dt/2] of the continuous
+    piecewise-linear rate through (tk, wk), at rest and level before tk[0] (what
+    :meth:`RateProfile.tilt` and :meth:`RateProfile.mean_accel` give, without building one)."""
+    d = np.diff(tk)
+    theta_k = np.concatenate([[0.0], np.cumsum(d * (wk[:-1] + wk[1:]) / 2)])
+    k = np.clip(np.searchsorted(tk, t, side="right") - 1, 0, tk.size - 1)
+    last = k >= tk.size - 1
+    kk = np.minimum(k, tk.size - 2)
+    slope = np.divide(np.diff(wk), d, out=np.zeros_like(d), where=d > 1e-12)
+    tau = np.where(last, 0.0, t - tk[kk])
+    th = np.where(t < tk[0], 0.0, np.where(last, theta_k[-1], theta_k[kk] + wk[kk] * tau + slope[kk] * tau ** 2 / 2))
+    rate = np.interp(np.concatenate([t + dt / 2, t - dt / 2]), tk, wk, left=0.0, right=0.0)
+    return th, (rate[:t.size] - rate[t.size:]) / dt
+
+
+def _tilt_bounds(problem: Problem) -> tuple[float, float]:
+    lo, hi = problem.platform.tilt_range(problem.axis)
+    cap = problem.limits.max_tilt
+    return max(-cap, lo) * _SHRINK, min(cap, hi) * _SHRINK
+
+
+class _Objective:
+    """Residuals of a chain with M levels on a problem's samples."""
+
+    def __init__(self, problem: Problem, M: int, theta_final: float | None):
+        sig = problem.signal
+        self.t, self.a, self.dt, self.r = sig.t, sig.a, sig.dt, problem.r
+        self.T, self.M = float(sig.t[-1]), M
+        self.amax = problem.limits.max_accel * _SHRINK
+        self.lo, self.hi = _tilt_bounds(problem)
+        self.scale = 1.0 / math.sqrt(sig.t.size)
+        self.wf = math.sqrt(problem.settings.final_tilt_weight) * G
+        self.theta_final = theta_final
+
+    def profile(self, z) -> RateProfile:
+        return Chain.from_vector(z, self.M).profile(self.amax)
+
+    def cue_error(self, prof: RateProfile) -> np.ndarray:
+        th, al = tilt_and_accel(np.asarray(prof.t, float), np.asarray(prof.omega, float), self.t, self.dt)
+        return G * np.sin(th) + self.r * al - self.a
+
+    def __call__(self, z) -> np.ndarray:
+        prof = self.profile(z)
+        tk, wk = np.asarray(prof.t, float), np.asarray(prof.omega, float)
+        th_k = np.concatenate([[0.0], np.cumsum(np.diff(tk) * (wk[:-1] + wk[1:]) / 2)])
+        pts = np.concatenate([th_k, th_k[:-1] + wk[:-1] * np.diff(tk) / 2])
+        excess = np.maximum(pts - self.hi, 0.0) + np.maximum(self.lo - pts, 0.0)
+        parts = [self.cue_error(prof) * self.scale, [_PENALTY * max(tk[-1] - self.T, 0.0)], _PENALTY * excess]
+        if self.theta_final is not None and self.wf > 0:
+            parts.append([self.wf * (float(th_k[-1]) - self.theta_final)])
+        return np.concatenate(parts)
+
+
+def _bounds(problem: Problem, M: int) -> tuple[np.ndarray, np.ndarray]:
+    T, wmax = float(problem.signal.t[-1]), problem.limits.max_rate * _SHRINK
+    lb = np.concatenate([[0.0], np.full(M, -wmax), np.zeros(2 * M + 1)])
+    ub = np.concatenate([[T], np.full(M, wmax), np.full(2 * M + 1, T)])
+    return lb, ub
+
+
+def fit_levels(problem: Problem, guess: Chain, theta_final: float | None = None,
+               max_nfev: int = 200) -> ChainFit:
+    """Least-squares fit of a chain with ``guess.levels`` levels, started from ``guess``."""
+    from scipy.optimize import least_squares
+
+    M = guess.levels
+    obj = _Objective(problem, M, theta_final)
+    lb, ub = _bounds(problem, M)
+    z0 = np.clip(guess.vector(), lb, ub)
+    sol = least_squares(obj, z0, bounds=(lb, ub), method="trf", x_scale=1.0, tr_solver="lsmr",
+                        ftol=1e-12, xtol=1e-12, gtol=1e-12, max_nfev=max_nfev)
+    chain = Chain.from_vector(sol.x, M)
+    prof = _into_limits(problem, obj.profile(sol.x))
+    rms = float(np.sqrt(np.mean(obj.cue_error(prof) ** 2)))
+    return ChainFit(chain, prof, rms, int(sol.nfev))
+
+
+def _into_limits(problem: Problem, prof: RateProfile) -> RateProfile:
+    """Clip the profile to the signal and scale its rates (tilt scales with them) into the tilt caps."""
+    T = float(problem.signal.t[-1])
+    t, w = np.asarray(prof.t, float), np.asarray(prof.omega, float)
+    if t[-1] > T:                        # a penalty leaves at most a tolerance's overrun
+        t = np.minimum(t, T)
+        w = w.copy()
+        w[-1] = 0.0
+    prof = RateProfile(t, w)
+    lo, hi = _tilt_bounds(problem)
+    th = prof.tilt(problem.signal.t)
+    peak_hi, peak_lo = max(float(th.max()), 0.0), min(float(th.min()), 0.0)
+    c = min(1.0, hi / peak_hi if peak_hi > hi else 1.0, lo / peak_lo if peak_lo < lo else 1.0)
+    return prof if c >= 1.0 else RateProfile(t, w * c)
+
+
+# ------------------------------------------------------------------------------------------
+# rates at fixed knot times: Gauss-Newton on a small QP
+# ------------------------------------------------------------------------------------------
+def _hat_integral(x: np.ndarray, left: np.ndarray, mid: np.ndarray, right: np.ndarray) -> np.ndarray:
+    """Integral from -inf to x of the hat that rises from 0 at ``left`` to 1 at ``mid`` and falls
+    to 0 at ``right`` (columns: one hat each), for sample times ``x`` (rows)."""
+    dl, dr = (mid - left)[None, :], (right - mid)[None, :]
+    X = x[:, None]
+    rise = np.clip(X - left[None, :], 0.0, dl)
+    fall = np.clip(X - mid[None, :], 0.0, dr)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        a = np.where(dl > 0, rise ** 2 / (2 * dl), 0.0)
+        b = np.where(dr > 0, fall - fall ** 2 / (2 * dr), 0.0)
+    return a + b
+
+
+def _hat_columns(tk: np.ndarray, t: np.ndarray, dt: float):
+    """Tilt and mean acceleration on the samples, and tilt at the knots, of each interior hat
+    function (rate 1 at knot j, 0 at the others): the profile is linear in the knot rates."""
+    left, mid, right = tk[:-2], tk[1:-1], tk[2:]
+    B = _hat_integral(t, left, mid, right)
+    return B, _hat_mean_rate(t, dt, left, mid, right), _hat_integral(tk, left, mid, right)
+
+
+def _hat_mean_rate(t, dt, left, mid, right) -> np.ndarray:
+    """(hat(t + dt/2) - hat(t - dt/2)) / dt for each hat (columns)."""
+    def hat(x):
+        X = x[:, None]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            up = np.where(mid > left, (X - left) / (mid - left), (X >= mid).astype(float))
+            down = np.where(right > mid, (right - X) / (right - mid), (X < mid).astype(float) + (X == mid))
+        return np.clip(np.minimum(up, down), 0.0, 1.0)
+    return (hat(t + dt / 2) - hat(t - dt / 2)) / dt
+
+
+def rates_at_knots(problem: Problem, tk: np.ndarray, w0: np.ndarray, qp, theta_final: float | None = None,
+                   iterations: int = 4) -> RateProfile:
+    """Best knot rates for fixed knot times ``tk`` (ends at rest): Gauss-Newton, each step a QP.
+
+    With theta = B w and alpha = D w (exact for a piecewise-linear rate), the cue is linearised in
+    sin(theta) about the current rates and
+
+        min |J w - b|^2 / N  [+ w_f g^2 (theta(T) - theta*)^2]
+        s.t. |w_j| <= omega_max,  |w_j - w_(j-1)| <= a_max (t_j - t_(j-1)),
+             theta at the knots and at the tilt's Bernstein midpoints within the tilt interval
+
+    is solved by ``qp(H, g, A, lba, uba, lbx, ubx)`` (a convex QP solver supplied by the caller,
+    returning None on failure: the previous rates are kept, and the caller checks the limits).
+    """
+    sig = problem.signal
+    lim = problem.limits
+    B, D, Kn = _hat_columns(tk, sig.t, sig.dt)
+    n = B.shape[1]
+    dtk = np.diff(tk)
+    S = np.zeros((tk.size - 1, n))                  # w_j - w_(j-1) over each piece
+    S[np.arange(n), np.arange(n)] += 1.0
+    S[np.arange(1, n + 1), np.arange(n)] -= 1.0
+    E = np.zeros((tk.size, n)); E[1:-1] = np.eye(n)  # rate at each knot
+    mid = Kn[:-1] + E[:-1] * dtk[:, None] / 2
+    lo, hi = _tilt_bounds(problem)
+    amax, wmax = lim.max_accel * _SHRINK, lim.max_rate * _SHRINK
+    A = np.vstack([S, Kn[1:], mid])
+    lba = np.concatenate([-amax * dtk, np.full(Kn.shape[0] - 1 + mid.shape[0], lo)])
+    uba = np.concatenate([amax * dtk, np.full(Kn.shape[0] - 1 + mid.shape[0], hi)])
+    w = np.clip(np.asarray(w0, float), -wmax, wmax)
+    wf = problem.settings.final_tilt_weight if theta_final is not None else 0.0
+    N = sig.t.size
+    for _ in range(iterations):
+        th = B @ w
+        c, s_ = np.cos(th), np.sin(th)
+        J = G * c[:, None] * B + problem.r * D
+        b = sig.a - G * s_ + G * c * th
+        H = 2 * (J.T @ J) / N
+        g = -2 * (J.T @ b) / N
+        if wf > 0:
+            H += 2 * wf * G ** 2 * np.outer(Kn[-1], Kn[-1])
+            g -= 2 * wf * G ** 2 * Kn[-1] * theta_final
+        w_new = qp(H, g, A, lba, uba, np.full(n, -wmax), np.full(n, wmax))
+        if w_new is None:                      # keep the last step's rates (checked by the caller)
+            break
+        step = float(np.max(np.abs(w_new - w))) if n else 0.0
+        w = w_new
+        if step < 1e-9 * wmax:
+            break
+    return RateProfile(tk, np.concatenate([[0.0], w, [0.0]]))
+
+
+def knot_times(t: np.ndarray, w: np.ndarray, count: int) -> np.ndarray:
+    """``count`` interior knots where a piecewise-linear approximation of w(t) from rest to rest
+    needs them, plus the ends (the chain ends at rest by the end of the signal; w need not)."""
+    w = np.asarray(w, float).copy()
+    w[0] = w[-1] = 0.0
+    return t[vertices(t, w, count)]
+
+
+# ------------------------------------------------------------------------------------------
+# guesses and the automatic level count
+# ------------------------------------------------------------------------------------------
+def vertices(t: np.ndarray, w: np.ndarray, count: int) -> np.ndarray:
+    """Indices of ``count`` + 2 vertices (ends included) of a piecewise-linear approximation of
+    w(t), each added where the current approximation deviates most (greedy end-point fit)."""
+    idx = [0, t.size - 1]
+    for _ in range(count):
+        approx = np.interp(t, t[idx], w[idx])
+        k = int(np.argmax(np.abs(w - approx)))
+        if k in idx:
+            break
+        idx = sorted(idx + [k])
+    return np.array(idx)
+
+
+def chain_from_knots(prof: RateProfile, max_accel: float) -> Chain:
+    """The chain (holds 0) of a piecewise-linear profile from rest at t = 0 to rest at its end."""
+    t, w = np.asarray(prof.t, float), np.asarray(prof.omega, float)
+    rates = w[1:-1] if w.size > 2 else np.array([0.0])
+    d = np.diff(t) if w.size > 2 else np.array([0.0, float(t[-1] - t[0])])
+    tau = np.maximum(d - np.abs(np.diff(np.concatenate([[0.0], rates, [0.0]]))) / max_accel, 0.0)
+    return Chain(float(t[0]), rates.astype(float), tau, np.zeros(rates.size))
+
+
+@dataclass(frozen=True)
+class AutoFit:
+    profile: RateProfile
+    rms: float             # [m/s^2]
+    levels: int
+    levels_tried: tuple[int, ...]
+    target_met: bool
+    reason: str            # why the search stopped
+    refine_nfev: int
+
+
+def _counts(max_levels: int):
+    """Knot counts to try: one by one up to 6, then growing by half each time (bisected later)."""
+    m = 1
+    while m <= max_levels:
+        yield m
+        m = m + 1 if m < 6 else int(round(m * 1.5))
+
+
+def _rms(problem: Problem, prof: RateProfile) -> float:
+    sig = problem.signal
+    th, al = tilt_and_accel(np.asarray(prof.t, float), np.asarray(prof.omega, float), sig.t, sig.dt)
+    e = G * np.sin(th) + problem.r * al - sig.a
+    return float(np.sqrt(np.mean(e ** 2)))
+
+
+def fit_auto(problem: Problem, w_ref: np.ndarray, target_rms: float, qp, theta_final: float | None = None,
+             levels: int | None = None, max_levels: int | None = None, refine_nfev: int = 30) -> AutoFit:
+    """The fewest knots (levels) whose RMS cue error is <= ``target_rms`` [m/s^2].
+
+    For each count the knots sit where a piecewise-linear approximation of the reference rate
+    ``w_ref`` (on the signal's samples) needs them and the rates are fitted by
+    :func:`rates_at_knots`.  Counts grow (1, 2, ..., 6, 9, 14, 21, ...) until the target is
+    met, then the gap to the last count that missed is bisected; the search also stops on
+    diminishing returns (three counts in a row improving the RMS by less than 1 % in total) or at
+    ``max_levels``.  ``levels`` fixes the count instead.  Small counts (and the chosen one, up to
+    a size) are refined with their knot times free (:func:`fit_levels`, at most ``refine_nfev``
+    evaluations), kept if better and within the limits.
+    """
+    t = problem.signal.t
+    dur = float(problem.signal.duration)
+    max_levels = max_levels or int(min(400, max(8, math.ceil(3 * dur) + 4)))
+    fits: dict[int, tuple[RateProfile, float]] = {}
+
+    amax = problem.limits.max_accel * _SHRINK
+    nfev = 0
+
+    def refine(prof, rms, budget):
+        nonlocal nfev
+        ref = fit_levels(problem, chain_from_knots(prof, amax), theta_final, max_nfev=budget)
+        nfev += ref.nfev
+        return (ref.profile, ref.rms) if ref.rms < rms and _within_limits(problem, ref.profile) else (prof, rms)
+
+    guides = [w_ref]
+    if t.size > 12:
+        # the free form may swing the tilt at the cue model's unobservable frequency sqrt(g / r)
+        # (~0.6 Hz); knots placed on those swings miss the signal's own course, so a smoothed
+        # rate is a second guide (corners are placed better by the raw one)
+        from tiltmpc.signals.signal import lowpass
+        guides.append(lowpass(np.asarray(w_ref, float), float(t[1] - t[0]), _GUIDE_LOWPASS_HZ))
+
+    def qp_fit(m, w):
+        tk = knot_times(t, w, m)
+        prof = rates_at_knots(problem, tk, np.interp(tk[1:-1], t, w_ref), qp, theta_final)
+        return prof, _rms(problem, prof) if _within_limits(problem, prof) else math.inf
+
+    def at(m):
+        if m not in fits:
+            fits[m] = min((qp_fit(m, w) for w in guides), key=lambda f: f[1])
+            if refine_nfev > 0 and 3 * m + 2 <= _REFINE_SEARCH_PARAMS:   # small counts: knot times free
+                fits[m] = refine(*fits[m], refine_nfev)
+        return fits[m][1]
+
+    if levels is not None:
+        at(levels)
+        hit, met, reason = levels, at(levels) <= target_rms, "the level count is fixed by the problem"
+    else:
+        hit, met, reason = _search(at, target_rms, max_levels)
+    if not met:
+        hit = min(fits, key=lambda m: fits[m][1])
+    prof, rms = fits[hit]
+    if refine_nfev > 0 and _REFINE_SEARCH_PARAMS < 3 * hit + 2 <= _REFINE_MAX_PARAMS:
+        prof, rms = refine(prof, rms, refine_nfev)
+    return AutoFit(prof, rms, hit, tuple(sorted(fits)), rms <= target_rms,
+                   "target met" if rms <= target_rms else reason, nfev)
+
+
+def _search(at, target_rms: float, max_levels: int):
+    history, last_miss = [], 0
+    reason = f"the level cap ({max_levels}) was reached"
+    for m in _counts(max_levels):
+        history.append(at(m))
+        if history[-1] <= target_rms:
+            lo, hi = last_miss, m           # fewest: bisect (lo misses, hi meets)
+            while hi - lo > 1:
+                mid = (lo + hi) // 2
+                lo, hi = (lo, mid) if at(mid) <= target_rms else (mid, hi)
+            return hi, True, "target met"
+        last_miss = m
+        if m > 6 and history[-1] > 0.99 * history[-4]:
+            reason = "diminishing returns: three more level counts improved the RMS by < 1 %"
+            break
+    return last_miss, False, reason
+
+
+def _within_limits(problem: Problem, prof: RateProfile) -> bool:
+    from tiltmpc.metrics.cue_error import violations
+
+    tr = prof.sample(problem.signal.t, r=problem.r, axis=problem.axis)
+    return not violations(tr, problem.limits, problem.platform).any(1e-12) and \
+        prof.end_time <= float(problem.signal.t[-1]) + 1e-9

@@ -1,0 +1,1 @@
+"""Metrics of a rendered cue: its error against the reference, limit excess, vestibular perception."""

@@ -1,0 +1,108 @@
+"""The error of a rendered cue against its reference, and the excess over each limit.
+
+Errors are reported in g: ``e = (a_out - a_ref) / g`` raw and with ``a_out`` low-passed
+(2nd-order Butterworth at 1 Hz, zero phase; thesis Table II.2 form).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from tiltmpc.errors import ProblemError
+from tiltmpc.model.cue import TiltTrajectory
+from tiltmpc.signals.signal import lowpass
+from tiltmpc.units import G
+
+VIOLATION_TOL = 1e-6   # relative excess over a cap that counts as a violation (the one rule)
+LIMIT_NAMES = ("rate", "accel", "tilt", "stroke")
+
+
+@dataclass(frozen=True)
+class Violations:
+    """Worst excess of each limit (0 when respected), SI units, and each excess relative to its
+    cap (dimensionless; the stroke's cap is the stroke length).
+
+    The one rule of the project: a trajectory violates its limits when some relative excess is
+    above :data:`VIOLATION_TOL` (round-off of a solver that meets its caps stays far below)."""
+
+    rate_rad_s: float = 0.0
+    accel_rad_s2: float = 0.0
+    tilt_rad: float = 0.0
+    stroke_m: float = 0.0
+    relative: tuple[float, float, float, float] = (0.0, 0.0, 0.0, 0.0)   # rate, accel, tilt, stroke
+
+    def any(self, tol: float | None = None) -> bool:
+        """Some limit exceeded by more than ``tol`` of its cap (default :data:`VIOLATION_TOL`)."""
+        return max(self.relative) > (VIOLATION_TOL if tol is None else tol)
+
+    def worst(self) -> tuple[str, float]:
+        """(limit name, relative excess) of the worst limit: "rate", "accel", "tilt" or "stroke"."""
+        i = max(range(4), key=lambda k: self.relative[k])
+        return LIMIT_NAMES[i], self.relative[i]
+
+    def exceeded(self) -> dict[str, float]:
+        """The excess [SI] of each limit over the rule, keyed like :meth:`as_dict`."""
+        return {k: x for (k, x), r in zip(self.as_dict().items(), self.relative) if r > VIOLATION_TOL}
+
+    def as_dict(self) -> dict:
+        return {"rate_rad_s": self.rate_rad_s, "accel_rad_s2": self.accel_rad_s2,
+                "tilt_rad": self.tilt_rad, "stroke_m": self.stroke_m}
+
+
+@dataclass(frozen=True)
+class Metrics:
+    """Cue error against the reference, in g, raw and after the 1 Hz low-pass."""
+
+    rms_error_g: float
+    max_abs_error_g: float
+    rms_error_g_lowpass: float
+    max_abs_error_g_lowpass: float
+    violations: Violations = field(default_factory=Violations)
+
+    def as_dict(self) -> dict:
+        return {"rms_error_g": self.rms_error_g, "max_abs_error_g": self.max_abs_error_g,
+                "rms_error_g_lowpass": self.rms_error_g_lowpass,
+                "max_abs_error_g_lowpass": self.max_abs_error_g_lowpass,
+                "violations": self.violations.as_dict()}
+
+
+def error_metrics(a_ref, a_out, dt: float, cutoff_hz: float = 1.0) -> tuple[float, float, float, float]:
+    """(rms, max) of a_out - a_ref in g, raw and with a_out low-passed (thesis Table II.2 form).
+
+    As in the thesis, only the rendered/measured signal is low-passed (2nd-order
+    Butterworth, zero phase); the reference is used as given.
+    """
+    a_ref = np.asarray(a_ref, float)
+    a_out = np.asarray(a_out, float)
+    if a_ref.shape != a_out.shape:
+        raise ProblemError(f"reference has {a_ref.size} samples but output has {a_out.size}")
+    e = (a_out - a_ref) / G
+    e_lp = (lowpass(a_out, dt, cutoff_hz) - a_ref) / G
+    return (float(np.sqrt(np.mean(e ** 2))), float(np.max(np.abs(e))),
+            float(np.sqrt(np.mean(e_lp ** 2))), float(np.max(np.abs(e_lp))))
+
+
+def violations(traj: TiltTrajectory, limits, geometry=None) -> Violations:
+    """Worst excess over each cap of ``limits`` (a :class:`tiltmpc.problem.Limits`), and of the
+    legs over the stroke of ``geometry`` (when given)."""
+    def excess(x, cap):
+        return float(max(np.max(np.abs(x)) - cap, 0.0)) if len(x) else 0.0
+
+    stroke, stroke_len = 0.0, 1.0
+    if geometry is not None:
+        lengths = geometry.leg_lengths_tilt(traj.theta, traj.axis)
+        stroke = float(max(np.max(lengths - geometry.leg_max), np.max(geometry.leg_min - lengths), 0.0))
+        stroke_len = geometry.leg_max - geometry.leg_min
+    rate, accel, tilt = (excess(traj.omega, limits.max_rate), excess(traj.alpha, limits.max_accel),
+                         excess(traj.theta, limits.max_tilt))
+    return Violations(rate_rad_s=rate, accel_rad_s2=accel, tilt_rad=tilt, stroke_m=stroke,
+                      relative=(rate / limits.max_rate, accel / limits.max_accel, tilt / limits.max_tilt,
+                                stroke / stroke_len))
+
+
+def metrics(traj: TiltTrajectory, a_ref, limits=None, geometry=None, cutoff_hz: float = 1.0) -> Metrics:
+    """All metrics of a trajectory against its reference."""
+    rms, mx, rms_lp, mx_lp = error_metrics(a_ref, traj.a_cue, traj.dt, cutoff_hz)
+    v = violations(traj, limits, geometry) if limits is not None else Violations()
+    return Metrics(rms, mx, rms_lp, mx_lp, v)

@@ -1,0 +1,120 @@
+"""The actuator plant of a velocity-commanded leg, under the controller semantics of PROTOCOL.md.
+
+One model, two users: the virtual platform (drivers/virtual.py, one step at a time on its
+clock) and the execution stage (:mod:`tiltmpc.platform.execution`, a whole setpoint stream at once).
+
+Setpoint k (leg velocity v_k, end-of-period target L*_k, period P) received at t_k; with
+tau = t - t_k the controller commands (PROTOCOL.md, "RUNNING: tracking and watchdog")::
+
+    L_ref(tau) = L*_k - v_k max(P - tau, 0)
+    u          = (v_k if tau < P else 0) + kp (L_ref - L),     |u| <= v_max
+
+and each physics step dt (1 kHz) the drive follows u with a first-order velocity lag::
+
+    v <- v + (clip(u, +-v_max) - v) (1 - exp(-dt / lag))        (u held over the step)
+    L <- L + v dt
+
+Without the clip this is a linear time-invariant recurrence in (L, v) driven by
+w = v_k + kp L_ref(tau): :func:`simulate_stream` evaluates it with ``scipy.signal.lfilter``
+and falls back to the step loop (:func:`step`) wherever the speed clip is active.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from tiltmpc.errors import ProblemError
+
+
+@dataclass(frozen=True)
+class ActuatorModel:
+    lag: float = 0.03               # [s] first-order velocity lag of the drive
+    kp: float = 8.0                 # [1/s] position-correction gain toward the setpoint target
+    brake_decel: float = 4.0        # [m/s^2] deceleration when stopping on a fault
+    homing_speed: float = 0.05      # [m/s] HOMING / PARKING speed
+    endstop_margin: float = 0.002   # [m] mechanical end stops beyond the soft stroke
+    tracking_tolerance: float = 0.02  # [m] |L_ref - L| beyond this latches TRACKING
+
+
+@dataclass(frozen=True)
+class StreamMotion:
+    """Leg motion under a setpoint stream, at every physics step."""
+
+    t: np.ndarray          # (M + 1,) [s] from the first setpoint's receipt
+    lengths: np.ndarray    # (M + 1, 6) [m] leg lengths at t
+    velocities: np.ndarray  # (M + 1, 6) [m/s] leg rate over the step ending at t (row 0: initial)
+    tracking_error: float  # [m] max |L_ref - L| over the stream
+    speed_clipped: bool    # the drive's speed limit was active somewhere (exact loop used)
+
+
+def tracking_command(velocity, target, period: float, tau: float, lengths, kp: float):
+    """(u (6,), L_ref (6,)): the commanded leg rate [m/s] and reference [m] at tau [s] into a setpoint."""
+    ref = target - velocity * max(period - tau, 0.0)
+    return (velocity if tau < period else 0.0) + kp * (ref - lengths), ref
+
+
+def step(lengths, velocities, command, dt: float, lag: float, v_max: float):
+    """One physics step of the drives: (lengths, velocities) after ``dt`` [s] under ``command`` [m/s]."""
+    u = np.clip(command, -v_max, v_max)
+    v = velocities + (u - velocities) * (1.0 - math.exp(-dt / lag))
+    return lengths + v * dt, v
+
+
+def simulate_stream(start_lengths, targets, velocities, rate_hz: float, v_max: float,
+                    model: ActuatorModel = ActuatorModel(), physics_hz: float = 1000.0) -> StreamMotion:
+    """Legs from rest at ``start_lengths`` under setpoints (targets, velocities) (n, 6), each received
+    on time at k / rate_hz; the physics rate must be a multiple of the setpoint rate."""
+    steps = physics_hz / rate_hz
+    m = int(round(steps))
+    if m < 1 or abs(steps - m) > 1e-9:
+        raise ProblemError(f"physics rate {physics_hz:g} Hz is not a multiple of the setpoint rate {rate_hz:g} Hz")
+    tg = np.asarray(targets, float)
+    vel = np.asarray(velocities, float)
+    x0 = np.asarray(start_lengths, float).reshape(6)
+    n = len(tg)
+    dt, period = 1.0 / physics_hz, 1.0 / rate_hz
+    tau = np.arange(m) * dt                                   # step start times within a period
+    ref = (tg[:, None, :] - vel[:, None, :] * (period - tau)[None, :, None]).reshape(n * m, 6)
+    ff = np.repeat(vel, m, axis=0)
+    L, v = _linear_response(x0, ff + model.kp * ref, dt, model)
+    u = ff + model.kp * (ref - L[:-1])
+    clipped = bool(np.any(np.abs(u) > v_max))
+    if clipped:
+        L, v = _loop(x0, ff, ref, dt, model, v_max)
+    track = float(np.max(np.abs(ref - L[:-1]))) if n else 0.0
+    return StreamMotion(np.arange(n * m + 1) * dt, L, v, track, clipped)
+
+
+def _linear_response(x0, w, dt: float, model: ActuatorModel):
+    """(L (M + 1, 6), v (M + 1, 6)) of the unclipped recurrence from rest at x0 under w = ff + kp ref.
+
+    v' = (1 - c) v + c (w - kp L),  L' = L + dt v'  (c = 1 - exp(-dt / lag)); from rest at x0 the
+    state is the steady state of the constant input kp x0, which sets the filters' initial state."""
+    from scipy.signal import lfilter, lfilter_zi
+
+    c, kp = 1.0 - math.exp(-dt / model.lag), model.kp
+    # z-transform: (z - 1) L = dt z V,  (z - (1 - c)) V = c (W - kp L)
+    # => L / W = c dt z / ((z - 1)(z - 1 + c) + c kp dt z),  V / W = (z - 1) L / (dt z W)
+    a = np.array([1.0, c - 2.0 + c * kp * dt, 1.0 - c])
+    bL = np.array([c * dt, 0.0, 0.0])
+    bV = np.array([c, -c, 0.0])
+    out_L = np.empty((len(w) + 1, 6))
+    out_v = np.empty((len(w) + 1, 6))
+    out_L[0], out_v[0] = x0, 0.0
+    ziL, ziV = lfilter_zi(bL, a), lfilter_zi(bV, a)
+    w0 = kp * x0
+    out_L[1:] = lfilter(bL, a, w, axis=0, zi=ziL[:, None] * w0[None, :])[0]
+    out_v[1:] = lfilter(bV, a, w, axis=0, zi=ziV[:, None] * w0[None, :])[0]
+    return out_L, out_v
+
+
+def _loop(x0, ff, ref, dt: float, model: ActuatorModel, v_max: float):
+    """The same motion step by step (exact where the speed clip acts)."""
+    L = np.empty((len(ff) + 1, 6))
+    v = np.empty((len(ff) + 1, 6))
+    L[0], v[0] = x0, 0.0
+    for i in range(len(ff)):
+        L[i + 1], v[i + 1] = step(L[i], v[i], ff[i] + model.kp * (ref[i] - L[i]), dt, model.lag, v_max)
+    return L, v

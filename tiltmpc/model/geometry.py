@@ -1,0 +1,369 @@
+"""Stewart-platform geometry: the one description of the platform every stage uses.
+
+Layout (the usual 6-6 Stewart layout): base anchors in pairs centred at 0/120/240 deg, top
+anchors in pairs centred at 60/180/300 deg, each pair split by its separation
+angle; each base anchor joins the nearest top anchor of the neighbouring pair.
+Frames: base frame at the centre of the base anchor plane, z up, x forward;
+the platform frame at the centre A of the top anchor plane, at (0, 0, h0) at home.
+
+Closed form (numpy)::
+
+    l_i = t + R p_i - b_i,   L_i = |l_i|
+
+The casadi twin lives in :mod:`tiltmpc.methods.casadi_nlp`, the Pinocchio model in
+:mod:`tiltmpc.platform.kinematics`; tests hold all three equal.
+
+Tilt axes: ``roll`` is a rotation about +x by theta (lateral cue);
+``pitch`` is a rotation about +y by -theta, so that a positive pitch tilt
+renders a positive (forward) longitudinal specific force g sin(theta).
+"""
+from __future__ import annotations
+
+import math
+import tomllib
+from importlib import resources
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from tiltmpc.errors import ProblemError, WorkspaceError, unknown_keys_message
+
+# the platform files shipped with the package (package data, so an installed wheel has them too)
+PLATFORM_DIR = resources.files("tiltmpc") / "data" / "platforms"
+DEFAULT_PLATFORM = "thesis_6upu"
+AXES = ("roll", "pitch")
+
+
+@dataclass(frozen=True)
+class PlatformGeometry:
+    name: str = DEFAULT_PLATFORM
+    base_radius: float = 0.45            # [m]
+    top_radius: float = 0.35             # [m]
+    base_separation: float = math.radians(20.0)  # [rad] angle between the two anchors of a base pair
+    top_separation: float = math.radians(20.0)   # [rad]
+    home_height: float = 0.76            # [m] base anchor plane to top anchor plane
+    stroke: float = 0.20                 # [m] actuator stroke
+    leg_min_override: float | None = None  # [m] shortest leg; default home - stroke/2
+    leg_max_override: float | None = None  # [m] longest leg; default home + stroke/2
+    max_cone_angle: float = math.radians(45.0)   # [rad] joint cone angle limit (leg vs plate normal)
+    max_leg_speed: float = 0.10          # [m/s]
+    max_leg_accel: float = 0.40          # [m/s^2]
+    max_leg_jerk: float = 4.0            # [m/s^3] jerk cap of the setpoint stream (execution stage)
+    max_angular_accel: float = math.radians(100.0)  # [rad/s^2] platform spec
+    head_height: float = 0.70            # [m] head point above the platform centre A
+    payload_mass: float = 300.0          # [kg]
+    payload_inertia: tuple = (30.0, 30.0, 20.0)  # [kg m^2] principal moments (plate axes x, y, z) at A
+    max_leg_force: float = 1500.0        # [N] rated actuator force (tension or compression)
+    provenance: str = ""
+    _cache: dict = field(default_factory=dict, compare=False, repr=False, hash=False)
+
+    def __post_init__(self):
+        for key in ("base_radius", "top_radius", "home_height", "stroke", "max_leg_speed",
+                    "max_leg_accel", "max_leg_jerk", "max_angular_accel", "payload_mass", "max_cone_angle",
+                    "max_leg_force"):
+            v = getattr(self, key)
+            if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
+                raise ProblemError(f"platform {self.name!r}: {key} = {v!r} must be a positive finite number")
+        for key in ("base_separation", "top_separation"):
+            v = getattr(self, key)
+            if not 0 < v < math.radians(120):
+                raise ProblemError(f"platform {self.name!r}: {key} = {math.degrees(v):.3g} deg "
+                                   "must lie in (0, 120) deg")
+        inertia = self.payload_inertia
+        if (not isinstance(inertia, tuple) or len(inertia) != 3
+                or not all(isinstance(x, (int, float)) and math.isfinite(x) and x >= 0 for x in inertia)):
+            raise ProblemError(f"platform {self.name!r}: payload_inertia_kg_m2 = {inertia!r} must be three "
+                               "non-negative principal moments [kg m^2]")
+        home = self.home_length
+        lo, hi = self.leg_min, self.leg_max
+        if not 0 < lo < hi:
+            raise ProblemError(f"platform {self.name!r}: leg limits [{lo:.4f}, {hi:.4f}] m are not "
+                               "an interval of positive lengths")
+        if not lo <= home <= hi:
+            raise ProblemError(f"platform {self.name!r}: home leg length {home:.4f} m lies outside the "
+                               f"leg limits [{lo:.4f}, {hi:.4f}] m; the platform cannot assemble at home")
+        # joint cone angle at home: leg direction against the (horizontal) base and top plates
+        legs = self.leg_vectors(self.home_translation, np.eye(3))
+        cone = float(np.degrees(np.max(np.arccos(np.clip(legs[:, 2] / np.linalg.norm(legs, axis=1), -1, 1)))))
+        if cone > math.degrees(self.max_cone_angle):
+            raise ProblemError(f"platform {self.name!r} cannot assemble at home: joint cone angle {cone:.1f} deg exceeds the "
+                               f"{math.degrees(self.max_cone_angle):.1f} deg limit (legs too flat: raise "
+                               "home_height_m or move the anchors)")
+
+    # -- anchors ---------------------------------------------------------------------------
+    def _angles(self):
+        sb, st = self.base_separation / 2, self.top_separation / 2
+        centres = np.radians([0.0, 120.0, 240.0])
+        base = []
+        top = []
+        for c in centres:
+            # leg pair around base pair centre c: base anchor c-sb joins the top anchor of the
+            # pair at c-60 nearest to it (c-60+st); base anchor c+sb joins pair c+60 at c+60-st.
+            base += [c - sb, c + sb]
+            top += [c - math.radians(60) + st, c + math.radians(60) - st]
+        return np.array(base), np.array(top)
+
+    @property
+    def base_anchors(self) -> np.ndarray:
+        """(6, 3) base anchor positions b_i in the base frame [m]."""
+        a, _ = self._angles()
+        return np.stack([self.base_radius * np.cos(a), self.base_radius * np.sin(a), np.zeros(6)], axis=1)
+
+    @property
+    def top_anchors(self) -> np.ndarray:
+        """(6, 3) top anchor positions p_i in the platform frame [m]."""
+        _, a = self._angles()
+        return np.stack([self.top_radius * np.cos(a), self.top_radius * np.sin(a), np.zeros(6)], axis=1)
+
+    @property
+    def home_translation(self) -> np.ndarray:
+        return np.array([0.0, 0.0, self.home_height])
+
+    @property
+    def home_length(self) -> float:
+        return float(self.leg_lengths(self.home_translation, np.eye(3))[0])
+
+    @property
+    def leg_min(self) -> float:
+        return self.leg_min_override if self.leg_min_override is not None else self.home_length - self.stroke / 2
+
+    @property
+    def leg_max(self) -> float:
+        return self.leg_max_override if self.leg_max_override is not None else self.home_length + self.stroke / 2
+
+    # -- closed-form inverse kinematics -----------------------------------------------------
+    def leg_vectors(self, translation, rotation) -> np.ndarray:
+        """l_i = t + R p_i - b_i; translation (..., 3), rotation (..., 3, 3) -> (..., 6, 3)."""
+        t = np.asarray(translation, float)
+        R = np.asarray(rotation, float)
+        rp = np.einsum("...jk,ik->...ij", R, self.top_anchors)
+        return t[..., None, :] + rp - self.base_anchors
+
+    def leg_lengths(self, translation, rotation) -> np.ndarray:
+        return np.linalg.norm(self.leg_vectors(translation, rotation), axis=-1)
+
+    def leg_lengths_tilt(self, theta, axis: str = "roll") -> np.ndarray:
+        """(N, 6) leg lengths for a pure tilt about the platform centre at home height."""
+        R = tilt_rotation(np.atleast_1d(np.asarray(theta, float)), axis)
+        return self.leg_lengths(np.broadcast_to(self.home_translation, R.shape[:-2] + (3,)), R)
+
+    def tilt_range(self, axis: str = "roll") -> tuple[float, float]:
+        """Largest (negative, positive) pure tilt about ``axis`` the stroke allows [rad]."""
+        key = ("tilt_range", axis)
+        if key not in self._cache:
+            self._cache[key] = (-self._tilt_limit(axis, -1.0), self._tilt_limit(axis, 1.0))
+        return self._cache[key]
+
+    def _tilt_limit(self, axis: str, sign: float) -> float:
+        def ok(th):
+            L = self.leg_lengths_tilt(sign * th, axis)
+            return bool(np.all(L >= self.leg_min) and np.all(L <= self.leg_max))
+        lo, hi = 0.0, math.radians(60)
+        if ok(hi):
+            return hi
+        for _ in range(60):
+            mid = 0.5 * (lo + hi)
+            lo, hi = (mid, hi) if ok(mid) else (lo, mid)
+        return lo
+
+    def check_tilt(self, t, theta, axis: str = "roll") -> None:
+        """Raise :class:`WorkspaceError` naming leg, time and excess if any tilt leaves the stroke."""
+        L = self.leg_lengths_tilt(theta, axis)
+        over = L - self.leg_max
+        under = self.leg_min - L
+        worst = np.maximum(over, under)
+        k, i = np.unravel_index(np.argmax(worst), worst.shape)
+        if worst[k, i] > 1e-9:
+            tk = float(np.atleast_1d(t)[k])
+            raise WorkspaceError(
+                f"leg {i + 1} length {L[k, i]:.4f} m at t = {tk:.3f} s is outside its stroke "
+                f"[{self.leg_min:.4f}, {self.leg_max:.4f}] m by {worst[k, i] * 1000:.1f} mm "
+                f"(tilt {math.degrees(float(np.atleast_1d(theta)[k])):.2f} deg); lower max_tilt_deg "
+                "or the input scale", leg=int(i + 1), value=float(L[k, i]),
+                lower=self.leg_min, upper=self.leg_max, time=tk)
+
+
+def tilt_rotation(theta, axis: str = "roll") -> np.ndarray:
+    """Rotation matrices (..., 3, 3) of a pure tilt (see module doc for the pitch sign)."""
+    th = np.asarray(theta, float)
+    c, s = np.cos(th), np.sin(th)
+    z, o = np.zeros_like(th), np.ones_like(th)
+    if axis == "roll":
+        rows = [[o, z, z], [z, c, -s], [z, s, c]]
+    elif axis == "pitch":   # rotation about y by -theta
+        rows = [[c, z, -s], [z, o, z], [s, z, c]]
+    else:
+        raise ProblemError(f"tilt axis {axis!r} is not one of {AXES}")
+    return np.stack([np.stack(r, axis=-1) for r in rows], axis=-2)
+
+
+_DEG_KEYS = {"base_separation_deg": "base_separation", "top_separation_deg": "top_separation",
+             "max_cone_angle_deg": "max_cone_angle", "max_angular_accel_deg_s2": "max_angular_accel"}
+def _platform_keys() -> dict:
+    keys = {"name": "name", "provenance": "provenance", "base_radius_m": "base_radius",
+            "top_radius_m": "top_radius", "home_height_m": "home_height", "stroke_m": "stroke",
+            "leg_min_m": "leg_min_override", "leg_max_m": "leg_max_override",
+            "max_leg_speed_m_s": "max_leg_speed", "max_leg_accel_m_s2": "max_leg_accel",
+            "head_height_m": "head_height", "payload_kg": "payload_mass",
+            "max_leg_jerk_m_s3": "max_leg_jerk", "max_leg_force_n": "max_leg_force",
+            "payload_inertia_kg_m2": "payload_inertia"}
+    keys.update(_DEG_KEYS)
+    return keys
+
+
+def platform_from_dict(data: dict, source: str = "<dict>") -> PlatformGeometry:
+    """Build a geometry from TOML keys (SI, with ``_deg`` keys converted here)."""
+    keys = _platform_keys()
+    kwargs = {}
+    for k, v in data.items():
+        if k not in keys:
+            raise ProblemError(f"{source}: {unknown_keys_message('[platform]', [k], keys)}")
+        if k in ("name", "provenance"):
+            kwargs[keys[k]] = str(v)
+            continue
+        if k == "payload_inertia_kg_m2":
+            if not (isinstance(v, list) and len(v) == 3
+                    and all(isinstance(x, (int, float)) and not isinstance(x, bool) for x in v)):
+                raise ProblemError(f"{source}: platform key {k!r} = {v!r} must be a list of three numbers "
+                                   "[Ixx, Iyy, Izz] in kg m^2")
+            kwargs[keys[k]] = tuple(float(x) for x in v)
+            continue
+        if isinstance(v, bool) or not isinstance(v, (int, float)):
+            raise ProblemError(f"{source}: platform key {k!r} = {v!r} must be a number")
+        kwargs[keys[k]] = math.radians(v) if k in _DEG_KEYS else float(v)
+    return PlatformGeometry(**kwargs)
+
+
+def platform_file(name_or_path: str | Path | None = None):
+    """The file of a platform: a TOML path as given, or a name of the shipped platforms
+    (``tiltmpc/data/platforms/<name>.toml``); None is the thesis platform.  Raises ProblemError
+    naming the known platforms when there is no such file."""
+    name_or_path = DEFAULT_PLATFORM if name_or_path is None else name_or_path
+    p = Path(name_or_path)
+    f = p if p.suffix else PLATFORM_DIR.joinpath(f"{name_or_path}.toml")
+    if not f.is_file():
+        known = sorted(q.name[:-5] for q in PLATFORM_DIR.iterdir() if q.name.endswith(".toml"))
+        raise ProblemError(f"platform {str(name_or_path)!r} not found (looked for {f}); known: {known}")
+    return f
+
+
+def load_platform(name_or_path: str | Path | None = None) -> PlatformGeometry:
+    """Load a platform file (:func:`platform_file`); None gives the thesis platform."""
+    f = platform_file(name_or_path)
+    try:
+        data = tomllib.loads(f.read_text())
+    except tomllib.TOMLDecodeError as exc:
+        raise ProblemError(f"{f}: invalid TOML: {exc}") from None
+    data.setdefault("name", f.name[:-5] if f.name.endswith(".toml") else f.name)
+    return platform_from_dict(data, str(f))
+
+
+_TILT_AXIS_VECTORS = {"roll": np.array([1.0, 0.0, 0.0]), "pitch": np.array([0.0, -1.0, 0.0])}
+
+
+def tilt_leg_terms(geometry: PlatformGeometry, axis: str = "roll"):
+    """Constant, cos and sin coefficients (each (6, 3)) of the leg vectors of a pure tilt.
+
+    Rodrigues with the tilt axis ``k`` (+x for roll, -y for pitch, see the module doc)::
+
+        l_i(theta) = h + c_i - b_i + (p_i - c_i) cos(theta) + (k x p_i) sin(theta),  c_i = k (k . p_i)
+    """
+    if axis not in _TILT_AXIS_VECTORS:
+        raise ProblemError(f"tilt axis {axis!r} is not one of {tuple(_TILT_AXIS_VECTORS)}")
+    k = _TILT_AXIS_VECTORS[axis]
+    p = geometry.top_anchors
+    c = np.outer(p @ k, k)
+    return geometry.home_translation + c - geometry.base_anchors, p - c, np.cross(k, p)
+
+
+def leg_lengths_and_slopes(geometry: PlatformGeometry, theta, axis: str = "roll", terms=None):
+    """Leg lengths L_i(theta) [m] and slopes dL_i/dtheta [m/rad] of a pure tilt, each (N, 6).
+
+    ``dL_i/dtheta = l_i . dl_i/dtheta / L_i`` with the closed form of :func:`tilt_leg_terms`;
+    pass ``terms`` (its result) to skip recomputing the anchors.
+    """
+    const, cc, ss = terms if terms is not None else tilt_leg_terms(geometry, axis)
+    th = np.atleast_1d(np.asarray(theta, float))[:, None, None]
+    co, si = np.cos(th), np.sin(th)
+    lv = const + cc * co + ss * si
+    dl = ss * co - cc * si
+    L = np.sqrt(np.einsum("nij,nij->ni", lv, lv))
+    return L, np.einsum("nij,nij->ni", lv, dl) / L
+
+
+def _exp3(w) -> np.ndarray:
+    """(N, 3, 3) rotation matrices exp([w]x) of N rotation vectors (Rodrigues, [w]x^2 = w w^T - |w|^2 I)."""
+    th2 = np.einsum("ni,ni->n", w, w)
+    th = np.sqrt(th2)
+    small = th < 1e-6
+    a = np.where(small, 1.0 - th2 / 6, np.sin(th) / np.where(small, 1.0, th))
+    b = np.where(small, 0.5 - th2 / 24, (1.0 - np.cos(th)) / np.where(small, 1.0, th2))
+    E = b[:, None, None] * (w[:, :, None] * w[:, None, :])
+    d = 1.0 - b * th2
+    E[:, 0, 0] += d
+    E[:, 1, 1] += d
+    E[:, 2, 2] += d
+    E[:, 0, 1] -= a * w[:, 2]
+    E[:, 0, 2] += a * w[:, 1]
+    E[:, 1, 2] -= a * w[:, 0]
+    E[:, 1, 0] += a * w[:, 2]
+    E[:, 2, 0] -= a * w[:, 1]
+    E[:, 2, 1] += a * w[:, 0]
+    return E
+
+
+def _legs(geometry: PlatformGeometry, t, R):
+    """(leg vectors (N, 6, 3), lengths (N, 6)) of N poses: l_i = t + R p_i - b_i."""
+    l = np.matmul(geometry.top_anchors[None], R.transpose(0, 2, 1)) + (t[:, None, :] - geometry.base_anchors)
+    return l, np.sqrt(np.einsum("nij,nij->ni", l, l))
+
+
+def leg_jacobian_local_batch(geometry: PlatformGeometry, rotations, unit_legs) -> np.ndarray:
+    """(N, 6, 6) d L / d (v_local, omega_local) of N poses (the plate's own-frame twist): the anchor
+    moves by R (v + omega x p_i), so row i is ((R^T u_i)^T, (p_i x R^T u_i)^T)."""
+    ul = np.matmul(unit_legs, rotations)                          # rows R^T u_i
+    out = np.empty(ul.shape[:2] + (6,))
+    out[..., :3] = ul
+    p = geometry.top_anchors
+    out[..., 3] = p[:, 1] * ul[..., 2] - p[:, 2] * ul[..., 1]
+    out[..., 4] = p[:, 2] * ul[..., 0] - p[:, 0] * ul[..., 2]
+    out[..., 5] = p[:, 0] * ul[..., 1] - p[:, 1] * ul[..., 0]
+    return out
+
+
+def forward_kinematics_batch(geometry: PlatformGeometry, lengths, translations, rotations,
+                             tol: float = 1e-12, max_iter: int = 25, block: int = 1):
+    """Poses of N leg-length sets, all at once (the vectorised twin of
+    :func:`tiltmpc.platform.kinematics.forward_kinematics`, held equal in tests).
+
+    ``translations`` (N, 3) / ``rotations`` (N, 3, 3) are starting guesses near the solution (the
+    commanded poses).  Chord Newton: each step solves J0 dq = L(q) - L with J0 the leg Jacobian at
+    the guess of every ``block``-th pose (N / block inverses instead of N solves per step; the
+    contraction |1 - J0^-1 J| is the small pose change across a block), then t -= R dv,
+    R <- R exp(-[dw]x).  Returns (translations, rotations, J_local (N, 6, 6) at the solution);
+    raises SolverError if the worst residual is above ``tol`` [m] after ``max_iter`` steps.
+    """
+    from tiltmpc.errors import SolverError
+
+    L = np.asarray(lengths, float)
+    t = np.array(translations, float)
+    R = np.array(rotations, float)
+    if len(L) == 0:
+        return t, R, np.zeros((0, 6, 6)), np.zeros((0, 6, 6))
+    l, Ln = _legs(geometry, t, R)
+    pick = np.arange(0, len(L), block)
+    Jinv = np.linalg.inv(leg_jacobian_local_batch(geometry, R[pick], l[pick] / Ln[pick, :, None]))
+    Jinv = np.repeat(Jinv, block, axis=0)[:len(L)]
+    res = np.inf
+    for _ in range(max_iter):
+        r = Ln - L
+        res = float(np.max(np.abs(r)))
+        if res <= tol:
+            return t, R, leg_jacobian_local_batch(geometry, R, l / Ln[..., None]), Jinv
+        dq = np.einsum("nij,nj->ni", Jinv, r)
+        t -= np.matmul(R, dq[:, :3, None])[..., 0]
+        R = np.matmul(R, _exp3(-dq[:, 3:]))
+        l, Ln = _legs(geometry, t, R)
+    raise SolverError(f"batched forward kinematics did not converge: residual {res:.3g} m > {tol:.3g} m after "
+                      f"{max_iter} iterations", status="max_iter", stats={"residual_m": res})

@@ -1,0 +1,304 @@
+"""The execution stage: what a fitted tilt trajectory becomes on the platform, and what the
+platform will actually do with it.
+
+One function, :func:`execute`, used by ``solve``, ``batch`` and ``run`` alike:
+
+1. **Reference in actuator space** — the fitted pose (a tilt about the plate centre A at home
+   height) at every period boundary t_k = t0 + k T of the controller rate, through Pinocchio
+   (:func:`tiltmpc.platform.kinematics.legs_along`: anchor frames for L_i, frame Jacobians for dL_i/dt);
+   d2L_i/dt2 = s_i alpha + s_i' omega^2 with the slopes s_i = dL_i/dtheta of the closed form.
+2. **Ruckig in actuator space** (:func:`tiltmpc.platform.jerk.track`) — the six legs follow that
+   reference from rest under the platform's leg speed, acceleration and jerk caps, one update per
+   period, the target ``lookahead_periods`` ahead; lengths are clamped to the stroke.
+3. **Setpoints** — setpoint k: target L(t_{k+1}), velocity (L(t_{k+1}) - L(t_k)) / T; checked
+   against stroke, speed, and the acceleration and jerk recomputed from the velocities.
+4. **Executed motion** — the actuator plant of the virtual platform (:mod:`tiltmpc.model.actuators`,
+   PROTOCOL.md semantics, no sensor) under that stream at 1 kHz; forward kinematics of its leg
+   lengths at t_j -+ dt/2 of the fit's grid; the plate twist from the leg rates (J^-1 L_dot);
+   the specific force at the cue point c = (0, 0, -r) of the plate frame, cell mean over
+   [t_j - dt/2, t_j + dt/2] as in :class:`tiltmpc.model.cue.TiltTrajectory`::
+
+       f = R^T (a_c + (0, 0, g)),   a_c = (v_c(t_j + dt/2) - v_c(t_j - dt/2)) / dt,
+       v_c = R (v_l + w_l x c)
+
+   For a pure tilt this is Eq. 4, g sin(theta) + r theta'' (the head accelerometer's rigid-body
+   cue when r = -h); it also carries what a pure tilt lacks (translation, cross-axis motion).
+5. **Leg forces** — Jacobian transpose of the payload's Newton-Euler wrench (mass and principal
+   inertia at A from the platform file) along the executed motion; its twin with Pinocchio's
+   inverse dynamics is :func:`tiltmpc.platform.kinematics.leg_forces_along` (held equal in tests).
+
+``executed.csv`` columns (on the fit's grid): ``t``; ``theta`` the tilt about the problem's axis
+(trajectory.csv's convention); ``pitch`` the pitch tilt (rotation about -y, positive renders a
+forward cue; equals ``theta`` on a pitch problem, the cross-axis motion on a roll problem);
+``surge``, ``sway`` the plate centre's x, y offsets [m]; ``a_cue`` the cue along the problem's
+axis (f_y for roll, f_x for pitch) and ``a_cue_long`` the longitudinal one (f_x) [m/s^2].
+"""
+from __future__ import annotations
+
+import csv
+import math
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from tiltmpc.model.actuators import ActuatorModel, simulate_stream
+from tiltmpc.model.cue import G, TiltTrajectory
+from tiltmpc.metrics.cue_error import Metrics, error_metrics
+from tiltmpc.errors import ProblemError
+from tiltmpc.methods.result import FitResult, Status
+from tiltmpc.model.geometry import PlatformGeometry, forward_kinematics_batch, leg_lengths_and_slopes, tilt_leg_terms, tilt_rotation
+from tiltmpc.platform.setpoints import MAX_RATE_HZ, Setpoints, check_setpoint_caps, check_setpoints, setpoint_rates
+
+EXECUTED_HEADER = ["t", "theta", "pitch", "surge", "sway", "a_cue", "a_cue_long"]
+LOOKAHEAD_PERIODS = 1     # Ruckig target one period ahead: a feasible reference is met exactly
+_AXIS = {"roll": np.array([1.0, 0.0, 0.0]), "pitch": np.array([0.0, -1.0, 0.0])}
+
+
+@dataclass(frozen=True)
+class ExecutedMotion:
+    t: np.ndarray        # [s] the fit's grid
+    theta: np.ndarray    # [rad] tilt about the problem's axis
+    pitch: np.ndarray    # [rad] pitch tilt (about -y)
+    surge: np.ndarray    # [m]
+    sway: np.ndarray     # [m]
+    a_cue: np.ndarray    # [m/s^2] cue along the problem's axis
+    a_cue_long: np.ndarray  # [m/s^2] longitudinal cue
+
+
+@dataclass(frozen=True)
+class Execution:
+    setpoints: Setpoints
+    reference_lengths: np.ndarray   # (n + 1, 6) [m] Pinocchio IK of the fitted poses at the boundaries
+    commanded_lengths: np.ndarray   # (n + 1, 6) [m] after Ruckig (the setpoint targets, with the start)
+    motion: ExecutedMotion
+    metrics: Metrics                # executed cue against the reference
+    metrics_long: tuple             # (rms, max, rms_lp, max_lp) [g] of a_cue_long vs the longitudinal ref
+    leg_forces: np.ndarray          # (N, 6) [N] along the executed motion on the fit's grid
+    rates: tuple                    # (max |v| [m/s], max |a| [m/s^2], max |j| [m/s^3]) of the setpoints
+    tracking_error_m: float         # worst |L_ref - L| of the controller during the stream
+    stroke_clamped: int             # setpoint targets the stroke clamp moved
+    ruckig_fallbacks: int
+    warnings: tuple
+    time_s: float
+
+    @property
+    def leg_force_max_n(self) -> float:
+        return float(np.max(np.abs(self.leg_forces))) if self.leg_forces.size else 0.0
+
+
+def execute(traj: TiltTrajectory, a_ref, geometry: PlatformGeometry, rate_hz: float = 20.0,
+            actuator: ActuatorModel = ActuatorModel(), lookahead_periods: int = LOOKAHEAD_PERIODS) -> Execution:
+    """The execution stage of ``traj`` (see the module doc); raises WorkspaceError if the fitted
+    poses leave the stroke, ProblemError for a bad rate or a trajectory shorter than one period."""
+    from tiltmpc.platform.kinematics import build_model, legs_along
+    from tiltmpc.platform.jerk import track
+
+    start = time.perf_counter()
+    rate = float(rate_hz)
+    if not (math.isfinite(rate) and 0 < rate <= MAX_RATE_HZ):
+        raise ProblemError(f"setpoint rate_hz = {rate_hz!r} Hz must lie in (0, {MAX_RATE_HZ:g}] Hz")
+    t = np.asarray(traj.t, float)
+    period = 1.0 / rate
+    n = int(math.floor((t[-1] - t[0]) / period + 1e-9)) if len(t) > 1 else 0
+    if n < 1:
+        raise ProblemError(f"trajectory of {t[-1] - t[0]:.4g} s is shorter than one setpoint period {period:.4g} s")
+    geometry.check_tilt(t, traj.theta, traj.axis)
+    tk = t[0] + np.arange(n + 1) * period
+    th, om, al = _tilt_at(traj, tk)
+    Tr, Rr = np.broadcast_to(geometry.home_translation, (n + 1, 3)).copy(), tilt_rotation(th, traj.axis)
+    L_ref, Ld_ref = legs_along(build_model(geometry), Tr, Rr, np.zeros((n + 1, 3)), om[:, None] * _AXIS[traj.axis])
+    Ldd_ref = _leg_accel(geometry, traj.axis, th, om, al)
+    caps = [np.full(6, c) for c in (geometry.max_leg_speed, geometry.max_leg_accel, geometry.max_leg_jerk)]
+    m = max(int(lookahead_periods), 1)
+    idx = np.minimum(np.arange(n) + m, n)
+    run = track((L_ref[idx], Ld_ref[idx], Ldd_ref[idx]), (L_ref[0], np.zeros(6), np.zeros(6)), *caps,
+                tk[:-1], tk[idx], tk)
+    Lc = np.clip(run.position, geometry.leg_min, geometry.leg_max)
+    clamped = int(np.count_nonzero(Lc != run.position))
+    sp = Setpoints(tk[:-1], Lc[1:], np.diff(Lc, axis=0) * rate, rate, geometry.name, geometry.leg_min,
+                   geometry.leg_max)
+    check_setpoints(sp, geometry)
+    check_setpoint_caps(sp, geometry)
+    motion, forces, track_err, warns = _executed(traj, geometry, sp, Lc[0], actuator, a_ref)
+    warns = list(warns)
+    if clamped:
+        warns.append(f"execution: the stroke clamp moved {clamped} jerk-limited leg samples")
+    if run.fallbacks:
+        warns.append(f"execution: Ruckig refused {run.fallbacks} tracking targets (safer targets used)")
+    a_ref = np.asarray(a_ref, float)
+    m_exec = Metrics(*error_metrics(a_ref, motion.a_cue, traj.dt))
+    ref_long = a_ref if traj.axis == "pitch" else np.zeros_like(a_ref)
+    m_long = error_metrics(ref_long, motion.a_cue_long, traj.dt)
+    sp = Setpoints(sp.t, sp.lengths, sp.velocities, rate, geometry.name, geometry.leg_min, geometry.leg_max,
+                   time.perf_counter() - start)
+    return Execution(sp, L_ref, Lc, motion, m_exec, m_long, forces, setpoint_rates(sp), track_err, clamped,
+                     run.fallbacks, tuple(warns), time.perf_counter() - start)
+
+
+def _tilt_at(traj: TiltTrajectory, times):
+    """(theta, omega, alpha) of the fitted tilt at ``times``: the cubic Hermite interpolant of
+    (theta, omega) and, for alpha, the fit's own cell means interpolated (the Hermite second
+    derivative would put the rate corners of trapezoids where they are not)."""
+    from scipy.interpolate import CubicHermiteSpline
+
+    sp = CubicHermiteSpline(np.asarray(traj.t, float), np.asarray(traj.theta, float), np.asarray(traj.omega, float))
+    return sp(times), sp.derivative(1)(times), np.interp(times, traj.t, traj.alpha)
+
+
+def _leg_accel(geometry: PlatformGeometry, axis: str, theta, omega, alpha, h: float = 1e-5):
+    """(N, 6) d2L/dt2 = s alpha + s' omega^2 (s = dL/dtheta; s' by a central difference, O(h^2))."""
+    terms = tilt_leg_terms(geometry, axis)
+    _, s = leg_lengths_and_slopes(geometry, theta, axis, terms)
+    _, sp = leg_lengths_and_slopes(geometry, theta + h, axis, terms)
+    _, sm = leg_lengths_and_slopes(geometry, theta - h, axis, terms)
+    return s * alpha[:, None] + (sp - sm) / (2 * h) * (omega ** 2)[:, None]
+
+
+def _executed(traj, geometry, sp: Setpoints, L0, actuator: ActuatorModel, a_ref):
+    """(ExecutedMotion, leg forces (N, 6), tracking error [m], warnings) of the setpoint stream."""
+    t = np.asarray(traj.t, float)
+    dt, rate = traj.dt, sp.rate_hz
+    physics_hz = rate * max(round(1000.0 / rate), 1)
+    # past the stream's end (at most a period plus half a cell of the fit's grid) the legs go on at
+    # their last rate: the driver's return home starts jerk-limited from it, without a step
+    extra = max(int(math.ceil((t[-1] + dt - sp.t[-1] - sp.period) * rate)) + 1, 0)
+    ve = np.vstack([sp.velocities, np.repeat(sp.velocities[-1:], extra, axis=0)])
+    tg = np.vstack([sp.lengths, sp.lengths[-1] + np.arange(1, extra + 1)[:, None] * sp.velocities[-1] / rate])
+    mot = simulate_stream(L0, tg, ve, rate, geometry.max_leg_speed, actuator, physics_hz)
+    warns = []
+    if mot.tracking_error > actuator.tracking_tolerance:
+        warns.append(f"execution: the controller's tracking error reaches {mot.tracking_error * 1e3:.1f} mm "
+                     f"(> {actuator.tracking_tolerance * 1e3:.0f} mm: it would fault)")
+    # the plant's samples at t_j -+ dt/2 (the leg rate of the physics step ending there)
+    half = int(round(0.5 * dt * physics_hz))
+    base = np.rint((t - sp.t[0]) * physics_hz).astype(int)
+    last = len(mot.t) - 1
+    i_m, i_p = np.clip(base - half, 0, last), np.clip(base + half, 0, last)
+    idx = np.concatenate([i_m, i_p])
+    L, Ld = mot.lengths[idx], mot.velocities[idx]
+    Ld[idx == 0] = 0.0                                   # at rest before the stream starts
+    th_guess = np.interp(mot.t[idx] + sp.t[0], t, traj.theta)
+    T0 = np.broadcast_to(geometry.home_translation, (len(idx), 3))
+    # 1e-10 m: far below what the cue resolves (g x 1e-10 rad), one chord step less than 1e-12
+    Tp, Rp, J, Jinv = forward_kinematics_batch(geometry, L, T0, tilt_rotation(th_guess, traj.axis), tol=1e-10,
+                                               block=4)
+    xi = _solve_refined(J, Jinv, Ld)                     # plate twist, LOCAL (v_l, w_l)
+    N = len(t)
+    c = np.array([0.0, 0.0, -traj.r])
+    v_c = np.einsum("nij,nj->ni", Rp, xi[:, :3] + np.cross(xi[:, 3:], c))
+    span = ((i_p - i_m) / physics_hz)[:, None]
+    span[span == 0] = dt
+    a_c = (v_c[N:] - v_c[:N]) / span
+    R = 0.5 * (Rp[:N] + Rp[N:])
+    f = np.einsum("nji,nj->ni", R, a_c + np.array([0.0, 0.0, G]))
+    roll = 0.5 * (np.arctan2(Rp[:N, 2, 1], Rp[:N, 2, 2]) + np.arctan2(Rp[N:, 2, 1], Rp[N:, 2, 2]))
+    pitch = 0.5 * (np.arcsin(np.clip(Rp[:N, 2, 0], -1, 1)) + np.arcsin(np.clip(Rp[N:, 2, 0], -1, 1)))
+    off = 0.5 * (Tp[:N] + Tp[N:]) - geometry.home_translation
+    theta, a_cue = (roll, f[:, 1]) if traj.axis == "roll" else (pitch, f[:, 0])
+    motion = ExecutedMotion(t.copy(), theta, pitch, off[:, 0], off[:, 1], a_cue, f[:, 0])
+    forces = _leg_forces(geometry, R, 0.5 * (xi[:N] + xi[N:]), (xi[N:] - xi[:N]) / span,
+                         0.5 * (J[:N] + J[N:]))
+    return motion, forces, mot.tracking_error, warns
+
+
+def _solve_refined(J, Jinv, b):
+    """x with J x = b for N systems, from an approximate inverse and two refinement steps."""
+    x = np.einsum("nij,nj->ni", Jinv, b)
+    for _ in range(2):
+        x += np.einsum("nij,nj->ni", Jinv, b - np.einsum("nij,nj->ni", J, x))
+    return x
+
+
+def _leg_forces(geometry: PlatformGeometry, R, xi, xi_dot, J):
+    """(N, 6) leg forces [N]: J_local^T f = w, the payload's Newton-Euler wrench in the plate frame
+    (COM at A): w = (m (v' + w x v) + m g R^T e_z, I w' + w x I w)."""
+    m, I = geometry.payload_mass, np.asarray(geometry.payload_inertia, float)
+    v, w = xi[:, :3], xi[:, 3:]
+    force = m * (xi_dot[:, :3] + np.cross(w, v)) + m * G * R[:, 2, :]
+    torque = I * xi_dot[:, 3:] + np.cross(w, I * w)
+    return np.linalg.solve(np.transpose(J, (0, 2, 1)), np.concatenate([force, torque], axis=1)[..., None])[..., 0]
+
+
+def write_executed_csv(path, ex: Execution) -> None:
+    """CSV with header exactly ``t,theta,pitch,surge,sway,a_cue,a_cue_long`` (s, rad, rad, m, m, m/s^2, m/s^2)."""
+    mo = ex.motion
+    with Path(path).open("w", newline="") as fh:
+        w = csv.writer(fh)
+        w.writerow(EXECUTED_HEADER)
+        for row in zip(mo.t, mo.theta, mo.pitch, mo.surge, mo.sway, mo.a_cue, mo.a_cue_long):
+            w.writerow([f"{v:.10g}" for v in row])
+
+
+def summary_keys(ex: Execution, fitted: Metrics) -> dict:
+    """summary.json keys of an execution, beside the fitted figures (errors in g, SI otherwise)."""
+    m, (rl, ml, rll, mll) = ex.metrics, ex.metrics_long
+    v, a, j = ex.rates
+    return {"executed_rms_error_g": m.rms_error_g, "executed_max_abs_error_g": m.max_abs_error_g,
+            "executed_rms_error_g_lowpass": m.rms_error_g_lowpass,
+            "executed_max_abs_error_g_lowpass": m.max_abs_error_g_lowpass,
+            "executed_rms_error_g_long": rl, "executed_max_abs_error_g_long": ml,
+            "executed_rms_error_g_long_lowpass": rll, "executed_max_abs_error_g_long_lowpass": mll,
+            "executed_gap_rms_g": m.rms_error_g - fitted.rms_error_g,
+            "executed_gap_ratio": m.rms_error_g / fitted.rms_error_g if fitted.rms_error_g > 0 else None,
+            "leg_force_max_n": ex.leg_force_max_n,
+            "setpoint_max_leg_speed_m_s": v, "setpoint_max_leg_accel_m_s2": a, "setpoint_max_leg_jerk_m_s3": j,
+            "executed_tracking_error_m": ex.tracking_error_m, "execution_time_s": ex.time_s}
+
+
+def limit_problems(ex: Execution, geometry: PlatformGeometry, actuator: ActuatorModel = ActuatorModel()) -> list[str]:
+    """Why the executed motion must not be sent (empty if it may): leg force, controller faults."""
+    out = []
+    if ex.leg_force_max_n > geometry.max_leg_force * (1 + 1e-9):
+        out.append(f"peak leg force {ex.leg_force_max_n:.0f} N exceeds max_leg_force_n {geometry.max_leg_force:.0f} N")
+    if ex.tracking_error_m > actuator.tracking_tolerance:
+        out.append(f"controller tracking error {ex.tracking_error_m * 1e3:.1f} mm exceeds "
+                   f"{actuator.tracking_tolerance * 1e3:.0f} mm (it would fault)")
+    return out
+
+
+def angular_caps(geometry: PlatformGeometry, axis: str, max_tilt: float, max_rate: float,
+                 max_accel: float, n: int = 181) -> tuple[float, float, float]:
+    """(rate [rad/s], accel [rad/s^2], jerk [rad/s^3]) caps of a pure tilt about ``axis`` within
+    |theta| <= max_tilt whose legs keep the platform's leg speed, acceleration and jerk caps.
+
+    With s = dL/dtheta (worst leg and tilt): L' = s w, L'' = s a + s' w^2,
+    L''' = s j + 3 s' w a + s'' w^3, each bounded with the other terms at the given caps (rate
+    min(max_rate, ...), accel min(max_accel, ...)).  A fit that uses these as its own caps
+    (trapezoid ramps: the angular jerk) produces what the execution stage passes unchanged."""
+    if not max_tilt > 0:
+        raise ProblemError(f"max_tilt = {max_tilt!r} rad must be positive")
+    th = np.linspace(-max_tilt, max_tilt, n)
+    h = 1e-4
+    terms = tilt_leg_terms(geometry, axis)
+    slope = [leg_lengths_and_slopes(geometry, th + k * h, axis, terms)[1] for k in (-1, 0, 1)]
+    s = float(np.max(np.abs(slope[1])))
+    s1 = float(np.max(np.abs((slope[2] - slope[0]) / (2 * h))))
+    s2 = float(np.max(np.abs((slope[2] - 2 * slope[1] + slope[0]) / h ** 2)))
+    w = min(max_rate, geometry.max_leg_speed / s)
+    a = min(max_accel, max(geometry.max_leg_accel - s1 * w ** 2, 0.0) / s)
+    j = max(geometry.max_leg_jerk - 3 * s1 * w * a - s2 * w ** 3, 0.0) / s
+    return w, a, j
+
+
+def attach(result: FitResult, problem) -> FitResult:
+    """``result`` (a FitResult) with its execution stage; the status becomes ``violates_limits``
+    when the executed motion would overload a leg or fault the controller.  A trajectory with no
+    valid setpoints (it leaves the stroke) keeps ``execution`` None and says why in
+    ``setpoints_error``."""
+    from dataclasses import replace
+
+    from tiltmpc.errors import WorkspaceError
+
+    try:
+        ex = execute(result.trajectory, result.a_ref, problem.platform, problem.settings.controller_rate_hz)
+    except (WorkspaceError, ProblemError) as exc:
+        return replace(result, setpoints_error=str(exc))
+    warns = list(result.warnings) + list(ex.warnings)
+    status = result.status
+    bad = limit_problems(ex, problem.platform)
+    if bad and status != Status.FAILED:
+        status = Status.VIOLATES_LIMITS
+        warns += [f"execution: {b}; it must not be sent to a platform" for b in bad]
+    return replace(result, status=status, warnings=tuple(warns), execution=ex)

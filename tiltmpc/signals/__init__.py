@@ -1,0 +1,1 @@
+"""Acceleration signals: the Signal type, CSV reading, log importers, the thesis signals and manoeuvres."""

@@ -1,0 +1,256 @@
+"""Reading CSV files safely: line numbers, strict numbers, bounded size, no content in errors.
+
+Every reader of a log goes through :func:`rows` (decoding and CSV errors become a
+:class:`SignalError` naming the file and the line) and :func:`read_columns` (only the
+columns asked for are kept, as floats, so a large file costs two floats per row; more than
+``max_rows`` data rows is an error before anything is built).  Numbers are parsed strictly
+(:func:`number`): ``1_0`` or ``0x1A``, which Python's ``float``/``int`` accept, are not numbers
+in a log.  Errors never quote a line of the file, except a header that looks like one
+(:func:`recognisable_header`): a file that is not a CSV log (a password file, a binary)
+must not have its content copied into messages, results and reports.
+"""
+from __future__ import annotations
+
+import csv
+import re
+from array import array
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Callable, Iterator
+
+import numpy as np
+
+from tiltmpc.errors import SignalError
+
+#: time names recognised as the time column (case-insensitive, a unit in brackets allowed), in order
+TIME_NAMES = ("t", "time", "time_s", "t_s", "elapsed_time", "elapsed", "seconds", "secs", "sec",
+              "timestamp", "time_stamp")
+_NAME = re.compile(r"[^\W\d][\w .()\[\]/%°²^*#+\-]{0,47}")
+
+
+def number(text: str) -> float | None:
+    """``text`` as a float (empty -> NaN), or None if it is not a plain decimal number."""
+    s = text.strip()
+    if not s:
+        return float("nan")
+    if "_" in s or not s.isascii():        # float() takes '1_0' and non-ASCII digits: a log does not
+        return None
+    try:
+        return float(s)
+    except ValueError:
+        return None
+
+
+def not_a_number(text: str) -> str:
+    """Why ``text`` is not a number, without quoting it."""
+    s = text.strip()
+    if "_" in s and number(s.replace("_", "")) is not None:
+        return "not a number (digit separators '_' are not accepted)"
+    if s.count(",") == 1 and number(s.replace(",", ".")) is not None:
+        return "not a number (a decimal comma; write a point)"
+    return f"not a number ({len(s)} characters, not shown)"
+
+
+def recognisable_header(fields) -> bool:
+    """True when ``fields`` look like column names (so quoting them in a message is safe)."""
+    names = [f.strip() for f in fields if f.strip()]
+    if not names or not all(_NAME.fullmatch(n) for n in names):
+        return False
+    return len(names) > 1 or " " not in names[0]
+
+
+def describe_header(fields, line: int = 1) -> str:
+    """``columns are [...]`` for a header, else a sentence naming the line without showing it."""
+    if recognisable_header(fields):
+        return f"columns are {[f.strip() for f in fields if f.strip()]}"
+    return f"its header, line {line}, is not a list of column names (not shown)"
+
+
+def lines_text(lines, limit: int = 8) -> str:
+    """``lines 5, 9-12, 40`` (ranges merged; at most ``limit`` items, then the count)."""
+    lines = sorted(int(x) for x in lines)
+    parts: list[str] = []
+    i = 0
+    while i < len(lines) and len(parts) < limit:
+        j = i
+        while j + 1 < len(lines) and lines[j + 1] == lines[j] + 1:
+            j += 1
+        parts.append(str(lines[i]) if i == j else f"{lines[i]}-{lines[j]}")
+        i = j + 1
+    more = " ..." if i < len(lines) else ""
+    return f"line{'s' if len(lines) > 1 else ''} {', '.join(parts)}{more}"
+
+
+def _bad_utf8_line(p: Path) -> int:
+    with p.open("rb") as fh:
+        for k, raw in enumerate(fh, 1):
+            try:
+                raw.decode("utf-8")
+            except UnicodeDecodeError:
+                return k
+    return 0
+
+
+def rows(path) -> Iterator[tuple[int, list[str]]]:
+    """``(line number, fields)`` of each CSV row of ``path`` (UTF-8, BOM allowed)."""
+    p = Path(path)
+    if not p.is_file():
+        raise SignalError(f"signal file {str(p)!r} does not exist" if not p.exists()
+                          else f"signal file {str(p)!r} is not a regular file")
+    try:
+        fh = p.open(newline="", encoding="utf-8-sig")
+    except OSError as exc:
+        raise SignalError(f"{p}: cannot be read ({exc.strerror})") from None
+    with fh:
+        reader = csv.reader(fh)
+        while True:
+            try:
+                row = next(reader)
+            except StopIteration:
+                return
+            except UnicodeDecodeError:
+                raise SignalError(f"{p}: line {_bad_utf8_line(p)} is not UTF-8 text; a log must be "
+                                  "a UTF-8 (or ASCII) CSV") from None
+            except csv.Error as exc:
+                why = str(exc)
+                if "field larger" in why:
+                    why = f"a field longer than {csv.field_size_limit()} characters (not a CSV log)"
+                raise SignalError(f"{p}: line {reader.line_num}: {why}") from None
+            yield reader.line_num, row
+
+
+def head(path, n: int = 200) -> list[tuple[int, list[str]]]:
+    """The first ``n`` rows of :func:`rows`."""
+    out = []
+    for item in rows(path):
+        out.append(item)
+        if len(out) >= n:
+            break
+    return out
+
+
+@dataclass(frozen=True)
+class Columns:
+    """Picked columns of a CSV's data rows as floats (NaN where empty), with their line numbers."""
+
+    values: dict[str, np.ndarray]
+    lines: np.ndarray                 # file line number of each kept row
+    ragged: tuple[int, ...]           # lines skipped because their field count differs from the header's
+    width: int                        # the header's field count
+
+
+def count_lines(path, chunk: int = 1 << 20) -> int:
+    """Number of lines of a file, counted in binary chunks (about 0.1 s per 100 MB, no decoding)."""
+    n, last = 0, b"\n"
+    with Path(path).open("rb") as fh:
+        while block := fh.read(chunk):
+            n += block.count(b"\n")
+            last = block[-1:]
+    return n + (last != b"\n")
+
+
+def read_columns(path, header_line: int, width: int, picks: dict[str, int], max_rows: int,
+                 first_line: int | None = None,
+                 parsers: dict[str, Callable[[str], float | None]] | None = None) -> Columns:
+    """Stream the rows after ``header_line`` (from ``first_line``) and keep columns ``picks``.
+
+    ``picks`` maps a column name to its field index; ``parsers`` may replace :func:`number`
+    for some names (e.g. date-times).  Blank lines are skipped; a row whose field count is
+    not ``width`` (trailing empty fields aside) is ragged: skipped and reported by line.
+    """
+    start = header_line + 1 if first_line is None else first_line
+    parsers = parsers or {}
+    n_lines = count_lines(path) - start + 1
+    if n_lines > max_rows:
+        raise SignalError(f"{path}: {n_lines} lines after the header ({Path(path).stat().st_size / 1e6:.0f} MB), "
+                          f"more than the limit of {max_rows} data rows (set TILTMPC_MAX_SAMPLES to raise it, "
+                          "or cut the log)")
+    vals = {k: array("d") for k in picks}
+    lines = array("l")
+    ragged = []
+    for ln, row in rows(path):
+        if ln < start or not any(c.strip() for c in row):
+            continue
+        n = len(row)
+        while n > width and not row[n - 1].strip():
+            n -= 1
+        if n != width:
+            ragged.append(ln)
+            continue
+        if len(lines) >= max_rows:
+            raise SignalError(f"{path}: more than {max_rows} data rows, the limit (set TILTMPC_MAX_SAMPLES "
+                              "to raise it, or cut the log)")
+        for k, j in picks.items():
+            v = parsers.get(k, number)(row[j])
+            if v is None:
+                raise SignalError(f"{path}: line {ln}, column {k!r}: {not_a_number(row[j])}")
+            vals[k].append(v)
+        lines.append(ln)
+    return Columns({k: np.frombuffer(v, float).copy() if len(v) else np.empty(0) for k, v in vals.items()},
+                   np.array(lines, int), tuple(ragged), width)
+
+
+def sniff_racechrono(first_rows) -> bool:
+    """Whether the first rows are a RaceChrono export (its title line, or its header)."""
+    for k, (_, r) in enumerate(first_rows):
+        if k == 0 and r and "racechrono" in r[0].lower():
+            return True
+        if r and r[0].strip() == "timestamp" and "elapsed_time" in [c.strip() for c in r]:
+            return True
+    return False
+
+
+def _base_name(name: str) -> tuple[str, str | None]:
+    """``'Time (ms)'`` -> (``'time'``, ``'ms'``): a column name and the unit it carries, if any."""
+    s = name.strip()
+    unit = None
+    for o, c in (("(", ")"), ("[", "]")):
+        if s.endswith(c) and o in s:
+            unit = s[s.rindex(o) + 1:-1].strip()
+            s = s[:s.rindex(o)].strip()
+    return s.lower(), unit
+
+
+def unit_in_name(name: str, convert) -> str | None:
+    """The unit a column name carries (``ay [m/s2]``, ``Lateral Gs``) as ``convert`` spells it, or None."""
+    base, unit = _base_name(name)
+    for cand in ([unit] if unit else []) + [base.replace("_", " ").split()[-1] if base.split() else ""]:
+        try:
+            return convert(cand)
+        except SignalError:
+            continue
+    return None
+
+
+def _numeric(values) -> bool:
+    return any(v.strip() for v in values) and all(number(v) is not None for v in values)
+
+
+def _numeric_increasing(values) -> bool:
+    x = [number(v) for v in values]
+    if len(x) < 3 or any(v is None for v in x):
+        return False
+    x = np.array(x, float)
+    x = x[np.isfinite(x)]
+    return x.size >= 3 and bool(np.all(np.diff(x) >= 0)) and x[-1] > x[0]
+
+
+def detect_time_column(header, data_rows, exclude: str) -> tuple[str | None, str]:
+    """The time column of a generic CSV and how it was found (``'named'``/``'monotonic'``).
+
+    A column named like time (:data:`TIME_NAMES`, case-insensitive) holding increasing numbers
+    in the first rows, else the only other column whose values increase.  None if neither.
+    """
+    cols = {h: [r[j] if j < len(r) else "" for r in data_rows] for j, h in enumerate(header) if h}
+    by_base = {}
+    for h in cols:
+        by_base.setdefault(_base_name(h)[0], h)
+    for n in TIME_NAMES:
+        h = by_base.get(n)
+        if h is not None and h != exclude and _numeric(cols[h]):
+            return h, "named"
+    mono = [h for h in cols if h != exclude and _numeric_increasing(cols[h])]
+    if len(mono) > 1:
+        raise SignalError(f"several columns increase monotonically ({mono}); say which one is time "
+                          "with --time-column NAME (time_column in TOML)")
+    return (mono[0], "monotonic") if mono else (None, "")

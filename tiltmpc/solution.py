@@ -1,0 +1,38 @@
+"""``solve``: fit a problem with one method, then run the execution stage; the public entry point.
+
+A :class:`Solution` is the method's :class:`~tiltmpc.methods.result.FitResult` with its
+execution stage attached (Ruckig-limited setpoints, the executed motion and its error, leg
+forces) and the problem it solves, so that ``solution.write(out_dir)`` writes the CLI's files.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, fields
+from pathlib import Path
+
+from tiltmpc.io.files import write_solution
+from tiltmpc.methods.dispatch import fit
+from tiltmpc.methods.result import FitResult
+from tiltmpc.platform.execution import attach
+from tiltmpc.problem import Problem
+
+
+@dataclass(frozen=True)
+class Solution(FitResult):
+    """A fit result that knows its problem (``None`` only when built by hand)."""
+
+    problem: Problem | None = None
+
+    def write(self, out_dir: str | Path, plot: bool = True) -> dict:
+        """Write trajectory.csv, setpoints.csv, executed.csv, plot.png (``plot``), summary.json and
+        manifest.json into ``out_dir``; return the summary."""
+        return write_solution(self, self.problem, out_dir, plot=plot)
+
+
+def solve(problem: Problem, method: str | None = None, execute: bool = True) -> Solution:
+    """Fit ``problem`` with ``method`` (default: the problem's); with ``execute`` attach the
+    execution stage (:func:`tiltmpc.platform.execution.attach`), which may set the status to
+    ``violates_limits`` when the executed motion would overload a leg."""
+    result = fit(problem, method)
+    if execute:
+        result = attach(result, problem)
+    return Solution(**{f.name: getattr(result, f.name) for f in fields(FitResult)}, problem=problem)
