@@ -22,7 +22,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from common import write_section  # noqa: E402
 
 from tiltmpc.solution import solve  # noqa: E402
-from tiltmpc.methods.osqp_mpc import MpcConfig, build_mpc
+from tiltmpc.methods.mpc_qp import MpcConfig
+from tiltmpc.methods.osqp_mpc import build_mpc
 from tiltmpc.methods.mpc import preview_window  # noqa: E402
 from tiltmpc.problem import load_problem  # noqa: E402
 
@@ -116,7 +117,7 @@ def main() -> None:
             r = solve(replace(p, settings=replace(p.settings, mpc_preview=prev, mpc_horizon_s=hs,
                                                   mpc_rate_hz=float(hz))), "mpc")
             if hz == 100 and hs == 2.0:   # and the same with a 2 ms OSQP deadline per step
-                from tiltmpc.methods.osqp_mpc import config_from_problem
+                from tiltmpc.methods.mpc_qp import config_from_problem
                 from tiltmpc.methods.mpc import fit_mpc
                 pp = replace(p, settings=replace(p.settings, mpc_horizon_s=hs, mpc_rate_hz=100.0))
                 rl = fit_mpc(pp, config_from_problem(pp, time_limit_s=0.002))

@@ -39,12 +39,10 @@ import numpy as np
 
 from tiltmpc.model.cue import TiltTrajectory
 from tiltmpc.errors import ProblemError, TiltMpcError, WorkspaceError
-from tiltmpc.methods.osqp_mpc import MpcConfig, build_mpc, config_from_problem, parse_preview
-from tiltmpc.methods.mpc import preview_window
+from tiltmpc.methods.mpc import piecewise_jerk, preview_window, step_stats
+from tiltmpc.methods.mpc_qp import MpcConfig, config_from_problem, parse_preview
+from tiltmpc.methods.osqp_mpc import FALLBACK, SOLVED, build_mpc
 from tiltmpc.platform.setpoints import Setpoints, check_setpoints, tilt_period_setpoints
-
-SOURCES = ("mpc", "plan", "hold")
-
 
 @dataclass(frozen=True)
 class LiveMpcConfig:
@@ -131,7 +129,7 @@ class LiveMpc:
         step_s = self.timer() - wall0
         theta0 = self.x[0]
         chosen = None
-        if cmd is not None and status != "fallback":
+        if cmd is not None and status != FALLBACK:
             if late_s + step_s > self.budget_s:
                 why = f"step took {step_s * 1e3:.2f} ms, {(late_s + step_s) * 1e3:.2f} ms after the deadline " \
                       f"(budget {self.budget_s * 1e3:.1f} ms)"
@@ -224,43 +222,24 @@ class LiveMpc:
 
     def trajectory(self, t_grid, r: float) -> TiltTrajectory:
         """The commanded tilt on ``t_grid``: tick i applies jerk u_i from its start state (a hold
-        restarts from rest); after the last tick the state coasts with zero jerk.  alpha is the
-        cell mean, as :class:`TiltTrajectory` defines it."""
-        t_grid = np.asarray(t_grid, float)
-        X = np.array(self.starts + [self.x]).reshape(-1, 3)
-        U = np.array(self.jerks + [0.0])
-
-        def at(tq):
-            s_all = np.asarray(tq, float) - self.t0
-            k = np.clip(np.floor(s_all / self.T + 1e-12).astype(int), 0, len(U) - 1)
-            s = np.clip(s_all - k * self.T, 0.0, None)
-            th0, om0, al0 = X[k].T
-            om = om0 + al0 * s + U[k] * s * s / 2
-            th = th0 + om0 * s + al0 * s * s / 2 + U[k] * s ** 3 / 6
-            before = s_all < 0
-            return np.where(before, 0.0, th), np.where(before, 0.0, om)
-
-        dt = float(t_grid[1] - t_grid[0])
-        theta, omega = at(t_grid)
-        _, hi = at(t_grid + dt / 2)
-        _, lo = at(t_grid - dt / 2)
-        return TiltTrajectory(t=t_grid, theta=theta, omega=omega, alpha=(hi - lo) / dt, r=r, axis=self.axis)
+        restarts from rest); after the last tick the state coasts with zero jerk
+        (:func:`tiltmpc.methods.mpc.piecewise_jerk`)."""
+        return piecewise_jerk(t_grid, self.T, self.starts + [self.x], self.jerks + [0.0], r, self.axis, self.t0)
 
     def stats(self) -> dict:
         """run_summary.json keys of the live MPC (step times [ms], misses by kind)."""
         ms = np.array(self.step_ms, float)
         src = list(self.sources)
         called = np.array([s not in ("skipped", "waiting") for s in self.statuses])
+        median, p99, worst = step_stats(ms[called]) if called.any() else (None, None, None)
         return {"mpc_live": True, "mpc_steps": len(ms),
-                "mpc_step_ms_median": float(np.median(ms[called])) if called.any() else None,
-                "mpc_step_ms_p99": float(np.percentile(ms[called], 99)) if called.any() else None,
-                "mpc_step_ms_max": float(ms[called].max()) if called.any() else None,
+                "mpc_step_ms_median": median, "mpc_step_ms_p99": p99, "mpc_step_ms_max": worst,
                 "mpc_iterations_median": float(np.median(np.array(self.iterations)[called])) if called.any()
                 else None,
                 "mpc_missed_steps": int(sum(self.missed)), "mpc_plan_steps": src.count("plan"),
                 "mpc_hold_steps": sum(s == "hold" and st != "waiting" for s, st in zip(src, self.statuses)),
                 "mpc_waiting_steps": self.statuses.count("waiting"),
-                "mpc_inaccurate_steps": int(sum(s not in ("solved", "fallback", "error", "skipped", "waiting")
+                "mpc_inaccurate_steps": int(sum(s not in (SOLVED, FALLBACK, "error", "skipped", "waiting")
                                                 for s in self.statuses)),
                 "mpc_budget_ms": self.budget_s * 1e3, "mpc_rate_hz": self.rate_hz,
                 "mpc_horizon_s": self.ctrl.config.horizon_s,

@@ -22,7 +22,7 @@ from tiltmpc_drivers.transport import FakeTransport
 from tiltmpc_drivers.virtual import AccelerometerModel, Controller, VirtualConfig
 from tiltmpc.model.cue import G
 from tiltmpc.errors import ProblemError
-from tiltmpc.methods.osqp_mpc import config_from_problem
+from tiltmpc.methods.mpc_qp import config_from_problem
 from tiltmpc.methods.mpc import preview_window
 from tiltmpc.problem import load_problem
 

@@ -16,7 +16,8 @@ from tiltmpc_drivers.transport import SimTransport
 from tiltmpc_drivers.virtual import AccelerometerModel, Controller, VirtualConfig
 from tiltmpc.model.cue import G
 from tiltmpc.errors import ProblemError, TiltMpcError
-from tiltmpc.methods.osqp_mpc import MpcCommand, config_from_problem
+from tiltmpc.methods.mpc_qp import config_from_problem
+from tiltmpc.methods.osqp_mpc import MpcCommand
 from tiltmpc.methods.mpc import preview_window, run_mpc
 from tiltmpc.problem import Problem, load_problem
 from tiltmpc.signals.signal import Signal, smoothstep
@@ -159,7 +160,7 @@ def test_failed_step_follows_previous_plan_then_holds_then_aborts():
     for i in range(5):
         live.tick(i)
     x5 = live.x.copy()
-    plan = live.ctrl.ctrl._z[live.ctrl.ctrl._iu:live.ctrl.ctrl._iu + live.ctrl.ctrl.N].copy()
+    plan = live.ctrl.ctrl._z[live.ctrl.ctrl.qp.iu:live.ctrl.ctrl.qp.iu + live.ctrl.ctrl.N].copy()
     _, _, f5 = live.tick(5)
     assert f5["mpc_source"] == "plan" and "injected failure" in f5["mpc_miss"]
     assert live.jerks[5] == pytest.approx(plan[1])           # the plan made at tick 4, one period on

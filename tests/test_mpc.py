@@ -9,7 +9,8 @@ from tiltmpc.model.cue import G
 from tiltmpc.errors import ProblemError
 from tiltmpc.solution import solve
 from tiltmpc.model.geometry import PlatformGeometry, leg_lengths_and_slopes
-from tiltmpc.methods.osqp_mpc import MpcConfig, MpcController, build_mpc, config_from_problem, discrete_model, parse_preview
+from tiltmpc.methods.mpc_qp import MpcConfig, config_from_problem, discrete_model, parse_preview
+from tiltmpc.methods.osqp_mpc import MpcController, build_mpc
 from tiltmpc.methods.mpc import jerk_to_trajectory, preview_window
 from tiltmpc.methods.predict import Predictor
 from tiltmpc.problem import Limits, Problem, Settings
@@ -200,7 +201,7 @@ def test_terminal_washout_pulls_the_plan_toward_neutral():
 def test_qp_is_built_once_and_steps_keep_the_sparsity():
     sig = roundabout(hold_s=0.2)
     ctrl = build_mpc(_problem(sig, mpc_horizon_s=1.0))
-    A0 = ctrl._A.copy()
+    A0 = ctrl.qp.A.copy()
     solver = ctrl._solver
     x = np.zeros(3)
     for k in range(40):                                 # 2 s: the platform has tilted by then

@@ -21,7 +21,7 @@ def installed(tmp_path_factory):
     build = [sys.executable, "-m", "pip", "wheel", "--no-deps", "-q", "-w", str(tmp / "dist"), str(ROOT)]
     try:   # the test extras install both, so the wheel builds without a network
         import setuptools  # noqa: F401
-        import wheel  # noqa: F401
+        import wheel as _wheel  # noqa: F401
         build.insert(4, "--no-build-isolation")
     except ImportError:
         pass

@@ -39,6 +39,10 @@ GENERATORS = {**GENERATORS, **MANEUVERS}   # signals' thesis generators + the ma
 METHODS = ("baseline", "nlp", "freeform", "mpc", "classic")
 
 
+# the MPC's controller rate: below 10 Hz a 20 Hz-class platform is under-driven, above 500 Hz a
+# step has under 2 ms (the MPC itself checks the same range)
+MPC_RATE_RANGE_HZ = (10.0, 500.0)   # [Hz]
+
 @dataclass(frozen=True)
 class Limits:
     """Caps of the tilt motion, SI."""
@@ -90,9 +94,10 @@ class Settings:
             raise ProblemError(f"settings.head_height_m = {self.head_height!r} must be finite")
         if not 4 <= self.quad_nodes <= 200:
             raise ProblemError(f"settings.quad_nodes = {self.quad_nodes} must lie in [4, 200]")
-        if not self.mpc_horizon_s > 0 or not 1 <= self.mpc_rate_hz <= 1000:
+        lo, hi = MPC_RATE_RANGE_HZ
+        if not self.mpc_horizon_s > 0 or not lo <= self.mpc_rate_hz <= hi:
             raise ProblemError(f"settings.mpc_horizon_s = {self.mpc_horizon_s} s must be > 0 and "
-                               f"mpc_rate_hz = {self.mpc_rate_hz} Hz within [1, 1000] Hz")
+                               f"mpc_rate_hz = {self.mpc_rate_hz} Hz within [{lo:g}, {hi:g}] Hz")
         if not (math.isfinite(self.nlp_target_ratio) and self.nlp_target_ratio >= 1):
             raise ProblemError(f"settings.nlp_target_ratio = {self.nlp_target_ratio!r} must be a number >= 1 "
                                "(the NLP's RMS as a multiple of the free form's)")

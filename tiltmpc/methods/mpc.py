@@ -13,8 +13,9 @@ import numpy as np
 
 from tiltmpc.model.cue import TiltTrajectory
 from tiltmpc.errors import ProblemError
-from tiltmpc.methods.result import MpcDetails, finish
-from tiltmpc.methods.osqp_mpc import _OK, MpcConfig, MpcController, build_mpc, config_from_problem, discrete_model
+from tiltmpc.methods.result import MpcDetails, Status, finish
+from tiltmpc.methods.mpc_qp import MpcConfig, config_from_problem, discrete_model
+from tiltmpc.methods.osqp_mpc import FALLBACK, SOLVED, MpcController, build_mpc
 
 
 def preview_window(t, a, t_now: float, config: MpcConfig) -> np.ndarray:
@@ -34,43 +35,61 @@ def preview_window(t, a, t_now: float, config: MpcConfig) -> np.ndarray:
     return out
 
 
-def jerk_to_trajectory(t_grid, dt_c: float, jerks, x0=(0.0, 0.0, 0.0), r: float = 0.7,
-                       axis: str = "roll") -> TiltTrajectory:
-    """Integrate piecewise-constant jerk (``jerks[k]`` on [k dt_c, (k+1) dt_c)) exactly onto ``t_grid``.
+def piecewise_jerk(t_grid, period: float, starts, jerks, r: float = 0.7, axis: str = "roll",
+                   t0: float = 0.0) -> TiltTrajectory:
+    """The tilt of piecewise-constant jerk on ``t_grid``, exactly: interval k starts at
+    ``t0 + k period`` from the state ``starts[k]`` = (theta, omega, alpha) and holds ``jerks[k]``
+    (the last interval runs on past its end); before ``t0`` the state is ``starts[0]`` moving at
+    its own rate.  Within an interval, with s the time into it::
 
-    theta and omega are evaluated at the grid points; alpha is the mean over each
-    cell [t - dt/2, t + dt/2] = (omega(t + dt/2) - omega(t - dt/2)) / dt, as
-    :class:`TiltTrajectory` defines it (the platform is at rest at ``x0`` before 0).
-    """
+        omega = omega_k + alpha_k s + u_k s^2 / 2,   theta = theta_k + omega_k s + alpha_k s^2 / 2 + u_k s^3 / 6
+
+    theta and omega are evaluated at the grid points; alpha is the mean over each cell
+    [t - dt/2, t + dt/2] = (omega(t + dt/2) - omega(t - dt/2)) / dt, as :class:`TiltTrajectory`
+    defines it."""
     t_grid = np.asarray(t_grid, float)
-    u = np.asarray(jerks, float)
-    A, B = discrete_model(dt_c)
-    knots = np.empty((u.size + 1, 3))
-    knots[0] = x0
-    for k in range(u.size):
-        knots[k + 1] = A @ knots[k] + B * u[k]
-    span = u.size * dt_c
+    X = np.asarray(starts, float).reshape(-1, 3)
+    U = np.asarray(jerks, float).reshape(-1)
 
     def at(tq):
-        tq = np.asarray(tq, float)
-        before = tq < 0
-        k = np.clip(np.floor(tq / dt_c + 1e-12).astype(int), 0, u.size - 1)
-        s = np.clip(tq - k * dt_c, 0.0, None)
-        th0, om0, al0 = knots[k].T
-        uk = u[k]
-        if np.any(tq > span + 1e-9):
-            raise ProblemError(f"jerk sequence covers {span:.3f} s but the grid needs {tq.max():.3f} s")
-        om = om0 + al0 * s + uk * s * s / 2
-        th = th0 + om0 * s + al0 * s * s / 2 + uk * s ** 3 / 6
-        om = np.where(before, 0.0 if x0[1] == 0 else x0[1], om)
-        th = np.where(before, x0[0] + x0[1] * tq, th)
-        return th, om
+        s_all = np.asarray(tq, float) - t0
+        k = np.clip(np.floor(s_all / period + 1e-12).astype(int), 0, U.size - 1)
+        s = np.clip(s_all - k * period, 0.0, None)
+        th0, om0, al0 = X[k].T
+        om = om0 + al0 * s + U[k] * s * s / 2
+        th = th0 + om0 * s + al0 * s * s / 2 + U[k] * s ** 3 / 6
+        before = s_all < 0
+        return np.where(before, X[0, 0] + X[0, 1] * s_all, th), np.where(before, X[0, 1], om)
 
     dt = float(t_grid[1] - t_grid[0])
     theta, omega = at(t_grid)
     _, om_hi = at(t_grid + dt / 2)
     _, om_lo = at(t_grid - dt / 2)
     return TiltTrajectory(t=t_grid, theta=theta, omega=omega, alpha=(om_hi - om_lo) / dt, r=r, axis=axis)
+
+
+def jerk_to_trajectory(t_grid, dt_c: float, jerks, x0=(0.0, 0.0, 0.0), r: float = 0.7,
+                       axis: str = "roll") -> TiltTrajectory:
+    """Integrate piecewise-constant jerk (``jerks[k]`` on [k dt_c, (k+1) dt_c)) from ``x0`` at 0
+    exactly onto ``t_grid`` (:func:`piecewise_jerk`); the grid must lie within the sequence."""
+    t_grid = np.asarray(t_grid, float)
+    u = np.asarray(jerks, float)
+    span = u.size * dt_c
+    if t_grid.size and t_grid.max() + (t_grid[1] - t_grid[0]) / 2 > span + 1e-9:
+        raise ProblemError(f"jerk sequence covers {span:.3f} s but the grid needs "
+                           f"{t_grid.max() + (t_grid[1] - t_grid[0]) / 2:.3f} s")
+    A, B = discrete_model(dt_c)
+    knots = np.empty((u.size, 3))
+    knots[0] = x0
+    for k in range(u.size - 1):
+        knots[k + 1] = A @ knots[k] + B * u[k]
+    return piecewise_jerk(t_grid, dt_c, knots, u, r, axis)
+
+
+def step_stats(step_ms) -> tuple[float, float, float]:
+    """(median, 99th percentile, max) of step times [ms]."""
+    ms = np.asarray(step_ms, float)
+    return float(np.median(ms)), float(np.percentile(ms, 99)), float(ms.max())
 
 
 @dataclass(frozen=True)
@@ -121,19 +140,18 @@ def fit_mpc(problem, config: MpcConfig | None = None):
     run = run_mpc(problem, cfg, ctrl)
     traj = jerk_to_trajectory(problem.signal.t, run.dt, run.jerks, r=problem.r, axis=problem.axis)
     solve_t = time.perf_counter() - t1
-    n_fb = sum(s == "fallback" for s in run.statuses)
-    n_inacc = sum(s not in _OK and s != "fallback" for s in run.statuses)
+    n_fb = sum(s == FALLBACK for s in run.statuses)
+    inaccurate = [s for s in run.statuses if s not in (SOLVED, FALLBACK)]
     warns = []
     if n_fb:
         warns.append(f"MPC: {n_fb} of {len(run.statuses)} steps found no feasible QP and reused the "
                      "previous plan")
-    if n_inacc:
-        warns.append(f"MPC: {n_inacc} of {len(run.statuses)} steps stopped before OSQP's tolerance "
-                     f"({sorted(set(s for s in run.statuses if s not in _OK and s != 'fallback'))})")
-    status = "optimal" if not (n_fb or n_inacc) else "suboptimal"
-    ms = run.step_times_s * 1e3
-    details = MpcDetails(step_ms_median=float(np.median(ms)), step_ms_p99=float(np.percentile(ms, 99)),
-                         step_ms_max=float(ms.max()), steps=int(ms.size),
+    if inaccurate:
+        warns.append(f"MPC: {len(inaccurate)} of {len(run.statuses)} steps stopped before OSQP's tolerance "
+                     f"({sorted(set(inaccurate))})")
+    status = Status.OPTIMAL if not (n_fb or inaccurate) else Status.SUBOPTIMAL
+    median, p99, worst = step_stats(run.step_times_s * 1e3)
+    details = MpcDetails(step_ms_median=median, step_ms_p99=p99, step_ms_max=worst, steps=int(run.step_times_s.size),
                          iterations_median=float(np.median(run.iterations)), rate_hz=cfg.rate_hz,
                          horizon_s=cfg.horizon_s, preview_s=cfg.preview_s, max_jerk_rad_s3=ctrl.max_jerk,
                          fallback_steps=int(n_fb))
