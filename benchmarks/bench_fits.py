@@ -4,7 +4,7 @@ For every bundled problem (or those named), in one process: the median wall time
 over ``--repeat`` runs, its RMS error, the NLP's segment count and its ratio to the full free
 form (and to the coarse free form it used as its target), and the free form's speed-up over the
 plain CasADi Opti + Ipopt transcription of the same problem (benchmarks/plain_freeform.py).
-Targets (issue 14): NLP time < free-form time; NLP <= 0.3 s per 10 s of signal; free form >= 2x
+Target: NLP time < free-form time; NLP <= 0.3 s per 10 s of signal; free form >= 2x
 faster than the plain transcription; NLP RMS <= 1.2x the free form's.
 Run: ``python benchmarks/bench_fits.py [--repeat N] [--problems a,b]``; writes the "fits" section
 of RESULTS.md.

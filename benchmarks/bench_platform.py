@@ -1,8 +1,8 @@
 """Platform benchmarks: IK throughput, FK, setpoint generation, jerk limiting (section "platform").
 
 Run: /tmp/venv/bin/python benchmarks/bench_platform.py
-Targets (issue 3): vectorised IK >= 50 000 poses/s; a 60 s trajectory -> 20 Hz setpoints < 1 s.
-Target (issue 13): the execution stage (Ruckig in leg space, Pinocchio IK, plant, FK, forces) for a
+Target: vectorised IK >= 50 000 poses/s; a 60 s trajectory -> 20 Hz setpoints < 1 s.
+Target: the execution stage (Ruckig in leg space, Pinocchio IK, plant, FK, forces) for a
 60 s result < 0.2 s.
 """
 from __future__ import annotations

@@ -24,7 +24,7 @@ from pathlib import Path
 import numpy as np
 
 from tiltmpc.errors import TiltMpcError, WorkspaceError
-from tiltmpc.model.geometry import PlatformGeometry
+from tiltmpc.model.geometry import PlatformGeometry, check_leg_speed, check_stroke
 from tiltmpc.platform.setpoints import Setpoints, check_setpoints
 
 from . import protocol as p
@@ -228,16 +228,8 @@ class _Streamer:
         self.t0 = None
 
     def _safe(self, target, vel) -> None:
-        lo, hi, vmax = self.g.leg_min, self.g.leg_max, self.g.max_leg_speed
-        if not (np.all(np.isfinite(target)) and np.all(target >= lo - 1e-9) and np.all(target <= hi + 1e-9)):
-            i = int(np.argmax(np.maximum(target - hi, lo - target)))
-            raise WorkspaceError(f"setpoint leg {i + 1} target {target[i]:.4f} m is outside its stroke "
-                                 f"[{lo:.4f}, {hi:.4f}] m; not sent", leg=i + 1, value=float(target[i]),
-                                 lower=lo, upper=hi)
-        if np.any(np.abs(vel) > vmax + 1e-9):
-            i = int(np.argmax(np.abs(vel)))
-            raise WorkspaceError(f"setpoint leg {i + 1} speed {abs(vel[i]):.4f} m/s exceeds {vmax:.4f} m/s; "
-                                 "not sent", leg=i + 1, value=float(vel[i]), lower=-vmax, upper=vmax)
+        check_stroke(target, self.g, name="target", where=lambda k: "setpoint ", hint="; not sent")
+        check_leg_speed(vel, self.g.max_leg_speed, where=lambda k: "setpoint ", hint="; not sent")
 
     def stream(self, targets, velocities, phase: str, abortable: bool = True, guard=None) -> str | None:
         """Send a block; returns None when done, else the reason it stopped early.  A block that is

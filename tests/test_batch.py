@@ -187,7 +187,7 @@ def test_gappy_signal_and_wrong_columns_are_row_errors(tmp_path):
 
 
 def test_perception_and_mpc_columns(lib, tmp_path):
-    # issue 6: perceived-motion metrics in every row; MPC rows carry step times and the no-preview loss
+    # perceived-motion metrics in every row; MPC rows carry step times and the no-preview loss
     out = tmp_path / "o"
     run_batch([lib / "a.toml"], ["baseline", "mpc"], out, jobs=1, plot=False, progress=False)
     rows = {r["method"]: r for r in _rows(out)}

@@ -92,7 +92,7 @@ def test_a_trajectory_beyond_its_limits_exits_non_zero(tmp_path, capsys):
 
 @pytest.mark.parametrize("method", ["nlp", "freeform"])
 def test_trajectory_csv_respects_the_limits_when_recomputed(tmp_path, method):
-    # issue 2: every reported trajectory respects its limits, checked from trajectory.csv alone
+    # every reported trajectory respects its limits, checked from trajectory.csv alone
     exp3 = EXP1.parent / "exp3_drift.toml"
     out = tmp_path / method
     assert main(["solve", str(exp3), "--method", method, "--out", str(out), "--no-plot"]) == 0

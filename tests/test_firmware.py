@@ -361,7 +361,7 @@ def test_blackout_in_ready_parks_then_idles(session):
 # -- the host driver against the host firmware -----------------------------------------------
 @needs_cc
 def test_e2e_exp1_on_host_firmware(tmp_path):
-    # done-when of issue 16 / thesis Table II.2: measured 0.3E-2 g RMS after the 1 Hz low-pass
+    # thesis Table II.2: measured 0.3E-2 g RMS after the 1 Hz low-pass
     from tiltmpc_drivers.run import execute
     from tiltmpc.problem import load_problem
 

@@ -208,7 +208,7 @@ def test_nlp_within_target_of_free_form_or_says_why(held_out, name):
     assert not r.metrics.violations.any(1e-9)
     assert r.details.ratio_to_free_form == pytest.approx(r.metrics.rms_error_g / r.details.free_form_rms_error_g)
     if r.status == "optimal":
-        # issue 14: within nlp_target_ratio (1.2) of the free form; the NLP's own free form is solved
+        # within nlp_target_ratio (1.2) of the free form; the NLP's own free form is solved
         # on a coarse grid, so against the full one allow what the coarse estimate itself is off by
         coarse_over_full = r.details.free_form_rms_error_g / f.metrics.rms_error_g
         assert ratio <= p.settings.nlp_target_ratio * max(coarse_over_full, 1.0) * (1 + 1e-9)
@@ -247,7 +247,7 @@ def test_fixed_segment_count_is_honoured():
 
 
 def _slow_ramp(max_rate):
-    # own case of issue 9's kind: 0 -> 0.08 g over 150 s (tilt rate ~0.5 % of a 3 deg/s cap)
+    # a case of its own kind: 0 -> 0.08 g over 150 s (tilt rate ~0.5 % of a 3 deg/s cap)
     from tiltmpc.signals.signal import Signal
     t = np.arange(0.0, 150.0 + 1e-9, 0.1)
     return Problem("slow_ramp", Signal(t, 0.08 * G * t / t[-1]), Limits(max_rate=max_rate))

@@ -1,4 +1,4 @@
-"""drivers.live_mpc: the MPC computed online inside the driver loop (issue 6 item 4)."""
+"""drivers.live_mpc: the MPC computed online inside the driver loop."""
 import json
 import time
 from dataclasses import replace

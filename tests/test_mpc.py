@@ -234,7 +234,7 @@ def test_bad_settings_and_inputs_raise_problem_errors():
 
 
 def test_full_preview_mpc_is_within_1p3_of_the_freeform_optimum():
-    # issue 6 acceptance: 2 s horizon at 20 Hz, full preview, thesis problems exp2 and exp3
+    # 2 s horizon at 20 Hz, full preview, thesis problems exp2 and exp3
     # (exp1's optimum renders its own trapezoid cue exactly, rms 0: there the absolute gap is held)
     from tiltmpc.problem import load_problem
     for name in ("exp2_roundabout", "exp3_drift"):

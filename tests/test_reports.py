@@ -43,7 +43,7 @@ def _solve_cli(tmp_path, csv_path, scale, out="o", capsys=None):
 
 
 # ------------------------------------------------------------------------------------------
-# issue 10 item 3: the hint is the absolute scale to pass
+# the hint is the absolute scale to pass
 # ------------------------------------------------------------------------------------------
 def test_reach_hint_is_the_absolute_scale_accounting_for_the_one_applied(tmp_path, capsys):
     f = tmp_path / "lap.csv"
@@ -71,7 +71,7 @@ def test_reach_hint_is_the_absolute_scale_accounting_for_the_one_applied(tmp_pat
 
 
 # ------------------------------------------------------------------------------------------
-# issue 10 item 10: final_state
+# final_state
 # ------------------------------------------------------------------------------------------
 def test_final_state_says_whether_a_result_ends_at_rest(tmp_path, capsys):
     t = np.linspace(0, 2, 201)
@@ -108,7 +108,7 @@ def test_final_state_says_whether_a_result_ends_at_rest(tmp_path, capsys):
 
 
 # ------------------------------------------------------------------------------------------
-# issue 10 item 9: plot.png
+# plot.png
 # ------------------------------------------------------------------------------------------
 def _overlap(fig, legend, axes) -> bool:
     r = fig.canvas.get_renderer()
@@ -138,7 +138,7 @@ def test_solution_plot_has_error_trace_in_mg_and_labelled_limit_lines():
 
 
 # ------------------------------------------------------------------------------------------
-# issue 10 item 8: comparison.md and comparison.png
+# comparison.md and comparison.png
 # ------------------------------------------------------------------------------------------
 def _row(problem, method, rms, mx, status="optimal", msg=""):
     return {"problem": problem, "method": method, "status": status, "rms_error_g": str(rms),
@@ -190,7 +190,7 @@ def test_comparison_png_is_relative_to_the_bound_marks_skipped_and_keeps_the_leg
 
 
 # ------------------------------------------------------------------------------------------
-# issue 10 item 4: skipped rows at the end of a batch; no citation of files not in the repo
+# skipped rows at the end of a batch; no citation of files not in the repo
 # ------------------------------------------------------------------------------------------
 def test_batch_prints_skipped_rows_with_their_reason(tmp_path, capsys):
     (tmp_path / "missing_log.toml").write_text('provenance = "test"\n[signal]\nkind = "csv"\nformat = "can"\n'
@@ -219,7 +219,7 @@ def test_no_file_cites_a_document_outside_the_repository():
 
 
 # ------------------------------------------------------------------------------------------
-# issue 10 item 11: `tiltmpc platform` without --out prints only
+# `tiltmpc platform` without --out prints only
 # ------------------------------------------------------------------------------------------
 def test_platform_without_out_prints_only(tmp_path, monkeypatch, capsys):
     monkeypatch.chdir(tmp_path)

@@ -156,9 +156,6 @@ class Problem:
 # ---------------------------------------------------------------------------------------
 # TOML loading
 # ---------------------------------------------------------------------------------------
-_ANGLE_SUFFIXES = ("_deg", "_deg_s", "_deg_s2", "_deg_s3")
-_LIMIT_KEYS = {"max_rate": "max_rate", "max_accel": "max_accel", "max_tilt": "max_tilt",
-               "max_jerk": "max_jerk"}
 _LIMIT_UNITS = {"max_rate": ("_deg_s", "_rad_s"), "max_accel": ("_deg_s2", "_rad_s2"),
                 "max_tilt": ("_deg", "_rad"), "max_jerk": ("_deg_s3", "_rad_s3")}
 

@@ -19,8 +19,8 @@ RESULT_COLUMNS = ["problem", "method", "status", "rms_error_g", "max_abs_error_g
                   "worst_violation", "worst_violation_limit", "violation_rate_deg_s",
                   "violation_accel_deg_s2", "violation_tilt_deg", "violation_stroke_mm", "axis",
                   "duration_s", "samples", "n_warnings", "message", "problem_path", "input_hash",
-                  # perceived motion (tiltmpc.metrics.vestibular) and MPC step statistics, added later: columns
-                  # are only ever appended
+                  # perceived motion (tiltmpc.metrics.vestibular) and MPC step statistics (columns are
+                  # only ever appended, so these come after the first ones)
                   "perceived_rms_error_g", "time_above_rotation_threshold_s", "time_above_canal_threshold_s",
                   "mpc_step_ms_median", "mpc_step_ms_p99", "mpc_nopreview_rms_error_g",
                   "result_dir",   # the result's folder relative to the batch folder (one row per folder)

@@ -96,56 +96,66 @@ def _local_profile(t0, T, t_acc, t_dec, omega, w_start, theta_start, t_stop):
     return RateProfile(np.array(ts), np.array(ws), theta_start)
 
 
-def fit_baseline(problem: Problem):
+def _fit_segment(problem: Problem, spans, n: int, theta_s: float, w_s: float, th_imp, th_final):
+    """Least-squares trapezoid (T, t_acc, t_dec, omega) of span ``n`` from the tilt ``theta_s``
+    [rad] and rate ``w_s`` [rad/s] the previous segment left, with its start and the time the
+    next span starts [s]; parametrised in [0, 1] so that every bound is a box (the best of four
+    starts)."""
     from scipy.optimize import least_squares
 
+    sig, wmax, r = problem.signal, problem.limits.max_rate, problem.r
+    w_final = problem.settings.final_tilt_weight
+    i0, i1, sgn = spans[n]
+    t0 = sig.t[i0]
+    i_stop = spans[n + 1][0] if n + 1 < len(spans) else sig.t.size - 1
+    t_stop = sig.t[i_stop]
+    span = max(sig.t[i1] - t0, sig.dt)
+    T_max = max(t_stop - t0, span)         # a segment may run on into the rest that follows it
+    tq = sig.t[i0:i_stop + 1]
+    aq = sig.a[i0:i_stop + 1]
+
+    def unpack(x):
+        T = sig.dt + x[3] * (T_max - sig.dt)
+        t_acc = x[0] * T
+        t_dec = x[1] * (T - t_acc)
+        return T, t_acc, t_dec, sgn * x[2]
+
+    last = n + 1 == len(spans)
+
+    def resid(x):
+        T, t_acc, t_dec, om = unpack(x)
+        prof = _local_profile(t0, T, t_acc, t_dec, om, w_s, theta_s, t_stop)
+        e = cue(prof.tilt(tq), prof.mean_accel(tq, sig.dt), r) - aq
+        if last and w_final > 0:   # the fit condition on the final tilt, as in the NLP's objective
+            e = np.append(e, math.sqrt(w_final * sig.t.size) * G * (prof.tilt(tq[-1:])[0] - th_final))
+        return e
+
+    dth = abs(th_imp[i1] - theta_s)
+    u_span = (span - sig.dt) / max(T_max - sig.dt, 1e-12)
+    best = None
+    for x0 in ([0.3, 0.5, min(1.5 * dth / span, wmax), u_span], [0.1, 0.9, min(dth / span, wmax), u_span],
+               [0.5, 1.0, wmax, 1.0], [0.0, 0.0, min(dth / span, wmax), u_span]):
+        x0 = np.clip(np.array(x0, float), 0.0, [1.0, 1.0, wmax, 1.0])
+        sol = least_squares(resid, x0, bounds=([0, 0, 0, 0], [1, 1, wmax, 1]), method="trf",
+                            diff_step=1e-4, max_nfev=40)
+        if best is None or sol.cost < best.cost:
+            best = sol
+    return (*unpack(best.x), t0, t_stop)
+
+
+def fit_baseline(problem: Problem):
+    """The thesis method: one trapezoid per span of the implied tilt, fitted span by span in
+    time order (each from the state the previous one left), then the rate jumps executed at the
+    acceleration cap."""
     t_start = time.perf_counter()
     sig = problem.signal
     spans = segment_spans(problem, problem.settings.segments)
     th_imp = implied_tilt(problem)
-    wmax = problem.limits.max_rate
-    r = problem.r
+    th_final = final_tilt_target(problem) if problem.settings.final_tilt_weight > 0 else None
     segments: list[Segment] = []
     theta_s, w_s = 0.0, 0.0
-    w_final = problem.settings.final_tilt_weight
-    if w_final > 0:
-        th_final = final_tilt_target(problem)
-    for n, (i0, i1, sgn) in enumerate(spans):
-        t0 = sig.t[i0]
-        i_stop = spans[n + 1][0] if n + 1 < len(spans) else sig.t.size - 1
-        t_stop = sig.t[i_stop]
-        span = max(sig.t[i1] - t0, sig.dt)
-        T_max = max(t_stop - t0, span)         # a segment may run on into the rest that follows it
-        tq = sig.t[i0:i_stop + 1]
-        aq = sig.a[i0:i_stop + 1]
-
-        def unpack(x):
-            T = sig.dt + x[3] * (T_max - sig.dt)
-            t_acc = x[0] * T
-            t_dec = x[1] * (T - t_acc)
-            return T, t_acc, t_dec, sgn * x[2]
-
-        last = n + 1 == len(spans)
-
-        def resid(x):
-            T, t_acc, t_dec, om = unpack(x)
-            prof = _local_profile(t0, T, t_acc, t_dec, om, w_s, theta_s, t_stop)
-            e = cue(prof.tilt(tq), prof.mean_accel(tq, sig.dt), r) - aq
-            if last and w_final > 0:   # the fit condition on the final tilt, as in the NLP's objective
-                e = np.append(e, math.sqrt(w_final * sig.t.size) * G * (prof.tilt(tq[-1:])[0] - th_final))
-            return e
-
-        dth = abs(th_imp[i1] - theta_s)
-        u_span = (span - sig.dt) / max(T_max - sig.dt, 1e-12)
-        best = None
-        for x0 in ([0.3, 0.5, min(1.5 * dth / span, wmax), u_span], [0.1, 0.9, min(dth / span, wmax), u_span],
-                   [0.5, 1.0, wmax, 1.0], [0.0, 0.0, min(dth / span, wmax), u_span]):
-            x0 = np.clip(np.array(x0, float), 0.0, [1.0, 1.0, wmax, 1.0])
-            sol = least_squares(resid, x0, bounds=([0, 0, 0, 0], [1, 1, wmax, 1]), method="trf",
-                                diff_step=1e-4, max_nfev=40)
-            if best is None or sol.cost < best.cost:
-                best = sol
-        T, t_acc, t_dec, om = unpack(best.x)
+    for n in range(len(spans)):
+        T, t_acc, t_dec, om, t0, t_stop = _fit_segment(problem, spans, n, theta_s, w_s, th_imp, th_final)
         contiguous = abs(t0 + T - t_stop) < 1e-9 and n + 1 < len(spans)
         prof = _local_profile(t0, T, t_acc, t_dec, om, w_s, theta_s, t_stop)
         theta_s = float(prof.tilt(np.array([t_stop]))[0])
@@ -154,7 +164,7 @@ def fit_baseline(problem: Problem):
             segments.append(Segment(float(T), float(t_acc), float(t_dec), float(om), float(t0)))
     profile = segments_to_profile(segments) if segments else RateProfile(np.array([0.0]), np.array([0.0]))
     realized = limit_jumps(profile, problem.limits.max_accel)
-    traj = realized.sample(sig.t, r=r, axis=problem.axis)
+    traj = realized.sample(sig.t, r=problem.r, axis=problem.axis)
     return finish(problem, "baseline", "optimal", traj, segments=segments, profile=realized,
                   solve_time_s=time.perf_counter() - t_start, iterations=len(segments),
                   details=BaselineDetails(n_segments=len(segments)))

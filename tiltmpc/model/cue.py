@@ -46,6 +46,13 @@ class TiltTrajectory:
     def a_cue(self) -> np.ndarray:
         return cue(self.theta, self.alpha, self.r)
 
+    def hermite(self):
+        """The C1 cubic Hermite interpolant of (theta, omega) between the samples (a scipy
+        ``CubicHermiteSpline``: called it gives theta [rad], ``.derivative(1)`` omega [rad/s])."""
+        from scipy.interpolate import CubicHermiteSpline
+        return CubicHermiteSpline(np.asarray(self.t, float), np.asarray(self.theta, float),
+                                  np.asarray(self.omega, float))
+
     @property
     def dt(self) -> float:
         return float(self.t[1] - self.t[0]) if len(self.t) > 1 else 0.0

@@ -169,19 +169,49 @@ class PlatformGeometry:
 
     def check_tilt(self, t, theta, axis: str = "roll") -> None:
         """Raise :class:`WorkspaceError` naming leg, time and excess if any tilt leaves the stroke."""
-        L = self.leg_lengths_tilt(theta, axis)
-        over = L - self.leg_max
-        under = self.leg_min - L
-        worst = np.maximum(over, under)
-        k, i = np.unravel_index(np.argmax(worst), worst.shape)
-        if worst[k, i] > 1e-9:
-            tk = float(np.atleast_1d(t)[k])
-            raise WorkspaceError(
-                f"leg {i + 1} length {L[k, i]:.4f} m at t = {tk:.3f} s is outside its stroke "
-                f"[{self.leg_min:.4f}, {self.leg_max:.4f}] m by {worst[k, i] * 1000:.1f} mm "
-                f"(tilt {math.degrees(float(np.atleast_1d(theta)[k])):.2f} deg); lower max_tilt_deg "
-                "or the input scale", leg=int(i + 1), value=float(L[k, i]),
-                lower=self.leg_min, upper=self.leg_max, time=tk)
+        theta = np.atleast_1d(theta)
+        check_stroke(self.leg_lengths_tilt(theta, axis), self, t,
+                     hint=lambda k: f" (tilt {math.degrees(float(theta[k])):.2f} deg); lower max_tilt_deg "
+                                    "or the input scale")
+
+
+STROKE_TOL = 1e-9   # [m] (and m/s) an excess this small is round-off of exact arithmetic, not a violation
+
+
+def check_stroke(lengths, geometry: PlatformGeometry, times=None, *, name: str = "length", where=None,
+                 hint: str | None = None) -> None:
+    """Raise :class:`WorkspaceError` for the worst leg of ``lengths`` ((6,) or (n, 6) [m]) outside
+    the stroke [leg_min, leg_max] by more than :data:`STROKE_TOL` (a non-finite length counts
+    as outside).  The message names the leg, its ``name`` ("length", "target length"), the time
+    (``times[k]`` [s] when given), the stroke and the excess in mm; ``where(k)`` prefixes it (e.g.
+    ``"setpoint 5: "``) and ``hint`` (a string, or a function of k) ends it."""
+    L = np.atleast_2d(np.asarray(lengths, float))
+    lo, hi = geometry.leg_min, geometry.leg_max
+    excess = np.where(np.isfinite(L), np.maximum(L - hi, lo - L), np.inf)
+    k, i = np.unravel_index(np.argmax(excess), excess.shape)
+    if excess[k, i] <= STROKE_TOL:
+        return
+    tk = None if times is None else float(np.atleast_1d(times)[k])
+    at = "" if tk is None else f" at t = {tk:.3f} s"
+    end = hint(k) if callable(hint) else (hint or "")
+    raise WorkspaceError(f"{where(k) if where else ''}leg {i + 1} {name} {L[k, i]:.4f} m{at} is outside its "
+                         f"stroke [{lo:.4f}, {hi:.4f}] m by {excess[k, i] * 1000:.1f} mm{end}",
+                         leg=int(i + 1), value=float(L[k, i]), lower=lo, upper=hi, time=tk)
+
+
+def check_leg_speed(velocities, max_speed: float, times=None, *, where=None, hint: str | None = None) -> None:
+    """Raise :class:`WorkspaceError` for the fastest leg of ``velocities`` ((6,) or (n, 6) [m/s])
+    above ``max_speed`` [m/s] by more than :data:`STROKE_TOL` (non-finite counts as too fast)."""
+    V = np.atleast_2d(np.asarray(velocities, float))
+    over = np.where(np.isfinite(V), np.abs(V) - max_speed, np.inf)
+    k, i = np.unravel_index(np.argmax(over), over.shape)
+    if over[k, i] <= STROKE_TOL:
+        return
+    tk = None if times is None else float(np.atleast_1d(times)[k])
+    at = "" if tk is None else f" at t = {tk:.3f} s"
+    raise WorkspaceError(f"{where(k) if where else ''}leg {i + 1} speed {abs(V[k, i]):.4f} m/s{at} exceeds "
+                         f"max_leg_speed {max_speed:.4f} m/s by {over[k, i]:.4f} m/s{hint or ''}",
+                         leg=int(i + 1), value=float(V[k, i]), lower=-max_speed, upper=max_speed, time=tk)
 
 
 def tilt_rotation(theta, axis: str = "roll") -> np.ndarray:

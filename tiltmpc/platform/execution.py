@@ -141,9 +141,7 @@ def _tilt_at(traj: TiltTrajectory, times):
     """(theta, omega, alpha) of the fitted tilt at ``times``: the cubic Hermite interpolant of
     (theta, omega) and, for alpha, the fit's own cell means interpolated (the Hermite second
     derivative would put the rate corners of trapezoids where they are not)."""
-    from scipy.interpolate import CubicHermiteSpline
-
-    sp = CubicHermiteSpline(np.asarray(traj.t, float), np.asarray(traj.theta, float), np.asarray(traj.omega, float))
+    sp = traj.hermite()
     return sp(times), sp.derivative(1)(times), np.interp(times, traj.t, traj.alpha)
 
 

@@ -26,7 +26,8 @@ from ruckig import InputParameter, Result, Ruckig, RuckigError, Trajectory
 
 from tiltmpc.metrics.cue_error import Metrics, metrics
 from tiltmpc.model.cue import TiltTrajectory
-from tiltmpc.errors import ProblemError, SolverError, WorkspaceError
+from tiltmpc.errors import ProblemError, SolverError
+from tiltmpc.model.geometry import check_stroke
 
 _OK = (Result.Working, Result.Finished)
 
@@ -51,11 +52,6 @@ def _positive(name: str, value, unit: str) -> float:
     if not (math.isfinite(v) and v > 0):
         raise ProblemError(f"{name} = {value!r} {unit} must be a positive finite number")
     return v
-
-
-def _hermite(t, theta, omega):
-    from scipy.interpolate import CubicHermiteSpline
-    return CubicHermiteSpline(t, theta, omega)
 
 
 def jerk_limit(traj: TiltTrajectory, max_rate: float, max_accel: float, max_jerk: float,
@@ -89,7 +85,7 @@ def jerk_limit(traj: TiltTrajectory, max_rate: float, max_accel: float, max_jerk
         raise ProblemError(f"the trajectory starts at rate {traj.omega[0]:.4g} rad/s and acceleration "
                            f"{traj.alpha[0]:.4g} rad/s^2, outside max_rate {vmax:.4g} rad/s / max_accel "
                            f"{amax:.4g} rad/s^2")
-    spline = _hermite(t, traj.theta, traj.omega)
+    spline = traj.hermite()
     d1, d2 = spline.derivative(1), spline.derivative(2)
     lim = math.inf if max_tilt is None else _positive("max_tilt", max_tilt, "rad")
 
@@ -222,10 +218,8 @@ def move_legs(start_lengths, start_velocities, target_lengths, max_velocity, max
         caps.append([float(x) for x in c])
     rate = _positive("rate_hz", rate_hz, "Hz")
     lo, hi = (-math.inf, math.inf) if geometry is None else (geometry.leg_min, geometry.leg_max)
-    for i, x in enumerate(x1):
-        if not lo - 1e-12 <= x <= hi + 1e-12:
-            raise WorkspaceError(f"leg {i + 1} target length {x:.4f} m is outside its stroke [{lo:.4f}, "
-                                 f"{hi:.4f}] m", leg=i + 1, value=float(x), lower=lo, upper=hi)
+    if geometry is not None:
+        check_stroke(x1, geometry, name="target length")
     inp = InputParameter(6)
     inp.current_position, inp.current_velocity = x0.tolist(), v0.tolist()
     inp.current_acceleration = a0.tolist()

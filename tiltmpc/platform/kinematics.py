@@ -36,7 +36,7 @@ import pinocchio as pin
 
 from tiltmpc.model.cue import G
 from tiltmpc.errors import ProblemError, SolverError, WorkspaceError
-from tiltmpc.model.geometry import PlatformGeometry, tilt_rotation
+from tiltmpc.model.geometry import PlatformGeometry, check_stroke, tilt_rotation
 
 LWA = pin.ReferenceFrame.LOCAL_WORLD_ALIGNED
 _I3 = np.eye(3)
@@ -300,12 +300,7 @@ def check_workspace(pm: PlatformModel, translation, rotation, max_condition: flo
     the well-conditioned region; otherwise return its margins."""
     g = pm.geometry
     L = inverse_kinematics(pm, translation, rotation)
-    for i, Li in enumerate(L):
-        if not g.leg_min - 1e-12 <= Li <= g.leg_max + 1e-12:
-            excess = Li - g.leg_max if Li > g.leg_max else g.leg_min - Li
-            raise WorkspaceError(f"leg {i + 1} length {Li:.4f} m is outside its stroke [{g.leg_min:.4f}, "
-                                 f"{g.leg_max:.4f}] m by {excess * 1000:.1f} mm", leg=i + 1, value=float(Li),
-                                 lower=g.leg_min, upper=g.leg_max)
+    check_stroke(L, g)
     base, top = cone_angles(pm, translation, rotation)
     for name, ang in (("base", base), ("top", top)):
         i = int(np.argmax(ang))

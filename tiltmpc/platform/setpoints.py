@@ -27,7 +27,7 @@ import numpy as np
 
 from tiltmpc.model.cue import TiltTrajectory
 from tiltmpc.errors import ProblemError, WorkspaceError
-from tiltmpc.model.geometry import PlatformGeometry
+from tiltmpc.model.geometry import PlatformGeometry, check_leg_speed, check_stroke
 
 SETPOINT_HEADER = ["t", "L1", "L2", "L3", "L4", "L5", "L6", "v1", "v2", "v3", "v4", "v5", "v6"]
 MAX_RATE_HZ = 200.0
@@ -52,12 +52,6 @@ class Setpoints:
         return len(self.t)
 
 
-def _spline(traj: TiltTrajectory):
-    from scipy.interpolate import CubicHermiteSpline
-    return CubicHermiteSpline(np.asarray(traj.t, float), np.asarray(traj.theta, float),
-                              np.asarray(traj.omega, float))
-
-
 def make_setpoints(traj: TiltTrajectory, geometry: PlatformGeometry, rate_hz: float = 20.0) -> Setpoints:
     """Setpoints of ``traj`` on ``geometry`` at ``rate_hz`` (0 < rate_hz <= 200 Hz)."""
     start = time.perf_counter()
@@ -76,7 +70,7 @@ def make_setpoints(traj: TiltTrajectory, geometry: PlatformGeometry, rate_hz: fl
                            f"{period:.4g} s")
     tk = t[0] + np.arange(n + 1) * period
     tk[-1] = min(tk[-1], t[-1])
-    theta = _spline(traj)(tk)
+    theta = traj.hermite()(tk)
     targets, velocities = tilt_period_setpoints(theta, geometry, traj.axis, rate)
     sp = Setpoints(t=tk[:-1], lengths=targets, velocities=velocities, rate_hz=rate,
                    platform=geometry.name, leg_min=geometry.leg_min, leg_max=geometry.leg_max)
@@ -95,7 +89,7 @@ def tilt_period_setpoints(theta, geometry: PlatformGeometry, axis: str = "roll",
     return L[1:], np.diff(L, axis=0) * float(rate_hz)
 
 
-def check_setpoints(sp: Setpoints, geometry: PlatformGeometry, tol: float = 1e-9) -> None:
+def check_setpoints(sp: Setpoints, geometry: PlatformGeometry) -> None:
     """Raise WorkspaceError (leg, time, value, bounds) for the first setpoint outside the stroke
     or above the leg speed limit; ProblemError if the arrays are malformed."""
     L = np.asarray(sp.lengths, float)
@@ -105,21 +99,9 @@ def check_setpoints(sp: Setpoints, geometry: PlatformGeometry, tol: float = 1e-9
         raise ProblemError(f"setpoints need lengths and velocities of shape ({n}, 6); got {L.shape}, {V.shape}")
     if not (np.all(np.isfinite(L)) and np.all(np.isfinite(V))):
         raise ProblemError("setpoints contain non-finite lengths or velocities")
-    lo, hi, vmax = geometry.leg_min, geometry.leg_max, geometry.max_leg_speed
-    excess = np.maximum(L - hi, lo - L)
-    k, i = np.unravel_index(np.argmax(excess), excess.shape)
-    if excess[k, i] > tol:
-        tt = float(sp.t[k] + 1.0 / sp.rate_hz)
-        raise WorkspaceError(f"setpoint {k}: leg {i + 1} target length {L[k, i]:.4f} m at t = {tt:.3f} s is "
-                             f"outside its stroke [{lo:.4f}, {hi:.4f}] m by {excess[k, i] * 1000:.1f} mm",
-                             leg=int(i + 1), value=float(L[k, i]), lower=lo, upper=hi, time=tt)
-    over = np.abs(V) - vmax
-    k, i = np.unravel_index(np.argmax(over), over.shape)
-    if over[k, i] > tol:
-        raise WorkspaceError(f"setpoint {k}: leg {i + 1} speed {abs(V[k, i]):.4f} m/s at t = {sp.t[k]:.3f} s "
-                             f"exceeds max_leg_speed {vmax:.4f} m/s by {over[k, i]:.4f} m/s; lower "
-                             "max_rate_deg_s or the input scale", leg=int(i + 1), value=float(V[k, i]),
-                             lower=-vmax, upper=vmax, time=float(sp.t[k]))
+    check_stroke(L, geometry, sp.t + 1.0 / sp.rate_hz, name="target length", where=lambda k: f"setpoint {k}: ")
+    check_leg_speed(V, geometry.max_leg_speed, sp.t, where=lambda k: f"setpoint {k}: ",
+                    hint="; lower max_rate_deg_s or the input scale")
 
 
 def setpoint_rates(sp: Setpoints) -> tuple[float, float, float]:
