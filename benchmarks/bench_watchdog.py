@@ -22,7 +22,7 @@ from common import write_section  # noqa: E402
 from tiltmpc_drivers.probe import watchdog_trials  # noqa: E402
 from tiltmpc_drivers.run import start_virtual  # noqa: E402
 from tiltmpc_drivers.transport import open_transport  # noqa: E402
-from tiltmpc.model.geometry import PlatformGeometry  # noqa: E402
+from tiltmpc.model.geometry import load_platform  # noqa: E402
 
 CASES = [("host default", 0.125, None), ("worst case", 0.15, 0.15)]
 
@@ -33,7 +33,7 @@ def stats(x) -> str:
 
 
 def main(n: int = 200) -> None:
-    geom = PlatformGeometry()
+    geom = load_platform()
     rows, load0 = [], os.getloadavg()[0]
     for name, valid, last in CASES:
         proc, dev = start_virtual(seed=2)

@@ -48,7 +48,7 @@ class AccelerometerModel:
 
 @dataclass(frozen=True)
 class VirtualConfig:
-    geometry: PlatformGeometry = field(default_factory=PlatformGeometry)
+    geometry: PlatformGeometry = field(default_factory=load_platform)
     actuator: ActuatorModel = field(default_factory=ActuatorModel)
     accel: AccelerometerModel = field(default_factory=AccelerometerModel)
     physics_hz: float = 1000.0

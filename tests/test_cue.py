@@ -6,7 +6,7 @@ import pytest
 
 from tiltmpc.model.cue import G, TiltTrajectory, cue
 from tiltmpc.metrics.cue_error import error_metrics, metrics, violations
-from tiltmpc.model.geometry import PlatformGeometry
+from tiltmpc.model.geometry import load_platform
 from tiltmpc.problem import Limits
 
 
@@ -30,7 +30,7 @@ def test_violations():
     th = np.full_like(t, math.radians(25))
     tr = TiltTrajectory(t, th, np.full_like(t, 0.1), np.zeros_like(t))
     lim = Limits(max_rate=0.06, max_tilt=math.radians(20))
-    v = violations(tr, lim, PlatformGeometry())
+    v = violations(tr, lim, load_platform())
     assert v.rate_rad_s == pytest.approx(0.04)
     assert v.tilt_rad == pytest.approx(math.radians(5))
     assert v.accel_rad_s2 == 0.0

@@ -16,10 +16,10 @@ from tiltmpc_drivers.transport import SimTransport, TransportError, open_transpo
 from tiltmpc_drivers.virtual import AccelerometerModel, ActuatorModel, Controller, VirtualConfig
 from e2e_checks import completed_or_timing_abort
 from tiltmpc.model.cue import TiltTrajectory
-from tiltmpc.model.geometry import PlatformGeometry
+from tiltmpc.model.geometry import load_platform
 from tiltmpc.platform.setpoints import Setpoints, make_setpoints
 
-GEOM = PlatformGeometry()
+GEOM = load_platform()
 FAST = DriverConfig(move_speed=0.08, move_accel=0.8, move_jerk=8.0, home_timeout=3.0)
 
 

@@ -15,9 +15,9 @@ import pytest
 from tiltmpc_drivers import firmware as fw
 from tiltmpc_drivers import protocol as p
 from tiltmpc_drivers.transport import open_transport
-from tiltmpc.model.geometry import PlatformGeometry
+from tiltmpc.model.geometry import load_platform
 
-GEOM = PlatformGeometry()
+GEOM = load_platform()
 HOME = GEOM.home_length
 LACKS_HOST = fw.missing("host")
 needs_cc = pytest.mark.skipif(bool(LACKS_HOST), reason=f"no C toolchain: {LACKS_HOST} missing (Debian: "

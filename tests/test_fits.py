@@ -4,6 +4,7 @@ Reference values: thesis Tables II.1 (exp 1 parameters), II.3 conditions (exp 2)
 Each thesis problem is solved once per method (module fixtures) and checked for several properties.
 """
 import math
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -11,7 +12,7 @@ import pytest
 
 from tiltmpc import evaluate_segments, load_problem, solve
 from tiltmpc.model.cue import G
-from tiltmpc.model.geometry import PlatformGeometry
+from tiltmpc.model.geometry import load_platform
 from tiltmpc.methods.casadi_nlp import casadi_leg_lengths
 from tiltmpc.problem import Limits, Problem
 from tiltmpc.signals.signal import roundabout
@@ -96,7 +97,7 @@ def test_nlp_within_1_5x_of_free_form(solved, name):
 
 
 def test_casadi_leg_lengths_equal_closed_form():
-    g = PlatformGeometry()
+    g = load_platform()
     import casadi as ca
     th = ca.SX.sym("th")
     f = ca.Function("f", [th], [casadi_leg_lengths(g, th, "roll")])
@@ -108,8 +109,8 @@ def test_short_stroke_is_honoured():
     """A deliberately short stroke: the fit stays inside it where the long-stroke fit would not."""
     sig = roundabout(25.0, 20.0, straight_s=1.0, transition_m=30.0, hold_s=2.0)
     lim = Limits(max_rate=math.radians(6))
-    long = Problem("long", sig, lim, platform=PlatformGeometry(stroke=0.4))
-    short = Problem("short", sig, lim, platform=PlatformGeometry(stroke=0.12))
+    long = Problem("long", sig, lim, platform=replace(load_platform(), stroke=0.4))
+    short = Problem("short", sig, lim, platform=replace(load_platform(), stroke=0.12))
     r_long = solve(long, "nlp")
     lengths = short.platform.leg_lengths_tilt(r_long.trajectory.theta)
     assert lengths.max() > short.platform.leg_max + 1e-3        # would violate the short stroke
@@ -150,7 +151,7 @@ def test_tilt_interval_is_the_casadi_stroke_constraint():
     # the free form bounds theta by geometry.tilt_range instead of six leg constraints per sample:
     # inside the interval every casadi leg length is within the stroke, just outside one is not
     import casadi as ca
-    g = PlatformGeometry()
+    g = load_platform()
     th = ca.SX.sym("th")
     for axis in ("roll", "pitch"):
         f = ca.Function("f", [th], [casadi_leg_lengths(g, th, axis)])

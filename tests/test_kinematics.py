@@ -8,7 +8,7 @@ import pytest
 from tiltmpc.platform import kinematics as kin
 from tiltmpc.model.cue import G
 from tiltmpc.errors import ProblemError, SolverError, WorkspaceError
-from tiltmpc.model.geometry import PlatformGeometry, load_platform, tilt_rotation
+from tiltmpc.model.geometry import load_platform, tilt_rotation
 
 
 @pytest.fixture(scope="module")
@@ -112,14 +112,14 @@ def test_workspace_checks_name_leg_and_bounds(geom, pm):
 
 def test_geometry_that_cannot_assemble_raises():
     with pytest.raises(ProblemError, match="stroke"):
-        PlatformGeometry(stroke=0.0)
+        replace(load_platform(), stroke=0.0)
     with pytest.raises(ProblemError, match="top_radius"):
-        PlatformGeometry(top_radius=-0.1)
+        replace(load_platform(), top_radius=-0.1)
     with pytest.raises(ProblemError, match="home leg length"):
-        PlatformGeometry(leg_min_override=0.85, leg_max_override=0.95)
+        replace(load_platform(), leg_min_override=0.85, leg_max_override=0.95)
     # joints that cannot even sit at home: cone angle at home acos(0.76/0.8132) = 20.8 deg > 15 deg
     with pytest.raises(ProblemError, match="cannot assemble at home.*cone angle"):
-        kin.build_model(PlatformGeometry(name="stiff", max_cone_angle=math.radians(15)))
+        kin.build_model(replace(load_platform(), name="stiff", max_cone_angle=math.radians(15)))
 
 
 def test_reachable_tilt_matches_reference(geom, pm):

@@ -8,7 +8,7 @@ from scipy.linalg import solve_discrete_are
 from tiltmpc.model.cue import G
 from tiltmpc.errors import ProblemError
 from tiltmpc.solution import solve
-from tiltmpc.model.geometry import PlatformGeometry, leg_lengths_and_slopes
+from tiltmpc.model.geometry import leg_lengths_and_slopes, load_platform
 from tiltmpc.methods.mpc_qp import MpcConfig, config_from_problem, discrete_model, parse_preview
 from tiltmpc.methods.osqp_mpc import MpcController, build_mpc
 from tiltmpc.methods.mpc import jerk_to_trajectory, preview_window
@@ -57,7 +57,7 @@ LQR_CFG = dict(constrained=False, linearize=False, eps_abs=1e-10, eps_rel=1e-10,
 def test_unconstrained_mpc_matches_finite_horizon_riccati():
     # reference: the finite-horizon LQR of the same linear model and cost (Riccati recursion)
     cfg = MpcConfig(horizon_s=1.0, rate_hz=20.0, **LQR_CFG)
-    ctrl = MpcController(cfg, Limits(), PlatformGeometry(), "roll", R_HEAD)
+    ctrl = MpcController(cfg, Limits(), load_platform(), "roll", R_HEAD)
     rng = np.random.default_rng(6)
     for _ in range(3):
         x0 = rng.normal(0, [0.05, 0.05, 0.2])
@@ -78,7 +78,7 @@ def test_long_horizon_first_move_is_the_dare_gain():
     Q, _, Rm = _lqr_matrices(cfg)
     Pinf = solve_discrete_are(A, B, Q, Rm)
     K = np.linalg.solve(Rm + B.T @ Pinf @ B, B.T @ Pinf @ A)
-    ctrl = MpcController(cfg, Limits(), PlatformGeometry(), "roll", R_HEAD)
+    ctrl = MpcController(cfg, Limits(), load_platform(), "roll", R_HEAD)
     x0 = np.array([0.03, -0.02, 0.1])
     cmd = ctrl.step(x0, [0.0])
     assert cmd.jerk == pytest.approx(float(-(K @ x0)[0]), rel=1e-4)
@@ -95,7 +95,7 @@ def _problem(sig, max_rate_deg=6.0, **settings):
 
 @pytest.mark.parametrize("axis", ["roll", "pitch"])
 def test_leg_slopes_match_geometry_and_finite_differences(axis):
-    geom = PlatformGeometry()
+    geom = load_platform()
     th = np.linspace(-0.3, 0.3, 13)
     L, s = leg_lengths_and_slopes(geom, th, axis)
     np.testing.assert_allclose(L, geom.leg_lengths_tilt(th, axis), atol=1e-12)
@@ -152,7 +152,7 @@ def test_preview_window_modes():
 def test_live_step_with_only_the_current_value_equals_no_preview():
     # a live driver knows only a(t_now); step() holds it, as preview "none" does offline
     cfg = MpcConfig(horizon_s=1.0, preview_s=0.0)
-    geom = PlatformGeometry()
+    geom = load_platform()
     c1 = MpcController(cfg, Limits(), geom, "roll", R_HEAD)
     c2 = MpcController(cfg, Limits(), geom, "roll", R_HEAD)
     x = np.array([0.01, 0.02, 0.0])
@@ -168,7 +168,7 @@ def test_closed_loop_respects_caps_and_stroke_out_of_reach():
     res = solve(_problem(sig), "mpc")
     assert res.status == "out_of_reach"
     assert not res.metrics.violations.any(tol=1e-9), res.metrics.violations
-    lo, hi = PlatformGeometry().tilt_range("roll")
+    lo, hi = load_platform().tilt_range("roll")
     assert np.max(res.trajectory.theta) > 0.97 * hi          # it uses the stroke it has
     assert np.max(np.abs(res.trajectory.omega)) <= math.radians(6.0)
 
@@ -189,7 +189,7 @@ def test_solve_mpc_returns_a_full_result():
 
 
 def test_terminal_washout_pulls_the_plan_toward_neutral():
-    geom = PlatformGeometry()
+    geom = load_platform()
     ends = []
     for w in (0.0, 1e4):
         # a 1 s horizon at the 3 deg/s default cap could only undo 0.05 rad: allow a faster rate
@@ -224,7 +224,7 @@ def test_bad_settings_and_inputs_raise_problem_errors():
         MpcConfig(cap_margin=1.0)
     with pytest.raises(ProblemError, match="mpc_preview"):
         config_from_problem(_problem(roundabout(hold_s=0.2), mpc_preview="-2"))
-    c = MpcController(MpcConfig(horizon_s=0.5), Limits(), PlatformGeometry(), "roll", R_HEAD)
+    c = MpcController(MpcConfig(horizon_s=0.5), Limits(), load_platform(), "roll", R_HEAD)
     with pytest.raises(ProblemError, match="MPC state"):
         c.step([0.0, 0.0], [0.0])
     with pytest.raises(ProblemError, match="preview"):
@@ -260,7 +260,7 @@ def test_no_preview_costs_accuracy():
 def test_infeasible_step_falls_back_instead_of_raising():
     # a measured rate of 10x the cap cannot be brought back within one period at this jerk cap:
     # the QP is primal infeasible; step() returns a finite command marked "fallback" (an outcome)
-    c = MpcController(MpcConfig(horizon_s=0.5), Limits(max_rate=0.05, max_jerk=0.1), PlatformGeometry(),
+    c = MpcController(MpcConfig(horizon_s=0.5), Limits(max_rate=0.05, max_jerk=0.1), load_platform(),
                       "roll", R_HEAD)
     cmd = c.step([0.0, 0.5, 0.0], [0.0])
     assert cmd.status == "fallback"

@@ -9,10 +9,10 @@ import pytest
 from tiltmpc_drivers import protocol as p
 from tiltmpc_drivers.virtual import AccelerometerModel, Controller, VirtualConfig
 from tiltmpc.model.cue import G
-from tiltmpc.model.geometry import PlatformGeometry
+from tiltmpc.model.geometry import load_platform
 from tiltmpc.signals.signal import lowpass
 
-GEOM = PlatformGeometry()
+GEOM = load_platform()
 QUIET = AccelerometerModel(noise_g=0.0, lsb_g=1e-6)        # ideal sensor for model checks
 
 

@@ -10,9 +10,9 @@ import numpy as np
 from tiltmpc_drivers.probe import watchdog_trials
 from tiltmpc_drivers.run import start_virtual
 from tiltmpc_drivers.transport import open_transport
-from tiltmpc.model.geometry import PlatformGeometry
+from tiltmpc.model.geometry import load_platform
 
-GEOM = PlatformGeometry()
+GEOM = load_platform()
 BRAKE = 4.0             # [m/s^2] ActuatorModel.brake_decel (PROTOCOL.md §3 FAULT)
 DETECT = 0.001          # [s] one 1 kHz physics step past the validity
 SAMPLE = 0.010          # [s] telemetry period: the host sees an event in the next frame

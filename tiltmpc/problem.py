@@ -28,7 +28,7 @@ from pathlib import Path
 import numpy as np
 
 from tiltmpc.errors import ProblemError, unknown_keys_message
-from tiltmpc.model.geometry import AXES, PlatformGeometry, load_platform
+from tiltmpc.model.geometry import AXES, PlatformGeometry, load_platform, platform_from_dict
 from tiltmpc.signals.signal import GENERATORS, Signal, load_csv
 from tiltmpc.signals.importers import FORMATS, IMPORTERS, detect_format
 from tiltmpc.signals.maneuvers import MANEUVERS
@@ -124,7 +124,7 @@ class Problem:
     signal: Signal
     limits: Limits = field(default_factory=Limits)
     settings: Settings = field(default_factory=Settings)
-    platform: PlatformGeometry = field(default_factory=PlatformGeometry)
+    platform: PlatformGeometry = field(default_factory=load_platform)   # the thesis platform
     axis: str = "roll"
     method: str = "nlp"
     reference: Reference | None = None
@@ -352,8 +352,7 @@ def problem_from_dict(data: dict, base_dir: Path = Path("."), source: str = "<pr
         raise ProblemError(f"{source}: missing [signal] table")
     platform = data.get("platform")
     if isinstance(platform, dict):
-        from tiltmpc.model.geometry import platform_from_dict
-        geom = platform_from_dict({"name": "custom", **platform}, source)
+        geom = platform_from_dict({"name": "custom", **platform}, source, base=load_platform())
     elif platform is None or isinstance(platform, str):
         geom = load_platform(platform)
     else:

@@ -65,9 +65,9 @@ def geometry_args(geometry) -> list[str]:
 
 def start(kind: str, seed: int = 0, geometry=None, extra: list[str] | None = None, timeout: float = 10.0):
     """Build if needed and start the firmware on a pty; returns (process, device path)."""
-    from tiltmpc.model.geometry import PlatformGeometry
+    from tiltmpc.model.geometry import load_platform
     prog = build(kind)
-    cmd = [str(prog), "--seed", str(int(seed)), *geometry_args(geometry or PlatformGeometry()), *(extra or [])]
+    cmd = [str(prog), "--seed", str(int(seed)), *geometry_args(geometry or load_platform()), *(extra or [])]
     if kind == "avr":
         cmd += ["--elf", str(BUILD / "avr" / "tiltmpc-fw.elf")]
     # its own session: a terminal Ctrl-C reaches the driver only (it brings the platform home first)

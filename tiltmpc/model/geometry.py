@@ -22,7 +22,7 @@ from __future__ import annotations
 import math
 import tomllib
 from importlib import resources
-from dataclasses import dataclass, field
+from dataclasses import MISSING, dataclass, field, fields, replace
 from pathlib import Path
 
 import numpy as np
@@ -35,26 +35,30 @@ DEFAULT_PLATFORM = "thesis_6upu"
 AXES = ("roll", "pitch")
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, kw_only=True)
 class PlatformGeometry:
-    name: str = DEFAULT_PLATFORM
-    base_radius: float = 0.45            # [m]
-    top_radius: float = 0.35             # [m]
-    base_separation: float = math.radians(20.0)  # [rad] angle between the two anchors of a base pair
-    top_separation: float = math.radians(20.0)   # [rad]
-    home_height: float = 0.76            # [m] base anchor plane to top anchor plane
-    stroke: float = 0.20                 # [m] actuator stroke
+    """A Stewart platform (SI units).  Its values come from a platform file
+    (``tiltmpc/data/platforms/<name>.toml``, :func:`load_platform`), the one place they are
+    written; the file's keys carry the units (``_m``, ``_deg``, ...)."""
+
+    name: str
+    base_radius: float                   # [m]
+    top_radius: float                    # [m]
+    base_separation: float               # [rad] angle between the two anchors of a base pair
+    top_separation: float                # [rad]
+    home_height: float                   # [m] base anchor plane to top anchor plane
+    stroke: float                        # [m] actuator stroke
     leg_min_override: float | None = None  # [m] shortest leg; default home - stroke/2
     leg_max_override: float | None = None  # [m] longest leg; default home + stroke/2
-    max_cone_angle: float = math.radians(45.0)   # [rad] joint cone angle limit (leg vs plate normal)
-    max_leg_speed: float = 0.10          # [m/s]
-    max_leg_accel: float = 0.40          # [m/s^2]
-    max_leg_jerk: float = 4.0            # [m/s^3] jerk cap of the setpoint stream (execution stage)
-    max_angular_accel: float = math.radians(100.0)  # [rad/s^2] platform spec
-    head_height: float = 0.70            # [m] head point above the platform centre A
-    payload_mass: float = 300.0          # [kg]
-    payload_inertia: tuple = (30.0, 30.0, 20.0)  # [kg m^2] principal moments (plate axes x, y, z) at A
-    max_leg_force: float = 1500.0        # [N] rated actuator force (tension or compression)
+    max_cone_angle: float                # [rad] joint cone angle limit (leg vs plate normal)
+    max_leg_speed: float                 # [m/s]
+    max_leg_accel: float                 # [m/s^2]
+    max_leg_jerk: float                  # [m/s^3] jerk cap of the setpoint stream (execution stage)
+    max_angular_accel: float             # [rad/s^2] platform spec
+    head_height: float                   # [m] head point above the platform centre A
+    payload_mass: float                  # [kg]
+    payload_inertia: tuple               # [kg m^2] principal moments (plate axes x, y, z) at A
+    max_leg_force: float                 # [N] rated actuator force (tension or compression)
     provenance: str = ""
     _cache: dict = field(default_factory=dict, compare=False, repr=False, hash=False)
 
@@ -242,8 +246,10 @@ def _platform_keys() -> dict:
     return keys
 
 
-def platform_from_dict(data: dict, source: str = "<dict>") -> PlatformGeometry:
-    """Build a geometry from TOML keys (SI, with ``_deg`` keys converted here)."""
+def platform_from_dict(data: dict, source: str = "<dict>", base: PlatformGeometry | None = None) -> PlatformGeometry:
+    """Build a geometry from TOML keys (SI, with ``_deg`` keys converted here).  Without ``base``
+    every key is required; with it (a platform file or a problem's inline ``[platform]`` table
+    derived from the thesis platform) the keys not given are ``base``'s."""
     keys = _platform_keys()
     kwargs = {}
     for k, v in data.items():
@@ -262,6 +268,14 @@ def platform_from_dict(data: dict, source: str = "<dict>") -> PlatformGeometry:
         if isinstance(v, bool) or not isinstance(v, (int, float)):
             raise ProblemError(f"{source}: platform key {k!r} = {v!r} must be a number")
         kwargs[keys[k]] = math.radians(v) if k in _DEG_KEYS else float(v)
+    if base is not None:
+        return replace(base, **kwargs)
+    fields_of = {v: k for k, v in keys.items()}
+    missing = sorted(fields_of[f.name] for f in fields(PlatformGeometry)
+                     if f.init and f.default is MISSING and f.default_factory is MISSING and f.name not in kwargs)
+    if missing:
+        raise ProblemError(f"{source}: the platform file lacks {', '.join(missing)} (the keys of "
+                           "tiltmpc/data/platforms/thesis_6upu.toml)")
     return PlatformGeometry(**kwargs)
 
 
@@ -279,14 +293,16 @@ def platform_file(name_or_path: str | Path | None = None):
 
 
 def load_platform(name_or_path: str | Path | None = None) -> PlatformGeometry:
-    """Load a platform file (:func:`platform_file`); None gives the thesis platform."""
+    """Load a platform file (:func:`platform_file`); None gives the thesis platform.  A file other
+    than the thesis platform's may leave keys out: those are the thesis platform's."""
     f = platform_file(name_or_path)
     try:
         data = tomllib.loads(f.read_text())
     except tomllib.TOMLDecodeError as exc:
         raise ProblemError(f"{f}: invalid TOML: {exc}") from None
     data.setdefault("name", f.name[:-5] if f.name.endswith(".toml") else f.name)
-    return platform_from_dict(data, str(f))
+    base = None if f == platform_file(DEFAULT_PLATFORM) else load_platform(DEFAULT_PLATFORM)
+    return platform_from_dict(data, str(f), base=base)
 
 
 _TILT_AXIS_VECTORS = {"roll": np.array([1.0, 0.0, 0.0]), "pitch": np.array([0.0, -1.0, 0.0])}
