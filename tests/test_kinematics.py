@@ -86,7 +86,7 @@ def test_forward_kinematics_round_trip(geom, pm):
         assert np.max(np.abs(fk.translation - t)) < 1e-9
         assert np.max(np.abs(fk.rotation - R)) < 1e-9
         assert fk.iterations <= 5
-        # from the previous pose 10 ms earlier (the virtual platform's case): REFERENCE, 2-4 iterations
+        # from the previous pose 10 ms earlier (the virtual platform's case): Newton needs 2-4 iterations
         near = kin.forward_kinematics(pm, L, guess=(t + 1e-3, tilt_rotation(0.01, "roll") @ R))
         assert near.iterations <= 3 and np.max(np.abs(near.translation - t)) < 1e-9
 

@@ -18,7 +18,10 @@ ROOT = Path(__file__).resolve().parents[1]
 @pytest.fixture(scope="module")
 def installed(tmp_path_factory):
     tmp = tmp_path_factory.mktemp("wheel")
-    build = [sys.executable, "-m", "pip", "wheel", "--no-deps", "-q", "-w", str(tmp / "dist"), str(ROOT)]
+    src = tmp / "src"      # a copy: setuptools builds in the source folder
+    shutil.copytree(ROOT, src, ignore=shutil.ignore_patterns(".git", ".venv", "out", "build", "*.egg-info",
+                                                              "__pycache__", ".pytest_cache"))
+    build = [sys.executable, "-m", "pip", "wheel", "--no-deps", "-q", "-w", str(tmp / "dist"), str(src)]
     try:   # the test extras install both, so the wheel builds without a network
         import setuptools  # noqa: F401
         import wheel as _wheel  # noqa: F401
