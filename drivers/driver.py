@@ -104,6 +104,9 @@ class _Link:
         self.n_telemetry = 0
         self.moved = False      # the host commanded motion (HOME or ENABLE sent)
         self.naks = 0
+        self.nonce: int | None = None   # the session nonce, once the controller accepted our reset
+        self.peer_nonce = 0             # the nonce of the controller's latest frame
+        self._reset_seq: int | None = None
         self._stop = threading.Event()
         self._cv = threading.Condition()
         self.thread = None
@@ -113,16 +116,46 @@ class _Link:
         else:
             clock.add_hook(self.poll)
 
-    def send(self, msg) -> int:
+    def send(self, msg, flags: int = 0) -> int:
+        """Number, stamp and write one frame echoing the session nonce (a session reset echoes the
+        nonce of the controller's latest frame); returns its seq."""
         if self.lost:
             raise TransportError(self.lost)
+        reset = bool(flags & p.FLAG_SEQ_RESET)
+        if self.nonce is None and not reset:
+            raise TiltMpcError("no protocol session with the controller (open_session first)")
         self.seq += 1
+        if reset:
+            self._reset_seq = self.seq
         if isinstance(msg, p.Command) and msg.command in (p.CMD_HOME, p.CMD_ENABLE):
             self.moved = True
-        frame = p.encode(msg, self.seq, int((self.clock.now() - self.log.t0) * 1e6) & 0xFFFFFFFF,
-                         p.FLAG_SEQ_RESET if self.seq == 1 else 0)
+        frame = p.encode(msg, self.seq, int((self.clock.now() - self.log.t0) * 1e6) & 0xFFFFFFFF, flags,
+                         self.peer_nonce if reset else self.nonce)
         self.tr.write(frame)
         return self.seq
+
+    def open_session(self, timeout: float, stop=None, tries: int = 5) -> None:
+        """Protocol version 2 negotiation (PROTOCOL.md §1.1): hear the controller's telemetry, send
+        a session reset (HEARTBEAT + SEQ_RESET) echoing its nonce, adopt the new nonce its ACK
+        carries.  A controller heard speaking another version is named, not waited for."""
+        if not self.wait(lambda m: True, timeout, heartbeat=None, stop=stop):
+            if self.dec.foreign_version is not None:
+                raise p.ProtocolVersionError(
+                    f"controller speaks protocol version {self.dec.foreign_version}; this host speaks version "
+                    f"{p.VERSION} (drivers/PROTOCOL.md): update the controller's firmware")
+            raise TransportError(self.lost or f"no telemetry from the controller within {timeout} s")
+        for _ in range(tries):
+            self.send(p.Heartbeat(), p.FLAG_SEQ_RESET)
+            end = self.clock.now() + 0.2
+            while self.nonce is None and self.clock.now() < end and not self.lost:
+                if stop is not None and stop.is_set():
+                    raise KeyboardInterrupt
+                self.idle(0.01)
+            if self.nonce is not None:
+                self.log.write("event", text=f"session open (protocol {p.VERSION}, nonce 0x{self.nonce:08X})")
+                return
+        raise TiltMpcError(f"the controller did not accept a session reset ({tries} tries; state "
+                           f"{p.STATES[self.latest.state] if self.latest.state < len(p.STATES) else self.latest.state})")
 
     def _reader(self) -> None:
         while not self._stop.is_set() and self.poll():
@@ -144,8 +177,21 @@ class _Link:
             self._handle(data, self.clock.now())
         return True
 
+    def _session(self, fr) -> None:
+        """Follow the controller's nonce: adopt it from the reply to our reset; a change after
+        that means the controller restarted or another host reset the session: the link is lost."""
+        self.peer_nonce = fr.nonce
+        if self.nonce is None:
+            if fr.type in (p.ACK, p.NAK) and fr.message.seq == self._reset_seq and self._reset_seq is not None:
+                self.nonce = fr.nonce
+        elif fr.nonce != self.nonce and not self.lost:
+            self.lost = (f"controller session changed (nonce 0x{self.nonce:08X} -> 0x{fr.nonce:08X}): it restarted "
+                         "or another host reset the session")
+            self.log.write("event", text=f"link lost: {self.lost}")
+
     def _handle(self, data: bytes, rx: float) -> None:
         for fr in self.dec.feed(data):
+            self._session(fr)
             m = fr.message
             if fr.type == p.TELEMETRY:
                 self.n_telemetry += 1
@@ -154,7 +200,7 @@ class _Link:
                 self.log.write("telemetry", rx=round(rx - self.log.t0, 6), seq=fr.seq, ts_us=fr.timestamp_us,
                                state=p.STATES[m.state] if m.state < len(p.STATES) else m.state,
                                faults=m.faults, last_seq=m.last_seq, rx_rejected=m.rx_rejected,
-                               rx_replayed=m.rx_replayed, L=[round(x, 6) for x in m.positions],
+                               rx_replayed=m.rx_replayed, rx_nonce=m.rx_nonce, L=[round(x, 6) for x in m.positions],
                                v=[round(x, 6) for x in m.velocities], accel=[round(x, 5) for x in m.accel])
                 with self._cv:
                     self.latest, self.latest_rx = m, rx
@@ -184,7 +230,7 @@ class _Link:
             now = clock.now()
             if now >= end or self.lost:
                 return False
-            if heartbeat and now >= next_hb:
+            if heartbeat and now >= next_hb and self.nonce is not None:
                 self.send(p.Heartbeat())
                 next_hb = now + heartbeat
             self.idle(min(0.02, max(end - now, 0.0)))
@@ -353,8 +399,7 @@ def drive(transport, setpoints: Setpoints | None, geometry: PlatformGeometry, lo
         else:
             first = np.asarray(live.first_target, float)
         _checked(first[None, :], np.zeros((1, 6)), rate, geometry, "first pose")
-        if not link.wait(lambda m: True, cfg.connect_timeout, stop=stop):
-            raise TransportError(link.lost or f"no telemetry from the controller within {cfg.connect_timeout} s")
+        link.open_session(cfg.connect_timeout, stop=stop)
         st = link.latest.state
         log.write("event", text=f"controller in {p.STATES[st]}")
         if st in (p.FAULT, p.ESTOP):
@@ -406,7 +451,8 @@ def drive(transport, setpoints: Setpoints | None, geometry: PlatformGeometry, lo
     gc.unfreeze()
     counters = {**{f"telemetry_{k}": v for k, v in p.counters(link.dec).items()}, "naks": link.naks,
                 "controller_rx_rejected": link.latest.rx_rejected if link.latest else None,
-                "controller_rx_replayed": link.latest.rx_replayed if link.latest else None}
+                "controller_rx_replayed": link.latest.rx_replayed if link.latest else None,
+                "controller_rx_nonce": link.latest.rx_nonce if link.latest else None}
     lat = np.array(streamer.lateness)
     res = DriveResult(code, reason, str(log.path), traj_start, streamer.sent, lat, link.n_telemetry, counters,
                       clock.now() - wall0, clock.cpu() - cpu0, end.state, end.home_distance_m, end.text,

@@ -115,7 +115,7 @@ def watchdog_trials(transport, geometry, n: int, valid: float = 0.125, speed: fl
     T = 1.0 / rate
     out, spoiled, why = [], 0, ""
     try:
-        _await(link, lambda m: True, 2.0, "no telemetry")
+        link.open_session(2.0)
         k = 0
         while len(out) < n:
             if spoiled > n:

@@ -1,10 +1,15 @@
 """The tiltmpc serial protocol: pure functions over bytes (no I/O, no clocks).
 
-Wire format (drivers/PROTOCOL.md is the normative text)::
+Wire format, protocol version 2 (drivers/PROTOCOL.md is the normative text)::
 
     frame   = COBS(body || crc16_be(body)) || 0x00
     body    = header || payload            (little-endian)
-    header  = version u8 | type u8 | flags u8 | reserved u8 | seq u32 | timestamp_us u32   (12 bytes)
+    header  = version u8 | type u8 | flags u8 | reserved u8 | seq u32 | timestamp_us u32 | nonce u32
+              (16 bytes; version 1, which a v2 controller answers with a NAK, had no nonce: 12 bytes)
+
+The nonce is the controller's session nonce (:class:`Nonces`): drawn at power-up and at every
+accepted session reset, carried by every controller frame and echoed by every host frame, so a
+recorded session cannot be replayed into a later one.
 
 CRC-16/CCITT-FALSE (poly 0x1021, init 0xFFFF) = ``binascii.crc_hqx(body, 0xFFFF)``,
 check value 0x29B1 for b"123456789".  Lengths are sent in micrometres, velocities
@@ -21,11 +26,15 @@ import numpy as np
 
 from tiltmpc.errors import TiltMpcError
 
-VERSION = 1
-HEADER = struct.Struct("<BBBBII")    # version, type, flags, reserved, seq, timestamp_us
+VERSION = 2
+HEADERS = {1: struct.Struct("<BBBBII"),      # version, type, flags, reserved, seq, timestamp_us
+           2: struct.Struct("<BBBBIII")}     # ... and nonce
+HEADER = HEADERS[VERSION]
+MIN_BODY = HEADERS[1].size   # the shortest header of any version: its common fields are readable [bytes]
 CRC_LEN = 2
-MAX_BODY = 128           # longest body any message has (telemetry: 12 + 68) with margin [bytes]
-MAX_FRAME = MAX_BODY + CRC_LEN + MAX_BODY // 254 + 2   # longest COBS frame incl. delimiter [bytes]
+MAX_BODY = HEADER.size + 68  # the longest body of any message: a TELEMETRY (16 + 68 bytes)
+MAX_FRAME = MAX_BODY + CRC_LEN + 1   # longest COBS frame without its 0x00 delimiter (87; 88 on the wire)
+M32 = 0xFFFFFFFF
 
 # message types (host -> controller < 0x80 <= controller -> host)
 SETPOINT, COMMAND, HEARTBEAT = 0x01, 0x02, 0x03
@@ -52,19 +61,20 @@ STATES = ("boot", "idle", "homing", "ready", "running", "fault", "estop", "parki
 F_WATCHDOG, F_ENDSTOP, F_TRACKING, F_SETPOINT, F_COMMS, F_DRIVE, F_ESTOP = (1 << i for i in range(7))
 FAULT_NAMES = ("watchdog", "endstop", "tracking", "setpoint", "comms", "drive", "estop")
 
-# NAK reasons
-NAK_BAD_STATE, NAK_OUT_OF_STROKE, NAK_OVERSPEED, NAK_BAD_VALUE, NAK_UNKNOWN = 1, 2, 3, 4, 5
+# NAK reasons (6: sent as a version-1 frame, to a version-1 host)
+NAK_BAD_STATE, NAK_OUT_OF_STROKE, NAK_OVERSPEED, NAK_BAD_VALUE, NAK_UNKNOWN, NAK_VERSION = 1, 2, 3, 4, 5, 6
 NAK_REASONS = {NAK_BAD_STATE: "bad_state", NAK_OUT_OF_STROKE: "out_of_stroke",
-               NAK_OVERSPEED: "overspeed", NAK_BAD_VALUE: "bad_value", NAK_UNKNOWN: "unknown_type"}
+               NAK_OVERSPEED: "overspeed", NAK_BAD_VALUE: "bad_value", NAK_UNKNOWN: "unknown_type",
+               NAK_VERSION: "version"}
 
 _SETPOINT = struct.Struct("<II6i6i")       # period_us, valid_us, velocity[6] um/s, target[6] um
 _COMMAND = struct.Struct("<B3x")
-_TELEMETRY = struct.Struct("<BBHIHH6i6i3hxx")   # state, pad, faults, last_seq, rx_rejected,
-#                                              rx_replayed, position[6] um, velocity[6] um/s, accel[3] mg
+_TELEMETRY = struct.Struct("<BBHIHH6i6i3hH")   # state, pad, faults, last_seq, rx_rejected,
+#                                   rx_replayed, position[6] um, velocity[6] um/s, accel[3] mg, rx_nonce
 _ACK = struct.Struct("<IB3x")              # acked seq, acked type
 _NAK = struct.Struct("<IBB2x")             # refused seq, refused type, reason
 # (offset, length) of the pad bytes of each payload: they must be zero on the wire
-_PADS = {COMMAND: ((1, 3),), TELEMETRY: ((1, 1), (66, 2)), ACK: ((5, 3),), NAK: ((6, 2),)}
+_PADS = {COMMAND: ((1, 3),), TELEMETRY: ((1, 1),), ACK: ((5, 3),), NAK: ((6, 2),)}
 PAYLOADS = {SETPOINT: _SETPOINT, COMMAND: _COMMAND, HEARTBEAT: struct.Struct(""),
             TELEMETRY: _TELEMETRY, ACK: _ACK, NAK: _NAK}
 UM = 1e-6                                  # [m] per wire unit of length
@@ -73,15 +83,22 @@ _I32 = 2 ** 31 - 1
 
 
 class ProtocolError(TiltMpcError, ValueError):
-    """A frame or message is malformed; ``reason`` is one of REJECT_REASONS."""
+    """A frame or message is malformed; ``reason`` is one of REJECT_REASONS.  A ``version``
+    rejection of a frame with a good CRC carries ``header`` = (version, type, seq) of its common
+    header fields (what a controller needs to NAK a version-1 host)."""
 
-    def __init__(self, message: str, reason: str):
+    def __init__(self, message: str, reason: str, header: tuple | None = None):
         super().__init__(message)
         self.reason = reason
+        self.header = header
+
+
+class ProtocolVersionError(TiltMpcError, RuntimeError):
+    """The other side speaks another protocol version (e.g. a version-1 controller)."""
 
 
 REJECT_REASONS = ("cobs", "length", "crc", "version", "reserved", "type", "overlong")
-ADMIT_REASONS = ("direction", "replay")    # rejections of a well-formed frame by the receiver
+ADMIT_REASONS = ("direction", "nonce", "replay")    # rejections of a well-formed frame by the receiver
 
 
 # --------------------------------------------------------------------------------------
@@ -115,6 +132,7 @@ class Telemetry:
     positions: tuple       # [m]
     velocities: tuple      # [m/s]
     accel: tuple           # specific force at the head, seat frame (x fwd, y left, z up) [m/s^2]
+    rx_nonce: int = 0      # host frames rejected for a stale or wrong session nonce (part of rx_rejected)
 
 
 @dataclass(frozen=True)
@@ -140,6 +158,7 @@ class Frame:
     timestamp_us: int
     message: object
     version: int = VERSION
+    nonce: int = 0         # the controller's session nonce (version 2)
 
 
 _TYPE_OF = {Setpoint: SETPOINT, Command: COMMAND, Heartbeat: HEARTBEAT, Telemetry: TELEMETRY,
@@ -174,7 +193,8 @@ def _payload(msg) -> bytes:
                                min(msg.rx_rejected, 0xFFFF), min(msg.rx_replayed, 0xFFFF),
                                *_ints(msg.positions, UM, "positions [m]"),
                                *_ints(msg.velocities, UM, "velocities [m/s]"),
-                               *_ints(np.clip(msg.accel, -32.767, 32.767), MG, "accel [m/s^2]", -32767, 32767))
+                               *_ints(np.clip(msg.accel, -32.767, 32.767), MG, "accel [m/s^2]", -32767, 32767),
+                               min(msg.rx_nonce, 0xFFFF))
     if isinstance(msg, Ack):
         return _ACK.pack(msg.seq, msg.type)
     if isinstance(msg, Nak):
@@ -194,7 +214,7 @@ def _message(mtype: int, payload: bytes):
     if mtype == TELEMETRY:
         return Telemetry(state=f[0], faults=f[2], last_seq=f[3], rx_rejected=f[4], rx_replayed=f[5],
                          positions=tuple(x * UM for x in f[6:12]), velocities=tuple(x * UM for x in f[12:18]),
-                         accel=tuple(x * MG for x in f[18:21]))
+                         accel=tuple(x * MG for x in f[18:21]), rx_nonce=f[21])
     if mtype == ACK:
         return Ack(f[0], f[1])
     return Nak(f[0], f[1], f[2])
@@ -248,45 +268,64 @@ def cobs_decode(data: bytes) -> bytes:
     return bytes(out)
 
 
-def encode(msg, seq: int, timestamp_us: int = 0, flags: int = 0) -> bytes:
-    """One message -> one complete frame including the trailing 0x00 delimiter."""
+def encode(msg, seq: int, timestamp_us: int = 0, flags: int = 0, nonce: int = 0, version: int = VERSION) -> bytes:
+    """One message -> one complete frame including the trailing 0x00 delimiter.  ``version`` 1
+    (no nonce) only to answer a version-1 host (:func:`version_nak`) or to play one in tests."""
     mtype = _TYPE_OF.get(type(msg))
     if mtype is None:
         raise ProtocolError(f"cannot encode {type(msg).__name__}", "type")
-    body = HEADER.pack(VERSION, mtype, flags & 0xFF, 0, seq & 0xFFFFFFFF, timestamp_us & 0xFFFFFFFF) + _payload(msg)
+    head = (version, mtype, flags & 0xFF, 0, seq & M32, timestamp_us & M32) + ((nonce & M32,) if version >= 2 else ())
+    body = HEADERS[version].pack(*head) + _payload(msg)
     return cobs_encode(body + crc16(body).to_bytes(2, "big")) + b"\x00"
 
 
-def decode(frame: bytes) -> Frame:
+def version_nak(fr_header: tuple, seq: int, timestamp_us: int) -> bytes:
+    """A controller's answer to a frame of another version: a version-1 NAK ``version`` of the
+    frame's (seq, type), which a version-1 host decodes (PROTOCOL.md §1.2)."""
+    _, mtype, their_seq = fr_header
+    return encode(Nak(their_seq, mtype, NAK_VERSION), seq, timestamp_us, version=1)
+
+
+def decode(frame: bytes, version: int = VERSION) -> Frame:
     """One frame (without its 0x00 delimiter) -> Frame; raises ProtocolError with a reason.
 
     Pure: the checks of PROTOCOL.md §1 steps 1-4, in that order.  A frame that passes is
     canonical (re-encoding it gives the same bytes): reserved header byte, unknown flag bits
-    and payload pad bytes are all zero."""
+    and payload pad bytes are all zero.  ``version`` is the one this receiver speaks."""
     if len(frame) > MAX_FRAME:
         raise ProtocolError(f"frame of {len(frame)} bytes exceeds {MAX_FRAME}", "overlong")
     raw = cobs_decode(frame)
-    if len(raw) < HEADER.size + CRC_LEN:
-        raise ProtocolError(f"frame body of {len(raw)} bytes is shorter than header + CRC "
-                            f"({HEADER.size + CRC_LEN})", "length")
+    if len(raw) < MIN_BODY + CRC_LEN:
+        raise ProtocolError(f"frame body of {len(raw)} bytes is shorter than the shortest header + CRC "
+                            f"({MIN_BODY + CRC_LEN})", "length")
     body, crc = raw[:-CRC_LEN], int.from_bytes(raw[-CRC_LEN:], "big")
     if crc16(body) != crc:
         raise ProtocolError(f"CRC 0x{crc:04X} != computed 0x{crc16(body):04X}", "crc")
-    version, mtype, flags, reserved, seq, ts = HEADER.unpack_from(body)
-    if version != VERSION:
-        raise ProtocolError(f"protocol version {version} is not {VERSION}", "version")
+    if body[0] != version:
+        raise ProtocolError(f"protocol version {body[0]} is not {version}", "version",
+                            (body[0], body[1], int.from_bytes(body[4:8], "little")))
+    head = HEADERS[version]
+    if len(body) < head.size:
+        raise ProtocolError(f"frame body of {len(body)} bytes is shorter than the version-{version} header "
+                            f"({head.size})", "length")
+    _, mtype, flags, reserved, seq, ts, *nonce = head.unpack_from(body)
     if reserved or flags & ~KNOWN_FLAGS:
         raise ProtocolError(f"reserved header byte 0x{reserved:02X} / flags 0x{flags:02X} carry bits that "
                             f"must be zero (known flags 0x{KNOWN_FLAGS:02X})", "reserved")
     if mtype not in PAYLOADS:
         raise ProtocolError(f"unknown message type 0x{mtype:02X}", "type")
-    payload = body[HEADER.size:]
+    payload = body[head.size:]
     if len(payload) != PAYLOADS[mtype].size:
         raise ProtocolError(f"type 0x{mtype:02X} payload is {len(payload)} bytes, expected "
                             f"{PAYLOADS[mtype].size}", "length")
     if any(payload[i:i + n] != bytes(n) for i, n in _PADS.get(mtype, ())):
         raise ProtocolError(f"type 0x{mtype:02X} pad bytes must be zero", "reserved")
-    return Frame(mtype, flags, seq, ts, _message(mtype, payload), version)
+    return Frame(mtype, flags, seq, ts, _message(mtype, payload), version, nonce[0] if nonce else 0)
+
+
+def payload_bytes(frame: bytes) -> bytes:
+    """The payload of a well-formed version-2 frame (delimiter stripped), as on the wire."""
+    return cobs_decode(frame)[HEADER.size:-CRC_LEN]
 
 
 def is_estop(fr: Frame) -> bool:
@@ -298,21 +337,26 @@ class Admission:
     """What a receiver does with one well-formed frame (:func:`admit`)."""
 
     act: bool                # act on the frame
-    reason: str | None       # rejection reason ("direction" | "replay") when not acted on
+    reason: str | None       # rejection reason ("direction" | "nonce" | "replay") when not acted on
     last_seq: int | None     # the sequence baseline after this frame
     lost: int = 0            # frames skipped by this one's sequence number
     reset: bool = False      # an earlier numbering was restarted by this frame
     unsequenced: bool = False  # acted on outside the sequence rule (an ESTOP), baseline unchanged
+    restart: bool = False    # a session reset was accepted: the controller draws a new nonce
 
 
-def admit(fr: Frame, accepts: frozenset, last_seq: int | None, reset_allowed: bool) -> Admission:
-    """The receiver's decision on a decoded frame (PROTOCOL.md §1 steps 5-6); pure.
+def admit(fr: Frame, accepts: frozenset, last_seq: int | None, reset_allowed: bool,
+          nonce: int | None = None) -> Admission:
+    """The receiver's decision on a decoded frame (PROTOCOL.md §1 steps 5-7); pure.
 
-    A rejected frame returns ``last_seq`` unchanged: no rejected frame moves the baseline.
-    An ESTOP that fails only the sequence rule is still acted on (stopping is always safe),
-    without moving the baseline."""
+    ``nonce``: the session nonce a controller requires (None on a host: not checked).  A
+    rejected frame returns ``last_seq`` unchanged: no rejected frame moves the baseline.  An
+    ESTOP with the current nonce that fails only the sequence rule is still acted on (stopping
+    is always safe), without moving the baseline; one with a stale nonce is not."""
     if fr.type not in accepts:
         return Admission(False, "direction", last_seq)
+    if nonce is not None and fr.nonce != nonce:
+        return Admission(False, "nonce", last_seq)
     restart = bool(fr.flags & FLAG_SEQ_RESET) and reset_allowed
     base = None if restart else last_seq
     if base is not None and fr.seq <= base:
@@ -320,7 +364,7 @@ def admit(fr: Frame, accepts: frozenset, last_seq: int | None, reset_allowed: bo
             return Admission(True, None, last_seq, unsequenced=True)
         return Admission(False, "replay", last_seq)
     return Admission(True, None, fr.seq, 0 if base is None else fr.seq - base - 1,
-                     reset=restart and last_seq is not None)
+                     reset=restart and last_seq is not None, restart=restart)
 
 
 @dataclass
@@ -328,13 +372,17 @@ class Decoder:
     """Streaming receiver: bytes in, admitted frames out; counts every rejection.
 
     ``accepts`` is the set of types of the other side (FROM_HOST on a controller,
-    FROM_CONTROLLER on a host).  :meth:`chunks` does the framing only; :meth:`admit` decodes
-    and judges one frame and is the only method that changes the baseline ``last_seq`` -
-    and only for a frame it accepts.  Gaps are counted as ``lost``; ESTOPs acted on outside
-    the sequence rule as ``unsequenced``.
+    FROM_CONTROLLER on a host).  A controller's receiver has ``nonces``: frames must echo the
+    current one, and an accepted session reset draws the next.  :meth:`chunks` does the framing
+    only; :meth:`admit` decodes and judges one frame and is the only method that changes the
+    baseline ``last_seq`` or the nonce - and only for a frame it accepts.  Gaps are counted as
+    ``lost``; ESTOPs acted on outside the sequence rule as ``unsequenced``.  ``last_error`` /
+    ``last_admission`` describe the last frame judged; ``foreign_version`` is the version of the
+    last authentic (good CRC) frame of another protocol version.
     """
 
     accepts: frozenset
+    nonces: object = None    # a drivers.nonce.Nonces (current, advance()) on a controller
     buffer: bytearray = field(default_factory=bytearray)
     last_seq: int | None = None
     accepted: int = 0
@@ -342,10 +390,17 @@ class Decoder:
     rejected: dict = field(default_factory=lambda: {r: 0 for r in (*REJECT_REASONS, *ADMIT_REASONS)})
     resets: int = 0
     unsequenced: int = 0
+    last_error: ProtocolError | None = None
+    last_admission: Admission | None = None
+    foreign_version: int | None = None
 
     @property
     def rejected_total(self) -> int:
         return sum(self.rejected.values())
+
+    @property
+    def nonce(self) -> int | None:
+        return None if self.nonces is None else self.nonces.current
 
     def chunks(self, data: bytes) -> list[bytes]:
         """Complete frames (delimiter stripped) found after adding ``data`` to the buffer."""
@@ -365,12 +420,16 @@ class Decoder:
 
     def admit(self, chunk: bytes, reset_allowed: bool = True) -> Frame | None:
         """Decode and judge one frame; the Frame if it is to be acted on, else None (counted)."""
+        self.last_error = self.last_admission = None
         try:
             fr = decode(chunk)
         except ProtocolError as exc:
             self.rejected[exc.reason] += 1
+            self.last_error = exc
+            if exc.header is not None:
+                self.foreign_version = exc.header[0]
             return None
-        a = admit(fr, self.accepts, self.last_seq, reset_allowed)
+        a = self.last_admission = admit(fr, self.accepts, self.last_seq, reset_allowed, self.nonce)
         if not a.act:
             self.rejected[a.reason] += 1
             return None
@@ -379,6 +438,8 @@ class Decoder:
         self.lost += a.lost
         self.resets += a.reset
         self.unsequenced += a.unsequenced
+        if a.restart and self.nonces is not None:
+            self.nonces.advance()
         return fr
 
     def feed(self, data: bytes, reset_allowed: bool = True) -> list[Frame]:

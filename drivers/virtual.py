@@ -32,6 +32,7 @@ from tiltmpc.cue import G
 from tiltmpc.geometry import PlatformGeometry, load_platform
 
 from . import protocol as p
+from .nonce import Nonces, boot_key, next_boot_counter, os_entropy
 from .endpoints import PtyEndpoint, TcpEndpoint   # the I/O side of serve() (re-exported)
 
 
@@ -58,6 +59,8 @@ class VirtualConfig:
     watchdog_max: float = 0.15      # [s] cap on a setpoint's validity in RUNNING
     park_margin: float = 0.005      # [m] park length above leg_min
     start_at_home: bool = False     # power up at home instead of parked (saves homing time)
+    boot_file: str | None = None    # boot counter file (None: counted in this process' memory)
+    entropy: int | None = None      # entropy sample of the session nonces (None: the OS random source)
 
 
 class Controller:
@@ -82,7 +85,9 @@ class Controller:
         self.steps = 0
         self.last_rx = 0.0                    # time of the last valid frame
         self.enabled_at = 0.0
-        self.dec = p.Decoder(p.FROM_HOST)
+        entropy = os_entropy() if config.entropy is None else config.entropy
+        self.dec = p.Decoder(p.FROM_HOST, nonces=Nonces(boot_key(next_boot_counter(config.boot_file), entropy)))
+        self._version_nak_at = -config.telemetry_every   # physics step of the last version NAK
         self._ref: tuple | None = None        # (host timestamp_us, our time) of the least-delayed frame
         self.seq = 0
         self.rng = np.random.default_rng(config.accel.seed)
@@ -93,10 +98,26 @@ class Controller:
         self.lo, self.hi = g.leg_min, g.leg_max
         self.vmax = g.max_leg_speed
 
+    @property
+    def nonce(self) -> int:
+        """The current session nonce (every host frame must echo it; in every frame sent)."""
+        return self.dec.nonce
+
     # -- frames ---------------------------------------------------------------------------
     def _send(self, msg) -> bytes:
         self.seq += 1
-        return p.encode(msg, self.seq, int(self.t * 1e6), p.FLAG_SEQ_RESET if self.seq == 1 else 0)
+        return p.encode(msg, self.seq, int(self.t * 1e6), p.FLAG_SEQ_RESET if self.seq == 1 else 0, self.nonce)
+
+    def _version_nak(self) -> bytes:
+        """A version-1 NAK to an authentic frame of a version-1 host, at most one per telemetry
+        period (a flood of them must not crowd out the telemetry)."""
+        err = self.dec.last_error
+        if err is None or err.header is None or err.header[0] != 1 or err.header[1] not in p.FROM_HOST \
+                or self.steps - self._version_nak_at < self.cfg.telemetry_every:
+            return b""
+        self._version_nak_at = self.steps
+        self.seq += 1
+        return p.version_nak(err.header, self.seq, int(self.t * 1e6))
 
     def _event(self, text: str) -> None:
         self.events.append((round(self.t, 4), text))
@@ -154,10 +175,11 @@ class Controller:
         """Judge and act on one frame at the current time; the reply bytes."""
         fr = self.dec.admit(chunk, reset_allowed=self.state not in (p.RUNNING, p.HOMING, p.PARKING))
         if fr is None:
-            return b""
+            return self._version_nak()
         self.last_rx = self.t
+        restart = self.dec.last_admission.restart      # the new nonce goes out in the reply
         if fr.type == p.HEARTBEAT:
-            return b""
+            return self._send(p.Ack(fr.seq, fr.type)) if restart else b""
         if fr.type == p.COMMAND:
             reason = self._command(fr.message.command)
         else:
@@ -311,7 +333,7 @@ class Controller:
                     state=self.state, faults=self.faults, last_seq=self.dec.last_seq or 0,
                     rx_rejected=self.dec.rejected_total - self.dec.rejected["replay"],
                     rx_replayed=self.dec.rejected["replay"], positions=tuple(self.L),
-                    velocities=tuple(self.v), accel=tuple(acc)))
+                    velocities=tuple(self.v), accel=tuple(acc), rx_nonce=self.dec.rejected["nonce"]))
         return bytes(out)
 
 
@@ -384,6 +406,8 @@ def add_arguments(ap) -> None:
     ap.add_argument("--seed", type=int, default=0, help="accelerometer noise seed")
     ap.add_argument("--noise-free", action="store_true", help="ideal accelerometer: no noise, no quantisation")
     ap.add_argument("--duration", type=float, default=None, help="stop after this many seconds")
+    ap.add_argument("--boot-file", default=None, metavar="FILE",
+                    help="boot counter of the session nonces, kept across restarts (default: in memory)")
     ap.add_argument("--parent-pid", type=int, default=None, metavar="PID",
                     help="exit as soon as process PID is no longer the parent (it died, even by kill -9)")
 
@@ -391,7 +415,8 @@ def add_arguments(ap) -> None:
 def run_from_args(args) -> int:
     accel = AccelerometerModel(noise_g=0.0, lsb_g=0.0) if getattr(args, "noise_free", False) \
         else AccelerometerModel(seed=args.seed)
-    cfg = VirtualConfig(geometry=load_platform(args.platform), accel=accel)
+    cfg = VirtualConfig(geometry=load_platform(args.platform), accel=accel,
+                        boot_file=getattr(args, "boot_file", None))
     ep = TcpEndpoint(port=args.tcp) if args.tcp is not None else PtyEndpoint()
     print(ep.path, flush=True)
     try:

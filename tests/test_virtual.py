@@ -21,6 +21,7 @@ class Host:
 
     def __init__(self, ctrl):
         self.c, self.seq, self.now = ctrl, 0, 0.0
+        self.nonce = 0                  # the session nonce, from the controller's frames
         self.dec = p.Decoder(p.FROM_CONTROLLER)
         self.raw = bytearray()          # every byte the controller sent
         self.telemetry: list = []       # (controller time, Telemetry)
@@ -28,13 +29,14 @@ class Host:
 
     def send(self, msg, raw=None):
         self.seq += 1
-        frame = raw if raw is not None else p.encode(msg, self.seq)
+        frame = raw if raw is not None else p.encode(msg, self.seq, nonce=self.nonce)
         self._take(self.c.receive(frame, self.now))
         return frame
 
     def _take(self, data):
         self.raw += data
         for fr in self.dec.feed(data):
+            self.nonce = fr.nonce
             if fr.type == p.TELEMETRY:
                 self.telemetry.append((fr.timestamp_us * 1e-6, fr.message))
             else:
@@ -136,10 +138,10 @@ def test_replayed_and_corrupted_frames_counted_not_acted_on():
     t_rx = c.sp[0]
     h.now += 0.05
     h.send(None, raw=f)                                     # replay: same seq
-    bad = bytearray(p.encode(p.Setpoint(velocities=(0.0,) * 6, targets=tuple(home - 0.01)), h.seq + 1))
-    bad[20] ^= 0x04
-    h.send(None, raw=bytes(bad))                            # corrupted
-    h.send(None, raw=p.encode(p.Heartbeat(), h.seq + 2)[:9] + b"\x00")   # truncated
+    bad = bytearray(p.encode(p.Setpoint(velocities=(0.0,) * 6, targets=tuple(home - 0.01)), h.seq + 1, nonce=c.nonce))
+    bad[20] ^= 0x04 if bad[20] != 0x04 else 0x08           # corrupted (into no zero byte: one frame)
+    h.send(None, raw=bytes(bad))
+    h.send(None, raw=p.encode(p.Heartbeat(), h.seq + 2, nonce=c.nonce)[:9] + b"\x00")   # truncated
     assert c.sp[0] == t_rx                                  # neither replaced the setpoint
     h.run(h.now + 0.1)
     tel = h.telemetry[-1][1]
@@ -207,9 +209,9 @@ def test_accelerometer_noise_quantisation_seeded():
 
 
 # -- rejected frames change nothing but the rejection counters (PROTOCOL.md §1) ------------
-def raw_frame(mtype, payload=b"", seq=1, flags=0, reserved=0, version=1, ts=0):
+def raw_frame(mtype, payload=b"", seq=1, flags=0, reserved=0, version=2, ts=0, nonce=0):
     """A frame built field by field (the encoder cannot make the malformed ones)."""
-    body = struct.pack("<BBBBII", version, mtype, flags, reserved, seq, ts) + payload
+    body = struct.pack("<BBBBIII", version, mtype, flags, reserved, seq, ts, nonce) + payload
     return p.cobs_encode(body + p.crc16(body).to_bytes(2, "big")) + b"\x00"
 
 
@@ -248,7 +250,7 @@ def test_crafted_high_seq_frames_in_idle_do_not_lock_the_host_out():
                raw_frame(p.HEARTBEAT, seq=0xFFFFFFF2, reserved=0x01),        # reserved byte set
                raw_frame(p.HEARTBEAT, seq=0xFFFFFFF3, flags=0x80),           # unknown flag bit
                raw_frame(p.COMMAND, bytes([p.CMD_HOME, 0, 0, 1]), seq=0xFFFFFFF4),   # pad byte set
-               raw_frame(p.HEARTBEAT, seq=0xFFFFFFF5, version=2),            # other version
+               raw_frame(p.HEARTBEAT, seq=0xFFFFFFF5, version=3),            # other version
                raw_frame(p.COMMAND, bytes([p.CMD_HOME]), seq=0xFFFFFFF6)]    # short payload
     base = snapshot(c)
     for f in crafted:
@@ -266,7 +268,7 @@ def test_reserved_bits_are_a_rejection_not_ignored():
     h.run(0.1)
     for kw in ({"reserved": 0x40}, {"flags": 0x02}, {"flags": p.FLAG_SEQ_RESET | 0x10}):
         h.seq += 1
-        c.receive(raw_frame(p.COMMAND, bytes([p.CMD_HOME, 0, 0, 0]), seq=h.seq, **kw), h.now)
+        c.receive(raw_frame(p.COMMAND, bytes([p.CMD_HOME, 0, 0, 0]), seq=h.seq, nonce=c.nonce, **kw), h.now)
         assert c.state == p.IDLE, kw                     # the HOME in it was not obeyed
     assert not h.replies
     h.send(p.Command(p.CMD_HOME))
@@ -277,12 +279,13 @@ def test_estop_is_honoured_whatever_its_sequence_number():
     c, h = ready_host()
     stream(h, GEOM.leg_lengths_tilt(np.linspace(0, 0.05, 8)))
     last = c.dec.last_seq
-    bad_crc = bytearray(p.encode(p.Command(p.CMD_ESTOP), 1))
+    bad_crc = bytearray(p.encode(p.Command(p.CMD_ESTOP), 1, nonce=c.nonce))
     bad_crc[-3] ^= 0x01
     c.receive(bytes(bad_crc), h.now)                     # not authentic: not acted on
-    c.receive(p.encode(p.Command(p.CMD_ESTOP), 1, flags=0x04), h.now)    # reserved flag: not authentic
-    assert c.state == p.RUNNING
-    c.receive(p.encode(p.Command(p.CMD_ESTOP), 1), h.now)   # seq 1 <= baseline: a "replay", yet an ESTOP
+    c.receive(p.encode(p.Command(p.CMD_ESTOP), 1, flags=0x04, nonce=c.nonce), h.now)   # reserved flag
+    c.receive(p.encode(p.Command(p.CMD_ESTOP), 1, nonce=c.nonce ^ 1), h.now)   # another session's nonce
+    assert c.state == p.RUNNING and c.dec.rejected["nonce"] == 1
+    c.receive(p.encode(p.Command(p.CMD_ESTOP), 1, nonce=c.nonce), h.now)   # seq 1 <= baseline: a "replay", yet an ESTOP
     assert c.state == p.ESTOP and np.all(c.v == 0) and c.dec.last_seq == last
     h.send(p.Command(p.CMD_CLEAR_FAULT))                 # the baseline did not move: host frames count
     assert c.state == p.IDLE
@@ -305,11 +308,11 @@ def test_frames_found_after_an_emulator_stall_are_taken_at_their_send_time():
     T = 0.05
     lengths = GEOM.leg_lengths_tilt(np.linspace(0, 0.03, 12))
 
-    def frame(k):
+    def frame(k, h=h):
         v = (lengths[k + 1] - lengths[k]) / T
         h.seq += 1
         return p.encode(p.Setpoint(velocities=tuple(v), targets=tuple(lengths[k + 1]), period=T, valid=2.5 * T),
-                        h.seq, int(h.now * 1e6))
+                        h.seq, int(h.now * 1e6), nonce=h.c.nonce)
 
     for k in range(4):                        # on time: the controller learns the host's clock offset
         c.receive(frame(k), h.now)
@@ -325,8 +328,110 @@ def test_frames_found_after_an_emulator_stall_are_taken_at_their_send_time():
     # the same bytes all taken at the resume instant would have faulted (what a hung firmware sees)
     c2, h2 = ready_host()
     for k in range(4):
-        c2.receive(frame(k), h2.now)
+        c2.receive(frame(k, h2), h2.now)
         h2.now += T
+    late = b"".join(frame(k, h2) for k in range(4, 8))
+    h2.now += 4 * T
     c2.receive(late, h2.now - T + 0.002)
     c2.advance_to(h2.now + 4 * T)
     assert c2.state == p.FAULT and c2.faults & p.F_WATCHDOG
+
+
+# -- protocol version 2: session nonces (PROTOCOL.md §1.1) ------------------------------------
+def open_session(h):
+    """A v2 session start: HEARTBEAT + SEQ_RESET echoing the nonce heard; the ACK brings the new one."""
+    old = h.nonce
+    h.seq += 1
+    frame = p.encode(p.Heartbeat(), h.seq, flags=p.FLAG_SEQ_RESET, nonce=old)
+    h._take(h.c.receive(frame, h.now))
+    assert h.replies[-1] == p.Ack(h.seq, p.HEARTBEAT) and h.nonce != old   # a fresh nonce for the session
+    return frame
+
+
+def recorded_session(c):
+    """Every byte a host sent for a session start that homed the controller (what a logger on the
+    line would have recorded)."""
+    h = Host(c)
+    h.run(0.1)
+    sent = bytearray(open_session(h))
+    sent += h.send(p.Command(p.CMD_HOME))
+    for k in range(40):                     # heartbeats while homing (the 500 ms link timer)
+        h.run(h.now + 0.1, heartbeat=False)
+        sent += h.send(p.Heartbeat())
+    assert c.state == p.READY
+    sent += h.send(p.Command(p.CMD_PARK))
+    h.run(h.now + 4.0, heartbeat=False)
+    assert c.state == p.IDLE
+    return bytes(sent), h
+
+
+def test_replayed_session_start_while_idle_is_rejected():
+    # PROTOCOL.md §1 (version 1's known limitation): a recorded session start replayed while the
+    # controller is idle was taken as a new session and its HOME obeyed; with the nonce it is not
+    c = Controller(VirtualConfig())
+    rec, h = recorded_session(c)
+    n_frames = rec.count(0)
+    for reopen in (False, True):           # as left by the recorded host, then after a new session
+        if reopen:
+            open_session(h)
+        before, resets, nonce = snapshot(c), c.dec.resets, c.nonce
+        h.now += 0.01
+        c.receive(rec, h.now)
+        assert snapshot(c) == before and c.state == p.IDLE       # nothing acted on: no HOME, no reset
+        assert c.dec.resets == resets and c.nonce == nonce
+        h.run(h.now + 0.05, heartbeat=False)
+    tel = h.telemetry[-1][1]
+    # the recorded reset carries a stale nonce; the frames after it the then-current one (stale after
+    # the new session) or an old seq: every frame rejected, none as a new session
+    assert tel.rx_nonce >= n_frames + 1 and tel.rx_replayed + tel.rx_nonce == 2 * n_frames
+
+
+def test_replayed_session_start_after_a_power_cycle_is_rejected(tmp_path):
+    # the boot counter (a file here, EEPROM on the AVR) makes the next power-up's nonces new even
+    # without an entropy source (entropy 0: the worst case)
+    cfg = VirtualConfig(boot_file=str(tmp_path / "boots"), entropy=0)
+    rec, _ = recorded_session(Controller(cfg))
+    c = Controller(cfg)                     # powered up again
+    assert (tmp_path / "boots").read_text().strip() == "2"
+    h = Host(c)
+    h.run(0.1)
+    before = snapshot(c)
+    c.receive(rec, h.now)
+    assert snapshot(c) == before and c.state == p.IDLE
+    h.run(h.now + 0.05, heartbeat=False)
+    assert h.telemetry[-1][1].rx_nonce == rec.count(0)      # every recorded frame: a stale nonce
+    open_session(h)                                         # the live host still gets in
+    h.send(p.Command(p.CMD_HOME))
+    assert c.state == p.HOMING
+
+
+def test_nonces_differ_per_session_and_power_up(tmp_path):
+    cfg = VirtualConfig(boot_file=str(tmp_path / "boots"), entropy=0)
+    seen = set()
+    for boot in range(3):
+        c = Controller(cfg)
+        h = Host(c)
+        h.run(0.1)
+        seen.add(h.nonce)
+        for _ in range(5):
+            open_session(h)
+            seen.add(h.nonce)
+    assert len(seen) == 18 and 0 not in seen
+
+
+def test_version_1_host_gets_a_version_nak():
+    c = Controller(VirtualConfig())
+    h = Host(c)
+    h.run(0.1)
+    before = snapshot(c)
+    v1 = p.encode(p.Command(p.CMD_HOME), 7, flags=p.FLAG_SEQ_RESET, version=1)     # a version-1 host's HOME
+    out = c.receive(v1, h.now)
+    assert snapshot(c) == before and c.state == p.IDLE
+    nak = p.decode(out.split(b"\x00")[0], version=1)          # what the version-1 host decodes
+    assert nak.version == 1 and nak.message == p.Nak(7, p.COMMAND, p.NAK_VERSION)
+    assert p.NAK_REASONS[nak.message.reason] == "version"
+    # at most one per telemetry period: a flood cannot crowd out the telemetry
+    assert c.receive(v1 * 20, h.now) == b""
+    h.run(h.now + 0.05, heartbeat=False)
+    assert c.receive(v1, h.now).count(0) == 1
+    assert c.dec.rejected["version"] == 22
