@@ -86,10 +86,12 @@ def measured_cue(log_path, traj_start: float, t0_traj: float, t_grid, axis: str 
     return np.interp(t_grid, host - traj_start + t0_traj, a)
 
 
-def start_virtual(seed: int = 0, platform: str | None = None, timeout: float = 10.0, noise_free: bool = False):
-    """Start ``python -m drivers.virtual`` on a pty; returns (process, device path)."""
+def start_virtual(seed: int = 0, platform: str | None = None, timeout: float = 10.0, noise_free: bool = False,
+                  extra: list[str] | None = None):
+    """Start ``python -m drivers.virtual`` on a pty (``extra``: more of its options); returns
+    (process, device path)."""
     cmd = [sys.executable, "-m", "drivers.virtual", "--seed", str(seed), "--parent-pid", str(os.getpid())]
-    cmd += ["--noise-free"] if noise_free else []
+    cmd += (["--noise-free"] if noise_free else []) + list(extra or [])
     if platform:
         cmd += ["--platform", platform]
     # its own session: a terminal Ctrl-C reaches the driver only, which then brings the platform

@@ -39,27 +39,45 @@ def test_c_unit_tests_pass_on_the_shared_vectors(c_tests):
     assert r.returncode == 0, r.stdout[-2000:] + r.stderr[-3000:]
     n_dec = int(r.stdout.split("decode vectors: ")[1].split()[0])
     n_str = int(r.stdout.split("stream vectors: ")[1].split()[0])
-    assert n_dec > 3000 and n_str > 200 and ", 0 failed" in r.stdout
+    n_non = int(r.stdout.split("nonce vectors: ")[1].split()[0])
+    assert n_dec > 3000 and n_str > 200 and n_non >= 20 and ", 0 failed" in r.stdout
+
+
+def test_shared_vectors_are_up_to_date_with_the_generator():
+    # one source of truth: the committed files are exactly what drivers/protocol.py gives now
+    sys.path.insert(0, str(fw.HERE / "tests"))
+    try:
+        import gen_vectors
+    finally:
+        sys.path.pop(0)
+    for name, text in gen_vectors.files().items():
+        assert (gen_vectors.HERE / name).read_text() == text, \
+            f"{name} is stale: run make -C drivers/firmware vectors and commit tests/vectors/"
 
 
 def test_c_encoded_frames_decode_in_python(c_tests):
     _, emit = c_tests
     enc = ctl = 0
     dec = p.Decoder(p.FROM_CONTROLLER)
+    v1 = 0
     for line in emit.read_text().splitlines():
         kind, hexframe, *f = line.split()
         raw = bytes.fromhex(hexframe)
         if kind == "enc":
-            fr = p.decode(raw[:-1])
-            assert raw[-1] == 0 and [fr.type, fr.flags, fr.seq, fr.timestamp_us] == [int(x) for x in f[:4]]
-            assert p.cobs_decode(raw[:-1])[12:-2].hex() == (f[4] if f[4] != "-" else "")
-            assert p.encode(fr.message, fr.seq, fr.timestamp_us, fr.flags) == raw    # same bytes both ways
+            version = int(f[0])
+            fr = p.decode(raw[:-1], version=version)            # version 1: the NAK a v1 host reads
+            assert raw[-1] == 0 and [fr.version, fr.type, fr.flags, fr.seq, fr.timestamp_us, fr.nonce] == \
+                [int(x) for x in f[:6]]
+            assert p.cobs_decode(raw[:-1])[p.HEADERS[version].size:-2].hex() == (f[6] if f[6] != "-" else "")
+            assert p.encode(fr.message, fr.seq, fr.timestamp_us, fr.flags, fr.nonce, version) == raw   # both ways
             enc += 1
+            v1 += version == 1
             continue
         v = [int(x) for x in f]
         frames = dec.feed(raw)
         tel = [x for x in frames if x.type == p.TELEMETRY]
         assert frames and dec.rejected_total == 0
+        assert frames[-1].nonce == v[21]                   # the controller's session nonce, in its header
         for t in tel:   # the controller's telemetry carries exactly the sensor values it was given
             m = t.message
             assert (m.state, m.faults, m.last_seq, m.rx_rejected, m.rx_replayed) == tuple(v[:5])
@@ -68,7 +86,7 @@ def test_c_encoded_frames_decode_in_python(c_tests):
             assert np.allclose(np.array(m.accel) / p.MG, v[17:20], atol=1e-3)
             assert t.timestamp_us == v[20]
         ctl += 1
-    assert enc == 200 and ctl >= 3 and dec.resets == 0 and dec.lost == 0
+    assert enc == 200 and v1 > 5 and ctl >= 3 and dec.resets == 0 and dec.lost == 0
 
 
 # -- real-time fault tests over a pty, against both controllers ------------------------------
@@ -90,23 +108,41 @@ def controller(request):
 
 
 class Session:
-    """A minimal real-time host: numbered frames, a reader thread, optional 10 Hz heartbeats."""
+    """A minimal real-time host: a protocol-2 session (PROTOCOL.md §1.1), numbered frames, a reader
+    thread, optional 10 Hz heartbeats; ``sent`` records every byte written (a logger on the line)."""
 
-    def __init__(self, dev):
+    def __init__(self, dev, open_session=True):
         self.tr = open_transport(dev)
         time.sleep(0.05)
         self.tr.port.reset_input_buffer()     # telemetry queued while no host was attached
         self.dec = p.Decoder(p.FROM_CONTROLLER)
-        self.seq, self.first = 0, True
-        self.frames, self.raw_in = [], bytearray()
+        self.seq, self.nonce, self.peer, self.reset_seq = 0, None, None, None
+        self.frames, self.raw_in, self.sent = [], bytearray(), bytearray()
         self.lock = threading.Lock()
         self.keepalive = True
         self.echo = False
         self._stop = threading.Event()
-        self.send(p.Heartbeat())              # the session start (SEQ_RESET): never replayed below
         self.threads = [threading.Thread(target=f, daemon=True) for f in (self._read, self._beat)]
         for t in self.threads:
             t.start()
+        if open_session:
+            self.open()
+
+    def open(self):
+        """The session start: a HEARTBEAT + SEQ_RESET echoing the nonce heard; its ACK brings the new one."""
+        end = time.monotonic() + 3.0
+        while self.peer is None and time.monotonic() < end:
+            time.sleep(0.005)
+        assert self.peer is not None, "no telemetry"
+        with self.lock:
+            self.seq += 1
+            self.reset_seq, self.nonce = self.seq, None
+            f = p.encode(p.Heartbeat(), self.seq, 0, p.FLAG_SEQ_RESET, self.peer)
+        self.write(f)
+        while self.nonce is None and time.monotonic() < end:
+            time.sleep(0.002)
+        assert self.nonce is not None and self.nonce != p.decode(f[:-1]).nonce, "session reset not ACKed"
+        return f
 
     def _read(self):
         while not self._stop.is_set():
@@ -117,11 +153,15 @@ class Session:
                 self.tr.write(data)
             with self.lock:
                 self.raw_in += data
-                self.frames += [(time.monotonic(), f) for f in self.dec.feed(data)]
+                for fr in self.dec.feed(data):
+                    self.frames.append((time.monotonic(), fr))
+                    self.peer = fr.nonce
+                    if fr.type == p.ACK and fr.message.seq == self.reset_seq and self.nonce is None:
+                        self.nonce = fr.nonce
 
     def _beat(self):
         while not self._stop.wait(0.1):
-            if self.keepalive:
+            if self.keepalive and self.nonce is not None:
                 self.send(p.Heartbeat())
 
     def frame(self, msg, seq=None, flags=0) -> bytes:
@@ -129,16 +169,16 @@ class Session:
             if seq is None:
                 self.seq += 1
                 seq = self.seq
-            flags |= p.FLAG_SEQ_RESET if self.first else 0
-            self.first = False
-            return p.encode(msg, seq, 0, flags)
+            return p.encode(msg, seq, 0, flags, self.nonce)
 
     def send(self, msg) -> bytes:
         f = self.frame(msg)
-        self.tr.write(f)
+        self.write(f)
         return f
 
     def write(self, raw: bytes):
+        with self.lock:
+            self.sent += raw
         self.tr.write(raw)
 
     def telemetry(self):
@@ -356,6 +396,126 @@ def test_blackout_in_ready_parks_then_idles(session):
     assert s.wait(lambda t: t.state == p.IDLE, 4.0)
     assert np.allclose(s.tel.positions, GEOM.leg_min + 0.005, atol=0.6e-3) and not any(s.tel.velocities)
     s.keepalive = True
+
+
+def _recorded_session(s):
+    """Bytes a logger on the line records while a live host homes the controller, then parks it."""
+    s.ready_at_home()
+    s.command(p.CMD_PARK)
+    assert s.wait(lambda t: t.state == p.IDLE, 5.0), s.tel
+    return bytes(s.sent)
+
+
+def _replay(dev, rec, reopen):
+    """A second host on the line (with ``reopen`` it first opens its own session, moving the nonce
+    on), writing the recording as is while the controller idles; telemetry before and after."""
+    s = Session(dev, open_session=reopen)
+    s.keepalive = False                          # only the replay speaks now (IDLE has no link timer)
+    try:
+        before = s.next_tel()
+        s.write(rec)
+        time.sleep(0.3)                          # a HOME obeyed would show HOMING within 10 ms
+        return before, s.next_tel()
+    finally:
+        s.close()
+
+
+@pytest.mark.parametrize("reopen", [False, True], ids=["same_session_left_idle", "after_a_new_session"])
+def test_replayed_session_start_while_idle_is_rejected(controller, reopen):
+    # PROTOCOL.md §1 (version 1's known limitation, found in review: a replayed HOME moved an idle
+    # controller): a recorded session start replayed while the controller idles is not a new session
+    kind, dev = controller
+    s = Session(dev)
+    try:
+        rec = _recorded_session(s)
+    finally:
+        s.close()
+    frames = rec.count(0)
+    before, after = _replay(dev, rec, reopen)
+    assert before.state == p.IDLE and after.state == p.IDLE, (kind, after)      # no HOMING, no reset
+    assert after.last_seq == before.last_seq and np.allclose(after.positions, before.positions, atol=0.6e-3)
+    n_nonce = after.rx_nonce - before.rx_nonce
+    n_replay = after.rx_replayed - before.rx_replayed
+    # the recorded reset carries a stale nonce; the rest the recorded session's nonce, stale too once
+    # a new session began, else old sequence numbers: every frame rejected
+    assert n_nonce + n_replay == frames and n_nonce >= (frames if reopen else 1), (kind, n_nonce, n_replay, frames)
+
+
+@pytest.mark.parametrize("kind", ["virtual", "host"])
+def test_replayed_session_start_after_a_power_cycle_is_rejected(tmp_path, kind):
+    # the boot counter kept across resets (--boot-file; EEPROM on the AVR) makes the nonces of the
+    # next power-up new: the recording is rejected as a whole
+    boots = tmp_path / "boots"
+
+    def power_up():
+        if kind == "virtual":
+            from drivers.run import start_virtual
+            return start_virtual(seed=5, extra=["--boot-file", str(boots)])
+        if fw.missing(kind):
+            pytest.skip(f"{kind} firmware: {fw.missing(kind)} missing")
+        return fw.start(kind, seed=5, extra=["--boot-file", str(boots)])
+
+    proc, dev = power_up()
+    try:
+        s = Session(dev)
+        s.ready_at_home()
+        rec = bytes(s.sent)
+        s.close()
+    finally:
+        proc.terminate()
+        proc.wait(5)
+    proc, dev = power_up()
+    try:
+        before, after = _replay(dev, rec, reopen=False)
+    finally:
+        proc.terminate()
+        proc.wait(5)
+    assert boots.read_text().strip() == "2"
+    assert after.state == p.IDLE and after.rx_nonce - before.rx_nonce == rec.count(0), after
+    assert after.last_seq == 0                                          # no frame ever accepted
+
+
+def test_version_1_host_gets_a_version_nak(controller):
+    kind, dev = controller
+    tr = open_transport(dev)
+    try:
+        tr.write(p.encode(p.Command(p.CMD_HOME), 1, 0, p.FLAG_SEQ_RESET, version=1))   # a v1 host's HOME
+        raw, end, nak = bytearray(), time.monotonic() + 1.0, None
+        while nak is None and time.monotonic() < end:
+            raw += tr.read()
+            for f in bytes(raw).split(b"\x00")[:-1]:
+                try:
+                    nak = p.decode(f, version=1)         # what a version-1 host decodes
+                except p.ProtocolError:
+                    continue
+        assert nak is not None and nak.message == p.Nak(1, p.COMMAND, p.NAK_VERSION), kind
+    finally:
+        tr.close()
+
+
+def test_driver_names_a_version_1_controller(tmp_path):
+    # a v2 host that hears only version-1 telemetry says so and stops (nothing is sent)
+    from drivers.driver import drive
+    from tiltmpc.setpoints import Setpoints
+
+    class V1Controller:
+        written = bytearray()
+
+        def read(self, n=4096):
+            time.sleep(0.01)
+            return p.encode(p.Telemetry(p.IDLE, 0, 0, 0, 0, (0.72,) * 6, (0.0,) * 6, (0, 0, 9.8)), 1, version=1)
+
+        def write(self, data):
+            self.written += data
+
+        def close(self):
+            pass
+
+    tr = V1Controller()
+    sp = Setpoints(np.arange(4) * 0.05, np.full((4, 6), HOME), np.zeros((4, 6)), 20.0, GEOM.name)
+    res = drive(tr, sp, GEOM, tmp_path / "log.jsonl")
+    assert res.exit_code == 1 and "controller speaks protocol version 1" in res.reason, res.reason
+    assert not tr.written
 
 
 # -- the host driver against the host firmware -----------------------------------------------

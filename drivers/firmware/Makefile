@@ -3,6 +3,7 @@
 #   avr    ATmega2560 ELF: build/avr/tiltmpc-fw.elf, size report (avr-size)
 #   sim    simavr harness: build/sim/tiltmpc-fw-sim (runs the AVR ELF, UART on a pty)
 #   test   C unit tests (build/test/test_core) against the shared vectors in tests/vectors/
+#   vectors  regenerate tests/vectors/ from drivers/protocol.py
 #   fuzz   libFuzzer + ASan + UBSan harness (clang): build/fuzz/fuzz_rx
 B        ?= build
 CC       ?= cc
@@ -11,7 +12,7 @@ WARN      = -std=c99 -Wall -Wextra -Wpedantic -Wshadow -Wconversion -Wno-sign-co
 CORE      = core/tm_proto.c core/tm_ctrl.c
 CORE_H    = core/tm_proto.h core/tm_ctrl.h
 
-.PHONY: all host avr sim test fuzz clean
+.PHONY: all host avr sim test vectors fuzz fuzz-bench clean
 all: host test
 
 host: $(B)/host/tiltmpc-fw-host
@@ -20,11 +21,13 @@ $(B)/host/tiltmpc-fw-host: $(CORE) $(CORE_H) hal/host/main.c sim/plant.c sim/pla
 	$(CC) $(CFLAGS) $(WARN) -Wno-conversion -o $@ $(CORE) hal/host/main.c sim/plant.c sim/pty.c -lm
 
 PYTHON   ?= $(firstword $(abspath $(wildcard ../../.venv/bin/python)) python3)
-# vectors are generated from drivers/protocol.py at every run (one source of truth); the C
-# side's own frames go to $(B)/emit.txt for the Python decoder (tests/test_firmware.py)
+# the shared vectors in tests/vectors/ are generated from drivers/protocol.py (make vectors;
+# tests/test_firmware.py checks they are up to date); the C side's own frames go to
+# $(B)/emit.txt for the Python decoder (tests/test_firmware.py)
 test: $(B)/test/test_core
-	cd ../.. && $(PYTHON) drivers/firmware/tests/gen_vectors.py drivers/firmware/$(B)/vectors
-	$(B)/test/test_core $(B)/vectors --emit $(B)/emit.txt
+	$(B)/test/test_core tests/vectors --emit $(B)/emit.txt
+vectors:
+	cd ../.. && $(PYTHON) drivers/firmware/tests/gen_vectors.py
 $(B)/test/test_core: $(CORE) $(CORE_H) tests/test_core.c
 	@mkdir -p $(dir $@)
 	$(CC) $(CFLAGS) $(WARN) -fsanitize=address,undefined -fno-sanitize-recover=all -o $@ $(CORE) tests/test_core.c

@@ -36,17 +36,19 @@ static bool ring_put(tm_ring *r, const uint8_t *d, uint8_t n)
 }
 
 /* ---------------------------------------------------------------- sending */
-static void send(tm_ctrl *c, uint8_t type, const uint8_t *pl, uint8_t n)
+static void send_v(tm_ctrl *c, uint8_t version, uint8_t type, const uint8_t *pl, uint8_t n)
 {
-    uint8_t frame[TM_MAX_FRAME];
+    uint8_t frame[TM_MAX_WIRE];
     uint32_t seq = c->tx_seq + 1;
-    size_t m = tm_encode(type, seq == 1 ? TM_FLAG_SEQ_RESET : 0, seq, c->now_us, pl, n, frame);
+    size_t m = tm_encode(version, type, seq == 1 ? TM_FLAG_SEQ_RESET : 0, seq, c->now_us, c->nonce, pl, n, frame);
     if (m == 0 || !ring_put(&c->tx, frame, (uint8_t)m)) {
         c->tx_dropped++;                    /* link slower than the telemetry: drop whole frames */
         return;
     }
     c->tx_seq = seq;
 }
+
+static void send(tm_ctrl *c, uint8_t type, const uint8_t *pl, uint8_t n) { send_v(c, TM_VERSION, type, pl, n); }
 
 static void reply(tm_ctrl *c, uint32_t seq, uint8_t type, uint8_t reason)
 {
@@ -82,6 +84,7 @@ static void telemetry(tm_ctrl *c)
     }
     for (int i = 0; i < 3; i++)
         tm_put_u16(pl + 60 + 2 * i, (uint16_t)c->last->accel_mg[i]);
+    tm_put_u16(pl + 66, sat16(c->rejected[TM_REJ_NONCE]));
     send(c, TM_TELEMETRY, pl, TM_PL_TELEMETRY);
 }
 
@@ -219,15 +222,46 @@ static bool is_estop(const tm_frame *fr)
     return fr->type == TM_COMMAND && fr->payload[0] == TM_CMD_ESTOP;
 }
 
+static uint32_t draw_nonce(tm_ctrl *c)
+{
+    uint32_t n;
+    while ((n = tm_mix32(c->boot_key + c->session_k)) == 0)
+        c->session_k++;                      /* 0 is never a nonce */
+    return n;
+}
+
+/* an authentic frame of a version-1 host: a version-1 NAK "version", at most one per telemetry
+ * period (a flood must not crowd the telemetry out of the output ring) */
+static void version_nak(tm_ctrl *c, const tm_frame *fr)
+{
+    if (fr->version != 1 || fr->type >= 0x80 ||
+        (c->v1_nak_sent && c->ticks - c->v1_nak_tick < c->cfg.telemetry_every))
+        return;
+    uint8_t pl[8] = {0};
+    tm_put_u32(pl, fr->seq);
+    pl[4] = fr->type;
+    pl[5] = TM_NAK_VERSION;
+    c->v1_nak_sent = true;
+    c->v1_nak_tick = c->ticks;
+    send_v(c, 1, TM_NAK, pl, 8);
+}
+
 /* The rejection rule: every check (framing, CRC, version, direction, length, reserved bytes,
- * sequence) passes before anything but a rejection counter changes.  The one exception is
- * an authentic ESTOP (it passed every check but the sequence): stopping is always honoured. */
+ * session nonce, sequence) passes before anything but a rejection counter changes (a version-1
+ * frame gets its NAK, nothing else).  The one exception is an authentic ESTOP of this session
+ * (it passed every check but the sequence): stopping is always honoured. */
 static void on_frame(tm_ctrl *c, const uint8_t *cobs, uint8_t n)
 {
     tm_frame fr;
     tm_reason r = tm_decode(cobs, n, c->scratch, TM_DIR_TO_CONTROLLER, &fr);
     if (r != TM_OK) {
         c->rejected[r]++;
+        if (r == TM_REJ_VERSION)
+            version_nak(c, &fr);
+        return;
+    }
+    if (fr.nonce != c->nonce) {              /* another session's frame: a replay or a stale host */
+        c->rejected[TM_REJ_NONCE]++;
         return;
     }
     bool reset = (fr.flags & TM_FLAG_SEQ_RESET) && !moving(c->state);
@@ -249,12 +283,18 @@ static void on_frame(tm_ctrl *c, const uint8_t *cobs, uint8_t n)
     c->last_seq = fr.seq;
     c->accepted++;
     c->last_rx_us = c->now_us;
+    if (reset) {                             /* a new session: a new nonce, sent in the reply */
+        c->session_k++;
+        c->nonce = draw_nonce(c);
+    }
     if (fr.type == TM_COMMAND) {
         reply(c, fr.seq, fr.type, command(c, fr.payload[0]));
     } else if (fr.type == TM_SETPOINT) {
         uint8_t why = setpoint(c, fr.payload);
         if (why)
             reply(c, fr.seq, fr.type, why);   /* accepted setpoints: TELEMETRY.last_seq acknowledges */
+    } else if (reset) {
+        reply(c, fr.seq, fr.type, 0);         /* a session reset is always answered */
     }
 }
 
@@ -390,7 +430,7 @@ void tm_ctrl_tick(tm_ctrl *c, const tm_sensors *s, uint32_t now_us, tm_drive *ou
         out->u_um_s[i] = on ? clip(u[i], c->cfg.vmax_um_s) : 0;
 }
 
-void tm_ctrl_init(tm_ctrl *c, const tm_config *cfg, uint32_t now_us)
+void tm_ctrl_init(tm_ctrl *c, const tm_config *cfg, uint32_t now_us, uint32_t boot_key)
 {
     uint8_t *p = (uint8_t *)c;
     for (unsigned i = 0; i < sizeof *c; i++)
@@ -400,4 +440,6 @@ void tm_ctrl_init(tm_ctrl *c, const tm_config *cfg, uint32_t now_us)
     c->last = &none;                     /* until the first tick */
     c->state = TM_BOOT;
     c->now_us = c->boot_at_us = c->last_rx_us = now_us;
+    c->boot_key = boot_key;
+    c->nonce = draw_nonce(c);
 }

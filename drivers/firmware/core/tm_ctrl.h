@@ -80,6 +80,10 @@ typedef struct {
     int32_t hold[TM_LEGS], goal[TM_LEGS];
     bool have_sp;
     tm_active_setpoint sp;
+    /* session (PROTOCOL.md 1.1): nonce = tm_mix32(boot_key + session_k), 0 skipped */
+    uint32_t boot_key, session_k, nonce;
+    uint32_t v1_nak_tick;            /* tick of the last version NAK (at most one per telemetry period) */
+    bool v1_nak_sent;
     /* receiver */
     uint8_t rx[TM_MAX_FRAME];
     uint8_t rx_len;
@@ -98,7 +102,8 @@ typedef struct {
 } tm_ctrl;
 
 void tm_config_defaults(tm_config *cfg);
-void tm_ctrl_init(tm_ctrl *c, const tm_config *cfg, uint32_t now_us);
+/* boot_key: tm_boot_key(boot counter, entropy) of this power-up (the HAL's) */
+void tm_ctrl_init(tm_ctrl *c, const tm_config *cfg, uint32_t now_us, uint32_t boot_key);
 /* one received byte at controller time now_us (frames are acted on at their delimiter) */
 void tm_ctrl_rx_byte(tm_ctrl *c, uint8_t byte, uint32_t now_us);
 /* one control tick at now_us with this tick's sensor readings -> the drive command; s must stay
@@ -115,7 +120,7 @@ static inline int tm_ring_pop(tm_ring *r)
     return b;
 }
 uint8_t tm_ring_used(const tm_ring *r);
-uint32_t tm_rejected_total(const tm_ctrl *c);   /* all reasons but replay */
+uint32_t tm_rejected_total(const tm_ctrl *c);   /* all reasons but replay (nonce included) */
 /* true when the next tm_ctrl_tick() sends TELEMETRY (the HAL closes its accelerometer mean) */
 static inline bool tm_ctrl_telemetry_next(const tm_ctrl *c) { return c->ticks && c->tel_phase == 0; }
 

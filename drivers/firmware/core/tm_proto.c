@@ -78,7 +78,7 @@ static int pads_zero(uint8_t type, const uint8_t *pl)
 {
     switch (type) {
     case TM_COMMAND: return (pl[1] | pl[2] | pl[3]) == 0;
-    case TM_TELEMETRY: return (pl[1] | pl[66] | pl[67]) == 0;
+    case TM_TELEMETRY: return pl[1] == 0;
     case TM_ACK: return (pl[5] | pl[6] | pl[7]) == 0;
     case TM_NAK: return (pl[6] | pl[7]) == 0;
     default: return 1;
@@ -92,14 +92,20 @@ tm_reason tm_decode(const uint8_t *cobs, size_t n, uint8_t *scratch, tm_dir dir,
     int m = tm_cobs_decode(cobs, n, scratch, TM_MAX_FRAME);
     if (m < 0)
         return TM_REJ_COBS;
-    if ((size_t)m < TM_HEADER_LEN + TM_CRC_LEN)
+    if ((size_t)m < TM_HEADER_V1_LEN + TM_CRC_LEN)
         return TM_REJ_LENGTH;
     size_t body = (size_t)m - TM_CRC_LEN;
     uint16_t crc = (uint16_t)(scratch[body] << 8 | scratch[body + 1]);
     if (tm_crc16(scratch, body) != crc)
         return TM_REJ_CRC;
-    if (scratch[0] != TM_VERSION)
+    if (scratch[0] != TM_VERSION) {
+        fr->version = scratch[0];            /* the fields every version shares, for a NAK */
+        fr->type = scratch[1];
+        fr->seq = tm_get_u32(scratch + 4);
         return TM_REJ_VERSION;
+    }
+    if (body < TM_HEADER_LEN)
+        return TM_REJ_LENGTH;
     if (scratch[3] != 0 || (scratch[2] & (uint8_t)~TM_FLAG_SEQ_RESET) != 0)
         return TM_REJ_RESERVED;
     uint8_t type = scratch[1];
@@ -118,30 +124,48 @@ tm_reason tm_decode(const uint8_t *cobs, size_t n, uint8_t *scratch, tm_dir dir,
     fr->reserved = scratch[3];
     fr->seq = tm_get_u32(scratch + 4);
     fr->timestamp_us = tm_get_u32(scratch + 8);
+    fr->nonce = tm_get_u32(scratch + 12);
     fr->payload = scratch + TM_HEADER_LEN;
     fr->payload_len = (uint8_t)want;
     return TM_OK;
 }
 
-size_t tm_encode(uint8_t type, uint8_t flags, uint32_t seq, uint32_t timestamp_us,
-                 const uint8_t *payload, size_t plen, uint8_t *out)
+size_t tm_encode(uint8_t version, uint8_t type, uint8_t flags, uint32_t seq, uint32_t timestamp_us,
+                 uint32_t nonce, const uint8_t *payload, size_t plen, uint8_t *out)
 {
     uint8_t body[TM_MAX_BODY + TM_CRC_LEN];
-    if (plen > TM_MAX_BODY - TM_HEADER_LEN)
+    size_t head = version >= 2 ? TM_HEADER_LEN : TM_HEADER_V1_LEN;
+    if (plen > TM_MAX_BODY - head)
         return 0;
-    body[0] = TM_VERSION;
+    body[0] = version;
     body[1] = type;
     body[2] = flags;
     body[3] = 0;
     tm_put_u32(body + 4, seq);
     tm_put_u32(body + 8, timestamp_us);
+    if (version >= 2)
+        tm_put_u32(body + 12, nonce);
     for (size_t i = 0; i < plen; i++)
-        body[TM_HEADER_LEN + i] = payload[i];
-    size_t n = TM_HEADER_LEN + plen;
+        body[head + i] = payload[i];
+    size_t n = head + plen;
     uint16_t crc = tm_crc16(body, n);
     body[n] = (uint8_t)(crc >> 8);
     body[n + 1] = (uint8_t)crc;
     size_t m = tm_cobs_encode(body, n + TM_CRC_LEN, out);
     out[m] = 0;
     return m + 1;
+}
+
+uint32_t tm_mix32(uint32_t x)
+{
+    x ^= x >> 16;
+    x *= 0x85EBCA6Bu;
+    x ^= x >> 13;
+    x *= 0xC2B2AE35u;
+    return x ^ (x >> 16);
+}
+
+uint32_t tm_boot_key(uint32_t boot_counter, uint32_t entropy)
+{
+    return tm_mix32(boot_counter ^ tm_mix32(entropy));
 }

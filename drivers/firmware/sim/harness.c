@@ -7,9 +7,12 @@
  * with --stats FILE writes as JSON) the worst and mean cycles per tick, per received byte, the
  * real-time factor and how far the simulation ever fell behind the wall clock.
  *
- * usage: tiltmpc-fw-sim --elf FILE [--seed N] [--duration S] [--stats FILE] [--profile FILE]
- *        (executed instructions per flash address, for avr-addr2line) [geometry options
- *        of the host build: --base-radius ... --vmax] */
+ * --eeprom FILE keeps the 4 KiB EEPROM across runs (loaded at start if present, saved at exit),
+ * as a real board keeps it across power cycles: the firmware's boot counter lives there.
+ *
+ * usage: tiltmpc-fw-sim --elf FILE [--seed N] [--duration S] [--stats FILE] [--eeprom FILE]
+ *        [--profile FILE] (executed instructions per flash address, for avr-addr2line) [geometry
+ *        options of the host build: --base-radius ... --vmax] */
 #define _XOPEN_SOURCE 700
 #define _DEFAULT_SOURCE
 #include <fcntl.h>
@@ -155,6 +158,27 @@ static double num(int argc, char **argv, int i)
     return v;
 }
 
+#define EE_SIZE 4096                     /* ATmega2560 */
+
+static void eeprom_file(const char *path, int save)
+{
+    uint8_t ee[EE_SIZE];
+    avr_eeprom_desc_t d = {ee, 0, EE_SIZE};
+    FILE *f;
+    if (save) {
+        d.ee = NULL;                     /* simavr then points d.ee at its EEPROM */
+        avr_ioctl(avr, AVR_IOCTL_EEPROM_GET, &d);
+        if (d.ee && (f = fopen(path, "wb"))) {
+            fwrite(d.ee, 1, EE_SIZE, f);
+            fclose(f);
+        }
+    } else if ((f = fopen(path, "rb"))) {
+        if (fread(ee, 1, EE_SIZE, f) == EE_SIZE)
+            avr_ioctl(avr, AVR_IOCTL_EEPROM_SET, &d);
+        fclose(f);
+    }
+}
+
 static void write_eeprom(void)
 {
     /* the platform calibration the firmware reads at boot (board.h tm_board_config) */
@@ -170,13 +194,14 @@ int main(int argc, char **argv)
 {
     plant_params pp;
     plant_defaults(&pp);
-    const char *elf = NULL, *stats = NULL, *profile = NULL;
+    const char *elf = NULL, *stats = NULL, *profile = NULL, *eeprom = NULL;
     double duration = -1;
     for (int i = 1; i < argc; i++) {
         const char *a = argv[i];
         if (!strcmp(a, "--elf") && i + 1 < argc) { elf = argv[++i]; continue; }
         if (!strcmp(a, "--stats") && i + 1 < argc) { stats = argv[++i]; continue; }
         if (!strcmp(a, "--profile") && i + 1 < argc) { profile = argv[++i]; continue; }
+        if (!strcmp(a, "--eeprom") && i + 1 < argc) { eeprom = argv[++i]; continue; }
         double v = num(argc, argv, i);
         i++;
         if (!strcmp(a, "--seed")) pp.seed = (uint64_t)v;
@@ -214,6 +239,8 @@ int main(int argc, char **argv)
     dup2(saved, 1);
     close(saved);
     avr->sleep = no_sleep;
+    if (eeprom)
+        eeprom_file(eeprom, 0);
     write_eeprom();
     for (int i = 0; i < 6; i++)
         adc_irq[i] = avr_io_getirq(avr, AVR_IOCTL_ADC_GETIRQ, ADC_IRQ_ADC0 + i);
@@ -297,6 +324,8 @@ int main(int argc, char **argv)
                 fprintf(pf, "%x %u\n", i * 2, pc_hist[i]);
         if (pf) fclose(pf);
     }
+    if (eeprom)
+        eeprom_file(eeprom, 1);
     close(pty);
     close(slave);
     return state == cpu_Crashed ? 1 : 0;

@@ -5,6 +5,7 @@
 #include <avr/interrupt.h>
 #include <avr/io.h>
 #include <avr/sleep.h>
+#include <avr/wdt.h>
 
 #include "../../core/tm_ctrl.h"
 #include "board.h"
@@ -114,6 +115,56 @@ static void adc_scan(void)
 {
     adc_i = 0;
     adc_start(0);
+}
+
+/* ---- the session nonces' boot key: EEPROM boot counter + watchdog-oscillator jitter */
+static uint32_t next_boot_counter(void)
+{
+    uint32_t n = eeprom_read_dword((const uint32_t *)BOARD_EE_BOOTS) + 1u;   /* incremented before use */
+    eeprom_update_dword((uint32_t *)BOARD_EE_BOOTS, n);
+    return n;
+}
+
+#define WDT_SAMPLES 8
+static volatile uint8_t wdt_k;
+static volatile uint16_t wdt_t1[WDT_SAMPLES];
+
+ISR(WDT_vect)
+{
+    if (wdt_k < WDT_SAMPLES)
+        wdt_t1[wdt_k++] = TCNT1;
+    WDTCSR |= _BV(WDIE);                     /* stay in interrupt mode (needs no timed sequence) */
+}
+
+/* Timer1 (the 16 MHz crystal) read at WDT_SAMPLES watchdog interrupts (its own 128 kHz RC
+ * oscillator, 16 ms): the low bits of each count carry the RC oscillator's jitter.  Runs at boot
+ * (~130 ms, drives off), before Timer1 becomes a PWM timer; gives up after ~250 ms without
+ * watchdog interrupts (then the boot counter alone makes the nonces new). */
+static uint32_t wdt_entropy(void)
+{
+    TCCR1A = 0;
+    TCCR1B = _BV(CS10);
+    cli();
+    wdt_reset();
+    MCUSR &= (uint8_t)~_BV(WDRF);
+    WDTCSR = _BV(WDCE) | _BV(WDE);
+    WDTCSR = _BV(WDIE);                      /* interrupt mode, no reset, 16 ms */
+    sei();
+    uint8_t overflows = 0;                   /* Timer1 overflows every 4.1 ms */
+    while (wdt_k < WDT_SAMPLES && overflows < 60) {
+        if (TIFR1 & _BV(TOV1)) {
+            TIFR1 = _BV(TOV1);
+            overflows++;
+        }
+    }
+    cli();
+    WDTCSR = _BV(WDCE) | _BV(WDE);
+    WDTCSR = 0;
+    TCCR1B = 0;
+    uint32_t e = 0;
+    for (uint8_t i = 0; i < wdt_k; i++)
+        e = tm_mix32(e ^ wdt_t1[i]);
+    return e;
 }
 
 static void drives_off(void)
@@ -235,8 +286,10 @@ int main(void)
     tm_sensors s = {{0}, {0}, 0, false, {0, 0, 1000}};
     tm_drive d;
     load_config(&cfg);
+    uint32_t boots = next_boot_counter();
+    uint32_t entropy = wdt_entropy();
     hw_init();
-    tm_ctrl_init(&C, &cfg, 0);
+    tm_ctrl_init(&C, &cfg, 0, tm_boot_key(boots, entropy));
     C.drives_off = drives_off;
     sei();
     uint16_t done = 0;                       /* ticks run */

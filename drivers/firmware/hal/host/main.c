@@ -3,7 +3,11 @@
  * real time: a 1 kHz control tick on CLOCK_MONOTONIC (catching up after a stall), bytes fed
  * to the core as they arrive.
  *
- * usage: tiltmpc-fw-host [--seed N] [--duration S] [--start-at-home]
+ * The session nonces' boot key: a boot counter kept in --boot-file (as the AVR keeps it in
+ * EEPROM; without the option it starts from 0 at every start) mixed with 32 bits of the OS's
+ * random source (/dev/urandom), the host's hardware entropy.
+ *
+ * usage: tiltmpc-fw-host [--seed N] [--duration S] [--start-at-home] [--boot-file FILE]
  *        [--base-radius M] [--top-radius M] [--base-sep-deg D] [--top-sep-deg D]
  *        [--home-height M] [--head-height M] [--leg-min M] [--leg-max M] [--vmax M/S]
  */
@@ -71,10 +75,46 @@ static int arg(int argc, char **argv, int *i, const char *name, double *out)
     return 1;
 }
 
+static const char *boot_file;
+
+/* the boot counter, incremented before use and written back (0 -> 1 without a file) */
+static uint32_t next_boot_counter(void)
+{
+    unsigned long n = 0;
+    if (!boot_file)
+        return 1;
+    FILE *f = fopen(boot_file, "r");
+    if (f) {
+        if (fscanf(f, "%lu", &n) != 1)
+            n = 0;
+        fclose(f);
+    }
+    n = (n + 1) & 0xFFFFFFFFul;
+    f = fopen(boot_file, "w");
+    if (!f || fprintf(f, "%lu\n", n) < 0 || fclose(f) != 0) {
+        fprintf(stderr, "tiltmpc-fw-host: cannot write the boot counter file %s\n", boot_file);
+        exit(2);
+    }
+    return (uint32_t)n;
+}
+
+static uint32_t os_entropy(void)
+{
+    uint32_t e = 0;
+    FILE *f = fopen("/dev/urandom", "rb");
+    if (!f || fread(&e, sizeof e, 1, f) != 1) {
+        fprintf(stderr, "tiltmpc-fw-host: /dev/urandom unreadable: no entropy for the session nonces\n");
+        exit(1);
+    }
+    fclose(f);
+    return e;
+}
+
 static void parse(int argc, char **argv, plant_params *pp, double *duration)
 {
     double seed = 0, d;
     for (int i = 1; i < argc; i++) {
+        if (strcmp(argv[i], "--boot-file") == 0 && i + 1 < argc) { boot_file = argv[++i]; continue; }
         if (arg(argc, argv, &i, "--seed", &seed)) continue;
         if (arg(argc, argv, &i, "--duration", duration)) continue;
         if (arg(argc, argv, &i, "--base-radius", &pp->base_radius)) continue;
@@ -128,7 +168,7 @@ int main(int argc, char **argv)
     signal(SIGTERM, on_signal);
     printf("%s\n", path);
     fflush(stdout);
-    tm_ctrl_init(&C, &cfg, 0);
+    tm_ctrl_init(&C, &cfg, 0, tm_boot_key(next_boot_counter(), os_entropy()));
     C.drives_off = drives_off;
     tm_sensors s;
     tm_drive d;
