@@ -5,6 +5,7 @@
 #   test   C unit tests (build/test/test_core) against the shared vectors in tests/vectors/
 #   vectors  regenerate tests/vectors/ from drivers/protocol.py
 #   fuzz   libFuzzer + ASan + UBSan harness (clang): build/fuzz/fuzz_rx
+#   fuzz-bench  the benchmark run: 2 jobs x 5 million inputs (figures: benchmarks/RESULTS.md)
 B        ?= build
 CC       ?= cc
 CFLAGS   ?= -O2 -g
@@ -61,3 +62,7 @@ $(B)/fuzz/fuzz_rx: $(CORE) $(CORE_H) fuzz/fuzz_rx.c fuzz/oracle.c Makefile
 	@mkdir -p $(dir $@)
 	$(FUZZ_CC) -g -O2 -std=c99 $(FUZZ_SAN) -c -o $(B)/fuzz/oracle.o fuzz/oracle.c
 	$(FUZZ_CC) -g -O2 -std=c99 -fsanitize=fuzzer $(FUZZ_SAN) -o $@ $(CORE) fuzz/fuzz_rx.c $(B)/fuzz/oracle.o
+
+# the >= 10 million input benchmark (build/fuzz/report.txt; benchmarks/RESULTS.md "firmware fuzzing")
+fuzz-bench: $(B)/fuzz/fuzz_rx
+	fuzz/run_fuzz.sh 5000000 2 0

@@ -3,12 +3,18 @@
  * controller states.  Oracle, checked at every frame delimiter with code independent of the
  * core (a bitwise CRC and a separate COBS walk):
  *   - a frame that is not authentic (COBS, CRC, version, direction, length, reserved bytes)
- *     is never acted on: the controller is unchanged except its rejection counters;
- *   - an authentic frame whose sequence number is stale (<= the last accepted, no allowed
- *     reset) is never acted on either, except an ESTOP, which must then stop the controller.
- * Input: byte 0 picks the start state; then the stream, with a control tick after every 8 bytes. */
+ *     is never acted on: the controller is unchanged except its rejection counters (a
+ *     version-1 host's frame may get its NAK: the output ring, nothing else);
+ *   - an authentic frame with a stale or wrong session nonce is never acted on, ESTOP included;
+ *   - an authentic frame of this session whose sequence number is stale (<= the last accepted,
+ *     no allowed reset) is never acted on either, except an ESTOP, which must stop the controller;
+ *   - an authentic, fresh frame of this session is accepted.
+ * Input: byte 0 picks the start state; then the stream, with a control tick after every 8 bytes.
+ * The start states are built with boot key tm_boot_key(1, 0) (fuzz/seeds.py makes frames with
+ * their nonces).  At exit each process prints the frames it judged per oracle class. */
 #include <stddef.h>
 #include <stdint.h>
+#include <stdio.h>
 #include <stdlib.h>
 #include <string.h>
 
@@ -25,9 +31,11 @@ static uint16_t ref_crc(const uint8_t *d, size_t n)
     return c;
 }
 
-/* independent check of one frame (COBS bytes without delimiter): 1 authentic, 0 not;
- * fills type, flags, seq, payload byte 0 */
-static int authentic(const uint8_t *f, size_t n, uint8_t *type, uint8_t *flags, uint32_t *seq, uint8_t *cmd)
+/* independent check of one frame (COBS bytes without delimiter): 1 authentic (protocol 2),
+ * 0 not; *crc_ok tells a bad CRC apart, *v1 a version-1 host's frame with a good CRC; fills
+ * type, flags, seq, nonce, payload byte 0 */
+static int authentic(const uint8_t *f, size_t n, int *crc_ok, int *v1, uint8_t *type, uint8_t *flags, uint32_t *seq,
+                     uint32_t *nonce, uint8_t *cmd)
 {
     uint8_t body[256];
     size_t o = 0, i = 0;
@@ -45,16 +53,21 @@ static int authentic(const uint8_t *f, size_t n, uint8_t *type, uint8_t *flags, 
     }
     if (o < 14 || ref_crc(body, o - 2) != (uint16_t)(body[o - 2] << 8 | body[o - 1]))
         return 0;
-    size_t pl = o - 14;
-    static const int want[4] = {-1, 56, 4, 0};
-    if (body[0] != 1 || body[1] < 1 || body[1] > 3 || (int)pl != want[body[1]] || body[3] != 0 || (body[2] & 0xFE))
+    *crc_ok = 1;
+    *v1 = body[0] == 1 && body[1] < 0x80;
+    if (o < 18)
         return 0;
-    if (body[1] == 2 && (body[13] | body[14] | body[15]))
+    size_t pl = o - 18;
+    static const int want[4] = {-1, 56, 4, 0};
+    if (body[0] != 2 || body[1] < 1 || body[1] > 3 || (int)pl != want[body[1]] || body[3] != 0 || (body[2] & 0xFE))
+        return 0;
+    if (body[1] == 2 && (body[17] | body[18] | body[19]))
         return 0;
     *type = body[1];
     *flags = body[2];
     *seq = (uint32_t)body[4] | (uint32_t)body[5] << 8 | (uint32_t)body[6] << 16 | (uint32_t)body[7] << 24;
-    *cmd = pl ? body[12] : 0;
+    *nonce = (uint32_t)body[12] | (uint32_t)body[13] << 8 | (uint32_t)body[14] << 16 | (uint32_t)body[15] << 24;
+    *cmd = pl ? body[16] : 0;
     return 1;
 }
 
@@ -77,8 +90,8 @@ static void run(tm_ctrl *c, tm_sensors *s, tm_drive *d, int ms)
 
 static void send(tm_ctrl *c, uint8_t type, uint32_t seq, const uint8_t *pl, size_t n)
 {
-    uint8_t f[TM_MAX_FRAME];
-    size_t m = tm_encode(type, seq == 1 ? TM_FLAG_SEQ_RESET : 0, seq, 0, pl, n, f);
+    uint8_t f[TM_MAX_WIRE];
+    size_t m = tm_encode(TM_VERSION, type, seq == 1 ? TM_FLAG_SEQ_RESET : 0, seq, 0, c->nonce, pl, n, f);
     for (size_t i = 0; i < m; i++)
         tm_ctrl_rx_byte(c, f[i], c->now_us);
 }
@@ -94,7 +107,7 @@ static void build_states(void)
     uint8_t cmd[4] = {0};
     for (int i = 0; i < TM_LEGS; i++)
         s.pos_um[i] = cfg.park_um;
-    tm_ctrl_init(&c, &cfg, 0);
+    tm_ctrl_init(&c, &cfg, 0, tm_boot_key(1, 0));
     tm_ctrl_tick(&c, &s, 0, &d);
     start[TM_BOOT] = c; start_s[TM_BOOT] = s;
     run(&c, &s, &d, 60);
@@ -133,9 +146,20 @@ static void build_states(void)
 }
 
 /* in fuzz/oracle.c, built without coverage tracing (a traced 1 kB compare per frame would
- * make the fuzzer 10x slower): 1 when c and d differ in anything but the receiver's buffers,
- * its rejection counters and the output ring's bytes */
-int oracle_state_differs(const tm_ctrl *c, const tm_ctrl *d);
+ * make the fuzzer 10x slower): 1 when c and d differ in anything but the receiver's buffers
+ * and its rejection counters (and, with tx, the sender: output ring, numbering, NAK timer) */
+int oracle_state_differs(const tm_ctrl *c, const tm_ctrl *d, int tx);
+
+/* frames judged per oracle class, printed at exit (the benchmark's figures) */
+static unsigned long long n_frames, n_bad_crc, n_malformed, n_v1, n_stale_nonce, n_stale_seq, n_estop, n_fresh;
+
+__attribute__((destructor)) static void report(void)
+{
+    /* none of the rejected classes was acted on: a violation aborts before this line */
+    fprintf(stderr, "oracle: frames %llu bad_crc %llu malformed %llu version_one %llu stale_nonce %llu "
+            "stale_seq %llu estop_unsequenced %llu fresh_accepted %llu\n", n_frames, n_bad_crc, n_malformed, n_v1,
+            n_stale_nonce, n_stale_seq, n_estop, n_fresh);
+}
 
 int LLVMFuzzerTestOneInput(const uint8_t *data, size_t size)
 {
@@ -158,24 +182,38 @@ int LLVMFuzzerTestOneInput(const uint8_t *data, size_t size)
         uint8_t b = data[i];
         if (b == 0) {
             uint8_t type = 0, flags = 0, cmd = 0;
-            uint32_t seq = 0;
-            int ok = fn && authentic(frame, fn, &type, &flags, &seq, &cmd);
+            uint32_t seq = 0, nonce = 0;
+            int crc_ok = 0, v1 = 0;
+            int ok = fn && authentic(frame, fn, &crc_ok, &v1, &type, &flags, &seq, &nonce, &cmd);
             bool moving = c.state == TM_RUNNING || c.state == TM_HOMING || c.state == TM_PARKING;
-            bool stale = ok && c.have_seq && seq <= c.last_seq && !((flags & 1) && !moving);
-            uint32_t acc = c.accepted;
+            bool wrong_nonce = ok && nonce != c.nonce;
+            bool stale = ok && !wrong_nonce && c.have_seq && seq <= c.last_seq && !((flags & 1) && !moving);
+            uint32_t acc = c.accepted, unseq = c.unsequenced;
             before = c;
             tm_ctrl_rx_byte(&c, 0, c.now_us);
-            if (fn && (!ok || stale)) {
+            if (fn) {
+                n_frames++;
+                n_bad_crc += !crc_ok;
+                n_v1 += v1 && !ok;
+                n_malformed += crc_ok && !v1 && !ok;
+            }
+            if (fn && (!ok || wrong_nonce || stale)) {
                 if (c.accepted != acc)
-                    abort();                           /* a bad or stale frame was accepted */
+                    abort();                           /* a bad, stale-nonce or stale frame was accepted */
                 if (stale && type == TM_COMMAND && cmd == TM_CMD_ESTOP) {
-                    if (c.state != TM_ESTOP_STATE)
+                    if (c.state != TM_ESTOP_STATE || c.unsequenced != unseq + 1)
                         abort();                       /* an authentic ESTOP was not honoured */
-                } else if (oracle_state_differs(&before, &c)) {
+                    n_estop++;
+                } else if (oracle_state_differs(&before, &c, v1 && !ok)) {
                     abort();                           /* a rejected frame changed the controller */
+                } else {
+                    n_stale_nonce += wrong_nonce;
+                    n_stale_seq += stale;
                 }
-            } else if (fn && ok && c.accepted != acc + 1) {
-                abort();                               /* an authentic, fresh frame was refused */
+            } else if (fn && ok) {
+                if (c.accepted != acc + 1)
+                    abort();                           /* an authentic, fresh frame was refused */
+                n_fresh++;
             }
             fn = 0;
         } else {

@@ -12,7 +12,7 @@ static int differ(const void *a, const void *b, size_t n)
     return d != 0;
 }
 
-int oracle_state_differs(const tm_ctrl *c, const tm_ctrl *d)
+int oracle_state_differs(const tm_ctrl *c, const tm_ctrl *d, int tx)
 {
     static tm_ctrl a, b;
     a = *c;
@@ -23,6 +23,13 @@ int oracle_state_differs(const tm_ctrl *c, const tm_ctrl *d)
         for (size_t i = 0; i < sizeof m[k]->scratch; i++) m[k]->scratch[i] = 0;
         for (int r = 0; r < TM_REJ_COUNT; r++) m[k]->rejected[r] = 0;
         m[k]->rx_len = 0;
+        if (tx) {                            /* a version NAK: the sender moved, nothing else */
+            m[k]->tx = m[0]->tx;
+            m[k]->tx_seq = m[0]->tx_seq;
+            m[k]->tx_dropped = m[0]->tx_dropped;
+            m[k]->v1_nak_sent = m[0]->v1_nak_sent;
+            m[k]->v1_nak_tick = m[0]->v1_nak_tick;
+        }
     }
     return differ(&a, &b, sizeof a);
 }

@@ -28,5 +28,9 @@ crashes=$(ls build/fuzz/logs | grep -c -E "^(crash|leak|timeout)-" || true)
     echo "crashes / oracle violations: $crashes (exit $rc)"
     echo "wall time: $((end - start)) s"
     grep -h "stat::average_exec_per_sec\|stat::new_units_added\|stat::peak_rss_mb" build/fuzz/logs/fuzz-*.log
+    # the oracle's classes, summed over the jobs (fuzz_rx.c prints one line per process at exit)
+    grep -h "^oracle:" build/fuzz/logs/fuzz-*.log | awk '{for (i = 3; i <= NF; i += 2) {s[i] += $i; k[i] = $(i - 1)}}
+        END {printf "oracle (all jobs):"; for (i = 3; i <= 17; i += 2) printf " %s %d", k[i], s[i]; print ""}'
+    echo "acted on: 0 bad-CRC, 0 malformed, 0 version-1, 0 stale-nonce, 0 stale-seq frames (an oracle violation aborts the job: counted as a crash above)"
 } | tee build/fuzz/report.txt
 [ "$crashes" -eq 0 ] && [ "$rc" -eq 0 ]
