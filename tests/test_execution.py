@@ -207,7 +207,7 @@ def test_executed_predicts_noise_free_virtual_platform():
         def send(msg, now):
             nonlocal seq
             seq += 1
-            for fr in dec.feed(c.receive(p.encode(msg, seq), now)):
+            for fr in dec.feed(c.receive(p.encode(msg, seq, nonce=c.nonce), now)):   # echoes the session nonce
                 if fr.type == p.TELEMETRY:
                     tel.append((fr.timestamp_us * 1e-6, fr.message.accel))
 
