@@ -20,7 +20,7 @@ from tiltmpc.errors import TiltMpcError
 
 from . import protocol as p
 from .clock import RealClock
-from .driver import RunLog, _Link
+from .link import RunLog, _Link
 
 
 @dataclass(frozen=True)

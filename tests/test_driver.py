@@ -418,3 +418,16 @@ def test_status_line_shows_state_time_tilt_margin_error_and_late(tmp_path):
     # not a terminal: silent
     quiet = io.StringIO()
     assert not StatusLine(t, a_ref, "roll", GEOM, 1.0, lambda tt: 0.0, stream=quiet).enabled
+
+
+def test_session_taken_over_mid_run_is_a_lost_link(tmp_path):
+    # PROTOCOL.md §1.1 step 5: a controller nonce that changes under the host (another host reset the
+    # session, or the controller restarted) ends the run as a lost link: the host stops sending (its
+    # frames, with the old nonce, would be rejected) and the controller's watchdog stops the legs
+    c, clk, tr = sim()
+    clk.add_hook(lambda: clk.now() >= 1.0 and c.dec.nonces.k == 1 and c.dec.nonces.advance())
+    res = drive(tr, make_setpoints(hump(3.0), GEOM, 20.0), GEOM, tmp_path / "l.jsonl", FAST, clock=clk)
+    assert res.exit_code == EXIT_LINK_LOST and "controller session changed" in res.reason, res.reason
+    c.advance_to(clk.now() + 0.3)                       # the host is silent: within its validity + braking
+    assert c.state == p.FAULT and c.faults & p.F_WATCHDOG and np.all(c.v == 0)
+    assert any(r["kind"] == "event" and r["text"].startswith("session open") for r in read_log(res.log_path))
