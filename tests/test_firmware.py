@@ -579,6 +579,29 @@ def test_avr_binary_under_simavr_completes_a_run(tmp_path):
     assert res.telemetry > 100 and res.counters["naks"] == 0
 
 
+@pytest.mark.skipif(bool(fw.missing("avr")), reason=f"AVR toolchain / simavr missing: {fw.missing('avr')} "
+                    f"({fw.APT})")
+def test_avr_boot_counter_in_eeprom_gives_each_power_up_new_nonces(tmp_path):
+    # the ELF increments its EEPROM boot counter (board.h BOARD_EE_BOOTS) before drawing the boot key;
+    # simavr's oscillators do not jitter, so the counter alone must make the nonces new
+    ee, nonces = tmp_path / "eeprom.bin", []
+    for boot in range(2):
+        proc, dev = fw.start("avr", seed=2, extra=["--eeprom", str(ee)])
+        try:
+            tr, dec, got = open_transport(dev), p.Decoder(p.FROM_CONTROLLER), []
+            end = time.monotonic() + 3.0
+            while not got and time.monotonic() < end:
+                got = [f.nonce for f in dec.feed(tr.read()) if f.type == p.TELEMETRY]
+            tr.close()
+        finally:
+            proc.terminate()
+            proc.wait(10)
+        assert got, "no telemetry from the AVR"
+        nonces.append(got[0])
+        assert int.from_bytes(ee.read_bytes()[0x40:0x44], "little") == boot   # erased EEPROM: 0xFFFFFFFF + 1
+    assert nonces[0] != nonces[1] and 0 not in nonces
+
+
 @pytest.mark.skipif(not fw.shutil.which("clang"), reason="clang (Debian package clang) missing: no libFuzzer")
 def test_fuzz_harness_smoke(tmp_path):
     # a short run of the libFuzzer harness (the >= 10 million input run is drivers/firmware/fuzz/run_fuzz.sh):

@@ -70,6 +70,8 @@ def start(kind: str, seed: int = 0, geometry=None, extra: list[str] | None = Non
     cmd = [str(prog), "--seed", str(int(seed)), *geometry_args(geometry or PlatformGeometry()), *(extra or [])]
     if kind == "avr":
         cmd += ["--elf", str(BUILD / "avr" / "tiltmpc-fw.elf")]
+        if "--eeprom" not in cmd:        # a board keeps its EEPROM (the nonces' boot counter) across power-ups
+            cmd += ["--eeprom", str(BUILD / "sim" / "eeprom.bin")]
     # its own session: a terminal Ctrl-C reaches the driver only (it brings the platform home first)
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, text=True, start_new_session=True)
     end = time.monotonic() + timeout
