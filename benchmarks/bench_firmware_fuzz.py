@@ -9,7 +9,6 @@ Run: .venv/bin/python benchmarks/bench_firmware_fuzz.py [RUNS_PER_JOB] [JOBS]
 """
 from __future__ import annotations
 
-import os
 import re
 import subprocess
 import sys
@@ -26,7 +25,7 @@ def run(runs: int, jobs: int) -> None:
     subprocess.run([str(FW / "fuzz" / "run_fuzz.sh"), str(runs), str(jobs), "0"], check=False)
 
 
-def section(text: str, load: str) -> str:
+def section(text: str) -> str:
     num = lambda pat: re.search(pat, text).group(1)
     inputs, crashes, wall = int(num(r"inputs executed: (\d+)")), int(num(r"violations: (\d+)")), int(num(r"wall time: (\d+)"))
     rates = [int(x) for x in re.findall(r"stat::average_exec_per_sec:\s+(\d+)", text)]
@@ -41,22 +40,22 @@ def section(text: str, load: str) -> str:
     rows += [(f"{v}: acted on", f"0 of {int(oracle[k]):,}", "0") for k, v in names.items()]
     rows += [("stale-sequence ESTOPs of this session honoured (PROTOCOL.md §1.3)", f"{int(oracle['estop_unsequenced']):,}",
               "all"), ("authentic fresh frames accepted", f"{int(oracle['fresh_accepted']):,}", "all")]
+    m = re.search(r"load average.*", text)
+    load = (m.group(0)[0].upper() + m.group(0)[1:] + " (the machine was shared).") if m else ""
     table = "| measurement | result | target |\n|---|---|---|\n" + "\n".join(f"| {a} | {b} | {c} |" for a, b, c in rows)
     return ("`make -C drivers/firmware fuzz-bench` (`drivers/firmware/fuzz/run_fuzz.sh 5000000 2 0`): the "
             "controller core (tm_proto.c, tm_ctrl.c) built with clang `-fsanitize=fuzzer,address,undefined`, "
             "fed byte streams from each controller state with control ticks interleaved; the oracle "
             "(fuzz/fuzz_rx.c, its own bitwise CRC and COBS walk) checks every frame. \"Acted on 0\": a rejected "
             "frame left the controller unchanged but its rejection counters (a version-1 frame: plus its NAK) "
-            "- any other outcome aborts the job.\n\n" + table + f"\n\nLoad average (1 min) at start / end: {load} "
-            "on 2 cores (the machine was shared).\n")
+            "- any other outcome aborts the job.\n\n" + table + "\n\n" + load + "\n")
 
 
 def main(argv) -> None:
-    load0 = os.getloadavg()[0]
     if "--from-report" not in argv:
         nums = [int(a) for a in argv if a.isdigit()]
         run(*(nums + [5_000_000, 2][len(nums):]))
-    write_section("firmware fuzzing", section(REPORT.read_text(), f"{load0:.2f} / {os.getloadavg()[0]:.2f}"))
+    write_section("firmware fuzzing", section(REPORT.read_text()))
     print(REPORT.read_text())
 
 

@@ -14,6 +14,7 @@ make -s fuzz
 rm -rf build/fuzz/corpus build/fuzz/logs && mkdir -p build/fuzz/logs
 (cd ../.. && "$PY" drivers/firmware/fuzz/seeds.py drivers/firmware/build/fuzz/corpus)
 start=$(date +%s)
+load0=$(cut -d' ' -f1 /proc/loadavg)
 set +e
 (cd build/fuzz/logs && ../fuzz_rx -runs="$RUNS" -jobs="$JOBS" -workers="$JOBS" -max_len=256 -max_total_time="$MAX_S" \
     -print_final_stats=1 ../corpus > /dev/null 2>&1)
@@ -27,6 +28,7 @@ crashes=$(ls build/fuzz/logs | grep -c -E "^(crash|leak|timeout)-" || true)
     echo "inputs executed: $runs"
     echo "crashes / oracle violations: $crashes (exit $rc)"
     echo "wall time: $((end - start)) s"
+    echo "load average (1 min) at start / end: $load0 / $(cut -d' ' -f1 /proc/loadavg) on $(nproc) cores"
     grep -h "stat::average_exec_per_sec\|stat::new_units_added\|stat::peak_rss_mb" build/fuzz/logs/fuzz-*.log
     # the oracle's classes, summed over the jobs (fuzz_rx.c prints one line per process at exit)
     grep -h "^oracle:" build/fuzz/logs/fuzz-*.log | awk '{for (i = 3; i <= NF; i += 2) {s[i] += $i; k[i] = $(i - 1)}}
