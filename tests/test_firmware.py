@@ -399,11 +399,22 @@ def test_blackout_in_ready_parks_then_idles(session):
 
 
 def _recorded_session(s):
-    """Bytes a logger on the line records while a live host homes the controller, then parks it."""
-    s.ready_at_home()
-    s.command(p.CMD_PARK)
-    assert s.wait(lambda t: t.state == p.IDLE, 5.0), s.tel
-    return bytes(s.sent)
+    """The session start a logger on the line records: a live host's session reset and the HOME
+    that started the controller homing.  The host then stops it (ESTOP, not recorded: the ESTOP
+    exception would honour a replay of it within the session, PROTOCOL.md §1.3) and clears it back
+    to IDLE."""
+    assert s.wait(lambda t: t.state in (p.IDLE, p.READY, p.FAULT, p.ESTOP), 3.0), s.tel
+    if s.tel.state in (p.FAULT, p.ESTOP):
+        s.command(p.CMD_CLEAR_FAULT)
+    s.sent.clear()
+    s.open()                                    # this test's own session start (recorded)
+    assert isinstance(s.command(p.CMD_HOME), p.Ack)
+    assert s.wait(lambda t: t.state == p.HOMING, 1.0), s.tel
+    rec = bytes(s.sent)
+    s.command(p.CMD_ESTOP)
+    s.command(p.CMD_CLEAR_FAULT)
+    assert s.wait(lambda t: t.state == p.IDLE, 1.0), s.tel
+    return rec
 
 
 def _replay(dev, rec, reopen):
@@ -458,8 +469,7 @@ def test_replayed_session_start_after_a_power_cycle_is_rejected(tmp_path, kind):
     proc, dev = power_up()
     try:
         s = Session(dev)
-        s.ready_at_home()
-        rec = bytes(s.sent)
+        rec = _recorded_session(s)
         s.close()
     finally:
         proc.terminate()
