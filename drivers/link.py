@@ -89,7 +89,8 @@ class _Link:
     def open_session(self, timeout: float, stop=None, tries: int = 5) -> None:
         """Protocol version 2 negotiation (PROTOCOL.md §1.1): hear the controller's telemetry, send
         a session reset (HEARTBEAT + SEQ_RESET) echoing its nonce, adopt the new nonce its ACK
-        carries.  A controller heard speaking another version is named, not waited for."""
+        carries.  When no telemetry of this version comes within ``timeout`` [s], a controller
+        heard speaking another version is named (ProtocolVersionError)."""
         if not self.wait(lambda m: True, timeout, heartbeat=None, stop=stop):
             if self.dec.foreign_version is not None:
                 raise p.ProtocolVersionError(
