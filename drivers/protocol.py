@@ -289,7 +289,7 @@ def version_nak(fr_header: tuple, seq: int, timestamp_us: int) -> bytes:
 def decode(frame: bytes, version: int = VERSION) -> Frame:
     """One frame (without its 0x00 delimiter) -> Frame; raises ProtocolError with a reason.
 
-    Pure: the checks of PROTOCOL.md §1 steps 1-4, in that order.  A frame that passes is
+    Pure: the checks of PROTOCOL.md §1.3 steps 1-4, in that order.  A frame that passes is
     canonical (re-encoding it gives the same bytes): reserved header byte, unknown flag bits
     and payload pad bytes are all zero.  ``version`` is the one this receiver speaks."""
     if len(frame) > MAX_FRAME:
@@ -347,7 +347,7 @@ class Admission:
 
 def admit(fr: Frame, accepts: frozenset, last_seq: int | None, reset_allowed: bool,
           nonce: int | None = None) -> Admission:
-    """The receiver's decision on a decoded frame (PROTOCOL.md §1 steps 5-7); pure.
+    """The receiver's decision on a decoded frame (PROTOCOL.md §1.3 steps 5-7); pure.
 
     ``nonce``: the session nonce a controller requires (None on a host: not checked).  A
     rejected frame returns ``last_seq`` unchanged: no rejected frame moves the baseline.  An

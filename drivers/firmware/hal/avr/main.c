@@ -1,6 +1,8 @@
 /* AVR HAL (ATmega2560, 16 MHz): UART0 ISR rings, 500 Hz tick on Timer0, one ADC scan per tick on its
  * interrupt, the LIS302DL on SPI, six PWM channels on Timers 1 and 4, direction/enable/brake/switch pins (board.h).
- * The main loop feeds received bytes to the core and runs one control tick per BOARD_TICK_US. */
+ * The main loop feeds received bytes to the core and runs one control tick per BOARD_TICK_US.
+ * At boot: the session nonces' key from the EEPROM boot counter (BOARD_EE_BOOTS, incremented
+ * before use) and watchdog-oscillator jitter sampled against Timer1 (PROTOCOL.md 1.1). */
 #include <avr/eeprom.h>
 #include <avr/interrupt.h>
 #include <avr/io.h>
