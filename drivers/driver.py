@@ -14,12 +14,9 @@ CLEAR_FAULT + HOME after a fault).  If the port vanishes it says so and the resu
 from __future__ import annotations
 
 import gc
-import json
-import math
 import threading
 import time
 from dataclasses import dataclass, field
-from pathlib import Path
 
 import numpy as np
 
@@ -30,6 +27,7 @@ from tiltmpc.platform.setpoints import Setpoints, check_setpoints
 from . import protocol as p
 from .clock import RealClock
 from .homing import Outcome, go_home, plan_move
+from .link import RunLog, _Link
 from .transport import TransportError
 
 EXIT_OK, EXIT_ABORTED, EXIT_FAULT, EXIT_LINK_LOST = 0, 1, 2, 3
@@ -62,145 +60,6 @@ class DriveResult:
     home_distance_m: float | None = None   # its largest leg distance from home then [m]
     outcome: str = ""                 # what happened at the end, e.g. "at home: ..." / "not home: ..."
     recovery: tuple = ()              # recovery steps the end of the run needed (a fault cleared, ...)
-
-
-class RunLog:
-    """JSON-lines log: one object per line, flushed as written (a crash keeps all lines)."""
-
-    def __init__(self, path, meta: dict, clock=None):
-        self.path = Path(path)
-        self.path.parent.mkdir(parents=True, exist_ok=True)
-        self.f = self.path.open("w")
-        self.lock = threading.Lock()
-        self.clock = clock or RealClock()
-        self.t0 = self.clock.now()
-        self.write("header", format="tiltmpc-run-log", version=1, host_t0_monotonic=self.t0, **meta)
-
-    def write(self, kind: str, **fields) -> None:
-        rec = {"t": round(self.clock.now() - self.t0, 6), "kind": kind, **fields}
-        with self.lock:
-            if not self.f.closed:
-                self.f.write(json.dumps(rec) + "\n")
-                self.f.flush()
-
-    def close(self) -> None:
-        with self.lock:
-            self.f.close()
-
-
-class _Link:
-    """Frames out (numbered, logged), telemetry in on a reader thread (real clock) or polled at
-    every step of a simulated clock."""
-
-    def __init__(self, transport, log: RunLog, clock):
-        self.tr, self.log, self.clock = transport, log, clock
-        self.seq = 0
-        self.dec = p.Decoder(p.FROM_CONTROLLER)
-        self.latest: p.Telemetry | None = None
-        self.latest_rx = -math.inf
-        self.on_telemetry = None  # f(rx [s], controller timestamp [us], Telemetry) for every frame
-        self.replies: list = []
-        self.lost: str | None = None
-        self.n_telemetry = 0
-        self.moved = False      # the host commanded motion (HOME or ENABLE sent)
-        self.naks = 0
-        self._stop = threading.Event()
-        self._cv = threading.Condition()
-        self.thread = None
-        if clock.threaded:
-            self.thread = threading.Thread(target=self._reader, name="tiltmpc-telemetry", daemon=True)
-            self.thread.start()
-        else:
-            clock.add_hook(self.poll)
-
-    def send(self, msg) -> int:
-        if self.lost:
-            raise TransportError(self.lost)
-        self.seq += 1
-        if isinstance(msg, p.Command) and msg.command in (p.CMD_HOME, p.CMD_ENABLE):
-            self.moved = True
-        frame = p.encode(msg, self.seq, int((self.clock.now() - self.log.t0) * 1e6) & 0xFFFFFFFF,
-                         p.FLAG_SEQ_RESET if self.seq == 1 else 0)
-        self.tr.write(frame)
-        return self.seq
-
-    def _reader(self) -> None:
-        while not self._stop.is_set() and self.poll():
-            pass
-
-    def poll(self) -> bool:
-        """Read once and handle what came; False once the link is lost."""
-        if self.lost or self._stop.is_set():
-            return False
-        try:
-            data = self.tr.read()
-        except TransportError as exc:
-            self.lost = str(exc)
-            self.log.write("event", text=f"link lost: {exc}")
-            with self._cv:
-                self._cv.notify_all()
-            return False
-        if data:
-            self._handle(data, self.clock.now())
-        return True
-
-    def _handle(self, data: bytes, rx: float) -> None:
-        for fr in self.dec.feed(data):
-            m = fr.message
-            if fr.type == p.TELEMETRY:
-                self.n_telemetry += 1
-                if self.on_telemetry is not None:
-                    self.on_telemetry(rx, fr.timestamp_us, m)
-                self.log.write("telemetry", rx=round(rx - self.log.t0, 6), seq=fr.seq, ts_us=fr.timestamp_us,
-                               state=p.STATES[m.state] if m.state < len(p.STATES) else m.state,
-                               faults=m.faults, last_seq=m.last_seq, rx_rejected=m.rx_rejected,
-                               rx_replayed=m.rx_replayed, L=[round(x, 6) for x in m.positions],
-                               v=[round(x, 6) for x in m.velocities], accel=[round(x, 5) for x in m.accel])
-                with self._cv:
-                    self.latest, self.latest_rx = m, rx
-                    self._cv.notify_all()
-            else:                            # ACK / NAK (the decoder admits controller types only)
-                if fr.type == p.NAK:
-                    self.naks += 1
-                self.log.write("reply", type="ack" if fr.type == p.ACK else "nak", seq=m.seq,
-                               of_type=m.type, reason=p.NAK_REASONS.get(getattr(m, "reason", 0), ""))
-                with self._cv:
-                    self.replies.append(m)
-                    self._cv.notify_all()
-
-    def wait(self, pred, timeout: float, heartbeat: float | None = 0.1, stop=None, since: float | None = None) -> bool:
-        """Wait until pred(latest telemetry) holds; send heartbeats meanwhile.  With ``since`` [s,
-        clock time] only telemetry received after it counts.
-
-        A set ``stop`` event (Ctrl-C / SIGTERM) raises KeyboardInterrupt at once."""
-        clock = self.clock
-        end = clock.now() + timeout
-        next_hb = clock.now()
-        while True:
-            if stop is not None and stop.is_set():
-                raise KeyboardInterrupt
-            if self.latest is not None and (since is None or self.latest_rx > since) and pred(self.latest):
-                return True
-            now = clock.now()
-            if now >= end or self.lost:
-                return False
-            if heartbeat and now >= next_hb:
-                self.send(p.Heartbeat())
-                next_hb = now + heartbeat
-            self.idle(min(0.02, max(end - now, 0.0)))
-
-    def idle(self, dt: float) -> None:
-        """Let up to ``dt`` [s] pass (returns early on news from the reader thread)."""
-        if self.clock.threaded:
-            with self._cv:
-                self._cv.wait(dt)
-        else:
-            self.clock.sleep(dt)
-
-    def close(self) -> None:
-        self._stop.set()
-        if self.thread is not None:
-            self.thread.join(timeout=1.0)
 
 
 def _checked(targets, velocities, rate_hz, geometry, what: str) -> None:
@@ -345,8 +204,7 @@ def drive(transport, setpoints: Setpoints | None, geometry: PlatformGeometry, lo
         else:
             first = np.asarray(live.first_target, float)
         _checked(first[None, :], np.zeros((1, 6)), rate, geometry, "first pose")
-        if not link.wait(lambda m: True, cfg.connect_timeout, stop=stop):
-            raise TransportError(link.lost or f"no telemetry from the controller within {cfg.connect_timeout} s")
+        link.open_session(cfg.connect_timeout, stop=stop)
         st = link.latest.state
         log.write("event", text=f"controller in {p.STATES[st]}")
         if st in (p.FAULT, p.ESTOP):
@@ -398,7 +256,8 @@ def drive(transport, setpoints: Setpoints | None, geometry: PlatformGeometry, lo
     gc.unfreeze()
     counters = {**{f"telemetry_{k}": v for k, v in p.counters(link.dec).items()}, "naks": link.naks,
                 "controller_rx_rejected": link.latest.rx_rejected if link.latest else None,
-                "controller_rx_replayed": link.latest.rx_replayed if link.latest else None}
+                "controller_rx_replayed": link.latest.rx_replayed if link.latest else None,
+                "controller_rx_nonce": link.latest.rx_nonce if link.latest else None}
     lat = np.array(streamer.lateness)
     res = DriveResult(code, reason, str(log.path), traj_start, streamer.sent, lat, link.n_telemetry, counters,
                       clock.now() - wall0, clock.cpu() - cpu0, end.state, end.home_distance_m, end.text,
