@@ -195,7 +195,33 @@ def drive(transport, setpoints: Setpoints | None, geometry: PlatformGeometry, lo
     link = _Link(transport, log, clock)
     streamer = _Streamer(link, geometry, rate, cfg, log, stop)
     streamer.on_send = on_send
-    home = np.full(6, geometry.home_length)
+    code, reason, traj_start = _run(link, streamer, setpoints, live, geometry, cfg, stop, log, rate)
+    code, reason, end = _return_home(link, streamer, geometry, cfg, log, rate, code, reason)
+    link.close()
+    gc.unfreeze()
+    counters = {**{f"telemetry_{k}": v for k, v in p.counters(link.dec).items()}, "naks": link.naks,
+                "controller_rx_rejected": link.latest.rx_rejected if link.latest else None,
+                "controller_rx_replayed": link.latest.rx_replayed if link.latest else None,
+                "controller_rx_nonce": link.latest.rx_nonce if link.latest else None}
+    lat = np.array(streamer.lateness)
+    res = DriveResult(code, reason, str(log.path), traj_start, streamer.sent, lat, link.n_telemetry, counters,
+                      clock.now() - wall0, clock.cpu() - cpu0, end.state, end.home_distance_m, end.text,
+                      end.actions)
+    log.write("summary", exit_code=code, reason=reason, sent=res.sent, telemetry=res.telemetry,
+              traj_start=None if traj_start is None else round(traj_start - log.t0, 6), counters=counters,
+              lateness_p99_ms=float(np.percentile(lat, 99) * 1e3) if lat.size else None,
+              wall_time_s=res.wall_time_s, cpu_time_s=res.cpu_time_s, controller_final_state=end.state,
+              final_home_distance_mm=None if end.home_distance_m is None else round(end.home_distance_m * 1e3, 3),
+              outcome=end.text, recovery=list(end.actions))
+    log.close()
+    return res
+
+
+def _run(link, streamer, setpoints, live, geometry, cfg, stop, log, rate) -> tuple[int, str, float | None]:
+    """(exit code, reason, host time the trajectory started) of the session up to the end of the
+    trajectory: checks, session, homing, ENABLE, soft start, trajectory.  Never raises for a
+    transport, tiltmpc or unexpected error: each ends the run with its code (the caller then
+    takes the platform home)."""
     code, reason, traj_start = EXIT_OK, "completed", None
     try:
         if live is None:
@@ -204,20 +230,7 @@ def drive(transport, setpoints: Setpoints | None, geometry: PlatformGeometry, lo
         else:
             first = np.asarray(live.first_target, float)
         _checked(first[None, :], np.zeros((1, 6)), rate, geometry, "first pose")
-        link.open_session(cfg.connect_timeout, stop=stop)
-        st = link.latest.state
-        log.write("event", text=f"controller in {p.STATES[st]}")
-        if st in (p.FAULT, p.ESTOP):
-            raise TiltMpcError(f"controller is in {p.STATES[st]} (fault bits 0x{link.latest.faults:02X}); "
-                               "clear it at the platform first")
-        if st != p.READY or np.max(np.abs(np.array(link.latest.positions) - home)) > 1e-3:
-            link.wait(lambda m: m.state in (p.IDLE, p.READY), cfg.connect_timeout, stop=stop)
-            link.send(p.Command(p.CMD_HOME))
-            # READY *at home*: a frame already in flight when HOME left may still say READY
-            at_home = lambda m: m.state == p.READY and np.max(np.abs(np.array(m.positions) - home)) <= 1e-3
-            if not link.wait(at_home, cfg.home_timeout, stop=stop):
-                raise TiltMpcError(f"controller did not reach READY within {cfg.home_timeout} s "
-                                   f"(state {p.STATES[link.latest.state]})")
+        _ready_at_home(link, geometry, cfg, stop, log)
         # plan the soft start while READY holds the legs still: after ENABLE the first setpoint must
         # reach the controller within its 150 ms watchdog, and planning can take a loaded host longer
         tg, v = plan_move(np.array(link.latest.positions), first, rate, geometry, cfg)
@@ -238,9 +251,35 @@ def drive(transport, setpoints: Setpoints | None, geometry: PlatformGeometry, lo
     except (TiltMpcError, KeyboardInterrupt) as exc:
         code, reason = EXIT_ABORTED, f"error: {exc}" if not isinstance(exc, KeyboardInterrupt) else "interrupted"
         log.write("event", text=reason)
-    except Exception as exc:                            # any bug: still go home, then re-raise
+    except Exception as exc:                            # any bug: still go home; the error is the reason
         code, reason = EXIT_ABORTED, f"error: {type(exc).__name__}: {exc}"
         log.write("event", text=reason)
+    return code, reason, traj_start
+
+
+def _ready_at_home(link, geometry: PlatformGeometry, cfg: DriverConfig, stop, log) -> None:
+    """Open the session and bring the controller to READY with the legs at home (HOME if needed);
+    a controller in FAULT or ESTOP is left to be cleared at the platform."""
+    home = np.full(6, geometry.home_length)
+    link.open_session(cfg.connect_timeout, stop=stop)
+    st = link.latest.state
+    log.write("event", text=f"controller in {p.STATES[st]}")
+    if st in (p.FAULT, p.ESTOP):
+        raise TiltMpcError(f"controller is in {p.STATES[st]} (fault bits 0x{link.latest.faults:02X}); "
+                           "clear it at the platform first")
+    if st != p.READY or np.max(np.abs(np.array(link.latest.positions) - home)) > 1e-3:
+        link.wait(lambda m: m.state in (p.IDLE, p.READY), cfg.connect_timeout, stop=stop)
+        link.send(p.Command(p.CMD_HOME))
+        # READY *at home*: a frame already in flight when HOME left may still say READY
+        at_home = lambda m: m.state == p.READY and np.max(np.abs(np.array(m.positions) - home)) <= 1e-3
+        if not link.wait(at_home, cfg.home_timeout, stop=stop):
+            raise TiltMpcError(f"controller did not reach READY within {cfg.home_timeout} s "
+                               f"(state {p.STATES[link.latest.state]})")
+
+
+def _return_home(link, streamer, geometry, cfg, log, rate, code: int, reason: str):
+    """(exit code, reason, Outcome) after taking the platform home: a lost link, or a platform
+    that moved and did not end at home cleanly, is said in the reason."""
     try:
         end = go_home(link, streamer, geometry, cfg, log, rate, link.moved)
     except (TiltMpcError, KeyboardInterrupt) as exc:
@@ -252,24 +291,7 @@ def drive(transport, setpoints: Setpoints | None, geometry: PlatformGeometry, lo
         code, reason = EXIT_LINK_LOST, f"link lost: {link.lost}"
     if link.moved and (code or not end.home or end.actions):   # say where the platform really is
         code, reason = EXIT_ABORTED if code == EXIT_OK and not end.home else code, f"{reason}; {end.text}"
-    link.close()
-    gc.unfreeze()
-    counters = {**{f"telemetry_{k}": v for k, v in p.counters(link.dec).items()}, "naks": link.naks,
-                "controller_rx_rejected": link.latest.rx_rejected if link.latest else None,
-                "controller_rx_replayed": link.latest.rx_replayed if link.latest else None,
-                "controller_rx_nonce": link.latest.rx_nonce if link.latest else None}
-    lat = np.array(streamer.lateness)
-    res = DriveResult(code, reason, str(log.path), traj_start, streamer.sent, lat, link.n_telemetry, counters,
-                      clock.now() - wall0, clock.cpu() - cpu0, end.state, end.home_distance_m, end.text,
-                      end.actions)
-    log.write("summary", exit_code=code, reason=reason, sent=res.sent, telemetry=res.telemetry,
-              traj_start=None if traj_start is None else round(traj_start - log.t0, 6), counters=counters,
-              lateness_p99_ms=float(np.percentile(lat, 99) * 1e3) if lat.size else None,
-              wall_time_s=res.wall_time_s, cpu_time_s=res.cpu_time_s, controller_final_state=end.state,
-              final_home_distance_mm=None if end.home_distance_m is None else round(end.home_distance_m * 1e3, 3),
-              outcome=end.text, recovery=list(end.actions))
-    log.close()
-    return res
+    return code, reason, end
 
 
 def _code(why: str) -> int:

@@ -28,6 +28,7 @@ from tiltmpc.errors import ProblemError, WorkspaceError
 from tiltmpc.methods.result import FitResult, finish
 from tiltmpc.solution import solve
 from tiltmpc.problem import Problem, load_problem
+from tiltmpc.io.plots import plot_run
 from tiltmpc.platform.setpoints import Setpoints
 
 from .driver import DriverConfig, DriveResult, drive
@@ -136,39 +137,68 @@ def execute(problem: Problem, out_dir, port: str | None = None, virtual: bool = 
     if firmware is not None:                  # a missing toolchain is named before the fit runs
         from .firmware import build
         build(firmware)
+    fit_pr, fit, sp, live, feed, receiver = _plan(problem, cue_model, method, preview, input_url, input_config,
+                                                  live_config)
+    try:
+        proc, port = _start_controller(problem, out, port, virtual, firmware, seed, noise_free)
+    except BaseException:
+        if receiver is not None:
+            receiver.close()
+        raise
+    meta = {"problem": problem.name, "port": port, "cue_model": cue_model, "method": "mpc" if live else fit.method}
+    show = status and feed is None
+    try:
+        res = _stream(port, proc, sp, problem, out, cfg, meta, live, on_started,
+                      (lambda: _status_line(problem, fit, live)) if show else None)
+    finally:
+        if receiver is not None:
+            receiver.close()
+    if feed is not None:              # score against what was received, from its first sample on
+        problem = fit_pr = _received_problem(fit_pr, feed, live, res.traj_start_host)
+    if live is not None:
+        fit, sp = _live_fit(fit_pr, live), live.setpoints()
+    where = "virtual platform" if virtual else f"{firmware} firmware" if firmware else port
+    summary, a_meas = _summary(problem, cue_model, fit, sp, res, live, feed, input_url, out, where)
+    if firmware == "avr" and (out / "simavr_stats.json").exists():   # real-time factor, cycles per tick
+        summary["simavr"] = json.loads((out / "simavr_stats.json").read_text())
+    (out / "run_summary.json").write_text(json.dumps(summary, indent=2, default=float))
+    return RunResult(problem.name, cue_model, fit, sp, res, problem.signal.t, problem.signal.a, a_meas, summary)
+
+
+def _plan(problem, cue_model, method, preview, input_url, input_config, live_config):
+    """(the problem as fitted, the fit and its setpoints — None for the live MPC —, the live MPC,
+    the live input's feed and receiver) of a run."""
     live = feed = receiver = None
     if input_url is not None:
         live, feed, receiver = _live_input(problem, cue_model, method, preview, input_url, input_config,
                                            live_config)
-        fit_pr = fit_problem(problem, cue_model)
-        fit, sp = None, None
-    elif (method or problem.method) == "mpc":
+        return fit_problem(problem, cue_model), None, None, live, feed, receiver
+    if (method or problem.method) == "mpc":
         from .live_mpc import LiveMpcConfig, build_live
         fit_pr = fit_problem(problem, cue_model)
-        live = build_live(fit_pr, preview, live_config or LiveMpcConfig())
-        fit, sp = None, None
-    else:
-        if preview is not None:
-            raise ProblemError(f"preview = {preview!r} applies to the live MPC only (method 'mpc'), not to "
-                               f"method {method or problem.method!r}")
-        fit, sp = prepare(problem, cue_model, method)
-    proc = None
+        return fit_pr, None, None, build_live(fit_pr, preview, live_config or LiveMpcConfig()), None, None
+    if preview is not None:
+        raise ProblemError(f"preview = {preview!r} applies to the live MPC only (method 'mpc'), not to "
+                           f"method {method or problem.method!r}")
+    fit, sp = prepare(problem, cue_model, method)
+    return problem, fit, sp, None, None, None
+
+
+def _start_controller(problem, out: Path, port, virtual: bool, firmware, seed: int, noise_free: bool):
+    """(controller process or None, serial device): the virtual platform or the firmware started
+    on a pty, or the given port of a real controller."""
     if virtual:
-        try:
-            proc, port = start_virtual(seed, problem.platform.name, noise_free=noise_free)
-        except BaseException:
-            if receiver is not None:
-                receiver.close()
-            raise
-    elif firmware is not None:
+        return start_virtual(seed, problem.platform.name, noise_free=noise_free)
+    if firmware is not None:
         from .firmware import start as start_firmware
-        try:
-            proc, port = start_firmware(firmware, seed, problem.platform,
-                                        extra=["--stats", str(out / "simavr_stats.json")] if firmware == "avr" else None)
-        except BaseException:
-            if receiver is not None:
-                receiver.close()
-            raise
+        return start_firmware(firmware, seed, problem.platform,
+                              extra=["--stats", str(out / "simavr_stats.json")] if firmware == "avr" else None)
+    return None, port
+
+
+def _stream(port, proc, sp, problem, out: Path, cfg, meta: dict, live, on_started, status_line) -> DriveResult:
+    """Drive the run on ``port`` (Ctrl-C and SIGTERM stop it safely: the driver takes the platform
+    home), with the live status line ``status_line()`` when given, then stop the controller process."""
     stop = threading.Event()
     old = {}
     if threading.current_thread() is threading.main_thread():
@@ -178,12 +208,10 @@ def execute(problem: Problem, out_dir, port: str | None = None, virtual: bool = 
         tr = open_transport(port)
         if on_started:
             on_started(proc, port)
-        line = _status_line(problem, fit, live) if status and feed is None else None
+        line = status_line() if status_line else None
         try:
-            res = drive(tr, sp, problem.platform, out / "run_log.jsonl", cfg, stop,
-                        meta={"problem": problem.name, "port": port, "cue_model": cue_model,
-                              "method": "mpc" if live else fit.method}, live=live,
-                        on_send=line.update if line else None)
+            return drive(tr, sp, problem.platform, out / "run_log.jsonl", cfg, stop, meta=meta, live=live,
+                         on_send=line.update if line else None)
         finally:
             tr.close()
             if line is not None:
@@ -194,13 +222,12 @@ def execute(problem: Problem, out_dir, port: str | None = None, virtual: bool = 
         if proc is not None:
             proc.terminate()
             proc.wait(5)
-        if receiver is not None:
-            receiver.close()
-    if feed is not None:              # score against what was received, from its first sample on
-        problem = fit_pr = _received_problem(fit_pr, feed, live, res.traj_start_host)
+
+
+def _summary(problem, cue_model, fit, sp, res, live, feed, input_url, out: Path, where: str):
+    """(run_summary.json's dict, the measured cue on the signal's grid [m/s^2]); writes run_plot.png
+    when the run completed."""
     t = problem.signal.t
-    if live is not None:
-        fit, sp = _live_fit(fit_pr, live), live.setpoints()
     summary = {"problem": problem.name, "cue_model": cue_model, "method": fit.method, "exit_code": res.exit_code,
                "reason": res.reason, "setpoints_sent": res.sent, "telemetry_frames": res.telemetry,
                "counters": res.counters, "wall_time_s": res.wall_time_s, "driver_cpu_time_s": res.cpu_time_s,
@@ -212,24 +239,19 @@ def execute(problem: Problem, out_dir, port: str | None = None, virtual: bool = 
     if input_url is not None:
         summary["input"] = input_url
     a_meas = np.full_like(t, np.nan)
-    if res.traj_start_host is not None and res.exit_code == 0:
-        t0_traj = 0.0 if feed is not None else float(t[0] if live else sp.t[0])
-        a_meas = measured_cue(res.log_path, res.traj_start_host, t0_traj, t, problem.axis)
-        rms, mx, rms_lp, mx_lp = error_metrics(problem.signal.a, a_meas, problem.signal.dt)
-        summary.update(rms_error_g_raw=rms, rms_error_g_lowpass=rms_lp, max_abs_error_g_raw=mx,
-                       max_abs_error_g_lowpass=mx_lp)
-        if problem.reference is not None:
-            summary["thesis_measured"] = problem.reference.measured
-        from tiltmpc.io.plots import plot_run
-        plot_run(t, problem.signal.a, a_meas, problem.signal.dt, out / "run_plot.png",
-                 f"{problem.name}: measured on {'virtual platform' if virtual else f'{firmware} firmware' if firmware else port}")
-    else:
+    if res.traj_start_host is None or res.exit_code != 0:
         summary.update(rms_error_g_raw=None, rms_error_g_lowpass=None, max_abs_error_g_raw=None,
                        max_abs_error_g_lowpass=None)
-    if firmware == "avr" and (out / "simavr_stats.json").exists():   # real-time factor, cycles per tick
-        summary["simavr"] = json.loads((out / "simavr_stats.json").read_text())
-    (out / "run_summary.json").write_text(json.dumps(summary, indent=2, default=float))
-    return RunResult(problem.name, cue_model, fit, sp, res, t, problem.signal.a, a_meas, summary)
+        return summary, a_meas
+    t0_traj = 0.0 if feed is not None else float(t[0] if live else sp.t[0])
+    a_meas = measured_cue(res.log_path, res.traj_start_host, t0_traj, t, problem.axis)
+    rms, mx, rms_lp, mx_lp = error_metrics(problem.signal.a, a_meas, problem.signal.dt)
+    summary.update(rms_error_g_raw=rms, rms_error_g_lowpass=rms_lp, max_abs_error_g_raw=mx,
+                   max_abs_error_g_lowpass=mx_lp)
+    if problem.reference is not None:
+        summary["thesis_measured"] = problem.reference.measured
+    plot_run(t, problem.signal.a, a_meas, problem.signal.dt, out / "run_plot.png", f"{problem.name}: measured on {where}")
+    return summary, a_meas
 
 
 def _live_input(problem, cue_model, method, preview, url, input_config, live_config):
