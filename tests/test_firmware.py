@@ -234,11 +234,18 @@ class Session:
             assert self.wait(lambda t: t.state in (p.READY, p.IDLE))
         if self.tel.state == p.PARKING:
             assert self.wait(lambda t: t.state == p.IDLE, 5.0)
-        if not (self.tel.state == p.READY and np.allclose(self.tel.positions, HOME, atol=1e-3)):
-            r = self.command(p.CMD_HOME)
-            assert isinstance(r, p.Ack), r
-            assert self.wait(lambda t: t.state == p.READY and np.allclose(t.positions, HOME, atol=1e-3), 6.0), \
-                self.tel
+        at_home = lambda t: t.state == p.READY and np.allclose(t.positions, HOME, atol=1e-3)
+        # homing takes ~1 s; a host starved past the 500 ms link timer drops the controller back
+        # to IDLE mid-way (the controller's rule), so HOME is sent again then, up to 3 times
+        for _ in range(3):
+            if at_home(self.tel):
+                return
+            if self.tel.state in (p.IDLE, p.READY):     # not homing now: (re)start it
+                r = self.command(p.CMD_HOME)
+                assert isinstance(r, p.Ack), r
+            if self.wait(at_home, 6.0):
+                return
+        raise AssertionError(f"controller not READY at home after 3 HOME commands: {self.tel}")
 
     def stream(self, lengths, rate=20.0, valid_periods=2.5) -> list[int]:
         """Setpoints on absolute deadlines; returns their seqs."""
