@@ -11,7 +11,7 @@ import math
 import time
 
 import numpy as np
-from common import median_time, write_section  # benchmarks/ is on sys.path when run as a script
+from common import median_cpu_time, median_time, write_section  # benchmarks/ is on sys.path when run as a script
 
 from tiltmpc.platform import kinematics as kin
 from tiltmpc.platform.execution import execute
@@ -67,11 +67,20 @@ def main() -> None:
     t_move = median_time(lambda: move_legs(np.full(6, g.leg_min + 0.01), np.zeros(6), np.full(6, g.home_length),
                                            g.max_leg_speed, g.max_leg_accel, 2.0, 20.0, geometry=g), repeat=5)
     a_ref = traj.a_cue
-    t_exec = median_time(lambda: execute(traj, a_ref, g, 20.0), repeat=3)
-    ex = execute(traj, a_ref, g, 20.0)
-    cpu0 = time.process_time()
-    execute(traj, a_ref, g, 20.0)
-    cpu_exec = time.process_time() - cpu0
+    t_exec = median_time(lambda: execute(traj, a_ref, g, 20.0), repeat=7)
+    cpu_exec = median_cpu_time(lambda: execute(traj, a_ref, g, 20.0), repeat=7)
+    runs = [execute(traj, a_ref, g, 20.0) for _ in range(5)]
+    ex = runs[-1]
+    stages = "; ".join(f"{name} {1e3 * float(np.median([dict(r.stage_times_s)[name] for r in runs])):.0f} ms"
+                       for name, _ in ex.stage_times_s)
+    # the Pinocchio pass of the stage (1201 poses: frame placements) beside the per-pose frame Jacobians
+    tk = np.arange(0, 60.0 + 1e-9, 0.05)
+    tr, Rr = kin.tilt_poses(g, np.interp(tk, traj.t, traj.theta), traj.axis)
+    wk = np.zeros((len(tk), 3))
+    wk[:, 0] = np.interp(tk, traj.t, traj.omega)
+    t_along = median_time(lambda: kin.legs_along(pm, tr, Rr, np.zeros_like(wk), wk), repeat=5)
+    t_jac = median_time(lambda: [kin.leg_jacobian(pm, tr[k], Rr[k]) @ np.r_[0, 0, 0, wk[k]] for k in range(len(tk))],
+                        repeat=3)
     t_summary = median_time(lambda: kin.workspace_summary(g), repeat=1)
     s = kin.workspace_summary(g)
 
@@ -89,8 +98,10 @@ def main() -> None:
          f"{jr.steps} updates; cue moved by {jr.cue_change.rms_error_g:.4f} g RMS"),
         ("move_legs to home (plan + sample)", f"{t_move * 1e3:.2f} ms", "-", ""),
         ("execution stage, 60 s result (20 Hz setpoints, 100 Hz executed motion)", f"{t_exec * 1e3:.0f} ms",
-         "< 200 ms", f"CPU {cpu_exec * 1e3:.0f} ms; {t_exec / t_sp:.1f}x the closed-form setpoints; executed RMS "
-         f"{ex.metrics.rms_error_g:.4f} g vs own cue; peak leg force {ex.leg_force_max_n:.0f} N"),
+         "< 200 ms", f"CPU {cpu_exec * 1e3:.0f} ms; {t_exec / t_sp:.1f}x the closed-form setpoints; stages (wall): "
+         f"{stages}; executed RMS {ex.metrics.rms_error_g:.4f} g vs own cue; peak leg force {ex.leg_force_max_n:.0f} N"),
+        ("its Pinocchio pass: legs_along, 1201 poses (frame placements)", f"{t_along * 1e3:.1f} ms", "-",
+         f"per-pose frame Jacobians instead: {t_jac * 1e3:.1f} ms ({t_jac / t_along:.1f}x)"),
         ("workspace_summary (72 directions)", f"{t_summary:.2f} s", "-", ""),
     ]
     md = ["| measurement | result | target | note |", "|---|---|---|---|"]

@@ -25,8 +25,19 @@ def machine() -> str:
             vers.append(f"{p} {metadata.version(p)}")
         except metadata.PackageNotFoundError:
             vers.append(f"{p} (not installed)")
-    return (f"{platform.node()} · {platform.machine()} · {os.cpu_count()} cores · Python "
+    load = "load average {:.2f} {:.2f} {:.2f}".format(*os.getloadavg()) if hasattr(os, "getloadavg") else "load n/a"
+    return (f"{platform.node()} · {platform.machine()} · {os.cpu_count()} cores · {load} · Python "
             f"{sys.version.split()[0]} · " + ", ".join(vers))
+
+
+def median_cpu_time(fn, repeat: int = 5) -> float:
+    """Median CPU time of ``fn()`` over ``repeat`` runs [s] (this process only: less disturbed by load)."""
+    ts = []
+    for _ in range(repeat):
+        t0 = time.process_time()
+        fn()
+        ts.append(time.process_time() - t0)
+    return statistics.median(ts)
 
 
 def median_time(fn, repeat: int = 5) -> float:

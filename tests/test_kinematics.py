@@ -207,3 +207,18 @@ def test_bad_pose_inputs(pm, geom):
         kin.inverse_kinematics(pm, geom.home_translation, np.eye(2))
     with pytest.raises(ProblemError, match=r"translations \(N, 3\)"):
         kin.inverse_kinematics_batch(pm, np.zeros((4, 2)), np.tile(np.eye(3), (4, 1, 1)))
+
+
+def test_legs_along_equals_frame_jacobians_and_closed_form(geom, pm):
+    # the execution stage's path (Pinocchio frame placements, the frame-velocity formula written
+    # out) against Pinocchio's own frame Jacobians pose by pose, and against the closed forms
+    ts, _, Rs = random_poses(geom, 12, seed=11)
+    rng = np.random.default_rng(12)
+    vs, ws = rng.normal(0, 0.1, (12, 3)), rng.normal(0, 0.3, (12, 3))
+    L, Ld = kin.legs_along(pm, ts, Rs, vs, ws)
+    for k in range(12):
+        Ld_jac = kin.leg_jacobian(pm, ts[k], Rs[k]) @ np.concatenate([vs[k], ws[k]])   # pin.getFrameJacobian
+        assert np.max(np.abs(Ld[k] - Ld_jac)) < 1e-12
+        assert np.max(np.abs(L[k] - kin.inverse_kinematics(pm, ts[k], Rs[k]))) < 1e-15
+    assert np.max(np.abs(L - geom.leg_lengths(ts, Rs))) < 1e-12
+    assert np.max(np.abs(Ld - kin.leg_velocities_batch(pm, ts, Rs, vs, ws))) < 1e-12

@@ -79,11 +79,12 @@ def simulate_stream(start_lengths, targets, velocities, rate_hz: float, v_max: f
     ref = (tg[:, None, :] - vel[:, None, :] * (period - tau)[None, :, None]).reshape(n * m, 6)
     ff = np.repeat(vel, m, axis=0)
     L, v = _linear_response(x0, ff + model.kp * ref, dt, model)
-    u = ff + model.kp * (ref - L[:-1])
-    clipped = bool(np.any(np.abs(u) > v_max))
+    err = ref - L[:-1]
+    clipped = bool(np.any(np.abs(ff + model.kp * err) > v_max))
     if clipped:
         L, v = _loop(x0, ff, ref, dt, model, v_max)
-    track = float(np.max(np.abs(ref - L[:-1]))) if n else 0.0
+        err = ref - L[:-1]
+    track = float(np.max(np.abs(err))) if n else 0.0
     return StreamMotion(np.arange(n * m + 1) * dt, L, v, track, clipped)
 
 
@@ -91,22 +92,23 @@ def _linear_response(x0, w, dt: float, model: ActuatorModel):
     """(L (M + 1, 6), v (M + 1, 6)) of the unclipped recurrence from rest at x0 under w = ff + kp ref.
 
     v' = (1 - c) v + c (w - kp L),  L' = L + dt v'  (c = 1 - exp(-dt / lag)); from rest at x0 the
-    state is the steady state of the constant input kp x0, which sets the filters' initial state."""
-    from scipy.signal import lfilter, lfilter_zi
+    state is the steady state of the constant input kp x0: in deviations from it the filter starts at zero."""
+    from scipy.signal import lfilter
 
     c, kp = 1.0 - math.exp(-dt / model.lag), model.kp
     # z-transform: (z - 1) L = dt z V,  (z - (1 - c)) V = c (W - kp L)
-    # => L / W = c dt z / ((z - 1)(z - 1 + c) + c kp dt z),  V / W = (z - 1) L / (dt z W)
+    # => L / W = c dt z / ((z - 1)(z - 1 + c) + c kp dt z); the rate is v' = (L' - L) / dt
     a = np.array([1.0, c - 2.0 + c * kp * dt, 1.0 - c])
     bL = np.array([c * dt, 0.0, 0.0])
-    bV = np.array([c, -c, 0.0])
     out_L = np.empty((len(w) + 1, 6))
     out_v = np.empty((len(w) + 1, 6))
     out_L[0], out_v[0] = x0, 0.0
-    ziL, ziV = lfilter_zi(bL, a), lfilter_zi(bV, a)
-    w0 = kp * x0
-    out_L[1:] = lfilter(bL, a, w, axis=0, zi=ziL[:, None] * w0[None, :])[0]
-    out_v[1:] = lfilter(bV, a, w, axis=0, zi=ziV[:, None] * w0[None, :])[0]
+    # in deviations from rest at x0 (zero initial state; small numbers keep the differences exact)
+    dL = lfilter(bL, a, w - kp * x0, axis=0)
+    out_L[1:] = x0 + dL
+    out_v[1] = dL[0] / dt
+    np.subtract(dL[1:], dL[:-1], out=out_v[2:])
+    out_v[2:] /= dt
     return out_L, out_v
 
 

@@ -341,7 +341,7 @@ def forward_kinematics_batch(geometry: PlatformGeometry, lengths, translations, 
     commanded poses).  Chord Newton: each step solves J0 dq = L(q) - L with J0 the leg Jacobian at
     the guess of every ``block``-th pose (N / block inverses instead of N solves per step; the
     contraction |1 - J0^-1 J| is the small pose change across a block), then t -= R dv,
-    R <- R exp(-[dw]x).  Returns (translations, rotations, J_local (N, 6, 6) at the solution);
+    R <- R exp(-[dw]x), on the poses still above ``tol``.  Returns (translations, rotations, J_local (N, 6, 6) at the solution);
     raises SolverError if the worst residual is above ``tol`` [m] after ``max_iter`` steps.
     """
     from tiltmpc.errors import SolverError
@@ -355,15 +355,18 @@ def forward_kinematics_batch(geometry: PlatformGeometry, lengths, translations, 
     pick = np.arange(0, len(L), block)
     Jinv = np.linalg.inv(leg_jacobian_local_batch(geometry, R[pick], l[pick] / Ln[pick, :, None]))
     Jinv = np.repeat(Jinv, block, axis=0)[:len(L)]
-    res = np.inf
+    res, act = np.inf, np.arange(len(L))          # the poses still above tol (most converge early)
     for _ in range(max_iter):
-        r = Ln - L
-        res = float(np.max(np.abs(r)))
+        r = Ln[act] - L[act]
+        worst = np.max(np.abs(r), axis=1)
+        res = float(np.max(worst))
         if res <= tol:
             return t, R, leg_jacobian_local_batch(geometry, R, l / Ln[..., None]), Jinv
-        dq = np.einsum("nij,nj->ni", Jinv, r)
-        t -= np.matmul(R, dq[:, :3, None])[..., 0]
-        R = np.matmul(R, _exp3(-dq[:, 3:]))
-        l, Ln = _legs(geometry, t, R)
+        act, r = act[worst > tol], r[worst > tol]
+        dq = np.einsum("nij,nj->ni", Jinv[act], r)
+        Ra = R[act]
+        t[act] -= np.matmul(Ra, dq[:, :3, None])[..., 0]
+        R[act] = np.matmul(Ra, _exp3(-dq[:, 3:]))
+        l[act], Ln[act] = _legs(geometry, t[act], R[act])
     raise SolverError(f"batched forward kinematics did not converge: residual {res:.3g} m > {tol:.3g} m after "
                       f"{max_iter} iterations", status="max_iter", stats={"residual_m": res})

@@ -52,6 +52,7 @@ from tiltmpc.model.geometry import PlatformGeometry, forward_kinematics_batch, l
 from tiltmpc.platform.setpoints import MAX_RATE_HZ, Setpoints, check_setpoint_caps, check_setpoints, setpoint_rates
 
 EXECUTED_HEADER = ["t", "theta", "pitch", "surge", "sway", "a_cue", "a_cue_long"]
+FK_BLOCK = 4              # poses sharing one chord-Newton Jacobian (5 ms apart at 100 Hz / 1 kHz)
 LOOKAHEAD_PERIODS = 1     # Ruckig target one period ahead: a feasible reference is met exactly
 _AXIS = {"roll": np.array([1.0, 0.0, 0.0]), "pitch": np.array([0.0, -1.0, 0.0])}
 
@@ -82,6 +83,7 @@ class Execution:
     ruckig_fallbacks: int
     warnings: tuple
     time_s: float
+    stage_times_s: tuple = ()       # (stage, wall time [s]) in order, for profiling
 
     @property
     def leg_force_max_n(self) -> float:
@@ -110,6 +112,7 @@ def execute(traj: TiltTrajectory, a_ref, geometry: PlatformGeometry, rate_hz: fl
     Tr, Rr = np.broadcast_to(geometry.home_translation, (n + 1, 3)).copy(), tilt_rotation(th, traj.axis)
     L_ref, Ld_ref = legs_along(build_model(geometry), Tr, Rr, np.zeros((n + 1, 3)), om[:, None] * _AXIS[traj.axis])
     Ldd_ref = _leg_accel(geometry, traj.axis, th, om, al)
+    marks = [("reference (Pinocchio IK)", time.perf_counter())]
     caps = [np.full(6, c) for c in (geometry.max_leg_speed, geometry.max_leg_accel, geometry.max_leg_jerk)]
     m = max(int(lookahead_periods), 1)
     idx = np.minimum(np.arange(n) + m, n)
@@ -121,7 +124,9 @@ def execute(traj: TiltTrajectory, a_ref, geometry: PlatformGeometry, rate_hz: fl
                    geometry.leg_max)
     check_setpoints(sp, geometry)
     check_setpoint_caps(sp, geometry)
+    marks.append(("Ruckig and setpoints", time.perf_counter()))
     motion, forces, track_err, warns = _executed(traj, geometry, sp, Lc[0], actuator, a_ref)
+    marks.append(("executed motion (plant, FK, forces)", time.perf_counter()))
     warns = list(warns)
     if clamped:
         warns.append(f"execution: the stroke clamp moved {clamped} jerk-limited leg samples")
@@ -133,8 +138,10 @@ def execute(traj: TiltTrajectory, a_ref, geometry: PlatformGeometry, rate_hz: fl
     m_long = error_metrics(ref_long, motion.a_cue_long, traj.dt)
     sp = Setpoints(sp.t, sp.lengths, sp.velocities, rate, geometry.name, geometry.leg_min, geometry.leg_max,
                    time.perf_counter() - start)
+    marks.append(("metrics", time.perf_counter()))
+    stages = tuple((name, b - a) for (name, b), (_, a) in zip(marks, [("", start)] + marks[:-1]))
     return Execution(sp, L_ref, Lc, motion, m_exec, m_long, forces, setpoint_rates(sp), track_err, clamped,
-                     run.fallbacks, tuple(warns), time.perf_counter() - start)
+                     run.fallbacks, tuple(warns), time.perf_counter() - start, stages)
 
 
 def _tilt_at(traj: TiltTrajectory, times):
@@ -176,15 +183,17 @@ def _executed(traj, geometry, sp: Setpoints, L0, actuator: ActuatorModel, a_ref)
     base = np.rint((t - sp.t[0]) * physics_hz).astype(int)
     last = len(mot.t) - 1
     i_m, i_p = np.clip(base - half, 0, last), np.clip(base + half, 0, last)
-    idx = np.concatenate([i_m, i_p])
-    L, Ld = mot.lengths[idx], mot.velocities[idx]
-    Ld[idx == 0] = 0.0                                   # at rest before the stream starts
-    th_guess = np.interp(mot.t[idx] + sp.t[0], t, traj.theta)
-    T0 = np.broadcast_to(geometry.home_translation, (len(idx), 3))
+    # cell j's end is cell j + 1's start: forward kinematics once per distinct plant sample
+    uniq, inv = np.unique(np.concatenate([i_m, i_p]), return_inverse=True)
+    L, Ld = mot.lengths[uniq], mot.velocities[uniq]
+    Ld[uniq == 0] = 0.0                                  # at rest before the stream starts
+    th_guess = _tilt_guess(geometry, traj.axis, np.interp(mot.t[uniq] + sp.t[0], t, traj.theta), L)
+    T0 = np.broadcast_to(geometry.home_translation, (len(uniq), 3))
     # 1e-10 m: far below what the cue resolves (g x 1e-10 rad), one chord step less than 1e-12
     Tp, Rp, J, Jinv = forward_kinematics_batch(geometry, L, T0, tilt_rotation(th_guess, traj.axis), tol=1e-10,
-                                               block=4)
-    xi = _solve_refined(J, Jinv, Ld)                     # plate twist, LOCAL (v_l, w_l)
+                                               block=FK_BLOCK)
+    xi = _solve_refined(J, Jinv, Ld)[inv]                # plate twist, LOCAL (v_l, w_l)
+    Tp, Rp, J = Tp[inv], Rp[inv], J[inv]
     N = len(t)
     c = np.array([0.0, 0.0, -traj.r])
     v_c = np.einsum("nij,nj->ni", Rp, xi[:, :3] + np.cross(xi[:, 3:], c))
@@ -201,6 +210,14 @@ def _executed(traj, geometry, sp: Setpoints, L0, actuator: ActuatorModel, a_ref)
     forces = _leg_forces(geometry, R, 0.5 * (xi[:N] + xi[N:]), (xi[N:] - xi[:N]) / span,
                          0.5 * (J[:N] + J[N:]))
     return motion, forces, mot.tracking_error, warns
+
+
+def _tilt_guess(geometry: PlatformGeometry, axis: str, theta, lengths):
+    """The pure tilt nearest to leg lengths (N, 6): one Gauss-Newton step from ``theta``,
+    theta + s . (L - L(theta)) / s . s (s = dL/dtheta); a start that saves forward kinematics
+    the chord steps of the lag between fitted and executed tilt."""
+    L0, s = leg_lengths_and_slopes(geometry, theta, axis, tilt_leg_terms(geometry, axis))
+    return theta + np.einsum("ni,ni->n", s, lengths - L0) / np.einsum("ni,ni->n", s, s)
 
 
 def _solve_refined(J, Jinv, b):

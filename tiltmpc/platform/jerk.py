@@ -135,8 +135,8 @@ def _targets(p, v, a, vmax, amax, jmax):
     return p, v, np.clip(a, -a_t, a_t)
 
 
-def _plan(otg, inp, traj, target) -> bool:
-    inp.target_position, inp.target_velocity, inp.target_acceleration = (x.tolist() for x in target)
+def _plan(otg, inp, traj, p, v, a) -> bool:
+    inp.target_position, inp.target_velocity, inp.target_acceleration = p, v, a
     try:
         return otg.calculate(inp, traj) in _OK
     except RuckigError:
@@ -161,11 +161,16 @@ def track(targets, start, max_velocity, max_accel, max_jerk, ticks, target_times
     dofs = len(vmax)
     ticks = np.asarray(ticks, float)
     dtc = float(ticks[1] - ticks[0])
-    tgt_t = np.asarray(target_times, float)
-    tp, tv, ta = _targets(*(np.asarray(x, float) for x in targets), vmax, amax, jmax)
+    tp, tv, ta = (x.tolist() for x in _targets(*(np.asarray(x, float) for x in targets), vmax, amax, jmax))
+    min_duration = np.maximum(np.asarray(target_times, float) - ticks, dtc).tolist()
     ev_t = np.asarray(eval_times, float)
     order = np.argsort(ev_t, kind="stable")
-    pos, vel, acc = (np.empty((len(ev_t), dofs)) for _ in range(3))
+    # the evaluation instants of each tick: those before the next tick (all the rest at the last)
+    cut = np.searchsorted(ev_t[order], ticks + dtc, side="left")
+    cut[-1] = len(order)
+    rel = (ev_t - np.repeat(ticks, np.diff(np.concatenate([[0], cut])))[np.argsort(order, kind="stable")]).tolist()
+    states, order = [None] * len(ev_t), order.tolist()
+    zero = [0.0] * dofs
     otg = Ruckig(dofs)
     inp = InputParameter(dofs)
     inp.current_position, inp.current_velocity, inp.current_acceleration = (list(map(float, x)) for x in start)
@@ -173,26 +178,28 @@ def track(targets, start, max_velocity, max_accel, max_jerk, ticks, target_times
     plans = [Trajectory(dofs), Trajectory(dofs)]   # the plan followed and a scratch one
     t_start = time.perf_counter()
     j, fallbacks, tau0 = 0, 0, None                # tau0: plan time of the current tick
-    for k, tk in enumerate(ticks):
-        inp.minimum_duration = max(tgt_t[k] - tk, dtc)
+    cut = cut.tolist()
+    for k in range(len(ticks)):
+        inp.minimum_duration = min_duration[k]
         p, v, a = tp[k], tv[k], ta[k]
         scratch = plans[1]
-        if _plan(otg, inp, scratch, (p, v, a)) or _plan(otg, inp, scratch, (p, v, 0 * a)) \
-                or _plan(otg, inp, scratch, (p, 0 * v, 0 * a)):
+        if _plan(otg, inp, scratch, p, v, a) or _plan(otg, inp, scratch, p, v, zero) \
+                or _plan(otg, inp, scratch, p, zero, zero):
             plans.reverse()
             tau0 = 0.0
         elif tau0 is None:
-            raise SolverError(f"Ruckig refused every target at t = {tk:.3f} s from the start state",
+            raise SolverError(f"Ruckig refused every target at t = {ticks[k]:.3f} s from the start state",
                               status="ruckig_error")
         else:
             fallbacks += 1
         tr = plans[0]
-        while j < len(order) and (ev_t[order[j]] < tk + dtc or k == len(ticks) - 1):
-            idx = order[j]
-            pos[idx], vel[idx], acc[idx] = tr.at_time(tau0 + ev_t[idx] - tk)
-            j += 1
+        for idx in order[j:cut[k]]:
+            states[idx] = tr.at_time(tau0 + rel[idx])
+        j = cut[k]
         tau0 += dtc
         inp.current_position, inp.current_velocity, inp.current_acceleration = tr.at_time(tau0)
+    pos, vel, acc = (np.array(x, float).reshape(len(ev_t), dofs) for x in zip(*states)) if states else \
+        (np.empty((0, dofs)),) * 3
     return Tracked(pos, vel, acc, fallbacks, time.perf_counter() - t_start)
 
 

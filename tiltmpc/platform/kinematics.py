@@ -200,18 +200,29 @@ def leg_velocities_batch(pm: PlatformModel, translations, rotations, v_world, om
 
 
 def legs_along(pm: PlatformModel, translations, rotations, v_world, omega_world) -> tuple[np.ndarray, np.ndarray]:
-    """(lengths (N, 6) [m], rates (N, 6) [m/s]) along N poses, one Pinocchio pass per pose: the anchor
-    frames give the lengths, their frame Jacobians (LOCAL_WORLD_ALIGNED) the rates.  The execution
-    stage's path; :meth:`PlatformGeometry.leg_lengths` and :func:`leg_velocities_batch` are its
-    vectorised twins."""
+    """(lengths (N, 6) [m], rates (N, 6) [m/s]) along N poses: the execution stage's path.
+
+    Per pose one Pinocchio frame pass (``framesForwardKinematics``) places the six anchor frames
+    o_i; L_i = |o_i - b_i|.  The rates are the anchor frames' LOCAL_WORLD_ALIGNED velocity
+    projected on the legs, written out for all poses at once::
+
+        dL_i/dt = u_i . (v + omega x (o_i - t)),   u_i = (o_i - b_i) / L_i
+
+    (the frame Jacobian of a free-flyer frame; held equal to ``pin.getFrameJacobian`` in tests).
+    :meth:`PlatformGeometry.leg_lengths` and :func:`leg_velocities_batch` are the closed-form twins."""
     t = np.asarray(translations, float)
     R = np.asarray(rotations, float)
-    twist = np.concatenate([np.asarray(v_world, float), np.asarray(omega_world, float)], axis=1)
-    L, Ld = np.empty((len(t), 6)), np.empty((len(t), 6))
+    model, data, frames = pm.model, pm.data, pm.anchor_frames
+    o = np.empty((len(t), 6, 3))
     for k in range(len(t)):
-        L[k], Jl = _anchors_and_jacobian(pm, pin.SE3ToXYZQUAT(pin.SE3(R[k], t[k])))
-        Ld[k] = Jl @ np.concatenate([twist[k, :3] @ R[k], twist[k, 3:] @ R[k]])
-    return L, Ld
+        pin.framesForwardKinematics(model, data, pin.SE3ToXYZQUAT(pin.SE3(R[k], t[k])))
+        placed = data.oMf.tolist()          # one conversion, then plain attribute reads
+        o[k] = [placed[f].translation for f in frames]
+    l = o - pm.base_anchors
+    L = np.sqrt(np.einsum("nij,nij->ni", l, l))
+    v = np.asarray(v_world, float)[:, None, :] + np.cross(np.asarray(omega_world, float)[:, None, :],
+                                                           o - t[:, None, :])
+    return L, np.einsum("nij,nij->ni", l, v) / L
 
 
 def leg_forces_along(pm: PlatformModel, translations, rotations, v_local, a_local) -> np.ndarray:
