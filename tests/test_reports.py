@@ -155,18 +155,22 @@ ROWS = [_row("exact", "baseline", 0.002, 0.01), _row("exact", "nlp", 1e-9, 1e-8)
 def test_comparison_md_leads_with_a_short_table_in_mg():
     md = comparison_markdown(compare(ROWS))
     head = md.split("## Totals")[0]
-    assert "| problem | method | RMS [mg] | max [mg] | × bound | status |" in head
+    assert "| problem | method | RMS [mg] | executed RMS [mg] | max [mg] | × bound | status |" in head
     # the bound of 'exact' is 1e-17 g: clipped at 1 mg, so the NLP's 1e-9 g is 1x, baseline 2x
-    assert "| exact | baseline | 2 | 10 | 2 | optimal |" in head
-    assert "| exact | nlp | 1e-06 | 1e-05 | 1 | optimal |" in head
-    assert "| hard | nlp | 20 | 120 | 2 | optimal |" in head
-    assert "| log | nlp | — | — | — | skipped |" in head
+    assert "| exact | baseline | 2 | — | 10 | 2 | optimal |" in head
+    assert "| exact | nlp | 1e-06 | — | 1e-05 | 1 | optimal |" in head
+    assert "| hard | nlp | 20 | — | 120 | 2 | optimal |" in head
+    assert "| log | nlp | — | — | — | — | skipped |" in head
     assert "clipped below at 1 mg" in head
     assert "RMS better on 2/2" in md and "MAX better on 1/2, equal on 0, worse on 1 (hard (×1.2))" in md
     assert "median" in md and "worst" in md and "range" not in md
     assert "- log nlp: **skipped** — DataMissingError" in md
     assert md.index("## Totals") < md.index("## Details")
-    assert max(len(ln.split("|")) for ln in head.splitlines()) - 2 == 6        # 6 columns up front
+    assert max(len(ln.split("|")) for ln in head.splitlines()) - 2 == 7        # 7 columns up front
+    # with the execution stage's figures the fitted and executed RMS stand side by side
+    rows = [dict(r, executed_rms_error_g=str(2 * float(r["rms_error_g"] or 0) + 1e-3)) for r in ROWS[:6]]
+    md2 = comparison_markdown(compare(rows))
+    assert "| hard | nlp | 20 | 41 | 120 |" in md2 and "executed RMS [g]" in md2.split("## Details")[1]
 
 
 def test_comparison_png_is_relative_to_the_bound_marks_skipped_and_keeps_the_legend_clear(tmp_path):

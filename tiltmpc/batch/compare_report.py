@@ -43,6 +43,8 @@ SHORT_COLUMNS = [
     ("problem", lambda c, e, m, r: e["problem"]),
     ("method", lambda c, e, m, r: m),
     ("RMS [mg]", lambda c, e, m, r: _mg(r.get(_metric_key(c, "rms"))) if r["status"] not in NOT_SOLVED else "—"),
+    ("executed RMS [mg]", lambda c, e, m, r: _mg(r.get("executed_" + _metric_key(c, "rms")))
+     if r["status"] not in NOT_SOLVED else "—"),
     ("max [mg]", lambda c, e, m, r: _mg(r.get(_metric_key(c, "max"))) if r["status"] not in NOT_SOLVED else "—"),
     ("× bound", lambda c, e, m, r: _x(e.get(f"{m}_rms_xbound"))),
     ("status", lambda c, e, m, r: status_text(r)),
@@ -52,6 +54,8 @@ SHORT_COLUMNS = [
 DETAIL_COLUMNS = [
     ("RMS [g]", lambda c, e, m, r: _g(r.get("rms_error_g")), "rms_error_g"),
     ("max [g]", lambda c, e, m, r: _g(r.get("max_abs_error_g")), "max_abs_error_g"),
+    ("executed RMS [g]", lambda c, e, m, r: _g(r.get("executed_rms_error_g")), "executed_rms_error_g"),
+    ("executed max [g]", lambda c, e, m, r: _g(r.get("executed_max_abs_error_g")), "executed_max_abs_error_g"),
     ("RMS / baseline", lambda c, e, m, r: _x(e.get(f"{m}_rms_ratio")), "rms_error_g"),
     ("max / baseline", lambda c, e, m, r: _x(e.get(f"{m}_max_ratio")), "max_abs_error_g"),
     ("max × bound", lambda c, e, m, r: _x(e.get(f"{m}_max_xbound")), "max_abs_error_g"),
@@ -98,12 +102,14 @@ def _entries(comp):
 
 
 def comparison_markdown(comp) -> str:
-    """Short table first (problem, method, RMS and max [mg], × bound, status), then totals,
+    """Short table first (problem, method, fitted and executed RMS and max [mg], × bound, status), then totals,
     skipped and failed rows, and the detailed table."""
     floor = f"{1e3 * comp.floor_g:g} mg"
     bound = (f"× bound: RMS error over the free-form bound's RMS on the same problem, both clipped "
              f"below at {floor} (half the lowest linear-acceleration perception threshold); 1 = as "
-             "good as any profile under the same limits." if comp.bound else
+             "good as any profile under the same limits. RMS and max are the fitted trajectory's, "
+             "executed RMS is what the platform does with its setpoints (the totals rank on the executed "
+             "figures where a row has them)." if comp.bound else
              "× bound: — (no free-form results in this folder: run the batch with `freeform` too).")
     short = [[f(comp, e, m, r) for _, f in SHORT_COLUMNS] for e, m, r in _entries(comp)]
     lines = ["# Comparison of the methods", "", "Errors in mg (1 mg = 0.001 g). " + bound, "",
