@@ -152,13 +152,16 @@ def fit_trapezoid_nlp(problem: Problem) -> FitResult:
     p = fit.profile
     traj = p.sample(sig.t, r=problem.r, axis=problem.axis)
     rms_g = float(metrics(traj, sig.a).rms_error_g)
-    # the thesis method is a candidate too, so the NLP never reports worse than the baseline
-    # (fast manoeuvres where the caps bind can favour its executed velocity jumps)
-    from tiltmpc.methods.baseline import fit_baseline
-    base = fit_baseline(problem)
-    base_rms = float(base.metrics.rms_error_g)
-    start = f"free form at {ff_hz:.3g} Hz"
-    if base_rms < rms_g and base.profile is not None and not base.metrics.violations.any(1e-9):
+    # where the chained levels miss the target the thesis method is a candidate too (fast
+    # manoeuvres where the caps bind can favour its executed velocity jumps); where they meet it
+    # they are within the target of the bound and the baseline's fit is not paid for
+    start, base_rms = f"free form at {ff_hz:.3g} Hz", None
+    base = None
+    if not met:
+        from tiltmpc.methods.baseline import fit_baseline
+        base = fit_baseline(problem)
+        base_rms = float(base.metrics.rms_error_g)
+    if base is not None and base_rms < rms_g and base.profile is not None and not base.metrics.violations.any(1e-9):
         warnings.append(f"the chained levels ({rms_g:.3e} g) did not improve on the baseline "
                         f"({base_rms:.3e} g): the baseline profile is returned")
         p, traj, rms_g, start = base.profile, base.trajectory, base_rms, "baseline"
@@ -215,7 +218,9 @@ def build_freeform_nlp(problem: Problem):
     opts = dict(_IPOPT_QUIET)
     # a monotone barrier from a small start: fewer linear solves per iteration than the adaptive one
     opts.update({"ipopt.max_iter": problem.settings.max_iter, "ipopt.tol": 1e-10,
-                 "ipopt.acceptable_tol": 1e-7, "ipopt.mu_strategy": "monotone", "ipopt.mu_init": 1e-3})
+                 "ipopt.acceptable_tol": 1e-7, "ipopt.mu_strategy": "monotone", "ipopt.mu_init": 1e-3,
+                 # every constraint is linear: its Jacobian is evaluated once, not at each iterate
+                 "ipopt.jac_c_constant": "yes", "ipopt.jac_d_constant": "yes"})
     solver = ca.nlpsol("freeform", "ipopt", {"x": x, "f": f, "g": g}, opts)
     m = 1 - 1e-6
     # the stroke: for a pure tilt about the plate centre the six leg-length constraints hold exactly

@@ -68,7 +68,7 @@ class NlpDetails(Details):
     target_ratio: float
     target_met: bool
     free_form_time_s: float
-    baseline_rms_error_g: float      # [g]
+    baseline_rms_error_g: float | None  # [g]; None where the chain met its target (no baseline run)
 
     def summary(self) -> dict:
         return {**asdict(self), "levels_tried": list(self.levels_tried)}

@@ -376,7 +376,8 @@ def fit_auto(problem: Problem, w_ref: np.ndarray, target_rms: float, qp, theta_f
     if not met:
         hit = min(fits, key=lambda m: fits[m][1])
     prof, rms = fits[hit]
-    if refine_nfev > 0 and _REFINE_SEARCH_PARAMS < 3 * hit + 2 <= _REFINE_MAX_PARAMS:
+    # knot-time refinement of the chosen count: only where it may still reach the target
+    if refine_nfev > 0 and _REFINE_SEARCH_PARAMS < 3 * hit + 2 <= _REFINE_MAX_PARAMS and rms > target_rms:
         prof, rms = refine(prof, rms, refine_nfev)
     return AutoFit(prof, rms, hit, tuple(sorted(fits)), rms <= target_rms,
                    "target met" if rms <= target_rms else reason, nfev)
