@@ -6,7 +6,8 @@ form (and to the coarse free form it used as its target), and the free form's sp
 plain CasADi Opti + Ipopt transcription of the same problem (benchmarks/plain_freeform.py).
 Targets (issue 14): NLP time < free-form time; NLP <= 0.3 s per 10 s of signal; free form >= 2x
 faster than the plain transcription; NLP RMS <= 1.2x the free form's.
-Times are CPU seconds of this process (``time.process_time``: the machine is shared, and CPU time
+Each time is the method's fit alone (``solve(..., execute=False)``: the execution stage is
+benchmarked in bench_platform.py), in CPU seconds of this process (``time.process_time``: the machine is shared, and CPU time
 is what load disturbs least; the wall time of the whole run is given too), median of ``--repeat``.
 Beside the bundled problems: held-out signals made here (``held_out``), never bundled or tuned to.
 ``--scaling 10,30,100,300`` also times NLP, free form and the plain transcription on one kind of
@@ -92,8 +93,8 @@ def scaling(lengths, repeat: int) -> str:
     rows, times = [], {"nlp": [], "freeform": [], "plain": []}
     for L in lengths:
         p = Problem(f"curves_{L:g}s", _curves(2025, L, 50.0, 100.0), Limits(max_rate=math.radians(6.0)))
-        tn, rn = timed(lambda: solve(p, "nlp"), repeat)
-        tf, rf = timed(lambda: solve(p, "freeform"), repeat)
+        tn, rn = timed(lambda: solve(p, "nlp", execute=False), repeat)
+        tf, rf = timed(lambda: solve(p, "freeform", execute=False), repeat)
         tp, _ = timed(lambda: solve_plain(p), repeat)
         for k, v in (("nlp", tn), ("freeform", tf), ("plain", tp)):
             times[k].append(v)
@@ -124,10 +125,10 @@ def main() -> None:
     agg = {"nlp_faster": 0, "per10": [], "plain_over_ff": [], "ratio": [], "n": 0}
     problems = [] if args.no_bundled else [load_problem(path) for path in bundled(names)]
     for p in problems + (held_out() if names is None else []):
-        solve(p, "freeform")                                   # warm-up (plugin loads, caches)
-        tb, _ = timed(lambda: solve(p, "baseline"), args.repeat)
-        tn, rn = timed(lambda: solve(p, "nlp"), args.repeat)
-        tf, rf = timed(lambda: solve(p, "freeform"), args.repeat)
+        solve(p, "freeform", execute=False)                                   # warm-up (plugin loads, caches)
+        tb, _ = timed(lambda: solve(p, "baseline", execute=False), args.repeat)
+        tn, rn = timed(lambda: solve(p, "nlp", execute=False), args.repeat)
+        tf, rf = timed(lambda: solve(p, "freeform", execute=False), args.repeat)
         tp, rp = timed(lambda: solve_plain(p), args.repeat)
         per10 = tn * 10 / p.signal.duration
         ratio = rn.metrics.rms_error_g / rf.metrics.rms_error_g if rf.metrics.rms_error_g > 0 else float("nan")
