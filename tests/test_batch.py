@@ -134,9 +134,9 @@ def test_compare_totals_by_hand():
     assert t["rms"]["worst_factor"] == pytest.approx(0.5) and t["rms"]["worst_problem"] == "p3"
     from tiltmpc.batch.compare_report import comparison_markdown
     md = comparison_markdown(c)
-    # short table: mg, x bound = RMS / free-form RMS (p1: 10 / 8 mg)
-    assert "| p1 | nlp | 10 | 50 | 1.25 | optimal |" in md
-    assert "| p3 | nlp | 20 | 100 | — | optimal; exceeds a limit by 1 % |" in md
+    # short table: mg (fitted, executed: none in these rows), x bound = RMS / free-form RMS (p1: 10 / 8 mg)
+    assert "| p1 | nlp | 10 | — | 50 | 1.25 | optimal |" in md
+    assert "| p3 | nlp | 20 | — | 100 | — | optimal; exceeds a limit by 1 % |" in md
     assert "RMS better on 2/3, equal on 0, worse on 1 (p3 (×2))" in md
     assert "MAX better on 1/3, equal on 1, worse on 1 (p3 (×1))" in md
     assert "median 2, worst 0.5 (p3)" in md and "range" not in md
