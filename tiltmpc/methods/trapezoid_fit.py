@@ -307,11 +307,13 @@ class AutoFit:
 
 
 def _counts(max_levels: int):
-    """Knot counts to try: one by one up to 6, then growing by half each time (bisected later)."""
+    """Knot counts to try: one by one up to 6, then growing by half each time (bisected later),
+    ending at ``max_levels`` itself when the growth would step over it."""
     m = 1
     while m <= max_levels:
         yield m
-        m = m + 1 if m < 6 else int(round(m * 1.5))
+        nxt = m + 1 if m < 6 else int(round(m * 1.5))
+        m = max_levels if m < max_levels < nxt else nxt
 
 
 def _rms(problem: Problem, prof: RateProfile) -> float:
