@@ -318,8 +318,9 @@ def table(summary: dict) -> str:
 
 def run_command(problem_path, out_dir, port=None, virtual=False, yes=False, cue_model="physical",
                 method=None, seed=0, confirm=input, preview=None, input_url=None, stale_s=0.2,
-                end_after_s=3.0, duration=None, quiet=False, noise_free=False, firmware=None) -> int:
-    """CLI body of ``tiltmpc run``: returns the exit code."""
+                end_after_s=3.0, duration=None, quiet=False, noise_free=False, firmware=None,
+                realtime=False) -> int:
+    """CLI body of ``tiltmpc run``: returns the exit code (``realtime``: SCHED_FIFO, drivers.realtime)."""
     problem = load_problem(problem_path)
     input_config = None
     if input_url is not None:
@@ -339,9 +340,15 @@ def run_command(problem_path, out_dir, port=None, virtual=False, yes=False, cue_
             return 1
     if noise_free and not virtual:
         raise ProblemError("--noise-free applies to the virtual platform only (--virtual)")
-    r = execute(problem, out_dir, port=port, virtual=virtual, cue_model=cue_model, method=method, seed=seed,
-                preview=preview, input_url=input_url, input_config=input_config, status=not quiet,
-                noise_free=noise_free, firmware=firmware)
+    from .realtime import realtime_priority
+    with realtime_priority(realtime) as rt:
+        r = execute(problem, out_dir, port=port, virtual=virtual, cue_model=cue_model, method=method, seed=seed,
+                    preview=preview, input_url=input_url, input_config=input_config, status=not quiet,
+                    noise_free=noise_free, firmware=firmware)
+    r.summary.update(rt.summary())
+    (Path(out_dir) / "run_summary.json").write_text(json.dumps(r.summary, indent=2, default=float))
+    if realtime and not rt.granted:
+        print(f"warning: --realtime: {rt.reason}", file=sys.stderr)
     print(table(r.summary))
     s = r.summary
     f = lambda v: "-" if v is None else f"{v:.2f}"

@@ -418,3 +418,25 @@ def test_status_line_shows_state_time_tilt_margin_error_and_late(tmp_path):
     # not a terminal: silent
     quiet = io.StringIO()
     assert not StatusLine(t, a_ref, "roll", GEOM, 1.0, lambda tt: 0.0, stream=quiet).enabled
+
+
+def test_realtime_priority_is_restored_or_refused_cleanly(monkeypatch):
+    """``tiltmpc run --realtime``: SCHED_FIFO inside the block, the old policy after it; where the
+    system refuses it the run goes on and says why."""
+    import os
+    from tiltmpc_drivers.realtime import realtime_priority
+
+    with realtime_priority(False) as st:
+        assert st.summary() == {"realtime_priority": False, "realtime_priority_note": "not requested"}
+    if hasattr(os, "sched_setscheduler"):
+        before = os.sched_getscheduler(0)
+        with realtime_priority(True) as st:
+            inside = os.sched_getscheduler(0)
+        assert os.sched_getscheduler(0) == before
+        assert (inside == os.SCHED_FIFO) == st.granted
+        def refuse(*_):
+            raise PermissionError(1, "Operation not permitted")
+        monkeypatch.setattr(os, "sched_setscheduler", refuse)
+        with realtime_priority(True) as st:
+            pass
+        assert not st.granted and "refused" in st.reason and "default scheduling" in st.reason

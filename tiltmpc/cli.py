@@ -243,11 +243,13 @@ def _add_run_parsers(sub) -> None:
     p.add_argument("--duration", type=float, default=None, help="live input: seconds of live input to run "
                    "(default: the problem's signal duration; 0 = until the input ends)")
     p.add_argument("--quiet", action="store_true", help="no live status line (none either when stdout is not a terminal)")
+    p.add_argument("--realtime", action="store_true", help="run the driver (and the virtual platform) under "
+                   "SCHED_FIFO so that setpoints leave on time on a loaded host; needs CAP_SYS_NICE, else a warning")
     p.set_defaults(handler=lambda a: __import__("tiltmpc_drivers.run", fromlist=["run_command"]).run_command(
         a.problem, a.out, port=a.port, virtual=a.virtual, yes=a.yes, cue_model=a.cue_model,
         method=a.method, seed=a.seed, preview=a.preview, input_url=a.input, stale_s=a.stale_s,
         end_after_s=a.end_after_s, duration=a.duration, quiet=a.quiet,
-        noise_free=a.noise_free, firmware=a.firmware))
+        noise_free=a.noise_free, firmware=a.firmware, realtime=a.realtime))
     r = sub.add_parser("replay", help="send a problem's signal (or a CSV) as OutSim / line UDP packets")
     r.add_argument("log", help="problem TOML (its signal) or CSV file")
     r.add_argument("--to", required=True, metavar="URL", help="outsim://HOST:PORT or udp://HOST:PORT")
