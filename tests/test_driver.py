@@ -431,3 +431,25 @@ def test_session_taken_over_mid_run_is_a_lost_link(tmp_path):
     c.advance_to(clk.now() + 0.3)                       # the host is silent: within its validity + braking
     assert c.state == p.FAULT and c.faults & p.F_WATCHDOG and np.all(c.v == 0)
     assert any(r["kind"] == "event" and r["text"].startswith("session open") for r in read_log(res.log_path))
+
+
+def test_realtime_priority_is_restored_or_refused_cleanly(monkeypatch):
+    """``tiltmpc run --realtime``: SCHED_FIFO inside the block, the old policy after it; where the
+    system refuses it the run goes on and says why."""
+    import os
+    from tiltmpc_drivers.realtime import realtime_priority
+
+    with realtime_priority(False) as st:
+        assert st.summary() == {"realtime_priority": False, "realtime_priority_note": "not requested"}
+    if hasattr(os, "sched_setscheduler"):
+        before = os.sched_getscheduler(0)
+        with realtime_priority(True) as st:
+            inside = os.sched_getscheduler(0)
+        assert os.sched_getscheduler(0) == before
+        assert (inside == os.SCHED_FIFO) == st.granted
+        def refuse(*_):
+            raise PermissionError(1, "Operation not permitted")
+        monkeypatch.setattr(os, "sched_setscheduler", refuse)
+        with realtime_priority(True) as st:
+            pass
+        assert not st.granted and "refused" in st.reason and "default scheduling" in st.reason

@@ -307,11 +307,13 @@ class AutoFit:
 
 
 def _counts(max_levels: int):
-    """Knot counts to try: one by one up to 6, then growing by half each time (bisected later)."""
+    """Knot counts to try: one by one up to 6, then growing by half each time (bisected later),
+    ending at ``max_levels`` itself when the growth would step over it."""
     m = 1
     while m <= max_levels:
         yield m
-        m = m + 1 if m < 6 else int(round(m * 1.5))
+        nxt = m + 1 if m < 6 else int(round(m * 1.5))
+        m = max_levels if m < max_levels < nxt else nxt
 
 
 def _rms(problem: Problem, prof: RateProfile) -> float:
@@ -376,7 +378,8 @@ def fit_auto(problem: Problem, w_ref: np.ndarray, target_rms: float, qp, theta_f
     if not met:
         hit = min(fits, key=lambda m: fits[m][1])
     prof, rms = fits[hit]
-    if refine_nfev > 0 and _REFINE_SEARCH_PARAMS < 3 * hit + 2 <= _REFINE_MAX_PARAMS:
+    # knot-time refinement of the chosen count: only where it may still reach the target
+    if refine_nfev > 0 and _REFINE_SEARCH_PARAMS < 3 * hit + 2 <= _REFINE_MAX_PARAMS and rms > target_rms:
         prof, rms = refine(prof, rms, refine_nfev)
     return AutoFit(prof, rms, hit, tuple(sorted(fits)), rms <= target_rms,
                    "target met" if rms <= target_rms else reason, nfev)
