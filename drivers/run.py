@@ -304,7 +304,7 @@ def _status_line(problem: Problem, fit, live):
 
 def _predicted(fit: FitResult) -> dict:
     """What the execution stage predicted for this run (noise-free sensor), beside the measurement."""
-    ex = fit.execution
+    ex = getattr(fit, "execution", None)      # a live run's fit has no execution stage
     if ex is None:
         return {}
     m = ex.metrics

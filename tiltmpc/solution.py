@@ -12,15 +12,24 @@ from pathlib import Path
 from tiltmpc.io.files import write_solution
 from tiltmpc.methods.dispatch import fit
 from tiltmpc.methods.result import FitResult
-from tiltmpc.platform.execution import attach
+from tiltmpc.platform.execution import Execution, attach
 from tiltmpc.problem import Problem
 
 
 @dataclass(frozen=True)
 class Solution(FitResult):
-    """A fit result that knows its problem (``None`` only when built by hand)."""
+    """A fit result with its execution stage and the problem it solves (``None`` only when built
+    by hand); ``status`` and ``warnings`` are those after the execution stage."""
 
     problem: Problem | None = None
+    execution: Execution | None = None   # setpoints and the executed motion
+    setpoints_error: str | None = None   # why there are no setpoints (the trajectory leaves the stroke)
+
+    def summary_keys(self) -> dict:
+        d = super().summary_keys()
+        if self.setpoints_error is not None:
+            d["setpoints_error"] = self.setpoints_error
+        return d
 
     def write(self, out_dir: str | Path, plot: bool = True) -> dict:
         """Write trajectory.csv, setpoints.csv, executed.csv, plot.png (``plot``), summary.json and
@@ -33,6 +42,9 @@ def solve(problem: Problem, method: str | None = None, execute: bool = True) -> 
     execution stage (:func:`tiltmpc.platform.execution.attach`), which may set the status to
     ``violates_limits`` when the executed motion would overload a leg."""
     result = fit(problem, method)
-    if execute:
-        result = attach(result, problem)
-    return Solution(**{f.name: getattr(result, f.name) for f in fields(FitResult)}, problem=problem)
+    own = {f.name: getattr(result, f.name) for f in fields(FitResult)}
+    if not execute:
+        return Solution(**own, problem=problem)
+    stage = attach(result, problem)
+    own.update(status=stage.status, warnings=stage.warnings)
+    return Solution(**own, problem=problem, execution=stage.execution, setpoints_error=stage.setpoints_error)

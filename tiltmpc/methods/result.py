@@ -11,8 +11,6 @@ from __future__ import annotations
 import math
 from dataclasses import asdict, dataclass
 from enum import StrEnum
-from typing import TYPE_CHECKING
-
 import numpy as np
 
 from tiltmpc.methods.targets import reach_warning
@@ -22,9 +20,6 @@ from tiltmpc.model.cue import TiltTrajectory
 from tiltmpc.model.trapezoid import RateProfile, Segment
 from tiltmpc.problem import Problem
 from tiltmpc.units import G
-
-if TYPE_CHECKING:   # the execution stage sits above the methods; its type is only annotated here
-    from tiltmpc.platform.execution import Execution
 
 
 class Status(StrEnum):
@@ -158,15 +153,13 @@ class FitResult:
     perception: Perception | None = None
     final_state: FinalState | None = None
     details: Details | None = None
-    execution: Execution | None = None   # setpoints and the executed motion (the execution stage)
-    setpoints_error: str | None = None   # why there are no setpoints (the trajectory leaves the stroke)
 
     @property
     def ok(self) -> bool:
         return Status(self.status).usable
 
     def summary_keys(self) -> dict:
-        """The summary.json keys of the perception, final state, details and setpoints error."""
+        """The summary.json keys of the perception, final state and details."""
         d = {}
         if self.perception is not None:
             d.update(self.perception.as_dict())
@@ -174,8 +167,6 @@ class FitResult:
             d["final_state"] = self.final_state.as_dict()
         if self.details is not None:
             d.update(self.details.summary())
-        if self.setpoints_error is not None:
-            d["setpoints_error"] = self.setpoints_error
         return d
 
 

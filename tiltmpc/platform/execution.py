@@ -46,7 +46,7 @@ import numpy as np
 from tiltmpc.model.actuators import ActuatorModel, simulate_stream
 from tiltmpc.model.cue import G, TiltTrajectory
 from tiltmpc.metrics.cue_error import Metrics, error_metrics
-from tiltmpc.errors import ProblemError
+from tiltmpc.errors import ProblemError, WorkspaceError
 from tiltmpc.methods.result import FitResult, Status
 from tiltmpc.model.geometry import PlatformGeometry, forward_kinematics_batch, leg_lengths_and_slopes, tilt_leg_terms, tilt_rotation
 from tiltmpc.platform.setpoints import MAX_RATE_HZ, Setpoints, check_setpoint_caps, check_setpoints, setpoint_rates
@@ -297,23 +297,29 @@ def angular_caps(geometry: PlatformGeometry, axis: str, max_tilt: float, max_rat
     return w, a, j
 
 
-def attach(result: FitResult, problem) -> FitResult:
-    """``result`` (a FitResult) with its execution stage; the status becomes ``violates_limits``
-    when the executed motion would overload a leg or fault the controller.  A trajectory with no
-    valid setpoints (it leaves the stroke) keeps ``execution`` None and says why in
-    ``setpoints_error``."""
-    from dataclasses import replace
+@dataclass(frozen=True)
+class Stage:
+    """What the execution stage makes of a fit: its status and warnings after the stage, the
+    :class:`Execution` (None when the trajectory has no valid setpoints) and why not."""
 
-    from tiltmpc.errors import WorkspaceError
+    status: Status
+    warnings: tuple[str, ...]
+    execution: Execution | None
+    setpoints_error: str | None = None
 
+
+def attach(result: FitResult, problem) -> Stage:
+    """The execution stage of ``result``; the status becomes ``violates_limits`` when the executed
+    motion would overload a leg or fault the controller.  A trajectory with no valid setpoints
+    (it leaves the stroke) has no execution and says why in ``setpoints_error``."""
     try:
         ex = execute(result.trajectory, result.a_ref, problem.platform, problem.settings.controller_rate_hz)
     except (WorkspaceError, ProblemError) as exc:
-        return replace(result, setpoints_error=str(exc))
+        return Stage(result.status, result.warnings, None, str(exc))
     warns = list(result.warnings) + list(ex.warnings)
     status = result.status
     bad = limit_problems(ex, problem.platform)
     if bad and status != Status.FAILED:
         status = Status.VIOLATES_LIMITS
         warns += [f"execution: {b}; it must not be sent to a platform" for b in bad]
-    return replace(result, status=status, warnings=tuple(warns), execution=ex)
+    return Stage(status, tuple(warns), ex)
