@@ -184,14 +184,15 @@ def test_read_only_out_is_refused(tmp_path, capsys):
 # ------------------------------------------------------------------------------------------
 # item 5: Ctrl-C keeps what finished, cancels the rest at once; the rerun reuses it
 # ------------------------------------------------------------------------------------------
-K = 5
+K = 6   # with n <= K - 4, four results are still to come when the interrupt is sent (a loaded
+        # machine must not finish them between two polls of results.csv)
 
 
 @pytest.fixture(scope="module")
 def sigint_lib(tmp_path_factory):
     """K problems and the rows of their uninterrupted batch."""
     d = tmp_path_factory.mktemp("sigint")
-    lib = _lib(d / "lib", K, tail=3.0)
+    lib = _lib(d / "lib", K, tail=5.0)
     full = run_batch([lib], ["baseline"], d / "ref", jobs=1, progress=False, plot=False)
     assert full.computed == K
     return lib, _rows(d / "ref")
@@ -202,7 +203,7 @@ def test_sigint_after_n_results_then_rerun_equals_uninterrupted(sigint_lib, tmp_
     if dask:
         pytest.importorskip("distributed")
     lib, reference = sigint_lib
-    n = random.Random(seed).randint(1, K - 3)         # interrupt after n results
+    n = random.Random(seed).randint(1, K - 4)         # interrupt after n results
     out = tmp_path / "out"
     cmd = [sys.executable, "-m", "tiltmpc.cli", "batch", str(lib), "--methods", "baseline", "--jobs", str(jobs),
            "--out", str(out), "--quiet", "--no-plot"] + (["--dask", dask] if dask else [])
