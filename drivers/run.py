@@ -4,7 +4,8 @@ measured head acceleration -> the thesis' error table, ``run_summary.json``, log
 
 Cue model of the fit (``cue_model``): a real accelerometer at the head measures
 ``g sin(theta) - h theta''`` (rigid body, head h above the tilt centre), while the thesis'
-Eq. 4 (tiltmpc.model.cue) writes ``+ r theta''``.  ``"physical"`` (default) fits with r = -|h| so
+Eq. 4 (tiltmpc.model.cue) writes ``+ r theta''``.  ``"physical"`` (default) fits the rigid-body cue
+(``settings.cue_model = "rigid-body"``, tiltmpc.model.pose) so
 that what the platform renders *as measured* matches the reference; ``"eq4"`` fits the
 problem as written (the thesis' own trajectory), and the measured error then carries the
 2 h theta'' difference.
@@ -65,7 +66,7 @@ def fit_problem(problem: Problem, cue_model: str = "physical") -> Problem:
     if cue_model not in CUE_MODELS:
         raise ProblemError(f"cue_model {cue_model!r} is not one of {CUE_MODELS}")
     if cue_model == "physical":
-        problem = replace(problem, settings=replace(problem.settings, head_height=-abs(problem.r)))
+        problem = replace(problem, settings=replace(problem.settings, cue_model="rigid-body"))
     return problem
 
 

@@ -22,14 +22,15 @@ import difflib
 import inspect
 import math
 import tomllib
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
 
 from tiltmpc.errors import ProblemError, unknown_keys_message
 from tiltmpc.model.geometry import AXES, PlatformGeometry, load_platform
-from tiltmpc.signals.signal import GENERATORS, Signal, load_csv
+from tiltmpc.model.pose import CUE_MODELS, MOTIONS, check_choice
+from tiltmpc.signals.signal import GENERATORS, Signal, load_csv, with_longitudinal
 from tiltmpc.signals.importers import FORMATS, IMPORTERS, detect_format
 from tiltmpc.signals.maneuvers import MANEUVERS
 from tiltmpc.model.trapezoid import Segment
@@ -67,7 +68,12 @@ class Limits:
 class Settings:
     """How to fit (not what): cue lever, segmentation, weights, solver options."""
 
-    head_height: float | None = None      # [m] r of the cue model; None = the platform's
+    head_height: float | None = None      # [m] head above the plate centre (physical, >= 0); None = the platform's
+    cue_model: str = "eq4"                # "eq4" (thesis: g sin + h theta'') or "rigid-body" (tiltmpc.model.pose)
+    motion: str = "tilt"                  # "tilt" or "tilt+translation" (sway/surge too)
+    lateral_weight: float = 1.0           # objective weight of the lateral error [-]
+    longitudinal_weight: float = 1.0      # objective weight of the longitudinal error [-]
+    end_at_home: bool = False             # the free form ends level, centred and at rest
     segments: int | None = None           # number of trapezoid segments; None = automatic
     final_tilt_weight: float = 0.0        # weight on (theta_end - asin(a_end / g))^2 [1/rad^2]
     jerk_weight: float = 1e-6             # free-form regularisation of the jerk [s^6 m^2/s^4]
@@ -88,6 +94,20 @@ class Settings:
             raise ProblemError("settings weights must be >= 0")
         if self.head_height is not None and not math.isfinite(self.head_height):
             raise ProblemError(f"settings.head_height_m = {self.head_height!r} must be finite")
+        if self.head_height is not None and self.head_height < 0:
+            raise ProblemError(
+                f"settings.head_height_m = {self.head_height:g} m: the head's height above the plate is "
+                "physical (>= 0 m); the negative spelling of the rigid-body cue is no longer read: write "
+                f'cue_model = "rigid-body" and head_height_m = {-self.head_height:g}')
+        check_choice(self.cue_model, CUE_MODELS, "settings.cue_model")
+        check_choice(self.motion, MOTIONS, "settings.motion")
+        if not (self.lateral_weight >= 0 and self.longitudinal_weight >= 0
+                and self.lateral_weight + self.longitudinal_weight > 0):
+            raise ProblemError(f"settings.lateral_weight = {self.lateral_weight!r} and longitudinal_weight = "
+                               f"{self.longitudinal_weight!r} must be >= 0, not both 0")
+        if self.cue_model == "eq4" and self.motion != "tilt":
+            raise ProblemError(f'settings.motion = "{self.motion}" needs cue_model = "rigid-body" (Eq. 4 '
+                               "is the thesis' one-axis tilt model)")
         if not 4 <= self.quad_nodes <= 200:
             raise ProblemError(f"settings.quad_nodes = {self.quad_nodes} must lie in [4, 200]")
         if not self.mpc_horizon_s > 0 or not 1 <= self.mpc_rate_hz <= 1000:
@@ -134,6 +154,16 @@ class Problem:
             raise ProblemError(f"method {self.method!r} is not one of {METHODS}")
         if self.signal.t.size < 3:
             raise ProblemError(f"signal {self.signal.name!r} has {self.signal.t.size} samples; need >= 3")
+        if self.signal.a_long is not None and self.settings.cue_model == "eq4":
+            raise ProblemError(f"signal {self.signal.name!r} has a longitudinal channel: two channels need "
+                               'cue_model = "rigid-body" (Eq. 4 is the thesis\' one-axis model)')
+        if self.signal.a_long is not None and self.axis != "roll":
+            raise ProblemError(f"axis = {self.axis!r} with two channels: the lateral channel is the roll's and the "
+                               "longitudinal the pitch's; leave axis at \"roll\"")
+        if self.signal.a_long is not None and (self.signal.a_long.shape != self.signal.a.shape
+                                               or not np.all(np.isfinite(self.signal.a_long))):
+            raise ProblemError(f"signal {self.signal.name!r}: the longitudinal channel must be finite and have "
+                               f"the lateral's {self.signal.a.size} samples")
         if not np.all(np.isfinite(self.signal.a)):
             raise ProblemError(f"signal {self.signal.name!r} has non-finite samples")
         peak = float(np.max(np.abs(self.signal.a)))
@@ -142,9 +172,25 @@ class Problem:
                                "above any car's 20 g: check the unit (g vs m/s2) and the scale")
 
     @property
-    def r(self) -> float:
-        """Head lever of the cue model [m]."""
+    def head_height(self) -> float:
+        """Head height above the plate centre [m] (physical, positive above)."""
         return self.settings.head_height if self.settings.head_height is not None else self.platform.head_height
+
+    @property
+    def r(self) -> float:
+        """Signed lever of the one-axis cue g sin(theta) + r theta'' [m]: h for Eq. 4, -h for the
+        rigid-body cue (tiltmpc.model.pose)."""
+        return self.head_height if self.settings.cue_model == "eq4" else -self.head_height
+
+    @property
+    def two_channel(self) -> bool:
+        """The signal has a longitudinal channel."""
+        return self.signal.a_long is not None
+
+    @property
+    def pose_problem(self) -> bool:
+        """Solved over the pose (two axes and/or translation) rather than one tilt."""
+        return self.two_channel or self.settings.motion != "tilt"
 
 
 
@@ -191,7 +237,9 @@ _SETTINGS_KEYS = {"head_height_m": "head_height", "segments": "segments",
                   "quad_nodes": "quad_nodes", "max_iter": "max_iter", "mpc_horizon_s": "mpc_horizon_s",
                   "mpc_rate_hz": "mpc_rate_hz", "mpc_preview": "mpc_preview",
                   "mpc_predictor": "mpc_predictor", "mpc_predictor_tau_s": "mpc_predictor_tau_s",
-                  "controller_rate_hz": "controller_rate_hz", "nlp_target_ratio": "nlp_target_ratio"}
+                  "controller_rate_hz": "controller_rate_hz", "nlp_target_ratio": "nlp_target_ratio",
+                  "cue_model": "cue_model", "motion": "motion", "lateral_weight": "lateral_weight",
+                  "longitudinal_weight": "longitudinal_weight", "end_at_home": "end_at_home"}
 
 
 _INT_SETTINGS = {"segments", "quad_nodes", "max_iter"}
@@ -204,9 +252,12 @@ def _settings_from_dict(d: dict, source: str) -> Settings:
             raise ProblemError(f"{source}: {unknown_keys_message('[settings]', [k], _SETTINGS_KEYS)}")
         if k == "segments" and v == "auto":
             v = None
-        elif k == "mpc_predictor":
+        elif k in ("mpc_predictor", "cue_model", "motion"):
             if not isinstance(v, str):
-                raise ProblemError(f"{source}: [settings] mpc_predictor = {v!r} must be a string")
+                raise ProblemError(f"{source}: [settings] {k} = {v!r} must be a string")
+        elif k == "end_at_home":
+            if not isinstance(v, bool):
+                raise ProblemError(f"{source}: [settings] end_at_home = {v!r} must be true or false")
         elif k == "mpc_preview":
             if isinstance(v, bool) or not isinstance(v, (str, int, float)):
                 raise ProblemError(f"{source}: [settings] mpc_preview = {v!r} must be 'full', 'none' or seconds")
@@ -237,7 +288,8 @@ def _segments(items, source: str, what: str = "reference segment") -> tuple[Segm
 
 
 #: ``[signal]`` keys of every kind (window, scale, low-pass), handled here rather than by the loader
-_COMMON_SIGNAL_KEYS = ("kind", "scale", "lowpass_hz", "t_start_s", "t_end_s")
+_COMMON_SIGNAL_KEYS = ("kind", "scale", "lowpass_hz", "t_start_s", "t_end_s", "longitudinal",
+                       "longitudinal_column")
 
 
 def signal_from_dict(d: dict, base_dir: Path, source: str) -> Signal:
@@ -254,6 +306,11 @@ def signal_from_dict(d: dict, base_dir: Path, source: str) -> Signal:
     t0, t1 = d.pop("t_start_s", None), d.pop("t_end_s", None)
     t0 = None if t0 is None else _number(t0, "[signal] t_start_s", source)
     t1 = None if t1 is None else _number(t1, "[signal] t_end_s", source)
+    long_col, want_long = d.pop("longitudinal_column", None), d.pop("longitudinal", False)
+    if not isinstance(want_long, bool):
+        raise ProblemError(f"{source}: [signal] longitudinal = {want_long!r} must be true or false")
+    if long_col is not None and not isinstance(long_col, str):
+        raise ProblemError(f"{source}: [signal] longitudinal_column = {long_col!r} must be a column name")
     if kind == "csv" or kind in CSV_FORMATS:
         fmt = d.pop("format", "auto") if kind == "csv" else kind
         if "path" not in d:
@@ -269,8 +326,23 @@ def signal_from_dict(d: dict, base_dir: Path, source: str) -> Signal:
             fmt = detect_format(p)
         common = _COMMON_SIGNAL_KEYS + (("format",) if kind == "csv" else ())
         sig = _call_checked(CSV_FORMATS[fmt], {"path": p, **d}, f"{source} [signal] ({fmt} csv)", common)
+        if long_col is not None:
+            other = _call_checked(CSV_FORMATS[fmt], {"path": p, **d, "column": long_col},
+                                  f"{source} [signal] ({fmt} csv, longitudinal_column)", common)
+            sig = with_longitudinal(sig, other)
+        elif want_long:
+            raise ProblemError(f"{source}: [signal] longitudinal = true on a CSV signal: name the column "
+                               "with longitudinal_column = NAME")
     elif kind in GENERATORS:
+        if long_col is not None:
+            raise ProblemError(f"{source}: [signal] longitudinal_column is for CSV signals; a generator's "
+                               "longitudinal channel is asked for with longitudinal = true")
         sig = _call_checked(GENERATORS[kind], d, f"{source} [signal] ({kind})", _COMMON_SIGNAL_KEYS)
+        if want_long and sig.a_long is None:
+            raise ProblemError(f"{source}: [signal] kind {kind!r} has no longitudinal channel (paths and "
+                               "the manoeuvres built on them have one: a_long = dv/dt)")
+        if not want_long:
+            sig = replace(sig, a_long=None)
     else:
         kinds = sorted(['csv', *CSV_FORMATS, *GENERATORS])
         close = difflib.get_close_matches(str(kind), kinds, 1, 0.6)

@@ -51,6 +51,7 @@ class PlatformGeometry:
     max_leg_accel: float = 0.40          # [m/s^2]
     max_leg_jerk: float = 4.0            # [m/s^3] jerk cap of the setpoint stream (execution stage)
     max_angular_accel: float = math.radians(100.0)  # [rad/s^2] platform spec
+    max_linear_accel: float = 0.40       # [m/s^2] platform spec: translational acceleration of the plate
     head_height: float = 0.70            # [m] head point above the platform centre A
     payload_mass: float = 300.0          # [kg]
     payload_inertia: tuple = (30.0, 30.0, 20.0)  # [kg m^2] principal moments (plate axes x, y, z) at A
@@ -60,7 +61,8 @@ class PlatformGeometry:
 
     def __post_init__(self):
         for key in ("base_radius", "top_radius", "home_height", "stroke", "max_leg_speed",
-                    "max_leg_accel", "max_leg_jerk", "max_angular_accel", "payload_mass", "max_cone_angle",
+                    "max_leg_accel", "max_leg_jerk", "max_angular_accel", "max_linear_accel", "payload_mass",
+                    "max_cone_angle",
                     "max_leg_force"):
             v = getattr(self, key)
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
@@ -207,6 +209,7 @@ def _platform_keys() -> dict:
             "max_leg_speed_m_s": "max_leg_speed", "max_leg_accel_m_s2": "max_leg_accel",
             "head_height_m": "head_height", "payload_kg": "payload_mass",
             "max_leg_jerk_m_s3": "max_leg_jerk", "max_leg_force_n": "max_leg_force",
+            "max_linear_accel_m_s2": "max_linear_accel",
             "payload_inertia_kg_m2": "payload_inertia"}
     keys.update(_DEG_KEYS)
     return keys

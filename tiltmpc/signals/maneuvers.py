@@ -150,8 +150,11 @@ def path_signal(pieces, speed_kmh=50.0, lead_s: float = 1.0, tail_s: float = 2.0
     kappa = _path_curvature(pieces, s_t)
     driving = (t >= lead_s) & (t <= lead_s + drive_s)
     a = np.where(driving, v_t ** 2 * kappa, 0.0)
-    return Signal(t, a, name=name, provenance=provenance or
-                  f"path of {len(pieces)} pieces, {total:.0f} m, a = v^2 kappa(s)")
+    # longitudinal: a_long = dv/dt = v dv/ds of the speed profile (piecewise linear in s)
+    dv_ds = np.interp(s_t, 0.5 * (s[1:] + s[:-1]), np.diff(v) / np.diff(s))
+    a_long = np.where(driving, v_t * dv_ds, 0.0)
+    return Signal(t, a, name=name, a_long=a_long, provenance=provenance or
+                  f"path of {len(pieces)} pieces, {total:.0f} m, a = v^2 kappa(s), a_long = v dv/ds")
 
 
 # --------------------------------------------------------------------------------------

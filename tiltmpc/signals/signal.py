@@ -37,6 +37,7 @@ class Signal:
     provenance: str = ""
     warnings: tuple[str, ...] = ()   # what loading found (skipped rows, bridged gaps, unit doubts)
     scale: float = 1.0   # product of the factors applied by scaled() (hints give absolute scales)
+    a_long: np.ndarray | None = None   # [m/s^2] longitudinal channel on the same grid (``a`` is the lateral), or None
 
     @property
     def dt(self) -> float:
@@ -50,10 +51,12 @@ class Signal:
         if not (math.isfinite(factor) and factor > 0):
             raise SignalError(f"scale = {factor!r} must be a positive finite number")
         return replace(self, a=self.a * factor, scale=self.scale * factor,
+                       a_long=None if self.a_long is None else self.a_long * factor,
                        provenance=f"{self.provenance}, scaled by {factor:g}")
 
     def lowpassed(self, cutoff_hz: float = 1.0) -> "Signal":
         return replace(self, a=lowpass(self.a, self.dt, cutoff_hz),
+                       a_long=None if self.a_long is None else lowpass(self.a_long, self.dt, cutoff_hz),
                        provenance=f"{self.provenance}, low-passed at {cutoff_hz:g} Hz")
 
     def window(self, t0: float | None = None, t1: float | None = None) -> "Signal":
@@ -65,7 +68,17 @@ class Signal:
             raise SignalError(f"window [{lo}, {hi}] s keeps fewer than 2 samples of a "
                               f"{self.duration:.3f} s signal")
         return replace(self, t=self.t[m] - self.t[m][0], a=self.a[m],
+                       a_long=None if self.a_long is None else self.a_long[m],
                        provenance=f"{self.provenance}, window [{lo:g}, {hi:g}] s")
+
+
+def with_longitudinal(lateral: Signal, longitudinal: Signal) -> Signal:
+    """``lateral`` with ``longitudinal.a`` as its longitudinal channel (interpolated onto the lateral's
+    grid: two columns of one file may lose different damaged rows), warnings and provenance merged."""
+    a_long = np.interp(lateral.t, longitudinal.t, longitudinal.a)
+    warns = tuple(lateral.warnings) + tuple(w for w in longitudinal.warnings if w not in lateral.warnings)
+    return replace(lateral, a_long=a_long, warnings=warns,
+                   provenance=f"lateral: {lateral.provenance}; longitudinal: {longitudinal.provenance}")
 
 
 def unit_factor(unit: str) -> float:

@@ -1,0 +1,168 @@
+"""The platform pose with two tilt axes and translation, and its rigid-body cue at the head.
+
+Pose (ISO 8855 axes: x forward, y left, z up) = the top-plate centre's offset from home
+(surge x, sway y; heave stays at home) and the rotation ``R = Ry(pitch) Rx(roll)`` (yaw 0).
+Positive roll raises the left side; positive pitch lowers the nose.
+
+Rigid-body cue (``cue_model = "rigid-body"``): the specific force an accelerometer at the head,
+``h`` above the plate centre along the plate normal (physical, positive above), measures in the
+plate frame::
+
+    p_head = p + R (0, 0, h),    f = R^T (p_head'' + g e_z)
+
+With the body angular velocity w_b = (roll', pitch' cos(roll), -pitch' sin(roll)) and its
+derivative a_b, ``R^T (R e_z)'' = a_b x e_z + w_b x (w_b x e_z)``, so, with (x'', y'') the plate
+centre's acceleration::
+
+    f_x = cos(pitch) x'' - g sin(pitch) + h (pitch'' cos(roll) - 2 roll' pitch' sin(roll))
+    f_y = sin(pitch) sin(roll) x'' + cos(roll) y'' + g cos(pitch) sin(roll)
+          - h (roll'' + pitch'^2 sin(roll) cos(roll))
+    f_z = sin(pitch) cos(roll) x'' - sin(roll) y'' + g cos(pitch) cos(roll)
+          - h (roll'^2 + pitch'^2 cos(roll)^2)
+
+lateral = f_y, longitudinal = f_x.  One axis without translation: f_y = g sin(roll) - h roll'',
+the thesis' Eq. 4 (``+ r theta''``, :mod:`tiltmpc.model.cue`) with r = -h.  All SI.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from tiltmpc.errors import ProblemError
+from tiltmpc.units import G
+
+MOTIONS = ("tilt", "tilt+translation")
+CUE_MODELS = ("eq4", "rigid-body")
+COORDINATES = ("roll", "pitch", "surge", "sway")
+
+
+def check_choice(value: str, choices: tuple, what: str) -> str:
+    """``value`` if it is one of ``choices``, else a ProblemError naming them."""
+    if value not in choices:
+        raise ProblemError(f"{what} = {value!r} is not one of {list(choices)}")
+    return value
+
+
+def pose_rotation(roll, pitch) -> np.ndarray:
+    """(..., 3, 3) plate-to-base rotations R = Ry(pitch) Rx(roll)."""
+    r, p = np.asarray(roll, float), np.asarray(pitch, float)
+    cr, sr, cp, sp = np.cos(r), np.sin(r), np.cos(p), np.sin(p)
+    z = np.zeros_like(cr + cp)
+    rows = [[cp + z, sp * sr, sp * cr], [z, cr + z, -sr + z], [-sp + z, cp * sr, cp * cr]]
+    return np.stack([np.stack(row, axis=-1) for row in rows], axis=-2)
+
+
+def rigid_body_cue(roll, roll_rate, roll_accel, pitch, pitch_rate, pitch_accel, surge_accel, sway_accel,
+                   head_height: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(f_x, f_y, f_z) [m/s^2]: the specific force at the head in the plate frame (module doc)."""
+    cr, sr, cp, sp = np.cos(roll), np.sin(roll), np.cos(pitch), np.sin(pitch)
+    h, xa, ya = head_height, surge_accel, sway_accel
+    fx = cp * xa - G * sp + h * (pitch_accel * cr - 2 * roll_rate * pitch_rate * sr)
+    fy = sp * sr * xa + cr * ya + G * cp * sr - h * (roll_accel + pitch_rate ** 2 * sr * cr)
+    fz = sp * cr * xa - sr * ya + G * cp * cr - h * (roll_rate ** 2 + (pitch_rate * cr) ** 2)
+    return fx, fy, fz
+
+
+@dataclass(frozen=True)
+class PoseTrajectory:
+    """A pose history on a uniform grid (SI): angles [rad], rates [rad/s], angular accelerations
+    [rad/s^2], offsets [m], their rates [m/s] and accelerations [m/s^2]; zeros where a coordinate
+    is inactive.  ``head_height`` is h of the rigid-body cue [m] (physical, positive above).
+
+    It reads like a :class:`tiltmpc.model.cue.TiltTrajectory` of the lateral channel (``theta``,
+    ``omega``, ``alpha`` are the roll; ``a_cue`` is f_y, the sway's contribution included), so the
+    one-axis reports apply; ``a_cue_long`` is f_x.  The accelerations are the sample values of the
+    jerk-driven states (not cell means).
+    """
+
+    t: np.ndarray
+    roll: np.ndarray
+    roll_rate: np.ndarray
+    roll_accel: np.ndarray
+    pitch: np.ndarray
+    pitch_rate: np.ndarray
+    pitch_accel: np.ndarray
+    surge: np.ndarray
+    surge_rate: np.ndarray
+    surge_accel: np.ndarray
+    sway: np.ndarray
+    sway_rate: np.ndarray
+    sway_accel: np.ndarray
+    head_height: float
+    jerk: tuple = ()          # per coordinate of COORDINATES: (N - 1,) jerks of each interval, or None
+
+    axis = "roll"
+
+    @property
+    def theta(self) -> np.ndarray:
+        return self.roll
+
+    @property
+    def omega(self) -> np.ndarray:
+        return self.roll_rate
+
+    @property
+    def alpha(self) -> np.ndarray:
+        return self.roll_accel
+
+    @property
+    def r(self) -> float:
+        """Eq. 4's signed lever of the one-axis view (the rigid-body cue is Eq. 4 with r = -h)."""
+        return -self.head_height
+
+    @property
+    def dt(self) -> float:
+        return float(self.t[1] - self.t[0]) if len(self.t) > 1 else 0.0
+
+    def specific_force(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        return rigid_body_cue(self.roll, self.roll_rate, self.roll_accel, self.pitch, self.pitch_rate,
+                              self.pitch_accel, self.surge_accel, self.sway_accel, self.head_height)
+
+    @property
+    def a_cue(self) -> np.ndarray:
+        """Lateral cue f_y [m/s^2]."""
+        return self.specific_force()[1]
+
+    @property
+    def a_cue_long(self) -> np.ndarray:
+        """Longitudinal cue f_x [m/s^2]."""
+        return self.specific_force()[0]
+
+    def rotations(self) -> np.ndarray:
+        return pose_rotation(self.roll, self.pitch)
+
+    def offsets(self) -> np.ndarray:
+        """(N, 3) plate-centre offsets from home [m] (heave 0)."""
+        return np.stack([self.surge, self.sway, np.zeros_like(self.surge)], axis=1)
+
+    def leg_lengths(self, geometry) -> np.ndarray:
+        """(N, 6) exact leg lengths [m] of every pose (closed form of tiltmpc.model.geometry)."""
+        return geometry.leg_lengths(self.offsets() + geometry.home_translation, self.rotations())
+
+    def coordinate(self, name: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(value, rate, acceleration) of one of :data:`COORDINATES`."""
+        return getattr(self, name), getattr(self, f"{name}_rate"), getattr(self, f"{name}_accel")
+
+    def at(self, times) -> dict:
+        """Each coordinate's (value, rate, acceleration) at ``times`` inside the grid: the exact
+        triple integrator of the interval's jerk (``jerk``), else cubic Hermite on (value, rate)
+        with the acceleration interpolated."""
+        tq = np.asarray(times, float)
+        k = np.clip(np.searchsorted(self.t, tq, side="right") - 1, 0, self.t.size - 2)
+        tau = tq - self.t[k]
+        out = {}
+        for i, name in enumerate(COORDINATES):
+            q, v, a = self.coordinate(name)
+            u = self.jerk[i] if self.jerk and self.jerk[i] is not None else np.diff(a) / self.dt
+            u = u[k]
+            out[name] = (q[k] + v[k] * tau + a[k] * tau ** 2 / 2 + u * tau ** 3 / 6,
+                         v[k] + a[k] * tau + u * tau ** 2 / 2, a[k] + u * tau)
+        return out
+
+
+def world_angular_velocity(roll, roll_rate, pitch, pitch_rate) -> np.ndarray:
+    """(N, 3) angular velocity in the base frame [rad/s] of R = Ry(pitch) Rx(roll):
+    w = pitch' e_y + Ry(pitch) roll' e_x."""
+    cp, sp = np.cos(pitch), np.sin(pitch)
+    return np.stack([roll_rate * cp, pitch_rate + 0 * roll, -roll_rate * sp], axis=1)
