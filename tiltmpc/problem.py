@@ -22,7 +22,7 @@ import difflib
 import inspect
 import math
 import tomllib
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -157,6 +157,10 @@ class Problem:
         if self.signal.a_long is not None and self.settings.cue_model == "eq4":
             raise ProblemError(f"signal {self.signal.name!r} has a longitudinal channel: two channels need "
                                'cue_model = "rigid-body" (Eq. 4 is the thesis\' one-axis model)')
+        if self.settings.motion != "tilt" and self.axis != "roll":
+            raise ProblemError(f'axis = "{self.axis}" with motion = "{self.settings.motion}": a pose problem renders '
+                               "the lateral channel by roll and sway; give a longitudinal channel "
+                               '(longitudinal_column, or longitudinal = true) with axis = "roll" instead')
         if self.signal.a_long is not None and self.axis != "roll":
             raise ProblemError(f"axis = {self.axis!r} with two channels: the lateral channel is the roll's and the "
                                "longitudinal the pitch's; leave axis at \"roll\"")
@@ -337,12 +341,12 @@ def signal_from_dict(d: dict, base_dir: Path, source: str) -> Signal:
         if long_col is not None:
             raise ProblemError(f"{source}: [signal] longitudinal_column is for CSV signals; a generator's "
                                "longitudinal channel is asked for with longitudinal = true")
-        sig = _call_checked(GENERATORS[kind], d, f"{source} [signal] ({kind})", _COMMON_SIGNAL_KEYS)
-        if want_long and sig.a_long is None:
+        if want_long and "longitudinal" not in inspect.signature(GENERATORS[kind]).parameters:
             raise ProblemError(f"{source}: [signal] kind {kind!r} has no longitudinal channel (paths and "
                                "the manoeuvres built on them have one: a_long = dv/dt)")
-        if not want_long:
-            sig = replace(sig, a_long=None)
+        if want_long:
+            d["longitudinal"] = True
+        sig = _call_checked(GENERATORS[kind], d, f"{source} [signal] ({kind})", _COMMON_SIGNAL_KEYS)
     else:
         kinds = sorted(['csv', *CSV_FORMATS, *GENERATORS])
         close = difflib.get_close_matches(str(kind), kinds, 1, 0.6)

@@ -280,9 +280,91 @@ def solve_freeform(problem: Problem) -> FreeForm:
 def fit_freeform(problem: Problem) -> FitResult:
     from tiltmpc.model.cue import TiltTrajectory
 
+    if problem.pose_problem:
+        return fit_pose_freeform(problem)
     t0 = time.perf_counter()
     ff = solve_freeform(problem)
     traj = TiltTrajectory(t=ff.t, theta=ff.theta, omega=ff.omega, alpha=ff.alpha, r=problem.r, axis=problem.axis)
     return finish(problem, "freeform", ff.status, traj, build_time_s=ff.build_time_s,
                   solve_time_s=time.perf_counter() - t0, iterations=ff.iterations,
                   details=FreeformDetails(ipopt_status=ff.ipopt_status))
+
+
+# ------------------------------------------------------------------------------------------
+# pose free form (two tilt axes, translation: tiltmpc.methods.pose_fit has the maths and bounds)
+# ------------------------------------------------------------------------------------------
+def _pose_legs(geometry: PlatformGeometry, roll, pitch, x, y):
+    """(6, N) exact leg lengths of the poses R = Ry(pitch) Rx(roll), centre home + (x, y, 0) (rows)."""
+    cr, sr, cp, sp = ca.cos(roll), ca.sin(roll), ca.cos(pitch), ca.sin(pitch)
+    h0 = geometry.home_height
+    rows = []
+    for (px, py, _), (bx, by, bz) in zip(geometry.top_anchors, geometry.base_anchors):
+        lx = x + cp * px + sp * sr * py - bx
+        ly = y + cr * py - by
+        lz = h0 - sp * px + cp * sr * py - bz
+        rows.append(ca.sqrt(lx ** 2 + ly ** 2 + lz ** 2))
+    return ca.vertcat(*rows)
+
+
+def build_pose_nlp(problem: Problem, coords: tuple[str, ...]):
+    """The pose free form (:mod:`tiltmpc.methods.pose_fit`) as vectorised casadi MX; returns
+    (solver, bounds).  Every expression is a row over the grid, so the graph has a few hundred
+    nodes whatever N (the states formulation: each leg row touches one sample's four coordinates,
+    which keeps the KKT system sparser than a spline-coefficient one)."""
+    from tiltmpc.methods.pose_fit import TILTS, pose_bounds
+
+    sig, st = problem.signal, problem.settings
+    N, h, nc = sig.t.size, sig.dt, len(coords)
+    T = max(sig.duration, h)
+    x = ca.MX.sym("x", 3 * nc * N)
+    X = ca.reshape(x, 3 * nc, N)
+    Q, V, A = X[0::3, :], X[1::3, :], X[2::3, :]
+    U = (A[:, 1:] - A[:, :-1]) / h            # the jerk of each interval (no variable of its own)
+    dyn = ca.vertcat(Q[:, 1:] - (Q[:, :-1] + V[:, :-1] * h + A[:, :-1] * h ** 2 / 2 + U * h ** 3 / 6),
+                     V[:, 1:] - (V[:, :-1] + A[:, :-1] * h + U * h ** 2 / 2))
+    # the rate between samples is quadratic; capping its middle Bernstein point caps the interval
+    mid_rate = ca.vertcat(*[V[i, :-1] + A[i, :-1] * h / 2 for i, c in enumerate(coords) if c in TILTS])
+
+    def coord(name, k):
+        return (Q, V, A)[k][coords.index(name), :] if name in coords else 0.0
+
+    roll, pitch = coord("roll", 0), coord("pitch", 0)
+    L = _pose_legs(problem.platform, roll, pitch, coord("surge", 0), coord("sway", 0))
+    cr, sr, cp, sp = ca.cos(roll), ca.sin(roll), ca.cos(pitch), ca.sin(pitch)
+    hh, xa, ya = problem.head_height, coord("surge", 2), coord("sway", 2)
+    rr, pr, ra, pa = coord("roll", 1), coord("pitch", 1), coord("roll", 2), coord("pitch", 2)
+    fy = sp * sr * xa + cr * ya + G * cp * sr - hh * (ra + pr ** 2 * sr * cr)
+    f = st.lateral_weight * ca.sumsqr(fy - ca.DM(sig.a).T)
+    if sig.a_long is not None:
+        fx = cp * xa - G * sp + hh * (pa * cr - 2 * rr * pr * sr)
+        f += st.longitudinal_weight * ca.sumsqr(fx - ca.DM(sig.a_long).T)
+    f = (f + st.jerk_weight * ca.sumsqr(U)) * h / T
+    jerk_rows = [U[i, :] for i, c in enumerate(coords) if c in TILTS] if problem.limits.max_jerk else []
+    g = ca.vertcat(ca.reshape(dyn, -1, 1), ca.reshape(mid_rate.T, -1, 1), *[r.T for r in jerk_rows],
+                   ca.reshape(L, -1, 1), ca.reshape(L[:, 1:] - L[:, :-1], -1, 1))
+    opts = dict(_IPOPT_QUIET)
+    opts.update({"ipopt.max_iter": max(st.max_iter, 300), "ipopt.tol": 1e-8, "ipopt.acceptable_tol": 1e-6,
+                 "ipopt.mu_strategy": "monotone", "ipopt.mu_init": 1e-3})
+    return ca.nlpsol("pose_freeform", "ipopt", {"x": x, "f": f, "g": g}, opts), pose_bounds(problem, coords)
+
+
+def solve_pose_freeform(problem: Problem):
+    """(PoseTrajectory, status, iterations, build time [s], Ipopt status) of the pose free form."""
+    from tiltmpc.methods.pose_fit import active_coordinates, initial_guess, pose_from_solution
+
+    t0 = time.perf_counter()
+    coords = active_coordinates(problem)
+    solver, b = build_pose_nlp(problem, coords)
+    t1 = time.perf_counter()
+    sol = solver(x0=initial_guess(problem, coords, b), lbx=b.lbx, ubx=b.ubx, lbg=b.lbg, ubg=b.ubg)
+    stats = solver.stats()
+    pose = pose_from_solution(problem, coords, np.array(sol["x"]).ravel())
+    return pose, _status(stats), int(stats.get("iter_count", 0)), t1 - t0, str(stats.get("return_status", ""))
+
+
+def fit_pose_freeform(problem: Problem) -> FitResult:
+    """The free form over every active pose coordinate (:mod:`tiltmpc.methods.pose_fit`)."""
+    t0 = time.perf_counter()
+    pose, status, iters, build, ipopt_status = solve_pose_freeform(problem)
+    return finish(problem, "freeform", status, pose, build_time_s=build, solve_time_s=time.perf_counter() - t0,
+                  iterations=iters, details=FreeformDetails(ipopt_status=ipopt_status))

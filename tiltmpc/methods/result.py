@@ -19,6 +19,7 @@ from tiltmpc.methods.targets import reach_warning
 from tiltmpc.metrics.cue_error import Metrics, metrics
 from tiltmpc.metrics.vestibular import Perception, perception_metrics
 from tiltmpc.model.cue import TiltTrajectory
+from tiltmpc.model.pose import PoseTrajectory
 from tiltmpc.model.trapezoid import RateProfile, Segment
 from tiltmpc.problem import Problem
 from tiltmpc.units import G
@@ -146,7 +147,7 @@ class FinalState:
 class FitResult:
     method: str
     status: Status
-    trajectory: TiltTrajectory        # on the signal's grid
+    trajectory: TiltTrajectory | PoseTrajectory   # on the signal's grid (a pose for two-axis/translation fits)
     a_ref: np.ndarray                 # [m/s^2] the reference it was fitted to
     metrics: Metrics
     segments: tuple[Segment, ...] | None = None   # trapezoid methods
@@ -207,7 +208,7 @@ def finish(problem: Problem, method: str, status: Status | str, traj: TiltTrajec
         warns.append(w)
         if status == Status.OPTIMAL:
             status = Status.OUT_OF_REACH
-    m = metrics(traj, problem.signal.a, problem.limits, problem.platform)
+    m = metrics(traj, problem.signal.a, problem.limits, problem.platform, a_ref_long=problem.signal.a_long)
     if m.violations.any() and status != Status.FAILED:
         status = Status.VIOLATES_LIMITS
         warns.append("the trajectory exceeds its limits (worst excess: " + ", ".join(

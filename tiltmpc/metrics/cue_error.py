@@ -11,11 +11,12 @@ import numpy as np
 
 from tiltmpc.errors import ProblemError
 from tiltmpc.model.cue import TiltTrajectory
+from tiltmpc.model.pose import PoseTrajectory
 from tiltmpc.signals.signal import lowpass
 from tiltmpc.units import G
 
 VIOLATION_TOL = 1e-6   # relative excess over a cap that counts as a violation (the one rule)
-LIMIT_NAMES = ("rate", "accel", "tilt", "stroke")
+LIMIT_NAMES = ("rate", "accel", "tilt", "stroke", "leg_speed", "linear_accel")
 
 
 @dataclass(frozen=True)
@@ -30,7 +31,10 @@ class Violations:
     accel_rad_s2: float = 0.0
     tilt_rad: float = 0.0
     stroke_m: float = 0.0
-    relative: tuple[float, float, float, float] = (0.0, 0.0, 0.0, 0.0)   # rate, accel, tilt, stroke
+    relative: tuple[float, ...] = (0.0,) * 6   # rate, accel, tilt, stroke, leg speed, linear accel
+    # pose fits only (a one-axis tilt fit leaves the leg speed to the execution stage: 0 there)
+    leg_speed_m_s: float = 0.0       # |L(t_k+1) - L(t_k)| / dt over the platform's max_leg_speed
+    linear_accel_m_s2: float = 0.0   # surge/sway acceleration over the platform's max_linear_accel
 
     def any(self, tol: float | None = None) -> bool:
         """Some limit exceeded by more than ``tol`` of its cap (default :data:`VIOLATION_TOL`)."""
@@ -38,7 +42,7 @@ class Violations:
 
     def worst(self) -> tuple[str, float]:
         """(limit name, relative excess) of the worst limit: "rate", "accel", "tilt" or "stroke"."""
-        i = max(range(4), key=lambda k: self.relative[k])
+        i = max(range(len(self.relative)), key=lambda k: self.relative[k])
         return LIMIT_NAMES[i], self.relative[i]
 
     def exceeded(self) -> dict[str, float]:
@@ -47,7 +51,8 @@ class Violations:
 
     def as_dict(self) -> dict:
         return {"rate_rad_s": self.rate_rad_s, "accel_rad_s2": self.accel_rad_s2,
-                "tilt_rad": self.tilt_rad, "stroke_m": self.stroke_m}
+                "tilt_rad": self.tilt_rad, "stroke_m": self.stroke_m, "leg_speed_m_s": self.leg_speed_m_s,
+                "linear_accel_m_s2": self.linear_accel_m_s2}
 
 
 @dataclass(frozen=True)
@@ -59,6 +64,15 @@ class Metrics:
     rms_error_g_lowpass: float
     max_abs_error_g_lowpass: float
     violations: Violations = field(default_factory=Violations)
+    rms_error_g_long: float = 0.0          # longitudinal channel (module doc of :func:`metrics`)
+    max_abs_error_g_long: float = 0.0
+    rms_error_g_lat: float | None = None   # the lateral channel's RMS when it differs from rms_error_g
+
+    @property
+    def rms_error_g_total(self) -> float:
+        """sqrt(lat^2 + long^2) of the two channels' RMS errors [g]."""
+        lat = self.rms_error_g if self.rms_error_g_lat is None else self.rms_error_g_lat
+        return float(np.hypot(lat, self.rms_error_g_long))
 
     def as_dict(self) -> dict:
         return {"rms_error_g": self.rms_error_g, "max_abs_error_g": self.max_abs_error_g,
@@ -89,20 +103,44 @@ def violations(traj: TiltTrajectory, limits, geometry=None) -> Violations:
     def excess(x, cap):
         return float(max(np.max(np.abs(x)) - cap, 0.0)) if len(x) else 0.0
 
-    stroke, stroke_len = 0.0, 1.0
+    pose = isinstance(traj, PoseTrajectory)
+    stroke, stroke_len, speed, speed_cap, lin, lin_cap = 0.0, 1.0, 0.0, 1.0, 0.0, 1.0
     if geometry is not None:
-        lengths = geometry.leg_lengths_tilt(traj.theta, traj.axis)
+        lengths = traj.leg_lengths(geometry) if pose else geometry.leg_lengths_tilt(traj.theta, traj.axis)
         stroke = float(max(np.max(lengths - geometry.leg_max), np.max(geometry.leg_min - lengths), 0.0))
         stroke_len = geometry.leg_max - geometry.leg_min
-    rate, accel, tilt = (excess(traj.omega, limits.max_rate), excess(traj.alpha, limits.max_accel),
-                         excess(traj.theta, limits.max_tilt))
+        if pose and len(lengths) > 1:
+            speed, speed_cap = excess(np.diff(lengths, axis=0) / traj.dt, geometry.max_leg_speed), geometry.max_leg_speed
+            lin = excess(np.concatenate([traj.surge_accel, traj.sway_accel]), geometry.max_linear_accel)
+            lin_cap = geometry.max_linear_accel
+    # a pose fit's caps hold on each tilt axis
+    omega, alpha, theta = ((np.concatenate([traj.roll_rate, traj.pitch_rate]),
+                            np.concatenate([traj.roll_accel, traj.pitch_accel]),
+                            np.concatenate([traj.roll, traj.pitch])) if pose else (traj.omega, traj.alpha, traj.theta))
+    rate, accel, tilt = (excess(omega, limits.max_rate), excess(alpha, limits.max_accel),
+                         excess(theta, limits.max_tilt))
     return Violations(rate_rad_s=rate, accel_rad_s2=accel, tilt_rad=tilt, stroke_m=stroke,
                       relative=(rate / limits.max_rate, accel / limits.max_accel, tilt / limits.max_tilt,
-                                stroke / stroke_len))
+                                stroke / stroke_len, speed / speed_cap, lin / lin_cap),
+                      leg_speed_m_s=speed, linear_accel_m_s2=lin)
 
 
-def metrics(traj: TiltTrajectory, a_ref, limits=None, geometry=None, cutoff_hz: float = 1.0) -> Metrics:
-    """All metrics of a trajectory against its reference."""
+def metrics(traj: TiltTrajectory, a_ref, limits=None, geometry=None, cutoff_hz: float = 1.0,
+            a_ref_long=None) -> Metrics:
+    """All metrics of a trajectory against its reference (``a_ref`` along the trajectory's cue,
+    ``a_ref_long`` the longitudinal one, None = 0).
+
+    Channels: a pose trajectory's lateral cue is f_y, its longitudinal f_x; a one-axis roll tilt
+    renders no longitudinal cue; on a one-axis pitch tilt ``a_ref`` *is* the longitudinal
+    channel, so the longitudinal error is the main one and the lateral error 0."""
     rms, mx, rms_lp, mx_lp = error_metrics(a_ref, traj.a_cue, traj.dt, cutoff_hz)
     v = violations(traj, limits, geometry) if limits is not None else Violations()
-    return Metrics(rms, mx, rms_lp, mx_lp, v)
+    lat = None
+    if isinstance(traj, PoseTrajectory) or traj.axis == "roll":
+        cue_long = traj.a_cue_long if isinstance(traj, PoseTrajectory) else np.zeros_like(traj.t)
+        ref_long = np.zeros_like(cue_long) if a_ref_long is None else np.asarray(a_ref_long, float)
+        e = (cue_long - ref_long) / G
+        rl, ml = float(np.sqrt(np.mean(e ** 2))), float(np.max(np.abs(e)))
+    else:
+        rl, ml, lat = rms, mx, 0.0
+    return Metrics(rms, mx, rms_lp, mx_lp, v, rl, ml, lat)

@@ -117,11 +117,13 @@ def _speed_of_s(speed, s, total: float) -> np.ndarray:
 
 
 def path_signal(pieces, speed_kmh=50.0, lead_s: float = 1.0, tail_s: float = 2.0,
-                rate_hz: float = DEFAULT_RATE_HZ, name: str = "path", provenance: str = "") -> Signal:
+                rate_hz: float = DEFAULT_RATE_HZ, name: str = "path", provenance: str = "",
+                longitudinal: bool = False) -> Signal:
     """Lateral specific force of driving ``pieces`` (PathPiece or TOML dicts) at ``speed_kmh``.
 
     ``speed_kmh`` is a constant or ``[[s_m, kmh], ...]`` (linear in arc length).  ``lead_s``
-    and ``tail_s`` add straight driving (zero lateral force) before and after.
+    and ``tail_s`` add straight driving (zero lateral force) before and after.  With
+    ``longitudinal`` the signal carries the longitudinal channel a_long = dv/dt = v dv/ds too.
     """
     pieces = [p if isinstance(p, PathPiece) else piece_from_dict(dict(p), i) for i, p in enumerate(pieces)]
     if not pieces:
@@ -153,7 +155,7 @@ def path_signal(pieces, speed_kmh=50.0, lead_s: float = 1.0, tail_s: float = 2.0
     # longitudinal: a_long = dv/dt = v dv/ds of the speed profile (piecewise linear in s)
     dv_ds = np.interp(s_t, 0.5 * (s[1:] + s[:-1]), np.diff(v) / np.diff(s))
     a_long = np.where(driving, v_t * dv_ds, 0.0)
-    return Signal(t, a, name=name, a_long=a_long, provenance=provenance or
+    return Signal(t, a, name=name, a_long=a_long if longitudinal else None, provenance=provenance or
                   f"path of {len(pieces)} pieces, {total:.0f} m, a = v^2 kappa(s), a_long = v dv/ds")
 
 
@@ -162,7 +164,7 @@ def path_signal(pieces, speed_kmh=50.0, lead_s: float = 1.0, tail_s: float = 2.0
 # --------------------------------------------------------------------------------------
 def steady_circle(radius_m: float = 40.0, speed_kmh: float = 50.0, entry_m: float = 30.0,
                   turn_deg: float = 360.0, lead_s: float = 1.0, tail_s: float = 2.0,
-                  rate_hz: float = DEFAULT_RATE_HZ) -> Signal:
+                  rate_hz: float = DEFAULT_RATE_HZ, longitudinal: bool = False) -> Signal:
     """ISO 4138 steady-state circular driving: clothoid entry, arc of ``radius_m``, clothoid exit.
 
     Plateau a_y = v^2 / R.  ``turn_deg`` is the heading change of the whole figure.
@@ -176,7 +178,7 @@ def steady_circle(radius_m: float = 40.0, speed_kmh: float = 50.0, entry_m: floa
     pieces = [clo, PathPiece(arc_turn / k, k, k), PathPiece(entry_m, k, 0.0)]
     v = np.max(_speed_of_s(speed_kmh, np.zeros(1), 0.0)) if isinstance(speed_kmh, (int, float)) else \
         max(float(b) for _, b in speed_kmh) / 3.6
-    return path_signal(pieces, speed_kmh, lead_s, tail_s, rate_hz, name="steady_circle",
+    return path_signal(pieces, speed_kmh, lead_s, tail_s, rate_hz, name="steady_circle", longitudinal=longitudinal,
                        provenance=f"ISO 4138 steady-state circle: R = {radius_m} m, v = {speed_kmh} km/h, "
                                   f"peak a_y = v^2/R = {v * v / radius_m / G:.3f} g")
 
@@ -198,7 +200,7 @@ def _lane_change_pieces(length_m: float, offset_m: float) -> list[PathPiece]:
 
 def double_lane_change(speed_kmh: float = 80.0, offset_m: float = 3.5,
                        sections_m=(15.0, 30.0, 25.0, 25.0, 30.0), lead_s: float = 1.0,
-                       tail_s: float = 2.0, rate_hz: float = DEFAULT_RATE_HZ) -> Signal:
+                       tail_s: float = 2.0, rate_hz: float = DEFAULT_RATE_HZ, longitudinal: bool = False) -> Signal:
     """ISO 3888-1 double lane change: entry lane, change over 30 m, 25 m side lane, change back
     over 25 m, exit lane (section lengths ``sections_m``), offset ``offset_m``, constant speed."""
     secs = [float(x) for x in sections_m]
@@ -206,14 +208,14 @@ def double_lane_change(speed_kmh: float = 80.0, offset_m: float = 3.5,
         raise SignalError(f"double_lane_change sections_m = {secs} must be 5 positive lengths [m]")
     pieces = ([PathPiece(secs[0])] + _lane_change_pieces(secs[1], offset_m) + [PathPiece(secs[2])]
               + _lane_change_pieces(secs[3], -offset_m) + [PathPiece(secs[4])])
-    return path_signal(pieces, speed_kmh, lead_s, tail_s, rate_hz, name="double_lane_change",
+    return path_signal(pieces, speed_kmh, lead_s, tail_s, rate_hz, name="double_lane_change", longitudinal=longitudinal,
                        provenance=f"ISO 3888-1 double lane change: sections {secs} m, offset {offset_m} m, "
                                   f"v = {speed_kmh} km/h")
 
 
 def slalom(speed_kmh: float = 50.0, cone_spacing_m: float = 36.0, offset_m: float = 1.5,
            cones: int = 6, lead_s: float = 1.0, tail_s: float = 2.0,
-           rate_hz: float = DEFAULT_RATE_HZ) -> Signal:
+           rate_hz: float = DEFAULT_RATE_HZ, longitudinal: bool = False) -> Signal:
     """Slalom through ``cones`` cones ``cone_spacing_m`` apart, passing each ``offset_m`` to the side.
 
     The path y = offset sin(pi s / d) has curvature ~ -offset (pi/d)^2 sin(pi s / d); it is built
@@ -235,7 +237,7 @@ def slalom(speed_kmh: float = 50.0, cone_spacing_m: float = 36.0, offset_m: floa
         sign = -sign
     pieces.append(PathPiece(d / 2, sign * k, 0.0, "cosine"))
     v = speed_kmh / 3.6
-    return path_signal(pieces, speed_kmh, lead_s, tail_s, rate_hz, name="slalom",
+    return path_signal(pieces, speed_kmh, lead_s, tail_s, rate_hz, name="slalom", longitudinal=longitudinal,
                        provenance=f"slalom: {cones} cones every {d} m, offset {offset_m} m, v = {speed_kmh} km/h "
                                   f"(peak v^2 k = {v * v * k / G:.3f} g)")
 
@@ -272,7 +274,7 @@ def roundabout_pass(radius_m: float = 15.0, entry_radius_m: float = 20.0, exit_r
                     circulate_deg: float = 180.0, deflect_deg: float = 30.0, transition_m: float = 8.0,
                     approach_kmh: float = 50.0, circulate_kmh: float = 22.0, approach_m: float = 60.0,
                     depart_m: float = 60.0, lead_s: float = 1.0, tail_s: float = 2.0,
-                    rate_hz: float = DEFAULT_RATE_HZ) -> Signal:
+                    rate_hz: float = DEFAULT_RATE_HZ, longitudinal: bool = False) -> Signal:
     """A full pass through a right-hand-traffic roundabout (counter-clockwise circulation).
 
     Approach (braking from ``approach_kmh`` to ``circulate_kmh`` over ``approach_m``), entry
@@ -294,7 +296,7 @@ def roundabout_pass(radius_m: float = 15.0, entry_radius_m: float = 20.0, exit_r
     ring_end = sum(p.length for p in pieces) - depart_m
     speed = [[0.0, approach_kmh], [ring_start, circulate_kmh], [ring_end, circulate_kmh],
              [ring_end + depart_m, approach_kmh]]
-    return path_signal(pieces, speed, lead_s, tail_s, rate_hz, name="roundabout_pass",
+    return path_signal(pieces, speed, lead_s, tail_s, rate_hz, name="roundabout_pass", longitudinal=longitudinal,
                        provenance=f"roundabout pass: ring R = {radius_m} m for {circulate_deg} deg at "
                                   f"{circulate_kmh} km/h, entry/exit deflection {deflect_deg} deg")
 
@@ -338,8 +340,8 @@ def speed_event(speed_kmh=((0.0, 0.0), (10.0, 100.0)), onset_s: float = 0.5, lea
 
 
 def _path_from_toml(pieces, speed_kmh=50.0, lead_s: float = 1.0, tail_s: float = 2.0,
-                    rate_hz: float = DEFAULT_RATE_HZ) -> Signal:
-    return path_signal(pieces, speed_kmh, lead_s, tail_s, rate_hz)
+                    rate_hz: float = DEFAULT_RATE_HZ, longitudinal: bool = False) -> Signal:
+    return path_signal(pieces, speed_kmh, lead_s, tail_s, rate_hz, longitudinal=longitudinal)
 
 
 #: ``[signal] kind`` names of this module, merged into the problem loader's generator lookup.

@@ -1,0 +1,117 @@
+"""The pose free form's data, free of casadi (the transcription is in :mod:`tiltmpc.methods.casadi_nlp`).
+
+Coordinates: roll renders the lateral channel, pitch the longitudinal one (when the signal has
+it); ``motion = "tilt+translation"`` adds sway (lateral) and surge (longitudinal).  Each active
+coordinate q is a jerk-driven triple integrator on the signal's grid (exact discretisation,
+piecewise-constant jerk u_k)::
+
+    q_k+1 = q_k + v_k h + a_k h^2/2 + u_k h^3/6,  v_k+1 = v_k + a_k h + u_k h^2/2,  a_k+1 = a_k + u_k h
+
+Constraints (exactly these; leg acceleration and jerk belong to the execution stage): per tilt
+axis |q| <= max_tilt, |v| <= max_rate at the samples and between them (the rate's middle
+Bernstein point v_k + a_k h/2), |a| <= max_accel, |u| <= max_jerk when set; per translation
+axis |a| <= the platform's max_linear_accel; every leg's exact length of the full pose within
+the stroke at every sample and |L_i(t_k+1) - L_i(t_k)| <= max_leg_speed h between samples;
+start at home at rest; with ``end_at_home`` also end there.  Objective::
+
+    (w_lat sum (f_y - a_lat)^2 + w_long sum (f_x - a_long)^2 + w_j sum u^2) h / T
+
+with f the rigid-body cue of :mod:`tiltmpc.model.pose`.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from tiltmpc.model.pose import COORDINATES, PoseTrajectory
+from tiltmpc.problem import Problem
+from tiltmpc.units import G
+
+TILTS = ("roll", "pitch")
+MARGIN = 1 - 1e-6      # caps are met from inside, so round-off never reads as a violation
+
+
+def active_coordinates(problem: Problem) -> tuple[str, ...]:
+    """The coordinates the fit moves, in :data:`tiltmpc.model.pose.COORDINATES` order."""
+    long = problem.two_channel
+    trans = problem.settings.motion == "tilt+translation"
+    on = {"roll": True, "pitch": long, "surge": long and trans, "sway": trans}
+    return tuple(c for c in COORDINATES if on[c])
+
+
+def references(problem: Problem) -> tuple[np.ndarray, np.ndarray | None]:
+    """(lateral, longitudinal or None) references [m/s^2] on the signal's grid."""
+    return problem.signal.a, problem.signal.a_long
+
+
+@dataclass(frozen=True)
+class PoseBounds:
+    """Bounds of the transcription's variables and constraints, in its layout: states (3 nc, N)
+    column-major (per sample: value, rate, acceleration of each coordinate; the jerk of an interval
+    is the acceleration's step over h); constraints: dynamics (2 nc n: value and rate), tilt rate
+    between samples (n per tilt), tilt jerk (n per tilt, when capped), leg lengths (6, N),
+    leg-length steps (6, n)."""
+
+    lbx: np.ndarray
+    ubx: np.ndarray
+    lbg: np.ndarray
+    ubg: np.ndarray
+
+
+def pose_bounds(problem: Problem, coords: tuple[str, ...]) -> PoseBounds:
+    """The bounds of :mod:`tiltmpc.methods.casadi_nlp`'s pose transcription (module doc)."""
+    lim, geo, sig = problem.limits, problem.platform, problem.signal
+    N, m = sig.t.size, MARGIN
+    n = N - 1
+    hi = []
+    for c in coords:
+        hi += [lim.max_tilt * m, lim.max_rate * m, lim.max_accel * m] if c in TILTS else \
+              [np.inf, np.inf, geo.max_linear_accel * m]
+    hs = np.tile(np.array(hi)[:, None], (1, N))
+    hs[:, 0] = 0.0                                      # start at home, at rest
+    if problem.settings.end_at_home:
+        hs[:, -1] = 0.0
+    ubx = hs.ravel(order="F")
+    n_tilt = sum(c in TILTS for c in coords)
+    caps = [np.zeros(2 * len(coords) * n), np.full(n_tilt * n, lim.max_rate * m)]
+    if lim.max_jerk:
+        caps.append(np.full(n_tilt * n, lim.max_jerk * m))
+    cap = np.concatenate(caps)
+    half = 0.5e-6 * (geo.leg_max - geo.leg_min)
+    step = geo.max_leg_speed * sig.dt * m
+    lbg = np.concatenate([-cap, np.full(6 * N, geo.leg_min + half), np.full(6 * n, -step)])
+    ubg = np.concatenate([cap, np.full(6 * N, geo.leg_max - half), np.full(6 * n, step)])
+    return PoseBounds(-ubx, ubx, lbg, ubg)
+
+
+def initial_guess(problem: Problem, coords: tuple[str, ...], bounds: PoseBounds) -> np.ndarray:
+    """Start: the tilts that hold each channel statically (asin(a/g), positive pitch renders a
+    negative f_x), their rates by differences; translation at home; jerks 0; clipped to the bounds."""
+    sig, lim = problem.signal, problem.limits
+    a_lat, a_long = references(problem)
+    s = math.sin(lim.max_tilt * 0.99)
+    implied = {"roll": np.arcsin(np.clip(a_lat / G, -s, s)),
+               "pitch": -np.arcsin(np.clip((a_long if a_long is not None else 0 * a_lat) / G, -s, s))}
+    rows = []
+    for c in coords:
+        q = implied.get(c, np.zeros_like(a_lat))
+        v = np.clip(np.gradient(q, sig.dt), -lim.max_rate * 0.99, lim.max_rate * 0.99) if c in TILTS else 0 * q
+        rows += [q, v, np.zeros_like(q)]
+    return np.clip(np.array(rows).ravel(order="F"), bounds.lbx, bounds.ubx)
+
+
+def pose_from_solution(problem: Problem, coords: tuple[str, ...], x: np.ndarray) -> PoseTrajectory:
+    """The :class:`PoseTrajectory` of a solution vector (inactive coordinates zero)."""
+    sig = problem.signal
+    N, nc = sig.t.size, len(coords)
+    X = x[:3 * nc * N].reshape(3 * nc, N, order="F")
+    U = np.diff(X[2::3], axis=1) / sig.dt
+    z = np.zeros(N)
+    cols, jerks = {}, []
+    for c in COORDINATES:
+        i = coords.index(c) if c in coords else None
+        cols[c], cols[f"{c}_rate"], cols[f"{c}_accel"] = (z, z, z) if i is None else tuple(X[3 * i:3 * i + 3])
+        jerks.append(None if i is None else U[i])
+    return PoseTrajectory(t=sig.t, head_height=problem.head_height, jerk=tuple(jerks), **cols)
