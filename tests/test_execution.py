@@ -102,7 +102,7 @@ def test_perfect_plant_reproduces_eq4(geom):
         assert np.sqrt(np.mean((ex.motion.a_cue - traj.a_cue)[late] ** 2)) / G < 2e-4
         assert np.max(np.abs(ex.motion.theta - th)) < 2e-4
         if axis == "pitch":
-            assert np.allclose(ex.motion.pitch, ex.motion.theta) and np.allclose(ex.motion.a_cue_long, ex.motion.a_cue)
+            assert np.allclose(ex.motion.pitch, -ex.motion.theta) and np.allclose(ex.motion.a_cue_long, ex.motion.a_cue)
 
 
 def test_actuator_filter_equals_step_loop(geom):

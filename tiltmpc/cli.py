@@ -46,14 +46,21 @@ def _add_solve_parser(sub) -> None:
     a.add_argument("--max-tilt-deg", type=float, default=20.0, help="tilt cap [deg]")
     a.add_argument("--platform", default=None, help="platform name or TOML (default thesis_6upu)")
     a.add_argument("--axis", default="roll", choices=("roll", "pitch"), help="tilt axis")
+    a.add_argument("--longitudinal-column", default=None, metavar="NAME",
+                   help="longitudinal acceleration column (same unit and time base as --column): two channels, "
+                   "roll and pitch (needs --cue-model rigid-body)")
+    a.add_argument("--motion", choices=("tilt", "tilt+translation"), default="tilt",
+                   help="degrees of freedom: tilt alone, or tilt with sway/surge (needs --cue-model rigid-body)")
+    a.add_argument("--cue-model", choices=("eq4", "rigid-body"), default="eq4",
+                   help="thesis Eq. 4 (g sin + r theta'', one axis) or the rigid-body head cue (tiltmpc.model.pose)")
     p.set_defaults(handler=_cmd_solve)
 
 
 #: ad hoc flags that take a value; a problem file sets these in its TOML
 _ADHOC_VALUE_FLAGS = ("signal", "column", "unit", "time_column", "time_unit", "rate_hz", "lap", "source",
-                      "t_start", "t_end", "lowpass_hz", "platform")
+                      "t_start", "t_end", "lowpass_hz", "platform", "longitudinal_column")
 _ADHOC_DEFAULT_FLAGS = (("format", "auto"), ("scale", 1.0), ("max_rate_deg", 3.0), ("max_accel_deg", 100.0),
-                        ("max_tilt_deg", 20.0), ("axis", "roll"))
+                        ("max_tilt_deg", 20.0), ("axis", "roll"), ("motion", "tilt"), ("cue_model", "eq4"))
 
 
 def _flag(dest: str) -> str:
@@ -108,7 +115,7 @@ def _adhoc_signal(args, say: _Say):
 def _adhoc_problem(args, say: _Say):
     from tiltmpc.errors import ProblemError
     from tiltmpc.model.geometry import load_platform
-    from tiltmpc.problem import Limits, Problem
+    from tiltmpc.problem import Limits, Problem, Settings
 
     if not args.signal:
         raise ProblemError("give a PROBLEM.toml, or --signal FILE.csv (with --column NAME for a generic CSV)")
@@ -118,6 +125,12 @@ def _adhoc_problem(args, say: _Say):
             raise ProblemError(f"{name} = {v} must be > 0 (a cap is a magnitude)")
     say.step(f"loading {args.signal} ...")
     sig = _adhoc_signal(args, say)
+    if args.longitudinal_column:
+        from argparse import Namespace
+
+        from tiltmpc.signals.signal import with_longitudinal
+        sig = with_longitudinal(sig, _adhoc_signal(Namespace(**{**vars(args), "column": args.longitudinal_column}),
+                                                   _Say(True)))
     if args.t_start is not None or args.t_end is not None:
         sig = sig.window(args.t_start, args.t_end)
     if args.lowpass_hz:
@@ -128,6 +141,7 @@ def _adhoc_problem(args, say: _Say):
     limits = Limits(max_rate=math.radians(args.max_rate_deg), max_accel=math.radians(args.max_accel_deg),
                     max_tilt=math.radians(args.max_tilt_deg))
     return Problem(name=Path(args.signal).stem, signal=sig, limits=limits,
+                   settings=Settings(cue_model=args.cue_model, motion=args.motion),
                    platform=load_platform(args.platform), axis=args.axis, method=args.method or "nlp",
                    provenance=sig.provenance)
 
@@ -158,8 +172,10 @@ def _cmd_solve(args) -> int:
     result = solve(problem, method)
     say.step(f"writing {args.out} ...")
     summary = write_solution(result, problem, args.out, plot=not args.no_plot)
+    both = (f"  longitudinal RMS {summary['rms_error_g_long']:.3e} g  total {summary['rms_error_g_total']:.3e} g"
+            if problem.pose_problem else "")
     print(f"{problem.name}: {result.method} {result.status}  RMS {summary['rms_error_g']:.3e} g  "
-          f"max {summary['max_abs_error_g']:.3e} g  ({result.solve_time_s:.3f} s) -> {args.out}")
+          f"max {summary['max_abs_error_g']:.3e} g{both}  ({result.solve_time_s:.3f} s) -> {args.out}")
     for w in result.warnings:
         print(f"warning: {w}", file=sys.stderr)
     return 0 if result.ok else 1

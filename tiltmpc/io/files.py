@@ -2,8 +2,9 @@
 
 ``write_solution`` writes the CLI's contract files for one fit:
 
-- ``trajectory.csv`` — header exactly ``t,a_ref,theta,omega,alpha,a_cue`` (s, m/s^2, rad, rad/s,
-  rad/s^2, m/s^2);
+- ``trajectory.csv`` — header exactly ``t,a_ref,theta,omega,alpha,a_cue,pitch,pitch_rate,pitch_accel,
+  surge,sway,a_ref_long,a_cue_long`` (s, m/s^2, rad, rad/s, rad/s^2, m/s^2, rad, rad/s, rad/s^2, m, m,
+  m/s^2, m/s^2; :func:`trajectory_columns`);
 - ``summary.json`` — ``method``, ``status``, ``rms_error_g``, ``max_abs_error_g``, ``solve_time_s``,
   ``limits`` {``max_rate_rad_s``, ``max_accel_rad_s2``, ``max_tilt_rad``}, ``segments`` (trapezoid
   methods) and more;
@@ -26,10 +27,12 @@ from tiltmpc.errors import ProblemError, WorkspaceError
 from tiltmpc.io.outdir import atomic_path, drop_manifest, remove_stale_temporaries, write_manifest, write_text
 from tiltmpc.io.plots import plot_solution
 from tiltmpc.methods.dispatch import evaluate_segments
+from tiltmpc.model.pose import PoseTrajectory
 from tiltmpc.platform.execution import execute, summary_keys, write_executed_csv
 from tiltmpc.platform.setpoints import setpoints_summary, write_setpoints_csv
 
-TRAJECTORY_HEADER = ["t", "a_ref", "theta", "omega", "alpha", "a_cue"]
+TRAJECTORY_HEADER = ["t", "a_ref", "theta", "omega", "alpha", "a_cue",
+                     "pitch", "pitch_rate", "pitch_accel", "surge", "sway", "a_ref_long", "a_cue_long"]
 SOLUTION_FILES = ("trajectory.csv", "setpoints.csv", "executed.csv", "plot.png", "summary.json")
 
 
@@ -48,6 +51,13 @@ def _jsonable(x):
     return x
 
 
+def _max_translation(traj) -> float:
+    """Largest plate-centre offset from home [m] (0 for a pure tilt)."""
+    if not isinstance(traj, PoseTrajectory):
+        return 0.0
+    return float(np.max(np.hypot(traj.surge, traj.sway)))
+
+
 def summary_dict(result, problem) -> dict:
     m = result.metrics
     d = {
@@ -63,8 +73,15 @@ def summary_dict(result, problem) -> dict:
         "iterations": result.iterations,
         "limits": problem.limits.as_dict(),
         "violations": m.violations.as_dict(),
+        "rms_error_g_long": m.rms_error_g_long,
+        "max_abs_error_g_long": m.max_abs_error_g_long,
+        "rms_error_g_total": m.rms_error_g_total,
         "axis": problem.axis,
+        "motion": problem.settings.motion,
+        "cue_model": problem.settings.cue_model,
+        "head_height_m": problem.head_height,
         "head_lever_m": problem.r,
+        "max_translation_m": _max_translation(result.trajectory),
         "signal_duration_s": problem.signal.duration,
         "signal_rate_hz": 1.0 / problem.signal.dt,
         "warnings": list(result.warnings),
@@ -82,9 +99,30 @@ def summary_dict(result, problem) -> dict:
     return _jsonable(d)
 
 
-def write_trajectory_csv(path, result) -> None:
+def trajectory_columns(result, a_ref_long=None) -> list:
+    """The columns of trajectory.csv (:data:`TRAJECTORY_HEADER`).  ``theta, omega, alpha`` are the
+    roll of a pose, or the one tilt axis (as in the thesis problems); ``a_cue`` the lateral cue (the
+    sway's contribution included), or the one axis' cue.  ``pitch`` is the pose's pitch
+    (R = Ry(pitch) Rx(roll): positive lowers the nose), so on a one-axis pitch problem it is
+    -theta (that axis is a rotation about -y); ``a_ref_long``/``a_cue_long`` the longitudinal
+    reference and cue (on a one-axis pitch problem the signal and the cue; zeros when absent)."""
     tr = result.trajectory
-    cols = [tr.t, result.a_ref, tr.theta, tr.omega, tr.alpha, tr.a_cue]
+    z = np.zeros(len(tr.t))
+    if isinstance(tr, PoseTrajectory):
+        pose = [tr.pitch, tr.pitch_rate, tr.pitch_accel, tr.surge, tr.sway, tr.a_cue_long]
+    elif tr.axis == "pitch":
+        pose = [-tr.theta, -tr.omega, -tr.alpha, z, z, tr.a_cue]
+    else:
+        pose = [z, z, z, z, z, z]
+    if tr.axis == "pitch" and not isinstance(tr, PoseTrajectory):
+        ref_long = result.a_ref
+    else:
+        ref_long = z if a_ref_long is None else a_ref_long
+    return [tr.t, result.a_ref, tr.theta, tr.omega, tr.alpha, tr.a_cue, *pose[:5], ref_long, pose[5]]
+
+
+def write_trajectory_csv(path, result, a_ref_long=None) -> None:
+    cols = trajectory_columns(result, a_ref_long)
     with atomic_path(path) as tmp, tmp.open("w", newline="") as fh:
         w = csv.writer(fh)
         w.writerow(TRAJECTORY_HEADER)
@@ -102,7 +140,7 @@ def write_solution(result, problem, out_dir, plot: bool = True, manifest: bool =
     out.mkdir(parents=True, exist_ok=True)
     drop_manifest(out)
     remove_stale_temporaries(out)
-    write_trajectory_csv(out / "trajectory.csv", result)
+    write_trajectory_csv(out / "trajectory.csv", result, problem.signal.a_long)
     summary = summary_dict(result, problem)
     summary.update(write_setpoints_for(result, problem, out))   # setpoints.csv, executed.csv, their keys
     if plot:
@@ -134,7 +172,7 @@ def write_setpoints_for(result, problem, out_dir) -> dict:
         try:
             a_ref = getattr(result, "a_ref", None)
             ex = execute(result.trajectory, np.zeros(len(result.trajectory.t)) if a_ref is None else a_ref,
-                         problem.platform, problem.settings.controller_rate_hz)
+                         problem.platform, problem.settings.controller_rate_hz, a_ref_long=problem.signal.a_long)
         except (WorkspaceError, ProblemError) as exc:
             err = str(exc)
     if ex is None:

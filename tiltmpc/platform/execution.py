@@ -28,8 +28,9 @@ One function, :func:`execute`, used by ``solve``, ``batch`` and ``run`` alike:
    inverse dynamics is :func:`tiltmpc.platform.kinematics.leg_forces_along` (held equal in tests).
 
 ``executed.csv`` columns (on the fit's grid): ``t``; ``theta`` the tilt about the problem's axis
-(trajectory.csv's convention); ``pitch`` the pitch tilt (rotation about -y, positive renders a
-forward cue; equals ``theta`` on a pitch problem, the cross-axis motion on a roll problem);
+(trajectory.csv's convention: the roll of a pose); ``pitch`` the pose's pitch, R = Ry(pitch) Rx(roll)
+(positive lowers the nose and renders a backward cue, as trajectory.csv's ``pitch``: -theta on a
+one-axis pitch problem, the cross-axis motion on a roll problem);
 ``surge``, ``sway`` the plate centre's x, y offsets [m]; ``a_cue`` the cue along the problem's
 axis (f_y for roll, f_x for pitch) and ``a_cue_long`` the longitudinal one (f_x) [m/s^2].
 """
@@ -45,6 +46,7 @@ import numpy as np
 
 from tiltmpc.model.actuators import ActuatorModel, simulate_stream
 from tiltmpc.model.cue import G, TiltTrajectory
+from tiltmpc.model.pose import PoseTrajectory, pose_rotation, world_angular_velocity
 from tiltmpc.metrics.cue_error import Metrics, error_metrics
 from tiltmpc.errors import ProblemError
 from tiltmpc.methods.result import FitResult, Status
@@ -60,7 +62,7 @@ _AXIS = {"roll": np.array([1.0, 0.0, 0.0]), "pitch": np.array([0.0, -1.0, 0.0])}
 class ExecutedMotion:
     t: np.ndarray        # [s] the fit's grid
     theta: np.ndarray    # [rad] tilt about the problem's axis
-    pitch: np.ndarray    # [rad] pitch tilt (about -y)
+    pitch: np.ndarray    # [rad] pitch of R = Ry(pitch) Rx(roll) (positive lowers the nose)
     surge: np.ndarray    # [m]
     sway: np.ndarray     # [m]
     a_cue: np.ndarray    # [m/s^2] cue along the problem's axis
@@ -88,9 +90,11 @@ class Execution:
         return float(np.max(np.abs(self.leg_forces))) if self.leg_forces.size else 0.0
 
 
-def execute(traj: TiltTrajectory, a_ref, geometry: PlatformGeometry, rate_hz: float = 20.0,
-            actuator: ActuatorModel = ActuatorModel(), lookahead_periods: int = LOOKAHEAD_PERIODS) -> Execution:
-    """The execution stage of ``traj`` (see the module doc); raises WorkspaceError if the fitted
+def execute(traj: TiltTrajectory | PoseTrajectory, a_ref, geometry: PlatformGeometry, rate_hz: float = 20.0,
+            actuator: ActuatorModel = ActuatorModel(), lookahead_periods: int = LOOKAHEAD_PERIODS,
+            a_ref_long=None) -> Execution:
+    """The execution stage of ``traj`` (see the module doc; a pose trajectory's full pose is
+    executed, ``a_ref_long`` is its longitudinal reference); raises WorkspaceError if the fitted
     poses leave the stroke, ProblemError for a bad rate or a trajectory shorter than one period."""
     from tiltmpc.platform.kinematics import build_model, legs_along
     from tiltmpc.platform.jerk import track
@@ -104,12 +108,16 @@ def execute(traj: TiltTrajectory, a_ref, geometry: PlatformGeometry, rate_hz: fl
     n = int(math.floor((t[-1] - t[0]) / period + 1e-9)) if len(t) > 1 else 0
     if n < 1:
         raise ProblemError(f"trajectory of {t[-1] - t[0]:.4g} s is shorter than one setpoint period {period:.4g} s")
-    geometry.check_tilt(t, traj.theta, traj.axis)
     tk = t[0] + np.arange(n + 1) * period
-    th, om, al = _tilt_at(traj, tk)
-    Tr, Rr = np.broadcast_to(geometry.home_translation, (n + 1, 3)).copy(), tilt_rotation(th, traj.axis)
-    L_ref, Ld_ref = legs_along(build_model(geometry), Tr, Rr, np.zeros((n + 1, 3)), om[:, None] * _AXIS[traj.axis])
-    Ldd_ref = _leg_accel(geometry, traj.axis, th, om, al)
+    if isinstance(traj, PoseTrajectory):
+        L_ref, Ld_ref, Ldd_ref = _pose_leg_reference(traj, geometry, tk)
+    else:
+        geometry.check_tilt(t, traj.theta, traj.axis)
+        th, om, al = _tilt_at(traj, tk)
+        Tr, Rr = np.broadcast_to(geometry.home_translation, (n + 1, 3)).copy(), tilt_rotation(th, traj.axis)
+        L_ref, Ld_ref = legs_along(build_model(geometry), Tr, Rr, np.zeros((n + 1, 3)),
+                                   om[:, None] * _AXIS[traj.axis])
+        Ldd_ref = _leg_accel(geometry, traj.axis, th, om, al)
     caps = [np.full(6, c) for c in (geometry.max_leg_speed, geometry.max_leg_accel, geometry.max_leg_jerk)]
     m = max(int(lookahead_periods), 1)
     idx = np.minimum(np.arange(n) + m, n)
@@ -129,7 +137,7 @@ def execute(traj: TiltTrajectory, a_ref, geometry: PlatformGeometry, rate_hz: fl
         warns.append(f"execution: Ruckig refused {run.fallbacks} tracking targets (safer targets used)")
     a_ref = np.asarray(a_ref, float)
     m_exec = Metrics(*error_metrics(a_ref, motion.a_cue, traj.dt))
-    ref_long = a_ref if traj.axis == "pitch" else np.zeros_like(a_ref)
+    ref_long = a_ref if traj.axis == "pitch" else np.zeros_like(a_ref) if a_ref_long is None else a_ref_long
     m_long = error_metrics(ref_long, motion.a_cue_long, traj.dt)
     sp = Setpoints(sp.t, sp.lengths, sp.velocities, rate, geometry.name, geometry.leg_min, geometry.leg_max,
                    time.perf_counter() - start)
@@ -145,6 +153,35 @@ def _tilt_at(traj: TiltTrajectory, times):
 
     sp = CubicHermiteSpline(np.asarray(traj.t, float), np.asarray(traj.theta, float), np.asarray(traj.omega, float))
     return sp(times), sp.derivative(1)(times), np.interp(times, traj.t, traj.alpha)
+
+
+def _pose_leg_reference(traj: PoseTrajectory, geometry: PlatformGeometry, times, h: float = 1e-3):
+    """(L, dL/dt, d2L/dt2) (each (N, 6)) of a pose trajectory at ``times``: the exact triple integrator
+    of each coordinate, legs and rates through Pinocchio, d2L/dt2 by a central difference of the
+    closed-form legs (O(h^2)); raises WorkspaceError if a fitted pose leaves the stroke."""
+    from tiltmpc.errors import WorkspaceError
+    from tiltmpc.platform.kinematics import build_model, legs_along
+
+    L_fit = traj.leg_lengths(geometry)
+    worst = np.maximum(L_fit - geometry.leg_max, geometry.leg_min - L_fit)
+    k, i = np.unravel_index(np.argmax(worst), worst.shape)
+    if worst[k, i] > 1e-9:
+        raise WorkspaceError(f"leg {i + 1} length {L_fit[k, i]:.4f} m at t = {traj.t[k]:.3f} s is outside its stroke "
+                             f"[{geometry.leg_min:.4f}, {geometry.leg_max:.4f}] m by {worst[k, i] * 1000:.1f} mm",
+                             leg=int(i + 1), value=float(L_fit[k, i]), lower=geometry.leg_min,
+                             upper=geometry.leg_max, time=float(traj.t[k]))
+
+    def poses(tq):
+        c = traj.at(tq)
+        T = geometry.home_translation + np.stack([c["surge"][0], c["sway"][0], 0 * tq], axis=1)
+        return c, T, pose_rotation(c["roll"][0], c["pitch"][0])
+
+    c, T, R = poses(times)
+    v = np.stack([c["surge"][1], c["sway"][1], 0 * times], axis=1)
+    w = world_angular_velocity(c["roll"][0], c["roll"][1], c["pitch"][0], c["pitch"][1])
+    L, Ld = legs_along(build_model(geometry), T, R, v, w)
+    Lp, Lm = (geometry.leg_lengths(*poses(times + d)[1:]) for d in (h, -h))
+    return L, Ld, (Lp - 2 * geometry.leg_lengths(T, R) + Lm) / h ** 2
 
 
 def _leg_accel(geometry: PlatformGeometry, axis: str, theta, omega, alpha, h: float = 1e-5):
@@ -179,11 +216,16 @@ def _executed(traj, geometry, sp: Setpoints, L0, actuator: ActuatorModel, a_ref)
     idx = np.concatenate([i_m, i_p])
     L, Ld = mot.lengths[idx], mot.velocities[idx]
     Ld[idx == 0] = 0.0                                   # at rest before the stream starts
-    th_guess = np.interp(mot.t[idx] + sp.t[0], t, traj.theta)
-    T0 = np.broadcast_to(geometry.home_translation, (len(idx), 3))
+    tg_fit = mot.t[idx] + sp.t[0]
+    if isinstance(traj, PoseTrajectory):
+        T0 = geometry.home_translation + np.stack([np.interp(tg_fit, t, traj.surge), np.interp(tg_fit, t, traj.sway),
+                                                   0 * tg_fit], axis=1)
+        R0 = pose_rotation(np.interp(tg_fit, t, traj.roll), np.interp(tg_fit, t, traj.pitch))
+    else:
+        T0 = np.broadcast_to(geometry.home_translation, (len(idx), 3))
+        R0 = tilt_rotation(np.interp(tg_fit, t, traj.theta), traj.axis)
     # 1e-10 m: far below what the cue resolves (g x 1e-10 rad), one chord step less than 1e-12
-    Tp, Rp, J, Jinv = forward_kinematics_batch(geometry, L, T0, tilt_rotation(th_guess, traj.axis), tol=1e-10,
-                                               block=4)
+    Tp, Rp, J, Jinv = forward_kinematics_batch(geometry, L, T0, R0, tol=1e-10, block=4)
     xi = _solve_refined(J, Jinv, Ld)                     # plate twist, LOCAL (v_l, w_l)
     N = len(t)
     c = np.array([0.0, 0.0, -traj.r])
@@ -194,9 +236,10 @@ def _executed(traj, geometry, sp: Setpoints, L0, actuator: ActuatorModel, a_ref)
     R = 0.5 * (Rp[:N] + Rp[N:])
     f = np.einsum("nji,nj->ni", R, a_c + np.array([0.0, 0.0, G]))
     roll = 0.5 * (np.arctan2(Rp[:N, 2, 1], Rp[:N, 2, 2]) + np.arctan2(Rp[N:, 2, 1], Rp[N:, 2, 2]))
-    pitch = 0.5 * (np.arcsin(np.clip(Rp[:N, 2, 0], -1, 1)) + np.arcsin(np.clip(Rp[N:, 2, 0], -1, 1)))
+    # R = Ry(pitch) Rx(roll): R[2, 0] = -sin(pitch)
+    pitch = -0.5 * (np.arcsin(np.clip(Rp[:N, 2, 0], -1, 1)) + np.arcsin(np.clip(Rp[N:, 2, 0], -1, 1)))
     off = 0.5 * (Tp[:N] + Tp[N:]) - geometry.home_translation
-    theta, a_cue = (roll, f[:, 1]) if traj.axis == "roll" else (pitch, f[:, 0])
+    theta, a_cue = (roll, f[:, 1]) if traj.axis == "roll" else (-pitch, f[:, 0])
     motion = ExecutedMotion(t.copy(), theta, pitch, off[:, 0], off[:, 1], a_cue, f[:, 0])
     forces = _leg_forces(geometry, R, 0.5 * (xi[:N] + xi[N:]), (xi[N:] - xi[:N]) / span,
                          0.5 * (J[:N] + J[N:]))
@@ -292,7 +335,8 @@ def attach(result: FitResult, problem) -> FitResult:
     from tiltmpc.errors import WorkspaceError
 
     try:
-        ex = execute(result.trajectory, result.a_ref, problem.platform, problem.settings.controller_rate_hz)
+        ex = execute(result.trajectory, result.a_ref, problem.platform, problem.settings.controller_rate_hz,
+                     a_ref_long=problem.signal.a_long)
     except (WorkspaceError, ProblemError) as exc:
         return replace(result, setpoints_error=str(exc))
     warns = list(result.warnings) + list(ex.warnings)
