@@ -203,6 +203,10 @@ def finish(problem: Problem, method: str, status: Status | str, traj: TiltTrajec
     """Common tail of every method: metrics, reach warning, status (the signal's load warnings first)."""
     status = Status(status)
     warns = list(problem.signal.warnings) + list(warnings)
+    if problem.pose_problem and not isinstance(traj, PoseTrajectory):
+        warns.append(f"method {method} renders the lateral channel by roll alone: pitch and translation "
+                     f"(motion = {problem.settings.motion!r}, longitudinal channel "
+                     f"{'given' if problem.two_channel else 'absent'}) are fitted by the free form only")
     w = reach_warning(problem)
     if w:
         warns.append(w)

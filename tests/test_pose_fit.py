@@ -1,0 +1,195 @@
+"""The free form over the pose (two tilt axes, translation) and its output contract."""
+import csv
+import json
+import math
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+import tiltmpc
+from tiltmpc.errors import ProblemError
+from tiltmpc.methods.dispatch import fit
+from tiltmpc.problem import problem_from_dict
+from tiltmpc.units import G
+
+pytest.importorskip("casadi")
+
+# braking 50 -> 30 km/h into a 60 deg left curve of 30 m radius, accelerating out: both channels
+# (a_lat = v^2 kappa, a_long = v dv/ds), x0.5 input, 6 deg/s, rigid-body cue, 25 Hz (short solves)
+BRAKE_INTO_CURVE = {
+    "name": "brake_into_curve_small",
+    "signal": {"kind": "path", "longitudinal": True, "rate_hz": 25.0, "lead_s": 0.5, "tail_s": 1.5,
+               "speed_kmh": [[0.0, 50.0], [30.0, 30.0], [71.4, 30.0], [110.0, 50.0]],
+               "pieces": [{"length_m": 30.0}, {"length_m": 10.0, "kappa_start": 0.0, "kappa_end": 1 / 30},
+                          {"turn_deg": 40.9, "radius_m": 30.0},
+                          {"length_m": 10.0, "kappa_start": 1 / 30, "kappa_end": 0.0}, {"length_m": 30.0}],
+               "scale": 0.5},
+    "limits": {"max_rate_deg_s": 6.0, "max_accel_deg_s2": 100.0, "max_tilt_deg": 18.0},
+    "settings": {"cue_model": "rigid-body", "motion": "tilt+translation"},
+}
+
+
+def _problem(motion="tilt+translation", **settings):
+    d = json.loads(json.dumps(BRAKE_INTO_CURVE))
+    d["settings"].update(motion=motion, **settings)
+    return problem_from_dict(d)
+
+
+def _read_csv(path):
+    with open(path, newline="") as fh:
+        rows = list(csv.reader(fh))
+    return rows[0], {k: np.array([float(r[j]) for r in rows[1:]]) for j, k in enumerate(rows[0])}
+
+
+def _legs_from_columns(geom, roll, pitch, surge, sway):
+    """Leg lengths recomputed from trajectory.csv's pose columns, independently of the solver and of
+    tiltmpc.model.pose: R = Ry(pitch) Rx(roll) written out, l_i = t + R p_i - b_i."""
+    out = np.empty((roll.size, 6))
+    for k in range(roll.size):
+        cr, sr, cp, sp = math.cos(roll[k]), math.sin(roll[k]), math.cos(pitch[k]), math.sin(pitch[k])
+        Rx = np.array([[1, 0, 0], [0, cr, -sr], [0, sr, cr]])
+        Ry = np.array([[cp, 0, sp], [0, 1, 0], [-sp, 0, cp]])
+        t = np.array([surge[k], sway[k], geom.home_height])
+        out[k] = np.linalg.norm(t + geom.top_anchors @ (Ry @ Rx).T - geom.base_anchors, axis=1)
+    return out
+
+
+@pytest.fixture(scope="module")
+def solved(tmp_path_factory):
+    out = {}
+    for motion in ("tilt", "tilt+translation"):
+        sol = tiltmpc.solve(_problem(motion), "freeform")
+        d = tmp_path_factory.mktemp(motion.replace("+", "_"))
+        sol.write(d, plot=False)
+        out[motion] = (sol, d)
+    return out
+
+
+def test_trajectory_csv_legs_keep_stroke_and_speed(solved):
+    for motion, (sol, d) in solved.items():
+        header, c = _read_csv(Path(d) / "trajectory.csv")
+        assert header == ["t", "a_ref", "theta", "omega", "alpha", "a_cue", "pitch", "pitch_rate", "pitch_accel",
+                          "surge", "sway", "a_ref_long", "a_cue_long"]
+        geom = sol.problem.platform
+        L = _legs_from_columns(geom, c["theta"], c["pitch"], c["surge"], c["sway"])
+        tol = 1e-6 * (geom.leg_max - geom.leg_min)       # the one violation rule, relative to the stroke
+        assert L.min() >= geom.leg_min - tol and L.max() <= geom.leg_max + tol
+        speed = np.abs(np.diff(L, axis=0)) / np.diff(c["t"])[:, None]
+        assert speed.max() <= geom.max_leg_speed * (1 + 1e-6) + 1e-7     # CSV rounding of 10 digits
+        lim = sol.problem.limits
+        for col in ("omega", "pitch_rate"):
+            assert np.abs(c[col]).max() <= lim.max_rate * (1 + 1e-6)
+        for col in ("alpha", "pitch_accel"):
+            assert np.abs(c[col]).max() <= lim.max_accel * (1 + 1e-6)
+        pose = sol.trajectory
+        assert np.abs(np.r_[pose.surge_accel, pose.sway_accel]).max() <= geom.max_linear_accel * (1 + 1e-6)
+        assert np.abs(pose.roll_rate[:-1] + pose.roll_accel[:-1] * pose.dt / 2).max() <= lim.max_rate * (1 + 1e-6)
+        assert c["theta"][0] == c["pitch"][0] == c["surge"][0] == c["sway"][0] == 0.0   # starts at home
+        assert sol.status == "optimal" and not sol.metrics.violations.any()
+        if motion == "tilt":
+            assert np.all(c["surge"] == 0) and np.all(c["sway"] == 0)
+
+
+def test_translation_renders_both_channels_better(solved):
+    s_tilt = json.loads((Path(solved["tilt"][1]) / "summary.json").read_text())
+    s_tr = json.loads((Path(solved["tilt+translation"][1]) / "summary.json").read_text())
+    for s, motion in ((s_tilt, "tilt"), (s_tr, "tilt+translation")):
+        assert s["motion"] == motion and s["cue_model"] == "rigid-body" and s["head_height_m"] == 0.7
+        assert s["rms_error_g_total"] == pytest.approx(math.hypot(s["rms_error_g"], s["rms_error_g_long"]))
+        assert s["max_abs_error_g_long"] >= s["rms_error_g_long"]
+    assert s_tilt["max_translation_m"] == 0.0 and s_tr["max_translation_m"] > 0.01
+    # the tilt-only optimum is feasible with translation, so the bigger problem is never worse;
+    # here the surge renders the braking onset the pitch rate cap cannot
+    assert s_tr["rms_error_g_total"] * 2 < s_tilt["rms_error_g_total"]
+
+
+def test_cue_columns_are_the_rigid_body_cue(solved):
+    sol, d = solved["tilt+translation"]
+    _, c = _read_csv(Path(d) / "trajectory.csv")
+    pose = sol.trajectory
+    fx, fy, _ = tiltmpc.model.pose.rigid_body_cue(pose.roll, pose.roll_rate, pose.roll_accel, pose.pitch,
+                                                  pose.pitch_rate, pose.pitch_accel, pose.surge_accel,
+                                                  pose.sway_accel, 0.7)
+    assert c["a_cue"] == pytest.approx(fy, abs=1e-8) and c["a_cue_long"] == pytest.approx(fx, abs=1e-8)
+    assert c["a_ref_long"] == pytest.approx(sol.problem.signal.a_long, abs=1e-8)
+    # braking (a_long < 0) asks for positive pitch (nose down): the pitch follows -asin(a_long / g)
+    k = np.argmin(sol.problem.signal.a_long)
+    assert c["pitch"][k] > 0
+
+
+def test_pose_transcription_agrees_with_the_one_axis_free_form():
+    """Roll alone through the pose transcription (exact legs, leg-speed rows) = the one-axis free form
+    (the stroke as a tilt interval) on a lateral-only rigid-body problem where the leg speed is slack."""
+    from tiltmpc.methods.casadi_nlp import solve_freeform, solve_pose_freeform
+
+    d = json.loads(json.dumps(BRAKE_INTO_CURVE))
+    d["signal"]["longitudinal"] = False
+    d["settings"] = {"cue_model": "rigid-body"}
+    pr = problem_from_dict(d)
+    pose = solve_pose_freeform(pr)[0]
+    one = solve_freeform(pr)
+    a = pr.signal.a
+    rms_pose = np.sqrt(np.mean((pose.a_cue - a) ** 2))
+    rms_one = np.sqrt(np.mean((G * np.sin(one.theta) - 0.7 * one.alpha - a) ** 2))
+    assert rms_pose == pytest.approx(rms_one, rel=1e-3, abs=1e-7)
+    assert np.max(np.abs(pose.roll - one.theta)) < 1e-3
+
+
+def test_end_at_home_and_weights():
+    pr = _problem(end_at_home=True, lateral_weight=1.0, longitudinal_weight=0.0)
+    r = fit(pr, "freeform")
+    tr = r.trajectory
+    for c in ("roll", "pitch", "surge", "sway"):
+        assert np.abs(np.array(tr.coordinate(c))[:, -1]).max() < 1e-9
+    # without the longitudinal weight the lateral is rendered at least as well as with it
+    r1 = fit(_problem(end_at_home=True), "freeform")
+    assert r.metrics.rms_error_g <= r1.metrics.rms_error_g * (1 + 1e-3) + 1e-9
+
+
+def test_configuration_errors_name_the_keys():
+    with pytest.raises(ProblemError, match='needs cue_model = "rigid-body"'):
+        _problem(cue_model="eq4")
+    d = json.loads(json.dumps(BRAKE_INTO_CURVE))
+    d["settings"] = {"head_height_m": -0.7}
+    with pytest.raises(ProblemError, match=r'head_height_m = -0.7 m.*cue_model = "rigid-body" and head_height_m = 0.7'):
+        problem_from_dict(d)
+    d["settings"] = {"cue_model": "rigid-body"}
+    with pytest.raises(ProblemError, match="two channels need|longitudinal"):
+        problem_from_dict({**d, "settings": {}})
+    with pytest.raises(ProblemError, match="has no longitudinal channel"):
+        problem_from_dict({"signal": {"kind": "roundabout", "longitudinal": True}, "settings": d["settings"]})
+    with pytest.raises(ProblemError, match="motion"):
+        problem_from_dict({**d, "settings": {"cue_model": "rigid-body", "motion": "translation"}})
+
+
+def test_other_methods_say_they_render_the_lateral_only():
+    pr = _problem()
+    r = fit(pr, "baseline")
+    assert any("renders the lateral channel by roll alone" in w for w in r.warnings)
+    # a roll tilt renders no longitudinal cue: the longitudinal error is the whole reference
+    assert r.metrics.rms_error_g_long == pytest.approx(np.sqrt(np.mean(pr.signal.a_long ** 2)) / G, rel=1e-12)
+
+
+def test_solve_command_two_channels(tmp_path):
+    from tiltmpc.cli import main
+
+    pr = _problem()
+    f = tmp_path / "log.csv"
+    sig = pr.signal
+    np.savetxt(f, np.c_[sig.t, sig.a / 0.5, sig.a_long / 0.5], delimiter=",", header="t,a_y,a_x", comments="")
+    out = tmp_path / "out"
+    rc = main(["solve", "--signal", str(f), "--column", "a_y", "--longitudinal-column", "a_x", "--unit", "m/s2",
+               "--scale", "0.5", "--max-rate-deg", "6", "--max-tilt-deg", "18", "--rate-hz", "25", "--cue-model",
+               "rigid-body", "--motion", "tilt+translation",
+               "--method", "freeform", "--out", str(out), "--no-plot", "--quiet"])
+    assert rc == 0
+    s = json.loads((out / "summary.json").read_text())
+    assert s["motion"] == "tilt+translation" and s["status"] == "optimal"
+    ref = fit(pr, "freeform").metrics.rms_error_g_total
+    assert s["rms_error_g_total"] == pytest.approx(ref, rel=0.05)
+    _, ex = _read_csv(out / "executed.csv")
+    assert np.abs(ex["surge"]).max() > 0.01                # the setpoints carry the full pose
+    assert main(["solve", "--signal", str(f), "--column", "a_y", "--longitudinal-column", "a_x", "--unit", "m/s2",
+                 "--method", "freeform", "--out", str(tmp_path / "o2"), "--no-plot", "--quiet"]) == 2
