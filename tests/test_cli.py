@@ -23,7 +23,8 @@ def test_solve_problem_writes_contract_files(tmp_path, capsys):
     out = tmp_path / "o"
     assert main(["solve", str(EXP1), "--method", "baseline", "--out", str(out)]) == 0
     header, data = read_csv(out / "trajectory.csv")
-    assert header == ["t", "a_ref", "theta", "omega", "alpha", "a_cue"]
+    assert header == ["t", "a_ref", "theta", "omega", "alpha", "a_cue", "pitch", "pitch_rate", "pitch_accel",
+                      "surge", "sway", "a_ref_long", "a_cue_long"]     # columns are only ever appended
     s = json.loads((out / "summary.json").read_text())
     for key in ("method", "status", "rms_error_g", "max_abs_error_g", "solve_time_s", "limits", "segments"):
         assert key in s

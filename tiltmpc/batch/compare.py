@@ -47,6 +47,7 @@ class Comparison:
     bound: str | None = BOUND       # None when no free-form rows were run
     floor_g: float = FLOOR_G
     metrics: tuple = COMPARE_METRICS
+    motion_pairs: tuple = ()        # :func:`motion_pairs`: tilt vs tilt+translation of the same signal
 
 
 def _ratio(rows, method: str, key: str) -> float:
@@ -90,7 +91,37 @@ def compare(rows_or_dir) -> Comparison:
                 e[f"{m}_{metric}_xbound"] = _xbound(rs, m, key)
         problems.append(e)
     totals = {m: _totals(problems, m) for m in order if m != BASELINE}
-    return Comparison(tuple(problems), tuple(order), totals, bound=BOUND if BOUND in order else None)
+    return Comparison(tuple(problems), tuple(order), totals, bound=BOUND if BOUND in order else None,
+                      motion_pairs=motion_pairs(rows))
+
+
+#: a problem named ``<base>`` + this suffix is ``<base>`` with ``motion = "tilt+translation"``
+TRANSLATION_SUFFIX = "_translation"
+
+
+def motion_pairs(rows) -> tuple[dict, ...]:
+    """Tilt alone vs tilt+translation, per problem pair and method: the rows of ``<base>`` (motion
+    ``tilt``) and ``<base>_translation`` (motion ``tilt+translation``) solved by the same method,
+    with both total RMS errors [g] (sqrt(lat^2 + long^2); executed too where both have it) and the
+    gain (tilt / tilt+translation, > 1: the translation helps)."""
+    by = {(r["problem"], r["method"]): r for r in rows if solved(r)}
+    out = []
+    for (name, method), tr in by.items():
+        if not name.endswith(TRANSLATION_SUFFIX) or tr.get("motion") != "tilt+translation":
+            continue
+        base = name[:-len(TRANSLATION_SUFFIX)]
+        ti = by.get((base, method))
+        if ti is None or ti.get("motion") != "tilt":
+            continue
+        a, b = to_float(ti.get("rms_error_g_total")), to_float(tr.get("rms_error_g_total"))
+        ea, eb = (math.hypot(to_float(r.get("executed_rms_error_g")), to_float(r.get("executed_rms_error_g_long")))
+                  for r in (ti, tr))
+        out.append({"problem": base, "method": method, "tilt_rms_g": a, "translation_rms_g": b,
+                    "gain": a / b if b > 0 else math.inf, "tilt_executed_rms_g": ea,
+                    "translation_executed_rms_g": eb, "executed_gain": ea / eb if eb > 0 else math.nan,
+                    "max_translation_m": to_float(tr.get("max_translation_m")),
+                    "violates": violates(ti) or violates(tr)})
+    return tuple(sorted(out, key=lambda d: (d["problem"], d["method"])))
 
 
 def solved(row) -> bool:

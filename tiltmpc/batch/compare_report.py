@@ -110,6 +110,7 @@ def comparison_markdown(comp) -> str:
              *_table([h for h, _ in SHORT_COLUMNS], short), "", "## Totals against the baseline", ""]
     lines += [_totals_line(m, t) for m, t in comp.totals.items()]
     lines += _mpc_line(comp)
+    lines += _motion_lines(comp)
     odd = [(e["problem"], m, r) for e, m, r in _entries(comp) if r["status"] in NOT_SOLVED]
     if odd:
         lines += ["", "## Skipped and failed", ""]
@@ -121,6 +122,24 @@ def comparison_markdown(comp) -> str:
     lines += ["", "## Details", "", "Ratios to the baseline: < 1 is better. Errors here in g.", "",
               *_table(["problem", "method"] + [h for h, _ in cols], detail)]
     return "\n".join(lines) + "\n"
+
+
+def _motion_lines(comp) -> list[str]:
+    """Tilt alone vs tilt+translation side by side (problem pairs ``<base>`` / ``<base>_translation``)."""
+    if not comp.motion_pairs:
+        return []
+    cells = [[d["problem"], d["method"], _mg(d["tilt_rms_g"]), _mg(d["translation_rms_g"]), _x(d["gain"]),
+              _mg(d["tilt_executed_rms_g"]), _mg(d["translation_executed_rms_g"]), _x(d["executed_gain"]),
+              f"{100 * d['max_translation_m']:.3g}" if math.isfinite(d["max_translation_m"]) else "—",
+              "yes" if d["violates"] else "no"]
+             for d in comp.motion_pairs]
+    return ["", "## Tilt alone vs tilt+translation", "",
+            "Total RMS error sqrt(lat^2 + long^2) in mg, fitted and executed, of each problem pair "
+            "`<base>` (motion tilt) and `<base>_translation`; gain = tilt / tilt+translation (> 1: the "
+            "translation helps).", "",
+            *_table(["problem", "method", "tilt [mg]", "tilt+translation [mg]", "gain ×", "executed tilt [mg]",
+                     "executed tilt+translation [mg]", "executed gain ×", "max translation [cm]",
+                     "a limit exceeded"], cells)]
 
 
 def _totals_line(m: str, t: dict) -> str:

@@ -39,7 +39,7 @@ from tiltmpc.io.outdir import FolderLock, check_out_dir, drop_manifest, verify_m
 from tiltmpc.batch.pool import Progress, execute
 from tiltmpc.model.geometry import platform_file
 from tiltmpc.problem import METHODS
-from tiltmpc.batch.results import (cross_check, cut_text, EXECUTED_COLUMNS, kept_rows, merge_rows, read_results, to_float, write_results, write_tables)
+from tiltmpc.batch.results import (cross_check, cut_text, EXECUTED_COLUMNS, POSE_COLUMNS, kept_rows, merge_rows, read_results, to_float, write_results, write_tables)
 from tiltmpc.metrics.cue_error import VIOLATION_TOL
 
 @dataclass(frozen=True)
@@ -216,7 +216,7 @@ def _solve_into(task: Task, row: dict) -> list[str]:
         live = replace(problem, settings=replace(problem.settings, mpc_preview="none"))
         row["mpc_nopreview_rms_error_g"] = solve(live, "mpc", execute=False).metrics.rms_error_g
     summary = write_solution(result, problem, task.out_dir, plot=task.plot, manifest=False)
-    row.update({k: summary[k] for k in EXECUTED_COLUMNS if k in summary})
+    row.update({k: summary[k] for k in EXECUTED_COLUMNS + POSE_COLUMNS if k in summary})
     return solution_files(task.out_dir)
 
 

@@ -31,6 +31,7 @@ from tiltmpc.units import G
 
 TILTS = ("roll", "pitch")
 MARGIN = 1 - 1e-6      # caps are met from inside, so round-off never reads as a violation
+LEG_STEP_MARGIN_M = 5e-8   # [m] absolute margin of the leg-length steps (see pose_bounds)
 
 
 def active_coordinates(problem: Problem) -> tuple[str, ...]:
@@ -80,7 +81,9 @@ def pose_bounds(problem: Problem, coords: tuple[str, ...]) -> PoseBounds:
         caps.append(np.full(n_tilt * n, lim.max_jerk * m))
     cap = np.concatenate(caps)
     half = 0.5e-6 * (geo.leg_max - geo.leg_min)
-    step = geo.max_leg_speed * sig.dt * m
+    # Ipopt relaxes every bound by 1e-8 absolute (bound_relax_factor): a step of a few mm needs an
+    # absolute margin on top of the relative one to stay within VIOLATION_TOL of the speed cap
+    step = geo.max_leg_speed * sig.dt * m - LEG_STEP_MARGIN_M
     lbg = np.concatenate([-cap, np.full(6 * N, geo.leg_min + half), np.full(6 * n, -step)])
     ubg = np.concatenate([cap, np.full(6 * N, geo.leg_max - half), np.full(6 * n, step)])
     return PoseBounds(-ubx, ubx, lbg, ubg)
