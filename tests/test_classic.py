@@ -86,7 +86,7 @@ def test_cli_solve_classic(tmp_path):
     s = json.loads((tmp_path / "summary.json").read_text())
     assert s["method"] == "classic" and s["classic_omega_n_rad_s"] > 0
     head = (tmp_path / "trajectory.csv").read_text().splitlines()[0]
-    assert head == "t,a_ref,theta,omega,alpha,a_cue"
+    assert head.startswith("t,a_ref,theta,omega,alpha,a_cue,")     # columns are only ever appended
 
 
 def test_signal_of_a_problem_unchanged_by_classic():

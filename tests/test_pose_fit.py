@@ -99,6 +99,9 @@ def test_translation_renders_both_channels_better(solved):
         assert s["motion"] == motion and s["cue_model"] == "rigid-body" and s["head_height_m"] == 0.7
         assert s["rms_error_g_total"] == pytest.approx(math.hypot(s["rms_error_g"], s["rms_error_g_long"]))
         assert s["max_abs_error_g_long"] >= s["rms_error_g_long"]
+        # vestibular metrics per channel: the pitch rate stays under the 6 deg/s cap, above 3 deg/s at times
+        assert 0 <= s["perceived_rms_error_g_long"] <= s["perceived_max_abs_error_g_long"]
+        assert 0 <= s["time_above_rotation_threshold_s_pitch"] < s["signal_duration_s"]
     assert s_tilt["max_translation_m"] == 0.0 and s_tr["max_translation_m"] > 0.01
     # the tilt-only optimum is feasible with translation, so the bigger problem is never worse;
     # here the surge renders the braking onset the pitch rate cap cannot

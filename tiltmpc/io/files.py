@@ -172,7 +172,8 @@ def write_setpoints_for(result, problem, out_dir) -> dict:
         try:
             a_ref = getattr(result, "a_ref", None)
             ex = execute(result.trajectory, np.zeros(len(result.trajectory.t)) if a_ref is None else a_ref,
-                         problem.platform, problem.settings.controller_rate_hz, a_ref_long=problem.signal.a_long)
+                         problem.platform, problem.settings.controller_rate_hz,
+                         a_ref_long=getattr(getattr(problem, "signal", None), "a_long", None))
         except (WorkspaceError, ProblemError) as exc:
             err = str(exc)
     if ex is None:

@@ -224,5 +224,6 @@ def finish(problem: Problem, method: str, status: Status | str, traj: TiltTrajec
     return FitResult(method=method, status=status, trajectory=traj, a_ref=problem.signal.a, metrics=m,
                      segments=tuple(segments) if segments is not None else None, profile=profile,
                      solve_time_s=solve_time_s, build_time_s=build_time_s, iterations=iterations,
-                     warnings=tuple(warns), perception=perception_metrics(traj, problem.signal.a),
+                     warnings=tuple(warns), perception=perception_metrics(traj, problem.signal.a,
+                                                                         a_ref_long=problem.signal.a_long),
                      final_state=fs, details=details)

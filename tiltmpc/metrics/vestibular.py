@@ -138,16 +138,24 @@ class Perception:
     max_perceived_rotation_deg_s: float
     rotation_threshold_deg_s: float
     otolith_model: str
+    longitudinal: dict | None = None    # the same figures of the longitudinal channel and the pitch (pose fits)
 
     def as_dict(self) -> dict:
-        """The summary.json keys (the field names)."""
-        return asdict(self)
+        """The summary.json keys (the field names; the longitudinal ones with ``_long`` / ``_pitch``)."""
+        d = asdict(self)
+        d.update(d.pop("longitudinal") or {})
+        return d
 
 
 def perception_metrics(traj, a_ref, otolith: str = "telban",
-                       rotation_threshold: float = ROTATION_THRESHOLD) -> Perception:
+                       rotation_threshold: float = ROTATION_THRESHOLD, a_ref_long=None) -> Perception:
     """Perceived-motion metrics of a :class:`TiltTrajectory` against the reference ``a_ref`` [m/s^2]:
-    otolith(cue) - otolith(a_ref) in g, |omega| and the canal output against the threshold."""
+    otolith(cue) - otolith(a_ref) in g, |omega| and the canal output against the threshold.
+
+    A pose trajectory (:class:`tiltmpc.model.pose.PoseTrajectory`) or a longitudinal reference
+    ``a_ref_long`` adds the longitudinal channel: ``perceived_rms_error_g_long``,
+    ``perceived_max_abs_error_g_long`` (f_x against ``a_ref_long``, 0 where absent) and the pitch
+    rate's ``time_above_rotation_threshold_s_pitch``, ``time_above_canal_threshold_s_pitch``."""
     a_ref = np.asarray(a_ref, float)
     cue = np.asarray(traj.a_cue, float)
     if cue.shape != a_ref.shape:
@@ -157,10 +165,21 @@ def perception_metrics(traj, a_ref, otolith: str = "telban",
     dt = traj.dt
     err = (perceived_specific_force(cue, dt, otolith) - perceived_specific_force(a_ref, dt, otolith)) / G
     w_perc = perceived_rotation_rate(traj.omega, dt)
+    long = None
+    if hasattr(traj, "a_cue_long") or a_ref_long is not None:
+        cue_l = np.asarray(traj.a_cue_long, float) if hasattr(traj, "a_cue_long") else np.zeros_like(cue)
+        ref_l = np.zeros_like(cue) if a_ref_long is None else np.asarray(a_ref_long, float)
+        err_l = (perceived_specific_force(cue_l, dt, otolith) - perceived_specific_force(ref_l, dt, otolith)) / G
+        w_p = np.asarray(getattr(traj, "pitch_rate", np.zeros_like(cue)), float)
+        long = {"perceived_rms_error_g_long": float(np.sqrt(np.mean(err_l ** 2))),
+                "perceived_max_abs_error_g_long": float(np.max(np.abs(err_l))),
+                "time_above_rotation_threshold_s_pitch": time_above(w_p, rotation_threshold, dt),
+                "time_above_canal_threshold_s_pitch": time_above(perceived_rotation_rate(w_p, dt),
+                                                                 rotation_threshold, dt)}
     return Perception(perceived_rms_error_g=float(np.sqrt(np.mean(err ** 2))),
                       perceived_max_abs_error_g=float(np.max(np.abs(err))),
                       time_above_rotation_threshold_s=time_above(traj.omega, rotation_threshold, dt),
                       time_above_canal_threshold_s=time_above(w_perc, rotation_threshold, dt),
                       max_perceived_rotation_deg_s=float(np.degrees(np.max(np.abs(w_perc)))),
                       rotation_threshold_deg_s=float(np.degrees(rotation_threshold)),
-                      otolith_model=otolith)
+                      otolith_model=otolith, longitudinal=long)
