@@ -196,3 +196,13 @@ def test_solve_command_two_channels(tmp_path):
     assert np.abs(ex["surge"]).max() > 0.01                # the setpoints carry the full pose
     assert main(["solve", "--signal", str(f), "--column", "a_y", "--longitudinal-column", "a_x", "--unit", "m/s2",
                  "--method", "freeform", "--out", str(tmp_path / "o2"), "--no-plot", "--quiet"]) == 2
+
+
+def test_linear_jerk_cap_is_opt_in_and_honoured():
+    d = json.loads(json.dumps(BRAKE_INTO_CURVE))
+    d["limits"]["max_linear_jerk_m_s3"] = 0.5
+    pr = problem_from_dict(d)
+    assert pr.limits.max_linear_jerk == 0.5 and _problem().limits.max_linear_jerk is None
+    tr = fit(pr, "freeform").trajectory
+    for c in ("surge", "sway"):
+        assert np.abs(np.diff(tr.coordinate(c)[2])).max() / tr.dt <= 0.5 * (1 + 1e-6)

@@ -48,11 +48,12 @@ class Limits:
     max_accel: float = math.radians(100.0)    # [rad/s^2]
     max_tilt: float = math.radians(20.0)      # [rad]
     max_jerk: float | None = None             # [rad/s^3]; None = uncapped
+    max_linear_jerk: float | None = None      # [m/s^3] surge/sway jerk of pose fits; None = uncapped
 
     def __post_init__(self):
-        for key in ("max_rate", "max_accel", "max_tilt", "max_jerk"):
+        for key in ("max_rate", "max_accel", "max_tilt", "max_jerk", "max_linear_jerk"):
             v = getattr(self, key)
-            if v is None and key == "max_jerk":
+            if v is None and key in ("max_jerk", "max_linear_jerk"):
                 continue
             if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or v <= 0:
                 raise ProblemError(f"limit {key} = {v!r} must be a positive finite number (SI units)")
@@ -60,8 +61,11 @@ class Limits:
             raise ProblemError(f"limit max_tilt = {math.degrees(self.max_tilt):.4g} deg must be < 90 deg")
 
     def as_dict(self) -> dict:
-        return {"max_rate_rad_s": self.max_rate, "max_accel_rad_s2": self.max_accel,
-                "max_tilt_rad": self.max_tilt, "max_jerk_rad_s3": self.max_jerk}
+        d = {"max_rate_rad_s": self.max_rate, "max_accel_rad_s2": self.max_accel,
+             "max_tilt_rad": self.max_tilt, "max_jerk_rad_s3": self.max_jerk}
+        if self.max_linear_jerk is not None:
+            d["max_linear_jerk_m_s3"] = self.max_linear_jerk
+        return d
 
 
 @dataclass(frozen=True)
@@ -205,7 +209,7 @@ _ANGLE_SUFFIXES = ("_deg", "_deg_s", "_deg_s2", "_deg_s3")
 _LIMIT_KEYS = {"max_rate": "max_rate", "max_accel": "max_accel", "max_tilt": "max_tilt",
                "max_jerk": "max_jerk"}
 _LIMIT_UNITS = {"max_rate": ("_deg_s", "_rad_s"), "max_accel": ("_deg_s2", "_rad_s2"),
-                "max_tilt": ("_deg", "_rad"), "max_jerk": ("_deg_s3", "_rad_s3")}
+                "max_tilt": ("_deg", "_rad"), "max_jerk": ("_deg_s3", "_rad_s3"), "max_linear_jerk": ("_m_s3",)}
 
 
 def _table(v, name: str, source: str) -> dict:

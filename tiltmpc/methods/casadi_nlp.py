@@ -311,7 +311,7 @@ def build_pose_nlp(problem: Problem, coords: tuple[str, ...]):
     (solver, bounds).  Every expression is a row over the grid, so the graph has a few hundred
     nodes whatever N (the states formulation: each leg row touches one sample's four coordinates,
     which keeps the KKT system sparser than a spline-coefficient one)."""
-    from tiltmpc.methods.pose_fit import TILTS, pose_bounds
+    from tiltmpc.methods.pose_fit import TILTS, jerk_caps, pose_bounds
 
     sig, st = problem.signal, problem.settings
     N, h, nc = sig.t.size, sig.dt, len(coords)
@@ -339,7 +339,7 @@ def build_pose_nlp(problem: Problem, coords: tuple[str, ...]):
         fx = cp * xa - G * sp + hh * (pa * cr - 2 * rr * pr * sr)
         f += st.longitudinal_weight * ca.sumsqr(fx - ca.DM(sig.a_long).T)
     f = (f + st.jerk_weight * ca.sumsqr(U)) * h / T
-    jerk_rows = [U[i, :] for i, c in enumerate(coords) if c in TILTS] if problem.limits.max_jerk else []
+    jerk_rows = [U[i, :] for i, j in enumerate(jerk_caps(problem, coords)) if j is not None]
     g = ca.vertcat(ca.reshape(dyn, -1, 1), ca.reshape(mid_rate.T, -1, 1), *[r.T for r in jerk_rows],
                    ca.reshape(L, -1, 1), ca.reshape(L[:, 1:] - L[:, :-1], -1, 1))
     opts = dict(_IPOPT_QUIET)

@@ -10,7 +10,7 @@ piecewise-constant jerk u_k)::
 Constraints (exactly these; leg acceleration and jerk belong to the execution stage): per tilt
 axis |q| <= max_tilt, |v| <= max_rate at the samples and between them (the rate's middle
 Bernstein point v_k + a_k h/2), |a| <= max_accel, |u| <= max_jerk when set; per translation
-axis |a| <= the platform's max_linear_accel; every leg's exact length of the full pose within
+axis |a| <= the platform's max_linear_accel (and |u| <= ``[limits] max_linear_jerk_m_s3`` when set); every leg's exact length of the full pose within
 the stroke at every sample and |L_i(t_k+1) - L_i(t_k)| <= max_leg_speed h between samples;
 start at home at rest; with ``end_at_home`` also end there.  Objective::
 
@@ -47,12 +47,19 @@ def references(problem: Problem) -> tuple[np.ndarray, np.ndarray | None]:
     return problem.signal.a, problem.signal.a_long
 
 
+def jerk_caps(problem: Problem, coords: tuple[str, ...]) -> list[float | None]:
+    """The jerk cap of each coordinate: ``max_jerk`` [rad/s^3] for the tilts, ``max_linear_jerk``
+    [m/s^3] for the translations (None: uncapped, the default: the leg jerk is the execution stage's)."""
+    lim = problem.limits
+    return [lim.max_jerk if c in TILTS else lim.max_linear_jerk for c in coords]
+
+
 @dataclass(frozen=True)
 class PoseBounds:
     """Bounds of the transcription's variables and constraints, in its layout: states (3 nc, N)
     column-major (per sample: value, rate, acceleration of each coordinate; the jerk of an interval
     is the acceleration's step over h); constraints: dynamics (2 nc n: value and rate), tilt rate
-    between samples (n per tilt), tilt jerk (n per tilt, when capped), leg lengths (6, N),
+    between samples (n per tilt), jerks (n per coordinate with a cap, :func:`jerk_caps`), leg lengths (6, N),
     leg-length steps (6, n)."""
 
     lbx: np.ndarray
@@ -77,8 +84,7 @@ def pose_bounds(problem: Problem, coords: tuple[str, ...]) -> PoseBounds:
     ubx = hs.ravel(order="F")
     n_tilt = sum(c in TILTS for c in coords)
     caps = [np.zeros(2 * len(coords) * n), np.full(n_tilt * n, lim.max_rate * m)]
-    if lim.max_jerk:
-        caps.append(np.full(n_tilt * n, lim.max_jerk * m))
+    caps += [np.full(n, j * m) for j in jerk_caps(problem, coords) if j is not None]
     cap = np.concatenate(caps)
     half = 0.5e-6 * (geo.leg_max - geo.leg_min)
     # Ipopt relaxes every bound by 1e-8 absolute (bound_relax_factor): a step of a few mm needs an
