@@ -217,6 +217,11 @@ def execute(problem: Problem, out_dir, port: str | None = None, virtual: bool = 
         rms, mx, rms_lp, mx_lp = error_metrics(problem.signal.a, a_meas, problem.signal.dt)
         summary.update(rms_error_g_raw=rms, rms_error_g_lowpass=rms_lp, max_abs_error_g_raw=mx,
                        max_abs_error_g_lowpass=mx_lp)
+        if problem.two_channel:       # the head's f_x against the longitudinal channel
+            a_long = measured_cue(res.log_path, res.traj_start_host, t0_traj, t, "pitch")
+            rl, ml, rll, mll = error_metrics(problem.signal.a_long, a_long, problem.signal.dt)
+            summary.update(rms_error_g_long_raw=rl, rms_error_g_long_lowpass=rll, max_abs_error_g_long_raw=ml,
+                           max_abs_error_g_long_lowpass=mll, rms_error_g_total_raw=float(np.hypot(rms, rl)))
         if problem.reference is not None:
             summary["thesis_measured"] = problem.reference.measured
         from tiltmpc.io.plots import plot_run
@@ -287,7 +292,7 @@ def _predicted(fit: FitResult) -> dict:
     m = ex.metrics
     return {"executed_rms_error_g": m.rms_error_g, "executed_rms_error_g_lowpass": m.rms_error_g_lowpass,
             "executed_max_abs_error_g": m.max_abs_error_g, "executed_max_abs_error_g_lowpass": m.max_abs_error_g_lowpass,
-            "leg_force_max_n": ex.leg_force_max_n}
+            "executed_rms_error_g_long": ex.metrics_long[0], "leg_force_max_n": ex.leg_force_max_n}
 
 
 def _live_fit(problem: Problem, live) -> FitResult:
@@ -308,6 +313,9 @@ def table(summary: dict) -> str:
     """The thesis-style table (Tables II.2 / II.4 / II.6) of one run."""
     rows = [("RMS error", "rms_error_g_raw", "rms_error_g_lowpass"),
             ("max abs error", "max_abs_error_g_raw", "max_abs_error_g_lowpass")]
+    if "rms_error_g_long_raw" in summary:     # a two-channel run: the longitudinal channel too
+        rows += [("RMS error long", "rms_error_g_long_raw", "rms_error_g_long_lowpass"),
+                 ("max abs long", "max_abs_error_g_long_raw", "max_abs_error_g_long_lowpass")]
     ref = summary.get("thesis_measured", {})
     f = lambda v: "   -    " if v is None else f"{v:.2E}"
     lines = [f"{summary['problem']} ({summary['cue_model']} cue model, {summary['method']}): "

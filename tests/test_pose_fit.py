@@ -206,3 +206,25 @@ def test_linear_jerk_cap_is_opt_in_and_honoured():
     tr = fit(pr, "freeform").trajectory
     for c in ("surge", "sway"):
         assert np.abs(np.diff(tr.coordinate(c)[2])).max() / tr.dt <= 0.5 * (1 + 1e-6)
+
+
+def test_live_two_axis_run_on_the_virtual_platform(tmp_path):
+    """The fitted pose streamed to the virtual platform (noise-free accelerometer): both channels
+    measured at the head, close to what the execution stage predicts."""
+    import sys
+    sys.path.insert(0, str(Path(__file__).resolve().parent))
+    from e2e_checks import completed_or_timing_abort
+    from tiltmpc_drivers.run import execute, table
+
+    d = json.loads(json.dumps(BRAKE_INTO_CURVE))
+    d["signal"].update(speed_kmh=[[0.0, 50.0], [30.0, 30.0], [71.4, 30.0], [80.0, 35.0]], tail_s=0.5)
+    d["signal"]["pieces"][-1]["length_m"] = 0.1
+    pr = problem_from_dict(d)
+    execute(pr, tmp_path, virtual=True, method="freeform", noise_free=True)
+    s = json.loads((tmp_path / "run_summary.json").read_text())
+    if not completed_or_timing_abort(s):
+        return
+    assert s["rms_error_g_total_raw"] == pytest.approx(math.hypot(s["rms_error_g_raw"], s["rms_error_g_long_raw"]))
+    # the measurement is what the execution stage predicts (noise-free sensor; its lag and sampling aside)
+    assert s["rms_error_g_long_raw"] == pytest.approx(s["executed_rms_error_g_long"], rel=0.5, abs=3e-3)
+    assert "RMS error long" in table(s)
