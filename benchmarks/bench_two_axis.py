@@ -1,7 +1,7 @@
 """Two axes and translation: the pose free form's time and optimum against a plain transcription,
 and tilt alone vs tilt+translation on the problem pairs of ``problems/two_axis``.
 
-1. Time: the two-axis + translation problem of 22 s at 100 Hz (``braking_into_curve_translation``
+1. Time: the two-axis + translation problem of 22 s at 100 Hz (``iso7975_braking_in_turn_translation``
    with its grid at 100 Hz and its tail stretched to 22 s: roll, pitch, surge, sway) solved by
    ``fit_freeform`` (median of 2) and by the plain Opti transcription of
    ``benchmarks/plain_pose_freeform.py`` (default Ipopt options), side by side in one run; the
@@ -40,9 +40,9 @@ TARGETS = {"double_lane_change": 1.4, "roundabout_pass": 5.0, "braking_into_curv
 
 
 def timing_problem():
-    f = LIB / "braking_into_curve_translation.toml"
+    f = LIB / "iso7975_braking_in_turn_translation.toml"
     d = tomllib.loads(f.read_text())
-    d["signal"].update(rate_hz=100.0, tail_s=5.0)
+    d["signal"].update(rate_hz=100.0, tail_s=5.2)
     return problem_from_dict(d, f.parent, str(f))
 
 

@@ -22,10 +22,14 @@ TWO_AXIS = ROOT / "problems" / "two_axis"
 
 def test_path_longitudinal_is_dv_dt():
     # 20 -> 10 m/s over 100 m, linear in s: a_long = v dv/ds = -0.1 v; integrating it gives the speed drop
-    sig = path_signal([{"length_m": 100.0}], speed_kmh=[[0.0, 72.0], [100.0, 36.0]], lead_s=0.0, tail_s=0.0,
+    # (the step at the knots smoothed over onset_s = 0.5 s keeps the speed drop)
+    sig = path_signal([{"length_m": 100.0}], speed_kmh=[[0.0, 72.0], [100.0, 36.0]], lead_s=1.0, tail_s=1.0,
                       rate_hz=200.0, longitudinal=True)
-    assert sig.a_long[5] == pytest.approx(-0.1 * 20.0, rel=1e-2)
+    k = np.argmin(np.abs(sig.t - 1.0 - 10 * np.log(20 / 15)))     # v = 15 m/s: v(t) = 20 exp(-0.1 t)
+    assert sig.a_long[k] == pytest.approx(-0.1 * 15.0, rel=1e-2)
     assert np.trapezoid(sig.a_long, sig.t) == pytest.approx(-10.0, rel=2e-3)
+    # no step: a 2 m/s^2 step spread by a raised cosine of 0.5 s (peak density 2 / 0.5 s)
+    assert np.max(np.abs(np.diff(sig.a_long))) * 200 <= 2.0 * 2 / 0.5 * 1.01
     assert path_signal([{"length_m": 100.0}], 50.0).a_long is None      # only when asked
 
 

@@ -56,11 +56,30 @@ def solution_figure(result, problem):
     _limit_lines(ax[3], th, "0.4", "--", f"perception threshold ±{th:.3g}°/s")
     ax[3].set_ylabel("tilt rate [deg/s]")
     ax[3].set_xlabel("time [s]")
+    if hasattr(tr, "a_cue_long"):
+        _pose_lines(ax, tr, problem.signal.a_long, result.method)
     for a in ax:
         a.grid(alpha=0.3)
         a.legend(loc="upper left", bbox_to_anchor=(1.01, 1.0), fontsize=8, borderaxespad=0.0)
     fig.tight_layout()
     return fig
+
+
+def _pose_lines(ax, tr, a_long, method: str) -> None:
+    """A pose fit's longitudinal channel, pitch and translation on the solution figure's panels
+    (the lateral ones are the roll's)."""
+    if a_long is not None:
+        ax[0].plot(tr.t, a_long / G, "k--", lw=1.0, label="reference, longitudinal")
+        ax[0].plot(tr.t, tr.a_cue_long / G, "C4--", lw=1.0, label=f"cue, longitudinal ({method})")
+        ax[1].plot(tr.t, 1e3 * (tr.a_cue_long - a_long) / G, "C5--", lw=1.0, label="longitudinal error")
+    ax[2].plot(tr.t, np.degrees(tr.pitch), "C0--", label="pitch (tilt above: roll)")
+    ax[3].plot(tr.t, np.degrees(tr.pitch_rate), "C2--", label="pitch rate")
+    if np.any(tr.surge) or np.any(tr.sway):
+        tw = ax[2].twinx()
+        tw.plot(tr.t, 100 * tr.sway, "C8-", lw=0.9, label="sway [cm]")
+        tw.plot(tr.t, 100 * tr.surge, "C9-", lw=0.9, label="surge [cm]")
+        tw.set_ylabel("translation [cm]")
+        tw.legend(loc="lower left", bbox_to_anchor=(1.01, 0.0), fontsize=8, borderaxespad=0.0)
 
 
 def _limit_lines(ax, value: float, color, ls, label: str) -> None:

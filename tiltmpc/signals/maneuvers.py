@@ -118,12 +118,13 @@ def _speed_of_s(speed, s, total: float) -> np.ndarray:
 
 def path_signal(pieces, speed_kmh=50.0, lead_s: float = 1.0, tail_s: float = 2.0,
                 rate_hz: float = DEFAULT_RATE_HZ, name: str = "path", provenance: str = "",
-                longitudinal: bool = False) -> Signal:
+                longitudinal: bool = False, onset_s: float = 0.5) -> Signal:
     """Lateral specific force of driving ``pieces`` (PathPiece or TOML dicts) at ``speed_kmh``.
 
     ``speed_kmh`` is a constant or ``[[s_m, kmh], ...]`` (linear in arc length).  ``lead_s``
     and ``tail_s`` add straight driving (zero lateral force) before and after.  With
-    ``longitudinal`` the signal carries the longitudinal channel a_long = dv/dt = v dv/ds too.
+    ``longitudinal`` the signal carries the longitudinal channel a_long = dv/dt = v dv/ds too, its
+    steps at the speed knots smoothed over ``onset_s`` (:func:`smooth_onsets`).
     """
     pieces = [p if isinstance(p, PathPiece) else piece_from_dict(dict(p), i) for i, p in enumerate(pieces)]
     if not pieces:
@@ -154,7 +155,8 @@ def path_signal(pieces, speed_kmh=50.0, lead_s: float = 1.0, tail_s: float = 2.0
     a = np.where(driving, v_t ** 2 * kappa, 0.0)
     # longitudinal: a_long = dv/dt = v dv/ds of the speed profile (piecewise linear in s)
     dv_ds = np.interp(s_t, 0.5 * (s[1:] + s[:-1]), np.diff(v) / np.diff(s))
-    a_long = np.where(driving, v_t * dv_ds, 0.0)
+    # a speed knot is a step in v dv/ds: smoothed like speed_event's onsets (Delta v kept)
+    a_long = smooth_onsets(np.where(driving, v_t * dv_ds, 0.0), onset_s, rate_hz)
     return Signal(t, a, name=name, a_long=a_long if longitudinal else None, provenance=provenance or
                   f"path of {len(pieces)} pieces, {total:.0f} m, a = v^2 kappa(s), a_long = v dv/ds")
 
@@ -331,17 +333,24 @@ def speed_event(speed_kmh=((0.0, 0.0), (10.0, 100.0)), onset_s: float = 0.5, lea
     k = np.searchsorted(pts[:, 0], tau, side="right") - 1
     inside = (k >= 0) & (k < len(seg_a))
     a = np.where(inside, seg_a[np.clip(k, 0, len(seg_a) - 1)], 0.0)
-    n = min(int(round(onset_s * rate_hz)), t.size)
-    if n >= 2:
-        win = 0.5 - 0.5 * np.cos(2 * np.pi * (np.arange(n) + 0.5) / n)
-        a = np.convolve(a, win / win.sum(), mode="same")
+    a = smooth_onsets(a, onset_s, rate_hz)
     return Signal(t, a, name="speed_event",
                   provenance=f"speed profile {pts.tolist()} [s, km/h], onset {onset_s} s, a = dv/dt")
 
 
+def smooth_onsets(a, onset_s: float, rate_hz: float) -> np.ndarray:
+    """``a`` convolved with a raised-cosine window of ``onset_s`` (unit sum: every Delta v is kept),
+    the jerk of a real brake or throttle application instead of a step."""
+    n = min(int(round(onset_s * rate_hz)), a.size)
+    if n < 2:
+        return a
+    win = 0.5 - 0.5 * np.cos(2 * np.pi * (np.arange(n) + 0.5) / n)
+    return np.convolve(a, win / win.sum(), mode="same")
+
+
 def _path_from_toml(pieces, speed_kmh=50.0, lead_s: float = 1.0, tail_s: float = 2.0,
-                    rate_hz: float = DEFAULT_RATE_HZ, longitudinal: bool = False) -> Signal:
-    return path_signal(pieces, speed_kmh, lead_s, tail_s, rate_hz, longitudinal=longitudinal)
+                    rate_hz: float = DEFAULT_RATE_HZ, longitudinal: bool = False, onset_s: float = 0.5) -> Signal:
+    return path_signal(pieces, speed_kmh, lead_s, tail_s, rate_hz, longitudinal=longitudinal, onset_s=onset_s)
 
 
 #: ``[signal] kind`` names of this module, merged into the problem loader's generator lookup.
