@@ -228,3 +228,17 @@ def test_live_two_axis_run_on_the_virtual_platform(tmp_path):
     # the measurement is what the execution stage predicts (noise-free sensor; its lag and sampling aside)
     assert s["rms_error_g_long_raw"] == pytest.approx(s["executed_rms_error_g_long"], rel=0.5, abs=3e-3)
     assert "RMS error long" in table(s)
+
+
+def test_casadi_pose_legs_equal_the_closed_form():
+    import casadi as ca
+    from tiltmpc.methods.casadi_nlp import _pose_legs
+    from tiltmpc.model.geometry import PlatformGeometry
+    from tiltmpc.model.pose import pose_rotation
+
+    geom = PlatformGeometry()
+    rng = np.random.default_rng(3)
+    r, p, x, y = (rng.uniform(-0.2, 0.2, 20) for _ in range(4))
+    got = np.array(ca.evalf(_pose_legs(geom, ca.DM(r).T, ca.DM(p).T, ca.DM(x).T, ca.DM(y).T))).T
+    want = geom.leg_lengths(geom.home_translation + np.stack([x, y, 0 * x], axis=1), pose_rotation(r, p))
+    assert got == pytest.approx(want, abs=1e-14)

@@ -298,10 +298,10 @@ def _pose_legs(geometry: PlatformGeometry, roll, pitch, x, y):
     cr, sr, cp, sp = ca.cos(roll), ca.sin(roll), ca.cos(pitch), ca.sin(pitch)
     h0 = geometry.home_height
     rows = []
-    for (px, py, _), (bx, by, bz) in zip(geometry.top_anchors, geometry.base_anchors):
-        lx = x + cp * px + sp * sr * py - bx
-        ly = y + cr * py - by
-        lz = h0 - sp * px + cp * sr * py - bz
+    for (px, py, pz), (bx, by, bz) in zip(geometry.top_anchors, geometry.base_anchors):
+        lx = x + cp * px + sp * sr * py + sp * cr * pz - bx
+        ly = y + cr * py - sr * pz - by
+        lz = h0 - sp * px + cp * sr * py + cp * cr * pz - bz
         rows.append(ca.sqrt(lx ** 2 + ly ** 2 + lz ** 2))
     return ca.vertcat(*rows)
 
