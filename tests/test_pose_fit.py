@@ -198,14 +198,18 @@ def test_solve_command_two_channels(tmp_path):
                  "--method", "freeform", "--out", str(tmp_path / "o2"), "--no-plot", "--quiet"]) == 2
 
 
-def test_linear_jerk_cap_is_opt_in_and_honoured():
+def test_linear_jerk_and_translation_caps_are_opt_in_and_honoured():
     d = json.loads(json.dumps(BRAKE_INTO_CURVE))
-    d["limits"]["max_linear_jerk_m_s3"] = 0.5
+    d["limits"].update(max_linear_jerk_m_s3=0.5, max_translation_m=0.03)
     pr = problem_from_dict(d)
     assert pr.limits.max_linear_jerk == 0.5 and _problem().limits.max_linear_jerk is None
-    tr = fit(pr, "freeform").trajectory
+    assert pr.limits.max_translation == 0.03 and _problem().limits.max_translation is None
+    r = fit(pr, "freeform")
+    tr = r.trajectory
     for c in ("surge", "sway"):
         assert np.abs(np.diff(tr.coordinate(c)[2])).max() / tr.dt <= 0.5 * (1 + 1e-6)
+        assert np.abs(tr.coordinate(c)[0]).max() <= 0.03 * (1 + 1e-6)
+    assert np.abs(tr.surge).max() > 0.029 and not r.metrics.violations.any()     # the cap binds
 
 
 def test_live_two_axis_run_on_the_virtual_platform(tmp_path):

@@ -49,11 +49,12 @@ class Limits:
     max_tilt: float = math.radians(20.0)      # [rad]
     max_jerk: float | None = None             # [rad/s^3]; None = uncapped
     max_linear_jerk: float | None = None      # [m/s^3] surge/sway jerk of pose fits; None = uncapped
+    max_translation: float | None = None      # [m] |surge|, |sway| of pose fits; None = the legs' reach only
 
     def __post_init__(self):
-        for key in ("max_rate", "max_accel", "max_tilt", "max_jerk", "max_linear_jerk"):
+        for key in ("max_rate", "max_accel", "max_tilt", "max_jerk", "max_linear_jerk", "max_translation"):
             v = getattr(self, key)
-            if v is None and key in ("max_jerk", "max_linear_jerk"):
+            if v is None and key in ("max_jerk", "max_linear_jerk", "max_translation"):
                 continue
             if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or v <= 0:
                 raise ProblemError(f"limit {key} = {v!r} must be a positive finite number (SI units)")
@@ -65,6 +66,8 @@ class Limits:
              "max_tilt_rad": self.max_tilt, "max_jerk_rad_s3": self.max_jerk}
         if self.max_linear_jerk is not None:
             d["max_linear_jerk_m_s3"] = self.max_linear_jerk
+        if self.max_translation is not None:
+            d["max_translation_m"] = self.max_translation
         return d
 
 
@@ -209,7 +212,8 @@ _ANGLE_SUFFIXES = ("_deg", "_deg_s", "_deg_s2", "_deg_s3")
 _LIMIT_KEYS = {"max_rate": "max_rate", "max_accel": "max_accel", "max_tilt": "max_tilt",
                "max_jerk": "max_jerk"}
 _LIMIT_UNITS = {"max_rate": ("_deg_s", "_rad_s"), "max_accel": ("_deg_s2", "_rad_s2"),
-                "max_tilt": ("_deg", "_rad"), "max_jerk": ("_deg_s3", "_rad_s3"), "max_linear_jerk": ("_m_s3",)}
+                "max_tilt": ("_deg", "_rad"), "max_jerk": ("_deg_s3", "_rad_s3"), "max_linear_jerk": ("_m_s3",),
+                "max_translation": ("_m",)}
 
 
 def _table(v, name: str, source: str) -> dict:

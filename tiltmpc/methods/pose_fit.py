@@ -10,7 +10,8 @@ piecewise-constant jerk u_k)::
 Constraints (exactly these; leg acceleration and jerk belong to the execution stage): per tilt
 axis |q| <= max_tilt, |v| <= max_rate at the samples and between them (the rate's middle
 Bernstein point v_k + a_k h/2), |a| <= max_accel, |u| <= max_jerk when set; per translation
-axis |a| <= the platform's max_linear_accel (and |u| <= ``[limits] max_linear_jerk_m_s3`` when set); every leg's exact length of the full pose within
+axis |a| <= the platform's max_linear_accel (and, when set, |u| <= ``[limits] max_linear_jerk_m_s3``
+and |q| <= ``[limits] max_translation_m``); every leg's exact length of the full pose within
 the stroke at every sample and |L_i(t_k+1) - L_i(t_k)| <= max_leg_speed h between samples;
 start at home at rest; with ``end_at_home`` also end there.  Objective::
 
@@ -75,8 +76,9 @@ def pose_bounds(problem: Problem, coords: tuple[str, ...]) -> PoseBounds:
     n = N - 1
     hi = []
     for c in coords:
+        reach = lim.max_translation * m if lim.max_translation else np.inf
         hi += [lim.max_tilt * m, lim.max_rate * m, lim.max_accel * m] if c in TILTS else \
-              [np.inf, np.inf, geo.max_linear_accel * m]
+              [reach, np.inf, geo.max_linear_accel * m]
     hs = np.tile(np.array(hi)[:, None], (1, N))
     hs[:, 0] = 0.0                                      # start at home, at rest
     if problem.settings.end_at_home:

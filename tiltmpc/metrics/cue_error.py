@@ -113,6 +113,11 @@ def violations(traj: TiltTrajectory, limits, geometry=None) -> Violations:
             speed, speed_cap = excess(np.diff(lengths, axis=0) / traj.dt, geometry.max_leg_speed), geometry.max_leg_speed
             lin = excess(np.concatenate([traj.surge_accel, traj.sway_accel]), geometry.max_linear_accel)
             lin_cap = geometry.max_linear_accel
+    if pose and getattr(limits, "max_translation", None):
+        # the translation cap counts with the stroke (both are the plate's reach)
+        over = excess(np.concatenate([traj.surge, traj.sway]), limits.max_translation)
+        if over / limits.max_translation > stroke / stroke_len:
+            stroke, stroke_len = over, limits.max_translation
     # a pose fit's caps hold on each tilt axis
     omega, alpha, theta = ((np.concatenate([traj.roll_rate, traj.pitch_rate]),
                             np.concatenate([traj.roll_accel, traj.pitch_accel]),
