@@ -17,6 +17,7 @@ from tiltmpc.methods.targets import reach_warning
 from tiltmpc.metrics.cue_error import Metrics, metrics
 from tiltmpc.metrics.vestibular import Perception, perception_metrics
 from tiltmpc.model.cue import TiltTrajectory
+from tiltmpc.model.pose import PoseTrajectory
 from tiltmpc.model.trapezoid import RateProfile, Segment
 from tiltmpc.problem import Problem
 from tiltmpc.units import G
@@ -141,7 +142,7 @@ class FinalState:
 class FitResult:
     method: str
     status: Status
-    trajectory: TiltTrajectory        # on the signal's grid
+    trajectory: TiltTrajectory | PoseTrajectory   # on the signal's grid (a pose for two-axis/translation fits)
     a_ref: np.ndarray                 # [m/s^2] the reference it was fitted to
     metrics: Metrics
     segments: tuple[Segment, ...] | None = None   # trapezoid methods
@@ -193,12 +194,16 @@ def finish(problem: Problem, method: str, status: Status | str, traj: TiltTrajec
     """Common tail of every method: metrics, reach warning, status (the signal's load warnings first)."""
     status = Status(status)
     warns = list(problem.signal.warnings) + list(warnings)
+    if problem.pose_problem and not isinstance(traj, PoseTrajectory):
+        warns.append(f"method {method} renders the lateral channel by roll alone: pitch and translation "
+                     f"(motion = {problem.settings.motion!r}, longitudinal channel "
+                     f"{'given' if problem.two_channel else 'absent'}) are fitted by the free form only")
     w = reach_warning(problem)
     if w:
         warns.append(w)
         if status == Status.OPTIMAL:
             status = Status.OUT_OF_REACH
-    m = metrics(traj, problem.signal.a, problem.limits, problem.platform)
+    m = metrics(traj, problem.signal.a, problem.limits, problem.platform, a_ref_long=problem.signal.a_long)
     if m.violations.any() and status != Status.FAILED:
         status = Status.VIOLATES_LIMITS
         warns.append("the trajectory exceeds its limits (worst excess: " + ", ".join(
@@ -210,5 +215,6 @@ def finish(problem: Problem, method: str, status: Status | str, traj: TiltTrajec
     return FitResult(method=method, status=status, trajectory=traj, a_ref=problem.signal.a, metrics=m,
                      segments=tuple(segments) if segments is not None else None, profile=profile,
                      solve_time_s=solve_time_s, build_time_s=build_time_s, iterations=iterations,
-                     warnings=tuple(warns), perception=perception_metrics(traj, problem.signal.a),
+                     warnings=tuple(warns), perception=perception_metrics(traj, problem.signal.a,
+                                                                         a_ref_long=problem.signal.a_long),
                      final_state=fs, details=details)
