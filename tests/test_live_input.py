@@ -278,10 +278,14 @@ def test_loopback_fault_run_fake_platform(tmp_path):
     st = feed.stats()
     assert "input ended" in st["input_end_reason"] and st["input_malformed"] >= 1
     assert st["input_accepted"] >= 50 and st["input_latency_ms_p50"] is not None
-    states = [r.get("input") for r in map(json.loads, open(res.log_path)) if r["kind"] == "setpoint"
-              and r["phase"] == "trajectory"]
+    rows = [r for r in map(json.loads, open(res.log_path)) if r["kind"] == "setpoint" and r["phase"] == "trajectory"]
+    states = [r.get("input") for r in rows]
     assert "live" in states and states[-1] == "stale"
-    assert abs(live.x[0]) < 5e-3                           # washed out before the end
+    # washing out while stale (how far it gets before the input is declared ended depends on the
+    # tilt it started from), then the return home brings the platform READY at home
+    th_stale = max(abs(r["theta"]) for r in rows if r.get("input") == "stale")
+    assert abs(live.x[0]) < 0.5 * th_stale, (live.x[0], th_stale)
+    assert end_state == p.READY and np.allclose(end_L, pr.platform.home_length, atol=1e-3), (end_state, end_L)
 
 
 def _skip_if_host_stalled(res, limit_s=0.15):

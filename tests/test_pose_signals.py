@@ -53,9 +53,12 @@ def test_csv_two_columns_and_window_scale_lowpass(tmp_path):
 
 def test_platform_linear_accel_key():
     assert load_platform().max_linear_accel == 0.4             # thesis sec. II.2.2: 0.4 m/s^2
-    assert platform_from_dict({"max_linear_accel_m_s2": 0.8}).max_linear_accel == 0.8
+    thesis = load_platform()      # a table that derives from the thesis platform, as a problem's does
+    assert platform_from_dict({"max_linear_accel_m_s2": 0.8}, base=thesis).max_linear_accel == 0.8
     with pytest.raises(ProblemError, match="max_linear_accel"):
-        platform_from_dict({"max_linear_accel_m_s2": -1.0})
+        platform_from_dict({"max_linear_accel_m_s2": -1.0}, base=thesis)
+    with pytest.raises(ProblemError, match="lacks .*base_radius_m"):   # a table on its own gives every key
+        platform_from_dict({"max_linear_accel_m_s2": 0.8})
 
 
 needs_logs = pytest.mark.skipif(not (DATA / "racechrono_tianma_lap9.csv").is_file()
