@@ -232,11 +232,12 @@ class LiveInputFeed:
         ht, a = np.array(rec).T
         return np.interp(host_times, ht, a, left=0.0, right=0.0)
 
-    def first_sample_host(self) -> float | None:
-        """Host time [s] of the earliest sample received (None before any)."""
+    def sample_span_host(self) -> tuple[float, float] | None:
+        """Host times [s] of the earliest and the latest sample received (None before any): the span
+        the received signal is known over (after the last packet nothing is known of it)."""
         with self.lock:
             rec = [t + self.buf.offsets[k] for k, t, _ in self.buf.record]
-        return min(rec) if rec else None
+        return (min(rec), max(rec)) if rec else None
 
     def stats(self) -> dict:
         def pct(x, q):

@@ -278,15 +278,18 @@ def _live_input(problem, cue_model, method, preview, url, input_config, live_con
 
 
 def _received_problem(problem: Problem, feed, live, traj_start) -> Problem:
-    """``problem`` with the received signal on a 100 Hz grid of trajectory time, from its first
-    sample (or the trajectory start) to the last tick."""
+    """``problem`` with the received signal on a 100 Hz grid of trajectory time, over the span the
+    signal is known: from its first sample (or the trajectory start) to its last sample (or the
+    last tick).  Past the last packet the signal is unknown, not zero: the ticks the run still
+    made there (until the input went stale or the duration ended) are not scored."""
     from tiltmpc.signals.signal import Signal
 
     end = max(len(live.targets), 3) * live.T
     start = 0.0
-    first = feed.first_sample_host()
-    if traj_start is not None and first is not None:
-        start = min(max(0.0, first - traj_start), max(end - 0.03, 0.0))
+    span = feed.sample_span_host()
+    if traj_start is not None and span is not None:
+        end = min(end, max(span[1] - traj_start, 0.03))
+        start = min(max(0.0, span[0] - traj_start), max(end - 0.03, 0.0))
     t = start + np.arange(0.0, end - start + 1e-9, 0.01)
     if t.size < 3:
         t = start + np.arange(3) * 0.01
