@@ -11,7 +11,7 @@ and its time constant, never the bundled problems), both run with ``mpc_preview 
 Ratio = MPC RMS / classic RMS (target <= 0.8).  Both keep every cap (tilt, stroke, rate, accel).
 
 Run: .venv/bin/python benchmarks/bench_causal.py [--held-out-only] [--quick]
-(about 10 min on 2 shared cores; writes the RESULTS.md section "causal MPC vs classic").
+(about 15 min on 2 shared cores; writes the RESULTS.md section "causal MPC vs classic").
 """
 from __future__ import annotations
 
@@ -30,12 +30,18 @@ from common import write_section  # noqa: E402
 from tiltmpc.batch.runner import discover  # noqa: E402
 from tiltmpc.errors import DataMissingError  # noqa: E402
 from tiltmpc.solution import solve  # noqa: E402
+from tiltmpc.methods.classic import OMEGA_N_SWEEP  # noqa: E402
+from tiltmpc.methods.mpc import fit_mpc  # noqa: E402
+from tiltmpc.methods.mpc_qp import config_from_problem  # noqa: E402
+from tiltmpc.units import G  # noqa: E402
 from tiltmpc.signals.maneuvers import double_lane_change, roundabout_pass, sine_with_dwell, slalom, speed_event, steady_circle, path_signal
 from tiltmpc.problem import Limits, Problem, Settings, load_problem  # noqa: E402
 from tiltmpc.signals.signal import add_noise, drift, roundabout  # noqa: E402
 
 ROOT = Path(__file__).resolve().parent.parent
 PREDICTORS = ("hold", "decay", "trend", "ar")
+THRESHOLD = math.radians(3.0)     # [rad/s] canal rotation threshold
+CANAL_WEIGHT = 10.0               # w_rate_excess of the "canal term" column [1/(rad/s)^2 /s]
 
 
 def held_out() -> list[Problem]:
@@ -80,35 +86,81 @@ def with_predictor(p: Problem, kind: str, tau: float | None = None) -> Problem:
     return replace(p, settings=s)
 
 
-def evaluate(problems, predictors=PREDICTORS, tau=None) -> list[dict]:
+def above_threshold_s(traj) -> float:
+    """Seconds the tilt rate spends above the canals' threshold (3 deg/s)."""
+    return float(np.sum(np.abs(traj.omega) > THRESHOLD) * (traj.t[1] - traj.t[0]))
+
+
+def onset_bound(p: Problem) -> float:
+    """RMS [g] of the best trajectory that is at rest at neutral until the signal first leaves 0
+    (|a| > 1e-6 g) and knows the whole signal from then on (the free form on the rest of the
+    signal).  A time-invariant causal controller at rest under zero input (the MPC, the classic
+    channel) is still at rest at that instant, so none can do better; on a signal noisy from its
+    first sample this is the plain free-form bound."""
+    s = p.signal
+    k = max(int(np.argmax(np.abs(s.a) > 1e-6 * G)) - 1, 0)
+    if k == 0:
+        return solve(p, "freeform").metrics.rms_error_g
+    rest = solve(replace(p, signal=s.window(s.t[k], None)), "freeform").trajectory
+    e = G * np.sin(rest.theta) + p.r * rest.alpha - s.a[k:k + rest.t.size]
+    return float(np.sqrt((np.sum(s.a[:k] ** 2) + np.sum(e ** 2)) / (k + e.size)) / G)
+
+
+def evaluate(problems, predictors=PREDICTORS, tau=None, bounds=False) -> list[dict]:
     rows = []
     for p in problems:
         t0 = time.perf_counter()
         c = solve(p, "classic")
         row = {"problem": p.name, "classic": c.metrics.rms_error_g, "wn": c.details.omega_n_rad_s,
-               "ok": {"classic": not c.metrics.violations.any(1e-9)}}
-        for k in predictors:
-            m = solve(with_predictor(p, k, tau), "mpc")
+               "sweep": c.details.sweep_rms_g, "ok": {"classic": not c.metrics.violations.any(1e-9)},
+               "above": {"classic": above_threshold_s(c.trajectory)}}
+        runs = [(k, with_predictor(p, k, tau), {}) for k in predictors]
+        runs.append(("canal", with_predictor(p, "trend", tau), {"w_rate_excess": CANAL_WEIGHT}))
+        for k, pk, over in runs:
+            m = fit_mpc(pk, config_from_problem(pk, **over))
             row[k] = m.metrics.rms_error_g
             row["ok"][k] = not m.metrics.violations.any(1e-9)
+            row["above"][k] = above_threshold_s(m.trajectory)
+        if bounds:
+            full = replace(p, settings=replace(p.settings, mpc_preview="full"))
+            row["full"] = solve(full, "mpc").metrics.rms_error_g
+            row["freeform"] = solve(p, "freeform").metrics.rms_error_g
+            row["onset"] = onset_bound(p)
         row["time_s"] = time.perf_counter() - t0
-        print(" ".join(f"{k}={v:.4f}" if isinstance(v, float) else f"{k}={v}" for k, v in row.items()), flush=True)
+        print(" ".join(f"{k}={v:.4f}" for k, v in row.items() if isinstance(v, float)), p.name, flush=True)
         rows.append(row)
     return rows
 
 
-def table(rows, predictors) -> str:
-    head = "| problem | classic RMS [g] | best wn [rad/s] | " + " | ".join(
-        f"MPC {k} RMS [g] (ratio)" for k in predictors) + " |"
-    lines = [head, "|" + "---|" * (3 + len(predictors))]
+def fixed_wn(rows) -> int:
+    """Index in the classic sweep of the one natural frequency best over ``rows`` (geometric mean)."""
+    logs = np.array([np.log(np.maximum(r["sweep"], 1e-12)) for r in rows])
+    return int(np.argmin(logs.mean(axis=0)))
+
+
+def _ratio_cell(r, k) -> str:
+    return f"{r[k]:.4f} ({r[k] / r['classic']:.2f})" + ("" if r["ok"].get(k, True) else " **violates**")
+
+
+def table(rows, predictors, i_fixed: int) -> str:
+    extra = [k for k in ("full", "freeform", "onset") if k in rows[0]]
+    names = {"full": "MPC full preview", "freeform": "free form (knows all)",
+             "onset": "bound: at rest until onset"}
+    cols = [f"MPC {k}" for k in predictors] + ["MPC trend + canal term"] + [names[k] for k in extra]
+    head = (f"| problem | classic RMS [g] (best wn, hindsight) | best wn [rad/s] | classic at wn = "
+            f"{OMEGA_N_SWEEP[i_fixed]:.2f} [g] (ratio to best) | " + " | ".join(f"{c} [g] (ratio)" for c in cols) + " |")
+    lines = [head, "|" + "---|" * (4 + len(cols))]
+    keys = list(predictors) + ["canal"] + extra
     for r in rows:
-        cells = [f"{r[k]:.4f} ({r[k] / r['classic']:.2f})" + ("" if r["ok"][k] else " **violates**")
-                 for k in predictors]
-        lines.append(f"| {r['problem']} | {r['classic']:.4f} | {r['wn']:.2f} | " + " | ".join(cells) + " |")
-    worst = {k: max(r[k] / r["classic"] for r in rows) for k in predictors}
-    met = {k: sum(r[k] <= 0.8 * r["classic"] for r in rows) for k in predictors}
-    lines.append("| **worst ratio / met (<= 0.8)** | | | " + " | ".join(
-        f"{worst[k]:.2f} / {met[k]}/{len(rows)}" for k in predictors) + " |")
+        fx = r["sweep"][i_fixed]
+        lines.append(f"| {r['problem']} | {r['classic']:.4f} | {r['wn']:.2f} | {fx:.4f} ({fx / r['classic']:.2f}) | "
+                     + " | ".join(_ratio_cell(r, k) for k in keys) + " |")
+    worst = {k: max(r[k] / r["classic"] for r in rows) for k in keys}
+    met = {k: sum(r[k] <= 0.8 * r["classic"] for r in rows) for k in keys}
+    lines.append("| **worst ratio / met (<= 0.8)** | | | | " + " | ".join(
+        f"{worst[k]:.2f} / {met[k]}/{len(rows)}" for k in keys) + " |")
+    above = " | ".join(f"{k} {sum(r['above'][k] for r in rows):.1f} s" for k in ["classic", "trend", "canal"])
+    lines.append(f"\nTime with the tilt rate above 3 deg/s, summed over these problems: {above}.")
     return "\n".join(lines)
 
 
@@ -117,18 +169,26 @@ def main() -> None:
     ap.add_argument("--held-out-only", action="store_true")
     ap.add_argument("--predictors", default=",".join(PREDICTORS))
     ap.add_argument("--tau", type=float, default=None, help="override mpc_predictor_tau_s")
+    ap.add_argument("--no-bounds", action="store_true", help="skip the full-preview MPC and the free-form bounds")
     ap.add_argument("--no-write", action="store_true")
     args = ap.parse_args()
     preds = tuple(args.predictors.split(","))
     t0 = time.perf_counter()
     ho = evaluate(held_out(), preds, args.tau)
-    md = "### held-out manoeuvres (generated here; used to choose the predictor)\n\n" + table(ho, preds)
+    i_fixed = fixed_wn(ho)
+    md = "### held-out manoeuvres (generated here; used to choose the predictor and the fixed wn)\n\n" + \
+        table(ho, preds, i_fixed)
     if not args.held_out_only:
-        bu = evaluate(bundled(), preds, args.tau)
-        md += "\n\n### bundled problems (`problems/`, mpc_preview = \"none\")\n\n" + table(bu, preds)
+        bu = evaluate(bundled(), preds, args.tau, bounds=not args.no_bounds)
+        md += "\n\n### bundled problems (`problems/`, mpc_preview = \"none\")\n\n" + table(bu, preds, i_fixed)
     md = ("Causal MPC (`mpc_preview = \"none\"`, 20 Hz, 2 s horizon) vs the classical tilt channel "
-          "(`--method classic`, wn swept per problem for its best), same caps (tilt, stroke, rate, accel); "
-          "ratio = MPC / classic RMS cue error, target <= 0.8.\n\n" + md
+          "(`--method classic`), same caps (tilt, stroke, rate, accel); ratio = RMS cue error / the classic's "
+          "at its best wn for that problem (swept with hindsight, 41 values 0.3-30 rad/s; the MPC gets no "
+          "per-problem tuning); target <= 0.8. *classic at wn =*: one wn for all, the best on the held-out set. "
+          f"*canal term*: trend with `w_rate_excess = {CANAL_WEIGHT:g}` (rate above 3 deg/s costed; the hard cap "
+          "unchanged). *free form*: the best trajectory knowing the whole signal (no controller, causal or "
+          "not, does better under these caps). *at rest until onset*: the free form made to wait for the "
+          "signal's first departure from 0 (see `onset_bound`).\n\n" + md
           + f"\n\nWall time {time.perf_counter() - t0:.0f} s.")
     print(md)
     if not args.no_write:

@@ -82,7 +82,7 @@ class Settings:
     mpc_rate_hz: float = 20.0             # MPC sample rate [Hz]
     mpc_preview: str = "full"             # "full", "none" or a preview time in seconds
     mpc_predictor: str = "trend"          # past the preview: "hold", "decay", "trend", "ar" (tiltmpc.methods.predict)
-    mpc_predictor_tau_s: float = 2.0      # [s] time constant of the decay / trend predictors
+    mpc_predictor_tau_s: float | None = None   # [s] T of the decay / trend predictors; None: theirs (2 / 8 s)
     controller_rate_hz: float = 20.0      # setpoint rate [Hz]
 
     def __post_init__(self):

@@ -15,13 +15,21 @@ solution shifted one step; re-linearised every step)::
 
 QP over ``z = (x_0..x_N, u_0..u_{N-1}, y_1..y_N)``::
 
-    min  h sum_k [ w_cue (y_k - a_ref_k)^2 + w_rate omega_k^2 + w_accel alpha_k^2 + w_jerk u_k^2 ]
+    min  h sum_k [ w_cue (y_k - a_ref_k)^2 + w_rate omega_k^2 + w_accel alpha_k^2 + w_jerk u_k^2
+                   + w_rate_excess s_k^2 ]
          + w_wash_tilt theta_N^2 + w_wash_rate omega_N^2 + w_wash_accel alpha_N^2   (terminal washout)
     s.t. x_0 = measured state, dynamics, the cue rows above,
          |theta| <= max_tilt, |omega| <= max_rate, |alpha| <= max_accel, |u| <= max_jerk
          (caps shrunk by cap_margin), |omega_k + h alpha_k / 2| <= max_rate (the rate between
          instants, see below),
          leg_min + margin <= L_i(theta_bar_k) + L_i'(theta_bar_k) (theta_k - theta_bar_k) <= leg_max - margin
+
+Canal threshold (when ``w_rate_excess`` > 0): slacks ``s_1..s_N`` [rad/s] with ``s_k >= 0`` and
+``|omega_k| - s_k <= rate_threshold`` (the semicircular canals' rotation threshold, 3 deg/s), so
+only the rate *above* the threshold costs; the hard rate cap stays the problem's ``max_rate``.
+It damps what the cue cannot see: with ``y = g theta + r alpha`` the motion
+``theta'' = -(g / r) theta`` renders no cue, so without it a step can leave the tilt ringing at
+sqrt(g / r) near the rate cap, perceived, and caught at the wrong phase by the next manoeuvre.
 
 The cue output ``y`` is a variable so that ``P`` never changes: a step
 (:class:`tiltmpc.methods.osqp_mpc.MpcController`) updates ``q`` (reference),
@@ -67,6 +75,8 @@ class MpcConfig:
     w_wash_tilt: float = 1e-2        # [1/rad^2] terminal washout toward neutral tilt
     w_wash_rate: float = 1e-2        # [1/(rad/s)^2]
     w_wash_accel: float = 1e-5       # [1/(rad/s^2)^2]
+    w_rate_excess: float = 0.0       # [1/(rad/s)^2 /s] rate above rate_threshold (0: no slack block)
+    rate_threshold: float = math.radians(3.0)   # [rad/s] canal rotation threshold of that penalty
     constrained: bool = True         # False: no caps, no stroke rows (the LQR case)
     stroke: bool = True              # linearised leg-stroke rows
     stroke_margin: float = 5e-4      # [m] kept from each end of the stroke
@@ -91,7 +101,7 @@ class MpcConfig:
         if not (self.preview_s >= 0):
             raise ProblemError(f"MPC preview = {self.preview_s!r} s must be >= 0 s, 'full' or 'none'")
         for key in ("w_cue", "w_jerk", "w_rate", "w_accel", "w_wash_tilt", "w_wash_rate", "w_wash_accel",
-                    "stroke_margin", "cap_margin"):
+                    "stroke_margin", "cap_margin", "w_rate_excess", "rate_threshold"):
             v = getattr(self, key)
             if not (math.isfinite(v) and v >= 0):
                 raise ProblemError(f"MPC {key} = {v!r} must be a finite number >= 0")
@@ -140,7 +150,8 @@ def config_from_problem(problem, **overrides) -> MpcConfig:
               preview_s=parse_preview(s.mpc_preview))
     if s.jerk_weight > 0:
         kw["w_jerk"] = float(s.jerk_weight)
-    kw["predictor"] = Predictor(kind=s.mpc_predictor, tau_s=float(s.mpc_predictor_tau_s))
+    tau = None if s.mpc_predictor_tau_s is None else float(s.mpc_predictor_tau_s)
+    kw["predictor"] = Predictor(kind=s.mpc_predictor, tau_s=tau)
     kw.update(overrides)
     return MpcConfig(**kw)
 
@@ -173,9 +184,10 @@ class MpcQp:
     """The QP of one horizon, built once: scaled matrices and vectors, and where a step writes.
 
     Layout of ``z`` (``nz`` variables): states x_0..x_N from 0 (``nx`` = 3 (N + 1)), jerks from
-    ``iu``, cue outputs from ``iy``.  Rows: x_0 (3), dynamics (3 N), cue outputs from
-    ``row_out`` (N), then when constrained the state/jerk/mid-rate boxes from ``row_box`` and the
-    stroke rows from ``row_stroke`` (6 N).  ``blocks`` lists (first row, rows per step, steps) for
+    ``iu``, cue outputs from ``iy``, rate-excess slacks s_1..s_N from ``i_slack`` (when
+    ``w_rate_excess`` > 0).  Rows: x_0 (3), dynamics (3 N), cue outputs from ``row_out`` (N), then
+    when constrained the state/jerk/mid-rate boxes from ``row_box`` and the stroke rows from
+    ``row_stroke`` (6 N), then the slack rows (3 N).  ``blocks`` lists (first row, rows per step, steps) for
     the dual warm start's shift.  ``cue_pos``/``stroke_pos`` are the positions in ``A.data`` of
     the linearisation entries a step updates (``ax_order``/``ax_idx`` sort them for OSQP)."""
 
@@ -210,6 +222,7 @@ class MpcQp:
     leg_terms: tuple | None
     leg_lo: float | None          # [m] stroke bounds with the margin
     leg_hi: float | None
+    i_slack: int | None = None    # first slack variable (None: no canal-threshold block)
 
 
 def prediction_matrices(Ad, Bd, N: int) -> tuple[np.ndarray, np.ndarray]:
@@ -258,6 +271,21 @@ def _boxes(tr: _Triplets, row: int, N: int, iu: int, h: float, caps, max_jerk: f
     return -np.concatenate([np.tile(caps, N), np.full(N, max_jerk), np.full(N - 1, caps[1])])
 
 
+def _rate_excess(tr: _Triplets, row: int, N: int, i_slack: int, threshold: float):
+    """Rows omega_k - s_k <= thr, omega_k + s_k >= -thr, s_k >= 0 (k = 1..N): s_k >= |omega_k| - thr;
+    returns their (lower, upper) bounds."""
+    K1 = np.arange(1, N + 1)
+    tr.add(row + K1 - 1, 3 * K1 + 1, 1.0)
+    tr.add(row + K1 - 1, i_slack + K1 - 1, -1.0)
+    tr.add(row + N + K1 - 1, 3 * K1 + 1, 1.0)
+    tr.add(row + N + K1 - 1, i_slack + K1 - 1, 1.0)
+    tr.add(row + 2 * N + K1 - 1, i_slack + K1 - 1, 1.0)
+    inf = np.full(N, np.inf)
+    lo = np.concatenate([-inf, np.full(N, -threshold), np.zeros(N)])
+    hi = np.concatenate([np.full(N, threshold), inf, inf])
+    return lo, hi
+
+
 def _scaled(tr: _Triplets, m: int, nz: int, dsc: np.ndarray):
     """(A in the scaled variables, position in A.data of every entry id)."""
     rows, cols, vals = np.concatenate(tr.rows), np.concatenate(tr.cols), np.concatenate(tr.vals)
@@ -283,6 +311,7 @@ def _variable_scale(nz: int, nx: int, iu: int, N: int, limits, h: float) -> np.n
     dsc[1:nx:3] = limits.max_accel * h
     dsc[2:nx:3] = limits.max_accel
     dsc[iu:iu + N] = limits.max_accel / h
+    dsc[iu + 2 * N:] = limits.max_accel * h          # rate-excess slacks, like the rates
     return dsc
 
 
@@ -294,6 +323,8 @@ def _cost(config: MpcConfig, nz: int, nx: int, iu: int, iy: int, N: int, h: floa
     pdiag[3 + 1:nx:3] += 2 * h * config.w_rate
     pdiag[3 + 2:nx:3] += 2 * h * config.w_accel
     pdiag[3 * N:3 * N + 3] += 2 * np.array([config.w_wash_tilt, config.w_wash_rate, config.w_wash_accel])
+    if nz > iy + N:
+        pdiag[iy + N:iy + 2 * N] = 2 * h * config.w_rate_excess
     pdiag *= dsc ** 2
     nzp = np.flatnonzero(pdiag)
     return sp.csc_matrix((pdiag[nzp], (nzp, nzp)), shape=(nz, nz))
@@ -308,6 +339,8 @@ def build_qp(config: MpcConfig, limits, geometry: PlatformGeometry | None, axis:
     Sx, Su = prediction_matrices(Ad, Bd, N)
     nx = 3 * (N + 1)
     iu, iy, nz = nx, nx + N, nx + 2 * N
+    i_slack = nz if config.w_rate_excess > 0 else None
+    nz += N if i_slack is not None else 0
     tr = _Triplets()
     row_out, cue_ids = _dynamics_and_cue(tr, Ad, Bd, N, iu, iy, float(r))
     row = row_out + N
@@ -333,6 +366,11 @@ def build_qp(config: MpcConfig, limits, geometry: PlatformGeometry | None, axis:
             K1 = np.arange(1, N + 1)
             stroke_ids = tr.add(row + 6 * (K1[:, None] - 1) + np.arange(6), 3 * K1[:, None], s0)
             row += 6 * N
+    if i_slack is not None:
+        row_slack = row
+        blocks += [(row, 1, N), (row + N, 1, N), (row + 2 * N, 1, N)]
+        slack_lo, slack_hi = _rate_excess(tr, row, N, i_slack, config.rate_threshold)
+        row += 3 * N
     dsc = _variable_scale(nz, nx, iu, N, limits, h)
     A, pos = _scaled(tr, row, nz, dsc)
     cue_pos = pos[cue_ids]
@@ -343,8 +381,11 @@ def build_qp(config: MpcConfig, limits, geometry: PlatformGeometry | None, axis:
     if config.constrained:
         l[row_box:row_box + lo_box.size] = lo_box
         u[row_box:row_box + lo_box.size] = -lo_box
+    if i_slack is not None:
+        l[row_slack:row_slack + 3 * N], u[row_slack:row_slack + 3 * N] = slack_lo, slack_hi
     return MpcQp(N=N, dt=h, max_jerk=max_jerk, Ad=Ad, Bd=Bd, Sx=Sx, Su=Su, nx=nx, iu=iu, iy=iy, nz=nz, m=row,
                  row_out=row_out, row_box=row_box, row_stroke=row_stroke, blocks=blocks, A=A,
                  P=_cost(config, nz, nx, iu, iy, N, h, dsc), q=np.zeros(nz), l=l, u=u, dsc=dsc,
                  cue_pos=cue_pos, stroke_pos=stroke_pos, ax_order=ax_order, ax_idx=var_pos[ax_order],
-                 next_lo=next_lo, next_hi=next_hi, leg_terms=leg_terms, leg_lo=leg_lo, leg_hi=leg_hi)
+                 next_lo=next_lo, next_hi=next_hi, leg_terms=leg_terms, leg_lo=leg_lo, leg_hi=leg_hi,
+                 i_slack=i_slack)

@@ -102,7 +102,7 @@ class MpcController:
             u0 = float(np.clip(u0, -self.max_jerk, self.max_jerk))
             u0 = self._keep_next_state_inside(x0, u0)
         return MpcCommand(jerk=u0, next_state=self.Ad @ x0 + self.Bd * u0, plan_theta=th.copy(),
-                          plan_cue=z[qp.iy:].copy(), plan_jerk=z[qp.iu:qp.iu + N].copy(), status=status,
+                          plan_cue=z[qp.iy:qp.iy + N].copy(), plan_jerk=z[qp.iu:qp.iu + N].copy(), status=status,
                           iterations=int(res.info.iter), solve_time_s=float(res.info.solve_time),
                           step_time_s=time.perf_counter() - t0)
 
@@ -133,7 +133,7 @@ class MpcController:
         c, d = self._linearisation(theta_bar)
         d_th = qp.dsc[0]
         ax = [-c * d_th]
-        qp.q[qp.iy:qp.iy + N] = -2 * self.dt * cfg.w_cue * ref * qp.dsc[qp.iy:]
+        qp.q[qp.iy:qp.iy + N] = -2 * self.dt * cfg.w_cue * ref * qp.dsc[qp.iy:qp.iy + N]
         qp.l[:3] = x0
         qp.u[:3] = x0
         qp.l[qp.row_out:qp.row_out + N] = d
@@ -216,7 +216,9 @@ class MpcController:
         z[:qp.nx] = qp.Sx @ np.asarray(x0, float) + qp.Su @ u
         z[qp.iu:qp.iu + N] = u
         th, al = z[3:qp.nx:3], z[5:qp.nx:3]
-        z[qp.iy:] = G * np.sin(th) + self.r * al
+        z[qp.iy:qp.iy + N] = G * np.sin(th) + self.r * al
+        if qp.i_slack is not None:
+            z[qp.i_slack:] = np.maximum(np.abs(z[4:qp.nx:3]) - self.config.rate_threshold, 0.0)
         return z
 
     def _shift_dual(self, y) -> np.ndarray:

@@ -27,6 +27,9 @@ import numpy as np
 from tiltmpc.errors import ProblemError
 
 PREDICTORS = ("hold", "decay", "trend", "ar")
+#: T [s] per kind, chosen on the held-out manoeuvres of benchmarks/bench_causal.py: a driving
+#: manoeuvre's slope lasts (an exit ramps to zero), so the trend fades slowly; decay ends in 2 s
+DEFAULT_TAU_S = {"decay": 2.0, "trend": 8.0}
 
 
 @dataclass(frozen=True)
@@ -34,14 +37,16 @@ class Predictor:
     """How the reference is continued past what is known (see the module docstring)."""
 
     kind: str = "trend"
-    tau_s: float = 2.0          # [s] T of decay / trend
-    fit_s: float = 0.15         # [s] window of the trend's least-squares line
+    tau_s: float | None = None  # [s] T of decay / trend; None: DEFAULT_TAU_S of the kind
+    fit_s: float = 0.08         # [s] window of the trend's least-squares line
     ar_order: int = 4           # p of the AR model
     ar_window_s: float = 10.0   # [s] history the AR model is fitted on
 
     def __post_init__(self):
         if self.kind not in PREDICTORS:
             raise ProblemError(f"settings.mpc_predictor = {self.kind!r} must be one of {PREDICTORS}")
+        if self.tau_s is None:
+            object.__setattr__(self, "tau_s", DEFAULT_TAU_S.get(self.kind, 2.0))
         for key in ("tau_s", "fit_s", "ar_window_s"):
             v = getattr(self, key)
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
