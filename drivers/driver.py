@@ -121,9 +121,9 @@ class _Streamer:
                 tg, v, fields = source.tick(i, self.clock.now() - deadline)
             except TiltMpcError as exc:
                 return f"live source: {exc}"
-            self._send(tg, v, deadline, self.clock.now(), phase, i == 0, fields)
+            written = self._send(tg, v, deadline, self.clock.now(), phase, i == 0, fields)
             if hasattr(source, "sent"):
-                source.sent(i, self.clock.now())
+                source.sent(i, written)
         return None
 
     def _sleep_to_deadline(self) -> float:
@@ -137,11 +137,13 @@ class _Streamer:
             else:
                 self.clock.sleep(rest)
 
-    def _send(self, tg, v, deadline: float, now: float, phase: str, first: bool, fields=None) -> None:
+    def _send(self, tg, v, deadline: float, now: float, phase: str, first: bool, fields=None) -> float:
+        """Check, send and log one setpoint; returns the host time its frame was written [s]."""
         k = self.sent
         self._safe(tg, v)
         seq = self.link.send(p.Setpoint(velocities=tuple(v), targets=tuple(tg), period=self.T,
                                         valid=self.cfg.valid_periods * self.T))
+        written = self.clock.now()
         self.lateness.append(now - deadline)
         self.sent += 1
         self.last_target = np.asarray(tg, float)
@@ -154,6 +156,7 @@ class _Streamer:
         self._k_phase = 0 if first else self._k_phase + 1
         if self.on_send is not None:
             self.on_send(phase, self._k_phase, now, now - deadline, self.link)
+        return written
 
     def _why_stop(self, now: float) -> str | None:
         link = self.link

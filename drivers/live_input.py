@@ -26,8 +26,10 @@ when nothing arrived within ``wait_s``, or after ``duration_s`` of live time.
 
 Latency (run_summary.json): for every setpoint computed from live input, from the arrival of the
 newest packet (its receive timestamp on the receiver thread) to the setpoint frame written to the
-platform link (``input_latency_ms_*``; it includes the wait for the tick, at most one input
-period), and from the tick's start to the frame written (``input_processing_ms_*``).
+platform link (``input_latency_ms_*``, the time the frame's bytes were handed to the transport,
+before the log line).  It is the sum of the packet's age when the tick starts
+(``input_age_ms_*``: the ticks run on their own deadline grid, so up to one input period, 10 ms
+at 100 Hz) and the tick's own work, its start to the frame written (``input_processing_ms_*``).
 """
 from __future__ import annotations
 
@@ -145,7 +147,7 @@ class LiveInputFeed:
         self._live_since = None
         self._pending = None
         self._rx0 = None
-        self.latency_ms, self.processing_ms = [], []
+        self.latency_ms, self.processing_ms, self.age_ms = [], [], []
         self.ticks = {s: 0 for s in STATES}
         self.stale_episodes = 0
 
@@ -221,6 +223,7 @@ class LiveInputFeed:
             rx, t_tick = self._pending
             self.latency_ms.append((t_written - rx) * 1e3)
             self.processing_ms.append((t_written - t_tick) * 1e3)
+            self.age_ms.append((t_tick - rx) * 1e3)
             self._pending = None
 
     def reference(self, host_times) -> np.ndarray:
@@ -250,7 +253,7 @@ class LiveInputFeed:
         out.update(input_kind=self.kind, input_sessions=sessions, input_stale_episodes=self.stale_episodes,
                    input_end_reason=self.end_reason, input_stale_s=self.cfg.stale_s,
                    **{f"input_{s}_ticks": n for s, n in self.ticks.items()})
-        for name, xs in (("latency", self.latency_ms), ("processing", self.processing_ms)):
+        for name, xs in (("latency", self.latency_ms), ("processing", self.processing_ms), ("age", self.age_ms)):
             out.update({f"input_{name}_ms_p50": pct(xs, 50), f"input_{name}_ms_p99": pct(xs, 99),
                         f"input_{name}_ms_max": float(max(xs)) if xs else None})
         return out

@@ -284,6 +284,24 @@ def test_loopback_fault_run_fake_platform(tmp_path):
     assert abs(live.x[0]) < 5e-3                           # washed out before the end
 
 
+def test_replay_fed_run_is_scored_over_the_span_its_signal_is_known():
+    # past the last packet the signal is unknown, not zero: ticks the run made after it (the input
+    # not yet stale) are not scored, so a run that holds the last value there is not charged a
+    # spurious error of that value
+    from types import SimpleNamespace
+    from tiltmpc_drivers.run import _received_problem
+    pr = load_problem(EXP2)
+    feed = LiveInputFeed("udp", "roll", clock=lambda: 0.0)
+    for k in range(101):                                   # 0..1 s of 2 m/s^2, arriving at 10 + t
+        feed.ingest(encode_line(0.01 * k, 2.0), 10.0 + 0.01 * k)
+    live = SimpleNamespace(targets=[None] * 30, T=0.05)    # 1.5 s of ticks from host time 10.2
+    got = _received_problem(pr, feed, live, 10.2).signal
+    assert got.t[0] == pytest.approx(0.0) and got.t[-1] == pytest.approx(0.8, abs=1e-9)
+    np.testing.assert_allclose(got.a, 2.0)
+    early = _received_problem(pr, feed, live, 9.7).signal  # the trajectory started before the input
+    assert early.t[0] == pytest.approx(0.3) and early.t[-1] == pytest.approx(1.3, abs=1e-9)
+
+
 def _skip_if_host_stalled(res, limit_s=0.15):
     """A host (or the virtual platform's process) stalled longer than the controller's watchdog by
     other jobs on a loaded machine ends a run by the safety layers: that outcome is safe (the callers
@@ -332,11 +350,10 @@ def test_e2e_replay_over_outsim_into_a_live_run_on_the_virtual_platform(tmp_path
     assert s["input_latency_ms_p99"] is not None and s["input_processing_ms_p99"] is not None
     saved = json.loads((tmp_path / "live" / "run_summary.json").read_text())
     assert saved["input"].startswith("outsim://") and "input_latency_ms_max" in saved
-    # the target (errors within 1.2x of the file-fed run) is not met yet: measured 1.39x raw on
-    # exp2 once the run completed; reported as an expected failure with the figure, not hidden
+    # the issue's target: measured errors within 1.2x of the file-fed run (both scored over the
+    # span their signal is known; the replay-fed run against the signal it received)
     ratios = {k: s[k] / f[k] for k in ("rms_error_g_raw", "rms_error_g_lowpass")}
-    if max(ratios.values()) > 1.2:
-        pytest.xfail(f"replay-fed / file-fed RMS {ratios} exceeds the 1.2x target")
+    assert max(ratios.values()) <= 1.2, ratios
 
 
 def test_cli_replay_sends_lines_and_bad_inputs_exit_2(tmp_path, capsys):
