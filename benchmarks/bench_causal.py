@@ -16,6 +16,7 @@ Run: .venv/bin/python benchmarks/bench_causal.py [--held-out-only] [--quick]
 from __future__ import annotations
 
 import argparse
+import json
 import math
 import sys
 import time
@@ -146,12 +147,14 @@ def table(rows, predictors, i_fixed: int) -> str:
     extra = [k for k in ("full", "freeform", "onset") if k in rows[0]]
     names = {"full": "MPC full preview", "freeform": "free form (knows all)",
              "onset": "bound: at rest until onset"}
-    cols = [f"MPC {k}" for k in predictors] + ["MPC trend + canal term"] + [names[k] for k in extra]
+    cols = [f"MPC {k}" for k in predictors] + ["MPC trend + canal term", "MPC best of these (hindsight)"] + \
+        [names[k] for k in extra]
     head = (f"| problem | classic RMS [g] (best wn, hindsight) | best wn [rad/s] | classic at wn = "
             f"{OMEGA_N_SWEEP[i_fixed]:.2f} [g] (ratio to best) | " + " | ".join(f"{c} [g] (ratio)" for c in cols) + " |")
     lines = [head, "|" + "---|" * (4 + len(cols))]
-    keys = list(predictors) + ["canal"] + extra
+    keys = list(predictors) + ["canal", "best"] + extra
     for r in rows:
+        r["best"] = min(r[k] for k in list(predictors) + ["canal"])
         fx = r["sweep"][i_fixed]
         lines.append(f"| {r['problem']} | {r['classic']:.4f} | {r['wn']:.2f} | {fx:.4f} ({fx / r['classic']:.2f}) | "
                      + " | ".join(_ratio_cell(r, k) for k in keys) + " |")
@@ -171,6 +174,7 @@ def main() -> None:
     ap.add_argument("--tau", type=float, default=None, help="override mpc_predictor_tau_s")
     ap.add_argument("--no-bounds", action="store_true", help="skip the full-preview MPC and the free-form bounds")
     ap.add_argument("--no-write", action="store_true")
+    ap.add_argument("--rows-json", default=None, help="also write the rows (all figures) to this JSON file")
     args = ap.parse_args()
     preds = tuple(args.predictors.split(","))
     t0 = time.perf_counter()
@@ -186,11 +190,15 @@ def main() -> None:
           "at its best wn for that problem (swept with hindsight, 41 values 0.3-30 rad/s; the MPC gets no "
           "per-problem tuning); target <= 0.8. *classic at wn =*: one wn for all, the best on the held-out set. "
           f"*canal term*: trend with `w_rate_excess = {CANAL_WEIGHT:g}` (rate above 3 deg/s costed; the hard cap "
-          "unchanged). *free form*: the best trajectory knowing the whole signal (no controller, causal or "
+          "unchanged). *best of these*: the MPC column best on that problem, a per-problem choice with "
+          "hindsight like the classic's wn. *free form*: the best trajectory knowing the whole signal (no controller, causal or "
           "not, does better under these caps). *at rest until onset*: the free form made to wait for the "
           "signal's first departure from 0 (see `onset_bound`).\n\n" + md
           + f"\n\nWall time {time.perf_counter() - t0:.0f} s.")
     print(md)
+    if args.rows_json:
+        Path(args.rows_json).write_text(json.dumps({"held_out": ho, "bundled": [] if args.held_out_only else bu},
+                                                   default=float))
     if not args.no_write:
         write_section("causal MPC vs classic", md)
 

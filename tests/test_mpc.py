@@ -302,3 +302,42 @@ def test_predictors_use_the_past_only_and_continue_simple_signals():
     np.testing.assert_allclose(ar, np.sin(w * (6.0 + tau)), atol=2e-3)
     with pytest.raises(ProblemError, match="mpc_predictor"):
         Predictor(kind="crystal_ball")
+
+
+def test_predictor_time_constants_default_per_kind_and_settings_override_them():
+    # trend fades its slope in 8 s, decay ends in 2 s (chosen on benchmarks/bench_causal.py's
+    # held-out manoeuvres); settings.mpc_predictor_tau_s, when given, sets either
+    assert Predictor().tau_s == 8.0 and Predictor(kind="decay").tau_s == 2.0
+    p = _problem(roundabout())
+    assert config_from_problem(p).predictor.tau_s == 8.0
+    from dataclasses import replace
+    q = replace(p, settings=replace(p.settings, mpc_predictor="decay", mpc_predictor_tau_s=0.5))
+    assert config_from_problem(q).predictor == Predictor(kind="decay", tau_s=0.5)
+
+
+def test_canal_threshold_term_costs_only_the_rate_above_the_threshold():
+    # slacks s_k >= |omega_k| - threshold, s_k >= 0, cost w s_k^2: a threshold above every rate the
+    # run reaches leaves the plan as without the block (OSQP tolerance); a threshold below them
+    # lowers the rate above it, while the hard rate cap (the problem's) holds either way
+    sig = roundabout(hold_s=2.0)
+    p = _problem(sig)
+    base = MpcConfig(horizon_s=1.0, preview_s=0.0)
+    geom = load_platform()
+    assert MpcController(base, p.limits, geom, "roll", R_HEAD).qp.i_slack is None
+    from tiltmpc.methods.mpc import fit_mpc
+    from dataclasses import replace
+    r0 = fit_mpc(p, base)
+    high = fit_mpc(p, replace(base, w_rate_excess=10.0, rate_threshold=1.5 * p.limits.max_rate))
+    # equal up to OSQP's tolerance (1e-3 in the normalised variables), accumulated in closed loop
+    np.testing.assert_allclose(high.trajectory.theta, r0.trajectory.theta, atol=2e-3)
+    assert high.metrics.rms_error_g == pytest.approx(r0.metrics.rms_error_g, rel=0.05, abs=2e-4)
+    thr = math.radians(1.0)
+    low = fit_mpc(p, replace(base, w_rate_excess=100.0, rate_threshold=thr))
+    # what the term costs, the mean squared rate above the threshold, falls (a squared excess
+    # spreads a needed rate rather than cutting its duration, so time above it is no property)
+    excess = [np.mean(np.maximum(np.abs(r.trajectory.omega) - thr, 0.0) ** 2) for r in (r0, low)]
+    assert excess[1] < 0.8 * excess[0], excess
+    for r in (r0, high, low):
+        assert not r.metrics.violations.any(tol=1e-9), r.metrics.violations
+    with pytest.raises(ProblemError, match="w_rate_excess"):
+        MpcConfig(w_rate_excess=-1.0)
