@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import os
 import socket
+import subprocess
 import sys
 import tempfile
 import threading
@@ -22,7 +23,6 @@ from common import write_section  # noqa: E402
 from tiltmpc_drivers.driver import DriverConfig  # noqa: E402
 from tiltmpc_drivers.live_input import LiveInputConfig  # noqa: E402
 from tiltmpc_drivers.live_mpc import LiveMpcConfig  # noqa: E402
-from tiltmpc_drivers.replay import load_track, send  # noqa: E402
 from tiltmpc_drivers.run import execute  # noqa: E402
 from tiltmpc.errors import DataMissingError  # noqa: E402
 from tiltmpc.problem import load_problem  # noqa: E402
@@ -48,17 +48,23 @@ def live_run(pr, path, out: Path):
     port = free_port()
     log = out / "run_log.jsonl"
 
-    def sender():
+    procs = []
+
+    def sender():        # `tiltmpc replay` in its own process, as a simulator would be
         end = time.monotonic() + 60
         while time.monotonic() < end and not (log.exists() and "trajectory starts" in log.read_text()):
             time.sleep(0.02)
-        send(f"outsim://127.0.0.1:{port}", load_track(path, 100.0), realtime=True)
+        procs.append(subprocess.Popen([sys.executable, "-m", "tiltmpc.cli", "replay", str(path), "--to",
+                                       f"outsim://127.0.0.1:{port}", "--rate-hz", "100", "--realtime"],
+                                      stdout=subprocess.DEVNULL))
 
     th = threading.Thread(target=sender, daemon=True)
     th.start()
     r = execute(pr, out, virtual=True, input_url=f"outsim://127.0.0.1:{port}",
                 input_config=LiveInputConfig(duration_s=pr.signal.duration), live_config=TOLERANT, cfg=SLACK)
     th.join(5)
+    for pr_ in procs:
+        pr_.wait(10)
     return r
 
 
@@ -95,7 +101,7 @@ def main() -> None:
             print(rows[-1], flush=True)
     md = ("`tiltmpc run PROBLEM --virtual --method mpc --preview none` (*file*) against `tiltmpc run PROBLEM "
           "--virtual --input outsim://127.0.0.1:PORT` fed by `tiltmpc replay PROBLEM --to outsim://... "
-          "--realtime` at 100 Hz (*live*), started when the live trajectory starts; physical cue model, 20 Hz. "
+          "--realtime` at 100 Hz in its own process (*live*), started when the live trajectory starts; physical cue model, 20 Hz. "
           "Measured = head accelerometer of the virtual platform against the file's signal / the signal "
           "received, each over the span its signal is known. Latency = arrival of the newest packet a setpoint "
           "used (receiver thread) -> that setpoint's frame handed to the transport = its age when the 20 Hz "
