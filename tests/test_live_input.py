@@ -4,6 +4,8 @@ import json
 import math
 import socket
 import struct
+import subprocess
+import sys
 import threading
 import time
 from dataclasses import replace
@@ -288,6 +290,24 @@ def test_loopback_fault_run_fake_platform(tmp_path):
     assert end_state == p.READY and np.allclose(end_L, pr.platform.home_length, atol=1e-3), (end_state, end_L)
 
 
+def test_replay_fed_run_is_scored_over_the_span_its_signal_is_known():
+    # past the last packet the signal is unknown, not zero: ticks the run made after it (the input
+    # not yet stale) are not scored, so a run that holds the last value there is not charged a
+    # spurious error of that value
+    from types import SimpleNamespace
+    from tiltmpc_drivers.run import _received_problem
+    pr = load_problem(EXP2)
+    feed = LiveInputFeed("udp", "roll", clock=lambda: 0.0)
+    for k in range(101):                                   # 0..1 s of 2 m/s^2, arriving at 10 + t
+        feed.ingest(encode_line(0.01 * k, 2.0), 10.0 + 0.01 * k)
+    live = SimpleNamespace(targets=[None] * 30, T=0.05)    # 1.5 s of ticks from host time 10.2
+    got = _received_problem(pr, feed, live, 10.2).signal
+    assert got.t[0] == pytest.approx(0.0) and got.t[-1] == pytest.approx(0.8, abs=1e-9)
+    np.testing.assert_allclose(got.a, 2.0)
+    early = _received_problem(pr, feed, live, 9.7).signal  # the trajectory started before the input
+    assert early.t[0] == pytest.approx(0.3) and early.t[-1] == pytest.approx(1.3, abs=1e-9)
+
+
 def _skip_if_host_stalled(res, limit_s=0.15):
     """A host (or the virtual platform's process) stalled longer than the controller's watchdog by
     other jobs on a loaded machine ends a run by the safety layers: that outcome is safe (the callers
@@ -309,13 +329,17 @@ def test_e2e_replay_over_outsim_into_a_live_run_on_the_virtual_platform(tmp_path
     port = free_port()
     log = tmp_path / "live" / "run_log.jsonl"
 
-    def sender():
+    procs = []
+
+    def sender():        # `tiltmpc replay` in its own process, as a simulator is
         end = time.monotonic() + 30
         while time.monotonic() < end:                      # start when the live trajectory has started
             if log.exists() and "trajectory starts" in log.read_text():
                 break
             time.sleep(0.02)
-        send(f"outsim://127.0.0.1:{port}", load_track(EXP2, 100.0), realtime=True)
+        procs.append(subprocess.Popen([sys.executable, "-m", "tiltmpc.cli", "replay", str(EXP2), "--to",
+                                       f"outsim://127.0.0.1:{port}", "--rate-hz", "100", "--realtime"],
+                                      stdout=subprocess.DEVNULL))
 
     th = threading.Thread(target=sender, daemon=True)
     th.start()
@@ -323,6 +347,8 @@ def test_e2e_replay_over_outsim_into_a_live_run_on_the_virtual_platform(tmp_path
                        input_config=LiveInputConfig(duration_s=pr.signal.duration), live_config=TOLERANT,
                        cfg=SLACK)
     th.join(5)
+    for proc in procs:
+        assert proc.wait(10) == 0
     s, f = live_run.summary, file_run.summary
     for r in (file_run, live_run):
         recs = [json.loads(x) for x in open(r.drive.log_path)]
@@ -336,11 +362,17 @@ def test_e2e_replay_over_outsim_into_a_live_run_on_the_virtual_platform(tmp_path
     assert s["input_latency_ms_p99"] is not None and s["input_processing_ms_p99"] is not None
     saved = json.loads((tmp_path / "live" / "run_summary.json").read_text())
     assert saved["input"].startswith("outsim://") and "input_latency_ms_max" in saved
-    # the target (errors within 1.2x of the file-fed run) is not met yet: measured 1.39x raw on
-    # exp2 once the run completed; reported as an expected failure with the figure, not hidden
+    # measured errors of the replay-fed run against the file-fed one, both scored over the span
+    # their signal is known (the replay-fed run against the signal it received).  A reference read
+    # as 0 past the last packet gave 1.9x raw / 4.5x low-passed: that must not come back (1.5x).
+    # The issue's 1.2x is met on the real log (1.00) and on some exp2 runs; exp2 measured 1.04-1.22
+    # low-passed over 9 runs (benchmarks/RESULTS.md), so above 1.2 it is an expected failure
+    # with its figures, not hidden
     ratios = {k: s[k] / f[k] for k in ("rms_error_g_raw", "rms_error_g_lowpass")}
+    late = {"file": f["lateness_p99_ms"], "live": s["lateness_p99_ms"]}
+    assert max(ratios.values()) <= 1.5, (ratios, late)
     if max(ratios.values()) > 1.2:
-        pytest.xfail(f"replay-fed / file-fed RMS {ratios} exceeds the 1.2x target")
+        pytest.xfail(f"replay-fed / file-fed RMS {ratios} exceeds the 1.2x target (setpoint lateness p99 {late} ms)")
 
 
 def test_cli_replay_sends_lines_and_bad_inputs_exit_2(tmp_path, capsys):
