@@ -19,6 +19,8 @@ import time
 from dataclasses import dataclass, field
 
 import numpy as np
+from numpy.typing import ArrayLike
+from pathlib import Path
 
 from tiltmpc.errors import TiltMpcError, WorkspaceError
 from tiltmpc.model.geometry import PlatformGeometry, check_leg_speed, check_stroke
@@ -62,7 +64,7 @@ class DriveResult:
     recovery: tuple = ()              # recovery steps the end of the run needed (a fault cleared, ...)
 
 
-def _checked(targets, velocities, rate_hz, geometry, what: str) -> None:
+def _checked(targets: ArrayLike, velocities: ArrayLike, rate_hz: float, geometry: PlatformGeometry, what: str) -> None:
     t = np.arange(len(targets)) / rate_hz
     try:
         check_setpoints(Setpoints(t, np.asarray(targets), np.asarray(velocities), rate_hz, geometry.name), geometry)
@@ -86,11 +88,11 @@ class _Streamer:
         self.last_velocity = None     # [m/s] of the last setpoint sent (a return home starts from it)
         self.t0 = None
 
-    def _safe(self, target, vel) -> None:
+    def _safe(self, target: ArrayLike, vel) -> None:
         check_stroke(target, self.g, name="target", where=lambda k: "setpoint ", hint="; not sent")
         check_leg_speed(vel, self.g.max_leg_speed, where=lambda k: "setpoint ", hint="; not sent")
 
-    def stream(self, targets, velocities, phase: str, abortable: bool = True, guard=None) -> str | None:
+    def stream(self, targets: ArrayLike, velocities: ArrayLike, phase: str, abortable: bool = True, guard=None) -> str | None:
         """Send a block; returns None when done, else the reason it stopped early.  A block that is
         not ``abortable`` (the return home) stops only when ``guard(now)`` gives a reason."""
         if self.t0 is None:
@@ -104,7 +106,7 @@ class _Streamer:
             self._send(tg, v, deadline, now, phase, i == 0)
         return None
 
-    def stream_live(self, source, phase: str = "trajectory") -> str | None:
+    def stream_live(self, source: str, phase: str = "trajectory") -> str | None:
         """Like :meth:`stream`, but setpoint i is computed at its deadline by ``source.tick(i, late_s)``
         -> (target, velocity, log fields); a :class:`TiltMpcError` from it stops the block (its text
         is the reason).  The lateness logged is the send time's, computation included."""
@@ -173,7 +175,7 @@ class _Streamer:
         return None
 
 
-def drive(transport, setpoints: Setpoints | None, geometry: PlatformGeometry, log_path,
+def drive(transport, setpoints: Setpoints | None, geometry: PlatformGeometry, log_path: str | Path,
           cfg: DriverConfig = DriverConfig(), stop: threading.Event | None = None, meta: dict | None = None,
           live=None, clock=None, on_send=None) -> DriveResult:
     """Run ``setpoints`` on the controller behind ``transport``; always returns a result and a log.
@@ -220,7 +222,7 @@ def drive(transport, setpoints: Setpoints | None, geometry: PlatformGeometry, lo
     return res
 
 
-def _run(link, streamer, setpoints, live, geometry, cfg, stop, log, rate) -> tuple[int, str, float | None]:
+def _run(link, streamer, setpoints, live, geometry: PlatformGeometry, cfg, stop, log, rate) -> tuple[int, str, float | None]:
     """(exit code, reason, host time the trajectory started) of the session up to the end of the
     trajectory: checks, session, homing, ENABLE, soft start, trajectory.  Never raises for a
     transport, tiltmpc or unexpected error: each ends the run with its code (the caller then
@@ -280,7 +282,7 @@ def _ready_at_home(link, geometry: PlatformGeometry, cfg: DriverConfig, stop, lo
                                f"(state {p.STATES[link.latest.state]})")
 
 
-def _return_home(link, streamer, geometry, cfg, log, rate, code: int, reason: str):
+def _return_home(link, streamer, geometry: PlatformGeometry, cfg, log, rate, code: int, reason: str):
     """(exit code, reason, Outcome) after taking the platform home: a lost link, or a platform
     that moved and did not end at home cleanly, is said in the reason."""
     try:

@@ -15,10 +15,15 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+from numpy.typing import ArrayLike
 
 from tiltmpc.platform.jerk import move_legs
 
 from . import protocol as p
+from typing import TYPE_CHECKING
+
+if TYPE_CHECKING:   # annotations only (no import at run time, no cycle)
+    from tiltmpc.model.geometry import PlatformGeometry
 
 AT_HOME = 1e-3          # [m] largest leg distance from home that counts as "home"
 MAX_ATTEMPTS = 3        # per recovery command
@@ -38,7 +43,7 @@ class Outcome:
             and self.home_distance_m <= AT_HOME
 
 
-def plan_move(start, target, rate_hz: float, geometry, cfg, start_v=None):
+def plan_move(start, target: ArrayLike, rate_hz: float, geometry: PlatformGeometry, cfg, start_v=None):
     """(targets (n, 6), velocities (n, 6)) of a jerk-limited leg move at the controller rate."""
     _, L, _ = move_legs(np.asarray(start, float), np.zeros(6) if start_v is None else start_v,
                         np.asarray(target, float), cfg.move_speed, cfg.move_accel, cfg.move_jerk,
@@ -52,11 +57,11 @@ def _names(faults: int) -> list[str]:
     return [n for i, n in enumerate(p.FAULT_NAMES) if faults >> i & 1]
 
 
-def _distance(m, home) -> float:
+def _distance(m, home: ArrayLike) -> float:
     return float(np.max(np.abs(np.asarray(m.positions) - home)))
 
 
-def _stream_home(link, streamer, geometry, cfg, rate, home) -> str | None:
+def _stream_home(link, streamer, geometry: PlatformGeometry, cfg, rate, home: ArrayLike) -> str | None:
     """Return home from RUNNING; the reason it stopped early, else None."""
     t_start, n_replies = link.clock.now(), len(link.replies)
 
@@ -77,7 +82,7 @@ def _stream_home(link, streamer, geometry, cfg, rate, home) -> str | None:
     return why
 
 
-def _step(link, cfg, home, log) -> tuple[str, bool, str | None]:
+def _step(link, cfg, home: ArrayLike, log) -> tuple[str, bool, str | None]:
     """One recovery action from the current (fresh) state: (what was done, go on, action text)."""
     m = link.latest
     st, d = m.state, _distance(m, home)
@@ -102,7 +107,7 @@ def _step(link, cfg, home, log) -> tuple[str, bool, str | None]:
     return (p.COMMANDS[cmd] if cmd is not None else f"waited in {p.STATES[st]}"), True, action
 
 
-def go_home(link, streamer, geometry, cfg, log, rate: float, moved: bool) -> Outcome:
+def go_home(link, streamer, geometry: PlatformGeometry, cfg, log, rate: float, moved: bool) -> Outcome:
     """Bring the platform home after a run (see the module docstring); ``moved``: the host had
     sent HOME or ENABLE (a controller found in FAULT at connection is left for the operator)."""
     home = np.full(6, geometry.home_length)
@@ -129,7 +134,7 @@ def go_home(link, streamer, geometry, cfg, log, rate: float, moved: bool) -> Out
     return _outcome(link, home, fresh=False, note="link lost", actions=actions)
 
 
-def _outcome(link, home, fresh: bool, note: str | None, actions=()) -> Outcome:
+def _outcome(link, home: ArrayLike, fresh: bool, note: str | None, actions=()) -> Outcome:
     m = link.latest
     if m is None:
         return Outcome(None, None, False, f"final state unknown ({note})")

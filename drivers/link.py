@@ -19,7 +19,7 @@ from .transport import TransportError
 class RunLog:
     """JSON-lines log: one object per line, flushed as written (a crash keeps all lines)."""
 
-    def __init__(self, path, meta: dict, clock=None):
+    def __init__(self, path: str | Path, meta: dict, clock=None):
         self.path = Path(path)
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self.f = self.path.open("w")

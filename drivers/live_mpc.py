@@ -36,6 +36,7 @@ import time
 from dataclasses import dataclass, replace
 
 import numpy as np
+from numpy.typing import ArrayLike
 
 from tiltmpc.model.cue import TiltTrajectory
 from tiltmpc.errors import ProblemError, TiltMpcError, WorkspaceError
@@ -43,6 +44,11 @@ from tiltmpc.methods.mpc import piecewise_jerk, preview_window, step_stats
 from tiltmpc.methods.mpc_qp import MpcConfig, config_from_problem, parse_preview
 from tiltmpc.methods.osqp_mpc import FALLBACK, SOLVED, build_mpc
 from tiltmpc.platform.setpoints import Setpoints, check_setpoints, tilt_period_setpoints
+from typing import TYPE_CHECKING
+
+if TYPE_CHECKING:   # annotations only (no import at run time, no cycle)
+    from tiltmpc.model.geometry import PlatformGeometry
+    from tiltmpc.problem import Problem
 
 @dataclass(frozen=True)
 class LiveMpcConfig:
@@ -64,7 +70,7 @@ class SignalFeed:
     ``known_until`` is the latest time ever handed out (tests check it against the clock).
     """
 
-    def __init__(self, t, a, preview_s: float):
+    def __init__(self, t: ArrayLike, a: ArrayLike, preview_s: float):
         self.t, self.a = np.asarray(t, float), np.asarray(a, float)
         if self.t.ndim != 1 or self.t.shape != self.a.shape or self.t.size < 2:
             raise ProblemError(f"live signal needs matching 1-D t and a of >= 2 samples; got {self.t.shape}, "
@@ -89,7 +95,7 @@ class SignalFeed:
 class LiveMpc:
     """The per-tick trajectory source for ``drivers.driver.drive(..., live=...)``."""
 
-    def __init__(self, controller, feed: SignalFeed, geometry, axis: str, n: int, t0: float = 0.0,
+    def __init__(self, controller, feed: SignalFeed, geometry: PlatformGeometry, axis: str, n: int, t0: float = 0.0,
                  config: LiveMpcConfig = LiveMpcConfig()):
         if not (isinstance(n, int) and n >= 1):
             raise ProblemError(f"live MPC needs n >= 1 ticks; got {n!r}")
@@ -220,7 +226,7 @@ class LiveMpc:
                          np.array(self.velocities).reshape(k, 6), self.rate_hz, self.g.name,
                          self.g.leg_min, self.g.leg_max)
 
-    def trajectory(self, t_grid, r: float) -> TiltTrajectory:
+    def trajectory(self, t_grid: ArrayLike, r: float) -> TiltTrajectory:
         """The commanded tilt on ``t_grid``: tick i applies jerk u_i from its start state (a hold
         restarts from rest); after the last tick the state coasts with zero jerk
         (:func:`tiltmpc.methods.mpc.piecewise_jerk`)."""
@@ -247,7 +253,7 @@ class LiveMpc:
                 **(self.feed.stats() if hasattr(self.feed, "stats") else {})}
 
 
-def build_live(problem, preview=None, config: LiveMpcConfig = LiveMpcConfig(), mpc_config: MpcConfig | None = None,
+def build_live(problem: Problem, preview=None, config: LiveMpcConfig = LiveMpcConfig(), mpc_config: MpcConfig | None = None,
                feed=None, max_s: float | None = None):
     """A :class:`LiveMpc` for ``problem`` at its controller rate (settings.controller_rate_hz).
 

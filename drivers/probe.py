@@ -15,12 +15,18 @@ import threading
 from dataclasses import dataclass
 
 import numpy as np
+from numpy.typing import ArrayLike
+from pathlib import Path
 
 from tiltmpc.errors import TiltMpcError
 
 from . import protocol as p
 from .clock import RealClock
 from .link import RunLog, _Link
+from typing import TYPE_CHECKING
+
+if TYPE_CHECKING:   # annotations only (no import at run time, no cycle)
+    from tiltmpc.model.geometry import PlatformGeometry
 
 
 @dataclass(frozen=True)
@@ -56,7 +62,7 @@ class _Recorder:
         self.rows.append((ts, m))
 
 
-def _trial(link: _Link, rec: _Recorder, clock, home, k: int, valid: float, speed: float, T: float, ramp: int,
+def _trial(link: _Link, rec: _Recorder, clock, home: ArrayLike, k: int, valid: float, speed: float, T: float, ramp: int,
            last_period) -> WatchdogTrial | None:
     """One trial (module docstring); None if the host was late (spoiled)."""
     if link.latest.state == p.FAULT:
@@ -96,8 +102,8 @@ def _trial(link: _Link, rec: _Recorder, clock, home, k: int, valid: float, speed
     return WatchdogTrial(valid, P, speed, fault[0] - t_last_c, stop[0] - t_last_c)
 
 
-def watchdog_trials(transport, geometry, n: int, valid: float = 0.125, speed: float = 0.1, rate: float = 20.0,
-                    ramp: int = 4, last_period: float | None = None, log_path="/dev/null"):
+def watchdog_trials(transport, geometry: PlatformGeometry, n: int, valid: float = 0.125, speed: float = 0.1, rate: float = 20.0,
+                    ramp: int = 4, last_period: float | None = None, log_path: str | Path = "/dev/null"):
     """``n`` trials on the controller behind ``transport``; see the module docstring.  The last
     setpoint covers ``last_period`` [s] (default one period): a period as long as the validity
     keeps the legs moving at ``speed`` when the watchdog trips (the worst case for the stop).

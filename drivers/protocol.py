@@ -23,6 +23,7 @@ import struct
 from dataclasses import dataclass, field
 
 import numpy as np
+from numpy.typing import ArrayLike
 
 from tiltmpc.errors import TiltMpcError
 
@@ -165,7 +166,7 @@ _TYPE_OF = {Setpoint: SETPOINT, Command: COMMAND, Heartbeat: HEARTBEAT, Telemetr
             Ack: ACK, Nak: NAK}
 
 
-def _ints(values, scale: float, name: str, lo: int = -_I32 - 1, hi: int = _I32) -> list[int]:
+def _ints(values: ArrayLike, scale: float, name: str, lo: int = -_I32 - 1, hi: int = _I32) -> list[int]:
     v = np.asarray(values, float).reshape(-1)
     if v.size not in (3, 6) or not np.all(np.isfinite(v)):
         raise ProtocolError(f"{name} must be finite numbers, got {values!r}", "length")

@@ -35,7 +35,7 @@ class Track:
     a_long: np.ndarray
 
 
-def load_track(path, rate_hz: float = 100.0, column: str | None = None, unit: str = "m/s2",
+def load_track(path: str | Path, rate_hz: float = 100.0, column: str | None = None, unit: str = "m/s2",
                time_column: str | None = None) -> Track:
     """A problem TOML (its signal: roll -> a_lat, pitch -> a_long) or a CSV column, at ``rate_hz``."""
     from tiltmpc.problem import load_problem
@@ -107,7 +107,7 @@ def send(url: str, track: Track, realtime: bool = False, speed: float = 20.0, he
     return {"packets": sent, "wall_time_s": time.monotonic() - t_start, "kind": kind}
 
 
-def replay_command(source, to: str, rate_hz: float = 100.0, realtime: bool = False, column=None,
+def replay_command(source: str, to: str, rate_hz: float = 100.0, realtime: bool = False, column=None,
                    unit: str = "m/s2", time_column=None, speed_kmh: float = 72.0, header: bool = False,
                    ident: int | None = None) -> int:
     """CLI body of ``tiltmpc replay``."""

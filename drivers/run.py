@@ -23,6 +23,7 @@ from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
+from numpy.typing import ArrayLike
 
 from tiltmpc.metrics.cue_error import error_metrics
 from tiltmpc.errors import ProblemError, WorkspaceError
@@ -71,7 +72,7 @@ def fit_problem(problem: Problem, cue_model: str = "physical") -> Problem:
     return problem
 
 
-def measured_cue(log_path, traj_start: float, t0_traj: float, t_grid, axis: str = "roll") -> np.ndarray:
+def measured_cue(log_path: str | Path, traj_start: float, t0_traj: float, t_grid: ArrayLike, axis: str = "roll") -> np.ndarray:
     """Head specific force along the cue axis from the run log, on the trajectory's grid.
 
     Controller timestamps (unwrapped 32-bit microseconds) are mapped to host time by the
@@ -111,7 +112,7 @@ def start_virtual(seed: int = 0, platform: str | None = None, timeout: float = 1
     return proc, line
 
 
-def execute(problem: Problem, out_dir, port: str | None = None, virtual: bool = False,
+def execute(problem: Problem, out_dir: str | Path, port: str | None = None, virtual: bool = False,
             cue_model: str = "physical", method: str | None = None, seed: int = 0,
             cfg: DriverConfig = DriverConfig(), on_started=None, preview=None, live_config=None,
             input_url: str | None = None, input_config=None, status: bool = False,
@@ -166,7 +167,7 @@ def execute(problem: Problem, out_dir, port: str | None = None, virtual: bool = 
     return RunResult(problem.name, cue_model, fit, sp, res, problem.signal.t, problem.signal.a, a_meas, summary)
 
 
-def _plan(problem, cue_model, method, preview, input_url, input_config, live_config):
+def _plan(problem: Problem, cue_model: str, method: str, preview, input_url, input_config, live_config):
     """(the problem as fitted, the fit and its setpoints — None for the live MPC —, the live MPC,
     the live input's feed and receiver) of a run."""
     live = feed = receiver = None
@@ -185,7 +186,7 @@ def _plan(problem, cue_model, method, preview, input_url, input_config, live_con
     return problem, fit, sp, None, None, None
 
 
-def _start_controller(problem, out: Path, port, virtual: bool, firmware, seed: int, noise_free: bool):
+def _start_controller(problem: Problem, out: Path, port, virtual: bool, firmware, seed: int, noise_free: bool):
     """(controller process or None, serial device): the virtual platform or the firmware started
     on a pty, or the given port of a real controller."""
     if virtual:
@@ -197,7 +198,7 @@ def _start_controller(problem, out: Path, port, virtual: bool, firmware, seed: i
     return None, port
 
 
-def _stream(port, proc, sp, problem, out: Path, cfg, meta: dict, live, on_started, status_line) -> DriveResult:
+def _stream(port, proc, sp, problem: Problem, out: Path, cfg, meta: dict, live, on_started, status_line) -> DriveResult:
     """Drive the run on ``port`` (Ctrl-C and SIGTERM stop it safely: the driver takes the platform
     home), with the live status line ``status_line()`` when given, then stop the controller process."""
     stop = threading.Event()
@@ -225,7 +226,7 @@ def _stream(port, proc, sp, problem, out: Path, cfg, meta: dict, live, on_starte
             proc.wait(5)
 
 
-def _summary(problem, cue_model, fit, sp, res, live, feed, input_url, out: Path, where: str):
+def _summary(problem: Problem, cue_model: str, fit, sp, res, live, feed, input_url, out: Path, where: str):
     """(run_summary.json's dict, the measured cue on the signal's grid [m/s^2]); writes run_plot.png
     when the run completed."""
     t = problem.signal.t
@@ -260,7 +261,7 @@ def _summary(problem, cue_model, fit, sp, res, live, feed, input_url, out: Path,
     return summary, a_meas
 
 
-def _live_input(problem, cue_model, method, preview, url, input_config, live_config):
+def _live_input(problem: Problem, cue_model: str, method: str, preview, url, input_config, live_config):
     """(live MPC, feed, receiver) of a run fed by live input on ``url``."""
     from .live_input import LiveInputConfig, open_input
     from .live_mpc import LiveMpcConfig, build_live
@@ -352,8 +353,8 @@ def table(summary: dict) -> str:
     return "\n".join(lines)
 
 
-def run_command(problem_path, out_dir, port=None, virtual=False, yes=False, cue_model="physical",
-                method=None, seed=0, confirm=input, preview=None, input_url=None, stale_s=0.2,
+def run_command(problem_path, out_dir: str | Path, port=None, virtual=False, yes=False, cue_model: str = "physical",
+                method: str | None = None, seed=0, confirm=input, preview=None, input_url=None, stale_s=0.2,
                 end_after_s=3.0, duration=None, quiet=False, noise_free=False, firmware=None,
                 realtime=False) -> int:
     """CLI body of ``tiltmpc run``: returns the exit code (``realtime``: SCHED_FIFO, drivers.realtime)."""

@@ -16,8 +16,13 @@ import math
 import sys
 
 import numpy as np
+from numpy.typing import ArrayLike
 
 from . import protocol as p
+from typing import TYPE_CHECKING
+
+if TYPE_CHECKING:   # annotations only (no import at run time, no cycle)
+    from tiltmpc.model.geometry import PlatformGeometry
 
 HZ = 5.0
 LATE = 0.005        # [s] a setpoint this late after its deadline counts as late
@@ -25,7 +30,7 @@ MG = 9.80665e-3     # [m/s^2] per mg
 
 
 class StatusLine:
-    def __init__(self, t, a_ref, axis: str, geometry, duration: float, tilt_at, stream=None,
+    def __init__(self, t: ArrayLike, a_ref: ArrayLike, axis: str, geometry: PlatformGeometry, duration: float, tilt_at, stream=None,
                  enabled: bool | None = None):
         self.stream = stream or sys.stdout
         self.enabled = self.stream.isatty() if enabled is None else enabled

@@ -333,7 +333,7 @@ def _print_skipped(rows) -> None:
         print(f"  skipped: {p} ({', '.join(ms)}): {why}")
 
 
-def _print_totals(comp, out) -> None:
+def _print_totals(comp, out: str | Path) -> None:
     for m, t in comp.totals.items():
         r, x = t["rms"], t["max"]
         print(f"{m} vs baseline: RMS better on {r['wins']}/{r['compared']} problems (worse on {len(r['losses'])}), "

@@ -405,7 +405,7 @@ _TOP_KEYS = {"name", "description", "provenance", "axis", "method", "platform", 
              "settings", "reference"}
 
 
-def load_problem(path) -> Problem:
+def load_problem(path: str | Path) -> Problem:
     p = Path(path)
     if not p.is_file():
         raise ProblemError(f"problem file {str(p)!r} does not exist" if not p.exists()

@@ -33,11 +33,11 @@ LOOKS_LIKE_G_BELOW = 1.5
 LOOKS_LIKE_MS2_ABOVE = 2.5
 
 
-def _key(unit) -> str:
+def _key(unit: str) -> str:
     return "".join(str(unit).split()).lower()
 
 
-def accel_unit(unit) -> str:
+def accel_unit(unit: str) -> str:
     """The canonical name (``g``, ``mg``, ``m/s2``) of an acceleration unit spelling."""
     canon = _ACCEL_ALIASES.get(_key(unit))
     if canon is None:
@@ -46,12 +46,12 @@ def accel_unit(unit) -> str:
     return canon
 
 
-def accel_factor(unit) -> float:
+def accel_factor(unit: str) -> float:
     """Factor from ``unit`` to m/s^2 (``accel_factor('G') == 9.80665``)."""
     return ACCEL_UNITS[accel_unit(unit)]
 
 
-def time_unit(unit) -> str:
+def time_unit(unit: str) -> str:
     """The canonical name (``s``, ``ms``, ``us``, ``ns``) of a time unit spelling."""
     canon = _TIME_ALIASES.get(_key(unit))
     if canon is None:
@@ -59,7 +59,7 @@ def time_unit(unit) -> str:
     return canon
 
 
-def time_factor(unit) -> float:
+def time_factor(unit: str) -> float:
     """Factor from ``unit`` to seconds."""
     return TIME_UNITS[time_unit(unit)]
 

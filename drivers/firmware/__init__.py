@@ -13,6 +13,10 @@ import time
 from pathlib import Path
 
 from tiltmpc.errors import TiltMpcError
+from typing import TYPE_CHECKING
+
+if TYPE_CHECKING:   # annotations only (no import at run time, no cycle)
+    from tiltmpc.model.geometry import PlatformGeometry
 
 HERE = Path(__file__).resolve().parent
 BUILD = HERE / "build"
@@ -53,7 +57,7 @@ def build(kind: str) -> Path:
     return BINARY[kind]
 
 
-def geometry_args(geometry) -> list[str]:
+def geometry_args(geometry: PlatformGeometry) -> list[str]:
     """The plant's geometry on the command line of both builds (SI, angles in degrees)."""
     g = geometry
     vals = {"--base-radius": g.base_radius, "--top-radius": g.top_radius,
@@ -63,7 +67,7 @@ def geometry_args(geometry) -> list[str]:
     return [x for k, v in vals.items() for x in (k, repr(float(v)))]
 
 
-def start(kind: str, seed: int = 0, geometry=None, extra: list[str] | None = None, timeout: float = 10.0):
+def start(kind: str, seed: int = 0, geometry: PlatformGeometry | None = None, extra: list[str] | None = None, timeout: float = 10.0):
     """Build if needed and start the firmware on a pty; returns (process, device path)."""
     from tiltmpc.model.geometry import load_platform
     prog = build(kind)

@@ -167,7 +167,7 @@ def _median(xs) -> float:
     return xs[n // 2] if n % 2 else 0.5 * (xs[n // 2 - 1] + xs[n // 2])
 
 
-def write_comparison(out_dir, plot: bool = True) -> Comparison:
+def write_comparison(out_dir: str | Path, plot: bool = True) -> Comparison:
     """``out_dir/comparison.md`` (and ``comparison.png``) from ``out_dir/results.csv``."""
     from tiltmpc.batch.compare_report import comparison_markdown, plot_comparison
 

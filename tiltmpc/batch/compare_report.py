@@ -10,6 +10,7 @@ import math
 
 from tiltmpc.batch.results import to_float
 from tiltmpc.metrics.cue_error import VIOLATION_TOL
+from pathlib import Path
 
 NOT_SOLVED = ("error", "skipped")
 
@@ -256,7 +257,7 @@ def comparison_figure(comp):
     return fig
 
 
-def plot_comparison(comp, path) -> None:
+def plot_comparison(comp, path: str | Path) -> None:
     from tiltmpc.io.plots import pyplot, save_figure
 
     fig = comparison_figure(comp)

@@ -51,7 +51,7 @@ def cut_text(msg: str, n: int = 500) -> str:
     return msg[:n - 1].rsplit(" ", 1)[0] + " …"
 
 
-def read_results(out_dir) -> list[dict]:
+def read_results(out_dir: str | Path) -> list[dict]:
     p = Path(out_dir) / "results.csv"
     if not p.is_file():
         return []
@@ -112,7 +112,7 @@ def _fmt(v) -> str:
     return "" if v is None else str(v)
 
 
-def write_results(out_dir, rows) -> None:
+def write_results(out_dir: str | Path, rows) -> None:
     """``results.csv`` replaced atomically (a reader never sees it empty or truncated)."""
     buf = io.StringIO(newline="")
     w = csv.DictWriter(buf, RESULT_COLUMNS, extrasaction="ignore")

@@ -227,7 +227,7 @@ def _slug(name: str) -> str:
     return "".join(c if c.isalnum() or c in "-_." else "_" for c in name) or "problem"
 
 
-def plan(paths, methods, out_dir, plot: bool = True) -> list[Task]:
+def plan(paths, methods, out_dir: str | Path, plot: bool = True) -> list[Task]:
     for m in methods:
         if m not in METHODS:
             raise ProblemError(f"method {m!r} is not one of {METHODS}")
@@ -260,7 +260,7 @@ def _reusable(task: Task) -> dict | None:
     return row
 
 
-def run_batch(paths, methods=("baseline", "nlp", "freeform"), out_dir="batch_out", jobs: int = 1,
+def run_batch(paths, methods=("baseline", "nlp", "freeform"), out_dir: str | Path = "batch_out", jobs: int = 1,
               dask: str | None = None, force: bool = False, plot: bool = True,
               progress: bool = True) -> BatchResult:
     """Solve every problem under ``paths`` with every method; record results.csv as each result

@@ -30,6 +30,12 @@ from tiltmpc.methods.dispatch import evaluate_segments
 from tiltmpc.model.pose import PoseTrajectory
 from tiltmpc.platform.execution import execute, summary_keys, write_executed_csv
 from tiltmpc.platform.setpoints import setpoints_summary, write_setpoints_csv
+from typing import TYPE_CHECKING
+
+if TYPE_CHECKING:   # annotations only (no import at run time, no cycle)
+    from tiltmpc.methods.result import FitResult
+    from tiltmpc.model.cue import TiltTrajectory
+    from tiltmpc.problem import Problem
 
 TRAJECTORY_HEADER = ["t", "a_ref", "theta", "omega", "alpha", "a_cue",
                      "pitch", "pitch_rate", "pitch_accel", "surge", "sway", "a_ref_long", "a_cue_long"]
@@ -51,14 +57,14 @@ def _jsonable(x):
     return x
 
 
-def _max_translation(traj) -> float:
+def _max_translation(traj: TiltTrajectory) -> float:
     """Largest plate-centre offset from home [m] (0 for a pure tilt)."""
     if not isinstance(traj, PoseTrajectory):
         return 0.0
     return float(np.max(np.hypot(traj.surge, traj.sway)))
 
 
-def summary_dict(result, problem) -> dict:
+def summary_dict(result: FitResult, problem: Problem) -> dict:
     m = result.metrics
     d = {
         "problem": problem.name,
@@ -99,7 +105,7 @@ def summary_dict(result, problem) -> dict:
     return _jsonable(d)
 
 
-def trajectory_columns(result, a_ref_long=None) -> list:
+def trajectory_columns(result: FitResult, a_ref_long=None) -> list:
     """The columns of trajectory.csv (:data:`TRAJECTORY_HEADER`).  ``theta, omega, alpha`` are the
     roll of a pose, or the one tilt axis (as in the thesis problems); ``a_cue`` the lateral cue (the
     sway's contribution included), or the one axis' cue.  ``pitch`` is the pose's pitch
@@ -121,7 +127,7 @@ def trajectory_columns(result, a_ref_long=None) -> list:
     return [tr.t, result.a_ref, tr.theta, tr.omega, tr.alpha, tr.a_cue, *pose[:5], ref_long, pose[5]]
 
 
-def write_trajectory_csv(path, result, a_ref_long=None) -> None:
+def write_trajectory_csv(path: str | Path, result: FitResult, a_ref_long=None) -> None:
     cols = trajectory_columns(result, a_ref_long)
     with atomic_path(path) as tmp, tmp.open("w", newline="") as fh:
         w = csv.writer(fh)
@@ -130,7 +136,7 @@ def write_trajectory_csv(path, result, a_ref_long=None) -> None:
             w.writerow([f"{v:.10g}" for v in row])
 
 
-def write_solution(result, problem, out_dir, plot: bool = True, manifest: bool = True) -> dict:
+def write_solution(result: FitResult, problem: Problem, out_dir: str | Path, plot: bool = True, manifest: bool = True) -> dict:
     """Write trajectory.csv, setpoints.csv, plot.png and summary.json into ``out_dir``, each
     atomically, then (``manifest``) ``manifest.json`` last; return the summary.
 
@@ -153,12 +159,12 @@ def write_solution(result, problem, out_dir, plot: bool = True, manifest: bool =
     return summary
 
 
-def solution_files(out_dir) -> list[str]:
+def solution_files(out_dir: str | Path) -> list[str]:
     """The contract files present in a solution folder (after :func:`write_solution`)."""
     return [n for n in SOLUTION_FILES if (Path(out_dir) / n).is_file()]
 
 
-def write_setpoints_for(result, problem, out_dir) -> dict:
+def write_setpoints_for(result: FitResult, problem: Problem, out_dir: str | Path) -> dict:
     """Write ``setpoints.csv`` and ``executed.csv`` of the result's execution stage (computed here if
     the result has none) and return the summary keys ``platform``, ``leg_min_m``, ``leg_max_m``,
     ``setpoints_rate_hz`` and the executed figures (:func:`tiltmpc.platform.execution.summary_keys`); if the

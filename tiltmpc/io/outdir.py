@@ -30,7 +30,7 @@ MANIFEST = "manifest.json"
 LOCK_NAME = ".tiltmpc.lock"
 
 
-def check_out_dir(path, what: str = "--out", create: bool = True) -> Path:
+def check_out_dir(path: str | Path, what: str = "--out", create: bool = True) -> Path:
     """Refuse (:class:`OutputError`) an output folder that is a file or cannot be written.
 
     An existing folder is proved writable by a probe file; a missing one by its nearest
@@ -78,7 +78,7 @@ def _mkstemp(target: Path) -> tuple[int, Path]:
 
 
 @contextlib.contextmanager
-def atomic_path(path):
+def atomic_path(path: str | Path):
     """Yield a temporary path beside ``path``; on success it replaces ``path``, else it is removed."""
     target = Path(path)
     fd, tmp = _mkstemp(target)
@@ -92,13 +92,13 @@ def atomic_path(path):
         raise
 
 
-def write_text(path, text: str) -> None:
+def write_text(path: str | Path, text: str) -> None:
     """Atomically replace ``path`` with ``text`` (UTF-8)."""
     with atomic_path(path) as tmp:
         tmp.write_text(text, encoding="utf-8")
 
 
-def remove_stale_temporaries(folder) -> None:
+def remove_stale_temporaries(folder: str | Path) -> None:
     """Temporary files an interrupted writer left in ``folder``."""
     for f in Path(folder).glob(".*.tmp"):
         with contextlib.suppress(OSError):
@@ -108,7 +108,7 @@ def remove_stale_temporaries(folder) -> None:
 # ------------------------------------------------------------------------------------------
 # completion manifest
 # ------------------------------------------------------------------------------------------
-def file_digest(path) -> dict:
+def file_digest(path: str | Path) -> dict:
     h = hashlib.sha256()
     n = 0
     with Path(path).open("rb") as fh:
@@ -118,7 +118,7 @@ def file_digest(path) -> dict:
     return {"bytes": n, "sha256": h.hexdigest()}
 
 
-def write_manifest(folder, files, **extra) -> dict:
+def write_manifest(folder: str | Path, files, **extra) -> dict:
     """Write ``folder/manifest.json`` last: digests of ``files`` (names in ``folder``) + ``extra``."""
     folder = Path(folder)
     m = {"files": {name: file_digest(folder / name) for name in sorted(files)}, **extra}
@@ -131,7 +131,7 @@ def _plain(x):
     return x.item() if hasattr(x, "item") else str(x)
 
 
-def verify_manifest(folder) -> dict | None:
+def verify_manifest(folder: str | Path) -> dict | None:
     """The manifest of ``folder`` if it parses and every file it lists is intact, else None."""
     folder = Path(folder)
     try:
@@ -145,7 +145,7 @@ def verify_manifest(folder) -> dict | None:
     return m
 
 
-def drop_manifest(folder) -> None:
+def drop_manifest(folder: str | Path) -> None:
     """Declare ``folder`` incomplete (before its files are rewritten)."""
     with contextlib.suppress(FileNotFoundError):
         (Path(folder) / MANIFEST).unlink()
@@ -157,7 +157,7 @@ def drop_manifest(folder) -> None:
 class FolderLock:
     """Exclusive lock of an output folder held for a ``with`` block (non-blocking: refuses)."""
 
-    def __init__(self, folder, what: str = "tiltmpc batch"):
+    def __init__(self, folder: str | Path, what: str = "tiltmpc batch"):
         self.path = Path(folder) / LOCK_NAME
         self.what = what
         self.fd: int | None = None

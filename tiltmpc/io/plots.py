@@ -7,11 +7,18 @@ from __future__ import annotations
 import math
 
 import numpy as np
+from numpy.typing import ArrayLike
+from pathlib import Path
 
 from tiltmpc.io.outdir import atomic_path
 from tiltmpc.metrics.vestibular import ROTATION_THRESHOLD
 from tiltmpc.signals.signal import lowpass
 from tiltmpc.units import G
+from typing import TYPE_CHECKING
+
+if TYPE_CHECKING:   # annotations only (no import at run time, no cycle)
+    from tiltmpc.methods.result import FitResult
+    from tiltmpc.problem import Problem
 
 
 def pyplot():
@@ -22,13 +29,13 @@ def pyplot():
     return plt
 
 
-def save_figure(fig, path, dpi: int = 110) -> None:
+def save_figure(fig, path: str | Path, dpi: int = 110) -> None:
     """PNG written atomically (temporary file + rename)."""
     with atomic_path(path) as tmp:
         fig.savefig(tmp, dpi=dpi, format="png", bbox_inches="tight")
 
 
-def solution_figure(result, problem):
+def solution_figure(result: FitResult, problem: Problem):
     """Reference vs cue [g], cue error [mg], tilt [deg] and tilt rate [deg/s] with every limit
     line labelled: tilt cap and stroke-limited tilt, rate cap, and the 3 deg/s perception
     threshold of tilt rate (Groen & Bles 2004, thesis sec. I.3)."""
@@ -87,14 +94,14 @@ def _limit_lines(ax, value: float, color, ls, label: str) -> None:
     ax.axhline(-value, color=color, ls=ls, lw=0.9)
 
 
-def plot_solution(result, problem, path) -> None:
+def plot_solution(result: FitResult, problem: Problem, path: str | Path) -> None:
     plt = pyplot()
     fig = solution_figure(result, problem)
     save_figure(fig, path)
     plt.close(fig)
 
 
-def plot_reachable_tilt(directions, tilts, path, title: str = "reachable tilt") -> None:
+def plot_reachable_tilt(directions: ArrayLike, tilts: ArrayLike, path: str | Path, title: str = "reachable tilt") -> None:
     """Polar plot of the largest tilt [rad] about each horizontal axis direction [rad from +x]."""
     plt = pyplot()
     d = np.append(np.asarray(directions, float), directions[0])
@@ -110,7 +117,7 @@ def plot_reachable_tilt(directions, tilts, path, title: str = "reachable tilt") 
     plt.close(fig)
 
 
-def plot_run(t, a_ref, a_measured, dt, path, title: str = "live run") -> None:
+def plot_run(t: ArrayLike, a_ref: ArrayLike, a_measured: ArrayLike, dt: float, path: str | Path, title: str = "live run") -> None:
     """Reference vs measured head acceleration of a live run (raw and 1 Hz low-passed), in g."""
     plt = pyplot()
     a_ref, a_m = np.asarray(a_ref, float) / G, np.asarray(a_measured, float) / G

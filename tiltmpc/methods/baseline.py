@@ -16,6 +16,7 @@ import math
 import time
 
 import numpy as np
+from numpy.typing import ArrayLike
 
 from tiltmpc.model.cue import G, cue
 from tiltmpc.methods.result import BaselineDetails, finish
@@ -82,7 +83,7 @@ def segment_spans(problem: Problem, n_segments: int | None = None,
     return runs
 
 
-def _local_profile(t0, T, t_acc, t_dec, omega, w_start, theta_start, t_stop):
+def _local_profile(t0: float, T, t_acc, t_dec, omega: ArrayLike, w_start, theta_start, t_stop):
     """Knots of one segment starting at rate ``w_start``, then at rest until ``t_stop``.
 
     A segment with ``t_dec = 0`` ends at full rate: the next segment starts from there if it

@@ -23,6 +23,7 @@ from dataclasses import dataclass
 
 import casadi as ca
 import numpy as np
+from numpy.typing import ArrayLike
 
 from tiltmpc.model.cue import G
 from tiltmpc.metrics.cue_error import metrics
@@ -46,7 +47,7 @@ def _rot_rpy(roll, pitch, yaw):
     return Rz @ Ry @ Rx
 
 
-def casadi_leg_lengths_pose(geometry: PlatformGeometry, translation, rpy):
+def casadi_leg_lengths_pose(geometry: PlatformGeometry, translation: ArrayLike, rpy):
     """Six leg lengths of a pose (translation, roll-pitch-yaw with R = Rz Ry Rx) as casadi expressions."""
     R = _rot_rpy(rpy[0], rpy[1], rpy[2])
     t = ca.vertcat(translation[0], translation[1], translation[2])
@@ -57,7 +58,7 @@ def casadi_leg_lengths_pose(geometry: PlatformGeometry, translation, rpy):
     return ca.vertcat(*out)
 
 
-def casadi_leg_lengths(geometry: PlatformGeometry, theta, axis: str = "roll"):
+def casadi_leg_lengths(geometry: PlatformGeometry, theta: ArrayLike, axis: str = "roll"):
     """Leg lengths of a pure tilt about the platform centre at home height (see geometry.tilt_rotation)."""
     rpy = (theta, 0, 0) if axis == "roll" else (0, -theta, 0)
     return casadi_leg_lengths_pose(geometry, geometry.home_translation, rpy)
@@ -253,7 +254,7 @@ class FreeForm:
     build_time_s: float
     ipopt_status: str = ""
 
-    def on_grid(self, tq) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    def on_grid(self, tq: ArrayLike) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(theta, omega, alpha) at times ``tq`` inside the grid: the exact triple integrator."""
         tq = np.asarray(tq, float)
         k = np.clip(np.searchsorted(self.t, tq, side="right") - 1, 0, self.t.size - 2)
@@ -330,7 +331,7 @@ def build_pose_nlp(problem: Problem, coords: tuple[str, ...]):
     # the rate between samples is quadratic; capping its middle Bernstein point caps the interval
     mid_rate = ca.vertcat(*[V[i, :-1] + A[i, :-1] * h / 2 for i, c in enumerate(coords) if c in TILTS])
 
-    def coord(name, k):
+    def coord(name: str, k):
         return (Q, V, A)[k][coords.index(name), :] if name in coords else 0.0
 
     roll, pitch = coord("roll", 0), coord("pitch", 0)

@@ -27,11 +27,16 @@ import time
 from dataclasses import dataclass
 
 import numpy as np
+from numpy.typing import ArrayLike
 from scipy import signal as sps
 
 from tiltmpc.model.cue import G, TiltTrajectory
 from tiltmpc.errors import ProblemError
 from tiltmpc.methods.result import ClassicDetails, finish
+from typing import TYPE_CHECKING
+
+if TYPE_CHECKING:   # annotations only (no import at run time, no cycle)
+    from tiltmpc.problem import Problem
 
 ZETA = 1.0
 #: natural frequencies swept by :func:`fit_classic` [rad/s] (0.3 rad/s ~ 20 s lag ... 30 rad/s ~ none)
@@ -59,7 +64,7 @@ class ClassicChannel:
                                "contain 0 rad")
 
 
-def lowpass2(a, dt: float, omega_n, zeta: float = ZETA) -> np.ndarray:
+def lowpass2(a: ArrayLike, dt: float, omega_n, zeta: float = ZETA) -> np.ndarray:
     """H(s) = wn^2 / (s^2 + 2 zeta wn s + wn^2) of ``a`` (zero-order hold, exact), started at steady
     state on ``a[0]``; ``omega_n`` may be an array (one row of output per value)."""
     a = np.asarray(a, float)
@@ -112,7 +117,7 @@ def _braking_rate(e, w_now, a: float, dt: float):
     return np.sqrt(h * h + a * room) - h
 
 
-def channel_trajectories(t, a, channel: ClassicChannel, omega_n=None, r: float = 0.7):
+def channel_trajectories(t: ArrayLike, a: ArrayLike, channel: ClassicChannel, omega_n=None, r: float = 0.7):
     """(theta, omega, alpha_cell) of the channel on the uniform grid ``t`` for each ``omega_n``.
 
     ``alpha_cell`` is the mean over [t - dt/2, t + dt/2] (the mean of the two held values), as
@@ -127,7 +132,7 @@ def channel_trajectories(t, a, channel: ClassicChannel, omega_n=None, r: float =
     return th, om, (al + al_prev) / 2
 
 
-def channel_for(problem, omega_n: float) -> ClassicChannel:
+def channel_for(problem: Problem, omega_n: float) -> ClassicChannel:
     """The channel under a problem's caps: tilt cap and stroke as the tilt interval, rate, accel."""
     lo, hi = problem.platform.tilt_range(problem.axis)
     lim = problem.limits
@@ -135,7 +140,7 @@ def channel_for(problem, omega_n: float) -> ClassicChannel:
                           tilt_lo=max(-lim.max_tilt, lo), tilt_hi=min(lim.max_tilt, hi))
 
 
-def fit_classic(problem, sweep=OMEGA_N_SWEEP):
+def fit_classic(problem: Problem, sweep=OMEGA_N_SWEEP):
     """``solve(problem, "classic")``: the channel at the swept natural frequency of lowest RMS error."""
 
     t0 = time.perf_counter()

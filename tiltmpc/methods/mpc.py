@@ -10,15 +10,20 @@ import time
 from dataclasses import dataclass
 
 import numpy as np
+from numpy.typing import ArrayLike
 
 from tiltmpc.model.cue import TiltTrajectory
 from tiltmpc.errors import ProblemError
 from tiltmpc.methods.result import MpcDetails, Status, finish
 from tiltmpc.methods.mpc_qp import MpcConfig, config_from_problem, discrete_model
 from tiltmpc.methods.osqp_mpc import FALLBACK, SOLVED, MpcController, build_mpc
+from typing import TYPE_CHECKING
+
+if TYPE_CHECKING:   # annotations only (no import at run time, no cycle)
+    from tiltmpc.problem import Problem
 
 
-def preview_window(t, a, t_now: float, config: MpcConfig) -> np.ndarray:
+def preview_window(t: ArrayLike, a: ArrayLike, t_now: float, config: MpcConfig) -> np.ndarray:
     """Reference the controller sees at ``t_now``: a(t_now + k dt), k = 1..N [m/s^2].
 
     Values up to ``t_now + preview_s`` are the signal's; later ones are predicted by
@@ -35,7 +40,7 @@ def preview_window(t, a, t_now: float, config: MpcConfig) -> np.ndarray:
     return out
 
 
-def piecewise_jerk(t_grid, period: float, starts, jerks, r: float = 0.7, axis: str = "roll",
+def piecewise_jerk(t_grid: ArrayLike, period: float, starts, jerks: ArrayLike, r: float = 0.7, axis: str = "roll",
                    t0: float = 0.0) -> TiltTrajectory:
     """The tilt of piecewise-constant jerk on ``t_grid``, exactly: interval k starts at
     ``t0 + k period`` from the state ``starts[k]`` = (theta, omega, alpha) and holds ``jerks[k]``
@@ -51,7 +56,7 @@ def piecewise_jerk(t_grid, period: float, starts, jerks, r: float = 0.7, axis: s
     X = np.asarray(starts, float).reshape(-1, 3)
     U = np.asarray(jerks, float).reshape(-1)
 
-    def at(tq):
+    def at(tq: ArrayLike):
         s_all = np.asarray(tq, float) - t0
         k = np.clip(np.floor(s_all / period + 1e-12).astype(int), 0, U.size - 1)
         s = np.clip(s_all - k * period, 0.0, None)
@@ -68,7 +73,7 @@ def piecewise_jerk(t_grid, period: float, starts, jerks, r: float = 0.7, axis: s
     return TiltTrajectory(t=t_grid, theta=theta, omega=omega, alpha=(om_hi - om_lo) / dt, r=r, axis=axis)
 
 
-def jerk_to_trajectory(t_grid, dt_c: float, jerks, x0=(0.0, 0.0, 0.0), r: float = 0.7,
+def jerk_to_trajectory(t_grid: ArrayLike, dt_c: float, jerks: ArrayLike, x0: ArrayLike = (0.0, 0.0, 0.0), r: float = 0.7,
                        axis: str = "roll") -> TiltTrajectory:
     """Integrate piecewise-constant jerk (``jerks[k]`` on [k dt_c, (k+1) dt_c)) from ``x0`` at 0
     exactly onto ``t_grid`` (:func:`piecewise_jerk`); the grid must lie within the sequence."""
@@ -105,7 +110,7 @@ class MpcRun:
     dt: float                    # controller period [s]
 
 
-def run_mpc(problem, config: MpcConfig | None = None, controller: MpcController | None = None) -> MpcRun:
+def run_mpc(problem: Problem, config: MpcConfig | None = None, controller: MpcController | None = None) -> MpcRun:
     """Drive the controller over the whole signal (the plant is the exact model)."""
     ctrl = controller if controller is not None else build_mpc(problem, config)
     cfg = ctrl.config
@@ -129,7 +134,7 @@ def run_mpc(problem, config: MpcConfig | None = None, controller: MpcController 
                   tuple(stats), ctrl.build_time_s, cfg.dt)
 
 
-def fit_mpc(problem, config: MpcConfig | None = None):
+def fit_mpc(problem: Problem, config: MpcConfig | None = None):
     """``solve(problem, "mpc")``: closed-loop MPC, resampled onto the signal grid -> FitResult."""
 
     cfg = config if config is not None else config_from_problem(problem)

@@ -57,6 +57,11 @@ from tiltmpc.methods.predict import Predictor
 from tiltmpc.model.geometry import PlatformGeometry, leg_lengths_and_slopes, tilt_leg_terms
 from tiltmpc.problem import MPC_RATE_RANGE_HZ
 from tiltmpc.units import G
+from typing import TYPE_CHECKING
+
+if TYPE_CHECKING:   # annotations only (no import at run time, no cycle)
+    from tiltmpc.problem import Limits
+    from tiltmpc.problem import Problem
 
 DEFAULT_JERK_TIME = 0.1      # [s] default jerk cap = max_accel / DEFAULT_JERK_TIME
 
@@ -142,7 +147,7 @@ def parse_preview(value) -> float:
     return s
 
 
-def config_from_problem(problem, **overrides) -> MpcConfig:
+def config_from_problem(problem: Problem, **overrides) -> MpcConfig:
     """MpcConfig from a Problem's settings (mpc_horizon_s, mpc_rate_hz, mpc_preview, and
     jerk_weight when > 0: the free-form fit's regularisation, so both weigh jerk alike)."""
     s = problem.settings
@@ -301,7 +306,7 @@ def _scaled(tr: _Triplets, m: int, nz: int, dsc: np.ndarray):
     return sp.csc_matrix((vals_sc[order], A_ids.indices, A_ids.indptr), shape=(m, nz)), pos
 
 
-def _variable_scale(nz: int, nx: int, iu: int, N: int, limits, h: float) -> np.ndarray:
+def _variable_scale(nz: int, nx: int, iu: int, N: int, limits: Limits, h: float) -> np.ndarray:
     """ADMM converges only in normalised units: tilt and acceleration by their caps, rate and
     jerk by what one period at the acceleration cap does (max_accel h, max_accel / h), which
     balances the dynamics rows at any rate (tested: fewer OSQP iterations at 20 and 100 Hz than
@@ -330,7 +335,7 @@ def _cost(config: MpcConfig, nz: int, nx: int, iu: int, iy: int, N: int, h: floa
     return sp.csc_matrix((pdiag[nzp], (nzp, nzp)), shape=(nz, nz))
 
 
-def build_qp(config: MpcConfig, limits, geometry: PlatformGeometry | None, axis: str, r: float) -> MpcQp:
+def build_qp(config: MpcConfig, limits: Limits, geometry: PlatformGeometry | None, axis: str, r: float) -> MpcQp:
     """The QP of the module doc for ``limits`` (a :class:`tiltmpc.problem.Limits`), the stroke
     of ``geometry`` along ``axis`` and the cue lever ``r`` [m]."""
     N, h = config.steps, config.dt

@@ -12,12 +12,18 @@ import time
 from dataclasses import dataclass
 
 import numpy as np
+from numpy.typing import ArrayLike
 import osqp
 
 from tiltmpc.errors import ProblemError, SolverError
 from tiltmpc.methods.mpc_qp import MpcConfig, build_qp, config_from_problem
 from tiltmpc.model.geometry import PlatformGeometry, leg_lengths_and_slopes
 from tiltmpc.units import G
+from typing import TYPE_CHECKING
+
+if TYPE_CHECKING:   # annotations only (no import at run time, no cycle)
+    from tiltmpc.problem import Limits
+    from tiltmpc.problem import Problem
 
 # OSQP statuses whose iterate is used; the others fall back to the previous plan
 _USABLE = ("solved", "solved inaccurate", "maximum iterations reached", "run time limit reached")
@@ -47,7 +53,7 @@ class MpcController:
     last plan for warm starts and re-linearisation); build one per run.
     """
 
-    def __init__(self, config: MpcConfig, limits, geometry: PlatformGeometry, axis: str, r: float):
+    def __init__(self, config: MpcConfig, limits: Limits, geometry: PlatformGeometry, axis: str, r: float):
         t0 = time.perf_counter()
         self.config, self.limits, self.geometry, self.axis, self.r = config, limits, geometry, axis, float(r)
         self.qp = qp = build_qp(config, limits, geometry, axis, float(r))
@@ -148,7 +154,7 @@ class MpcController:
         axv = np.concatenate(ax)[qp.ax_order]
         self._solver.update(q=qp.q, l=qp.l, u=qp.u, Ax=axv, Ax_idx=qp.ax_idx)
 
-    def _plan(self, res, x0) -> tuple[np.ndarray, str]:
+    def _plan(self, res, x0: ArrayLike) -> tuple[np.ndarray, str]:
         """(the plan z in SI, its status): OSQP's iterate when usable, else the previous plan
         shifted (or, on the first step, zero jerk from x0) with status FALLBACK."""
         status = str(res.info.status)
@@ -159,7 +165,7 @@ class MpcController:
             return self._shifted(self._z, x0), FALLBACK
         return self._rollout(x0, np.zeros(self.N)), FALLBACK
 
-    def _keep_next_state_inside(self, x0, u0: float) -> float:
+    def _keep_next_state_inside(self, x0: ArrayLike, u0: float) -> float:
         """Clip the applied jerk so the next state keeps the true caps (the QP holds them only to
         its tolerance, which showed as a 0.2 % rate overshoot); a no-op when the plan is inside."""
         c = self.Ad @ np.asarray(x0, float)
@@ -208,7 +214,7 @@ class MpcController:
             u = b_
         return u
 
-    def _rollout(self, x0, u) -> np.ndarray:
+    def _rollout(self, x0: ArrayLike, u) -> np.ndarray:
         """Primal vector of the plan that applies jerks ``u`` from ``x0``."""
         N = self.N
         qp = self.qp
@@ -228,13 +234,13 @@ class MpcController:
             out[start:start + w * (n - 1)] = y[start + w:start + w * n]
         return out
 
-    def _shifted(self, z, x0) -> np.ndarray:
+    def _shifted(self, z, x0: ArrayLike) -> np.ndarray:
         """The previous plan moved one period on (last jerk 0), re-rolled from ``x0``."""
         u = np.concatenate([z[self.qp.iu + 1:self.qp.iu + self.N], [0.0]])
         return self._rollout(x0, u)
 
 
-def build_mpc(problem, config: MpcConfig | None = None) -> MpcController:
+def build_mpc(problem: Problem, config: MpcConfig | None = None) -> MpcController:
     """Build the QP of ``problem`` once (its limits, platform, axis and cue lever)."""
     cfg = config if config is not None else config_from_problem(problem)
     return MpcController(cfg, problem.limits, problem.platform, problem.axis, problem.r)

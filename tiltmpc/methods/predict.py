@@ -23,6 +23,7 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
+from numpy.typing import ArrayLike
 
 from tiltmpc.errors import ProblemError
 
@@ -54,7 +55,7 @@ class Predictor:
         if not (isinstance(self.ar_order, int) and 1 <= self.ar_order <= 20):
             raise ProblemError(f"predictor ar_order = {self.ar_order!r} must be an integer in [1, 20]")
 
-    def predict(self, t, a, t_now: float, tau, dt: float) -> np.ndarray:
+    def predict(self, t: ArrayLike, a: ArrayLike, t_now: float, tau, dt: float) -> np.ndarray:
         """a(t_now + tau) [m/s^2] from the samples ``(t, a)`` with ``t <= t_now`` (later ones are
         ignored); ``tau`` [s] > 0 are the offsets wanted, ``dt`` the controller period [s]."""
         t = np.asarray(t, float)
@@ -75,7 +76,7 @@ class Predictor:
         return _ar_forecast(t, a, t_now, tau, dt, self.ar_order, self.ar_window_s, a_now)
 
 
-def _line(t, a, t_now: float, window: float) -> tuple[float, float]:
+def _line(t: ArrayLike, a: ArrayLike, t_now: float, window: float) -> tuple[float, float]:
     """(value at t_now, slope) of the least-squares line through the samples of the last ``window`` s."""
     k = int(np.searchsorted(t, t_now - window - 1e-9, side="left"))
     tw, aw = t[k:], a[k:]
@@ -88,7 +89,7 @@ def _line(t, a, t_now: float, window: float) -> tuple[float, float]:
     return am - slope * xm, slope
 
 
-def _ar_forecast(t, a, t_now, tau, dt, p: int, window: float, a_now: float) -> np.ndarray:
+def _ar_forecast(t: ArrayLike, a: ArrayLike, t_now: float, tau, dt: float, p: int, window: float, a_now: float) -> np.ndarray:
     """Iterate an AR(p) model of the increments d_k = a_k - a_(k-1) (sampled every ``dt``)."""
     grid = t_now - dt * np.arange(int(window / dt), -1, -1)
     grid = grid[grid >= t[0]]

@@ -30,6 +30,7 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
+from numpy.typing import ArrayLike
 
 from tiltmpc.model.cue import G
 from tiltmpc.problem import Problem
@@ -199,7 +200,7 @@ def _hat_columns(tk: np.ndarray, t: np.ndarray, dt: float):
     return B, _hat_mean_rate(t, dt, left, mid, right), _hat_integral(tk, left, mid, right)
 
 
-def _hat_mean_rate(t, dt, left, mid, right) -> np.ndarray:
+def _hat_mean_rate(t: ArrayLike, dt: float, left, mid, right) -> np.ndarray:
     """(hat(t + dt/2) - hat(t - dt/2)) / dt for each hat (columns)."""
     def hat(x):
         X = x[:, None]

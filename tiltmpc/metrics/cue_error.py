@@ -8,12 +8,18 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 import numpy as np
+from numpy.typing import ArrayLike
 
 from tiltmpc.errors import ProblemError
 from tiltmpc.model.cue import TiltTrajectory
 from tiltmpc.model.pose import PoseTrajectory
 from tiltmpc.signals.signal import lowpass
 from tiltmpc.units import G
+from typing import TYPE_CHECKING
+
+if TYPE_CHECKING:   # annotations only (no import at run time, no cycle)
+    from tiltmpc.model.geometry import PlatformGeometry
+    from tiltmpc.problem import Limits
 
 VIOLATION_TOL = 1e-6   # relative excess over a cap that counts as a violation (the one rule)
 LIMIT_NAMES = ("rate", "accel", "tilt", "stroke", "leg_speed", "linear_accel")
@@ -81,7 +87,7 @@ class Metrics:
                 "violations": self.violations.as_dict()}
 
 
-def error_metrics(a_ref, a_out, dt: float, cutoff_hz: float = 1.0) -> tuple[float, float, float, float]:
+def error_metrics(a_ref: ArrayLike, a_out: ArrayLike, dt: float, cutoff_hz: float = 1.0) -> tuple[float, float, float, float]:
     """(rms, max) of a_out - a_ref in g, raw and with a_out low-passed (thesis Table II.2 form).
 
     As in the thesis, only the rendered/measured signal is low-passed (2nd-order
@@ -97,7 +103,7 @@ def error_metrics(a_ref, a_out, dt: float, cutoff_hz: float = 1.0) -> tuple[floa
             float(np.sqrt(np.mean(e_lp ** 2))), float(np.max(np.abs(e_lp))))
 
 
-def violations(traj: TiltTrajectory, limits, geometry=None) -> Violations:
+def violations(traj: TiltTrajectory, limits: Limits, geometry: PlatformGeometry | None = None) -> Violations:
     """Worst excess over each cap of ``limits`` (a :class:`tiltmpc.problem.Limits`), and of the
     legs over the stroke of ``geometry`` (when given)."""
     def excess(x, cap):
@@ -130,7 +136,7 @@ def violations(traj: TiltTrajectory, limits, geometry=None) -> Violations:
                       leg_speed_m_s=speed, linear_accel_m_s2=lin)
 
 
-def metrics(traj: TiltTrajectory, a_ref, limits=None, geometry=None, cutoff_hz: float = 1.0,
+def metrics(traj: TiltTrajectory, a_ref: ArrayLike, limits: Limits | None = None, geometry: PlatformGeometry | None = None, cutoff_hz: float = 1.0,
             a_ref_long=None) -> Metrics:
     """All metrics of a trajectory against its reference (``a_ref`` along the trajectory's cue,
     ``a_ref_long`` the longitudinal one, None = 0).

@@ -38,10 +38,15 @@ import math
 from dataclasses import asdict, dataclass
 
 import numpy as np
+from numpy.typing import ArrayLike
 from scipy import signal as sps
 
 from tiltmpc.model.cue import G
 from tiltmpc.errors import ProblemError
+from typing import TYPE_CHECKING
+
+if TYPE_CHECKING:   # annotations only (no import at run time, no cycle)
+    from tiltmpc.model.cue import TiltTrajectory
 
 ROTATION_THRESHOLD = math.radians(3.0)   # [rad/s] Groen & Bles (2004), thesis sec. I.3
 
@@ -108,14 +113,14 @@ def response(tf: TransferFunction, x, dt: float, method: str = "foh", steady_sta
     return sps.lfilter(b, a, x)
 
 
-def perceived_specific_force(a, dt: float, otolith: str = "telban", method: str = "foh") -> np.ndarray:
+def perceived_specific_force(a: ArrayLike, dt: float, otolith: str = "telban", method: str = "foh") -> np.ndarray:
     """Perceived specific force [m/s^2] of ``a`` [m/s^2] (otolith at unit static gain)."""
     if otolith not in OTOLITHS:
         raise ProblemError(f"otolith model {otolith!r} is not one of {sorted(OTOLITHS)}")
     return response(OTOLITHS[otolith].normalized(), a, dt, method)
 
 
-def perceived_rotation_rate(omega, dt: float, method: str = "foh") -> np.ndarray:
+def perceived_rotation_rate(omega: ArrayLike, dt: float, method: str = "foh") -> np.ndarray:
     """Perceived rotation rate [rad/s] of the rate ``omega`` [rad/s] (Telban-Cardullo canal)."""
     return response(CANAL_TELBAN, omega, dt, method)
 
@@ -147,7 +152,7 @@ class Perception:
         return d
 
 
-def perception_metrics(traj, a_ref, otolith: str = "telban",
+def perception_metrics(traj: TiltTrajectory, a_ref: ArrayLike, otolith: str = "telban",
                        rotation_threshold: float = ROTATION_THRESHOLD, a_ref_long=None) -> Perception:
     """Perceived-motion metrics of a :class:`TiltTrajectory` against the reference ``a_ref`` [m/s^2]:
     otolith(cue) - otolith(a_ref) in g, |omega| and the canal output against the threshold.

@@ -24,6 +24,7 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
+from numpy.typing import ArrayLike
 
 from tiltmpc.errors import ProblemError
 
@@ -49,20 +50,20 @@ class StreamMotion:
     speed_clipped: bool    # the drive's speed limit was active somewhere (exact loop used)
 
 
-def tracking_command(velocity, target, period: float, tau: float, lengths, kp: float):
+def tracking_command(velocity, target: ArrayLike, period: float, tau: float, lengths: ArrayLike, kp: float):
     """(u (6,), L_ref (6,)): the commanded leg rate [m/s] and reference [m] at tau [s] into a setpoint."""
     ref = target - velocity * max(period - tau, 0.0)
     return (velocity if tau < period else 0.0) + kp * (ref - lengths), ref
 
 
-def step(lengths, velocities, command, dt: float, lag: float, v_max: float):
+def step(lengths: ArrayLike, velocities: ArrayLike, command, dt: float, lag: float, v_max: float):
     """One physics step of the drives: (lengths, velocities) after ``dt`` [s] under ``command`` [m/s]."""
     u = np.clip(command, -v_max, v_max)
     v = velocities + (u - velocities) * (1.0 - math.exp(-dt / lag))
     return lengths + v * dt, v
 
 
-def simulate_stream(start_lengths, targets, velocities, rate_hz: float, v_max: float,
+def simulate_stream(start_lengths: ArrayLike, targets: ArrayLike, velocities: ArrayLike, rate_hz: float, v_max: float,
                     model: ActuatorModel = ActuatorModel(), physics_hz: float = 1000.0) -> StreamMotion:
     """Legs from rest at ``start_lengths`` under setpoints (targets, velocities) (n, 6), each received
     on time at k / rate_hz; the physics rate must be a multiple of the setpoint rate."""
@@ -88,7 +89,7 @@ def simulate_stream(start_lengths, targets, velocities, rate_hz: float, v_max: f
     return StreamMotion(np.arange(n * m + 1) * dt, L, v, track, clipped)
 
 
-def _linear_response(x0, w, dt: float, model: ActuatorModel):
+def _linear_response(x0: ArrayLike, w, dt: float, model: ActuatorModel):
     """(L (M + 1, 6), v (M + 1, 6)) of the unclipped recurrence from rest at x0 under w = ff + kp ref.
 
     v' = (1 - c) v + c (w - kp L),  L' = L + dt v'  (c = 1 - exp(-dt / lag)); from rest at x0 the
@@ -112,7 +113,7 @@ def _linear_response(x0, w, dt: float, model: ActuatorModel):
     return out_L, out_v
 
 
-def _loop(x0, ff, ref, dt: float, model: ActuatorModel, v_max: float):
+def _loop(x0: ArrayLike, ff, ref, dt: float, model: ActuatorModel, v_max: float):
     """The same motion step by step (exact where the speed clip acts)."""
     L = np.empty((len(ff) + 1, 6))
     v = np.empty((len(ff) + 1, 6))

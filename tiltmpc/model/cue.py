@@ -16,11 +16,12 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+from numpy.typing import ArrayLike
 
 from tiltmpc.units import G  # standard gravity [m/s^2]
 
 
-def cue(theta, alpha, r: float = 0.7):
+def cue(theta: ArrayLike, alpha: ArrayLike, r: float = 0.7):
     """Specific force the tilt renders at the head [m/s^2]: g sin(theta) + r alpha."""
     return G * np.sin(theta) + r * np.asarray(alpha)
 

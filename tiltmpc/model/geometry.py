@@ -26,6 +26,7 @@ from dataclasses import MISSING, dataclass, field, fields, replace
 from pathlib import Path
 
 import numpy as np
+from numpy.typing import ArrayLike
 
 from tiltmpc.errors import ProblemError, WorkspaceError, unknown_keys_message
 
@@ -139,17 +140,17 @@ class PlatformGeometry:
         return self.leg_max_override if self.leg_max_override is not None else self.home_length + self.stroke / 2
 
     # -- closed-form inverse kinematics -----------------------------------------------------
-    def leg_vectors(self, translation, rotation) -> np.ndarray:
+    def leg_vectors(self, translation: ArrayLike, rotation: ArrayLike) -> np.ndarray:
         """l_i = t + R p_i - b_i; translation (..., 3), rotation (..., 3, 3) -> (..., 6, 3)."""
         t = np.asarray(translation, float)
         R = np.asarray(rotation, float)
         rp = np.einsum("...jk,ik->...ij", R, self.top_anchors)
         return t[..., None, :] + rp - self.base_anchors
 
-    def leg_lengths(self, translation, rotation) -> np.ndarray:
+    def leg_lengths(self, translation: ArrayLike, rotation: ArrayLike) -> np.ndarray:
         return np.linalg.norm(self.leg_vectors(translation, rotation), axis=-1)
 
-    def leg_lengths_tilt(self, theta, axis: str = "roll") -> np.ndarray:
+    def leg_lengths_tilt(self, theta: ArrayLike, axis: str = "roll") -> np.ndarray:
         """(N, 6) leg lengths for a pure tilt about the platform centre at home height."""
         R = tilt_rotation(np.atleast_1d(np.asarray(theta, float)), axis)
         return self.leg_lengths(np.broadcast_to(self.home_translation, R.shape[:-2] + (3,)), R)
@@ -173,7 +174,7 @@ class PlatformGeometry:
             lo, hi = (mid, hi) if ok(mid) else (lo, mid)
         return lo
 
-    def check_tilt(self, t, theta, axis: str = "roll") -> None:
+    def check_tilt(self, t: ArrayLike, theta: ArrayLike, axis: str = "roll") -> None:
         """Raise :class:`WorkspaceError` naming leg, time and excess if any tilt leaves the stroke."""
         theta = np.atleast_1d(theta)
         check_stroke(self.leg_lengths_tilt(theta, axis), self, t,
@@ -184,7 +185,7 @@ class PlatformGeometry:
 STROKE_TOL = 1e-9   # [m] (and m/s) an excess this small is round-off of exact arithmetic, not a violation
 
 
-def check_stroke(lengths, geometry: PlatformGeometry, times=None, *, name: str = "length", where=None,
+def check_stroke(lengths: ArrayLike, geometry: PlatformGeometry, times: ArrayLike | None = None, *, name: str = "length", where=None,
                  hint: str | None = None) -> None:
     """Raise :class:`WorkspaceError` for the worst leg of ``lengths`` ((6,) or (n, 6) [m]) outside
     the stroke [leg_min, leg_max] by more than :data:`STROKE_TOL` (a non-finite length counts
@@ -205,7 +206,7 @@ def check_stroke(lengths, geometry: PlatformGeometry, times=None, *, name: str =
                          leg=int(i + 1), value=float(L[k, i]), lower=lo, upper=hi, time=tk)
 
 
-def check_leg_speed(velocities, max_speed: float, times=None, *, where=None, hint: str | None = None) -> None:
+def check_leg_speed(velocities: ArrayLike, max_speed: float, times: ArrayLike | None = None, *, where=None, hint: str | None = None) -> None:
     """Raise :class:`WorkspaceError` for the fastest leg of ``velocities`` ((6,) or (n, 6) [m/s])
     above ``max_speed`` [m/s] by more than :data:`STROKE_TOL` (non-finite counts as too fast)."""
     V = np.atleast_2d(np.asarray(velocities, float))
@@ -220,7 +221,7 @@ def check_leg_speed(velocities, max_speed: float, times=None, *, where=None, hin
                          leg=int(i + 1), value=float(V[k, i]), lower=-max_speed, upper=max_speed, time=tk)
 
 
-def tilt_rotation(theta, axis: str = "roll") -> np.ndarray:
+def tilt_rotation(theta: ArrayLike, axis: str = "roll") -> np.ndarray:
     """Rotation matrices (..., 3, 3) of a pure tilt (see module doc for the pitch sign)."""
     th = np.asarray(theta, float)
     c, s = np.cos(th), np.sin(th)
@@ -326,7 +327,7 @@ def tilt_leg_terms(geometry: PlatformGeometry, axis: str = "roll"):
     return geometry.home_translation + c - geometry.base_anchors, p - c, np.cross(k, p)
 
 
-def leg_lengths_and_slopes(geometry: PlatformGeometry, theta, axis: str = "roll", terms=None):
+def leg_lengths_and_slopes(geometry: PlatformGeometry, theta: ArrayLike, axis: str = "roll", terms=None):
     """Leg lengths L_i(theta) [m] and slopes dL_i/dtheta [m/rad] of a pure tilt, each (N, 6).
 
     ``dL_i/dtheta = l_i . dl_i/dtheta / L_i`` with the closed form of :func:`tilt_leg_terms`;
@@ -362,13 +363,13 @@ def _exp3(w) -> np.ndarray:
     return E
 
 
-def _legs(geometry: PlatformGeometry, t, R):
+def _legs(geometry: PlatformGeometry, t: ArrayLike, R: ArrayLike):
     """(leg vectors (N, 6, 3), lengths (N, 6)) of N poses: l_i = t + R p_i - b_i."""
     l = np.matmul(geometry.top_anchors[None], R.transpose(0, 2, 1)) + (t[:, None, :] - geometry.base_anchors)
     return l, np.sqrt(np.einsum("nij,nij->ni", l, l))
 
 
-def leg_jacobian_local_batch(geometry: PlatformGeometry, rotations, unit_legs) -> np.ndarray:
+def leg_jacobian_local_batch(geometry: PlatformGeometry, rotations: ArrayLike, unit_legs) -> np.ndarray:
     """(N, 6, 6) d L / d (v_local, omega_local) of N poses (the plate's own-frame twist): the anchor
     moves by R (v + omega x p_i), so row i is ((R^T u_i)^T, (p_i x R^T u_i)^T)."""
     ul = np.matmul(unit_legs, rotations)                          # rows R^T u_i
@@ -381,7 +382,7 @@ def leg_jacobian_local_batch(geometry: PlatformGeometry, rotations, unit_legs) -
     return out
 
 
-def forward_kinematics_batch(geometry: PlatformGeometry, lengths, translations, rotations,
+def forward_kinematics_batch(geometry: PlatformGeometry, lengths: ArrayLike, translations: ArrayLike, rotations: ArrayLike,
                              tol: float = 1e-12, max_iter: int = 25, block: int = 1):
     """Poses of N leg-length sets, all at once (the vectorised twin of
     :func:`tiltmpc.platform.kinematics.forward_kinematics`, held equal in tests).

@@ -28,9 +28,14 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+from numpy.typing import ArrayLike
 
 from tiltmpc.errors import ProblemError
 from tiltmpc.units import G
+from typing import TYPE_CHECKING
+
+if TYPE_CHECKING:   # annotations only (no import at run time, no cycle)
+    from tiltmpc.model.geometry import PlatformGeometry
 
 MOTIONS = ("tilt", "tilt+translation")
 CUE_MODELS = ("eq4", "rigid-body")
@@ -136,7 +141,7 @@ class PoseTrajectory:
         """(N, 3) plate-centre offsets from home [m] (heave 0)."""
         return np.stack([self.surge, self.sway, np.zeros_like(self.surge)], axis=1)
 
-    def leg_lengths(self, geometry) -> np.ndarray:
+    def leg_lengths(self, geometry: PlatformGeometry) -> np.ndarray:
         """(N, 6) exact leg lengths [m] of every pose (closed form of tiltmpc.model.geometry)."""
         return geometry.leg_lengths(self.offsets() + geometry.home_translation, self.rotations())
 
@@ -144,7 +149,7 @@ class PoseTrajectory:
         """(value, rate, acceleration) of one of :data:`COORDINATES`."""
         return getattr(self, name), getattr(self, f"{name}_rate"), getattr(self, f"{name}_accel")
 
-    def at(self, times) -> dict:
+    def at(self, times: ArrayLike) -> dict:
         """Each coordinate's (value, rate, acceleration) at ``times`` inside the grid: the exact
         triple integrator of the interval's jerk (``jerk``), else cubic Hermite on (value, rate)
         with the acceleration interpolated."""

@@ -20,6 +20,7 @@ from dataclasses import dataclass
 from functools import cached_property
 
 import numpy as np
+from numpy.typing import ArrayLike
 
 from tiltmpc.model.cue import TiltTrajectory
 from tiltmpc.errors import ProblemError
@@ -92,11 +93,11 @@ class RateProfile:
         slope[:-1][ok] = np.diff(w)[ok] / dt[ok]
         return t, w, slope
 
-    def _locate(self, tq):
+    def _locate(self, tq: ArrayLike):
         # index k of the last knot with t[k] <= tq (right-continuous at jumps)
         return np.searchsorted(self._pieces[0], tq, side="right") - 1
 
-    def rate(self, tq) -> np.ndarray:
+    def rate(self, tq: ArrayLike) -> np.ndarray:
         t, w, slope = self._pieces
         tq = np.asarray(tq, float)
         k = self._locate(tq)
@@ -104,7 +105,7 @@ class RateProfile:
         kk = np.clip(k, 0, t.size - 1)
         return np.where(inside, w[kk] + slope[kk] * (tq - t[kk]), 0.0)
 
-    def tilt(self, tq) -> np.ndarray:
+    def tilt(self, tq: ArrayLike) -> np.ndarray:
         t, w, slope = self._pieces
         tq = np.asarray(tq, float)
         th = self.knot_theta
@@ -115,12 +116,12 @@ class RateProfile:
         val = th[kk] + np.where(last, 0.0, w[kk] * tau + slope[kk] * tau ** 2 / 2)
         return np.where(k < 0, self.theta0, val)
 
-    def mean_accel(self, tq, dt: float) -> np.ndarray:
+    def mean_accel(self, tq: ArrayLike, dt: float) -> np.ndarray:
         """Mean angular acceleration over [tq - dt/2, tq + dt/2] [rad/s^2]."""
         tq = np.asarray(tq, float)
         return (self.rate(tq + dt / 2) - self.rate(tq - dt / 2)) / dt
 
-    def sample(self, t_grid, r: float = 0.7, axis: str = "roll") -> TiltTrajectory:
+    def sample(self, t_grid: ArrayLike, r: float = 0.7, axis: str = "roll") -> TiltTrajectory:
         tg = np.asarray(t_grid, float)
         dt = float(tg[1] - tg[0]) if tg.size > 1 else 1.0
         return TiltTrajectory(t=tg, theta=self.tilt(tg), omega=self.rate(tg),

@@ -43,6 +43,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+from numpy.typing import ArrayLike
 
 from tiltmpc.model.actuators import ActuatorModel, simulate_stream
 from tiltmpc.model.cue import G, TiltTrajectory
@@ -52,6 +53,10 @@ from tiltmpc.errors import ProblemError, WorkspaceError
 from tiltmpc.methods.result import FitResult, Status
 from tiltmpc.model.geometry import PlatformGeometry, forward_kinematics_batch, leg_lengths_and_slopes, tilt_leg_terms, tilt_rotation
 from tiltmpc.platform.setpoints import MAX_RATE_HZ, Setpoints, check_setpoint_caps, check_setpoints, setpoint_rates
+from typing import TYPE_CHECKING
+
+if TYPE_CHECKING:   # annotations only (no import at run time, no cycle)
+    from tiltmpc.problem import Problem
 
 EXECUTED_HEADER = ["t", "theta", "pitch", "surge", "sway", "a_cue", "a_cue_long"]
 FK_BLOCK = 4              # poses sharing one chord-Newton Jacobian (5 ms apart at 100 Hz / 1 kHz)
@@ -92,7 +97,7 @@ class Execution:
         return float(np.max(np.abs(self.leg_forces))) if self.leg_forces.size else 0.0
 
 
-def execute(traj: TiltTrajectory | PoseTrajectory, a_ref, geometry: PlatformGeometry, rate_hz: float = 20.0,
+def execute(traj: TiltTrajectory | PoseTrajectory, a_ref: ArrayLike, geometry: PlatformGeometry, rate_hz: float = 20.0,
             actuator: ActuatorModel = ActuatorModel(), lookahead_periods: int = LOOKAHEAD_PERIODS,
             a_ref_long=None) -> Execution:
     """The execution stage of ``traj`` (see the module doc; a pose trajectory's full pose is
@@ -152,7 +157,7 @@ def execute(traj: TiltTrajectory | PoseTrajectory, a_ref, geometry: PlatformGeom
                      run.fallbacks, tuple(warns), time.perf_counter() - start, stages)
 
 
-def _tilt_at(traj: TiltTrajectory, times):
+def _tilt_at(traj: TiltTrajectory, times: ArrayLike):
     """(theta, omega, alpha) of the fitted tilt at ``times``: the cubic Hermite interpolant of
     (theta, omega) and, for alpha, the fit's own cell means interpolated (the Hermite second
     derivative would put the rate corners of trapezoids where they are not)."""
@@ -160,7 +165,7 @@ def _tilt_at(traj: TiltTrajectory, times):
     return sp(times), sp.derivative(1)(times), np.interp(times, traj.t, traj.alpha)
 
 
-def _pose_leg_reference(traj: PoseTrajectory, geometry: PlatformGeometry, times, h: float = 1e-3):
+def _pose_leg_reference(traj: PoseTrajectory, geometry: PlatformGeometry, times: ArrayLike, h: float = 1e-3):
     """(L, dL/dt, d2L/dt2) (each (N, 6)) of a pose trajectory at ``times``: the exact triple integrator
     of each coordinate, legs and rates through Pinocchio, d2L/dt2 by a central difference of the
     closed-form legs (O(h^2)); raises WorkspaceError if a fitted pose leaves the stroke."""
@@ -176,7 +181,7 @@ def _pose_leg_reference(traj: PoseTrajectory, geometry: PlatformGeometry, times,
                              leg=int(i + 1), value=float(L_fit[k, i]), lower=geometry.leg_min,
                              upper=geometry.leg_max, time=float(traj.t[k]))
 
-    def poses(tq):
+    def poses(tq: ArrayLike):
         c = traj.at(tq)
         T = geometry.home_translation + np.stack([c["surge"][0], c["sway"][0], 0 * tq], axis=1)
         return c, T, pose_rotation(c["roll"][0], c["pitch"][0])
@@ -189,7 +194,7 @@ def _pose_leg_reference(traj: PoseTrajectory, geometry: PlatformGeometry, times,
     return L, Ld, (Lp - 2 * geometry.leg_lengths(T, R) + Lm) / h ** 2
 
 
-def _leg_accel(geometry: PlatformGeometry, axis: str, theta, omega, alpha, h: float = 1e-5):
+def _leg_accel(geometry: PlatformGeometry, axis: str, theta: ArrayLike, omega: ArrayLike, alpha: ArrayLike, h: float = 1e-5):
     """(N, 6) d2L/dt2 = s alpha + s' omega^2 (s = dL/dtheta; s' by a central difference, O(h^2))."""
     terms = tilt_leg_terms(geometry, axis)
     _, s = leg_lengths_and_slopes(geometry, theta, axis, terms)
@@ -198,7 +203,7 @@ def _leg_accel(geometry: PlatformGeometry, axis: str, theta, omega, alpha, h: fl
     return s * alpha[:, None] + (sp - sm) / (2 * h) * (omega ** 2)[:, None]
 
 
-def _executed(traj, geometry, sp: Setpoints, L0, actuator: ActuatorModel, a_ref):
+def _executed(traj: TiltTrajectory, geometry: PlatformGeometry, sp: Setpoints, L0, actuator: ActuatorModel, a_ref: ArrayLike):
     """(ExecutedMotion, leg forces (N, 6), tracking error [m], warnings) of the setpoint stream."""
     t = np.asarray(traj.t, float)
     dt, rate = traj.dt, sp.rate_hz
@@ -253,7 +258,7 @@ def _executed(traj, geometry, sp: Setpoints, L0, actuator: ActuatorModel, a_ref)
     return motion, forces, mot.tracking_error, warns
 
 
-def _tilt_guess(geometry: PlatformGeometry, axis: str, theta, lengths):
+def _tilt_guess(geometry: PlatformGeometry, axis: str, theta: ArrayLike, lengths: ArrayLike):
     """The pure tilt nearest to leg lengths (N, 6): one Gauss-Newton step from ``theta``,
     theta + s . (L - L(theta)) / s . s (s = dL/dtheta); a start that saves forward kinematics
     the chord steps of the lag between fitted and executed tilt."""
@@ -261,7 +266,7 @@ def _tilt_guess(geometry: PlatformGeometry, axis: str, theta, lengths):
     return theta + np.einsum("ni,ni->n", s, lengths - L0) / np.einsum("ni,ni->n", s, s)
 
 
-def _solve_refined(J, Jinv, b):
+def _solve_refined(J: ArrayLike, Jinv, b):
     """x with J x = b for N systems, from an approximate inverse and two refinement steps."""
     x = np.einsum("nij,nj->ni", Jinv, b)
     for _ in range(2):
@@ -269,7 +274,7 @@ def _solve_refined(J, Jinv, b):
     return x
 
 
-def _leg_forces(geometry: PlatformGeometry, R, xi, xi_dot, J):
+def _leg_forces(geometry: PlatformGeometry, R: ArrayLike, xi, xi_dot, J: ArrayLike):
     """(N, 6) leg forces [N]: J_local^T f = w, the payload's Newton-Euler wrench in the plate frame
     (COM at A): w = (m (v' + w x v) + m g R^T e_z, I w' + w x I w)."""
     m, I = geometry.payload_mass, np.asarray(geometry.payload_inertia, float)
@@ -279,7 +284,7 @@ def _leg_forces(geometry: PlatformGeometry, R, xi, xi_dot, J):
     return np.linalg.solve(np.transpose(J, (0, 2, 1)), np.concatenate([force, torque], axis=1)[..., None])[..., 0]
 
 
-def write_executed_csv(path, ex: Execution) -> None:
+def write_executed_csv(path: str | Path, ex: Execution) -> None:
     """CSV with header exactly ``t,theta,pitch,surge,sway,a_cue,a_cue_long`` (s, rad, rad, m, m, m/s^2, m/s^2)."""
     mo = ex.motion
     with Path(path).open("w", newline="") as fh:
@@ -351,7 +356,7 @@ class Stage:
     setpoints_error: str | None = None
 
 
-def attach(result: FitResult, problem) -> Stage:
+def attach(result: FitResult, problem: Problem) -> Stage:
     """The execution stage of ``result``; the status becomes ``violates_limits`` when the executed
     motion would overload a leg or fault the controller.  A trajectory with no valid setpoints
     (it leaves the stroke) has no execution and says why in ``setpoints_error``."""

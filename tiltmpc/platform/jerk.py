@@ -22,12 +22,17 @@ import time
 from dataclasses import dataclass
 
 import numpy as np
+from numpy.typing import ArrayLike
 from ruckig import InputParameter, Result, Ruckig, RuckigError, Trajectory
 
 from tiltmpc.metrics.cue_error import Metrics, metrics
 from tiltmpc.model.cue import TiltTrajectory
 from tiltmpc.errors import ProblemError, SolverError
 from tiltmpc.model.geometry import check_stroke
+from typing import TYPE_CHECKING
+
+if TYPE_CHECKING:   # annotations only (no import at run time, no cycle)
+    from tiltmpc.model.geometry import PlatformGeometry
 
 _OK = (Result.Working, Result.Finished)
 
@@ -56,7 +61,7 @@ def _positive(name: str, value, unit: str) -> float:
 
 def jerk_limit(traj: TiltTrajectory, max_rate: float, max_accel: float, max_jerk: float,
                rate_hz: float | None = None, lookahead_s: float = 0.25, max_tilt: float | None = None,
-               a_ref=None) -> JerkResult:
+               a_ref: ArrayLike | None = None) -> JerkResult:
     """Jerk-limited copy of ``traj`` respecting |omega| <= max_rate [rad/s], |alpha| <= max_accel
     [rad/s^2] and |jerk| <= max_jerk [rad/s^3] at every sample.
 
@@ -123,7 +128,7 @@ class Tracked:
     solve_time_s: float
 
 
-def _targets(p, v, a, vmax, amax, jmax):
+def _targets(p, v, a: ArrayLike, vmax, amax, jmax):
     """Targets clipped to what Ruckig accepts: |v| <= vmax and |a| <= sqrt(2 jmax (vmax - |v|))
     (a jerk-limited ramp of a to 0 must not carry v past its cap)."""
     v = np.clip(v, -vmax, vmax)
@@ -131,7 +136,7 @@ def _targets(p, v, a, vmax, amax, jmax):
     return p, v, np.clip(a, -a_t, a_t)
 
 
-def _plan(otg, inp, traj, p, v, a) -> bool:
+def _plan(otg, inp, traj: TiltTrajectory, p, v, a: ArrayLike) -> bool:
     inp.target_position, inp.target_velocity, inp.target_acceleration = p, v, a
     try:
         return otg.calculate(inp, traj) in _OK
@@ -139,7 +144,7 @@ def _plan(otg, inp, traj, p, v, a) -> bool:
         return False
 
 
-def track(targets, start, max_velocity, max_accel, max_jerk, ticks, target_times, eval_times) -> Tracked:
+def track(targets: ArrayLike, start, max_velocity, max_accel, max_jerk, ticks, target_times, eval_times) -> Tracked:
     """Ruckig as a jerk-limited tracking filter of a reference in any number of DoFs (the online
     loop of ``update()``, written with ``calculate()`` so that a refused target leaves the plan intact).
 
@@ -199,8 +204,8 @@ def track(targets, start, max_velocity, max_accel, max_jerk, ticks, target_times
     return Tracked(pos, vel, acc, fallbacks, time.perf_counter() - t_start)
 
 
-def move_legs(start_lengths, start_velocities, target_lengths, max_velocity, max_accel, max_jerk,
-              rate_hz: float, geometry=None, start_accelerations=None):
+def move_legs(start_lengths: ArrayLike, start_velocities: ArrayLike, target_lengths: ArrayLike, max_velocity, max_accel, max_jerk,
+              rate_hz: float, geometry: PlatformGeometry | None = None, start_accelerations: ArrayLike | None = None):
     """Jerk-limited, time-synchronised move of the six legs to ``target_lengths`` [m], ending at rest.
 
     Returns ``(t (N,), lengths (N, 6), velocities (N, 6))`` sampled at ``rate_hz`` from t = 0, the

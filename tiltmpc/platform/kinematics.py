@@ -32,6 +32,7 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
+from numpy.typing import ArrayLike
 import pinocchio as pin
 
 from tiltmpc.model.cue import G
@@ -80,7 +81,7 @@ def _payload_inertia(geometry: PlatformGeometry):
     return pin.Inertia(geometry.payload_mass, np.zeros(3), np.diag(np.asarray(geometry.payload_inertia, float)))
 
 
-def _configuration(translation, rotation) -> np.ndarray:
+def _configuration(translation: ArrayLike, rotation: ArrayLike) -> np.ndarray:
     R = np.asarray(rotation, float)
     if R.shape != (3, 3):
         raise ProblemError(f"rotation must be a 3x3 rotation matrix; got shape {R.shape}")
@@ -122,13 +123,13 @@ def _anchor_positions(pm: PlatformModel, q) -> np.ndarray:
     return np.array([pm.data.oMf[f].translation for f in pm.anchor_frames])
 
 
-def inverse_kinematics(pm: PlatformModel, translation, rotation) -> np.ndarray:
+def inverse_kinematics(pm: PlatformModel, translation: ArrayLike, rotation: ArrayLike) -> np.ndarray:
     """(6,) leg lengths [m] of one pose, through the Pinocchio anchor frames."""
     q = _configuration(translation, rotation)
     return np.linalg.norm(_anchor_positions(pm, q) - pm.base_anchors, axis=1)
 
 
-def inverse_kinematics_batch(pm: PlatformModel, translations, rotations) -> np.ndarray:
+def inverse_kinematics_batch(pm: PlatformModel, translations: ArrayLike, rotations: ArrayLike) -> np.ndarray:
     """(N, 6) leg lengths of N poses (vectorised closed form, held equal to Pinocchio in tests)."""
     t = np.asarray(translations, float)
     R = np.asarray(rotations, float)
@@ -137,7 +138,7 @@ def inverse_kinematics_batch(pm: PlatformModel, translations, rotations) -> np.n
     return pm.geometry.leg_lengths(t, R)
 
 
-def leg_jacobian(pm: PlatformModel, translation, rotation) -> np.ndarray:
+def leg_jacobian(pm: PlatformModel, translation: ArrayLike, rotation: ArrayLike) -> np.ndarray:
     """(6, 6) d L / d (v_world, omega_world) from the frame Jacobians (rows = legs)."""
     q = _configuration(translation, rotation)
     return _leg_jacobian_local(pm, q) @ _world_to_local(q)
@@ -159,7 +160,7 @@ def _anchors_and_jacobian(pm: PlatformModel, q) -> tuple[np.ndarray, np.ndarray]
     return L, ((l / L[:, None])[:, :, None] * Jf).sum(axis=1)
 
 
-def _leg_jacobian_local_closed(top_anchors, R, u) -> np.ndarray:
+def _leg_jacobian_local_closed(top_anchors, R: ArrayLike, u) -> np.ndarray:
     """Closed-form twin of :func:`_leg_jacobian_local` (held equal in tests): the anchor moves by
     R (v_l + w_l x p_i), so dL_i/dv_l = (R^T u_i)^T and dL_i/dw_l = (p_i x R^T u_i)^T."""
     ul = u @ R                                          # rows R^T u_i
@@ -180,13 +181,13 @@ def _world_to_local(q) -> np.ndarray:
     return T
 
 
-def leg_velocities(pm: PlatformModel, translation, rotation, v_world, omega_world) -> np.ndarray:
+def leg_velocities(pm: PlatformModel, translation: ArrayLike, rotation: ArrayLike, v_world: ArrayLike, omega_world: ArrayLike) -> np.ndarray:
     """(6,) leg rates [m/s] for the plate centre velocity v and angular velocity omega (base frame)."""
     return leg_jacobian(pm, translation, rotation) @ np.concatenate([np.asarray(v_world, float).reshape(3),
                                                                      np.asarray(omega_world, float).reshape(3)])
 
 
-def leg_velocities_batch(pm: PlatformModel, translations, rotations, v_world, omega_world) -> np.ndarray:
+def leg_velocities_batch(pm: PlatformModel, translations: ArrayLike, rotations: ArrayLike, v_world: ArrayLike, omega_world: ArrayLike) -> np.ndarray:
     """(N, 6) leg rates along a trajectory: L_dot_i = u_i.v + ((R p_i) x u_i).omega (closed form)."""
     g = pm.geometry
     t = np.asarray(translations, float)
@@ -199,7 +200,7 @@ def leg_velocities_batch(pm: PlatformModel, translations, rotations, v_world, om
     return np.sum(u * v, axis=-1) + np.sum(np.cross(rp, u) * w, axis=-1)
 
 
-def legs_along(pm: PlatformModel, translations, rotations, v_world, omega_world) -> tuple[np.ndarray, np.ndarray]:
+def legs_along(pm: PlatformModel, translations: ArrayLike, rotations: ArrayLike, v_world: ArrayLike, omega_world: ArrayLike) -> tuple[np.ndarray, np.ndarray]:
     """(lengths (N, 6) [m], rates (N, 6) [m/s]) along N poses: the execution stage's path.
 
     Per pose one Pinocchio frame pass (``framesForwardKinematics``) places the six anchor frames
@@ -225,7 +226,7 @@ def legs_along(pm: PlatformModel, translations, rotations, v_world, omega_world)
     return L, np.einsum("nij,nij->ni", l, v) / L
 
 
-def leg_forces_along(pm: PlatformModel, translations, rotations, v_local, a_local) -> np.ndarray:
+def leg_forces_along(pm: PlatformModel, translations: ArrayLike, rotations: ArrayLike, v_local, a_local) -> np.ndarray:
     """(N, 6) actuator forces [N] (positive pushes the plate out) carrying the payload along a motion.
 
     Per pose, Pinocchio's inverse dynamics of the free-flyer plate (payload mass and inertia, COM at
@@ -244,7 +245,7 @@ def leg_forces_along(pm: PlatformModel, translations, rotations, v_local, a_loca
 
 
 # -- forward kinematics -----------------------------------------------------------------------
-def forward_kinematics(pm: PlatformModel, lengths, guess=None, tol: float = 1e-12,
+def forward_kinematics(pm: PlatformModel, lengths: ArrayLike, guess=None, tol: float = 1e-12,
                        max_iter: int = 20) -> FKResult:
     """Pose from six leg lengths by Newton on L(q) = L_target (``guess`` = (translation, rotation)).
 
@@ -288,7 +289,7 @@ def forward_kinematics(pm: PlatformModel, lengths, guess=None, tol: float = 1e-1
 
 
 # -- workspace --------------------------------------------------------------------------------
-def cone_angles(pm: PlatformModel, translation, rotation) -> tuple[np.ndarray, np.ndarray]:
+def cone_angles(pm: PlatformModel, translation: ArrayLike, rotation: ArrayLike) -> tuple[np.ndarray, np.ndarray]:
     """(base, top) joint cone angles [rad]: each leg against the base normal and the plate normal."""
     g = pm.geometry
     R = np.asarray(rotation, float)
@@ -299,14 +300,14 @@ def cone_angles(pm: PlatformModel, translation, rotation) -> tuple[np.ndarray, n
     return base, top
 
 
-def scaled_condition(pm: PlatformModel, translation, rotation) -> float:
+def scaled_condition(pm: PlatformModel, translation: ArrayLike, rotation: ArrayLike) -> float:
     """Condition number of [J_v, J_omega / r_top]: the leg Jacobian made unit-free by the top radius."""
     J = leg_jacobian(pm, translation, rotation).copy()
     J[:, 3:] /= pm.geometry.top_radius
     return float(np.linalg.cond(J))
 
 
-def check_workspace(pm: PlatformModel, translation, rotation, max_condition: float = MAX_CONDITION) -> WorkspaceReport:
+def check_workspace(pm: PlatformModel, translation: ArrayLike, rotation: ArrayLike, max_condition: float = MAX_CONDITION) -> WorkspaceReport:
     """Raise WorkspaceError (leg, value, bounds) if the pose leaves the stroke, the joint cones or
     the well-conditioned region; otherwise return its margins."""
     g = pm.geometry
@@ -326,7 +327,7 @@ def check_workspace(pm: PlatformModel, translation, rotation, max_condition: flo
     return WorkspaceReport(L, base, top, cond)
 
 
-def in_workspace(pm: PlatformModel, translation, rotation, max_condition: float = MAX_CONDITION) -> bool:
+def in_workspace(pm: PlatformModel, translation: ArrayLike, rotation: ArrayLike, max_condition: float = MAX_CONDITION) -> bool:
     try:
         check_workspace(pm, translation, rotation, max_condition)
     except WorkspaceError:
@@ -340,7 +341,7 @@ def axis_rotation(direction: float, angle: float) -> np.ndarray:
     return pin.exp3(n * angle)
 
 
-def reachable_tilt(pm: PlatformModel, directions, max_angle: float = math.radians(60), tol: float = 1e-6) -> np.ndarray:
+def reachable_tilt(pm: PlatformModel, directions: ArrayLike, max_angle: float = math.radians(60), tol: float = 1e-6) -> np.ndarray:
     """Largest tilt [rad] about the plate centre at home height, about each horizontal axis in
     ``directions`` [rad from +x], inside the whole workspace (stroke, cones, conditioning).
     Bisection, assuming the reachable set is star-shaped around home along each axis."""
@@ -358,14 +359,14 @@ def reachable_tilt(pm: PlatformModel, directions, max_angle: float = math.radian
     return np.array(out)
 
 
-def tilt_poses(geometry: PlatformGeometry, theta, axis: str = "roll") -> tuple[np.ndarray, np.ndarray]:
+def tilt_poses(geometry: PlatformGeometry, theta: ArrayLike, axis: str = "roll") -> tuple[np.ndarray, np.ndarray]:
     """(N, 3) translations and (N, 3, 3) rotations of pure tilts about the plate centre at home."""
     R = tilt_rotation(np.atleast_1d(np.asarray(theta, float)), axis)
     return np.broadcast_to(geometry.home_translation, (R.shape[0], 3)).copy(), R
 
 
 # -- head accelerometer -----------------------------------------------------------------------
-def head_specific_force(pm: PlatformModel, translation, rotation, v_world, omega_world,
+def head_specific_force(pm: PlatformModel, translation: ArrayLike, rotation: ArrayLike, v_world: ArrayLike, omega_world: ArrayLike,
                         a_world, alpha_world) -> np.ndarray:
     """(3,) specific force [m/s^2] an accelerometer at the head point measures, in the plate (seat)
     frame: f = R^T (a_head - g_vec), g_vec = (0, 0, -g).
@@ -445,7 +446,7 @@ def _constraint_residual(cc: ClosedChainModel, q) -> tuple[np.ndarray, np.ndarra
     return np.concatenate(errs), np.vstack(jacs)
 
 
-def assemble_closed_chain(cc: ClosedChainModel, translation, rotation, tol: float = 1e-13,
+def assemble_closed_chain(cc: ClosedChainModel, translation: ArrayLike, rotation: ArrayLike, tol: float = 1e-13,
                           max_iter: int = 30) -> np.ndarray:
     """Closed-chain configuration q with the plate at the pose: Newton on the 18 leg coordinates
     so that all six point-anchor constraints hold (the plate coordinates stay fixed)."""
@@ -467,13 +468,13 @@ def assemble_closed_chain(cc: ClosedChainModel, translation, rotation, tol: floa
                       f"{max_iter} iterations", status="max_iter", stats={"residual_m": err})
 
 
-def closed_chain_leg_lengths(cc: ClosedChainModel, translation, rotation) -> np.ndarray:
+def closed_chain_leg_lengths(cc: ClosedChainModel, translation: ArrayLike, rotation: ArrayLike) -> np.ndarray:
     """(6,) leg lengths [m] read from the prismatic coordinates of the assembled closed chain."""
     q = assemble_closed_chain(cc, translation, rotation)
     return np.array([q[trip[2]] for trip in cc.leg_q_index])
 
 
-def static_leg_forces(geometry: PlatformGeometry, translation=None, rotation=None) -> np.ndarray:
+def static_leg_forces(geometry: PlatformGeometry, translation: ArrayLike | None = None, rotation: ArrayLike | None = None) -> np.ndarray:
     """(6,) static actuator forces [N] (positive = pushing the plate up/out) holding the payload.
 
     From the closed chain: g(q) = S^T tau + J_c^T lambda (24 equations: 6 actuator forces tau and

@@ -24,6 +24,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+from numpy.typing import ArrayLike
 
 from tiltmpc.model.cue import TiltTrajectory
 from tiltmpc.errors import ProblemError, WorkspaceError
@@ -79,7 +80,7 @@ def make_setpoints(traj: TiltTrajectory, geometry: PlatformGeometry, rate_hz: fl
                      geometry.leg_max, time.perf_counter() - start)
 
 
-def tilt_period_setpoints(theta, geometry: PlatformGeometry, axis: str = "roll", rate_hz: float = 20.0):
+def tilt_period_setpoints(theta: ArrayLike, geometry: PlatformGeometry, axis: str = "roll", rate_hz: float = 20.0):
     """(targets (n, 6) [m], velocities (n, 6) [m/s]) of the n periods between the n + 1 tilts
     ``theta`` [rad] at period boundaries: ``L(theta[k+1])`` and ``(L(theta[k+1]) - L(theta[k])) rate_hz``.
 
@@ -128,7 +129,7 @@ def check_setpoint_caps(sp: Setpoints, geometry: PlatformGeometry, rtol: float =
                                  f"{cap:.4g} {unit}", value=value, lower=-cap, upper=cap)
 
 
-def write_setpoints_csv(path, sp: Setpoints) -> None:
+def write_setpoints_csv(path: str | Path, sp: Setpoints) -> None:
     """CSV with header exactly ``t,L1..L6,v1..v6`` (s, m, m/s)."""
     with Path(path).open("w", newline="") as fh:
         w = csv.writer(fh)
@@ -138,7 +139,7 @@ def write_setpoints_csv(path, sp: Setpoints) -> None:
                        + [f"{x:.9f}" for x in sp.velocities[k]])
 
 
-def read_setpoints_csv(path, platform: str = "", rate_hz: float | None = None) -> Setpoints:
+def read_setpoints_csv(path: str | Path, platform: str = "", rate_hz: float | None = None) -> Setpoints:
     """Read a file written by :func:`write_setpoints_csv` (rate from the time column if not given)."""
     p = Path(path)
     with p.open(newline="") as fh:

@@ -32,7 +32,7 @@ DATA_ENV = "TILTMPC_DATA"
 FORMATS = ("auto", "generic", "racechrono", "can")
 
 
-def resolve_data_path(path) -> Path:
+def resolve_data_path(path: str | Path) -> Path:
     """The log file a problem names: ``$TILTMPC_DATA/<name>`` if that exists, else ``path``."""
     p = Path(path)
     env = os.environ.get(DATA_ENV)
@@ -48,7 +48,7 @@ def resolve_data_path(path) -> Path:
     raise DataMissingError(f"log file {p.name!r} not found at {p}{where}")
 
 
-def detect_format(path) -> str:
+def detect_format(path: str | Path) -> str:
     """``racechrono`` when the file says it is a RaceChrono export (first line or header), else
     ``generic`` (a CAN-log style CSV with a numeric time column is read fine as generic)."""
     try:
@@ -58,7 +58,7 @@ def detect_format(path) -> str:
     return "racechrono" if sniff_racechrono(head(p, 100)) else "generic"
 
 
-def _unit_key(unit: str, column: str, path) -> str:
+def _unit_key(unit: str, column: str, path: str | Path) -> str:
     try:
         return accel_unit(unit)
     except SignalError:
@@ -69,7 +69,7 @@ def _unit_key(unit: str, column: str, path) -> str:
 # --------------------------------------------------------------------------------------
 # RaceChrono
 # --------------------------------------------------------------------------------------
-def racechrono_columns(path) -> list[tuple[str, str, str]]:
+def racechrono_columns(path: str | Path) -> list[tuple[str, str, str]]:
     """``(name, unit, source)`` of every column of a RaceChrono v9 CSV export (format 3)."""
     header, units, sources, _ = _racechrono_parts(resolve_data_path(path))
     return list(zip(header, units, sources))
@@ -95,7 +95,7 @@ def _racechrono_parts(p: Path):
     return header, units, sources, (rows[h][0], first)
 
 
-def _pick_racechrono(p, header, sources, column, source) -> int:
+def _pick_racechrono(p, header, sources, column, source: str) -> int:
     idx = [j for j, h in enumerate(header) if h == column]
     if not idx:
         raise SignalError(f"{p}: no column {column!r}; columns are {sorted(set(header) - {''})}")
@@ -110,7 +110,7 @@ def _pick_racechrono(p, header, sources, column, source) -> int:
     return idx[0]
 
 
-def load_racechrono(path, column: str = "lateral_acc", source: str | None = None,
+def load_racechrono(path: str | Path, column: str = "lateral_acc", source: str | None = None,
                     unit: str | None = None, lap: int | None = None, rate_hz: float = DEFAULT_RATE_HZ,
                     max_gap_s: float = 1.0) -> Signal:
     """One acceleration channel of a RaceChrono CSV export on a uniform grid (SI).
@@ -167,7 +167,7 @@ def _seconds_or_iso(text: str) -> float | None:
         return None
 
 
-def load_can(path, column: str = "Lateral Gs", time_column: str = "Seconds", unit: str = "g",
+def load_can(path: str | Path, column: str = "Lateral Gs", time_column: str = "Seconds", unit: str = "g",
              time_unit: str = "s", rate_hz: float = DEFAULT_RATE_HZ, max_gap_s: float = 1.0) -> Signal:
     """One channel of a CAN-log style CSV (one header row, irregular timestamps) on a uniform grid.
 

@@ -21,6 +21,7 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
+from numpy.typing import ArrayLike
 
 from tiltmpc.errors import SignalError, unknown_keys_message
 from tiltmpc.signals.signal import DEFAULT_RATE_HZ, Signal, check_size, max_samples, smoothstep
@@ -116,7 +117,7 @@ def _speed_of_s(speed, s, total: float) -> np.ndarray:
     return np.interp(s, pts[:, 0], pts[:, 1]) / 3.6
 
 
-def path_signal(pieces, speed_kmh=50.0, lead_s: float = 1.0, tail_s: float = 2.0,
+def path_signal(pieces, speed_kmh: float = 50.0, lead_s: float = 1.0, tail_s: float = 2.0,
                 rate_hz: float = DEFAULT_RATE_HZ, name: str = "path", provenance: str = "",
                 longitudinal: bool = False, onset_s: float = 0.5) -> Signal:
     """Lateral specific force of driving ``pieces`` (PathPiece or TOML dicts) at ``speed_kmh``.
@@ -310,7 +311,7 @@ def _arc_len(turn_deg: float, k: float) -> float:
     return math.radians(turn_deg) / abs(k)
 
 
-def speed_event(speed_kmh=((0.0, 0.0), (10.0, 100.0)), onset_s: float = 0.5, lead_s: float = 1.0,
+def speed_event(speed_kmh: float = ((0.0, 0.0), (10.0, 100.0)), onset_s: float = 0.5, lead_s: float = 1.0,
                 tail_s: float = 3.0, rate_hz: float = DEFAULT_RATE_HZ) -> Signal:
     """Longitudinal specific force of a speed-vs-time profile: braking or accelerating (pitch axis).
 
@@ -338,7 +339,7 @@ def speed_event(speed_kmh=((0.0, 0.0), (10.0, 100.0)), onset_s: float = 0.5, lea
                   provenance=f"speed profile {pts.tolist()} [s, km/h], onset {onset_s} s, a = dv/dt")
 
 
-def smooth_onsets(a, onset_s: float, rate_hz: float) -> np.ndarray:
+def smooth_onsets(a: ArrayLike, onset_s: float, rate_hz: float) -> np.ndarray:
     """``a`` convolved with a raised-cosine window of ``onset_s`` (unit sum: every Delta v is kept),
     the jerk of a real brake or throttle application instead of a step."""
     n = min(int(round(onset_s * rate_hz)), a.size)
@@ -348,7 +349,7 @@ def smooth_onsets(a, onset_s: float, rate_hz: float) -> np.ndarray:
     return np.convolve(a, win / win.sum(), mode="same")
 
 
-def _path_from_toml(pieces, speed_kmh=50.0, lead_s: float = 1.0, tail_s: float = 2.0,
+def _path_from_toml(pieces, speed_kmh: float = 50.0, lead_s: float = 1.0, tail_s: float = 2.0,
                     rate_hz: float = DEFAULT_RATE_HZ, longitudinal: bool = False, onset_s: float = 0.5) -> Signal:
     return path_signal(pieces, speed_kmh, lead_s, tail_s, rate_hz, longitudinal=longitudinal, onset_s=onset_s)
 

@@ -13,6 +13,7 @@ from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
+from numpy.typing import ArrayLike
 
 from tiltmpc.model.cue import cue
 from tiltmpc.errors import SignalError
@@ -127,7 +128,7 @@ def lowpass(x, dt: float, cutoff_hz: float = 1.0, zero_phase: bool = True) -> np
     return sosfiltfilt(sos, x, padlen=max(padlen, 0))
 
 
-def resample(t, a, rate_hz: float = DEFAULT_RATE_HZ, max_gap_s: float = 1.0, name: str = "signal",
+def resample(t: ArrayLike, a: ArrayLike, rate_hz: float = DEFAULT_RATE_HZ, max_gap_s: float = 1.0, name: str = "signal",
              lines=None, warnings: list | None = None):
     """Irregular / duplicate timestamps -> uniform grid by linear interpolation.
 
@@ -201,7 +202,7 @@ def check_time_base(t_s, column: str, unit: str, where: str) -> None:
     raise SignalError(msg)
 
 
-def prepare(t, a, lines, *, where: str, column: str, time_column: str, time_unit: str, unit: str,
+def prepare(t: ArrayLike, a: ArrayLike, lines, *, where: str, column: str, time_column: str, time_unit: str, unit: str,
             rate_hz: float, max_gap_s: float, ragged=(), width: int = 0) -> tuple:
     """Clean loaded samples, check the time base, resample: ``(t, a, warnings)`` (SI).
 
@@ -230,7 +231,7 @@ def prepare(t, a, lines, *, where: str, column: str, time_column: str, time_unit
     return tu, au, tuple(warns)
 
 
-def _missing_column(path, column: str, header, first, line: int) -> SignalError:
+def _missing_column(path: str | Path, column: str, header, first, line: int) -> SignalError:
     if sniff_racechrono(first):
         return SignalError(f"{path}: looks like a RaceChrono export: use --format racechrono "
                            "(format = \"racechrono\" in the problem's [signal])")
@@ -241,7 +242,7 @@ def _missing_column(path, column: str, header, first, line: int) -> SignalError:
     return SignalError(f"{path}: no column {column!r}{hint}; {describe_header(header, line)}")
 
 
-def _generic_layout(path, column: str, time_column: str | None, rate_hz, skip_rows: int,
+def _generic_layout(path: str | Path, column: str, time_column: str | None, rate_hz: float, skip_rows: int,
                     rows_after_header: int) -> tuple:
     """Header line and names, first data line, and the time column (given, detected or None)."""
     first = head(path, skip_rows + rows_after_header + 201)
@@ -269,7 +270,7 @@ def _generic_layout(path, column: str, time_column: str | None, rate_hz, skip_ro
     return header_line, header, body[0][0], time_column, how
 
 
-def load_csv(path, column: str, unit: str | None = None, time_column: str | None = None,
+def load_csv(path: str | Path, column: str, unit: str | None = None, time_column: str | None = None,
              rate_hz: float | None = None, skip_rows: int = 0, rows_after_header: int = 0,
              max_gap_s: float = 1.0, time_unit: str | None = None) -> Signal:
     """Load one acceleration column of a CSV onto a uniform grid (SI).
@@ -314,7 +315,7 @@ def load_csv(path, column: str, unit: str | None = None, time_column: str | None
                              f"{tu[-1]:.2f} s at {rate:g} Hz")
 
 
-def write_csv(path, sig: Signal, unit: str = "m/s2") -> None:
+def write_csv(path: str | Path, sig: Signal, unit: str = "m/s2") -> None:
     f = unit_factor(unit)
     with Path(path).open("w", newline="") as fh:
         w = csv.writer(fh)

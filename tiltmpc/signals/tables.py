@@ -19,6 +19,7 @@ from pathlib import Path
 from typing import Callable, Iterator
 
 import numpy as np
+from numpy.typing import ArrayLike
 
 from tiltmpc.errors import SignalError
 
@@ -91,7 +92,7 @@ def _bad_utf8_line(p: Path) -> int:
     return 0
 
 
-def rows(path) -> Iterator[tuple[int, list[str]]]:
+def rows(path: str | Path) -> Iterator[tuple[int, list[str]]]:
     """``(line number, fields)`` of each CSV row of ``path`` (UTF-8, BOM allowed)."""
     p = Path(path)
     if not p.is_file():
@@ -119,7 +120,7 @@ def rows(path) -> Iterator[tuple[int, list[str]]]:
             yield reader.line_num, row
 
 
-def head(path, n: int = 200) -> list[tuple[int, list[str]]]:
+def head(path: str | Path, n: int = 200) -> list[tuple[int, list[str]]]:
     """The first ``n`` rows of :func:`rows`."""
     out = []
     for item in rows(path):
@@ -139,7 +140,7 @@ class Columns:
     width: int                        # the header's field count
 
 
-def count_lines(path, chunk: int = 1 << 20) -> int:
+def count_lines(path: str | Path, chunk: int = 1 << 20) -> int:
     """Number of lines of a file, counted in binary chunks (about 0.1 s per 100 MB, no decoding)."""
     n, last = 0, b"\n"
     with Path(path).open("rb") as fh:
@@ -149,7 +150,7 @@ def count_lines(path, chunk: int = 1 << 20) -> int:
     return n + (last != b"\n")
 
 
-def read_columns(path, header_line: int, width: int, picks: dict[str, int], max_rows: int,
+def read_columns(path: str | Path, header_line: int, width: int, picks: dict[str, int], max_rows: int,
                  first_line: int | None = None,
                  parsers: dict[str, Callable[[str], float | None]] | None = None) -> Columns:
     """Stream the rows after ``header_line`` (from ``first_line``) and keep columns ``picks``.
@@ -222,11 +223,11 @@ def unit_in_name(name: str, convert) -> str | None:
     return None
 
 
-def _numeric(values) -> bool:
+def _numeric(values: ArrayLike) -> bool:
     return any(v.strip() for v in values) and all(number(v) is not None for v in values)
 
 
-def _numeric_increasing(values) -> bool:
+def _numeric_increasing(values: ArrayLike) -> bool:
     x = [number(v) for v in values]
     if len(x) < 3 or any(v is None for v in x):
         return False
