@@ -19,6 +19,7 @@ renders a positive (forward) longitudinal specific force g sin(theta).
 """
 from __future__ import annotations
 
+import functools
 import math
 import tomllib
 from importlib import resources
@@ -296,17 +297,29 @@ def platform_file(name_or_path: str | Path | None = None):
     return f
 
 
-def load_platform(name_or_path: str | Path | None = None) -> PlatformGeometry:
-    """Load a platform file (:func:`platform_file`); None gives the thesis platform.  A file other
-    than the thesis platform's may leave keys out: those are the thesis platform's."""
-    f = platform_file(name_or_path)
+def _read_platform(f, base: PlatformGeometry | None) -> PlatformGeometry:
     try:
         data = tomllib.loads(f.read_text())
     except tomllib.TOMLDecodeError as exc:
         raise ProblemError(f"{f}: invalid TOML: {exc}") from None
     data.setdefault("name", f.name[:-5] if f.name.endswith(".toml") else f.name)
-    base = None if f == platform_file(DEFAULT_PLATFORM) else load_platform(DEFAULT_PLATFORM)
     return platform_from_dict(data, str(f), base=base)
+
+
+@functools.cache
+def _thesis_platform() -> PlatformGeometry:
+    """The shipped thesis platform, read once (package data does not change while running; every
+    Problem without a platform and every derived platform file starts from it)."""
+    return _read_platform(platform_file(DEFAULT_PLATFORM), None)
+
+
+def load_platform(name_or_path: str | Path | None = None) -> PlatformGeometry:
+    """Load a platform file (:func:`platform_file`); None gives the thesis platform.  A file other
+    than the thesis platform's may leave keys out: those are the thesis platform's."""
+    f = platform_file(name_or_path)
+    if f == platform_file(DEFAULT_PLATFORM):
+        return _thesis_platform()
+    return _read_platform(f, _thesis_platform())
 
 
 _TILT_AXIS_VECTORS = {"roll": np.array([1.0, 0.0, 0.0]), "pitch": np.array([0.0, -1.0, 0.0])}

@@ -5,7 +5,7 @@
 
 void tm_config_defaults(tm_config *cfg)
 {
-    /* thesis_6upu (problems/platforms/thesis_6upu.toml): home 0.8132 m, stroke 0.2 m */
+    /* thesis_6upu (tiltmpc/data/platforms/thesis_6upu.toml): home 0.8132 m, stroke 0.2 m */
     cfg->leg_min_um = 713200;
     cfg->leg_max_um = 913202;
     cfg->home_um = 813201;
