@@ -222,3 +222,14 @@ def test_legs_along_equals_frame_jacobians_and_closed_form(geom, pm):
         assert np.max(np.abs(L[k] - kin.inverse_kinematics(pm, ts[k], Rs[k]))) < 1e-15
     assert np.max(np.abs(L - geom.leg_lengths(ts, Rs))) < 1e-12
     assert np.max(np.abs(Ld - kin.leg_velocities_batch(pm, ts, Rs, vs, ws))) < 1e-12
+
+
+def test_derived_platform_does_not_share_the_tilt_range_cache():
+    """A platform made with dataclasses.replace computes its own tilt range: the thesis platform
+    is loaded once and cached, so a shared memo would give a short-stroke copy the long stroke's range."""
+    base = load_platform()
+    long_range = replace(base, stroke=0.4).tilt_range()
+    short = replace(base, stroke=0.12)
+    assert short.tilt_range()[1] < long_range[1]
+    # the range is the largest tilt whose legs stay inside the (short) stroke
+    assert short.leg_lengths_tilt(short.tilt_range()[1]).max() <= short.leg_max + 1e-9

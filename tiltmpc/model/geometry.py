@@ -63,7 +63,7 @@ class PlatformGeometry:
     payload_inertia: tuple               # [kg m^2] principal moments (plate axes x, y, z) at A
     max_leg_force: float                 # [N] rated actuator force (tension or compression)
     provenance: str = ""
-    _cache: dict = field(default_factory=dict, compare=False, repr=False, hash=False)
+    _cache: dict = field(default_factory=dict, init=False, compare=False, repr=False, hash=False)
 
     def __post_init__(self):
         for key in ("base_radius", "top_radius", "home_height", "stroke", "max_leg_speed",
