@@ -109,11 +109,20 @@ class _Streamer:
     def stream_live(self, source: str, phase: str = "trajectory") -> str | None:
         """Like :meth:`stream`, but setpoint i is computed at its deadline by ``source.tick(i, late_s)``
         -> (target, velocity, log fields); a :class:`TiltMpcError` from it stops the block (its text
-        is the reason).  The lateness logged is the send time's, computation included."""
+        is the reason).  The lateness logged is the send time's, computation included.
+
+        A source with ``pace(deadline, clock, sleep_until)`` (live input, drivers.pacing) decides
+        when its tick starts and may move the grid: it returns the tick's deadline, and every later
+        one follows it."""
         if self.t0 is None:
             self.t0 = self.clock.now()
+        pace = getattr(source, "pace", None)
         for i in range(source.n):
-            deadline = self._sleep_to_deadline()
+            if pace is None:
+                deadline = self._sleep_to_deadline()
+            else:
+                deadline = pace(self.t0 + self.sent * self.T, self.clock, self._sleep_until)
+                self.t0 = deadline - self.sent * self.T
             why = self._why_stop(self.clock.now())
             if why:
                 return why
@@ -129,7 +138,9 @@ class _Streamer:
         return None
 
     def _sleep_to_deadline(self) -> float:
-        deadline = self.t0 + self.sent * self.T
+        return self._sleep_until(self.t0 + self.sent * self.T)
+
+    def _sleep_until(self, deadline: float) -> float:
         while True:                                   # sleep to the absolute deadline
             rest = deadline - self.clock.now()
             if rest <= 0:

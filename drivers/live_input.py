@@ -35,6 +35,8 @@ from __future__ import annotations
 
 import math
 import socket
+import struct
+import sys
 import threading
 import time
 from dataclasses import dataclass
@@ -56,12 +58,16 @@ class LiveInputConfig:
     duration_s: float | None = None   # [s] live time after which the run ends (None: until the input ends)
     history_s: float = 12.0       # [s] samples kept for the predictor and reordering
     restart_jump_s: float = 1.0   # [s] a stale input coming back this far in the past is a new session
+    tick_wait_s: float = 0.01     # [s] a tick waits this long past its deadline for its packet (drivers.pacing)
 
     def __post_init__(self):
         for k in ("stale_s", "end_after_s", "wait_s", "history_s", "restart_jump_s"):
             v = getattr(self, k)
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
                 raise ProblemError(f"live input {k} = {v!r} s must be a positive number of seconds")
+        w = self.tick_wait_s
+        if not (isinstance(w, (int, float)) and math.isfinite(w) and 0 <= w <= 0.1):
+            raise ProblemError(f"live input tick_wait_s = {w!r} s must lie in [0, 0.1] s")
         if self.end_after_s < self.stale_s:
             raise ProblemError(f"live input end_after_s = {self.end_after_s} s must be >= stale_s = {self.stale_s} s")
         if self.duration_s is not None and not (math.isfinite(self.duration_s) and self.duration_s > 0):
@@ -77,6 +83,7 @@ class InputBuffer:
         self.a = np.zeros(0)
         self.offset = math.inf          # host - sender clock [s], least-delayed packet of the session
         self.last_fresh_rx = -math.inf  # [s, host] arrival of the newest packet
+        self.period = math.inf          # [s] the input's own sample period (running mean of fresh steps)
         self.first_rx = None
         self.sessions = 0
         self.counts = {k: 0 for k in ("datagrams", "accepted", "reordered", "duplicate", "old", "malformed",
@@ -110,6 +117,10 @@ class InputBuffer:
             return kind
         if not self.t.size:
             self.sessions += 1
+            self.period = math.inf
+        else:
+            step = t - self.newest
+            self.period = step if not math.isfinite(self.period) else 0.9 * self.period + 0.1 * step
         self.offset = min(self.offset, rx - t)
         self.offsets[self.sessions] = self.offset
         self.t, self.a = np.append(self.t, t), np.append(self.a, a)
@@ -137,7 +148,8 @@ class LiveInputFeed:
         self.kind, self.axis, self.cfg, self.clock = kind, axis, config, clock
         self.options = dict(options or {})
         self.buf = InputBuffer(config)
-        self.lock = threading.Lock()
+        self.lock = threading.RLock()
+        self.news = threading.Condition(self.lock)   # notified for every datagram filed (drivers.pacing)
         self.preview_s = 0.0
         self.known_until = -math.inf
         self.start = clock()
@@ -148,6 +160,9 @@ class LiveInputFeed:
         self._pending = None
         self._rx0 = None
         self.latency_ms, self.processing_ms, self.age_ms = [], [], []
+        self._counted_rx = -math.inf  # arrival of the newest packet a latency was counted for
+        self.no_new_packet = 0        # live ticks that had no packet newer than the previous tick's
+        self.rx_clock = "caller"      # who stamps arrivals: "kernel", "thread" (UdpReceiver) or the caller
         self.ticks = {s: 0 for s in STATES}
         self.stale_episodes = 0
 
@@ -172,6 +187,7 @@ class LiveInputFeed:
                 else:
                     t = r.t
                 self.buf.add(t, r.a_lat if self.axis == "roll" else r.a_long, rx)
+            self.news.notify_all()
 
     # -- controller side ----------------------------------------------------------------------
     def window(self, t_now: float, config) -> np.ndarray:
@@ -192,6 +208,14 @@ class LiveInputFeed:
         t_now_sender = now - offset
         self.known_until = max(self.known_until, float(t[-1]))
         return preview_window(t, a, t_now_sender, config)
+
+    def snapshot(self) -> dict:
+        """The newest packet: sender time ``t`` [s] (None before any), arrival ``rx`` [s, host],
+        clock ``offset`` (host - sender) [s], ``session`` and the input's ``period`` [s]."""
+        with self.lock:
+            b = self.buf
+            return {"t": float(b.t[-1]) if b.t.size else None, "rx": b.last_fresh_rx, "offset": b.offset,
+                    "session": b.sessions, "period": b.period}
 
     def poll(self, now: float | None = None) -> str:
         """Update and return the input state at host time ``now`` (default: the clock)."""
@@ -221,7 +245,11 @@ class LiveInputFeed:
         """The setpoint of the last window was written at host time ``t_written`` [s]."""
         if self._pending is not None:
             rx, t_tick = self._pending
-            self.latency_ms.append((t_written - rx) * 1e3)
+            if rx > self._counted_rx:         # the first setpoint that used this packet
+                self.latency_ms.append((t_written - rx) * 1e3)
+                self._counted_rx = rx
+            else:
+                self.no_new_packet += 1
             self.processing_ms.append((t_written - t_tick) * 1e3)
             self.age_ms.append((t_tick - rx) * 1e3)
             self._pending = None
@@ -250,7 +278,8 @@ class LiveInputFeed:
             c = dict(self.buf.counts)
             sessions = self.buf.sessions
         out = {f"input_{k}": v for k, v in c.items()}
-        out.update(input_kind=self.kind, input_sessions=sessions, input_stale_episodes=self.stale_episodes,
+        out.update(input_kind=self.kind, input_sessions=sessions, input_rx_clock=self.rx_clock,
+                   input_ticks_no_new_packet=self.no_new_packet, input_stale_episodes=self.stale_episodes,
                    input_end_reason=self.end_reason, input_stale_s=self.cfg.stale_s,
                    **{f"input_{s}_ticks": n for s, n in self.ticks.items()})
         for name, xs in (("latency", self.latency_ms), ("processing", self.processing_ms), ("age", self.age_ms)):
@@ -259,8 +288,18 @@ class LiveInputFeed:
         return out
 
 
+#: Linux: the kernel stamps each datagram on arrival (CLOCK_REALTIME); elsewhere the thread does
+SO_TIMESTAMPNS = getattr(socket, "SO_TIMESTAMPNS", 35 if sys.platform.startswith("linux") else None)
+
+
 class UdpReceiver:
-    """A bound UDP socket and the thread that feeds its datagrams to a :class:`LiveInputFeed`."""
+    """A bound UDP socket and the thread that feeds its datagrams to a :class:`LiveInputFeed`.
+
+    A datagram's arrival time is the kernel's receive timestamp (``SO_TIMESTAMPNS``, mapped to
+    the monotonic clock) where the system gives one, else the receiver thread's clock when
+    ``recv`` returned: the kernel's counts the time the datagram waited for this thread (for the
+    interpreter lock, on a loaded host) as latency, the thread's would hide it.
+    """
 
     def __init__(self, host: str, port: int, feed: LiveInputFeed):
         self.feed = feed
@@ -272,20 +311,40 @@ class UdpReceiver:
             self.sock.close()
             raise ProblemError(f"cannot listen for live input on {host}:{port}: {exc.strerror or exc}") from None
         self.sock.settimeout(0.05)
+        self.kernel_stamps = False
+        if SO_TIMESTAMPNS is not None:
+            try:
+                self.sock.setsockopt(socket.SOL_SOCKET, SO_TIMESTAMPNS, 1)
+                self.kernel_stamps = True
+            except OSError:
+                pass
+        feed.rx_clock = "kernel" if self.kernel_stamps else "thread"
         self.address = self.sock.getsockname()
         self._stop = threading.Event()
         self.thread = threading.Thread(target=self._run, name="tiltmpc-live-input", daemon=True)
         self.thread.start()
 
     def _run(self) -> None:
+        space = socket.CMSG_SPACE(16) if self.kernel_stamps else 0
         while not self._stop.is_set():
             try:
-                data = self.sock.recv(2048)
+                data, anc, _, _ = self.sock.recvmsg(2048, space)
             except socket.timeout:
                 continue
             except OSError:
                 return
-            self.feed.ingest(data, time.monotonic())
+            self.feed.ingest(data, self._arrival(anc, time.monotonic(), time.time()))
+
+    @staticmethod
+    def _arrival(anc, mono: float, real: float) -> float:
+        """[s, monotonic] of a datagram: its kernel stamp (realtime, moved by real - mono read just
+        after recv), kept within the last second before ``mono`` (a clock step makes it ``mono``)."""
+        for level, kind, data in anc:
+            if level == socket.SOL_SOCKET and kind == SO_TIMESTAMPNS and len(data) >= 16:
+                sec, nsec = struct.unpack("qq", data[:16])
+                rx = sec + nsec * 1e-9 - (real - mono)
+                return rx if mono - 1.0 <= rx <= mono else mono
+        return mono
 
     def close(self) -> None:
         self._stop.set()

@@ -113,6 +113,24 @@ class LiveMpc:
         self.starts, self.jerks = [], []      # per tick: start state (3,), jerk held [rad/s^3]
         self.targets, self.velocities = [], []
         self.step_ms, self.iterations, self.statuses, self.sources, self.missed = [], [], [], [], []
+        self.pacer = None                    # live input: ticks start on its packets (drivers.pacing)
+        if hasattr(feed, "snapshot"):
+            from .pacing import InputPacer
+            wait = feed.cfg.tick_wait_s
+            if wait >= self.budget_s:
+                raise ProblemError(f"live input tick_wait_s = {wait} s must be shorter than the MPC's budget "
+                                   f"{self.budget_s} s (budget_fraction x period)")
+            self.pacer = InputPacer(feed, self.T, wait)
+
+    def pace(self, deadline: float, clock, sleep_until) -> float:
+        """Wait for tick's start (drivers.driver calls it before :meth:`tick`); returns its
+        deadline [s, host].  With live input the pacer starts it on the input's packets and may
+        lock the grid on them while at rest (the ticks' trajectory times move with it)."""
+        if self.pacer is None:
+            return sleep_until(deadline)
+        moved = self.pacer.start(deadline, clock, sleep_until, at_rest=not np.any(self.x))
+        self.t0 += moved - deadline
+        return moved
 
     # -- one tick ---------------------------------------------------------------------------
     def tick(self, i: int, late_s: float = 0.0):
@@ -250,7 +268,8 @@ class LiveMpc:
                 "mpc_budget_ms": self.budget_s * 1e3, "mpc_rate_hz": self.rate_hz,
                 "mpc_horizon_s": self.ctrl.config.horizon_s,
                 "mpc_preview_s": self.feed.preview_s if math.isfinite(self.feed.preview_s) else "full",
-                **(self.feed.stats() if hasattr(self.feed, "stats") else {})}
+                **(self.feed.stats() if hasattr(self.feed, "stats") else {}),
+                **(self.pacer.stats() if self.pacer is not None else {})}
 
 
 def build_live(problem: Problem, preview=None, config: LiveMpcConfig = LiveMpcConfig(), mpc_config: MpcConfig | None = None,

@@ -230,22 +230,19 @@ def crc16(data: bytes) -> int:
 
 
 def cobs_encode(data: bytes) -> bytes:
-    """Consistent-overhead byte stuffing: output contains no 0x00."""
+    """Consistent-overhead byte stuffing: output contains no 0x00.
+
+    Each zero-delimited run becomes (length + 1, run); a run of 254 non-zero bytes is emitted as
+    (0xFF, 254 bytes) with no implied zero.  Done on whole runs (``bytes.split``), not byte by
+    byte: it is on the path of every live setpoint."""
     out = bytearray()
-    block = bytearray()
-    for b in data:
-        if b == 0:
-            out.append(len(block) + 1)
-            out += block
-            block.clear()
-        else:
-            block.append(b)
-            if len(block) == 254:
-                out.append(255)
-                out += block
-                block.clear()
-    out.append(len(block) + 1)
-    out += block
+    for run in data.split(b"\x00"):
+        while len(run) >= 254:
+            out.append(255)
+            out += run[:254]
+            run = run[254:]
+        out.append(len(run) + 1)
+        out += run
     return bytes(out)
 
 

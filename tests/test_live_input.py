@@ -231,6 +231,102 @@ def test_burst_of_1000_packets_is_absorbed():
     assert np.max(np.abs(traj.omega)) <= pr.limits.max_rate * (1 + 1e-6)
 
 
+# -- tick pacing on the packets (drivers.pacing), whole runs on a simulated clock ------------
+def _paced_run(tmp_path, arrival, n_packets=400, cfg=LiveInputConfig(end_after_s=0.5, wait_s=5.0)):
+    """A whole live run (drive, virtual controller) on a simulated clock, fed by exp2's first
+    ``n_packets`` 100 Hz OutSim packets: packet k arrives at host time start + ``arrival(k)`` [s],
+    start = 35 ms after the first trajectory tick (so the grid's phase is not the packets')."""
+    from tiltmpc_drivers.clock import SimClock
+    from tiltmpc_drivers.run import fit_problem
+    from tiltmpc_drivers.transport import SimTransport
+    pr = fit_problem(load_problem(EXP2), "physical")
+    pr = replace(pr, settings=replace(pr.settings, mpc_preview="none"))
+    clk = SimClock(step=2.5e-4)
+    feed = LiveInputFeed("outsim", "roll", cfg, clock=clk.now)
+    mc = config_from_problem(pr, rate_hz=20.0)          # simulated time: no OSQP wall-time limit
+    live = build_live(pr, feed=feed, max_s=30.0, mpc_config=mc)
+    live.timer = clk.now                                # an MPC step takes no simulated time
+    pk = outsim_packets(load_track(EXP2, rate_hz=100.0))[:n_packets]
+    rel = np.array([arrival(k) for k in range(len(pk))])
+    order = np.argsort(rel, kind="stable")
+    sender = {"start": None, "j": 0}
+
+    def deliver():
+        if sender["start"] is None:
+            if not live.targets:
+                return
+            sender["start"] = clk.now() + 0.035
+        while sender["j"] < len(order) and sender["start"] + rel[order[sender["j"]]] <= clk.now():
+            k = order[sender["j"]]
+            feed.ingest(pk[k], sender["start"] + rel[k])
+            sender["j"] += 1
+
+    clk.add_hook(deliver)
+    c = Controller(VirtualConfig(start_at_home=True, accel=AccelerometerModel(seed=1)))
+    res = drive(SimTransport(c, clk), None, pr.platform, tmp_path / "log.jsonl", FAST, live=live, clock=clk)
+    rows = [r for r in map(json.loads, open(res.log_path)) if r["kind"] == "setpoint" and r["phase"] == "trajectory"]
+    return res, live, feed, rows, pr, mc, c
+
+
+def test_ticks_start_on_their_packets_and_command_what_the_file_would(tmp_path):
+    # 100 Hz packets, 0.3 ms delay +- 0.2 ms jitter: after locking on the first packet every tick
+    # starts when the packet carrying its time is in, so the newest packet a setpoint used is
+    # < 1 ms old when its frame is written (on the grid's own phase it would be 5 ms: 35 ms mod 10),
+    # and the ticks see the signal at the same sender times as a run fed from the file: the same
+    # commands (up to OutSim's float32, the sub-ms extrapolation to the tick's start and OSQP)
+    jitter = np.random.default_rng(3).uniform(-2e-4, 2e-4, 400)
+    res, live, feed, rows, pr, mc, c = _paced_run(tmp_path, lambda k: 0.01 * k + 3e-4 + jitter[k])
+    assert res.exit_code == EXIT_OK, res.reason
+    st = live.stats()
+    assert "input ended" in st["input_end_reason"]
+    # 4 s of input = 80 ticks, the lock's and 79 on their packet; only the ticks after the last
+    # packet, until the input is stale (0.2 s), wait for one in vain
+    assert st["input_ticks_lock"] == 1 and st["input_ticks_packet"] >= 79
+    assert st["input_ticks_waited_out"] <= feed.cfg.stale_s / live.T + 1
+    # every packet a setpoint used reached the platform within 1 ms, but the last: the sender
+    # ended, and the tick that would have carried the next packet waited tick_wait_s for it
+    lat = np.array(feed.latency_ms)
+    assert np.percentile(lat[:-1], 99) < 1.0 and lat[-1] <= 10.0 + feed.cfg.tick_wait_s * 1e3 + 1.0, lat
+    j = live.statuses.index(next(s for s in live.statuses if s != "waiting"))   # the lock tick
+    file_fed = build_live(pr, mpc_config=mc)
+    file_fed.timer = lambda: 0.0
+    for i in range(78):
+        file_fed.tick(i)
+    th_live = np.array(live.starts)[j:j + 78, 0]
+    th_file = np.array(file_fed.starts)[:78, 0]
+    # measured offline (the file-fed loop with its signal known 0.5 / 5 / 20 / 50 ms late): the
+    # commanded tilt differs by 0.26 / 0.34 / 1.1 / 2.8 % of its peak; ticks off the packet
+    # times by 20 ms or more would fail this
+    assert np.max(np.abs(th_live - th_file)) < 5e-3 * np.max(np.abs(th_file))
+    assert c.state == p.READY and np.allclose(c.L, pr.platform.home_length, atol=1e-3)
+
+
+def test_late_packets_bursts_and_a_stopped_sender_keep_the_tick_grid(tmp_path):
+    # the packet of one tick 40 ms late (> tick_wait_s), 60 packets arriving at once, then the
+    # sender stops: no tick waits longer than tick_wait_s past its deadline, none comes early
+    # (a burst does not speed the loop up), the stale input washes out on the grid and the run
+    # ends cleanly at home
+    def arrival(k):
+        if k == 100:
+            return 0.01 * k + 0.040
+        return 0.01 * 200 if 200 <= k < 260 else 0.01 * k
+    res, live, feed, rows, pr, mc, c = _paced_run(tmp_path, arrival, n_packets=300,
+                                                  cfg=LiveInputConfig(end_after_s=1.5, wait_s=5.0))
+    assert res.exit_code == EXIT_OK, res.reason
+    st = live.stats()
+    wait = feed.cfg.tick_wait_s
+    assert st["input_ticks_waited_out"] >= 1 and st["input_tick_wait_ms_max"] <= wait * 1e3 + 0.5
+    live_rows = [r for r in rows if r.get("input") in ("live", "stale")]
+    sent = np.array([r["t"] for r in live_rows])
+    gaps = np.diff(sent[1:])                                     # after the lock tick
+    T = live.T
+    assert np.all(gaps >= T - wait - 5e-4) and np.all(gaps <= T + wait + 5e-4), (gaps.min(), gaps.max())
+    stale = [r for r in live_rows if r["input"] == "stale"]
+    assert stale and abs(live.x[0]) < 0.5 * max(abs(r["theta"]) for r in stale)
+    assert "input ended" in st["input_end_reason"]
+    assert c.state == p.READY and np.allclose(c.L, pr.platform.home_length, atol=1e-3)
+
+
 # -- over loopback UDP, real clock ----------------------------------------------------------
 def free_port():
     s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)

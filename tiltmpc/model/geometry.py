@@ -112,17 +112,28 @@ class PlatformGeometry:
             top += [c - math.radians(60) + st, c + math.radians(60) - st]
         return np.array(base), np.array(top)
 
+    def _anchors(self) -> tuple[np.ndarray, np.ndarray]:
+        """(base, top) anchors, computed once per platform: the live loop's leg lengths read them
+        every tick.  Read-only arrays (the platform is frozen)."""
+        got = self._cache.get("anchors")
+        if got is None:
+            base, top = self._angles()
+            got = tuple(np.stack([r * np.cos(a), r * np.sin(a), np.zeros(6)], axis=1)
+                        for r, a in ((self.base_radius, base), (self.top_radius, top)))
+            for x in got:
+                x.setflags(write=False)
+            self._cache["anchors"] = got
+        return got
+
     @property
     def base_anchors(self) -> np.ndarray:
         """(6, 3) base anchor positions b_i in the base frame [m]."""
-        a, _ = self._angles()
-        return np.stack([self.base_radius * np.cos(a), self.base_radius * np.sin(a), np.zeros(6)], axis=1)
+        return self._anchors()[0]
 
     @property
     def top_anchors(self) -> np.ndarray:
         """(6, 3) top anchor positions p_i in the platform frame [m]."""
-        _, a = self._angles()
-        return np.stack([self.top_radius * np.cos(a), self.top_radius * np.sin(a), np.zeros(6)], axis=1)
+        return self._anchors()[1]
 
     @property
     def home_translation(self) -> np.ndarray:
@@ -130,7 +141,9 @@ class PlatformGeometry:
 
     @property
     def home_length(self) -> float:
-        return float(self.leg_lengths(self.home_translation, np.eye(3))[0])
+        if "home_length" not in self._cache:
+            self._cache["home_length"] = float(self.leg_lengths(self.home_translation, np.eye(3))[0])
+        return self._cache["home_length"]
 
     @property
     def leg_min(self) -> float:
