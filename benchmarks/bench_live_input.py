@@ -3,8 +3,9 @@ virtual platform, against the same run fed from the file without preview.  Measu
 accelerometer vs the reference: the file's signal / the signal received), their ratio (target
 <= 1.2), and the end-to-end latency packet received -> setpoint frame written (target p99 < 5 ms).
 
-Run: .venv/bin/python benchmarks/bench_live_input.py   (about 2 min; writes the RESULTS.md section
-"live input (OutSim replay)"; the real log rows need ../shared/data or $TILTMPC_DATA)
+Run: .venv/bin/python benchmarks/bench_live_input.py [--repeat N] [--cases thesis/exp2_roundabout,...]
+(about 2 min per pair set; writes the RESULTS.md section "live input (OutSim replay)"; the real log
+rows need ../shared/data or $TILTMPC_DATA)
 """
 from __future__ import annotations
 
@@ -44,7 +45,7 @@ def free_port() -> int:
     return port
 
 
-def live_run(pr, path, out: Path):
+def live_run(pr, path, out: Path, noise_free: bool = False):
     port = free_port()
     log = out / "run_log.jsonl"
 
@@ -61,7 +62,8 @@ def live_run(pr, path, out: Path):
     th = threading.Thread(target=sender, daemon=True)
     th.start()
     r = execute(pr, out, virtual=True, input_url=f"outsim://127.0.0.1:{port}",
-                input_config=LiveInputConfig(duration_s=pr.signal.duration), live_config=TOLERANT, cfg=SLACK)
+                input_config=LiveInputConfig(duration_s=pr.signal.duration), live_config=TOLERANT, cfg=SLACK,
+                noise_free=noise_free)
     th.join(5)
     for pr_ in procs:
         pr_.wait(10)
@@ -72,51 +74,119 @@ def f(v, spec=".2E"):
     return "-" if v is None else format(v, spec)
 
 
-def main() -> None:
-    rows = []
-    load0 = os.getloadavg()[0]
+def ratio(lr: dict, fr: dict, key: str):
+    return lr[key] / fr[key] if fr.get(key) and lr.get(key) else None
+
+
+def row(name: str, k: int, fr: dict, lr: dict) -> str:
+    ms = lambda key: f"{f(lr.get(key + '_p50'), '.2f')} / {f(lr.get(key + '_p99'), '.2f')} / {f(lr.get(key + '_max'), '.2f')}"
+    starts = " / ".join(str(lr.get(f"input_ticks_{x}", "-")) for x in ("lock", "packet", "waited_out", "grid"))
+    return (f"| {name} #{k + 1} | {fr['reason'].split(';')[0]} / {lr['reason'].split(';')[0]} | {f(fr['rms_error_g_raw'])} | "
+            f"{f(lr['rms_error_g_raw'])} | {f(fr['rms_error_g_lowpass'])} | {f(lr['rms_error_g_lowpass'])} | "
+            f"{f(ratio(lr, fr, 'rms_error_g_raw'), '.2f')} / {f(ratio(lr, fr, 'rms_error_g_lowpass'), '.2f')} | "
+            f"{lr['input_accepted']} / {lr['input_datagrams']} | {ms('input_latency_ms')} | {ms('input_processing_ms')} | "
+            f"{f(lr.get('input_age_ms_p50'), '.2f')} / {f(lr.get('input_age_ms_p99'), '.2f')} | {starts} | "
+            f"{f(fr.get('lateness_p99_ms'), '.1f')} / {f(lr.get('lateness_p99_ms'), '.1f')} | "
+            f"{fr.get('mpc_missed_steps')} / {lr.get('mpc_missed_steps')} | {os.getloadavg()[0]:.2f} |")
+
+
+def sensor_spread(pr, seeds: int = 12):
+    """The measured-error spread the virtual accelerometer alone makes: the file-fed loop's setpoints
+    (offline, every step on time) through the execution stage's plant, then the sensor model of
+    drivers.virtual (white noise 4 mg, 18 mg/digit) with ``seeds`` noise realisations; (min, max)
+    of the RMS error [g], raw and low-passed, and the ideal sensor's."""
+    import numpy as np
+    from dataclasses import replace
+    from tiltmpc.metrics.cue_error import error_metrics
+    from tiltmpc.methods.mpc_qp import config_from_problem
+    from tiltmpc.model.actuators import ActuatorModel
+    from tiltmpc.model.cue import G
+    from tiltmpc.platform.execution import _executed
+    from tiltmpc_drivers.live_mpc import build_live
+    from tiltmpc_drivers.run import fit_problem
+    from tiltmpc_drivers.virtual import AccelerometerModel
+
+    fp = fit_problem(pr, "physical")
+    fp = replace(fp, settings=replace(fp.settings, mpc_preview="none"))
+    live = build_live(fp, mpc_config=config_from_problem(fp, rate_hz=float(fp.settings.controller_rate_hz)))
+    live.timer = lambda: 0.0
+    for i in range(live.n):
+        live.tick(i)
+    s = fp.signal
+    mot, *_ = _executed(live.trajectory(s.t, fp.r), fp.platform, live.setpoints(),
+                        np.full(6, fp.platform.home_length), ActuatorModel(), s.a)
+    m = AccelerometerModel()
+    lsb = m.lsb_g * G
+    out = np.array([error_metrics(s.a, np.round((mot.a_cue + np.random.default_rng(k).normal(0, m.noise_g * G, s.t.size))
+                                                / lsb) * lsb, s.dt) for k in range(seeds)])
+    ideal = error_metrics(s.a, mot.a_cue, s.dt)
+    return out[:, 0].min(), out[:, 0].max(), out[:, 2].min(), out[:, 2].max(), ideal[0], ideal[2]
+
+
+def main(argv=None) -> None:
+    import argparse
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--repeat", type=int, default=1, help="file / live pairs per problem")
+    ap.add_argument("--cases", default=",".join(CASES), help="problems (under problems/), comma separated")
+    ap.add_argument("--noise-free", action="store_true", help="ideal virtual accelerometer in both runs")
+    args = ap.parse_args(argv)
+    rows, ratios, lat, spread = [], {}, {}, []
+    load0 = os.getloadavg()
     with tempfile.TemporaryDirectory() as tmp:
-        for name in CASES:
+        for name in args.cases.split(","):
             path = ROOT / "problems" / f"{name}.toml"
             try:
                 pr = load_problem(path)
             except DataMissingError:
-                rows.append(f"| {name} | log not on this machine | | | | | | | | | | |")
+                rows.append(f"| {name} | log not on this machine |" + " |" * 13)
                 continue
-            fr = execute(pr, Path(tmp) / name / "file", virtual=True, method="mpc", preview="none",
-                         live_config=TOLERANT, cfg=SLACK).summary
-            lr = live_run(pr, path, Path(tmp) / name / "live").summary
-            ratio = (lr["rms_error_g_raw"] / fr["rms_error_g_raw"]) if fr.get("rms_error_g_raw") and \
-                lr.get("rms_error_g_raw") else None
-            ratio_lp = (lr["rms_error_g_lowpass"] / fr["rms_error_g_lowpass"]) if fr.get("rms_error_g_lowpass") \
-                and lr.get("rms_error_g_lowpass") else None
-            rows.append(f"| {name} | {fr['reason']} / {lr['reason']} | {f(fr['rms_error_g_raw'])} | "
-                        f"{f(lr['rms_error_g_raw'])} | {f(fr['rms_error_g_lowpass'])} | {f(lr['rms_error_g_lowpass'])} | "
-                        f"{f(ratio, '.2f')} / {f(ratio_lp, '.2f')} | {lr['input_accepted']} / {lr['input_datagrams']} | "
-                        f"{f(lr['input_latency_ms_p50'], '.2f')} / {f(lr['input_latency_ms_p99'], '.2f')} / "
-                        f"{f(lr['input_latency_ms_max'], '.2f')} | {f(lr['input_processing_ms_p50'], '.2f')} / "
-                        f"{f(lr['input_processing_ms_p99'], '.2f')} / {f(lr['input_processing_ms_max'], '.2f')} | "
-                        f"{f(lr['input_age_ms_p50'], '.2f')} / {f(lr['input_age_ms_p99'], '.2f')} | "
-                        f"{fr.get('mpc_missed_steps')} / {lr.get('mpc_missed_steps')} |")
-            print(rows[-1], flush=True)
+            sp = sensor_spread(pr)
+            spread.append(f"| {name} | {f(sp[4])} / {f(sp[5])} | {f(sp[0])} - {f(sp[1])} ({sp[1] / sp[0]:.2f}x) | "
+                          f"{f(sp[2])} - {f(sp[3])} ({sp[3] / sp[2]:.2f}x) |")
+            for k in range(args.repeat):
+                fr = execute(pr, Path(tmp) / name / f"file{k}", virtual=True, method="mpc", preview="none",
+                             live_config=TOLERANT, cfg=SLACK, noise_free=args.noise_free).summary
+                lr = live_run(pr, path, Path(tmp) / name / f"live{k}", args.noise_free).summary
+                ratios.setdefault(name, []).append((ratio(lr, fr, "rms_error_g_raw"),
+                                                    ratio(lr, fr, "rms_error_g_lowpass")))
+                lat.setdefault(name, []).append(lr.get("input_latency_ms_p99"))
+                rows.append(row(name, k, fr, lr))
+                print(rows[-1], flush=True)
+    summary = []
+    for name, rs in ratios.items():
+        raw = [r[0] for r in rs if r[0] is not None]
+        lp = [r[1] for r in rs if r[1] is not None]
+        p99 = [x for x in lat[name] if x is not None]
+        summary.append(f"| {name} | {len(rs)} | {f(min(raw, default=None), '.2f')} / {f(max(raw, default=None), '.2f')} | "
+                       f"{f(min(lp, default=None), '.2f')} / {f(max(lp, default=None), '.2f')} | "
+                       f"{f(min(p99, default=None), '.2f')} / {f(max(p99, default=None), '.2f')} |")
     md = ("`tiltmpc run PROBLEM --virtual --method mpc --preview none` (*file*) against `tiltmpc run PROBLEM "
           "--virtual --input outsim://127.0.0.1:PORT` fed by `tiltmpc replay PROBLEM --to outsim://... "
-          "--realtime` at 100 Hz in its own process (*live*), started when the live trajectory starts; physical cue model, 20 Hz. "
-          "Measured = head accelerometer of the virtual platform against the file's signal / the signal "
-          "received, each over the span its signal is known. Latency = arrival of the newest packet a setpoint "
-          "used (receiver thread) -> that setpoint's frame handed to the transport = its age when the 20 Hz "
-          "tick starts (*age*: the ticks keep their own deadline grid, so up to one 10 ms input period) + "
-          "*processing* (tick start -> frame written: predictor, MPC step, setpoint check, encoding). Both runs "
-          "with the same timing slack (budget 2 periods, 40 misses, 1 s host watchdog): the machine is shared, "
-          "and the default budget stops runs for the host's lateness, not the input's.\n\n"
+          "--realtime` at 100 Hz in its own process (*live*), started when the live trajectory starts; physical "
+          "cue model, 20 Hz, " + ("ideal (`--noise-free`)" if args.noise_free else "noisy (seed 0)") + " virtual accelerometer. Measured = head accelerometer of the virtual "
+          "platform against the file's signal / the signal received, each over the span its signal is known. "
+          "Latency = for each packet a setpoint used as its newest sample, its arrival (kernel receive "
+          "timestamp) -> that setpoint's frame handed to the transport = its *age* when the tick starts + "
+          "*processing* (tick start -> frame written: predictor, MPC step, setpoint checks, encoding). Ticks "
+          "start on their packets (drivers/pacing.py): *tick starts* counts the lock, the ticks started on "
+          "their packet, those that waited `tick_wait_s` (10 ms) in vain, and those on the grid (before the "
+          "first packet, stale). Both runs with the same timing slack (budget 2 periods, 40 misses, 1 s host "
+          "watchdog). Load = 1-min load average after the pair.\n\n"
           "| problem | result file / live | RMS raw file [g] | RMS raw live [g] | RMS LP file [g] | RMS LP live [g] | "
           "live/file raw / LP | packets accepted / received | latency p50 / p99 / max [ms] | "
-          "processing p50 / p99 / max [ms] | age p50 / p99 [ms] | MPC misses file / live |\n"
-          "|---|---|---|---|---|---|---|---|---|---|---|---|\n" + "\n".join(rows)
-          + f"\n\nLoad average (1 min) at start / end: {load0:.2f} / {os.getloadavg()[0]:.2f} on "
-          f"{os.cpu_count()} cores (other jobs share the machine).")
+          "processing p50 / p99 / max [ms] | age p50 / p99 [ms] | tick starts lock / packet / waited / grid | "
+          "setpoint lateness p99 file / live [ms] | MPC misses file / live | load |\n"
+          "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|\n" + "\n".join(rows)
+          + "\n\n| problem | pairs | live/file raw min / max | live/file LP min / max | latency p99 min / max [ms] |\n"
+          "|---|---|---|---|---|\n" + "\n".join(summary)
+          + "\n\nThe spread the noisy virtual accelerometer alone makes (`sensor_spread`: the file-fed loop's "
+          "setpoints offline, all on time, through the execution stage's plant, then the sensor model with 12 "
+          "noise seeds):\n\n| problem | ideal sensor RMS raw / LP [g] | noisy RMS raw min - max [g] | "
+          "noisy RMS LP min - max [g] |\n|---|---|---|---|\n" + "\n".join(spread)
+          + f"\n\nLoad average (1 / 5 min) at start {load0[0]:.2f} / {load0[1]:.2f}, at end "
+          f"{os.getloadavg()[0]:.2f} / {os.getloadavg()[1]:.2f} on {os.cpu_count()} cores (other jobs share the machine).")
     print(md)
-    write_section("live input (OutSim replay)", md)
+    write_section("live input (OutSim replay)" + (" noise-free" if args.noise_free else ""), md)
 
 
 if __name__ == "__main__":

@@ -24,12 +24,21 @@ so the MPC washes the tilt out to neutral within every cap, and follows again as
 packet arrives).  The feed is ``finished`` when the input has been stale for ``end_after_s``,
 when nothing arrived within ``wait_s``, or after ``duration_s`` of live time.
 
-Latency (run_summary.json): for every setpoint computed from live input, from the arrival of the
-newest packet (its receive timestamp on the receiver thread) to the setpoint frame written to the
-platform link (``input_latency_ms_*``, the time the frame's bytes were handed to the transport,
-before the log line).  It is the sum of the packet's age when the tick starts
-(``input_age_ms_*``: the ticks run on their own deadline grid, so up to one input period, 10 ms
-at 100 Hz) and the tick's own work, its start to the frame written (``input_processing_ms_*``).
+Ticks (drivers.pacing): a tick starts when the packet carrying its time has arrived (the grid
+locked on the packets at the first one), not later than ``tick_wait_s`` after its deadline; a
+stale or waiting input runs on the deadline grid.
+
+Latency (run_summary.json ``input_latency_ms_p50/_p99/_max``): packet received -> setpoint frame
+written.  For every packet that a setpoint used as its newest sample (once: the first setpoint
+that used it), from the packet's arrival to that setpoint's frame handed to the transport (before
+the log line).  The arrival is the kernel's receive timestamp (``input_rx_clock`` "kernel"), so
+the time the datagram waited for the receiver thread counts; where there is none, the receiver
+thread's clock when ``recv`` returned ("thread").  It is the packet's age when the tick starts
+(``input_age_ms_*``, over every live tick) plus the tick's own work, its start to the frame
+written (``input_processing_ms_*``: predictor, MPC step, setpoint checks, encoding).  A live tick
+with no packet newer than the previous tick's (the sender paused or stopped, or sends slower than
+the ticks) has no packet of its own to count: ``input_ticks_no_new_packet`` counts those, and
+their age is in ``input_age_ms_*``.
 """
 from __future__ import annotations
 

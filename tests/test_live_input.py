@@ -417,11 +417,15 @@ def _skip_if_host_stalled(res, limit_s=0.15):
 
 def test_e2e_replay_over_outsim_into_a_live_run_on_the_virtual_platform(tmp_path):
     # the replay sender into a live run on the virtual platform (pty), against the same run fed
-    # from the file without preview: measured errors within 1.2x (thesis Table II.4 for scale)
+    # from the file without preview: measured errors within 1.2x (thesis Table II.4 for scale).
+    # Both with the ideal accelerometer (--noise-free): what differs is then the input path alone.
+    # With the noisy one (4 mg white, 18 mg/digit) exp2's low-passed error is noise-limited: the
+    # same on-time setpoints through 12 noise seeds score 3.2-4.0 mg (1.24x; benchmarks/RESULTS.md,
+    # "live input (OutSim replay)"), which was the spread of the replay-fed / file-fed ratio
     from tiltmpc_drivers.run import execute
     pr = load_problem(EXP2)
     file_run = execute(pr, tmp_path / "file", virtual=True, method="mpc", preview="none", live_config=TOLERANT,
-                       cfg=SLACK)
+                       cfg=SLACK, noise_free=True)
     port = free_port()
     log = tmp_path / "live" / "run_log.jsonl"
 
@@ -441,10 +445,15 @@ def test_e2e_replay_over_outsim_into_a_live_run_on_the_virtual_platform(tmp_path
     th.start()
     live_run = execute(pr, tmp_path / "live", virtual=True, input_url=f"outsim://127.0.0.1:{port}",
                        input_config=LiveInputConfig(duration_s=pr.signal.duration), live_config=TOLERANT,
-                       cfg=SLACK)
+                       cfg=SLACK, noise_free=True)
     th.join(5)
-    for proc in procs:
-        assert proc.wait(10) == 0
+    codes = []
+    for proc in procs:                # a run stopped early (see the skip below) leaves the sender going
+        try:
+            codes.append(proc.wait(10 if live_run.drive.exit_code == EXIT_OK else 0.1))
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            codes.append(proc.wait())
     s, f = live_run.summary, file_run.summary
     for r in (file_run, live_run):
         recs = [json.loads(x) for x in open(r.drive.log_path)]
@@ -454,21 +463,17 @@ def test_e2e_replay_over_outsim_into_a_live_run_on_the_virtual_platform(tmp_path
             assert any("home" in x.get("text", "") for x in recs if x["kind"] == "event")
         _skip_if_host_stalled(r.drive)
     assert live_run.drive.exit_code == EXIT_OK and file_run.drive.exit_code == EXIT_OK
+    assert codes == [0]
     assert s["input_accepted"] >= 0.95 * pr.signal.duration * 100
     assert s["input_latency_ms_p99"] is not None and s["input_processing_ms_p99"] is not None
     saved = json.loads((tmp_path / "live" / "run_summary.json").read_text())
     assert saved["input"].startswith("outsim://") and "input_latency_ms_max" in saved
     # measured errors of the replay-fed run against the file-fed one, both scored over the span
-    # their signal is known (the replay-fed run against the signal it received).  A reference read
-    # as 0 past the last packet gave 1.9x raw / 4.5x low-passed: that must not come back (1.5x).
-    # The issue's 1.2x is met on the real log (1.00) and on some exp2 runs; exp2 measured 1.04-1.22
-    # low-passed over 9 runs (benchmarks/RESULTS.md), so above 1.2 it is an expected failure
-    # with its figures, not hidden
+    # their signal is known (the replay-fed run against the signal it received; a reference read as
+    # 0 past the last packet gave 1.9x raw / 4.5x low-passed)
     ratios = {k: s[k] / f[k] for k in ("rms_error_g_raw", "rms_error_g_lowpass")}
     late = {"file": f["lateness_p99_ms"], "live": s["lateness_p99_ms"]}
-    assert max(ratios.values()) <= 1.5, (ratios, late)
-    if max(ratios.values()) > 1.2:
-        pytest.xfail(f"replay-fed / file-fed RMS {ratios} exceeds the 1.2x target (setpoint lateness p99 {late} ms)")
+    assert max(ratios.values()) <= 1.2, (ratios, late)
 
 
 def test_cli_replay_sends_lines_and_bad_inputs_exit_2(tmp_path, capsys):
