@@ -10,7 +10,7 @@ At tick ``i`` (trajectory time ``t_i = t0 + i T``, T the controller period) :cla
    fraction of the period;
 3. turns the next tilt into the six leg targets and mean leg rates of the period with
    :func:`tiltmpc.platform.setpoints.tilt_period_setpoints` (the conversion of ``make_setpoints``) and
-   checks them against stroke and speed (:func:`tiltmpc.platform.setpoints.check_setpoints`);
+   checks them against stroke and speed (the checks of :func:`tiltmpc.platform.setpoints.check_setpoints`);
 4. returns them to the streamer, which checks them once more and sends them.
 
 Misses.  A step that raises, that OSQP could not solve (status "fallback"), whose setpoint
@@ -43,7 +43,8 @@ from tiltmpc.errors import ProblemError, TiltMpcError, WorkspaceError
 from tiltmpc.methods.mpc import piecewise_jerk, preview_window, step_stats
 from tiltmpc.methods.mpc_qp import MpcConfig, config_from_problem, parse_preview
 from tiltmpc.methods.osqp_mpc import FALLBACK, SOLVED, build_mpc
-from tiltmpc.platform.setpoints import Setpoints, check_setpoints, tilt_period_setpoints
+from tiltmpc.model.geometry import check_leg_speed, check_stroke
+from tiltmpc.platform.setpoints import Setpoints, tilt_period_setpoints
 from typing import TYPE_CHECKING
 
 if TYPE_CHECKING:   # annotations only (no import at run time, no cycle)
@@ -208,8 +209,9 @@ class LiveMpc:
         x_start = self.x if x_start is None else x_start
         theta1 = float((self.ctrl.Ad @ x_start + self.ctrl.Bd * u)[0])
         tg, v = tilt_period_setpoints([theta0, theta1], self.g, self.axis, self.rate_hz)
-        try:
-            check_setpoints(Setpoints(np.zeros(1), tg, v, self.rate_hz, self.g.name), self.g)
+        try:                                 # stroke (non-finite counts as outside) and leg speed
+            check_stroke(tg, self.g)
+            check_leg_speed(v, self.g.max_leg_speed)
         except (WorkspaceError, ProblemError):
             return None
         return source, float(u), np.asarray(x_start, float).copy(), tg[0], v[0]

@@ -167,6 +167,15 @@ _TYPE_OF = {Setpoint: SETPOINT, Command: COMMAND, Heartbeat: HEARTBEAT, Telemetr
 
 
 def _ints(values: ArrayLike, scale: float, name: str, lo: int = -_I32 - 1, hi: int = _I32) -> list[int]:
+    if isinstance(values, (tuple, list)) and len(values) in (3, 6):
+        # the common case (every frame) without numpy: round() rounds half to even as np.rint;
+        # anything unusual (NaN, inf, out of range, not numbers) takes the checked path below
+        try:
+            q = [round(float(x) / scale) for x in values]
+        except (TypeError, ValueError, OverflowError):
+            q = None
+        if q is not None and all(lo <= x <= hi for x in q):
+            return q
     v = np.asarray(values, float).reshape(-1)
     if v.size not in (3, 6) or not np.all(np.isfinite(v)):
         raise ProtocolError(f"{name} must be finite numbers, got {values!r}", "length")

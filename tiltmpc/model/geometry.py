@@ -208,6 +208,8 @@ def check_stroke(lengths: ArrayLike, geometry: PlatformGeometry, times: ArrayLik
     ``"setpoint 5: "``) and ``hint`` (a string, or a function of k) ends it."""
     L = np.atleast_2d(np.asarray(lengths, float))
     lo, hi = geometry.leg_min, geometry.leg_max
+    if L.size and lo - STROKE_TOL <= L.min() and L.max() <= hi + STROKE_TOL:   # NaN fails both
+        return
     excess = np.where(np.isfinite(L), np.maximum(L - hi, lo - L), np.inf)
     k, i = np.unravel_index(np.argmax(excess), excess.shape)
     if excess[k, i] <= STROKE_TOL:
@@ -224,6 +226,8 @@ def check_leg_speed(velocities: ArrayLike, max_speed: float, times: ArrayLike | 
     """Raise :class:`WorkspaceError` for the fastest leg of ``velocities`` ((6,) or (n, 6) [m/s])
     above ``max_speed`` [m/s] by more than :data:`STROKE_TOL` (non-finite counts as too fast)."""
     V = np.atleast_2d(np.asarray(velocities, float))
+    if V.size and np.abs(V).max() <= max_speed + STROKE_TOL:      # NaN fails it
+        return
     over = np.where(np.isfinite(V), np.abs(V) - max_speed, np.inf)
     k, i = np.unravel_index(np.argmax(over), over.shape)
     if over[k, i] <= STROKE_TOL:
