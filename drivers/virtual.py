@@ -93,6 +93,7 @@ class Controller:
         self.rng = np.random.default_rng(config.accel.seed)
         self.pose = self._fk(self.model, self.L)
         self._heads: list = []                # head positions at the last sample boundaries
+        self._R_last = None                   # seat rotation at the last sample boundary
         self.accel = np.array([0.0, 0.0, G])
         self.events: list[tuple[float, str]] = []
         self.lo, self.hi = g.leg_min, g.leg_max
@@ -300,17 +301,22 @@ class Controller:
         return self.pose.translation + R @ np.array([0.0, 0.0, self.cfg.geometry.head_height]), R
 
     def _sample_accel(self) -> np.ndarray:
-        """Mean specific force over the last sample period, seat frame, with sensor effects."""
+        """Mean specific force over the last sample period, seat frame, with sensor effects.
+
+        The seat frame is the mean of the rotations at the window's ends (as the execution stage
+        takes it): with the end's alone, gravity would be projected 5 ms late, a bias of
+        g omega 5 ms (0.3 mg at 3 deg/s) against the window's own acceleration."""
         n = self.cfg.telemetry_every
         h_short, period = self.dt, n * self.dt
         p_now, R = self._head()
         self._heads.append(p_now)
-        if len(self._heads) < 4:
+        R_start, self._R_last = self._R_last, R
+        if len(self._heads) < 4 or R_start is None:
             return self.accel
         p11, p10, p1, p0 = self._heads[-4:]     # t-(n+1)dt, t-n dt, t-dt, t
         self._heads = self._heads[-2:]
         acc = ((p0 - p1) / h_short - (p10 - p11) / h_short) / period
-        f = R.T @ (acc + np.array([0.0, 0.0, G]))
+        f = (0.5 * (R_start + R)).T @ (acc + np.array([0.0, 0.0, G]))
         m = self.cfg.accel
         if m.noise_g > 0:
             f = f + self.rng.normal(0.0, m.noise_g * G, 3)

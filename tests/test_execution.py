@@ -186,47 +186,70 @@ def test_angular_caps_keep_leg_caps(geom):
     assert ex.rates[2] < geom.max_leg_jerk
 
 
+def _measured_on_sim_clock(pr, sp, phase_s=0.0):
+    """(RMS, max, RMS LP, max LP) [g] the noise-free virtual controller (drivers.virtual, simulated
+    clock) measures under setpoints ``sp`` received on time, the first at 0.3 s + ``phase_s`` (its
+    phase against the accelerometer's 10 ms windows), the head accelerometer read as drivers.run reads it."""
+    from tiltmpc_drivers import protocol as p
+    from tiltmpc_drivers.run import SENSOR_DELAY
+    from tiltmpc_drivers.virtual import AccelerometerModel, Controller, VirtualConfig
+    from tiltmpc.metrics.cue_error import error_metrics
+
+    c = Controller(VirtualConfig(geometry=pr.platform, start_at_home=True,
+                                 accel=AccelerometerModel(noise_g=0.0, lsb_g=0.0)))
+    dec, seq, tel = p.Decoder(p.FROM_CONTROLLER), 0, []
+
+    def send(msg, now):
+        nonlocal seq
+        seq += 1
+        for fr in dec.feed(c.receive(p.encode(msg, seq, nonce=c.nonce), now)):   # echoes the session nonce
+            if fr.type == p.TELEMETRY:
+                tel.append((fr.timestamp_us * 1e-6, fr.message.accel))
+
+    send(p.Command(p.CMD_HOME), 0.1)
+    send(p.Command(p.CMD_ENABLE), 0.2)
+    assert c.state == p.RUNNING
+    t0 = 0.3 + phase_s
+    for k in range(len(sp)):
+        send(p.Setpoint(velocities=tuple(sp.velocities[k]), targets=tuple(sp.lengths[k]), period=sp.period,
+                        valid=2.5 * sp.period), t0 + k * sp.period)
+    for j in range(1, 3):           # on at the last rate past the end of the grid (as the stage assumes)
+        send(p.Setpoint(velocities=tuple(sp.velocities[-1]), targets=tuple(sp.lengths[-1] + j * sp.velocities[-1]
+                                                                             * sp.period),
+                        period=sp.period, valid=2.5 * sp.period), t0 + (len(sp) + j - 1) * sp.period)
+    c.advance_to(t0 + (len(sp) + 1.5) * sp.period)
+    assert c.state == p.RUNNING, c.events
+    ts = np.array([x[0] for x in tel]) - SENSOR_DELAY - t0 + sp.t[0]
+    a = np.array([x[1][1] for x in tel])
+    return error_metrics(pr.signal.a, np.interp(pr.signal.t, ts, a), pr.signal.dt)
+
+
 def test_executed_predicts_noise_free_virtual_platform():
     """For exp1-3 the executed error predicts what the noise-free virtual platform measures within 10 %:
     the controller of drivers.virtual on a simulated clock, setpoints received on time, the head
     accelerometer read as drivers.run reads it."""
-    from tiltmpc_drivers import protocol as p
-    from tiltmpc_drivers.run import SENSOR_DELAY, fit_problem
-    from tiltmpc_drivers.virtual import AccelerometerModel, Controller, VirtualConfig
-    from tiltmpc.metrics.cue_error import error_metrics
+    from tiltmpc_drivers.run import fit_problem
     from tiltmpc.solution import solve
 
     for name in ("exp1_benchmark", "exp2_roundabout", "exp3_drift"):
         pr = fit_problem(load_problem(THESIS / f"{name}.toml"), "physical")
         r = solve(pr, "baseline")
-        sp = r.execution.setpoints
-        c = Controller(VirtualConfig(geometry=pr.platform, start_at_home=True,
-                                     accel=AccelerometerModel(noise_g=0.0, lsb_g=0.0)))
-        dec, seq, tel = p.Decoder(p.FROM_CONTROLLER), 0, []
-
-        def send(msg, now):
-            nonlocal seq
-            seq += 1
-            for fr in dec.feed(c.receive(p.encode(msg, seq, nonce=c.nonce), now)):   # echoes the session nonce
-                if fr.type == p.TELEMETRY:
-                    tel.append((fr.timestamp_us * 1e-6, fr.message.accel))
-
-        send(p.Command(p.CMD_HOME), 0.1)
-        send(p.Command(p.CMD_ENABLE), 0.2)
-        assert c.state == p.RUNNING
-        t0 = 0.3
-        for k in range(len(sp)):
-            send(p.Setpoint(velocities=tuple(sp.velocities[k]), targets=tuple(sp.lengths[k]), period=sp.period,
-                            valid=2.5 * sp.period), t0 + k * sp.period)
-        for j in range(1, 3):           # on at the last rate past the end of the grid (as the stage assumes)
-            send(p.Setpoint(velocities=tuple(sp.velocities[-1]), targets=tuple(sp.lengths[-1] + j * sp.velocities[-1]
-                                                                                 * sp.period),
-                            period=sp.period, valid=2.5 * sp.period), t0 + (len(sp) + j - 1) * sp.period)
-        c.advance_to(t0 + (len(sp) + 1.5) * sp.period)
-        assert c.state == p.RUNNING, c.events
-        ts = np.array([x[0] for x in tel]) - SENSOR_DELAY - t0 + sp.t[0]
-        a = np.array([x[1][1] for x in tel])
-        meas = error_metrics(pr.signal.a, np.interp(pr.signal.t, ts, a), pr.signal.dt)
+        meas = _measured_on_sim_clock(pr, r.execution.setpoints)
         m = r.execution.metrics
         assert m.rms_error_g == pytest.approx(meas[0], rel=0.10), name
         assert m.rms_error_g_lowpass == pytest.approx(meas[2], rel=0.10), name
+
+
+def test_executed_predicts_the_smooth_fit_off_the_sensor_phase():
+    # exp1's NLP fit sits at the execution floor (4.4e-4 g low-passed), where a sensor that projects
+    # gravity with the rotation at its window's end (5 ms late: g omega 5 ms) measured 1.11-1.13x
+    # the prediction at every phase; the seat frame of the window's mean rotation measures 1.02-1.03x
+    from tiltmpc_drivers.run import fit_problem
+    from tiltmpc.solution import solve
+
+    pr = fit_problem(load_problem(THESIS / "exp1_benchmark.toml"), "physical")
+    r = solve(pr, "nlp")
+    m = r.execution.metrics
+    meas = _measured_on_sim_clock(pr, r.execution.setpoints, 0.006)   # 0 / 2 / 4 / 8 ms measured alike
+    assert m.rms_error_g == pytest.approx(meas[0], rel=0.10)
+    assert m.rms_error_g_lowpass == pytest.approx(meas[2], rel=0.05)
