@@ -43,7 +43,7 @@ from tiltmpc.errors import ProblemError, TiltMpcError, WorkspaceError
 from tiltmpc.methods.mpc import piecewise_jerk, preview_window, step_stats
 from tiltmpc.methods.mpc_qp import MpcConfig, config_from_problem, parse_preview
 from tiltmpc.methods.osqp_mpc import FALLBACK, SOLVED, build_mpc
-from tiltmpc.model.geometry import check_leg_speed, check_stroke
+from tiltmpc.model.geometry import check_leg_speed, check_stroke, leg_lengths_and_slopes, tilt_leg_terms
 from tiltmpc.platform.setpoints import Setpoints, tilt_period_setpoints
 from typing import TYPE_CHECKING
 
@@ -107,6 +107,7 @@ class LiveMpc:
         self.T = 1.0 / self.rate_hz
         self.budget_s = config.budget_fraction * self.T
         self.first_target = tilt_period_setpoints([0.0, 0.0], geometry, axis, self.rate_hz)[0][0]
+        self._terms = tilt_leg_terms(geometry, axis)
         self.x = np.zeros(3)                 # commanded (theta, omega, alpha) at the current tick
         self._plan: np.ndarray | None = None  # jerks of the last accepted plan, from its first tick
         self._plan_at = 0                     # tick the plan was made at
@@ -208,13 +209,16 @@ class LiveMpc:
         """(source, jerk, start state, target, velocity) if its setpoint passes the check, else None."""
         x_start = self.x if x_start is None else x_start
         theta1 = float((self.ctrl.Ad @ x_start + self.ctrl.Bd * u)[0])
-        tg, v = tilt_period_setpoints([theta0, theta1], self.g, self.axis, self.rate_hz)
+        # the legs of tilt_period_setpoints by the closed form's precomputed terms (equal to 1e-15 m;
+        # a quarter of its time, and this runs every tick)
+        L = leg_lengths_and_slopes(self.g, [theta0, theta1], self.axis, self._terms)[0]
+        tg, v = L[1], (L[1] - L[0]) * self.rate_hz
         try:                                 # stroke (non-finite counts as outside) and leg speed
             check_stroke(tg, self.g)
             check_leg_speed(v, self.g.max_leg_speed)
         except (WorkspaceError, ProblemError):
             return None
-        return source, float(u), np.asarray(x_start, float).copy(), tg[0], v[0]
+        return source, float(u), np.asarray(x_start, float).copy(), tg, v
 
     def _fallback(self, i: int, theta0: float):
         """Follow the previous accepted plan one more tick, else hold the last target."""

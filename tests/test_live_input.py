@@ -342,7 +342,7 @@ def test_loopback_fault_run_fake_platform(tmp_path):
     port = free_port()
     pr = load_problem(EXP2)
     pr = replace(pr, settings=replace(pr.settings, mpc_preview="none"))
-    feed, rx = open_input(f"outsim://127.0.0.1:{port}", "roll", LiveInputConfig(end_after_s=1.0, wait_s=10.0))
+    feed, rx = open_input(f"outsim://127.0.0.1:{port}", "roll", LiveInputConfig(end_after_s=1.5, wait_s=10.0))
     live = build_live(pr, "none", TOLERANT, feed=feed, max_s=30.0)
     c = Controller(VirtualConfig(start_at_home=True, accel=AccelerometerModel(seed=1)))
     tr = FakeTransport(c)
