@@ -6,7 +6,9 @@ report each run's result and duration (issue: real-time tests must hold on a loa
     .venv/bin/python benchmarks/hogs.py --hogs 2 --runs 3 -- tests/test_driver.py tests/test_live_mpc.py
 
 Arguments after ``--`` go to pytest.  Each hog is a busy loop in its own process (pure Python,
-no I/O), started before the first run and killed after the last.  Exit status 0 if every run
+no I/O), started before the first run and killed after the last.  Linux's scheduler autogroups
+(``/proc/sys/kernel/sched_autogroup_enabled`` = 1) share the CPU per terminal session, not per
+process: the hogs then only compete with the suite; the script says so when they are on.  Exit status 0 if every run
 passed.  One line per run: index, pytest exit code, duration, load average, last pytest line.
 """
 from __future__ import annotations
@@ -32,6 +34,7 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--hogs", type=int, default=2, help="CPU-bound processes beside the runs (default 2)")
     ap.add_argument("--runs", type=int, default=10, help="runs in a row (default 10)")
+    ap.add_argument("--log-dir", default=None, help="write each failed run's whole pytest output here (run_N.txt)")
     ap.add_argument("pytest_args", nargs="*", help="pytest arguments (default: -q, the whole suite)")
     a = ap.parse_args(argv)
     if a.hogs < 0 or a.runs < 1:
@@ -39,6 +42,10 @@ def main(argv=None) -> int:
     hogs = [mp.Process(target=_hog, daemon=True) for _ in range(a.hogs)]
     for h in hogs:
         h.start()
+    if Path("/proc/sys/kernel/sched_autogroup_enabled").exists() and \
+            Path("/proc/sys/kernel/sched_autogroup_enabled").read_text().strip() == "1":
+        print("# note: scheduler autogroups are on: other sessions' work shares the CPU by session, "
+              "not by process (echo 0 > /proc/sys/kernel/sched_autogroup_enabled as root)", flush=True)
     cmd = [sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider", *a.pytest_args]
     print(f"# {a.runs} runs of {' '.join(cmd[2:])} beside {a.hogs} CPU hogs on {os.cpu_count()} cores", flush=True)
     results = []
@@ -53,6 +60,9 @@ def main(argv=None) -> int:
             if r.returncode:
                 fails = [ln for ln in r.stdout.splitlines() if ln.startswith(("FAILED", "ERROR"))]
                 print("\n".join(f"         {ln}" for ln in fails), flush=True)
+                if a.log_dir:
+                    Path(a.log_dir).mkdir(parents=True, exist_ok=True)
+                    (Path(a.log_dir) / f"run_{i}.txt").write_text(r.stdout + r.stderr)
     finally:
         for h in hogs:
             h.terminate()
