@@ -3,6 +3,7 @@ Python decoder, and the virtual platform's fault tests run in real time over a p
 both controllers (``virtual``: drivers.virtual in its own process; ``host``: the C core built
 for this PC with the same plant), so the host driver cannot tell them apart."""
 import json
+import re
 import subprocess
 import sys
 import threading
@@ -630,6 +631,9 @@ def test_fuzz_harness_smoke(tmp_path):
     corpus = tmp_path / "corpus"
     subprocess.run([sys.executable, str(fw.HERE / "fuzz" / "seeds.py"), str(corpus)], check=True,
                    env={**__import__("os").environ, "PYTHONPATH": str(fw.HERE.parent.parent)})
-    r = subprocess.run([str(fw.BUILD / "fuzz" / "fuzz_rx"), "-runs=5000", "-max_len=256", str(corpus)],
+    # a fixed seed: the same mutations every run.  libFuzzer's "Done N runs" counts the seed corpus
+    # too, so N can exceed -runs (seen: 5279 with a random seed)
+    r = subprocess.run([str(fw.BUILD / "fuzz" / "fuzz_rx"), "-runs=5000", "-seed=1", "-max_len=256", str(corpus)],
                        capture_output=True, text=True, cwd=tmp_path, timeout=300)
-    assert r.returncode == 0 and "Done 5000 runs" in r.stderr, r.stderr[-3000:]
+    done = re.search(r"Done (\d+) runs", r.stderr)
+    assert r.returncode == 0 and done and int(done.group(1)) >= 5000, r.stderr[-3000:]
