@@ -65,8 +65,12 @@ def live_run(pr, path, out: Path, noise_free: bool = False):
                 input_config=LiveInputConfig(duration_s=pr.signal.duration), live_config=TOLERANT, cfg=SLACK,
                 noise_free=noise_free)
     th.join(5)
-    for pr_ in procs:
-        pr_.wait(10)
+    for pr_ in procs:                 # a run that ended early (a timing stop) leaves the sender going
+        try:
+            pr_.wait(10)
+        except subprocess.TimeoutExpired:
+            pr_.kill()
+            pr_.wait()
     return r
 
 
@@ -85,6 +89,7 @@ def row(name: str, k: int, fr: dict, lr: dict) -> str:
             f"{f(lr['rms_error_g_raw'])} | {f(fr['rms_error_g_lowpass'])} | {f(lr['rms_error_g_lowpass'])} | "
             f"{f(ratio(lr, fr, 'rms_error_g_raw'), '.2f')} / {f(ratio(lr, fr, 'rms_error_g_lowpass'), '.2f')} | "
             f"{lr['input_accepted']} / {lr['input_datagrams']} | {ms('input_latency_ms')} | {ms('input_processing_ms')} | "
+            f"{ms('input_processing_cpu_ms')} | "
             f"{f(lr.get('input_age_ms_p50'), '.2f')} / {f(lr.get('input_age_ms_p99'), '.2f')} | {starts} | "
             f"{f(fr.get('lateness_p99_ms'), '.1f')} / {f(lr.get('lateness_p99_ms'), '.1f')} | "
             f"{fr.get('mpc_missed_steps')} / {lr.get('mpc_missed_steps')} | {os.getloadavg()[0]:.2f} |")
@@ -138,7 +143,7 @@ def main(argv=None) -> None:
             try:
                 pr = load_problem(path)
             except DataMissingError:
-                rows.append(f"| {name} | log not on this machine |" + " |" * 13)
+                rows.append(f"| {name} | log not on this machine |" + " |" * 14)
                 continue
             sp = sensor_spread(pr)
             spread.append(f"| {name} | {f(sp[4])} / {f(sp[5])} | {f(sp[0])} - {f(sp[1])} ({sp[1] / sp[0]:.2f}x) | "
@@ -167,16 +172,17 @@ def main(argv=None) -> None:
           "platform against the file's signal / the signal received, each over the span its signal is known. "
           "Latency = for each packet a setpoint used as its newest sample, its arrival (kernel receive "
           "timestamp) -> that setpoint's frame handed to the transport = its *age* when the tick starts + "
-          "*processing* (tick start -> frame written: predictor, MPC step, setpoint checks, encoding). Ticks "
+          "*processing* (tick start -> frame written: predictor, MPC step, setpoint checks, encoding; *of it CPU*: "
+          "the controller thread's own CPU time, the rest is waiting for a CPU). Ticks "
           "start on their packets (drivers/pacing.py): *tick starts* counts the lock, the ticks started on "
           "their packet, those that waited `tick_wait_s` (10 ms) in vain, and those on the grid (before the "
           "first packet, stale). Both runs with the same timing slack (budget 2 periods, 40 misses, 1 s host "
           "watchdog). Load = 1-min load average after the pair.\n\n"
           "| problem | result file / live | RMS raw file [g] | RMS raw live [g] | RMS LP file [g] | RMS LP live [g] | "
           "live/file raw / LP | packets accepted / received | latency p50 / p99 / max [ms] | "
-          "processing p50 / p99 / max [ms] | age p50 / p99 [ms] | tick starts lock / packet / waited / grid | "
+          "processing p50 / p99 / max [ms] | of it CPU p50 / p99 / max [ms] | age p50 / p99 [ms] | tick starts lock / packet / waited / grid | "
           "setpoint lateness p99 file / live [ms] | MPC misses file / live | load |\n"
-          "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|\n" + "\n".join(rows)
+          "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|\n" + "\n".join(rows)
           + "\n\n| problem | pairs | live/file raw min / max | live/file LP min / max | latency p99 min / max [ms] |\n"
           "|---|---|---|---|---|\n" + "\n".join(summary)
           + "\n\nThe spread the noisy virtual accelerometer alone makes (`sensor_spread`: the file-fed loop's "

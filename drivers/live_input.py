@@ -35,10 +35,11 @@ the log line).  The arrival is the kernel's receive timestamp (``input_rx_clock`
 the time the datagram waited for the receiver thread counts; where there is none, the receiver
 thread's clock when ``recv`` returned ("thread").  It is the packet's age when the tick starts
 (``input_age_ms_*``, over every live tick) plus the tick's own work, its start to the frame
-written (``input_processing_ms_*``: predictor, MPC step, setpoint checks, encoding).  A live tick
-with no packet newer than the previous tick's (the sender paused or stopped, or sends slower than
-the ticks) has no packet of its own to count: ``input_ticks_no_new_packet`` counts those, and
-their age is in ``input_age_ms_*``.
+written (``input_processing_ms_*``: predictor, MPC step, setpoint checks, encoding; of it,
+``input_processing_cpu_ms_*`` is the controller thread's own CPU time, the rest is waiting for a
+CPU).  A live tick with no packet newer than the previous tick's (the sender paused or stopped,
+or sends slower than the ticks) has no packet of its own to count: ``input_ticks_no_new_packet``
+counts those, and their age is in ``input_age_ms_*``.
 """
 from __future__ import annotations
 
@@ -169,6 +170,7 @@ class LiveInputFeed:
         self._pending = None
         self._rx0 = None
         self.latency_ms, self.processing_ms, self.age_ms = [], [], []
+        self.processing_cpu_ms = []   # the controller thread's CPU time in the same span [ms]
         self._counted_rx = -math.inf  # arrival of the newest packet a latency was counted for
         self.no_new_packet = 0        # live ticks that had no packet newer than the previous tick's
         self.rx_clock = "caller"      # who stamps arrivals: "kernel", "thread" (UdpReceiver) or the caller
@@ -213,7 +215,7 @@ class LiveInputFeed:
         if state != "live" or t.size == 0:
             self._pending = None
             return np.zeros(config.steps)
-        self._pending = (rx, now)
+        self._pending = (rx, now, time.thread_time())
         t_now_sender = now - offset
         self.known_until = max(self.known_until, float(t[-1]))
         return preview_window(t, a, t_now_sender, config)
@@ -253,13 +255,14 @@ class LiveInputFeed:
     def sent(self, i: int, t_written: float) -> None:
         """The setpoint of the last window was written at host time ``t_written`` [s]."""
         if self._pending is not None:
-            rx, t_tick = self._pending
+            rx, t_tick, cpu0 = self._pending
             if rx > self._counted_rx:         # the first setpoint that used this packet
                 self.latency_ms.append((t_written - rx) * 1e3)
                 self._counted_rx = rx
             else:
                 self.no_new_packet += 1
             self.processing_ms.append((t_written - t_tick) * 1e3)
+            self.processing_cpu_ms.append((time.thread_time() - cpu0) * 1e3)
             self.age_ms.append((t_tick - rx) * 1e3)
             self._pending = None
 
@@ -291,7 +294,8 @@ class LiveInputFeed:
                    input_ticks_no_new_packet=self.no_new_packet, input_stale_episodes=self.stale_episodes,
                    input_end_reason=self.end_reason, input_stale_s=self.cfg.stale_s,
                    **{f"input_{s}_ticks": n for s, n in self.ticks.items()})
-        for name, xs in (("latency", self.latency_ms), ("processing", self.processing_ms), ("age", self.age_ms)):
+        for name, xs in (("latency", self.latency_ms), ("processing", self.processing_ms), ("age", self.age_ms),
+                         ("processing_cpu", self.processing_cpu_ms)):
             out.update({f"input_{name}_ms_p50": pct(xs, 50), f"input_{name}_ms_p99": pct(xs, 99),
                         f"input_{name}_ms_max": float(max(xs)) if xs else None})
         return out

@@ -12,7 +12,8 @@ Actuator i (1 kHz, exact discretisation)::
 
 The pose comes from :func:`tiltmpc.platform.kinematics.forward_kinematics`; the accelerometer reports
 the mean specific force at the head point over its 10 ms sample period, in the seat frame:
-f = R^T (p_head'' + (0, 0, g)) (so a pure roll gives f_y = g sin(theta) - h theta''), then
+f = R^T (p_head'' + (0, 0, g)), p_head'' the window's mean acceleration and R the mean of the seat
+rotations at its ends (so a pure roll gives f_y = g sin(theta) - h theta''), then
 LIS302DL-like white noise, 18 mg/digit quantisation and the +-2 g range.
 """
 from __future__ import annotations
