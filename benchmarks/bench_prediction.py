@@ -42,9 +42,10 @@ def main(argv=None) -> None:
                 pred, pred_lp = s.get("executed_rms_error_g"), s.get("executed_rms_error_g_lowpass")
                 meas, meas_lp = s.get("rms_error_g_raw"), s.get("rms_error_g_lowpass")
                 ratio = lambda a, b: f"{a / b:.2f}" if a and b else "-"
-                rows.append(f"| {name} | {k + 1} | {s['reason'].split(';')[0]} | {pred:.3e} | {meas:.3e} | "
-                            f"{ratio(meas, pred)} | {pred_lp:.3e} | {meas_lp:.3e} | {ratio(meas_lp, pred_lp)} | "
-                            f"{s['lateness_p99_ms']:.2f} | {os.getloadavg()[0]:.2f} |")
+                g = lambda v, spec=".3e": "-" if v is None else format(v, spec)
+                rows.append(f"| {name} | {k + 1} | {s['reason'].split(';')[0]} | {g(pred)} | {g(meas)} | "
+                            f"{ratio(meas, pred)} | {g(pred_lp)} | {g(meas_lp)} | {ratio(meas_lp, pred_lp)} | "
+                            f"{g(s['lateness_p99_ms'], '.2f')} | {os.getloadavg()[0]:.2f} |")
                 print(rows[-1], flush=True)
     sched = f"SCHED_FIFO ({rt.summary()})" if args.realtime else "default scheduling"
     md = (f"`tiltmpc run PROBLEM --virtual --noise-free --method {args.method}` (physical cue model, {sched}): "
