@@ -275,11 +275,25 @@ def _ready_at_home(link, geometry: PlatformGeometry, cfg: DriverConfig, stop, lo
     if st != p.READY or np.max(np.abs(np.array(link.latest.positions) - home)) > 1e-3:
         link.wait(lambda m: m.state in (p.IDLE, p.READY), cfg.connect_timeout, stop=stop)
         link.send(p.Command(p.CMD_HOME))
-        # READY *at home*: a frame already in flight when HOME left may still say READY
-        at_home = lambda m: m.state == p.READY and np.max(np.abs(np.array(m.positions) - home)) <= 1e-3
-        if not link.wait(at_home, cfg.home_timeout, stop=stop):
+        _wait_homed(link, home, cfg, stop, log)
+
+
+RESEND_HOME_S = 1.0   # [s] a controller still IDLE this long after HOME is asked again
+
+
+def _wait_homed(link, home: np.ndarray, cfg: DriverConfig, stop, log) -> None:
+    """Wait for READY *at home* (a frame already in flight when HOME left may still say READY).
+    A host starved past the heartbeat timeout lets the controller's link timer drop HOMING back to
+    IDLE (PROTOCOL.md): HOME is then sent again, at most once per RESEND_HOME_S, until the timeout."""
+    at_home = lambda m: m.state == p.READY and np.max(np.abs(np.array(m.positions) - home)) <= 1e-3
+    end = link.clock.now() + cfg.home_timeout
+    while not link.wait(at_home, min(RESEND_HOME_S, max(end - link.clock.now(), 0.0)), stop=stop):
+        if link.clock.now() >= end or link.lost:
             raise TiltMpcError(f"controller did not reach READY within {cfg.home_timeout} s "
                                f"(state {p.STATES[link.latest.state]})")
+        if link.latest.state == p.IDLE:
+            log.write("event", text="controller back in IDLE while homing (link timer): HOME sent again")
+            link.send(p.Command(p.CMD_HOME))
 
 
 def _return_home(link, streamer, geometry: PlatformGeometry, cfg, log, rate, code: int, reason: str):

@@ -453,3 +453,17 @@ def test_realtime_priority_is_restored_or_refused_cleanly(monkeypatch):
         with realtime_priority(True) as st:
             pass
         assert not st.granted and "refused" in st.reason and "default scheduling" in st.reason
+
+
+def test_homing_dropped_to_idle_by_the_link_timer_is_asked_again(tmp_path):
+    # a host starved past the 0.5 s link timer just as homing ends (a blackout here, on the
+    # simulated clock; homing from parked ends at ~2.25 s): READY without frames parks the legs
+    # and drops to IDLE (PROTOCOL.md sec. 3); the host sends HOME again and the run completes
+    # instead of timing out in IDLE (seen on a real pty at load ~7 on 2 cores)
+    parked = Controller(VirtualConfig(start_at_home=False, accel=AccelerometerModel(seed=1)))
+    c, tr, res = run_sim(make_setpoints(hump(), GEOM, 20.0), tmp_path / "l.jsonl",
+                         replace(FAST, home_timeout=8.0), c=parked, blackouts=[(2.2, 2.9)])
+    texts = [r["text"] for r in read_log(res.log_path) if r["kind"] == "event"]
+    assert any("HOME sent again" in t for t in texts), texts
+    assert res.exit_code == EXIT_OK, res.reason
+    assert c.state == p.READY and np.allclose(c.L, GEOM.home_length, atol=1e-3)
