@@ -8,10 +8,13 @@ At tick ``i`` (trajectory time ``t_i = t0 + i T``, T the controller period) :cla
 2. calls :meth:`tiltmpc.methods.osqp_mpc.MpcController.step` from the tilt state it commanded last
    (the controller's own predicted state, see "State" below), with OSQP's time limit set to a
    fraction of the period;
-3. turns the next tilt into the six leg targets and mean leg rates of the period with
-   :func:`tiltmpc.platform.setpoints.tilt_period_setpoints` (the conversion of ``make_setpoints``) and
+3. turns the next tilt into the six leg targets and mean leg rates of the period as
+   :func:`tiltmpc.platform.setpoints.tilt_period_setpoints` does (the conversion of ``make_setpoints``) and
    checks them against stroke and speed (the checks of :func:`tiltmpc.platform.setpoints.check_setpoints`);
 4. returns them to the streamer, which checks them once more and sends them.
+
+With live input (drivers.live_input) the tick starts on the input's packets, not at its bare
+deadline (:meth:`LiveMpc.pace`, drivers.pacing); the miss rules below count from the deadline.
 
 Misses.  A step that raises, that OSQP could not solve (status "fallback"), whose setpoint
 fails the check, or whose result comes later than ``budget_fraction`` of the period after the
@@ -125,7 +128,7 @@ class LiveMpc:
             self.pacer = InputPacer(feed, self.T, wait)
 
     def pace(self, deadline: float, clock, sleep_until) -> float:
-        """Wait for tick's start (drivers.driver calls it before :meth:`tick`); returns its
+        """Wait for the tick's start (drivers.driver calls it before :meth:`tick`); returns its
         deadline [s, host].  With live input the pacer starts it on the input's packets and may
         lock the grid on them while at rest (the ticks' trajectory times move with it)."""
         if self.pacer is None:
