@@ -85,19 +85,25 @@ def gains_section() -> list[str]:
                        if ex is not None else float("nan"))
                 out[suffix] = (s.metrics.rms_error_g_total, exe, s.status, s.metrics.violations.any())
         except (DataMissingError, SignalError) as exc:
-            rows.append(f"| {base} | skipped: {str(exc)[:80]} |||||||")
+            rows.append(f"| {base} | skipped: {str(exc)[:80]} |||||||||")
             continue
         (a, ea, sa, va), (b, eb, sb, vb) = out[""], out["_translation"]
         target = TARGETS.get(base)
         met = "-" if target is None else (f">= {target:g}x: {'met' if a / b >= target else 'NOT met'}")
+        exe = f"{ea / eb:.3g}x: {'met' if eb < ea else 'NOT met'}"
         rows.append(f"| {base} | {1e3 * a:.3g} | {1e3 * b:.3g} | {a / b:.3g}x | {met} | {1e3 * ea:.3g} | {1e3 * eb:.3g} | "
+                    f"{exe} | {1e3 * (ea - a):+.3g} / {1e3 * (eb - b):+.3g} | "
                     f"{sa} / {sb}{' (fit limits exceeded)' if va or vb else ''} |")
     return ["Free form, total RMS sqrt(lat^2 + long^2) in mg; tilt alone (`<base>`) vs tilt with translation "
             "(`<base>_translation`), same cue model (rigid-body), caps and signal. Executed = the execution "
-            "stage (20 Hz jerk-limited setpoints, leg caps, actuator plant); its status includes the leg-force check.", "",
+            "stage (20 Hz jerk-limited setpoints, leg caps, actuator plant); its status includes the leg-force check. "
+            "Executed gain = executed tilt / executed tilt+translation (target > 1: the gain survives on the "
+            "platform); gap = executed - fitted total RMS. The pose free form keeps the legs within the "
+            "platform's leg acceleration and jerk caps (`leg_accel_jerk_caps`, default on).", "",
             "| problem | tilt [mg] | tilt+translation [mg] | gain | target | executed tilt [mg] | "
-            "executed tilt+translation [mg] | status tilt / tilt+translation |",
-            "|---|---|---|---|---|---|---|---|", *rows]
+            "executed tilt+translation [mg] | executed gain (> 1) | gap tilt / tilt+translation [mg] | "
+            "status tilt / tilt+translation |",
+            "|---|---|---|---|---|---|---|---|---|---|", *rows]
 
 
 def main() -> None:

@@ -85,6 +85,7 @@ class Settings:
     lateral_weight: float = 1.0           # objective weight of the lateral error [-]
     longitudinal_weight: float = 1.0      # objective weight of the longitudinal error [-]
     end_at_home: bool = False             # the free form ends level, centred and at rest
+    leg_accel_jerk_caps: bool = True      # pose free form: legs also within the platform's leg accel/jerk caps
     segments: int | None = None           # number of trapezoid segments; None = automatic
     final_tilt_weight: float = 0.0        # weight on (theta_end - asin(a_end / g))^2 [1/rad^2]
     jerk_weight: float = 1e-6             # free-form regularisation of the jerk [s^6 m^2/s^4]
@@ -253,7 +254,8 @@ _SETTINGS_KEYS = {"head_height_m": "head_height", "segments": "segments",
                   "mpc_predictor": "mpc_predictor", "mpc_predictor_tau_s": "mpc_predictor_tau_s",
                   "controller_rate_hz": "controller_rate_hz", "nlp_target_ratio": "nlp_target_ratio",
                   "cue_model": "cue_model", "motion": "motion", "lateral_weight": "lateral_weight",
-                  "longitudinal_weight": "longitudinal_weight", "end_at_home": "end_at_home"}
+                  "longitudinal_weight": "longitudinal_weight", "end_at_home": "end_at_home",
+                  "leg_accel_jerk_caps": "leg_accel_jerk_caps"}
 
 
 _INT_SETTINGS = {"segments", "quad_nodes", "max_iter"}
@@ -269,9 +271,9 @@ def _settings_from_dict(d: dict, source: str) -> Settings:
         elif k in ("mpc_predictor", "cue_model", "motion"):
             if not isinstance(v, str):
                 raise ProblemError(f"{source}: [settings] {k} = {v!r} must be a string")
-        elif k == "end_at_home":
+        elif k in ("end_at_home", "leg_accel_jerk_caps"):
             if not isinstance(v, bool):
-                raise ProblemError(f"{source}: [settings] end_at_home = {v!r} must be true or false")
+                raise ProblemError(f"{source}: [settings] {k} = {v!r} must be true or false")
         elif k == "mpc_preview":
             if isinstance(v, bool) or not isinstance(v, (str, int, float)):
                 raise ProblemError(f"{source}: [settings] mpc_preview = {v!r} must be 'full', 'none' or seconds")

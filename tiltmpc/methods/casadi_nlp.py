@@ -312,12 +312,46 @@ def _pose_legs(geometry: PlatformGeometry, roll, pitch, x, y):
     return ca.vertcat(*rows)
 
 
+def _pose_leg_accels(geometry: PlatformGeometry, q, v, a):
+    """(6, N) exact leg accelerations L_i'' of pose histories (rows of roll, pitch, surge, sway: values
+    ``q``, rates ``v``, accelerations ``a``).  With u = Rx(roll) p_i, R p_i = Ry(pitch) u, so
+    (R p_i)' = Ry w1 and (R p_i)'' = Ry w2 with::
+
+        w1 = (p' u_z, -r' u_z, -p' u_x + r' u_y)
+        w2 = (p'' u_z - p'^2 u_x + 2 p' r' u_y, -r'' u_z - r'^2 u_y, -p'' u_x + r'' u_y - (p'^2 + r'^2) u_z)
+
+    l = t + R p_i - b_i, l' = (x', y', 0) + Ry w1, l'' = (x'', y'', 0) + Ry w2, and
+    L'' = (|l'|^2 + l . l'' - (l . l' / L)^2) / L."""
+    (r, p, x, y), (rd, pd, xd, yd), (rdd, pdd, xdd, ydd) = q, v, a
+    cr, sr, cp, sp = ca.cos(r), ca.sin(r), ca.cos(p), ca.sin(p)
+
+    def ry(wx, wy, wz):
+        return cp * wx + sp * wz, wy, -sp * wx + cp * wz
+
+    h0, rows = geometry.home_height, []
+    for (px, py, pz), (bx, by, bz) in zip(geometry.top_anchors, geometry.base_anchors):
+        ux, uy, uz = px, cr * py - sr * pz, sr * py + cr * pz
+        w1 = ry(pd * uz, -rd * uz, -pd * ux + rd * uy)
+        w2 = ry(pdd * uz - pd ** 2 * ux + 2 * pd * rd * uy, -rdd * uz - rd ** 2 * uy,
+                -pdd * ux + rdd * uy - (pd ** 2 + rd ** 2) * uz)
+        rp = ry(ux, uy, uz)
+        l = (x + rp[0] - bx, y + rp[1] - by, h0 + rp[2] - bz)
+        ld = (xd + w1[0], yd + w1[1], w1[2])
+        ldd = (xdd + w2[0], ydd + w2[1], w2[2])
+        L = ca.sqrt(l[0] ** 2 + l[1] ** 2 + l[2] ** 2)
+        dot = l[0] * ld[0] + l[1] * ld[1] + l[2] * ld[2]
+        rows.append((ld[0] ** 2 + ld[1] ** 2 + ld[2] ** 2 + l[0] * ldd[0] + l[1] * ldd[1] + l[2] * ldd[2]
+                     - (dot / L) ** 2) / L)
+    return ca.vertcat(*rows)
+
+
 def build_pose_nlp(problem: Problem, coords: tuple[str, ...]):
     """The pose free form (:mod:`tiltmpc.methods.pose_fit`) as vectorised casadi MX; returns
     (solver, bounds).  Every expression is a row over the grid, so the graph has a few hundred
     nodes whatever N (the states formulation: each leg row touches one sample's four coordinates,
     which keeps the KKT system sparser than a spline-coefficient one)."""
-    from tiltmpc.methods.pose_fit import TILTS, jerk_caps, pose_bounds
+    from tiltmpc.model.pose import COORDINATES
+    from tiltmpc.methods.pose_fit import TILTS, jerk_caps, leg_rate_caps, pose_bounds
 
     sig, st = problem.signal, problem.settings
     N, h, nc = sig.t.size, sig.dt, len(coords)
@@ -348,6 +382,9 @@ def build_pose_nlp(problem: Problem, coords: tuple[str, ...]):
     jerk_rows = [U[i, :] for i, j in enumerate(jerk_caps(problem, coords)) if j is not None]
     g = ca.vertcat(ca.reshape(dyn, -1, 1), ca.reshape(mid_rate.T, -1, 1), *[r.T for r in jerk_rows],
                    ca.reshape(L, -1, 1), ca.reshape(L[:, 1:] - L[:, :-1], -1, 1))
+    if leg_rate_caps(problem) is not None:
+        Ldd = _pose_leg_accels(problem.platform, *[[coord(c, k) for c in COORDINATES] for k in range(3)])
+        g = ca.vertcat(g, ca.reshape(Ldd, -1, 1), ca.reshape((Ldd[:, 1:] - Ldd[:, :-1]) / h, -1, 1))
     opts = dict(_IPOPT_QUIET)
     opts.update({"ipopt.max_iter": max(st.max_iter, 300), "ipopt.tol": 1e-8, "ipopt.acceptable_tol": 1e-6,
                  "ipopt.mu_strategy": "monotone", "ipopt.mu_init": 1e-3})

@@ -13,7 +13,19 @@ Bernstein point v_k + a_k h/2), |a| <= max_accel, |u| <= max_jerk when set; per 
 axis |a| <= the platform's max_linear_accel (and, when set, |u| <= ``[limits] max_linear_jerk_m_s3``
 and |q| <= ``[limits] max_translation_m``); every leg's exact length of the full pose within
 the stroke at every sample and |L_i(t_k+1) - L_i(t_k)| <= max_leg_speed h between samples;
-start at home at rest; with ``end_at_home`` also end there.  Objective::
+start at home at rest; with ``end_at_home`` also end there.
+
+Leg acceleration and jerk (``[settings] leg_accel_jerk_caps = true``, the default): the execution
+stage runs every leg jerk-limited under the platform file's ``max_leg_accel_m_s2`` and
+``max_leg_jerk_m_s3``; a fit that asks for more is rendered late (the sway's onsets, whose cue is
+y'' itself, by tens of mg).  So the fit keeps them too, exactly at the samples::
+
+    |L_i''(t_k)| <= max_leg_accel,   |L_i''(t_k+1) - L_i''(t_k)| <= max_leg_jerk h
+    L_i'' = J_i(q) q'' + q'^T H_i(q) q'   (J, H: gradient and Hessian of the exact leg length)
+
+(the second row is the mean leg jerk over the interval).  ``leg_accel_jerk_caps = false`` drops
+them: the free form then has exactly the issue's constraint set above, the one an independent
+transcription without the execution stage's caps reproduces.  Objective::
 
     (w_lat sum (f_y - a_lat)^2 + w_long sum (f_x - a_long)^2 + w_j sum u^2) h / T
 
@@ -48,6 +60,13 @@ def references(problem: Problem) -> tuple[np.ndarray, np.ndarray | None]:
     return problem.signal.a, problem.signal.a_long
 
 
+def leg_rate_caps(problem: Problem) -> tuple[float, float] | None:
+    """(max leg acceleration [m/s^2], max leg jerk [m/s^3]) the fit keeps (the platform file's), or
+    None when ``leg_accel_jerk_caps`` is off (module doc)."""
+    geo = problem.platform
+    return (geo.max_leg_accel, geo.max_leg_jerk) if problem.settings.leg_accel_jerk_caps else None
+
+
 def jerk_caps(problem: Problem, coords: tuple[str, ...]) -> list[float | None]:
     """The jerk cap of each coordinate: ``max_jerk`` [rad/s^3] for the tilts, ``max_linear_jerk``
     [m/s^3] for the translations (None: uncapped, the default: the leg jerk is the execution stage's)."""
@@ -61,7 +80,8 @@ class PoseBounds:
     column-major (per sample: value, rate, acceleration of each coordinate; the jerk of an interval
     is the acceleration's step over h); constraints: dynamics (2 nc n: value and rate), tilt rate
     between samples (n per tilt), jerks (n per coordinate with a cap, :func:`jerk_caps`), leg lengths (6, N),
-    leg-length steps (6, n)."""
+    leg-length steps (6, n), then with :func:`leg_rate_caps` leg accelerations (6, N) and their
+    steps over h, the mean leg jerks (6, n)."""
 
     lbx: np.ndarray
     ubx: np.ndarray
@@ -92,8 +112,13 @@ def pose_bounds(problem: Problem, coords: tuple[str, ...]) -> PoseBounds:
     # Ipopt relaxes every bound by 1e-8 absolute (bound_relax_factor): a step of a few mm needs an
     # absolute margin on top of the relative one to stay within VIOLATION_TOL of the speed cap
     step = geo.max_leg_speed * sig.dt * m - LEG_STEP_MARGIN_M
+    ub = np.concatenate([cap, np.full(6 * N, geo.leg_max - half), np.full(6 * n, step)])
     lbg = np.concatenate([-cap, np.full(6 * N, geo.leg_min + half), np.full(6 * n, -step)])
-    ubg = np.concatenate([cap, np.full(6 * N, geo.leg_max - half), np.full(6 * n, step)])
+    legs = leg_rate_caps(problem)
+    if legs is not None:
+        rates = np.concatenate([np.full(6 * N, legs[0] * m), np.full(6 * n, legs[1] * m)])
+        ub, lbg = np.concatenate([ub, rates]), np.concatenate([lbg, -rates])
+    ubg = ub
     return PoseBounds(-ubx, ubx, lbg, ubg)
 
 
