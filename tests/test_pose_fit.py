@@ -123,12 +123,13 @@ def test_cue_columns_are_the_rigid_body_cue(solved):
 
 def test_pose_transcription_agrees_with_the_one_axis_free_form():
     """Roll alone through the pose transcription (exact legs, leg-speed rows) = the one-axis free form
-    (the stroke as a tilt interval) on a lateral-only rigid-body problem where the leg speed is slack."""
+    (the stroke as a tilt interval) on a lateral-only rigid-body problem where the leg speed is slack
+    (without the leg acceleration and jerk rows, which the one-axis free form does not have)."""
     from tiltmpc.methods.casadi_nlp import solve_freeform, solve_pose_freeform
 
     d = json.loads(json.dumps(BRAKE_INTO_CURVE))
     d["signal"]["longitudinal"] = False
-    d["settings"] = {"cue_model": "rigid-body"}
+    d["settings"] = {"cue_model": "rigid-body", "leg_accel_jerk_caps": False}
     pr = problem_from_dict(d)
     pose = solve_pose_freeform(pr)[0]
     one = solve_freeform(pr)

@@ -384,7 +384,10 @@ def build_pose_nlp(problem: Problem, coords: tuple[str, ...]):
                    ca.reshape(L, -1, 1), ca.reshape(L[:, 1:] - L[:, :-1], -1, 1))
     if leg_rate_caps(problem) is not None:
         Ldd = _pose_leg_accels(problem.platform, *[[coord(c, k) for c in COORDINATES] for k in range(3)])
-        g = ca.vertcat(g, ca.reshape(Ldd, -1, 1), ca.reshape((Ldd[:, 1:] - Ldd[:, :-1]) / h, -1, 1))
+        # at home at rest the leg acceleration is identically 0: no row there.  The jerk rows are the
+        # increments (bounded by jerk x h): divided by h, their scale stalls Ipopt short of the optimum
+        end = N - 1 if st.end_at_home else N
+        g = ca.vertcat(g, ca.reshape(Ldd[:, 1:end], -1, 1), ca.reshape(Ldd[:, 1:] - Ldd[:, :-1], -1, 1))
     opts = dict(_IPOPT_QUIET)
     opts.update({"ipopt.max_iter": max(st.max_iter, 300), "ipopt.tol": 1e-8, "ipopt.acceptable_tol": 1e-6,
                  "ipopt.mu_strategy": "monotone", "ipopt.mu_init": 1e-3})

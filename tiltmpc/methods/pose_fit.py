@@ -20,11 +20,12 @@ stage runs every leg jerk-limited under the platform file's ``max_leg_accel_m_s2
 ``max_leg_jerk_m_s3``; a fit that asks for more is rendered late (the sway's onsets, whose cue is
 y'' itself, by tens of mg).  So the fit keeps them too, exactly at the samples::
 
-    |L_i''(t_k)| <= max_leg_accel,   |L_i''(t_k+1) - L_i''(t_k)| <= max_leg_jerk h
+    |L_i''(t_k)| <= 0.98 max_leg_accel,   |L_i''(t_k+1) - L_i''(t_k)| <= 0.98 max_leg_jerk h
     L_i'' = J_i(q) q'' + q'^T H_i(q) q'   (J, H: gradient and Hessian of the exact leg length)
 
-(the second row is the mean leg jerk over the interval).  ``leg_accel_jerk_caps = false`` drops
-them: the free form then has exactly the issue's constraint set above, the one an independent
+(the second row is the mean leg jerk over the interval; the 2 % margin, :data:`LEG_RATE_MARGIN`,
+keeps the continuous motion between samples within the caps, so Ruckig follows it without lag;
+no row where the pose is held at home at rest).  ``leg_accel_jerk_caps = false`` drops them: the free form then has exactly the issue's constraint set above, the one an independent
 transcription without the execution stage's caps reproduces.  Objective::
 
     (w_lat sum (f_y - a_lat)^2 + w_long sum (f_x - a_long)^2 + w_j sum u^2) h / T
@@ -45,6 +46,10 @@ from tiltmpc.units import G
 TILTS = ("roll", "pitch")
 MARGIN = 1 - 1e-6      # caps are met from inside, so round-off never reads as a violation
 LEG_STEP_MARGIN_M = 5e-8   # [m] absolute margin of the leg-length steps (see pose_bounds)
+# the leg acceleration and jerk rows hold at the samples and on interval means; between samples the
+# continuous values exceed them by O(jerk change x h) (0.2 % at 50 Hz), and a reference over Ruckig's
+# caps is tracked late (12 mm on the double lane change): the fit keeps 98 % of each cap
+LEG_RATE_MARGIN = 0.98
 
 
 def active_coordinates(problem: Problem) -> tuple[str, ...]:
@@ -80,8 +85,9 @@ class PoseBounds:
     column-major (per sample: value, rate, acceleration of each coordinate; the jerk of an interval
     is the acceleration's step over h); constraints: dynamics (2 nc n: value and rate), tilt rate
     between samples (n per tilt), jerks (n per coordinate with a cap, :func:`jerk_caps`), leg lengths (6, N),
-    leg-length steps (6, n), then with :func:`leg_rate_caps` leg accelerations (6, N) and their
-    steps over h, the mean leg jerks (6, n)."""
+    leg-length steps (6, n), then with :func:`leg_rate_caps` leg accelerations (6, N - 1: not at the
+    start, nor at the end with ``end_at_home``, where they are identically 0) and their
+    steps (6, n: the mean leg jerks times h)."""
 
     lbx: np.ndarray
     ubx: np.ndarray
@@ -116,7 +122,8 @@ def pose_bounds(problem: Problem, coords: tuple[str, ...]) -> PoseBounds:
     lbg = np.concatenate([-cap, np.full(6 * N, geo.leg_min + half), np.full(6 * n, -step)])
     legs = leg_rate_caps(problem)
     if legs is not None:
-        rates = np.concatenate([np.full(6 * N, legs[0] * m), np.full(6 * n, legs[1] * m)])
+        n_acc = N - 2 if problem.settings.end_at_home else N - 1     # not at the rest samples
+        rates = LEG_RATE_MARGIN * np.concatenate([np.full(6 * n_acc, legs[0]), np.full(6 * n, legs[1] * sig.dt)])
         ub, lbg = np.concatenate([ub, rates]), np.concatenate([lbg, -rates])
     ubg = ub
     return PoseBounds(-ubx, ubx, lbg, ubg)
