@@ -131,3 +131,68 @@ def test_leg_caps_setting_is_a_boolean():
     with pytest.raises(ProblemError, match=r"leg_accel_jerk_caps = 1 must be true or false"):
         problem_from_dict({**LANE_CHANGE, "settings": {"cue_model": "rigid-body", "leg_accel_jerk_caps": 1}})
     assert _problem("tilt+translation").settings.leg_accel_jerk_caps is True
+
+
+# braking of our own, longitudinal only: 60 -> 20 km/h in 4 s (-0.28 g, 0.3 s onsets), held, x0.5,
+# rendered with axis = "pitch"; 25 Hz
+BRAKING = {
+    "name": "braking_60_20", "axis": "pitch",
+    "signal": {"kind": "speed_event", "speed_kmh": [[0.0, 60.0], [4.0, 20.0], [6.0, 20.0]], "onset_s": 0.3,
+               "lead_s": 0.5, "tail_s": 2.0, "rate_hz": 25.0, "scale": 0.5},
+    "limits": {"max_rate_deg_s": 6.0, "max_accel_deg_s2": 100.0, "max_tilt_deg": 18.0},
+    "settings": {"cue_model": "rigid-body"},
+}
+
+
+@pytest.fixture(scope="module")
+def braking(tmp_path_factory):
+    out = {}
+    for motion in ("tilt", "tilt+translation"):
+        d = json.loads(json.dumps(BRAKING))
+        d["settings"]["motion"] = motion
+        sol = tiltmpc.solve(problem_from_dict(d), "freeform")
+        folder = tmp_path_factory.mktemp("brake_" + motion.replace("+", "_"))
+        sol.write(folder, plot=False)
+        out[motion] = (sol, folder)
+    return out
+
+
+def test_pitch_only_braking_with_surge_beats_tilt(braking):
+    s = {m: json.loads((d / "summary.json").read_text()) for m, (_, d) in braking.items()}
+    tilt, trans = s["tilt"], s["tilt+translation"]
+    assert tilt["status"] == trans["status"] == "optimal"
+    assert trans["axis"] == "pitch" and trans["motion"] == "tilt+translation"
+    # the one channel is the longitudinal one: its error is the main error
+    assert trans["rms_error_g_long"] == trans["rms_error_g"] == trans["rms_error_g_total"]
+    # surge renders the onsets the 6 deg/s pitch rate cannot (measured 22.0 -> 6.9 mg fitted,
+    # 22.2 -> 7.6 mg executed)
+    assert trans["rms_error_g"] < 0.5 * tilt["rms_error_g"]
+    assert trans["executed_rms_error_g"] < 0.5 * tilt["executed_rms_error_g"]
+    assert trans["max_translation_m"] > 0.05
+
+
+def test_pitch_only_trajectory_csv_is_the_pose_and_keeps_the_stroke(braking):
+    sol, d = braking["tilt+translation"]
+    c = _read_csv(d / "trajectory.csv")
+    geom = sol.problem.platform
+    # theta is the one-axis pitch tilt (positive renders a forward cue), pitch the pose's
+    assert np.array_equal(c["theta"], -c["pitch"]) and np.all(c["sway"] == 0)
+    assert np.array_equal(c["a_cue"], c["a_cue_long"]) and np.array_equal(c["a_ref"], c["a_ref_long"])
+    k = int(np.argmin(c["a_ref"]))
+    assert c["pitch"][k] > 0 and c["a_cue"][k] < 0            # braking: nose down, backward cue
+    # legs recomputed from the pose columns (roll 0): R = Ry(pitch) written out, l = t + R p - b
+    L = np.empty((c["t"].size, 6))
+    for i in range(c["t"].size):
+        cp, sp = math.cos(c["pitch"][i]), math.sin(c["pitch"][i])
+        R = np.array([[cp, 0, sp], [0, 1, 0], [-sp, 0, cp]])
+        L[i] = np.linalg.norm(np.array([c["surge"][i], 0.0, geom.home_height]) + geom.top_anchors @ R.T
+                              - geom.base_anchors, axis=1)
+    tol = 1e-6 * (geom.leg_max - geom.leg_min)
+    assert L.min() >= geom.leg_min - tol and L.max() <= geom.leg_max + tol
+    h = float(c["t"][1] - c["t"][0])
+    assert np.abs(np.diff(L, axis=0)).max() / h <= geom.max_leg_speed * (1 + 1e-6) + 1e-7
+    assert np.abs(np.diff(L, 2, axis=0)).max() / h ** 2 <= geom.max_leg_accel * (1 + 1e-3)
+    # the surge's cue, recomputed: f_x = cos(pitch) x'' - g sin(pitch) + h pitch'' (roll 0)
+    xdd = sol.trajectory.surge_accel
+    fx = np.cos(c["pitch"]) * xdd - G * np.sin(c["pitch"]) + 0.7 * c["pitch_accel"]
+    assert c["a_cue"] == pytest.approx(fx, abs=1e-8)

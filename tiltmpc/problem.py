@@ -170,10 +170,6 @@ class Problem:
         if self.signal.a_long is not None and self.settings.cue_model == "eq4":
             raise ProblemError(f"signal {self.signal.name!r} has a longitudinal channel: two channels need "
                                'cue_model = "rigid-body" (Eq. 4 is the thesis\' one-axis model)')
-        if self.settings.motion != "tilt" and self.axis != "roll":
-            raise ProblemError(f'axis = "{self.axis}" with motion = "{self.settings.motion}": a pose problem renders '
-                               "the lateral channel by roll and sway; give a longitudinal channel "
-                               '(longitudinal_column, or longitudinal = true) with axis = "roll" instead')
         if self.signal.a_long is not None and self.axis != "roll":
             raise ProblemError(f"axis = {self.axis!r} with two channels: the lateral channel is the roll's and the "
                                "longitudinal the pitch's; leave axis at \"roll\"")

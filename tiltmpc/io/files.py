@@ -120,7 +120,7 @@ def trajectory_columns(result: FitResult, a_ref_long=None) -> list:
         pose = [-tr.theta, -tr.omega, -tr.alpha, z, z, tr.a_cue]
     else:
         pose = [z, z, z, z, z, z]
-    if tr.axis == "pitch" and not isinstance(tr, PoseTrajectory):
+    if tr.axis == "pitch":
         ref_long = result.a_ref
     else:
         ref_long = z if a_ref_long is None else a_ref_long

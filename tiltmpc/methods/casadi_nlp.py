@@ -351,7 +351,7 @@ def build_pose_nlp(problem: Problem, coords: tuple[str, ...]):
     nodes whatever N (the states formulation: each leg row touches one sample's four coordinates,
     which keeps the KKT system sparser than a spline-coefficient one)."""
     from tiltmpc.model.pose import COORDINATES
-    from tiltmpc.methods.pose_fit import TILTS, jerk_caps, leg_rate_caps, pose_bounds
+    from tiltmpc.methods.pose_fit import TILTS, jerk_caps, leg_rate_caps, pose_bounds, references
 
     sig, st = problem.signal, problem.settings
     N, h, nc = sig.t.size, sig.dt, len(coords)
@@ -373,11 +373,14 @@ def build_pose_nlp(problem: Problem, coords: tuple[str, ...]):
     cr, sr, cp, sp = ca.cos(roll), ca.sin(roll), ca.cos(pitch), ca.sin(pitch)
     hh, xa, ya = problem.head_height, coord("surge", 2), coord("sway", 2)
     rr, pr, ra, pa = coord("roll", 1), coord("pitch", 1), coord("roll", 2), coord("pitch", 2)
-    fy = sp * sr * xa + cr * ya + G * cp * sr - hh * (ra + pr ** 2 * sr * cr)
-    f = st.lateral_weight * ca.sumsqr(fy - ca.DM(sig.a).T)
-    if sig.a_long is not None:
+    a_lat, a_long = references(problem)
+    f = 0
+    if a_lat is not None:
+        fy = sp * sr * xa + cr * ya + G * cp * sr - hh * (ra + pr ** 2 * sr * cr)
+        f += st.lateral_weight * ca.sumsqr(fy - ca.DM(a_lat).T)
+    if a_long is not None:
         fx = cp * xa - G * sp + hh * (pa * cr - 2 * rr * pr * sr)
-        f += st.longitudinal_weight * ca.sumsqr(fx - ca.DM(sig.a_long).T)
+        f += st.longitudinal_weight * ca.sumsqr(fx - ca.DM(a_long).T)
     f = (f + st.jerk_weight * ca.sumsqr(U)) * h / T
     jerk_rows = [U[i, :] for i, j in enumerate(jerk_caps(problem, coords)) if j is not None]
     g = ca.vertcat(ca.reshape(dyn, -1, 1), ca.reshape(mid_rate.T, -1, 1), *[r.T for r in jerk_rows],

@@ -1,7 +1,8 @@
 """The pose free form's data, free of casadi (the transcription is in :mod:`tiltmpc.methods.casadi_nlp`).
 
 Coordinates: roll renders the lateral channel, pitch the longitudinal one (when the signal has
-it); ``motion = "tilt+translation"`` adds sway (lateral) and surge (longitudinal).  Each active
+it); ``motion = "tilt+translation"`` adds sway (lateral) and surge (longitudinal).  A one-channel
+problem with ``axis = "pitch"`` has the longitudinal channel only: pitch (and surge) render it.  Each active
 coordinate q is a jerk-driven triple integrator on the signal's grid (exact discretisation,
 piecewise-constant jerk u_k)::
 
@@ -54,14 +55,17 @@ LEG_RATE_MARGIN = 0.98
 
 def active_coordinates(problem: Problem) -> tuple[str, ...]:
     """The coordinates the fit moves, in :data:`tiltmpc.model.pose.COORDINATES` order."""
-    long = problem.two_channel
+    lat, long = problem.axis == "roll", problem.two_channel or problem.axis == "pitch"
     trans = problem.settings.motion == "tilt+translation"
-    on = {"roll": True, "pitch": long, "surge": long and trans, "sway": trans}
+    on = {"roll": lat, "pitch": long, "surge": long and trans, "sway": lat and trans}
     return tuple(c for c in COORDINATES if on[c])
 
 
-def references(problem: Problem) -> tuple[np.ndarray, np.ndarray | None]:
-    """(lateral, longitudinal or None) references [m/s^2] on the signal's grid."""
+def references(problem: Problem) -> tuple[np.ndarray | None, np.ndarray | None]:
+    """(lateral, longitudinal) references [m/s^2] on the signal's grid, None where absent (a
+    one-channel pitch problem's signal is the longitudinal one)."""
+    if problem.axis == "pitch":
+        return None, problem.signal.a
     return problem.signal.a, problem.signal.a_long
 
 
@@ -135,11 +139,12 @@ def initial_guess(problem: Problem, coords: tuple[str, ...], bounds: PoseBounds)
     sig, lim = problem.signal, problem.limits
     a_lat, a_long = references(problem)
     s = math.sin(lim.max_tilt * 0.99)
-    implied = {"roll": np.arcsin(np.clip(a_lat / G, -s, s)),
-               "pitch": -np.arcsin(np.clip((a_long if a_long is not None else 0 * a_lat) / G, -s, s))}
+    zero = np.zeros(sig.t.size)
+    implied = {"roll": np.arcsin(np.clip((zero if a_lat is None else a_lat) / G, -s, s)),
+               "pitch": -np.arcsin(np.clip((zero if a_long is None else a_long) / G, -s, s))}
     rows = []
     for c in coords:
-        q = implied.get(c, np.zeros_like(a_lat))
+        q = implied.get(c, zero)
         v = np.clip(np.gradient(q, sig.dt), -lim.max_rate * 0.99, lim.max_rate * 0.99) if c in TILTS else 0 * q
         rows += [q, v, np.zeros_like(q)]
     return np.clip(np.array(rows).ravel(order="F"), bounds.lbx, bounds.ubx)
@@ -157,4 +162,4 @@ def pose_from_solution(problem: Problem, coords: tuple[str, ...], x: np.ndarray)
         i = coords.index(c) if c in coords else None
         cols[c], cols[f"{c}_rate"], cols[f"{c}_accel"] = (z, z, z) if i is None else tuple(X[3 * i:3 * i + 3])
         jerks.append(None if i is None else U[i])
-    return PoseTrajectory(t=sig.t, head_height=problem.head_height, jerk=tuple(jerks), **cols)
+    return PoseTrajectory(t=sig.t, head_height=problem.head_height, jerk=tuple(jerks), axis=problem.axis, **cols)

@@ -195,7 +195,8 @@ def finish(problem: Problem, method: str, status: Status | str, traj: TiltTrajec
     status = Status(status)
     warns = list(problem.signal.warnings) + list(warnings)
     if problem.pose_problem and not isinstance(traj, PoseTrajectory):
-        warns.append(f"method {method} renders the lateral channel by roll alone: pitch and translation "
+        one = "lateral channel by roll" if problem.axis == "roll" else "longitudinal channel by pitch"
+        warns.append(f"method {method} renders the {one} alone: the other tilt axis and translation "
                      f"(motion = {problem.settings.motion!r}, longitudinal channel "
                      f"{'given' if problem.two_channel else 'absent'}) are fitted by the free form only")
     w = reach_warning(problem)
@@ -215,6 +216,8 @@ def finish(problem: Problem, method: str, status: Status | str, traj: TiltTrajec
     return FitResult(method=method, status=status, trajectory=traj, a_ref=problem.signal.a, metrics=m,
                      segments=tuple(segments) if segments is not None else None, profile=profile,
                      solve_time_s=solve_time_s, build_time_s=build_time_s, iterations=iterations,
-                     warnings=tuple(warns), perception=perception_metrics(traj, problem.signal.a,
-                                                                         a_ref_long=problem.signal.a_long),
+                     warnings=tuple(warns), perception=perception_metrics(
+                         traj, problem.signal.a,
+                         a_ref_long=problem.signal.a if problem.axis == "pitch" and problem.pose_problem
+                         else problem.signal.a_long),
                      final_state=fs, details=details)

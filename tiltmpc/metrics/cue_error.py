@@ -142,12 +142,13 @@ def metrics(traj: TiltTrajectory, a_ref: ArrayLike, limits: Limits | None = None
     ``a_ref_long`` the longitudinal one, None = 0).
 
     Channels: a pose trajectory's lateral cue is f_y, its longitudinal f_x; a one-axis roll tilt
-    renders no longitudinal cue; on a one-axis pitch tilt ``a_ref`` *is* the longitudinal
-    channel, so the longitudinal error is the main one and the lateral error 0."""
+    renders no longitudinal cue; on a pitch problem (a one-axis pitch tilt, or a pose of pitch and
+    surge) ``a_ref`` *is* the longitudinal channel, so the longitudinal error is the main one and
+    the lateral error 0."""
     rms, mx, rms_lp, mx_lp = error_metrics(a_ref, traj.a_cue, traj.dt, cutoff_hz)
     v = violations(traj, limits, geometry) if limits is not None else Violations()
     lat = None
-    if isinstance(traj, PoseTrajectory) or traj.axis == "roll":
+    if traj.axis == "roll":
         cue_long = traj.a_cue_long if isinstance(traj, PoseTrajectory) else np.zeros_like(traj.t)
         ref_long = np.zeros_like(cue_long) if a_ref_long is None else np.asarray(a_ref_long, float)
         e = (cue_long - ref_long) / G

@@ -75,10 +75,12 @@ class PoseTrajectory:
     [rad/s^2], offsets [m], their rates [m/s] and accelerations [m/s^2]; zeros where a coordinate
     is inactive.  ``head_height`` is h of the rigid-body cue [m] (physical, positive above).
 
-    It reads like a :class:`tiltmpc.model.cue.TiltTrajectory` of the lateral channel (``theta``,
-    ``omega``, ``alpha`` are the roll; ``a_cue`` is f_y, the sway's contribution included), so the
-    one-axis reports apply; ``a_cue_long`` is f_x.  The accelerations are the sample values of the
-    jerk-driven states (not cell means).
+    It reads like a :class:`tiltmpc.model.cue.TiltTrajectory` of the problem's channel ``axis``:
+    with ``"roll"`` (lateral, the default) ``theta``, ``omega``, ``alpha`` are the roll and ``a_cue``
+    is f_y, the sway's contribution included; with ``"pitch"`` (a longitudinal-only problem) they are
+    -pitch (the one-axis pitch tilt's sign: positive renders a forward cue) and ``a_cue`` is f_x, the
+    surge's contribution included.  So the one-axis reports apply; ``a_cue_long`` is f_x.  The
+    accelerations are the sample values of the jerk-driven states (not cell means).
     """
 
     t: np.ndarray
@@ -96,20 +98,22 @@ class PoseTrajectory:
     sway_accel: np.ndarray
     head_height: float
     jerk: tuple = ()          # per coordinate of COORDINATES: (N - 1,) jerks of each interval, or None
+    axis: str = "roll"        # the channel theta/omega/alpha/a_cue read along: "roll" (lateral) or "pitch"
 
-    axis = "roll"
+    def __post_init__(self):
+        check_choice(self.axis, ("roll", "pitch"), "PoseTrajectory axis")
 
     @property
     def theta(self) -> np.ndarray:
-        return self.roll
+        return self.roll if self.axis == "roll" else -self.pitch
 
     @property
     def omega(self) -> np.ndarray:
-        return self.roll_rate
+        return self.roll_rate if self.axis == "roll" else -self.pitch_rate
 
     @property
     def alpha(self) -> np.ndarray:
-        return self.roll_accel
+        return self.roll_accel if self.axis == "roll" else -self.pitch_accel
 
     @property
     def r(self) -> float:
@@ -126,8 +130,8 @@ class PoseTrajectory:
 
     @property
     def a_cue(self) -> np.ndarray:
-        """Lateral cue f_y [m/s^2]."""
-        return self.specific_force()[1]
+        """The cue along ``axis`` [m/s^2]: lateral f_y (roll), longitudinal f_x (pitch)."""
+        return self.specific_force()[1 if self.axis == "roll" else 0]
 
     @property
     def a_cue_long(self) -> np.ndarray:
