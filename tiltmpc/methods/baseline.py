@@ -147,7 +147,11 @@ def _fit_segment(problem: Problem, spans, n: int, theta_s: float, w_s: float, th
 def fit_baseline(problem: Problem):
     """The thesis method: one trapezoid per span of the implied tilt, fitted span by span in
     time order (each from the state the previous one left), then the rate jumps executed at the
-    acceleration cap."""
+    acceleration cap.  With a longitudinal channel: a trapezoid set per tilt axis, coupled by the
+    stroke (:mod:`tiltmpc.methods.two_tilt`)."""
+    if problem.two_channel:
+        from tiltmpc.methods.two_tilt import fit_two_tilts
+        return fit_two_tilts(problem, fit_baseline, "baseline")
     t_start = time.perf_counter()
     sig = problem.signal
     spans = segment_spans(problem, problem.settings.segments)

@@ -137,9 +137,14 @@ def fit_trapezoid_nlp(problem: Problem) -> FitResult:
 
     The free form on a coarse grid gives the target RMS and the rate history whose
     piecewise-linear approximations start each level count (see :mod:`tiltmpc.methods.trapezoid_fit`).
-    A problem's ``segments = N`` fixes the count instead.
+    A problem's ``segments = N`` fixes the count instead.  With a longitudinal channel: a chain per
+    tilt axis, coupled by the stroke (:mod:`tiltmpc.methods.two_tilt`).
     """
     from tiltmpc.methods.trapezoid_fit import fit_auto
+
+    if problem.two_channel:
+        from tiltmpc.methods.two_tilt import fit_two_tilts
+        return fit_two_tilts(problem, fit_trapezoid_nlp, "nlp")
 
     t_all = time.perf_counter()
     sig, st = problem.signal, problem.settings
@@ -313,36 +318,10 @@ def _pose_legs(geometry: PlatformGeometry, roll, pitch, x, y):
 
 
 def _pose_leg_accels(geometry: PlatformGeometry, q, v, a):
-    """(6, N) exact leg accelerations L_i'' of pose histories (rows of roll, pitch, surge, sway: values
-    ``q``, rates ``v``, accelerations ``a``).  With u = Rx(roll) p_i, R p_i = Ry(pitch) u, so
-    (R p_i)' = Ry w1 and (R p_i)'' = Ry w2 with::
+    """(6, N) exact leg accelerations of pose rows (:func:`tiltmpc.model.pose.leg_acceleration_terms`)."""
+    from tiltmpc.model.pose import leg_acceleration_terms
 
-        w1 = (p' u_z, -r' u_z, -p' u_x + r' u_y)
-        w2 = (p'' u_z - p'^2 u_x + 2 p' r' u_y, -r'' u_z - r'^2 u_y, -p'' u_x + r'' u_y - (p'^2 + r'^2) u_z)
-
-    l = t + R p_i - b_i, l' = (x', y', 0) + Ry w1, l'' = (x'', y'', 0) + Ry w2, and
-    L'' = (|l'|^2 + l . l'' - (l . l' / L)^2) / L."""
-    (r, p, x, y), (rd, pd, xd, yd), (rdd, pdd, xdd, ydd) = q, v, a
-    cr, sr, cp, sp = ca.cos(r), ca.sin(r), ca.cos(p), ca.sin(p)
-
-    def ry(wx, wy, wz):
-        return cp * wx + sp * wz, wy, -sp * wx + cp * wz
-
-    h0, rows = geometry.home_height, []
-    for (px, py, pz), (bx, by, bz) in zip(geometry.top_anchors, geometry.base_anchors):
-        ux, uy, uz = px, cr * py - sr * pz, sr * py + cr * pz
-        w1 = ry(pd * uz, -rd * uz, -pd * ux + rd * uy)
-        w2 = ry(pdd * uz - pd ** 2 * ux + 2 * pd * rd * uy, -rdd * uz - rd ** 2 * uy,
-                -pdd * ux + rdd * uy - (pd ** 2 + rd ** 2) * uz)
-        rp = ry(ux, uy, uz)
-        l = (x + rp[0] - bx, y + rp[1] - by, h0 + rp[2] - bz)
-        ld = (xd + w1[0], yd + w1[1], w1[2])
-        ldd = (xdd + w2[0], ydd + w2[1], w2[2])
-        L = ca.sqrt(l[0] ** 2 + l[1] ** 2 + l[2] ** 2)
-        dot = l[0] * ld[0] + l[1] * ld[1] + l[2] * ld[2]
-        rows.append((ld[0] ** 2 + ld[1] ** 2 + ld[2] ** 2 + l[0] * ldd[0] + l[1] * ldd[1] + l[2] * ldd[2]
-                     - (dot / L) ** 2) / L)
-    return ca.vertcat(*rows)
+    return ca.vertcat(*leg_acceleration_terms(geometry, q, v, a, ca.cos, ca.sin, ca.sqrt))
 
 
 def build_pose_nlp(problem: Problem, coords: tuple[str, ...]):

@@ -161,13 +161,57 @@ class PoseTrajectory:
         k = np.clip(np.searchsorted(self.t, tq, side="right") - 1, 0, self.t.size - 2)
         tau = tq - self.t[k]
         out = {}
+        h = self.dt
+        s = tau / h
         for i, name in enumerate(COORDINATES):
             q, v, a = self.coordinate(name)
-            u = self.jerk[i] if self.jerk and self.jerk[i] is not None else np.diff(a) / self.dt
-            u = u[k]
-            out[name] = (q[k] + v[k] * tau + a[k] * tau ** 2 / 2 + u * tau ** 3 / 6,
-                         v[k] + a[k] * tau + u * tau ** 2 / 2, a[k] + u * tau)
+            if self.jerk and self.jerk[i] is not None:
+                u = self.jerk[i][k]
+                out[name] = (q[k] + v[k] * tau + a[k] * tau ** 2 / 2 + u * tau ** 3 / 6,
+                             v[k] + a[k] * tau + u * tau ** 2 / 2, a[k] + u * tau)
+                continue
+            # samples of another motion (trapezoid rates: corners inside the cells, cell-mean
+            # accelerations): value and rate continuous across the samples
+            q0, q1, v0, v1 = q[k], q[k + 1], v[k], v[k + 1]
+            val = (2 * s ** 3 - 3 * s ** 2 + 1) * q0 + (s ** 3 - 2 * s ** 2 + s) * h * v0 \
+                + (3 * s ** 2 - 2 * s ** 3) * q1 + (s ** 3 - s ** 2) * h * v1
+            rate = (6 * s ** 2 - 6 * s) * (q0 - q1) / h + (3 * s ** 2 - 4 * s + 1) * v0 + (3 * s ** 2 - 2 * s) * v1
+            out[name] = (val, rate, a[k] + (a[k + 1] - a[k]) * s)
         return out
+
+
+def leg_acceleration_terms(geometry: PlatformGeometry, q, v, a, cos=np.cos, sin=np.sin, sqrt=np.sqrt) -> list:
+    """The six exact leg accelerations L_i'' [m/s^2] of pose histories, one expression per leg: ``q``,
+    ``v``, ``a`` = (roll, pitch, surge, sway) values, rates and accelerations (arrays of one shape, or
+    any algebra with ``cos``/``sin``/``sqrt``: casadi rows for the fit).  With u = Rx(roll) p_i,
+    R p_i = Ry(pitch) u, so (R p_i)' = Ry w1 and (R p_i)'' = Ry w2 with::
+
+        w1 = (p' u_z, -r' u_z, -p' u_x + r' u_y)
+        w2 = (p'' u_z - p'^2 u_x + 2 p' r' u_y, -r'' u_z - r'^2 u_y, -p'' u_x + r'' u_y - (p'^2 + r'^2) u_z)
+
+    l = t + R p_i - b_i, l' = (x', y', 0) + Ry w1, l'' = (x'', y'', 0) + Ry w2, and
+    L'' = (|l'|^2 + l . l'' - (l . l' / L)^2) / L."""
+    (r, p, x, y), (rd, pd, xd, yd), (rdd, pdd, xdd, ydd) = q, v, a
+    cr, sr, cp, sp = cos(r), sin(r), cos(p), sin(p)
+
+    def ry(wx, wy, wz):
+        return cp * wx + sp * wz, wy, -sp * wx + cp * wz
+
+    h0, out = geometry.home_height, []
+    for (px, py, pz), (bx, by, bz) in zip(np.asarray(geometry.top_anchors, float), np.asarray(geometry.base_anchors, float)):
+        ux, uy, uz = px, cr * py - sr * pz, sr * py + cr * pz
+        w1 = ry(pd * uz, -rd * uz, -pd * ux + rd * uy)
+        w2 = ry(pdd * uz - pd ** 2 * ux + 2 * pd * rd * uy, -rdd * uz - rd ** 2 * uy,
+                -pdd * ux + rdd * uy - (pd ** 2 + rd ** 2) * uz)
+        rp = ry(ux, uy, uz)
+        l = (x + rp[0] - bx, y + rp[1] - by, h0 + rp[2] - bz)
+        ld = (xd + w1[0], yd + w1[1], w1[2])
+        ldd = (xdd + w2[0], ydd + w2[1], w2[2])
+        L = sqrt(l[0] ** 2 + l[1] ** 2 + l[2] ** 2)
+        dot = l[0] * ld[0] + l[1] * ld[1] + l[2] * ld[2]
+        out.append((ld[0] ** 2 + ld[1] ** 2 + ld[2] ** 2 + l[0] * ldd[0] + l[1] * ldd[1] + l[2] * ldd[2]
+                    - (dot / L) ** 2) / L)
+    return out
 
 
 def world_angular_velocity(roll, roll_rate, pitch, pitch_rate) -> np.ndarray:

@@ -47,7 +47,7 @@ from numpy.typing import ArrayLike
 
 from tiltmpc.model.actuators import ActuatorModel, simulate_stream
 from tiltmpc.model.cue import G, TiltTrajectory
-from tiltmpc.model.pose import PoseTrajectory, pose_rotation, world_angular_velocity
+from tiltmpc.model.pose import PoseTrajectory, leg_acceleration_terms, pose_rotation, world_angular_velocity
 from tiltmpc.metrics.cue_error import Metrics, error_metrics
 from tiltmpc.errors import ProblemError, WorkspaceError
 from tiltmpc.methods.result import FitResult, Status
@@ -165,10 +165,11 @@ def _tilt_at(traj: TiltTrajectory, times: ArrayLike):
     return sp(times), sp.derivative(1)(times), np.interp(times, traj.t, traj.alpha)
 
 
-def _pose_leg_reference(traj: PoseTrajectory, geometry: PlatformGeometry, times: ArrayLike, h: float = 1e-3):
-    """(L, dL/dt, d2L/dt2) (each (N, 6)) of a pose trajectory at ``times``: the exact triple integrator
-    of each coordinate, legs and rates through Pinocchio, d2L/dt2 by a central difference of the
-    closed-form legs (O(h^2)); raises WorkspaceError if a fitted pose leaves the stroke."""
+def _pose_leg_reference(traj: PoseTrajectory, geometry: PlatformGeometry, times: ArrayLike):
+    """(L, dL/dt, d2L/dt2) (each (N, 6)) of a pose trajectory at ``times``: each coordinate's state
+    there (:meth:`PoseTrajectory.at`), legs and rates through Pinocchio, d2L/dt2 exact from it
+    (:func:`tiltmpc.model.pose.leg_acceleration_terms`); raises WorkspaceError if a fitted pose
+    leaves the stroke."""
     from tiltmpc.errors import WorkspaceError
     from tiltmpc.platform.kinematics import build_model, legs_along
 
@@ -190,8 +191,9 @@ def _pose_leg_reference(traj: PoseTrajectory, geometry: PlatformGeometry, times:
     v = np.stack([c["surge"][1], c["sway"][1], 0 * times], axis=1)
     w = world_angular_velocity(c["roll"][0], c["roll"][1], c["pitch"][0], c["pitch"][1])
     L, Ld = legs_along(build_model(geometry), T, R, v, w)
-    Lp, Lm = (geometry.leg_lengths(*poses(times + d)[1:]) for d in (h, -h))
-    return L, Ld, (Lp - 2 * geometry.leg_lengths(T, R) + Lm) / h ** 2
+    names = ("roll", "pitch", "surge", "sway")
+    Ldd = leg_acceleration_terms(geometry, *[[c[n][i] for n in names] for i in range(3)])
+    return L, Ld, np.stack(Ldd, axis=1)
 
 
 def _leg_accel(geometry: PlatformGeometry, axis: str, theta: ArrayLike, omega: ArrayLike, alpha: ArrayLike, h: float = 1e-5):
