@@ -320,7 +320,8 @@ def _predicted(fit: FitResult) -> dict:
     m = ex.metrics
     return {"executed_rms_error_g": m.rms_error_g, "executed_rms_error_g_lowpass": m.rms_error_g_lowpass,
             "executed_max_abs_error_g": m.max_abs_error_g, "executed_max_abs_error_g_lowpass": m.max_abs_error_g_lowpass,
-            "executed_rms_error_g_long": ex.metrics_long[0], "leg_force_max_n": ex.leg_force_max_n}
+            "executed_rms_error_g_long": ex.metrics_long[0], "executed_rms_error_g_long_lowpass": ex.metrics_long[2],
+            "leg_force_max_n": ex.leg_force_max_n}
 
 
 def _live_fit(problem: Problem, live) -> FitResult:

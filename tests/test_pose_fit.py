@@ -167,12 +167,18 @@ def test_configuration_errors_name_the_keys():
         problem_from_dict({**d, "settings": {"cue_model": "rigid-body", "motion": "translation"}})
 
 
-def test_other_methods_say_they_render_the_lateral_only():
+def test_other_methods_say_they_render_by_tilt_alone():
     pr = _problem()
     r = fit(pr, "baseline")
+    # the trapezoids render both channels by roll and pitch (tiltmpc.methods.two_tilt), no translation
+    assert any("translation (motion = 'tilt+translation') is fitted by the free form only" in w for w in r.warnings)
+    assert not np.any(r.trajectory.surge) and not np.any(r.trajectory.sway)
+    assert r.metrics.rms_error_g_long < 0.6 * np.sqrt(np.mean(pr.signal.a_long ** 2)) / G
+    # one channel with translation: the one-axis methods render it by roll alone and say so
+    d = json.loads(json.dumps(BRAKE_INTO_CURVE))
+    d["signal"]["longitudinal"] = False
+    r = fit(problem_from_dict(d), "baseline")
     assert any("renders the lateral channel by roll alone" in w for w in r.warnings)
-    # a roll tilt renders no longitudinal cue: the longitudinal error is the whole reference
-    assert r.metrics.rms_error_g_long == pytest.approx(np.sqrt(np.mean(pr.signal.a_long ** 2)) / G, rel=1e-12)
 
 
 def test_solve_command_two_channels(tmp_path):
@@ -229,8 +235,12 @@ def test_live_two_axis_run_on_the_virtual_platform(tmp_path):
     if not completed_or_timing_abort(s):
         return
     assert s["rms_error_g_total_raw"] == pytest.approx(math.hypot(s["rms_error_g_raw"], s["rms_error_g_long_raw"]))
-    # the measurement is what the execution stage predicts (noise-free sensor; its lag and sampling aside)
-    assert s["rms_error_g_long_raw"] == pytest.approx(s["executed_rms_error_g_long"], rel=0.5, abs=3e-3)
+    # the measurement is what the execution stage predicts (noise-free sensor), compared low-passed:
+    # the raw figures differ by sampling (the stage's cue is the mean over each 40 ms cell of the
+    # 25 Hz grid, which removes most of the 20 Hz setpoint ripple; the accelerometer's samples keep
+    # it, and the host's timing jitter): measured 6.8 mg low-passed against 5.8 mg predicted (raw 19 / 3.3)
+    assert s["rms_error_g_long_lowpass"] == pytest.approx(s["executed_rms_error_g_long_lowpass"], rel=0.5, abs=3e-3)
+    assert s["rms_error_g_lowpass"] == pytest.approx(s["executed_rms_error_g_lowpass"], rel=0.5, abs=3e-3)
     assert "RMS error long" in table(s)
 
 
