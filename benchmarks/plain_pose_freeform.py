@@ -6,7 +6,10 @@ piecewise-constant jerk with the exact triple-integrator step; every cap a ``sub
 rate at the samples and at the interval midpoints, angular acceleration, translational
 acceleration, tilt jerk if capped), the six leg lengths of the full pose (R = Ry(pitch) Rx(roll),
 anchors from the platform geometry) within the stroke at every sample and their steps under
-max_leg_speed * dt, start at home at rest; objective
+max_leg_speed * dt, with ``leg_accel_jerk_caps`` (the default) the leg accelerations at the samples
+(L'' = (|l'|^2 + l . l'' - L'^2) / L with R'' = Ry'' Rx p'^2 + 2 Ry' Rx' p' r' + Ry Rx'' r'^2
++ Ry' Rx p'' + Ry Rx' r'', the rotation matrices' derivatives written out) within 98 % of
+max_leg_accel and their steps within 98 % of max_leg_jerk * dt, start at home at rest; objective
 
     (w_lat sum dt (f_y - a_lat)^2 + w_long sum dt (f_x - a_long)^2 + w_j sum dt u^2) / T
 
@@ -25,6 +28,39 @@ import numpy as np
 from tiltmpc.problem import Problem
 
 G = 9.80665
+
+
+def _leg_accel(geo, top, base, s):
+    """L'' of one leg from the rotation matrices' time derivatives (module doc); ``s`` = values,
+    rates, accelerations of (roll, pitch, surge, sway)."""
+    r, p, x, y, rd, pd, xd, yd, rdd, pdd, xdd, ydd = s
+    cr, sr, cp, sp = ca.cos(r), ca.sin(r), ca.cos(p), ca.sin(p)
+    P = ca.DM(top)
+
+    def mat(rows):
+        return [[rows[i][j] for j in range(3)] for i in range(3)]
+
+    Rx, dRx, ddRx = (mat(m) for m in ([[1, 0, 0], [0, cr, -sr], [0, sr, cr]], [[0, 0, 0], [0, -sr, -cr], [0, cr, -sr]],
+                                      [[0, 0, 0], [0, -cr, sr], [0, -sr, -cr]]))
+    Ry, dRy, ddRy = (mat(m) for m in ([[cp, 0, sp], [0, 1, 0], [-sp, 0, cp]], [[-sp, 0, cp], [0, 0, 0], [-cp, 0, -sp]],
+                                      [[-cp, 0, -sp], [0, 0, 0], [sp, 0, -cp]]))
+
+    def mul(A, B):
+        return [[sum(A[i][k] * B[k][j] for k in range(3)) for j in range(3)] for i in range(3)]
+
+    def app(A, v):
+        return [sum(A[i][k] * float(v[k]) for k in range(3)) for i in range(3)]
+
+    Rp, dRyRx, RydRx = app(mul(Ry, Rx), P), app(mul(dRy, Rx), P), app(mul(Ry, dRx), P)
+    ddp = [app(mul(ddRy, Rx), P), app(mul(dRy, dRx), P), app(mul(Ry, ddRx), P)]
+    l = [x + Rp[0] - base[0], y + Rp[1] - base[1], geo.home_height + Rp[2] - base[2]]
+    ld = [xd + pd * dRyRx[0] + rd * RydRx[0], yd + pd * dRyRx[1] + rd * RydRx[1], pd * dRyRx[2] + rd * RydRx[2]]
+    lddr = [pd ** 2 * ddp[0][i] + 2 * pd * rd * ddp[1][i] + rd ** 2 * ddp[2][i] + pdd * dRyRx[i] + rdd * RydRx[i]
+            for i in range(3)]
+    ldd = [xdd + lddr[0], ydd + lddr[1], lddr[2]]
+    L = ca.sqrt(l[0] ** 2 + l[1] ** 2 + l[2] ** 2)
+    Ld = (l[0] * ld[0] + l[1] * ld[1] + l[2] * ld[2]) / L
+    return (ld[0] ** 2 + ld[1] ** 2 + ld[2] ** 2 + l[0] * ldd[0] + l[1] * ldd[1] + l[2] * ldd[2] - Ld ** 2) / L
 
 
 def solve_plain_pose(problem: Problem, coords: tuple[str, ...]) -> dict:
@@ -66,6 +102,12 @@ def solve_plain_pose(problem: Problem, coords: tuple[str, ...]) -> dict:
         L = ca.sqrt((x + rx - b[0]) ** 2 + (y + ry - b[1]) ** 2 + (geo.home_height + rz - b[2]) ** 2)
         opti.subject_to(opti.bounded(geo.leg_min, L, geo.leg_max))
         opti.subject_to(opti.bounded(-geo.max_leg_speed * h, L[1:] - L[:-1], geo.max_leg_speed * h))
+        if st.leg_accel_jerk_caps:
+            Ldd = _leg_accel(geo, (px, py, pz), b, [get(c, k) for k in range(3) for c in ("roll", "pitch", "surge", "sway")])
+            cap_a, cap_j = 0.98 * geo.max_leg_accel, 0.98 * geo.max_leg_jerk * h
+            end = N - 1 if st.end_at_home else N
+            opti.subject_to(opti.bounded(-cap_a, Ldd[1:end], cap_a))
+            opti.subject_to(opti.bounded(-cap_j, Ldd[1:] - Ldd[:-1], cap_j))
     hh = problem.head_height
     rd, pd, rdd, pdd = get("roll", 1), get("pitch", 1), get("roll", 2), get("pitch", 2)
     xdd, ydd = get("surge", 2), get("sway", 2)
