@@ -8,6 +8,7 @@ and tilt alone vs tilt+translation on the problem pairs of ``problems/two_axis``
    ratio of their times and of their optima (total RMS).  Target: the free form <= 10 s.
 2. Gains: each pair ``<base>`` / ``<base>_translation`` solved by the free form with the
    execution stage (``tiltmpc.solve``): total RMS sqrt(lat^2 + long^2) fitted and executed, the
+   executed gain (target > 1: the gain survives on the platform), the executed - fitted gap, the
    status of both (limits, leg force).  Targets (issue 12, on own cases of these kinds): double
    lane change >= 1.4x, roundabout pass >= 5x, braking into a curve >= 2.5x, nothing out of limits.
 
@@ -35,7 +36,7 @@ from tiltmpc.problem import problem_from_dict  # noqa: E402
 ROOT = Path(__file__).resolve().parent.parent
 LIB = ROOT / "problems" / "two_axis"
 PAIRS = ("double_lane_change", "roundabout_pass", "braking_into_curve", "iso7975_braking_in_turn",
-         "racechrono_tianma_both", "can_austin_both")
+         "racechrono_tianma_both", "can_austin_both", "braking_stop")
 TARGETS = {"double_lane_change": 1.4, "roundabout_pass": 5.0, "braking_into_curve": 2.5}
 
 
@@ -81,8 +82,9 @@ def gains_section() -> list[str]:
             for suffix in ("", "_translation"):
                 s = tiltmpc.solve(tiltmpc.load_problem(LIB / f"{base}{suffix}.toml"), "freeform")
                 ex = s.execution
-                exe = (float((ex.metrics.rms_error_g ** 2 + ex.metrics_long[0] ** 2) ** 0.5)
-                       if ex is not None else float("nan"))
+                # on a pitch problem the one channel is the longitudinal one (metrics_long is it again)
+                lat = ex.metrics.rms_error_g if ex is not None and s.problem.axis == "roll" else 0.0
+                exe = float((lat ** 2 + ex.metrics_long[0] ** 2) ** 0.5) if ex is not None else float("nan")
                 out[suffix] = (s.metrics.rms_error_g_total, exe, s.status, s.metrics.violations.any())
         except (DataMissingError, SignalError) as exc:
             rows.append(f"| {base} | skipped: {str(exc)[:80]} |||||||||")
