@@ -110,3 +110,8 @@ def test_motion_pairs_side_by_side():
     from tiltmpc.batch.compare_report import comparison_markdown
     md = comparison_markdown(compare(rows))
     assert "## Tilt alone vs tilt+translation" in md and "| a | freeform | 20 | 5 | 4 |" in md
+    # a pitch problem's one channel is the longitudinal one: its executed total counts it once
+    pitch = [dict(row("p", "tilt", 0.02), axis="pitch", executed_rms_error_g_long="0.02"),
+             dict(row("p_translation", "tilt+translation", 0.01), axis="pitch", executed_rms_error_g_long="0.01")]
+    (pp,) = motion_pairs(pitch)
+    assert pp["tilt_executed_rms_g"] == pytest.approx(0.02) and pp["executed_gain"] == pytest.approx(2.0)

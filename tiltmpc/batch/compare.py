@@ -114,8 +114,9 @@ def motion_pairs(rows) -> tuple[dict, ...]:
         if ti is None or ti.get("motion") != "tilt":
             continue
         a, b = to_float(ti.get("rms_error_g_total")), to_float(tr.get("rms_error_g_total"))
-        ea, eb = (math.hypot(to_float(r.get("executed_rms_error_g")), to_float(r.get("executed_rms_error_g_long")))
-                  for r in (ti, tr))
+        # on a pitch problem the one channel is the longitudinal one: counted once
+        ea, eb = (math.hypot(0.0 if r.get("axis") == "pitch" else to_float(r.get("executed_rms_error_g")),
+                             to_float(r.get("executed_rms_error_g_long"))) for r in (ti, tr))
         out.append({"problem": base, "method": method, "tilt_rms_g": a, "translation_rms_g": b,
                     "gain": a / b if b > 0 else math.inf, "tilt_executed_rms_g": ea,
                     "translation_executed_rms_g": eb, "executed_gain": ea / eb if eb > 0 else math.nan,
