@@ -18,6 +18,7 @@ writes the RESULTS.md section "two axes and translation").
 from __future__ import annotations
 
 import argparse
+import os
 import statistics
 import sys
 import time
@@ -112,7 +113,10 @@ def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--no-plain", action="store_true", help="skip the plain transcription (about a minute)")
     a = ap.parse_args()
+    load0 = os.getloadavg()[0]
     md = time_section(not a.no_plain) + [""] + gains_section()
+    md += ["", f"Load average (1 min) at start / end: {load0:.2f} / {os.getloadavg()[0]:.2f} on "
+               f"{os.cpu_count()} cores (other jobs share the machine: the wall times are disturbed, the CPU times less)."]
     print("\n".join(md))
     write_section("two axes and translation", "\n".join(md))
 

@@ -196,3 +196,22 @@ def test_pitch_only_trajectory_csv_is_the_pose_and_keeps_the_stroke(braking):
     xdd = sol.trajectory.surge_accel
     fx = np.cos(c["pitch"]) * xdd - G * np.sin(c["pitch"]) + 0.7 * c["pitch_accel"]
     assert c["a_cue"] == pytest.approx(fx, abs=1e-8)
+
+
+def test_solve_command_pitch_with_surge(tmp_path, braking):
+    """Ad hoc: a longitudinal log column with --axis pitch --motion tilt+translation."""
+    from tiltmpc.cli import main
+
+    sig = braking["tilt+translation"][0].problem.signal
+    f = tmp_path / "log.csv"
+    np.savetxt(f, np.c_[sig.t, sig.a / 0.5], delimiter=",", header="t,a_x", comments="")
+    out = tmp_path / "out"
+    rc = main(["solve", "--signal", str(f), "--column", "a_x", "--unit", "m/s2", "--scale", "0.5", "--axis", "pitch",
+               "--max-rate-deg", "6", "--max-tilt-deg", "18", "--cue-model", "rigid-body", "--motion",
+               "tilt+translation", "--method", "freeform", "--out", str(out), "--no-plot", "--quiet"])
+    assert rc == 0
+    s = json.loads((out / "summary.json").read_text())
+    want = json.loads((braking["tilt+translation"][1] / "summary.json").read_text())
+    assert s["axis"] == "pitch" and s["motion"] == "tilt+translation" and s["status"] == "optimal"
+    assert s["rms_error_g"] == pytest.approx(want["rms_error_g"], rel=0.05)
+    assert np.abs(_read_csv(out / "executed.csv")["surge"]).max() > 0.05

@@ -324,13 +324,14 @@ def _pose_leg_accels(geometry: PlatformGeometry, q, v, a):
     return ca.vertcat(*leg_acceleration_terms(geometry, q, v, a, ca.cos, ca.sin, ca.sqrt))
 
 
-def build_pose_nlp(problem: Problem, coords: tuple[str, ...]):
+def build_pose_nlp(problem: Problem, coords: tuple[str, ...], leg_rows=None):
     """The pose free form (:mod:`tiltmpc.methods.pose_fit`) as vectorised casadi MX; returns
-    (solver, bounds).  Every expression is a row over the grid, so the graph has a few hundred
+    (solver, bounds); the leg acceleration and jerk rows on ``leg_rows`` (samples; None: all, see
+    :func:`tiltmpc.methods.pose_fit.leg_row_sets`).  Every expression is a row over the grid, so the graph has a few hundred
     nodes whatever N (the states formulation: each leg row touches one sample's four coordinates,
     which keeps the KKT system sparser than a spline-coefficient one)."""
     from tiltmpc.model.pose import COORDINATES
-    from tiltmpc.methods.pose_fit import TILTS, jerk_caps, leg_rate_caps, pose_bounds, references
+    from tiltmpc.methods.pose_fit import TILTS, jerk_caps, leg_rate_caps, leg_row_sets, pose_bounds, references
 
     sig, st = problem.signal, problem.settings
     N, h, nc = sig.t.size, sig.dt, len(coords)
@@ -364,30 +365,46 @@ def build_pose_nlp(problem: Problem, coords: tuple[str, ...]):
     jerk_rows = [U[i, :] for i, j in enumerate(jerk_caps(problem, coords)) if j is not None]
     g = ca.vertcat(ca.reshape(dyn, -1, 1), ca.reshape(mid_rate.T, -1, 1), *[r.T for r in jerk_rows],
                    ca.reshape(L, -1, 1), ca.reshape(L[:, 1:] - L[:, :-1], -1, 1))
-    if leg_rate_caps(problem) is not None:
+    S, J = leg_row_sets(problem, leg_rows)
+    if leg_rate_caps(problem) is not None and S.size:
         Ldd = _pose_leg_accels(problem.platform, *[[coord(c, k) for c in COORDINATES] for k in range(3)])
         # at home at rest the leg acceleration is identically 0: no row there.  The jerk rows are the
         # increments (bounded by jerk x h): divided by h, their scale stalls Ipopt short of the optimum
-        end = N - 1 if st.end_at_home else N
-        g = ca.vertcat(g, ca.reshape(Ldd[:, 1:end], -1, 1), ca.reshape(Ldd[:, 1:] - Ldd[:, :-1], -1, 1))
+        S, J = S.tolist(), J.tolist()
+        g = ca.vertcat(g, ca.reshape(Ldd[:, S], -1, 1), ca.reshape(Ldd[:, [k + 1 for k in J]] - Ldd[:, J], -1, 1))
     opts = dict(_IPOPT_QUIET)
     opts.update({"ipopt.max_iter": max(st.max_iter, 300), "ipopt.tol": 1e-8, "ipopt.acceptable_tol": 1e-6,
                  "ipopt.mu_strategy": "monotone", "ipopt.mu_init": 1e-3})
-    return ca.nlpsol("pose_freeform", "ipopt", {"x": x, "f": f, "g": g}, opts), pose_bounds(problem, coords)
+    return ca.nlpsol("pose_freeform", "ipopt", {"x": x, "f": f, "g": g}, opts), pose_bounds(problem, coords, leg_rows)
+
+
+LEG_ROW_ROUNDS = 6     # constraint-generation rounds before every leg row is added
 
 
 def solve_pose_freeform(problem: Problem):
-    """(PoseTrajectory, status, iterations, build time [s], Ipopt status) of the pose free form."""
-    from tiltmpc.methods.pose_fit import active_coordinates, initial_guess, pose_from_solution
+    """(PoseTrajectory, status, iterations, build time [s], Ipopt status) of the pose free form; the
+    leg acceleration and jerk rows generated where the caps bind (:mod:`tiltmpc.methods.pose_fit`)."""
+    from tiltmpc.methods.pose_fit import (active_coordinates, initial_guess, leg_rate_caps, leg_rate_excess,
+                                          pose_from_solution)
 
-    t0 = time.perf_counter()
     coords = active_coordinates(problem)
-    solver, b = build_pose_nlp(problem, coords)
-    t1 = time.perf_counter()
-    sol = solver(x0=initial_guess(problem, coords, b), lbx=b.lbx, ubx=b.ubx, lbg=b.lbg, ubg=b.ubg)
-    stats = solver.stats()
-    pose = pose_from_solution(problem, coords, np.array(sol["x"]).ravel())
-    return pose, _status(stats), int(stats.get("iter_count", 0)), t1 - t0, str(stats.get("return_status", ""))
+    rows, iters, build = np.zeros(0, int), 0, 0.0
+    for rnd in range(LEG_ROW_ROUNDS + 1):
+        t0 = time.perf_counter()
+        solver, b = build_pose_nlp(problem, coords, None if rnd == LEG_ROW_ROUNDS else rows)
+        build += time.perf_counter() - t0
+        # each round from the same start (a warm start from the last round's optimum gave the same)
+        sol = solver(x0=initial_guess(problem, coords, b), lbx=b.lbx, ubx=b.ubx, lbg=b.lbg, ubg=b.ubg)
+        stats = solver.stats()
+        iters += int(stats.get("iter_count", 0))
+        pose = pose_from_solution(problem, coords, np.array(sol["x"]).ravel())
+        if leg_rate_caps(problem) is None or rnd == LEG_ROW_ROUNDS:
+            break
+        more = np.setdiff1d(leg_rate_excess(problem, pose), rows)
+        if more.size == 0:
+            break
+        rows = np.union1d(rows, more)
+    return pose, _status(stats), iters, build, str(stats.get("return_status", ""))
 
 
 def fit_pose_freeform(problem: Problem) -> FitResult:

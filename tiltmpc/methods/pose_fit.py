@@ -21,12 +21,17 @@ stage runs every leg jerk-limited under the platform file's ``max_leg_accel_m_s2
 ``max_leg_jerk_m_s3``; a fit that asks for more is rendered late (the sway's onsets, whose cue is
 y'' itself, by tens of mg).  So the fit keeps them too, exactly at the samples::
 
-    |L_i''(t_k)| <= 0.98 max_leg_accel,   |L_i''(t_k+1) - L_i''(t_k)| <= 0.98 max_leg_jerk h
+    |L_i''(t_k)| <= 0.98 max_leg_accel,   |L_i''(t_k+1) - L_i''(t_k)| <= 0.98 max_leg_jerk h,
+    |L_i(t_k+1) - L_i(t_k)| <= 0.98 max_leg_speed h
     L_i'' = J_i(q) q'' + q'^T H_i(q) q'   (J, H: gradient and Hessian of the exact leg length)
 
 (the second row is the mean leg jerk over the interval; the 2 % margin, :data:`LEG_RATE_MARGIN`,
-keeps the continuous motion between samples within the caps, so Ruckig follows it without lag;
-no row where the pose is held at home at rest).  ``leg_accel_jerk_caps = false`` drops them: the free form then has exactly the issue's constraint set above, the one an independent
+also on the leg-speed rows, keeps the continuous motion between samples within the caps, so Ruckig
+follows it without lag;
+no row where the pose is held at home at rest).  They are generated where needed: the fit is
+solved with the rows of the samples that exceed them (first none), re-solved from its solution
+with more rows until no sample does (:func:`leg_rate_excess`) — the optimum of the full row set,
+at the cost of the unconstrained one where the caps do not bind.  ``leg_accel_jerk_caps = false`` drops them: the free form then has exactly the issue's constraint set above, the one an independent
 transcription without the execution stage's caps reproduces.  Objective::
 
     (w_lat sum (f_y - a_lat)^2 + w_long sum (f_x - a_long)^2 + w_j sum u^2) h / T
@@ -76,6 +81,39 @@ def leg_rate_caps(problem: Problem) -> tuple[float, float] | None:
     return (geo.max_leg_accel, geo.max_leg_jerk) if problem.settings.leg_accel_jerk_caps else None
 
 
+LEG_ROW_WINDOW = 5          # samples either side of a leg-rate excess that get rows (constraint generation)
+
+
+def leg_row_sets(problem: Problem, rows) -> tuple[np.ndarray, np.ndarray]:
+    """(samples with a leg-acceleration row, intervals with a leg-jerk row) of the sample set ``rows``
+    (None: every sample but the rest ones at home): the intervals touching those samples."""
+    N = problem.signal.t.size
+    end = N - 1 if problem.settings.end_at_home else N
+    S = np.arange(1, end) if rows is None else np.asarray(sorted(rows), int)
+    J = np.unique(np.concatenate([S - 1, S])) if S.size else S
+    return S, J[(J >= 0) & (J < N - 1)]
+
+
+def leg_rate_excess(problem: Problem, pose: PoseTrajectory) -> np.ndarray:
+    """Samples (with their :data:`LEG_ROW_WINDOW` neighbours, at rest samples excluded) where the
+    pose's exact leg accelerations or their steps exceed the fit's caps (module doc)."""
+    from tiltmpc.model.pose import leg_acceleration_terms
+
+    a_cap, j_cap = leg_rate_caps(problem)
+    N = pose.t.size
+    A = np.stack(leg_acceleration_terms(problem.platform, *[[pose.coordinate(c)[k] for c in COORDINATES]
+                                                             for k in range(3)]), axis=1)
+    tol = 1 + 1e-6
+    over = np.abs(A).max(axis=1) > a_cap * LEG_RATE_MARGIN * tol
+    step = np.abs(np.diff(A, axis=0)).max(axis=1) > j_cap * LEG_RATE_MARGIN * pose.dt * tol
+    over[:-1] |= step
+    over[1:] |= step
+    k = np.flatnonzero(over)
+    near = (k[:, None] + np.arange(-LEG_ROW_WINDOW, LEG_ROW_WINDOW + 1)[None, :]).ravel()
+    end = N - 1 if problem.settings.end_at_home else N
+    return np.unique(near[(near >= 1) & (near < end)])
+
+
 def jerk_caps(problem: Problem, coords: tuple[str, ...]) -> list[float | None]:
     """The jerk cap of each coordinate: ``max_jerk`` [rad/s^3] for the tilts, ``max_linear_jerk``
     [m/s^3] for the translations (None: uncapped, the default: the leg jerk is the execution stage's)."""
@@ -89,9 +127,9 @@ class PoseBounds:
     column-major (per sample: value, rate, acceleration of each coordinate; the jerk of an interval
     is the acceleration's step over h); constraints: dynamics (2 nc n: value and rate), tilt rate
     between samples (n per tilt), jerks (n per coordinate with a cap, :func:`jerk_caps`), leg lengths (6, N),
-    leg-length steps (6, n), then with :func:`leg_rate_caps` leg accelerations (6, N - 1: not at the
-    start, nor at the end with ``end_at_home``, where they are identically 0) and their
-    steps (6, n: the mean leg jerks times h)."""
+    leg-length steps (6, n), then with :func:`leg_rate_caps` leg accelerations at the samples of
+    :func:`leg_row_sets` (never at the start, nor at the end with ``end_at_home``, where they are
+    identically 0) and their steps over the intervals touching them (the mean leg jerks times h)."""
 
     lbx: np.ndarray
     ubx: np.ndarray
@@ -99,8 +137,9 @@ class PoseBounds:
     ubg: np.ndarray
 
 
-def pose_bounds(problem: Problem, coords: tuple[str, ...]) -> PoseBounds:
-    """The bounds of :mod:`tiltmpc.methods.casadi_nlp`'s pose transcription (module doc)."""
+def pose_bounds(problem: Problem, coords: tuple[str, ...], leg_rows=None) -> PoseBounds:
+    """The bounds of :mod:`tiltmpc.methods.casadi_nlp`'s pose transcription (module doc); the leg
+    acceleration and jerk rows on the samples ``leg_rows`` (:func:`leg_row_sets`)."""
     lim, geo, sig = problem.limits, problem.platform, problem.signal
     N, m = sig.t.size, MARGIN
     n = N - 1
@@ -121,13 +160,15 @@ def pose_bounds(problem: Problem, coords: tuple[str, ...]) -> PoseBounds:
     half = 0.5e-6 * (geo.leg_max - geo.leg_min)
     # Ipopt relaxes every bound by 1e-8 absolute (bound_relax_factor): a step of a few mm needs an
     # absolute margin on top of the relative one to stay within VIOLATION_TOL of the speed cap
-    step = geo.max_leg_speed * sig.dt * m - LEG_STEP_MARGIN_M
+    legs = leg_rate_caps(problem)
+    # with the leg acceleration and jerk rows, the speed keeps their margin too: a leg riding the
+    # speed cap exceeds it between samples (0.04 %), and Ruckig, held at the cap, falls behind for good
+    step = geo.max_leg_speed * sig.dt * m * (LEG_RATE_MARGIN if legs else 1.0) - LEG_STEP_MARGIN_M
     ub = np.concatenate([cap, np.full(6 * N, geo.leg_max - half), np.full(6 * n, step)])
     lbg = np.concatenate([-cap, np.full(6 * N, geo.leg_min + half), np.full(6 * n, -step)])
-    legs = leg_rate_caps(problem)
     if legs is not None:
-        n_acc = N - 2 if problem.settings.end_at_home else N - 1     # not at the rest samples
-        rates = LEG_RATE_MARGIN * np.concatenate([np.full(6 * n_acc, legs[0]), np.full(6 * n, legs[1] * sig.dt)])
+        S, J = leg_row_sets(problem, leg_rows)
+        rates = LEG_RATE_MARGIN * np.concatenate([np.full(6 * S.size, legs[0]), np.full(6 * J.size, legs[1] * sig.dt)])
         ub, lbg = np.concatenate([ub, rates]), np.concatenate([lbg, -rates])
     ubg = ub
     return PoseBounds(-ubx, ubx, lbg, ubg)
