@@ -13,6 +13,7 @@ import numpy as np
 from numpy.typing import ArrayLike
 
 from tiltmpc.model.cue import TiltTrajectory
+from tiltmpc.model.pose import COORDINATES, PoseTrajectory
 from tiltmpc.errors import ProblemError
 from tiltmpc.methods.result import MpcDetails, Status, finish
 from tiltmpc.methods.mpc_qp import MpcConfig, config_from_problem, discrete_model
@@ -135,8 +136,11 @@ def run_mpc(problem: Problem, config: MpcConfig | None = None, controller: MpcCo
 
 
 def fit_mpc(problem: Problem, config: MpcConfig | None = None):
-    """``solve(problem, "mpc")``: closed-loop MPC, resampled onto the signal grid -> FitResult."""
+    """``solve(problem, "mpc")``: closed-loop MPC, resampled onto the signal grid -> FitResult
+    (the pose MPC, :func:`fit_pose_mpc`, for a pose problem: two channels or translation)."""
 
+    if problem.pose_problem:
+        return fit_pose_mpc(problem, config)
     cfg = config if config is not None else config_from_problem(problem)
     t0 = time.perf_counter()
     ctrl = build_mpc(problem, cfg)
@@ -145,20 +149,117 @@ def fit_mpc(problem: Problem, config: MpcConfig | None = None):
     run = run_mpc(problem, cfg, ctrl)
     traj = jerk_to_trajectory(problem.signal.t, run.dt, run.jerks, r=problem.r, axis=problem.axis)
     solve_t = time.perf_counter() - t1
-    n_fb = sum(s == FALLBACK for s in run.statuses)
-    inaccurate = [s for s in run.statuses if s not in (SOLVED, FALLBACK)]
-    warns = []
-    if n_fb:
-        warns.append(f"MPC: {n_fb} of {len(run.statuses)} steps found no feasible QP and reused the "
-                     "previous plan")
-    if inaccurate:
-        warns.append(f"MPC: {len(inaccurate)} of {len(run.statuses)} steps stopped before OSQP's tolerance "
-                     f"({sorted(set(inaccurate))})")
-    status = Status.OPTIMAL if not (n_fb or inaccurate) else Status.SUBOPTIMAL
-    median, p99, worst = step_stats(run.step_times_s * 1e3)
-    details = MpcDetails(step_ms_median=median, step_ms_p99=p99, step_ms_max=worst, steps=int(run.step_times_s.size),
-                         iterations_median=float(np.median(run.iterations)), rate_hz=cfg.rate_hz,
-                         horizon_s=cfg.horizon_s, preview_s=cfg.preview_s, max_jerk_rad_s3=ctrl.max_jerk,
-                         fallback_steps=int(n_fb))
+    status, warns = _run_status(run.statuses)
+    details = _details(run, cfg, ctrl.max_jerk)
     return finish(problem, "mpc", status, traj, solve_time_s=solve_t, build_time_s=build_t,
                   iterations=int(run.iterations.sum()), warnings=warns, details=details)
+
+
+def _run_status(statuses) -> tuple[Status, list[str]]:
+    """OPTIMAL only when every step met OSQP's tolerance; fallbacks and inaccurate steps are named."""
+    n_fb = sum(s == FALLBACK for s in statuses)
+    inaccurate = [s for s in statuses if s not in (SOLVED, FALLBACK)]
+    warns = []
+    if n_fb:
+        warns.append(f"MPC: {n_fb} of {len(statuses)} steps found no feasible QP and reused the "
+                     "previous plan")
+    if inaccurate:
+        warns.append(f"MPC: {len(inaccurate)} of {len(statuses)} steps stopped before OSQP's tolerance "
+                     f"({sorted(set(inaccurate))})")
+    return (Status.OPTIMAL if not (n_fb or inaccurate) else Status.SUBOPTIMAL), warns
+
+
+def _details(run: MpcRun, cfg: MpcConfig, max_jerk: float) -> MpcDetails:
+    median, p99, worst = step_stats(run.step_times_s * 1e3)
+    return MpcDetails(step_ms_median=median, step_ms_p99=p99, step_ms_max=worst, steps=int(run.step_times_s.size),
+                      iterations_median=float(np.median(run.iterations)), rate_hz=cfg.rate_hz,
+                      horizon_s=cfg.horizon_s, preview_s=cfg.preview_s, max_jerk_rad_s3=max_jerk,
+                      fallback_steps=int(sum(s == FALLBACK for s in run.statuses)))
+
+
+# ------------------------------------------------------------------------------------------
+# the pose MPC (roll, pitch, surge, sway: tiltmpc.methods.pose_mpc)
+# ------------------------------------------------------------------------------------------
+def coordinate_at(tq: ArrayLike, period: float, starts, jerks: ArrayLike, t0: float = 0.0):
+    """(value, rate, acceleration) at ``tq`` of piecewise-constant jerk: interval k starts at
+    ``t0 + k period`` from ``starts[k]`` and holds ``jerks[k]`` (the last runs on); before ``t0``
+    the first state moves at its own rate.  Exact (the triple integrator's polynomials)."""
+    X = np.asarray(starts, float).reshape(-1, 3)
+    U = np.asarray(jerks, float).reshape(-1)
+    s_all = np.asarray(tq, float) - t0
+    k = np.clip(np.floor(s_all / period + 1e-12).astype(int), 0, U.size - 1)
+    s = np.clip(s_all - k * period, 0.0, None)
+    q0, v0, a0 = X[k].T
+    q = q0 + v0 * s + a0 * s * s / 2 + U[k] * s ** 3 / 6
+    v = v0 + a0 * s + U[k] * s * s / 2
+    a = a0 + U[k] * s
+    before = s_all < 0
+    return (np.where(before, X[0, 0] + X[0, 1] * s_all, q), np.where(before, X[0, 1], v),
+            np.where(before, 0.0, a))
+
+
+def pose_from_jerks(t_grid: ArrayLike, period: float, starts, jerks, coords, head_height: float,
+                    t0: float = 0.0) -> PoseTrajectory:
+    """The :class:`PoseTrajectory` on ``t_grid`` of per-coordinate piecewise-constant jerk:
+    ``starts`` (K, nc, 3) the state at each interval's start, ``jerks`` (K, nc); inactive
+    coordinates zero; the states are the exact sample values (:func:`coordinate_at`)."""
+    t_grid = np.asarray(t_grid, float)
+    X, U = np.asarray(starts, float), np.asarray(jerks, float)
+    z = np.zeros_like(t_grid)
+    cols, jerk = {}, []
+    dt = float(t_grid[1] - t_grid[0]) if t_grid.size > 1 else 1.0
+    for c in COORDINATES:
+        if c in coords:
+            i = coords.index(c)
+            q, v, a = coordinate_at(t_grid, period, X[:, i], U[:, i], t0)
+            jerk.append(np.diff(a) / dt)
+        else:
+            q = v = a = z
+            jerk.append(None)
+        cols[c], cols[f"{c}_rate"], cols[f"{c}_accel"] = q, v, a
+    return PoseTrajectory(t=t_grid, head_height=head_height, jerk=tuple(jerk), **cols)
+
+
+def run_pose_mpc(problem: Problem, config: MpcConfig | None = None, controller=None) -> MpcRun:
+    """Drive the pose controller over the whole signal (exact plant); ``jerks`` (K, nc) and
+    ``states`` (K + 1, nc, 3)."""
+    from tiltmpc.methods.pose_mpc import build_pose_mpc
+
+    ctrl = controller if controller is not None else build_pose_mpc(problem, config)
+    cfg, sig = ctrl.config, problem.signal
+    t = sig.t
+    dt_s = float(t[1] - t[0])
+    K = int(math.ceil((t[-1] + dt_s / 2) / cfg.dt - 1e-9)) + 1
+    ctrl.reset()
+    x = np.zeros((ctrl.nc, 3))
+    states, jerks, times, iters, stats = [x], [], [], [], []
+    for k in range(K):
+        tk = k * cfg.dt
+        lon = preview_window(t, sig.a_long, tk, cfg) if sig.a_long is not None else None
+        cmd = ctrl.step(x, preview_window(t, sig.a, tk, cfg), lon)
+        x = cmd.next_state
+        states.append(x)
+        jerks.append(cmd.jerk)
+        times.append(cmd.step_time_s)
+        iters.append(cmd.iterations)
+        stats.append(cmd.status)
+    return MpcRun(np.array(jerks), np.array(states), np.array(times), np.array(iters, dtype=int),
+                  tuple(stats), ctrl.build_time_s, cfg.dt)
+
+
+def fit_pose_mpc(problem: Problem, config: MpcConfig | None = None):
+    """The pose MPC's closed loop on the signal -> FitResult with a :class:`PoseTrajectory`."""
+    from tiltmpc.methods.pose_mpc import build_pose_mpc
+
+    cfg = config if config is not None else config_from_problem(problem)
+    t0 = time.perf_counter()
+    ctrl = build_pose_mpc(problem, cfg)
+    build_t = time.perf_counter() - t0
+    t1 = time.perf_counter()
+    run = run_pose_mpc(problem, cfg, ctrl)
+    pose = pose_from_jerks(problem.signal.t, run.dt, run.states[:-1], run.jerks, ctrl.coords, problem.head_height)
+    solve_t = time.perf_counter() - t1
+    status, warns = _run_status(run.statuses)
+    return finish(problem, "mpc", status, pose, solve_time_s=solve_t, build_time_s=build_t,
+                  iterations=int(run.iterations.sum()), warnings=warns,
+                  details=_details(run, cfg, float(ctrl.max_jerk[0])))

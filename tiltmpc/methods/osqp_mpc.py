@@ -240,6 +240,48 @@ class MpcController:
         return self._rollout(x0, u)
 
 
+@dataclass(frozen=True)
+class QpSolution:
+    """One OSQP solve: the primal and dual iterates (None when unusable), OSQP's status text."""
+
+    x: np.ndarray | None
+    y: np.ndarray | None
+    status: str
+    iterations: int
+    solve_time_s: float
+
+    @property
+    def usable(self) -> bool:
+        return self.status in _USABLE and self.x is not None and bool(np.all(np.isfinite(self.x)))
+
+
+class QpWorkspace:
+    """An OSQP workspace set up once with the MPC's options (``config``: an MpcConfig); the pose
+    MPC (:mod:`tiltmpc.methods.pose_mpc`) drives it through ``update``, ``warm_start`` and ``solve``."""
+
+    def __init__(self, P, q, A, l, u, config: MpcConfig):
+        self._solver = osqp.OSQP()
+        try:
+            self._solver.setup(P, q, A, l, u, verbose=False, eps_abs=config.eps_abs, eps_rel=config.eps_rel,
+                               max_iter=config.max_iter, polishing=False, warm_starting=True,
+                               **({"time_limit": config.time_limit_s} if config.time_limit_s > 0 else {}))
+        except Exception as exc:  # osqp raises ValueError/RuntimeError on bad data
+            raise SolverError(f"OSQP setup of the MPC failed: {exc}", "setup") from None
+
+    def update(self, **data) -> None:
+        """New q, l, u and A values (``Ax``, ``Ax_idx``); the sparsity stays."""
+        self._solver.update(**data)
+
+    def warm_start(self, x=None, y=None) -> None:
+        self._solver.warm_start(x=x, y=y)
+
+    def solve(self) -> QpSolution:
+        res = self._solver.solve(raise_error=False)
+        x = None if res.x is None else np.asarray(res.x, float).copy()
+        y = None if res.y is None else np.asarray(res.y, float).copy()
+        return QpSolution(x, y, str(res.info.status), int(res.info.iter), float(res.info.solve_time))
+
+
 def build_mpc(problem: Problem, config: MpcConfig | None = None) -> MpcController:
     """Build the QP of ``problem`` once (its limits, platform, axis and cue lever)."""
     cfg = config if config is not None else config_from_problem(problem)

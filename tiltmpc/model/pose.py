@@ -171,3 +171,50 @@ def world_angular_velocity(roll, roll_rate, pitch, pitch_rate) -> np.ndarray:
     w = pitch' e_y + Ry(pitch) roll' e_x."""
     cp, sp = np.cos(pitch), np.sin(pitch)
     return np.stack([roll_rate * cp, pitch_rate + 0 * roll, -roll_rate * sp], axis=1)
+
+
+#: the state entries the rigid-body cue depends on, in the order of :func:`rigid_body_cue_gradient`
+CUE_STATE = ("roll", "roll_rate", "roll_accel", "pitch", "pitch_rate", "pitch_accel", "surge_accel",
+             "sway_accel")
+
+
+def rigid_body_cue_gradient(roll, roll_rate, roll_accel, pitch, pitch_rate, pitch_accel, surge_accel, sway_accel,
+                            head_height: float) -> tuple[np.ndarray, np.ndarray]:
+    """(d f_x / d s, d f_y / d s), each (..., 8): the partial derivatives of :func:`rigid_body_cue`
+    with respect to the state s in :data:`CUE_STATE` order (SI; used to linearise the cue)."""
+    r, rr, pr, pa = (np.asarray(v, float) for v in (roll, roll_rate, pitch_rate, pitch_accel))
+    p, xa, ya = np.asarray(pitch, float), np.asarray(surge_accel, float), np.asarray(sway_accel, float)
+    shape = np.broadcast(r, rr, np.asarray(roll_accel, float), p, pr, pa, xa, ya).shape
+    cr, sr, cp, sp = np.cos(r), np.sin(r), np.cos(p), np.sin(p)
+    h, one = head_height, np.ones(shape)
+    gx = [h * (-pa * sr - 2 * rr * pr * cr), -2 * h * pr * sr, 0.0 * one, -sp * xa - G * cp, -2 * h * rr * sr,
+          h * cr, cp, 0.0 * one]
+    gy = [sp * cr * xa - sr * ya + G * cp * cr - h * pr ** 2 * (cr * cr - sr * sr), 0.0 * one, -h * one,
+          cp * sr * xa - G * sp * sr, -2 * h * pr * sr * cr, 0.0 * one, sp * sr, cr]
+    return (np.stack([np.broadcast_to(v, shape) for v in gx], axis=-1),
+            np.stack([np.broadcast_to(v, shape) for v in gy], axis=-1))
+
+
+def pose_legs_and_jacobian(geometry: PlatformGeometry, roll, pitch, surge, sway) -> tuple[np.ndarray, np.ndarray]:
+    """Exact leg lengths L (N, 6) [m] of the poses and their Jacobian dL/d(roll, pitch, surge, sway)
+    (N, 6, 4) [m/rad, m/rad, -, -]: with l_i = t + R p_i - b_i, ``dL_i/dq = l_i . (dl_i/dq) / L_i``,
+    dl/droll = Ry dRx p, dl/dpitch = dRy Rx p, dl/dsurge = e_x, dl/dsway = e_y.  The leg speeds of
+    a motion are ``L' = J q'`` with q' the coordinates' rates."""
+    r, p = np.atleast_1d(np.asarray(roll, float)), np.atleast_1d(np.asarray(pitch, float))
+    x, y = np.atleast_1d(np.asarray(surge, float)), np.atleast_1d(np.asarray(sway, float))
+    R = pose_rotation(r, p)
+    t = np.stack([x, y, 0 * x], axis=1) + geometry.home_translation
+    lv = geometry.leg_vectors(t, R)                                    # (N, 6, 3)
+    L = np.linalg.norm(lv, axis=-1)
+    cr, sr, cp, sp = np.cos(r), np.sin(r), np.cos(p), np.sin(p)
+    z, o = 0 * r, 0 * r + 1
+    dRx = np.stack([np.stack(row, -1) for row in [[z, z, z], [z, -sr, -cr], [z, cr, -sr]]], -2)
+    Rx = np.stack([np.stack(row, -1) for row in [[o, z, z], [z, cr, -sr], [z, sr, cr]]], -2)
+    Ry = np.stack([np.stack(row, -1) for row in [[cp, z, sp], [z, o, z], [-sp, z, cp]]], -2)
+    dRy = np.stack([np.stack(row, -1) for row in [[-sp, z, cp], [z, z, z], [-cp, z, -sp]]], -2)
+    pt = geometry.top_anchors
+    d_roll = np.einsum("njk,ik->nij", Ry @ dRx, pt)
+    d_pitch = np.einsum("njk,ik->nij", dRy @ Rx, pt)
+    J = np.stack([np.einsum("nij,nij->ni", lv, d_roll), np.einsum("nij,nij->ni", lv, d_pitch),
+                  lv[..., 0], lv[..., 1]], axis=-1) / L[..., None]
+    return L, J

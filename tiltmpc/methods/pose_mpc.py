@@ -1,0 +1,220 @@
+"""Receding-horizon pose MPC (roll, pitch, surge, sway): the controller over :mod:`tiltmpc.methods.pose_mpc_qp`.
+
+One QP is built once; a step writes the references into ``q``, the measured state, the cue
+offsets and the stroke bounds into ``l``/``u``, and the linearisation (cue gradients, leg
+Jacobians) into ``A``'s values, then warm-starts OSQP (through
+:class:`tiltmpc.methods.osqp_mpc.QpWorkspace`, the only osqp user) from the shifted previous
+primal and dual solution.  The linearisation point is the previous plan shifted one step (the
+measured state held on the first step).  A QP OSQP cannot solve returns the previous plan shifted
+(status FALLBACK, never "solved").  The applied jerks are clipped so that each coordinate's next
+state keeps its true caps (the QP holds them to its tolerance only).  The closed-loop runs are
+:mod:`tiltmpc.methods.mpc`'s.
+"""
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+
+import numpy as np
+
+from tiltmpc.errors import ProblemError
+from tiltmpc.methods.mpc_qp import MpcConfig, config_from_problem
+from tiltmpc.methods.osqp_mpc import FALLBACK, QpWorkspace
+from tiltmpc.methods.pose_mpc_qp import CUE_ENTRY, TILTS, build_pose_qp
+from tiltmpc.model.pose import CUE_STATE, pose_legs_and_jacobian, rigid_body_cue, rigid_body_cue_gradient
+from typing import TYPE_CHECKING
+
+if TYPE_CHECKING:   # annotations only (no import at run time, no cycle)
+    from tiltmpc.model.geometry import PlatformGeometry
+    from tiltmpc.problem import Limits, Problem
+
+
+
+@dataclass(frozen=True)
+class PoseMpcCommand:
+    """One step: the jerks to hold for one period (one per coordinate) and the plan they came from."""
+
+    jerk: np.ndarray             # (nc,) [rad/s^3 | m/s^3]
+    next_state: np.ndarray       # (nc, 3) predicted (value, rate, acceleration) at t + dt
+    plan_states: np.ndarray      # (N + 1, nc, 3)
+    plan_jerk: np.ndarray        # (N, nc)
+    plan_cue: np.ndarray         # (N, channels) predicted linearised cue [m/s^2]: f_y[, f_x]
+    status: str
+    iterations: int
+    solve_time_s: float
+    step_time_s: float
+
+
+def cue_states(coords: tuple[str, ...], states: np.ndarray) -> np.ndarray:
+    """(n, 8) rigid-body cue arguments (:data:`CUE_STATE`) of (n, nc, 3) coordinate states."""
+    out = np.zeros((states.shape[0], len(CUE_STATE)))
+    for e, name in enumerate(CUE_STATE):
+        c, j = CUE_ENTRY[name]
+        if c in coords:
+            out[:, e] = states[:, coords.index(c), j]
+    return out
+
+
+class PoseMpcController:
+    """The pose MPC's OSQP workspace and its last plan (build one per run)."""
+
+    def __init__(self, config: MpcConfig, coords: tuple[str, ...], limits: Limits, geometry: PlatformGeometry,
+                 head_height: float, two_channel: bool, weights=(1.0, 1.0)):
+        t0 = time.perf_counter()
+        self.config, self.coords, self.geometry, self.head_height = config, tuple(coords), geometry, float(head_height)
+        self.weights = tuple(float(w) for w in weights)
+        self.qp = qp = build_pose_qp(config, self.coords, limits, geometry, two_channel, self.weights)
+        self.N, self.dt, self.nc, self.Ad, self.Bd = qp.N, qp.dt, len(self.coords), qp.Ad, qp.Bd
+        self.channels = 2 if two_channel else 1
+        self.max_jerk = qp.caps.jerk
+        self._ws = QpWorkspace(qp.P, qp.q, qp.A, qp.l, qp.u, config)
+        self.build_time_s = time.perf_counter() - t0
+        self.reset()
+
+    def reset(self) -> None:
+        """Forget the previous plan (the next step linearises about the measured state)."""
+        self._z = self._y = self._bar = None
+
+    def step(self, state, preview, preview_long=None) -> PoseMpcCommand:
+        """Solve one horizon from ``state`` (nc, 3): each coordinate's (value, rate, acceleration).
+
+        ``preview`` / ``preview_long`` hold the lateral / longitudinal reference [m/s^2] at
+        t + dt .. t + N dt (shorter arrays are extended by holding their last value)."""
+        t0 = time.perf_counter()
+        x0, refs = self._checked(state, preview, preview_long)
+        self._update(x0, refs)
+        qp = self.qp
+        if self._z is not None:
+            self._ws.warm_start(x=self._shifted(self._z, x0) / qp.dsc,
+                                y=self._shift_dual(self._y) if self._y is not None else None)
+        sol = self._ws.solve()
+        if sol.usable:
+            z, status, self._y = sol.x * qp.dsc, sol.status, sol.y
+        else:
+            z = self._shifted(self._z, x0) if self._z is not None else self._rollout(x0, np.zeros((self.N, self.nc)))
+            status = FALLBACK
+        self._z = z
+        X = z[:qp.nx].reshape(self.N + 1, self.nc, 3)
+        self._bar = np.concatenate([X[2:], X[-1:]]) if self.N > 1 else X[1:]
+        U = z[qp.iu:qp.iu + self.nc * self.N].reshape(self.N, self.nc)
+        u0 = np.array([self._admissible(i, x0[i], U[0, i]) for i in range(self.nc)]) if self.config.constrained \
+            else U[0].copy()
+        nxt = x0 @ self.Ad.T + u0[:, None] * self.Bd[None, :]
+        cue = z[qp.iy:qp.iy + self.channels * self.N].reshape(self.channels, self.N).T
+        return PoseMpcCommand(jerk=u0, next_state=nxt, plan_states=X.copy(), plan_jerk=U.copy(), plan_cue=cue.copy(),
+                              status=status, iterations=sol.iterations, solve_time_s=sol.solve_time_s,
+                              step_time_s=time.perf_counter() - t0)
+
+    # ------------------------------------------------------------------------------------
+    def _checked(self, state, preview, preview_long):
+        x0 = np.asarray(state, float)
+        if x0.size != 3 * self.nc or not np.all(np.isfinite(x0)):
+            raise ProblemError(f"pose MPC state must be {self.nc} x 3 finite numbers (value, rate, acceleration "
+                               f"of {', '.join(self.coords)}); got {np.shape(state)}")
+        refs = []
+        for name, p in (("lateral", preview), ("longitudinal", preview_long))[:self.channels]:
+            ref = np.asarray(p if p is not None else [0.0], float).reshape(-1)
+            if ref.size == 0 or not np.all(np.isfinite(ref)):
+                raise ProblemError(f"pose MPC {name} preview must hold at least one finite acceleration [m/s^2]")
+            if ref.size < self.N:
+                ref = np.concatenate([ref, np.full(self.N - ref.size, ref[-1])])
+            refs.append(ref[:self.N])
+        return x0.reshape(self.nc, 3), refs
+
+    def _update(self, x0: np.ndarray, refs) -> None:
+        """Write the step's reference, state and linearisation into the workspace."""
+        qp, N, cfg = self.qp, self.N, self.config
+        bar = self._bar if (self._bar is not None and cfg.linearize) else \
+            np.broadcast_to(x0 if cfg.linearize else 0 * x0, (N, self.nc, 3))
+        S = cue_states(self.coords, bar)
+        f = rigid_body_cue(*S.T, self.head_height)
+        grads = rigid_body_cue_gradient(*S.T, self.head_height)
+        ax = []
+        for c_i, ch in enumerate(("lat", "long")[:self.channels]):
+            gi, st = qp.cue_cols[ch]
+            g, fv = (grads[1], f[1]) if ch == "lat" else (grads[0], f[0])
+            ax.append(-g[:, gi] * qp.dsc[st])
+            rows = slice(qp.row_out + c_i * N, qp.row_out + (c_i + 1) * N)
+            qp.l[rows] = qp.u[rows] = fv - np.sum(g[:, gi] * S[:, gi], axis=1)
+            out = slice(qp.iy + c_i * N, qp.iy + (c_i + 1) * N)
+            qp.q[out] = -2 * self.dt * cfg.w_cue * self.weights[c_i] * refs[c_i] * qp.dsc[out]
+        ns = 3 * self.nc
+        qp.l[:ns] = qp.u[:ns] = x0.ravel()
+        if qp.row_stroke is not None:
+            ax += self._leg_values(bar)
+        axv = np.concatenate([a.ravel() for a in ax])
+        axv = np.where(axv == 0.0, 1e-12, axv)[qp.ax_order]
+        self._ws.update(q=qp.q, l=qp.l, u=qp.u, Ax=axv, Ax_idx=qp.ax_idx)
+
+    def _leg_values(self, bar: np.ndarray) -> list:
+        """Stroke bounds (into l/u) and the Jacobian entries of the stroke and leg-speed rows."""
+        qp, N = self.qp, self.N
+        p = np.zeros((N, 4))
+        for jc, i in qp.pos_cols:
+            p[:, jc] = bar[:, i, 0]
+        L, J = pose_legs_and_jacobian(self.geometry, *p.T)
+        jcols = [jc for jc, _ in qp.pos_cols]
+        ci = np.array([i for _, i in qp.pos_cols])
+        Jc = J[:, :, jcols]                                        # (N, 6, npos)
+        base = np.einsum("nij,nj->ni", Jc, p[:, jcols]) - L
+        rs = qp.row_stroke
+        qp.l[rs:rs + 6 * N] = (qp.leg_lo + base).ravel()
+        qp.u[rs:rs + 6 * N] = (qp.leg_hi + base).ravel()
+        d = [qp.dsc[3 * ci + j] for j in range(3)]
+        return [Jc * d[0], Jc * d[1], Jc[:-1] * d[1], Jc[:-1] * (self.dt / 2) * d[2]]
+
+    def _admissible(self, i: int, x0: np.ndarray, u0: float) -> float:
+        """The jerk of coordinate i clipped so its next state keeps the true caps (value, rate,
+        acceleration; for a tilt the next period's middle Bernstein rate too) and the jerk cap."""
+        caps = self.qp.caps
+        c, b = self.Ad @ x0, np.asarray(self.Bd, float)
+        his = [caps.value[i], caps.rate[i], caps.accel[i]]
+        if self.coords[i] in TILTS:
+            h2 = self.dt / 2
+            c, b = np.append(c, c[1] + c[2] * h2), np.append(b, b[1] + b[2] * h2)
+            his.append(caps.rate[i])
+        lo, hi = -caps.jerk[i], caps.jerk[i]
+        for ci, bi, cap in zip(c, b, his):
+            if not np.isfinite(cap) or abs(bi) < 1e-15:
+                continue
+            a1, a2 = (-cap - ci) / bi, (cap - ci) / bi
+            lo, hi = max(lo, min(a1, a2)), min(hi, max(a1, a2))
+        if lo > hi:                   # no jerk keeps every cap: the one that violates least
+            return float(np.clip(u0, min(lo, hi), max(lo, hi)))
+        return float(np.clip(u0, lo, hi))
+
+    def _rollout(self, x0: np.ndarray, U: np.ndarray) -> np.ndarray:
+        """Primal vector of the plan that applies jerks ``U`` (N, nc) from ``x0`` (nc, 3)."""
+        qp, N = self.qp, self.N
+        z = np.zeros(qp.nz)
+        X = np.stack([(qp.Sx @ x0[i] + qp.Su @ U[:, i]).reshape(N + 1, 3) for i in range(self.nc)], axis=1)
+        z[:qp.nx] = X.ravel()
+        z[qp.iu:qp.iu + self.nc * N] = U.ravel()
+        fx, fy, _ = rigid_body_cue(*cue_states(self.coords, X[1:]).T, self.head_height)
+        z[qp.iy:qp.iy + N] = fy
+        if self.channels == 2:
+            z[qp.iy + N:qp.iy + 2 * N] = fx
+        return z
+
+    def _shifted(self, z: np.ndarray, x0: np.ndarray) -> np.ndarray:
+        """The previous plan moved one period on (last jerks 0), re-rolled from ``x0``."""
+        qp, N = self.qp, self.N
+        U = z[qp.iu:qp.iu + self.nc * N].reshape(N, self.nc)
+        return self._rollout(x0, np.concatenate([U[1:], np.zeros((1, self.nc))]))
+
+    def _shift_dual(self, y: np.ndarray) -> np.ndarray:
+        out = y.copy()
+        for start, w, n in self.qp.blocks:
+            out[start:start + w * (n - 1)] = y[start + w:start + w * n]
+        return out
+
+
+def build_pose_mpc(problem: Problem, config: MpcConfig | None = None) -> PoseMpcController:
+    """The pose MPC of ``problem``: its active coordinates, limits, platform, head height and the
+    channel weights (settings.lateral_weight / longitudinal_weight)."""
+    from tiltmpc.methods.pose_fit import active_coordinates
+
+    cfg = config if config is not None else config_from_problem(problem)
+    st = problem.settings
+    return PoseMpcController(cfg, active_coordinates(problem), problem.limits, problem.platform, problem.head_height,
+                             problem.two_channel, (st.lateral_weight, st.longitudinal_weight))
