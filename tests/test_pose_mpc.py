@@ -1,0 +1,220 @@
+"""Tests of the pose MPC (tiltmpc.methods.pose_mpc_qp, pose_mpc; runs in tiltmpc.methods.mpc):
+the QP against its closed-form optimum, the cue and leg linearisations against finite differences,
+the stroke and leg speed recomputed from the returned pose, the gain of translation, causality."""
+import math
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+from tiltmpc.methods.dispatch import fit
+from tiltmpc.methods.mpc import preview_window, run_pose_mpc
+from tiltmpc.methods.mpc_qp import MpcConfig, config_from_problem, discrete_model, prediction_matrices
+from tiltmpc.methods.osqp_mpc import FALLBACK
+from tiltmpc.methods.pose_mpc import PoseMpcController, build_pose_mpc
+from tiltmpc.model.geometry import load_platform
+from tiltmpc.model.pose import PoseTrajectory, pose_legs_and_jacobian, rigid_body_cue, rigid_body_cue_gradient
+from tiltmpc.problem import Limits, Problem, Settings
+from tiltmpc.signals.maneuvers import double_lane_change, path_signal
+from tiltmpc.signals.signal import Signal
+from tiltmpc.units import G
+
+H = 0.7          # [m] head above the plate (thesis platform)
+COORDS = ("roll", "pitch", "surge", "sway")
+
+
+def _lane_change_problem(motion: str, scale: float = 0.13, rate_hz: float = 25.0, **settings) -> Problem:
+    """An ISO 3888-1 double lane change of our own (70 km/h, 3 m offset), scaled, lateral only."""
+    sig = double_lane_change(speed_kmh=70.0, offset_m=3.0, lead_s=0.5, tail_s=2.0, rate_hz=rate_hz)
+    sig = replace(sig, a=sig.a * scale)
+    return Problem("dlc", sig, limits=Limits(max_rate=math.radians(6.0), max_tilt=math.radians(18.0)),
+                   settings=Settings(cue_model="rigid-body", motion=motion, **settings), method="mpc")
+
+
+def _brake_turn_problem(motion: str = "tilt+translation", **settings) -> Problem:
+    """Braking 50 -> 30 km/h into a 30 m left curve, both channels, input x0.5 (own case)."""
+    sig = path_signal([{"length_m": 25.0}, {"length_m": 10.0, "kappa_start": 0.0, "kappa_end": 1 / 30},
+                       {"turn_deg": 30.0, "radius_m": 30.0}, {"length_m": 10.0, "kappa_start": 1 / 30,
+                                                              "kappa_end": 0.0}, {"length_m": 10.0}],
+                      speed_kmh=[[0.0, 50.0], [25.0, 30.0], [80.0, 35.0]], lead_s=0.5, tail_s=1.5, rate_hz=25.0,
+                      longitudinal=True)
+    sig = replace(sig, a=sig.a * 0.5, a_long=sig.a_long * 0.5)
+    return Problem("brake_turn", sig, limits=Limits(max_rate=math.radians(6.0), max_tilt=math.radians(18.0)),
+                   settings=Settings(cue_model="rigid-body", motion=motion, **settings), method="mpc")
+
+
+# ------------------------------------------------------------------------------------------
+def test_cue_gradient_matches_central_differences_of_the_exact_cue():
+    # reference: central differences (step 1e-6) of the exact rigid-body cue (tiltmpc.model.pose)
+    rng = np.random.default_rng(11)
+    s = rng.uniform(-0.4, 0.4, (30, 8))
+    gx, gy = rigid_body_cue_gradient(*s.T, H)
+    for j in range(8):
+        d = np.zeros(8)
+        d[j] = 1e-6
+        fp, fm = rigid_body_cue(*(s + d).T, H), rigid_body_cue(*(s - d).T, H)
+        np.testing.assert_allclose(gx[:, j], (fp[0] - fm[0]) / 2e-6, atol=1e-7)
+        np.testing.assert_allclose(gy[:, j], (fp[1] - fm[1]) / 2e-6, atol=1e-7)
+
+
+def test_leg_jacobian_matches_central_differences_of_the_exact_legs():
+    # reference: central differences of the closed-form leg lengths (PlatformGeometry.leg_lengths)
+    geom = load_platform()
+    rng = np.random.default_rng(12)
+    q = rng.uniform(-0.15, 0.15, (20, 4)) * [1, 1, 0.5, 0.5]
+    L, J = pose_legs_and_jacobian(geom, *q.T)
+    for j in range(4):
+        d = np.zeros(4)
+        d[j] = 1e-6
+        Lp, _ = pose_legs_and_jacobian(geom, *(q + d).T)
+        Lm, _ = pose_legs_and_jacobian(geom, *(q - d).T)
+        np.testing.assert_allclose(J[..., j], (Lp - Lm) / 2e-6, atol=1e-8)
+    from tiltmpc.model.pose import pose_rotation
+    want = geom.leg_lengths(geom.home_translation + np.stack([q[:, 2], q[:, 3], 0 * q[:, 0]], 1),
+                            pose_rotation(q[:, 0], q[:, 1]))
+    np.testing.assert_allclose(L, want, atol=1e-14)
+
+
+def _closed_form_plan(cfg: MpcConfig, x0: np.ndarray, ref_lat, ref_long):
+    """The unconstrained QP's optimum by dense least squares (independent of OSQP): the cue
+    linearised at home, f_y = g roll - h roll'' + sway'', f_x = -g pitch + h pitch'' + surge''."""
+    N, h = cfg.steps, cfg.dt
+    Sx, Su = prediction_matrices(*discrete_model(h), N)
+    nc = len(COORDS)
+    X_of_U = np.zeros((nc, 3 * (N + 1), nc * N))
+    X0 = np.zeros((nc, 3 * (N + 1)))
+    for i in range(nc):
+        X_of_U[i][:, i::nc] = Su
+        X0[i] = Sx @ x0[i]
+    val, acc = slice(3, None, 3), slice(5, None, 3)      # k = 1..N
+    roll, pitch, surge, sway = range(4)
+    lat_M = G * X_of_U[roll][val] - H * X_of_U[roll][acc] + X_of_U[sway][acc]
+    lat_c = G * X0[roll][val] - H * X0[roll][acc] + X0[sway][acc]
+    lon_M = -G * X_of_U[pitch][val] + H * X_of_U[pitch][acc] + X_of_U[surge][acc]
+    lon_c = -G * X0[pitch][val] + H * X0[pitch][acc] + X0[surge][acc]
+    rows = [math.sqrt(h * cfg.w_cue) * lat_M, math.sqrt(h * cfg.w_cue) * lon_M, math.sqrt(h * cfg.w_jerk) *
+            np.eye(nc * N)]
+    rhs = [math.sqrt(h * cfg.w_cue) * (ref_lat - lat_c), math.sqrt(h * cfg.w_cue) * (ref_long - lon_c),
+           np.zeros(nc * N)]
+    for i in range(nc):
+        for j, w in enumerate((cfg.w_wash_tilt, cfg.w_wash_rate, cfg.w_wash_accel)):
+            rows.append(math.sqrt(w) * X_of_U[i][3 * N + j][None, :])
+            rhs.append(-math.sqrt(w) * X0[i][3 * N + j][None])
+    U, *_ = np.linalg.lstsq(np.vstack(rows), np.concatenate(rhs), rcond=None)
+    return U.reshape(N, nc)
+
+
+def test_unconstrained_pose_mpc_equals_the_closed_form_qp_optimum():
+    cfg = MpcConfig(horizon_s=1.0, rate_hz=20.0, constrained=False, linearize=False, eps_abs=1e-10, eps_rel=1e-10,
+                    max_iter=200000, w_jerk=1e-3)
+    ctrl = PoseMpcController(cfg, COORDS, Limits(), load_platform(), H, two_channel=True)
+    rng = np.random.default_rng(5)
+    for _ in range(2):
+        x0 = rng.normal(0, [0.03, 0.03, 0.2], (4, 3))
+        ref_lat, ref_long = rng.normal(0, 1.0, cfg.steps), rng.normal(0, 1.0, cfg.steps)
+        ctrl.reset()
+        cmd = ctrl.step(x0, ref_lat, ref_long)
+        want = _closed_form_plan(cfg, x0, ref_lat, ref_long)
+        assert cmd.status == "solved"
+        np.testing.assert_allclose(cmd.plan_jerk, want, rtol=1e-5, atol=1e-6 * np.abs(want).max())
+
+
+def test_legs_stay_in_the_stroke_and_under_the_speed_cap_recomputed_from_the_pose():
+    # a lane change scaled so hard that the stroke and the leg speed bind; the legs are recomputed
+    # from the returned pose with the closed-form kinematics (not the QP's linearisation)
+    pr = _lane_change_problem("tilt+translation", scale=0.3)
+    res = fit(pr, "mpc")
+    pose = res.trajectory
+    assert isinstance(pose, PoseTrajectory)
+    geom = pr.platform
+    from tiltmpc.model.pose import pose_rotation
+    L = geom.leg_lengths(geom.home_translation + np.stack([pose.surge, pose.sway, 0 * pose.t], 1),
+                         pose_rotation(pose.roll, pose.pitch))
+    stroke = geom.leg_max - geom.leg_min
+    assert L.max() <= geom.leg_max + 1e-6 * stroke and L.min() >= geom.leg_min - 1e-6 * stroke
+    speed = np.abs(np.diff(L, axis=0)) / pr.signal.dt
+    assert speed.max() <= geom.max_leg_speed * (1 + 1e-6)
+    assert speed.max() > 0.8 * geom.max_leg_speed       # the cap was reached: the check is not vacuous
+    assert np.abs(pose.sway_accel).max() <= geom.max_linear_accel * (1 + 1e-6)
+    assert np.abs(pose.roll_rate).max() <= pr.limits.max_rate * (1 + 1e-6)
+    assert not res.metrics.violations.any()
+
+
+def test_translation_renders_a_lane_change_better_than_tilt_alone():
+    tilt = fit(_lane_change_problem("tilt"), "mpc")
+    trans = fit(_lane_change_problem("tilt+translation"), "mpc")
+    # one channel by tilt alone is the tilt MPC's problem (the same rigid-body cue, r = -h)
+    assert isinstance(trans.trajectory, PoseTrajectory)
+    assert not any("roll alone" in w for w in trans.warnings + tilt.warnings)
+    assert np.abs(trans.trajectory.sway).max() > 1e-3                   # it used the sway
+    assert trans.metrics.rms_error_g_total < tilt.metrics.rms_error_g_total / 1.2
+    assert trans.ok and tilt.ok
+
+
+def test_two_channel_fit_renders_both_channels():
+    res = fit(_brake_turn_problem(), "mpc")
+    pose = res.trajectory
+    assert res.status in ("optimal", "suboptimal") and not res.metrics.violations.any()
+    assert np.abs(pose.pitch).max() > math.radians(1.0) and np.abs(pose.surge).max() > 1e-3
+    # the cue of the returned pose, recomputed, is what the metrics score
+    fx, fy, _ = rigid_body_cue(pose.roll, pose.roll_rate, pose.roll_accel, pose.pitch, pose.pitch_rate,
+                               pose.pitch_accel, pose.surge_accel, pose.sway_accel, H)
+    pr = _brake_turn_problem()
+    rms_long = float(np.sqrt(np.mean((fx - pr.signal.a_long) ** 2)) / G)
+    assert res.metrics.rms_error_g_long == pytest.approx(rms_long, rel=1e-9)
+    assert res.metrics.rms_error_g_long < 0.3 * float(np.sqrt(np.mean(pr.signal.a_long ** 2)) / G)
+
+
+def test_no_peeking_beyond_the_preview():
+    # two signals equal up to t_c and different after: with preview p the commands of every step
+    # at t_k with t_k + p < t_c are identical (the MPC saw the same known samples)
+    base = _brake_turn_problem()
+    t = base.signal.t
+    t_c = 3.0
+    later = t > t_c
+    other = replace(base.signal, a=np.where(later, -base.signal.a, base.signal.a),
+                    a_long=np.where(later, base.signal.a_long + 1.0, base.signal.a_long))
+    for preview in ("0.5", "none"):
+        p = 0.5 if preview == "0.5" else 0.0
+        runs = []
+        for sig in (base.signal, other):
+            pr = replace(base, signal=sig, settings=replace(base.settings, mpc_preview=preview))
+            runs.append(run_pose_mpc(pr, config_from_problem(pr)))
+        dt = runs[0].dt
+        k_safe = int(math.floor((t_c - p) / dt - 1e-9))     # steps with k dt + p < t_c
+        np.testing.assert_array_equal(runs[0].jerks[:k_safe], runs[1].jerks[:k_safe])
+        assert not np.array_equal(runs[0].jerks, runs[1].jerks)   # the change did matter later
+    # the window helper never returns a value of a sample later than t_now + preview
+    cfg = MpcConfig(preview_s=0.5)
+    w1 = preview_window(t, base.signal.a_long, 2.0, cfg)
+    w2 = preview_window(t, other.a_long, 2.0, cfg)
+    np.testing.assert_array_equal(w1, w2)
+
+
+def test_an_infeasible_step_falls_back_and_is_never_called_optimal():
+    pr = _lane_change_problem("tilt+translation")
+    ctrl = build_pose_mpc(pr)
+    x0 = np.zeros((2, 3))
+    x0[0] = [0.0, 0.0, 50.0]               # roll accel far above the cap: no jerk brings it back in one step
+    cmd = ctrl.step(x0, [1.0])
+    assert cmd.status == FALLBACK
+    from tiltmpc.methods.mpc import _run_status
+    status, warns = _run_status(("solved", FALLBACK, "solved"))
+    assert status == "suboptimal" and "reused the previous plan" in warns[0]
+
+
+def test_pose_mpc_bad_inputs_raise_problem_errors():
+    from tiltmpc.errors import ProblemError
+    ctrl = build_pose_mpc(_lane_change_problem("tilt+translation"))
+    with pytest.raises(ProblemError, match="state"):
+        ctrl.step(np.zeros(5), [0.0])
+    with pytest.raises(ProblemError, match="preview"):
+        ctrl.step(np.zeros((2, 3)), [math.nan])
+
+
+def test_one_channel_tilt_problem_keeps_the_tilt_mpc():
+    # an eq4 one-axis problem is not a pose problem: the tilt MPC (TiltTrajectory) as before
+    sig = Signal(np.arange(0, 6, 0.04), 0.5 * np.sin(np.arange(0, 6, 0.04)))
+    pr = Problem("one", sig, settings=Settings(), method="mpc")
+    assert not pr.pose_problem
+    assert not isinstance(fit(pr, "mpc").trajectory, PoseTrajectory)
