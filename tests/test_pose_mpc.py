@@ -168,7 +168,10 @@ def test_two_channel_fit_renders_both_channels():
 def test_no_peeking_beyond_the_preview():
     # two signals equal up to t_c and different after: with preview p the commands of every step
     # at t_k with t_k + p < t_c are identical (the MPC saw the same known samples)
-    base = _brake_turn_problem()
+    full = _brake_turn_problem()
+    keep = full.signal.t <= 4.0               # the first 4 s suffice (the known samples end before)
+    base = replace(full, signal=replace(full.signal, t=full.signal.t[keep], a=full.signal.a[keep],
+                                        a_long=full.signal.a_long[keep]))
     t = base.signal.t
     t_c = 3.0
     later = t > t_c
@@ -178,7 +181,7 @@ def test_no_peeking_beyond_the_preview():
         p = 0.5 if preview == "0.5" else 0.0
         runs = []
         for sig in (base.signal, other):
-            pr = replace(base, signal=sig, settings=replace(base.settings, mpc_preview=preview))
+            pr = replace(base, signal=sig, settings=replace(base.settings, mpc_preview=preview, mpc_horizon_s=1.0))
             runs.append(run_pose_mpc(pr, config_from_problem(pr)))
         dt = runs[0].dt
         k_safe = int(math.floor((t_c - p) / dt - 1e-9))     # steps with k dt + p < t_c

@@ -67,6 +67,9 @@ class PoseMpcController:
         self.N, self.dt, self.nc, self.Ad, self.Bd = qp.N, qp.dt, len(self.coords), qp.Ad, qp.Bd
         self.channels = 2 if two_channel else 1
         self.max_jerk = qp.caps.jerk
+        caps = qp.caps      # per coordinate: value, rate, acceleration, next middle rate (tilts only)
+        mid = np.where([c in TILTS for c in self.coords], caps.rate, np.inf)
+        self._caps4 = np.stack([caps.value, caps.rate, caps.accel, mid], axis=1)
         self._ws = QpWorkspace(qp.P, qp.q, qp.A, qp.l, qp.u, config)
         self.build_time_s = time.perf_counter() - t0
         self.reset()
@@ -97,8 +100,7 @@ class PoseMpcController:
         X = z[:qp.nx].reshape(self.N + 1, self.nc, 3)
         self._bar = np.concatenate([X[2:], X[-1:]]) if self.N > 1 else X[1:]
         U = z[qp.iu:qp.iu + self.nc * self.N].reshape(self.N, self.nc)
-        u0 = np.array([self._admissible(i, x0[i], U[0, i]) for i in range(self.nc)]) if self.config.constrained \
-            else U[0].copy()
+        u0 = self._admissible(x0, U[0]) if self.config.constrained else U[0].copy()
         nxt = x0 @ self.Ad.T + u0[:, None] * self.Bd[None, :]
         cue = z[qp.iy:qp.iy + self.channels * self.N].reshape(self.channels, self.N).T
         return PoseMpcCommand(jerk=u0, next_state=nxt, plan_states=X.copy(), plan_jerk=U.copy(), plan_cue=cue.copy(),
@@ -163,25 +165,21 @@ class PoseMpcController:
         d = [qp.dsc[3 * ci + j] for j in range(3)]
         return [Jc * d[0], Jc * d[1], Jc[:-1] * d[1], Jc[:-1] * (self.dt / 2) * d[2]]
 
-    def _admissible(self, i: int, x0: np.ndarray, u0: float) -> float:
-        """The jerk of coordinate i clipped so its next state keeps the true caps (value, rate,
-        acceleration; for a tilt the next period's middle Bernstein rate too) and the jerk cap."""
-        caps = self.qp.caps
-        c, b = self.Ad @ x0, np.asarray(self.Bd, float)
-        his = [caps.value[i], caps.rate[i], caps.accel[i]]
-        if self.coords[i] in TILTS:
-            h2 = self.dt / 2
-            c, b = np.append(c, c[1] + c[2] * h2), np.append(b, b[1] + b[2] * h2)
-            his.append(caps.rate[i])
-        lo, hi = -caps.jerk[i], caps.jerk[i]
-        for ci, bi, cap in zip(c, b, his):
-            if not np.isfinite(cap) or abs(bi) < 1e-15:
-                continue
-            a1, a2 = (-cap - ci) / bi, (cap - ci) / bi
-            lo, hi = max(lo, min(a1, a2)), min(hi, max(a1, a2))
-        if lo > hi:                   # no jerk keeps every cap: the one that violates least
-            return float(np.clip(u0, min(lo, hi), max(lo, hi)))
-        return float(np.clip(u0, lo, hi))
+    def _admissible(self, x0: np.ndarray, u0: np.ndarray) -> np.ndarray:
+        """The jerks (one per coordinate) clipped so each next state keeps the true caps (value,
+        rate, acceleration; a tilt's next middle Bernstein rate too) and the jerk caps."""
+        c = x0 @ self.Ad.T                                       # (nc, 3) next state at zero jerk
+        b = np.asarray(self.Bd, float)
+        h2 = self.dt / 2
+        c = np.concatenate([c, (c[:, 1] + c[:, 2] * h2)[:, None]], axis=1)
+        b = np.append(b, b[1] + b[2] * h2)
+        with np.errstate(invalid="ignore"):                      # inf caps give +-inf bounds
+            a1, a2 = (-self._caps4 - c) / b, (self._caps4 - c) / b
+        lo = np.maximum(-self.max_jerk, np.max(np.minimum(a1, a2), axis=1))
+        hi = np.minimum(self.max_jerk, np.min(np.maximum(a1, a2), axis=1))
+        bad = lo > hi                                            # no jerk keeps every cap: the one
+        lo, hi = np.where(bad, np.minimum(lo, hi), lo), np.where(bad, np.maximum(lo, hi), hi)   # violating least
+        return np.clip(u0, lo, hi)
 
     def _rollout(self, x0: np.ndarray, U: np.ndarray) -> np.ndarray:
         """Primal vector of the plan that applies jerks ``U`` (N, nc) from ``x0`` (nc, 3)."""

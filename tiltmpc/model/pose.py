@@ -182,39 +182,42 @@ def rigid_body_cue_gradient(roll, roll_rate, roll_accel, pitch, pitch_rate, pitc
                             head_height: float) -> tuple[np.ndarray, np.ndarray]:
     """(d f_x / d s, d f_y / d s), each (..., 8): the partial derivatives of :func:`rigid_body_cue`
     with respect to the state s in :data:`CUE_STATE` order (SI; used to linearise the cue)."""
-    r, rr, pr, pa = (np.asarray(v, float) for v in (roll, roll_rate, pitch_rate, pitch_accel))
-    p, xa, ya = np.asarray(pitch, float), np.asarray(surge_accel, float), np.asarray(sway_accel, float)
-    shape = np.broadcast(r, rr, np.asarray(roll_accel, float), p, pr, pa, xa, ya).shape
+    args = np.broadcast_arrays(*(np.asarray(v, float) for v in (roll, roll_rate, roll_accel, pitch, pitch_rate,
+                                                                   pitch_accel, surge_accel, sway_accel)))
+    r, rr, _, p, pr, pa, xa, ya = args
     cr, sr, cp, sp = np.cos(r), np.sin(r), np.cos(p), np.sin(p)
-    h, one = head_height, np.ones(shape)
-    gx = [h * (-pa * sr - 2 * rr * pr * cr), -2 * h * pr * sr, 0.0 * one, -sp * xa - G * cp, -2 * h * rr * sr,
-          h * cr, cp, 0.0 * one]
-    gy = [sp * cr * xa - sr * ya + G * cp * cr - h * pr ** 2 * (cr * cr - sr * sr), 0.0 * one, -h * one,
-          cp * sr * xa - G * sp * sr, -2 * h * pr * sr * cr, 0.0 * one, sp * sr, cr]
-    return (np.stack([np.broadcast_to(v, shape) for v in gx], axis=-1),
-            np.stack([np.broadcast_to(v, shape) for v in gy], axis=-1))
+    h = head_height
+    gx, gy = np.zeros(r.shape + (8,)), np.zeros(r.shape + (8,))
+    gx[..., 0] = h * (-pa * sr - 2 * rr * pr * cr)
+    gx[..., 1] = -2 * h * pr * sr
+    gx[..., 3] = -sp * xa - G * cp
+    gx[..., 4] = -2 * h * rr * sr
+    gx[..., 5] = h * cr
+    gx[..., 6] = cp
+    gy[..., 0] = sp * cr * xa - sr * ya + G * cp * cr - h * pr ** 2 * (cr * cr - sr * sr)
+    gy[..., 2] = -h
+    gy[..., 3] = cp * sr * xa - G * sp * sr
+    gy[..., 4] = -2 * h * pr * sr * cr
+    gy[..., 6] = sp * sr
+    gy[..., 7] = cr
+    return gx, gy
 
 
 def pose_legs_and_jacobian(geometry: PlatformGeometry, roll, pitch, surge, sway) -> tuple[np.ndarray, np.ndarray]:
     """Exact leg lengths L (N, 6) [m] of the poses and their Jacobian dL/d(roll, pitch, surge, sway)
-    (N, 6, 4) [m/rad, m/rad, -, -]: with l_i = t + R p_i - b_i, ``dL_i/dq = l_i . (dl_i/dq) / L_i``,
-    dl/droll = Ry dRx p, dl/dpitch = dRy Rx p, dl/dsurge = e_x, dl/dsway = e_y.  The leg speeds of
-    a motion are ``L' = J q'`` with q' the coordinates' rates."""
-    r, p = np.atleast_1d(np.asarray(roll, float)), np.atleast_1d(np.asarray(pitch, float))
-    x, y = np.atleast_1d(np.asarray(surge, float)), np.atleast_1d(np.asarray(sway, float))
-    R = pose_rotation(r, p)
-    t = np.stack([x, y, 0 * x], axis=1) + geometry.home_translation
-    lv = geometry.leg_vectors(t, R)                                    # (N, 6, 3)
-    L = np.linalg.norm(lv, axis=-1)
+    (N, 6, 4) [m/rad, m/rad, -, -].  With l_i = t + R p_i - b_i (R = Ry(pitch) Rx(roll), written
+    out below), ``dL_i/dq = l_i . (dl_i/dq) / L_i``: dl/dsurge = e_x, dl/dsway = e_y and the
+    derivatives of R p_i.  The leg speeds of a motion are ``L' = J q'`` (q' the coordinates' rates)."""
+    c = [np.atleast_1d(np.asarray(v, float))[:, None] for v in (roll, pitch, surge, sway)]
+    r, p, x, y = c
+    (px, py, pz), (bx, by, bz) = geometry.top_anchors.T, geometry.base_anchors.T
     cr, sr, cp, sp = np.cos(r), np.sin(r), np.cos(p), np.sin(p)
-    z, o = 0 * r, 0 * r + 1
-    dRx = np.stack([np.stack(row, -1) for row in [[z, z, z], [z, -sr, -cr], [z, cr, -sr]]], -2)
-    Rx = np.stack([np.stack(row, -1) for row in [[o, z, z], [z, cr, -sr], [z, sr, cr]]], -2)
-    Ry = np.stack([np.stack(row, -1) for row in [[cp, z, sp], [z, o, z], [-sp, z, cp]]], -2)
-    dRy = np.stack([np.stack(row, -1) for row in [[-sp, z, cp], [z, z, z], [-cp, z, -sp]]], -2)
-    pt = geometry.top_anchors
-    d_roll = np.einsum("njk,ik->nij", Ry @ dRx, pt)
-    d_pitch = np.einsum("njk,ik->nij", dRy @ Rx, pt)
-    J = np.stack([np.einsum("nij,nij->ni", lv, d_roll), np.einsum("nij,nij->ni", lv, d_pitch),
-                  lv[..., 0], lv[..., 1]], axis=-1) / L[..., None]
-    return L, J
+    ry, rz = cr * py - sr * pz, sr * py + cr * pz          # Rx p (its y, z)
+    lx = x + cp * px + sp * rz - bx
+    ly = y + ry - by
+    lz = geometry.home_height - sp * px + cp * rz - bz
+    L = np.sqrt(lx * lx + ly * ly + lz * lz)
+    # d(Rx p)/droll = (0, -rz, ry); d(Ry v)/dpitch with v = Rx p: (-sp vx + cp vz, 0, -cp vx - sp vz)
+    d_roll = (lx * sp * ry - ly * rz + lz * cp * ry) / L
+    d_pitch = (lx * (-sp * px + cp * rz) + lz * (-cp * px - sp * rz)) / L
+    return L, np.stack([d_roll, d_pitch, lx / L, ly / L], axis=-1)

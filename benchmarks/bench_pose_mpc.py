@@ -1,0 +1,188 @@
+"""The pose MPC (roll, pitch, surge, sway): step time, distance to the free form, gain of translation,
+and the causal pose MPC against the best classical tilt channel.
+
+1. Step time: ``iso7975_braking_in_turn_translation`` (both channels, all four coordinates) at
+   20 Hz with a 2 s horizon, the closed loop run twice; side by side, interleaved, the tilt MPC on
+   the same lateral channel by roll alone (the one-axis problem).  Median and p99 of every step's
+   wall time (update + OSQP + clipping); the machine may be loaded, so the ratio pose / tilt is
+   given with the load average.  Targets: median < 3 ms, p99 < 8 ms.
+2. Optimum: every problem of ``problems/two_axis`` by the MPC with full preview and by the free
+   form (``fit``: the fitted trajectory, no execution stage); total RMS sqrt(lat^2 + long^2);
+   target MPC <= 1.3x the free form.
+3. Gain: tilt alone vs tilt+translation with the MPC on each pair.  Targets: double lane change
+   >= 1.4x, roundabout pass >= 5x, braking into a curve >= 2.5x lower total RMS.
+4. Causal (``mpc_preview = "none"``, trend predictor): the pose MPC with translation against the
+   classical tilt channel at its best natural frequency (``--method classic``, swept with
+   hindsight) on bundled lateral manoeuvres made rigid-body with ``motion = "tilt+translation"``
+   (the classical channel cannot use the translation: it renders the tilt version); the causal tilt
+   MPC beside them.
+
+Run: .venv/bin/python benchmarks/bench_pose_mpc.py [--quick]   (writes the RESULTS.md section "pose MPC")
+"""
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import time
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from common import write_section  # noqa: E402
+
+from tiltmpc.errors import DataMissingError  # noqa: E402
+from tiltmpc.methods.dispatch import fit  # noqa: E402
+from tiltmpc.methods.mpc import run_mpc, run_pose_mpc, step_stats  # noqa: E402
+from tiltmpc.methods.mpc_qp import config_from_problem  # noqa: E402
+from tiltmpc.methods.osqp_mpc import build_mpc  # noqa: E402
+from tiltmpc.methods.pose_mpc import build_pose_mpc  # noqa: E402
+from tiltmpc.problem import load_problem  # noqa: E402
+
+ROOT = Path(__file__).resolve().parent.parent
+LIB = ROOT / "problems" / "two_axis"
+PAIRS = ("double_lane_change", "roundabout_pass", "braking_into_curve", "iso7975_braking_in_turn",
+         "racechrono_tianma_both", "can_austin_both")
+TARGETS = {"double_lane_change": 1.4, "roundabout_pass": 5.0, "braking_into_curve": 2.5}
+CAUSAL = ("iso3888_double_lane_change", "roundabout_pass", "roundabout_entry", "s_curve", "slalom",
+          "urban_sequence", "highway_exit")
+
+
+def _load(f: Path):
+    try:
+        return load_problem(f)
+    except DataMissingError:
+        return None
+
+
+def _mg(x: float) -> str:
+    return f"{x * 1e3:.3g}"
+
+
+def timing_section() -> list[str]:
+    pr = load_problem(LIB / "iso7975_braking_in_turn_translation.toml")
+    sig = pr.signal
+    tilt_pr = replace(pr, signal=replace(sig, a_long=None), settings=replace(pr.settings, motion="tilt"))
+    cfg = config_from_problem(pr, rate_hz=20.0, horizon_s=2.0)
+    pose_ctrl, tilt_ctrl = build_pose_mpc(pr, cfg), build_mpc(tilt_pr, cfg)
+    load0 = os.getloadavg()
+    pose_ms, tilt_ms, pose_it, tilt_it, fallbacks = [], [], [], [], 0
+    for _ in range(2):                                # interleaved: both see the same load
+        r = run_pose_mpc(pr, cfg, pose_ctrl)
+        pose_ms += list(r.step_times_s * 1e3)
+        pose_it += list(r.iterations)
+        fallbacks += sum(s == "fallback" for s in r.statuses)
+        r = run_mpc(tilt_pr, cfg, tilt_ctrl)
+        tilt_ms += list(r.step_times_s * 1e3)
+        tilt_it += list(r.iterations)
+    load1 = os.getloadavg()
+    pm, pp, px = step_stats(pose_ms)
+    tm, tp, tx = step_stats(tilt_ms)
+    qp = pose_ctrl.qp
+    return [f"Problem `iso7975_braking_in_turn_translation` ({sig.duration:.1f} s), controller 20 Hz, horizon 2 s "
+            f"({cfg.steps} steps), coordinates {', '.join(pose_ctrl.coords)}; pose QP {qp.nz} variables, "
+            f"{qp.m} rows, {qp.A.nnz} nonzeros (tilt QP {tilt_ctrl.qp.nz}, {tilt_ctrl.qp.m}, {tilt_ctrl.qp.A.nnz}). "
+            f"Two closed-loop runs each, interleaved; load average before {load0[0]:.2f}, after {load1[0]:.2f} "
+            f"(1 min), {os.cpu_count()} cores.", "",
+            "| controller | steps | median [ms] | p99 [ms] | max [ms] | OSQP iterations (median) | target |",
+            "|---|---|---|---|---|---|---|",
+            f"| pose MPC (4 coordinates) | {len(pose_ms)} | {pm:.2f} | {pp:.2f} | {px:.2f} | {np.median(pose_it):.0f} | "
+            f"median < 3 ms: {'met' if pm < 3 else 'missed'}; p99 < 8 ms: {'met' if pp < 8 else 'missed'} |",
+            f"| tilt MPC (roll, same lateral channel) | {len(tilt_ms)} | {tm:.2f} | {tp:.2f} | {tx:.2f} | "
+            f"{np.median(tilt_it):.0f} | - |",
+            f"| ratio pose / tilt | | {pm / tm:.2f}x | {pp / tp:.2f}x | {px / tx:.2f}x | | |", "",
+            f"Pose MPC fallback steps: {fallbacks}."]
+
+
+def _row_fits(name: str, quick: bool):
+    pr = _load(LIB / f"{name}.toml")
+    if pr is None:
+        return None
+    mpc = fit(pr, "mpc")
+    ff = None if quick else fit(pr, "freeform")
+    return pr, mpc, ff
+
+
+def library_sections(quick: bool) -> tuple[list[str], list[str]]:
+    rows = ["| problem | coordinates | MPC total [mg] | free form total [mg] | ratio MPC / free form | target "
+            "| MPC status | MPC fallback steps |", "|---|---|---|---|---|---|---|---|"]
+    totals = {}
+    for base in PAIRS:
+        for name in (base, f"{base}_translation"):
+            got = _row_fits(name, quick)
+            if got is None:
+                rows.append(f"| {name} | data missing | | | | | | |")
+                continue
+            pr, mpc, ff = got
+            tr = mpc.trajectory
+            coords = [c for c in ("roll", "pitch", "surge", "sway") if hasattr(tr, c) and np.any(getattr(tr, c))] \
+                if hasattr(tr, "sway") else ["roll (tilt MPC)"]
+            m = mpc.metrics.rms_error_g_total
+            totals[name] = (m, mpc.status)
+            if ff is not None:
+                f = ff.metrics.rms_error_g_total
+                ratio = m / f if f > 0 else float("inf")
+                fcol, rcol = _mg(f), f"{ratio:.3g}x"
+                tcol = "<= 1.3x: " + ("met" if ratio <= 1.3 else "missed")
+            else:
+                fcol = rcol = tcol = "-"
+            fb = mpc.details.fallback_steps if mpc.details is not None else 0
+            rows.append(f"| {name} | {', '.join(coords)} | {_mg(m)} | {fcol} | {rcol} | {tcol} | {mpc.status} | {fb} |")
+    gains = ["| problem | MPC tilt [mg] | MPC tilt+translation [mg] | gain | target | status tilt / tilt+translation |",
+             "|---|---|---|---|---|---|"]
+    for base in PAIRS:
+        if base not in totals or f"{base}_translation" not in totals:
+            continue
+        (a, sa), (b, sb) = totals[base], totals[f"{base}_translation"]
+        g = a / b if b > 0 else float("inf")
+        tgt = TARGETS.get(base)
+        tcol = f">= {tgt:g}x: " + ("met" if g >= tgt else "missed") if tgt else "-"
+        gains.append(f"| {base} | {_mg(a)} | {_mg(b)} | {g:.3g}x | {tcol} | {sa} / {sb} |")
+    return rows, gains
+
+
+def causal_section() -> list[str]:
+    rows = ["| problem | classic tilt, best wn [mg] | causal tilt MPC [mg] (ratio) | causal pose MPC with translation "
+            "[mg] (ratio) | pose MPC status |", "|---|---|---|---|---|"]
+    for name in CAUSAL:
+        pr = _load(ROOT / "problems" / "maneuvers" / f"{name}.toml")
+        if pr is None or pr.axis != "roll":
+            continue
+        st = replace(pr.settings, cue_model="rigid-body", mpc_preview="none")
+        tilt = replace(pr, settings=replace(st, motion="tilt"))
+        trans = replace(pr, settings=replace(st, motion="tilt+translation"))
+        c = fit(tilt, "classic").metrics.rms_error_g_total
+        mt = fit(tilt, "mpc").metrics.rms_error_g_total
+        res = fit(trans, "mpc")
+        mp = res.metrics.rms_error_g_total
+        rows.append(f"| {name} | {_mg(c)} | {_mg(mt)} ({mt / c:.2f}) | {_mg(mp)} ({mp / c:.2f}) | {res.status} |")
+    return rows
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--quick", action="store_true", help="no free form (gains and timing only), no causal table")
+    args = ap.parse_args(argv)
+    t0 = time.perf_counter()
+    md = ["### step time (20 Hz, 2 s horizon)", ""] + timing_section()
+    lib, gains = library_sections(args.quick)
+    md += ["", "### MPC (full preview) vs the free form, `problems/two_axis`", "",
+           "Total RMS sqrt(lat^2 + long^2) of the fitted trajectory (no execution stage). One-channel tilt "
+           "problems are the tilt MPC's (the same rigid-body cue, roll alone); all others the pose MPC.", ""] + lib
+    md += ["", "### tilt vs tilt+translation, MPC with full preview", ""] + gains
+    if not args.quick:
+        md += ["", "### causal MPC (`mpc_preview = \"none\"`) with translation vs the classical tilt channel", "",
+               "Bundled lateral manoeuvres (`problems/maneuvers`) with `cue_model = \"rigid-body\"`; ratio = RMS / the "
+               "classic's at its best wn (hindsight sweep). The classical channel renders tilt only.", ""] + causal_section()
+    md += ["", f"Wall time {time.perf_counter() - t0:.0f} s. Command: `.venv/bin/python benchmarks/bench_pose_mpc.py"
+           f"{' --quick' if args.quick else ''}`."]
+    text = "\n".join(md)
+    print(text)
+    write_section("pose MPC", text)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
