@@ -40,9 +40,10 @@ from numpy.typing import ArrayLike
 
 from tiltmpc.model.cue import TiltTrajectory
 from tiltmpc.errors import ProblemError, TiltMpcError, WorkspaceError
-from tiltmpc.methods.mpc import piecewise_jerk, preview_window, step_stats
+from tiltmpc.methods.mpc import piecewise_jerk, pose_from_jerks, preview_window, step_stats
 from tiltmpc.methods.mpc_qp import MpcConfig, config_from_problem, parse_preview
 from tiltmpc.methods.osqp_mpc import FALLBACK, SOLVED, build_mpc
+from tiltmpc.model.pose import pose_rotation
 from tiltmpc.platform.setpoints import Setpoints, check_setpoints, tilt_period_setpoints
 from typing import TYPE_CHECKING
 
@@ -107,6 +108,7 @@ class LiveMpc:
         self.budget_s = config.budget_fraction * self.T
         self.first_target = tilt_period_setpoints([0.0, 0.0], geometry, axis, self.rate_hz)[0][0]
         self.x = np.zeros(3)                 # commanded (theta, omega, alpha) at the current tick
+        self._no_jerk = 0.0
         self._plan: np.ndarray | None = None  # jerks of the last accepted plan, from its first tick
         self._plan_at = 0                     # tick the plan was made at
         self._misses = 0
@@ -126,7 +128,7 @@ class LiveMpc:
             return self._idle(i)          # a live input that has not started: stay home, no MPC
         if late_s <= self.budget_s:
             try:
-                cmd = self.ctrl.step(self.x, self.feed.window(t_now, self.ctrl.config))
+                cmd = self._step(t_now)
                 status = cmd.status
             except Exception as exc:         # a failing step must not stop the loop unsafely
                 status, why = "error", f"{type(exc).__name__}: {exc}"
@@ -161,10 +163,9 @@ class LiveMpc:
         self.statuses.append(status)
         self.sources.append(source)
         self.missed.append(missed)
-        A, B = self.ctrl.Ad, self.ctrl.Bd
-        self.x = A @ x_start + B * u
+        self.x = self._advance(x_start, u)
         fields = {"mpc_ms": round(step_s * 1e3, 3), "mpc_status": status, "mpc_source": source,
-                  "theta": round(float(self.x[0]), 7)}
+                  "theta": round(self.theta, 7)}
         if hasattr(self.feed, "state"):      # live input: waiting / live / stale
             fields["input"] = self.feed.state
         if missed:
@@ -177,13 +178,26 @@ class LiveMpc:
     def _idle(self, i: int):
         """Hold the neutral pose (the feed is waiting for its first packet); not a miss."""
         tg, v = tilt_period_setpoints([0.0, 0.0], self.g, self.axis, self.rate_hz)
-        for lst, val in ((self.starts, np.zeros(3)), (self.jerks, 0.0), (self.targets, tg[0]),
+        for lst, val in ((self.starts, np.zeros_like(self.x)), (self.jerks, self._no_jerk), (self.targets, tg[0]),
                          (self.velocities, v[0]), (self.step_ms, 0.0), (self.iterations, 0),
                          (self.statuses, "waiting"), (self.sources, "hold"), (self.missed, False)):
             lst.append(val)
         self._misses = 0
         return tg[0], v[0], {"mpc_ms": 0.0, "mpc_status": "waiting", "mpc_source": "hold", "theta": 0.0,
                              "input": "waiting"}
+
+    def _step(self, t_now: float):
+        """The controller's step at ``t_now`` from the commanded state and the known reference."""
+        return self.ctrl.step(self.x, self.feed.window(t_now, self.ctrl.config))
+
+    def _advance(self, x_start, u):
+        """The commanded state one period on from ``x_start`` under jerk ``u`` (the exact model)."""
+        return self.ctrl.Ad @ x_start + self.ctrl.Bd * u
+
+    @property
+    def theta(self) -> float:
+        """The commanded tilt now [rad] (logged per tick)."""
+        return float(self.x[0])
 
     def _candidate(self, source: str, u: float, theta0: float, x_start=None):
         """(source, jerk, start state, target, velocity) if its setpoint passes the check, else None."""
@@ -253,6 +267,67 @@ class LiveMpc:
                 **(self.feed.stats() if hasattr(self.feed, "stats") else {})}
 
 
+class LivePoseMpc(LiveMpc):
+    """The live MPC over the pose (roll, pitch, surge, sway: :mod:`tiltmpc.methods.pose_mpc`).
+
+    As :class:`LiveMpc`, with the state (nc, 3) of every active coordinate, the longitudinal
+    reference from ``feed_long`` (None: one channel), and each tick's setpoint the exact legs of
+    the next pose, ``L(pose_{i+1})``, with the mean leg rates ``(L(pose_{i+1}) - L(pose_i)) / T``."""
+
+    def __init__(self, controller, feed, feed_long, geometry: PlatformGeometry, n: int, t0: float = 0.0,
+                 config: LiveMpcConfig = LiveMpcConfig()):
+        super().__init__(controller, feed, geometry, "roll", n, t0, config)
+        self.feed_long = feed_long
+        self.coords = controller.coords
+        self.x = np.zeros((controller.nc, 3))
+        self._no_jerk = np.zeros(controller.nc)
+
+    def _step(self, t_now: float):
+        cfg = self.ctrl.config
+        lon = self.feed_long.window(t_now, cfg) if self.feed_long is not None else None
+        return self.ctrl.step(self.x, self.feed.window(t_now, cfg), lon)
+
+    def _advance(self, x_start, u):
+        return np.asarray(x_start, float) @ self.ctrl.Ad.T + np.asarray(u, float)[:, None] * self.ctrl.Bd[None, :]
+
+    @property
+    def theta(self) -> float:
+        return float(self.x[self.coords.index("roll"), 0])
+
+    def _legs(self, x) -> np.ndarray:
+        """(6,) exact leg lengths [m] of the pose of state ``x`` (nc, 3)."""
+        q = {c: float(x[i, 0]) for i, c in enumerate(self.coords)}
+        t = self.g.home_translation + np.array([q.get("surge", 0.0), q.get("sway", 0.0), 0.0])
+        return self.g.leg_lengths(t, pose_rotation(q.get("roll", 0.0), q.get("pitch", 0.0)))
+
+    def _candidate(self, source: str, u, theta0=None, x_start=None):
+        x_start = self.x if x_start is None else x_start
+        L0, L1 = self._legs(x_start), self._legs(self._advance(x_start, u))
+        tg, v = L1[None, :], (L1 - L0)[None, :] * self.rate_hz
+        try:
+            check_setpoints(Setpoints(np.zeros(1), tg, v, self.rate_hz, self.g.name), self.g)
+        except (WorkspaceError, ProblemError):
+            return None
+        return source, np.asarray(u, float).copy(), np.asarray(x_start, float).copy(), tg[0], v[0]
+
+    def _fallback(self, i: int, theta0=None):
+        k = i - self._plan_at
+        if self._plan is not None and 0 < k < len(self._plan):
+            c = self._candidate("plan", self._plan[k])
+            if c is not None:
+                return c
+        self._plan = None
+        held = np.zeros_like(self.x)
+        held[:, 0] = self.x[:, 0]
+        return "hold", self._no_jerk.copy(), held, self._legs(held), np.zeros(6)
+
+    def trajectory(self, t_grid: ArrayLike, r: float = 0.0):
+        """The commanded pose on ``t_grid`` (:func:`tiltmpc.methods.mpc.pose_from_jerks`; a hold
+        restarts from rest, after the last tick the state coasts with zero jerk)."""
+        return pose_from_jerks(t_grid, self.T, np.array(self.starts + [self.x]), np.array(self.jerks + [self._no_jerk]),
+                               self.coords, self.ctrl.head_height, self.t0)
+
+
 def build_live(problem: Problem, preview=None, config: LiveMpcConfig = LiveMpcConfig(), mpc_config: MpcConfig | None = None,
                feed=None, max_s: float | None = None):
     """A :class:`LiveMpc` for ``problem`` at its controller rate (settings.controller_rate_hz).
@@ -272,6 +347,8 @@ def build_live(problem: Problem, preview=None, config: LiveMpcConfig = LiveMpcCo
         raise ProblemError(f"live MPC rate {mpc_config.rate_hz} Hz must equal settings.controller_rate_hz "
                            f"= {rate} Hz (one MPC step per setpoint)")
     sig = problem.signal
+    if problem.pose_problem:
+        return _build_live_pose(problem, mpc_config, config, feed, max_s, rate)
     ctrl = build_mpc(problem, replace(mpc_config))
     if feed is not None:
         if mpc_config.preview_s != 0:
@@ -281,3 +358,24 @@ def build_live(problem: Problem, preview=None, config: LiveMpcConfig = LiveMpcCo
     n = int(math.floor((sig.t[-1] - sig.t[0]) * rate + 1e-9))
     return LiveMpc(ctrl, SignalFeed(sig.t, sig.a, mpc_config.preview_s), problem.platform, problem.axis, n,
                    float(sig.t[0]), config)
+
+
+def _build_live_pose(problem: Problem, mpc_config: MpcConfig, config: LiveMpcConfig, feed, max_s, rate: float):
+    """:class:`LivePoseMpc` of a pose problem (two channels or translation)."""
+    from tiltmpc.methods.pose_mpc import build_pose_mpc
+
+    ctrl = build_pose_mpc(problem, replace(mpc_config))
+    sig = problem.signal
+    if feed is not None:
+        if problem.two_channel:
+            raise ProblemError("live input carries the lateral channel only; a two-channel problem needs its "
+                               "longitudinal channel (run it from its signal)")
+        if mpc_config.preview_s != 0:
+            raise ProblemError(f"live input has no preview; got preview = {mpc_config.preview_s} s (use 'none')")
+        n = int(math.ceil((max_s if max_s is not None else 24 * 3600.0) * rate))
+        return LivePoseMpc(ctrl, feed, None, problem.platform, n, 0.0, config)
+    n = int(math.floor((sig.t[-1] - sig.t[0]) * rate + 1e-9))
+    lon = SignalFeed(sig.t, sig.a_long, mpc_config.preview_s) if sig.a_long is not None else None
+    return LivePoseMpc(ctrl, SignalFeed(sig.t, sig.a, mpc_config.preview_s), lon, problem.platform, n,
+                       float(sig.t[0]), config)
+

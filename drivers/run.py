@@ -307,7 +307,7 @@ def _received_problem(problem: Problem, feed, live, traj_start) -> Problem:
 def _status_line(problem: Problem, fit, live):
     from .status import StatusLine
     sig = problem.signal
-    tilt_at = (lambda t: float(live.x[0])) if live is not None else \
+    tilt_at = (lambda t: live.theta) if live is not None else \
         (lambda t: float(np.interp(t, fit.trajectory.t, fit.trajectory.theta)))
     return StatusLine(sig.t, sig.a, problem.axis, problem.platform, float(sig.t[-1] - sig.t[0]), tilt_at)
 

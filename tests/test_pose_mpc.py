@@ -221,3 +221,47 @@ def test_one_channel_tilt_problem_keeps_the_tilt_mpc():
     pr = Problem("one", sig, settings=Settings(), method="mpc")
     assert not pr.pose_problem
     assert not isinstance(fit(pr, "mpc").trajectory, PoseTrajectory)
+
+
+# ------------------------------------------------------------------------------------------
+def test_live_pose_mpc_without_misses_commands_the_offline_closed_loop():
+    # drivers.live_mpc: with every step accepted the live ticks apply the offline run's jerks
+    from tiltmpc_drivers.live_mpc import LiveMpcConfig, LivePoseMpc, build_live
+    pr = _brake_turn_problem()
+    keep = pr.signal.t <= 3.0
+    pr = replace(pr, signal=replace(pr.signal, t=pr.signal.t[keep], a=pr.signal.a[keep], a_long=pr.signal.a_long[keep]))
+    live = build_live(pr, "full", LiveMpcConfig(budget_fraction=2.0, solver_fraction=2.0))
+    assert isinstance(live, LivePoseMpc)
+    live.timer = lambda: 0.0                    # a frozen clock: no step is late
+    for i in range(live.n):
+        target, vel, fields = live.tick(i)
+    off = run_pose_mpc(pr, replace(live.ctrl.config, time_limit_s=0.0))
+    np.testing.assert_allclose(np.array(live.jerks), off.jerks[:live.n], rtol=1e-6, atol=1e-9)
+    pose = live.trajectory(pr.signal.t)
+    geom = pr.platform
+    np.testing.assert_allclose(live.targets[-1], pose.leg_lengths(geom)[np.searchsorted(pr.signal.t, live.n * live.T
+                                                                                        - 1e-9)], atol=1e-9)
+    assert "theta" in fields and live.stats()["mpc_missed_steps"] == 0
+
+
+def test_live_two_axis_pose_mpc_run_on_the_virtual_platform(tmp_path):
+    """`tiltmpc run --virtual --method mpc` on a two-channel problem with translation: both
+    measured errors reported (noise-free accelerometer)."""
+    import json
+    import sys
+    from pathlib import Path
+    sys.path.insert(0, str(Path(__file__).resolve().parent))
+    from e2e_checks import completed_or_timing_abort
+    from tiltmpc_drivers.run import execute, table
+
+    pr = _brake_turn_problem()
+    keep = pr.signal.t <= 5.0
+    pr = replace(pr, signal=replace(pr.signal, t=pr.signal.t[keep], a=pr.signal.a[keep], a_long=pr.signal.a_long[keep]))
+    execute(pr, tmp_path, virtual=True, method="mpc", noise_free=True)
+    s = json.loads((tmp_path / "run_summary.json").read_text())
+    if not completed_or_timing_abort(s):
+        return
+    assert s["mpc_live"] and s["method"] == "mpc"
+    assert s["rms_error_g_total_raw"] == pytest.approx(math.hypot(s["rms_error_g_raw"], s["rms_error_g_long_raw"]))
+    assert s["rms_error_g_long_raw"] < 0.5 * float(np.sqrt(np.mean(pr.signal.a_long ** 2)) / G)
+    assert "RMS error long" in table(s)
