@@ -119,25 +119,46 @@ def test_unconstrained_pose_mpc_equals_the_closed_form_qp_optimum():
         np.testing.assert_allclose(cmd.plan_jerk, want, rtol=1e-5, atol=1e-6 * np.abs(want).max())
 
 
-def test_legs_stay_in_the_stroke_and_under_the_speed_cap_recomputed_from_the_pose():
+def _legs_from_csv_columns(geom, c):
+    """Leg lengths from trajectory.csv's pose columns, written out independently of the solver and of
+    tiltmpc.model.pose: R = Ry(pitch) Rx(roll), l_i = (surge, sway, home height) + R p_i - b_i."""
+    out = np.empty((c["t"].size, 6))
+    for k in range(c["t"].size):
+        cr, sr, cp, sp = (f(c[n][k]) for n, f in (("theta", math.cos), ("theta", math.sin), ("pitch", math.cos),
+                                                   ("pitch", math.sin)))
+        R = np.array([[cp, 0, sp], [0, 1, 0], [-sp, 0, cp]]) @ np.array([[1, 0, 0], [0, cr, -sr], [0, sr, cr]])
+        t = np.array([c["surge"][k], c["sway"][k], geom.home_height])
+        out[k] = np.linalg.norm(t + geom.top_anchors @ R.T - geom.base_anchors, axis=1)
+    return out
+
+
+def test_legs_stay_in_the_stroke_and_under_the_speed_cap_recomputed_from_trajectory_csv(tmp_path):
     # a lane change scaled so hard that the stroke and the leg speed bind; the legs are recomputed
-    # from the returned pose with the closed-form kinematics (not the QP's linearisation)
-    pr = _lane_change_problem("tilt+translation", scale=0.3)
-    res = fit(pr, "mpc")
-    pose = res.trajectory
-    assert isinstance(pose, PoseTrajectory)
+    # from the written pose columns (not the QP's linearisation)
+    import csv
+
+    import tiltmpc
+    pr = _lane_change_problem("tilt+translation", scale=0.3, rate_hz=40.0)   # two cells per controller period
+    sol = tiltmpc.solve(pr, "mpc")
+    sol.write(tmp_path, plot=False)
+    with open(tmp_path / "trajectory.csv", newline="") as fh:
+        rows = list(csv.reader(fh))
+    c = {k: np.array([float(r[j]) for r in rows[1:]]) for j, k in enumerate(rows[0])}
     geom = pr.platform
-    from tiltmpc.model.pose import pose_rotation
-    L = geom.leg_lengths(geom.home_translation + np.stack([pose.surge, pose.sway, 0 * pose.t], 1),
-                         pose_rotation(pose.roll, pose.pitch))
+    L = _legs_from_csv_columns(geom, c)
     stroke = geom.leg_max - geom.leg_min
     assert L.max() <= geom.leg_max + 1e-6 * stroke and L.min() >= geom.leg_min - 1e-6 * stroke
-    speed = np.abs(np.diff(L, axis=0)) / pr.signal.dt
-    assert speed.max() <= geom.max_leg_speed * (1 + 1e-6)
+    speed = np.abs(np.diff(L, axis=0)) / np.diff(c["t"])[:, None]
+    assert speed.max() <= geom.max_leg_speed * (1 + 1e-6) + 1e-7      # CSV rounding of 10 digits
     assert speed.max() > 0.8 * geom.max_leg_speed       # the cap was reached: the check is not vacuous
+    pose = sol.trajectory
+    assert isinstance(pose, PoseTrajectory)
     assert np.abs(pose.sway_accel).max() <= geom.max_linear_accel * (1 + 1e-6)
-    assert np.abs(pose.roll_rate).max() <= pr.limits.max_rate * (1 + 1e-6)
-    assert not res.metrics.violations.any()
+    assert np.abs(c["omega"]).max() <= pr.limits.max_rate * (1 + 1e-6)
+    # between the samples (the jerk is constant on each cell of this grid, so PoseTrajectory.at is exact)
+    dense = pose.at(np.linspace(0.0, pose.t[-1], 8 * pose.t.size))
+    assert np.abs(dense["roll"][1]).max() <= pr.limits.max_rate * (1 + 1e-6)
+    assert not sol.metrics.violations.any()
 
 
 def test_translation_renders_a_lane_change_better_than_tilt_alone():

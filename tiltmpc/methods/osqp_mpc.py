@@ -186,33 +186,7 @@ class MpcController:
         if lo > hi:                 # no jerk keeps every cap: take the one that violates least
             return float(np.clip(u0, min(lo, hi), max(lo, hi)))
         u = float(np.clip(u0, lo, hi))
-        # the rate cap between instants and ahead: within this period the rate is
-        # omega0 + alpha0 tau + u tau^2 / 2, and braking at the jerk cap from the next
-        # (omega, alpha) peaks at omega + alpha |alpha| / (2 j_max); both extremes grow with u,
-        # so bisect the largest (smallest) admissible u
-        wcap, jm = self.qp.next_hi[1], self.max_jerk
-        tau = np.linspace(0.0, self.config.dt, 33)
-        w0, a0 = float(x0[1]), float(x0[2])
-
-        def extreme(v, sign):
-            inside = w0 + a0 * tau + v * tau ** 2 / 2
-            w, a = c[1] + b[1] * v, c[2] + b[2] * v
-            ahead = w + sign * max(sign * a, 0.0) ** 2 / (2 * jm)
-            return max(inside.max(), ahead) if sign > 0 else min(inside.min(), ahead)
-
-        if extreme(u, 1.0) > wcap and extreme(lo, 1.0) <= wcap:
-            a_, b_ = lo, u
-            for _ in range(40):
-                m = 0.5 * (a_ + b_)
-                a_, b_ = (m, b_) if extreme(m, 1.0) <= wcap else (a_, m)
-            u = a_
-        elif extreme(u, -1.0) < -wcap and extreme(hi, -1.0) >= -wcap:
-            a_, b_ = u, hi
-            for _ in range(40):
-                m = 0.5 * (a_ + b_)
-                a_, b_ = (a_, m) if extreme(m, -1.0) >= -wcap else (m, b_)
-            u = b_
-        return u
+        return brake_ahead(u, lo, hi, x0, c, b, self.qp.next_hi[1], self.max_jerk, self.config.dt)
 
     def _rollout(self, x0: ArrayLike, u) -> np.ndarray:
         """Primal vector of the plan that applies jerks ``u`` from ``x0``."""
@@ -238,6 +212,36 @@ class MpcController:
         """The previous plan moved one period on (last jerk 0), re-rolled from ``x0``."""
         u = np.concatenate([z[self.qp.iu + 1:self.qp.iu + self.N], [0.0]])
         return self._rollout(x0, u)
+
+
+def brake_ahead(u: float, lo: float, hi: float, x0, c, b, wcap: float, jm: float, dt: float) -> float:
+    """The jerk ``u`` within [lo, hi] moved (least) so a tilt keeps its rate cap ``wcap`` between
+    instants and ahead.  Within the period the rate is omega0 + alpha0 tau + u tau^2 / 2, and
+    braking at the jerk cap ``jm`` from the next (omega, alpha) = (c[1] + b[1] u, c[2] + b[2] u)
+    peaks at omega + alpha |alpha| / (2 jm); both extremes grow with u, so the largest (smallest)
+    admissible u is bisected.  ``x0`` = (theta, omega, alpha) now."""
+    tau = np.linspace(0.0, dt, 33)
+    w0, a0 = float(x0[1]), float(x0[2])
+
+    def extreme(v, sign):
+        inside = w0 + a0 * tau + v * tau ** 2 / 2
+        w, a = c[1] + b[1] * v, c[2] + b[2] * v
+        ahead = w + sign * max(sign * a, 0.0) ** 2 / (2 * jm)
+        return max(inside.max(), ahead) if sign > 0 else min(inside.min(), ahead)
+
+    if extreme(u, 1.0) > wcap and extreme(lo, 1.0) <= wcap:
+        a_, b_ = lo, u
+        for _ in range(40):
+            m = 0.5 * (a_ + b_)
+            a_, b_ = (m, b_) if extreme(m, 1.0) <= wcap else (a_, m)
+        u = a_
+    elif extreme(u, -1.0) < -wcap and extreme(hi, -1.0) >= -wcap:
+        a_, b_ = u, hi
+        for _ in range(40):
+            m = 0.5 * (a_ + b_)
+            a_, b_ = (a_, m) if extreme(m, -1.0) >= -wcap else (m, b_)
+        u = b_
+    return u
 
 
 @dataclass(frozen=True)

@@ -19,7 +19,7 @@ import numpy as np
 
 from tiltmpc.errors import ProblemError
 from tiltmpc.methods.mpc_qp import MpcConfig, config_from_problem
-from tiltmpc.methods.osqp_mpc import FALLBACK, QpWorkspace
+from tiltmpc.methods.osqp_mpc import FALLBACK, QpWorkspace, brake_ahead
 from tiltmpc.methods.pose_mpc_qp import CUE_ENTRY, TILTS, build_pose_qp
 from tiltmpc.model.pose import CUE_STATE, pose_legs_and_jacobian, rigid_body_cue, rigid_body_cue_gradient
 from typing import TYPE_CHECKING
@@ -70,6 +70,7 @@ class PoseMpcController:
         caps = qp.caps      # per coordinate: value, rate, acceleration, next middle rate (tilts only)
         mid = np.where([c in TILTS for c in self.coords], caps.rate, np.inf)
         self._caps4 = np.stack([caps.value, caps.rate, caps.accel, mid], axis=1)
+        self._tilt_idx = [i for i, c in enumerate(self.coords) if c in TILTS]
         self._ws = QpWorkspace(qp.P, qp.q, qp.A, qp.l, qp.u, config)
         self.build_time_s = time.perf_counter() - t0
         self.reset()
@@ -178,8 +179,13 @@ class PoseMpcController:
         lo = np.maximum(-self.max_jerk, np.max(np.minimum(a1, a2), axis=1))
         hi = np.minimum(self.max_jerk, np.min(np.maximum(a1, a2), axis=1))
         bad = lo > hi                                            # no jerk keeps every cap: the one
-        lo, hi = np.where(bad, np.minimum(lo, hi), lo), np.where(bad, np.maximum(lo, hi), hi)   # violating least
-        return np.clip(u0, lo, hi)
+        lo2, hi2 = np.where(bad, np.minimum(lo, hi), lo), np.where(bad, np.maximum(lo, hi), hi)   # violating least
+        u = np.clip(u0, lo2, hi2)
+        for i in self._tilt_idx:           # a tilt's rate cap within the period and ahead (the tilt MPC's rule)
+            if not bad[i]:
+                u[i] = brake_ahead(float(u[i]), float(lo[i]), float(hi[i]), x0[i], c[i], b, float(self.qp.caps.rate[i]),
+                                   float(self.max_jerk[i]), self.dt)
+        return u
 
     def _rollout(self, x0: np.ndarray, U: np.ndarray) -> np.ndarray:
         """Primal vector of the plan that applies jerks ``U`` (N, nc) from ``x0`` (nc, 3)."""

@@ -197,7 +197,7 @@ def finish(problem: Problem, method: str, status: Status | str, traj: TiltTrajec
     if problem.pose_problem and not isinstance(traj, PoseTrajectory):
         warns.append(f"method {method} renders the lateral channel by roll alone: pitch and translation "
                      f"(motion = {problem.settings.motion!r}, longitudinal channel "
-                     f"{'given' if problem.two_channel else 'absent'}) are fitted by the free form only")
+                     f"{'given' if problem.two_channel else 'absent'}) are fitted by the free form and the MPC only")
     w = reach_warning(problem)
     if w:
         warns.append(w)
