@@ -14,8 +14,9 @@ and the causal pose MPC against the best classical tilt channel.
 4. Causal (``mpc_preview = "none"``, trend predictor): the pose MPC with translation against the
    classical tilt channel at its best natural frequency (``--method classic``, swept with
    hindsight) on bundled lateral manoeuvres made rigid-body with ``motion = "tilt+translation"``
-   (the classical channel cannot use the translation: it renders the tilt version); the causal tilt
-   MPC beside them.
+   (the classical channel cannot use the translation: it renders the tilt version); beside them the
+   causal tilt MPC and the pose MPC on roll alone (the tilt MPC leaves the leg speed to the
+   execution stage; the pose MPC caps it, so that column isolates what the translation adds).
 
 Run: .venv/bin/python benchmarks/bench_pose_mpc.py [--quick]   (writes the RESULTS.md section "pose MPC")
 """
@@ -35,7 +36,7 @@ from common import write_section  # noqa: E402
 
 from tiltmpc.errors import DataMissingError  # noqa: E402
 from tiltmpc.methods.dispatch import fit  # noqa: E402
-from tiltmpc.methods.mpc import run_mpc, run_pose_mpc, step_stats  # noqa: E402
+from tiltmpc.methods.mpc import fit_pose_mpc, preview_window, step_stats  # noqa: E402
 from tiltmpc.methods.mpc_qp import config_from_problem  # noqa: E402
 from tiltmpc.methods.osqp_mpc import build_mpc  # noqa: E402
 from tiltmpc.methods.pose_mpc import build_pose_mpc  # noqa: E402
@@ -61,6 +62,28 @@ def _mg(x: float) -> str:
     return f"{x * 1e3:.3g}"
 
 
+def _timed_run(ctrl, pr, cfg, pose: bool):
+    """One closed loop (exact plant) with every step's wall and thread-CPU time [ms] and iterations
+    (the CPU time is what a preempted step cost itself: the figure a loaded machine disturbs least)."""
+    sig = pr.signal
+    K = int(np.ceil((sig.t[-1] + sig.dt / 2) / cfg.dt - 1e-9)) + 1
+    ctrl.reset()
+    x = np.zeros((ctrl.nc, 3)) if pose else np.zeros(3)
+    wall, cpu, iters, fallbacks = [], [], [], 0
+    for k in range(K):
+        lat = preview_window(sig.t, sig.a, k * cfg.dt, cfg)
+        args = (x, lat, preview_window(sig.t, sig.a_long, k * cfg.dt, cfg)) if pose and sig.a_long is not None \
+            else (x, lat)
+        c0 = time.thread_time()
+        cmd = ctrl.step(*args)
+        cpu.append((time.thread_time() - c0) * 1e3)
+        wall.append(cmd.step_time_s * 1e3)
+        iters.append(cmd.iterations)
+        fallbacks += cmd.status == "fallback"
+        x = cmd.next_state
+    return wall, cpu, iters, fallbacks
+
+
 def timing_section() -> list[str]:
     pr = load_problem(LIB / "iso7975_braking_in_turn_translation.toml")
     sig = pr.signal
@@ -68,31 +91,35 @@ def timing_section() -> list[str]:
     cfg = config_from_problem(pr, rate_hz=20.0, horizon_s=2.0)
     pose_ctrl, tilt_ctrl = build_pose_mpc(pr, cfg), build_mpc(tilt_pr, cfg)
     load0 = os.getloadavg()
-    pose_ms, tilt_ms, pose_it, tilt_it, fallbacks = [], [], [], [], 0
-    for _ in range(2):                                # interleaved: both see the same load
-        r = run_pose_mpc(pr, cfg, pose_ctrl)
-        pose_ms += list(r.step_times_s * 1e3)
-        pose_it += list(r.iterations)
-        fallbacks += sum(s == "fallback" for s in r.statuses)
-        r = run_mpc(tilt_pr, cfg, tilt_ctrl)
-        tilt_ms += list(r.step_times_s * 1e3)
-        tilt_it += list(r.iterations)
+    acc = {"pose": ([], [], []), "tilt": ([], [], [])}
+    fallbacks = 0
+    for _ in range(3):                                # interleaved: both see the same load
+        for key, ctrl, p in (("pose", pose_ctrl, pr), ("tilt", tilt_ctrl, tilt_pr)):
+            w, c, it, fb = _timed_run(ctrl, p, cfg, key == "pose")
+            for lst, v in zip(acc[key], (w, c, it)):
+                lst += v
+            fallbacks += fb if key == "pose" else 0
     load1 = os.getloadavg()
-    pm, pp, px = step_stats(pose_ms)
-    tm, tp, tx = step_stats(tilt_ms)
+    st = {k: (step_stats(w), step_stats(c), float(np.median(it))) for k, (w, c, it) in acc.items()}
+    (pw, pc, pit), (tw, tc, tit) = st["pose"], st["tilt"]
     qp = pose_ctrl.qp
+
+    def row(name, w, c, it, tgt):
+        return f"| {name} | {len(acc['pose'][0])} | {w[0]:.2f} | {w[1]:.2f} | {c[0]:.2f} | {c[1]:.2f} | {it:.0f} | {tgt} |"
+
+    verdict = lambda x: f"median < 3 ms: {'met' if x[0] < 3 else 'missed'}; p99 < 8 ms: {'met' if x[1] < 8 else 'missed'}"
     return [f"Problem `iso7975_braking_in_turn_translation` ({sig.duration:.1f} s), controller 20 Hz, horizon 2 s "
             f"({cfg.steps} steps), coordinates {', '.join(pose_ctrl.coords)}; pose QP {qp.nz} variables, "
             f"{qp.m} rows, {qp.A.nnz} nonzeros (tilt QP {tilt_ctrl.qp.nz}, {tilt_ctrl.qp.m}, {tilt_ctrl.qp.A.nnz}). "
-            f"Two closed-loop runs each, interleaved; load average before {load0[0]:.2f}, after {load1[0]:.2f} "
-            f"(1 min), {os.cpu_count()} cores.", "",
-            "| controller | steps | median [ms] | p99 [ms] | max [ms] | OSQP iterations (median) | target |",
-            "|---|---|---|---|---|---|---|",
-            f"| pose MPC (4 coordinates) | {len(pose_ms)} | {pm:.2f} | {pp:.2f} | {px:.2f} | {np.median(pose_it):.0f} | "
-            f"median < 3 ms: {'met' if pm < 3 else 'missed'}; p99 < 8 ms: {'met' if pp < 8 else 'missed'} |",
-            f"| tilt MPC (roll, same lateral channel) | {len(tilt_ms)} | {tm:.2f} | {tp:.2f} | {tx:.2f} | "
-            f"{np.median(tilt_it):.0f} | - |",
-            f"| ratio pose / tilt | | {pm / tm:.2f}x | {pp / tp:.2f}x | {px / tx:.2f}x | | |", "",
+            f"Three closed-loop runs each, interleaved; load average before {load0[0]:.2f}, after {load1[0]:.2f} "
+            f"(1 min), {os.cpu_count()} cores. Wall = the step's wall time (update + OSQP + clipping); CPU = the "
+            "thread's CPU time of the same step (what preemption on a loaded machine does not inflate).", "",
+            "| controller | steps | wall median [ms] | wall p99 [ms] | CPU median [ms] | CPU p99 [ms] | OSQP iterations "
+            "(median) | target |", "|---|---|---|---|---|---|---|---|",
+            row("pose MPC (4 coordinates)", pw, pc, pit, f"wall: {verdict(pw)}; CPU: {verdict(pc)}"),
+            row("tilt MPC (roll, same lateral channel)", tw, tc, tit, "-"),
+            f"| ratio pose / tilt | | {pw[0] / tw[0]:.2f}x | {pw[1] / tw[1]:.2f}x | {pc[0] / tc[0]:.2f}x | "
+            f"{pc[1] / tc[1]:.2f}x | | |", "",
             f"Pose MPC fallback steps: {fallbacks}."]
 
 
@@ -144,8 +171,10 @@ def library_sections(quick: bool) -> tuple[list[str], list[str]]:
 
 
 def causal_section() -> list[str]:
-    rows = ["| problem | classic tilt, best wn [mg] | causal tilt MPC [mg] (ratio) | causal pose MPC with translation "
-            "[mg] (ratio) | pose MPC status |", "|---|---|---|---|---|"]
+    rows = ["| problem | classic tilt, best wn [mg] | causal tilt MPC [mg] (ratio) | causal pose MPC, tilt only "
+            "[mg] (ratio) | causal pose MPC with translation [mg] (ratio) | status (pose tilt / with translation) |",
+            "|---|---|---|---|---|---|"]
+    worst = []
     for name in CAUSAL:
         pr = _load(ROOT / "problems" / "maneuvers" / f"{name}.toml")
         if pr is None or pr.axis != "roll":
@@ -155,9 +184,14 @@ def causal_section() -> list[str]:
         trans = replace(pr, settings=replace(st, motion="tilt+translation"))
         c = fit(tilt, "classic").metrics.rms_error_g_total
         mt = fit(tilt, "mpc").metrics.rms_error_g_total
+        pt = fit_pose_mpc(tilt)                   # the pose MPC on roll alone: the same leg-speed rows
         res = fit(trans, "mpc")
         mp = res.metrics.rms_error_g_total
-        rows.append(f"| {name} | {_mg(c)} | {_mg(mt)} ({mt / c:.2f}) | {_mg(mp)} ({mp / c:.2f}) | {res.status} |")
+        worst.append(mp / c)
+        rows.append(f"| {name} | {_mg(c)} | {_mg(mt)} ({mt / c:.2f}) | {_mg(pt.metrics.rms_error_g_total)} "
+                    f"({pt.metrics.rms_error_g_total / c:.2f}) | {_mg(mp)} ({mp / c:.2f}) | {pt.status} / {res.status} |")
+    rows.append(f"| **worst ratio with translation / met (<= 0.8)** | | | | {max(worst):.2f} / "
+                f"{sum(w <= 0.8 for w in worst)}/{len(worst)} | |")
     return rows
 
 

@@ -19,8 +19,8 @@ import numpy as np
 
 from tiltmpc.errors import ProblemError
 from tiltmpc.methods.mpc_qp import MpcConfig, config_from_problem
-from tiltmpc.methods.osqp_mpc import FALLBACK, QpWorkspace, brake_ahead
-from tiltmpc.methods.pose_mpc_qp import CUE_ENTRY, TILTS, build_pose_qp
+from tiltmpc.methods.osqp_mpc import FALLBACK, QpSolution, QpWorkspace, brake_ahead
+from tiltmpc.methods.pose_mpc_qp import CUE_ENTRY, SPEED_ROW_SCALE, STROKE_ROW_SCALE, TILTS, build_pose_qp
 from tiltmpc.model.pose import CUE_STATE, pose_legs_and_jacobian, rigid_body_cue, rigid_body_cue_gradient
 from typing import TYPE_CHECKING
 
@@ -86,27 +86,59 @@ class PoseMpcController:
         t + dt .. t + N dt (shorter arrays are extended by holding their last value)."""
         t0 = time.perf_counter()
         x0, refs = self._checked(state, preview, preview_long)
-        self._update(x0, refs)
+        z, status, sol = self._solve(x0, refs, self._bar, self._z)
+        u0 = self._applied(x0, z)
+        if status != FALLBACK and self.config.constrained and not self._legs_inside(x0, u0):
+            # the plan moved far from the one it was linearised about (a causal preview re-plans):
+            # one more QP, linearised about this plan, before the jerk is applied
+            X = z[:self.qp.nx].reshape(self.N + 1, self.nc, 3)
+            z2, status2, sol2 = self._solve(x0, refs, X[1:], z)
+            if status2 != FALLBACK:
+                z, status, sol = z2, status2, QpSolution(sol2.x, sol2.y, sol2.status, sol.iterations + sol2.iterations,
+                                                         sol.solve_time_s + sol2.solve_time_s)
+                u0 = self._applied(x0, z)
         qp = self.qp
-        if self._z is not None:
-            self._ws.warm_start(x=self._shifted(self._z, x0) / qp.dsc,
-                                y=self._shift_dual(self._y) if self._y is not None else None)
-        sol = self._ws.solve()
-        if sol.usable:
-            z, status, self._y = sol.x * qp.dsc, sol.status, sol.y
-        else:
-            z = self._shifted(self._z, x0) if self._z is not None else self._rollout(x0, np.zeros((self.N, self.nc)))
-            status = FALLBACK
         self._z = z
         X = z[:qp.nx].reshape(self.N + 1, self.nc, 3)
         self._bar = np.concatenate([X[2:], X[-1:]]) if self.N > 1 else X[1:]
         U = z[qp.iu:qp.iu + self.nc * self.N].reshape(self.N, self.nc)
-        u0 = self._admissible(x0, U[0]) if self.config.constrained else U[0].copy()
         nxt = x0 @ self.Ad.T + u0[:, None] * self.Bd[None, :]
         cue = z[qp.iy:qp.iy + self.channels * self.N].reshape(self.channels, self.N).T
         return PoseMpcCommand(jerk=u0, next_state=nxt, plan_states=X.copy(), plan_jerk=U.copy(), plan_cue=cue.copy(),
                               status=status, iterations=sol.iterations, solve_time_s=sol.solve_time_s,
                               step_time_s=time.perf_counter() - t0)
+
+    def _solve(self, x0: np.ndarray, refs, bar, z_prev):
+        """(plan z in SI, status, QpSolution) of the QP linearised about ``bar`` (None: the measured
+        state), warm-started from ``z_prev`` shifted; an unusable solve gives the shifted previous plan."""
+        qp = self.qp
+        self._update(x0, refs, bar)
+        if z_prev is not None:
+            self._ws.warm_start(x=self._shifted(z_prev, x0) / qp.dsc,
+                                y=self._shift_dual(self._y) if self._y is not None else None)
+        sol = self._ws.solve()
+        if sol.usable:
+            self._y = sol.y
+            return sol.x * qp.dsc, sol.status, sol
+        z = self._shifted(z_prev, x0) if z_prev is not None else self._rollout(x0, np.zeros((self.N, self.nc)))
+        return z, FALLBACK, sol
+
+    def _applied(self, x0: np.ndarray, z: np.ndarray) -> np.ndarray:
+        u = z[self.qp.iu:self.qp.iu + self.nc]
+        return self._admissible(x0, u) if self.config.constrained else u.copy()
+
+    def _legs_inside(self, x0: np.ndarray, u0: np.ndarray) -> bool:
+        """The exact legs at the middle and the end of the coming period inside the stroke less half
+        the QP's margin (the QP's legs are linearised: far from their point they err)."""
+        qp, h = self.qp, self.dt
+        p = np.zeros((2, 4))
+        for jc, i in qp.pos_cols:
+            q, v, a = x0[i]
+            for r, s in enumerate((h / 2, h)):
+                p[r, jc] = q + v * s + a * s * s / 2 + u0[i] * s ** 3 / 6
+        L, _ = pose_legs_and_jacobian(self.geometry, *p.T)
+        half = self.config.stroke_margin / 2
+        return bool(np.all(L >= self.geometry.leg_min + half) and np.all(L <= self.geometry.leg_max - half))
 
     # ------------------------------------------------------------------------------------
     def _checked(self, state, preview, preview_long):
@@ -124,10 +156,11 @@ class PoseMpcController:
             refs.append(ref[:self.N])
         return x0.reshape(self.nc, 3), refs
 
-    def _update(self, x0: np.ndarray, refs) -> None:
-        """Write the step's reference, state and linearisation into the workspace."""
+    def _update(self, x0: np.ndarray, refs, bar) -> None:
+        """Write the step's reference, state and linearisation (about ``bar`` (N, nc, 3), None: the
+        measured state held) into the workspace."""
         qp, N, cfg = self.qp, self.N, self.config
-        bar = self._bar if (self._bar is not None and cfg.linearize) else \
+        bar = bar if (bar is not None and cfg.linearize) else \
             np.broadcast_to(x0 if cfg.linearize else 0 * x0, (N, self.nc, 3))
         S = cue_states(self.coords, bar)
         f = rigid_body_cue(*S.T, self.head_height)
@@ -161,10 +194,11 @@ class PoseMpcController:
         Jc = J[:, :, jcols]                                        # (N, 6, npos)
         base = np.einsum("nij,nj->ni", Jc, p[:, jcols]) - L
         rs = qp.row_stroke
-        qp.l[rs:rs + 6 * N] = (qp.leg_lo + base).ravel()
-        qp.u[rs:rs + 6 * N] = (qp.leg_hi + base).ravel()
+        ks, kv = STROKE_ROW_SCALE, SPEED_ROW_SCALE
+        qp.l[rs:rs + 6 * N] = ((qp.leg_lo + base) * ks).ravel()
+        qp.u[rs:rs + 6 * N] = ((qp.leg_hi + base) * ks).ravel()
         d = [qp.dsc[3 * ci + j] for j in range(3)]
-        return [Jc * d[0], Jc * d[1], Jc[:-1] * d[1], Jc[:-1] * (self.dt / 2) * d[2]]
+        return [Jc * (d[0] * ks), Jc * (d[1] * kv), Jc[:-1] * (d[1] * kv), Jc[:-1] * (self.dt / 2 * kv) * d[2]]
 
     def _admissible(self, x0: np.ndarray, u0: np.ndarray) -> np.ndarray:
         """The jerks (one per coordinate) clipped so each next state keeps the true caps (value,

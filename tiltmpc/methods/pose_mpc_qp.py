@@ -52,6 +52,10 @@ if TYPE_CHECKING:   # annotations only (no import at run time, no cycle)
 TILTS = ("roll", "pitch")
 POSITIONS = ("roll", "pitch", "surge", "sway")      # the columns of the leg Jacobian
 LEG_SPEED_MARGIN = 0.02     # leg-speed cap shrunk by this fraction (J changes over a period)
+# OSQP meets each row to eps_abs in the row's own units: the leg rows are written in 10 um (stroke)
+# and 1 mm/s (speed), so that its tolerance is far inside the stroke margin and the speed margin
+STROKE_ROW_SCALE = 1e2      # [1/m]
+SPEED_ROW_SCALE = 1e1       # [s/m]
 #: the state entry (coordinate, 0 value / 1 rate / 2 acceleration) of each CUE_STATE name
 CUE_ENTRY = {"roll": ("roll", 0), "roll_rate": ("roll", 1), "roll_accel": ("roll", 2), "pitch": ("pitch", 0),
              "pitch_rate": ("pitch", 1), "pitch_accel": ("pitch", 2), "surge_accel": ("surge", 2),
@@ -123,7 +127,7 @@ class PoseQp:
     ax_order: np.ndarray
     ax_idx: np.ndarray
     leg_lo: float
-    leg_hi: float
+    leg_hi: float            # [m] stroke bounds with the margin (the rows are these times STROKE_ROW_SCALE)
     leg_speed: float         # [m/s] the shrunk cap of the speed rows
 
     def state_index(self, k, i, j):
@@ -263,7 +267,6 @@ def build_pose_qp(config: MpcConfig, coords: tuple[str, ...], limits: Limits, ge
     leg_lo, leg_hi = geometry.leg_min + config.stroke_margin, geometry.leg_max - config.stroke_margin
     v_cap = geometry.max_leg_speed * (1.0 - LEG_SPEED_MARGIN)
     if config.constrained:
-        r0 = row
         row, bound, b = _boxes(tr, row, N, caps, iu, h, config.cap_margin)
         blocks += b
         l_parts.append(-bound), u_parts.append(bound)
@@ -274,8 +277,8 @@ def build_pose_qp(config: MpcConfig, coords: tuple[str, ...], limits: Limits, ge
             blocks += b
             l_parts.append(np.zeros(6 * N)), u_parts.append(np.zeros(6 * N))   # written every step
             sp_n = 6 * N + 6 * (N - 1)
-            l_parts.append(np.full(sp_n, -v_cap)), u_parts.append(np.full(sp_n, v_cap))
-        assert sum(p.size for p in l_parts) == row, (r0, row)
+            v_row = v_cap * SPEED_ROW_SCALE
+            l_parts.append(np.full(sp_n, -v_row)), u_parts.append(np.full(sp_n, v_row))
     reach = geometry.stroke / 2
     dsc = _variable_scale(nz, N, caps, iu, h, reach)
     A, pos = _scaled(tr, row, nz, dsc)
