@@ -71,6 +71,9 @@ class PoseMpcController:
         mid = np.where([c in TILTS for c in self.coords], caps.rate, np.inf)
         self._caps4 = np.stack([caps.value, caps.rate, caps.accel, mid], axis=1)
         self._tilt_idx = [i for i, c in enumerate(self.coords) if c in TILTS]
+        # brake_ahead samples the period's rate at 33 points: the quadratic's peak between them is
+        # up to |u| (h / 32)^2 / 8 higher (5e-5 of the rate cap at the default jerk cap and 20 Hz)
+        self._rate_inside = caps.rate * (1.0 - 1e-4)
         self._ws = QpWorkspace(qp.P, qp.q, qp.A, qp.l, qp.u, config)
         self.build_time_s = time.perf_counter() - t0
         self.reset()
@@ -217,7 +220,7 @@ class PoseMpcController:
         u = np.clip(u0, lo2, hi2)
         for i in self._tilt_idx:           # a tilt's rate cap within the period and ahead (the tilt MPC's rule)
             if not bad[i]:
-                u[i] = brake_ahead(float(u[i]), float(lo[i]), float(hi[i]), x0[i], c[i], b, float(self.qp.caps.rate[i]),
+                u[i] = brake_ahead(float(u[i]), float(lo[i]), float(hi[i]), x0[i], c[i], b, self._rate_inside[i],
                                    float(self.max_jerk[i]), self.dt)
         return u
 
