@@ -202,10 +202,23 @@ def test_pty_vanishes_mid_run(tmp_path):
     from tiltmpc_drivers.run import start_virtual
 
     proc, dev = start_virtual(seed=3)
+    log = tmp_path / "log.jsonl"
+
+    def kill_once_streaming():
+        # 1 s after the first trajectory setpoint is logged (a fixed delay from the start let a
+        # loaded machine still be homing at the kill, so nothing was streamed)
+        end = time.monotonic() + 120
+        while time.monotonic() < end:
+            if log.exists() and '"phase": "trajectory"' in log.read_text():
+                time.sleep(1.0)
+                break
+            time.sleep(0.02)
+        proc.kill()
+
     try:
         tr = open_transport(dev)
-        threading.Timer(3.5, proc.kill).start()          # homing takes ~2 s, then 1.5 s of streaming
-        res = drive(tr, make_setpoints(hump(4.0), GEOM, 20.0), GEOM, tmp_path / "log.jsonl", FAST)
+        threading.Thread(target=kill_once_streaming, daemon=True).start()
+        res = drive(tr, make_setpoints(hump(4.0), GEOM, 20.0), GEOM, log, FAST)
         tr.close()
     finally:
         proc.kill()
