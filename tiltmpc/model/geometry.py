@@ -115,14 +115,25 @@ class PlatformGeometry:
     @property
     def base_anchors(self) -> np.ndarray:
         """(6, 3) base anchor positions b_i in the base frame [m]."""
-        a, _ = self._angles()
-        return np.stack([self.base_radius * np.cos(a), self.base_radius * np.sin(a), np.zeros(6)], axis=1)
+        return self._memo("base_anchors", lambda: self._ring(self.base_radius, self._angles()[0]))
 
     @property
     def top_anchors(self) -> np.ndarray:
         """(6, 3) top anchor positions p_i in the platform frame [m]."""
-        _, a = self._angles()
-        return np.stack([self.top_radius * np.cos(a), self.top_radius * np.sin(a), np.zeros(6)], axis=1)
+        return self._memo("top_anchors", lambda: self._ring(self.top_radius, self._angles()[1]))
+
+    @staticmethod
+    def _ring(radius: float, angles: np.ndarray) -> np.ndarray:
+        return np.stack([radius * np.cos(angles), radius * np.sin(angles), np.zeros(6)], axis=1)
+
+    def _memo(self, key: str, make) -> np.ndarray:
+        """A derived array computed once per geometry (the MPC asks for the anchors every step),
+        read-only so that no caller can change the platform through it."""
+        if key not in self._cache:
+            arr = make()
+            arr.setflags(write=False)
+            self._cache[key] = arr
+        return self._cache[key]
 
     @property
     def home_translation(self) -> np.ndarray:
