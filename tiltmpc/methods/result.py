@@ -198,7 +198,7 @@ def finish(problem: Problem, method: str, status: Status | str, traj: TiltTrajec
         one = "lateral channel by roll" if problem.axis == "roll" else "longitudinal channel by pitch"
         warns.append(f"method {method} renders the {one} alone: the other tilt axis and translation "
                      f"(motion = {problem.settings.motion!r}, longitudinal channel "
-                     f"{'given' if problem.two_channel else 'absent'}) are fitted by the free form only")
+                     f"{'given' if problem.two_channel else 'absent'}) are fitted by the free form and the MPC only")
     w = reach_warning(problem)
     if w:
         warns.append(w)

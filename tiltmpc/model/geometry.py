@@ -112,28 +112,28 @@ class PlatformGeometry:
             top += [c - math.radians(60) + st, c + math.radians(60) - st]
         return np.array(base), np.array(top)
 
-    def _anchors(self) -> tuple[np.ndarray, np.ndarray]:
-        """(base, top) anchors, computed once per platform: the live loop's leg lengths read them
-        every tick.  Read-only arrays (the platform is frozen)."""
-        got = self._cache.get("anchors")
-        if got is None:
-            base, top = self._angles()
-            got = tuple(np.stack([r * np.cos(a), r * np.sin(a), np.zeros(6)], axis=1)
-                        for r, a in ((self.base_radius, base), (self.top_radius, top)))
-            for x in got:
-                x.setflags(write=False)
-            self._cache["anchors"] = got
-        return got
-
     @property
     def base_anchors(self) -> np.ndarray:
         """(6, 3) base anchor positions b_i in the base frame [m]."""
-        return self._anchors()[0]
+        return self._memo("base_anchors", lambda: self._ring(self.base_radius, self._angles()[0]))
 
     @property
     def top_anchors(self) -> np.ndarray:
         """(6, 3) top anchor positions p_i in the platform frame [m]."""
-        return self._anchors()[1]
+        return self._memo("top_anchors", lambda: self._ring(self.top_radius, self._angles()[1]))
+
+    @staticmethod
+    def _ring(radius: float, angles: np.ndarray) -> np.ndarray:
+        return np.stack([radius * np.cos(angles), radius * np.sin(angles), np.zeros(6)], axis=1)
+
+    def _memo(self, key: str, make) -> np.ndarray:
+        """A derived array computed once per geometry (the MPC asks for the anchors every step),
+        read-only so that no caller can change the platform through it."""
+        if key not in self._cache:
+            arr = make()
+            arr.setflags(write=False)
+            self._cache[key] = arr
+        return self._cache[key]
 
     @property
     def home_translation(self) -> np.ndarray:

@@ -219,3 +219,53 @@ def world_angular_velocity(roll, roll_rate, pitch, pitch_rate) -> np.ndarray:
     w = pitch' e_y + Ry(pitch) roll' e_x."""
     cp, sp = np.cos(pitch), np.sin(pitch)
     return np.stack([roll_rate * cp, pitch_rate + 0 * roll, -roll_rate * sp], axis=1)
+
+
+#: the state entries the rigid-body cue depends on, in the order of :func:`rigid_body_cue_gradient`
+CUE_STATE = ("roll", "roll_rate", "roll_accel", "pitch", "pitch_rate", "pitch_accel", "surge_accel",
+             "sway_accel")
+
+
+def rigid_body_cue_gradient(roll, roll_rate, roll_accel, pitch, pitch_rate, pitch_accel, surge_accel, sway_accel,
+                            head_height: float) -> tuple[np.ndarray, np.ndarray]:
+    """(d f_x / d s, d f_y / d s), each (..., 8): the partial derivatives of :func:`rigid_body_cue`
+    with respect to the state s in :data:`CUE_STATE` order (SI; used to linearise the cue)."""
+    args = np.broadcast_arrays(*(np.asarray(v, float) for v in (roll, roll_rate, roll_accel, pitch, pitch_rate,
+                                                                   pitch_accel, surge_accel, sway_accel)))
+    r, rr, _, p, pr, pa, xa, ya = args
+    cr, sr, cp, sp = np.cos(r), np.sin(r), np.cos(p), np.sin(p)
+    h = head_height
+    gx, gy = np.zeros(r.shape + (8,)), np.zeros(r.shape + (8,))
+    gx[..., 0] = h * (-pa * sr - 2 * rr * pr * cr)
+    gx[..., 1] = -2 * h * pr * sr
+    gx[..., 3] = -sp * xa - G * cp
+    gx[..., 4] = -2 * h * rr * sr
+    gx[..., 5] = h * cr
+    gx[..., 6] = cp
+    gy[..., 0] = sp * cr * xa - sr * ya + G * cp * cr - h * pr ** 2 * (cr * cr - sr * sr)
+    gy[..., 2] = -h
+    gy[..., 3] = cp * sr * xa - G * sp * sr
+    gy[..., 4] = -2 * h * pr * sr * cr
+    gy[..., 6] = sp * sr
+    gy[..., 7] = cr
+    return gx, gy
+
+
+def pose_legs_and_jacobian(geometry: PlatformGeometry, roll, pitch, surge, sway) -> tuple[np.ndarray, np.ndarray]:
+    """Exact leg lengths L (N, 6) [m] of the poses and their Jacobian dL/d(roll, pitch, surge, sway)
+    (N, 6, 4) [m/rad, m/rad, -, -].  With l_i = t + R p_i - b_i (R = Ry(pitch) Rx(roll), written
+    out below), ``dL_i/dq = l_i . (dl_i/dq) / L_i``: dl/dsurge = e_x, dl/dsway = e_y and the
+    derivatives of R p_i.  The leg speeds of a motion are ``L' = J q'`` (q' the coordinates' rates)."""
+    c = [np.atleast_1d(np.asarray(v, float))[:, None] for v in (roll, pitch, surge, sway)]
+    r, p, x, y = c
+    (px, py, pz), (bx, by, bz) = geometry.top_anchors.T, geometry.base_anchors.T
+    cr, sr, cp, sp = np.cos(r), np.sin(r), np.cos(p), np.sin(p)
+    ry, rz = cr * py - sr * pz, sr * py + cr * pz          # Rx p (its y, z)
+    lx = x + cp * px + sp * rz - bx
+    ly = y + ry - by
+    lz = geometry.home_height - sp * px + cp * rz - bz
+    L = np.sqrt(lx * lx + ly * ly + lz * lz)
+    # d(Rx p)/droll = (0, -rz, ry); d(Ry v)/dpitch with v = Rx p: (-sp vx + cp vz, 0, -cp vx - sp vz)
+    d_roll = (lx * sp * ry - ly * rz + lz * cp * ry) / L
+    d_pitch = (lx * (-sp * px + cp * rz) + lz * (-cp * px - sp * rz)) / L
+    return L, np.stack([d_roll, d_pitch, lx / L, ly / L], axis=-1)
