@@ -11,7 +11,6 @@ to 10 ms of sampling; that is part of what a host can know.
 """
 from __future__ import annotations
 
-import threading
 from dataclasses import dataclass
 
 import numpy as np

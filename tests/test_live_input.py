@@ -408,10 +408,10 @@ def _skip_if_host_stalled(res, limit_s=0.15):
     """A host (or the virtual platform's process) stalled longer than the controller's watchdog by
     other jobs on a loaded machine ends a run by the safety layers: that outcome is safe (the callers
     check it first) but says nothing of the input path, so the test is skipped, saying why."""
-    stalled = res.lateness_s.size and res.lateness_s.max() > limit_s / 2
+    worst = float(res.lateness_s.max()) if res.lateness_s.size else 0.0   # a run stopped before streaming has none
     timing = ("watchdog", "did not enter RUNNING", "MPC missed")
-    if res.exit_code != EXIT_OK and (stalled or any(k in res.reason for k in timing)):
-        pytest.skip(f"timing stop under machine load (max lateness {res.lateness_s.max() * 1e3:.0f} ms): "
+    if res.exit_code != EXIT_OK and (worst > limit_s / 2 or any(k in res.reason for k in timing)):
+        pytest.skip(f"timing stop under machine load (max lateness {worst * 1e3:.0f} ms): "
                     f"{res.reason}; the platform went home")
 
 

@@ -10,16 +10,15 @@ import pytest
 from tiltmpc_drivers import protocol as p
 from e2e_checks import completed_or_timing_abort
 from tiltmpc_drivers.driver import EXIT_ABORTED, EXIT_OK, DriverConfig, drive
-from tiltmpc_drivers.live_mpc import LiveMpc, LiveMpcConfig, SignalFeed, build_live
+from tiltmpc_drivers.live_mpc import LiveMpcConfig, SignalFeed, build_live
 from tiltmpc_drivers.clock import SimClock
 from tiltmpc_drivers.transport import SimTransport
 from tiltmpc_drivers.virtual import AccelerometerModel, Controller, VirtualConfig
 from tiltmpc.model.cue import G
 from tiltmpc.errors import ProblemError, TiltMpcError
 from tiltmpc.methods.mpc_qp import config_from_problem
-from tiltmpc.methods.osqp_mpc import MpcCommand
 from tiltmpc.methods.mpc import preview_window, run_mpc
-from tiltmpc.problem import Problem, load_problem
+from tiltmpc.problem import load_problem
 from tiltmpc.signals.signal import Signal, smoothstep
 
 ROOT = Path(__file__).resolve().parent.parent
