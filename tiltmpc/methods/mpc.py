@@ -114,17 +114,21 @@ class MpcRun:
 def run_mpc(problem: Problem, config: MpcConfig | None = None, controller: MpcController | None = None) -> MpcRun:
     """Drive the controller over the whole signal (the plant is the exact model)."""
     ctrl = controller if controller is not None else build_mpc(problem, config)
-    cfg = ctrl.config
     t, a = problem.signal.t, problem.signal.a
+    return _closed_loop(ctrl, problem, np.zeros(3), lambda tk: (preview_window(t, a, tk, ctrl.config),))
+
+
+def _closed_loop(ctrl, problem: Problem, x0: np.ndarray, previews) -> MpcRun:
+    """Step ``ctrl`` at its rate over the signal from state ``x0``, feeding the exact next state
+    back; ``previews(t_k)`` gives the step's reference windows (what is known at t_k)."""
+    cfg, t = ctrl.config, problem.signal.t
     dt_s = float(t[1] - t[0])
     K = int(math.ceil((t[-1] + dt_s / 2) / cfg.dt - 1e-9)) + 1
     ctrl.reset()
-    x = np.zeros(3)
-    states = [x]
-    jerks, times, iters, stats = [], [], [], []
+    x = x0
+    states, jerks, times, iters, stats = [x], [], [], [], []
     for k in range(K):
-        tk = k * cfg.dt
-        cmd = ctrl.step(x, preview_window(t, a, tk, cfg))
+        cmd = ctrl.step(x, *previews(k * cfg.dt))
         x = cmd.next_state
         states.append(x)
         jerks.append(cmd.jerk)
@@ -228,23 +232,12 @@ def run_pose_mpc(problem: Problem, config: MpcConfig | None = None, controller=N
     ctrl = controller if controller is not None else build_pose_mpc(problem, config)
     cfg, sig = ctrl.config, problem.signal
     t = sig.t
-    dt_s = float(t[1] - t[0])
-    K = int(math.ceil((t[-1] + dt_s / 2) / cfg.dt - 1e-9)) + 1
-    ctrl.reset()
-    x = np.zeros((ctrl.nc, 3))
-    states, jerks, times, iters, stats = [x], [], [], [], []
-    for k in range(K):
-        tk = k * cfg.dt
+
+    def previews(tk):
         lon = preview_window(t, sig.a_long, tk, cfg) if sig.a_long is not None else None
-        cmd = ctrl.step(x, preview_window(t, sig.a, tk, cfg), lon)
-        x = cmd.next_state
-        states.append(x)
-        jerks.append(cmd.jerk)
-        times.append(cmd.step_time_s)
-        iters.append(cmd.iterations)
-        stats.append(cmd.status)
-    return MpcRun(np.array(jerks), np.array(states), np.array(times), np.array(iters, dtype=int),
-                  tuple(stats), ctrl.build_time_s, cfg.dt)
+        return preview_window(t, sig.a, tk, cfg), lon
+
+    return _closed_loop(ctrl, problem, np.zeros((ctrl.nc, 3)), previews)
 
 
 def fit_pose_mpc(problem: Problem, config: MpcConfig | None = None):
