@@ -126,13 +126,14 @@ class PlatformGeometry:
     def _ring(radius: float, angles: np.ndarray) -> np.ndarray:
         return np.stack([radius * np.cos(angles), radius * np.sin(angles), np.zeros(6)], axis=1)
 
-    def _memo(self, key: str, make) -> np.ndarray:
-        """A derived array computed once per geometry (the MPC asks for the anchors every step),
-        read-only so that no caller can change the platform through it."""
+    def _memo(self, key, make):
+        """A derived value computed once per geometry (the MPC asks for the anchors every step);
+        arrays are read-only so that no caller can change the platform through them."""
         if key not in self._cache:
-            arr = make()
-            arr.setflags(write=False)
-            self._cache[key] = arr
+            value = make()
+            if isinstance(value, np.ndarray):
+                value.setflags(write=False)
+            self._cache[key] = value
         return self._cache[key]
 
     @property
@@ -141,9 +142,7 @@ class PlatformGeometry:
 
     @property
     def home_length(self) -> float:
-        if "home_length" not in self._cache:
-            self._cache["home_length"] = float(self.leg_lengths(self.home_translation, np.eye(3))[0])
-        return self._cache["home_length"]
+        return self._memo("home_length", lambda: float(self.leg_lengths(self.home_translation, np.eye(3))[0]))
 
     @property
     def leg_min(self) -> float:
@@ -171,10 +170,7 @@ class PlatformGeometry:
 
     def tilt_range(self, axis: str = "roll") -> tuple[float, float]:
         """Largest (negative, positive) pure tilt about ``axis`` the stroke allows [rad]."""
-        key = ("tilt_range", axis)
-        if key not in self._cache:
-            self._cache[key] = (-self._tilt_limit(axis, -1.0), self._tilt_limit(axis, 1.0))
-        return self._cache[key]
+        return self._memo(("tilt_range", axis), lambda: (-self._tilt_limit(axis, -1.0), self._tilt_limit(axis, 1.0)))
 
     def _tilt_limit(self, axis: str, sign: float) -> float:
         def ok(th):
