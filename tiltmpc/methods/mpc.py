@@ -145,18 +145,27 @@ def fit_mpc(problem: Problem, config: MpcConfig | None = None):
 
     if problem.pose_problem:
         return fit_pose_mpc(problem, config)
+    return _fit(problem, config, build_mpc, run_mpc,
+                lambda run, ctrl: jerk_to_trajectory(problem.signal.t, run.dt, run.jerks, r=problem.r,
+                                                     axis=problem.axis),
+                lambda ctrl: ctrl.max_jerk)
+
+
+def _fit(problem: Problem, config: MpcConfig | None, build, run_loop, trajectory, max_jerk):
+    """Build the controller, run its closed loop, turn the run into ``trajectory(run, ctrl)`` and
+    finish the FitResult (build and solve timed apart; ``max_jerk(ctrl)`` [rad/s^3] for the details)."""
     cfg = config if config is not None else config_from_problem(problem)
     t0 = time.perf_counter()
-    ctrl = build_mpc(problem, cfg)
+    ctrl = build(problem, cfg)
     build_t = time.perf_counter() - t0
     t1 = time.perf_counter()
-    run = run_mpc(problem, cfg, ctrl)
-    traj = jerk_to_trajectory(problem.signal.t, run.dt, run.jerks, r=problem.r, axis=problem.axis)
+    run = run_loop(problem, cfg, ctrl)
+    traj = trajectory(run, ctrl)
     solve_t = time.perf_counter() - t1
     status, warns = _run_status(run.statuses)
-    details = _details(run, cfg, ctrl.max_jerk)
     return finish(problem, "mpc", status, traj, solve_time_s=solve_t, build_time_s=build_t,
-                  iterations=int(run.iterations.sum()), warnings=warns, details=details)
+                  iterations=int(run.iterations.sum()), warnings=warns,
+                  details=_details(run, cfg, max_jerk(ctrl)))
 
 
 def _run_status(statuses) -> tuple[Status, list[str]]:
@@ -244,15 +253,7 @@ def fit_pose_mpc(problem: Problem, config: MpcConfig | None = None):
     """The pose MPC's closed loop on the signal -> FitResult with a :class:`PoseTrajectory`."""
     from tiltmpc.methods.pose_mpc import build_pose_mpc
 
-    cfg = config if config is not None else config_from_problem(problem)
-    t0 = time.perf_counter()
-    ctrl = build_pose_mpc(problem, cfg)
-    build_t = time.perf_counter() - t0
-    t1 = time.perf_counter()
-    run = run_pose_mpc(problem, cfg, ctrl)
-    pose = pose_from_jerks(problem.signal.t, run.dt, run.states[:-1], run.jerks, ctrl.coords, problem.head_height)
-    solve_t = time.perf_counter() - t1
-    status, warns = _run_status(run.statuses)
-    return finish(problem, "mpc", status, pose, solve_time_s=solve_t, build_time_s=build_t,
-                  iterations=int(run.iterations.sum()), warnings=warns,
-                  details=_details(run, cfg, float(ctrl.max_jerk[0])))
+    return _fit(problem, config, build_pose_mpc, run_pose_mpc,
+                lambda run, ctrl: pose_from_jerks(problem.signal.t, run.dt, run.states[:-1], run.jerks,
+                                                  ctrl.coords, problem.head_height),
+                lambda ctrl: float(ctrl.max_jerk[0]))
