@@ -42,8 +42,8 @@ def main(argv=None) -> int:
     hogs = [mp.Process(target=_hog, daemon=True) for _ in range(a.hogs)]
     for h in hogs:
         h.start()
-    if Path("/proc/sys/kernel/sched_autogroup_enabled").exists() and \
-            Path("/proc/sys/kernel/sched_autogroup_enabled").read_text().strip() == "1":
+    autogroup = Path("/proc/sys/kernel/sched_autogroup_enabled")
+    if autogroup.exists() and autogroup.read_text().strip() == "1":
         print("# note: scheduler autogroups are on: other sessions' work shares the CPU by session, "
               "not by process (echo 0 > /proc/sys/kernel/sched_autogroup_enabled as root)", flush=True)
     cmd = [sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider", *a.pytest_args]
