@@ -231,8 +231,10 @@ def test_sigint_after_n_results_then_rerun_equals_uninterrupted(sigint_lib, tmp_
     assert n <= m < K                         # the queued work was cancelled, what finished kept
     assert latency < (20 if dask else 5), latency
     rerun = run_batch([lib], ["baseline"], out, jobs=1, progress=False, plot=False)
-    if dask:   # a Dask worker may complete its running task while the cluster closes: also a result
-        assert rerun.reused >= m and rerun.reused + rerun.computed == K
+    if jobs > 1:   # a worker (process or Dask) may complete its running task while the pool shuts
+        # down, after results.csv was saved: its folder and manifest are whole, so the rerun reuses
+        # it too (seen under load with --jobs 2); at most one per worker
+        assert m <= rerun.reused <= m + jobs and rerun.reused + rerun.computed == K
     else:
         assert (rerun.reused, rerun.computed) == (m, K - m)
     final = _rows(out)
