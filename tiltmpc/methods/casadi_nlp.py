@@ -27,6 +27,7 @@ from numpy.typing import ArrayLike
 
 from tiltmpc.model.cue import G
 from tiltmpc.metrics.cue_error import metrics
+from tiltmpc.methods.freeform_ipm import solve_ipm, spec_of
 from tiltmpc.methods.result import FitResult, FreeformDetails, NlpDetails, finish
 from tiltmpc.methods.targets import final_tilt_target
 from tiltmpc.model.geometry import PlatformGeometry
@@ -205,7 +206,7 @@ def build_freeform_nlp(problem: Problem):
     nodes whatever N, so building and differentiating them costs little; scalar SX graphs of a
     few thousand variables cost more to differentiate than the solve).
     """
-    sig, lim = problem.signal, problem.limits
+    sig = problem.signal
     N, h, r = sig.t.size, sig.dt, problem.r
     T = max(sig.duration, h)
     n = N - 1
@@ -228,20 +229,15 @@ def build_freeform_nlp(problem: Problem):
                  # every constraint is linear: its Jacobian is evaluated once, not at each iterate
                  "ipopt.jac_c_constant": "yes", "ipopt.jac_d_constant": "yes"})
     solver = ca.nlpsol("freeform", "ipopt", {"x": x, "f": f, "g": g}, opts)
-    m = 1 - 1e-6
-    # the stroke: for a pure tilt about the plate centre the six leg-length constraints hold exactly
-    # on the tilt interval geometry.tilt_range (bisected on the closed-form legs, tested against the
-    # casadi legs), so they become bounds on theta instead of 6 N nonlinear constraints
-    lo, hi = problem.platform.tilt_range(problem.axis)
-    th_lo, th_hi = max(-lim.max_tilt, lo) * m, min(lim.max_tilt, hi) * m
-    ubx_states = np.tile([th_hi, lim.max_rate * m, lim.max_accel * m], N)
-    lbx_states = np.tile([th_lo, -lim.max_rate * m, -lim.max_accel * m], N)
+    # the caps (and the stroke as the tilt interval) as the banded interior point has them
+    sp = spec_of(problem)
+    ubx_states = np.tile([sp.theta_hi, sp.max_rate, sp.max_accel], N)
+    lbx_states = np.tile([sp.theta_lo, -sp.max_rate, -sp.max_accel], N)
     ubx_states[:3] = lbx_states[:3] = 0.0          # start at rest, level
-    jcap = lim.max_jerk * m if lim.max_jerk else np.inf
-    bounds = {"lbx": np.concatenate([lbx_states, np.full(n, -jcap)]),
-              "ubx": np.concatenate([ubx_states, np.full(n, jcap)]),
-              "lbg": np.concatenate([np.zeros(3 * n), np.full(n, -lim.max_rate * m)]),
-              "ubg": np.concatenate([np.zeros(3 * n), np.full(n, lim.max_rate * m)])}
+    bounds = {"lbx": np.concatenate([lbx_states, np.full(n, -sp.max_jerk)]),
+              "ubx": np.concatenate([ubx_states, np.full(n, sp.max_jerk)]),
+              "lbg": np.concatenate([np.zeros(3 * n), np.full(n, -sp.max_rate)]),
+              "ubg": np.concatenate([np.zeros(3 * n), np.full(n, sp.max_rate)])}
     return solver, bounds, N
 
 
@@ -258,6 +254,7 @@ class FreeForm:
     iterations: int
     build_time_s: float
     ipopt_status: str = ""
+    solver: str = "ipopt"
 
     def on_grid(self, tq: ArrayLike) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(theta, omega, alpha) at times ``tq`` inside the grid: the exact triple integrator."""
@@ -270,14 +267,26 @@ class FreeForm:
 
 
 def solve_freeform(problem: Problem) -> FreeForm:
-    """Build and solve the free form of ``problem`` (started from the implied tilt)."""
+    """Solve the free form of ``problem`` (started from the implied tilt): the banded interior
+    point of :mod:`tiltmpc.methods.freeform_ipm`, and Ipopt on the same transcription where that
+    does not converge (``solver`` says which ran and why)."""
     from tiltmpc.methods.baseline import implied_tilt
 
     t0 = time.perf_counter()
     sig, lim = problem.signal, problem.limits
+    th0 = np.clip(implied_tilt(problem), -lim.max_tilt * 0.99, lim.max_tilt * 0.99)
+    r = solve_ipm(spec_of(problem), th0, max_iter=problem.settings.max_iter)
+    if r.converged:
+        return FreeForm(sig.t, r.theta, r.omega, r.alpha, r.jerk, "optimal", r.iterations,
+                        time.perf_counter() - t0, "", "banded-ipm")
+    return _solve_freeform_ipopt(problem, th0, f"ipopt (banded interior point: {r.reason})")
+
+
+def _solve_freeform_ipopt(problem: Problem, th0: np.ndarray, solver_note: str) -> FreeForm:
+    t0 = time.perf_counter()
+    sig, lim = problem.signal, problem.limits
     solver, bounds, N = build_freeform_nlp(problem)
     t1 = time.perf_counter()
-    th0 = np.clip(implied_tilt(problem), -lim.max_tilt * 0.99, lim.max_tilt * 0.99)
     om0 = np.clip(np.gradient(th0, sig.dt), -lim.max_rate * 0.99, lim.max_rate * 0.99)
     x0 = np.concatenate([np.stack([th0, om0, np.zeros(N)], axis=0).T.ravel(), np.zeros(N - 1)])
     sol = solver(x0=np.clip(x0, bounds["lbx"], bounds["ubx"]), **bounds)
@@ -285,7 +294,7 @@ def solve_freeform(problem: Problem) -> FreeForm:
     xv = np.array(sol["x"]).ravel()
     X = xv[:3 * N].reshape(N, 3)
     return FreeForm(sig.t, X[:, 0], X[:, 1], X[:, 2], xv[3 * N:], _status(stats),
-                    int(stats.get("iter_count", 0)), t1 - t0, str(stats.get("return_status", "")))
+                    int(stats.get("iter_count", 0)), t1 - t0, str(stats.get("return_status", "")), solver_note)
 
 
 def fit_freeform(problem: Problem) -> FitResult:
@@ -298,7 +307,7 @@ def fit_freeform(problem: Problem) -> FitResult:
     traj = TiltTrajectory(t=ff.t, theta=ff.theta, omega=ff.omega, alpha=ff.alpha, r=problem.r, axis=problem.axis)
     return finish(problem, "freeform", ff.status, traj, build_time_s=ff.build_time_s,
                   solve_time_s=time.perf_counter() - t0, iterations=ff.iterations,
-                  details=FreeformDetails(ipopt_status=ff.ipopt_status))
+                  details=FreeformDetails(ipopt_status=ff.ipopt_status, solver=ff.solver))
 
 
 # ------------------------------------------------------------------------------------------

@@ -72,7 +72,8 @@ class NlpDetails(Details):
 
 @dataclass(frozen=True)
 class FreeformDetails(Details):
-    ipopt_status: str                # Ipopt's return status text
+    ipopt_status: str                # Ipopt's return status text ("" where Ipopt did not run)
+    solver: str = "ipopt"            # "banded-ipm" (tilt free form) or "ipopt"; why the fallback ran
 
 
 @dataclass(frozen=True)

@@ -1,0 +1,141 @@
+"""The banded interior point that solves the tilt free form.
+
+References: a dense assembly of the same KKT matrix (its band storage must hold every entry),
+finite differences of the objective, and Ipopt on the casadi transcription of the same problem
+(casadi_nlp.build_freeform_nlp), whose optimum the interior point must reach.
+"""
+import math
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from tiltmpc import load_problem, solve
+from tiltmpc.methods import casadi_nlp, freeform_ipm as fi
+from tiltmpc.methods.baseline import implied_tilt
+from tiltmpc.model.cue import G
+from tiltmpc.problem import Limits, Problem
+from tiltmpc.signals.signal import Signal
+
+THESIS = Path(__file__).resolve().parent.parent / "problems" / "thesis"
+
+
+def _held_out_signal(seed: int = 7, duration: float = 12.0, rate_hz: float = 100.0) -> Signal:
+    """A seeded smooth lateral signal (sum of low-frequency sines, up to ~0.3 g), never bundled."""
+    rng = np.random.default_rng(seed)
+    t = np.arange(0.0, duration + 1e-9, 1.0 / rate_hz)
+    a = sum(rng.uniform(0.3, 1.0) * np.sin(2 * np.pi * rng.uniform(0.05, 0.6) * t + rng.uniform(0, 6))
+            for _ in range(4))
+    a *= 0.3 * G / np.max(np.abs(a)) * np.clip(t / 1.5, 0, 1)
+    return Signal(t, a, f"held_out_{seed}")
+
+
+def _dense_kkt(spec, L, q, diag, th_al, sigma):
+    nx, nc = L.nx, 3 * L.N
+    H = np.diag(diag)
+    H[L.th, L.al] = H[L.al, L.th] = th_al
+    Gm = np.zeros((q.lo.size, nx))
+    Gm[np.arange(q.nb), q.vb] = 1.0
+    k = np.arange(L.N - 1)
+    Gm[q.nb + k, L.om[:-1]] = 1.0
+    Gm[q.nb + k, L.al[:-1]] = spec.h / 2
+    E = np.zeros((nc, nx))
+    E[L.e_rows, L.e_cols] = L.e_vals
+    K = np.block([[H + Gm.T @ np.diag(sigma) @ Gm, E.T], [E, np.zeros((nc, nc))]])
+    perm = np.concatenate([L.pos_x, L.c_pos])
+    out = np.zeros_like(K)
+    out[np.ix_(perm, perm)] = K
+    return out, E
+
+
+def test_band_storage_holds_the_whole_kkt_matrix_and_the_step_solves_it():
+    p = load_problem(THESIS / "exp3_drift.toml")
+    spec = replace(fi.spec_of(p), a=p.signal.a[::70][:12].copy())
+    L = fi._layout(12, spec.h)
+    q = fi._inequalities(spec, L)
+    rng = np.random.default_rng(0)
+    x = rng.normal(size=L.nx) * 0.01
+    _, grad, diag, th_al = fi._objective(spec, L, x)
+    sigma = rng.uniform(0.1, 10.0, size=q.lo.size)
+    K, E = _dense_kkt(spec, L, q, diag, th_al, sigma)
+    # the time-ordered matrix is banded: nothing outside the half-bandwidths
+    i, j = np.nonzero(K)
+    assert np.max(j - i) <= fi.KU and np.max(i - j) <= fi.KL
+    fac = fi._kkt(L, q, diag, th_al, sigma)
+    rx, rc = rng.normal(size=L.nx), rng.normal(size=3 * L.N)
+    dx, dlam = fi._solve(L, fac, rx, rc)
+    sol = np.zeros(L.n)
+    sol[L.pos_x], sol[L.c_pos] = dx, dlam
+    rhs = np.zeros(L.n)
+    rhs[L.pos_x], rhs[L.c_pos] = rx, rc
+    # the band LU solves the dense matrix (up to its 1e-14 relative regularisation)
+    assert np.max(np.abs(K @ sol - rhs)) < 1e-8 * np.max(np.abs(rhs)) * np.max(np.abs(K))
+    assert np.allclose(fi._eq_residual(L, x), E @ x, atol=1e-15)
+
+
+def test_gradient_matches_finite_differences():
+    p = load_problem(THESIS / "exp2_roundabout.toml")
+    spec = replace(fi.spec_of(p), a=p.signal.a[:20].copy(), final_weight=3.0, theta_final=0.05)
+    L = fi._layout(20, spec.h)
+    x = np.random.default_rng(1).normal(size=L.nx) * 0.05
+    _, grad, _, _ = fi._objective(spec, L, x)
+    eps = 1e-7
+    fd = np.array([(fi._objective(spec, L, x + eps * e)[0] - fi._objective(spec, L, x - eps * e)[0]) / (2 * eps)
+                   for e in np.eye(L.nx)])
+    assert np.max(np.abs(fd - grad)) < 1e-6 * max(1.0, np.max(np.abs(grad)))
+
+
+def _feasible(spec, r) -> None:
+    h = spec.h
+    assert r.theta[0] == pytest.approx(0, abs=1e-10) and r.omega[0] == pytest.approx(0, abs=1e-10)
+    assert np.all((r.theta > spec.theta_lo) & (r.theta < spec.theta_hi))
+    assert np.all(np.abs(r.omega) < spec.max_rate)
+    assert np.all(np.abs(r.omega[:-1] + r.alpha[:-1] * h / 2) < spec.max_rate)
+    assert np.all(np.abs(r.alpha) < spec.max_accel)
+    # the exact triple integrator between samples
+    th, om, al, u = r.theta, r.omega, r.alpha, r.jerk
+    assert np.max(np.abs(th[1:] - (th[:-1] + om[:-1] * h + al[:-1] * h * h / 2 + u * h ** 3 / 6))) < 1e-10
+    assert np.max(np.abs(al[1:] - (al[:-1] + u * h))) < 1e-10
+
+
+def _objective_of(spec, th, al, u) -> float:
+    e = G * np.sin(th) + spec.r * al - spec.a
+    return float(e @ e + spec.jerk_weight * (u @ u) + spec.final_weight * (th[-1] - spec.theta_final) ** 2)
+
+
+CASES = {
+    "exp2_roundabout": lambda: load_problem(THESIS / "exp2_roundabout.toml"),
+    "exp3_drift": lambda: load_problem(THESIS / "exp3_drift.toml"),
+    # held out: a seeded signal at 6 deg/s with a final-tilt term and a jerk cap, and one at 3 deg/s
+    "held_out_6dps_jerk_cap": lambda: Problem("h6", _held_out_signal(7),
+                                              Limits(max_rate=math.radians(6), max_jerk=2.0)),
+    "held_out_3dps": lambda: Problem("h3", _held_out_signal(11, 20.0, 50.0), Limits(max_rate=math.radians(3))),
+}
+
+
+@pytest.mark.parametrize("name", sorted(CASES))
+def test_reaches_the_ipopt_optimum_of_the_same_transcription(name):
+    p = CASES[name]()
+    spec = fi.spec_of(p)
+    r = fi.solve_ipm(spec, implied_tilt(p))
+    assert r.converged, r.reason
+    _feasible(spec, r)
+    ip = casadi_nlp._solve_freeform_ipopt(p, np.clip(implied_tilt(p), -0.3, 0.3), "ipopt")
+    assert ip.status == "optimal"
+    f_ip = _objective_of(spec, ip.theta, ip.alpha, ip.jerk)
+    # Ipopt relaxes its bounds by 1e-8 (bound_relax_factor), so it may be lower by about that
+    assert r.objective == pytest.approx(f_ip, rel=2e-6)
+    assert np.max(np.abs(r.theta - ip.theta)) < 1e-3 * max(spec.theta_hi, -spec.theta_lo)
+
+
+def test_the_free_form_says_which_solver_ran_and_never_optimal_when_it_gave_up():
+    p = load_problem(THESIS / "exp2_roundabout.toml")
+    res = solve(p, "freeform", execute=False)
+    assert res.status == "optimal" and res.details.solver == "banded-ipm"
+    # two iterations are not enough for either solver: the fallback runs, says why, and the
+    # result is not called optimal
+    p2 = replace(p, settings=replace(p.settings, max_iter=2))
+    res2 = solve(p2, "freeform", execute=False)
+    assert res2.details.solver.startswith("ipopt (banded interior point: not converged in 2 iterations")
+    assert res2.status != "optimal"
