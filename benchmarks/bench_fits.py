@@ -124,6 +124,8 @@ def main() -> None:
             "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---|---|"]
     agg = {"nlp_faster": 0, "per10": [], "plain_over_ff": [], "ratio": [], "n": 0}
     problems = [] if args.no_bundled else [load_problem(path) for path in bundled(names)]
+    # single-axis tilt problems only: the two-channel and pose ones are benchmarked in bench_two_axis.py
+    problems = [p for p in problems if not (p.two_channel or p.pose_problem)]
     for p in problems + (held_out() if names is None else []):
         solve(p, "freeform", execute=False)                                   # warm-up (plugin loads, caches)
         tb, _ = timed(lambda: solve(p, "baseline", execute=False), args.repeat)

@@ -110,6 +110,12 @@ class _Layout:
 _LDAB = 2 * KL + KU + 1      # rows of LAPACK band storage (KL of them for the LU's fill-in)
 
 
+def _dot(a: np.ndarray, b: np.ndarray) -> float:
+    """a . b without BLAS: a threaded BLAS dot (numpy's @ and np.dot of long vectors) waits
+    milliseconds for its threads on a loaded 2-core machine, 100x the arithmetic."""
+    return float(np.einsum("i,i->", a, b))
+
+
 def _flat(n: int, i: np.ndarray, j: np.ndarray) -> np.ndarray:
     """Flat index of matrix entry (i, j) in LAPACK band storage (_LDAB, n), column-major
     (Fortran order, so that LAPACK gets it without a copy)."""
@@ -190,7 +196,7 @@ def _objective(spec: FreeFormSpec, L: _Layout, x: np.ndarray):
     s, c = np.sin(th), np.cos(th)
     e = G * s + spec.r * al - spec.a
     dth = th[-1] - spec.theta_final
-    F = float(e @ e + spec.jerk_weight * (u @ u) + spec.final_weight * dth * dth)
+    F = float(_dot(e, e) + spec.jerk_weight * _dot(u, u) + spec.final_weight * dth * dth)
     grad = np.zeros(L.nx)
     grad[L.th] = 2 * e * G * c
     grad[L.th[-1]] += 2 * spec.final_weight * dth
@@ -271,7 +277,7 @@ class _Iterate:
     zu: np.ndarray
 
     def mu(self) -> float:
-        return float((self.sl @ self.zl + self.su @ self.zu) / (2 * self.sl.size))
+        return float((_dot(self.sl, self.zl) + _dot(self.su, self.zu)) / (2 * self.sl.size))
 
     def moved(self, a: float, d: "_Iterate") -> "_Iterate":
         return _Iterate(*(v + a * dv for v, dv in zip(self.fields(), d.fields())))
