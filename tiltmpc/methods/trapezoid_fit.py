@@ -38,6 +38,7 @@ from tiltmpc.model.trapezoid import RateProfile
 
 _REFINE_SEARCH_PARAMS = 11   # counts this small get their knot times refined during the search
 _REFINE_MAX_PARAMS = 60      # the chosen count is refined (finite-difference Jacobian) up to this size
+_REFINE_WORTH = 2.0          # a small count is refined only if its fixed-knot RMS is within this of the target
 _GUIDE_LOWPASS_HZ = 0.4     # [Hz] the smoothed guide for knot placement (below sqrt(g / r) / 2 pi)
 _PENALTY = 1e3       # weight of a limit's excess [residual units per rad or s]
 _SHRINK = 1 - 1e-6   # caps shrunk so the solver's tolerance cannot leak past them
@@ -333,9 +334,11 @@ def fit_auto(problem: Problem, w_ref: np.ndarray, target_rms: float, qp, theta_f
     :func:`rates_at_knots`.  Counts grow (1, 2, ..., 6, 9, 14, 21, ...) until the target is
     met, then the gap to the last count that missed is bisected; the search also stops on
     diminishing returns (three counts in a row improving the RMS by less than 1 % in total) or at
-    ``max_levels``.  ``levels`` fixes the count instead.  Small counts (and the chosen one, up to
-    a size) are refined with their knot times free (:func:`fit_levels`, at most ``refine_nfev``
-    evaluations), kept if better and within the limits.
+    ``max_levels``.  ``levels`` fixes the count instead.  After the search, small counts whose
+    fixed-knot RMS is within ``_REFINE_WORTH`` of the target (and the chosen count, up to a size,
+    where it missed) are refined with their knot times free (:func:`fit_levels`, at most
+    ``refine_nfev`` evaluations), kept if better and within the limits; the fewest refined count
+    that meets the target wins.
     """
     t = problem.signal.t
     dur = float(problem.signal.duration)
@@ -367,7 +370,7 @@ def fit_auto(problem: Problem, w_ref: np.ndarray, target_rms: float, qp, theta_f
     def at(m):
         if m not in fits:
             fits[m] = min((qp_fit(m, w) for w in guides), key=lambda f: f[1])
-            if refine_nfev > 0 and 3 * m + 2 <= _REFINE_SEARCH_PARAMS:   # small counts: knot times free
+            if levels is not None and refine_nfev > 0 and 3 * m + 2 <= _REFINE_SEARCH_PARAMS:
                 fits[m] = refine(*fits[m], refine_nfev)
         return fits[m][1]
 
@@ -376,6 +379,15 @@ def fit_auto(problem: Problem, w_ref: np.ndarray, target_rms: float, qp, theta_f
         hit, met, reason = levels, at(levels) <= target_rms, "the level count is fixed by the problem"
     else:
         hit, met, reason = _search(at, target_rms, max_levels)
+        # small counts with their knot times free may meet the target with fewer levels; the
+        # refinement costs the most of the search, so it runs after it, fewest first, and only
+        # where the fixed-knot fit is within _REFINE_WORTH of the target (it rarely gains more)
+        for m in sorted(k for k in fits if 3 * k + 2 <= _REFINE_SEARCH_PARAMS and (k < hit or not met)):
+            if refine_nfev > 0 and fits[m][1] <= _REFINE_WORTH * target_rms:
+                fits[m] = refine(*fits[m], refine_nfev)
+                if fits[m][1] <= target_rms:
+                    hit, met, reason = m, True, "target met"
+                    break
     if not met:
         hit = min(fits, key=lambda m: fits[m][1])
     prof, rms = fits[hit]
