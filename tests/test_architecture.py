@@ -16,11 +16,12 @@ PACKAGES = {"tiltmpc": ROOT / "tiltmpc", "tiltmpc_drivers": ROOT / "drivers"}
 # the stages, highest first: a module may import its own stage or a lower one
 LAYERS = ["tiltmpc.cli", "tiltmpc_drivers", "tiltmpc.batch", "tiltmpc", "tiltmpc.solution", "tiltmpc.io",
           "tiltmpc.platform", "tiltmpc.methods", "tiltmpc.metrics", "tiltmpc.problem", "tiltmpc.signals",
-          "tiltmpc.model", "tiltmpc.units tiltmpc.errors tiltmpc.version"]
+          "tiltmpc.model", "tiltmpc.units tiltmpc.errors tiltmpc.version tiltmpc.blas_threads"]
 OWNERS = {"casadi": "tiltmpc.methods.casadi_nlp", "osqp": "tiltmpc.methods.osqp_mpc",
           "pinocchio": "tiltmpc.platform.kinematics", "ruckig": "tiltmpc.platform.jerk",
           "serial": "tiltmpc_drivers.transport", "matplotlib": "tiltmpc.io.plots",
-          "distributed": "tiltmpc.batch.pool", "dask": "tiltmpc.batch.pool"}
+          "distributed": "tiltmpc.batch.pool", "dask": "tiltmpc.batch.pool",
+          "threadpoolctl": "tiltmpc.blas_threads"}
 HEAVY = ("casadi", "osqp", "pinocchio")
 
 
