@@ -18,8 +18,8 @@ costs several times more.
 
 Method: Mehrotra predictor-corrector on the perturbed KKT conditions, one factorisation per
 iteration for both solves; a Gauss-Newton Hessian that keeps the -2 e g sin(theta) curvature only
-where it is positive (so each Newton model is convex); one step length for primal and dual
-variables with the fraction-to-boundary rule.  It stops when the equality residual, the
+where it is positive (so each Newton model is convex); the fraction-to-boundary rule sets one
+step length for the primal variables (x, multipliers, slacks) and one for the bound duals.  It stops when the equality residual, the
 Lagrangian's gradient (relative to the objective's) and the mean complementarity are all below
 their tolerances, and says ``converged = False`` otherwise (the caller then uses Ipopt).
 """
@@ -36,6 +36,7 @@ from tiltmpc.problem import Problem
 
 KL = KU = 6                 # half-bandwidths of the time-ordered KKT matrix
 _MARGIN = 1 - 1e-6          # caps shrunk as the Ipopt transcription shrinks them
+_MU0 = 1e-2                 # first barrier parameter, relative to the largest gradient entry
 _TAU_MIN = 0.99             # fraction to the boundary: early iterations ...
 _TAU_MAX = 0.9999           # ... and late ones (never onto the boundary)
 
@@ -279,8 +280,10 @@ class _Iterate:
     def mu(self) -> float:
         return float((_dot(self.sl, self.zl) + _dot(self.su, self.zu)) / (2 * self.sl.size))
 
-    def moved(self, a: float, d: "_Iterate") -> "_Iterate":
-        return _Iterate(*(v + a * dv for v, dv in zip(self.fields(), d.fields())))
+    def moved(self, a: float, d: "_Iterate", a_dual: float | None = None) -> "_Iterate":
+        """The iterate moved by ``a`` (the bound duals by ``a_dual``, default ``a``)."""
+        ad = a if a_dual is None else a_dual
+        return _Iterate(*(v + b * dv for v, dv, b in zip(self.fields(), d.fields(), (a, a, a, a, ad, ad))))
 
     def fields(self):
         return self.x, self.lam, self.sl, self.su, self.zl, self.zu
@@ -290,7 +293,7 @@ def _first_iterate(spec: FreeFormSpec, L: _Layout, q: _Ineq, theta0) -> _Iterate
     x = _start(spec, L, theta0)
     c = _gx(q, L, x)
     sl, su = c - q.lo, q.hi - c
-    mu0 = 1e-2 * max(1.0, float(np.max(np.abs(_objective(spec, L, x)[1]))))
+    mu0 = _MU0 * max(1.0, float(np.max(np.abs(_objective(spec, L, x)[1]))))
     return _Iterate(x, np.zeros(3 * L.N), sl, su, mu0 / sl, mu0 / su)
 
 
@@ -346,7 +349,11 @@ def solve_ipm(spec: FreeFormSpec, theta0: np.ndarray | None = None, max_iter: in
         # rate at its cap at the samples and between them) the multipliers are not unique, and a
         # barrier driven to 1e-20 jams the steps there instead of converging grad L
         d = _mehrotra(L, q, fac, it, rd, rp, 0.1 * tol * scale)
-        it = it.moved(_step_length(it, d, min(max(_TAU_MIN, 1 - mu / scale), _TAU_MAX)), d)
+        # primal (x, lambda, slacks) and bound-dual step lengths apart, as Ipopt does: one
+        # blocking dual would otherwise stall the primal step (steps of 0.005 were seen)
+        tau = min(max(_TAU_MIN, 1 - mu / scale), _TAU_MAX)
+        it = it.moved(min(_max_step(it.sl, d.sl, tau), _max_step(it.su, d.su, tau)), d,
+                      min(_max_step(it.zl, d.zl, tau), _max_step(it.zu, d.zu, tau)))
     return _result(L, it, F, False, max_iter,
                    f"not converged in {max_iter} iterations (|Ex| {np.max(np.abs(rp)):.1e}, "
                    f"|grad L| {np.max(np.abs(rd)) / scale:.1e}, mu {mu / scale:.1e} relative)")
