@@ -20,8 +20,10 @@ import numpy as np
 from tiltmpc.errors import ProblemError
 from tiltmpc.methods.mpc_qp import MpcConfig, config_from_problem
 from tiltmpc.methods.osqp_mpc import FALLBACK, QpSolution, QpWorkspace, brake_ahead
-from tiltmpc.methods.pose_mpc_qp import CUE_ENTRY, SPEED_ROW_SCALE, STROKE_ROW_SCALE, TILTS, build_pose_qp
-from tiltmpc.model.pose import CUE_STATE, pose_legs_and_jacobian, rigid_body_cue, rigid_body_cue_gradient
+from tiltmpc.methods.pose_mpc_qp import ACCEL_ROW_SCALE, CUE_ENTRY, SPEED_ROW_SCALE, STROKE_ROW_SCALE, TILTS, \
+    build_pose_qp
+from tiltmpc.model.pose import CUE_STATE, leg_acceleration_terms, pose_legs_and_jacobian, rigid_body_cue, \
+    rigid_body_cue_gradient
 from typing import TYPE_CHECKING
 
 if TYPE_CHECKING:   # annotations only (no import at run time, no cycle)
@@ -59,11 +61,12 @@ class PoseMpcController:
     """The pose MPC's OSQP workspace and its last plan (build one per run)."""
 
     def __init__(self, config: MpcConfig, coords: tuple[str, ...], limits: Limits, geometry: PlatformGeometry,
-                 head_height: float, two_channel: bool, weights=(1.0, 1.0)):
+                 head_height: float, two_channel: bool, weights=(1.0, 1.0), leg_accel_jerk_caps: bool = True):
         t0 = time.perf_counter()
         self.config, self.coords, self.geometry, self.head_height = config, tuple(coords), geometry, float(head_height)
         self.weights = tuple(float(w) for w in weights)
-        self.qp = qp = build_pose_qp(config, self.coords, limits, geometry, two_channel, self.weights)
+        self.qp = qp = build_pose_qp(config, self.coords, limits, geometry, two_channel, self.weights,
+                                     leg_accel_jerk_caps)
         self.N, self.dt, self.nc, self.Ad, self.Bd = qp.N, qp.dt, len(self.coords), qp.Ad, qp.Bd
         self.channels = 2 if two_channel else 1
         self.max_jerk = qp.caps.jerk
@@ -180,28 +183,49 @@ class PoseMpcController:
         ns = 3 * self.nc
         qp.l[:ns] = qp.u[:ns] = x0.ravel()
         if qp.row_stroke is not None:
-            ax += self._leg_values(bar)
+            ax += self._leg_values(bar, x0)
         axv = np.concatenate([a.ravel() for a in ax])
         axv = np.where(axv == 0.0, 1e-12, axv)[qp.ax_order]
         self._ws.update(q=qp.q, l=qp.l, u=qp.u, Ax=axv, Ax_idx=qp.ax_idx)
 
-    def _leg_values(self, bar: np.ndarray) -> list:
-        """Stroke bounds (into l/u) and the Jacobian entries of the stroke and leg-speed rows."""
+    def _leg_values(self, bar: np.ndarray, x0: np.ndarray) -> list:
+        """Stroke and leg-rate bounds (into l/u) and the Jacobian entries of the stroke, leg-speed
+        and leg acceleration / jerk rows (about ``bar`` (N, nc, 3); the measured ``x0`` at k = 0)."""
         qp, N = self.qp, self.N
-        p = np.zeros((N, 4))
+        S = np.concatenate([x0[None], bar])                        # (N + 1, nc, 3): k = 0..N
+        pva = np.zeros((3, N + 1, 4))
         for jc, i in qp.pos_cols:
-            p[:, jc] = bar[:, i, 0]
-        L, J = pose_legs_and_jacobian(self.geometry, *p.T)
+            pva[:, :, jc] = S[:, i, :].T
+        L, J = pose_legs_and_jacobian(self.geometry, *pva[0].T)
         jcols = [jc for jc, _ in qp.pos_cols]
         ci = np.array([i for _, i in qp.pos_cols])
-        Jc = J[:, :, jcols]                                        # (N, 6, npos)
-        base = np.einsum("nij,nj->ni", Jc, p[:, jcols]) - L
+        J0 = J[:, :, jcols]                                        # (N + 1, 6, npos)
+        Jc, p = J0[1:], pva[0, 1:]
+        base = np.einsum("nij,nj->ni", Jc, p[:, jcols]) - L[1:]
         rs = qp.row_stroke
         ks, kv = STROKE_ROW_SCALE, SPEED_ROW_SCALE
         qp.l[rs:rs + 6 * N] = ((qp.leg_lo + base) * ks).ravel()
         qp.u[rs:rs + 6 * N] = ((qp.leg_hi + base) * ks).ravel()
         d = [qp.dsc[3 * ci + j] for j in range(3)]
-        return [Jc * (d[0] * ks), Jc * (d[1] * kv), Jc[:-1] * (d[1] * kv), Jc[:-1] * (self.dt / 2 * kv) * d[2]]
+        out = [Jc * (d[0] * ks), Jc * (d[1] * kv), Jc[:-1] * (d[1] * kv), Jc[:-1] * (self.dt / 2 * kv) * d[2]]
+        if qp.row_leg_accel is not None:
+            out += self._leg_rate_values(J0, pva, d[2])
+        return out
+
+    def _leg_rate_values(self, J0: np.ndarray, pva: np.ndarray, d_acc: np.ndarray) -> list:
+        """Bounds of the leg acceleration and leg-jerk rows (into l/u) and their entries: L'' = J a + c
+        with J (N + 1, 6, npos) and the velocity product c at k = 0..N (``pva``: (value, rate,
+        acceleration) x (N + 1, 4) of the pose coordinates) frozen; the rows hold J a."""
+        qp, N, ka = self.qp, self.N, ACCEL_ROW_SCALE
+        c = np.stack(leg_acceleration_terms(self.geometry, pva[0].T, pva[1].T, np.zeros((4, N + 1))), axis=1)
+        ra, rj = qp.row_leg_accel, qp.row_leg_accel + 6 * N
+        qp.l[ra:rj] = ((-qp.leg_accel - c[1:]) * ka).ravel()
+        qp.u[ra:rj] = ((qp.leg_accel - c[1:]) * ka).ravel()
+        dc, step = c[1:] - c[:-1], qp.leg_jerk * self.dt
+        qp.l[rj:rj + 6 * N] = ((-step - dc) * ka).ravel()
+        qp.u[rj:rj + 6 * N] = ((step - dc) * ka).ravel()
+        Ja = J0 * (d_acc * ka)
+        return [Ja[1:], Ja[1:], -Ja[:-1]]
 
     def _admissible(self, x0: np.ndarray, u0: np.ndarray) -> np.ndarray:
         """The jerks (one per coordinate) clipped so each next state keeps the true caps (value,
@@ -251,11 +275,13 @@ class PoseMpcController:
 
 
 def build_pose_mpc(problem: Problem, config: MpcConfig | None = None) -> PoseMpcController:
-    """The pose MPC of ``problem``: its active coordinates, limits, platform, head height and the
-    channel weights (settings.lateral_weight / longitudinal_weight)."""
+    """The pose MPC of ``problem``: its active coordinates, limits, platform, head height, the
+    channel weights (settings.lateral_weight / longitudinal_weight) and the leg acceleration and
+    jerk caps (settings.leg_accel_jerk_caps, as the pose free form)."""
     from tiltmpc.methods.pose_fit import active_coordinates
 
     cfg = config if config is not None else config_from_problem(problem)
     st = problem.settings
     return PoseMpcController(cfg, active_coordinates(problem), problem.limits, problem.platform, problem.head_height,
-                             problem.two_channel, (st.lateral_weight, st.longitudinal_weight))
+                             problem.two_channel, (st.lateral_weight, st.longitudinal_weight),
+                             st.leg_accel_jerk_caps)

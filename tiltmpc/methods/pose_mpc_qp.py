@@ -26,12 +26,27 @@ QP over ``z = (x_0..x_N, u_0..u_{N-1}, y_lat_1..y_lat_N[, y_long_1..y_long_N])``
          and its speed: |J(p_bar_k) v_k| <= v_max and |J(p_bar_k) (v_k + a_k h / 2)| <= v_max
          (v_max = max_leg_speed (1 - LEG_SPEED_MARGIN)),
 
-p = (roll, pitch, surge, sway) the pose and J = dL/dp (:func:`tiltmpc.model.pose.pose_legs_and_jacobian`).
+and, with ``leg_accel_jerk_caps`` (the problem's ``[settings] leg_accel_jerk_caps``, default on:
+the pose free form's caps, the platform file's ``max_leg_accel_m_s2`` / ``max_leg_jerk_m_s3``
+with its margin :data:`tiltmpc.methods.pose_fit.LEG_RATE_MARGIN`), every leg's acceleration at
+the knots and its step over each period (the mean leg jerk times h, the free form's rows)::
+
+    |J(p_bar_k) a_k + c_k| <= 0.98 max_leg_accel                          (k = 1..N)
+    |J(p_bar_k+1) a_k+1 + c_k+1 - J(p_bar_k) a_k - c_k| <= 0.98 max_leg_jerk h   (k = 0..N-1)
+
+from ``L'' = J(p) p'' + c(p, p')`` (:func:`tiltmpc.model.pose.leg_acceleration_terms`), with the
+velocity product ``c = p'^T H(p) p'`` frozen on the predicted plan (p_bar_k, v_bar_k) and the
+measured state's own at k = 0 (exact there): only ``J a`` is in the variables.  Throughout,
+p = (roll, pitch, surge, sway) is the pose and J = dL/dp (:func:`tiltmpc.model.pose.pose_legs_and_jacobian`).
 With J frozen over a period the leg speed is quadratic in time, inside the hull of those two
 Bernstein points and the next knot's, so the speed cap holds between the instants too (and so
 on any sampling of them: a difference quotient is a mean of the speed).  The margin covers the
-change of J over a period.  When ``max_jerk`` / ``max_linear_jerk`` is None the jerk caps default
-to the acceleration caps reached in 0.1 s, as the tilt MPC's.
+change of J over a period.  The leg acceleration rows' 2 % covers what freezing J and c on the
+predicted plan leaves (the plan moves little between steps with a known preview) and the motion
+between the knots (with J frozen the leg acceleration is linear over a period, so its knots bound
+it); the first knot, the one the applied jerk reaches, is linearised about the last plan's and
+stays within the shrunk cap to a few 1e-4 of it.  When ``max_jerk`` / ``max_linear_jerk`` is None
+the jerk caps default to the acceleration caps reached in 0.1 s, as the tilt MPC's.
 """
 from __future__ import annotations
 
@@ -56,6 +71,8 @@ LEG_SPEED_MARGIN = 0.02     # leg-speed cap shrunk by this fraction (J changes o
 # and 1 mm/s (speed), so that its tolerance is far inside the stroke margin and the speed margin
 STROKE_ROW_SCALE = 1e2      # [1/m]
 SPEED_ROW_SCALE = 1e1       # [s/m]
+# and the leg acceleration and its step per period in 0.1 mm/s^2 (0.03 % of a 0.4 m/s^2 cap)
+ACCEL_ROW_SCALE = 1e1       # [s^2/m]
 #: the state entry (coordinate, 0 value / 1 rate / 2 acceleration) of each CUE_STATE name
 CUE_ENTRY = {"roll": ("roll", 0), "roll_rate": ("roll", 1), "roll_accel": ("roll", 2), "pitch": ("pitch", 0),
              "pitch_rate": ("pitch", 1), "pitch_accel": ("pitch", 2), "surge_accel": ("surge", 2),
@@ -97,7 +114,9 @@ class PoseQp:
     (``nc k + i``), lateral cue outputs from ``iy``, longitudinal ones from ``iy + N`` (two
     channels).  ``var_pos`` (positions in ``A.data`` of the linearisation entries, in the order
     the step writes them: cue gradients, stroke, leg speed at knots, at the middle points) and
-    ``ax_order`` / ``ax_idx`` (sorted for OSQP).  ``blocks``: (first row, rows per step, steps)."""
+    ``ax_order`` / ``ax_idx`` (sorted for OSQP), then with leg rates (``row_leg_accel`` not None)
+    the leg acceleration rows (6 per k = 1..N) and the leg-jerk rows (6 per period k = 0..N-1:
+    entries on a_k+1, then on a_k).  ``blocks``: (first row, rows per step, steps)."""
 
     coords: tuple[str, ...]
     N: int
@@ -129,6 +148,9 @@ class PoseQp:
     leg_lo: float
     leg_hi: float            # [m] stroke bounds with the margin (the rows are these times STROKE_ROW_SCALE)
     leg_speed: float         # [m/s] the shrunk cap of the speed rows
+    row_leg_accel: int | None = None   # first leg acceleration row (None: no leg acceleration / jerk caps)
+    leg_accel: float = np.inf          # [m/s^2] the shrunk cap of the leg acceleration rows
+    leg_jerk: float = np.inf           # [m/s^3] the shrunk cap of the leg jerk (the step rows hold it times h)
 
     def state_index(self, k, i, j):
         return 3 * len(self.coords) * np.asarray(k) + 3 * np.asarray(i) + np.asarray(j)
@@ -215,6 +237,23 @@ def _leg_rows(tr: _Triplets, row: int, N: int, coords, h: float) -> tuple[int, l
     return row + 6 * (N - 1), pos, ids, blocks
 
 
+def _leg_rate_rows(tr: _Triplets, row: int, N: int, coords) -> tuple[int, list, list]:
+    """Leg acceleration rows (6 per k = 1..N, on the accelerations) and their steps over each period
+    (6 per k = 0..N-1, on a_k+1 and a_k); returns (next row, entry ids, blocks)."""
+    ns = 3 * len(coords)
+    ci = np.array([coords.index(c) for c in POSITIONS if c in coords])
+    K1, K0, six = np.arange(1, N + 1), np.arange(N), np.arange(6)
+    r = row + 6 * (K1[:, None, None] - 1) + six[None, :, None]
+    ids = [tr.add(r, ns * K1[:, None, None] + 3 * ci[None, None, :] + 2, 1e-12)]
+    blocks = [(row, 6, N)]
+    row += 6 * N
+    r = row + 6 * K0[:, None, None] + six[None, :, None]
+    for k in (K0 + 1, K0):
+        ids.append(tr.add(r, ns * k[:, None, None] + 3 * ci[None, None, :] + 2, 1e-12))
+    blocks.append((row, 6, N))
+    return row + 6 * N, ids, blocks
+
+
 def _variable_scale(nz: int, N: int, caps: PoseCaps, iu: int, h: float, reach: float) -> np.ndarray:
     """Normalised units as the tilt MPC's: values by their cap (a translation's by its reach),
     accelerations by their cap, rates and jerks by what one period at that cap does."""
@@ -247,8 +286,11 @@ def _cost(config: MpcConfig, nz: int, N: int, coords, iu: int, iy: int, h: float
 
 
 def build_pose_qp(config: MpcConfig, coords: tuple[str, ...], limits: Limits, geometry: PlatformGeometry,
-                  two_channel: bool, weights=(1.0, 1.0)) -> PoseQp:
-    """The QP of the module doc for the active ``coords`` (``weights``: lateral, longitudinal)."""
+                  two_channel: bool, weights=(1.0, 1.0), leg_accel_jerk_caps: bool = True) -> PoseQp:
+    """The QP of the module doc for the active ``coords`` (``weights``: lateral, longitudinal; the leg
+    acceleration and jerk rows with ``leg_accel_jerk_caps``, which need the stroke rows' Jacobians)."""
+    from tiltmpc.methods.pose_fit import LEG_RATE_MARGIN
+
     N, h, nc = config.steps, config.dt, len(coords)
     caps = pose_caps(coords, limits, geometry)
     Ad, Bd = discrete_model(h)
@@ -263,7 +305,7 @@ def build_pose_qp(config: MpcConfig, coords: tuple[str, ...], limits: Limits, ge
     cue_cols, ids = _cue_rows(tr, row_out, N, coords, iy, channels)
     row = row_out + len(channels) * N
     blocks = [(3 * nc, 3 * nc, N)] + [(row_out + c * N, 1, N) for c in range(len(channels))]
-    l_parts, u_parts, row_stroke, pos_cols = [np.zeros(row)], [np.zeros(row)], None, []
+    l_parts, u_parts, row_stroke, pos_cols, row_leg_accel = [np.zeros(row)], [np.zeros(row)], None, [], None
     leg_lo, leg_hi = geometry.leg_min + config.stroke_margin, geometry.leg_max - config.stroke_margin
     v_cap = geometry.max_leg_speed * (1.0 - LEG_SPEED_MARGIN)
     if config.constrained:
@@ -279,6 +321,12 @@ def build_pose_qp(config: MpcConfig, coords: tuple[str, ...], limits: Limits, ge
             sp_n = 6 * N + 6 * (N - 1)
             v_row = v_cap * SPEED_ROW_SCALE
             l_parts.append(np.full(sp_n, -v_row)), u_parts.append(np.full(sp_n, v_row))
+            if leg_accel_jerk_caps:
+                row_leg_accel = row
+                row, acc_ids, b = _leg_rate_rows(tr, row, N, coords)
+                ids += acc_ids
+                blocks += b
+                l_parts.append(np.zeros(12 * N)), u_parts.append(np.zeros(12 * N))   # written every step
     reach = geometry.stroke / 2
     dsc = _variable_scale(nz, N, caps, iu, h, reach)
     A, pos = _scaled(tr, row, nz, dsc)
@@ -289,4 +337,5 @@ def build_pose_qp(config: MpcConfig, coords: tuple[str, ...], limits: Limits, ge
                   pos_cols=pos_cols, blocks=blocks, A=A,
                   P=_cost(config, nz, N, coords, iu, iy, h, weights[:len(channels)], dsc), q=np.zeros(nz),
                   l=np.concatenate(l_parts), u=np.concatenate(u_parts), dsc=dsc, ax_order=ax_order,
-                  ax_idx=var_pos[ax_order], leg_lo=leg_lo, leg_hi=leg_hi, leg_speed=v_cap)
+                  ax_idx=var_pos[ax_order], leg_lo=leg_lo, leg_hi=leg_hi, leg_speed=v_cap, row_leg_accel=row_leg_accel,
+                  leg_accel=geometry.max_leg_accel * LEG_RATE_MARGIN, leg_jerk=geometry.max_leg_jerk * LEG_RATE_MARGIN)
