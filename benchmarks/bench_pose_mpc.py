@@ -11,7 +11,13 @@ and the causal pose MPC against the best classical tilt channel.
    target MPC <= 1.3x the free form.
 3. Gain: tilt alone vs tilt+translation with the MPC on each pair.  Targets: double lane change
    >= 1.4x, roundabout pass >= 5x, braking into a curve >= 2.5x lower total RMS.
-4. Causal (``mpc_preview = "none"``, trend predictor): the pose MPC with translation against the
+4. Leg acceleration and jerk caps (``[settings] leg_accel_jerk_caps``, default on): every
+   ``*_translation`` problem of ``problems/two_axis`` by the pose MPC with the caps on and off in the
+   same run, through ``tiltmpc.solve`` (execution stage: Ruckig in leg space under the platform's leg
+   caps, 20 Hz setpoints, actuator plant); fitted and executed RMS (lateral ``executed_rms_error_g``
+   and longitudinal ``executed_rms_error_g_long``) and the exact leg accelerations of the fitted pose
+   at its samples.  The step-time ratio caps on / off is in section 1 (interleaved runs).
+5. Causal (``mpc_preview = "none"``, trend predictor): the pose MPC with translation against the
    classical tilt channel at its best natural frequency (``--method classic``, swept with
    hindsight) on bundled lateral manoeuvres made rigid-body with ``motion = "tilt+translation"``
    (the classical channel cannot use the translation: it renders the tilt version); beside them the
@@ -34,6 +40,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from common import write_section  # noqa: E402
 
+import tiltmpc  # noqa: E402
 from tiltmpc.errors import DataMissingError  # noqa: E402
 from tiltmpc.methods.dispatch import fit  # noqa: E402
 from tiltmpc.methods.mpc import fit_pose_mpc, preview_window, step_stats  # noqa: E402
@@ -89,20 +96,21 @@ def timing_section() -> list[str]:
     sig = pr.signal
     tilt_pr = replace(pr, signal=replace(sig, a_long=None), settings=replace(pr.settings, motion="tilt"))
     cfg = config_from_problem(pr, rate_hz=20.0, horizon_s=2.0)
-    pose_ctrl, tilt_ctrl = build_pose_mpc(pr, cfg), build_mpc(tilt_pr, cfg)
+    off_pr = replace(pr, settings=replace(pr.settings, leg_accel_jerk_caps=False))
+    pose_ctrl, tilt_ctrl, off_ctrl = build_pose_mpc(pr, cfg), build_mpc(tilt_pr, cfg), build_pose_mpc(off_pr, cfg)
     load0 = os.getloadavg()
-    acc = {"pose": ([], [], []), "tilt": ([], [], [])}
+    acc = {"pose": ([], [], []), "tilt": ([], [], []), "off": ([], [], [])}
     fallbacks = 0
-    for _ in range(3):                                # interleaved: both see the same load
-        for key, ctrl, p in (("pose", pose_ctrl, pr), ("tilt", tilt_ctrl, tilt_pr)):
-            w, c, it, fb = _timed_run(ctrl, p, cfg, key == "pose")
+    for _ in range(3):                                # interleaved: all see the same load
+        for key, ctrl, p in (("pose", pose_ctrl, pr), ("tilt", tilt_ctrl, tilt_pr), ("off", off_ctrl, off_pr)):
+            w, c, it, fb = _timed_run(ctrl, p, cfg, key != "tilt")
             for lst, v in zip(acc[key], (w, c, it)):
                 lst += v
             fallbacks += fb if key == "pose" else 0
     load1 = os.getloadavg()
     st = {k: (step_stats(w), step_stats(c), float(np.median(it))) for k, (w, c, it) in acc.items()}
-    (pw, pc, pit), (tw, tc, tit) = st["pose"], st["tilt"]
-    qp = pose_ctrl.qp
+    (pw, pc, pit), (tw, tc, tit), (ow, oc, oit) = st["pose"], st["tilt"], st["off"]
+    qp, qo = pose_ctrl.qp, off_ctrl.qp
 
     def row(name, w, c, it, tgt):
         return f"| {name} | {len(acc['pose'][0])} | {w[0]:.2f} | {w[1]:.2f} | {c[0]:.2f} | {c[1]:.2f} | {it:.0f} | {tgt} |"
@@ -110,7 +118,8 @@ def timing_section() -> list[str]:
     verdict = lambda x: f"median < 3 ms: {'met' if x[0] < 3 else 'missed'}; p99 < 8 ms: {'met' if x[1] < 8 else 'missed'}"
     return [f"Problem `iso7975_braking_in_turn_translation` ({sig.duration:.1f} s), controller 20 Hz, horizon 2 s "
             f"({cfg.steps} steps), coordinates {', '.join(pose_ctrl.coords)}; pose QP {qp.nz} variables, "
-            f"{qp.m} rows, {qp.A.nnz} nonzeros (tilt QP {tilt_ctrl.qp.nz}, {tilt_ctrl.qp.m}, {tilt_ctrl.qp.A.nnz}). "
+            f"{qp.m} rows, {qp.A.nnz} nonzeros with the leg acceleration and jerk rows (without them {qo.m} rows, "
+            f"{qo.A.nnz} nonzeros; tilt QP {tilt_ctrl.qp.nz}, {tilt_ctrl.qp.m}, {tilt_ctrl.qp.A.nnz}). "
             f"Three closed-loop runs each, interleaved; load average before {load0[0]:.2f}, after {load1[0]:.2f} "
             f"(1 min), {os.cpu_count()} cores. Wall = the step's wall time (update + OSQP + clipping); CPU = the "
             "thread's CPU time of the same step (what preemption on a loaded machine does not inflate).", "",
@@ -118,8 +127,11 @@ def timing_section() -> list[str]:
             "(median) | target |", "|---|---|---|---|---|---|---|---|",
             row("pose MPC (4 coordinates)", pw, pc, pit, f"wall: {verdict(pw)}; CPU: {verdict(pc)}"),
             row("tilt MPC (roll, same lateral channel)", tw, tc, tit, "-"),
+            row("pose MPC, leg_accel_jerk_caps = false", ow, oc, oit, "-"),
             f"| ratio pose / tilt | | {pw[0] / tw[0]:.2f}x | {pw[1] / tw[1]:.2f}x | {pc[0] / tc[0]:.2f}x | "
-            f"{pc[1] / tc[1]:.2f}x | | |", "",
+            f"{pc[1] / tc[1]:.2f}x | | |",
+            f"| ratio leg caps on / off | | {pw[0] / ow[0]:.2f}x | {pw[1] / ow[1]:.2f}x | {pc[0] / oc[0]:.2f}x | "
+            f"{pc[1] / oc[1]:.2f}x | | |", "",
             f"Pose MPC fallback steps: {fallbacks}."]
 
 
@@ -170,6 +182,43 @@ def library_sections(quick: bool) -> tuple[list[str], list[str]]:
     return rows, gains
 
 
+def _leg_accel_max(pr, traj) -> float:
+    """Largest exact |L_i''| [m/s^2] of a pose trajectory at its samples (tiltmpc.model.pose)."""
+    from tiltmpc.model.pose import COORDINATES, leg_acceleration_terms
+
+    A = leg_acceleration_terms(pr.platform, *[[traj.coordinate(c)[k] for c in COORDINATES] for k in range(3)])
+    return float(np.abs(np.stack(A)).max())
+
+
+def leg_caps_section() -> list[str]:
+    rows = ["| problem | leg caps | fitted lat / long [mg] | executed lat / long [mg] | executed total [mg] "
+            "| gap executed - fitted total [mg] | max fitted L'' [m/s^2] | setpoint max accel / jerk | status |",
+            "|---|---|---|---|---|---|---|---|---|"]
+    tot = {}
+    for f in sorted(LIB.glob("*_translation.toml")):
+        pr0 = _load(f)
+        if pr0 is None:
+            rows.append(f"| {f.stem} | data missing | | | | | | | |")
+            continue
+        for caps in (True, False):
+            pr = replace(pr0, settings=replace(pr0.settings, leg_accel_jerk_caps=caps))
+            s = tiltmpc.solve(pr, "mpc")
+            m, ex = s.metrics, s.execution
+            e_lat, e_long = ex.metrics.rms_error_g, ex.metrics_long[0]
+            e_tot = float(np.hypot(e_lat, e_long))
+            tot[(f.stem, caps)] = e_tot
+            rows.append(f"| {f.stem} | {'on' if caps else 'off'} | {_mg(m.rms_error_g)} / {_mg(m.rms_error_g_long)} | "
+                        f"{_mg(e_lat)} / {_mg(e_long)} | {_mg(e_tot)} | {_mg(e_tot - m.rms_error_g_total)} | "
+                        f"{_leg_accel_max(pr, s.trajectory):.3f} | {ex.rates[1]:.3f} / {ex.rates[2]:.2f} | {s.status} |")
+    names = sorted({n for n, _ in tot})
+    ratios = [tot[(n, False)] / tot[(n, True)] for n in names if tot[(n, True)] > 0]
+    geo = load_problem(LIB / "double_lane_change_translation.toml").platform
+    rows += ["", f"Platform caps: leg acceleration {geo.max_leg_accel:g} m/s^2, leg jerk {geo.max_leg_jerk:g} m/s^3 "
+             f"(the MPC holds 98 %: {0.98 * geo.max_leg_accel:.3f} m/s^2). Executed total RMS caps off / on: "
+             + ", ".join(f"{n.removesuffix('_translation')} {r:.2f}x" for n, r in zip(names, ratios)) + "."]
+    return rows
+
+
 def causal_section() -> list[str]:
     rows = ["| problem | classic tilt, best wn [mg] | causal tilt MPC [mg] (ratio) | causal pose MPC, tilt only "
             "[mg] (ratio) | causal pose MPC with translation [mg] (ratio) | status (pose tilt / with translation) |",
@@ -206,6 +255,8 @@ def main(argv=None) -> int:
            "Total RMS sqrt(lat^2 + long^2) of the fitted trajectory (no execution stage). One-channel tilt "
            "problems are the tilt MPC's (the same rigid-body cue, roll alone); all others the pose MPC.", ""] + lib
     md += ["", "### tilt vs tilt+translation, MPC with full preview", ""] + gains
+    md += ["", "### leg acceleration and jerk caps on vs off, executed (`tiltmpc.solve`, pose MPC, full preview)", ""] \
+        + leg_caps_section()
     if not args.quick:
         md += ["", "### causal MPC (`mpc_preview = \"none\"`) with translation vs the classical tilt channel", "",
                "Bundled lateral manoeuvres (`problems/maneuvers`) with `cue_model = \"rigid-body\"`; ratio = RMS / the "
