@@ -304,7 +304,7 @@ class LivePoseMpc(LiveMpc):
 
     def __init__(self, controller, feed, feed_long, geometry: PlatformGeometry, n: int, t0: float = 0.0,
                  config: LiveMpcConfig = LiveMpcConfig()):
-        super().__init__(controller, feed, geometry, "roll", n, t0, config)
+        super().__init__(controller, feed, geometry, controller.axis, n, t0, config)
         self.feed_long = feed_long
         self.coords = controller.coords
         self.x = np.zeros((controller.nc, 3))
@@ -320,6 +320,9 @@ class LivePoseMpc(LiveMpc):
 
     @property
     def theta(self) -> float:
+        """The one-axis view's tilt [rad]: the roll, or -pitch on a pitch problem (PoseTrajectory.theta)."""
+        if self.axis == "pitch":
+            return -float(self.x[self.coords.index("pitch"), 0])
         return float(self.x[self.coords.index("roll"), 0])
 
     def _legs(self, x) -> np.ndarray:
@@ -353,7 +356,7 @@ class LivePoseMpc(LiveMpc):
         """The commanded pose on ``t_grid`` (:func:`tiltmpc.methods.mpc.pose_from_jerks`; a hold
         restarts from rest, after the last tick the state coasts with zero jerk)."""
         return pose_from_jerks(t_grid, self.T, np.array(self.starts + [self.x]), np.array(self.jerks + [self._no_jerk]),
-                               self.coords, self.ctrl.head_height, self.t0)
+                               self.coords, self.ctrl.head_height, self.t0, self.axis)
 
 
 def build_live(problem: Problem, preview=None, config: LiveMpcConfig = LiveMpcConfig(), mpc_config: MpcConfig | None = None,

@@ -285,8 +285,27 @@ def test_live_two_axis_pose_mpc_run_on_the_virtual_platform(tmp_path):
     assert s["mpc_live"] and s["method"] == "mpc"
     assert s["rms_error_g_total_raw"] == pytest.approx(math.hypot(s["rms_error_g_raw"], s["rms_error_g_long_raw"]))
     # scored after the thesis' 1 Hz low-pass (its Table II.2 measure): the raw figure also holds
-    # the 15-25 Hz ripple of the 20 Hz velocity setpoints (measured here: 49 mg raw, 15 mg
-    # low-passed against an 82 mg signal), which the pose MPC's legs, without the free form's leg
-    # acceleration and jerk caps, excite most on the surge
+    # the 15-25 Hz ripple of the 20 Hz velocity setpoints (measured here on a loaded machine:
+    # 30 mg raw, 17 mg low-passed against an 82 mg signal with the leg acceleration and jerk caps;
+    # 39-51 mg raw, 14-15 mg low-passed without them)
     assert s["rms_error_g_long_lowpass"] < 0.5 * float(np.sqrt(np.mean(pr.signal.a_long ** 2)) / G)
     assert "RMS error long" in table(s)
+
+
+def test_one_channel_pitch_problem_with_surge_renders_the_longitudinal_channel():
+    # a pitch problem's one channel is the longitudinal one (f_x): braking 60 -> 25 km/h in 4 s
+    # (-0.25 g), own case; pitch alone (the tilt MPC on the same rigid-body cue) as the yardstick
+    from tiltmpc.signals.maneuvers import speed_event
+    sig = speed_event(speed_kmh=[[0.0, 60.0], [4.0, 25.0]], onset_s=0.5, lead_s=0.5, tail_s=2.0, rate_hz=40.0)
+    pr = Problem("stop", sig, axis="pitch", limits=Limits(max_rate=math.radians(6.0), max_tilt=math.radians(18.0)),
+                 settings=Settings(cue_model="rigid-body", motion="tilt+translation"), method="mpc")
+    res = fit(pr, "mpc")
+    pose = res.trajectory
+    assert isinstance(pose, PoseTrajectory) and pose.axis == "pitch"
+    assert pose.pitch.max() > math.radians(3.0) and np.abs(pose.surge).max() > 1e-3   # braking: nose down, surge
+    fx = rigid_body_cue(pose.roll, pose.roll_rate, pose.roll_accel, pose.pitch, pose.pitch_rate, pose.pitch_accel,
+                        pose.surge_accel, pose.sway_accel, H)[0]
+    assert res.metrics.rms_error_g == pytest.approx(float(np.sqrt(np.mean((fx - sig.a) ** 2)) / G), rel=1e-9)
+    tilt = fit(replace(pr, settings=replace(pr.settings, motion="tilt")), "mpc")
+    assert res.metrics.rms_error_g < 0.9 * tilt.metrics.rms_error_g
+    assert res.metrics.rms_error_g < 0.3 * float(np.sqrt(np.mean(sig.a ** 2)) / G)

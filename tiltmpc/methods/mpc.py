@@ -212,10 +212,11 @@ def coordinate_at(tq: ArrayLike, period: float, starts, jerks: ArrayLike, t0: fl
 
 
 def pose_from_jerks(t_grid: ArrayLike, period: float, starts, jerks, coords, head_height: float,
-                    t0: float = 0.0) -> PoseTrajectory:
+                    t0: float = 0.0, axis: str = "roll") -> PoseTrajectory:
     """The :class:`PoseTrajectory` on ``t_grid`` of per-coordinate piecewise-constant jerk:
     ``starts`` (K, nc, 3) the state at each interval's start, ``jerks`` (K, nc); inactive
-    coordinates zero; the states are the exact sample values (:func:`coordinate_at`)."""
+    coordinates zero; the states are the exact sample values (:func:`coordinate_at`); ``axis`` the
+    channel its one-axis view reads (:class:`PoseTrajectory`)."""
     t_grid = np.asarray(t_grid, float)
     X, U = np.asarray(starts, float), np.asarray(jerks, float)
     z = np.zeros_like(t_grid)
@@ -230,7 +231,7 @@ def pose_from_jerks(t_grid: ArrayLike, period: float, starts, jerks, coords, hea
             q = v = a = z
             jerk.append(None)
         cols[c], cols[f"{c}_rate"], cols[f"{c}_accel"] = q, v, a
-    return PoseTrajectory(t=t_grid, head_height=head_height, jerk=tuple(jerk), **cols)
+    return PoseTrajectory(t=t_grid, head_height=head_height, jerk=tuple(jerk), axis=axis, **cols)
 
 
 def run_pose_mpc(problem: Problem, config: MpcConfig | None = None, controller=None) -> MpcRun:
@@ -255,5 +256,5 @@ def fit_pose_mpc(problem: Problem, config: MpcConfig | None = None):
 
     return _fit(problem, config, build_pose_mpc, run_pose_mpc,
                 lambda run, ctrl: pose_from_jerks(problem.signal.t, run.dt, run.states[:-1], run.jerks,
-                                                  ctrl.coords, problem.head_height),
+                                                  ctrl.coords, problem.head_height, axis=problem.axis),
                 lambda ctrl: float(ctrl.max_jerk[0]))

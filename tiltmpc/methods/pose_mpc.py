@@ -40,7 +40,7 @@ class PoseMpcCommand:
     next_state: np.ndarray       # (nc, 3) predicted (value, rate, acceleration) at t + dt
     plan_states: np.ndarray      # (N + 1, nc, 3)
     plan_jerk: np.ndarray        # (N, nc)
-    plan_cue: np.ndarray         # (N, channels) predicted linearised cue [m/s^2]: f_y[, f_x]
+    plan_cue: np.ndarray         # (N, channels) predicted linearised cue [m/s^2]: f_y[, f_x] (f_x alone: pitch)
     status: str
     iterations: int
     solve_time_s: float
@@ -61,14 +61,16 @@ class PoseMpcController:
     """The pose MPC's OSQP workspace and its last plan (build one per run)."""
 
     def __init__(self, config: MpcConfig, coords: tuple[str, ...], limits: Limits, geometry: PlatformGeometry,
-                 head_height: float, two_channel: bool, weights=(1.0, 1.0), leg_accel_jerk_caps: bool = True):
+                 head_height: float, two_channel: bool, weights=(1.0, 1.0), leg_accel_jerk_caps: bool = True,
+                 axis: str = "roll"):
         t0 = time.perf_counter()
         self.config, self.coords, self.geometry, self.head_height = config, tuple(coords), geometry, float(head_height)
         self.weights = tuple(float(w) for w in weights)
         self.qp = qp = build_pose_qp(config, self.coords, limits, geometry, two_channel, self.weights,
-                                     leg_accel_jerk_caps)
+                                     leg_accel_jerk_caps, axis)
         self.N, self.dt, self.nc, self.Ad, self.Bd = qp.N, qp.dt, len(self.coords), qp.Ad, qp.Bd
-        self.channels = 2 if two_channel else 1
+        self.channels = len(qp.channels)       # one channel: the lateral, or the longitudinal when axis = "pitch"
+        self.axis = axis
         self.max_jerk = qp.caps.jerk
         caps = qp.caps      # per coordinate: value, rate, acceleration, next middle rate (tilts only)
         mid = np.where([c in TILTS for c in self.coords], caps.rate, np.inf)
@@ -89,7 +91,8 @@ class PoseMpcController:
         """Solve one horizon from ``state`` (nc, 3): each coordinate's (value, rate, acceleration).
 
         ``preview`` / ``preview_long`` hold the lateral / longitudinal reference [m/s^2] at
-        t + dt .. t + N dt (shorter arrays are extended by holding their last value)."""
+        t + dt .. t + N dt (shorter arrays are extended by holding their last value); with one
+        channel ``preview`` is its reference (the longitudinal one on a pitch problem)."""
         t0 = time.perf_counter()
         x0, refs = self._checked(state, preview, preview_long)
         z, status, sol = self._solve(x0, refs, self._bar, self._z)
@@ -153,7 +156,8 @@ class PoseMpcController:
             raise ProblemError(f"pose MPC state must be {self.nc} x 3 finite numbers (value, rate, acceleration "
                                f"of {', '.join(self.coords)}); got {np.shape(state)}")
         refs = []
-        for name, p in (("lateral", preview), ("longitudinal", preview_long))[:self.channels]:
+        names = {"lat": "lateral", "long": "longitudinal"}
+        for name, p in zip((names[ch] for ch in self.qp.channels), (preview, preview_long)):
             ref = np.asarray(p if p is not None else [0.0], float).reshape(-1)
             if ref.size == 0 or not np.all(np.isfinite(ref)):
                 raise ProblemError(f"pose MPC {name} preview must hold at least one finite acceleration [m/s^2]")
@@ -172,14 +176,14 @@ class PoseMpcController:
         f = rigid_body_cue(*S.T, self.head_height)
         grads = rigid_body_cue_gradient(*S.T, self.head_height)
         ax = []
-        for c_i, ch in enumerate(("lat", "long")[:self.channels]):
+        for c_i, ch in enumerate(qp.channels):
             gi, st = qp.cue_cols[ch]
             g, fv = (grads[1], f[1]) if ch == "lat" else (grads[0], f[0])
             ax.append(-g[:, gi] * qp.dsc[st])
             rows = slice(qp.row_out + c_i * N, qp.row_out + (c_i + 1) * N)
             qp.l[rows] = qp.u[rows] = fv - np.sum(g[:, gi] * S[:, gi], axis=1)
             out = slice(qp.iy + c_i * N, qp.iy + (c_i + 1) * N)
-            qp.q[out] = -2 * self.dt * cfg.w_cue * self.weights[c_i] * refs[c_i] * qp.dsc[out]
+            qp.q[out] = -2 * self.dt * cfg.w_cue * self.weights[ch == "long"] * refs[c_i] * qp.dsc[out]
         ns = 3 * self.nc
         qp.l[:ns] = qp.u[:ns] = x0.ravel()
         if qp.row_stroke is not None:
@@ -256,9 +260,8 @@ class PoseMpcController:
         z[:qp.nx] = X.ravel()
         z[qp.iu:qp.iu + self.nc * N] = U.ravel()
         fx, fy, _ = rigid_body_cue(*cue_states(self.coords, X[1:]).T, self.head_height)
-        z[qp.iy:qp.iy + N] = fy
-        if self.channels == 2:
-            z[qp.iy + N:qp.iy + 2 * N] = fx
+        for c_i, ch in enumerate(qp.channels):
+            z[qp.iy + c_i * N:qp.iy + (c_i + 1) * N] = fy if ch == "lat" else fx
         return z
 
     def _shifted(self, z: np.ndarray, x0: np.ndarray) -> np.ndarray:
@@ -277,11 +280,12 @@ class PoseMpcController:
 def build_pose_mpc(problem: Problem, config: MpcConfig | None = None) -> PoseMpcController:
     """The pose MPC of ``problem``: its active coordinates, limits, platform, head height, the
     channel weights (settings.lateral_weight / longitudinal_weight) and the leg acceleration and
-    jerk caps (settings.leg_accel_jerk_caps, as the pose free form)."""
+    jerk caps (settings.leg_accel_jerk_caps, as the pose free form); a one-channel pitch problem's
+    channel is the longitudinal one."""
     from tiltmpc.methods.pose_fit import active_coordinates
 
     cfg = config if config is not None else config_from_problem(problem)
     st = problem.settings
     return PoseMpcController(cfg, active_coordinates(problem), problem.limits, problem.platform, problem.head_height,
                              problem.two_channel, (st.lateral_weight, st.longitudinal_weight),
-                             st.leg_accel_jerk_caps)
+                             st.leg_accel_jerk_caps, problem.axis)
