@@ -111,7 +111,8 @@ class PoseQp:
     """The QP of one horizon: scaled matrices and vectors, the layout and where a step writes.
 
     ``z``: states from 0 (step k, coordinate i, entry j at ``3 nc k + 3 i + j``), jerks from ``iu``
-    (``nc k + i``), the cue outputs of ``channels`` from ``iy`` (N each: lateral, then longitudinal).  ``var_pos`` (positions in ``A.data`` of the linearisation entries, in the order
+    (``nc k + i``), the cue outputs of ``channels`` from ``iy`` (N each: lateral, then
+    longitudinal).  ``var_pos`` (positions in ``A.data`` of the linearisation entries, in the order
     the step writes them: cue gradients, stroke, leg speed at knots, at the middle points) and
     ``ax_order`` / ``ax_idx`` (sorted for OSQP), then with leg rates (``row_leg_accel`` not None)
     the leg acceleration rows (6 per k = 1..N) and the leg-jerk rows (6 per period k = 0..N-1:
@@ -286,7 +287,8 @@ def _cost(config: MpcConfig, nz: int, N: int, coords, iu: int, iy: int, h: float
 
 
 def build_pose_qp(config: MpcConfig, coords: tuple[str, ...], limits: Limits, geometry: PlatformGeometry,
-                  two_channel: bool, weights=(1.0, 1.0), leg_accel_jerk_caps: bool = True, axis: str = "roll") -> PoseQp:
+                  two_channel: bool, weights=(1.0, 1.0), leg_accel_jerk_caps: bool = True,
+                  axis: str = "roll") -> PoseQp:
     """The QP of the module doc for the active ``coords`` (``weights``: lateral, longitudinal; the leg
     acceleration and jerk rows with ``leg_accel_jerk_caps``, which need the stroke rows' Jacobians).
     One channel: the lateral one, or the longitudinal one when ``axis`` is "pitch"."""
@@ -333,11 +335,11 @@ def build_pose_qp(config: MpcConfig, coords: tuple[str, ...], limits: Limits, ge
     A, pos = _scaled(tr, row, nz, dsc)
     var_pos = np.concatenate([pos[i].ravel() for i in ids])
     ax_order = np.argsort(var_pos)
-    return PoseQp(coords=coords, N=N, dt=h, two_channel=two_channel, channels=channels, caps=caps, Ad=Ad, Bd=Bd, Sx=Sx, Su=Su,
-                  nx=nx, iu=iu, iy=iy, nz=nz, m=row, row_out=row_out, row_stroke=row_stroke, cue_cols=cue_cols,
-                  pos_cols=pos_cols, blocks=blocks, A=A,
+    return PoseQp(coords=coords, N=N, dt=h, two_channel=two_channel, channels=channels, caps=caps, Ad=Ad, Bd=Bd,
+                  Sx=Sx, Su=Su, nx=nx, iu=iu, iy=iy, nz=nz, m=row, row_out=row_out, row_stroke=row_stroke,
+                  cue_cols=cue_cols, pos_cols=pos_cols, blocks=blocks, A=A,
                   P=_cost(config, nz, N, coords, iu, iy, h, [weights[ch == "long"] for ch in channels], dsc),
-                  q=np.zeros(nz),
-                  l=np.concatenate(l_parts), u=np.concatenate(u_parts), dsc=dsc, ax_order=ax_order,
-                  ax_idx=var_pos[ax_order], leg_lo=leg_lo, leg_hi=leg_hi, leg_speed=v_cap, row_leg_accel=row_leg_accel,
-                  leg_accel=geometry.max_leg_accel * LEG_RATE_MARGIN, leg_jerk=geometry.max_leg_jerk * LEG_RATE_MARGIN)
+                  q=np.zeros(nz), l=np.concatenate(l_parts), u=np.concatenate(u_parts), dsc=dsc, ax_order=ax_order,
+                  ax_idx=var_pos[ax_order], leg_lo=leg_lo, leg_hi=leg_hi, leg_speed=v_cap,
+                  row_leg_accel=row_leg_accel, leg_accel=geometry.max_leg_accel * LEG_RATE_MARGIN,
+                  leg_jerk=geometry.max_leg_jerk * LEG_RATE_MARGIN)
