@@ -205,10 +205,12 @@ def leg_caps_section() -> list[str]:
             s = tiltmpc.solve(pr, "mpc")
             m, ex = s.metrics, s.execution
             e_lat, e_long = ex.metrics.rms_error_g, ex.metrics_long[0]
-            e_tot = float(np.hypot(e_lat, e_long))
+            one = pr.axis == "pitch"          # the one channel is the longitudinal one: counted once
+            e_tot = e_long if one else float(np.hypot(e_lat, e_long))
             tot[(f.stem, caps)] = e_tot
-            rows.append(f"| {f.stem} | {'on' if caps else 'off'} | {_mg(m.rms_error_g)} / {_mg(m.rms_error_g_long)} | "
-                        f"{_mg(e_lat)} / {_mg(e_long)} | {_mg(e_tot)} | {_mg(e_tot - m.rms_error_g_total)} | "
+            lat = ("-", "-") if one else (_mg(m.rms_error_g), _mg(e_lat))
+            rows.append(f"| {f.stem} | {'on' if caps else 'off'} | {lat[0]} / {_mg(m.rms_error_g_long)} | "
+                        f"{lat[1]} / {_mg(e_long)} | {_mg(e_tot)} | {_mg(e_tot - m.rms_error_g_total)} | "
                         f"{_leg_accel_max(pr, s.trajectory):.3f} | {ex.rates[1]:.3f} / {ex.rates[2]:.2f} | {s.status} |")
     names = sorted({n for n, _ in tot})
     ratios = [tot[(n, False)] / tot[(n, True)] for n in names if tot[(n, True)] > 0]
