@@ -188,6 +188,10 @@ K = 6   # with n <= K - 4, four results are still to come when the interrupt is 
         # machine must not finish them between two polls of results.csv)
 
 
+def _default_sigint() -> None:
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+
+
 @pytest.fixture(scope="module")
 def sigint_lib(tmp_path_factory):
     """K problems and the rows of their uninterrupted batch."""
@@ -207,8 +211,10 @@ def test_sigint_after_n_results_then_rerun_equals_uninterrupted(sigint_lib, tmp_
     out = tmp_path / "out"
     cmd = [sys.executable, "-m", "tiltmpc.cli", "batch", str(lib), "--methods", "baseline", "--jobs", str(jobs),
            "--out", str(out), "--quiet", "--no-plot"] + (["--dask", dask] if dask else [])
+    # its own process group, as a terminal's Ctrl-C, and SIGINT at its default: a runner started in
+    # the background (nohup, `cmd &`) hands SIGINT down ignored, and the batch rightly keeps that
     proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-                            start_new_session=True)   # its own process group, as a terminal's Ctrl-C
+                            start_new_session=True, preexec_fn=_default_sigint)
     try:
         deadline = time.monotonic() + 180
         while time.monotonic() < deadline and proc.poll() is None:
