@@ -19,9 +19,13 @@ costs several times more.
 Method: Mehrotra predictor-corrector on the perturbed KKT conditions, one factorisation per
 iteration for both solves; a Gauss-Newton Hessian that keeps the -2 e g sin(theta) curvature only
 where it is positive (so each Newton model is convex); the fraction-to-boundary rule sets one
-step length for the primal variables (x, multipliers, slacks) and one for the bound duals.  It stops when the equality residual, the
-Lagrangian's gradient (relative to the objective's) and the mean complementarity are all below
-their tolerances, and says ``converged = False`` otherwise (the caller then uses Ipopt).
+step length for the primal variables (x, multipliers, slacks) and one for the bound duals.  It
+stops when the equality residual, the Lagrangian's gradient (relative to the objective's) and
+the mean complementarity are all below their tolerances, and says ``converged = False``
+otherwise (the caller then uses Ipopt).  Iterations: 5-16 on the bundled problems, 20-23 on
+100-300 s signals (Ipopt on the same transcription: 10-24); each costs about 5 us per sample.
+Tried and not kept: Gondzio's centrality correctors (fewer iterations, more time), per-component
+dual steps, a larger or smaller first barrier parameter.
 """
 from __future__ import annotations
 
