@@ -188,8 +188,8 @@ K = 6   # with n <= K - 4, four results are still to come when the interrupt is 
         # machine must not finish them between two polls of results.csv)
 
 
-def _default_sigint() -> None:
-    signal.signal(signal.SIGINT, signal.SIG_DFL)
+_CLI_WITH_DEFAULT_SIGINT = ("import runpy, signal, sys; signal.signal(signal.SIGINT, signal.default_int_handler); "
+                            "sys.argv[0] = 'tiltmpc'; runpy.run_module('tiltmpc.cli', run_name='__main__')")
 
 
 @pytest.fixture(scope="module")
@@ -209,12 +209,12 @@ def test_sigint_after_n_results_then_rerun_equals_uninterrupted(sigint_lib, tmp_
     lib, reference = sigint_lib
     n = random.Random(seed).randint(1, K - 4)         # interrupt after n results
     out = tmp_path / "out"
-    cmd = [sys.executable, "-m", "tiltmpc.cli", "batch", str(lib), "--methods", "baseline", "--jobs", str(jobs),
-           "--out", str(out), "--quiet", "--no-plot"] + (["--dask", dask] if dask else [])
-    # its own process group, as a terminal's Ctrl-C, and SIGINT at its default: a runner started in
-    # the background (nohup, `cmd &`) hands SIGINT down ignored, and the batch rightly keeps that
+    # Python's own Ctrl-C handler, as in a terminal: a runner started in the background (nohup, `cmd &`)
+    # hands SIGINT down ignored, and the batch rightly keeps that
+    cmd = [sys.executable, "-c", _CLI_WITH_DEFAULT_SIGINT, "batch", str(lib), "--methods", "baseline",
+           "--jobs", str(jobs), "--out", str(out), "--quiet", "--no-plot"] + (["--dask", dask] if dask else [])
     proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-                            start_new_session=True, preexec_fn=_default_sigint)
+                            start_new_session=True)   # its own process group, as a terminal's Ctrl-C
     try:
         deadline = time.monotonic() + 180
         while time.monotonic() < deadline and proc.poll() is None:
@@ -239,7 +239,7 @@ def test_sigint_after_n_results_then_rerun_equals_uninterrupted(sigint_lib, tmp_
     rerun = run_batch([lib], ["baseline"], out, jobs=1, progress=False, plot=False)
     if jobs > 1:   # a worker (process or Dask) may complete its running task while the pool shuts
         # down, after results.csv was saved: its folder and manifest are whole, so the rerun reuses
-        # it too (seen under load with --jobs 2); at most one per worker
+        # it too; at most one per worker
         assert m <= rerun.reused <= m + jobs and rerun.reused + rerun.computed == K
     else:
         assert (rerun.reused, rerun.computed) == (m, K - m)

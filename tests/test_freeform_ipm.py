@@ -87,16 +87,34 @@ def test_gradient_matches_finite_differences():
 
 
 def _feasible(spec, r) -> None:
+    """Every cap strictly (the interior point never reaches a bound) and the dynamics exactly."""
     h = spec.h
-    assert r.theta[0] == pytest.approx(0, abs=1e-10) and r.omega[0] == pytest.approx(0, abs=1e-10)
-    assert np.all((r.theta > spec.theta_lo) & (r.theta < spec.theta_hi))
-    assert np.all(np.abs(r.omega) < spec.max_rate)
-    assert np.all(np.abs(r.omega[:-1] + r.alpha[:-1] * h / 2) < spec.max_rate)
-    assert np.all(np.abs(r.alpha) < spec.max_accel)
-    # the exact triple integrator between samples
     th, om, al, u = r.theta, r.omega, r.alpha, r.jerk
+    assert max(abs(th[0]), abs(om[0]), abs(al[0])) < 1e-10            # starts level, at rest
+    assert np.all((th > spec.theta_lo) & (th < spec.theta_hi))
+    assert np.all(np.abs(om) < spec.max_rate)
+    assert np.all(np.abs(om[:-1] + al[:-1] * h / 2) < spec.max_rate)
+    assert np.all(np.abs(al) < spec.max_accel)
+    assert np.all(np.abs(u) < spec.max_jerk)                           # inf where uncapped
+    # the exact triple integrator between samples
     assert np.max(np.abs(th[1:] - (th[:-1] + om[:-1] * h + al[:-1] * h * h / 2 + u * h ** 3 / 6))) < 1e-10
+    assert np.max(np.abs(om[1:] - (om[:-1] + al[:-1] * h + u * h * h / 2))) < 1e-10
     assert np.max(np.abs(al[1:] - (al[:-1] + u * h))) < 1e-10
+
+
+def _strict_ipopt(p):
+    """Ipopt on the casadi transcription with its bounds honoured exactly (no 1e-8 relaxation)
+    and a tight tolerance: the reference optimum."""
+    orig = casadi_nlp.ca.nlpsol
+
+    def nlpsol(name, solver, nlp, opts):
+        return orig(name, solver, nlp, {**opts, "ipopt.bound_relax_factor": 0.0, "ipopt.tol": 1e-12})
+
+    casadi_nlp.ca.nlpsol = nlpsol
+    try:
+        return casadi_nlp._solve_freeform_ipopt(p, np.clip(implied_tilt(p), -0.3, 0.3), "ipopt")
+    finally:
+        casadi_nlp.ca.nlpsol = orig
 
 
 def _objective_of(spec, th, al, u) -> float:
@@ -121,12 +139,25 @@ def test_reaches_the_ipopt_optimum_of_the_same_transcription(name):
     r = fi.solve_ipm(spec, implied_tilt(p))
     assert r.converged, r.reason
     _feasible(spec, r)
-    ip = casadi_nlp._solve_freeform_ipopt(p, np.clip(implied_tilt(p), -0.3, 0.3), "ipopt")
+    ip = _strict_ipopt(p)
     assert ip.status == "optimal"
     f_ip = _objective_of(spec, ip.theta, ip.alpha, ip.jerk)
-    # Ipopt relaxes its bounds by 1e-8 (bound_relax_factor), so it may be lower by about that
-    assert r.objective == pytest.approx(f_ip, rel=2e-6)
+    # both are feasible (checked above for the interior point): never more than 1e-8 above the
+    # reference, and below it by no more than Ipopt's own stopping tolerance leaves (exp2: 1.8e-8)
+    assert f_ip * (1 - 1e-6) <= r.objective <= f_ip * (1 + 1e-8)
     assert np.max(np.abs(r.theta - ip.theta)) < 1e-3 * max(spec.theta_hi, -spec.theta_lo)
+
+
+def test_degenerate_signals_converge_to_what_they_must():
+    # a signal of zeros: the level pose at rest is the optimum (F = 0)
+    z = Problem("zeros", Signal(np.arange(0, 3, 0.01), np.zeros(300), "zeros"), Limits())
+    r = fi.solve_ipm(fi.spec_of(z))
+    assert r.converged and r.objective < 1e-20 and np.max(np.abs(r.theta)) < 1e-10
+    # three samples (the shortest signal): converged and feasible
+    t3 = Problem("three", Signal(np.array([0.0, 0.01, 0.02]), np.array([0.0, 0.5, 1.0]), "three"), Limits())
+    r3 = fi.solve_ipm(fi.spec_of(t3))
+    assert r3.converged
+    _feasible(fi.spec_of(t3), r3)
 
 
 def test_the_free_form_says_which_solver_ran_and_never_optimal_when_it_gave_up():

@@ -7,12 +7,8 @@ The public API::
     solution.write("out/exp1")
 
 Importing the package loads neither casadi, osqp nor pinocchio: each loads when its stage runs.
-It limits BLAS to one thread per process (see :mod:`tiltmpc.blas_threads`).
+``solve`` holds BLAS at one thread while it runs (see :mod:`tiltmpc.blas_threads`).
 """
-from tiltmpc.blas_threads import limit_blas_threads
-
-limit_blas_threads()
-
 from tiltmpc.errors import ProblemError, SignalError, SolverError, TiltMpcError, WorkspaceError
 from tiltmpc.methods.dispatch import evaluate_segments
 from tiltmpc.methods.result import FitResult

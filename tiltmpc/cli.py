@@ -10,6 +10,7 @@ import math
 import sys
 from pathlib import Path
 
+from tiltmpc.blas_threads import limit_blas_threads
 from tiltmpc.errors import TiltMpcError
 from tiltmpc.problem import METHODS
 
@@ -364,6 +365,7 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv=None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
+    limit_blas_threads()          # batch workers and live runs: every matrix here is small
     try:
         return int(args.handler(args) or 0)
     except TiltMpcError as exc:

@@ -90,7 +90,7 @@ class Settings:
     final_tilt_weight: float = 0.0        # weight on (theta_end - asin(a_end / g))^2 [1/rad^2]
     jerk_weight: float = 1e-6             # free-form regularisation of the jerk [s^6 m^2/s^4]
     quad_nodes: int = 16                  # Gauss-Legendre nodes per NLP phase
-    max_iter: int = 150                   # Ipopt iterations per start
+    max_iter: int = 150                   # free form iterations per start (interior point, Ipopt)
     nlp_target_ratio: float = 1.2         # NLP: fewest segments with RMS <= this x the free form's
     mpc_horizon_s: float = 2.0            # MPC horizon [s]
     mpc_rate_hz: float = 20.0             # MPC sample rate [Hz]

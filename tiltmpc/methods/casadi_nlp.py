@@ -272,13 +272,11 @@ def solve_freeform(problem: Problem) -> FreeForm:
     does not converge (``solver`` says which ran and why)."""
     from tiltmpc.methods.baseline import implied_tilt
 
-    t0 = time.perf_counter()
     sig, lim = problem.signal, problem.limits
     th0 = np.clip(implied_tilt(problem), -lim.max_tilt * 0.99, lim.max_tilt * 0.99)
     r = solve_ipm(spec_of(problem), th0, max_iter=problem.settings.max_iter)
-    if r.converged:
-        return FreeForm(sig.t, r.theta, r.omega, r.alpha, r.jerk, "optimal", r.iterations,
-                        time.perf_counter() - t0, "", "banded-ipm")
+    if r.converged:   # nothing to build: build_time_s 0 (the solve is in the fit's solve_time_s)
+        return FreeForm(sig.t, r.theta, r.omega, r.alpha, r.jerk, "optimal", r.iterations, 0.0, "", "banded-ipm")
     return _solve_freeform_ipopt(problem, th0, f"ipopt (banded interior point: {r.reason})")
 
 

@@ -9,6 +9,7 @@ from __future__ import annotations
 import importlib
 import time
 
+from tiltmpc.blas_threads import one_blas_thread
 from tiltmpc.errors import ProblemError
 from tiltmpc.methods.result import FitResult, finish
 from tiltmpc.model.trapezoid import limit_jumps, segments_to_profile
@@ -26,12 +27,13 @@ assert set(REGISTRY) == set(METHODS)
 
 
 def fit(problem: Problem, method: str | None = None) -> FitResult:
-    """Fit ``problem`` with ``method`` (default: the problem's own)."""
+    """Fit ``problem`` with ``method`` (default: the problem's own), BLAS at one thread."""
     method = method or problem.method
     if method not in REGISTRY:
         raise ProblemError(f"method {method!r} is not one of {METHODS}")
     module, name = REGISTRY[method]
-    return getattr(importlib.import_module(module), name)(problem)
+    with one_blas_thread():
+        return getattr(importlib.import_module(module), name)(problem)
 
 
 def evaluate_segments(problem: Problem, segments, t_start: float = 0.0, realize_jumps: bool = True,

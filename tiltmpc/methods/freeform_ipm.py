@@ -12,7 +12,8 @@ with the exact triple-integrator step A = [[1, h, h^2/2], [0, 1, h], [0, 0, 1]],
 B = [h^3/6, h^2/2, h].  F is the casadi objective times T/h (the same optimum); c_f = W_f g^2 T/h.
 
 Why a solver of its own: ordered in time, [lambda_init, (x_0, u_0), lambda_0, (x_1, u_1),
-lambda_1, ...], the Newton (KKT) matrix is banded with half-bandwidth 6, so each step is one
+lambda_1, ...], the Newton (KKT) matrix is banded with half-bandwidth 4 (A is upper
+triangular, so a dynamics row reaches back at most to its own step's tilt), and each step is one
 LAPACK band LU of 7N - 1 unknowns, O(N), where a general sparse factorisation of the same matrix
 costs several times more.
 
@@ -24,8 +25,7 @@ stops when the equality residual, the Lagrangian's gradient (relative to the obj
 the mean complementarity are all below their tolerances, and says ``converged = False``
 otherwise (the caller then uses Ipopt).  Iterations: 5-16 on the bundled problems, 20-23 on
 100-300 s signals (Ipopt on the same transcription: 10-24); each costs about 5 us per sample.
-Tried and not kept: Gondzio's centrality correctors (fewer iterations, more time), per-component
-dual steps, a larger or smaller first barrier parameter.
+Gondzio's centrality correctors cut the iterations but not the time (benchmarks/RESULTS.md).
 """
 from __future__ import annotations
 
@@ -38,7 +38,7 @@ from tiltmpc.model.cue import G
 from tiltmpc.methods.targets import final_tilt_target
 from tiltmpc.problem import Problem
 
-KL = KU = 6                 # half-bandwidths of the time-ordered KKT matrix
+KL = KU = 4                 # half-bandwidths of the time-ordered KKT matrix
 _MARGIN = 1 - 1e-6          # caps shrunk as the Ipopt transcription shrinks them
 _MU0 = 1e-2                 # first barrier parameter, relative to the largest gradient entry
 _TAU_MIN = 0.99             # fraction to the boundary: early iterations ...
@@ -346,6 +346,8 @@ def solve_ipm(spec: FreeFormSpec, theta0: np.ndarray | None = None, max_iter: in
             return _result(L, it, F, True, k, "converged")
         if k == max_iter:
             break
+        if not (np.isfinite(F) and np.all(np.isfinite(rd))):
+            return _result(L, it, F, False, k, "non-finite iterate")
         fac = _kkt(L, q, diag, th_al, it.zl / it.sl + it.zu / it.su)
         if fac is None:
             return _result(L, it, F, False, k, "singular KKT matrix")
@@ -354,7 +356,7 @@ def solve_ipm(spec: FreeFormSpec, theta0: np.ndarray | None = None, max_iter: in
         # barrier driven to 1e-20 jams the steps there instead of converging grad L
         d = _mehrotra(L, q, fac, it, rd, rp, 0.1 * tol * scale)
         # primal (x, lambda, slacks) and bound-dual step lengths apart, as Ipopt does: one
-        # blocking dual would otherwise stall the primal step (steps of 0.005 were seen)
+        # bound dual near zero would otherwise shorten the primal step too
         tau = min(max(_TAU_MIN, 1 - mu / scale), _TAU_MAX)
         it = it.moved(min(_max_step(it.sl, d.sl, tau), _max_step(it.su, d.su, tau)), d,
                       min(_max_step(it.zl, d.zl, tau), _max_step(it.zu, d.zu, tau)))
