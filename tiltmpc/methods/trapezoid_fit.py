@@ -86,17 +86,25 @@ class ChainFit:
 def tilt_and_accel(tk: np.ndarray, wk: np.ndarray, t: np.ndarray, dt: float) -> tuple[np.ndarray, np.ndarray]:
     """Tilt at ``t`` and mean acceleration over each cell [t - dt/2, t + dt/2] of the continuous
     piecewise-linear rate through (tk, wk), at rest and level before tk[0] (what
-    :meth:`RateProfile.tilt` and :meth:`RateProfile.mean_accel` give, without building one)."""
-    d = np.diff(tk)
-    theta_k = np.concatenate([[0.0], np.cumsum(d * (wk[:-1] + wk[1:]) / 2)])
-    k = np.clip(np.searchsorted(tk, t, side="right") - 1, 0, tk.size - 1)
-    last = k >= tk.size - 1
-    kk = np.minimum(k, tk.size - 2)
-    slope = np.divide(np.diff(wk), d, out=np.zeros_like(d), where=d > 1e-12)
-    tau = np.where(last, 0.0, t - tk[kk])
-    th = np.where(t < tk[0], 0.0, np.where(last, theta_k[-1], theta_k[kk] + wk[kk] * tau + slope[kk] * tau ** 2 / 2))
-    rate = np.interp(np.concatenate([t + dt / 2, t - dt / 2]), tk, wk, left=0.0, right=0.0)
-    return th, (rate[:t.size] - rate[t.size:]) / dt
+    :meth:`RateProfile.tilt` and :meth:`RateProfile.mean_accel` give, without building one).
+
+    ``tk`` and ``wk`` may be (B, K): B profiles with K knots each, evaluated at once ((B, N) out)."""
+    one = np.ndim(tk) == 1
+    tk, wk = np.atleast_2d(tk), np.atleast_2d(wk)
+    K = tk.shape[1]
+    d = np.diff(tk, axis=1)
+    theta_k = np.concatenate([np.zeros((tk.shape[0], 1)), np.cumsum(d * (wk[:, :-1] + wk[:, 1:]) / 2, axis=1)], axis=1)
+    k = np.clip(np.stack([np.searchsorted(row, t, side="right") for row in tk]) - 1, 0, K - 1)
+    last = k >= K - 1
+    kk = np.minimum(k, K - 2)
+    slope = np.divide(np.diff(wk, axis=1), d, out=np.zeros_like(d), where=d > 1e-12)
+    tau = np.where(last, 0.0, t - np.take_along_axis(tk, kk, 1))
+    at = lambda a: np.take_along_axis(a, kk, 1)
+    th = np.where(t < tk[:, :1], 0.0, np.where(last, theta_k[:, -1:], at(theta_k) + at(wk) * tau + at(slope) * tau ** 2 / 2))
+    x = np.concatenate([t + dt / 2, t - dt / 2])
+    rate = np.stack([np.interp(x, a, b, left=0.0, right=0.0) for a, b in zip(tk, wk)])
+    al = (rate[:, :t.size] - rate[:, t.size:]) / dt
+    return (th[0], al[0]) if one else (th, al)
 
 
 def _tilt_bounds(problem: Problem) -> tuple[float, float]:
@@ -125,16 +133,39 @@ class _Objective:
         th, al = tilt_and_accel(np.asarray(prof.t, float), np.asarray(prof.omega, float), self.t, self.dt)
         return G * np.sin(th) + self.r * al - self.a
 
-    def __call__(self, z) -> np.ndarray:
-        prof = self.profile(z)
-        tk, wk = np.asarray(prof.t, float), np.asarray(prof.omega, float)
-        th_k = np.concatenate([[0.0], np.cumsum(np.diff(tk) * (wk[:-1] + wk[1:]) / 2)])
-        pts = np.concatenate([th_k, th_k[:-1] + wk[:-1] * np.diff(tk) / 2])
+    def batch(self, Z) -> np.ndarray:
+        """Residuals (rows) of the chains ``Z`` (rows: parameter vectors), evaluated at once."""
+        tk, wk = _knots(np.atleast_2d(np.asarray(Z, float)), self.M, self.amax)
+        th, al = tilt_and_accel(tk, wk, self.t, self.dt)
+        d = np.diff(tk, axis=1)
+        th_k = np.concatenate([np.zeros((tk.shape[0], 1)), np.cumsum(d * (wk[:, :-1] + wk[:, 1:]) / 2, axis=1)], axis=1)
+        pts = np.concatenate([th_k, th_k[:, :-1] + wk[:, :-1] * d / 2], axis=1)
         excess = np.maximum(pts - self.hi, 0.0) + np.maximum(self.lo - pts, 0.0)
-        parts = [self.cue_error(prof) * self.scale, [_PENALTY * max(tk[-1] - self.T, 0.0)], _PENALTY * excess]
+        parts = [(G * np.sin(th) + self.r * al - self.a) * self.scale,
+                 _PENALTY * np.maximum(tk[:, -1:] - self.T, 0.0), _PENALTY * excess]
         if self.theta_final is not None and self.wf > 0:
-            parts.append([self.wf * (float(th_k[-1]) - self.theta_final)])
-        return np.concatenate(parts)
+            parts.append(self.wf * (th_k[:, -1:] - self.theta_final))
+        return np.concatenate(parts, axis=1)
+
+    def __call__(self, z) -> np.ndarray:
+        return self.batch(z)[0]
+
+    def map(self, fun, zs) -> list[np.ndarray]:
+        """scipy's ``workers``: the finite-difference Jacobian's evaluations as one batch (the
+        residuals are this objective's, so ``fun`` - scipy's wrapper of it - is not called)."""
+        return list(self.batch(np.array(list(zs))))
+
+
+def _knots(Z: np.ndarray, M: int, amax: float) -> tuple[np.ndarray, np.ndarray]:
+    """Knot times and rates (B, 2M + 3) of chains (rows of ``Z``): :meth:`Chain.profile`, batched."""
+    B = Z.shape[0]
+    z0 = np.zeros((B, 1))
+    t0, rates, tau, hold = Z[:, :1], Z[:, 1:1 + M], Z[:, 1 + M:2 + 2 * M], Z[:, 2 + 2 * M:2 + 3 * M]
+    ramps = np.abs(np.diff(np.concatenate([z0, rates, z0], axis=1), axis=1)) / amax + np.maximum(tau, 0.0)
+    d = np.empty((B, 2 * M + 1))
+    d[:, 0:-1:2], d[:, 1:-1:2], d[:, -1] = ramps[:, :-1], np.maximum(hold, 0.0), ramps[:, -1]
+    t = np.maximum(t0, 0.0) + np.concatenate([z0, np.cumsum(d, axis=1)], axis=1)
+    return np.concatenate([z0, t], axis=1), np.concatenate([z0, z0, np.repeat(rates, 2, axis=1), z0], axis=1)
 
 
 def _bounds(problem: Problem, M: int) -> tuple[np.ndarray, np.ndarray]:
@@ -154,7 +185,7 @@ def fit_levels(problem: Problem, guess: Chain, theta_final: float | None = None,
     lb, ub = _bounds(problem, M)
     z0 = np.clip(guess.vector(), lb, ub)
     sol = least_squares(obj, z0, bounds=(lb, ub), method="trf", x_scale=1.0, tr_solver="lsmr",
-                        ftol=1e-12, xtol=1e-12, gtol=1e-12, max_nfev=max_nfev)
+                        ftol=1e-12, xtol=1e-12, gtol=1e-12, max_nfev=max_nfev, workers=obj.map)
     chain = Chain.from_vector(sol.x, M)
     prof = _into_limits(problem, obj.profile(sol.x))
     rms = float(np.sqrt(np.mean(obj.cue_error(prof) ** 2)))
@@ -365,11 +396,14 @@ def fit_auto(problem: Problem, w_ref: np.ndarray, target_rms: float, qp, theta_f
     def qp_fit(m, w):
         tk = knot_times(t, w, m)
         prof = rates_at_knots(problem, tk, np.interp(tk[1:-1], t, w_ref), qp, theta_final)
-        return prof, _rms(problem, prof) if _within_limits(problem, prof) else math.inf
+        return prof, _rms(problem, prof)
 
     def at(m):
         if m not in fits:
-            fits[m] = min((qp_fit(m, w) for w in guides), key=lambda f: f[1])
+            # the best guide's fit within the limits (checked best first: the check costs more than the RMS)
+            cands = [qp_fit(m, w) for w in guides]
+            fits[m] = next((f for f in sorted(cands, key=lambda f: f[1]) if _within_limits(problem, f[0])),
+                           (cands[0][0], math.inf))
             if levels is not None and refine_nfev > 0 and 3 * m + 2 <= _REFINE_SEARCH_PARAMS:
                 fits[m] = refine(*fits[m], refine_nfev)
         return fits[m][1]
