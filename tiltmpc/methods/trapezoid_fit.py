@@ -40,6 +40,8 @@ _REFINE_SEARCH_PARAMS = 11   # counts this small get their knot times refined du
 _REFINE_MAX_PARAMS = 60      # the chosen count is refined (finite-difference Jacobian) up to this size
 _REFINE_WORTH = 2.0          # a small count is refined only if its fixed-knot RMS is within this of the target
 _GUIDE_LOWPASS_HZ = 0.4     # [Hz] the smoothed guide for knot placement (below sqrt(g / r) / 2 pi)
+_STALL_ITERS = 5      # a refinement that must reach a target gives up when its last ..
+_STALL_GAIN = 1e-3    # .. _STALL_ITERS iterations lowered its objective by less than this (relative)
 _PENALTY = 1e3       # weight of a limit's excess [residual units per rad or s]
 _SHRINK = 1 - 1e-6   # caps shrunk so the solver's tolerance cannot leak past them
 
@@ -176,16 +178,29 @@ def _bounds(problem: Problem, M: int) -> tuple[np.ndarray, np.ndarray]:
 
 
 def fit_levels(problem: Problem, guess: Chain, theta_final: float | None = None,
-               max_nfev: int = 200) -> ChainFit:
-    """Least-squares fit of a chain with ``guess.levels`` levels, started from ``guess``."""
+               max_nfev: int = 200, give_up_above: float | None = None) -> ChainFit:
+    """Least-squares fit of a chain with ``guess.levels`` levels, started from ``guess``.
+
+    With ``give_up_above`` [m/s^2] the fit stops early where it has stalled above that RMS
+    (its objective fell by less than ``_STALL_GAIN`` over the last ``_STALL_ITERS`` iterations):
+    a fit that must reach a target and will not is not run to its budget."""
     from scipy.optimize import least_squares
 
     M = guess.levels
     obj = _Objective(problem, M, theta_final)
     lb, ub = _bounds(problem, M)
     z0 = np.clip(guess.vector(), lb, ub)
+    costs: list[float] = []
+
+    def stalled(intermediate_result) -> None:
+        costs.append(float(intermediate_result.cost))      # = |residuals|^2 / 2 >= RMS^2 / 2
+        if (give_up_above is not None and len(costs) > _STALL_ITERS and costs[-1] > give_up_above ** 2 / 2
+                and costs[-1] > (1 - _STALL_GAIN) * costs[-1 - _STALL_ITERS]):
+            raise StopIteration                             # scipy's way to stop from a callback
+
     sol = least_squares(obj, z0, bounds=(lb, ub), method="trf", x_scale=1.0, tr_solver="lsmr",
-                        ftol=1e-12, xtol=1e-12, gtol=1e-12, max_nfev=max_nfev, workers=obj.map)
+                        ftol=1e-12, xtol=1e-12, gtol=1e-12, max_nfev=max_nfev, workers=obj.map,
+                        callback=stalled)
     chain = Chain.from_vector(sol.x, M)
     prof = _into_limits(problem, obj.profile(sol.x))
     rms = float(np.sqrt(np.mean(obj.cue_error(prof) ** 2)))
@@ -379,9 +394,10 @@ def fit_auto(problem: Problem, w_ref: np.ndarray, target_rms: float, qp, theta_f
     amax = problem.limits.max_accel * _SHRINK
     nfev = 0
 
-    def refine(prof, rms, budget):
+    def refine(prof, rms, budget, give_up_above=None):
         nonlocal nfev
-        ref = fit_levels(problem, chain_from_knots(prof, amax), theta_final, max_nfev=budget)
+        ref = fit_levels(problem, chain_from_knots(prof, amax), theta_final, max_nfev=budget,
+                         give_up_above=give_up_above)
         nfev += ref.nfev
         return (ref.profile, ref.rms) if ref.rms < rms and _within_limits(problem, ref.profile) else (prof, rms)
 
@@ -418,7 +434,7 @@ def fit_auto(problem: Problem, w_ref: np.ndarray, target_rms: float, qp, theta_f
         # where the fixed-knot fit is within _REFINE_WORTH of the target (it rarely gains more)
         for m in sorted(k for k in fits if 3 * k + 2 <= _REFINE_SEARCH_PARAMS and (k < hit or not met)):
             if refine_nfev > 0 and fits[m][1] <= _REFINE_WORTH * target_rms:
-                fits[m] = refine(*fits[m], refine_nfev)
+                fits[m] = refine(*fits[m], refine_nfev, target_rms)
                 if fits[m][1] <= target_rms:
                     hit, met, reason = m, True, "target met"
                     break
