@@ -23,7 +23,7 @@ from tiltmpc.methods.result import BaselineDetails, finish
 from tiltmpc.methods.targets import final_tilt_target, reach_tilt
 from tiltmpc.problem import Problem
 from tiltmpc.signals.signal import lowpass
-from tiltmpc.model.trapezoid import RateProfile, Segment, limit_jumps, segments_to_profile
+from tiltmpc.model.trapezoid import RateProfile, Segment, limit_jumps, segments_to_profile, tilt_and_mean_accel
 
 
 def implied_tilt(problem: Problem) -> np.ndarray:
@@ -123,13 +123,26 @@ def _fit_segment(problem: Problem, spans, n: int, theta_s: float, w_s: float, th
 
     last = n + 1 == len(spans)
 
-    def resid(x):
-        T, t_acc, t_dec, om = unpack(x)
-        prof = _local_profile(t0, T, t_acc, t_dec, om, w_s, theta_s, t_stop)
-        e = cue(prof.tilt(tq), prof.mean_accel(tq, sig.dt), r) - aq
+    def batch(X):
+        """Residuals of parameter rows ``X``, all evaluated at once (the knots of
+        :func:`_local_profile`, a rest that does not follow as two knots at the segment's end)."""
+        T, t_acc, t_dec, om = unpack(np.asarray(X, float).T)
+        end = t0 + T
+        zero = np.zeros_like(T)
+        ts = np.stack([np.full_like(T, t0), t0 + t_acc, t0 + T - t_dec, end, end,
+                       np.where(t_stop > end + 1e-9, t_stop, end)], axis=1)
+        ws = np.stack([np.full_like(T, w_s), om, om, np.where(t_dec > 1e-9, 0.0, om), zero, zero], axis=1)
+        th, al = tilt_and_mean_accel(ts, ws, theta_s, tq, sig.dt)
+        e = cue(th, al, r) - aq
         if last and w_final > 0:   # the fit condition on the final tilt, as in the NLP's objective
-            e = np.append(e, math.sqrt(w_final * sig.t.size) * G * (prof.tilt(tq[-1:])[0] - th_final))
+            e = np.concatenate([e, math.sqrt(w_final * sig.t.size) * G * (th[:, -1:] - th_final)], axis=1)
         return e
+
+    def resid(x):
+        return batch(np.asarray(x, float)[None])[0]
+
+    def workers(fun, xs):     # scipy's finite differences as one batch of this objective's residuals
+        return list(batch(np.array(list(xs))))
 
     dth = abs(th_imp[i1] - theta_s)
     u_span = (span - sig.dt) / max(T_max - sig.dt, 1e-12)
@@ -138,7 +151,7 @@ def _fit_segment(problem: Problem, spans, n: int, theta_s: float, w_s: float, th
                [0.5, 1.0, wmax, 1.0], [0.0, 0.0, min(dth / span, wmax), u_span]):
         x0 = np.clip(np.array(x0, float), 0.0, [1.0, 1.0, wmax, 1.0])
         sol = least_squares(resid, x0, bounds=([0, 0, 0, 0], [1, 1, wmax, 1]), method="trf",
-                            diff_step=1e-4, max_nfev=40)
+                            diff_step=1e-4, max_nfev=40, workers=workers)
         if best is None or sol.cost < best.cost:
             best = sol
     return (*unpack(best.x), t0, t_stop)

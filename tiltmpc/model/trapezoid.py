@@ -142,6 +142,35 @@ class RateProfile:
         return float(np.max(dw[ok] / dt[ok])) if np.any(ok) else 0.0
 
 
+def tilt_and_mean_accel(t: np.ndarray, w: np.ndarray, theta0: float, tq: np.ndarray,
+                        dt: float) -> tuple[np.ndarray, np.ndarray]:
+    """Tilt at ``tq`` and mean acceleration over [tq - dt/2, tq + dt/2] of B profiles at once:
+    rows of knot times ``t`` and rates ``w`` (B, K), all from the tilt ``theta0`` [rad] — what
+    :meth:`RateProfile.tilt` and :meth:`RateProfile.mean_accel` give row by row ((B, len(tq)) each)."""
+    t, w, tq = np.asarray(t, float), np.asarray(w, float), np.asarray(tq, float)
+    B, K = t.shape
+    d = np.diff(t, axis=1)
+    slope = np.zeros((B, K))
+    ok = d > _EPS_T
+    slope[:, :-1][ok] = np.diff(w, axis=1)[ok] / d[ok]
+    th = theta0 + np.concatenate([np.zeros((B, 1)), np.cumsum(d * (w[:, :-1] + w[:, 1:]) / 2, axis=1)], axis=1)
+    rows = np.arange(B)[:, None]
+
+    def locate(x):
+        k = np.stack([np.searchsorted(row, x, side="right") for row in t]) - 1
+        return k, np.clip(k, 0, K - 1)
+
+    def rate(x):
+        k, kk = locate(x)
+        inside = (k >= 0) & (k < K - 1)
+        return np.where(inside, w[rows, kk] + slope[rows, kk] * (x - t[rows, kk]), 0.0)
+
+    k, kk = locate(tq)
+    tau = tq - t[rows, kk]
+    val = th[rows, kk] + np.where(kk >= K - 1, 0.0, w[rows, kk] * tau + slope[rows, kk] * tau ** 2 / 2)
+    return np.where(k < 0, theta0, val), (rate(tq + dt / 2) - rate(tq - dt / 2)) / dt
+
+
 def segments_to_profile(segments, t_start: float = 0.0, theta0: float = 0.0) -> RateProfile:
     """Thesis segments (start-from-previous-rate semantics) -> knots.
 
