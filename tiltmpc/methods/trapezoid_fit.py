@@ -96,12 +96,16 @@ def tilt_and_accel(tk: np.ndarray, wk: np.ndarray, t: np.ndarray, dt: float) -> 
     K = tk.shape[1]
     d = np.diff(tk, axis=1)
     theta_k = np.concatenate([np.zeros((tk.shape[0], 1)), np.cumsum(d * (wk[:, :-1] + wk[:, 1:]) / 2, axis=1)], axis=1)
-    k = np.clip(np.stack([np.searchsorted(row, t, side="right") for row in tk]) - 1, 0, K - 1)
+    k = np.empty((tk.shape[0], t.size), dtype=np.intp)
+    for b, row in enumerate(tk):
+        k[b] = np.searchsorted(row, t, side="right")
+    k = np.clip(k - 1, 0, K - 1)
     last = k >= K - 1
-    kk = np.minimum(k, K - 2)
-    slope = np.divide(np.diff(wk, axis=1), d, out=np.zeros_like(d), where=d > 1e-12)
-    tau = np.where(last, 0.0, t - np.take_along_axis(tk, kk, 1))
-    at = lambda a: np.take_along_axis(a, kk, 1)
+    flat = np.minimum(k, K - 2) + (np.arange(tk.shape[0]) * K)[:, None]   # 1-d gathers are the cheap ones
+    slope = np.zeros_like(tk)
+    slope[:, :-1] = np.divide(np.diff(wk, axis=1), d, out=np.zeros_like(d), where=d > 1e-12)
+    tau = np.where(last, 0.0, t - tk.ravel()[flat])
+    at = lambda a: a.ravel()[flat]
     th = np.where(t < tk[:, :1], 0.0, np.where(last, theta_k[:, -1:], at(theta_k) + at(wk) * tau + at(slope) * tau ** 2 / 2))
     x = np.concatenate([t + dt / 2, t - dt / 2])
     rate = np.stack([np.interp(x, a, b, left=0.0, right=0.0) for a, b in zip(tk, wk)])

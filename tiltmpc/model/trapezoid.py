@@ -154,20 +154,23 @@ def tilt_and_mean_accel(t: np.ndarray, w: np.ndarray, theta0: float, tq: np.ndar
     ok = d > _EPS_T
     slope[:, :-1][ok] = np.diff(w, axis=1)[ok] / d[ok]
     th = theta0 + np.concatenate([np.zeros((B, 1)), np.cumsum(d * (w[:, :-1] + w[:, 1:]) / 2, axis=1)], axis=1)
-    rows = np.arange(B)[:, None]
+    off = (np.arange(B) * K)[:, None]          # flat indices: a 1-d gather is the cheap one
+    tf, wf, sf, thf = t.ravel(), w.ravel(), slope.ravel(), th.ravel()
 
     def locate(x):
-        k = np.stack([np.searchsorted(row, x, side="right") for row in t]) - 1
-        return k, np.clip(k, 0, K - 1)
+        k = np.empty((B, x.size), dtype=np.intp)
+        for b in range(B):
+            k[b] = np.searchsorted(t[b], x, side="right")
+        k -= 1
+        return k, np.clip(k, 0, K - 1) + off
 
     def rate(x):
-        k, kk = locate(x)
-        inside = (k >= 0) & (k < K - 1)
-        return np.where(inside, w[rows, kk] + slope[rows, kk] * (x - t[rows, kk]), 0.0)
+        k, f = locate(x)
+        return np.where((k >= 0) & (k < K - 1), wf[f] + sf[f] * (x - tf[f]), 0.0)
 
-    k, kk = locate(tq)
-    tau = tq - t[rows, kk]
-    val = th[rows, kk] + np.where(kk >= K - 1, 0.0, w[rows, kk] * tau + slope[rows, kk] * tau ** 2 / 2)
+    k, f = locate(tq)
+    tau = tq - tf[f]
+    val = thf[f] + np.where(k >= K - 1, 0.0, wf[f] * tau + sf[f] * tau ** 2 / 2)
     return np.where(k < 0, theta0, val), (rate(tq + dt / 2) - rate(tq - dt / 2)) / dt
 
 
