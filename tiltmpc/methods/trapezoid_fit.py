@@ -30,8 +30,8 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
-from numpy.typing import ArrayLike
 
+from tiltmpc.methods.knot_rates import _SHRINK, _tilt_bounds, rates_at_knots
 from tiltmpc.model.cue import G
 from tiltmpc.problem import Problem
 from tiltmpc.model.trapezoid import RateProfile
@@ -43,7 +43,6 @@ _GUIDE_LOWPASS_HZ = 0.4     # [Hz] the smoothed guide for knot placement (below 
 _STALL_ITERS = 5      # a refinement that must reach a target gives up when its last ..
 _STALL_GAIN = 1e-3    # .. _STALL_ITERS iterations lowered its objective by less than this (relative)
 _PENALTY = 1e3       # weight of a limit's excess [residual units per rad or s]
-_SHRINK = 1 - 1e-6   # caps shrunk so the solver's tolerance cannot leak past them
 
 
 @dataclass(frozen=True)
@@ -111,12 +110,6 @@ def tilt_and_accel(tk: np.ndarray, wk: np.ndarray, t: np.ndarray, dt: float) -> 
     rate = np.stack([np.interp(x, a, b, left=0.0, right=0.0) for a, b in zip(tk, wk)])
     al = (rate[:, :t.size] - rate[:, t.size:]) / dt
     return (th[0], al[0]) if one else (th, al)
-
-
-def _tilt_bounds(problem: Problem) -> tuple[float, float]:
-    lo, hi = problem.platform.tilt_range(problem.axis)
-    cap = problem.limits.max_tilt
-    return max(-cap, lo) * _SHRINK, min(cap, hi) * _SHRINK
 
 
 class _Objective:
@@ -225,93 +218,6 @@ def _into_limits(problem: Problem, prof: RateProfile) -> RateProfile:
     peak_hi, peak_lo = max(float(th.max()), 0.0), min(float(th.min()), 0.0)
     c = min(1.0, hi / peak_hi if peak_hi > hi else 1.0, lo / peak_lo if peak_lo < lo else 1.0)
     return prof if c >= 1.0 else RateProfile(t, w * c)
-
-
-# ------------------------------------------------------------------------------------------
-# rates at fixed knot times: Gauss-Newton on a small QP
-# ------------------------------------------------------------------------------------------
-def _hat_integral(x: np.ndarray, left: np.ndarray, mid: np.ndarray, right: np.ndarray) -> np.ndarray:
-    """Integral from -inf to x of the hat that rises from 0 at ``left`` to 1 at ``mid`` and falls
-    to 0 at ``right`` (columns: one hat each), for sample times ``x`` (rows)."""
-    dl, dr = (mid - left)[None, :], (right - mid)[None, :]
-    X = x[:, None]
-    rise = np.clip(X - left[None, :], 0.0, dl)
-    fall = np.clip(X - mid[None, :], 0.0, dr)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        a = np.where(dl > 0, rise ** 2 / (2 * dl), 0.0)
-        b = np.where(dr > 0, fall - fall ** 2 / (2 * dr), 0.0)
-    return a + b
-
-
-def _hat_columns(tk: np.ndarray, t: np.ndarray, dt: float):
-    """Tilt and mean acceleration on the samples, and tilt at the knots, of each interior hat
-    function (rate 1 at knot j, 0 at the others): the profile is linear in the knot rates."""
-    left, mid, right = tk[:-2], tk[1:-1], tk[2:]
-    B = _hat_integral(t, left, mid, right)
-    return B, _hat_mean_rate(t, dt, left, mid, right), _hat_integral(tk, left, mid, right)
-
-
-def _hat_mean_rate(t: ArrayLike, dt: float, left, mid, right) -> np.ndarray:
-    """(hat(t + dt/2) - hat(t - dt/2)) / dt for each hat (columns)."""
-    def hat(x):
-        X = x[:, None]
-        with np.errstate(divide="ignore", invalid="ignore"):
-            up = np.where(mid > left, (X - left) / (mid - left), (X >= mid).astype(float))
-            down = np.where(right > mid, (right - X) / (right - mid), (X < mid).astype(float) + (X == mid))
-        return np.clip(np.minimum(up, down), 0.0, 1.0)
-    return (hat(t + dt / 2) - hat(t - dt / 2)) / dt
-
-
-def rates_at_knots(problem: Problem, tk: np.ndarray, w0: np.ndarray, qp, theta_final: float | None = None,
-                   iterations: int = 4) -> RateProfile:
-    """Best knot rates for fixed knot times ``tk`` (ends at rest): Gauss-Newton, each step a QP.
-
-    With theta = B w and alpha = D w (exact for a piecewise-linear rate), the cue is linearised in
-    sin(theta) about the current rates and
-
-        min |J w - b|^2 / N  [+ w_f g^2 (theta(T) - theta*)^2]
-        s.t. |w_j| <= omega_max,  |w_j - w_(j-1)| <= a_max (t_j - t_(j-1)),
-             theta at the knots and at the tilt's Bernstein midpoints within the tilt interval
-
-    is solved by ``qp(H, g, A, lba, uba, lbx, ubx)`` (a convex QP solver supplied by the caller,
-    returning None on failure: the previous rates are kept, and the caller checks the limits).
-    """
-    sig = problem.signal
-    lim = problem.limits
-    B, D, Kn = _hat_columns(tk, sig.t, sig.dt)
-    n = B.shape[1]
-    dtk = np.diff(tk)
-    S = np.zeros((tk.size - 1, n))                  # w_j - w_(j-1) over each piece
-    S[np.arange(n), np.arange(n)] += 1.0
-    S[np.arange(1, n + 1), np.arange(n)] -= 1.0
-    E = np.zeros((tk.size, n)); E[1:-1] = np.eye(n)  # rate at each knot
-    mid = Kn[:-1] + E[:-1] * dtk[:, None] / 2
-    lo, hi = _tilt_bounds(problem)
-    amax, wmax = lim.max_accel * _SHRINK, lim.max_rate * _SHRINK
-    A = np.vstack([S, Kn[1:], mid])
-    lba = np.concatenate([-amax * dtk, np.full(Kn.shape[0] - 1 + mid.shape[0], lo)])
-    uba = np.concatenate([amax * dtk, np.full(Kn.shape[0] - 1 + mid.shape[0], hi)])
-    w = np.clip(np.asarray(w0, float), -wmax, wmax)
-    wf = problem.settings.final_tilt_weight if theta_final is not None else 0.0
-    N = sig.t.size
-    for _ in range(iterations):
-        th = B @ w
-        c, s_ = np.cos(th), np.sin(th)
-        J = G * c[:, None] * B + problem.r * D
-        b = sig.a - G * s_ + G * c * th
-        H = 2 * (J.T @ J) / N
-        g = -2 * (J.T @ b) / N
-        if wf > 0:
-            H += 2 * wf * G ** 2 * np.outer(Kn[-1], Kn[-1])
-            g -= 2 * wf * G ** 2 * Kn[-1] * theta_final
-        w_new = qp(H, g, A, lba, uba, np.full(n, -wmax), np.full(n, wmax))
-        if w_new is None:                      # keep the last step's rates (checked by the caller)
-            break
-        step = float(np.max(np.abs(w_new - w))) if n else 0.0
-        w = w_new
-        if step < 1e-9 * wmax:
-            break
-    return RateProfile(tk, np.concatenate([[0.0], w, [0.0]]))
 
 
 def knot_times(t: np.ndarray, w: np.ndarray, count: int) -> np.ndarray:
