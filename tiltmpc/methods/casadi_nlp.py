@@ -5,8 +5,9 @@ Chained trapezoid ("nlp")
 The free form solved on a coarse grid (:func:`free_form_bound`) gives the target RMS
 (``nlp_target_ratio`` times its RMS on the signal's samples) and a rate history; the fewest
 levels of a chained trapezoid profile that meet the target are searched by
-:func:`tiltmpc.methods.trapezoid_fit.fit_auto` (the structure, the Gauss-Newton knot-rate QPs — solved
-here with DAQP through casadi — and the knot-time refinement live there, free of casadi).
+:func:`tiltmpc.methods.trapezoid_fit.fit_auto` (the structure and the knot-time refinement live
+there, the Gauss-Newton knot-rate QPs in :mod:`tiltmpc.methods.knot_rates` — solved here, by a
+Cholesky step where no cap binds and DAQP through casadi where one does — all free of casadi).
 
 Free form
 ---------

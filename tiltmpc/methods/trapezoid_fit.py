@@ -15,14 +15,16 @@ nonlinear least-squares problem on the exact sampled objective — the reported 
     sum_i (g sin theta(t_i) + r alpha(t_i) - a_i)^2 / N   [+ w_f g^2 (theta(T) - theta*)^2]
 
 with ``alpha`` the mean acceleration over each sample's cell (as :class:`tiltmpc.model.cue.TiltTrajectory`),
-solved by scipy's trust-region reflective method.  The tilt cap and the stroke's tilt interval
+solved by scipy's trust-region reflective method (its finite differences evaluated as one batch of
+parameter vectors).  The tilt cap and the stroke's tilt interval
 (a pure tilt about the plate centre) and the end of the signal are penalties; the result is
 then checked on the samples and, if a limit is still exceeded, the rates are scaled into it.
 
 :func:`fit_levels` fits a given level count; :func:`fit_auto` finds the fewest levels whose RMS
 is within a target (the free-form bound times ``nlp_target_ratio``).  The initial guesses are
 piecewise-linear approximations of a reference rate history (the free form's), refined by
-inserting the vertex of largest deviation.
+inserting the vertex of largest deviation; the rates at those knots come from the Gauss-Newton
+QPs of :mod:`tiltmpc.methods.knot_rates`.
 """
 from __future__ import annotations
 
