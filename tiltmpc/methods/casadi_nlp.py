@@ -119,30 +119,12 @@ def free_form_bound(problem: Problem, rate_hz: float = COARSE_HZ):
 _QP_CACHE: dict = {}    # QP solvers by problem size (a solver depends only on the sparsity)
 
 
-def _unconstrained_if_feasible(H, g, A, lba, uba, lbx, ubx) -> np.ndarray | None:
-    """The minimiser of 1/2 x'Hx + g'x where H is positive definite and it satisfies every
-    constraint (then it is the QP's solution: most Gauss-Newton steps have no active cap, and a
-    Cholesky solve costs far less than a call into the QP solver); None otherwise."""
-    from scipy.linalg import LinAlgError, cho_factor, cho_solve
-
-    try:
-        x = cho_solve(cho_factor((H + H.T) / 2), -np.asarray(g, float))
-    except (LinAlgError, ValueError):
-        return None
-    ax = A @ x
-    ok = np.all(np.isfinite(x)) and np.all(x >= lbx) and np.all(x <= ubx) and np.all(ax >= lba) and np.all(ax <= uba)
-    return x if ok else None
-
-
 def _dense_qp(H, g, A, lba, uba, lbx, ubx) -> np.ndarray:
     """min 1/2 x'Hx + g'x s.t. lba <= Ax <= uba, lbx <= x <= ubx (small, dense: DAQP's dual active set through casadi);
     None if the solver fails."""
     n = H.shape[0]
     if n == 0:
         return np.zeros(0)
-    x = _unconstrained_if_feasible(H, g, A, lba, uba, lbx, ubx)
-    if x is not None:
-        return x
     key = (n, A.shape)
     if key not in _QP_CACHE:
         _QP_CACHE[key] = ca.conic("qp", "daqp", {"h": ca.Sparsity.dense(n, n), "a": ca.Sparsity.dense(*A.shape)},

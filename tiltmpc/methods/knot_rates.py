@@ -1,4 +1,4 @@
-"""Rates at fixed knot times: Gauss-Newton on a small QP, its normal equations in O(N + n^2).
+"""Rates at fixed knot times: Gauss-Newton on a small QP, its normal equations in O(N + n^2 K).
 
 A continuous piecewise-linear rate through knots ``tk`` (at rest at both ends) is linear in its
 n interior knot rates w.  On the N samples, with l(i) the piece holding sample i,
@@ -15,6 +15,7 @@ with E the sample-to-piece indicator, is dense, but its normal matrix is not exp
     Q = E' diag(g cos theta) L,             q = E' (g cos theta)^2,
 
 costs O(N) for the sparse parts plus O(n^2 K) for the small dense ones, instead of O(N n^2).
+Each step's QP is solved without a QP solver where the KKT conditions can be checked directly.
 """
 from __future__ import annotations
 
@@ -107,8 +108,9 @@ def rates_at_knots(problem: Problem, tk: np.ndarray, w0: np.ndarray, qp, theta_f
         s.t. |w_j| <= omega_max,  |w_j - w_(j-1)| <= a_max (t_j - t_(j-1)),
              theta at the knots and at the tilt's Bernstein midpoints within the tilt interval
 
-    is solved by ``qp(H, g, A, lba, uba, lbx, ubx)`` (a convex QP solver supplied by the caller,
-    returning None on failure: the previous rates are kept, and the caller checks the limits).
+    is solved by :func:`qp_without_solver` where it can be (no cap binds, or the last step's caps
+    bind again), else by ``qp(H, g, A, lba, uba, lbx, ubx)`` (a convex QP solver supplied by the
+    caller, returning None on failure: the previous rates are kept, and the caller checks the limits).
     """
     sig, lim = problem.signal, problem.limits
     km = KnotMap(np.asarray(tk, float), sig.t, sig.dt)
@@ -127,7 +129,7 @@ def rates_at_knots(problem: Problem, tk: np.ndarray, w0: np.ndarray, qp, theta_f
     w = np.clip(np.asarray(w0, float), -wmax, wmax)
     wf = problem.settings.final_tilt_weight if theta_final is not None else 0.0
     N = sig.t.size
-    for _ in range(iterations):
+    for it in range(iterations):
         th = km.tilt(w)
         c, s_ = np.cos(th), np.sin(th)
         JtJ, Jtb = km.normal_equations(G * c, problem.r, sig.a - G * s_ + G * c * th)
@@ -135,7 +137,11 @@ def rates_at_knots(problem: Problem, tk: np.ndarray, w0: np.ndarray, qp, theta_f
         if wf > 0:
             H += 2 * wf * G ** 2 * np.outer(Kn[-1], Kn[-1])
             g -= 2 * wf * G ** 2 * Kn[-1] * theta_final
-        w_new = qp(H, g, A, lba, uba, np.full(n, -wmax), np.full(n, wmax))
+        lbx, ubx = np.full(n, -wmax), np.full(n, wmax)
+        # the last step's active caps are the likely ones of this step (None at the first: w0 is no QP's solution)
+        w_new = qp_without_solver(H, g, A, lba, uba, lbx, ubx, w if it > 0 else None)
+        if w_new is None:
+            w_new = qp(H, g, A, lba, uba, lbx, ubx)
         if w_new is None:                      # keep the last step's rates (checked by the caller)
             break
         step = float(np.max(np.abs(w_new - w))) if n else 0.0
@@ -143,3 +149,63 @@ def rates_at_knots(problem: Problem, tk: np.ndarray, w0: np.ndarray, qp, theta_f
         if step < 1e-9 * wmax:
             break
     return RateProfile(tk, np.concatenate([[0.0], w, [0.0]]))
+
+
+def qp_without_solver(H, g, A, lba, uba, lbx, ubx, hint: np.ndarray | None = None) -> np.ndarray | None:
+    """The solution of min 1/2 x'Hx + g'x s.t. lba <= Ax <= uba, lbx <= x <= ubx (H positive
+    definite) where it needs no QP solver: the unconstrained minimiser if it meets every
+    constraint (most Gauss-Newton steps have no active cap), else the minimiser with the
+    constraints active at ``hint`` held as equalities if it meets the others and its multipliers
+    have the right signs (the KKT conditions: consecutive steps share their active caps); None
+    otherwise (then a QP solver is needed)."""
+    from scipy.linalg import LinAlgError, cho_factor, cho_solve
+
+    n = H.shape[0]
+    H = (H + H.T) / 2
+    Af, lf, uf = np.vstack([A, np.eye(n)]), np.concatenate([lba, lbx]), np.concatenate([uba, ubx])
+    slack = 1e-12 * (1.0 + np.maximum(np.abs(lf), np.abs(uf)))
+
+    def feasible(x):
+        ax = Af @ x
+        return bool(np.all(np.isfinite(x)) and np.all(ax >= lf - slack) and np.all(ax <= uf + slack))
+
+    try:
+        x = cho_solve(cho_factor(H), -np.asarray(g, float))
+    except (LinAlgError, ValueError):
+        return None
+    ax = A @ x
+    if np.all(np.isfinite(x)) and np.all(x >= lbx) and np.all(x <= ubx) and np.all(ax >= lba) and np.all(ax <= uba):
+        return x
+    if hint is None:
+        return None
+    ah = Af @ hint
+    near = 1e-6 * (1.0 + np.maximum(np.abs(lf), np.abs(uf)))
+    lo, up = np.flatnonzero(ah <= lf + near), np.flatnonzero(ah >= uf - near)
+    if lo.size + up.size == 0 or np.intersect1d(lo, up).size:
+        return None
+    idx = np.concatenate([lo, up])
+    Aa, m = Af[idx], idx.size
+    ba = np.concatenate([lf[lo], uf[up]])
+    # least squares: caps that coincide (a knot's tilt and its pieces' midpoints where the tilt rests
+    # at the cap) make the KKT matrix singular; x is still unique, the multipliers are not
+    kkt = np.block([[H, Aa.T], [Aa, np.zeros((m, m))]])
+    rhs = np.concatenate([-np.asarray(g, float), ba])
+    try:
+        sol = np.linalg.solve(kkt, rhs)
+        x, lam = sol[:n], sol[n:]
+        tol = 1e-9 * (1.0 + float(np.max(np.abs(lam))))
+        # an upper cap pushes down (lam >= 0), a lower one up (lam <= 0)
+        if np.all(lam[:lo.size] <= tol) and np.all(lam[lo.size:] >= -tol) and feasible(x):
+            return x
+    except np.linalg.LinAlgError:
+        pass
+    x = np.linalg.lstsq(kkt, rhs, rcond=None)[0][:n]
+    if not feasible(x) or np.any(np.abs(Aa @ x - ba) > 1e-9 * (1.0 + np.abs(ba))):
+        return None
+    # stationarity H x + g + Aa' lam = 0 with lam <= 0 on a lower cap, >= 0 on an upper one: mu = sign * lam >= 0
+    from scipy.optimize import nnls
+
+    sign = np.concatenate([-np.ones(lo.size), np.ones(up.size)])
+    r = -(H @ x + g)
+    _, res = nnls((Aa * sign[:, None]).T, r)
+    return x if res <= 1e-9 * (np.linalg.norm(g) + np.linalg.norm(H @ x)) else None
