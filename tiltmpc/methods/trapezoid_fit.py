@@ -336,28 +336,43 @@ def fit_auto(problem: Problem, w_ref: np.ndarray, target_rms: float, qp, theta_f
                 fits[m] = refine(*fits[m], refine_nfev)
         return fits[m][1]
 
+    refined: set[int] = set()
     if levels is not None:
         at(levels)
         hit, met, reason = levels, at(levels) <= target_rms, "the level count is fixed by the problem"
+        refined = {levels} if 3 * levels + 2 <= _REFINE_SEARCH_PARAMS else set()
     else:
         hit, met, reason = _search(at, target_rms, max_levels)
-        # small counts with their knot times free may meet the target with fewer levels; the
-        # refinement costs the most of the search, so it runs after it, fewest first, and only
-        # where the fixed-knot fit is within _REFINE_WORTH of the target (it rarely gains more)
-        for m in sorted(k for k in fits if 3 * k + 2 <= _REFINE_SEARCH_PARAMS and (k < hit or not met)):
-            if refine_nfev > 0 and fits[m][1] <= _REFINE_WORTH * target_rms:
-                fits[m] = refine(*fits[m], refine_nfev, target_rms)
-                if fits[m][1] <= target_rms:
-                    hit, met, reason = m, True, "target met"
-                    break
+        if refine_nfev > 0:
+            refined, small_hit = _refine_small_counts(fits, hit, met, target_rms,
+                                                      lambda f: refine(*f, refine_nfev, target_rms))
+            if small_hit is not None:
+                hit, met, reason = small_hit, True, "target met"
     if not met:
         hit = min(fits, key=lambda m: fits[m][1])
     prof, rms = fits[hit]
-    # knot-time refinement of the chosen count: only where it may still reach the target
-    if refine_nfev > 0 and _REFINE_SEARCH_PARAMS < 3 * hit + 2 <= _REFINE_MAX_PARAMS and rms > target_rms:
+    # knot-time refinement of the chosen count (small ones too where the target was missed and
+    # they were not refined above): only where it may still reach the target
+    if refine_nfev > 0 and 3 * hit + 2 <= _REFINE_MAX_PARAMS and rms > target_rms and hit not in refined:
         prof, rms = refine(prof, rms, refine_nfev)
     return AutoFit(prof, rms, hit, tuple(sorted(fits)), rms <= target_rms,
                    "target met" if rms <= target_rms else reason, nfev)
+
+
+def _refine_small_counts(fits: dict, hit: int, met: bool, target_rms: float, refine):
+    """Small counts with their knot times free may meet the target with fewer levels.  The
+    refinement costs the most of the search, so it runs after it, fewest first, and only where
+    the fixed-knot fit is within ``_REFINE_WORTH`` of the target (it rarely gains more).
+    Returns (the counts refined, the fewest that now meets the target or None); ``fits`` is
+    updated in place."""
+    refined = set()
+    for m in sorted(k for k in fits if 3 * k + 2 <= _REFINE_SEARCH_PARAMS and (k < hit or not met)):
+        if fits[m][1] <= _REFINE_WORTH * target_rms:
+            fits[m] = refine(fits[m])
+            refined.add(m)
+            if fits[m][1] <= target_rms:
+                return refined, m
+    return refined, None
 
 
 def _search(at, target_rms: float, max_levels: int):
