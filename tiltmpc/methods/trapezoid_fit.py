@@ -15,14 +15,16 @@ nonlinear least-squares problem on the exact sampled objective — the reported 
     sum_i (g sin theta(t_i) + r alpha(t_i) - a_i)^2 / N   [+ w_f g^2 (theta(T) - theta*)^2]
 
 with ``alpha`` the mean acceleration over each sample's cell (as :class:`tiltmpc.model.cue.TiltTrajectory`),
-solved by scipy's trust-region reflective method.  The tilt cap and the stroke's tilt interval
+solved by scipy's trust-region reflective method (its finite differences evaluated as one batch of
+parameter vectors).  The tilt cap and the stroke's tilt interval
 (a pure tilt about the plate centre) and the end of the signal are penalties; the result is
 then checked on the samples and, if a limit is still exceeded, the rates are scaled into it.
 
 :func:`fit_levels` fits a given level count; :func:`fit_auto` finds the fewest levels whose RMS
 is within a target (the free-form bound times ``nlp_target_ratio``).  The initial guesses are
 piecewise-linear approximations of a reference rate history (the free form's), refined by
-inserting the vertex of largest deviation.
+inserting the vertex of largest deviation; the rates at those knots come from the Gauss-Newton
+QPs of :mod:`tiltmpc.methods.knot_rates`.
 """
 from __future__ import annotations
 
@@ -30,8 +32,8 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
-from numpy.typing import ArrayLike
 
+from tiltmpc.methods.knot_rates import _SHRINK, _tilt_bounds, rates_at_knots
 from tiltmpc.model.cue import G
 from tiltmpc.problem import Problem
 from tiltmpc.model.trapezoid import RateProfile
@@ -40,8 +42,9 @@ _REFINE_SEARCH_PARAMS = 11   # counts this small get their knot times refined du
 _REFINE_MAX_PARAMS = 60      # the chosen count is refined (finite-difference Jacobian) up to this size
 _REFINE_WORTH = 2.0          # a small count is refined only if its fixed-knot RMS is within this of the target
 _GUIDE_LOWPASS_HZ = 0.4     # [Hz] the smoothed guide for knot placement (below sqrt(g / r) / 2 pi)
+_STALL_ITERS = 5      # a refinement that must reach a target gives up when its last ..
+_STALL_GAIN = 1e-3    # .. _STALL_ITERS iterations lowered its objective by less than this (relative)
 _PENALTY = 1e3       # weight of a limit's excess [residual units per rad or s]
-_SHRINK = 1 - 1e-6   # caps shrunk so the solver's tolerance cannot leak past them
 
 
 @dataclass(frozen=True)
@@ -86,23 +89,29 @@ class ChainFit:
 def tilt_and_accel(tk: np.ndarray, wk: np.ndarray, t: np.ndarray, dt: float) -> tuple[np.ndarray, np.ndarray]:
     """Tilt at ``t`` and mean acceleration over each cell [t - dt/2, t + dt/2] of the continuous
     piecewise-linear rate through (tk, wk), at rest and level before tk[0] (what
-    :meth:`RateProfile.tilt` and :meth:`RateProfile.mean_accel` give, without building one)."""
-    d = np.diff(tk)
-    theta_k = np.concatenate([[0.0], np.cumsum(d * (wk[:-1] + wk[1:]) / 2)])
-    k = np.clip(np.searchsorted(tk, t, side="right") - 1, 0, tk.size - 1)
-    last = k >= tk.size - 1
-    kk = np.minimum(k, tk.size - 2)
-    slope = np.divide(np.diff(wk), d, out=np.zeros_like(d), where=d > 1e-12)
-    tau = np.where(last, 0.0, t - tk[kk])
-    th = np.where(t < tk[0], 0.0, np.where(last, theta_k[-1], theta_k[kk] + wk[kk] * tau + slope[kk] * tau ** 2 / 2))
-    rate = np.interp(np.concatenate([t + dt / 2, t - dt / 2]), tk, wk, left=0.0, right=0.0)
-    return th, (rate[:t.size] - rate[t.size:]) / dt
+    :meth:`RateProfile.tilt` and :meth:`RateProfile.mean_accel` give, without building one).
 
-
-def _tilt_bounds(problem: Problem) -> tuple[float, float]:
-    lo, hi = problem.platform.tilt_range(problem.axis)
-    cap = problem.limits.max_tilt
-    return max(-cap, lo) * _SHRINK, min(cap, hi) * _SHRINK
+    ``tk`` and ``wk`` may be (B, K): B profiles with K knots each, evaluated at once ((B, N) out)."""
+    one = np.ndim(tk) == 1
+    tk, wk = np.atleast_2d(tk), np.atleast_2d(wk)
+    K = tk.shape[1]
+    d = np.diff(tk, axis=1)
+    theta_k = np.concatenate([np.zeros((tk.shape[0], 1)), np.cumsum(d * (wk[:, :-1] + wk[:, 1:]) / 2, axis=1)], axis=1)
+    k = np.empty((tk.shape[0], t.size), dtype=np.intp)
+    for b, row in enumerate(tk):
+        k[b] = np.searchsorted(row, t, side="right")
+    k = np.clip(k - 1, 0, K - 1)
+    last = k >= K - 1
+    flat = np.minimum(k, K - 2) + (np.arange(tk.shape[0]) * K)[:, None]   # 1-d gathers are the cheap ones
+    slope = np.zeros_like(tk)
+    slope[:, :-1] = np.divide(np.diff(wk, axis=1), d, out=np.zeros_like(d), where=d > 1e-12)
+    tau = np.where(last, 0.0, t - tk.ravel()[flat])
+    at = lambda a: a.ravel()[flat]
+    th = np.where(t < tk[:, :1], 0.0, np.where(last, theta_k[:, -1:], at(theta_k) + at(wk) * tau + at(slope) * tau ** 2 / 2))
+    x = np.concatenate([t + dt / 2, t - dt / 2])
+    rate = np.stack([np.interp(x, a, b, left=0.0, right=0.0) for a, b in zip(tk, wk)])
+    al = (rate[:, :t.size] - rate[:, t.size:]) / dt
+    return (th[0], al[0]) if one else (th, al)
 
 
 class _Objective:
@@ -125,16 +134,39 @@ class _Objective:
         th, al = tilt_and_accel(np.asarray(prof.t, float), np.asarray(prof.omega, float), self.t, self.dt)
         return G * np.sin(th) + self.r * al - self.a
 
-    def __call__(self, z) -> np.ndarray:
-        prof = self.profile(z)
-        tk, wk = np.asarray(prof.t, float), np.asarray(prof.omega, float)
-        th_k = np.concatenate([[0.0], np.cumsum(np.diff(tk) * (wk[:-1] + wk[1:]) / 2)])
-        pts = np.concatenate([th_k, th_k[:-1] + wk[:-1] * np.diff(tk) / 2])
+    def batch(self, Z) -> np.ndarray:
+        """Residuals (rows) of the chains ``Z`` (rows: parameter vectors), evaluated at once."""
+        tk, wk = _knots(np.atleast_2d(np.asarray(Z, float)), self.M, self.amax)
+        th, al = tilt_and_accel(tk, wk, self.t, self.dt)
+        d = np.diff(tk, axis=1)
+        th_k = np.concatenate([np.zeros((tk.shape[0], 1)), np.cumsum(d * (wk[:, :-1] + wk[:, 1:]) / 2, axis=1)], axis=1)
+        pts = np.concatenate([th_k, th_k[:, :-1] + wk[:, :-1] * d / 2], axis=1)
         excess = np.maximum(pts - self.hi, 0.0) + np.maximum(self.lo - pts, 0.0)
-        parts = [self.cue_error(prof) * self.scale, [_PENALTY * max(tk[-1] - self.T, 0.0)], _PENALTY * excess]
+        parts = [(G * np.sin(th) + self.r * al - self.a) * self.scale,
+                 _PENALTY * np.maximum(tk[:, -1:] - self.T, 0.0), _PENALTY * excess]
         if self.theta_final is not None and self.wf > 0:
-            parts.append([self.wf * (float(th_k[-1]) - self.theta_final)])
-        return np.concatenate(parts)
+            parts.append(self.wf * (th_k[:, -1:] - self.theta_final))
+        return np.concatenate(parts, axis=1)
+
+    def __call__(self, z) -> np.ndarray:
+        return self.batch(z)[0]
+
+    def map(self, fun, zs) -> list[np.ndarray]:
+        """scipy's ``workers``: the finite-difference Jacobian's evaluations as one batch (the
+        residuals are this objective's, so ``fun`` - scipy's wrapper of it - is not called)."""
+        return list(self.batch(np.array(list(zs))))
+
+
+def _knots(Z: np.ndarray, M: int, amax: float) -> tuple[np.ndarray, np.ndarray]:
+    """Knot times and rates (B, 2M + 3) of chains (rows of ``Z``): :meth:`Chain.profile`, batched."""
+    B = Z.shape[0]
+    z0 = np.zeros((B, 1))
+    t0, rates, tau, hold = Z[:, :1], Z[:, 1:1 + M], Z[:, 1 + M:2 + 2 * M], Z[:, 2 + 2 * M:2 + 3 * M]
+    ramps = np.abs(np.diff(np.concatenate([z0, rates, z0], axis=1), axis=1)) / amax + np.maximum(tau, 0.0)
+    d = np.empty((B, 2 * M + 1))
+    d[:, 0:-1:2], d[:, 1:-1:2], d[:, -1] = ramps[:, :-1], np.maximum(hold, 0.0), ramps[:, -1]
+    t = np.maximum(t0, 0.0) + np.concatenate([z0, np.cumsum(d, axis=1)], axis=1)
+    return np.concatenate([z0, t], axis=1), np.concatenate([z0, z0, np.repeat(rates, 2, axis=1), z0], axis=1)
 
 
 def _bounds(problem: Problem, M: int) -> tuple[np.ndarray, np.ndarray]:
@@ -145,16 +177,29 @@ def _bounds(problem: Problem, M: int) -> tuple[np.ndarray, np.ndarray]:
 
 
 def fit_levels(problem: Problem, guess: Chain, theta_final: float | None = None,
-               max_nfev: int = 200) -> ChainFit:
-    """Least-squares fit of a chain with ``guess.levels`` levels, started from ``guess``."""
+               max_nfev: int = 200, give_up_above: float | None = None) -> ChainFit:
+    """Least-squares fit of a chain with ``guess.levels`` levels, started from ``guess``.
+
+    With ``give_up_above`` [m/s^2] the fit stops early where it has stalled above that RMS
+    (its objective fell by less than ``_STALL_GAIN`` over the last ``_STALL_ITERS`` iterations):
+    a fit that must reach a target and will not is not run to its budget."""
     from scipy.optimize import least_squares
 
     M = guess.levels
     obj = _Objective(problem, M, theta_final)
     lb, ub = _bounds(problem, M)
     z0 = np.clip(guess.vector(), lb, ub)
+    costs: list[float] = []
+
+    def stalled(intermediate_result) -> None:
+        costs.append(float(intermediate_result.cost))      # = |residuals|^2 / 2 >= RMS^2 / 2
+        if (give_up_above is not None and len(costs) > _STALL_ITERS and costs[-1] > give_up_above ** 2 / 2
+                and costs[-1] > (1 - _STALL_GAIN) * costs[-1 - _STALL_ITERS]):
+            raise StopIteration                             # scipy's way to stop from a callback
+
     sol = least_squares(obj, z0, bounds=(lb, ub), method="trf", x_scale=1.0, tr_solver="lsmr",
-                        ftol=1e-12, xtol=1e-12, gtol=1e-12, max_nfev=max_nfev)
+                        ftol=1e-12, xtol=1e-12, gtol=1e-12, max_nfev=max_nfev, workers=obj.map,
+                        callback=stalled)
     chain = Chain.from_vector(sol.x, M)
     prof = _into_limits(problem, obj.profile(sol.x))
     rms = float(np.sqrt(np.mean(obj.cue_error(prof) ** 2)))
@@ -175,93 +220,6 @@ def _into_limits(problem: Problem, prof: RateProfile) -> RateProfile:
     peak_hi, peak_lo = max(float(th.max()), 0.0), min(float(th.min()), 0.0)
     c = min(1.0, hi / peak_hi if peak_hi > hi else 1.0, lo / peak_lo if peak_lo < lo else 1.0)
     return prof if c >= 1.0 else RateProfile(t, w * c)
-
-
-# ------------------------------------------------------------------------------------------
-# rates at fixed knot times: Gauss-Newton on a small QP
-# ------------------------------------------------------------------------------------------
-def _hat_integral(x: np.ndarray, left: np.ndarray, mid: np.ndarray, right: np.ndarray) -> np.ndarray:
-    """Integral from -inf to x of the hat that rises from 0 at ``left`` to 1 at ``mid`` and falls
-    to 0 at ``right`` (columns: one hat each), for sample times ``x`` (rows)."""
-    dl, dr = (mid - left)[None, :], (right - mid)[None, :]
-    X = x[:, None]
-    rise = np.clip(X - left[None, :], 0.0, dl)
-    fall = np.clip(X - mid[None, :], 0.0, dr)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        a = np.where(dl > 0, rise ** 2 / (2 * dl), 0.0)
-        b = np.where(dr > 0, fall - fall ** 2 / (2 * dr), 0.0)
-    return a + b
-
-
-def _hat_columns(tk: np.ndarray, t: np.ndarray, dt: float):
-    """Tilt and mean acceleration on the samples, and tilt at the knots, of each interior hat
-    function (rate 1 at knot j, 0 at the others): the profile is linear in the knot rates."""
-    left, mid, right = tk[:-2], tk[1:-1], tk[2:]
-    B = _hat_integral(t, left, mid, right)
-    return B, _hat_mean_rate(t, dt, left, mid, right), _hat_integral(tk, left, mid, right)
-
-
-def _hat_mean_rate(t: ArrayLike, dt: float, left, mid, right) -> np.ndarray:
-    """(hat(t + dt/2) - hat(t - dt/2)) / dt for each hat (columns)."""
-    def hat(x):
-        X = x[:, None]
-        with np.errstate(divide="ignore", invalid="ignore"):
-            up = np.where(mid > left, (X - left) / (mid - left), (X >= mid).astype(float))
-            down = np.where(right > mid, (right - X) / (right - mid), (X < mid).astype(float) + (X == mid))
-        return np.clip(np.minimum(up, down), 0.0, 1.0)
-    return (hat(t + dt / 2) - hat(t - dt / 2)) / dt
-
-
-def rates_at_knots(problem: Problem, tk: np.ndarray, w0: np.ndarray, qp, theta_final: float | None = None,
-                   iterations: int = 4) -> RateProfile:
-    """Best knot rates for fixed knot times ``tk`` (ends at rest): Gauss-Newton, each step a QP.
-
-    With theta = B w and alpha = D w (exact for a piecewise-linear rate), the cue is linearised in
-    sin(theta) about the current rates and
-
-        min |J w - b|^2 / N  [+ w_f g^2 (theta(T) - theta*)^2]
-        s.t. |w_j| <= omega_max,  |w_j - w_(j-1)| <= a_max (t_j - t_(j-1)),
-             theta at the knots and at the tilt's Bernstein midpoints within the tilt interval
-
-    is solved by ``qp(H, g, A, lba, uba, lbx, ubx)`` (a convex QP solver supplied by the caller,
-    returning None on failure: the previous rates are kept, and the caller checks the limits).
-    """
-    sig = problem.signal
-    lim = problem.limits
-    B, D, Kn = _hat_columns(tk, sig.t, sig.dt)
-    n = B.shape[1]
-    dtk = np.diff(tk)
-    S = np.zeros((tk.size - 1, n))                  # w_j - w_(j-1) over each piece
-    S[np.arange(n), np.arange(n)] += 1.0
-    S[np.arange(1, n + 1), np.arange(n)] -= 1.0
-    E = np.zeros((tk.size, n)); E[1:-1] = np.eye(n)  # rate at each knot
-    mid = Kn[:-1] + E[:-1] * dtk[:, None] / 2
-    lo, hi = _tilt_bounds(problem)
-    amax, wmax = lim.max_accel * _SHRINK, lim.max_rate * _SHRINK
-    A = np.vstack([S, Kn[1:], mid])
-    lba = np.concatenate([-amax * dtk, np.full(Kn.shape[0] - 1 + mid.shape[0], lo)])
-    uba = np.concatenate([amax * dtk, np.full(Kn.shape[0] - 1 + mid.shape[0], hi)])
-    w = np.clip(np.asarray(w0, float), -wmax, wmax)
-    wf = problem.settings.final_tilt_weight if theta_final is not None else 0.0
-    N = sig.t.size
-    for _ in range(iterations):
-        th = B @ w
-        c, s_ = np.cos(th), np.sin(th)
-        J = G * c[:, None] * B + problem.r * D
-        b = sig.a - G * s_ + G * c * th
-        H = 2 * (J.T @ J) / N
-        g = -2 * (J.T @ b) / N
-        if wf > 0:
-            H += 2 * wf * G ** 2 * np.outer(Kn[-1], Kn[-1])
-            g -= 2 * wf * G ** 2 * Kn[-1] * theta_final
-        w_new = qp(H, g, A, lba, uba, np.full(n, -wmax), np.full(n, wmax))
-        if w_new is None:                      # keep the last step's rates (checked by the caller)
-            break
-        step = float(np.max(np.abs(w_new - w))) if n else 0.0
-        w = w_new
-        if step < 1e-9 * wmax:
-            break
-    return RateProfile(tk, np.concatenate([[0.0], w, [0.0]]))
 
 
 def knot_times(t: np.ndarray, w: np.ndarray, count: int) -> np.ndarray:
@@ -348,9 +306,10 @@ def fit_auto(problem: Problem, w_ref: np.ndarray, target_rms: float, qp, theta_f
     amax = problem.limits.max_accel * _SHRINK
     nfev = 0
 
-    def refine(prof, rms, budget):
+    def refine(prof, rms, budget, give_up_above=None):
         nonlocal nfev
-        ref = fit_levels(problem, chain_from_knots(prof, amax), theta_final, max_nfev=budget)
+        ref = fit_levels(problem, chain_from_knots(prof, amax), theta_final, max_nfev=budget,
+                         give_up_above=give_up_above)
         nfev += ref.nfev
         return (ref.profile, ref.rms) if ref.rms < rms and _within_limits(problem, ref.profile) else (prof, rms)
 
@@ -365,37 +324,55 @@ def fit_auto(problem: Problem, w_ref: np.ndarray, target_rms: float, qp, theta_f
     def qp_fit(m, w):
         tk = knot_times(t, w, m)
         prof = rates_at_knots(problem, tk, np.interp(tk[1:-1], t, w_ref), qp, theta_final)
-        return prof, _rms(problem, prof) if _within_limits(problem, prof) else math.inf
+        return prof, _rms(problem, prof)
 
     def at(m):
         if m not in fits:
-            fits[m] = min((qp_fit(m, w) for w in guides), key=lambda f: f[1])
+            # the best guide's fit within the limits (checked best first: the check costs more than the RMS)
+            cands = [qp_fit(m, w) for w in guides]
+            fits[m] = next((f for f in sorted(cands, key=lambda f: f[1]) if _within_limits(problem, f[0])),
+                           (cands[0][0], math.inf))
             if levels is not None and refine_nfev > 0 and 3 * m + 2 <= _REFINE_SEARCH_PARAMS:
                 fits[m] = refine(*fits[m], refine_nfev)
         return fits[m][1]
 
+    refined: set[int] = set()
     if levels is not None:
         at(levels)
         hit, met, reason = levels, at(levels) <= target_rms, "the level count is fixed by the problem"
+        refined = {levels} if 3 * levels + 2 <= _REFINE_SEARCH_PARAMS else set()
     else:
         hit, met, reason = _search(at, target_rms, max_levels)
-        # small counts with their knot times free may meet the target with fewer levels; the
-        # refinement costs the most of the search, so it runs after it, fewest first, and only
-        # where the fixed-knot fit is within _REFINE_WORTH of the target (it rarely gains more)
-        for m in sorted(k for k in fits if 3 * k + 2 <= _REFINE_SEARCH_PARAMS and (k < hit or not met)):
-            if refine_nfev > 0 and fits[m][1] <= _REFINE_WORTH * target_rms:
-                fits[m] = refine(*fits[m], refine_nfev)
-                if fits[m][1] <= target_rms:
-                    hit, met, reason = m, True, "target met"
-                    break
+        if refine_nfev > 0:
+            refined, small_hit = _refine_small_counts(fits, hit, met, target_rms,
+                                                      lambda f: refine(*f, refine_nfev, target_rms))
+            if small_hit is not None:
+                hit, met, reason = small_hit, True, "target met"
     if not met:
         hit = min(fits, key=lambda m: fits[m][1])
     prof, rms = fits[hit]
-    # knot-time refinement of the chosen count: only where it may still reach the target
-    if refine_nfev > 0 and _REFINE_SEARCH_PARAMS < 3 * hit + 2 <= _REFINE_MAX_PARAMS and rms > target_rms:
+    # knot-time refinement of the chosen count (small ones too where the target was missed and
+    # they were not refined above): only where it may still reach the target
+    if refine_nfev > 0 and 3 * hit + 2 <= _REFINE_MAX_PARAMS and rms > target_rms and hit not in refined:
         prof, rms = refine(prof, rms, refine_nfev)
     return AutoFit(prof, rms, hit, tuple(sorted(fits)), rms <= target_rms,
                    "target met" if rms <= target_rms else reason, nfev)
+
+
+def _refine_small_counts(fits: dict, hit: int, met: bool, target_rms: float, refine):
+    """Small counts with their knot times free may meet the target with fewer levels.  The
+    refinement costs the most of the search, so it runs after it, fewest first, and only where
+    the fixed-knot fit is within ``_REFINE_WORTH`` of the target (it rarely gains more).
+    Returns (the counts refined, the fewest that now meets the target or None); ``fits`` is
+    updated in place."""
+    refined = set()
+    for m in sorted(k for k in fits if 3 * k + 2 <= _REFINE_SEARCH_PARAMS and (k < hit or not met)):
+        if fits[m][1] <= _REFINE_WORTH * target_rms:
+            fits[m] = refine(fits[m])
+            refined.add(m)
+            if fits[m][1] <= target_rms:
+                return refined, m
+    return refined, None
 
 
 def _search(at, target_rms: float, max_levels: int):
