@@ -15,6 +15,8 @@ from tiltmpc.errors import ProblemError
 from tiltmpc.problem import problem_from_dict
 from tiltmpc.units import G
 
+from pose_cases import solved_both_motions, with_motion
+
 pytest.importorskip("casadi")
 
 # a double lane change of our own (not the bundled ISO 3888-1 one): 65 km/h, 3 m offset, sections
@@ -30,9 +32,7 @@ LANE_CHANGE = {
 
 
 def _problem(motion, **settings):
-    d = json.loads(json.dumps(LANE_CHANGE))
-    d["settings"].update(motion=motion, **settings)
-    return problem_from_dict(d)
+    return with_motion(LANE_CHANGE, motion, **settings)
 
 
 def _executed_total(sol):
@@ -42,13 +42,7 @@ def _executed_total(sol):
 
 @pytest.fixture(scope="module")
 def lane_change(tmp_path_factory):
-    out = {}
-    for motion in ("tilt", "tilt+translation"):
-        sol = tiltmpc.solve(_problem(motion), "freeform")
-        d = tmp_path_factory.mktemp(motion.replace("+", "_"))
-        sol.write(d, plot=False)
-        out[motion] = (sol, d)
-    return out
+    return solved_both_motions(_problem, tmp_path_factory)
 
 
 def test_lane_change_with_sway_executes_as_fitted_and_beats_tilt(lane_change):

@@ -13,6 +13,8 @@ from tiltmpc.methods.dispatch import fit
 from tiltmpc.problem import problem_from_dict
 from tiltmpc.units import G
 
+from pose_cases import solved_both_motions, with_motion
+
 pytest.importorskip("casadi")
 
 # braking 50 -> 30 km/h into a 60 deg left curve of 30 m radius, accelerating out: both channels
@@ -31,9 +33,7 @@ BRAKE_INTO_CURVE = {
 
 
 def _problem(motion="tilt+translation", **settings):
-    d = json.loads(json.dumps(BRAKE_INTO_CURVE))
-    d["settings"].update(motion=motion, **settings)
-    return problem_from_dict(d)
+    return with_motion(BRAKE_INTO_CURVE, motion, **settings)
 
 
 def _read_csv(path):
@@ -57,13 +57,7 @@ def _legs_from_columns(geom, roll, pitch, surge, sway):
 
 @pytest.fixture(scope="module")
 def solved(tmp_path_factory):
-    out = {}
-    for motion in ("tilt", "tilt+translation"):
-        sol = tiltmpc.solve(_problem(motion), "freeform")
-        d = tmp_path_factory.mktemp(motion.replace("+", "_"))
-        sol.write(d, plot=False)
-        out[motion] = (sol, d)
-    return out
+    return solved_both_motions(_problem, tmp_path_factory)
 
 
 def test_trajectory_csv_legs_keep_stroke_and_speed(solved):
