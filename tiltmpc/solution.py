@@ -42,11 +42,11 @@ def solve(problem: Problem, method: str | None = None, execute: bool = True) -> 
     """Fit ``problem`` with ``method`` (default: the problem's); with ``execute`` attach the
     execution stage (:func:`tiltmpc.platform.execution.attach`), which may set the status to
     ``violates_limits`` when the executed motion would overload a leg."""
+    result = fit(problem, method)                 # fit holds BLAS at one thread itself
+    own = {f.name: getattr(result, f.name) for f in fields(FitResult)}
+    if not execute:
+        return Solution(**own, problem=problem)
     with one_blas_thread():
-        result = fit(problem, method)
-        own = {f.name: getattr(result, f.name) for f in fields(FitResult)}
-        if not execute:
-            return Solution(**own, problem=problem)
         stage = attach(result, problem)
     own.update(status=stage.status, warnings=stage.warnings)
     return Solution(**own, problem=problem, execution=stage.execution, setpoints_error=stage.setpoints_error)
