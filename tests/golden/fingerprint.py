@@ -79,8 +79,24 @@ def solve_and_fingerprint(problem_name: str, method: str) -> dict:
         return fingerprint(out)
 
 
+def environment() -> dict:
+    """What the numbers depend on below the code: the CPU and the numerical libraries' versions.
+    A record made in another environment is compared portably (tests/test_golden.py)."""
+    import platform
+    from importlib.metadata import version
+
+    cpu = platform.processor() or platform.machine()
+    try:
+        cpu = next(line.split(":", 1)[1].strip() for line in open("/proc/cpuinfo") if line.startswith("model name"))
+    except (OSError, StopIteration):
+        pass
+    return {"cpu": cpu, "python": platform.python_version(),
+            **{d: version(d) for d in ("numpy", "scipy", "casadi", "osqp", "pin", "ruckig")}}
+
+
 def all_fingerprints() -> dict:
-    return {f"{p}/{m}": solve_and_fingerprint(p, m) for p in PROBLEMS for m in METHODS}
+    return {"environment": environment(),
+            **{f"{p}/{m}": solve_and_fingerprint(p, m) for p in PROBLEMS for m in METHODS}}
 
 
 if __name__ == "__main__":
