@@ -37,7 +37,7 @@ from .driver import DriverConfig, DriveResult, drive
 from .transport import TransportError, open_transport
 
 CUE_MODELS = ("physical", "eq4")
-SENSOR_DELAY = 0.005    # [s] the accel value is the mean over the 10 ms before its timestamp
+SENSOR_WINDOW = 0.010   # [s] the accel value is the mean over the 10 ms before its timestamp (PROTOCOL.md)
 
 
 @dataclass(frozen=True)
@@ -85,10 +85,25 @@ def measured_cue(log_path: str | Path, traj_start: float, t0_traj: float, t_grid
         raise ProblemError(f"run log {log_path} holds {len(tel)} telemetry frames; nothing measured")
     ts = np.unwrap(np.array([r["ts_us"] for r in tel], float) * 1e-6, period=2 ** 32 * 1e-6)
     rx = np.array([r["rx"] for r in tel]) + host_t0
-    host = ts + np.min(rx - ts) - SENSOR_DELAY
     col = 1 if axis == "roll" else 0
     a = np.array([r["accel"][col] for r in tel])
-    return np.interp(t_grid, host - traj_start + t0_traj, a)
+    return sensor_on_grid(ts + np.min(rx - ts) - traj_start + t0_traj, a, t_grid, f"run log {log_path}")
+
+
+def sensor_on_grid(t_stamp: ArrayLike, accel: ArrayLike, t_grid: ArrayLike, source: str = "the samples") -> np.ndarray:
+    """Accelerometer samples stamped ``t_stamp`` [s, trajectory time] on the grid ``t_grid``.
+
+    Each sample is the mean over the ``SENSOR_WINDOW`` before its stamp (PROTOCOL.md), so it
+    stands at the window's middle.  Only windows inside the grid's span count: one reaching past
+    the end averages the return home in, and the zero-phase low-pass of the metrics carries that
+    last sample a second back.  Grid points beyond the outermost window hold its value.
+    """
+    t_stamp, accel, t_grid = (np.asarray(x, float) for x in (t_stamp, accel, t_grid))
+    inside = (t_stamp - SENSOR_WINDOW >= t_grid[0] - 1e-4) & (t_stamp <= t_grid[-1] + 1e-4)
+    if np.count_nonzero(inside) < 2:
+        raise ProblemError(f"{source} holds {np.count_nonzero(inside)} accelerometer windows within the "
+                           f"trajectory's {t_grid[0]:g}-{t_grid[-1]:g} s; nothing measured")
+    return np.interp(t_grid, t_stamp[inside] - SENSOR_WINDOW / 2, accel[inside])
 
 
 def start_virtual(seed: int = 0, platform: str | None = None, timeout: float = 10.0, noise_free: bool = False,

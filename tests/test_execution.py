@@ -191,7 +191,7 @@ def _measured_on_sim_clock(pr, sp, phase_s=0.0):
     clock) measures under setpoints ``sp`` received on time, the first at 0.3 s + ``phase_s`` (its
     phase against the accelerometer's 10 ms windows), the head accelerometer read as drivers.run reads it."""
     from tiltmpc_drivers import protocol as p
-    from tiltmpc_drivers.run import SENSOR_DELAY
+    from tiltmpc_drivers.run import sensor_on_grid
     from tiltmpc_drivers.virtual import AccelerometerModel, Controller, VirtualConfig
     from tiltmpc.metrics.cue_error import error_metrics
 
@@ -219,9 +219,9 @@ def _measured_on_sim_clock(pr, sp, phase_s=0.0):
                         period=sp.period, valid=2.5 * sp.period), t0 + (len(sp) + j - 1) * sp.period)
     c.advance_to(t0 + (len(sp) + 1.5) * sp.period)
     assert c.state == p.RUNNING, c.events
-    ts = np.array([x[0] for x in tel]) - SENSOR_DELAY - t0 + sp.t[0]
+    ts = np.array([x[0] for x in tel]) - t0 + sp.t[0]
     a = np.array([x[1][1] for x in tel])
-    return error_metrics(pr.signal.a, np.interp(pr.signal.t, ts, a), pr.signal.dt)
+    return error_metrics(pr.signal.a, sensor_on_grid(ts, a, pr.signal.t), pr.signal.dt)
 
 
 def test_executed_predicts_noise_free_virtual_platform():
