@@ -243,7 +243,7 @@ class Controller:
             if tau > valid:
                 self._fault(p.F_WATCHDOG, f"watchdog: setpoint {tau * 1000:.0f} ms old > {valid * 1000:.0f} ms")
                 return None
-            u, ref = tracking_command(vel, tg, period, tau, self.L, a.kp)
+            u, ref = tracking_command(vel, tg, period, tau, self.L, a.kp, (self.lo, self.hi))
             if np.max(np.abs(ref - self.L)) > a.tracking_tolerance:
                 self._fault(p.F_TRACKING, f"tracking error {np.max(np.abs(ref - self.L)) * 1000:.1f} mm")
                 return None

@@ -435,3 +435,62 @@ def test_version_1_host_gets_a_version_nak():
     h.run(h.now + 0.05, heartbeat=False)
     assert c.receive(v1, h.now).count(0) == 1
     assert c.dec.rejected["version"] == 22
+
+
+# -- the grace past a setpoint's period (PROTOCOL.md "RUNNING: tracking and watchdog") ------
+def test_tracking_command_goes_on_for_half_a_period_then_holds():
+    from tiltmpc.model.actuators import tracking_command
+
+    v, tg, L, P, kp = np.full(6, 0.02), np.full(6, 0.80), np.full(6, 0.79), 0.05, 8.0
+    u, ref = tracking_command(v, tg, P, 0.02, L, kp)                 # within: target - v (P - tau)
+    np.testing.assert_allclose(ref, tg - v * 0.03)
+    np.testing.assert_allclose(u, v + kp * (ref - L))
+    u, ref = tracking_command(v, tg, P, 0.06, L, kp)                 # grace: the line goes on
+    np.testing.assert_allclose(ref, tg + v * 0.01)
+    np.testing.assert_allclose(u, v + kp * (ref - L))
+    u, ref = tracking_command(v, tg, P, 0.09, L, kp)                 # past 1.5 P: held, loop only
+    np.testing.assert_allclose(ref, tg + v * 0.025)
+    np.testing.assert_allclose(u, kp * (ref - L))
+
+
+def test_tracking_command_coast_stops_at_the_stroke_end():
+    from tiltmpc.model.actuators import tracking_command
+
+    v = np.array([0.02, -0.02, 0.02, -0.02, 0.0, 0.02])
+    tg = np.array([0.90, 0.72, 0.85, 0.80, 0.90, 0.8997])
+    L, lo, hi = tg.copy(), 0.72, 0.90
+    u, ref = tracking_command(v, tg, 0.05, 0.06, L, 8.0, (lo, hi))
+    # legs 0, 1 at the end moving outward: held there, no feed-forward; leg 5 reaches hi 15 ms past P
+    np.testing.assert_allclose(ref, [hi, lo, 0.85 + 0.0002, 0.80 - 0.0002, 0.90, 0.8999])
+    np.testing.assert_allclose(u[:2], 8.0 * (ref[:2] - L[:2]))
+    np.testing.assert_allclose(u[2:4], v[2:4] + 8.0 * (ref[2:4] - L[2:4]))
+    u, ref = tracking_command(v, tg, 0.05, 0.07, L, 8.0, (lo, hi))
+    assert ref[5] == hi and u[5] == pytest.approx(8.0 * (hi - L[5]))   # leg 5 stopped at hi
+    assert np.all((ref >= lo) & (ref <= hi))
+
+
+def test_a_late_setpoint_costs_no_stop_and_go():
+    # a roll ramp streamed twice, once on time and once with setpoint 7 arriving 5 ms late: with
+    # the grace the legs keep their speed through the gap; without feed-forward for those 5 ms the
+    # drive's 30 ms lag would lose 1 - exp(-5/30) = 15 % of it (12.7 % measured with GRACE = 0).
+    # What remains is the position loop pulling the leg back onto the late line: kp 5 ms = 4 % of v
+    def leg_speeds(late_k):
+        c, h = ready_host()
+        T, n = 0.05, 12
+        Ls = GEOM.leg_lengths_tilt(np.radians(2.0) * np.arange(n + 1) / n)
+        out = []
+        for k in range(n):
+            vel = (Ls[k + 1] - Ls[k]) / T
+            h.send(p.Setpoint(velocities=tuple(vel), targets=tuple(Ls[k + 1]), period=T, valid=2.5 * T))
+            gap = T + 0.005 * ((k + 1 == late_k) - (k == late_k))
+            for _ in range(round(gap / 0.001)):
+                h.now += 0.001
+                h._take(c.advance_to(h.now))
+                out.append(c.v.copy())
+        assert c.state == p.RUNNING, c.events
+        return np.array(out), np.max(np.abs(vel))
+
+    on_time, vmax = leg_speeds(None)
+    late, _ = leg_speeds(7)
+    dip = np.max(np.abs(late - on_time)) / vmax
+    assert dip < 8.0 * 0.005 * 1.1, dip

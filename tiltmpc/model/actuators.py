@@ -6,8 +6,11 @@ clock) and the execution stage (:mod:`tiltmpc.platform.execution`, a whole setpo
 Setpoint k (leg velocity v_k, end-of-period target L*_k, period P) received at t_k; with
 tau = t - t_k the controller commands (PROTOCOL.md, "RUNNING: tracking and watchdog")::
 
-    L_ref(tau) = L*_k - v_k max(P - tau, 0)
-    u          = (v_k if tau < P else 0) + kp (L_ref - L),     |u| <= v_max
+    L_ref(tau) = L*_k - v_k (P - min(tau, 1.5 P))        (clamped to the stroke once past P)
+    u          = (v_k if tau < 1.5 P else 0) + kp (L_ref - L),     |u| <= v_max
+
+(the half period past P is the grace a late next setpoint gets: the line goes on instead of the
+drive stopping and restarting; a leg whose coasting reference reaches the stroke's end stops there)
 
 and each physics step dt (1 kHz) the drive follows u with a first-order velocity lag::
 
@@ -27,6 +30,9 @@ import numpy as np
 from numpy.typing import ArrayLike
 
 from tiltmpc.errors import ProblemError
+
+
+GRACE = 0.5    # a late setpoint: the line goes on for this fraction of a period (PROTOCOL.md)
 
 
 @dataclass(frozen=True)
@@ -50,10 +56,22 @@ class StreamMotion:
     speed_clipped: bool    # the drive's speed limit was active somewhere (exact loop used)
 
 
-def tracking_command(velocity, target: ArrayLike, period: float, tau: float, lengths: ArrayLike, kp: float):
-    """(u (6,), L_ref (6,)): the commanded leg rate [m/s] and reference [m] at tau [s] into a setpoint."""
-    ref = target - velocity * max(period - tau, 0.0)
-    return (velocity if tau < period else 0.0) + kp * (ref - lengths), ref
+def tracking_command(velocity, target: ArrayLike, period: float, tau: float, lengths: ArrayLike, kp: float,
+                     stroke: tuple[float, float] | None = None):
+    """(u (6,), L_ref (6,)): the commanded leg rate [m/s] and reference [m] at tau [s] into a setpoint.
+
+    Past the period the line goes on for ``GRACE`` periods (a next setpoint a little late costs no
+    stop-and-go), a leg's coasting reference stopping at the end of ``stroke`` (lo, hi) [m]."""
+    velocity = np.broadcast_to(np.asarray(velocity, float), np.shape(target))
+    end = period * (1.0 + GRACE)
+    ref = target + velocity * (min(tau, end) - period)
+    feed = np.full(np.shape(target), tau < end)
+    if stroke is not None and tau >= period:
+        lo, hi = stroke
+        low, high = (velocity < 0) & (ref <= lo), (velocity > 0) & (ref >= hi)
+        ref = np.where(low, lo, np.where(high, hi, ref))
+        feed &= ~(low | high)
+    return np.where(feed, velocity, 0.0) + kp * (ref - lengths), ref
 
 
 def step(lengths: ArrayLike, velocities: ArrayLike, command, dt: float, lag: float, v_max: float):

@@ -336,17 +336,28 @@ static bool running(tm_ctrl *c, const tm_sensors *s, int32_t *u)
         fault(c, TM_F_WATCHDOG);
         return false;
     }
+    /* PROTOCOL.md "RUNNING": the line goes on for half a period past P (a late next setpoint
+     * costs no stop-and-go), clamped to the stroke; then the reference holds */
+    uint32_t end = sp->period_us + sp->period_us / 2u;
     bool within = tau < sp->period_us;
+    bool coast = !within && tau <= end;
+    bool feed[TM_LEGS];
     int32_t worst = 0;
     for (int i = 0; i < TM_LEGS; i++) {
-        if (within) {                                /* L_ref(tau) = target - v (P - tau) */
+        feed[i] = tau < end;
+        if (within || coast) {                       /* L_ref(tau) = target - v (P - min(tau, end)) */
             sp->ref_um[i] += sp->inc_um[i];
             sp->ref_nm[i] = (int16_t)(sp->ref_nm[i] + sp->inc_nm[i]);
             if (sp->ref_nm[i] >= 1000) { sp->ref_nm[i] = (int16_t)(sp->ref_nm[i] - 1000); sp->ref_um[i]++; }
             else if (sp->ref_nm[i] < 0) { sp->ref_nm[i] = (int16_t)(sp->ref_nm[i] + 1000); sp->ref_um[i]--; }
-        } else {
-            sp->ref_um[i] = sp->target[i];
+        }
+        bool low = sp->v[i] < 0 && sp->ref_um[i] <= k->leg_min_um;
+        if (coast && (low || (sp->v[i] > 0 && sp->ref_um[i] >= k->leg_max_um))) {
+            sp->ref_um[i] = low ? k->leg_min_um : k->leg_max_um;
             sp->ref_nm[i] = 0;
+            sp->inc_um[i] = 0;                       /* the reference stays at the stroke's end */
+            sp->inc_nm[i] = 0;
+            feed[i] = false;
         }
         int32_t e = iabs(sp->ref_um[i] - s->pos_um[i]);
         worst = e > worst ? e : worst;
@@ -357,7 +368,7 @@ static bool running(tm_ctrl *c, const tm_sensors *s, int32_t *u)
     }
     for (int i = 0; i < TM_LEGS; i++) {
         c->hold[i] = sp->target[i];
-        u[i] = (within ? sp->v[i] : 0) + k->kp_per_s * (sp->ref_um[i] - s->pos_um[i]);
+        u[i] = (feed[i] ? sp->v[i] : 0) + k->kp_per_s * (sp->ref_um[i] - s->pos_um[i]);
     }
     return true;
 }

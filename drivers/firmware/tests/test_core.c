@@ -318,6 +318,43 @@ static void test_state_machine(void)
     CHECK(r.c.state == TM_FAULT && (r.c.faults & TM_F_WATCHDOG), "silent host while homing");
 }
 
+/* ------------------------------------------------------------------ the grace past the period */
+/* PROTOCOL.md "RUNNING": for 0.5 P past the period the line goes on (feed-forward v, reference
+ * target + v (tau - P)); then the reference holds and only the position loop acts.  A leg whose
+ * coasting reference reaches the stroke's end moving outward stops there. */
+static void test_grace(void)
+{
+    rig r;
+    rig_ready(&r);
+    rig_cmd(&r, TM_CMD_ENABLE);
+    int32_t home = r.c.cfg.home_um, v = 20000;                  /* 20 mm/s, 1 mm per 50 ms */
+    rig_setpoint(&r, v, home + 1000, 50000, 125000);
+    rig_run(&r, 60);
+    CHECK(r.c.state == TM_RUNNING, "running 10 ms past the period, state %d", r.c.state);
+    CHECK(r.d.u_um_s[0] == v + r.c.cfg.kp_per_s * (r.c.sp.ref_um[0] - r.s.pos_um[0]),
+          "10 ms past the period the feed-forward is on: u %ld", (long)r.d.u_um_s[0]);
+    CHECK(abs(r.c.sp.ref_um[0] - (home + 1000 + v / 100)) <= 2, "reference = target + v 10 ms: %ld",
+          (long)(r.c.sp.ref_um[0] - home));
+    rig_run(&r, 25);
+    CHECK(r.d.u_um_s[0] == r.c.cfg.kp_per_s * (r.c.sp.ref_um[0] - r.s.pos_um[0]),
+          "past 1.5 P the feed-forward is off: u %ld", (long)r.d.u_um_s[0]);
+    CHECK(abs(r.c.sp.ref_um[0] - (home + 1000 + v / 40)) <= 2, "reference held at target + v P/2: %ld",
+          (long)(r.c.sp.ref_um[0] - home));
+    /* at the stroke's end: the coasting reference stops at leg_max, no feed-forward */
+    int32_t top = r.c.cfg.leg_max_um;
+    for (int i = 0; i < TM_LEGS; i++)
+        r.s.pos_um[i] = top - 1000;                            /* the toy plant: legs put there */
+    rig_setpoint(&r, 0, top - 1000, 50000, 125000);
+    rig_run(&r, 20);
+    rig_setpoint(&r, v, top, 50000, 125000);
+    rig_run(&r, 60);
+    CHECK(r.c.state == TM_RUNNING, "still running at the stroke's end, state %d", r.c.state);
+    CHECK(r.c.sp.ref_um[0] == top && r.d.u_um_s[0] < v / 2, "coast stops at leg_max: ref %ld u %ld",
+          (long)(r.c.sp.ref_um[0] - top), (long)r.d.u_um_s[0]);
+    rig_run(&r, 30);
+    CHECK(r.s.pos_um[0] <= top + 50, "the leg stays in the stroke: %ld um over", (long)(r.s.pos_um[0] - top));
+}
+
 /* ------------------------------------------------------------------ the rejection rule */
 static void masked(const tm_ctrl *c, tm_ctrl *out)
 {
@@ -638,6 +675,7 @@ int main(int argc, char **argv)
     test_stream_vectors(dir);
     test_nonce_vectors(dir);
     test_state_machine();
+    test_grace();
     test_rejection_rule();
     test_version_nak_rate();
     if (argc > 3 && strcmp(argv[2], "--emit") == 0)
