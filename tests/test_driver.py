@@ -349,7 +349,15 @@ def test_e2e_blackout_or_paused_controller_ends_home_and_says_so(tmp_path, kind)
     assert res.exit_code != EXIT_OK                    # the run was cut short, and it says why
     # the last telemetry is the truth: the platform did get home, and the log says what happened
     assert tel[-1]["state"] == "ready" and np.allclose(tel[-1]["L"], GEOM.home_length, atol=1e-3)
-    assert any(x.endswith(": clear_fault") for x in texts), texts
+    # which states the recovery meets depends on when the controller took the queued DISABLE (before
+    # or after its watchdog ran out during the pause); the rule holds either way: a FAULT seen is
+    # cleared, a RUNNING one disabled, and something was recovered
+    seen = {r["state"] for r in tel if r["t"] > res.traj_start_host - recs[0]["host_t0_monotonic"]} \
+        if res.traj_start_host else set()
+    assert res.recovery, texts
+    if "fault" in seen:
+        assert any(x.endswith(": clear_fault") for x in texts), texts
+    assert any(x.endswith((": clear_fault", ": disable")) for x in texts), texts
     assert res.final_state == "ready" and res.home_distance_m <= 1e-3 and "at home" in res.reason
     assert recs[-1]["controller_final_state"] == "ready"
 
