@@ -36,7 +36,7 @@ import numpy as np
 from tiltmpc.methods.knot_rates import _SHRINK, _tilt_bounds, rates_at_knots
 from tiltmpc.model.cue import G
 from tiltmpc.problem import Problem
-from tiltmpc.model.trapezoid import RateProfile
+from tiltmpc.model.trapezoid import RateProfile, tilt_and_mean_accel
 
 _REFINE_SEARCH_PARAMS = 11   # counts this small get their knot times refined during the search
 _REFINE_MAX_PARAMS = 60      # the chosen count is refined (finite-difference Jacobian) up to this size
@@ -88,29 +88,12 @@ class ChainFit:
 
 def tilt_and_accel(tk: np.ndarray, wk: np.ndarray, t: np.ndarray, dt: float) -> tuple[np.ndarray, np.ndarray]:
     """Tilt at ``t`` and mean acceleration over each cell [t - dt/2, t + dt/2] of the continuous
-    piecewise-linear rate through (tk, wk), at rest and level before tk[0] (what
-    :meth:`RateProfile.tilt` and :meth:`RateProfile.mean_accel` give, without building one).
+    piecewise-linear rate through (tk, wk), at rest and level before tk[0]
+    (:func:`tiltmpc.model.trapezoid.tilt_and_mean_accel` from a level start).
 
     ``tk`` and ``wk`` may be (B, K): B profiles with K knots each, evaluated at once ((B, N) out)."""
     one = np.ndim(tk) == 1
-    tk, wk = np.atleast_2d(tk), np.atleast_2d(wk)
-    K = tk.shape[1]
-    d = np.diff(tk, axis=1)
-    theta_k = np.concatenate([np.zeros((tk.shape[0], 1)), np.cumsum(d * (wk[:, :-1] + wk[:, 1:]) / 2, axis=1)], axis=1)
-    k = np.empty((tk.shape[0], t.size), dtype=np.intp)
-    for b, row in enumerate(tk):
-        k[b] = np.searchsorted(row, t, side="right")
-    k = np.clip(k - 1, 0, K - 1)
-    last = k >= K - 1
-    flat = np.minimum(k, K - 2) + (np.arange(tk.shape[0]) * K)[:, None]   # 1-d gathers are the cheap ones
-    slope = np.zeros_like(tk)
-    slope[:, :-1] = np.divide(np.diff(wk, axis=1), d, out=np.zeros_like(d), where=d > 1e-12)
-    tau = np.where(last, 0.0, t - tk.ravel()[flat])
-    at = lambda a: a.ravel()[flat]
-    th = np.where(t < tk[:, :1], 0.0, np.where(last, theta_k[:, -1:], at(theta_k) + at(wk) * tau + at(slope) * tau ** 2 / 2))
-    x = np.concatenate([t + dt / 2, t - dt / 2])
-    rate = np.stack([np.interp(x, a, b, left=0.0, right=0.0) for a, b in zip(tk, wk)])
-    al = (rate[:, :t.size] - rate[:, t.size:]) / dt
+    th, al = tilt_and_mean_accel(np.atleast_2d(tk), np.atleast_2d(wk), 0.0, t, dt)
     return (th[0], al[0]) if one else (th, al)
 
 

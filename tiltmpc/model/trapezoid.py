@@ -146,32 +146,29 @@ def tilt_and_mean_accel(t: np.ndarray, w: np.ndarray, theta0: float, tq: np.ndar
                         dt: float) -> tuple[np.ndarray, np.ndarray]:
     """Tilt at ``tq`` and mean acceleration over [tq - dt/2, tq + dt/2] of B profiles at once:
     rows of knot times ``t`` and rates ``w`` (B, K), all from the tilt ``theta0`` [rad] — what
-    :meth:`RateProfile.tilt` and :meth:`RateProfile.mean_accel` give row by row ((B, len(tq)) each)."""
+    :meth:`RateProfile.tilt` and :meth:`RateProfile.mean_accel` give row by row ((B, len(tq)) each).
+
+    The tilt integrates the piecewise-linear rate exactly; the mean acceleration is the rate's
+    difference across the cell over dt (rate 0 outside the knots)."""
     t, w, tq = np.asarray(t, float), np.asarray(w, float), np.asarray(tq, float)
     B, K = t.shape
     d = np.diff(t, axis=1)
-    slope = np.zeros((B, K))
-    ok = d > _EPS_T
-    slope[:, :-1][ok] = np.diff(w, axis=1)[ok] / d[ok]
-    th = theta0 + np.concatenate([np.zeros((B, 1)), np.cumsum(d * (w[:, :-1] + w[:, 1:]) / 2, axis=1)], axis=1)
-    off = (np.arange(B) * K)[:, None]          # flat indices: a 1-d gather is the cheap one
-    tf, wf, sf, thf = t.ravel(), w.ravel(), slope.ravel(), th.ravel()
-
-    def locate(x):
-        k = np.empty((B, x.size), dtype=np.intp)
-        for b in range(B):
-            k[b] = np.searchsorted(t[b], x, side="right")
-        k -= 1
-        return k, np.clip(k, 0, K - 1) + off
-
-    def rate(x):
-        k, f = locate(x)
-        return np.where((k >= 0) & (k < K - 1), wf[f] + sf[f] * (x - tf[f]), 0.0)
-
-    k, f = locate(tq)
-    tau = tq - tf[f]
-    val = thf[f] + np.where(k >= K - 1, 0.0, wf[f] * tau + sf[f] * tau ** 2 / 2)
-    return np.where(k < 0, theta0, val), (rate(tq + dt / 2) - rate(tq - dt / 2)) / dt
+    th_k = theta0 + np.concatenate([np.zeros((B, 1)), np.cumsum(d * (w[:, :-1] + w[:, 1:]) / 2, axis=1)], axis=1)
+    k = np.empty((B, tq.size), dtype=np.intp)
+    for b, row in enumerate(t):
+        k[b] = np.searchsorted(row, tq, side="right")
+    k = np.clip(k - 1, 0, K - 1)
+    last = k >= K - 1
+    flat = np.minimum(k, K - 2) + (np.arange(B) * K)[:, None]      # 1-d gathers are the cheap ones
+    slope = np.zeros_like(t)
+    slope[:, :-1] = np.divide(np.diff(w, axis=1), d, out=np.zeros_like(d), where=d > _EPS_T)
+    tau = np.where(last, 0.0, tq - t.ravel()[flat])
+    at = lambda a: a.ravel()[flat]
+    th = np.where(tq < t[:, :1], theta0,
+                  np.where(last, th_k[:, -1:], at(th_k) + (at(w) * tau + at(slope) * tau ** 2 / 2)))
+    x = np.concatenate([tq + dt / 2, tq - dt / 2])
+    rate = np.stack([np.interp(x, a, b, left=0.0, right=0.0) for a, b in zip(t, w)])
+    return th, (rate[:, :tq.size] - rate[:, tq.size:]) / dt
 
 
 def segments_to_profile(segments, t_start: float = 0.0, theta0: float = 0.0) -> RateProfile:
