@@ -188,40 +188,14 @@ def test_angular_caps_keep_leg_caps(geom):
 
 def _measured_on_sim_clock(pr, sp, phase_s=0.0):
     """(RMS, max, RMS LP, max LP) [g] the noise-free virtual controller (drivers.virtual, simulated
-    clock) measures under setpoints ``sp`` received on time, the first at 0.3 s + ``phase_s`` (its
-    phase against the accelerometer's 10 ms windows), the head accelerometer read as drivers.run reads it."""
-    from tiltmpc_drivers import protocol as p
+    clock) measures under setpoints ``sp`` received on time (``phase_s``: their phase against the
+    accelerometer's 10 ms windows), the head accelerometer read as drivers.run reads it."""
     from tiltmpc_drivers.run import sensor_on_grid
-    from tiltmpc_drivers.virtual import AccelerometerModel, Controller, VirtualConfig
+    from tiltmpc_drivers.sim_measure import measure_stream
     from tiltmpc.metrics.cue_error import error_metrics
 
-    c = Controller(VirtualConfig(geometry=pr.platform, start_at_home=True,
-                                 accel=AccelerometerModel(noise_g=0.0, lsb_g=0.0)))
-    dec, seq, tel = p.Decoder(p.FROM_CONTROLLER), 0, []
-
-    def send(msg, now):
-        nonlocal seq
-        seq += 1
-        for fr in dec.feed(c.receive(p.encode(msg, seq, nonce=c.nonce), now)):   # echoes the session nonce
-            if fr.type == p.TELEMETRY:
-                tel.append((fr.timestamp_us * 1e-6, fr.message.accel))
-
-    send(p.Command(p.CMD_HOME), 0.1)
-    send(p.Command(p.CMD_ENABLE), 0.2)
-    assert c.state == p.RUNNING
-    t0 = 0.3 + phase_s
-    for k in range(len(sp)):
-        send(p.Setpoint(velocities=tuple(sp.velocities[k]), targets=tuple(sp.lengths[k]), period=sp.period,
-                        valid=2.5 * sp.period), t0 + k * sp.period)
-    for j in range(1, 3):           # on at the last rate past the end of the grid (as the stage assumes)
-        send(p.Setpoint(velocities=tuple(sp.velocities[-1]), targets=tuple(sp.lengths[-1] + j * sp.velocities[-1]
-                                                                             * sp.period),
-                        period=sp.period, valid=2.5 * sp.period), t0 + (len(sp) + j - 1) * sp.period)
-    c.advance_to(t0 + (len(sp) + 1.5) * sp.period)
-    assert c.state == p.RUNNING, c.events
-    ts = np.array([x[0] for x in tel]) - t0 + sp.t[0]
-    a = np.array([x[1][1] for x in tel])
-    return error_metrics(pr.signal.a, sensor_on_grid(ts, a, pr.signal.t), pr.signal.dt)
+    m = measure_stream(pr.platform, sp, phase_s=phase_s)
+    return error_metrics(pr.signal.a, sensor_on_grid(m.t_stamp, m.accel[:, 1], pr.signal.t), pr.signal.dt)
 
 
 def test_executed_predicts_noise_free_virtual_platform():
