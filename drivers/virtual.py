@@ -28,7 +28,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from tiltmpc.model.actuators import ActuatorModel, step as actuator_step, tracking_command
+from tiltmpc.model.actuators import ActuatorModel, period_start, step as actuator_step, tracking_command
 from tiltmpc.model.cue import G
 from tiltmpc.model.geometry import PlatformGeometry, load_platform
 
@@ -81,7 +81,7 @@ class Controller:
         self.v = np.zeros(6)
         self.hold = self.L.copy()
         self.goal = self.L.copy()
-        self.sp: tuple | None = None          # (t_rx, velocities, targets, period, valid)
+        self.sp: tuple | None = None          # (period start, velocities, targets, period, valid, t_rx)
         self.t = 0.0
         self.steps = 0
         self.last_rx = 0.0                    # time of the last valid frame
@@ -200,7 +200,8 @@ class Controller:
             return p.NAK_OVERSPEED
         if not (0 < sp.period <= 1.0 and 0 < sp.valid <= 1.0):
             return p.NAK_BAD_VALUE
-        self.sp = (self.t, vel, tg, sp.period, min(sp.valid, self.cfg.watchdog_max))
+        start = period_start(self.t, None if self.sp is None else (self.sp[0], self.sp[3]))
+        self.sp = (start, vel, tg, sp.period, min(sp.valid, self.cfg.watchdog_max), self.t)
         return None
 
     def _command(self, c: int):
@@ -238,12 +239,12 @@ class Controller:
                     self._fault(p.F_WATCHDOG, "watchdog: no setpoint after enable")
                     return None
                 return a.kp * (self.hold - self.L)
-            t_rx, vel, tg, period, valid = self.sp
-            tau = self.t - t_rx
-            if tau > valid:
-                self._fault(p.F_WATCHDOG, f"watchdog: setpoint {tau * 1000:.0f} ms old > {valid * 1000:.0f} ms")
+            start, vel, tg, period, valid, t_rx = self.sp
+            if self.t - t_rx > valid:
+                self._fault(p.F_WATCHDOG, f"watchdog: setpoint {(self.t - t_rx) * 1000:.0f} ms old > "
+                                          f"{valid * 1000:.0f} ms")
                 return None
-            u, ref = tracking_command(vel, tg, period, tau, self.L, a.kp, (self.lo, self.hi))
+            u, ref = tracking_command(vel, tg, period, self.t - start, self.L, a.kp, (self.lo, self.hi))
             if np.max(np.abs(ref - self.L)) > a.tracking_tolerance:
                 self._fault(p.F_TRACKING, f"tracking error {np.max(np.abs(ref - self.L)) * 1000:.1f} mm")
                 return None

@@ -472,8 +472,10 @@ def test_tracking_command_coast_stops_at_the_stroke_end():
 def test_a_late_setpoint_costs_no_stop_and_go():
     # a roll ramp streamed twice, once on time and once with setpoint 7 arriving 5 ms late: with
     # the grace the legs keep their speed through the gap; without feed-forward for those 5 ms the
-    # drive's 30 ms lag would lose 1 - exp(-5/30) = 15 % of it (12.7 % measured with GRACE = 0).
-    # What remains is the position loop pulling the leg back onto the late line: kp 5 ms = 4 % of v
+    # drive's 30 ms lag would lose 1 - exp(-5/30) = 15 % of it (12.7 % measured with GRACE = 0), and
+    # a late setpoint starting its period on arrival would leave the position loop pulling the legs
+    # back onto the late line (kp 5 ms = 4 % of v; 2.8 % measured). Started on the schedule
+    # (actuators.period_start) a ramp's late setpoint changes nothing: 0.01 % measured
     def leg_speeds(late_k):
         c, h = ready_host()
         T, n = 0.05, 12
@@ -493,4 +495,31 @@ def test_a_late_setpoint_costs_no_stop_and_go():
     on_time, vmax = leg_speeds(None)
     late, _ = leg_speeds(7)
     dip = np.max(np.abs(late - on_time)) / vmax
-    assert dip < 8.0 * 0.005 * 1.1, dip
+    assert dip < 1e-3, dip
+
+
+def test_a_setpoint_in_the_grace_starts_on_the_schedule():
+    from tiltmpc.model.actuators import GRACE, period_start
+
+    P = 0.05
+    assert period_start(1.0, None) == 1.0                          # the first one: on arrival
+    assert period_start(1.003 + P, (1.0, P)) == pytest.approx(1.0 + P)   # 3 ms late: on the schedule
+    assert period_start(1.0 + P - 0.002, (1.0, P)) == 1.0 + P - 0.002    # early: on arrival
+    late = 1.0 + P * (1 + GRACE) + 0.001                           # after the grace: on arrival
+    assert period_start(late, (1.0, P)) == late
+
+
+def test_the_watchdog_counts_from_the_arrival_not_the_schedule():
+    # a setpoint 20 ms late starts its period 20 ms back; its validity still runs from its arrival
+    c, h = ready_host()
+    T, L = 0.05, np.full(6, GEOM.home_length)
+    h.send(p.Setpoint(velocities=(0.0,) * 6, targets=tuple(L), period=T, valid=2.5 * T))
+    h.now += T + 0.02
+    h._take(c.advance_to(h.now))
+    h.send(p.Setpoint(velocities=(0.0,) * 6, targets=tuple(L), period=T, valid=2.5 * T))
+    t_rx = h.now
+    while c.state == p.RUNNING and h.now < t_rx + 0.3:
+        h.now += 0.001
+        h._take(c.advance_to(h.now))
+    assert c.faults & p.F_WATCHDOG
+    assert 2.5 * T < h.now - t_rx <= 2.5 * T + 0.002

@@ -10,7 +10,9 @@ tau = t - t_k the controller commands (PROTOCOL.md, "RUNNING: tracking and watch
     u          = (v_k if tau < 1.5 P else 0) + kp (L_ref - L),     |u| <= v_max
 
 (the half period past P is the grace a late next setpoint gets: the line goes on instead of the
-drive stopping and restarting; a leg whose coasting reference reaches the stroke's end stops there)
+drive stopping and restarting; a leg whose coasting reference reaches the stroke's end stops there;
+a setpoint arriving in the grace, late by d, starts its period d before it arrived:
+:func:`period_start`, so tau runs on the host's schedule; the watchdog counts from the arrival)
 
 and each physics step dt (1 kHz) the drive follows u with a first-order velocity lag::
 
@@ -72,6 +74,17 @@ def tracking_command(velocity, target: ArrayLike, period: float, tau: float, len
         ref = np.where(low, lo, np.where(high, hi, ref))
         feed &= ~(low | high)
     return np.where(feed, velocity, 0.0) + kp * (ref - lengths), ref
+
+
+def period_start(now: float, previous: tuple[float, float] | None) -> float:
+    """When a setpoint received at ``now`` [s] starts its period, given the active one's (start,
+    period) [s]: one that arrives during that one's grace, late by d, starts d ago, so the line
+    stays on the host's schedule (its reference picks up where the coasting legs are) and a late
+    host costs nothing; one arriving early or after the grace starts now."""
+    if previous is None:
+        return now
+    late = now - previous[0] - previous[1]
+    return now - late if 0.0 < late < GRACE * previous[1] else now
 
 
 def step(lengths: ArrayLike, velocities: ArrayLike, command, dt: float, lag: float, v_max: float):

@@ -191,9 +191,20 @@ static uint8_t setpoint(tm_ctrl *c, const uint8_t *pl)
         reason = TM_NAK_BAD_VALUE;
     if (reason)
         return reason;
+    /* arriving in the active one's grace, late by d: the period started d ago (on the host's
+     * schedule), so the reference starts at target - v (P - d) */
+    uint32_t late = 0;
+    if (c->have_sp) {
+        uint32_t since = c->now_us - c->sp.t_start_us;
+        if (since > c->sp.period_us && since - c->sp.period_us < c->sp.period_us / 2u)
+            late = since - c->sp.period_us;
+    }
+    if (late >= sp.period_us)
+        late = 0;
     /* v [um/s] x t [us] = v x t_ms [nm] + v x t_us_rest / 1000 [nm]: 32 bits suffice; the
      * divisions are few (this runs once per setpoint, not per tick) */
-    int32_t p_ms = (int32_t)(sp.period_us / 1000u), p_rest = (int32_t)(sp.period_us % 1000u);
+    uint32_t left = sp.period_us - late;
+    int32_t p_ms = (int32_t)(left / 1000u), p_rest = (int32_t)(left % 1000u);
     int32_t t_ms = (int32_t)(c->cfg.tick_us / 1000u), t_rest = (int32_t)(c->cfg.tick_us % 1000u);
     for (int i = 0; i < TM_LEGS; i++) {
         int32_t v = sp.v[i];
@@ -208,6 +219,7 @@ static uint8_t setpoint(tm_ctrl *c, const uint8_t *pl)
         sp.inc_nm[i] = (int16_t)(step - q * 1000);
     }
     sp.t_rx_us = c->now_us;
+    sp.t_start_us = c->now_us - late;
     if (sp.valid_us > c->cfg.watchdog_max_us)
         sp.valid_us = c->cfg.watchdog_max_us;
     c->sp = sp;
@@ -331,8 +343,8 @@ static bool running(tm_ctrl *c, const tm_sensors *s, int32_t *u)
         return true;
     }
     tm_active_setpoint *sp = &c->sp;
-    uint32_t tau = c->now_us - sp->t_rx_us;
-    if (tau > sp->valid_us) {
+    uint32_t tau = c->now_us - sp->t_start_us;
+    if (c->now_us - sp->t_rx_us > sp->valid_us) {
         fault(c, TM_F_WATCHDOG);
         return false;
     }

@@ -61,7 +61,9 @@ typedef struct {
 } tm_ring;
 
 typedef struct {
-    uint32_t t_rx_us, period_us, valid_us;
+    /* t_start_us: where tau counts from (the arrival, or the schedule for one that arrived in the
+     * previous one's grace, PROTOCOL.md); t_rx_us: the arrival, where the validity counts from */
+    uint32_t t_start_us, t_rx_us, period_us, valid_us;
     int32_t v[TM_LEGS], target[TM_LEGS];
     /* L_ref = target - v (period - tau), advanced by one increment per tick (no division in
      * the tick): ref_um + ref_nm / 1000, increment inc_um + inc_nm / 1000 per tick */

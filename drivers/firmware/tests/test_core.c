@@ -355,6 +355,41 @@ static void test_grace(void)
     CHECK(r.s.pos_um[0] <= top + 50, "the leg stays in the stroke: %ld um over", (long)(r.s.pos_um[0] - top));
 }
 
+/* a setpoint arriving in the previous one's grace, late by d, starts its period d ago (the host's
+ * schedule): its reference continues the coasting line; its validity still counts from arrival */
+static void test_late_setpoint_on_schedule(void)
+{
+    rig r;
+    rig_ready(&r);
+    rig_cmd(&r, TM_CMD_ENABLE);
+    int32_t home = r.c.cfg.home_um, v = 20000;                  /* 1 mm per 50 ms */
+    rig_setpoint(&r, v, home + 1000, 50000, 125000);
+    rig_run(&r, 55);                                             /* the next one 5 ms late */
+    int32_t coasting = r.c.sp.ref_um[0];
+    rig_setpoint(&r, v, home + 2000, 50000, 125000);
+    uint32_t arrived = r.t_us;
+    CHECK(r.c.sp.t_rx_us == arrived && r.c.sp.t_start_us == arrived - 5000, "on the schedule: start %ld us before arrival",
+          (long)(arrived - r.c.sp.t_start_us));
+    rig_run(&r, 1);
+    CHECK(abs(r.c.sp.ref_um[0] - (coasting + v / 1000)) <= 2, "the line goes on: ref %ld, coasting %ld",
+          (long)(r.c.sp.ref_um[0] - home), (long)(coasting - home));
+    CHECK(r.d.u_um_s[0] == v + r.c.cfg.kp_per_s * (r.c.sp.ref_um[0] - r.s.pos_um[0]), "feed-forward on");
+    rig_run(&r, 123);                                            /* 124 ms after arrival */
+    CHECK(r.c.state == TM_RUNNING, "valid for 125 ms from the arrival, not from the schedule");
+    rig_run(&r, 2);
+    CHECK(r.c.state == TM_FAULT && (r.c.faults & TM_F_WATCHDOG), "watchdog at validity + 1 ms after arrival");
+    /* early (the previous period not over) or after the grace: on arrival */
+    rig_cmd(&r, TM_CMD_CLEAR_FAULT);
+    rig_cmd(&r, TM_CMD_ENABLE);
+    rig_setpoint(&r, 0, r.s.pos_um[0], 50000, 125000);
+    rig_run(&r, 45);
+    rig_setpoint(&r, 0, r.s.pos_um[0], 50000, 125000);
+    CHECK(r.c.sp.t_start_us == r.t_us, "early: on arrival");
+    rig_run(&r, 80);
+    rig_setpoint(&r, 0, r.s.pos_um[0], 50000, 125000);
+    CHECK(r.c.sp.t_start_us == r.t_us, "after the grace: on arrival");
+}
+
 /* ------------------------------------------------------------------ the rejection rule */
 static void masked(const tm_ctrl *c, tm_ctrl *out)
 {
@@ -676,6 +711,7 @@ int main(int argc, char **argv)
     test_nonce_vectors(dir);
     test_state_machine();
     test_grace();
+    test_late_setpoint_on_schedule();
     test_rejection_rule();
     test_version_nak_rate();
     if (argc > 3 && strcmp(argv[2], "--emit") == 0)
