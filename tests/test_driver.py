@@ -192,8 +192,9 @@ def test_e2e_exp1_on_virtual_platform_pty(tmp_path):
         return
     assert s["rms_error_g_lowpass"] <= 0.3e-2
     assert s["rms_error_g_raw"] >= s["rms_error_g_lowpass"]          # noise + 18 mg digits removed by LP
-    # the zero-phase low-pass reproduces an edge sample (odd padding): where the raw worst error is
-    # the last sample's (a noise sample, by the telemetry's phase) both are that error, 4e-9 g apart
+    # the zero-phase low-pass reproduces an edge sample (odd padding), and the readings are whole mg:
+    # where the last sample reads what the raw worst one did (-14.731 mg at 7.59 s and at 9.0 s, in
+    # a run beside 2 hogs) the two maxima are that error, 4e-9 g apart
     assert s["max_abs_error_g_lowpass"] <= s["max_abs_error_g_raw"] + 1e-6
     assert s["counters"]["telemetry_lost"] == 0
     assert (tmp_path / "run_plot.png").exists()
