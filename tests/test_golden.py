@@ -4,7 +4,8 @@ The record was made from the code before the package was restructured (behaviour
 rule of that change); a later change that moves these numbers on purpose regenerates it with
 ``python tests/golden/fingerprint.py`` and says why.
 
-**Strict** where the record's environment (CPU model, numerical libraries' versions) is this one:
+**Strict** where the record's environment (CPU model, family and vector instructions, BLAS kernels,
+numerical libraries' versions; :func:`fingerprint.environment`) is this one:
 1e-9 relative, 1e-15 absolute for values that are zero up to round-off; CSV columns are also
 allowed their written resolution, ``CSV_ABS`` = 1e-9 SI per value (the setpoint file has 9
 decimals), n of it in a column's sum and 2 sqrt(n sumsq) of it in its sum of squares.
@@ -16,7 +17,9 @@ solver's iteration count to 20 %.  Measured between two
 machines (another CPU, newer numpy/scipy): the iterative fits land elsewhere within their
 tolerances (exp1's exact NLP fit: segment times 9e-5 relative apart, RMS 8e-10 against 6e-11 g),
 and the executed cue, second differences of iterated forward kinematics, moves 1e-6 relative
-(3.5e-6 m/s^2 on 2.6); the MPC agrees to 1e-10.  A strict comparison there is of round-off.
+(3.5e-6 m/s^2 on 2.6); the MPC agrees to 1e-10.  A strict comparison there is of round-off.  The
+model name alone does not tell machines apart: on an "AMD EPYC" of family 26 with AVX-512 a record
+made on another "AMD EPYC" differed by 1e-8 relative in the executed cue and exp1's flat NLP valley.
 """
 from __future__ import annotations
 

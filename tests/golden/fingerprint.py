@@ -79,18 +79,37 @@ def solve_and_fingerprint(problem_name: str, method: str) -> dict:
         return fingerprint(out)
 
 
+SIMD = ("sse4_2", "avx", "avx2", "fma", "avx512f", "avx512dq", "avx512vl", "avx512bw", "avx_vnni")
+
+
+def _cpuinfo() -> dict:
+    """The first processor's /proc/cpuinfo fields (empty where there is none)."""
+    try:
+        text = Path("/proc/cpuinfo").read_text().split("\n\n")[0]
+    except OSError:
+        return {}
+    return {k.strip(): v.strip() for k, _, v in (ln.partition(":") for ln in text.splitlines())}
+
+
 def environment() -> dict:
-    """What the numbers depend on below the code: the CPU and the numerical libraries' versions.
-    A record made in another environment is compared portably (tests/test_golden.py)."""
+    """What the numbers depend on below the code: the CPU (its model, family and the vector
+    instructions it has, which choose the BLAS and libm kernels: one "AMD EPYC" model name covers
+    processors whose round-off differs), the BLAS kernels in use and the numerical libraries'
+    versions.  A record made in another environment is compared portably (tests/test_golden.py)."""
     import platform
     from importlib.metadata import version
 
-    cpu = platform.processor() or platform.machine()
-    try:
-        cpu = next(line.split(":", 1)[1].strip() for line in open("/proc/cpuinfo") if line.startswith("model name"))
-    except (OSError, StopIteration):
-        pass
-    return {"cpu": cpu, "python": platform.python_version(),
+    import numpy  # noqa: F401  (loads the BLAS libraries, so that threadpoolctl lists them)
+    import scipy.linalg  # noqa: F401
+    from threadpoolctl import threadpool_info
+
+    info = _cpuinfo()
+    flags = set(info.get("flags", "").split())
+    blas = sorted(f"{i.get('internal_api')} {i.get('architecture')}" for i in threadpool_info()
+                  if i.get("user_api") == "blas")
+    return {"cpu": info.get("model name") or platform.processor() or platform.machine(),
+            "cpu_family_model": f"{info.get('cpu family', '?')}/{info.get('model', '?')}",
+            "simd": [f for f in SIMD if f in flags], "blas": blas, "python": platform.python_version(),
             **{d: version(d) for d in ("numpy", "scipy", "casadi", "osqp", "pin", "ruckig")}}
 
 
