@@ -99,10 +99,12 @@ def environment() -> dict:
     import platform
     from importlib.metadata import version
 
-    import numpy  # noqa: F401  (loads the BLAS libraries, so that threadpoolctl lists them)
-    import scipy.linalg  # noqa: F401
+    from importlib import import_module
+
     from threadpoolctl import threadpool_info
 
+    for module in ("numpy", "scipy.linalg"):     # loads the BLAS libraries, so that threadpoolctl lists them
+        import_module(module)
     info = _cpuinfo()
     flags = set(info.get("flags", "").split())
     blas = sorted(f"{i.get('internal_api')} {i.get('architecture')}" for i in threadpool_info()
