@@ -237,9 +237,15 @@ def test_sigint_after_n_results_then_rerun_equals_uninterrupted(sigint_lib, tmp_
     assert n <= m < K                         # the queued work was cancelled, what finished kept
     assert latency < (20 if dask else 5), latency
     rerun = run_batch([lib], ["baseline"], out, jobs=1, progress=False, plot=False)
-    if jobs > 1:   # a worker (process or Dask) may complete its running task while the pool shuts
-        # down, after results.csv was saved: its folder and manifest are whole, so the rerun reuses
-        # it too; at most one per worker
+    if jobs > 1 and dask:
+        # Dask cancels asynchronously: until the client's cancel reaches the scheduler, a worker that
+        # finishes a task gets the next queued one (and holds two at a time), so how many finish after
+        # the interrupt is Dask's timing, not a rule of the batch (beside 2 hogs: interrupted at 2 of 6,
+        # 3 more finished during the teardown).  What the batch owes: each such result is whole
+        # (folder and manifest), so the rerun reuses it rather than computing it again
+        assert m <= rerun.reused and rerun.reused + rerun.computed == K
+    elif jobs > 1:   # the process pool terminates its workers: one may complete its running task
+        # while the pool shuts down, after results.csv was saved; at most one per worker
         assert m <= rerun.reused <= m + jobs and rerun.reused + rerun.computed == K
     else:
         assert (rerun.reused, rerun.computed) == (m, K - m)
