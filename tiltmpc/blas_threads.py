@@ -41,6 +41,13 @@ def _controller():
     return _state["ctl"]
 
 
+def blas_kernels() -> list[str]:
+    """The BLAS libraries numpy and scipy use, each as "internal_api architecture" (e.g.
+    "openblas Haswell": the kernels chosen for this CPU), sorted."""
+    return sorted(f"{i.get('internal_api')} {i.get('architecture')}" for i in _controller().info()
+                  if i.get("user_api") == "blas")
+
+
 @contextlib.contextmanager
 def one_blas_thread():
     """Hold BLAS at one thread inside the block (nothing if the user chose a count)."""

@@ -99,19 +99,13 @@ def environment() -> dict:
     import platform
     from importlib.metadata import version
 
-    from importlib import import_module
+    from tiltmpc.blas_threads import blas_kernels
 
-    from threadpoolctl import threadpool_info
-
-    for module in ("numpy", "scipy.linalg"):     # loads the BLAS libraries, so that threadpoolctl lists them
-        import_module(module)
     info = _cpuinfo()
     flags = set(info.get("flags", "").split())
-    blas = sorted(f"{i.get('internal_api')} {i.get('architecture')}" for i in threadpool_info()
-                  if i.get("user_api") == "blas")
     return {"cpu": info.get("model name") or platform.processor() or platform.machine(),
             "cpu_family_model": f"{info.get('cpu family', '?')}/{info.get('model', '?')}",
-            "simd": [f for f in SIMD if f in flags], "blas": blas, "python": platform.python_version(),
+            "simd": [f for f in SIMD if f in flags], "blas": blas_kernels(), "python": platform.python_version(),
             **{d: version(d) for d in ("numpy", "scipy", "casadi", "osqp", "pin", "ruckig")}}
 
 
