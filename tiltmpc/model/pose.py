@@ -191,27 +191,36 @@ def leg_acceleration_terms(geometry: PlatformGeometry, q, v, a, cos=np.cos, sin=
 
     l = t + R p_i - b_i, l' = (x', y', 0) + Ry w1, l'' = (x'', y'', 0) + Ry w2, and
     L'' = (|l'|^2 + l . l'' - (l . l' / L)^2) / L."""
+    top, base = np.asarray(geometry.top_anchors, float), np.asarray(geometry.base_anchors, float)
+    if cos is np.cos:       # numpy: all six legs in one broadcast (legs on a new last axis)
+        q, v, a = ([np.asarray(c, float)[..., None] for c in x] for x in (q, v, a))
+        L = _leg_acceleration(top.T, base.T, geometry.home_height, q, v, a, cos, sin, sqrt)
+        return [L[..., i] for i in range(len(top))]
+    return [_leg_acceleration(pt, pb, geometry.home_height, q, v, a, cos, sin, sqrt) for pt, pb in zip(top, base)]
+
+
+def _leg_acceleration(top, base, h0, q, v, a, cos, sin, sqrt):
+    """L'' of the leg(s) with top anchor(s) ``top`` = (px, py, pz) and base anchor(s) ``base`` (the
+    formula of :func:`leg_acceleration_terms`; numpy broadcasting or casadi)."""
     (r, p, x, y), (rd, pd, xd, yd), (rdd, pdd, xdd, ydd) = q, v, a
     cr, sr, cp, sp = cos(r), sin(r), cos(p), sin(p)
 
     def ry(wx, wy, wz):
         return cp * wx + sp * wz, wy, -sp * wx + cp * wz
 
-    h0, out = geometry.home_height, []
-    for (px, py, pz), (bx, by, bz) in zip(np.asarray(geometry.top_anchors, float), np.asarray(geometry.base_anchors, float)):
-        ux, uy, uz = px, cr * py - sr * pz, sr * py + cr * pz
-        w1 = ry(pd * uz, -rd * uz, -pd * ux + rd * uy)
-        w2 = ry(pdd * uz - pd ** 2 * ux + 2 * pd * rd * uy, -rdd * uz - rd ** 2 * uy,
-                -pdd * ux + rdd * uy - (pd ** 2 + rd ** 2) * uz)
-        rp = ry(ux, uy, uz)
-        l = (x + rp[0] - bx, y + rp[1] - by, h0 + rp[2] - bz)
-        ld = (xd + w1[0], yd + w1[1], w1[2])
-        ldd = (xdd + w2[0], ydd + w2[1], w2[2])
-        L = sqrt(l[0] ** 2 + l[1] ** 2 + l[2] ** 2)
-        dot = l[0] * ld[0] + l[1] * ld[1] + l[2] * ld[2]
-        out.append((ld[0] ** 2 + ld[1] ** 2 + ld[2] ** 2 + l[0] * ldd[0] + l[1] * ldd[1] + l[2] * ldd[2]
-                    - (dot / L) ** 2) / L)
-    return out
+    (px, py, pz), (bx, by, bz) = top, base
+    ux, uy, uz = px, cr * py - sr * pz, sr * py + cr * pz
+    w1 = ry(pd * uz, -rd * uz, -pd * ux + rd * uy)
+    w2 = ry(pdd * uz - pd ** 2 * ux + 2 * pd * rd * uy, -rdd * uz - rd ** 2 * uy,
+            -pdd * ux + rdd * uy - (pd ** 2 + rd ** 2) * uz)
+    rp = ry(ux, uy, uz)
+    l = (x + rp[0] - bx, y + rp[1] - by, h0 + rp[2] - bz)
+    ld = (xd + w1[0], yd + w1[1], w1[2])
+    ldd = (xdd + w2[0], ydd + w2[1], w2[2])
+    L = sqrt(l[0] ** 2 + l[1] ** 2 + l[2] ** 2)
+    dot = l[0] * ld[0] + l[1] * ld[1] + l[2] * ld[2]
+    return (ld[0] ** 2 + ld[1] ** 2 + ld[2] ** 2 + l[0] * ldd[0] + l[1] * ldd[1] + l[2] * ldd[2]
+            - (dot / L) ** 2) / L
 
 
 def world_angular_velocity(roll, roll_rate, pitch, pitch_rate) -> np.ndarray:
