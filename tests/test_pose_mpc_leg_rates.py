@@ -7,6 +7,7 @@ from dataclasses import replace
 import numpy as np
 
 import tiltmpc
+from tiltmpc.methods import pose_mpc
 from tiltmpc.methods.dispatch import fit
 from tiltmpc.methods.mpc import preview_window
 from tiltmpc.methods.pose_fit import LEG_RATE_MARGIN
@@ -76,10 +77,17 @@ def test_plans_keep_the_leg_acceleration_and_jerk_caps():
     assert np.abs(np.diff(A, axis=0)).max() / h <= j_cap * (1 + 2e-3)
 
 
-def test_without_the_caps_the_pose_mpc_is_unchanged():
+def test_without_the_caps_the_pose_mpc_is_unchanged(monkeypatch):
     pr = _lane_change(caps=False)
     res = fit(pr, "mpc")
-    # reference: the same fit by the pose MPC before it had leg acceleration rows (commit 859928f)
+    # reference: the same fit with OSQP testing convergence every CHECK_TERMINATION = 10 iterations
+    # (recorded when that setting came in, the fit otherwise as below)
+    assert math.isclose(res.metrics.rms_error_g, 0.020124927353820567, rel_tol=1e-9)
+    assert math.isclose(float(np.abs(res.trajectory.sway).max()), 0.19254447718996712, rel_tol=1e-9)
+    assert res.iterations == 3840
+    # with OSQP's default test interval (25): the pose MPC before it had leg acceleration rows (commit 859928f)
+    monkeypatch.setattr(pose_mpc, "CHECK_TERMINATION", None)
+    res = fit(pr, "mpc")
     assert math.isclose(res.metrics.rms_error_g, 0.02000817967720001, rel_tol=1e-9)
     assert math.isclose(float(np.abs(res.trajectory.sway).max()), 0.1736327976628317, rel_tol=1e-9)
     assert res.iterations == 5400

@@ -261,14 +261,17 @@ class QpSolution:
 
 class QpWorkspace:
     """An OSQP workspace set up once with the MPC's options (``config``: an MpcConfig); the pose
-    MPC (:mod:`tiltmpc.methods.pose_mpc`) drives it through ``update``, ``warm_start`` and ``solve``."""
+    MPC (:mod:`tiltmpc.methods.pose_mpc`) drives it through ``update``, ``warm_start`` and ``solve``.
+    ``check_termination``: how often OSQP evaluates its stopping test (None: OSQP's default, every
+    25 iterations); the test itself (``eps_abs``, ``eps_rel``) is the config's."""
 
-    def __init__(self, P, q, A, l, u, config: MpcConfig):
+    def __init__(self, P, q, A, l, u, config: MpcConfig, check_termination: int | None = None):
         self._solver = osqp.OSQP()
         try:
             self._solver.setup(P, q, A, l, u, verbose=False, eps_abs=config.eps_abs, eps_rel=config.eps_rel,
                                max_iter=config.max_iter, polishing=False, warm_starting=True,
-                               **({"time_limit": config.time_limit_s} if config.time_limit_s > 0 else {}))
+                               **({"time_limit": config.time_limit_s} if config.time_limit_s > 0 else {}),
+                               **({"check_termination": check_termination} if check_termination else {}))
         except Exception as exc:  # osqp raises ValueError/RuntimeError on bad data
             raise SolverError(f"OSQP setup of the MPC failed: {exc}", "setup") from None
 

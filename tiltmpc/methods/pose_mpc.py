@@ -30,6 +30,10 @@ if TYPE_CHECKING:   # annotations only (no import at run time, no cycle)
     from tiltmpc.model.geometry import PlatformGeometry
     from tiltmpc.problem import Limits, Problem
 
+# OSQP tests for convergence every 25 iterations by default; warm-started from the shifted plan the
+# pose QP meets its tolerance sooner (363 of 378 steps of a 19 s closed loop stopped at the first
+# test), so testing every 10 iterations stops it ~15 iterations earlier at the same eps
+CHECK_TERMINATION = 10
 
 
 @dataclass(frozen=True)
@@ -79,7 +83,7 @@ class PoseMpcController:
         # brake_ahead samples the period's rate at 33 points: the quadratic's peak between them is
         # up to |u| (h / 32)^2 / 8 higher (5e-5 of the rate cap at the default jerk cap and 20 Hz)
         self._rate_inside = caps.rate * (1.0 - 1e-4)
-        self._ws = QpWorkspace(qp.P, qp.q, qp.A, qp.l, qp.u, config)
+        self._ws = QpWorkspace(qp.P, qp.q, qp.A, qp.l, qp.u, config, CHECK_TERMINATION)
         self.build_time_s = time.perf_counter() - t0
         self.reset()
 
