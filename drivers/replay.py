@@ -39,7 +39,7 @@ def load_track(path: str | Path, rate_hz: float = 100.0, column: str | None = No
                time_column: str | None = None) -> Track:
     """A problem TOML (its signal: roll -> a_lat, pitch -> a_long) or a CSV column, at ``rate_hz``."""
     from tiltmpc.problem import load_problem
-    from tiltmpc.signals.signal import load_csv
+    from tiltmpc.signals.csv_signal import load_csv
 
     if not (math.isfinite(rate_hz) and 1.0 <= rate_hz <= 2000.0):
         raise ProblemError(f"--rate-hz = {rate_hz!r} Hz must lie in [1, 2000] Hz")

@@ -8,7 +8,8 @@ from tiltmpc.model.cue import G
 from tiltmpc.errors import ProblemError
 from tiltmpc.solution import solve
 from tiltmpc.problem import METHODS, Limits, Problem, load_problem
-from tiltmpc.signals.signal import Signal, roundabout
+from tiltmpc.signals.signal import Signal
+from tiltmpc.signals.thesis_signals import roundabout
 
 EXP2 = "problems/thesis/exp2_roundabout.toml"
 

@@ -15,7 +15,7 @@ from tiltmpc.model.cue import G
 from tiltmpc.model.geometry import load_platform
 from tiltmpc.methods.casadi_nlp import casadi_leg_lengths
 from tiltmpc.problem import Limits, Problem
-from tiltmpc.signals.signal import roundabout
+from tiltmpc.signals.thesis_signals import roundabout
 
 THESIS = Path(__file__).resolve().parent.parent / "problems" / "thesis"
 NAMES = ("exp1_benchmark", "exp2_roundabout", "exp3_drift")

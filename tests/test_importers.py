@@ -175,7 +175,7 @@ def test_racechrono_damaged_rows_are_reported_by_line(tmp_path):
 
 def test_format_detection_and_hint(tmp_path):
     from tiltmpc.signals.importers import detect_format
-    from tiltmpc.signals.signal import load_csv
+    from tiltmpc.signals.csv_signal import load_csv
 
     p, _ = _racechrono(tmp_path)
     assert detect_format(p) == "racechrono"

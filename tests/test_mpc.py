@@ -14,7 +14,7 @@ from tiltmpc.methods.osqp_mpc import MpcController, build_mpc
 from tiltmpc.methods.mpc import jerk_to_trajectory, preview_window
 from tiltmpc.methods.predict import Predictor
 from tiltmpc.problem import Limits, Problem, Settings
-from tiltmpc.signals.signal import roundabout
+from tiltmpc.signals.thesis_signals import roundabout
 
 R_HEAD = 0.7  # [m] thesis lever
 

@@ -108,7 +108,8 @@ def test_cli_solve_writes_setpoints_and_platform_keys(tmp_path):
     import json
 
     from tiltmpc.cli import main
-    from tiltmpc.signals.signal import trapezoid_cue, write_csv
+    from tiltmpc.signals.csv_signal import write_csv
+    from tiltmpc.signals.thesis_signals import trapezoid_cue
 
     sig = trapezoid_cue([Segment(6.0, 1.5, 4.5, 0.09)], t_start=1.0, duration=8.0)   # experiment 1
     write_csv(tmp_path / "exp1.csv", sig, unit="g")

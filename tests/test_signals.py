@@ -6,7 +6,9 @@ import pytest
 
 from tiltmpc.model.cue import G, cue
 from tiltmpc.errors import SignalError
-from tiltmpc.signals.signal import drift, load_csv, lowpass, resample, roundabout, trapezoid_cue
+from tiltmpc.signals.csv_signal import load_csv
+from tiltmpc.signals.signal import lowpass, resample
+from tiltmpc.signals.thesis_signals import drift, roundabout, trapezoid_cue
 from tiltmpc.model.trapezoid import Segment, segments_to_profile
 
 

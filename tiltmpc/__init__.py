@@ -17,7 +17,8 @@ from tiltmpc.model.cue import TiltTrajectory, cue
 from tiltmpc.model.geometry import PlatformGeometry, load_platform
 from tiltmpc.model.trapezoid import RateProfile, Segment, segments_to_profile
 from tiltmpc.problem import Limits, Problem, Settings, load_problem
-from tiltmpc.signals.signal import Signal, load_csv
+from tiltmpc.signals.csv_signal import load_csv
+from tiltmpc.signals.signal import Signal
 from tiltmpc.solution import Solution, solve
 from tiltmpc.units import G
 from tiltmpc.version import __version__

@@ -87,7 +87,8 @@ class _Say:
 def _adhoc_signal(args, say: _Say):
     from tiltmpc.errors import ProblemError
     from tiltmpc.signals.importers import detect_format, load_can, load_racechrono
-    from tiltmpc.signals.signal import DEFAULT_RATE_HZ, load_csv
+    from tiltmpc.signals.csv_signal import load_csv
+    from tiltmpc.signals.signal import DEFAULT_RATE_HZ
     from tiltmpc.signals.tables import describe_header, head
 
     fmt = args.format

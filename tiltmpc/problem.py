@@ -30,7 +30,9 @@ import numpy as np
 from tiltmpc.errors import ProblemError, unknown_keys_message
 from tiltmpc.model.geometry import AXES, PlatformGeometry, load_platform, platform_from_dict
 from tiltmpc.model.pose import CUE_MODELS, MOTIONS, check_choice
-from tiltmpc.signals.signal import GENERATORS, Signal, load_csv, with_longitudinal
+from tiltmpc.signals.csv_signal import load_csv
+from tiltmpc.signals.signal import Signal, with_longitudinal
+from tiltmpc.signals.thesis_signals import GENERATORS
 from tiltmpc.signals.importers import FORMATS, IMPORTERS, detect_format
 from tiltmpc.signals.maneuvers import MANEUVERS
 from tiltmpc.model.trapezoid import Segment

@@ -2,7 +2,7 @@
 
 Each importer returns a :class:`tiltmpc.signals.signal.Signal` (SI, uniform grid from 0 s) and is
 registered in ``problem.CSV_FORMATS`` under the ``[signal] format`` name of ``IMPORTERS``
-(the plain ``generic`` format is :func:`tiltmpc.signals.signal.load_csv`: a time column, an
+(the plain ``generic`` format is :func:`tiltmpc.signals.csv_signal.load_csv`: a time column, an
 acceleration column and its unit).
 
 Where the logs live
@@ -23,7 +23,8 @@ from pathlib import Path
 import numpy as np
 
 from tiltmpc.errors import DataMissingError, SignalError
-from tiltmpc.signals.signal import DEFAULT_RATE_HZ, Signal, max_samples, prepare
+from tiltmpc.signals.csv_signal import prepare
+from tiltmpc.signals.signal import DEFAULT_RATE_HZ, Signal, max_samples
 from tiltmpc.signals.tables import describe_header, head, number, read_columns, sniff_racechrono
 from tiltmpc.units import accel_factor, accel_unit, time_factor, time_unit as _time_unit
 
