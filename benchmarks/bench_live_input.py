@@ -32,8 +32,9 @@ ROOT = Path(__file__).resolve().parent.parent
 CASES = ["thesis/exp2_roundabout", "logs/racechrono_tianma_corners"]
 # the runs measure the input path, not the host's timing: on a loaded machine the default budget
 # (a step later than half a period is a miss, 3 in a row abort) and the 0.25 s host watchdog stop
-# runs for reasons unrelated to the input, so both runs (file and live) get the same slack
-TOLERANT = LiveMpcConfig(budget_fraction=2.0, solver_fraction=0.5, max_misses=40)
+# runs for reasons unrelated to the input, so both runs (file and live) get the same slack; the
+# OSQP time limit is the default one (it is part of the latency measured)
+TOLERANT = LiveMpcConfig(budget_fraction=2.0, max_misses=40)
 SLACK = DriverConfig(valid_periods=10.0, telemetry_timeout=1.0)
 
 

@@ -58,7 +58,12 @@ if TYPE_CHECKING:   # annotations only (no import at run time, no cycle)
 @dataclass(frozen=True)
 class LiveMpcConfig:
     budget_fraction: float = 0.5   # a result later than this fraction of the period after its deadline is a miss
-    solver_fraction: float = 0.3   # OSQP time limit per step, as a fraction of the period
+    # OSQP time limit per step, as a fraction of the period (3 ms at 20 Hz).  The warm-started
+    # iterate is usable long before OSQP's stopping test passes: on two recorded laps without
+    # preview a few steps ran 1000-1900 iterations (up to 16 ms), and stopping them at 3 ms moved
+    # the run's RMS by 0.01 %; the limit keeps them inside the latency budget (the jerk is clipped
+    # to the caps either way)
+    solver_fraction: float = 0.06
     max_misses: int = 3            # consecutive misses before the run aborts (and returns home)
 
     def __post_init__(self):
