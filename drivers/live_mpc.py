@@ -55,19 +55,26 @@ if TYPE_CHECKING:   # annotations only (no import at run time, no cycle)
     from tiltmpc.model.geometry import PlatformGeometry
     from tiltmpc.problem import Problem
 
+# The default OSQP time limit per step, as a fraction of the period.  The warm-started tilt QP's
+# iterate is usable long before OSQP's stopping test passes: on two recorded laps without preview a
+# few steps ran 1000-1900 iterations (up to 16 ms), and stopping them at 3 ms moved the run's RMS by
+# 0.01 %, so the limit keeps them inside the latency budget.  The pose QP (four coordinates, the
+# legs' rows) costs about 4x as much per iteration: at 3 ms its full-preview runs lost 3-5 % of
+# their RMS, so it keeps 0.3.  The jerk is clipped to the caps whatever the iterate.
+SOLVER_FRACTION = {"tilt": 0.06, "pose": 0.3}
+
+
 @dataclass(frozen=True)
 class LiveMpcConfig:
     budget_fraction: float = 0.5   # a result later than this fraction of the period after its deadline is a miss
-    # OSQP time limit per step, as a fraction of the period (3 ms at 20 Hz).  The warm-started
-    # iterate is usable long before OSQP's stopping test passes: on two recorded laps without
-    # preview a few steps ran 1000-1900 iterations (up to 16 ms), and stopping them at 3 ms moved
-    # the run's RMS by 0.01 %; the limit keeps them inside the latency budget (the jerk is clipped
-    # to the caps either way)
-    solver_fraction: float = 0.06
+    # OSQP time limit per step, as a fraction of the period; None: the controller's default
+    # (SOLVER_FRACTION: the tilt MPC 0.06, 3 ms at 20 Hz; the pose MPC 0.3), at most the budget
+    solver_fraction: float | None = None
     max_misses: int = 3            # consecutive misses before the run aborts (and returns home)
 
     def __post_init__(self):
-        if not (0 < self.budget_fraction <= 2.0 and 0 < self.solver_fraction <= self.budget_fraction):
+        solver = self.solver_fraction if self.solver_fraction is not None else self.budget_fraction
+        if not (0 < self.budget_fraction <= 2.0 and 0 < solver <= self.budget_fraction):
             raise ProblemError(f"live MPC budget_fraction = {self.budget_fraction!r} must lie in (0, 2] periods "
                                f"and solver_fraction = {self.solver_fraction!r} in (0, budget_fraction]")
         if not (isinstance(self.max_misses, int) and self.max_misses >= 1):
@@ -369,13 +376,16 @@ def build_live(problem: Problem, preview=None, config: LiveMpcConfig = LiveMpcCo
     """A :class:`LiveMpc` for ``problem`` at its controller rate (settings.controller_rate_hz).
 
     ``preview`` ("full", "none", seconds) overrides settings.mpc_preview.  The MPC runs at the
-    controller rate (one step per setpoint); its OSQP time limit is ``solver_fraction`` of a period.
+    controller rate (one step per setpoint); its OSQP time limit is ``solver_fraction`` of a period
+    (default :data:`SOLVER_FRACTION`).
     ``feed`` replaces the problem's signal by a live source (drivers.live_input.LiveInputFeed, no
     preview); the run then lasts until the feed is finished, at most ``max_s`` seconds.
     """
     rate = float(problem.settings.controller_rate_hz)
     if mpc_config is None:
-        over = {"rate_hz": rate, "time_limit_s": config.solver_fraction / rate}
+        fraction = config.solver_fraction if config.solver_fraction is not None else \
+            min(SOLVER_FRACTION["pose" if problem.pose_problem else "tilt"], config.budget_fraction)
+        over = {"rate_hz": rate, "time_limit_s": fraction / rate}
         if preview is not None:
             over["preview_s"] = parse_preview(preview)
         mpc_config = config_from_problem(problem, **over)

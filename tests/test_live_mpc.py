@@ -97,6 +97,24 @@ def spy_live(problem, live_cfg=LiveMpcConfig(), **spy):
     return live
 
 
+def test_osqp_time_limit_defaults_per_controller():
+    """The live OSQP time limit: SOLVER_FRACTION of the period for the controller's kind (the tilt
+    MPC's 3 ms at 20 Hz), never more than the budget, and a fraction set explicitly wins."""
+    from tiltmpc_drivers.live_mpc import SOLVER_FRACTION
+    tilt = short_problem()
+    pose = load_problem(ROOT / "problems" / "two_axis" / "roundabout_pass_translation.toml")
+    for pr, kind in ((tilt, "tilt"), (pose, "pose")):
+        rate = float(pr.settings.controller_rate_hz)
+        assert build_live(pr).ctrl.config.time_limit_s == pytest.approx(SOLVER_FRACTION[kind] / rate)
+        assert build_live(pr, config=LiveMpcConfig(budget_fraction=0.1)).ctrl.config.time_limit_s == \
+            pytest.approx(min(SOLVER_FRACTION[kind], 0.1) / rate)
+        assert build_live(pr, config=LiveMpcConfig(solver_fraction=0.2)).ctrl.config.time_limit_s == \
+            pytest.approx(0.2 / rate)
+    assert build_live(tilt).ctrl.config.time_limit_s == pytest.approx(0.003)    # 20 Hz
+    with pytest.raises(ProblemError, match="solver_fraction"):
+        LiveMpcConfig(budget_fraction=0.1, solver_fraction=0.2)
+
+
 # -- the live source alone ---------------------------------------------------------------
 @pytest.mark.parametrize("preview", ["full", "0.5", "none"])
 def test_live_ticks_equal_offline_closed_loop(preview):
