@@ -57,18 +57,19 @@ if TYPE_CHECKING:   # annotations only (no import at run time, no cycle)
 
 # The default OSQP time limit per step, as a fraction of the period.  The warm-started tilt QP's
 # iterate is usable long before OSQP's stopping test passes: on two recorded laps without preview a
-# few steps ran 1000-1900 iterations (up to 16 ms), and stopping them at 3 ms moved the run's RMS by
-# 0.01 %, so the limit keeps them inside the latency budget.  The pose QP (four coordinates, the
-# legs' rows) costs about 4x as much per iteration: at 3 ms its full-preview runs lost 3-5 % of
-# their RMS, so it keeps 0.3.  The jerk is clipped to the caps whatever the iterate.
-SOLVER_FRACTION = {"tilt": 0.06, "pose": 0.3}
+# few steps ran 1000-1900 iterations (up to 16 ms); stopped at 2 ms, the 19 bundled problems without
+# preview kept their RMS within -0.9 % / +0.2 % (3 ms: +-0.2 %), and the slow steps stay inside the
+# latency budget.  The pose QP (four coordinates, the legs' rows) costs about 4x as much per
+# iteration: at 3 ms its full-preview runs lost 3-5 % of their RMS, so it keeps 0.3.  The jerk is
+# clipped to the caps whatever the iterate.
+SOLVER_FRACTION = {"tilt": 0.04, "pose": 0.3}
 
 
 @dataclass(frozen=True)
 class LiveMpcConfig:
     budget_fraction: float = 0.5   # a result later than this fraction of the period after its deadline is a miss
     # OSQP time limit per step, as a fraction of the period; None: the controller's default
-    # (SOLVER_FRACTION: the tilt MPC 0.06, 3 ms at 20 Hz; the pose MPC 0.3), at most the budget
+    # (SOLVER_FRACTION: the tilt MPC 0.04, 2 ms at 20 Hz; the pose MPC 0.3), at most the budget
     solver_fraction: float | None = None
     max_misses: int = 3            # consecutive misses before the run aborts (and returns home)
 

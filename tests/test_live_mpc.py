@@ -99,7 +99,7 @@ def spy_live(problem, live_cfg=LiveMpcConfig(), **spy):
 
 def test_osqp_time_limit_defaults_per_controller():
     """The live OSQP time limit: SOLVER_FRACTION of the period for the controller's kind (the tilt
-    MPC's 3 ms at 20 Hz), never more than the budget, and a fraction set explicitly wins."""
+    MPC's 2 ms at 20 Hz), never more than the budget, and a fraction set explicitly wins."""
     from tiltmpc_drivers.live_mpc import SOLVER_FRACTION
     tilt = short_problem()
     pose = load_problem(ROOT / "problems" / "two_axis" / "roundabout_pass_translation.toml")
@@ -110,7 +110,7 @@ def test_osqp_time_limit_defaults_per_controller():
             pytest.approx(min(SOLVER_FRACTION[kind], 0.1) / rate)
         assert build_live(pr, config=LiveMpcConfig(solver_fraction=0.2)).ctrl.config.time_limit_s == \
             pytest.approx(0.2 / rate)
-    assert build_live(tilt).ctrl.config.time_limit_s == pytest.approx(0.003)    # 20 Hz
+    assert build_live(tilt).ctrl.config.time_limit_s == pytest.approx(0.002)    # 20 Hz
     with pytest.raises(ProblemError, match="solver_fraction"):
         LiveMpcConfig(budget_fraction=0.1, solver_fraction=0.2)
 
