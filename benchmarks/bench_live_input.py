@@ -3,7 +3,7 @@ virtual platform, against the same run fed from the file without preview.  Measu
 accelerometer vs the reference: the file's signal / the signal received), their ratio (target
 <= 1.2), and the end-to-end latency packet received -> setpoint frame written (target p99 < 5 ms).
 
-Run: .venv/bin/python benchmarks/bench_live_input.py [--repeat N] [--cases thesis/exp2_roundabout,...]
+Run: .venv/bin/python benchmarks/bench_live_input.py [--repeat N] [--noise-free] [--realtime] [--cases thesis/exp2_roundabout,...]
 (about 2 min per pair set; writes the RESULTS.md section "live input (OutSim replay)"; the real log
 rows need ../shared/data or $TILTMPC_DATA)
 """
@@ -24,6 +24,7 @@ from common import write_section  # noqa: E402
 from tiltmpc_drivers.driver import DriverConfig  # noqa: E402
 from tiltmpc_drivers.live_input import LiveInputConfig  # noqa: E402
 from tiltmpc_drivers.live_mpc import LiveMpcConfig  # noqa: E402
+from tiltmpc_drivers.realtime import realtime_priority  # noqa: E402
 from tiltmpc_drivers.run import execute  # noqa: E402
 from tiltmpc.errors import DataMissingError  # noqa: E402
 from tiltmpc.problem import load_problem  # noqa: E402
@@ -36,6 +37,13 @@ CASES = ["thesis/exp2_roundabout", "logs/racechrono_tianma_corners"]
 # OSQP time limit is the default one (it is part of the latency measured)
 TOLERANT = LiveMpcConfig(budget_fraction=2.0, max_misses=40)
 SLACK = DriverConfig(valid_periods=10.0, telemetry_timeout=1.0)
+
+
+def _default_scheduling() -> None:
+    """The sender is the simulator: its own process at normal priority, even when the run (and so
+    the thread that starts it) is under SCHED_FIFO (``--realtime``)."""
+    if hasattr(os, "sched_setscheduler"):
+        os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
 
 
 def free_port() -> int:
@@ -58,7 +66,7 @@ def live_run(pr, path, out: Path, noise_free: bool = False):
             time.sleep(0.02)
         procs.append(subprocess.Popen([sys.executable, "-m", "tiltmpc.cli", "replay", str(path), "--to",
                                        f"outsim://127.0.0.1:{port}", "--rate-hz", "100", "--realtime"],
-                                      stdout=subprocess.DEVNULL))
+                                      stdout=subprocess.DEVNULL, preexec_fn=_default_scheduling))
 
     th = threading.Thread(target=sender, daemon=True)
     th.start()
@@ -135,6 +143,8 @@ def main(argv=None) -> None:
     ap.add_argument("--repeat", type=int, default=1, help="file / live pairs per problem")
     ap.add_argument("--cases", default=",".join(CASES), help="problems (under problems/), comma separated")
     ap.add_argument("--noise-free", action="store_true", help="ideal virtual accelerometer in both runs")
+    ap.add_argument("--realtime", action="store_true", help="both runs under SCHED_FIFO, as `tiltmpc run --realtime` "
+                    "(drivers/realtime.py; the virtual platform and the replay sender started inside inherit it)")
     args = ap.parse_args(argv)
     rows, ratios, lat, spread = [], {}, {}, []
     load0 = os.getloadavg()
@@ -150,9 +160,12 @@ def main(argv=None) -> None:
             spread.append(f"| {name} | {f(sp[4])} / {f(sp[5])} | {f(sp[0])} - {f(sp[1])} ({sp[1] / sp[0]:.2f}x) | "
                           f"{f(sp[2])} - {f(sp[3])} ({sp[3] / sp[2]:.2f}x) |")
             for k in range(args.repeat):
-                fr = execute(pr, Path(tmp) / name / f"file{k}", virtual=True, method="mpc", preview="none",
-                             live_config=TOLERANT, cfg=SLACK, noise_free=args.noise_free).summary
-                lr = live_run(pr, path, Path(tmp) / name / f"live{k}", args.noise_free).summary
+                with realtime_priority(args.realtime) as rt:
+                    fr = execute(pr, Path(tmp) / name / f"file{k}", virtual=True, method="mpc", preview="none",
+                                 live_config=TOLERANT, cfg=SLACK, noise_free=args.noise_free).summary
+                    lr = live_run(pr, path, Path(tmp) / name / f"live{k}", args.noise_free).summary
+                if args.realtime and not rt.granted:
+                    raise SystemExit(f"--realtime: {rt.reason}")
                 ratios.setdefault(name, []).append((ratio(lr, fr, "rms_error_g_raw"),
                                                     ratio(lr, fr, "rms_error_g_lowpass")))
                 lat.setdefault(name, []).append(lr.get("input_latency_ms_p99"))
@@ -169,7 +182,8 @@ def main(argv=None) -> None:
     md = ("`tiltmpc run PROBLEM --virtual --method mpc --preview none` (*file*) against `tiltmpc run PROBLEM "
           "--virtual --input outsim://127.0.0.1:PORT` fed by `tiltmpc replay PROBLEM --to outsim://... "
           "--realtime` at 100 Hz in its own process (*live*), started when the live trajectory starts; physical "
-          "cue model, 20 Hz, " + ("ideal (`--noise-free`)" if args.noise_free else "noisy (seed 0)") + " virtual accelerometer. Measured = head accelerometer of the virtual "
+          "cue model, 20 Hz, " + ("ideal (`--noise-free`)" if args.noise_free else "noisy (seed 0)") + " virtual accelerometer"
+          + (", both runs under SCHED_FIFO (`--realtime`)" if args.realtime else ", default scheduling") + ". Measured = head accelerometer of the virtual "
           "platform against the file's signal / the signal received, each over the span its signal is known. "
           "Latency = for each packet a setpoint used as its newest sample, its arrival (kernel receive "
           "timestamp) -> that setpoint's frame handed to the transport = its *age* when the tick starts + "
@@ -193,7 +207,8 @@ def main(argv=None) -> None:
           + f"\n\nLoad average (1 / 5 min) at start {load0[0]:.2f} / {load0[1]:.2f}, at end "
           f"{os.getloadavg()[0]:.2f} / {os.getloadavg()[1]:.2f} on {os.cpu_count()} cores (other jobs share the machine).")
     print(md)
-    write_section("live input (OutSim replay)" + (" noise-free" if args.noise_free else ""), md)
+    write_section("live input (OutSim replay)" + (" noise-free" if args.noise_free else "")
+                  + (" SCHED_FIFO" if args.realtime else ""), md)
 
 
 if __name__ == "__main__":
