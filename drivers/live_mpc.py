@@ -145,7 +145,15 @@ class LiveMpc:
     def pace(self, deadline: float, clock, sleep_until) -> float:
         """Wait for the tick's start (drivers.driver calls it before :meth:`tick`); returns its
         deadline [s, host].  With live input the pacer starts it on the input's packets and may
-        lock the grid on them while at rest (the ticks' trajectory times move with it)."""
+        lock the grid on them while at rest (the ticks' trajectory times move with it).  Before
+        waiting, the controller computes what its next step needs of the state alone (the tilt
+        MPC's ``prepare``), so that the tick after the packet has the reference and the solve left."""
+        prepare = getattr(self.ctrl, "prepare", None)
+        if prepare is not None:
+            try:
+                prepare(self.x)
+            except Exception:             # the step then does all of the work (and reports its error)
+                pass
         if self.pacer is None:
             return sleep_until(deadline)
         moved = self.pacer.start(deadline, clock, sleep_until, at_rest=not np.any(self.x))

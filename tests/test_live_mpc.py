@@ -135,6 +135,21 @@ def test_live_ticks_equal_offline_closed_loop(preview):
     np.testing.assert_allclose(tr.theta[k], np.array(live.starts)[:, 0], atol=1e-9)
 
 
+def test_pace_prepares_the_next_step_and_the_ticks_are_unchanged():
+    # the driver calls pace() before each tick: the tilt MPC prepares its step from the commanded
+    # state there (before the reference of the tick is in), and the commands are the same numbers
+    pr = short_problem(preview="none")
+    plain, paced = logic_live(pr), logic_live(pr)
+    for i in range(plain.n):
+        plain.tick(i)
+        paced.pace(float(i), SimClock(), lambda d: d)
+        assert np.array_equal(paced.ctrl._prepared[0], paced.x)
+        paced.tick(i)
+        assert paced.ctrl._prepared is None                # used by the step
+    assert np.array_equal(np.array(plain.jerks), np.array(paced.jerks))
+    assert np.array_equal(np.array(plain.targets), np.array(paced.targets))
+
+
 def test_no_peeking_future_changes_nothing_before_the_preview():
     # two signals equal up to tau and different after: every command with t_i + preview < tau must be
     # identical (causality); a later one differs (the test can see a difference)

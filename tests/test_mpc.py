@@ -161,6 +161,29 @@ def test_live_step_with_only_the_current_value_equals_no_preview():
     assert a1.jerk == pytest.approx(a2.jerk, rel=1e-9, abs=1e-12)
 
 
+def test_prepared_steps_are_bit_identical_and_a_stale_preparation_is_ignored():
+    # prepare(state) does the state's part of the next step ahead (live: before the packet); the
+    # closed loop with it must be the same numbers (same single OSQP update), and a preparation
+    # for another state must not leak into a step
+    sig = roundabout()
+    pr = Problem(name="rb", signal=sig, limits=Limits(max_rate=math.radians(6)), platform=load_platform(),
+                 settings=Settings(mpc_preview="none"))
+    cfg = config_from_problem(pr)
+    runs = []
+    for mode in ("plain", "prepared", "stale"):
+        c, x, out = build_mpc(pr, cfg), np.zeros(3), []
+        for k in range(60):
+            if mode == "prepared":
+                c.prepare(x)
+            elif mode == "stale":
+                c.prepare(x + np.array([0.01, 0.0, 0.0]))      # not the state stepped from
+            cmd = c.step(x, preview_window(sig.t, sig.a, k * cfg.dt, cfg))
+            out.append((cmd.jerk, cmd.iterations, *cmd.plan_theta))
+            x = cmd.next_state
+        runs.append(np.array(out))
+    assert np.array_equal(runs[0], runs[1]) and np.array_equal(runs[0], runs[2])
+
+
 def test_closed_loop_respects_caps_and_stroke_out_of_reach():
     # 0.37 g sustained exceeds the 0.317 g the stroke allows (roll reach 18.5 deg): caps and the
     # linearised stroke rows must still hold on the resampled 100 Hz trajectory

@@ -76,6 +76,7 @@ class MpcController:
         self._z = None
         self._y = None
         self._theta_bar = None
+        self._prepared = None        # the state whose step prepare() has written (None: none)
 
     def _linearisation(self, theta_bar: np.ndarray):
         c = G * np.cos(theta_bar)
@@ -93,10 +94,16 @@ class MpcController:
         """
         t0 = time.perf_counter()
         x0, ref = self._checked(state, preview)
-        self._update(x0, ref)
-        if self._z is not None:
-            self._solver.warm_start(x=self._shifted(self._z, x0) / self.qp.dsc,
-                                    y=self._shift_dual(self._y) if self._y is not None else None)
+        prepared = self._prepared
+        self._prepared = None
+        if prepared is not None and np.array_equal(prepared[0], x0):
+            axv, warm = prepared[1:]                 # l, u hold the prepared state's rows
+        else:
+            axv, warm = self._state_data(x0), self._warm(x0)
+        qp = self.qp
+        self._solver.update(q=self._reference_q(ref), l=qp.l, u=qp.u, Ax=axv, Ax_idx=qp.ax_idx)
+        if warm is not None:
+            self._solver.warm_start(*warm)
         res = self._solver.solve(raise_error=False)
         z, status = self._plan(res, x0)
         self._z = z
@@ -126,9 +133,32 @@ class MpcController:
             ref = np.concatenate([ref, np.full(self.N - ref.size, ref[-1])])
         return x0, ref[:self.N]
 
-    def _update(self, x0: np.ndarray, ref: np.ndarray) -> None:
-        """Write the step's data into the workspace: reference, measured state, cue offsets and
-        the linearisation (about the previous plan shifted one step, or the measured tilt)."""
+    def prepare(self, state) -> None:
+        """Compute the part of the next step that needs only its ``state``: the measured state's
+        and the cue offsets' rows, the linearisation about the previous plan shifted (A's values,
+        the stroke rows) and the warm start, so that :meth:`step` from that state has the
+        reference and the solve left.  A live loop calls it before the next reference arrives.
+        The step is bit-identical with or without it (OSQP gets the same one update: its cost
+        scaling depends on the reference, so the update itself waits for it); ``step`` from
+        another state ignores it."""
+        x0 = self._checked(state, [0.0])[0]
+        self._prepared = (x0.copy(), self._state_data(x0), self._warm(x0))
+
+    def _warm(self, x0: np.ndarray):
+        """(x, y) to warm-start OSQP from (the previous plan shifted, scaled), or None."""
+        if self._z is None:
+            return None
+        return (self._shifted(self._z, x0) / self.qp.dsc,
+                self._shift_dual(self._y) if self._y is not None else None)
+
+    def _reference_q(self, ref: np.ndarray) -> np.ndarray:
+        """The cost's linear term with the step's reference (the cue outputs' entries)."""
+        qp, N = self.qp, self.N
+        qp.q[qp.iy:qp.iy + N] = -2 * self.dt * self.config.w_cue * ref * qp.dsc[qp.iy:qp.iy + N]
+        return qp.q
+
+    def _state_data(self, x0: np.ndarray) -> np.ndarray:
+        """Fill l and u (measured state, cue offsets, stroke rows) and return A's new values."""
         qp, N, cfg = self.qp, self.N, self.config
         if not cfg.linearize:
             theta_bar = np.zeros(N)
@@ -139,7 +169,6 @@ class MpcController:
         c, d = self._linearisation(theta_bar)
         d_th = qp.dsc[0]
         ax = [-c * d_th]
-        qp.q[qp.iy:qp.iy + N] = -2 * self.dt * cfg.w_cue * ref * qp.dsc[qp.iy:qp.iy + N]
         qp.l[:3] = x0
         qp.u[:3] = x0
         qp.l[qp.row_out:qp.row_out + N] = d
@@ -151,8 +180,7 @@ class MpcController:
             qp.l[rs:rs + 6 * N] = (qp.leg_lo + base).ravel()
             qp.u[rs:rs + 6 * N] = (qp.leg_hi + base).ravel()
             ax.append(np.where(s == 0.0, 1e-12, s).ravel() * d_th)
-        axv = np.concatenate(ax)[qp.ax_order]
-        self._solver.update(q=qp.q, l=qp.l, u=qp.u, Ax=axv, Ax_idx=qp.ax_idx)
+        return np.concatenate(ax)[qp.ax_order]
 
     def _plan(self, res, x0: ArrayLike) -> tuple[np.ndarray, str]:
         """(the plan z in SI, its status): OSQP's iterate when usable, else the previous plan
