@@ -146,8 +146,8 @@ class LiveMpc:
         """Wait for the tick's start (drivers.driver calls it before :meth:`tick`); returns its
         deadline [s, host].  With live input the pacer starts it on the input's packets and may
         lock the grid on them while at rest (the ticks' trajectory times move with it).  Before
-        waiting, the controller computes what its next step needs of the state alone (the tilt
-        MPC's ``prepare``), so that the tick after the packet has the reference and the solve left."""
+        waiting, the controller computes what its next step needs of the state alone (its
+        ``prepare``), so that the tick after the packet has the references and the solve left."""
         prepare = getattr(self.ctrl, "prepare", None)
         if prepare is not None:
             try:

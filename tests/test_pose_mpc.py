@@ -215,6 +215,27 @@ def test_no_peeking_beyond_the_preview():
     np.testing.assert_array_equal(w1, w2)
 
 
+@pytest.mark.parametrize("preview", ["full", "none"])
+def test_prepared_pose_steps_are_bit_identical_and_a_stale_preparation_is_ignored(preview):
+    # prepare(state) computes the state's part of the next step ahead (live: before the packet);
+    # the closed loop with it is the same numbers, and one prepared for another state is not used
+    pr = _brake_turn_problem(mpc_preview=preview)
+    sig, cfg = pr.signal, config_from_problem(pr)
+    runs = []
+    for mode in ("plain", "prepared", "stale"):
+        c = build_pose_mpc(pr, cfg)
+        x, out = np.zeros((c.nc, 3)), []
+        for k in range(50):
+            if mode != "plain":
+                c.prepare(x if mode == "prepared" else x + 1e-3)
+            cmd = c.step(x, preview_window(sig.t, sig.a, k * cfg.dt, cfg),
+                         preview_window(sig.t, sig.a_long, k * cfg.dt, cfg))
+            out.append(np.concatenate([cmd.jerk, [cmd.iterations], cmd.plan_states.ravel()]))
+            x = cmd.next_state
+        runs.append(np.array(out))
+    assert np.array_equal(runs[0], runs[1]) and np.array_equal(runs[0], runs[2])
+
+
 def test_an_infeasible_step_falls_back_and_is_never_called_optimal():
     pr = _lane_change_problem("tilt+translation")
     ctrl = build_pose_mpc(pr)

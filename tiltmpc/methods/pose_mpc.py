@@ -90,6 +90,7 @@ class PoseMpcController:
     def reset(self) -> None:
         """Forget the previous plan (the next step linearises about the measured state)."""
         self._z = self._y = self._bar = None
+        self._prepared = None        # (state, A's values, warm start) of prepare(), or None
 
     def step(self, state, preview, preview_long=None) -> PoseMpcCommand:
         """Solve one horizon from ``state`` (nc, 3): each coordinate's (value, rate, acceleration).
@@ -99,7 +100,9 @@ class PoseMpcController:
         channel ``preview`` is its reference (the longitudinal one on a pitch problem)."""
         t0 = time.perf_counter()
         x0, refs = self._checked(state, preview, preview_long)
-        z, status, sol = self._solve(x0, refs, self._bar, self._z)
+        prepared, self._prepared = self._prepared, None
+        ahead = prepared[1:] if prepared is not None and np.array_equal(prepared[0], x0) else None
+        z, status, sol = self._solve(x0, refs, self._bar, self._z, ahead)
         u0 = self._applied(x0, z)
         if status != FALLBACK and self.config.constrained and not self._legs_inside(x0, u0):
             # the plan moved far from the one it was linearised about (a causal preview re-plans):
@@ -121,14 +124,28 @@ class PoseMpcController:
                               status=status, iterations=sol.iterations, solve_time_s=sol.solve_time_s,
                               step_time_s=time.perf_counter() - t0)
 
-    def _solve(self, x0: np.ndarray, refs, bar, z_prev):
+    def prepare(self, state) -> None:
+        """Compute the part of the next step that needs only its ``state`` (nc, 3): the rows of the
+        state, the cue offsets and the legs linearised about the predicted plan, and the warm
+        start, so that :meth:`step` from that state has the references and the solve left (a live
+        loop calls it before the next reference arrives).  Bit-identical steps with or without it
+        (OSQP still gets one update, after the references: its cost scaling depends on them); a
+        step from another state ignores it."""
+        x0 = np.asarray(state, float)
+        if x0.size != 3 * self.nc or not np.all(np.isfinite(x0)):
+            return                                   # the step reports it
+        x0 = x0.reshape(self.nc, 3)
+        self._prepared = (x0.copy(), self._state_data(x0, self._bar), self._warm(x0, self._z))
+
+    def _solve(self, x0: np.ndarray, refs, bar, z_prev, ahead=None):
         """(plan z in SI, status, QpSolution) of the QP linearised about ``bar`` (None: the measured
-        state), warm-started from ``z_prev`` shifted; an unusable solve gives the shifted previous plan."""
+        state), warm-started from ``z_prev`` shifted (``ahead``: both as prepare() computed them);
+        an unusable solve gives the shifted previous plan."""
         qp = self.qp
-        self._update(x0, refs, bar)
-        if z_prev is not None:
-            self._ws.warm_start(x=self._shifted(z_prev, x0) / qp.dsc,
-                                y=self._shift_dual(self._y) if self._y is not None else None)
+        axv, warm = ahead if ahead is not None else (self._state_data(x0, bar), self._warm(x0, z_prev))
+        self._ws.update(q=self._reference_q(refs), l=qp.l, u=qp.u, Ax=axv, Ax_idx=qp.ax_idx)
+        if warm is not None:
+            self._ws.warm_start(*warm)
         sol = self._ws.solve()
         if sol.usable:
             self._y = sol.y
@@ -170,9 +187,23 @@ class PoseMpcController:
             refs.append(ref[:self.N])
         return x0.reshape(self.nc, 3), refs
 
-    def _update(self, x0: np.ndarray, refs, bar) -> None:
-        """Write the step's reference, state and linearisation (about ``bar`` (N, nc, 3), None: the
-        measured state held) into the workspace."""
+    def _warm(self, x0: np.ndarray, z_prev):
+        """(x, y) to warm-start OSQP from (``z_prev`` shifted, scaled), or None."""
+        if z_prev is None:
+            return None
+        return (self._shifted(z_prev, x0) / self.qp.dsc, self._shift_dual(self._y) if self._y is not None else None)
+
+    def _reference_q(self, refs) -> np.ndarray:
+        """The cost's linear term with the step's references (the cue outputs' entries)."""
+        qp, N = self.qp, self.N
+        for c_i, ch in enumerate(qp.channels):
+            out = slice(qp.iy + c_i * N, qp.iy + (c_i + 1) * N)
+            qp.q[out] = -2 * self.dt * self.config.w_cue * self.weights[ch == "long"] * refs[c_i] * qp.dsc[out]
+        return qp.q
+
+    def _state_data(self, x0: np.ndarray, bar) -> np.ndarray:
+        """Write the measured state, the cue offsets and the leg rows' bounds into l/u, linearised
+        about ``bar`` (N, nc, 3) (None: the measured state held); return A's new values."""
         qp, N, cfg = self.qp, self.N, self.config
         bar = bar if (bar is not None and cfg.linearize) else \
             np.broadcast_to(x0 if cfg.linearize else 0 * x0, (N, self.nc, 3))
@@ -186,15 +217,12 @@ class PoseMpcController:
             ax.append(-g[:, gi] * qp.dsc[st])
             rows = slice(qp.row_out + c_i * N, qp.row_out + (c_i + 1) * N)
             qp.l[rows] = qp.u[rows] = fv - np.sum(g[:, gi] * S[:, gi], axis=1)
-            out = slice(qp.iy + c_i * N, qp.iy + (c_i + 1) * N)
-            qp.q[out] = -2 * self.dt * cfg.w_cue * self.weights[ch == "long"] * refs[c_i] * qp.dsc[out]
         ns = 3 * self.nc
         qp.l[:ns] = qp.u[:ns] = x0.ravel()
         if qp.row_stroke is not None:
             ax += self._leg_values(bar, x0)
         axv = np.concatenate([a.ravel() for a in ax])
-        axv = np.where(axv == 0.0, 1e-12, axv)[qp.ax_order]
-        self._ws.update(q=qp.q, l=qp.l, u=qp.u, Ax=axv, Ax_idx=qp.ax_idx)
+        return np.where(axv == 0.0, 1e-12, axv)[qp.ax_order]
 
     def _leg_values(self, bar: np.ndarray, x0: np.ndarray) -> list:
         """Stroke and leg-rate bounds (into l/u) and the Jacobian entries of the stroke, leg-speed
