@@ -74,8 +74,8 @@ class LiveMpcConfig:
     max_misses: int = 3            # consecutive misses before the run aborts (and returns home)
 
     def __post_init__(self):
-        solver = self.solver_fraction if self.solver_fraction is not None else self.budget_fraction
-        if not (0 < self.budget_fraction <= 2.0 and 0 < solver <= self.budget_fraction):
+        solver_ok = self.solver_fraction is None or 0 < self.solver_fraction <= self.budget_fraction
+        if not (0 < self.budget_fraction <= 2.0 and solver_ok):
             raise ProblemError(f"live MPC budget_fraction = {self.budget_fraction!r} must lie in (0, 2] periods "
                                f"and solver_fraction = {self.solver_fraction!r} in (0, budget_fraction]")
         if not (isinstance(self.max_misses, int) and self.max_misses >= 1):
@@ -152,7 +152,7 @@ class LiveMpc:
         if prepare is not None:
             try:
                 prepare(self.x)
-            except Exception:             # the step then does all of the work (and reports its error)
+            except Exception:             # a bad state: the step does all of the work and reports it
                 pass
         if self.pacer is None:
             return sleep_until(deadline)

@@ -76,7 +76,7 @@ class MpcController:
         self._z = None
         self._y = None
         self._theta_bar = None
-        self._prepared = None        # the state whose step prepare() has written (None: none)
+        self._prepared = None        # (state, A's values, warm start) of prepare(), or None
 
     def _linearisation(self, theta_bar: np.ndarray):
         c = G * np.cos(theta_bar)

@@ -131,10 +131,7 @@ class PoseMpcController:
         loop calls it before the next reference arrives).  Bit-identical steps with or without it
         (OSQP still gets one update, after the references: its cost scaling depends on them); a
         step from another state ignores it."""
-        x0 = np.asarray(state, float)
-        if x0.size != 3 * self.nc or not np.all(np.isfinite(x0)):
-            return                                   # the step reports it
-        x0 = x0.reshape(self.nc, 3)
+        x0 = self._checked(state, [0.0], [0.0])[0]
         self._prepared = (x0.copy(), self._state_data(x0, self._bar), self._warm(x0, self._z))
 
     def _solve(self, x0: np.ndarray, refs, bar, z_prev, ahead=None):
