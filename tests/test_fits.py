@@ -16,6 +16,7 @@ from tiltmpc.model.geometry import load_platform
 from tiltmpc.methods.casadi_nlp import casadi_leg_lengths
 from tiltmpc.problem import Limits, Problem
 from tiltmpc.signals.thesis_signals import roundabout
+from tiltmpc.methods.trapezoid_fit import level_cap
 
 THESIS = Path(__file__).resolve().parent.parent / "problems" / "thesis"
 NAMES = ("exp1_benchmark", "exp2_roundabout", "exp3_drift")
@@ -88,6 +89,48 @@ def test_every_trajectory_respects_its_limits(solved, name):
 def test_nlp_at_least_as_good_as_baseline(solved, name):
     p, res = solved[name]
     assert res["nlp"].metrics.rms_error_g <= res["baseline"].metrics.rms_error_g * (1 + 1e-9)
+
+
+def test_exp2_nlp_within_the_target_ratio_of_the_free_form(solved):
+    # issue 14: the chained levels reach nlp_target_ratio (1.2) of the free form on exp2 (the
+    # thesis roundabout; was 1.37x at the old level cap of 3 per second), and say so
+    p, res = solved["exp2_roundabout"]
+    r, f = res["nlp"], res["freeform"]
+    assert r.status == "optimal" and r.details.target_met
+    assert r.details.ratio_to_free_form <= p.settings.nlp_target_ratio
+    # against the full free form: the coarse bound's own offset allowed (as the held-out test)
+    coarse_over_full = r.details.free_form_rms_error_g / f.metrics.rms_error_g
+    assert r.metrics.rms_error_g <= p.settings.nlp_target_ratio * max(coarse_over_full, 1.0) * f.metrics.rms_error_g
+    assert r.details.levels <= level_cap(p)
+
+
+def test_level_cap_is_one_level_per_two_setpoint_periods():
+    from dataclasses import replace
+    from tiltmpc.signals.signal import Signal
+    t = np.arange(0.0, 11.7 + 1e-9, 0.01)
+    p = Problem("cap", Signal(t, np.zeros_like(t)), Limits())
+    assert p.settings.controller_rate_hz == 20.0
+    assert level_cap(p) == math.ceil(11.7 * 20.0 / 2)                            # 117
+    assert level_cap(replace(p, settings=replace(p.settings, controller_rate_hz=50.0))) == 293
+    short = Problem("short", Signal(t[:51], np.zeros(51)), Limits())           # 0.5 s: the floor
+    assert level_cap(short) == 8
+    long = Problem("long", Signal(np.arange(0.0, 100.0, 0.05), np.zeros(2000)), Limits())
+    assert level_cap(long) == 400                                                  # the dense QP's ceiling
+
+
+def test_search_at_the_level_cap_does_not_fit_the_baseline():
+    # a smooth signal whose free form renders it almost exactly: more levels keep helping, the
+    # search ends at the (here lowered) cap, and the thesis baseline's coarser segments are not fitted
+    from dataclasses import replace
+    p0 = Problem("c", _clothoid_tightening().scaled(0.5), Limits(max_rate=math.radians(6)))
+    p = replace(p0, settings=replace(p0.settings, controller_rate_hz=1.0))       # cap: a level per 2 s
+    cap = level_cap(p)
+    assert cap == max(8, math.ceil(p.signal.duration / 2 - 1e-9)) < 20
+    r = solve(p, "nlp")
+    assert not r.details.target_met and r.details.levels == cap
+    assert r.details.baseline_rms_error_g is None
+    assert any(f"level cap ({cap})" in w for w in r.warnings), r.warnings
+    assert r.status == "suboptimal" and not r.metrics.violations.any(1e-9)
 
 
 @pytest.mark.parametrize("name", NAMES)

@@ -162,10 +162,13 @@ def fit_trapezoid_nlp(problem: Problem) -> FitResult:
     rms_g = float(metrics(traj, sig.a).rms_error_g)
     # where the chained levels miss the target the thesis method is a candidate too (fast
     # manoeuvres where the caps bind can favour its executed velocity jumps); where they meet it
-    # they are within the target of the bound and the baseline's fit is not paid for
+    # they are within the target of the bound and the baseline's fit is not paid for.  Nor where
+    # the search stopped at the level cap still gaining with each count: the caps do not bind
+    # there, the signal is smooth and resolution limits the chain, and the baseline's few
+    # rest-to-rest segments (a chain of far fewer levels than were tried) are coarser still
     start, base_rms = f"free form at {ff_hz:.3g} Hz", None
     base = None
-    if not met:
+    if not met and not fit.at_level_cap:
         from tiltmpc.methods.baseline import fit_baseline
         base = fit_baseline(problem)
         base_rms = float(base.metrics.rms_error_g)

@@ -44,6 +44,8 @@ _REFINE_WORTH = 2.0          # a small count is refined only if its fixed-knot R
 _GUIDE_LOWPASS_HZ = 0.4     # [Hz] the smoothed guide for knot placement (below sqrt(g / r) / 2 pi)
 _STALL_ITERS = 5      # a refinement that must reach a target gives up when its last ..
 _STALL_GAIN = 1e-3    # .. _STALL_ITERS iterations lowered its objective by less than this (relative)
+_PERIODS_PER_LEVEL = 2   # the level cap: on average a level lasts at least this many setpoint periods
+_MAX_LEVELS = 400        # .. and never more levels than this
 _PENALTY = 1e3       # weight of a limit's excess [residual units per rad or s]
 
 
@@ -247,6 +249,17 @@ class AutoFit:
     target_met: bool
     reason: str            # why the search stopped
     refine_nfev: int
+    at_level_cap: bool = False   # the search stopped at the level cap, its RMS still falling with the count
+
+
+def level_cap(problem: Problem) -> int:
+    """The most levels the automatic count tries: one level per ``_PERIODS_PER_LEVEL`` setpoint
+    periods of the signal on average (a shorter level is a step the setpoint stream at
+    ``controller_rate_hz`` barely resolves), at least 8 and at most ``_MAX_LEVELS`` (the knot-rate
+    QP is dense in the levels)."""
+    per_s = problem.settings.controller_rate_hz / _PERIODS_PER_LEVEL
+    # the 1e-9 keeps a whole product (11.7 s x 10 /s) from rounding up to the next count
+    return int(min(_MAX_LEVELS, max(8, math.ceil(per_s * float(problem.signal.duration) - 1e-9))))
 
 
 def _counts(max_levels: int):
@@ -282,8 +295,7 @@ def fit_auto(problem: Problem, w_ref: np.ndarray, target_rms: float, qp, theta_f
     that meets the target wins.
     """
     t = problem.signal.t
-    dur = float(problem.signal.duration)
-    max_levels = max_levels or int(min(400, max(8, math.ceil(3 * dur) + 4)))
+    max_levels = max_levels or level_cap(problem)
     fits: dict[int, tuple[RateProfile, float]] = {}
 
     amax = problem.limits.max_accel * _SHRINK
@@ -339,7 +351,8 @@ def fit_auto(problem: Problem, w_ref: np.ndarray, target_rms: float, qp, theta_f
     if refine_nfev > 0 and 3 * hit + 2 <= _REFINE_MAX_PARAMS and rms > target_rms and hit not in refined:
         prof, rms = refine(prof, rms, refine_nfev)
     return AutoFit(prof, rms, hit, tuple(sorted(fits)), rms <= target_rms,
-                   "target met" if rms <= target_rms else reason, nfev)
+                   "target met" if rms <= target_rms else reason, nfev,
+                   at_level_cap=rms > target_rms and levels is None and reason.startswith("the level cap"))
 
 
 def _refine_small_counts(fits: dict, hit: int, met: bool, target_rms: float, refine):
