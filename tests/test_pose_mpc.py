@@ -97,7 +97,10 @@ def _closed_form_plan(cfg: MpcConfig, x0: np.ndarray, ref_lat, ref_long):
     rhs = [math.sqrt(h * cfg.w_cue) * (ref_lat - lat_c), math.sqrt(h * cfg.w_cue) * (ref_long - lon_c),
            np.zeros(nc * N)]
     for i in range(nc):
-        for j, w in enumerate((cfg.w_wash_tilt, cfg.w_wash_rate, cfg.w_wash_accel)):
+        # terminal washout: the tilts' weights on roll and pitch, the translations' on surge and sway
+        wash = (cfg.w_wash_tilt, cfg.w_wash_rate, cfg.w_wash_accel) if i in (roll, pitch) else \
+            (cfg.w_wash_translation, cfg.w_wash_translation_rate, cfg.w_wash_translation_accel)
+        for j, w in enumerate(wash):
             rows.append(math.sqrt(w) * X_of_U[i][3 * N + j][None, :])
             rhs.append(-math.sqrt(w) * X0[i][3 * N + j][None])
     U, *_ = np.linalg.lstsq(np.vstack(rows), np.concatenate(rhs), rcond=None)
@@ -330,3 +333,29 @@ def test_one_channel_pitch_problem_with_surge_renders_the_longitudinal_channel()
     tilt = fit(replace(pr, settings=replace(pr.settings, motion="tilt")), "mpc")
     assert res.metrics.rms_error_g < 0.9 * tilt.metrics.rms_error_g
     assert res.metrics.rms_error_g < 0.3 * float(np.sqrt(np.mean(sig.a ** 2)) / G)
+
+
+def test_causal_plans_on_fast_legs_stay_feasible_and_inside_the_stroke(monkeypatch):
+    """A platform with 0.5 m/s legs and a roundabout pass beyond the renderable, no preview: the
+    translations' near-rest terminal weights keep every step's QP feasible.  With the tilts' small
+    terminal weights on them the plans built up sway speed they could not stop within the stroke;
+    the QP turned infeasible and the shifted fallback plans ran the sway out (32 m here)."""
+    from tiltmpc.methods import mpc as mpc_module
+    from tiltmpc.signals.maneuvers import roundabout_pass
+    sig = roundabout_pass(radius_m=16.0, circulate_kmh=26.0, circulate_deg=180.0)
+    pr = Problem("fast_legs", sig, limits=Limits(max_rate=math.radians(6.0), max_tilt=math.radians(18.0)),
+                 platform=replace(load_platform(), max_leg_speed=0.5),
+                 settings=Settings(cue_model="rigid-body", motion="tilt+translation", mpc_preview="none"),
+                 method="mpc")
+    res = fit(pr, "mpc")
+    assert res.details.fallback_steps == 0
+    assert not res.metrics.violations.any(1e-9)
+    assert res.status == "out_of_reach"            # the signal exceeds the renderable; said so, nothing else
+    tr, geom = res.trajectory, pr.platform          # the exact legs of the pose columns, independently
+    L, _ = pose_legs_and_jacobian(geom, tr.theta, tr.pitch, tr.surge, tr.sway)
+    assert L.min() >= geom.leg_min - 1e-9 and L.max() <= geom.leg_max + 1e-9
+    make = mpc_module.config_from_problem
+    monkeypatch.setattr(mpc_module, "config_from_problem", lambda p, **kw: replace(
+        make(p, **kw), w_wash_translation_rate=1e-2, w_wash_translation_accel=1e-5))
+    old = fit(pr, "mpc")
+    assert old.details.fallback_steps > 100 and old.status == "violates_limits"

@@ -77,11 +77,26 @@ def test_plans_keep_the_leg_acceleration_and_jerk_caps():
     assert np.abs(np.diff(A, axis=0)).max() / h <= j_cap * (1 + 2e-3)
 
 
+def _old_translation_washout(monkeypatch):
+    """The translations' terminal weights before they had their own (the tilts' 1e-2, 1e-2, 1e-5)."""
+    from tiltmpc.methods import mpc as mpc_module
+    make = mpc_module.config_from_problem
+    monkeypatch.setattr(mpc_module, "config_from_problem", lambda p, **kw: replace(
+        make(p, **kw), w_wash_translation=1e-2, w_wash_translation_rate=1e-2, w_wash_translation_accel=1e-5))
+
+
 def test_without_the_caps_the_pose_mpc_is_unchanged(monkeypatch):
     pr = _lane_change(caps=False)
     res = fit(pr, "mpc")
-    # reference: the same fit with OSQP testing convergence every CHECK_TERMINATION = 10 iterations
-    # (recorded when that setting came in, the fit otherwise as below)
+    # reference: the same fit with the translations' near-rest terminal weights (10, 1; recorded
+    # when they came in, the fit otherwise as below)
+    assert math.isclose(res.metrics.rms_error_g, 0.01945836398826395, rel_tol=1e-9)
+    assert math.isclose(float(np.abs(res.trajectory.sway).max()), 0.12981093534158697, rel_tol=1e-9)
+    assert res.iterations == 4420
+    # with the tilts' terminal weights on the translations: OSQP testing convergence every
+    # CHECK_TERMINATION = 10 iterations (recorded when that setting came in)
+    _old_translation_washout(monkeypatch)
+    res = fit(pr, "mpc")
     assert math.isclose(res.metrics.rms_error_g, 0.020124927353820567, rel_tol=1e-9)
     assert math.isclose(float(np.abs(res.trajectory.sway).max()), 0.19254447718996712, rel_tol=1e-9)
     assert res.iterations == 3840
@@ -105,8 +120,10 @@ def test_leg_caps_close_the_gap_between_executed_and_fitted_error():
         got[caps] = (sol.metrics.rms_error_g, sol.execution.metrics.rms_error_g, float(np.abs(np.stack(Ldd)).max()))
     (fit_on, exe_on, acc_on), (fit_off, exe_off, acc_off) = got[True], got[False]
     a_max = _lane_change().platform.max_leg_accel
-    assert acc_off > 1.2 * a_max and acc_on <= a_max       # without the caps the fit asks for too much
-    # measured: fitted 20.2 / 20.0 mg, executed 18.9 / 65.6 mg (caps on / off)
+    # without the caps the fit asks for too much (measured 0.469 m/s^2 against 0.4; over 0.48 before the
+    # translations' near-rest terminal weights, which end the sway's plans more gently)
+    assert acc_off > 1.1 * a_max and acc_on <= a_max
+    # measured: fitted 19.6 / 19.5 mg, executed 18.3 / 66.5 mg (caps on / off)
     assert abs(exe_on - fit_on) < 0.1 * (exe_off - fit_off)
     assert exe_on < 0.5 * exe_off
     assert fit_on <= 1.05 * fit_off                           # the caps cost the fit little

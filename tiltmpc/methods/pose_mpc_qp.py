@@ -16,7 +16,8 @@ QP over ``z = (x_0..x_N, u_0..u_{N-1}, y_lat_1..y_lat_N[, y_long_1..y_long_N])``
     min  h sum_k [ w_lat (y_lat_k - a_lat_k)^2 + w_long (y_long_k - a_long_k)^2 + w_jerk |u_k|^2
                    + w_rate |tilt rate|^2 + w_accel |tilt accel|^2 ]  (w_* times the config's w_cue)
          + terminal washout toward home: tilts (w_wash_tilt, w_wash_rate, w_wash_accel),
-           translations (w_wash_tilt [1/m^2], w_wash_rate [1/(m/s)^2], w_wash_accel [1/(m/s^2)^2])
+           translations (w_wash_translation [1/m^2], w_wash_translation_rate [1/(m/s)^2],
+           w_wash_translation_accel [1/(m/s^2)^2])
     s.t. x_0 = measured, dynamics, the cue rows,
          tilts: |q| <= max_tilt, |v| <= max_rate (also between instants: the middle Bernstein
          point v_k + a_k h / 2), |a| <= max_accel, |u| <= max_jerk;
@@ -25,6 +26,14 @@ QP over ``z = (x_0..x_N, u_0..u_{N-1}, y_lat_1..y_lat_N[, y_long_1..y_long_N])``
          every leg in the stroke: leg_min + margin <= L(p_bar_k) + J(p_bar_k) (p_k - p_bar_k) <= leg_max - margin,
          and its speed: |J(p_bar_k) v_k| <= v_max and |J(p_bar_k) (v_k + a_k h / 2)| <= v_max
          (v_max = max_leg_speed (1 - LEG_SPEED_MARGIN)),
+
+The translations' terminal rate and acceleration weights are large (1e3, 1e2: a sway still
+moving at 0.03 m/s at the horizon's end costs as much as a second of 0.95 m/s^2 cue error), a soft
+terminal rest: a plan that ends at rest can be continued at rest, inside the stroke, by the next
+step, so the QP stays feasible from step to step.  With the tilts' small weights there instead, a
+causal plan on a platform with fast legs (0.5 m/s) built up sway speed it could not stop within
+the stroke once the horizon moved on; the QP turned infeasible and the shifted fallback plans
+carried the sway out of the stroke.
 
 and, with ``leg_accel_jerk_caps`` (the problem's ``[settings] leg_accel_jerk_caps``, default on:
 the pose free form's caps, the platform file's ``max_leg_accel_m_s2`` / ``max_leg_jerk_m_s3``
@@ -279,8 +288,9 @@ def _cost(config: MpcConfig, nz: int, N: int, coords, iu: int, iy: int, h: float
         if c in TILTS:
             pd[ns + 3 * i + 1:ns * (N + 1):ns] += 2 * h * config.w_rate
             pd[ns + 3 * i + 2:ns * (N + 1):ns] += 2 * h * config.w_accel
-        pd[ns * N + 3 * i:ns * N + 3 * i + 3] += 2 * np.array([config.w_wash_tilt, config.w_wash_rate,
-                                                                config.w_wash_accel])
+        wash = (config.w_wash_tilt, config.w_wash_rate, config.w_wash_accel) if c in TILTS else \
+            (config.w_wash_translation, config.w_wash_translation_rate, config.w_wash_translation_accel)
+        pd[ns * N + 3 * i:ns * N + 3 * i + 3] += 2 * np.array(wash)
     pd *= dsc ** 2
     nzp = np.flatnonzero(pd)
     return sp.csc_matrix((pd[nzp], (nzp, nzp)), shape=(nz, nz))
