@@ -88,11 +88,11 @@ def _old_translation_washout(monkeypatch):
 def test_without_the_caps_the_pose_mpc_is_unchanged(monkeypatch):
     pr = _lane_change(caps=False)
     res = fit(pr, "mpc")
-    # reference: the same fit with the translations' near-rest terminal weights (10, 1; recorded
+    # reference: the same fit with the translations' near-rest terminal weight (10; recorded
     # when they came in, the fit otherwise as below)
-    assert math.isclose(res.metrics.rms_error_g, 0.01945836398826395, rel_tol=1e-9)
-    assert math.isclose(float(np.abs(res.trajectory.sway).max()), 0.12981093534158697, rel_tol=1e-9)
-    assert res.iterations == 4420
+    assert math.isclose(res.metrics.rms_error_g, 0.01944490059383497, rel_tol=1e-9)
+    assert math.isclose(float(np.abs(res.trajectory.sway).max()), 0.13053070988197202, rel_tol=1e-9)
+    assert res.iterations == 3490
     # with the tilts' terminal weights on the translations: OSQP testing convergence every
     # CHECK_TERMINATION = 10 iterations (recorded when that setting came in)
     _old_translation_washout(monkeypatch)
@@ -120,10 +120,10 @@ def test_leg_caps_close_the_gap_between_executed_and_fitted_error():
         got[caps] = (sol.metrics.rms_error_g, sol.execution.metrics.rms_error_g, float(np.abs(np.stack(Ldd)).max()))
     (fit_on, exe_on, acc_on), (fit_off, exe_off, acc_off) = got[True], got[False]
     a_max = _lane_change().platform.max_leg_accel
-    # without the caps the fit asks for too much (measured 0.469 m/s^2 against 0.4; over 0.48 before the
+    # without the caps the fit asks for too much (measured 0.472 m/s^2 against 0.4; over 0.48 before the
     # translations' near-rest terminal weights, which end the sway's plans more gently)
     assert acc_off > 1.1 * a_max and acc_on <= a_max
-    # measured: fitted 19.6 / 19.5 mg, executed 18.3 / 66.5 mg (caps on / off)
+    # measured: fitted 19.6 / 19.4 mg, executed 18.3 / 66.5 mg (caps on / off)
     assert abs(exe_on - fit_on) < 0.1 * (exe_off - fit_off)
     assert exe_on < 0.5 * exe_off
     assert fit_on <= 1.05 * fit_off                           # the caps cost the fit little

@@ -80,12 +80,12 @@ class MpcConfig:
     w_wash_tilt: float = 1e-2        # [1/rad^2] terminal washout toward neutral tilt
     w_wash_rate: float = 1e-2        # [1/(rad/s)^2]
     w_wash_accel: float = 1e-5       # [1/(rad/s^2)^2]
-    # the pose MPC's translations at the horizon's end: home [1/m^2], and (nearly) at rest
-    # [1/(m/s)^2], [1/(m/s^2)^2] - a plan must be able to stop its sway/surge within the horizon,
-    # or the next step may find no plan that keeps the legs in the stroke (see pose_mpc_qp)
+    # the pose MPC's translations at the horizon's end: home [1/m^2], nearly at rest [1/(m/s)^2],
+    # [1/(m/s^2)^2] - a plan must be able to stop its sway/surge within the horizon, or the next
+    # step may find no plan that keeps the legs in the stroke (see pose_mpc_qp)
     w_wash_translation: float = 1e-2
-    w_wash_translation_rate: float = 1e1
-    w_wash_translation_accel: float = 1.0
+    w_wash_translation_rate: float = 10.0
+    w_wash_translation_accel: float = 1e-5
     w_rate_excess: float = 0.0       # [1/(rad/s)^2 /s] rate above rate_threshold (0: no slack block)
     rate_threshold: float = math.radians(3.0)   # [rad/s] canal rotation threshold of that penalty
     constrained: bool = True         # False: no caps, no stroke rows (the LQR case)

@@ -27,10 +27,11 @@ QP over ``z = (x_0..x_N, u_0..u_{N-1}, y_lat_1..y_lat_N[, y_long_1..y_long_N])``
          and its speed: |J(p_bar_k) v_k| <= v_max and |J(p_bar_k) (v_k + a_k h / 2)| <= v_max
          (v_max = max_leg_speed (1 - LEG_SPEED_MARGIN)),
 
-The translations' terminal rate and acceleration weights are large (1e3, 1e2: a sway still
-moving at 0.03 m/s at the horizon's end costs as much as a second of 0.95 m/s^2 cue error), a soft
-terminal rest: a plan that ends at rest can be continued at rest, inside the stroke, by the next
-step, so the QP stays feasible from step to step.  With the tilts' small weights there instead, a
+The translations' terminal rate weight is large (10 [1/(m/s)^2]: a sway still moving at
+0.03 m/s at the horizon's end costs as much as a second of 0.095 m/s^2 cue error), a soft terminal
+rest: a plan that ends at rest can be continued at rest, inside the stroke, by the next step, so
+the QP stays feasible from step to step (a weight on the terminal acceleration as well cost OSQP
+10 % more iterations and gained nothing measurable).  With the tilts' small weights there instead, a
 causal plan on a platform with fast legs (0.5 m/s) built up sway speed it could not stop within
 the stroke once the horizon moved on; the QP turned infeasible and the shifted fallback plans
 carried the sway out of the stroke.
