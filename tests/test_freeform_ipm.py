@@ -170,3 +170,35 @@ def test_the_free_form_says_which_solver_ran_and_never_optimal_when_it_gave_up()
     res2 = solve(p2, "freeform", execute=False)
     assert res2.details.solver.startswith("ipopt (banded interior point: not converged in 2 iterations")
     assert res2.status != "optimal"
+
+
+def test_a_warm_start_from_the_coarse_grid_reaches_the_same_optimum_in_fewer_iterations():
+    # a held-out 60 s signal at 100 Hz: the coarse (20 Hz) optimum executed on the fine grid starts
+    # the fine solve; the result is the cold start's optimum (both converged to 1e-10) and feasible
+    p = Problem("h60", _held_out_signal(5, 60.0, 100.0), Limits(max_rate=math.radians(6)))
+    spec = fi.spec_of(p)
+    cold = fi.solve_ipm(spec, implied_tilt(p))
+    warm_states = casadi_nlp._coarse_start(p)
+    assert warm_states is not None
+    warm = fi.solve_ipm(spec, implied_tilt(p), warm=warm_states)
+    assert cold.converged and warm.converged
+    _feasible(spec, warm)
+    assert warm.objective == pytest.approx(cold.objective, rel=1e-9)
+    assert np.max(np.abs(warm.theta - cold.theta)) < 1e-6
+    assert warm.iterations < cold.iterations
+    # the free form method uses it on this grid (5 fine samples per coarse one) and says the same
+    res = solve(p, "freeform", execute=False)
+    assert res.status == "optimal" and res.details.solver == "banded-ipm" and res.iterations == warm.iterations
+
+
+def test_a_warm_start_outside_the_caps_is_ignored():
+    # states over the rate cap even after the pull toward rest: the cold start runs, bit for bit
+    p = Problem("h12", _held_out_signal(7), Limits(max_rate=math.radians(6)))
+    spec = fi.spec_of(p)
+    n = p.signal.t.size
+    over = (np.zeros(n), np.full(n, 2 * spec.max_rate), np.zeros(n))
+    cold = fi.solve_ipm(spec, implied_tilt(p))
+    ignored = fi.solve_ipm(spec, implied_tilt(p), warm=over)
+    assert ignored.iterations == cold.iterations and np.array_equal(ignored.theta, cold.theta)
+    # a 50 Hz signal has too few samples per 20 Hz cell for the coarse start to pay: none is made
+    assert casadi_nlp._coarse_start(Problem("h50", _held_out_signal(11, 20.0, 50.0), Limits())) is None

@@ -80,6 +80,7 @@ def _status(stats: dict) -> str:
 # chained trapezoid (the "nlp" method)
 # ------------------------------------------------------------------------------------------
 COARSE_HZ = 20.0          # [Hz] grid of the free form that sets the NLP's target and start
+WARM_DECIMATION = 4       # the free form starts from the coarse one where it has 4x the samples or more
 RMS_FLOOR_G = 1e-4        # [g] an RMS below this meets any target (0.1 mg, far below perception)
 
 
@@ -278,10 +279,28 @@ def solve_freeform(problem: Problem) -> FreeForm:
 
     sig, lim = problem.signal, problem.limits
     th0 = np.clip(implied_tilt(problem), -lim.max_tilt * 0.99, lim.max_tilt * 0.99)
-    r = solve_ipm(spec_of(problem), th0, max_iter=problem.settings.max_iter)
+    spec, warm = spec_of(problem), _coarse_start(problem)
+    r = solve_ipm(spec, th0, max_iter=problem.settings.max_iter, warm=warm)
+    if not r.converged and warm is not None:
+        r = solve_ipm(spec, th0, max_iter=problem.settings.max_iter)
     if r.converged:   # nothing to build: build_time_s 0 (the solve is in the fit's solve_time_s)
         return FreeForm(sig.t, r.theta, r.omega, r.alpha, r.jerk, "optimal", r.iterations, 0.0, "", "banded-ipm")
     return _solve_freeform_ipopt(problem, th0, f"ipopt (banded interior point: {r.reason})")
+
+
+def _coarse_start(problem: Problem):
+    """(theta, omega, alpha) on the signal's samples of the free form on the ``COARSE_HZ`` grid,
+    executed exactly, where that grid has at most a ``WARM_DECIMATION``-th of the samples; else None.
+
+    Why: the interior point's iterations grow with the signal's length (5 at 10 s, 20-23 at
+    100-300 s at 100 Hz); from the coarse optimum the fine solve needs about half of them, and the
+    coarse solve costs a fifth of an iteration each.  Where the grids are close (a 25 or 50 Hz
+    signal) the coarse solve would cost about what it saves."""
+    sig = problem.signal
+    if round(1.0 / (sig.dt * COARSE_HZ)) < WARM_DECIMATION:
+        return None
+    ff = solve_freeform(coarse_problem(problem))      # its own grid is the coarse one: no recursion
+    return ff.on_grid(sig.t) if ff.status == "optimal" else None
 
 
 def _solve_freeform_ipopt(problem: Problem, th0: np.ndarray, solver_note: str) -> FreeForm:

@@ -26,6 +26,8 @@ the mean complementarity are all below their tolerances, and says ``converged = 
 otherwise (the caller then uses Ipopt).  Iterations: 5-16 on the bundled problems, 20-23 on
 100-300 s signals (Ipopt on the same transcription: 10-24); each costs about 5 us per sample.
 Gondzio's centrality correctors cut the iterations but not the time (benchmarks/RESULTS.md).
+A warm start (``solve_ipm(..., warm=)``: the optimum of a coarser grid, executed exactly on this
+one) starts near the optimum with a barrier 100x smaller: 4-13 iterations instead of 10-23.
 """
 from __future__ import annotations
 
@@ -41,6 +43,8 @@ from tiltmpc.problem import Problem
 KL = KU = 4                 # half-bandwidths of the time-ordered KKT matrix
 _MARGIN = 1 - 1e-6          # caps shrunk as the Ipopt transcription shrinks them
 _MU0 = 1e-2                 # first barrier parameter, relative to the largest gradient entry
+_MU0_WARM = 1e-4            # .. from a warm start (a point near the optimum: a smaller barrier)
+_PULL = 1e-2                # a warm start is pulled this fraction toward the level rest pose
 _TAU_MIN = 0.99             # fraction to the boundary: early iterations ...
 _TAU_MAX = 0.9999           # ... and late ones (never onto the boundary)
 
@@ -293,7 +297,28 @@ class _Iterate:
         return self.x, self.lam, self.sl, self.su, self.zl, self.zu
 
 
-def _first_iterate(spec: FreeFormSpec, L: _Layout, q: _Ineq, theta0) -> _Iterate:
+def _warm_point(spec: FreeFormSpec, L: _Layout, warm) -> np.ndarray:
+    """The primal point of the states ``warm`` = (theta, omega, alpha) on the grid (the jerks their
+    differences), pulled ``_PULL`` toward the level rest pose: an optimum on a coarse grid sits on
+    its active caps to the solver's tolerance, and the pull moves it strictly inside them (every
+    inequality is linear and holds strictly at rest; x_0 = 0 holds at both)."""
+    th, om, al = (np.asarray(v, float) for v in warm)
+    x = np.zeros(L.nx)
+    x[L.th], x[L.om], x[L.al] = th, om, al
+    x[L.u] = np.diff(al) / spec.h
+    return (1.0 - _PULL) * x
+
+
+def _first_iterate(spec: FreeFormSpec, L: _Layout, q: _Ineq, theta0, warm=None) -> _Iterate:
+    """The first iterate: from ``warm`` (states on the grid) where that point is strictly inside
+    every inequality, with the smaller first barrier; else from ``theta0`` (or level)."""
+    if warm is not None:
+        x = _warm_point(spec, L, warm)
+        c = _gx(q, L, x)
+        sl, su = c - q.lo, q.hi - c
+        if np.all(sl > 0) and np.all(su > 0):
+            mu0 = _MU0_WARM * max(1.0, float(np.max(np.abs(_objective(spec, L, x)[1]))))
+            return _Iterate(x, np.zeros(3 * L.N), sl, su, mu0 / sl, mu0 / su)
     x = _start(spec, L, theta0)
     c = _gx(q, L, x)
     sl, su = c - q.lo, q.hi - c
@@ -327,15 +352,17 @@ def _mehrotra(L, q, fac, it: _Iterate, rd, rp, mu_floor: float) -> _Iterate:
 
 
 def solve_ipm(spec: FreeFormSpec, theta0: np.ndarray | None = None, max_iter: int = 100,
-              tol: float = 1e-10) -> IpmResult:
-    """Solve the free form ``spec`` from the start tilt ``theta0`` (or level).
+              tol: float = 1e-10, warm=None) -> IpmResult:
+    """Solve the free form ``spec`` from the start tilt ``theta0`` (or level), or from ``warm`` =
+    (theta, omega, alpha) on the grid [rad, rad/s, rad/s^2] (a coarser grid's optimum; used where
+    it is strictly inside the caps once pulled toward rest, else ignored).
 
     Converged when |E x| <= tol, |grad L| <= 1e-9 max(1, |grad F|) and mean(s z) <= tol
     max(1, |grad F|) (max norms).
     """
     L = _layout(spec.a.size, spec.h)
     q = _inequalities(spec, L)
-    it = _first_iterate(spec, L, q, theta0)
+    it = _first_iterate(spec, L, q, theta0, warm)
     for k in range(max_iter + 1):
         F, grad, diag, th_al = _objective(spec, L, it.x)
         rd = grad + _et(L, it.lam) - _gty(q, L, it.zl - it.zu)
