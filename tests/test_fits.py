@@ -92,8 +92,8 @@ def test_nlp_at_least_as_good_as_baseline(solved, name):
 
 
 def test_exp2_nlp_within_the_target_ratio_of_the_free_form(solved):
-    # issue 14: the chained levels reach nlp_target_ratio (1.2) of the free form on exp2 (the
-    # thesis roundabout; was 1.37x at the old level cap of 3 per second), and say so
+    # the chained levels reach nlp_target_ratio (1.2) of the NLP's own (coarse) free-form bound on
+    # exp2, the thesis roundabout (67 levels: the level cap must allow them), and say so
     p, res = solved["exp2_roundabout"]
     r, f = res["nlp"], res["freeform"]
     assert r.status == "optimal" and r.details.target_met

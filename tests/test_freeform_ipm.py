@@ -172,10 +172,11 @@ def test_the_free_form_says_which_solver_ran_and_never_optimal_when_it_gave_up()
     assert res2.status != "optimal"
 
 
-def test_a_warm_start_from_the_coarse_grid_reaches_the_same_optimum_in_fewer_iterations():
-    # a held-out 60 s signal at 100 Hz: the coarse (20 Hz) optimum executed on the fine grid starts
+@pytest.mark.parametrize("duration", [60.0, 60.03])     # 60.03 s: the coarse grid is not a sub-grid
+def test_a_warm_start_from_the_coarse_grid_reaches_the_same_optimum_in_fewer_iterations(duration):
+    # a held-out signal at 100 Hz: the coarse (20 Hz) optimum evaluated on the fine grid starts
     # the fine solve; the result is the cold start's optimum (both converged to 1e-10) and feasible
-    p = Problem("h60", _held_out_signal(5, 60.0, 100.0), Limits(max_rate=math.radians(6)))
+    p = Problem("h60", _held_out_signal(5, duration, 100.0), Limits(max_rate=math.radians(6)))
     spec = fi.spec_of(p)
     cold = fi.solve_ipm(spec, implied_tilt(p))
     warm_states = casadi_nlp._coarse_start(p)
@@ -202,3 +203,50 @@ def test_a_warm_start_outside_the_caps_is_ignored():
     assert ignored.iterations == cold.iterations and np.array_equal(ignored.theta, cold.theta)
     # a 50 Hz signal has too few samples per 20 Hz cell for the coarse start to pay: none is made
     assert casadi_nlp._coarse_start(Problem("h50", _held_out_signal(11, 20.0, 50.0), Limits())) is None
+
+
+def test_a_warm_start_that_fails_falls_back_to_the_cold_one(monkeypatch):
+    p = Problem("h30", _held_out_signal(3, 30.0, 100.0), Limits(max_rate=math.radians(6)))
+    cold = fi.solve_ipm(fi.spec_of(p), implied_tilt(p))
+    real = casadi_nlp.solve_ipm
+    calls = []
+
+    def failing_when_warm(spec, theta0=None, max_iter=100, tol=1e-10, warm=None):
+        calls.append(warm is not None)
+        r = real(spec, theta0, max_iter=max_iter, tol=tol, warm=warm)
+        return replace(r, converged=False, reason="made to fail") if warm is not None and spec.a.size == p.signal.t.size else r
+
+    monkeypatch.setattr(casadi_nlp, "solve_ipm", failing_when_warm)
+    res = solve(p, "freeform", execute=False)
+    assert calls.count(True) == 1                   # the fine solve from the warm start, then the cold one
+    assert res.status == "optimal" and res.details.solver == "banded-ipm" and res.iterations == cold.iterations
+
+
+def test_short_signals_at_high_rates_solve_without_a_coarse_start():
+    # fewer samples than a 20 Hz grid of 3 needs: no coarse start (it would be no problem at all)
+    for hz, n, coarse in ((100.0, 3, False), (100.0, 6, False), (1000.0, 30, False), (1000.0, 51, False),
+                          (80.0, 5, False), (80.0, 6, True)):   # 80 Hz: 4 samples a cell; 6 give 3 coarse ones
+        t = np.arange(n) / hz
+        p = Problem("short", Signal(t, np.full(n, 0.5)), Limits())
+        assert (casadi_nlp._coarse_start(p) is not None) == coarse, (hz, n)
+        assert solve(p, "freeform", execute=False).status == "optimal"
+        # the NLP's bound on such a signal is the free form on the signal's own grid (its 20 Hz
+        # grid would have fewer than the 3 samples a signal needs)
+        r = solve(p, "nlp", execute=False)
+        assert r.status in ("optimal", "suboptimal") and (coarse or r.details.free_form_rate_hz == hz)
+
+
+def test_slacks_inconsistent_with_the_point_are_not_called_converged(monkeypatch):
+    # the failure a warm start must not have: slacks widened at a point on its caps (not moved
+    # with it) converge outside the caps; the convergence test checks the caps on x itself
+    p = Problem("h12", _held_out_signal(7), Limits(max_rate=math.radians(6)))
+    spec = fi.spec_of(p)
+    first = fi._first_iterate
+
+    def widened(spec_, L, q, theta0, warm=None):
+        it = first(spec_, L, q, theta0, warm)
+        return fi._Iterate(it.x, it.lam, it.sl + 0.05, it.su + 0.05, it.zl, it.zu)
+
+    monkeypatch.setattr(fi, "_first_iterate", widened)
+    r = fi.solve_ipm(spec, implied_tilt(p))
+    assert not r.converged and "outside the caps" in r.reason

@@ -120,8 +120,8 @@ def test_leg_caps_close_the_gap_between_executed_and_fitted_error():
         got[caps] = (sol.metrics.rms_error_g, sol.execution.metrics.rms_error_g, float(np.abs(np.stack(Ldd)).max()))
     (fit_on, exe_on, acc_on), (fit_off, exe_off, acc_off) = got[True], got[False]
     a_max = _lane_change().platform.max_leg_accel
-    # without the caps the fit asks for too much (measured 0.472 m/s^2 against 0.4; over 0.48 before the
-    # translations' near-rest terminal weights, which end the sway's plans more gently)
+    # without the caps the fit asks for too much (measured 0.472 m/s^2 against 0.4: the
+    # translations' near-rest terminal weight ends the sway's plans gently, so the excess is small)
     assert acc_off > 1.1 * a_max and acc_on <= a_max
     # measured: fitted 19.6 / 19.4 mg, executed 18.3 / 66.5 mg (caps on / off)
     assert abs(exe_on - fit_on) < 0.1 * (exe_off - fit_off)

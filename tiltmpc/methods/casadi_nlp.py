@@ -86,16 +86,17 @@ RMS_FLOOR_G = 1e-4        # [g] an RMS below this meets any target (0.1 mg, far 
 
 def coarse_problem(problem: Problem, rate_hz: float = COARSE_HZ) -> Problem:
     """The problem on a uniform grid of about ``rate_hz`` over the same span (the reference is
-    averaged over each coarse cell before it is sampled)."""
+    averaged over each coarse cell before it is sampled); the problem itself where the signal is
+    not finer than that grid or too short for it to have 3 samples (a signal's least)."""
     from dataclasses import replace
 
     from tiltmpc.signals.signal import Signal
 
     sig = problem.signal
     k = max(1, int(round(1.0 / (sig.dt * rate_hz))))
-    if k == 1:
-        return problem
     n_c = int(math.ceil((sig.t.size - 1) / k)) + 1
+    if k == 1 or n_c < 3:
+        return problem
     t_c = np.linspace(0.0, float(sig.t[-1]), n_c)
     a_avg = np.convolve(np.pad(sig.a, k, mode="edge"), np.ones(k) / k, mode="same")[k:-k]
     return replace(problem, signal=Signal(t_c, np.interp(t_c, sig.t, a_avg), sig.name, sig.provenance))
@@ -272,13 +273,15 @@ class FreeForm:
 
 
 def solve_freeform(problem: Problem) -> FreeForm:
-    """Solve the free form of ``problem`` (started from the implied tilt): the banded interior
-    point of :mod:`tiltmpc.methods.freeform_ipm`, and Ipopt on the same transcription where that
-    does not converge (``solver`` says which ran and why)."""
+    """Solve the free form of ``problem``: the banded interior point of
+    :mod:`tiltmpc.methods.freeform_ipm`, from the coarse grid's optimum where that pays
+    (:func:`_coarse_start`) or else (and where that start does not converge) from the implied
+    tilt, and Ipopt on the same transcription where neither converges (``solver`` says which ran
+    and why)."""
     from tiltmpc.methods.baseline import implied_tilt
 
-    sig, lim = problem.signal, problem.limits
-    th0 = np.clip(implied_tilt(problem), -lim.max_tilt * 0.99, lim.max_tilt * 0.99)
+    sig = problem.signal
+    th0 = _implied_start(problem, implied_tilt)
     spec, warm = spec_of(problem), _coarse_start(problem)
     r = solve_ipm(spec, th0, max_iter=problem.settings.max_iter, warm=warm)
     if not r.converged and warm is not None:
@@ -288,19 +291,34 @@ def solve_freeform(problem: Problem) -> FreeForm:
     return _solve_freeform_ipopt(problem, th0, f"ipopt (banded interior point: {r.reason})")
 
 
+def _implied_start(problem: Problem, implied_tilt) -> np.ndarray:
+    cap = problem.limits.max_tilt * 0.99
+    return np.clip(implied_tilt(problem), -cap, cap)
+
+
 def _coarse_start(problem: Problem):
-    """(theta, omega, alpha) on the signal's samples of the free form on the ``COARSE_HZ`` grid,
-    executed exactly, where that grid has at most a ``WARM_DECIMATION``-th of the samples; else None.
+    """(theta, omega, alpha) on the signal's samples [rad, rad/s, rad/s^2] of the free form solved
+    on the ``COARSE_HZ`` grid (its exact cubic between the coarse samples), where the signal has at
+    least ``WARM_DECIMATION`` samples per coarse cell and the coarse grid at least 3 samples; None
+    otherwise, or where the coarse interior point does not converge (no Ipopt for a start point).
 
     Why: the interior point's iterations grow with the signal's length (5 at 10 s, 20-23 at
-    100-300 s at 100 Hz); from the coarse optimum the fine solve needs about half of them, and the
-    coarse solve costs a fifth of an iteration each.  Where the grids are close (a 25 or 50 Hz
-    signal) the coarse solve would cost about what it saves."""
+    100-300 s at 100 Hz); from the coarse optimum the fine solve needs about half of them, and a
+    coarse iteration costs a ``WARM_DECIMATION``-th of a fine one or less.  Where the grids are
+    close (a 25 or 50 Hz signal) the coarse solve would cost about what it saves.  The coarse
+    grid is not a sub-grid of the fine one in general, so the start meets the fine dynamics only
+    to about 1e-4 (the interior point does not need it to)."""
+    from tiltmpc.methods.baseline import implied_tilt
+
     sig = problem.signal
-    if round(1.0 / (sig.dt * COARSE_HZ)) < WARM_DECIMATION:
+    pc = coarse_problem(problem)
+    if 1.0 / (sig.dt * COARSE_HZ) < WARM_DECIMATION or pc is problem:
         return None
-    ff = solve_freeform(coarse_problem(problem))      # its own grid is the coarse one: no recursion
-    return ff.on_grid(sig.t) if ff.status == "optimal" else None
+    r = solve_ipm(spec_of(pc), _implied_start(pc, implied_tilt), max_iter=problem.settings.max_iter)
+    if not r.converged:
+        return None
+    ff = FreeForm(pc.signal.t, r.theta, r.omega, r.alpha, r.jerk, "optimal", r.iterations, 0.0, "", "banded-ipm")
+    return ff.on_grid(sig.t)
 
 
 def _solve_freeform_ipopt(problem: Problem, th0: np.ndarray, solver_note: str) -> FreeForm:

@@ -23,11 +23,13 @@ where it is positive (so each Newton model is convex); the fraction-to-boundary 
 step length for the primal variables (x, multipliers, slacks) and one for the bound duals.  It
 stops when the equality residual, the Lagrangian's gradient (relative to the objective's) and
 the mean complementarity are all below their tolerances, and says ``converged = False``
-otherwise (the caller then uses Ipopt).  Iterations: 5-16 on the bundled problems, 20-23 on
-100-300 s signals (Ipopt on the same transcription: 10-24); each costs about 5 us per sample.
+otherwise (the caller then uses Ipopt).  Iterations from the implied tilt: 5-16 on the bundled
+problems, 20-23 on 100-300 s signals (Ipopt on the same transcription: 10-24); each costs about
+5 us per sample.
 Gondzio's centrality correctors cut the iterations but not the time (benchmarks/RESULTS.md).
-A warm start (``solve_ipm(..., warm=)``: the optimum of a coarser grid, executed exactly on this
-one) starts near the optimum with a barrier 100x smaller: 4-13 iterations instead of 10-23.
+A warm start (``solve_ipm(..., warm=)``: the optimum of a coarser grid evaluated on this one)
+starts near the optimum with a barrier 100x smaller: 3-11 iterations instead of 5-23 from the
+implied tilt (benchmarks/RESULTS.md, "fits notes").
 """
 from __future__ import annotations
 
@@ -370,6 +372,10 @@ def solve_ipm(spec: FreeFormSpec, theta0: np.ndarray | None = None, max_iter: in
         scale = max(1.0, float(np.max(np.abs(grad))))
         mu = it.mu()
         if np.max(np.abs(rp)) <= tol and np.max(np.abs(rd)) <= 1e-9 * scale and mu <= tol * scale:
+            # the slacks track G x only through the steps: a start whose slacks did not match
+            # its point would converge outside the caps, so the caps are checked on x itself
+            if not _inside(q, L, it.x):
+                return _result(L, it, F, False, k, "converged outside the caps (slacks inconsistent with x)")
             return _result(L, it, F, True, k, "converged")
         if k == max_iter:
             break
@@ -390,6 +396,13 @@ def solve_ipm(spec: FreeFormSpec, theta0: np.ndarray | None = None, max_iter: in
     return _result(L, it, F, False, max_iter,
                    f"not converged in {max_iter} iterations (|Ex| {np.max(np.abs(rp)):.1e}, "
                    f"|grad L| {np.max(np.abs(rd)) / scale:.1e}, mu {mu / scale:.1e} relative)")
+
+
+def _inside(q: _Ineq, L: _Layout, x: np.ndarray) -> bool:
+    """Every inequality lo <= G x <= hi holds at ``x`` to 1e-9 (relative to the bound)."""
+    c = _gx(q, L, x)
+    slack = 1e-9 * (1.0 + np.minimum(np.abs(q.lo), np.abs(q.hi)))
+    return bool(np.all(c >= q.lo - slack) and np.all(c <= q.hi + slack))
 
 
 def _result(L: _Layout, it: _Iterate, F: float, converged: bool, k: int, reason: str) -> IpmResult:

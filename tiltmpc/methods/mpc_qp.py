@@ -80,12 +80,11 @@ class MpcConfig:
     w_wash_tilt: float = 1e-2        # [1/rad^2] terminal washout toward neutral tilt
     w_wash_rate: float = 1e-2        # [1/(rad/s)^2]
     w_wash_accel: float = 1e-5       # [1/(rad/s^2)^2]
-    # the pose MPC's translations at the horizon's end: home [1/m^2], nearly at rest [1/(m/s)^2],
-    # [1/(m/s^2)^2] - a plan must be able to stop its sway/surge within the horizon, or the next
-    # step may find no plan that keeps the legs in the stroke (see pose_mpc_qp)
-    w_wash_translation: float = 1e-2
-    w_wash_translation_rate: float = 10.0
-    w_wash_translation_accel: float = 1e-5
+    # the pose MPC's translations at the horizon's end: a plan that cannot stop its sway/surge
+    # within the horizon may leave the next step no plan that keeps the legs in the stroke
+    w_wash_translation: float = 1e-2         # [1/m^2] toward home
+    w_wash_translation_rate: float = 10.0    # [1/(m/s)^2] nearly at rest (see pose_mpc_qp)
+    w_wash_translation_accel: float = 1e-5   # [1/(m/s^2)^2]
     w_rate_excess: float = 0.0       # [1/(rad/s)^2 /s] rate above rate_threshold (0: no slack block)
     rate_threshold: float = math.radians(3.0)   # [rad/s] canal rotation threshold of that penalty
     constrained: bool = True         # False: no caps, no stroke rows (the LQR case)
@@ -112,7 +111,8 @@ class MpcConfig:
         if not (self.preview_s >= 0):
             raise ProblemError(f"MPC preview = {self.preview_s!r} s must be >= 0 s, 'full' or 'none'")
         for key in ("w_cue", "w_jerk", "w_rate", "w_accel", "w_wash_tilt", "w_wash_rate", "w_wash_accel",
-                    "w_wash_translation", "w_wash_translation_rate", "w_wash_translation_accel", "stroke_margin", "cap_margin", "w_rate_excess", "rate_threshold"):
+                    "w_wash_translation", "w_wash_translation_rate", "w_wash_translation_accel",
+                    "stroke_margin", "cap_margin", "w_rate_excess", "rate_threshold"):
             v = getattr(self, key)
             if not (math.isfinite(v) and v >= 0):
                 raise ProblemError(f"MPC {key} = {v!r} must be a finite number >= 0")

@@ -29,12 +29,12 @@ QP over ``z = (x_0..x_N, u_0..u_{N-1}, y_lat_1..y_lat_N[, y_long_1..y_long_N])``
 
 The translations' terminal rate weight is large (10 [1/(m/s)^2]: a sway still moving at
 0.03 m/s at the horizon's end costs as much as a second of 0.095 m/s^2 cue error), a soft terminal
-rest: a plan that ends at rest can be continued at rest, inside the stroke, by the next step, so
-the QP stays feasible from step to step (a weight on the terminal acceleration as well cost OSQP
-10 % more iterations and gained nothing measurable).  With the tilts' small weights there instead, a
-causal plan on a platform with fast legs (0.5 m/s) built up sway speed it could not stop within
-the stroke once the horizon moved on; the QP turned infeasible and the shifted fallback plans
-carried the sway out of the stroke.
+rest: a plan that ends at rest could be continued at rest, inside the stroke, by the next step.
+Being a cost and not a constraint it does not guarantee the next QP is feasible, but it keeps
+the plans from building translation speed they cannot stop within the stroke once the horizon
+moves on (with the tilts' small weights, a causal plan on 0.5 m/s legs did, and its QP turned
+infeasible: tests/test_pose_mpc.py).  A weight on the terminal acceleration as well cost OSQP
+10 % more iterations for 1-2 % on the cue.
 
 and, with ``leg_accel_jerk_caps`` (the problem's ``[settings] leg_accel_jerk_caps``, default on:
 the pose free form's caps, the platform file's ``max_leg_accel_m_s2`` / ``max_leg_jerk_m_s3``

@@ -352,7 +352,8 @@ def fit_auto(problem: Problem, w_ref: np.ndarray, target_rms: float, qp, theta_f
         prof, rms = refine(prof, rms, refine_nfev)
     return AutoFit(prof, rms, hit, tuple(sorted(fits)), rms <= target_rms,
                    "target met" if rms <= target_rms else reason, nfev,
-                   at_level_cap=rms > target_rms and levels is None and reason.startswith("the level cap"))
+                   at_level_cap=(math.isfinite(rms) and rms > target_rms and levels is None
+                                 and reason.startswith("the level cap")))
 
 
 def _refine_small_counts(fits: dict, hit: int, met: bool, target_rms: float, refine):
