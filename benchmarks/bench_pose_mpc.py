@@ -136,23 +136,35 @@ def timing_section() -> list[str]:
 
 
 def _row_fits(name: str, quick: bool):
+    """(problem, MPC solution, free-form solution or None), both through the execution stage."""
     pr = _load(LIB / f"{name}.toml")
     if pr is None:
         return None
-    mpc = fit(pr, "mpc")
-    ff = None if quick else fit(pr, "freeform")
+    mpc = tiltmpc.solve(pr, "mpc")
+    ff = None if quick else tiltmpc.solve(pr, "freeform")
     return pr, mpc, ff
+
+
+def _executed_total(pr, sol) -> float:
+    """Total RMS [g] of the executed motion: sqrt(lat^2 + long^2) (a lateral-only problem's executed
+    longitudinal cue is an error too), or the one channel's on a pitch problem."""
+    ex = sol.execution
+    e_lat, e_long = ex.metrics.rms_error_g, ex.metrics_long[0]
+    if pr.axis == "pitch":                 # the one channel is the longitudinal one: counted once
+        return e_long
+    return float(np.hypot(e_lat, e_long))
 
 
 def library_sections(quick: bool) -> tuple[list[str], list[str]]:
     rows = ["| problem | coordinates | MPC total [mg] | free form total [mg] | ratio MPC / free form | target "
-            "| MPC status | MPC fallback steps |", "|---|---|---|---|---|---|---|---|"]
+            "| executed MPC / free form [mg] | ratio executed | target on the executed motion "
+            "| MPC status | MPC fallback steps |", "|---|---|---|---|---|---|---|---|---|---|---|"]
     totals = {}
     for base in PAIRS:
         for name in (base, f"{base}_translation"):
             got = _row_fits(name, quick)
             if got is None:
-                rows.append(f"| {name} | data missing | | | | | | |")
+                rows.append(f"| {name} | data missing | | | | | | | | | |")
                 continue
             pr, mpc, ff = got
             tr = mpc.trajectory
@@ -165,10 +177,15 @@ def library_sections(quick: bool) -> tuple[list[str], list[str]]:
                 ratio = m / f if f > 0 else float("inf")
                 fcol, rcol = _mg(f), f"{ratio:.3g}x"
                 tcol = "<= 1.3x: " + ("met" if ratio <= 1.3 else "missed")
+                xm, xf = _executed_total(pr, mpc), _executed_total(pr, ff)
+                xr = xm / xf if xf > 0 else float("inf")
+                xcols = f"{_mg(xm)} / {_mg(xf)} | {xr:.3g}x | <= 1.3x: " + ("met" if xr <= 1.3 else "missed")
             else:
                 fcol = rcol = tcol = "-"
+                xcols = "- | - | -"
             fb = mpc.details.fallback_steps if mpc.details is not None else 0
-            rows.append(f"| {name} | {', '.join(coords)} | {_mg(m)} | {fcol} | {rcol} | {tcol} | {mpc.status} | {fb} |")
+            rows.append(f"| {name} | {', '.join(coords)} | {_mg(m)} | {fcol} | {rcol} | {tcol} | {xcols} | "
+                        f"{mpc.status} | {fb} |")
     gains = ["| problem | MPC tilt [mg] | MPC tilt+translation [mg] | gain | target | status tilt / tilt+translation |",
              "|---|---|---|---|---|---|"]
     for base in PAIRS:
@@ -206,7 +223,7 @@ def leg_caps_section() -> list[str]:
             m, ex = s.metrics, s.execution
             e_lat, e_long = ex.metrics.rms_error_g, ex.metrics_long[0]
             one = pr.axis == "pitch"          # the one channel is the longitudinal one: counted once
-            e_tot = e_long if one else float(np.hypot(e_lat, e_long))
+            e_tot = _executed_total(pr, s)
             tot[(f.stem, caps)] = e_tot
             lat = ("-", "-") if one else (_mg(m.rms_error_g), _mg(e_lat))
             rows.append(f"| {f.stem} | {'on' if caps else 'off'} | {lat[0]} / {_mg(m.rms_error_g_long)} | "
