@@ -98,18 +98,22 @@ def timing_section() -> list[str]:
     cfg = config_from_problem(pr, rate_hz=20.0, horizon_s=2.0)
     off_pr = replace(pr, settings=replace(pr.settings, leg_accel_jerk_caps=False))
     pose_ctrl, tilt_ctrl, off_ctrl = build_pose_mpc(pr, cfg), build_mpc(tilt_pr, cfg), build_pose_mpc(off_pr, cfg)
+    fresh_ctrl = build_pose_mpc(pr, cfg)
+    fresh_ctrl.relinearize_tol = 0.0                  # A's values sent (OSQP refactors) at every step
     load0 = os.getloadavg()
-    acc = {"pose": ([], [], []), "tilt": ([], [], []), "off": ([], [], [])}
-    fallbacks = 0
+    acc = {"pose": ([], [], []), "tilt": ([], [], []), "off": ([], [], []), "fresh": ([], [], [])}
+    fallbacks, refactors = 0, 0
     for _ in range(3):                                # interleaved: all see the same load
-        for key, ctrl, p in (("pose", pose_ctrl, pr), ("tilt", tilt_ctrl, tilt_pr), ("off", off_ctrl, off_pr)):
+        for key, ctrl, p in (("pose", pose_ctrl, pr), ("tilt", tilt_ctrl, tilt_pr), ("off", off_ctrl, off_pr),
+                             ("fresh", fresh_ctrl, pr)):
             w, c, it, fb = _timed_run(ctrl, p, cfg, key != "tilt")
             for lst, v in zip(acc[key], (w, c, it)):
                 lst += v
             fallbacks += fb if key == "pose" else 0
+            refactors += pose_ctrl.refactorizations if key == "pose" else 0
     load1 = os.getloadavg()
     st = {k: (step_stats(w), step_stats(c), float(np.median(it))) for k, (w, c, it) in acc.items()}
-    (pw, pc, pit), (tw, tc, tit), (ow, oc, oit) = st["pose"], st["tilt"], st["off"]
+    (pw, pc, pit), (tw, tc, tit), (ow, oc, oit), (fw, fc, fit_) = st["pose"], st["tilt"], st["off"], st["fresh"]
     qp, qo = pose_ctrl.qp, off_ctrl.qp
 
     def row(name, w, c, it, tgt):
@@ -128,11 +132,15 @@ def timing_section() -> list[str]:
             row("pose MPC (4 coordinates)", pw, pc, pit, f"wall: {verdict(pw)}; CPU: {verdict(pc)}"),
             row("tilt MPC (roll, same lateral channel)", tw, tc, tit, "-"),
             row("pose MPC, leg_accel_jerk_caps = false", ow, oc, oit, "-"),
+            row("pose MPC, A's slopes sent every step (relinearize_tol = 0)", fw, fc, fit_, "-"),
             f"| ratio pose / tilt | | {pw[0] / tw[0]:.2f}x | {pw[1] / tw[1]:.2f}x | {pc[0] / tc[0]:.2f}x | "
             f"{pc[1] / tc[1]:.2f}x | | |",
             f"| ratio leg caps on / off | | {pw[0] / ow[0]:.2f}x | {pw[1] / ow[1]:.2f}x | {pc[0] / oc[0]:.2f}x | "
-            f"{pc[1] / oc[1]:.2f}x | | |", "",
-            f"Pose MPC fallback steps: {fallbacks}."]
+            f"{pc[1] / oc[1]:.2f}x | | |",
+            f"| ratio slopes kept / sent every step | | {pw[0] / fw[0]:.2f}x | {pw[1] / fw[1]:.2f}x | "
+            f"{pc[0] / fc[0]:.2f}x | {pc[1] / fc[1]:.2f}x | | |", "",
+            f"Pose MPC fallback steps: {fallbacks}; steps that sent A's values (OSQP refactored): {refactors} "
+            f"of {len(acc['pose'][0])} (`RELINEARIZE_TOL` {pose_ctrl.relinearize_tol:g})."]
 
 
 def _row_fits(name: str, quick: bool):

@@ -359,3 +359,50 @@ def test_causal_plans_on_fast_legs_stay_feasible_and_inside_the_stroke(monkeypat
         make(p, **kw), w_wash_translation_rate=1e-2, w_wash_translation_accel=1e-5))
     old = fit(pr, "mpc")
     assert old.details.fallback_steps > 100 and old.status == "violates_limits"
+
+
+def test_kept_linearisation_slopes_are_rebased_to_be_exact_at_the_new_point():
+    # while A keeps the slopes OSQP factored (RELINEARIZE_TOL), each row's bounds move by
+    # (a_old - a_new) z_bar: the row then has the fresh row's value at the linearisation point
+    # z_bar, only its slope is stale.  Checked with both A matrices written out in full.
+    pr = _brake_turn_problem()
+    sig, cfg = pr.signal, config_from_problem(pr)
+    c = build_pose_mpc(pr, cfg)
+    x = np.zeros((c.nc, 3))
+    for k in range(60):
+        x = c.step(x, preview_window(sig.t, sig.a, k * cfg.dt, cfg),
+                   preview_window(sig.t, sig.a_long, k * cfg.dt, cfg)).next_state
+    assert 1 < c.refactorizations < 40                         # slopes kept on most steps
+    qp, sent = c.qp, c._ax_sent.copy()
+    bar = c._linearization_point(x, c._bar)
+    new = c._state_data(x, c._bar)
+    assert np.max(np.abs(new - sent)) > 1e-6 * np.max(np.abs(sent))      # the slopes did move
+    shift = c._rebase(sent - new, x, bar)
+    z_bar = np.zeros(qp.nz)
+    z_bar[:qp.nx] = np.concatenate([x[None], bar]).ravel() / qp.dsc[:qp.nx]
+    A_old, A_new = qp.A.copy(), qp.A.copy()
+    A_old.data[qp.ax_idx], A_new.data[qp.ax_idx] = sent, new
+    for bound in (qp.l, qp.u):
+        ok = np.isfinite(bound)
+        np.testing.assert_allclose((A_old @ z_bar - (bound + shift))[ok], (A_new @ z_bar - bound)[ok], atol=1e-12)
+    assert np.max(np.abs(shift)) > 0
+
+
+def test_kept_slopes_change_the_closed_loop_less_than_the_qp_tolerance_does(monkeypatch):
+    # what keeping A's slopes costs, against what OSQP's own tolerance makes: each channel's RMS
+    # moves less between kept and fresh slopes (eps 1e-3) than fresh slopes move from eps 1e-3 to
+    # 1e-4 (measured here: lateral 0.346 / 0.255 / 0.103 mg kept / fresh / fresh at 1e-4,
+    # longitudinal 7.328 / 7.329 / 7.277 mg), or than 2 % of the fresh figure
+    from tiltmpc.methods import mpc as mpc_module, pose_mpc
+    pr = _brake_turn_problem()
+    kept = fit(pr, "mpc")
+    monkeypatch.setattr(pose_mpc, "RELINEARIZE_TOL", 0.0)      # A's values sent every step
+    fresh = fit(pr, "mpc")
+    make = mpc_module.config_from_problem
+    monkeypatch.setattr(mpc_module, "config_from_problem",
+                        lambda p, **kw: replace(make(p, **kw), eps_abs=1e-4, eps_rel=1e-4))
+    tight = fit(pr, "mpc")
+    assert kept.status == fresh.status == tight.status == "optimal"
+    for name in ("rms_error_g", "rms_error_g_long"):
+        a, b, c = (getattr(r.metrics, name) for r in (kept, fresh, tight))
+        assert abs(a - b) <= max(abs(b - c), 0.02 * b), (name, a, b, c)

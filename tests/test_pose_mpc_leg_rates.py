@@ -88,8 +88,15 @@ def _old_translation_washout(monkeypatch):
 def test_without_the_caps_the_pose_mpc_is_unchanged(monkeypatch):
     pr = _lane_change(caps=False)
     res = fit(pr, "mpc")
-    # reference: the same fit with the translations' near-rest terminal weight (10; recorded
-    # when they came in, the fit otherwise as below)
+    # reference: A's values kept while their slopes move less than RELINEARIZE_TOL (recorded when
+    # that came in: 1.2e-5 relative from the fit that sends them every step, below)
+    assert math.isclose(res.metrics.rms_error_g, 0.019445139405559583, rel_tol=1e-9)
+    assert math.isclose(float(np.abs(res.trajectory.sway).max()), 0.13019476107153805, rel_tol=1e-9)
+    assert res.iterations == 3860
+    monkeypatch.setattr(pose_mpc, "RELINEARIZE_TOL", 0.0)
+    res = fit(pr, "mpc")
+    # the same fit with the translations' near-rest terminal weight (10; recorded when they came
+    # in, the fit otherwise as below)
     assert math.isclose(res.metrics.rms_error_g, 0.01944490059383497, rel_tol=1e-9)
     assert math.isclose(float(np.abs(res.trajectory.sway).max()), 0.13053070988197202, rel_tol=1e-9)
     assert res.iterations == 3490

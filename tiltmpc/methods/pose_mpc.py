@@ -35,6 +35,14 @@ if TYPE_CHECKING:   # annotations only (no import at run time, no cycle)
 # test), so testing every 10 iterations stops it ~15 iterations earlier at the same eps
 CHECK_TERMINATION = 10
 
+# OSQP refactors its KKT matrix whenever A's values change (0.7 ms of a ~3 ms step).  The
+# linearisation's slopes (cue gradients, leg Jacobians) move slowly, so A keeps the slopes it was
+# last factored with until one entry has moved by more than this fraction of A's largest entry; the
+# bounds are then re-based so that each row is still exact at the new linearisation point (only its
+# slope is stale: a second-order error in the plan's distance from that point).  Measured on the six
+# translation problems: 62 of 378 steps refactor instead of 378, totals within OSQP's tolerance.
+RELINEARIZE_TOL = 3e-2
+
 
 @dataclass(frozen=True)
 class PoseMpcCommand:
@@ -84,6 +92,9 @@ class PoseMpcController:
         # up to |u| (h / 32)^2 / 8 higher (5e-5 of the rate cap at the default jerk cap and 20 Hz)
         self._rate_inside = caps.rate * (1.0 - 1e-4)
         self._ws = QpWorkspace(qp.P, qp.q, qp.A, qp.l, qp.u, config, CHECK_TERMINATION)
+        self.relinearize_tol = RELINEARIZE_TOL     # 0: A's values sent (and factored) at every step
+        cols = np.repeat(np.arange(qp.A.shape[1]), np.diff(qp.A.indptr))
+        self._ax_rows, self._ax_cols = qp.A.indices[qp.ax_idx], cols[qp.ax_idx]
         self.build_time_s = time.perf_counter() - t0
         self.reset()
 
@@ -91,6 +102,8 @@ class PoseMpcController:
         """Forget the previous plan (the next step linearises about the measured state)."""
         self._z = self._y = self._bar = None
         self._prepared = None        # (state, A's values, warm start) of prepare(), or None
+        self._ax_sent = None         # A's values OSQP holds (None: send the next step's)
+        self.refactorizations = 0    # steps that sent A's values (OSQP refactored its KKT matrix)
 
     def step(self, state, preview, preview_long=None) -> PoseMpcCommand:
         """Solve one horizon from ``state`` (nc, 3): each coordinate's (value, rate, acceleration).
@@ -108,7 +121,7 @@ class PoseMpcController:
             # the plan moved far from the one it was linearised about (a causal preview re-plans):
             # one more QP, linearised about this plan, before the jerk is applied
             X = z[:self.qp.nx].reshape(self.N + 1, self.nc, 3)
-            z2, status2, sol2 = self._solve(x0, refs, X[1:], z)
+            z2, status2, sol2 = self._solve(x0, refs, X[1:], z, fresh=True)
             if status2 != FALLBACK:
                 z, status, sol = z2, status2, QpSolution(sol2.x, sol2.y, sol2.status, sol.iterations + sol2.iterations,
                                                          sol.solve_time_s + sol2.solve_time_s)
@@ -134,13 +147,22 @@ class PoseMpcController:
         x0 = self._checked(state, [0.0], [0.0])[0]
         self._prepared = (x0.copy(), self._state_data(x0, self._bar), self._warm(x0, self._z))
 
-    def _solve(self, x0: np.ndarray, refs, bar, z_prev, ahead=None):
+    def _solve(self, x0: np.ndarray, refs, bar, z_prev, ahead=None, fresh=False):
         """(plan z in SI, status, QpSolution) of the QP linearised about ``bar`` (None: the measured
         state), warm-started from ``z_prev`` shifted (``ahead``: both as prepare() computed them);
-        an unusable solve gives the shifted previous plan."""
+        an unusable solve gives the shifted previous plan.  ``fresh``: send A's values whatever
+        their change (see :data:`RELINEARIZE_TOL`)."""
         qp = self.qp
         axv, warm = ahead if ahead is not None else (self._state_data(x0, bar), self._warm(x0, z_prev))
-        self._ws.update(q=self._reference_q(refs), l=qp.l, u=qp.u, Ax=axv, Ax_idx=qp.ax_idx)
+        q = self._reference_q(refs)
+        sent = self._ax_sent
+        if fresh or sent is None or np.max(np.abs(axv - sent)) > self.relinearize_tol * np.max(np.abs(sent)):
+            self._ws.update(q=q, l=qp.l, u=qp.u, Ax=axv, Ax_idx=qp.ax_idx)
+            self._ax_sent = axv
+            self.refactorizations += 1
+        else:
+            shift = self._rebase(sent - axv, x0, self._linearization_point(x0, bar))
+            self._ws.update(q=q, l=qp.l + shift, u=qp.u + shift)
         if warm is not None:
             self._ws.warm_start(*warm)
         sol = self._ws.solve()
@@ -198,12 +220,27 @@ class PoseMpcController:
             qp.q[out] = -2 * self.dt * self.config.w_cue * self.weights[ch == "long"] * refs[c_i] * qp.dsc[out]
         return qp.q
 
+    def _linearization_point(self, x0: np.ndarray, bar) -> np.ndarray:
+        """(N, nc, 3) states at k = 1..N the step linearises about: ``bar``, or the measured state held
+        where there is no plan (a zero state without ``config.linearize``)."""
+        if bar is not None and self.config.linearize:
+            return bar
+        return np.broadcast_to(x0 if self.config.linearize else 0 * x0, (self.N, self.nc, 3))
+
+    def _rebase(self, d_ax: np.ndarray, x0: np.ndarray, bar: np.ndarray) -> np.ndarray:
+        """The rows' bound shift that keeps OSQP's A values (``d_ax`` = those - the new ones, in
+        ``ax_idx`` order) exact at the linearisation point: each row a z <= b linearised about z_bar
+        becomes a_old z <= b + (a_old - a) z_bar.  z_bar: the measured state at k = 0, ``bar`` after
+        it (the rows' entries are on states only), in the QP's scaled variables."""
+        qp = self.qp
+        z_bar = np.concatenate([x0[None], bar]).ravel() / qp.dsc[:qp.nx]
+        return np.bincount(self._ax_rows, weights=d_ax * z_bar[self._ax_cols], minlength=qp.m)
+
     def _state_data(self, x0: np.ndarray, bar) -> np.ndarray:
         """Write the measured state, the cue offsets and the leg rows' bounds into l/u, linearised
         about ``bar`` (N, nc, 3) (None: the measured state held); return A's new values."""
-        qp, N, cfg = self.qp, self.N, self.config
-        bar = bar if (bar is not None and cfg.linearize) else \
-            np.broadcast_to(x0 if cfg.linearize else 0 * x0, (N, self.nc, 3))
+        qp, N = self.qp, self.N
+        bar = self._linearization_point(x0, bar)
         S = cue_states(self.coords, bar)
         f = rigid_body_cue(*S.T, self.head_height)
         grads = rigid_body_cue_gradient(*S.T, self.head_height)
