@@ -9,7 +9,7 @@ import pytest
 
 from tiltmpc.methods.casadi_nlp import _dense_qp
 from tiltmpc.methods.knot_rates import KnotMap, qp_without_solver
-from tiltmpc.methods.trapezoid_fit import Chain, _knots, tilt_and_accel
+from tiltmpc.methods.trapezoid_fit import Chain, KnotPlacer, _knots, tilt_and_accel
 from tiltmpc.model.cue import G
 from tiltmpc.model.trapezoid import RateProfile, tilt_and_mean_accel
 
@@ -85,3 +85,75 @@ def test_qp_without_solver_is_the_qp_solution_or_declines(seed):
     np.testing.assert_allclose(x, x_ref, atol=1e-6)
     x0 = qp_without_solver(H, g, A, lba, uba, lbx, ubx, np.zeros(n))
     assert x0 is None or np.allclose(x0, x_ref, atol=1e-6)
+
+
+@pytest.mark.parametrize("seed", range(8))
+def test_qp_without_solver_without_a_hint_is_the_qp_solution_or_declines(seed):
+    # the first Gauss-Newton step has no hint: the caps the unconstrained step violates are the
+    # guess and are corrected; whatever it returns must be DAQP's solution (the KKT point is unique)
+    rng = np.random.default_rng(100 + seed)
+    n = 12
+    M = rng.normal(size=(30, n))
+    H, g = M.T @ M + 0.1 * np.eye(n), rng.normal(size=n) * 5
+    A = rng.normal(size=(8, n))
+    lba, uba = -np.ones(8), np.ones(8)
+    lbx, ubx = -0.3 * np.ones(n), 0.3 * np.ones(n)
+    x_ref = _dense_qp(H, g, A, lba, uba, lbx, ubx)
+    x = qp_without_solver(H, g, A, lba, uba, lbx, ubx)
+    assert x is None or np.allclose(x, x_ref, atol=1e-6)
+
+
+def test_qp_without_solver_solves_a_box_qp_from_the_violated_caps():
+    # H diagonal: the caps the unconstrained minimiser violates are exactly the active ones,
+    # so the first guess is right and no QP solver is needed (solution: the clipped minimiser)
+    rng = np.random.default_rng(7)
+    n = 10
+    d = rng.uniform(1.0, 3.0, n)
+    g = rng.normal(size=n) * 4
+    x = qp_without_solver(np.diag(d), g, np.zeros((0, n)), np.zeros(0), np.zeros(0), -np.ones(n), np.ones(n))
+    assert x is not None
+    np.testing.assert_allclose(x, np.clip(-g / d, -1.0, 1.0), atol=1e-12)
+    assert np.any(np.abs(-g / d) > 1.0)          # some cap binds
+
+
+def test_qp_without_solver_handles_coincident_caps():
+    # the same cap written twice (as a knot's tilt and a midpoint can coincide): the KKT matrix with
+    # both active is singular; x is still unique and must be found, from the hint and without one
+    rng = np.random.default_rng(3)
+    n = 6
+    M = rng.normal(size=(20, n))
+    H, g = M.T @ M + 0.1 * np.eye(n), rng.normal(size=n) * 5
+    row = rng.normal(size=(1, n))
+    A = np.vstack([row, row, rng.normal(size=(3, n))])
+    lba, uba = -0.2 * np.ones(5), 0.2 * np.ones(5)
+    lbx, ubx = -10 * np.ones(n), 10 * np.ones(n)
+    x_ref = _dense_qp(H, g, A, lba, uba, lbx, ubx)
+    assert np.isclose(abs(float((row @ x_ref)[0])), 0.2, atol=1e-6)      # the doubled cap binds
+    x = qp_without_solver(H, g, A, lba, uba, lbx, ubx, x_ref)
+    assert x is not None
+    np.testing.assert_allclose(x, x_ref, atol=1e-6)
+    x0 = qp_without_solver(H, g, A, lba, uba, lbx, ubx)
+    assert x0 is None or np.allclose(x0, x_ref, atol=1e-6)
+
+
+def _greedy_vertices(t, w, count):
+    # the definition: each vertex added where the current piecewise-linear approximation deviates most
+    w = np.asarray(w, float).copy()
+    w[0] = w[-1] = 0.0
+    idx = [0, t.size - 1]
+    for _ in range(count):
+        k = int(np.argmax(np.abs(w - np.interp(t, t[idx], w[idx]))))
+        if k in idx:
+            break
+        idx = sorted(idx + [k])
+    return t[idx]
+
+
+def test_knot_placer_gives_every_count_the_greedy_knots_in_any_order():
+    rng = np.random.default_rng(5)
+    w = np.cumsum(rng.normal(size=T.size)) * 1e-3
+    placer = KnotPlacer(T, w)
+    for count in (7, 2, 40, 0, 13, 40, 3):        # out of order, repeated: one shared greedy run
+        np.testing.assert_array_equal(placer.knot_times(count), _greedy_vertices(T, w, count))
+    flat = KnotPlacer(T, np.zeros(T.size))          # nothing to place: the ends alone, for any count
+    np.testing.assert_array_equal(flat.knot_times(5), T[[0, -1]])

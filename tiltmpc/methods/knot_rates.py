@@ -29,6 +29,8 @@ from tiltmpc.problem import Problem
 
 _DENSE_BELOW = 16    # knot counts up to this build the local Jacobian dense
 _SHRINK = 1 - 1e-6   # caps shrunk so a solver's tolerance cannot leak past them
+_ACTIVE_SET_ROUNDS = 8   # active-set corrections tried before a QP solver is called ..
+_ACTIVE_SET_FAR = 8      # .. or fewer, where a correction after the first still leaves more caps violated
 
 
 def _tilt_bounds(problem: Problem) -> tuple[float, float]:
@@ -138,7 +140,8 @@ def rates_at_knots(problem: Problem, tk: np.ndarray, w0: np.ndarray, qp, theta_f
             H += 2 * wf * G ** 2 * np.outer(Kn[-1], Kn[-1])
             g -= 2 * wf * G ** 2 * Kn[-1] * theta_final
         lbx, ubx = np.full(n, -wmax), np.full(n, wmax)
-        # the last step's active caps are the likely ones of this step (None at the first: w0 is no QP's solution)
+        # the last step's active caps are the likely ones of this step (at the first, w0 is no QP's
+        # solution: the caps the unconstrained step violates are the guess)
         w_new = qp_without_solver(H, g, A, lba, uba, lbx, ubx, w if it > 0 else None)
         if w_new is None:
             w_new = qp(H, g, A, lba, uba, lbx, ubx)
@@ -151,61 +154,103 @@ def rates_at_knots(problem: Problem, tk: np.ndarray, w0: np.ndarray, qp, theta_f
     return RateProfile(tk, np.concatenate([[0.0], w, [0.0]]))
 
 
-def qp_without_solver(H, g, A, lba, uba, lbx, ubx, hint: np.ndarray | None = None) -> np.ndarray | None:
+def qp_without_solver(H, g, A, lba, uba, lbx, ubx, hint: np.ndarray | None = None,
+                      rounds: int = _ACTIVE_SET_ROUNDS) -> np.ndarray | None:
     """The solution of min 1/2 x'Hx + g'x s.t. lba <= Ax <= uba, lbx <= x <= ubx (H positive
-    definite) where it needs no QP solver: the unconstrained minimiser if it meets every
-    constraint (most Gauss-Newton steps have no active cap), else the minimiser with the
-    constraints active at ``hint`` held as equalities if it meets the others and its multipliers
-    have the right signs (the KKT conditions: consecutive steps share their active caps); None
-    otherwise (then a QP solver is needed)."""
+    definite) where it needs no QP solver, else None (then a QP solver is needed).
+
+    The unconstrained minimiser where it meets every constraint (most Gauss-Newton steps have no
+    active cap); else a guessed active set - the caps active at ``hint`` (consecutive steps share
+    them), or without a hint those the unconstrained minimiser violates - is held as equalities
+    and corrected for at most ``rounds`` rounds (primal-dual active set: violated caps join, caps
+    whose multiplier has the wrong sign leave).  A point is returned only where it meets the KKT
+    conditions: feasible, and its multipliers of the right signs."""
     from scipy.linalg import LinAlgError, cho_factor, cho_solve
 
     n = H.shape[0]
     H = (H + H.T) / 2
+    g = np.asarray(g, float)
     Af, lf, uf = np.vstack([A, np.eye(n)]), np.concatenate([lba, lbx]), np.concatenate([uba, ubx])
     slack = 1e-12 * (1.0 + np.maximum(np.abs(lf), np.abs(uf)))
-
-    def feasible(x):
-        ax = Af @ x
-        return bool(np.all(np.isfinite(x)) and np.all(ax >= lf - slack) and np.all(ax <= uf + slack))
-
     try:
-        x = cho_solve(cho_factor(H), -np.asarray(g, float))
+        x = cho_solve(cho_factor(H), -g)
     except (LinAlgError, ValueError):
         return None
-    ax = A @ x
-    if np.all(np.isfinite(x)) and np.all(x >= lbx) and np.all(x <= ubx) and np.all(ax >= lba) and np.all(ax <= uba):
+    if not np.all(np.isfinite(x)):
+        return None
+    ax = Af @ x
+    if np.all(ax >= lf - slack) and np.all(ax <= uf + slack):
         return x
-    if hint is None:
-        return None
-    ah = Af @ hint
-    near = 1e-6 * (1.0 + np.maximum(np.abs(lf), np.abs(uf)))
-    lo, up = np.flatnonzero(ah <= lf + near), np.flatnonzero(ah >= uf - near)
-    if lo.size + up.size == 0 or np.intersect1d(lo, up).size:
-        return None
+    if hint is not None:
+        ah = Af @ hint
+        near = 1e-6 * (1.0 + np.maximum(np.abs(lf), np.abs(uf)))
+        lo, up = np.flatnonzero(ah <= lf + near), np.flatnonzero(ah >= uf - near)
+    else:
+        lo, up = np.flatnonzero(ax < lf - slack), np.flatnonzero(ax > uf + slack)
+    seen = set()
+    for k in range(rounds):
+        key = (lo.tobytes(), up.tobytes())
+        if lo.size + up.size == 0 or np.intersect1d(lo, up).size or key in seen:
+            return None
+        seen.add(key)
+        x, lam, ok = _kkt_point(H, g, Af, lf, uf, lo, up, slack)
+        if ok:
+            return x
+        if x is None:
+            return None
+        ax = Af @ x
+        lam_lo, lam_up = lam[:lo.size], lam[lo.size:]
+        tol = 1e-9 * (1.0 + float(np.max(np.abs(lam)))) if lam.size else 0.0
+        # an upper cap pushes down (lam >= 0), a lower one up (lam <= 0); a cap pushing the wrong way leaves
+        below, above = np.flatnonzero(ax < lf - slack), np.flatnonzero(ax > uf + slack)
+        if k >= 1 and below.size + above.size > _ACTIVE_SET_FAR:
+            return None                  # far from the solution's active set: the QP solver is cheaper
+        lo = np.union1d(np.setdiff1d(lo[lam_lo <= tol], above), below)
+        up = np.union1d(np.setdiff1d(up[lam_up >= -tol], below), above)
+    return None
+
+
+def _kkt_point(H, g, Af, lf, uf, lo, up, slack):
+    """(x, multipliers, accepted) of the QP with the caps ``lo`` (lower) and ``up`` (upper) held as
+    equalities; accepted where x is feasible and its multipliers have the right signs."""
+    from scipy.linalg import qr
+
+    n = H.shape[0]
     idx = np.concatenate([lo, up])
     Aa, m = Af[idx], idx.size
     ba = np.concatenate([lf[lo], uf[up]])
-    # least squares: caps that coincide (a knot's tilt and its pieces' midpoints where the tilt rests
-    # at the cap) make the KKT matrix singular; x is still unique, the multipliers are not
+    # caps that coincide make the KKT matrix singular (the tilt resting at its cap over several
+    # knots holds more caps than rates there): x is still unique, the multipliers are not; the
+    # caps independent of the others (a pivoted QR of Aa') carry multipliers, the rest get zero
+    sol = _regular_kkt(H, g, Aa, ba) if m <= n else None
+    keep = np.arange(m)
+    if sol is None:
+        _, R, piv = qr(Aa.T, mode="economic", pivoting=True)
+        d = np.abs(np.diag(R)) if R.size else np.zeros(0)
+        keep = np.sort(piv[:int(np.sum(d > 1e-10 * (d[0] if d.size else 1.0)))])
+        sol = _regular_kkt(H, g, Aa[keep], ba[keep])
+        if sol is None:
+            return None, None, False
+    x, lam = sol[:n], np.zeros(m)
+    lam[keep] = sol[n:]
+    ax = Af @ x
+    # a dependent cap that x does not hold as an equality is inactive there: its zero multiplier is right
+    if not (np.all(np.isfinite(x)) and np.all(ax >= lf - slack) and np.all(ax <= uf + slack)):
+        return x, lam, False
+    tol = 1e-9 * (1.0 + float(np.max(np.abs(lam))))
+    # an upper cap pushes down (lam >= 0), a lower one up (lam <= 0)
+    return x, lam, bool(np.all(lam[:lo.size] <= tol) and np.all(lam[lo.size:] >= -tol))
+
+
+def _regular_kkt(H, g, Aa, ba):
+    """The solution of [[H, Aa'], [Aa, 0]] (x, lam) = (-g, ba), or None where that matrix is
+    singular to working precision (its solve fails or does not reproduce the right-hand side)."""
+    m = Aa.shape[0]
     kkt = np.block([[H, Aa.T], [Aa, np.zeros((m, m))]])
-    rhs = np.concatenate([-np.asarray(g, float), ba])
+    rhs = np.concatenate([-g, ba])
     try:
         sol = np.linalg.solve(kkt, rhs)
-        x, lam = sol[:n], sol[n:]
-        tol = 1e-9 * (1.0 + float(np.max(np.abs(lam))))
-        # an upper cap pushes down (lam >= 0), a lower one up (lam <= 0)
-        if np.all(lam[:lo.size] <= tol) and np.all(lam[lo.size:] >= -tol) and feasible(x):
-            return x
     except np.linalg.LinAlgError:
-        pass
-    x = np.linalg.lstsq(kkt, rhs, rcond=None)[0][:n]
-    if not feasible(x) or np.any(np.abs(Aa @ x - ba) > 1e-9 * (1.0 + np.abs(ba))):
         return None
-    # stationarity H x + g + Aa' lam = 0 with lam <= 0 on a lower cap, >= 0 on an upper one: mu = sign * lam >= 0
-    from scipy.optimize import nnls
-
-    sign = np.concatenate([-np.ones(lo.size), np.ones(up.size)])
-    r = -(H @ x + g)
-    _, res = nnls((Aa * sign[:, None]).T, r)
-    return x if res <= 1e-9 * (np.linalg.norm(g) + np.linalg.norm(H @ x)) else None
+    ok = np.all(np.isfinite(sol)) and np.linalg.norm(kkt @ sol - rhs) <= 1e-9 * (1.0 + np.linalg.norm(rhs))
+    return sol if ok else None

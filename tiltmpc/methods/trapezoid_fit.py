@@ -210,27 +210,52 @@ def _into_limits(problem: Problem, prof: RateProfile) -> RateProfile:
 def knot_times(t: np.ndarray, w: np.ndarray, count: int) -> np.ndarray:
     """``count`` interior knots where a piecewise-linear approximation of w(t) from rest to rest
     needs them, plus the ends (the chain ends at rest by the end of the signal; w need not)."""
-    w = np.asarray(w, float).copy()
-    w[0] = w[-1] = 0.0
-    return t[vertices(t, w, count)]
+    return KnotPlacer(t, w).knot_times(count)
+
+
+class KnotPlacer:
+    """Knot times of a reference rate for any count (:func:`knot_times`), sharing one greedy run.
+
+    The greedy end-point fit adds one vertex at a time and never moves one, so the vertices of
+    ``count`` are the first ``count`` it adds: the search asks for many counts of one reference,
+    and each costs only the vertices it adds beyond the largest count asked so far."""
+
+    def __init__(self, t: np.ndarray, w: np.ndarray):
+        self.t = np.asarray(t, float)
+        self.w = np.asarray(w, float).copy()
+        self.w[0] = self.w[-1] = 0.0
+        self.order = [0, self.t.size - 1]      # vertices in the order they were added
+        self._sorted = [0, self.t.size - 1]
+        self._err = np.abs(self.w)             # |w - approximation|; the first approximation is 0
+        self._done = False
+
+    def _extend(self, count: int) -> None:
+        import bisect
+
+        t, w, err = self.t, self.w, self._err
+        while len(self.order) < count + 2 and not self._done:
+            k = int(np.argmax(err))
+            j = bisect.bisect_left(self._sorted, k)
+            if j < len(self._sorted) and self._sorted[j] == k:
+                self._done = True          # the approximation is exact: no vertex adds anything
+                break
+            a, b = self._sorted[j - 1], self._sorted[j]
+            self._sorted.insert(j, k)
+            self.order.append(k)
+            seg = slice(a, b + 1)
+            err[seg] = np.abs(w[seg] - np.interp(t[seg], t[[a, k, b]], w[[a, k, b]]))
+
+    def indices(self, count: int) -> np.ndarray:
+        self._extend(count)
+        return np.sort(np.array(self.order[:count + 2]))
+
+    def knot_times(self, count: int) -> np.ndarray:
+        return self.t[self.indices(count)]
 
 
 # ------------------------------------------------------------------------------------------
 # guesses and the automatic level count
 # ------------------------------------------------------------------------------------------
-def vertices(t: np.ndarray, w: np.ndarray, count: int) -> np.ndarray:
-    """Indices of ``count`` + 2 vertices (ends included) of a piecewise-linear approximation of
-    w(t), each added where the current approximation deviates most (greedy end-point fit)."""
-    idx = [0, t.size - 1]
-    for _ in range(count):
-        approx = np.interp(t, t[idx], w[idx])
-        k = int(np.argmax(np.abs(w - approx)))
-        if k in idx:
-            break
-        idx = sorted(idx + [k])
-    return np.array(idx)
-
-
 def chain_from_knots(prof: RateProfile, max_accel: float) -> Chain:
     """The chain (holds 0) of a piecewise-linear profile from rest at t = 0 to rest at its end."""
     t, w = np.asarray(prof.t, float), np.asarray(prof.omega, float)
@@ -316,17 +341,35 @@ def fit_auto(problem: Problem, w_ref: np.ndarray, target_rms: float, qp, theta_f
         from tiltmpc.signals.signal import lowpass
         guides.append(lowpass(np.asarray(w_ref, float), float(t[1] - t[0]), _GUIDE_LOWPASS_HZ))
 
-    def qp_fit(m, w):
-        tk = knot_times(t, w, m)
+    placers = [KnotPlacer(t, w) for w in guides]
+
+    def qp_fit(m, placer):
+        tk = placer.knot_times(m)
         prof = rates_at_knots(problem, tk, np.interp(tk[1:-1], t, w_ref), qp, theta_final)
         return prof, _rms(problem, prof)
 
+    order = list(range(len(placers)))       # the guide that won last is tried first
+
+    def best_fit(m):
+        """The best guide's fit within the limits (checked best first: the check costs more than
+        the RMS).  A fit within the limits that meets the target ends the search at once: the
+        count meets it either way, and the other guides would only lower an RMS already met."""
+        cands = []
+        for i in order:
+            f = qp_fit(m, placers[i])
+            if f[1] <= target_rms and _within_limits(problem, f[0]):
+                order.remove(i), order.insert(0, i)
+                return f
+            cands.append((f, i))
+        for f, i in sorted(cands, key=lambda c: c[0][1]):
+            if _within_limits(problem, f[0]):
+                order.remove(i), order.insert(0, i)
+                return f
+        return cands[0][0][0], math.inf
+
     def at(m):
         if m not in fits:
-            # the best guide's fit within the limits (checked best first: the check costs more than the RMS)
-            cands = [qp_fit(m, w) for w in guides]
-            fits[m] = next((f for f in sorted(cands, key=lambda f: f[1]) if _within_limits(problem, f[0])),
-                           (cands[0][0], math.inf))
+            fits[m] = best_fit(m)
             if levels is not None and refine_nfev > 0 and 3 * m + 2 <= _REFINE_SEARCH_PARAMS:
                 fits[m] = refine(*fits[m], refine_nfev)
         return fits[m][1]
