@@ -328,3 +328,17 @@ def test_nlp_never_optimal_when_the_free_form_is_better_than_the_target():
     assert r.details.ratio_to_free_form > p.settings.nlp_target_ratio
     assert r.status == "suboptimal"
     assert any("free form" in w for w in r.warnings)
+
+
+def test_a_fixed_count_is_the_best_guide_whatever_the_target():
+    # with segments = N the count's fit is the result: every knot-placement guide is tried for it,
+    # so the target (which only steers the search) must not change it (review finding: an early
+    # exit on the first guide meeting the target cost slalom 1.3 % RMS at 6 levels)
+    from tiltmpc.methods.casadi_nlp import _dense_qp, free_form_bound
+    from tiltmpc.methods.trapezoid_fit import fit_auto
+
+    p = load_problem(THESIS.parent / "maneuvers" / "slalom.toml")
+    _, w_ref, _, _ = free_form_bound(p)
+    met = fit_auto(p, w_ref, math.inf, _dense_qp, levels=6, refine_nfev=0)
+    missed = fit_auto(p, w_ref, 0.0, _dense_qp, levels=6, refine_nfev=0)
+    assert met.rms == missed.rms

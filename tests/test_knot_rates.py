@@ -157,3 +157,26 @@ def test_knot_placer_gives_every_count_the_greedy_knots_in_any_order():
         np.testing.assert_array_equal(placer.knot_times(count), _greedy_vertices(T, w, count))
     flat = KnotPlacer(T, np.zeros(T.size))          # nothing to place: the ends alone, for any count
     np.testing.assert_array_equal(flat.knot_times(5), T[[0, -1]])
+
+
+def test_qp_without_solver_keeps_a_finite_side_of_a_one_sided_row():
+    # "no bound" written as an infinite side must not switch off the other side's check
+    # (review finding: the unconstrained minimiser x0 = 5 was returned against x0 <= 1)
+    H, g = np.eye(2), np.array([-5.0, 0.0])
+    x_ref = np.array([1.0, 0.0])                                 # closed form: x0 clipped at 1
+    x = qp_without_solver(H, g, np.array([[1.0, 0.0]]), np.array([-np.inf]), np.array([1.0]),
+                          np.full(2, -10.0), np.full(2, 10.0))
+    assert x is None or np.allclose(x, x_ref, atol=1e-9)
+    x = qp_without_solver(H, g, np.zeros((0, 2)), np.zeros(0), np.zeros(0),
+                          np.array([-np.inf, -1.0]), np.array([1.0, 1.0]), np.array([1.0, 0.0]))
+    assert x is not None and np.allclose(x, x_ref, atol=1e-9)
+
+
+@pytest.mark.parametrize("s", [1.0, 1e-9, 1e-12])
+def test_qp_without_solver_decides_a_scaled_qp_alike(s):
+    # H, g scaled by s have the same solution (1, 0.5): x0 <= 2 is inactive, x1 <= 0.5 active;
+    # from a hint holding both, the wrong-signed multiplier of x0 <= 2 must not be accepted at any scale
+    H, g = s * np.eye(2), s * np.array([-1.0, -1.0])
+    x = qp_without_solver(H, g, np.array([[1.0, 0.0]]), np.array([-5.0]), np.array([2.0]),
+                          np.full(2, -10.0), np.array([10.0, 0.5]), np.array([2.0, 0.5]))
+    assert x is None or np.allclose(x, [1.0, 0.5], atol=1e-9)

@@ -171,7 +171,7 @@ def qp_without_solver(H, g, A, lba, uba, lbx, ubx, hint: np.ndarray | None = Non
     H = (H + H.T) / 2
     g = np.asarray(g, float)
     Af, lf, uf = np.vstack([A, np.eye(n)]), np.concatenate([lba, lbx]), np.concatenate([uba, ubx])
-    slack = 1e-12 * (1.0 + np.maximum(np.abs(lf), np.abs(uf)))
+    slack = _per_side(lf, 1e-12), _per_side(uf, 1e-12)
     try:
         x = cho_solve(cho_factor(H), -g)
     except (LinAlgError, ValueError):
@@ -179,14 +179,14 @@ def qp_without_solver(H, g, A, lba, uba, lbx, ubx, hint: np.ndarray | None = Non
     if not np.all(np.isfinite(x)):
         return None
     ax = Af @ x
-    if np.all(ax >= lf - slack) and np.all(ax <= uf + slack):
+    if np.all(ax >= lf - slack[0]) and np.all(ax <= uf + slack[1]):
         return x
     if hint is not None:
         ah = Af @ hint
-        near = 1e-6 * (1.0 + np.maximum(np.abs(lf), np.abs(uf)))
-        lo, up = np.flatnonzero(ah <= lf + near), np.flatnonzero(ah >= uf - near)
+        lo = np.flatnonzero(ah <= lf + _per_side(lf, 1e-6))
+        up = np.flatnonzero(ah >= uf - _per_side(uf, 1e-6))
     else:
-        lo, up = np.flatnonzero(ax < lf - slack), np.flatnonzero(ax > uf + slack)
+        lo, up = np.flatnonzero(ax < lf - slack[0]), np.flatnonzero(ax > uf + slack[1])
     seen = set()
     for k in range(rounds):
         key = (lo.tobytes(), up.tobytes())
@@ -200,9 +200,9 @@ def qp_without_solver(H, g, A, lba, uba, lbx, ubx, hint: np.ndarray | None = Non
             return None
         ax = Af @ x
         lam_lo, lam_up = lam[:lo.size], lam[lo.size:]
-        tol = 1e-9 * (1.0 + float(np.max(np.abs(lam)))) if lam.size else 0.0
+        tol = _sign_tol(lam, g, H @ x)
         # an upper cap pushes down (lam >= 0), a lower one up (lam <= 0); a cap pushing the wrong way leaves
-        below, above = np.flatnonzero(ax < lf - slack), np.flatnonzero(ax > uf + slack)
+        below, above = np.flatnonzero(ax < lf - slack[0]), np.flatnonzero(ax > uf + slack[1])
         if k >= 1 and below.size + above.size > _ACTIVE_SET_FAR:
             return None                  # far from the solution's active set: the QP solver is cheaper
         lo = np.union1d(np.setdiff1d(lo[lam_lo <= tol], above), below)
@@ -210,9 +210,23 @@ def qp_without_solver(H, g, A, lba, uba, lbx, ubx, hint: np.ndarray | None = Non
     return None
 
 
+def _per_side(bound: np.ndarray, rel: float) -> np.ndarray:
+    """A tolerance per row relative to that side's own bound (an infinite side - no bound - gets
+    ``rel``, not infinity, so the other side's check stays on)."""
+    return rel * (1.0 + np.where(np.isfinite(bound), np.abs(bound), 0.0))
+
+
+def _sign_tol(lam: np.ndarray, g: np.ndarray, Hx: np.ndarray) -> float:
+    """How far a multiplier may be on the wrong side of zero: relative to the problem's own
+    scale (the multipliers and the gradient's terms), so a scaled QP keeps the same decisions."""
+    scale = max([float(np.max(np.abs(v))) for v in (lam, g, Hx) if v.size] or [0.0])
+    return 1e-9 * scale
+
+
 def _kkt_point(H, g, Af, lf, uf, lo, up, slack):
     """(x, multipliers, accepted) of the QP with the caps ``lo`` (lower) and ``up`` (upper) held as
-    equalities; accepted where x is feasible and its multipliers have the right signs."""
+    equalities (``slack``: the feasibility tolerances of the lower and upper sides); accepted where
+    x is feasible and its multipliers have the right signs."""
     from scipy.linalg import qr
 
     n = H.shape[0]
@@ -235,9 +249,9 @@ def _kkt_point(H, g, Af, lf, uf, lo, up, slack):
     lam[keep] = sol[n:]
     ax = Af @ x
     # a dependent cap that x does not hold as an equality is inactive there: its zero multiplier is right
-    if not (np.all(np.isfinite(x)) and np.all(ax >= lf - slack) and np.all(ax <= uf + slack)):
+    if not (np.all(np.isfinite(x)) and np.all(ax >= lf - slack[0]) and np.all(ax <= uf + slack[1])):
         return x, lam, False
-    tol = 1e-9 * (1.0 + float(np.max(np.abs(lam))))
+    tol = _sign_tol(lam, g, H @ x)
     # an upper cap pushes down (lam >= 0), a lower one up (lam <= 0)
     return x, lam, bool(np.all(lam[:lo.size] <= tol) and np.all(lam[lo.size:] >= -tol))
 

@@ -352,12 +352,13 @@ def fit_auto(problem: Problem, w_ref: np.ndarray, target_rms: float, qp, theta_f
 
     def best_fit(m):
         """The best guide's fit within the limits (checked best first: the check costs more than
-        the RMS).  A fit within the limits that meets the target ends the search at once: the
-        count meets it either way, and the other guides would only lower an RMS already met."""
+        the RMS).  In the search, a fit within the limits that meets the target ends the count at
+        once: the count meets it either way, and the other guides would only lower an RMS already
+        met.  A fixed count (``levels``) is the result itself: every guide is tried for it."""
         cands = []
         for i in order:
             f = qp_fit(m, placers[i])
-            if f[1] <= target_rms and _within_limits(problem, f[0]):
+            if levels is None and f[1] <= target_rms and _within_limits(problem, f[0]):
                 order.remove(i), order.insert(0, i)
                 return f
             cands.append((f, i))
@@ -365,7 +366,7 @@ def fit_auto(problem: Problem, w_ref: np.ndarray, target_rms: float, qp, theta_f
             if _within_limits(problem, f[0]):
                 order.remove(i), order.insert(0, i)
                 return f
-        return cands[0][0][0], math.inf
+        return next(f for f, i in cands if i == 0)[0], math.inf     # the raw guide's, as a fallback
 
     def at(m):
         if m not in fits:
