@@ -69,15 +69,18 @@ def test_batched_chain_knots_and_cue_equal_the_single_profile():
         np.testing.assert_allclose(al[b], p.mean_accel(T, DT), atol=1e-12)
 
 
+def _random_qp(seed, n, m, box):
+    """A strictly convex QP with m general rows in [-1, 1] and the box |x| <= box."""
+    rng = np.random.default_rng(seed)
+    M = rng.normal(size=(2 * n + 4, n))
+    H, g = M.T @ M + 0.1 * np.eye(n), rng.normal(size=n) * 5
+    return H, g, rng.normal(size=(m, n)), -np.ones(m), np.ones(m), -box * np.ones(n), box * np.ones(n)
+
+
 @pytest.mark.parametrize("seed", range(6))
 def test_qp_without_solver_is_the_qp_solution_or_declines(seed):
-    rng = np.random.default_rng(seed)
-    n = 8
-    M = rng.normal(size=(20, n))
-    H, g = M.T @ M + 0.1 * np.eye(n), rng.normal(size=n) * 5
-    A = rng.normal(size=(6, n))
-    lba, uba = -np.ones(6), np.ones(6)
-    lbx, ubx = -0.5 * np.ones(n), 0.5 * np.ones(n)
+    H, g, A, lba, uba, lbx, ubx = _random_qp(seed, 8, 6, 0.5)
+    n = H.shape[0]
     x_ref = _dense_qp(H, g, A, lba, uba, lbx, ubx)
     # from the solution's own active set it must return the solution; from none it may decline
     x = qp_without_solver(H, g, A, lba, uba, lbx, ubx, x_ref)
@@ -91,13 +94,7 @@ def test_qp_without_solver_is_the_qp_solution_or_declines(seed):
 def test_qp_without_solver_without_a_hint_is_the_qp_solution_or_declines(seed):
     # the first Gauss-Newton step has no hint: the caps the unconstrained step violates are the
     # guess and are corrected; whatever it returns must be DAQP's solution (the KKT point is unique)
-    rng = np.random.default_rng(100 + seed)
-    n = 12
-    M = rng.normal(size=(30, n))
-    H, g = M.T @ M + 0.1 * np.eye(n), rng.normal(size=n) * 5
-    A = rng.normal(size=(8, n))
-    lba, uba = -np.ones(8), np.ones(8)
-    lbx, ubx = -0.3 * np.ones(n), 0.3 * np.ones(n)
+    H, g, A, lba, uba, lbx, ubx = _random_qp(100 + seed, 12, 8, 0.3)
     x_ref = _dense_qp(H, g, A, lba, uba, lbx, ubx)
     x = qp_without_solver(H, g, A, lba, uba, lbx, ubx)
     assert x is None or np.allclose(x, x_ref, atol=1e-6)
