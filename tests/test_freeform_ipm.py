@@ -250,3 +250,17 @@ def test_slacks_inconsistent_with_the_point_are_not_called_converged(monkeypatch
     monkeypatch.setattr(fi, "_first_iterate", widened)
     r = fi.solve_ipm(spec, implied_tilt(p))
     assert not r.converged and "outside the caps" in r.reason
+
+
+@pytest.mark.parametrize("hz", [50.0, 80.0, 100.0, 40.0])
+def test_the_coarse_reference_is_the_cell_mean_centred_on_its_sample(hz):
+    # a ramp's mean over a cell centred on t is its value at t (exact for a linear function, any
+    # cell width): 50 Hz and 80 Hz cells are an even number of samples wide (2, 4), where a plain
+    # k-sample box centres half a sample late (the 50 Hz bound of s_curve was 1.16x the full free
+    # form's with it, 1.001x centred)
+    t = np.arange(0.0, 6.0 + 1e-9, 1.0 / hz)
+    p = Problem("ramp", Signal(t, 0.3 * t), Limits())
+    pc = casadi_nlp.coarse_problem(p)
+    assert pc.signal.t.size < t.size                        # a coarser grid was made
+    inner = (pc.signal.t > 0.2) & (pc.signal.t < t[-1] - 0.2)   # away from the padded ends
+    np.testing.assert_allclose(pc.signal.a[inner], 0.3 * pc.signal.t[inner], rtol=0, atol=1e-12)

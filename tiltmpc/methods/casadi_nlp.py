@@ -98,8 +98,19 @@ def coarse_problem(problem: Problem, rate_hz: float = COARSE_HZ) -> Problem:
     if k == 1 or n_c < 3:
         return problem
     t_c = np.linspace(0.0, float(sig.t[-1]), n_c)
-    a_avg = np.convolve(np.pad(sig.a, k, mode="edge"), np.ones(k) / k, mode="same")[k:-k]
+    a_avg = np.convolve(np.pad(sig.a, k, mode="edge"), _cell_mean_kernel(k), mode="same")[k:-k]
     return replace(problem, signal=Signal(t_c, np.interp(t_c, sig.t, a_avg), sig.name, sig.provenance))
+
+
+def _cell_mean_kernel(k: int) -> np.ndarray:
+    """Weights of the mean over a cell k fine samples wide centred on a sample: k samples for odd
+    k (midpoint rule), k + 1 with halved ends for even k (trapezoid rule; k samples alone would
+    centre the mean half a sample late, a lag the coarse bound then pays for on smooth signals)."""
+    if k % 2:
+        return np.ones(k) / k
+    w = np.ones(k + 1)
+    w[[0, -1]] = 0.5
+    return w / k
 
 
 def free_form_bound(problem: Problem, rate_hz: float = COARSE_HZ):
