@@ -28,6 +28,7 @@ QPs of :mod:`tiltmpc.methods.knot_rates`.
 """
 from __future__ import annotations
 
+import bisect
 import math
 from dataclasses import dataclass
 
@@ -230,8 +231,6 @@ class KnotPlacer:
         self._done = False
 
     def _extend(self, count: int) -> None:
-        import bisect
-
         t, w, err = self.t, self.w, self._err
         while len(self.order) < count + 2 and not self._done:
             k = int(np.argmax(err))
@@ -350,6 +349,11 @@ def fit_auto(problem: Problem, w_ref: np.ndarray, target_rms: float, qp, theta_f
 
     order = list(range(len(placers)))       # the guide that won last is tried first
 
+    def prefer(i, fit):
+        order.remove(i)
+        order.insert(0, i)
+        return fit
+
     def best_fit(m):
         """The best guide's fit within the limits (checked best first: the check costs more than
         the RMS).  In the search, a fit within the limits that meets the target ends the count at
@@ -359,13 +363,11 @@ def fit_auto(problem: Problem, w_ref: np.ndarray, target_rms: float, qp, theta_f
         for i in order:
             f = qp_fit(m, placers[i])
             if levels is None and f[1] <= target_rms and _within_limits(problem, f[0]):
-                order.remove(i), order.insert(0, i)
-                return f
+                return prefer(i, f)
             cands.append((f, i))
         for f, i in sorted(cands, key=lambda c: c[0][1]):
             if _within_limits(problem, f[0]):
-                order.remove(i), order.insert(0, i)
-                return f
+                return prefer(i, f)
         return next(f for f, i in cands if i == 0)[0], math.inf     # the raw guide's, as a fallback
 
     def at(m):
