@@ -178,36 +178,43 @@ def qp_without_solver(H, g, A, lba, uba, lbx, ubx, hint: np.ndarray | None = Non
         return None
     if not np.all(np.isfinite(x)):
         return None
-    ax = Af @ x
-    if np.all(ax >= lf - slack[0]) and np.all(ax <= uf + slack[1]):
+    below, above = _violated(Af @ x, lf, uf, slack)
+    if below.size + above.size == 0:
         return x
     if hint is not None:
         ah = Af @ hint
         lo = np.flatnonzero(ah <= lf + _per_side(lf, 1e-6))
         up = np.flatnonzero(ah >= uf - _per_side(uf, 1e-6))
     else:
-        lo, up = np.flatnonzero(ax < lf - slack[0]), np.flatnonzero(ax > uf + slack[1])
+        lo, up = below, above
     seen = set()
     for k in range(rounds):
         key = (lo.tobytes(), up.tobytes())
         if lo.size + up.size == 0 or np.intersect1d(lo, up).size or key in seen:
             return None
         seen.add(key)
-        x, lam, ok = _kkt_point(H, g, Af, lf, uf, lo, up, slack)
-        if ok:
-            return x
-        if x is None:
+        sol = _equality_qp(H, g, Af, lf, uf, lo, up)
+        if sol is None:
             return None
-        ax = Af @ x
-        lam_lo, lam_up = lam[:lo.size], lam[lo.size:]
+        x, lam = sol
+        # a dependent cap that x does not hold as an equality is inactive there: its zero multiplier is right
+        below, above = _violated(Af @ x, lf, uf, slack)
         tol = _sign_tol(lam, g, H @ x)
-        # an upper cap pushes down (lam >= 0), a lower one up (lam <= 0); a cap pushing the wrong way leaves
-        below, above = np.flatnonzero(ax < lf - slack[0]), np.flatnonzero(ax > uf + slack[1])
+        # an upper cap pushes down (lam >= 0), a lower one up (lam <= 0)
+        keep_lo, keep_up = lam[:lo.size] <= tol, lam[lo.size:] >= -tol
+        if below.size + above.size == 0 and keep_lo.all() and keep_up.all():
+            return x                     # the KKT conditions hold
         if k >= 1 and below.size + above.size > _ACTIVE_SET_FAR:
             return None                  # far from the solution's active set: the QP solver is cheaper
-        lo = np.union1d(np.setdiff1d(lo[lam_lo <= tol], above), below)
-        up = np.union1d(np.setdiff1d(up[lam_up >= -tol], below), above)
+        # violated caps join, a cap pushing the wrong way leaves
+        lo = np.union1d(np.setdiff1d(lo[keep_lo], above), below)
+        up = np.union1d(np.setdiff1d(up[keep_up], below), above)
     return None
+
+
+def _violated(ax: np.ndarray, lf: np.ndarray, uf: np.ndarray, slack) -> tuple[np.ndarray, np.ndarray]:
+    """Rows below their lower and above their upper bound, beyond the tolerances ``slack`` (per side)."""
+    return np.flatnonzero(ax < lf - slack[0]), np.flatnonzero(ax > uf + slack[1])
 
 
 def _per_side(bound: np.ndarray, rel: float) -> np.ndarray:
@@ -223,10 +230,9 @@ def _sign_tol(lam: np.ndarray, g: np.ndarray, Hx: np.ndarray) -> float:
     return 1e-9 * scale
 
 
-def _kkt_point(H, g, Af, lf, uf, lo, up, slack):
-    """(x, multipliers, accepted) of the QP with the caps ``lo`` (lower) and ``up`` (upper) held as
-    equalities (``slack``: the feasibility tolerances of the lower and upper sides); accepted where
-    x is feasible and its multipliers have the right signs."""
+def _equality_qp(H, g, Af, lf, uf, lo, up):
+    """(x, multipliers) of the QP with the caps ``lo`` (lower) and ``up`` (upper) held as
+    equalities, the multipliers in that order; None where no such point exists to working precision."""
     from scipy.linalg import qr
 
     n = H.shape[0]
@@ -244,16 +250,10 @@ def _kkt_point(H, g, Af, lf, uf, lo, up, slack):
         keep = np.sort(piv[:int(np.sum(d > 1e-10 * (d[0] if d.size else 1.0)))])
         sol = _regular_kkt(H, g, Aa[keep], ba[keep])
         if sol is None:
-            return None, None, False
-    x, lam = sol[:n], np.zeros(m)
+            return None
+    lam = np.zeros(m)
     lam[keep] = sol[n:]
-    ax = Af @ x
-    # a dependent cap that x does not hold as an equality is inactive there: its zero multiplier is right
-    if not (np.all(np.isfinite(x)) and np.all(ax >= lf - slack[0]) and np.all(ax <= uf + slack[1])):
-        return x, lam, False
-    tol = _sign_tol(lam, g, H @ x)
-    # an upper cap pushes down (lam >= 0), a lower one up (lam <= 0)
-    return x, lam, bool(np.all(lam[:lo.size] <= tol) and np.all(lam[lo.size:] >= -tol))
+    return sol[:n], lam
 
 
 def _regular_kkt(H, g, Aa, ba):
