@@ -13,6 +13,7 @@ import pytest
 
 from tiltmpc import load_problem, solve
 from tiltmpc.methods import casadi_nlp, freeform_ipm as fi
+from tiltmpc.methods.coarse_grid import coarse_problem
 from tiltmpc.methods.baseline import implied_tilt
 from tiltmpc.model.cue import G
 from tiltmpc.problem import Limits, Problem
@@ -260,7 +261,7 @@ def test_the_coarse_reference_is_the_cell_mean_centred_on_its_sample(hz):
     # form's with it, 1.001x centred)
     t = np.arange(0.0, 6.0 + 1e-9, 1.0 / hz)
     p = Problem("ramp", Signal(t, 0.3 * t), Limits())
-    pc = casadi_nlp.coarse_problem(p)
+    pc = coarse_problem(p)
     assert pc.signal.t.size < t.size                        # a coarser grid was made
     inner = (pc.signal.t > 0.2) & (pc.signal.t < t[-1] - 0.2)   # away from the padded ends
     np.testing.assert_allclose(pc.signal.a[inner], 0.3 * pc.signal.t[inner], rtol=0, atol=1e-12)

@@ -28,6 +28,7 @@ from numpy.typing import ArrayLike
 
 from tiltmpc.model.cue import G
 from tiltmpc.metrics.cue_error import metrics
+from tiltmpc.methods.coarse_grid import COARSE_HZ, coarse_problem
 from tiltmpc.methods.freeform_ipm import solve_ipm, spec_of
 from tiltmpc.methods.result import FitResult, FreeformDetails, NlpDetails, finish
 from tiltmpc.methods.targets import final_tilt_target
@@ -79,38 +80,8 @@ def _status(stats: dict) -> str:
 # ------------------------------------------------------------------------------------------
 # chained trapezoid (the "nlp" method)
 # ------------------------------------------------------------------------------------------
-COARSE_HZ = 20.0          # [Hz] grid of the free form that sets the NLP's target and start
 WARM_DECIMATION = 4       # the free form starts from the coarse one where it has 4x the samples or more
 RMS_FLOOR_G = 1e-4        # [g] an RMS below this meets any target (0.1 mg, far below perception)
-
-
-def coarse_problem(problem: Problem, rate_hz: float = COARSE_HZ) -> Problem:
-    """The problem on a uniform grid of about ``rate_hz`` over the same span (the reference is
-    averaged over each coarse cell before it is sampled); the problem itself where the signal is
-    not finer than that grid or too short for it to have 3 samples (a signal's least)."""
-    from dataclasses import replace
-
-    from tiltmpc.signals.signal import Signal
-
-    sig = problem.signal
-    k = max(1, int(round(1.0 / (sig.dt * rate_hz))))
-    n_c = int(math.ceil((sig.t.size - 1) / k)) + 1
-    if k == 1 or n_c < 3:
-        return problem
-    t_c = np.linspace(0.0, float(sig.t[-1]), n_c)
-    a_avg = np.convolve(np.pad(sig.a, k, mode="edge"), _cell_mean_kernel(k), mode="same")[k:-k]
-    return replace(problem, signal=Signal(t_c, np.interp(t_c, sig.t, a_avg), sig.name, sig.provenance))
-
-
-def _cell_mean_kernel(k: int) -> np.ndarray:
-    """Weights of the mean over a cell k fine samples wide centred on a sample: k samples for odd
-    k (midpoint rule), k + 1 with halved ends for even k (trapezoid rule; k samples alone would
-    centre the mean half a sample late, a lag the coarse bound then pays for on smooth signals)."""
-    if k % 2:
-        return np.ones(k) / k
-    w = np.ones(k + 1)
-    w[[0, -1]] = 0.5
-    return w / k
 
 
 def free_form_bound(problem: Problem, rate_hz: float = COARSE_HZ):
