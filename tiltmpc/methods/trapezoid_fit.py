@@ -208,14 +208,10 @@ def _into_limits(problem: Problem, prof: RateProfile) -> RateProfile:
     return prof if c >= 1.0 else RateProfile(t, w * c)
 
 
-def knot_times(t: np.ndarray, w: np.ndarray, count: int) -> np.ndarray:
-    """``count`` interior knots where a piecewise-linear approximation of w(t) from rest to rest
-    needs them, plus the ends (the chain ends at rest by the end of the signal; w need not)."""
-    return KnotPlacer(t, w).knot_times(count)
-
-
 class KnotPlacer:
-    """Knot times of a reference rate for any count (:func:`knot_times`), sharing one greedy run.
+    """Knot times of a reference rate w(t) for any count, sharing one greedy run: ``count`` interior
+    knots where a piecewise-linear approximation of w from rest to rest needs them, plus the ends
+    (the chain ends at rest by the end of the signal; w need not).
 
     The greedy end-point fit adds one vertex at a time and never moves one, so the vertices of
     ``count`` are the first ``count`` it adds: the search asks for many counts of one reference,
