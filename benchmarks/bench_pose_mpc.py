@@ -19,10 +19,13 @@ and the causal pose MPC against the best classical tilt channel.
    at its samples.  The step-time ratio caps on / off is in section 1 (interleaved runs).
 5. Causal (``mpc_preview = "none"``, trend predictor): the pose MPC with translation against the
    classical tilt channel at its best natural frequency (``--method classic``, swept with
-   hindsight) on bundled lateral manoeuvres made rigid-body with ``motion = "tilt+translation"``
-   (the classical channel cannot use the translation: it renders the tilt version); beside them the
-   causal tilt MPC and the pose MPC on roll alone (the tilt MPC leaves the leg speed to the
-   execution stage; the pose MPC caps it, so that column isolates what the translation adds).
+   hindsight) on lateral manoeuvres made rigid-body with ``motion = "tilt+translation"`` (the
+   classical channel cannot use the translation: it renders the tilt version): first the held-out
+   manoeuvres of ``bench_causal.py`` (which chose the forecast's clip and discount), then the bundled
+   ones; beside them the causal tilt MPC, the pose MPC on roll alone (the tilt MPC leaves the leg
+   speed to the execution stage; the pose MPC caps it, so that column isolates what the translation
+   adds) and the pose MPC with translation fed the forecast as predicted (no clip, no discount).
+   Last, the discount's time constant and floor swept on the held-out set.
 
 Run: .venv/bin/python benchmarks/bench_pose_mpc.py [--quick]   (writes the RESULTS.md section "pose MPC")
 """
@@ -246,29 +249,72 @@ def leg_caps_section() -> list[str]:
     return rows
 
 
-def causal_section() -> list[str]:
-    rows = ["| problem | classic tilt, best wn [mg] | causal tilt MPC [mg] (ratio) | causal pose MPC, tilt only "
-            "[mg] (ratio) | causal pose MPC with translation [mg] (ratio) | status (pose tilt / with translation) |",
-            "|---|---|---|---|---|---|"]
-    worst = []
-    for name in CAUSAL:
-        pr = _load(ROOT / "problems" / "maneuvers" / f"{name}.toml")
-        if pr is None or pr.axis != "roll":
-            continue
-        st = replace(pr.settings, cue_model="rigid-body", mpc_preview="none")
-        tilt = replace(pr, settings=replace(st, motion="tilt"))
-        trans = replace(pr, settings=replace(st, motion="tilt+translation"))
+def _causal_pair(pr):
+    """The tilt and the tilt+translation version of ``pr`` without preview, rigid-body cue."""
+    st = replace(pr.settings, cue_model="rigid-body", mpc_preview="none")
+    return replace(pr, settings=replace(st, motion="tilt")), replace(pr, settings=replace(st, motion="tilt+translation"))
+
+
+def _causal_rows(problems) -> tuple[list[str], list[float]]:
+    """Per problem: the classic (best wn), the causal tilt MPC, the pose MPC on roll alone, and the
+    pose MPC with translation by default (forecast clipped and discounted) and with neither."""
+    rows, ratios = [], []
+    for pr in problems:
+        tilt, trans = _causal_pair(pr)
         c = fit(tilt, "classic").metrics.rms_error_g_total
         mt = fit(tilt, "mpc").metrics.rms_error_g_total
         pt = fit_pose_mpc(tilt)                   # the pose MPC on roll alone: the same leg-speed rows
         res = fit(trans, "mpc")
-        mp = res.metrics.rms_error_g_total
-        worst.append(mp / c)
-        rows.append(f"| {name} | {_mg(c)} | {_mg(mt)} ({mt / c:.2f}) | {_mg(pt.metrics.rms_error_g_total)} "
-                    f"({pt.metrics.rms_error_g_total / c:.2f}) | {_mg(mp)} ({mp / c:.2f}) | {pt.status} / {res.status} |")
-    rows.append(f"| **worst ratio with translation / met (<= 0.8)** | | | | {max(worst):.2f} / "
-                f"{sum(w <= 0.8 for w in worst)}/{len(worst)} | |")
+        raw = fit_pose_mpc(trans, config_from_problem(trans, forecast_limit=float("inf"), forecast_discount_s=0.0))
+        mp, mr = res.metrics.rms_error_g_total, raw.metrics.rms_error_g_total
+        ratios.append(mp / c)
+        cell = lambda x: f"{_mg(x)} ({x / c:.2f})"   # noqa: E731
+        rows.append(f"| {pr.name} | {_mg(c)} | {cell(mt)} | {cell(pt.metrics.rms_error_g_total)} | {cell(mr)} | "
+                    f"{cell(mp)} | {pt.status} / {res.status} |")
+    return rows, ratios
+
+
+def _causal_table(problems) -> list[str]:
+    head = ["| problem | classic tilt, best wn [mg] | causal tilt MPC [mg] (ratio) | causal pose MPC, tilt only "
+            "[mg] (ratio) | with translation, forecast as predicted [mg] (ratio) | with translation (default: "
+            "forecast clipped, discounted) [mg] (ratio) | status (pose tilt / with translation) |",
+            "|---|---|---|---|---|---|---|"]
+    rows, r = _causal_rows(problems)
+    return head + rows + [f"| **worst ratio with translation (default) / met (<= 0.8)** | | | | | {max(r):.2f} / "
+                          f"{sum(w <= 0.8 for w in r)}/{len(r)} | |"]
+
+
+def _held_out():
+    from bench_causal import held_out
+    return [p for p in held_out() if p.axis == "roll"]
+
+
+def discount_sweep() -> list[str]:
+    """The forecast discount (T, floor) on the held-out manoeuvres (where the default was chosen)."""
+    probs = [_causal_pair(p)[1] for p in _held_out()]
+    classic = [fit(replace(p, settings=replace(p.settings, motion="tilt")), "classic").metrics.rms_error_g_total
+               for p in probs]
+    rows = ["| forecast clipped | T [s] | floor | worst ratio | geometric mean ratio | met (<= 0.8) |", "|---|---|---|---|---|---|"]
+    for clip, T, f in ((False, 0.0, 0.5), (True, 0.0, 0.5), (True, 0.25, 0.5), (True, 0.5, 0.5), (True, 1.0, 0.5),
+                       (True, 0.5, 0.3), (True, 1.0, 0.3), (True, 2.0, 0.2)):
+        r = []
+        for p, c in zip(probs, classic):
+            cfg = config_from_problem(p, forecast_discount_s=T, forecast_floor=f,
+                                      **({} if clip else {"forecast_limit": float("inf")}))
+            r.append(fit_pose_mpc(p, cfg).metrics.rms_error_g_total / c)
+        r = np.array(r)
+        rows.append(f"| {'yes' if clip else 'no'} | {T:g} | {f:g} | {r.max():.2f} | {np.exp(np.mean(np.log(r))):.3f} | "
+                    f"{int(np.sum(r <= 0.8))}/{r.size} |")
     return rows
+
+
+def causal_section() -> list[str]:
+    bundled = [p for p in (_load(ROOT / "problems" / "maneuvers" / f"{n}.toml") for n in CAUSAL)
+               if p is not None and p.axis == "roll"]
+    return (["Held-out manoeuvres (`benchmarks/bench_causal.py`'s, roll; they chose the forecast settings):", ""]
+            + _causal_table(_held_out()) + ["", "Bundled lateral manoeuvres:", ""] + _causal_table(bundled)
+            + ["", "Forecast discount on the held-out set (pose MPC with translation; T = 0: no discount):", ""]
+            + discount_sweep())
 
 
 def main(argv=None) -> int:
@@ -286,8 +332,8 @@ def main(argv=None) -> int:
         + leg_caps_section()
     if not args.quick:
         md += ["", "### causal MPC (`mpc_preview = \"none\"`) with translation vs the classical tilt channel", "",
-               "Bundled lateral manoeuvres (`problems/maneuvers`) with `cue_model = \"rigid-body\"`; ratio = RMS / the "
-               "classic's at its best wn (hindsight sweep). The classical channel renders tilt only.", ""] + causal_section()
+               "Lateral manoeuvres with `cue_model = \"rigid-body\"`; ratio = RMS / the classic's at its best wn "
+               "(hindsight sweep). The classical channel renders tilt only.", ""] + causal_section()
     md += ["", f"Wall time {time.perf_counter() - t0:.0f} s. Command: `.venv/bin/python benchmarks/bench_pose_mpc.py"
            f"{' --quick' if args.quick else ''}`."]
     text = "\n".join(md)

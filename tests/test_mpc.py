@@ -338,6 +338,59 @@ def test_predictor_time_constants_default_per_kind_and_settings_override_them():
     assert config_from_problem(q).predictor == Predictor(kind="decay", tau_s=0.5)
 
 
+def test_forecast_is_clipped_to_the_sustainable_cue_and_the_known_part_never():
+    # a trend from a steep ramp would pass 1 g within the horizon; past what is known it is clipped
+    # to forecast_limit, or to the last known value when that is already larger (held, not cut)
+    t = np.arange(0, 10, 0.01)
+    a = 2.0 * t                                            # 2 m/s^3 ramp
+    trend = Predictor(kind="trend", tau_s=8.0)
+    cfg = MpcConfig(horizon_s=2.0, rate_hz=20.0, preview_s=0.0, predictor=trend, forecast_limit=5.0)
+    free = MpcConfig(horizon_s=2.0, rate_hz=20.0, preview_s=0.0, predictor=trend)
+    w, raw = preview_window(t, a, 2.0, cfg), preview_window(t, a, 2.0, free)
+    assert raw.max() > 7.0                                  # unclipped: 4 + 2 T (1 - exp(-2 / T))
+    np.testing.assert_allclose(w, np.minimum(raw, 5.0), atol=1e-12)
+    np.testing.assert_allclose(preview_window(t, a, 3.0, cfg), 6.0, atol=1e-9)   # known 6 > 5: held
+    part = MpcConfig(horizon_s=2.0, rate_hz=20.0, preview_s=1.0, predictor=trend, forecast_limit=1.0)
+    wp = preview_window(t, a, 2.0, part)
+    np.testing.assert_allclose(wp[:20], 2.0 * (2.0 + 0.05 * np.arange(1, 21)))  # the preview is the signal's
+    assert np.all(np.abs(wp[20:]) <= 6.0 + 1e-12)                              # its last known value: 6
+    # from a problem: g sin(max tilt), the cue a tilt can sustain
+    p = _problem(roundabout())
+    assert config_from_problem(p).forecast_limit == pytest.approx(G * math.sin(p.limits.max_tilt), rel=1e-15)
+    with pytest.raises(ProblemError, match="forecast_limit"):
+        MpcConfig(forecast_limit=0.0)
+
+
+def test_cue_weights_discount_only_the_forecast_part_of_the_horizon():
+    # w(tau) = 1 within the preview; past it f + (1 - f) exp(-(tau - preview) / T); T = 0: all 1
+    tau = 0.05 * np.arange(1, 41)
+    none = MpcConfig(preview_s=0.0, forecast_discount_s=1.0, forecast_floor=0.5)
+    np.testing.assert_allclose(none.cue_weights(), 0.5 + 0.5 * np.exp(-tau), rtol=1e-14)
+    part = MpcConfig(preview_s=0.5, forecast_discount_s=1.0, forecast_floor=0.2)
+    np.testing.assert_allclose(part.cue_weights(), 0.2 + 0.8 * np.exp(-np.maximum(tau - 0.5, 0)), rtol=1e-14)
+    np.testing.assert_array_equal(MpcConfig(forecast_discount_s=1.0).cue_weights(), 1.0)   # full preview
+    np.testing.assert_array_equal(MpcConfig(preview_s=0.0).cue_weights(), 1.0)             # off
+    with pytest.raises(ProblemError, match="forecast_floor"):
+        MpcConfig(forecast_floor=1.5)
+    with pytest.raises(ProblemError, match="forecast_discount_s"):
+        MpcConfig(forecast_discount_s=-1.0)
+
+
+def test_forecast_discount_defaults_on_with_translation_only_and_settings_set_it():
+    from dataclasses import replace
+    from tiltmpc.methods.mpc_qp import FORECAST_DISCOUNT_S
+    p = _problem(roundabout())
+    assert config_from_problem(p).forecast_discount_s == 0.0
+    rb = replace(p.settings, cue_model="rigid-body", motion="tilt+translation")
+    assert config_from_problem(replace(p, settings=rb)).forecast_discount_s == FORECAST_DISCOUNT_S
+    rb0 = replace(rb, mpc_forecast_discount_s=0.0)
+    assert config_from_problem(replace(p, settings=rb0)).forecast_discount_s == 0.0
+    tilt = replace(p.settings, mpc_forecast_discount_s=0.25)
+    assert config_from_problem(replace(p, settings=tilt)).forecast_discount_s == 0.25
+    with pytest.raises(ProblemError, match=r"mpc_forecast_discount_s = -1\.0 s must be"):
+        Settings(mpc_forecast_discount_s=-1.0)
+
+
 def test_canal_threshold_term_costs_only_the_rate_above_the_threshold():
     # slacks s_k >= |omega_k| - threshold, s_k >= 0, cost w s_k^2: a threshold above every rate the
     # run reaches leaves the plan as without the block (OSQP tolerance); a threshold below them

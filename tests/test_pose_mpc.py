@@ -339,7 +339,8 @@ def test_causal_plans_on_fast_legs_stay_feasible_and_inside_the_stroke(monkeypat
     """A platform with 0.5 m/s legs and a roundabout pass beyond the renderable, no preview: the
     translations' near-rest terminal weights keep every step's QP feasible.  With the tilts' small
     terminal weights on them the plans built up sway speed they could not stop within the stroke;
-    the QP turned infeasible and the shifted fallback plans ran the sway out (32 m here)."""
+    the QP turned infeasible and the shifted fallback plans ran the sway out (32 m here; shown with
+    the forecast neither clipped nor discounted, which alone also spares it)."""
     from tiltmpc.methods import mpc as mpc_module
     from tiltmpc.signals.maneuvers import roundabout_pass
     sig = roundabout_pass(radius_m=16.0, circulate_kmh=26.0, circulate_deg=180.0)
@@ -356,7 +357,8 @@ def test_causal_plans_on_fast_legs_stay_feasible_and_inside_the_stroke(monkeypat
     assert L.min() >= geom.leg_min - 1e-9 and L.max() <= geom.leg_max + 1e-9
     make = mpc_module.config_from_problem
     monkeypatch.setattr(mpc_module, "config_from_problem", lambda p, **kw: replace(
-        make(p, **kw), w_wash_translation_rate=1e-2, w_wash_translation_accel=1e-5))
+        make(p, **kw), w_wash_translation_rate=1e-2, w_wash_translation_accel=1e-5, forecast_limit=math.inf,
+        forecast_discount_s=0.0))
     old = fit(pr, "mpc")
     assert old.details.fallback_steps > 100 and old.status == "violates_limits"
 
@@ -406,3 +408,23 @@ def test_kept_slopes_change_the_closed_loop_less_than_the_qp_tolerance_does(monk
     for name in ("rms_error_g", "rms_error_g_long"):
         a, b, c = (getattr(r.metrics, name) for r in (kept, fresh, tight))
         assert abs(a - b) <= max(abs(b - c), 0.02 * b), (name, a, b, c)
+
+
+def test_causal_translation_plan_trusts_a_clipped_and_discounted_forecast():
+    """No preview, a double lane change: the trend forecast at each onset ramps past anything the
+    platform sustains, and a plan that trusted it spent the sway's velocity budget against the
+    error now (the sway ends each horizon nearly at rest) to render that forecast later.  Clipped
+    to g sin(max tilt) and discounted past the present (the defaults with translation), the same
+    controller errs clearly less (measured on benchmarks/bench_pose_mpc.py's held-out lane change
+    77 -> 67 mg; here 65 -> 57 mg), every cap kept."""
+    from tiltmpc.methods.mpc import fit_pose_mpc
+    from tiltmpc.methods.mpc_qp import config_from_problem
+    from tiltmpc.signals.maneuvers import double_lane_change
+    sig = double_lane_change(speed_kmh=50.0).scaled(0.25)
+    pr = Problem("dlc_causal", sig, limits=Limits(max_rate=math.radians(6.0), max_tilt=math.radians(18.0)),
+                 settings=Settings(cue_model="rigid-body", motion="tilt+translation", mpc_preview="none"),
+                 method="mpc")
+    new = fit(pr, "mpc")
+    old = fit_pose_mpc(pr, config_from_problem(pr, forecast_limit=math.inf, forecast_discount_s=0.0))
+    assert new.details.fallback_steps == 0 and not new.metrics.violations.any(1e-9)
+    assert new.metrics.rms_error_g < 0.92 * old.metrics.rms_error_g

@@ -99,6 +99,8 @@ class Settings:
     mpc_preview: str = "full"             # "full", "none" or a preview time in seconds
     mpc_predictor: str = "trend"          # past the preview: "hold", "decay", "trend", "ar" (tiltmpc.methods.predict)
     mpc_predictor_tau_s: float | None = None   # [s] T of the decay / trend predictors; None: theirs (2 / 8 s)
+    mpc_forecast_discount_s: float | None = None   # [s] predicted cue errors weigh less (MpcConfig.cue_weights);
+                                          # None: 1 s with translation, off (0) with tilt alone
     controller_rate_hz: float = 20.0      # setpoint rate [Hz]
 
     def __post_init__(self):
@@ -131,6 +133,10 @@ class Settings:
         if not (math.isfinite(self.nlp_target_ratio) and self.nlp_target_ratio >= 1):
             raise ProblemError(f"settings.nlp_target_ratio = {self.nlp_target_ratio!r} must be a number >= 1 "
                                "(the NLP's RMS as a multiple of the free form's)")
+        d = self.mpc_forecast_discount_s
+        if d is not None and not (math.isfinite(d) and d >= 0):
+            raise ProblemError(f"settings.mpc_forecast_discount_s = {d!r} s must be a number of seconds >= 0 "
+                               "(0: off)")
         if self.max_iter < 1:
             raise ProblemError(f"settings.max_iter = {self.max_iter} must be >= 1")
         if not 1 <= self.controller_rate_hz <= 200:
@@ -250,6 +256,7 @@ _SETTINGS_KEYS = {"head_height_m": "head_height", "segments": "segments",
                   "quad_nodes": "quad_nodes", "max_iter": "max_iter", "mpc_horizon_s": "mpc_horizon_s",
                   "mpc_rate_hz": "mpc_rate_hz", "mpc_preview": "mpc_preview",
                   "mpc_predictor": "mpc_predictor", "mpc_predictor_tau_s": "mpc_predictor_tau_s",
+                  "mpc_forecast_discount_s": "mpc_forecast_discount_s",
                   "controller_rate_hz": "controller_rate_hz", "nlp_target_ratio": "nlp_target_ratio",
                   "cue_model": "cue_model", "motion": "motion", "lateral_weight": "lateral_weight",
                   "longitudinal_weight": "longitudinal_weight", "end_at_home": "end_at_home",

@@ -30,14 +30,19 @@ def preview_window(t: ArrayLike, a: ArrayLike, t_now: float, config: MpcConfig) 
     Values up to ``t_now + preview_s`` are the signal's; later ones are predicted by
     ``config.predictor`` from the samples up to ``t_now + preview_s`` only (preview 0 and the
     "hold" predictor hold the current value, as a live driver would).  Beyond the signal's end
-    its last value is held.
+    its last value is held.  A predicted value is clipped to ``config.forecast_limit`` (or to the
+    last known value's magnitude when that is larger): a forecast beyond what the platform can
+    sustain only makes the plan trade cue now for cue it will not reach (a trend extrapolated from
+    an onset's slope grows past 1 g within the horizon).
     """
     tk = t_now + config.dt * np.arange(1, config.steps + 1)
     known = t_now + config.preview_s
     out = np.interp(np.minimum(tk, known), t, a)
     later = tk > known
     if np.any(later):
-        out[later] = config.predictor.predict(t, a, known, tk[later] - known, config.dt)
+        guess = config.predictor.predict(t, a, known, tk[later] - known, config.dt)
+        lim = max(config.forecast_limit, abs(float(np.interp(known, t, a))))
+        out[later] = np.clip(guess, -lim, lim)
     return out
 
 

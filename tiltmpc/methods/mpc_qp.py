@@ -15,7 +15,7 @@ solution shifted one step; re-linearised every step)::
 
 QP over ``z = (x_0..x_N, u_0..u_{N-1}, y_1..y_N)``::
 
-    min  h sum_k [ w_cue (y_k - a_ref_k)^2 + w_rate omega_k^2 + w_accel alpha_k^2 + w_jerk u_k^2
+    min  h sum_k [ w_cue c_k (y_k - a_ref_k)^2 + w_rate omega_k^2 + w_accel alpha_k^2 + w_jerk u_k^2
                    + w_rate_excess s_k^2 ]
          + w_wash_tilt theta_N^2 + w_wash_rate omega_N^2 + w_wash_accel alpha_N^2   (terminal washout)
     s.t. x_0 = measured state, dynamics, the cue rows above,
@@ -23,6 +23,9 @@ QP over ``z = (x_0..x_N, u_0..u_{N-1}, y_1..y_N)``::
          (caps shrunk by cap_margin), |omega_k + h alpha_k / 2| <= max_rate (the rate between
          instants, see below),
          leg_min + margin <= L_i(theta_bar_k) + L_i'(theta_bar_k) (theta_k - theta_bar_k) <= leg_max - margin
+
+``c_k`` (:meth:`MpcConfig.cue_weights`) is 1 unless ``forecast_discount_s`` > 0: then the predicted
+part of the horizon (past the preview) weighs less the farther out it lies.
 
 Canal threshold (when ``w_rate_excess`` > 0): slacks ``s_1..s_N`` [rad/s] with ``s_k >= 0`` and
 ``|omega_k| - s_k <= rate_threshold`` (the semicircular canals' rotation threshold, 3 deg/s), so
@@ -66,6 +69,13 @@ if TYPE_CHECKING:   # annotations only (no import at run time, no cycle)
 DEFAULT_JERK_TIME = 0.1      # [s] default jerk cap = max_accel / DEFAULT_JERK_TIME
 
 
+#: [s] the default discount of predicted cue errors with translation (MpcConfig.cue_weights): the
+#: sway/surge's velocity change over a horizon must cancel (it ends nearly at rest), so a plan that
+#: trusts a forecast far out spends it against the error now to render the forecast later - which
+#: never comes; chosen on bench_causal.py's held-out manoeuvres (the sweep in bench_pose_mpc.py)
+FORECAST_DISCOUNT_S = 1.0
+
+
 @dataclass(frozen=True)
 class MpcConfig:
     """Settings of the MPC (weights are per second of horizon; SI units)."""
@@ -97,6 +107,9 @@ class MpcConfig:
     max_iter: int = 4000
     time_limit_s: float = 0.0        # OSQP wall-time limit per step [s]; 0 = none (set it when live)
     predictor: Predictor = Predictor()   # how the reference continues past the preview (tiltmpc.methods.predict)
+    forecast_limit: float = math.inf     # [m/s^2] predicted references clipped to +- this (mpc.preview_window)
+    forecast_discount_s: float = 0.0     # [s] predicted cue errors weigh less the farther out (cue_weights); 0: off
+    forecast_floor: float = 0.5          # the weight they tend to (cue_weights)
 
     def __post_init__(self):
         lo, hi = MPC_RATE_RANGE_HZ
@@ -112,10 +125,14 @@ class MpcConfig:
             raise ProblemError(f"MPC preview = {self.preview_s!r} s must be >= 0 s, 'full' or 'none'")
         for key in ("w_cue", "w_jerk", "w_rate", "w_accel", "w_wash_tilt", "w_wash_rate", "w_wash_accel",
                     "w_wash_translation", "w_wash_translation_rate", "w_wash_translation_accel",
-                    "stroke_margin", "cap_margin", "w_rate_excess", "rate_threshold"):
+                    "stroke_margin", "cap_margin", "w_rate_excess", "rate_threshold", "forecast_discount_s"):
             v = getattr(self, key)
             if not (math.isfinite(v) and v >= 0):
                 raise ProblemError(f"MPC {key} = {v!r} must be a finite number >= 0")
+        if not (0.0 <= self.forecast_floor <= 1.0):
+            raise ProblemError(f"MPC forecast_floor = {self.forecast_floor!r} must lie in [0, 1]")
+        if not (self.forecast_limit > 0):
+            raise ProblemError(f"MPC forecast_limit = {self.forecast_limit!r} m/s^2 must be > 0 (inf: no clip)")
         if self.w_jerk <= 0:
             raise ProblemError(f"MPC w_jerk = {self.w_jerk!r} must be > 0 (it keeps the QP strictly convex)")
         if self.cap_margin >= 1:
@@ -127,6 +144,16 @@ class MpcConfig:
     @property
     def dt(self) -> float:
         return 1.0 / self.rate_hz
+
+    def cue_weights(self) -> np.ndarray:
+        """(N,) factors of the cue error's weight at k = 1..N: 1 where the reference is known, and
+        past the preview ``f + (1 - f) exp(-(tau - preview_s) / forecast_discount_s)``
+        (f = ``forecast_floor``; all 1 when ``forecast_discount_s`` is 0)."""
+        tau = self.dt * np.arange(1, self.steps + 1)
+        if self.forecast_discount_s <= 0:
+            return np.ones(self.steps)
+        past = np.maximum(tau - self.preview_s, 0.0)
+        return self.forecast_floor + (1.0 - self.forecast_floor) * np.exp(-past / self.forecast_discount_s)
 
     @property
     def steps(self) -> int:
@@ -163,6 +190,11 @@ def config_from_problem(problem: Problem, **overrides) -> MpcConfig:
         kw["w_jerk"] = float(s.jerk_weight)
     tau = None if s.mpc_predictor_tau_s is None else float(s.mpc_predictor_tau_s)
     kw["predictor"] = Predictor(kind=s.mpc_predictor, tau_s=tau)
+    # the platform sustains at most g sin(max tilt): translation only lends a transient onset
+    kw["forecast_limit"] = G * math.sin(problem.limits.max_tilt)
+    d = s.mpc_forecast_discount_s
+    kw["forecast_discount_s"] = float(d) if d is not None else \
+        (FORECAST_DISCOUNT_S if s.motion == "tilt+translation" else 0.0)
     kw.update(overrides)
     return MpcConfig(**kw)
 
@@ -330,7 +362,7 @@ def _cost(config: MpcConfig, nz: int, nx: int, iu: int, iy: int, N: int, h: floa
     """P of the cost 1/2 z' P z + q' z in the scaled variables (diagonal)."""
     pdiag = np.zeros(nz)
     pdiag[iu:iu + N] = 2 * h * config.w_jerk
-    pdiag[iy:iy + N] = 2 * h * config.w_cue
+    pdiag[iy:iy + N] = 2 * h * config.w_cue * config.cue_weights()
     pdiag[3 + 1:nx:3] += 2 * h * config.w_rate
     pdiag[3 + 2:nx:3] += 2 * h * config.w_accel
     pdiag[3 * N:3 * N + 3] += 2 * np.array([config.w_wash_tilt, config.w_wash_rate, config.w_wash_accel])

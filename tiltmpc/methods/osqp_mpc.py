@@ -56,6 +56,7 @@ class MpcController:
     def __init__(self, config: MpcConfig, limits: Limits, geometry: PlatformGeometry, axis: str, r: float):
         t0 = time.perf_counter()
         self.config, self.limits, self.geometry, self.axis, self.r = config, limits, geometry, axis, float(r)
+        self._cue_w = config.cue_weights()
         self.qp = qp = build_qp(config, limits, geometry, axis, float(r))
         self.N, self.dt, self.max_jerk, self.Ad, self.Bd = qp.N, qp.dt, qp.max_jerk, qp.Ad, qp.Bd
         self.nz, self.m = qp.nz, qp.m
@@ -154,7 +155,7 @@ class MpcController:
     def _reference_q(self, ref: np.ndarray) -> np.ndarray:
         """The cost's linear term with the step's reference (the cue outputs' entries)."""
         qp, N = self.qp, self.N
-        qp.q[qp.iy:qp.iy + N] = -2 * self.dt * self.config.w_cue * ref * qp.dsc[qp.iy:qp.iy + N]
+        qp.q[qp.iy:qp.iy + N] = -2 * self.dt * self.config.w_cue * self._cue_w * ref * qp.dsc[qp.iy:qp.iy + N]
         return qp.q
 
     def _state_data(self, x0: np.ndarray) -> np.ndarray:

@@ -84,6 +84,7 @@ class PoseMpcController:
         self.channels = len(qp.channels)       # one channel: the lateral, or the longitudinal when axis = "pitch"
         self.axis = axis
         self.max_jerk = qp.caps.jerk
+        self._cue_w = config.cue_weights()
         caps = qp.caps      # per coordinate: value, rate, acceleration, next middle rate (tilts only)
         mid = np.where([c in TILTS for c in self.coords], caps.rate, np.inf)
         self._caps4 = np.stack([caps.value, caps.rate, caps.accel, mid], axis=1)
@@ -217,7 +218,8 @@ class PoseMpcController:
         qp, N = self.qp, self.N
         for c_i, ch in enumerate(qp.channels):
             out = slice(qp.iy + c_i * N, qp.iy + (c_i + 1) * N)
-            qp.q[out] = -2 * self.dt * self.config.w_cue * self.weights[ch == "long"] * refs[c_i] * qp.dsc[out]
+            w = self.config.w_cue * self.weights[ch == "long"] * self._cue_w
+            qp.q[out] = -2 * self.dt * w * refs[c_i] * qp.dsc[out]
         return qp.q
 
     def _linearization_point(self, x0: np.ndarray, bar) -> np.ndarray:

@@ -13,8 +13,9 @@ with s = (roll, roll', roll'', pitch, pitch', pitch'', surge'', sway'') (:data:`
 
 QP over ``z = (x_0..x_N, u_0..u_{N-1}, y_lat_1..y_lat_N[, y_long_1..y_long_N])``::
 
-    min  h sum_k [ w_lat (y_lat_k - a_lat_k)^2 + w_long (y_long_k - a_long_k)^2 + w_jerk |u_k|^2
-                   + w_rate |tilt rate|^2 + w_accel |tilt accel|^2 ]  (w_* times the config's w_cue)
+    min  h sum_k [ c_k (w_lat (y_lat_k - a_lat_k)^2 + w_long (y_long_k - a_long_k)^2) + w_jerk |u_k|^2
+                   + w_rate |tilt rate|^2 + w_accel |tilt accel|^2 ]  (w_* times the config's w_cue;
+                   c_k: MpcConfig.cue_weights, below 1 on the forecast part when it is discounted)
          + terminal washout toward home: tilts (w_wash_tilt, w_wash_rate, w_wash_accel),
            translations (w_wash_translation [1/m^2], w_wash_translation_rate [1/(m/s)^2],
            w_wash_translation_accel [1/(m/s^2)^2])
@@ -284,7 +285,7 @@ def _cost(config: MpcConfig, nz: int, N: int, coords, iu: int, iy: int, h: float
     pd = np.zeros(nz)
     pd[iu:iu + nc * N] = 2 * h * config.w_jerk
     for c_i, w in enumerate(weights):
-        pd[iy + c_i * N:iy + (c_i + 1) * N] = 2 * h * config.w_cue * w
+        pd[iy + c_i * N:iy + (c_i + 1) * N] = 2 * h * config.w_cue * w * config.cue_weights()
     for i, c in enumerate(coords):
         if c in TILTS:
             pd[ns + 3 * i + 1:ns * (N + 1):ns] += 2 * h * config.w_rate
