@@ -338,6 +338,11 @@ def test_predictor_time_constants_default_per_kind_and_settings_override_them():
     assert config_from_problem(q).predictor == Predictor(kind="decay", tau_s=0.5)
 
 
+def replace_cfg(cfg, **kw):
+    from dataclasses import replace
+    return replace(cfg, **kw)
+
+
 def test_forecast_is_clipped_to_the_sustainable_cue_and_the_known_part_never():
     # a trend from a steep ramp would pass 1 g within the horizon; past what is known it is clipped
     # to forecast_limit, or to the last known value when that is already larger (held, not cut)
@@ -350,13 +355,20 @@ def test_forecast_is_clipped_to_the_sustainable_cue_and_the_known_part_never():
     assert raw.max() > 7.0                                  # unclipped: 4 + 2 T (1 - exp(-2 / T))
     np.testing.assert_allclose(w, np.minimum(raw, 5.0), atol=1e-12)
     np.testing.assert_allclose(preview_window(t, a, 3.0, cfg), 6.0, atol=1e-9)   # known 6 > 5: held
+    # a forecast falling from above the band through 0 is held at the known value above, -limit below
+    fall = 4.0 + 20.0 * (5.0 - t)
+    wf = preview_window(t, fall, 5.0, replace_cfg(cfg, forecast_limit=3.0))
+    assert wf.max() <= 4.0 + 1e-9 and wf.min() == pytest.approx(-3.0)
     part = MpcConfig(horizon_s=2.0, rate_hz=20.0, preview_s=1.0, predictor=trend, forecast_limit=1.0)
     wp = preview_window(t, a, 2.0, part)
     np.testing.assert_allclose(wp[:20], 2.0 * (2.0 + 0.05 * np.arange(1, 21)))  # the preview is the signal's
     assert np.all(np.abs(wp[20:]) <= 6.0 + 1e-12)                              # its last known value: 6
-    # from a problem: g sin(max tilt), the cue a tilt can sustain
+    # from a problem: g sin(theta_max), the cue a tilt can sustain, theta_max the tilt cap or the
+    # stroke's pure-tilt range when smaller (the thesis platform: ~18.5 deg of roll under a 20 deg cap)
     p = _problem(roundabout())
-    assert config_from_problem(p).forecast_limit == pytest.approx(G * math.sin(p.limits.max_tilt), rel=1e-15)
+    lo, hi = p.platform.tilt_range("roll")
+    th = min(p.limits.max_tilt, max(-lo, hi))
+    assert config_from_problem(p).forecast_limit == pytest.approx(G * math.sin(th), rel=1e-15)
     with pytest.raises(ProblemError, match="forecast_limit"):
         MpcConfig(forecast_limit=0.0)
 
@@ -374,6 +386,55 @@ def test_cue_weights_discount_only_the_forecast_part_of_the_horizon():
         MpcConfig(forecast_floor=1.5)
     with pytest.raises(ProblemError, match="forecast_discount_s"):
         MpcConfig(forecast_discount_s=-1.0)
+
+
+def test_discounted_cue_weights_enter_both_the_quadratic_and_the_linear_term():
+    # the QP's 1/2 z'Pz + q'z must be sum_k h w c_k (y_k - a_k)^2 (+ the other terms) up to a constant
+    # in a_k: c_k in P alone, or in q alone, would track c_k a_k instead of a_k.  Tilt MPC: the whole
+    # cost written out; pose MPC (two channels, channel weights): the cue outputs' part
+    from dataclasses import replace
+    from tiltmpc.methods.pose_mpc import build_pose_mpc
+    from tiltmpc.problem import Settings
+    from tiltmpc.signals.signal import Signal
+    rng = np.random.default_rng(7)
+    pr = _problem(roundabout())
+    cfg = replace(config_from_problem(pr), preview_s=0.3, forecast_discount_s=0.7, forecast_floor=0.3,
+                  w_rate=0.2, w_accel=0.01)
+    ctrl = build_mpc(pr, cfg)
+    qp, N, h, c = ctrl.qp, ctrl.N, ctrl.dt, cfg.cue_weights()
+    assert c[0] == 1.0 and c[-1] < 0.5
+    ref = rng.normal(size=N)
+    q = ctrl._reference_q(ref).copy()
+    P = qp.P.toarray()
+    for _ in range(3):
+        zs = rng.normal(size=qp.nz)
+        z = zs * qp.dsc
+        th, om, al = z[0:qp.nx:3], z[1:qp.nx:3], z[2:qp.nx:3]
+        u, y = z[qp.iu:qp.iu + N], z[qp.iy:qp.iy + N]
+        hand = h * np.sum(cfg.w_cue * c * (y - ref) ** 2 + cfg.w_rate * om[1:] ** 2 + cfg.w_accel * al[1:] ** 2
+                          + cfg.w_jerk * u ** 2) \
+            + cfg.w_wash_tilt * th[N] ** 2 + cfg.w_wash_rate * om[N] ** 2 + cfg.w_wash_accel * al[N] ** 2
+        qp_cost = 0.5 * zs @ P @ zs + q @ zs + h * np.sum(cfg.w_cue * c * ref ** 2)
+        assert qp_cost == pytest.approx(hand, rel=1e-12)
+    t = np.arange(0.0, 6.0, 0.05)
+    sig = Signal(t=t, a=np.sin(t), a_long=np.cos(t), name="two", provenance="tests")
+    pp = Problem("two", sig, limits=Limits(max_rate=math.radians(6.0)), method="mpc",
+                 settings=Settings(cue_model="rigid-body", motion="tilt+translation", mpc_preview="none",
+                                   lateral_weight=0.7, longitudinal_weight=1.3))
+    pc = build_pose_mpc(pp, config_from_problem(pp))
+    qp, N, c = pc.qp, pc.N, pc.config.cue_weights()
+    assert c[-1] < 0.6
+    refs = [rng.normal(size=N) for _ in qp.channels]
+    q = pc._reference_q(refs).copy()
+    P = qp.P.toarray()
+    rows = slice(qp.iy, qp.iy + len(qp.channels) * N)
+    zs = np.zeros(qp.nz)
+    zs[rows] = rng.normal(size=len(qp.channels) * N)
+    w = [pc.weights[ch == "long"] for ch in qp.channels]
+    y = (zs * qp.dsc)[rows].reshape(len(qp.channels), N)
+    hand = sum(pc.dt * np.sum(w[i] * c * (y[i] - refs[i]) ** 2) for i in range(len(qp.channels)))
+    const = sum(pc.dt * np.sum(w[i] * c * refs[i] ** 2) for i in range(len(qp.channels)))
+    assert 0.5 * zs @ P @ zs + q @ zs + const == pytest.approx(hand, rel=1e-12)
 
 
 def test_forecast_discount_defaults_on_with_translation_only_and_settings_set_it():

@@ -339,16 +339,19 @@ def test_causal_plans_on_fast_legs_stay_feasible_and_inside_the_stroke(monkeypat
     """A platform with 0.5 m/s legs and a roundabout pass beyond the renderable, no preview: the
     translations' near-rest terminal weights keep every step's QP feasible.  With the tilts' small
     terminal weights on them the plans built up sway speed they could not stop within the stroke;
-    the QP turned infeasible and the shifted fallback plans ran the sway out (32 m here; shown with
-    the forecast neither clipped nor discounted, which alone also spares it)."""
+    the QP turned infeasible and the shifted fallback plans ran the sway out (32 m here).  Both runs
+    take the forecast as predicted (no clip, no discount: those alone also spare this case)."""
     from tiltmpc.methods import mpc as mpc_module
     from tiltmpc.signals.maneuvers import roundabout_pass
     sig = roundabout_pass(radius_m=16.0, circulate_kmh=26.0, circulate_deg=180.0)
     pr = Problem("fast_legs", sig, limits=Limits(max_rate=math.radians(6.0), max_tilt=math.radians(18.0)),
                  platform=replace(load_platform(), max_leg_speed=0.5),
-                 settings=Settings(cue_model="rigid-body", motion="tilt+translation", mpc_preview="none"),
+                 settings=Settings(cue_model="rigid-body", motion="tilt+translation", mpc_preview="none",
+                                   mpc_forecast_discount_s=0.0),
                  method="mpc")
-    res = fit(pr, "mpc")
+    from tiltmpc.methods.mpc import fit_pose_mpc
+    from tiltmpc.methods.mpc_qp import config_from_problem as cfp
+    res = fit_pose_mpc(pr, cfp(pr, forecast_limit=math.inf))   # the forecast as predicted: the weights alone
     assert res.details.fallback_steps == 0
     assert not res.metrics.violations.any(1e-9)
     assert res.status == "out_of_reach"            # the signal exceeds the renderable; said so, nothing else

@@ -180,6 +180,15 @@ def parse_preview(value) -> float:
     return s
 
 
+def sustained_cue(problem: Problem) -> float:
+    """[m/s^2] The largest cue a tilt holds, g sin(theta_max), theta_max the tilt cap or the stroke's
+    pure-tilt range when smaller (the larger of the channels' axes, an outer bound on two channels):
+    translation only lends a transient onset."""
+    axes = ("roll", "pitch") if problem.two_channel else (problem.axis,)
+    reach = max(max(-lo, hi) for lo, hi in (problem.platform.tilt_range(ax) for ax in axes))
+    return G * math.sin(min(problem.limits.max_tilt, reach))
+
+
 def config_from_problem(problem: Problem, **overrides) -> MpcConfig:
     """MpcConfig from a Problem's settings (mpc_horizon_s, mpc_rate_hz, mpc_preview, and
     jerk_weight when > 0: the free-form fit's regularisation, so both weigh jerk alike)."""
@@ -190,8 +199,7 @@ def config_from_problem(problem: Problem, **overrides) -> MpcConfig:
         kw["w_jerk"] = float(s.jerk_weight)
     tau = None if s.mpc_predictor_tau_s is None else float(s.mpc_predictor_tau_s)
     kw["predictor"] = Predictor(kind=s.mpc_predictor, tau_s=tau)
-    # the platform sustains at most g sin(max tilt): translation only lends a transient onset
-    kw["forecast_limit"] = G * math.sin(problem.limits.max_tilt)
+    kw["forecast_limit"] = sustained_cue(problem)
     d = s.mpc_forecast_discount_s
     kw["forecast_discount_s"] = float(d) if d is not None else \
         (FORECAST_DISCOUNT_S if s.motion == "tilt+translation" else 0.0)

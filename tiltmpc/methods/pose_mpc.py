@@ -218,8 +218,8 @@ class PoseMpcController:
         qp, N = self.qp, self.N
         for c_i, ch in enumerate(qp.channels):
             out = slice(qp.iy + c_i * N, qp.iy + (c_i + 1) * N)
-            w = self.config.w_cue * self.weights[ch == "long"] * self._cue_w
-            qp.q[out] = -2 * self.dt * w * refs[c_i] * qp.dsc[out]
+            qp.q[out] = -2 * self.dt * self.config.w_cue * self.weights[ch == "long"] * self._cue_w * refs[c_i] \
+                * qp.dsc[out]
         return qp.q
 
     def _linearization_point(self, x0: np.ndarray, bar) -> np.ndarray:
