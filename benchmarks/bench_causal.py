@@ -5,13 +5,14 @@ held-out set of manoeuvres generated here with other parameters (used to choose 
 and its time constant, never the bundled problems), both run with ``mpc_preview = "none"``:
 
 * ``classic`` -- ``solve(problem, "classic")``: 2nd-order low-pass (zeta = 1) -> asin -> rate
-  limiter -> acceleration limiter, its natural frequency swept for the lowest RMS on that problem;
+  limiter -> acceleration limiter, its natural frequency swept for the lowest RMS on that problem
+  (on a two-channel problem a roll and a pitch channel, each swept);
 * ``mpc`` with each predictor of :mod:`tiltmpc.methods.predict` (``hold``, ``decay``, ``trend``, ``ar``).
 
-Ratio = MPC RMS / classic RMS (target <= 0.8).  Both keep every cap (tilt, stroke, rate, accel).
+Ratio = MPC RMS / classic RMS (target <= 0.8), both channels together where there are two.  Both keep every cap (tilt, stroke, rate, accel).
 
-Run: .venv/bin/python benchmarks/bench_causal.py [--held-out-only] [--quick]
-(about 15 min on 2 shared cores; writes the RESULTS.md section "causal MPC vs classic").
+Run: .venv/bin/python benchmarks/bench_causal.py [--held-out-only] [--no-bounds]
+(about 5 min on 2 cores; writes the RESULTS.md section "causal MPC vs classic").
 """
 from __future__ import annotations
 
@@ -94,18 +95,29 @@ def above_threshold_s(traj) -> float:
 
 
 def onset_bound(p: Problem) -> float:
-    """RMS [g] of the best trajectory that is at rest at neutral until the signal first leaves 0
-    (|a| > 1e-6 g) and knows the whole signal from then on (the free form on the rest of the
-    signal).  A time-invariant causal controller at rest under zero input (the MPC, the classic
-    channel) is still at rest at that instant, so none can do better; on a signal noisy from its
-    first sample this is the plain free-form bound."""
+    """RMS [g] (both channels: sqrt(lat^2 + long^2)) of the best trajectory that is at rest at home
+    until the signal first leaves 0 (|a| > 1e-6 g in either channel) and knows the whole signal from
+    then on (the free form on the rest of the signal, its own cue model).  A time-invariant causal
+    controller at rest under zero input (the MPC, the classic channel) is still at rest at that
+    instant, so none can do better; on a signal noisy from its first sample this is the plain
+    free-form bound."""
     s = p.signal
-    k = max(int(np.argmax(np.abs(s.a) > 1e-6 * G)) - 1, 0)
+    mag = np.abs(s.a) if s.a_long is None else np.hypot(s.a, s.a_long)
+    k = max(int(np.argmax(mag > 1e-6 * G)) - 1, 0)
     if k == 0:
-        return solve(p, "freeform").metrics.rms_error_g
-    rest = solve(replace(p, signal=s.window(s.t[k], None)), "freeform").trajectory
-    e = G * np.sin(rest.theta) + p.r * rest.alpha - s.a[k:k + rest.t.size]
-    return float(np.sqrt((np.sum(s.a[:k] ** 2) + np.sum(e ** 2)) / (k + e.size)) / G)
+        return solve(p, "freeform").metrics.rms_error_g_total
+    rest = solve(replace(p, signal=s.window(s.t[k], None)), "freeform")
+    n = rest.trajectory.t.size
+    before = float(np.sum(mag[:k] ** 2)) / G ** 2
+    return float(np.sqrt((before + n * rest.metrics.rms_error_g_total ** 2) / (k + n)))
+
+
+def _sweep_total(d) -> tuple[float, ...]:
+    """The classic's RMS [g] at every swept wn: on two channels both at that wn, sqrt(roll^2 + pitch^2)
+    of their one-axis sweeps (the rigid-body cross-axis terms left out: the fixed-wn column only)."""
+    if d.pitch_omega_n_rad_s is None:
+        return d.sweep_rms_g
+    return tuple(float(x) for x in np.hypot(d.sweep_rms_g, d.pitch_sweep_rms_g))
 
 
 def evaluate(problems, predictors=PREDICTORS, tau=None, bounds=False) -> list[dict]:
@@ -113,20 +125,20 @@ def evaluate(problems, predictors=PREDICTORS, tau=None, bounds=False) -> list[di
     for p in problems:
         t0 = time.perf_counter()
         c = solve(p, "classic")
-        row = {"problem": p.name, "classic": c.metrics.rms_error_g, "wn": c.details.omega_n_rad_s,
-               "sweep": c.details.sweep_rms_g, "ok": {"classic": not c.metrics.violations.any(1e-9)},
+        row = {"problem": p.name, "classic": c.metrics.rms_error_g_total, "wn": c.details.omega_n_rad_s,
+               "sweep": _sweep_total(c.details), "ok": {"classic": not c.metrics.violations.any(1e-9)},
                "above": {"classic": above_threshold_s(c.trajectory)}}
         runs = [(k, with_predictor(p, k, tau), {}) for k in predictors]
         runs.append(("canal", with_predictor(p, "trend", tau), {"w_rate_excess": CANAL_WEIGHT}))
         for k, pk, over in runs:
             m = fit_mpc(pk, config_from_problem(pk, **over))
-            row[k] = m.metrics.rms_error_g
+            row[k] = m.metrics.rms_error_g_total
             row["ok"][k] = not m.metrics.violations.any(1e-9)
             row["above"][k] = above_threshold_s(m.trajectory)
         if bounds:
             full = replace(p, settings=replace(p.settings, mpc_preview="full"))
-            row["full"] = solve(full, "mpc").metrics.rms_error_g
-            row["freeform"] = solve(p, "freeform").metrics.rms_error_g
+            row["full"] = solve(full, "mpc").metrics.rms_error_g_total
+            row["freeform"] = solve(p, "freeform").metrics.rms_error_g_total
             row["onset"] = onset_bound(p)
         row["time_s"] = time.perf_counter() - t0
         print(" ".join(f"{k}={v:.4f}" for k, v in row.items() if isinstance(v, float)), p.name, flush=True)
@@ -187,7 +199,8 @@ def main() -> None:
         bu = evaluate(bundled(), preds, args.tau, bounds=not args.no_bounds)
         md += "\n\n### bundled problems (`problems/`, mpc_preview = \"none\")\n\n" + table(bu, preds, i_fixed)
     md = ("Causal MPC (`mpc_preview = \"none\"`, 20 Hz, 2 s horizon) vs the classical tilt channel "
-          "(`--method classic`), same caps (tilt, stroke, rate, accel); ratio = RMS cue error / the classic's "
+          "(`--method classic`), same caps (tilt, stroke, rate, accel); ratio = RMS cue error (both channels, sqrt(lat^2 + long^2), on the two-channel problems of "
+          "`problems/two_axis`, where the classic runs a roll and a pitch channel) / the classic's "
           "at its best wn for that problem (swept with hindsight, 41 values 0.3-30 rad/s; the MPC gets no "
           "per-problem tuning); target <= 0.8. *classic at wn =*: one wn for all, the best on the held-out set. "
           f"*canal term*: trend with `w_rate_excess = {CANAL_WEIGHT:g}` (rate above 3 deg/s costed; the hard cap "

@@ -106,3 +106,70 @@ def test_compare_shows_the_causal_mpc_against_classic():
     md = comparison_markdown(compare(rows))
     assert "MPC no-preview / classic RMS" in md and "| 0.75 |" in md          # 0.03 / 0.04
     assert "mpc without preview vs classic" in md and "<= ×0.8 on 1 of 1" in md
+
+
+def _two_channel_problem(scale: float = 1.0):
+    """Braking into a left turn (both channels), rigid-body cue, 6 deg/s (tests' own signal)."""
+    from tiltmpc.problem import Settings
+    t = np.arange(0.0, 12.0, 0.01)
+    ramp = lambda t0, t1: np.clip((t - t0) / (t1 - t0), 0.0, 1.0)   # noqa: E731
+    lat = 2.5 * scale * (ramp(4.0, 5.5) - ramp(9.0, 10.5))
+    lon = -3.0 * scale * (ramp(1.0, 1.8) - ramp(5.0, 6.0))
+    sig = Signal(t=t, a=lat, a_long=lon, name="brake_turn", provenance="tests/test_classic.py")
+    return Problem("brake_turn", sig, limits=Limits(max_rate=math.radians(6.0), max_tilt=math.radians(18.0)),
+                   settings=Settings(cue_model="rigid-body"), method="classic")
+
+
+def test_two_channel_classic_runs_a_roll_and_a_pitch_channel_inside_a_common_tilt_box():
+    # roll on the lateral channel, pitch on the longitudinal one, each swept for its own wn; the
+    # stroke kept by fixed intervals s [lo, hi] per axis (s: tilt_box_scale), so the pose is inside
+    # the stroke whatever both channels do (checked on the exact legs of the result's pose)
+    from tiltmpc.methods.classic import ClassicChannel, tilt_box_scale
+    from tiltmpc.model.pose import pose_legs_and_jacobian
+    pr = _two_channel_problem()
+    res = solve(pr, "classic", execute=False)
+    d, m, tr, geo = res.details, res.metrics, res.trajectory, pr.platform
+    s = tilt_box_scale(pr)
+    assert 0 < s <= 1 and d.tilt_box_scale == s and d.pitch_omega_n_rad_s in OMEGA_N_SWEEP
+    assert not m.violations.any(1e-9)
+    L, _ = pose_legs_and_jacobian(geo, tr.roll, tr.pitch, tr.surge, tr.sway)
+    assert L.min() >= geo.leg_min and L.max() <= geo.leg_max
+    # every corner of the box is inside at s and some corner leaves it just above s (when s < 1)
+    lo_r, hi_r = geo.tilt_range("roll")
+    lo_p, hi_p = geo.tilt_range("pitch")
+    cap = pr.limits.max_tilt
+    corners = [(r, p) for r in (max(-cap, lo_r), min(cap, hi_r)) for p in (max(-cap, lo_p), min(cap, hi_p))]
+
+    def legs(k):
+        return pose_legs_and_jacobian(geo, [k * r for r, _ in corners], [-k * p for _, p in corners], [0] * 4, [0] * 4)[0]
+    assert legs(s).min() >= geo.leg_min and legs(s).max() <= geo.leg_max
+    if s < 1:
+        out = legs(s * 1.01)
+        assert out.min() < geo.leg_min or out.max() > geo.leg_max
+    # each axis is the one-axis channel at its chosen wn within its scaled interval
+    for axis, a, theta, wn in (("roll", pr.signal.a, tr.roll, d.omega_n_rad_s),
+                               ("pitch", pr.signal.a_long, -tr.pitch, d.pitch_omega_n_rad_s)):
+        lo, hi = geo.tilt_range(axis)
+        ch = ClassicChannel(omega_n=wn, max_rate=pr.limits.max_rate, max_accel=pr.limits.max_accel,
+                            tilt_lo=s * max(-cap, lo), tilt_hi=s * min(cap, hi))
+        th, _, _ = channel_trajectories(pr.signal.t, a, ch, r=pr.r)
+        np.testing.assert_allclose(theta, th[0], atol=1e-15)
+    # both channels rendered: the longitudinal error well under the signal's own RMS
+    assert m.rms_error_g_long < 0.5 * float(np.sqrt(np.mean(pr.signal.a_long ** 2))) / G
+    assert {"classic_pitch_omega_n_rad_s", "classic_tilt_box_scale"} <= set(d.summary())
+
+
+def test_two_channel_classic_is_causal():
+    # the signal changed after t* leaves the pose before t* as it was (the sweep's wn held fixed)
+    from tiltmpc.methods.classic import fit_classic
+    from dataclasses import replace
+    pr = _two_channel_problem()
+    a = fit_classic(pr, sweep=(5.0,)).trajectory
+    sig = pr.signal
+    late = sig.t > 6.0
+    other = replace(sig, a=np.where(late, -sig.a, sig.a), a_long=np.where(late, 1.0, sig.a_long))
+    b = fit_classic(replace(pr, signal=other), sweep=(5.0,)).trajectory
+    k = int(np.argmax(late))
+    np.testing.assert_array_equal(a.roll[:k], b.roll[:k])
+    np.testing.assert_array_equal(a.pitch[:k], b.pitch[:k])
+    assert not np.array_equal(a.roll, b.roll)

@@ -82,11 +82,14 @@ def _nopreview(row) -> str:
 
 
 def _causal_vs_classic(rows) -> float:
-    """MPC-without-preview RMS / classic RMS of one problem's rows (nan when either is missing)."""
+    """MPC-without-preview RMS / classic RMS of one problem's rows (nan when either is missing), both
+    channels together (sqrt(lat^2 + long^2)) where the rows have them."""
     c, m = rows.get("classic"), rows.get("mpc")
     if c is None or m is None or c.get("status") in NOT_SOLVED or m.get("status") in NOT_SOLVED:
         return math.nan
-    vc, vm = to_float(c.get("rms_error_g")), to_float(m.get("mpc_nopreview_rms_error_g"))
+    vc, vm = to_float(c.get("rms_error_g_total")), to_float(m.get("mpc_nopreview_rms_error_g_total"))
+    if not (math.isfinite(vc) and math.isfinite(vm)):     # rows written before the total columns
+        vc, vm = to_float(c.get("rms_error_g")), to_float(m.get("mpc_nopreview_rms_error_g"))
     return vm / vc if vc > 0 and math.isfinite(vm) else math.nan
 
 

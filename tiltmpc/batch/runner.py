@@ -214,7 +214,9 @@ def _solve_into(task: Task, row: dict) -> list[str]:
     if task.method == "mpc":     # what a live driver without preview would lose
         from dataclasses import replace
         live = replace(problem, settings=replace(problem.settings, mpc_preview="none"))
-        row["mpc_nopreview_rms_error_g"] = solve(live, "mpc", execute=False).metrics.rms_error_g
+        causal = solve(live, "mpc", execute=False).metrics
+        row["mpc_nopreview_rms_error_g"] = causal.rms_error_g
+        row["mpc_nopreview_rms_error_g_total"] = causal.rms_error_g_total
     summary = write_solution(result, problem, task.out_dir, plot=task.plot, manifest=False)
     row.update({k: summary[k] for k in EXECUTED_COLUMNS + POSE_COLUMNS if k in summary})
     return solution_files(task.out_dir)

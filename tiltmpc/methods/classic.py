@@ -19,6 +19,14 @@ keeps the one with the lowest RMS cue error on the problem -- the *best-tuned* c
 a tuning a lab does once per scenario, so the comparison with the MPC flatters the classical one.
 The low-pass starts at steady state on the first sample (the simulator's filter has been running)
 while the platform starts at rest at neutral tilt, as every other method does.
+
+Two channels (a longitudinal one as well): a roll channel on the lateral specific force and a pitch
+channel on the longitudinal one, as a classical washout carries them, each swept for its own ``wn``
+on its one-axis cue, run together as the pose R = Ry(pitch) Rx(roll) (pitch = -theta_pitch, the
+one-axis sign) and scored with the full rigid-body cue.  A causal channel cannot rescale its past,
+so the stroke is kept by fixed tilt intervals: each axis's one-axis interval scaled by the largest
+common s in (0, 1] whose whole box of (roll, pitch) keeps every leg in the stroke
+(:func:`tilt_box_scale`); the limiter never leaves its interval, so the pose never leaves the stroke.
 """
 from __future__ import annotations
 
@@ -134,29 +142,108 @@ def channel_trajectories(t: ArrayLike, a: ArrayLike, channel: ClassicChannel, om
 
 def channel_for(problem: Problem, omega_n: float) -> ClassicChannel:
     """The channel under a problem's caps: tilt cap and stroke as the tilt interval, rate, accel."""
-    lo, hi = problem.platform.tilt_range(problem.axis)
+    lo, hi = _interval(problem, problem.axis)
     lim = problem.limits
     return ClassicChannel(omega_n=float(omega_n), max_rate=lim.max_rate, max_accel=lim.max_accel,
-                          tilt_lo=max(-lim.max_tilt, lo), tilt_hi=min(lim.max_tilt, hi))
+                          tilt_lo=lo, tilt_hi=hi)
+
+
+@dataclass(frozen=True)
+class _Swept:
+    """One channel's sweep: the best run's (theta, omega, alpha), its wn and every wn's RMS [m/s^2]."""
+
+    theta: np.ndarray
+    omega: np.ndarray
+    alpha: np.ndarray
+    omega_n: float
+    rms: np.ndarray
+    at_end: bool       # the best wn is an end of the sweep
+
+
+def _sweep(t, a, channel: ClassicChannel, wns: np.ndarray, r: float) -> _Swept:
+    th, om, al = channel_trajectories(t, a, channel, wns, r)
+    rms = np.sqrt(np.mean((G * np.sin(th) + r * al - np.asarray(a)[None, :]) ** 2, axis=1))
+    best = int(np.argmin(rms))
+    return _Swept(th[best], om[best], al[best], float(wns[best]), rms, best in (0, wns.size - 1))
+
+
+def _end_warning(name: str, s: _Swept, wns: np.ndarray) -> list[str]:
+    return [f"classic: the best natural frequency {name}{s.omega_n:.3g} rad/s is at the end of the sweep "
+            f"[{wns[0]:.3g}, {wns[-1]:.3g}] rad/s"] if s.at_end else []
 
 
 def fit_classic(problem: Problem, sweep=OMEGA_N_SWEEP):
-    """``solve(problem, "classic")``: the channel at the swept natural frequency of lowest RMS error."""
-
+    """``solve(problem, "classic")``: the channel at the swept natural frequency of lowest RMS error
+    (on two channels a roll and a pitch channel, each swept: module doc)."""
     t0 = time.perf_counter()
-    sig = problem.signal
     wns = np.asarray(sweep, float)
+    if problem.two_channel:
+        return _fit_two_channels(problem, wns, t0)
+    sig = problem.signal
     ch = channel_for(problem, float(wns[0]))
-    th, om, al = channel_trajectories(sig.t, sig.a, ch, wns, problem.r)
-    err = G * np.sin(th) + problem.r * al - sig.a[None, :]
-    rms = np.sqrt(np.mean(err ** 2, axis=1))
-    best = int(np.argmin(rms))
-    traj = TiltTrajectory(t=sig.t, theta=th[best], omega=om[best], alpha=al[best], r=problem.r, axis=problem.axis)
-    warns = []
-    if best in (0, wns.size - 1):
-        warns.append(f"classic: the best natural frequency {wns[best]:.3g} rad/s is at the end of the sweep "
-                     f"[{wns[0]:.3g}, {wns[-1]:.3g}] rad/s")
-    details = ClassicDetails(omega_n_rad_s=float(wns[best]), zeta=ch.zeta,
-                             sweep_rms_g=tuple(float(x / G) for x in rms))
+    s = _sweep(sig.t, sig.a, ch, wns, problem.r)
+    traj = TiltTrajectory(t=sig.t, theta=s.theta, omega=s.omega, alpha=s.alpha, r=problem.r, axis=problem.axis)
+    details = ClassicDetails(omega_n_rad_s=s.omega_n, zeta=ch.zeta, sweep_rms_g=tuple(float(x / G) for x in s.rms))
     return finish(problem, "classic", "optimal", traj, solve_time_s=time.perf_counter() - t0,
-                  iterations=int(wns.size), warnings=warns, details=details)
+                  iterations=int(wns.size), warnings=_end_warning("", s, wns), details=details)
+
+
+def tilt_box_scale(problem: Problem, grid: int = 41, steps: int = 40) -> float:
+    """Largest s in (0, 1] such that every roll in s [lo_r, hi_r] with every pitch tilt in
+    s [lo_p, hi_p] (the one-axis intervals of :func:`channel_for`) keeps every leg in the stroke:
+    the exact legs checked on a ``grid`` x ``grid`` lattice of the box (its edges and corners
+    included), bisected on s."""
+    from tiltmpc.model.pose import pose_legs_and_jacobian
+
+    geo = problem.platform
+    (rl, rh), (pl, ph) = (_interval(problem, ax) for ax in ("roll", "pitch"))
+    u = np.linspace(0.0, 1.0, grid)
+    R, P = np.meshgrid(rl + (rh - rl) * u, pl + (ph - pl) * u)
+    z = np.zeros(R.size)
+
+    def inside(s: float) -> bool:
+        L, _ = pose_legs_and_jacobian(geo, s * R.ravel(), -s * P.ravel(), z, z)
+        return bool(L.min() >= geo.leg_min and L.max() <= geo.leg_max)
+
+    if inside(1.0):
+        return 1.0
+    lo, hi = 0.0, 1.0
+    for _ in range(steps):
+        mid = 0.5 * (lo + hi)
+        lo, hi = (mid, hi) if inside(mid) else (lo, mid)
+    return lo
+
+
+def _interval(problem: Problem, axis: str) -> tuple[float, float]:
+    lo, hi = problem.platform.tilt_range(axis)
+    m = problem.limits.max_tilt
+    return max(-m, lo), min(m, hi)
+
+
+def _fit_two_channels(problem: Problem, wns: np.ndarray, t0: float):
+    """Roll on the lateral channel, pitch on the longitudinal one, in the common tilt box (module doc)."""
+    from tiltmpc.model.pose import PoseTrajectory
+
+    sig, lim = problem.signal, problem.limits
+    s = tilt_box_scale(problem)
+    runs = {}
+    for axis, a in (("roll", sig.a), ("pitch", sig.a_long)):
+        lo, hi = _interval(problem, axis)
+        ch = ClassicChannel(omega_n=float(wns[0]), max_rate=lim.max_rate, max_accel=lim.max_accel,
+                            tilt_lo=s * lo, tilt_hi=s * hi)
+        runs[axis] = _sweep(sig.t, a, ch, wns, problem.r)
+    r, p = runs["roll"], runs["pitch"]
+    z = np.zeros(sig.t.size)
+    pose = PoseTrajectory(t=sig.t, roll=r.theta, roll_rate=r.omega, roll_accel=r.alpha, pitch=-p.theta,
+                          pitch_rate=-p.omega, pitch_accel=-p.alpha, surge=z, surge_rate=z, surge_accel=z,
+                          sway=z, sway_rate=z, sway_accel=z, head_height=problem.head_height)
+    warns = _end_warning("", r, wns) + _end_warning("of the pitch ", p, wns)
+    if s < 1.0:
+        warns.append(f"classic: roll and pitch share the stroke: both tilt intervals scaled by {s:.4g}")
+    if problem.settings.motion != "tilt":
+        warns.append("classic renders both channels by roll and pitch alone: it has no translation channel")
+    details = ClassicDetails(omega_n_rad_s=r.omega_n, zeta=ZETA, sweep_rms_g=tuple(float(x / G) for x in r.rms),
+                             pitch_omega_n_rad_s=p.omega_n, pitch_sweep_rms_g=tuple(float(x / G) for x in p.rms),
+                             tilt_box_scale=s)
+    return finish(problem, "classic", "optimal", pose, solve_time_s=time.perf_counter() - t0,
+                  iterations=2 * int(wns.size), warnings=warns, details=details)

@@ -99,13 +99,21 @@ class MpcDetails(Details):
 
 @dataclass(frozen=True)
 class ClassicDetails(Details):
-    omega_n_rad_s: float             # the natural frequency the sweep chose
+    omega_n_rad_s: float             # the natural frequency the sweep chose (the roll's on two channels)
     zeta: float
     sweep_rms_g: tuple[float, ...]   # [g] RMS of every natural frequency of the sweep
+    # two channels: the pitch channel's own sweep, and the common scale of both tilt intervals
+    pitch_omega_n_rad_s: float | None = None
+    pitch_sweep_rms_g: tuple[float, ...] = ()
+    tilt_box_scale: float = 1.0
 
     def summary(self) -> dict:
-        return {"classic_omega_n_rad_s": self.omega_n_rad_s, "classic_zeta": self.zeta,
-                "classic_sweep_rms_g": list(self.sweep_rms_g)}
+        d = {"classic_omega_n_rad_s": self.omega_n_rad_s, "classic_zeta": self.zeta,
+             "classic_sweep_rms_g": list(self.sweep_rms_g)}
+        if self.pitch_omega_n_rad_s is not None:
+            d.update(classic_pitch_omega_n_rad_s=self.pitch_omega_n_rad_s,
+                     classic_pitch_sweep_rms_g=list(self.pitch_sweep_rms_g), classic_tilt_box_scale=self.tilt_box_scale)
+        return d
 
 
 REST_TOLERANCE = {"tilt_rad": math.radians(0.1), "rate_rad_s": math.radians(0.1), "accel_rad_s2": math.radians(1.0)}
