@@ -431,3 +431,44 @@ def test_causal_translation_plan_trusts_a_clipped_and_discounted_forecast():
     old = fit_pose_mpc(pr, config_from_problem(pr, forecast_limit=math.inf, forecast_discount_s=0.0))
     assert new.details.fallback_steps == 0 and not new.metrics.violations.any(1e-9)
     assert new.metrics.rms_error_g < 0.92 * old.metrics.rms_error_g
+
+
+def test_excursion_is_the_held_jerk_brake_exactly_and_its_bound_covers_it():
+    # excursion(v, a): the peak travel of the brake u = max(-jm, (-amax - a) / h) held per period,
+    # checked against the same brake integrated on a fine grid; _excursion_bound >= it always
+    from tiltmpc.methods.pose_mpc import _excursion_bound, excursion
+    rng = np.random.default_rng(3)
+    amax, jm, h = 0.4, 2.0, 0.05
+    for _ in range(60):
+        v, a = rng.uniform(-0.1, 0.15), rng.uniform(-amax, amax)
+        d = excursion(v, a, amax, jm, h)
+        q, vv, aa, top = 0.0, v, a, 0.0
+        s = np.linspace(0.0, h, 2001)
+        while not (vv <= 0 and aa <= 0):
+            u = max(-jm, (-amax - aa) / h)
+            top = max(top, float(np.max(q + vv * s + aa * s ** 2 / 2 + u * s ** 3 / 6)))
+            q, vv, aa = q + vv * h + aa * h * h / 2 + u * h ** 3 / 6, vv + aa * h + u * h * h / 2, aa + u * h
+        assert d == pytest.approx(top, abs=1e-9)
+        assert _excursion_bound(v, a, amax, jm, h) >= d - 1e-15
+
+
+def test_translation_cap_holds_when_plans_overrun_it_by_the_solver_tolerance():
+    """OSQP meets the plan's translation box only to its tolerance (~1 % of the cap: eps_rel times
+    the stroke rows' size); a plan that ran past it left a state the jerk-limited brake could not
+    stop inside (0.3-0.4 mm over a 30-50 mm cap, status violates_limits, 6 of 9 causal runs here).
+    stop_ahead keeps each next state within reach of a stop inside the cap."""
+    from tiltmpc.signals.signal import Signal
+    t = np.arange(0.0, 14.0, 0.01)
+    ramp = lambda t0, t1: np.clip((t - t0) / (t1 - t0), 0.0, 1.0)   # noqa: E731
+    lat = 2.5 * (ramp(4.0, 4.5) - ramp(7.0, 7.4)) - 1.5 * (ramp(9, 9.3) - ramp(11, 11.5))
+    lon = -3.0 * (ramp(1.0, 1.3) - ramp(3.0, 3.3)) + np.sin(2 * np.pi * 0.4 * t) * (t > 8)
+    sig = Signal(t=t, a=lat, a_long=lon, name="steps", provenance="tests/test_pose_mpc.py")
+    for cap, pred in ((0.03, "decay"), (0.03, "trend"), (0.05, "decay")):
+        pr = Problem("steps", sig, limits=Limits(max_rate=math.radians(6.0), max_tilt=math.radians(18.0),
+                                                 max_translation=cap),
+                     settings=Settings(cue_model="rigid-body", motion="tilt+translation", mpc_preview="none",
+                                       mpc_predictor=pred), method="mpc")
+        res = fit(pr, "mpc")
+        tr = res.trajectory
+        assert max(np.abs(tr.surge).max(), np.abs(tr.sway).max()) <= cap, (cap, pred)
+        assert not res.metrics.violations.any(1e-9) and res.details.fallback_steps == 0

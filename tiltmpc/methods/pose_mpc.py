@@ -7,7 +7,9 @@ Jacobians) into ``A``'s values, then warm-starts OSQP (through
 primal and dual solution.  The linearisation point is the previous plan shifted one step (the
 measured state held on the first step).  A QP OSQP cannot solve returns the previous plan shifted
 (status FALLBACK, never "solved").  The applied jerks are clipped so that each coordinate's next
-state keeps its true caps (the QP holds them to its tolerance only).  The closed-loop runs are
+state keeps its true caps (the QP holds them to its tolerance only), a tilt's rate also ahead
+(``brake_ahead``) and a translation's value too: the next state must still be able to stop inside
+the translation cap under the acceleration and jerk caps (:func:`stop_ahead`).  The closed-loop runs are
 :mod:`tiltmpc.methods.mpc`'s.
 """
 from __future__ import annotations
@@ -89,9 +91,12 @@ class PoseMpcController:
         mid = np.where([c in TILTS for c in self.coords], caps.rate, np.inf)
         self._caps4 = np.stack([caps.value, caps.rate, caps.accel, mid], axis=1)
         self._tilt_idx = [i for i, c in enumerate(self.coords) if c in TILTS]
+        self._stop_idx = [i for i, c in enumerate(self.coords) if c not in TILTS and np.isfinite(caps.value[i])]
         # brake_ahead samples the period's rate at 33 points: the quadratic's peak between them is
         # up to |u| (h / 32)^2 / 8 higher (5e-5 of the rate cap at the default jerk cap and 20 Hz)
         self._rate_inside = caps.rate * (1.0 - 1e-4)
+        # stop_ahead's target: 1e-4 inside the cap, so that the plant's rounding stays inside it
+        self._value_inside = caps.value * (1.0 - 1e-4)
         self._ws = QpWorkspace(qp.P, qp.q, qp.A, qp.l, qp.u, config, CHECK_TERMINATION)
         self.relinearize_tol = RELINEARIZE_TOL     # 0: A's values sent (and factored) at every step
         cols = np.repeat(np.arange(qp.A.shape[1]), np.diff(qp.A.indptr))
@@ -318,6 +323,10 @@ class PoseMpcController:
             if not bad[i]:
                 u[i] = brake_ahead(float(u[i]), float(lo[i]), float(hi[i]), x0[i], c[i], b, self._rate_inside[i],
                                    float(self.max_jerk[i]), self.dt)
+        for i in self._stop_idx:           # a translation's cap within the period and ahead (stop_ahead)
+            if not bad[i]:
+                u[i] = stop_ahead(float(u[i]), float(lo[i]), float(hi[i]), x0[i], c[i], b, self._value_inside[i],
+                                  float(self._caps4[i, 2]), float(self.max_jerk[i]), self.dt)
         return u
 
     def _rollout(self, x0: np.ndarray, U: np.ndarray) -> np.ndarray:
@@ -343,6 +352,78 @@ class PoseMpcController:
         for start, w, n in self.qp.blocks:
             out[start:start + w * (n - 1)] = y[start + w:start + w * n]
         return out
+
+
+def _cubic_max(v: float, a: float, u: float, h: float) -> float:
+    """max over s in [0, h] of v s + a s^2 / 2 + u s^3 / 6 (the ends and where the rate is 0)."""
+    cands = [0.0, h]
+    if u != 0.0:
+        disc = a * a - 2.0 * u * v
+        if disc >= 0.0:
+            r = np.sqrt(disc)
+            cands += [(-a + r) / u, (-a - r) / u]
+    elif a != 0.0:
+        cands.append(-v / a)
+    return max(v * s + a * s * s / 2 + u * s ** 3 / 6 for s in cands if 0.0 <= s <= h)
+
+
+def excursion(v: float, a: float, amax: float, jm: float, h: float, max_periods: int = 400) -> float:
+    """[m] How much further in +direction a translation at rate ``v`` [m/s] and acceleration
+    ``a`` [m/s^2] travels when braked as a controller holding its jerk over periods of ``h`` [s]
+    can: each period u = max(-jm, (-amax - a) / h) (the acceleration to -amax as fast as the jerk
+    cap ``jm`` allows, never past it), until the rate is <= 0 and the acceleration too (from
+    then on it moves back).  The peak within each period is exact (:func:`_cubic_max`).  A state
+    this brake cannot stop within ``max_periods`` gives inf."""
+    q, top = 0.0, 0.0
+    for _ in range(max_periods):
+        if v <= 0.0 and a <= 0.0:
+            return top
+        u = max(-jm, (-amax - a) / h)
+        top = max(top, q + _cubic_max(v, a, u, h))
+        q, v, a = q + v * h + a * h * h / 2 + u * h ** 3 / 6, v + a * h + u * h * h / 2, a + u * h
+    return np.inf
+
+
+def _excursion_bound(v: float, a: float, amax: float, jm: float, h: float) -> float:
+    """[m] An upper bound of :func:`excursion` in closed form (most steps are far from the cap):
+    the rate never exceeds V = v+ + a+^2 / (2 jm) + a+ h, the brake reaches -amax within
+    T = (a+ + amax) / jm + 2 h, and from there stops within V^2 / (2 amax)."""
+    vp, ap = max(v, 0.0), max(a, 0.0)
+    V = vp + ap * ap / (2.0 * jm) + ap * h
+    return V * ((ap + amax) / jm + 2.0 * h) + V * V / (2.0 * amax)
+
+
+def stop_ahead(u: float, lo: float, hi: float, x0, c, b, qcap: float, amax: float, jm: float, dt: float) -> float:
+    """The jerk ``u`` within [lo, hi] moved (least) so that a translation stays within +-``qcap``
+    [m] over the period and can still stop inside it afterwards under its acceleration and jerk
+    caps, held over periods of ``dt`` (:func:`excursion` from the next state (c + b u)).  The next state's value, rate and
+    acceleration grow with u and so does each extreme: the admissible bound is bisected, as
+    :func:`tiltmpc.methods.osqp_mpc.brake_ahead` does for a tilt's rate.  A plan OSQP met only to
+    its tolerance may otherwise run past the cap where the jerk-limited brake cannot catch it."""
+    q0, v0, a0 = (float(x) for x in x0)
+
+    def extreme(w, sign):
+        """The highest (sign > 0) / lowest value within the period and while braking after it."""
+        q, v, a = sign * (c[0] + b[0] * w), sign * (c[1] + b[1] * w), sign * (c[2] + b[2] * w)
+        inside = sign * q0 + _cubic_max(sign * v0, sign * a0, sign * w, dt)
+        ahead = q + _excursion_bound(v, a, amax, jm, dt)
+        if ahead > qcap:
+            ahead = q + excursion(v, a, amax, jm, dt)
+        return sign * max(inside, ahead)
+
+    if extreme(u, 1.0) > qcap and extreme(lo, 1.0) <= qcap:
+        a_, b_ = lo, u
+        for _ in range(24):
+            m = 0.5 * (a_ + b_)
+            a_, b_ = (m, b_) if extreme(m, 1.0) <= qcap else (a_, m)
+        u = a_
+    elif extreme(u, -1.0) < -qcap and extreme(hi, -1.0) >= -qcap:
+        a_, b_ = u, hi
+        for _ in range(24):
+            m = 0.5 * (a_ + b_)
+            a_, b_ = (a_, m) if extreme(m, -1.0) >= -qcap else (m, b_)
+        u = b_
+    return u
 
 
 def build_pose_mpc(problem: Problem, config: MpcConfig | None = None) -> PoseMpcController:
