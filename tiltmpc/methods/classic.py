@@ -193,6 +193,7 @@ def tilt_box_scale(problem: Problem, grid: int = 41, steps: int = 40) -> float:
     s [lo_p, hi_p] (the one-axis intervals of :func:`channel_for`) keeps every leg in the stroke:
     the exact legs checked on a ``grid`` x ``grid`` lattice of the box (its edges and corners
     included), bisected on s."""
+    from tiltmpc.methods.two_tilt import largest_scale
     from tiltmpc.model.pose import pose_legs_and_jacobian
 
     geo = problem.platform
@@ -205,13 +206,7 @@ def tilt_box_scale(problem: Problem, grid: int = 41, steps: int = 40) -> float:
         L, _ = pose_legs_and_jacobian(geo, s * R.ravel(), -s * P.ravel(), z, z)
         return bool(L.min() >= geo.leg_min and L.max() <= geo.leg_max)
 
-    if inside(1.0):
-        return 1.0
-    lo, hi = 0.0, 1.0
-    for _ in range(steps):
-        mid = 0.5 * (lo + hi)
-        lo, hi = (mid, hi) if inside(mid) else (lo, mid)
-    return lo
+    return largest_scale(inside, steps)
 
 
 def _interval(problem: Problem, axis: str) -> tuple[float, float]:

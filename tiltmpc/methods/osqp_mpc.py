@@ -258,17 +258,24 @@ def brake_ahead(u: float, lo: float, hi: float, x0, c, b, wcap: float, jm: float
         ahead = w + sign * max(sign * a, 0.0) ** 2 / (2 * jm)
         return max(inside.max(), ahead) if sign > 0 else min(inside.min(), ahead)
 
-    if extreme(u, 1.0) > wcap and extreme(lo, 1.0) <= wcap:
+    return keep_within(u, lo, hi, extreme, wcap, 40)
+
+
+def keep_within(u: float, lo: float, hi: float, extreme, cap: float, iters: int) -> float:
+    """``u`` moved (least) within [lo, hi] so that ``extreme(u, +1) <= cap`` and
+    ``extreme(u, -1) >= -cap``, both extremes growing with u: the admissible end bisected
+    ``iters`` times from the side that holds; ``u`` unchanged when it holds or no u in [lo, hi] does."""
+    if extreme(u, 1.0) > cap and extreme(lo, 1.0) <= cap:
         a_, b_ = lo, u
-        for _ in range(40):
+        for _ in range(iters):
             m = 0.5 * (a_ + b_)
-            a_, b_ = (m, b_) if extreme(m, 1.0) <= wcap else (a_, m)
+            a_, b_ = (m, b_) if extreme(m, 1.0) <= cap else (a_, m)
         u = a_
-    elif extreme(u, -1.0) < -wcap and extreme(hi, -1.0) >= -wcap:
+    elif extreme(u, -1.0) < -cap and extreme(hi, -1.0) >= -cap:
         a_, b_ = u, hi
-        for _ in range(40):
+        for _ in range(iters):
             m = 0.5 * (a_ + b_)
-            a_, b_ = (a_, m) if extreme(m, -1.0) >= -wcap else (m, b_)
+            a_, b_ = (a_, m) if extreme(m, -1.0) >= -cap else (m, b_)
         u = b_
     return u
 

@@ -21,7 +21,7 @@ import numpy as np
 
 from tiltmpc.errors import ProblemError
 from tiltmpc.methods.mpc_qp import MpcConfig, config_from_problem
-from tiltmpc.methods.osqp_mpc import FALLBACK, QpSolution, QpWorkspace, brake_ahead
+from tiltmpc.methods.osqp_mpc import FALLBACK, QpSolution, QpWorkspace, brake_ahead, keep_within
 from tiltmpc.methods.pose_mpc_qp import ACCEL_ROW_SCALE, CUE_ENTRY, SPEED_ROW_SCALE, STROKE_ROW_SCALE, TILTS, \
     build_pose_qp
 from tiltmpc.model.pose import CUE_STATE, leg_acceleration_terms, pose_legs_and_jacobian, rigid_body_cue, \
@@ -396,9 +396,9 @@ def _excursion_bound(v: float, a: float, amax: float, jm: float, h: float) -> fl
 def stop_ahead(u: float, lo: float, hi: float, x0, c, b, qcap: float, amax: float, jm: float, dt: float) -> float:
     """The jerk ``u`` within [lo, hi] moved (least) so that a translation stays within +-``qcap``
     [m] over the period and can still stop inside it afterwards under its acceleration and jerk
-    caps, held over periods of ``dt`` (:func:`excursion` from the next state (c + b u)).  The next state's value, rate and
-    acceleration grow with u and so does each extreme: the admissible bound is bisected, as
-    :func:`tiltmpc.methods.osqp_mpc.brake_ahead` does for a tilt's rate.  A plan OSQP met only to
+    caps, held over periods of ``dt`` (:func:`excursion` from the next state (c + b u)).  The next
+    state's value, rate and acceleration grow with u and so does each extreme: the admissible bound
+    is bisected (:func:`tiltmpc.methods.osqp_mpc.keep_within`, as for a tilt's rate).  A plan OSQP met only to
     its tolerance may otherwise run past the cap where the jerk-limited brake cannot catch it."""
     q0, v0, a0 = (float(x) for x in x0)
 
@@ -411,19 +411,7 @@ def stop_ahead(u: float, lo: float, hi: float, x0, c, b, qcap: float, amax: floa
             ahead = q + excursion(v, a, amax, jm, dt)
         return sign * max(inside, ahead)
 
-    if extreme(u, 1.0) > qcap and extreme(lo, 1.0) <= qcap:
-        a_, b_ = lo, u
-        for _ in range(24):
-            m = 0.5 * (a_ + b_)
-            a_, b_ = (m, b_) if extreme(m, 1.0) <= qcap else (a_, m)
-        u = a_
-    elif extreme(u, -1.0) < -qcap and extreme(hi, -1.0) >= -qcap:
-        a_, b_ = u, hi
-        for _ in range(24):
-            m = 0.5 * (a_ + b_)
-            a_, b_ = (a_, m) if extreme(m, -1.0) >= -qcap else (m, b_)
-        u = b_
-    return u
+    return keep_within(u, lo, hi, extreme, qcap, 24)
 
 
 def build_pose_mpc(problem: Problem, config: MpcConfig | None = None) -> PoseMpcController:

@@ -84,6 +84,12 @@ def stroke_scale(problem: Problem, profiles: dict, steps: int = 40) -> float:
         L = _combined(problem, profiles, c).leg_lengths(geo)
         return bool(L.min() >= geo.leg_min + half and L.max() <= geo.leg_max - half)
 
+    return largest_scale(inside, steps)
+
+
+def largest_scale(inside: Callable[[float], bool], steps: int = 40) -> float:
+    """The largest c in [0, 1] with ``inside(c)`` (1 when it holds; else bisected ``steps`` times,
+    ``inside`` assumed monotone: true below some c, false above)."""
     if inside(1.0):
         return 1.0
     lo, hi = 0.0, 1.0
