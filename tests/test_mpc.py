@@ -363,11 +363,17 @@ def test_forecast_is_clipped_to_the_sustainable_cue_and_the_known_part_never():
     wp = preview_window(t, a, 2.0, part)
     np.testing.assert_allclose(wp[:20], 2.0 * (2.0 + 0.05 * np.arange(1, 21)))  # the preview is the signal's
     assert np.all(np.abs(wp[20:]) <= 6.0 + 1e-12)                              # its last known value: 6
-    # from a problem: g sin(theta_max), the cue a tilt can sustain, theta_max the tilt cap or the
-    # stroke's pure-tilt range when smaller (the thesis platform: ~18.5 deg of roll under a 20 deg cap)
+    # from a problem with translation: g sin(theta_max), the cue a tilt can sustain, theta_max the
+    # tilt cap or the stroke's pure-tilt range when smaller (the thesis platform: ~18.5 deg of roll
+    # under a 20 deg cap); tilt alone: no clip
     p = _problem(roundabout())
+    assert config_from_problem(p).forecast_limit == math.inf
+    p = _problem(roundabout(), cue_model="rigid-body", motion="tilt+translation")
+    p = Problem("t", p.signal, limits=Limits(max_rate=math.radians(6.0), max_tilt=math.radians(20.0)),
+                settings=p.settings, method="mpc")
     lo, hi = p.platform.tilt_range("roll")
     th = min(p.limits.max_tilt, max(-lo, hi))
+    assert th < p.limits.max_tilt
     assert config_from_problem(p).forecast_limit == pytest.approx(G * math.sin(th), rel=1e-15)
     with pytest.raises(ProblemError, match="forecast_limit"):
         MpcConfig(forecast_limit=0.0)

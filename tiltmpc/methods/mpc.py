@@ -30,7 +30,8 @@ def preview_window(t: ArrayLike, a: ArrayLike, t_now: float, config: MpcConfig) 
     Values up to ``t_now + preview_s`` are the signal's; later ones are predicted by
     ``config.predictor`` from the samples up to ``t_now + preview_s`` only (preview 0 and the
     "hold" predictor hold the current value, as a live driver would).  Beyond the signal's end
-    its last value is held.  A predicted value is clipped to +-``config.forecast_limit`` (the band
+    its last value is held.  A predicted value is clipped to +-``config.forecast_limit`` (set with
+    translation: :func:`tiltmpc.methods.mpc_qp.config_from_problem`; the band
     widened to hold the last known value when that lies outside it): a forecast beyond what the platform can
     sustain only makes the plan trade cue now for cue it will not reach (a trend extrapolated from
     an onset's slope grows past 1 g within the horizon).

@@ -199,10 +199,12 @@ def config_from_problem(problem: Problem, **overrides) -> MpcConfig:
         kw["w_jerk"] = float(s.jerk_weight)
     tau = None if s.mpc_predictor_tau_s is None else float(s.mpc_predictor_tau_s)
     kw["predictor"] = Predictor(kind=s.mpc_predictor, tau_s=tau)
-    kw["forecast_limit"] = sustained_cue(problem)
+    # both only with translation: they act on what its velocity budget trades (FORECAST_DISCOUNT_S);
+    # on tilt alone the clip measured -2 .. +4 % (benchmarks/RESULTS.md pose MPC notes), so not used
+    translation = s.motion == "tilt+translation"
+    kw["forecast_limit"] = sustained_cue(problem) if translation else math.inf
     d = s.mpc_forecast_discount_s
-    kw["forecast_discount_s"] = float(d) if d is not None else \
-        (FORECAST_DISCOUNT_S if s.motion == "tilt+translation" else 0.0)
+    kw["forecast_discount_s"] = float(d) if d is not None else (FORECAST_DISCOUNT_S if translation else 0.0)
     kw.update(overrides)
     return MpcConfig(**kw)
 
