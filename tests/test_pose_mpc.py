@@ -436,11 +436,17 @@ def test_causal_translation_plan_trusts_a_clipped_and_discounted_forecast():
 def test_excursion_is_the_held_jerk_brake_exactly_and_its_bound_covers_it():
     # excursion(v, a): the peak travel of the brake u = max(-jm, (-amax - a) / h) held per period,
     # checked against the same brake integrated on a fine grid; _excursion_bound >= it always
+    # (random caps and periods too: a brake landing one rounding step off -amax leaves a jerk of
+    # 1e-16 in the next period, whose rate root the plain quadratic formula lost, 1.4 % low here)
     from tiltmpc.methods.pose_mpc import _excursion_bound, excursion
     rng = np.random.default_rng(3)
-    amax, jm, h = 0.4, 2.0, 0.05
-    for _ in range(60):
-        v, a = rng.uniform(-0.1, 0.15), rng.uniform(-amax, amax)
+    cases = [(0.00024073754278178738, 0.027280973371334637, 0.02908892495090134, 0.9718540990691988,
+              0.07020147837001717)]
+    cases += [(rng.uniform(-0.1, 0.15), rng.uniform(-0.4, 0.4), 0.4, 2.0, 0.05) for _ in range(40)]
+    for _ in range(40):
+        amax, jm, h = rng.uniform(0.02, 1.0), rng.uniform(0.3, 5.0), rng.uniform(0.01, 0.1)
+        cases.append((rng.uniform(-0.05, 0.1), rng.uniform(-amax, amax), amax, jm, h))
+    for v, a, amax, jm, h in cases:
         d = excursion(v, a, amax, jm, h)
         q, vv, aa, top = 0.0, v, a, 0.0
         s = np.linspace(0.0, h, 2001)
@@ -450,6 +456,19 @@ def test_excursion_is_the_held_jerk_brake_exactly_and_its_bound_covers_it():
             q, vv, aa = q + vv * h + aa * h * h / 2 + u * h ** 3 / 6, vv + aa * h + u * h * h / 2, aa + u * h
         assert d == pytest.approx(top, abs=1e-9)
         assert _excursion_bound(v, a, amax, jm, h) >= d - 1e-15
+
+
+def test_stop_ahead_brakes_hardest_where_no_jerk_keeps_the_cap():
+    # a state past the cap moving out (or one that can no longer stop inside it) gets the hardest
+    # brake toward the inside, not the plan's jerk; one far inside keeps the plan's
+    from tiltmpc.methods.mpc_qp import discrete_model
+    from tiltmpc.methods.pose_mpc import stop_ahead
+    A, B = discrete_model(0.05)
+    for x0, want in (([0.031, 0.02, 0.1], -4.0), ([0.0295, 0.08, 0.4], -4.0), ([-0.031, -0.02, -0.1], 4.0),
+                     ([0.0, 0.01, 0.0], 4.0)):
+        x0 = np.array(x0)
+        u = stop_ahead(4.0 if want < 0 or x0[0] == 0 else -4.0, -4.0, 4.0, x0, x0 @ A.T, B, 0.03, 0.4, 4.0, 0.05)
+        assert u == want
 
 
 def test_translation_cap_holds_when_plans_overrun_it_by_the_solver_tolerance():

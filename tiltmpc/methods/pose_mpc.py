@@ -14,6 +14,7 @@ the translation cap under the acceleration and jerk caps (:func:`stop_ahead`).  
 """
 from __future__ import annotations
 
+import math
 import time
 from dataclasses import dataclass
 
@@ -355,33 +356,40 @@ class PoseMpcController:
 
 
 def _cubic_max(v: float, a: float, u: float, h: float) -> float:
-    """max over s in [0, h] of v s + a s^2 / 2 + u s^3 / 6 (the ends and where the rate is 0)."""
+    """max over s in [0, h] of v s + a s^2 / 2 + u s^3 / 6: the ends and where the rate
+    v + a s + u s^2 / 2 is 0 (the quadratic's roots in the cancellation-free form, and -v / a,
+    which a jerk of round-off size, u ~ 1e-16, would otherwise lose)."""
     cands = [0.0, h]
+    if a != 0.0:
+        cands.append(-v / a)
     if u != 0.0:
         disc = a * a - 2.0 * u * v
         if disc >= 0.0:
-            r = np.sqrt(disc)
-            cands += [(-a + r) / u, (-a - r) / u]
-    elif a != 0.0:
-        cands.append(-v / a)
+            qq = -0.5 * (a + math.copysign(math.sqrt(disc), a))
+            cands.append(qq / (u / 2))
+            if qq != 0.0:
+                cands.append(v / qq)
     return max(v * s + a * s * s / 2 + u * s ** 3 / 6 for s in cands if 0.0 <= s <= h)
 
 
-def excursion(v: float, a: float, amax: float, jm: float, h: float, max_periods: int = 400) -> float:
+def excursion(v: float, a: float, amax: float, jm: float, h: float) -> float:
     """[m] How much further in +direction a translation at rate ``v`` [m/s] and acceleration
     ``a`` [m/s^2] travels when braked as a controller holding its jerk over periods of ``h`` [s]
     can: each period u = max(-jm, (-amax - a) / h) (the acceleration to -amax as fast as the jerk
     cap ``jm`` allows, never past it), until the rate is <= 0 and the acceleration too (from
-    then on it moves back).  The peak within each period is exact (:func:`_cubic_max`).  A state
-    this brake cannot stop within ``max_periods`` gives inf."""
+    then on it moves back).  The peak within each period is exact (:func:`_cubic_max`); the brake
+    ends within the time :func:`_excursion_bound` allows (its value if it did not)."""
+    bound = _excursion_bound(v, a, amax, jm, h)
     q, top = 0.0, 0.0
-    for _ in range(max_periods):
+    vp, ap = max(v, 0.0), max(a, 0.0)
+    stop_s = (ap + amax) / jm + 2.0 * h + (vp + ap * ap / (2.0 * jm) + ap * h) / amax
+    for _ in range(int(min(stop_s / h, 1e5)) + 3):
         if v <= 0.0 and a <= 0.0:
             return top
         u = max(-jm, (-amax - a) / h)
         top = max(top, q + _cubic_max(v, a, u, h))
         q, v, a = q + v * h + a * h * h / 2 + u * h ** 3 / 6, v + a * h + u * h * h / 2, a + u * h
-    return np.inf
+    return bound
 
 
 def _excursion_bound(v: float, a: float, amax: float, jm: float, h: float) -> float:
@@ -398,7 +406,9 @@ def stop_ahead(u: float, lo: float, hi: float, x0, c, b, qcap: float, amax: floa
     [m] over the period and can still stop inside it afterwards under its acceleration and jerk
     caps, held over periods of ``dt`` (:func:`excursion` from the next state (c + b u)).  The next
     state's value, rate and acceleration grow with u and so does each extreme: the admissible bound
-    is bisected (:func:`tiltmpc.methods.osqp_mpc.keep_within`, as for a tilt's rate).  A plan OSQP met only to
+    is bisected (:func:`tiltmpc.methods.osqp_mpc.keep_within`, as for a tilt's rate).  Where no
+    jerk in [lo, hi] can (a state already past the cap, or unable to stop before it), the hardest
+    brake toward the inside.  A plan OSQP met only to
     its tolerance may otherwise run past the cap where the jerk-limited brake cannot catch it."""
     q0, v0, a0 = (float(x) for x in x0)
 
@@ -411,6 +421,13 @@ def stop_ahead(u: float, lo: float, hi: float, x0, c, b, qcap: float, amax: floa
             ahead = q + excursion(v, a, amax, jm, dt)
         return sign * max(inside, ahead)
 
+    up = extreme(u, 1.0) > qcap
+    if not up and extreme(u, -1.0) >= -qcap:
+        return u
+    if up and extreme(lo, 1.0) > qcap:        # no jerk stops it inside: the hardest brake
+        return lo
+    if not up and extreme(hi, -1.0) < -qcap:
+        return hi
     return keep_within(u, lo, hi, extreme, qcap, 24)
 
 
