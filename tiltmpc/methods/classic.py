@@ -140,12 +140,13 @@ def channel_trajectories(t: ArrayLike, a: ArrayLike, channel: ClassicChannel, om
     return th, om, (al + al_prev) / 2
 
 
-def channel_for(problem: Problem, omega_n: float) -> ClassicChannel:
-    """The channel under a problem's caps: tilt cap and stroke as the tilt interval, rate, accel."""
-    lo, hi = _interval(problem, problem.axis)
+def channel_for(problem: Problem, omega_n: float, axis: str | None = None, scale: float = 1.0) -> ClassicChannel:
+    """The channel under a problem's caps: tilt cap and stroke as the tilt interval (of ``axis``,
+    default the problem's, times ``scale``), rate, accel."""
+    lo, hi = _interval(problem, problem.axis if axis is None else axis)
     lim = problem.limits
     return ClassicChannel(omega_n=float(omega_n), max_rate=lim.max_rate, max_accel=lim.max_accel,
-                          tilt_lo=lo, tilt_hi=hi)
+                          tilt_lo=scale * lo, tilt_hi=scale * hi)
 
 
 @dataclass(frozen=True)
@@ -217,21 +218,13 @@ def _interval(problem: Problem, axis: str) -> tuple[float, float]:
 
 def _fit_two_channels(problem: Problem, wns: np.ndarray, t0: float):
     """Roll on the lateral channel, pitch on the longitudinal one, in the common tilt box (module doc)."""
-    from tiltmpc.model.pose import PoseTrajectory
+    from tiltmpc.methods.two_tilt import tilt_pose
 
-    sig, lim = problem.signal, problem.limits
+    sig = problem.signal
     s = tilt_box_scale(problem)
-    runs = {}
-    for axis, a in (("roll", sig.a), ("pitch", sig.a_long)):
-        lo, hi = _interval(problem, axis)
-        ch = ClassicChannel(omega_n=float(wns[0]), max_rate=lim.max_rate, max_accel=lim.max_accel,
-                            tilt_lo=s * lo, tilt_hi=s * hi)
-        runs[axis] = _sweep(sig.t, a, ch, wns, problem.r)
-    r, p = runs["roll"], runs["pitch"]
-    z = np.zeros(sig.t.size)
-    pose = PoseTrajectory(t=sig.t, roll=r.theta, roll_rate=r.omega, roll_accel=r.alpha, pitch=-p.theta,
-                          pitch_rate=-p.omega, pitch_accel=-p.alpha, surge=z, surge_rate=z, surge_accel=z,
-                          sway=z, sway_rate=z, sway_accel=z, head_height=problem.head_height)
+    r, p = (_sweep(sig.t, a, channel_for(problem, float(wns[0]), axis, s), wns, problem.r)
+            for axis, a in (("roll", sig.a), ("pitch", sig.a_long)))
+    pose = tilt_pose(sig.t, r, p, problem.head_height)
     warns = _end_warning("", r, wns) + _end_warning("of the pitch ", p, wns)
     if s < 1.0:
         warns.append(f"classic: roll and pitch share the stroke: both tilt intervals scaled by {s:.4g}")

@@ -149,9 +149,9 @@ class MpcConfig:
         """(N,) factors of the cue error's weight at k = 1..N: 1 where the reference is known, and
         past the preview ``f + (1 - f) exp(-(tau - preview_s) / forecast_discount_s)``
         (f = ``forecast_floor``; all 1 when ``forecast_discount_s`` is 0)."""
-        tau = self.dt * np.arange(1, self.steps + 1)
         if self.forecast_discount_s <= 0:
             return np.ones(self.steps)
+        tau = self.dt * np.arange(1, self.steps + 1)
         past = np.maximum(tau - self.preview_s, 0.0)
         return self.forecast_floor + (1.0 - self.forecast_floor) * np.exp(-past / self.forecast_discount_s)
 

@@ -379,26 +379,29 @@ def excursion(v: float, a: float, amax: float, jm: float, h: float) -> float:
     cap ``jm`` allows, never past it), until the rate is <= 0 and the acceleration too (from
     then on it moves back).  The peak within each period is exact (:func:`_cubic_max`); the brake
     ends within the time :func:`_excursion_bound` allows (its value if it did not)."""
-    bound = _excursion_bound(v, a, amax, jm, h)
+    V, T = _brake_reach(v, a, amax, jm, h)
     q, top = 0.0, 0.0
-    vp, ap = max(v, 0.0), max(a, 0.0)
-    stop_s = (ap + amax) / jm + 2.0 * h + (vp + ap * ap / (2.0 * jm) + ap * h) / amax
-    for _ in range(int(min(stop_s / h, 1e5)) + 3):
+    for _ in range(int(min((T + V / amax) / h, 1e5)) + 3):
         if v <= 0.0 and a <= 0.0:
             return top
         u = max(-jm, (-amax - a) / h)
         top = max(top, q + _cubic_max(v, a, u, h))
         q, v, a = q + v * h + a * h * h / 2 + u * h ** 3 / 6, v + a * h + u * h * h / 2, a + u * h
-    return bound
+    return V * T + V * V / (2.0 * amax)
+
+
+def _brake_reach(v: float, a: float, amax: float, jm: float, h: float) -> tuple[float, float]:
+    """(V, T) of the brake of :func:`excursion`: its rate never exceeds V = v+ + a+^2 / (2 jm) + a+ h
+    [m/s], and it reaches -amax within T = (a+ + amax) / jm + 2 h [s] (it stops V / amax later)."""
+    vp, ap = max(v, 0.0), max(a, 0.0)
+    return vp + ap * ap / (2.0 * jm) + ap * h, (ap + amax) / jm + 2.0 * h
 
 
 def _excursion_bound(v: float, a: float, amax: float, jm: float, h: float) -> float:
     """[m] An upper bound of :func:`excursion` in closed form (most steps are far from the cap):
-    the rate never exceeds V = v+ + a+^2 / (2 jm) + a+ h, the brake reaches -amax within
-    T = (a+ + amax) / jm + 2 h, and from there stops within V^2 / (2 amax)."""
-    vp, ap = max(v, 0.0), max(a, 0.0)
-    V = vp + ap * ap / (2.0 * jm) + ap * h
-    return V * ((ap + amax) / jm + 2.0 * h) + V * V / (2.0 * amax)
+    V T while the brake builds up, then V^2 / (2 amax) (:func:`_brake_reach`)."""
+    V, T = _brake_reach(v, a, amax, jm, h)
+    return V * T + V * V / (2.0 * amax)
 
 
 def stop_ahead(u: float, lo: float, hi: float, x0, c, b, qcap: float, amax: float, jm: float, dt: float) -> float:

@@ -68,11 +68,16 @@ def _combined(problem: Problem, profiles: dict, c: float) -> PoseTrajectory:
     t = problem.signal.t
     tr = {ax: RateProfile(p.t, np.asarray(p.omega, float) * c, p.theta0 * c).sample(t, r=problem.r, axis=ax)
           for ax, p in profiles.items()}
-    z = np.zeros(t.size)
-    r, p = tr["roll"], tr["pitch"]
-    return PoseTrajectory(t=t, roll=r.theta, roll_rate=r.omega, roll_accel=r.alpha, pitch=-p.theta,
-                          pitch_rate=-p.omega, pitch_accel=-p.alpha, surge=z, surge_rate=z, surge_accel=z,
-                          sway=z, sway_rate=z, sway_accel=z, head_height=problem.head_height)
+    return tilt_pose(t, tr["roll"], tr["pitch"], problem.head_height)
+
+
+def tilt_pose(t: np.ndarray, roll, pitch, head_height: float) -> PoseTrajectory:
+    """The pose of a roll and a pitch tilt run together (no translation): ``roll`` / ``pitch`` hold
+    each axis's one-axis (theta, omega, alpha) [rad, rad/s, rad/s^2]; pose pitch = -theta_pitch."""
+    z = np.zeros(np.size(t))
+    return PoseTrajectory(t=t, roll=roll.theta, roll_rate=roll.omega, roll_accel=roll.alpha, pitch=-pitch.theta,
+                          pitch_rate=-pitch.omega, pitch_accel=-pitch.alpha, surge=z, surge_rate=z, surge_accel=z,
+                          sway=z, sway_rate=z, sway_accel=z, head_height=head_height)
 
 
 def stroke_scale(problem: Problem, profiles: dict, steps: int = 40) -> float:
