@@ -27,6 +27,7 @@ from tiltmpc.model.geometry import PlatformGeometry, check_leg_speed, check_stro
 from tiltmpc.platform.setpoints import Setpoints, check_setpoints
 
 from . import protocol as p
+from . import receiver as rx
 from .clock import RealClock
 from .homing import Outcome, go_home, plan_move
 from .link import RunLog, _Link
@@ -215,7 +216,7 @@ def drive(transport, setpoints: Setpoints | None, geometry: PlatformGeometry, lo
     code, reason, end = _return_home(link, streamer, geometry, cfg, log, rate, code, reason)
     link.close()
     gc.unfreeze()
-    counters = {**{f"telemetry_{k}": v for k, v in p.counters(link.dec).items()}, "naks": link.naks,
+    counters = {**{f"telemetry_{k}": v for k, v in rx.counters(link.dec).items()}, "naks": link.naks,
                 "controller_rx_rejected": link.latest.rx_rejected if link.latest else None,
                 "controller_rx_replayed": link.latest.rx_replayed if link.latest else None,
                 "controller_rx_nonce": link.latest.rx_nonce if link.latest else None}

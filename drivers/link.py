@@ -12,6 +12,7 @@ from pathlib import Path
 from tiltmpc.errors import TiltMpcError
 
 from . import protocol as p
+from . import receiver as rx
 from .clock import RealClock
 from .transport import TransportError
 
@@ -47,7 +48,7 @@ class _Link:
     def __init__(self, transport, log: RunLog, clock):
         self.tr, self.log, self.clock = transport, log, clock
         self.seq = 0
-        self.dec = p.Decoder(p.FROM_CONTROLLER)
+        self.dec = rx.Decoder(p.FROM_CONTROLLER)
         self.latest: p.Telemetry | None = None
         self.latest_rx = -math.inf
         self.on_telemetry = None  # f(rx [s], controller timestamp [us], Telemetry) for every frame

@@ -18,6 +18,7 @@ from tiltmpc.model.geometry import PlatformGeometry
 from tiltmpc.platform.setpoints import Setpoints
 
 from . import protocol as p
+from . import receiver as rx
 from .virtual import AccelerometerModel, Controller, VirtualConfig
 
 START = 0.3          # [s] controller time of setpoint 0 (HOME at 0.1 s, ENABLE at 0.2 s)
@@ -41,7 +42,7 @@ def measure_stream(geometry: PlatformGeometry, sp: Setpoints, send_offsets: Arra
         raise ValueError(f"send_offsets must be {len(sp)} increasing times [s], got shape {off.shape}")
     c = Controller(VirtualConfig(geometry=geometry, start_at_home=True,
                                  accel=AccelerometerModel(noise_g=0.0, lsb_g=0.0)))
-    dec, tel, seq = p.Decoder(p.FROM_CONTROLLER), [], 0
+    dec, tel, seq = rx.Decoder(p.FROM_CONTROLLER), [], 0
 
     def take(data: bytes):
         for fr in dec.feed(data):

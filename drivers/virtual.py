@@ -33,6 +33,7 @@ from tiltmpc.model.cue import G
 from tiltmpc.model.geometry import PlatformGeometry, load_platform
 
 from . import protocol as p
+from . import receiver as rx
 from .nonce import Nonces, boot_key, next_boot_counter, os_entropy
 from .endpoints import PtyEndpoint, TcpEndpoint   # the I/O side of serve() (re-exported)
 
@@ -87,7 +88,7 @@ class Controller:
         self.last_rx = 0.0                    # time of the last valid frame
         self.enabled_at = 0.0
         entropy = os_entropy() if config.entropy is None else config.entropy
-        self.dec = p.Decoder(p.FROM_HOST, nonces=Nonces(boot_key(next_boot_counter(config.boot_file), entropy)))
+        self.dec = rx.Decoder(p.FROM_HOST, nonces=Nonces(boot_key(next_boot_counter(config.boot_file), entropy)))
         self._version_nak_at = -config.telemetry_every   # physics step of the last version NAK
         self._ref: tuple | None = None        # (host timestamp_us, our time) of the least-delayed frame
         self.seq = 0

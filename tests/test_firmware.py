@@ -16,6 +16,7 @@ import pytest
 from e2e_checks import completed_or_timing_abort
 from tiltmpc_drivers import firmware as fw
 from tiltmpc_drivers import protocol as p
+from tiltmpc_drivers import receiver as rx
 from tiltmpc_drivers.transport import open_transport
 from tiltmpc.model.geometry import load_platform
 
@@ -60,7 +61,7 @@ def test_shared_vectors_are_up_to_date_with_the_generator():
 def test_c_encoded_frames_decode_in_python(c_tests):
     _, emit = c_tests
     enc = ctl = 0
-    dec = p.Decoder(p.FROM_CONTROLLER)
+    dec = rx.Decoder(p.FROM_CONTROLLER)
     v1 = 0
     for line in emit.read_text().splitlines():
         kind, hexframe, *f = line.split()
@@ -117,7 +118,7 @@ class Session:
         self.tr = open_transport(dev)
         time.sleep(0.05)
         self.tr.port.reset_input_buffer()     # telemetry queued while no host was attached
-        self.dec = p.Decoder(p.FROM_CONTROLLER)
+        self.dec = rx.Decoder(p.FROM_CONTROLLER)
         self.seq, self.nonce, self.peer, self.reset_seq = 0, None, None, None
         self.frames, self.raw_in, self.sent = [], bytearray(), bytearray()
         self.lock = threading.Lock()
@@ -608,7 +609,7 @@ def test_avr_boot_counter_in_eeprom_gives_each_power_up_new_nonces(tmp_path):
     for boot in range(2):
         proc, dev = fw.start("avr", seed=2, extra=["--eeprom", str(ee)])
         try:
-            tr, dec, got = open_transport(dev), p.Decoder(p.FROM_CONTROLLER), []
+            tr, dec, got = open_transport(dev), rx.Decoder(p.FROM_CONTROLLER), []
             end = time.monotonic() + 3.0
             while not got and time.monotonic() < end:
                 got = [f.nonce for f in dec.feed(tr.read()) if f.type == p.TELEMETRY]

@@ -6,6 +6,7 @@ import pytest
 from hypothesis import given, settings, strategies as st
 
 from tiltmpc_drivers import protocol as p
+from tiltmpc_drivers import receiver as rx
 
 
 def test_crc_check_value():
@@ -121,7 +122,7 @@ def test_every_single_bit_flip_and_truncation_is_rejected():
 
 
 def test_decoder_counts_corrupt_truncated_replayed_and_lost():
-    dec = p.Decoder(p.FROM_HOST)
+    dec = rx.Decoder(p.FROM_HOST)
     f1 = p.encode(p.Heartbeat(), seq=1)
     f2 = p.encode(p.Heartbeat(), seq=2)
     f5 = p.encode(p.Heartbeat(), seq=5)
@@ -133,11 +134,11 @@ def test_decoder_counts_corrupt_truncated_replayed_and_lost():
     assert dec.rejected["replay"] == 2           # second f2 and the late f1
     assert dec.rejected["crc"] + dec.rejected["cobs"] + dec.rejected["length"] == 2   # truncated + corrupt
     assert dec.lost == 2                          # seq 3 and 4 never accepted
-    assert p.counters(dec)["accepted"] == 3
+    assert rx.counters(dec)["accepted"] == 3
 
 
 def test_seq_reset_only_when_allowed():
-    dec = p.Decoder(p.FROM_HOST)
+    dec = rx.Decoder(p.FROM_HOST)
     dec.feed(p.encode(p.Heartbeat(), seq=100))
     reset = p.encode(p.Heartbeat(), seq=1, flags=p.FLAG_SEQ_RESET)
     assert dec.feed(reset, reset_allowed=False) == []
@@ -147,7 +148,7 @@ def test_seq_reset_only_when_allowed():
 
 
 def test_garbage_without_delimiter_is_bounded():
-    dec = p.Decoder(p.FROM_HOST)
+    dec = rx.Decoder(p.FROM_HOST)
     dec.feed(b"\x55" * (p.MAX_FRAME + 1))
     assert dec.rejected["overlong"] == 1 and len(dec.buffer) == 0
 
@@ -168,7 +169,7 @@ def test_fuzz_decode_random_bytes(data):
 @given(st.lists(st.binary(max_size=60), max_size=8), st.integers(0, 2))
 def test_fuzz_stream_garbage_around_valid_frames(garbage, which):
     frame = _frames()[which]
-    dec = p.Decoder(p.FROM_HOST | p.FROM_CONTROLLER)
+    dec = rx.Decoder(p.FROM_HOST | p.FROM_CONTROLLER)
     stream = b"\x00".join(garbage) + b"\x00" + frame + b"".join(garbage)
     out = dec.feed(stream)
     assert len(out) >= 1 and any(f.message == p.decode(frame[:-1]).message for f in out)
@@ -203,17 +204,17 @@ def _state(dec):
 def test_admit_is_pure_and_rejections_keep_the_baseline():
     tel = p.Telemetry(4, 0, 1, 0, 0, (0.8,) * 6, (0,) * 6, (0, 0, 9.8))
     hb = lambda seq, **kw: p.decode(p.encode(p.Heartbeat(), seq, **kw)[:-1])
-    a = p.admit(p.decode(p.encode(tel, 0xFFFFFFF0)[:-1]), p.FROM_HOST, 7, True)
+    a = rx.admit(p.decode(p.encode(tel, 0xFFFFFFF0)[:-1]), p.FROM_HOST, 7, True)
     assert (a.act, a.reason, a.last_seq) == (False, "direction", 7)
-    assert p.admit(hb(7), p.FROM_HOST, 7, True) == p.Admission(False, "replay", 7)
-    assert p.admit(hb(10), p.FROM_HOST, 7, True) == p.Admission(True, None, 10, lost=2)
-    assert p.admit(hb(1, flags=p.FLAG_SEQ_RESET), p.FROM_HOST, 7, False) == p.Admission(False, "replay", 7)
-    assert p.admit(hb(1, flags=p.FLAG_SEQ_RESET), p.FROM_HOST, 7, True) == p.Admission(True, None, 1, reset=True, restart=True)
-    assert p.admit(hb(3), p.FROM_HOST, None, False) == p.Admission(True, None, 3)   # first frame: baseline
+    assert rx.admit(hb(7), p.FROM_HOST, 7, True) == rx.Admission(False, "replay", 7)
+    assert rx.admit(hb(10), p.FROM_HOST, 7, True) == rx.Admission(True, None, 10, lost=2)
+    assert rx.admit(hb(1, flags=p.FLAG_SEQ_RESET), p.FROM_HOST, 7, False) == rx.Admission(False, "replay", 7)
+    assert rx.admit(hb(1, flags=p.FLAG_SEQ_RESET), p.FROM_HOST, 7, True) == rx.Admission(True, None, 1, reset=True, restart=True)
+    assert rx.admit(hb(3), p.FROM_HOST, None, False) == rx.Admission(True, None, 3)   # first frame: baseline
     estop = p.decode(p.encode(p.Command(p.CMD_ESTOP), 2)[:-1])
-    assert p.admit(estop, p.FROM_HOST, 7, False) == p.Admission(True, None, 7, unsequenced=True)
+    assert rx.admit(estop, p.FROM_HOST, 7, False) == rx.Admission(True, None, 7, unsequenced=True)
     home = p.decode(p.encode(p.Command(p.CMD_HOME), 2)[:-1])
-    assert p.admit(home, p.FROM_HOST, 7, False) == p.Admission(False, "replay", 7)
+    assert rx.admit(home, p.FROM_HOST, 7, False) == rx.Admission(False, "replay", 7)
 
 
 @settings(max_examples=200, deadline=None)
@@ -223,7 +224,7 @@ def test_admit_is_pure_and_rejections_keep_the_baseline():
 def test_fuzz_rejected_frames_never_move_the_decoder(frames):
     # a stream of arbitrary header fields: each frame either is accepted (and then its seq is the new
     # baseline, or it is an ESTOP), or only a rejection counter moves
-    dec = p.Decoder(p.FROM_HOST)
+    dec = rx.Decoder(p.FROM_HOST)
     dec.feed(p.encode(p.Heartbeat(), 1000))
     payloads = {p.HEARTBEAT: b"", p.COMMAND: bytes([p.CMD_ESTOP, 0, 0, 0]), 0x7F: b"",
                 p.TELEMETRY: p.encode(p.Telemetry(4, 0, 1, 0, 0, (0.8,) * 6, (0,) * 6, (0, 0, 9.8)), 1)}
@@ -259,19 +260,19 @@ def test_nonces_skip_zero_and_never_repeat_within_a_power_up():
 
 def test_admission_checks_the_nonce_before_the_sequence():
     hb = lambda seq, nonce, **kw: p.decode(p.encode(p.Heartbeat(), seq, nonce=nonce, **kw)[:-1])
-    assert p.admit(hb(10, 5), p.FROM_HOST, 7, True, nonce=6) == p.Admission(False, "nonce", 7)
-    assert p.admit(hb(10, 6), p.FROM_HOST, 7, True, nonce=6) == p.Admission(True, None, 10, lost=2)
+    assert rx.admit(hb(10, 5), p.FROM_HOST, 7, True, nonce=6) == rx.Admission(False, "nonce", 7)
+    assert rx.admit(hb(10, 6), p.FROM_HOST, 7, True, nonce=6) == rx.Admission(True, None, 10, lost=2)
     reset = hb(1, 5, flags=p.FLAG_SEQ_RESET)
-    assert p.admit(reset, p.FROM_HOST, 7, True, nonce=6) == p.Admission(False, "nonce", 7)   # a recorded start
+    assert rx.admit(reset, p.FROM_HOST, 7, True, nonce=6) == rx.Admission(False, "nonce", 7)   # a recorded start
     estop = p.decode(p.encode(p.Command(p.CMD_ESTOP), 2, nonce=5)[:-1])
-    assert p.admit(estop, p.FROM_HOST, 7, False, nonce=6) == p.Admission(False, "nonce", 7)
-    assert p.admit(estop, p.FROM_HOST, 7, False, nonce=5).unsequenced
-    assert p.admit(hb(30, 99), p.FROM_HOST, 7, True).act      # a host's receiver does not judge nonces
+    assert rx.admit(estop, p.FROM_HOST, 7, False, nonce=6) == rx.Admission(False, "nonce", 7)
+    assert rx.admit(estop, p.FROM_HOST, 7, False, nonce=5).unsequenced
+    assert rx.admit(hb(30, 99), p.FROM_HOST, 7, True).act      # a host's receiver does not judge nonces
 
 
 def test_controller_decoder_redraws_the_nonce_at_an_accepted_reset_only():
     from tiltmpc_drivers.nonce import Nonces
-    dec = p.Decoder(p.FROM_HOST, nonces=Nonces(key=1234))
+    dec = rx.Decoder(p.FROM_HOST, nonces=Nonces(key=1234))
     n0 = dec.nonce
     start = p.encode(p.Heartbeat(), 1, flags=p.FLAG_SEQ_RESET, nonce=n0)
     assert dec.feed(start, reset_allowed=False) and dec.nonce == n0      # not allowed: an ordinary frame
@@ -289,7 +290,7 @@ def test_version_1_frames_are_rejected_with_their_header_for_the_nak():
     assert e.value.reason == "version" and e.value.header == (1, p.COMMAND, 42)
     nak = p.decode(p.version_nak(e.value.header, 9, 100)[:-1], version=1)
     assert (nak.version, nak.seq, nak.message) == (1, 9, p.Nak(42, p.COMMAND, p.NAK_VERSION))
-    dec = p.Decoder(p.FROM_CONTROLLER)
+    dec = rx.Decoder(p.FROM_CONTROLLER)
     dec.feed(p.encode(p.Telemetry(1, 0, 0, 0, 0, (0.8,) * 6, (0,) * 6, (0, 0, 9.8)), 1, version=1))
     assert dec.foreign_version == 1 and dec.rejected["version"] == 1
 

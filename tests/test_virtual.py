@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 
 from tiltmpc_drivers import protocol as p
+from tiltmpc_drivers import receiver as rx
 from tiltmpc_drivers.virtual import AccelerometerModel, Controller, VirtualConfig
 from tiltmpc.model.cue import G
 from tiltmpc.model.geometry import load_platform
@@ -22,7 +23,7 @@ class Host:
     def __init__(self, ctrl):
         self.c, self.seq, self.now = ctrl, 0, 0.0
         self.nonce = 0                  # the session nonce, from the controller's frames
-        self.dec = p.Decoder(p.FROM_CONTROLLER)
+        self.dec = rx.Decoder(p.FROM_CONTROLLER)
         self.raw = bytearray()          # every byte the controller sent
         self.telemetry: list = []       # (controller time, Telemetry)
         self.replies: list = []

@@ -1,4 +1,4 @@
-"""Shared test vectors: frames and the decoder outcomes drivers/protocol.py gives them, written
+"""Shared test vectors: frames and the decoder outcomes drivers/protocol.py and drivers/receiver.py give them, written
 to text files the C unit tests read (``python gen_vectors.py [OUTDIR]``, default the committed
 drivers/firmware/tests/vectors/; tests/test_firmware.py checks they are up to date).
 Deterministic (seeded).
@@ -9,7 +9,7 @@ decode.txt, one frame per line (COBS bytes without the delimiter)::
     <hex> reject <reason>                      (reject version: + <version> <type> <seq> of the frame)
 
 stream.txt, one byte stream per line, fed byte by byte to a controller's receiver that allows a
-session reset (drivers.protocol.Decoder with drivers.nonce.Nonces(key), controller not moving)::
+session reset (drivers.receiver.Decoder with drivers.nonce.Nonces(key), controller not moving)::
 
     <key> <hex> <accepted> <lost> <resets> <last_seq> <nonce at the end> <cobs> <length> <crc>
           <version> <reserved> <type> <overlong> <direction> <nonce> <replay>
@@ -26,6 +26,7 @@ import sys
 from pathlib import Path
 
 from tiltmpc_drivers import protocol as p
+from tiltmpc_drivers import receiver as rx
 from tiltmpc_drivers.nonce import Nonces, boot_key
 
 REASONS = ("cobs", "length", "crc", "version", "reserved", "type", "overlong", "direction", "nonce", "replay")
@@ -110,7 +111,7 @@ def decode_cases(rng: random.Random):
 def _stream(rng: random.Random, key: int) -> bytes:
     """One byte stream; each host frame echoes the nonce the receiver holds at that point (as a
     live host does), a stale one (a replay across sessions) or a random one."""
-    track = p.Decoder(p.FROM_HOST, nonces=Nonces(key))
+    track = rx.Decoder(p.FROM_HOST, nonces=Nonces(key))
     parts, seq, old = [], rng.randint(1, 1000), [track.nonce]
 
     def add(b: bytes):
@@ -157,7 +158,7 @@ def stream_cases(rng: random.Random):
 
 
 def stream_outcome(key: int, data: bytes) -> str:
-    dec = p.Decoder(p.FROM_HOST, nonces=Nonces(key))
+    dec = rx.Decoder(p.FROM_HOST, nonces=Nonces(key))
     for b in data:                                         # byte by byte, like a UART
         dec.feed(bytes([b]), reset_allowed=True)
     r = dec.rejected
