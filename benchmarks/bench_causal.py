@@ -37,7 +37,8 @@ from tiltmpc.methods.mpc import fit_mpc  # noqa: E402
 from tiltmpc.methods.mpc_qp import config_from_problem  # noqa: E402
 from tiltmpc.units import G  # noqa: E402
 from tiltmpc.signals.maneuvers import double_lane_change, roundabout_pass, sine_with_dwell, slalom, speed_event, steady_circle, path_signal
-from tiltmpc.problem import Limits, Problem, Settings, load_problem  # noqa: E402
+from tiltmpc.problem import Limits, Problem, Settings  # noqa: E402
+from tiltmpc.problem_file import load_problem  # noqa: E402
 from tiltmpc.signals.signal import add_noise  # noqa: E402
 from tiltmpc.signals.thesis_signals import drift, roundabout  # noqa: E402
 

@@ -27,7 +27,7 @@ from tiltmpc_drivers.live_mpc import LiveMpcConfig  # noqa: E402
 from tiltmpc_drivers.realtime import realtime_priority  # noqa: E402
 from tiltmpc_drivers.run import execute  # noqa: E402
 from tiltmpc.errors import DataMissingError  # noqa: E402
-from tiltmpc.problem import load_problem  # noqa: E402
+from tiltmpc.problem_file import load_problem  # noqa: E402
 
 ROOT = Path(__file__).resolve().parent.parent
 CASES = ["thesis/exp2_roundabout", "logs/racechrono_tianma_corners"]

@@ -18,7 +18,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from common import write_section  # noqa: E402
 
 from tiltmpc_drivers.run import execute  # noqa: E402
-from tiltmpc.problem import load_problem  # noqa: E402
+from tiltmpc.problem_file import load_problem  # noqa: E402
 
 ROOT = Path(__file__).resolve().parent.parent
 RUNS = [("exp2_roundabout", "full"), ("exp2_roundabout", "0.5"), ("exp2_roundabout", "none"),

@@ -25,7 +25,7 @@ from tiltmpc.solution import solve  # noqa: E402
 from tiltmpc.methods.mpc_qp import MpcConfig
 from tiltmpc.methods.osqp_mpc import build_mpc
 from tiltmpc.methods.mpc import preview_window  # noqa: E402
-from tiltmpc.problem import load_problem  # noqa: E402
+from tiltmpc.problem_file import load_problem  # noqa: E402
 
 ROOT = Path(__file__).resolve().parent.parent
 NAMES = ("exp1_benchmark", "exp2_roundabout", "exp3_drift")

@@ -50,7 +50,7 @@ from tiltmpc.methods.mpc import fit_pose_mpc, preview_window, step_stats  # noqa
 from tiltmpc.methods.mpc_qp import config_from_problem  # noqa: E402
 from tiltmpc.methods.osqp_mpc import build_mpc  # noqa: E402
 from tiltmpc.methods.pose_mpc import build_pose_mpc  # noqa: E402
-from tiltmpc.problem import load_problem  # noqa: E402
+from tiltmpc.problem_file import load_problem  # noqa: E402
 
 ROOT = Path(__file__).resolve().parent.parent
 LIB = ROOT / "problems" / "two_axis"

@@ -24,7 +24,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from common import write_section  # noqa: E402
 
 from tiltmpc.metrics.cue_error import error_metrics  # noqa: E402
-from tiltmpc.problem import load_problem  # noqa: E402
+from tiltmpc.problem_file import load_problem  # noqa: E402
 from tiltmpc_drivers.realtime import realtime_priority  # noqa: E402
 from tiltmpc_drivers.run import execute, sensor_on_grid  # noqa: E402
 from tiltmpc_drivers.sim_measure import measure_stream  # noqa: E402

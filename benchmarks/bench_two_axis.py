@@ -32,7 +32,7 @@ import tiltmpc  # noqa: E402
 from tiltmpc.errors import DataMissingError, SignalError  # noqa: E402
 from tiltmpc.methods.dispatch import fit  # noqa: E402
 from tiltmpc.methods.pose_fit import active_coordinates  # noqa: E402
-from tiltmpc.problem import problem_from_dict  # noqa: E402
+from tiltmpc.problem_file import problem_from_dict  # noqa: E402
 
 ROOT = Path(__file__).resolve().parent.parent
 LIB = ROOT / "problems" / "two_axis"

@@ -38,7 +38,7 @@ class Track:
 def load_track(path: str | Path, rate_hz: float = 100.0, column: str | None = None, unit: str = "m/s2",
                time_column: str | None = None) -> Track:
     """A problem TOML (its signal: roll -> a_lat, pitch -> a_long) or a CSV column, at ``rate_hz``."""
-    from tiltmpc.problem import load_problem
+    from tiltmpc.problem_file import load_problem
     from tiltmpc.signals.csv_signal import load_csv
 
     if not (math.isfinite(rate_hz) and 1.0 <= rate_hz <= 2000.0):

@@ -29,7 +29,8 @@ from tiltmpc.metrics.cue_error import error_metrics
 from tiltmpc.errors import ProblemError, WorkspaceError
 from tiltmpc.methods.result import FitResult, finish
 from tiltmpc.solution import solve
-from tiltmpc.problem import Problem, load_problem
+from tiltmpc.problem import Problem
+from tiltmpc.problem_file import load_problem
 from tiltmpc.io.plots import plot_run
 from tiltmpc.platform.setpoints import Setpoints
 

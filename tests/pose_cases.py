@@ -3,7 +3,7 @@ form of both motions solved and written (each test module brings its own manoeuv
 import json
 
 import tiltmpc
-from tiltmpc.problem import problem_from_dict
+from tiltmpc.problem_file import problem_from_dict
 
 
 def with_motion(base: dict, motion: str, **settings):

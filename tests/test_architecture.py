@@ -15,8 +15,8 @@ ROOT = Path(__file__).resolve().parents[1]
 PACKAGES = {"tiltmpc": ROOT / "tiltmpc", "tiltmpc_drivers": ROOT / "drivers"}
 # the stages, highest first: a module may import its own stage or a lower one
 LAYERS = ["tiltmpc.cli", "tiltmpc_drivers", "tiltmpc.batch", "tiltmpc", "tiltmpc.solution", "tiltmpc.io",
-          "tiltmpc.platform", "tiltmpc.methods", "tiltmpc.metrics", "tiltmpc.problem", "tiltmpc.signals",
-          "tiltmpc.model", "tiltmpc.units tiltmpc.errors tiltmpc.version tiltmpc.blas_threads"]
+          "tiltmpc.platform", "tiltmpc.methods", "tiltmpc.metrics", "tiltmpc.problem_file", "tiltmpc.problem",
+          "tiltmpc.signals", "tiltmpc.model", "tiltmpc.units tiltmpc.errors tiltmpc.version tiltmpc.blas_threads"]
 OWNERS = {"casadi": "tiltmpc.methods.casadi_nlp", "osqp": "tiltmpc.methods.osqp_mpc",
           "pinocchio": "tiltmpc.platform.kinematics", "ruckig": "tiltmpc.platform.jerk",
           "serial": "tiltmpc_drivers.transport", "matplotlib": "tiltmpc.io.plots",

@@ -7,7 +7,8 @@ from tiltmpc.methods.classic import OMEGA_N_SWEEP, channel_for, channel_trajecto
 from tiltmpc.model.cue import G
 from tiltmpc.errors import ProblemError
 from tiltmpc.solution import solve
-from tiltmpc.problem import METHODS, Limits, Problem, load_problem
+from tiltmpc.problem import METHODS, Limits, Problem
+from tiltmpc.problem_file import load_problem
 from tiltmpc.signals.signal import Signal
 from tiltmpc.signals.thesis_signals import roundabout
 

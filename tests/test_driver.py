@@ -182,7 +182,7 @@ def test_e2e_exp1_on_virtual_platform_pty(tmp_path):
     # thesis Table II.2: measured 0.3E-2 g RMS after the 1 Hz low-pass on the real platform
     from pathlib import Path
     from tiltmpc_drivers.run import execute
-    from tiltmpc.problem import load_problem
+    from tiltmpc.problem_file import load_problem
 
     path = Path(__file__).resolve().parent.parent / "problems" / "thesis" / "exp1_benchmark.toml"
     execute(load_problem(path), tmp_path, virtual=True)

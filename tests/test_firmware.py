@@ -543,7 +543,7 @@ def test_driver_names_a_version_1_controller(tmp_path):
 def test_e2e_exp1_on_host_firmware(tmp_path):
     # thesis Table II.2: measured 0.3E-2 g RMS after the 1 Hz low-pass
     from tiltmpc_drivers.run import execute
-    from tiltmpc.problem import load_problem
+    from tiltmpc.problem_file import load_problem
 
     path = Path(__file__).resolve().parent.parent / "problems" / "thesis" / "exp1_benchmark.toml"
     execute(load_problem(path), tmp_path, firmware="host")

@@ -8,7 +8,7 @@ import pytest
 from tiltmpc.model.cue import G
 from tiltmpc.errors import SignalError
 from tiltmpc.signals.importers import DATA_ENV, data_file, load_can, load_racechrono, racechrono_columns, resolve_data_path
-from tiltmpc.problem import load_problem
+from tiltmpc.problem_file import load_problem
 
 ROOT = Path(__file__).resolve().parents[1]
 DATA = Path(os.environ.get(DATA_ENV, ROOT.parent / "shared" / "data"))

@@ -26,7 +26,7 @@ from tiltmpc.model.cue import G
 from tiltmpc.errors import ProblemError
 from tiltmpc.methods.mpc_qp import config_from_problem
 from tiltmpc.methods.mpc import preview_window
-from tiltmpc.problem import load_problem
+from tiltmpc.problem_file import load_problem
 
 ROOT = Path(__file__).resolve().parent.parent
 EXP2 = ROOT / "problems" / "thesis" / "exp2_roundabout.toml"

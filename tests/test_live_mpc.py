@@ -18,7 +18,7 @@ from tiltmpc.model.cue import G
 from tiltmpc.errors import ProblemError, TiltMpcError
 from tiltmpc.methods.mpc_qp import config_from_problem
 from tiltmpc.methods.mpc import preview_window, run_mpc
-from tiltmpc.problem import load_problem
+from tiltmpc.problem_file import load_problem
 from tiltmpc.signals.signal import Signal, smoothstep
 
 ROOT = Path(__file__).resolve().parent.parent

@@ -8,7 +8,7 @@ import pytest
 from tiltmpc.model.cue import G
 from tiltmpc.errors import ProblemError, SignalError
 from tiltmpc.signals.maneuvers import MANEUVERS, PathPiece, double_lane_change, path_signal, piece_from_dict, roundabout_pass, sine_with_dwell, slalom, speed_event, steady_circle
-from tiltmpc.problem import load_problem, problem_from_dict
+from tiltmpc.problem_file import load_problem, problem_from_dict
 
 ROOT = Path(__file__).resolve().parents[1]
 

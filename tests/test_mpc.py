@@ -259,7 +259,7 @@ def test_bad_settings_and_inputs_raise_problem_errors():
 def test_full_preview_mpc_is_within_1p3_of_the_freeform_optimum():
     # 2 s horizon at 20 Hz, full preview, thesis problems exp2 and exp3
     # (exp1's optimum renders its own trapezoid cue exactly, rms 0: there the absolute gap is held)
-    from tiltmpc.problem import load_problem
+    from tiltmpc.problem_file import load_problem
     for name in ("exp2_roundabout", "exp3_drift"):
         p = load_problem(THESIS.format(name))
         ff = solve(p, "freeform")
@@ -273,7 +273,7 @@ def test_full_preview_mpc_is_within_1p3_of_the_freeform_optimum():
 
 def test_no_preview_costs_accuracy():
     from dataclasses import replace
-    from tiltmpc.problem import load_problem
+    from tiltmpc.problem_file import load_problem
     p = load_problem(THESIS.format("exp3_drift"))
     full = solve(p, "mpc").metrics.rms_error_g
     none = solve(replace(p, settings=replace(p.settings, mpc_preview="none")), "mpc").metrics.rms_error_g

@@ -12,7 +12,7 @@ import pytest
 
 import tiltmpc
 from tiltmpc.errors import ProblemError
-from tiltmpc.problem import problem_from_dict
+from tiltmpc.problem_file import problem_from_dict
 from tiltmpc.units import G
 
 from pose_cases import solved_both_motions, with_motion

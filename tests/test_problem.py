@@ -6,7 +6,7 @@ import pytest
 
 from tiltmpc.errors import ProblemError
 from tiltmpc.model.geometry import load_platform
-from tiltmpc.problem import load_problem
+from tiltmpc.problem_file import load_problem
 
 THESIS = Path(__file__).resolve().parent.parent / "problems" / "thesis"
 

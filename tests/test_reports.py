@@ -17,7 +17,7 @@ from tiltmpc.model.cue import G, TiltTrajectory
 from tiltmpc.methods.result import final_state
 from tiltmpc.methods.targets import reach_tilt
 from tiltmpc.solution import solve
-from tiltmpc.problem import problem_from_dict
+from tiltmpc.problem_file import problem_from_dict
 from tiltmpc.batch.results import summary_markdown
 
 ROOT = Path(__file__).resolve().parents[1]

@@ -11,7 +11,8 @@ import tiltmpc
 from tiltmpc.methods.dispatch import fit
 from tiltmpc.methods.two_tilt import axis_problem
 from tiltmpc.model.pose import PoseTrajectory
-from tiltmpc.problem import Limits, Problem, Settings, problem_from_dict
+from tiltmpc.problem import Limits, Problem, Settings
+from tiltmpc.problem_file import problem_from_dict
 from tiltmpc.signals.signal import Signal
 from tiltmpc.units import G
 

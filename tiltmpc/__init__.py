@@ -16,7 +16,8 @@ from tiltmpc.metrics.cue_error import Metrics, metrics
 from tiltmpc.model.cue import TiltTrajectory, cue
 from tiltmpc.model.geometry import PlatformGeometry, load_platform
 from tiltmpc.model.trapezoid import RateProfile, Segment, segments_to_profile
-from tiltmpc.problem import Limits, Problem, Settings, load_problem
+from tiltmpc.problem import Limits, Problem, Settings
+from tiltmpc.problem_file import load_problem
 from tiltmpc.signals.csv_signal import load_csv
 from tiltmpc.signals.signal import Signal
 from tiltmpc.solution import Solution, solve

@@ -151,7 +151,7 @@ def _adhoc_problem(args, say: _Say):
 def _cmd_solve(args) -> int:
     from tiltmpc.solution import solve
     from tiltmpc.io.outdir import check_out_dir
-    from tiltmpc.problem import load_problem
+    from tiltmpc.problem_file import load_problem
     from tiltmpc.io.files import write_solution
 
     say = _Say(args.quiet)

@@ -189,7 +189,7 @@ def run_task(task: Task) -> dict:
 def _solve_into(task: Task, row: dict) -> list[str]:
     """Solve the task, write its files, fill ``row``; return the names of the files written."""
     from tiltmpc.solution import solve
-    from tiltmpc.problem import load_problem
+    from tiltmpc.problem_file import load_problem
     from tiltmpc.io.files import solution_files, write_solution
 
     problem = load_problem(task.problem_path)

@@ -1,7 +1,7 @@
 """Importers of real driving logs: RaceChrono CSV exports and CAN-log style CSVs.
 
 Each importer returns a :class:`tiltmpc.signals.signal.Signal` (SI, uniform grid from 0 s) and is
-registered in ``problem.CSV_FORMATS`` under the ``[signal] format`` name of ``IMPORTERS``
+registered in ``problem_file.CSV_FORMATS`` under the ``[signal] format`` name of ``IMPORTERS``
 (the plain ``generic`` format is :func:`tiltmpc.signals.csv_signal.load_csv`: a time column, an
 acceleration column and its unit).
 
@@ -219,5 +219,5 @@ def data_file(signal_table: dict, base_dir) -> Path | None:
         return p
 
 
-#: ``[signal] format`` names of this module, merged into ``problem.CSV_FORMATS``.
+#: ``[signal] format`` names of this module, merged into ``problem_file.CSV_FORMATS``.
 IMPORTERS = {"racechrono": load_racechrono, "can": load_can}

@@ -10,7 +10,7 @@
 
 All are SI on a uniform grid from 0 s: ``t`` [s], ``a`` [m/s^2], at ``rate_hz`` (100 Hz by
 default).  ``GENERATORS`` maps the ``[signal] kind`` names to generator functions whose keyword
-arguments are the TOML keys; :mod:`tiltmpc.problem` merges it with the maneuver library
+arguments are the TOML keys; :mod:`tiltmpc.problem_file` merges it with the maneuver library
 (:data:`tiltmpc.signals.maneuvers.MANEUVERS`).
 """
 from __future__ import annotations
