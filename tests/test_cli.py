@@ -57,7 +57,13 @@ def test_solve_ad_hoc_csv(tmp_path):
 @pytest.mark.parametrize("args, match", [
     (["--signal", "{csv}", "--column", "nope"], "no column 'nope'"),
     (["--signal", "{csv}", "--column", "lat", "--unit", "furlongs"], "unit 'furlongs'"),
-    (["--signal", "{csv}", "--column", "lat", "--max-rate-deg", "-3"], "--max-rate-deg = -3.0 must be > 0"),
+    (["--signal", "{csv}", "--column", "lat", "--max-rate-deg", "-3"], "--max-rate-deg = -3.0 deg/s must be a finite number > 0 deg/s"),
+    (["--signal", "{csv}", "--column", "lat", "--max-tilt-deg", "inf"], "--max-tilt-deg = inf deg must be a finite"),
+    (["--signal", "{csv}", "--column", "lat", "--longitudinal-column", "lat"],
+     "the longitudinal column 'lat' is the lateral column too"),
+    (["--signal", "{csv}", "--column", "lat", "--rate-hz", "0"], "rate_hz = 0.0 Hz must lie in [5, 1000] Hz"),
+    (["--signal", "{csv}", "--column", "lat", "--rate-hz", "0.5"], "rate_hz = 0.5 Hz must lie in [5, 1000] Hz"),
+    (["--signal", "{csv}", "--column", "lat", "--lowpass-hz", "0"], "low-pass cutoff 0.0 Hz must lie in (0, 50) Hz"),
     (["{missing}"], "does not exist"),
     ([], "give a PROBLEM.toml"),
 ])

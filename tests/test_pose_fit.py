@@ -250,3 +250,12 @@ def test_casadi_pose_legs_equal_the_closed_form():
     got = np.array(ca.evalf(_pose_legs(geom, ca.DM(r).T, ca.DM(p).T, ca.DM(x).T, ca.DM(y).T))).T
     want = geom.leg_lengths(geom.home_translation + np.stack([x, y, 0 * x], axis=1), pose_rotation(r, p))
     assert got == pytest.approx(want, abs=1e-14)
+
+
+def test_max_iter_is_the_pose_free_forms_cap():
+    # [settings] max_iter caps each Ipopt run of the pose free form (it was raised to 300 silently);
+    # stopped there, the fit says so (suboptimal), never optimal
+    from tiltmpc.methods.casadi_nlp import LEG_ROW_ROUNDS
+    r = fit(_problem(max_iter=3), "freeform")
+    assert r.status == "suboptimal"
+    assert 1 <= r.iterations <= 3 * (LEG_ROW_ROUNDS + 1)

@@ -54,7 +54,14 @@ def test_unknown_keys(tmp_path, extra, match):
 
 
 @pytest.mark.parametrize("body, match", [
-    (BASE.replace("3.0", "-3.0"), "max_rate_deg_s = -3.0 must be > 0"),
+    (BASE.replace("3.0", "-3.0"), "max_rate_deg_s = -3.0 deg/s must be a finite number > 0 deg/s"),
+    (BASE.replace("3.0", "nan"), "max_rate_deg_s = nan deg/s must be a finite number > 0 deg/s"),
+    (BASE.replace("3.0", "inf"), "max_rate_deg_s = inf deg/s must be a finite number > 0 deg/s"),
+    (BASE + "[settings]\njerk_weight = -1.0\n", r"settings.jerk_weight = -1.0 \[s\^6 m\^2/s\^4\] must lie in \[0, 1e\+06\]"),
+    (BASE + "[settings]\nlongitudinal_weight = 1e200\n", r"settings.longitudinal_weight = 1e\+200 \[-\] must lie in"),
+    (BASE + "[settings]\nfinal_tilt_weight = 1e300\n", r"settings.final_tilt_weight = 1e\+300 \[1/rad\^2\] must lie in"),
+    (BASE.replace('kind = "roundabout"', 'kind = "roundabout"\nlowpass_hz = 0'), r"low-pass cutoff 0.0 Hz must lie in \(0, 50\) Hz"),
+    (BASE.replace('kind = "roundabout"', 'kind = "roundabout"\nrate_hz = 0.5'), r"rate_hz = 0.5 Hz must lie in \[5, 1000\] Hz"),
     (BASE.replace("max_rate_deg_s", "max_rate_rpm"), "unknown \\[limits\\] key 'max_rate_rpm'"),
     (BASE.replace("max_rate_deg_s", "max_rate_deg"), r"key 'max_rate_deg' \(did you mean 'max_rate_deg_s'\?\)"),
     (BASE.replace('kind = "roundabout"', 'kind = "spiral"'), "kind 'spiral' is not one of"),
@@ -164,8 +171,8 @@ def test_problem_on_a_non_csv_file_does_not_echo_it(tmp_path):
 
 @pytest.mark.parametrize("signal, match", [
     ('kind = "slalom"\ncones = 100000000', r"slalom: .* samples, more than the limit of 4000000"),
-    ('kind = "roundabout"\nrate_hz = 1e6\nhold_s = 100.0', "more than the limit"),
-    ('kind = "sine_with_dwell"\nrate_hz = 1e6\ntail_s = 10.0', "more than the limit"),
+    ('kind = "roundabout"\nrate_hz = 1000\nhold_s = 7200.0', "more than the limit"),
+    ('kind = "sine_with_dwell"\nrate_hz = 1000\ntail_s = 7200.0', "more than the limit"),
     ('kind = "speed_event"\nspeed_kmh = [[0, 0], [1e7, 100]]', "more than the limit"),
     ('kind = "path"\npieces = [{length_m = 1e9}]', r"path of 1e\+09 m needs 2e\+10 integration steps"),
 ])

@@ -31,8 +31,14 @@ def test_load_csv_units_and_irregular_time(tmp_path):
 
 
 def test_duplicate_timestamps_are_averaged():
-    t, a = resample([0, 0.01, 0.01, 0.02], [0, 1.0, 3.0, 2.0], 100.0)
+    warns = []
+    t, a = resample([0, 0.01, 0.01, 0.02], [0, 1.0, 3.0, 2.0], 100.0, warnings=warns)
     assert a == pytest.approx([0, 2.0, 2.0])
+    # values that differ at one time are a logging fault worth saying; identical repeats are not
+    assert len(warns) == 1 and "1 timestamp(s) repeated with different values, from 0.01 s (line 2)" in warns[0]
+    quiet = []
+    resample([0, 0.01, 0.01, 0.02], [0, 1.0, 1.0, 2.0], 100.0, warnings=quiet)
+    assert quiet == []
 
 
 @pytest.mark.parametrize("content, kwargs, match", [
@@ -44,6 +50,10 @@ def test_duplicate_timestamps_are_averaged():
     ("t,ay\n0,1\n0.01,x\n", {}, "line 3, column 'ay': not a number"),
     ("t,ay\n0,1\n0.01,2\n", {"unit": "furlongs"}, "unit 'furlongs' is not an acceleration unit"),
     ("t,ay\n0,1\n0.1,1\n0.2,1\n0.3,1\n5,2\n", {}, r"gap of 4.700 s between 0.300 s and 5.000 s \(lines 5-6\)"),
+    ("t,ay,ay\n0,1,2\n0.01,2,3\n", {}, r"the header names column 'ay' 2 times \(fields 2, 3\)"),
+    ("t,ay\n0,1\n0.01,2\n", {"time_column": "ay"}, "the same column 'ay' is asked for as two quantities"),
+    ("t,ay\n0,1\n0.01,2\n", {"rate_hz": 0.0}, r"rate_hz = 0.0 Hz must lie in \[5, 1000\] Hz"),
+    ("ay\n1\n2\n", {"rate_hz": 2000.0}, r"rate_hz = 2000.0 Hz must lie in \[5, 1000\] Hz"),
 ])
 def test_bad_csv(tmp_path, content, kwargs, match):
     p = write(tmp_path / "bad.csv", content)
@@ -213,8 +223,10 @@ def test_errors_never_echo_a_line_that_is_not_a_header(tmp_path):
 def test_sample_limit_is_checked_before_building(tmp_path, monkeypatch):
     # generators: the implied duration x rate is checked first (no allocation of 1e9 samples)
     with pytest.raises(SignalError, match=r"more than the limit of 4000000 \(set TILTMPC_MAX_SAMPLES"):
+        roundabout(rate_hz=1000.0, hold_s=7200.0)
+    with pytest.raises(SignalError, match=r"rate_hz = 1000000.0 Hz must lie in \[5, 1000\] Hz"):
         roundabout(rate_hz=1e6, hold_s=3600.0)
-    with pytest.raises(SignalError, match="rate_hz = -5.0 Hz must be a positive"):
+    with pytest.raises(SignalError, match=r"rate_hz = -5.0 Hz must lie in \[5, 1000\] Hz"):
         drift(rate_hz=-5.0)
     # CSV rows: beyond the limit is an error; the limit is overridable by the environment
     p = _ramp_csv(tmp_path / "rows.csv", np.round(np.arange(0, 30, 0.01), 2))

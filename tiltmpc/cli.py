@@ -103,7 +103,7 @@ def _adhoc_signal(args, say: _Say):
                            "and sources, their time is elapsed_time [s])")
     if fmt == "racechrono":
         return load_racechrono(args.signal, args.column or "lateral_acc", args.source, args.unit, args.lap,
-                               args.rate_hz or DEFAULT_RATE_HZ)
+                               DEFAULT_RATE_HZ if args.rate_hz is None else args.rate_hz)
     if fmt == "can":
         given = {k: getattr(args, k) for k in ("column", "time_column", "unit", "time_unit", "rate_hz")}
         return load_can(args.signal, **{k: v for k, v in given.items() if v is not None})
@@ -121,21 +121,25 @@ def _adhoc_problem(args, say: _Say):
 
     if not args.signal:
         raise ProblemError("give a PROBLEM.toml, or --signal FILE.csv (with --column NAME for a generic CSV)")
-    for name, v in (("--max-rate-deg", args.max_rate_deg), ("--max-accel-deg", args.max_accel_deg),
-                    ("--max-tilt-deg", args.max_tilt_deg)):
-        if not v > 0:
-            raise ProblemError(f"{name} = {v} must be > 0 (a cap is a magnitude)")
+    for name, v, unit in (("--max-rate-deg", args.max_rate_deg, "deg/s"),
+                          ("--max-accel-deg", args.max_accel_deg, "deg/s^2"), ("--max-tilt-deg", args.max_tilt_deg, "deg")):
+        if not (math.isfinite(v) and v > 0):
+            raise ProblemError(f"{name} = {v} {unit} must be a finite number > 0 {unit} (a cap is a magnitude)")
     say.step(f"loading {args.signal} ...")
     sig = _adhoc_signal(args, say)
     if args.longitudinal_column:
         from argparse import Namespace
 
+        from tiltmpc.problem_file import check_two_columns
+        from tiltmpc.signals.importers import detect_format
         from tiltmpc.signals.signal import with_longitudinal
+        fmt = detect_format(args.signal) if args.format == "auto" else args.format
+        check_two_columns(fmt, args.column, args.longitudinal_column, "--longitudinal-column:")
         sig = with_longitudinal(sig, _adhoc_signal(Namespace(**{**vars(args), "column": args.longitudinal_column}),
                                                    _Say(True)))
     if args.t_start is not None or args.t_end is not None:
         sig = sig.window(args.t_start, args.t_end)
-    if args.lowpass_hz:
+    if args.lowpass_hz is not None:
         sig = sig.lowpassed(args.lowpass_hz)
     if args.scale != 1.0:
         sig = sig.scaled(args.scale)

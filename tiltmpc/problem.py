@@ -23,6 +23,14 @@ METHODS = ("baseline", "nlp", "freeform", "mpc", "classic")
 # step has under 2 ms (the MPC itself checks the same range)
 MPC_RATE_RANGE_HZ = (10.0, 500.0)   # [Hz]
 
+# the free form's iteration caps by default: the banded interior point of the tilt free form
+# converges in 5-16 iterations, the pose free form's Ipopt in up to ~200 on the bundled problems
+FREE_FORM_MAX_ITER = {"tilt": 150, "pose": 300}
+
+# the largest objective weight accepted: the cue errors' weights are relative (default 1), and past
+# this a weight swamps the other terms and the solvers' scaling (1e200 stalled Ipopt for minutes)
+MAX_WEIGHT = 1e6
+
 @dataclass(frozen=True)
 class Limits:
     """Caps of the tilt motion, SI."""
@@ -69,7 +77,8 @@ class Settings:
     final_tilt_weight: float = 0.0        # weight on (theta_end - asin(a_end / g))^2 [1/rad^2]
     jerk_weight: float = 1e-6             # free-form regularisation of the jerk [s^6 m^2/s^4]
     quad_nodes: int = 16                  # Gauss-Legendre nodes per NLP phase
-    max_iter: int = 150                   # free form iterations per start (interior point, Ipopt)
+    max_iter: int | None = None           # free form iterations per start (interior point, Ipopt); None:
+                                          # FREE_FORM_MAX_ITER (the pose free form's Ipopt needs more)
     nlp_target_ratio: float = 1.2         # NLP: fewest segments with RMS <= this x the free form's
     mpc_horizon_s: float = 2.0            # MPC horizon [s]
     mpc_rate_hz: float = 20.0             # MPC sample rate [Hz]
@@ -80,11 +89,20 @@ class Settings:
                                           # None: 1 s with translation, off (0) with tilt alone
     controller_rate_hz: float = 20.0      # setpoint rate [Hz]
 
+    def free_form_max_iter(self, pose: bool) -> int:
+        """The free form's iteration cap: ``max_iter`` where given, else the solver's default."""
+        return self.max_iter if self.max_iter is not None else FREE_FORM_MAX_ITER["pose" if pose else "tilt"]
+
     def __post_init__(self):
         if self.segments is not None and (not isinstance(self.segments, int) or self.segments < 1):
             raise ProblemError(f"settings.segments = {self.segments!r} must be a positive integer or 'auto'")
-        if self.final_tilt_weight < 0 or self.jerk_weight < 0:
-            raise ProblemError("settings weights must be >= 0")
+        for key, value, unit in (("final_tilt_weight", self.final_tilt_weight, "1/rad^2"),
+                                 ("jerk_weight", self.jerk_weight, "s^6 m^2/s^4"),
+                                 ("lateral_weight", self.lateral_weight, "-"),
+                                 ("longitudinal_weight", self.longitudinal_weight, "-")):
+            if not 0 <= value <= MAX_WEIGHT:
+                raise ProblemError(f"settings.{key} = {value!r} [{unit}] must lie in [0, {MAX_WEIGHT:g}] "
+                                   "(a weight beyond that swamps the objective's other terms)")
         if self.head_height is not None and not math.isfinite(self.head_height):
             raise ProblemError(f"settings.head_height_m = {self.head_height!r} must be finite")
         if self.head_height is not None and self.head_height < 0:
@@ -114,7 +132,7 @@ class Settings:
         if d is not None and not (math.isfinite(d) and d >= 0):
             raise ProblemError(f"settings.mpc_forecast_discount_s = {d!r} s must be a number of seconds >= 0 "
                                "(0: off)")
-        if self.max_iter < 1:
+        if self.max_iter is not None and self.max_iter < 1:
             raise ProblemError(f"settings.max_iter = {self.max_iter} must be >= 1")
         if not 1 <= self.controller_rate_hz <= 200:
             raise ProblemError(f"settings.controller_rate_hz = {self.controller_rate_hz} Hz must lie "

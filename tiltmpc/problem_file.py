@@ -39,6 +39,8 @@ GENERATORS = {**GENERATORS, **MANEUVERS}   # signals' thesis generators + the ma
 _LIMIT_UNITS = {"max_rate": ("_deg_s", "_rad_s"), "max_accel": ("_deg_s2", "_rad_s2"),
                 "max_tilt": ("_deg", "_rad"), "max_jerk": ("_deg_s3", "_rad_s3"), "max_linear_jerk": ("_m_s3",),
                 "max_translation": ("_m",)}
+_LIMIT_SUFFIX_UNITS = {"_deg": "deg", "_rad": "rad", "_deg_s": "deg/s", "_rad_s": "rad/s", "_deg_s2": "deg/s^2",
+                       "_rad_s2": "rad/s^2", "_deg_s3": "deg/s^3", "_rad_s3": "rad/s^3", "_m_s3": "m/s^3", "_m": "m"}
 
 
 def _table(v, name: str, source: str) -> dict:
@@ -59,10 +61,12 @@ def _limits_from_dict(d: dict, source: str) -> Limits:
     for k, v in d.items():
         if k not in allowed:
             raise ProblemError(f"{source}: {unknown_keys_message('[limits]', [k], allowed)}")
+        unit = _LIMIT_SUFFIX_UNITS[k[len(allowed[k]):]]
         if isinstance(v, bool) or not isinstance(v, (int, float)):
-            raise ProblemError(f"{source}: [limits] {k} = {v!r} must be a number")
-        if v <= 0:
-            raise ProblemError(f"{source}: [limits] {k} = {v} must be > 0 (a cap is a magnitude)")
+            raise ProblemError(f"{source}: [limits] {k} = {v!r} must be a number of {unit}")
+        if not (math.isfinite(v) and v > 0):
+            raise ProblemError(f"{source}: [limits] {k} = {v} {unit} must be a finite number > 0 {unit} "
+                               "(a cap is a magnitude)")
         if allowed[k] in kwargs:
             raise ProblemError(f"{source}: [limits] gives {allowed[k]} twice (in two units); keep one")
         kwargs[allowed[k]] = math.radians(v) if "_deg" in k else float(v)
@@ -166,6 +170,7 @@ def signal_from_dict(d: dict, base_dir: Path, source: str) -> Signal:
         common = _COMMON_SIGNAL_KEYS + (("format",) if kind == "csv" else ())
         sig = _call_checked(CSV_FORMATS[fmt], {"path": p, **d}, f"{source} [signal] ({fmt} csv)", common)
         if long_col is not None:
+            check_two_columns(fmt, d.get("column"), long_col, f"{source}: [signal]")
             other = _call_checked(CSV_FORMATS[fmt], {"path": p, **d, "column": long_col},
                                   f"{source} [signal] ({fmt} csv, longitudinal_column)", common)
             sig = with_longitudinal(sig, other)
@@ -189,11 +194,20 @@ def signal_from_dict(d: dict, base_dir: Path, source: str) -> Signal:
         raise ProblemError(f"{source}: [signal] kind {kind!r} is not one of {kinds}{hint}")
     if t0 is not None or t1 is not None:
         sig = sig.window(t0, t1)
-    if lowpass_hz:
+    if lowpass_hz is not None:
         sig = sig.lowpassed(float(lowpass_hz))
     if scale != 1.0:
         sig = sig.scaled(float(scale))
     return sig
+
+
+def check_two_columns(fmt: str, column: str | None, longitudinal_column: str, where: str) -> None:
+    """The longitudinal channel must come from another column than the lateral one (``column``,
+    None: the format's default column)."""
+    lateral = column if column is not None else inspect.signature(CSV_FORMATS[fmt]).parameters["column"].default
+    if longitudinal_column == lateral:
+        raise ProblemError(f"{where} the longitudinal column {longitudinal_column!r} is the lateral column too: "
+                           "name the column of the longitudinal acceleration")
 
 
 def _call_checked(fn, kwargs: dict, source: str, common=()):

@@ -212,7 +212,7 @@ def build_freeform_nlp(problem: Problem):
         f += problem.settings.final_tilt_weight * G ** 2 * (th[-1] - final_tilt_target(problem)) ** 2
     opts = dict(_IPOPT_QUIET)
     # a monotone barrier from a small start: fewer linear solves per iteration than the adaptive one
-    opts.update({"ipopt.max_iter": problem.settings.max_iter, "ipopt.tol": 1e-10,
+    opts.update({"ipopt.max_iter": problem.settings.free_form_max_iter(pose=False), "ipopt.tol": 1e-10,
                  "ipopt.acceptable_tol": 1e-7, "ipopt.mu_strategy": "monotone", "ipopt.mu_init": 1e-3,
                  # every constraint is linear: its Jacobian is evaluated once, not at each iterate
                  "ipopt.jac_c_constant": "yes", "ipopt.jac_d_constant": "yes"})
@@ -265,9 +265,9 @@ def solve_freeform(problem: Problem) -> FreeForm:
     sig = problem.signal
     th0 = _implied_start(problem, implied_tilt)
     spec, warm = spec_of(problem), _coarse_start(problem)
-    r = solve_ipm(spec, th0, max_iter=problem.settings.max_iter, warm=warm)
+    r = solve_ipm(spec, th0, max_iter=problem.settings.free_form_max_iter(pose=False), warm=warm)
     if not r.converged and warm is not None:
-        r = solve_ipm(spec, th0, max_iter=problem.settings.max_iter)
+        r = solve_ipm(spec, th0, max_iter=problem.settings.free_form_max_iter(pose=False))
     if r.converged:   # nothing to build: build_time_s 0 (the solve is in the fit's solve_time_s)
         return FreeForm(sig.t, r.theta, r.omega, r.alpha, r.jerk, "optimal", r.iterations, 0.0, "", "banded-ipm")
     return _solve_freeform_ipopt(problem, th0, f"ipopt (banded interior point: {r.reason})")
@@ -296,7 +296,8 @@ def _coarse_start(problem: Problem):
     pc = coarse_problem(problem)
     if 1.0 / (sig.dt * COARSE_HZ) < WARM_DECIMATION or pc is problem:
         return None
-    r = solve_ipm(spec_of(pc), _implied_start(pc, implied_tilt), max_iter=problem.settings.max_iter)
+    r = solve_ipm(spec_of(pc), _implied_start(pc, implied_tilt),
+                  max_iter=problem.settings.free_form_max_iter(pose=False))
     if not r.converged:
         return None
     ff = FreeForm(pc.signal.t, r.theta, r.omega, r.alpha, r.jerk, "optimal", r.iterations, 0.0, "", "banded-ipm")
@@ -403,7 +404,7 @@ def build_pose_nlp(problem: Problem, coords: tuple[str, ...], leg_rows=None):
         S, J = S.tolist(), J.tolist()
         g = ca.vertcat(g, ca.reshape(Ldd[:, S], -1, 1), ca.reshape(Ldd[:, [k + 1 for k in J]] - Ldd[:, J], -1, 1))
     opts = dict(_IPOPT_QUIET)
-    opts.update({"ipopt.max_iter": max(st.max_iter, 300), "ipopt.tol": 1e-8, "ipopt.acceptable_tol": 1e-6,
+    opts.update({"ipopt.max_iter": st.free_form_max_iter(pose=True), "ipopt.tol": 1e-8, "ipopt.acceptable_tol": 1e-6,
                  "ipopt.mu_strategy": "monotone", "ipopt.mu_init": 1e-3})
     return ca.nlpsol("pose_freeform", "ipopt", {"x": x, "f": f, "g": g}, opts), pose_bounds(problem, coords, leg_rows)
 

@@ -21,8 +21,8 @@ import numpy as np
 from numpy.typing import ArrayLike
 
 from tiltmpc.errors import SignalError
-from tiltmpc.signals.signal import DEFAULT_RATE_HZ, Signal, max_samples, resample, unit_factor
-from tiltmpc.signals.tables import TIME_NAMES, describe_header, detect_time_column, head, lines_text, read_columns, recognisable_header, sniff_racechrono, unit_in_name
+from tiltmpc.signals.signal import DEFAULT_RATE_HZ, Signal, check_rate, max_samples, resample, unit_factor
+from tiltmpc.signals.tables import TIME_NAMES, column_indices, describe_header, detect_time_column, head, lines_text, read_columns, recognisable_header, sniff_racechrono, unit_in_name
 from tiltmpc.units import TIME_UNITS, accel_factor, accel_unit, time_factor, time_unit as _time_unit, unit_plausibility
 
 #: a time step at least this long [s] is not a driving signal's (likely ms read as s)
@@ -123,7 +123,7 @@ def _generic_layout(path: str | Path, column: str, time_column: str | None, rate
         time_column, how = detect_time_column(header, [r for _, r in body], column)
     elif time_column not in header:
         raise SignalError(f"{path}: no time column {time_column!r}; {describe_header(header, header_line)}")
-    if time_column is None and not rate_hz:
+    if time_column is None and rate_hz is None:
         named = [h for h in header if h and h.lower() in TIME_NAMES]
         hint = (f"; {named[0]!r} holds no plain numbers: for date-times use --format can --time-column "
                 f"{named[0]!r} (format = \"can\")" if named else "")
@@ -146,15 +146,17 @@ def load_csv(path: str | Path, column: str, unit: str | None = None, time_column
     header.  What loading found is in ``Signal.warnings``; which time column and units were
     used is in ``Signal.provenance``.
     """
+    if rate_hz is not None:
+        check_rate(rate_hz, Path(path).name)
     header_line, header, first_line, time_column, how = _generic_layout(path, column, time_column, rate_hz,
                                                                         skip_rows, rows_after_header)
     unit_how = "given" if unit is not None else "from its name"
     unit = accel_unit(unit) if unit is not None else unit_in_name(column, accel_unit)
     if unit is None:
         unit, unit_how = "g", "default: pass --unit m/s2 if it is not g"
-    picks = {column: header.index(column)}
+    names = [column] if time_column is None else [column, time_column]
+    picks = dict(zip(names, column_indices(header, names, Path(path).name)))
     if time_column is not None:
-        picks[time_column] = header.index(time_column)
         if time_unit is None:
             time_unit = unit_in_name(time_column, _time_unit)
         time_unit = _time_unit(time_unit or "s")
@@ -165,7 +167,7 @@ def load_csv(path: str | Path, column: str, unit: str | None = None, time_column
     if time_column is not None:
         t = cols.values[time_column] * time_factor(time_unit)
         what = f"time {time_column!r} [{time_unit}] ({'auto-detected' if how != 'given' else 'given'})"
-        rate = rate_hz or DEFAULT_RATE_HZ
+        rate = DEFAULT_RATE_HZ if rate_hz is None else rate_hz
     else:
         # rows at the given rate, counted by line so that a skipped (ragged) row keeps its time slot
         t = (cols.lines - cols.lines[0]) / rate_hz

@@ -25,7 +25,7 @@ import numpy as np
 from tiltmpc.errors import DataMissingError, SignalError
 from tiltmpc.signals.csv_signal import prepare
 from tiltmpc.signals.signal import DEFAULT_RATE_HZ, Signal, max_samples
-from tiltmpc.signals.tables import describe_header, head, number, read_columns, sniff_racechrono
+from tiltmpc.signals.tables import column_indices, describe_header, head, number, read_columns, sniff_racechrono
 from tiltmpc.units import accel_factor, accel_unit, time_factor, time_unit as _time_unit
 
 DATA_ENV = "TILTMPC_DATA"
@@ -190,7 +190,7 @@ def load_can(path: str | Path, column: str = "Lateral Gs", time_column: str = "S
             raise SignalError(f"{p}: no column {name!r}; {describe_header(header, header_line)}")
     tu_key = _time_unit(time_unit)
     ukey = _unit_key(unit, column, p)
-    picks = {time_column: header.index(time_column), column: header.index(column)}
+    picks = dict(zip((time_column, column), column_indices(header, [time_column, column], p)))
     cols = read_columns(p, header_line, len(header), picks, max_samples(),
                         parsers={time_column: _seconds_or_iso})
     if cols.lines.size == 0:

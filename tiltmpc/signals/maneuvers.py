@@ -24,7 +24,7 @@ import numpy as np
 from numpy.typing import ArrayLike
 
 from tiltmpc.errors import SignalError, unknown_keys_message
-from tiltmpc.signals.signal import DEFAULT_RATE_HZ, Signal, check_size, max_samples, smoothstep
+from tiltmpc.signals.signal import DEFAULT_RATE_HZ, Signal, check_rate, check_size, max_samples, smoothstep
 from tiltmpc.units import G
 
 _DS = 0.05  # [m] arc-length step of the path integration
@@ -130,8 +130,7 @@ def path_signal(pieces, speed_kmh: float = 50.0, lead_s: float = 1.0, tail_s: fl
     pieces = [p if isinstance(p, PathPiece) else piece_from_dict(dict(p), i) for i, p in enumerate(pieces)]
     if not pieces:
         raise SignalError("a path needs at least one piece")
-    if not (math.isfinite(rate_hz) and 1.0 <= rate_hz <= 1000.0):
-        raise SignalError(f"rate_hz = {rate_hz!r} Hz must lie in [1, 1000] Hz")
+    check_rate(rate_hz, "path")
     if lead_s < 0 or tail_s < 0:
         raise SignalError(f"lead_s = {lead_s} s and tail_s = {tail_s} s must be >= 0 s")
     total = sum(p.length for p in pieces)

@@ -100,11 +100,24 @@ def max_samples() -> int:
     return int(v)
 
 
+#: the sample rates a signal may have [Hz]: below 5 Hz the 1 Hz band every metric keeps (its
+#: low-pass) is barely resolved and a 20 Hz setpoint stream interpolates between samples 4 periods
+#: apart; above 1 kHz the samples outrun any platform's bandwidth by orders of magnitude
+RATE_RANGE_HZ = (5.0, 1000.0)
+
+
+def check_rate(rate_hz, what: str = "signal") -> float:
+    """``rate_hz`` [Hz] if it is a number within :data:`RATE_RANGE_HZ`, else a SignalError naming it."""
+    lo, hi = RATE_RANGE_HZ
+    if isinstance(rate_hz, bool) or not isinstance(rate_hz, (int, float)) or not lo <= rate_hz <= hi:
+        raise SignalError(f"{what}: rate_hz = {rate_hz!r} Hz must lie in [{lo:g}, {hi:g}] Hz")
+    return float(rate_hz)
+
+
 def check_size(duration_s: float, rate_hz: float, what: str = "signal") -> int:
     """The sample count of ``duration_s`` at ``rate_hz``, checked against :func:`max_samples`
     before anything is allocated."""
-    if not (isinstance(rate_hz, (int, float)) and math.isfinite(rate_hz) and rate_hz > 0):
-        raise SignalError(f"{what}: rate_hz = {rate_hz!r} Hz must be a positive number of Hz")
+    check_rate(rate_hz, what)
     if not (math.isfinite(duration_s) and duration_s >= 0):
         raise SignalError(f"{what}: duration {duration_s!r} s must be finite and >= 0 s")
     n = duration_s * rate_hz + 1
@@ -134,7 +147,7 @@ def resample(t: ArrayLike, a: ArrayLike, rate_hz: float = DEFAULT_RATE_HZ, max_g
              lines=None, warnings: list | None = None):
     """Irregular / duplicate timestamps -> uniform grid by linear interpolation.
 
-    Duplicate timestamps are averaged; decreasing time, NaN-only data and gaps
+    Duplicate timestamps are averaged (a warning where their values differ); decreasing time, NaN-only data and gaps
     longer than ``max_gap_s`` are errors.  Gaps over 4 median steps (and 0.05 s) that
     are bridged are reported in ``warnings`` (by file line when ``lines`` is given).
     """
@@ -152,8 +165,13 @@ def resample(t: ArrayLike, a: ArrayLike, rate_hz: float = DEFAULT_RATE_HZ, max_g
                           f"after {t[k]:.6g} s; expected non-decreasing timestamps")
     if np.any(d == 0):
         ut, first, inv = np.unique(t, return_index=True, return_inverse=True)
-        a = np.bincount(inv, weights=a) / np.bincount(inv)
-        t, lines = ut, lines[first]
+        mean = np.bincount(inv, weights=a) / np.bincount(inv)
+        differ = np.flatnonzero(np.bincount(inv, weights=(a - mean[inv]) ** 2) > 0)
+        if warnings is not None and differ.size:
+            warnings.append(f"{name}: {differ.size} timestamp(s) repeated with different values, from "
+                            f"{ut[differ[0]]:.6g} s ({lines_text(lines[first[differ]])}): each one's values "
+                            "were averaged")
+        a, t, lines = mean, ut, lines[first]
         d = np.diff(t)
     if t.size < 2:
         raise SignalError(f"{name}: all samples share one timestamp")

@@ -60,6 +60,22 @@ def recognisable_header(fields) -> bool:
     return len(names) > 1 or " " not in names[0]
 
 
+def column_indices(header, names, where) -> list[int]:
+    """The field index of each of ``names`` (all in ``header``); an error where the header names one
+    of them more than once, or two of them are the same column (which one is meant would be a guess)."""
+    if len(set(names)) < len(names):
+        raise SignalError(f"{where}: the same column {names[0]!r} is asked for as two quantities "
+                          f"({', '.join(repr(n) for n in names)}): name each quantity's own column")
+    out = []
+    for name in names:
+        hits = [i for i, h in enumerate(header) if h == name]
+        if len(hits) > 1:
+            raise SignalError(f"{where}: the header names column {name!r} {len(hits)} times (fields "
+                              f"{', '.join(str(i + 1) for i in hits)}): rename all but one")
+        out.append(hits[0])
+    return out
+
+
 def describe_header(fields, line: int = 1) -> str:
     """``columns are [...]`` for a header, else a sentence naming the line without showing it."""
     if recognisable_header(fields):
