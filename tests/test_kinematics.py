@@ -120,6 +120,13 @@ def test_geometry_that_cannot_assemble_raises():
     # joints that cannot even sit at home: cone angle at home acos(0.76/0.8132) = 20.8 deg > 15 deg
     with pytest.raises(ProblemError, match="cannot assemble at home.*cone angle"):
         kin.build_model(replace(load_platform(), name="stiff", max_cone_angle=math.radians(15)))
+    # values a platform file may not hold (each was accepted before: a negative head flipped the lever)
+    for change, match in (({"head_height": -0.7}, r"head_height_m = -0.7 m must be a finite height >= 0 m"),
+                          ({"head_height": math.nan}, r"head_height_m = nan m"),
+                          ({"max_cone_angle": math.radians(1000)}, r"max_cone_angle_deg = 1000 deg must lie in \(0, 90\]"),
+                          ({"leg_max_override": math.inf}, r"leg_max_m = inf m must be a finite length")):
+        with pytest.raises(ProblemError, match=match):
+            replace(load_platform(), **change)
 
 
 def test_reachable_tilt_matches_reference(geom, pm):

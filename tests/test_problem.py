@@ -62,6 +62,8 @@ def test_unknown_keys(tmp_path, extra, match):
     (BASE + "[settings]\nfinal_tilt_weight = 1e300\n", r"settings.final_tilt_weight = 1e\+300 \[1/rad\^2\] must lie in"),
     (BASE.replace('kind = "roundabout"', 'kind = "roundabout"\nlowpass_hz = 0'), r"low-pass cutoff 0.0 Hz must lie in \(0, 50\) Hz"),
     (BASE.replace('kind = "roundabout"', 'kind = "roundabout"\nrate_hz = 0.5'), r"rate_hz = 0.5 Hz must lie in \[5, 1000\] Hz"),
+    ('[signal]\nkind = "speed_event"\ntail_s = -3\n', r"tail_s = -3 s must be >= 0 s \(a duration\)"),
+    ('[signal]\nkind = "trapezoid_cue"\nsegments = []\nlead_s = -1.0\n', r"lead_s = -1.0 s must be >= 0 s"),
     (BASE.replace("max_rate_deg_s", "max_rate_rpm"), "unknown \\[limits\\] key 'max_rate_rpm'"),
     (BASE.replace("max_rate_deg_s", "max_rate_deg"), r"key 'max_rate_deg' \(did you mean 'max_rate_deg_s'\?\)"),
     (BASE.replace('kind = "roundabout"', 'kind = "spiral"'), "kind 'spiral' is not one of"),
@@ -181,3 +183,27 @@ def test_generator_sizes_are_bounded_before_building(tmp_path, signal, match):
     p.write_text(f"[signal]\n{signal}\n")
     with pytest.raises(ProblemError, match=match):
         load_problem(p)
+
+
+def test_the_angular_acceleration_cap_is_the_platforms_spec_at_most(tmp_path):
+    # a platform's max_angular_accel_deg_s2 is a cap of every fit on it: the default where the problem
+    # gives none, and a larger [limits] value is refused (it was validated and then never used)
+    from dataclasses import replace
+
+    import numpy as np
+    from tiltmpc.problem import Limits, Problem
+    from tiltmpc.signals.signal import Signal
+
+    plat = tmp_path / "slow.toml"
+    text = (Path(__file__).resolve().parents[1] / "tiltmpc/data/platforms/thesis_6upu.toml").read_text()
+    plat.write_text(text.replace("max_angular_accel_deg_s2 = 100.0", "max_angular_accel_deg_s2 = 40.0"))
+    p = tmp_path / "p.toml"
+    p.write_text(f'platform = "{plat}"\n' + BASE)
+    assert math.degrees(load_problem(p).limits.max_accel) == pytest.approx(40.0)
+    p.write_text(f'platform = "{plat}"\n' + BASE + "max_accel_deg_s2 = 60.0\n")
+    with pytest.raises(ProblemError, match=r"max_accel = 60 deg/s\^2 exceeds the platform .* = 40 deg/s\^2"):
+        load_problem(p)
+    t = np.linspace(0, 1, 101)
+    with pytest.raises(ProblemError, match="exceeds the platform"):
+        Problem("x", Signal(t, t), Limits(max_accel=math.radians(200)),
+                platform=replace(load_platform(), max_angular_accel=math.radians(100)))

@@ -140,3 +140,23 @@ def test_solution_leaving_the_stroke_records_error_and_no_csv(tmp_path):
     assert d["platform"] == "short_stroke" and d["leg_max_m"] - d["leg_min_m"] == pytest.approx(0.02)
     assert "outside its stroke" in d["setpoints_error"] and "leg" in d["setpoints_error"]
     assert not (tmp_path / "setpoints.csv").exists()
+
+
+def test_a_fit_the_platform_cannot_execute_is_not_reported_optimal():
+    # a platform whose home pose is near singular (the workspace check refuses it): the fit is fine,
+    # the execution stage has no setpoints; that is violates_limits with the reason, not "optimal"
+    import math
+    from tiltmpc.problem import Limits, Problem
+    from tiltmpc.signals.signal import Signal
+    from tiltmpc.solution import solve
+
+    t = np.arange(0, 6.0 + DT / 2, DT)
+    sig = Signal(t, 0.5 * np.clip(t - 1.0, 0.0, 1.0))
+    tall = replace(load_platform(), name="tall", home_height=100.0)
+    r = solve(Problem("tall", sig, Limits(max_rate=math.radians(6)), platform=tall), "freeform")
+    assert r.status == "violates_limits" and r.execution is None
+    assert any("execution: no setpoints" in w and "condition number" in w for w in r.warnings), r.warnings
+    # caps far below the motion (Ruckig answers with a code its Python enum lacks): executed, no traceback
+    slow = replace(load_platform(), name="slow", max_leg_speed=1e-6)
+    r = solve(Problem("slow", sig, Limits(max_rate=math.radians(6)), platform=slow), "freeform")
+    assert r.execution is not None

@@ -54,6 +54,8 @@ def test_duplicate_timestamps_are_averaged():
     ("t,ay\n0,1\n0.01,2\n", {"time_column": "ay"}, "the same column 'ay' is asked for as two quantities"),
     ("t,ay\n0,1\n0.01,2\n", {"rate_hz": 0.0}, r"rate_hz = 0.0 Hz must lie in \[5, 1000\] Hz"),
     ("ay\n1\n2\n", {"rate_hz": 2000.0}, r"rate_hz = 2000.0 Hz must lie in \[5, 1000\] Hz"),
+    ("t;ay\n0;1\n0.01;2\n", {}, "it looks separated by semicolons: tiltmpc reads comma-separated files"),
+    ("t,ay\n0,1\n0.00000001,2\n0.00000002,2\n", {}, "faster than any driving log; no time unit makes it a plausible"),
 ])
 def test_bad_csv(tmp_path, content, kwargs, match):
     p = write(tmp_path / "bad.csv", content)

@@ -43,7 +43,8 @@ def _add_solve_parser(sub) -> None:
     a.add_argument("--scale", type=float, default=1.0, help="scale factor of the signal")
     a.add_argument("--lowpass-hz", type=float, default=None, help="Butterworth low-pass cutoff [Hz]")
     a.add_argument("--max-rate-deg", type=float, default=3.0, help="tilt-rate cap [deg/s]")
-    a.add_argument("--max-accel-deg", type=float, default=100.0, help="angular-acceleration cap [deg/s^2]")
+    a.add_argument("--max-accel-deg", type=float, default=None,
+                   help="angular-acceleration cap [deg/s^2] (default 100, or the platform's spec where lower)")
     a.add_argument("--max-tilt-deg", type=float, default=20.0, help="tilt cap [deg]")
     a.add_argument("--platform", default=None, help="platform name or TOML (default thesis_6upu)")
     a.add_argument("--axis", default="roll", choices=("roll", "pitch"), help="tilt axis")
@@ -60,7 +61,7 @@ def _add_solve_parser(sub) -> None:
 #: ad hoc flags that take a value; a problem file sets these in its TOML
 _ADHOC_VALUE_FLAGS = ("signal", "column", "unit", "time_column", "time_unit", "rate_hz", "lap", "source",
                       "t_start", "t_end", "lowpass_hz", "platform", "longitudinal_column")
-_ADHOC_DEFAULT_FLAGS = (("format", "auto"), ("scale", 1.0), ("max_rate_deg", 3.0), ("max_accel_deg", 100.0),
+_ADHOC_DEFAULT_FLAGS = (("format", "auto"), ("scale", 1.0), ("max_rate_deg", 3.0), ("max_accel_deg", None),
                         ("max_tilt_deg", 20.0), ("axis", "roll"), ("motion", "tilt"), ("cue_model", "eq4"))
 
 
@@ -123,7 +124,7 @@ def _adhoc_problem(args, say: _Say):
         raise ProblemError("give a PROBLEM.toml, or --signal FILE.csv (with --column NAME for a generic CSV)")
     for name, v, unit in (("--max-rate-deg", args.max_rate_deg, "deg/s"),
                           ("--max-accel-deg", args.max_accel_deg, "deg/s^2"), ("--max-tilt-deg", args.max_tilt_deg, "deg")):
-        if not (math.isfinite(v) and v > 0):
+        if v is not None and not (math.isfinite(v) and v > 0):
             raise ProblemError(f"{name} = {v} {unit} must be a finite number > 0 {unit} (a cap is a magnitude)")
     say.step(f"loading {args.signal} ...")
     sig = _adhoc_signal(args, say)
@@ -144,12 +145,13 @@ def _adhoc_problem(args, say: _Say):
     if args.scale != 1.0:
         sig = sig.scaled(args.scale)
     say.note(f"signal: {sig.provenance}")
-    limits = Limits(max_rate=math.radians(args.max_rate_deg), max_accel=math.radians(args.max_accel_deg),
-                    max_tilt=math.radians(args.max_tilt_deg))
+    platform = load_platform(args.platform)
+    accel = (min(Limits().max_accel, platform.max_angular_accel) if args.max_accel_deg is None
+             else math.radians(args.max_accel_deg))
+    limits = Limits(max_rate=math.radians(args.max_rate_deg), max_accel=accel, max_tilt=math.radians(args.max_tilt_deg))
     return Problem(name=Path(args.signal).stem, signal=sig, limits=limits,
                    settings=Settings(cue_model=args.cue_model, motion=args.motion),
-                   platform=load_platform(args.platform), axis=args.axis, method=args.method or "nlp",
-                   provenance=sig.provenance)
+                   platform=platform, axis=args.axis, method=args.method or "nlp", provenance=sig.provenance)
 
 
 def _cmd_solve(args) -> int:
@@ -180,8 +182,11 @@ def _cmd_solve(args) -> int:
     summary = write_solution(result, problem, args.out, plot=not args.no_plot)
     both = (f"  longitudinal RMS {summary['rms_error_g_long']:.3e} g  total {summary['rms_error_g_total']:.3e} g"
             if problem.pose_problem else "")
+    # what the platform will do: the executed motion's error beside the fit's (none without setpoints)
+    executed = (f"  executed RMS {summary['executed_rms_error_g']:.3e} g"
+                if summary.get("executed_rms_error_g") is not None else "")
     print(f"{problem.name}: {result.method} {result.status}  RMS {summary['rms_error_g']:.3e} g  "
-          f"max {summary['max_abs_error_g']:.3e} g{both}  ({result.solve_time_s:.3f} s) -> {args.out}")
+          f"max {summary['max_abs_error_g']:.3e} g{both}{executed}  ({result.solve_time_s:.3f} s) -> {args.out}")
     for w in result.warnings:
         print(f"warning: {w}", file=sys.stderr)
     return 0 if result.ok else 1

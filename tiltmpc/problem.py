@@ -170,6 +170,11 @@ class Problem:
             raise ProblemError(f"method {self.method!r} is not one of {METHODS}")
         if self.signal.t.size < 3:
             raise ProblemError(f"signal {self.signal.name!r} has {self.signal.t.size} samples; need >= 3")
+        spec = self.platform.max_angular_accel
+        if self.limits.max_accel > spec * (1 + 1e-9):
+            raise ProblemError(f"[limits] max_accel = {math.degrees(self.limits.max_accel):.4g} deg/s^2 exceeds the "
+                               f"platform {self.platform.name!r}'s max_angular_accel_deg_s2 = "
+                               f"{math.degrees(spec):.4g} deg/s^2: lower the limit (without it, the platform's is used)")
         if self.signal.a_long is not None and self.settings.cue_model == "eq4":
             raise ProblemError(f"signal {self.signal.name!r} has a longitudinal channel: two channels need "
                                'cue_model = "rigid-body" (Eq. 4 is the thesis\' one-axis model)')

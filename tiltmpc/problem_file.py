@@ -55,7 +55,9 @@ def _number(v, name: str, source: str) -> float:
     return float(v)
 
 
-def _limits_from_dict(d: dict, source: str) -> Limits:
+def _limits_from_dict(d: dict, source: str, platform) -> Limits:
+    """The [limits] table in SI; the angular-acceleration cap defaults to the platform's spec where
+    that is below the :class:`Limits` default."""
     kwargs = {}
     allowed = {base + suf: base for base, sufs in _LIMIT_UNITS.items() for suf in sufs}
     for k, v in d.items():
@@ -70,6 +72,7 @@ def _limits_from_dict(d: dict, source: str) -> Limits:
         if allowed[k] in kwargs:
             raise ProblemError(f"{source}: [limits] gives {allowed[k]} twice (in two units); keep one")
         kwargs[allowed[k]] = math.radians(v) if "_deg" in k else float(v)
+    kwargs.setdefault("max_accel", min(Limits().max_accel, platform.max_angular_accel))
     return Limits(**kwargs)
 
 
@@ -210,6 +213,12 @@ def check_two_columns(fmt: str, column: str | None, longitudinal_column: str, wh
                            "name the column of the longitudinal acceleration")
 
 
+#: generator keys by unit suffix that are durations: never negative (a negative tail_s cut a braking
+#: signal short, a negative lead_s moved its start before t = 0); lengths are not among them, as a
+#: signed radius or offset turns or moves to the right
+_NON_NEGATIVE_SUFFIXES = {"_s": "s"}
+
+
 def _call_checked(fn, kwargs: dict, source: str, common=()):
     """Call a generator/importer with TOML keys: unknown keys and wrongly typed values are errors.
 
@@ -223,6 +232,9 @@ def _call_checked(fn, kwargs: dict, source: str, common=()):
         default = params[k].default
         if isinstance(default, (int, float)) and not isinstance(default, bool) and not isinstance(v, list):
             _number(v, k, source)     # (a list is a profile some generators accept, e.g. speed vs distance)
+            unit = next((u for suffix, u in _NON_NEGATIVE_SUFFIXES.items() if k.endswith(suffix)), None)
+            if unit is not None and v < 0:
+                raise ProblemError(f"{source}: {k} = {v!r} {unit} must be >= 0 {unit} (a duration)")
         elif isinstance(default, str) and not isinstance(v, str):
             raise ProblemError(f"{source}: {k} = {v!r} must be a string")
     try:
@@ -294,7 +306,7 @@ def problem_from_dict(data: dict, base_dir: Path = Path("."), source: str = "<pr
     return Problem(
         name=str(data.get("name", Path(source).stem)),
         signal=signal_from_dict(data["signal"], base_dir, source),
-        limits=_limits_from_dict(data.get("limits", {}), source),
+        limits=_limits_from_dict(data.get("limits", {}), source, geom),
         settings=_settings_from_dict(data.get("settings", {}), source),
         platform=geom, axis=str(data.get("axis", "roll")), method=str(data.get("method", "nlp")),
         reference=ref, provenance=str(data.get("provenance", "")),

@@ -73,6 +73,17 @@ class PlatformGeometry:
             v = getattr(self, key)
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
                 raise ProblemError(f"platform {self.name!r}: {key} = {v!r} must be a positive finite number")
+        if not (isinstance(self.head_height, (int, float)) and math.isfinite(self.head_height) and self.head_height >= 0):
+            raise ProblemError(f"platform {self.name!r}: head_height_m = {self.head_height!r} m must be a finite height "
+                               ">= 0 m (the head above the plate centre, physical)")
+        if self.max_cone_angle > math.pi / 2:
+            raise ProblemError(f"platform {self.name!r}: max_cone_angle_deg = {math.degrees(self.max_cone_angle):.4g} deg "
+                               "must lie in (0, 90] deg (the leg's angle to the plate normal)")
+        for key in ("leg_min_override", "leg_max_override"):
+            v = getattr(self, key)
+            if v is not None and not (isinstance(v, (int, float)) and math.isfinite(v)):
+                raise ProblemError(f"platform {self.name!r}: {key.replace('_override', '')}_m = {v!r} m must be a "
+                                   "finite length [m]")
         for key in ("base_separation", "top_separation"):
             v = getattr(self, key)
             if not 0 < v < math.radians(120):

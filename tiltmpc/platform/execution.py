@@ -361,12 +361,15 @@ class Stage:
 def attach(result: FitResult, problem: Problem) -> Stage:
     """The execution stage of ``result``; the status becomes ``violates_limits`` when the executed
     motion would overload a leg or fault the controller.  A trajectory with no valid setpoints
-    (it leaves the stroke) has no execution and says why in ``setpoints_error``."""
+    (it leaves the stroke, or the platform's workspace check refuses a pose) has no execution, says
+    why in ``setpoints_error`` and is ``violates_limits`` too: it cannot be sent to a platform."""
     try:
         ex = execute(result.trajectory, result.a_ref, problem.platform, problem.settings.controller_rate_hz,
                      a_ref_long=problem.signal.a_long)
     except (WorkspaceError, ProblemError) as exc:
-        return Stage(result.status, result.warnings, None, str(exc))
+        status = result.status if result.status == Status.FAILED else Status.VIOLATES_LIMITS
+        return Stage(status, (*result.warnings, f"execution: no setpoints: {exc}; it must not be sent to a platform"),
+                     None, str(exc))
     warns = list(result.warnings) + list(ex.warnings)
     status = result.status
     bad = limit_problems(ex, problem.platform)

@@ -136,12 +136,19 @@ def _targets(p, v, a: ArrayLike, vmax, amax, jmax):
     return p, v, np.clip(a, -a_t, a_t)
 
 
+def _calculate(otg, inp, traj) -> Result | str:
+    """Ruckig's ``calculate``: its Result, or the error as text where it raised one (an input it
+    refuses, or a result code its Python enum does not list: ``ValueError: -101 is not a valid
+    Result`` on caps far below the motion asked for)."""
+    try:
+        return otg.calculate(inp, traj)
+    except (RuckigError, ValueError) as exc:
+        return f"{type(exc).__name__}: {exc}"
+
+
 def _plan(otg, inp, traj: TiltTrajectory, p, v, a: ArrayLike) -> bool:
     inp.target_position, inp.target_velocity, inp.target_acceleration = p, v, a
-    try:
-        return otg.calculate(inp, traj) in _OK
-    except RuckigError:
-        return False
+    return _calculate(otg, inp, traj) in _OK
 
 
 def track(targets: ArrayLike, start, max_velocity, max_accel, max_jerk, ticks, target_times, eval_times) -> Tracked:
@@ -238,7 +245,7 @@ def move_legs(start_lengths: ArrayLike, start_velocities: ArrayLike, target_leng
     inp.target_position, inp.target_velocity, inp.target_acceleration = x1.tolist(), [0.0] * 6, [0.0] * 6
     inp.max_velocity, inp.max_acceleration, inp.max_jerk = caps
     traj = Trajectory(6)
-    res = Ruckig(6).calculate(inp, traj)
+    res = _calculate(Ruckig(6), inp, traj)
     if res not in _OK:
         raise SolverError(f"Ruckig could not plan the leg move ({res}) from {np.round(x0, 4).tolist()} m "
                           f"to {np.round(x1, 4).tolist()} m", status=str(res))

@@ -44,10 +44,11 @@ def check_time_base(t_s, column: str, unit: str, where: str) -> None:
     cur = time_factor(unit)
     if step < FASTEST_STEP_S:
         bigger = next((u for u, f in sorted(TIME_UNITS.items(), key=lambda x: x[1])
-                       if f > cur and FASTEST_STEP_S <= step / cur * f < SLOWEST_STEP_S), "s")
+                       if f > cur and FASTEST_STEP_S <= step / cur * f < SLOWEST_STEP_S), None)
+        fix = (f"it looks like {bigger}: pass --time-unit {bigger} (time_unit = \"{bigger}\" in the problem's "
+               "[signal])" if bigger else "no time unit makes it a plausible step: check the time column")
         raise SignalError(f"{where}: time column {column!r} read in {unit} has a median step of {step / cur:g} "
-                          f"{unit}: {1 / step:.0f} Hz is faster than any driving log; it looks like {bigger}: "
-                          f"pass --time-unit {bigger} (time_unit = \"{bigger}\" in the problem's [signal])")
+                          f"{unit}: {1 / step:.0f} Hz is faster than any driving log; {fix}")
     if step < SLOWEST_STEP_S:
         return
     raw = step / cur

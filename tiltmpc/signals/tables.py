@@ -80,7 +80,9 @@ def describe_header(fields, line: int = 1) -> str:
     """``columns are [...]`` for a header, else a sentence naming the line without showing it."""
     if recognisable_header(fields):
         return f"columns are {[f.strip() for f in fields if f.strip()]}"
-    return f"its header, line {line}, is not a list of column names (not shown)"
+    sep = next((name for ch, name in ((";", "semicolons"), ("\t", "tabs")) if len(fields) == 1 and ch in fields[0]), None)
+    hint = f"; it looks separated by {sep}: tiltmpc reads comma-separated files, save it as CSV with commas" if sep else ""
+    return f"its header, line {line}, is not a list of column names (not shown){hint}"
 
 
 def lines_text(lines, limit: int = 8) -> str:
