@@ -38,6 +38,7 @@ import numpy as np
 
 from tiltmpc.model.cue import G
 from tiltmpc.errors import ProblemError
+from tiltmpc.units import MAX_CAR_ACCEL
 
 OSO_HEADER, OSO_ID, OSO_TIME, OSO_MAIN = 0x01, 0x02, 0x04, 0x08
 HEADER = b"LFST"
@@ -104,6 +105,9 @@ def decode_outsim(data: bytes, opts: int | None = None, gravity_included: bool =
     if max(abs(x) for x in acc) > 50 * G:
         raise PacketError(f"OutSim acceleration {max(abs(x) for x in acc):.3g} m/s^2 exceeds 50 g")
     a_lat, a_long = car_specific_force(acc, heading, pitch, roll, gravity_included)
+    if max(abs(a_lat), abs(a_long)) > MAX_CAR_ACCEL:
+        raise PacketError(f"OutSim specific force ({a_lat:.3g}, {a_long:.3g}) m/s^2 exceeds any car's "
+                          f"{MAX_CAR_ACCEL / G:g} g")
     t = None if t_off is None else _U32.unpack_from(data, t_off)[0] / 1000.0
     return Reading(t, a_lat, a_long)
 
@@ -139,7 +143,7 @@ def decode_lines(data: bytes) -> tuple[list[Reading], int]:
         except ValueError:
             bad += 1
             continue
-        if len(vals) not in (2, 3) or not all(math.isfinite(x) for x in vals) or max(map(abs, vals[1:])) > 50 * G \
+        if len(vals) not in (2, 3) or not all(math.isfinite(x) for x in vals) or max(map(abs, vals[1:])) > MAX_CAR_ACCEL \
                 or vals[0] < 0:
             bad += 1
             continue

@@ -56,11 +56,17 @@ class RunResult:
 
 def prepare(problem: Problem, cue_model: str = "physical", method: str | None = None):
     """(fit, setpoints) for a live run: the execution stage's jerk-limited setpoints (stroke, speed,
-    acceleration and jerk checked); a fit without them raises its setpoints error."""
+    acceleration and jerk checked); a fit without them raises its setpoints error, and so does a fit
+    whose status forbids sending it (``violates_limits``: e.g. a leg force over the actuators' rating
+    in the executed motion; ``failed``), with the reasons it gives."""
     problem = fit_problem(problem, cue_model)
     fit = solve(problem, method)
     if fit.execution is None:
         raise WorkspaceError(f"no setpoints for {problem.name}: {fit.setpoints_error}")
+    if not fit.status.usable:
+        why = "; ".join(w for w in fit.warnings if "must not be sent" in w) or "; ".join(fit.warnings)
+        raise WorkspaceError(f"{problem.name}: the {fit.method} fit is {fit.status} and is not sent to the "
+                             f"platform: {why or 'see summary.json'}")
     return fit, fit.execution.setpoints
 
 

@@ -200,6 +200,25 @@ def test_e2e_exp1_on_virtual_platform_pty(tmp_path):
     assert (tmp_path / "run_plot.png").exists()
 
 
+def test_a_fit_marked_violates_limits_is_never_sent(tmp_path, capsys):
+    # the executed motion of exp1 needs ~530 N per leg; on a platform rated 100 N the solve marks it
+    # violates_limits ("must not be sent to a platform"): `run` refuses it before any controller starts
+    from pathlib import Path
+    from tiltmpc.cli import main
+
+    root = Path(__file__).resolve().parent.parent
+    plat = tmp_path / "weak.toml"
+    plat.write_text((root / "tiltmpc/data/platforms/thesis_6upu.toml").read_text()
+                    .replace("max_leg_force_n = 1500.0", "max_leg_force_n = 100.0"))
+    prob = tmp_path / "exp1_weak.toml"
+    prob.write_text((root / "problems/thesis/exp1_benchmark.toml").read_text()
+                    .replace('platform = "thesis_6upu"', f'platform = "{plat}"'))
+    assert main(["run", str(prob), "--virtual", "--out", str(tmp_path / "o")]) == 2
+    err = capsys.readouterr().err
+    assert "is violates_limits and is not sent to the platform" in err and "leg force" in err, err
+    assert "Traceback" not in err and not (tmp_path / "o" / "run_log.jsonl").exists()
+
+
 def test_pty_vanishes_mid_run(tmp_path):
     # the virtual platform process is killed 1 s into streaming: the pty goes away under the driver
     from tiltmpc_drivers.run import start_virtual

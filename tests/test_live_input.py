@@ -96,6 +96,12 @@ def test_malformed_packets_are_errors_and_lines_parse():
     assert rs[1].a_long == -0.2 and bad == 3
     assert decode_lines(encode_line(1.25, -0.5, 0.25))[0][0].a_long == 0.25
     assert decode_lines(b"\xff\xfe")[1] == 1
+    # past any car's 20 g (a unit or sensor fault, which a problem file is refused for): malformed
+    rs, bad = decode_lines(b"0.1,196.0\n0.2,197.0\n0.3,1.0,-197.0\n")
+    assert [r.a_lat for r in rs] == [196.0] and bad == 2
+    with pytest.raises(PacketError, match="exceeds any car's 20 g"):
+        decode_outsim(circle_packet(0.5, 45.0, 10.0))                     # v^2 / R = 202.5 m/s^2
+    assert decode_outsim(circle_packet(0.5, 44.0, 10.0)).a_lat == pytest.approx(193.6, rel=1e-6)
     with pytest.raises(ProblemError, match="outsim://HOST:PORT"):
         parse_url("tcp://127.0.0.1:4")
     with pytest.raises(ProblemError, match="port"):

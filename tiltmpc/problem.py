@@ -15,6 +15,7 @@ from tiltmpc.model.geometry import AXES, PlatformGeometry, load_platform
 from tiltmpc.model.pose import CUE_MODELS, MOTIONS, check_choice
 from tiltmpc.signals.signal import Signal
 from tiltmpc.model.trapezoid import Segment
+from tiltmpc.units import MAX_CAR_ACCEL, G
 
 METHODS = ("baseline", "nlp", "freeform", "mpc", "classic")
 
@@ -187,10 +188,11 @@ class Problem:
                                f"the lateral's {self.signal.a.size} samples")
         if not np.all(np.isfinite(self.signal.a)):
             raise ProblemError(f"signal {self.signal.name!r} has non-finite samples")
-        peak = float(np.max(np.abs(self.signal.a)))
-        if peak > 20 * 9.80665:
-            raise ProblemError(f"signal {self.signal.name!r} peaks at {peak:.4g} m/s^2 ({peak / 9.80665:.3g} g), "
-                               "above any car's 20 g: check the unit (g vs m/s2) and the scale")
+        for what, a in (("", self.signal.a), ("'s longitudinal channel", self.signal.a_long)):
+            peak = 0.0 if a is None else float(np.max(np.abs(a)))
+            if peak > MAX_CAR_ACCEL:
+                raise ProblemError(f"signal {self.signal.name!r}{what} peaks at {peak:.4g} m/s^2 ({peak / G:.3g} g), "
+                                   f"above any car's {MAX_CAR_ACCEL / G:g} g: check the unit (g vs m/s2) and the scale")
 
     @property
     def head_height(self) -> float:

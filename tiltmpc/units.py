@@ -27,6 +27,8 @@ _TIME_ALIASES = {"s": "s", "sec": "s", "secs": "s", "second": "s", "seconds": "s
                  "us": "us", "µs": "us", "μs": "us", "usec": "us", "microseconds": "us",
                  "ns": "ns", "nanoseconds": "ns"}
 
+#: [m/s^2] beyond any car's specific force (20 g): a larger reading is a unit, scale or sensor error
+MAX_CAR_ACCEL = 20 * G
 #: |a| below this peak [m/s^2] in a column said to be m/s2 looks like g (a car's 0.15 g)
 LOOKS_LIKE_G_BELOW = 1.5
 #: a peak above this [g] in a column said to be g looks like m/s2 (past a road tyre's grip)
