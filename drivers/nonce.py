@@ -13,6 +13,9 @@ import os
 from dataclasses import dataclass, field
 from pathlib import Path
 
+
+from tiltmpc.errors import ProblemError
+
 M32 = 0xFFFFFFFF
 
 
@@ -73,9 +76,14 @@ def next_boot_counter(path: str | Path | None, _memory=[0]) -> int:
     except FileNotFoundError:
         n = 0
     except ValueError:
-        raise ValueError(f"boot counter file {p} does not hold an integer") from None
+        raise ProblemError(f"boot counter file {p} does not hold a whole number") from None
+    except (OSError, UnicodeDecodeError) as exc:
+        raise ProblemError(f"boot counter file {p} cannot be read ({getattr(exc, 'strerror', None) or exc})") from None
     n = (n + 1) & M32
-    p.write_text(f"{n}\n")
+    try:
+        p.write_text(f"{n}\n")
+    except OSError as exc:
+        raise ProblemError(f"boot counter file {p} cannot be written ({exc.strerror})") from None
     return n
 
 

@@ -308,3 +308,31 @@ def test_ms_time_column_at_the_cli(tmp_path, capsys):
     rc, _, err = _solve(base + ["--time-unit", "ms", "--out", str(tmp_path / "b")], capsys)
     assert rc == 0 and "time 'time' [ms]" in err
     assert json.loads((tmp_path / "b" / "summary.json").read_text())["signal_duration_s"] == pytest.approx(6.0)
+
+
+@pytest.mark.parametrize("argv, match", [
+    (["virtual-platform", "--seed", "-1"], "--seed -1 must be a whole number >= 0"),
+    (["run", "{exp1}", "--virtual", "--seed", "-1", "--out", "{out}"], "--seed -1 must be a whole number >= 0"),
+    (["replay", "{exp1}", "--to", "outsim://127.0.0.1:47500", "--id", "99999999999"],
+     r"--id 99999999999 must lie in \[-2147483648, 2147483647\]"),
+])
+def test_bad_arguments_are_usage_errors_not_tracebacks(tmp_path, capsys, argv, match):
+    # each gave a traceback before (numpy's seed, struct's int32), in the command or in its child
+    import re
+    exp1 = Path(__file__).resolve().parent.parent / "problems" / "thesis" / "exp1_benchmark.toml"
+    with pytest.raises(SystemExit) as e:
+        main([a.format(exp1=exp1, out=tmp_path / "o") for a in argv])
+    err = capsys.readouterr().err
+    assert e.value.code == 2 and re.search(match, err) and "Traceback" not in err
+
+
+def test_a_bad_boot_counter_file_is_one_clear_line(tmp_path, capsys):
+    from tiltmpc_drivers.nonce import next_boot_counter
+    from tiltmpc.errors import ProblemError
+    with pytest.raises(ProblemError, match="cannot be read"):
+        next_boot_counter(tmp_path)                     # a directory
+    (tmp_path / "boot").write_text("many\n")
+    with pytest.raises(ProblemError, match="does not hold a whole number"):
+        next_boot_counter(tmp_path / "boot")
+    (tmp_path / "boot").write_text("41\n")
+    assert next_boot_counter(tmp_path / "boot") == 42 and (tmp_path / "boot").read_text() == "42\n"

@@ -65,6 +65,22 @@ _ADHOC_DEFAULT_FLAGS = (("format", "auto"), ("scale", 1.0), ("max_rate_deg", 3.0
                         ("max_tilt_deg", 20.0), ("axis", "roll"), ("motion", "tilt"), ("cue_model", "eq4"))
 
 
+def _seed(text: str) -> int:
+    from tiltmpc_drivers.virtual import seed_argument
+    return seed_argument(text)
+
+
+def _outsim_id(text: str) -> int:
+    """An OutSim ID: the packet's int32 field."""
+    try:
+        v = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"--id {text!r} is not a whole number") from None
+    if not -2 ** 31 <= v < 2 ** 31:
+        raise argparse.ArgumentTypeError(f"--id {v} must lie in [-2147483648, 2147483647] (OutSim's int32 ID)")
+    return v
+
+
 def _flag(dest: str) -> str:
     return "--" + dest.replace("_", "-")
 
@@ -254,7 +270,7 @@ def _add_run_parsers(sub) -> None:
     p.add_argument("--method", choices=METHODS, default=None, help="fit method (default: the problem's)")
     p.add_argument("--cue-model", choices=("physical", "eq4"), default="physical",
                    help="fit for what a head accelerometer measures (physical) or thesis Eq. 4 as written")
-    p.add_argument("--seed", type=int, default=0, help="virtual accelerometer noise seed")
+    p.add_argument("--seed", type=_seed, default=0, help="virtual accelerometer noise seed (>= 0)")
     p.add_argument("--noise-free", action="store_true", help="virtual platform with an ideal accelerometer "
                    "(no noise, no quantisation): measures what the execution stage predicts")
     p.add_argument("--preview", default=None, help="live MPC (--method mpc) preview: full, none or seconds "
@@ -287,7 +303,8 @@ def _add_run_parsers(sub) -> None:
     r.add_argument("--time-column", default=None, help="CSV: time column [s] (default t/time)")
     r.add_argument("--speed-kmh", type=float, default=72.0, help="OutSim: speed of the synthesised car (72 km/h)")
     r.add_argument("--header", action="store_true", help="OutSim: send OutSimPack2 with the LFST header")
-    r.add_argument("--id", type=int, default=None, help="OutSim: add this OutSim ID to each packet")
+    r.add_argument("--id", type=_outsim_id, default=None, help="OutSim: add this OutSim ID to each packet "
+                   "(a 32-bit signed integer)")
     r.set_defaults(handler=lambda a: __import__("tiltmpc_drivers.replay", fromlist=["replay_command"]).replay_command(
         a.log, a.to, a.rate_hz, a.realtime, a.column, a.unit, a.time_column, a.speed_kmh, a.header, a.id))
     v = sub.add_parser("virtual-platform", help="start the virtual platform alone (prints its device path)")
