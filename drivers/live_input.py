@@ -3,7 +3,10 @@ packet time, and the feed the live MPC reads its reference from at every tick.
 
 Sources: ``outsim://HOST:PORT`` (OutSim / OutSimPack2, see :mod:`drivers.outsim` for the frames
 and the conversion to the car-frame specific force) and ``udp://HOST:PORT`` (lines
-``t,a_lat[,a_long]`` in SI).  The roll axis renders ``a_lat``, the pitch axis ``a_long``.
+``t,a_lat[,a_long]`` in SI).  The roll axis renders ``a_lat``, the pitch axis ``a_long``; a
+two-channel problem both (a reading then needs both: one without ``a_long`` is ``no_channel``).
+The longitudinal channel has a buffer of its own filed in lockstep with the main one (the same
+times and arrivals, so the same decisions), read by :meth:`LiveInputFeed.longitudinal`.
 
 Packet time orders everything (the sender's clock, not the arrival):
 
@@ -152,12 +155,17 @@ class LiveInputFeed:
     """
 
     def __init__(self, kind: str, axis: str, config: LiveInputConfig = LiveInputConfig(), options=None,
-                 clock=time.monotonic):
+                 clock=time.monotonic, two_channel: bool = False):
         if kind not in ("outsim", "udp"):
             raise ProblemError(f"live input kind {kind!r} must be 'outsim' or 'udp'")
+        if two_channel and axis != "roll":
+            raise ProblemError(f"a two-channel live input renders the lateral by roll and the longitudinal by "
+                               f"pitch; axis = {axis!r}")
         self.kind, self.axis, self.cfg, self.clock = kind, axis, config, clock
         self.options = dict(options or {})
         self.buf = InputBuffer(config)
+        self.buf_long = InputBuffer(config) if two_channel else None
+        self._last_window = None      # (host time, state) of the last window(): the longitudinal's tick
         self.lock = threading.RLock()
         self.news = threading.Condition(self.lock)   # notified for every datagram filed (drivers.pacing)
         self.preview_s = 0.0
@@ -197,7 +205,13 @@ class LiveInputFeed:
                     t = rx - self._rx0
                 else:
                     t = r.t
-                self.buf.add(t, r.a_lat if self.axis == "roll" else r.a_long, rx)
+                if self.buf_long is None:
+                    self.buf.add(t, r.a_lat if self.axis == "roll" else r.a_long, rx)
+                elif not math.isfinite(r.a_long):
+                    self.buf.counts["no_channel"] += 1
+                else:
+                    self.buf.add(t, r.a_lat, rx)
+                    self.buf_long.add(t, r.a_long, rx)
             self.news.notify_all()
 
     # -- controller side ----------------------------------------------------------------------
@@ -212,6 +226,7 @@ class LiveInputFeed:
         with self.lock:
             b = self.buf
             t, a, offset, rx = b.t.copy(), b.a.copy(), b.offset, b.last_fresh_rx
+        self._last_window = (now, state)
         if state != "live" or t.size == 0:
             self._pending = None
             return np.zeros(config.steps)
@@ -219,6 +234,27 @@ class LiveInputFeed:
         t_now_sender = now - offset
         self.known_until = max(self.known_until, float(t[-1]))
         return preview_window(t, a, t_now_sender, config)
+
+    def longitudinal(self) -> "LongitudinalView":
+        """The longitudinal channel's reference source (a two-channel feed only)."""
+        if self.buf_long is None:
+            raise ProblemError("this live input carries one channel")
+        return LongitudinalView(self)
+
+    def window_long(self, config) -> np.ndarray:
+        """The longitudinal reference of the tick whose :meth:`window` was called last (same host
+        time and input state: both channels of a tick see the same packets)."""
+        from tiltmpc.methods.mpc import preview_window
+
+        if self._last_window is None:
+            return np.zeros(config.steps)
+        now, state = self._last_window
+        with self.lock:
+            b = self.buf_long
+            t, a, offset = b.t.copy(), b.a.copy(), self.buf.offset
+        if state != "live" or t.size == 0:
+            return np.zeros(config.steps)
+        return preview_window(t, a, now - offset, config)
 
     def snapshot(self) -> dict:
         """The newest packet: sender time ``t`` [s] (None before any), arrival ``rx`` [s, host],
@@ -238,6 +274,16 @@ class LiveInputFeed:
         self._update_state(state, now, age)
         return state
 
+    def _why_none(self) -> str:
+        """Why datagrams that arrived gave no sample (empty where none arrived or some were used)."""
+        c = self.buf.counts
+        if c["no_channel"] and not c["accepted"]:
+            need = ("both values (t,a_lat,a_long)" if self.buf_long is not None else "the lateral value (t,a_lat)"
+                    if self.axis == "roll" else "the longitudinal value (t,a_lat,a_long)")
+            return (f": {c['no_channel']} packet(s) carried no value for this problem's {self.axis} channel, "
+                    f"which reads {need}")
+        return ""
+
     def _update_state(self, state: str, now: float, age: float) -> None:
         if state == "stale" and self.state == "live":
             self.stale_episodes += 1
@@ -245,7 +291,7 @@ class LiveInputFeed:
         if state == "live" and self._live_since is None:
             self._live_since = now
         if state == "waiting" and now - self.start > self.cfg.wait_s:
-            self.finished, self.end_reason = True, f"no input within {self.cfg.wait_s:g} s"
+            self.finished, self.end_reason = True, f"no input within {self.cfg.wait_s:g} s{self._why_none()}"
         elif state == "stale" and age > self.cfg.end_after_s:
             self.finished, self.end_reason = True, f"input ended: no packet for {self.cfg.end_after_s:g} s"
         elif self.cfg.duration_s is not None and self._live_since is not None \
@@ -266,10 +312,12 @@ class LiveInputFeed:
             self.age_ms.append((t_tick - rx) * 1e3)
             self._pending = None
 
-    def reference(self, host_times) -> np.ndarray:
-        """The received signal at host times [s] (0 outside the samples: the platform was at home)."""
+    def reference(self, host_times, longitudinal: bool = False) -> np.ndarray:
+        """The received signal (the longitudinal channel's with ``longitudinal``) at host times [s]
+        (0 outside the samples: the platform was at home)."""
+        buf = self.buf_long if longitudinal else self.buf
         with self.lock:
-            rec = sorted((t + self.buf.offsets[k], a) for k, t, a in self.buf.record)
+            rec = sorted((t + self.buf.offsets[k], a) for k, t, a in buf.record)
         if not rec:
             return np.zeros(np.shape(host_times))
         ht, a = np.array(rec).T
@@ -365,8 +413,20 @@ class UdpReceiver:
         self.sock.close()
 
 
-def open_input(url: str, axis: str, config: LiveInputConfig = LiveInputConfig()):
+class LongitudinalView:
+    """The longitudinal channel of a two-channel :class:`LiveInputFeed`, with the ``window`` call of
+    a feed (read after the lateral's in each tick)."""
+
+    def __init__(self, feed: LiveInputFeed):
+        self.feed = feed
+        self.preview_s = 0.0
+
+    def window(self, t_now: float, config) -> np.ndarray:
+        return self.feed.window_long(config)
+
+
+def open_input(url: str, axis: str, config: LiveInputConfig = LiveInputConfig(), two_channel: bool = False):
     """(feed, receiver) listening on ``url`` (outsim://HOST:PORT or udp://HOST:PORT)."""
     kind, host, port, options = parse_url(url)
-    feed = LiveInputFeed(kind, axis, config, options)
+    feed = LiveInputFeed(kind, axis, config, options, two_channel=two_channel)
     return feed, UdpReceiver(host, port, feed)

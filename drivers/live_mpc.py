@@ -333,8 +333,9 @@ class LivePoseMpc(LiveMpc):
 
     def _step(self, t_now: float):
         cfg = self.ctrl.config
+        lat = self.feed.window(t_now, cfg)       # first: a live feed's longitudinal reads this tick's state
         lon = self.feed_long.window(t_now, cfg) if self.feed_long is not None else None
-        return self.ctrl.step(self.x, self.feed.window(t_now, cfg), lon)
+        return self.ctrl.step(self.x, lat, lon)
 
     def _advance(self, x_start, u):
         return np.asarray(x_start, float) @ self.ctrl.Ad.T + np.asarray(u, float)[:, None] * self.ctrl.Bd[None, :]
@@ -422,13 +423,14 @@ def _build_live_pose(problem: Problem, mpc_config: MpcConfig, config: LiveMpcCon
     ctrl = build_pose_mpc(problem, replace(mpc_config))
     sig = problem.signal
     if feed is not None:
-        if problem.two_channel:
-            raise ProblemError("live input carries the lateral channel only; a two-channel problem needs its "
-                               "longitudinal channel (run it from its signal)")
+        if problem.two_channel and getattr(feed, "buf_long", None) is None:
+            raise ProblemError("this live input carries one channel; a two-channel problem needs the "
+                               "longitudinal too (open the input with two_channel=True)")
         if mpc_config.preview_s != 0:
             raise ProblemError(f"live input has no preview; got preview = {mpc_config.preview_s} s (use 'none')")
         n = int(math.ceil((max_s if max_s is not None else 24 * 3600.0) * rate))
-        return LivePoseMpc(ctrl, feed, None, problem.platform, n, 0.0, config)
+        lon = feed.longitudinal() if problem.two_channel else None
+        return LivePoseMpc(ctrl, feed, lon, problem.platform, n, 0.0, config)
     n = int(math.floor((sig.t[-1] - sig.t[0]) * rate + 1e-9))
     lon = SignalFeed(sig.t, sig.a_long, mpc_config.preview_s) if sig.a_long is not None else None
     return LivePoseMpc(ctrl, SignalFeed(sig.t, sig.a, mpc_config.preview_s), lon, problem.platform, n,

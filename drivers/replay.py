@@ -37,7 +37,8 @@ class Track:
 
 def load_track(path: str | Path, rate_hz: float = 100.0, column: str | None = None, unit: str = "m/s2",
                time_column: str | None = None) -> Track:
-    """A problem TOML (its signal: roll -> a_lat, pitch -> a_long) or a CSV column, at ``rate_hz``."""
+    """A problem TOML (its signal: roll -> a_lat, pitch -> a_long; both channels of a two-channel
+    problem) or a CSV column, at ``rate_hz``."""
     from tiltmpc.problem_file import load_problem
     from tiltmpc.signals.csv_signal import load_csv
 
@@ -51,6 +52,8 @@ def load_track(path: str | Path, rate_hz: float = 100.0, column: str | None = No
         sig, axis = load_csv(p, column or "a_lat", unit, time_column), "roll"
     t = np.arange(0.0, sig.duration + 1e-9, 1.0 / rate_hz)
     a = np.interp(t + sig.t[0], sig.t, sig.a)
+    if sig.a_long is not None:           # two channels: the lateral and the longitudinal together
+        return Track(t, a, np.interp(t + sig.t[0], sig.t, sig.a_long))
     zero = np.zeros_like(t)
     return Track(t, a if axis == "roll" else zero, a if axis == "pitch" else zero)
 

@@ -296,7 +296,7 @@ def _live_input(problem: Problem, cue_model: str, method: str, preview, url, inp
     icfg = input_config or LiveInputConfig(duration_s=problem.signal.duration)
     fit_pr = fit_problem(problem, cue_model)
     fit_pr = replace(fit_pr, settings=replace(fit_pr.settings, mpc_preview="none"))
-    feed, receiver = open_input(url, problem.axis, icfg)
+    feed, receiver = open_input(url, problem.axis, icfg, two_channel=problem.two_channel)
     try:
         limit = icfg.wait_s + (icfg.duration_s or 24 * 3600.0) + icfg.end_after_s + 1.0
         live = build_live(fit_pr, "none", live_config or LiveMpcConfig(), feed=feed, max_s=limit)
@@ -323,7 +323,10 @@ def _received_problem(problem: Problem, feed, live, traj_start) -> Problem:
     if t.size < 3:
         t = start + np.arange(3) * 0.01
     a = feed.reference(t + traj_start) if traj_start is not None else np.zeros_like(t)
-    return replace(problem, signal=Signal(t, a, f"live input ({feed.kind})", "received during the run"))
+    a_long = None
+    if problem.two_channel:
+        a_long = feed.reference(t + traj_start, longitudinal=True) if traj_start is not None else np.zeros_like(t)
+    return replace(problem, signal=Signal(t, a, f"live input ({feed.kind})", "received during the run", a_long=a_long))
 
 
 def _status_line(problem: Problem, fit, live):

@@ -511,3 +511,77 @@ def test_cli_replay_sends_lines_and_bad_inputs_exit_2(tmp_path, capsys):
     assert main(["run", str(EXP2), "--virtual", "--out", str(tmp_path / "o"), "--input",
                  f"udp://127.0.0.1:{port}", "--preview", "full"]) == 2
     assert "no preview" in capsys.readouterr().err
+
+
+def test_two_channel_live_input_renders_both_channels_as_the_file_would(tmp_path):
+    # braking into a curve (both channels), sent as `t,a_lat,a_long` lines at 100 Hz into a live run on
+    # a simulated clock: the pose MPC gets the longitudinal reference from the packets too (it was
+    # refused: "live input carries the lateral channel only"), and its commanded roll and pitch are
+    # the file-fed run's without preview (up to the sub-ms extrapolation to the tick's start and OSQP)
+    from tiltmpc_drivers.clock import SimClock
+    from tiltmpc_drivers.replay import line_packets
+    from tiltmpc_drivers.run import fit_problem
+    from tiltmpc_drivers.transport import SimTransport
+    from tiltmpc.problem_file import problem_from_dict
+    d = {"name": "brake_into_curve_live",
+         "signal": {"kind": "path", "longitudinal": True, "rate_hz": 100.0, "lead_s": 0.5, "tail_s": 0.5,
+                    "speed_kmh": [[0.0, 50.0], [30.0, 30.0], [60.0, 30.0]],
+                    "pieces": [{"length_m": 30.0}, {"length_m": 10.0, "kappa_start": 0.0, "kappa_end": 1 / 30},
+                               {"turn_deg": 20.0, "radius_m": 30.0}], "scale": 0.5},
+         "limits": {"max_rate_deg_s": 6.0}, "settings": {"cue_model": "rigid-body", "mpc_preview": "none"}}
+    pr = fit_problem(problem_from_dict(d), "physical")
+    sig = pr.signal
+    assert sig.a_long is not None and np.max(np.abs(sig.a_long)) > 1.0
+    pk = line_packets(Track(sig.t, sig.a, sig.a_long))
+    clk = SimClock(step=2.5e-4)
+    feed = LiveInputFeed("udp", "roll", LiveInputConfig(end_after_s=0.5, wait_s=5.0), clock=clk.now,
+                         two_channel=True)
+    mc = config_from_problem(pr, rate_hz=20.0)
+    live = build_live(pr, feed=feed, max_s=30.0, mpc_config=mc)
+    live.timer = clk.now
+    sender = {"start": None, "k": 0}
+
+    def deliver():
+        if sender["start"] is None:
+            if not live.targets:
+                return
+            sender["start"] = clk.now() + 0.0353
+        while sender["k"] < len(pk) and sender["start"] + 0.01 * sender["k"] <= clk.now():
+            feed.ingest(pk[sender["k"]], sender["start"] + 0.01 * sender["k"])
+            sender["k"] += 1
+
+    clk.add_hook(deliver)
+    c = Controller(VirtualConfig(start_at_home=True, accel=AccelerometerModel(seed=1)))
+    res = drive(SimTransport(c, clk), None, pr.platform, tmp_path / "log.jsonl", FAST, live=live, clock=clk)
+    assert res.exit_code == EXIT_OK, res.reason
+    st = live.stats()
+    assert st["input_accepted"] == len(pk) and st["input_no_channel"] == 0
+    j = live.statuses.index(next(s for s in live.statuses if s != "waiting"))
+    file_fed = build_live(pr, mpc_config=mc)
+    file_fed.timer = lambda: 0.0
+    n = int(sig.duration * 20) - 4
+    for i in range(n):
+        file_fed.tick(i)
+    got, want = np.array(live.starts)[j:j + n], np.array(file_fed.starts)[:n]
+    roll, pitch = (list(live.coords).index(c) for c in ("roll", "pitch"))
+    for k in (roll, pitch):
+        assert np.max(np.abs(want[:, k, 0])) > np.radians(0.5)           # both axes move
+        assert np.max(np.abs(got[:, k, 0] - want[:, k, 0])) < 2e-2 * np.max(np.abs(want[:, k, 0]))
+    # a reading without the longitudinal value is no sample of a two-channel input, and the end says why
+    lone = LiveInputFeed("udp", "roll", LiveInputConfig(wait_s=0.1), clock=lambda: 1.0, two_channel=True)
+    lone.ingest(b"0.0,1.0\n0.01,1.0\n", 0.5)
+    assert lone.buf.counts["no_channel"] == 2 and lone.buf.counts["accepted"] == 0
+    lone.poll(10.0)
+    assert "packet(s) carried no value" in lone.end_reason and "t,a_lat,a_long" in lone.end_reason
+
+
+def test_replay_sends_both_channels_of_a_two_channel_problem():
+    path = ROOT / "problems" / "two_axis" / "braking_into_curve.toml"
+    pr, tr = load_problem(path), load_track(path, rate_hz=100.0)
+    t = tr.t + pr.signal.t[0]
+    assert np.max(np.abs(tr.a_long)) > 1.0
+    assert tr.a_lat == pytest.approx(np.interp(t, pr.signal.t, pr.signal.a), abs=1e-12)
+    assert tr.a_long == pytest.approx(np.interp(t, pr.signal.t, pr.signal.a_long), abs=1e-12)
+    r = decode_outsim(outsim_packets(tr)[len(tr.t) // 2])      # OutSim carries both, in the car frame
+    k = len(tr.t) // 2
+    assert (r.a_lat, r.a_long) == (pytest.approx(tr.a_lat[k], abs=1e-4), pytest.approx(tr.a_long[k], abs=1e-4))
