@@ -102,11 +102,22 @@ class InputBuffer:
         self.counts = {k: 0 for k in ("datagrams", "accepted", "reordered", "duplicate", "old", "malformed",
                                       "restarts", "no_channel")}
         self.record: list[tuple[int, float, float]] = []   # (session, t, a) of every accepted sample
+        self.session_start = None       # (sender time, arrival) of the session's first packet
         self.offsets: dict[int, float] = {}                 # session -> its final clock offset [s]
 
     @property
     def newest(self) -> float:
         return float(self.t[-1]) if self.t.size else -math.inf
+
+    def clock_ratio(self, min_span_s: float = 1.0) -> float | None:
+        """Sender seconds per host second over the current session (its first to its newest fresh
+        packet), where that spans at least ``min_span_s`` of host time; else None.  About 1 for a
+        sender whose time is in seconds; 1000 for milliseconds read as seconds."""
+        if self.session_start is None or not self.t.size:
+            return None
+        t0, rx0 = self.session_start
+        span = self.last_fresh_rx - rx0
+        return (self.newest - t0) / span if span >= min_span_s else None
 
     def add(self, t: float, a: float, rx: float) -> str:
         """File one sample (sender time ``t`` [s], value ``a`` [m/s^2], arrival ``rx`` [s, host])."""
@@ -131,6 +142,7 @@ class InputBuffer:
         if not self.t.size:
             self.sessions += 1
             self.period = math.inf
+            self.session_start = (t, rx)
         else:
             step = t - self.newest
             self.period = step if not math.isfinite(self.period) else 0.9 * self.period + 0.1 * step
@@ -338,6 +350,9 @@ class LiveInputFeed:
             c = dict(self.buf.counts)
             sessions = self.buf.sessions
         out = {f"input_{k}": v for k, v in c.items()}
+        with self.lock:
+            ratio = self.buf.clock_ratio()
+        out.update(input_clock_ratio=ratio)
         out.update(input_kind=self.kind, input_sessions=sessions, input_rx_clock=self.rx_clock,
                    input_ticks_no_new_packet=self.no_new_packet, input_stale_episodes=self.stale_episodes,
                    input_end_reason=self.end_reason, input_stale_s=self.cfg.stale_s,

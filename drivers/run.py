@@ -248,6 +248,10 @@ def _stream(port, proc, sp, problem: Problem, out: Path, cfg, meta: dict, live, 
             proc.wait(5)
 
 
+#: [s] the shortest overlap of the received signal with a live-input run that is scored
+MIN_SCORED_S = 1.0
+
+
 def _summary(problem: Problem, cue_model: str, fit, sp, res, live, feed, input_url, out: Path, where: str):
     """(run_summary.json's dict, the measured cue on the signal's grid [m/s^2]); writes run_plot.png
     when the run completed."""
@@ -267,6 +271,14 @@ def _summary(problem: Problem, cue_model: str, fit, sp, res, live, feed, input_u
         summary.update(rms_error_g_raw=None, rms_error_g_lowpass=None, max_abs_error_g_raw=None,
                        max_abs_error_g_lowpass=None)
         return summary, a_meas
+    if feed is not None:
+        summary["scored_span_s"] = float(t[-1] - t[0])
+        if t[-1] - t[0] < MIN_SCORED_S:
+            summary.update(rms_error_g_raw=None, rms_error_g_lowpass=None, max_abs_error_g_raw=None,
+                           max_abs_error_g_lowpass=None,
+                           scored_note=f"not scored: the received signal overlapped the run for {t[-1] - t[0]:.2f} s "
+                                       f"(under {MIN_SCORED_S:g} s: a burst of old packets, or a sender time not in seconds)")
+            return summary, a_meas
     t0_traj = 0.0 if feed is not None else float(t[0] if live else sp.t[0])
     a_meas = measured_cue(res.log_path, res.traj_start_host, t0_traj, t, problem.axis)
     rms, mx, rms_lp, mx_lp = error_metrics(problem.signal.a, a_meas, problem.signal.dt)
@@ -425,6 +437,12 @@ def run_command(problem_path, out_dir: str | Path, port=None, virtual=False, yes
               f"{s['input_reordered']} reordered, {s['input_duplicate']} duplicates, {s['input_malformed']} "
               f"malformed; {s['input_stale_episodes']} stale episodes; latency p50 {f(s['input_latency_ms_p50'])} "
               f"ms, p99 {f(s['input_latency_ms_p99'])} ms; {s['input_end_reason'] or 'ran to the end'}")
+        ratio = s.get("input_clock_ratio")
+        if ratio is not None and not 0.5 <= ratio <= 2.0:
+            print(f"warning: the sender's clock ran {ratio:.3g} s per second of this host's: is its time in "
+                  "seconds? (the live input reads packet times in s)", file=sys.stderr)
+        if s.get("scored_note"):
+            print(f"warning: {s['scored_note']}", file=sys.stderr)
     print(f"log: {r.drive.log_path}   summary: {Path(out_dir) / 'run_summary.json'}")
     if r.drive.exit_code:
         print(f"run ended early: {r.drive.reason}", file=sys.stderr)

@@ -585,3 +585,15 @@ def test_replay_sends_both_channels_of_a_two_channel_problem():
     r = decode_outsim(outsim_packets(tr)[len(tr.t) // 2])      # OutSim carries both, in the car frame
     k = len(tr.t) // 2
     assert (r.a_lat, r.a_long) == (pytest.approx(tr.a_lat[k], abs=1e-4), pytest.approx(tr.a_long[k], abs=1e-4))
+
+
+def test_the_senders_clock_rate_is_measured():
+    # sender time in ms read as s runs 1000 s per host second; a sender in seconds about 1
+    for unit, want in ((1.0, 1.0), (1000.0, 1000.0)):
+        feed = LiveInputFeed("udp", "roll", LiveInputConfig(), clock=lambda: 0.0)
+        for k in range(300):                       # 100 packets per second of host time, 3 s
+            feed.ingest(encode_line(0.01 * k * unit, 0.5), 10.0 + 0.01 * k)
+        assert feed.stats()["input_clock_ratio"] == pytest.approx(want, rel=1e-9)
+    short = LiveInputFeed("udp", "roll", LiveInputConfig(), clock=lambda: 0.0)
+    short.ingest(encode_line(0.0, 0.5), 1.0)
+    assert short.stats()["input_clock_ratio"] is None          # under a second of host time: no figure
