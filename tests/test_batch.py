@@ -143,6 +143,44 @@ def test_compare_totals_by_hand():
     assert md.index("## Totals") < md.index("## Details")
 
 
+def test_problems_that_share_a_name_are_compared_apart():
+    # the bundled library has two "braking_stop" and two "roundabout_pass" (a one-channel manoeuvre
+    # and its two-axis twin): compare keyed them by name and silently kept one of each pair
+    rows = []
+    for folder, k in (("maneuvers", 1.0), ("two_axis", 2.0)):
+        for m, rms in (("baseline", 0.04), ("nlp", 0.02), ("freeform", 0.01)):
+            rows.append(_row("braking_stop", m, k * rms, k * rms) | {"problem_path": f"problems/{folder}/braking_stop.toml"})
+    tr = [_row("braking_stop_translation", m, rms, rms) | {"problem_path": "problems/two_axis/braking_stop_translation.toml",
+                                                           "motion": "tilt+translation", "rms_error_g_total": str(rms)}
+          for m, rms in (("baseline", 0.08), ("freeform", 0.005))]
+    for r in rows:
+        r.update(motion="tilt", rms_error_g_total=r["rms_error_g"])
+    c = compare(rows + tr)
+    names = [e["problem"] for e in c.problems]
+    assert names[:2] == ["braking_stop (maneuvers)", "braking_stop (two_axis)"] and len(names) == 3
+    e = c.problems[1]
+    assert e["methods"]["freeform"]["rms_error_g"] == "0.02" and e["nlp_rms_ratio"] == pytest.approx(0.5)
+    # the translation twin pairs with the file beside it, not with the one-channel manoeuvre
+    pair = next(d for d in c.motion_pairs if d["method"] == "freeform")
+    assert pair["problem"] == "braking_stop (two_axis)" and pair["tilt_rms_g"] == pytest.approx(0.02)
+    assert pair["gain"] == pytest.approx(4.0)
+
+
+def test_a_truncated_results_csv_is_refused_by_compare_and_rebuilt_by_batch(lib, tmp_path):
+    # a results.csv cut mid-row was read with the missing cells as None and compared across problems
+    from tiltmpc.batch.results import read_results
+    from tiltmpc.errors import ProblemError
+    out = tmp_path / "out"
+    run_batch([lib], ["baseline"], out, jobs=1, progress=False)
+    full = (out / "results.csv").read_text()
+    (out / "results.csv").write_text(full.rstrip("\n")[:-40] + "\n")
+    with pytest.raises(ProblemError, match=r"data row 4 has \d+ of the header's \d+ fields"):
+        compare(out)
+    assert len(read_results(out, drop_damaged=True)) == 3
+    run_batch([lib], ["baseline"], out, jobs=1, progress=False)        # the rerun rewrites it whole
+    assert len(read_results(out)) == 4
+
+
 def test_cli_batch_and_compare(lib, tmp_path, capsys):
     out = tmp_path / "cli"
     code = main(["batch", str(lib / "a.toml"), str(lib / "broken.toml"), "--methods", "baseline,nlp",

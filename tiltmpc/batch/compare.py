@@ -78,9 +78,10 @@ def compare(rows_or_dir) -> Comparison:
     if not rows:
         raise ProblemError(f"no results to compare in {rows_or_dir!s} (run `tiltmpc batch` first)")
     order = method_order(rows)
+    labels = problem_labels(rows)
     by: dict[str, dict] = {}
     for r in rows:
-        by.setdefault(r["problem"], {})[r["method"]] = r
+        by.setdefault(labels[_problem_key(r)], {})[r["method"]] = r
     problems = []
     for name, rs in by.items():
         e = {"problem": name, "methods": rs}
@@ -95,6 +96,25 @@ def compare(rows_or_dir) -> Comparison:
                       motion_pairs=motion_pairs(rows))
 
 
+def _problem_key(row) -> str:
+    """A result's problem: its problem file (two files may share a ``name``), else its name."""
+    return row.get("problem_path") or row["problem"]
+
+
+def problem_labels(rows) -> dict[str, str]:
+    """Each problem's label in the tables: its name, or where several problem files share that
+    name, the name with the file's folder (``braking_stop (two_axis)``)."""
+    names: dict[str, set] = {}
+    for r in rows:
+        names.setdefault(r["problem"], set()).add(_problem_key(r))
+    out = {}
+    for r in rows:
+        key = _problem_key(r)
+        shared = len(names[r["problem"]]) > 1 and r.get("problem_path")
+        out[key] = f"{r['problem']} ({Path(r['problem_path']).parent.name})" if shared else r["problem"]
+    return out
+
+
 #: a problem named ``<base>`` + this suffix is ``<base>`` with ``motion = "tilt+translation"``
 TRANSLATION_SUFFIX = "_translation"
 
@@ -104,15 +124,17 @@ def motion_pairs(rows) -> tuple[dict, ...]:
     ``tilt``) and ``<base>_translation`` (motion ``tilt+translation``) solved by the same method,
     with both total RMS errors [g] (sqrt(lat^2 + long^2); executed too where both have it) and the
     gain (tilt / tilt+translation, > 1: the translation helps)."""
-    by = {(r["problem"], r["method"]): r for r in rows if solved(r)}
+    labels = problem_labels(rows)
+    by = {(_problem_key(r), r["method"]): r for r in rows if solved(r)}
     out = []
-    for (name, method), tr in by.items():
+    for (key, method), tr in by.items():
+        name = tr["problem"]
         if not name.endswith(TRANSLATION_SUFFIX) or tr.get("motion") != "tilt+translation":
             continue
-        base = name[:-len(TRANSLATION_SUFFIX)]
-        ti = by.get((base, method))
+        ti = by.get((_base_key(tr), method))
         if ti is None or ti.get("motion") != "tilt":
             continue
+        base = labels[_problem_key(ti)]
         a, b = to_float(ti.get("rms_error_g_total")), to_float(tr.get("rms_error_g_total"))
         # on a pitch problem the one channel is the longitudinal one: counted once
         ea, eb = (math.hypot(0.0 if r.get("axis") == "pitch" else to_float(r.get("executed_rms_error_g")),
@@ -123,6 +145,17 @@ def motion_pairs(rows) -> tuple[dict, ...]:
                     "max_translation_m": to_float(tr.get("max_translation_m")),
                     "violates": violates(ti) or violates(tr)})
     return tuple(sorted(out, key=lambda d: (d["problem"], d["method"])))
+
+
+def _base_key(tr) -> str:
+    """The problem key of a ``<base>_translation`` row's ``<base>``: the file beside it, named
+    without the suffix (else, without a path, the name)."""
+    path = tr.get("problem_path")
+    if not path:
+        return tr["problem"][:-len(TRANSLATION_SUFFIX)]
+    p = Path(path)
+    stem = p.stem[:-len(TRANSLATION_SUFFIX)] if p.stem.endswith(TRANSLATION_SUFFIX) else p.stem
+    return str(p.with_name(stem + p.suffix))
 
 
 def solved(row) -> bool:

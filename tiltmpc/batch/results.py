@@ -51,15 +51,30 @@ def cut_text(msg: str, n: int = 500) -> str:
     return msg[:n - 1].rsplit(" ", 1)[0] + " …"
 
 
-def read_results(out_dir: str | Path) -> list[dict]:
+def read_results(out_dir: str | Path, drop_damaged: bool = False) -> list[dict]:
+    """The rows of a batch folder's results.csv ([] without one).  A damaged row (cut short, or
+    with cells beyond the header) is an error, or with ``drop_damaged`` left out: a batch rerun
+    rebuilds its rows from the result folders."""
     p = Path(out_dir) / "results.csv"
     if not p.is_file():
         return []
     try:
         with p.open(newline="", encoding="utf-8") as fh:
-            return list(csv.DictReader(fh))
+            reader = csv.DictReader(fh)
+            rows = list(reader)
     except (OSError, UnicodeDecodeError, csv.Error) as exc:
         raise ProblemError(f"{p} is unreadable ({type(exc).__name__}: {exc}); move it away to start afresh") from None
+    width = len(reader.fieldnames or ())
+    good = []
+    for i, r in enumerate(rows):
+        # a row cut short (an interrupted copy) leaves fields None; one with extra cells keys them None
+        n = sum(v is not None for k, v in r.items() if k is not None)
+        if n == width and None not in r:
+            good.append(r)
+        elif not drop_damaged:
+            raise ProblemError(f"{p}: data row {i + 1} has {n + len(r.get(None) or ())} of the header's {width} "
+                               "fields (a truncated or damaged file); rerun the batch to rewrite it, or move it away")
+    return good
 
 
 def merge_rows(tasks, rows: dict, kept: list[dict]) -> list[dict]:

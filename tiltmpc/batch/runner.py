@@ -276,7 +276,7 @@ def run_batch(paths, methods=("baseline", "nlp", "freeform"), out_dir: str | Pat
     out = check_out_dir(out_dir)
     with FolderLock(out) as lock:
         tasks = plan(paths, list(methods), out, plot)
-        previous = read_results(out)
+        previous = read_results(out, drop_damaged=True)
         kept = kept_rows(previous, tasks)
         rows: dict[str, dict] = {}
         todo = []
