@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import math
 import socket
+import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -22,6 +23,7 @@ from pathlib import Path
 import numpy as np
 
 from tiltmpc.errors import ProblemError
+from tiltmpc.units import MAX_CAR_ACCEL, G
 
 from .outsim import encode_line, encode_outsim, parse_url
 
@@ -33,6 +35,7 @@ class Track:
     t: np.ndarray
     a_lat: np.ndarray
     a_long: np.ndarray
+    warnings: tuple[str, ...] = ()   # what loading the signal found (a unit in doubt, skipped rows)
 
 
 def load_track(path: str | Path, rate_hz: float = 100.0, column: str | None = None, unit: str = "m/s2",
@@ -50,12 +53,16 @@ def load_track(path: str | Path, rate_hz: float = 100.0, column: str | None = No
         sig, axis = pr.signal, pr.axis
     else:
         sig, axis = load_csv(p, column or "a_lat", unit, time_column), "roll"
+    peak = max(float(np.max(np.abs(x))) for x in (sig.a, sig.a_long) if x is not None)
+    if peak > MAX_CAR_ACCEL:
+        raise ProblemError(f"{p.name}: the signal peaks at {peak:.4g} m/s^2 ({peak / G:.3g} g), "
+                           f"above any car's {MAX_CAR_ACCEL / G:g} g: check --unit (read as {unit}) and the column")
     t = np.arange(0.0, sig.duration + 1e-9, 1.0 / rate_hz)
     a = np.interp(t + sig.t[0], sig.t, sig.a)
     if sig.a_long is not None:           # two channels: the lateral and the longitudinal together
-        return Track(t, a, np.interp(t + sig.t[0], sig.t, sig.a_long))
+        return Track(t, a, np.interp(t + sig.t[0], sig.t, sig.a_long), sig.warnings)
     zero = np.zeros_like(t)
-    return Track(t, a if axis == "roll" else zero, a if axis == "pitch" else zero)
+    return Track(t, a if axis == "roll" else zero, a if axis == "pitch" else zero, sig.warnings)
 
 
 def outsim_packets(track: Track, speed: float = 20.0, header: bool = False, ident: int | None = None,
@@ -114,7 +121,17 @@ def replay_command(source: str, to: str, rate_hz: float = 100.0, realtime: bool 
                    unit: str = "m/s2", time_column=None, speed_kmh: float = 72.0, header: bool = False,
                    ident: int | None = None) -> int:
     """CLI body of ``tiltmpc replay``."""
+    kind = parse_url(to)[0]
+    wrong = [flag for flag, given, applies in (
+        ("--header", header, kind == "outsim"), ("--id", ident is not None, kind == "outsim"),
+        ("--column", column is not None, not str(source).endswith(".toml")),
+        ("--time-column", time_column is not None, not str(source).endswith(".toml"))) if given and not applies]
+    if wrong:
+        why = "a problem file names its signal" if str(source).endswith(".toml") else "line packets have no header or ID"
+        raise ProblemError(f"{', '.join(wrong)} do(es) not apply here ({why})")
     track = load_track(source, rate_hz, column, unit, time_column)
+    for w in track.warnings:
+        print(f"warning: {w}", file=sys.stderr)
     r = send(to, track, realtime, speed_kmh / 3.6, header, ident)
     print(f"sent {r['packets']} {r['kind']} packets ({track.t[-1]:.2f} s of signal at {rate_hz:g} Hz) to {to} "
           f"in {r['wall_time_s']:.2f} s")

@@ -181,6 +181,19 @@ def test_a_truncated_results_csv_is_refused_by_compare_and_rebuilt_by_batch(lib,
     assert len(read_results(out)) == 4
 
 
+@pytest.mark.parametrize("methods, where, match", [
+    (["freeform", "freeform"], "lib", r"method\(s\) \['freeform'\] given more than once"),
+    ([], "lib", "no methods given"),
+    (["baseline"], "empty", r"no problem files \(\*.toml with a \[signal\] table\)"),
+])
+def test_a_batch_with_nothing_to_do_or_a_method_twice_is_an_error(lib, tmp_path, methods, where, match):
+    # each was "0 results" (exit 0) or duplicate rows
+    from tiltmpc.errors import ProblemError
+    (tmp_path / "empty").mkdir()
+    with pytest.raises(ProblemError, match=match):
+        run_batch([lib if where == "lib" else tmp_path / "empty"], methods, tmp_path / "out", progress=False)
+
+
 def test_cli_batch_and_compare(lib, tmp_path, capsys):
     out = tmp_path / "cli"
     code = main(["batch", str(lib / "a.toml"), str(lib / "broken.toml"), "--methods", "baseline,nlp",

@@ -511,6 +511,20 @@ def test_cli_replay_sends_lines_and_bad_inputs_exit_2(tmp_path, capsys):
     assert main(["run", str(EXP2), "--virtual", "--out", str(tmp_path / "o"), "--input",
                  f"udp://127.0.0.1:{port}", "--preview", "full"]) == 2
     assert "no preview" in capsys.readouterr().err
+    # what replay's flags cannot mean, a unit in doubt, a signal no car produces (each was silent)
+    for argv, match in ((["--header"], "--header do(es) not apply here (line packets have no header or ID)"),
+                        (["--column", "a_lat", "--unit", "g", "--id", "3"], "--id do(es) not apply"),):
+        assert main(["replay", str(csv), "--to", f"udp://127.0.0.1:{port}", *argv]) == 2
+        assert match in capsys.readouterr().err
+    assert main(["replay", str(EXP2), "--column", "x", "--to", f"outsim://127.0.0.1:{port}"]) == 2
+    assert "--column do(es) not apply here (a problem file names its signal)" in capsys.readouterr().err
+    assert main(["replay", str(csv), "--to", f"udp://127.0.0.1:{port}", "--rate-hz", "10"]) == 0
+    assert "peaks at only 1 m/s2" in capsys.readouterr().err
+    assert main(["replay", str(csv), "--unit", "mg", "--to", f"udp://127.0.0.1:{port}"]) == 0
+    big = tmp_path / "big.csv"
+    big.write_text("t,a_lat\n" + "".join(f"{k * 0.1:.1f},{30.0 * (k % 2):.2f}\n" for k in range(11)))
+    assert main(["replay", str(big), "--unit", "g", "--to", f"udp://127.0.0.1:{port}"]) == 2
+    assert "above any car's 20 g: check --unit (read as g)" in capsys.readouterr().err
 
 
 def test_two_channel_live_input_renders_both_channels_as_the_file_would(tmp_path):

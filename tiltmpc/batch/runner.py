@@ -229,12 +229,24 @@ def _slug(name: str) -> str:
     return "".join(c if c.isalnum() or c in "-_." else "_" for c in name) or "problem"
 
 
-def plan(paths, methods, out_dir: str | Path, plot: bool = True) -> list[Task]:
+def check_methods(methods) -> None:
+    """A batch's methods: at least one, each known, none twice (it would write the same rows twice)."""
+    if not methods:
+        raise ProblemError(f"no methods given: name at least one of {METHODS}")
     for m in methods:
         if m not in METHODS:
             raise ProblemError(f"method {m!r} is not one of {METHODS}")
+    twice = sorted({m for m in methods if list(methods).count(m) > 1})
+    if twice:
+        raise ProblemError(f"method(s) {twice} given more than once")
+
+
+def plan(paths, methods, out_dir: str | Path, plot: bool = True) -> list[Task]:
+    check_methods(methods)
     out = Path(out_dir)
     files = discover(paths)
+    if not files:
+        raise ProblemError(f"no problem files (*.toml with a [signal] table) in {[str(p) for p in paths]}")
     stems = [f.stem for f in files]
     tasks = []
     for f in files:
@@ -269,9 +281,7 @@ def run_batch(paths, methods=("baseline", "nlp", "freeform"), out_dir: str | Pat
     finishes and summary.md at the end (also after a Ctrl-C, which raises BatchInterrupted)."""
     if not isinstance(jobs, int) or jobs < 1:
         raise ProblemError(f"jobs = {jobs!r} must be an integer >= 1")
-    for m in methods:
-        if m not in METHODS:
-            raise ProblemError(f"method {m!r} is not one of {METHODS}")
+    check_methods(list(methods))
     t0 = time.perf_counter()
     out = check_out_dir(out_dir)
     with FolderLock(out) as lock:
