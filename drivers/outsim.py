@@ -171,6 +171,8 @@ def parse_url(url: str):
         port = None
     if not u.hostname or port is None or not 0 < port < 65536:
         raise ProblemError(f"input {url!r} needs a host and a port in 1..65535 (e.g. outsim://127.0.0.1:4123)")
+    if u.path not in ("", "/") or u.username is not None or u.password is not None or u.fragment:
+        raise ProblemError(f"input {url!r}: a UDP address has no user, path or fragment (outsim://HOST:PORT)")
     q = {k: v[-1] for k, v in parse_qs(u.query).items()}
     unknown = set(q) - {"opts", "gravity"}
     if unknown or (u.scheme == "udp" and q):

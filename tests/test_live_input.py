@@ -106,6 +106,9 @@ def test_malformed_packets_are_errors_and_lines_parse():
         parse_url("tcp://127.0.0.1:4")
     with pytest.raises(ProblemError, match="port"):
         parse_url("outsim://127.0.0.1")
+    for odd in ("udp://user@127.0.0.1:4001", "udp://127.0.0.1:4001/path", "outsim://127.0.0.1:4001#x"):
+        with pytest.raises(ProblemError, match="has no user, path or fragment"):
+            parse_url(odd)
     assert parse_url("outsim://127.0.0.1:4123?opts=d&gravity=included")[3] == {"opts": 0xD, "gravity_included": True}
 
 

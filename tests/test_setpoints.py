@@ -160,3 +160,8 @@ def test_a_fit_the_platform_cannot_execute_is_not_reported_optimal():
     slow = replace(load_platform(), name="slow", max_leg_speed=1e-6)
     r = solve(Problem("slow", sig, Limits(max_rate=math.radians(6)), platform=slow), "freeform")
     assert r.execution is not None
+    # and what the platform then renders is far from the fit: said, not only in summary.json
+    assert r.execution.metrics.rms_error_g > 10 * r.metrics.rms_error_g + 1e-2
+    assert any("execution: the platform renders" in w for w in r.warnings), r.warnings
+    ok = solve(Problem("ok", sig, Limits(max_rate=math.radians(6))), "freeform")
+    assert not any("the platform renders" in w for w in ok.warnings)

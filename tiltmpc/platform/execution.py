@@ -358,6 +358,14 @@ class Stage:
     setpoints_error: str | None = None
 
 
+#: an executed RMS this many times the fitted one, and this far above it [g], is a warning: the
+#: platform cannot do what the fit says.  10 mg: above the 20 Hz stream's own floor (executed minus
+#: fitted up to 3.4 mg on the bundled problems, where a fit is near exact) and twice the otolith's
+#: lowest threshold
+EXECUTED_GAP_FACTOR = 10.0
+EXECUTED_GAP_G = 1e-2
+
+
 def attach(result: FitResult, problem: Problem) -> Stage:
     """The execution stage of ``result``; the status becomes ``violates_limits`` when the executed
     motion would overload a leg or fault the controller.  A trajectory with no valid setpoints
@@ -371,6 +379,11 @@ def attach(result: FitResult, problem: Problem) -> Stage:
         return Stage(status, (*result.warnings, f"execution: no setpoints: {exc}; it must not be sent to a platform"),
                      None, str(exc))
     warns = list(result.warnings) + list(ex.warnings)
+    fitted, executed = result.metrics.rms_error_g, ex.metrics.rms_error_g
+    if executed > EXECUTED_GAP_FACTOR * fitted and executed - fitted > EXECUTED_GAP_G:
+        warns.append(f"execution: the platform renders {executed:.3g} g RMS of this fit's {fitted:.3g} g (the "
+                     "setpoint stream under its leg speed, acceleration and jerk caps): compare the fit's caps "
+                     "with the platform's")
     status = result.status
     bad = limit_problems(ex, problem.platform)
     if bad and status != Status.FAILED:
