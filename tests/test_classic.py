@@ -66,12 +66,14 @@ def test_solve_classic_picks_the_best_swept_frequency_and_keeps_every_limit():
     assert r.metrics.rms_error_g == pytest.approx(sweep.min(), rel=1e-9)
     assert r.details.omega_n_rad_s in OMEGA_N_SWEEP and r.details.zeta == 1.0
     # out of reach (0.55 g peak on an 18.5 deg stroke): the tilt stays inside stroke and cap
-    # (the fit's own status: riding the stroke's edge, its jerk-limited execution overshoots the
-    # stroke by 0.09 mm and the clamp breaks the leg jerk cap, so solve() says violates_limits)
-    from tiltmpc.methods.dispatch import fit
     big = Problem("big", roundabout(hold_s=2.0).scaled(2.2), limits=Limits(max_rate=math.radians(6.0)))
-    rb = fit(big, "classic")
+    rb = solve(big, "classic")
     assert rb.status == "out_of_reach" and not rb.metrics.violations.any(1e-9)
+    # braking into the stroke's edge at the acceleration cap, the jerk-limited legs overshot it by
+    # 0.09 mm, and the clamp broke the leg jerk cap (no setpoints: violates_limits); the execution
+    # stage now scales the legs' excursion (here by 0.9991) and the stream keeps every cap
+    assert rb.execution is not None and any("excursion from home was scaled" in w for w in rb.warnings)
+    assert rb.execution.rates[2] <= big.platform.max_leg_jerk and rb.execution.stroke_clamped == 0
     lo, hi = big.platform.tilt_range("roll")
     assert rb.trajectory.theta.max() > 0.95 * min(hi, big.limits.max_tilt)
 

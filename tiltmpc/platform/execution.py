@@ -104,7 +104,6 @@ def execute(traj: TiltTrajectory | PoseTrajectory, a_ref: ArrayLike, geometry: P
     executed, ``a_ref_long`` is its longitudinal reference); raises WorkspaceError if the fitted
     poses leave the stroke, ProblemError for a bad rate or a trajectory shorter than one period."""
     from tiltmpc.platform.kinematics import build_model, legs_along
-    from tiltmpc.platform.jerk import track
 
     start = time.perf_counter()
     rate = float(rate_hz)
@@ -129,8 +128,7 @@ def execute(traj: TiltTrajectory | PoseTrajectory, a_ref: ArrayLike, geometry: P
     caps = [np.full(6, c) for c in (geometry.max_leg_speed, geometry.max_leg_accel, geometry.max_leg_jerk)]
     m = max(int(lookahead_periods), 1)
     idx = np.minimum(np.arange(n) + m, n)
-    run = track((L_ref[idx], Ld_ref[idx], Ldd_ref[idx]), (L_ref[0], np.zeros(6), np.zeros(6)), *caps,
-                tk[:-1], tk[idx], tk)
+    run, scale = _track_inside(L_ref, Ld_ref, Ldd_ref, geometry, caps, tk, idx)
     Lc = np.clip(run.position, geometry.leg_min, geometry.leg_max)
     clamped = int(np.count_nonzero(Lc != run.position))
     sp = Setpoints(tk[:-1], Lc[1:], np.diff(Lc, axis=0) * rate, rate, geometry.name, geometry.leg_min,
@@ -141,6 +139,9 @@ def execute(traj: TiltTrajectory | PoseTrajectory, a_ref: ArrayLike, geometry: P
     motion, forces, track_err, warns = _executed(traj, geometry, sp, Lc[0], actuator, a_ref)
     marks.append(("executed motion (plant, FK, forces)", time.perf_counter()))
     warns = list(warns)
+    if scale < 1:
+        warns.append(f"execution: the jerk-limited legs overshot the stroke where the fit brakes into its edge; "
+                     f"the legs' excursion from home was scaled by {scale:.6g} to keep them in it")
     if clamped:
         warns.append(f"execution: the stroke clamp moved {clamped} jerk-limited leg samples")
     if run.fallbacks:
@@ -155,6 +156,37 @@ def execute(traj: TiltTrajectory | PoseTrajectory, a_ref: ArrayLike, geometry: P
     stages = tuple((name, b - a) for (name, b), (_, a) in zip(marks, [("", start)] + marks[:-1]))
     return Execution(sp, L_ref, Lc, motion, m_exec, m_long, forces, setpoint_rates(sp), track_err, clamped,
                      run.fallbacks, tuple(warns), time.perf_counter() - start, stages)
+
+
+#: tracking runs with the reference scaled toward home, where the jerk-limited legs overshoot the
+#: stroke (a fit riding its edge): a clamp there would break the leg jerk cap
+INSET_ROUNDS = 4
+
+
+def _track_inside(L_ref, Ld_ref, Ldd_ref, geometry: PlatformGeometry, caps, tk, idx):
+    """(Ruckig tracking run, scale) of the leg reference, whose jerk-limited legs stay in the stroke.
+
+    Ruckig follows the reference under the leg caps but knows no position limit: where a fit brakes
+    into the stroke's edge faster than the jerk cap allows, the legs overshoot it (a tenth of a
+    millimetre), and clamping them there steps the stream's acceleration past the jerk cap.  Then the
+    reference's excursion from home is scaled by c < 1 (L = L0 + c (L_ref - L0), its rate and
+    acceleration by c: the same motion, smaller), c chosen so that the run's extreme lands on the
+    stroke, for at most ``INSET_ROUNDS`` rounds.  Returns c = 1 where no round was needed."""
+    from tiltmpc.platform.jerk import track
+
+    lo, hi, home = geometry.leg_min, geometry.leg_max, geometry.home_length
+    c = 1.0
+    for _ in range(INSET_ROUNDS + 1):
+        # (c = 1 is the reference itself, bit for bit)
+        ref = (L_ref, Ld_ref, Ldd_ref) if c == 1.0 else (home + c * (L_ref - home), c * Ld_ref, c * Ldd_ref)
+        run = track(tuple(x[idx] for x in ref), (ref[0][0], np.zeros(6), np.zeros(6)), *caps, tk[:-1], tk[idx], tk)
+        top, bottom = float(np.max(run.position)), float(np.min(run.position))
+        if top <= hi and bottom >= lo:
+            break
+        shrink = min((hi - home) / (top - home) if top > hi else 1.0,
+                     (home - lo) / (home - bottom) if bottom < lo else 1.0)
+        c *= shrink * (1 - 1e-6)
+    return run, c
 
 
 def _tilt_at(traj: TiltTrajectory, times: ArrayLike):
