@@ -241,21 +241,23 @@ def test_burst_of_1000_packets_is_absorbed():
 
 
 # -- tick pacing on the packets (drivers.pacing), whole runs on a simulated clock ------------
-def _paced_run(tmp_path, arrival, n_packets=400, cfg=LiveInputConfig(end_after_s=0.5, wait_s=5.0)):
+def _paced_run(tmp_path, arrival, n_packets=400, cfg=LiveInputConfig(end_after_s=0.5, wait_s=5.0), pr=None,
+               packets=None, kind="outsim"):
     """A whole live run (drive, virtual controller) on a simulated clock, fed by exp2's first
-    ``n_packets`` 100 Hz OutSim packets: packet k arrives at host time start + ``arrival(k)`` [s],
-    start = 35 ms after the first trajectory tick (so the grid's phase is not the packets')."""
+    ``n_packets`` 100 Hz OutSim packets (or ``packets`` of ``kind`` for problem ``pr``): packet k
+    arrives at host time start + ``arrival(k)`` [s], start = 35 ms after the first trajectory tick
+    (so the grid's phase is not the packets')."""
     from tiltmpc_drivers.clock import SimClock
     from tiltmpc_drivers.run import fit_problem
     from tiltmpc_drivers.transport import SimTransport
-    pr = fit_problem(load_problem(EXP2), "physical")
+    pr = fit_problem(load_problem(EXP2) if pr is None else pr, "physical")
     pr = replace(pr, settings=replace(pr.settings, mpc_preview="none"))
     clk = SimClock(step=2.5e-4)
-    feed = LiveInputFeed("outsim", "roll", cfg, clock=clk.now)
+    feed = LiveInputFeed(kind, "roll", cfg, clock=clk.now, two_channel=pr.two_channel)
     mc = config_from_problem(pr, rate_hz=20.0)          # simulated time: no OSQP wall-time limit
     live = build_live(pr, feed=feed, max_s=30.0, mpc_config=mc)
     live.timer = clk.now                                # an MPC step takes no simulated time
-    pk = outsim_packets(load_track(EXP2, rate_hz=100.0))[:n_packets]
+    pk = outsim_packets(load_track(EXP2, rate_hz=100.0))[:n_packets] if packets is None else packets
     rel = np.array([arrival(k) for k in range(len(pk))])
     order = np.argsort(rel, kind="stable")
     sender = {"start": None, "j": 0}
@@ -535,41 +537,19 @@ def test_two_channel_live_input_renders_both_channels_as_the_file_would(tmp_path
     # a simulated clock: the pose MPC gets the longitudinal reference from the packets too (it was
     # refused: "live input carries the lateral channel only"), and its commanded roll and pitch are
     # the file-fed run's without preview (up to the sub-ms extrapolation to the tick's start and OSQP)
-    from tiltmpc_drivers.clock import SimClock
     from tiltmpc_drivers.replay import line_packets
-    from tiltmpc_drivers.run import fit_problem
-    from tiltmpc_drivers.transport import SimTransport
     from tiltmpc.problem_file import problem_from_dict
     d = {"name": "brake_into_curve_live",
          "signal": {"kind": "path", "longitudinal": True, "rate_hz": 100.0, "lead_s": 0.5, "tail_s": 0.5,
                     "speed_kmh": [[0.0, 50.0], [30.0, 30.0], [60.0, 30.0]],
                     "pieces": [{"length_m": 30.0}, {"length_m": 10.0, "kappa_start": 0.0, "kappa_end": 1 / 30},
                                {"turn_deg": 20.0, "radius_m": 30.0}], "scale": 0.5},
-         "limits": {"max_rate_deg_s": 6.0}, "settings": {"cue_model": "rigid-body", "mpc_preview": "none"}}
-    pr = fit_problem(problem_from_dict(d), "physical")
-    sig = pr.signal
+         "limits": {"max_rate_deg_s": 6.0}, "settings": {"cue_model": "rigid-body"}}
+    sig = problem_from_dict(d).signal
     assert sig.a_long is not None and np.max(np.abs(sig.a_long)) > 1.0
     pk = line_packets(Track(sig.t, sig.a, sig.a_long))
-    clk = SimClock(step=2.5e-4)
-    feed = LiveInputFeed("udp", "roll", LiveInputConfig(end_after_s=0.5, wait_s=5.0), clock=clk.now,
-                         two_channel=True)
-    mc = config_from_problem(pr, rate_hz=20.0)
-    live = build_live(pr, feed=feed, max_s=30.0, mpc_config=mc)
-    live.timer = clk.now
-    sender = {"start": None, "k": 0}
-
-    def deliver():
-        if sender["start"] is None:
-            if not live.targets:
-                return
-            sender["start"] = clk.now() + 0.0353
-        while sender["k"] < len(pk) and sender["start"] + 0.01 * sender["k"] <= clk.now():
-            feed.ingest(pk[sender["k"]], sender["start"] + 0.01 * sender["k"])
-            sender["k"] += 1
-
-    clk.add_hook(deliver)
-    c = Controller(VirtualConfig(start_at_home=True, accel=AccelerometerModel(seed=1)))
-    res = drive(SimTransport(c, clk), None, pr.platform, tmp_path / "log.jsonl", FAST, live=live, clock=clk)
+    res, live, feed, rows, pr, mc, c = _paced_run(tmp_path, lambda k: 0.01 * k + 3e-4, pr=problem_from_dict(d),
+                                                  packets=pk, kind="udp")
     assert res.exit_code == EXIT_OK, res.reason
     st = live.stats()
     assert st["input_accepted"] == len(pk) and st["input_no_channel"] == 0
@@ -580,7 +560,7 @@ def test_two_channel_live_input_renders_both_channels_as_the_file_would(tmp_path
     for i in range(n):
         file_fed.tick(i)
     got, want = np.array(live.starts)[j:j + n], np.array(file_fed.starts)[:n]
-    roll, pitch = (list(live.coords).index(c) for c in ("roll", "pitch"))
+    roll, pitch = (list(live.coords).index(axis) for axis in ("roll", "pitch"))
     for k in (roll, pitch):
         assert np.max(np.abs(want[:, k, 0])) > np.radians(0.5)           # both axes move
         assert np.max(np.abs(got[:, k, 0] - want[:, k, 0])) < 2e-2 * np.max(np.abs(want[:, k, 0]))
