@@ -177,7 +177,7 @@ class LiveInputFeed:
         self.options = dict(options or {})
         self.buf = InputBuffer(config)
         self.buf_long = InputBuffer(config) if two_channel else None
-        self._last_window = None      # (host time, state) of the last window(): the longitudinal's tick
+        self._last_window = None      # (host time, state, offset, longitudinal samples) of the last window()
         self.lock = threading.RLock()
         self.news = threading.Condition(self.lock)   # notified for every datagram filed (drivers.pacing)
         self.preview_s = 0.0
@@ -238,7 +238,9 @@ class LiveInputFeed:
         with self.lock:
             b = self.buf
             t, a, offset, rx = b.t.copy(), b.a.copy(), b.offset, b.last_fresh_rx
-        self._last_window = (now, state)
+            # the longitudinal samples of this same moment: a datagram filed later is the next tick's
+            lon = None if self.buf_long is None else (self.buf_long.t.copy(), self.buf_long.a.copy())
+        self._last_window = (now, state, offset, lon)
         if state != "live" or t.size == 0:
             self._pending = None
             return np.zeros(config.steps)
@@ -258,12 +260,9 @@ class LiveInputFeed:
         time and input state: both channels of a tick see the same packets)."""
         from tiltmpc.methods.mpc import preview_window
 
-        if self._last_window is None:
+        if self._last_window is None or self._last_window[3] is None:
             return np.zeros(config.steps)
-        now, state = self._last_window
-        with self.lock:
-            b = self.buf_long
-            t, a, offset = b.t.copy(), b.a.copy(), self.buf.offset
+        now, state, offset, (t, a) = self._last_window
         if state != "live" or t.size == 0:
             return np.zeros(config.steps)
         return preview_window(t, a, now - offset, config)

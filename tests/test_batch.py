@@ -46,6 +46,11 @@ def _rows(out):
         return list(csv.DictReader(fh))
 
 
+def _rows_of(text: str) -> list[dict]:
+    import io
+    return list(csv.DictReader(io.StringIO(text)))
+
+
 def test_batch_rows_errors_and_resume(lib, tmp_path):
     out = tmp_path / "out"
     res = run_batch([lib], ["baseline"], out, jobs=1, progress=False)
@@ -164,6 +169,14 @@ def test_problems_that_share_a_name_are_compared_apart():
     pair = next(d for d in c.motion_pairs if d["method"] == "freeform")
     assert pair["problem"] == "braking_stop (two_axis)" and pair["tilt_rms_g"] == pytest.approx(0.02)
     assert pair["gain"] == pytest.approx(4.0)
+    # one file spelt relative in one row and absolute in another is one problem; folders of one
+    # name are told apart by as much of their path as it takes
+    import os
+    absolute = [dict(r, problem_path=os.path.abspath(r["problem_path"])) for r in tr]
+    assert len(compare(rows + absolute).motion_pairs) == len(compare(rows + tr).motion_pairs) == 2
+    from tiltmpc.batch.compare import problem_labels
+    labels = problem_labels([{"problem": "p", "problem_path": "x/lib/p.toml"}, {"problem": "p", "problem_path": "y/lib/p.toml"}])
+    assert sorted(labels.values()) == ["p (x/lib)", "p (y/lib)"]
 
 
 def test_a_truncated_results_csv_is_refused_by_compare_and_rebuilt_by_batch(lib, tmp_path):
@@ -177,8 +190,13 @@ def test_a_truncated_results_csv_is_refused_by_compare_and_rebuilt_by_batch(lib,
     with pytest.raises(ProblemError, match=r"data row 4 has \d+ of the header's \d+ fields"):
         compare(out)
     assert len(read_results(out, drop_damaged=True)) == 3
-    run_batch([lib], ["baseline"], out, jobs=1, progress=False)        # the rerun rewrites it whole
-    assert len(read_results(out)) == 4
+    # a rerun rewrites it whole, the damaged row back from its result folder even where the rerun
+    # does not include that problem (dropping it for good was the advice's cost)
+    cut = next(r["problem"] for r in _rows_of(full) if r["problem"] not in
+               {x["problem"] for x in read_results(out, drop_damaged=True)})
+    others = [p for p in sorted(lib.glob("*.toml")) if p.stem not in (cut, "platform")][:1]
+    run_batch(others, ["baseline"], out, jobs=1, progress=False)
+    assert {r["problem"] for r in read_results(out)} == {r["problem"] for r in _rows_of(full)}
 
 
 @pytest.mark.parametrize("methods, where, match", [

@@ -227,3 +227,27 @@ def test_executed_predicts_the_smooth_fit_off_the_sensor_phase():
     meas = _measured_on_sim_clock(pr, r.execution.setpoints, 0.006)   # 0 / 2 / 4 / 8 ms measured alike
     assert m.rms_error_g == pytest.approx(meas[0], rel=0.10)
     assert m.rms_error_g_lowpass == pytest.approx(meas[2], rel=0.05)
+
+
+def test_legs_braking_into_the_stroke_are_scaled_inside_it(monkeypatch):
+    # a reference that brakes into the stroke's edge within one period (legs 1-3 to the top, 4-6 to
+    # the bottom): Ruckig under the jerk cap overshoots it; the excursion is scaled until the run is
+    # inside, and the scale returned is the one the run was made with
+    import tiltmpc.platform.execution as ex
+    g = load_platform()
+    rate, n = 20.0, 60
+    tk = np.arange(n + 1) / rate
+    s = np.clip((tk - 0.5) / 1.0, 0.0, 1.0)                      # 0 -> 1 over a second, then held
+    sign = np.array([1, 1, 1, -1, -1, -1], float)
+    reach = np.where(sign > 0, g.leg_max - g.home_length, g.home_length - g.leg_min)
+    L = g.home_length + sign * reach * s[:, None]
+    Ld = np.gradient(L, tk, axis=0)
+    Ldd = np.zeros_like(L)
+    caps = [np.full(6, c) for c in (g.max_leg_speed, g.max_leg_accel, g.max_leg_jerk)]
+    idx = np.minimum(np.arange(n) + 1, n)
+    run, c = ex._track_inside(L, Ld, Ldd, g, caps, tk, idx)
+    assert c < 1.0
+    assert run.position.max() <= g.leg_max and run.position.min() >= g.leg_min
+    monkeypatch.setattr(ex, "INSET_ROUNDS", 0)
+    run0, c0 = ex._track_inside(L, Ld, Ldd, g, caps, tk, idx)
+    assert c0 == 1.0 and (run0.position.max() > g.leg_max or run0.position.min() < g.leg_min)

@@ -564,6 +564,16 @@ def test_two_channel_live_input_renders_both_channels_as_the_file_would(tmp_path
     for k in (roll, pitch):
         assert np.max(np.abs(want[:, k, 0])) > np.radians(0.5)           # both axes move
         assert np.max(np.abs(got[:, k, 0] - want[:, k, 0])) < 2e-2 * np.max(np.abs(want[:, k, 0]))
+    # both channels of a tick see the same packets: one filed between the two reads is the next tick's
+    clock = {"now": 10.0}
+    two = LiveInputFeed("udp", "roll", LiveInputConfig(), clock=lambda: clock["now"], two_channel=True)
+    for k in range(50):
+        two.ingest(encode_line(0.01 * k, 1.0, 1.0), 9.5 + 0.01 * k)
+    cfg = config_from_problem(pr, rate_hz=20.0)
+    lat = two.window(0.0, cfg)
+    two.ingest(encode_line(0.5, 9.0, 9.0), 10.0)
+    lon = two.longitudinal().window(0.0, cfg)
+    assert np.allclose(lat, 1.0) and np.allclose(lon, 1.0), (lat[:3], lon[:3])
     # a reading without the longitudinal value is no sample of a two-channel input, and the end says why
     lone = LiveInputFeed("udp", "roll", LiveInputConfig(wait_s=0.1), clock=lambda: 1.0, two_channel=True)
     lone.ingest(b"0.0,1.0\n0.01,1.0\n", 0.5)

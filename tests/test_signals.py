@@ -38,6 +38,7 @@ def test_duplicate_timestamps_are_averaged():
     assert len(warns) == 1 and "1 timestamp(s) repeated with different values, from 0.01 s (line 2)" in warns[0]
     quiet = []
     resample([0, 0.01, 0.01, 0.02], [0, 1.0, 1.0, 2.0], 100.0, warnings=quiet)
+    resample([0, 0.01, 0.01, 0.01, 0.02], [0, 0.1, 0.1, 0.1, 2.0], 100.0, warnings=quiet)   # mean 0.1 + 1 ulp
     assert quiet == []
 
 

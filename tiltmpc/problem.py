@@ -175,7 +175,7 @@ class Problem:
         if self.limits.max_accel > spec * (1 + 1e-9):
             raise ProblemError(f"[limits] max_accel = {math.degrees(self.limits.max_accel):.4g} deg/s^2 exceeds the "
                                f"platform {self.platform.name!r}'s max_angular_accel_deg_s2 = "
-                               f"{math.degrees(spec):.4g} deg/s^2: lower the limit (without it, the platform's is used)")
+                               f"{math.degrees(spec):.4g} deg/s^2: lower it (a problem file that gives none takes the platform's)")
         if self.signal.a_long is not None and self.settings.cue_model == "eq4":
             raise ProblemError(f"signal {self.signal.name!r} has a longitudinal channel: two channels need "
                                'cue_model = "rigid-body" (Eq. 4 is the thesis\' one-axis model)')

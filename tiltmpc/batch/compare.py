@@ -8,6 +8,7 @@ figures ranked are ``COMPARE_METRICS``.
 from __future__ import annotations
 
 import math
+import os
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -97,21 +98,28 @@ def compare(rows_or_dir) -> Comparison:
 
 
 def _problem_key(row) -> str:
-    """A result's problem: its problem file (two files may share a ``name``), else its name."""
-    return row.get("problem_path") or row["problem"]
+    """A result's problem: its problem file (two files may share a ``name``; the path normalised, so
+    that a relative and an absolute spelling are one file), else its name."""
+    path = row.get("problem_path")
+    return os.path.normpath(os.path.abspath(path)) if path else row["problem"]
 
 
 def problem_labels(rows) -> dict[str, str]:
     """Each problem's label in the tables: its name, or where several problem files share that
-    name, the name with the file's folder (``braking_stop (two_axis)``)."""
-    names: dict[str, set] = {}
+    name, the name with as many of the file's folders as tell them apart (``braking_stop (two_axis)``)."""
+    files: dict[str, set] = {}
     for r in rows:
-        names.setdefault(r["problem"], set()).add(_problem_key(r))
+        files.setdefault(r["problem"], set()).add(_problem_key(r))
     out = {}
-    for r in rows:
-        key = _problem_key(r)
-        shared = len(names[r["problem"]]) > 1 and r.get("problem_path")
-        out[key] = f"{r['problem']} ({Path(r['problem_path']).parent.name})" if shared else r["problem"]
+    for name, keys in files.items():
+        if len(keys) == 1:
+            out.update({k: name for k in keys})
+            continue
+        parts = {k: Path(k).parent.parts for k in keys}
+        depth = next((d for d in range(1, max(map(len, parts.values())) + 1)
+                      if len({p[-d:] for p in parts.values()}) == len(keys)), None)
+        for k, p in parts.items():
+            out[k] = f"{name} ({'/'.join(p[-depth:]) if depth else k})"
     return out
 
 
@@ -153,7 +161,7 @@ def _base_key(tr) -> str:
     path = tr.get("problem_path")
     if not path:
         return tr["problem"][:-len(TRANSLATION_SUFFIX)]
-    p = Path(path)
+    p = Path(_problem_key(tr))
     stem = p.stem[:-len(TRANSLATION_SUFFIX)] if p.stem.endswith(TRANSLATION_SUFFIX) else p.stem
     return str(p.with_name(stem + p.suffix))
 

@@ -274,6 +274,21 @@ def _reusable(task: Task) -> dict | None:
     return row
 
 
+def _recovered(out: Path, rows: list[dict]) -> list[dict]:
+    """The rows of complete result folders (a valid manifest) that ``rows`` lack: a results.csv row
+    that was damaged (and dropped) or lost comes back from its folder, whatever the batch now runs."""
+    have = {r.get("result_dir") for r in rows}
+    found = []
+    for mf in sorted(out.glob("*/*/manifest.json")):
+        rel = mf.parent.relative_to(out).as_posix()
+        if rel in have:
+            continue
+        m = verify_manifest(mf.parent)
+        if m is not None and isinstance(m.get("row"), dict):
+            found.append({**m["row"], "result_dir": rel})
+    return found
+
+
 def run_batch(paths, methods=("baseline", "nlp", "freeform"), out_dir: str | Path = "batch_out", jobs: int = 1,
               dask: str | None = None, force: bool = False, plot: bool = True,
               progress: bool = True) -> BatchResult:
@@ -287,6 +302,7 @@ def run_batch(paths, methods=("baseline", "nlp", "freeform"), out_dir: str | Pat
     with FolderLock(out) as lock:
         tasks = plan(paths, list(methods), out, plot)
         previous = read_results(out, drop_damaged=True)
+        previous += _recovered(out, previous)
         kept = kept_rows(previous, tasks)
         rows: dict[str, dict] = {}
         todo = []

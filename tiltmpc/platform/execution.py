@@ -176,17 +176,15 @@ def _track_inside(L_ref, Ld_ref, Ldd_ref, geometry: PlatformGeometry, caps, tk, 
 
     lo, hi, home = geometry.leg_min, geometry.leg_max, geometry.home_length
     c = 1.0
-    for _ in range(INSET_ROUNDS + 1):
+    for rnd in range(INSET_ROUNDS + 1):
         # (c = 1 is the reference itself, bit for bit)
         ref = (L_ref, Ld_ref, Ldd_ref) if c == 1.0 else (home + c * (L_ref - home), c * Ld_ref, c * Ldd_ref)
         run = track(tuple(x[idx] for x in ref), (ref[0][0], np.zeros(6), np.zeros(6)), *caps, tk[:-1], tk[idx], tk)
         top, bottom = float(np.max(run.position)), float(np.min(run.position))
-        if top <= hi and bottom >= lo:
-            break
-        shrink = min((hi - home) / (top - home) if top > hi else 1.0,
-                     (home - lo) / (home - bottom) if bottom < lo else 1.0)
-        c *= shrink * (1 - 1e-6)
-    return run, c
+        if (top <= hi and bottom >= lo) or rnd == INSET_ROUNDS:
+            return run, c            # (still outside after the last round: the caller's clamp says so)
+        c *= (1 - 1e-6) * min((hi - home) / (top - home) if top > hi else 1.0,
+                              (home - lo) / (home - bottom) if bottom < lo else 1.0)
 
 
 def _tilt_at(traj: TiltTrajectory, times: ArrayLike):

@@ -166,7 +166,8 @@ def resample(t: ArrayLike, a: ArrayLike, rate_hz: float = DEFAULT_RATE_HZ, max_g
     if np.any(d == 0):
         ut, first, inv = np.unique(t, return_index=True, return_inverse=True)
         mean = np.bincount(inv, weights=a) / np.bincount(inv)
-        differ = np.flatnonzero(np.bincount(inv, weights=(a - mean[inv]) ** 2) > 0)
+        # values that differ from their group's first (not from the mean: 3 x 0.1 does not average to 0.1)
+        differ = np.flatnonzero(np.bincount(inv, weights=(a != a[first][inv]).astype(float)) > 0)
         if warnings is not None and differ.size:
             warnings.append(f"{name}: {differ.size} timestamp(s) repeated with different values, from "
                             f"{ut[differ[0]]:.6g} s ({lines_text(lines[first[differ]])}): each one's values "
