@@ -336,3 +336,17 @@ def test_a_bad_boot_counter_file_is_one_clear_line(tmp_path, capsys):
         next_boot_counter(tmp_path / "boot")
     (tmp_path / "boot").write_text("41\n")
     assert next_boot_counter(tmp_path / "boot") == 42 and (tmp_path / "boot").read_text() == "42\n"
+
+
+def test_a_solve_into_a_folder_another_writes_is_refused(tmp_path, capsys):
+    # two solves into one --out mixed their files under a manifest that matched them all
+    from tiltmpc.io.outdir import FolderLock
+    exp1 = Path(__file__).resolve().parent.parent / "problems" / "thesis" / "exp1_benchmark.toml"
+    out = tmp_path / "o"
+    out.mkdir()
+    with FolderLock(out, "tiltmpc solve or batch"):
+        assert main(["solve", str(exp1), "--method", "baseline", "--out", str(out), "--no-plot"]) == 2
+    err = capsys.readouterr().err
+    assert "is in use by another tiltmpc solve or batch (pid" in err and "Traceback" not in err
+    assert main(["solve", str(exp1), "--method", "baseline", "--out", str(out), "--no-plot"]) == 0
+    assert (out / "manifest.json").exists() and not (out / ".tiltmpc.lock").exists()

@@ -299,3 +299,24 @@ def test_rows_at_a_given_rate_keep_the_slot_of_a_skipped_row(tmp_path):
     assert s.a[6] == pytest.approx(0.0) and s.a[7] == pytest.approx(G)   # row 6 is 0 g, row 7 is 1 g
     assert s.a[5] == pytest.approx(0.0)                     # the skipped row, bridged from its 0 g neighbours
     assert any("(line 7)" in w for w in s.warnings)
+
+
+def test_a_signal_built_in_python_is_checked():
+    # every method takes dt = t[1] - t[0]: a non-uniform t was fitted on the wrong times and its
+    # trajectory.csv broke the rate cap 600x while reporting optimal
+    from tiltmpc.signals.signal import Signal
+    rng = np.random.default_rng(0)
+    t = np.sort(rng.uniform(0, 5, 500)); t[0] = 0.0
+    for tt, aa, match in ((t, np.zeros(500), r"t must be uniform and increasing; its steps run from"),
+                          (np.arange(5.0) * 0.01, np.zeros(4), "of one length"),
+                          (np.array([0, 0.01, np.nan]), np.zeros(3), "non-finite time"),
+                          (np.array([0, 0.01, 0.01, 0.02]), np.zeros(4), "uniform and increasing"),
+                          (np.array([0.02, 0.01, 0.0]), np.zeros(3), "uniform and increasing"),
+                          (np.arange(5) * 100.0, np.zeros(5), r"rate_hz = 0.01 Hz must lie in \[5, 1000\] Hz"),
+                          (np.arange(5) * 0.01, np.zeros((5, 2)), "1-D arrays")):
+        with pytest.raises(SignalError, match=match):
+            Signal(tt, aa)
+    s = Signal(list(np.arange(3) * 0.01), [0, 1, 2])                   # lists become float arrays
+    assert s.a.dtype == float and s.dt == pytest.approx(0.01)
+    with pytest.raises(SignalError, match=r"a_long must have t's shape \(3,\)"):
+        Signal(s.t, s.a, a_long=np.zeros(2))

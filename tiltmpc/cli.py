@@ -193,9 +193,12 @@ def _cmd_solve(args) -> int:
     method = args.method or problem.method
     sig = problem.signal
     say.step(f"solving {problem.name} with method {method} ({sig.t.size} samples, {sig.duration:.1f} s) ...")
-    result = solve(problem, method)
-    say.step(f"writing {args.out} ...")
-    summary = write_solution(result, problem, args.out, plot=not args.no_plot)
+    # one writer per folder: two solves into one --out mixed their files under a valid manifest
+    from tiltmpc.io.outdir import FolderLock
+    with FolderLock(check_out_dir(args.out), "tiltmpc solve or batch", remove=True):
+        result = solve(problem, method)
+        say.step(f"writing {args.out} ...")
+        summary = write_solution(result, problem, args.out, plot=not args.no_plot)
     both = (f"  longitudinal RMS {summary['rms_error_g_long']:.3e} g  total {summary['rms_error_g_total']:.3e} g"
             if problem.pose_problem else "")
     # what the platform will do: the executed motion's error beside the fit's (none without setpoints)
@@ -242,9 +245,8 @@ def _cmd_platform(args) -> int:
     if args.out is None:
         print("(printed only; give --out DIR to also write platform.json and reachable_tilt.png)")
         return 0
-    from tiltmpc.io.outdir import write_text
-    out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
+    from tiltmpc.io.outdir import check_out_dir, write_text
+    out = check_out_dir(args.out)
     data = {k: (v.tolist() if hasattr(v, "tolist") else v) for k, v in s.items()}
     write_text(out / "platform.json", json.dumps(data, indent=2) + "\n")
     print(f"  -> {out / 'platform.json'}")

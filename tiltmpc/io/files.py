@@ -24,7 +24,7 @@ from pathlib import Path
 import numpy as np
 
 from tiltmpc.errors import ProblemError, WorkspaceError
-from tiltmpc.io.outdir import atomic_path, drop_manifest, remove_stale_temporaries, write_manifest, write_text
+from tiltmpc.io.outdir import atomic_path, check_out_dir, drop_manifest, remove_stale_temporaries, write_manifest, write_text
 from tiltmpc.io.plots import plot_solution
 from tiltmpc.methods.dispatch import evaluate_segments
 from tiltmpc.model.pose import PoseTrajectory
@@ -142,8 +142,7 @@ def write_solution(result: FitResult, problem: Problem, out_dir: str | Path, plo
 
     The manifest is dropped first, so a folder interrupted while being rewritten is never taken
     for a complete result; files of an earlier run that this one does not write are removed."""
-    out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
+    out = check_out_dir(out_dir)          # created here; a folder that cannot be is an OutputError
     drop_manifest(out)
     remove_stale_temporaries(out)
     write_trajectory_csv(out / "trajectory.csv", result, problem.signal.a_long)

@@ -36,9 +36,9 @@ def check_out_dir(path: str | Path, what: str = "--out", create: bool = True) ->
     An existing folder is proved writable by a probe file; a missing one by its nearest
     existing ancestor (a folder we may write into), and created when ``create``."""
     p = Path(path)
-    if p.exists() and not p.is_dir():
-        raise OutputError(f"{what} {str(p)!r} is a file, not a folder: give a folder to write into")
     try:
+        if p.exists() and not p.is_dir():
+            raise OutputError(f"{what} {str(p)!r} is a file, not a folder: give a folder to write into")
         if p.is_dir():
             fd, probe = _mkstemp(p / ".write-probe")
             os.close(fd)
@@ -157,9 +157,10 @@ def drop_manifest(folder: str | Path) -> None:
 class FolderLock:
     """Exclusive lock of an output folder held for a ``with`` block (non-blocking: refuses)."""
 
-    def __init__(self, folder: str | Path, what: str = "tiltmpc batch"):
+    def __init__(self, folder: str | Path, what: str = "tiltmpc batch", remove: bool = False):
         self.path = Path(folder) / LOCK_NAME
         self.what = what
+        self.remove = remove     # unlink the lock file on release (a solve's folder keeps only its results)
         self.fd: int | None = None
 
     def __enter__(self) -> "FolderLock":
@@ -183,5 +184,7 @@ class FolderLock:
         if self.fd is not None:
             with contextlib.suppress(OSError):
                 os.ftruncate(self.fd, 0)
+                if self.remove:          # unlinked while still held: a newcomer makes its own file
+                    self.path.unlink()
             os.close(self.fd)     # closing the last descriptor releases the flock
             self.fd = None

@@ -323,9 +323,13 @@ def platform_file(name_or_path: str | Path | None = None):
 
 def _read_platform(f, base: PlatformGeometry | None) -> PlatformGeometry:
     try:
-        data = tomllib.loads(f.read_text())
+        data = tomllib.loads(f.read_text(encoding="utf-8"))
     except tomllib.TOMLDecodeError as exc:
         raise ProblemError(f"{f}: invalid TOML: {exc}") from None
+    except UnicodeDecodeError:
+        raise ProblemError(f"{f}: not UTF-8 text; a platform file is UTF-8 TOML") from None
+    except OSError as exc:
+        raise ProblemError(f"{f}: cannot be read ({exc.strerror or exc})") from None
     data.setdefault("name", f.name[:-5] if f.name.endswith(".toml") else f.name)
     return platform_from_dict(data, str(f), base=base)
 

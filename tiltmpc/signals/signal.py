@@ -42,6 +42,29 @@ class Signal:
     scale: float = 1.0   # product of the factors applied by scaled() (hints give absolute scales)
     a_long: np.ndarray | None = None   # [m/s^2] longitudinal channel on the same grid (``a`` is the lateral), or None
 
+    def __post_init__(self):
+        """Arrays as float 1-D; the grid uniform and increasing (every method takes dt = t[1] - t[0]:
+        a non-uniform t would be fitted on the wrong times), its rate within RATE_RANGE_HZ."""
+        name = f"signal {self.name!r}" if self.name else "signal"
+        t, a = (np.asarray(x, float) for x in (self.t, self.a))
+        if t.ndim != 1 or a.shape != t.shape or t.size < 2:
+            raise SignalError(f"{name}: t and a must be 1-D arrays of one length >= 2; got shapes {t.shape} and {a.shape}")
+        if not np.all(np.isfinite(t)):
+            raise SignalError(f"{name}: t holds {int(np.sum(~np.isfinite(t)))} non-finite time(s)")
+        d = np.diff(t)
+        step = float(np.median(d))
+        if not np.all(d > 0) or np.max(np.abs(d - step)) > 1e-6 * step:
+            raise SignalError(f"{name}: t must be uniform and increasing; its steps run from {d.min():.6g} to "
+                              f"{d.max():.6g} s (resample it: tiltmpc.signals.signal.resample)")
+        check_rate(1.0 / step, name)
+        object.__setattr__(self, "t", t)
+        object.__setattr__(self, "a", a)
+        if self.a_long is not None:
+            a_long = np.asarray(self.a_long, float)
+            if a_long.shape != t.shape:
+                raise SignalError(f"{name}: a_long must have t's shape {t.shape}; got {a_long.shape}")
+            object.__setattr__(self, "a_long", a_long)
+
     @property
     def dt(self) -> float:
         return float(self.t[1] - self.t[0])
