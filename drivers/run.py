@@ -404,6 +404,12 @@ def run_command(problem_path, out_dir: str | Path, port=None, virtual=False, yes
             raise ProblemError(f"--duration = {duration} s must be >= 0 s (0 = until the input ends)")
         input_config = LiveInputConfig(stale_s=stale_s, end_after_s=end_after_s,
                                        duration_s=problem.signal.duration if duration is None else (duration or None))
+    else:
+        given = [flag for flag, v, default in (("--duration", duration, None), ("--stale-s", stale_s, 0.2),
+                                               ("--end-after-s", end_after_s, 3.0)) if v != default]
+        if given:
+            raise ProblemError(f"{', '.join(given)} only apply to a run fed by live input (--input URL); a run of the "
+                               "problem's signal lasts as long as the signal")
     if port is not None and not yes:
         try:
             ans = confirm(f"About to move the platform on {port} ({problem.name}). Clear the platform and "

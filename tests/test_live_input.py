@@ -516,6 +516,8 @@ def test_cli_replay_sends_lines_and_bad_inputs_exit_2(tmp_path, capsys):
     assert main(["run", str(EXP2), "--virtual", "--out", str(tmp_path / "o"), "--input",
                  f"udp://127.0.0.1:{port}", "--preview", "full"]) == 2
     assert "no preview" in capsys.readouterr().err
+    assert main(["run", str(EXP2), "--virtual", "--out", str(tmp_path / "o"), "--duration", "3"]) == 2
+    assert "--duration only apply to a run fed by live input" in capsys.readouterr().err     # was ignored
     # what replay's flags cannot mean, a unit in doubt, a signal no car produces (each was silent)
     for argv, match in ((["--header"], "--header do(es) not apply here (line packets have no header or ID)"),
                         (["--column", "a_lat", "--unit", "g", "--id", "3"], "--id do(es) not apply"),):

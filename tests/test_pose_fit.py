@@ -259,3 +259,14 @@ def test_max_iter_is_the_pose_free_forms_cap():
     r = fit(_problem(max_iter=3), "freeform")
     assert r.status == "suboptimal"
     assert 1 <= r.iterations <= 3 * (LEG_ROW_ROUNDS + 1)
+
+
+def test_end_at_home_is_said_to_be_ignored_where_it_is():
+    # only the pose free form holds the end; the other methods (and the one-axis free form) said nothing
+    from tiltmpc.problem import Limits, Problem, Settings
+    from tiltmpc.signals.signal import Signal
+    t = np.arange(0, 4.0 + 1e-9, 0.01)
+    one = Problem("one", Signal(t, 0.5 * np.clip(t - 1, 0, 1)), Limits(), Settings(end_at_home=True))
+    for m in ("freeform", "baseline", "classic"):
+        assert any("end_at_home applies to the pose free form" in w for w in fit(one, m).warnings), m
+    assert not any("end_at_home applies" in w for w in fit(_problem(end_at_home=True), "freeform").warnings)

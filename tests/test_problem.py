@@ -207,3 +207,16 @@ def test_the_angular_acceleration_cap_is_the_platforms_spec_at_most(tmp_path):
     with pytest.raises(ProblemError, match="exceeds the platform"):
         Problem("x", Signal(t, t), Limits(max_accel=math.radians(200)),
                 platform=replace(load_platform(), max_angular_accel=math.radians(100)))
+
+
+def test_settings_built_in_python_are_checked():
+    # quad_nodes 7.5 and end_at_home "no" were accepted, max_iter 2.5 was a TypeError, np.int64 refused
+    import numpy as np
+    from tiltmpc.problem import Settings
+    for kw, match in (({"quad_nodes": 7.5}, "quad_nodes = 7.5 must be a whole number"),
+                      ({"max_iter": 2.5}, "max_iter = 2.5 must be a whole number"),
+                      ({"segments": True}, "segments = True must be a whole number"),
+                      ({"end_at_home": "no"}, "end_at_home = 'no' must be true or false")):
+        with pytest.raises(ProblemError, match=match):
+            Settings(**kw)
+    assert Settings(segments=np.int64(3)).segments == 3 and type(Settings(segments=np.int64(3)).segments) is int

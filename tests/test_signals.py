@@ -320,3 +320,20 @@ def test_a_signal_built_in_python_is_checked():
     assert s.a.dtype == float and s.dt == pytest.approx(0.01)
     with pytest.raises(SignalError, match=r"a_long must have t's shape \(3,\)"):
         Signal(s.t, s.a, a_long=np.zeros(2))
+
+
+def test_a_faster_file_is_low_passed_before_it_is_resampled():
+    # 1 kHz samples with a 5 g spike at 3.003 s, between two 100 Hz grid points: point sampling lost
+    # it (and aliases noise in general); the low-pass first keeps its area, and says so
+    t = np.arange(0, 5.0 + 1e-9, 0.001)
+    a = np.zeros_like(t)
+    a[3003] = 5 * G
+    warns = []
+    tu, au = resample(t, a, 100.0, warnings=warns)
+    assert np.sum(au) * 0.01 == pytest.approx(5 * G * 0.001, rel=0.02)      # the impulse's area [m/s]
+    assert len(warns) == 1 and "sampled at 1000 Hz, resampled to 100 Hz after a 25 Hz low-pass" in warns[0]
+    # a file at the grid's rate (or slower) is interpolated as before, without a filter or a word
+    quiet = []
+    t2 = np.arange(0, 5.0 + 1e-9, 0.01)
+    _, a2 = resample(t2, np.sin(t2), 100.0, warnings=quiet)
+    assert quiet == [] and a2 == pytest.approx(np.sin(t2), abs=1e-12)

@@ -95,6 +95,15 @@ class Settings:
         return self.max_iter if self.max_iter is not None else FREE_FORM_MAX_ITER["pose" if pose else "tilt"]
 
     def __post_init__(self):
+        for key in ("segments", "quad_nodes", "max_iter"):       # whole numbers (numpy's too), never a bool
+            v = getattr(self, key)
+            if v is not None and (isinstance(v, bool) or not isinstance(v, (int, np.integer))):
+                raise ProblemError(f"settings.{key} = {v!r} must be a whole number")
+            if isinstance(v, np.integer):
+                object.__setattr__(self, key, int(v))
+        for key in ("end_at_home", "leg_accel_jerk_caps"):
+            if not isinstance(getattr(self, key), bool):
+                raise ProblemError(f"settings.{key} = {getattr(self, key)!r} must be true or false")
         if self.segments is not None and (not isinstance(self.segments, int) or self.segments < 1):
             raise ProblemError(f"settings.segments = {self.segments!r} must be a positive integer or 'auto'")
         for key, value, unit in (("final_tilt_weight", self.final_tilt_weight, "1/rad^2"),

@@ -7,6 +7,7 @@ modules rather than importing them, so casadi and osqp load only for the methods
 from __future__ import annotations
 
 import importlib
+from dataclasses import replace
 import time
 
 from tiltmpc.blas_threads import one_blas_thread
@@ -33,7 +34,12 @@ def fit(problem: Problem, method: str | None = None) -> FitResult:
         raise ProblemError(f"method {method!r} is not one of {METHODS}")
     module, name = REGISTRY[method]
     with one_blas_thread():
-        return getattr(importlib.import_module(module), name)(problem)
+        result = getattr(importlib.import_module(module), name)(problem)
+    if problem.settings.end_at_home and not (method == "freeform" and problem.pose_problem):
+        # only the pose free form has the end constraint; the others would silently not end there
+        result = replace(result, warnings=(*result.warnings, f"end_at_home applies to the pose free form (two "
+                                           f"channels or translation) only: this {method} fit is not held to end at home"))
+    return result
 
 
 def evaluate_segments(problem: Problem, segments, t_start: float = 0.0, realize_jumps: bool = True,

@@ -166,11 +166,19 @@ def lowpass(x, dt: float, cutoff_hz: float = 1.0, zero_phase: bool = True) -> np
     return sosfiltfilt(sos, x, padlen=max(padlen, 0))
 
 
+#: a file sampled this many times faster than the grid it is resampled to is low-passed first, at
+#: this fraction of the grid's rate (a quarter: the zero-phase 2nd-order filter is ~ -24 dB at the new
+#: Nyquist frequency, and the cue's content, below a few Hz, passes untouched)
+ALIAS_RATIO = 1.5
+ANTI_ALIAS_FRACTION = 0.25
+
+
 def resample(t: ArrayLike, a: ArrayLike, rate_hz: float = DEFAULT_RATE_HZ, max_gap_s: float = 1.0, name: str = "signal",
              lines=None, warnings: list | None = None):
     """Irregular / duplicate timestamps -> uniform grid by linear interpolation.
 
-    Duplicate timestamps are averaged (a warning where their values differ); decreasing time, NaN-only data and gaps
+    Duplicate timestamps are averaged (a warning where their values differ); samples faster than
+    ``rate_hz`` by ``ALIAS_RATIO`` are low-passed before (a warning); decreasing time, NaN-only data and gaps
     longer than ``max_gap_s`` are errors.  Gaps over 4 median steps (and 0.05 s) that
     are bridged are reported in ``warnings`` (by file line when ``lines`` is given).
     """
@@ -208,6 +216,16 @@ def resample(t: ArrayLike, a: ArrayLike, rate_hz: float = DEFAULT_RATE_HZ, max_g
     if warnings is not None and big.size:
         warnings.append(f"{name}: {big.size} gap(s) in time, up to {d[big].max():.3f} s, bridged by linear "
                         f"interpolation (after {lines_text(lines[big])})")
+    native = 1.0 / float(np.median(d))
+    if native > ALIAS_RATIO * rate_hz and t.size > 12:
+        # fewer samples than the file's: the content between the new ones would alias (a 1 kHz spike
+        # between two 100 Hz samples vanished), so the samples are low-passed on their own rate first
+        tf = t[0] + np.arange(check_size(float(t[-1] - t[0]), native, name)) / native
+        cut = ANTI_ALIAS_FRACTION * rate_hz
+        t, a = tf, lowpass(np.interp(tf, t, a), 1.0 / native, cut)
+        if warnings is not None:
+            warnings.append(f"{name}: sampled at {native:.4g} Hz, resampled to {rate_hz:g} Hz after a {cut:g} Hz "
+                            f"low-pass (anti-aliasing; give --rate-hz {native:.4g} to keep every sample)")
     tu = np.arange(n) / rate_hz
     return tu, np.interp(tu + t[0], t, a)
 
