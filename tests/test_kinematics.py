@@ -1,5 +1,6 @@
 """Pinocchio kinematics: closed form vs free-flyer vs closed chain vs casadi, FK, Jacobians, statics."""
 import math
+from pathlib import Path
 from dataclasses import replace
 
 import numpy as np
@@ -240,3 +241,14 @@ def test_derived_platform_does_not_share_the_tilt_range_cache():
     assert short.tilt_range()[1] < long_range[1]
     # the range is the largest tilt whose legs stay inside the (short) stroke
     assert short.leg_lengths_tilt(short.tilt_range()[1]).max() <= short.leg_max + 1e-9
+
+
+def test_platform_files_that_are_not_one():
+    # a problem file given as a platform read as "unknown [platform] key 'axis'"; a name with terminal
+    # escapes reached the terminal raw
+    from tiltmpc.model.geometry import platform_from_dict
+    root = Path(__file__).resolve().parent.parent
+    with pytest.raises(ProblemError, match="is a problem file, not a platform file; its platform is 'thesis_6upu'"):
+        load_platform(str(root / "problems" / "thesis" / "exp1_benchmark.toml"))
+    with pytest.raises(ProblemError, match="must be printable text"):
+        platform_from_dict({"name": "bad\x1b[31m"}, "<t>", base=load_platform())

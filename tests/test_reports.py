@@ -92,7 +92,7 @@ def test_final_state_says_whether_a_result_ends_at_rest(tmp_path, capsys):
     assert s["final_state"]["at_rest"] is True and s["final_state"]["at_home"] is False
     assert math.degrees(s["final_state"]["tilt_rad"]) == pytest.approx(math.degrees(math.asin(0.1)), abs=0.5)
     assert set(s["final_state"]) >= {"tilt_rad", "rate_rad_s", "accel_rad_s2", "at_rest", "at_home", "t_s"}
-    assert "ends away from rest" not in cap.err       # holding the reference's last value is expected
+    assert "the trajectory ends" not in cap.err       # holding the reference's last value is expected
     # a trajectory still moving at its end says so in its warnings
     from tiltmpc.methods.result import finish
     prob = problem_from_dict({"provenance": "t", "signal": {"kind": "speed_event", "speed_kmh": [[0.0, 0.0], [3.0, 10.0]],

@@ -192,7 +192,9 @@ def _end_warning(problem: Problem, fs: FinalState) -> str | None:
     held = math.asin(min(max(float(problem.signal.a[-1]) / G, -1.0), 1.0))
     if fs.at_rest and abs(fs.tilt_rad - held) <= math.radians(0.5):
         return None
-    return (f"the trajectory ends away from rest at t = {fs.t_s:.3g} s: tilt "
+    where = ("away from rest" if not fs.at_rest else
+             f"at rest but not at the tilt that holds the reference's last value ({math.degrees(held):.2f} deg)")
+    return (f"the trajectory ends {where} at t = {fs.t_s:.3g} s: tilt "
             f"{math.degrees(fs.tilt_rad):.2f} deg, rate {math.degrees(fs.rate_rad_s):.2f} deg/s, "
             f"accel {math.degrees(fs.accel_rad_s2):.3g} deg/s^2")
 

@@ -285,7 +285,9 @@ def platform_from_dict(data: dict, source: str = "<dict>", base: PlatformGeometr
         if k not in keys:
             raise ProblemError(f"{source}: {unknown_keys_message('[platform]', [k], keys)}")
         if k in ("name", "provenance"):
-            kwargs[keys[k]] = str(v)
+            if not isinstance(v, str) or not v.replace("\n", " ").isprintable():   # printed in reports
+                raise ProblemError(f"{source}: platform key {k!r} = {v!r} must be printable text")
+            kwargs[keys[k]] = v
             continue
         if k == "payload_inertia_kg_m2":
             if not (isinstance(v, list) and len(v) == 3
@@ -330,6 +332,9 @@ def _read_platform(f, base: PlatformGeometry | None) -> PlatformGeometry:
         raise ProblemError(f"{f}: not UTF-8 text; a platform file is UTF-8 TOML") from None
     except OSError as exc:
         raise ProblemError(f"{f}: cannot be read ({exc.strerror or exc})") from None
+    if "signal" in data:
+        raise ProblemError(f"{f} is a problem file, not a platform file; its platform is "
+                           f"{data.get('platform', DEFAULT_PLATFORM)!r} (its `platform` key)")
     data.setdefault("name", f.name[:-5] if f.name.endswith(".toml") else f.name)
     return platform_from_dict(data, str(f), base=base)
 
