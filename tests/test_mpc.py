@@ -484,3 +484,21 @@ def test_canal_threshold_term_costs_only_the_rate_above_the_threshold():
         assert not r.metrics.violations.any(tol=1e-9), r.metrics.violations
     with pytest.raises(ProblemError, match="w_rate_excess"):
         MpcConfig(w_rate_excess=-1.0)
+
+
+def test_data_osqp_would_refuse_is_a_fallback_not_a_silent_reuse():
+    # OSQP's update() prints an error and keeps the previous step's data on l > u or a non-finite q,
+    # returning nothing: the MPC solved the previous step again and counted nothing (a 0.1 mm stroke)
+    from tiltmpc.methods.osqp_mpc import _INVALID, QpWorkspace, valid_qp_data
+    assert valid_qp_data(np.zeros(2), np.zeros(2), np.ones(2), None)
+    assert not valid_qp_data(np.array([0.0, np.nan]), None, None, None)
+    assert not valid_qp_data(None, np.array([1.0]), np.array([0.0]), None)
+    assert _INVALID.x is None and _INVALID.info.status == "invalid data"
+    import scipy.sparse as sparse
+    from tiltmpc.methods.mpc_qp import MpcConfig
+    ws = QpWorkspace(sparse.csc_matrix(np.eye(2)), np.zeros(2), sparse.csc_matrix(np.eye(2)), -np.ones(2),
+                     np.ones(2), MpcConfig())
+    ws.update(l=np.array([2.0, 0.0]), u=np.array([1.0, 1.0]))
+    assert not ws.solve().usable
+    ws.update(l=-np.ones(2), u=np.ones(2))
+    assert ws.solve().usable

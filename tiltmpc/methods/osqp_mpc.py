@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass
+from types import SimpleNamespace
 
 import numpy as np
 from numpy.typing import ArrayLike
@@ -102,10 +103,14 @@ class MpcController:
         else:
             axv, warm = self._state_data(x0), self._warm(x0)
         qp = self.qp
-        self._solver.update(q=self._reference_q(ref), l=qp.l, u=qp.u, Ax=axv, Ax_idx=qp.ax_idx)
-        if warm is not None:
-            self._solver.warm_start(*warm)
-        res = self._solver.solve(raise_error=False)
+        q = self._reference_q(ref)
+        if valid_qp_data(q, qp.l, qp.u, axv):
+            self._solver.update(q=q, l=qp.l, u=qp.u, Ax=axv, Ax_idx=qp.ax_idx)
+            if warm is not None:
+                self._solver.warm_start(*warm)
+            res = self._solver.solve(raise_error=False)
+        else:                # OSQP would refuse the data and solve the previous step's: a fallback
+            res = _INVALID
         z, status = self._plan(res, x0)
         self._z = z
         qp, N = self.qp, self.N
@@ -280,6 +285,17 @@ def keep_within(u: float, lo: float, hi: float, extreme, cap: float, iters: int)
     return u
 
 
+def valid_qp_data(q, l, u, ax) -> bool:
+    """Data OSQP accepts in an update: q and A's values finite, l <= u (None: not updated)."""
+    if any(v is not None and not np.all(np.isfinite(v)) for v in (q, ax)):
+        return False
+    return l is None or u is None or not bool(np.any(np.asarray(l) > np.asarray(u)))
+
+
+# an OSQP result stand-in for a step whose data OSQP would refuse (no iterate: the MPC falls back)
+_INVALID = SimpleNamespace(x=None, y=None, info=SimpleNamespace(status="invalid data", iter=0, solve_time=0.0))
+
+
 @dataclass(frozen=True)
 class QpSolution:
     """One OSQP solve: the primal and dual iterates (None when unusable), OSQP's status text."""
@@ -303,6 +319,7 @@ class QpWorkspace:
 
     def __init__(self, P, q, A, l, u, config: MpcConfig, check_termination: int | None = None):
         self._solver = osqp.OSQP()
+        self._invalid = False
         try:
             self._solver.setup(P, q, A, l, u, verbose=False, eps_abs=config.eps_abs, eps_rel=config.eps_rel,
                                max_iter=config.max_iter, polishing=False, warm_starting=True,
@@ -312,13 +329,19 @@ class QpWorkspace:
             raise SolverError(f"OSQP setup of the MPC failed: {exc}", "setup") from None
 
     def update(self, **data) -> None:
-        """New q, l, u and A values (``Ax``, ``Ax_idx``); the sparsity stays."""
-        self._solver.update(**data)
+        """New q, l, u and A values (``Ax``, ``Ax_idx``); the sparsity stays.  Data OSQP would refuse
+        (it prints an error and keeps the previous data, returning nothing) is not sent: the next
+        :meth:`solve` is then unusable ("invalid data"), so the MPC falls back and counts it."""
+        self._invalid = not valid_qp_data(data.get("q"), data.get("l"), data.get("u"), data.get("Ax"))
+        if not self._invalid:
+            self._solver.update(**data)
 
     def warm_start(self, x=None, y=None) -> None:
         self._solver.warm_start(x=x, y=y)
 
     def solve(self) -> QpSolution:
+        if getattr(self, "_invalid", False):
+            return QpSolution(None, None, "invalid data", 0, 0.0)
         res = self._solver.solve(raise_error=False)
         x = None if res.x is None else np.asarray(res.x, float).copy()
         y = None if res.y is None else np.asarray(res.y, float).copy()
