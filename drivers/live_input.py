@@ -347,12 +347,9 @@ class LiveInputFeed:
 
         with self.lock:
             c = dict(self.buf.counts)
-            sessions = self.buf.sessions
+            sessions, ratio = self.buf.sessions, self.buf.clock_ratio()
         out = {f"input_{k}": v for k, v in c.items()}
-        with self.lock:
-            ratio = self.buf.clock_ratio()
-        out.update(input_clock_ratio=ratio)
-        out.update(input_kind=self.kind, input_sessions=sessions, input_rx_clock=self.rx_clock,
+        out.update(input_clock_ratio=ratio, input_kind=self.kind, input_sessions=sessions, input_rx_clock=self.rx_clock,
                    input_ticks_no_new_packet=self.no_new_packet, input_stale_episodes=self.stale_episodes,
                    input_end_reason=self.end_reason, input_stale_s=self.cfg.stale_s,
                    **{f"input_{s}_ticks": n for s, n in self.ticks.items()})

@@ -121,13 +121,13 @@ def replay_command(source: str, to: str, rate_hz: float = 100.0, realtime: bool 
                    unit: str = "m/s2", time_column=None, speed_kmh: float = 72.0, header: bool = False,
                    ident: int | None = None) -> int:
     """CLI body of ``tiltmpc replay``."""
-    kind = parse_url(to)[0]
+    kind, problem_file = parse_url(to)[0], Path(source).suffix == ".toml"    # as load_track reads it
     wrong = [flag for flag, given, applies in (
         ("--header", header, kind == "outsim"), ("--id", ident is not None, kind == "outsim"),
-        ("--column", column is not None, not str(source).endswith(".toml")),
-        ("--time-column", time_column is not None, not str(source).endswith(".toml"))) if given and not applies]
+        ("--column", column is not None, not problem_file),
+        ("--time-column", time_column is not None, not problem_file)) if given and not applies]
     if wrong:
-        why = "a problem file names its signal" if str(source).endswith(".toml") else "line packets have no header or ID"
+        why = "a problem file names its signal" if problem_file else "line packets have no header or ID"
         raise ProblemError(f"{', '.join(wrong)} do(es) not apply here ({why})")
     track = load_track(source, rate_hz, column, unit, time_column)
     for w in track.warnings:

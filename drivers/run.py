@@ -392,8 +392,8 @@ def table(summary: dict) -> str:
 
 
 def run_command(problem_path, out_dir: str | Path, port=None, virtual=False, yes=False, cue_model: str = "physical",
-                method: str | None = None, seed=0, confirm=input, preview=None, input_url=None, stale_s=0.2,
-                end_after_s=3.0, duration=None, quiet=False, noise_free=False, firmware=None,
+                method: str | None = None, seed=0, confirm=input, preview=None, input_url=None, stale_s=None,
+                end_after_s=None, duration=None, quiet=False, noise_free=False, firmware=None,
                 realtime=False) -> int:
     """CLI body of ``tiltmpc run``: returns the exit code (``realtime``: SCHED_FIFO, drivers.realtime)."""
     problem = load_problem(problem_path)
@@ -402,11 +402,12 @@ def run_command(problem_path, out_dir: str | Path, port=None, virtual=False, yes
         from .live_input import LiveInputConfig
         if duration is not None and not (duration >= 0):
             raise ProblemError(f"--duration = {duration} s must be >= 0 s (0 = until the input ends)")
-        input_config = LiveInputConfig(stale_s=stale_s, end_after_s=end_after_s,
+        timing = {k: v for k, v in (("stale_s", stale_s), ("end_after_s", end_after_s)) if v is not None}
+        input_config = LiveInputConfig(**timing,
                                        duration_s=problem.signal.duration if duration is None else (duration or None))
     else:
-        given = [flag for flag, v, default in (("--duration", duration, None), ("--stale-s", stale_s, 0.2),
-                                               ("--end-after-s", end_after_s, 3.0)) if v != default]
+        given = [flag for flag, v in (("--duration", duration), ("--stale-s", stale_s), ("--end-after-s", end_after_s))
+                 if v is not None]
         if given:
             raise ProblemError(f"{', '.join(given)} only apply to a run fed by live input (--input URL); a run of the "
                                "problem's signal lasts as long as the signal")

@@ -162,8 +162,7 @@ def _adhoc_problem(args, say: _Say):
         sig = sig.scaled(args.scale)
     say.note(f"signal: {sig.provenance}")
     platform = load_platform(args.platform)
-    accel = (min(Limits().max_accel, platform.max_angular_accel) if args.max_accel_deg is None
-             else math.radians(args.max_accel_deg))
+    accel = Limits.default_max_accel(platform) if args.max_accel_deg is None else math.radians(args.max_accel_deg)
     limits = Limits(max_rate=math.radians(args.max_rate_deg), max_accel=accel, max_tilt=math.radians(args.max_tilt_deg))
     return Problem(name=Path(args.signal).stem, signal=sig, limits=limits,
                    settings=Settings(cue_model=args.cue_model, motion=args.motion),
@@ -282,9 +281,9 @@ def _add_run_parsers(sub) -> None:
                    help="live input instead of the problem's signal: outsim://HOST:PORT (Live for Speed OutSim, "
                    "with or without LFST header/ID) or udp://HOST:PORT (lines t,a_lat[,a_long] in s, m/s^2); "
                    "runs the live MPC without preview")
-    p.add_argument("--stale-s", type=float, default=0.2, help="live input: no packet for this long washes the "
+    p.add_argument("--stale-s", type=float, default=None, help="live input: no packet for this long washes the "
                    "platform out to home until input returns (default 0.2 s)")
-    p.add_argument("--end-after-s", type=float, default=3.0, help="live input: stale this long ends the run "
+    p.add_argument("--end-after-s", type=float, default=None, help="live input: stale this long ends the run "
                    "(default 3 s)")
     p.add_argument("--duration", type=float, default=None, help="live input: seconds of live input to run "
                    "(default: the problem's signal duration; 0 = until the input ends)")

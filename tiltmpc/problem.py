@@ -53,6 +53,12 @@ class Limits:
         if self.max_tilt >= math.pi / 2:
             raise ProblemError(f"limit max_tilt = {math.degrees(self.max_tilt):.4g} deg must be < 90 deg")
 
+    @staticmethod
+    def default_max_accel(platform: PlatformGeometry) -> float:
+        """The angular-acceleration cap [rad/s^2] where a problem gives none: the default's, or the
+        platform's spec where that is lower (a larger one is refused by :class:`Problem`)."""
+        return min(Limits.max_accel, platform.max_angular_accel)
+
     def as_dict(self) -> dict:
         d = {"max_rate_rad_s": self.max_rate, "max_accel_rad_s2": self.max_accel,
              "max_tilt_rad": self.max_tilt, "max_jerk_rad_s3": self.max_jerk}

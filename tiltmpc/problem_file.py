@@ -72,7 +72,7 @@ def _limits_from_dict(d: dict, source: str, platform) -> Limits:
         if allowed[k] in kwargs:
             raise ProblemError(f"{source}: [limits] gives {allowed[k]} twice (in two units); keep one")
         kwargs[allowed[k]] = math.radians(v) if "_deg" in k else float(v)
-    kwargs.setdefault("max_accel", min(Limits().max_accel, platform.max_angular_accel))
+    kwargs.setdefault("max_accel", Limits.default_max_accel(platform))
     return Limits(**kwargs)
 
 
