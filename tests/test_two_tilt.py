@@ -117,3 +117,14 @@ def test_translation_problem_says_the_trapezoids_tilt_only():
     r = fit(problem_from_dict(d), "baseline")
     assert isinstance(r.trajectory, PoseTrajectory) and not np.any(r.trajectory.sway)
     assert any("translation (motion = 'tilt+translation') is fitted by the free form only" in w for w in r.warnings)
+
+
+def test_how_a_two_tilt_fit_ends_is_said_once():
+    # each axis' own end warning repeated the whole pose's with a "roll: " prefix
+    t = np.arange(0, 6.0 + 1e-9, 0.01)
+    a = np.where(t < 5.99, 1.0 * np.clip(t - 1.0, 0.0, 1.0), 0.0)       # held, then gone at the last sample
+    p = Problem("end", Signal(t, a, a_long=np.zeros_like(t)), Limits(max_rate=math.radians(6)),
+                Settings(cue_model="rigid-body"))
+    r = fit(p, "baseline")
+    ends = [w for w in r.warnings if "the trajectory ends" in w]
+    assert len(ends) == 1 and ends[0].startswith("the trajectory ends"), r.warnings

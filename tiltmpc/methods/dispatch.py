@@ -35,8 +35,6 @@ def fit(problem: Problem, method: str | None = None) -> FitResult:
     module, name = REGISTRY[method]
     with one_blas_thread():
         result = getattr(importlib.import_module(module), name)(problem)
-    if len(set(result.warnings)) < len(result.warnings):   # (the two tilt axes of a two-channel fit say some twice)
-        result = replace(result, warnings=tuple(dict.fromkeys(result.warnings)))
     if problem.settings.end_at_home and not (method == "freeform" and problem.pose_problem):
         # only the pose free form has the end constraint; the others would silently not end there
         result = replace(result, warnings=(*result.warnings, f"end_at_home applies to the pose free form (two "

@@ -186,7 +186,7 @@ def final_state(traj: TiltTrajectory) -> FinalState:
     return FinalState(t_s=float(traj.t[-1]), tilt_rad=th, rate_rad_s=om, accel_rad_s2=al)
 
 
-def _end_warning(problem: Problem, fs: FinalState) -> str | None:
+def end_warning(problem: Problem, fs: FinalState) -> str | None:
     """A tilt held to render a reference that ends at a sustained acceleration is expected; a
     platform still moving, or tilted when the reference has ended, is worth a word."""
     held = math.asin(min(max(float(problem.signal.a[-1]) / G, -1.0), 1.0))
@@ -221,7 +221,7 @@ def finish(problem: Problem, method: str, status: Status | str, traj: TiltTrajec
         warns.append("the trajectory exceeds its limits (worst excess: " + ", ".join(
             f"{k} {x:.3g}" for k, x in m.violations.exceeded().items()) + "); it must not be sent to a platform")
     fs = final_state(traj)
-    w = _end_warning(problem, fs)
+    w = end_warning(problem, fs)
     if w:
         warns.append(w)
     return FitResult(method=method, status=status, trajectory=traj, a_ref=problem.signal.a, metrics=m,

@@ -29,7 +29,7 @@ from typing import Callable
 
 import numpy as np
 
-from tiltmpc.methods.result import Details, FitResult, Status, finish
+from tiltmpc.methods.result import Details, FitResult, Status, end_warning, finish
 from tiltmpc.methods.targets import reach_warning
 from tiltmpc.model.pose import PoseTrajectory
 from tiltmpc.model.trapezoid import RateProfile, Segment
@@ -114,7 +114,10 @@ def fit_two_tilts(problem: Problem, fit_one: Callable[[Problem], FitResult], met
     c = stroke_scale(problem, profiles)
     pose = _combined(problem, profiles, c)
     warns = []
-    own = set(problem.signal.warnings) | {reach_warning(subs["roll"])}
+    # said once, of the whole fit, by finish(): the signal's warnings, its reach, and how it ends (each
+    # axis' own end warning repeated the pose's with an axis prefix)
+    own = set(problem.signal.warnings) | {reach_warning(subs["roll"])} | {
+        end_warning(subs[ax], r.final_state) for ax, r in res.items() if r.final_state is not None}
     for ax, r in res.items():
         warns += [f"{ax}: {w}" for w in r.warnings if w not in own]
     if c < 1.0:
