@@ -15,7 +15,7 @@ from common import median_cpu_time, median_time, write_section  # benchmarks/ is
 
 from tiltmpc.platform import kinematics as kin
 from tiltmpc.platform.execution import execute
-from tiltmpc.model.geometry import load_platform
+from tiltmpc.model.platform_file import load_platform
 from tiltmpc.platform.jerk import jerk_limit, move_legs
 from tiltmpc.platform.setpoints import make_setpoints
 from tiltmpc.model.trapezoid import Segment, segments_to_profile

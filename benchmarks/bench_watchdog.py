@@ -22,7 +22,7 @@ from common import write_section  # noqa: E402
 from tiltmpc_drivers.probe import watchdog_trials  # noqa: E402
 from tiltmpc_drivers.run import start_virtual  # noqa: E402
 from tiltmpc_drivers.transport import open_transport  # noqa: E402
-from tiltmpc.model.geometry import load_platform  # noqa: E402
+from tiltmpc.model.platform_file import load_platform  # noqa: E402
 
 CASES = [("host default", 0.125, None), ("worst case", 0.15, 0.15)]
 

@@ -30,7 +30,8 @@ import numpy as np
 
 from tiltmpc.model.actuators import ActuatorModel, period_start, step as actuator_step, tracking_command
 from tiltmpc.model.cue import G
-from tiltmpc.model.geometry import PlatformGeometry, load_platform
+from tiltmpc.model.geometry import PlatformGeometry
+from tiltmpc.model.platform_file import load_platform
 
 from . import protocol as p
 from . import receiver as rx

@@ -6,7 +6,7 @@ import pytest
 
 from tiltmpc.model.cue import G, TiltTrajectory, cue
 from tiltmpc.metrics.cue_error import error_metrics, metrics, violations
-from tiltmpc.model.geometry import load_platform
+from tiltmpc.model.platform_file import load_platform
 from tiltmpc.problem import Limits
 
 

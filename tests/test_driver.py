@@ -16,7 +16,7 @@ from tiltmpc_drivers.transport import SimTransport, TransportError, open_transpo
 from tiltmpc_drivers.virtual import AccelerometerModel, ActuatorModel, Controller, VirtualConfig
 from e2e_checks import completed_or_timing_abort
 from tiltmpc.model.cue import TiltTrajectory
-from tiltmpc.model.geometry import load_platform
+from tiltmpc.model.platform_file import load_platform
 from tiltmpc.platform.setpoints import Setpoints, make_setpoints
 
 GEOM = load_platform()

@@ -12,7 +12,8 @@ from tiltmpc.platform import kinematics as kin
 from tiltmpc.model.actuators import ActuatorModel, _loop, simulate_stream
 from tiltmpc.model.cue import G, TiltTrajectory
 from tiltmpc.platform.execution import EXECUTED_HEADER, angular_caps, execute
-from tiltmpc.model.geometry import forward_kinematics_batch, load_platform, tilt_rotation
+from tiltmpc.model.geometry import forward_kinematics_batch, tilt_rotation
+from tiltmpc.model.platform_file import load_platform
 from tiltmpc.problem_file import load_problem
 from tiltmpc.platform.setpoints import read_setpoints_csv, setpoint_rates
 from tiltmpc.model.trapezoid import Segment, segments_to_profile

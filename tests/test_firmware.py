@@ -18,7 +18,7 @@ from tiltmpc_drivers import firmware as fw
 from tiltmpc_drivers import protocol as p
 from tiltmpc_drivers import receiver as rx
 from tiltmpc_drivers.transport import open_transport
-from tiltmpc.model.geometry import load_platform
+from tiltmpc.model.platform_file import load_platform
 
 GEOM = load_platform()
 HOME = GEOM.home_length

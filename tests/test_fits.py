@@ -12,7 +12,7 @@ import pytest
 
 from tiltmpc import evaluate_segments, load_problem, solve
 from tiltmpc.model.cue import G
-from tiltmpc.model.geometry import load_platform
+from tiltmpc.model.platform_file import load_platform
 from tiltmpc.methods.casadi_nlp import casadi_leg_lengths
 from tiltmpc.problem import Limits, Problem
 from tiltmpc.signals.thesis_signals import roundabout

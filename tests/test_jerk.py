@@ -5,7 +5,7 @@ import pytest
 
 from tiltmpc.model.cue import TiltTrajectory
 from tiltmpc.errors import ProblemError, WorkspaceError
-from tiltmpc.model.geometry import load_platform
+from tiltmpc.model.platform_file import load_platform
 from tiltmpc.platform.jerk import jerk_limit, move_legs
 from tiltmpc.model.trapezoid import Segment, segments_to_profile
 

@@ -9,7 +9,8 @@ import pytest
 from tiltmpc.platform import kinematics as kin
 from tiltmpc.model.cue import G
 from tiltmpc.errors import ProblemError, SolverError, WorkspaceError
-from tiltmpc.model.geometry import load_platform, tilt_rotation
+from tiltmpc.model.geometry import tilt_rotation
+from tiltmpc.model.platform_file import load_platform
 
 
 @pytest.fixture(scope="module")
@@ -246,7 +247,7 @@ def test_derived_platform_does_not_share_the_tilt_range_cache():
 def test_platform_files_that_are_not_one():
     # a problem file given as a platform read as "unknown [platform] key 'axis'"; a name with terminal
     # escapes reached the terminal raw
-    from tiltmpc.model.geometry import platform_from_dict
+    from tiltmpc.model.platform_file import platform_from_dict
     root = Path(__file__).resolve().parent.parent
     with pytest.raises(ProblemError, match="is a problem file, not a platform file; its platform is 'thesis_6upu'"):
         load_platform(str(root / "problems" / "thesis" / "exp1_benchmark.toml"))

@@ -8,7 +8,8 @@ from scipy.linalg import solve_discrete_are
 from tiltmpc.model.cue import G
 from tiltmpc.errors import ProblemError
 from tiltmpc.solution import solve
-from tiltmpc.model.geometry import leg_lengths_and_slopes, load_platform
+from tiltmpc.model.geometry import leg_lengths_and_slopes
+from tiltmpc.model.platform_file import load_platform
 from tiltmpc.methods.mpc_qp import MpcConfig, config_from_problem, discrete_model, parse_preview
 from tiltmpc.methods.osqp_mpc import MpcController, build_mpc
 from tiltmpc.methods.mpc import jerk_to_trajectory, preview_window

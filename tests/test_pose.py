@@ -4,7 +4,8 @@ import math
 import numpy as np
 import pytest
 
-from tiltmpc.model.geometry import load_platform, tilt_rotation
+from tiltmpc.model.geometry import tilt_rotation
+from tiltmpc.model.platform_file import load_platform
 from tiltmpc.model.pose import PoseTrajectory, pose_rotation, rigid_body_cue, world_angular_velocity
 from tiltmpc.units import G
 

@@ -96,7 +96,7 @@ def test_trajectory_csv_legs_keep_accel_and_jerk_caps(lane_change):
 def test_leg_accelerations_equal_finite_differences_of_the_closed_form():
     import casadi as ca
     from tiltmpc.methods.casadi_nlp import _pose_leg_accels
-    from tiltmpc.model.geometry import load_platform
+    from tiltmpc.model.platform_file import load_platform
     from tiltmpc.model.pose import pose_rotation
 
     geom = load_platform()

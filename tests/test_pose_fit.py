@@ -241,7 +241,7 @@ def test_live_two_axis_run_on_the_virtual_platform(tmp_path):
 def test_casadi_pose_legs_equal_the_closed_form():
     import casadi as ca
     from tiltmpc.methods.casadi_nlp import _pose_legs
-    from tiltmpc.model.geometry import load_platform
+    from tiltmpc.model.platform_file import load_platform
     from tiltmpc.model.pose import pose_rotation
 
     geom = load_platform()

@@ -12,7 +12,7 @@ from tiltmpc.methods.mpc import preview_window, run_pose_mpc
 from tiltmpc.methods.mpc_qp import MpcConfig, config_from_problem, discrete_model, prediction_matrices
 from tiltmpc.methods.osqp_mpc import FALLBACK
 from tiltmpc.methods.pose_mpc import PoseMpcController, build_pose_mpc
-from tiltmpc.model.geometry import load_platform
+from tiltmpc.model.platform_file import load_platform
 from tiltmpc.model.pose import PoseTrajectory, pose_legs_and_jacobian, rigid_body_cue, rigid_body_cue_gradient
 from tiltmpc.problem import Limits, Problem, Settings
 from tiltmpc.signals.maneuvers import double_lane_change, path_signal

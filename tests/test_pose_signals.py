@@ -9,7 +9,7 @@ import pytest
 import tiltmpc
 from tiltmpc.batch.compare import compare, motion_pairs
 from tiltmpc.errors import ProblemError
-from tiltmpc.model.geometry import load_platform, platform_from_dict
+from tiltmpc.model.platform_file import load_platform, platform_from_dict
 from tiltmpc.problem_file import problem_from_dict
 from tiltmpc.signals.importers import DATA_ENV, load_can, load_racechrono
 from tiltmpc.signals.maneuvers import path_signal

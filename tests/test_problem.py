@@ -5,7 +5,7 @@ from pathlib import Path
 import pytest
 
 from tiltmpc.errors import ProblemError
-from tiltmpc.model.geometry import load_platform
+from tiltmpc.model.platform_file import load_platform
 from tiltmpc.problem_file import load_problem
 
 THESIS = Path(__file__).resolve().parent.parent / "problems" / "thesis"

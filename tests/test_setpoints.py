@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from tiltmpc.errors import ProblemError, WorkspaceError
-from tiltmpc.model.geometry import load_platform
+from tiltmpc.model.platform_file import load_platform
 from tiltmpc.platform.kinematics import build_model, inverse_kinematics, leg_velocities_batch, tilt_poses
 from tiltmpc.platform.setpoints import SETPOINT_HEADER, check_setpoints, make_setpoints, read_setpoints_csv, setpoints_summary, write_setpoints_csv
 from tiltmpc.model.trapezoid import Segment, segments_to_profile

@@ -10,7 +10,7 @@ from tiltmpc_drivers import protocol as p
 from tiltmpc_drivers import receiver as rx
 from tiltmpc_drivers.virtual import AccelerometerModel, Controller, VirtualConfig
 from tiltmpc.model.cue import G
-from tiltmpc.model.geometry import load_platform
+from tiltmpc.model.platform_file import load_platform
 from tiltmpc.signals.signal import lowpass
 
 GEOM = load_platform()

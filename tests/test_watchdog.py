@@ -10,7 +10,7 @@ import numpy as np
 from tiltmpc_drivers.probe import watchdog_trials
 from tiltmpc_drivers.run import start_virtual
 from tiltmpc_drivers.transport import open_transport
-from tiltmpc.model.geometry import load_platform
+from tiltmpc.model.platform_file import load_platform
 
 GEOM = load_platform()
 BRAKE = 4.0             # [m/s^2] ActuatorModel.brake_decel (PROTOCOL.md §3 FAULT)

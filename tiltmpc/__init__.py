@@ -14,7 +14,8 @@ from tiltmpc.methods.dispatch import evaluate_segments
 from tiltmpc.methods.result import FitResult
 from tiltmpc.metrics.cue_error import Metrics, metrics
 from tiltmpc.model.cue import TiltTrajectory, cue
-from tiltmpc.model.geometry import PlatformGeometry, load_platform
+from tiltmpc.model.geometry import PlatformGeometry
+from tiltmpc.model.platform_file import load_platform
 from tiltmpc.model.trapezoid import RateProfile, Segment, segments_to_profile
 from tiltmpc.problem import Limits, Problem, Settings
 from tiltmpc.problem_file import load_problem

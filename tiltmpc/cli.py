@@ -133,7 +133,7 @@ def _adhoc_signal(args, say: _Say):
 
 def _adhoc_problem(args, say: _Say):
     from tiltmpc.errors import ProblemError
-    from tiltmpc.model.geometry import load_platform
+    from tiltmpc.model.platform_file import load_platform
     from tiltmpc.problem import Limits, Problem, Settings
 
     if not args.signal:
@@ -224,7 +224,7 @@ def _cmd_platform(args) -> int:
     import json
 
     from tiltmpc.errors import ProblemError
-    from tiltmpc.model.geometry import load_platform
+    from tiltmpc.model.platform_file import load_platform
     from tiltmpc.platform.kinematics import workspace_summary
 
     if not 4 <= args.directions <= 3600:

@@ -11,7 +11,8 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from tiltmpc.errors import ProblemError
-from tiltmpc.model.geometry import AXES, PlatformGeometry, load_platform
+from tiltmpc.model.geometry import AXES, PlatformGeometry
+from tiltmpc.model.platform_file import load_platform
 from tiltmpc.model.pose import CUE_MODELS, MOTIONS, check_choice
 from tiltmpc.signals.signal import Signal
 from tiltmpc.model.trapezoid import Segment

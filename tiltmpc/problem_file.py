@@ -25,7 +25,7 @@ import tomllib
 from pathlib import Path
 
 from tiltmpc.errors import ProblemError, unknown_keys_message
-from tiltmpc.model.geometry import load_platform, platform_from_dict
+from tiltmpc.model.platform_file import load_platform, platform_from_dict
 from tiltmpc.signals.csv_signal import load_csv
 from tiltmpc.signals.signal import Signal, with_longitudinal
 from tiltmpc.signals.thesis_signals import GENERATORS

@@ -69,7 +69,7 @@ def geometry_args(geometry: PlatformGeometry) -> list[str]:
 
 def start(kind: str, seed: int = 0, geometry: PlatformGeometry | None = None, extra: list[str] | None = None, timeout: float = 10.0):
     """Build if needed and start the firmware on a pty; returns (process, device path)."""
-    from tiltmpc.model.geometry import load_platform
+    from tiltmpc.model.platform_file import load_platform
     prog = build(kind)
     cmd = [str(prog), "--seed", str(int(seed)), *geometry_args(geometry or load_platform()), *(extra or [])]
     if kind == "avr":

@@ -37,7 +37,7 @@ from pathlib import Path
 from tiltmpc.errors import DataMissingError, ProblemError, TiltMpcError
 from tiltmpc.io.outdir import FolderLock, check_out_dir, drop_manifest, verify_manifest, write_manifest
 from tiltmpc.batch.pool import Progress, execute
-from tiltmpc.model.geometry import platform_file
+from tiltmpc.model.platform_file import platform_file
 from tiltmpc.problem import METHODS
 from tiltmpc.batch.results import (cross_check, cut_text, EXECUTED_COLUMNS, POSE_COLUMNS, kept_rows, merge_rows, read_results, to_float, write_results, write_tables)
 from tiltmpc.metrics.cue_error import VIOLATION_TOL

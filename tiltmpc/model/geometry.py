@@ -19,28 +19,21 @@ renders a positive (forward) longitudinal specific force g sin(theta).
 """
 from __future__ import annotations
 
-import functools
 import math
-import tomllib
-from importlib import resources
-from dataclasses import MISSING, dataclass, field, fields, replace
-from pathlib import Path
+from dataclasses import dataclass, field
 
 import numpy as np
 from numpy.typing import ArrayLike
 
-from tiltmpc.errors import ProblemError, WorkspaceError, unknown_keys_message
+from tiltmpc.errors import ProblemError, WorkspaceError
 
-# the platform files shipped with the package (package data, so an installed wheel has them too)
-PLATFORM_DIR = resources.files("tiltmpc") / "data" / "platforms"
-DEFAULT_PLATFORM = "thesis_6upu"
 AXES = ("roll", "pitch")
 
 
 @dataclass(frozen=True, kw_only=True)
 class PlatformGeometry:
     """A Stewart platform (SI units).  Its values come from a platform file
-    (``tiltmpc/data/platforms/<name>.toml``, :func:`load_platform`), the one place they are
+    (``tiltmpc/data/platforms/<name>.toml``, :func:`tiltmpc.model.platform_file.load_platform`), the one place they are
     written; the file's keys carry the units (``_m``, ``_deg``, ...)."""
 
     name: str
@@ -258,101 +251,6 @@ def tilt_rotation(theta: ArrayLike, axis: str = "roll") -> np.ndarray:
     else:
         raise ProblemError(f"tilt axis {axis!r} is not one of {AXES}")
     return np.stack([np.stack(r, axis=-1) for r in rows], axis=-2)
-
-
-_DEG_KEYS = {"base_separation_deg": "base_separation", "top_separation_deg": "top_separation",
-             "max_cone_angle_deg": "max_cone_angle", "max_angular_accel_deg_s2": "max_angular_accel"}
-def _platform_keys() -> dict:
-    keys = {"name": "name", "provenance": "provenance", "base_radius_m": "base_radius",
-            "top_radius_m": "top_radius", "home_height_m": "home_height", "stroke_m": "stroke",
-            "leg_min_m": "leg_min_override", "leg_max_m": "leg_max_override",
-            "max_leg_speed_m_s": "max_leg_speed", "max_leg_accel_m_s2": "max_leg_accel",
-            "head_height_m": "head_height", "payload_kg": "payload_mass",
-            "max_leg_jerk_m_s3": "max_leg_jerk", "max_leg_force_n": "max_leg_force",
-            "max_linear_accel_m_s2": "max_linear_accel",
-            "payload_inertia_kg_m2": "payload_inertia"}
-    keys.update(_DEG_KEYS)
-    return keys
-
-
-def platform_from_dict(data: dict, source: str = "<dict>", base: PlatformGeometry | None = None) -> PlatformGeometry:
-    """Build a geometry from TOML keys (SI, with ``_deg`` keys converted here).  Without ``base``
-    every key is required; with it (a platform file or a problem's inline ``[platform]`` table
-    derived from the thesis platform) the keys not given are ``base``'s."""
-    keys = _platform_keys()
-    kwargs = {}
-    for k, v in data.items():
-        if k not in keys:
-            raise ProblemError(f"{source}: {unknown_keys_message('[platform]', [k], keys)}")
-        if k in ("name", "provenance"):
-            if not isinstance(v, str) or not v.replace("\n", " ").isprintable():   # printed in reports
-                raise ProblemError(f"{source}: platform key {k!r} = {v!r} must be printable text")
-            kwargs[keys[k]] = v
-            continue
-        if k == "payload_inertia_kg_m2":
-            if not (isinstance(v, list) and len(v) == 3
-                    and all(isinstance(x, (int, float)) and not isinstance(x, bool) for x in v)):
-                raise ProblemError(f"{source}: platform key {k!r} = {v!r} must be a list of three numbers "
-                                   "[Ixx, Iyy, Izz] in kg m^2")
-            kwargs[keys[k]] = tuple(float(x) for x in v)
-            continue
-        if isinstance(v, bool) or not isinstance(v, (int, float)):
-            raise ProblemError(f"{source}: platform key {k!r} = {v!r} must be a number")
-        kwargs[keys[k]] = math.radians(v) if k in _DEG_KEYS else float(v)
-    if base is not None:
-        return replace(base, **kwargs)
-    fields_of = {v: k for k, v in keys.items()}
-    missing = sorted(fields_of[f.name] for f in fields(PlatformGeometry)
-                     if f.init and f.default is MISSING and f.default_factory is MISSING and f.name not in kwargs)
-    if missing:
-        raise ProblemError(f"{source}: the platform file lacks {', '.join(missing)} (the keys of "
-                           "tiltmpc/data/platforms/thesis_6upu.toml)")
-    return PlatformGeometry(**kwargs)
-
-
-def platform_file(name_or_path: str | Path | None = None):
-    """The file of a platform: a TOML path as given, or a name of the shipped platforms
-    (``tiltmpc/data/platforms/<name>.toml``); None is the thesis platform.  Raises ProblemError
-    naming the known platforms when there is no such file."""
-    name_or_path = DEFAULT_PLATFORM if name_or_path is None else name_or_path
-    p = Path(name_or_path)
-    f = p if p.suffix else PLATFORM_DIR.joinpath(f"{name_or_path}.toml")
-    if not f.is_file():
-        known = sorted(q.name[:-5] for q in PLATFORM_DIR.iterdir() if q.name.endswith(".toml"))
-        raise ProblemError(f"platform {str(name_or_path)!r} not found (looked for {f}); known: {known}")
-    return f
-
-
-def _read_platform(f, base: PlatformGeometry | None) -> PlatformGeometry:
-    try:
-        data = tomllib.loads(f.read_text(encoding="utf-8"))
-    except tomllib.TOMLDecodeError as exc:
-        raise ProblemError(f"{f}: invalid TOML: {exc}") from None
-    except UnicodeDecodeError:
-        raise ProblemError(f"{f}: not UTF-8 text; a platform file is UTF-8 TOML") from None
-    except OSError as exc:
-        raise ProblemError(f"{f}: cannot be read ({exc.strerror or exc})") from None
-    if "signal" in data:
-        raise ProblemError(f"{f} is a problem file, not a platform file; its platform is "
-                           f"{data.get('platform', DEFAULT_PLATFORM)!r} (its `platform` key)")
-    data.setdefault("name", f.name[:-5] if f.name.endswith(".toml") else f.name)
-    return platform_from_dict(data, str(f), base=base)
-
-
-@functools.cache
-def _thesis_platform() -> PlatformGeometry:
-    """The shipped thesis platform, read once (package data does not change while running; every
-    Problem without a platform and every derived platform file starts from it)."""
-    return _read_platform(platform_file(DEFAULT_PLATFORM), None)
-
-
-def load_platform(name_or_path: str | Path | None = None) -> PlatformGeometry:
-    """Load a platform file (:func:`platform_file`); None gives the thesis platform.  A file other
-    than the thesis platform's may leave keys out: those are the thesis platform's."""
-    f = platform_file(name_or_path)
-    if f == platform_file(DEFAULT_PLATFORM):
-        return _thesis_platform()
-    return _read_platform(f, _thesis_platform())
 
 
 _TILT_AXIS_VECTORS = {"roll": np.array([1.0, 0.0, 0.0]), "pitch": np.array([0.0, -1.0, 0.0])}
