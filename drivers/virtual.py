@@ -28,6 +28,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from tiltmpc.arguments import SEED, whole_number
 from tiltmpc.model.actuators import ActuatorModel, period_start, step as actuator_step, tracking_command
 from tiltmpc.model.cue import G
 from tiltmpc.model.geometry import PlatformGeometry
@@ -399,32 +400,11 @@ def main(argv=None) -> int:
     return run_from_args(ap.parse_args(argv))
 
 
-def _tcp_port(text: str) -> int:
-    import argparse
-    try:
-        v = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"--tcp {text!r} is not a port number") from None
-    if not 0 <= v <= 65535:
-        raise argparse.ArgumentTypeError(f"--tcp {v} must be a port in [0, 65535]")
-    return v
-
-
-def seed_argument(text: str) -> int:
-    """A noise seed: a whole number >= 0 (numpy's generators take no negative seed)."""
-    try:
-        v = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"--seed {text!r} is not a whole number") from None
-    if v < 0:
-        raise argparse.ArgumentTypeError(f"--seed {v} must be a whole number >= 0")
-    return v
-
-
 def add_arguments(ap) -> None:
     ap.add_argument("--platform", default=None, help="platform name or TOML (default thesis_6upu)")
-    ap.add_argument("--tcp", type=_tcp_port, default=None, metavar="PORT", help="serve TCP instead of a pty (0 = any)")
-    ap.add_argument("--seed", type=seed_argument, default=0, help="accelerometer noise seed (>= 0)")
+    ap.add_argument("--tcp", type=whole_number("--tcp", 0, 65535, "a TCP port"), default=None, metavar="PORT",
+                    help="serve TCP instead of a pty (0 = any)")
+    ap.add_argument("--seed", type=SEED, default=0, help="accelerometer noise seed (>= 0)")
     ap.add_argument("--noise-free", action="store_true", help="ideal accelerometer: no noise, no quantisation")
     ap.add_argument("--duration", type=float, default=None, help="stop after this many seconds")
     ap.add_argument("--boot-file", default=None, metavar="FILE",

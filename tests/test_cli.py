@@ -312,6 +312,8 @@ def test_ms_time_column_at_the_cli(tmp_path, capsys):
 
 @pytest.mark.parametrize("argv, match", [
     (["virtual-platform", "--seed", "-1"], "--seed -1 must be a whole number >= 0"),
+    (["virtual-platform", "--tcp", "70000"], r"--tcp 70000 must lie in \[0, 65535\]"),
+    (["virtual-platform", "--tcp", "x"], "--tcp 'x' is not a whole number"),
     (["run", "{exp1}", "--virtual", "--seed", "-1", "--out", "{out}"], "--seed -1 must be a whole number >= 0"),
     (["replay", "{exp1}", "--to", "outsim://127.0.0.1:47500", "--id", "99999999999"],
      r"--id 99999999999 must lie in \[-2147483648, 2147483647\]"),

@@ -11,6 +11,7 @@ import sys
 from pathlib import Path
 
 from tiltmpc.blas_threads import limit_blas_threads
+from tiltmpc.arguments import SEED, whole_number
 from tiltmpc.errors import TiltMpcError
 from tiltmpc.problem import METHODS
 
@@ -63,22 +64,6 @@ _ADHOC_VALUE_FLAGS = ("signal", "column", "unit", "time_column", "time_unit", "r
                       "t_start", "t_end", "lowpass_hz", "platform", "longitudinal_column")
 _ADHOC_DEFAULT_FLAGS = (("format", "auto"), ("scale", 1.0), ("max_rate_deg", 3.0), ("max_accel_deg", None),
                         ("max_tilt_deg", 20.0), ("axis", "roll"), ("motion", "tilt"), ("cue_model", "eq4"))
-
-
-def _seed(text: str) -> int:
-    from tiltmpc_drivers.virtual import seed_argument
-    return seed_argument(text)
-
-
-def _outsim_id(text: str) -> int:
-    """An OutSim ID: the packet's int32 field."""
-    try:
-        v = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"--id {text!r} is not a whole number") from None
-    if not -2 ** 31 <= v < 2 ** 31:
-        raise argparse.ArgumentTypeError(f"--id {v} must lie in [-2147483648, 2147483647] (OutSim's int32 ID)")
-    return v
 
 
 def _flag(dest: str) -> str:
@@ -272,7 +257,7 @@ def _add_run_parsers(sub) -> None:
     p.add_argument("--method", choices=METHODS, default=None, help="fit method (default: the problem's)")
     p.add_argument("--cue-model", choices=("physical", "eq4"), default="physical",
                    help="fit for what a head accelerometer measures (physical) or thesis Eq. 4 as written")
-    p.add_argument("--seed", type=_seed, default=0, help="virtual accelerometer noise seed (>= 0)")
+    p.add_argument("--seed", type=SEED, default=0, help="virtual accelerometer noise seed (>= 0)")
     p.add_argument("--noise-free", action="store_true", help="virtual platform with an ideal accelerometer "
                    "(no noise, no quantisation): measures what the execution stage predicts")
     p.add_argument("--preview", default=None, help="live MPC (--method mpc) preview: full, none or seconds "
@@ -305,7 +290,8 @@ def _add_run_parsers(sub) -> None:
     r.add_argument("--time-column", default=None, help="CSV: time column [s] (default t/time)")
     r.add_argument("--speed-kmh", type=float, default=72.0, help="OutSim: speed of the synthesised car (72 km/h)")
     r.add_argument("--header", action="store_true", help="OutSim: send OutSimPack2 with the LFST header")
-    r.add_argument("--id", type=_outsim_id, default=None, help="OutSim: add this OutSim ID to each packet "
+    r.add_argument("--id", type=whole_number("--id", -2 ** 31, 2 ** 31 - 1, "OutSim's int32 ID"), default=None,
+                   help="OutSim: add this OutSim ID to each packet "
                    "(a 32-bit signed integer)")
     r.set_defaults(handler=lambda a: __import__("tiltmpc_drivers.replay", fromlist=["replay_command"]).replay_command(
         a.log, a.to, a.rate_hz, a.realtime, a.column, a.unit, a.time_column, a.speed_kmh, a.header, a.id))
