@@ -68,6 +68,12 @@ NAK_REASONS = {NAK_BAD_STATE: "bad_state", NAK_OUT_OF_STROKE: "out_of_stroke",
                NAK_OVERSPEED: "overspeed", NAK_BAD_VALUE: "bad_value", NAK_UNKNOWN: "unknown_type",
                NAK_VERSION: "version"}
 
+#: [m] how far a setpoint's reference line may start outside the stroke: the line starts at
+#: target - v (P - tau0), which a host's own setpoint puts at its previous target, up to the
+#: rounding of targets to 1 um and rates to 1 um/s (under 1 um); beyond it the setpoint is
+#: NAKed out_of_stroke (firmware: TM_LINE_TOL_UM)
+LINE_TOLERANCE = 5e-6
+
 _SETPOINT = struct.Struct("<II6i6i")       # period_us, valid_us, velocity[6] um/s, target[6] um
 _COMMAND = struct.Struct("<B3x")
 _TELEMETRY = struct.Struct("<BBHIHH6i6i3hH")   # state, pad, faults, last_seq, rx_rejected,

@@ -204,6 +204,11 @@ class Controller:
         if not (0 < sp.period <= 1.0 and 0 < sp.valid <= 1.0):
             return p.NAK_BAD_VALUE
         start = period_start(self.t, None if self.sp is None else (self.sp[0], self.sp[3]))
+        # the reference runs from target - v (P - tau0) to the target: both ends inside the stroke
+        # (a host's own lines start at its previous target; a line that does not is refused)
+        first = tg + vel * ((self.t - start) - sp.period)
+        if np.any(first < self.lo - p.LINE_TOLERANCE) or np.any(first > self.hi + p.LINE_TOLERANCE):
+            return p.NAK_OUT_OF_STROKE
         self.sp = (start, vel, tg, sp.period, min(sp.valid, self.cfg.watchdog_max), self.t)
         return None
 

@@ -369,13 +369,30 @@ def test_out_of_stroke_and_overspeed_setpoints_nak_and_not_applied(session):
     bad[2] = GEOM.leg_max + 0.001
     f1 = s.send(p.Setpoint(velocities=(0.0,) * 6, targets=tuple(bad)))
     f2 = s.send(p.Setpoint(velocities=(0.0,) * 5 + (0.12,), targets=(HOME,) * 6))
-    assert s.wait(lambda t: len(s.replies()) >= 3, 0.5)
+    # wait for the two NAKs themselves (the session's own ACKs made a count of replies pass early
+    # when this test ran first)
+    assert s.wait(lambda t: sum(isinstance(m, p.Nak) for m in s.replies()) >= 2, 0.5)
     naks = [m for m in s.replies() if isinstance(m, p.Nak)]
     assert p.Nak(p.decode(f1[:-1]).seq, p.SETPOINT, p.NAK_OUT_OF_STROKE) in naks
     assert p.Nak(p.decode(f2[:-1]).seq, p.SETPOINT, p.NAK_OVERSPEED) in naks
     # no setpoint was taken: the watchdog (150 ms after ENABLE) stops it, legs never moved
     assert s.wait(lambda t: t.state == p.FAULT, 1.0) and s.tel.faults & p.F_WATCHDOG
     assert np.allclose(s.tel.positions, HOME, atol=0.6e-3)
+
+
+def test_setpoint_whose_line_starts_outside_the_stroke_is_refused(session):
+    # PROTOCOL.md 3: the reference runs from target - v P to the target.  A target at the stroke's
+    # end with an inward rate (each inside its own check) started the line 19 mm past leg_max: both
+    # controllers drove every leg into the end stop at 0.08 m/s (found by an adversarial host)
+    s = session
+    s.ready_at_home()
+    _enable(s)
+    f = s.send(p.Setpoint(velocities=(-0.019,) * 6, targets=(GEOM.leg_max,) * 6, period=1.0, valid=0.15))
+    assert s.wait(lambda t: any(isinstance(m, p.Nak) for m in s.replies()), 0.5)
+    assert p.Nak(p.decode(f[:-1]).seq, p.SETPOINT, p.NAK_OUT_OF_STROKE) in s.replies()
+    # nothing was taken: the watchdog stops the legs where they were, at home, not at an end stop
+    assert s.wait(lambda t: t.state == p.FAULT, 1.0) and s.tel.faults & p.F_WATCHDOG
+    assert not s.tel.faults & p.F_ENDSTOP and np.allclose(s.tel.positions, HOME, atol=0.6e-3)
 
 
 def test_echo_of_own_telemetry_is_ignored(session):

@@ -132,6 +132,19 @@ def test_out_of_stroke_setpoint_nak_and_not_applied():
     assert h.replies[-1].reason == p.NAK_OVERSPEED
 
 
+def test_setpoint_line_must_start_inside_the_stroke():
+    # the reference line starts at target - v (P - tau0): a host's own lines start at its previous
+    # target; a target at leg_max with an inward rate over 1 s started 19 mm past it
+    c, h = ready_host()
+    h.send(p.Setpoint(velocities=(-0.019,) * 6, targets=(GEOM.leg_max,) * 6, period=1.0))
+    assert h.replies[-1] == p.Nak(h.seq, p.SETPOINT, p.NAK_OUT_OF_STROKE) and c.sp is None
+    h.send(p.Setpoint(velocities=(0.019,) * 6, targets=(GEOM.leg_min,) * 6, period=0.05))
+    assert h.replies[-1] == p.Nak(h.seq, p.SETPOINT, p.NAK_OUT_OF_STROKE) and c.sp is None
+    # within the rounding tolerance (4 um past the end, 5 allowed): taken
+    h.send(p.Setpoint(velocities=(-1e-4,) * 6, targets=(GEOM.leg_max,) * 6, period=0.04))
+    assert c.sp is not None
+
+
 def test_replayed_and_corrupted_frames_counted_not_acted_on():
     c, h = ready_host()
     home = np.full(6, GEOM.home_length)

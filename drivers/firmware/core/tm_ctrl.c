@@ -167,7 +167,8 @@ static uint8_t command(tm_ctrl *c, uint8_t cmd)
 }
 
 /* PROTOCOL.md 3: refused (NAK) unless RUNNING, targets in the stroke, |v| <= 1.05 vmax and
- * period, validity in (0, 1] s.  Nothing is stored unless every check passed. */
+ * period, validity in (0, 1] s; the reference line's start (target - v (P - late)) inside the
+ * stroke.  Nothing is stored unless every check passed. */
 static uint8_t setpoint(tm_ctrl *c, const uint8_t *pl)
 {
     if (c->state != TM_RUNNING)
@@ -218,6 +219,11 @@ static uint8_t setpoint(tm_ctrl *c, const uint8_t *pl)
         sp.inc_um[i] = q;
         sp.inc_nm[i] = (int16_t)(step - q * 1000);
     }
+    /* the line runs from ref to the target, both inside the stroke: a host's own line starts at
+     * its previous target; one that starts outside would drive the legs into the end stops */
+    for (int i = 0; i < TM_LEGS; i++)
+        if (sp.ref_um[i] < c->cfg.leg_min_um - TM_LINE_TOL_UM || sp.ref_um[i] > c->cfg.leg_max_um + TM_LINE_TOL_UM)
+            return TM_NAK_OUT_OF_STROKE;
     sp.t_rx_us = c->now_us;
     sp.t_start_us = c->now_us - late;
     if (sp.valid_us > c->cfg.watchdog_max_us)

@@ -22,6 +22,7 @@
 #include "tm_proto.h"
 
 #define TM_LEGS 6
+#define TM_LINE_TOL_UM 5            /* a reference line may start this far outside the stroke (rounding) */
 #define TM_TX_RING 256u             /* power of two: uint8_t indices wrap by themselves */
 
 typedef struct {

@@ -269,8 +269,17 @@ static void test_state_machine(void)
     CHECK(last_reply(&r, &why) == TM_NAK && why == TM_NAK_BAD_VALUE && !r.c.have_sp, "period 0");
     rig_setpoint(&r, 0, home, 50000, 1000001);
     CHECK(last_reply(&r, &why) == TM_NAK && why == TM_NAK_BAD_VALUE && !r.c.have_sp, "validity > 1 s");
+    /* a target inside the stroke whose line starts outside it (target - v P): the legs would be
+     * driven from leg_max + 19 mm (a forged or broken host; a host's lines start at its last target) */
+    rig_setpoint(&r, -19000, r.c.cfg.leg_max_um, 1000000, 125000);
+    CHECK(last_reply(&r, &why) == TM_NAK && why == TM_NAK_OUT_OF_STROKE && !r.c.have_sp, "line starts above the stroke");
+    rig_setpoint(&r, 19000, r.c.cfg.leg_min_um, 50000, 125000);
+    CHECK(last_reply(&r, &why) == TM_NAK && why == TM_NAK_OUT_OF_STROKE && !r.c.have_sp, "line starts below the stroke");
+    rig_setpoint(&r, -100, r.c.cfg.leg_max_um, 50000, 125000);     /* starts 5 um out: the rounding allowed */
+    CHECK(r.c.have_sp && last_reply(&r, &why) == 0, "line start within the tolerance applied");
     rig_setpoint(&r, 105000, home + 5000, 50000, 125000);
-    CHECK(r.c.have_sp && last_reply(&r, &why) == 0 && r.c.sp.valid_us == 125000, "valid setpoint applied, no reply");
+    CHECK(r.c.have_sp && last_reply(&r, &why) == 0 && r.c.sp.valid_us == 125000 && r.c.sp.target[0] == home + 5000,
+          "valid setpoint applied, no reply");
     rig_run(&r, 124);
     CHECK(r.c.state == TM_RUNNING, "still running before the validity ends");
     rig_run(&r, 2);
