@@ -2,10 +2,12 @@
 
 ``open_transport(url)`` accepts whatever ``serial.serial_for_url`` does: a device path
 (``/dev/ttyUSB0``, a pty's ``/dev/pts/N``), ``loop://`` or ``socket://host:port``.
-Every pyserial failure is re-raised as :class:`TransportError` (a vanished port included).
+Every pyserial failure is re-raised as :class:`TransportError` (a vanished port included); a port
+is opened for exclusive use (a lock other pyserial hosts respect), so a second host is refused.
 """
 from __future__ import annotations
 
+import errno
 import threading
 import time
 
@@ -26,8 +28,14 @@ class SerialTransport:
     def __init__(self, url: str, baudrate: int = DEFAULT_BAUD, timeout: float = 0.02):
         self.url = url
         try:
-            self.port = serial.serial_for_url(url, baudrate=baudrate, timeout=timeout, write_timeout=0.5)
+            # exclusive: a second host on the port (another `tiltmpc run`) is refused here; sharing
+            # it, each read the other's telemetry and the first lost its link mid-trajectory
+            self.port = serial.serial_for_url(url, baudrate=baudrate, timeout=timeout, write_timeout=0.5,
+                                              exclusive=True)
         except (serial.SerialException, ValueError, OSError) as exc:
+            if getattr(exc, "errno", None) in (errno.EAGAIN, errno.EWOULDBLOCK):
+                raise TransportError(f"port {url!r} is in use by another program (another tiltmpc run?): "
+                                     f"only one host may drive a platform") from None
             raise TransportError(f"cannot open port {url!r}: {exc}") from None
         self._wlock = threading.Lock()
 

@@ -510,3 +510,63 @@ def test_homing_dropped_to_idle_by_the_link_timer_is_asked_again(tmp_path):
     assert any("HOME sent again" in t for t in texts), texts
     assert res.exit_code == EXIT_OK, res.reason
     assert c.state == p.READY and np.allclose(c.L, GEOM.home_length, atol=1e-3)
+
+
+def test_second_host_on_a_port_is_refused_and_the_first_run_goes_on(tmp_path, capsys):
+    # adversarial finding: a second `tiltmpc run --port` on the port of an active run opened it too;
+    # the two read each other's telemetry, the first lost its link mid-trajectory and the platform
+    # stopped on a watchdog fault 30 mm from home.  The port is exclusive now: the second run is an
+    # error before it sends anything, the first completes at home.
+    from pathlib import Path
+    from tiltmpc.cli import main
+    from tiltmpc_drivers.run import start_virtual
+
+    proc, dev = start_virtual(seed=4)
+    log = tmp_path / "a.jsonl"
+    out = {}
+
+    def first():
+        tr = open_transport(dev)
+        try:
+            out["res"] = drive(tr, make_setpoints(hump(3.0), GEOM, 20.0), GEOM, log, FAST)
+        finally:
+            tr.close()
+
+    th = threading.Thread(target=first)
+    th.start()
+    try:
+        end = time.monotonic() + 60
+        while time.monotonic() < end and not (log.exists() and '"phase": "trajectory"' in log.read_text()):
+            time.sleep(0.02)
+        exp1 = Path(__file__).resolve().parent.parent / "problems" / "thesis" / "exp1_benchmark.toml"
+        code = main(["run", str(exp1), "--port", dev, "--yes", "--quiet", "--out", str(tmp_path / "b")])
+        err = capsys.readouterr().err
+        th.join(60)
+    finally:
+        proc.kill()
+        proc.wait(5)
+    assert code != 0 and "in use by another program" in err, err
+    assert not (tmp_path / "b" / "run_log.jsonl").exists() or \
+        not any(r["kind"] == "setpoint" for r in read_log(tmp_path / "b" / "run_log.jsonl"))
+    assert out["res"].exit_code == EXIT_OK, out["res"].reason
+
+
+def test_run_into_a_folder_in_use_is_refused_before_anything_starts(tmp_path, capsys):
+    # adversarial finding: a second `tiltmpc run` into the --out of an active one truncated its
+    # run_log.jsonl; the first then crashed reading its own log and left no run_summary.json.  A run
+    # holds the folder's lock (as solve and batch do): the second is refused before any controller
+    # starts, and the folder is left as the first has it.
+    from pathlib import Path
+    from tiltmpc.cli import main
+    from tiltmpc.io.outdir import FolderLock
+
+    exp1 = Path(__file__).resolve().parent.parent / "problems" / "thesis" / "exp1_benchmark.toml"
+    folder = tmp_path / "busy"
+    folder.mkdir()
+    (folder / "run_log.jsonl").write_text('{"kind": "header"}\n')
+    with FolderLock(folder, "tiltmpc run", remove=True):
+        code = main(["run", str(exp1), "--virtual", "--quiet", "--out", str(folder)])
+    err = capsys.readouterr().err
+    assert code != 0 and "is in use by another tiltmpc run" in err, err
+    assert (folder / "run_log.jsonl").read_text() == '{"kind": "header"}\n'
+    assert not (folder / "run_summary.json").exists()
