@@ -31,6 +31,7 @@ from tiltmpc.methods.result import FitResult, finish
 from tiltmpc.solution import solve
 from tiltmpc.problem import Problem
 from tiltmpc.problem_file import load_problem
+from tiltmpc.io.outdir import FolderLock
 from tiltmpc.io.plots import plot_run
 from tiltmpc.platform.setpoints import Setpoints
 
@@ -158,35 +159,38 @@ def execute(problem: Problem, out_dir: str | Path, port: str | None = None, virt
         out.mkdir(parents=True, exist_ok=True)
     except OSError as exc:
         raise ProblemError(f"cannot create the output directory {str(out)!r}: {exc.strerror}") from None
-    if firmware is not None:                  # a missing toolchain is named before the fit runs
-        from .firmware import build
-        build(firmware)
-    fit_pr, fit, sp, live, feed, receiver = _plan(problem, cue_model, method, preview, input_url, input_config,
-                                                  live_config)
-    try:
-        proc, port = _start_controller(problem, out, port, virtual, firmware, seed, noise_free)
-    except BaseException:
-        if receiver is not None:
-            receiver.close()
-        raise
-    meta = {"problem": problem.name, "port": port, "cue_model": cue_model, "method": "mpc" if live else fit.method}
-    show = status and feed is None
-    try:
-        res = _stream(port, proc, sp, problem, out, cfg, meta, live, on_started,
-                      (lambda: _status_line(problem, fit, live)) if show else None)
-    finally:
-        if receiver is not None:
-            receiver.close()
-    if feed is not None:              # score against what was received, from its first sample on
-        problem = fit_pr = _received_problem(fit_pr, feed, live, res.traj_start_host)
-    if live is not None:
-        fit, sp = _live_fit(fit_pr, live), live.setpoints()
-    where = "virtual platform" if virtual else f"{firmware} firmware" if firmware else port
-    summary, a_meas = _summary(problem, cue_model, fit, sp, res, live, feed, input_url, out, where)
-    if firmware == "avr" and (out / "simavr_stats.json").exists():   # real-time factor, cycles per tick
-        summary["simavr"] = json.loads((out / "simavr_stats.json").read_text())
-    (out / "run_summary.json").write_text(json.dumps(summary, indent=2, default=float))
-    return RunResult(problem.name, cue_model, fit, sp, res, problem.signal.t, problem.signal.a, a_meas, summary)
+    # one run per folder: a second run into it truncated this one's log mid-run and the first
+    # then lost its record and summary (a solve or batch holds the same lock)
+    with FolderLock(out, "tiltmpc run, solve or batch", remove=True):
+        if firmware is not None:                  # a missing toolchain is named before the fit runs
+            from .firmware import build
+            build(firmware)
+        fit_pr, fit, sp, live, feed, receiver = _plan(problem, cue_model, method, preview, input_url, input_config,
+                                                      live_config)
+        try:
+            proc, port = _start_controller(problem, out, port, virtual, firmware, seed, noise_free)
+        except BaseException:
+            if receiver is not None:
+                receiver.close()
+            raise
+        meta = {"problem": problem.name, "port": port, "cue_model": cue_model, "method": "mpc" if live else fit.method}
+        show = status and feed is None
+        try:
+            res = _stream(port, proc, sp, problem, out, cfg, meta, live, on_started,
+                          (lambda: _status_line(problem, fit, live)) if show else None)
+        finally:
+            if receiver is not None:
+                receiver.close()
+        if feed is not None:              # score against what was received, from its first sample on
+            problem = fit_pr = _received_problem(fit_pr, feed, live, res.traj_start_host)
+        if live is not None:
+            fit, sp = _live_fit(fit_pr, live), live.setpoints()
+        where = "virtual platform" if virtual else f"{firmware} firmware" if firmware else port
+        summary, a_meas = _summary(problem, cue_model, fit, sp, res, live, feed, input_url, out, where)
+        if firmware == "avr" and (out / "simavr_stats.json").exists():   # real-time factor, cycles per tick
+            summary["simavr"] = json.loads((out / "simavr_stats.json").read_text())
+        (out / "run_summary.json").write_text(json.dumps(summary, indent=2, default=float))
+        return RunResult(problem.name, cue_model, fit, sp, res, problem.signal.t, problem.signal.a, a_meas, summary)
 
 
 def _plan(problem: Problem, cue_model: str, method: str, preview, input_url, input_config, live_config):
@@ -370,6 +374,13 @@ def _live_fit(problem: Problem, live) -> FitResult:
     if st["mpc_missed_steps"]:
         warns.append(f"live MPC missed {st['mpc_missed_steps']} steps ({st['mpc_plan_steps']} followed the "
                      f"previous plan, {st['mpc_hold_steps']} held)")
+    g = live.g
+    for name, key, cap, unit in (("acceleration", "setpoint_max_leg_accel_m_s2", g.max_leg_accel, "m/s^2"),
+                                 ("jerk", "setpoint_max_leg_jerk_m_s3", g.max_leg_jerk, "m/s^3")):
+        if st[key] > cap * (1 + 1e-6):       # a hold stops the legs within one period
+            warns.append(f"the setpoint stream asked the legs for {st[key]:.3g} {unit} of {name}, over the "
+                         f"platform's {cap:.3g} {unit}" + (" (the holds after missed steps)" if st["mpc_hold_steps"]
+                                                             else ""))
     return finish(problem, "mpc", "suboptimal" if bad else "optimal", live.trajectory(problem.signal.t, problem.r),
                   solve_time_s=float(sum(live.step_ms)) / 1e3, build_time_s=live.ctrl.build_time_s,
                   iterations=int(sum(live.iterations)), warnings=warns)
