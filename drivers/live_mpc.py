@@ -48,7 +48,7 @@ from tiltmpc.methods.mpc_qp import MpcConfig, config_from_problem, parse_preview
 from tiltmpc.methods.osqp_mpc import FALLBACK, SOLVED, build_mpc
 from tiltmpc.model.geometry import check_leg_speed, check_stroke, leg_lengths_and_slopes, tilt_leg_terms
 from tiltmpc.model.pose import pose_rotation
-from tiltmpc.platform.setpoints import Setpoints, check_setpoints, tilt_period_setpoints
+from tiltmpc.platform.setpoints import Setpoints, check_setpoints, setpoint_rates, tilt_period_setpoints
 from typing import TYPE_CHECKING
 
 if TYPE_CHECKING:   # annotations only (no import at run time, no cycle)
@@ -300,7 +300,10 @@ class LiveMpc:
         src = list(self.sources)
         called = np.array([s not in ("skipped", "waiting") for s in self.statuses])
         median, p99, worst = step_stats(ms[called]) if called.any() else (None, None, None)
+        v, a, j = setpoint_rates(self.setpoints()) if self.targets else (0.0, 0.0, 0.0)
         return {"mpc_live": True, "mpc_steps": len(ms),
+                # what the stream asked of the legs (no execution stage runs live; PROTOCOL.md's caps)
+                "setpoint_max_leg_speed_m_s": v, "setpoint_max_leg_accel_m_s2": a, "setpoint_max_leg_jerk_m_s3": j,
                 "mpc_step_ms_median": median, "mpc_step_ms_p99": p99, "mpc_step_ms_max": worst,
                 "mpc_iterations_median": float(np.median(np.array(self.iterations)[called])) if called.any()
                 else None,
@@ -405,7 +408,7 @@ def build_live(problem: Problem, preview=None, config: LiveMpcConfig = LiveMpcCo
     sig = problem.signal
     if problem.pose_problem:
         return _build_live_pose(problem, mpc_config, config, feed, max_s, rate)
-    ctrl = build_mpc(problem, replace(mpc_config))
+    ctrl = build_mpc(leg_capped(problem), replace(mpc_config))
     if feed is not None:
         if mpc_config.preview_s != 0:
             raise ProblemError(f"live input has no preview; got preview = {mpc_config.preview_s} s (use 'none')")
@@ -414,6 +417,24 @@ def build_live(problem: Problem, preview=None, config: LiveMpcConfig = LiveMpcCo
     n = int(math.floor((sig.t[-1] - sig.t[0]) * rate + 1e-9))
     return LiveMpc(ctrl, SignalFeed(sig.t, sig.a, mpc_config.preview_s), problem.platform, problem.axis, n,
                    float(sig.t[0]), config)
+
+
+def leg_capped(problem: Problem) -> Problem:
+    """The tilt problem with its rate, acceleration and jerk caps lowered to what keeps every leg
+    within the platform's max_leg_speed / max_leg_accel / max_leg_jerk
+    (:func:`tiltmpc.platform.execution.angular_caps`).  Offline the execution stage makes a fit's
+    legs jerk-limited; live nothing stands between the MPC and the platform, so the tilt MPC keeps
+    the legs' caps itself (the pose MPC has its own leg rows).  Its setpoints are window means of
+    a motion inside the caps, so the stream is inside them too (on an extreme input the tilt MPC
+    with the tilt caps alone sent 0.45 m/s^2 and 5.2 m/s^3 to legs capped at 0.4 and 4)."""
+    from tiltmpc.methods.mpc_qp import DEFAULT_JERK_TIME
+    from tiltmpc.platform.execution import angular_caps
+
+    lim = problem.limits
+    w, a, j = angular_caps(problem.platform, problem.axis, lim.max_tilt, lim.max_rate, lim.max_accel)
+    jerk = lim.max_jerk if lim.max_jerk is not None else lim.max_accel / DEFAULT_JERK_TIME
+    return replace(problem, limits=replace(lim, max_rate=min(lim.max_rate, w), max_accel=min(lim.max_accel, a),
+                                           max_jerk=min(jerk, j)))
 
 
 def _build_live_pose(problem: Problem, mpc_config: MpcConfig, config: LiveMpcConfig, feed, max_s, rate: float):

@@ -10,7 +10,7 @@ import pytest
 from tiltmpc_drivers import protocol as p
 from e2e_checks import completed_or_timing_abort
 from tiltmpc_drivers.driver import EXIT_ABORTED, EXIT_OK, DriverConfig, drive
-from tiltmpc_drivers.live_mpc import LiveMpcConfig, SignalFeed, build_live
+from tiltmpc_drivers.live_mpc import LiveMpcConfig, SignalFeed, build_live, leg_capped
 from tiltmpc_drivers.clock import SimClock
 from tiltmpc_drivers.transport import SimTransport
 from tiltmpc_drivers.virtual import AccelerometerModel, Controller, VirtualConfig
@@ -125,7 +125,7 @@ def test_live_ticks_equal_offline_closed_loop(preview):
     live = frozen(build_live(pr, mpc_config=cfg))
     for i in range(live.n):
         live.tick(i)
-    off = run_mpc(pr, cfg)
+    off = run_mpc(leg_capped(pr), cfg)      # live, the tilt caps are lowered to the legs' caps
     assert live.sources == ["mpc"] * live.n
     np.testing.assert_allclose(live.jerks, off.jerks[:live.n], rtol=1e-9, atol=1e-9)
     np.testing.assert_allclose(np.array(live.starts)[:, 0], off.states[:live.n, 0], atol=1e-12)
@@ -306,3 +306,34 @@ def test_e2e_live_mpc_exp2_on_virtual_platform_pty(tmp_path):
     assert s["counters"]["telemetry_lost"] == 0
     # the commanded model cue is better than the measured one (noise, actuator lag are not in the model)
     assert s["fit_rms_error_g"] < s["rms_error_g_raw"]
+
+
+def test_live_tilt_mpc_keeps_the_legs_caps_on_an_extreme_input():
+    # adversarial finding: live, no execution stage stands between the tilt MPC and the platform; on
+    # a square wave at the input's 20 g bound the stream asked 0.45 m/s^2 and 5.2 m/s^3 of legs capped
+    # at 0.4 and 4 (the tilt MPC kept only the tilt caps).  Its tilt caps are now the legs' caps
+    # (angular_caps), so the stream the driver sends is within them (setpoint_rates: window means)
+    from tiltmpc.platform.setpoints import setpoint_rates
+    t = np.arange(0.0, 4.0 + 1e-9, 0.01)
+    a = 19.9 * G * np.where(np.floor(t * 2) % 2 == 0, 1.0, -1.0)
+    base = load_problem(ROOT / "problems" / "thesis" / "exp1_benchmark.toml")
+    pr = replace(base, name="square", signal=Signal(t, a, "square"),
+                 settings=replace(base.settings, mpc_preview="none"), method="mpc")
+    live = logic_live(pr)
+    for i in range(live.n):
+        live.tick(i)
+    assert live.sources.count("mpc") == live.n
+    v, acc, jerk = setpoint_rates(live.setpoints())
+    g = pr.platform
+    assert acc <= g.max_leg_accel * (1 + 1e-6) and jerk <= g.max_leg_jerk * (1 + 1e-6), (acc, jerk)
+    assert v <= g.max_leg_speed
+    st = live.stats()
+    assert st["setpoint_max_leg_accel_m_s2"] == acc and st["setpoint_max_leg_jerk_m_s3"] == jerk
+    # the same controller with the problem's tilt caps alone breaks them (the defect this guards)
+    from tiltmpc.methods.osqp_mpc import build_mpc
+    raw = logic_live(pr)
+    raw.ctrl = build_mpc(pr, raw.ctrl.config)
+    for i in range(raw.n):
+        raw.tick(i)
+    _, acc_raw, jerk_raw = setpoint_rates(raw.setpoints())
+    assert acc_raw > g.max_leg_accel or jerk_raw > g.max_leg_jerk
