@@ -33,6 +33,7 @@ from tiltmpc.problem import Problem
 from tiltmpc.problem_file import load_problem
 from tiltmpc.io.outdir import FolderLock
 from tiltmpc.io.plots import plot_run
+from tiltmpc.model.platform_file import platform_toml
 from tiltmpc.platform.setpoints import Setpoints
 
 from .driver import DriverConfig, DriveResult, drive
@@ -216,7 +217,11 @@ def _start_controller(problem: Problem, out: Path, port, virtual: bool, firmware
     """(controller process or None, serial device): the virtual platform or the firmware started
     on a pty, or the given port of a real controller."""
     if virtual:
-        return start_virtual(seed, problem.platform.name, noise_free=noise_free)
+        # the platform itself, not its name: a lab's own file or a problem's inline table is no
+        # shipped name the child could look up (it crashed on every platform not shipped)
+        f = out / "run_platform.toml"
+        f.write_text(platform_toml(problem.platform), encoding="utf-8")
+        return start_virtual(seed, str(f), noise_free=noise_free)
     if firmware is not None:
         from .firmware import start as start_firmware
         return start_firmware(firmware, seed, problem.platform,

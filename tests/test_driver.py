@@ -570,3 +570,27 @@ def test_run_into_a_folder_in_use_is_refused_before_anything_starts(tmp_path, ca
     assert code != 0 and "is in use by another tiltmpc run" in err, err
     assert (folder / "run_log.jsonl").read_text() == '{"kind": "header"}\n'
     assert not (folder / "run_summary.json").exists()
+
+
+def test_run_on_the_virtual_platform_with_a_platform_of_ones_own(tmp_path, capsys):
+    # new-user report: the virtual platform was handed the platform's name, so every platform not
+    # shipped with the package (a lab's own file, a problem's inline [platform] table) crashed the
+    # child ("platform 'custom' not found").  It now gets the platform itself (run_platform.toml);
+    # a home 40 mm higher and a longer stroke than the thesis platform's: homed and run to the end
+    import tomllib
+    from pathlib import Path
+    from tiltmpc.cli import main
+    from tiltmpc.model.platform_file import platform_from_dict
+    from tiltmpc.problem_file import load_problem
+
+    root = Path(__file__).resolve().parent.parent
+    prob = tmp_path / "exp1_mylab.toml"
+    prob.write_text((root / "problems/thesis/exp1_benchmark.toml").read_text()
+                    .replace('platform = "thesis_6upu"\n', "")
+                    + '\n[platform]\nname = "mylab"\nhome_height_m = 0.80\nstroke_m = 0.25\n')
+    assert main(["run", str(prob), "--virtual", "--quiet", "--noise-free", "--out", str(tmp_path / "o")]) == 0, \
+        capsys.readouterr().err
+    written = platform_from_dict(tomllib.loads((tmp_path / "o" / "run_platform.toml").read_text()), "run_platform")
+    assert written == load_problem(prob).platform and written.name == "mylab"
+    summary = json.loads((tmp_path / "o" / "run_summary.json").read_text())
+    assert summary["exit_code"] == 0 and summary["final_home_distance_mm"] < 1.0

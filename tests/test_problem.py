@@ -220,3 +220,22 @@ def test_settings_built_in_python_are_checked():
         with pytest.raises(ProblemError, match=match):
             Settings(**kw)
     assert Settings(segments=np.int64(3)).segments == 3 and type(Settings(segments=np.int64(3)).segments) is int
+
+
+def test_platform_toml_reads_back_to_the_same_platform():
+    # what `tiltmpc run --virtual` hands its child: every key, the _deg ones chosen so that
+    # radians(degrees) is the stored value bit for bit; names and provenance with quotes and newlines
+    import math
+    import random
+    import tomllib
+    from dataclasses import replace
+    from tiltmpc.model.platform_file import load_platform, platform_from_dict, platform_toml
+
+    g = load_platform()
+    assert platform_from_dict(tomllib.loads(platform_toml(g)), "x") == g
+    rng = random.Random(3)
+    for _ in range(300):
+        h = replace(g, name='lab "7" \u00fc', provenance="line 1\nline 2\\", leg_min_override=g.home_length - 0.07,
+                    base_separation=math.radians(rng.uniform(5, 40)), max_angular_accel=math.radians(rng.uniform(20, 300)),
+                    max_cone_angle=math.radians(rng.uniform(30, 60)), payload_inertia=(rng.random(), 2.0, 3.5))
+        assert platform_from_dict(tomllib.loads(platform_toml(h)), "x") == h

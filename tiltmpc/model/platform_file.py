@@ -8,6 +8,7 @@ table of only the keys that differ from the thesis platform.  Keys carry their u
 from __future__ import annotations
 
 import functools
+import json
 import math
 import tomllib
 from dataclasses import MISSING, fields, replace
@@ -114,3 +115,37 @@ def load_platform(name_or_path: str | Path | None = None) -> PlatformGeometry:
     if f == platform_file(DEFAULT_PLATFORM):
         return _thesis_platform()
     return _read_platform(f, _thesis_platform())
+
+
+def platform_toml(geometry: PlatformGeometry) -> str:
+    """The platform as a complete platform file (every key, SI and ``_deg`` as read):
+    ``load_platform`` of it gives ``geometry`` back to the last bit (floats are written with
+    ``repr``).  A process started on a platform (the virtual platform of ``tiltmpc run``) is given
+    this file, whatever the platform came from: a shipped name, a path, or a problem's inline table."""
+    lines = []
+    for key, attr in _platform_keys().items():
+        v = getattr(geometry, attr)
+        if v is None:                        # leg_min / leg_max not overridden: from home and stroke
+            continue
+        if key in _DEG_KEYS:
+            v = _degrees_back(v)
+        if isinstance(v, str):
+            lines.append(f"{key} = {json.dumps(v)}")     # a JSON string is a TOML basic string
+        elif isinstance(v, tuple):
+            lines.append(f"{key} = [{', '.join(repr(float(x)) for x in v)}]")
+        else:
+            lines.append(f"{key} = {float(v)!r}")
+    return "\n".join(lines) + "\n"
+
+
+def _degrees_back(rad: float) -> float:
+    """The degrees d nearest math.degrees(rad) with math.radians(d) == rad, where a few ulps find
+    one (degrees and back may differ in the last bit), else math.degrees(rad)."""
+    d = math.degrees(rad)
+    for toward in (math.inf, -math.inf):
+        x = d
+        for _ in range(4):
+            if math.radians(x) == rad:
+                return x
+            x = math.nextafter(x, toward)
+    return d
