@@ -72,6 +72,10 @@ class LiveInputConfig:
     history_s: float = 12.0       # [s] samples kept for the predictor and reordering
     restart_jump_s: float = 1.0   # [s] a stale input coming back this far in the past is a new session
     tick_wait_s: float = 0.01     # [s] a tick waits this long past its deadline for its packet (drivers.pacing)
+    #: factor on every reading (both channels): a simulator sends the car's whole acceleration and
+    #: the problem's ``[signal] scale`` (the thesis' x0.5) is the platform's share; None: 1 here, the
+    #: problem's in ``tiltmpc run`` (the 20 g bound applies to the reading before it)
+    scale: float | None = None
 
     def __post_init__(self):
         for k in ("stale_s", "end_after_s", "wait_s", "history_s", "restart_jump_s"):
@@ -81,6 +85,9 @@ class LiveInputConfig:
         w = self.tick_wait_s
         if not (isinstance(w, (int, float)) and math.isfinite(w) and 0 <= w <= 0.1):
             raise ProblemError(f"live input tick_wait_s = {w!r} s must lie in [0, 0.1] s")
+        if self.scale is not None and not (isinstance(self.scale, (int, float)) and math.isfinite(self.scale)
+                                           and self.scale > 0):
+            raise ProblemError(f"live input scale = {self.scale!r} must be a positive finite number")
         if self.end_after_s < self.stale_s:
             raise ProblemError(f"live input end_after_s = {self.end_after_s} s must be >= stale_s = {self.stale_s} s")
         if self.duration_s is not None and not (math.isfinite(self.duration_s) and self.duration_s > 0):
@@ -208,6 +215,7 @@ class LiveInputFeed:
                 readings, bad = decode_lines(data)
         except PacketError:
             readings, bad = [], 1
+        k = self.cfg.scale if self.cfg.scale is not None else 1.0
         with self.lock:
             self.buf.counts["datagrams"] += 1
             self.buf.counts["malformed"] += bad
@@ -218,12 +226,12 @@ class LiveInputFeed:
                 else:
                     t = r.t
                 if self.buf_long is None:
-                    self.buf.add(t, r.a_lat if self.axis == "roll" else r.a_long, rx)
+                    self.buf.add(t, k * (r.a_lat if self.axis == "roll" else r.a_long), rx)
                 elif not math.isfinite(r.a_long):
                     self.buf.counts["no_channel"] += 1
                 else:
-                    self.buf.add(t, r.a_lat, rx)
-                    self.buf_long.add(t, r.a_long, rx)
+                    self.buf.add(t, k * r.a_lat, rx)
+                    self.buf_long.add(t, k * r.a_long, rx)
             self.news.notify_all()
 
     # -- controller side ----------------------------------------------------------------------

@@ -41,7 +41,8 @@ class Track:
 def load_track(path: str | Path, rate_hz: float = 100.0, column: str | None = None, unit: str = "m/s2",
                time_column: str | None = None) -> Track:
     """A problem TOML (its signal: roll -> a_lat, pitch -> a_long; both channels of a two-channel
-    problem) or a CSV column, at ``rate_hz``."""
+    problem; before the problem's ``[signal] scale``, which the live run applies) or a CSV
+    column, at ``rate_hz``."""
     from tiltmpc.problem_file import load_problem
     from tiltmpc.signals.csv_signal import load_csv
 
@@ -49,8 +50,12 @@ def load_track(path: str | Path, rate_hz: float = 100.0, column: str | None = No
         raise ProblemError(f"--rate-hz = {rate_hz!r} Hz must lie in [1, 2000] Hz")
     p = Path(path)
     if p.suffix == ".toml":
+        # the car's acceleration, as a simulator would send it: a live run applies the problem's
+        # [signal] scale to what it receives (sending the scaled signal, it was applied twice)
         pr = load_problem(p)
         sig, axis = pr.signal, pr.axis
+        if sig.scale != 1.0:
+            sig = sig.scaled(1.0 / sig.scale)
     else:
         sig, axis = load_csv(p, column or "a_lat", unit, time_column), "roll"
     peak = max(float(np.max(np.abs(x))) for x in (sig.a, sig.a_long) if x is not None)

@@ -148,8 +148,9 @@ def execute(problem: Problem, out_dir: str | Path, port: str | None = None, virt
     ``firmware`` "host" | "avr" runs the C firmware (drivers/firmware) instead of the virtual platform.
     ``input_url`` (outsim://HOST:PORT or udp://HOST:PORT, drivers.live_input) replaces the
     problem's signal by live input (live MPC, no preview); the problem still gives the limits,
-    platform, axis and settings, and by default the duration (``input_config.duration_s``); the
-    errors are then measured against the signal received.  ``status``: show the live status
+    platform, axis and settings, by default the duration (``input_config.duration_s``) and the
+    ``[signal] scale`` on every reading (``input_config.scale``); the errors are then measured
+    against the signal received (scaled).  ``status``: show the live status
     line (drivers.status) when stdout is a terminal (not with live input: its error so far
     would be measured against a signal not yet received).  ``firmware`` "host" | "avr": run
     against the C firmware (drivers/firmware) instead of the virtual platform."""
@@ -315,6 +316,8 @@ def _live_input(problem: Problem, cue_model: str, method: str, preview, url, inp
     if preview not in (None, "none"):
         raise ProblemError(f"--input has no preview (nothing of the future is known); got preview = {preview!r}")
     icfg = input_config or LiveInputConfig(duration_s=problem.signal.duration)
+    if icfg.scale is None:                    # the problem's [signal] scale, on the simulator's readings
+        icfg = replace(icfg, scale=problem.signal.scale)
     fit_pr = fit_problem(problem, cue_model)
     fit_pr = replace(fit_pr, settings=replace(fit_pr.settings, mpc_preview="none"))
     feed, receiver = open_input(url, problem.axis, icfg, two_channel=problem.two_channel)

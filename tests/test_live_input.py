@@ -19,7 +19,7 @@ from tiltmpc_drivers.driver import EXIT_OK, DriverConfig, drive
 from tiltmpc_drivers.live_input import LiveInputConfig, LiveInputFeed, open_input
 from tiltmpc_drivers.live_mpc import LiveMpcConfig, build_live
 from tiltmpc_drivers.outsim import OSO_HEADER, OSO_MAIN, OSO_TIME, PacketError, car_specific_force, decode_lines, decode_outsim, encode_line, encode_outsim, parse_url
-from tiltmpc_drivers.replay import Track, load_track, outsim_packets, send
+from tiltmpc_drivers.replay import Track, line_packets, load_track, outsim_packets, send
 from tiltmpc_drivers.transport import FakeTransport
 from tiltmpc_drivers.virtual import AccelerometerModel, Controller, VirtualConfig
 from tiltmpc.model.cue import G
@@ -539,7 +539,6 @@ def test_two_channel_live_input_renders_both_channels_as_the_file_would(tmp_path
     # a simulated clock: the pose MPC gets the longitudinal reference from the packets too (it was
     # refused: "live input carries the lateral channel only"), and its commanded roll and pitch are
     # the file-fed run's without preview (up to the sub-ms extrapolation to the tick's start and OSQP)
-    from tiltmpc_drivers.replay import line_packets
     from tiltmpc.problem_file import problem_from_dict
     d = {"name": "brake_into_curve_live",
          "signal": {"kind": "path", "longitudinal": True, "rate_hz": 100.0, "lead_s": 0.5, "tail_s": 0.5,
@@ -589,8 +588,11 @@ def test_replay_sends_both_channels_of_a_two_channel_problem():
     pr, tr = load_problem(path), load_track(path, rate_hz=100.0)
     t = tr.t + pr.signal.t[0]
     assert np.max(np.abs(tr.a_long)) > 1.0
-    assert tr.a_lat == pytest.approx(np.interp(t, pr.signal.t, pr.signal.a), abs=1e-12)
-    assert tr.a_long == pytest.approx(np.interp(t, pr.signal.t, pr.signal.a_long), abs=1e-12)
+    # the car's acceleration, before the problem's scale (0.5 here), as a simulator sends it
+    k0 = pr.signal.scale
+    assert k0 == 0.5
+    assert tr.a_lat == pytest.approx(np.interp(t, pr.signal.t, pr.signal.a) / k0, abs=1e-12)
+    assert tr.a_long == pytest.approx(np.interp(t, pr.signal.t, pr.signal.a_long) / k0, abs=1e-12)
     r = decode_outsim(outsim_packets(tr)[len(tr.t) // 2])      # OutSim carries both, in the car frame
     k = len(tr.t) // 2
     assert (r.a_lat, r.a_long) == (pytest.approx(tr.a_lat[k], abs=1e-4), pytest.approx(tr.a_long[k], abs=1e-4))
@@ -606,3 +608,28 @@ def test_the_senders_clock_rate_is_measured():
     short = LiveInputFeed("udp", "roll", LiveInputConfig(), clock=lambda: 0.0)
     short.ingest(encode_line(0.0, 0.5), 1.0)
     assert short.stats()["input_clock_ratio"] is None          # under a second of host time: no figure
+
+
+def test_live_input_applies_the_problems_scale(tmp_path):
+    # new-user report: a simulator sends the car's whole acceleration, and a live run rendered it
+    # whole: the problem's [signal] scale (x0.4 there) was dropped, 242 mg RMS against 69 mg; a
+    # replayed problem hid it (replay sent the scaled signal).  The feed scales every reading (both
+    # channels) and replay sends the signal before the scale: a replay-fed run renders the problem
+    clock = {"now": 0.0}
+    f = LiveInputFeed("udp", "roll", LiveInputConfig(scale=0.4), clock=lambda: clock["now"], two_channel=True)
+    f.ingest(encode_line(0.0, 5.0, -2.0) + encode_line(0.01, 5.0, -2.0), 0.0)
+    assert f.buf.a.tolist() == [2.0, 2.0] and f.buf_long.a.tolist() == pytest.approx([-0.8, -0.8])
+    with pytest.raises(ProblemError, match="scale = -1"):
+        LiveInputConfig(scale=-1)
+    # `tiltmpc run` takes the problem's scale when the config leaves it open
+    from tiltmpc_drivers.run import _live_input
+    pr = load_problem(ROOT / "problems" / "two_axis" / "braking_into_curve.toml")
+    live, feed, receiver = _live_input(pr, "physical", "mpc", None, f"udp://127.0.0.1:{free_port()}",
+                                       LiveInputConfig(), None)
+    receiver.close()
+    assert feed.cfg.scale == 0.5
+    tr = load_track(ROOT / "problems" / "two_axis" / "braking_into_curve.toml", rate_hz=100.0)
+    for pkt in line_packets(tr)[:50]:
+        feed.ingest(pkt, 0.0)
+    np.testing.assert_allclose(feed.buf.a, np.interp(tr.t[:50] + pr.signal.t[0], pr.signal.t, pr.signal.a),
+                               atol=1e-9)
