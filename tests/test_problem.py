@@ -239,3 +239,30 @@ def test_platform_toml_reads_back_to_the_same_platform():
                     base_separation=math.radians(rng.uniform(5, 40)), max_angular_accel=math.radians(rng.uniform(20, 300)),
                     max_cone_angle=math.radians(rng.uniform(30, 60)), payload_inertia=(rng.random(), 2.0, 3.5))
         assert platform_from_dict(tomllib.loads(platform_toml(h)), "x") == h
+
+
+def test_a_platform_path_is_found_beside_the_problem_file(tmp_path, monkeypatch):
+    # new-user report: `platform = "../mylab.toml"` was looked for from the shell's folder while the
+    # signal's `path` in the same file is read beside the problem file; both are beside it now
+    from tiltmpc.problem_file import load_problem
+    lab = tmp_path / "lab"
+    (lab / "problems").mkdir(parents=True)
+    (lab / "mylab.toml").write_text('name = "mylab"\nhome_height_m = 0.80\n')
+    prob = lab / "problems" / "p.toml"
+    prob.write_text('platform = "../mylab.toml"\n' + BASE)
+    elsewhere = tmp_path / "elsewhere"
+    elsewhere.mkdir()
+    monkeypatch.chdir(elsewhere)
+    assert load_problem(prob).platform.name == "mylab"
+    monkeypatch.chdir(lab)          # a path that only the current folder has still works
+    prob.write_text('platform = "mylab.toml"\n' + BASE)
+    assert load_problem(prob).platform.name == "mylab"
+    # a batch's cache key reads the same file: editing it recomputes the problem's results
+    from tiltmpc.batch.runner import input_hash
+    prob.write_text('platform = "../mylab.toml"\n' + BASE)
+    before = input_hash(prob, "nlp")
+    (lab / "mylab.toml").write_text('name = "mylab"\nhome_height_m = 0.81\n')
+    assert input_hash(prob, "nlp") != before
+    prob.write_text('platform = "nowhere.toml"\n' + BASE)
+    with pytest.raises(ProblemError, match="nowhere.toml"):
+        load_problem(prob)

@@ -279,6 +279,15 @@ def load_problem(path: str | Path) -> Problem:
     return problem_from_dict(data, p.parent, str(p))
 
 
+def platform_path(platform: str | None, base_dir: Path) -> str | None:
+    """A platform file given by a relative path is found beside the problem file, as its signal's
+    CSV is (else in the current folder, where it was looked for before); a name is a shipped platform."""
+    if platform is None or not Path(platform).suffix or Path(platform).is_absolute():
+        return platform
+    beside = Path(base_dir) / platform
+    return str(beside) if beside.is_file() or not Path(platform).is_file() else platform
+
+
 def problem_from_dict(data: dict, base_dir: Path = Path("."), source: str = "<problem>") -> Problem:
     unknown = set(data) - _TOP_KEYS
     if unknown:
@@ -289,7 +298,7 @@ def problem_from_dict(data: dict, base_dir: Path = Path("."), source: str = "<pr
     if isinstance(platform, dict):
         geom = platform_from_dict({"name": "custom", **platform}, source, base=load_platform())
     elif platform is None or isinstance(platform, str):
-        geom = load_platform(platform)
+        geom = load_platform(platform_path(platform, base_dir))
     else:
         raise ProblemError(f"{source}: platform = {platform!r} must be a platform name or a [platform] table")
     for key in ("limits", "settings"):

@@ -38,6 +38,7 @@ from tiltmpc.errors import DataMissingError, ProblemError, TiltMpcError
 from tiltmpc.io.outdir import FolderLock, check_out_dir, drop_manifest, verify_manifest, write_manifest
 from tiltmpc.batch.pool import Progress, execute
 from tiltmpc.model.platform_file import platform_file
+from tiltmpc.problem_file import platform_path
 from tiltmpc.problem import METHODS
 from tiltmpc.batch.results import (cross_check, cut_text, EXECUTED_COLUMNS, POSE_COLUMNS, kept_rows, merge_rows, read_results, to_float, write_results, write_tables)
 from tiltmpc.metrics.cue_error import VIOLATION_TOL
@@ -147,7 +148,7 @@ def input_hash(problem_path, method: str) -> str:
     # the platform file a problem names (its stroke and speed limits change the results too)
     if plat is None or isinstance(plat, str):
         try:
-            h.update(platform_file(plat).read_bytes())
+            h.update(platform_file(platform_path(plat, p.parent)).read_bytes())
         except ProblemError:
             h.update(b"<no platform file>")
     return h.hexdigest()[:16]
