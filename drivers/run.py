@@ -39,7 +39,9 @@ from tiltmpc.platform.setpoints import Setpoints
 from .driver import DriverConfig, DriveResult, drive
 from .transport import TransportError, open_transport
 
-CUE_MODELS = ("physical", "eq4")
+#: "physical" / "rigid-body" (the same): fit what a head accelerometer measures; "eq4": the
+#: problem as written (its own settings.cue_model, the thesis' Eq. 4 unless it says otherwise)
+CUE_MODELS = ("physical", "rigid-body", "eq4")
 SENSOR_WINDOW = 0.010   # [s] the accel value is the mean over the 10 ms before its timestamp (PROTOCOL.md)
 
 
@@ -76,7 +78,7 @@ def fit_problem(problem: Problem, cue_model: str = "physical") -> Problem:
     """The problem the fit (or the live MPC) solves under ``cue_model`` (see the module docstring)."""
     if cue_model not in CUE_MODELS:
         raise ProblemError(f"cue_model {cue_model!r} is not one of {CUE_MODELS}")
-    if cue_model == "physical":
+    if cue_model in ("physical", "rigid-body"):
         problem = replace(problem, settings=replace(problem.settings, cue_model="rigid-body"))
     return problem
 
@@ -441,6 +443,10 @@ def run_command(problem_path, out_dir: str | Path, port=None, virtual=False, yes
             return 1
     if noise_free and not virtual:
         raise ProblemError("--noise-free applies to the virtual platform only (--virtual)")
+    if cue_model != "eq4" and problem.settings.cue_model != "rigid-body":
+        print(f"note: run fits the rigid-body cue (what the head accelerometer measures); the problem's cue "
+              f"model is {problem.settings.cue_model}, which `tiltmpc solve` fits (--cue-model eq4: fit it as "
+              "written)", file=sys.stderr)
     from .realtime import realtime_priority
     with realtime_priority(realtime) as rt:
         r = execute(problem, out_dir, port=port, virtual=virtual, cue_model=cue_model, method=method, seed=seed,

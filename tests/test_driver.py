@@ -216,6 +216,8 @@ def test_a_fit_marked_violates_limits_is_never_sent(tmp_path, capsys):
     assert main(["run", str(prob), "--virtual", "--out", str(tmp_path / "o")]) == 2
     err = capsys.readouterr().err
     assert "is violates_limits and is not sent to the platform" in err and "leg force" in err, err
+    # exp1 is an eq4 problem: run says it fits the rigid-body cue instead (solve fits eq4)
+    assert "note: run fits the rigid-body cue" in err and "--cue-model eq4" in err
     assert "Traceback" not in err and not (tmp_path / "o" / "run_log.jsonl").exists()
 
 
@@ -594,3 +596,14 @@ def test_run_on_the_virtual_platform_with_a_platform_of_ones_own(tmp_path, capsy
     assert written == load_problem(prob).platform and written.name == "mylab"
     summary = json.loads((tmp_path / "o" / "run_summary.json").read_text())
     assert summary["exit_code"] == 0 and summary["final_home_distance_mm"] < 1.0
+
+
+def test_run_cue_model_names():
+    # `rigid-body` (solve's and the problem files' name) is accepted by run as its `physical`
+    from pathlib import Path
+    from tiltmpc_drivers.run import fit_problem
+    from tiltmpc.problem_file import load_problem
+    pr = load_problem(Path(__file__).resolve().parent.parent / "problems" / "thesis" / "exp1_benchmark.toml")
+    assert pr.settings.cue_model == "eq4"
+    assert fit_problem(pr, "rigid-body") == fit_problem(pr, "physical")
+    assert fit_problem(pr, "physical").settings.cue_model == "rigid-body" and fit_problem(pr, "eq4") == pr

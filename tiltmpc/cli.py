@@ -255,8 +255,9 @@ def _add_run_parsers(sub) -> None:
     p.add_argument("--out", required=True, help="output directory (run_log.jsonl, run_summary.json, plot)")
     p.add_argument("--yes", action="store_true", help="do not ask for confirmation before moving hardware")
     p.add_argument("--method", choices=METHODS, default=None, help="fit method (default: the problem's)")
-    p.add_argument("--cue-model", choices=("physical", "eq4"), default="physical",
-                   help="fit for what a head accelerometer measures (physical) or thesis Eq. 4 as written")
+    p.add_argument("--cue-model", choices=("physical", "rigid-body", "eq4"), default="physical",
+                   help="fit what a head accelerometer measures (physical = rigid-body, the default), or the "
+                   "problem as written (eq4: its own cue model, which `solve` fits)")
     p.add_argument("--seed", type=SEED, default=0, help="virtual accelerometer noise seed (>= 0)")
     p.add_argument("--noise-free", action="store_true", help="virtual platform with an ideal accelerometer "
                    "(no noise, no quantisation): measures what the execution stage predicts")
