@@ -16,7 +16,12 @@ Packet time orders everything (the sender's clock, not the arrival):
 * a datagram that does not decode (wrong size, non-finite or absurd values, bad text) is
   ``malformed``: counted and ignored;
 * after the input went stale, a packet far older than the last one (> 1 s) starts a new session
-  (the sender restarted its clock): the history is cleared and the clocks re-aligned.
+  (the sender restarted its clock): the history is cleared and the clocks re-aligned;
+* a packet ahead of the newest by more than 1 s beyond the host time since that one arrived is a
+  *jump* (a bursting sender's packets each step a sample ahead): while live it is dropped and
+  counted (``future``: one absurd time set the clock offset for the whole session and made every
+  later packet ``old``); after the input went stale it starts a new session, so a sender that
+  really jumped ahead is followed again after ``stale_s``.
 
 The sender's clock maps to the host's by the least-delayed packet of a session,
 ``offset = min(rx - t)``; at host time T the sender time is ``T - offset``, and the MPC's
@@ -107,7 +112,7 @@ class InputBuffer:
         self.first_rx = None
         self.sessions = 0
         self.counts = {k: 0 for k in ("datagrams", "accepted", "reordered", "duplicate", "old", "malformed",
-                                      "restarts", "no_channel")}
+                                      "restarts", "no_channel", "future")}
         self.record: list[tuple[int, float, float]] = []   # (session, t, a) of every accepted sample
         self.session_start = None       # (sender time, arrival) of the session's first packet
         self.offsets: dict[int, float] = {}                 # session -> its final clock offset [s]
@@ -131,9 +136,17 @@ class InputBuffer:
         if not math.isfinite(a):
             self.counts["no_channel"] += 1
             return "no_channel"
-        if self.t.size and t < self.newest - self.cfg.restart_jump_s and rx - self.last_fresh_rx > self.cfg.stale_s:
+        quiet = rx - self.last_fresh_rx             # host time since the newest sample arrived
+        back = ahead = False
+        if self.t.size:
+            back = t < self.newest - self.cfg.restart_jump_s
+            ahead = t > self.newest + quiet + self.cfg.restart_jump_s
+        if (back or ahead) and quiet > self.cfg.stale_s:
             self.t, self.a, self.offset = np.zeros(0), np.zeros(0), math.inf
             self.counts["restarts"] += 1
+        elif ahead:
+            self.counts["future"] += 1
+            return "future"
         if self.t.size and t <= self.newest:
             i = int(np.searchsorted(self.t, t))
             if i < self.t.size and abs(self.t[i] - t) < 1e-9:

@@ -469,6 +469,10 @@ def run_command(problem_path, out_dir: str | Path, port=None, virtual=False, yes
               f"{s['input_reordered']} reordered, {s['input_duplicate']} duplicates, {s['input_malformed']} "
               f"malformed; {s['input_stale_episodes']} stale episodes; latency p50 {f(s['input_latency_ms_p50'])} "
               f"ms, p99 {f(s['input_latency_ms_p99'])} ms; {s['input_end_reason'] or 'ran to the end'}")
+        if s.get("input_future"):
+            print(f"warning: {s['input_future']} packet(s) jumped more than 1 s ahead of the sender's clock so far and "
+                  "were dropped: an absurd time, or a sender time not in seconds (the live input reads packet times "
+                  "in s)?", file=sys.stderr)
         ratio = s.get("input_clock_ratio")
         if ratio is not None and not 0.5 <= ratio <= 2.0:
             print(f"warning: the sender's clock ran {ratio:.3g} s per second of this host's: is its time in "

@@ -600,11 +600,18 @@ def test_replay_sends_both_channels_of_a_two_channel_problem():
 
 def test_the_senders_clock_rate_is_measured():
     # sender time in ms read as s runs 1000 s per host second; a sender in seconds about 1
-    for unit, want in ((1.0, 1.0), (1000.0, 1000.0)):
+    for unit, want in ((1.0, 1.0), (3.0, 3.0)):
         feed = LiveInputFeed("udp", "roll", LiveInputConfig(), clock=lambda: 0.0)
         for k in range(300):                       # 100 packets per second of host time, 3 s
             feed.ingest(encode_line(0.01 * k * unit, 0.5), 10.0 + 0.01 * k)
         assert feed.stats()["input_clock_ratio"] == pytest.approx(want, rel=1e-9)
+    # ms read as s: each packet 10 s ahead of the last within 10 ms of host time, a jump; dropped
+    # (counted `future`) while live, each stale spell a new session of one packet
+    feed = LiveInputFeed("udp", "roll", LiveInputConfig(), clock=lambda: 0.0)
+    for k in range(300):
+        feed.ingest(encode_line(0.01 * k * 1000.0, 0.5), 10.0 + 0.01 * k)
+    st = feed.stats()
+    assert st["input_future"] > 0.9 * 300 and st["input_accepted"] < 0.1 * 300
     short = LiveInputFeed("udp", "roll", LiveInputConfig(), clock=lambda: 0.0)
     short.ingest(encode_line(0.0, 0.5), 1.0)
     assert short.stats()["input_clock_ratio"] is None          # under a second of host time: no figure
@@ -633,3 +640,33 @@ def test_live_input_applies_the_problems_scale(tmp_path):
         feed.ingest(pkt, 0.0)
     np.testing.assert_allclose(feed.buf.a, np.interp(tr.t[:50] + pr.signal.t[0], pr.signal.t, pr.signal.a),
                                atol=1e-9)
+
+
+def test_a_packet_far_ahead_is_dropped_while_live_and_starts_a_session_after_stale():
+    # adversarial finding: one line `1e9,5.0` in a steady 3 m/s^2 input set the session's clock
+    # offset (min(rx - t)), so the whole session was scored against 5.0 where 3.0 was received, and
+    # the 19 good packets after it were `old` until a restart.  It is a jump now: dropped while live
+    clk = Clock()
+    host0 = clk.now
+    f = LiveInputFeed("udp", "roll", LiveInputConfig(), clock=clk)
+    for k in range(150):
+        f.ingest(line(0.01 * k, 3.0), clk.now)
+        if k == 100:
+            f.ingest(line(1e9, 5.0), clk.now)
+        clk.now += 0.01
+    c = f.buf.counts
+    assert c["future"] == 1 and c["old"] == 0 and c["accepted"] == 150, c
+    span = f.sample_span_host()
+    assert span == (pytest.approx(host0), pytest.approx(host0 + 1.49))
+    np.testing.assert_allclose(f.reference(host0 + np.linspace(0.1, 1.4, 50)), 3.0)
+    # a burst (each packet a sample ahead of the last, all at once) is no jump
+    g = LiveInputFeed("udp", "roll", LiveInputConfig(), clock=clk)
+    g.ingest(b"".join(line(0.01 * k, 1.0) for k in range(1000)), clk.now)
+    assert g.buf.counts["accepted"] == 1000 and g.buf.counts["future"] == 0
+    # a sender whose clock really jumped ahead: its packets are dropped until the input is stale,
+    # then the next starts a new session
+    for k in range(40):
+        f.ingest(line(500.0 + 0.01 * k, 2.0), clk.now)
+        clk.now += 0.01
+    assert f.buf.counts["restarts"] == 1 and f.buf.newest == pytest.approx(500.39)
+    assert 1 + 19 <= f.buf.counts["future"] <= 1 + 21     # the first 0.2 s (stale_s) of it
