@@ -87,6 +87,7 @@ class _Streamer:
         self.sent = 0
         self.last_target = None
         self.last_velocity = None     # [m/s] of the last setpoint sent (a return home starts from it)
+        self.last_accel = None        # [m/s^2] its change from the one before, per period (from rest: v / T)
         self.t0 = None
 
     def _safe(self, target: ArrayLike, vel) -> None:
@@ -160,8 +161,10 @@ class _Streamer:
         written = self.clock.now()
         self.lateness.append(now - deadline)
         self.sent += 1
+        v_before = self.last_velocity if self.last_velocity is not None else np.zeros(6)
         self.last_target = np.asarray(tg, float)
         self.last_velocity = np.asarray(v, float)
+        self.last_accel = (self.last_velocity - v_before) / self.T
         self.log.write("setpoint", seq=seq, k=k, phase=phase, deadline=round(deadline - self.log.t0, 6),
                        late_us=round((now - deadline) * 1e6, 1), L=[round(x, 6) for x in tg],
                        v=[round(x, 6) for x in v], **(fields or {}))

@@ -43,11 +43,13 @@ class Outcome:
             and self.home_distance_m <= AT_HOME
 
 
-def plan_move(start, target: ArrayLike, rate_hz: float, geometry: PlatformGeometry, cfg, start_v=None):
-    """(targets (n, 6), velocities (n, 6)) of a jerk-limited leg move at the controller rate."""
+def plan_move(start, target: ArrayLike, rate_hz: float, geometry: PlatformGeometry, cfg, start_v=None,
+              start_a=None):
+    """(targets (n, 6), velocities (n, 6)) of a jerk-limited leg move at the controller rate, from
+    the legs' velocity and acceleration (``start_v``, ``start_a``; None: rest)."""
     _, L, _ = move_legs(np.asarray(start, float), np.zeros(6) if start_v is None else start_v,
                         np.asarray(target, float), cfg.move_speed, cfg.move_accel, cfg.move_jerk,
-                        rate_hz, geometry=geometry)
+                        rate_hz, geometry=geometry, start_accelerations=start_a)
     if len(L) < 2:
         return np.zeros((0, 6)), np.zeros((0, 6))
     return L[1:], np.diff(L, axis=0) * rate_hz
@@ -74,8 +76,13 @@ def _stream_home(link, streamer, geometry: PlatformGeometry, cfg, rate, home: Ar
         return None
 
     start = streamer.last_target if streamer.last_target is not None else np.array(link.latest.positions)
-    # jerk-limited from the velocity the legs were last commanded (not from rest: no step)
-    tg, v = plan_move(start, home, rate, geometry, cfg, start_v=streamer.last_velocity)
+    # jerk-limited from the velocity and acceleration the legs were last commanded (not from rest,
+    # nor from zero acceleration: the acceleration dropped to 0 in one period, 4.07 m/s^3 of jerk
+    # from an abort at 0.21 m/s^2, twice that near the 0.4 m/s^2 cap)
+    v0, a0 = streamer.last_velocity, streamer.last_accel
+    if v0 is not None and a0 is not None:       # a setpoint's rate is its period's mean: the end's is half a period on
+        v0 = v0 + a0 / (2 * rate)
+    tg, v = plan_move(start, home, rate, geometry, cfg, start_v=v0, start_a=a0)
     why = streamer.stream(tg, v, "return_home", abortable=False, guard=guard)
     if why is None:       # hold the last target for a few periods, then release
         why = streamer.stream([home] * 3, [np.zeros(6)] * 3, "return_home", abortable=False, guard=guard)

@@ -607,3 +607,23 @@ def test_run_cue_model_names():
     assert pr.settings.cue_model == "eq4"
     assert fit_problem(pr, "rigid-body") == fit_problem(pr, "physical")
     assert fit_problem(pr, "physical").settings.cue_model == "rigid-body" and fit_problem(pr, "eq4") == pr
+
+
+def test_return_home_starts_from_the_legs_acceleration(tmp_path):
+    # adversarial finding: the return home after an abort started from the last velocity at zero
+    # acceleration, so the stream's acceleration dropped to 0 in one period: 4.07 m/s^3 of leg jerk
+    # from 0.21 m/s^2 (the platform's cap is 4).  It starts from the last velocity and acceleration
+    # now (the velocity half a period on: a setpoint's rate is its period's mean): the junction's
+    # jerk is the return home's own (move_jerk 1 m/s^3), here 4.2 -> 0.17 m/s^3
+    cfg = DriverConfig()
+    sp = make_setpoints(hump(1.2, 0.06), GEOM, 20.0)
+    c, tr, res = run_sim(sp, tmp_path / "l.jsonl", cfg=cfg, stop_at=1.3)
+    recs = [r for r in read_log(res.log_path) if r["kind"] == "setpoint"]
+    V, phases = np.array([r["v"] for r in recs]), [r["phase"] for r in recs]
+    k = phases.index("return_home")
+    assert 0 < phases.count("trajectory") < len(sp)
+    A = np.diff(V, axis=0) * 20.0
+    assert np.max(np.abs(A[k - 2])) > 0.2             # aborted while the legs accelerated
+    junction_jerk = np.max(np.abs(A[k - 1] - A[k - 2])) * 20.0
+    assert junction_jerk <= cfg.move_jerk * 1.05, junction_jerk
+    assert res.exit_code == EXIT_ABORTED and np.allclose(c.L, GEOM.home_length, atol=1e-3)
