@@ -198,6 +198,9 @@ class LiveMpc:
             self._plan, self._plan_at = np.asarray(cmd.plan_jerk, float).copy(), i
         source, u, x_start, target, vel = chosen
         self._misses = self._misses + 1 if missed else 0
+        if self._misses >= self.cfg.max_misses:      # this tick is not sent: nothing of it is recorded
+            raise TiltMpcError(f"MPC missed {self._misses} consecutive steps (last: {why}); stopping the "
+                               "trajectory and returning home")
         self.starts.append(x_start)
         self.jerks.append(u)
         self.targets.append(target)
@@ -214,9 +217,6 @@ class LiveMpc:
             fields["input"] = self.feed.state
         if missed:
             fields["mpc_miss"] = why
-        if self._misses >= self.cfg.max_misses:
-            raise TiltMpcError(f"MPC missed {self._misses} consecutive steps (last: {why}); stopping the "
-                               "trajectory and returning home")
         return target, vel, fields
 
     def _idle(self, i: int):

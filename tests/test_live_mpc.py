@@ -277,6 +277,10 @@ def test_repeated_failure_returns_home(tmp_path):
     recs = read_log(res.log_path)
     phases = [r["phase"] for r in recs if r["kind"] == "setpoint"]
     assert phases.count("trajectory") == 12 and phases[-1] == "return_home"
+    # what the run reports is what was sent: the tick that raised is in neither (it counted one
+    # never sent: 13 steps, 3 missed, against 12 setpoints)
+    st = live.stats()
+    assert st["mpc_steps"] == 12 and len(live.setpoints().t) == 12 and st["mpc_missed_steps"] == 2
     sent = np.array([s.targets for s in setpoints_sent(tr)])
     assert sent.min() >= pr.platform.leg_min and sent.max() <= pr.platform.leg_max
     assert c.state == p.READY and np.allclose(c.L, pr.platform.home_length, atol=1e-3)
