@@ -83,6 +83,7 @@ class _Streamer:
         self.clock = link.clock
         self.on_send = None           # f(phase, k in phase, now, lateness [s], link) after each send
         self._k_phase = 0
+        self._phase = None            # of the last setpoint sent
         self.lateness: list[float] = []
         self.sent = 0
         self.last_target = None
@@ -168,6 +169,8 @@ class _Streamer:
         self.log.write("setpoint", seq=seq, k=k, phase=phase, deadline=round(deadline - self.log.t0, 6),
                        late_us=round((now - deadline) * 1e6, 1), L=[round(x, 6) for x in tg],
                        v=[round(x, 6) for x in v], **(fields or {}))
+        first = first and phase != self._phase      # the return home's hold periods are its own block
+        self._phase = phase
         if first:
             self.log.write("event", text=f"{phase} starts", seq=seq, host=round(now - self.log.t0, 6))
         self._k_phase = 0 if first else self._k_phase + 1

@@ -89,8 +89,9 @@ def _stream_home(link, streamer, geometry: PlatformGeometry, cfg, rate, home: Ar
     return why
 
 
-def _step(link, cfg, home: ArrayLike, log) -> tuple[str, bool, str | None]:
-    """One recovery action from the current (fresh) state: (what was done, go on, action text)."""
+def _step(link, cfg, home: ArrayLike, log, planned: bool = False) -> tuple[str, bool, str | None]:
+    """One recovery action from the current (fresh) state: (what was done, go on, action text);
+    ``planned``: the run's own end (the DISABLE after a completed return home), logged as such."""
     m = link.latest
     st, d = m.state, _distance(m, home)
     if st == p.READY and d <= AT_HOME:
@@ -106,9 +107,10 @@ def _step(link, cfg, home: ArrayLike, log) -> tuple[str, bool, str | None]:
     since = link.clock.now()
     action = None
     if cmd is not None:
-        action = f"{p.STATES[st]} {_names(m.faults)} {d * 1e3:.1f} mm from home: {p.COMMANDS[cmd]}"
-        log.write("event", text=f"recovery: controller in {p.STATES[st]} ({d * 1e3:.1f} mm from home, "
-                                f"faults 0x{m.faults:02X} {_names(m.faults)}): {p.COMMANDS[cmd]}")
+        action = None if planned else f"{p.STATES[st]} {_names(m.faults)} {d * 1e3:.1f} mm from home: {p.COMMANDS[cmd]}"
+        log.write("event", text=f"{'end of run' if planned else 'recovery'}: controller in {p.STATES[st]} "
+                                f"({d * 1e3:.1f} mm from home, faults 0x{m.faults:02X} {_names(m.faults)}): "
+                                f"{p.COMMANDS[cmd]}")
         link.send(p.Command(cmd))
     link.wait(until, timeout, since=since)
     return (p.COMMANDS[cmd] if cmd is not None else f"waited in {p.STATES[st]}"), True, action
@@ -120,10 +122,13 @@ def go_home(link, streamer, geometry: PlatformGeometry, cfg, log, rate: float, m
     home = np.full(6, geometry.home_length)
     if link.lost or link.latest is None:
         return _outcome(link, home, fresh=False, note="link lost" if link.lost else "no telemetry")
+    planned = False                 # the return home completed: the DISABLE that follows is no recovery
     if moved and link.latest.state == p.RUNNING:
         why = _stream_home(link, streamer, geometry, cfg, rate, home)
         if why:
             log.write("event", text=f"return home stopped: {why}")
+        else:                       # home and held: the run's own DISABLE follows
+            planned = True
     if not moved:
         return _outcome(link, home, fresh=True, note="the host did not move the platform")
     attempts: dict[str, int] = {}
@@ -132,7 +137,9 @@ def go_home(link, streamer, geometry: PlatformGeometry, cfg, log, rate: float, m
         since = link.clock.now()
         if not link.wait(lambda m: True, 1.0, since=since):     # telemetry from now, not from before
             return _outcome(link, home, fresh=False, note="no fresh telemetry", actions=actions)
-        did, go_on, action = _step(link, cfg, home, log)
+        end = planned and link.latest.state == p.RUNNING      # the run's own DISABLE, once
+        did, go_on, action = _step(link, cfg, home, log, planned=end)
+        planned = planned and not end
         attempts[did] = attempts.get(did, 0) + 1
         if action:
             actions.append(action)

@@ -81,6 +81,11 @@ def test_complete_run_and_log(tmp_path):
     # simulated clock: every setpoint on its deadline (real-time lateness: benchmarks/bench_driver.py)
     assert np.all(res.lateness_s == 0.0)
     assert res.final_state == "ready" and res.home_distance_m < 1e-3 and res.outcome.startswith("at home")
+    # a normal end is no recovery (every run read "(recovered: running [] 0.1 mm from home: disable)"),
+    # and each phase starts once in the log (the return home's hold periods logged a second start)
+    events = [r["text"] for r in recs if r["kind"] == "event"]
+    assert res.recovery == () and "recovered" not in res.outcome, res.outcome
+    assert events.count("return_home starts") == 1 and any(e.startswith("end of run: ") for e in events)
 
 
 def test_out_of_stroke_setpoint_never_sent(tmp_path):
