@@ -48,6 +48,11 @@ PACK_SIZE = 4 + _MAIN.size               # 64: OutSimPack without ID
 DEFAULT_OPTS2 = OSO_HEADER | OSO_ID | OSO_TIME | OSO_MAIN    # assumed for "LFST" packets unless told
 
 
+#: [rad] the largest |heading|, |pitch|, |roll| read (LFS sends them within +-pi; a sender that does
+#: not wrap its heading has 16 turns before a reading is malformed)
+MAX_ANGLE_RAD = 100.0
+
+
 class PacketError(ValueError):
     """A datagram that is not a usable packet (counted and ignored by the receiver)."""
 
@@ -102,6 +107,10 @@ def decode_outsim(data: bytes, opts: int | None = None, gravity_included: bool =
     acc = v[6:9]
     if not all(math.isfinite(x) for x in (*acc, heading, pitch, roll)):
         raise PacketError("OutSim packet carries a non-finite acceleration or angle")
+    if max(abs(heading), abs(pitch), abs(roll)) > MAX_ANGLE_RAD:
+        # a heading of 1e30 rad is no angle (its sine is round-off), whatever a sender's wrapping
+        raise PacketError(f"OutSim angle {max(abs(heading), abs(pitch), abs(roll)):.3g} rad exceeds "
+                          f"{MAX_ANGLE_RAD:g} rad")
     if max(abs(x) for x in acc) > 50 * G:
         raise PacketError(f"OutSim acceleration {max(abs(x) for x in acc):.3g} m/s^2 exceeds 50 g")
     a_lat, a_long = car_specific_force(acc, heading, pitch, roll, gravity_included)

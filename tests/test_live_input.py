@@ -91,6 +91,10 @@ def test_malformed_packets_are_errors_and_lines_parse():
     nan[28:32] = struct.pack("<f", float("nan"))          # Accel.x
     with pytest.raises(PacketError):
         decode_outsim(bytes(nan))
+    huge = bytearray(good)
+    huge[16:20] = struct.pack("<f", 1e30)                 # Heading: no angle (adversarial pass)
+    with pytest.raises(PacketError, match="angle"):
+        decode_outsim(bytes(huge))
     rs, bad = decode_lines(b"0.10,1.5\n0.11,1.6,-0.2\nfoo\n0.12,nan\n1,2,3,4\n\n")
     assert [(r.t, r.a_lat) for r in rs] == [(0.10, 1.5), (0.11, 1.6)] and math.isnan(rs[0].a_long)
     assert rs[1].a_long == -0.2 and bad == 3
