@@ -299,13 +299,34 @@ def _ready_at_home(link, geometry: PlatformGeometry, cfg: DriverConfig, stop, lo
 RESEND_HOME_S = 1.0   # [s] a controller still IDLE this long after HOME is asked again
 
 
+def _homed_elsewhere(m, home: np.ndarray) -> bool:
+    """READY with all six legs at one length that is not the platform file's home length: after
+    HOMING, the controller homes to another platform's home (the wrong platform file)."""
+    L = np.array(m.positions)
+    return m.state == p.READY and np.ptp(L) <= 1e-3 and abs(float(np.mean(L)) - home[0]) > 1e-3
+
+
 def _wait_homed(link, home: np.ndarray, cfg: DriverConfig, stop, log) -> None:
     """Wait for READY *at home* (a frame already in flight when HOME left may still say READY).
     A host starved past the heartbeat timeout lets the controller's link timer drop HOMING back to
     IDLE (PROTOCOL.md): HOME is then sent again, at most once per RESEND_HOME_S, until the timeout."""
     at_home = lambda m: m.state == p.READY and np.max(np.abs(np.array(m.positions) - home)) <= 1e-3
+    seen = {"homing": False}
+
+    def done(m):             # at home, or homed somewhere else (checked below)
+        seen["homing"] = seen["homing"] or m.state == p.HOMING
+        return at_home(m) or (seen["homing"] and _homed_elsewhere(m, home))
+
     end = link.clock.now() + cfg.home_timeout
-    while not link.wait(at_home, min(RESEND_HOME_S, max(end - link.clock.now(), 0.0)), stop=stop):
+    while not link.wait(done, min(RESEND_HOME_S, max(end - link.clock.now(), 0.0)), stop=stop) \
+            or not at_home(link.latest):
+        if not at_home(link.latest) and seen["homing"] and _homed_elsewhere(link.latest, home):
+            L = float(np.mean(link.latest.positions))
+            link.home_mismatch = (f"the controller homed its legs to {L:.4f} m, the platform file's home leg "
+                                  f"length is {home[0]:.4f} m: the platform file does not describe this "
+                                  "controller's platform (the problem's `platform`, or the one the controller "
+                                  "was started with)")
+            raise TiltMpcError(link.home_mismatch)
         if link.clock.now() >= end or link.lost:
             raise TiltMpcError(f"controller did not reach READY within {cfg.home_timeout} s "
                                f"(state {p.STATES[link.latest.state]})")

@@ -122,6 +122,9 @@ def go_home(link, streamer, geometry: PlatformGeometry, cfg, log, rate: float, m
     home = np.full(6, geometry.home_length)
     if link.lost or link.latest is None:
         return _outcome(link, home, fresh=False, note="link lost" if link.lost else "no telemetry")
+    if getattr(link, "home_mismatch", None):     # homing again would only bring it back there
+        return _outcome(link, home, fresh=True, note="left at the controller's own home (the platform file "
+                                                     "does not match it)")
     planned = False                 # the return home completed: the DISABLE that follows is no recovery
     if moved and link.latest.state == p.RUNNING:
         why = _stream_home(link, streamer, geometry, cfg, rate, home)

@@ -56,6 +56,7 @@ class _Link:
         self.lost: str | None = None
         self.n_telemetry = 0
         self.moved = False      # the host commanded motion (HOME or ENABLE sent)
+        self.home_mismatch = None   # why the controller's home is not the platform file's (None: it is)
         self.naks = 0
         self.nonce: int | None = None   # the session nonce, once the controller accepted our reset
         self.peer_nonce = 0             # the nonce of the controller's latest frame

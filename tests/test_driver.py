@@ -632,3 +632,22 @@ def test_return_home_starts_from_the_legs_acceleration(tmp_path):
     junction_jerk = np.max(np.abs(A[k - 1] - A[k - 2])) * 20.0
     assert junction_jerk <= cfg.move_jerk * 1.05, junction_jerk
     assert res.exit_code == EXIT_ABORTED and np.allclose(c.L, GEOM.home_length, atol=1e-3)
+
+
+def test_a_platform_file_that_does_not_match_the_controller_is_said_so(tmp_path):
+    # new-user report: a run with a platform file 317 mm off the controller's home waited 15 s for
+    # READY "at home", then retried HOME four times, and said "controller did not reach READY
+    # (state ready)".  The controller homes its six legs to one length: READY there after HOMING is
+    # the other platform's home, said at once, and the end of the run leaves it there
+    from tiltmpc.model.platform_file import load_platform
+    host_geom = replace(load_platform(), home_height=0.80)          # the lab's file; the controller is the thesis'
+    c = Controller(VirtualConfig(start_at_home=False, accel=AccelerometerModel(seed=1)))
+    c2, clk, tr = sim(c)
+    t = make_setpoints(hump(), host_geom, 20.0)
+    res = drive(tr, t, host_geom, tmp_path / "l.jsonl", DriverConfig(home_timeout=15.0), clock=clk)
+    assert res.exit_code != EXIT_OK
+    assert "does not describe this controller's platform" in res.reason, res.reason
+    assert clk.now() < 15.0                           # said when homed, not after the timeout
+    events = [r["text"] for r in read_log(res.log_path) if r["kind"] == "event"]
+    assert not any(e.startswith("recovery") for e in events), events
+    assert c.state == p.READY and np.allclose(c.L, GEOM.home_length, atol=1e-3)
