@@ -194,8 +194,15 @@ def test_solve_command_two_channels(tmp_path):
     assert s["rms_error_g_total"] == pytest.approx(ref, rel=0.05)
     _, ex = _read_csv(out / "executed.csv")
     assert np.abs(ex["surge"]).max() > 0.01                # the setpoints carry the full pose
+    # without --cue-model two channels fit the rigid-body cue (Eq. 4 has one axis: it was refused,
+    # with a message in TOML spelling); an explicit eq4 is still refused
     assert main(["solve", "--signal", str(f), "--column", "a_y", "--longitudinal-column", "a_x", "--unit", "m/s2",
-                 "--method", "freeform", "--out", str(tmp_path / "o2"), "--no-plot", "--quiet"]) == 2
+                 "--scale", "0.5", "--rate-hz", "25", "--method", "baseline", "--out", str(tmp_path / "o2"),
+                 "--no-plot", "--quiet"]) in (0, 1)
+    assert json.loads((tmp_path / "o2" / "summary.json").read_text())["cue_model"] == "rigid-body"
+    assert main(["solve", "--signal", str(f), "--column", "a_y", "--longitudinal-column", "a_x", "--unit", "m/s2",
+                 "--cue-model", "eq4", "--method", "freeform", "--out", str(tmp_path / "o3"), "--no-plot",
+                 "--quiet"]) == 2
 
 
 def test_linear_jerk_and_translation_caps_are_opt_in_and_honoured():

@@ -146,6 +146,31 @@ def _row(problem, method, rms, mx, status="optimal", msg=""):
             "solve_time_s": "0.1", "message": msg}
 
 
+def test_two_channel_problems_are_ranked_on_both_channels():
+    # new-user report: compare ranked a braking-into-a-curve fit on its lateral channel alone
+    # (56.8 mg where rms_error_g_total was 88.2 mg); a two-channel row ranks on sqrt(lat^2 + long^2)
+    def two(method, lat, lon, ex_lat, ex_lon):
+        r = _row("brake_curve", method, lat, 0.1)
+        r.update(axis="roll", rms_error_g_long=str(lon), rms_error_g_total=str(math.hypot(lat, lon)),
+                 executed_rms_error_g=str(ex_lat), executed_rms_error_g_long=str(ex_lon))
+        return r
+    # the NLP is better on the lateral channel, much worse on the longitudinal
+    rows = [two("baseline", 0.05, 0.01, 0.05, 0.01), two("nlp", 0.04, 0.08, 0.04, 0.08),
+            two("freeform", 0.01, 0.01, 0.01, 0.01)]
+    comp = compare(rows)
+    e = comp.problems[0]
+    assert e["nlp_rms_ratio"] == pytest.approx(math.hypot(0.04, 0.08) / math.hypot(0.05, 0.01))
+    assert comp.totals["nlp"]["wins"] == 0
+    md = comparison_markdown(comp)
+    assert f"| brake_curve | nlp | {1e3 * math.hypot(0.04, 0.08):.3g} | {1e3 * math.hypot(0.04, 0.08):.3g} |" in md
+    # a one-channel roll row keeps its channel (its executed longitudinal cue is cross-axis motion)
+    one = _row("lane", "baseline", 0.05, 0.1)
+    one.update(axis="roll", rms_error_g_long="0", rms_error_g_total="0.05", executed_rms_error_g="0.06",
+               executed_rms_error_g_long="0.001")
+    from tiltmpc.batch.results import rms_figure
+    assert rms_figure(one, True) == 0.06 and rms_figure(one, False) == 0.05
+
+
 ROWS = [_row("exact", "baseline", 0.002, 0.01), _row("exact", "nlp", 1e-9, 1e-8), _row("exact", "freeform", 1e-17, 1e-16),
         _row("hard", "baseline", 0.04, 0.10), _row("hard", "nlp", 0.02, 0.12), _row("hard", "freeform", 0.01, 0.05),
         _row("log", "baseline", "", "", "skipped", "DataMissingError: log file 'x.csv' not found"),
@@ -160,7 +185,8 @@ def test_comparison_md_leads_with_a_short_table_in_mg():
     assert "| exact | baseline | 2 | — | 10 | 2 | optimal |" in head
     assert "| exact | nlp | 1e-06 | — | 1e-05 | 1 | optimal |" in head
     assert "| hard | nlp | 20 | — | 120 | 2 | optimal |" in head
-    assert "| log | nlp | — | — | — | — | skipped |" in head
+    # a row not solved is listed under "Skipped and failed", not as a row of dashes up front
+    assert "| log | nlp |" not in head
     assert "clipped below at 1 mg" in head
     assert "RMS better on 2/2" in md and "MAX better on 1/2, equal on 0, worse on 1 (hard (×1.2))" in md
     assert "median" in md and "worst" in md and "range" not in md

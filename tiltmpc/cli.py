@@ -51,11 +51,12 @@ def _add_solve_parser(sub) -> None:
     a.add_argument("--axis", default="roll", choices=("roll", "pitch"), help="tilt axis")
     a.add_argument("--longitudinal-column", default=None, metavar="NAME",
                    help="longitudinal acceleration column (same unit and time base as --column): two channels, "
-                   "roll and pitch (needs --cue-model rigid-body)")
+                   "roll and pitch (fits the rigid-body cue)")
     a.add_argument("--motion", choices=("tilt", "tilt+translation"), default="tilt",
-                   help="degrees of freedom: tilt alone, or tilt with sway/surge (needs --cue-model rigid-body)")
-    a.add_argument("--cue-model", choices=("eq4", "rigid-body"), default="eq4",
-                   help="thesis Eq. 4 (g sin + r theta'', one axis) or the rigid-body head cue (tiltmpc.model.pose)")
+                   help="degrees of freedom: tilt alone, or tilt with sway/surge (fits the rigid-body cue)")
+    a.add_argument("--cue-model", choices=("eq4", "rigid-body"), default=None,
+                   help="thesis Eq. 4 (g sin + r theta'', one axis; the default) or the rigid-body head cue "
+                   "(tiltmpc.model.pose; the default with --longitudinal-column or --motion tilt+translation)")
     p.set_defaults(handler=_cmd_solve)
 
 
@@ -63,7 +64,7 @@ def _add_solve_parser(sub) -> None:
 _ADHOC_VALUE_FLAGS = ("signal", "column", "unit", "time_column", "time_unit", "rate_hz", "lap", "source",
                       "t_start", "t_end", "lowpass_hz", "platform", "longitudinal_column")
 _ADHOC_DEFAULT_FLAGS = (("format", "auto"), ("scale", 1.0), ("max_rate_deg", 3.0), ("max_accel_deg", None),
-                        ("max_tilt_deg", 20.0), ("axis", "roll"), ("motion", "tilt"), ("cue_model", "eq4"))
+                        ("max_tilt_deg", 20.0), ("axis", "roll"), ("motion", "tilt"), ("cue_model", None))
 
 
 def _flag(dest: str) -> str:
@@ -149,8 +150,15 @@ def _adhoc_problem(args, say: _Say):
     platform = load_platform(args.platform)
     accel = Limits.default_max_accel(platform) if args.max_accel_deg is None else math.radians(args.max_accel_deg)
     limits = Limits(max_rate=math.radians(args.max_rate_deg), max_accel=accel, max_tilt=math.radians(args.max_tilt_deg))
+    cue = args.cue_model
+    if cue is None:          # two channels and translation exist on the rigid-body cue only
+        needs = "--longitudinal-column" if args.longitudinal_column else \
+            "--motion tilt+translation" if args.motion == "tilt+translation" else None
+        cue = "rigid-body" if needs else "eq4"
+        if needs:
+            say.note(f"{needs}: fitting the rigid-body cue (--cue-model rigid-body; Eq. 4 has one axis, no translation)")
     return Problem(name=Path(args.signal).stem, signal=sig, limits=limits,
-                   settings=Settings(cue_model=args.cue_model, motion=args.motion),
+                   settings=Settings(cue_model=cue, motion=args.motion),
                    platform=platform, axis=args.axis, method=args.method or "nlp", provenance=sig.provenance)
 
 
@@ -186,7 +194,8 @@ def _cmd_solve(args) -> int:
     both = (f"  longitudinal RMS {summary['rms_error_g_long']:.3e} g  total {summary['rms_error_g_total']:.3e} g"
             if problem.pose_problem else "")
     # what the platform will do: the executed motion's error beside the fit's (none without setpoints)
-    executed = (f"  executed RMS {summary['executed_rms_error_g']:.3e} g"
+    executed = (f"  executed RMS {summary['executed_rms_error_g']:.3e} g" +
+                (f" (longitudinal {summary['executed_rms_error_g_long']:.3e} g)" if problem.two_channel else "")
                 if summary.get("executed_rms_error_g") is not None else "")
     print(f"{problem.name}: {result.method} {result.status}  RMS {summary['rms_error_g']:.3e} g  "
           f"max {summary['max_abs_error_g']:.3e} g{both}{executed}  ({result.solve_time_s:.3f} s) -> {args.out}")

@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import math
 
-from tiltmpc.batch.results import to_float
+from tiltmpc.batch.results import rms_figure, to_float
 from tiltmpc.metrics.cue_error import VIOLATION_TOL
 from pathlib import Path
 
@@ -43,9 +43,9 @@ def _metric_key(comp, name: str) -> str:
 SHORT_COLUMNS = [
     ("problem", lambda c, e, m, r: e["problem"]),
     ("method", lambda c, e, m, r: m),
-    ("RMS [mg]", lambda c, e, m, r: _mg(r.get(_metric_key(c, "rms"))) if r["status"] not in NOT_SOLVED else "—"),
-    ("executed RMS [mg]", lambda c, e, m, r: _mg(r.get("executed_" + _metric_key(c, "rms")))
-     if r["status"] not in NOT_SOLVED else "—"),
+    # two-channel problems: over both channels, sqrt(lat^2 + long^2), as they are ranked
+    ("RMS [mg]", lambda c, e, m, r: _mg(rms_figure(r, False)) if r["status"] not in NOT_SOLVED else "—"),
+    ("executed RMS [mg]", lambda c, e, m, r: _mg(rms_figure(r, True)) if r["status"] not in NOT_SOLVED else "—"),
     ("max [mg]", lambda c, e, m, r: _mg(r.get(_metric_key(c, "max"))) if r["status"] not in NOT_SOLVED else "—"),
     ("× bound", lambda c, e, m, r: _x(e.get(f"{m}_rms_xbound"))),
     ("status", lambda c, e, m, r: status_text(r)),
@@ -113,9 +113,12 @@ def comparison_markdown(comp) -> str:
              f"below at {floor} (half the lowest linear-acceleration perception threshold); 1 = as "
              "good as any profile under the same limits. RMS and max are the fitted trajectory's, "
              "executed RMS is what the platform does with its setpoints (the totals rank on the executed "
-             "figures where a row has them)." if comp.bound else
+             "figures where a row has them); on a problem with two channels the RMS is over both, "
+             "sqrt(lat² + long²), and max is the lateral channel's." if comp.bound else
              "× bound: — (no free-form results in this folder: run the batch with `freeform` too).")
-    short = [[f(comp, e, m, r) for _, f in SHORT_COLUMNS] for e, m, r in _entries(comp)]
+    # rows not solved are listed under "Skipped and failed" below, not as rows of dashes first
+    short = [[f(comp, e, m, r) for _, f in SHORT_COLUMNS] for e, m, r in _entries(comp)
+             if r["status"] not in NOT_SOLVED]
     lines = ["# Comparison of the methods", "", "Errors in mg (1 mg = 0.001 g). " + bound, "",
              *_table([h for h, _ in SHORT_COLUMNS], short), "", "## Totals against the baseline", ""]
     lines += [_totals_line(m, t) for m, t in comp.totals.items()]

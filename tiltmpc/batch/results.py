@@ -44,6 +44,23 @@ def to_float(v) -> float:
         return math.nan
 
 
+def two_channel(row) -> bool:
+    """A row of a problem with a longitudinal channel beside its lateral one (roll axis, a fitted
+    longitudinal error: one-channel roll rows have 0 there, pitch rows their one channel)."""
+    return row.get("axis") == "roll" and to_float(row.get("rms_error_g_long")) > 0
+
+
+def rms_figure(row, executed: bool) -> float:
+    """The RMS error a row is ranked on [g]: over both channels, sqrt(lat^2 + long^2), on a
+    two-channel problem (the lateral alone once ranked braking into a curve); else its channel's.
+    ``executed``: of the execution stage's motion (nan where the row has none)."""
+    if not executed:
+        total = to_float(row.get("rms_error_g_total"))
+        return total if two_channel(row) and math.isfinite(total) else to_float(row.get("rms_error_g"))
+    lat = to_float(row.get("executed_rms_error_g"))
+    return math.hypot(lat, to_float(row.get("executed_rms_error_g_long"))) if two_channel(row) else lat
+
+
 def cut_text(msg: str, n: int = 500) -> str:
     """At most ``n`` characters, cut at a word boundary (a number is never cut in two)."""
     if len(msg) <= n:
