@@ -38,13 +38,16 @@ class Track:
     warnings: tuple[str, ...] = ()   # what loading the signal found (a unit in doubt, skipped rows)
 
 
-def load_track(path: str | Path, rate_hz: float = 100.0, column: str | None = None, unit: str = "m/s2",
-               time_column: str | None = None) -> Track:
+def load_track(path: str | Path, rate_hz: float = 100.0, column: str | None = None, unit: str | None = "m/s2",
+               time_column: str | None = None, long_column: str | None = None, rows_after_header: int = 0) -> Track:
     """A problem TOML (its signal: roll -> a_lat, pitch -> a_long; both channels of a two-channel
     problem; before the problem's ``[signal] scale``, which the live run applies) or a CSV
     column, at ``rate_hz``."""
     from tiltmpc.problem_file import load_problem
     from tiltmpc.signals.csv_signal import load_csv
+    from tiltmpc.signals.signal import with_longitudinal
+    from tiltmpc.signals.tables import unit_in_name
+    from tiltmpc.units import accel_unit
 
     if not (math.isfinite(rate_hz) and 1.0 <= rate_hz <= 2000.0):
         raise ProblemError(f"--rate-hz = {rate_hz!r} Hz must lie in [1, 2000] Hz")
@@ -57,7 +60,12 @@ def load_track(path: str | Path, rate_hz: float = 100.0, column: str | None = No
         if sig.scale != 1.0:
             sig = sig.scaled(1.0 / sig.scale)
     else:
-        sig, axis = load_csv(p, column or "a_lat", unit, time_column), "roll"
+        column = column or "a_lat"
+        unit = unit if unit is not None else (unit_in_name(column, accel_unit) or "m/s2")   # as solve reads it
+        sig, axis = load_csv(p, column, unit, time_column, rows_after_header=rows_after_header), "roll"
+        if long_column is not None:
+            sig = with_longitudinal(sig, load_csv(p, long_column, unit, time_column,
+                                                  rows_after_header=rows_after_header))
     peak = max(float(np.max(np.abs(x))) for x in (sig.a, sig.a_long) if x is not None)
     if peak > MAX_CAR_ACCEL:
         raise ProblemError(f"{p.name}: the signal peaks at {peak:.4g} m/s^2 ({peak / G:.3g} g), "
@@ -123,18 +131,21 @@ def send(url: str, track: Track, realtime: bool = False, speed: float = 20.0, he
 
 
 def replay_command(source: str, to: str, rate_hz: float = 100.0, realtime: bool = False, column=None,
-                   unit: str = "m/s2", time_column=None, speed_kmh: float = 72.0, header: bool = False,
-                   ident: int | None = None) -> int:
+                   unit: str | None = None, time_column=None, speed_kmh: float = 72.0, header: bool = False,
+                   ident: int | None = None, long_column: str | None = None, rows_after_header: int = 0) -> int:
     """CLI body of ``tiltmpc replay``."""
     kind, problem_file = parse_url(to)[0], Path(source).suffix == ".toml"    # as load_track reads it
     wrong = [flag for flag, given, applies in (
         ("--header", header, kind == "outsim"), ("--id", ident is not None, kind == "outsim"),
         ("--column", column is not None, not problem_file),
+        ("--unit", unit is not None, not problem_file),
+        ("--longitudinal-column", long_column is not None, not problem_file),
+        ("--rows-after-header", rows_after_header != 0, not problem_file),
         ("--time-column", time_column is not None, not problem_file)) if given and not applies]
     if wrong:
         why = "a problem file names its signal" if problem_file else "line packets have no header or ID"
         raise ProblemError(f"{', '.join(wrong)} do(es) not apply here ({why})")
-    track = load_track(source, rate_hz, column, unit, time_column)
+    track = load_track(source, rate_hz, column, unit, time_column, long_column, rows_after_header)
     for w in track.warnings:
         print(f"warning: {w}", file=sys.stderr)
     r = send(to, track, realtime, speed_kmh / 3.6, header, ident)

@@ -674,3 +674,18 @@ def test_a_packet_far_ahead_is_dropped_while_live_and_starts_a_session_after_sta
         clk.now += 0.01
     assert f.buf.counts["restarts"] == 1 and f.buf.newest == pytest.approx(500.39)
     assert 1 + 19 <= f.buf.counts["future"] <= 1 + 21     # the first 0.2 s (stale_s) of it
+
+
+def test_replay_reads_a_csv_as_solve_does(tmp_path):
+    # new-user report: replay read a `lat_g` column as m/s^2 (solve reads it as g), could not skip a
+    # units row, and sent one channel of a two-channel CSV
+    csv = tmp_path / "lap.csv"
+    csv.write_text("elapsed_s,lat_g,long_g\ns,g,g\n" + "".join(f"{k * 0.1:.1f},{0.02 * k:.2f},{-0.01 * k:.2f}\n"
+                                                             for k in range(21)))
+    tr = load_track(csv, 10.0, "lat_g", None, "elapsed_s", "long_g", rows_after_header=1)
+    np.testing.assert_allclose(tr.a_lat, 0.02 * np.arange(21) * G, atol=1e-9)
+    np.testing.assert_allclose(tr.a_long, -0.01 * np.arange(21) * G, atol=1e-9)
+    with pytest.raises(Exception, match="rows-after-header 1"):
+        load_track(csv, 10.0, "lat_g", None, "elapsed_s")
+    from tiltmpc.cli import main
+    assert main(["replay", str(EXP2), "--unit", "g", "--to", "udp://127.0.0.1:9"]) == 2   # a problem's signal has its unit

@@ -34,6 +34,8 @@ def _add_solve_parser(sub) -> None:
     a.add_argument("--time-column", help="time column (default: detected: t, time, elapsed_time, timestamp, "
                    "Seconds ... any case, or the only increasing column)")
     a.add_argument("--time-unit", default=None, help="unit of the time column: s, ms, us (default s)")
+    a.add_argument("--rows-after-header", type=whole_number("--rows-after-header", 0, 1000), default=None,
+                   metavar="N", help="generic CSV: rows under the header that are no data (a units row: 1)")
     a.add_argument("--rate-hz", type=float, default=None, help="resampling rate [Hz] (default 100); the "
                    "sample rate of a file without a time column (never assumed)")
     a.add_argument("--lap", type=int, default=None, help="RaceChrono: keep only this lap_number")
@@ -61,7 +63,7 @@ def _add_solve_parser(sub) -> None:
 
 
 #: ad hoc flags that take a value; a problem file sets these in its TOML
-_ADHOC_VALUE_FLAGS = ("signal", "column", "unit", "time_column", "time_unit", "rate_hz", "lap", "source",
+_ADHOC_VALUE_FLAGS = ("signal", "column", "unit", "time_column", "time_unit", "rate_hz", "lap", "source", "rows_after_header",
                       "t_start", "t_end", "lowpass_hz", "platform", "longitudinal_column")
 _ADHOC_DEFAULT_FLAGS = (("format", "auto"), ("scale", 1.0), ("max_rate_deg", 3.0), ("max_accel_deg", None),
                         ("max_tilt_deg", 20.0), ("axis", "roll"), ("motion", "tilt"), ("cue_model", None))
@@ -101,6 +103,7 @@ def _adhoc_signal(args, say: _Say):
             say.note(f"{args.signal} says it is a RaceChrono export: read as --format {fmt}")
     wrong = [_flag(k) for k in ("lap", "source") if getattr(args, k) is not None and fmt != "racechrono"]
     wrong += [_flag(k) for k in ("time_column", "time_unit") if getattr(args, k) is not None and fmt == "racechrono"]
+    wrong += [_flag("rows_after_header")] if args.rows_after_header is not None and fmt != "generic" else []
     if wrong:
         raise ProblemError(f"{', '.join(wrong)} do(es) not apply to a {fmt} CSV (RaceChrono exports have laps "
                            "and sources, their time is elapsed_time [s])")
@@ -114,7 +117,8 @@ def _adhoc_signal(args, say: _Say):
         first = head(args.signal, 1)
         cols = describe_header(first[0][1]) if first else "the file is empty"
         raise ProblemError(f"give the acceleration column with --column NAME; {cols}")
-    return load_csv(args.signal, args.column, args.unit, args.time_column, args.rate_hz, time_unit=args.time_unit)
+    return load_csv(args.signal, args.column, args.unit, args.time_column, args.rate_hz, time_unit=args.time_unit,
+                    rows_after_header=args.rows_after_header or 0)
 
 
 def _adhoc_problem(args, say: _Say):
@@ -296,15 +300,21 @@ def _add_run_parsers(sub) -> None:
     r.add_argument("--rate-hz", type=float, default=100.0, help="packet rate (default 100 Hz)")
     r.add_argument("--realtime", action="store_true", help="pace packets at the signal's time (default: a burst)")
     r.add_argument("--column", default=None, help="CSV: acceleration column (default a_lat)")
-    r.add_argument("--unit", default="m/s2", help="CSV: unit of the column, g or m/s2 (default m/s2)")
+    r.add_argument("--unit", default=None, help="CSV: unit of the column, g or m/s2 (default: the unit its name "
+                   "carries, as `solve` reads it, else m/s2)")
     r.add_argument("--time-column", default=None, help="CSV: time column [s] (default t/time)")
+    r.add_argument("--longitudinal-column", default=None, metavar="NAME",
+                   help="CSV: the longitudinal acceleration column too (same unit): both channels are sent")
+    r.add_argument("--rows-after-header", type=whole_number("--rows-after-header", 0, 1000), default=0,
+                   metavar="N", help="CSV: rows under the header that are no data (a units row: 1)")
     r.add_argument("--speed-kmh", type=float, default=72.0, help="OutSim: speed of the synthesised car (72 km/h)")
     r.add_argument("--header", action="store_true", help="OutSim: send OutSimPack2 with the LFST header")
     r.add_argument("--id", type=whole_number("--id", -2 ** 31, 2 ** 31 - 1, "OutSim's int32 ID"), default=None,
                    help="OutSim: add this OutSim ID to each packet "
                    "(a 32-bit signed integer)")
     r.set_defaults(handler=lambda a: __import__("tiltmpc_drivers.replay", fromlist=["replay_command"]).replay_command(
-        a.log, a.to, a.rate_hz, a.realtime, a.column, a.unit, a.time_column, a.speed_kmh, a.header, a.id))
+        a.log, a.to, a.rate_hz, a.realtime, a.column, a.unit, a.time_column, a.speed_kmh, a.header, a.id,
+        a.longitudinal_column, a.rows_after_header))
     v = sub.add_parser("virtual-platform", help="start the virtual platform alone (prints its device path)")
     from tiltmpc_drivers.virtual import add_arguments, run_from_args
     add_arguments(v)

@@ -22,7 +22,7 @@ from numpy.typing import ArrayLike
 
 from tiltmpc.errors import SignalError
 from tiltmpc.signals.signal import DEFAULT_RATE_HZ, Signal, check_rate, max_samples, resample, unit_factor
-from tiltmpc.signals.tables import TIME_NAMES, column_indices, describe_header, detect_time_column, head, lines_text, read_columns, recognisable_header, sniff_racechrono, unit_in_name
+from tiltmpc.signals.tables import TIME_NAMES, column_indices, describe_header, detect_time_column, head, lines_text, number, read_columns, recognisable_header, sniff_racechrono, unit_in_name
 from tiltmpc.units import TIME_UNITS, accel_factor, accel_unit, time_factor, time_unit as _time_unit, unit_plausibility
 
 #: a time step at least this long [s] is not a driving signal's (likely ms read as s)
@@ -106,6 +106,19 @@ def _missing_column(path: str | Path, column: str, header, first, line: int) -> 
     return SignalError(f"{path}: no column {column!r}{hint}; {describe_header(header, line)}")
 
 
+def _check_no_units_row(path, body, skipped: int) -> None:
+    """A row of text under the header above a row of numbers (a logger's units or sources row, as
+    ``s,g,g``) is named, with how to skip it: it is not data, and not silently dropped either.
+    ``skipped``: the rows under the header already skipped (``rows_after_header``)."""
+    cells = lambda r: [c.strip() for c in r if c.strip()]
+    numeric = lambda r: any(number(c) is not None for c in cells(r))
+    if len(body) >= 2 and cells(body[0][1]) and not numeric(body[0][1]) and numeric(body[1][1]):
+        n = skipped + 1
+        raise SignalError(f"{path}: line {body[0][0]} under the header holds no numbers "
+                          f"({', '.join(cells(body[0][1])[:6])}): a units row? skip it with --rows-after-header "
+                          f"{n} (rows_after_header = {n} in the [signal] table)")
+
+
 def _generic_layout(path: str | Path, column: str, time_column: str | None, rate_hz: float, skip_rows: int,
                     rows_after_header: int) -> tuple:
     """Header line and names, first data line, and the time column (given, detected or None)."""
@@ -119,6 +132,7 @@ def _generic_layout(path: str | Path, column: str, time_column: str | None, rate
         raise _missing_column(path, column, header, first, header_line)
     if not any(any(c.strip() for c in r) for _, r in body):
         raise SignalError(f"{path}: CSV has a header but no data rows")
+    _check_no_units_row(path, body, rows_after_header)
     how = "given"
     if time_column is None:
         time_column, how = detect_time_column(header, [r for _, r in body], column)
