@@ -89,7 +89,10 @@ def summary_dict(result: FitResult, problem: Problem) -> dict:
         "head_lever_m": problem.r,
         "max_translation_m": _max_translation(result.trajectory),
         "signal_duration_s": problem.signal.duration,
-        "signal_rate_hz": 1.0 / problem.signal.dt,
+        "signal_rate_hz": round(1.0 / problem.signal.dt, 9),     # 1 / dt of a 100 Hz grid is 100.00000000000213
+        # what was fitted: the source, column, units, time base, window, low-pass and scale, as loaded
+        "signal_provenance": problem.signal.provenance,
+        "signal_scale": problem.signal.scale,
         "warnings": list(result.warnings),
     }
     if result.segments is not None:
