@@ -201,7 +201,11 @@ def _cmd_solve(args) -> int:
     executed = (f"  executed RMS {summary['executed_rms_error_g']:.3e} g" +
                 (f" (longitudinal {summary['executed_rms_error_g_long']:.3e} g)" if problem.two_channel else "")
                 if summary.get("executed_rms_error_g") is not None else "")
-    print(f"{problem.name}: {result.method} {result.status}  RMS {summary['rms_error_g']:.3e} g  "
+    # the NLP's "optimal" is relative: within nlp_target_ratio of the free-form bound (not better than every method)
+    ratio = getattr(result.details, "ratio_to_free_form", None)
+    status = f"{result.status} ({ratio:.3g}x the free-form bound)" if ratio is not None and math.isfinite(ratio) \
+        else str(result.status)
+    print(f"{problem.name}: {result.method} {status}  RMS {summary['rms_error_g']:.3e} g  "
           f"max {summary['max_abs_error_g']:.3e} g{both}{executed}  ({result.solve_time_s:.3f} s) -> {args.out}")
     for w in result.warnings:
         print(f"warning: {w}", file=sys.stderr)
