@@ -266,3 +266,22 @@ def test_a_platform_path_is_found_beside_the_problem_file(tmp_path, monkeypatch)
     prob.write_text('platform = "nowhere.toml"\n' + BASE)
     with pytest.raises(ProblemError, match="nowhere.toml"):
         load_problem(prob)
+
+
+def test_the_readmes_problem_file_example_loads(tmp_path):
+    # the annotated example of README "Problem file keys" is a working problem file
+    import re
+    from pathlib import Path
+    from tiltmpc.problem_file import load_problem
+    readme = (Path(__file__).resolve().parent.parent / "README.md").read_text()
+    toml = re.search(r"### Problem file keys\n.*?```toml\n(.*?)```", readme, re.S).group(1)
+    (tmp_path / "problems").mkdir()
+    (tmp_path / "logs").mkdir()
+    (tmp_path / "problems" / "p.toml").write_text(toml)
+    (tmp_path / "mylab.toml").write_text('name = "mylab"\nhome_height_m = 0.78\n')
+    rows = ["Time,LatAcc,LongAcc", "s,g,g"] + [f"{0.02 * k:.2f},{0.3 * math.sin(0.006 * k):.4f},"
+                                              f"{-0.2 * math.sin(0.004 * k):.4f}" for k in range(3000)]
+    (tmp_path / "logs" / "lap.csv").write_text("\n".join(rows) + "\n")
+    p = load_problem(tmp_path / "problems" / "p.toml")
+    assert (p.platform.name, p.signal.duration, p.signal.scale, p.two_channel) == ("mylab", 30.0, 0.5, True)
+    assert p.limits.max_rate == pytest.approx(math.radians(6.0)) and p.settings.cue_model == "rigid-body"

@@ -390,7 +390,8 @@ def _cmd_compare(args) -> int:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="tiltmpc", description=__doc__.splitlines()[0])
+    parser = argparse.ArgumentParser(prog="tiltmpc", description="optimal-control motion cueing by tilt "
+                                     "coordination for Stewart-platform driving simulators")
     from tiltmpc.version import __version__
     parser.add_argument("--version", action="version", version=f"tiltmpc {__version__}")
     sub = parser.add_subparsers(dest="command", required=True)
