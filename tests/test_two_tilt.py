@@ -128,3 +128,22 @@ def test_how_a_two_tilt_fit_ends_is_said_once():
     r = fit(p, "baseline")
     ends = [w for w in r.warnings if "the trajectory ends" in w]
     assert len(ends) == 1 and ends[0].startswith("the trajectory ends"), r.warnings
+
+
+def test_a_longitudinal_channel_out_of_reach_is_said_by_every_method():
+    # new-user report: on a lap whose braking peaked at 0.339 g (0.310 g renderable) baseline and NLP
+    # said out_of_reach, the free form and the MPC optimal: the pose fits checked the lateral alone
+    from dataclasses import replace
+    from tiltmpc.methods.dispatch import fit
+    from tiltmpc.methods.targets import reach_warnings
+    from tiltmpc.problem_file import load_problem
+    from pathlib import Path
+    p = load_problem(Path(__file__).resolve().parent.parent / "problems" / "two_axis" / "braking_into_curve.toml")
+    sig = p.signal
+    p = replace(p, signal=replace(sig, a_long=sig.a_long * 0.35 / (abs(sig.a_long).max() / 9.80665)))
+    w = reach_warnings(p)
+    assert len(w) == 1 and w[0].startswith("longitudinal: ") and "peak 0.350 g" in w[0]
+    for method in ("baseline", "freeform"):
+        r = fit(p, method)
+        assert r.status == "out_of_reach", (method, r.status)
+        assert sum("peak 0.350 g" in x for x in r.warnings) == 1, (method, r.warnings)

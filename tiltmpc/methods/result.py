@@ -13,7 +13,7 @@ from dataclasses import asdict, dataclass
 from enum import StrEnum
 import numpy as np
 
-from tiltmpc.methods.targets import reach_warning
+from tiltmpc.methods.targets import reach_warnings
 from tiltmpc.metrics.cue_error import Metrics, metrics
 from tiltmpc.metrics.vestibular import Perception, perception_metrics
 from tiltmpc.model.cue import TiltTrajectory
@@ -210,11 +210,10 @@ def finish(problem: Problem, method: str, status: Status | str, traj: TiltTrajec
         warns.append(f"method {method} renders the {one} alone: the other tilt axis and translation "
                      f"(motion = {problem.settings.motion!r}, longitudinal channel "
                      f"{'given' if problem.two_channel else 'absent'}) are fitted by the free form and the MPC only")
-    w = reach_warning(problem)
-    if w:
-        warns.append(w)
-        if status == Status.OPTIMAL:
-            status = Status.OUT_OF_REACH
+    reach = reach_warnings(problem)
+    warns += reach
+    if reach and status == Status.OPTIMAL:
+        status = Status.OUT_OF_REACH
     m = metrics(traj, problem.signal.a, problem.limits, problem.platform, a_ref_long=problem.signal.a_long)
     if m.violations.any() and status != Status.FAILED:
         status = Status.VIOLATES_LIMITS

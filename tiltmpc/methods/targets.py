@@ -51,6 +51,19 @@ def reach_warning(problem: Problem) -> str | None:
             f"try scale <= {suggested_scale(problem):.3g}{now}{hint}")
 
 
+def reach_warnings(problem: Problem) -> list[str]:
+    """:func:`reach_warning` of every channel: the problem's own and, on a two-channel problem, the
+    longitudinal one by pitch (prefixed "longitudinal: "; the pose fits checked the lateral alone)."""
+    out = [reach_warning(problem)]
+    if problem.two_channel:
+        from dataclasses import replace
+        sig = problem.signal
+        pitch = replace(problem, axis="pitch", signal=replace(sig, a=sig.a_long, a_long=None))
+        w = reach_warning(pitch)
+        out.append(f"longitudinal: {w}" if w else None)
+    return [w for w in out if w]
+
+
 def final_tilt_target(problem: Problem, window_s: float = 1.0) -> float:
     """Tilt of the sustained final acceleration: asin of the reference's mean over its last second [rad].
 

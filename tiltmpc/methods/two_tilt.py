@@ -116,7 +116,7 @@ def fit_two_tilts(problem: Problem, fit_one: Callable[[Problem], FitResult], met
     warns = []
     # said once, of the whole fit, by finish(): the signal's warnings, its reach, and how it ends (each
     # axis' own end warning repeated the pose's with an axis prefix)
-    own = set(problem.signal.warnings) | {reach_warning(subs["roll"])} | {
+    own = set(problem.signal.warnings) | {reach_warning(subs[ax]) for ax in AXES} | {
         end_warning(subs[ax], r.final_state) for ax, r in res.items() if r.final_state is not None}
     for ax, r in res.items():
         warns += [f"{ax}: {w}" for w in r.warnings if w not in own]
