@@ -80,7 +80,7 @@ def test_bad_input_is_one_clear_line(tmp_path, capsys, args, match):
 def test_ad_hoc_flags_with_a_problem_file_are_refused(tmp_path, capsys):
     rc = main(["solve", str(EXP1), "--max-rate-deg", "1", "--out", str(tmp_path / "o")])
     assert rc == 2
-    assert "--max-rate-deg only apply to an ad hoc --signal" in capsys.readouterr().err
+    assert "--max-rate-deg: it applies to an ad hoc --signal only" in capsys.readouterr().err
 
 
 def test_a_trajectory_beyond_its_limits_exits_non_zero(tmp_path, capsys):

@@ -179,8 +179,9 @@ def _cmd_solve(args) -> int:
         given += [_flag(k) for k, d in _ADHOC_DEFAULT_FLAGS if getattr(args, k) != d]
         if given:
             from tiltmpc.errors import ProblemError
-            raise ProblemError(f"{', '.join(given)} only apply to an ad hoc --signal; a problem file sets "
-                               "these in its TOML")
+            raise ProblemError(f"{', '.join(given)}: {'these apply' if len(given) > 1 else 'it applies'} to an "
+                               "ad hoc --signal only; a problem file sets this in its TOML (copy the file to "
+                               "change it)")
         say.step(f"loading {args.problem} ...")
         problem = load_problem(args.problem)
         say.note(f"signal: {problem.signal.provenance}")
