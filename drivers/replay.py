@@ -22,7 +22,7 @@ from pathlib import Path
 
 import numpy as np
 
-from tiltmpc.errors import ProblemError
+from tiltmpc.errors import ProblemError, SignalError
 from tiltmpc.units import MAX_CAR_ACCEL, G
 
 from .outsim import encode_line, encode_outsim, parse_url
@@ -62,7 +62,14 @@ def load_track(path: str | Path, rate_hz: float = 100.0, column: str | None = No
     else:
         column = column or "a_lat"
         unit = unit if unit is not None else (unit_in_name(column, accel_unit) or "m/s2")   # as solve reads it
-        sig, axis = load_csv(p, column, unit, time_column, rows_after_header=rows_after_header), "roll"
+        try:
+            sig, axis = load_csv(p, column, unit, time_column, rows_after_header=rows_after_header), "roll"
+        except SignalError as exc:
+            if "no time column found" not in str(exc):
+                raise
+            # replay's --rate-hz is the packet rate, not the file's: the file must carry its own time
+            raise SignalError(f"{p}: no time column found; replay sends packets at the file's own times: name "
+                              f"its time column with --time-column NAME") from None
         if long_column is not None:
             sig = with_longitudinal(sig, load_csv(p, long_column, unit, time_column,
                                                   rows_after_header=rows_after_header))

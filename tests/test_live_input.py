@@ -689,3 +689,7 @@ def test_replay_reads_a_csv_as_solve_does(tmp_path):
         load_track(csv, 10.0, "lat_g", None, "elapsed_s")
     from tiltmpc.cli import main
     assert main(["replay", str(EXP2), "--unit", "g", "--to", "udp://127.0.0.1:9"]) == 2   # a problem's signal has its unit
+    bare = tmp_path / "bare.csv"                  # no time column: replay's --rate-hz is no file rate
+    bare.write_text("a_lat\n0.1\n0.2\n0.3\n")
+    with pytest.raises(Exception, match="replay sends packets at the file's own times"):
+        load_track(bare, 10.0)
