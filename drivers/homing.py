@@ -17,6 +17,7 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import ArrayLike
 
+from tiltmpc.errors import TiltMpcError
 from tiltmpc.platform.jerk import move_legs
 
 from . import protocol as p
@@ -26,6 +27,8 @@ if TYPE_CHECKING:   # annotations only (no import at run time, no cycle)
     from tiltmpc.model.geometry import PlatformGeometry
 
 AT_HOME = 1e-3          # [m] largest leg distance from home that counts as "home"
+HOME_MARGIN = 1e-3      # [m] a return home that keeps the legs' acceleration stays this far inside the stroke ..
+HOME_OVERSHOOT = 0.02   # [m] .. and overshoots home (or its start) by at most this more than one from zero acceleration
 MAX_ATTEMPTS = 3        # per recovery command
 
 
@@ -55,6 +58,32 @@ def plan_move(start, target: ArrayLike, rate_hz: float, geometry: PlatformGeomet
     return L[1:], np.diff(L, axis=0) * rate_hz
 
 
+def home_plan(start, home: ArrayLike, rate: float, geometry: PlatformGeometry, cfg, v_last, a_last):
+    """The return home's (targets, velocities): jerk-limited from the legs' last commanded velocity
+    ``v_last``, and from their acceleration ``a_last`` (clipped to the move's cap) where that plan
+    stays within the leg speed cap and ``HOME_MARGIN`` inside the stroke, is at most two seconds
+    longer and overshoots home (or its start) by at most ``HOME_OVERSHOOT`` more than the plan from
+    zero acceleration; else that plan, which the stream has always been able to send.  From zero acceleration the stream's acceleration dropped
+    in one period (4.07 m/s^3 of leg jerk after an abort at 0.21 m/s^2); from the acceleration alone,
+    a plan could pass the leg speed cap (0.103 m/s: refused, the platform left away from home).
+    After a hold (``v_last`` zero: the legs were stopped) the move starts from rest."""
+    plain = plan_move(start, home, rate, geometry, cfg, start_v=v_last)
+    if v_last is None or a_last is None or not np.any(v_last):
+        return plain
+    a0 = np.clip(a_last, -cfg.move_accel, cfg.move_accel)
+    try:       # a setpoint's rate is its period's mean: the end's is half a period on
+        cand = plan_move(start, home, rate, geometry, cfg, start_v=v_last + a0 / (2 * rate), start_a=a0)
+    except TiltMpcError:
+        return plain
+    lo, hi = np.minimum(start, home), np.maximum(start, home)
+    over = lambda tg: float(np.max(np.maximum(tg - hi, 0) + np.maximum(lo - tg, 0))) if len(tg) else 0.0
+    tg = np.asarray(cand[0])
+    ok = (len(tg) and np.max(np.abs(cand[1])) <= geometry.max_leg_speed
+          and np.all(tg >= geometry.leg_min + HOME_MARGIN) and np.all(tg <= geometry.leg_max - HOME_MARGIN)
+          and len(tg) <= len(plain[0]) + 2 * rate and over(tg) <= over(plain[0]) + HOME_OVERSHOOT)
+    return cand if ok else plain
+
+
 def _names(faults: int) -> list[str]:
     return [n for i, n in enumerate(p.FAULT_NAMES) if faults >> i & 1]
 
@@ -76,13 +105,7 @@ def _stream_home(link, streamer, geometry: PlatformGeometry, cfg, rate, home: Ar
         return None
 
     start = streamer.last_target if streamer.last_target is not None else np.array(link.latest.positions)
-    # jerk-limited from the velocity and acceleration the legs were last commanded (not from rest,
-    # nor from zero acceleration: the acceleration dropped to 0 in one period, 4.07 m/s^3 of jerk
-    # from an abort at 0.21 m/s^2, twice that near the 0.4 m/s^2 cap)
-    v0, a0 = streamer.last_velocity, streamer.last_accel
-    if v0 is not None and a0 is not None:       # a setpoint's rate is its period's mean: the end's is half a period on
-        v0 = v0 + a0 / (2 * rate)
-    tg, v = plan_move(start, home, rate, geometry, cfg, start_v=v0, start_a=a0)
+    tg, v = home_plan(start, home, rate, geometry, cfg, streamer.last_velocity, streamer.last_accel)
     why = streamer.stream(tg, v, "return_home", abortable=False, guard=guard)
     if why is None:       # hold the last target for a few periods, then release
         why = streamer.stream([home] * 3, [np.zeros(6)] * 3, "return_home", abortable=False, guard=guard)

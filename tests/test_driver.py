@@ -634,6 +634,20 @@ def test_return_home_starts_from_the_legs_acceleration(tmp_path):
     assert res.exit_code == EXIT_ABORTED and np.allclose(c.L, GEOM.home_length, atol=1e-3)
 
 
+def test_return_home_from_any_abort_instant_gets_home(tmp_path):
+    # review finding: starting the return home from the legs' acceleration alone, a plan after an
+    # abort near the speed cap passed it (0.103 m/s > 0.1: refused, the controller left running 25-35 mm
+    # from home, then the watchdog): 7 of 32 instants of this hump.  The accelerated start is kept
+    # only where it is no worse than the start from zero acceleration; every instant gets home
+    cfg = DriverConfig()
+    sp = make_setpoints(hump(1.6, 0.16), GEOM, 20.0)        # 0.097 m/s, 0.38 m/s^2, 3.6 m/s^3: all inside
+    for k, stop_at in enumerate(np.arange(0.9, 2.5, 0.1)):
+        c, tr, res = run_sim(sp, tmp_path / f"l{k}.jsonl", cfg=cfg, stop_at=float(stop_at))
+        assert c.state == p.READY and np.allclose(c.L, GEOM.home_length, atol=1e-3), (stop_at, res.reason)
+        V = np.array([r["v"] for r in read_log(res.log_path) if r["kind"] == "setpoint"])
+        assert np.max(np.abs(V)) <= GEOM.max_leg_speed
+
+
 def test_a_platform_file_that_does_not_match_the_controller_is_said_so(tmp_path):
     # new-user report: a run with a platform file 317 mm off the controller's home waited 15 s for
     # READY "at home", then retried HOME four times, and said "controller did not reach READY
