@@ -48,9 +48,10 @@ PACK_SIZE = 4 + _MAIN.size               # 64: OutSimPack without ID
 DEFAULT_OPTS2 = OSO_HEADER | OSO_ID | OSO_TIME | OSO_MAIN    # assumed for "LFST" packets unless told
 
 
-#: [rad] the largest |heading|, |pitch|, |roll| read (LFS sends them within +-pi; a sender that does
-#: not wrap its heading has 16 turns before a reading is malformed)
-MAX_ANGLE_RAD = 100.0
+#: [rad] the largest |heading|, |pitch|, |roll| read: LFS sends them within +-pi; a sender that does
+#: not wrap its heading has 1600 turns (an oval's laps) before a reading is malformed, where the
+#: float32 angle still resolves 6e-4 rad
+MAX_ANGLE_RAD = 1e4
 
 
 class PacketError(ValueError):

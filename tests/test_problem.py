@@ -235,7 +235,7 @@ def test_platform_toml_reads_back_to_the_same_platform():
     assert platform_from_dict(tomllib.loads(platform_toml(g)), "x") == g
     rng = random.Random(3)
     for _ in range(300):
-        h = replace(g, name='lab "7" \u00fc', provenance="line 1\nline 2\\", leg_min_override=g.home_length - 0.07,
+        h = replace(g, name='lab "7" \u00fc \U0001d6fc \U0001f600', provenance="line 1\nline 2\\ \U0001f600", leg_min_override=g.home_length - 0.07,
                     base_separation=math.radians(rng.uniform(5, 40)), max_angular_accel=math.radians(rng.uniform(20, 300)),
                     max_cone_angle=math.radians(rng.uniform(30, 60)), payload_inertia=(rng.random(), 2.0, 3.5))
         assert platform_from_dict(tomllib.loads(platform_toml(h)), "x") == h

@@ -169,6 +169,15 @@ def test_two_channel_problems_are_ranked_on_both_channels():
                executed_rms_error_g_long="0.001")
     from tiltmpc.batch.results import rms_figure
     assert rms_figure(one, True) == 0.06 and rms_figure(one, False) == 0.05
+    # cells missing (an older row): the total from the channels; no executed longitudinal figure
+    # in one row ranks the pair on the fitted totals, not a nan ratio
+    short = two("nlp", 0.04, 0.08, 0.04, 0.08)
+    short["rms_error_g_total"] = ""
+    assert rms_figure(short, False) == pytest.approx(math.hypot(0.04, 0.08))
+    no_long = two("nlp", 0.04, 0.08, 0.04, 0.08)
+    no_long["executed_rms_error_g_long"] = ""
+    e = compare([two("baseline", 0.05, 0.01, 0.05, 0.01), no_long]).problems[0]
+    assert e["nlp_rms_ratio"] == pytest.approx(math.hypot(0.04, 0.08) / math.hypot(0.05, 0.01))
 
 
 ROWS = [_row("exact", "baseline", 0.002, 0.01), _row("exact", "nlp", 1e-9, 1e-8), _row("exact", "freeform", 1e-17, 1e-16),

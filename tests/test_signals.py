@@ -337,3 +337,21 @@ def test_a_faster_file_is_low_passed_before_it_is_resampled():
     t2 = np.arange(0, 5.0 + 1e-9, 0.01)
     _, a2 = resample(t2, np.sin(t2), 100.0, warnings=quiet)
     assert quiet == [] and a2 == pytest.approx(np.sin(t2), abs=1e-12)
+
+
+def test_a_units_row_is_named_and_a_marker_row_is_a_damaged_row(tmp_path):
+    # new-user report: a logger's units row under the header gave a wrong hint ('for date-times use
+    # --format can'); it is named with its fix.  Review: only the columns read count - a marker row
+    # with those cells empty (`,,start`) is a damaged row, skipped and bridged, as before
+    from tiltmpc.signals.csv_signal import load_csv
+    rows = "".join(f"{0.01 * k:.2f},{0.1 + 0.001 * k:.4f},x\n" for k in range(50))
+    units = tmp_path / "units.csv"
+    units.write_text("t,a_lat,note\ns,g,-\n" + rows)
+    with pytest.raises(SignalError, match=r"line 2 under the header holds no numbers \(g\): a units row\? skip "
+                                          r"it with --rows-after-header 1"):
+        load_csv(units, "a_lat")
+    assert load_csv(units, "a_lat", rows_after_header=1).t.size > 10
+    marker = tmp_path / "marker.csv"
+    marker.write_text("t,a_lat,note\n,,start\n" + rows)
+    sig = load_csv(marker, "a_lat")
+    assert sig.t.size > 10 and any("skipped and bridged" in w for w in sig.warnings)

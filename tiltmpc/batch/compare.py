@@ -63,11 +63,11 @@ def _ratio(rows, method: str, key: str) -> float:
 def _figures(a, b, key: str) -> tuple[float, float]:
     """(a's, b's) ``key`` as ranked: the executed figure where both rows have it, and the RMS over
     both channels on a two-channel problem (:func:`tiltmpc.batch.results.rms_figure`)."""
-    ex = "executed_" + key
-    executed = math.isfinite(to_float(a.get(ex))) and math.isfinite(to_float(b.get(ex)))
     if key == "rms_error_g":
-        return rms_figure(a, executed), rms_figure(b, executed)
-    key = ex if executed else key
+        ea, eb = rms_figure(a, True), rms_figure(b, True)
+        return (ea, eb) if math.isfinite(ea) and math.isfinite(eb) else (rms_figure(a, False), rms_figure(b, False))
+    ex = "executed_" + key
+    key = ex if math.isfinite(to_float(a.get(ex))) and math.isfinite(to_float(b.get(ex))) else key
     return to_float(a.get(key)), to_float(b.get(key))
 
 

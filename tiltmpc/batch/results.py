@@ -55,8 +55,10 @@ def rms_figure(row, executed: bool) -> float:
     two-channel problem (the lateral alone once ranked braking into a curve); else its channel's.
     ``executed``: of the execution stage's motion (nan where the row has none)."""
     if not executed:
-        total = to_float(row.get("rms_error_g_total"))
-        return total if two_channel(row) and math.isfinite(total) else to_float(row.get("rms_error_g"))
+        lat, total = to_float(row.get("rms_error_g")), to_float(row.get("rms_error_g_total"))
+        if not two_channel(row):
+            return lat
+        return total if math.isfinite(total) else math.hypot(lat, to_float(row.get("rms_error_g_long")))
     lat = to_float(row.get("executed_rms_error_g"))
     return math.hypot(lat, to_float(row.get("executed_rms_error_g_long"))) if two_channel(row) else lat
 

@@ -130,7 +130,9 @@ def platform_toml(geometry: PlatformGeometry) -> str:
         if key in _DEG_KEYS:
             v = _degrees_back(v)
         if isinstance(v, str):
-            lines.append(f"{key} = {json.dumps(v)}")     # a JSON string is a TOML basic string
+            # a JSON string is a TOML basic string, once characters outside the BMP are written as
+            # themselves (JSON's surrogate-pair escapes are no Unicode scalar values to TOML)
+            lines.append(f"{key} = {json.dumps(v, ensure_ascii=False)}")
         elif isinstance(v, tuple):
             lines.append(f"{key} = [{', '.join(repr(float(x)) for x in v)}]")
         else:

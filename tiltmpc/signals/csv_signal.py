@@ -106,17 +106,20 @@ def _missing_column(path: str | Path, column: str, header, first, line: int) -> 
     return SignalError(f"{path}: no column {column!r}{hint}; {describe_header(header, line)}")
 
 
-def _check_no_units_row(path, body, skipped: int) -> None:
-    """A row of text under the header above a row of numbers (a logger's units or sources row, as
-    ``s,g,g``) is named, with how to skip it: it is not data, and not silently dropped either.
-    ``skipped``: the rows under the header already skipped (``rows_after_header``)."""
-    cells = lambda r: [c.strip() for c in r if c.strip()]
-    numeric = lambda r: any(number(c) is not None for c in cells(r))
-    if len(body) >= 2 and cells(body[0][1]) and not numeric(body[0][1]) and numeric(body[1][1]):
+def _check_no_units_row(path, body, skipped: int, picks: list[int]) -> None:
+    """Text in the columns read (``picks``: their indices) on the row under the header, above a row
+    with numbers there (a logger's units or sources row, as ``s,g,g``), is named with how to skip it:
+    it is not data, and not silently dropped either (a marker row with those cells empty is a
+    damaged row as before).  ``skipped``: the rows under the header already skipped."""
+    def cells(r):
+        return [r[i].strip() for i in picks if i < len(r)]
+    text = lambda r: any(c and number(c) is None for c in cells(r))
+    numeric = lambda r: any(c and number(c) is not None for c in cells(r))
+    if len(body) >= 2 and text(body[0][1]) and not numeric(body[0][1]) and numeric(body[1][1]):
         n = skipped + 1
         raise SignalError(f"{path}: line {body[0][0]} under the header holds no numbers "
-                          f"({', '.join(cells(body[0][1])[:6])}): a units row? skip it with --rows-after-header "
-                          f"{n} (rows_after_header = {n} in the [signal] table)")
+                          f"({', '.join(c for c in cells(body[0][1]) if c)}): a units row? skip it with "
+                          f"--rows-after-header {n} (rows_after_header = {n} in the [signal] table)")
 
 
 def _generic_layout(path: str | Path, column: str, time_column: str | None, rate_hz: float, skip_rows: int,
@@ -132,7 +135,8 @@ def _generic_layout(path: str | Path, column: str, time_column: str | None, rate
         raise _missing_column(path, column, header, first, header_line)
     if not any(any(c.strip() for c in r) for _, r in body):
         raise SignalError(f"{path}: CSV has a header but no data rows")
-    _check_no_units_row(path, body, rows_after_header)
+    _check_no_units_row(path, body, rows_after_header,
+                        [header.index(c) for c in (column, time_column) if c is not None and c in header])
     how = "given"
     if time_column is None:
         time_column, how = detect_time_column(header, [r for _, r in body], column)
