@@ -26,7 +26,8 @@ from common import write_section  # noqa: E402
 from tiltmpc.metrics.cue_error import error_metrics  # noqa: E402
 from tiltmpc.problem_file import load_problem  # noqa: E402
 from tiltmpc_drivers.realtime import realtime_priority  # noqa: E402
-from tiltmpc_drivers.run import execute, sensor_on_grid  # noqa: E402
+from tiltmpc_drivers.run import execute  # noqa: E402
+from tiltmpc_drivers.run_scoring import sensor_on_grid  # noqa: E402
 from tiltmpc_drivers.sim_measure import measure_stream  # noqa: E402
 
 ROOT = Path(__file__).resolve().parent.parent

@@ -191,7 +191,7 @@ def _measured_on_sim_clock(pr, sp, phase_s=0.0):
     """(RMS, max, RMS LP, max LP) [g] the noise-free virtual controller (drivers.virtual, simulated
     clock) measures under setpoints ``sp`` received on time (``phase_s``: their phase against the
     accelerometer's 10 ms windows), the head accelerometer read as drivers.run reads it."""
-    from tiltmpc_drivers.run import sensor_on_grid
+    from tiltmpc_drivers.run_scoring import sensor_on_grid
     from tiltmpc_drivers.sim_measure import measure_stream
     from tiltmpc.metrics.cue_error import error_metrics
 

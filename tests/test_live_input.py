@@ -406,16 +406,16 @@ def test_replay_fed_run_is_scored_over_the_span_its_signal_is_known():
     # not yet stale) are not scored, so a run that holds the last value there is not charged a
     # spurious error of that value
     from types import SimpleNamespace
-    from tiltmpc_drivers.run import _received_problem
+    from tiltmpc_drivers.run_scoring import received_problem
     pr = load_problem(EXP2)
     feed = LiveInputFeed("udp", "roll", clock=lambda: 0.0)
     for k in range(101):                                   # 0..1 s of 2 m/s^2, arriving at 10 + t
         feed.ingest(encode_line(0.01 * k, 2.0), 10.0 + 0.01 * k)
     live = SimpleNamespace(targets=[None] * 30, T=0.05)    # 1.5 s of ticks from host time 10.2
-    got = _received_problem(pr, feed, live, 10.2).signal
+    got = received_problem(pr, feed, live, 10.2).signal
     assert got.t[0] == pytest.approx(0.0) and got.t[-1] == pytest.approx(0.8, abs=1e-9)
     np.testing.assert_allclose(got.a, 2.0)
-    early = _received_problem(pr, feed, live, 9.7).signal  # the trajectory started before the input
+    early = received_problem(pr, feed, live, 9.7).signal  # the trajectory started before the input
     assert early.t[0] == pytest.approx(0.3) and early.t[-1] == pytest.approx(1.3, abs=1e-9)
 
 
