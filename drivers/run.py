@@ -30,6 +30,7 @@ from tiltmpc.methods.result import FitResult
 from tiltmpc.solution import solve
 from tiltmpc.problem import Problem
 from tiltmpc.problem_file import load_problem
+from tiltmpc.interrupts import interruptible
 from tiltmpc.io.outdir import FolderLock
 from tiltmpc.model.platform_file import platform_toml
 from tiltmpc.platform.setpoints import Setpoints
@@ -133,8 +134,15 @@ def execute(problem: Problem, out_dir: str | Path, port: str | None = None, virt
         if firmware is not None:                  # a missing toolchain is named before the fit runs
             from .firmware import build
             build(firmware)
-        fit_pr, fit, sp, live, feed, receiver = _plan(problem, cue_model, method, preview, input_url, input_config,
-                                                      live_config)
+        planned = []
+        try:
+            with interruptible():     # a Ctrl-C Ipopt swallowed during the fit: nothing moves
+                planned.append(_plan(problem, cue_model, method, preview, input_url, input_config, live_config))
+        except KeyboardInterrupt:
+            if planned and planned[0][5] is not None:      # the live input's receiver
+                planned[0][5].close()
+            raise
+        fit_pr, fit, sp, live, feed, receiver = planned[0]
         try:
             proc, port = _start_controller(problem, out, port, virtual, firmware, seed, noise_free)
         except BaseException:

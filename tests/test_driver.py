@@ -665,3 +665,32 @@ def test_a_platform_file_that_does_not_match_the_controller_is_said_so(tmp_path)
     events = [r["text"] for r in read_log(res.log_path) if r["kind"] == "event"]
     assert not any(e.startswith("recovery") for e in events), events
     assert c.state == p.READY and np.allclose(c.L, GEOM.home_length, atol=1e-3)
+
+
+def _swallowing(real):
+    """``real`` (a fit) inside a library that catches the Ctrl-C pressed during it, as CasADi's
+    Ipopt callbacks do: the interrupt is printed away and a result comes back."""
+    def fit(*args, **kwargs):
+        try:
+            os.kill(os.getpid(), signal.SIGINT)
+            time.sleep(0.05)
+        except KeyboardInterrupt:
+            pass
+        return real(*args, **kwargs)
+    return fit
+
+
+def test_ctrl_c_during_the_fit_is_not_swallowed(tmp_path, monkeypatch, capsys):
+    # new-user recheck: Ctrl-C during the pose free form's Ipopt was swallowed by CasADi; `run` went on
+    # and moved the platform ("completed"), `solve` wrote its result.  Both stop, nothing moves or is written
+    from pathlib import Path
+    import tiltmpc.solution
+    import tiltmpc_drivers.run as run
+    from tiltmpc.cli import main
+    exp1 = Path(__file__).resolve().parent.parent / "problems" / "thesis" / "exp1_benchmark.toml"
+    monkeypatch.setattr(run, "solve", _swallowing(run.solve))
+    code = main(["run", str(exp1), "--virtual", "--quiet", "--out", str(tmp_path / "r")])
+    assert code == 130 and not (tmp_path / "r" / "run_log.jsonl").exists(), capsys.readouterr().err
+    monkeypatch.setattr(tiltmpc.solution, "solve", _swallowing(tiltmpc.solution.solve))
+    code = main(["solve", str(exp1), "--method", "baseline", "--out", str(tmp_path / "s"), "--quiet"])
+    assert code == 130 and not (tmp_path / "s" / "summary.json").exists()

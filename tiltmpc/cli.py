@@ -192,8 +192,10 @@ def _cmd_solve(args) -> int:
     say.step(f"solving {problem.name} with method {method} ({sig.t.size} samples, {sig.duration:.1f} s) ...")
     # one writer per folder: two solves into one --out mixed their files under a valid manifest
     from tiltmpc.io.outdir import FolderLock
+    from tiltmpc.interrupts import interruptible
     with FolderLock(check_out_dir(args.out), "tiltmpc solve or batch", remove=True):
-        result = solve(problem, method)
+        with interruptible():         # a Ctrl-C Ipopt swallowed: nothing is written
+            result = solve(problem, method)
         say.step(f"writing {args.out} ...")
         summary = write_solution(result, problem, args.out, plot=not args.no_plot)
     both = (f"  longitudinal RMS {summary['rms_error_g_long']:.3e} g  total {summary['rms_error_g_total']:.3e} g"

@@ -11,12 +11,12 @@ import contextlib
 import os
 import signal
 import sys
-import threading
 import time
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from concurrent.futures.process import BrokenProcessPool
 
 from tiltmpc.errors import ProblemError, SolverError
+from tiltmpc.interrupts import sigint_seen
 
 class Progress:
     """A one-line progress bar on stderr (no dependency); silent when disabled."""
@@ -44,27 +44,6 @@ class Progress:
             self.stream.flush()
 
 
-@contextlib.contextmanager
-def _sigint_seen():
-    """Record a Ctrl-C (and raise KeyboardInterrupt as usual) so that a task whose library
-    swallowed the interrupt is not mistaken for a finished one."""
-    seen: list[bool] = []
-    if threading.current_thread() is not threading.main_thread() or \
-            signal.getsignal(signal.SIGINT) is signal.SIG_IGN:
-        yield seen
-        return
-
-    def handler(signum, frame):
-        seen.append(True)
-        raise KeyboardInterrupt
-
-    previous = signal.signal(signal.SIGINT, handler)
-    try:
-        yield seen
-    finally:
-        signal.signal(signal.SIGINT, previous)
-
-
 def execute(fn, tasks, jobs: int = 1, dask: str | None = None, progress: Progress | None = None,
             keep_fd: int | None = None, discard=None):
     """Yield ``fn(task)`` for every task as each finishes (any order once ``jobs`` > 1 or Dask).
@@ -78,7 +57,7 @@ def execute(fn, tasks, jobs: int = 1, dask: str | None = None, progress: Progres
     if dask:
         yield from _execute_dask(fn, tasks, jobs, dask, progress)
     elif jobs <= 1:
-        with _sigint_seen() as seen:
+        with sigint_seen() as seen:
             for t in tasks:
                 row = fn(t)
                 if seen:
