@@ -86,7 +86,10 @@ def start_virtual(seed: int = 0, platform: str | None = None, timeout: float = 1
                   extra: list[str] | None = None):
     """Start ``python -m tiltmpc_drivers.virtual`` on a pty (``extra``: more of its options); returns
     (process, device path)."""
-    cmd = [sys.executable, "-m", "tiltmpc_drivers.virtual", "--seed", str(seed), "--parent-pid", str(os.getpid())]
+    # -P: the current folder is not put on the child's import path - from the folder that holds a
+    # clone named `tiltmpc` that clone was imported as a namespace package and the child crashed
+    cmd = [sys.executable, "-P", "-m", "tiltmpc_drivers.virtual", "--seed", str(seed),
+           "--parent-pid", str(os.getpid())]
     cmd += (["--noise-free"] if noise_free else []) + list(extra or [])
     if platform:
         cmd += ["--platform", platform]

@@ -694,3 +694,18 @@ def test_ctrl_c_during_the_fit_is_not_swallowed(tmp_path, monkeypatch, capsys):
     monkeypatch.setattr(tiltmpc.solution, "solve", _swallowing(tiltmpc.solution.solve))
     code = main(["solve", str(exp1), "--method", "baseline", "--out", str(tmp_path / "s"), "--quiet"])
     assert code == 130 and not (tmp_path / "s" / "summary.json").exists()
+
+
+def test_the_virtual_platform_starts_beside_a_folder_named_tiltmpc(tmp_path, monkeypatch):
+    # new-user recheck: from the folder that holds a clone named `tiltmpc`, the child `python -m
+    # tiltmpc_drivers.virtual` imported that folder as a namespace package and crashed ("the virtual
+    # platform did not report its device path"); the child no longer puts the current folder on its path
+    from tiltmpc_drivers.run import start_virtual
+    (tmp_path / "tiltmpc").mkdir()
+    monkeypatch.chdir(tmp_path)
+    proc, dev = start_virtual(seed=1)
+    try:
+        assert dev.startswith("/dev/")
+    finally:
+        proc.kill()
+        proc.wait(5)
