@@ -355,3 +355,14 @@ def test_a_units_row_is_named_and_a_marker_row_is_a_damaged_row(tmp_path):
     marker.write_text("t,a_lat,note\n,,start\n" + rows)
     sig = load_csv(marker, "a_lat")
     assert sig.t.size > 10 and any("skipped and bridged" in w for w in sig.warnings)
+
+
+def test_a_window_past_the_signal_says_so():
+    # new-user recheck: t_end_s = 30 on a 20 s signal was clipped with no word and the provenance
+    # still said "window [13, 30] s"; the window counts from the file's first sample (README)
+    from tiltmpc.signals.signal import Signal
+    t = np.arange(0.0, 20.0 + 1e-9, 0.01)
+    w = Signal(t, np.sin(t), "s").window(13.0, 30.0)
+    assert w.duration == pytest.approx(7.0) and "window [13, 20] s" in w.provenance
+    assert any("window end 30 s is past the signal's 20 s" in x for x in w.warnings)
+    assert not Signal(t, np.sin(t), "s").window(2.0, 12.0).warnings

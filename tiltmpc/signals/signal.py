@@ -86,16 +86,22 @@ class Signal:
                        provenance=f"{self.provenance}, low-passed at {cutoff_hz:g} Hz")
 
     def window(self, t0: float | None = None, t1: float | None = None) -> "Signal":
-        """The part in [t0, t1] (seconds of this signal), re-based to start at 0."""
+        """The part in [t0, t1] (seconds from this signal's start: a file's first sample is 0),
+        re-based to start at 0.  An end past the signal's is a warning (the window ends there)."""
         lo = 0.0 if t0 is None else t0
         hi = self.t[-1] if t1 is None else t1
         m = (self.t >= lo - 1e-9) & (self.t <= hi + 1e-9)
         if m.sum() < 2:
             raise SignalError(f"window [{lo}, {hi}] s keeps fewer than 2 samples of a "
                               f"{self.duration:.3f} s signal")
+        warns = self.warnings
+        end = float(self.t[-1])
+        if hi > end + 1e-9:
+            warns += (f"window end {hi:g} s is past the signal's {end:g} s (seconds from its first sample): "
+                      f"the window ends there",)
         return replace(self, t=self.t[m] - self.t[m][0], a=self.a[m],
-                       a_long=None if self.a_long is None else self.a_long[m],
-                       provenance=f"{self.provenance}, window [{lo:g}, {hi:g}] s")
+                       a_long=None if self.a_long is None else self.a_long[m], warnings=warns,
+                       provenance=f"{self.provenance}, window [{lo:g}, {min(hi, end):g}] s of its time from 0")
 
 
 def with_longitudinal(lateral: Signal, longitudinal: Signal) -> Signal:
