@@ -71,8 +71,10 @@ def summarize(problem: Problem, cue_model: str, fit, sp, res, live, feed, input_
                "final_home_distance_mm": None if res.home_distance_m is None else res.home_distance_m * 1e3,
                "outcome": res.outcome, "recovery": list(res.recovery),
                **(live.stats() if live is not None else {}), **predicted(fit)}
+    summary["platform"] = problem.platform.name
     if input_url is not None:
         summary["input"] = input_url
+        summary["input_scale"] = feed.cfg.scale if feed is not None else None   # on every reading
     a_meas = np.full_like(t, np.nan)
     if res.traj_start_host is None or res.exit_code != 0:
         summary.update(rms_error_g_raw=None, rms_error_g_lowpass=None, max_abs_error_g_raw=None,

@@ -84,7 +84,7 @@ def test_bad_problems(tmp_path, body, match):
 
 def test_bad_platform_geometry(tmp_path):
     p = tmp_path / "short.toml"
-    p.write_text("stroke_m = 0.2\nleg_min_m = 0.9\nleg_max_m = 1.0\n")
+    p.write_text("leg_min_m = 0.9\nleg_max_m = 1.0\n")
     with pytest.raises(ProblemError, match="home leg length 0.8132 m lies outside"):
         load_platform(p)
     p.write_text("top_radius_m = -0.35\n")
@@ -285,3 +285,16 @@ def test_the_readmes_problem_file_example_loads(tmp_path):
     p = load_problem(tmp_path / "problems" / "p.toml")
     assert (p.platform.name, p.signal.duration, p.signal.scale, p.two_channel) == ("mylab", 30.0, 0.5, True)
     assert p.limits.max_rate == pytest.approx(math.radians(6.0)) and p.settings.cue_model == "rigid-body"
+
+
+def test_a_stroke_and_leg_limits_that_disagree_are_refused():
+    # new-user recheck: stroke_m = 0.2 with leg limits 0.35 m apart was accepted and reported as
+    # "[0.9500, 1.3000] m (stroke 0.200 m)"
+    from tiltmpc.model.platform_file import platform_from_dict, load_platform
+    g = load_platform()
+    with pytest.raises(ProblemError, match="disagree: give the stroke or the leg limits"):
+        platform_from_dict({"stroke_m": 0.2, "leg_min_m": g.home_length - 0.2, "leg_max_m": g.home_length + 0.15},
+                           "p.toml", base=g)
+    ok = platform_from_dict({"stroke_m": 0.3, "leg_min_m": g.home_length - 0.15, "leg_max_m": g.home_length + 0.15},
+                            "p.toml", base=g)
+    assert ok.leg_max - ok.leg_min == pytest.approx(0.3)

@@ -61,6 +61,10 @@ def platform_from_dict(data: dict, source: str = "<dict>", base: PlatformGeometr
         if isinstance(v, bool) or not isinstance(v, (int, float)):
             raise ProblemError(f"{source}: platform key {k!r} = {v!r} must be a number")
         kwargs[keys[k]] = math.radians(v) if k in _DEG_KEYS else float(v)
+    lo, hi = kwargs.get("leg_min_override"), kwargs.get("leg_max_override")
+    if "stroke" in kwargs and lo is not None and hi is not None and abs((hi - lo) - kwargs["stroke"]) > 1e-6:
+        raise ProblemError(f"{source}: stroke_m = {kwargs['stroke']:g} m and leg_min_m / leg_max_m = "
+                           f"[{lo:g}, {hi:g}] m ({hi - lo:g} m apart) disagree: give the stroke or the leg limits")
     if base is not None:
         return replace(base, **kwargs)
     fields_of = {v: k for k, v in keys.items()}
