@@ -296,7 +296,10 @@ def problem_from_dict(data: dict, base_dir: Path = Path("."), source: str = "<pr
         raise ProblemError(f"{source}: missing [signal] table")
     platform = data.get("platform")
     if isinstance(platform, dict):
-        geom = platform_from_dict({"name": "custom", **platform}, source, base=load_platform())
+        # its own provenance unless it gives one (it inherited the thesis platform's text)
+        base = load_platform()
+        geom = platform_from_dict({"name": "custom", "provenance": f"inline [platform] table of {source}; the keys "
+                                   f"not given are {base.name}'s", **platform}, source, base=base)
     elif platform is None or isinstance(platform, str):
         geom = load_platform(platform_path(platform, base_dir))
     else:
