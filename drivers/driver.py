@@ -188,9 +188,22 @@ class _Streamer:
             return f"telemetry lost: last frame {1000 * (now - link.latest_rx):.0f} ms ago"
         st = link.latest.state
         if st != p.RUNNING:
-            return f"fault: controller in {p.STATES[st]} (fault bits 0x{link.latest.faults:02X} " \
-                   f"{[n for i, n in enumerate(p.FAULT_NAMES) if link.latest.faults >> i & 1]})"
+            why = f"fault: controller in {p.STATES[st]} (fault bits 0x{link.latest.faults:02X} " \
+                  f"{[n for i, n in enumerate(p.FAULT_NAMES) if link.latest.faults >> i & 1]})"
+            return why + self._watchdog_hint()
         return None
+
+    def _watchdog_hint(self) -> str:
+        """Why a watchdog fault came, where the host's own sends say: the longest gap between the
+        last setpoints against their validity (a loaded host: a quieter machine, ``--realtime``)."""
+        if not self.link.latest.faults & p.F_WATCHDOG or len(self.lateness) < 2:
+            return ""
+        late = max(self.lateness[-20:])
+        valid = self.cfg.valid_periods * self.T
+        if late < valid / 2:
+            return ""
+        return (f"; the host sent setpoints up to {late * 1e3:.0f} ms late (validity {valid * 1e3:.0f} ms): a "
+                "loaded machine? run on a quieter one, or with --realtime")
 
 
 def drive(transport, setpoints: Setpoints | None, geometry: PlatformGeometry, log_path: str | Path,

@@ -341,3 +341,13 @@ def test_live_tilt_mpc_keeps_the_legs_caps_on_an_extreme_input():
         raw.tick(i)
     _, acc_raw, jerk_raw = setpoint_rates(raw.setpoints())
     assert acc_raw > g.max_leg_accel or jerk_raw > g.max_leg_jerk
+
+
+def test_a_watchdog_fault_from_a_late_host_says_so(tmp_path):
+    # new-user recheck: a two-channel live run on a loaded machine ended "fault: controller in fault
+    # (... ['watchdog'])" with neither the late setpoints nor a remedy named
+    pr = short_problem(duration=2.0)
+    live = spy_live(pr, slow={10}, slow_s=0.3)          # one MPC step stalls 300 ms (> the 125 ms validity)
+    c, clk, tr = sim_link(live)
+    res = drive(tr, None, pr.platform, tmp_path / "log.jsonl", FAST, live=live, clock=clk)
+    assert "watchdog" in res.reason and "ms late (validity 125 ms): a loaded machine?" in res.reason, res.reason
