@@ -205,14 +205,21 @@ def _cmd_solve(args) -> int:
                 (f" (longitudinal {summary['executed_rms_error_g_long']:.3e} g)" if problem.two_channel else "")
                 if summary.get("executed_rms_error_g") is not None else "")
     # the NLP's "optimal" is relative: within nlp_target_ratio of the free-form bound (not better than every method)
-    ratio = getattr(result.details, "ratio_to_free_form", None)
-    status = f"{result.status} ({ratio:.3g}x the free-form bound)" if ratio is not None and math.isfinite(ratio) \
-        else str(result.status)
+    status = str(result.status) + _bound_ratios(result.details)
     print(f"{problem.name}: {result.method} {status}  RMS {summary['rms_error_g']:.3e} g  "
           f"max {summary['max_abs_error_g']:.3e} g{both}{executed}  ({result.solve_time_s:.3f} s) -> {args.out}")
     for w in result.warnings:
         print(f"warning: {w}", file=sys.stderr)
     return 0 if result.ok else 1
+
+
+def _bound_ratios(details) -> str:
+    """' (1.15x the free-form bound)' of an NLP fit (per axis on two channels: roll, pitch), else ''."""
+    axes = [("", details)] if not hasattr(details, "pitch") else \
+        [("roll ", getattr(details, "roll", None)), ("pitch ", getattr(details, "pitch", None))]
+    parts = [f"{name}{r:.3g}x" for name, d in axes if d is not None
+             for r in [getattr(d, "ratio_to_free_form", None)] if r is not None and math.isfinite(r)]
+    return f" ({', '.join(parts)} the free-form bound)" if parts else ""
 
 
 def _add_platform_parser(sub) -> None:
