@@ -601,6 +601,7 @@ def test_run_on_the_virtual_platform_with_a_platform_of_ones_own(tmp_path, capsy
     assert written == load_problem(prob).platform and written.name == "mylab"
     summary = json.loads((tmp_path / "o" / "run_summary.json").read_text())
     assert summary["exit_code"] == 0 and summary["final_home_distance_mm"] < 1.0
+    assert summary["platform"] == "mylab" and summary["fit_cue_model"] == "rigid-body"
 
 
 def test_run_cue_model_names():
