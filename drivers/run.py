@@ -141,25 +141,16 @@ def execute(problem: Problem, out_dir: str | Path, port: str | None = None, virt
         try:
             with interruptible():     # a Ctrl-C Ipopt swallowed during the fit: nothing moves
                 planned.append(_plan(problem, cue_model, method, preview, input_url, input_config, live_config))
-        except KeyboardInterrupt:
-            if planned and planned[0][5] is not None:      # the live input's receiver
-                planned[0][5].close()
-            raise
-        fit_pr, fit, sp, live, feed, receiver = planned[0]
-        try:
+            fit_pr, fit, sp, live, feed, receiver = planned[0]
             proc, port = _start_controller(problem, out, port, virtual, firmware, seed, noise_free)
-        except BaseException:
-            if receiver is not None:
-                receiver.close()
-            raise
-        meta = {"problem": problem.name, "port": port, "cue_model": cue_model, "method": "mpc" if live else fit.method}
-        show = status and feed is None
-        try:
+            meta = {"problem": problem.name, "port": port, "cue_model": cue_model,
+                    "method": "mpc" if live else fit.method}
+            show = status and feed is None
             res = _stream(port, proc, sp, problem, out, cfg, meta, live, on_started,
                           (lambda: _status_line(problem, fit, live)) if show else None)
-        finally:
-            if receiver is not None:
-                receiver.close()
+        finally:                      # the live input's receiver, however the run ended
+            if planned and planned[0][5] is not None:
+                planned[0][5].close()
         if feed is not None:              # score against what was received, from its first sample on
             problem = fit_pr = received_problem(fit_pr, feed, live, res.traj_start_host)
         if live is not None:
