@@ -100,13 +100,13 @@ class _Streamer:
         not ``abortable`` (the return home) stops only when ``guard(now)`` gives a reason."""
         if self.t0 is None:
             self.t0 = self.clock.now()
-        for i, (tg, v) in enumerate(zip(targets, velocities)):
+        for tg, v in zip(targets, velocities):
             deadline = self._sleep_to_deadline()
             now = self.clock.now()
             why = self._why_stop(now) if abortable else guard(now) if guard else None
             if why:
                 return why
-            self._send(tg, v, deadline, now, phase, i == 0)
+            self._send(tg, v, deadline, now, phase)
         return None
 
     def stream_live(self, source: str, phase: str = "trajectory") -> str | None:
@@ -135,7 +135,7 @@ class _Streamer:
                 tg, v, fields = source.tick(i, self.clock.now() - deadline)
             except TiltMpcError as exc:
                 return f"live source: {exc}"
-            written = self._send(tg, v, deadline, self.clock.now(), phase, i == 0, fields)
+            written = self._send(tg, v, deadline, self.clock.now(), phase, fields)
             if hasattr(source, "sent"):
                 source.sent(i, written)
         return None
@@ -153,7 +153,7 @@ class _Streamer:
             else:
                 self.clock.sleep(rest)
 
-    def _send(self, tg, v, deadline: float, now: float, phase: str, first: bool, fields=None) -> float:
+    def _send(self, tg, v, deadline: float, now: float, phase: str, fields=None) -> float:
         """Check, send and log one setpoint; returns the host time its frame was written [s]."""
         k = self.sent
         self._safe(tg, v)
@@ -169,8 +169,8 @@ class _Streamer:
         self.log.write("setpoint", seq=seq, k=k, phase=phase, deadline=round(deadline - self.log.t0, 6),
                        late_us=round((now - deadline) * 1e6, 1), L=[round(x, 6) for x in tg],
                        v=[round(x, 6) for x in v], **(fields or {}))
-        first = first and phase != self._phase      # the return home's hold periods are its own block
-        self._phase = phase
+        # a phase starts where the one before ends (the return home's hold periods are a block of their own)
+        first, self._phase = phase != self._phase, phase
         if first:
             self.log.write("event", text=f"{phase} starts", seq=seq, host=round(now - self.log.t0, 6))
         self._k_phase = 0 if first else self._k_phase + 1
@@ -333,7 +333,7 @@ def _wait_homed(link, home: np.ndarray, cfg: DriverConfig, stop, log) -> None:
     end = link.clock.now() + cfg.home_timeout
     while not link.wait(done, min(RESEND_HOME_S, max(end - link.clock.now(), 0.0)), stop=stop) \
             or not at_home(link.latest):
-        if not at_home(link.latest) and seen["homing"] and _homed_elsewhere(link.latest, home):
+        if seen["homing"] and _homed_elsewhere(link.latest, home):
             L = float(np.mean(link.latest.positions))
             link.home_mismatch = (f"the controller homed its legs to {L:.4f} m, the platform file's home leg "
                                   f"length is {home[0]:.4f} m: the platform file does not describe this "
