@@ -15,7 +15,7 @@ from pathlib import Path
 from tiltmpc.errors import ProblemError
 from tiltmpc.io.outdir import write_text
 from tiltmpc.problem import METHODS
-from tiltmpc.batch.results import read_results, rms_figure, to_float
+from tiltmpc.batch.results import metric_figure, read_results, to_float
 from tiltmpc.metrics.cue_error import VIOLATION_TOL
 
 #: the figures methods are ranked on: (name, results.csv column)
@@ -56,19 +56,16 @@ def _ratio(rows, method: str, key: str) -> float:
     b, m = rows.get(BASELINE), rows.get(method)
     if b is None or m is None or b.get("status") in NOT_SOLVED or m.get("status") in NOT_SOLVED:
         return math.nan
-    vb, vm = (_figures(b, m, key))
+    vb, vm = _figures(b, m, key)
     return vm / vb if vb > 0 else (1.0 if vm == vb else math.inf)
 
 
 def _figures(a, b, key: str) -> tuple[float, float]:
     """(a's, b's) ``key`` as ranked: the executed figure where both rows have it, and the RMS over
     both channels on a two-channel problem (:func:`tiltmpc.batch.results.rms_figure`)."""
-    if key == "rms_error_g":
-        ea, eb = rms_figure(a, True), rms_figure(b, True)
-        return (ea, eb) if math.isfinite(ea) and math.isfinite(eb) else (rms_figure(a, False), rms_figure(b, False))
-    ex = "executed_" + key
-    key = ex if math.isfinite(to_float(a.get(ex))) and math.isfinite(to_float(b.get(ex))) else key
-    return to_float(a.get(key)), to_float(b.get(key))
+    ea, eb = metric_figure(a, key, True), metric_figure(b, key, True)
+    return (ea, eb) if math.isfinite(ea) and math.isfinite(eb) else (metric_figure(a, key, False),
+                                                                     metric_figure(b, key, False))
 
 
 def method_order(rows) -> list[str]:
@@ -182,8 +179,7 @@ def _xbound(rows, method: str, key: str) -> float:
     m, b = rows.get(method), rows.get(BOUND)
     if not (solved(m) and solved(b)):
         return math.nan
-    vm, vb = (to_float(m.get(key)), to_float(b.get(key))) if key != "rms_error_g" else \
-        (rms_figure(m, False), rms_figure(b, False))
+    vm, vb = metric_figure(m, key, False), metric_figure(b, key, False)
     return max(vm, FLOOR_G) / max(vb, FLOOR_G) if math.isfinite(vm) and math.isfinite(vb) else math.nan
 
 

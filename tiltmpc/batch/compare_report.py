@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import math
 
-from tiltmpc.batch.results import rms_figure, to_float
+from tiltmpc.batch.results import metric_figure, to_float
 from tiltmpc.metrics.cue_error import VIOLATION_TOL
 from pathlib import Path
 
@@ -44,9 +44,12 @@ SHORT_COLUMNS = [
     ("problem", lambda c, e, m, r: e["problem"]),
     ("method", lambda c, e, m, r: m),
     # two-channel problems: over both channels, sqrt(lat^2 + long^2), as they are ranked
-    ("RMS [mg]", lambda c, e, m, r: _mg(rms_figure(r, False)) if r["status"] not in NOT_SOLVED else "—"),
-    ("executed RMS [mg]", lambda c, e, m, r: _mg(rms_figure(r, True)) if r["status"] not in NOT_SOLVED else "—"),
-    ("max [mg]", lambda c, e, m, r: _mg(r.get(_metric_key(c, "max"))) if r["status"] not in NOT_SOLVED else "—"),
+    ("RMS [mg]", lambda c, e, m, r: _mg(metric_figure(r, _metric_key(c, "rms"), False))
+     if r["status"] not in NOT_SOLVED else "—"),
+    ("executed RMS [mg]", lambda c, e, m, r: _mg(metric_figure(r, _metric_key(c, "rms"), True))
+     if r["status"] not in NOT_SOLVED else "—"),
+    ("max [mg]", lambda c, e, m, r: _mg(metric_figure(r, _metric_key(c, "max"), False))
+     if r["status"] not in NOT_SOLVED else "—"),
     ("× bound", lambda c, e, m, r: _x(e.get(f"{m}_rms_xbound"))),
     ("status", lambda c, e, m, r: status_text(r)),
 ]

@@ -63,6 +63,14 @@ def rms_figure(row, executed: bool) -> float:
     return math.hypot(lat, to_float(row.get("executed_rms_error_g_long"))) if two_channel(row) else lat
 
 
+def metric_figure(row, key: str, executed: bool) -> float:
+    """A results.csv figure as compared: ``key`` (its ``executed_`` column with ``executed``), the RMS
+    over both channels of a two-channel problem (:func:`rms_figure`); nan where the row lacks it."""
+    if key == "rms_error_g":
+        return rms_figure(row, executed)
+    return to_float(row.get("executed_" + key if executed else key))
+
+
 def cut_text(msg: str, n: int = 500) -> str:
     """At most ``n`` characters, cut at a word boundary (a number is never cut in two)."""
     if len(msg) <= n:
