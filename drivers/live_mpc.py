@@ -44,7 +44,7 @@ from numpy.typing import ArrayLike
 from tiltmpc.model.cue import TiltTrajectory
 from tiltmpc.errors import ProblemError, TiltMpcError, WorkspaceError
 from tiltmpc.methods.mpc import piecewise_jerk, pose_from_jerks, preview_window, step_stats
-from tiltmpc.methods.mpc_qp import MpcConfig, config_from_problem, parse_preview
+from tiltmpc.methods.mpc_qp import MpcConfig, config_from_problem, parse_preview, tilt_jerk_cap
 from tiltmpc.methods.osqp_mpc import FALLBACK, SOLVED, build_mpc
 from tiltmpc.model.geometry import check_leg_speed, check_stroke, leg_lengths_and_slopes, tilt_leg_terms
 from tiltmpc.model.pose import pose_rotation
@@ -427,14 +427,12 @@ def leg_capped(problem: Problem) -> Problem:
     the legs' caps itself (the pose MPC has its own leg rows).  Its setpoints are window means of
     a motion inside the caps, so the stream is inside them too (on an extreme input the tilt MPC
     with the tilt caps alone sent 0.45 m/s^2 and 5.2 m/s^3 to legs capped at 0.4 and 4)."""
-    from tiltmpc.methods.mpc_qp import DEFAULT_JERK_TIME
     from tiltmpc.platform.execution import angular_caps
 
     lim = problem.limits
     w, a, j = angular_caps(problem.platform, problem.axis, lim.max_tilt, lim.max_rate, lim.max_accel)
-    jerk = lim.max_jerk if lim.max_jerk is not None else lim.max_accel / DEFAULT_JERK_TIME
     return replace(problem, limits=replace(lim, max_rate=min(lim.max_rate, w), max_accel=min(lim.max_accel, a),
-                                           max_jerk=min(jerk, j)))
+                                           max_jerk=min(tilt_jerk_cap(lim), j)))
 
 
 def _build_live_pose(problem: Problem, mpc_config: MpcConfig, config: LiveMpcConfig, feed, max_s, rate: float):

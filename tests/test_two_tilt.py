@@ -9,7 +9,7 @@ import pytest
 
 import tiltmpc
 from tiltmpc.methods.dispatch import fit
-from tiltmpc.methods.two_tilt import axis_problem
+from tiltmpc.methods.targets import axis_problem
 from tiltmpc.model.pose import PoseTrajectory
 from tiltmpc.problem import Limits, Problem, Settings
 from tiltmpc.problem_file import problem_from_dict

@@ -383,11 +383,16 @@ def _cost(config: MpcConfig, nz: int, nx: int, iu: int, iy: int, N: int, h: floa
     return sp.csc_matrix((pdiag[nzp], (nzp, nzp)), shape=(nz, nz))
 
 
+def tilt_jerk_cap(limits: Limits) -> float:
+    """The tilt's jerk cap [rad/s^3]: ``limits.max_jerk``, by default max_accel / DEFAULT_JERK_TIME."""
+    return limits.max_jerk if limits.max_jerk is not None else limits.max_accel / DEFAULT_JERK_TIME
+
+
 def build_qp(config: MpcConfig, limits: Limits, geometry: PlatformGeometry | None, axis: str, r: float) -> MpcQp:
     """The QP of the module doc for ``limits`` (a :class:`tiltmpc.problem.Limits`), the stroke
     of ``geometry`` along ``axis`` and the cue lever ``r`` [m]."""
     N, h = config.steps, config.dt
-    max_jerk = limits.max_jerk if limits.max_jerk is not None else limits.max_accel / DEFAULT_JERK_TIME
+    max_jerk = tilt_jerk_cap(limits)
     Ad, Bd = discrete_model(h)
     Sx, Su = prediction_matrices(Ad, Bd, N)
     nx = 3 * (N + 1)

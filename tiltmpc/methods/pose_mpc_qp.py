@@ -66,7 +66,7 @@ from dataclasses import dataclass
 import numpy as np
 import scipy.sparse as sp
 
-from tiltmpc.methods.mpc_qp import DEFAULT_JERK_TIME, MpcConfig, _scaled, _Triplets, discrete_model, \
+from tiltmpc.methods.mpc_qp import DEFAULT_JERK_TIME, MpcConfig, _scaled, _Triplets, discrete_model, tilt_jerk_cap, \
     prediction_matrices
 from tiltmpc.model.pose import CUE_STATE
 from typing import TYPE_CHECKING
@@ -108,7 +108,7 @@ def pose_caps(coords: tuple[str, ...], limits: Limits, geometry: PlatformGeometr
     val, rate, acc, jerk = [], [], [], []
     for c in coords:
         if c in TILTS:
-            j = limits.max_jerk if limits.max_jerk is not None else limits.max_accel / DEFAULT_JERK_TIME
+            j = tilt_jerk_cap(limits)
             val.append(limits.max_tilt), rate.append(limits.max_rate), acc.append(limits.max_accel), jerk.append(j)
         else:
             a = geometry.max_linear_accel

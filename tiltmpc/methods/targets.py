@@ -6,6 +6,7 @@ smaller of the tilt cap and the stroke's reach along the problem's axis.
 from __future__ import annotations
 
 import math
+from dataclasses import replace
 
 import numpy as np
 
@@ -51,15 +52,20 @@ def reach_warning(problem: Problem) -> str | None:
             f"try scale <= {suggested_scale(problem):.3g}{now}{hint}")
 
 
+def axis_problem(problem: Problem, axis: str) -> Problem:
+    """The one-axis, one-channel problem of ``axis``: the lateral channel for roll, the longitudinal
+    one for pitch, tilt alone."""
+    sig = problem.signal
+    one = replace(sig, a=sig.a if axis == "roll" else sig.a_long, a_long=None)
+    return replace(problem, axis=axis, signal=one, settings=replace(problem.settings, motion="tilt"))
+
+
 def reach_warnings(problem: Problem) -> list[str]:
     """:func:`reach_warning` of every channel: the problem's own and, on a two-channel problem, the
     longitudinal one by pitch (prefixed "longitudinal: "; the pose fits checked the lateral alone)."""
     out = [reach_warning(problem)]
     if problem.two_channel:
-        from dataclasses import replace
-        sig = problem.signal
-        pitch = replace(problem, axis="pitch", signal=replace(sig, a=sig.a_long, a_long=None))
-        w = reach_warning(pitch)
+        w = reach_warning(axis_problem(problem, "pitch"))
         out.append(f"longitudinal: {w}" if w else None)
     return [w for w in out if w]
 

@@ -30,7 +30,7 @@ from typing import Callable
 import numpy as np
 
 from tiltmpc.methods.result import Details, FitResult, Status, end_warning, finish
-from tiltmpc.methods.targets import reach_warning
+from tiltmpc.methods.targets import axis_problem, reach_warning
 from tiltmpc.model.pose import PoseTrajectory
 from tiltmpc.model.trapezoid import RateProfile, Segment
 from tiltmpc.problem import Problem
@@ -54,14 +54,6 @@ class TwoTiltDetails(Details):
         d["pitch"] = {**pitch, "segments": [s.as_dict() for s in self.pitch_segments]}
         d["stroke_scale"] = self.stroke_scale
         return d
-
-
-def axis_problem(problem: Problem, axis: str) -> Problem:
-    """The one-axis, one-channel problem of ``axis``: the lateral channel for roll, the longitudinal
-    one for pitch, tilt alone."""
-    sig = problem.signal
-    one = replace(sig, a=sig.a if axis == "roll" else sig.a_long, a_long=None)
-    return replace(problem, axis=axis, signal=one, settings=replace(problem.settings, motion="tilt"))
 
 
 def _combined(problem: Problem, profiles: dict, c: float) -> PoseTrajectory:
