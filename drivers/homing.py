@@ -63,10 +63,11 @@ def home_plan(start, home: ArrayLike, rate: float, geometry: PlatformGeometry, c
     ``v_last``, and from their acceleration ``a_last`` (clipped to the move's cap) where that plan
     stays within the leg speed cap and ``HOME_MARGIN`` inside the stroke, is at most two seconds
     longer and overshoots home (or its start) by at most ``HOME_OVERSHOOT`` more than the plan from
-    zero acceleration; else that plan, which the stream has always been able to send.  From zero acceleration the stream's acceleration dropped
-    in one period (4.07 m/s^3 of leg jerk after an abort at 0.21 m/s^2); from the acceleration alone,
-    a plan could pass the leg speed cap (0.103 m/s: refused, the platform left away from home).
-    After a hold (``v_last`` zero: the legs were stopped) the move starts from rest."""
+    zero acceleration; else that plan, which the stream has always been able to send.  From zero
+    acceleration the stream's acceleration dropped in one period (4.07 m/s^3 of leg jerk after an
+    abort at 0.21 m/s^2); from the acceleration alone, a plan could pass the leg speed cap
+    (0.103 m/s: refused, the platform left away from home).  After a hold (``v_last`` zero: the legs
+    were stopped) the move starts from rest."""
     plain = plan_move(start, home, rate, geometry, cfg, start_v=v_last)
     if v_last is None or a_last is None or not np.any(v_last):
         return plain
@@ -145,7 +146,7 @@ def go_home(link, streamer, geometry: PlatformGeometry, cfg, log, rate: float, m
     home = np.full(6, geometry.home_length)
     if link.lost or link.latest is None:
         return _outcome(link, home, fresh=False, note="link lost" if link.lost else "no telemetry")
-    if getattr(link, "home_mismatch", None):     # homing again would only bring it back there
+    if link.home_mismatch:            # homing again would only bring it back there
         return _outcome(link, home, fresh=True, note="left at the controller's own home (the platform file "
                                                      "does not match it)")
     planned = False                 # the return home completed: the DISABLE that follows is no recovery
