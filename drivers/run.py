@@ -157,6 +157,8 @@ def execute(problem: Problem, out_dir: str | Path, port: str | None = None, virt
             fit, sp = live_fit(fit_pr, live), live.setpoints()
         where = "virtual platform" if virtual else f"{firmware} firmware" if firmware else port
         summary, a_meas = summarize(problem, cue_model, fit, sp, res, live, feed, input_url, out, where)
+        # the cue model fitted, as solve and the problem files name it ("physical" is run's rigid-body)
+        summary["fit_cue_model"] = fit_problem(problem, cue_model).settings.cue_model
         if firmware == "avr" and (out / "simavr_stats.json").exists():   # real-time factor, cycles per tick
             summary["simavr"] = json.loads((out / "simavr_stats.json").read_text())
         (out / "run_summary.json").write_text(json.dumps(summary, indent=2, default=float))

@@ -54,7 +54,6 @@ def sensor_on_grid(t_stamp: ArrayLike, accel: ArrayLike, t_grid: ArrayLike, sour
     return np.interp(t_grid, t_stamp[inside] - SENSOR_WINDOW / 2, accel[inside])
 
 
-
 #: [s] the shortest overlap of the received signal with a live-input run that is scored
 MIN_SCORED_S = 1.0
 
@@ -72,8 +71,6 @@ def summarize(problem: Problem, cue_model: str, fit, sp, res, live, feed, input_
                "outcome": res.outcome, "recovery": list(res.recovery),
                **(live.stats() if live is not None else {}), **predicted(fit)}
     summary["platform"] = problem.platform.name
-    # the cue model's name as solve and the problem files spell it ("physical" is run's rigid-body)
-    summary["fit_cue_model"] = "rigid-body" if cue_model in ("physical", "rigid-body") else problem.settings.cue_model
     if input_url is not None:
         summary["input"] = input_url
         summary["input_scale"] = feed.cfg.scale if feed is not None else None   # on every reading
