@@ -269,3 +269,16 @@ def test_platform_without_out_prints_only(tmp_path, monkeypatch, capsys):
     assert main(["platform", "--directions", "8", "--out", "w"]) == 0
     assert f"-> {Path('w') / 'platform.json'}" in capsys.readouterr().out
     assert sorted(p.name for p in (tmp_path / "w").iterdir()) == ["platform.json", "reachable_tilt.png"]
+
+
+def test_two_channel_plot_title_gives_both_channels_and_their_total():
+    # the title gave the lateral RMS alone on a braking-into-a-turn fit, whose error is mostly longitudinal
+    from tiltmpc.io.plots import solution_figure
+    from test_classic import _two_channel_problem
+    prob = _two_channel_problem()
+    res = solve(prob, "classic")
+    m = res.metrics
+    title = solution_figure(res, prob).axes[0].get_title()
+    assert f"RMS error {1e3 * m.rms_error_g_total:.3g} mg" in title
+    assert f"lateral {1e3 * m.rms_error_g:.3g}" in title and f"longitudinal {1e3 * m.rms_error_g_long:.3g})" in title
+    assert m.rms_error_g_long > 0.0

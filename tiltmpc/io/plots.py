@@ -45,8 +45,7 @@ def solution_figure(result: FitResult, problem: Problem):
     ax[0].plot(tr.t, result.a_ref / G, "k-", lw=1.2, label="reference")
     ax[0].plot(tr.t, tr.a_cue / G, "C1-", lw=1.0, label=f"cue ({result.method})")
     ax[0].set_ylabel("acceleration [g]")
-    ax[0].set_title(f"{problem.name}: {result.method} ({result.status}), RMS error "
-                    f"{1e3 * m.rms_error_g:.3g} mg, max {1e3 * m.max_abs_error_g:.3g} mg")
+    ax[0].set_title(f"{problem.name}: {result.method} ({result.status}), {_error_text(m, problem.two_channel)}")
     ax[1].plot(tr.t, 1e3 * (tr.a_cue - result.a_ref) / G, "C3-", lw=1.0, label="cue − reference")
     ax[1].axhline(0.0, color="k", lw=0.5)
     ax[1].set_ylabel("error [mg]")
@@ -70,6 +69,16 @@ def solution_figure(result: FitResult, problem: Problem):
         a.legend(loc="upper left", bbox_to_anchor=(1.01, 1.0), fontsize=8, borderaxespad=0.0)
     fig.tight_layout()
     return fig
+
+
+def _error_text(m, two_channel: bool) -> str:
+    """The title's error figures [mg]: on a two-channel problem both channels and their total
+    sqrt(lat^2 + long^2), the figure compare ranks on (the lateral alone understates it)."""
+    if not two_channel:
+        return f"RMS error {1e3 * m.rms_error_g:.3g} mg, max {1e3 * m.max_abs_error_g:.3g} mg"
+    lat = m.rms_error_g if m.rms_error_g_lat is None else m.rms_error_g_lat
+    return (f"RMS error {1e3 * m.rms_error_g_total:.3g} mg (lateral {1e3 * lat:.3g}, "
+            f"longitudinal {1e3 * m.rms_error_g_long:.3g})")
 
 
 def _pose_lines(ax, tr, a_long, method: str) -> None:
