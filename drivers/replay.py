@@ -36,9 +36,10 @@ class Track:
     a_lat: np.ndarray
     a_long: np.ndarray
     warnings: tuple[str, ...] = ()   # what loading the signal found (a unit in doubt, skipped rows)
+    provenance: str = ""             # which file, columns and units were read (Signal.provenance)
 
 
-def load_track(path: str | Path, rate_hz: float = 100.0, column: str | None = None, unit: str | None = "m/s2",
+def load_track(path: str | Path, rate_hz: float = 100.0, column: str | None = None, unit: str | None = None,
                time_column: str | None = None, long_column: str | None = None, rows_after_header: int = 0) -> Track:
     """A problem TOML (its signal: roll -> a_lat, pitch -> a_long; both channels of a two-channel
     problem; before the problem's ``[signal] scale``, which the live run applies) or a CSV
@@ -56,12 +57,14 @@ def load_track(path: str | Path, rate_hz: float = 100.0, column: str | None = No
         # the car's acceleration, as a simulator would send it: a live run applies the problem's
         # [signal] scale to what it receives (sending the scaled signal, it was applied twice)
         pr = load_problem(p)
-        sig, axis = pr.signal, pr.axis
+        sig, axis, unit_read = pr.signal, pr.axis, "the problem's unit"
         if sig.scale != 1.0:
             sig = sig.scaled(1.0 / sig.scale)
     else:
         column = column or "a_lat"
-        unit = unit if unit is not None else (unit_in_name(column, accel_unit) or "m/s2")   # as solve reads it
+        # read as solve reads the same file (load_csv: the unit given, else the column name's, else
+        # g); replay defaulting to m/s^2 sent a live run a cue 9.8x too small
+        unit_read = unit if unit is not None else (unit_in_name(column, accel_unit) or "g")
         try:
             sig, axis = load_csv(p, column, unit, time_column, rows_after_header=rows_after_header), "roll"
         except SignalError as exc:
@@ -76,13 +79,13 @@ def load_track(path: str | Path, rate_hz: float = 100.0, column: str | None = No
     peak = max(float(np.max(np.abs(x))) for x in (sig.a, sig.a_long) if x is not None)
     if peak > MAX_CAR_ACCEL:
         raise ProblemError(f"{p.name}: the signal peaks at {peak:.4g} m/s^2 ({peak / G:.3g} g), "
-                           f"above any car's {MAX_CAR_ACCEL / G:g} g: check --unit (read as {unit}) and the column")
+                           f"above any car's {MAX_CAR_ACCEL / G:g} g: check --unit (read as {unit_read}) and the column")
     t = np.arange(0.0, sig.duration + 1e-9, 1.0 / rate_hz)
     a = np.interp(t + sig.t[0], sig.t, sig.a)
     if sig.a_long is not None:           # two channels: the lateral and the longitudinal together
-        return Track(t, a, np.interp(t + sig.t[0], sig.t, sig.a_long), sig.warnings)
+        return Track(t, a, np.interp(t + sig.t[0], sig.t, sig.a_long), sig.warnings, sig.provenance)
     zero = np.zeros_like(t)
-    return Track(t, a if axis == "roll" else zero, a if axis == "pitch" else zero, sig.warnings)
+    return Track(t, a if axis == "roll" else zero, a if axis == "pitch" else zero, sig.warnings, sig.provenance)
 
 
 def outsim_packets(track: Track, speed: float = 20.0, header: bool = False, ident: int | None = None,
@@ -156,6 +159,7 @@ def replay_command(source: str, to: str, rate_hz: float = 100.0, realtime: bool 
     for w in track.warnings:
         print(f"warning: {w}", file=sys.stderr)
     r = send(to, track, realtime, speed_kmh / 3.6, header, ident)
+    print(f"signal: {track.provenance}")
     print(f"sent {r['packets']} {r['kind']} packets ({track.t[-1]:.2f} s of signal at {rate_hz:g} Hz) to {to} "
           f"in {r['wall_time_s']:.2f} s")
     return 0

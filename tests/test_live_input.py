@@ -27,6 +27,7 @@ from tiltmpc.errors import ProblemError
 from tiltmpc.methods.mpc_qp import config_from_problem
 from tiltmpc.methods.mpc import preview_window
 from tiltmpc.problem_file import load_problem
+from tiltmpc.signals.csv_signal import load_csv
 
 ROOT = Path(__file__).resolve().parent.parent
 EXP2 = ROOT / "problems" / "thesis" / "exp2_roundabout.toml"
@@ -506,11 +507,16 @@ def test_cli_replay_sends_lines_and_bad_inputs_exit_2(tmp_path, capsys):
     port = s.getsockname()[1]
     csv = tmp_path / "sig.csv"
     csv.write_text("t,a_lat\n" + "".join(f"{k * 0.1:.1f},{0.1 * k:.2f}\n" for k in range(11)))
+    assert main(["replay", str(csv), "--to", f"udp://127.0.0.1:{port}", "--rate-hz", "10", "--unit", "m/s2"]) == 0
+    got = [decode_lines(s.recv(256))[0][0] for _ in range(11)]
+    assert [round(r.t, 3) for r in got] == [round(0.1 * k, 3) for k in range(11)]
+    np.testing.assert_allclose([r.a_lat for r in got], 0.1 * np.arange(11), atol=1e-6)
+    # without --unit a name without one is read as g, as solve reads the same file (it was m/s^2)
     assert main(["replay", str(csv), "--to", f"udp://127.0.0.1:{port}", "--rate-hz", "10"]) == 0
     got = [decode_lines(s.recv(256))[0][0] for _ in range(11)]
     s.close()
-    assert [round(r.t, 3) for r in got] == [round(0.1 * k, 3) for k in range(11)]
-    np.testing.assert_allclose([r.a_lat for r in got], 0.1 * np.arange(11), atol=1e-6)
+    np.testing.assert_allclose([r.a_lat for r in got], 0.1 * np.arange(11) * G, atol=1e-5)
+    assert load_csv(csv, "a_lat").provenance.startswith(f"{csv} column 'a_lat' [g, default")
     capsys.readouterr()
     assert main(["replay", str(EXP2), "--to", "http://x:1"]) == 2
     assert "outsim://HOST:PORT" in capsys.readouterr().err
@@ -529,7 +535,7 @@ def test_cli_replay_sends_lines_and_bad_inputs_exit_2(tmp_path, capsys):
         assert match in capsys.readouterr().err
     assert main(["replay", str(EXP2), "--column", "x", "--to", f"outsim://127.0.0.1:{port}"]) == 2
     assert "--column do(es) not apply here (a problem file names its signal)" in capsys.readouterr().err
-    assert main(["replay", str(csv), "--to", f"udp://127.0.0.1:{port}", "--rate-hz", "10"]) == 0
+    assert main(["replay", str(csv), "--to", f"udp://127.0.0.1:{port}", "--rate-hz", "10", "--unit", "m/s2"]) == 0
     assert "peaks at only 1 m/s2" in capsys.readouterr().err
     assert main(["replay", str(csv), "--unit", "mg", "--to", f"udp://127.0.0.1:{port}"]) == 0
     big = tmp_path / "big.csv"

@@ -315,8 +315,8 @@ def _add_run_parsers(sub) -> None:
     r.add_argument("--rate-hz", type=float, default=100.0, help="packet rate (default 100 Hz)")
     r.add_argument("--realtime", action="store_true", help="pace packets at the signal's time (default: a burst)")
     r.add_argument("--column", default=None, help="CSV: acceleration column (default a_lat)")
-    r.add_argument("--unit", default=None, help="CSV: unit of the column, g or m/s2 (default: the unit its name "
-                   "carries, as `solve` reads it, else m/s2)")
+    r.add_argument("--unit", default=None, help="CSV: unit of the column, g, mg or m/s2 (default: as `solve` reads it: the unit its "
+                   "name carries, else g)")
     r.add_argument("--time-column", default=None, help="CSV: time column [s] (default t/time)")
     r.add_argument("--longitudinal-column", default=None, metavar="NAME",
                    help="CSV: the longitudinal acceleration column too (same unit): both channels are sent")
