@@ -40,10 +40,11 @@ class Track:
 
 
 def load_track(path: str | Path, rate_hz: float = 100.0, column: str | None = None, unit: str | None = None,
-               time_column: str | None = None, long_column: str | None = None, rows_after_header: int = 0) -> Track:
+               time_column: str | None = None, long_column: str | None = None, rows_after_header: int = 0,
+               negate: tuple[bool, bool] = (False, False)) -> Track:
     """A problem TOML (its signal: roll -> a_lat, pitch -> a_long; both channels of a two-channel
     problem; before the problem's ``[signal] scale``, which the live run applies) or a CSV
-    column, at ``rate_hz``."""
+    column, at ``rate_hz`` (``negate``: flip the column's, the longitudinal column's sign)."""
     from tiltmpc.problem_file import load_problem
     from tiltmpc.signals.csv_signal import load_csv
     from tiltmpc.signals.signal import with_longitudinal
@@ -67,6 +68,7 @@ def load_track(path: str | Path, rate_hz: float = 100.0, column: str | None = No
         unit_read = unit if unit is not None else (unit_in_name(column, accel_unit) or "g")
         try:
             sig, axis = load_csv(p, column, unit, time_column, rows_after_header=rows_after_header), "roll"
+            sig = sig.negated() if negate[0] else sig
         except SignalError as exc:
             if "no time column found" not in str(exc):
                 raise
@@ -74,8 +76,8 @@ def load_track(path: str | Path, rate_hz: float = 100.0, column: str | None = No
             raise SignalError(f"{p}: no time column found; replay sends packets at the file's own times: name "
                               f"its time column with --time-column NAME") from None
         if long_column is not None:
-            sig = with_longitudinal(sig, load_csv(p, long_column, unit, time_column,
-                                                  rows_after_header=rows_after_header))
+            other = load_csv(p, long_column, unit, time_column, rows_after_header=rows_after_header)
+            sig = with_longitudinal(sig, other.negated() if negate[1] else other)
     peak = max(float(np.max(np.abs(x))) for x in (sig.a, sig.a_long) if x is not None)
     if peak > MAX_CAR_ACCEL:
         raise ProblemError(f"{p.name}: the signal peaks at {peak:.4g} m/s^2 ({peak / G:.3g} g), "
@@ -142,7 +144,8 @@ def send(url: str, track: Track, realtime: bool = False, speed: float = 20.0, he
 
 def replay_command(source: str, to: str, rate_hz: float = 100.0, realtime: bool = False, column=None,
                    unit: str | None = None, time_column=None, speed_kmh: float = 72.0, header: bool = False,
-                   ident: int | None = None, long_column: str | None = None, rows_after_header: int = 0) -> int:
+                   ident: int | None = None, long_column: str | None = None, rows_after_header: int = 0,
+                   negate: tuple[bool, bool] = (False, False)) -> int:
     """CLI body of ``tiltmpc replay``."""
     kind, problem_file = parse_url(to)[0], Path(source).suffix == ".toml"    # as load_track reads it
     wrong = [flag for flag, given, applies in (
@@ -151,11 +154,15 @@ def replay_command(source: str, to: str, rate_hz: float = 100.0, realtime: bool 
         ("--unit", unit is not None, not problem_file),
         ("--longitudinal-column", long_column is not None, not problem_file),
         ("--rows-after-header", rows_after_header != 0, not problem_file),
-        ("--time-column", time_column is not None, not problem_file)) if given and not applies]
+        ("--time-column", time_column is not None, not problem_file),
+        ("--negate", negate[0], not problem_file),
+        ("--negate-longitudinal", negate[1], not problem_file)) if given and not applies]
     if wrong:
         why = "a problem file names its signal" if problem_file else "line packets have no header or ID"
         raise ProblemError(f"{', '.join(wrong)} do(es) not apply here ({why})")
-    track = load_track(source, rate_hz, column, unit, time_column, long_column, rows_after_header)
+    if negate[1] and long_column is None:
+        raise ProblemError("--negate-longitudinal flips --longitudinal-column, which is not given")
+    track = load_track(source, rate_hz, column, unit, time_column, long_column, rows_after_header, negate)
     for w in track.warnings:
         print(f"warning: {w}", file=sys.stderr)
     r = send(to, track, realtime, speed_kmh / 3.6, header, ident)

@@ -695,6 +695,13 @@ def test_replay_reads_a_csv_as_solve_does(tmp_path):
         load_track(csv, 10.0, "lat_g", None, "elapsed_s")
     from tiltmpc.cli import main
     assert main(["replay", str(EXP2), "--unit", "g", "--to", "udp://127.0.0.1:9"]) == 2   # a problem's signal has its unit
+    # a right/back-positive logger is read into ISO 8855 as solve reads it (--negate, --negate-longitudinal)
+    flipped = load_track(csv, 10.0, "lat_g", None, "elapsed_s", "long_g", rows_after_header=1, negate=(True, True))
+    np.testing.assert_allclose(flipped.a_lat, -tr.a_lat, atol=1e-12)
+    np.testing.assert_allclose(flipped.a_long, -tr.a_long, atol=1e-12)
+    assert main(["replay", str(csv), "--negate-longitudinal", "--column", "lat_g", "--time-column", "elapsed_s",
+                 "--rows-after-header", "1", "--to", "udp://127.0.0.1:9"]) == 2
+    assert main(["replay", str(EXP2), "--negate", "--to", "udp://127.0.0.1:9"]) == 2
     bare = tmp_path / "bare.csv"                  # no time column: replay's --rate-hz is no file rate
     bare.write_text("a_lat\n0.1\n0.2\n0.3\n")
     with pytest.raises(Exception, match="replay sends packets at the file's own times"):

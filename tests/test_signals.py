@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 
 from tiltmpc.model.cue import G, cue
-from tiltmpc.errors import SignalError
+from tiltmpc.errors import ProblemError, SignalError
 from tiltmpc.signals.csv_signal import load_csv
 from tiltmpc.signals.signal import lowpass, resample
 from tiltmpc.signals.thesis_signals import drift, roundabout, trapezoid_cue
@@ -366,3 +366,46 @@ def test_a_window_past_the_signal_says_so():
     assert w.duration == pytest.approx(7.0) and "window [13, 20] s" in w.provenance
     assert any("window end 30 s is past the signal's 20 s" in x for x in w.warnings)
     assert not Signal(t, np.sin(t), "s").window(2.0, 12.0).warnings
+
+
+def test_negate_reads_a_right_positive_logger_into_iso_8855(tmp_path):
+    # a logger recording right (and back) as positive had no way in but editing the file: `negate`
+    # flips a column's sign; ISO 8855 reads a left turn +v^2/R and braking negative
+    from tiltmpc.problem_file import load_problem
+    t = np.arange(0.0, 6.0, 0.01)
+    lat = 0.3 * np.clip(t - 1.0, 0.0, 1.0) * np.clip(5.0 - t, 0.0, 1.0)   # a left turn [g]
+    lon = -0.2 * np.clip(t - 2.0, 0.0, 1.0) * np.clip(4.0 - t, 0.0, 1.0)  # braking [g]
+    (tmp_path / "iso.csv").write_text("t,lat,lon\n" + "".join(f"{a:.2f},{b:.6f},{c:.6f}\n" for a, b, c in zip(t, lat, lon)))
+    (tmp_path / "rp.csv").write_text("t,lat,lon\n" + "".join(f"{a:.2f},{-b:.6f},{-c:.6f}\n" for a, b, c in zip(t, lat, lon)))
+    body = ('provenance = "tests"\n[settings]\ncue_model = "rigid-body"\n[signal]\npath = "{f}"\ncolumn = "lat"\n'
+            'longitudinal_column = "lon"\nunit = "g"\n{extra}')
+    for name, f, extra in (("iso", "iso.csv", ""), ("rp", "rp.csv", "negate = true\nnegate_longitudinal = true\n")):
+        (tmp_path / f"{name}.toml").write_text(body.format(f=f, extra=extra))
+    iso, rp = (load_problem(tmp_path / f"{n}.toml").signal for n in ("iso", "rp"))
+    np.testing.assert_allclose(rp.a, iso.a, atol=1e-12)
+    np.testing.assert_allclose(rp.a_long, iso.a_long, atol=1e-12)
+    assert rp.scale == 1.0 and "sign flipped (negate)" in rp.provenance
+    for extra, match in (("negate = 1\n", r"negate = 1 must be true or false"),):
+        (tmp_path / "bad.toml").write_text(body.format(f="rp.csv", extra=extra))
+        with pytest.raises(ProblemError, match=match):
+            load_problem(tmp_path / "bad.toml")
+    (tmp_path / "one.toml").write_text('provenance = "t"\n[signal]\npath = "rp.csv"\ncolumn = "lat"\nnegate_longitudinal = true\n')
+    with pytest.raises(ProblemError, match="negate_longitudinal = true flips longitudinal_column"):
+        load_problem(tmp_path / "one.toml")
+    (tmp_path / "gen.toml").write_text('provenance = "t"\n[signal]\nkind = "roundabout"\nnegate = true\n')
+    with pytest.raises(ProblemError, match="negate is for CSV signals"):
+        load_problem(tmp_path / "gen.toml")
+
+
+def test_cli_negate_flips_the_ad_hoc_columns(tmp_path, capsys):
+    from tiltmpc.cli import main
+    t = np.arange(0.0, 4.0, 0.01)
+    (tmp_path / "rp.csv").write_text("t,lat\n" + "".join(f"{a:.2f},{-0.1 * np.sin(a):.6f}\n" for a in t))
+    assert main(["solve", "--signal", str(tmp_path / "rp.csv"), "--column", "lat", "--negate", "--method",
+                 "baseline", "--no-plot", "--quiet", "--out", str(tmp_path / "o")]) == 0
+    import json
+    s = json.loads((tmp_path / "o" / "summary.json").read_text())
+    assert "sign flipped (negate)" in s["signal_provenance"]
+    assert main(["solve", "--signal", str(tmp_path / "rp.csv"), "--column", "lat", "--negate-longitudinal",
+                 "--no-plot", "--out", str(tmp_path / "o2")]) == 2
+    assert "--negate-longitudinal flips --longitudinal-column" in capsys.readouterr().err

@@ -54,6 +54,9 @@ def _add_solve_parser(sub) -> None:
     a.add_argument("--longitudinal-column", default=None, metavar="NAME",
                    help="longitudinal acceleration column (same unit and time base as --column): two channels, "
                    "roll and pitch (fits the rigid-body cue)")
+    a.add_argument("--negate", action="store_true", help="flip the sign of --column (a logger that records "
+                   "right, or back, as positive; tiltmpc reads ISO 8855: lateral positive left, longitudinal forward)")
+    a.add_argument("--negate-longitudinal", action="store_true", help="flip the sign of --longitudinal-column")
     a.add_argument("--motion", choices=("tilt", "tilt+translation"), default="tilt",
                    help="degrees of freedom: tilt alone, or tilt with sway/surge (fits the rigid-body cue)")
     a.add_argument("--cue-model", choices=("eq4", "rigid-body"), default=None,
@@ -66,7 +69,8 @@ def _add_solve_parser(sub) -> None:
 _ADHOC_VALUE_FLAGS = ("signal", "column", "unit", "time_column", "time_unit", "rate_hz", "lap", "source", "rows_after_header",
                       "t_start", "t_end", "lowpass_hz", "platform", "longitudinal_column")
 _ADHOC_DEFAULT_FLAGS = (("format", "auto"), ("scale", 1.0), ("max_rate_deg", 3.0), ("max_accel_deg", None),
-                        ("max_tilt_deg", 20.0), ("axis", "roll"), ("motion", "tilt"), ("cue_model", None))
+                        ("max_tilt_deg", 20.0), ("axis", "roll"), ("motion", "tilt"), ("cue_model", None),
+                        ("negate", False), ("negate_longitudinal", False))
 
 
 def _flag(dest: str) -> str:
@@ -134,6 +138,9 @@ def _adhoc_problem(args, say: _Say):
             raise ProblemError(f"{name} = {v} {unit} must be a finite number > 0 {unit} (a cap is a magnitude)")
     say.step(f"loading {args.signal} ...")
     sig = _adhoc_signal(args, say)
+    sig = sig.negated() if args.negate else sig
+    if args.negate_longitudinal and not args.longitudinal_column:
+        raise ProblemError("--negate-longitudinal flips --longitudinal-column, which is not given")
     if args.longitudinal_column:
         from argparse import Namespace
 
@@ -142,8 +149,8 @@ def _adhoc_problem(args, say: _Say):
         from tiltmpc.signals.signal import with_longitudinal
         fmt = detect_format(args.signal) if args.format == "auto" else args.format
         check_two_columns(fmt, args.column, args.longitudinal_column, "--longitudinal-column:")
-        sig = with_longitudinal(sig, _adhoc_signal(Namespace(**{**vars(args), "column": args.longitudinal_column}),
-                                                   _Say(True)))
+        other = _adhoc_signal(Namespace(**{**vars(args), "column": args.longitudinal_column}), _Say(True))
+        sig = with_longitudinal(sig, other.negated() if args.negate_longitudinal else other)
     if args.t_start is not None or args.t_end is not None:
         sig = sig.window(args.t_start, args.t_end)
     if args.lowpass_hz is not None:
@@ -322,6 +329,8 @@ def _add_run_parsers(sub) -> None:
                    help="CSV: the longitudinal acceleration column too (same unit): both channels are sent")
     r.add_argument("--rows-after-header", type=whole_number("--rows-after-header", 0, 1000), default=0,
                    metavar="N", help="CSV: rows under the header that are no data (a units row: 1)")
+    r.add_argument("--negate", action="store_true", help="CSV: flip the sign of --column (as `solve --negate`)")
+    r.add_argument("--negate-longitudinal", action="store_true", help="CSV: flip the sign of --longitudinal-column")
     r.add_argument("--speed-kmh", type=float, default=72.0, help="OutSim: speed of the synthesised car (72 km/h)")
     r.add_argument("--header", action="store_true", help="OutSim: send OutSimPack2 with the LFST header")
     r.add_argument("--id", type=whole_number("--id", -2 ** 31, 2 ** 31 - 1, "OutSim's int32 ID"), default=None,
@@ -329,7 +338,7 @@ def _add_run_parsers(sub) -> None:
                    "(a 32-bit signed integer)")
     r.set_defaults(handler=lambda a: __import__("tiltmpc_drivers.replay", fromlist=["replay_command"]).replay_command(
         a.log, a.to, a.rate_hz, a.realtime, a.column, a.unit, a.time_column, a.speed_kmh, a.header, a.id,
-        a.longitudinal_column, a.rows_after_header))
+        a.longitudinal_column, a.rows_after_header, (a.negate, a.negate_longitudinal)))
     v = sub.add_parser("virtual-platform", help="start the virtual platform alone (prints its device path)")
     from tiltmpc_drivers.virtual import add_arguments, run_from_args
     add_arguments(v)

@@ -135,7 +135,7 @@ def _segments(items, source: str, what: str = "reference segment") -> tuple[Segm
 
 #: ``[signal]`` keys of every kind (window, scale, low-pass), handled here rather than by the loader
 _COMMON_SIGNAL_KEYS = ("kind", "scale", "lowpass_hz", "t_start_s", "t_end_s", "longitudinal",
-                       "longitudinal_column")
+                       "longitudinal_column", "negate", "negate_longitudinal")
 
 
 def signal_from_dict(d: dict, base_dir: Path, source: str) -> Signal:
@@ -157,6 +157,10 @@ def signal_from_dict(d: dict, base_dir: Path, source: str) -> Signal:
         raise ProblemError(f"{source}: [signal] longitudinal = {want_long!r} must be true or false")
     if long_col is not None and not isinstance(long_col, str):
         raise ProblemError(f"{source}: [signal] longitudinal_column = {long_col!r} must be a column name")
+    negate, negate_long = (_flag_key(d, k, source) for k in ("negate", "negate_longitudinal"))
+    if negate_long and long_col is None:
+        raise ProblemError(f"{source}: [signal] negate_longitudinal = true flips longitudinal_column, "
+                           "which this signal does not name")
     if kind == "csv" or kind in CSV_FORMATS:
         fmt = d.pop("format", "auto") if kind == "csv" else kind
         if "path" not in d:
@@ -172,15 +176,19 @@ def signal_from_dict(d: dict, base_dir: Path, source: str) -> Signal:
             fmt = detect_format(p)
         common = _COMMON_SIGNAL_KEYS + (("format",) if kind == "csv" else ())
         sig = _call_checked(CSV_FORMATS[fmt], {"path": p, **d}, f"{source} [signal] ({fmt} csv)", common)
+        sig = sig.negated() if negate else sig
         if long_col is not None:
             check_two_columns(fmt, d.get("column"), long_col, f"{source}: [signal]")
             other = _call_checked(CSV_FORMATS[fmt], {"path": p, **d, "column": long_col},
                                   f"{source} [signal] ({fmt} csv, longitudinal_column)", common)
-            sig = with_longitudinal(sig, other)
+            sig = with_longitudinal(sig, other.negated() if negate_long else other)
         elif want_long:
             raise ProblemError(f"{source}: [signal] longitudinal = true on a CSV signal: name the column "
                                "with longitudinal_column = NAME")
     elif kind in GENERATORS:
+        if negate:
+            raise ProblemError(f"{source}: [signal] negate is for CSV signals (a logger's sign convention); "
+                               "a generator's signal is ISO 8855 already")
         if long_col is not None:
             raise ProblemError(f"{source}: [signal] longitudinal_column is for CSV signals; a generator's "
                                "longitudinal channel is asked for with longitudinal = true")
@@ -202,6 +210,14 @@ def signal_from_dict(d: dict, base_dir: Path, source: str) -> Signal:
     if scale != 1.0:
         sig = sig.scaled(float(scale))
     return sig
+
+
+def _flag_key(d: dict, key: str, source: str) -> bool:
+    """A true/false ``[signal]`` key, popped from ``d`` (default false)."""
+    v = d.pop(key, False)
+    if not isinstance(v, bool):
+        raise ProblemError(f"{source}: [signal] {key} = {v!r} must be true or false")
+    return v
 
 
 def check_two_columns(fmt: str, column: str | None, longitudinal_column: str, where: str) -> None:

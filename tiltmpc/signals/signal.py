@@ -80,6 +80,12 @@ class Signal:
                        a_long=None if self.a_long is None else self.a_long * factor,
                        provenance=f"{self.provenance}, scaled by {factor:g}")
 
+    def negated(self) -> "Signal":
+        """The main channel's sign flipped: a logger that records right (or back) as positive, read
+        into ISO 8855 (lateral positive left, longitudinal positive forward).  A data fix, not the
+        platform's share: ``scale`` is kept (replay sends the corrected car acceleration)."""
+        return replace(self, a=-self.a, provenance=f"{self.provenance}, sign flipped (negate)")
+
     def lowpassed(self, cutoff_hz: float = 1.0) -> "Signal":
         return replace(self, a=lowpass(self.a, self.dt, cutoff_hz),
                        a_long=None if self.a_long is None else lowpass(self.a_long, self.dt, cutoff_hz),
