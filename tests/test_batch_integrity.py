@@ -254,3 +254,24 @@ def test_sigint_after_n_results_then_rerun_equals_uninterrupted(sigint_lib, tmp_
     by_dir = {r["result_dir"]: r for r in final}
     assert all(by_dir[r["result_dir"]] == r for r in kept)  # the finished ones reused as they were
     assert not list(out.rglob("*.tmp"))
+
+
+def test_code_version_covers_every_source_file_and_the_solver_libraries(tmp_path):
+    # adversarial report: the hash covered tiltmpc/batch/*.py alone; a changed default in
+    # tiltmpc/problem.py reused the results of the old one ("0 computed, 1 reused")
+    import shutil
+
+    import tiltmpc
+    from tiltmpc.batch import runner
+    root = tmp_path / "tiltmpc"
+    shutil.copytree(Path(tiltmpc.__file__).resolve().parent, root,
+                    ignore=shutil.ignore_patterns("__pycache__"))
+    before = runner.source_digest(root)
+    assert runner.source_digest(root) == before                  # deterministic
+    (root / "__pycache__").mkdir(exist_ok=True)
+    (root / "__pycache__" / "x.pyc").write_bytes(b"cache")        # caches are no source
+    assert runner.source_digest(root) == before
+    f = root / "problem.py"
+    f.write_text(f.read_text().replace("jerk_weight", "jerk_weight ", 1))
+    assert runner.source_digest(root) != before
+    assert "casadi" in runner._SOLVER_PACKAGES and "osqp" in runner._SOLVER_PACKAGES

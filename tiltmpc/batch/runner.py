@@ -110,15 +110,37 @@ def _is_problem_file(f: Path) -> bool:
 _CODE_VERSION: str | None = None
 
 
+#: the libraries a result's numbers depend on (a solver upgrade changes them)
+_SOLVER_PACKAGES = ("casadi", "osqp", "ruckig", "pin", "numpy", "scipy")
+
+
+def source_digest(root: Path) -> str:
+    """SHA-256 of every file of the package under ``root`` (sources and bundled data, by their
+    path from ``root``; caches left out): what a cached result must have been computed with."""
+    h = hashlib.sha256()
+    for f in sorted(p for p in root.rglob("*") if p.is_file() and "__pycache__" not in p.parts
+                    and p.suffix not in (".pyc", ".pyo")):
+        h.update(f.relative_to(root).as_posix().encode() + b"\0")
+        h.update(f.read_bytes())
+    return h.hexdigest()
+
+
 def code_version() -> str:
-    """tiltmpc version plus a hash of its source files (any code change invalidates results)."""
+    """tiltmpc version plus a hash of all its files and of its solver libraries' versions (any
+    change invalidates results; the hash covered tiltmpc/batch alone, and a changed default in
+    tiltmpc/problem.py reused results of the old one)."""
     global _CODE_VERSION
     if _CODE_VERSION is None:
+        from importlib import metadata
+        import tiltmpc
         from tiltmpc.version import __version__
         h = hashlib.sha256(__version__.encode())
-        for f in sorted(Path(__file__).parent.glob("*.py")):
-            h.update(f.name.encode())
-            h.update(f.read_bytes())
+        h.update(source_digest(Path(tiltmpc.__file__).resolve().parent).encode())
+        for name in _SOLVER_PACKAGES:
+            try:
+                h.update(f"{name}={metadata.version(name)}".encode())
+            except metadata.PackageNotFoundError:
+                h.update(f"{name}=none".encode())
         _CODE_VERSION = f"{__version__}+{h.hexdigest()[:12]}"
     return _CODE_VERSION
 
