@@ -275,3 +275,26 @@ def test_code_version_covers_every_source_file_and_the_solver_libraries(tmp_path
     f.write_text(f.read_text().replace("jerk_weight", "jerk_weight ", 1))
     assert runner.source_digest(root) != before
     assert "casadi" in runner._SOLVER_PACKAGES and "osqp" in runner._SOLVER_PACKAGES
+
+
+def test_problem_files_whose_names_collide_once_made_safe_keep_their_own_results(tmp_path):
+    # adversarial report: `a b.toml` and `a_b.toml` both wrote `a_b/`: two identical rows of one
+    # problem in results.csv, the other's result lost, and every rerun recomputed one of them
+    from tiltmpc.batch.runner import plan
+    lib = tmp_path / "lib"
+    lib.mkdir()
+    body = ('name = "{n}"\nprovenance = "t"\n[signal]\nkind = "roundabout"\nscale = {s}\n')
+    (lib / "a b.toml").write_text(body.format(n="A", s=1.0))
+    (lib / "a_b.toml").write_text(body.format(n="B", s=0.3))
+    (lib / "c.toml").write_text(body.format(n="C", s=0.5))
+    tasks = plan([lib], ["baseline"], tmp_path / "out", plot=False)
+    folders = [Path(t.out_dir).parent.name for t in tasks]
+    assert len(set(folders)) == 3 and "c" in folders                 # an unambiguous name is kept
+    assert all(f.startswith("a_b-") for f in folders if f != "c")
+    run_batch([lib], ["baseline"], tmp_path / "out", jobs=1, plot=False, progress=False)
+    with (tmp_path / "out" / "results.csv").open() as fh:
+        rows = list(csv.DictReader(fh))
+    assert sorted(r["problem"] for r in rows) == ["A", "B", "C"]
+    assert len({r["rms_error_g"] for r in rows}) == 3
+    again = run_batch([lib], ["baseline"], tmp_path / "out", jobs=1, plot=False, progress=False)
+    assert (again.reused, again.computed) == (3, 0)                # they overwrote each other: 1 reused

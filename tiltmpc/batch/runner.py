@@ -270,14 +270,23 @@ def plan(paths, methods, out_dir: str | Path, plot: bool = True) -> list[Task]:
     files = discover(paths)
     if not files:
         raise ProblemError(f"no problem files (*.toml with a [signal] table) in {[str(p) for p in paths]}")
-    stems = [f.stem for f in files]
     tasks = []
-    for f in files:
-        # two problems with one file name (in different folders) get their folder in the name
-        slug = _slug(f.stem if stems.count(f.stem) == 1 else f"{f.parent.name}_{f.stem}")
+    for f, slug in zip(files, _folder_names(files)):
         for m in methods:
             tasks.append(Task(str(f), m, str(out / slug / m), input_hash(f, m), plot, f"{slug}/{m}"))
     return tasks
+
+
+def _folder_names(files: list[Path]) -> list[str]:
+    """Each problem file's result folder: its file name, with its folder's name where two files
+    share a name, and a hash of its path where names still collide once made safe (`a b.toml` and
+    `a_b.toml` both became `a_b/`, one result overwrote the other), case-insensitively (a macOS
+    or Windows disk)."""
+    stems = [f.stem for f in files]
+    slugs = [_slug(f.stem if stems.count(f.stem) == 1 else f"{f.parent.name}_{f.stem}") for f in files]
+    folded = [s.casefold() for s in slugs]
+    return [s if folded.count(s.casefold()) == 1 else
+            f"{s}-{hashlib.sha256(str(f.resolve()).encode()).hexdigest()[:6]}" for f, s in zip(files, slugs)]
 
 
 def _reusable(task: Task) -> dict | None:
