@@ -298,3 +298,37 @@ def test_problem_files_whose_names_collide_once_made_safe_keep_their_own_results
     assert len({r["rms_error_g"] for r in rows}) == 3
     again = run_batch([lib], ["baseline"], tmp_path / "out", jobs=1, plot=False, progress=False)
     assert (again.reused, again.computed) == (3, 0)                # they overwrote each other: 1 reused
+
+
+def test_rows_of_changed_inputs_are_dropped_and_comparison_md_follows_the_results(tmp_path, capsys):
+    # adversarial report: a free-form row of scale 1 was compared beside a baseline row of scale 0.3
+    # (the baseline "beat the bound"), and a rerun without --compare left comparison.md at old figures
+    lib = tmp_path / "lib"
+    lib.mkdir()
+    p = lib / "p.toml"
+    p.write_text('provenance = "t"\n[signal]\nkind = "roundabout"\n')
+    (lib / "q.toml").write_text('provenance = "t"\n[signal]\nkind = "roundabout"\nscale = 0.5\n')
+    out = tmp_path / "out"
+    assert main(["batch", str(lib), "--methods", "baseline,classic", "--no-plot", "--quiet", "--compare",
+                 "--out", str(out)]) == 0
+    before = (out / "comparison.md").read_text()
+    p.write_text('provenance = "t"\n[signal]\nkind = "roundabout"\nscale = 0.3\n')
+    capsys.readouterr()
+    assert main(["batch", str(lib), "--methods", "baseline", "--no-plot", "--quiet", "--out", str(out)]) == 0
+    err = capsys.readouterr().err
+    assert "dropped 1 earlier result(s)" in err and "p classic" in err and "comparison.md updated" in err
+    with (out / "results.csv").open() as fh:
+        rows = list(csv.DictReader(fh))
+    assert sorted((r["problem"], r["method"]) for r in rows) == [("p", "baseline"), ("q", "baseline"), ("q", "classic")]
+    assert len({r["problem_hash"] for r in rows if r["problem"] == "q"}) == 1
+    assert (out / "comparison.md").read_text() != before
+    # a results.csv assembled by hand from two versions of a problem is refused by compare
+    rows[0]["problem_hash"], rows[1]["problem_hash"] = "aaaa", "bbbb"
+    rows[1]["problem"], rows[1]["problem_path"] = rows[0]["problem"], rows[0]["problem_path"]
+    rows[1]["method"] = "classic"
+    with (out / "results.csv").open("w", newline="") as fh:
+        w = csv.DictWriter(fh, list(rows[0]))
+        w.writeheader()
+        w.writerows(rows[:2])
+    assert main(["compare", str(out), "--no-plot"]) == 2
+    assert "were computed from different inputs" in capsys.readouterr().err

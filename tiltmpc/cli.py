@@ -375,8 +375,21 @@ def _cmd_batch(args) -> int:
     for r in res.failed:
         print(f"failed: {r['problem']} {r['method']}: {r['status']} {r.get('message') or ''}"[:300], file=sys.stderr)
     _print_skipped(res.rows)
-    if args.compare:
-        _print_totals(write_comparison(args.out, plot=not args.no_plot), args.out)
+    if res.dropped:
+        print(f"note: dropped {len(res.dropped)} earlier result(s) whose problem's inputs have changed since "
+              f"(problem, log or platform file, tiltmpc): {', '.join(res.dropped)}; rerun with their methods to "
+              "recompute them", file=sys.stderr)
+    out = Path(args.out)
+    stale = (res.computed or res.dropped) and (out / "comparison.md").exists()
+    if args.compare or stale:
+        # a comparison.md left from an earlier --compare showed results that results.csv no longer has
+        comp = write_comparison(out, plot=not args.no_plot)
+        if not args.compare:
+            if args.no_plot:
+                (out / "comparison.png").unlink(missing_ok=True)
+            print("note: comparison.md updated to these results (it was written by an earlier --compare)",
+                  file=sys.stderr)
+        _print_totals(comp, args.out)
     return 1 if res.failed else 0
 
 

@@ -88,6 +88,8 @@ def compare(rows_or_dir) -> Comparison:
     by: dict[str, dict] = {}
     for r in rows:
         by.setdefault(labels[_problem_key(r)], {})[r["method"]] = r
+    for name, rs in by.items():
+        _same_inputs(name, rs)
     problems = []
     for name, rs in by.items():
         e = {"problem": name, "methods": rs}
@@ -100,6 +102,16 @@ def compare(rows_or_dir) -> Comparison:
     totals = {m: _totals(problems, m) for m in order if m != BASELINE}
     return Comparison(tuple(problems), tuple(order), totals, bound=BOUND if BOUND in order else None,
                       motion_pairs=motion_pairs(rows))
+
+
+def _same_inputs(name: str, rows: dict) -> None:
+    """One problem's rows must come from one set of inputs (their ``problem_hash``; a batch drops
+    the rows its changed inputs made stale, so this catches a results.csv put together by hand)."""
+    hashes = {m: r.get("problem_hash") for m, r in rows.items() if r.get("problem_hash")}
+    if len(set(hashes.values())) > 1:
+        which = ", ".join(f"{m} {h}" for m, h in hashes.items())
+        raise ProblemError(f"results.csv: the rows of {name} were computed from different inputs (problem_hash: "
+                           f"{which}); rerun `tiltmpc batch` with all their methods")
 
 
 def _problem_key(row) -> str:

@@ -28,6 +28,7 @@ from __future__ import annotations
 import contextlib
 import hashlib
 import math
+import os
 import time
 import tomllib
 import traceback
@@ -51,6 +52,7 @@ class Task:
     input_hash: str
     plot: bool = True
     result_dir: str = ""   # out_dir relative to the batch folder (the row's key)
+    problem_hash: str = ""  # input_hash less the method (problem_hash())
 
 
 class BatchInterrupted(KeyboardInterrupt):
@@ -64,6 +66,7 @@ class BatchResult:
     wall_time_s: float
     reused: int            # rows taken from a previous run
     computed: int
+    dropped: tuple[str, ...] = ()   # earlier rows of these problems from other inputs ("problem method")
 
     @property
     def failed(self) -> list[dict]:
@@ -146,11 +149,18 @@ def code_version() -> str:
 
 
 def input_hash(problem_path, method: str) -> str:
-    """Hash of what a result depends on: problem bytes, signal data bytes, method, code version."""
+    """Hash of what a result depends on: the method and :func:`problem_hash`."""
+    return hashlib.sha256(f"{method}\0{problem_hash(problem_path)}".encode()).hexdigest()[:16]
+
+
+def problem_hash(problem_path) -> str:
+    """Hash of what every method's result of a problem depends on: problem bytes, signal data
+    bytes, platform file bytes, code version (rows of one problem with different ones were
+    computed from different inputs, and are not compared)."""
     from tiltmpc.signals.importers import data_file
 
     p = Path(problem_path)
-    h = hashlib.sha256(f"{method}\0{code_version()}\0".encode())
+    h = hashlib.sha256(f"{code_version()}\0".encode())
     try:
         raw = p.read_bytes()
     except OSError:
@@ -187,7 +197,7 @@ def run_task(task: Task) -> dict:
     t0 = time.perf_counter()
     row = {"problem": Path(task.problem_path).stem, "method": task.method, "status": "error",
            "problem_path": task.problem_path, "input_hash": task.input_hash, "message": "",
-           "result_dir": task.result_dir}
+           "result_dir": task.result_dir, "problem_hash": task.problem_hash}
     files: list[str] = []
     try:
         drop_manifest(task.out_dir)
@@ -272,8 +282,9 @@ def plan(paths, methods, out_dir: str | Path, plot: bool = True) -> list[Task]:
         raise ProblemError(f"no problem files (*.toml with a [signal] table) in {[str(p) for p in paths]}")
     tasks = []
     for f, slug in zip(files, _folder_names(files)):
+        ph = problem_hash(f)
         for m in methods:
-            tasks.append(Task(str(f), m, str(out / slug / m), input_hash(f, m), plot, f"{slug}/{m}"))
+            tasks.append(Task(str(f), m, str(out / slug / m), input_hash(f, m), plot, f"{slug}/{m}", ph))
     return tasks
 
 
@@ -335,7 +346,7 @@ def run_batch(paths, methods=("baseline", "nlp", "freeform"), out_dir: str | Pat
         tasks = plan(paths, list(methods), out, plot)
         previous = read_results(out, drop_damaged=True)
         previous += _recovered(out, previous)
-        kept = kept_rows(previous, tasks)
+        kept, dropped = _current_rows(kept_rows(previous, tasks), tasks)
         rows: dict[str, dict] = {}
         todo = []
         for t in tasks:
@@ -360,7 +371,26 @@ def run_batch(paths, methods=("baseline", "nlp", "freeform"), out_dir: str | Pat
                                    f"{out / 'results.csv'}; rerun the same command to continue") from None
         write_tables(out, merge_rows(tasks, rows, kept))
     ordered = cross_check([rows[t.result_dir] for t in tasks])
-    return BatchResult(tuple(ordered), str(out), time.perf_counter() - t0, len(tasks) - len(todo), len(todo))
+    return BatchResult(tuple(ordered), str(out), time.perf_counter() - t0, len(tasks) - len(todo), len(todo),
+                       tuple(f"{r.get('problem')} {r.get('method')}" for r in dropped))
+
+
+def _current_rows(kept: list[dict], tasks: list[Task]) -> tuple[list[dict], list[dict]]:
+    """(rows to keep, rows dropped): an earlier row of a problem this batch solves whose inputs
+    have changed since (problem, log or platform file, tiltmpc) is no result of this problem any
+    more - kept, it was compared beside the new rows as if of the same inputs."""
+    now = {os.path.normpath(os.path.abspath(t.problem_path)): t.problem_hash for t in tasks}
+    keep, drop = [], []
+    for r in kept:
+        path = r.get("problem_path")
+        key = os.path.normpath(os.path.abspath(path)) if path else None
+        if key not in now:
+            keep.append(r)
+        elif r.get("problem_hash"):
+            (keep if r["problem_hash"] == now[key] else drop).append(r)
+        else:       # a row of a results.csv from before problem_hash: its method's input hash
+            (keep if r.get("input_hash") == input_hash(path, str(r.get("method"))) else drop).append(r)
+    return keep, drop
 
 
 def _cost_guess(previous: list[dict]):
