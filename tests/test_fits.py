@@ -342,3 +342,13 @@ def test_a_fixed_count_is_the_best_guide_whatever_the_target():
     met = fit_auto(p, w_ref, math.inf, _dense_qp, levels=6, refine_nfev=0)
     missed = fit_auto(p, w_ref, 0.0, _dense_qp, levels=6, refine_nfev=0)
     assert met.rms == missed.rms
+
+
+def test_nlp_is_not_optimal_against_a_free_form_bound_that_did_not_converge():
+    # adversarial report: with max_iter = 1 the coarse free form stopped (suboptimal, RMS 3x its
+    # optimum) and the NLP said `optimal`, "0.97x the free form", 3.1x the real bound
+    base = load_problem(THESIS / "exp2_roundabout.toml")
+    pr = replace(base, settings=replace(base.settings, max_iter=1))
+    res = solve(pr, "nlp")
+    assert res.status == "suboptimal"
+    assert any("did not converge (it is suboptimal)" in w for w in res.warnings), res.warnings

@@ -163,15 +163,19 @@ def fit_trapezoid_nlp(problem: Problem) -> FitResult:
     ratio = rms_g * G / ff_rms if ff_rms > 0 else (1.0 if rms_g == 0 else math.inf)
     # "optimal" only within the target ratio of the free form; below the floor the search stops,
     # but a result the free form beats by more than the ratio is still reported as such
-    status = "optimal" if ratio <= st.nlp_target_ratio and ff_status != "failed" else "suboptimal"
+    # a bound the free form stopped short of (iterations) or failed to find sets no target: its RMS
+    # may be far above the optimum, and "within 1.2x" of it says nothing
+    bound_ok = ff_status in ("optimal", "out_of_reach")
+    status = "optimal" if ratio <= st.nlp_target_ratio and bound_ok else "suboptimal"
     if not met:
         warnings.append(f"the trapezoid's RMS {rms_g:.3e} g is {ratio:.3g}x the free form's "
                         f"{ff_rms / G:.3e} g (target {st.nlp_target_ratio:g}x): {reason}")
     elif ratio > st.nlp_target_ratio:
         warnings.append(f"the trapezoid's RMS {rms_g:.3e} g is {ratio:.3g}x the free form's "
                         f"{ff_rms / G:.3e} g: the search stopped below the {RMS_FLOOR_G:g} g floor")
-    if ff_status == "failed":
-        warnings.append("the free form that sets the target did not converge; the target is unreliable")
+    if not bound_ok:
+        warnings.append(f"the free form that sets the target did not converge (it is {ff_status}); the target "
+                        f"and the ratio to it are unreliable")
     segs = profile_to_segments(p)
     if not segs and np.max(np.abs(sig.a)) > 0:
         warnings.append("the fit is the neutral pose (no tilt)")
