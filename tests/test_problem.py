@@ -155,7 +155,7 @@ def test_csv_signal_keys_time_unit_unit_spelling_and_warnings(tmp_path):
     p.write_text(body + "lowpas_hz = 1.0\n")
     with pytest.raises(ProblemError, match=r"unknown \[signal\] key 'lowpas_hz' \(did you mean 'lowpass_hz'\?\); "
                                            r"the valid keys of \[signal\] are: column, format, kind, longitudinal, longitudinal_column, lowpass_hz, "
-                                           r"max_gap_s, path, rate_hz, rows_after_header, scale, skip_rows, t_end_s, "
+                                           r"max_gap_s, negate, negate_longitudinal, path, rate_hz, rows_after_header, scale, skip_rows, t_end_s, "
                                            r"t_start_s, time_column, time_unit, unit$"):
         load_problem(p)
 

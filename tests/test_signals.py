@@ -409,3 +409,63 @@ def test_cli_negate_flips_the_ad_hoc_columns(tmp_path, capsys):
     assert main(["solve", "--signal", str(tmp_path / "rp.csv"), "--column", "lat", "--negate-longitudinal",
                  "--no-plot", "--out", str(tmp_path / "o2")]) == 2
     assert "--negate-longitudinal flips --longitudinal-column" in capsys.readouterr().err
+
+
+def _peaks_file(path, lead_empty_s: float = 0.0, trail_empty_s: float = 0.0):
+    """Both columns peak at 5 s of a 10 s file at 100 Hz; the longitudinal one's cells are empty for
+    its first ``lead_empty_s`` and last ``trail_empty_s`` seconds (a channel that starts late)."""
+    t = np.round(np.arange(0.0, 10.0 + 1e-9, 0.01), 2)
+    bump = 0.3 * np.exp(-((t - 5.0) / 0.3) ** 2)
+    rows = [f"{x:.2f},{b:.6f}," + ("" if x < lead_empty_s - 1e-9 or x > 10.0 - trail_empty_s + 1e-9 else f"{-b:.6f}")
+            for x, b in zip(t, bump)]
+    path.write_text("t,lat_g,long_g\n" + "\n".join(rows) + "\n")
+
+
+def test_a_column_with_empty_first_cells_keeps_the_files_time(tmp_path):
+    # adversarial report: a longitudinal column empty for its first second was re-based to its own
+    # first value: both columns peak at 5 s of the file, the loaded longitudinal peak sat at 4 s,
+    # and a window [4, 6] s put the file's 5 s peak at 0 s instead of 1 s
+    from tiltmpc.signals.signal import with_longitudinal
+    f = tmp_path / "lead.csv"
+    _peaks_file(f, lead_empty_s=1.0)
+    lat, lon = load_csv(f, "lat_g"), load_csv(f, "long_g")
+    assert lat.offset_s == 0.0 and lon.offset_s == pytest.approx(1.0)
+    assert any("no value in the file's first 100 row(s)" in w and "starts at 1 s" in w for w in lon.warnings)
+    assert lon.t[np.argmin(lon.a)] + lon.offset_s == pytest.approx(5.0)
+    both = with_longitudinal(lat, lon)
+    assert both.t[np.argmax(both.a)] == pytest.approx(both.t[np.argmin(both.a_long)])     # in step
+    assert both.t[np.argmax(both.a)] + both.offset_s == pytest.approx(5.0)
+    assert any("both cut to the span they share, [1.000, 10.000] s" in w for w in both.warnings)
+    win = both.window(4.0, 6.0)
+    assert win.t[np.argmax(win.a)] == pytest.approx(1.0) and win.t[np.argmin(win.a_long)] == pytest.approx(1.0)
+    assert lon.window(4.0, 6.0).t[np.argmin(lon.window(4.0, 6.0).a)] == pytest.approx(1.0)
+    assert any("window start 0 s is before the signal's first value at 1 s" in w for w in lon.window(0.0, 6.0).warnings)
+
+
+def test_a_column_with_empty_last_cells_is_not_held_at_its_last_value(tmp_path):
+    # adversarial report: the longitudinal column's empty last 2 s were filled with its last value
+    from tiltmpc.signals.signal import with_longitudinal
+    f = tmp_path / "trail.csv"
+    _peaks_file(f, trail_empty_s=2.0)
+    lat, lon = load_csv(f, "lat_g"), load_csv(f, "long_g")
+    assert lon.duration == pytest.approx(8.0) and any("no value in the file's last 200 row(s)" in w for w in lon.warnings)
+    both = with_longitudinal(lat, lon)
+    assert both.duration == pytest.approx(8.0) and both.offset_s == 0.0
+
+
+def test_a_file_sampled_at_1_khz_or_faster_is_low_passed_not_refused(tmp_path):
+    # docs check: an exact 1000 Hz file (and 2 kHz) was refused "rate_hz = 1000.0000000001 Hz must lie
+    # in [5, 1000] Hz", a rate the user never gave; the README says it is low-passed to the grid
+    for rate in (1000.0, 2000.0):
+        t = np.arange(0, int(2 * rate) + 1) / rate
+        f = tmp_path / f"f{int(rate)}.csv"
+        f.write_text("t,ay\n" + "".join(f"{x:.4f},{0.1 * np.sin(x):.6f}\n" for x in t))
+        sig = load_csv(f, "ay")
+        assert sig.dt == pytest.approx(0.01) and any("resampled to 100 Hz after a" in w for w in sig.warnings)
+
+
+def test_a_python_signal_with_non_finite_accelerations_is_refused():
+    # docs check: the README says a Signal built in Python is checked as a file's is (finite)
+    from tiltmpc.signals.signal import Signal
+    with pytest.raises(SignalError, match="a holds 10 non-finite sample"):
+        Signal(t=np.arange(10) * 0.01, a=np.full(10, np.nan))

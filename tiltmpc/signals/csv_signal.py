@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import csv
 import difflib
+import math
 from pathlib import Path
 
 import numpy as np
@@ -68,11 +69,14 @@ def check_time_base(t_s, column: str, unit: str, where: str) -> None:
 
 def prepare(t: ArrayLike, a: ArrayLike, lines, *, where: str, column: str, time_column: str, time_unit: str, unit: str,
             rate_hz: float, max_gap_s: float, ragged=(), width: int = 0) -> tuple:
-    """Clean loaded samples, check the time base, resample: ``(t, a, warnings)`` (SI).
+    """Clean loaded samples, check the time base, resample: ``(t, a, warnings, offset)`` (SI).
 
     Rows with an empty / NaN cell (or a non-finite time) are skipped and bridged by
     interpolation, ragged rows were skipped by the reader: each is a warning naming the
     lines.  An infinite acceleration is an error (a sensor fault, not a missing value).
+    The grid keeps the file's time: its first data row is 0 s; a column whose first cells are
+    empty starts on that grid at ``offset`` [s] (re-based to its own first value, it was shifted
+    against the other column and against a window).
     """
     warns: list[str] = []
     if ragged:
@@ -83,16 +87,38 @@ def prepare(t: ArrayLike, a: ArrayLike, lines, *, where: str, column: str, time_
         raise SignalError(f"{where}: line {lines[k]}, column {column!r} is infinite; expected a finite acceleration")
     if not np.any(np.isfinite(a)):
         raise SignalError(f"{where}: column {column!r} has no numeric values (all empty or NaN)")
-    for what, bad in ((f"column {column!r}", ~np.isfinite(a)), (f"time column {time_column!r}", ~np.isfinite(t))):
+    ok, timed = np.isfinite(a) & np.isfinite(t), np.isfinite(t)
+    # rows on the time axis before the column's first value or after its last: not bridged (there
+    # is nothing on that side), the signal starts or ends there
+    lead, trail = timed & ~ok & (np.cumsum(ok) == 0), timed & ~ok & (np.cumsum(ok[::-1])[::-1] == 0)
+    for what, bad in ((f"column {column!r}", ~np.isfinite(a) & timed & ~lead & ~trail),
+                      (f"time column {time_column!r}", ~timed)):
         if bad.any():
             warns.append(f"{where}: {what} is empty, NaN or infinite in {bad.sum()} row(s) ({lines_text(lines[bad])}); "
                          "they were skipped and bridged by linear interpolation")
     check_time_base(t, time_column, time_unit, where)
-    tu, au = resample(t, a, rate_hz, max_gap_s, name=where, lines=lines, warnings=warns)
+    origin = float(t[timed][0]) if timed.any() else 0.0
+    offset = _grid_offset(origin, t[ok], rate_hz)
+    for side, rows in (("first", lead), ("last", trail)):
+        if rows.any():
+            warns.append(f"{where}: column {column!r} has no value in the file's {side} {rows.sum()} row(s) "
+                         f"({lines_text(lines[rows])}): the signal " +
+                         (f"starts at {offset:.6g} s of the file's time" if side == "first" else
+                          f"ends at its last value, {float(t[ok][-1]) - origin:.6g} s of the file's time"))
+    tu, au = resample(t, a, rate_hz, max_gap_s, name=where, lines=lines, warnings=warns,
+                      t_start=origin + offset if ok.any() else None)
     w = unit_plausibility(float(np.max(np.abs(au))), unit, column)
     if w:
         warns.append(f"{where}: {w}")
-    return tu, au, tuple(warns)
+    return tu, au, tuple(warns), offset
+
+
+def _grid_offset(origin: float, t_valid, rate_hz: float) -> float:
+    """[s] the first point of the grid from ``origin`` at ``rate_hz`` at or after the first valid
+    sample (0 where the first row holds a value)."""
+    if t_valid.size == 0:
+        return 0.0
+    return math.ceil((float(t_valid[0]) - origin) * rate_hz - 1e-6) / rate_hz
 
 
 def _missing_column(path: str | Path, column: str, header, first, line: int) -> SignalError:
@@ -191,10 +217,10 @@ def load_csv(path: str | Path, column: str, unit: str | None = None, time_column
         # rows at the given rate, counted by line so that a skipped (ragged) row keeps its time slot
         t = (cols.lines - cols.lines[0]) / rate_hz
         time_column, time_unit, what, rate = "(row index)", "s", f"no time column: rows at the given {rate_hz:g} Hz", rate_hz
-    tu, au, warns = prepare(t, a, cols.lines, where=f"{Path(path).name}", column=column, time_column=time_column,
-                            time_unit=time_unit, unit=unit, rate_hz=rate, max_gap_s=max_gap_s,
-                            ragged=cols.ragged, width=cols.width)
-    return Signal(tu, au, name=Path(path).stem, warnings=warns,
+    tu, au, warns, offset = prepare(t, a, cols.lines, where=f"{Path(path).name}", column=column,
+                                    time_column=time_column, time_unit=time_unit, unit=unit, rate_hz=rate,
+                                    max_gap_s=max_gap_s, ragged=cols.ragged, width=cols.width)
+    return Signal(tu, au, name=Path(path).stem, warnings=warns, offset_s=offset,
                   provenance=f"{path} column {column!r} [{unit}, {unit_how}], {what}, "
                              f"{tu[-1]:.2f} s at {rate:g} Hz")
 

@@ -144,11 +144,11 @@ def load_racechrono(path: str | Path, column: str = "lateral_acc", source: str |
             raise SignalError(f"{p}: lap {lap} has {int(keep.sum())} rows; laps present are {have}")
     t = cols.values["elapsed_time"][keep]
     a = cols.values[column][keep] * accel_factor(ukey)
-    tu, au, warns = prepare(t, a, cols.lines[keep], where=p.name, column=column, time_column="elapsed_time",
-                            time_unit="s", unit=ukey, rate_hz=rate_hz, max_gap_s=max_gap_s,
-                            ragged=cols.ragged, width=cols.width)
+    tu, au, warns, offset = prepare(t, a, cols.lines[keep], where=p.name, column=column, time_column="elapsed_time",
+                                    time_unit="s", unit=ukey, rate_hz=rate_hz, max_gap_s=max_gap_s,
+                                    ragged=cols.ragged, width=cols.width)
     src = f", source {sources[j]!r}" if sources[j] else ""
-    return Signal(tu, au, name=p.stem, warnings=warns,
+    return Signal(tu, au, name=p.stem, warnings=warns, offset_s=offset,
                   provenance=f"RaceChrono export {p.name}, column {column!r} [{ukey}]{src}"
                              + (f", lap {lap}" if lap is not None else "")
                              + f", time 'elapsed_time' [s], {tu[-1]:.2f} s at {rate_hz:g} Hz")
@@ -197,11 +197,11 @@ def load_can(path: str | Path, column: str = "Lateral Gs", time_column: str = "S
         raise SignalError(f"{p}: CSV has a header but no data rows")
     t = cols.values[time_column] * time_factor(tu_key)
     a = cols.values[column] * accel_factor(ukey)
-    tu, au, warns = prepare(t, a, cols.lines, where=p.name, column=column, time_column=time_column,
-                            time_unit=tu_key, unit=ukey, rate_hz=rate_hz, max_gap_s=max_gap_s,
-                            ragged=cols.ragged, width=cols.width)
+    tu, au, warns, offset = prepare(t, a, cols.lines, where=p.name, column=column, time_column=time_column,
+                                    time_unit=tu_key, unit=ukey, rate_hz=rate_hz, max_gap_s=max_gap_s,
+                                    ragged=cols.ragged, width=cols.width)
     span = float(np.nanmax(t) - np.nanmin(t))
-    return Signal(tu, au, name=p.stem, warnings=warns,
+    return Signal(tu, au, name=p.stem, warnings=warns, offset_s=offset,
                   provenance=f"CAN log {p.name}, column {column!r} [{ukey}], time {time_column!r} [{tu_key}], "
                              f"{cols.lines.size} frames over {span:.1f} s resampled to {rate_hz:g} Hz")
 

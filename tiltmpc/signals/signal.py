@@ -41,6 +41,7 @@ class Signal:
     warnings: tuple[str, ...] = ()   # what loading found (skipped rows, bridged gaps, unit doubts)
     scale: float = 1.0   # product of the factors applied by scaled() (hints give absolute scales)
     a_long: np.ndarray | None = None   # [m/s^2] longitudinal channel on the same grid (``a`` is the lateral), or None
+    offset_s: float = 0.0   # [s] the file's time of t[0], from its first data row (a column whose first cells are empty starts later)
 
     def __post_init__(self):
         """Arrays as float 1-D; the grid uniform and increasing (every method takes dt = t[1] - t[0]:
@@ -57,6 +58,9 @@ class Signal:
             raise SignalError(f"{name}: t must be uniform and increasing; its steps run from {d.min():.6g} to "
                               f"{d.max():.6g} s (resample it: tiltmpc.signals.signal.resample)")
         check_rate(1.0 / step, name)
+        if not np.all(np.isfinite(a)):
+            raise SignalError(f"{name}: a holds {int(np.sum(~np.isfinite(a)))} non-finite sample(s); expected "
+                              "finite accelerations [m/s^2]")
         object.__setattr__(self, "t", t)
         object.__setattr__(self, "a", a)
         if self.a_long is not None:
@@ -92,31 +96,54 @@ class Signal:
                        provenance=f"{self.provenance}, low-passed at {cutoff_hz:g} Hz")
 
     def window(self, t0: float | None = None, t1: float | None = None) -> "Signal":
-        """The part in [t0, t1] (seconds from this signal's start: a file's first sample is 0),
-        re-based to start at 0.  An end past the signal's is a warning (the window ends there)."""
-        lo = 0.0 if t0 is None else t0
-        hi = self.t[-1] if t1 is None else t1
-        m = (self.t >= lo - 1e-9) & (self.t <= hi + 1e-9)
+        """The part in [t0, t1] (seconds of the file's time: its first data row is 0, also where a
+        column starts later, ``offset_s``), re-based to start at 0.  An end past the signal's is a
+        warning (the window ends there), and so is a start before the signal's."""
+        off = self.offset_s
+        lo = off if t0 is None else t0
+        hi = off + float(self.t[-1]) if t1 is None else t1
+        tf = self.t + off
+        m = (tf >= lo - 1e-9) & (tf <= hi + 1e-9)
         if m.sum() < 2:
             raise SignalError(f"window [{lo}, {hi}] s keeps fewer than 2 samples of a "
-                              f"{self.duration:.3f} s signal")
+                              f"{self.duration:.3f} s signal" + (f" that starts at {off:g} s of its file" if off else ""))
         warns = self.warnings
-        end = float(self.t[-1])
+        end = off + float(self.t[-1])
         if hi > end + 1e-9:
             warns += (f"window end {hi:g} s is past the signal's {end:g} s (seconds from its first sample): "
                       f"the window ends there",)
-        return replace(self, t=self.t[m] - self.t[m][0], a=self.a[m],
+        if lo < off - 1e-9:
+            warns += (f"window start {lo:g} s is before the signal's first value at {off:g} s of its file: the "
+                      "window starts there",)
+        return replace(self, t=self.t[m] - self.t[m][0], a=self.a[m], offset_s=float(tf[m][0]),
                        a_long=None if self.a_long is None else self.a_long[m], warnings=warns,
-                       provenance=f"{self.provenance}, window [{lo:g}, {min(hi, end):g}] s of its time from 0")
+                       provenance=f"{self.provenance}, window [{max(lo, off):g}, {min(hi, end):g}] s of its time from 0")
 
 
 def with_longitudinal(lateral: Signal, longitudinal: Signal) -> Signal:
-    """``lateral`` with ``longitudinal.a`` as its longitudinal channel (interpolated onto the lateral's
-    grid: two columns of one file may lose different damaged rows), warnings and provenance merged."""
-    a_long = np.interp(lateral.t, longitudinal.t, longitudinal.a)
+    """``lateral`` with ``longitudinal.a`` as its longitudinal channel, by the file's time of each
+    (``offset_s``: two columns of one file may start or end at different rows), interpolated onto
+    the lateral's grid (they may lose different damaged rows); where their spans differ both are
+    cut to the span they share (a warning), never extended by holding an end value; warnings and
+    provenance merged."""
+    lo = max(lateral.offset_s, longitudinal.offset_s)
+    hi = min(lateral.offset_s + lateral.duration, longitudinal.offset_s + longitudinal.duration)
     warns = tuple(lateral.warnings) + tuple(w for w in longitudinal.warnings if w not in lateral.warnings)
+    if hi - lo < 2 * lateral.dt:
+        raise SignalError(f"the lateral and the longitudinal column share no span of their file: lateral "
+                          f"{_span(lateral)}, longitudinal {_span(longitudinal)}")
+    if lo > lateral.offset_s + 1e-9 or hi < lateral.offset_s + lateral.duration - 1e-9 or \
+            lo > longitudinal.offset_s + 1e-9 or hi < longitudinal.offset_s + longitudinal.duration - 1e-9:
+        warns += (f"the lateral column covers {_span(lateral)} of its file, the longitudinal one {_span(longitudinal)}: "
+                  f"both cut to the span they share, [{lo:.3f}, {hi:.3f}] s",)
+        lateral = replace(lateral, warnings=()).window(lo, hi)
+    a_long = np.interp(lateral.t + lateral.offset_s, longitudinal.t + longitudinal.offset_s, longitudinal.a)
     return replace(lateral, a_long=a_long, warnings=warns,
                    provenance=f"lateral: {lateral.provenance}; longitudinal: {longitudinal.provenance}")
+
+
+def _span(sig: Signal) -> str:
+    return f"[{sig.offset_s:.3f}, {sig.offset_s + sig.duration:.3f}] s"
 
 
 def unit_factor(unit: str) -> float:
@@ -149,10 +176,12 @@ def check_rate(rate_hz, what: str = "signal") -> float:
     return float(rate_hz)
 
 
-def check_size(duration_s: float, rate_hz: float, what: str = "signal") -> int:
+def check_size(duration_s: float, rate_hz: float, what: str = "signal", file_rate: bool = False) -> int:
     """The sample count of ``duration_s`` at ``rate_hz``, checked against :func:`max_samples`
-    before anything is allocated."""
-    check_rate(rate_hz, what)
+    before anything is allocated (``file_rate``: a file's own rate, which may lie above the
+    signal's range: it is low-passed down to it)."""
+    if not file_rate:
+        check_rate(rate_hz, what)
     if not (math.isfinite(duration_s) and duration_s >= 0):
         raise SignalError(f"{what}: duration {duration_s!r} s must be finite and >= 0 s")
     n = duration_s * rate_hz + 1
@@ -186,8 +215,9 @@ ANTI_ALIAS_FRACTION = 0.25
 
 
 def resample(t: ArrayLike, a: ArrayLike, rate_hz: float = DEFAULT_RATE_HZ, max_gap_s: float = 1.0, name: str = "signal",
-             lines=None, warnings: list | None = None):
-    """Irregular / duplicate timestamps -> uniform grid by linear interpolation.
+             lines=None, warnings: list | None = None, t_start: float | None = None):
+    """Irregular / duplicate timestamps -> uniform grid by linear interpolation, from ``t_start``
+    (default: the first finite sample's time) on.
 
     Duplicate timestamps are averaged (a warning where their values differ); samples faster than
     ``rate_hz`` by ``ALIAS_RATIO`` are low-passed before (a warning); decreasing time, NaN-only data and gaps
@@ -223,7 +253,8 @@ def resample(t: ArrayLike, a: ArrayLike, rate_hz: float = DEFAULT_RATE_HZ, max_g
         k = int(np.argmax(d))
         raise SignalError(f"{name}: gap of {d[k]:.3f} s between {t[k]:.3f} s and {t[k + 1]:.3f} s "
                           f"(lines {lines[k]}-{lines[k + 1]}) exceeds the allowed {max_gap_s:g} s")
-    n = check_size(float(t[-1] - t[0]), rate_hz, name)
+    t0 = float(t[0]) if t_start is None else float(t_start)
+    n = check_size(float(t[-1] - t0), rate_hz, name)
     big = np.flatnonzero(d > max(4 * float(np.median(d)), 0.05))
     if warnings is not None and big.size:
         warnings.append(f"{name}: {big.size} gap(s) in time, up to {d[big].max():.3f} s, bridged by linear "
@@ -232,14 +263,14 @@ def resample(t: ArrayLike, a: ArrayLike, rate_hz: float = DEFAULT_RATE_HZ, max_g
     if native > ALIAS_RATIO * rate_hz and t.size > 12:
         # fewer samples than the file's: the content between the new ones would alias (a 1 kHz spike
         # between two 100 Hz samples vanished), so the samples are low-passed on their own rate first
-        tf = t[0] + np.arange(check_size(float(t[-1] - t[0]), native, name)) / native
+        tf = t[0] + np.arange(check_size(float(t[-1] - t[0]), native, name, file_rate=True)) / native
         cut = ANTI_ALIAS_FRACTION * rate_hz
         t, a = tf, lowpass(np.interp(tf, t, a), 1.0 / native, cut)
         if warnings is not None:
             warnings.append(f"{name}: sampled at {native:.4g} Hz, resampled to {rate_hz:g} Hz after a {cut:g} Hz "
                             f"low-pass (anti-aliasing; give --rate-hz {native:.4g} to keep every sample)")
     tu = np.arange(n) / rate_hz
-    return tu, np.interp(tu + t[0], t, a)
+    return tu, np.interp(tu + t0, t, a)
 
 
 def smoothstep(x):
