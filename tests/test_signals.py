@@ -249,7 +249,7 @@ def test_sample_limit_is_checked_before_building(tmp_path, monkeypatch):
     ("Elapsed_Time,ay", "ay", "Elapsed_Time"),           # a time name, any case
     ("ay,TIMESTAMP", "ay", "TIMESTAMP"),
     ("Seconds,ay", "ay", "Seconds"),
-    ("counter_s2,ay", "ay", "counter_s2"),                # no time name: the only increasing column
+    ("clock2,ay", "ay", "clock2"),                        # no time name: the only increasing column
 ])
 def test_time_column_detection(tmp_path, header, column, used):
     t = np.round(np.arange(0, 2, 0.02), 2) + 5.0
@@ -259,6 +259,31 @@ def test_time_column_detection(tmp_path, header, column, used):
     s = load_csv(p, column)
     assert s.duration == pytest.approx(1.98)
     assert f"time {used!r} [s] (auto-detected)" in s.provenance
+    # a pick by the values alone is a guess: a warning (kept in summary.json), not a note
+    assert any("is the only column whose values increase" in w for w in s.warnings) == (used == "clock2")
+
+
+@pytest.mark.parametrize("name", ["dist_m", "Distance (km)", "frame", "sample_count", "odometer"])
+def test_an_increasing_column_named_as_no_time_is_not_the_time_base(tmp_path, name):
+    # adversarial report: `dist_m,lat_g` (10 s at 100 Hz, 25 m/s) was read with dist_m as time in
+    # seconds: a 250 s log, `optimal`, and with --quiet no sign of it
+    rows = [f"{25.0 * k / 100:.2f},{0.01 * (k % 50):.3f}" for k in range(1001)]
+    p = write(tmp_path / "d.csv", f"{name},lat_g\n" + "\n".join(rows) + "\n")
+    with pytest.raises(SignalError, match="no time column found"):
+        load_csv(p, "lat_g")
+
+
+def test_a_blank_line_in_a_file_without_time_takes_no_sample(tmp_path):
+    # adversarial report: time was counted by line: a blank line added a sample and moved every later
+    # one by 10 ms (10.01 s instead of 10.00 s); a ragged row still keeps its slot (a sample lost)
+    rows = [f"{0.01 * k:.3f}" for k in range(1001)]
+    p = write(tmp_path / "b.csv", "lat_g\n" + "\n".join(rows[:500]) + "\n\n" + "\n".join(rows[500:]) + "\n")
+    s = load_csv(p, "lat_g", rate_hz=100.0)
+    assert s.duration == pytest.approx(10.0)
+    np.testing.assert_allclose(s.a, 0.01 * np.arange(1001) * G, atol=1e-9)
+    r = write(tmp_path / "r.csv", "lat_g,x\n" + "\n".join(f"{v},1" for v in rows[:500]) + "\n1,2,3\n"
+              + "\n".join(f"{v},1" for v in rows[501:]) + "\n")
+    assert load_csv(r, "lat_g", rate_hz=100.0).duration == pytest.approx(10.0)
 
 
 def test_no_rate_is_assumed(tmp_path):

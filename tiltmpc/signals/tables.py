@@ -156,6 +156,7 @@ class Columns:
     lines: np.ndarray                 # file line number of each kept row
     ragged: tuple[int, ...]           # lines skipped because their field count differs from the header's
     width: int                        # the header's field count
+    rows: np.ndarray | None = None    # each kept row's index among the rows that are not blank lines
 
 
 def count_lines(path: str | Path, chunk: int = 1 << 20) -> int:
@@ -185,11 +186,13 @@ def read_columns(path: str | Path, header_line: int, width: int, picks: dict[str
                           f"more than the limit of {max_rows} data rows (set TILTMPC_MAX_SAMPLES to raise it, "
                           "or cut the log)")
     vals = {k: array("d") for k in picks}
-    lines = array("l")
+    lines, index = array("l"), array("l")
     ragged = []
+    k_row = -1
     for ln, row in rows(path):
         if ln < start or not any(c.strip() for c in row):
             continue
+        k_row += 1                       # a ragged row is a sample lost, a blank line none
         n = len(row)
         while n > width and not row[n - 1].strip():
             n -= 1
@@ -205,8 +208,9 @@ def read_columns(path: str | Path, header_line: int, width: int, picks: dict[str
                 raise SignalError(f"{path}: line {ln}, column {k!r}: {not_a_number(row[j])}")
             vals[k].append(v)
         lines.append(ln)
+        index.append(k_row)
     return Columns({k: np.frombuffer(v, float).copy() if len(v) else np.empty(0) for k, v in vals.items()},
-                   np.array(lines, int), tuple(ragged), width)
+                   np.array(lines, int), tuple(ragged), width, np.array(index, int))
 
 
 def sniff_racechrono(first_rows) -> bool:
@@ -254,11 +258,35 @@ def _numeric_increasing(values: ArrayLike) -> bool:
     return x.size >= 3 and bool(np.all(np.diff(x) >= 0)) and x[-1] > x[0]
 
 
+#: units a column name may carry that say it is no time (a distance, a speed, an angle, a count)
+_NON_TIME_UNITS = {"m", "km", "mm", "cm", "ft", "mi", "m/s", "km/h", "kmh", "kph", "mph", "deg", "rad", "g",
+                   "mg", "m/s2", "m/s^2", "%", "n", "hz", "rpm"}
+#: words of a column name that say it is no time: an increasing distance or counter is no time base
+_NON_TIME_WORDS = ("dist", "odo", "pos", "speed", "vel", "lap", "index", "idx", "count", "frame", "sample",
+                   "seq", "id")
+
+
+def not_time(name: str) -> bool:
+    """A column name that says it holds no time (``dist_m``, ``Distance (km)``, ``frame``): such a
+    column is never taken for the time base because its values increase (``dist_m`` at 25 m/s made
+    a 10 s log 250 s long)."""
+    base, unit = _base_name(name)
+    words = re.split(r"[\s_\-.]+", base)
+    cand = unit if unit else (words[-1] if len(words) > 1 else None)
+    if cand is not None:
+        if cand.lower() in _NON_TIME_UNITS:
+            return True
+        if cand.lower() in ("s", "sec", "secs", "seconds", "ms", "msec", "us", "usec", "ns"):
+            return False
+    return any(w.startswith(p) for w in words for p in _NON_TIME_WORDS)
+
+
 def detect_time_column(header, data_rows, exclude: str) -> tuple[str | None, str]:
     """The time column of a generic CSV and how it was found (``'named'``/``'monotonic'``).
 
     A column named like time (:data:`TIME_NAMES`, case-insensitive) holding increasing numbers
-    in the first rows, else the only other column whose values increase.  None if neither.
+    in the first rows, else the only other column whose values increase and whose name does not
+    say it holds something else (:func:`not_time`).  None if neither.
     """
     cols = {h: [r[j] if j < len(r) else "" for r in data_rows] for j, h in enumerate(header) if h}
     by_base = {}
@@ -268,7 +296,7 @@ def detect_time_column(header, data_rows, exclude: str) -> tuple[str | None, str
         h = by_base.get(n)
         if h is not None and h != exclude and _numeric(cols[h]):
             return h, "named"
-    mono = [h for h in cols if h != exclude and _numeric_increasing(cols[h])]
+    mono = [h for h in cols if h != exclude and _numeric_increasing(cols[h]) and not not_time(h)]
     if len(mono) > 1:
         raise SignalError(f"several columns increase monotonically ({mono}); say which one is time "
                           "with --time-column NAME (time_column in TOML)")
