@@ -264,7 +264,7 @@ def _status_line(problem: Problem, fit, live):
 def run_command(problem_path, out_dir: str | Path, port=None, virtual=False, yes=False, cue_model: str = "physical",
                 method: str | None = None, seed=0, confirm=input, preview=None, input_url=None, stale_s=None,
                 end_after_s=None, duration=None, quiet=False, noise_free=False, firmware=None,
-                realtime=False) -> int:
+                realtime=False, wait_s=None) -> int:
     """CLI body of ``tiltmpc run``: returns the exit code (``realtime``: SCHED_FIFO, drivers.realtime)."""
     problem = load_problem(problem_path)
     input_config = None
@@ -272,12 +272,13 @@ def run_command(problem_path, out_dir: str | Path, port=None, virtual=False, yes
         from .live_input import LiveInputConfig
         if duration is not None and not (duration >= 0):
             raise ProblemError(f"--duration = {duration} s must be >= 0 s (0 = until the input ends)")
-        timing = {k: v for k, v in (("stale_s", stale_s), ("end_after_s", end_after_s)) if v is not None}
+        timing = {k: v for k, v in (("stale_s", stale_s), ("end_after_s", end_after_s), ("wait_s", wait_s))
+                  if v is not None}
         input_config = LiveInputConfig(**timing,
                                        duration_s=problem.signal.duration if duration is None else (duration or None))
     else:
-        given = [flag for flag, v in (("--duration", duration), ("--stale-s", stale_s), ("--end-after-s", end_after_s))
-                 if v is not None]
+        given = [flag for flag, v in (("--duration", duration), ("--stale-s", stale_s), ("--end-after-s", end_after_s),
+                                      ("--wait-s", wait_s)) if v is not None]
         if given:
             raise ProblemError(f"{', '.join(given)} only apply to a run fed by live input (--input URL); a run of the "
                                "problem's signal lasts as long as the signal")

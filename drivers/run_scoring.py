@@ -80,12 +80,11 @@ def summarize(problem: Problem, cue_model: str, fit, sp, res, live, feed, input_
                        max_abs_error_g_lowpass=None)
         return summary, a_meas
     if feed is not None:
-        summary["scored_span_s"] = float(t[-1] - t[0])
-        if t[-1] - t[0] < MIN_SCORED_S:
+        why = unscored(feed, float(t[-1] - t[0]), summary.get("input_clock_ratio"))
+        summary["scored_span_s"] = 0.0 if feed.sample_span_host() is None else float(t[-1] - t[0])
+        if why:
             summary.update(rms_error_g_raw=None, rms_error_g_lowpass=None, max_abs_error_g_raw=None,
-                           max_abs_error_g_lowpass=None,
-                           scored_note=f"not scored: the received signal overlapped the run for {t[-1] - t[0]:.2f} s "
-                                       f"(under {MIN_SCORED_S:g} s: a burst of old packets, or a sender time not in seconds)")
+                           max_abs_error_g_lowpass=None, scored_note=f"not scored: {why}")
             return summary, a_meas
     t0_traj = 0.0 if feed is not None else float(t[0] if live else sp.t[0])
     a_meas = measured_cue(res.log_path, res.traj_start_host, t0_traj, t, problem.axis)
@@ -102,6 +101,21 @@ def summarize(problem: Problem, cue_model: str, fit, sp, res, live, feed, input_
     plot_run(t, problem.signal.a, a_meas, problem.signal.dt, out / "run_plot.png", f"{problem.name}: measured on {where}")
     return summary, a_meas
 
+
+
+def unscored(feed, span_s: float, clock_ratio: float | None) -> str | None:
+    """Why a live-input run is not scored, or None: no packet at all (its span was scored
+    against zeros and the run reported an error figure), an overlap under ``MIN_SCORED_S``, a
+    sender clock far from one second per second (ms read as s: most packets were dropped)."""
+    if feed.sample_span_host() is None:
+        return "no packet was received (nothing to score the platform's motion against)"
+    if clock_ratio is not None and not 0.5 <= clock_ratio <= 2.0:
+        return (f"the sender's clock ran {clock_ratio:.3g} s per second of this host's (a time not in seconds?): "
+                "the packets it sent were mostly dropped")
+    if span_s < MIN_SCORED_S:
+        return (f"the received signal overlapped the run for {span_s:.2f} s (under {MIN_SCORED_S:g} s: a burst of "
+                "old packets, or a sender time not in seconds)")
+    return None
 
 
 def received_problem(problem: Problem, feed, live, traj_start) -> Problem:

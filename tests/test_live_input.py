@@ -622,6 +622,15 @@ def test_the_senders_clock_rate_is_measured():
         feed.ingest(encode_line(0.01 * k * 1000.0, 0.5), 10.0 + 0.01 * k)
     st = feed.stats()
     assert st["input_future"] > 0.9 * 300 and st["input_accepted"] < 0.1 * 300
+    # lab report: no session spanned a second, so the ratio was None and its warning never came;
+    # it is read over all the packets of a clock that never went back
+    assert st["input_clock_ratio"] == pytest.approx(1000.0, rel=1e-6)
+    from tiltmpc_drivers.run_scoring import unscored
+    assert "ran 1e+03 s per second" in unscored(feed, 3.0, st["input_clock_ratio"])
+    restarted = LiveInputFeed("udp", "roll", LiveInputConfig(), clock=lambda: 0.0)
+    for k in range(300):                       # ms again, but the sender restarts its clock half-way
+        restarted.ingest(encode_line(0.01 * (k % 150) * 1000.0, 0.5), 10.0 + 0.01 * k)
+    assert restarted.stats()["input_clock_ratio"] is None
     short = LiveInputFeed("udp", "roll", LiveInputConfig(), clock=lambda: 0.0)
     short.ingest(encode_line(0.0, 0.5), 1.0)
     assert short.stats()["input_clock_ratio"] is None          # under a second of host time: no figure
@@ -706,3 +715,19 @@ def test_replay_reads_a_csv_as_solve_does(tmp_path):
     bare.write_text("a_lat\n0.1\n0.2\n0.3\n")
     with pytest.raises(Exception, match="replay sends packets at the file's own times"):
         load_track(bare, 10.0)
+
+
+def test_a_live_run_that_receives_no_packet_is_not_scored(tmp_path):
+    # lab report: with no sender the run waited for input, ended "no input within 30 s" and still
+    # reported `rms_error_g_raw` 0.0021 over a 25 s "scored span": the platform's motion was scored
+    # against zeros.  --wait-s sets that wait; the run is not scored, and says why
+    from tiltmpc_drivers.run import execute
+    pr = load_problem(EXP2)
+    r = execute(pr, tmp_path / "none", virtual=True, input_url=f"udp://127.0.0.1:{free_port()}",
+                input_config=LiveInputConfig(wait_s=1.0, duration_s=5.0), live_config=TOLERANT, cfg=SLACK,
+                noise_free=True)
+    s = r.summary
+    assert s["input_end_reason"].startswith("no input within 1 s")
+    assert s["rms_error_g_raw"] is None and s["scored_span_s"] == 0.0
+    assert s["scored_note"] == "not scored: no packet was received (nothing to score the platform's motion against)"
+    assert r.drive.exit_code == EXIT_OK and s["final_home_distance_mm"] < 1.0

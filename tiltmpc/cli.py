@@ -306,6 +306,8 @@ def _add_run_parsers(sub) -> None:
                    "platform out to home until input returns (default 0.2 s)")
     p.add_argument("--end-after-s", type=float, default=None, help="live input: stale this long ends the run "
                    "(default 3 s)")
+    p.add_argument("--wait-s", type=float, default=None, help="live input: no packet at all this long from the "
+                   "start ends the run, unscored (default 30 s)")
     p.add_argument("--duration", type=float, default=None, help="live input: seconds of live input to run "
                    "(default: the problem's signal duration; 0 = until the input ends)")
     p.add_argument("--quiet", action="store_true", help="no live status line (none either when stdout is not a terminal)")
@@ -314,7 +316,7 @@ def _add_run_parsers(sub) -> None:
     p.set_defaults(handler=lambda a: __import__("tiltmpc_drivers.run", fromlist=["run_command"]).run_command(
         a.problem, a.out, port=a.port, virtual=a.virtual, yes=a.yes, cue_model=a.cue_model,
         method=a.method, seed=a.seed, preview=a.preview, input_url=a.input, stale_s=a.stale_s,
-        end_after_s=a.end_after_s, duration=a.duration, quiet=a.quiet,
+        end_after_s=a.end_after_s, duration=a.duration, quiet=a.quiet, wait_s=a.wait_s,
         noise_free=a.noise_free, firmware=a.firmware, realtime=a.realtime))
     r = sub.add_parser("replay", help="send a problem's signal (or a CSV) as OutSim / line UDP packets")
     r.add_argument("log", help="problem TOML (its signal) or CSV file")
