@@ -202,3 +202,28 @@ def test_log_errors_do_not_echo_content(tmp_path):
         with pytest.raises(SignalError) as e:
             load(secret)
         assert "s3cr3t" not in str(e.value) and str(secret) in str(e.value)
+
+
+def test_can_time_column_is_found_by_its_name_and_naive_stamps_are_utc(tmp_path, monkeypatch):
+    # docs check: a CAN log without a "Seconds" column was refused ("no column 'Seconds'") although
+    # the README says the time column is detected; adversarial report: naive date-times were read in
+    # the machine's zone: a log across a daylight-saving change (America/Chicago) had a 1 h gap
+    import time as _time
+    p = tmp_path / "dst.csv"
+    stamps = [f"2023-11-05 01:59:{30 + 0.1 * i:04.1f}" if 30 + 0.1 * i < 60 else
+              f"2023-11-05 02:00:{0.1 * i - 30:04.1f}" for i in range(600)]
+    p.write_text("Time,Lateral Gs,Acceleration Gs\n" + "".join(f"{s},{0.001 * i:.3f},0\n" for i, s in enumerate(stamps)))
+    if not hasattr(_time, "tzset"):
+        pytest.skip("no time.tzset here")
+    durations = []
+    for tz in ("UTC", "America/Chicago"):
+        monkeypatch.setenv("TZ", tz)
+        _time.tzset()
+        durations.append(load_can(p, rate_hz=10).duration)
+    monkeypatch.delenv("TZ")
+    _time.tzset()
+    assert durations == [pytest.approx(59.9, abs=1e-6)] * 2
+    q = tmp_path / "none.csv"
+    q.write_text("Clock,Lateral Gs\n1,0\n2,0\n")
+    with pytest.raises(SignalError, match="no time column found"):
+        load_can(q)

@@ -32,7 +32,7 @@ def _add_solve_parser(sub) -> None:
     a.add_argument("--unit", default=None, help="unit of the column: g, mg or m/s2, any case (default: the "
                    "RaceChrono units row, the column name's unit, else g)")
     a.add_argument("--time-column", help="time column (default: detected: t, time, elapsed_time, timestamp, "
-                   "Seconds ... any case, or the only increasing column)")
+                   "Seconds ... any case, or the only increasing column; can: Seconds, else a time name)")
     a.add_argument("--time-unit", default=None, help="unit of the time column: s, ms, us (default s)")
     a.add_argument("--rows-after-header", type=whole_number("--rows-after-header", 0, 1000), default=None,
                    metavar="N", help="generic CSV: rows under the header that are no data (a units row: 1)")

@@ -17,7 +17,7 @@ from __future__ import annotations
 
 import math
 import os
-from datetime import datetime
+from datetime import datetime, timezone
 from pathlib import Path
 
 import numpy as np
@@ -25,7 +25,7 @@ import numpy as np
 from tiltmpc.errors import DataMissingError, SignalError
 from tiltmpc.signals.csv_signal import prepare
 from tiltmpc.signals.signal import DEFAULT_RATE_HZ, Signal, max_samples
-from tiltmpc.signals.tables import column_indices, describe_header, head, number, read_columns, sniff_racechrono
+from tiltmpc.signals.tables import TIME_NAMES, column_indices, describe_header, head, number, read_columns, sniff_racechrono
 from tiltmpc.units import accel_factor, accel_unit, time_factor, time_unit as _time_unit
 
 DATA_ENV = "TILTMPC_DATA"
@@ -163,19 +163,23 @@ def _seconds_or_iso(text: str) -> float | None:
     if v is not None:
         return v
     try:
-        return datetime.fromisoformat(text.strip()).timestamp()
+        d = datetime.fromisoformat(text.strip())
     except ValueError:
         return None
+    # a stamp without a zone is read as UTC: in the machine's zone the same log gave other times
+    # on another machine, and one spanning a daylight-saving change a 1 h gap (an error)
+    return (d if d.tzinfo is not None else d.replace(tzinfo=timezone.utc)).timestamp()
 
 
-def load_can(path: str | Path, column: str = "Lateral Gs", time_column: str = "Seconds", unit: str = "g",
+def load_can(path: str | Path, column: str = "Lateral Gs", time_column: str | None = None, unit: str = "g",
              time_unit: str = "s", rate_hz: float = DEFAULT_RATE_HZ, max_gap_s: float = 1.0) -> Signal:
     """One channel of a CAN-log style CSV (one header row, irregular timestamps) on a uniform grid.
 
     CAN loggers stamp each frame when it arrives, so samples come at irregular, sometimes
     repeated times (repeats are averaged) and values are quantized (0.01 g on the BMW log);
     the signal is linearly interpolated to ``rate_hz``.  ``time_column`` holds seconds
-    (``time_unit`` ``s``/``ms``/``us``) or ISO date-times.  Gaps over ``max_gap_s`` are errors.
+    (``time_unit`` ``s``/``ms``/``us``) or ISO date-times (without a zone: UTC); None is the column
+    named like time (``Seconds``, ``Time``, ``t`` ... any case).  Gaps over ``max_gap_s`` are errors.
     """
     p = resolve_data_path(path)
     first = head(p, 2)
@@ -185,6 +189,13 @@ def load_can(path: str | Path, column: str = "Lateral Gs", time_column: str = "S
     if sniff_racechrono(head(p, 100)):
         raise SignalError(f"{p}: looks like a RaceChrono export: use --format racechrono "
                           "(format = \"racechrono\" in the problem's [signal])")
+    if time_column is None:
+        # the CAN logs' own "Seconds" first (they also carry a date-time "Time"), then any time name
+        named = sorted((h for h in header if h.lower() in TIME_NAMES), key=lambda h: h != "Seconds")
+        if not named:
+            raise SignalError(f"{p}: no time column found (looked for {', '.join(TIME_NAMES)}, any case): name it "
+                              f"with --time-column NAME (time_column in TOML); {describe_header(header, header_line)}")
+        time_column = named[0]
     for name in (column, time_column):
         if name not in header:
             raise SignalError(f"{p}: no column {name!r}; {describe_header(header, header_line)}")
