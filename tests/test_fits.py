@@ -352,3 +352,11 @@ def test_nlp_is_not_optimal_against_a_free_form_bound_that_did_not_converge():
     res = solve(pr, "nlp")
     assert res.status == "suboptimal"
     assert any("did not converge (it is suboptimal)" in w for w in res.warnings), res.warnings
+
+
+def test_a_fixed_count_beyond_one_level_per_sample_step_is_refused():
+    # adversarial report: segments = 100000 on 1171 samples reported `levels: 100000` for 1166 fitted
+    from tiltmpc.errors import ProblemError
+    base = load_problem(THESIS / "exp2_roundabout.toml")
+    with pytest.raises(ProblemError, match=r"settings.segments = 100000 is more than the signal's 1170 sample steps"):
+        solve(replace(base, settings=replace(base.settings, segments=100000)), "nlp")

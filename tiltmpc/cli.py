@@ -217,6 +217,8 @@ def _cmd_solve(args) -> int:
           f"max {summary['max_abs_error_g']:.3e} g{both}{executed}  ({result.solve_time_s:.3f} s) -> {args.out}")
     for w in result.warnings:
         print(f"warning: {w}", file=sys.stderr)
+    for n in summary.get("settings_not_used", ()):
+        say.note(n)
     return 0 if result.ok else 1
 
 

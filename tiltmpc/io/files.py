@@ -27,6 +27,7 @@ from tiltmpc.errors import ProblemError, WorkspaceError
 from tiltmpc.io.outdir import atomic_path, check_out_dir, drop_manifest, remove_stale_temporaries, write_manifest, write_text
 from tiltmpc.io.plots import plot_solution
 from tiltmpc.methods.dispatch import evaluate_segments
+from tiltmpc.methods.settings_use import ignored_settings
 from tiltmpc.model.pose import PoseTrajectory
 from tiltmpc.platform.execution import execute, summary_keys, write_executed_csv
 from tiltmpc.platform.setpoints import setpoints_summary, write_setpoints_csv
@@ -94,6 +95,8 @@ def summary_dict(result: FitResult, problem: Problem) -> dict:
         "signal_provenance": problem.signal.provenance,
         "signal_scale": problem.signal.scale,
         "warnings": list(result.warnings),
+        # settings given for other methods (a problem's settings serve every method that fits it)
+        "settings_not_used": ignored_settings(problem, result.method),
     }
     if result.segments is not None:
         d["segments"] = [s.as_dict() for s in result.segments]

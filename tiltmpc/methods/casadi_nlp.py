@@ -26,6 +26,7 @@ import casadi as ca
 import numpy as np
 from numpy.typing import ArrayLike
 
+from tiltmpc.errors import ProblemError
 from tiltmpc.model.cue import G
 from tiltmpc.metrics.cue_error import metrics
 from tiltmpc.methods.coarse_grid import COARSE_HZ, coarse_problem
@@ -134,6 +135,10 @@ def fit_trapezoid_nlp(problem: Problem) -> FitResult:
 
     t_all = time.perf_counter()
     sig, st = problem.signal, problem.settings
+    if st.segments is not None and st.segments > sig.t.size - 1:
+        # a level is at least one sample step long: more were "fitted" as fewer, reported as asked
+        raise ProblemError(f"settings.segments = {st.segments} is more than the signal's {sig.t.size - 1} sample "
+                           f"steps ({sig.duration:.3g} s at {1.0 / sig.dt:g} Hz): the NLP fits at most one level per step")
     ff_rms, w_ref, ff_hz, ff_status = free_form_bound(problem)
     t_ff = time.perf_counter() - t_all
     th_final = final_tilt_target(problem) if st.final_tilt_weight > 0 else None
