@@ -494,3 +494,30 @@ def test_a_python_signal_with_non_finite_accelerations_is_refused():
     from tiltmpc.signals.signal import Signal
     with pytest.raises(SignalError, match="a holds 10 non-finite sample"):
         Signal(t=np.arange(10) * 0.01, a=np.full(10, np.nan))
+
+
+@pytest.mark.parametrize("key, value", [("rows_after_header", -1), ("rows_after_header", 1.5), ("skip_rows", -1),
+                                        ("skip_rows", True)])
+def test_row_counts_must_be_whole_numbers_of_rows(tmp_path, key, value):
+    # adversarial report: -1 was accepted (and advised "--rows-after-header 0"), 1.5 a TypeError
+    p = write(tmp_path / "d.csv", "t,ay\n" + "".join(f"{0.01 * k:.2f},0.1\n" for k in range(50)))
+    with pytest.raises(SignalError, match=f"{key} = {value!r} must be a whole number of rows"):
+        load_csv(p, "ay", **{key: value})
+
+
+@pytest.mark.parametrize("t0, t1", [(-5.0, None), (None, -1.0), (float("nan"), None)])
+def test_a_window_before_the_files_start_is_refused(t0, t1):
+    # adversarial report: t_start_s = -5 was accepted without a word
+    from tiltmpc.signals.signal import Signal
+    sig = Signal(np.arange(200) * 0.01, np.zeros(200))
+    with pytest.raises(SignalError, match="must be a finite time >= 0 s"):
+        sig.window(t0, t1)
+
+
+def test_a_unit_given_against_the_column_names_is_a_warning(tmp_path):
+    # adversarial report: --unit g on `ay [m/s2]` was used without a word (peak 2: under the 2.5 g check)
+    p = write(tmp_path / "d.csv", "t,ay [m/s2],lat_acc_ms2\n" + "".join(f"{0.01 * k:.2f},2.0,2.0\n" for k in range(50)))
+    s = load_csv(p, "ay [m/s2]", unit="g")
+    assert any("column 'ay [m/s2]' says m/s2 in its name; read as g, the unit given" in w for w in s.warnings)
+    assert not any("says" in w for w in load_csv(p, "ay [m/s2]", unit="m/s2").warnings)
+    assert load_csv(p, "lat_acc_ms2").a[0] == pytest.approx(2.0)          # `_ms2` is m/s^2, not g

@@ -18,7 +18,8 @@ ACCEL_UNITS = {"g": G, "mg": G / 1000.0, "m/s2": 1.0}
 #: accepted spellings (lower case, spaces removed) -> canonical unit
 _ACCEL_ALIASES = {"g": "g", "gs": "g", "g0": "g", "mg": "mg", "milli-g": "mg", "millig": "mg",
                   "m/s2": "m/s2", "m/s^2": "m/s2", "m/s²": "m/s2", "ms-2": "m/s2", "ms^-2": "m/s2",
-                  "m.s-2": "m/s2", "m/s/s": "m/s2", "mps2": "m/s2", "m/sec2": "m/s2", "m/sec^2": "m/s2"}
+                  "m.s-2": "m/s2", "m/s/s": "m/s2", "mps2": "m/s2", "m/sec2": "m/s2", "m/sec^2": "m/s2",
+                  "ms2": "m/s2"}      # `lat_acc_ms2`: no time unit is squared in a column name
 
 #: time units of a time column -> factor to s
 TIME_UNITS = {"s": 1.0, "ms": 1e-3, "us": 1e-6, "ns": 1e-9}

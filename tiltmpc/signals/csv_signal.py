@@ -193,10 +193,16 @@ def load_csv(path: str | Path, column: str, unit: str | None = None, time_column
     """
     if rate_hz is not None:
         check_rate(rate_hz, Path(path).name)
+    for key, v in (("skip_rows", skip_rows), ("rows_after_header", rows_after_header)):
+        if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or not 0 <= v <= 10_000:
+            raise SignalError(f"{Path(path).name}: {key} = {v!r} must be a whole number of rows in [0, 10000]")
     header_line, header, first_line, time_column, how = _generic_layout(path, column, time_column, rate_hz,
                                                                         skip_rows, rows_after_header)
     unit_how = "given" if unit is not None else "from its name"
-    unit = accel_unit(unit) if unit is not None else unit_in_name(column, accel_unit)
+    named = unit_in_name(column, accel_unit)
+    unit = accel_unit(unit) if unit is not None else named
+    clash = [] if named is None or named == unit else [
+        f"{Path(path).name}: column {column!r} says {named} in its name; read as {unit}, the unit given"]
     if unit is None:
         unit, unit_how = "g", "default: pass --unit m/s2 if it is not g"
     names = [column] if time_column is None else [column, time_column]
@@ -221,6 +227,7 @@ def load_csv(path: str | Path, column: str, unit: str | None = None, time_column
     tu, au, warns, offset = prepare(t, a, cols.lines, where=f"{Path(path).name}", column=column,
                                     time_column=time_column, time_unit=time_unit, unit=unit, rate_hz=rate,
                                     max_gap_s=max_gap_s, ragged=cols.ragged, width=cols.width)
+    warns += tuple(clash)
     if how == "monotonic":     # a guess from the values alone: said where it is kept, not only noted
         warns += (f"{Path(path).name}: time column {time_column!r} is the only column whose values increase, "
                   f"its name no time name: confirm it with --time-column {time_column!r} (time_column in TOML)",)

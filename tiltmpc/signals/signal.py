@@ -102,6 +102,10 @@ class Signal:
         off = self.offset_s
         lo = off if t0 is None else t0
         hi = off + float(self.t[-1]) if t1 is None else t1
+        for what, v in (("start", lo), ("end", hi)):
+            if not (math.isfinite(v) and v >= 0):
+                raise SignalError(f"window {what} = {v!r} s must be a finite time >= 0 s (seconds from the "
+                                  "signal's first sample)")
         tf = self.t + off
         m = (tf >= lo - 1e-9) & (tf <= hi + 1e-9)
         if m.sum() < 2:
