@@ -253,3 +253,33 @@ def test_platform_files_that_are_not_one():
         load_platform(str(root / "problems" / "thesis" / "exp1_benchmark.toml"))
     with pytest.raises(ProblemError, match="must be printable text"):
         platform_from_dict({"name": "bad\x1b[31m"}, "<t>", base=load_platform())
+
+
+def test_closed_form_leg_jacobian_equals_pinocchios(geom, pm):
+    # the home-condition check of every platform uses the closed form (no Pinocchio at load time)
+    rng = np.random.default_rng(5)
+    for _ in range(20):
+        R = tilt_rotation(np.array([rng.uniform(-0.2, 0.2)]), "roll")[0] @ tilt_rotation(np.array([rng.uniform(-0.2, 0.2)]), "pitch")[0]
+        t = geom.home_translation + rng.uniform(-0.03, 0.03, 3)
+        np.testing.assert_allclose(geom.leg_jacobian(t, R), kin.leg_jacobian(pm, t, R), atol=1e-12)
+    assert geom.home_condition() == pytest.approx(kin.scaled_condition(pm, geom.home_translation, np.eye(3)), rel=1e-12)
+
+
+def test_a_platform_singular_or_stuck_at_home_is_refused_when_loaded(tmp_path):
+    # adversarial report: base and top separations of 60 deg (condition number 4.9e16) were refused
+    # by `tiltmpc platform` but fitted by `solve` ("cannot assemble at home" only afterwards); a home at
+    # the stroke's end was fitted too (out_of_reach / violates_limits, "try scale <= 5e-15")
+    from tiltmpc.model.platform_file import load_platform as load
+    (tmp_path / "sing.toml").write_text("base_separation_deg = 60.0\ntop_separation_deg = 60.0\n")
+    with pytest.raises(ProblemError, match="near a singular pose at home: scaled leg-Jacobian condition number"):
+        load(str(tmp_path / "sing.toml"))
+    g = load_platform()
+    with pytest.raises(ProblemError, match=r"is 0.00 mm from an end of the leg limits .* could not move from home"):
+        replace(g, leg_min_override=g.home_length, leg_max_override=g.home_length + 0.2)
+    # stroke_m with one end alone: centred on home the other end is not the one given + the stroke
+    (tmp_path / "one.toml").write_text("stroke_m = 0.2\nleg_min_m = 0.8032\n")
+    with pytest.raises(ProblemError, match=r"stroke_m = 0.2 m with leg_min_m = 0.8032 m alone is ambiguous: give "
+                                           r"leg_max_m too \(leg_max_m = 1.0032 m"):
+        load(str(tmp_path / "one.toml"))
+    h = replace(g, leg_min_override=g.home_length - 0.07)                # Python: the other end from the stroke
+    assert (h.leg_min, h.leg_max, h.stroke) == pytest.approx((g.home_length - 0.07, g.home_length + 0.1, 0.17))

@@ -28,6 +28,8 @@ from numpy.typing import ArrayLike
 from tiltmpc.errors import ProblemError, WorkspaceError
 
 AXES = ("roll", "pitch")
+MAX_CONDITION = 50.0   # bound on the scaled leg-Jacobian condition number (kinematics.check_workspace's too)
+HOME_MARGIN = 1e-3     # [m] the least stroke left on either side of home: a platform at a stroke end cannot move
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -43,8 +45,8 @@ class PlatformGeometry:
     top_separation: float                # [rad]
     home_height: float                   # [m] base anchor plane to top anchor plane
     stroke: float                        # [m] actuator stroke
-    leg_min_override: float | None = None  # [m] shortest leg; default home - stroke/2
-    leg_max_override: float | None = None  # [m] longest leg; default home + stroke/2
+    leg_min_override: float | None = None  # [m] shortest leg; default home - stroke/2 (with one end given,
+    leg_max_override: float | None = None  # [m] longest leg; default home + stroke/2  both are set, stroke = max - min)
     max_cone_angle: float                # [rad] joint cone angle limit (leg vs plate normal)
     max_leg_speed: float                 # [m/s]
     max_leg_accel: float                 # [m/s^2]
@@ -87,6 +89,13 @@ class PlatformGeometry:
                 or not all(isinstance(x, (int, float)) and math.isfinite(x) and x >= 0 for x in inertia)):
             raise ProblemError(f"platform {self.name!r}: payload_inertia_kg_m2 = {inertia!r} must be three "
                                "non-negative principal moments [kg m^2]")
+        if (self.leg_min_override is None) != (self.leg_max_override is None):
+            # one end given: the other from home and the stroke, then both are the leg limits, and
+            # the stroke is what lies between them (a file says both ends, or the stroke alone)
+            object.__setattr__(self, "leg_min_override", self.leg_min)
+            object.__setattr__(self, "leg_max_override", self.leg_max)
+        if self.leg_min_override is not None:
+            object.__setattr__(self, "stroke", self.leg_max_override - self.leg_min_override)
         home = self.home_length
         lo, hi = self.leg_min, self.leg_max
         if not 0 < lo < hi:
@@ -95,6 +104,16 @@ class PlatformGeometry:
         if not lo <= home <= hi:
             raise ProblemError(f"platform {self.name!r}: home leg length {home:.4f} m lies outside the "
                                f"leg limits [{lo:.4f}, {hi:.4f}] m; the platform cannot assemble at home")
+        margin = min(home - lo, hi - home)
+        if margin < HOME_MARGIN:
+            raise ProblemError(f"platform {self.name!r}: home leg length {home:.4f} m is {margin * 1e3:.2f} mm from an end "
+                               f"of the leg limits [{lo:.4f}, {hi:.4f}] m (at least {HOME_MARGIN * 1e3:g} mm): the "
+                               "platform could not move from home")
+        cond = self.home_condition()
+        if not cond <= MAX_CONDITION:
+            raise ProblemError(f"platform {self.name!r} is near a singular pose at home: scaled leg-Jacobian condition "
+                               f"number {cond:.3g} exceeds {MAX_CONDITION:g} (the legs cannot hold or move the plate "
+                               "in some direction: check base_separation_deg, top_separation_deg and the radii)")
         # joint cone angle at home: leg direction against the (horizontal) base and top plates
         legs = self.leg_vectors(self.home_translation, np.eye(3))
         cone = float(np.degrees(np.max(np.arccos(np.clip(legs[:, 2] / np.linalg.norm(legs, axis=1), -1, 1)))))
@@ -163,6 +182,21 @@ class PlatformGeometry:
         R = np.asarray(rotation, float)
         rp = np.einsum("...jk,ik->...ij", R, self.top_anchors)
         return t[..., None, :] + rp - self.base_anchors
+
+    def leg_jacobian(self, translation: ArrayLike, rotation: ArrayLike) -> np.ndarray:
+        """(6, 6) dL/d(v, omega) of one pose, both in the world frame (closed form: row i is
+        [u_i, (R p_i) x u_i] with u_i the leg's unit vector; tiltmpc.platform.kinematics has the
+        same from Pinocchio's frame Jacobians)."""
+        l = self.leg_vectors(translation, rotation)
+        u = l / np.linalg.norm(l, axis=-1, keepdims=True)
+        rp = np.einsum("jk,ik->ij", np.asarray(rotation, float), self.top_anchors)
+        return np.hstack([u, np.cross(rp, u)])
+
+    def home_condition(self) -> float:
+        """Condition number of [J_v, J_omega / r_top] at home (unit-free; 1 is ideal)."""
+        J = self.leg_jacobian(self.home_translation, np.eye(3))
+        J[:, 3:] /= self.top_radius
+        return float(np.linalg.cond(J))
 
     def leg_lengths(self, translation: ArrayLike, rotation: ArrayLike) -> np.ndarray:
         return np.linalg.norm(self.leg_vectors(translation, rotation), axis=-1)

@@ -62,6 +62,13 @@ def platform_from_dict(data: dict, source: str = "<dict>", base: PlatformGeometr
             raise ProblemError(f"{source}: platform key {k!r} = {v!r} must be a number")
         kwargs[keys[k]] = math.radians(v) if k in _DEG_KEYS else float(v)
     lo, hi = kwargs.get("leg_min_override"), kwargs.get("leg_max_override")
+    if "stroke" in kwargs and (lo is None) != (hi is None):
+        # one end and a stroke: centred on home, the other end is not the one given + the stroke
+        given, v = ("leg_min_m", lo) if lo is not None else ("leg_max_m", hi)
+        other, w = ("leg_max_m", v + kwargs["stroke"]) if lo is not None else ("leg_min_m", v - kwargs["stroke"])
+        raise ProblemError(f"{source}: stroke_m = {kwargs['stroke']:g} m with {given} = {v:g} m alone is ambiguous: give "
+                           f"{other} too ({other} = {w:g} m for that stroke from {given}), or drop {given} for a "
+                           "stroke centred on home")
     if "stroke" in kwargs and lo is not None and hi is not None and abs((hi - lo) - kwargs["stroke"]) > 1e-6:
         raise ProblemError(f"{source}: stroke_m = {kwargs['stroke']:g} m and leg_min_m / leg_max_m = "
                            f"[{lo:g}, {hi:g}] m ({hi - lo:g} m apart) disagree: give the stroke or the leg limits")

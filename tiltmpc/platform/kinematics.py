@@ -37,11 +37,10 @@ import pinocchio as pin
 
 from tiltmpc.model.cue import G
 from tiltmpc.errors import ProblemError, SolverError, WorkspaceError
-from tiltmpc.model.geometry import PlatformGeometry, check_stroke, tilt_rotation
+from tiltmpc.model.geometry import MAX_CONDITION, PlatformGeometry, check_stroke, tilt_rotation
 
 LWA = pin.ReferenceFrame.LOCAL_WORLD_ALIGNED
 _I3 = np.eye(3)
-MAX_CONDITION = 50.0   # default bound on the scaled leg-Jacobian condition number (see check_workspace)
 
 
 @dataclass(frozen=True)
