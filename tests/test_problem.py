@@ -298,3 +298,13 @@ def test_a_stroke_and_leg_limits_that_disagree_are_refused():
     ok = platform_from_dict({"stroke_m": 0.3, "leg_min_m": g.home_length - 0.15, "leg_max_m": g.home_length + 0.15},
                             "p.toml", base=g)
     assert ok.leg_max - ok.leg_min == pytest.approx(0.3)
+
+
+@pytest.mark.parametrize("name", ['""', '"  "', '"a\\nb"', "3"])
+def test_a_blank_or_unprintable_name_is_refused(tmp_path, name):
+    # adversarial report: name = "" gave blank labels in results.csv and comparison.md
+    from tiltmpc.problem_file import load_problem
+    p = tmp_path / "p.toml"
+    p.write_text(f'name = {name}\nprovenance = "t"\n[signal]\nkind = "roundabout"\n')
+    with pytest.raises(ProblemError, match="must be printable text, not blank"):
+        load_problem(p)

@@ -322,6 +322,10 @@ def problem_from_dict(data: dict, base_dir: Path = Path("."), source: str = "<pr
         raise ProblemError(f"{source}: platform = {platform!r} must be a platform name or a [platform] table")
     for key in ("limits", "settings"):
         _table(data.get(key, {}), f"[{key}]", source)
+    name = data.get("name", Path(source).stem)
+    if not isinstance(name, str) or not name.strip() or not name.isprintable():
+        # it labels the result's rows and folders: blank, they read as no problem at all
+        raise ProblemError(f"{source}: name = {name!r} must be printable text, not blank (default: the file's name)")
     ref = None
     if "reference" in data:
         r = dict(_table(data["reference"], "[reference]", source))
@@ -332,7 +336,7 @@ def problem_from_dict(data: dict, base_dir: Path = Path("."), source: str = "<pr
                         t_start=_number(r.get("t_start_s", 0.0), "[reference] t_start_s", source),
                         measured=dict(_table(r.get("measured", {}), "[reference] measured", source)))
     return Problem(
-        name=str(data.get("name", Path(source).stem)),
+        name=name.strip(),
         signal=signal_from_dict(data["signal"], base_dir, source),
         limits=_limits_from_dict(data.get("limits", {}), source, geom),
         settings=_settings_from_dict(data.get("settings", {}), source),
