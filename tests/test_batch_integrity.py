@@ -332,3 +332,14 @@ def test_rows_of_changed_inputs_are_dropped_and_comparison_md_follows_the_result
         w.writerows(rows[:2])
     assert main(["compare", str(out), "--no-plot"]) == 2
     assert "were computed from different inputs" in capsys.readouterr().err
+
+
+def test_results_csv_has_the_head_height_the_readme_promises(tmp_path):
+    # docs check: the README says results.csv appends head_height_m; it had no such column
+    lib = tmp_path / "lib"
+    lib.mkdir()
+    (lib / "p.toml").write_text('provenance = "t"\n[signal]\nkind = "roundabout"\n')
+    run_batch([lib], ["baseline"], tmp_path / "out", jobs=1, plot=False, progress=False)
+    with (tmp_path / "out" / "results.csv").open() as fh:
+        row = next(csv.DictReader(fh))
+    assert float(row["head_height_m"]) == pytest.approx(0.7)

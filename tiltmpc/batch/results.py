@@ -31,7 +31,8 @@ RESULT_COLUMNS = ["problem", "method", "status", "rms_error_g", "max_abs_error_g
                   # two channels and translation (tiltmpc.model.pose)
                   "rms_error_g_long", "max_abs_error_g_long", "rms_error_g_total", "motion", "cue_model",
                   "max_translation_m", "mpc_nopreview_rms_error_g_total",
-                  "problem_hash"]  # the inputs less the method: one problem's rows must share it
+                  "problem_hash",  # the inputs less the method: one problem's rows must share it
+                  "head_height_m"]  # the cue's head point above the plate [m] (the rigid-body cue's lever)
 EXECUTED_COLUMNS = RESULT_COLUMNS[RESULT_COLUMNS.index("executed_rms_error_g"):RESULT_COLUMNS.index("leg_force_max_n") + 1]
 POSE_COLUMNS = RESULT_COLUMNS[RESULT_COLUMNS.index("rms_error_g_long"):RESULT_COLUMNS.index("max_translation_m") + 1]
 #: columns that differ between two runs of the same inputs (everything else is reproducible)

@@ -251,7 +251,7 @@ def _solve_into(task: Task, row: dict) -> list[str]:
         row["mpc_nopreview_rms_error_g"] = causal.rms_error_g
         row["mpc_nopreview_rms_error_g_total"] = causal.rms_error_g_total
     summary = write_solution(result, problem, task.out_dir, plot=task.plot, manifest=False)
-    row.update({k: summary[k] for k in EXECUTED_COLUMNS + POSE_COLUMNS if k in summary})
+    row.update({k: summary[k] for k in EXECUTED_COLUMNS + POSE_COLUMNS + ["head_height_m"] if k in summary})
     return solution_files(task.out_dir)
 
 
