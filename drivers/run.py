@@ -234,8 +234,10 @@ def _live_input(problem: Problem, cue_model: str, method: str, preview, url, inp
     from .live_mpc import LiveMpcConfig, build_live
 
     if (method or "mpc") != "mpc":
-        raise ProblemError(f"--input drives the live MPC (method 'mpc'); method {method!r} needs the whole "
-                           "signal in advance")
+        why = ("is causal, but its natural frequency is chosen by a sweep over the whole signal and it is run "
+               "offline (its setpoints go through the execution stage): compare it with `tiltmpc solve --method "
+               "classic` or a run of the problem's signal" if method == "classic" else "needs the whole signal in advance")
+        raise ProblemError(f"--input drives the live MPC (method 'mpc') only; method {method!r} {why}")
     if preview not in (None, "none"):
         raise ProblemError(f"--input has no preview (nothing of the future is known); got preview = {preview!r}")
     icfg = input_config or LiveInputConfig(duration_s=problem.signal.duration)
