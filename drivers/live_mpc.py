@@ -167,6 +167,7 @@ class LiveMpc:
         t_now = self.t0 + i * self.T
         wall0 = self.timer()
         cmd, status, why = None, "skipped", ""
+        self.ref_next = (None, None)
         poll = getattr(self.feed, "poll", None)
         if poll is not None and not np.any(self.x) and poll() == "waiting":
             return self._idle(i)          # a live input that has not started: stay home, no MPC
@@ -211,8 +212,7 @@ class LiveMpc:
         self.sources.append(source)
         self.missed.append(missed)
         self.x = self._advance(x_start, u)
-        fields = {"mpc_ms": round(step_s * 1e3, 3), "mpc_status": status, "mpc_source": source,
-                  "theta": round(self.theta, 7)}
+        fields = {"mpc_ms": round(step_s * 1e3, 3), "mpc_status": status, "mpc_source": source, **self._log_fields()}
         if hasattr(self.feed, "state"):      # live input: waiting / live / stale
             fields["input"] = self.feed.state
         if missed:
@@ -232,7 +232,21 @@ class LiveMpc:
 
     def _step(self, t_now: float):
         """The controller's step at ``t_now`` from the commanded state and the known reference."""
-        return self.ctrl.step(self.x, self.feed.window(t_now, self.ctrl.config))
+        ref = self.feed.window(t_now, self.ctrl.config)
+        self.ref_next = (float(ref[0]), None)
+        return self.ctrl.step(self.x, ref)
+
+    def _log_fields(self) -> dict:
+        """What a tick's setpoint record adds: the tilt it commands, and the reference its step
+        aimed at for the period's end [m/s^2] (the known signal, or past the newest sample its
+        forecast) - what the platform was asked to render."""
+        out = {"theta": round(self.theta, 7)}
+        lat, lon = getattr(self, "ref_next", (None, None))
+        if lat is not None:
+            out["a_ref"] = round(lat, 6)
+        if lon is not None:
+            out["a_ref_long"] = round(lon, 6)
+        return out
 
     def _advance(self, x_start, u):
         """The commanded state one period on from ``x_start`` under jerk ``u`` (the exact model)."""
@@ -338,7 +352,14 @@ class LivePoseMpc(LiveMpc):
         cfg = self.ctrl.config
         lat = self.feed.window(t_now, cfg)       # first: a live feed's longitudinal reads this tick's state
         lon = self.feed_long.window(t_now, cfg) if self.feed_long is not None else None
+        self.ref_next = (float(lat[0]), None if lon is None else float(lon[0]))
         return self.ctrl.step(self.x, lat, lon)
+
+    def _log_fields(self) -> dict:
+        out = super()._log_fields()
+        if "pitch" in self.coords and self.axis != "pitch":
+            out["pitch"] = round(float(self.x[self.coords.index("pitch"), 0]), 7)
+        return out
 
     def _advance(self, x_start, u):
         return np.asarray(x_start, float) @ self.ctrl.Ad.T + np.asarray(u, float)[:, None] * self.ctrl.Bd[None, :]

@@ -248,6 +248,9 @@ def test_driver_loop_sees_only_signal_up_to_now_plus_preview(tmp_path):
     recs = read_log(res.log_path)
     traj = [r for r in recs if r["kind"] == "setpoint" and r["phase"] == "trajectory"]
     assert len(traj) == live.n and all(r["mpc_source"] == "mpc" and r["mpc_ms"] == 0.0 for r in traj)   # sim clock
+    # lab report: the log did not say what the platform was asked to render: each record carries the
+    # reference its step aimed at for the period's end (the window's first value), as the controller saw it
+    np.testing.assert_allclose([r["a_ref"] for r in traj], [ref[0] for _, ref in live.ctrl.calls], atol=1e-6)
     assert recs[0]["live"] is True
     sent = np.array([s.targets for s in setpoints_sent(tr)])
     assert sent.min() >= pr.platform.leg_min and sent.max() <= pr.platform.leg_max

@@ -314,6 +314,13 @@ def test_live_two_axis_pose_mpc_run_on_the_virtual_platform(tmp_path):
     # 39-51 mg raw, 14-15 mg low-passed without them)
     assert s["rms_error_g_long_lowpass"] < 0.5 * float(np.sqrt(np.mean(pr.signal.a_long ** 2)) / G)
     assert "RMS error long" in table(s)
+    # lab report: two-channel setpoint records carried the roll alone and no reference: the pitch and
+    # both channels' references are logged (the reference within the signal's range)
+    recs = [json.loads(x) for x in (tmp_path / "run_log.jsonl").read_text().splitlines()]
+    traj = [r for r in recs if r["kind"] == "setpoint" and r["phase"] == "trajectory" and "a_ref" in r]
+    assert traj and all("pitch" in r and "a_ref_long" in r for r in traj)
+    assert min(r["a_ref_long"] for r in traj) < -1.0 and max(abs(r["a_ref_long"]) for r in traj) <= 1.01 * np.max(np.abs(pr.signal.a_long))
+    assert min(r["pitch"] for r in traj) < -0.01 or max(r["pitch"] for r in traj) > 0.01
 
 
 def test_one_channel_pitch_problem_with_surge_renders_the_longitudinal_channel():
