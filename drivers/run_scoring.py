@@ -38,6 +38,35 @@ def measured_cue(log_path: str | Path, traj_start: float, t0_traj: float, t_grid
     return sensor_on_grid(ts + np.min(rx - ts) - traj_start + t0_traj, a, t_grid, f"run log {log_path}")
 
 
+PHASES = ("soft_start", "trajectory", "return_home")
+
+
+def sent_leg_rates(log_path: str | Path) -> dict:
+    """What every setpoint sent asked of the legs, per phase of the run (``PHASES``): max |v|
+    [m/s], |a| [m/s^2], |j| [m/s^3] of the stream's velocities, v_k, a_k = (v_k - v_{k-1}) / T,
+    j_k = (a_k - a_{k-1}) / T over the whole stream from rest (as :func:`setpoint_rates`; a phase's
+    first values come from the phase before it, T the deadline grid's spacing of the two at the
+    log header's ``rate_hz``)."""
+    recs = [json.loads(line) for line in open(log_path)]
+    rate_hz = float(recs[0]["rate_hz"])
+    sp = sorted((r for r in recs if r.get("kind") == "setpoint"), key=lambda r: r["seq"])
+    out = {}
+    if not sp:
+        return out
+    V = np.vstack([np.zeros((1, 6)), np.array([r["v"] for r in sp], float)])
+    k = np.array([sp[0]["k"] - 1] + [r["k"] for r in sp], float)
+    dt = np.maximum(np.diff(k), 1.0) / rate_hz
+    A = np.diff(V, axis=0) / dt[:, None]
+    J = np.vstack([A[:1] * rate_hz, np.diff(A, axis=0) / dt[1:, None]])
+    phase = np.array([r.get("phase", "") for r in sp])
+    for ph in PHASES:
+        m = phase == ph
+        if m.any():
+            out[ph] = {"speed_m_s": float(np.max(np.abs(V[1:][m]))), "accel_m_s2": float(np.max(np.abs(A[m]))),
+                       "jerk_m_s3": float(np.max(np.abs(J[m])))}
+    return out
+
+
 def sensor_on_grid(t_stamp: ArrayLike, accel: ArrayLike, t_grid: ArrayLike, source: str = "the samples") -> np.ndarray:
     """Accelerometer samples stamped ``t_stamp`` [s, trajectory time] on the grid ``t_grid``.
 
@@ -71,6 +100,10 @@ def summarize(problem: Problem, cue_model: str, fit, sp, res, live, feed, input_
                "outcome": res.outcome, "recovery": list(res.recovery),
                **(live.stats() if live is not None else {}), **predicted(fit)}
     summary["platform"] = problem.platform.name
+    g = problem.platform
+    summary["leg_caps"] = {"speed_m_s": g.max_leg_speed, "accel_m_s2": g.max_leg_accel, "jerk_m_s3": g.max_leg_jerk}
+    if res.log_path is not None and Path(res.log_path).is_file():
+        summary["sent_leg_rates"] = sent_leg_rates(res.log_path)
     if input_url is not None:
         summary["input"] = input_url
         summary["input_scale"] = feed.cfg.scale if feed is not None else None   # on every reading

@@ -190,9 +190,21 @@ def test_e2e_exp1_on_virtual_platform_pty(tmp_path):
     from tiltmpc.problem_file import load_problem
 
     path = Path(__file__).resolve().parent.parent / "problems" / "thesis" / "exp1_benchmark.toml"
-    execute(load_problem(path), tmp_path, virtual=True)
+    pr = load_problem(path)
+    r = execute(pr, tmp_path, virtual=True)
     s = json.loads((tmp_path / "run_summary.json").read_text())
     assert (tmp_path / "run_log.jsonl").exists()
+    # lab report: only the live MPC's trajectory phase was reported, the return home not at all, and
+    # no caps: every phase of what was sent, beside the platform's caps
+    caps, rates = s["leg_caps"], s["sent_leg_rates"]
+    assert caps == {"speed_m_s": pr.platform.max_leg_speed, "accel_m_s2": pr.platform.max_leg_accel,
+                    "jerk_m_s3": pr.platform.max_leg_jerk}
+    assert set(rates) == {"soft_start", "trajectory", "return_home"}
+    for ph in rates.values():
+        assert all(ph[k] <= caps[k] * (1 + 1e-6) + 1e-3 for k in caps), (ph, caps)   # the log's 1 um/s digits
+    from tiltmpc.platform.setpoints import setpoint_rates
+    v, _, _ = setpoint_rates(r.setpoints)                 # the trajectory phase is the fit's stream
+    assert rates["trajectory"]["speed_m_s"] == pytest.approx(v, abs=1e-6)                # (logged to 1 um/s)
     if not completed_or_timing_abort(s):
         return
     assert s["rms_error_g_lowpass"] <= 0.3e-2
