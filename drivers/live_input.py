@@ -111,7 +111,7 @@ class InputBuffer:
         self.period = math.inf          # [s] the input's own sample period (running mean of fresh steps)
         self.first_rx = None
         self.sessions = 0
-        self.counts = {k: 0 for k in ("datagrams", "accepted", "reordered", "duplicate", "old", "malformed",
+        self.counts = {k: 0 for k in ("datagrams", "samples", "accepted", "reordered", "duplicate", "old", "malformed",
                                       "restarts", "no_channel", "future")}
         self.record: list[tuple[int, float, float]] = []   # (session, t, a) of every accepted sample
         self.session_start = None       # (sender time, arrival) of the session's first packet
@@ -243,7 +243,9 @@ class LiveInputFeed:
         k = self.cfg.scale if self.cfg.scale is not None else 1.0
         with self.lock:
             self.buf.counts["datagrams"] += 1
-            self.buf.counts["malformed"] += bad
+            # an empty datagram carries no reading: malformed (it was counted in no class at all)
+            self.buf.counts["malformed"] += bad if (readings or bad) else 1
+            self.buf.counts["samples"] += len(readings)
             for r in readings:
                 if r.t is None:              # no sender time in the packet: its arrival is its time
                     self._rx0 = rx if self._rx0 is None else self._rx0
@@ -260,6 +262,11 @@ class LiveInputFeed:
             self.news.notify_all()
 
     # -- controller side ----------------------------------------------------------------------
+    def idle_tick(self) -> None:
+        """A tick that held home waiting for the first packet without asking for a window (the
+        live MPC's idle path): counted in ``input_waiting_ticks`` as a window's tick is."""
+        self.ticks["waiting"] += 1
+
     def window(self, t_now: float, config) -> np.ndarray:
         """The MPC reference a(T + k dt), k = 1..N [m/s^2] at host time T = clock() (``t_now``, the
         trajectory time, is not used: the input has its own clock)."""

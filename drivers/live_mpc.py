@@ -221,6 +221,9 @@ class LiveMpc:
 
     def _idle(self, i: int):
         """Hold the neutral pose (the feed is waiting for its first packet); not a miss."""
+        idle = getattr(self.feed, "idle_tick", None)
+        if idle is not None:
+            idle()
         tg, v = tilt_period_setpoints([0.0, 0.0], self.g, self.axis, self.rate_hz)
         for lst, val in ((self.starts, np.zeros_like(self.x)), (self.jerks, self._no_jerk), (self.targets, tg[0]),
                          (self.velocities, v[0]), (self.step_ms, 0.0), (self.iterations, 0),

@@ -731,3 +731,22 @@ def test_a_live_run_that_receives_no_packet_is_not_scored(tmp_path):
     assert s["rms_error_g_raw"] is None and s["scored_span_s"] == 0.0
     assert s["scored_note"] == "not scored: no packet was received (nothing to score the platform's motion against)"
     assert r.drive.exit_code == EXIT_OK and s["final_home_distance_mm"] < 1.0
+
+
+def test_the_input_counters_add_up():
+    # lab report: input_accepted left reordered packets out, an empty datagram counted in no class,
+    # a two-line datagram once: each sample is in exactly one class now (input_samples), an empty
+    # datagram is malformed, and the ticks waiting for the first packet are counted
+    feed = LiveInputFeed("udp", "roll", LiveInputConfig(), clock=lambda: 0.0)
+    rx = 10.0
+    for data in (encode_line(0.0, 1.0) + encode_line(0.01, 1.0), encode_line(0.03, 1.0), encode_line(0.02, 1.0),
+                 encode_line(0.02, 1.0), b"", b"garbage\n", encode_line(50.0, 1.0), encode_line(0.04, 1.0)):
+        feed.ingest(data, rx)
+        rx += 0.01
+    st = feed.stats()
+    classes = ("accepted", "reordered", "duplicate", "old", "future", "no_channel")
+    assert st["input_datagrams"] == 8 and st["input_samples"] == 7
+    assert sum(st[f"input_{k}"] for k in classes) == st["input_samples"]
+    assert (st["input_reordered"], st["input_duplicate"], st["input_future"], st["input_malformed"]) == (1, 1, 1, 2)
+    feed.idle_tick()
+    assert feed.stats()["input_waiting_ticks"] == 1
