@@ -17,7 +17,7 @@ import math
 import socket
 import sys
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -60,7 +60,8 @@ def load_track(path: str | Path, rate_hz: float = 100.0, column: str | None = No
         pr = load_problem(p)
         sig, axis, unit_read = pr.signal, pr.axis, "the problem's unit"
         if sig.scale != 1.0:
-            sig = sig.scaled(1.0 / sig.scale)
+            sig = replace(sig.scaled(1.0 / sig.scale), provenance=f"{sig.provenance} (sent before that scale, "
+                                                                  "which the live run applies)")
     else:
         column = column or "a_lat"
         # read as solve reads the same file (load_csv: the unit given, else the column name's, else

@@ -299,6 +299,9 @@ def run_command(problem_path, out_dir: str | Path, port=None, virtual=False, yes
         print(f"note: run fits the rigid-body cue (what the head accelerometer measures); the problem's cue "
               f"model is {problem.settings.cue_model}, which `tiltmpc solve` fits (--cue-model eq4: fit it as "
               "written)", file=sys.stderr)
+    if input_config is not None:      # said even with --quiet: a script needs to know when to start its sender
+        print(f"note: live input on {input_url}: the platform holds home until the first packet (none within "
+              f"{input_config.wait_s:g} s ends the run)", file=sys.stderr, flush=True)
     from .realtime import realtime_priority
     with realtime_priority(realtime) as rt:
         r = execute(problem, out_dir, port=port, virtual=virtual, cue_model=cue_model, method=method, seed=seed,
