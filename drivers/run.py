@@ -311,8 +311,9 @@ def run_command(problem_path, out_dir: str | Path, port=None, virtual=False, yes
     (Path(out_dir) / "run_summary.json").write_text(json.dumps(r.summary, indent=2, default=float))
     if realtime and not rt.granted:
         print(f"warning: --realtime: {rt.reason}", file=sys.stderr)
-    print(table(r.summary))
     s = r.summary
+    if s.get("rms_error_g_raw") is not None:        # a run that measured nothing has no table to show
+        print(table(s))
     f = lambda v: "-" if v is None else f"{v:.2f}"
     if s.get("mpc_live"):
         print(f"live MPC: {s['mpc_steps']} steps, step time median {f(s['mpc_step_ms_median'])} ms, p99 "
@@ -323,7 +324,8 @@ def run_command(problem_path, out_dir: str | Path, port=None, virtual=False, yes
         print(f"input {s['input']}: {s['input_datagrams']} datagrams, {s['input_accepted']} accepted, "
               f"{s['input_reordered']} reordered, {s['input_duplicate']} duplicates, {s['input_malformed']} "
               f"malformed; {s['input_stale_episodes']} stale episodes; latency p50 {f(s['input_latency_ms_p50'])} "
-              f"ms, p99 {f(s['input_latency_ms_p99'])} ms; {s['input_end_reason'] or 'ran to the end'}")
+              f"ms, p99 {f(s['input_latency_ms_p99'])} ms; "
+              f"{s['input_end_reason'] or ('ran to the end' if r.drive.exit_code == 0 else 'the run ended first')}")
         if s.get("input_future"):
             print(f"warning: {s['input_future']} packet(s) jumped more than 1 s ahead of the sender's clock so far and "
                   "were dropped: an absurd time, or a sender time not in seconds (the live input reads packet times "
