@@ -179,6 +179,14 @@ def test_workspace_summary(geom):
     assert s["max_tilt_any_direction_rad"] <= s["max_roll_rad"]
     assert s["static_leg_force_n"] == pytest.approx(525, abs=1)
     assert len(s["reachable_tilt_rad"]) == 12
+    # lab report: `tiltmpc platform` did not say what ends the tilt (a longer stroke left it unchanged):
+    # the stroke here; with twice the stroke the 45 deg joint cones (acos of the leg's tilt at 23.4 deg)
+    assert s["max_roll_limited_by"] == s["max_pitch_limited_by"] == "stroke"
+    wide = kin.workspace_summary(replace(geom, stroke=0.4), n_directions=4)
+    assert wide["max_roll_limited_by"] == "joint cone"
+    pm = kin.build_model(replace(geom, stroke=0.4))
+    base, top = kin.cone_angles(pm, geom.home_translation, kin.axis_rotation(0.0, wide["max_roll_rad"]))
+    assert max(base.max(), top.max()) == pytest.approx(geom.max_cone_angle, abs=1e-4)
 
 
 def test_cli_platform_report(tmp_path, capsys):

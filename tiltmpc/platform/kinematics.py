@@ -495,17 +495,32 @@ def static_leg_forces(geometry: PlatformGeometry, translation: ArrayLike | None 
     return np.linalg.solve(A, grav)[:6]
 
 
+def tilt_limited_by(pm: PlatformModel, direction: float, angle: float, step: float = 1e-4) -> str:
+    """Which workspace bound ends the tilt about ``direction`` just past ``angle`` [rad]: "stroke",
+    "joint cone", "conditioning", or "none" (still inside: the search's own 60 deg end)."""
+    try:
+        check_workspace(pm, pm.geometry.home_translation, axis_rotation(direction, angle + step))
+    except WorkspaceError as exc:
+        msg = str(exc)
+        return "joint cone" if "cone angle" in msg else "conditioning" if "condition number" in msg else "stroke"
+    return "none"
+
+
 def workspace_summary(geometry: PlatformGeometry, n_directions: int = 72) -> dict:
-    """The numbers of ``tiltmpc platform``: home length, stroke, reachable tilts, static force (SI)."""
+    """The numbers of ``tiltmpc platform``: home length, stroke, reachable tilts and the bound that
+    ends each (stroke, joint cone, conditioning), static force (SI)."""
     pm = build_model(geometry)
     directions = np.linspace(0.0, 2 * math.pi, n_directions, endpoint=False)
     tilts = reachable_tilt(pm, directions)
     roll = [reachable_tilt(pm, [math.pi])[0], reachable_tilt(pm, [0.0])[0]]   # -theta about +x == +theta about -x
     pitch = [reachable_tilt(pm, [0.5 * math.pi])[0], reachable_tilt(pm, [1.5 * math.pi])[0]]
+    bound = {"max_roll_limited_by": tilt_limited_by(pm, (math.pi, 0.0)[int(np.argmin(roll))], min(roll)),
+             "max_pitch_limited_by": tilt_limited_by(pm, (0.5 * math.pi, 1.5 * math.pi)[int(np.argmin(pitch))],
+                                                     min(pitch))}
     forces = static_leg_forces(geometry)
     return {"platform": geometry.name, "home_leg_length_m": geometry.home_length,
             "leg_min_m": geometry.leg_min, "leg_max_m": geometry.leg_max,
-            "max_roll_rad": float(min(roll)), "max_pitch_rad": float(min(pitch)),
+            "max_roll_rad": float(min(roll)), "max_pitch_rad": float(min(pitch)), **bound,
             "max_tilt_any_direction_rad": float(np.min(tilts)),
             "static_leg_force_n": float(np.max(np.abs(forces))),
             "directions_rad": directions, "reachable_tilt_rad": tilts}
