@@ -142,18 +142,27 @@ def test_solution_leaving_the_stroke_records_error_and_no_csv(tmp_path):
     assert not (tmp_path / "setpoints.csv").exists()
 
 
-def test_a_fit_the_platform_cannot_execute_is_not_reported_optimal():
-    # a platform whose home pose is near singular (the workspace check refuses it): the fit is fine,
-    # the execution stage has no setpoints; that is violates_limits with the reason, not "optimal"
+def test_a_fit_the_platform_cannot_execute_is_not_reported_optimal(monkeypatch):
+    # a pose the workspace check refuses (near singular): the fit is fine, the execution stage has
+    # no setpoints; that is violates_limits with the reason, not "optimal".  A platform near singular
+    # at home is refused when built now; the execution stage's refusal is injected
     import math
+    import tiltmpc.platform.execution as execution
+    from tiltmpc.errors import ProblemError, WorkspaceError
     from tiltmpc.problem import Limits, Problem
     from tiltmpc.signals.signal import Signal
     from tiltmpc.solution import solve
 
     t = np.arange(0, 6.0 + DT / 2, DT)
     sig = Signal(t, 0.5 * np.clip(t - 1.0, 0.0, 1.0))
-    tall = replace(load_platform(), name="tall", home_height=100.0)
-    r = solve(Problem("tall", sig, Limits(max_rate=math.radians(6)), platform=tall), "freeform")
+    with pytest.raises(ProblemError, match="near a singular pose at home"):
+        replace(load_platform(), name="tall", home_height=100.0)
+
+    def refused(*args, **kwargs):
+        raise WorkspaceError("leg Jacobian condition number 489 exceeds 50 (near a singular pose)")
+    with monkeypatch.context() as m:
+        m.setattr(execution, "execute", refused)
+        r = solve(Problem("refused", sig, Limits(max_rate=math.radians(6))), "freeform")
     assert r.status == "violates_limits" and r.execution is None
     assert any("execution: no setpoints" in w and "condition number" in w for w in r.warnings), r.warnings
     # caps far below the motion (Ruckig answers with a code its Python enum lacks): executed, no traceback
