@@ -686,7 +686,12 @@ def _swallowing(real):
     def fit(*args, **kwargs):
         try:
             os.kill(os.getpid(), signal.SIGINT)
-            time.sleep(0.05)
+            # until the handler has run: delivered to another thread (earlier tests leave some), it runs
+            # when the main thread next checks, which a 50 ms sleep on a loaded machine did not always wait for
+            end = time.monotonic() + 10.0
+            while time.monotonic() < end:
+                time.sleep(0.01)
+            raise AssertionError("SIGINT was not delivered within 10 s")
         except KeyboardInterrupt:
             pass
         return real(*args, **kwargs)
