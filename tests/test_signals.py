@@ -273,17 +273,22 @@ def test_an_increasing_column_named_as_no_time_is_not_the_time_base(tmp_path, na
         load_csv(p, "lat_g")
 
 
-def test_a_blank_line_in_a_file_without_time_takes_no_sample(tmp_path):
-    # adversarial report: time was counted by line: a blank line added a sample and moved every later
-    # one by 10 ms (10.01 s instead of 10.00 s); a ragged row still keeps its slot (a sample lost)
+def test_a_blank_line_in_a_file_without_time_is_a_missing_sample_and_said(tmp_path):
+    # adversarial report: a blank line added a sample without a word (10.01 s instead of 10.00 s);
+    # review: taking it for no sample shifted every later one where it *is* one (pandas writes a
+    # one-column NaN as a blank line, a row of empty cells is one too).  Its slot is kept, it is bridged,
+    # and a warning names it; blank lines before and after the data are no samples
     rows = [f"{0.01 * k:.3f}" for k in range(1001)]
-    p = write(tmp_path / "b.csv", "lat_g\n" + "\n".join(rows[:500]) + "\n\n" + "\n".join(rows[500:]) + "\n")
+    p = write(tmp_path / "b.csv", "lat_g\n\n" + "\n".join(rows[:500]) + "\n\n" + "\n".join(rows[501:]) + "\n\n\n")
     s = load_csv(p, "lat_g", rate_hz=100.0)
     assert s.duration == pytest.approx(10.0)
-    np.testing.assert_allclose(s.a, 0.01 * np.arange(1001) * G, atol=1e-9)
-    r = write(tmp_path / "r.csv", "lat_g,x\n" + "\n".join(f"{v},1" for v in rows[:500]) + "\n1,2,3\n"
-              + "\n".join(f"{v},1" for v in rows[501:]) + "\n")
-    assert load_csv(r, "lat_g", rate_hz=100.0).duration == pytest.approx(10.0)
+    np.testing.assert_allclose(s.a, 0.01 * np.arange(1001) * G, atol=1e-9)      # the gap bridged in place
+    assert any("1 blank line(s) inside the data (line 503) were read as missing samples" in w for w in s.warnings)
+    for bad in ("1,2,3", ","):                     # a ragged row, a row of empty cells: a sample lost in place
+        r = write(tmp_path / "r.csv", "lat_g,x\n" + "\n".join(f"{v},1" for v in rows[:500]) + f"\n{bad}\n"
+                  + "\n".join(f"{v},1" for v in rows[501:]) + "\n")
+        sr = load_csv(r, "lat_g", rate_hz=100.0)
+        assert sr.duration == pytest.approx(10.0) and sr.warnings
 
 
 def test_no_rate_is_assumed(tmp_path):

@@ -220,14 +220,18 @@ def load_csv(path: str | Path, column: str, unit: str | None = None, time_column
         what = f"time {time_column!r} [{time_unit}] ({'auto-detected' if how != 'given' else 'given'})"
         rate = DEFAULT_RATE_HZ if rate_hz is None else rate_hz
     else:
-        # rows at the given rate, counted by row so that a skipped (ragged) row keeps its time slot
-        # and a blank line takes none (counted by line, one added a sample and shifted the rest)
+        # rows at the given rate, counted by row: a skipped (ragged) row and a blank line inside the
+        # data keep their time slot (pandas writes a one-column NaN as a blank line), said below
         t = (cols.rows - cols.rows[0]) / rate_hz
         time_column, time_unit, what, rate = "(row index)", "s", f"no time column: rows at the given {rate_hz:g} Hz", rate_hz
     tu, au, warns, offset = prepare(t, a, cols.lines, where=f"{Path(path).name}", column=column,
                                     time_column=time_column, time_unit=time_unit, unit=unit, rate_hz=rate,
                                     max_gap_s=max_gap_s, ragged=cols.ragged, width=cols.width)
     warns += tuple(clash)
+    if time_column == "(row index)" and cols.blank:
+        warns += (f"{Path(path).name}: {len(cols.blank)} blank line(s) inside the data ({lines_text(np.array(cols.blank))}) "
+                  f"were read as missing samples at {rate_hz:g} Hz and bridged by interpolation (a file without "
+                  "a time column counts its rows): delete them if they are no samples",)
     if how == "monotonic":     # a guess from the values alone: said where it is kept, not only noted
         warns += (f"{Path(path).name}: time column {time_column!r} is the only column whose values increase, "
                   f"its name no time name: confirm it with --time-column {time_column!r} (time_column in TOML)",)

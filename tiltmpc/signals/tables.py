@@ -156,7 +156,8 @@ class Columns:
     lines: np.ndarray                 # file line number of each kept row
     ragged: tuple[int, ...]           # lines skipped because their field count differs from the header's
     width: int                        # the header's field count
-    rows: np.ndarray | None = None    # each kept row's index among the rows that are not blank lines
+    rows: np.ndarray | None = None    # each kept row's index among all rows, blank lines counted (a sample slot each)
+    blank: tuple[int, ...] = ()       # blank lines between the first and the last data row
 
 
 def count_lines(path: str | Path, chunk: int = 1 << 20) -> int:
@@ -175,8 +176,9 @@ def read_columns(path: str | Path, header_line: int, width: int, picks: dict[str
     """Stream the rows after ``header_line`` (from ``first_line``) and keep columns ``picks``.
 
     ``picks`` maps a column name to its field index; ``parsers`` may replace :func:`number`
-    for some names (e.g. date-times).  Blank lines are skipped; a row whose field count is
-    not ``width`` (trailing empty fields aside) is ragged: skipped and reported by line.
+    for some names (e.g. date-times).  Blank lines are skipped (those inside the data are listed:
+    in a file without time each is a sample slot); a row whose field count is not ``width``
+    (trailing empty fields aside) is ragged: skipped and reported by line.
     """
     start = header_line + 1 if first_line is None else first_line
     parsers = parsers or {}
@@ -189,10 +191,16 @@ def read_columns(path: str | Path, header_line: int, width: int, picks: dict[str
     lines, index = array("l"), array("l")
     ragged = []
     k_row = -1
+    blank = []
     for ln, row in rows(path):
-        if ln < start or not any(c.strip() for c in row):
+        if ln < start:
             continue
-        k_row += 1                       # a ragged row is a sample lost, a blank line none
+        if not any(c.strip() for c in row):
+            if len(lines) or ragged:     # inside the data: a row without values (pandas writes NaN so)
+                blank.append(ln)
+                k_row += 1
+            continue
+        k_row += 1                       # a ragged row is a sample lost too
         n = len(row)
         while n > width and not row[n - 1].strip():
             n -= 1
@@ -209,8 +217,9 @@ def read_columns(path: str | Path, header_line: int, width: int, picks: dict[str
             vals[k].append(v)
         lines.append(ln)
         index.append(k_row)
+    last = lines[-1] if len(lines) else 0
     return Columns({k: np.frombuffer(v, float).copy() if len(v) else np.empty(0) for k, v in vals.items()},
-                   np.array(lines, int), tuple(ragged), width, np.array(index, int))
+                   np.array(lines, int), tuple(ragged), width, np.array(index, int), tuple(b for b in blank if b < last))
 
 
 def sniff_racechrono(first_rows) -> bool:
