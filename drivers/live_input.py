@@ -116,38 +116,34 @@ class InputBuffer:
         self.record: list[tuple[int, float, float]] = []   # (session, t, a) of every accepted sample
         self.session_start = None       # (sender time, arrival) of the session's first packet
         self.offsets: dict[int, float] = {}                 # session -> its final clock offset [s]
-        self.raw_first = self.raw_last = None   # (sender time, arrival) of the first / newest packet of any kind
-        self.raw_monotonic = True               # no packet's time went back by restart_jump_s
+        self.raw_prev = None            # (sender time, arrival) of the previous packet of any kind
+        self.clock_sums = [0.0, 0.0]    # sender and host seconds between packets close in host time
 
     @property
     def newest(self) -> float:
         return float(self.t[-1]) if self.t.size else -math.inf
 
     def clock_ratio(self, min_span_s: float = 1.0) -> float | None:
-        """Sender seconds per host second over the current session (its first to its newest fresh
-        packet), where that spans at least ``min_span_s`` of host time; else None.  About 1 for a
-        sender whose time is in seconds; 1000 for milliseconds read as seconds."""
-        if self.session_start is not None and self.t.size:
-            t0, rx0 = self.session_start
-            span = self.last_fresh_rx - rx0
-            if span >= min_span_s:
-                return (self.newest - t0) / span
-        # a sender whose time is in ms is dropped as jumping ahead, session after session, and no
-        # session spans a second: its clock is then read over all its packets (if it never went back)
-        if self.raw_first is None or not self.raw_monotonic:
-            return None
-        span = self.raw_last[1] - self.raw_first[1]
-        return (self.raw_last[0] - self.raw_first[0]) / span if span >= min_span_s else None
+        """Sender seconds per host second, summed over the steps between consecutive packets (of
+        any kind) that arrived within ``stale_s`` of each other and whose time did not go back by
+        ``restart_jump_s``, once those steps span ``min_span_s`` of host time; else None.  About 1 for
+        a sender whose time is in seconds, 1000 for milliseconds read as seconds (whose packets are
+        dropped as jumps ahead, so no session spans a second); a pause (a game paused, its clock
+        frozen) or a restart does not count (over the whole session a pause read 0.4)."""
+        ds, dh = self.clock_sums
+        return ds / dh if dh >= min_span_s else None
 
     def add(self, t: float, a: float, rx: float) -> str:
         """File one sample (sender time ``t`` [s], value ``a`` [m/s^2], arrival ``rx`` [s, host])."""
         if not math.isfinite(a):
             self.counts["no_channel"] += 1
             return "no_channel"
-        if self.raw_last is not None and t < self.raw_last[0] - self.cfg.restart_jump_s:
-            self.raw_monotonic = False
-        self.raw_first = self.raw_first or (t, rx)
-        self.raw_last = (t, rx) if self.raw_last is None or t >= self.raw_last[0] else self.raw_last
+        if self.raw_prev is not None:
+            ds, dh = t - self.raw_prev[0], rx - self.raw_prev[1]
+            if 0.0 <= dh <= self.cfg.stale_s and ds > -self.cfg.restart_jump_s:
+                self.clock_sums[0] += ds
+                self.clock_sums[1] += dh
+        self.raw_prev = (t, rx)
         quiet = rx - self.last_fresh_rx             # host time since the newest sample arrived
         back = ahead = False
         if self.t.size:

@@ -141,10 +141,12 @@ def unscored(feed, span_s: float, clock_ratio: float | None) -> str | None:
     against zeros and the run reported an error figure), an overlap under ``MIN_SCORED_S``, a
     sender clock far from one second per second (ms read as s: most packets were dropped)."""
     if feed.sample_span_host() is None:
-        return "no packet was received (nothing to score the platform's motion against)"
-    if clock_ratio is not None and not 0.5 <= clock_ratio <= 2.0:
+        n = feed.stats()["input_datagrams"]
+        return ("no packet was received (nothing to score the platform's motion against)" if not n else
+                f"none of the {n} datagrams received held a usable reading (see the input_* counters)")
+    if clock_ratio is not None and clock_ratio > 2.0:
         return (f"the sender's clock ran {clock_ratio:.3g} s per second of this host's (a time not in seconds?): "
-                "the packets it sent were mostly dropped")
+                "the packets it sent were mostly dropped as jumps ahead")
     if span_s < MIN_SCORED_S:
         return (f"the received signal overlapped the run for {span_s:.2f} s (under {MIN_SCORED_S:g} s: a burst of "
                 "old packets, or a sender time not in seconds)")

@@ -628,9 +628,17 @@ def test_the_senders_clock_rate_is_measured():
     from tiltmpc_drivers.run_scoring import unscored
     assert "ran 1e+03 s per second" in unscored(feed, 3.0, st["input_clock_ratio"])
     restarted = LiveInputFeed("udp", "roll", LiveInputConfig(), clock=lambda: 0.0)
-    for k in range(300):                       # ms again, but the sender restarts its clock half-way
+    for k in range(300):                       # ms again, the sender restarting its clock half-way
         restarted.ingest(encode_line(0.01 * (k % 150) * 1000.0, 0.5), 10.0 + 0.01 * k)
-    assert restarted.stats()["input_clock_ratio"] is None
+    assert restarted.stats()["input_clock_ratio"] == pytest.approx(1000.0, rel=1e-6)
+    # review: a sender paused 25 s (a game paused: clock frozen, nothing sent) read 0.375 over the
+    # session and the run went unscored "mostly dropped"; the pause is no step of its clock
+    paused = LiveInputFeed("udp", "roll", LiveInputConfig(), clock=lambda: 0.0)
+    for k in range(1500):
+        host = 10.0 + 0.01 * k + (25.0 if k >= 1000 else 0.0)
+        paused.ingest(encode_line(0.01 * k, 0.5), host)
+    assert paused.stats()["input_clock_ratio"] == pytest.approx(1.0, rel=1e-9)
+    assert unscored(paused, 15.0, paused.stats()["input_clock_ratio"]) is None
     short = LiveInputFeed("udp", "roll", LiveInputConfig(), clock=lambda: 0.0)
     short.ingest(encode_line(0.0, 0.5), 1.0)
     assert short.stats()["input_clock_ratio"] is None          # under a second of host time: no figure
