@@ -277,6 +277,23 @@ def test_code_version_covers_every_source_file_and_the_solver_libraries(tmp_path
     assert "casadi" in runner._SOLVER_PACKAGES and "osqp" in runner._SOLVER_PACKAGES
 
 
+def test_code_version_changes_with_a_file_outside_the_batch_package(tmp_path, monkeypatch):
+    # the version itself (not only the digest) must move when tiltmpc/problem.py does
+    import shutil
+
+    import tiltmpc
+    from tiltmpc.batch import runner
+    root = tmp_path / "tiltmpc"
+    shutil.copytree(Path(tiltmpc.__file__).resolve().parent, root, ignore=shutil.ignore_patterns("__pycache__"))
+    monkeypatch.setattr(tiltmpc, "__file__", str(root / "__init__.py"))
+    monkeypatch.setattr(runner, "_CODE_VERSION", None)
+    v1 = runner.code_version()
+    f = root / "problem.py"
+    f.write_text(f.read_text() + "\n# changed\n")
+    monkeypatch.setattr(runner, "_CODE_VERSION", None)
+    assert runner.code_version() != v1
+
+
 def test_problem_files_whose_names_collide_once_made_safe_keep_their_own_results(tmp_path):
     # adversarial report: `a b.toml` and `a_b.toml` both wrote `a_b/`: two identical rows of one
     # problem in results.csv, the other's result lost, and every rerun recomputed one of them
@@ -298,6 +315,22 @@ def test_problem_files_whose_names_collide_once_made_safe_keep_their_own_results
     assert len({r["rms_error_g"] for r in rows}) == 3
     again = run_batch([lib], ["baseline"], tmp_path / "out", jobs=1, plot=False, progress=False)
     assert (again.reused, again.computed) == (3, 0)                # they overwrote each other: 1 reused
+    # review: a colliding file added later renamed the first one's folder and its old row stayed:
+    # two rows of one (problem, method)
+    late = tmp_path / "late"
+    late.mkdir()
+    (late / "a_b.toml").write_text(body.format(n="B", s=0.3))
+    run_batch([late], ["baseline"], tmp_path / "out2", jobs=1, plot=False, progress=False)
+    (late / "a b.toml").write_text(body.format(n="A", s=1.0))
+    run_batch([late], ["baseline"], tmp_path / "out2", jobs=1, plot=False, progress=False)
+    with (tmp_path / "out2" / "results.csv").open() as fh:
+        assert sorted(r["problem"] for r in csv.DictReader(fh)) == ["A", "B"]
+    # and by case alone (a macOS or Windows disk)
+    case = tmp_path / "case"
+    case.mkdir()
+    (case / "Lap.toml").write_text(body.format(n="L1", s=1.0))
+    (case / "lap.toml").write_text(body.format(n="L2", s=0.5))
+    assert len({Path(t.out_dir).parent.name.casefold() for t in plan([case], ["baseline"], tmp_path / "o3", plot=False)}) == 2
 
 
 def test_rows_of_changed_inputs_are_dropped_and_comparison_md_follows_the_results(tmp_path, capsys):

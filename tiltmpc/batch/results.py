@@ -8,6 +8,7 @@ from __future__ import annotations
 import csv
 import io
 import math
+import os
 from pathlib import Path
 
 from tiltmpc.errors import ProblemError
@@ -138,11 +139,18 @@ def cross_check(rows: list[dict]) -> list[dict]:
 
 
 def kept_rows(previous: list[dict], tasks) -> list[dict]:
-    """Rows of earlier batches that no task of this one replaces (other methods or problems)."""
+    """Rows of earlier batches that no task of this one replaces (other methods or problems): not
+    of a folder this batch writes, nor of a (problem file, method) it solves, whatever folder the
+    earlier row had (a file whose folder name changed left its old row beside the new one)."""
     dirs = {t.result_dir for t in tasks}
-    pairs = {(t.problem_path, t.method) for t in tasks}
+    pairs = {(_path_key(t.problem_path), t.method) for t in tasks}
     return [r for r in previous if r.get("result_dir") not in dirs
-            and (r.get("result_dir") or (r.get("problem_path"), r.get("method")) not in pairs)]
+            and (_path_key(r.get("problem_path")), r.get("method")) not in pairs]
+
+
+def _path_key(path) -> str | None:
+    """A problem file's path normalised (a relative and an absolute spelling are one file)."""
+    return os.path.normpath(os.path.abspath(path)) if path else None
 
 
 def write_tables(out: Path, rows) -> None:
