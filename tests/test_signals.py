@@ -1,5 +1,6 @@
 """Signals: CSV loading and its errors, resampling, the Butterworth low-pass, generators."""
 import math
+import re
 
 import numpy as np
 import pytest
@@ -269,8 +270,16 @@ def test_an_increasing_column_named_as_no_time_is_not_the_time_base(tmp_path, na
     # seconds: a 250 s log, `optimal`, and with --quiet no sign of it
     rows = [f"{25.0 * k / 100:.2f},{0.01 * (k % 50):.3f}" for k in range(1001)]
     p = write(tmp_path / "d.csv", f"{name},lat_g\n" + "\n".join(rows) + "\n")
-    with pytest.raises(SignalError, match="no time column found"):
+    with pytest.raises(SignalError, match=f"no time column found.*'{re.escape(name)}' increase.*but the name says"):
         load_csv(p, "lat_g")
+
+
+@pytest.mark.parametrize("name", ["sample_time", "frame_time", "t_sample", "time_idx", "seq_time"])
+def test_a_name_that_says_time_is_time_whatever_else_it_says(tmp_path, name):
+    # review: sample_time, frame_time ... were taken for counters (their other word) and refused
+    rows = [f"{0.01 * k:.2f},{0.01 * (k % 50):.3f}" for k in range(300)]
+    p = write(tmp_path / "d.csv", f"{name},lat_g\n" + "\n".join(rows) + "\n")
+    assert load_csv(p, "lat_g").duration == pytest.approx(2.99)
 
 
 def test_a_blank_line_in_a_file_without_time_is_a_missing_sample_and_said(tmp_path):

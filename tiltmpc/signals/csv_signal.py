@@ -172,6 +172,8 @@ def _generic_layout(path: str | Path, column: str, time_column: str | None, rate
         named = [h for h in header if h and h.lower() in TIME_NAMES]
         hint = (f"; {named[0]!r} holds no plain numbers: for date-times use --format can --time-column "
                 f"{named[0]!r} (format = \"can\")" if named else "")
+        if how.startswith("rising"):     # an increasing column was passed over for its name
+            hint += f"; {how[len('rising, not time by name: '):]} increase(s) but the name says distance, speed or a count"
         raise SignalError(f"{path}: no time column found (looked for {', '.join(TIME_NAMES)}, case-insensitive, "
                           "and for a column of increasing numbers): name it with --time-column NAME "
                           f"(time_column in TOML) or give the sample rate with --rate-hz N (rate_hz){hint}")

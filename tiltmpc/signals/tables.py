@@ -270,6 +270,8 @@ def _numeric_increasing(values: ArrayLike) -> bool:
 #: units a column name may carry that say it is no time (a distance, a speed, an angle, a count)
 _NON_TIME_UNITS = {"m", "km", "mm", "cm", "ft", "mi", "m/s", "km/h", "kmh", "kph", "mph", "deg", "rad", "g",
                    "mg", "m/s2", "m/s^2", "%", "n", "hz", "rpm"}
+#: words of a column name that say it is time, whatever else it says (``sample_time``, ``t_frame``)
+_TIME_WORDS = {"t", "ts", "time", "times", "timestamp", "elapsed", "sec", "secs", "seconds", "clock"}
 #: words of a column name that say it is no time: an increasing distance or counter is no time base
 _NON_TIME_WORDS = ("dist", "odo", "pos", "speed", "vel", "lap", "index", "idx", "count", "frame", "sample",
                    "seq", "id")
@@ -281,6 +283,8 @@ def not_time(name: str) -> bool:
     a 10 s log 250 s long)."""
     base, unit = _base_name(name)
     words = re.split(r"[\s_\-.]+", base)
+    if any(w in _TIME_WORDS for w in words):      # sample_time, frame_time, t_sample: time after all
+        return False
     cand = unit if unit else (words[-1] if len(words) > 1 else None)
     if cand is not None:
         if cand.lower() in _NON_TIME_UNITS:
@@ -305,8 +309,11 @@ def detect_time_column(header, data_rows, exclude: str) -> tuple[str | None, str
         h = by_base.get(n)
         if h is not None and h != exclude and _numeric(cols[h]):
             return h, "named"
-    mono = [h for h in cols if h != exclude and _numeric_increasing(cols[h]) and not not_time(h)]
+    rising = [h for h in cols if h != exclude and _numeric_increasing(cols[h])]
+    mono = [h for h in rising if not not_time(h)]
     if len(mono) > 1:
         raise SignalError(f"several columns increase monotonically ({mono}); say which one is time "
                           "with --time-column NAME (time_column in TOML)")
+    if not mono and rising:
+        return None, f"rising, not time by name: {', '.join(repr(h) for h in rising)}"
     return (mono[0], "monotonic") if mono else (None, "")
