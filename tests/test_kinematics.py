@@ -290,4 +290,5 @@ def test_a_platform_singular_or_stuck_at_home_is_refused_when_loaded(tmp_path):
                                            r"leg_max_m too \(leg_max_m = 1.0032 m"):
         load(str(tmp_path / "one.toml"))
     h = replace(g, leg_min_override=g.home_length - 0.07)                # Python: the other end from the stroke
-    assert (h.leg_min, h.leg_max, h.stroke) == pytest.approx((g.home_length - 0.07, g.home_length + 0.1, 0.17))
+    assert (h.leg_min, h.leg_max) == pytest.approx((g.home_length - 0.07, g.home_length + 0.1))
+    assert replace(h, stroke=0.3).leg_max == pytest.approx(g.home_length + 0.15)     # review: not ignored

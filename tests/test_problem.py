@@ -238,7 +238,11 @@ def test_platform_toml_reads_back_to_the_same_platform():
         h = replace(g, name='lab "7" \u00fc \U0001d6fc \U0001f600', provenance="line 1\nline 2\\ \U0001f600", leg_min_override=g.home_length - 0.07,
                     base_separation=math.radians(rng.uniform(5, 40)), max_angular_accel=math.radians(rng.uniform(20, 300)),
                     max_cone_angle=math.radians(rng.uniform(30, 60)), payload_inertia=(rng.random(), 2.0, 3.5))
-        assert platform_from_dict(tomllib.loads(platform_toml(h)), "x") == h
+        back = platform_from_dict(tomllib.loads(platform_toml(h)), "x")
+        # one leg end given: written as both ends (a stroke with one end is refused as ambiguous),
+        # the same platform, each figure to the last bit
+        assert (back.leg_min, back.leg_max) == (h.leg_min, h.leg_max)
+        assert back == replace(h, leg_max_override=h.leg_max, stroke=h.leg_max - h.leg_min)
 
 
 def test_a_platform_path_is_found_beside_the_problem_file(tmp_path, monkeypatch):

@@ -45,8 +45,8 @@ class PlatformGeometry:
     top_separation: float                # [rad]
     home_height: float                   # [m] base anchor plane to top anchor plane
     stroke: float                        # [m] actuator stroke
-    leg_min_override: float | None = None  # [m] shortest leg; default home - stroke/2 (with one end given,
-    leg_max_override: float | None = None  # [m] longest leg; default home + stroke/2  both are set, stroke = max - min)
+    leg_min_override: float | None = None  # [m] shortest leg; default home - stroke/2
+    leg_max_override: float | None = None  # [m] longest leg; default home + stroke/2
     max_cone_angle: float                # [rad] joint cone angle limit (leg vs plate normal)
     max_leg_speed: float                 # [m/s]
     max_leg_accel: float                 # [m/s^2]
@@ -89,13 +89,6 @@ class PlatformGeometry:
                 or not all(isinstance(x, (int, float)) and math.isfinite(x) and x >= 0 for x in inertia)):
             raise ProblemError(f"platform {self.name!r}: payload_inertia_kg_m2 = {inertia!r} must be three "
                                "non-negative principal moments [kg m^2]")
-        if (self.leg_min_override is None) != (self.leg_max_override is None):
-            # one end given: the other from home and the stroke, then both are the leg limits, and
-            # the stroke is what lies between them (a file says both ends, or the stroke alone)
-            object.__setattr__(self, "leg_min_override", self.leg_min)
-            object.__setattr__(self, "leg_max_override", self.leg_max)
-        if self.leg_min_override is not None:
-            object.__setattr__(self, "stroke", self.leg_max_override - self.leg_min_override)
         home = self.home_length
         lo, hi = self.leg_min, self.leg_max
         if not 0 < lo < hi:

@@ -134,8 +134,14 @@ def platform_toml(geometry: PlatformGeometry) -> str:
     ``repr``).  A process started on a platform (the virtual platform of ``tiltmpc run``) is given
     this file, whatever the platform came from: a shipped name, a path, or a problem's inline table."""
     lines = []
+    one_end = (geometry.leg_min_override is None) != (geometry.leg_max_override is None)
     for key, attr in _platform_keys().items():
         v = getattr(geometry, attr)
+        if one_end and attr in ("stroke", "leg_min_override", "leg_max_override"):
+            # one end given, the other from home and the stroke: a file with stroke_m and one end is
+            # refused as ambiguous, so both ends are written, and the stroke that lies between them
+            v = {"stroke": geometry.leg_max - geometry.leg_min, "leg_min_override": geometry.leg_min,
+                 "leg_max_override": geometry.leg_max}[attr]
         if v is None:                        # leg_min / leg_max not overridden: from home and stroke
             continue
         if key in _DEG_KEYS:
