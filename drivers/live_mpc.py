@@ -127,6 +127,7 @@ class LiveMpc:
         self._terms = tilt_leg_terms(geometry, axis)
         self.x = np.zeros(3)                 # commanded (theta, omega, alpha) at the current tick
         self._no_jerk = 0.0
+        self.ref_next: tuple = (None, None)  # (lateral, longitudinal) reference the last step aimed at [m/s^2]
         self._plan: np.ndarray | None = None  # jerks of the last accepted plan, from its first tick
         self._plan_at = 0                     # tick the plan was made at
         self._misses = 0
@@ -244,7 +245,7 @@ class LiveMpc:
         aimed at for the period's end [m/s^2] (the known signal, or past the newest sample its
         forecast) - what the platform was asked to render."""
         out = {"theta": round(self.theta, 7)}
-        lat, lon = getattr(self, "ref_next", (None, None))
+        lat, lon = self.ref_next
         if lat is not None:
             out["a_ref"] = round(lat, 6)
         if lon is not None:

@@ -535,3 +535,20 @@ def test_a_unit_given_against_the_column_names_is_a_warning(tmp_path):
     assert any("column 'ay [m/s2]' says m/s2 in its name; read as g, the unit given" in w for w in s.warnings)
     assert not any("says" in w for w in load_csv(p, "ay [m/s2]", unit="m/s2").warnings)
     assert load_csv(p, "lat_acc_ms2").a[0] == pytest.approx(2.0)          # `_ms2` is m/s^2, not g
+
+
+def test_two_python_signals_that_do_not_start_at_zero_pair_by_their_own_times():
+    # review: with_longitudinal took a signal's span as offset_s + duration, assuming t[0] = 0: lateral
+    # 0..10 s and longitudinal 2..10 s were cut to [0, 8] and the longitudinal's start value held
+    from tiltmpc.signals.signal import Signal, with_longitudinal
+    t = np.round(np.arange(0.0, 10.0 + 1e-9, 0.01), 2)
+    lat = Signal(t, np.sin(t))
+    lon = Signal(t[200:], np.cos(t[200:]))
+    both = with_longitudinal(lat, lon)
+    assert both.offset_s == pytest.approx(2.0) and both.duration == pytest.approx(8.0)
+    np.testing.assert_allclose(both.a_long, np.cos(both.t + 2.0), atol=1e-12)
+    np.testing.assert_allclose(both.a, np.sin(both.t + 2.0), atol=1e-12)
+    with pytest.raises(SignalError, match="a_long holds 1 non-finite"):
+        Signal(t[:3], np.zeros(3), a_long=[0.0, np.nan, 0.0])
+    with pytest.raises(SignalError, match="covers \\[2, 10\\] s of its file's time"):
+        lon.window(0.0, 1.0)

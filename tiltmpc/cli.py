@@ -259,8 +259,9 @@ def _cmd_platform(args) -> int:
     print(f"  home leg length      {s['home_leg_length_m']:.4f} m")
     print(f"  leg length limits    [{s['leg_min_m']:.4f}, {s['leg_max_m']:.4f}] m "
           f"(stroke {s['leg_max_m'] - s['leg_min_m']:.3f} m)")
-    print(f"  max roll             +-{math.degrees(s['max_roll_rad']):.2f} deg (limited by the {s['max_roll_limited_by']})")
-    print(f"  max pitch            +-{math.degrees(s['max_pitch_rad']):.2f} deg (limited by the {s['max_pitch_limited_by']})")
+    bound = lambda b: "the search's 60 deg end" if b == "none" else f"the {b}"   # noqa: E731
+    print(f"  max roll             +-{math.degrees(s['max_roll_rad']):.2f} deg (limited by {bound(s['max_roll_limited_by'])})")
+    print(f"  max pitch            +-{math.degrees(s['max_pitch_rad']):.2f} deg (limited by {bound(s['max_pitch_limited_by'])})")
     print(f"  max tilt, any axis   {math.degrees(s['max_tilt_any_direction_rad']):.2f} deg (the least over "
           f"{args.directions} sampled axes: an upper bound, which more --directions lower)")
     print(f"  static leg force     {s['static_leg_force_n']:.1f} N (payload {geom.payload_mass:g} kg at home)")
@@ -391,7 +392,7 @@ def _cmd_batch(args) -> int:
         if not args.compare:
             if args.no_plot:
                 (out / "comparison.png").unlink(missing_ok=True)
-            print("note: comparison.md updated to these results (it was written by an earlier --compare)",
+            print("note: comparison.md updated to these results (an earlier comparison had written it)",
                   file=sys.stderr)
         _print_totals(comp, args.out)
     return 1 if res.failed else 0

@@ -61,12 +61,17 @@ class Signal:
         if not np.all(np.isfinite(a)):
             raise SignalError(f"{name}: a holds {int(np.sum(~np.isfinite(a)))} non-finite sample(s); expected "
                               "finite accelerations [m/s^2]")
+        if not (isinstance(self.offset_s, (int, float)) and math.isfinite(self.offset_s)):
+            raise SignalError(f"{name}: offset_s = {self.offset_s!r} s must be a finite time")
         object.__setattr__(self, "t", t)
         object.__setattr__(self, "a", a)
         if self.a_long is not None:
             a_long = np.asarray(self.a_long, float)
             if a_long.shape != t.shape:
                 raise SignalError(f"{name}: a_long must have t's shape {t.shape}; got {a_long.shape}")
+            if not np.all(np.isfinite(a_long)):
+                raise SignalError(f"{name}: a_long holds {int(np.sum(~np.isfinite(a_long)))} non-finite sample(s); "
+                                  "expected finite accelerations [m/s^2]")
             object.__setattr__(self, "a_long", a_long)
 
     @property
@@ -100,28 +105,29 @@ class Signal:
         column starts later, ``offset_s``), re-based to start at 0.  An end past the signal's is a
         warning (the window ends there), and so is a start before the signal's."""
         off = self.offset_s
-        lo = off if t0 is None else t0
-        hi = off + float(self.t[-1]) if t1 is None else t1
+        start, end = off + float(self.t[0]), off + float(self.t[-1])
+        lo = start if t0 is None else t0
+        hi = end if t1 is None else t1
         for what, v in (("start", lo), ("end", hi)):
             if not (math.isfinite(v) and v >= 0):
-                raise SignalError(f"window {what} = {v!r} s must be a finite time >= 0 s (seconds from the "
-                                  "signal's first sample)")
+                raise SignalError(f"window {what} = {v!r} s must be a finite time >= 0 s (seconds of the "
+                                  "file's time, from its first data row)")
         tf = self.t + off
         m = (tf >= lo - 1e-9) & (tf <= hi + 1e-9)
         if m.sum() < 2:
-            raise SignalError(f"window [{lo}, {hi}] s keeps fewer than 2 samples of a "
-                              f"{self.duration:.3f} s signal" + (f" that starts at {off:g} s of its file" if off else ""))
+            raise SignalError(f"window [{lo}, {hi}] s keeps fewer than 2 samples of a {self.duration:.3f} s signal "
+                              f"that covers [{start:g}, {end:g}] s of its file's time (a window counts in that time, "
+                              "also the window of a window)")
         warns = self.warnings
-        end = off + float(self.t[-1])
         if hi > end + 1e-9:
-            warns += (f"window end {hi:g} s is past the signal's {end:g} s (seconds from its first sample): "
-                      f"the window ends there",)
-        if lo < off - 1e-9:
-            warns += (f"window start {lo:g} s is before the signal's first value at {off:g} s of its file: the "
+            warns += (f"window end {hi:g} s is past the signal's {end:g} s (seconds of its file's time, from "
+                      f"its first data row): the window ends there",)
+        if lo < start - 1e-9:
+            warns += (f"window start {lo:g} s is before the signal's first value at {start:g} s of its file: the "
                       "window starts there",)
         return replace(self, t=self.t[m] - self.t[m][0], a=self.a[m], offset_s=float(tf[m][0]),
                        a_long=None if self.a_long is None else self.a_long[m], warnings=warns,
-                       provenance=f"{self.provenance}, window [{max(lo, off):g}, {min(hi, end):g}] s of its time from 0")
+                       provenance=f"{self.provenance}, window [{max(lo, start):g}, {min(hi, end):g}] s of its time from 0")
 
 
 def with_longitudinal(lateral: Signal, longitudinal: Signal) -> Signal:
@@ -130,14 +136,13 @@ def with_longitudinal(lateral: Signal, longitudinal: Signal) -> Signal:
     the lateral's grid (they may lose different damaged rows); where their spans differ both are
     cut to the span they share (a warning), never extended by holding an end value; warnings and
     provenance merged."""
-    lo = max(lateral.offset_s, longitudinal.offset_s)
-    hi = min(lateral.offset_s + lateral.duration, longitudinal.offset_s + longitudinal.duration)
+    (a0, a1), (b0, b1) = _ends(lateral), _ends(longitudinal)
+    lo, hi = max(a0, b0), min(a1, b1)
     warns = tuple(lateral.warnings) + tuple(w for w in longitudinal.warnings if w not in lateral.warnings)
     if hi - lo < 2 * lateral.dt:
         raise SignalError(f"the lateral and the longitudinal column share no span of their file: lateral "
                           f"{_span(lateral)}, longitudinal {_span(longitudinal)}")
-    if lo > lateral.offset_s + 1e-9 or hi < lateral.offset_s + lateral.duration - 1e-9 or \
-            lo > longitudinal.offset_s + 1e-9 or hi < longitudinal.offset_s + longitudinal.duration - 1e-9:
+    if lo > a0 + 1e-9 or hi < a1 - 1e-9 or lo > b0 + 1e-9 or hi < b1 - 1e-9:
         warns += (f"the lateral column covers {_span(lateral)} of its file, the longitudinal one {_span(longitudinal)}: "
                   f"both cut to the span they share, [{lo:.3f}, {hi:.3f}] s",)
         lateral = replace(lateral, warnings=()).window(lo, hi)
@@ -146,8 +151,14 @@ def with_longitudinal(lateral: Signal, longitudinal: Signal) -> Signal:
                    provenance=f"lateral: {lateral.provenance}; longitudinal: {longitudinal.provenance}")
 
 
+def _ends(sig: Signal) -> tuple[float, float]:
+    """[s] the file's times of a signal's first and last samples."""
+    return sig.offset_s + float(sig.t[0]), sig.offset_s + float(sig.t[-1])
+
+
 def _span(sig: Signal) -> str:
-    return f"[{sig.offset_s:.3f}, {sig.offset_s + sig.duration:.3f}] s"
+    a, b = _ends(sig)
+    return f"[{a:.3f}, {b:.3f}] s"
 
 
 def unit_factor(unit: str) -> float:
