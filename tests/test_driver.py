@@ -691,7 +691,8 @@ def _swallowing(real):
             end = time.monotonic() + 10.0
             while time.monotonic() < end:
                 time.sleep(0.01)
-            raise AssertionError("SIGINT was not delivered within 10 s")
+            raise AssertionError(f"SIGINT was not delivered within 10 s (handler {signal.getsignal(signal.SIGINT)!r}, "
+                                 f"blocked {signal.pthread_sigmask(signal.SIG_BLOCK, [])!r})")
         except KeyboardInterrupt:
             pass
         return real(*args, **kwargs)
@@ -702,10 +703,20 @@ def test_ctrl_c_during_the_fit_is_not_swallowed(tmp_path, monkeypatch, capsys):
     # new-user recheck: Ctrl-C during the pose free form's Ipopt was swallowed by CasADi; `run` went on
     # and moved the platform ("completed"), `solve` wrote its result.  Both stop, nothing moves or is written
     from pathlib import Path
-    import tiltmpc.solution
     import tiltmpc_drivers.run as run
     from tiltmpc.cli import main
     exp1 = Path(__file__).resolve().parent.parent / "problems" / "thesis" / "exp1_benchmark.toml"
+    # a suite started in the background by a shell without job control inherits SIGINT ignored (POSIX),
+    # and where it is ignored nothing is recorded (as in a batch's workers): a terminal's default here
+    previous = signal.signal(signal.SIGINT, signal.default_int_handler)
+    try:
+        _ctrl_c_in_run_and_solve(tmp_path, monkeypatch, capsys, exp1, run, main)
+    finally:
+        signal.signal(signal.SIGINT, previous)
+
+
+def _ctrl_c_in_run_and_solve(tmp_path, monkeypatch, capsys, exp1, run, main):
+    import tiltmpc.solution
     monkeypatch.setattr(run, "solve", _swallowing(run.solve))
     code = main(["run", str(exp1), "--virtual", "--quiet", "--out", str(tmp_path / "r")])
     assert code == 130 and not (tmp_path / "r" / "run_log.jsonl").exists(), capsys.readouterr().err
