@@ -46,7 +46,7 @@ from tiltmpc.errors import ProblemError, TiltMpcError, WorkspaceError
 from tiltmpc.methods.mpc import piecewise_jerk, pose_from_jerks, preview_window, step_stats
 from tiltmpc.methods.mpc_qp import MpcConfig, config_from_problem, parse_preview, tilt_jerk_cap
 from tiltmpc.methods.osqp_mpc import FALLBACK, SOLVED, build_mpc
-from tiltmpc.model.geometry import check_leg_speed, check_stroke, leg_lengths_and_slopes, tilt_leg_terms
+from tiltmpc.model.geometry import check_cones, check_leg_speed, check_stroke, leg_lengths_and_slopes, tilt_leg_terms, tilt_rotation
 from tiltmpc.model.pose import pose_rotation
 from tiltmpc.platform.setpoints import Setpoints, check_setpoints, setpoint_rates, tilt_period_setpoints
 from typing import TYPE_CHECKING
@@ -269,9 +269,11 @@ class LiveMpc:
         # a quarter of its time, and this runs every tick)
         L = leg_lengths_and_slopes(self.g, [theta0, theta1], self.axis, self._terms)[0]
         tg, v = L[1], (L[1] - L[0]) * self.rate_hz
-        try:                                 # stroke (non-finite counts as outside) and leg speed
+        try:                                 # stroke (non-finite counts as outside), leg speed, joint cones
             check_stroke(tg, self.g)
             check_leg_speed(v, self.g.max_leg_speed)
+            check_cones(*self.g.cone_angles(self.g.home_translation, tilt_rotation(np.array([theta1]), self.axis)[0]),
+                        self.g)
         except (WorkspaceError, ProblemError):
             return None
         return source, float(u), np.asarray(x_start, float).copy(), tg, v
@@ -375,18 +377,24 @@ class LivePoseMpc(LiveMpc):
             return -float(self.x[self.coords.index("pitch"), 0])
         return float(self.x[self.coords.index("roll"), 0])
 
-    def _legs(self, x) -> np.ndarray:
-        """(6,) exact leg lengths [m] of the pose of state ``x`` (nc, 3)."""
+    def _pose(self, x) -> tuple[np.ndarray, np.ndarray]:
+        """(translation (3,) [m], rotation (3, 3)) of the pose of state ``x`` (nc, 3)."""
         q = {c: float(x[i, 0]) for i, c in enumerate(self.coords)}
         t = self.g.home_translation + np.array([q.get("surge", 0.0), q.get("sway", 0.0), 0.0])
-        return self.g.leg_lengths(t, pose_rotation(q.get("roll", 0.0), q.get("pitch", 0.0)))
+        return t, pose_rotation(q.get("roll", 0.0), q.get("pitch", 0.0))
+
+    def _legs(self, x) -> np.ndarray:
+        """(6,) exact leg lengths [m] of the pose of state ``x`` (nc, 3)."""
+        return self.g.leg_lengths(*self._pose(x))
 
     def _candidate(self, source: str, u, theta0=None, x_start=None):
         x_start = self.x if x_start is None else x_start
-        L0, L1 = self._legs(x_start), self._legs(self._advance(x_start, u))
+        x1 = self._advance(x_start, u)
+        L0, L1 = self._legs(x_start), self._legs(x1)
         tg, v = L1[None, :], (L1 - L0)[None, :] * self.rate_hz
         try:
             check_setpoints(Setpoints(np.zeros(1), tg, v, self.rate_hz, self.g.name), self.g)
+            check_cones(*self.g.cone_angles(*self._pose(x1)), self.g)
         except (WorkspaceError, ProblemError):
             return None
         return source, np.asarray(u, float).copy(), np.asarray(x_start, float).copy(), tg[0], v[0]

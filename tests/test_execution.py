@@ -252,3 +252,52 @@ def test_legs_braking_into_the_stroke_are_scaled_inside_it(monkeypatch):
     monkeypatch.setattr(ex, "INSET_ROUNDS", 0)
     run0, c0 = ex._track_inside(L, Ld, Ldd, g, caps, tk, idx)
     assert c0 == 1.0 and (run0.position.max() > g.leg_max or run0.position.min() < g.leg_min)
+
+
+def _cone_bound_rig():
+    """A platform whose joint cones (50 deg) end the roll before its stroke does (a rig builder's:
+    wide base, small top, low home; tests' own numbers)."""
+    from tiltmpc.model.platform_file import load_platform, platform_from_dict
+    return platform_from_dict({"name": "cone_rig", "base_radius_m": 0.60, "top_radius_m": 0.40,
+                               "base_separation_deg": 24.0, "top_separation_deg": 16.0, "home_height_m": 0.65,
+                               "stroke_m": 0.25, "max_cone_angle_deg": 50.0, "max_leg_speed_m_s": 0.15,
+                               "max_leg_accel_m_s2": 0.6, "max_leg_jerk_m_s3": 6.0, "head_height_m": 0.8}, "tests",
+                              base=load_platform())
+
+
+@pytest.mark.parametrize("method", ["freeform", "nlp", "mpc", "classic"])
+def test_the_joint_cones_bound_every_fit_and_the_executed_motion(method):
+    # rig-builder report: `tiltmpc platform` said "max roll 18.15 deg (limited by the joint cone)", but
+    # the fits knew the stroke alone: a free form fitted 20 deg, the run sent it ("completed") and a top
+    # joint reached 51.96 deg against its 50.  Each fit's tilt now stays inside the cones, and the
+    # execution stage checks the joints of the poses the legs really reach
+    import math
+    from tiltmpc.model.geometry import CONE_MARGIN
+    from tiltmpc.problem import Limits, Problem
+    from tiltmpc.signals.signal import Signal
+    from tiltmpc.solution import solve
+    rig = _cone_bound_rig()
+    lo, hi = rig.tilt_range("roll")
+    stroke_only = next(th for th in np.radians(np.arange(18.0, 30.0, 0.01))
+                       if np.any(rig.leg_lengths_tilt(th)[0] > rig.leg_max) or np.any(rig.leg_lengths_tilt(th)[0] < rig.leg_min))
+    assert hi < stroke_only - math.radians(0.5)                  # the cones bind first on this rig
+    t = np.arange(0.0, 9.0, 0.02)
+    sig = Signal(t, 0.34 * 9.80665 * np.clip(t - 0.5, 0, 1) * np.clip(8.0 - t, 0, 1))   # past the reach
+    r = solve(Problem("cone", sig, Limits(max_rate=math.radians(6.0), max_tilt=math.radians(20.0)), platform=rig), method)
+    assert np.max(np.abs(r.trajectory.theta)) <= hi + 1e-9
+    assert r.status == "out_of_reach" and r.execution is not None
+    assert math.degrees(r.execution.cone_angle_max_rad) <= 50.0
+    assert r.execution.cone_angle_max_rad > rig.max_cone_angle - 3 * CONE_MARGIN     # it goes to the edge
+
+
+def test_an_executed_joint_past_its_cone_is_violates_limits():
+    from dataclasses import replace as rep
+    import math
+    from tiltmpc.platform.execution import limit_problems
+    rig = _cone_bound_rig()
+
+    class Ex:                                   # the figures limit_problems reads
+        leg_force_max_n, tracking_error_m, cone_angle_max_rad = 0.0, 0.0, math.radians(50.5)
+    assert any("cone angle of 50.50 deg, past max_cone_angle_deg 50.00 deg" in p for p in limit_problems(Ex(), rig))
+    Ex.cone_angle_max_rad = math.radians(49.9)
+    assert limit_problems(Ex(), rig) == [] and rep(rig) == rig

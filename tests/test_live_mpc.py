@@ -354,3 +354,24 @@ def test_a_watchdog_fault_from_a_late_host_says_so(tmp_path):
     c, clk, tr = sim_link(live)
     res = drive(tr, None, pr.platform, tmp_path / "log.jsonl", FAST, live=live, clock=clk)
     assert "watchdog" in res.reason and "ms late (validity 125 ms): a loaded machine?" in res.reason, res.reason
+
+
+def test_live_tilt_mpc_keeps_the_joint_cones_of_a_cone_bound_rig():
+    # rig-builder report: only the stroke was kept; on a rig whose 50 deg joint cones end the roll at
+    # 18.15 deg (its stroke at ~21 deg) a sustained 0.34 g was driven past them.  Every live tick's pose
+    # is inside the cones (its steps' boxes and the per-tick check)
+    import math
+    from test_execution import _cone_bound_rig
+    rig = _cone_bound_rig()
+    t = np.arange(0.0, 8.0 + 1e-9, 0.01)
+    a = 0.34 * G * np.clip(t - 0.5, 0, 1)
+    base = load_problem(ROOT / "problems" / "thesis" / "exp1_benchmark.toml")
+    pr = replace(base, name="cone", signal=Signal(t, a, "cone"), platform=rig,
+                 limits=replace(base.limits, max_tilt=math.radians(20.0), max_accel=math.radians(50.0)),
+                 settings=replace(base.settings, mpc_preview="none", head_height=0.8), method="mpc")
+    live = logic_live(pr)
+    for i in range(live.n):
+        live.tick(i)
+    theta = np.array([s[0] for s in live.starts] + [live.x[0]])
+    assert np.max(np.abs(theta)) <= rig.tilt_range("roll")[1] + 1e-6
+    assert np.max(np.abs(theta)) > rig.tilt_range("roll")[1] - math.radians(0.5)      # it went to the edge

@@ -408,7 +408,10 @@ def build_qp(config: MpcConfig, limits: Limits, geometry: PlatformGeometry | Non
     if config.constrained:
         row_box = row
         blocks += [(row, 3, N), (row + 3 * N, 1, N), (row + 4 * N, 1, N - 1)]
-        caps = np.array([limits.max_tilt, limits.max_rate, limits.max_accel]) * (1.0 - config.cap_margin)
+        # the joint cones over the whole horizon (the stroke has its leg rows; a rig whose cones bind
+        # first reached them between the next-state boxes)
+        cone = min(-geometry.cone_tilt_range(axis)[0], geometry.cone_tilt_range(axis)[1]) if geometry is not None else np.inf
+        caps = np.array([min(limits.max_tilt, cone), limits.max_rate, limits.max_accel]) * (1.0 - config.cap_margin)
         lo_t, hi_t = geometry.tilt_range(axis) if geometry is not None else (-np.inf, np.inf)
         next_lo = np.array([max(-limits.max_tilt, lo_t), -limits.max_rate, -limits.max_accel])
         next_hi = np.array([min(limits.max_tilt, hi_t), limits.max_rate, limits.max_accel])

@@ -30,6 +30,7 @@ from tiltmpc.errors import ProblemError, WorkspaceError
 AXES = ("roll", "pitch")
 MAX_CONDITION = 50.0   # bound on the scaled leg-Jacobian condition number (kinematics.check_workspace's too)
 HOME_MARGIN = 1e-3     # [m] the least stroke left on either side of home: a platform at a stroke end cannot move
+CONE_MARGIN = math.radians(0.1)   # [rad] the fits' tilt keeps this from the joint cones (execution overshoots ~0.03 deg)
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -191,6 +192,16 @@ class PlatformGeometry:
         J[:, 3:] /= self.top_radius
         return float(np.linalg.cond(J))
 
+    def cone_angles(self, translation: ArrayLike, rotation: ArrayLike) -> tuple[np.ndarray, np.ndarray]:
+        """(base, top) joint cone angles [rad], (..., 6): each leg against the base normal and
+        against the plate normal R e_z."""
+        R = np.asarray(rotation, float)
+        l = self.leg_vectors(translation, R)
+        u = l / np.linalg.norm(l, axis=-1, keepdims=True)
+        base = np.arccos(np.clip(u[..., 2], -1, 1))
+        top = np.arccos(np.clip(np.einsum("...ij,...j->...i", u, R[..., :, 2]), -1, 1))
+        return base, top
+
     def leg_lengths(self, translation: ArrayLike, rotation: ArrayLike) -> np.ndarray:
         return np.linalg.norm(self.leg_vectors(translation, rotation), axis=-1)
 
@@ -200,13 +211,24 @@ class PlatformGeometry:
         return self.leg_lengths(np.broadcast_to(self.home_translation, R.shape[:-2] + (3,)), R)
 
     def tilt_range(self, axis: str = "roll") -> tuple[float, float]:
-        """Largest (negative, positive) pure tilt about ``axis`` the stroke allows [rad]."""
+        """Largest (negative, positive) pure tilt about ``axis`` the stroke and the joint cones
+        allow [rad] (a rig whose cones bind first was fitted and driven past them); the cones with
+        ``CONE_MARGIN`` to spare, which the jerk-limited execution's overshoot at the edge uses."""
         return self._memo(("tilt_range", axis), lambda: (-self._tilt_limit(axis, -1.0), self._tilt_limit(axis, 1.0)))
 
-    def _tilt_limit(self, axis: str, sign: float) -> float:
+    def cone_tilt_range(self, axis: str = "roll") -> tuple[float, float]:
+        """As :meth:`tilt_range`, the joint cones alone [rad]."""
+        return self._memo(("cone_tilt_range", axis),
+                          lambda: (-self._tilt_limit(axis, -1.0, True), self._tilt_limit(axis, 1.0, True)))
+
+    def _tilt_limit(self, axis: str, sign: float, cones_only: bool = False) -> float:
         def ok(th):
+            R = tilt_rotation(np.atleast_1d(sign * th), axis)[0]
+            base, top = self.cone_angles(self.home_translation, R)
+            if max(base.max(), top.max()) > self.max_cone_angle - CONE_MARGIN:
+                return False
             L = self.leg_lengths_tilt(sign * th, axis)
-            return bool(np.all(L >= self.leg_min) and np.all(L <= self.leg_max))
+            return cones_only or bool(np.all(L >= self.leg_min) and np.all(L <= self.leg_max))
         lo, hi = 0.0, math.radians(60)
         if ok(hi):
             return hi
@@ -216,11 +238,14 @@ class PlatformGeometry:
         return lo
 
     def check_tilt(self, t: ArrayLike, theta: ArrayLike, axis: str = "roll") -> None:
-        """Raise :class:`WorkspaceError` naming leg, time and excess if any tilt leaves the stroke."""
+        """Raise :class:`WorkspaceError` naming leg, time and excess if any tilt leaves the stroke
+        or puts a joint past its cone angle."""
         theta = np.atleast_1d(theta)
-        check_stroke(self.leg_lengths_tilt(theta, axis), self, t,
-                     hint=lambda k: f" (tilt {math.degrees(float(theta[k])):.2f} deg); lower max_tilt_deg "
-                                    "or the input scale")
+        hint = lambda k: f" (tilt {math.degrees(float(theta[k])):.2f} deg); lower max_tilt_deg or the input scale"  # noqa: E731
+        check_stroke(self.leg_lengths_tilt(theta, axis), self, t, hint=hint)
+        R = tilt_rotation(theta, axis)
+        base, top = self.cone_angles(np.broadcast_to(self.home_translation, R.shape[:-2] + (3,)), R)
+        check_cones(base, top, self, t, hint=hint)
 
 
 STROKE_TOL = 1e-9   # [m] (and m/s) an excess this small is round-off of exact arithmetic, not a violation
@@ -247,6 +272,28 @@ def check_stroke(lengths: ArrayLike, geometry: PlatformGeometry, times: ArrayLik
     raise WorkspaceError(f"{where(k) if where else ''}leg {i + 1} {name} {L[k, i]:.4f} m{at} is outside its "
                          f"stroke [{lo:.4f}, {hi:.4f}] m by {excess[k, i] * 1000:.1f} mm{end}",
                          leg=int(i + 1), value=float(L[k, i]), lower=lo, upper=hi, time=tk)
+
+
+CONE_TOL = 1e-9   # [rad] an excess this small is round-off, not a joint past its cone
+
+
+def check_cones(base: ArrayLike, top: ArrayLike, geometry: PlatformGeometry, times: ArrayLike | None = None, *,
+                hint=None) -> None:
+    """Raise :class:`WorkspaceError` for the worst joint of ``base`` / ``top`` cone angles ((6,) or
+    (n, 6) [rad], :meth:`PlatformGeometry.cone_angles`) past ``max_cone_angle`` by more than
+    :data:`CONE_TOL`, naming the leg, the joint, the time and both angles in degrees."""
+    cap = geometry.max_cone_angle
+    for joint, ang in (("base", base), ("top", top)):
+        A = np.atleast_2d(np.asarray(ang, float))
+        bad = np.where(np.isfinite(A), A, np.inf)
+        k, i = np.unravel_index(np.argmax(bad), bad.shape)
+        if bad[k, i] > cap + CONE_TOL:
+            tk = None if times is None else float(np.atleast_1d(times)[k])
+            at = "" if tk is None else f" at t = {tk:.3f} s"
+            end = hint(k) if callable(hint) else (hint or "")
+            raise WorkspaceError(f"leg {i + 1} {joint} joint cone angle {math.degrees(A[k, i]):.2f} deg{at} exceeds "
+                                 f"max_cone_angle {math.degrees(cap):.2f} deg{end}", leg=int(i + 1),
+                                 value=float(A[k, i]), lower=0.0, upper=cap, time=tk)
 
 
 def check_leg_speed(velocities: ArrayLike, max_speed: float, times: ArrayLike | None = None, *, where=None, hint: str | None = None) -> None:

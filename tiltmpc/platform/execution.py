@@ -51,7 +51,7 @@ from tiltmpc.model.pose import PoseTrajectory, leg_acceleration_terms, pose_rota
 from tiltmpc.metrics.cue_error import Metrics, error_metrics
 from tiltmpc.errors import ProblemError, WorkspaceError
 from tiltmpc.methods.result import FitResult, Status
-from tiltmpc.model.geometry import PlatformGeometry, forward_kinematics_batch, leg_lengths_and_slopes, tilt_leg_terms, tilt_rotation
+from tiltmpc.model.geometry import CONE_TOL, PlatformGeometry, forward_kinematics_batch, leg_lengths_and_slopes, tilt_leg_terms, tilt_rotation
 from tiltmpc.platform.setpoints import MAX_RATE_HZ, Setpoints, check_setpoint_caps, check_setpoints, setpoint_rates
 from typing import TYPE_CHECKING
 
@@ -91,6 +91,7 @@ class Execution:
     warnings: tuple
     time_s: float
     stage_times_s: tuple = ()       # (stage, wall time [s]) in order, for profiling
+    cone_angle_max_rad: float = 0.0  # worst joint cone angle of the executed poses [rad]
 
     @property
     def leg_force_max_n(self) -> float:
@@ -136,7 +137,7 @@ def execute(traj: TiltTrajectory | PoseTrajectory, a_ref: ArrayLike, geometry: P
     check_setpoints(sp, geometry)
     check_setpoint_caps(sp, geometry)
     marks.append(("Ruckig and setpoints", time.perf_counter()))
-    motion, forces, track_err, warns = _executed(traj, geometry, sp, Lc[0], actuator, a_ref)
+    motion, forces, track_err, warns, cone = _executed(traj, geometry, sp, Lc[0], actuator, a_ref)
     marks.append(("executed motion (plant, FK, forces)", time.perf_counter()))
     warns = list(warns)
     if scale < 1:
@@ -155,7 +156,7 @@ def execute(traj: TiltTrajectory | PoseTrajectory, a_ref: ArrayLike, geometry: P
     marks.append(("metrics", time.perf_counter()))
     stages = tuple((name, b - a) for (name, b), (_, a) in zip(marks, [("", start)] + marks[:-1]))
     return Execution(sp, L_ref, Lc, motion, m_exec, m_long, forces, setpoint_rates(sp), track_err, clamped,
-                     run.fallbacks, tuple(warns), time.perf_counter() - start, stages)
+                     run.fallbacks, tuple(warns), time.perf_counter() - start, stages, cone)
 
 
 #: tracking runs with the reference scaled toward home, where the jerk-limited legs overshoot the
@@ -236,7 +237,8 @@ def _leg_accel(geometry: PlatformGeometry, axis: str, theta: ArrayLike, omega: A
 
 
 def _executed(traj: TiltTrajectory, geometry: PlatformGeometry, sp: Setpoints, L0, actuator: ActuatorModel, a_ref: ArrayLike):
-    """(ExecutedMotion, leg forces (N, 6), tracking error [m], warnings) of the setpoint stream."""
+    """(ExecutedMotion, leg forces (N, 6), tracking error [m], warnings, worst joint cone angle
+    [rad] of the executed poses) of the setpoint stream."""
     t = np.asarray(traj.t, float)
     dt, rate = traj.dt, sp.rate_hz
     physics_hz = rate * max(round(1000.0 / rate), 1)
@@ -269,6 +271,8 @@ def _executed(traj: TiltTrajectory, geometry: PlatformGeometry, sp: Setpoints, L
         R0 = tilt_rotation(_tilt_guess(geometry, traj.axis, np.interp(tg_fit, t, traj.theta), L), traj.axis)
     # 1e-10 m: far below what the cue resolves (g x 1e-10 rad), one chord step less than 1e-12
     Tp, Rp, J, Jinv = forward_kinematics_batch(geometry, L, T0, R0, tol=1e-10, block=FK_BLOCK)
+    # the joints on the poses the legs really reach (the fits keep the stroke; a pose fit not the cones)
+    cone = float(max(np.max(a) for a in geometry.cone_angles(Tp, Rp)))
     xi = _solve_refined(J, Jinv, Ld)[inv]                # plate twist, LOCAL (v_l, w_l)
     Tp, Rp, J = Tp[inv], Rp[inv], J[inv]
     N = len(t)
@@ -287,7 +291,7 @@ def _executed(traj: TiltTrajectory, geometry: PlatformGeometry, sp: Setpoints, L
     motion = ExecutedMotion(t.copy(), theta, pitch, off[:, 0], off[:, 1], a_cue, f[:, 0])
     forces = _leg_forces(geometry, R, 0.5 * (xi[:N] + xi[N:]), (xi[N:] - xi[:N]) / span,
                          0.5 * (J[:N] + J[N:]))
-    return motion, forces, mot.tracking_error, warns
+    return motion, forces, mot.tracking_error, warns, cone
 
 
 def _tilt_guess(geometry: PlatformGeometry, axis: str, theta: ArrayLike, lengths: ArrayLike):
@@ -337,16 +341,21 @@ def summary_keys(ex: Execution, fitted: Metrics) -> dict:
             "executed_rms_error_g_long_lowpass": rll, "executed_max_abs_error_g_long_lowpass": mll,
             "executed_gap_rms_g": m.rms_error_g - fitted.rms_error_g,
             "executed_gap_ratio": m.rms_error_g / fitted.rms_error_g if fitted.rms_error_g > 0 else None,
-            "leg_force_max_n": ex.leg_force_max_n,
+            "leg_force_max_n": ex.leg_force_max_n, "executed_cone_angle_max_deg": round(math.degrees(ex.cone_angle_max_rad), 3),  # [deg] to 0.001
             "setpoint_max_leg_speed_m_s": v, "setpoint_max_leg_accel_m_s2": a, "setpoint_max_leg_jerk_m_s3": j,
             "executed_tracking_error_m": ex.tracking_error_m, "execution_time_s": ex.time_s}
 
 
 def limit_problems(ex: Execution, geometry: PlatformGeometry, actuator: ActuatorModel = ActuatorModel()) -> list[str]:
-    """Why the executed motion must not be sent (empty if it may): leg force, controller faults."""
+    """Why the executed motion must not be sent (empty if it may): leg force, joint cones,
+    controller faults."""
     out = []
     if ex.leg_force_max_n > geometry.max_leg_force * (1 + 1e-9):
         out.append(f"peak leg force {ex.leg_force_max_n:.0f} N exceeds max_leg_force_n {geometry.max_leg_force:.0f} N")
+    if ex.cone_angle_max_rad > geometry.max_cone_angle + CONE_TOL:
+        out.append(f"a joint reaches a cone angle of {math.degrees(ex.cone_angle_max_rad):.2f} deg, past max_cone_angle_deg "
+                   f"{math.degrees(geometry.max_cone_angle):.2f} deg (the fit keeps the stroke, not the joints: lower "
+                   "max_tilt_deg, max_translation_m or the input scale)")
     if ex.tracking_error_m > actuator.tracking_tolerance:
         out.append(f"controller tracking error {ex.tracking_error_m * 1e3:.1f} mm exceeds "
                    f"{actuator.tracking_tolerance * 1e3:.0f} mm (it would fault)")

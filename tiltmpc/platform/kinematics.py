@@ -289,14 +289,9 @@ def forward_kinematics(pm: PlatformModel, lengths: ArrayLike, guess=None, tol: f
 
 # -- workspace --------------------------------------------------------------------------------
 def cone_angles(pm: PlatformModel, translation: ArrayLike, rotation: ArrayLike) -> tuple[np.ndarray, np.ndarray]:
-    """(base, top) joint cone angles [rad]: each leg against the base normal and the plate normal."""
-    g = pm.geometry
-    R = np.asarray(rotation, float)
-    l = g.leg_vectors(translation, R)
-    u = l / np.linalg.norm(l, axis=-1, keepdims=True)
-    base = np.arccos(np.clip(u[:, 2], -1, 1))
-    top = np.arccos(np.clip(u @ R[:, 2], -1, 1))
-    return base, top
+    """(base, top) joint cone angles [rad]: each leg against the base normal and the plate normal
+    (:meth:`PlatformGeometry.cone_angles`, closed form)."""
+    return pm.geometry.cone_angles(translation, rotation)
 
 
 def scaled_condition(pm: PlatformModel, translation: ArrayLike, rotation: ArrayLike) -> float:
