@@ -655,3 +655,57 @@ def test_fuzz_harness_smoke(tmp_path):
                        capture_output=True, text=True, cwd=tmp_path, timeout=300)
     done = re.search(r"Done (\d+) runs", r.stderr)
     assert r.returncode == 0 and done and int(done.group(1)) >= 5000, r.stderr[-3000:]
+
+
+def test_eeprom_image_is_the_board_layout_and_valid_intel_hex(tmp_path, capsys):
+    # rig-builder report: no set-up tool wrote a board's calibration; its layout was a C struct
+    import struct
+    img = fw.eeprom_image(GEOM)
+    magic, lo, hi, home, park, vmax = struct.unpack("<Hiiiii", img[:22])
+    assert len(img) == fw.EE_CONFIG_SIZE and magic == fw.EE_MAGIC
+    assert (lo, hi, home, vmax) == (round(GEOM.leg_min * 1e6) - 1, round(GEOM.leg_max * 1e6) + 1,
+                                    round(GEOM.home_length * 1e6), round(GEOM.max_leg_speed * 1e6))
+    assert park == round((GEOM.leg_min + 0.005) * 1e6)
+    assert struct.unpack("<H", img[22:])[0] == p.crc16(img[:22])
+    from tiltmpc_drivers.firmware.__main__ import main
+    assert main(["eeprom", "thesis_6upu", "--out", str(tmp_path / "ee.hex")]) == 0
+    data = bytearray()
+    for line in (tmp_path / "ee.hex").read_text().split():
+        rec = bytes.fromhex(line[1:])
+        assert sum(rec) & 0xFF == 0                                  # each record's checksum
+        if rec[3] == 0:
+            data += rec[4:4 + rec[0]]
+    assert bytes(data) == img and line == ":00000001FF"
+    assert main(["eeprom", str(tmp_path / "missing.toml")]) == 2
+
+
+@pytest.mark.skipif(bool(fw.missing("avr")), reason=f"AVR toolchain / simavr missing: {fw.missing('avr')} "
+                    f"({fw.APT})")
+def test_avr_binary_under_simavr_runs_on_the_platform_it_is_given(tmp_path):
+    # rig-builder report: the x86 harness wrote its own struct (28 bytes with padding) where the AVR
+    # reads 24: the CRC failed, the firmware ran on the thesis defaults and homed to 0.8130 m on a
+    # rig whose home is 0.7582 m (the host caught it after homing).  The bytes are the board's now
+    from tiltmpc.model.cue import TiltTrajectory
+    from tiltmpc.platform.setpoints import make_setpoints
+    from tiltmpc_drivers.driver import DriverConfig, drive
+    from test_execution import _cone_bound_rig
+    rig = _cone_bound_rig()
+    ee = tmp_path / "eeprom.bin"
+    t = np.arange(0, 1.0 + 1e-9, 0.01)
+    th = 0.03 * np.sin(np.pi * t) ** 2
+    om = np.gradient(th, t)
+    sp = make_setpoints(TiltTrajectory(t, th, om, np.gradient(om, t)), rig, 20.0)
+    proc, dev = fw.start("avr", seed=3, geometry=rig, extra=["--eeprom", str(ee)])
+    try:
+        tr = open_transport(dev)
+        res = drive(tr, sp, rig, tmp_path / "log.jsonl",
+                    DriverConfig(move_speed=0.08, move_accel=0.8, move_jerk=8.0, home_timeout=10.0))
+        tr.close()
+    finally:
+        proc.terminate()
+        proc.wait(10)
+    assert ee.read_bytes()[:fw.EE_CONFIG_SIZE] == fw.eeprom_image(rig)
+    assert "homed" not in res.reason or "does not describe" not in res.reason, res.reason
+    if res.exit_code != 0 and "late" in res.reason:
+        pytest.xfail(f"simavr behind real time on this machine: {res.reason}")
+    assert res.exit_code == 0, res.reason

@@ -67,6 +67,35 @@ def geometry_args(geometry: PlatformGeometry) -> list[str]:
     return [x for k, v in vals.items() for x in (k, repr(float(v)))]
 
 
+#: hal/avr/board.h: the calibration block's place and the magic that marks it
+EE_CONFIG, EE_MAGIC, EE_CONFIG_SIZE = 0x0000, 0x544D, 24
+
+
+def eeprom_image(geometry: PlatformGeometry) -> bytes:
+    """The board's calibration block (hal/avr/board.h tm_board_config, 24 bytes little-endian):
+    magic, leg_min, leg_max, home, park [um] and vmax [um/s], CRC-16/CCITT-FALSE of bytes 0-21;
+    the stroke's ends 1 um outside the platform's (the host rounds its targets to 1 um), park
+    5 mm above leg_min.  The simavr harness writes the same bytes (sim/harness.c)."""
+    import struct
+
+    from ..protocol import crc16
+    g = geometry
+    body = struct.pack("<Hiiiii", EE_MAGIC, round(g.leg_min * 1e6) - 1, round(g.leg_max * 1e6) + 1,
+                       round(g.home_length * 1e6), round((g.leg_min + 0.005) * 1e6), round(g.max_leg_speed * 1e6))
+    return body + struct.pack("<H", crc16(body))
+
+
+def intel_hex(data: bytes, address: int = 0) -> str:
+    """``data`` at ``address`` as Intel HEX (16-byte data records and the end record), as
+    ``avrdude -U eeprom:w:FILE:i`` reads it."""
+    lines = []
+    for off in range(0, len(data), 16):
+        chunk = data[off:off + 16]
+        rec = bytes([len(chunk), (address + off) >> 8 & 0xFF, (address + off) & 0xFF, 0]) + chunk
+        lines.append(":" + rec.hex().upper() + f"{(-sum(rec)) & 0xFF:02X}")
+    return "\n".join(lines + [":00000001FF"]) + "\n"
+
+
 def start(kind: str, seed: int = 0, geometry: PlatformGeometry | None = None, extra: list[str] | None = None, timeout: float = 10.0):
     """Build if needed and start the firmware on a pty; returns (process, device path)."""
     from tiltmpc.model.platform_file import load_platform

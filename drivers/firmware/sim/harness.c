@@ -179,14 +179,26 @@ static void eeprom_file(const char *path, int save)
     }
 }
 
+static void put_le(uint8_t *p, uint32_t v, int n)
+{
+    for (int i = 0; i < n; i++)
+        p[i] = (uint8_t)(v >> (8 * i));
+}
+
 static void write_eeprom(void)
 {
-    /* the platform calibration the firmware reads at boot (board.h tm_board_config) */
-    tm_board_config b = {BOARD_EE_MAGIC, (int32_t)lround(PL.p.leg_min * 1e6) - 1,
-                         (int32_t)lround(PL.p.leg_max * 1e6) + 1, (int32_t)lround(plant_home_length(&PL) * 1e6),
-                         (int32_t)lround((PL.p.leg_min + 0.005) * 1e6), (int32_t)lround(PL.p.vmax * 1e6), 0};
-    b.crc = tm_crc16((const uint8_t *)&b, sizeof b - 2);
-    avr_eeprom_desc_t d = {(uint8_t *)&b, BOARD_EE_CONFIG, sizeof b};
+    /* the platform calibration the firmware reads at boot, byte by byte in the AVR's layout
+     * (board.h): this host's own tm_board_config has padding (28 bytes, leg_min at offset 4), and
+     * written as it is the firmware's CRC check failed and it ran on the thesis defaults */
+    static uint8_t b[BOARD_EE_CONFIG_SIZE];
+    int32_t v[5] = {(int32_t)lround(PL.p.leg_min * 1e6) - 1, (int32_t)lround(PL.p.leg_max * 1e6) + 1,
+                    (int32_t)lround(plant_home_length(&PL) * 1e6), (int32_t)lround((PL.p.leg_min + 0.005) * 1e6),
+                    (int32_t)lround(PL.p.vmax * 1e6)};
+    put_le(b, BOARD_EE_MAGIC, 2);
+    for (int i = 0; i < 5; i++)
+        put_le(b + 2 + 4 * i, (uint32_t)v[i], 4);
+    put_le(b + 22, tm_crc16(b, 22), 2);
+    avr_eeprom_desc_t d = {b, BOARD_EE_CONFIG, sizeof b};
     avr_ioctl(avr, AVR_IOCTL_EEPROM_SET, &d);
 }
 

@@ -34,7 +34,12 @@
 
 #include <stdint.h>
 
-/* platform calibration in EEPROM (written by a set-up tool; by the harness in simulation) */
+/* platform calibration in EEPROM at BOARD_EE_CONFIG, 24 bytes, little-endian, no padding (the
+ * AVR's layout of this struct; a tool on a PC writes the bytes, not its own compiler's struct):
+ *   0 u16 magic (BOARD_EE_MAGIC) | 2 i32 leg_min_um | 6 i32 leg_max_um | 10 i32 home_um |
+ *   14 i32 park_um | 18 i32 vmax_um_s | 22 u16 crc: CRC-16/CCITT-FALSE of bytes 0-21
+ * (`python -m tiltmpc_drivers.firmware eeprom PLATFORM.toml` writes them; the simavr harness too) */
+#define BOARD_EE_CONFIG_SIZE 24
 typedef struct {
     uint16_t magic;
     int32_t leg_min_um, leg_max_um, home_um, park_um, vmax_um_s;

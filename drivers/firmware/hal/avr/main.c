@@ -174,6 +174,9 @@ static void drives_off(void)
     PORTC &= (uint8_t)~_BV(PC0);             /* power stage off at once (ESTOP from a frame) */
 }
 
+/* the struct is the EEPROM layout only where it has no padding (the AVR's 1-byte alignment) */
+typedef char board_config_is_packed[sizeof(tm_board_config) == BOARD_EE_CONFIG_SIZE ? 1 : -1];
+
 static void load_config(tm_config *cfg)
 {
     tm_board_config b;
