@@ -186,6 +186,9 @@ class _Streamer:
             return "interrupted"
         if now - link.latest_rx > self.cfg.telemetry_timeout:
             return f"telemetry lost: last frame {1000 * (now - link.latest_rx):.0f} ms ago"
+        if link.refused:        # streaming on, the controller ran out its last line and faulted 125 mm out
+            return (f"{link.refused}: the host's platform file and the controller's calibration disagree (its "
+                    "stroke or leg speed): check that both describe this platform")
         st = link.latest.state
         if st != p.RUNNING:
             why = f"fault: controller in {p.STATES[st]} (fault bits 0x{link.latest.faults:02X} " \

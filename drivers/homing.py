@@ -105,8 +105,11 @@ def _stream_home(link, streamer, geometry: PlatformGeometry, cfg, rate, home: Ar
             return "controller refused a setpoint (bad_state)"
         return None
 
-    start = streamer.last_target if streamer.last_target is not None else np.array(link.latest.positions)
-    tg, v = home_plan(start, home, rate, geometry, cfg, streamer.last_velocity, streamer.last_accel)
+    if streamer.last_target is None:
+        start, v0, a0 = np.array(link.latest.positions), None, None
+    else:
+        start, v0, a0 = streamer.last_target, streamer.last_velocity, streamer.last_accel
+    tg, v = home_plan(start, home, rate, geometry, cfg, v0, a0)
     why = streamer.stream(tg, v, "return_home", abortable=False, guard=guard)
     if why is None:       # hold the last target for a few periods, then release
         why = streamer.stream([home] * 3, [np.zeros(6)] * 3, "return_home", abortable=False, guard=guard)
@@ -150,7 +153,10 @@ def go_home(link, streamer, geometry: PlatformGeometry, cfg, log, rate: float, m
         return _outcome(link, home, fresh=True, note="left at the controller's own home (the platform file "
                                                      "does not match it)")
     planned = False                 # the return home completed: the DISABLE that follows is no recovery
-    if moved and link.latest.state == p.RUNNING:
+    # after a refused setpoint the host's stroke is not the controller's: no stream home (its lines
+    # started where the controller would not go and were refused too, until its watchdog faulted);
+    # DISABLE at once, then the controller's own HOME within its own calibration
+    if moved and link.latest.state == p.RUNNING and not link.refused:
         why = _stream_home(link, streamer, geometry, cfg, rate, home)
         if why:
             log.write("event", text=f"return home stopped: {why}")

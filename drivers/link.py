@@ -17,6 +17,11 @@ from .clock import RealClock
 from .transport import TransportError
 
 
+#: NAK reasons of a setpoint outside the controller's own limits: the host's platform file and the
+#: controller's calibration disagree (a stroke or leg speed of another platform at the same home length)
+REFUSALS = (p.NAK_OUT_OF_STROKE, p.NAK_OVERSPEED, p.NAK_BAD_VALUE)
+
+
 class RunLog:
     """JSON-lines log: one object per line, flushed as written (a crash keeps all lines)."""
 
@@ -58,6 +63,7 @@ class _Link:
         self.moved = False      # the host commanded motion (HOME or ENABLE sent)
         self.home_mismatch = None   # why the controller's home is not the platform file's (None: it is)
         self.naks = 0
+        self.refused: str | None = None   # the first setpoint the controller refused as outside its limits
         self.nonce: int | None = None   # the session nonce, once the controller accepted our reset
         self.peer_nonce = 0             # the nonce of the controller's latest frame
         self._reset_seq: int | None = None
@@ -163,6 +169,8 @@ class _Link:
             else:                            # ACK / NAK (the decoder admits controller types only)
                 if fr.type == p.NAK:
                     self.naks += 1
+                    if m.type == p.SETPOINT and m.reason in REFUSALS and self.refused is None:
+                        self.refused = f"controller refused setpoint seq {m.seq} ({p.NAK_REASONS[m.reason]})"
                 self.log.write("reply", type="ack" if fr.type == p.ACK else "nak", seq=m.seq,
                                of_type=m.type, reason=p.NAK_REASONS.get(getattr(m, "reason", 0), ""))
                 with self._cv:

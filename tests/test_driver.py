@@ -738,3 +738,15 @@ def test_the_virtual_platform_starts_beside_a_folder_named_tiltmpc(tmp_path, mon
     finally:
         proc.kill()
         proc.wait(5)
+
+
+def test_e2e_a_setpoint_the_virtual_controller_refuses_aborts_and_returns_home(tmp_path):
+    from e2e_checks import refused_stream_returns_home
+    from tiltmpc.model.platform_file import platform_toml
+    from tiltmpc_drivers.run import start_virtual
+
+    def start(geometry):
+        f = tmp_path / "ctrl.toml"
+        f.write_text(platform_toml(geometry))
+        return start_virtual(seed=6, platform=str(f))
+    refused_stream_returns_home(start, tmp_path)

@@ -709,3 +709,8 @@ def test_avr_binary_under_simavr_runs_on_the_platform_it_is_given(tmp_path):
     if res.exit_code != 0 and "late" in res.reason:
         pytest.xfail(f"simavr behind real time on this machine: {res.reason}")
     assert res.exit_code == 0, res.reason
+
+
+def test_e2e_a_setpoint_the_firmware_refuses_aborts_and_returns_home(tmp_path):
+    from e2e_checks import refused_stream_returns_home
+    refused_stream_returns_home(lambda g: fw.start("host", seed=6, geometry=g), tmp_path)
