@@ -330,6 +330,11 @@ def write_executed_csv(path: str | Path, ex: Execution) -> None:
             w.writerow([f"{v:.10g}" for v in row])
 
 
+#: the executed period-mean tilt rate may pass the cap by this much (rounding, the plant's lag
+#: within a period) before it is said
+EXECUTED_RATE_TOL = 0.10
+
+
 def summary_keys(ex: Execution, fitted: Metrics) -> dict:
     """summary.json keys of an execution, beside the fitted figures (errors in g, SI otherwise)."""
     m, (rl, ml, rll, mll) = ex.metrics, ex.metrics_long
@@ -341,6 +346,7 @@ def summary_keys(ex: Execution, fitted: Metrics) -> dict:
             "executed_rms_error_g_long_lowpass": rll, "executed_max_abs_error_g_long_lowpass": mll,
             "executed_gap_rms_g": m.rms_error_g - fitted.rms_error_g,
             "executed_gap_ratio": m.rms_error_g / fitted.rms_error_g if fitted.rms_error_g > 0 else None,
+            "executed_max_rate_deg_s": round(math.degrees(float(np.max(executed_rates(ex), initial=0.0))), 3),
             "leg_force_max_n": ex.leg_force_max_n, "executed_cone_angle_max_deg": round(math.degrees(ex.cone_angle_max_rad), 3),  # [deg] to 0.001
             "setpoint_max_leg_speed_m_s": v, "setpoint_max_leg_accel_m_s2": a, "setpoint_max_leg_jerk_m_s3": j,
             "executed_tracking_error_m": ex.tracking_error_m, "execution_time_s": ex.time_s}
@@ -424,8 +430,40 @@ def attach(result: FitResult, problem: Problem) -> Stage:
                      "setpoint stream under its leg speed, acceleration and jerk caps): compare the fit's caps "
                      "with the platform's")
     status = result.status
+    over = rate_excess(ex, problem.limits.max_rate)
+    if over:
+        warns.append(over)
+        if status == Status.OPTIMAL:         # what the platform does breaks a cap the fit kept
+            status = Status.SUBOPTIMAL
     bad = limit_problems(ex, problem.platform)
     if bad and status != Status.FAILED:
         status = Status.VIOLATES_LIMITS
         warns += [f"execution: {b}; it must not be sent to a platform" for b in bad]
     return Stage(status, tuple(warns), ex)
+
+
+def executed_rates(ex: Execution) -> np.ndarray:
+    """|tilt rate| [rad/s] of the executed motion, each tilt axis, as a mean over one setpoint
+    period (the stream's own resolution: the ripple within a period is the actuators')."""
+    m, dt = ex.motion, float(ex.motion.t[1] - ex.motion.t[0])
+    k = max(int(round(1.0 / (ex.setpoints.rate_hz * dt))), 1)
+    out = []
+    for x in (m.theta, m.pitch):
+        w = np.diff(np.asarray(x, float)) / dt
+        out.append(np.abs(np.convolve(w, np.ones(k) / k, mode="valid")) if w.size >= k else np.abs(w))
+    return np.maximum(*out) if out[0].shape == out[1].shape else out[0]
+
+
+def rate_excess(ex: Execution, max_rate: float) -> str | None:
+    """The warning where the executed tilt rate passes ``max_rate`` by more than
+    ``EXECUTED_RATE_TOL`` (its period mean): the jerk-limited legs lag a fit that turns sharply and
+    catch up faster than it, a tilt rate the canals may perceive that the fit itself kept under."""
+    w = executed_rates(ex)
+    if not w.size or w.max() <= max_rate * (1 + EXECUTED_RATE_TOL):
+        return None
+    dt = float(ex.motion.t[1] - ex.motion.t[0])
+    above = float(np.count_nonzero(w > max_rate * (1 + EXECUTED_RATE_TOL)) * dt)
+    return (f"execution: the platform's tilt rate reaches {math.degrees(w.max()):.3g} deg/s (mean over a setpoint "
+            f"period), past the {math.degrees(max_rate):.3g} deg/s cap, for {above:.2f} s: the jerk-limited legs lag "
+            "the fit where it turns sharply and catch up faster (a cap on the fit's jerk, limits max_jerk_deg_s3, "
+            "keeps them with it)")
