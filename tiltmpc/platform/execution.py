@@ -113,8 +113,9 @@ def execute(traj: TiltTrajectory | PoseTrajectory, a_ref: ArrayLike, geometry: P
     t = np.asarray(traj.t, float)
     period = 1.0 / rate
     n = int(math.floor((t[-1] - t[0]) / period + 1e-9)) if len(t) > 1 else 0
-    if n < 1:
-        raise ProblemError(f"trajectory of {t[-1] - t[0]:.4g} s is shorter than one setpoint period {period:.4g} s")
+    if n < 2:     # the jerk-limited tracking steps from one setpoint instant to the next
+        raise ProblemError(f"trajectory of {t[-1] - t[0]:.4g} s is shorter than two setpoint periods "
+                           f"({2 * period:.4g} s at {rate:g} Hz)")
     tk = t[0] + np.arange(n + 1) * period
     if isinstance(traj, PoseTrajectory):
         L_ref, Ld_ref, Ldd_ref = _pose_leg_reference(traj, geometry, tk)
