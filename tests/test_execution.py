@@ -327,3 +327,17 @@ def test_an_executed_tilt_rate_past_the_cap_is_not_optimal():
     # a signal shorter than two setpoint periods has no setpoints, said (it was an IndexError)
     short = solve(Problem("short", Signal(t[:10], 0.5 * np.ones(10)), Limits(max_rate=cap)), "baseline")
     assert short.execution is None and "shorter than two setpoint periods" in short.setpoints_error
+
+
+def test_the_executed_legs_past_the_stroke_are_said_and_past_the_end_stops_refused():
+    # numeric review: the setpoints stay inside the stroke, but the drives' 30 ms lag carried the
+    # legs 0.9 mm past it (4 mm past the end of a fit that ran into it), status optimal, no word
+    from tiltmpc.platform.execution import limit_problems
+
+    class Ex:
+        leg_force_max_n, tracking_error_m, cone_angle_max_rad, stroke_excess_m = 0.0, 0.0, 0.0, 0.0025
+    from tiltmpc.model.platform_file import load_platform
+    geom = load_platform()
+    assert any("2.50 mm past the stroke, past the end stops 2 mm" in p for p in limit_problems(Ex(), geom))
+    Ex.stroke_excess_m = 0.0015
+    assert limit_problems(Ex(), geom) == []

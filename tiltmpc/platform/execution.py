@@ -92,6 +92,7 @@ class Execution:
     time_s: float
     stage_times_s: tuple = ()       # (stage, wall time [s]) in order, for profiling
     cone_angle_max_rad: float = 0.0  # worst joint cone angle of the executed poses [rad]
+    stroke_excess_m: float = 0.0    # the executed legs' largest excursion past the stroke [m]
 
     @property
     def leg_force_max_n(self) -> float:
@@ -138,7 +139,7 @@ def execute(traj: TiltTrajectory | PoseTrajectory, a_ref: ArrayLike, geometry: P
     check_setpoints(sp, geometry)
     check_setpoint_caps(sp, geometry)
     marks.append(("Ruckig and setpoints", time.perf_counter()))
-    motion, forces, track_err, warns, cone = _executed(traj, geometry, sp, Lc[0], actuator, a_ref)
+    motion, forces, track_err, warns, cone, stroke_excess = _executed(traj, geometry, sp, Lc[0], actuator, a_ref)
     marks.append(("executed motion (plant, FK, forces)", time.perf_counter()))
     warns = list(warns)
     if scale < 1:
@@ -157,7 +158,7 @@ def execute(traj: TiltTrajectory | PoseTrajectory, a_ref: ArrayLike, geometry: P
     marks.append(("metrics", time.perf_counter()))
     stages = tuple((name, b - a) for (name, b), (_, a) in zip(marks, [("", start)] + marks[:-1]))
     return Execution(sp, L_ref, Lc, motion, m_exec, m_long, forces, setpoint_rates(sp), track_err, clamped,
-                     run.fallbacks, tuple(warns), time.perf_counter() - start, stages, cone)
+                     run.fallbacks, tuple(warns), time.perf_counter() - start, stages, cone, stroke_excess)
 
 
 #: tracking runs with the reference scaled toward home, where the jerk-limited legs overshoot the
@@ -239,7 +240,8 @@ def _leg_accel(geometry: PlatformGeometry, axis: str, theta: ArrayLike, omega: A
 
 def _executed(traj: TiltTrajectory, geometry: PlatformGeometry, sp: Setpoints, L0, actuator: ActuatorModel, a_ref: ArrayLike):
     """(ExecutedMotion, leg forces (N, 6), tracking error [m], warnings, worst joint cone angle
-    [rad] of the executed poses) of the setpoint stream."""
+    [rad] of the executed poses, the legs' largest excursion past the stroke [m]) of the setpoint
+    stream."""
     t = np.asarray(traj.t, float)
     dt, rate = traj.dt, sp.rate_hz
     physics_hz = rate * max(round(1000.0 / rate), 1)
@@ -249,6 +251,11 @@ def _executed(traj: TiltTrajectory, geometry: PlatformGeometry, sp: Setpoints, L
     ve = np.vstack([sp.velocities, np.repeat(sp.velocities[-1:], extra, axis=0)])
     tg = np.vstack([sp.lengths, sp.lengths[-1] + np.arange(1, extra + 1)[:, None] * sp.velocities[-1] / rate])
     mot = simulate_stream(L0, tg, ve, rate, geometry.max_leg_speed, actuator, physics_hz)
+    # the legs' own excursion past the stroke over the stream (the targets are inside it; the drive's
+    # lag overshoots them); past its end the motion is an extrapolation, the return home's to plan
+    within = mot.t <= len(sp.t) / rate + 1e-9
+    Lw = mot.lengths[within]
+    stroke_excess = float(max(np.max(Lw - geometry.leg_max), np.max(geometry.leg_min - Lw), 0.0))
     warns = []
     if mot.tracking_error > actuator.tracking_tolerance:
         warns.append(f"execution: the controller's tracking error reaches {mot.tracking_error * 1e3:.1f} mm "
@@ -292,7 +299,7 @@ def _executed(traj: TiltTrajectory, geometry: PlatformGeometry, sp: Setpoints, L
     motion = ExecutedMotion(t.copy(), theta, pitch, off[:, 0], off[:, 1], a_cue, f[:, 0])
     forces = _leg_forces(geometry, R, 0.5 * (xi[:N] + xi[N:]), (xi[N:] - xi[:N]) / span,
                          0.5 * (J[:N] + J[N:]))
-    return motion, forces, mot.tracking_error, warns, cone
+    return motion, forces, mot.tracking_error, warns, cone, stroke_excess
 
 
 def _tilt_guess(geometry: PlatformGeometry, axis: str, theta: ArrayLike, lengths: ArrayLike):
@@ -347,6 +354,7 @@ def summary_keys(ex: Execution, fitted: Metrics) -> dict:
             "executed_rms_error_g_long_lowpass": rll, "executed_max_abs_error_g_long_lowpass": mll,
             "executed_gap_rms_g": m.rms_error_g - fitted.rms_error_g,
             "executed_gap_ratio": m.rms_error_g / fitted.rms_error_g if fitted.rms_error_g > 0 else None,
+            "executed_stroke_excess_mm": round(ex.stroke_excess_m * 1e3, 3),
             "executed_max_rate_deg_s": round(math.degrees(float(np.max(executed_rates(ex), initial=0.0))), 3),
             "leg_force_max_n": ex.leg_force_max_n, "executed_cone_angle_max_deg": round(math.degrees(ex.cone_angle_max_rad), 3),  # [deg] to 0.001
             "setpoint_max_leg_speed_m_s": v, "setpoint_max_leg_accel_m_s2": a, "setpoint_max_leg_jerk_m_s3": j,
@@ -363,6 +371,10 @@ def limit_problems(ex: Execution, geometry: PlatformGeometry, actuator: Actuator
         out.append(f"a joint reaches a cone angle of {math.degrees(ex.cone_angle_max_rad):.2f} deg, past max_cone_angle_deg "
                    f"{math.degrees(geometry.max_cone_angle):.2f} deg (the fit keeps the stroke, not the joints: lower "
                    "max_tilt_deg, max_translation_m or the input scale)")
+    if ex.stroke_excess_m > actuator.endstop_margin:
+        out.append(f"the executed legs reach {ex.stroke_excess_m * 1e3:.2f} mm past the stroke, past the end stops "
+                   f"{actuator.endstop_margin * 1e3:g} mm beyond it (the drives lag the setpoints where the fit runs "
+                   "into the stroke's edge: lower max_tilt_deg, max_translation_m or the input scale)")
     if ex.tracking_error_m > actuator.tracking_tolerance:
         out.append(f"controller tracking error {ex.tracking_error_m * 1e3:.1f} mm exceeds "
                    f"{actuator.tracking_tolerance * 1e3:.0f} mm (it would fault)")
@@ -430,6 +442,9 @@ def attach(result: FitResult, problem: Problem) -> Stage:
         warns.append(f"execution: the platform renders {executed:.3g} g RMS of this fit's {fitted:.3g} g (the "
                      "setpoint stream under its leg speed, acceleration and jerk caps): compare the fit's caps "
                      "with the platform's")
+    if 0 < ex.stroke_excess_m <= ActuatorModel().endstop_margin:
+        warns.append(f"execution: the legs pass the stroke by {ex.stroke_excess_m * 1e3:.2f} mm (the drives' lag past "
+                     f"their targets; the end stops are {ActuatorModel().endstop_margin * 1e3:g} mm beyond it)")
     status = result.status
     over = rate_excess(ex, problem.limits.max_rate)
     if over:
