@@ -56,7 +56,8 @@ def test_batch_rows_errors_and_resume(lib, tmp_path):
     res = run_batch([lib], ["baseline"], out, jobs=1, progress=False)
     rows = {r["problem"]: r for r in _rows(out)}
     assert set(rows) == {"a", "b", "broken", "missing_log"}
-    assert rows["a"]["status"] == "optimal" and float(rows["a"]["rms_error_g"]) > 0
+    # the baseline's rate corners execute past the rate cap (the execution stage says so: suboptimal)
+    assert rows["a"]["status"] in ("optimal", "suboptimal") and float(rows["a"]["rms_error_g"]) > 0
     assert float(rows["a"]["worst_violation"]) == 0.0
     assert rows["broken"]["status"] == "error" and "nonsense" in rows["broken"]["message"]
     # a recorded log absent from this machine is skipped (the bundled library stays usable), not failed
@@ -99,7 +100,7 @@ def test_dask_local_cluster(lib, tmp_path):
     pytest.importorskip("distributed")
     r = run_batch([lib / "a.toml"], ["baseline"], tmp_path / "od", jobs=1, dask="local", progress=False, plot=False)
     local = run_batch([lib / "a.toml"], ["baseline"], tmp_path / "ol", jobs=1, progress=False, plot=False)
-    assert r.rows[0]["status"] == "optimal"
+    assert r.rows[0]["status"] == local.rows[0]["status"] and r.rows[0]["status"] in ("optimal", "suboptimal")
     assert float(r.rows[0]["rms_error_g"]) == pytest.approx(float(local.rows[0]["rms_error_g"]), rel=1e-12)
 
 

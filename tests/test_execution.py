@@ -297,7 +297,7 @@ def test_an_executed_joint_past_its_cone_is_violates_limits():
     rig = _cone_bound_rig()
 
     class Ex:                                   # the figures limit_problems reads
-        leg_force_max_n, tracking_error_m, cone_angle_max_rad = 0.0, 0.0, math.radians(50.5)
+        leg_force_max_n, tracking_error_m, cone_angle_max_rad, stroke_excess_m = 0.0, 0.0, math.radians(50.5), 0.0
     assert any("cone angle of 50.50 deg, past max_cone_angle_deg 50.00 deg" in p for p in limit_problems(Ex(), rig))
     Ex.cone_angle_max_rad = math.radians(49.9)
     assert limit_problems(Ex(), rig) == [] and rep(rig) == rig

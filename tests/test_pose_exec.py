@@ -154,7 +154,10 @@ def braking(tmp_path_factory):
 def test_pitch_only_braking_with_surge_beats_tilt(braking):
     s = {m: json.loads((d / "summary.json").read_text()) for m, (_, d) in braking.items()}
     tilt, trans = s["tilt"], s["tilt+translation"]
-    assert tilt["status"] == trans["status"] == "optimal"
+    # with tilt alone the braking's rate corner executes past the 6 deg/s cap (7.8 deg/s measured: the
+    # execution stage says so, suboptimal); surge takes the onset and the legs follow the fit
+    assert trans["status"] == "optimal" and tilt["status"] in ("optimal", "suboptimal")
+    assert trans["executed_max_rate_deg_s"] < tilt["executed_max_rate_deg_s"]
     assert trans["axis"] == "pitch" and trans["motion"] == "tilt+translation"
     # the one channel is the longitudinal one: its error is the main error
     assert trans["rms_error_g_long"] == trans["rms_error_g"] == trans["rms_error_g_total"]

@@ -338,9 +338,11 @@ def write_executed_csv(path: str | Path, ex: Execution) -> None:
             w.writerow([f"{v:.10g}" for v in row])
 
 
-#: the executed period-mean tilt rate may pass the cap by this much (rounding, the plant's lag
-#: within a period) before it is said
-EXECUTED_RATE_TOL = 0.10
+#: the executed period-mean tilt rate may pass the cap by this much before it is said: the drives'
+#: own tracking (30 ms lag, position feedback) adds up to ~15 % at a rate corner even where the legs'
+#: commands follow the fit exactly (13.5 % measured on a lane change with sway, commands 1.5e-9 m
+#: from the fit's legs); the legs' lag behind a fit whose acceleration steps adds 50-75 %
+EXECUTED_RATE_TOL = 0.20
 
 
 def summary_keys(ex: Execution, fitted: Metrics) -> dict:
