@@ -260,8 +260,10 @@ def _cmd_platform(args) -> int:
     print(f"  leg length limits    [{s['leg_min_m']:.4f}, {s['leg_max_m']:.4f}] m "
           f"(stroke {s['leg_max_m'] - s['leg_min_m']:.3f} m)")
     bound = lambda b: "the search's 60 deg end" if b == "none" else f"the {b}"   # noqa: E731
-    print(f"  max roll             +-{math.degrees(s['max_roll_rad']):.2f} deg (limited by {bound(s['max_roll_limited_by'])})")
-    print(f"  max pitch            +-{math.degrees(s['max_pitch_rad']):.2f} deg (limited by {bound(s['max_pitch_limited_by'])})")
+    for ax in ("roll", "pitch"):
+        a, b = (math.degrees(x) for x in s[f"{ax}_range_rad"])
+        span = f"+-{min(a, b):.2f} deg" if abs(a - b) < 0.01 else f"+-{min(a, b):.2f} deg ({a:.2f} one way, {b:.2f} the other)"
+        print(f"  max {ax:<17}{span} (the least limited by {bound(s[f'max_{ax}_limited_by'])})")
     print(f"  max tilt, any axis   {math.degrees(s['max_tilt_any_direction_rad']):.2f} deg (the least over "
           f"{args.directions} sampled axes: an upper bound, which more --directions lower)")
     print(f"  static leg force     {s['static_leg_force_n']:.1f} N (payload {geom.payload_mass:g} kg at home)")

@@ -516,6 +516,8 @@ def workspace_summary(geometry: PlatformGeometry, n_directions: int = 72) -> dic
     return {"platform": geometry.name, "home_leg_length_m": geometry.home_length,
             "leg_min_m": geometry.leg_min, "leg_max_m": geometry.leg_max,
             "max_roll_rad": float(min(roll)), "max_pitch_rad": float(min(pitch)), **bound,
+            # each sense apart (a platform's pitch range need not be symmetric): (about -axis, about +axis)
+            "roll_range_rad": [float(roll[0]), float(roll[1])], "pitch_range_rad": [float(pitch[0]), float(pitch[1])],
             "max_tilt_any_direction_rad": float(np.min(tilts)),
             "static_leg_force_n": float(np.max(np.abs(forces))),
             "directions_rad": directions, "reachable_tilt_rad": tilts}
