@@ -581,29 +581,34 @@ def test_missing_toolchain_is_named(monkeypatch):
 
 
 # -- the AVR binary under simavr (slower: a short run) ---------------------------------------
+def _drive_avr(sp, geometry, tmp_path, seed: int, extra: list[str]):
+    """The driver's run of ``sp`` against the AVR ELF under simavr on ``geometry`` (its result)."""
+    from tiltmpc_drivers.driver import DriverConfig, drive
+    proc, dev = fw.start("avr", seed=seed, geometry=geometry, extra=extra)
+    try:
+        tr = open_transport(dev)
+        res = drive(tr, sp, geometry, tmp_path / "log.jsonl",
+                    DriverConfig(move_speed=0.08, move_accel=0.8, move_jerk=8.0, home_timeout=10.0))
+        tr.close()
+    finally:
+        proc.terminate()
+        proc.wait(10)
+    return res
+
+
 @pytest.mark.skipif(bool(fw.missing("avr")), reason=f"AVR toolchain / simavr missing: {fw.missing('avr')} "
                     f"({fw.APT})")
 def test_avr_binary_under_simavr_completes_a_run(tmp_path):
     # the real ATmega2560 ELF, its UART on a pty, the plant on its pins (drivers/firmware/sim)
-    from tiltmpc_drivers.driver import drive
     from tiltmpc.model.cue import TiltTrajectory
     from tiltmpc.platform.setpoints import make_setpoints
-    from tiltmpc_drivers.driver import DriverConfig
 
     t = np.arange(0, 1.5 + 1e-9, 0.01)
     th = 0.05 * np.sin(np.pi * t / 1.5) ** 2
     om = np.gradient(th, t)
     sp = make_setpoints(TiltTrajectory(t, th, om, np.gradient(om, t)), GEOM, 20.0)
     stats = tmp_path / "stats.json"
-    proc, dev = fw.start("avr", seed=2, extra=["--stats", str(stats)])
-    try:
-        tr = open_transport(dev)
-        res = drive(tr, sp, GEOM, tmp_path / "log.jsonl",
-                    DriverConfig(move_speed=0.08, move_accel=0.8, move_jerk=8.0, home_timeout=10.0))
-        tr.close()
-    finally:
-        proc.terminate()
-        proc.wait(10)
+    res = _drive_avr(sp, GEOM, tmp_path, seed=2, extra=["--stats", str(stats)])
     st = json.loads(stats.read_text())
     speed = st["sim_s"] / st["wall_s"]
     print(f"simavr: {speed:.2f} x real time, tick cycles max {st['tick_cycles_max']} mean "
@@ -687,7 +692,6 @@ def test_avr_binary_under_simavr_runs_on_the_platform_it_is_given(tmp_path):
     # rig whose home is 0.7582 m (the host caught it after homing).  The bytes are the board's now
     from tiltmpc.model.cue import TiltTrajectory
     from tiltmpc.platform.setpoints import make_setpoints
-    from tiltmpc_drivers.driver import DriverConfig, drive
     from test_execution import _cone_bound_rig
     rig = _cone_bound_rig()
     ee = tmp_path / "eeprom.bin"
@@ -695,15 +699,7 @@ def test_avr_binary_under_simavr_runs_on_the_platform_it_is_given(tmp_path):
     th = 0.03 * np.sin(np.pi * t) ** 2
     om = np.gradient(th, t)
     sp = make_setpoints(TiltTrajectory(t, th, om, np.gradient(om, t)), rig, 20.0)
-    proc, dev = fw.start("avr", seed=3, geometry=rig, extra=["--eeprom", str(ee)])
-    try:
-        tr = open_transport(dev)
-        res = drive(tr, sp, rig, tmp_path / "log.jsonl",
-                    DriverConfig(move_speed=0.08, move_accel=0.8, move_jerk=8.0, home_timeout=10.0))
-        tr.close()
-    finally:
-        proc.terminate()
-        proc.wait(10)
+    res = _drive_avr(sp, rig, tmp_path, seed=3, extra=["--eeprom", str(ee)])
     assert ee.read_bytes()[:fw.EE_CONFIG_SIZE] == fw.eeprom_image(rig)
     assert "homed" not in res.reason or "does not describe" not in res.reason, res.reason
     if res.exit_code != 0 and "late" in res.reason:
