@@ -104,7 +104,7 @@ def test_bad_platform_geometry(tmp_path):
     ('signal = "x"\n', r"\[signal\] = 'x' must be a TOML table"),
     ('platform = 5\n[signal]\nkind = "roundabout"\n', "must be a platform name or a"),
     ('[signal]\nkind = "roundabout"\n[limits]\nmax_tilt_deg = 20\nmax_tilt_rad = 0.1\n', "gives max_tilt twice"),
-    ('[signal]\nkind = "roundabout"\n[settings]\nmpc_horizon_s = -1\n', "mpc_horizon_s = -1.0 s must be > 0"),
+    ('[signal]\nkind = "roundabout"\n[settings]\nmpc_horizon_s = -1\n', "mpc_horizon_s = -1.0 s must be a finite time > 0 s"),
     ('[signal]\nkind = "trapezoid_cue"\nsegments = [{T = 1, t_acc = 0.5, t_dec = 0.5, omega = 1}]\n',
      "unknown keys|unusable"),
     ('[signal]\nkind = "roundabout"\n[reference]\nsorce = "x"\n', r"\[reference\] key 'sorce' \(did you mean 'source'\?\)"),
@@ -312,3 +312,12 @@ def test_a_blank_or_unprintable_name_is_refused(tmp_path, name):
     p.write_text(f'name = {name}\nprovenance = "t"\n[signal]\nkind = "roundabout"\n')
     with pytest.raises(ProblemError, match="must be printable text, not blank"):
         load_problem(p)
+
+
+@pytest.mark.parametrize("key, value, match", [("mpc_rate_hz", 1.0, r"settings.mpc_rate_hz = 1.0 Hz must lie in \[10, 500\] Hz$"),
+                                               ("mpc_predictor_tau_s", 0.0, r"settings.mpc_predictor_tau_s = 0.0 s must be")])
+def test_an_mpc_setting_out_of_range_is_named_alone(key, value, match):
+    # numeric review: mpc_rate_hz = 1 was refused naming the valid horizon too; tau 0 without its TOML key
+    from tiltmpc.problem import Settings
+    with pytest.raises(ProblemError, match=match):
+        Settings(**{key: value})

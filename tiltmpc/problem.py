@@ -139,9 +139,13 @@ class Settings:
         if not 4 <= self.quad_nodes <= 200:
             raise ProblemError(f"settings.quad_nodes = {self.quad_nodes} must lie in [4, 200]")
         lo, hi = MPC_RATE_RANGE_HZ
-        if not self.mpc_horizon_s > 0 or not lo <= self.mpc_rate_hz <= hi:
-            raise ProblemError(f"settings.mpc_horizon_s = {self.mpc_horizon_s} s must be > 0 and "
-                               f"mpc_rate_hz = {self.mpc_rate_hz} Hz within [{lo:g}, {hi:g}] Hz")
+        if not (math.isfinite(self.mpc_horizon_s) and self.mpc_horizon_s > 0):
+            raise ProblemError(f"settings.mpc_horizon_s = {self.mpc_horizon_s} s must be a finite time > 0 s")
+        if not lo <= self.mpc_rate_hz <= hi:     # one message per setting (both were named for either)
+            raise ProblemError(f"settings.mpc_rate_hz = {self.mpc_rate_hz} Hz must lie in [{lo:g}, {hi:g}] Hz")
+        tau = self.mpc_predictor_tau_s
+        if tau is not None and not (math.isfinite(tau) and tau > 0):
+            raise ProblemError(f"settings.mpc_predictor_tau_s = {tau!r} s must be a positive number of seconds")
         if not (math.isfinite(self.nlp_target_ratio) and self.nlp_target_ratio >= 1):
             raise ProblemError(f"settings.nlp_target_ratio = {self.nlp_target_ratio!r} must be a number >= 1 "
                                "(the NLP's RMS as a multiple of the free form's)")
