@@ -282,3 +282,16 @@ def test_two_channel_plot_title_gives_both_channels_and_their_total():
     assert f"RMS error {1e3 * m.rms_error_g_total:.3g} mg" in title
     assert f"lateral {1e3 * m.rms_error_g:.3g}" in title and f"longitudinal {1e3 * m.rms_error_g_long:.3g})" in title
     assert m.rms_error_g_long > 0.0
+
+
+def test_a_level_end_asked_for_by_end_at_home_is_no_surprise():
+    # numeric review: with end_at_home = true the free form ended level and at rest as asked, and
+    # was warned "ends at rest but not at the tilt that holds the reference's last value"
+    from dataclasses import replace as rep
+    from tiltmpc.methods.result import FinalState, end_warning
+    prob = problem_from_dict({"provenance": "t", "signal": {"kind": "speed_event", "speed_kmh": [[0.0, 0.0], [3.0, 10.0]],
+                                                            "onset_s": 0.3, "lead_s": 0.5, "tail_s": 0.0, "rate_hz": 20.0}})
+    level = FinalState(t_s=4.0, tilt_rad=0.0, rate_rad_s=0.0, accel_rad_s2=0.0)
+    assert abs(prob.signal.a[-1]) > 0.3 and end_warning(prob, level) is not None       # 2.7 deg held
+    asked = rep(prob, settings=rep(prob.settings, end_at_home=True))
+    assert end_warning(asked, level) is None

@@ -187,11 +187,14 @@ def final_state(traj: TiltTrajectory) -> FinalState:
 
 
 def end_warning(problem: Problem, fs: FinalState) -> str | None:
-    """A tilt held to render a reference that ends at a sustained acceleration is expected; a
-    platform still moving, or tilted when the reference has ended, is worth a word."""
+    """A tilt held to render a reference that ends at a sustained acceleration is expected (or a
+    level end where ``end_at_home`` asks for it); a platform still moving, or tilted when the
+    reference has ended, is worth a word."""
     held = math.asin(min(max(float(problem.signal.a[-1]) / G, -1.0), 1.0))
     if fs.at_rest and abs(fs.tilt_rad - held) <= math.radians(0.5):
         return None
+    if problem.settings.end_at_home and fs.at_rest and abs(fs.tilt_rad) <= math.radians(0.5):
+        return None              # level and at rest is what end_at_home asked for, not a surprise
     where = ("away from rest" if not fs.at_rest else
              f"at rest but not at the tilt that holds the reference's last value ({math.degrees(held):.2f} deg)")
     return (f"the trajectory ends {where} at t = {fs.t_s:.3g} s: tilt "
