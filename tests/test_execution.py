@@ -341,3 +341,17 @@ def test_the_executed_legs_past_the_stroke_are_said_and_past_the_end_stops_refus
     assert any("2.50 mm past the stroke, past the end stops 2 mm" in p for p in limit_problems(Ex(), geom))
     Ex.stroke_excess_m = 0.0015
     assert limit_problems(Ex(), geom) == []
+
+
+def test_a_stroke_clamp_that_breaks_the_jerk_cap_says_why():
+    # numeric review: a fit within every cap riding the stroke's edge (a 20 g trapezoid) had "no
+    # setpoints: leg jerk 4.009 m/s^3 exceeds max_leg_jerk 4", read as the fit's fault
+    import math
+    from tiltmpc.problem import Limits, Problem
+    from tiltmpc.signals.signal import Signal
+    from tiltmpc.solution import solve
+    t = np.round(np.arange(0.0, 6.0, 0.01), 2)
+    a = 9.80665 * np.clip(np.minimum((t - 1.0), (4.0 - t)) * 40.0, 0.0, 20.0)      # the review's case
+    r = solve(Problem("edge", Signal(t, a), Limits(max_rate=math.radians(6.0), max_tilt=math.radians(20.0))), "freeform")
+    assert r.execution is None and r.status == "violates_limits"
+    assert "stroke clamp" in r.setpoints_error and "lower max_tilt_deg" in r.setpoints_error, r.setpoints_error

@@ -137,7 +137,16 @@ def execute(traj: TiltTrajectory | PoseTrajectory, a_ref: ArrayLike, geometry: P
     sp = Setpoints(tk[:-1], Lc[1:], np.diff(Lc, axis=0) * rate, rate, geometry.name, geometry.leg_min,
                    geometry.leg_max)
     check_setpoints(sp, geometry)
-    check_setpoint_caps(sp, geometry)
+    try:
+        check_setpoint_caps(sp, geometry)
+    except WorkspaceError as exc:
+        if not clamped:
+            raise
+        # the fit is within its caps: it runs into the stroke's edge faster than the legs can brake
+        raise WorkspaceError(f"{exc}: the jerk-limited legs overshot the stroke where the fit runs into its edge "
+                             f"and the stroke clamp ({clamped} samples) broke the jerk cap; lower max_tilt_deg, "
+                             "max_translation_m or the input scale", leg=exc.leg, value=exc.value,
+                             lower=exc.lower, upper=exc.upper) from None
     marks.append(("Ruckig and setpoints", time.perf_counter()))
     motion, forces, track_err, warns, cone, stroke_excess = _executed(traj, geometry, sp, Lc[0], actuator, a_ref)
     marks.append(("executed motion (plant, FK, forces)", time.perf_counter()))
