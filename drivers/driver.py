@@ -187,8 +187,7 @@ class _Streamer:
         if now - link.latest_rx > self.cfg.telemetry_timeout:
             return f"telemetry lost: last frame {1000 * (now - link.latest_rx):.0f} ms ago"
         if link.refused:        # streaming on, the controller ran out its last line and faulted 125 mm out
-            return (f"{link.refused}: the host's platform file and the controller's calibration disagree (its "
-                    "stroke or leg speed): check that both describe this platform")
+            return refusal_reason(link.refused)
         st = link.latest.state
         if st != p.RUNNING:
             why = f"fault: controller in {p.STATES[st]} (fault bits 0x{link.latest.faults:02X} " \
@@ -363,9 +362,21 @@ def _return_home(link, streamer, geometry: PlatformGeometry, cfg, log, rate, cod
         log.write("event", text="returned home")
     if link.lost and code != EXIT_LINK_LOST:
         code, reason = EXIT_LINK_LOST, f"link lost: {link.lost}"
+    if link.refused and code == EXIT_OK:      # heard only after the trajectory's last setpoint
+        code, reason = EXIT_ABORTED, refusal_reason(link.refused)
     if link.moved and (code or not end.home or end.actions):   # say where the platform really is
         code, reason = EXIT_ABORTED if code == EXIT_OK and not end.home else code, f"{reason}; {end.text}"
     return code, reason, end
+
+
+def refusal_reason(refused: str) -> str:
+    """Why a refused setpoint stops the run: outside the controller's stroke or speed, the platform
+    file is not the controller's; a bad value (period or validity outside (0, 1] s), the host's timing."""
+    if refused.endswith("(bad_value)"):
+        return (f"{refused}: its period or validity is outside the controller's (0, 1] s (a setpoint rate under "
+                "2.5 Hz?)")
+    return (f"{refused}: the host's platform file and the controller's calibration disagree (its stroke or leg "
+            "speed): check that both describe this platform")
 
 
 def _code(why: str) -> int:

@@ -100,6 +100,8 @@ def _stream_home(link, streamer, geometry: PlatformGeometry, cfg, rate, home: Ar
     def guard(now):
         if link.latest_rx > t_start and link.latest.state != p.RUNNING:
             return f"controller left running ({p.STATES[link.latest.state]})"
+        if link.refused:             # a refusal heard late (of the trajectory's last setpoint, or of this stream)
+            return link.refused
         if any(isinstance(r, p.Nak) and r.type == p.SETPOINT and r.reason == p.NAK_BAD_STATE
                for r in link.replies[n_replies:]):
             return "controller refused a setpoint (bad_state)"

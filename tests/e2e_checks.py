@@ -32,13 +32,15 @@ def completed_or_timing_abort(s) -> bool:
     return False
 
 
-def refused_stream_returns_home(start_controller, tmp_path):
+def refused_stream_returns_home(start_controller, tmp_path, late: bool = False):
     """A host whose platform file has a wider stroke than the controller's (same home length):
     the first setpoint the controller refuses as out of its stroke aborts the trajectory, the host
     disables at once and the controller homes itself within its own calibration (no stream home:
     its lines would start where the controller will not go), READY, no watchdog fault (rig-builder
     report: the host streamed on past the NAKs, the controller ran out its last line and faulted
-    125.5 mm from home).  ``start_controller(geometry)`` -> (process, device)."""
+    125.5 mm from home).  ``late``: only the trajectory's last setpoint is outside, so the refusal
+    is heard after the trajectory has ended (review: the host then streamed home, was refused again
+    and the controller faulted, exit 0 "completed").  ``start_controller(geometry)`` -> (process, device)."""
     from dataclasses import replace
 
     import numpy as np
@@ -54,6 +56,10 @@ def refused_stream_returns_home(start_controller, tmp_path):
     ctrl = replace(host, name="narrow", stroke=0.12)             # same home, +-60 mm
     t = np.arange(0, 3.0 + 1e-9, 0.01)
     th = np.radians(14.0) * np.sin(np.pi * t / 3.0) ** 2         # ~75 mm of leg travel at its peak
+    if late:      # a 2 deg/s ramp that leaves the controller's stroke in its last period only
+        edge = ctrl.tilt_range("roll")[1]
+        t = np.arange(0, (edge + np.radians(0.05)) / np.radians(2.0) + 1e-9, 0.01)
+        th = np.radians(2.0) * t
     om = np.gradient(th, t)
     sp = make_setpoints(TiltTrajectory(t, th, om, np.gradient(om, t)), host, 20.0)
     proc, dev = start_controller(ctrl)
@@ -71,11 +77,12 @@ def refused_stream_returns_home(start_controller, tmp_path):
     tel = [r for r in recs if r["kind"] == "telemetry"]
     events = [r["text"] for r in recs if r["kind"] == "event"]
     assert not any(r["faults"] & p.F_WATCHDOG for r in tel), events          # disabled before it ran out
-    assert any("disable" in e for e in events) and not any("return_home starts" in e for e in events), events
+    assert any("disable" in e for e in events), events
+    assert late or not any("return_home starts" in e for e in events), events
     assert tel[-1]["state"] == "ready" and max(abs(x - ctrl.home_length) for x in tel[-1]["L"]) <= 1e-3, events
     # the trajectory stops at the first refusal the host hears of (a period or two of round trip)
     first_nak = next(i for i, r in enumerate(recs) if r["kind"] == "reply" and r["type"] == "nak")
-    after = [r for r in recs[first_nak:] if r["kind"] == "setpoint" and r["phase"] == "trajectory"]
+    after = [r for r in recs[first_nak:] if r["kind"] == "setpoint" and r["phase"] in ("trajectory", "return_home")]
     assert len(after) <= 3, len(after)
     L = np.array([x for r in tel for x in r["L"]])
     assert L.min() >= ctrl.leg_min - 1e-3 and L.max() <= ctrl.leg_max + 1e-3

@@ -750,3 +750,15 @@ def test_e2e_a_setpoint_the_virtual_controller_refuses_aborts_and_returns_home(t
         f.write_text(platform_toml(geometry))
         return start_virtual(seed=6, platform=str(f))
     refused_stream_returns_home(start, tmp_path)
+
+
+def test_e2e_a_refusal_heard_after_the_trajectory_still_disables_and_homes(tmp_path):
+    from e2e_checks import refused_stream_returns_home
+    from tiltmpc.model.platform_file import platform_toml
+    from tiltmpc_drivers.run import start_virtual
+
+    def start(geometry):
+        f = tmp_path / "ctrl.toml"
+        f.write_text(platform_toml(geometry))
+        return start_virtual(seed=7, platform=str(f))
+    refused_stream_returns_home(start, tmp_path, late=True)

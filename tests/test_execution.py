@@ -306,7 +306,7 @@ def test_an_executed_joint_past_its_cone_is_violates_limits():
 def test_an_executed_tilt_rate_past_the_cap_is_not_optimal():
     # numeric review: a 0.2 g step fitted at exactly the 6 deg/s cap executed at 9.5 deg/s (the
     # jerk-limited legs lag where the fit's acceleration steps, then catch up), status optimal.  Past
-    # the cap by more than 10 % (period mean) it is suboptimal, with the figure; a jerk cap on the fit
+    # the cap by more than 20 % (period mean) it is suboptimal, with the figure; a jerk cap on the fit
     # keeps the legs with it
     import math
     from tiltmpc.platform.execution import EXECUTED_RATE_TOL, executed_rates

@@ -710,3 +710,8 @@ def test_avr_binary_under_simavr_runs_on_the_platform_it_is_given(tmp_path):
 def test_e2e_a_setpoint_the_firmware_refuses_aborts_and_returns_home(tmp_path):
     from e2e_checks import refused_stream_returns_home
     refused_stream_returns_home(lambda g: fw.start("host", seed=6, geometry=g), tmp_path)
+
+
+def test_e2e_a_refusal_the_firmware_sends_after_the_trajectory_still_disables_and_homes(tmp_path):
+    from e2e_checks import refused_stream_returns_home
+    refused_stream_returns_home(lambda g: fw.start("host", seed=7, geometry=g), tmp_path, late=True)
