@@ -59,6 +59,38 @@ def plan_move(start, target: ArrayLike, rate_hz: float, geometry: PlatformGeomet
 
 
 def home_plan(start, home: ArrayLike, rate: float, geometry: PlatformGeometry, cfg, v_last, a_last):
+    """The return home (:func:`_home_plan`); where its braking at the move's soft caps would carry
+    a joint past its cone (an abort at speed near a cone-bound tilt: 51.3 deg against 50 measured),
+    the same move braked at the platform's own leg acceleration and jerk caps."""
+    plan = _home_plan(start, home, rate, geometry, cfg, v_last, a_last)
+    if v_last is None or not np.any(v_last) or not _past_cones(plan[0], geometry):
+        return plan
+    from dataclasses import replace
+    hard = replace(cfg, move_accel=max(cfg.move_accel, geometry.max_leg_accel),
+                   move_jerk=max(cfg.move_jerk, geometry.max_leg_jerk))
+    try:
+        return plan_move(start, home, rate, geometry, hard, start_v=v_last)
+    except TiltMpcError:
+        return plan
+
+
+def _past_cones(targets, geometry: PlatformGeometry) -> bool:
+    """Whether any pose of the leg ``targets`` (n, 6) puts a joint past its cone angle."""
+    from tiltmpc.model.geometry import CONE_TOL, forward_kinematics_batch
+    L = np.asarray(targets, float)
+    if not len(L):
+        return False
+    n = len(L)
+    try:
+        Tp, Rp = forward_kinematics_batch(geometry, L, np.broadcast_to(geometry.home_translation, (n, 3)),
+                                          np.broadcast_to(np.eye(3), (n, 3, 3)), tol=1e-9)[:2]
+    except Exception:                # a pose the solver cannot place is no pose to trust
+        return True
+    base, top = geometry.cone_angles(Tp, Rp)
+    return float(max(base.max(), top.max())) > geometry.max_cone_angle + CONE_TOL
+
+
+def _home_plan(start, home: ArrayLike, rate: float, geometry: PlatformGeometry, cfg, v_last, a_last):
     """The return home's (targets, velocities): jerk-limited from the legs' last commanded velocity
     ``v_last``, and from their acceleration ``a_last`` (clipped to the move's cap) where that plan
     stays within the leg speed cap and ``HOME_MARGIN`` inside the stroke, is at most two seconds

@@ -762,3 +762,24 @@ def test_e2e_a_refusal_heard_after_the_trajectory_still_disables_and_homes(tmp_p
         f.write_text(platform_toml(geometry))
         return start_virtual(seed=7, platform=str(f))
     refused_stream_returns_home(start, tmp_path, late=True)
+
+
+def test_a_return_home_at_speed_near_a_cone_bound_tilt_keeps_the_joints_inside():
+    # review: aborted at 17 deg moving 10 deg/s on a rig whose 50 deg cones end the roll at ~18 deg, the
+    # return home braking at the move's soft caps (0.2 m/s^2) carried a joint to 51.3 deg; it brakes at
+    # the platform's own leg caps where the soft plan would pass the cones
+    import math
+    from tiltmpc.model.geometry import forward_kinematics_batch
+    from tiltmpc_drivers.homing import home_plan
+    from test_execution import _cone_bound_rig
+    rig = _cone_bound_rig()
+    th, w = math.radians(17.0), math.radians(10.0)
+    L0 = rig.leg_lengths_tilt(th)[0]
+    v0 = (rig.leg_lengths_tilt(th + 1e-6)[0] - L0) / 1e-6 * w
+    tg, _ = home_plan(L0, np.full(6, rig.home_length), 20.0, rig, DriverConfig(), v0, np.zeros(6))
+    n = len(tg)
+    Tp, Rp = forward_kinematics_batch(rig, tg, np.broadcast_to(rig.home_translation, (n, 3)),
+                                      np.broadcast_to(np.eye(3), (n, 3, 3)), tol=1e-9)[:2]
+    base, top = rig.cone_angles(Tp, Rp)
+    assert max(base.max(), top.max()) <= rig.max_cone_angle + 1e-9
+    assert np.allclose(tg[-1], rig.home_length, atol=1e-6)
