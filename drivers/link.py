@@ -169,7 +169,9 @@ class _Link:
             else:                            # ACK / NAK (the decoder admits controller types only)
                 if fr.type == p.NAK:
                     self.naks += 1
-                    if m.type == p.SETPOINT and m.reason in REFUSALS and self.refused is None:
+                    # of this session's setpoints only (stale bytes of an earlier session in the port are no refusal)
+                    if (m.type == p.SETPOINT and m.reason in REFUSALS and self.refused is None and self.nonce is not None
+                            and self._reset_seq is not None and m.seq > self._reset_seq):
                         self.refused = f"controller refused setpoint seq {m.seq} ({p.NAK_REASONS[m.reason]})"
                 self.log.write("reply", type="ack" if fr.type == p.ACK else "nak", seq=m.seq,
                                of_type=m.type, reason=p.NAK_REASONS.get(getattr(m, "reason", 0), ""))
