@@ -84,7 +84,7 @@ def _past_cones(targets, geometry: PlatformGeometry) -> bool:
     try:
         Tp, Rp = forward_kinematics_batch(geometry, L, np.broadcast_to(geometry.home_translation, (n, 3)),
                                           np.broadcast_to(np.eye(3), (n, 3, 3)), tol=1e-9)[:2]
-    except Exception:                # a pose the solver cannot place is no pose to trust
+    except (TiltMpcError, np.linalg.LinAlgError):     # a pose the solver cannot place is no pose to trust
         return True
     base, top = geometry.cone_angles(Tp, Rp)
     return float(max(base.max(), top.max())) > geometry.max_cone_angle + CONE_TOL

@@ -17,8 +17,9 @@ from .clock import RealClock
 from .transport import TransportError
 
 
-#: NAK reasons of a setpoint outside the controller's own limits: the host's platform file and the
-#: controller's calibration disagree (a stroke or leg speed of another platform at the same home length)
+#: NAK reasons of a setpoint the controller will not run: outside its stroke or leg speed (the host's
+#: platform file and the controller's calibration disagree), or a bad period or validity (the host's
+#: timing); the run stops on the first (drivers.driver.refusal_reason says which)
 REFUSALS = (p.NAK_OUT_OF_STROKE, p.NAK_OVERSPEED, p.NAK_BAD_VALUE)
 
 

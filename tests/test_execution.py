@@ -309,7 +309,7 @@ def test_an_executed_tilt_rate_past_the_cap_is_not_optimal():
     # the cap by more than 20 % (period mean) it is suboptimal, with the figure; a jerk cap on the fit
     # keeps the legs with it
     import math
-    from tiltmpc.platform.execution import EXECUTED_RATE_TOL, executed_rates
+    from tiltmpc.platform.execution import EXECUTED_RATE_TOL
     from tiltmpc.problem import Limits, Problem
     from tiltmpc.signals.signal import Signal
     from tiltmpc.solution import solve
@@ -317,13 +317,13 @@ def test_an_executed_tilt_rate_past_the_cap_is_not_optimal():
     sig = Signal(t, 0.2 * 9.80665 * (t >= 1.0))
     cap = math.radians(6.0)
     r = solve(Problem("step", sig, Limits(max_rate=cap)), "freeform")
-    w = executed_rates(r.execution)
+    w = r.execution.tilt_rates
     assert np.max(np.abs(r.trajectory.omega)) <= cap * (1 + 1e-6) < w.max() / (1 + EXECUTED_RATE_TOL)
     assert r.status == "suboptimal"
     assert any(x.startswith(f"execution: the platform's tilt rate reaches {math.degrees(w.max()):.3g} deg/s")
                for x in r.warnings), r.warnings
     smooth = solve(Problem("step", sig, Limits(max_rate=cap, max_jerk=math.radians(100.0))), "freeform")
-    assert executed_rates(smooth.execution).max() < w.max()
+    assert smooth.execution.tilt_rates.max() < w.max()
     # a signal shorter than two setpoint periods has no setpoints, said (it was an IndexError)
     short = solve(Problem("short", Signal(t[:10], 0.5 * np.ones(10)), Limits(max_rate=cap)), "baseline")
     assert short.execution is None and "shorter than two setpoint periods" in short.setpoints_error

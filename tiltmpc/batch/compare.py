@@ -8,14 +8,13 @@ figures ranked are ``COMPARE_METRICS``.
 from __future__ import annotations
 
 import math
-import os
 from dataclasses import dataclass
 from pathlib import Path
 
 from tiltmpc.errors import ProblemError
 from tiltmpc.io.outdir import write_text
 from tiltmpc.problem import METHODS
-from tiltmpc.batch.results import metric_figure, read_results, to_float
+from tiltmpc.batch.results import metric_figure, path_key, read_results, to_float
 from tiltmpc.metrics.cue_error import VIOLATION_TOL
 
 #: the figures methods are ranked on: (name, results.csv column)
@@ -117,8 +116,7 @@ def _same_inputs(name: str, rows: dict) -> None:
 def _problem_key(row) -> str:
     """A result's problem: its problem file (two files may share a ``name``; the path normalised, so
     that a relative and an absolute spelling are one file), else its name."""
-    path = row.get("problem_path")
-    return os.path.normpath(os.path.abspath(path)) if path else row["problem"]
+    return path_key(row.get("problem_path")) or row["problem"]
 
 
 def problem_labels(rows) -> dict[str, str]:

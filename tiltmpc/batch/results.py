@@ -143,12 +143,12 @@ def kept_rows(previous: list[dict], tasks) -> list[dict]:
     of a folder this batch writes, nor of a (problem file, method) it solves, whatever folder the
     earlier row had (a file whose folder name changed left its old row beside the new one)."""
     dirs = {t.result_dir for t in tasks}
-    pairs = {(_path_key(t.problem_path), t.method) for t in tasks}
+    pairs = {(path_key(t.problem_path), t.method) for t in tasks}
     return [r for r in previous if r.get("result_dir") not in dirs
-            and (_path_key(r.get("problem_path")), r.get("method")) not in pairs]
+            and (path_key(r.get("problem_path")), r.get("method")) not in pairs]
 
 
-def _path_key(path) -> str | None:
+def path_key(path) -> str | None:
     """A problem file's path normalised (a relative and an absolute spelling are one file)."""
     return os.path.normpath(os.path.abspath(path)) if path else None
 

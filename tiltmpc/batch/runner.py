@@ -28,7 +28,6 @@ from __future__ import annotations
 import contextlib
 import hashlib
 import math
-import os
 import time
 import tomllib
 import traceback
@@ -41,7 +40,7 @@ from tiltmpc.batch.pool import Progress, execute
 from tiltmpc.model.platform_file import platform_file
 from tiltmpc.problem_file import platform_path
 from tiltmpc.problem import METHODS
-from tiltmpc.batch.results import (cross_check, cut_text, EXECUTED_COLUMNS, POSE_COLUMNS, kept_rows, merge_rows, read_results, to_float, write_results, write_tables)
+from tiltmpc.batch.results import (cross_check, cut_text, EXECUTED_COLUMNS, POSE_COLUMNS, kept_rows, merge_rows, path_key, read_results, to_float, write_results, write_tables)
 from tiltmpc.metrics.cue_error import VIOLATION_TOL
 
 @dataclass(frozen=True)
@@ -148,9 +147,11 @@ def code_version() -> str:
     return _CODE_VERSION
 
 
-def input_hash(problem_path, method: str) -> str:
-    """Hash of what a result depends on: the method and :func:`problem_hash`."""
-    return hashlib.sha256(f"{method}\0{problem_hash(problem_path)}".encode()).hexdigest()[:16]
+def input_hash(problem_path, method: str, problem_digest: str | None = None) -> str:
+    """Hash of what a result depends on: the method and :func:`problem_hash` (``problem_digest``:
+    that hash, where the caller has it: it reads the problem's files)."""
+    ph = problem_hash(problem_path) if problem_digest is None else problem_digest
+    return hashlib.sha256(f"{method}\0{ph}".encode()).hexdigest()[:16]
 
 
 def problem_hash(problem_path) -> str:
@@ -284,7 +285,7 @@ def plan(paths, methods, out_dir: str | Path, plot: bool = True) -> list[Task]:
     for f, slug in zip(files, _folder_names(files)):
         ph = problem_hash(f)
         for m in methods:
-            tasks.append(Task(str(f), m, str(out / slug / m), input_hash(f, m), plot, f"{slug}/{m}", ph))
+            tasks.append(Task(str(f), m, str(out / slug / m), input_hash(f, m, ph), plot, f"{slug}/{m}", ph))
     return tasks
 
 
@@ -379,11 +380,11 @@ def _current_rows(kept: list[dict], tasks: list[Task]) -> tuple[list[dict], list
     """(rows to keep, rows dropped): an earlier row of a problem this batch solves whose inputs
     have changed since (problem, log or platform file, tiltmpc) is no result of this problem any
     more - kept, it was compared beside the new rows as if of the same inputs."""
-    now = {os.path.normpath(os.path.abspath(t.problem_path)): t.problem_hash for t in tasks}
+    now = {path_key(t.problem_path): t.problem_hash for t in tasks}
     keep, drop = [], []
     for r in kept:
         path = r.get("problem_path")
-        key = os.path.normpath(os.path.abspath(path)) if path else None
+        key = path_key(path)
         if key not in now:
             keep.append(r)
         elif r.get("problem_hash"):

@@ -109,8 +109,7 @@ class PlatformGeometry:
                                f"number {cond:.3g} exceeds {MAX_CONDITION:g} (the legs cannot hold or move the plate "
                                "in some direction: check base_separation_deg, top_separation_deg and the radii)")
         # joint cone angle at home: leg direction against the (horizontal) base and top plates
-        legs = self.leg_vectors(self.home_translation, np.eye(3))
-        cone = float(np.degrees(np.max(np.arccos(np.clip(legs[:, 2] / np.linalg.norm(legs, axis=1), -1, 1)))))
+        cone = float(np.degrees(max(np.max(a) for a in self.cone_angles(self.home_translation, np.eye(3)))))
         if cone > math.degrees(self.max_cone_angle):
             raise ProblemError(f"platform {self.name!r} cannot assemble at home: joint cone angle {cone:.1f} deg exceeds the "
                                f"{math.degrees(self.max_cone_angle):.1f} deg limit (legs too flat: raise "
@@ -227,7 +226,7 @@ class PlatformGeometry:
             base, top = self.cone_angles(self.home_translation, R)
             if max(base.max(), top.max()) > self.max_cone_angle - CONE_MARGIN:
                 return False
-            L = self.leg_lengths_tilt(sign * th, axis)
+            L = self.leg_lengths(self.home_translation, R)
             return cones_only or bool(np.all(L >= self.leg_min) and np.all(L <= self.leg_max))
         lo, hi = 0.0, math.radians(60)
         if ok(hi):

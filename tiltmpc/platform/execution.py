@@ -37,6 +37,7 @@ axis (f_y for roll, f_x for pitch) and ``a_cue_long`` the longitudinal one (f_x)
 from __future__ import annotations
 
 import csv
+import functools
 import math
 import time
 from dataclasses import dataclass
@@ -94,6 +95,17 @@ class Execution:
     cone_angle_max_rad: float = 0.0  # worst joint cone angle of the executed poses [rad]
     stroke_excess_m: float = 0.0    # the executed legs' largest excursion past the stroke [m]
 
+    @functools.cached_property
+    def tilt_rates(self) -> np.ndarray:
+        """|tilt rate| [rad/s] of the executed motion, the larger of the two tilt axes, as a mean over
+        one setpoint period (the stream's own resolution: the ripple within a period is the actuators')."""
+        m, dt = self.motion, float(self.motion.t[1] - self.motion.t[0])
+        k = max(int(round(1.0 / (self.setpoints.rate_hz * dt))), 1)
+        w = np.diff(np.stack([m.theta, m.pitch]).astype(float), axis=1) / dt
+        if w.shape[1] >= k:
+            w = np.stack([np.convolve(x, np.ones(k) / k, mode="valid") for x in w])
+        return np.abs(w).max(axis=0)
+
     @property
     def leg_force_max_n(self) -> float:
         return float(np.max(np.abs(self.leg_forces))) if self.leg_forces.size else 0.0
@@ -146,7 +158,7 @@ def execute(traj: TiltTrajectory | PoseTrajectory, a_ref: ArrayLike, geometry: P
         raise WorkspaceError(f"{exc}: the jerk-limited legs overshot the stroke where the fit runs into its edge "
                              f"and the stroke clamp ({clamped} samples) broke the jerk cap; lower max_tilt_deg, "
                              "max_translation_m or the input scale", leg=exc.leg, value=exc.value,
-                             lower=exc.lower, upper=exc.upper) from None
+                             lower=exc.lower, upper=exc.upper, time=exc.time) from None
     marks.append(("Ruckig and setpoints", time.perf_counter()))
     motion, forces, track_err, warns, cone, stroke_excess = _executed(traj, geometry, sp, Lc[0], actuator, a_ref)
     marks.append(("executed motion (plant, FK, forces)", time.perf_counter()))
@@ -366,7 +378,7 @@ def summary_keys(ex: Execution, fitted: Metrics) -> dict:
             "executed_gap_rms_g": m.rms_error_g - fitted.rms_error_g,
             "executed_gap_ratio": m.rms_error_g / fitted.rms_error_g if fitted.rms_error_g > 0 else None,
             "executed_stroke_excess_mm": round(ex.stroke_excess_m * 1e3, 3),
-            "executed_max_rate_deg_s": round(math.degrees(float(np.max(executed_rates(ex), initial=0.0))), 3),
+            "executed_max_rate_deg_s": round(math.degrees(float(np.max(ex.tilt_rates, initial=0.0))), 3),
             "leg_force_max_n": ex.leg_force_max_n, "executed_cone_angle_max_deg": round(math.degrees(ex.cone_angle_max_rad), 3),  # [deg] to 0.001
             "setpoint_max_leg_speed_m_s": v, "setpoint_max_leg_accel_m_s2": a, "setpoint_max_leg_jerk_m_s3": j,
             "executed_tracking_error_m": ex.tracking_error_m, "execution_time_s": ex.time_s}
@@ -453,9 +465,10 @@ def attach(result: FitResult, problem: Problem) -> Stage:
         warns.append(f"execution: the platform renders {executed:.3g} g RMS of this fit's {fitted:.3g} g (the "
                      "setpoint stream under its leg speed, acceleration and jerk caps): compare the fit's caps "
                      "with the platform's")
-    if 0 < ex.stroke_excess_m <= ActuatorModel().endstop_margin:
+    endstops = ActuatorModel().endstop_margin       # past them limit_problems refuses the fit
+    if 0 < ex.stroke_excess_m <= endstops:
         warns.append(f"execution: the legs pass the stroke by {ex.stroke_excess_m * 1e3:.2f} mm (the drives' lag past "
-                     f"their targets; the end stops are {ActuatorModel().endstop_margin * 1e3:g} mm beyond it)")
+                     f"their targets; the end stops are {endstops * 1e3:g} mm beyond it)")
     status = result.status
     over = rate_excess(ex, problem.limits.max_rate)
     if over:
@@ -469,23 +482,11 @@ def attach(result: FitResult, problem: Problem) -> Stage:
     return Stage(status, tuple(warns), ex)
 
 
-def executed_rates(ex: Execution) -> np.ndarray:
-    """|tilt rate| [rad/s] of the executed motion, each tilt axis, as a mean over one setpoint
-    period (the stream's own resolution: the ripple within a period is the actuators')."""
-    m, dt = ex.motion, float(ex.motion.t[1] - ex.motion.t[0])
-    k = max(int(round(1.0 / (ex.setpoints.rate_hz * dt))), 1)
-    out = []
-    for x in (m.theta, m.pitch):
-        w = np.diff(np.asarray(x, float)) / dt
-        out.append(np.abs(np.convolve(w, np.ones(k) / k, mode="valid")) if w.size >= k else np.abs(w))
-    return np.maximum(*out) if out[0].shape == out[1].shape else out[0]
-
-
 def rate_excess(ex: Execution, max_rate: float) -> str | None:
     """The warning where the executed tilt rate passes ``max_rate`` by more than
     ``EXECUTED_RATE_TOL`` (its period mean): the jerk-limited legs lag a fit that turns sharply and
     catch up faster than it, a tilt rate the canals may perceive that the fit itself kept under."""
-    w = executed_rates(ex)
+    w = ex.tilt_rates
     if not w.size or w.max() <= max_rate * (1 + EXECUTED_RATE_TOL):
         return None
     dt = float(ex.motion.t[1] - ex.motion.t[0])

@@ -163,17 +163,17 @@ def _generic_layout(path: str | Path, column: str, time_column: str | None, rate
         raise SignalError(f"{path}: CSV has a header but no data rows")
     _check_no_units_row(path, body, rows_after_header,
                         [header.index(c) for c in (column, time_column) if c is not None and c in header])
-    how = "given"
+    how, passed = "given", []
     if time_column is None:
-        time_column, how = detect_time_column(header, [r for _, r in body], column)
+        time_column, how, passed = detect_time_column(header, [r for _, r in body], column)
     elif time_column not in header:
         raise SignalError(f"{path}: no time column {time_column!r}; {describe_header(header, header_line)}")
     if time_column is None and rate_hz is None:
         named = [h for h in header if h and h.lower() in TIME_NAMES]
         hint = (f"; {named[0]!r} holds no plain numbers: for date-times use --format can --time-column "
                 f"{named[0]!r} (format = \"can\")" if named else "")
-        if how.startswith("rising"):     # an increasing column was passed over for its name
-            hint += f"; {how[len('rising, not time by name: '):]} increase(s) but the name says distance, speed or a count"
+        if passed:                       # an increasing column passed over for its name
+            hint += f"; {', '.join(repr(h) for h in passed)} increase(s) but the name says distance, speed or a count"
         raise SignalError(f"{path}: no time column found (looked for {', '.join(TIME_NAMES)}, case-insensitive, "
                           "and for a column of increasing numbers): name it with --time-column NAME "
                           f"(time_column in TOML) or give the sample rate with --rate-hz N (rate_hz){hint}")

@@ -105,7 +105,7 @@ class Signal:
         column starts later, ``offset_s``), re-based to start at 0.  An end past the signal's is a
         warning (the window ends there), and so is a start before the signal's."""
         off = self.offset_s
-        start, end = off + float(self.t[0]), off + float(self.t[-1])
+        start, end = _ends(self)
         lo = start if t0 is None else t0
         hi = end if t1 is None else t1
         for what, v in (("start", lo), ("end", hi)):

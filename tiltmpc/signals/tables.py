@@ -22,6 +22,7 @@ import numpy as np
 from numpy.typing import ArrayLike
 
 from tiltmpc.errors import SignalError
+from tiltmpc.units import time_unit
 
 #: time names recognised as the time column (case-insensitive, a unit in brackets allowed), in order
 TIME_NAMES = ("t", "time", "time_s", "t_s", "elapsed_time", "elapsed", "seconds", "secs", "sec",
@@ -289,13 +290,22 @@ def not_time(name: str) -> bool:
     if cand is not None:
         if cand.lower() in _NON_TIME_UNITS:
             return True
-        if cand.lower() in ("s", "sec", "secs", "seconds", "ms", "msec", "us", "usec", "ns"):
+        if _is_time_unit(cand):
             return False
     return any(w.startswith(p) for w in words for p in _NON_TIME_WORDS)
 
 
-def detect_time_column(header, data_rows, exclude: str) -> tuple[str | None, str]:
-    """The time column of a generic CSV and how it was found (``'named'``/``'monotonic'``).
+def _is_time_unit(word: str) -> bool:
+    try:
+        time_unit(word)
+    except SignalError:
+        return False
+    return True
+
+
+def detect_time_column(header, data_rows, exclude: str) -> tuple[str | None, str, list[str]]:
+    """The time column of a generic CSV, how it was found (``'named'``/``'monotonic'``) and the
+    increasing columns passed over for their names.
 
     A column named like time (:data:`TIME_NAMES`, case-insensitive) holding increasing numbers
     in the first rows, else the only other column whose values increase and whose name does not
@@ -308,12 +318,11 @@ def detect_time_column(header, data_rows, exclude: str) -> tuple[str | None, str
     for n in TIME_NAMES:
         h = by_base.get(n)
         if h is not None and h != exclude and _numeric(cols[h]):
-            return h, "named"
+            return h, "named", []
     rising = [h for h in cols if h != exclude and _numeric_increasing(cols[h])]
     mono = [h for h in rising if not not_time(h)]
     if len(mono) > 1:
         raise SignalError(f"several columns increase monotonically ({mono}); say which one is time "
                           "with --time-column NAME (time_column in TOML)")
-    if not mono and rising:
-        return None, f"rising, not time by name: {', '.join(repr(h) for h in rising)}"
-    return (mono[0], "monotonic") if mono else (None, "")
+    passed = [h for h in rising if h not in mono]
+    return (mono[0], "monotonic", passed) if mono else (None, "", passed)
